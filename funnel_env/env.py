@@ -1,0 +1,386 @@
+"""FunnelArm-v0: end-effector tracking with the non-minimum phase two-link arm of Berger & Lanza (2021).
+
+## Description
+
+A two-link arm moves in a horizontal plane (Seifried & Blajer). A torque drives the first link; the
+second hangs on a passive joint with a linear spring ``c`` and damper ``d``. The end-effector angle
+``y = alpha + beta/2`` (eq. (6)) must follow a degree-9 transition ``y_ref`` from ``y0`` to ``yf``
+within the output funnel ``|y - y_ref| < 1/phi0(t)``, while the passive angle stays in
+B = {cos(beta) > 2/3}, where the model has relative degree 2. The internal dynamics are unstable
+(non-minimum phase): pushing ``y`` straight to its reference makes ``beta`` run away.
+
+## Action space
+
+``Box(-u_max, u_max, (1,), float64)``: the torque ``u`` in N m (default ``u_max = 5``). With
+``normalize_action=True`` the space is ``Box(-1, 1)`` and the torque is ``u_max * action``. Out-of-range
+actions are clipped (``info["saturated"]``); a non-finite action raises ``ValueError``. The torque is
+held over the control period ``dt`` (zero-order hold); the disturbance ``d(t)`` acts continuously.
+
+## Observation space
+
+``Box(-inf, inf, (17,), float64)``; the names are in :data:`OBS_NAMES` (index: name):
+
+===  ==============  ==========================================================
+ 0   t               time in s
+ 1   alpha           actuated angle (rad)
+ 2   beta            passive angle (rad)
+ 3   alpha_dot       (rad/s)
+ 4   beta_dot        (rad/s)
+ 5   y               output alpha + s/(s+l) beta, eq. (6)
+ 6   y_dot
+ 7   y_ref           reference at t
+ 8   y_ref_dot
+ 9   y_ref_ddot
+10   error           y - y_ref
+11   error_dot       y_dot - y_ref_dot
+12   funnel_ratio    phi0(t) (y - y_ref): the funnel-normalised error, |.| < 1 inside
+13   funnel_width    1/phi0(t)
+14   beta_margin     cos(beta) - 2/3, > 0 inside B
+15   ref_y0          the reference's start value y0
+16   ref_yf          the reference's end value yf (drawn per episode in ``random``)
+===  ==============  ==========================================================
+
+Together with the published :attr:`FunnelArmEnv.task` (nominal model, reference timing, funnels), the
+observation is all that a scripted controller needs.
+
+## Reward
+
+``r = alive_bonus - tracking_weight * min(|funnel_ratio|, ratio_clip)**2
+- effort_weight * (u / u_max)**2``, and ``- termination_penalty`` on the step that terminates.
+Defaults: 1, 1, 0.01, 2, 50.
+
+## Starting state
+
+``x0`` (default 0: the arm at rest, y = y_ref(0)). It must lie in B and inside the output funnel.
+
+## Episode end
+
+Terminated when beta leaves B (cos beta <= 2/3), when the state becomes non-finite, or, with
+``terminate_on_violation=True``, when ``|y - y_ref| >= 1/phi0(t)``. Truncated at the horizon.
+
+## Arguments
+
+``gym.make("FunnelArm-v0", scenario="paper", dt=0.01, horizon=None, u_max=5.0, substeps=None,
+normalize_action=False, terminate_on_violation=False, x0=None, render_mode=None, **reward weights)``.
+``scenario`` is one of ``paper``, ``long``, ``random``, ``mismatch`` (:mod:`funnel_env.scenarios`);
+``horizon`` defaults to the scenario's and must be a positive multiple of ``dt``; ``substeps`` is the
+number of Runge-Kutta steps per control period (default ``ceil(dt / 0.005)``, which keeps the state
+within 1e-8 of a tight DOP853 solution over the paper episode).
+
+## Info
+
+Every step (and reset): ``t``, ``y``, ``y_ref``, ``error``, ``funnel_ratio`` (phi0 |y - y_ref|),
+``violation`` (funnel_ratio >= 1), ``beta_margin``, ``u`` (torque applied over the step that led here),
+``saturated``, ``disturbance`` (d at the start of that step).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from funnel_env.disturbances import SumOfSines
+from funnel_env.dynamics import BETA_COS_BOUND, rk4_step
+from funnel_env.funnels import Funnel
+from funnel_env.params import ArmParams
+from funnel_env.reference import TransitionReference
+from funnel_env.scenarios import Episode, Scenario, get_scenario
+
+__all__ = ["FunnelArmEnv", "TaskSpec", "OBS_NAMES", "OBS_INDEX", "MAX_SUBSTEP", "default_substeps"]
+
+OBS_NAMES: tuple[str, ...] = (
+    "t",
+    "alpha",
+    "beta",
+    "alpha_dot",
+    "beta_dot",
+    "y",
+    "y_dot",
+    "y_ref",
+    "y_ref_dot",
+    "y_ref_ddot",
+    "error",
+    "error_dot",
+    "funnel_ratio",
+    "funnel_width",
+    "beta_margin",
+    "ref_y0",
+    "ref_yf",
+)
+"""Names of the observation entries, in order."""
+
+OBS_INDEX: dict[str, int] = {n: i for i, n in enumerate(OBS_NAMES)}
+"""Index of each observation entry by name."""
+
+MAX_SUBSTEP = 0.005
+"""Largest Runge-Kutta step (s) of the default integration."""
+
+
+def default_substeps(dt: float) -> int:
+    """Runge-Kutta steps per control period: ``ceil(dt / MAX_SUBSTEP)`` (at least 1)."""
+    return max(1, math.ceil(dt / MAX_SUBSTEP - 1e-9))
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """What the environment publishes to a controller: the nominal model and the task.
+
+    Attributes
+    ----------
+    scenario : Scenario
+        The scenario (its ``nominal`` parameters, reference timing and funnels).
+    dt : float
+        Control period in s.
+    horizon : float
+        Episode length in s.
+    u_max : float
+        Torque bound in N m.
+    normalize_action : bool
+        Whether actions are in [-1, 1] (torque = u_max * action).
+    """
+
+    scenario: Scenario
+    dt: float
+    horizon: float
+    u_max: float
+    normalize_action: bool
+
+    @property
+    def params(self) -> ArmParams:
+        """The nominal plant parameters."""
+        return self.scenario.nominal
+
+    @property
+    def funnels(self) -> tuple[Funnel, Funnel, Funnel]:
+        """(phi0, phi1, phi2)."""
+        return self.scenario.funnels
+
+    def reference_from_obs(self, obs: NDArray) -> TransitionReference:
+        """The episode's reference, rebuilt from an observation (its ``ref_y0``, ``ref_yf`` entries)."""
+        obs = np.asarray(obs, dtype=float)
+        r = self.scenario.reference
+        return TransitionReference(float(obs[..., OBS_INDEX["ref_y0"]]), float(obs[..., OBS_INDEX["ref_yf"]]), r.t0, r.tf)
+
+    def torque_to_action(self, u: NDArray | float) -> NDArray:
+        """Map a torque (N m) to this task's action units (clipped to the action space)."""
+        a = np.clip(np.asarray(u, dtype=float), -self.u_max, self.u_max)
+        return a / self.u_max if self.normalize_action else a
+
+
+class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
+    """The FunnelArm-v0 environment; see the module docstring for spaces, reward and episode end."""
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
+
+    def __init__(
+        self,
+        scenario: str = "paper",
+        dt: float = 0.01,
+        horizon: float | None = None,
+        u_max: float = 5.0,
+        substeps: int | None = None,
+        normalize_action: bool = False,
+        terminate_on_violation: bool = False,
+        x0: Any = None,
+        alive_bonus: float = 1.0,
+        tracking_weight: float = 1.0,
+        effort_weight: float = 0.01,
+        ratio_clip: float = 2.0,
+        termination_penalty: float = 50.0,
+        render_mode: str | None = None,
+    ) -> None:
+        sc = get_scenario(scenario) if isinstance(scenario, str) else scenario
+        if not isinstance(sc, Scenario):
+            raise ValueError(f"scenario must be a scenario name or a Scenario, got {scenario!r}")
+        dt = _positive("dt", dt)
+        horizon = sc.horizon if horizon is None else _positive("horizon", horizon)
+        n_steps = round(horizon / dt)
+        if n_steps < 1 or abs(n_steps * dt - horizon) > 1e-9 * max(1.0, horizon):
+            raise ValueError(f"horizon must be a positive multiple of dt = {dt}, got {horizon!r}")
+        u_max = _positive("u_max", u_max)
+        if substeps is None:
+            substeps = default_substeps(dt)
+        if not isinstance(substeps, (int, np.integer)) or isinstance(substeps, bool) or substeps < 1:
+            raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        for name, v in (
+            ("alive_bonus", alive_bonus),
+            ("tracking_weight", tracking_weight),
+            ("effort_weight", effort_weight),
+            ("termination_penalty", termination_penalty),
+        ):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        ratio_clip = _positive("ratio_clip", ratio_clip)
+
+        self.scenario = sc
+        self.dt = dt
+        self.horizon = n_steps * dt
+        self.n_steps = n_steps
+        self.u_max = u_max
+        self.substeps = int(substeps)
+        self.normalize_action = bool(normalize_action)
+        self.terminate_on_violation = bool(terminate_on_violation)
+        self.render_mode = render_mode
+        self._w = (float(alive_bonus), float(tracking_weight), float(effort_weight), ratio_clip, float(termination_penalty))
+        self.task = TaskSpec(sc, dt, self.horizon, u_max, self.normalize_action)
+
+        self.x0 = self._check_x0(x0)
+        a_hi = 1.0 if self.normalize_action else u_max
+        self.action_space = spaces.Box(-a_hi, a_hi, shape=(1,), dtype=np.float64)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(len(OBS_NAMES),), dtype=np.float64)
+
+        self.episode: Episode = Episode(sc.nominal, sc.reference, SumOfSines())
+        self._x: tuple[float, float, float, float] = self.x0
+        self._k = 0
+        self._t = 0.0
+        self._last: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+        f0 = sc.funnels[0]
+        self._f0 = (f0.a, f0.b, f0.c_f)
+        self._sigma = sc.nominal.sigma
+        self._renderer: Any = None
+
+    # -- helpers -------------------------------------------------------------------------------------
+    def _check_x0(self, x0: Any) -> tuple[float, float, float, float]:
+        if x0 is None:
+            return (0.0, 0.0, 0.0, 0.0)
+        arr = np.asarray(x0, dtype=float)
+        if arr.shape != (4,) or not np.all(np.isfinite(arr)):
+            raise ValueError(f"x0 must be 4 finite numbers (alpha, beta, alpha_dot, beta_dot), got {x0!r}")
+        if not math.cos(arr[1]) > BETA_COS_BOUND:
+            raise ValueError(f"x0: beta must lie in B = {{cos(beta) > 2/3}} (|beta| < 0.8411), got {arr[1]!r}")
+        p, r, f0 = self.scenario.nominal, self.scenario.reference, self.scenario.funnels[0]
+        err = arr[0] + p.sigma * arr[1] - float(r(0.0))
+        if abs(err) * float(f0.phi(0.0)) >= 1.0:
+            raise ValueError(
+                f"x0: the initial error y(0) - y_ref(0) = {err:.6g} lies outside the output funnel "
+                f"(|error| must be < 1/phi0(0) = {float(f0.width(0.0)):.6g})"
+            )
+        return (float(arr[0]), float(arr[1]), float(arr[2]), float(arr[3]))
+
+    def _observe(self) -> NDArray[np.float64]:
+        """Build the observation and remember what ``info`` reports (one pass over plain floats)."""
+        a, b, ad, bd = self._x
+        t = self._t
+        ref = self.episode.reference
+        sig = self._sigma
+        y = a + sig * b
+        yd = ad + sig * bd
+        yr, yrd, yrdd = ref.scalar(t)
+        f0a, f0b, f0c = self._f0
+        width = f0a * math.exp(-f0b * t) + f0c
+        err = y - yr
+        ratio = err / width
+        margin = math.cos(b) - BETA_COS_BOUND
+        self._last = (y, yr, err, ratio, margin)
+        return np.array(
+            [t, a, b, ad, bd, y, yd, yr, yrd, yrdd, err, yd - yrd, ratio, width, margin, ref.y0, ref.yf],
+            dtype=np.float64,
+        )
+
+    def _info(self, u: float, saturated: bool, dist: float) -> dict[str, Any]:
+        y, yr, err, ratio, margin = self._last
+        r = abs(ratio)
+        return {
+            "t": self._t,
+            "y": y,
+            "y_ref": yr,
+            "error": err,
+            "funnel_ratio": r,
+            "violation": r >= 1.0,
+            "beta_margin": margin,
+            "u": u,
+            "saturated": saturated,
+            "disturbance": dist,
+        }
+
+    # -- Gymnasium API -------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[NDArray, dict]:
+        """Start an episode: draw plant, reference and disturbance from the scenario with ``self.np_random``."""
+        super().reset(seed=seed)
+        self.episode = self.scenario.sample(self.np_random)
+        self._x = self.x0
+        self._k = 0
+        self._t = 0.0
+        self._sigma = self.episode.plant.sigma
+        obs = self._observe()
+        if self.render_mode == "human":
+            self.render()
+        return obs, self._info(0.0, False, self.episode.disturbance(0.0))
+
+    def step(self, action: Any) -> tuple[NDArray, SupportsFloat, bool, bool, dict]:
+        """Apply the torque for one control period; see the module docstring."""
+        try:
+            a = float(action[0]) if isinstance(action, np.ndarray) and action.ndim else float(action)
+        except (TypeError, ValueError, IndexError):
+            raise ValueError(f"action must be one finite number in {self.action_space}, got {action!r}") from None
+        if not math.isfinite(a):
+            raise ValueError(f"action must be finite, got {action!r}; the episode state is unchanged")
+        u = self.u_max * a if self.normalize_action else a
+        saturated = abs(u) > self.u_max
+        if saturated:
+            u = math.copysign(self.u_max, u)
+        ep = self.episode
+        t0 = self._t
+        self._x = rk4_step(ep.plant, self._x, u, ep.disturbance, t0, self.dt, self.substeps)
+        self._k += 1
+        self._t = self._k * self.dt
+        obs = self._observe()
+        ratio = abs(self._last[3])
+        alive, w_track, w_u, clip, pen = self._w
+        a_, b_, ad_, bd_ = self._x
+        finite = math.isfinite(a_ + b_ + ad_ + bd_)
+        terminated = (
+            (not finite) or self._last[4] <= 0.0 or (self.terminate_on_violation and ratio >= 1.0)
+        )
+        truncated = self._k >= self.n_steps and not terminated
+        ratio = min(ratio, clip) if finite else clip
+        un = u / self.u_max
+        reward = alive - w_track * ratio * ratio - w_u * un * un - (pen if terminated else 0.0)
+        if self.render_mode == "human":
+            self.render()
+        return obs, reward, terminated, truncated, self._info(u, saturated, ep.disturbance(t0))
+
+    def render(self) -> NDArray[np.uint8] | None:
+        """Draw the arm, the target direction and the error against its funnel (pygame)."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if self._renderer is None:
+            from funnel_env.rendering import ArmRenderer
+
+            self._renderer = ArmRenderer(self.render_mode, self.metadata["render_fps"])
+        return self._renderer.draw(self)
+
+    def close(self) -> None:
+        """Close the pygame window if one is open."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    @property
+    def state(self) -> NDArray[np.float64]:
+        """The plant state (alpha, beta, alpha_dot, beta_dot) as a copy."""
+        return np.array(self._x)
+
+    @property
+    def time(self) -> float:
+        """The current time in s."""
+        return self._t
+
+
+def _positive(name: str, v: Any) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a finite number > 0, got {v!r}") from None
+    if not (math.isfinite(f) and f > 0.0):
+        raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+    return f

@@ -1,0 +1,161 @@
+"""Episode metrics that every comparison reports (DESIGN.md Sec. 5).
+
+They are computed from what the environment reports at each control step (its ``info``): the time,
+the tracking error ``y - y_ref``, the funnel ratio ``phi0 |y - y_ref|``, the margin ``cos beta - 2/3``
+and the applied torque ``u``. :func:`summarize` works on arrays; :class:`EpisodeRecorder` collects the
+``info`` dicts of one episode and summarises them.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+__all__ = ["summarize", "EpisodeRecorder", "aggregate", "METRIC_KEYS"]
+
+METRIC_KEYS = (
+    "steps",
+    "t_end",
+    "completed",
+    "rms_error",
+    "max_abs_error",
+    "final_abs_error",
+    "violations",
+    "violation_fraction",
+    "first_violation_time",
+    "max_funnel_ratio",
+    "min_beta_margin",
+    "left_B",
+    "effort",
+    "max_abs_u",
+    "success",
+)
+
+
+def summarize(
+    t: ArrayLike,
+    error: ArrayLike,
+    funnel_ratio: ArrayLike,
+    beta_margin: ArrayLike,
+    u: ArrayLike,
+    dt: float,
+    horizon: float,
+) -> dict[str, Any]:
+    """Metrics of one episode from its per-step records.
+
+    Parameters
+    ----------
+    t, error, funnel_ratio, beta_margin : array_like, shape (n,)
+        At each control step after the initial state (``info`` of ``step``): time, ``y - y_ref``,
+        ``phi0 |y - y_ref|`` and ``cos beta - 2/3``.
+    u : array_like, shape (n,)
+        Torque applied over the step that led to each record (held for ``dt``).
+    dt : float
+        Control period (for the effort integral of the held torque, sum u**2 dt).
+    horizon : float
+        Episode length; the episode counts as completed if it reached it.
+
+    Returns
+    -------
+    dict
+        ``steps``, ``t_end``, ``completed``, ``rms_error``, ``max_abs_error``, ``final_abs_error``,
+        ``violations`` (count of steps with funnel_ratio >= 1), ``violation_fraction`` (of the steps
+        taken), ``first_violation_time`` (None if none), ``max_funnel_ratio``, ``min_beta_margin``,
+        ``left_B`` (margin <= 0 at some step), ``effort`` (integral of u**2), ``max_abs_u`` and
+        ``success`` (completed, no violation, beta in B throughout).
+    """
+    t = np.asarray(t, dtype=float)
+    e = np.asarray(error, dtype=float)
+    r = np.asarray(funnel_ratio, dtype=float)
+    m = np.asarray(beta_margin, dtype=float)
+    u = np.asarray(u, dtype=float)
+    n = len(t)
+    if not (len(e) == len(r) == len(m) == len(u) == n):
+        raise ValueError("t, error, funnel_ratio, beta_margin and u must have equal lengths")
+    if n == 0:
+        raise ValueError("an episode needs at least one step to be summarised")
+    viol = ~(r < 1.0)  # NaN counts as a violation
+    nviol = int(viol.sum())
+    t_end = float(t[-1])
+    completed = bool(t_end >= horizon - 1e-9 * max(1.0, horizon))
+    left = bool(np.any(~(m > 0.0)))
+    with np.errstate(invalid="ignore", over="ignore"):
+        out = {
+            "steps": n,
+            "t_end": t_end,
+            "completed": completed,
+            "rms_error": float(np.sqrt(np.mean(e * e))),
+            "max_abs_error": float(np.max(np.abs(e))),
+            "final_abs_error": float(abs(e[-1])),
+            "violations": nviol,
+            "violation_fraction": nviol / n,
+            "first_violation_time": float(t[np.argmax(viol)]) if nviol else None,
+            "max_funnel_ratio": float(np.max(r)),
+            "min_beta_margin": float(np.min(m)),
+            "left_B": left,
+            "effort": float(np.sum(u * u) * dt),
+            "max_abs_u": float(np.max(np.abs(u))),
+        }
+    out["success"] = bool(completed and nviol == 0 and not left)
+    return out
+
+
+class EpisodeRecorder:
+    """Collects the ``info`` dicts of one FunnelArm episode and summarises them.
+
+    Examples
+    --------
+    >>> rec = EpisodeRecorder(dt=env.unwrapped.dt, horizon=env.unwrapped.horizon)  # doctest: +SKIP
+    >>> obs, info = env.reset(seed=0); done = False                                 # doctest: +SKIP
+    >>> while not done:                                                             # doctest: +SKIP
+    ...     obs, r, term, trunc, info = env.step(policy(obs)); rec.add(info); done = term or trunc
+    >>> rec.summary()                                                               # doctest: +SKIP
+    """
+
+    _FIELDS = ("t", "error", "funnel_ratio", "beta_margin", "u")
+
+    def __init__(self, dt: float, horizon: float) -> None:
+        self.dt = dt
+        self.horizon = horizon
+        self.records: dict[str, list[float]] = {k: [] for k in self._FIELDS}
+
+    def add(self, info: dict[str, Any]) -> None:
+        """Record the ``info`` of one ``step``."""
+        for k in self._FIELDS:
+            self.records[k].append(float(info[k]))
+
+    def summary(self) -> dict[str, Any]:
+        """The metrics of :func:`summarize` over what was recorded."""
+        r = self.records
+        return summarize(r["t"], r["error"], r["funnel_ratio"], r["beta_margin"], r["u"], self.dt, self.horizon)
+
+
+def aggregate(episodes: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean over episodes of each numeric metric (and ``<key>_std``), rates for the booleans.
+
+    ``first_violation_time`` is averaged over the episodes that had one (None if none had);
+    ``success_rate`` is the fraction of successful episodes.
+    """
+    if not episodes:
+        raise ValueError("aggregate needs at least one episode")
+    out: dict[str, Any] = {"episodes": len(episodes)}
+    for k in METRIC_KEYS:
+        vals = [ep[k] for ep in episodes]
+        if k == "first_violation_time":
+            v = [x for x in vals if x is not None]
+            out[k] = float(np.mean(v)) if v else None
+        elif isinstance(vals[0], bool):
+            out[k + "_rate" if k != "left_B" else "left_B_rate"] = float(np.mean(vals))
+        else:
+            arr = np.asarray(vals, dtype=float)
+            out[k] = float(np.mean(arr))
+            out[k + "_std"] = float(np.std(arr))
+    out["success_rate"] = out.pop("success_rate")
+    out["max_funnel_ratio_max"] = float(np.max([ep["max_funnel_ratio"] for ep in episodes]))
+    out["min_beta_margin_min"] = float(np.min([ep["min_beta_margin"] for ep in episodes]))
+    if not math.isfinite(out["rms_error"]):
+        out["rms_error"] = float("nan")
+    return out
