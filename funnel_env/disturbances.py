@@ -48,7 +48,7 @@ class SumOfSines:
             raise ValueError("SumOfSines: sin_amp, cos_amp and freq must have equal lengths")
         if not all(math.isfinite(v) for v in (self.offset, *self.sin_amp, *self.cos_amp, *self.freq)):
             raise ValueError("SumOfSines: every amplitude, frequency and the offset must be finite")
-        object.__setattr__(self, "_terms", tuple(zip(self.sin_amp, self.cos_amp, self.freq)))
+        object.__setattr__(self, "_terms", tuple(zip(self.sin_amp, self.cos_amp, self.freq, strict=True)))
 
     def __call__(self, t: float) -> float:
         """d(t) for a float ``t`` (plain Python)."""
@@ -75,7 +75,7 @@ class SumOfSines:
     @property
     def bound(self) -> float:
         """An upper bound of |d(t)|."""
-        return abs(self.offset) + sum(math.hypot(a, b) for a, b in zip(self.sin_amp, self.cos_amp))
+        return abs(self.offset) + sum(math.hypot(a, b) for a, b in zip(self.sin_amp, self.cos_amp, strict=True))
 
 
 def paper_disturbance() -> SumOfSines:

@@ -10,7 +10,7 @@ environment) and :func:`rk4_step_batch` for ``N`` arms as numpy arrays (the vect
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -211,8 +211,14 @@ def rk4_step(
 
 
 def _acc_batch(
-    hk: NDArray | float, g36: NDArray | float, c: NDArray | float, dd: NDArray | float,
-    b: NDArray, ad: NDArray, bd: NDArray, tq: NDArray,
+    hk: NDArray | float,
+    g36: NDArray | float,
+    c: NDArray | float,
+    dd: NDArray | float,
+    b: NDArray,
+    ad: NDArray,
+    bd: NDArray,
+    tq: NDArray,
 ) -> tuple[NDArray, NDArray]:
     sb = np.sin(b)
     cb = np.cos(b)

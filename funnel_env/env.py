@@ -165,7 +165,9 @@ class TaskSpec:
         """The episode's reference, rebuilt from an observation (its ``ref_y0``, ``ref_yf`` entries)."""
         obs = np.asarray(obs, dtype=float)
         r = self.scenario.reference
-        return TransitionReference(float(obs[..., OBS_INDEX["ref_y0"]]), float(obs[..., OBS_INDEX["ref_yf"]]), r.t0, r.tf)
+        return TransitionReference(
+            float(obs[..., OBS_INDEX["ref_y0"]]), float(obs[..., OBS_INDEX["ref_yf"]]), r.t0, r.tf
+        )
 
     def torque_to_action(self, u: NDArray | float) -> NDArray:
         """Map a torque (N m) to this task's action units (clipped to the action space)."""
@@ -229,7 +231,13 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         self.normalize_action = bool(normalize_action)
         self.terminate_on_violation = bool(terminate_on_violation)
         self.render_mode = render_mode
-        self._w = (float(alive_bonus), float(tracking_weight), float(effort_weight), ratio_clip, float(termination_penalty))
+        self._w = (
+            float(alive_bonus),
+            float(tracking_weight),
+            float(effort_weight),
+            ratio_clip,
+            float(termination_penalty),
+        )
         self.task = TaskSpec(sc, dt, self.horizon, u_max, self.normalize_action)
 
         self.x0 = self._check_x0(x0)
@@ -337,9 +345,7 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         alive, w_track, w_u, clip, pen = self._w
         a_, b_, ad_, bd_ = self._x
         finite = math.isfinite(a_ + b_ + ad_ + bd_)
-        terminated = (
-            (not finite) or self._last[4] <= 0.0 or (self.terminate_on_violation and ratio >= 1.0)
-        )
+        terminated = (not finite) or self._last[4] <= 0.0 or (self.terminate_on_violation and ratio >= 1.0)
         truncated = self._k >= self.n_steps and not terminated
         ratio = min(ratio, clip) if finite else clip
         un = u / self.u_max

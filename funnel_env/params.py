@@ -51,9 +51,7 @@ class ArmParams:
             object.__setattr__(self, f.name, value)
         for name in ("l", "m", "c", "d"):
             if getattr(self, name) <= 0.0:
-                raise ValueError(
-                    f"ArmParams.{name} must be > 0 (allowed range (0, inf)), got {getattr(self, name)!r}"
-                )
+                raise ValueError(f"ArmParams.{name} must be > 0 (allowed range (0, inf)), got {getattr(self, name)!r}")
         if not 0.0 <= self.s <= self.l:
             raise ValueError(f"ArmParams.s must lie in [0, l] = [0, {self.l}], got {self.s!r}")
 
