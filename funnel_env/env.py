@@ -77,6 +77,7 @@ Every step (and reset): ``t``, ``y``, ``y_ref``, ``error``, ``funnel_ratio`` (ph
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
@@ -254,6 +255,8 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         self._f0 = (f0.a, f0.b, f0.c_f)
         self._sigma = sc.nominal.sigma
         self._renderer: Any = None
+        self._dist: Callable[[float], float] = self.episode.disturbance
+        self._dist_source: Any = None
 
     # -- helpers -------------------------------------------------------------------------------------
     def _check_x0(self, x0: Any) -> tuple[float, float, float, float]:
@@ -314,6 +317,9 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         """Start an episode: draw plant, reference and disturbance from the scenario with ``self.np_random``."""
         super().reset(seed=seed)
         self.episode = self.scenario.sample(self.np_random)
+        if self.episode.disturbance != self._dist_source:  # the same d(t) as last episode keeps its table
+            self._dist_source = self.episode.disturbance
+            self._dist = _grid_disturbance(self._dist_source, self.n_steps, self.dt, self.substeps)
         self._x = self.x0
         self._k = 0
         self._t = 0.0
@@ -321,38 +327,40 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         obs = self._observe()
         if self.render_mode == "human":
             self.render()
-        return obs, self._info(0.0, False, self.episode.disturbance(0.0))
+        return obs, self._info(0.0, False, self._dist(0.0))
 
     def step(self, action: Any) -> tuple[NDArray, SupportsFloat, bool, bool, dict]:
         """Apply the torque for one control period; see the module docstring."""
         try:
-            a = float(action[0]) if isinstance(action, np.ndarray) and action.ndim else float(action)
-        except (TypeError, ValueError, IndexError):
+            # fast path: a size-1 float array (what agents pass); anything else goes through np.asarray
+            a = float(action.item() if type(action) is np.ndarray else np.asarray(action, dtype=float).item())
+        except (TypeError, ValueError):
             raise ValueError(f"action must be one finite number in {self.action_space}, got {action!r}") from None
         if not math.isfinite(a):
             raise ValueError(f"action must be finite, got {action!r}; the episode state is unchanged")
-        u = self.u_max * a if self.normalize_action else a
-        saturated = abs(u) > self.u_max
+        u_max = self.u_max
+        u = u_max * a if self.normalize_action else a
+        saturated = abs(u) > u_max
         if saturated:
-            u = math.copysign(self.u_max, u)
-        ep = self.episode
+            u = math.copysign(u_max, u)
         t0 = self._t
-        self._x = rk4_step(ep.plant, self._x, u, ep.disturbance, t0, self.dt, self.substeps)
-        self._k += 1
-        self._t = self._k * self.dt
+        dist = self._dist
+        self._x = x = rk4_step(self.episode.plant, self._x, u, dist, t0, self.dt, self.substeps)
+        self._k = k = self._k + 1
+        self._t = k * self.dt
         obs = self._observe()
-        ratio = abs(self._last[3])
+        last = self._last
+        ratio = abs(last[3])
         alive, w_track, w_u, clip, pen = self._w
-        a_, b_, ad_, bd_ = self._x
-        finite = math.isfinite(a_ + b_ + ad_ + bd_)
-        terminated = (not finite) or self._last[4] <= 0.0 or (self.terminate_on_violation and ratio >= 1.0)
-        truncated = self._k >= self.n_steps and not terminated
-        ratio = min(ratio, clip) if finite else clip
-        un = u / self.u_max
+        finite = math.isfinite(x[0] + x[1] + x[2] + x[3])
+        terminated = (not finite) or last[4] <= 0.0 or (self.terminate_on_violation and ratio >= 1.0)
+        truncated = k >= self.n_steps and not terminated
+        ratio = (ratio if ratio < clip else clip) if finite else clip
+        un = u / u_max
         reward = alive - w_track * ratio * ratio - w_u * un * un - (pen if terminated else 0.0)
         if self.render_mode == "human":
             self.render()
-        return obs, reward, terminated, truncated, self._info(u, saturated, ep.disturbance(t0))
+        return obs, reward, terminated, truncated, self._info(u, saturated, dist(t0))
 
     def render(self) -> NDArray[np.uint8] | None:
         """Draw the arm, the target direction and the error against its funnel (pygame)."""
@@ -390,3 +398,37 @@ def _positive(name: str, v: Any) -> float:
     if not (math.isfinite(f) and f > 0.0):
         raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
     return f
+
+
+MAX_GRID = 200_000
+"""Largest number of disturbance values tabulated per episode (see :func:`_grid_disturbance`)."""
+
+
+def _grid_disturbance(
+    dist: Callable[[float], float], n_steps: int, dt: float, substeps: int
+) -> Callable[[float], float]:
+    """``dist`` as a lookup on the times at which :func:`~funnel_env.dynamics.rk4_step` evaluates it.
+
+    The keys are computed with the same floating-point operations as the integrator (``t_k = k dt``,
+    ``t_k + i h``, ``+ h/2``, ``+ h``), the values in one vectorised call of ``dist.evaluate``; any other
+    time falls back to ``dist`` itself. This removes the per-stage Python call of the disturbance.
+    """
+    evaluate = getattr(dist, "evaluate", None)
+    if evaluate is None or (n_steps + 1) * (2 * substeps + 1) > MAX_GRID:
+        return dist
+    h = dt / substeps
+    tk = np.arange(n_steps + 1) * dt
+    t0 = tk[:, None] + np.arange(substeps) * h
+    keys = np.concatenate([tk, (t0 + 0.5 * h).ravel(), (t0 + h).ravel()])
+    table = _Table(zip(keys.tolist(), np.asarray(evaluate(keys), dtype=float).tolist(), strict=True))
+    table.fallback = dist
+    return table.__getitem__
+
+
+class _Table(dict):
+    """A dict whose missing keys are computed by ``fallback`` (and not stored)."""
+
+    fallback: Callable[[float], float]
+
+    def __missing__(self, t: float) -> float:
+        return self.fallback(t)
