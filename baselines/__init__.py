@@ -1,0 +1,44 @@
+"""Scripted policies for FunnelArm-v0: the funnel controllers (23), (24) of Berger & Lanza (2021) and comparisons.
+
+Build one from the task that the environment publishes::
+
+    from baselines import make_policy
+    policy = make_policy("funnel-lin", env.unwrapped.task)
+    action = policy.act(obs)                      # or policy.predict(obs, episode_start=...)
+
+Names (:data:`POLICIES`): ``funnel-lin`` (23), ``funnel-hg`` (24), ``funnel-naive`` (relative-degree-2
+funnel control on y, Berger, Le & Reis 2018) and ``lqr`` (LQR on the linearisation at 0).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from baselines.base import Policy
+from baselines.policies import FunnelHGPolicy, FunnelLinPolicy, FunnelNaivePolicy, LQRPolicy
+from funnel_env.env import TaskSpec
+
+__all__ = ["Policy", "POLICIES", "make_policy", "FunnelLinPolicy", "FunnelHGPolicy", "FunnelNaivePolicy", "LQRPolicy"]
+
+POLICIES: dict[str, Callable[[TaskSpec], Policy]] = {
+    "funnel-lin": FunnelLinPolicy,
+    "funnel-hg": FunnelHGPolicy,
+    "funnel-naive": FunnelNaivePolicy,
+    "lqr": LQRPolicy,
+}
+"""Policy factories by name; each takes the task (``env.unwrapped.task``)."""
+
+
+def make_policy(name: str, task: TaskSpec, **kwargs) -> Policy:
+    """The policy called ``name`` for ``task``; ``kwargs`` go to its constructor.
+
+    Raises
+    ------
+    ValueError
+        If ``name`` is not one of :data:`POLICIES` (the message lists them).
+    """
+    try:
+        factory = POLICIES[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"policy name must be one of {sorted(POLICIES)}, got {name!r}") from None
+    return factory(task, **kwargs)
