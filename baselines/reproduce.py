@@ -1,0 +1,520 @@
+"""Reproduce the paper's case study (Berger & Lanza 2021, Sec. 5, Figs. 4-5) with controllers (23) and (24).
+
+``--mode continuous`` (default) integrates the closed loop as the paper did: plant (5), new reference
+(18)-(19) in closed form, high-gain observer and funnel law inside one right-hand side, with a stiff
+scipy solver at rtol 1e-9, atol 1e-12. ``--mode sampled --dt DT`` runs the same controllers as policies
+(:mod:`baselines.policies`) through FunnelArm-v0 at control period DT. A run stops (solve_ivp event
+in continuous mode) when some phi_i |e_i| reaches 1 or beta leaves B = {cos beta > 2/3}.
+
+Solver: the fast path (default, ``--rhs fast``) evaluates the closed loop in plain Python floats and
+integrates it with LSODA (scipy.integrate.solve_ivp, which switches between stiff BDF and non-stiff Adams
+methods); ``--rhs numpy --method Radau`` is the straightforward way (numpy right-hand side, Radau,
+finite-difference Jacobian), which ``benchmarks/bench_reproduce.py`` compares against.
+
+Writes with ``--out DIR``: ``fig4a_e0.png`` (e0 within +-1/phi0), ``fig4b_angles.png`` (alpha, beta),
+``fig4c_u.png`` (u), ``fig5_output.png`` (y, y_ref) and ``summary.json`` = ``{"lin": {...}, "hg": {...}}``
+with ``max_abs_u, max_abs_beta, max_ratio`` ([max phi0|e0|, max phi1|e1|, max phi2|e2|]), ``rms_error,
+max_abs_error, final_error`` (of y - y_ref; final is signed, at t_end), ``success`` (the whole horizon with
+every phi_i|e_i| < 1 and beta in B), ``t_end``, ``first_violation_time`` (first time some phi_i|e_i| >= 1
+or beta leaves B; null if none), ``nfev`` (right-hand-side evaluations; sampled: 4 per Runge-Kutta
+substep) and ``wall_s``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from baselines.funnel import (
+    GAIN_CAP,
+    PAPER_OBSERVER_GAINS,
+    ScaledNewReference,
+    funnel_law,
+    funnel_law_scalar,
+    observer_matrix,
+)
+from funnel_env.disturbances import SumOfSines
+from funnel_env.dynamics import BETA_COS_BOUND, accelerations, output
+from funnel_env.funnels import Funnel
+from funnel_env.normal_form import linearization
+from funnel_env.params import ArmParams
+from funnel_env.reference import TransitionReference
+from funnel_env.scenarios import SCENARIOS, get_scenario
+
+__all__ = ["ClosedLoop", "Run", "simulate_continuous", "simulate_sampled", "summarize_run", "plot_runs", "run"]
+
+CONTROLLERS = ("lin", "hg")
+POLICY_NAMES = {"lin": "funnel-lin", "hg": "funnel-hg"}
+SUMMARY_KEYS = (
+    "max_abs_u",
+    "max_abs_beta",
+    "max_ratio",
+    "rms_error",
+    "max_abs_error",
+    "final_error",
+    "success",
+    "t_end",
+    "first_violation_time",
+    "nfev",
+    "wall_s",
+)
+
+
+@dataclass
+class ClosedLoop:
+    """The continuous-time closed loop of plant (5) and controller (23) (``"lin"``) or (24) (``"hg"``).
+
+    State ``s = (alpha, beta, alpha', beta')`` for ``lin`` and ``(alpha, beta, alpha', beta', zeta1, zeta2,
+    zeta3)`` for ``hg``, with ``zeta(0) = (Psi(x0), 0, 0)``. The plant uses ``plant``, the controller the
+    ``nominal`` model. :meth:`signals` evaluates the controller on numpy arrays (batched over time),
+    :meth:`rhs_numpy` is the straightforward right-hand side built on it, :meth:`rhs_fast` the same in plain
+    floats; :meth:`event` is ``min(1 - max_i phi_i|e_i|, cos beta - 2/3)`` (zero where the run must stop).
+    """
+
+    controller: str
+    plant: ArmParams
+    nominal: ArmParams
+    reference: TransitionReference
+    disturbance: SumOfSines
+    funnels: tuple[Funnel, Funnel, Funnel]
+    observer_gains: tuple[float, float, float] = PAPER_OBSERVER_GAINS
+    gain_cap: float = GAIN_CAP
+    x0: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    lin: Any = field(init=False, repr=False)
+    newref: ScaledNewReference = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        self.lin = linearization(self.nominal)
+        self.newref = ScaledNewReference.from_linearization(self.reference, self.lin)
+        self.A_obs, self.L_obs = observer_matrix(self.observer_gains)
+        self.rhs_fast = self._make_fast_rhs()
+
+    @classmethod
+    def from_scenario(cls, controller: str, scenario: str = "paper", seed: int = 0, **kwargs: Any) -> ClosedLoop:
+        """The closed loop of one episode of a scenario (drawn with ``numpy.random.default_rng(seed)``)."""
+        sc = get_scenario(scenario)
+        ep = sc.sample(np.random.default_rng(seed))
+        return cls(controller, ep.plant, sc.nominal, ep.reference, ep.disturbance, sc.funnels, **kwargs)
+
+    @property
+    def dim(self) -> int:
+        """Dimension of the closed-loop state."""
+        return 4 if self.controller == "lin" else 7
+
+    def initial_state(self) -> NDArray:
+        """s(0): x0 and, for ``hg``, zeta(0) = (Psi(x0), 0, 0)."""
+        x0 = np.array(self.x0, dtype=float)
+        if self.controller == "lin":
+            return x0
+        return np.concatenate([x0, [float(self.lin.psi(x0)), 0.0, 0.0]])
+
+    # -- numpy (batched over time) ---------------------------------------------------------------------
+    def signals(self, t: NDArray, s: NDArray) -> tuple[NDArray, NDArray, dict[str, NDArray]]:
+        """(u, Psi, diagnostics) of the controller at times ``t`` (shape (n,)) and states ``s`` (shape (n, dim))."""
+        t = np.asarray(t, dtype=float)
+        s = np.asarray(s, dtype=float)
+        x = s[..., :4]
+        if self.controller == "lin":
+            psi, y1, y2 = self.lin.psi_derivatives(x)  # (22)
+        else:
+            psi, y1, y2 = self.lin.psi(x), s[..., 5], s[..., 6]  # (24): y_new^[1] = zeta2, y_new^[2] = zeta3
+        r = self.reference
+        yb, yb1, yb2 = self.newref.derivatives(t, r.y0, r.yf)
+        f0, f1, f2 = self.funnels
+        phi0, phi0_dot, _ = f0.derivatives(t)
+        u, diag = funnel_law(psi - yb, y1 - yb1, y2 - yb2, (phi0, f1.phi(t), f2.phi(t)), phi0_dot, self.gain_cap)
+        return u, psi, diag
+
+    def rhs_numpy(self, t: float, s: NDArray) -> NDArray:
+        """ds/dt, the straightforward way: numpy functions of funnel_env and :func:`~baselines.funnel.funnel_law`."""
+        u, psi, _ = self.signals(np.asarray(t), s)
+        acc = accelerations(self.plant, s[:4], u + self.disturbance(t))  # (5)
+        out = [s[2:4], acc]
+        if self.controller == "hg":
+            out.append(self.A_obs @ s[4:7] + self.L_obs * psi)  # observer of (24)
+        return np.concatenate(out)
+
+    def event_numpy(self, t: float, s: NDArray) -> float:
+        """The stop function on numpy arrays."""
+        _, _, diag = self.signals(np.asarray(t), s)
+        return float(min(1.0 - np.max(diag["ratio"]), math.cos(s[1]) - BETA_COS_BOUND))
+
+    # -- plain floats ----------------------------------------------------------------------------------
+    def _make_fast_rhs(self):  # noqa: ANN202 - returns a closure
+        """Build (rhs, event, law) closures over plain floats (no numpy in the inner loop)."""
+        p, lin = self.plant, self.lin
+        k, c, dd = p.k, p.c, p.d
+        hk, g36 = 0.5 * k, 36.0 / k
+        nsig = self.nominal.sigma
+        lam, p2, D = lin.lam2, lin.p2, lin.D
+        w = lam * self.nominal.k / self.nominal.c
+        f0, f1, f2 = self.funnels
+        a0, b0, c0 = f0.a, f0.b, f0.c_f
+        a1, b1, c1 = f1.a, f1.b, f1.c_f
+        a2, b2, c2 = f2.a, f2.b, f2.c_f
+        l1, l2, l3 = self.observer_gains
+        cap = self.gain_cap
+        dist = self.disturbance
+        ref = self.reference
+        y0, yf = ref.y0, ref.yf
+        newref = self.newref.scalar
+        hg = self.controller == "hg"
+        sin, cos, exp = math.sin, math.cos, math.exp
+
+        def law(t: float, s: NDArray) -> tuple[float, float, float, float, float, float]:
+            if hg:
+                a, b, ad, bd, z1, z2, z3 = s
+            else:
+                a, b, ad, bd = s
+            cb = cos(b)
+            hat = (-b + w * ((1.0 / 3.0 + 0.5 * cb) * ad + bd / 3.0)) / D  # unstable mode eta_hat2
+            psi = hat - p2 * (a + nsig * b)  # Psi(x), (22)
+            if hg:
+                y1, y2 = z2, z3
+            else:
+                y1 = lam * hat  # (16)/(22)
+                y2 = lam * y1 + lam * p2 * (ad + nsig * bd)
+            yb, yb1, yb2 = newref(t, y0, yf)
+            e0 = a0 * exp(-b0 * t)
+            phi0 = 1.0 / (e0 + c0)
+            u, r0, r1, r2 = funnel_law_scalar(
+                psi - yb,
+                y1 - yb1,
+                y2 - yb2,
+                phi0,
+                1.0 / (a1 * exp(-b1 * t) + c1),
+                1.0 / (a2 * exp(-b2 * t) + c2),
+                b0 * e0 * phi0 * phi0,
+                cap,
+            )
+            return u, psi, r0, r1, r2, cb
+
+        def rhs(t: float, s: NDArray) -> list[float]:
+            u, psi, _, _, _, cb = law(t, s)
+            b, ad, bd = s[1], s[2], s[3]
+            sb = sin(b)
+            g = g36 / (16.0 - 9.0 * cb * cb)
+            F1 = hk * bd * (2.0 * ad + bd) * sb + u + dist(t)
+            F2 = -c * b - dd * bd - hk * ad * ad * sb
+            m12 = 1.0 / 3.0 + 0.5 * cb
+            out = [ad, bd, g * (F1 / 3.0 - m12 * F2), g * (-m12 * F1 + (5.0 / 3.0 + cb) * F2)]  # (5)
+            if hg:
+                z1, z2, z3 = s[4], s[5], s[6]
+                v = psi - z1
+                out += [l1 * v + z2, l2 * v + z3, l3 * v]
+            return out
+
+        def event(t: float, s: NDArray) -> float:
+            _, _, r0, r1, r2, cb = law(t, s)
+            return min(1.0 - max(r0, r1, r2), cb - BETA_COS_BOUND)
+
+        self.event_fast = event
+        self.law_fast = law
+        return rhs
+
+
+@dataclass
+class Run:
+    """One simulated run on a time grid (continuous: the dense output at the grid; sampled: the control steps)."""
+
+    controller: str
+    mode: str
+    horizon: float
+    t: NDArray
+    x: NDArray
+    u: NDArray
+    ratio: NDArray
+    e0: NDArray
+    width0: NDArray
+    y: NDArray
+    y_ref: NDArray
+    t_end: float
+    stopped: bool
+    nfev: int
+    wall_s: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def simulate_continuous(
+    loop: ClosedLoop,
+    horizon: float,
+    method: str = "LSODA",
+    fast: bool = True,
+    rtol: float = 1e-9,
+    atol: float = 1e-12,
+    grid_step: float = 1e-3,
+) -> Run:
+    """Integrate the closed loop over ``[0, horizon]`` with ``scipy.integrate.solve_ivp``.
+
+    Stops at the event (some phi_i|e_i| = 1 or beta leaves B). The result is recorded on the grid
+    ``0, grid_step, ...`` (dense output of the solver) plus the final time.
+    """
+    from scipy.integrate import solve_ivp
+
+    if not (math.isfinite(horizon) and horizon > 0):
+        raise ValueError(f"horizon must be a finite number > 0, got {horizon!r}")
+    rhs = loop.rhs_fast if fast else loop.rhs_numpy
+    ev = loop.event_fast if fast else loop.event_numpy
+
+    def event(t: float, s: NDArray) -> float:
+        return ev(t, s)
+
+    event.terminal = True  # type: ignore[attr-defined]
+    event.direction = -1  # type: ignore[attr-defined]
+    n = int(math.floor(horizon / grid_step + 1e-9))
+    grid = np.arange(n + 1) * grid_step
+    t0 = time.perf_counter()
+    sol = solve_ivp(
+        rhs, (0.0, horizon), loop.initial_state(), method=method, rtol=rtol, atol=atol, events=event, dense_output=True
+    )
+    wall = time.perf_counter() - t0
+    if sol.status < 0:
+        raise RuntimeError(f"solve_ivp failed: {sol.message}")
+    t_end = float(sol.t[-1])
+    stopped = sol.status == 1
+    tg = grid[grid < t_end - 1e-12]
+    tg = np.append(tg, t_end)
+    s = sol.sol(tg).T
+    s[-1] = sol.y[:, -1]
+    run = _record(loop, "continuous", horizon, tg, s, t_end, stopped, int(sol.nfev), wall)
+    run.extra["njev"] = int(sol.njev)
+    return run
+
+
+def _record(
+    loop: ClosedLoop, mode: str, horizon: float, t: NDArray, s: NDArray, t_end: float, stopped: bool, nfev: int, wall
+) -> Run:
+    u, _, diag = loop.signals(t, s)
+    x = s[:, :4]
+    return Run(
+        loop.controller,
+        mode,
+        horizon,
+        t,
+        x,
+        u,
+        diag["ratio"],
+        diag["e0"],
+        loop.funnels[0].width(t),
+        output(loop.plant, x),
+        loop.reference(t),
+        t_end,
+        stopped,
+        nfev,
+        wall,
+        {"zeta": s[:, 4:7]} if loop.controller == "hg" else {},
+    )
+
+
+def simulate_sampled(
+    controller: str,
+    scenario: str = "paper",
+    horizon: float | None = None,
+    dt: float = 1e-3,
+    seed: int = 0,
+    u_max: float = 5.0,
+) -> Run:
+    """Run policy ``funnel-<controller>`` through FunnelArm-v0 at control period ``dt``.
+
+    The episode ends at the horizon or when the env terminates (beta leaves B); the funnel policies keep
+    acting after a violation (saturated gains, :mod:`baselines.funnel`). The diagnostics at the last
+    observation come from one more (unused) call of the policy.
+    """
+    from baselines import make_policy
+    from funnel_env.env import FunnelArmEnv
+
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
+    env = FunnelArmEnv(scenario, dt=dt, horizon=horizon, u_max=u_max)
+    pol = make_policy(POLICY_NAMES[controller], env.task)
+    t0 = time.perf_counter()
+    obs, _ = env.reset(seed=seed)
+    rows, us, ratios, e0s = [], [], [], []
+    done = False
+    while True:
+        a = pol.act(obs)
+        rows.append(obs)
+        us.append(float(np.clip(pol.diagnostics["u"][0], -u_max, u_max)))
+        ratios.append(pol.diagnostics["ratio"][0])
+        e0s.append(float(pol.diagnostics["e0"][0]))
+        if done:
+            break
+        obs, _, term, trunc, _ = env.step(a)
+        done = term or trunc
+    wall = time.perf_counter() - t0
+    o = np.array(rows)
+    t = o[:, 0]
+    sc = env.scenario
+    ref = env.episode.reference
+    return Run(
+        controller,
+        "sampled",
+        env.horizon,
+        t,
+        o[:, 1:5],
+        np.array(us),
+        np.array(ratios),
+        np.array(e0s),
+        sc.funnels[0].width(t),
+        o[:, 5],
+        ref(t),
+        float(t[-1]),
+        bool(t[-1] < env.horizon - 1e-9),
+        4 * env.substeps * (len(t) - 1),
+        wall,
+        {"dt": dt},
+    )
+
+
+def summarize_run(run: Run) -> dict[str, Any]:
+    """The summary figures of one run (the keys of the module docstring)."""
+    err = run.y - run.y_ref
+    bad = ~(np.all(run.ratio < 1.0, axis=1) & (np.cos(run.x[:, 1]) > BETA_COS_BOUND))
+    first = float(run.t[np.argmax(bad)]) if bad.any() else None
+    if run.stopped and first is None:
+        first = run.t_end
+    done = run.t_end >= run.horizon - 1e-9
+    return {
+        "max_abs_u": float(np.max(np.abs(run.u))),
+        "max_abs_beta": float(np.max(np.abs(run.x[:, 1]))),
+        "max_ratio": [float(v) for v in np.max(run.ratio, axis=0)],
+        "rms_error": float(np.sqrt(np.mean(err * err))),
+        "max_abs_error": float(np.max(np.abs(err))),
+        "final_error": float(err[-1]),
+        "success": bool(done and first is None),
+        "t_end": float(run.t_end),
+        "first_violation_time": first,
+        "nfev": int(run.nfev),
+        "wall_s": float(run.wall_s),
+    }
+
+
+def plot_runs(runs: dict[str, Run], out: Path, title: str = "") -> list[Path]:
+    """Write Figs. 4a, 4b, 4c and 5 of the paper as PNG files into ``out``; returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    style = {"lin": ("C0", "-"), "hg": ("C3", "--")}
+    paths = []
+
+    def finish(fig: Any, ax: Any, name: str, ylabel: str) -> None:
+        ax.set_xlabel("t in s")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+        if title:
+            ax.set_title(title, fontsize=9)
+        fig.tight_layout()
+        path = out / name
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        paths.append(path)
+
+    any_run = next(iter(runs.values()))
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    emax = max(float(np.max(np.abs(r.e0))) for r in runs.values())
+    for name, r in runs.items():
+        col, ls = style[name]
+        ax.plot(r.t, r.e0, color=col, ls=ls, label=f"$e_0^{{{name}}}$")
+    ax.plot(any_run.t, any_run.width0, "k", lw=0.8, label=r"$\pm 1/\varphi_0$")
+    ax.plot(any_run.t, -any_run.width0, "k", lw=0.8)
+    ax.set_ylim(-min(1.6, 3 * emax), min(1.6, 3 * emax))
+    finish(fig, ax, "fig4a_e0.png", r"$e_0 = \Psi(x) - \bar y_{ref}$")
+
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    for name, r in runs.items():
+        col, ls = style[name]
+        ax.plot(r.t, r.x[:, 0], color=col, ls=ls, label=rf"$\alpha^{{{name}}}$")
+        ax.plot(r.t, r.x[:, 1], color=col, ls=ls, alpha=0.6, lw=2, label=rf"$\beta^{{{name}}}$")
+    bb = math.acos(BETA_COS_BOUND)
+    ax.axhline(bb, color="gray", lw=0.6, ls=":", label=r"edge of $\mathfrak{B}$")
+    ax.axhline(-bb, color="gray", lw=0.6, ls=":")
+    finish(fig, ax, "fig4b_angles.png", "angle in rad")
+
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    for name, r in runs.items():
+        col, ls = style[name]
+        ax.plot(r.t, r.u, color=col, ls=ls, label=f"$u^{{{name}}}$")
+    finish(fig, ax, "fig4c_u.png", "u in N m")
+
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    ax.plot(any_run.t, any_run.y_ref, "k", lw=1.0, label=r"$y_{ref}$")
+    for name, r in runs.items():
+        col, ls = style[name]
+        ax.plot(r.t, r.y, color=col, ls=ls, label=f"$y^{{{name}}}$")
+    finish(fig, ax, "fig5_output.png", "y in rad")
+    return paths
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``funnel-arm reproduce``."""
+    parser.add_argument("--mode", choices=("continuous", "sampled"), default="continuous")
+    parser.add_argument("--dt", type=float, default=1e-3, help="control period of --mode sampled (s), default 1e-3")
+    parser.add_argument("--horizon", type=float, default=None, help="end time (s); default: the scenario's")
+    parser.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
+    parser.add_argument("--seed", type=int, default=0, help="episode seed (for random/mismatch)")
+    parser.add_argument("--controllers", default="lin,hg", help="comma-separated subset of lin,hg")
+    parser.add_argument("--rhs", choices=("fast", "numpy"), default="fast", help="continuous: right-hand side")
+    parser.add_argument("--method", default="LSODA", help="continuous: solve_ivp method (LSODA, Radau, BDF)")
+    parser.add_argument("--rtol", type=float, default=1e-9)
+    parser.add_argument("--atol", type=float, default=1e-12)
+    parser.add_argument("--u-max", type=float, default=5.0, help="sampled: torque bound of the env")
+    parser.add_argument("--out", type=Path, default=None, help="directory for the PNG figures and summary.json")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``funnel-arm reproduce``; prints the summary table."""
+    ctrls = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    bad = [c for c in ctrls if c not in CONTROLLERS]
+    if bad or not ctrls:
+        raise ValueError(f"--controllers must be a comma-separated subset of {CONTROLLERS}, got {args.controllers!r}")
+    horizon = args.horizon if args.horizon is not None else get_scenario(args.scenario).horizon
+    runs: dict[str, Run] = {}
+    for c in ctrls:
+        if args.mode == "continuous":
+            loop = ClosedLoop.from_scenario(c, args.scenario, args.seed)
+            runs[c] = simulate_continuous(
+                loop, horizon, method=args.method, fast=args.rhs == "fast", rtol=args.rtol, atol=args.atol
+            )
+        else:
+            runs[c] = simulate_sampled(c, args.scenario, horizon, args.dt, args.seed, args.u_max)
+    summary = {c: summarize_run(r) for c, r in runs.items()}
+    how = f"{args.mode}" + (f", dt = {args.dt} s" if args.mode == "sampled" else f", {args.method}/{args.rhs}")
+    print(f"funnel-arm reproduce: scenario {args.scenario}, 0-{horizon:g} s, {how}")
+    print(_table(summary))
+    if args.out is not None:
+        out = Path(args.out)
+        paths = plot_runs(runs, out, f"{args.scenario}, 0-{horizon:g} s, {how}")
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        print("wrote", ", ".join(str(p) for p in [*paths, out / "summary.json"]))
+    return 0
+
+
+def _table(summary: dict[str, dict[str, Any]]) -> str:
+    names = list(summary)
+    lines = [f"{'':22s}" + "".join(f"{n:>26s}" for n in names)]
+    for k in SUMMARY_KEYS:
+        cells = []
+        for n in names:
+            v = summary[n][k]
+            if isinstance(v, list):
+                cells.append(" ".join(f"{x:.4g}" for x in v))
+            elif isinstance(v, float):
+                cells.append(f"{v:.6g}")
+            else:
+                cells.append(str(v))
+        lines.append(f"{k:22s}" + "".join(f"{c:>26s}" for c in cells))
+    return "\n".join(lines)
