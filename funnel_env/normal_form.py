@@ -112,7 +112,10 @@ def linearization(p: ArmParams) -> Linearization:
     dt = Q[0, 0] * Q[1, 1] - Q[0, 1] * Q[1, 0]
     disc = tr * tr / 4.0 - dt
     if disc <= 0.0:
-        raise ValueError("the linearised internal dynamics have complex eigenvalues: no unstable real mode")
+        raise ValueError(
+            f"the linearised internal dynamics of s/l = {p.s / p.l} have complex eigenvalues (no unstable real "
+            "mode); the funnel design needs s/l > 2/3"
+        )
     root = math.sqrt(disc)
     lam1, lam2 = tr / 2.0 - root, tr / 2.0 + root
     if not lam2 > 0.0:

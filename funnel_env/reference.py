@@ -121,6 +121,12 @@ class NewReference:
         The unstable eigenvalue lambda_2 > 0 of the linearised internal dynamics (12).
     p2 : float
         The input weight p_2 of the unstable mode, eq. (13).
+
+    Notes
+    -----
+    The sum of the integration by parts has terms up to ``70 * 9! / (lam (tf - t0))**9`` that cancel, so
+    its absolute error is about ``1e-16 |p2 (yf - y0)|`` times that: negligible for the paper
+    (``lam (tf - t0) = 15.8``), about 1e-11 at ``lam (tf - t0) = 2`` and 1e-6 at 0.5.
     """
 
     reference: TransitionReference
