@@ -1,0 +1,66 @@
+"""``funnel-arm compare`` on a small configuration writes every file with the right columns."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from funnel_env.cli import main
+from train.compare import SCENARIO_ORDER, scenario_seeds, shipped_agents
+from train.config import TRAIN_SEED_LIMIT
+from train.evaluate import TABLE_COLUMNS
+
+
+@pytest.fixture(scope="module")
+def tiny_agent(tmp_path_factory):
+    import yaml
+
+    from train.config import load_hyperparams
+    from train.train import train
+
+    d = tmp_path_factory.mktemp("agent")
+    hp = load_hyperparams("td3")
+    hp.update(buffer_size=1000, learning_starts=50, batch_size=32, policy_kwargs="dict(net_arch=[16])")
+    (d / "td3.yml").write_text(yaml.safe_dump({"FunnelArm-v0": hp}))
+    return train("td3", "random", 150, 1, d / "tiny-td3", hyperparams=d / "td3.yml", eval_freq=0, progress_bar=False)
+
+
+def test_compare_small_configuration_writes_all_files(tiny_agent, tmp_path, capsys):
+    out = tmp_path / "results"
+    argv = ["compare", "--out", str(out), "--policies", "funnel-lin", "lqr", "--agents", str(tiny_agent) + ".zip"]
+    argv += ["--episodes-random", "3", "--episodes-mismatch", "2", "--horizon", "0.5"]
+    assert main(argv) == 0
+    with open(out / "benchmark.csv") as fh:
+        reader = csv.DictReader(fh)
+        rows = list(reader)
+    assert tuple(reader.fieldnames) == TABLE_COLUMNS
+    assert [(r["policy"], r["scenario"]) for r in rows] == [
+        (p, s) for s in SCENARIO_ORDER for p in ("funnel-lin", "lqr", "model")
+    ]
+    episodes = {r["scenario"]: int(r["episodes"]) for r in rows}
+    assert episodes == {"paper": 1, "long": 1, "random": 3, "mismatch": 2}
+    for r in rows:
+        assert float(r["rms_error"]) >= 0 and 0 <= float(r["success_rate"]) <= 1
+    md = (out / "benchmark.md").read_text()
+    assert "| " + " | ".join(TABLE_COLUMNS) + " |" in md and md.count("\n| model |") == 4
+    with open(out / "episodes.csv") as fh:
+        ep = list(csv.DictReader(fh))
+    assert len(ep) == 3 * (1 + 1 + 3 + 2) and {int(e["seed"]) for e in ep} >= {TRAIN_SEED_LIMIT * 2}
+    for png in ("paper_trajectories.png", "random_distribution.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "benchmark.csv" in capsys.readouterr().out
+
+
+def test_evaluation_seeds_are_held_out():
+    for sc in SCENARIO_ORDER:
+        assert min(scenario_seeds(sc, 100, 20)) >= TRAIN_SEED_LIMIT
+    assert len(scenario_seeds("random", 100, 20)) == 100
+
+
+def test_shipped_agents_load():
+    from train.evaluate import load_agent
+
+    for z in shipped_agents():
+        agent = load_agent(z)
+        assert agent.config["seed"] < TRAIN_SEED_LIMIT and agent.config["command"].startswith("funnel-arm train")

@@ -1,0 +1,182 @@
+"""Training: tiny end-to-end runs of PPO, SAC and TD3, resume after an interruption, bad checkpoints."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import yaml
+
+import funnel_env  # noqa: F401
+from train import train as train_mod
+from train.config import ALGOS, HYPERPARAMS_DIR, load_hyperparams, parse_kwargs_string, split_hyperparams
+from train.evaluate import CheckpointError, load_agent
+from train.train import EVAL_COLUMNS, train
+from train.wrappers import FunnelArmTraining
+
+# small buffers and short rollouts so that a run of a few hundred steps takes seconds
+TINY = {
+    "sac": {"buffer_size": 2000, "learning_starts": 100, "batch_size": 64},
+    "td3": {"buffer_size": 2000, "learning_starts": 100, "batch_size": 64},
+    "ppo": {"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 2},
+}
+
+
+def tiny_hyperparams(tmp_path: Path, algo: str) -> Path:
+    hp = load_hyperparams(algo)
+    hp.update(TINY[algo])
+    hp["policy_kwargs"] = "dict(net_arch=[16, 16])"
+    path = tmp_path / f"{algo}.yml"
+    path.write_text(yaml.safe_dump({"FunnelArm-v0": hp}))
+    return path
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_shipped_hyperparams_are_zoo_format(algo):
+    hp = load_hyperparams(algo)
+    assert {"n_timesteps", "policy", "n_envs", "normalize", "policy_kwargs", "env_wrapper"} <= set(hp)
+    assert isinstance(hp["policy_kwargs"], str)  # zoo keeps it as a Python string
+    parts = split_hyperparams(hp)
+    assert parts["env_kwargs"]["terminate_on_violation"] is True
+    assert "net_arch" in parts["algo_kwargs"]["policy_kwargs"]
+    assert parts["normalize"]["norm_obs"] is True
+    assert not ({"n_timesteps", "n_envs", "normalize", "env_wrapper"} & set(parts["algo_kwargs"]))
+
+
+def test_kwargs_strings_parse_safely():
+    assert parse_kwargs_string("dict(net_arch=dict(pi=[64, 64], vf=[32]), log_std_init=-1)") == {
+        "net_arch": {"pi": [64, 64], "vf": [32]},
+        "log_std_init": -1,
+    }
+    with pytest.raises(ValueError, match="policy_kwargs"):
+        parse_kwargs_string("__import__('os').system('true')")
+
+
+def test_training_wrapper_recreates_env_with_kwargs():
+    env = FunnelArmTraining(gym.make("FunnelArm-v0", scenario="random"), terminate_on_violation=True)
+    assert env.unwrapped.scenario.name == "random"
+    assert env.unwrapped.terminate_on_violation
+    assert np.allclose(env.action_space.high, 1.0)  # normalize_action by default
+    env.reset(seed=0)
+    terminated = False
+    for _ in range(300):  # full torque drives y out of the funnel: the episode must end early
+        _, _, terminated, truncated, info = env.step(np.array([1.0]))
+        if terminated or truncated:
+            break
+    assert terminated and (info["violation"] or info["beta_margin"] <= 0)
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_tiny_training_run_end_to_end(tmp_path, algo):
+    stem = train(
+        algo,
+        "random",
+        320,
+        3,
+        tmp_path / "run",
+        hyperparams=tiny_hyperparams(tmp_path, algo),
+        eval_freq=160,
+        n_eval=2,
+        ckpt_freq=0,
+        progress_bar=False,
+    )
+    for suffix in (".zip", ".pkl", ".json"):
+        assert stem.with_suffix(suffix).is_file()
+    meta = json.loads(stem.with_suffix(".json").read_text())
+    assert meta["algo"] == algo and meta["seed"] == 3 and meta["timesteps_done"] >= 320
+    assert meta["env_kwargs"]["scenario"] == "random" and meta["env_kwargs"]["normalize_action"] is True
+    assert meta["versions"]["stable-baselines3"] and meta["versions"]["torch"]
+    assert meta["hyperparams"]["policy_kwargs"] == "dict(net_arch=[16, 16])"
+    with open(tmp_path / "run" / "eval.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) >= 2 and tuple(rows[0].keys()) == EVAL_COLUMNS
+    assert all(0.0 <= float(r["violation_fraction"]) <= 1.0 and float(r["rms_error"]) > 0 for r in rows)
+    assert any(p.name.startswith("events") for p in (tmp_path / "run" / "tb").rglob("*"))  # TensorBoard
+    agent = load_agent(stem.with_suffix(".zip"))
+    env = gym.make("FunnelArm-v0", normalize_action=True)
+    obs, _ = env.reset(seed=0)
+    action, _ = agent.predict(obs[None])
+    assert action.shape == (1, 1) and np.all(np.abs(action) <= 1.0)
+
+
+def test_interrupted_run_resumes_to_a_loadable_model(tmp_path, monkeypatch):
+    hp = tiny_hyperparams(tmp_path, "sac")
+    out = tmp_path / "run"
+    real = train_mod.evaluate_now
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_mod, "evaluate_now", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        train("sac", "random", 400, 5, out, hyperparams=hp, eval_freq=150, n_eval=2, ckpt_freq=0, progress_bar=False)
+    state = json.loads((out / "checkpoint" / "state.json").read_text())
+    assert 150 <= state["timesteps_done"] < 400
+    assert (out / "checkpoint" / "replay_buffer.pkl").is_file() and not (out / "model.zip").exists()
+    monkeypatch.setattr(train_mod, "evaluate_now", real)
+    stem = train(
+        "sac",
+        "random",
+        400,
+        5,
+        out,
+        resume=True,
+        hyperparams=hp,
+        eval_freq=0,
+        n_eval=2,
+        ckpt_freq=0,
+        progress_bar=False,
+    )
+    meta = json.loads(stem.with_suffix(".json").read_text())
+    assert meta["timesteps_done"] == 400
+    agent = load_agent(stem)
+    assert agent.model.num_timesteps == 400
+    assert agent.obs_rms is not None and agent.obs_rms.count > 400  # statistics continued, not restarted
+
+
+def test_resume_rejects_missing_corrupt_or_mismatched_checkpoints(tmp_path):
+    hp = tiny_hyperparams(tmp_path, "sac")
+    out = tmp_path / "run"
+    kw = dict(hyperparams=hp, eval_freq=0, n_eval=2, ckpt_freq=0, progress_bar=False)
+    with pytest.raises(CheckpointError, match="state.json"):
+        train("sac", "random", 200, 0, out, resume=True, **kw)
+    train("sac", "random", 150, 0, out, **kw)
+    with pytest.raises(CheckpointError, match="scenario"):
+        train("sac", "paper", 300, 0, out, resume=True, **kw)
+    (out / "checkpoint" / "replay_buffer.pkl").unlink()
+    with pytest.raises(CheckpointError, match="replay_buffer.pkl"):
+        train("sac", "random", 300, 0, out, resume=True, **kw)
+    (out / "checkpoint" / "model.zip").write_bytes(b"not a zip at all")
+    with pytest.raises(CheckpointError, match=r"checkpoint/model\.zip"):
+        train("sac", "random", 300, 0, out, resume=True, **kw)
+
+
+def test_load_agent_names_the_bad_file(tmp_path):
+    from stable_baselines3 import SAC
+
+    bad = tmp_path / "garbage.zip"
+    bad.write_bytes(b"PK\x03\x04 truncated")
+    (tmp_path / "garbage.json").write_text(json.dumps({"algo": "sac"}))
+    with pytest.raises(CheckpointError, match="garbage.zip"):
+        load_agent(bad)
+    with pytest.raises(CheckpointError, match=r"missing\.zip not found"):
+        load_agent(tmp_path / "missing.zip")
+    # a model for another environment (3 observations instead of 17)
+    SAC("MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs={"net_arch": [8]}, buffer_size=10).save(tmp_path / "pend")
+    (tmp_path / "pend.json").write_text(json.dumps({"algo": "sac"}))
+    with pytest.raises(CheckpointError, match=r"pend\.zip: observation space"):
+        load_agent(tmp_path / "pend.zip")
+
+
+def test_bad_arguments_raise_value_errors(tmp_path):
+    with pytest.raises(ValueError, match="seed"):
+        train("sac", "random", 10, 10**7, tmp_path)
+    with pytest.raises(ValueError, match="scenario"):
+        train("sac", "nowhere", 10, 0, tmp_path)
+    with pytest.raises(ValueError, match="algo"):
+        load_hyperparams("dqn")
+    assert (HYPERPARAMS_DIR / "sac.yml").is_file()

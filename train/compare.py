@@ -1,0 +1,292 @@
+"""Compare every scripted baseline and every shipped agent on every scenario (the benchmark's main job).
+
+``funnel-arm compare --out results`` runs each policy of :data:`baselines.POLICIES` and each agent in
+``train/agents/`` on
+
+==========  =========================================================================
+paper       the paper's case study (deterministic, one episode)
+long        the same over 8 s (one episode)
+random      ``--episodes-random`` (default 100) held-out seeds ``COMPARE_SEED_BASE + i``
+mismatch    ``--episodes-mismatch`` (default 20) held-out seeds ``COMPARE_SEED_BASE + i``
+==========  =========================================================================
+
+all at the same control period ``--dt``, and writes ``benchmark.csv`` / ``benchmark.md`` (one row per
+policy and scenario), ``episodes.csv`` (one row per episode), ``paper_trajectories.png`` (y against
+y_ref, the error against its funnel, u, beta) and ``random_distribution.png`` (RMS error and
+violations over the random seeds). ``--retrain`` first trains the shipped agents afresh with their
+recorded configuration (and prints how long that took).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from train.config import COMPARE_SEED_BASE
+from train.evaluate import (
+    EpisodeBatch,
+    PolicySpec,
+    format_table,
+    resolve_policy,
+    run_episodes,
+    table_row,
+    write_csv,
+)
+
+__all__ = ["AGENTS_DIR", "SCENARIO_ORDER", "shipped_agents", "scenario_seeds", "compare", "add_arguments", "run"]
+
+AGENTS_DIR = Path(__file__).resolve().parent / "agents"
+"""Where the shipped agents live (``NAME.zip`` + ``NAME.pkl`` + ``NAME.json``)."""
+
+SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
+
+
+def shipped_agents(directory: str | Path = AGENTS_DIR) -> list[Path]:
+    """The ``.zip`` files of the agents in ``directory`` (sorted)."""
+    return sorted(Path(directory).glob("*.zip"))
+
+
+def scenario_seeds(scenario: str, episodes_random: int, episodes_mismatch: int) -> list[int]:
+    """The held-out seeds of each scenario (``paper`` and ``long`` are deterministic: one episode)."""
+    if scenario in ("paper", "long"):
+        return [COMPARE_SEED_BASE]
+    n = episodes_random if scenario == "random" else episodes_mismatch
+    return list(range(COMPARE_SEED_BASE, COMPARE_SEED_BASE + n))
+
+
+def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) -> list[Path]:
+    """Train each agent afresh with the configuration recorded in its JSON; returns the new ``.zip`` paths."""
+    from train.train import train
+
+    fresh = []
+    for z in agents:
+        meta = json.loads(z.with_suffix(".json").read_text())
+        t0 = time.time()
+        hp_file = out / "agents" / f"{z.stem}.yml"
+        hp_file.parent.mkdir(parents=True, exist_ok=True)
+        import yaml
+
+        hp_file.write_text(yaml.safe_dump({"FunnelArm-v0": meta["hyperparams"]}))
+        overrides = {k: v for k, v in meta["env_kwargs"].items() if k != "scenario"}
+        stem = train(
+            meta["algo"],
+            meta["scenario"],
+            timesteps or meta["timesteps_total"],
+            meta["seed"],
+            out / "agents" / z.stem,
+            n_envs=meta["n_envs"],
+            hyperparams=hp_file,
+            env_overrides=overrides,
+            progress_bar=False,
+            command=f"funnel-arm compare --retrain ({z.stem})",
+        )
+        print(
+            f"retrained {z.stem} ({meta['algo']}, {timesteps or meta['timesteps_total']} steps) "
+            f"in {time.time() - t0:.0f} s"
+        )
+        fresh.append(stem.with_suffix(".zip"))
+    return fresh
+
+
+def compare(
+    out: str | Path,
+    policies: list[str] | None = None,
+    agents: list[str | Path] | None = None,
+    scenarios: tuple[str, ...] = SCENARIO_ORDER,
+    episodes_random: int = 100,
+    episodes_mismatch: int = 20,
+    dt: float = 0.01,
+    horizon: float | None = None,
+    plots: bool = True,
+) -> list[dict[str, Any]]:
+    """Run the comparison and write its files into ``out``; returns the table rows.
+
+    Parameters
+    ----------
+    out : path
+        Output directory.
+    policies : list of str, optional
+        Scripted policy names (default: all of :data:`baselines.POLICIES`).
+    agents : list of path, optional
+        Saved agents (default: :func:`shipped_agents`).
+    scenarios : tuple of str
+    episodes_random, episodes_mismatch : int
+        Held-out seeds of ``random`` and ``mismatch``.
+    dt : float
+        The control period of every policy.
+    horizon : float, optional
+        Override every scenario's horizon (short test runs).
+    plots : bool
+        Write the two figures.
+    """
+    from baselines import POLICIES
+
+    if episodes_random < 1 or episodes_mismatch < 1:
+        raise ValueError(
+            f"episodes_random and episodes_mismatch must be >= 1, got {episodes_random}, {episodes_mismatch}"
+        )
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(POLICIES) if policies is None else list(policies)
+    specs: list[PolicySpec] = [resolve_policy(n) for n in names]
+    specs += [resolve_policy(str(a)) for a in (shipped_agents() if agents is None else agents)]
+    rows: list[dict[str, Any]] = []
+    ep_rows: list[dict[str, Any]] = []
+    batches: dict[tuple[str, str], EpisodeBatch] = {}
+    for sc in scenarios:
+        seeds = scenario_seeds(sc, episodes_random, episodes_mismatch)
+        for spec in specs:
+            t0 = time.time()
+            b = run_episodes(spec, sc, seeds, horizon=horizon, dt=dt, record=(sc == "paper"))
+            batches[(spec.name, sc)] = b
+            row = table_row(spec.name, sc, b.summary())
+            rows.append(row)
+            for s, ep in zip(b.seeds, b.episodes, strict=True):
+                ep_rows.append({"policy": spec.name, "scenario": sc, "seed": s, **ep})
+            print(f"  {spec.name:>14s} on {sc:<8s} ({len(seeds)} episodes) {time.time() - t0:5.1f} s", flush=True)
+    write_csv(out / "benchmark.csv", rows)
+    md = [
+        "# funnel-arm benchmark",
+        "",
+        f"Control period {dt} s; seeds {COMPARE_SEED_BASE} + i (held out from training); "
+        f"random: {episodes_random} episodes, mismatch: {episodes_mismatch} episodes. Means over episodes; "
+        "first_violation_time is the mean over the episodes that had one (- if none).",
+        "",
+        format_table(rows, markdown=True),
+        "",
+    ]
+    (out / "benchmark.md").write_text("\n".join(md))
+    if ep_rows:
+        write_csv(out / "episodes.csv", ep_rows, tuple(ep_rows[0].keys()))
+    if plots:
+        if "paper" in scenarios:
+            plot_paper(out / "paper_trajectories.png", {n: b for (n, s), b in batches.items() if s == "paper"})
+        if "random" in scenarios:
+            plot_random(out / "random_distribution.png", {n: b for (n, s), b in batches.items() if s == "random"})
+    return rows
+
+
+# -- plots ---------------------------------------------------------------------------------------------
+def plot_paper(path: Path, batches: dict[str, EpisodeBatch]) -> None:
+    """y against y_ref, the error against the output funnel, u and beta over the paper episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from funnel_env.dynamics import BETA_COS_BOUND
+    from funnel_env.env import OBS_INDEX
+
+    fig, ax = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    first = True
+    for name, b in batches.items():
+        o = b.obs[0]
+        t = o[:, OBS_INDEX["t"]]
+        if first:
+            ax[0].plot(t, o[:, OBS_INDEX["y_ref"]], "k--", lw=1.5, label="y_ref")
+            w = o[:, OBS_INDEX["funnel_width"]]
+            ax[1].fill_between(t, -w, w, color="0.9", label="funnel ±1/φ0")
+            bb = math.acos(BETA_COS_BOUND)
+            for s in (-1, 1):
+                ax[3].axhline(s * bb, color="0.5", ls=":", lw=1)
+            first = False
+        (line,) = ax[0].plot(t, o[:, OBS_INDEX["y"]], lw=1.2, label=name)
+        ax[1].plot(t, o[:, OBS_INDEX["error"]], lw=1.2, color=line.get_color())
+        ax[2].step(t[1:], b.u[0], where="pre", lw=1.0, color=line.get_color())
+        ax[3].plot(t, o[:, OBS_INDEX["beta"]], lw=1.2, color=line.get_color())
+    ax[1].set_ylim(-0.3, 0.3)
+    ax[0].set_ylabel("y (rad)")
+    ax[1].set_ylabel("y - y_ref (rad)")
+    ax[2].set_ylabel("u (N m)")
+    ax[3].set_ylabel("β (rad); B: |β| < 0.841")
+    ax[3].set_xlabel("t (s)")
+    ax[0].legend(fontsize=8, ncol=3)
+    ax[1].legend(fontsize=8, loc="upper right")
+    ax[0].set_title("paper scenario")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def plot_random(path: Path, batches: dict[str, EpisodeBatch]) -> None:
+    """Distribution of the RMS error and of the violation fraction over the random seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(batches)
+    rms = [np.array([e["rms_error"] for e in b.episodes]) for b in batches.values()]
+    vf = [np.array([e["violation_fraction"] for e in b.episodes]) for b in batches.values()]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    ax[0].boxplot(rms, tick_labels=names)
+    ax[0].set_yscale("log")
+    ax[0].set_ylabel("RMS |y - y_ref| (rad), per episode")
+    ax[1].boxplot(vf, tick_labels=names)
+    ax[1].set_ylabel("fraction of steps outside the funnel")
+    for a in ax:
+        a.tick_params(axis="x", rotation=30)
+    n = len(rms[0]) if rms else 0
+    fig.suptitle(f"random scenario, {n} held-out seeds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+# -- CLI ---------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``funnel-arm compare``."""
+    parser.add_argument("--out", default="results", help="output directory (default results)")
+    parser.add_argument("--retrain", action="store_true", help="train the shipped agents afresh first")
+    parser.add_argument("--episodes-random", type=int, default=100, help="held-out seeds of random (default 100)")
+    parser.add_argument("--episodes-mismatch", type=int, default=20, help="held-out seeds of mismatch (default 20)")
+    parser.add_argument("--dt", type=float, default=0.01, help="control period of every policy (default 0.01 s)")
+    parser.add_argument("--policies", nargs="*", default=None, help="scripted policies (default: all)")
+    parser.add_argument("--agents", nargs="*", default=None, help="saved agents .zip (default: train/agents/*.zip)")
+    parser.add_argument("--scenarios", nargs="*", default=list(SCENARIO_ORDER), help="scenarios (default: all)")
+    parser.add_argument("--horizon", type=float, default=None, help="override every scenario's horizon (s)")
+    parser.add_argument("--retrain-timesteps", type=int, default=None, help="with --retrain: steps per agent")
+    parser.add_argument("--no-plots", action="store_true", help="skip the figures")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``funnel-arm compare``."""
+    from funnel_env.scenarios import get_scenario
+
+    t0 = time.time()
+    try:
+        for sc in args.scenarios:
+            get_scenario(sc)
+        agents = args.agents if args.agents is not None else shipped_agents()
+        if args.retrain:
+            t1 = time.time()
+            agents = retrain_agents([Path(a) for a in agents], Path(args.out), args.retrain_timesteps)
+            print(f"retraining {len(agents)} agents took {time.time() - t1:.0f} s")
+        rows = compare(
+            args.out,
+            policies=args.policies,
+            agents=agents,
+            scenarios=tuple(args.scenarios),
+            episodes_random=args.episodes_random,
+            episodes_mismatch=args.episodes_mismatch,
+            dt=args.dt,
+            horizon=args.horizon,
+            plots=not args.no_plots,
+        )
+    except ValueError as exc:
+        print(f"funnel-arm compare: {exc}", file=sys.stderr)
+        return 2
+    print(format_table(rows))
+    out = Path(args.out)
+    written = ["benchmark.csv", "benchmark.md", "episodes.csv"]
+    if not args.no_plots:
+        written += [f for f in ("paper_trajectories.png", "random_distribution.png") if (out / f).exists()]
+    print(f"wrote {', '.join(str(out / f) for f in written)} in {time.time() - t0:.0f} s")
+    return 0

@@ -1,0 +1,147 @@
+"""Hyperparameter files (rl-baselines3-zoo format) and the seed ranges of training and evaluation.
+
+A file ``train/hyperparams/<algo>.yml`` maps the env id ``FunnelArm-v0`` to zoo's keys: ``n_timesteps``,
+``policy``, ``n_envs``, ``normalize`` (bool or a string such as ``"{'norm_obs': True, 'norm_reward': False}"``),
+``policy_kwargs`` (a string such as ``"dict(net_arch=[64, 64])"``), ``env_wrapper`` (a list of
+``{class path: kwargs}``), ``noise_type``/``noise_std`` (TD3) and the algorithm's own keyword arguments.
+
+Seeds: a training run with ``--seed S`` (``0 <= S < TRAIN_SEED_LIMIT``) seeds its environments with
+``S, S + 1, ...`` and every later training episode is drawn from those generators; every evaluation
+episode is drawn from its own seed, at least ``TRAIN_SEED_LIMIT`` (periodic evaluation during training:
+``EVAL_SEED_BASE + i``; ``funnel-arm compare``: ``COMPARE_SEED_BASE + i``), so evaluation seeds never
+overlap training seeds.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "ALGOS",
+    "ENV_ID",
+    "HYPERPARAMS_DIR",
+    "TRAIN_SEED_LIMIT",
+    "EVAL_SEED_BASE",
+    "COMPARE_SEED_BASE",
+    "WRAPPER_PATH",
+    "load_hyperparams",
+    "split_hyperparams",
+    "parse_kwargs_string",
+]
+
+ENV_ID = "FunnelArm-v0"
+ALGOS = ("ppo", "sac", "td3")
+HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
+TRAIN_SEED_LIMIT = 1_000_000
+EVAL_SEED_BASE = 1_000_000
+COMPARE_SEED_BASE = 2_000_000
+WRAPPER_PATH = "train.wrappers.FunnelArmTraining"
+
+_ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "normalize", "env_wrapper", "noise_type", "noise_std")
+
+
+def load_hyperparams(algo: str, path: str | Path | None = None) -> dict[str, Any]:
+    """The ``FunnelArm-v0`` entry of a zoo-format hyperparameter file.
+
+    Parameters
+    ----------
+    algo : {"ppo", "sac", "td3"}
+    path : str or Path, optional
+        The YAML file; default ``train/hyperparams/<algo>.yml``.
+
+    Returns
+    -------
+    dict
+        The raw entry (strings such as ``policy_kwargs`` not yet parsed).
+    """
+    import yaml
+
+    if algo not in ALGOS:
+        raise ValueError(f"algo must be one of {list(ALGOS)}, got {algo!r}")
+    path = Path(path) if path is not None else HYPERPARAMS_DIR / f"{algo}.yml"
+    try:
+        with open(path) as fh:
+            data = yaml.safe_load(fh)
+    except FileNotFoundError:
+        raise ValueError(f"hyperparameter file not found: {path}") from None
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{path}: not valid YAML ({exc})") from None
+    if not isinstance(data, dict) or ENV_ID not in data or not isinstance(data[ENV_ID], dict):
+        raise ValueError(f"{path}: needs a mapping with the key {ENV_ID!r} (rl-baselines3-zoo format)")
+    return dict(data[ENV_ID])
+
+
+def parse_kwargs_string(text: str, what: str = "policy_kwargs") -> Any:
+    """Parse zoo's Python-literal strings (``"dict(net_arch=[64, 64])"``, ``"{'norm_obs': True}"``) safely.
+
+    Only literals and calls of ``dict(...)`` are accepted (no ``eval``).
+    """
+
+    def conv(node: ast.AST) -> Any:
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "dict" and not node.args:
+            return {kw.arg: conv(kw.value) for kw in node.keywords}
+        if isinstance(node, ast.Dict):
+            return {conv(k): conv(v) for k, v in zip(node.keys, node.values, strict=True)}
+        if isinstance(node, (ast.List, ast.Tuple)):
+            vals = [conv(e) for e in node.elts]
+            return vals if isinstance(node, ast.List) else tuple(vals)
+        return ast.literal_eval(node)
+
+    try:
+        return conv(ast.parse(text, mode="eval").body)
+    except (SyntaxError, ValueError, TypeError) as exc:
+        raise ValueError(f"{what}: cannot parse {text!r} (only literals and dict(...) are allowed): {exc}") from None
+
+
+def split_hyperparams(hp: dict[str, Any]) -> dict[str, Any]:
+    """Split a zoo entry into what the trainer needs.
+
+    Returns
+    -------
+    dict
+        ``n_timesteps`` (int), ``n_envs`` (int), ``normalize`` (dict of VecNormalize kwargs or None),
+        ``env_kwargs`` (from the ``train.wrappers.FunnelArmTraining`` entry of ``env_wrapper``),
+        ``noise_std`` (float or None, TD3's Gaussian action noise) and ``algo_kwargs`` (everything else,
+        with ``policy`` and a parsed ``policy_kwargs``).
+    """
+    hp = dict(hp)
+    if "policy" not in hp:
+        raise ValueError("hyperparameters: 'policy' is required (e.g. 'MlpPolicy')")
+    n_timesteps = int(float(hp.get("n_timesteps", 100_000)))
+    n_envs = int(hp.get("n_envs", 1))
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+    norm = hp.get("normalize", False)
+    if isinstance(norm, str):
+        norm = parse_kwargs_string(norm, "normalize")
+    normalize = dict(norm) if isinstance(norm, dict) else ({} if norm else None)
+    env_kwargs: dict[str, Any] = {}
+    wrappers = hp.get("env_wrapper") or []
+    if isinstance(wrappers, (str, dict)):
+        wrappers = [wrappers]
+    for w in wrappers:
+        name, kw = (w, {}) if isinstance(w, str) else next(iter(w.items()))
+        if name != WRAPPER_PATH:
+            raise ValueError(f"env_wrapper: only {WRAPPER_PATH!r} is supported by funnel-arm train, got {name!r}")
+        env_kwargs.update(kw or {})
+    noise_std = None
+    if hp.get("noise_type") is not None:
+        if hp["noise_type"] != "normal":
+            raise ValueError(f"noise_type must be 'normal', got {hp['noise_type']!r}")
+        noise_std = float(hp.get("noise_std", 0.1))
+    algo_kwargs = {k: v for k, v in hp.items() if k not in _ZOO_KEYS}
+    algo_kwargs["policy"] = hp["policy"]
+    if isinstance(algo_kwargs.get("policy_kwargs"), str):
+        algo_kwargs["policy_kwargs"] = parse_kwargs_string(algo_kwargs["policy_kwargs"])
+    if isinstance(algo_kwargs.get("train_freq"), list):
+        algo_kwargs["train_freq"] = tuple(algo_kwargs["train_freq"])
+    return {
+        "n_timesteps": n_timesteps,
+        "n_envs": n_envs,
+        "normalize": normalize,
+        "env_kwargs": env_kwargs,
+        "noise_std": noise_std,
+        "algo_kwargs": algo_kwargs,
+    }

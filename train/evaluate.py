@@ -1,0 +1,450 @@
+"""Evaluate a scripted policy (by name) or a saved agent (by path) on a scenario, over held-out seeds.
+
+One loop serves both kinds: a policy is anything with stable-baselines3's
+``predict(obs, state=None, episode_start=None, deterministic=True)``; the scripted policies of
+:mod:`baselines` are built from the evaluation environment's task, a saved agent is wrapped in
+:class:`SB3Agent` (which applies its VecNormalize observation statistics). Every episode of a batch runs
+in one vector environment (one sub-environment per seed) and is summarised by
+:func:`funnel_env.metrics.summarize`; :func:`funnel_env.metrics.aggregate` gives mean and spread.
+
+Saved agents are three files with one stem: ``NAME.zip`` (the SB3 model), ``NAME.pkl`` (VecNormalize
+statistics, optional) and ``NAME.json`` (algorithm, environment keyword arguments, seed, versions).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from funnel_env.env import OBS_NAMES
+from funnel_env.metrics import aggregate, summarize
+from train.config import COMPARE_SEED_BASE, TRAIN_SEED_LIMIT
+
+__all__ = [
+    "TABLE_COLUMNS",
+    "CheckpointError",
+    "PolicySpec",
+    "SB3Agent",
+    "EpisodeBatch",
+    "load_agent",
+    "resolve_policy",
+    "run_episodes",
+    "table_row",
+    "format_table",
+    "add_arguments",
+    "run",
+]
+
+TABLE_COLUMNS = (
+    "policy",
+    "scenario",
+    "episodes",
+    "rms_error",
+    "max_abs_error",
+    "final_abs_error",
+    "violation_fraction",
+    "first_violation_time",
+    "success_rate",
+    "max_abs_u",
+    "effort",
+    "min_beta_margin",
+)
+"""The columns of every results table (``benchmark.csv``, ``evaluate``'s CSV)."""
+
+# env keyword arguments that change the task an agent is evaluated on: never taken from the agent's
+# training configuration (training-only reward shaping and early termination are dropped too)
+_EVAL_ENV_KEYS = ("normalize_action", "u_max", "dt")
+
+
+class CheckpointError(ValueError):
+    """A saved agent or checkpoint is missing, corrupt or does not fit the environment."""
+
+
+# -- saved agents ------------------------------------------------------------------------------------
+class SB3Agent:
+    """A saved stable-baselines3 model with its observation normalisation, behind ``predict``.
+
+    Parameters
+    ----------
+    model : stable_baselines3.common.base_class.BaseAlgorithm
+    obs_rms : RunningMeanStd or None
+        VecNormalize's observation statistics (None: observations are passed unchanged).
+    clip_obs, epsilon : float
+        VecNormalize's clipping and epsilon.
+    config : dict
+        The agent's JSON metadata.
+    """
+
+    def __init__(
+        self, model: Any, obs_rms: Any = None, clip_obs: float = 10.0, epsilon: float = 1e-8, config: dict | None = None
+    ) -> None:
+        self.model = model
+        self.obs_rms = obs_rms
+        self.clip_obs = clip_obs
+        self.epsilon = epsilon
+        self.config = dict(config or {})
+
+    def normalize_obs(self, obs: np.ndarray) -> np.ndarray:
+        """Observations as the network saw them in training (VecNormalize's formula)."""
+        if self.obs_rms is None:
+            return obs
+        z = (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon)
+        return np.clip(z, -self.clip_obs, self.clip_obs).astype(np.float32)
+
+    def reset(self, n_envs: int = 1) -> None:
+        """Nothing to forget (the networks are feed-forward); kept for the common policy interface."""
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]:
+        """stable-baselines3's ``predict`` on normalised observations."""
+        obs = self.normalize_obs(np.asarray(observation, dtype=np.float64))
+        return self.model.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
+
+
+def agent_paths(path: str | Path) -> tuple[Path, Path, Path]:
+    """The ``.zip``, ``.pkl`` and ``.json`` files of a saved agent given any of them or its stem."""
+    p = Path(path)
+    stem = p.with_suffix("") if p.suffix in (".zip", ".pkl", ".json") else p
+    return stem.with_suffix(".zip"), stem.with_suffix(".pkl"), stem.with_suffix(".json")
+
+
+def load_agent(path: str | Path, env: Any = None) -> SB3Agent:
+    """Load a saved agent (``NAME.zip`` with ``NAME.json`` and optionally ``NAME.pkl``).
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.zip`` (or the stem).
+    env : gym.Env, optional
+        If given, the model's observation and action spaces are checked against it.
+
+    Raises
+    ------
+    CheckpointError
+        Naming the file that is missing, corrupt or does not fit.
+    """
+    import pickle
+
+    import torch
+
+    from train.train import algo_class
+
+    torch.set_num_threads(1)
+    zpath, ppath, jpath = agent_paths(path)
+    for f in (zpath, jpath):
+        if not f.is_file():
+            raise CheckpointError(
+                f"saved agent incomplete: {f} not found (an agent is NAME.zip + NAME.json [+ NAME.pkl])"
+            )
+    try:
+        config = json.loads(jpath.read_text())
+        algo = config["algo"]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"{jpath}: not a funnel-arm agent description ({exc!r})") from None
+    cls = algo_class(algo, what=str(jpath))
+    if not zipfile.is_zipfile(zpath):
+        raise CheckpointError(f"{zpath}: not a stable-baselines3 model (not a zip archive)")
+    try:
+        model = cls.load(zpath, device="cpu")
+    except Exception as exc:  # SB3 raises many kinds on a damaged archive
+        raise CheckpointError(f"{zpath}: cannot load the {algo.upper()} model ({type(exc).__name__}: {exc})") from None
+    obs_rms, clip_obs, eps = None, 10.0, 1e-8
+    if ppath.is_file():
+        try:
+            with open(ppath, "rb") as fh:
+                vn = pickle.load(fh)
+            obs_rms, clip_obs, eps = (vn.obs_rms if vn.norm_obs else None), vn.clip_obs, vn.epsilon
+        except Exception as exc:
+            raise CheckpointError(f"{ppath}: not VecNormalize statistics ({type(exc).__name__}: {exc})") from None
+    elif config.get("normalize") is not None:
+        raise CheckpointError(f"saved agent incomplete: {ppath} not found (the agent was trained with VecNormalize)")
+    n_obs = len(OBS_NAMES)
+    if model.observation_space.shape != (n_obs,):
+        raise CheckpointError(
+            f"{zpath}: observation space {model.observation_space} does not match FunnelArm-v0's ({n_obs} entries)"
+        )
+    if obs_rms is not None and np.shape(obs_rms.mean) != (n_obs,):
+        raise CheckpointError(
+            f"{ppath}: statistics for {np.shape(obs_rms.mean)} observations, FunnelArm-v0 has {n_obs}"
+        )
+    if env is not None:
+        for name in ("observation_space", "action_space"):
+            want, got = getattr(env, name), getattr(model, name)
+            if want.shape != got.shape or not np.allclose(want.low, got.low) or not np.allclose(want.high, got.high):
+                raise CheckpointError(f"{zpath}: {name} {got} does not match the environment's {want}")
+    return SB3Agent(model, obs_rms, clip_obs, eps, config)
+
+
+# -- policies by name or path ------------------------------------------------------------------------
+@dataclass
+class PolicySpec:
+    """How to build a policy for an evaluation environment.
+
+    Attributes
+    ----------
+    name : str
+        Label in tables and plots.
+    env_kwargs : dict
+        Keyword arguments of the evaluation environment that the policy needs (``normalize_action``).
+    agent : SB3Agent or None
+        The loaded agent (None for a scripted policy).
+    """
+
+    name: str
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    agent: SB3Agent | None = None
+
+    def build(self, task: Any) -> Any:
+        """The policy object for the environment's task."""
+        if self.agent is not None:
+            return self.agent
+        from baselines import make_policy
+
+        return make_policy(self.name, task)
+
+
+def resolve_policy(name_or_path: str) -> PolicySpec:
+    """A scripted policy by name (:data:`baselines.POLICIES`) or a saved agent by path."""
+    from baselines import POLICIES
+
+    if name_or_path in POLICIES:
+        return PolicySpec(name_or_path)
+    zpath = agent_paths(name_or_path)[0]
+    if not zpath.exists() and not Path(name_or_path).exists():
+        raise ValueError(
+            f"policy must be one of {sorted(POLICIES)} or the path of a saved agent (NAME.zip), got {name_or_path!r}"
+        )
+    agent = load_agent(zpath)
+    kw = {k: v for k, v in agent.config.get("env_kwargs", {}).items() if k in _EVAL_ENV_KEYS}
+    return PolicySpec(zpath.stem, kw, agent)
+
+
+# -- the evaluation loop -----------------------------------------------------------------------------
+@dataclass
+class EpisodeBatch:
+    """Result of :func:`run_episodes`.
+
+    Attributes
+    ----------
+    seeds : list of int
+    episodes : list of dict
+        Per-episode metrics (:func:`funnel_env.metrics.summarize`).
+    obs : ndarray, shape (n_episodes, n_steps + 1, 17) or None
+        Observations from the reset on (recorded with ``record=True``; rows after an episode ended are NaN).
+    u : ndarray, shape (n_episodes, n_steps) or None
+        Applied torque over each step.
+    dt, horizon : float
+    """
+
+    seeds: list[int]
+    episodes: list[dict[str, Any]]
+    obs: np.ndarray | None
+    u: np.ndarray | None
+    dt: float
+    horizon: float
+
+    def summary(self) -> dict[str, Any]:
+        """:func:`funnel_env.metrics.aggregate` over the episodes."""
+        return aggregate(self.episodes)
+
+
+def make_eval_env(scenario: str, n: int, **env_kwargs: Any) -> Any:
+    """``n`` FunnelArm-v0 environments stepped together (a Gymnasium vector env).
+
+    Uses the package's native batched vector env when it can be built, else ``SyncVectorEnv``.
+    """
+    import gymnasium as gym
+
+    import funnel_env  # noqa: F401 - registers FunnelArm-v0
+
+    kw = {"scenario": scenario, **env_kwargs}
+    try:
+        from funnel_env.vector import FunnelArmVectorEnv
+
+        return FunnelArmVectorEnv(num_envs=n, **kw)
+    except (ImportError, TypeError):
+        return gym.vector.SyncVectorEnv([lambda: gym.make("FunnelArm-v0", **kw) for _ in range(n)])
+
+
+def _task_of(venv: Any) -> Any:
+    task = getattr(venv, "task", None)
+    if task is None:
+        task = venv.envs[0].unwrapped.task
+    return task
+
+
+def run_episodes(
+    spec: PolicySpec,
+    scenario: str,
+    seeds: list[int],
+    horizon: float | None = None,
+    dt: float = 0.01,
+    record: bool = False,
+    deterministic: bool = True,
+) -> EpisodeBatch:
+    """Run one episode per seed (all at once in a vector env) and summarise each.
+
+    Parameters
+    ----------
+    spec : PolicySpec
+        From :func:`resolve_policy` (or built directly).
+    scenario : str
+        A scenario name (:data:`funnel_env.scenarios.SCENARIOS`).
+    seeds : list of int
+        One episode per seed (``reset(seed=...)``).
+    horizon : float, optional
+        Override of the scenario's horizon (for short test runs).
+    dt : float
+        Control period (the same for every policy of a comparison).
+    record : bool
+        Keep the observations and torques for plots.
+    deterministic : bool
+        Passed to ``predict``.
+    """
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds must contain at least one seed")
+    n = len(seeds)
+    env_kwargs = {"dt": dt, **spec.env_kwargs}
+    if horizon is not None:
+        env_kwargs["horizon"] = horizon
+    venv = make_eval_env(scenario, n, **env_kwargs)
+    try:
+        task = _task_of(venv)
+        policy = spec.build(task)
+        if hasattr(policy, "reset"):
+            policy.reset(n)
+        obs, _ = venv.reset(seed=seeds)
+        n_steps = round(task.horizon / task.dt)
+        rec = {k: np.full((n, n_steps), np.nan) for k in ("t", "error", "funnel_ratio", "beta_margin", "u")}
+        obs_log = np.full((n, n_steps + 1, obs.shape[1]), np.nan) if record else None
+        if record:
+            obs_log[:, 0] = obs
+        alive = np.ones(n, dtype=bool)
+        length = np.zeros(n, dtype=int)
+        start = np.ones(n, dtype=bool)
+        for k in range(n_steps):
+            action, _ = policy.predict(obs, episode_start=start, deterministic=deterministic)
+            start[:] = False
+            obs, _, term, trunc, info = venv.step(np.asarray(action, dtype=np.float64).reshape(n, -1))
+            idx = np.flatnonzero(alive)
+            for key in rec:
+                rec[key][idx, k] = np.asarray(info[key], dtype=float)[idx]
+            if record:
+                obs_log[idx, k + 1] = obs[idx]
+            length[idx] += 1
+            alive &= ~(np.asarray(term) | np.asarray(trunc))
+            if not alive.any():
+                break
+    finally:
+        venv.close()
+    episodes = []
+    for i in range(n):
+        m = length[i]
+        episodes.append(
+            summarize(
+                *(rec[key][i, :m] for key in ("t", "error", "funnel_ratio", "beta_margin", "u")), task.dt, task.horizon
+            )
+        )
+    return EpisodeBatch(seeds, episodes, obs_log, rec["u"] if record else None, task.dt, task.horizon)
+
+
+# -- tables ------------------------------------------------------------------------------------------
+def table_row(policy: str, scenario: str, summary: dict[str, Any]) -> dict[str, Any]:
+    """One row of :data:`TABLE_COLUMNS` from an :func:`~funnel_env.metrics.aggregate` summary."""
+    row = {"policy": policy, "scenario": scenario}
+    for c in TABLE_COLUMNS[2:]:
+        row[c] = summary[c]
+    return row
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        return f"{v:.4g}"
+    return str(v)
+
+
+def format_table(rows: list[dict[str, Any]], markdown: bool = False) -> str:
+    """The rows as an aligned text table or a Markdown table."""
+    cells = [[_fmt(r[c]) for c in TABLE_COLUMNS] for r in rows]
+    if markdown:
+        lines = ["| " + " | ".join(TABLE_COLUMNS) + " |", "|" + "|".join("---" for _ in TABLE_COLUMNS) + "|"]
+        lines += ["| " + " | ".join(c) + " |" for c in cells]
+        return "\n".join(lines)
+    widths = [max(len(h), *(len(c[i]) for c in cells)) for i, h in enumerate(TABLE_COLUMNS)]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(TABLE_COLUMNS, widths, strict=True))]
+    lines += ["  ".join(x.ljust(w) for x, w in zip(c, widths, strict=True)) for c in cells]
+    return "\n".join(lines)
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]], columns: tuple[str, ...] = TABLE_COLUMNS) -> None:
+    """Write rows with exactly ``columns`` (None as an empty cell)."""
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r.get(k) is None else r[k]) for k in columns})
+
+
+# -- CLI ---------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``funnel-arm evaluate``."""
+    parser.add_argument(
+        "--policy", required=True, help="a scripted policy name (funnel-lin, ...) or a saved agent .zip"
+    )
+    parser.add_argument("--scenario", default="paper", help="paper, long, random or mismatch (default paper)")
+    parser.add_argument("--episodes", type=int, default=1, help="number of episodes (seeds SEED, SEED+1, ...)")
+    parser.add_argument(
+        "--seed", type=int, default=COMPARE_SEED_BASE, help=f"first seed (default {COMPARE_SEED_BASE}, held out)"
+    )
+    parser.add_argument("--dt", type=float, default=0.01, help="control period in s (default 0.01)")
+    parser.add_argument("--horizon", type=float, default=None, help="override the scenario's horizon (s)")
+    parser.add_argument("--out", default=None, help="directory for evaluation.csv, evaluation.json and episodes.csv")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``funnel-arm evaluate``: print a table, write CSV/JSON."""
+    from funnel_env.scenarios import get_scenario
+
+    try:
+        get_scenario(args.scenario)
+        if args.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+        if args.seed < 0:
+            raise ValueError(f"--seed must be >= 0, got {args.seed}")
+        spec = resolve_policy(args.policy)
+    except ValueError as exc:
+        print(f"funnel-arm evaluate: {exc}", file=sys.stderr)
+        return 2
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    if args.seed < TRAIN_SEED_LIMIT and spec.agent is not None:
+        print(f"note: seeds below {TRAIN_SEED_LIMIT} are in the training range", file=sys.stderr)
+    batch = run_episodes(spec, args.scenario, seeds, horizon=args.horizon, dt=args.dt)
+    summary = batch.summary()
+    row = table_row(spec.name, args.scenario, summary)
+    print(format_table([row]))
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        write_csv(out / "evaluation.csv", [row])
+        per_ep = [{"seed": s, **ep} for s, ep in zip(batch.seeds, batch.episodes, strict=True)]
+        cols = ("seed", *per_ep[0].keys())[:1] + tuple(k for k in per_ep[0] if k != "seed")
+        write_csv(out / "episodes.csv", per_ep, cols)
+        doc = {"policy": args.policy, "scenario": args.scenario, "dt": args.dt, "seeds": seeds, "summary": summary}
+        (out / "evaluation.json").write_text(json.dumps(doc, indent=2))
+        print(f"wrote {out / 'evaluation.csv'}, {out / 'episodes.csv'}, {out / 'evaluation.json'}")
+    return 0
