@@ -36,14 +36,14 @@ def test_compare_small_configuration_writes_all_files(tiny_agent, tmp_path, caps
         rows = list(reader)
     assert tuple(reader.fieldnames) == TABLE_COLUMNS
     assert [(r["policy"], r["scenario"]) for r in rows] == [
-        (p, s) for s in SCENARIO_ORDER for p in ("funnel-lin", "lqr", "model")
+        (p, s) for s in SCENARIO_ORDER for p in ("funnel-lin", "lqr", "tiny-td3")
     ]
     episodes = {r["scenario"]: int(r["episodes"]) for r in rows}
     assert episodes == {"paper": 1, "long": 1, "random": 3, "mismatch": 2}
     for r in rows:
         assert float(r["rms_error"]) >= 0 and 0 <= float(r["success_rate"]) <= 1
     md = (out / "benchmark.md").read_text()
-    assert "| " + " | ".join(TABLE_COLUMNS) + " |" in md and md.count("\n| model |") == 4
+    assert "| " + " | ".join(TABLE_COLUMNS) + " |" in md and md.count("\n| tiny-td3 |") == 4
     with open(out / "episodes.csv") as fh:
         ep = list(csv.DictReader(fh))
     assert len(ep) == 3 * (1 + 1 + 3 + 2) and {int(e["seed"]) for e in ep} >= {TRAIN_SEED_LIMIT * 2}

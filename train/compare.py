@@ -225,12 +225,24 @@ def plot_random(path: Path, batches: dict[str, EpisodeBatch]) -> None:
     names = list(batches)
     rms = [np.array([e["rms_error"] for e in b.episodes]) for b in batches.values()]
     vf = [np.array([e["violation_fraction"] for e in b.episodes]) for b in batches.values()]
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    fig, ax = plt.subplots(1, 3, figsize=(13, 4))
     ax[0].boxplot(rms, tick_labels=names)
     ax[0].set_yscale("log")
     ax[0].set_ylabel("RMS |y - y_ref| (rad), per episode")
     ax[1].boxplot(vf, tick_labels=names)
     ax[1].set_ylabel("fraction of steps outside the funnel")
+    x = np.arange(len(names))
+    outcomes = (
+        ("success", lambda e: e["success"]),
+        ("funnel violated", lambda e: e["violations"] > 0),
+        ("left B (episode ended)", lambda e: e["left_B"]),
+    )
+    for j, (label, test) in enumerate(outcomes):
+        frac = [np.mean([bool(test(e)) for e in b.episodes]) for b in batches.values()]
+        ax[2].bar(x + (j - 1) * 0.27, frac, width=0.27, label=label)
+    ax[2].set_xticks(x, names)
+    ax[2].set_ylabel("fraction of episodes")
+    ax[2].legend(fontsize=8)
     for a in ax:
         a.tick_params(axis="x", rotation=30)
     n = len(rms[0]) if rms else 0

@@ -226,7 +226,9 @@ def resolve_policy(name_or_path: str) -> PolicySpec:
         )
     agent = load_agent(zpath)
     kw = {k: v for k, v in agent.config.get("env_kwargs", {}).items() if k in _EVAL_ENV_KEYS}
-    return PolicySpec(zpath.stem, kw, agent)
+    # a run directory's final agent (DIR/model.zip) is labelled by its directory
+    name = zpath.parent.name if zpath.stem == "model" and zpath.parent.name else zpath.stem
+    return PolicySpec(name, kw, agent)
 
 
 # -- the evaluation loop -----------------------------------------------------------------------------
@@ -442,8 +444,7 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
         write_csv(out / "evaluation.csv", [row])
         per_ep = [{"seed": s, **ep} for s, ep in zip(batch.seeds, batch.episodes, strict=True)]
-        cols = ("seed", *per_ep[0].keys())[:1] + tuple(k for k in per_ep[0] if k != "seed")
-        write_csv(out / "episodes.csv", per_ep, cols)
+        write_csv(out / "episodes.csv", per_ep, tuple(per_ep[0]))
         doc = {"policy": args.policy, "scenario": args.scenario, "dt": args.dt, "seeds": seeds, "summary": summary}
         (out / "evaluation.json").write_text(json.dumps(doc, indent=2))
         print(f"wrote {out / 'evaluation.csv'}, {out / 'episodes.csv'}, {out / 'evaluation.json'}")
