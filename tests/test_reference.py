@@ -167,9 +167,11 @@ def test_funnel_derivatives_match_finite_differences(a, b, c_f, t):
     assert float(phi) == pytest.approx(1.0 / (a * math.exp(-b * t) + c_f), rel=1e-13)
     assert float(f.width(t)) == pytest.approx(1.0 / float(phi), rel=1e-13)
     scale = float(phi) ** 2 * (a * b + a * b * b + 1e-9) * (1 + 2 * a * b * float(phi))
-    assert float(phid) == pytest.approx((float(f.phi(t + h)) - float(f.phi(t - h))) / (2 * h), abs=1e-6 * scale)
+    roundoff = 1e-15 / h  # relative rounding of the differenced values, amplified by 1/h
+    fd1 = (float(f.phi(t + h)) - float(f.phi(t - h))) / (2 * h)
+    assert float(phid) == pytest.approx(fd1, abs=1e-6 * scale + roundoff * float(phi))
     fd2 = (float(f.derivatives(t + h)[1]) - float(f.derivatives(t - h)[1])) / (2 * h)
-    assert float(phidd) == pytest.approx(fd2, abs=1e-5 * scale * (1 + b))
+    assert float(phidd) == pytest.approx(fd2, abs=1e-5 * scale * (1 + b) + roundoff * float(phid))
     assert f.scalar(t) == pytest.approx((float(phi), float(phid)), rel=1e-12, abs=1e-300)
     assert float(phid) >= 0.0  # the funnel narrows (phi grows)
 
