@@ -1,0 +1,540 @@
+"""FunnelArmVectorEnv: ``N`` FunnelArm-v0 arms held as arrays and stepped in one batched computation.
+
+``gym.make_vec("FunnelArm-v0", num_envs=N, vectorization_mode="vector_entry_point")`` returns it (it is
+also the default vectorisation of ``FunnelArm-v0``). It takes the arguments of :class:`FunnelArmEnv`
+(validated by building one), has its spaces, reward, termination and info keys, and sub-env ``i``
+seeded with ``s`` follows the same trajectory as ``FunnelArm-v0`` seeded with ``s`` (to rounding,
+about 1e-15): every reset draws the episode with ``scenario.sample(rng_i)`` from a per-sub-env
+generator ``rng_i = gymnasium.utils.seeding.np_random(seed_i)``, exactly as the single environment does.
+
+Speed comes from batching (one :func:`~funnel_env.dynamics.rk4_step_batch` call per step for all arms,
+the default 2 Runge-Kutta substeps per ``dt = 0.01``) and from tabulating what depends only on the step
+index ``k`` (every sub-env's time is ``k dt``): the reference polynomial, the funnel width and, when the
+scenario's disturbance is the same every episode, the disturbance at the integrator's stage times. A
+per-episode multi-sine (scenario ``random``) is evaluated from per-sub-env coefficient arrays with
+phasors that are rotated by ``exp(i w dt)`` each step.
+
+Autoreset: Gymnasium's next-step mode by default (``metadata["autoreset_mode"]``); ``autoreset_mode``
+also takes ``SAME_STEP`` (infos ``final_obs`` / ``final_info``) and ``DISABLED`` (reset with
+``options={"reset_mask": mask}``). Infos are a dict of arrays with ``_key`` masks.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+from numpy.typing import NDArray
+
+from funnel_env.disturbances import SumOfSines
+from funnel_env.dynamics import BETA_COS_BOUND, rk4_step_batch
+from funnel_env.env import OBS_NAMES, FunnelArmEnv
+from funnel_env.reference import TransitionReference
+from funnel_env.scenarios import Episode
+
+__all__ = ["FunnelArmVectorEnv", "INFO_KEYS"]
+
+INFO_KEYS: tuple[str, ...] = (
+    "t",
+    "y",
+    "y_ref",
+    "error",
+    "funnel_ratio",
+    "violation",
+    "beta_margin",
+    "u",
+    "saturated",
+    "disturbance",
+)
+"""The info keys of FunnelArm-v0, in the order the single environment reports them."""
+
+_N_OBS = len(OBS_NAMES)
+
+
+def _check_num_envs(num_envs: Any) -> int:
+    if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+        raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+    return int(num_envs)
+
+
+def _check_autoreset_mode(mode: Any) -> AutoresetMode:
+    try:
+        return AutoresetMode(mode)
+    except ValueError:
+        allowed = [m.value for m in AutoresetMode]
+        raise ValueError(f"autoreset_mode must be one of {allowed}, got {mode!r}") from None
+
+
+class FunnelArmVectorEnv(VectorEnv):
+    """``num_envs`` FunnelArm-v0 environments stepped as one batch (see the module docstring).
+
+    Parameters
+    ----------
+    num_envs : int
+        Number of sub-environments, >= 1.
+    scenario, dt, horizon, u_max, substeps, normalize_action, terminate_on_violation, x0
+        As for :class:`~funnel_env.env.FunnelArmEnv` (shared by all sub-environments).
+    alive_bonus, tracking_weight, effort_weight, ratio_clip, termination_penalty : float
+        Reward weights, as for :class:`~funnel_env.env.FunnelArmEnv`.
+    render_mode : None
+        The vector environment does not render (use ``FunnelArm-v0`` for that).
+    autoreset_mode : AutoresetMode or str
+        ``next_step`` (default), ``same_step`` or ``disabled``.
+
+    Raises
+    ------
+    ValueError
+        If ``num_envs`` < 1, an argument of the single environment is invalid, or (in :meth:`step`)
+        the actions are not finite or not of shape ``(num_envs, 1)`` / ``(num_envs,)``.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        scenario: Any = "paper",
+        dt: float = 0.01,
+        horizon: float | None = None,
+        u_max: float = 5.0,
+        substeps: int | None = None,
+        normalize_action: bool = False,
+        terminate_on_violation: bool = False,
+        x0: Any = None,
+        alive_bonus: float = 1.0,
+        tracking_weight: float = 1.0,
+        effort_weight: float = 0.01,
+        ratio_clip: float = 2.0,
+        termination_penalty: float = 50.0,
+        render_mode: str | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+    ) -> None:
+        n = _check_num_envs(num_envs)
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None (FunnelArmVectorEnv does not render), got {render_mode!r}")
+        mode = _check_autoreset_mode(autoreset_mode)
+        # one single environment validates every shared argument and supplies spaces, task and x0
+        proto = FunnelArmEnv(
+            scenario=scenario,
+            dt=dt,
+            horizon=horizon,
+            u_max=u_max,
+            substeps=substeps,
+            normalize_action=normalize_action,
+            terminate_on_violation=terminate_on_violation,
+            x0=x0,
+            alive_bonus=alive_bonus,
+            tracking_weight=tracking_weight,
+            effort_weight=effort_weight,
+            ratio_clip=ratio_clip,
+            termination_penalty=termination_penalty,
+        )
+        self.num_envs = n
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
+        self.autoreset_mode = mode
+        self.render_mode = None
+        self.scenario = proto.scenario
+        self.dt = proto.dt
+        self.horizon = proto.horizon
+        self.n_steps = proto.n_steps
+        self.u_max = proto.u_max
+        self.substeps = proto.substeps
+        self.normalize_action = proto.normalize_action
+        self.terminate_on_violation = proto.terminate_on_violation
+        self.task = proto.task
+        self.x0 = proto.x0
+        self.reward_weights = {
+            "alive_bonus": float(alive_bonus),
+            "tracking_weight": float(tracking_weight),
+            "effort_weight": float(effort_weight),
+            "ratio_clip": float(ratio_clip),
+            "termination_penalty": float(termination_penalty),
+        }
+        self.single_action_space = proto.action_space
+        self.single_observation_space = proto.observation_space
+        self.action_space = batch_space(self.single_action_space, n)
+        self.observation_space = batch_space(self.single_observation_space, n)
+        proto.close()
+
+        sc = self.scenario
+        self._ref_t0, self._ref_tf = sc.reference.t0, sc.reference.tf
+        self._build_tables()
+        # a disturbance that is the same in every episode is tabulated (set at the first reset)
+        self._use_table = not sc.randomize_disturbance
+        self._shared_dist: SumOfSines | None = None
+        self._dist_table = np.zeros((1 + 2 * self.substeps, self.n_steps + 2))
+
+        # per-sub-env state
+        self._rngs: list[np.random.Generator | None] = [None] * n
+        self._seeds: list[int | None] = [None] * n
+        self.episodes: list[Episode | None] = [None] * n
+        self._x = np.empty((4, n)).T  # (n, 4), transposed C layout as rk4_step_batch returns it
+        self._x[:] = self.x0
+        self._k = np.zeros(n, dtype=np.int64)
+        self._pk, self._pc, self._pd, self._sig = (np.full(n, v) for v in (1.0, 1.0, 1.0, 0.5))
+        self._y0, self._yf = np.zeros(n), np.zeros(n)
+        self._dy3 = np.zeros((3, n))
+        self._d0 = np.zeros(n)
+        self._n_terms = 0
+        self._alloc_phasors(0)
+        self._autoreset = np.zeros(n, dtype=bool)
+        self._has_reset = False
+        self._c = {
+            "dt": np.array(self.dt),
+            "u_max": np.array(self.u_max),
+            "neg_u_max": np.array(-self.u_max),
+            "bound": np.array(BETA_COS_BOUND),
+            "one": np.array(1.0),
+            "zero": np.array(0.0),
+            "clip": np.array(self.reward_weights["ratio_clip"]),
+            "alive": np.array(self.reward_weights["alive_bonus"]),
+            "w_track": np.array(self.reward_weights["tracking_weight"]),
+            "w_u": np.array(self.reward_weights["effort_weight"]),
+            "pen": np.array(self.reward_weights["termination_penalty"]),
+            "n_steps": np.array(self.n_steps),
+        }
+
+    # -- tables over the step index k -----------------------------------------------------------------
+    def _build_tables(self) -> None:
+        """Reference polynomial (p0, p1/T, p2/T**2) and funnel width at t_k = k dt, k = 0..n_steps + 1."""
+        unit = TransitionReference(0.0, 1.0, self._ref_t0, self._ref_tf)
+        f0 = self.scenario.funnels[0]
+        m = self.n_steps + 2
+        tab = np.empty((4, m))
+        for k in range(m):
+            t = k * self.dt  # the single environment's time, with the same float operations
+            tab[0:3, k] = unit.scalar(t)
+            tab[3, k] = f0.a * math.exp(-f0.b * t) + f0.c_f
+        self._ref_table = tab
+
+    def _tabulate(self, dist: SumOfSines) -> NDArray:
+        """d at the integrator's stage times of every step k, with the float operations of ``rk4_step``."""
+        s, m = self.substeps, self.n_steps + 2
+        h = self.dt / s
+        hh = 0.5 * h
+        tab = np.empty((1 + 2 * s, m))
+        for k in range(m):
+            t = k * self.dt
+            tab[0, k] = dist(t)
+            for i in range(s):
+                t0 = t + i * h
+                tab[1 + 2 * i, k] = dist(t0 + hh)
+                tab[2 + 2 * i, k] = dist(t0 + h)
+        return tab
+
+    # -- per-sub-env multi-sine disturbances ----------------------------------------------------------
+    def _alloc_phasors(self, n_terms: int) -> None:
+        """Coefficient and phasor arrays for up to ``n_terms`` sine terms per sub-env (kept on growth)."""
+        n, p = self.num_envs, 1 + 2 * self.substeps
+        old = getattr(self, "_ph", None)
+        ph = {
+            "off": np.zeros(n),
+            "sc": np.zeros((2 * n_terms, n)),  # sin(w t_k), cos(w t_k)
+            "rot": np.zeros((2, n_terms, n)),  # cos(w dt), sin(w dt)
+            "ab": np.zeros((p, 2 * n_terms, n)),  # stage weights of sin(w t_k) and cos(w t_k)
+        }
+        if old is not None and self._n_terms:
+            j = self._n_terms
+            ph["off"][:] = old["off"]
+            ph["sc"][:j], ph["sc"][n_terms : n_terms + j] = old["sc"][:j], old["sc"][j:]
+            ph["rot"][:, :j] = old["rot"]
+            ph["ab"][:, :j], ph["ab"][:, n_terms : n_terms + j] = old["ab"][:, :j], old["ab"][:, j:]
+        self._ph = ph
+        self._n_terms = n_terms
+
+    def _set_phasors(self, idx: Sequence[int], dists: Sequence[SumOfSines]) -> None:
+        """Coefficients of the sub-envs ``idx`` and their phasors at their current step (exact trig)."""
+        need = max((len(d.freq) for d in dists), default=0)
+        if need > self._n_terms:
+            self._alloc_phasors(need)
+        j, s, m = self._n_terms, self.substeps, len(idx)
+        if not j or not m:
+            return
+        h = self.dt / s
+        deltas = np.array([0.0] + [v for i in range(s) for v in (i * h + 0.5 * h, i * h + h)])
+        sa, ca, w = np.zeros((3, m, j))
+        for r, d in enumerate(dists):
+            q = len(d.freq)
+            sa[r, :q], ca[r, :q], w[r, :q] = d.sin_amp, d.cos_amp, d.freq
+        ix = np.asarray(idx)
+        ph = self._ph
+        ph["off"][ix] = [d.offset for d in dists]
+        wt = w * (self._k[ix] * self.dt)[:, None]
+        ph["sc"][:j, ix], ph["sc"][j:, ix] = np.sin(wt).T, np.cos(wt).T
+        ph["rot"][0][:, ix], ph["rot"][1][:, ix] = np.cos(w * self.dt).T, np.sin(w * self.dt).T
+        wd = deltas[:, None, None] * w.T[None]  # (p, j, m)
+        cd, sd = np.cos(wd), np.sin(wd)
+        saT, caT = sa.T[None], ca.T[None]
+        ph["ab"][:, :j, ix] = saT * cd - caT * sd
+        ph["ab"][:, j:, ix] = saT * sd + caT * cd
+
+    def _disturbance_now(self) -> NDArray:
+        """d at the stage times of the current step of every sub-env, shape (1 + 2 substeps, N)."""
+        if self._use_table:
+            return np.take(self._dist_table, self._k, axis=1, mode="clip")
+        ph = self._ph
+        out = np.einsum("jn,pjn->pn", ph["sc"], ph["ab"])
+        np.add(out, ph["off"], out)
+        return out
+
+    def _rotate_phasors(self) -> None:
+        if self._use_table or not self._n_terms:
+            return
+        j = self._n_terms
+        sc, (cw, sw) = self._ph["sc"], self._ph["rot"]
+        s, c = sc[:j], sc[j:]
+        s_new = s * cw + c * sw
+        np.multiply(c, cw, c)
+        np.subtract(c, s * sw, c)
+        s[...] = s_new
+
+    # -- resets ---------------------------------------------------------------------------------------
+    def _reset_envs(self, idx: NDArray) -> None:
+        """Draw new episodes for the sub-envs ``idx`` (each from its own generator) and restart them."""
+        sc = self.scenario
+        eps = []
+        for i in idx.tolist():
+            rng = self._rngs[i]
+            if rng is None:
+                rng, self._seeds[i] = seeding.np_random(None)
+                self._rngs[i] = rng
+            ep = sc.sample(rng)
+            r = ep.reference
+            if r.t0 != self._ref_t0 or r.tf != self._ref_tf:
+                raise ValueError(
+                    f"scenario {sc.name!r} drew a reference with t0, tf = {r.t0}, {r.tf}; the vector env needs the "
+                    f"scenario's ({self._ref_t0}, {self._ref_tf}) in every episode"
+                )
+            self.episodes[i] = ep
+            eps.append(ep)
+        plants = [e.plant for e in eps]
+        self._pk[idx] = [p.k for p in plants]
+        self._pc[idx] = [p.c for p in plants]
+        self._pd[idx] = [p.d for p in plants]
+        self._sig[idx] = [p.sigma for p in plants]
+        y0 = np.array([e.reference.y0 for e in eps])
+        yf = np.array([e.reference.yf for e in eps])
+        self._y0[idx], self._yf[idx] = y0, yf
+        self._dy3[:, idx] = yf - y0
+        self._d0[idx] = [e.disturbance(0.0) for e in eps]
+        self._x[idx] = self.x0
+        self._k[idx] = 0
+        if self._use_table and self._shared_dist is None:
+            self._shared_dist = eps[0].disturbance
+            self._dist_table = self._tabulate(self._shared_dist)
+        if not self._use_table:
+            self._set_phasors(idx.tolist(), [e.disturbance for e in eps])
+        elif any(e.disturbance != self._shared_dist for e in eps):
+            # a scenario whose disturbance varies after all: switch every sub-env to its own coefficients
+            self._use_table = False
+            live = [i for i, e in enumerate(self.episodes) if e is not None]
+            self._set_phasors(live, [self.episodes[i].disturbance for i in live])
+
+    def reset(
+        self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray, dict[str, Any]]:
+        """Reset the sub-envs and return the batch of first observations and the infos.
+
+        Parameters
+        ----------
+        seed : int, sequence of int or None, or None
+            An int ``s`` seeds sub-env ``i`` with ``s + i``; a sequence gives one seed (or None) per
+            sub-env; None keeps each sub-env's generator (a fresh random one the first time).
+        options : dict, optional
+            ``{"reset_mask": bool array of shape (num_envs,)}`` resets only those sub-envs.
+        """
+        n = self.num_envs
+        if seed is None:
+            seeds: list[int | None] = [None] * n
+        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+            super().reset(seed=int(seed))
+            seeds = [int(seed) + i for i in range(n)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != n:
+                raise ValueError(f"seed must be an int, None or a sequence of num_envs = {n} seeds, got {seed!r}")
+        mask = np.ones(n, dtype=bool)
+        if options is not None and "reset_mask" in options:
+            mask = np.asarray(options["reset_mask"])
+            if mask.shape != (n,) or mask.dtype != np.bool_ or not mask.any():
+                raise ValueError(f"options['reset_mask'] must be a bool array of shape ({n},) with a True entry")
+        if not self._has_reset and not mask.all():
+            raise ValueError("options['reset_mask']: the first reset must reset every sub-env")
+        idx = np.flatnonzero(mask)
+        for i in idx.tolist():
+            if seeds[i] is not None:
+                self._rngs[i], self._seeds[i] = seeding.np_random(seeds[i])
+        self._reset_envs(idx)
+        self._has_reset = True
+        self._autoreset[idx] = False
+        O = self._observe()
+        obs = O.T
+        u = np.zeros(n)
+        sat = np.zeros(n, dtype=bool)
+        infos = self._infos(O, np.abs(O[12]), u, sat, self._d0.copy(), mask)
+        return obs, infos
+
+    # -- stepping -------------------------------------------------------------------------------------
+    def _check_actions(self, actions: Any) -> NDArray:
+        n = self.num_envs
+        try:
+            a = np.asarray(actions, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"actions must be numbers of shape ({n}, 1), got {actions!r}") from None
+        if a.shape == (n, 1):
+            a = a[:, 0]
+        elif a.shape != (n,):
+            raise ValueError(f"actions must have shape ({n}, 1) or ({n},), got shape {a.shape}")
+        if not np.isfinite(a).all():
+            bad = np.flatnonzero(~np.isfinite(a)).tolist()
+            raise ValueError(f"actions must be finite, got non-finite values at sub-envs {bad}; nothing was stepped")
+        return a
+
+    def _observe(self) -> NDArray:
+        """The observations as rows, shape (17, N): row j is observation entry j of every sub-env."""
+        c = self._c
+        n = self.num_envs
+        xT = self._x.T
+        O = np.empty((_N_OBS, n))
+        mul, add, sub = np.multiply, np.add, np.subtract
+        mul(self._k, c["dt"], O[0])
+        O[1:5] = xT
+        mul(self._sig, xT[1], O[5])
+        add(xT[0], O[5], O[5])  # y = alpha + sigma beta, eq. (6)
+        mul(self._sig, xT[3], O[6])
+        add(xT[2], O[6], O[6])
+        R = np.take(self._ref_table, self._k, axis=1, mode="clip")
+        mul(R[0:3], self._dy3, O[7:10])
+        add(self._y0, O[7], O[7])
+        sub(O[5:7], O[7:9], O[10:12])
+        np.divide(O[10], R[3], O[12])
+        O[13] = R[3]
+        np.cos(xT[1], O[14])
+        sub(O[14], c["bound"], O[14])
+        O[15] = self._y0
+        O[16] = self._yf
+        return O
+
+    def _infos(
+        self, O: NDArray, ratio: NDArray, u: NDArray, sat: NDArray, dist: NDArray, mask: NDArray | None = None
+    ) -> dict[str, Any]:
+        n = self.num_envs
+        values = (O[0].copy(), O[5].copy(), O[7].copy(), O[10].copy(), ratio, ratio >= 1.0, O[14].copy(), u, sat, dist)
+        masks = np.ones((len(INFO_KEYS), n), dtype=bool)
+        if mask is not None:
+            masks[:] = mask
+        infos: dict[str, Any] = {}
+        for j, (key, v) in enumerate(zip(INFO_KEYS, values, strict=True)):
+            infos[key] = v
+            infos["_" + key] = masks[j]
+        return infos
+
+    def step(self, actions: Any) -> tuple[NDArray, NDArray, NDArray, NDArray, dict[str, Any]]:
+        """Step every sub-env by ``dt`` (sub-envs that ended on the previous step are reset instead).
+
+        Parameters
+        ----------
+        actions : array_like, shape (num_envs, 1) or (num_envs,)
+            Torques (or normalised actions); out-of-range values are clipped (``info["saturated"]``).
+        """
+        if not self._has_reset:
+            raise RuntimeError("call reset() before step()")
+        a = self._check_actions(actions)
+        c = self._c
+        u = np.multiply(a, c["u_max"]) if self.normalize_action else a.copy()
+        sat = np.abs(u) > self.u_max
+        np.minimum(u, c["u_max"], u)
+        np.maximum(u, c["neg_u_max"], u)
+        D = self._disturbance_now()
+        with np.errstate(all="ignore"):  # sub-envs that ended may hold non-finite states
+            self._x = rk4_step_batch(self._pk, self._pc, self._pd, self._x, u, D, None, self.dt, self.substeps)
+        self._k += 1
+        self._rotate_phasors()
+        dist = D[0]
+        auto = None
+        if self.autoreset_mode is AutoresetMode.NEXT_STEP and self._autoreset.any():
+            auto = np.flatnonzero(self._autoreset)
+            self._reset_envs(auto)
+        with np.errstate(all="ignore"):
+            O = self._observe()
+            ratio = np.abs(O[12])
+            fin = np.isfinite(self._x.T.sum(axis=0))
+            term = np.less_equal(fin, O[14] <= 0.0)  # not finite, or beta outside B
+            if self.terminate_on_violation:
+                term |= ratio >= 1.0
+            trunc = np.greater(self._k >= c["n_steps"], term)
+            rc = np.minimum(ratio, c["clip"])
+            np.copyto(rc, c["clip"], where=~fin)
+            un = np.divide(u, c["u_max"])
+            t1 = np.multiply(c["w_track"], rc)
+            t1 *= rc
+            rew = np.subtract(c["alive"], t1)
+            np.multiply(c["w_u"], un, t1)
+            t1 *= un
+            rew -= t1
+            rew -= c["pen"] * term
+        if auto is not None:
+            rew[auto] = 0.0
+            term[auto] = False
+            trunc[auto] = False
+            u[auto] = 0.0
+            sat[auto] = False
+            dist[auto] = self._d0[auto]
+        obs = O.T
+        infos = self._infos(O, ratio, u, sat, dist)
+        done = term | trunc
+        if self.autoreset_mode is AutoresetMode.NEXT_STEP:
+            self._autoreset = done
+        elif self.autoreset_mode is AutoresetMode.SAME_STEP and done.any():
+            obs, infos = self._same_step_reset(done, obs, infos)
+        return obs, rew, term, trunc, infos
+
+    def _same_step_reset(self, done: NDArray, obs: NDArray, infos: dict[str, Any]) -> tuple[NDArray, dict[str, Any]]:
+        """Gymnasium's same-step autoreset: ``final_obs`` / ``final_info`` for ended sub-envs, then reset."""
+        n = self.num_envs
+        idx = np.flatnonzero(done)
+        final_obs = np.full(n, None, dtype=object)
+        for i in idx.tolist():
+            final_obs[i] = obs[i].copy()
+        final_info: dict[str, Any] = {}
+        for key in INFO_KEYS:
+            v = infos[key]
+            arr = np.zeros_like(v)
+            arr[idx] = v[idx]
+            final_info[key], final_info["_" + key] = arr, done.copy()
+        self._reset_envs(idx)
+        O = self._observe()
+        new_obs = O.T
+        obs[idx] = new_obs[idx]
+        zero = np.zeros(len(idx))
+        for key, v in zip(INFO_KEYS, (O[0], O[5], O[7], O[10]), strict=False):
+            infos[key][idx] = v[idx]
+        ratio = np.abs(O[12][idx])
+        infos["funnel_ratio"][idx] = ratio
+        infos["violation"][idx] = ratio >= 1.0
+        infos["beta_margin"][idx] = O[14][idx]
+        infos["u"][idx] = zero
+        infos["saturated"][idx] = False
+        infos["disturbance"][idx] = self._d0[idx]
+        infos["final_obs"], infos["_final_obs"] = final_obs, done.copy()
+        infos["final_info"], infos["_final_info"] = final_info, done.copy()
+        return obs, infos
+
+    # -- accessors ------------------------------------------------------------------------------------
+    @property
+    def states(self) -> NDArray[np.float64]:
+        """The plant states (alpha, beta, alpha_dot, beta_dot) of every sub-env, shape (N, 4), as a copy."""
+        return np.array(self._x)
+
+    @property
+    def np_random_seeds(self) -> list[int | None]:
+        """The seed of each sub-env's generator (None before the first reset)."""
+        return list(self._seeds)
+
+    def __repr__(self) -> str:
+        return f"FunnelArmVectorEnv(num_envs={self.num_envs}, scenario={self.scenario.name!r})"
