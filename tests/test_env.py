@@ -65,7 +65,10 @@ def test_integrator_within_1e8_of_dop853_over_the_paper_episode():
 
 
 def test_disturbance_table_gives_the_same_steps_as_the_callable():
-    """The env's tabulated d(t) reproduces rk4_step with the disturbance called directly, bit for bit."""
+    """The env's tabulated d(t) reproduces rk4_step with the disturbance called directly.
+
+    (Bit for bit where numpy's and libm's sin/cos agree, as on the CI machine; to rounding otherwise.)
+    """
     from funnel_env.dynamics import rk4_step
 
     env = gym.make("FunnelArm-v0", scenario="random").unwrapped
@@ -77,7 +80,7 @@ def test_disturbance_table_gives_the_same_steps_as_the_callable():
         u = float(rng.uniform(-5, 5))
         _, _, _, _, info = env.step(np.array([u]))
         x = rk4_step(ep.plant, x, u, ep.disturbance, k * env.dt, env.dt, env.substeps)
-        assert env.state.tolist() == list(x)
+        np.testing.assert_allclose(env.state, x, rtol=1e-13, atol=1e-15)
         assert info["disturbance"] == pytest.approx(ep.disturbance(k * env.dt), rel=1e-14, abs=1e-16)
 
 
