@@ -13,8 +13,9 @@ B = {cos(beta) > 2/3}, where the model has relative degree 2. The internal dynam
 
 ``Box(-u_max, u_max, (1,), float64)``: the torque ``u`` in N m (default ``u_max = 5``). With
 ``normalize_action=True`` the space is ``Box(-1, 1)`` and the torque is ``u_max * action``. Out-of-range
-actions are clipped (``info["saturated"]``); a non-finite action raises ``ValueError``. The torque is
-held over the control period ``dt`` (zero-order hold); the disturbance ``d(t)`` acts continuously.
+actions are clipped (``info["saturated"]``); an action that is not one finite number raises ``ValueError``
+and leaves the state unchanged. The torque is held over the control period ``dt`` (zero-order hold);
+the disturbance ``d(t)`` acts continuously.
 
 ## Observation space
 
