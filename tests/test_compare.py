@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 
 import pytest
+from test_train import tiny_agent as train_tiny
 
 from funnel_env.cli import main
 from train.compare import SCENARIO_ORDER, scenario_seeds, shipped_agents
@@ -14,16 +15,8 @@ from train.evaluate import TABLE_COLUMNS
 
 @pytest.fixture(scope="module")
 def tiny_agent(tmp_path_factory):
-    import yaml
-
-    from train.config import load_hyperparams
-    from train.train import train
-
-    d = tmp_path_factory.mktemp("agent")
-    hp = load_hyperparams("td3")
-    hp.update(buffer_size=1000, learning_starts=50, batch_size=32, policy_kwargs="dict(net_arch=[16])")
-    (d / "td3.yml").write_text(yaml.safe_dump({"FunnelArm-v0": hp}))
-    return train("td3", "random", 150, 1, d / "tiny-td3", hyperparams=d / "td3.yml", eval_freq=0, progress_bar=False)
+    """A TD3 agent after 150 steps (its quality does not matter here)."""
+    return train_tiny(tmp_path_factory.mktemp("agent"), "td3", 150, 1, "tiny-td3")
 
 
 def test_compare_small_configuration_writes_all_files(tiny_agent, tmp_path, capsys):

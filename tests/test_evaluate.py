@@ -8,6 +8,7 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
+from test_train import tiny_agent as train_tiny
 
 import funnel_env  # noqa: F401
 from baselines import make_policy
@@ -19,16 +20,7 @@ from train.evaluate import TABLE_COLUMNS, PolicySpec, load_agent, resolve_policy
 @pytest.fixture(scope="module")
 def tiny_agent(tmp_path_factory):
     """A SAC agent after 200 steps (its quality does not matter here)."""
-    import yaml
-
-    from train.config import load_hyperparams
-    from train.train import train
-
-    d = tmp_path_factory.mktemp("agent")
-    hp = load_hyperparams("sac")
-    hp.update(buffer_size=1000, learning_starts=50, batch_size=32, policy_kwargs="dict(net_arch=[16])")
-    (d / "sac.yml").write_text(yaml.safe_dump({"FunnelArm-v0": hp}))
-    return train("sac", "random", 200, 0, d / "run", hyperparams=d / "sac.yml", eval_freq=0, progress_bar=False)
+    return train_tiny(tmp_path_factory.mktemp("agent"), "sac", 200, 0, "run")
 
 
 def _sequential(policy_factory, scenario, seed, **env_kwargs):

@@ -27,12 +27,19 @@ TINY = {
 
 
 def tiny_hyperparams(tmp_path: Path, algo: str) -> Path:
+    """A copy of the shipped hyperparameters with tiny buffers and networks."""
     hp = load_hyperparams(algo)
     hp.update(TINY[algo])
     hp["policy_kwargs"] = "dict(net_arch=[16, 16])"
     path = tmp_path / f"{algo}.yml"
     path.write_text(yaml.safe_dump({"FunnelArm-v0": hp}))
     return path
+
+
+def tiny_agent(directory: Path, algo: str, steps: int, seed: int, name: str) -> Path:
+    """Train a tiny agent (quality irrelevant) into ``directory/name``; returns its stem ``.../model``."""
+    hp = tiny_hyperparams(directory, algo)
+    return train(algo, "random", steps, seed, directory / name, hyperparams=hp, eval_freq=0, progress_bar=False)
 
 
 @pytest.mark.parametrize("algo", ALGOS)

@@ -118,6 +118,31 @@ def agent_paths(path: str | Path) -> tuple[Path, Path, Path]:
     return stem.with_suffix(".zip"), stem.with_suffix(".pkl"), stem.with_suffix(".json")
 
 
+def read_description(path: Path, what: str) -> tuple[dict[str, Any], Any]:
+    """Read a JSON file with an ``algo`` key; returns ``(document, SB3 class)`` or raises :class:`CheckpointError`."""
+    from train.train import algo_class
+
+    try:
+        doc = json.loads(Path(path).read_text())
+        algo = doc["algo"]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"{path}: not a funnel-arm {what} ({exc!r})") from None
+    return doc, algo_class(algo, what=str(path))
+
+
+def load_model(cls: Any, path: Path, **kwargs: Any) -> Any:
+    """``cls.load(path, device="cpu", **kwargs)``, with a :class:`CheckpointError` naming ``path`` on failure."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path} not found")
+    if not zipfile.is_zipfile(path):
+        raise CheckpointError(f"{path}: not a stable-baselines3 model (not a zip archive)")
+    try:
+        return cls.load(path, device="cpu", **kwargs)
+    except Exception as exc:  # SB3 raises many kinds on a damaged archive or a mismatched env
+        raise CheckpointError(f"{path}: cannot load the {cls.__name__} model ({type(exc).__name__}: {exc})") from None
+
+
 def load_agent(path: str | Path, env: Any = None) -> SB3Agent:
     """Load a saved agent (``NAME.zip`` with ``NAME.json`` and optionally ``NAME.pkl``).
 
@@ -137,8 +162,6 @@ def load_agent(path: str | Path, env: Any = None) -> SB3Agent:
 
     import torch
 
-    from train.train import algo_class
-
     torch.set_num_threads(1)
     zpath, ppath, jpath = agent_paths(path)
     for f in (zpath, jpath):
@@ -146,18 +169,8 @@ def load_agent(path: str | Path, env: Any = None) -> SB3Agent:
             raise CheckpointError(
                 f"saved agent incomplete: {f} not found (an agent is NAME.zip + NAME.json [+ NAME.pkl])"
             )
-    try:
-        config = json.loads(jpath.read_text())
-        algo = config["algo"]
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise CheckpointError(f"{jpath}: not a funnel-arm agent description ({exc!r})") from None
-    cls = algo_class(algo, what=str(jpath))
-    if not zipfile.is_zipfile(zpath):
-        raise CheckpointError(f"{zpath}: not a stable-baselines3 model (not a zip archive)")
-    try:
-        model = cls.load(zpath, device="cpu")
-    except Exception as exc:  # SB3 raises many kinds on a damaged archive
-        raise CheckpointError(f"{zpath}: cannot load the {algo.upper()} model ({type(exc).__name__}: {exc})") from None
+    config, cls = read_description(jpath, "agent description")
+    model = load_model(cls, zpath)
     obs_rms, clip_obs, eps = None, 10.0, 1e-8
     if ppath.is_file():
         try:

@@ -31,7 +31,6 @@ import shlex
 import sys
 import tempfile
 import time
-import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -44,7 +43,7 @@ from train.config import (
     load_hyperparams,
     split_hyperparams,
 )
-from train.evaluate import CheckpointError, PolicySpec, SB3Agent, run_episodes
+from train.evaluate import CheckpointError, PolicySpec, SB3Agent, load_model, read_description, run_episodes
 from train.wrappers import TRAINING_DEFAULTS
 
 __all__ = [
@@ -108,7 +107,7 @@ def make_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any]) -> Any:
     ``i`` is seeded with ``seed + i``.
     """
     from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
 
     import funnel_env  # noqa: F401 - registers FunnelArm-v0
 
@@ -118,7 +117,7 @@ def make_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any]) -> Any:
         except ImportError:
             make_sb3_vec_env = None
         if make_sb3_vec_env is not None:
-            return VecMonitor(make_sb3_vec_env(n_envs, seed, **env_kwargs))
+            return make_sb3_vec_env(n_envs, seed, monitor=True, **env_kwargs)
     return make_vec_env(ENV_ID, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=DummyVecEnv)
 
 
@@ -188,17 +187,10 @@ def load_checkpoint(ckpt: Path, venv: Any, tensorboard_log: str | None) -> tuple
     spath = ckpt / "state.json"
     if not spath.is_file():
         raise CheckpointError(f"cannot resume: {spath} not found (no checkpoint in {ckpt})")
-    try:
-        state = json.loads(spath.read_text())
-        algo = state["algo"]
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise CheckpointError(f"{spath}: not a funnel-arm checkpoint state ({exc!r})") from None
-    cls = algo_class(algo, what=str(spath))
+    state, cls = read_description(spath, "checkpoint state")
     mpath = ckpt / "model.zip"
     if not mpath.is_file():
         raise CheckpointError(f"cannot resume: {mpath} not found")
-    if not zipfile.is_zipfile(mpath):
-        raise CheckpointError(f"{mpath}: not a stable-baselines3 model (not a zip archive)")
     if state.get("normalize") is not None:
         vpath = ckpt / "vecnormalize.pkl"
         if not vpath.is_file():
@@ -209,14 +201,11 @@ def load_checkpoint(ckpt: Path, venv: Any, tensorboard_log: str | None) -> tuple
             raise CheckpointError(
                 f"{vpath}: cannot load VecNormalize statistics ({type(exc).__name__}: {exc})"
             ) from None
-    try:
-        model = cls.load(mpath, env=venv, device="cpu", tensorboard_log=tensorboard_log)
-    except Exception as exc:
-        raise CheckpointError(f"{mpath}: cannot load the {algo.upper()} model ({type(exc).__name__}: {exc})") from None
+    model = load_model(cls, mpath, env=venv, tensorboard_log=tensorboard_log)
     if isinstance(model, OffPolicyAlgorithm):
         rpath = ckpt / "replay_buffer.pkl"
         if not rpath.is_file():
-            raise CheckpointError(f"cannot resume: {rpath} not found ({algo.upper()} needs its replay buffer)")
+            raise CheckpointError(f"cannot resume: {rpath} not found ({cls.__name__} needs its replay buffer)")
         try:
             model.load_replay_buffer(rpath)
         except Exception as exc:
