@@ -63,11 +63,15 @@ def _check_num_envs(num_envs: Any) -> int:
 
 
 def _check_autoreset_mode(mode: Any) -> AutoresetMode:
-    try:
-        return AutoresetMode(mode)
-    except ValueError:
-        allowed = [m.value for m in AutoresetMode]
-        raise ValueError(f"autoreset_mode must be one of {allowed}, got {mode!r}") from None
+    """An AutoresetMode, its value (``"NextStep"``) or its name in any case (``"next_step"``)."""
+    if isinstance(mode, AutoresetMode):
+        return mode
+    key = str(mode).replace("_", "").lower()
+    for m in AutoresetMode:
+        if key in (m.value.lower(), m.name.replace("_", "").lower()):
+            return m
+    allowed = [m.value for m in AutoresetMode]
+    raise ValueError(f"autoreset_mode must be an AutoresetMode or one of {allowed}, got {mode!r}")
 
 
 class FunnelArmVectorEnv(VectorEnv):
@@ -84,7 +88,7 @@ class FunnelArmVectorEnv(VectorEnv):
     render_mode : None
         The vector environment does not render (use ``FunnelArm-v0`` for that).
     autoreset_mode : AutoresetMode or str
-        ``next_step`` (default), ``same_step`` or ``disabled``.
+        ``"next_step"`` (default), ``"same_step"`` or ``"disabled"`` (or the enum).
 
     Raises
     ------
@@ -448,8 +452,8 @@ class FunnelArmVectorEnv(VectorEnv):
         c = self._c
         u = np.multiply(a, c["u_max"]) if self.normalize_action else a.copy()
         sat = np.abs(u) > self.u_max
-        np.minimum(u, c["u_max"], u)
-        np.maximum(u, c["neg_u_max"], u)
+        np.minimum(u, c["u_max"], out=u)
+        np.maximum(u, c["neg_u_max"], out=u)
         D = self._disturbance_now()
         with np.errstate(all="ignore"):  # sub-envs that ended may hold non-finite states
             self._x = rk4_step_batch(self._pk, self._pc, self._pd, self._x, u, D, None, self.dt, self.substeps)
