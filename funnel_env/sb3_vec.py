@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
-from funnel_env.vector import INFO_KEYS, FunnelArmVectorEnv
+from funnel_env.vector import INFO_KEYS, FunnelArmVectorEnv, check_num_envs
 
 __all__ = ["FunnelArmSB3VecEnv", "make_sb3_vec_env"]
 
@@ -52,6 +52,7 @@ class FunnelArmSB3VecEnv(VecEnv):
     def __init__(self, n_envs: int, info_keys: Sequence[str] = INFO_KEYS, **env_kwargs: Any) -> None:
         if "autoreset_mode" in env_kwargs or "num_envs" in env_kwargs:
             raise ValueError("env_kwargs must not set autoreset_mode or num_envs (the adapter sets them)")
+        n_envs = check_num_envs(n_envs, "n_envs")
         unknown = [k for k in info_keys if k not in INFO_KEYS]
         if unknown:
             raise ValueError(f"info_keys must be a subset of {list(INFO_KEYS)}, got unknown {unknown}")

@@ -37,7 +37,7 @@ from funnel_env.env import OBS_NAMES, FunnelArmEnv
 from funnel_env.reference import TransitionReference
 from funnel_env.scenarios import Episode
 
-__all__ = ["FunnelArmVectorEnv", "INFO_KEYS"]
+__all__ = ["FunnelArmVectorEnv", "INFO_KEYS", "check_num_envs"]
 
 INFO_KEYS: tuple[str, ...] = (
     "t",
@@ -56,9 +56,10 @@ INFO_KEYS: tuple[str, ...] = (
 _N_OBS = len(OBS_NAMES)
 
 
-def _check_num_envs(num_envs: Any) -> int:
+def check_num_envs(num_envs: Any, name: str = "num_envs") -> int:
+    """``num_envs`` as an int >= 1; otherwise ``ValueError`` naming ``name``."""
     if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-        raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        raise ValueError(f"{name} must be an integer >= 1, got {num_envs!r}")
     return int(num_envs)
 
 
@@ -118,7 +119,7 @@ class FunnelArmVectorEnv(VectorEnv):
         render_mode: str | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
     ) -> None:
-        n = _check_num_envs(num_envs)
+        n = check_num_envs(num_envs)
         if render_mode is not None:
             raise ValueError(f"render_mode must be None (FunnelArmVectorEnv does not render), got {render_mode!r}")
         mode = _check_autoreset_mode(autoreset_mode)
