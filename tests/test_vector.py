@@ -188,3 +188,32 @@ def test_rk4_step_batch_matches_scalar_rk4_step(n):
     ]
     assert np.max(np.abs(xb - np.array(xs))) <= TOL
     assert np.array_equal(x[:3, 1], [1.4, -2.5, 3.0])  # the input is not modified
+
+
+def test_a_batched_scripted_policy_runs_on_the_vector_env_like_on_single_envs():
+    baselines = pytest.importorskip("baselines")
+    n, kw = 3, dict(scenario="random", horizon=0.8)
+    venv = FunnelArmVectorEnv(n, **kw)
+    policy = baselines.make_policy("funnel-lin", venv.task)
+    obs, _ = venv.reset(seed=4)
+    starts = np.ones(n, dtype=bool)
+    rewards, ratios = [], []
+    for _ in range(120):  # one autoreset at step 81: the policy restarts those sub-envs
+        act, _ = policy.predict(obs, None, starts)
+        obs, rew, term, trunc, info = venv.step(act)
+        starts = term | trunc
+        assert not term.any()
+        rewards.append(rew)
+        ratios.append(info["funnel_ratio"])
+    assert np.max(ratios) < 1.0  # the funnel controller keeps every sub-env inside the output funnel
+    for i in range(n):
+        env, pol = FunnelArmEnv(**kw), baselines.make_policy("funnel-lin", venv.task)
+        o, _ = env.reset(seed=4 + i)
+        ref = []
+        for _ in range(120):
+            o, r, te, tr, _ = env.step(pol.act(o))
+            ref.append(r)
+            if te or tr:
+                o, _ = env.reset()
+                ref.append(0.0)
+        assert np.max(np.abs(np.array(rewards)[:, i] - np.array(ref[:120]))) <= 1e-9
