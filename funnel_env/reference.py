@@ -124,9 +124,9 @@ class NewReference:
 
     Notes
     -----
-    The sum of the integration by parts has terms of the order of ``70 * 9! / (lam (tf - t0))**9`` that
-    cancel, so its absolute error is at most about ``1e-15 |p2 (yf - y0)|`` times that: negligible for the
-    paper (``lam (tf - t0) = 15.8``), up to 5e-11 at ``lam (tf - t0) = 2`` and 1e-5 at 0.5.
+    The terms of the sum cancel: the absolute error is about ``1e-16 |p2 (yf - y0)| max_k S_k / L**k``,
+    ``L = lam (tf - t0)``, ``S_k`` the sum of the absolute coefficients of ``p^(k)(tau)``: about 4e-13 for
+    the paper (L = 15.8), 2e-11 at L = 2 and 1e-6 at L = 0.5.
     """
 
     reference: TransitionReference

@@ -116,8 +116,11 @@ def test_new_reference_closed_form_equals_quadrature(r, lam_T, p2):
     ts = np.array([0.0, r.t0, 0.5 * (r.t0 + r.tf), r.tf - 1e-3, r.tf, r.tf + 1.0])
     got = nr(ts)
     want = [_quad_new_reference(nr, float(t)) for t in ts]
-    cancellation = 1e-15 * abs(p2 * (r.yf - r.y0)) * 70 * math.factorial(9) / lam_T**9  # NewReference's Notes
-    np.testing.assert_allclose(got, want, rtol=1e-8, atol=10 * cancellation + 1e-13)
+    # the cancellation bound of NewReference's Notes, with a factor 10 of margin
+    coeffs = np.array([0, 0, 0, 0, 0, 126, -420, 540, -315, 70], dtype=float)
+    s_k = [np.abs(np.polynomial.polynomial.polyder(coeffs, k)).sum() for k in range(10)]
+    bound = 1e-16 * abs(p2 * (r.yf - r.y0)) * max(s / lam_T**k for k, s in enumerate(s_k))
+    np.testing.assert_allclose(got, want, rtol=1e-8, atol=10 * bound + 1e-14)
 
 
 def test_new_reference_solves_18_and_is_bounded():
