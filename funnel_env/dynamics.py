@@ -153,8 +153,8 @@ def rk4_step(
     """Advance one arm by ``dt`` with the torque ``u`` held and ``disturbance(t)`` evaluated continuously.
 
     Classical Runge-Kutta with ``substeps`` equal steps, in plain Python floats (no numpy overhead):
-    the four stages of (5) are written out, with the same operations in the same order as
-    :func:`rk4_step_batch`, which therefore gives the same numbers for one arm.
+    the four stages of (5) are written out. :func:`rk4_step_batch` is the same scheme for a batch, with
+    the operations rearranged for numpy; the two agree to rounding (about 1e-15).
     """
     k, c, dd = p.k, p.c, p.d
     hk = 0.5 * k
@@ -234,15 +234,18 @@ class _Workspace:
         self.tmp3 = np.empty((3, n))
         self.tmp4 = np.empty((4, n))
         self.sb, self.s2, self.cb, self.g, self.hs, self.T, self.A = np.empty((7, n))
+        self.CD = np.empty((2, n))  # -c, -d
+        self.PCD = np.empty((2, n))
+        self.PCD0, self.PCD1 = self.PCD
         FF = np.empty((2, n))  # F1, F2
         MM = np.empty((3, n))  # 1/3, -m12, m22
         MM[0] = 1.0 / 3.0
         PP = np.empty((4, n))
         self.F1, self.F2, self.MM1, self.MM2 = FF[0], FF[1], MM[1], MM[2]
         self.prods = (MM[0:2], FF, PP[0:2], MM[1:3], PP[2:4], PP[0::2], PP[1::2])
-        # per stage: (b, ad, bd), the (add, bdd) rows and both as a (2, n) block
-        self.stages = [(X[1], X[2], X[3], X[4], X[5], X[4:6])] + [
-            (S[s, 0], S[s, 1], S[s, 2], S[s, 3], S[s, 4], S[s, 3:5]) for s in range(3)
+        # per stage: b, ad, bd, the (b, bd) rows, then add, bdd and both as a (2, n) block
+        self.stages = [(X[1], X[2], X[3], X[1:4:2], X[4], X[5], X[4:6])] + [
+            (S[s, 0], S[s, 1], S[s, 2], S[s, 0:3:2], S[s, 3], S[s, 4], S[s, 3:5]) for s in range(3)
         ]
         # stage updates: derivative rows of (b, ad, bd) of the previous stage, target rows of the next
         self.updates = [(X[3:6], S[0, 0:3]), (S[0, 2:5], S[1, 0:3]), (S[1, 2:5], S[2, 0:3])]
@@ -271,8 +274,8 @@ def _acc_into(ws: _Workspace, stage: tuple, q: NDArray, consts: tuple, exact: bo
     ``alpha_ddot = g (F1/3 - m12 F2)``, ``beta_ddot = g (m22 F2 - m12 F1)``.
     """
     mul, add, sub = np.multiply, np.add, np.subtract
-    b, ad, bd, add_out, bdd_out, out = stage
-    hk, g4, nc, nd = consts
+    b, ad, bd, b_bd, add_out, bdd_out, out = stage
+    hk, g4, CD = consts
     sb, s2, cb, g, hs, T, A, F1, F2 = ws.sb, ws.s2, ws.cb, ws.g, ws.hs, ws.T, ws.A, ws.F1, ws.F2
     np.sin(b, sb)
     mul(sb, sb, s2)
@@ -294,10 +297,10 @@ def _acc_into(ws: _Workspace, stage: tuple, q: NDArray, consts: tuple, exact: bo
     add(T, q, F1)
     mul(ad, ad, A)
     mul(A, hs, A)
-    mul(nc, b, F2)
+    PCD, PCD0, PCD1 = ws.PCD, ws.PCD0, ws.PCD1
+    mul(CD, b_bd, PCD)  # -c b, -d bd
+    add(PCD0, PCD1, F2)
     sub(F2, A, F2)
-    mul(nd, bd, A)
-    add(F2, A, F2)
     mul(cb, _NHALF, ws.MM1)
     add(ws.MM1, _NTH, ws.MM1)
     add(cb, _FTH, ws.MM2)
@@ -352,7 +355,7 @@ def rk4_step_batch(
     """
     x = np.asarray(x, dtype=float)
     n = x.shape[0]
-    u = np.broadcast_to(np.asarray(u, dtype=float), (n,))
+    u = np.asarray(u, dtype=float)
     h = dt / substeps
     hh = 0.5 * h
     if callable(disturbance):
@@ -372,7 +375,10 @@ def rk4_step_batch(
     X03, X13, X25, tmp3, tmp4 = ws.X03, ws.X13, ws.X25, ws.tmp3, ws.tmp4
     X03[...] = x.T
     k = np.asarray(k, dtype=float)
-    consts = (0.5 * k, 4.0 / k, -np.asarray(c, dtype=float), -np.asarray(d, dtype=float))
+    CD = ws.CD
+    np.negative(c, out=CD[0])
+    np.negative(d, out=CD[1])
+    consts = (0.5 * k, 4.0 / k, CD)
     exact = n < _EXACT_COS_BELOW_N
     coef = (np.array(hh), np.array(hh), np.array(h))
     ch6 = np.array(h / 6.0)

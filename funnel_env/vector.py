@@ -456,16 +456,15 @@ class FunnelArmVectorEnv(VectorEnv):
         np.minimum(u, c["u_max"], out=u)
         np.maximum(u, c["neg_u_max"], out=u)
         D = self._disturbance_now()
-        with np.errstate(all="ignore"):  # sub-envs that ended may hold non-finite states
-            self._x = rk4_step_batch(self._pk, self._pc, self._pd, self._x, u, D, None, self.dt, self.substeps)
-        self._k += 1
-        self._rotate_phasors()
         dist = D[0]
         auto = None
-        if self.autoreset_mode is AutoresetMode.NEXT_STEP and self._autoreset.any():
-            auto = np.flatnonzero(self._autoreset)
-            self._reset_envs(auto)
-        with np.errstate(all="ignore"):
+        with np.errstate(all="ignore"):  # sub-envs that ended may hold non-finite states
+            self._x = rk4_step_batch(self._pk, self._pc, self._pd, self._x, u, D, None, self.dt, self.substeps)
+            self._k += 1
+            self._rotate_phasors()
+            if self.autoreset_mode is AutoresetMode.NEXT_STEP and self._autoreset.any():
+                auto = np.flatnonzero(self._autoreset)
+                self._reset_envs(auto)
             O = self._observe()
             ratio = np.abs(O[12])
             fin = np.isfinite(self._x.T.sum(axis=0))
