@@ -30,7 +30,7 @@ def test_report_prints_both_rates_and_the_ratio(capsys):
     }
     assert set(rates) == {"FunnelArm-v0", "Acrobot-v1"} and all(r > 0 for r in rates.values())
     ratio = float(re.search(r"best ([\d.]+)x", out).group(1))
-    assert ratio == pytest.approx(rates["FunnelArm-v0"] / rates["Acrobot-v1"], rel=0.01)
+    assert ratio == pytest.approx(rates["FunnelArm-v0"] / rates["Acrobot-v1"], rel=1e-3, abs=0.0051)  # 2 decimals
 
 
 def test_report_says_whether_the_goal_is_met():
