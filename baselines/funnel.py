@@ -57,7 +57,7 @@ def funnel_gain(ratio: ArrayLike, gain_cap: float = GAIN_CAP) -> tuple[NDArray, 
     ratio : array_like
         ``phi(t) e(t)`` (the sign does not matter).
     gain_cap : float
-        Upper bound of the gain, > 1 (``inf`` for the unsaturated law of the paper).
+        Upper bound of the gain, finite and > 1. (The paper's law has no bound; below the cap the two agree.)
     """
     r = np.asarray(ratio, dtype=float)
     den = 1.0 - r * r
@@ -258,11 +258,27 @@ class ScaledNewReference:
         return NewReference(TransitionReference(0.0, 1.0, self.timing.t0, self.timing.tf), self.lam, self.p2)
 
     def derivatives(self, t: ArrayLike, y0: ArrayLike, yf: ArrayLike) -> tuple[NDArray, NDArray, NDArray]:
-        """(ybar_ref, ybar_ref', ybar_ref'') at times ``t`` for the transitions ``y0 -> yf`` (broadcast)."""
-        u0, u1, u2 = self.unit.derivatives(t)
+        """(ybar_ref, ybar_ref', ybar_ref'') at times ``t`` for the transitions ``y0 -> yf`` (broadcast).
+
+        The closed form of :meth:`scalar` on arrays (one Horner sweep instead of ten polynomial evaluations);
+        equal to :class:`~funnel_env.reference.NewReference` to rounding (tested).
+        """
+        t = np.asarray(t, dtype=float)
         y0 = np.asarray(y0, dtype=float)
         dy = np.asarray(yf, dtype=float) - y0
-        return -self.p2 * y0 + dy * u0, dy * u1, dy * u2
+        r, lam, p2 = self.timing, self.lam, self.p2
+        c = self._series
+        a = np.maximum(t, r.t0)
+        s = np.clip((a - r.t0) / (r.tf - r.t0), 0.0, 1.0)
+        poly = np.full_like(s, c[9])
+        for j in range(8, -1, -1):
+            poly = poly * s + c[j]
+        inner = np.exp(-lam * (a - t)) * (poly - np.exp(-lam * (r.tf - a)) * c[10]) + np.exp(-lam * (r.tf - t)) / lam
+        unit = np.where(t < r.tf, inner, 1.0 / lam)  # int_t^inf e^{-lam(s-t)} p(s) ds of the unit transition
+        p = self.unit.reference.derivatives(t, 1)
+        yb = -lam * p2 * (y0 / lam + dy * unit)
+        yb1 = lam * (yb + p2 * (y0 + dy * p[0]))  # (18)
+        return yb, yb1, lam * yb1 + lam * p2 * dy * p[1]
 
     @cached_property
     def _series(self) -> tuple[float, ...]:

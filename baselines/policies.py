@@ -16,6 +16,8 @@ through the observation. The funnel policies saturate their gains at a violation
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import solve_continuous_are
@@ -43,8 +45,8 @@ _YF = OBS_INDEX["ref_yf"]
 
 def _check_cap(gain_cap: float) -> float:
     g = float(gain_cap)
-    if not g > 1.0:
-        raise ValueError(f"gain_cap must be > 1 (or inf), got {gain_cap!r}")
+    if not (1.0 < g < math.inf):
+        raise ValueError(f"gain_cap must be a finite number > 1, got {gain_cap!r}")
     return g
 
 
@@ -95,7 +97,7 @@ class FunnelLinPolicy(_FunnelNewOutput):
     ----------
     task : TaskSpec
     gain_cap : float
-        Cap of the funnel gains (:data:`baselines.funnel.GAIN_CAP`); ``inf`` for the paper's raw law.
+        Cap of the funnel gains (:data:`baselines.funnel.GAIN_CAP`), finite and > 1.
     """
 
     name = "funnel-lin"

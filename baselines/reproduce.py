@@ -94,6 +94,8 @@ class ClosedLoop:
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        if not (1.0 < float(self.gain_cap) < math.inf):
+            raise ValueError(f"gain_cap must be a finite number > 1, got {self.gain_cap!r}")
         self.lin = linearization(self.nominal)
         self.newref = ScaledNewReference.from_linearization(self.reference, self.lin)
         self.A_obs, self.L_obs = observer_matrix(self.observer_gains)
@@ -147,7 +149,8 @@ class ClosedLoop:
     def event_numpy(self, t: float, s: NDArray) -> float:
         """The stop function on numpy arrays."""
         _, _, diag = self.signals(np.asarray(t), s)
-        return float(min(1.0 - np.max(diag["ratio"]), math.cos(s[1]) - BETA_COS_BOUND))
+        g = float(min(1.0 - np.max(diag["ratio"]), math.cos(s[1]) - BETA_COS_BOUND))
+        return g if g == g else -1.0  # NaN: stop
 
     # -- plain floats ----------------------------------------------------------------------------------
     def _make_fast_rhs(self):  # noqa: ANN202 - returns a closure
@@ -216,7 +219,8 @@ class ClosedLoop:
 
         def event(t: float, s: NDArray) -> float:
             _, _, r0, r1, r2, cb = law(t, s)
-            return min(1.0 - max(r0, r1, r2), cb - BETA_COS_BOUND)
+            g = min(1.0 - max(r0, r1, r2), cb - BETA_COS_BOUND)
+            return g if g == g else -1.0  # NaN: stop
 
         self.event_fast = event
         self.law_fast = law
@@ -278,16 +282,14 @@ def simulate_continuous(
         rhs, (0.0, horizon), loop.initial_state(), method=method, rtol=rtol, atol=atol, events=event, dense_output=True
     )
     wall = time.perf_counter() - t0
-    if sol.status < 0:
-        raise RuntimeError(f"solve_ivp failed: {sol.message}")
     t_end = float(sol.t[-1])
-    stopped = sol.status == 1
+    stopped = sol.status != 0  # 1: the event fired, -1: the solver gave up (reported in extra["message"])
     tg = grid[grid < t_end - 1e-12]
     tg = np.append(tg, t_end)
     s = sol.sol(tg).T
     s[-1] = sol.y[:, -1]
     run = _record(loop, "continuous", horizon, tg, s, t_end, stopped, int(sol.nfev), wall)
-    run.extra["njev"] = int(sol.njev)
+    run.extra.update(njev=int(sol.njev), status=int(sol.status), message=str(sol.message))
     return run
 
 
