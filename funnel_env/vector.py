@@ -181,8 +181,10 @@ class FunnelArmVectorEnv(VectorEnv):
         self._x = np.empty((4, n)).T  # (n, 4), transposed C layout as rk4_step_batch returns it
         self._x[:] = self.x0
         self._k = np.zeros(n, dtype=np.int64)
-        self._pk, self._pc, self._pd, self._sig = (np.full(n, v) for v in (1.0, 1.0, 1.0, 0.5))
-        self._y0, self._yf = np.zeros(n), np.zeros(n)
+        self._pk, self._pc, self._pd = (np.full(n, v) for v in (1.0, 1.0, 1.0))
+        self._sig2 = np.full((2, n), 0.5)  # sigma of eq. (6), twice: for (y, y_dot) in one call
+        self._ref2 = np.zeros((2, n))  # y0, yf
+        self._y0, self._yf = self._ref2
         self._dy3 = np.zeros((3, n))
         self._d0 = np.zeros(n)
         self._n_terms = 0
@@ -321,7 +323,7 @@ class FunnelArmVectorEnv(VectorEnv):
         self._pk[idx] = [p.k for p in plants]
         self._pc[idx] = [p.c for p in plants]
         self._pd[idx] = [p.d for p in plants]
-        self._sig[idx] = [p.sigma for p in plants]
+        self._sig2[:, idx] = [p.sigma for p in plants]
         y0 = np.array([e.reference.y0 for e in eps])
         yf = np.array([e.reference.yf for e in eps])
         self._y0[idx], self._yf[idx] = y0, yf
@@ -409,10 +411,8 @@ class FunnelArmVectorEnv(VectorEnv):
         mul, add, sub = np.multiply, np.add, np.subtract
         mul(self._k, c["dt"], O[0])
         O[1:5] = xT
-        mul(self._sig, xT[1], O[5])
-        add(xT[0], O[5], O[5])  # y = alpha + sigma beta, eq. (6)
-        mul(self._sig, xT[3], O[6])
-        add(xT[2], O[6], O[6])
+        mul(self._sig2, xT[1::2], O[5:7])
+        add(xT[0::2], O[5:7], O[5:7])  # y = alpha + sigma beta, eq. (6), and y_dot
         R = np.take(self._ref_table, self._k, axis=1, mode="clip")
         mul(R[0:3], self._dy3, O[7:10])
         add(self._y0, O[7], O[7])
@@ -421,23 +421,37 @@ class FunnelArmVectorEnv(VectorEnv):
         O[13] = R[3]
         np.cos(xT[1], O[14])
         sub(O[14], c["bound"], O[14])
-        O[15] = self._y0
-        O[16] = self._yf
+        O[15:17] = self._ref2
         return O
 
     def _infos(
         self, O: NDArray, ratio: NDArray, u: NDArray, sat: NDArray, dist: NDArray, mask: NDArray | None = None
     ) -> dict[str, Any]:
-        n = self.num_envs
-        values = (O[0].copy(), O[5].copy(), O[7].copy(), O[10].copy(), ratio, ratio >= 1.0, O[14].copy(), u, sat, dist)
-        masks = np.ones((len(INFO_KEYS), n), dtype=bool)
+        m = np.ones((len(INFO_KEYS), self.num_envs), dtype=bool)
         if mask is not None:
-            masks[:] = mask
-        infos: dict[str, Any] = {}
-        for j, (key, v) in enumerate(zip(INFO_KEYS, values, strict=True)):
-            infos[key] = v
-            infos["_" + key] = masks[j]
-        return infos
+            m[:] = mask
+        return {  # the order of INFO_KEYS, each with its own mask array
+            "t": O[0].copy(),
+            "_t": m[0],
+            "y": O[5].copy(),
+            "_y": m[1],
+            "y_ref": O[7].copy(),
+            "_y_ref": m[2],
+            "error": O[10].copy(),
+            "_error": m[3],
+            "funnel_ratio": ratio,
+            "_funnel_ratio": m[4],
+            "violation": ratio >= 1.0,
+            "_violation": m[5],
+            "beta_margin": O[14].copy(),
+            "_beta_margin": m[6],
+            "u": u,
+            "_u": m[7],
+            "saturated": sat,
+            "_saturated": m[8],
+            "disturbance": dist,
+            "_disturbance": m[9],
+        }
 
     def step(self, actions: Any) -> tuple[NDArray, NDArray, NDArray, NDArray, dict[str, Any]]:
         """Step every sub-env by ``dt`` (sub-envs that ended on the previous step are reset instead).
