@@ -225,8 +225,9 @@ class LQRPolicy(Policy):
     ``u = -K (x - x_ref)`` with ``K`` from the continuous algebraic Riccati equation for
     ``Q = q_y C^T C + diag(q_x)``, ``R = r`` (scipy.linalg.solve_continuous_are). The reference state is the
     quasi-static one (passive link straight, beta = 0), the natural feed-forward for a practitioner who
-    treats the arm as rigid; the default weights were tuned on the paper scenario
-    (README, section "baselines").
+    treats the arm as rigid. Default weights ``q_y = 1e7, q_x = 0, r = 1``: tuned on the paper scenario at
+    dt = 0.01 over q_y in {1, 10, ..., 1e10} and velocity weights in {0, 0.1, 1, 10}; the max funnel ratio
+    falls as q_y grows, and 1e7 is the largest q_y whose torque stays below u_max = 5 N m (max |u| 1.59).
 
     Parameters
     ----------
@@ -244,8 +245,8 @@ class LQRPolicy(Policy):
     def __init__(
         self,
         task: TaskSpec,
-        q_y: float = 100.0,
-        q_x: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0),
+        q_y: float = 1.0e7,
+        q_x: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
         r: float = 1.0,
     ) -> None:
         if not float(q_y) > 0.0:
