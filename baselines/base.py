@@ -62,11 +62,16 @@ class Policy(ABC):
     name: str = "policy"
 
     def __init__(self, task: TaskSpec) -> None:
-        if not isinstance(task, TaskSpec):
-            raise ValueError(f"task must be a funnel_env TaskSpec (env.unwrapped.task), got {type(task).__name__}")
-        self.task = task
+        self.task = self.check_task(task)
         self.diagnostics: dict[str, NDArray] = {}
         self.reset(1)
+
+    @staticmethod
+    def check_task(task: TaskSpec) -> TaskSpec:
+        """``task`` if it is a :class:`~funnel_env.env.TaskSpec`, else ``ValueError``."""
+        if not isinstance(task, TaskSpec):
+            raise ValueError(f"task must be a funnel_env TaskSpec (env.unwrapped.task), got {type(task).__name__}")
+        return task
 
     # -- state ---------------------------------------------------------------------------------------
     def reset(self, n_envs: int = 1) -> None:

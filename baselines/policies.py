@@ -55,7 +55,7 @@ class _FunnelNewOutput(Policy):
 
     def __init__(self, task: TaskSpec, gain_cap: float = GAIN_CAP) -> None:
         self.gain_cap = _check_cap(gain_cap)
-        self.lin = linearization(task.params)
+        self.lin = linearization(self.check_task(task).params)
         self.newref = ScaledNewReference.from_linearization(task.scenario.reference, self.lin)
         super().__init__(task)
 
@@ -255,7 +255,7 @@ class LQRPolicy(Policy):
             raise ValueError(f"r must be > 0, got {r!r}")
         if len(q_x) != 4 or not all(float(q) >= 0.0 for q in q_x):
             raise ValueError(f"q_x must be four numbers >= 0, got {q_x!r}")
-        A, B, C = linear_model(task.params)
+        A, B, C = linear_model(self.check_task(task).params)
         Q = float(q_y) * C.T @ C + np.diag([float(q) for q in q_x])
         R = np.array([[float(r)]])
         P = solve_continuous_are(A, B, Q, R)
