@@ -196,8 +196,6 @@ class FunnelArmVectorEnv(VectorEnv):
             "u_max": np.array(self.u_max),
             "neg_u_max": np.array(-self.u_max),
             "bound": np.array(BETA_COS_BOUND),
-            "one": np.array(1.0),
-            "zero": np.array(0.0),
             "clip": np.array(self.reward_weights["ratio_clip"]),
             "alive": np.array(self.reward_weights["alive_bonus"]),
             "w_track": np.array(self.reward_weights["tracking_weight"]),

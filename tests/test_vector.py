@@ -51,7 +51,7 @@ def test_make_vec_returns_the_vector_env_with_the_single_env_spaces():
 @pytest.mark.parametrize(
     "kwargs",
     [
-        dict(scenario="paper", horizon=0.5),
+        dict(scenario="paper", horizon=0.5, x0=(0.02, -0.03, 0.1, 0.0)),
         dict(scenario="random", horizon=0.5, normalize_action=True),
         dict(scenario="mismatch", horizon=0.6, terminate_on_violation=True),
         dict(scenario="long", horizon=0.7, substeps=3),
