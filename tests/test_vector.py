@@ -217,3 +217,18 @@ def test_a_batched_scripted_policy_runs_on_the_vector_env_like_on_single_envs():
                 o, _ = env.reset()
                 ref.append(0.0)
         assert np.max(np.abs(np.array(rewards)[:, i] - np.array(ref[:120]))) <= 1e-9
+
+
+@pytest.mark.parametrize("n", [2, 600])
+def test_a_non_finite_state_terminates_and_autoresets_like_the_single_env(n):
+    x0 = (0.0, 0.0, 1e160, -1e160)  # inside the funnel, but the velocities overflow in the first step
+    venv, env = FunnelArmVectorEnv(n, x0=x0), FunnelArmEnv(x0=x0)
+    venv.reset(seed=0)
+    env.reset(seed=0)
+    obs, rew, term, trunc, _ = venv.step(np.zeros((n, 1)))
+    with np.errstate(all="ignore"):
+        o, r, te, tr, _ = env.step(np.zeros(1))
+    assert te and term.all() and not trunc.any() and np.all(rew == r)
+    assert np.array_equal(np.isnan(obs[0]), np.isnan(o)) and np.isnan(o).any()
+    obs, rew, term, _, _ = venv.step(np.zeros((n, 1)))  # next-step autoreset: back at x0, t = 0
+    assert np.all(rew == 0.0) and not term.any() and np.all(obs[:, 0] == 0.0) and np.all(obs[:, 3] == 1e160)
