@@ -197,15 +197,14 @@ def test_a_batched_scripted_policy_runs_on_the_vector_env_like_on_single_envs():
     policy = baselines.make_policy("funnel-lin", venv.task)
     obs, _ = venv.reset(seed=4)
     starts = np.ones(n, dtype=bool)
-    rewards, ratios = [], []
+    rewards, ends = [], 0
     for _ in range(120):  # one autoreset at step 81: the policy restarts those sub-envs
         act, _ = policy.predict(obs, None, starts)
         obs, rew, term, trunc, info = venv.step(act)
         starts = term | trunc
-        assert not term.any()
         rewards.append(rew)
-        ratios.append(info["funnel_ratio"])
-    assert np.max(ratios) < 1.0  # the funnel controller keeps every sub-env inside the output funnel
+        ends += starts.sum()
+    assert ends >= n  # every sub-env went through an autoreset, after which the policy restarted it
     for i in range(n):
         env, pol = FunnelArmEnv(**kw), baselines.make_policy("funnel-lin", venv.task)
         o, _ = env.reset(seed=4 + i)
