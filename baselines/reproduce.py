@@ -3,7 +3,8 @@
 ``--mode continuous`` (default) integrates the closed loop as the paper did: plant (5), new reference
 (18)-(19) in closed form, high-gain observer and funnel law inside one right-hand side, with a stiff
 scipy solver at rtol 1e-9, atol 1e-12. ``--mode sampled --dt DT`` runs the same controllers as policies
-(:mod:`baselines.policies`) through FunnelArm-v0 at control period DT. A run stops (solve_ivp event
+(:mod:`baselines.policies`) through FunnelArm-v0 at control period DT; there ``--controllers`` may also
+name the comparison controllers ``naive`` and ``lqr`` (their missing ``max_ratio`` entries are null). A run stops (solve_ivp event
 in continuous mode) when some phi_i |e_i| reaches 1 or beta leaves B = {cos beta > 2/3}.
 
 Solver: the fast path (default, ``--rhs fast``) evaluates the closed loop in plain Python floats and
@@ -52,7 +53,10 @@ from funnel_env.scenarios import SCENARIOS, get_scenario
 __all__ = ["ClosedLoop", "Run", "simulate_continuous", "simulate_sampled", "summarize_run", "plot_runs", "run"]
 
 CONTROLLERS = ("lin", "hg")
-POLICY_NAMES = {"lin": "funnel-lin", "hg": "funnel-hg"}
+"""The paper's controllers (23) and (24): continuous or sampled."""
+SAMPLED_CONTROLLERS = ("lin", "hg", "naive", "lqr")
+"""Also the comparison controllers (sampled only); their ``max_ratio`` entries that do not exist are null."""
+POLICY_NAMES = {"lin": "funnel-lin", "hg": "funnel-hg", "naive": "funnel-naive", "lqr": "lqr"}
 SUMMARY_KEYS = (
     "max_abs_u",
     "max_abs_beta",
@@ -333,10 +337,10 @@ def simulate_sampled(
     observation come from one more (unused) call of the policy.
     """
     from baselines import make_policy
-    from funnel_env.env import FunnelArmEnv
+    from funnel_env.env import OBS_INDEX, FunnelArmEnv
 
-    if controller not in CONTROLLERS:
-        raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
+    if controller not in SAMPLED_CONTROLLERS:
+        raise ValueError(f"controller must be one of {SAMPLED_CONTROLLERS}, got {controller!r}")
     env = FunnelArmEnv(scenario, dt=dt, horizon=horizon, u_max=u_max)
     pol = make_policy(POLICY_NAMES[controller], env.task)
     t0 = time.perf_counter()
@@ -347,8 +351,12 @@ def simulate_sampled(
         a = pol.act(obs)
         rows.append(obs)
         us.append(float(np.clip(pol.diagnostics["u"][0], -u_max, u_max)))
-        ratios.append(pol.diagnostics["ratio"][0])
-        e0s.append(float(pol.diagnostics["e0"][0]))
+        d = pol.diagnostics
+        r3 = np.full(3, np.nan)  # phi_i |e_i| where the controller has e_i; lqr: the output's phi0 |y - y_ref|
+        r = d["ratio"][0] if "ratio" in d else np.abs(obs[OBS_INDEX["funnel_ratio"]])[None]
+        r3[: len(r)] = r
+        ratios.append(r3)
+        e0s.append(float(d["e0"][0]) if "e0" in d else float(obs[OBS_INDEX["error"]]))
         if done:
             break
         obs, _, term, trunc, _ = env.step(a)
@@ -381,7 +389,8 @@ def simulate_sampled(
 def summarize_run(run: Run) -> dict[str, Any]:
     """The summary figures of one run (the keys of the module docstring)."""
     err = run.y - run.y_ref
-    bad = ~(np.all(run.ratio < 1.0, axis=1) & (np.cos(run.x[:, 1]) > BETA_COS_BOUND))
+    inside = (run.ratio < 1.0) | np.isnan(run.ratio)  # NaN: an error the controller does not have
+    bad = ~(np.all(inside, axis=1) & (np.cos(run.x[:, 1]) > BETA_COS_BOUND))
     first = float(run.t[np.argmax(bad)]) if bad.any() else None
     if run.stopped and first is None:
         first = run.t_end
@@ -389,7 +398,7 @@ def summarize_run(run: Run) -> dict[str, Any]:
     return {
         "max_abs_u": float(np.max(np.abs(run.u))),
         "max_abs_beta": float(np.max(np.abs(run.x[:, 1]))),
-        "max_ratio": [float(v) for v in np.max(run.ratio, axis=0)],
+        "max_ratio": [None if np.all(np.isnan(col)) else float(np.nanmax(col)) for col in run.ratio.T],
         "rms_error": float(np.sqrt(np.mean(err * err))),
         "max_abs_error": float(np.max(np.abs(err))),
         "final_error": float(err[-1]),
@@ -409,7 +418,7 @@ def plot_runs(runs: dict[str, Run], out: Path, title: str = "") -> list[Path]:
     import matplotlib.pyplot as plt
 
     out.mkdir(parents=True, exist_ok=True)
-    style = {"lin": ("C0", "-"), "hg": ("C3", "--")}
+    style = {"lin": ("C0", "-"), "hg": ("C3", "--"), "naive": ("C2", "-."), "lqr": ("C1", ":")}
     paths = []
 
     def finish(fig: Any, ax: Any, name: str, ylabel: str) -> None:
@@ -427,8 +436,9 @@ def plot_runs(runs: dict[str, Run], out: Path, title: str = "") -> list[Path]:
 
     any_run = next(iter(runs.values()))
     fig, ax = plt.subplots(figsize=(6, 3.4))
-    emax = max(float(np.max(np.abs(r.e0))) for r in runs.values())
-    for name, r in runs.items():
+    new_output = {n: r for n, r in runs.items() if n in CONTROLLERS}  # e0 of (20) exists for (23), (24) only
+    emax = max([float(np.max(np.abs(r.e0))) for r in new_output.values()] or [0.5])
+    for name, r in new_output.items():
         col, ls = style[name]
         ax.plot(r.t, r.e0, color=col, ls=ls, label=f"$e_0^{{{name}}}$")
     ax.plot(any_run.t, any_run.width0, "k", lw=0.8, label=r"$\pm 1/\varphi_0$")
@@ -450,6 +460,8 @@ def plot_runs(runs: dict[str, Run], out: Path, title: str = "") -> list[Path]:
     for name, r in runs.items():
         col, ls = style[name]
         ax.plot(r.t, r.u, color=col, ls=ls, label=f"$u^{{{name}}}$")
+    if max(float(np.max(np.abs(r.u))) for r in runs.values()) > 20.0:
+        ax.set_yscale("symlog", linthresh=2.0)  # the gains blow up at a violation: keep the normal range readable
     finish(fig, ax, "fig4c_u.png", "u in N m")
 
     fig, ax = plt.subplots(figsize=(6, 3.4))
@@ -468,7 +480,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--horizon", type=float, default=None, help="end time (s); default: the scenario's")
     parser.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
     parser.add_argument("--seed", type=int, default=0, help="episode seed (for random/mismatch)")
-    parser.add_argument("--controllers", default="lin,hg", help="comma-separated subset of lin,hg")
+    parser.add_argument(
+        "--controllers", default="lin,hg", help="comma-separated subset of lin,hg (sampled mode also: naive,lqr)"
+    )
     parser.add_argument("--rhs", choices=("fast", "numpy"), default="fast", help="continuous: right-hand side")
     parser.add_argument("--method", default="LSODA", help="continuous: solve_ivp method (LSODA, Radau, BDF)")
     parser.add_argument("--rtol", type=float, default=1e-9)
@@ -480,9 +494,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run ``funnel-arm reproduce``; prints the summary table."""
     ctrls = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    bad = [c for c in ctrls if c not in CONTROLLERS]
+    allowed = CONTROLLERS if args.mode == "continuous" else SAMPLED_CONTROLLERS
+    bad = [c for c in ctrls if c not in allowed]
     if bad or not ctrls:
-        raise ValueError(f"--controllers must be a comma-separated subset of {CONTROLLERS}, got {args.controllers!r}")
+        raise ValueError(
+            f"--controllers must be a comma-separated subset of {allowed} in {args.mode} mode, got {args.controllers!r}"
+        )
     horizon = args.horizon if args.horizon is not None else get_scenario(args.scenario).horizon
     runs: dict[str, Run] = {}
     for c in ctrls:
@@ -513,7 +530,7 @@ def _table(summary: dict[str, dict[str, Any]]) -> str:
         for n in names:
             v = summary[n][k]
             if isinstance(v, list):
-                cells.append(" ".join(f"{x:.4g}" for x in v))
+                cells.append(" ".join("-" if x is None else f"{x:.4g}" for x in v))
             elif isinstance(v, float):
                 cells.append(f"{v:.6g}")
             else:
