@@ -4,8 +4,10 @@
 (18)-(19) in closed form, high-gain observer and funnel law inside one right-hand side, with a stiff
 scipy solver at rtol 1e-9, atol 1e-12. ``--mode sampled --dt DT`` runs the same controllers as policies
 (:mod:`baselines.policies`) through FunnelArm-v0 at control period DT; there ``--controllers`` may also
-name the comparison controllers ``naive`` and ``lqr`` (their missing ``max_ratio`` entries are null). A run stops (solve_ivp event
-in continuous mode) when some phi_i |e_i| reaches 1 or beta leaves B = {cos beta > 2/3}.
+name the comparison controllers ``naive`` and ``lqr`` (their missing ``max_ratio`` entries are null).
+A continuous run stops (solve_ivp event) when some phi_i |e_i| reaches 1 or beta leaves B = {cos beta > 2/3};
+a sampled run goes on to the horizon unless the env terminates (beta leaves B), the funnel policies with
+saturated gains after a violation.
 
 Solver: the fast path (default, ``--rhs fast``) evaluates the closed loop in plain Python floats and
 integrates it with LSODA (scipy.integrate.solve_ivp, which switches between stiff BDF and non-stiff Adams
