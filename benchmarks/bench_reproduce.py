@@ -2,7 +2,8 @@
 
 Straightforward: ``scipy.integrate.solve_ivp(method="Radau")`` on the closed loop written with the numpy
 functions of funnel_env (:meth:`baselines.reproduce.ClosedLoop.rhs_numpy`), no Jacobian (finite differences).
-Reproduce: the plain-float right-hand side (:meth:`ClosedLoop.rhs_fast`) with LSODA. Same tolerances
+Reproduce: the plain-float right-hand side (:meth:`ClosedLoop.rhs_fast`) with LSODA; a middle row (the
+plain-float RHS with the baseline's solver) shows how much of the gain is the RHS and how much LSODA. Same tolerances
 (rtol 1e-9, atol 1e-12), same horizon, same stop event. Prints the wall times, their ratio and the largest
 differences of the results (states and torque on the 1 ms grid, summary figures).
 
@@ -40,10 +41,15 @@ def main() -> None:
             t0 = time.perf_counter()
             fast = simulate_continuous(loop, args.horizon, method="LSODA", fast=True)
             w_fast = min(w_fast, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        mid = simulate_continuous(loop, args.horizon, method=args.baseline_method, fast=True)
+        w_mid = time.perf_counter() - t0
         tot_base += w_base
         tot_fast += w_fast
         label = args.baseline_method + " + numpy RHS, FD Jacobian"
         print(f"{c:10s} {label:34s} {w_base:9.3f} {base.nfev:8d} {base.t_end:9.5f}")
+        label = args.baseline_method + " + plain-float RHS (share)"
+        print(f"{c:10s} {label:34s} {w_mid:9.3f} {mid.nfev:8d} {mid.t_end:9.5f}")
         print(f"{c:10s} {'LSODA + plain-float RHS (reproduce)':34s} {w_fast:9.3f} {fast.nfev:8d} {fast.t_end:9.5f}")
         n = min(len(base.t), len(fast.t))
         same_grid = np.allclose(base.t[: n - 1], fast.t[: n - 1])
