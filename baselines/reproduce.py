@@ -20,7 +20,8 @@ with ``max_abs_u, max_abs_beta, max_ratio`` ([max phi0|e0|, max phi1|e1|, max ph
 max_abs_error, final_error`` (of y - y_ref; final is signed, at t_end), ``success`` (the whole horizon with
 every phi_i|e_i| < 1 and beta in B), ``t_end``, ``first_violation_time`` (first time some phi_i|e_i| >= 1
 or beta leaves B; null if none), ``nfev`` (right-hand-side evaluations; sampled: 4 per Runge-Kutta
-substep) and ``wall_s``.
+substep) and ``wall_s``. The printed table adds ``output_funnel_left``: the first time with
+|y - y_ref| >= 1/phi0, the output funnel of FunnelArm-v0 (not in summary.json).
 """
 
 from __future__ import annotations
@@ -515,7 +516,8 @@ def run(args: argparse.Namespace) -> int:
     summary = {c: summarize_run(r) for c, r in runs.items()}
     how = f"{args.mode}" + (f", dt = {args.dt} s" if args.mode == "sampled" else f", {args.method}/{args.rhs}")
     print(f"funnel-arm reproduce: scenario {args.scenario}, 0-{horizon:g} s, {how}")
-    print(_table(summary))
+    extra = {c: {"output_funnel_left": output_funnel_exit(r)} for c, r in runs.items()}
+    print(_table(summary, extra))
     if args.out is not None:
         out = Path(args.out)
         paths = plot_runs(runs, out, f"{args.scenario}, 0-{horizon:g} s, {how}")
@@ -524,13 +526,21 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _table(summary: dict[str, dict[str, Any]]) -> str:
+def output_funnel_exit(run: Run) -> float | None:
+    """First recorded time with |y - y_ref| >= 1/phi0 (the output funnel of the env), None if never."""
+    out = ~(np.abs(run.y - run.y_ref) < run.width0)
+    return float(run.t[np.argmax(out)]) if out.any() else None
+
+
+def _table(summary: dict[str, dict[str, Any]], extra: dict[str, dict[str, Any]] | None = None) -> str:
     names = list(summary)
+    rows = {n: {**summary[n], **(extra or {}).get(n, {})} for n in names}
+    keys = list(SUMMARY_KEYS) + [k for k in next(iter((extra or {names[0]: {}}).values()))]
     lines = [f"{'':22s}" + "".join(f"{n:>26s}" for n in names)]
-    for k in SUMMARY_KEYS:
+    for k in keys:
         cells = []
         for n in names:
-            v = summary[n][k]
+            v = rows[n][k]
             if isinstance(v, list):
                 cells.append(" ".join("-" if x is None else f"{x:.4g}" for x in v))
             elif isinstance(v, float):
