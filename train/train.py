@@ -286,7 +286,8 @@ def _make_callback(
                 self.evaluate()
             if ckpt_freq and self.num_timesteps - self.last_ckpt >= ckpt_freq:
                 self.last_ckpt = self.num_timesteps
-                save_checkpoint(self.model, self.training_env, out / "checkpoint", state)
+                wall = meta()["wall_time_s"]
+                save_checkpoint(self.model, self.training_env, out / "checkpoint", {**state, "wall_time_s": wall})
             return True
 
         def evaluate(self) -> None:
