@@ -332,8 +332,9 @@ def simulate_sampled(
     dt: float = 1e-3,
     seed: int = 0,
     u_max: float = 5.0,
+    gain_cap: float = GAIN_CAP,
 ) -> Run:
-    """Run policy ``funnel-<controller>`` through FunnelArm-v0 at control period ``dt``.
+    """Run the policy of ``controller`` (:data:`POLICY_NAMES`) through FunnelArm-v0 at control period ``dt``.
 
     The episode ends at the horizon or when the env terminates (beta leaves B); the funnel policies keep
     acting after a violation (saturated gains, :mod:`baselines.funnel`). The diagnostics at the last
@@ -345,7 +346,8 @@ def simulate_sampled(
     if controller not in SAMPLED_CONTROLLERS:
         raise ValueError(f"controller must be one of {SAMPLED_CONTROLLERS}, got {controller!r}")
     env = FunnelArmEnv(scenario, dt=dt, horizon=horizon, u_max=u_max)
-    pol = make_policy(POLICY_NAMES[controller], env.task)
+    kwargs = {"gain_cap": gain_cap} if controller != "lqr" else {}
+    pol = make_policy(POLICY_NAMES[controller], env.task, **kwargs)
     t0 = time.perf_counter()
     obs, _ = env.reset(seed=seed)
     rows, us, ratios, e0s = [], [], [], []
@@ -428,7 +430,8 @@ def plot_runs(runs: dict[str, Run], out: Path, title: str = "") -> list[Path]:
         ax.set_xlabel("t in s")
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
+        n_items = len(ax.get_legend_handles_labels()[0])
+        ax.legend(loc="best", fontsize=7 if n_items > 5 else 8, ncol=2 if n_items > 5 else 1)
         if title:
             ax.set_title(title, fontsize=9)
         fig.tight_layout()
@@ -491,6 +494,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rtol", type=float, default=1e-9)
     parser.add_argument("--atol", type=float, default=1e-12)
     parser.add_argument("--u-max", type=float, default=5.0, help="sampled: torque bound of the env")
+    parser.add_argument("--gain-cap", type=float, default=GAIN_CAP, help="cap of the funnel gains k_i (default 1e3)")
     parser.add_argument("--out", type=Path, default=None, help="directory for the PNG figures and summary.json")
 
 
@@ -507,12 +511,12 @@ def run(args: argparse.Namespace) -> int:
     runs: dict[str, Run] = {}
     for c in ctrls:
         if args.mode == "continuous":
-            loop = ClosedLoop.from_scenario(c, args.scenario, args.seed)
+            loop = ClosedLoop.from_scenario(c, args.scenario, args.seed, gain_cap=args.gain_cap)
             runs[c] = simulate_continuous(
                 loop, horizon, method=args.method, fast=args.rhs == "fast", rtol=args.rtol, atol=args.atol
             )
         else:
-            runs[c] = simulate_sampled(c, args.scenario, horizon, args.dt, args.seed, args.u_max)
+            runs[c] = simulate_sampled(c, args.scenario, horizon, args.dt, args.seed, args.u_max, args.gain_cap)
     summary = {c: summarize_run(r) for c, r in runs.items()}
     how = f"{args.mode}" + (f", dt = {args.dt} s" if args.mode == "sampled" else f", {args.method}/{args.rhs}")
     print(f"funnel-arm reproduce: scenario {args.scenario}, 0-{horizon:g} s, {how}")
