@@ -19,9 +19,10 @@ Writes with ``--out DIR``: ``fig4a_e0.png`` (e0 within +-1/phi0), ``fig4b_angles
 with ``max_abs_u, max_abs_beta, max_ratio`` ([max phi0|e0|, max phi1|e1|, max phi2|e2|]), ``rms_error,
 max_abs_error, final_error`` (of y - y_ref; final is signed, at t_end), ``success`` (the whole horizon with
 every phi_i|e_i| < 1 and beta in B), ``t_end``, ``first_violation_time`` (first time some phi_i|e_i| >= 1
-or beta leaves B; null if none), ``nfev`` (right-hand-side evaluations; sampled: 4 per Runge-Kutta
-substep) and ``wall_s``. The printed table adds ``output_funnel_left``: the first time with
-|y - y_ref| >= 1/phi0, the output funnel of FunnelArm-v0 (not in summary.json).
+or beta leaves B; null if none, also when the solver gave up first, which is printed), ``nfev``
+(right-hand-side evaluations; sampled: 4 per Runge-Kutta substep) and ``wall_s``. The printed table
+adds ``output_funnel_left``: the first time with |y - y_ref| >= 1/phi0, the output funnel of
+FunnelArm-v0 (not in summary.json).
 """
 
 from __future__ import annotations
@@ -397,8 +398,8 @@ def summarize_run(run: Run) -> dict[str, Any]:
     inside = (run.ratio < 1.0) | np.isnan(run.ratio)  # NaN: an error the controller does not have
     bad = ~(np.all(inside, axis=1) & (np.cos(run.x[:, 1]) > BETA_COS_BOUND))
     first = float(run.t[np.argmax(bad)]) if bad.any() else None
-    if run.stopped and first is None:
-        first = run.t_end
+    if run.stopped and first is None and run.extra.get("status", 1) == 1:
+        first = run.t_end  # the stop event (or the env's termination) at the end of the record
     done = run.t_end >= run.horizon - 1e-9
     return {
         "max_abs_u": float(np.max(np.abs(run.u))),
@@ -522,6 +523,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"funnel-arm reproduce: scenario {args.scenario}, 0-{horizon:g} s, {how}")
     extra = {c: {"output_funnel_left": output_funnel_exit(r)} for c, r in runs.items()}
     print(_table(summary, extra))
+    for c, r in runs.items():
+        if r.extra.get("status", 0) < 0:
+            print(f"{c}: the solver gave up at t = {r.t_end:.6g} s: {r.extra['message']}")
     if args.out is not None:
         out = Path(args.out)
         paths = plot_runs(runs, out, f"{args.scenario}, 0-{horizon:g} s, {how}")
