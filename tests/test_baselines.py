@@ -283,3 +283,17 @@ def test_lqr_is_stabilising_and_tracks_the_paper_scenario():
         done = te or tr
     s = rec.summary()
     assert s["success"] and s["max_funnel_ratio"] < 0.5 and s["max_abs_u"] < env.u_max
+
+
+def test_new_output_high_frequency_gain_is_negative_so_u_has_positive_sign():
+    """d/dt y_new^[2] depends on u through lam2 p2 Gamma(x) < 0 on B: hence u = +k2 e2 (DESIGN Sec. 4)."""
+    from funnel_env.dynamics import hf_gain, state_derivative
+
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        x = np.array([rng.uniform(-1, 1), rng.uniform(-0.8, 0.8), rng.normal(), rng.normal()])
+        h = 1e-7
+        rate = [(LIN.psi_derivatives(x + h * state_derivative(PAPER_PARAMS, x, u))[2]) for u in (0.0, 1.0)]
+        coeff = (rate[1] - rate[0]) / h
+        assert coeff == pytest.approx(LIN.lam2 * LIN.p2 * float(hf_gain(PAPER_PARAMS, x)), rel=1e-5)
+        assert coeff < 0.0
