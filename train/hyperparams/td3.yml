@@ -1,6 +1,7 @@
 # TD3 on FunnelArm-v0, in rl-baselines3-zoo's format (keys as in its hyperparams/td3.yml).
 #   python -m rl_zoo3.train --algo td3 --env FunnelArm-v0 --gym-packages funnel_env \
 #       --conf-file train/hyperparams/td3.yml --env-kwargs scenario:"'random'"
+# Tried first: noise_std 0.1, learning_rate 1e-3 (60k steps): beta left B in every evaluation episode.
 FunnelArm-v0:
   n_timesteps: !!float 2e5
   policy: 'MlpPolicy'
@@ -10,8 +11,8 @@ FunnelArm-v0:
     - train.wrappers.FunnelArmTraining:
         terminate_on_violation: True
   noise_type: 'normal'
-  noise_std: 0.1
-  learning_rate: !!float 1e-3
+  noise_std: 0.2
+  learning_rate: !!float 3e-4
   buffer_size: 300000
   batch_size: 256
   gamma: 0.99
