@@ -79,8 +79,8 @@ class SumOfSines:
 
 
 def paper_disturbance() -> SumOfSines:
-    """d(t) = 0.1 sin(5t) + 0.2 cos(8t), Sec. 5."""
-    return SumOfSines(0.0, (0.1, 0.0), (0.0, 0.2), (5.0, 8.0))
+    """d(t) = 0.1 sin(5t) + 0.2 cos(8t), Sec. 5 (one shared immutable instance)."""
+    return _PAPER_DISTURBANCE
 
 
 def no_disturbance() -> SumOfSines:
@@ -109,3 +109,6 @@ def random_multisine(
     freq = rng.uniform(*freq_range, size=n_terms)
     phase = rng.uniform(0.0, 2.0 * np.pi, size=n_terms)
     return SumOfSines(0.0, tuple(amp * np.cos(phase)), tuple(amp * np.sin(phase)), tuple(freq))
+
+
+_PAPER_DISTURBANCE = SumOfSines(0.0, (0.1, 0.0), (0.0, 0.2), (5.0, 8.0))

@@ -180,7 +180,7 @@ class TaskSpec:
 class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
     """The FunnelArm-v0 environment; see the module docstring for spaces, reward and episode end."""
 
-    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 100}
 
     def __init__(
         self,
@@ -233,6 +233,8 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         self.normalize_action = bool(normalize_action)
         self.terminate_on_violation = bool(terminate_on_violation)
         self.render_mode = render_mode
+        # play back in real time: one frame per control step
+        self.metadata = {**type(self).metadata, "render_fps": max(1, round(1.0 / dt))}
         self._w = (
             float(alive_bonus),
             float(tracking_weight),

@@ -89,3 +89,10 @@ def test_renderer_rejects_bad_arguments(mode, fps, name):
 
     with pytest.raises(ValueError, match=name):
         ArmRenderer(mode, fps)
+
+
+def test_render_fps_follows_the_control_period():
+    # one frame per control step, so a human window or a recorded video plays in real time
+    assert gym.make("FunnelArm-v0").metadata["render_fps"] == 100
+    assert gym.make("FunnelArm-v0", dt=0.02).metadata["render_fps"] == 50
+    assert funnel_env.FunnelArmEnv().metadata["render_fps"] == 100
