@@ -1,7 +1,7 @@
 # TD3 on FunnelArm-v0, in rl-baselines3-zoo's format (keys as in its hyperparams/td3.yml).
 #   python -m rl_zoo3.train --algo td3 --env FunnelArm-v0 --gym-packages funnel_env \
 #       --conf-file train/hyperparams/td3.yml --env-kwargs scenario:"'random'"
-# Tried first: noise_std 0.1, learning_rate 1e-3 (60k steps): beta left B in every evaluation episode.
+# Tried first: noise_std 0.1, learning_rate 1e-3 (60k steps): no evaluation episode succeeded.
 FunnelArm-v0:
   n_timesteps: !!float 2e5
   policy: 'MlpPolicy'
