@@ -57,3 +57,23 @@ def test_shipped_agents_load():
     for z in shipped_agents():
         agent = load_agent(z)
         assert agent.config["seed"] < TRAIN_SEED_LIMIT and agent.config["command"].startswith("funnel-arm train")
+
+
+def test_a_shipped_agent_meets_the_bar_on_paper():
+    """At least one shipped agent tracks the paper scenario without leaving the funnel, with beta in B."""
+    from train.evaluate import resolve_policy, run_episodes
+
+    agents = shipped_agents()
+    assert agents, "no shipped agents in train/agents/"
+    results = {z.stem: run_episodes(resolve_policy(str(z)), "paper", [0]).episodes[0] for z in agents}
+    passed = [n for n, ep in results.items() if ep["success"] and ep["violations"] == 0 and ep["min_beta_margin"] > 0]
+    assert "sac" in passed, results
+
+
+def test_cli_help_does_not_import_torch():
+    import subprocess
+    import sys
+
+    code = "import sys; from funnel_env.cli import build_parser; build_parser(); print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
