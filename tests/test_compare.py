@@ -77,3 +77,29 @@ def test_cli_help_does_not_import_torch():
     code = "import sys; from funnel_env.cli import build_parser; build_parser(); print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_retrain_trains_the_agents_again_from_their_json(tiny_agent, tmp_path, capsys):
+    out = tmp_path / "results"
+    argv = [
+        "compare",
+        "--out",
+        str(out),
+        "--retrain",
+        "--retrain-timesteps",
+        "120",
+        "--agents",
+        str(tiny_agent) + ".zip",
+    ]
+    argv += ["--policies", "lqr", "--scenarios", "paper", "--no-plots"]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "retrained tiny-td3" in printed and "retraining 1 agents took" in printed
+    import json
+
+    meta = json.loads((out / "agents" / "tiny-td3" / "model.json").read_text())
+    old = json.loads(tiny_agent.with_suffix(".json").read_text())
+    assert meta["timesteps_done"] == 120 and meta["algo"] == "td3" and meta["seed"] == old["seed"]
+    assert meta["hyperparams"]["buffer_size"] == old["hyperparams"]["buffer_size"]
+    with open(out / "benchmark.csv") as fh:
+        assert [r["policy"] for r in csv.DictReader(fh)] == ["lqr", "tiny-td3"]

@@ -33,6 +33,7 @@ from train.config import COMPARE_SEED_BASE
 from train.evaluate import (
     EpisodeBatch,
     PolicySpec,
+    agent_label,
     format_table,
     resolve_policy,
     run_episodes,
@@ -67,9 +68,10 @@ def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) 
 
     fresh = []
     for z in agents:
+        name = agent_label(z)
         meta = json.loads(z.with_suffix(".json").read_text())
         t0 = time.time()
-        hp_file = out / "agents" / f"{z.stem}.yml"
+        hp_file = out / "agents" / f"{name}.yml"
         hp_file.parent.mkdir(parents=True, exist_ok=True)
         import yaml
 
@@ -80,15 +82,15 @@ def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) 
             meta["scenario"],
             timesteps or meta["timesteps_total"],
             meta["seed"],
-            out / "agents" / z.stem,
+            out / "agents" / name,
             n_envs=meta["n_envs"],
             hyperparams=hp_file,
             env_overrides=overrides,
             progress_bar=False,
-            command=f"funnel-arm compare --retrain ({z.stem})",
+            command=f"funnel-arm compare --retrain ({name})",
         )
         print(
-            f"retrained {z.stem} ({meta['algo']}, {timesteps or meta['timesteps_total']} steps) "
+            f"retrained {name} ({meta['algo']}, {timesteps or meta['timesteps_total']} steps) "
             f"in {time.time() - t0:.0f} s"
         )
         fresh.append(stem.with_suffix(".zip"))

@@ -36,6 +36,7 @@ __all__ = [
     "SB3Agent",
     "EpisodeBatch",
     "load_agent",
+    "agent_label",
     "resolve_policy",
     "run_episodes",
     "table_row",
@@ -226,6 +227,12 @@ class PolicySpec:
         return make_policy(self.name, task)
 
 
+def agent_label(path: str | Path) -> str:
+    """Name of a saved agent in tables: its stem, or its directory's name for a run's final ``DIR/model.zip``."""
+    zpath = agent_paths(path)[0]
+    return zpath.parent.name if zpath.stem == "model" and zpath.parent.name else zpath.stem
+
+
 def resolve_policy(name_or_path: str) -> PolicySpec:
     """A scripted policy by name (:data:`baselines.POLICIES`) or a saved agent by path."""
     from baselines import POLICIES
@@ -239,9 +246,7 @@ def resolve_policy(name_or_path: str) -> PolicySpec:
         )
     agent = load_agent(zpath)
     kw = {k: v for k, v in agent.config.get("env_kwargs", {}).items() if k in _EVAL_ENV_KEYS}
-    # a run directory's final agent (DIR/model.zip) is labelled by its directory
-    name = zpath.parent.name if zpath.stem == "model" and zpath.parent.name else zpath.stem
-    return PolicySpec(name, kw, agent)
+    return PolicySpec(agent_label(zpath), kw, agent)
 
 
 # -- the evaluation loop -----------------------------------------------------------------------------
