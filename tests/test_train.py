@@ -152,6 +152,8 @@ def test_resume_rejects_missing_corrupt_or_mismatched_checkpoints(tmp_path):
     with pytest.raises(CheckpointError, match="state.json"):
         train("sac", "random", 200, 0, out, resume=True, **kw)
     train("sac", "random", 150, 0, out, **kw)
+    with pytest.raises(ValueError, match="already holds a training run"):  # never overwritten by a fresh run
+        train("sac", "random", 150, 0, out, **kw)
     with pytest.raises(CheckpointError, match="scenario"):
         train("sac", "paper", 300, 0, out, resume=True, **kw)
     (out / "checkpoint" / "replay_buffer.pkl").unlink()

@@ -373,6 +373,8 @@ def train(
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     env_kwargs = {**TRAINING_DEFAULTS, **hp["env_kwargs"], **(env_overrides or {}), "scenario": scenario}
     out = Path(out)
+    if not resume and (out / "checkpoint" / "state.json").exists():
+        raise ValueError(f"out: {out} already holds a training run; continue it with --resume or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     tb = str(out / "tb")
     venv = make_train_env(n_envs, seed, env_kwargs)
@@ -420,8 +422,7 @@ def train(
             "versions": versions(),
         }
 
-    state_fn = state
-    cb = _make_callback(out, scenario, eval_freq, n_eval, ckpt_freq, env_kwargs, state_fn, meta)
+    cb = _make_callback(out, scenario, eval_freq, n_eval, ckpt_freq, env_kwargs, state, meta)
     remaining = total - done
     if remaining > 0:
         try:
