@@ -28,6 +28,11 @@ def test_compare_small_configuration_writes_all_files(tiny_agent, tmp_path, caps
         reader = csv.DictReader(fh)
         rows = list(reader)
     assert tuple(reader.fieldnames) == TABLE_COLUMNS
+    issue_columns = (
+        "policy scenario episodes rms_error max_abs_error final_abs_error violation_fraction "
+        "first_violation_time success_rate max_abs_u effort min_beta_margin"
+    ).split()
+    assert list(reader.fieldnames[:12]) == issue_columns and reader.fieldnames[12] == "t_end"
     assert [(r["policy"], r["scenario"]) for r in rows] == [
         (p, s) for s in SCENARIO_ORDER for p in ("funnel-lin", "lqr", "tiny-td3")
     ]

@@ -58,8 +58,13 @@ TABLE_COLUMNS = (
     "max_abs_u",
     "effort",
     "min_beta_margin",
+    "t_end",
 )
-"""The columns of every results table (``benchmark.csv``, ``evaluate``'s CSV)."""
+"""The columns of every results table (``benchmark.csv``, ``evaluate``'s CSV).
+
+The first twelve are the benchmark's metrics; ``t_end`` (mean time at which the episodes ended) comes
+last, so that a failed run's small errors, measured only until it terminated, are not mistaken for good
+tracking."""
 
 # env keyword arguments that change the task an agent is evaluated on: never taken from the agent's
 # training configuration (training-only reward shaping and early termination are dropped too)
