@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import expm
 
 from funnel_env.normal_form import Linearization
-from funnel_env.reference import _DERIV_COEFFS, NewReference, TransitionReference
+from funnel_env.reference import NewReference, TransitionReference
 
 __all__ = [
     "GAIN_CAP",
@@ -254,64 +254,13 @@ class ScaledNewReference:
 
     @cached_property
     def unit(self) -> NewReference:
-        """The closed-form NewReference of the unit transition."""
+        """The closed-form NewReference of the unit transition 0 -> 1 with this timing."""
         return NewReference(TransitionReference(0.0, 1.0, self.timing.t0, self.timing.tf), self.lam, self.p2)
 
     def derivatives(self, t: ArrayLike, y0: ArrayLike, yf: ArrayLike) -> tuple[NDArray, NDArray, NDArray]:
-        """(ybar_ref, ybar_ref', ybar_ref'') at times ``t`` for the transitions ``y0 -> yf`` (broadcast).
-
-        The closed form of :meth:`scalar` on arrays (one Horner sweep instead of ten polynomial evaluations);
-        equal to :class:`~funnel_env.reference.NewReference` to rounding (tested).
-        """
-        t = np.asarray(t, dtype=float)
-        y0 = np.asarray(y0, dtype=float)
-        dy = np.asarray(yf, dtype=float) - y0
-        r, lam, p2 = self.timing, self.lam, self.p2
-        c = self._series
-        a = np.maximum(t, r.t0)
-        s = np.clip((a - r.t0) / (r.tf - r.t0), 0.0, 1.0)
-        poly = np.full_like(s, c[9])
-        for j in range(8, -1, -1):
-            poly = poly * s + c[j]
-        inner = np.exp(-lam * (a - t)) * (poly - np.exp(-lam * (r.tf - a)) * c[10]) + np.exp(-lam * (r.tf - t)) / lam
-        unit = np.where(t < r.tf, inner, 1.0 / lam)  # int_t^inf e^{-lam(s-t)} p(s) ds of the unit transition
-        p = self.unit.reference.derivatives(t, 1)
-        yb = -lam * p2 * (y0 / lam + dy * unit)
-        yb1 = lam * (yb + p2 * (y0 + dy * p[0]))  # (18)
-        return yb, yb1, lam * yb1 + lam * p2 * dy * p[1]
-
-    @cached_property
-    def _series(self) -> tuple[float, ...]:
-        """Coefficients (ascending in tau) of S(tau) = sum_k p^(k)(tau) / (T^k lam^(k+1)), and S(1) last."""
-        T = self.timing.tf - self.timing.t0
-        c = np.zeros(10)
-        for k in range(10):
-            dk = _DERIV_COEFFS[k] / (T**k * self.lam ** (k + 1))
-            c[: len(dk)] += dk
-        return (*(float(v) for v in c), float(np.sum(c)))
+        """(ybar_ref, ybar_ref', ybar_ref'') at times ``t`` for the transitions ``y0 -> yf`` (broadcast)."""
+        return self.unit.derivatives(t, y0, yf)
 
     def scalar(self, t: float, y0: float, yf: float) -> tuple[float, float, float]:
-        """(ybar_ref, ybar_ref', ybar_ref'') at a float ``t`` in plain Python (fast path of :meth:`derivatives`).
-
-        Same closed form as :class:`~funnel_env.reference.NewReference`: with ``a = max(t, t0)``,
-        ``int_t^inf e^{-lam (s - t)} y_ref(s) ds = y0/lam + (yf - y0) (e^{-lam (a - t)}
-        (S(tau_a) - e^{-lam (tf - a)} S(1)) + e^{-lam (tf - t)}/lam)`` for ``t < tf`` and ``yf/lam`` after.
-        """
-        r, lam, p2 = self.timing, self.lam, self.p2
-        dy = yf - y0
-        if t < r.tf:
-            c = self._series
-            a = t if t > r.t0 else r.t0
-            s = (a - r.t0) / (r.tf - r.t0)
-            poly = c[9]
-            for j in range(8, -1, -1):
-                poly = poly * s + c[j]
-            inner = math.exp(-lam * (a - t)) * (poly - math.exp(-lam * (r.tf - a)) * c[10])
-            integral = y0 / lam + dy * (inner + math.exp(-lam * (r.tf - t)) / lam)
-        else:
-            integral = yf / lam
-        p0, p1, _ = self.unit.reference.scalar(t)  # the unit transition and its rate
-        yr, yrd = y0 + dy * p0, dy * p1
-        yb = -lam * p2 * integral
-        yb1 = lam * (yb + p2 * yr)  # (18)
-        return yb, yb1, lam * yb1 + lam * p2 * yrd
+        """(ybar_ref, ybar_ref', ybar_ref'') at a float ``t`` in plain Python (fast path of :meth:`derivatives`)."""
+        return self.unit.scalar(t, y0, yf)

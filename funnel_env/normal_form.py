@@ -124,4 +124,4 @@ def linearization(p: ArmParams) -> Linearization:
         )
     D = p.k / p.c * (lam1 - lam2)
     p2 = float((-P[0] + lam2 * p.k / p.c * P[1]) / D)
-    return Linearization(p, Q, P, lam1, lam2, D, p2)
+    return Linearization(p, Q, P, float(lam1), float(lam2), float(D), p2)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from math import factorial
 
 import numpy as np
@@ -136,38 +137,82 @@ class NewReference:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.lam) and self.lam > 0.0):
             raise ValueError(f"NewReference.lam must be finite and > 0 (an unstable mode), got {self.lam!r}")
+        if not math.isfinite(self.p2):
+            raise ValueError(f"NewReference.p2 must be finite, got {self.p2!r}")
+        object.__setattr__(self, "lam", float(self.lam))  # plain floats keep the scalar path fast
+        object.__setattr__(self, "p2", float(self.p2))
 
-    def _integral(self, t: NDArray) -> NDArray:
-        """I(t) = int_t^inf e^{-lam (s - t)} y_ref(s) ds."""
-        r, lam = self.reference, self.lam
-        T = r.tf - r.t0
-        dy = r.yf - r.y0
-        a = np.maximum(t, r.t0)
-        tau_a = np.clip((a - r.t0) / T, 0.0, 1.0)
-        ea = np.exp(-lam * (a - t))  # weight of the polynomial part starting at a
-        eb = np.exp(-lam * (np.maximum(t, r.tf) - t))
-        # int_a^tf e^{-lam (s - a)} p(s) ds = sum_k (p^(k)(a) - e^{-lam (tf - a)} p^(k)(tf)) / lam^(k+1)
-        e_ab = np.exp(-lam * (r.tf - a))
-        poly = np.zeros_like(t)
+    @cached_property
+    def _series(self) -> tuple[float, ...]:
+        """Coefficients (ascending in tau) of S(tau) = sum_k p^(k)(tau) / (T^k lam^(k+1)), and S(1) last."""
+        T = self.reference.tf - self.reference.t0
+        c = np.zeros(10)
         for k in range(10):
-            scale = 1.0 / (T**k * lam ** (k + 1))
-            pk_a = np.polynomial.polynomial.polyval(tau_a, _DERIV_COEFFS[k])
-            pk_b = float(np.sum(_DERIV_COEFFS[k]))  # p^(k) at tau = 1
-            poly = poly + scale * (pk_a - e_ab * pk_b)
-        poly = np.where(t < r.tf, poly, 0.0)
-        return r.y0 / lam + dy * (ea * poly + eb / lam)
+            dk = _DERIV_COEFFS[k] / (T**k * self.lam ** (k + 1))
+            c[: len(dk)] += dk
+        return (*(float(v) for v in c), float(np.sum(c)))
 
-    def derivatives(self, t: ArrayLike) -> tuple[NDArray, NDArray, NDArray]:
+    @cached_property
+    def _unit(self) -> TransitionReference:
+        r = self.reference
+        return TransitionReference(0.0, 1.0, r.t0, r.tf)
+
+    def _unit_integral(self, t: NDArray) -> NDArray:
+        """U(t) = int_t^inf e^{-lam (s - t)} P(s) ds of the unit transition P (0 -> 1, this timing).
+
+        With a = max(t, t0): int_a^tf e^{-lam (s - a)} p(s) ds = S(tau_a) - e^{-lam (tf - a)} S(1) (repeated
+        integration by parts), weighted by e^{-lam (a - t)}, plus the held tail e^{-lam (tf - t)} / lam;
+        U = 1/lam for t >= tf.
+        """
+        r, lam, c = self.reference, self.lam, self._series
+        a = np.maximum(t, r.t0)
+        s = np.clip((a - r.t0) / (r.tf - r.t0), 0.0, 1.0)
+        poly = np.full_like(s, c[9])
+        for j in range(8, -1, -1):
+            poly = poly * s + c[j]
+        to_end = np.maximum(r.tf - a, 0.0)
+        inner = np.exp(-lam * (a - t)) * (poly - np.exp(-lam * to_end) * c[10]) + np.exp(-lam * (to_end + a - t)) / lam
+        return np.where(t < r.tf, inner, 1.0 / lam)
+
+    def derivatives(
+        self, t: ArrayLike, y0: ArrayLike | None = None, yf: ArrayLike | None = None
+    ) -> tuple[NDArray, NDArray, NDArray]:
         """(ybar_ref, ybar_ref_dot, ybar_ref_ddot) at ``t``.
 
+        ``y0``, ``yf`` (broadcast against ``t``; default: the reference's own) give the new reference of
+        another transition with the same timing: ybar_ref is affine in them, ybar_ref = -lam p2 (y0/lam +
+        (yf - y0) U(t)), so one evaluation serves a batch of episodes with different targets.
         ybar' = lam (ybar + p2 y_ref), ybar'' = lam ybar' + lam p2 y_ref_dot, from (18).
         """
         t = np.asarray(t, dtype=float)
-        yb = -self.lam * self.p2 * self._integral(t)
-        yr = self.reference.derivatives(t, 1)
-        yb1 = self.lam * (yb + self.p2 * yr[0])
-        yb2 = self.lam * yb1 + self.lam * self.p2 * yr[1]
-        return yb, yb1, yb2
+        y0 = np.asarray(self.reference.y0 if y0 is None else y0, dtype=float)
+        dy = np.asarray(self.reference.yf if yf is None else yf, dtype=float) - y0
+        lam, p2 = self.lam, self.p2
+        p = self._unit.derivatives(t, 1)
+        yb = -lam * p2 * (y0 / lam + dy * self._unit_integral(t))
+        yb1 = lam * (yb + p2 * (y0 + dy * p[0]))
+        return yb, yb1, lam * yb1 + lam * p2 * dy * p[1]
+
+    def scalar(self, t: float, y0: float | None = None, yf: float | None = None) -> tuple[float, float, float]:
+        """:meth:`derivatives` at a float ``t`` in plain Python (the fast path of a single closed loop)."""
+        r, lam, p2 = self.reference, self.lam, self.p2
+        y0 = r.y0 if y0 is None else y0
+        dy = (r.yf if yf is None else yf) - y0
+        if t < r.tf:
+            c = self._series
+            a = t if t > r.t0 else r.t0
+            s = (a - r.t0) / (r.tf - r.t0)
+            poly = c[9]
+            for j in range(8, -1, -1):
+                poly = poly * s + c[j]
+            inner = math.exp(-lam * (a - t)) * (poly - math.exp(-lam * (r.tf - a)) * c[10])
+            unit = inner + math.exp(-lam * (r.tf - t)) / lam
+        else:
+            unit = 1.0 / lam
+        p0, p1, _ = self._unit.scalar(t)
+        yb = -lam * p2 * (y0 / lam + dy * unit)
+        yb1 = lam * (yb + p2 * (y0 + dy * p0))  # (18)
+        return yb, yb1, lam * yb1 + lam * p2 * dy * p1
 
     def __call__(self, t: ArrayLike) -> NDArray:
         """ybar_ref(t)."""
