@@ -2,18 +2,22 @@
 
 Every function of the model takes the state ``x = (alpha, beta, alpha_dot, beta_dot)`` as an array
 whose *last* axis has length 4, so that it works on a single state or on a batch of shape ``(..., 4)``.
-Two integrators share one scheme (classical Runge-Kutta with ``substeps`` steps per control period and
-the torque held): :func:`rk4_step` for a single arm in plain Python floats (fast for the scalar
-environment) and :func:`rk4_step_batch` for ``N`` arms as numpy arrays (the vector environment).
+Two integrators share one scheme (``substeps`` fixed steps per control period of the fifth-order
+Dormand-Prince method, the torque held): :func:`dopri5_step` for a single arm in plain Python floats
+(fast for the scalar environment) and :func:`dopri5_step_batch` for ``N`` arms as numpy arrays (the
+vector environment).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.integrate import RK45
 
 from funnel_env.params import ArmParams
 
@@ -29,8 +33,16 @@ __all__ = [
     "in_B",
     "beta_margin",
     "BETA_COS_BOUND",
-    "rk4_step",
-    "rk4_step_batch",
+    "DP5_A",
+    "DP5_B",
+    "DP5_C",
+    "DISTURBANCES_PER_STEP",
+    "stage_times",
+    "dopri5_step",
+    "dopri5_step_batch",
+    "BatchIntegrator",
+    "BACKENDS",
+    "batch_integrator",
 ]
 
 BETA_COS_BOUND = 2.0 / 3.0
@@ -141,7 +153,135 @@ def in_B(x: ArrayLike) -> NDArray:
     return beta_margin(x) > 0.0
 
 
-def rk4_step(
+# -- integration: Dormand-Prince 5(4) used as a fixed-step method ----------------------------------------
+DP5_C: tuple[float, ...] = tuple(float(v) for v in RK45.C)
+"""Stage times c_i of the Dormand-Prince tableau (as scipy's ``RK45``): 0, 1/5, 3/10, 4/5, 8/9, 1."""
+DP5_A: tuple[tuple[float, ...], ...] = tuple(tuple(float(v) for v in row[:i]) for i, row in enumerate(RK45.A))
+"""Stage coefficients a_ij (j < i) of the Dormand-Prince tableau."""
+DP5_B: tuple[float, ...] = tuple(float(v) for v in RK45.B)
+"""Weights b_i of the fifth-order solution (its seventh, FSAL stage only serves the error estimate)."""
+DISTURBANCES_PER_STEP = len(DP5_C) - 1
+"""New disturbance values per integrator step: the first stage reuses the previous step's last time."""
+
+
+def stage_times(t: float, dt: float, substeps: int) -> list[float]:
+    """The times at which one control period from ``t`` evaluates the disturbance, in stage order.
+
+    ``1 + 5 substeps`` times: ``t``, then for substep ``i`` (``t_i = t + i h``, ``h = dt / substeps``)
+    ``t_i + c_j h`` for the stage times ``c_j`` = 1/5, 3/10, 4/5, 8/9, 1 (the first stage of substep
+    ``i + 1`` reuses ``t_i + h``). Tables of the disturbance use exactly these floating-point operations.
+    """
+    h = dt / substeps
+    out = [t]
+    for i in range(substeps):
+        t0 = t + i * h
+        out.extend(t0 + c * h for c in DP5_C[1:])
+    return out
+
+
+_A2, _A3, _A4, _A5, _A6 = DP5_A[1:]
+_B1, _B2, _B3, _B4, _B5, _B6 = DP5_B
+if _B2 != 0.0:  # the fifth-order weights of Dormand-Prince skip the second stage
+    raise ImportError(f"unexpected Dormand-Prince weight b_2 = {_B2}")
+
+
+def dopri5_substep(
+    k: float,
+    c: float,
+    dd: float,
+    a: float,
+    b: float,
+    ad: float,
+    bd: float,
+    q1: float,
+    q2: float,
+    q3: float,
+    q4: float,
+    q5: float,
+    q6: float,
+    h: float,
+) -> tuple[float, float, float, float]:
+    """One fixed Dormand-Prince step of length ``h`` of one arm, in plain floats.
+
+    ``k = l**2 m``, ``c``, ``dd`` are the plant's constants and ``q1 .. q6`` the total torques u + d at
+    the six stage times ``t + c_j h``. Plain arithmetic and ``math`` only, so that the same function
+    also compiles with numba for the ``"numba"`` batch backend (:mod:`funnel_env.fast`).
+    """
+    hk = 0.5 * k
+    g36 = 36.0 / k
+    th = 1.0 / 3.0
+    fth = 5.0 / 3.0
+    sin, cos = math.sin, math.cos
+    a21 = _A2[0]
+    a31, a32 = _A3
+    a41, a42, a43 = _A4
+    a51, a52, a53, a54 = _A5
+    a61, a62, a63, a64, a65 = _A6
+    # stage j: (b_j, ad_j, bd_j) and the accelerations (e_j, f_j) of (5) there, as in accelerations()
+    sb, cb = sin(b), cos(b)
+    g = g36 / (16.0 - 9.0 * cb * cb)
+    F1 = hk * bd * (2.0 * ad + bd) * sb + q1
+    F2 = -c * b - dd * bd - hk * ad * ad * sb
+    m12 = th + 0.5 * cb
+    e1, f1 = g * (F1 / 3.0 - m12 * F2), g * (-m12 * F1 + (fth + cb) * F2)
+
+    b2, ad2, bd2 = b + h * (a21 * bd), ad + h * (a21 * e1), bd + h * (a21 * f1)
+    sb, cb = sin(b2), cos(b2)
+    g = g36 / (16.0 - 9.0 * cb * cb)
+    F1 = hk * bd2 * (2.0 * ad2 + bd2) * sb + q2
+    F2 = -c * b2 - dd * bd2 - hk * ad2 * ad2 * sb
+    m12 = th + 0.5 * cb
+    e2, f2 = g * (F1 / 3.0 - m12 * F2), g * (-m12 * F1 + (fth + cb) * F2)
+
+    b3 = b + h * (a31 * bd + a32 * bd2)
+    ad3 = ad + h * (a31 * e1 + a32 * e2)
+    bd3 = bd + h * (a31 * f1 + a32 * f2)
+    sb, cb = sin(b3), cos(b3)
+    g = g36 / (16.0 - 9.0 * cb * cb)
+    F1 = hk * bd3 * (2.0 * ad3 + bd3) * sb + q3
+    F2 = -c * b3 - dd * bd3 - hk * ad3 * ad3 * sb
+    m12 = th + 0.5 * cb
+    e3, f3 = g * (F1 / 3.0 - m12 * F2), g * (-m12 * F1 + (fth + cb) * F2)
+
+    b4 = b + h * (a41 * bd + a42 * bd2 + a43 * bd3)
+    ad4 = ad + h * (a41 * e1 + a42 * e2 + a43 * e3)
+    bd4 = bd + h * (a41 * f1 + a42 * f2 + a43 * f3)
+    sb, cb = sin(b4), cos(b4)
+    g = g36 / (16.0 - 9.0 * cb * cb)
+    F1 = hk * bd4 * (2.0 * ad4 + bd4) * sb + q4
+    F2 = -c * b4 - dd * bd4 - hk * ad4 * ad4 * sb
+    m12 = th + 0.5 * cb
+    e4, f4 = g * (F1 / 3.0 - m12 * F2), g * (-m12 * F1 + (fth + cb) * F2)
+
+    b5 = b + h * (a51 * bd + a52 * bd2 + a53 * bd3 + a54 * bd4)
+    ad5 = ad + h * (a51 * e1 + a52 * e2 + a53 * e3 + a54 * e4)
+    bd5 = bd + h * (a51 * f1 + a52 * f2 + a53 * f3 + a54 * f4)
+    sb, cb = sin(b5), cos(b5)
+    g = g36 / (16.0 - 9.0 * cb * cb)
+    F1 = hk * bd5 * (2.0 * ad5 + bd5) * sb + q5
+    F2 = -c * b5 - dd * bd5 - hk * ad5 * ad5 * sb
+    m12 = th + 0.5 * cb
+    e5, f5 = g * (F1 / 3.0 - m12 * F2), g * (-m12 * F1 + (fth + cb) * F2)
+
+    b6 = b + h * (a61 * bd + a62 * bd2 + a63 * bd3 + a64 * bd4 + a65 * bd5)
+    ad6 = ad + h * (a61 * e1 + a62 * e2 + a63 * e3 + a64 * e4 + a65 * e5)
+    bd6 = bd + h * (a61 * f1 + a62 * f2 + a63 * f3 + a64 * f4 + a65 * f5)
+    sb, cb = sin(b6), cos(b6)
+    g = g36 / (16.0 - 9.0 * cb * cb)
+    F1 = hk * bd6 * (2.0 * ad6 + bd6) * sb + q6
+    F2 = -c * b6 - dd * bd6 - hk * ad6 * ad6 * sb
+    m12 = th + 0.5 * cb
+    e6, f6 = g * (F1 / 3.0 - m12 * F2), g * (-m12 * F1 + (fth + cb) * F2)
+
+    # the fifth-order solution (b_2 = 0)
+    a = a + h * (_B1 * ad + _B3 * ad3 + _B4 * ad4 + _B5 * ad5 + _B6 * ad6)
+    b = b + h * (_B1 * bd + _B3 * bd3 + _B4 * bd4 + _B5 * bd5 + _B6 * bd6)
+    ad = ad + h * (_B1 * e1 + _B3 * e3 + _B4 * e4 + _B5 * e5 + _B6 * e6)
+    bd = bd + h * (_B1 * f1 + _B3 * f3 + _B4 * f4 + _B5 * f5 + _B6 * f6)
+    return a, b, ad, bd
+
+
+def dopri5_step(
     p: ArmParams,
     x: tuple[float, float, float, float],
     u: float,
@@ -152,61 +292,26 @@ def rk4_step(
 ) -> tuple[float, float, float, float]:
     """Advance one arm by ``dt`` with the torque ``u`` held and ``disturbance(t)`` evaluated continuously.
 
-    Classical Runge-Kutta with ``substeps`` equal steps, in plain Python floats (no numpy overhead):
-    the four stages of (5) are written out. :func:`rk4_step_batch` is the same scheme for a batch, with
-    the operations rearranged for numpy; the two agree to rounding (about 1e-15).
+    ``substeps`` fixed steps of the fifth-order Dormand-Prince method (:func:`dopri5_substep`: 6
+    evaluations of (5) per step, the tableau of scipy's ``RK45``), in plain Python floats;
+    ``disturbance`` is called at :func:`stage_times`. At the default ``h = 0.01`` the state stays within
+    1e-10 of a tight DOP853 solution over the paper episode (two classical Runge-Kutta steps of 0.005 s,
+    8 evaluations, are within 6e-9). :func:`dopri5_step_batch` is the same scheme for a batch.
     """
     k, c, dd = p.k, p.c, p.d
-    hk = 0.5 * k
-    g36 = 36.0 / k
-    th = 1.0 / 3.0
-    fth = 5.0 / 3.0
     a, b, ad, bd = x
     h = dt / substeps
-    hh = 0.5 * h
-    h6 = h / 6.0
-    sin, cos = math.sin, math.cos
-    q1 = u + disturbance(t)
+    _, c2, c3, c4, c5, _ = DP5_C
+    q6 = u + disturbance(t)
     for i in range(substeps):
         t0 = t + i * h
-        q0 = q1
-        qm = u + disturbance(t0 + hh)
-        q1 = u + disturbance(t0 + h)
-        # stage 1
-        sb, cb = sin(b), cos(b)
-        g = g36 / (16.0 - 9.0 * cb * cb)
-        F1 = hk * bd * (2.0 * ad + bd) * sb + q0
-        F2 = -c * b - dd * bd - hk * ad * ad * sb
-        m12 = th + 0.5 * cb
-        k1a, k1b = g * (F1 / 3.0 - m12 * F2), g * (-m12 * F1 + (fth + cb) * F2)
-        # stage 2
-        b2, ad2, bd2 = b + hh * bd, ad + hh * k1a, bd + hh * k1b
-        sb, cb = sin(b2), cos(b2)
-        g = g36 / (16.0 - 9.0 * cb * cb)
-        F1 = hk * bd2 * (2.0 * ad2 + bd2) * sb + qm
-        F2 = -c * b2 - dd * bd2 - hk * ad2 * ad2 * sb
-        m12 = th + 0.5 * cb
-        k2a, k2b = g * (F1 / 3.0 - m12 * F2), g * (-m12 * F1 + (fth + cb) * F2)
-        # stage 3
-        b3, ad3, bd3 = b + hh * bd2, ad + hh * k2a, bd + hh * k2b
-        sb, cb = sin(b3), cos(b3)
-        g = g36 / (16.0 - 9.0 * cb * cb)
-        F1 = hk * bd3 * (2.0 * ad3 + bd3) * sb + qm
-        F2 = -c * b3 - dd * bd3 - hk * ad3 * ad3 * sb
-        m12 = th + 0.5 * cb
-        k3a, k3b = g * (F1 / 3.0 - m12 * F2), g * (-m12 * F1 + (fth + cb) * F2)
-        # stage 4
-        b4, ad4, bd4 = b + h * bd3, ad + h * k3a, bd + h * k3b
-        sb, cb = sin(b4), cos(b4)
-        g = g36 / (16.0 - 9.0 * cb * cb)
-        F1 = hk * bd4 * (2.0 * ad4 + bd4) * sb + q1
-        F2 = -c * b4 - dd * bd4 - hk * ad4 * ad4 * sb
-        m12 = th + 0.5 * cb
-        k4a, k4b = g * (F1 / 3.0 - m12 * F2), g * (-m12 * F1 + (fth + cb) * F2)
-        a = a + h6 * (ad + 2.0 * ad2 + 2.0 * ad3 + ad4)
-        b = b + h6 * (bd + 2.0 * bd2 + 2.0 * bd3 + bd4)
-        ad = ad + h6 * (k1a + 2.0 * k2a + 2.0 * k3a + k4a)
-        bd = bd + h6 * (k1b + 2.0 * k2b + 2.0 * k3b + k4b)
+        q1 = q6
+        q2 = u + disturbance(t0 + c2 * h)
+        q3 = u + disturbance(t0 + c3 * h)
+        q4 = u + disturbance(t0 + c4 * h)
+        q5 = u + disturbance(t0 + c5 * h)
+        q6 = u + disturbance(t0 + 1.0 * h)
+        a, b, ad, bd = dopri5_substep(k, c, dd, a, b, ad, bd, q1, q2, q3, q4, q5, q6, h)
     return a, b, ad, bd
 
 
@@ -216,118 +321,155 @@ _NHALF = np.array(-0.5)
 _NTH = np.array(-1.0 / 3.0)
 _FTH = np.array(5.0 / 3.0)
 _SQRT_COS_LIMIT = 1.2
-"""Below this |beta| the batched integrator takes cos(beta) = sqrt(1 - sin(beta)**2) (cos > 0.36 there)."""
+"""Below this |beta| the numpy kernel takes cos(beta) = sqrt(1 - sin(beta)**2) (cos > 0.36 there)."""
 _EXACT_COS_BELOW_N = 512
 """Batches smaller than this call np.cos (fewer numpy calls); larger ones use the square root (faster)."""
 
 
-class _Workspace:
-    """Preallocated buffers of :func:`rk4_step_batch` for ``n`` arms, with their row views made once.
+@functools.lru_cache(maxsize=16)
+def _coefficients(h: float) -> tuple[tuple[NDArray, ...], NDArray]:
+    """(1, h a_j1, ..., h a_j,j-1) for stages j = 2..6 and (1, h b_1, ..., h b_6), as float arrays."""
+    stage = tuple(np.array((1.0,) + tuple(h * a for a in row)) for row in DP5_A[1:])
+    return stage, np.array((1.0,) + tuple(h * b for b in DP5_B))
 
-    Every numpy call of the step then writes into a buffer (``out=``) and no view is created per step.
+
+class BatchIntegrator:
+    """Dormand-Prince steps of ``n`` arms with per-arm plants, on buffers allocated once (numpy).
+
+    :func:`dopri5_step_batch` is the functional form; the vector environment keeps one of these and
+    calls :meth:`set_plants` only when an episode draws a new plant. ``K[0]`` holds the state
+    (alpha, beta, alpha_dot, beta_dot) at the start of a step and ``K[j]`` (j = 1..6) its derivative at
+    stage j, so that every stage state, and the new state, is one ``np.dot`` of the coefficients
+    (1, h a_j1, ...) with the first rows of ``K`` viewed as ``(7, 4 n)``.
+
+    Parameters
+    ----------
+    n : int
+        Number of arms, >= 1.
     """
 
     def __init__(self, n: int) -> None:
         self.n = n
-        X = self.X = np.empty((6, n))  # a, b, ad, bd, then the first stage's (add, bdd)
-        S = self.S = np.empty((3, 5, n))  # stages 2-4: b, ad, bd, add, bdd
-        self.tmp3 = np.empty((3, n))
-        self.tmp4 = np.empty((4, n))
-        self.sb, self.s2, self.cb, self.g, self.hs, self.T, self.A = np.empty((7, n))
-        self.CD = np.empty((2, n))  # -c, -d
-        self.PCD = np.empty((2, n))
-        self.PCD0, self.PCD1 = self.PCD
-        FF = np.empty((2, n))  # F1, F2
-        MM = np.empty((3, n))  # 1/3, -m12, m22
+        K = self.K = np.zeros((7, 4, n))
+        self._Kf = K.reshape(7, 4 * n)
+        Z = np.empty((4, n))  # the state of stages 2-6
+        self._Zf = Z.reshape(4 * n)
+        self._tmp = np.empty(4 * n)
+        self._hk, self._g4 = np.ones((2, n))  # k/2, 4/k
+        self._CD = np.ones((2, n))  # -c, -d
+        self._exact = n < _EXACT_COS_BELOW_N
+        # scratch rows, the (F1, F2) pair, the rows (1/3, -m12, m22) and their products
+        sb, s2, cb, g, hs, T, A = np.empty((7, n))
+        FF, MM, PP, PCD = np.empty((2, n)), np.empty((3, n)), np.empty((4, n)), np.empty((2, n))
         MM[0] = 1.0 / 3.0
-        PP = np.empty((4, n))
-        self.F1, self.F2, self.MM1, self.MM2 = FF[0], FF[1], MM[1], MM[2]
-        self.prods = (MM[0:2], FF, PP[0:2], MM[1:3], PP[2:4], PP[0::2], PP[1::2])
-        # per stage: b, ad, bd, the (b, bd) rows, then add, bdd and both as a (2, n) block
-        self.stages = [(X[1], X[2], X[3], X[1:4:2], X[4], X[5], X[4:6])] + [
-            (S[s, 0], S[s, 1], S[s, 2], S[s, 0:3:2], S[s, 3], S[s, 4], S[s, 3:5]) for s in range(3)
+        self._scratch = (sb, s2, cb, g, hs, T, A, FF[0], FF[1], MM[1], MM[2], PCD, PCD[0], PCD[1])
+        self._prods = (MM[0:2], FF, PP[0:2], MM[1:3], PP[2:4], PP[0], PP[1], PP[2], PP[3])
+        # per stage j: its state rows (b, ad, bd, the (b, bd) pair and (ad, bd)), where its
+        # derivative goes ((alpha_dot, beta_dot) copied, then alpha_ddot and beta_ddot)
+        self._stages = [(K[0, 1], K[0, 2], K[0, 3], K[0, 1:4:2], K[0, 2:4], K[1, 0:2], K[1, 2], K[1, 3])] + [
+            (Z[1], Z[2], Z[3], Z[1:4:2], Z[2:4], K[j, 0:2], K[j, 2], K[j, 3]) for j in range(2, 7)
         ]
-        # stage updates: derivative rows of (b, ad, bd) of the previous stage, target rows of the next
-        self.updates = [(X[3:6], S[0, 0:3]), (S[0, 2:5], S[1, 0:3]), (S[1, 2:5], S[2, 0:3])]
-        self.X13, self.X03, self.X25 = X[1:4], X[0:4], X[2:6]
-        self.K2, self.K3, self.K4 = S[0, 1:5], S[1, 1:5], S[2, 1:5]
 
+    def set_plants(self, k: ArrayLike, c: ArrayLike, d: ArrayLike, idx: ArrayLike | None = None) -> None:
+        """Set l**2 m, c and d of every arm (or of the arms ``idx``); scalars broadcast."""
+        sel = slice(None) if idx is None else np.asarray(idx)
+        k = np.asarray(k, dtype=float)
+        self._hk[sel] = 0.5 * k
+        self._g4[sel] = 4.0 / k
+        self._CD[0, sel] = np.negative(c)
+        self._CD[1, sel] = np.negative(d)
 
-_WORKSPACES: dict[int, _Workspace] = {}
+    def step(self, x: NDArray, u: NDArray, D: NDArray, h: float, substeps: int, out: NDArray) -> NDArray:
+        """Advance the states ``x`` (shape (4, n)) by ``substeps`` steps of ``h`` into ``out`` (shape (4, n)).
 
+        ``u`` (shape (n,)) is the held torque and ``D`` the disturbance at the :func:`stage_times`, shape
+        ``(1 + 5 substeps, n)``.
+        """
+        K0, Kf, Zf, tmp, st = self.K[0], self._Kf, self._Zf, self._tmp, self._stages
+        K0[...] = x
+        Q = np.add(D, u)  # the total torques
+        coef, final = _coefficients(h)
+        dot = np.dot
+        for i in range(substeps):
+            r = DISTURBANCES_PER_STEP * i
+            self._acc_into(st[0], Q[r])
+            for j in range(1, 6):
+                dot(coef[j - 1], Kf[: j + 1], Zf)
+                self._acc_into(st[j], Q[r + j])
+            if i + 1 < substeps:
+                dot(final, Kf, tmp)
+                K0[...] = tmp.reshape(4, self.n)
+            else:
+                dot(final, Kf, out.reshape(4 * self.n))
+        return out
 
-def _workspace(n: int) -> _Workspace:
-    ws = _WORKSPACES.get(n)
-    if ws is None:
-        if len(_WORKSPACES) > 8:
-            _WORKSPACES.clear()
-        ws = _WORKSPACES[n] = _Workspace(n)
-    return ws
+    def _acc_into(self, stage: tuple, q: NDArray) -> None:
+        """The derivative of the stage state, written into ``K[j]``: the accelerations of eq. (5).
 
-
-def _acc_into(ws: _Workspace, stage: tuple, q: NDArray, consts: tuple, exact: bool) -> None:
-    """(alpha_ddot, beta_ddot) of eq. (5) at one Runge-Kutta stage, written into the stage's rows.
-
-    The same formulas as :func:`accelerations`, arranged for few numpy calls: with ``sb = sin b``,
-    ``g = 36 / (k (16 - 9 cos**2 b)) = (4/k) / (7/9 + sb**2)``, ``F1 = k/2 sb bd (2 ad + bd) + q``,
-    ``F2 = -c b - d bd - k/2 sb ad**2`` and ``m12 = 1/3 + cos(b)/2``, ``m22 = 5/3 + cos b``:
-    ``alpha_ddot = g (F1/3 - m12 F2)``, ``beta_ddot = g (m22 F2 - m12 F1)``.
-    """
-    mul, add, sub = np.multiply, np.add, np.subtract
-    b, ad, bd, b_bd, add_out, bdd_out, out = stage
-    hk, g4, CD = consts
-    sb, s2, cb, g, hs, T, A, F1, F2 = ws.sb, ws.s2, ws.cb, ws.g, ws.hs, ws.T, ws.A, ws.F1, ws.F2
-    np.sin(b, sb)
-    mul(sb, sb, s2)
-    if exact:
-        np.cos(b, cb)
-    else:
-        sub(_ONE, s2, cb)
-        np.sqrt(cb, cb)
-        np.absolute(b, T)
-        if T.max() > _SQRT_COS_LIMIT:  # cos(b) may be negative (or b is not finite): take it exactly
+        The same formulas as :func:`accelerations`, arranged for few numpy calls: with ``sb = sin b``,
+        ``g = 36 / (k (16 - 9 cos**2 b)) = (4/k) / (7/9 + sb**2)``, ``F1 = k/2 sb bd (2 ad + bd) + q``,
+        ``F2 = -c b - d bd - k/2 sb ad**2`` and ``m12 = 1/3 + cos(b)/2``, ``m22 = 5/3 + cos b``:
+        ``alpha_ddot = g (F1/3 - m12 F2)``, ``beta_ddot = g (m22 F2 - m12 F1)``.
+        """
+        mul, add, sub = np.multiply, np.add, np.subtract
+        b, ad, bd, b_bd, vel, vel_out, add_out, bdd_out = stage
+        sb, s2, cb, g, hs, T, A, F1, F2, MM1, MM2, PCD, PCD0, PCD1 = self._scratch
+        np.copyto(vel_out, vel)  # (alpha_dot, beta_dot): the derivative of (alpha, beta)
+        np.sin(b, sb)
+        mul(sb, sb, s2)
+        if self._exact:
             np.cos(b, cb)
-    add(s2, _C79, g)
-    np.divide(g4, g, g)
-    mul(hk, sb, hs)
-    add(ad, bd, T)
-    add(T, ad, T)
-    mul(T, bd, T)
-    mul(T, hs, T)
-    add(T, q, F1)
-    mul(ad, ad, A)
-    mul(A, hs, A)
-    PCD, PCD0, PCD1 = ws.PCD, ws.PCD0, ws.PCD1
-    mul(CD, b_bd, PCD)  # -c b, -d bd
-    add(PCD0, PCD1, F2)
-    sub(F2, A, F2)
-    mul(cb, _NHALF, ws.MM1)
-    add(ws.MM1, _NTH, ws.MM1)
-    add(cb, _FTH, ws.MM2)
-    MM01, FF, PP01, MM12, PP23, PPe, PPo = ws.prods
-    mul(MM01, FF, PP01)  # F1/3, -m12 F2
-    mul(MM12, FF, PP23)  # -m12 F1, m22 F2
-    add(PPe, PPo, out)
-    mul(add_out, g, add_out)
-    mul(bdd_out, g, bdd_out)
+        else:
+            sub(_ONE, s2, cb)
+            np.sqrt(cb, cb)
+            np.absolute(b, T)
+            if T.max() > _SQRT_COS_LIMIT:  # cos(b) may be negative (or b is not finite): take it exactly
+                np.cos(b, cb)
+        add(s2, _C79, g)
+        np.divide(self._g4, g, g)
+        mul(self._hk, sb, hs)
+        add(ad, bd, T)
+        add(T, ad, T)
+        mul(T, bd, T)
+        mul(T, hs, T)
+        add(T, q, F1)
+        mul(ad, ad, A)
+        mul(A, hs, A)
+        mul(self._CD, b_bd, PCD)  # -c b, -d bd
+        add(PCD0, PCD1, F2)
+        sub(F2, A, F2)
+        mul(cb, _NHALF, MM1)
+        add(MM1, _NTH, MM1)
+        add(cb, _FTH, MM2)
+        MM01, FF, PP01, MM12, PP23, P0, P1, P2, P3 = self._prods
+        mul(MM01, FF, PP01)  # F1/3, -m12 F2
+        mul(MM12, FF, PP23)  # -m12 F1, m22 F2
+        add(P0, P1, add_out)
+        add(P2, P3, bdd_out)
+        mul(add_out, g, add_out)
+        mul(bdd_out, g, bdd_out)
 
 
-def rk4_step_batch(
+_INTEGRATORS: dict[tuple[int, str], Any] = {}
+
+
+def dopri5_step_batch(
     k: NDArray | float,
     c: NDArray | float,
     d: NDArray | float,
     x: NDArray,
     u: NDArray,
     disturbance: Callable[[NDArray], NDArray] | NDArray,
-    t: NDArray,
+    t: NDArray | None,
     dt: float,
     substeps: int,
+    backend: str = "numpy",
 ) -> NDArray:
-    """Advance ``N`` arms by ``dt``: the batched twin of :func:`rk4_step`.
+    """Advance ``N`` arms by ``dt``: the batched twin of :func:`dopri5_step`.
 
-    The same classical Runge-Kutta scheme (``substeps`` steps, torque held) as :func:`rk4_step`, with
-    the accelerations of eq. (5) arranged for few numpy calls on preallocated buffers; the operations are
-    reordered, so the two agree to rounding (about 1e-15), not bit for bit.
+    The same scheme (``substeps`` fixed Dormand-Prince steps, torque held) as :func:`dopri5_step`, on a
+    :class:`BatchIntegrator` (each stage combination one ``np.dot``); the operations are reordered, so
+    the two agree to rounding (about 1e-15), not bit for bit.
 
     Parameters
     ----------
@@ -339,14 +481,15 @@ def rk4_step_batch(
         Held torques.
     disturbance : callable or ndarray
         Either a map from the times, shape (N,), to the disturbance torques, shape (N,), or the
-        disturbance torques already evaluated at the stage times, shape ``(1 + 2 substeps, N)``: row 0 at
-        ``t``, rows ``1 + 2 i`` and ``2 + 2 i`` at ``t + i h + h/2`` and ``t + i h + h`` (``h = dt/substeps``).
-    t : ndarray, shape (N,)
+        disturbance torques already evaluated at the :func:`stage_times`, shape ``(1 + 5 substeps, N)``.
+    t : ndarray of shape (N,), or None
         Start time of each arm's step (only used when ``disturbance`` is callable).
     dt : float
         Control period.
     substeps : int
-        Runge-Kutta steps per control period.
+        Integrator steps per control period.
+    backend : {"numpy", "numba", "auto"}
+        See :func:`batch_integrator`.
 
     Returns
     -------
@@ -355,47 +498,62 @@ def rk4_step_batch(
     """
     x = np.asarray(x, dtype=float)
     n = x.shape[0]
-    u = np.asarray(u, dtype=float)
     h = dt / substeps
-    hh = 0.5 * h
+    rows = 1 + DISTURBANCES_PER_STEP * substeps
     if callable(disturbance):
         t = np.broadcast_to(np.asarray(t, dtype=float), (n,))
-        Q = np.empty((1 + 2 * substeps, n))
-        Q[0] = disturbance(t)
-        for i in range(substeps):
-            t0 = t + i * h
-            Q[1 + 2 * i] = disturbance(t0 + hh)
-            Q[2 + 2 * i] = disturbance(t0 + h)
+        Q = np.empty((rows, n))
+        for r, tr in enumerate(stage_times(t, dt, substeps)):
+            Q[r] = disturbance(tr)
     else:
         Q = np.array(disturbance, dtype=float)
-        if Q.shape != (1 + 2 * substeps, n):
-            raise ValueError(f"disturbance array must have shape {(1 + 2 * substeps, n)}, got {Q.shape}")
-    np.add(Q, u, Q)
-    ws = _workspace(n)
-    X03, X13, X25, tmp3, tmp4 = ws.X03, ws.X13, ws.X25, ws.tmp3, ws.tmp4
-    X03[...] = x.T
-    k = np.asarray(k, dtype=float)
-    CD = ws.CD
-    np.negative(c, out=CD[0])
-    np.negative(d, out=CD[1])
-    consts = (0.5 * k, 4.0 / k, CD)
-    exact = n < _EXACT_COS_BELOW_N
-    coef = (np.array(hh), np.array(hh), np.array(h))
-    ch6 = np.array(h / 6.0)
-    mul, add = np.multiply, np.add
-    st, up = ws.stages, ws.updates
-    for i in range(substeps):
-        qs = (Q[2 * i], Q[1 + 2 * i], Q[1 + 2 * i], Q[2 + 2 * i])
-        _acc_into(ws, st[0], qs[0], consts, exact)
-        for s in range(3):
-            deriv, target = up[s]
-            mul(deriv, coef[s], tmp3)
-            add(X13, tmp3, target)
-            _acc_into(ws, st[s + 1], qs[s + 1], consts, exact)
-        add(ws.K2, ws.K3, tmp4)
-        add(tmp4, tmp4, tmp4)
-        add(tmp4, X25, tmp4)
-        add(tmp4, ws.K4, tmp4)
-        mul(tmp4, ch6, tmp4)
-        add(X03, tmp4, X03)
-    return X03.copy().T
+        if Q.shape != (rows, n):
+            raise ValueError(f"disturbance array must have shape {(rows, n)}, got {Q.shape}")
+    key = (n, backend)
+    integ = _INTEGRATORS.get(key)
+    if integ is None:
+        if len(_INTEGRATORS) > 8:
+            _INTEGRATORS.clear()
+        integ = _INTEGRATORS[key] = batch_integrator(n, backend)
+    integ.set_plants(k, c, d)
+    u = np.broadcast_to(np.asarray(u, dtype=float), (n,))
+    out = np.empty((4, n))
+    return integ.step(np.ascontiguousarray(x.T), u, Q, h, substeps, out).T
+
+
+BACKENDS: tuple[str, ...] = ("auto", "numpy", "numba")
+"""Backends of the batched integrator: numba's compiled :func:`dopri5_substep` if installed, or numpy."""
+
+
+def batch_integrator(n: int, backend: str = "auto") -> Any:
+    """A batched Dormand-Prince integrator for ``n`` arms: ``set_plants(k, c, d, idx)``, ``step(...)``.
+
+    Parameters
+    ----------
+    n : int
+        Number of arms.
+    backend : {"auto", "numpy", "numba"}
+        ``"numba"`` compiles :func:`dopri5_substep` itself, the function of the single environment,
+        over a loop on the arms (:mod:`funnel_env.fast`; needs ``pip install 'funnel-arm[fast]'``);
+        ``"numpy"`` is :class:`BatchIntegrator`; ``"auto"`` takes numba when it is installed. Both agree
+        with :func:`dopri5_step` to rounding.
+
+    Raises
+    ------
+    ValueError
+        If ``backend`` is not one of :data:`BACKENDS`, or is ``"numba"`` and numba is not installed.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
+    if backend != "numpy":
+        try:
+            from funnel_env.fast import NumbaBatchIntegrator
+        except ImportError as exc:
+            if backend == "numba":
+                raise ValueError(
+                    f"backend='numba' needs the numba package ({exc}); pip install 'funnel-arm[fast]' or use "
+                    "backend='numpy'"
+                ) from None
+        else:
+            return NumbaBatchIntegrator(n)
+    return BatchIntegrator(n)

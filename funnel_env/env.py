@@ -65,8 +65,8 @@ Terminated when beta leaves B (cos beta <= 2/3), when the state becomes non-fini
 normalize_action=False, terminate_on_violation=False, x0=None, render_mode=None, **reward weights)``.
 ``scenario`` is one of ``paper``, ``long``, ``random``, ``mismatch`` (:mod:`funnel_env.scenarios`);
 ``horizon`` defaults to the scenario's and must be a positive multiple of ``dt``; ``substeps`` is the
-number of Runge-Kutta steps per control period (default ``ceil(dt / 0.005)``, which keeps the state
-within 1e-8 of a tight DOP853 solution over the paper episode).
+number of fixed fifth-order Dormand-Prince steps per control period (default ``ceil(dt / 0.01)``, which
+keeps the state within 1e-10 of a tight DOP853 solution over the paper episode; the requirement is 1e-8).
 
 ## Info
 
@@ -88,7 +88,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from funnel_env.disturbances import SumOfSines
-from funnel_env.dynamics import BETA_COS_BOUND, rk4_step
+from funnel_env.dynamics import BETA_COS_BOUND, DP5_C, dopri5_step
 from funnel_env.funnels import Funnel
 from funnel_env.params import ArmParams
 from funnel_env.reference import TransitionReference
@@ -120,12 +120,12 @@ OBS_NAMES: tuple[str, ...] = (
 OBS_INDEX: dict[str, int] = {n: i for i, n in enumerate(OBS_NAMES)}
 """Index of each observation entry by name."""
 
-MAX_SUBSTEP = 0.005
-"""Largest Runge-Kutta step (s) of the default integration."""
+MAX_SUBSTEP = 0.01
+"""Largest integrator step (s) of the default integration."""
 
 
 def default_substeps(dt: float) -> int:
-    """Runge-Kutta steps per control period: ``ceil(dt / MAX_SUBSTEP)`` (at least 1)."""
+    """Integrator steps per control period: ``ceil(dt / MAX_SUBSTEP)`` (at least 1)."""
     return max(1, math.ceil(dt / MAX_SUBSTEP - 1e-9))
 
 
@@ -348,7 +348,7 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
             u = math.copysign(u_max, u)
         t0 = self._t
         dist = self._dist
-        self._x = x = rk4_step(self.episode.plant, self._x, u, dist, t0, self.dt, self.substeps)
+        self._x = x = dopri5_step(self.episode.plant, self._x, u, dist, t0, self.dt, self.substeps)
         self._k = k = self._k + 1
         self._t = k * self.dt
         obs = self._observe()
@@ -410,19 +410,20 @@ MAX_GRID = 200_000
 def _grid_disturbance(
     dist: Callable[[float], float], n_steps: int, dt: float, substeps: int
 ) -> Callable[[float], float]:
-    """``dist`` as a lookup on the times at which :func:`~funnel_env.dynamics.rk4_step` evaluates it.
+    """``dist`` as a lookup on the times at which :func:`~funnel_env.dynamics.dopri5_step` evaluates it.
 
-    The keys are computed with the same floating-point operations as the integrator (``t_k = k dt``,
-    ``t_k + i h``, ``+ h/2``, ``+ h``), the values in one vectorised call of ``dist.evaluate``; any other
-    time falls back to ``dist`` itself. This removes the per-stage Python call of the disturbance.
+    The keys are computed with the same floating-point operations as
+    :func:`~funnel_env.dynamics.stage_times` (``t_k = k dt``, ``t_k + i h``, ``+ c_j h``), the values
+    in one vectorised call of ``dist.evaluate``; any other time falls back to ``dist`` itself. This
+    removes the per-stage Python call of the disturbance.
     """
     evaluate = getattr(dist, "evaluate", None)
-    if evaluate is None or (n_steps + 1) * (2 * substeps + 1) > MAX_GRID:
+    if evaluate is None or (n_steps + 1) * (5 * substeps + 1) > MAX_GRID:
         return dist
     h = dt / substeps
     tk = np.arange(n_steps + 1) * dt
     t0 = tk[:, None] + np.arange(substeps) * h
-    keys = np.concatenate([tk, (t0 + 0.5 * h).ravel(), (t0 + h).ravel()])
+    keys = np.concatenate([tk] + [(t0 + c * h).ravel() for c in DP5_C[1:]])
     table = _Table(zip(keys.tolist(), np.asarray(evaluate(keys), dtype=float).tolist(), strict=True))
     table.fallback = dist
     return table.__getitem__

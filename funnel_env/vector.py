@@ -7,8 +7,8 @@ seeded with ``s`` follows the same trajectory as ``FunnelArm-v0`` seeded with ``
 about 1e-15): every reset draws the episode with ``scenario.sample(rng_i)`` from a per-sub-env
 generator ``rng_i = gymnasium.utils.seeding.np_random(seed_i)``, exactly as the single environment does.
 
-Speed comes from batching (one :func:`~funnel_env.dynamics.rk4_step_batch` call per step for all arms,
-the default 2 Runge-Kutta substeps per ``dt = 0.01``) and from tabulating what depends only on the step
+Speed comes from batching (one :func:`~funnel_env.dynamics.dopri5_step_batch` call per step for all
+arms, the default one Dormand-Prince step per ``dt = 0.01``) and from tabulating what depends only on the step
 index ``k`` (every sub-env's time is ``k dt``): the reference polynomial, the funnel width and, when the
 scenario's disturbance is the same every episode, the disturbance at the integrator's stage times. A
 per-episode multi-sine (scenario ``random``) is evaluated from per-sub-env coefficient arrays with
@@ -32,7 +32,7 @@ from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
 from funnel_env.disturbances import SumOfSines
-from funnel_env.dynamics import BETA_COS_BOUND, rk4_step_batch
+from funnel_env.dynamics import BETA_COS_BOUND, DISTURBANCES_PER_STEP, DP5_C, batch_integrator, stage_times
 from funnel_env.env import OBS_NAMES, FunnelArmEnv
 from funnel_env.reference import TransitionReference
 from funnel_env.scenarios import Episode
@@ -54,6 +54,7 @@ INFO_KEYS: tuple[str, ...] = (
 """The info keys of FunnelArm-v0, in the order the single environment reports them."""
 
 _N_OBS = len(OBS_NAMES)
+_INFO_ROWS = [OBS_NAMES.index(k) for k in ("t", "y", "y_ref", "error", "beta_margin")]
 
 
 def check_num_envs(num_envs: Any, name: str = "num_envs") -> int:
@@ -90,12 +91,18 @@ class FunnelArmVectorEnv(VectorEnv):
         The vector environment does not render (use ``FunnelArm-v0`` for that).
     autoreset_mode : AutoresetMode or str
         ``"next_step"`` (default), ``"same_step"`` or ``"disabled"`` (or the enum).
+    backend : {"auto", "numba", "numpy"}
+        The batched integrator (:func:`~funnel_env.dynamics.batch_integrator`): ``"numba"`` compiles the
+        single environment's own step (``pip install 'funnel-arm[fast]'``), ``"numpy"`` needs nothing
+        more; ``"auto"`` (default) takes numba when it is installed. The attribute ``backend`` names the
+        integrator in use.
 
     Raises
     ------
     ValueError
-        If ``num_envs`` < 1, an argument of the single environment is invalid, or (in :meth:`step`)
-        the actions are not finite or not of shape ``(num_envs, 1)`` / ``(num_envs,)``.
+        If ``num_envs`` < 1, an argument of the single environment is invalid, ``backend`` is unknown
+        (or ``"numba"`` without numba), or (in :meth:`step`) the actions are not finite or not of shape
+        ``(num_envs, 1)`` / ``(num_envs,)``.
     """
 
     metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
@@ -118,6 +125,7 @@ class FunnelArmVectorEnv(VectorEnv):
         termination_penalty: float = 50.0,
         render_mode: str | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        backend: str = "auto",
     ) -> None:
         n = check_num_envs(num_envs)
         if render_mode is not None:
@@ -172,21 +180,32 @@ class FunnelArmVectorEnv(VectorEnv):
         # a disturbance that is the same in every episode is tabulated (set at the first reset)
         self._use_table = not sc.randomize_disturbance
         self._shared_dist: SumOfSines | None = None
-        self._dist_table = np.zeros((1 + 2 * self.substeps, self.n_steps + 2))
+        self._dist_table = np.zeros((1 + DISTURBANCES_PER_STEP * self.substeps, self.n_steps + 2))
 
         # per-sub-env state
         self._rngs: list[np.random.Generator | None] = [None] * n
         self._seeds: list[int | None] = [None] * n
         self.episodes: list[Episode | None] = [None] * n
-        self._x = np.empty((4, n)).T  # (n, 4), transposed C layout as rk4_step_batch returns it
-        self._x[:] = self.x0
+        self._integ = batch_integrator(n, backend)
+        self.backend = type(self._integ).__name__
+        self._X = np.empty((4, n))  # the states as rows: (alpha, beta, alpha_dot, beta_dot) of every sub-env
+        self._x0_col = np.asarray(self.x0, dtype=float)[:, None]
+        self._X[:] = self._x0_col
+        self._X_next = np.empty((4, n))
+        self._h = self.dt / self.substeps
         self._k = np.zeros(n, dtype=np.int64)
-        self._pk, self._pc, self._pd = (np.full(n, v) for v in (1.0, 1.0, 1.0))
-        self._sig2 = np.full((2, n), 0.5)  # sigma of eq. (6), twice: for (y, y_dot) in one call
-        self._ref2 = np.zeros((2, n))  # y0, yf
-        self._y0, self._yf = self._ref2
-        self._dy3 = np.zeros((3, n))
-        self._d0 = np.zeros(n)
+        # what an episode draws, as rows (written in one call at a reset): k, c, d, sigma of eq. (6) twice
+        # (for y and y_dot), y0, yf, yf - y0 three times (for y_ref and its derivatives), d(0)
+        par = self._par = np.zeros((11, n))
+        self._pk, self._pc, self._pd = par[0], par[1], par[2]
+        self._sig2, self._ref2, self._y0, self._yf, self._dy3, self._d0 = (
+            par[3:5],
+            par[5:7],
+            par[5],
+            par[6],
+            par[7:10],
+            par[10],
+        )
         self._n_terms = 0
         self._alloc_phasors(0)
         self._autoreset = np.zeros(n, dtype=bool)
@@ -198,8 +217,8 @@ class FunnelArmVectorEnv(VectorEnv):
             "bound": np.array(BETA_COS_BOUND),
             "clip": np.array(self.reward_weights["ratio_clip"]),
             "alive": np.array(self.reward_weights["alive_bonus"]),
-            "w_track": np.array(self.reward_weights["tracking_weight"]),
-            "w_u": np.array(self.reward_weights["effort_weight"]),
+            "neg_w": -np.array([self.reward_weights["tracking_weight"], self.reward_weights["effort_weight"]]),
+            "inv_u_max": np.array(1.0 / self.u_max),
             "pen": np.array(self.reward_weights["termination_penalty"]),
             "n_steps": np.array(self.n_steps),
         }
@@ -218,24 +237,18 @@ class FunnelArmVectorEnv(VectorEnv):
         self._ref_table = tab
 
     def _tabulate(self, dist: SumOfSines) -> NDArray:
-        """d at the integrator's stage times of every step k, with the float operations of ``rk4_step``."""
-        s, m = self.substeps, self.n_steps + 2
-        h = self.dt / s
-        hh = 0.5 * h
-        tab = np.empty((1 + 2 * s, m))
-        for k in range(m):
-            t = k * self.dt
-            tab[0, k] = dist(t)
-            for i in range(s):
-                t0 = t + i * h
-                tab[1 + 2 * i, k] = dist(t0 + hh)
-                tab[2 + 2 * i, k] = dist(t0 + h)
-        return tab
+        """d at the integrator's stage times of every step k (:func:`~funnel_env.dynamics.stage_times`)."""
+        m = self.n_steps + 2
+        times = np.array([stage_times(k * self.dt, self.dt, self.substeps) for k in range(m)]).T
+        evaluate = getattr(dist, "evaluate", None)  # as the single environment's table does
+        if evaluate is None:
+            return np.vectorize(dist, otypes=[float])(times)
+        return np.asarray(evaluate(times), dtype=float)
 
     # -- per-sub-env multi-sine disturbances ----------------------------------------------------------
     def _alloc_phasors(self, n_terms: int) -> None:
         """Coefficient and phasor arrays for up to ``n_terms`` sine terms per sub-env (kept on growth)."""
-        n, p = self.num_envs, 1 + 2 * self.substeps
+        n, p = self.num_envs, 1 + DISTURBANCES_PER_STEP * self.substeps
         old = getattr(self, "_ph", None)
         ph = {
             "off": np.zeros(n),
@@ -261,7 +274,7 @@ class FunnelArmVectorEnv(VectorEnv):
         if not j or not m:
             return
         h = self.dt / s
-        deltas = np.array([0.0] + [v for i in range(s) for v in (i * h + 0.5 * h, i * h + h)])
+        deltas = np.array([0.0] + [i * h + c * h for i in range(s) for c in DP5_C[1:]])
         sa, ca, w = np.zeros((3, m, j))
         for r, d in enumerate(dists):
             q = len(d.freq)
@@ -279,7 +292,7 @@ class FunnelArmVectorEnv(VectorEnv):
         ph["ab"][:, j:, ix] = saT * sd + caT * cd
 
     def _disturbance_now(self) -> NDArray:
-        """d at the stage times of the current step of every sub-env, shape (1 + 2 substeps, N)."""
+        """d at the stage times of the current step of every sub-env, shape (1 + 5 substeps, N)."""
         if self._use_table:
             return np.take(self._dist_table, self._k, axis=1, mode="clip")
         ph = self._ph
@@ -317,17 +330,15 @@ class FunnelArmVectorEnv(VectorEnv):
                 )
             self.episodes[i] = ep
             eps.append(ep)
-        plants = [e.plant for e in eps]
-        self._pk[idx] = [p.k for p in plants]
-        self._pc[idx] = [p.c for p in plants]
-        self._pd[idx] = [p.d for p in plants]
-        self._sig2[:, idx] = [p.sigma for p in plants]
-        y0 = np.array([e.reference.y0 for e in eps])
-        yf = np.array([e.reference.yf for e in eps])
-        self._y0[idx], self._yf[idx] = y0, yf
-        self._dy3[:, idx] = yf - y0
-        self._d0[idx] = [e.disturbance(0.0) for e in eps]
-        self._x[idx] = self.x0
+        rows = []
+        for e in eps:
+            p, r = e.plant, e.reference
+            dy = r.yf - r.y0
+            rows.append((p.k, p.c, p.d, p.sigma, p.sigma, r.y0, r.yf, dy, dy, dy, e.disturbance(0.0)))
+        vals = np.array(rows)
+        self._par[:, idx] = vals.T
+        self._integ.set_plants(vals[:, 0], vals[:, 1], vals[:, 2], idx)
+        self._X[:, idx] = self._x0_col
         self._k[idx] = 0
         if self._use_table and self._shared_dist is None:
             self._shared_dist = eps[0].disturbance
@@ -403,45 +414,49 @@ class FunnelArmVectorEnv(VectorEnv):
     def _observe(self) -> NDArray:
         """The observations as rows, shape (17, N): row j is observation entry j of every sub-env."""
         c = self._c
-        n = self.num_envs
-        xT = self._x.T
-        O = np.empty((_N_OBS, n))
-        mul, add, sub = np.multiply, np.add, np.subtract
+        X = self._X
+        O = np.empty((_N_OBS, self.num_envs))
+        mul, add = np.multiply, np.add
         mul(self._k, c["dt"], O[0])
-        O[1:5] = xT
-        mul(self._sig2, xT[1::2], O[5:7])
-        add(xT[0::2], O[5:7], O[5:7])  # y = alpha + sigma beta, eq. (6), and y_dot
+        O[1:5] = X
+        y, yd, yr, yrd, e, ed = O[5], O[6], O[7], O[8], O[10], O[11]
+        mul(self._sig2[0], X[1], y)
+        add(X[0], y, y)  # y = alpha + sigma beta, eq. (6)
+        mul(self._sig2[1], X[3], yd)
+        add(X[2], yd, yd)
         R = np.take(self._ref_table, self._k, axis=1, mode="clip")
         mul(R[0:3], self._dy3, O[7:10])
-        add(self._y0, O[7], O[7])
-        sub(O[5:7], O[7:9], O[10:12])
-        np.divide(O[10], R[3], O[12])
-        O[13] = R[3]
-        np.cos(xT[1], O[14])
-        sub(O[14], c["bound"], O[14])
+        add(self._y0, yr, yr)
+        np.subtract(y, yr, e)
+        np.subtract(yd, yrd, ed)
+        w = R[3]
+        np.divide(e, w, O[12])
+        O[13] = w
+        np.cos(X[1], O[14])
+        np.subtract(O[14], c["bound"], O[14])
         O[15:17] = self._ref2
         return O
 
     def _infos(
         self, O: NDArray, ratio: NDArray, u: NDArray, sat: NDArray, dist: NDArray, mask: NDArray | None = None
     ) -> dict[str, Any]:
-        m = np.ones((len(INFO_KEYS), self.num_envs), dtype=bool)
-        if mask is not None:
-            m[:] = mask
+        n = self.num_envs
+        t, y, y_ref, error, margin = np.take(O, _INFO_ROWS, axis=0)  # copies, so the infos do not alias obs
+        m = list(np.ones((len(INFO_KEYS), n), dtype=bool) if mask is None else np.tile(mask, (len(INFO_KEYS), 1)))
         return {  # the order of INFO_KEYS, each with its own mask array
-            "t": O[0].copy(),
+            "t": t,
             "_t": m[0],
-            "y": O[5].copy(),
+            "y": y,
             "_y": m[1],
-            "y_ref": O[7].copy(),
+            "y_ref": y_ref,
             "_y_ref": m[2],
-            "error": O[10].copy(),
+            "error": error,
             "_error": m[3],
             "funnel_ratio": ratio,
             "_funnel_ratio": m[4],
             "violation": ratio >= 1.0,
             "_violation": m[5],
-            "beta_margin": O[14].copy(),
+            "beta_margin": margin,
             "_beta_margin": m[6],
             "u": u,
             "_u": m[7],
@@ -463,15 +478,17 @@ class FunnelArmVectorEnv(VectorEnv):
             raise RuntimeError("call reset() before step()")
         a = self._check_actions(actions)
         c = self._c
-        u = np.multiply(a, c["u_max"]) if self.normalize_action else a.copy()
-        sat = np.abs(u) > self.u_max
-        np.minimum(u, c["u_max"], out=u)
+        if self.normalize_action:
+            a = np.multiply(a, c["u_max"])
+        u = np.minimum(a, c["u_max"])
         np.maximum(u, c["neg_u_max"], out=u)
+        sat = np.not_equal(u, a)  # clipped (a is finite)
         D = self._disturbance_now()
         dist = D[0]
         auto = None
         with np.errstate(all="ignore"):  # sub-envs that ended may hold non-finite states
-            self._x = rk4_step_batch(self._pk, self._pc, self._pd, self._x, u, D, None, self.dt, self.substeps)
+            X = self._integ.step(self._X, u, D, self._h, self.substeps, self._X_next)
+            self._X, self._X_next = X, self._X
             self._k += 1
             self._rotate_phasors()
             if self.autoreset_mode is AutoresetMode.NEXT_STEP and self._autoreset.any():
@@ -479,20 +496,19 @@ class FunnelArmVectorEnv(VectorEnv):
                 self._reset_envs(auto)
             O = self._observe()
             ratio = np.abs(O[12])
-            fin = np.isfinite(self._x.T.sum(axis=0))
+            fin = np.isfinite(self._X.sum(axis=0))
             term = np.less_equal(fin, O[14] <= 0.0)  # not finite, or beta outside B
             if self.terminate_on_violation:
                 term |= ratio >= 1.0
             trunc = np.greater(self._k >= c["n_steps"], term)
-            rc = np.minimum(ratio, c["clip"])
-            np.copyto(rc, c["clip"], where=~fin)
-            un = np.divide(u, c["u_max"])
-            t1 = np.multiply(c["w_track"], rc)
-            t1 *= rc
-            rew = np.subtract(c["alive"], t1)
-            np.multiply(c["w_u"], un, t1)
-            t1 *= un
-            rew -= t1
+            # reward: alive - w_track min(ratio, clip)**2 - w_u (u / u_max)**2 - penalty (ratio = clip if not finite)
+            S = np.empty((2, self.num_envs))
+            S[0] = c["clip"]
+            np.minimum(ratio, c["clip"], out=S[0], where=fin)
+            np.multiply(u, c["inv_u_max"], S[1])
+            np.multiply(S, S, S)
+            rew = np.dot(c["neg_w"], S)
+            rew += c["alive"]
             rew -= c["pen"] * term
         if auto is not None:
             rew[auto] = 0.0
@@ -545,7 +561,7 @@ class FunnelArmVectorEnv(VectorEnv):
     @property
     def states(self) -> NDArray[np.float64]:
         """The plant states (alpha, beta, alpha_dot, beta_dot) of every sub-env, shape (N, 4), as a copy."""
-        return np.array(self._x)
+        return self._X.T.copy()
 
     @property
     def np_random_seeds(self) -> list[int | None]:

@@ -65,11 +65,11 @@ def test_integrator_within_1e8_of_dop853_over_the_paper_episode():
 
 
 def test_disturbance_table_gives_the_same_steps_as_the_callable():
-    """The env's tabulated d(t) reproduces rk4_step with the disturbance called directly.
+    """The env's tabulated d(t) reproduces dopri5_step with the disturbance called directly.
 
     (Bit for bit where numpy's and libm's sin/cos agree, as on the CI machine; to rounding otherwise.)
     """
-    from funnel_env.dynamics import rk4_step
+    from funnel_env.dynamics import dopri5_step
 
     env = gym.make("FunnelArm-v0", scenario="random").unwrapped
     env.reset(seed=11)
@@ -79,7 +79,7 @@ def test_disturbance_table_gives_the_same_steps_as_the_callable():
     for k in range(env.n_steps + 5):  # a few steps beyond the horizon fall back to the callable
         u = float(rng.uniform(-5, 5))
         _, _, _, _, info = env.step(np.array([u]))
-        x = rk4_step(ep.plant, x, u, ep.disturbance, k * env.dt, env.dt, env.substeps)
+        x = dopri5_step(ep.plant, x, u, ep.disturbance, k * env.dt, env.dt, env.substeps)
         np.testing.assert_allclose(env.state, x, rtol=1e-13, atol=1e-15)
         assert info["disturbance"] == pytest.approx(ep.disturbance(k * env.dt), rel=1e-14, abs=1e-16)
 
@@ -316,4 +316,4 @@ def test_module_docstring_documents_the_spaces():
     for name, value in defaults.items():
         if name not in weights:
             assert f"{name}={value!r}".replace("'", '"') in args_section.replace("\n", " "), name
-    assert "ceil(dt / 0.005)" in args_section and env_module.MAX_SUBSTEP == 0.005
+    assert "ceil(dt / 0.01)" in args_section and env_module.MAX_SUBSTEP == 0.01

@@ -9,7 +9,7 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 import funnel_env  # noqa: F401
 from funnel_env.disturbances import paper_disturbance
-from funnel_env.dynamics import rk4_step, rk4_step_batch
+from funnel_env.dynamics import dopri5_step, dopri5_step_batch
 from funnel_env.env import FunnelArmEnv
 from funnel_env.params import PAPER_PARAMS
 from funnel_env.vector import INFO_KEYS, FunnelArmVectorEnv
@@ -175,16 +175,17 @@ def test_bad_inputs_raise_value_errors_naming_the_parameter_and_lose_nothing():
 
 
 @pytest.mark.parametrize("n", [7, 600])  # below and above the batch size where cos(beta) comes from sin(beta)
-def test_rk4_step_batch_matches_scalar_rk4_step(n):
+def test_dopri5_step_batch_matches_scalar_dopri5_step(n):
     rng = np.random.default_rng(n)
     x = rng.uniform(-1.0, 1.0, (n, 4)) * [1.0, 0.8, 3.0, 3.0]
     x[:3, 1] = [1.4, -2.5, 3.0]  # |beta| > 1.2: the exact cosine branch
     k, c, d = (rng.uniform(0.8, 1.2, n) * v for v in (PAPER_PARAMS.k, PAPER_PARAMS.c, PAPER_PARAMS.d))
     u, t = rng.uniform(-5, 5, n), rng.uniform(0, 3, n)
     dist = paper_disturbance()
-    xb = rk4_step_batch(k, c, d, x, u, dist.evaluate, t, 0.01, 2)
+    xb = dopri5_step_batch(k, c, d, x, u, dist.evaluate, t, 0.01, 2)
     xs = [
-        rk4_step(PAPER_PARAMS.replace(m=k[i], c=c[i], d=d[i]), tuple(x[i]), u[i], dist, t[i], 0.01, 2) for i in range(n)
+        dopri5_step(PAPER_PARAMS.replace(m=k[i], c=c[i], d=d[i]), tuple(x[i]), u[i], dist, t[i], 0.01, 2)
+        for i in range(n)
     ]
     assert np.max(np.abs(xb - np.array(xs))) <= TOL
     assert np.array_equal(x[:3, 1], [1.4, -2.5, 3.0])  # the input is not modified
