@@ -20,7 +20,7 @@ with ``max_abs_u, max_abs_beta, max_ratio`` ([max phi0|e0|, max phi1|e1|, max ph
 max_abs_error, final_error`` (of y - y_ref; final is signed, at t_end), ``success`` (the whole horizon with
 every phi_i|e_i| < 1 and beta in B), ``t_end``, ``first_violation_time`` (first time some phi_i|e_i| >= 1
 or beta leaves B; null if none, also when the solver gave up first, which is printed), ``nfev``
-(right-hand-side evaluations; sampled: 4 per Runge-Kutta substep) and ``wall_s``. The printed table
+(right-hand-side evaluations; sampled: 6 per Dormand-Prince step of the env) and ``wall_s``. The printed table
 adds ``output_funnel_left``: the first time with |y - y_ref| >= 1/phi0, the output funnel of
 FunnelArm-v0 (not in summary.json).
 """
@@ -47,7 +47,7 @@ from baselines.funnel import (
     observer_matrix,
 )
 from funnel_env.disturbances import SumOfSines
-from funnel_env.dynamics import BETA_COS_BOUND, accelerations, output
+from funnel_env.dynamics import BETA_COS_BOUND, DP5_B, accelerations, output
 from funnel_env.funnels import Funnel
 from funnel_env.normal_form import linearization
 from funnel_env.params import ArmParams
@@ -386,7 +386,7 @@ def simulate_sampled(
         ref(t),
         float(t[-1]),
         bool(t[-1] < env.horizon - 1e-9),
-        4 * env.substeps * (len(t) - 1),
+        len(DP5_B) * env.substeps * (len(t) - 1),
         wall,
         {"dt": dt},
     )

@@ -348,6 +348,9 @@ class BatchIntegrator:
         Number of arms, >= 1.
     """
 
+    name = "numpy"
+    """The backend's name in :data:`BACKENDS`."""
+
     def __init__(self, n: int) -> None:
         self.n = n
         K = self.K = np.zeros((7, 4, n))

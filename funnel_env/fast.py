@@ -60,6 +60,9 @@ class NumbaBatchIntegrator:
         Number of arms, >= 1.
     """
 
+    name = "numba"
+    """The backend's name in :data:`~funnel_env.dynamics.BACKENDS`."""
+
     def __init__(self, n: int) -> None:
         self.n = n
         self._k, self._c, self._d = np.ones((3, n))

@@ -94,8 +94,8 @@ class FunnelArmVectorEnv(VectorEnv):
     backend : {"auto", "numba", "numpy"}
         The batched integrator (:func:`~funnel_env.dynamics.batch_integrator`): ``"numba"`` compiles the
         single environment's own step (``pip install 'funnel-arm[fast]'``), ``"numpy"`` needs nothing
-        more; ``"auto"`` (default) takes numba when it is installed. The attribute ``backend`` names the
-        integrator in use.
+        more; ``"auto"`` (default) takes numba when it is installed. The attribute ``backend`` is the one in
+        use (``"numba"`` or ``"numpy"``).
 
     Raises
     ------
@@ -187,7 +187,7 @@ class FunnelArmVectorEnv(VectorEnv):
         self._seeds: list[int | None] = [None] * n
         self.episodes: list[Episode | None] = [None] * n
         self._integ = batch_integrator(n, backend)
-        self.backend = type(self._integ).__name__
+        self.backend: str = self._integ.name
         self._X = np.empty((4, n))  # the states as rows: (alpha, beta, alpha_dot, beta_dot) of every sub-env
         self._x0_col = np.asarray(self.x0, dtype=float)[:, None]
         self._X[:] = self._x0_col

@@ -6,11 +6,13 @@ are part of the timing):
 
 1. ``SyncVectorEnv`` of ``FunnelArm-v0`` (``gym.make_vec(..., vectorization_mode="sync")``) against
    ``FunnelArmVectorEnv`` at the same ``N`` (default 256), interleaved: env-steps per second and the
-   ratio (goal >= 50x).
+   ratio (goal >= 50x). When the timed backend (``--backend``, default ``auto``) is numba, the numpy
+   backend is timed beside it, so that both ratios come from the same run.
 2. ``FunnelArmVectorEnv`` env-steps per second at ``N`` = 1, 64, 1024, 4096 (goal >= 2e6 at 4096, default
-   ``dt`` and integration: 2 Runge-Kutta substeps per 0.01 s), each as a ratio to the single
+   ``dt`` and integration: one Dormand-Prince step per 0.01 s), each as a ratio to the single
    ``gym.make("FunnelArm-v0")`` rate timed in the same run, with the peak memory that ``tracemalloc``
-   traces while building the env and stepping it (a separate, untimed pass).
+   traces while building the env and stepping it (a separate, untimed pass; numba's compiled code and
+   buffers are not traced).
 
 Each figure is the best and the median over ``--repeats`` timings of about ``--seconds`` each.
 Usage: ``funnel-arm bench-vector`` (or ``python benchmarks/bench_vector.py``) ``--repeats 3 --seconds 1``.
@@ -43,8 +45,10 @@ class VectorBenchResult:
 
     scenario: str
     sync_n: int
+    backend: str = ""
     sync: list[float] = field(default_factory=list)
     vector_at_sync_n: list[float] = field(default_factory=list)
+    numpy_at_sync_n: list[float] = field(default_factory=list)
     single: list[float] = field(default_factory=list)
     rates: dict[int, list[float]] = field(default_factory=dict)
     peak_mib: dict[int, float] = field(default_factory=dict)
@@ -99,13 +103,15 @@ def benchmark(
     repeats: int = 3,
     seed: int = 0,
     scenario: str = "paper",
+    backend: str = "auto",
 ) -> VectorBenchResult:
     """Run all timings (see the module docstring).
 
     Raises
     ------
     ValueError
-        If ``repeats`` or a size is not an integer >= 1, or ``seconds`` is not > 0.
+        If ``repeats`` or a size is not an integer >= 1, ``seconds`` is not > 0, or ``backend`` is not
+        one of :data:`~funnel_env.dynamics.BACKENDS` (or is ``"numba"`` without numba).
     """
     for name, v in (("repeats", repeats), ("sync_n", sync_n), *(("sizes", s) for s in sizes)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -119,12 +125,13 @@ def benchmark(
     from funnel_env.vector import FunnelArmVectorEnv
 
     rng = np.random.default_rng(seed)
-    u_max = FunnelArmVectorEnv(1, scenario=scenario).u_max
+    probe = FunnelArmVectorEnv(1, scenario=scenario, backend=backend)
+    u_max = probe.u_max
 
     def draw(steps: int, n: int) -> Any:
         return rng.uniform(-u_max, u_max, size=(steps, n, 1))
 
-    res = VectorBenchResult(scenario, sync_n)
+    res = VectorBenchResult(scenario, sync_n, probe.backend)
     # calibration runs (also the warm-up): the number of steps that takes about `seconds`
     single = gym.make("FunnelArm-v0", scenario=scenario)
     single.reset(seed=seed)
@@ -136,10 +143,16 @@ def benchmark(
     sync_actions = draw(_steps_for(rs, sync_n, seconds), sync_n)
     venvs, acts = {}, {}
     for n in sorted({*sizes, sync_n}):
-        venvs[n] = FunnelArmVectorEnv(n, scenario=scenario)
+        venvs[n] = FunnelArmVectorEnv(n, scenario=scenario, backend=backend)
         venvs[n].reset(seed=seed)
         rv, _ = time_vector(venvs[n], draw(max(5, 20_000 // n), n))
         acts[n] = draw(_steps_for(rv, n, seconds), n)
+    alt = None
+    if probe.backend != "numpy":  # the numpy backend beside the compiled one
+        alt = FunnelArmVectorEnv(sync_n, scenario=scenario, backend="numpy")
+        alt.reset(seed=seed)
+        ra, _ = time_vector(alt, draw(max(5, 20_000 // sync_n), sync_n))
+        alt_actions = draw(_steps_for(ra, sync_n, seconds), sync_n)
     ends = steps = 0
     for _ in range(repeats):
         single.reset(seed=seed)
@@ -147,6 +160,8 @@ def benchmark(
         res.sync.append(time_vector(sync, sync_actions)[0])
         rate, e = time_vector(venvs[sync_n], acts[sync_n])
         res.vector_at_sync_n.append(rate)
+        if alt is not None:
+            res.numpy_at_sync_n.append(time_vector(alt, alt_actions)[0])
         for n in sizes:
             rate, e = time_vector(venvs[n], acts[n])
             res.rates.setdefault(n, []).append(rate)
@@ -155,7 +170,7 @@ def benchmark(
     sync.close()
     single.close()
     for n in sizes:
-        res.peak_mib[n] = _peak_mib(lambda n=n: FunnelArmVectorEnv(n, scenario=scenario), acts[n][:20])
+        res.peak_mib[n] = _peak_mib(lambda n=n: FunnelArmVectorEnv(n, scenario=scenario, backend=backend), acts[n][:20])
     res.sync_peak_mib = _peak_mib(
         lambda: gym.make_vec("FunnelArm-v0", num_envs=sync_n, vectorization_mode="sync", scenario=scenario),
         sync_actions[:20],
@@ -178,8 +193,9 @@ def format_report(res: VectorBenchResult) -> str:
     rb, rm = vb / sb, vm / sm
     n_rep = len(res.sync)
     lines = [
-        f"FunnelArmVectorEnv ({res.scenario}, dt 0.01, 2 RK4 substeps) - {n_rep} interleaved repeats, uniform random "
-        f"torques, autoresets included ({res.episode_ends_per_env_step:.4f} episode ends per env-step)",
+        f"FunnelArmVectorEnv ({res.scenario}, dt 0.01, one Dormand-Prince step per dt, backend {res.backend}) - "
+        f"{n_rep} interleaved repeats, uniform random torques, autoresets included "
+        f"({res.episode_ends_per_env_step:.4f} episode ends per env-step)",
         f"python {platform.python_version()}, numpy {np.__version__}, gymnasium {gym.__version__}, "
         f"{platform.machine()}",
         "",
@@ -188,6 +204,14 @@ def format_report(res: VectorBenchResult) -> str:
         f"{'FunnelArmVectorEnv':<28}{vb:>18,.0f}{vm:>14,.0f}",
         f"ratio vector / sync: best {rb:.1f}x, median {rm:.1f}x (goal >= {SYNC_GOAL:g}x: "
         f"{'met' if min(rb, rm) >= SYNC_GOAL else 'NOT met'})",
+    ]
+    if res.numpy_at_sync_n:
+        nb, nm = _bm(res.numpy_at_sync_n)
+        lines += [
+            f"{'  numpy backend':<28}{nb:>18,.0f}{nm:>14,.0f}",
+            f"ratio numpy backend / sync: best {nb / sb:.1f}x, median {nm / sm:.1f}x",
+        ]
+    lines += [
         "",
         f"single gym.make('FunnelArm-v0'): best {s1b:,.0f} steps/s, median {s1m:,.0f}",
         f"{'N':>6}{'best env-steps/s':>18}{'median':>14}{'us/batch step':>15}{'x single':>10}{'peak MiB':>10}",
@@ -217,12 +241,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the actions and resets (default 0)")
     parser.add_argument("--scenario", default="paper", help="FunnelArm-v0 scenario (default paper)")
+    parser.add_argument(
+        "--backend", default="auto", help="integrator of the vector env: auto (default), numba or numpy"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark and print the report."""
     try:
-        res = benchmark(tuple(args.sizes), args.sync_n, args.seconds, args.repeats, args.seed, args.scenario)
+        res = benchmark(
+            tuple(args.sizes), args.sync_n, args.seconds, args.repeats, args.seed, args.scenario, args.backend
+        )
     except ValueError as exc:
         print(f"funnel-arm bench-vector: {exc}", file=sys.stderr)
         return 2

@@ -61,7 +61,8 @@ def test_integrator_within_1e8_of_dop853_over_the_paper_episode():
         assert not term
     assert trunc and env.time == pytest.approx(3.0)
     assert np.max(np.abs(x)) > 0.1  # the torques really moved the arm
-    assert worst <= 1e-8
+    assert worst <= 1e-8  # the requirement
+    assert worst <= 2e-10  # what one Dormand-Prince step per 0.01 s gives (measured 8e-11)
 
 
 def test_disturbance_table_gives_the_same_steps_as_the_callable():

@@ -14,7 +14,15 @@ from funnel_env.env import FunnelArmEnv
 from funnel_env.params import PAPER_PARAMS
 from funnel_env.vector import INFO_KEYS, FunnelArmVectorEnv
 
+try:
+    import numba  # noqa: F401
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - numba is in the dev extra
+    HAVE_NUMBA = False
+
 TOL = 1e-12
+BACKENDS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed"))]
 
 
 def _actions(rng: np.random.Generator, n: int, steps: int) -> np.ndarray:
@@ -57,9 +65,11 @@ def test_make_vec_returns_the_vector_env_with_the_single_env_spaces():
         dict(scenario="long", horizon=0.7, substeps=3),
     ],
 )
-def test_sub_env_i_seeded_s_follows_funnelarm_v0_seeded_s(kwargs):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_sub_env_i_seeded_s_follows_funnelarm_v0_seeded_s(kwargs, backend):
     n, steps, seed = 5, 150, 11
-    venv = FunnelArmVectorEnv(n, **kwargs)
+    venv = FunnelArmVectorEnv(n, backend=backend, **kwargs)
+    assert venv.backend == backend
     envs = [FunnelArmEnv(**kwargs) for _ in range(n)]
     seeds = [seed + 7 * i for i in range(n)]
     obs, info = venv.reset(seed=seeds)
@@ -91,10 +101,11 @@ def test_sub_env_i_seeded_s_follows_funnelarm_v0_seeded_s(kwargs):
     assert n_term > 0 and n_trunc > 0 and n_sat > 0  # the comparison went through episode ends of both kinds
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
-def test_matches_sync_vector_env_including_infos_and_autoreset(mode):
+def test_matches_sync_vector_env_including_infos_and_autoreset(mode, backend):
     n, kw = 4, dict(scenario="random", horizon=0.5)
-    venv = FunnelArmVectorEnv(n, autoreset_mode=mode, **kw)
+    venv = FunnelArmVectorEnv(n, autoreset_mode=mode, backend=backend, **kw)
     sync = SyncVectorEnv([lambda: FunnelArmEnv(**kw) for _ in range(n)], autoreset_mode=mode)
     o1, i1 = venv.reset(seed=3)
     o2, i2 = sync.reset(seed=3)
@@ -174,15 +185,16 @@ def test_bad_inputs_raise_value_errors_naming_the_parameter_and_lose_nothing():
     assert np.allclose(obs[:, 0], 0.02)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("n", [7, 600])  # below and above the batch size where cos(beta) comes from sin(beta)
-def test_dopri5_step_batch_matches_scalar_dopri5_step(n):
+def test_dopri5_step_batch_matches_scalar_dopri5_step(n, backend):
     rng = np.random.default_rng(n)
     x = rng.uniform(-1.0, 1.0, (n, 4)) * [1.0, 0.8, 3.0, 3.0]
     x[:3, 1] = [1.4, -2.5, 3.0]  # |beta| > 1.2: the exact cosine branch
     k, c, d = (rng.uniform(0.8, 1.2, n) * v for v in (PAPER_PARAMS.k, PAPER_PARAMS.c, PAPER_PARAMS.d))
     u, t = rng.uniform(-5, 5, n), rng.uniform(0, 3, n)
     dist = paper_disturbance()
-    xb = dopri5_step_batch(k, c, d, x, u, dist.evaluate, t, 0.01, 2)
+    xb = dopri5_step_batch(k, c, d, x, u, dist.evaluate, t, 0.01, 2, backend=backend)
     xs = [
         dopri5_step(PAPER_PARAMS.replace(m=k[i], c=c[i], d=d[i]), tuple(x[i]), u[i], dist, t[i], 0.01, 2)
         for i in range(n)
@@ -219,10 +231,11 @@ def test_a_batched_scripted_policy_runs_on_the_vector_env_like_on_single_envs():
         assert np.max(np.abs(np.array(rewards)[:, i] - np.array(ref[:120]))) <= 1e-9
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("n", [2, 600])
-def test_a_non_finite_state_terminates_and_autoresets_like_the_single_env(n):
+def test_a_non_finite_state_terminates_and_autoresets_like_the_single_env(n, backend):
     x0 = (0.0, 0.0, 1e160, -1e160)  # inside the funnel, but the velocities overflow in the first step
-    venv, env = FunnelArmVectorEnv(n, x0=x0), FunnelArmEnv(x0=x0)
+    venv, env = FunnelArmVectorEnv(n, x0=x0, backend=backend), FunnelArmEnv(x0=x0)
     venv.reset(seed=0)
     env.reset(seed=0)
     obs, rew, term, trunc, _ = venv.step(np.zeros((n, 1)))
