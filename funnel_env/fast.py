@@ -5,7 +5,9 @@ function that ``FunnelArm-v0`` runs) is compiled by numba as it is, and called i
 the arms. There is no second statement of eq. (5) here: the numpy backend
 (:class:`~funnel_env.dynamics.BatchIntegrator`) and the scalar environment are what it is tested
 against (to rounding; with the same libm, bit for bit). Importing this module needs numba
-(``pip install 'funnel-arm[fast]'``); the first call compiles (about 1 s, then cached on disk).
+(``pip install 'funnel-arm[fast]'``): importing numba takes about 0.8 s and the first step about 0.7 s more
+(the compiled step of one arm is cached on disk beside ``dynamics.py``; the loop over the arms is
+compiled in each process, so that it always calls the current step).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ _substep = numba.njit(cache=True)(dopri5_substep)
 _STRIDE = DISTURBANCES_PER_STEP
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=False)  # not cached: the cache would not see a change of dopri5_substep in dynamics.py
 def _step(x, u, D, k, c, d, h, substeps, out):  # pragma: no cover - compiled
     for e in range(x.shape[1]):
         a, b, ad, bd = x[0, e], x[1, e], x[2, e], x[3, e]
