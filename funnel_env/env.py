@@ -94,7 +94,16 @@ from funnel_env.params import ArmParams
 from funnel_env.reference import TransitionReference
 from funnel_env.scenarios import Episode, Scenario, get_scenario
 
-__all__ = ["FunnelArmEnv", "TaskSpec", "OBS_NAMES", "OBS_INDEX", "MAX_SUBSTEP", "default_substeps"]
+__all__ = [
+    "FunnelArmEnv",
+    "TaskSpec",
+    "OBS_NAMES",
+    "OBS_INDEX",
+    "MAX_SUBSTEP",
+    "default_substeps",
+    "observation",
+    "step_outcome",
+]
 
 OBS_NAMES: tuple[str, ...] = (
     "t",
@@ -281,23 +290,13 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
 
     def _observe(self) -> NDArray[np.float64]:
         """Build the observation and remember what ``info`` reports (one pass over plain floats)."""
-        a, b, ad, bd = self._x
         t = self._t
         ref = self.episode.reference
-        sig = self._sigma
-        y = a + sig * b
-        yd = ad + sig * bd
-        yr, yrd, yrdd = ref.scalar(t)
         f0a, f0b, f0c = self._f0
         width = f0a * math.exp(-f0b * t) + f0c
-        err = y - yr
-        ratio = err / width
-        margin = math.cos(b) - BETA_COS_BOUND
-        self._last = (y, yr, err, ratio, margin)
-        return np.array(
-            [t, a, b, ad, bd, y, yd, yr, yrd, yrdd, err, yd - yrd, ratio, width, margin, ref.y0, ref.yf],
-            dtype=np.float64,
-        )
+        obs = observation(t, *self._x, self._sigma, *ref.scalar(t), width, ref.y0, ref.yf)
+        self._last = (obs[5], obs[7], obs[10], obs[12], obs[14])
+        return np.array(obs, dtype=np.float64)
 
     def _info(self, u: float, saturated: bool, dist: float) -> dict[str, Any]:
         y, yr, err, ratio, margin = self._last
@@ -353,14 +352,10 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         self._t = k * self.dt
         obs = self._observe()
         last = self._last
-        ratio = abs(last[3])
-        alive, w_track, w_u, clip, pen = self._w
         finite = math.isfinite(x[0] + x[1] + x[2] + x[3])
-        terminated = (not finite) or last[4] <= 0.0 or (self.terminate_on_violation and ratio >= 1.0)
-        truncated = k >= self.n_steps and not terminated
-        ratio = (ratio if ratio < clip else clip) if finite else clip
-        un = u / u_max
-        reward = alive - w_track * ratio * ratio - w_u * un * un - (pen if terminated else 0.0)
+        reward, terminated, truncated = step_outcome(
+            abs(last[3]), last[4], finite, u, k >= self.n_steps, self.terminate_on_violation, u_max, *self._w
+        )
         if self.render_mode == "human":
             self.render()
         return obs, reward, terminated, truncated, self._info(u, saturated, dist(t0))
@@ -391,6 +386,63 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
     def time(self) -> float:
         """The current time in s."""
         return self._t
+
+
+def observation(
+    t: float,
+    a: float,
+    b: float,
+    ad: float,
+    bd: float,
+    sigma: float,
+    yr: float,
+    yrd: float,
+    yrdd: float,
+    width: float,
+    y0: float,
+    yf: float,
+) -> tuple[float, ...]:
+    """The 17 observation entries (:data:`OBS_NAMES`) from the state and the reference at ``t``.
+
+    ``y = a + sigma b`` (eq. (6)); ``yr, yrd, yrdd`` are y_ref and its derivatives, ``width`` is
+    1/phi0(t), ``y0, yf`` the reference's end points. Plain floats and ``math`` only: numba compiles the
+    same function for the vector environment (:mod:`funnel_env.fast`).
+    """
+    y = a + sigma * b
+    yd = ad + sigma * bd
+    err = y - yr
+    return (
+        t, a, b, ad, bd, y, yd, yr, yrd, yrdd, err, yd - yrd, err / width, width, math.cos(b) - BETA_COS_BOUND, y0, yf
+    )  # fmt: skip
+
+
+def step_outcome(
+    ratio: float,
+    margin: float,
+    finite: bool,
+    u: float,
+    last_step: bool,
+    terminate_on_violation: bool,
+    u_max: float,
+    alive: float,
+    w_track: float,
+    w_u: float,
+    clip: float,
+    pen: float,
+) -> tuple[float, bool, bool]:
+    """``(reward, terminated, truncated)`` of a step that applied ``u`` and reached ``|phi0 e| = ratio``.
+
+    Terminated when the state is not ``finite``, when beta left B (``margin <= 0``) or, with
+    ``terminate_on_violation``, when ``ratio >= 1``; truncated at the ``last_step`` otherwise. Reward
+    ``alive - w_track min(ratio, clip)**2 - w_u (u/u_max)**2`` (ratio = clip if not finite), minus
+    ``pen`` when terminated. Plain floats: numba compiles the same function for the vector environment.
+    """
+    terminated = (not finite) or margin <= 0.0 or (terminate_on_violation and ratio >= 1.0)
+    truncated = last_step and not terminated
+    r = (ratio if ratio < clip else clip) if finite else clip
+    un = u / u_max
+    reward = alive - w_track * r * r - w_u * un * un - (pen if terminated else 0.0)
+    return reward, terminated, truncated
 
 
 def _positive(name: str, v: Any) -> float:

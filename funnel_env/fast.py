@@ -12,15 +12,20 @@ compiled in each process, so that it always calls the current step).
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from funnel_env.dynamics import DISTURBANCES_PER_STEP, dopri5_substep
+from funnel_env.env import observation, step_outcome
 
-__all__ = ["NumbaBatchIntegrator"]
+__all__ = ["NumbaBatchIntegrator", "observe_all"]
 
 _substep = numba.njit(cache=True)(dopri5_substep)
+_observation = numba.njit(cache=True)(observation)
+_step_outcome = numba.njit(cache=True)(step_outcome)
 _STRIDE = DISTURBANCES_PER_STEP
 
 
@@ -49,6 +54,60 @@ def _step(x, u, D, k, c, d, h, substeps, out):  # pragma: no cover - compiled
             )
         out[0, e], out[1, e], out[2, e], out[3, e] = a, b, ad, bd
     return out
+
+
+@numba.njit(cache=False)  # pragma: no cover - compiled
+def _observe_all(X, k, R, par, u, consts, O, info, rew, term, trunc):
+    dt, n_steps, tov, u_max = consts[0], consts[1], consts[2] != 0.0, consts[3]
+    alive, w_track, w_u, clip, pen = consts[4], consts[5], consts[6], consts[7], consts[8]
+    last = R.shape[1] - 1
+    for e in range(X.shape[1]):
+        a, b, ad, bd = X[0, e], X[1, e], X[2, e], X[3, e]
+        sig, y0, yf, dy = par[3, e], par[5, e], par[6, e], par[7, e]
+        ke = k[e]
+        j = ke if ke < last else last
+        obs = _observation(ke * dt, a, b, ad, bd, sig, R[0, j] * dy + y0, R[1, j] * dy, R[2, j] * dy, R[3, j], y0, yf)
+        for i in range(17):
+            O[i, e] = obs[i]
+        ratio = abs(obs[12])
+        info[0, e], info[1, e], info[2, e], info[3, e], info[4, e], info[5, e] = (
+            obs[0], obs[5], obs[7], obs[10], obs[14], ratio
+        )  # fmt: skip
+        rew[e], term[e], trunc[e] = _step_outcome(
+            ratio,
+            obs[14],
+            math.isfinite(a + b + ad + bd),
+            u[e],
+            ke >= n_steps,
+            tov,
+            u_max,
+            alive,
+            w_track,
+            w_u,
+            clip,
+            pen,
+        )
+
+
+def observe_all(
+    X: NDArray, k: NDArray, R: NDArray, par: NDArray, u: NDArray, consts: NDArray
+) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
+    """Observations, info rows, rewards, terminations and truncations of ``n`` arms after a step.
+
+    :func:`~funnel_env.env.observation` and :func:`~funnel_env.env.step_outcome`, the functions of the
+    single environment, compiled and called for every arm. ``X`` (shape (4, n)) are the states, ``k``
+    the step indices (time ``k dt``), ``R`` the table of the unit reference (p0, p1, p2) and the funnel
+    width over ``k`` (clipped at its end; ``y_ref = y0 + p0 dy``, its derivatives ``p1 dy``, ``p2 dy``),
+    ``par`` the vector env's per-arm rows (sigma in row 3, y0, yf, dy in rows 5-7), ``u`` the applied
+    torques and ``consts`` = (dt, n_steps, terminate_on_violation, u_max, alive, w_track, w_u, clip,
+    penalty). Returns the observations as rows (shape (17, n)); the rows (t, y, y_ref, error,
+    beta_margin, |phi0 e|) for the infos; rewards; terminations; truncations.
+    """
+    n = X.shape[1]
+    O, info, rew = np.empty((17, n)), np.empty((6, n)), np.empty(n)
+    term, trunc = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
+    _observe_all(X, k, R, par, u, consts, O, info, rew, term, trunc)
+    return O, info, rew, term, trunc
 
 
 class NumbaBatchIntegrator:

@@ -54,7 +54,7 @@ INFO_KEYS: tuple[str, ...] = (
 """The info keys of FunnelArm-v0, in the order the single environment reports them."""
 
 _N_OBS = len(OBS_NAMES)
-_INFO_ROWS = [OBS_NAMES.index(k) for k in ("t", "y", "y_ref", "error", "beta_margin")]
+_INFO_ROWS = np.array([OBS_NAMES.index(k) for k in ("t", "y", "y_ref", "error", "beta_margin")])
 
 
 def check_num_envs(num_envs: Any, name: str = "num_envs") -> int:
@@ -188,6 +188,11 @@ class FunnelArmVectorEnv(VectorEnv):
         self.episodes: list[Episode | None] = [None] * n
         self._integ = batch_integrator(n, backend)
         self.backend: str = self._integ.name
+        self._observe_all = None  # the numba backend also compiles the single env's observation and reward
+        if self.backend == "numba":
+            from funnel_env.fast import observe_all
+
+            self._observe_all = observe_all
         self._X = np.empty((4, n))  # the states as rows: (alpha, beta, alpha_dot, beta_dot) of every sub-env
         self._x0_col = np.asarray(self.x0, dtype=float)[:, None]
         self._X[:] = self._x0_col
@@ -221,6 +226,12 @@ class FunnelArmVectorEnv(VectorEnv):
             "inv_u_max": np.array(1.0 / self.u_max),
             "pen": np.array(self.reward_weights["termination_penalty"]),
             "n_steps": np.array(self.n_steps),
+            "fast": np.array(  # the constants of funnel_env.fast.observe_all
+                [self.dt, self.n_steps, self.terminate_on_violation, self.u_max]
+                + [self.reward_weights[k] for k in ("alive_bonus", "tracking_weight", "effort_weight", "ratio_clip")]
+                + [self.reward_weights["termination_penalty"]],
+                dtype=float,
+            ),
         }
 
     # -- tables over the step index k -----------------------------------------------------------------
@@ -438,10 +449,19 @@ class FunnelArmVectorEnv(VectorEnv):
         return O
 
     def _infos(
-        self, O: NDArray, ratio: NDArray, u: NDArray, sat: NDArray, dist: NDArray, mask: NDArray | None = None
+        self,
+        O: NDArray,
+        ratio: NDArray,
+        u: NDArray,
+        sat: NDArray,
+        dist: NDArray,
+        mask: NDArray | None = None,
+        rows: NDArray | None = None,
     ) -> dict[str, Any]:
         n = self.num_envs
-        t, y, y_ref, error, margin = np.take(O, _INFO_ROWS, axis=0)  # copies, so the infos do not alias obs
+        if rows is None:
+            rows = np.take(O, _INFO_ROWS, axis=0)  # copies, so that the infos do not alias the observations
+        t, y, y_ref, error, margin = rows[:5]
         m = list(np.ones((len(INFO_KEYS), n), dtype=bool) if mask is None else np.tile(mask, (len(INFO_KEYS), 1)))
         return {  # the order of INFO_KEYS, each with its own mask array
             "t": t,
@@ -494,22 +514,29 @@ class FunnelArmVectorEnv(VectorEnv):
             if self.autoreset_mode is AutoresetMode.NEXT_STEP and self._autoreset.any():
                 auto = np.flatnonzero(self._autoreset)
                 self._reset_envs(auto)
-            O = self._observe()
-            ratio = np.abs(O[12])
-            fin = np.isfinite(self._X.sum(axis=0))
-            term = np.less_equal(fin, O[14] <= 0.0)  # not finite, or beta outside B
-            if self.terminate_on_violation:
-                term |= ratio >= 1.0
-            trunc = np.greater(self._k >= c["n_steps"], term)
-            # reward: alive - w_track min(ratio, clip)**2 - w_u (u / u_max)**2 - penalty (ratio = clip if not finite)
-            S = np.empty((2, self.num_envs))
-            S[0] = c["clip"]
-            np.minimum(ratio, c["clip"], out=S[0], where=fin)
-            np.multiply(u, c["inv_u_max"], S[1])
-            np.multiply(S, S, S)
-            rew = np.dot(c["neg_w"], S)
-            rew += c["alive"]
-            rew -= c["pen"] * term
+            if self._observe_all is not None:
+                O, info_rows, rew, term, trunc = self._observe_all(
+                    self._X, self._k, self._ref_table, self._par, u, c["fast"]
+                )
+                ratio = info_rows[5]
+            else:
+                O = self._observe()
+                info_rows = None
+                ratio = np.abs(O[12])
+                fin = np.isfinite(self._X.sum(axis=0))
+                term = np.less_equal(fin, O[14] <= 0.0)  # not finite, or beta outside B
+                if self.terminate_on_violation:
+                    term |= ratio >= 1.0
+                trunc = np.greater(self._k >= c["n_steps"], term)
+                # alive - w_track min(ratio, clip)**2 - w_u (u / u_max)**2 - penalty (ratio = clip if not finite)
+                S = np.empty((2, self.num_envs))
+                S[0] = c["clip"]
+                np.minimum(ratio, c["clip"], out=S[0], where=fin)
+                np.multiply(u, c["inv_u_max"], S[1])
+                np.multiply(S, S, S)
+                rew = np.dot(c["neg_w"], S)
+                rew += c["alive"]
+                rew -= c["pen"] * term
         if auto is not None:
             rew[auto] = 0.0
             term[auto] = False
@@ -518,7 +545,7 @@ class FunnelArmVectorEnv(VectorEnv):
             sat[auto] = False
             dist[auto] = self._d0[auto]
         obs = O.T
-        infos = self._infos(O, ratio, u, sat, dist)
+        infos = self._infos(O, ratio, u, sat, dist, rows=info_rows)
         done = term | trunc
         if self.autoreset_mode is AutoresetMode.NEXT_STEP:
             self._autoreset = done
