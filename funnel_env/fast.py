@@ -1,13 +1,16 @@
-"""The ``"numba"`` backend of the batched integrator: the single environment's step, compiled.
+"""The ``"numba"`` backend of the vector environment: the single environment's own functions, compiled.
 
-:func:`~funnel_env.dynamics.dopri5_substep` (one Dormand-Prince step of one arm in plain floats, the
-function that ``FunnelArm-v0`` runs) is compiled by numba as it is, and called in a compiled loop over
-the arms. There is no second statement of eq. (5) here: the numpy backend
-(:class:`~funnel_env.dynamics.BatchIntegrator`) and the scalar environment are what it is tested
-against (to rounding; with the same libm, bit for bit). Importing this module needs numba
-(``pip install 'funnel-arm[fast]'``): importing numba takes about 0.8 s and the first step about 0.7 s more
-(the compiled step of one arm is cached on disk beside ``dynamics.py``; the loop over the arms is
-compiled in each process, so that it always calls the current step).
+:func:`~funnel_env.dynamics.dopri5_substep` (one Dormand-Prince step of one arm in plain floats),
+:func:`~funnel_env.env.observation` and :func:`~funnel_env.env.step_outcome` are the functions that
+``FunnelArm-v0`` runs; numba compiles them as they are, and they are called in compiled loops over the
+arms (:class:`NumbaBatchIntegrator`, :func:`observe_all`). There is no second statement of eq. (5), of
+the observation or of the reward here: the numpy backend (:class:`~funnel_env.dynamics.BatchIntegrator`
+and ``FunnelArmVectorEnv._observe``) and the single environment are what it is tested against (to
+rounding; the integrator, with the same libm, bit for bit). Importing this module needs numba
+(``pip install 'funnel-arm[fast]'``). The first numba env in a process costs about 1.5 s: importing
+numba about 0.2 s and compiling the loops over the arms about 1.3 s at the first step. The functions
+of one arm are cached on disk (numba's cache, beside their modules); the loops are not, because numba's
+cache would not notice a change of the functions they call, which live in other files.
 """
 
 from __future__ import annotations
@@ -67,8 +70,25 @@ def _observe_all(X, k, R, par, u, consts, O, info, rew, term, trunc):
         ke = k[e]
         j = ke if ke < last else last
         obs = _observation(ke * dt, a, b, ad, bd, sig, R[0, j] * dy + y0, R[1, j] * dy, R[2, j] * dy, R[3, j], y0, yf)
-        for i in range(17):
-            O[i, e] = obs[i]
+        (
+            O[0, e],
+            O[1, e],
+            O[2, e],
+            O[3, e],
+            O[4, e],
+            O[5, e],
+            O[6, e],
+            O[7, e],
+            O[8, e],
+            O[9, e],
+            O[10, e],
+            O[11, e],
+            O[12, e],
+            O[13, e],
+            O[14, e],
+            O[15, e],
+            O[16, e],
+        ) = obs  # fmt: skip  (unpacked: indexing the tuple in a loop is slower)
         ratio = abs(obs[12])
         info[0, e], info[1, e], info[2, e], info[3, e], info[4, e], info[5, e] = (
             obs[0], obs[5], obs[7], obs[10], obs[14], ratio

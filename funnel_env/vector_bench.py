@@ -21,6 +21,7 @@ Usage: ``funnel-arm bench-vector`` (or ``python benchmarks/bench_vector.py``) ``
 from __future__ import annotations
 
 import argparse
+import math
 import platform
 import resource
 import statistics
@@ -54,6 +55,7 @@ class VectorBenchResult:
     peak_mib: dict[int, float] = field(default_factory=dict)
     sync_peak_mib: float = 0.0
     episode_ends_per_env_step: float = 0.0
+    parts_us: dict[str, float] = field(default_factory=dict)
 
 
 def time_vector(env: Any, actions: Any) -> tuple[float, int]:
@@ -80,6 +82,32 @@ def _time_single(env: Any, actions: Any) -> float:
 
 def _steps_for(rate_env_steps: float, n: int, seconds: float) -> int:
     return max(20, int(rate_env_steps * seconds / n))
+
+
+def _parts_us(env: Any, actions: Any) -> dict[str, float]:
+    """Microseconds per call of the whole step and of its integrator (and the numba observation), best of 3."""
+    import numpy as np
+
+    u = np.clip(actions[0, :, 0], -env.u_max, env.u_max)
+    D = env._disturbance_now()
+    c = env._c
+    parts = {
+        "step": lambda: [env.step(a) for a in actions],
+        "integrator": lambda: [env._integ.step(env._X, u, D, env._h, env.substeps, env._X_next) for _ in actions],
+    }
+    if env._observe_all is not None:
+        parts["observation and reward"] = lambda: [
+            env._observe_all(env._X, env._k, env._ref_table, env._par, u, c["fast"]) for _ in actions
+        ]
+    out = {}
+    for name, run in parts.items():
+        best = math.inf
+        for _ in range(3):
+            start = time.perf_counter()
+            run()
+            best = min(best, time.perf_counter() - start)
+        out[name] = best / len(actions) * 1e6
+    return out
 
 
 def _peak_mib(make: Any, actions: Any) -> float:
@@ -167,6 +195,7 @@ def benchmark(
             res.rates.setdefault(n, []).append(rate)
             ends, steps = ends + e, steps + acts[n].size
     res.episode_ends_per_env_step = ends / steps
+    res.parts_us = _parts_us(venvs[sync_n], acts[sync_n][:200])
     sync.close()
     single.close()
     for n in sizes:
@@ -211,6 +240,12 @@ def format_report(res: VectorBenchResult) -> str:
             f"{'  numpy backend':<28}{nb:>18,.0f}{nm:>14,.0f}",
             f"ratio numpy backend / sync: best {nb / sb:.1f}x, median {nm / sm:.1f}x",
         ]
+    if res.parts_us:
+        lines.append(
+            f"N = {res.sync_n}, us per call: "
+            + ", ".join(f"{name} {us:.1f}" for name, us in res.parts_us.items())
+            + " (best of 3 x 200 calls)"
+        )
     lines += [
         "",
         f"single gym.make('FunnelArm-v0'): best {s1b:,.0f} steps/s, median {s1m:,.0f}",
