@@ -7,10 +7,12 @@ seeded with ``s`` follows the same trajectory as ``FunnelArm-v0`` seeded with ``
 about 1e-15): every reset draws the episode with ``scenario.sample(rng_i)`` from a per-sub-env
 generator ``rng_i = gymnasium.utils.seeding.np_random(seed_i)``, exactly as the single environment does.
 
-Speed comes from batching (one :func:`~funnel_env.dynamics.dopri5_step_batch` call per step for all
-arms, the default one Dormand-Prince step per ``dt = 0.01``) and from tabulating what depends only on the step
-index ``k`` (every sub-env's time is ``k dt``): the reference polynomial, the funnel width and, when the
-scenario's disturbance is the same every episode, the disturbance at the integrator's stage times. A
+Speed comes from batching (one call of a batched integrator per step for all arms, the default one
+Dormand-Prince step per ``dt = 0.01``; with the ``"numba"`` backend also one compiled call for every
+observation, reward and episode end, :mod:`funnel_env.fast`) and from tabulating what depends only on
+the step index ``k`` (every sub-env's time is ``k dt``): the reference polynomial, the funnel width
+and, when the scenario's disturbance is the same every episode, the disturbance at the integrator's
+stage times. A
 per-episode multi-sine (scenario ``random``) is evaluated from per-sub-env coefficient arrays with
 phasors that are rotated by ``exp(i w dt)`` each step.
 
@@ -92,10 +94,11 @@ class FunnelArmVectorEnv(VectorEnv):
     autoreset_mode : AutoresetMode or str
         ``"next_step"`` (default), ``"same_step"`` or ``"disabled"`` (or the enum).
     backend : {"auto", "numba", "numpy"}
-        The batched integrator (:func:`~funnel_env.dynamics.batch_integrator`): ``"numba"`` compiles the
-        single environment's own step (``pip install 'funnel-arm[fast]'``), ``"numpy"`` needs nothing
-        more; ``"auto"`` (default) takes numba when it is installed. The attribute ``backend`` is the one in
-        use (``"numba"`` or ``"numpy"``).
+        ``"numba"`` compiles the single environment's own step, observation and reward and loops over the
+        arms (:mod:`funnel_env.fast`; ``pip install 'funnel-arm[fast]'``), ``"numpy"`` computes them as
+        arrays (:class:`~funnel_env.dynamics.BatchIntegrator`, :meth:`_observe`) and needs nothing more;
+        ``"auto"`` (default) takes numba when it is installed. The attribute ``backend`` is the one in use
+        (``"numba"`` or ``"numpy"``); both agree with ``FunnelArm-v0`` to rounding.
 
     Raises
     ------
