@@ -386,8 +386,10 @@ class BatchIntegrator:
         """Advance the states ``x`` (shape (4, n)) by ``substeps`` steps of ``h`` into ``out`` (shape (4, n)).
 
         ``u`` (shape (n,)) is the held torque and ``D`` the disturbance at the :func:`stage_times`, shape
-        ``(1 + 5 substeps, n)``.
+        ``(1 + 5 substeps, n)``. ``out`` must be C-contiguous (the new state is written through a flat view).
         """
+        if out.shape != (4, self.n) or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous array of shape (4, {self.n}), got shape {out.shape}")
         K0, Kf, Zf, tmp, st = self.K[0], self._Kf, self._Zf, self._tmp, self._stages
         K0[...] = x
         Q = np.add(D, u)  # the total torques

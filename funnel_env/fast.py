@@ -124,6 +124,10 @@ def observe_all(
     beta_margin, |phi0 e|) for the infos; rewards; terminations; truncations.
     """
     n = X.shape[1]
+    if X.shape[0] != 4 or k.shape != (n,) or R.shape[0] != 4 or par.shape[0] < 8 or par.shape[1] != n:
+        raise ValueError(f"observe_all: shapes do not fit: X {X.shape}, k {k.shape}, R {R.shape}, par {par.shape}")
+    if u.shape != (n,) or consts.shape != (9,):
+        raise ValueError(f"observe_all: shapes do not fit: u {u.shape}, consts {consts.shape}")
     O, info, rew = np.empty((17, n)), np.empty((6, n)), np.empty(n)
     term, trunc = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
     _observe_all(X, k, R, par, u, consts, O, info, rew, term, trunc)
@@ -158,5 +162,16 @@ class NumbaBatchIntegrator:
 
         ``u`` (shape (n,)) is the held torque and ``D`` the disturbance at the
         :func:`~funnel_env.dynamics.stage_times`, shape ``(1 + 5 substeps, n)``.
+
+        Raises
+        ------
+        ValueError
+            If a shape does not fit (the compiled loop does not check its indices).
         """
+        n, rows = self.n, 1 + _STRIDE * substeps
+        if x.shape != (4, n) or out.shape != (4, n) or u.shape != (n,) or D.shape != (rows, n) or substeps < 1:
+            raise ValueError(
+                f"need x, out of shape (4, {n}), u of shape ({n},), D of shape ({rows}, {n}) and substeps >= 1; got "
+                f"{x.shape}, {out.shape}, {u.shape}, {D.shape} and {substeps}"
+            )
         return _step(x, u, D, self._k, self._c, self._d, float(h), int(substeps), out)

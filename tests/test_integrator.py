@@ -121,6 +121,25 @@ def test_each_backend_is_dopri5_substep_on_every_arm(backend):
     assert np.array_equal(out2[:, 1:], out[:, 1:]) and not np.array_equal(out2[:, 0], out[:, 0])
 
 
+def test_numpy_backend_refuses_an_out_it_could_not_write_through():
+    x, k, c, d, u, D = _random_batch(3, 1)
+    integ = batch_integrator(3, "numpy")
+    with pytest.raises(ValueError, match=r"out must be a C-contiguous array of shape \(4, 3\)"):
+        integ.step(x, u, D[:6], 0.01, 1, np.empty((3, 4)).T)
+
+
+def test_numba_backend_checks_shapes_before_its_unchecked_loop():
+    pytest.importorskip("numba")
+    x, k, c, d, u, D = _random_batch(3, 1)
+    integ = batch_integrator(3, "numba")
+    out = np.empty((4, 3))
+    with pytest.raises(ValueError, match=r"D of shape \(6, 3\)"):
+        integ.step(x, u, D, 0.01, 1, out)  # D has the rows of 2 substeps
+    with pytest.raises(ValueError, match=r"u of shape \(3,\)"):
+        integ.step(x, u[:2], D[:6], 0.01, 1, out)
+    assert np.all(np.isfinite(integ.step(x, u, D[:6], 0.01, 1, out)))
+
+
 def test_backend_names_are_checked():
     assert BACKENDS == ("auto", "numpy", "numba")
     with pytest.raises(ValueError, match=r"backend must be one of \['auto', 'numpy', 'numba'\], got 'cuda'"):
