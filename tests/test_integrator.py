@@ -114,7 +114,10 @@ def test_each_backend_is_dopri5_substep_on_every_arm(backend):
         for i in range(2):
             q = u[e] + D[5 * i : 5 * i + 6, e]
             xe = dopri5_substep(k[e], c[e], d[e], *xe, *q, h)
-        assert np.max(np.abs(out[:, e] - xe)) <= 1e-14
+        if backend == "numba":  # the same function on the same floats and libm
+            assert tuple(out[:, e]) == xe
+        else:
+            assert np.max(np.abs(out[:, e] - xe)) <= 1e-14
     # set_plants with idx changes only those arms
     integ.set_plants(2.0, 3.0, 0.5, idx=[0])
     out2 = integ.step(x, u, D, h, 2, np.empty((4, n)))
