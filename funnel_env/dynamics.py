@@ -38,6 +38,7 @@ __all__ = [
     "DP5_C",
     "DISTURBANCES_PER_STEP",
     "stage_times",
+    "stage_time_grid",
     "dopri5_step",
     "dopri5_step_batch",
     "BatchIntegrator",
@@ -177,6 +178,19 @@ def stage_times(t: float, dt: float, substeps: int) -> list[float]:
         t0 = t + i * h
         out.extend(t0 + c * h for c in DP5_C[1:])
     return out
+
+
+def stage_time_grid(n_steps: int, dt: float, substeps: int) -> NDArray:
+    """:func:`stage_times` of the steps ``k = 0 .. n_steps - 1`` (``t = k dt``), shape (n_steps, 1 + 5 substeps).
+
+    Vectorised with exactly the floating-point operations of :func:`stage_times` (``k dt``, ``+ i h``,
+    ``+ c_j h``), so a table keyed or indexed by these times matches the integrator's calls bit for bit.
+    """
+    h = dt / substeps
+    tk = np.arange(n_steps) * dt
+    t0 = tk[:, None] + np.arange(substeps) * h  # (n_steps, substeps)
+    stages = t0[:, :, None] + np.array(DP5_C[1:]) * h  # (n_steps, substeps, 5), stage order
+    return np.concatenate([tk[:, None], stages.reshape(n_steps, -1)], axis=1)
 
 
 _A2, _A3, _A4, _A5, _A6 = DP5_A[1:]

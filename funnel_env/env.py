@@ -88,7 +88,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from funnel_env.disturbances import SumOfSines
-from funnel_env.dynamics import BETA_COS_BOUND, DP5_C, dopri5_step
+from funnel_env.dynamics import BETA_COS_BOUND, dopri5_step, stage_time_grid
 from funnel_env.funnels import Funnel
 from funnel_env.params import ArmParams
 from funnel_env.reference import TransitionReference
@@ -464,18 +464,14 @@ def _grid_disturbance(
 ) -> Callable[[float], float]:
     """``dist`` as a lookup on the times at which :func:`~funnel_env.dynamics.dopri5_step` evaluates it.
 
-    The keys are computed with the same floating-point operations as
-    :func:`~funnel_env.dynamics.stage_times` (``t_k = k dt``, ``t_k + i h``, ``+ c_j h``), the values
-    in one vectorised call of ``dist.evaluate``; any other time falls back to ``dist`` itself. This
-    removes the per-stage Python call of the disturbance.
+    The keys are :func:`~funnel_env.dynamics.stage_time_grid` (the same floating-point operations as
+    the integrator's calls), the values one vectorised call of ``dist.evaluate``; any other time falls
+    back to ``dist`` itself. This removes the per-stage Python call of the disturbance.
     """
     evaluate = getattr(dist, "evaluate", None)
     if evaluate is None or (n_steps + 1) * (5 * substeps + 1) > MAX_GRID:
         return dist
-    h = dt / substeps
-    tk = np.arange(n_steps + 1) * dt
-    t0 = tk[:, None] + np.arange(substeps) * h
-    keys = np.concatenate([tk] + [(t0 + c * h).ravel() for c in DP5_C[1:]])
+    keys = stage_time_grid(n_steps + 1, dt, substeps).ravel()
     table = _Table(zip(keys.tolist(), np.asarray(evaluate(keys), dtype=float).tolist(), strict=True))
     table.fallback = dist
     return table.__getitem__

@@ -34,7 +34,7 @@ from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
 from funnel_env.disturbances import SumOfSines
-from funnel_env.dynamics import BETA_COS_BOUND, DISTURBANCES_PER_STEP, DP5_C, batch_integrator, stage_times
+from funnel_env.dynamics import BETA_COS_BOUND, DISTURBANCES_PER_STEP, DP5_C, batch_integrator, stage_time_grid
 from funnel_env.env import OBS_NAMES, FunnelArmEnv
 from funnel_env.reference import TransitionReference
 from funnel_env.scenarios import Episode
@@ -252,8 +252,7 @@ class FunnelArmVectorEnv(VectorEnv):
 
     def _tabulate(self, dist: SumOfSines) -> NDArray:
         """d at the integrator's stage times of every step k (:func:`~funnel_env.dynamics.stage_times`)."""
-        m = self.n_steps + 2
-        times = np.array([stage_times(k * self.dt, self.dt, self.substeps) for k in range(m)]).T
+        times = stage_time_grid(self.n_steps + 2, self.dt, self.substeps).T
         evaluate = getattr(dist, "evaluate", None)  # as the single environment's table does
         if evaluate is None:
             return np.vectorize(dist, otypes=[float])(times)

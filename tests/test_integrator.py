@@ -19,6 +19,7 @@ from funnel_env.dynamics import (
     batch_integrator,
     dopri5_step,
     dopri5_substep,
+    stage_time_grid,
     stage_times,
     state_derivative,
 )
@@ -162,3 +163,11 @@ def test_auto_takes_numba_when_installed_and_numpy_without_it(monkeypatch):
     assert batch_integrator(4, "auto").name == "numpy"
     with pytest.raises(ValueError, match=r"backend='numba' needs the numba package.*funnel-arm\[fast\]"):
         batch_integrator(4, "numba")
+
+
+def test_stage_time_grid_is_stage_times_of_every_step_bit_for_bit():
+    for dt, substeps in ((0.01, 1), (0.01, 3), (0.02, 2)):
+        grid = stage_time_grid(40, dt, substeps)
+        assert grid.shape == (40, 1 + 5 * substeps)
+        for k in range(40):
+            assert grid[k].tolist() == stage_times(k * dt, dt, substeps)
