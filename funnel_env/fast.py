@@ -60,16 +60,17 @@ def _step(x, u, D, k, c, d, h, substeps, out):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=False)  # pragma: no cover - compiled
-def _observe_all(X, k, R, par, u, consts, O, info, rew, term, trunc):
+def _observe_all(X, k, R, sig, y0, yf, dy, u, consts, O, info, rew, term, trunc):
     dt, n_steps, tov, u_max = consts[0], consts[1], consts[2] != 0.0, consts[3]
     alive, w_track, w_u, clip, pen = consts[4], consts[5], consts[6], consts[7], consts[8]
     last = R.shape[1] - 1
     for e in range(X.shape[1]):
         a, b, ad, bd = X[0, e], X[1, e], X[2, e], X[3, e]
-        sig, y0, yf, dy = par[3, e], par[5, e], par[6, e], par[7, e]
-        ke = k[e]
+        ke, d_y, y_0 = k[e], dy[e], y0[e]
         j = ke if ke < last else last
-        obs = _observation(ke * dt, a, b, ad, bd, sig, R[0, j] * dy + y0, R[1, j] * dy, R[2, j] * dy, R[3, j], y0, yf)
+        obs = _observation(
+            ke * dt, a, b, ad, bd, sig[e], R[0, j] * d_y + y_0, R[1, j] * d_y, R[2, j] * d_y, R[3, j], y_0, yf[e]
+        )
         (
             O[0, e],
             O[1, e],
@@ -110,7 +111,15 @@ def _observe_all(X, k, R, par, u, consts, O, info, rew, term, trunc):
 
 
 def observe_all(
-    X: NDArray, k: NDArray, R: NDArray, par: NDArray, u: NDArray, consts: NDArray
+    X: NDArray,
+    k: NDArray,
+    R: NDArray,
+    sig: NDArray,
+    y0: NDArray,
+    yf: NDArray,
+    dy: NDArray,
+    u: NDArray,
+    consts: NDArray,
 ) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
     """Observations, info rows, rewards, terminations and truncations of ``n`` arms after a step.
 
@@ -118,19 +127,21 @@ def observe_all(
     single environment, compiled and called for every arm. ``X`` (shape (4, n)) are the states, ``k``
     the step indices (time ``k dt``), ``R`` the table of the unit reference (p0, p1, p2) and the funnel
     width over ``k`` (clipped at its end; ``y_ref = y0 + p0 dy``, its derivatives ``p1 dy``, ``p2 dy``),
-    ``par`` the vector env's per-arm rows (sigma in row 3, y0, yf, dy in rows 5-7), ``u`` the applied
-    torques and ``consts`` = (dt, n_steps, terminate_on_violation, u_max, alive, w_track, w_u, clip,
+    ``sig``, ``y0``, ``yf``, ``dy`` each arm's sigma of eq. (6) and reference ends and ``yf - y0``, ``u`` the
+    applied torques and ``consts`` = (dt, n_steps, terminate_on_violation, u_max, alive, w_track, w_u, clip,
     penalty). Returns the observations as rows (shape (17, n)); the rows (t, y, y_ref, error,
     beta_margin, |phi0 e|) for the infos; rewards; terminations; truncations.
     """
     n = X.shape[1]
-    if X.shape[0] != 4 or k.shape != (n,) or R.shape[0] != 4 or par.shape[0] < 8 or par.shape[1] != n:
-        raise ValueError(f"observe_all: shapes do not fit: X {X.shape}, k {k.shape}, R {R.shape}, par {par.shape}")
-    if u.shape != (n,) or consts.shape != (9,):
-        raise ValueError(f"observe_all: shapes do not fit: u {u.shape}, consts {consts.shape}")
+    rows = (k, sig, y0, yf, dy, u)
+    if X.shape[0] != 4 or R.shape[0] != 4 or consts.shape != (9,) or any(r.shape != (n,) for r in rows):
+        raise ValueError(
+            f"observe_all: shapes do not fit: X {X.shape}, R {R.shape}, consts {consts.shape}, "
+            f"k, sig, y0, yf, dy, u {[r.shape for r in rows]} (each must be ({n},))"
+        )
     O, info, rew = np.empty((17, n)), np.empty((6, n)), np.empty(n)
     term, trunc = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
-    _observe_all(X, k, R, par, u, consts, O, info, rew, term, trunc)
+    _observe_all(X, k, R, sig, y0, yf, dy, u, consts, O, info, rew, term, trunc)
     return O, info, rew, term, trunc
 
 

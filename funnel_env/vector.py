@@ -202,17 +202,17 @@ class FunnelArmVectorEnv(VectorEnv):
         self._X_next = np.empty((4, n))
         self._h = self.dt / self.substeps
         self._k = np.zeros(n, dtype=np.int64)
-        # what an episode draws, as rows (written in one call at a reset): k, c, d, sigma of eq. (6) twice
-        # (for y and y_dot), y0, yf, yf - y0 three times (for y_ref and its derivatives), d(0)
-        par = self._par = np.zeros((11, n))
-        self._pk, self._pc, self._pd = par[0], par[1], par[2]
-        self._sig2, self._ref2, self._y0, self._yf, self._dy3, self._d0 = (
-            par[3:5],
-            par[5:7],
-            par[5],
+        # what an episode draws besides its plant (which the integrator keeps), as rows written in one
+        # call at a reset: sigma of eq. (6), y0, yf, yf - y0 three times (for y_ref and its two
+        # derivatives in one call), d(0)
+        par = self._par = np.zeros((7, n))
+        self._sig, self._ref2, self._y0, self._yf, self._dy3, self._d0 = (
+            par[0],
+            par[1:3],
+            par[1],
+            par[2],
+            par[3:6],
             par[6],
-            par[7:10],
-            par[10],
         )
         self._n_terms = 0
         self._alloc_phasors(0)
@@ -347,10 +347,10 @@ class FunnelArmVectorEnv(VectorEnv):
         for e in eps:
             p, r = e.plant, e.reference
             dy = r.yf - r.y0
-            rows.append((p.k, p.c, p.d, p.sigma, p.sigma, r.y0, r.yf, dy, dy, dy, e.disturbance(0.0)))
+            rows.append((p.sigma, r.y0, r.yf, dy, dy, dy, e.disturbance(0.0), p.k, p.c, p.d))
         vals = np.array(rows)
-        self._par[:, idx] = vals.T
-        self._integ.set_plants(vals[:, 0], vals[:, 1], vals[:, 2], idx)
+        self._par[:, idx] = vals[:, :7].T
+        self._integ.set_plants(vals[:, 7], vals[:, 8], vals[:, 9], idx)
         self._X[:, idx] = self._x0_col
         self._k[idx] = 0
         if self._use_table and self._shared_dist is None:
@@ -433,9 +433,9 @@ class FunnelArmVectorEnv(VectorEnv):
         mul(self._k, c["dt"], O[0])
         O[1:5] = X
         y, yd, yr, yrd, e, ed = O[5], O[6], O[7], O[8], O[10], O[11]
-        mul(self._sig2[0], X[1], y)
+        mul(self._sig, X[1], y)
         add(X[0], y, y)  # y = alpha + sigma beta, eq. (6)
-        mul(self._sig2[1], X[3], yd)
+        mul(self._sig, X[3], yd)
         add(X[2], yd, yd)
         R = np.take(self._ref_table, self._k, axis=1, mode="clip")
         mul(R[0:3], self._dy3, O[7:10])
@@ -518,7 +518,7 @@ class FunnelArmVectorEnv(VectorEnv):
                 self._reset_envs(auto)
             if self._observe_all is not None:
                 O, info_rows, rew, term, trunc = self._observe_all(
-                    self._X, self._k, self._ref_table, self._par, u, c["fast"]
+                    self._X, self._k, self._ref_table, self._sig, self._y0, self._yf, self._dy3[0], u, c["fast"]
                 )
                 ratio = info_rows[5]
             else:

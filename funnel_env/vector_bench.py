@@ -97,7 +97,8 @@ def _parts_us(env: Any, actions: Any) -> dict[str, float]:
     }
     if env._observe_all is not None:
         parts["observation and reward"] = lambda: [
-            env._observe_all(env._X, env._k, env._ref_table, env._par, u, c["fast"]) for _ in actions
+            env._observe_all(env._X, env._k, env._ref_table, env._sig, env._y0, env._yf, env._dy3[0], u, c["fast"])
+            for _ in actions
         ]
     out = {}
     for name, run in parts.items():
