@@ -245,3 +245,28 @@ def test_a_non_finite_state_terminates_and_autoresets_like_the_single_env(n, bac
     assert np.array_equal(np.isnan(obs[0]), np.isnan(o)) and np.isnan(o).any()
     obs, rew, term, _, _ = venv.step(np.zeros((n, 1)))  # next-step autoreset: back at x0, t = 0
     assert np.all(rew == 0.0) and not term.any() and np.all(obs[:, 0] == 0.0) and np.all(obs[:, 3] == 1e160)
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed")
+@pytest.mark.parametrize("scenario", ["paper", "mismatch", "random"])
+def test_numba_states_are_the_single_envs_bit_for_bit_where_the_disturbance_is_tabulated(scenario):
+    """The same dopri5_substep on the same floats: equal states over 250 steps (random: phasors, 1e-14)."""
+    n = 4
+    venv = FunnelArmVectorEnv(n, scenario=scenario, backend="numba")
+    envs = [FunnelArmEnv(scenario=scenario) for _ in range(n)]
+    venv.reset(seed=5)
+    for i, e in enumerate(envs):
+        e.reset(seed=5 + i)
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(250):
+        a = rng.uniform(-1.5, 1.5, (n, 1))
+        _, _, term, trunc, _ = venv.step(a)
+        assert not (term | trunc).any()
+        for i, e in enumerate(envs):
+            e.step(a[i])
+            worst = max(worst, float(np.max(np.abs(venv.states[i] - e.state))))
+    if scenario == "random":
+        assert worst <= 1e-14
+    else:
+        assert worst == 0.0
