@@ -133,11 +133,11 @@ def observe_all(
     beta_margin, |phi0 e|) for the infos; rewards; terminations; truncations.
     """
     n = X.shape[1]
-    rows = (k, sig, y0, yf, dy, u)
-    if X.shape[0] != 4 or R.shape[0] != 4 or consts.shape != (9,) or any(r.shape != (n,) for r in rows):
+    row_shapes = (k.shape, sig.shape, y0.shape, yf.shape, dy.shape, u.shape)
+    if X.shape[0] != 4 or R.shape[0] != 4 or consts.shape != (9,) or row_shapes != ((n,),) * 6:
         raise ValueError(
             f"observe_all: shapes do not fit: X {X.shape}, R {R.shape}, consts {consts.shape}, "
-            f"k, sig, y0, yf, dy, u {[r.shape for r in rows]} (each must be ({n},))"
+            f"k, sig, y0, yf, dy, u {list(row_shapes)} (each must be ({n},))"
         )
     O, info, rew = np.empty((17, n)), np.empty((6, n)), np.empty(n)
     term, trunc = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
