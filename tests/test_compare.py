@@ -7,7 +7,7 @@ import csv
 import pytest
 from test_train import tiny_agent as train_tiny
 
-from funnel_env.cli import main
+from funnel_arm.cli import main
 from train.compare import SCENARIO_ORDER, scenario_seeds, shipped_agents
 from train.config import TRAIN_SEED_LIMIT
 from train.evaluate import TABLE_COLUMNS
@@ -79,7 +79,7 @@ def test_cli_help_does_not_import_torch():
     import subprocess
     import sys
 
-    code = "import sys; from funnel_env.cli import build_parser; build_parser(); print('torch' in sys.modules)"
+    code = "import sys; from funnel_arm.cli import build_parser; build_parser(); print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 

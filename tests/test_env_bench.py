@@ -7,7 +7,7 @@ import re
 
 import pytest
 
-from funnel_env.bench import BenchResult, benchmark, format_report, main
+from benchmarks.bench_env import BenchResult, benchmark, format_report, main
 
 
 def test_benchmark_returns_rates_of_every_repeat():
@@ -48,7 +48,7 @@ def test_bad_arguments(steps, repeats, name, capsys):
 
 
 def test_cli_has_the_bench_subcommand():
-    from funnel_env.cli import build_parser
+    from funnel_arm.cli import build_parser
 
     args = build_parser().parse_args(["bench", "--steps", "5", "--repeats", "1"])
     assert (args.steps, args.repeats, args.scenario) == (5, 1, "paper") and callable(args._run)

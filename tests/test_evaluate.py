@@ -12,7 +12,7 @@ from test_train import tiny_agent as train_tiny
 
 import funnel_env  # noqa: F401
 from baselines import make_policy
-from funnel_env.cli import main
+from funnel_arm.cli import main
 from funnel_env.metrics import EpisodeRecorder
 from train.evaluate import TABLE_COLUMNS, PolicySpec, load_agent, resolve_policy, run_episodes
 

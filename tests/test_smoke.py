@@ -19,5 +19,5 @@ def test_make_and_step_paper_scenario():
 
 
 def test_cli_help_runs():
-    out = subprocess.run([sys.executable, "-m", "funnel_env.cli", "--help"], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "funnel_arm.cli", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "funnel-arm" in out.stdout

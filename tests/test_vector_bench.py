@@ -6,7 +6,7 @@ import re
 
 import pytest
 
-from funnel_env.vector_bench import VectorBenchResult, benchmark, format_report, main
+from benchmarks.bench_vector import VectorBenchResult, benchmark, format_report, main
 
 
 def test_benchmark_times_every_size_and_the_numpy_backend_beside_numba():

@@ -13,8 +13,8 @@ from stable_baselines3.common.monitor import Monitor  # noqa: E402
 from stable_baselines3.common.vec_env import DummyVecEnv, VecCheckNan, VecNormalize  # noqa: E402
 
 import funnel_env  # noqa: E402, F401
-from funnel_env.sb3_vec import FunnelArmSB3VecEnv, make_sb3_vec_env  # noqa: E402
 from funnel_env.scenarios import Episode  # noqa: E402
+from train.sb3_vec import FunnelArmSB3VecEnv, make_sb3_vec_env  # noqa: E402
 
 torch.set_num_threads(1)
 

@@ -102,7 +102,7 @@ def versions() -> dict[str, str]:
 def make_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any]) -> Any:
     """The training VecEnv (with episode statistics): the one place that picks the implementation.
 
-    ``n_envs > 1`` uses the package's native batched env (:func:`funnel_env.sb3_vec.make_sb3_vec_env`)
+    ``n_envs > 1`` uses the package's native batched env (:func:`train.sb3_vec.make_sb3_vec_env`)
     when it exists; otherwise (and for one env) SB3's ``DummyVecEnv`` over ``gym.make``. Sub-environment
     ``i`` is seeded with ``seed + i``.
     """
@@ -113,7 +113,7 @@ def make_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any]) -> Any:
 
     if n_envs > 1:
         try:
-            from funnel_env.sb3_vec import make_sb3_vec_env
+            from train.sb3_vec import make_sb3_vec_env
         except ImportError:
             make_sb3_vec_env = None
         if make_sb3_vec_env is not None:

@@ -12,8 +12,8 @@ import sys
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "bench": ("funnel_env.bench", "time FunnelArm-v0 steps against Acrobot-v1 in the same run"),
-    "bench-vector": ("funnel_env.vector_bench", "time the batched vector env against SyncVectorEnv"),
+    "bench": ("benchmarks.bench_env", "time FunnelArm-v0 steps against Acrobot-v1 in the same run"),
+    "bench-vector": ("benchmarks.bench_vector", "time the batched vector env against SyncVectorEnv"),
     "reproduce": ("baselines.reproduce", "reproduce the paper's case study with controllers (23) and (24)"),
     "train": ("train.train", "train a stable-baselines3 agent (PPO, SAC, TD3) on FunnelArm-v0"),
     "evaluate": ("train.evaluate", "evaluate a scripted policy or a saved agent on a scenario"),
