@@ -140,7 +140,7 @@ def benchmark(
     ------
     ValueError
         If ``repeats`` or a size is not an integer >= 1, ``seconds`` is not > 0, or ``backend`` is not
-        one of :data:`~funnel_env.dynamics.BACKENDS` (or is ``"numba"`` without numba).
+        one of :data:`~funnel_env.backends.BACKENDS` (or is ``"numba"`` without numba).
     """
     for name, v in (("repeats", repeats), ("sync_n", sync_n), *(("sizes", s) for s in sizes)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:

@@ -88,8 +88,9 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from funnel_env.disturbances import SumOfSines
-from funnel_env.dynamics import BETA_COS_BOUND, dopri5_step, stage_time_grid
+from funnel_env.dynamics import dopri5_step, stage_time_grid
 from funnel_env.funnels import Funnel
+from funnel_env.kernels import BETA_COS_BOUND, OBS_INDEX, OBS_NAMES, observation, step_outcome
 from funnel_env.params import ArmParams
 from funnel_env.reference import TransitionReference
 from funnel_env.scenarios import Episode, Scenario, get_scenario
@@ -104,30 +105,6 @@ __all__ = [
     "observation",
     "step_outcome",
 ]
-
-OBS_NAMES: tuple[str, ...] = (
-    "t",
-    "alpha",
-    "beta",
-    "alpha_dot",
-    "beta_dot",
-    "y",
-    "y_dot",
-    "y_ref",
-    "y_ref_dot",
-    "y_ref_ddot",
-    "error",
-    "error_dot",
-    "funnel_ratio",
-    "funnel_width",
-    "beta_margin",
-    "ref_y0",
-    "ref_yf",
-)
-"""Names of the observation entries, in order."""
-
-OBS_INDEX: dict[str, int] = {n: i for i, n in enumerate(OBS_NAMES)}
-"""Index of each observation entry by name."""
 
 MAX_SUBSTEP = 0.01
 """Largest integrator step (s) of the default integration."""
@@ -386,63 +363,6 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
     def time(self) -> float:
         """The current time in s."""
         return self._t
-
-
-def observation(
-    t: float,
-    a: float,
-    b: float,
-    ad: float,
-    bd: float,
-    sigma: float,
-    yr: float,
-    yrd: float,
-    yrdd: float,
-    width: float,
-    y0: float,
-    yf: float,
-) -> tuple[float, ...]:
-    """The 17 observation entries (:data:`OBS_NAMES`) from the state and the reference at ``t``.
-
-    ``y = a + sigma b`` (eq. (6)); ``yr, yrd, yrdd`` are y_ref and its derivatives, ``width`` is
-    1/phi0(t), ``y0, yf`` the reference's end points. Plain floats and ``math`` only: numba compiles the
-    same function for the vector environment (:mod:`funnel_env.fast`).
-    """
-    y = a + sigma * b
-    yd = ad + sigma * bd
-    err = y - yr
-    return (
-        t, a, b, ad, bd, y, yd, yr, yrd, yrdd, err, yd - yrd, err / width, width, math.cos(b) - BETA_COS_BOUND, y0, yf
-    )  # fmt: skip
-
-
-def step_outcome(
-    ratio: float,
-    margin: float,
-    finite: bool,
-    u: float,
-    last_step: bool,
-    terminate_on_violation: bool,
-    u_max: float,
-    alive: float,
-    w_track: float,
-    w_u: float,
-    clip: float,
-    pen: float,
-) -> tuple[float, bool, bool]:
-    """``(reward, terminated, truncated)`` of a step that applied ``u`` and reached ``|phi0 e| = ratio``.
-
-    Terminated when the state is not ``finite``, when beta left B (``margin <= 0``) or, with
-    ``terminate_on_violation``, when ``ratio >= 1``; truncated at the ``last_step`` otherwise. Reward
-    ``alive - w_track min(ratio, clip)**2 - w_u (u/u_max)**2`` (ratio = clip if not finite), minus
-    ``pen`` when terminated. Plain floats: numba compiles the same function for the vector environment.
-    """
-    terminated = (not finite) or margin <= 0.0 or (terminate_on_violation and ratio >= 1.0)
-    truncated = last_step and not terminated
-    r = (ratio if ratio < clip else clip) if finite else clip
-    un = u / u_max
-    reward = alive - w_track * r * r - w_u * un * un - (pen if terminated else 0.0)
-    return reward, terminated, truncated
 
 
 def _positive(name: str, v: Any) -> float:

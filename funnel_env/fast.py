@@ -1,8 +1,9 @@
-"""The ``"numba"`` backend of the vector environment: the single environment's own functions, compiled.
+"""The ``"numba"`` backend of the vector environment: the model's kernels, compiled.
 
-:func:`~funnel_env.dynamics.dopri5_substep` (one Dormand-Prince step of one arm in plain floats),
-:func:`~funnel_env.env.observation` and :func:`~funnel_env.env.step_outcome` are the functions that
-``FunnelArm-v0`` runs; numba compiles them as they are, and they are called in compiled loops over the
+:func:`~funnel_env.kernels.dopri5_substep` (one Dormand-Prince step of eq. (5) for one arm),
+:func:`~funnel_env.kernels.observation` and :func:`~funnel_env.kernels.step_outcome` are the functions
+that ``FunnelArm-v0`` runs; numba compiles them as they are (the kernels they call bound to their
+compiled versions, :func:`~funnel_env.kernels.rebind`), and they are called in compiled loops over the
 arms (:class:`NumbaBatchIntegrator`, :func:`observe_all`). There is no second statement of eq. (5), of
 the observation or of the reward here: the numpy backend (:class:`~funnel_env.dynamics.BatchIntegrator`
 and ``FunnelArmVectorEnv._observe``) and the single environment are what it is tested against (to
@@ -21,18 +22,46 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from funnel_env.dynamics import DISTURBANCES_PER_STEP, dopri5_substep
-from funnel_env.env import observation, step_outcome
+from funnel_env import kernels
+from funnel_env.kernels import (
+    DISTURBANCES_PER_STEP,
+    IDX_BETA_MARGIN,
+    IDX_ERROR,
+    IDX_FUNNEL_RATIO,
+    IDX_T,
+    IDX_Y,
+    IDX_Y_REF,
+    N_OBS,
+)
 
-__all__ = ["NumbaBatchIntegrator", "observe_all"]
+__all__ = ["NumbaBatchIntegrator", "observe_all", "compiled"]
 
-_substep = numba.njit(cache=True)(dopri5_substep)
-_observation = numba.njit(cache=True)(observation)
-_step_outcome = numba.njit(cache=True)(step_outcome)
+
+def _compile_all() -> dict[str, object]:
+    """Every kernel of :data:`funnel_env.kernels.CALLS` compiled, the kernels it calls bound to theirs."""
+    done: dict[str, object] = {}
+
+    def get(name: str) -> object:
+        if name not in done:
+            fn = getattr(kernels, name)
+            callees = {c: get(c) for c in kernels.CALLS[name]}
+            done[name] = numba.njit(cache=not callees)(kernels.rebind(fn, **callees) if callees else fn)
+        return done[name]
+
+    for name in kernels.CALLS:
+        get(name)
+    return done
+
+
+compiled = _compile_all()
+"""The compiled kernels by name (numba dispatchers; the first call of each compiles it)."""
+_substep = compiled["dopri5_substep"]
+_observation = compiled["observation"]
+_step_outcome = compiled["step_outcome"]
 _STRIDE = DISTURBANCES_PER_STEP
 
 
-@numba.njit(cache=False)  # not cached: the cache would not see a change of dopri5_substep in dynamics.py
+@numba.njit(cache=False)  # not cached: the cache would not see a change of the kernels it calls
 def _step(x, u, D, k, c, d, h, substeps, out):  # pragma: no cover - compiled
     for e in range(x.shape[1]):
         a, b, ad, bd = x[0, e], x[1, e], x[2, e], x[3, e]
@@ -90,13 +119,13 @@ def _observe_all(X, k, R, sig, y0, yf, dy, u, consts, O, info, rew, term, trunc)
             O[15, e],
             O[16, e],
         ) = obs  # fmt: skip  (unpacked: indexing the tuple in a loop is slower)
-        ratio = abs(obs[12])
+        ratio = abs(obs[IDX_FUNNEL_RATIO])
         info[0, e], info[1, e], info[2, e], info[3, e], info[4, e], info[5, e] = (
-            obs[0], obs[5], obs[7], obs[10], obs[14], ratio
+            obs[IDX_T], obs[IDX_Y], obs[IDX_Y_REF], obs[IDX_ERROR], obs[IDX_BETA_MARGIN], ratio
         )  # fmt: skip
         rew[e], term[e], trunc[e] = _step_outcome(
             ratio,
-            obs[14],
+            obs[IDX_BETA_MARGIN],
             math.isfinite(a + b + ad + bd),
             u[e],
             ke >= n_steps,
@@ -123,8 +152,8 @@ def observe_all(
 ) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
     """Observations, info rows, rewards, terminations and truncations of ``n`` arms after a step.
 
-    :func:`~funnel_env.env.observation` and :func:`~funnel_env.env.step_outcome`, the functions of the
-    single environment, compiled and called for every arm. ``X`` (shape (4, n)) are the states, ``k``
+    :func:`~funnel_env.kernels.observation` and :func:`~funnel_env.kernels.step_outcome`, the kernels of
+    the single environment, compiled and called for every arm. ``X`` (shape (4, n)) are the states, ``k``
     the step indices (time ``k dt``), ``R`` the table of the unit reference (p0, p1, p2) and the funnel
     width over ``k`` (clipped at its end; ``y_ref = y0 + p0 dy``, its derivatives ``p1 dy``, ``p2 dy``),
     ``sig``, ``y0``, ``yf``, ``dy`` each arm's sigma of eq. (6) and reference ends and ``yf - y0``, ``u`` the
@@ -139,7 +168,7 @@ def observe_all(
             f"observe_all: shapes do not fit: X {X.shape}, R {R.shape}, consts {consts.shape}, "
             f"k, sig, y0, yf, dy, u {list(row_shapes)} (each must be ({n},))"
         )
-    O, info, rew = np.empty((17, n)), np.empty((6, n)), np.empty(n)
+    O, info, rew = np.empty((N_OBS, n)), np.empty((6, n)), np.empty(n)
     term, trunc = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
     _observe_all(X, k, R, sig, y0, yf, dy, u, consts, O, info, rew, term, trunc)
     return O, info, rew, term, trunc
@@ -148,7 +177,8 @@ def observe_all(
 class NumbaBatchIntegrator:
     """Dormand-Prince steps of ``n`` arms with per-arm plants, compiled with numba.
 
-    The interface of :class:`~funnel_env.dynamics.BatchIntegrator`.
+    The interface of :class:`~funnel_env.dynamics.BatchIntegrator`; :func:`funnel_env.backends.batch_integrator`
+    chooses between the two.
 
     Parameters
     ----------
@@ -157,7 +187,7 @@ class NumbaBatchIntegrator:
     """
 
     name = "numba"
-    """The backend's name in :data:`~funnel_env.dynamics.BACKENDS`."""
+    """The backend's name in :data:`~funnel_env.backends.BACKENDS`."""
 
     def __init__(self, n: int) -> None:
         self.n = n

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from funnel_env.dynamics import BETA_COS_BOUND
+from funnel_env.kernels import BETA_COS_BOUND
 
 if TYPE_CHECKING:  # pragma: no cover
     from funnel_env.env import FunnelArmEnv

@@ -33,9 +33,11 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
+from funnel_env.backends import batch_integrator
 from funnel_env.disturbances import SumOfSines
-from funnel_env.dynamics import BETA_COS_BOUND, DISTURBANCES_PER_STEP, DP5_C, batch_integrator, stage_time_grid
-from funnel_env.env import OBS_NAMES, FunnelArmEnv
+from funnel_env.dynamics import stage_time_grid
+from funnel_env.env import FunnelArmEnv
+from funnel_env.kernels import BETA_COS_BOUND, DISTURBANCES_PER_STEP, DP5_C, OBS_NAMES
 from funnel_env.reference import TransitionReference
 from funnel_env.scenarios import Episode
 

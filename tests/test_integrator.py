@@ -9,14 +9,13 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from funnel_env.backends import BACKENDS, batch_integrator
 from funnel_env.disturbances import paper_disturbance
 from funnel_env.dynamics import (
-    BACKENDS,
     DP5_A,
     DP5_B,
     DP5_C,
     BatchIntegrator,
-    batch_integrator,
     dopri5_step,
     dopri5_substep,
     stage_time_grid,

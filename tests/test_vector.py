@@ -8,8 +8,9 @@ import pytest
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 import funnel_env  # noqa: F401
+from funnel_env.backends import dopri5_step_batch
 from funnel_env.disturbances import paper_disturbance
-from funnel_env.dynamics import dopri5_step, dopri5_step_batch
+from funnel_env.dynamics import dopri5_step
 from funnel_env.env import FunnelArmEnv
 from funnel_env.params import PAPER_PARAMS
 from funnel_env.vector import INFO_KEYS, FunnelArmVectorEnv
