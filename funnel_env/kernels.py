@@ -133,7 +133,8 @@ def arm_accelerations(k: float, c: float, d: float, b: float, ad: float, bd: flo
     ``M(beta) (alpha_ddot, beta_ddot)^T = (f1 + q, f2)^T`` (:func:`mass_matrix_entries`,
     :func:`generalized_forces`), where ``q = u + d(t)`` is the total torque on the first link. With
     ``det M = k**2 (16 - 9 cos**2 b) / 36`` the inverse is ``M^{-1} = g [[1/3, -m12], [-m12, 5/3 + cos b]]``
-    with ``g = 36 / (k (16 - 9 cos**2 b))`` and ``m12 = 1/3 + cos(b)/2``. The state enters through ``b = beta``, ``ad = alpha_dot``, ``bd = beta_dot`` (alpha itself does not).
+    with ``g = 36 / (k (16 - 9 cos**2 b))`` and ``m12 = 1/3 + cos(b)/2``. The state enters through
+    ``b = beta``, ``ad = alpha_dot``, ``bd = beta_dot`` (alpha itself does not).
     """
     f1, f2 = generalized_forces(k, c, d, b, ad, bd)
     F1 = f1 + q
