@@ -32,6 +32,7 @@ from baselines.funnel import (
     observer_discretization,
 )
 from funnel_env.env import OBS_INDEX, TaskSpec
+from funnel_env.kernels import arm_accelerations, array_twin
 from funnel_env.normal_form import linearization
 from funnel_env.params import ArmParams
 
@@ -205,16 +206,19 @@ class FunnelNaivePolicy(Policy):
 def linear_model(p: ArmParams) -> tuple[NDArray, NDArray, NDArray]:
     """(A, B, C) of the linearisation of (5), (6) at x = 0, u = 0.
 
-    ``M(0) q'' = (0, -c beta - d beta')^T + (1, 0)^T u`` with ``M(0) = k [[8/3, 5/6], [5/6, 1/3]]``,
-    ``y = alpha + sigma beta``.
+    The Jacobians of the model's kernel :func:`~funnel_env.kernels.arm_accelerations` (eq. (5)) by the
+    complex step ``Im f(x + i h e_j) / h`` (exact to rounding for this analytic function), and
+    ``y = alpha + sigma beta``. For the paper's arm ``M(0) = k [[8/3, 5/6], [5/6, 1/3]]`` and
+    ``A[2:, 1:4:2] = M(0)^{-1} [[0, 0], [-c, -d]]``.
     """
-    M0 = p.k * np.array([[8.0 / 3.0, 5.0 / 6.0], [5.0 / 6.0, 1.0 / 3.0]])
-    Mi = np.linalg.inv(M0)
+    acc = array_twin(arm_accelerations)  # numpy's sin and cos, which take complex arguments
+    h = 1e-30
     A = np.zeros((4, 4))
     A[0, 2] = A[1, 3] = 1.0
-    A[2:, 1] = Mi @ np.array([0.0, -p.c])
-    A[2:, 3] = Mi @ np.array([0.0, -p.d])
-    B = np.concatenate([[0.0, 0.0], Mi[:, 0]])[:, None]
+    for j, (b, ad, bd) in ((1, (1j * h, 0.0, 0.0)), (2, (0.0, 1j * h, 0.0)), (3, (0.0, 0.0, 1j * h))):
+        A[2:, j] = np.imag(acc(p.k, p.c, p.d, np.complex128(b), np.complex128(ad), np.complex128(bd), 0.0)) / h
+    B = np.zeros((4, 1))
+    B[2:, 0] = np.imag(acc(p.k, p.c, p.d, np.complex128(0.0), np.complex128(0.0), np.complex128(0.0), 1j * h)) / h
     C = np.array([[1.0, p.sigma, 0.0, 0.0]])
     return A, B, C
 

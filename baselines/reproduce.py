@@ -49,6 +49,7 @@ from baselines.funnel import (
 from funnel_env.disturbances import SumOfSines
 from funnel_env.dynamics import BETA_COS_BOUND, DP5_B, accelerations, output
 from funnel_env.funnels import Funnel
+from funnel_env.kernels import arm_accelerations
 from funnel_env.normal_form import linearization
 from funnel_env.params import ArmParams
 from funnel_env.reference import TransitionReference
@@ -165,7 +166,6 @@ class ClosedLoop:
         """Build (rhs, event, law) closures over plain floats (no numpy in the inner loop)."""
         p, lin = self.plant, self.lin
         k, c, dd = p.k, p.c, p.d
-        hk, g36 = 0.5 * k, 36.0 / k
         nsig = self.nominal.sigma
         lam, p2, D = lin.lam2, lin.p2, lin.D
         w = lam * self.nominal.k / self.nominal.c
@@ -180,7 +180,7 @@ class ClosedLoop:
         y0, yf = ref.y0, ref.yf
         newref = self.newref.scalar
         hg = self.controller == "hg"
-        sin, cos, exp = math.sin, math.cos, math.exp
+        cos, exp = math.cos, math.exp
 
         def law(t: float, s: NDArray) -> tuple[float, float, float, float, float, float]:
             if hg:
@@ -211,14 +211,9 @@ class ClosedLoop:
             return u, psi, r0, r1, r2, cb
 
         def rhs(t: float, s: NDArray) -> list[float]:
-            u, psi, _, _, _, cb = law(t, s)
+            u, psi, _, _, _, _ = law(t, s)
             b, ad, bd = s[1], s[2], s[3]
-            sb = sin(b)
-            g = g36 / (16.0 - 9.0 * cb * cb)
-            F1 = hk * bd * (2.0 * ad + bd) * sb + u + dist(t)
-            F2 = -c * b - dd * bd - hk * ad * ad * sb
-            m12 = 1.0 / 3.0 + 0.5 * cb
-            out = [ad, bd, g * (F1 / 3.0 - m12 * F2), g * (-m12 * F1 + (5.0 / 3.0 + cb) * F2)]  # (5)
+            out = [ad, bd, *arm_accelerations(k, c, dd, b, ad, bd, u + dist(t))]  # (5)
             if hg:
                 z1, z2, z3 = s[4], s[5], s[6]
                 v = psi - z1
