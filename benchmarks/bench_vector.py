@@ -86,20 +86,10 @@ def _steps_for(rate_env_steps: float, n: int, seconds: float) -> int:
 
 def _parts_us(env: Any, actions: Any) -> dict[str, float]:
     """Microseconds per call of the whole step and of its integrator (and the numba observation), best of 3."""
-    import numpy as np
-
-    u = np.clip(actions[0, :, 0], -env.u_max, env.u_max)
-    D = env._disturbance_now()
-    c = env._c
-    parts = {
-        "step": lambda: [env.step(a) for a in actions],
-        "integrator": lambda: [env._integ.step(env._X, u, D, env._h, env.substeps, env._X_next) for _ in actions],
-    }
-    if env._observe_all is not None:
-        parts["observation and reward"] = lambda: [
-            env._observe_all(env._X, env._k, env._ref_table, env._sig, env._y0, env._yf, env._dy3[0], u, c["fast"])
-            for _ in actions
-        ]
+    hooks = env.step_parts(actions[0])
+    parts = {"step": lambda: [env.step(a) for a in actions]}
+    for name, hook in hooks.items():
+        parts[name] = lambda hook=hook: [hook() for _ in actions]
     out = {}
     for name, run in parts.items():
         best = math.inf

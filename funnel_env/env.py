@@ -62,22 +62,30 @@ Terminated when beta leaves B (cos beta <= 2/3), when the state becomes non-fini
 ## Arguments
 
 ``gym.make("FunnelArm-v0", scenario="paper", dt=0.01, horizon=None, u_max=5.0, substeps=None,
-normalize_action=False, terminate_on_violation=False, x0=None, render_mode=None, **reward weights)``.
-``scenario`` is one of ``paper``, ``long``, ``random``, ``mismatch`` (:mod:`funnel_env.scenarios`);
-``horizon`` defaults to the scenario's and must be a positive multiple of ``dt``; ``substeps`` is the
-number of fixed fifth-order Dormand-Prince steps per control period (default ``ceil(dt / 0.01)``, which
-keeps the state within 1e-10 of a tight DOP853 solution over the paper episode; the requirement is 1e-8).
+normalize_action=False, terminate_on_violation=False, x0=None, imperfections=None, render_mode=None,
+**reward weights)``, or ``FunnelArmEnv(config=EnvConfig(...))`` (:class:`~funnel_env.config.EnvConfig`,
+which validates every argument). ``scenario`` is one of ``paper``, ``long``, ``random``, ``mismatch``
+(:mod:`funnel_env.scenarios`) or a ``Scenario``; ``horizon`` defaults to the scenario's and must be a
+positive multiple of ``dt``; ``substeps`` is the number of fixed fifth-order Dormand-Prince steps per
+control period (default ``ceil(dt / 0.01)``, which keeps the state within 1e-10 of a tight DOP853
+solution over the paper episode); ``imperfections`` (an :class:`~funnel_env.imperfections.Imperfections`
+or a dict of its fields) adds measurement noise, input delay, actuator response, torque noise and
+plant or disturbance scaling, all off by default. Numbers may be Python or numpy scalars; the two
+switches must be booleans. An invalid argument raises ``ValueError`` naming it and what is allowed.
 
 ## Info
 
 Every step (and reset): ``t``, ``y``, ``y_ref``, ``error``, ``funnel_ratio`` (phi0 |y - y_ref|),
-``violation`` (funnel_ratio >= 1), ``beta_margin``, ``u`` (torque applied over the step that led here),
-``saturated``, ``disturbance`` (d at the start of that step).
+``violation`` (funnel_ratio >= 1), ``beta_margin``, ``u`` (the commanded torque of the step that led
+here, after clipping), ``saturated`` (whether it was clipped), ``disturbance`` (d at the start of that
+step). With a delay, an actuator response or torque noise also ``u_applied``, the torque that acted.
+Under measurement noise these entries are the true values, the observation the measured ones.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
@@ -87,13 +95,24 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from funnel_env.config import MAX_SUBSTEP, EnvConfig, default_substeps
 from funnel_env.disturbances import SumOfSines
 from funnel_env.dynamics import dopri5_step, stage_time_grid
 from funnel_env.funnels import Funnel
-from funnel_env.kernels import BETA_COS_BOUND, OBS_INDEX, OBS_NAMES, observation, step_outcome
+from funnel_env.kernels import (
+    IDX_BETA_MARGIN,
+    IDX_ERROR,
+    IDX_FUNNEL_RATIO,
+    IDX_Y,
+    IDX_Y_REF,
+    OBS_INDEX,
+    OBS_NAMES,
+    observation,
+    step_outcome,
+)
 from funnel_env.params import ArmParams
 from funnel_env.reference import TransitionReference
-from funnel_env.scenarios import Episode, Scenario, get_scenario
+from funnel_env.scenarios import Episode, Scenario
 
 __all__ = [
     "FunnelArmEnv",
@@ -105,14 +124,6 @@ __all__ = [
     "observation",
     "step_outcome",
 ]
-
-MAX_SUBSTEP = 0.01
-"""Largest integrator step (s) of the default integration."""
-
-
-def default_substeps(dt: float) -> int:
-    """Integrator steps per control period: ``ceil(dt / MAX_SUBSTEP)`` (at least 1)."""
-    return max(1, math.ceil(dt / MAX_SUBSTEP - 1e-9))
 
 
 @dataclass(frozen=True)
@@ -170,68 +181,38 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
 
     def __init__(
         self,
-        scenario: str = "paper",
-        dt: float = 0.01,
-        horizon: float | None = None,
-        u_max: float = 5.0,
-        substeps: int | None = None,
-        normalize_action: bool = False,
-        terminate_on_violation: bool = False,
-        x0: Any = None,
-        alive_bonus: float = 1.0,
-        tracking_weight: float = 1.0,
-        effort_weight: float = 0.01,
-        ratio_clip: float = 2.0,
-        termination_penalty: float = 50.0,
+        scenario: str | Scenario = "paper",
         render_mode: str | None = None,
+        *,
+        config: EnvConfig | None = None,
+        **kwargs: Any,
     ) -> None:
-        sc = get_scenario(scenario) if isinstance(scenario, str) else scenario
-        if not isinstance(sc, Scenario):
-            raise ValueError(f"scenario must be a scenario name or a Scenario, got {scenario!r}")
-        dt = _positive("dt", dt)
-        horizon = sc.horizon if horizon is None else _positive("horizon", horizon)
-        n_steps = round(horizon / dt)
-        if n_steps < 1 or abs(n_steps * dt - horizon) > 1e-9 * max(1.0, horizon):
-            raise ValueError(f"horizon must be a positive multiple of dt = {dt}, got {horizon!r}")
-        u_max = _positive("u_max", u_max)
-        if substeps is None:
-            substeps = default_substeps(dt)
-        if not isinstance(substeps, (int, np.integer)) or isinstance(substeps, bool) or substeps < 1:
-            raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+        if config is None:
+            EnvConfig.check_names(kwargs)
+            config = EnvConfig.from_kwargs(scenario, **kwargs)
+        elif not isinstance(config, EnvConfig) or kwargs or scenario != "paper":
+            raise ValueError("pass either config=EnvConfig(...) alone or the keyword arguments, not both")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        for name, v in (
-            ("alive_bonus", alive_bonus),
-            ("tracking_weight", tracking_weight),
-            ("effort_weight", effort_weight),
-            ("termination_penalty", termination_penalty),
-        ):
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
-        ratio_clip = _positive("ratio_clip", ratio_clip)
-
-        self.scenario = sc
-        self.dt = dt
-        self.horizon = n_steps * dt
-        self.n_steps = n_steps
-        self.u_max = u_max
-        self.substeps = int(substeps)
-        self.normalize_action = bool(normalize_action)
-        self.terminate_on_violation = bool(terminate_on_violation)
+        self.config = config
+        sc = self.scenario = config.scenario
+        self.dt = config.dt
+        self.horizon = config.horizon
+        self.n_steps = config.n_steps
+        self.u_max = config.u_max
+        self.substeps = config.substeps
+        self.normalize_action = config.normalize_action
+        self.terminate_on_violation = config.terminate_on_violation
+        self.imperfections = imp = config.imperfections
         self.render_mode = render_mode
         # play back in real time: one frame per control step
-        self.metadata = {**type(self).metadata, "render_fps": max(1, round(1.0 / dt))}
-        self._w = (
-            float(alive_bonus),
-            float(tracking_weight),
-            float(effort_weight),
-            ratio_clip,
-            float(termination_penalty),
-        )
-        self.task = TaskSpec(sc, dt, self.horizon, u_max, self.normalize_action)
+        self.metadata = {**type(self).metadata, "render_fps": max(1, round(1.0 / self.dt))}
+        w = config.reward
+        self._w = (w.alive_bonus, w.tracking_weight, w.effort_weight, w.ratio_clip, w.termination_penalty)
+        self.task = TaskSpec(sc, self.dt, self.horizon, self.u_max, self.normalize_action)
 
-        self.x0 = self._check_x0(x0)
-        a_hi = 1.0 if self.normalize_action else u_max
+        self.x0 = config.x0
+        a_hi = config.action_bound
         self.action_space = spaces.Box(-a_hi, a_hi, shape=(1,), dtype=np.float64)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(len(OBS_NAMES),), dtype=np.float64)
 
@@ -246,39 +227,46 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         self._renderer: Any = None
         self._dist: Callable[[float], float] = self.episode.disturbance
         self._dist_source: Any = None
+        # imperfections: what is on, and the actuator's state (delay line, last output)
+        self._imp_obs = imp.obs_noise
+        self._imp_act = imp.actuator
+        self._obs_std = np.array(imp.obs_noise_std)
+        self._delay: deque[float] = deque()
+        self._u_prev = 0.0
+        self._u_applied = 0.0
 
     # -- helpers -------------------------------------------------------------------------------------
-    def _check_x0(self, x0: Any) -> tuple[float, float, float, float]:
-        if x0 is None:
-            return (0.0, 0.0, 0.0, 0.0)
-        arr = np.asarray(x0, dtype=float)
-        if arr.shape != (4,) or not np.all(np.isfinite(arr)):
-            raise ValueError(f"x0 must be 4 finite numbers (alpha, beta, alpha_dot, beta_dot), got {x0!r}")
-        if not math.cos(arr[1]) > BETA_COS_BOUND:
-            raise ValueError(f"x0: beta must lie in B = {{cos(beta) > 2/3}} (|beta| < 0.8411), got {arr[1]!r}")
-        p, r, f0 = self.scenario.nominal, self.scenario.reference, self.scenario.funnels[0]
-        err = arr[0] + p.sigma * arr[1] - float(r(0.0))
-        if abs(err) * float(f0.phi(0.0)) >= 1.0:
-            raise ValueError(
-                f"x0: the initial error y(0) - y_ref(0) = {err:.6g} lies outside the output funnel "
-                f"(|error| must be < 1/phi0(0) = {float(f0.width(0.0)):.6g})"
-            )
-        return (float(arr[0]), float(arr[1]), float(arr[2]), float(arr[3]))
-
     def _observe(self) -> NDArray[np.float64]:
         """Build the observation and remember what ``info`` reports (one pass over plain floats)."""
         t = self._t
         ref = self.episode.reference
         f0a, f0b, f0c = self._f0
         width = f0a * math.exp(-f0b * t) + f0c
-        obs = observation(t, *self._x, self._sigma, *ref.scalar(t), width, ref.y0, ref.yf)
-        self._last = (obs[5], obs[7], obs[10], obs[12], obs[14])
+        r = ref.scalar(t)
+        obs = observation(t, *self._x, self._sigma, *r, width, ref.y0, ref.yf)
+        self._last = (obs[IDX_Y], obs[IDX_Y_REF], obs[IDX_ERROR], obs[IDX_FUNNEL_RATIO], obs[IDX_BETA_MARGIN])
+        if self._imp_obs:  # the agent sees a noisy measurement; info, reward and episode end the true state
+            xm = np.add(self._x, self.np_random.standard_normal(4) * self._obs_std).tolist()
+            obs = observation(t, *xm, self._sigma, *r, width, ref.y0, ref.yf)
         return np.array(obs, dtype=np.float64)
+
+    def _actuate(self, u: float) -> float:
+        """The torque that acts over this step for the command ``u``: delay, actuator response, noise."""
+        imp = self.imperfections
+        if imp.input_delay:
+            self._delay.append(u)
+            u = self._delay.popleft()
+        if imp.actuator_gain != 1.0:
+            u = self._u_prev + imp.actuator_gain * (u - self._u_prev)
+            self._u_prev = u
+        if imp.torque_noise_std > 0.0:
+            u = u + imp.torque_noise_std * float(self.np_random.standard_normal())
+        return u
 
     def _info(self, u: float, saturated: bool, dist: float) -> dict[str, Any]:
         y, yr, err, ratio, margin = self._last
         r = abs(ratio)
-        return {
+        info = {
             "t": self._t,
             "y": y,
             "y_ref": yr,
@@ -290,12 +278,15 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
             "saturated": saturated,
             "disturbance": dist,
         }
+        if self._imp_act:
+            info["u_applied"] = self._u_applied
+        return info
 
     # -- Gymnasium API -------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[NDArray, dict]:
         """Start an episode: draw plant, reference and disturbance from the scenario with ``self.np_random``."""
         super().reset(seed=seed)
-        self.episode = self.scenario.sample(self.np_random)
+        self.episode = self.imperfections.apply_to_episode(self.scenario.sample(self.np_random))
         if self.episode.disturbance != self._dist_source:  # the same d(t) as last episode keeps its table
             self._dist_source = self.episode.disturbance
             self._dist = _grid_disturbance(self._dist_source, self.n_steps, self.dt, self.substeps)
@@ -303,6 +294,9 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         self._k = 0
         self._t = 0.0
         self._sigma = self.episode.plant.sigma
+        if self._imp_act:
+            self._delay = deque([0.0] * self.imperfections.input_delay)
+            self._u_prev = self._u_applied = 0.0
         obs = self._observe()
         if self.render_mode == "human":
             self.render()
@@ -324,7 +318,10 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
             u = math.copysign(u_max, u)
         t0 = self._t
         dist = self._dist
-        self._x = x = dopri5_step(self.episode.plant, self._x, u, dist, t0, self.dt, self.substeps)
+        ua = u
+        if self._imp_act:
+            self._u_applied = ua = self._actuate(u)
+        self._x = x = dopri5_step(self.episode.plant, self._x, ua, dist, t0, self.dt, self.substeps)
         self._k = k = self._k + 1
         self._t = k * self.dt
         obs = self._observe()
@@ -363,16 +360,6 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
     def time(self) -> float:
         """The current time in s."""
         return self._t
-
-
-def _positive(name: str, v: Any) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a finite number > 0, got {v!r}") from None
-    if not (math.isfinite(f) and f > 0.0):
-        raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-    return f
 
 
 MAX_GRID = 200_000

@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from funnel_env import kernels
+from funnel_env.config import RewardWeights
 from funnel_env.kernels import (
     DISTURBANCES_PER_STEP,
     IDX_BETA_MARGIN,
@@ -89,9 +90,9 @@ def _step(x, u, D, k, c, d, h, substeps, out):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=False)  # pragma: no cover - compiled
-def _observe_all(X, k, R, sig, y0, yf, dy, u, consts, O, info, rew, term, trunc):
-    dt, n_steps, tov, u_max = consts[0], consts[1], consts[2] != 0.0, consts[3]
-    alive, w_track, w_u, clip, pen = consts[4], consts[5], consts[6], consts[7], consts[8]
+def _observe_all(
+    X, k, R, sig, y0, yf, dy, u, dt, n_steps, tov, u_max, alive, w_track, w_u, clip, pen, O, info, rew, term, trunc
+):
     last = R.shape[1] - 1
     for e in range(X.shape[1]):
         a, b, ad, bd = X[0, e], X[1, e], X[2, e], X[3, e]
@@ -148,7 +149,12 @@ def observe_all(
     yf: NDArray,
     dy: NDArray,
     u: NDArray,
-    consts: NDArray,
+    *,
+    dt: float,
+    n_steps: int,
+    terminate_on_violation: bool,
+    u_max: float,
+    reward: RewardWeights,
 ) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
     """Observations, info rows, rewards, terminations and truncations of ``n`` arms after a step.
 
@@ -157,20 +163,26 @@ def observe_all(
     the step indices (time ``k dt``), ``R`` the table of the unit reference (p0, p1, p2) and the funnel
     width over ``k`` (clipped at its end; ``y_ref = y0 + p0 dy``, its derivatives ``p1 dy``, ``p2 dy``),
     ``sig``, ``y0``, ``yf``, ``dy`` each arm's sigma of eq. (6) and reference ends and ``yf - y0``, ``u`` the
-    applied torques and ``consts`` = (dt, n_steps, terminate_on_violation, u_max, alive, w_track, w_u, clip,
-    penalty). Returns the observations as rows (shape (17, n)); the rows (t, y, y_ref, error,
-    beta_margin, |phi0 e|) for the infos; rewards; terminations; truncations.
+    applied torques; the keywords are the environment's configuration. Returns the observations as rows
+    (shape (17, n)); the rows (t, y, y_ref, error, beta_margin, |phi0 e|) for the infos; rewards;
+    terminations; truncations.
     """
     n = X.shape[1]
     row_shapes = (k.shape, sig.shape, y0.shape, yf.shape, dy.shape, u.shape)
-    if X.shape[0] != 4 or R.shape[0] != 4 or consts.shape != (9,) or row_shapes != ((n,),) * 6:
+    if X.shape[0] != 4 or R.shape[0] != 4 or row_shapes != ((n,),) * 6:
         raise ValueError(
-            f"observe_all: shapes do not fit: X {X.shape}, R {R.shape}, consts {consts.shape}, "
+            f"observe_all: shapes do not fit: X {X.shape}, R {R.shape}, "
             f"k, sig, y0, yf, dy, u {list(row_shapes)} (each must be ({n},))"
         )
     O, info, rew = np.empty((N_OBS, n)), np.empty((6, n)), np.empty(n)
     term, trunc = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
-    _observe_all(X, k, R, sig, y0, yf, dy, u, consts, O, info, rew, term, trunc)
+    w = reward
+    _observe_all(
+        X, k, R, sig, y0, yf, dy, u,
+        float(dt), int(n_steps), bool(terminate_on_violation), float(u_max),
+        w.alive_bonus, w.tracking_weight, w.effort_weight, w.ratio_clip, w.termination_penalty,
+        O, info, rew, term, trunc,
+    )  # fmt: skip
     return O, info, rew, term, trunc
 
 

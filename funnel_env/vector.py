@@ -34,12 +34,26 @@ from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
 from funnel_env.backends import batch_integrator
+from funnel_env.config import EnvConfig
 from funnel_env.disturbances import SumOfSines
 from funnel_env.dynamics import stage_time_grid
 from funnel_env.env import FunnelArmEnv
-from funnel_env.kernels import BETA_COS_BOUND, DISTURBANCES_PER_STEP, DP5_C, OBS_NAMES
+from funnel_env.kernels import (
+    BETA_COS_BOUND,
+    DISTURBANCES_PER_STEP,
+    DP5_C,
+    IDX_BETA_MARGIN,
+    IDX_ERROR,
+    IDX_FUNNEL_RATIO,
+    IDX_FUNNEL_WIDTH,
+    IDX_T,
+    IDX_Y,
+    IDX_Y_REF,
+    N_OBS,
+    OBS_NAMES,
+)
 from funnel_env.reference import TransitionReference
-from funnel_env.scenarios import Episode
+from funnel_env.scenarios import Episode, Scenario
 
 __all__ = ["FunnelArmVectorEnv", "INFO_KEYS", "check_num_envs"]
 
@@ -57,6 +71,11 @@ INFO_KEYS: tuple[str, ...] = (
 )
 """The info keys of FunnelArm-v0, in the order the single environment reports them."""
 
+MAX_ARM_STEPS = 2**20
+"""Largest ``num_envs x substeps`` of one vector env (the buffers grow with it)."""
+_BYTES_PER_ARM_STEP = 1800
+"""About the memory one arm and integrator step takes (measured with tracemalloc: 7 MiB at 4096 arms)."""
+
 _N_OBS = len(OBS_NAMES)
 _INFO_ROWS = np.array([OBS_NAMES.index(k) for k in ("t", "y", "y_ref", "error", "beta_margin")])
 
@@ -66,6 +85,29 @@ def check_num_envs(num_envs: Any, name: str = "num_envs") -> int:
     if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
         raise ValueError(f"{name} must be an integer >= 1, got {num_envs!r}")
     return int(num_envs)
+
+
+def _check_seeds(seed: Any, n: int) -> list[int | None]:
+    """The seed of each of ``n`` sub-envs: an int ``s`` gives ``s + i``; checked before any state changes."""
+    what = f"seed must be None, an integer >= 0 or a sequence of num_envs = {n} integers >= 0 (or None)"
+
+    def one(v: Any) -> int | None:
+        if v is None:
+            return None
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"{what}, got {seed!r}")
+        return int(v)
+
+    if seed is None:
+        return [None] * n
+    if isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
+        return [s + i for i, s in enumerate([one(seed)] * n)]
+    if isinstance(seed, (str, bytes)) or not isinstance(seed, Sequence | np.ndarray):
+        raise ValueError(f"{what}, got {seed!r}")
+    seeds = [one(v) for v in seed]
+    if len(seeds) != n:
+        raise ValueError(f"{what}, got {len(seeds)} seeds")
+    return seeds
 
 
 def _check_autoreset_mode(mode: Any) -> AutoresetMode:
@@ -115,64 +157,47 @@ class FunnelArmVectorEnv(VectorEnv):
     def __init__(
         self,
         num_envs: int = 1,
-        scenario: Any = "paper",
-        dt: float = 0.01,
-        horizon: float | None = None,
-        u_max: float = 5.0,
-        substeps: int | None = None,
-        normalize_action: bool = False,
-        terminate_on_violation: bool = False,
-        x0: Any = None,
-        alive_bonus: float = 1.0,
-        tracking_weight: float = 1.0,
-        effort_weight: float = 0.01,
-        ratio_clip: float = 2.0,
-        termination_penalty: float = 50.0,
+        scenario: str | Scenario = "paper",
         render_mode: str | None = None,
+        *,
+        config: EnvConfig | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         backend: str = "auto",
+        **kwargs: Any,
     ) -> None:
         n = check_num_envs(num_envs)
         if render_mode is not None:
             raise ValueError(f"render_mode must be None (FunnelArmVectorEnv does not render), got {render_mode!r}")
         mode = _check_autoreset_mode(autoreset_mode)
-        # one single environment validates every shared argument and supplies spaces, task and x0
-        proto = FunnelArmEnv(
-            scenario=scenario,
-            dt=dt,
-            horizon=horizon,
-            u_max=u_max,
-            substeps=substeps,
-            normalize_action=normalize_action,
-            terminate_on_violation=terminate_on_violation,
-            x0=x0,
-            alive_bonus=alive_bonus,
-            tracking_weight=tracking_weight,
-            effort_weight=effort_weight,
-            ratio_clip=ratio_clip,
-            termination_penalty=termination_penalty,
-        )
+        if config is None:
+            EnvConfig.check_names(kwargs, "FunnelArmVectorEnv")
+            config = EnvConfig.from_kwargs(scenario, **kwargs)
+        elif not isinstance(config, EnvConfig) or kwargs or scenario != "paper":
+            raise ValueError("pass either config=EnvConfig(...) alone or the keyword arguments, not both")
+        if n * config.substeps > MAX_ARM_STEPS:
+            raise ValueError(
+                f"num_envs x substeps must be <= {MAX_ARM_STEPS} (about "
+                f"{MAX_ARM_STEPS * _BYTES_PER_ARM_STEP / 2**30:.1f} GiB), got {n} x {config.substeps}"
+            )
+        # one single environment supplies the spaces and the task
+        proto = FunnelArmEnv(config=config)
+        self.config = config
         self.num_envs = n
         self.metadata = {**type(self).metadata, "autoreset_mode": mode}
         self.autoreset_mode = mode
         self.render_mode = None
-        self.scenario = proto.scenario
-        self.dt = proto.dt
-        self.horizon = proto.horizon
-        self.n_steps = proto.n_steps
-        self.u_max = proto.u_max
-        self.substeps = proto.substeps
-        self.normalize_action = proto.normalize_action
-        self.terminate_on_violation = proto.terminate_on_violation
+        self.scenario = config.scenario
+        self.dt = config.dt
+        self.horizon = config.horizon
+        self.n_steps = config.n_steps
+        self.u_max = config.u_max
+        self.substeps = config.substeps
+        self.normalize_action = config.normalize_action
+        self.terminate_on_violation = config.terminate_on_violation
+        self.imperfections = imp = config.imperfections
         self.task = proto.task
-        self.x0 = proto.x0
-        self.reward_weights = {
-            "alive_bonus": float(alive_bonus),
-            "tracking_weight": float(tracking_weight),
-            "effort_weight": float(effort_weight),
-            "ratio_clip": float(ratio_clip),
-            "termination_penalty": float(termination_penalty),
-        }
+        self.x0 = config.x0
+        self.reward_weights = config.reward.as_dict()
         self.single_action_space = proto.action_space
         self.single_observation_space = proto.observation_space
         self.action_space = batch_space(self.single_action_space, n)
@@ -220,24 +245,26 @@ class FunnelArmVectorEnv(VectorEnv):
         self._alloc_phasors(0)
         self._autoreset = np.zeros(n, dtype=bool)
         self._has_reset = False
+        w = config.reward
         self._c = {
             "dt": np.array(self.dt),
             "u_max": np.array(self.u_max),
             "neg_u_max": np.array(-self.u_max),
             "bound": np.array(BETA_COS_BOUND),
-            "clip": np.array(self.reward_weights["ratio_clip"]),
-            "alive": np.array(self.reward_weights["alive_bonus"]),
-            "neg_w": -np.array([self.reward_weights["tracking_weight"], self.reward_weights["effort_weight"]]),
+            "clip": np.array(w.ratio_clip),
+            "alive": np.array(w.alive_bonus),
+            "neg_w": -np.array([w.tracking_weight, w.effort_weight]),
             "inv_u_max": np.array(1.0 / self.u_max),
-            "pen": np.array(self.reward_weights["termination_penalty"]),
+            "pen": np.array(w.termination_penalty),
             "n_steps": np.array(self.n_steps),
-            "fast": np.array(  # the constants of funnel_env.fast.observe_all
-                [self.dt, self.n_steps, self.terminate_on_violation, self.u_max]
-                + [self.reward_weights[k] for k in ("alive_bonus", "tracking_weight", "effort_weight", "ratio_clip")]
-                + [self.reward_weights["termination_penalty"]],
-                dtype=float,
-            ),
         }
+        # imperfections: what is on, the delay line and the actuator's last output per sub-env
+        self._imp_obs, self._imp_act = imp.obs_noise, imp.actuator
+        self._obs_std = np.array(imp.obs_noise_std)
+        self._delay = np.zeros((imp.input_delay, n))
+        self._u_prev = np.zeros(n)
+        self._O_meas = np.zeros((N_OBS, n))  # the last measured observation of every sub-env
+        self._info_keys = INFO_KEYS + (("u_applied",) if imp.actuator else ())
 
     # -- tables over the step index k -----------------------------------------------------------------
     def _build_tables(self) -> None:
@@ -336,7 +363,7 @@ class FunnelArmVectorEnv(VectorEnv):
             if rng is None:
                 rng, self._seeds[i] = seeding.np_random(None)
                 self._rngs[i] = rng
-            ep = sc.sample(rng)
+            ep = self.imperfections.apply_to_episode(sc.sample(rng))
             r = ep.reference
             if r.t0 != self._ref_t0 or r.tf != self._ref_tf:
                 raise ValueError(
@@ -355,6 +382,9 @@ class FunnelArmVectorEnv(VectorEnv):
         self._integ.set_plants(vals[:, 7], vals[:, 8], vals[:, 9], idx)
         self._X[:, idx] = self._x0_col
         self._k[idx] = 0
+        if self._imp_act:
+            self._delay[:, idx] = 0.0
+            self._u_prev[idx] = 0.0
         if self._use_table and self._shared_dist is None:
             self._shared_dist = eps[0].disturbance
             self._dist_table = self._tabulate(self._shared_dist)
@@ -380,15 +410,7 @@ class FunnelArmVectorEnv(VectorEnv):
             ``{"reset_mask": bool array of shape (num_envs,)}`` resets only those sub-envs.
         """
         n = self.num_envs
-        if seed is None:
-            seeds: list[int | None] = [None] * n
-        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
-            super().reset(seed=int(seed))
-            seeds = [int(seed) + i for i in range(n)]
-        else:
-            seeds = list(seed)
-            if len(seeds) != n:
-                raise ValueError(f"seed must be an int, None or a sequence of num_envs = {n} seeds, got {seed!r}")
+        seeds = _check_seeds(seed, n)
         mask = np.ones(n, dtype=bool)
         if options is not None and "reset_mask" in options:
             mask = np.asarray(options["reset_mask"])
@@ -396,6 +418,8 @@ class FunnelArmVectorEnv(VectorEnv):
                 raise ValueError(f"options['reset_mask'] must be a bool array of shape ({n},) with a True entry")
         if not self._has_reset and not mask.all():
             raise ValueError("options['reset_mask']: the first reset must reset every sub-env")
+        if isinstance(seed, (int, np.integer)):
+            super().reset(seed=int(seed))
         idx = np.flatnonzero(mask)
         for i in idx.tolist():
             if seeds[i] is not None:
@@ -404,15 +428,17 @@ class FunnelArmVectorEnv(VectorEnv):
         self._has_reset = True
         self._autoreset[idx] = False
         O = self._observe()
-        obs = O.T
+        obs = self._measure(O, idx).T
         u = np.zeros(n)
         sat = np.zeros(n, dtype=bool)
-        infos = self._infos(O, np.abs(O[12]), u, sat, self._d0.copy(), mask)
+        infos = self._infos(O, np.abs(O[IDX_FUNNEL_RATIO]), u, sat, self._d0.copy(), mask, u_applied=np.zeros(n))
         return obs, infos
 
     # -- stepping -------------------------------------------------------------------------------------
     def _check_actions(self, actions: Any) -> NDArray:
         n = self.num_envs
+        if np.iscomplexobj(actions):
+            raise ValueError(f"actions must be real numbers of shape ({n}, 1), got complex values; nothing was stepped")
         try:
             a = np.asarray(actions, dtype=np.float64)
         except (TypeError, ValueError):
@@ -426,10 +452,59 @@ class FunnelArmVectorEnv(VectorEnv):
             raise ValueError(f"actions must be finite, got non-finite values at sub-envs {bad}; nothing was stepped")
         return a
 
-    def _observe(self) -> NDArray:
-        """The observations as rows, shape (17, N): row j is observation entry j of every sub-env."""
+    def _observe_compiled(self, u: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
+        """Observation rows, info rows, rewards, terminations, truncations from the compiled kernels (numba)."""
+        cfg = self.config
+        return self._observe_all(
+            self._X, self._k, self._ref_table, self._sig, self._y0, self._yf, self._dy3[0], u,
+            dt=cfg.dt, n_steps=cfg.n_steps, terminate_on_violation=cfg.terminate_on_violation, u_max=cfg.u_max,
+            reward=cfg.reward,
+        )  # fmt: skip
+
+    def _measure(self, O: NDArray, idx: NDArray | None = None) -> NDArray:
+        """What the agents see: ``O`` itself, or under measurement noise the observation of a noisy state.
+
+        The sub-envs ``idx`` (default all) draw new noise from their generators, in index order; the others
+        keep their last measured observation.
+        """
+        if not self._imp_obs:
+            return O
+        idx = np.arange(self.num_envs) if idx is None else idx
+        Xm = self._X.copy()
+        for i in idx.tolist():
+            Xm[:, i] = self._X[:, i] + self._rngs[i].standard_normal(4) * self._obs_std
+        self._O_meas[:, idx] = self._observe(Xm)[:, idx]
+        return self._O_meas.copy()
+
+    def _actuate(self, u: NDArray, live: NDArray) -> NDArray:
+        """The torques that act for the commands ``u``: delay line, actuator response, torque noise.
+
+        Only the sub-envs ``live`` (those that step, not those that autoreset) advance their actuator
+        state and draw torque noise.
+        """
+        imp = self.imperfections
+        out = u.copy()
+        if imp.input_delay:
+            D = self._delay
+            out[live] = D[0, live]
+            D[:-1, live] = D[1:, live]
+            D[-1, live] = u[live]
+        if imp.actuator_gain != 1.0:
+            prev = self._u_prev
+            out[live] = prev[live] + imp.actuator_gain * (out[live] - prev[live])
+            prev[live] = out[live]
+        if imp.torque_noise_std > 0.0:
+            for i in np.flatnonzero(live).tolist():
+                out[i] = out[i] + imp.torque_noise_std * float(self._rngs[i].standard_normal())
+        return out
+
+    def _observe(self, X: NDArray | None = None) -> NDArray:
+        """The observations as rows, shape (17, N): row j is observation entry j of every sub-env.
+
+        Of the states ``X`` (shape (4, N)), by default the sub-envs' own.
+        """
         c = self._c
-        X = self._X
+        X = self._X if X is None else X
         O = np.empty((_N_OBS, self.num_envs))
         mul, add = np.multiply, np.add
         mul(self._k, c["dt"], O[0])
@@ -445,10 +520,10 @@ class FunnelArmVectorEnv(VectorEnv):
         np.subtract(y, yr, e)
         np.subtract(yd, yrd, ed)
         w = R[3]
-        np.divide(e, w, O[12])
-        O[13] = w
-        np.cos(X[1], O[14])
-        np.subtract(O[14], c["bound"], O[14])
+        np.divide(e, w, O[IDX_FUNNEL_RATIO])
+        O[IDX_FUNNEL_WIDTH] = w
+        np.cos(X[1], O[IDX_BETA_MARGIN])
+        np.subtract(O[IDX_BETA_MARGIN], c["bound"], O[IDX_BETA_MARGIN])
         O[15:17] = self._ref2
         return O
 
@@ -461,13 +536,14 @@ class FunnelArmVectorEnv(VectorEnv):
         dist: NDArray,
         mask: NDArray | None = None,
         rows: NDArray | None = None,
+        u_applied: NDArray | None = None,
     ) -> dict[str, Any]:
         n = self.num_envs
         if rows is None:
             rows = np.take(O, _INFO_ROWS, axis=0)  # copies, so that the infos do not alias the observations
         t, y, y_ref, error, margin = rows[:5]
         m = list(np.ones((len(INFO_KEYS), n), dtype=bool) if mask is None else np.tile(mask, (len(INFO_KEYS), 1)))
-        return {  # the order of INFO_KEYS, each with its own mask array
+        infos = {  # the order of INFO_KEYS, each with its own mask array
             "t": t,
             "_t": m[0],
             "y": y,
@@ -489,6 +565,9 @@ class FunnelArmVectorEnv(VectorEnv):
             "disturbance": dist,
             "_disturbance": m[9],
         }
+        if self._imp_act:
+            infos["u_applied"], infos["_u_applied"] = u_applied, m[7].copy()
+        return infos
 
     def step(self, actions: Any) -> tuple[NDArray, NDArray, NDArray, NDArray, dict[str, Any]]:
         """Step every sub-env by ``dt`` (sub-envs that ended on the previous step are reset instead).
@@ -510,8 +589,11 @@ class FunnelArmVectorEnv(VectorEnv):
         D = self._disturbance_now()
         dist = D[0]
         auto = None
+        ua = u
+        if self._imp_act:
+            ua = self._actuate(u, ~self._autoreset)
         with np.errstate(all="ignore"):  # sub-envs that ended may hold non-finite states
-            X = self._integ.step(self._X, u, D, self._h, self.substeps, self._X_next)
+            X = self._integ.step(self._X, ua, D, self._h, self.substeps, self._X_next)
             self._X, self._X_next = X, self._X
             self._k += 1
             self._rotate_phasors()
@@ -519,16 +601,14 @@ class FunnelArmVectorEnv(VectorEnv):
                 auto = np.flatnonzero(self._autoreset)
                 self._reset_envs(auto)
             if self._observe_all is not None:
-                O, info_rows, rew, term, trunc = self._observe_all(
-                    self._X, self._k, self._ref_table, self._sig, self._y0, self._yf, self._dy3[0], u, c["fast"]
-                )
+                O, info_rows, rew, term, trunc = self._observe_compiled(u)
                 ratio = info_rows[5]
             else:
                 O = self._observe()
                 info_rows = None
-                ratio = np.abs(O[12])
+                ratio = np.abs(O[IDX_FUNNEL_RATIO])
                 fin = np.isfinite(self._X.sum(axis=0))
-                term = np.less_equal(fin, O[14] <= 0.0)  # not finite, or beta outside B
+                term = np.less_equal(fin, O[IDX_BETA_MARGIN] <= 0.0)  # not finite, or beta outside B
                 if self.terminate_on_violation:
                     term |= ratio >= 1.0
                 trunc = np.greater(self._k >= c["n_steps"], term)
@@ -548,8 +628,10 @@ class FunnelArmVectorEnv(VectorEnv):
             u[auto] = 0.0
             sat[auto] = False
             dist[auto] = self._d0[auto]
-        obs = O.T
-        infos = self._infos(O, ratio, u, sat, dist, rows=info_rows)
+            if ua is not u:
+                ua[auto] = 0.0
+        obs = self._measure(O).T
+        infos = self._infos(O, ratio, u, sat, dist, rows=info_rows, u_applied=ua)
         done = term | trunc
         if self.autoreset_mode is AutoresetMode.NEXT_STEP:
             self._autoreset = done
@@ -565,23 +647,25 @@ class FunnelArmVectorEnv(VectorEnv):
         for i in idx.tolist():
             final_obs[i] = obs[i].copy()
         final_info: dict[str, Any] = {}
-        for key in INFO_KEYS:
+        for key in self._info_keys:
             v = infos[key]
             arr = np.zeros_like(v)
             arr[idx] = v[idx]
             final_info[key], final_info["_" + key] = arr, done.copy()
         self._reset_envs(idx)
         O = self._observe()
-        new_obs = O.T
+        new_obs = self._measure(O, idx).T
         obs[idx] = new_obs[idx]
         zero = np.zeros(len(idx))
-        for key, v in zip(INFO_KEYS, (O[0], O[5], O[7], O[10]), strict=False):
+        for key, v in zip(INFO_KEYS, (O[IDX_T], O[IDX_Y], O[IDX_Y_REF], O[IDX_ERROR]), strict=False):
             infos[key][idx] = v[idx]
-        ratio = np.abs(O[12][idx])
+        ratio = np.abs(O[IDX_FUNNEL_RATIO][idx])
         infos["funnel_ratio"][idx] = ratio
         infos["violation"][idx] = ratio >= 1.0
-        infos["beta_margin"][idx] = O[14][idx]
+        infos["beta_margin"][idx] = O[IDX_BETA_MARGIN][idx]
         infos["u"][idx] = zero
+        if "u_applied" in infos:
+            infos["u_applied"][idx] = zero
         infos["saturated"][idx] = False
         infos["disturbance"][idx] = self._d0[idx]
         infos["final_obs"], infos["_final_obs"] = final_obs, done.copy()
@@ -589,6 +673,24 @@ class FunnelArmVectorEnv(VectorEnv):
         return obs, infos
 
     # -- accessors ------------------------------------------------------------------------------------
+    def step_parts(self, actions: Any) -> dict[str, Any]:
+        """The parts of one :meth:`step` as callables without arguments, for profiling (nothing is advanced).
+
+        ``"integrator"`` advances the current states by ``dt`` with the torques of ``actions`` into a
+        scratch buffer; with the numba backend ``"observation and reward"`` computes the observations,
+        rewards and episode ends of the current states. Call :meth:`reset` first.
+        """
+        if not self._has_reset:
+            raise RuntimeError("call reset() before step_parts()")
+        a = self._check_actions(actions)
+        u = np.clip(a * self.u_max if self.normalize_action else a, -self.u_max, self.u_max)
+        D = self._disturbance_now()
+        X, scratch = self._X, np.empty_like(self._X)
+        parts: dict[str, Any] = {"integrator": lambda: self._integ.step(X, u, D, self._h, self.substeps, scratch)}
+        if self._observe_all is not None:
+            parts["observation and reward"] = lambda: self._observe_compiled(u)
+        return parts
+
     @property
     def states(self) -> NDArray[np.float64]:
         """The plant states (alpha, beta, alpha_dot, beta_dot) of every sub-env, shape (N, 4), as a copy."""

@@ -13,6 +13,7 @@ from scipy.integrate import solve_ivp
 
 import funnel_env  # noqa: F401  (registers FunnelArm-v0)
 from funnel_env import env as env_module
+from funnel_env.config import EnvConfig
 from funnel_env.dynamics import output, state_derivative
 from funnel_env.env import OBS_NAMES, FunnelArmEnv
 from funnel_env.funnels import PAPER_FUNNELS
@@ -303,7 +304,8 @@ def test_module_docstring_documents_the_spaces():
     assert f"Box(-inf, inf, ({len(OBS_NAMES)},), float64)" in obs_section
     env = FunnelArmEnv()
     assert env.observation_space.shape == (len(OBS_NAMES),) and env.observation_space.dtype == np.float64
-    defaults = {k: v.default for k, v in inspect.signature(FunnelArmEnv).parameters.items()}
+    defaults = {k: v.default for k, v in inspect.signature(EnvConfig.from_kwargs).parameters.items()}
+    defaults["render_mode"] = inspect.signature(FunnelArmEnv).parameters["render_mode"].default
     action_section = doc.split("## Action space")[1].split("## Observation space")[0]
     assert "Box(-u_max, u_max, (1,), float64)" in action_section
     assert f"default ``u_max = {defaults['u_max']:g}``" in action_section
@@ -312,7 +314,7 @@ def test_module_docstring_documents_the_spaces():
     weights = ("alive_bonus", "tracking_weight", "effort_weight", "ratio_clip", "termination_penalty")
     assert "Defaults: " + ", ".join(f"{defaults[w]:g}" for w in weights) + "." in reward_section
     info_section = doc.split("## Info")[1]
-    assert set(re.findall(r"``(\w+)``", info_section)) == INFO_KEYS
+    assert set(re.findall(r"``(\w+)``", info_section)) == set(INFO_KEYS) | {"u_applied"}
     args_section = doc.split("## Arguments")[1].split("## Info")[0]
     for name, value in defaults.items():
         if name not in weights:
