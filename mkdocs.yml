@@ -1,0 +1,86 @@
+site_name: funnel-arm
+site_description: >-
+  A Gymnasium benchmark for output tracking of a non-minimum phase robot arm, with the funnel
+  controllers of Berger & Lanza (IFAC 2021) and RL agents
+repo_name: funnel-arm
+docs_dir: docs
+exclude_docs: |
+  hooks/
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+    - toc.follow
+
+hooks:
+  # Every nav entry "api/<module>.md" without a file of its own becomes a page "::: <module>".
+  - docs/hooks/api_pages.py
+
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            extensions:
+              - docs/hooks/rst_docstrings.py:RstDocstrings
+            docstring_style: numpy
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: true
+            heading_level: 1
+            members_order: source
+            show_signature_annotations: true
+            separate_signature: true
+            filters: ["!^_"]
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - md_in_html
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.details
+  - pymdownx.highlight
+  - pymdownx.superfences
+
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+
+nav:
+  - Home: index.md
+  - The environment: environment.md
+  - The model and its derivation: model.md
+  - Controllers and the paper's case study: controllers.md
+  - Vector env and stable-baselines3: vector.md
+  - RL agents and results: rl.md
+  - Speed: speed.md
+  - API reference:
+      - Overview: api/index.md
+      - funnel_env.env: api/funnel_env.env.md
+      - funnel_env.vector: api/funnel_env.vector.md
+      - funnel_env.scenarios: api/funnel_env.scenarios.md
+      - funnel_env.params: api/funnel_env.params.md
+      - funnel_env.reference: api/funnel_env.reference.md
+      - funnel_env.funnels: api/funnel_env.funnels.md
+      - funnel_env.disturbances: api/funnel_env.disturbances.md
+      - funnel_env.metrics: api/funnel_env.metrics.md
+      - funnel_env.dynamics: api/funnel_env.dynamics.md
+      - baselines: api/baselines.md
+      - baselines.base: api/baselines.base.md
+      - baselines.funnel: api/baselines.funnel.md
+      - baselines.policies: api/baselines.policies.md
+      - baselines.reproduce: api/baselines.reproduce.md
+      - train.evaluate: api/train.evaluate.md
+      - train.compare: api/train.compare.md
+      - train.train: api/train.train.md
+      - train.config: api/train.config.md
+      - train.sb3_vec: api/train.sb3_vec.md
