@@ -2,8 +2,8 @@
 
 Everything here is a function of explicit arrays (batched over any leading shape) and shared by the
 sampled policies (:mod:`baselines.policies`) and the continuous-time reproduction
-(:mod:`baselines.reproduce`). The corrections of DESIGN.md Sec. 4 are applied: ``e0^[1]`` uses
-``ybar_ref'`` (the paper prints ``y_ref'``), ``kappa0 = 1`` (``k0^[1]`` is the derivative of ``k0``),
+(:mod:`baselines.reproduce`). The corrections to the paper's printed text (see the docs, Model) are applied:
+``e0^[1]`` uses ``ybar_ref'`` (the paper prints ``y_ref'``), ``kappa0 = 1`` (``k0^[1]`` is the derivative of ``k0``),
 the observer gain is ``L = (l1, l2, l3)`` with ``y_new^[1] = zeta2``, ``y_new^[2] = zeta3``, and the sign is
 ``u = +k2 e2`` (the new output's high-frequency gain ``lam2 p2 Gamma`` is negative on B).
 

@@ -1,4 +1,4 @@
-"""Episode metrics that every comparison reports (DESIGN.md Sec. 5).
+"""Episode metrics that every comparison reports (see the docs, RL agents and results).
 
 They are computed from what the environment reports at each control step (its ``info``): the time,
 the tracking error ``y - y_ref``, the funnel ratio ``phi0 |y - y_ref|``, the margin ``cos beta - 2/3``

@@ -286,7 +286,7 @@ def test_lqr_is_stabilising_and_tracks_the_paper_scenario():
 
 
 def test_new_output_high_frequency_gain_is_negative_so_u_has_positive_sign():
-    """d/dt y_new^[2] depends on u through lam2 p2 Gamma(x) < 0 on B: hence u = +k2 e2 (DESIGN Sec. 4)."""
+    """d/dt y_new^[2] depends on u through lam2 p2 Gamma(x) < 0 on B: hence u = +k2 e2 (see the docs, Model)."""
     from funnel_env.dynamics import hf_gain, state_derivative
 
     rng = np.random.default_rng(3)

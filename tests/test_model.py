@@ -41,7 +41,7 @@ def params(draw, s_min: float = 0.0):
 # ------------------------------------------------------------------------------------------------ sympy derivation
 @pytest.fixture(scope="module")
 def lagrangian():
-    """M(q), f(q, q_dot) and T + V from the Lagrangian of two uniform rods in a horizontal plane (DESIGN Sec. 1)."""
+    """M(q), f(q, q_dot) and T + V from the Lagrangian of two uniform rods in a horizontal plane (docs: Model)."""
     a, b, ad, bd, add, bdd = sp.symbols("alpha beta alpha_dot beta_dot alpha_ddot beta_ddot", real=True)
     l_, m, c, d = sp.symbols("l m c d", positive=True)
     q, qd, qdd = [a, b], [ad, bd], [add, bdd]
@@ -180,7 +180,7 @@ def test_gamma_negative_exactly_on_B():
     cb = np.cos(beta)
     np.testing.assert_allclose(
         gamma, 3 * (2 - 3 * cb) / (16 - 9 * cb**2), rtol=1e-12, atol=1e-15
-    )  # DESIGN Sec. 1, k = 1
+    )  # eq. (5), see the docs, Model; k = 1
 
 
 @settings(max_examples=30, deadline=None)

@@ -1,4 +1,4 @@
-"""The scenarios of DESIGN Sec. 5: what they publish and what they draw per episode."""
+"""The scenarios (see the docs, The environment): what they publish and what they draw per episode."""
 
 from __future__ import annotations
 
