@@ -66,6 +66,8 @@ nav:
   - API reference:
       - Overview: api/index.md
       - funnel_env.env: api/funnel_env.env.md
+      - funnel_env.config: api/funnel_env.config.md
+      - funnel_env.imperfections: api/funnel_env.imperfections.md
       - funnel_env.vector: api/funnel_env.vector.md
       - funnel_env.scenarios: api/funnel_env.scenarios.md
       - funnel_env.params: api/funnel_env.params.md
@@ -73,7 +75,9 @@ nav:
       - funnel_env.funnels: api/funnel_env.funnels.md
       - funnel_env.disturbances: api/funnel_env.disturbances.md
       - funnel_env.metrics: api/funnel_env.metrics.md
+      - funnel_env.kernels: api/funnel_env.kernels.md
       - funnel_env.dynamics: api/funnel_env.dynamics.md
+      - funnel_env.backends: api/funnel_env.backends.md
       - baselines: api/baselines.md
       - baselines.base: api/baselines.base.md
       - baselines.funnel: api/baselines.funnel.md

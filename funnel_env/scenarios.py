@@ -1,4 +1,4 @@
-"""The benchmark's scenarios (DESIGN.md Sec. 5): fixed, seeded, documented configurations.
+"""The benchmark's scenarios: fixed, seeded, documented configurations.
 
 A :class:`Scenario` is what a controller may know (the published nominal model, the reference's
 timing, the funnels, the horizon); :meth:`Scenario.sample` draws what an episode really is (the plant's
