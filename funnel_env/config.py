@@ -19,7 +19,16 @@ from funnel_env.imperfections import Imperfections, as_imperfections
 from funnel_env.kernels import BETA_COS_BOUND
 from funnel_env.scenarios import Scenario, get_scenario
 
-__all__ = ["EnvConfig", "RewardWeights", "MAX_SUBSTEP", "default_substeps", "as_float", "as_bool"]
+__all__ = [
+    "EnvConfig",
+    "RewardWeights",
+    "MAX_SUBSTEP",
+    "default_substeps",
+    "as_float",
+    "as_bool",
+    "resolve",
+    "ENV_ATTRIBUTES",
+]
 
 MAX_SUBSTEP = 0.01
 """Largest integrator step (s) of the default integration."""
@@ -262,3 +271,42 @@ class EnvConfig:
     def replace(self, **changes: Any) -> EnvConfig:
         """A copy with some fields changed (validated again)."""
         return replace(self, **changes)
+
+
+ENV_ATTRIBUTES: tuple[str, ...] = (
+    "scenario",
+    "dt",
+    "horizon",
+    "n_steps",
+    "u_max",
+    "substeps",
+    "normalize_action",
+    "terminate_on_violation",
+    "imperfections",
+    "x0",
+)
+"""The configuration entries that the environments expose as attributes of the same name."""
+
+
+def resolve(
+    config: EnvConfig | None, scenario: Any, kwargs: Mapping[str, Any], where: str, env: Any = None
+) -> EnvConfig:
+    """The configuration of an environment built with ``config=...`` or with keyword arguments (not both).
+
+    With ``env``, also sets its attributes :data:`ENV_ATTRIBUTES` and ``config``.
+
+    Raises
+    ------
+    ValueError
+        If a keyword is unknown or invalid, or both ``config`` and keywords are given.
+    """
+    if config is None:
+        EnvConfig.check_names(kwargs, where)
+        config = EnvConfig.from_kwargs(scenario, **kwargs)
+    elif not isinstance(config, EnvConfig) or kwargs or scenario != "paper":
+        raise ValueError(f"{where}: pass either config=EnvConfig(...) alone or the keyword arguments, not both")
+    if env is not None:
+        env.config = config
+        for name in ENV_ATTRIBUTES:
+            setattr(env, name, getattr(config, name))
+    return config

@@ -95,7 +95,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from funnel_env.config import MAX_SUBSTEP, EnvConfig, default_substeps
+from funnel_env.config import MAX_SUBSTEP, EnvConfig, default_substeps, resolve
 from funnel_env.disturbances import SumOfSines
 from funnel_env.dynamics import dopri5_step, stage_time_grid
 from funnel_env.funnels import Funnel
@@ -187,23 +187,10 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         config: EnvConfig | None = None,
         **kwargs: Any,
     ) -> None:
-        if config is None:
-            EnvConfig.check_names(kwargs)
-            config = EnvConfig.from_kwargs(scenario, **kwargs)
-        elif not isinstance(config, EnvConfig) or kwargs or scenario != "paper":
-            raise ValueError("pass either config=EnvConfig(...) alone or the keyword arguments, not both")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        self.config = config
-        sc = self.scenario = config.scenario
-        self.dt = config.dt
-        self.horizon = config.horizon
-        self.n_steps = config.n_steps
-        self.u_max = config.u_max
-        self.substeps = config.substeps
-        self.normalize_action = config.normalize_action
-        self.terminate_on_violation = config.terminate_on_violation
-        self.imperfections = imp = config.imperfections
+        config = resolve(config, scenario, kwargs, "FunnelArm-v0", env=self)
+        sc, imp = self.scenario, self.imperfections
         self.render_mode = render_mode
         # play back in real time: one frame per control step
         self.metadata = {**type(self).metadata, "render_fps": max(1, round(1.0 / self.dt))}
@@ -211,7 +198,6 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         self._w = (w.alive_bonus, w.tracking_weight, w.effort_weight, w.ratio_clip, w.termination_penalty)
         self.task = TaskSpec(sc, self.dt, self.horizon, self.u_max, self.normalize_action)
 
-        self.x0 = config.x0
         a_hi = config.action_bound
         self.action_space = spaces.Box(-a_hi, a_hi, shape=(1,), dtype=np.float64)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(len(OBS_NAMES),), dtype=np.float64)

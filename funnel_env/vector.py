@@ -34,7 +34,7 @@ from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
 from funnel_env.backends import batch_integrator
-from funnel_env.config import EnvConfig
+from funnel_env.config import EnvConfig, resolve
 from funnel_env.disturbances import SumOfSines
 from funnel_env.dynamics import stage_time_grid
 from funnel_env.env import FunnelArmEnv
@@ -169,11 +169,7 @@ class FunnelArmVectorEnv(VectorEnv):
         if render_mode is not None:
             raise ValueError(f"render_mode must be None (FunnelArmVectorEnv does not render), got {render_mode!r}")
         mode = _check_autoreset_mode(autoreset_mode)
-        if config is None:
-            EnvConfig.check_names(kwargs, "FunnelArmVectorEnv")
-            config = EnvConfig.from_kwargs(scenario, **kwargs)
-        elif not isinstance(config, EnvConfig) or kwargs or scenario != "paper":
-            raise ValueError("pass either config=EnvConfig(...) alone or the keyword arguments, not both")
+        config = resolve(config, scenario, kwargs, "FunnelArmVectorEnv")
         if n * config.substeps > MAX_ARM_STEPS:
             raise ValueError(
                 f"num_envs x substeps must be <= {MAX_ARM_STEPS} (about "
@@ -181,22 +177,13 @@ class FunnelArmVectorEnv(VectorEnv):
             )
         # one single environment supplies the spaces and the task
         proto = FunnelArmEnv(config=config)
-        self.config = config
+        resolve(config, "paper", {}, "FunnelArmVectorEnv", env=self)
+        imp = self.imperfections
         self.num_envs = n
         self.metadata = {**type(self).metadata, "autoreset_mode": mode}
         self.autoreset_mode = mode
         self.render_mode = None
-        self.scenario = config.scenario
-        self.dt = config.dt
-        self.horizon = config.horizon
-        self.n_steps = config.n_steps
-        self.u_max = config.u_max
-        self.substeps = config.substeps
-        self.normalize_action = config.normalize_action
-        self.terminate_on_violation = config.terminate_on_violation
-        self.imperfections = imp = config.imperfections
         self.task = proto.task
-        self.x0 = config.x0
         self.reward_weights = config.reward.as_dict()
         self.single_action_space = proto.action_space
         self.single_observation_space = proto.observation_space
