@@ -49,7 +49,7 @@ from baselines.funnel import (
 from funnel_env.disturbances import SumOfSines
 from funnel_env.dynamics import BETA_COS_BOUND, DP5_B, accelerations, output
 from funnel_env.funnels import Funnel
-from funnel_env.kernels import arm_accelerations
+from funnel_env.kernels import inlined
 from funnel_env.normal_form import linearization
 from funnel_env.params import ArmParams
 from funnel_env.reference import TransitionReference
@@ -181,6 +181,7 @@ class ClosedLoop:
         newref = self.newref.scalar
         hg = self.controller == "hg"
         cos, exp = math.cos, math.exp
+        arm_accelerations = inlined("arm_accelerations")  # eq. (5), its call of the forces written out
 
         def law(t: float, s: NDArray) -> tuple[float, float, float, float, float, float]:
             if hg:

@@ -49,6 +49,7 @@ __all__ = [
 _mass_matrix_entries = kernels.array_twin(kernels.mass_matrix_entries)
 _generalized_forces = kernels.array_twin(kernels.generalized_forces)
 _arm_accelerations = kernels.array_twin(kernels.arm_accelerations)
+_substep = kernels.inlined("dopri5_substep")  # the kernel with its calls written out: bit for bit, faster
 
 
 def _split(x: ArrayLike) -> tuple[NDArray, NDArray, NDArray, NDArray]:
@@ -200,7 +201,7 @@ def dopri5_step(
         q4 = u + disturbance(t0 + c4 * h)
         q5 = u + disturbance(t0 + c5 * h)
         q6 = u + disturbance(t0 + 1.0 * h)
-        a, b, ad, bd = dopri5_substep(k, c, dd, a, b, ad, bd, q1, q2, q3, q4, q5, q6, h)
+        a, b, ad, bd = _substep(k, c, dd, a, b, ad, bd, q1, q2, q3, q4, q5, q6, h)
     return a, b, ad, bd
 
 

@@ -19,7 +19,11 @@ This module imports nothing but :mod:`math` (and numpy in :func:`array_twin`).
 
 from __future__ import annotations
 
+import ast
+import functools
+import inspect
 import math
+import textwrap
 import types
 from collections.abc import Callable
 from math import cos, sin
@@ -42,6 +46,7 @@ __all__ = [
     "step_outcome",
     "array_twin",
     "rebind",
+    "inlined",
     "CALLS",
 ]
 
@@ -166,26 +171,25 @@ def dopri5_substep(
     ``(alpha, beta, alpha_dot, beta_dot)`` and ``q1 .. q6`` the total torques u + d(t) at the six stage
     times ``t + c_j h`` (:data:`DP5_C`). Returns the fifth-order solution at ``t + h``.
     """
-    acc = arm_accelerations
-    e1, f1 = acc(k, c, d, b, ad, bd, q1)
+    e1, f1 = arm_accelerations(k, c, d, b, ad, bd, q1)
     b2, ad2, bd2 = b + h * (_A21 * bd), ad + h * (_A21 * e1), bd + h * (_A21 * f1)
-    e2, f2 = acc(k, c, d, b2, ad2, bd2, q2)
+    e2, f2 = arm_accelerations(k, c, d, b2, ad2, bd2, q2)
     b3 = b + h * (_A31 * bd + _A32 * bd2)
     ad3 = ad + h * (_A31 * e1 + _A32 * e2)
     bd3 = bd + h * (_A31 * f1 + _A32 * f2)
-    e3, f3 = acc(k, c, d, b3, ad3, bd3, q3)
+    e3, f3 = arm_accelerations(k, c, d, b3, ad3, bd3, q3)
     b4 = b + h * (_A41 * bd + _A42 * bd2 + _A43 * bd3)
     ad4 = ad + h * (_A41 * e1 + _A42 * e2 + _A43 * e3)
     bd4 = bd + h * (_A41 * f1 + _A42 * f2 + _A43 * f3)
-    e4, f4 = acc(k, c, d, b4, ad4, bd4, q4)
+    e4, f4 = arm_accelerations(k, c, d, b4, ad4, bd4, q4)
     b5 = b + h * (_A51 * bd + _A52 * bd2 + _A53 * bd3 + _A54 * bd4)
     ad5 = ad + h * (_A51 * e1 + _A52 * e2 + _A53 * e3 + _A54 * e4)
     bd5 = bd + h * (_A51 * f1 + _A52 * f2 + _A53 * f3 + _A54 * f4)
-    e5, f5 = acc(k, c, d, b5, ad5, bd5, q5)
+    e5, f5 = arm_accelerations(k, c, d, b5, ad5, bd5, q5)
     b6 = b + h * (_A61 * bd + _A62 * bd2 + _A63 * bd3 + _A64 * bd4 + _A65 * bd5)
     ad6 = ad + h * (_A61 * e1 + _A62 * e2 + _A63 * e3 + _A64 * e4 + _A65 * e5)
     bd6 = bd + h * (_A61 * f1 + _A62 * f2 + _A63 * f3 + _A64 * f4 + _A65 * f5)
-    e6, f6 = acc(k, c, d, b6, ad6, bd6, q6)
+    e6, f6 = arm_accelerations(k, c, d, b6, ad6, bd6, q6)
     # the fifth-order solution (b_2 = 0: the second stage has no weight)
     return (
         a + h * (_B1 * ad + _B3 * ad3 + _B4 * ad4 + _B5 * ad5 + _B6 * ad6),
@@ -287,6 +291,66 @@ def array_twin(fn: Callable[..., Any]) -> Callable[..., Any]:
 
     callees = {name: array_twin(globals()[name]) for name in CALLS[fn.__name__]}
     return rebind(fn, sin=np.sin, cos=np.cos, **callees)
+
+
+def _strip_docstring(body: list[ast.stmt]) -> list[ast.stmt]:
+    return [st for st in body if not (isinstance(st, ast.Expr) and isinstance(st.value, ast.Constant))]
+
+
+def _inlined_def(name: str) -> ast.FunctionDef:
+    """The definition of kernel ``name`` with every call of another kernel replaced by that kernel's body."""
+    fdef = ast.parse(textwrap.dedent(inspect.getsource(globals()[name]))).body[0]
+    assert isinstance(fdef, ast.FunctionDef)  # noqa: S101
+    out: list[ast.stmt] = []
+    for n, st in enumerate(_strip_docstring(fdef.body)):
+        call = st.value if isinstance(st, ast.Assign) else None
+        if isinstance(call, ast.Call) and isinstance(call.func, ast.Name) and call.func.id in CALLS[name]:
+            stmts, value = _instantiate(_inlined_def(call.func.id), call.args, f"_{n}")
+            out.extend(stmts)
+            out.append(ast.Assign(targets=st.targets, value=value))
+        else:
+            out.append(st)
+    fdef.body = out
+    fdef.decorator_list = []
+    return fdef
+
+
+def _instantiate(fdef: ast.FunctionDef, args: list[ast.expr], suffix: str) -> tuple[list[ast.stmt], ast.expr]:
+    """The body of the straight-line function ``fdef`` bound to the names ``args``, and its result."""
+    params = [a.arg for a in fdef.args.args]
+    if len(params) != len(args) or not all(isinstance(a, ast.Name) for a in args):
+        raise ValueError(f"inlined: {fdef.name} must be called with {len(params)} plain names")
+    *assigns, ret = _strip_docstring(fdef.body)
+    if not isinstance(ret, ast.Return) or not all(isinstance(st, ast.Assign) for st in assigns):
+        raise ValueError(f"inlined: {fdef.name} must be assignments and one return")
+    local = {t.id for st in assigns for t in ast.walk(st) if isinstance(t, ast.Name) and isinstance(t.ctx, ast.Store)}
+    rename = {p: a.id for p, a in zip(params, args, strict=True)}  # type: ignore[attr-defined]
+    rename.update({v: v + suffix for v in local})
+
+    class _Rename(ast.NodeTransformer):
+        def visit_Name(self, node: ast.Name) -> ast.Name:
+            return ast.copy_location(ast.Name(id=rename.get(node.id, node.id), ctx=node.ctx), node)
+
+    return [_Rename().visit(st) for st in assigns], _Rename().visit(ret.value)
+
+
+@functools.cache
+def inlined(name: str) -> Callable[..., Any]:
+    """The kernel ``name`` with the kernels it calls written into its body: the same code, fewer calls.
+
+    Generated from the source of the kernels (:data:`CALLS`): each statement ``a, b = callee(x, y)``
+    becomes the callee's statements with its parameters renamed to the arguments and its locals given a
+    unique suffix, then ``a, b = <its return expression>``. The floating-point operations and their
+    order are unchanged, so the result equals the kernel bit for bit (tested); pure-Python callers
+    (``FunnelArm-v0``'s integrator) save the cost of the calls.
+    """
+    tree = ast.Module(body=[_inlined_def(name)], type_ignores=[])
+    ast.fix_missing_locations(tree)
+    namespace: dict[str, Any] = dict(globals())
+    exec(compile(tree, filename=f"<kernels.inlined({name!r})>", mode="exec"), namespace)  # noqa: S102
+    new = namespace[name]
+    new.__doc__ = globals()[name].__doc__
+    return new
 
 
 assert math.isclose(sum(DP5_B), 1.0) and _B2 == 0.0  # noqa: S101 - the fifth-order weights skip stage 2

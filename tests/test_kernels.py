@@ -103,3 +103,23 @@ def test_numpy_backend_stage_derivative_equals_the_kernel():
         ref = arm_accelerations(k[e], c[e], d[e], x[1, e], x[2, e], x[3, e], q[e])
         np.testing.assert_allclose(integ.K[1, 2:4, e], ref, rtol=1e-12, atol=1e-12)
         np.testing.assert_array_equal(integ.K[1, 0:2, e], x[2:4, e])
+
+
+@pytest.mark.parametrize("name", ["dopri5_substep", "arm_accelerations"])
+def test_inlined_kernel_equals_the_kernel_bit_for_bit(name):
+    fast = kernels.inlined(name)
+    fn = getattr(kernels, name)
+    rng = np.random.default_rng(7)
+    n_args = fn.__code__.co_argcount
+    for _ in range(500):
+        args = [float(v) for v in rng.uniform(-2.0, 2.0, n_args)]
+        args[0] = abs(args[0]) + 0.3  # k > 0
+        assert fast(*args) == fn(*args)
+    assert fast.__code__.co_names.count("arm_accelerations") == 0
+    assert "generalized_forces" not in fast.__code__.co_names
+
+
+def test_the_single_env_integrates_with_the_inlined_step():
+    from funnel_env import dynamics
+
+    assert dynamics._substep is kernels.inlined("dopri5_substep")
