@@ -1,0 +1,537 @@
+"""The nominal closed loop of controller (23) as a batched look-ahead kernel (numba, numpy fallback).
+
+The predictive safety filter (:class:`baselines.safety.PredictiveFilter`) asks, for every sub-environment:
+*if the torque* ``u`` *is held over the next control step, and controller (23) acts from then on, do all
+funnels and B hold on the nominal model until the end of the window?* This module answers it.
+
+What the prediction knows
+-------------------------
+Only what the task publishes (:class:`~funnel_env.env.TaskSpec`) and the observation:
+
+* the **nominal** plant ``task.params`` (never the episode's plant: in ``mismatch`` the true m, c, d differ),
+* the reference timing and the funnels of the scenario, the control period ``dt``, the horizon and ``u_max``,
+* from the observation: the state (alpha, beta, alpha_dot, beta_dot), the time ``t`` and the episode's
+  reference ends ``ref_y0``, ``ref_yf``.
+
+The disturbance d(t) of the episode is **not** known. The look-ahead takes it as zero, or, with
+``disturbance_bound = D > 0``, runs the window three times, with the constant disturbances 0, +D and -D,
+and requires all three to pass (a heuristic stress test, not a bound over all signals |d| <= D).
+
+The loop is that of the environment: eq. (5) integrated with ``substeps`` fixed Dormand-Prince steps per
+control period (:func:`funnel_env.dynamics.dopri5_substep`, the env's own step), the torque of (23)
+sampled at ``t_k = k dt`` and held (zero-order hold), clipped to ``[-u_max, u_max]``. Controller (23) is
+evaluated as :class:`baselines.policies.FunnelLinPolicy` does (``funnel_law_scalar``, the same law), with
+the time-dependent parts (funnels, the new reference (18)-(19) of the unit transition, the reference
+polynomial) tabulated once on the grid ``k dt``: so a kernel belongs to one ``dt``.
+
+The check at every sample ``t_j`` of the window (the state the torque leads to, and each state (23) reaches
+from it) is::
+
+    phi_i(t_j) |e_i(t_j)| < margin  for i = 0, 1, 2   ((23)'s internal errors, e0 = Psi - ybar_ref)
+    phi0(t_j) |y - y_ref|  < margin                    (the benchmark's output funnel)
+    cos(beta) - 2/3        > beta_min                   (beta in B, with a cushion)
+
+Between samples nothing is checked (at the default dt = 0.01 one integrator step lies between them).
+
+Backends: ``"numba"`` compiles the plain-float functions below (one row per sub-environment, each row
+stops at its first violation); ``"numpy"`` runs the same check as arrays over the rows (numpy
+:class:`~funnel_env.dynamics.BatchIntegrator` and :func:`~baselines.funnel.funnel_law`), for when numba
+is absent; ``"auto"`` takes numba when it imports. The numba kernels are compiled on the first use in a
+process (about 2 s; they are closures over the compiled single-arm step and are not cached on disk).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from baselines.funnel import GAIN_CAP, ScaledNewReference, funnel_law, funnel_law_scalar
+from funnel_env.dynamics import BETA_COS_BOUND, BatchIntegrator, dopri5_substep
+from funnel_env.env import TaskSpec, default_substeps
+from funnel_env.normal_form import linearization
+from funnel_env.reference import TransitionReference
+
+__all__ = [
+    "REASONS",
+    "LOOKAHEAD_BACKENDS",
+    "NominalLoop",
+    "lin_law",
+    "violation_code",
+    "lookahead_row",
+    "resolve_backend",
+]
+
+REASONS: tuple[str, ...] = ("accepted", "e0_funnel", "e1_funnel", "e2_funnel", "output_funnel", "beta")
+"""What a check found, by code: 0 nothing; 1-3 ``phi_i |e_i| >= margin`` for (23)'s errors e0, e1, e2;
+4 the output funnel ``phi0 |y - y_ref| >= margin``; 5 ``cos(beta) - 2/3 <= beta_min``. Non-finite states
+fail the first comparison they meet."""
+
+LOOKAHEAD_BACKENDS: tuple[str, ...] = ("auto", "numba", "numpy")
+"""Backends of the look-ahead."""
+
+# rows of the time table (over k = 0 .. n_steps + 1)
+_PHI0, _PHI0D, _PHI1, _PHI2, _WIDTH, _P0, _YB, _YB1, _YB2 = range(9)
+# entries of the constants vector
+_K, _C, _D, _SIG, _LAM, _P2, _DEN, _KC, _CAP, _UMAX, _H, _NSUB, _MARGIN, _BMIN = range(14)
+
+
+# -- plain-float functions (compiled with numba by _build_numba) -------------------------------------
+def lin_law(
+    k: int, a: float, b: float, ad: float, bd: float, y0: float, dy: float, T: NDArray, cst: NDArray, law: Any
+) -> tuple[float, float, float, float, float, float]:
+    """Controller (23) at sample ``k``: ``(u, phi0|e0|, phi1|e1|, phi2|e2|, phi0|y - y_ref|, cos(beta) - 2/3)``.
+
+    ``u`` is clipped to ``[-u_max, u_max]``. ``T`` is the time table of :class:`NominalLoop`, ``cst`` its
+    constants, ``law`` :func:`~baselines.funnel.funnel_law_scalar` (or its compiled twin). The same
+    operations as :class:`~baselines.policies.FunnelLinPolicy` (``Linearization.psi_derivatives``, the new
+    reference, ``funnel_law``), in plain floats.
+    """
+    sig, lam2, p2 = cst[_SIG], cst[_LAM], cst[_P2]
+    cb = math.cos(b)
+    y = a + sig * b
+    yd = ad + sig * bd
+    eta2 = (1.0 / 3.0 + 0.5 * cb) * ad + bd / 3.0
+    hat = (-b + lam2 * cst[_KC] * eta2) / cst[_DEN]  # the unstable mode eta_hat2
+    psi = hat - p2 * y  # y_new = Psi(x), (22)
+    y1 = lam2 * (psi + p2 * y)
+    y2 = lam2 * y1 + lam2 * p2 * yd
+    e0 = psi - (-p2 * y0 + dy * T[_YB, k])  # ybar_ref = -p2 y0 + (yf - y0) ybar_unit
+    e01 = y1 - dy * T[_YB1, k]
+    e02 = y2 - dy * T[_YB2, k]
+    u, r0, r1, r2 = law(e0, e01, e02, T[_PHI0, k], T[_PHI1, k], T[_PHI2, k], T[_PHI0D, k], cst[_CAP])
+    umax = cst[_UMAX]
+    if u > umax:
+        u = umax
+    elif u < -umax:
+        u = -umax
+    out = abs(y - (y0 + dy * T[_P0, k])) / T[_WIDTH, k]
+    return u, r0, r1, r2, out, cb - BETA_COS_BOUND
+
+
+def violation_code(r0: float, r1: float, r2: float, out: float, bm: float, margin: float, beta_min: float) -> int:
+    """The first failed check (:data:`REASONS`), 0 if all hold; NaN fails."""
+    if not bm > beta_min:
+        return 5
+    if not out < margin:
+        return 4
+    if not r0 < margin:
+        return 1
+    if not r1 < margin:
+        return 2
+    if not r2 < margin:
+        return 3
+    return 0
+
+
+def lookahead_row(
+    k: int,
+    a: float,
+    b: float,
+    ad: float,
+    bd: float,
+    u: float,
+    y0: float,
+    dy: float,
+    n_look: int,
+    dist: float,
+    T: NDArray,
+    cst: NDArray,
+    law: Any,
+    substep: Any,
+    law_fn: Any = lin_law,
+    viol: Any = violation_code,
+) -> tuple[int, int]:
+    """Hold ``u`` over step ``k``, then (23) for ``n_look`` steps: ``(code, k_fail)`` (``k_fail`` = -1 if none).
+
+    The nominal plant with the constant disturbance ``dist``; checks at the samples ``k + 1 .. k + 1 + n_look``.
+    ``law``, ``substep``, ``law_fn``, ``viol`` are :func:`~baselines.funnel.funnel_law_scalar`,
+    :func:`~funnel_env.dynamics.dopri5_substep`, :func:`lin_law` and :func:`violation_code` or their compiled
+    twins (passed in, so that numba compiles this same function).
+    """
+    kk, c, dd, h = cst[_K], cst[_C], cst[_D], cst[_H]
+    nsub = int(cst[_NSUB])
+    margin, bmin = cst[_MARGIN], cst[_BMIN]
+    q = u + dist
+    for _ in range(nsub):
+        a, b, ad, bd = substep(kk, c, dd, a, b, ad, bd, q, q, q, q, q, q, h)
+    for j in range(n_look + 1):
+        kj = k + 1 + j
+        u23, r0, r1, r2, out, bm = law_fn(kj, a, b, ad, bd, y0, dy, T, cst, law)
+        code = viol(r0, r1, r2, out, bm, margin, bmin)
+        if code != 0:
+            return code, kj
+        if j == n_look:
+            break
+        q = u23 + dist
+        for _ in range(nsub):
+            a, b, ad, bd = substep(kk, c, dd, a, b, ad, bd, q, q, q, q, q, q, h)
+    return 0, -1
+
+
+def _rows(
+    K: NDArray,
+    X: NDArray,
+    U: NDArray,
+    Y0: NDArray,
+    DY: NDArray,
+    NL: NDArray,
+    dists: NDArray,
+    T: NDArray,
+    cst: NDArray,
+    verify_fallback: bool,
+    U23: NDArray,
+    R: NDArray,
+    code: NDArray,
+    kfail: NDArray,
+    code_fb: NDArray,
+    law: Any,
+    substep: Any,
+    law_fn: Any,
+    row_fn: Any,
+    viol: Any,
+) -> None:
+    """The look-ahead of every row (see :meth:`NominalLoop.lookahead`); writes the output arrays."""
+    for i in range(K.shape[0]):
+        a, b, ad, bd = X[i, 0], X[i, 1], X[i, 2], X[i, 3]
+        u23, r0, r1, r2, out, bm = law_fn(K[i], a, b, ad, bd, Y0[i], DY[i], T, cst, law)
+        U23[i] = u23
+        R[i, 0], R[i, 1], R[i, 2], R[i, 3], R[i, 4] = r0, r1, r2, out, bm
+        c, kf = 0, -1
+        for m in range(dists.shape[0]):
+            c, kf = row_fn(K[i], a, b, ad, bd, U[i], Y0[i], DY[i], NL[i], dists[m], T, cst, law, substep, law_fn, viol)
+            if c != 0:
+                break
+        code[i], kfail[i] = c, kf
+        cf = 0
+        if c != 0 and verify_fallback:
+            for m in range(dists.shape[0]):
+                cf, _ = row_fn(
+                    K[i], a, b, ad, bd, u23, Y0[i], DY[i], NL[i], dists[m], T, cst, law, substep, law_fn, viol
+                )
+                if cf != 0:
+                    break
+        code_fb[i] = cf
+
+
+_NUMBA: dict[str, Callable[..., None]] = {}
+
+
+def _build_numba() -> Callable[..., None]:
+    """Compile the row functions with numba (once per process)."""
+    if "rows" in _NUMBA:
+        return _NUMBA["rows"]
+    import numba
+
+    substep = numba.njit(cache=True)(dopri5_substep)
+    law = numba.njit(cache=True)(funnel_law_scalar)
+    law_fn = numba.njit(lin_law)
+    viol = numba.njit(violation_code)
+    row_fn = numba.njit(lookahead_row)
+    rows = numba.njit(_rows)
+    _NUMBA["rows"] = rows
+    _NUMBA["row"] = row_fn
+    _NUMBA["law_fn"] = law_fn
+    _NUMBA["law"] = law
+    _NUMBA["substep"] = substep
+    _NUMBA["viol"] = viol
+    return rows
+
+
+def resolve_backend(backend: str) -> str:
+    """``"numba"`` or ``"numpy"`` for ``backend`` in :data:`LOOKAHEAD_BACKENDS`.
+
+    Raises
+    ------
+    ValueError
+        If ``backend`` is unknown, or ``"numba"`` and numba does not import.
+    """
+    if backend not in LOOKAHEAD_BACKENDS:
+        raise ValueError(f"backend must be one of {list(LOOKAHEAD_BACKENDS)}, got {backend!r}")
+    if backend == "numpy":
+        return "numpy"
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        if backend == "numba":
+            raise ValueError("backend 'numba' needs numba (pip install 'funnel-arm[fast]')") from None
+        return "numpy"
+    return "numba"
+
+
+@dataclass(frozen=True)
+class LookaheadResult:
+    """What :meth:`NominalLoop.lookahead` found, one entry per row.
+
+    Attributes
+    ----------
+    u23 : ndarray (N,)
+        Controller (23)'s torque at the current observation (clipped to u_max): the fallback.
+    ratios : ndarray (N, 5)
+        At the current observation: phi0|e0|, phi1|e1|, phi2|e2| of (23), the output funnel ratio, cos(beta) - 2/3.
+    code : ndarray of int (N,)
+        The check of the candidate torque (:data:`REASONS`); 0 = accepted.
+    k_fail : ndarray of int (N,)
+        Sample index of the predicted violation (-1 if none).
+    code_fallback : ndarray of int (N,)
+        The check of (23)'s own torque where the candidate failed (0 also where it was not run).
+    """
+
+    u23: NDArray
+    ratios: NDArray
+    code: NDArray
+    k_fail: NDArray
+    code_fallback: NDArray
+
+
+class NominalLoop:
+    """The closed loop nominal plant + controller (23) of one task, tabulated on its ``dt`` grid.
+
+    Parameters
+    ----------
+    task : TaskSpec
+        ``env.unwrapped.task`` (nominal model, reference timing, funnels, dt, horizon, u_max).
+    substeps : int, optional
+        Integrator steps per control period; default the env's (``ceil(dt / 0.01)``).
+    margin : float
+        Bound on every funnel ratio, in (0, 1].
+    beta_min : float
+        Cushion of B: ``cos(beta) - 2/3 > beta_min``, in [0, 1/3).
+    disturbance_bound : float
+        0 (the disturbance is taken as zero) or D > 0 (constant disturbances 0, +D, -D are all tried).
+    gain_cap : float
+        (23)'s gain cap (:data:`~baselines.funnel.GAIN_CAP`, as :class:`~baselines.policies.FunnelLinPolicy`).
+    backend : {"auto", "numba", "numpy"}
+
+    Raises
+    ------
+    ValueError
+        Naming the parameter that is out of range.
+    """
+
+    def __init__(
+        self,
+        task: TaskSpec,
+        substeps: int | None = None,
+        margin: float = 0.99,
+        beta_min: float = 0.02,
+        disturbance_bound: float = 0.0,
+        gain_cap: float = GAIN_CAP,
+        backend: str = "auto",
+    ) -> None:
+        if not isinstance(task, TaskSpec):
+            raise ValueError(f"task must be a funnel_env TaskSpec (env.unwrapped.task), got {type(task).__name__}")
+        if substeps is None:
+            substeps = default_substeps(task.dt)
+        if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
+            raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+        margin = _in_range("margin", margin, 0.0, 1.0, lo_open=True)
+        beta_min = _in_range("beta_min", beta_min, 0.0, 1.0 / 3.0, hi_open=True)
+        disturbance_bound = _in_range("disturbance_bound", disturbance_bound, 0.0, math.inf, hi_open=True)
+        gain_cap = float(gain_cap)
+        if not 1.0 < gain_cap < math.inf:
+            raise ValueError(f"gain_cap must be a finite number > 1, got {gain_cap!r}")
+        self.task = task
+        self.dt = float(task.dt)
+        self.substeps = int(substeps)
+        self.n_steps = round(task.horizon / task.dt)
+        self.margin, self.beta_min, self.disturbance_bound = margin, beta_min, disturbance_bound
+        self.backend = resolve_backend(backend)
+        p = task.params
+        self.lin = lin = linearization(p)
+        self.newref = ScaledNewReference.from_linearization(task.scenario.reference, lin)
+        cst = np.zeros(14)
+        cst[[_K, _C, _D, _SIG]] = p.k, p.c, p.d, p.sigma
+        cst[[_LAM, _P2, _DEN, _KC]] = lin.lam2, lin.p2, lin.D, p.k / p.c
+        cst[[_CAP, _UMAX, _H, _NSUB]] = gain_cap, task.u_max, self.dt / self.substeps, self.substeps
+        cst[[_MARGIN, _BMIN]] = margin, beta_min
+        self.constants = cst
+        self.dists = np.array([0.0] if disturbance_bound == 0.0 else [0.0, disturbance_bound, -disturbance_bound])
+        self.table = self._tabulate()
+
+    def _tabulate(self) -> NDArray:
+        """Funnels, reference polynomial and unit new reference at ``t_k = k dt``, ``k = 0 .. n_steps + 1``."""
+        t = np.arange(self.n_steps + 2) * self.dt  # the env's times k * dt
+        f0, f1, f2 = self.task.funnels
+        T = np.empty((9, t.size))
+        T[_PHI0], T[_PHI0D], _ = f0.derivatives(t)
+        T[_PHI1], T[_PHI2], T[_WIDTH] = f1.phi(t), f2.phi(t), f0.width(t)
+        r = self.task.scenario.reference
+        T[_P0] = TransitionReference(0.0, 1.0, r.t0, r.tf)(t)  # y_ref = y0 + (yf - y0) p0
+        T[_YB], T[_YB1], T[_YB2] = self.newref.derivatives(t, 0.0, 1.0)  # ybar_ref of the unit transition
+        return T
+
+    # -- time ---------------------------------------------------------------------------------------
+    def step_index(self, t: NDArray) -> NDArray:
+        """The sample index ``k`` of each time ``t = k dt``.
+
+        Raises
+        ------
+        ValueError
+            Naming ``dt`` if a time is not on this kernel's grid ``k dt``, or ``horizon`` if it lies beyond.
+        """
+        t = np.asarray(t, dtype=float)
+        kf = t / self.dt
+        k = np.rint(kf)
+        if not np.all(np.abs(kf - k) <= 1e-6):
+            raise ValueError(
+                f"dt: observation times {t[np.abs(kf - k) > 1e-6][:3].tolist()} are not multiples of the filter's "
+                f"dt = {self.dt}; build the filter for the env's dt (its kernel is tabulated on the grid k dt)"
+            )
+        if np.any(k < 0) or np.any(k > self.n_steps):
+            raise ValueError(
+                f"horizon: observation times must lie in [0, {self.n_steps * self.dt}] (the filter's task), got "
+                f"{t[(k < 0) | (k > self.n_steps)][:3].tolist()}"
+            )
+        return k.astype(np.int64)
+
+    def windows(self, k: NDArray, window: int | None) -> NDArray:
+        """Steps of (23) after the candidate's step: ``min(window, n_steps - k - 1)``, at least 0."""
+        rest = self.n_steps - k - 1
+        if window is not None:
+            rest = np.minimum(rest, window)
+        return np.maximum(rest, 0).astype(np.int64)
+
+    # -- the look-ahead -----------------------------------------------------------------------------
+    def lookahead(
+        self,
+        k: NDArray,
+        x: NDArray,
+        u: NDArray,
+        y0: NDArray,
+        yf: NDArray,
+        n_look: NDArray,
+        verify_fallback: bool = True,
+    ) -> LookaheadResult:
+        """Check the torques ``u`` (N m) from the states ``x`` (N, 4) at samples ``k``; see the module docstring.
+
+        Parameters
+        ----------
+        k : ndarray of int (N,)
+        x : ndarray (N, 4)
+        u : ndarray (N,)
+            Candidate torques (held over step k).
+        y0, yf : ndarray (N,)
+            The episodes' reference ends.
+        n_look : ndarray of int (N,)
+            Steps of (23) after the candidate's step (:meth:`windows`).
+        verify_fallback : bool
+            Also check (23)'s own torque where the candidate fails.
+        """
+        n = k.shape[0]
+        k = np.ascontiguousarray(k, dtype=np.int64)
+        x = np.ascontiguousarray(x, dtype=float)
+        u = np.ascontiguousarray(u, dtype=float)
+        y0 = np.ascontiguousarray(y0, dtype=float)
+        dy = np.ascontiguousarray(np.asarray(yf, dtype=float) - y0)
+        n_look = np.ascontiguousarray(n_look, dtype=np.int64)
+        if self.backend == "numba":
+            rows = _build_numba()
+            U23, R = np.empty(n), np.empty((n, 5))
+            code, kfail, code_fb = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+            rows(
+                k, x, u, y0, dy, n_look, self.dists, self.table, self.constants, bool(verify_fallback),
+                U23, R, code, kfail, code_fb,
+                _NUMBA["law"], _NUMBA["substep"], _NUMBA["law_fn"], _NUMBA["row"], _NUMBA["viol"],
+            )  # fmt: skip
+            return LookaheadResult(U23, R, code, kfail, code_fb)
+        return self._lookahead_numpy(k, x, u, y0, dy, n_look, verify_fallback)
+
+    def lookahead_python(
+        self, k: int, x: NDArray, u: float, y0: float, yf: float, n_look: int, dist: float = 0.0
+    ) -> tuple[int, int]:
+        """One row in plain Python (:func:`lookahead_row`, which the numba kernel compiles): ``(code, k_fail)``."""
+        return lookahead_row(
+            int(k), *(float(v) for v in x), float(u), float(y0), float(yf) - float(y0), int(n_look), float(dist),
+            self.table, self.constants, funnel_law_scalar, dopri5_substep,
+        )  # fmt: skip
+
+    # numpy fallback: the same check as arrays over the rows
+    def law_numpy(self, k: NDArray, x: NDArray, y0: NDArray, dy: NDArray) -> tuple[NDArray, NDArray]:
+        """(23) at samples ``k`` for the states ``x`` (N, 4), as arrays: ``(u, ratios (N, 5))`` as :func:`lin_law`."""
+        T, lin, p = self.table, self.lin, self.task.params
+        tk = np.minimum(k, T.shape[1] - 1)
+        psi, y1, y2 = lin.psi_derivatives(x)
+        e0 = psi - (-lin.p2 * y0 + dy * T[_YB, tk])
+        e01 = y1 - dy * T[_YB1, tk]
+        e02 = y2 - dy * T[_YB2, tk]
+        with np.errstate(all="ignore"):
+            u, diag = funnel_law(e0, e01, e02, (T[_PHI0, tk], T[_PHI1, tk], T[_PHI2, tk]), T[_PHI0D, tk],
+                                 self.constants[_CAP])  # fmt: skip
+            y = x[:, 0] + p.sigma * x[:, 1]
+            out = np.abs(y - (y0 + dy * T[_P0, tk])) / T[_WIDTH, tk]
+            R = np.column_stack([diag["ratio"], out, np.cos(x[:, 1]) - BETA_COS_BOUND])
+        return np.clip(u, -self.task.u_max, self.task.u_max), R
+
+    def _codes_numpy(self, R: NDArray) -> NDArray:
+        m, bmin = self.margin, self.beta_min
+        code = np.zeros(R.shape[0], dtype=np.int64)
+        for c, bad in (
+            (3, ~(R[:, 2] < m)),
+            (2, ~(R[:, 1] < m)),
+            (1, ~(R[:, 0] < m)),
+            (4, ~(R[:, 3] < m)),
+            (5, ~(R[:, 4] > bmin)),
+        ):  # the last assignment wins: the order of violation_code
+            code[bad] = c
+        return code
+
+    def _rollout_numpy(
+        self, k: NDArray, x: NDArray, u: NDArray, y0: NDArray, dy: NDArray, n_look: NDArray, dist: float
+    ) -> tuple[NDArray, NDArray]:
+        n = k.shape[0]
+        p = self.task.params
+        integ = BatchIntegrator(n)
+        integ.set_plants(p.k, p.c, p.d)
+        D = np.full((1 + 5 * self.substeps, n), dist)
+        X, out = np.ascontiguousarray(x.T), np.empty((4, n))
+        code, kfail = np.zeros(n, np.int64), np.full(n, -1, np.int64)
+        live = np.ones(n, dtype=bool)
+        h = self.dt / self.substeps
+        q = u.copy()
+        with np.errstate(all="ignore"):
+            for j in range(int(n_look.max(initial=0)) + 1):
+                X = integ.step(X, q, D, h, self.substeps, out).copy()
+                kj = k + 1 + j
+                q, R = self.law_numpy(kj, X.T, y0, dy)
+                c = self._codes_numpy(R)
+                new = live & (c != 0)
+                code[new], kfail[new] = c[new], kj[new]
+                live &= (c == 0) & (j < n_look)
+                if not live.any():
+                    break
+        return code, kfail
+
+    def _lookahead_numpy(
+        self, k: NDArray, x: NDArray, u: NDArray, y0: NDArray, dy: NDArray, n_look: NDArray, verify_fallback: bool
+    ) -> LookaheadResult:
+        U23, R = self.law_numpy(k, x, y0, dy)
+        code, kfail = np.zeros(k.shape[0], np.int64), np.full(k.shape[0], -1, np.int64)
+        for d in self.dists:
+            c, kf = self._rollout_numpy(k, x, u, y0, dy, n_look, float(d))
+            new = (code == 0) & (c != 0)
+            code[new], kfail[new] = c[new], kf[new]
+        code_fb = np.zeros_like(code)
+        bad = np.flatnonzero(code != 0)
+        if verify_fallback and bad.size:
+            for d in self.dists:
+                c, _ = self._rollout_numpy(k[bad], x[bad], U23[bad], y0[bad], dy[bad], n_look[bad], float(d))
+                sel = (code_fb[bad] == 0) & (c != 0)
+                code_fb[bad[sel]] = c[sel]
+        return LookaheadResult(U23, R, code, kfail, code_fb)
+
+
+def _in_range(name: str, v: Any, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        f = math.nan
+    ok = math.isfinite(f) and (f > lo if lo_open else f >= lo) and (f < hi if hi_open else f <= hi)
+    if not ok:
+        rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+        raise ValueError(f"{name} must be a finite number in {rng}, got {v!r}")
+    return f

@@ -1,0 +1,169 @@
+"""Residual policies and safety filters as wrappers of FunnelArm-v0 and of the batched vector env.
+
+Both take the arguments of :class:`baselines.safety.Shield` (``residual``, ``residual_bound``, ``filter``
+and the filter's keyword arguments) or a built ``shield``, and add the shield's keys to ``info``
+(:mod:`baselines.safety`: ``u_agent``, ``u_applied``, ``intervened``, ...)::
+
+    import gymnasium as gym, funnel_env
+    from baselines.safe_env import SafeActionWrapper
+    env = SafeActionWrapper(gym.make("FunnelArm-v0"), residual="funnel-lin", residual_bound=2.0,
+                            filter="predictive")
+    obs, info = env.reset(seed=0)
+    obs, r, term, trunc, info = env.step(env.action_space.sample())   # a residual in [-1, 1]
+
+With a residual the action space is ``Box(-1, 1)``; without, the environment's. If the environment
+already reports ``u_applied`` (the torque that acted, with imperfections), that value moves to
+``u_acted`` and ``u_applied`` is the shield's torque.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
+from numpy.typing import NDArray
+
+from baselines.safety import DEFAULT_RESIDUAL_BOUND, SafetyFilter, Shield
+from funnel_env.env import TaskSpec
+
+__all__ = ["SafeActionWrapper", "SafeVectorEnv", "build_shield"]
+
+
+def build_shield(
+    task: TaskSpec,
+    substeps: int | None,
+    shield: Shield | None = None,
+    residual: str | None = None,
+    residual_bound: float = DEFAULT_RESIDUAL_BOUND,
+    filter: str | SafetyFilter | None = None,  # noqa: A002
+    **filter_kwargs: Any,
+) -> Shield:
+    """``shield`` checked against the environment's task (ValueError naming ``dt`` ...), or a new one."""
+    if shield is not None:
+        if residual is not None or filter is not None or filter_kwargs:
+            raise ValueError("pass either shield or residual/filter arguments, not both")
+        if not isinstance(shield, Shield):
+            raise ValueError(f"shield must be a baselines.safety.Shield, got {type(shield).__name__}")
+        shield.check_env(task, substeps)
+        return shield
+    return Shield(task, residual, residual_bound, filter, substeps=substeps, **filter_kwargs)
+
+
+def _merge_u_applied(info: dict[str, Any]) -> None:
+    if "u_applied" in info:
+        info["u_acted"] = info.pop("u_applied")
+
+
+class SafeActionWrapper(gym.Wrapper):
+    """FunnelArm-v0 behind a residual and/or a safety filter (one sub-environment of the batched shield).
+
+    Parameters
+    ----------
+    env : gym.Env
+        A FunnelArm-v0 environment (``env.unwrapped.task`` is read).
+    shield : Shield, optional
+        A built shield (checked against the env: a filter built for another ``dt`` is a ValueError).
+    residual, residual_bound, filter, **filter_kwargs
+        Arguments of :class:`~baselines.safety.Shield` (when ``shield`` is None).
+    """
+
+    def __init__(self, env: gym.Env, shield: Shield | None = None, residual: str | None = None,
+                 residual_bound: float = DEFAULT_RESIDUAL_BOUND, filter: str | SafetyFilter | None = None,  # noqa: A002
+                 **filter_kwargs: Any) -> None:  # fmt: skip
+        super().__init__(env)
+        base = env.unwrapped
+        self.shield = build_shield(base.task, getattr(base, "substeps", None), shield, residual, residual_bound,
+                                   filter, **filter_kwargs)  # fmt: skip
+        self.action_space = self.shield.action_space
+        self._obs: NDArray | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[NDArray, dict]:
+        """Reset the env and the residual's base policy."""
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.shield.reset(1)
+        self._obs = np.asarray(obs, dtype=float)
+        return obs, info
+
+    def step(self, action: Any) -> tuple[NDArray, Any, bool, bool, dict]:
+        """Map the agent's action through the shield, step the env, add the shield's info."""
+        if self._obs is None:
+            raise RuntimeError("call reset() before step()")
+        env_action, extra = self.shield(self._obs[None, :], np.reshape(np.asarray(action, dtype=float), (1, -1)))
+        obs, reward, terminated, truncated, info = self.env.step(env_action[0])
+        _merge_u_applied(info)
+        for key, v in extra.items():
+            info[key] = v[0].item() if isinstance(v[0], np.generic) else v[0]
+        self._obs = np.asarray(obs, dtype=float)
+        return obs, reward, terminated, truncated, info
+
+
+class SafeVectorEnv(VectorWrapper):
+    """The batched vector env (:class:`~funnel_env.vector.FunnelArmVectorEnv`) behind a residual and/or a filter.
+
+    One shield call per step for all sub-environments (one row each); infos get the shield's keys as
+    arrays with ``_key`` masks. In next-step autoreset mode the step that resets a sub-environment
+    ignores its action: there the shield's keys are masked out (``_key`` False, values 0).
+
+    Parameters
+    ----------
+    env : VectorEnv
+        A FunnelArmVectorEnv (its ``task`` and ``substeps`` are read).
+    shield, residual, residual_bound, filter, **filter_kwargs
+        As :class:`SafeActionWrapper`.
+    """
+
+    def __init__(self, env: VectorEnv, shield: Shield | None = None, residual: str | None = None,
+                 residual_bound: float = DEFAULT_RESIDUAL_BOUND, filter: str | SafetyFilter | None = None,  # noqa: A002
+                 **filter_kwargs: Any) -> None:  # fmt: skip
+        super().__init__(env)
+        task = getattr(env, "task", None)
+        if task is None:
+            task = env.get_attr("task")[0]
+        self.shield = build_shield(task, getattr(env, "substeps", None), shield, residual, residual_bound, filter,
+                                   **filter_kwargs)  # fmt: skip
+        self.single_action_space = self.shield.action_space
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        self._next_step = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) is AutoresetMode.NEXT_STEP
+        self._obs: NDArray | None = None
+        self._ignored = np.zeros(self.num_envs, dtype=bool)
+        self._starts = np.ones(self.num_envs, dtype=bool)
+
+    def reset(self, *, seed: Any = None, options: dict[str, Any] | None = None) -> tuple[NDArray, dict]:
+        """Reset (all or the masked sub-envs) and the residual's base policy for them."""
+        obs, info = self.env.reset(seed=seed, options=options)
+        mask = None if options is None else options.get("reset_mask")
+        if mask is None:
+            self.shield.reset(self.num_envs)
+            self._starts[:] = True
+            self._ignored[:] = False
+        else:
+            self._starts |= np.asarray(mask, dtype=bool)
+            self._ignored &= ~np.asarray(mask, dtype=bool)
+        self._obs = np.asarray(obs, dtype=float)
+        return obs, info
+
+    def step(self, actions: Any) -> tuple[NDArray, NDArray, NDArray, NDArray, dict]:
+        """Map the actions through the shield (one batched call), step, add the shield's info arrays."""
+        if self._obs is None:
+            raise RuntimeError("call reset() before step()")
+        acts, extra = self.shield(self._obs, actions, episode_start=self._starts)
+        obs, rew, term, trunc, infos = self.env.step(acts)
+        _merge_u_applied(infos)
+        if "_u_applied" in infos:
+            infos["_u_acted"] = infos.pop("_u_applied")
+        valid = ~self._ignored
+        for key, v in extra.items():
+            if not valid.all():
+                v = v.copy()
+                v[~valid] = 0 if v.dtype != object else ""
+            infos[key], infos["_" + key] = v, valid.copy()
+        done = np.asarray(term) | np.asarray(trunc)
+        if self._next_step:
+            self._starts = self._ignored  # reset during this step: they now hold first observations
+            self._ignored = done  # the next step resets these and ignores their actions
+        else:
+            self._starts = done
+        self._obs = np.asarray(obs, dtype=float)
+        return obs, rew, term, trunc, infos
