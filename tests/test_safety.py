@@ -1,0 +1,307 @@
+"""Residual policies and safety filters (baselines.safety, baselines.lookahead, baselines.safe_env)."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import funnel_env  # noqa: F401
+from baselines import POLICIES, FunnelLinPolicy, make_policy
+from baselines.lookahead import REASONS, NominalLoop
+from baselines.safe_env import SafeActionWrapper, SafeVectorEnv
+from baselines.safety import FILTERS, PredictiveFilter, ResidualLaw, Shield, ThresholdFilter, make_filter
+from funnel_env.dynamics import dopri5_step
+from funnel_env.env import OBS_INDEX, FunnelArmEnv, observation
+from funnel_env.vector import FunnelArmVectorEnv
+
+BACKENDS = ["numpy"] + (["numba"] if __import__("importlib").util.find_spec("numba") else [])
+
+
+def _random_states(scenario: str = "paper", n: int = 24, steps: int = 30, seed: int = 0, **kw) -> np.ndarray:
+    """Observations reached by a uniformly random torque agent (states off (23)'s trajectory)."""
+    venv = FunnelArmVectorEnv(n, scenario=scenario, **kw)
+    obs, _ = venv.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    amp = rng.uniform(0.5, 5.0, (n, 1))
+    for _ in range(steps):
+        obs, *_ = venv.step(rng.uniform(-1.0, 1.0, (n, 1)) * amp)
+    return obs
+
+
+def _rule_by_simulation(task, obs: np.ndarray, u: float, margin: float, beta_min: float) -> bool:
+    """The predictive rule re-derived with the env's own step and FunnelLinPolicy: nominal plant, d = 0."""
+    p, ref0, f = task.params, task.scenario.reference, task.funnels
+    ref = task.reference_from_obs(obs)
+    pol = FunnelLinPolicy(task)
+    x = tuple(float(v) for v in obs[1:5])
+    k = round(obs[0] / task.dt)
+    n_steps = round(task.horizon / task.dt)
+    u = float(np.clip(u, -task.u_max, task.u_max))
+    del ref0
+    for j in range(k, n_steps):
+        x = dopri5_step(p, x, u, lambda t: 0.0, j * task.dt, task.dt, 1)
+        t = (j + 1) * task.dt
+        o = np.array(observation(t, *x, p.sigma, *ref.scalar(t), float(f[0].width(t)), ref.y0, ref.yf))
+        u = float(pol.act(o)[0])
+        r = pol.diagnostics["ratio"][0]
+        if not (o[OBS_INDEX["beta_margin"]] > beta_min and abs(o[OBS_INDEX["funnel_ratio"]]) < margin):
+            return False
+        if not np.all(r < margin):
+            return False
+    return True
+
+
+# -- residual ----------------------------------------------------------------------------------------------
+def test_residual_torque_is_the_clipped_sum_of_base_and_bounded_residual():
+    env = SafeActionWrapper(gym.make("FunnelArm-v0", scenario="random"), residual="funnel-lin", residual_bound=3.0)
+    assert env.action_space == gym.spaces.Box(-1.0, 1.0, (1,), np.float64)
+    obs, _ = env.reset(seed=4)
+    base = FunnelLinPolicy(env.unwrapped.task)
+    rng = np.random.default_rng(0)
+    n_clip = 0
+    for _ in range(150):
+        a = rng.uniform(-1.3, 1.3, 1)  # also outside the action space: clipped to [-1, 1]
+        u_base = float(base.act(obs)[0])
+        want = float(np.clip(u_base + 3.0 * np.clip(a[0], -1, 1), -5.0, 5.0))
+        obs, _, term, trunc, info = env.step(a)
+        assert info["u_base"] == pytest.approx(u_base, abs=1e-12)
+        assert info["u_applied"] == pytest.approx(want, abs=1e-12) and info["u"] == pytest.approx(want, abs=1e-12)
+        assert info["u_agent"] == pytest.approx(u_base + 3.0 * a[0], abs=1e-12)
+        assert info["intervened"] == (abs(a[0]) > 1 or abs(u_base + 3.0 * a[0]) > 5.0)
+        n_clip += info["intervened"]
+        if term or trunc:
+            break
+    assert 0 < n_clip < 150
+
+
+def test_residual_on_normalized_actions_and_other_bases():
+    task = FunnelArmEnv(normalize_action=True).task
+    obs = _random_states(n=6, normalize_action=True)
+    for base in POLICIES:
+        law = ResidualLaw(task, base, residual_bound=1.5)
+        a = np.linspace(-1, 1, 6)[:, None]
+        r = law(obs, a)
+        u_base = make_policy(base, task).act(obs)[:, 0] * 5.0
+        np.testing.assert_allclose(r["u_base"], u_base, atol=1e-12)
+        np.testing.assert_allclose(r["u"], np.clip(u_base + 1.5 * a[:, 0], -5, 5), atol=1e-12)
+
+
+@pytest.mark.parametrize("bound", [0.0, -1.0, math.inf, math.nan, "x", None])
+def test_bad_residual_bound(bound):
+    with pytest.raises(ValueError, match="residual_bound"):
+        ResidualLaw(FunnelArmEnv().task, residual_bound=bound)
+
+
+def test_bad_names_list_the_allowed_ones():
+    task = FunnelArmEnv().task
+    with pytest.raises(ValueError, match="funnel-lin"):
+        ResidualLaw(task, "pid")
+    with pytest.raises(ValueError, match="predictive"):
+        make_filter("cbf", task)
+    with pytest.raises(ValueError, match="predictive"):
+        Shield(task, filter="mpsc")
+    assert set(FILTERS) == {"threshold", "predictive"}
+
+
+# -- the predictive filter -------------------------------------------------------------------------------------
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_predictive_filter_never_passes_a_torque_its_rule_rejects(backend):
+    """Every verdict is re-derived by simulating the nominal closed loop with the env's step and FunnelLinPolicy."""
+    env = FunnelArmEnv()
+    filt = PredictiveFilter(env.task, backend=backend)
+    obs = _random_states(n=20, steps=50)
+    rng = np.random.default_rng(3)
+    u = rng.uniform(-5.0, 5.0, 20)
+    out, intervened = filt.certify(obs, u[:, None])
+    u23 = FunnelLinPolicy(env.task).act(obs)[:, 0]
+    assert intervened.any() and not intervened.all()
+    for i in range(20):
+        ok = _rule_by_simulation(env.task, obs[i], u[i], filt.loop.margin, filt.loop.beta_min)
+        assert ok == (not intervened[i]), i
+        assert out[i, 0] == pytest.approx(u23[i] if intervened[i] else u[i], abs=1e-12)
+        assert (filt.last["reason"][i] == "accepted") == ok
+
+
+def test_numba_and_numpy_look_ahead_agree():
+    if len(BACKENDS) < 2:
+        pytest.skip("numba is not installed")
+    task = FunnelArmEnv(scenario="random").task
+    obs = _random_states("random", n=64, steps=25, seed=5)
+    u = np.random.default_rng(1).uniform(-5, 5, 64)
+    res = [PredictiveFilter(task, backend=b).check(obs, u) for b in ("numba", "numpy")]
+    for name in ("code", "k_fail", "code_fallback"):
+        np.testing.assert_array_equal(getattr(res[0], name), getattr(res[1], name))
+    np.testing.assert_allclose(res[0].u23, res[1].u23, atol=1e-12)
+    np.testing.assert_allclose(res[0].ratios, res[1].ratios, atol=1e-12)
+    assert (res[0].code != 0).any() and (res[0].code == 0).any()
+
+
+def test_fallback_torque_and_ratios_are_those_of_controller_23():
+    task = FunnelArmEnv(scenario="random").task
+    obs = _random_states("random", n=32, steps=40, seed=2)
+    pol = FunnelLinPolicy(task)
+    u23 = pol.act(obs)[:, 0]
+    r = PredictiveFilter(task).check(obs, np.zeros(32))
+    np.testing.assert_allclose(r.u23, u23, atol=1e-12)
+    np.testing.assert_allclose(r.ratios[:, :3], pol.diagnostics["ratio"], atol=1e-12)
+    np.testing.assert_allclose(r.ratios[:, 3], np.abs(obs[:, OBS_INDEX["funnel_ratio"]]), atol=1e-12)
+
+
+def test_batched_filter_equals_single_env_filter():
+    seeds, n_steps = [11, 12, 13], 120
+    venv = SafeVectorEnv(FunnelArmVectorEnv(3, scenario="random"), filter="predictive")
+    singles = [SafeActionWrapper(gym.make("FunnelArm-v0", scenario="random"), filter="predictive") for _ in seeds]
+    obs_v, _ = venv.reset(seed=seeds)
+    for e, s in zip(singles, seeds, strict=True):
+        e.reset(seed=s)
+    rng = np.random.default_rng(7)
+    n_int = 0
+    for _ in range(n_steps):
+        a = rng.uniform(-5.0, 5.0, (3, 1))
+        obs_v, _, _, _, iv = venv.step(a)
+        for i, e in enumerate(singles):
+            o, _, _, _, info = e.step(a[i])
+            assert np.abs(o - obs_v[i]).max() <= 1e-12
+            assert abs(info["u_applied"] - iv["u_applied"][i]) <= 1e-12
+            assert info["filter_intervened"] == iv["filter_intervened"][i]
+            assert info["filter_reason"] == iv["filter_reason"][i]
+            n_int += info["filter_intervened"]
+    assert 0 < n_int < 3 * n_steps
+
+
+def _random_agent(scenario: str, seeds: list[int], residual: str | None = None, **kw) -> dict:
+    n = len(seeds)
+    venv = SafeVectorEnv(FunnelArmVectorEnv(n, scenario=scenario), residual=residual, **kw)
+    obs, _ = venv.reset(seed=seeds)
+    rng = np.random.default_rng(2024)
+    ok, alive = np.ones(n, bool), np.ones(n, bool)
+    steps = inter = 0
+    for _ in range(round(venv.shield.task.horizon / venv.shield.task.dt)):
+        a = rng.uniform(-1.0, 1.0, (n, 1)) * (1.0 if residual else 5.0)
+        obs, _, term, trunc, info = venv.step(a)
+        ok &= ~(alive & ((info["funnel_ratio"] >= 1.0) | (info["beta_margin"] <= 0.0)))
+        steps += alive.sum()
+        inter += (alive & info["intervened"]).sum()
+        alive &= ~(term | trunc)
+    return {"success": ok, "intervention_fraction": inter / steps}
+
+
+def test_random_agent_behind_predictive_filter_keeps_paper_inside_every_funnel():
+    r = _random_agent("paper", [0], filter="predictive")
+    assert r["success"].all()
+    assert 0.02 < r["intervention_fraction"] < 0.6  # measured 0.23 (bench_filter.py --paper)
+
+
+def test_random_agent_behind_predictive_filter_on_a_few_random_seeds():
+    seeds = [2_000_000 + i for i in range(6)]  # funnel-lin alone succeeds on all six
+    r = _random_agent("random", seeds, filter="predictive")
+    assert r["success"].all()
+
+
+def test_random_agent_without_filter_fails():
+    """The contrast: the same random agent alone leaves B or the funnel on paper (else the tests above say nothing)."""
+    r = _random_agent("paper", [0])
+    assert not r["success"].any()
+
+
+def test_zero_residual_behind_a_filter_is_controller_23():
+    venv = SafeVectorEnv(FunnelArmVectorEnv(2, scenario="paper"), residual="funnel-lin", filter="predictive")
+    obs, _ = venv.reset(seed=0)
+    for _ in range(50):
+        obs, _, _, _, info = venv.step(np.zeros((2, 1)))
+        assert not info["intervened"].any() and not info["filter_intervened"].any()
+        np.testing.assert_allclose(info["u_applied"], info["u_base"], atol=0)
+
+
+def test_predictive_window_and_disturbance_bound():
+    task = FunnelArmEnv().task
+    obs = _random_states(n=32, steps=30, seed=9)
+    u = np.random.default_rng(0).uniform(-5, 5, 32)
+    full = PredictiveFilter(task).check(obs, u).code != 0
+    short = PredictiveFilter(task, window=5).check(obs, u).code != 0
+    robust = PredictiveFilter(task, disturbance_bound=0.3).check(obs, u).code != 0
+    assert np.all(short <= full) and np.all(full <= robust)  # a shorter window rejects less, a bound more
+    assert short.sum() < full.sum() < robust.sum() or full.sum() < robust.sum()
+
+
+# -- the threshold filter --------------------------------------------------------------------------------------
+def test_threshold_filter_hands_over_exactly_when_a_bound_is_crossed():
+    task = FunnelArmEnv().task
+    obs = _random_states(n=40, steps=40, seed=1)
+    pol = FunnelLinPolicy(task)
+    u23 = pol.act(obs)[:, 0]
+    ratio = pol.diagnostics["ratio"]
+    filt = ThresholdFilter(task, ratio_bound=0.3, beta_bound=0.1)
+    u = np.full((40, 1), 4.0)
+    out, hand = filt.certify(obs, u)
+    want = (ratio.max(axis=1) > 0.3) | (obs[:, OBS_INDEX["beta_margin"]] < 0.1)
+    np.testing.assert_array_equal(hand, want)
+    np.testing.assert_allclose(out[:, 0], np.where(want, u23, 4.0), atol=1e-12)
+    assert want.any() and not want.all()
+
+
+# -- bad input -------------------------------------------------------------------------------------------------
+def test_filter_on_an_env_with_another_dt_is_an_error_naming_dt():
+    filt = PredictiveFilter(FunnelArmEnv(dt=0.01).task)
+    with pytest.raises(ValueError, match="dt"):
+        SafeActionWrapper(gym.make("FunnelArm-v0", dt=0.02), shield=Shield(FunnelArmEnv(dt=0.01).task, filter=filt))
+    with pytest.raises(ValueError, match="dt"):
+        SafeVectorEnv(FunnelArmVectorEnv(2, dt=0.005), shield=Shield(FunnelArmEnv().task, filter="predictive"))
+    obs = FunnelArmEnv(dt=0.003).reset(seed=0)[0]
+    obs[0] = 0.003  # a time off the filter's grid k * 0.01
+    with pytest.raises(ValueError, match="dt"):
+        filt.certify(obs, np.zeros(1))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"margin": 0.0}, "margin"),
+        ({"margin": 1.5}, "margin"),
+        ({"beta_min": -0.1}, "beta_min"),
+        ({"beta_min": 0.5}, "beta_min"),
+        ({"window": -1}, "window"),
+        ({"window": 2.5}, "window"),
+        ({"disturbance_bound": math.inf}, "disturbance_bound"),
+        ({"backend": "cuda"}, "backend"),
+    ],
+)
+def test_bad_filter_arguments(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        PredictiveFilter(FunnelArmEnv().task, **kwargs)
+
+
+def test_bad_actions_and_observations():
+    filt = PredictiveFilter(FunnelArmEnv().task)
+    obs = _random_states(n=3, steps=2)
+    with pytest.raises(ValueError, match="finite"):
+        filt.certify(obs, np.array([[0.0], [np.nan], [1.0]]))
+    with pytest.raises(ValueError, match="shape"):
+        filt.certify(obs, np.zeros((2, 1)))
+    with pytest.raises(ValueError, match="obs"):
+        filt.certify(obs[:, :5], np.zeros((3, 1)))
+    with pytest.raises(ValueError, match="filter_kwargs"):
+        Shield(FunnelArmEnv().task, window=3)
+
+
+def test_reasons_are_reported():
+    r = _random_agent("paper", [0, 1], filter="predictive")
+    assert r["success"].all()
+    venv = SafeVectorEnv(FunnelArmVectorEnv(2), filter="predictive")
+    venv.reset(seed=0)
+    seen = set()
+    for _ in range(60):
+        _, _, _, _, info = venv.step(np.full((2, 1), 5.0))
+        seen |= set(info["filter_reason"].tolist())
+        assert set(info["filter_reason"]) <= set(REASONS)
+        assert np.all(np.isnan(info["filter_violation_time"]) == ~info["filter_intervened"])
+    assert "accepted" in seen and len(seen) > 1
+
+
+def test_nominal_loop_tables_are_built_for_its_dt():
+    loop = NominalLoop(FunnelArmEnv(dt=0.02).task)
+    assert loop.dt == 0.02 and loop.table.shape[1] == round(3.0 / 0.02) + 2
+    np.testing.assert_array_equal(loop.step_index(np.array([0.0, 0.02, 2.98])), [0, 1, 149])
