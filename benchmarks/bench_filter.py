@@ -1,0 +1,172 @@
+"""Cost of the predictive filter's look-ahead per control step, and what a random agent behind it achieves.
+
+Printed, from one run:
+
+1. **Cost** at ``N`` sub-environments (default 256) on ``random``: a uniformly random torque agent behind
+   the predictive filter for one episode; the time of the filter's batched look-ahead per control step
+   (mean over the episode, and at t = 0, where the window is longest) beside the time of one
+   ``FunnelArmVectorEnv.step`` of the same ``N`` in the same loop.
+2. **Random agent + predictive filter**: success on ``paper`` (one episode) and on ``random`` over the
+   compare seeds ``2*10**6 + i`` (default 100), with the fraction of steps on which the filter replaced
+   the torque, the steps whose applied torque was not verified, and funnel-lin alone on the same seeds.
+3. ``long``: where (23) alone and the random agent behind the filter first leave the funnel.
+4. With ``--residual-check``: (23) plus a uniformly random residual in [-r_max, r_max] on the same seeds.
+
+Usage: ``python -m benchmarks.bench_filter [--n 256] [--episodes 100] [--backend auto] [--window W]``.
+The agent's actions come from ``numpy.random.default_rng(--agent-seed)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+__all__ = ["time_filter", "random_agent", "main"]
+
+COMPARE_SEED_BASE = 2_000_000
+
+
+def time_filter(n: int, backend: str = "auto", window: int | None = None, agent_seed: int = 0) -> dict[str, float]:
+    """Seconds per control step of the look-ahead and of the vector env at ``n`` sub-envs (one ``random`` episode)."""
+    from baselines.safety import PredictiveFilter
+    from funnel_env.vector import FunnelArmVectorEnv
+
+    venv = FunnelArmVectorEnv(n, scenario="random")
+    filt = PredictiveFilter(venv.task, window=window, backend=backend)
+    obs, _ = venv.reset(seed=COMPARE_SEED_BASE)
+    filt.certify(obs, np.zeros((n, 1)))  # compile the look-ahead and the env's step
+    venv.step(np.zeros((n, 1)))
+    obs, _ = venv.reset(seed=COMPARE_SEED_BASE)
+    rng = np.random.default_rng(agent_seed)
+    t_filter, t_env, first = [], [], None
+    for _ in range(venv.n_steps):
+        a = rng.uniform(-venv.u_max, venv.u_max, (n, 1))
+        t0 = time.perf_counter()
+        act, _ = filt.certify(obs, a)
+        t1 = time.perf_counter()
+        obs, *_ = venv.step(act)
+        t2 = time.perf_counter()
+        t_filter.append(t1 - t0)
+        t_env.append(t2 - t1)
+        if first is None:
+            first = t1 - t0
+    return {
+        "n": n,
+        "backend": filt.loop.backend,
+        "filter_mean": float(np.mean(t_filter)),
+        "filter_t0": float(first),
+        "env_mean": float(np.mean(t_env)),
+        "env_median": float(np.median(t_env)),
+    }
+
+
+def random_agent(
+    scenario: str,
+    seeds: list[int],
+    filter: str | None = "predictive",  # noqa: A002
+    residual: str | None = None,
+    agent_seed: int = 0,
+    **kwargs: Any,
+) -> dict[str, Any]:
+    """A uniformly random agent (torques in [-u_max, u_max] or residuals in [-1, 1]) behind a shield, per seed."""
+    from baselines.safe_env import SafeVectorEnv
+    from funnel_env.vector import FunnelArmVectorEnv
+
+    n = len(seeds)
+    venv = SafeVectorEnv(FunnelArmVectorEnv(n, scenario=scenario), residual=residual, filter=filter, **kwargs)
+    task = venv.shield.task
+    obs, _ = venv.reset(seed=seeds)
+    rng = np.random.default_rng(agent_seed)
+    ok, alive = np.ones(n, bool), np.ones(n, bool)
+    t_fail = np.full(n, np.nan)
+    steps = inter = unverified = 0
+    corr = 0.0
+    for _ in range(round(task.horizon / task.dt)):
+        a = rng.uniform(-1.0, 1.0, (n, 1)) * (1.0 if residual else task.u_max)
+        obs, _, term, trunc, info = venv.step(a)
+        bad = alive & ((info["funnel_ratio"] >= 1.0) | (info["beta_margin"] <= 0.0))
+        t_fail[bad & ok] = info["t"][bad & ok]
+        ok &= ~bad
+        steps += int(alive.sum())
+        inter += int((alive & info["intervened"]).sum())
+        corr += float(np.abs(info["u_applied"] - info["u_agent"])[alive].sum())
+        if "filter_verified" in info:
+            unverified += int((alive & ~info["filter_verified"]).sum())
+        alive &= ~(term | trunc)
+    return {
+        "success": int(ok.sum()),
+        "episodes": n,
+        "failed": [(s, float(t)) for s, o, t in zip(seeds, ok, t_fail, strict=True) if not o],
+        "intervention_fraction": inter / max(steps, 1),
+        "mean_correction": corr / max(steps, 1),
+        "unverified_steps": unverified,
+        "steps": steps,
+    }
+
+
+def _funnel_lin(scenario: str, seeds: list[int]) -> dict[str, Any]:
+    from baselines import make_policy
+    from funnel_env.vector import FunnelArmVectorEnv
+
+    n = len(seeds)
+    venv = FunnelArmVectorEnv(n, scenario=scenario)
+    pol = make_policy("funnel-lin", venv.task)
+    obs, _ = venv.reset(seed=seeds)
+    ok, alive, t_fail = np.ones(n, bool), np.ones(n, bool), np.full(n, np.nan)
+    for _ in range(venv.n_steps):
+        obs, _, term, trunc, info = venv.step(pol.act(obs))
+        bad = alive & ((info["funnel_ratio"] >= 1.0) | (info["beta_margin"] <= 0.0))
+        t_fail[bad & ok] = info["t"][bad & ok]
+        ok &= ~bad
+        alive &= ~(term | trunc)
+    failed = [(s, float(t)) for s, o, t in zip(seeds, ok, t_fail, strict=True) if not o]
+    return {"success": int(ok.sum()), "episodes": n, "failed": failed}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the measurements and print them."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--n", type=int, default=256, help="sub-environments for the cost (default 256)")
+    p.add_argument("--episodes", type=int, default=100, help="random seeds 2e6 + i (default 100)")
+    p.add_argument("--backend", default="auto", help="auto, numba or numpy")
+    p.add_argument("--window", type=int, default=None, help="look-ahead window in steps (default: to the horizon)")
+    p.add_argument("--agent-seed", type=int, default=0)
+    p.add_argument("--residual-check", action="store_true", help="also (23) + a random residual in [-2, 2] N m")
+    p.add_argument("--skip-cost", action="store_true")
+    args = p.parse_args(argv)
+    kw = {"backend": args.backend, "window": args.window}
+    if not args.skip_cost:
+        c = time_filter(args.n, args.backend, args.window, args.agent_seed)
+        print(f"cost at N = {c['n']} ({c['backend']}, window {args.window or 'to the horizon'}): look-ahead "
+              f"{c['filter_mean'] * 1e3:.2f} ms per control step (mean over a random episode), "
+              f"{c['filter_t0'] * 1e3:.2f} ms at t = 0; one vector-env step {c['env_mean'] * 1e3:.3f} ms "
+              f"(median {c['env_median'] * 1e3:.3f} ms) "
+              f"(look-ahead / env step = {c['filter_mean'] / c['env_mean']:.0f}x)")  # fmt: skip
+    seeds = [COMPARE_SEED_BASE + i for i in range(args.episodes)]
+    for scenario, sd in (("paper", [COMPARE_SEED_BASE]), ("random", seeds)) if seeds else ():
+        r = random_agent(scenario, sd, agent_seed=args.agent_seed, **kw)
+        base = _funnel_lin(scenario, sd)
+        print(f"{scenario}: random agent + predictive filter {r['success']}/{r['episodes']} "
+              f"(funnel-lin alone {base['success']}/{base['episodes']}); filter intervened on "
+              f"{100 * r['intervention_fraction']:.1f} % of the steps, mean correction {r['mean_correction']:.3f} "
+              f"N m, applied torque unverified on {r['unverified_steps']} of {r['steps']} steps; failed "
+              f"{r['failed']} (funnel-lin: {base['failed']})")  # fmt: skip
+    r = random_agent("long", [COMPARE_SEED_BASE], agent_seed=args.agent_seed, **kw)
+    base = _funnel_lin("long", [COMPARE_SEED_BASE])
+    print(f"long: funnel-lin alone leaves at {base['failed']}; random agent + predictive filter "
+          f"{r['success']}/1, first exit {r['failed']}, intervened {100 * r['intervention_fraction']:.1f} %, "
+          f"unverified {r['unverified_steps']} of {r['steps']} steps")  # fmt: skip
+    if args.residual_check and seeds:
+        r = random_agent("random", seeds, filter=None, residual="funnel-lin", residual_bound=2.0,
+                         agent_seed=args.agent_seed)  # fmt: skip
+        print(f"random: funnel-lin + uniform random residual in [-2, 2] N m: {r['success']}/{r['episodes']}, "
+              f"failed {r['failed']}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
