@@ -227,7 +227,12 @@ def _build_numba() -> Callable[..., None]:
         return _NUMBA["rows"]
     import numba
 
-    substep = numba.njit(cache=True)(dopri5_substep)
+    try:  # the env's own compiled step (its kernels bound to their compiled callees)
+        from funnel_env.fast import compiled
+
+        substep = compiled["dopri5_substep"]
+    except (ImportError, KeyError):  # pragma: no cover - an older funnel_env: dopri5_substep is self-contained
+        substep = numba.njit(cache=True)(dopri5_substep)
     law = numba.njit(cache=True)(funnel_law_scalar)
     law_fn = numba.njit(lin_law)
     viol = numba.njit(violation_code)
