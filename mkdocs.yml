@@ -62,6 +62,7 @@ nav:
   - Controllers and the paper's case study: controllers.md
   - Vector env and stable-baselines3: vector.md
   - RL agents and results: rl.md
+  - Safe RL on the funnel: safe-rl.md
   - Speed: speed.md
   - API reference:
       - Overview: api/index.md
@@ -83,8 +84,12 @@ nav:
       - baselines.funnel: api/baselines.funnel.md
       - baselines.policies: api/baselines.policies.md
       - baselines.reproduce: api/baselines.reproduce.md
+      - baselines.safety: api/baselines.safety.md
+      - baselines.lookahead: api/baselines.lookahead.md
+      - baselines.safe_env: api/baselines.safe_env.md
       - train.evaluate: api/train.evaluate.md
       - train.compare: api/train.compare.md
       - train.train: api/train.train.md
       - train.config: api/train.config.md
       - train.sb3_vec: api/train.sb3_vec.md
+      - train.safe_vec: api/train.safe_vec.md
