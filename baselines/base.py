@@ -106,8 +106,7 @@ class Policy(ABC):
         single = o.ndim == 1
         if single:
             o = o[None, :]
-        if o.ndim != 2 or o.shape[1] != OBS_DIM:
-            raise ValueError(f"obs must have shape ({OBS_DIM},) or (N, {OBS_DIM}), got {np.shape(obs)}")
+        self.check_obs(o, np.shape(obs))
         n = o.shape[0]
         if n != self.n_envs:
             self.reset(n)
@@ -120,6 +119,26 @@ class Policy(ABC):
         self._t_prev = t.copy()
         a = self.task.torque_to_action(u)[:, None]
         return a[0] if single else a
+
+    @staticmethod
+    def check_obs(o: NDArray, given_shape: tuple[int, ...] | None = None) -> None:
+        """Raise ``ValueError`` unless ``o`` is a non-empty batch of shape ``(N, 17)`` with finite entries.
+
+        Called before any state changes, so a bad observation never affects later steps. The message
+        names the first non-finite entry (:data:`funnel_env.env.OBS_NAMES`) and its row.
+        """
+        shape = o.shape if given_shape is None else given_shape
+        if o.ndim != 2 or o.shape[1] != OBS_DIM:
+            raise ValueError(f"obs must have shape ({OBS_DIM},) or (N, {OBS_DIM}), got {shape}")
+        if o.shape[0] == 0:
+            raise ValueError(f"obs is an empty batch (shape {shape}); give at least one observation")
+        finite = np.isfinite(o)
+        if not finite.all():
+            i, j = np.argwhere(~finite)[0]
+            where = f"obs[{i}, {j}]" if len(shape) == 2 else f"obs[{j}]"
+            raise ValueError(
+                f"observation entry {OBS_NAMES[j]!r} ({where}) is {o[i, j]}; policies need finite observations"
+            )
 
     def __call__(self, obs: ArrayLike) -> NDArray:
         """Same as :meth:`act`."""
@@ -138,6 +157,7 @@ class Policy(ABC):
         is accepted for compatibility (these policies are deterministic).
         """
         o = np.asarray(observation, dtype=float)
+        self.check_obs(o[None, :] if o.ndim == 1 else o, np.shape(observation))
         n = 1 if o.ndim == 1 else o.shape[0]
         if n != self.n_envs:
             self.reset(n)

@@ -18,6 +18,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from funnel_env.clitools import int_at_least
+
 __all__ = ["BenchResult", "time_steps", "benchmark", "format_report", "add_arguments", "run", "main"]
 
 GOAL = 3.0
@@ -115,21 +117,31 @@ def format_report(res: BenchResult) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``funnel-arm bench``."""
-    parser.add_argument("--steps", type=int, default=20_000, help="steps per timing (default 20000)")
-    parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats per env (default 5)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the actions and resets (default 0)")
+    parser.add_argument("--steps", type=int_at_least(1), default=20_000, help="steps per timing (default 20000)")
+    parser.add_argument("--repeats", type=int_at_least(1), default=5, help="interleaved repeats per env (default 5)")
+    parser.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the actions and resets (default 0)")
     parser.add_argument("--scenario", default="paper", help="FunnelArm-v0 scenario (default paper)")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark and print the report."""
     try:
+        _check_scenario(args.scenario)
         res = benchmark(args.steps, args.repeats, args.seed, args.scenario)
     except ValueError as exc:
         print(f"funnel-arm bench: {exc}", file=sys.stderr)
         return 2
     print(format_report(res))
     return 0
+
+
+def _check_scenario(scenario: str) -> None:
+    from funnel_env.scenarios import get_scenario
+
+    try:
+        get_scenario(scenario)
+    except ValueError as exc:
+        raise ValueError(f"--scenario: {exc}") from None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -31,6 +31,8 @@ import tracemalloc
 from dataclasses import dataclass, field
 from typing import Any
 
+from funnel_env.clitools import finite_float, int_at_least, require_extra
+
 __all__ = ["VectorBenchResult", "time_vector", "benchmark", "format_report", "add_arguments", "run", "main"]
 
 SYNC_GOAL = 50.0
@@ -269,27 +271,48 @@ def format_report(res: VectorBenchResult) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``funnel-arm bench-vector``."""
-    parser.add_argument("--repeats", type=int, default=3, help="interleaved repeats of every timing (default 3)")
-    parser.add_argument("--seconds", type=float, default=1.0, help="approximate length of one timing (default 1)")
-    parser.add_argument("--sync-n", type=int, default=256, help="N of the SyncVectorEnv comparison (default 256)")
     parser.add_argument(
-        "--sizes", type=int, nargs="+", default=list(SIZES), help="N of the rate table (default 1 64 1024 4096)"
+        "--repeats", type=int_at_least(1), default=3, help="interleaved repeats of every timing (default 3)"
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the actions and resets (default 0)")
+    parser.add_argument(
+        "--seconds", type=finite_float(0.0), default=1.0, help="approximate length of one timing (default 1)"
+    )
+    parser.add_argument(
+        "--sync-n", type=int_at_least(1), default=256, help="N of the SyncVectorEnv comparison (default 256)"
+    )
+    parser.add_argument(
+        "--sizes",
+        type=int_at_least(1),
+        nargs="+",
+        default=list(SIZES),
+        help="N of the rate table (default 1 64 1024 4096)",
+    )
+    parser.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the actions and resets (default 0)")
     parser.add_argument("--scenario", default="paper", help="FunnelArm-v0 scenario (default paper)")
     parser.add_argument(
-        "--backend", default="auto", help="integrator of the vector env: auto (default), numba or numpy"
+        "--backend",
+        choices=("auto", "numba", "numpy"),
+        default="auto",
+        help="integrator of the vector env: auto (default), numba or numpy",
     )
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark and print the report."""
     try:
+        from funnel_env.scenarios import get_scenario
+
+        try:
+            get_scenario(args.scenario)
+        except ValueError as exc:
+            raise ValueError(f"--scenario: {exc}") from None
+        if args.backend == "numba":
+            require_extra("numba", what="funnel-arm bench-vector --backend numba")
         res = benchmark(
             tuple(args.sizes), args.sync_n, args.seconds, args.repeats, args.seed, args.scenario, args.backend
         )
-    except ValueError as exc:
-        print(f"funnel-arm bench-vector: {exc}", file=sys.stderr)
+    except (ValueError, ImportError) as exc:
+        print(f"funnel-arm bench-vector: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     print(format_report(res))
     return 0

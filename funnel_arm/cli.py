@@ -2,6 +2,12 @@
 
 Every subcommand module defines ``add_arguments(parser)`` and ``run(args) -> int`` and imports its heavy
 dependencies (torch, stable-baselines3, matplotlib) inside ``run``, so that ``funnel-arm --help`` is fast.
+
+Errors: every invalid value or file ends in one line on stderr, ``funnel-arm COMMAND: <message>``, that
+names the flag or the file and what is allowed, with exit code 2 (also when an optional extra is missing:
+the line names the extra to install). A subcommand reports a user error by raising :class:`ValueError`
+(or :class:`~funnel_env.clitools.MissingExtraError`); anything else is a bug and keeps its traceback.
+``funnel-arm --debug COMMAND ...`` shows the traceback of user errors too. Ctrl-C exits with 130.
 """
 
 from __future__ import annotations
@@ -9,6 +15,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from typing import NoReturn
+
+from funnel_env.clitools import MissingExtraError, missing_extra_message
+
+__all__ = ["COMMANDS", "build_parser", "error_line", "main"]
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -21,22 +32,43 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr (exit code 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        """Print ``PROG: error: MESSAGE (see PROG --help)`` and exit with code 2."""
+        self.exit(2, f"{self.prog}: error: {_one_line(message)} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser with every available subcommand."""
+    """The argument parser with every available subcommand.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        Its errors are one line on stderr (exit code 2).
+    """
     from funnel_env import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="funnel-arm",
         description="Benchmark for output tracking of a non-minimum phase robot arm (Berger & Lanza 2021).",
     )
     parser.add_argument("--version", action="version", version=f"funnel-arm {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         try:
             mod = importlib.import_module(module)
         except ImportError as exc:  # an optional extra is missing
-            p = sub.add_parser(name, help=f"{help_text} (unavailable: {exc})")
-            p.set_defaults(_error=str(exc))
+            msg = missing_extra_message(exc.name or "", f"funnel-arm {name}") if exc.name else str(exc)
+            p = sub.add_parser(name, help=f"{help_text} (unavailable: {msg})", add_help=False)
+            p.add_argument("rest", nargs=argparse.REMAINDER)
+            p.set_defaults(_error=msg)
             continue
         p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or help_text).strip().splitlines()[0])
         mod.add_arguments(p)
@@ -44,16 +76,59 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def error_line(exc: BaseException, command: str) -> str | None:
+    """The one-line message of a user error, or None if ``exc`` is not one (a bug: keep the traceback).
+
+    Parameters
+    ----------
+    exc : BaseException
+        What the subcommand raised.
+    command : str
+        The subcommand's name.
+    """
+    what = f"funnel-arm {command}"
+    if isinstance(exc, MissingExtraError):
+        return _one_line(str(exc))
+    if isinstance(exc, ModuleNotFoundError) and exc.name:
+        return missing_extra_message(exc.name, what)
+    if isinstance(exc, ValueError):
+        return _one_line(str(exc))
+    if isinstance(exc, OSError) and exc.filename is not None:  # a file that cannot be read or written
+        return _one_line(f"{exc.filename}: {exc.strerror or exc}")
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``funnel-arm`` console script."""
+    """Entry point of the ``funnel-arm`` console script.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (default ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        0 on success, 2 for a user error (one line on stderr), 130 after Ctrl-C.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "_error", None):
-        parser.exit(2, f"funnel-arm {args.command}: {args._error}\n")
+        print(f"funnel-arm {args.command}: {args._error}", file=sys.stderr)
+        return 2
     if not getattr(args, "_run", None):
         parser.print_help()
         return 0
-    return int(args._run(args) or 0)
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except Exception as exc:
+        line = None if args.debug else error_line(exc, args.command)
+        if line is None:
+            raise
+        print(f"funnel-arm {args.command}: {line}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -22,18 +22,20 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from funnel_env.clitools import StagedDir, finite_float, int_at_least, require_extra
 from train.config import COMPARE_SEED_BASE
 from train.evaluate import (
     EpisodeBatch,
     PolicySpec,
     agent_label,
+    check_eval_task,
+    check_scenario,
     format_table,
     resolve_policy,
     run_episodes,
@@ -47,6 +49,9 @@ AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 """Where the shipped agents live (``NAME.zip`` + ``NAME.pkl`` + ``NAME.json``)."""
 
 SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
+
+COMPARE_OUTPUTS = ("benchmark.csv", "benchmark.md", "episodes.csv", "*.png", "agents")
+"""What ``funnel-arm compare --out DIR`` writes (``agents/``: the agents of ``--retrain``)."""
 
 
 def shipped_agents(directory: str | Path = AGENTS_DIR) -> list[Path]:
@@ -62,14 +67,51 @@ def scenario_seeds(scenario: str, episodes_random: int, episodes_mismatch: int) 
     return list(range(COMPARE_SEED_BASE, COMPARE_SEED_BASE + n))
 
 
+def agent_labels(paths: list[str | Path]) -> list[str]:
+    """Distinct table labels for saved agents: :func:`~train.evaluate.agent_label`, with as many parent folders
+    as it takes to tell apart agents whose files have the same name (``a/sac``, ``b/sac``)."""
+    zips = [Path(p).with_suffix(".zip") if Path(p).suffix in (".pkl", ".json") else Path(p) for p in paths]
+    labels = [agent_label(z) for z in zips]
+    for depth in range(1, 64):
+        dup = {lab for lab in labels if labels.count(lab) > 1}
+        if not dup:
+            return labels
+        for i, z in enumerate(zips):
+            if labels[i] in dup:
+                parts = z.absolute().with_suffix("").parts
+                labels[i] = "/".join(parts[-(depth + 1) :])
+    return [f"{lab}#{i}" for i, lab in enumerate(labels)]  # pragma: no cover - the same file given twice
+
+
+def read_retrain_config(zpath: Path) -> dict[str, Any]:
+    """The training configuration recorded in a saved agent's JSON (for ``--retrain``), checked.
+
+    Raises
+    ------
+    ValueError
+        Naming the JSON file if it is missing, not JSON, or lacks a key that retraining needs.
+    """
+    jpath = Path(zpath).with_suffix(".json")
+    try:
+        meta = json.loads(jpath.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{jpath}: cannot read the agent description ({exc})") from None
+    need = ("algo", "scenario", "timesteps_total", "seed", "n_envs", "hyperparams", "env_kwargs")
+    missing = [k for k in need if not isinstance(meta, dict) or k not in meta]
+    if missing:
+        raise ValueError(f"{jpath}: cannot retrain, the description lacks {', '.join(missing)}")
+    return meta
+
+
 def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) -> list[Path]:
     """Train each agent afresh with the configuration recorded in its JSON; returns the new ``.zip`` paths."""
     from train.train import train
 
+    if timesteps is not None and (isinstance(timesteps, bool) or not isinstance(timesteps, int) or timesteps < 1):
+        raise ValueError(f"--retrain-timesteps must be an integer >= 1, got {timesteps!r}")
     fresh = []
-    for z in agents:
-        name = agent_label(z)
-        meta = json.loads(z.with_suffix(".json").read_text())
+    for z, name in zip(agents, agent_labels(agents), strict=True):
+        meta = read_retrain_config(z)
         t0 = time.time()
         hp_file = out / "agents" / f"{name}.yml"
         hp_file.parent.mkdir(parents=True, exist_ok=True)
@@ -80,7 +122,7 @@ def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) 
         stem = train(
             meta["algo"],
             meta["scenario"],
-            timesteps or meta["timesteps_total"],
+            meta["timesteps_total"] if timesteps is None else timesteps,
             meta["seed"],
             out / "agents" / name,
             n_envs=meta["n_envs"],
@@ -90,7 +132,7 @@ def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) 
             command=f"funnel-arm compare --retrain ({name})",
         )
         print(
-            f"retrained {name} ({meta['algo']}, {timesteps or meta['timesteps_total']} steps) "
+            f"retrained {name} ({meta['algo']}, {meta['timesteps_total'] if timesteps is None else timesteps} steps) "
             f"in {time.time() - t0:.0f} s"
         )
         fresh.append(stem.with_suffix(".zip"))
@@ -112,8 +154,8 @@ def compare(
 
     Parameters
     ----------
-    out : path
-        Output directory.
+    out : path or StagedDir
+        Output directory; written in a temporary directory beside it and moved into place when complete.
     policies : list of str, optional
         Scripted policy names (default: all of :data:`baselines.POLICIES`).
     agents : list of path, optional
@@ -130,15 +172,44 @@ def compare(
     """
     from baselines import POLICIES
 
-    if episodes_random < 1 or episodes_mismatch < 1:
-        raise ValueError(
-            f"episodes_random and episodes_mismatch must be >= 1, got {episodes_random}, {episodes_mismatch}"
-        )
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    for name, v in (("episodes_random", episodes_random), ("episodes_mismatch", episodes_mismatch)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be an integer >= 1, got {v!r}")
+    scenarios = tuple(scenarios)
+    if not scenarios:
+        raise ValueError(f"--scenarios: give at least one of {list(SCENARIO_ORDER)}")
+    for sc in scenarios:
+        check_scenario(sc, "--scenarios")
     names = list(POLICIES) if policies is None else list(policies)
+    agent_list = [str(a) for a in (shipped_agents() if agents is None else agents)]
+    if not names and not agent_list:
+        raise ValueError("nothing to compare: --policies and --agents are both empty")
+    if plots:
+        require_extra("matplotlib", what="funnel-arm compare (figures; or --no-plots)")
     specs: list[PolicySpec] = [resolve_policy(n) for n in names]
-    specs += [resolve_policy(str(a)) for a in (shipped_agents() if agents is None else agents)]
+    specs += [resolve_policy(a, label) for a, label in zip(agent_list, agent_labels(agent_list), strict=True)]
+    labels = [s.name for s in specs]
+    dup = sorted({n for n in labels if labels.count(n) > 1})
+    if dup:
+        raise ValueError(f"--policies/--agents: {dup[0]!r} is given twice")
+    for sc in scenarios:
+        for kw in {tuple(sorted(spec.env_kwargs.items())) for spec in specs}:
+            check_eval_task(sc, dt, horizon, dict(kw))
+    stage = out if isinstance(out, StagedDir) else StagedDir(out, outputs=COMPARE_OUTPUTS, command="funnel-arm compare")
+    with stage:
+        return _compare(stage.path, specs, scenarios, episodes_random, episodes_mismatch, dt, horizon, plots)
+
+
+def _compare(
+    out: Path,
+    specs: list[PolicySpec],
+    scenarios: tuple[str, ...],
+    episodes_random: int,
+    episodes_mismatch: int,
+    dt: float,
+    horizon: float | None,
+    plots: bool,
+) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     ep_rows: list[dict[str, Any]] = []
     batches: dict[tuple[str, str], EpisodeBatch] = {}
@@ -257,35 +328,68 @@ def plot_random(path: Path, batches: dict[str, EpisodeBatch]) -> None:
 # -- CLI ---------------------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``funnel-arm compare``."""
-    parser.add_argument("--out", default="results", help="output directory (default results)")
+    parser.add_argument("--out", default="results", help="output directory (default results), replaced when complete")
     parser.add_argument("--retrain", action="store_true", help="train the shipped agents afresh first")
-    parser.add_argument("--episodes-random", type=int, default=100, help="held-out seeds of random (default 100)")
-    parser.add_argument("--episodes-mismatch", type=int, default=20, help="held-out seeds of mismatch (default 20)")
-    parser.add_argument("--dt", type=float, default=0.01, help="control period of every policy (default 0.01 s)")
+    parser.add_argument(
+        "--episodes-random", type=int_at_least(1), default=100, help="held-out seeds of random (default 100)"
+    )
+    parser.add_argument(
+        "--episodes-mismatch", type=int_at_least(1), default=20, help="held-out seeds of mismatch (default 20)"
+    )
+    parser.add_argument(
+        "--dt", type=finite_float(0.0), default=0.01, help="control period of every policy (default 0.01 s)"
+    )
     parser.add_argument("--policies", nargs="*", default=None, help="scripted policies (default: all)")
+    parser.add_argument(
+        "--policy",
+        action="append",
+        default=[],
+        metavar="MODULE:FACTORY",
+        help="also a user policy: package.module:factory (a callable taking the env's TaskSpec and returning an "
+        "object with SB3's predict); repeatable",
+    )
     parser.add_argument("--agents", nargs="*", default=None, help="saved agents .zip (default: train/agents/*.zip)")
     parser.add_argument("--scenarios", nargs="*", default=list(SCENARIO_ORDER), help="scenarios (default: all)")
-    parser.add_argument("--horizon", type=float, default=None, help="override every scenario's horizon (s)")
-    parser.add_argument("--retrain-timesteps", type=int, default=None, help="with --retrain: steps per agent")
+    parser.add_argument("--horizon", type=finite_float(0.0), default=None, help="override every scenario's horizon (s)")
+    parser.add_argument(
+        "--retrain-timesteps", type=int_at_least(1), default=None, help="with --retrain: steps per agent (>= 1)"
+    )
     parser.add_argument("--no-plots", action="store_true", help="skip the figures")
 
 
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm compare``."""
-    from funnel_env.scenarios import get_scenario
+    from baselines import POLICIES
 
     t0 = time.time()
+    if args.retrain_timesteps is not None and not args.retrain:
+        raise ValueError("--retrain-timesteps needs --retrain")
+    policies = list(POLICIES) if args.policies is None else list(args.policies)
+    policies += args.policy
+    agents = args.agents if args.agents is not None else [str(a) for a in shipped_agents()]
+    if agents:
+        require_extra("stable_baselines3", "torch", what="funnel-arm compare (saved agents; or --agents with none)")
+    if args.retrain:
+        require_extra("yaml", what="funnel-arm compare --retrain")
+    if not args.scenarios:
+        raise ValueError(f"--scenarios: give at least one of {list(SCENARIO_ORDER)}")
+    for sc in args.scenarios:
+        check_scenario(sc, "--scenarios")
+    if not policies and not agents:
+        raise ValueError("nothing to compare: --policies and --agents are both empty")
+    for a in agents:
+        resolve_policy(a)  # every agent file checked before any work (retraining included)
+    if not args.no_plots:
+        require_extra("matplotlib", what="funnel-arm compare (figures; or --no-plots)")
+    stage = StagedDir(args.out, outputs=COMPARE_OUTPUTS, command="funnel-arm compare")
     try:
-        for sc in args.scenarios:
-            get_scenario(sc)
-        agents = args.agents if args.agents is not None else shipped_agents()
         if args.retrain:
             t1 = time.time()
-            agents = retrain_agents([Path(a) for a in agents], Path(args.out), args.retrain_timesteps)
+            agents = retrain_agents([Path(a) for a in agents], stage.path, args.retrain_timesteps)
             print(f"retraining {len(agents)} agents took {time.time() - t1:.0f} s")
         rows = compare(
-            args.out,
-            policies=args.policies,
+            stage,
+            policies=policies,
             agents=agents,
             scenarios=tuple(args.scenarios),
             episodes_random=args.episodes_random,
@@ -294,9 +398,9 @@ def run(args: argparse.Namespace) -> int:
             horizon=args.horizon,
             plots=not args.no_plots,
         )
-    except ValueError as exc:
-        print(f"funnel-arm compare: {exc}", file=sys.stderr)
-        return 2
+    except BaseException:
+        stage.discard()
+        raise
     print(format_table(rows))
     out = Path(args.out)
     written = ["benchmark.csv", "benchmark.md", "episodes.csv"]

@@ -15,6 +15,7 @@ overlap training seeds.
 from __future__ import annotations
 
 import ast
+import math
 from pathlib import Path
 from typing import Any
 
@@ -66,6 +67,8 @@ def load_hyperparams(algo: str, path: str | Path | None = None) -> dict[str, Any
             data = yaml.safe_load(fh)
     except FileNotFoundError:
         raise ValueError(f"hyperparameter file not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read the hyperparameter file ({exc})") from None
     except yaml.YAMLError as exc:
         raise ValueError(f"{path}: not valid YAML ({exc})") from None
     if not isinstance(data, dict) or ENV_ID not in data or not isinstance(data[ENV_ID], dict):
@@ -106,11 +109,27 @@ def split_hyperparams(hp: dict[str, Any]) -> dict[str, Any]:
         ``noise_std`` (float or None, TD3's Gaussian action noise) and ``algo_kwargs`` (everything else,
         with ``policy`` and a parsed ``policy_kwargs``).
     """
-    hp = dict(hp)
+    try:
+        return _split(dict(hp))
+    except ValueError:
+        raise
+    except (TypeError, AttributeError, StopIteration, OverflowError) as exc:
+        raise ValueError(f"hyperparameters: malformed entry ({type(exc).__name__}: {exc})") from None
+
+
+def _split(hp: dict[str, Any]) -> dict[str, Any]:
     if "policy" not in hp:
         raise ValueError("hyperparameters: 'policy' is required (e.g. 'MlpPolicy')")
-    n_timesteps = int(float(hp.get("n_timesteps", 100_000)))
-    n_envs = int(hp.get("n_envs", 1))
+    try:
+        n_timesteps = int(float(hp.get("n_timesteps", 100_000)))
+        n_envs = int(hp.get("n_envs", 1))
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"hyperparameters: n_timesteps and n_envs must be integers, got {hp.get('n_timesteps')!r}, "
+            f"{hp.get('n_envs')!r}"
+        ) from None
+    if n_timesteps < 1:
+        raise ValueError(f"hyperparameters: n_timesteps must be >= 1, got {n_timesteps}")
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     norm = hp.get("normalize", False)
@@ -131,6 +150,8 @@ def split_hyperparams(hp: dict[str, Any]) -> dict[str, Any]:
         if hp["noise_type"] != "normal":
             raise ValueError(f"noise_type must be 'normal', got {hp['noise_type']!r}")
         noise_std = float(hp.get("noise_std", 0.1))
+        if not (math.isfinite(noise_std) and noise_std >= 0):
+            raise ValueError(f"hyperparameters: noise_std must be a finite number >= 0, got {noise_std!r}")
     algo_kwargs = {k: v for k, v in hp.items() if k not in _ZOO_KEYS}
     algo_kwargs["policy"] = hp["policy"]
     if isinstance(algo_kwargs.get("policy_kwargs"), str):

@@ -14,20 +14,25 @@ statistics, optional) and ``NAME.json`` (algorithm, environment keyword argument
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import math
 import sys
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from funnel_env.clitools import StagedDir, finite_float, int_at_least
 from funnel_env.env import OBS_NAMES
 from funnel_env.metrics import aggregate, summarize
+from train.algos import algo_class
 from train.config import COMPARE_SEED_BASE, TRAIN_SEED_LIMIT
+from train.errors import CheckpointError
 
 __all__ = [
     "TABLE_COLUMNS",
@@ -69,10 +74,6 @@ tracking."""
 # env keyword arguments that change the task an agent is evaluated on: never taken from the agent's
 # training configuration (training-only reward shaping and early termination are dropped too)
 _EVAL_ENV_KEYS = ("normalize_action", "u_max", "dt")
-
-
-class CheckpointError(ValueError):
-    """A saved agent or checkpoint is missing, corrupt or does not fit the environment."""
 
 
 # -- saved agents ------------------------------------------------------------------------------------
@@ -126,14 +127,15 @@ def agent_paths(path: str | Path) -> tuple[Path, Path, Path]:
 
 def read_description(path: Path, what: str) -> tuple[dict[str, Any], Any]:
     """Read a JSON file with an ``algo`` key; returns ``(document, SB3 class)`` or raises :class:`CheckpointError`."""
-    from train.train import algo_class
-
     try:
         doc = json.loads(Path(path).read_text())
         algo = doc["algo"]
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+    except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as exc:
         raise CheckpointError(f"{path}: not a funnel-arm {what} ({exc!r})") from None
-    return doc, algo_class(algo, what=str(path))
+    try:
+        return doc, algo_class(algo, what=str(path))
+    except ValueError as exc:
+        raise CheckpointError(str(exc)) from None
 
 
 def load_model(cls: Any, path: Path, **kwargs: Any) -> Any:
@@ -192,6 +194,10 @@ def load_agent(path: str | Path, env: Any = None) -> SB3Agent:
         raise CheckpointError(
             f"{zpath}: observation space {model.observation_space} does not match FunnelArm-v0's ({n_obs} entries)"
         )
+    if getattr(model.action_space, "shape", None) != (1,):
+        raise CheckpointError(
+            f"{zpath}: action space {model.action_space} does not match FunnelArm-v0's (one torque, shape (1,))"
+        )
     if obs_rms is not None and np.shape(obs_rms.mean) != (n_obs,):
         raise CheckpointError(
             f"{ppath}: statistics for {np.shape(obs_rms.mean)} observations, FunnelArm-v0 has {n_obs}"
@@ -217,19 +223,89 @@ class PolicySpec:
         Keyword arguments of the evaluation environment that the policy needs (``normalize_action``).
     agent : SB3Agent or None
         The loaded agent (None for a scripted policy).
+    factory : callable or None
+        A user policy factory (``--policy package.module:factory``): ``factory(task)`` returns an object
+        with stable-baselines3's ``predict``.
     """
 
     name: str
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     agent: SB3Agent | None = None
+    factory: Callable[[Any], Any] | None = None
 
     def build(self, task: Any) -> Any:
         """The policy object for the environment's task."""
         if self.agent is not None:
             return self.agent
+        if self.factory is not None:
+            return build_user_policy(self.factory, task, self.name)
         from baselines import make_policy
 
         return make_policy(self.name, task)
+
+
+def load_factory(ref: str) -> Callable[[Any], Any]:
+    """The callable named by ``package.module:factory`` (imported with the working directory on ``sys.path``).
+
+    Parameters
+    ----------
+    ref : str
+        ``package.module:name`` (``name`` may be dotted, e.g. ``module:Class.make``).
+
+    Raises
+    ------
+    ValueError
+        If ``ref`` is malformed, the module cannot be imported, or the name is missing or not callable.
+    """
+    import importlib
+    import os
+
+    mod_name, sep, attr = str(ref).partition(":")
+    if not sep or not _dotted(mod_name) or not _dotted(attr):
+        raise ValueError(f"--policy {ref!r}: a user policy is given as package.module:factory (dotted Python names)")
+    cwd = os.getcwd()
+    added = cwd not in sys.path and "" not in sys.path
+    if added:
+        sys.path.insert(0, cwd)
+    try:
+        module = importlib.import_module(mod_name)
+    except Exception as exc:  # ImportError, or whatever the module raises at import
+        raise ValueError(f"--policy {ref!r}: cannot import {mod_name!r} ({type(exc).__name__}: {exc})") from None
+    finally:
+        if added:
+            sys.path.remove(cwd)
+    obj: Any = module
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise ValueError(f"--policy {ref!r}: module {mod_name!r} has no attribute {attr!r}")
+        obj = getattr(obj, part)
+    if not callable(obj):
+        raise ValueError(f"--policy {ref!r}: {attr!r} is not callable (it must take the TaskSpec, return a policy)")
+    return obj
+
+
+def _dotted(name: str) -> bool:
+    return bool(name) and all(p.isidentifier() for p in name.split("."))
+
+
+def build_user_policy(factory: Callable[[Any], Any], task: Any, name: str) -> Any:
+    """``factory(task)``, checked to have a callable ``predict``.
+
+    Raises
+    ------
+    ValueError
+        If the factory raises, or its result has no ``predict`` method (naming ``name``).
+    """
+    try:
+        policy = factory(task)
+    except Exception as exc:
+        raise ValueError(f"--policy {name!r}: the factory raised {type(exc).__name__}: {exc}") from None
+    if not callable(getattr(policy, "predict", None)):
+        raise ValueError(
+            f"--policy {name!r}: the factory returned {type(policy).__name__}, which has no "
+            "predict(observation, state, episode_start, deterministic) method"
+        )
+    return policy
 
 
 def agent_label(path: str | Path) -> str:
@@ -238,20 +314,46 @@ def agent_label(path: str | Path) -> str:
     return zpath.parent.name if zpath.stem == "model" and zpath.parent.name else zpath.stem
 
 
-def resolve_policy(name_or_path: str) -> PolicySpec:
-    """A scripted policy by name (:data:`baselines.POLICIES`) or a saved agent by path."""
+def resolve_policy(name_or_path: str, label: str | None = None) -> PolicySpec:
+    """A scripted policy by name (:data:`baselines.POLICIES`), a saved agent by path, or a user policy.
+
+    Parameters
+    ----------
+    name_or_path : str
+        A name of :data:`baselines.POLICIES`, the path of a saved agent (``NAME.zip`` or its stem), or
+        ``package.module:factory`` (a callable taking the env's ``TaskSpec`` and returning an object with
+        stable-baselines3's ``predict``; the factory is tried once on the default task here).
+    label : str, optional
+        The name in tables (default: the policy name, the agent's :func:`agent_label`, or the reference).
+
+    Raises
+    ------
+    ValueError
+        Naming the policy, file or module that is not valid (:class:`CheckpointError` for agent files).
+    """
     from baselines import POLICIES
 
     if name_or_path in POLICIES:
-        return PolicySpec(name_or_path)
+        return PolicySpec(label or name_or_path)
+    if ":" in str(name_or_path) and not Path(name_or_path).exists():
+        import gymnasium as gym
+
+        import funnel_env  # noqa: F401 - registers FunnelArm-v0
+
+        factory = load_factory(name_or_path)
+        build_user_policy(factory, gym.make("FunnelArm-v0").unwrapped.task, name_or_path)
+        return PolicySpec(label or name_or_path, factory=factory)
     zpath = agent_paths(name_or_path)[0]
     if not zpath.exists() and not Path(name_or_path).exists():
         raise ValueError(
-            f"policy must be one of {sorted(POLICIES)} or the path of a saved agent (NAME.zip), got {name_or_path!r}"
+            f"--policy must be one of {sorted(POLICIES)}, the path of a saved agent (NAME.zip) or "
+            f"package.module:factory, got {name_or_path!r}"
         )
+    if zpath.is_dir() or not zpath.exists():
+        raise CheckpointError(f"{name_or_path}: not a saved agent (NAME.zip + NAME.json [+ NAME.pkl])")
     agent = load_agent(zpath)
     kw = {k: v for k, v in agent.config.get("env_kwargs", {}).items() if k in _EVAL_ENV_KEYS}
-    return PolicySpec(agent_label(zpath), kw, agent)
+    return PolicySpec(label or agent_label(zpath), kw, agent)
 
 
 # -- the evaluation loop -----------------------------------------------------------------------------
@@ -359,9 +461,9 @@ def run_episodes(
         length = np.zeros(n, dtype=int)
         start = np.ones(n, dtype=bool)
         for k in range(n_steps):
-            action, _ = policy.predict(obs, episode_start=start, deterministic=deterministic)
+            action = _actions(spec.name, policy.predict(obs, episode_start=start, deterministic=deterministic), n)
             start[:] = False
-            obs, _, term, trunc, info = venv.step(np.asarray(action, dtype=np.float64).reshape(n, -1))
+            obs, _, term, trunc, info = venv.step(action)
             idx = np.flatnonzero(alive)
             for key in rec:
                 rec[key][idx, k] = np.asarray(info[key], dtype=float)[idx]
@@ -382,6 +484,19 @@ def run_episodes(
             )
         )
     return EpisodeBatch(seeds, episodes, obs_log, rec["u"] if record else None, task.dt, task.horizon)
+
+
+def _actions(name: str, result: Any, n: int) -> np.ndarray:
+    """The ``(n, 1)`` float actions of a ``predict`` result ``(actions, state)``, or a ValueError naming the policy."""
+    if not (isinstance(result, tuple) and len(result) == 2):
+        raise ValueError(f"policy {name}: predict must return (actions, state), got {type(result).__name__}")
+    try:
+        a = np.asarray(result[0], dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"policy {name}: predict returned actions that are not numbers ({exc})") from None
+    if a.size != n:
+        raise ValueError(f"policy {name}: predict returned actions of shape {a.shape} for {n} observations")
+    return a.reshape(n, 1)
 
 
 # -- tables ------------------------------------------------------------------------------------------
@@ -426,49 +541,89 @@ def write_csv(path: Path, rows: list[dict[str, Any]], columns: tuple[str, ...] =
 
 
 # -- CLI ---------------------------------------------------------------------------------------------
+EVALUATE_OUTPUTS = ("evaluation.csv", "episodes.csv", "evaluation.json")
+"""The files ``funnel-arm evaluate --out DIR`` writes."""
+
+
+def check_scenario(scenario: str, flag: str = "--scenario") -> None:
+    """ValueError naming ``flag`` unless ``scenario`` is a scenario name."""
+    from funnel_env.scenarios import get_scenario
+
+    try:
+        get_scenario(scenario)
+    except ValueError as exc:
+        raise ValueError(f"{flag}: {exc}") from None
+
+
+def check_eval_task(scenario: str, dt: float, horizon: float | None, env_kwargs: dict[str, Any] | None = None) -> None:
+    """Build the evaluation environment once, so that a bad ``--dt``/``--horizon`` fails before any work.
+
+    Raises
+    ------
+    ValueError
+        Naming ``--dt`` and ``--horizon`` and what the environment requires.
+    """
+    import gymnasium as gym
+
+    import funnel_env  # noqa: F401 - registers FunnelArm-v0
+
+    kw = {"scenario": scenario, "dt": dt, **(env_kwargs or {})}
+    if horizon is not None:
+        kw["horizon"] = horizon
+    try:
+        gym.make("FunnelArm-v0", **kw).close()
+    except (TypeError, ValueError) as exc:
+        given = f"--dt {dt:g}" + (f", --horizon {horizon:g}" if horizon is not None else " (scenario's horizon)")
+        raise ValueError(f"{given}: {exc}") from None
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``funnel-arm evaluate``."""
     parser.add_argument(
-        "--policy", required=True, help="a scripted policy name (funnel-lin, ...) or a saved agent .zip"
+        "--policy",
+        required=True,
+        help="a scripted policy name (funnel-lin, ...), a saved agent .zip, or package.module:factory "
+        "(a callable taking the env's TaskSpec and returning an object with SB3's predict)",
     )
     parser.add_argument("--scenario", default="paper", help="paper, long, random or mismatch (default paper)")
-    parser.add_argument("--episodes", type=int, default=1, help="number of episodes (seeds SEED, SEED+1, ...)")
     parser.add_argument(
-        "--seed", type=int, default=COMPARE_SEED_BASE, help=f"first seed (default {COMPARE_SEED_BASE}, held out)"
+        "--episodes", type=int_at_least(1), default=1, help="number of episodes (seeds SEED, SEED+1, ...)"
     )
-    parser.add_argument("--dt", type=float, default=0.01, help="control period in s (default 0.01)")
-    parser.add_argument("--horizon", type=float, default=None, help="override the scenario's horizon (s)")
+    parser.add_argument(
+        "--seed",
+        type=int_at_least(0),
+        default=COMPARE_SEED_BASE,
+        help=f"first seed (default {COMPARE_SEED_BASE}, held out)",
+    )
+    parser.add_argument("--dt", type=finite_float(0.0), default=0.01, help="control period in s (default 0.01)")
+    parser.add_argument(
+        "--horizon", type=finite_float(0.0), default=None, help="override the scenario's horizon (s, a multiple of dt)"
+    )
     parser.add_argument("--out", default=None, help="directory for evaluation.csv, evaluation.json and episodes.csv")
 
 
 def run(args: argparse.Namespace) -> int:
-    """``funnel-arm evaluate``: print a table, write CSV/JSON."""
-    from funnel_env.scenarios import get_scenario
-
-    try:
-        get_scenario(args.scenario)
-        if args.episodes < 1:
-            raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-        if args.seed < 0:
-            raise ValueError(f"--seed must be >= 0, got {args.seed}")
-        spec = resolve_policy(args.policy)
-    except ValueError as exc:
-        print(f"funnel-arm evaluate: {exc}", file=sys.stderr)
-        return 2
-    seeds = list(range(args.seed, args.seed + args.episodes))
-    if args.seed < TRAIN_SEED_LIMIT and spec.agent is not None:
-        print(f"note: seeds below {TRAIN_SEED_LIMIT} are in the training range", file=sys.stderr)
-    batch = run_episodes(spec, args.scenario, seeds, horizon=args.horizon, dt=args.dt)
-    summary = batch.summary()
-    row = table_row(spec.name, args.scenario, summary)
-    print(format_table([row]))
-    if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        write_csv(out / "evaluation.csv", [row])
-        per_ep = [{"seed": s, **ep} for s, ep in zip(batch.seeds, batch.episodes, strict=True)]
-        write_csv(out / "episodes.csv", per_ep, tuple(per_ep[0]))
-        doc = {"policy": args.policy, "scenario": args.scenario, "dt": args.dt, "seeds": seeds, "summary": summary}
-        (out / "evaluation.json").write_text(json.dumps(doc, indent=2))
+    """``funnel-arm evaluate``: print a table, write CSV/JSON (into ``--out``, replaced only when complete)."""
+    check_scenario(args.scenario)
+    spec = resolve_policy(args.policy)
+    check_eval_task(args.scenario, args.dt, args.horizon, spec.env_kwargs)
+    stage = StagedDir(args.out, outputs=EVALUATE_OUTPUTS, command="funnel-arm evaluate") if args.out else None
+    with stage or contextlib.nullcontext():
+        seeds = list(range(args.seed, args.seed + args.episodes))
+        if args.seed < TRAIN_SEED_LIMIT and spec.agent is not None:
+            print(f"note: seeds below {TRAIN_SEED_LIMIT} are in the training range", file=sys.stderr)
+        batch = run_episodes(spec, args.scenario, seeds, horizon=args.horizon, dt=args.dt)
+        summary = batch.summary()
+        row = table_row(spec.name, args.scenario, summary)
+        print(format_table([row]))
+        if stage is not None:
+            tmp = stage.path
+            write_csv(tmp / "evaluation.csv", [row])
+            per_ep = [{"seed": s, **ep} for s, ep in zip(batch.seeds, batch.episodes, strict=True)]
+            write_csv(tmp / "episodes.csv", per_ep, tuple(per_ep[0]))
+            doc = {"policy": args.policy, "scenario": args.scenario, "dt": args.dt, "seeds": seeds, "summary": summary}
+            (tmp / "evaluation.json").write_text(json.dumps(doc, indent=2))
+    if stage is not None:
+        out = stage.out
         print(f"wrote {out / 'evaluation.csv'}, {out / 'episodes.csv'}, {out / 'evaluation.json'}")
     return 0

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import platform
 import shlex
@@ -35,6 +36,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from funnel_env.clitools import int_at_least, require_extra
+from train.algos import algo_class
 from train.config import (
     ALGOS,
     ENV_ID,
@@ -43,7 +46,8 @@ from train.config import (
     load_hyperparams,
     split_hyperparams,
 )
-from train.evaluate import CheckpointError, PolicySpec, SB3Agent, load_model, read_description, run_episodes
+from train.errors import CheckpointError
+from train.evaluate import PolicySpec, SB3Agent, load_model, read_description, run_episodes
 from train.wrappers import TRAINING_DEFAULTS
 
 __all__ = [
@@ -73,16 +77,6 @@ EVAL_COLUMNS = (
     "paper_success",
     "paper_rms_error",
 )
-
-
-def algo_class(algo: str, what: str = "algo") -> Any:
-    """The stable-baselines3 class for ``algo`` (ppo, sac, td3)."""
-    import stable_baselines3 as sb3
-
-    name = str(algo).lower()
-    if name not in ALGOS:
-        raise CheckpointError(f"{what}: algo must be one of {list(ALGOS)}, got {algo!r}")
-    return {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[name]
 
 
 def versions() -> dict[str, str]:
@@ -248,6 +242,52 @@ def _score(row: dict[str, Any]) -> tuple[float, float, float]:
     return (row["paper_success"], row["success_rate"], -row["rms_error"])
 
 
+def read_eval_rows(path: Path, up_to: int | None = None) -> list[dict[str, str]]:
+    """The complete rows of ``eval.csv`` (a row cut by a kill is dropped), those with ``timesteps <= up_to`` if given.
+
+    Raises
+    ------
+    CheckpointError
+        If the file exists but is not an ``eval.csv`` of funnel-arm (its header differs).
+    """
+    path = Path(path)
+    if not path.is_file():
+        return []
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        if reader.fieldnames is not None and tuple(reader.fieldnames) != EVAL_COLUMNS:
+            raise CheckpointError(f"{path}: not an eval.csv of funnel-arm train (columns {reader.fieldnames})")
+        rows = []
+        for r in reader:
+            try:
+                ts = int(r["timesteps"])
+                [float(r[k]) for k in ("paper_success", "success_rate", "rms_error")]
+            except (TypeError, ValueError, KeyError):
+                continue
+            if None in r or any(v is None for v in r.values()):
+                continue
+            if up_to is None or ts <= up_to:
+                rows.append(r)
+    return rows
+
+
+def write_eval_rows(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Rewrite ``eval.csv`` with ``rows`` atomically (temporary file, fsync, ``os.replace``).
+
+    A kill leaves either the previous file or the new one, so rows are never cut or glued together.
+    """
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(EVAL_COLUMNS), extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+            fh.flush()
+            os.fsync(fh.fileno())
+
+    atomic_write(path, write)
+
+
 def _make_callback(
     out: Path,
     scenario: str,
@@ -268,17 +308,18 @@ def _make_callback(
             self.last_eval = 0
             self.last_ckpt = 0
             self.best: tuple | None = None
+            self.rows: list[dict[str, Any]] = []
 
         def _on_training_start(self) -> None:
             self.last_eval = self.last_ckpt = self.num_timesteps
-            csv_path = out / "eval.csv"
-            if csv_path.is_file():
-                with open(csv_path) as fh:
-                    rows = [r for r in csv.DictReader(fh) if r.get("paper_success")]
-                if rows:
-                    self.best = max(
-                        _score({k: float(r[k]) for k in ("paper_success", "success_rate", "rms_error")}) for r in rows
-                    )
+            # a resumed run continues the log of its checkpoint: rows written after it are dropped
+            self.rows = read_eval_rows(out / "eval.csv", up_to=self.num_timesteps)
+            if self.rows:
+                self.best = max(
+                    _score({k: float(r[k]) for k in ("paper_success", "success_rate", "rms_error")}) for r in self.rows
+                )
+            if (out / "eval.csv").is_file():
+                write_eval_rows(out / "eval.csv", self.rows)
 
         def _on_step(self) -> bool:
             if eval_freq and self.num_timesteps - self.last_eval >= eval_freq:
@@ -295,17 +336,120 @@ def _make_callback(
             for k in EVAL_COLUMNS[3:]:
                 self.logger.record(f"eval/{k}", row[k])
             self.logger.dump(self.num_timesteps)
-            new = not (out / "eval.csv").is_file()
-            with open(out / "eval.csv", "a", newline="") as fh:
-                w = csv.DictWriter(fh, fieldnames=list(EVAL_COLUMNS))
-                if new:
-                    w.writeheader()
-                w.writerow(row)
+            self.rows.append(row)
+            write_eval_rows(out / "eval.csv", self.rows)
             if self.best is None or _score(row) > self.best:
                 self.best = _score(row)
                 save_agent(self.model, self.training_env, out / "best", {**meta(), "evaluation": row})
 
     return TrainCallback()
+
+
+# -- checks before any work ---------------------------------------------------------------------------
+RUN_ENTRIES = ("model.zip", "model.pkl", "model.json", "best.zip", "best.pkl", "best.json", "checkpoint")
+RUN_ENTRIES += ("eval.csv", "tb")
+"""What a run directory holds; a fresh run refuses a directory with any of them (``--resume`` continues it)."""
+
+# hyperparameters with a plain numeric meaning: name -> (kind, lower bound, lower bound included, upper bound)
+_NUMERIC_HP: dict[str, tuple[type, float, bool, float | None]] = {
+    "learning_rate": (float, 0.0, False, None),
+    "gamma": (float, 0.0, True, 1.0),
+    "gae_lambda": (float, 0.0, True, 1.0),
+    "tau": (float, 0.0, False, 1.0),
+    "clip_range": (float, 0.0, False, None),
+    "vf_coef": (float, 0.0, True, None),
+    "max_grad_norm": (float, 0.0, False, None),
+    "target_policy_noise": (float, 0.0, True, None),
+    "target_noise_clip": (float, 0.0, True, None),
+    "batch_size": (int, 1, True, None),
+    "buffer_size": (int, 1, True, None),
+    "learning_starts": (int, 0, True, None),
+    "n_steps": (int, 1, True, None),
+    "n_epochs": (int, 1, True, None),
+    "gradient_steps": (int, -1, True, None),
+    "policy_delay": (int, 1, True, None),
+}
+
+
+def check_algo_kwargs(cls: Any, kwargs: dict[str, Any], where: str) -> None:
+    """Check the algorithm's keyword arguments from a hyperparameter file before any work.
+
+    Parameters
+    ----------
+    cls : type
+        The stable-baselines3 class.
+    kwargs : dict
+        ``split_hyperparams(...)["algo_kwargs"]``.
+    where : str
+        The file they came from (named in the messages).
+
+    Raises
+    ------
+    ValueError
+        For a key that ``cls`` does not take, or a value of the wrong kind or range.
+    """
+    import inspect
+
+    allowed = set(inspect.signature(cls.__init__).parameters) - {"self", "env", "seed", "tensorboard_log", "verbose"}
+    for key, v in kwargs.items():
+        if key not in allowed:
+            raise ValueError(
+                f"{where}: unknown hyperparameter {key!r} for {cls.__name__} (allowed: {', '.join(sorted(allowed))})"
+            )
+        if key in _NUMERIC_HP:
+            kind, lo, lo_in, hi = _NUMERIC_HP[key]
+            ok_type = (isinstance(v, int) if kind is int else isinstance(v, (int, float))) and not isinstance(v, bool)
+            ok = ok_type and math.isfinite(v) and (v >= lo if lo_in else v > lo) and (hi is None or v <= hi)
+            if not ok:
+                rng = f"{'>=' if lo_in else '>'} {lo}" + (f" and <= {hi}" if hi is not None else "")
+                kind_name = "an integer" if kind is int else "a number"
+                raise ValueError(f"{where}: hyperparameter {key} must be {kind_name} {rng}, got {v!r}")
+
+
+def check_env_kwargs(env_kwargs: dict[str, Any]) -> None:
+    """Build the environment once with ``env_kwargs`` so that a bad key or value fails before any work.
+
+    Raises
+    ------
+    ValueError
+        Naming ``--env-kwarg`` (or the hyperparameters' ``env_wrapper``) and the environment's message.
+    """
+    import gymnasium as gym
+
+    import funnel_env  # noqa: F401 - registers FunnelArm-v0
+
+    try:
+        gym.make(ENV_ID, **env_kwargs).close()
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"--env-kwarg (or the hyperparameters' env_wrapper): {exc}") from None
+
+
+def check_run_dir(out: str | Path, resume: bool) -> Path:
+    """Create the run directory ``out`` (or check the one to resume) before any work; returns it.
+
+    Raises
+    ------
+    ValueError
+        If ``out`` is a file or cannot be written, or (a fresh run) holds anything of an earlier run.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out: {out} is a file, not a directory")
+    if not resume and out.is_dir():
+        old = [e for e in RUN_ENTRIES if (out / e).exists()]
+        if old:
+            raise ValueError(
+                f"--out: {out} already holds a training run ({', '.join(old)}); continue it with --resume "
+                "(needs checkpoint/state.json) or choose another --out"
+            )
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-test.", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ValueError(f"--out: cannot write in {out} ({exc.strerror or exc})") from None
+    return out
 
 
 # -- training ------------------------------------------------------------------------------------------
@@ -358,13 +502,18 @@ def train(
 
     torch.set_num_threads(1)
     get_scenario(scenario)
-    if not (isinstance(seed, int) and 0 <= seed < TRAIN_SEED_LIMIT):
+    if isinstance(seed, bool) or not (isinstance(seed, int) and 0 <= seed < TRAIN_SEED_LIMIT):
         raise ValueError(
             f"seed must be an integer in [0, {TRAIN_SEED_LIMIT}) (evaluation uses seeds above), got {seed!r}"
         )
+    for name, v, lo in (("eval_freq", eval_freq, 0), ("n_eval", n_eval, 1), ("ckpt_freq", ckpt_freq, 0)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
     cls = algo_class(algo)
     hp_raw = load_hyperparams(algo, hyperparams)
     hp = split_hyperparams(hp_raw)
+    hp_name = str(hyperparams or f"train/hyperparams/{algo}.yml")
+    check_algo_kwargs(cls, hp["algo_kwargs"], hp_name)
     total = int(timesteps if timesteps is not None else hp["n_timesteps"])
     if total < 1:
         raise ValueError(f"timesteps must be >= 1, got {total}")
@@ -372,10 +521,8 @@ def train(
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     env_kwargs = {**TRAINING_DEFAULTS, **hp["env_kwargs"], **(env_overrides or {}), "scenario": scenario}
-    out = Path(out)
-    if not resume and (out / "checkpoint" / "state.json").exists():
-        raise ValueError(f"out: {out} already holds a training run; continue it with --resume or choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
+    check_env_kwargs(env_kwargs)
+    out = check_run_dir(out, resume)
     tb = str(out / "tb")
     venv = make_train_env(n_envs, seed, env_kwargs)
     state = {
@@ -404,7 +551,10 @@ def train(
         if hp["noise_std"] is not None:
             n_act = venv.action_space.shape[0]
             kwargs["action_noise"] = NormalActionNoise(np.zeros(n_act), hp["noise_std"] * np.ones(n_act))
-        model = cls(env=venv, seed=seed, tensorboard_log=tb, verbose=0, device="cpu", **kwargs)
+        try:
+            model = cls(env=venv, seed=seed, tensorboard_log=tb, verbose=0, device="cpu", **kwargs)
+        except (AssertionError, TypeError, ValueError) as exc:
+            raise ValueError(f"{hp_name}: hyperparameters rejected by {cls.__name__}: {exc}") from None
         wall_before = 0.0
     done = int(model.num_timesteps)
 
@@ -413,7 +563,7 @@ def train(
             **state,
             "env_id": ENV_ID,
             "hyperparams": hp_raw,
-            "hyperparams_file": str(hyperparams or f"train/hyperparams/{algo}.yml"),
+            "hyperparams_file": hp_name,
             "timesteps_done": int(model.num_timesteps),
             "wall_time_s": round(wall_before + time.time() - started, 1),
             "command": command,
@@ -447,19 +597,37 @@ def train(
 
 
 # -- CLI ---------------------------------------------------------------------------------------------
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if not 0 <= v < TRAIN_SEED_LIMIT:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, {TRAIN_SEED_LIMIT}), got {text!r}")
+    return v
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``funnel-arm train``."""
     parser.add_argument("--algo", choices=ALGOS, default="sac", help="algorithm (default sac)")
     parser.add_argument("--scenario", default="random", help="training scenario (default random)")
-    parser.add_argument("--timesteps", type=int, default=None, help="total steps (default: the file's n_timesteps)")
-    parser.add_argument("--seed", type=int, default=0, help=f"training seed in [0, {TRAIN_SEED_LIMIT}) (default 0)")
+    parser.add_argument(
+        "--timesteps", type=int_at_least(1), default=None, help="total steps (default: the file's n_timesteps)"
+    )
+    parser.add_argument("--seed", type=_seed, default=0, help=f"training seed in [0, {TRAIN_SEED_LIMIT}) (default 0)")
     parser.add_argument("--out", required=True, help="run directory")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
-    parser.add_argument("--n-envs", type=int, default=None, help="parallel environments (default: the file's)")
+    parser.add_argument(
+        "--n-envs", type=int_at_least(1), default=None, help="parallel environments (default: the file's)"
+    )
     parser.add_argument("--hyperparams", default=None, help="zoo-format YAML (default train/hyperparams/ALGO.yml)")
-    parser.add_argument("--eval-freq", type=int, default=10_000, help="steps between evaluations (0: none)")
-    parser.add_argument("--eval-episodes", type=int, default=20, help="held-out episodes per evaluation")
-    parser.add_argument("--checkpoint-freq", type=int, default=10_000, help="steps between checkpoints (0: end only)")
+    parser.add_argument("--eval-freq", type=int_at_least(0), default=10_000, help="steps between evaluations (0: none)")
+    parser.add_argument(
+        "--eval-episodes", type=int_at_least(1), default=20, help="held-out episodes per evaluation (>= 1)"
+    )
+    parser.add_argument(
+        "--checkpoint-freq", type=int_at_least(0), default=10_000, help="steps between checkpoints (0: end only)"
+    )
     parser.add_argument(
         "--env-kwarg",
         action="append",
@@ -471,43 +639,56 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def parse_env_kwargs(items: list[str]) -> dict[str, Any]:
-    """``["key=value", ...]`` with YAML values."""
+    """``["key=value", ...]`` with YAML values.
+
+    Raises
+    ------
+    ValueError
+        Naming ``--env-kwarg`` for an item without ``=``, an empty key or a value that is not YAML.
+    """
     import yaml
 
     out: dict[str, Any] = {}
     for it in items:
-        if "=" not in it:
+        k, sep, v = it.partition("=")
+        if not sep or not k.strip():
             raise ValueError(f"--env-kwarg must be KEY=VALUE, got {it!r}")
-        k, v = it.split("=", 1)
-        out[k.strip()] = yaml.safe_load(v)
+        try:
+            out[k.strip()] = yaml.safe_load(v)
+        except yaml.YAMLError as exc:
+            raise ValueError(f"--env-kwarg {it!r}: the value is not valid YAML ({type(exc).__name__})") from None
     return out
 
 
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm train``."""
+    require_extra("yaml", "stable_baselines3", "torch", what="funnel-arm train")
     command = "funnel-arm " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else None
+    t0 = time.time()
     try:
-        t0 = time.time()
-        stem = train(
-            args.algo,
-            args.scenario,
-            args.timesteps,
-            args.seed,
-            args.out,
-            resume=args.resume,
-            n_envs=args.n_envs,
-            hyperparams=args.hyperparams,
-            eval_freq=args.eval_freq,
-            n_eval=args.eval_episodes,
-            ckpt_freq=args.checkpoint_freq,
-            progress_bar=not args.no_progress,
-            env_overrides=parse_env_kwargs(args.env_kwarg),
-            command=command,
-        )
-    except KeyboardInterrupt:
-        return 130
-    except ValueError as exc:  # CheckpointError included
-        print(f"funnel-arm train: {exc}", file=sys.stderr)
-        return 2
+        from funnel_env.scenarios import get_scenario
+
+        get_scenario(args.scenario)
+    except ValueError as exc:
+        raise ValueError(f"--scenario: {exc}") from None
+    env_overrides = parse_env_kwargs(args.env_kwarg)
+    if args.hyperparams is not None and not Path(args.hyperparams).is_file():
+        raise ValueError(f"--hyperparams: {args.hyperparams} is not a file")
+    stem = train(
+        args.algo,
+        args.scenario,
+        args.timesteps,
+        args.seed,
+        args.out,
+        resume=args.resume,
+        n_envs=args.n_envs,
+        hyperparams=args.hyperparams,
+        eval_freq=args.eval_freq,
+        n_eval=args.eval_episodes,
+        ckpt_freq=args.checkpoint_freq,
+        progress_bar=not args.no_progress,
+        env_overrides=env_overrides,
+        command=command,
+    )
     print(f"saved {stem}.zip (+ .pkl, .json) after {time.time() - t0:.0f} s")
     return 0

@@ -1,0 +1,1 @@
+"""Examples that use funnel-arm from the outside (``funnel-arm evaluate --policy examples.my_controller:make``)."""

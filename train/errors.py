@@ -1,0 +1,9 @@
+"""Errors of the train package (one module that everything else imports, so imports stay one-way)."""
+
+from __future__ import annotations
+
+__all__ = ["CheckpointError"]
+
+
+class CheckpointError(ValueError):
+    """A saved agent or checkpoint is missing, corrupt or does not fit the environment (the message names the file)."""
