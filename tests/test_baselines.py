@@ -231,6 +231,9 @@ def test_batched_predict_equals_per_env_act(name):
 
 @pytest.mark.parametrize("name,dt", [("funnel-lin", 0.01), ("funnel-hg", 0.002), ("funnel-naive", 0.01), ("lqr", 0.01)])
 def test_policies_through_sb3_evaluate_policy(name, dt):
+    pytest.importorskip(
+        "stable_baselines3", reason="needs the rl extra (stable_baselines3): pip install 'funnel-arm[rl]'"
+    )
     from stable_baselines3.common.evaluation import evaluate_policy
 
     env = gym.make("FunnelArm-v0", dt=dt)

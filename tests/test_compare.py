@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 
 import pytest
-from test_train import tiny_agent as train_tiny
 
 from funnel_arm.cli import main
 from train.compare import SCENARIO_ORDER, scenario_seeds, shipped_agents
@@ -14,9 +13,9 @@ from train.evaluate import TABLE_COLUMNS
 
 
 @pytest.fixture(scope="module")
-def tiny_agent(tmp_path_factory):
+def tiny_agent(tmp_path_factory, make_tiny_agent):
     """A TD3 agent after 150 steps (its quality does not matter here)."""
-    return train_tiny(tmp_path_factory.mktemp("agent"), "td3", 150, 1, "tiny-td3")
+    return make_tiny_agent(tmp_path_factory.mktemp("agent"), "td3", 150, 1, "tiny-td3")
 
 
 def test_compare_small_configuration_writes_all_files(tiny_agent, tmp_path, capsys):
@@ -56,7 +55,7 @@ def test_evaluation_seeds_are_held_out():
     assert len(scenario_seeds("random", 100, 20)) == 100
 
 
-def test_shipped_agents_load():
+def test_shipped_agents_load(rl_extra):
     from train.evaluate import load_agent
 
     for z in shipped_agents():
@@ -64,7 +63,7 @@ def test_shipped_agents_load():
         assert agent.config["seed"] < TRAIN_SEED_LIMIT and agent.config["command"].startswith("funnel-arm train")
 
 
-def test_a_shipped_agent_meets_the_bar_on_paper():
+def test_a_shipped_agent_meets_the_bar_on_paper(rl_extra):
     """At least one shipped agent tracks the paper scenario without leaving the funnel, with beta in B."""
     from train.evaluate import resolve_policy, run_episodes
 

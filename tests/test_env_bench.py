@@ -42,8 +42,10 @@ def test_report_says_whether_the_goal_is_met():
 def test_bad_arguments(steps, repeats, name, capsys):
     with pytest.raises(ValueError, match=name):
         benchmark(steps=steps, repeats=repeats)
-    if isinstance(steps, int):
-        assert main(["--steps", str(steps), "--repeats", str(repeats)]) == 2
+    if isinstance(steps, int):  # the flags are checked by the parser: exit 2, naming the flag
+        with pytest.raises(SystemExit) as exit_info:
+            main(["--steps", str(steps), "--repeats", str(repeats)])
+        assert exit_info.value.code == 2
         assert name in capsys.readouterr().err
 
 

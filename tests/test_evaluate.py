@@ -8,7 +8,6 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
-from test_train import tiny_agent as train_tiny
 
 import funnel_env  # noqa: F401
 from baselines import make_policy
@@ -18,9 +17,9 @@ from train.evaluate import TABLE_COLUMNS, PolicySpec, load_agent, resolve_policy
 
 
 @pytest.fixture(scope="module")
-def tiny_agent(tmp_path_factory):
+def tiny_agent(tmp_path_factory, make_tiny_agent):
     """A SAC agent after 200 steps (its quality does not matter here)."""
-    return train_tiny(tmp_path_factory.mktemp("agent"), "sac", 200, 0, "run")
+    return make_tiny_agent(tmp_path_factory.mktemp("agent"), "sac", 200, 0, "run")
 
 
 def _sequential(policy_factory, scenario, seed, **env_kwargs):

@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-import sympy as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
@@ -39,9 +38,14 @@ def params(draw, s_min: float = 0.0):
 
 
 # ------------------------------------------------------------------------------------------------ sympy derivation
+sp = None  # sympy, imported by the fixture (tests that need it are skipped without it)
+
+
 @pytest.fixture(scope="module")
 def lagrangian():
     """M(q), f(q, q_dot) and T + V from the Lagrangian of two uniform rods in a horizontal plane (DESIGN Sec. 1)."""
+    global sp
+    sp = pytest.importorskip("sympy", reason="needs sympy (the dev extra): pip install 'funnel-arm[dev]'")
     a, b, ad, bd, add, bdd = sp.symbols("alpha beta alpha_dot beta_dot alpha_ddot beta_ddot", real=True)
     l_, m, c, d = sp.symbols("l m c d", positive=True)
     q, qd, qdd = [a, b], [ad, bd], [add, bdd]

@@ -90,6 +90,7 @@ def test_run_stops_cleanly_at_a_funnel_violation():
 def test_cli_writes_figures_and_summary(tmp_path, capsys):
     import argparse
 
+    pytest.importorskip("matplotlib", reason="needs the plots extra (matplotlib): pip install 'funnel-arm[plots]'")
     parser = argparse.ArgumentParser()
     rp.add_arguments(parser)
     args = parser.parse_args(["--horizon", "0.5", "--out", str(tmp_path)])

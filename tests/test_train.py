@@ -4,42 +4,21 @@ from __future__ import annotations
 
 import csv
 import json
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
-import yaml
 
-import funnel_env  # noqa: F401
-from train import train as train_mod
-from train.config import ALGOS, HYPERPARAMS_DIR, load_hyperparams, parse_kwargs_string, split_hyperparams
-from train.evaluate import CheckpointError, load_agent
-from train.train import EVAL_COLUMNS, train
-from train.wrappers import FunnelArmTraining
+for _mod in ("stable_baselines3", "torch", "yaml"):
+    pytest.importorskip(_mod, reason=f"needs the rl extra ({_mod}): pip install 'funnel-arm[rl]'")
 
-# small buffers and short rollouts so that a run of a few hundred steps takes seconds
-TINY = {
-    "sac": {"buffer_size": 2000, "learning_starts": 100, "batch_size": 64},
-    "td3": {"buffer_size": 2000, "learning_starts": 100, "batch_size": 64},
-    "ppo": {"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 2},
-}
-
-
-def tiny_hyperparams(tmp_path: Path, algo: str) -> Path:
-    """A copy of the shipped hyperparameters with tiny buffers and networks."""
-    hp = load_hyperparams(algo)
-    hp.update(TINY[algo])
-    hp["policy_kwargs"] = "dict(net_arch=[16, 16])"
-    path = tmp_path / f"{algo}.yml"
-    path.write_text(yaml.safe_dump({"FunnelArm-v0": hp}))
-    return path
-
-
-def tiny_agent(directory: Path, algo: str, steps: int, seed: int, name: str) -> Path:
-    """Train a tiny agent (quality irrelevant) into ``directory/name``; returns its stem ``.../model``."""
-    hp = tiny_hyperparams(directory, algo)
-    return train(algo, "random", steps, seed, directory / name, hyperparams=hp, eval_freq=0, progress_bar=False)
+import funnel_env  # noqa: E402, F401
+from train import train as train_mod  # noqa: E402
+from train.config import ALGOS, HYPERPARAMS_DIR, load_hyperparams, parse_kwargs_string, split_hyperparams  # noqa: E402
+from train.errors import CheckpointError  # noqa: E402
+from train.evaluate import load_agent  # noqa: E402
+from train.train import EVAL_COLUMNS, train  # noqa: E402
+from train.wrappers import FunnelArmTraining  # noqa: E402
 
 
 @pytest.mark.parametrize("algo", ALGOS)
@@ -78,14 +57,14 @@ def test_training_wrapper_recreates_env_with_kwargs():
 
 
 @pytest.mark.parametrize("algo", ALGOS)
-def test_tiny_training_run_end_to_end(tmp_path, algo):
+def test_tiny_training_run_end_to_end(tmp_path, algo, make_tiny_hyperparams):
     stem = train(
         algo,
         "random",
         320,
         3,
         tmp_path / "run",
-        hyperparams=tiny_hyperparams(tmp_path, algo),
+        hyperparams=make_tiny_hyperparams(tmp_path, algo),
         eval_freq=160,
         n_eval=2,
         ckpt_freq=0,
@@ -110,8 +89,8 @@ def test_tiny_training_run_end_to_end(tmp_path, algo):
     assert action.shape == (1, 1) and np.all(np.abs(action) <= 1.0)
 
 
-def test_interrupted_run_resumes_to_a_loadable_model(tmp_path, monkeypatch):
-    hp = tiny_hyperparams(tmp_path, "sac")
+def test_interrupted_run_resumes_to_a_loadable_model(tmp_path, monkeypatch, make_tiny_hyperparams):
+    hp = make_tiny_hyperparams(tmp_path, "sac")
     out = tmp_path / "run"
     real = train_mod.evaluate_now
 
@@ -145,8 +124,8 @@ def test_interrupted_run_resumes_to_a_loadable_model(tmp_path, monkeypatch):
     assert agent.obs_rms is not None and agent.obs_rms.count > 400  # statistics continued, not restarted
 
 
-def test_resume_rejects_missing_corrupt_or_mismatched_checkpoints(tmp_path):
-    hp = tiny_hyperparams(tmp_path, "sac")
+def test_resume_rejects_missing_corrupt_or_mismatched_checkpoints(tmp_path, make_tiny_hyperparams):
+    hp = make_tiny_hyperparams(tmp_path, "sac")
     out = tmp_path / "run"
     kw = dict(hyperparams=hp, eval_freq=0, n_eval=2, ckpt_freq=0, progress_bar=False)
     with pytest.raises(CheckpointError, match="state.json"):

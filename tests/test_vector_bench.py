@@ -42,6 +42,8 @@ def test_report_says_whether_each_goal_is_met():
 
 @pytest.mark.parametrize("argv", [["--repeats", "0"], ["--seconds", "0"], ["--backend", "cuda"]])
 def test_bad_arguments_exit_2_naming_them(argv, capsys):
-    assert main(["--sizes", "2", "--sync-n", "2", *argv]) == 2
+    with pytest.raises(SystemExit) as exit_info:  # checked by the parser: exit 2, naming the flag
+        main(["--sizes", "2", "--sync-n", "2", *argv])
+    assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert any(name in err for name in ("repeats", "seconds", "backend"))

@@ -1,0 +1,81 @@
+"""Shared helpers of the tests: optional extras, tiny hyperparameters and tiny trained agents.
+
+With only ``pip install -e .`` (gymnasium, numpy, scipy) the tests that need an optional extra are
+skipped, each saying which extra to install (:func:`require`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+EXTRA_MODULES = {"rl": ("stable_baselines3", "torch", "yaml"), "plots": ("matplotlib",), "fast": ("numba",)}
+EXTRA_MODULES["render"] = ("pygame",)
+
+
+def require(extra: str) -> ModuleType:
+    """Skip the calling test (or module) unless every module of the optional ``extra`` imports.
+
+    Returns the first module of the extra.
+    """
+    mods = [
+        pytest.importorskip(m, reason=f"needs the {extra} extra ({m}): pip install 'funnel-arm[{extra}]'")
+        for m in EXTRA_MODULES[extra]
+    ]
+    return mods[0]
+
+
+# small buffers and short rollouts so that a run of a few hundred steps takes seconds
+TINY = {
+    "sac": {"buffer_size": 2000, "learning_starts": 100, "batch_size": 64},
+    "td3": {"buffer_size": 2000, "learning_starts": 100, "batch_size": 64},
+    "ppo": {"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 2},
+}
+
+
+def tiny_hyperparams(tmp_path: Path, algo: str, **overrides: object) -> Path:
+    """A copy of the shipped hyperparameters with tiny buffers and networks (and ``overrides``)."""
+    require("rl")
+    import yaml
+
+    from train.config import load_hyperparams
+
+    hp = load_hyperparams(algo)
+    hp.update(TINY[algo])
+    hp["policy_kwargs"] = "dict(net_arch=[16, 16])"
+    hp.update(overrides)
+    path = tmp_path / f"{algo}.yml"
+    path.write_text(yaml.safe_dump({"FunnelArm-v0": hp}))
+    return path
+
+
+def tiny_agent(directory: Path, algo: str, steps: int, seed: int, name: str) -> Path:
+    """Train a tiny agent (quality irrelevant) into ``directory/name``; returns its stem ``.../model``."""
+    require("rl")
+    from train.train import train
+
+    hp = tiny_hyperparams(directory, algo)
+    return train(algo, "random", steps, seed, directory / name, hyperparams=hp, eval_freq=0, progress_bar=False)
+
+
+@pytest.fixture(scope="session")
+def rl_extra() -> None:
+    """Skip the test unless the rl extra (stable-baselines3, torch, pyyaml) is installed."""
+    require("rl")
+
+
+@pytest.fixture(scope="session")
+def make_tiny_hyperparams() -> Callable[..., Path]:
+    """:func:`tiny_hyperparams` (skips without the rl extra)."""
+    require("rl")
+    return tiny_hyperparams
+
+
+@pytest.fixture(scope="session")
+def make_tiny_agent() -> Callable[..., Path]:
+    """:func:`tiny_agent` (skips without the rl extra)."""
+    require("rl")
+    return tiny_agent
