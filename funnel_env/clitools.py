@@ -17,6 +17,7 @@ import importlib.util
 import math
 import os
 import shutil
+import sys
 import tempfile
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -65,8 +66,17 @@ def require_extra(*modules: str, what: str = "this command") -> None:
         Naming the first missing module and its extra, e.g. ``pip install 'funnel-arm[rl]'``.
     """
     for mod in modules:
-        if importlib.util.find_spec(mod) is None:
+        if not _importable(mod):
             raise MissingExtraError(missing_extra_message(mod, what))
+
+
+def _importable(mod: str) -> bool:
+    if mod in sys.modules:  # None: imports of it are blocked
+        return sys.modules[mod] is not None
+    try:
+        return importlib.util.find_spec(mod) is not None
+    except (ImportError, ValueError):
+        return False
 
 
 def missing_extra_message(module: str, what: str = "this command") -> str:

@@ -78,7 +78,8 @@ def agent_labels(paths: list[str | Path]) -> list[str]:
             return labels
         for i, z in enumerate(zips):
             if labels[i] in dup:
-                parts = z.absolute().with_suffix("").parts
+                base = z.parent if z.stem == "model" and z.parent.name else z.with_suffix("")
+                parts = base.absolute().parts
                 labels[i] = "/".join(parts[-(depth + 1) :])
     return [f"{lab}#{i}" for i, lab in enumerate(labels)]  # pragma: no cover - the same file given twice
 
