@@ -542,9 +542,10 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--dt {args.dt:g}, --horizon {horizon:g}, --u-max {args.u_max:g}: {exc}") from None
     stage = None
     if args.out is not None:
-        require_extra("matplotlib", what="funnel-arm reproduce --out (figures)")
         stage = StagedDir(args.out, outputs=REPRODUCE_OUTPUTS, command="funnel-arm reproduce")
     try:
+        if stage is not None:
+            require_extra("matplotlib", what="funnel-arm reproduce --out (figures)")
         runs: dict[str, Run] = {}
         for c in ctrls:
             if args.mode == "continuous":

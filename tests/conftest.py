@@ -79,3 +79,39 @@ def make_tiny_agent() -> Callable[..., Path]:
     """:func:`tiny_agent` (skips without the rl extra)."""
     require("rl")
     return tiny_agent
+
+
+# -- the command line --------------------------------------------------------------------------------
+def assert_user_error(rc: int, err: str, *words: str) -> str:
+    """Exit code 2 and exactly one line on stderr (no traceback) containing every one of ``words``."""
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1, (rc, err)
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+    assert "Traceback" not in err
+    return lines[0]
+
+
+@pytest.fixture
+def cli(capsys: pytest.CaptureFixture[str]) -> Callable[[list[str]], tuple[int, str, str]]:
+    """``cli(argv)`` runs ``funnel-arm ARGV`` in-process: (exit code, stdout, stderr).
+
+    Parser errors leave through ``SystemExit``; their code is returned like the others.
+    """
+    from funnel_arm.cli import main
+
+    def run(argv: list[str]) -> tuple[int, str, str]:
+        try:
+            rc = main(argv)
+        except SystemExit as exc:
+            rc = exc.code
+        cap = capsys.readouterr()
+        return rc, cap.out, cap.err
+
+    return run
+
+
+@pytest.fixture(name="user_error")
+def user_error_fixture() -> Callable[..., str]:
+    """:func:`assert_user_error`."""
+    return assert_user_error

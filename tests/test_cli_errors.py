@@ -21,36 +21,16 @@ from funnel_env.env import OBS_INDEX
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
-    """Run ``funnel-arm ARGV`` in-process: (exit code, stdout, stderr); parser errors exit via SystemExit."""
-    try:
-        rc = main(argv)
-    except SystemExit as exc:
-        rc = exc.code
-    cap = capsys.readouterr()
-    return rc, cap.out, cap.err
-
-
-def assert_user_error(rc: int, err: str, *words: str) -> str:
-    """Exit code 2 and exactly one line on stderr containing every one of ``words``."""
-    lines = err.strip().splitlines()
-    assert rc == 2 and len(lines) == 1, (rc, err)
-    for w in words:
-        assert w in lines[0], (w, lines[0])
-    assert "Traceback" not in err
-    return lines[0]
-
-
 def tree(path: Path) -> dict[str, bytes]:
     return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
 
 
 # -- the error policy -------------------------------------------------------------------------------
-def test_parser_errors_are_one_line(capsys):
-    rc, _, err = cli(["evaluate", "--policy", "lqr", "--episodes", "many"], capsys)
-    assert_user_error(rc, err, "--episodes", "integer >= 1")
-    rc, _, err = cli(["nonsense"], capsys)
-    assert_user_error(rc, err, "nonsense")
+def test_parser_errors_are_one_line(cli, user_error):
+    rc, _, err = cli(["evaluate", "--policy", "lqr", "--episodes", "many"])
+    user_error(rc, err, "--episodes", "integer >= 1")
+    rc, _, err = cli(["nonsense"])
+    user_error(rc, err, "nonsense")
 
 
 def test_debug_shows_the_traceback():
@@ -77,9 +57,9 @@ def test_debug_shows_the_traceback():
         (["--rtol", "inf"], "--rtol"),
     ],
 )
-def test_reproduce_flags_are_checked(argv, flag, capsys):
-    rc, out, err = cli(["reproduce", *argv], capsys)
-    assert_user_error(rc, err, flag)
+def test_reproduce_flags_are_checked(argv, flag, cli, user_error):
+    rc, out, err = cli(["reproduce", *argv])
+    user_error(rc, err, flag)
     assert out == ""  # before any work
 
 
@@ -95,14 +75,14 @@ def test_reproduce_flags_are_checked(argv, flag, capsys):
         (["--scenario", "moon"], "--scenario"),
     ],
 )
-def test_evaluate_dt_horizon_seed_are_checked(argv, flag, capsys):
-    rc, out, err = cli(["evaluate", "--policy", "lqr", *argv], capsys)
-    assert_user_error(rc, err, flag)
+def test_evaluate_dt_horizon_seed_are_checked(argv, flag, cli, user_error):
+    rc, out, err = cli(["evaluate", "--policy", "lqr", *argv])
+    user_error(rc, err, flag)
     assert out == ""
 
 
 @pytest.mark.parametrize("cmd", ["evaluate", "compare", "reproduce"])
-def test_out_that_is_a_file_fails_before_any_work(cmd, tmp_path, capsys):
+def test_out_that_is_a_file_fails_before_any_work(cmd, tmp_path, cli, user_error):
     f = tmp_path / "results.txt"
     f.write_text("keep me")
     argv = {
@@ -111,27 +91,27 @@ def test_out_that_is_a_file_fails_before_any_work(cmd, tmp_path, capsys):
         "reproduce": ["reproduce", "--horizon", "0.1"],
     }[cmd]
     for out in (f, f / "sub"):
-        rc, stdout, err = cli([*argv, "--out", str(out)], capsys)
-        assert_user_error(rc, err, "--out", str(f), "not a directory")
+        rc, stdout, err = cli([*argv, "--out", str(out)])
+        user_error(rc, err, "--out", str(f), "not a directory")
         assert stdout == "" and f.read_text() == "keep me"
 
 
-def test_out_that_cannot_be_written_fails_before_any_work(tmp_path, capsys, monkeypatch):
+def test_out_that_cannot_be_written_fails_before_any_work(tmp_path, monkeypatch, cli, user_error):
     import tempfile
 
     def denied(*args, **kwargs):  # the tests run as root, where chmod does not stop writes
         raise PermissionError(13, "Permission denied")
 
     monkeypatch.setattr(tempfile, "mkdtemp", denied)
-    rc, out, err = cli(["evaluate", "--policy", "lqr", "--out", str(tmp_path / "r")], capsys)
-    assert_user_error(rc, err, "--out", "Permission denied")
+    rc, out, err = cli(["evaluate", "--policy", "lqr", "--out", str(tmp_path / "r")])
+    user_error(rc, err, "--out", "Permission denied")
     assert out == ""
 
 
-def test_out_holding_foreign_files_is_refused(tmp_path, capsys):
+def test_out_holding_foreign_files_is_refused(tmp_path, cli, user_error):
     (tmp_path / "notes.txt").write_text("mine")
-    rc, out, err = cli(["evaluate", "--policy", "lqr", "--out", str(tmp_path)], capsys)
-    assert_user_error(rc, err, "--out", "notes.txt")
+    rc, out, err = cli(["evaluate", "--policy", "lqr", "--out", str(tmp_path)])
+    user_error(rc, err, "--out", "notes.txt")
     assert (tmp_path / "notes.txt").read_text() == "mine" and out == ""
 
 
@@ -152,15 +132,15 @@ def test_staged_dir_replaces_only_when_complete(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["res"]  # no temporary directory left
 
 
-def test_failing_compare_keeps_the_old_results(tmp_path, capsys, monkeypatch):
+def test_failing_compare_keeps_the_old_results(tmp_path, monkeypatch, cli, user_error):
     out = tmp_path / "results"
     base = ["compare", "--out", str(out), "--policies", "lqr", "funnel-lin", "--agents", "--horizon", "0.2"]
-    rc, _, err = cli([*base, "--scenarios", "paper", "random", "--episodes-random", "2", "--no-plots"], capsys)
+    rc, _, err = cli([*base, "--scenarios", "paper", "random", "--episodes-random", "2", "--no-plots"])
     assert rc == 0, err
     before = tree(out)
     for bad in (["--scenarios"], ["--policies", "--agents"], ["--scenarios", "moon"]):
-        rc, _, err = cli(["compare", "--out", str(out), "--agents", "--no-plots", *bad], capsys)
-        assert_user_error(rc, err)
+        rc, _, err = cli(["compare", "--out", str(out), "--agents", "--no-plots", *bad])
+        user_error(rc, err)
         assert tree(out) == before
     # a failure after some work: the old directory stays as it was, no half-written one beside it
     import train.compare as cmp
@@ -175,14 +155,14 @@ def test_failing_compare_keeps_the_old_results(tmp_path, capsys, monkeypatch):
 
     real = cmp.run_episodes
     monkeypatch.setattr(cmp, "run_episodes", fail_second)
-    rc, _, err = cli([*base, "--scenarios", "paper", "--no-plots"], capsys)
-    assert_user_error(rc, err, "predict returned")
+    rc, _, err = cli([*base, "--scenarios", "paper", "--no-plots"])
+    user_error(rc, err, "predict returned")
     assert tree(out) == before and sorted(p.name for p in tmp_path.iterdir()) == ["results"]
 
 
-def test_compare_retrain_timesteps_zero_is_rejected(capsys, tmp_path):
-    rc, out, err = cli(["compare", "--out", str(tmp_path / "r"), "--retrain", "--retrain-timesteps", "0"], capsys)
-    assert_user_error(rc, err, "--retrain-timesteps", ">= 1")
+def test_compare_retrain_timesteps_zero_is_rejected(tmp_path, cli, user_error):
+    rc, out, err = cli(["compare", "--out", str(tmp_path / "r"), "--retrain", "--retrain-timesteps", "0"])
+    user_error(rc, err, "--retrain-timesteps", ">= 1")
     assert not (tmp_path / "r").exists()
 
 
@@ -224,11 +204,11 @@ def test_empty_batch_is_a_clear_error():
 
 
 # -- user policies --------------------------------------------------------------------------------------
-def test_evaluate_a_user_policy_from_the_examples(tmp_path, capsys, monkeypatch):
+def test_evaluate_a_user_policy_from_the_examples(tmp_path, monkeypatch, cli):
     monkeypatch.chdir(ROOT)
     out = tmp_path / "ev"
     argv = ["evaluate", "--policy", "examples.my_controller:make", "--scenario", "random", "--episodes", "2"]
-    rc, stdout, err = cli([*argv, "--horizon", "0.5", "--out", str(out)], capsys)
+    rc, stdout, err = cli([*argv, "--horizon", "0.5", "--out", str(out)])
     assert rc == 0, err
     assert "examples.my_controller:make" in stdout
     assert sorted(tree(out)) == ["episodes.csv", "evaluation.csv", "evaluation.json"]
@@ -256,14 +236,14 @@ def test_the_console_script_runs_a_user_policy_end_to_end(tmp_path):
         ("examples.my_controller:", ["package.module:factory"]),
     ],
 )
-def test_bad_user_policies_are_named(ref, words, capsys, monkeypatch):
+def test_bad_user_policies_are_named(ref, words, monkeypatch, cli, user_error):
     monkeypatch.chdir(ROOT)
-    rc, out, err = cli(["evaluate", "--policy", ref], capsys)
-    assert_user_error(rc, err, "--policy", *words)
+    rc, out, err = cli(["evaluate", "--policy", ref])
+    user_error(rc, err, "--policy", *words)
     assert out == ""
 
 
-def test_user_policy_with_a_bad_action_shape_is_named(tmp_path, capsys, monkeypatch):
+def test_user_policy_with_a_bad_action_shape_is_named(tmp_path, monkeypatch, cli, user_error):
     (tmp_path / "twoacts.py").write_text(
         "import numpy as np\n"
         "class P:\n"
@@ -273,15 +253,15 @@ def test_user_policy_with_a_bad_action_shape_is_named(tmp_path, capsys, monkeypa
         "    return P()\n"
     )
     monkeypatch.chdir(tmp_path)
-    rc, _, err = cli(["evaluate", "--policy", "twoacts:make", "--horizon", "0.1"], capsys)
-    assert_user_error(rc, err, "twoacts:make", "shape (1, 2)")
+    rc, _, err = cli(["evaluate", "--policy", "twoacts:make", "--horizon", "0.1"])
+    user_error(rc, err, "twoacts:make", "shape (1, 2)")
 
 
-def test_compare_takes_user_policies(tmp_path, capsys, monkeypatch):
+def test_compare_takes_user_policies(tmp_path, monkeypatch, cli):
     monkeypatch.chdir(ROOT)
     out = tmp_path / "cmp"
     argv = ["compare", "--out", str(out), "--policies", "lqr", "--policy", "examples.my_controller:make"]
-    rc, _, err = cli([*argv, "--agents", "--scenarios", "paper", "--horizon", "0.2", "--no-plots"], capsys)
+    rc, _, err = cli([*argv, "--agents", "--scenarios", "paper", "--horizon", "0.2", "--no-plots"])
     assert rc == 0, err
     assert "examples.my_controller:make" in (out / "benchmark.csv").read_text()
 
@@ -333,7 +313,7 @@ def _blocked(modules: list[str], argv: list[str], cwd: Path = ROOT) -> subproces
         (["numba"], ["bench-vector", "--backend", "numba"], "fast"),
     ],
 )
-def test_a_missing_extra_is_named_in_one_line(blocked, argv, extra, tmp_path):
+def test_a_missing_extra_is_named_in_one_line(blocked, argv, extra, tmp_path, user_error):
     res = _blocked(blocked, [a.replace("{tmp}", str(tmp_path)) for a in argv])
-    assert_user_error(res.returncode, res.stderr, f"pip install 'funnel-arm[{extra}]'")
+    user_error(res.returncode, res.stderr, f"pip install 'funnel-arm[{extra}]'")
     assert res.stdout == "" and list(tmp_path.iterdir()) == []
