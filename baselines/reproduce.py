@@ -545,7 +545,7 @@ def run(args: argparse.Namespace) -> int:
         stage = StagedDir(args.out, outputs=REPRODUCE_OUTPUTS, command="funnel-arm reproduce")
     try:
         if stage is not None:
-            require_extra("matplotlib", what="funnel-arm reproduce --out (figures)")
+            require_extra("matplotlib", what="the figures of --out")
         runs: dict[str, Run] = {}
         for c in ctrls:
             if args.mode == "continuous":

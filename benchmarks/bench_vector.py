@@ -307,7 +307,7 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise ValueError(f"--scenario: {exc}") from None
         if args.backend == "numba":
-            require_extra("numba", what="funnel-arm bench-vector --backend numba")
+            require_extra("numba", what="--backend numba")
         res = benchmark(
             tuple(args.sizes), args.sync_n, args.seconds, args.repeats, args.seed, args.scenario, args.backend
         )

@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             mod = importlib.import_module(module)
         except ImportError as exc:  # an optional extra is missing
-            msg = missing_extra_message(exc.name or "", f"funnel-arm {name}") if exc.name else str(exc)
+            msg = missing_extra_message(exc.name) if exc.name else str(exc)
             p = sub.add_parser(name, help=f"{help_text} (unavailable: {msg})", add_help=False)
             p.add_argument("rest", nargs=argparse.REMAINDER)
             p.set_defaults(_error=msg)
@@ -76,21 +76,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def error_line(exc: BaseException, command: str) -> str | None:
+def error_line(exc: BaseException) -> str | None:
     """The one-line message of a user error, or None if ``exc`` is not one (a bug: keep the traceback).
 
     Parameters
     ----------
     exc : BaseException
         What the subcommand raised.
-    command : str
-        The subcommand's name.
     """
-    what = f"funnel-arm {command}"
     if isinstance(exc, MissingExtraError):
         return _one_line(str(exc))
     if isinstance(exc, ModuleNotFoundError) and exc.name:
-        return missing_extra_message(exc.name, what)
+        return missing_extra_message(exc.name)
     if isinstance(exc, ValueError):
         return _one_line(str(exc))
     if isinstance(exc, OSError) and exc.filename is not None:  # a file that cannot be read or written
@@ -124,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
     except Exception as exc:
-        line = None if args.debug else error_line(exc, args.command)
+        line = None if args.debug else error_line(exc)
         if line is None:
             raise
         print(f"funnel-arm {args.command}: {line}", file=sys.stderr)

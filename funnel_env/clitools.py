@@ -50,15 +50,15 @@ class MissingExtraError(ImportError):
     """An optional dependency is not installed; the message names the extra to install."""
 
 
-def require_extra(*modules: str, what: str = "this command") -> None:
+def require_extra(*modules: str, what: str | None = None) -> None:
     """Raise :class:`MissingExtraError` unless every one of ``modules`` can be imported.
 
     Parameters
     ----------
     *modules : str
         Top-level module names (keys of :data:`EXTRA_OF_MODULE`).
-    what : str
-        What needs them (for the message).
+    what : str, optional
+        What needs them, e.g. ``"the figures (or --no-plots)"`` (for the message).
 
     Raises
     ------
@@ -79,13 +79,14 @@ def _importable(mod: str) -> bool:
         return False
 
 
-def missing_extra_message(module: str, what: str = "this command") -> str:
-    """One line: which extra provides ``module`` and how to install it."""
+def missing_extra_message(module: str, what: str | None = None) -> str:
+    """One line: which extra provides ``module`` (needed for ``what``) and how to install it."""
     root = module.split(".")[0]
     extra = EXTRA_OF_MODULE.get(root)
+    for_what = f" for {what}" if what else ""
     if extra is None:
-        return f"{what} needs the Python package {root!r}, which is not installed"
-    return f"{what} needs the {extra} extra ({root!r} is not installed): pip install 'funnel-arm[{extra}]'"
+        return f"needs the Python package {root!r}{for_what}, which is not installed"
+    return f"needs the {extra} extra{for_what} ({root!r} is not installed): pip install 'funnel-arm[{extra}]'"
 
 
 # -- argument types ----------------------------------------------------------------------------------

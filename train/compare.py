@@ -186,7 +186,7 @@ def compare(
     if not names and not agent_list:
         raise ValueError("nothing to compare: --policies and --agents are both empty")
     if plots:
-        require_extra("matplotlib", what="funnel-arm compare (figures; or --no-plots)")
+        require_extra("matplotlib", what="the figures (or --no-plots)")
     specs: list[PolicySpec] = [resolve_policy(n) for n in names]
     specs += [resolve_policy(a, label) for a, label in zip(agent_list, agent_labels(agent_list), strict=True)]
     labels = [s.name for s in specs]
@@ -369,9 +369,9 @@ def run(args: argparse.Namespace) -> int:
     policies += args.policy
     agents = args.agents if args.agents is not None else [str(a) for a in shipped_agents()]
     if agents:
-        require_extra("stable_baselines3", "torch", what="funnel-arm compare (saved agents; or --agents with none)")
+        require_extra("stable_baselines3", "torch", what="saved agents (or --agents with none)")
     if args.retrain:
-        require_extra("yaml", what="funnel-arm compare --retrain")
+        require_extra("yaml", what="--retrain")
     if not args.scenarios:
         raise ValueError(f"--scenarios: give at least one of {list(SCENARIO_ORDER)}")
     for sc in args.scenarios:
@@ -381,7 +381,7 @@ def run(args: argparse.Namespace) -> int:
     for a in agents:
         resolve_policy(a)  # every agent file checked before any work (retraining included)
     if not args.no_plots:
-        require_extra("matplotlib", what="funnel-arm compare (figures; or --no-plots)")
+        require_extra("matplotlib", what="the figures (or --no-plots)")
     stage = StagedDir(args.out, outputs=COMPARE_OUTPUTS, command="funnel-arm compare")
     try:
         if args.retrain:

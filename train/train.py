@@ -662,7 +662,7 @@ def parse_env_kwargs(items: list[str]) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm train``."""
-    require_extra("yaml", "stable_baselines3", "torch", what="funnel-arm train")
+    require_extra("yaml", "stable_baselines3", "torch", what="training")
     command = "funnel-arm " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else None
     t0 = time.time()
     try:
