@@ -187,8 +187,9 @@ def compare(
         raise ValueError("nothing to compare: --policies and --agents are both empty")
     if plots:
         require_extra("matplotlib", what="the figures (or --no-plots)")
-    specs: list[PolicySpec] = [resolve_policy(n) for n in names]
-    specs += [resolve_policy(a, label) for a, label in zip(agent_list, agent_labels(agent_list), strict=True)]
+    specs: list[PolicySpec] = [resolve_policy(n, flag="--policies/--policy") for n in names]
+    labels = agent_labels(agent_list)
+    specs += [resolve_policy(a, label, flag="--agents") for a, label in zip(agent_list, labels, strict=True)]
     labels = [s.name for s in specs]
     dup = sorted({n for n in labels if labels.count(n) > 1})
     if dup:
@@ -378,8 +379,9 @@ def run(args: argparse.Namespace) -> int:
         check_scenario(sc, "--scenarios")
     if not policies and not agents:
         raise ValueError("nothing to compare: --policies and --agents are both empty")
-    for a in agents:
-        resolve_policy(a)  # every agent file checked before any work (retraining included)
+    if args.retrain:  # every agent file checked before the retraining (compare checks them again after it)
+        for a in agents:
+            resolve_policy(a, flag="--agents")
     if not args.no_plots:
         require_extra("matplotlib", what="the figures (or --no-plots)")
     stage = StagedDir(args.out, outputs=COMPARE_OUTPUTS, command="funnel-arm compare")

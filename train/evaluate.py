@@ -314,7 +314,7 @@ def agent_label(path: str | Path) -> str:
     return zpath.parent.name if zpath.stem == "model" and zpath.parent.name else zpath.stem
 
 
-def resolve_policy(name_or_path: str, label: str | None = None) -> PolicySpec:
+def resolve_policy(name_or_path: str, label: str | None = None, flag: str = "--policy") -> PolicySpec:
     """A scripted policy by name (:data:`baselines.POLICIES`), a saved agent by path, or a user policy.
 
     Parameters
@@ -325,6 +325,8 @@ def resolve_policy(name_or_path: str, label: str | None = None) -> PolicySpec:
         stable-baselines3's ``predict``; the factory is tried once on the default task here).
     label : str, optional
         The name in tables (default: the policy name, the agent's :func:`agent_label`, or the reference).
+    flag : str
+        The option that named it (for messages).
 
     Raises
     ------
@@ -346,7 +348,7 @@ def resolve_policy(name_or_path: str, label: str | None = None) -> PolicySpec:
     zpath = agent_paths(name_or_path)[0]
     if not zpath.exists() and not Path(name_or_path).exists():
         raise ValueError(
-            f"--policy must be one of {sorted(POLICIES)}, the path of a saved agent (NAME.zip) or "
+            f"{flag} must be one of {sorted(POLICIES)}, the path of a saved agent (NAME.zip) or "
             f"package.module:factory, got {name_or_path!r}"
         )
     if zpath.is_dir() or not zpath.exists():
