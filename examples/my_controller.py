@@ -23,6 +23,7 @@ class PD:
     def predict(
         self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
     ) -> tuple[np.ndarray, Any]:
+        """stable-baselines3's ``predict``: actions of shape ``(N, 1)`` for observations ``(N, 17)``."""
         obs = np.atleast_2d(np.asarray(observation, dtype=float))
         u = -self.kp * obs[:, OBS_INDEX["error"]] - self.kd * obs[:, OBS_INDEX["error_dot"]]
         return self.task.torque_to_action(u)[:, None], state

@@ -141,7 +141,7 @@ def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) 
 
 
 def compare(
-    out: str | Path,
+    out: str | Path | StagedDir,
     policies: list[str] | None = None,
     agents: list[str | Path] | None = None,
     scenarios: tuple[str, ...] = SCENARIO_ORDER,

@@ -435,6 +435,8 @@ def check_run_dir(out: str | Path, resume: bool) -> Path:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out: {out} is a file, not a directory")
+    if resume and not out.is_dir():
+        raise CheckpointError(f"cannot resume: {out / 'checkpoint' / 'state.json'} not found ({out} does not exist)")
     if not resume and out.is_dir():
         old = [e for e in RUN_ENTRIES if (out / e).exists()]
         if old:
