@@ -88,20 +88,10 @@ def _steps_for(rate_env_steps: float, n: int, seconds: float) -> int:
 
 def _parts_us(env: Any, actions: Any) -> dict[str, float]:
     """Microseconds per call of the whole step and of its integrator (and the numba observation), best of 3."""
-    import numpy as np
-
-    u = np.clip(actions[0, :, 0], -env.u_max, env.u_max)
-    D = env._disturbance_now()
-    c = env._c
-    parts = {
-        "step": lambda: [env.step(a) for a in actions],
-        "integrator": lambda: [env._integ.step(env._X, u, D, env._h, env.substeps, env._X_next) for _ in actions],
-    }
-    if env._observe_all is not None:
-        parts["observation and reward"] = lambda: [
-            env._observe_all(env._X, env._k, env._ref_table, env._sig, env._y0, env._yf, env._dy3[0], u, c["fast"])
-            for _ in actions
-        ]
+    hooks = env.step_parts(actions[0])
+    parts = {"step": lambda: [env.step(a) for a in actions]}
+    for name, hook in hooks.items():
+        parts[name] = lambda hook=hook: [hook() for _ in actions]
     out = {}
     for name, run in parts.items():
         best = math.inf
@@ -142,7 +132,7 @@ def benchmark(
     ------
     ValueError
         If ``repeats`` or a size is not an integer >= 1, ``seconds`` is not > 0, or ``backend`` is not
-        one of :data:`~funnel_env.dynamics.BACKENDS` (or is ``"numba"`` without numba).
+        one of :data:`~funnel_env.backends.BACKENDS` (or is ``"numba"`` without numba).
     """
     for name, v in (("repeats", repeats), ("sync_n", sync_n), *(("sizes", s) for s in sizes)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
