@@ -261,6 +261,8 @@ def format_report(res: VectorBenchResult) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``funnel-arm bench-vector``."""
+    from funnel_env.backends import BACKENDS
+
     parser.add_argument(
         "--repeats", type=int_at_least(1), default=3, help="interleaved repeats of every timing (default 3)"
     )
@@ -281,7 +283,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="paper", help="FunnelArm-v0 scenario (default paper)")
     parser.add_argument(
         "--backend",
-        choices=("auto", "numba", "numpy"),
+        choices=BACKENDS,
         default="auto",
         help="integrator of the vector env: auto (default), numba or numpy",
     )
