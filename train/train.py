@@ -17,7 +17,11 @@ The hyperparameters come from ``train/hyperparams/<algo>.yml`` (rl-baselines3-zo
 ``tb/``                     TensorBoard logs (``eval/*`` holds the same metrics as ``eval.csv``)
 ==========================  =====================================================================
 
-``--resume`` continues from ``checkpoint/``; Ctrl-C writes a checkpoint and exits.
+``--resume`` continues from ``checkpoint/``; Ctrl-C writes a checkpoint and exits. A fresh run refuses a
+directory that holds anything of an earlier run (:data:`RUN_ENTRIES`). ``eval.csv`` is rewritten whole at
+every evaluation (temporary file, fsync, ``os.replace``), so a kill never cuts or glues rows, and a resumed
+run first drops its rows after the checkpoint. Every flag, the hyperparameters and the environment keyword
+arguments are checked before any work.
 """
 
 from __future__ import annotations
