@@ -32,6 +32,12 @@ __all__ = [
 
 MAX_SUBSTEP = 0.01
 """Largest integrator step (s) of the default integration."""
+MAX_DT = 1.0
+"""Largest control period (s)."""
+MAX_STEPS = 10**7
+"""Largest number of control steps per episode (``horizon / dt``)."""
+MAX_SUBSTEPS = 10_000
+"""Largest number of integrator steps per control period."""
 
 
 def default_substeps(dt: float) -> int:
@@ -110,13 +116,14 @@ class EnvConfig:
     scenario : Scenario
         A :class:`~funnel_env.scenarios.Scenario` (``from_kwargs`` also takes its name).
     dt : float
-        Control period in s, > 0.
+        Control period in s, in (0, 1].
     horizon : float
-        Episode length in s, a positive multiple of ``dt`` (``from_kwargs``: None takes the scenario's).
+        Episode length in s, a positive multiple of ``dt`` of at most 10**7 steps (``from_kwargs``: None
+        takes the scenario's).
     u_max : float
         Torque bound in N m, > 0.
     substeps : int
-        Integrator steps per control period, >= 1 (``from_kwargs``: None takes ``ceil(dt / 0.01)``).
+        Integrator steps per control period, in [1, 10000] (``from_kwargs``: None takes ``ceil(dt / 0.01)``).
     normalize_action : bool
         Actions in [-1, 1], torque ``u_max * action``.
     terminate_on_violation : bool
@@ -153,16 +160,20 @@ class EnvConfig:
         set_ = object.__setattr__
         set_(self, "scenario", sc)
         dt = as_float("dt", self.dt, low=0.0, low_open=True)
+        if dt > MAX_DT:
+            raise ValueError(f"dt must lie in (0, {MAX_DT:g}] s, got {self.dt!r}")
         set_(self, "dt", dt)
         horizon = as_float("horizon", self.horizon, low=0.0, low_open=True)
+        if horizon / dt > MAX_STEPS:
+            raise ValueError(f"horizon must be at most {MAX_STEPS} steps of dt = {dt:g} s, got {self.horizon!r}")
         n_steps = round(horizon / dt)
         if n_steps < 1 or abs(n_steps * dt - horizon) > 1e-9 * max(1.0, horizon):
             raise ValueError(f"horizon must be a positive multiple of dt = {dt:g} s, got {self.horizon!r}")
         set_(self, "horizon", n_steps * dt)
         set_(self, "u_max", as_float("u_max", self.u_max, low=0.0, low_open=True))
         s = self.substeps
-        if isinstance(s, (bool, np.bool_)) or not isinstance(s, Integral) or s < 1:
-            raise ValueError(f"substeps must be an integer >= 1, got {s!r}")
+        if isinstance(s, (bool, np.bool_)) or not isinstance(s, Integral) or not 1 <= s <= MAX_SUBSTEPS:
+            raise ValueError(f"substeps must be an integer in [1, {MAX_SUBSTEPS}], got {s!r}")
         set_(self, "substeps", int(s))
         set_(self, "normalize_action", as_bool("normalize_action", self.normalize_action))
         set_(self, "terminate_on_violation", as_bool("terminate_on_violation", self.terminate_on_violation))
@@ -221,6 +232,8 @@ class EnvConfig:
         if not isinstance(sc, Scenario):
             raise ValueError(f"scenario must be a scenario name or a Scenario, got {scenario!r}")
         dt_f = as_float("dt", dt, low=0.0, low_open=True)
+        if dt_f > MAX_DT:
+            raise ValueError(f"dt must lie in (0, {MAX_DT:g}] s, got {dt!r}")
         return cls(
             scenario=sc,
             dt=dt_f,

@@ -270,7 +270,15 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
 
     # -- Gymnasium API -------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[NDArray, dict]:
-        """Start an episode: draw plant, reference and disturbance from the scenario with ``self.np_random``."""
+        """Start an episode: draw plant, reference and disturbance from the scenario with ``self.np_random``.
+
+        ``seed`` is None or an integer >= 0 (Python or numpy); anything else raises ``ValueError`` and
+        changes nothing.
+        """
+        if seed is not None:
+            if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
+                raise ValueError(f"seed must be None or an integer >= 0, got {seed!r}")
+            seed = int(seed)
         super().reset(seed=seed)
         self.episode = self.imperfections.apply_to_episode(self.scenario.sample(self.np_random))
         if self.episode.disturbance != self._dist_source:  # the same d(t) as last episode keeps its table

@@ -54,6 +54,11 @@ def test_float32_dt_is_the_value_written_not_blamed_on_horizon():
         (dict(tracking_weight=-1.0), "tracking_weight"),
         (dict(ratio_clip=0.0), "ratio_clip"),
         (dict(bogus=1), "bogus"),
+        (dict(dt=1e308), "dt"),
+        (dict(dt=2.0), "dt"),
+        (dict(horizon=1e308), "horizon"),
+        (dict(dt=1e-9), "horizon"),
+        (dict(substeps=10**6), "substeps"),
         (dict(scenario=3), "scenario"),
     ],
 )

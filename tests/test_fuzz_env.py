@@ -97,9 +97,8 @@ def _clean(call, *args, accept: tuple[type[Exception], ...] = (ValueError,), **k
         return False, None
 
 
-# FunnelArm-v0's reset leaves seed checks to gymnasium.Env.reset, which raises gymnasium.error.Error (not a
-# ValueError) for a negative or non-int seed and rejects numpy integers: pinned by the xfail test below.
-_RESET_ERRORS = (ValueError, gym.error.Error)
+# FunnelArm-v0's reset checks its seed itself (gymnasium.Env.reset would raise gymnasium.error.Error).
+_RESET_ERRORS = (ValueError,)
 
 
 @settings(max_examples=300, **FUZZ)
@@ -169,15 +168,13 @@ def test_fuzz_vector_env(num_envs, kwargs, data):
     reference.close()
 
 
-@pytest.mark.xfail(strict=True, reason="FunnelArm-v0.reset leaves seeds to gymnasium: gymnasium.error.Error")
-@pytest.mark.parametrize("seed", [-1, 1.5, "7", [1]])
+@pytest.mark.parametrize("seed", [-1, 1.5, "7", [1], True])
 def test_single_env_bad_seed_is_a_value_error(seed):
     env = gym.make("FunnelArm-v0")
     with pytest.raises(ValueError, match="seed"):
         env.reset(seed=seed)
 
 
-@pytest.mark.xfail(strict=True, reason="FunnelArm-v0.reset rejects numpy integers (gymnasium's seeding)")
 def test_single_env_numpy_integer_seed_is_accepted():
     env = gym.make("FunnelArm-v0")
     a, _ = env.reset(seed=np.int64(3))
