@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["summarize", "EpisodeRecorder", "aggregate", "METRIC_KEYS"]
+__all__ = ["summarize", "EpisodeRecorder", "aggregate", "METRIC_KEYS", "SHIELD_KEYS"]
 
 METRIC_KEYS = (
     "steps",
@@ -33,6 +33,11 @@ METRIC_KEYS = (
     "max_abs_u",
     "success",
 )
+
+
+SHIELD_KEYS = ("intervention_fraction", "mean_correction")
+"""Per-episode metrics of a policy behind a residual or a safety filter (absent otherwise): the fraction
+of steps on which the shield changed the agent's torque, and the mean ``|u_applied - u_agent|`` (N m)."""
 
 
 def summarize(
@@ -158,4 +163,7 @@ def aggregate(episodes: list[dict[str, Any]]) -> dict[str, Any]:
     out["min_beta_margin_min"] = float(np.min([ep["min_beta_margin"] for ep in episodes]))
     if not math.isfinite(out["rms_error"]):
         out["rms_error"] = float("nan")
+    for k in SHIELD_KEYS:  # recorded only behind a residual or a safety filter
+        vals = [ep[k] for ep in episodes if ep.get(k) is not None]
+        out[k] = float(np.mean(vals)) if vals else None
     return out

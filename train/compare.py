@@ -33,12 +33,15 @@ from train.config import COMPARE_SEED_BASE
 from train.evaluate import (
     EpisodeBatch,
     PolicySpec,
+    add_shield_arguments,
     agent_label,
     check_eval_task,
     check_scenario,
     format_table,
     resolve_policy,
     run_episodes,
+    safety_from_args,
+    shielded,
     table_row,
     write_csv,
 )
@@ -104,6 +107,11 @@ def read_retrain_config(zpath: Path) -> dict[str, Any]:
     return meta
 
 
+def _safety_kwargs(safety: dict[str, Any]) -> dict[str, Any]:
+    """The :func:`train.train.train` keywords of a run's recorded ``safety``."""
+    return {k: safety.get(k) for k in ("residual", "residual_bound", "filter")} if safety else {}
+
+
 def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) -> list[Path]:
     """Train each agent afresh with the configuration recorded in its JSON; returns the new ``.zip`` paths."""
     from train.train import train
@@ -131,6 +139,7 @@ def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) 
             env_overrides=overrides,
             progress_bar=False,
             command=f"funnel-arm compare --retrain ({name})",
+            **_safety_kwargs(meta.get("safety") or {}),
         )
         print(
             f"retrained {name} ({meta['algo']}, {meta['timesteps_total'] if timesteps is None else timesteps} steps) "
@@ -150,6 +159,7 @@ def compare(
     dt: float = 0.01,
     horizon: float | None = None,
     plots: bool = True,
+    safety: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Run the comparison and write its files into ``out``; returns the table rows.
 
@@ -170,6 +180,9 @@ def compare(
         Override every scenario's horizon (short test runs).
     plots : bool
         Write the two figures.
+    safety : dict, optional
+        Put every policy and agent behind this shield (:func:`train.evaluate.shielded`; ``--filter``,
+        ``--residual``). Agents trained behind one are always evaluated behind theirs.
     """
     from baselines import POLICIES
 
@@ -190,6 +203,7 @@ def compare(
     specs: list[PolicySpec] = [resolve_policy(n, flag="--policies/--policy") for n in names]
     labels = agent_labels(agent_list)
     specs += [resolve_policy(a, label, flag="--agents") for a, label in zip(agent_list, labels, strict=True)]
+    specs = [shielded(spec, safety or {}) for spec in specs]
     labels = [s.name for s in specs]
     dup = sorted({n for n in labels if labels.count(n) > 1})
     if dup:
@@ -357,6 +371,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--retrain-timesteps", type=int_at_least(1), default=None, help="with --retrain: steps per agent (>= 1)"
     )
     parser.add_argument("--no-plots", action="store_true", help="skip the figures")
+    add_shield_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -384,6 +399,7 @@ def run(args: argparse.Namespace) -> int:
             resolve_policy(a, flag="--agents")
     if not args.no_plots:
         require_extra("matplotlib", what="the figures (or --no-plots)")
+    safety = safety_from_args(args)
     stage = StagedDir(args.out, outputs=COMPARE_OUTPUTS, command="funnel-arm compare")
     try:
         if args.retrain:
@@ -400,6 +416,7 @@ def run(args: argparse.Namespace) -> int:
             dt=args.dt,
             horizon=args.horizon,
             plots=not args.no_plots,
+            safety=safety,
         )
     except BaseException:
         stage.discard()

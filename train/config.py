@@ -30,6 +30,7 @@ __all__ = [
     "load_hyperparams",
     "split_hyperparams",
     "parse_kwargs_string",
+    "check_safety",
 ]
 
 ENV_ID = "FunnelArm-v0"
@@ -166,3 +167,28 @@ def _split(hp: dict[str, Any]) -> dict[str, Any]:
         "noise_std": noise_std,
         "algo_kwargs": algo_kwargs,
     }
+
+
+def check_safety(residual: str | None, residual_bound: float | None, filter_name: str | None) -> dict[str, Any]:
+    """The ``safety`` entry of a run: ``{}`` or ``{"residual", "residual_bound", "filter"}``, checked.
+
+    Raises
+    ------
+    ValueError
+        Naming ``residual`` (an unknown base policy), ``residual_bound`` (not finite or <= 0) or ``filter``.
+    """
+    from baselines import POLICIES
+    from baselines.safety import DEFAULT_RESIDUAL_BOUND, FILTERS
+
+    if residual is None and filter_name is None:
+        if residual_bound is not None:
+            raise ValueError("residual_bound needs a residual (--residual NAME)")
+        return {}
+    if residual is not None and residual not in POLICIES:
+        raise ValueError(f"residual must be one of {sorted(POLICIES)} (the base policy), got {residual!r}")
+    if filter_name is not None and filter_name not in FILTERS:
+        raise ValueError(f"filter must be one of {sorted(FILTERS)}, got {filter_name!r}")
+    bound = DEFAULT_RESIDUAL_BOUND if residual_bound is None else residual_bound
+    if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not (math.isfinite(bound) and bound > 0):
+        raise ValueError(f"residual_bound must be a finite number > 0 (N m), got {residual_bound!r}")
+    return {"residual": residual, "residual_bound": float(bound) if residual else None, "filter": filter_name}

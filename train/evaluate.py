@@ -31,7 +31,7 @@ from funnel_env.clitools import StagedDir, finite_float, int_at_least
 from funnel_env.env import OBS_NAMES
 from funnel_env.metrics import aggregate, summarize
 from train.algos import algo_class
-from train.config import COMPARE_SEED_BASE, TRAIN_SEED_LIMIT
+from train.config import COMPARE_SEED_BASE, TRAIN_SEED_LIMIT, check_safety
 from train.errors import CheckpointError
 
 __all__ = [
@@ -64,12 +64,16 @@ TABLE_COLUMNS = (
     "effort",
     "min_beta_margin",
     "t_end",
+    "intervention_fraction",
+    "mean_correction",
 )
 """The columns of every results table (``benchmark.csv``, ``evaluate``'s CSV).
 
-The first twelve are the benchmark's metrics; ``t_end`` (mean time at which the episodes ended) comes
-last, so that a failed run's small errors, measured only until it terminated, are not mistaken for good
-tracking."""
+The first twelve are the benchmark's metrics; ``t_end`` (mean time at which the episodes ended) follows,
+so that a failed run's small errors, measured only until it terminated, are not mistaken for good
+tracking; ``intervention_fraction`` (steps on which a residual's bound or a safety filter changed the
+agent's torque) and ``mean_correction`` (mean ``|u_applied - u_agent|``, N m) are empty for policies
+that act without one."""
 
 # env keyword arguments that change the task an agent is evaluated on: never taken from the agent's
 # training configuration (training-only reward shaping and early termination are dropped too)
@@ -211,6 +215,30 @@ def load_agent(path: str | Path, env: Any = None) -> SB3Agent:
 
 
 # -- policies by name or path ------------------------------------------------------------------------
+class RandomAgent:
+    """A uniformly random agent on an action space, one generator per episode seed (``--policy random``).
+
+    Sub-environment ``i`` draws from ``numpy.random.default_rng(seeds[i])``, so an evaluation is repeatable
+    and episode ``i`` gets the same actions whatever else runs.
+    """
+
+    def __init__(self, action_space: Any, seeds: list[int]) -> None:
+        self.low = np.asarray(action_space.low, dtype=float).reshape(-1)
+        self.high = np.asarray(action_space.high, dtype=float).reshape(-1)
+        self.rngs = [np.random.default_rng(int(s)) for s in seeds]
+
+    def reset(self, n_envs: int = 1) -> None:
+        """Nothing to reset (the generators continue)."""
+
+    def predict(
+        self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, None]:
+        """One uniform draw per sub-environment (``deterministic`` is ignored: the draws are seeded)."""
+        n = np.shape(obs)[0] if np.ndim(obs) == 2 else 1
+        a = np.array([r.uniform(self.low, self.high) for r in self.rngs[:n]])
+        return a.reshape(n, -1), None
+
+
 @dataclass
 class PolicySpec:
     """How to build a policy for an evaluation environment.
@@ -226,22 +254,34 @@ class PolicySpec:
     factory : callable or None
         A user policy factory (``--policy package.module:factory``): ``factory(task)`` returns an object
         with stable-baselines3's ``predict``.
+    safety : dict
+        ``{"residual", "residual_bound", "filter"}`` (empty for none): the policy acts through a residual
+        on a scripted policy and/or a safety filter (:class:`baselines.safe_env.SafeVectorEnv`).
+    random : bool
+        A uniformly random agent (``--policy random``), seeded per episode.
+    scripted : str or None
+        The scripted policy's name in :data:`baselines.POLICIES` when it differs from ``name``.
     """
 
     name: str
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     agent: SB3Agent | None = None
     factory: Callable[[Any], Any] | None = None
+    safety: dict[str, Any] = field(default_factory=dict)
+    random: bool = False
+    scripted: str | None = None
 
-    def build(self, task: Any) -> Any:
-        """The policy object for the environment's task."""
+    def build(self, task: Any, action_space: Any = None, seeds: list[int] | None = None) -> Any:
+        """The policy object for the environment's task (and, for ``random``, its action space and seeds)."""
+        if self.random:
+            return RandomAgent(action_space, seeds or [0])
         if self.agent is not None:
             return self.agent
         if self.factory is not None:
             return build_user_policy(self.factory, task, self.name)
         from baselines import make_policy
 
-        return make_policy(self.name, task)
+        return make_policy(self.scripted or self.name, task)
 
 
 def load_factory(ref: str) -> Callable[[Any], Any]:
@@ -322,7 +362,9 @@ def resolve_policy(name_or_path: str, label: str | None = None, flag: str = "--p
     name_or_path : str
         A name of :data:`baselines.POLICIES`, the path of a saved agent (``NAME.zip`` or its stem), or
         ``package.module:factory`` (a callable taking the env's ``TaskSpec`` and returning an object with
-        stable-baselines3's ``predict``; the factory is tried once on the default task here).
+        stable-baselines3's ``predict``; the factory is tried once on the default task here), or
+        ``random`` (a uniformly random agent seeded per episode). A saved agent trained behind a
+        residual or a filter (its JSON's ``safety``) is evaluated behind the same.
     label : str, optional
         The name in tables (default: the policy name, the agent's :func:`agent_label`, or the reference).
     flag : str
@@ -337,6 +379,8 @@ def resolve_policy(name_or_path: str, label: str | None = None, flag: str = "--p
 
     if name_or_path in POLICIES:
         return PolicySpec(label or name_or_path)
+    if name_or_path == "random":
+        return PolicySpec(label or "random", random=True)
     if ":" in str(name_or_path) and not Path(name_or_path).exists():
         import gymnasium as gym
 
@@ -355,7 +399,7 @@ def resolve_policy(name_or_path: str, label: str | None = None, flag: str = "--p
         raise CheckpointError(f"{name_or_path}: not a saved agent (NAME.zip + NAME.json [+ NAME.pkl])")
     agent = load_agent(zpath)
     kw = {k: v for k, v in agent.config.get("env_kwargs", {}).items() if k in _EVAL_ENV_KEYS}
-    return PolicySpec(label or agent_label(zpath), kw, agent)
+    return PolicySpec(label or agent_label(zpath), kw, agent, safety=dict(agent.config.get("safety") or {}))
 
 
 # -- the evaluation loop -----------------------------------------------------------------------------
@@ -406,7 +450,7 @@ def make_eval_env(scenario: str, n: int, **env_kwargs: Any) -> Any:
 
 
 def _task_of(venv: Any) -> Any:
-    task = getattr(venv, "task", None)
+    task = getattr(venv, "task", None) or getattr(getattr(venv, "unwrapped", None), "task", None)
     if task is None:
         task = venv.envs[0].unwrapped.task
     return task
@@ -448,14 +492,23 @@ def run_episodes(
     if horizon is not None:
         env_kwargs["horizon"] = horizon
     venv = make_eval_env(scenario, n, **env_kwargs)
+    shielded = bool(spec.safety)
+    if shielded:
+        from baselines.safe_env import SafeVectorEnv
+
+        sf = spec.safety
+        venv = SafeVectorEnv(
+            venv, residual=sf.get("residual"), residual_bound=sf.get("residual_bound") or 2.0, filter=sf.get("filter")
+        )
     try:
         task = _task_of(venv)
-        policy = spec.build(task)
+        policy = spec.build(task, getattr(venv, "single_action_space", None), seeds)
         if hasattr(policy, "reset"):
             policy.reset(n)
         obs, _ = venv.reset(seed=seeds)
         n_steps = round(task.horizon / task.dt)
-        rec = {k: np.full((n, n_steps), np.nan) for k in ("t", "error", "funnel_ratio", "beta_margin", "u")}
+        keys = ("t", "error", "funnel_ratio", "beta_margin", "u") + (("intervened", "u_agent") if shielded else ())
+        rec = {k: np.full((n, n_steps), np.nan) for k in keys}
         obs_log = np.full((n, n_steps + 1, obs.shape[1]), np.nan) if record else None
         if record:
             obs_log[:, 0] = obs
@@ -480,11 +533,13 @@ def run_episodes(
     episodes = []
     for i in range(n):
         m = length[i]
-        episodes.append(
-            summarize(
-                *(rec[key][i, :m] for key in ("t", "error", "funnel_ratio", "beta_margin", "u")), task.dt, task.horizon
-            )
+        ep = summarize(
+            *(rec[key][i, :m] for key in ("t", "error", "funnel_ratio", "beta_margin", "u")), task.dt, task.horizon
         )
+        if shielded:  # the steps on which the shield changed the agent's torque, and by how much
+            ep["intervention_fraction"] = float(np.mean(rec["intervened"][i, :m])) if m else 0.0
+            ep["mean_correction"] = float(np.mean(np.abs(rec["u"][i, :m] - rec["u_agent"][i, :m]))) if m else 0.0
+        episodes.append(ep)
     return EpisodeBatch(seeds, episodes, obs_log, rec["u"] if record else None, task.dt, task.horizon)
 
 
@@ -506,7 +561,7 @@ def table_row(policy: str, scenario: str, summary: dict[str, Any]) -> dict[str, 
     """One row of :data:`TABLE_COLUMNS` from an :func:`~funnel_env.metrics.aggregate` summary."""
     row = {"policy": policy, "scenario": scenario}
     for c in TABLE_COLUMNS[2:]:
-        row[c] = summary[c]
+        row[c] = summary.get(c)
     return row
 
 
@@ -584,8 +639,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--policy",
         required=True,
-        help="a scripted policy name (funnel-lin, ...), a saved agent .zip, or package.module:factory "
-        "(a callable taking the env's TaskSpec and returning an object with SB3's predict)",
+        help="a scripted policy name (funnel-lin, ...), a saved agent .zip, package.module:factory "
+        "(a callable taking the env's TaskSpec and returning an object with SB3's predict), or random",
     )
     parser.add_argument("--scenario", default="paper", help="paper, long, random or mismatch (default paper)")
     parser.add_argument(
@@ -602,12 +657,50 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--horizon", type=finite_float(0.0), default=None, help="override the scenario's horizon (s, a multiple of dt)"
     )
     parser.add_argument("--out", default=None, help="directory for evaluation.csv, evaluation.json and episodes.csv")
+    add_shield_arguments(parser)
+
+
+def add_shield_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--filter``, ``--residual`` and ``--residual-bound``: put the policies behind a shield."""
+    parser.add_argument(
+        "--filter", default=None, choices=("threshold", "predictive"), help="evaluate behind this safety filter"
+    )
+    parser.add_argument(
+        "--residual", default=None, metavar="POLICY", help="the policy's actions are residuals on this scripted policy"
+    )
+    parser.add_argument(
+        "--residual-bound", type=finite_float(0.0), default=None, metavar="R", help="residual bound, N m (default 2)"
+    )
+
+
+def safety_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The shield of ``--filter`` / ``--residual`` / ``--residual-bound`` (``{}`` for none), checked."""
+    try:
+        return check_safety(args.residual, args.residual_bound, args.filter)
+    except ValueError as exc:
+        raise ValueError(f"--{str(exc).split(' ', 1)[0].replace('_', '-')}: {exc}") from None
+
+
+def shielded(spec: PolicySpec, safety: dict[str, Any]) -> PolicySpec:
+    """``spec`` behind the shield ``safety`` (unchanged for ``{}``), labelled ``NAME+res(BASE)+FILTER``.
+
+    A saved agent that already acts through a shield (its JSON's ``safety``) cannot get another one.
+    """
+    if not safety:
+        return spec
+    if spec.safety:
+        raise ValueError(f"--filter/--residual: {spec.name} already acts through {spec.safety}")
+    tag = "+".join(x for x in (safety.get("residual") and f"res({safety['residual']})", safety.get("filter")) if x)
+    scripted = spec.scripted or (spec.name if spec.agent is None and spec.factory is None and not spec.random else None)
+    return PolicySpec(
+        f"{spec.name}+{tag}", spec.env_kwargs, spec.agent, spec.factory, dict(safety), spec.random, scripted
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm evaluate``: print a table, write CSV/JSON (into ``--out``, replaced only when complete)."""
     check_scenario(args.scenario)
-    spec = resolve_policy(args.policy)
+    spec = shielded(resolve_policy(args.policy), safety_from_args(args))
     check_eval_task(args.scenario, args.dt, args.horizon, spec.env_kwargs)
     stage = StagedDir(args.out, outputs=EVALUATE_OUTPUTS, command="funnel-arm evaluate") if args.out else None
     with stage or contextlib.nullcontext():

@@ -47,6 +47,7 @@ from train.config import (
     ENV_ID,
     EVAL_SEED_BASE,
     TRAIN_SEED_LIMIT,
+    check_safety,
     load_hyperparams,
     split_hyperparams,
 )
@@ -66,6 +67,13 @@ __all__ = [
     "run",
     "EVAL_COLUMNS",
 ]
+
+VIOLATION_KEYS = ("episodes", "funnel_violation_episodes", "beta_exit_episodes", "violation_steps")
+"""The counts of ``training_violations`` in a run's JSON: training episodes, those that left the output
+funnel, those in which beta left B, and the training steps at which either happened (an episode still
+running when training stops, or when a run is resumed, is not counted as an episode)."""
+SUCCESS_LEVEL = 0.95
+"""The held-out success rate whose first periodic evaluation is recorded as ``time_to_success``."""
 
 EVAL_COLUMNS = (
     "timesteps",
@@ -97,13 +105,29 @@ def versions() -> dict[str, str]:
 
 
 # -- environments ------------------------------------------------------------------------------------
-def make_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any]) -> Any:
+def make_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any], safety: dict[str, Any] | None = None) -> Any:
     """The training VecEnv (with episode statistics): the one place that picks the implementation.
 
     ``n_envs > 1`` uses the package's native batched env (:func:`train.sb3_vec.make_sb3_vec_env`)
     when it exists; otherwise (and for one env) SB3's ``DummyVecEnv`` over ``gym.make``. Sub-environment
-    ``i`` is seeded with ``seed + i``.
+    ``i`` is seeded with ``seed + i``. With ``safety`` (:func:`check_safety`) the env is wrapped in
+    :class:`train.safe_vec.SafeVecEnv`: every action the algorithm sends, its random warm-up included,
+    goes through the residual and the filter.
     """
+    venv = _raw_train_env(n_envs, seed, env_kwargs)
+    if safety:
+        from train.safe_vec import SafeVecEnv
+
+        venv = SafeVecEnv(
+            venv,
+            residual=safety.get("residual"),
+            residual_bound=safety.get("residual_bound") or 2.0,
+            filter=safety.get("filter"),
+        )
+    return venv
+
+
+def _raw_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any]) -> Any:
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -212,7 +236,9 @@ def load_checkpoint(ckpt: Path, venv: Any, tensorboard_log: str | None) -> tuple
 
 
 # -- periodic evaluation -----------------------------------------------------------------------------
-def evaluate_now(model: Any, venv: Any, scenario: str, n_eval: int, env_kwargs: dict[str, Any]) -> dict[str, Any]:
+def evaluate_now(
+    model: Any, venv: Any, scenario: str, n_eval: int, env_kwargs: dict[str, Any], safety: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """Evaluate the current model on ``n_eval`` held-out seeds of ``scenario`` and on ``paper``."""
     from stable_baselines3.common.vec_env import VecNormalize
 
@@ -220,7 +246,10 @@ def evaluate_now(model: Any, venv: Any, scenario: str, n_eval: int, env_kwargs: 
     clip = venv.clip_obs if isinstance(venv, VecNormalize) else 10.0
     agent = SB3Agent(model, obs_rms, clip)
     spec = PolicySpec(
-        "agent", {k: env_kwargs[k] for k in ("normalize_action", "u_max", "dt") if k in env_kwargs}, agent
+        "agent",
+        {k: env_kwargs[k] for k in ("normalize_action", "u_max", "dt") if k in env_kwargs},
+        agent,
+        safety=dict(safety or {}),
     )
     seeds = list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + n_eval))
     s = run_episodes(spec, scenario, seeds).summary()
@@ -313,6 +342,8 @@ def _make_callback(
             self.last_ckpt = 0
             self.best: tuple | None = None
             self.rows: list[dict[str, Any]] = []
+            self.episode_flags: list[list[bool]] = []  # per sub-env: (left the funnel, left B) this episode
+            self.logged_steps = -1
 
         def _on_training_start(self) -> None:
             self.last_eval = self.last_ckpt = self.num_timesteps
@@ -326,6 +357,7 @@ def _make_callback(
                 write_eval_rows(out / "eval.csv", self.rows)
 
         def _on_step(self) -> bool:
+            self.count_violations(self.locals["infos"], self.locals["dones"])
             if eval_freq and self.num_timesteps - self.last_eval >= eval_freq:
                 self.last_eval = self.num_timesteps
                 self.evaluate()
@@ -335,8 +367,37 @@ def _make_callback(
                 save_checkpoint(self.model, self.training_env, out / "checkpoint", {**state, "wall_time_s": wall})
             return True
 
+        def count_violations(self, infos: Any, dones: Any) -> None:
+            """Add this step of every training sub-env to ``state["training_violations"]``."""
+            tv = state["training_violations"]
+            flags = self.episode_flags
+            if len(flags) != len(infos):
+                flags[:] = [[False, False] for _ in infos]
+            for i, (info, done) in enumerate(zip(infos, dones, strict=True)):
+                funnel = not info["funnel_ratio"] < 1.0  # NaN (a non-finite state) counts
+                beta = not info["beta_margin"] > 0.0
+                if funnel or beta:
+                    tv["violation_steps"] += 1
+                flags[i][0] |= funnel
+                flags[i][1] |= beta
+                if done:
+                    tv["episodes"] += 1
+                    tv["funnel_violation_episodes"] += flags[i][0]
+                    tv["beta_exit_episodes"] += flags[i][1]
+                    flags[i] = [False, False]
+            if dones.any() or tv["violation_steps"] != self.logged_steps:
+                self.logged_steps = tv["violation_steps"]
+                for k, v in tv.items():
+                    self.logger.record(f"train_violations/{k}", v)
+
         def evaluate(self) -> None:
-            row = evaluate_now(self.model, self.training_env, scenario, n_eval, env_kwargs)
+            row = evaluate_now(self.model, self.training_env, scenario, n_eval, env_kwargs, state.get("safety"))
+            if state.get("time_to_success") is None and row["success_rate"] >= SUCCESS_LEVEL:
+                state["time_to_success"] = {
+                    "success_level": SUCCESS_LEVEL,
+                    "timesteps": int(self.num_timesteps),
+                    "wall_time_s": meta()["wall_time_s"],
+                }
             for k in EVAL_COLUMNS[3:]:
                 self.logger.record(f"eval/{k}", row[k])
             self.logger.dump(self.num_timesteps)
@@ -474,6 +535,9 @@ def train(
     progress_bar: bool = True,
     env_overrides: dict[str, Any] | None = None,
     command: str | None = None,
+    residual: str | None = None,
+    residual_bound: float | None = None,
+    filter: str | None = None,  # noqa: A002 - the flag's name
 ) -> Path:
     """Train (or resume) one agent; returns the stem of the saved final agent (``out/model``).
 
@@ -498,6 +562,9 @@ def train(
         Steps between evaluations, held-out episodes per evaluation, steps between checkpoints.
     env_overrides : dict, optional
         Extra environment keyword arguments (over the file's).
+    residual, residual_bound, filter : optional
+        Train a residual on a scripted policy and/or behind a safety filter (:func:`check_safety`); the
+        agent's output layer then starts at zero, and the run's JSON records them under ``safety``.
     """
     import numpy as np
     import torch
@@ -528,9 +595,10 @@ def train(
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     env_kwargs = {**TRAINING_DEFAULTS, **hp["env_kwargs"], **(env_overrides or {}), "scenario": scenario}
     check_env_kwargs(env_kwargs)
+    safety = check_safety(residual, residual_bound, filter)
     out = check_run_dir(out, resume)
     tb = str(out / "tb")
-    venv = make_train_env(n_envs, seed, env_kwargs)
+    venv = make_train_env(n_envs, seed, env_kwargs, safety)
     state = {
         "algo": algo,
         "scenario": scenario,
@@ -539,17 +607,22 @@ def train(
         "timesteps_total": total,
         "normalize": hp["normalize"],
         "env_kwargs": env_kwargs,
+        "safety": safety,
+        "training_violations": {k: 0 for k in VIOLATION_KEYS},
+        "time_to_success": None,
     }
     started = time.time()
     if resume:
         model, venv, old = load_checkpoint(out / "checkpoint", venv, tb)
-        for k in ("algo", "scenario", "seed", "n_envs", "env_kwargs"):
-            if old.get(k) != state[k]:
+        for k in ("algo", "scenario", "seed", "n_envs", "env_kwargs", "safety"):
+            if old.get(k, {} if k == "safety" else None) != state[k]:
                 raise CheckpointError(
                     f"{out / 'checkpoint' / 'state.json'}: the checkpoint has {k} = {old.get(k)!r}, "
                     f"this run {state[k]!r}"
                 )
         wall_before = float(old.get("wall_time_s", 0.0))
+        state["training_violations"] = {k: int(old.get("training_violations", {}).get(k, 0)) for k in VIOLATION_KEYS}
+        state["time_to_success"] = old.get("time_to_success")
     else:
         if hp["normalize"] is not None:
             venv = VecNormalize(venv, **{"gamma": hp["algo_kwargs"].get("gamma", 0.99), **hp["normalize"]})
@@ -561,6 +634,10 @@ def train(
             model = cls(env=venv, seed=seed, tensorboard_log=tb, verbose=0, device="cpu", **kwargs)
         except (AssertionError, TypeError, ValueError) as exc:
             raise ValueError(f"{hp_name}: hyperparameters rejected by {cls.__name__}: {exc}") from None
+        if safety.get("residual"):
+            from train.safe_vec import zero_init_action_output
+
+            zero_init_action_output(model)  # the agent starts from a zero residual: the base policy itself
         wall_before = 0.0
     done = int(model.num_timesteps)
 
@@ -642,6 +719,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="environment keyword argument over the file's (YAML value), e.g. tracking_weight=2",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--residual", default=None, metavar="POLICY", help="learn a residual on this scripted policy (e.g. funnel-lin)"
+    )
+    parser.add_argument(
+        "--residual-bound", type=float, default=None, metavar="R", help="residual bound in N m (> 0, default 2)"
+    )
+    parser.add_argument(
+        "--filter", default=None, choices=("threshold", "predictive"), help="train behind this safety filter"
+    )
 
 
 def parse_env_kwargs(items: list[str]) -> dict[str, Any]:
@@ -695,6 +781,9 @@ def run(args: argparse.Namespace) -> int:
         progress_bar=not args.no_progress,
         env_overrides=env_overrides,
         command=command,
+        residual=args.residual,
+        residual_bound=args.residual_bound,
+        filter=args.filter,
     )
     print(f"saved {stem}.zip (+ .pkl, .json) after {time.time() - t0:.0f} s")
     return 0

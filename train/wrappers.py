@@ -25,14 +25,36 @@ class FunnelArmTraining(gym.Wrapper):
     ----------
     env : gym.Env
         A FunnelArm-v0 environment made by ``gym.make`` (its ``spec.kwargs`` are kept).
+    residual, residual_bound, filter : optional
+        A residual on a scripted policy and/or a safety filter (as ``funnel-arm train --residual ...
+        --filter ...``; :class:`baselines.safe_env.SafeActionWrapper`), so that a zoo hyperparameter file
+        reproduces a safe run: ``env_wrapper: [{train.wrappers.FunnelArmTraining: {residual: funnel-lin,
+        filter: predictive}}]``.
     **env_kwargs
         Keyword arguments of :class:`funnel_env.env.FunnelArmEnv` (e.g. ``terminate_on_violation``,
         ``tracking_weight``); merged over :data:`TRAINING_DEFAULTS` and the original ones.
     """
 
-    def __init__(self, env: gym.Env, **env_kwargs: Any) -> None:
+    def __init__(
+        self,
+        env: gym.Env,
+        residual: str | None = None,
+        residual_bound: float | None = None,
+        filter: str | None = None,  # noqa: A002 - the flag's name
+        **env_kwargs: Any,
+    ) -> None:
         from funnel_env.env import FunnelArmEnv
+        from train.config import check_safety
 
         base = dict(env.spec.kwargs) if env.spec is not None else {}
         env.close()
-        super().__init__(FunnelArmEnv(**{**TRAINING_DEFAULTS, **base, **env_kwargs}))
+        inner: gym.Env = FunnelArmEnv(**{**TRAINING_DEFAULTS, **base, **env_kwargs})
+        safety = check_safety(residual, residual_bound, filter)
+        if safety:
+            from baselines.safe_env import SafeActionWrapper
+
+            inner = SafeActionWrapper(
+                inner, residual=safety["residual"], residual_bound=safety["residual_bound"] or 2.0,
+                filter=safety["filter"],
+            )  # fmt: skip
+        super().__init__(inner)
