@@ -1,0 +1,366 @@
+"""Run a list of independent jobs in local worker processes or as Ray tasks on an existing cluster.
+
+A :class:`Job` is a picklable callable with its arguments and a dict of parameters that describe it (for
+progress lines and error reports). :func:`iter_results` runs the jobs and yields a :class:`JobResult` for
+each as it finishes; :func:`run_jobs` collects them in job order. Where the jobs run:
+
+===============================  ==========================================================================
+``workers=0``                    in this process, one after the other (debugging, tiny lists)
+default / ``workers=N``          ``N`` local worker processes (default: the number of cores), started with
+                                 ``spawn``; each worker sets torch (if imported), numba and the OpenMP/BLAS
+                                 pools to one thread
+``ray_address=ADDR``             Ray tasks (``num_cpus=1`` each) on the cluster at ``ADDR``
+or ``RAY_ADDRESS`` set           (``ray.init(address=ADDR)``; a process that already called ``ray.init``
+                                 uses that connection)
+===============================  ==========================================================================
+
+Results do not depend on where a job runs: a job must fix its own seeds (nothing here draws random
+numbers) and a worker's thread settings do not change floating-point results of the code in this package.
+A job that raises is reported as a failed :class:`JobResult` (its parameters, the exception and the
+traceback) and the other jobs go on; a worker that dies fails only the jobs it had.
+
+The module imports nothing heavy (no numpy, torch or ray at import time), so it serves any sweep: the
+robustness sweep (:mod:`train.robustness`) and training several seeds per algorithm.
+
+Examples
+--------
+>>> from train.executor import Job, run_jobs
+>>> results = run_jobs([Job(pow, (2, k), params={"k": k}) for k in range(4)], workers=0)
+>>> [r.value for r in results]
+[1, 2, 4, 8]
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import time
+import traceback
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any, TextIO
+
+__all__ = [
+    "Job",
+    "JobResult",
+    "JobsFailed",
+    "default_workers",
+    "resolve_ray_address",
+    "iter_results",
+    "run_jobs",
+    "single_thread",
+    "ray_runtime_env",
+]
+
+_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
+
+
+@dataclass(frozen=True)
+class Job:
+    """One unit of work: ``fn(*args, **kwargs)``.
+
+    Attributes
+    ----------
+    fn : callable
+        A module-level function (it is pickled by reference for worker processes and Ray).
+    args : tuple
+    kwargs : dict
+    params : dict
+        What the job is (for example ``{"policy": "lqr", "criterion": "delay", "level": 3}``): printed in
+        progress lines and error reports, never passed to ``fn``.
+    """
+
+    fn: Callable[..., Any]
+    args: tuple[Any, ...] = ()
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    params: dict[str, Any] = field(default_factory=dict)
+
+    def describe(self) -> str:
+        """``key=value`` pairs of :attr:`params` (or the function's name if there are none)."""
+        if not self.params:
+            return getattr(self.fn, "__qualname__", repr(self.fn))
+        return ", ".join(f"{k}={v}" for k, v in self.params.items())
+
+
+@dataclass
+class JobResult:
+    """What became of one job.
+
+    Attributes
+    ----------
+    index : int
+        Position of the job in the list given to :func:`iter_results`.
+    params : dict
+        The job's :attr:`Job.params`.
+    value : Any
+        ``fn``'s return value (None if the job failed).
+    error : str or None
+        ``"ExceptionType: message"`` if the job failed.
+    traceback : str or None
+        The formatted traceback of the failure.
+    seconds : float
+        Wall time of the job inside its worker.
+    """
+
+    index: int
+    params: dict[str, Any]
+    value: Any = None
+    error: str | None = None
+    traceback: str | None = None
+    seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        """True if the job returned normally."""
+        return self.error is None
+
+
+class JobsFailed(RuntimeError):
+    """Raised by :func:`run_jobs` with ``raise_on_error=True``; carries every result, failed or not.
+
+    Attributes
+    ----------
+    results : list of JobResult
+        In job order; the successful ones keep their values.
+    """
+
+    def __init__(self, results: list[JobResult]) -> None:
+        self.results = results
+        failed = [r for r in results if not r.ok]
+        lines = [f"{len(failed)} of {len(results)} jobs failed:"]
+        lines += [f"  job {r.index} ({_describe(r.params)}): {r.error}" for r in failed]
+        super().__init__("\n".join(lines))
+
+
+def _describe(params: dict[str, Any]) -> str:
+    return ", ".join(f"{k}={v}" for k, v in params.items()) or "no parameters"
+
+
+def default_workers() -> int:
+    """The number of cores this process may use (``os.sched_getaffinity`` where it exists)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - macOS, Windows
+        return max(1, os.cpu_count() or 1)
+
+
+def single_thread() -> None:
+    """Limit this process to one compute thread: OpenMP/BLAS/numba variables, and torch if it is imported.
+
+    Called in every worker before and after each job (a job may import torch itself).
+    """
+    for var in _THREAD_VARS:
+        os.environ[var] = "1"
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.get_num_threads() != 1:
+        torch.set_num_threads(1)
+    numba = sys.modules.get("numba")
+    if numba is not None:
+        try:
+            numba.set_num_threads(1)
+        except Exception:  # noqa: BLE001 - numba without a threading layer
+            pass
+
+
+def _call(index: int, job: Job) -> JobResult:
+    """Run one job, catching its exception (runs inside the worker)."""
+    single_thread()
+    t0 = time.perf_counter()
+    try:
+        value = job.fn(*job.args, **job.kwargs)
+    except Exception as exc:  # noqa: BLE001 - every failure is reported, none stops the others
+        return JobResult(
+            index,
+            dict(job.params),
+            error=f"{type(exc).__name__}: {exc}",
+            traceback=traceback.format_exc(),
+            seconds=time.perf_counter() - t0,
+        )
+    finally:
+        single_thread()
+    return JobResult(index, dict(job.params), value=value, seconds=time.perf_counter() - t0)
+
+
+def _ray_call(index: int, job: Job) -> JobResult:  # pragma: no cover - runs in a Ray worker
+    return _call(index, job)
+
+
+def resolve_ray_address(ray_address: str | None) -> str | None:
+    """The Ray address to use: ``ray_address`` if given, else the ``RAY_ADDRESS`` environment variable."""
+    if ray_address is not None and str(ray_address).strip():
+        return str(ray_address).strip()
+    env = os.environ.get("RAY_ADDRESS", "").strip()
+    return env or None
+
+
+def _check_reachable(address: str, timeout: float = 3.0) -> None:
+    """Fail fast (ValueError naming --ray-address) if ``HOST:PORT`` or ``ray://HOST:PORT`` does not answer."""
+    if address in ("auto", "local"):
+        return
+    hostport = address.split("://", 1)[1] if "://" in address else address
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        raise ValueError(f"--ray-address must be HOST:PORT, ray://HOST:PORT or 'auto', got {address!r}")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            pass
+    except OSError as exc:
+        raise ValueError(f"--ray-address {address}: no Ray cluster reachable there ({exc})") from None
+
+
+def ray_runtime_env() -> dict[str, Any]:
+    """The ``runtime_env`` that :func:`iter_results` gives ``ray.init``: one thread per worker, and this
+    checkout on the workers' ``PYTHONPATH`` (so that a local instance, or a cluster on a shared filesystem,
+    runs this code rather than another installed copy).
+
+    Pass it to your own ``ray.init(..., runtime_env=ray_runtime_env())`` when you connect yourself.
+    """
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)
+    return {"env_vars": {"PYTHONPATH": path, **{v: "1" for v in _THREAD_VARS}}}
+
+
+def _ray_connect(address: str) -> Any:
+    """Import ray and connect to ``address`` (unless this process is already connected)."""
+    try:
+        import ray
+    except ImportError:
+        raise ValueError(f"--ray-address {address}: ray is not installed (pip install 'funnel-arm[cluster]')") from None
+    if ray.is_initialized():
+        return ray
+    _check_reachable(address)
+    try:
+        ray.init(address=address, runtime_env=ray_runtime_env(), log_to_driver=False)
+    except Exception as exc:  # noqa: BLE001 - ConnectionError, RuntimeError, ...: all mean "not reachable"
+        raise ValueError(
+            f"--ray-address {address}: cannot connect to a Ray cluster ({type(exc).__name__}: {exc})"
+        ) from None
+    return ray
+
+
+def _iter_inline(jobs: list[Job]) -> Iterator[JobResult]:
+    for i, job in enumerate(jobs):
+        yield _call(i, job)
+
+
+def _iter_processes(jobs: list[Job], workers: int) -> Iterator[JobResult]:
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=single_thread) as pool:
+        pending = {pool.submit(_call, i, job): i for i, job in enumerate(jobs)}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                i = pending.pop(fut)
+                try:
+                    yield fut.result()
+                except BrokenProcessPool as exc:
+                    yield JobResult(i, dict(jobs[i].params), error=f"worker process died ({exc})")
+                except Exception as exc:  # noqa: BLE001 - e.g. a result that cannot be pickled
+                    yield JobResult(i, dict(jobs[i].params), error=f"{type(exc).__name__}: {exc}")
+
+
+def _iter_ray(jobs: list[Job], ray: Any) -> Iterator[JobResult]:
+    remote = ray.remote(num_cpus=1, max_retries=0)(_ray_call)
+    refs = {remote.remote(i, job): i for i, job in enumerate(jobs)}
+    while refs:
+        done, _ = ray.wait(list(refs), num_returns=1)
+        for ref in done:
+            i = refs.pop(ref)
+            try:
+                yield ray.get(ref)
+            except Exception as exc:  # noqa: BLE001 - a worker crash, a lost node
+                yield JobResult(i, dict(jobs[i].params), error=f"{type(exc).__name__}: {exc}")
+
+
+def iter_results(
+    jobs: Iterable[Job],
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: TextIO | None = None,
+) -> Iterator[JobResult]:
+    """Run ``jobs`` and yield a :class:`JobResult` for each as it finishes (in completion order).
+
+    Parameters
+    ----------
+    jobs : iterable of Job
+    workers : int, optional
+        Local worker processes (default :func:`default_workers`); 0 runs the jobs in this process.
+        Ignored when the jobs go to Ray.
+    ray_address : str, optional
+        Run the jobs as Ray tasks on the cluster at this address (``HOST:PORT``, ``ray://HOST:PORT`` or
+        ``auto``); default the ``RAY_ADDRESS`` environment variable; neither: local processes.
+    progress : file, optional
+        Where to print one line per finished job (``[done/total] params  seconds``), e.g. ``sys.stderr``.
+
+    Raises
+    ------
+    ValueError
+        ``workers`` < 0; or the Ray cluster is unreachable or ray is not installed (the message names
+        ``--ray-address``). Raised by the call itself, before any job runs.
+    """
+    jobs = list(jobs)
+    if workers is None:
+        workers = default_workers()
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+        raise ValueError(f"--workers must be an integer >= 0, got {workers!r}")
+    address = resolve_ray_address(ray_address)
+    if not jobs:
+        return iter(())
+    if address is not None:
+        it = _iter_ray(jobs, _ray_connect(address))
+    elif workers == 0:
+        it = _iter_inline(jobs)
+    else:
+        it = _iter_processes(jobs, workers)
+    return _with_progress(it, len(jobs), progress)
+
+
+def _with_progress(it: Iterator[JobResult], total: int, progress: TextIO | None) -> Iterator[JobResult]:
+    t0 = time.perf_counter()
+    for n, result in enumerate(it, start=1):
+        if progress is not None:
+            status = "ok" if result.ok else f"FAILED: {result.error}"
+            print(
+                f"[{n}/{total}] {_describe(result.params)}  {result.seconds:.1f} s  {status}"
+                f"  (elapsed {time.perf_counter() - t0:.0f} s)",
+                file=progress,
+                flush=True,
+            )
+        yield result
+
+
+def run_jobs(
+    jobs: Iterable[Job],
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: TextIO | None = None,
+    on_result: Callable[[JobResult], None] | None = None,
+    raise_on_error: bool = False,
+) -> list[JobResult]:
+    """Run ``jobs`` (see :func:`iter_results`) and return their results in job order.
+
+    Parameters
+    ----------
+    jobs, workers, ray_address, progress
+        As for :func:`iter_results`.
+    on_result : callable, optional
+        Called with each result as it finishes (save it, update a table, ...).
+    raise_on_error : bool
+        Raise :class:`JobsFailed` (which carries every result) if any job failed; by default the failed
+        results are returned with the others (``result.ok`` is False, ``result.error`` says why).
+    """
+    jobs = list(jobs)
+    results: list[JobResult | None] = [None] * len(jobs)
+    for r in iter_results(jobs, workers=workers, ray_address=ray_address, progress=progress):
+        results[r.index] = r
+        if on_result is not None:
+            on_result(r)
+    out = [r for r in results if r is not None]
+    if raise_on_error and any(not r.ok for r in out):
+        raise JobsFailed(out)
+    return out
