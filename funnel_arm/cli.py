@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train.train", "train a stable-baselines3 agent (PPO, SAC, TD3) on FunnelArm-v0"),
     "evaluate": ("train.evaluate", "evaluate a scripted policy or a saved agent on a scenario"),
     "compare": ("train.compare", "compare every baseline and shipped agent on every scenario"),
+    "robustness": ("train.robustness", "sweep every policy over noise, delay, lag, mismatch, disturbance and dt"),
 }
 
 

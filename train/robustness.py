@@ -1,0 +1,898 @@
+"""Robustness sweep: every policy against sensor noise, delay, actuator lag, torque noise, plant mismatch,
+disturbance strength and control period, one criterion at a time.
+
+``funnel-arm robustness --out DIR`` runs, for every policy (default: the scripted policies of
+:data:`baselines.POLICIES` and the shipped agents in ``train/agents/``), every criterion of
+:data:`CRITERIA` at each of its levels with the other criteria at their nominal values, on the held-out
+seeds ``COMPARE_SEED_BASE + i`` of the base scenario (default ``random``). Each (policy, criterion,
+level) is one job: its seeds run as one batch in the vector env, built with the level's imperfections
+(``imperfections=``, :class:`funnel_env.imperfections.Imperfections`) or control period (``dt``). The jobs
+run in local worker processes or on a Ray cluster (:mod:`train.executor`); the results do not depend on
+which.
+
+A level *passes* if more than half of its episodes succeed (the double_pendulum leaderboard's rule); a
+policy's score on a criterion is the fraction of its levels that pass, and its score is the mean over the
+criteria. A 2-D map per policy shows the success rate over (mismatch scale of m, c and d together) x
+(disturbance strength).
+
+Outputs (written into a temporary directory beside ``--out`` and moved into place at the end):
+``robustness.csv`` (:data:`CSV_COLUMNS`), ``scores.csv`` (``policy,score`` and one column per criterion),
+``map.csv`` (:data:`MAP_COLUMNS`), ``criterion_<name>.png`` (success rate against the level, a line per
+policy), ``criteria.png`` (all of them in one figure), ``map_<policy>.png`` and ``maps.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from train.config import COMPARE_SEED_BASE
+
+__all__ = [
+    "CSV_COLUMNS",
+    "MAP_COLUMNS",
+    "CRITERIA",
+    "Criterion",
+    "QUICK",
+    "MAP_SCALES",
+    "MAP_DISTURBANCES",
+    "default_policies",
+    "check_policies",
+    "parse_levels",
+    "build_jobs",
+    "run_cell",
+    "scores",
+    "sweep",
+    "add_arguments",
+    "run",
+]
+
+CSV_COLUMNS = (
+    "policy",
+    "criterion",
+    "level",
+    "value",
+    "episodes",
+    "success_rate",
+    "rms_error",
+    "violation_fraction",
+    "beta_exit_fraction",
+    "max_abs_u",
+)
+"""Columns of ``robustness.csv``. ``level`` is the level's index (0, 1, ...), ``value`` its physical value
+in the criterion's unit; the metrics are means over the level's episodes (``beta_exit_fraction``: the
+fraction of episodes in which beta left B; ``max_abs_u``: the mean of the episodes' largest |u|)."""
+
+MAP_COLUMNS = ("policy", "mismatch_scale", "disturbance_scale", "episodes", "success_rate", "rms_error")
+"""Columns of ``map.csv``."""
+
+_SUMMARY_KEYS = ("episodes", "success_rate", "rms_error", "violation_fraction", "beta_exit_fraction", "max_abs_u")
+
+RATE_SCALE = 10.0
+"""Measurement noise: sigma of the measured rates (rad/s) = RATE_SCALE x sigma of the angles (rad)."""
+
+PLANT_FIELDS = ("m", "c", "d", "l")
+
+
+def _finite(name: str, v: float) -> float:
+    v = float(v)
+    if not math.isfinite(v):
+        raise ValueError(f"--levels: {name} levels must be finite, got {v!r}")
+    return v
+
+
+def _nonneg(name: str, v: float) -> float:
+    v = _finite(name, v)
+    if v < 0:
+        raise ValueError(f"--levels: {name} levels must be >= 0, got {v!r}")
+    return v
+
+
+def _positive(name: str, v: float) -> float:
+    v = _finite(name, v)
+    if v <= 0:
+        raise ValueError(f"--levels: {name} levels must be > 0, got {v!r}")
+    return v
+
+
+def _delay(name: str, v: float) -> float:
+    v = _nonneg(name, v)
+    if v != int(v):
+        raise ValueError(f"--levels: {name} levels are whole control periods (integers >= 0), got {v!r}")
+    return float(int(v))
+
+
+def _gain(name: str, v: float) -> float:
+    v = _finite(name, v)
+    if not 0.0 < v <= 2.0:
+        raise ValueError(f"--levels: {name} levels (the actuator response k) must lie in (0, 2], got {v!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class Criterion:
+    """One robustness criterion.
+
+    Attributes
+    ----------
+    name : str
+        As in ``--criteria`` and the CSVs.
+    label : str
+        Axis label with the unit.
+    levels : tuple of float
+        The default levels (physical values, increasing).
+    nominal : float
+        The value with no imperfection (the level at which every criterion equals the base scenario).
+    meaning : str
+        One line: what a level does to the episode.
+    check : callable
+        ``check(name, value) -> value``; raises ``ValueError`` naming ``--levels``.
+    to_env : callable
+        ``to_env(value) -> dict`` of environment keyword arguments (``{}`` at the nominal value).
+    xscale : str
+        ``"linear"``, ``"log"`` or ``"symlog"`` for the plot.
+    """
+
+    name: str
+    label: str
+    levels: tuple[float, ...]
+    nominal: float
+    meaning: str
+    check: Callable[[str, float], float]
+    to_env: Callable[[float], dict[str, Any]]
+    xscale: str = "linear"
+
+    def env_kwargs(self, value: float) -> dict[str, Any]:
+        """Environment keyword arguments of ``value`` (none at the nominal value: the base scenario bit for bit)."""
+        value = self.check(self.name, value)
+        return {} if value == self.nominal else self.to_env(value)
+
+
+def _imp(**fields: Any) -> dict[str, Any]:
+    return {"imperfections": fields}
+
+
+def _mismatch(p: str) -> Criterion:
+    what = {"m": "link mass m", "c": "spring constant c", "d": "damping d", "l": "link length l"}[p]
+    return Criterion(
+        f"mismatch_{p}",
+        f"true {p} / nominal {p}",
+        (0.25, 0.33, 0.5, 0.67, 0.8, 1.0, 1.25, 1.5, 2.0, 3.0, 4.0),
+        1.0,
+        f"the plant's {what} is the nominal value times the level; the task (and every model-based "
+        "controller) keeps the nominal model",
+        _positive,
+        lambda v, p=p: _imp(plant_scale={p: v}),
+        "log",
+    )
+
+
+CRITERIA: dict[str, Criterion] = {
+    c.name: c
+    for c in (
+        Criterion(
+            "obs_noise",
+            f"measurement noise σ (rad; rates {RATE_SCALE:g} σ rad/s)",
+            (0.0, 0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05),
+            0.0,
+            f"Gaussian noise on the measured α and β (σ rad) and on α̇ and β̇ ({RATE_SCALE:g} σ rad/s), drawn "
+            "afresh for every observation; every derived observation entry uses the noisy measurement",
+            _nonneg,
+            lambda v: _imp(obs_noise_std=(v, v, RATE_SCALE * v, RATE_SCALE * v)),
+            "symlog",
+        ),
+        Criterion(
+            "delay",
+            "input delay k (control periods; 10 k ms at dt = 0.01 s)",
+            tuple(float(k) for k in range(12)),
+            0.0,
+            "the torque applied over step n is the command of step n - k (zero before the first command)",
+            _delay,
+            lambda v: _imp(input_delay=int(v)),
+        ),
+        Criterion(
+            "actuator",
+            "actuator response k (1 = ideal)",
+            (0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 1.9, 2.0),
+            1.0,
+            "first-order actuator: u_applied = u_prev + k (u_cmd - u_prev); k < 1 lags, k > 1 overshoots",
+            _gain,
+            lambda v: _imp(actuator_gain=v),
+        ),
+        Criterion(
+            "torque_noise",
+            "torque noise σ (N m)",
+            (0.0, 0.1, 0.2, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 7.5, 10.0),
+            0.0,
+            "Gaussian noise (σ N m) added to the applied torque of every step, after the actuator",
+            _nonneg,
+            lambda v: _imp(torque_noise_std=v),
+        ),
+        *(_mismatch(p) for p in PLANT_FIELDS),
+        Criterion(
+            "disturbance",
+            "disturbance strength (x the scenario's d(t))",
+            (0.0, 0.5, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 10.0, 15.0, 20.0),
+            1.0,
+            "the scenario's disturbance torque d(t) multiplied by the level",
+            _nonneg,
+            lambda v: _imp(disturbance_scale=v),
+        ),
+        Criterion(
+            "dt",
+            "control period dt (s)",
+            (0.001, 0.002, 0.003, 0.004, 0.005, 0.0075, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15),
+            0.01,
+            "the control period (zero-order hold); scripted policies are built for the task's dt, the agents "
+            "were trained at 0.01 s and see the other periods unchanged",
+            _positive,
+            lambda v: {"dt": v},
+            "log",
+        ),
+    )
+}
+"""The criteria by name, in report order."""
+
+MAP_SCALES = (0.5, 0.7, 0.85, 1.0, 1.25, 1.6, 2.0)
+"""Default mismatch scales of the 2-D map (m, c and d of the plant multiplied together)."""
+MAP_DISTURBANCES = (0.0, 1.0, 3.0, 6.0, 10.0, 15.0)
+"""Default disturbance strengths of the 2-D map."""
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Levels per criterion (None: all), seeds per level and the map's grid."""
+
+    levels: int | None
+    seeds: int
+    map_scales: tuple[float, ...]
+    map_disturbances: tuple[float, ...]
+
+
+DEFAULT = Preset(None, 20, MAP_SCALES, MAP_DISTURBANCES)
+QUICK = Preset(5, 8, (0.5, 1.0, 2.0), (0.0, 3.0, 10.0))
+"""``--quick``: 5 levels per criterion, 8 seeds, a 3 x 3 map."""
+
+
+# -- policies ------------------------------------------------------------------------------------------
+def default_policies() -> list[str]:
+    """Every scripted policy, then every shipped agent (by its name, e.g. ``ppo``)."""
+    from baselines import POLICIES
+    from train.compare import shipped_agents
+
+    return list(POLICIES) + [p.stem for p in shipped_agents()]
+
+
+def _policy_ref(name: str) -> tuple[str, str]:
+    """``(label, reference)``: a scripted name, a shipped agent's name or an agent's path."""
+    from baselines import POLICIES
+    from train.compare import AGENTS_DIR
+    from train.evaluate import agent_label, agent_paths
+
+    if name in POLICIES:
+        return name, name
+    shipped = AGENTS_DIR / f"{name}.zip"
+    if shipped.is_file():
+        return name, str(shipped)
+    zpath = agent_paths(name)[0]
+    if zpath.is_file():
+        return agent_label(zpath), str(zpath.resolve())
+    known = list(POLICIES) + [p.stem for p in sorted(AGENTS_DIR.glob("*.zip"))]
+    raise ValueError(f"--policies: unknown policy {name!r} (one of {known} or the path of a saved agent NAME.zip)")
+
+
+def check_policies(names: Sequence[str]) -> list[tuple[str, str]]:
+    """``(label, reference)`` of each policy; ``ValueError`` naming ``--policies`` for an unknown one."""
+    if not names:
+        raise ValueError("--policies: give at least one policy")
+    refs = [_policy_ref(n) for n in names]
+    labels = [r[0] for r in refs]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"--policies: a policy is given twice ({labels})")
+    return refs
+
+
+_SPECS: dict[str, Any] = {}
+
+
+def _spec(ref: str) -> Any:
+    """The :class:`~train.evaluate.PolicySpec` of ``ref`` (loaded once per process)."""
+    from train.evaluate import resolve_policy
+
+    if ref not in _SPECS:
+        _SPECS[ref] = resolve_policy(ref)
+    return _SPECS[ref]
+
+
+# -- levels ----------------------------------------------------------------------------------------------
+def _check_criteria(names: Sequence[str]) -> list[str]:
+    if not names:
+        raise ValueError("--criteria: give at least one criterion")
+    for n in names:
+        if n not in CRITERIA:
+            raise ValueError(f"--criteria: unknown criterion {n!r} (one of {list(CRITERIA)})")
+    return list(dict.fromkeys(names))
+
+
+def _subset(levels: tuple[float, ...], n: int) -> tuple[float, ...]:
+    """``n`` of ``levels`` spread evenly over them (first and last included)."""
+    if n >= len(levels):
+        return levels
+    idx = sorted({int(round(x)) for x in np.linspace(0, len(levels) - 1, n)})
+    return tuple(levels[i] for i in idx)
+
+
+def parse_levels(
+    specs: Sequence[str] | None, criteria: Sequence[str], count: int | None
+) -> dict[str, tuple[float, ...]]:
+    """The levels of each criterion.
+
+    Parameters
+    ----------
+    specs : list of str or None
+        ``--levels`` entries: one integer ``N`` (that many of each criterion's default levels, spread over
+        its range) and/or ``CRITERION=V1,V2,...`` (explicit values for that criterion).
+    criteria : list of str
+        The criteria of the sweep (already checked).
+    count : int or None
+        The preset's number of levels (``--quick``), used where ``specs`` gives no integer.
+
+    Raises
+    ------
+    ValueError
+        Naming ``--levels``: a malformed entry, an unknown criterion, a value outside the criterion's range.
+    """
+    explicit: dict[str, tuple[float, ...]] = {}
+    for s in specs or ():
+        s = s.strip()
+        if "=" not in s:
+            try:
+                count = int(s)
+            except ValueError:
+                raise ValueError(f"--levels: expected N or CRITERION=V1,V2,..., got {s!r}") from None
+            if count < 1:
+                raise ValueError(f"--levels: the number of levels must be >= 1, got {count}")
+            continue
+        name, _, vals = s.partition("=")
+        name = name.strip()
+        if name not in CRITERIA:
+            raise ValueError(f"--levels: unknown criterion {name!r} (one of {list(CRITERIA)})")
+        try:
+            values = [float(v) for v in vals.split(",") if v.strip()]
+        except ValueError:
+            raise ValueError(f"--levels: {name} levels must be numbers, got {vals!r}") from None
+        if not values:
+            raise ValueError(f"--levels: no values given for {name}")
+        crit = CRITERIA[name]
+        explicit[name] = tuple(crit.check(name, v) for v in values)
+    out = {}
+    for name in criteria:
+        crit = CRITERIA[name]
+        levels = explicit.get(name) or (_subset(crit.levels, count) if count else crit.levels)
+        for v in levels:
+            crit.env_kwargs(v)  # validates
+        out[name] = levels
+    return out
+
+
+def _check_dt(levels: tuple[float, ...], horizon: float) -> None:
+    for dt in levels:
+        n = round(horizon / dt)
+        if n < 1 or abs(n * dt - horizon) > 1e-9 * max(1.0, horizon):
+            raise ValueError(f"--levels: dt = {dt} s does not divide the horizon {horizon} s into whole steps")
+
+
+# -- jobs --------------------------------------------------------------------------------------------------
+def run_cell(
+    ref: str, env_overrides: dict[str, Any], seeds: list[int], scenario: str, horizon: float | None
+) -> dict[str, Any]:
+    """Run the seeds of one cell as one batch and return its summary (runs in a worker).
+
+    Parameters
+    ----------
+    ref : str
+        A scripted policy name or an agent's ``.zip`` path.
+    env_overrides : dict
+        Environment keyword arguments of the cell (``imperfections``, ``dt``); they take precedence over
+        the agent's own evaluation keywords.
+    seeds : list of int
+    scenario : str
+    horizon : float or None
+
+    Returns
+    -------
+    dict
+        ``episodes``, ``success_rate``, ``rms_error``, ``violation_fraction``, ``beta_exit_fraction``,
+        ``max_abs_u``.
+    """
+    from train.evaluate import run_episodes
+
+    spec = _spec(ref)
+    spec = replace(spec, env_kwargs={**spec.env_kwargs, **env_overrides})
+    s = run_episodes(spec, scenario, seeds, horizon=horizon).summary()
+    return {
+        "episodes": s["episodes"],
+        "success_rate": s["success_rate"],
+        "rms_error": s["rms_error"],
+        "violation_fraction": s["violation_fraction"],
+        "beta_exit_fraction": s["left_B_rate"],
+        "max_abs_u": s["max_abs_u"],
+    }
+
+
+@dataclass
+class Plan:
+    """The sweep's jobs and how to read their results back."""
+
+    jobs: list[Any] = field(default_factory=list)
+    labels: list[dict[str, Any]] = field(default_factory=list)
+
+
+def build_jobs(
+    policies: Sequence[tuple[str, str]],
+    levels: dict[str, tuple[float, ...]],
+    seeds: list[int],
+    scenario: str = "random",
+    horizon: float | None = None,
+    map_scales: Sequence[float] = (),
+    map_disturbances: Sequence[float] = (),
+) -> Plan:
+    """One job per (policy, criterion, level) and per (policy, map cell).
+
+    Parameters
+    ----------
+    policies : list of (label, reference)
+        From :func:`check_policies`.
+    levels : dict
+        Criterion name -> levels (:func:`parse_levels`).
+    seeds : list of int
+        The seeds of every cell.
+    scenario, horizon
+        The base scenario and an optional horizon override.
+    map_scales, map_disturbances : sequence of float
+        The map's grid (empty: no map).
+    """
+    from train.executor import Job
+
+    plan = Plan()
+    for label, ref in policies:
+        for name, vals in levels.items():
+            crit = CRITERIA[name]
+            for i, v in enumerate(vals):
+                params = {"policy": label, "criterion": name, "level": i, "value": v}
+                plan.jobs.append(Job(run_cell, (ref, crit.env_kwargs(v), seeds, scenario, horizon), params=params))
+                plan.labels.append(params)
+        for s in map_scales:
+            for d in map_disturbances:
+                imp = {}
+                if s != 1.0:
+                    imp["plant_scale"] = {"m": s, "c": s, "d": s}
+                if d != 1.0:
+                    imp["disturbance_scale"] = d
+                env = {"imperfections": imp} if imp else {}
+                params = {"policy": label, "criterion": "map", "mismatch_scale": s, "disturbance_scale": d}
+                plan.jobs.append(Job(run_cell, (ref, env, seeds, scenario, horizon), params=params))
+                plan.labels.append(params)
+    return plan
+
+
+# -- scores -------------------------------------------------------------------------------------------------
+def scores(rows: Sequence[dict[str, Any]], criteria: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    """Per policy: the fraction of each criterion's levels that pass (success rate > 0.5) and their mean.
+
+    Parameters
+    ----------
+    rows : list of dict
+        Rows of ``robustness.csv`` (``policy``, ``criterion``, ``success_rate``).
+    criteria : list of str, optional
+        Columns in this order (default: in order of appearance).
+
+    Returns
+    -------
+    list of dict
+        ``{"policy": ..., "score": ..., <criterion>: ...}`` in order of appearance of the policies; a
+        criterion a policy has no rows for is NaN and left out of its mean.
+    """
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    if criteria is None:
+        criteria = list(dict.fromkeys(r["criterion"] for r in rows))
+    out = []
+    for p in policies:
+        row: dict[str, Any] = {"policy": p}
+        for c in criteria:
+            rates = [float(r["success_rate"]) for r in rows if r["policy"] == p and r["criterion"] == c]
+            row[c] = sum(x > 0.5 for x in rates) / len(rates) if rates else float("nan")
+        vals = [row[c] for c in criteria if not math.isnan(row[c])]
+        row["score"] = sum(vals) / len(vals) if vals else float("nan")
+        out.append({"policy": p, "score": row["score"], **{c: row[c] for c in criteria}})
+    return out
+
+
+def _write_csv(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in columns})
+
+
+def format_scores(table: Sequence[dict[str, Any]], markdown: bool = False) -> str:
+    """The score table as aligned text or Markdown."""
+    if not table:
+        return ""
+    cols = list(table[0])
+    cells = [[r[c] if c == "policy" else f"{r[c]:.2f}" for c in cols] for r in table]
+    if markdown:
+        lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+        return "\n".join(lines + ["| " + " | ".join(c) + " |" for c in cells])
+    w = [max(len(h), *(len(c[i]) for c in cells)) for i, h in enumerate(cols)]
+    lines = ["  ".join(h.ljust(x) for h, x in zip(cols, w, strict=True))]
+    return "\n".join(lines + ["  ".join(v.ljust(x) for v, x in zip(c, w, strict=True)) for c in cells])
+
+
+# -- plots ----------------------------------------------------------------------------------------------------
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+_MARKERS = ("o", "s", "^", "v", "D", "P", "X", "*")
+_STYLES = ("-", "--", "-.", ":")
+_OFFSET = 0.008
+"""Vertical shift between the policies' lines in the criterion plots (for legibility only)."""
+
+
+def _draw_criterion(ax: Any, name: str, rows: Sequence[dict[str, Any]]) -> None:
+    crit = CRITERIA[name]
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    for i, p in enumerate(policies):
+        pts = sorted((float(r["value"]), float(r["success_rate"])) for r in rows if r["policy"] == p)
+        if pts:
+            x, y = zip(*pts, strict=True)
+            # equal curves would hide each other: each policy's line is shifted by a few thousandths
+            shift = _OFFSET * (i - (len(policies) - 1) / 2)
+            ax.plot(
+                x,
+                np.asarray(y) + shift,
+                marker=_MARKERS[i % len(_MARKERS)],
+                ls=_STYLES[i % len(_STYLES)],
+                ms=4,
+                lw=1.2,
+                label=p,
+            )
+    if crit.xscale == "symlog":
+        positive = [float(r["value"]) for r in rows if float(r["value"]) > 0]
+        ax.set_xscale("symlog", linthresh=min(positive) if positive else 1.0)
+    else:
+        ax.set_xscale(crit.xscale)
+    ax.axvline(crit.nominal, color="0.6", ls=":", lw=1)
+    ax.axhline(0.5, color="0.8", lw=0.8)
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_xlabel(crit.label)
+    ax.set_ylabel("success rate (lines shifted slightly apart)")
+    ax.set_title(name)
+
+
+def plot_criteria(out: Path, rows: Sequence[dict[str, Any]], criteria: Sequence[str]) -> list[str]:
+    """``criterion_<name>.png`` per criterion and ``criteria.png`` with all of them; returns the file names."""
+    plt = _plt()
+    written = []
+    for name in criteria:
+        sub = [r for r in rows if r["criterion"] == name]
+        if not sub:
+            continue
+        fig, ax = plt.subplots(figsize=(6, 4))
+        _draw_criterion(ax, name, sub)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / f"criterion_{name}.png", dpi=80)
+        plt.close(fig)
+        written.append(f"criterion_{name}.png")
+    present = [c for c in criteria if any(r["criterion"] == c for r in rows)]
+    if present:
+        ncol = 3
+        nrow = math.ceil(len(present) / ncol)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(5 * ncol, 3.4 * nrow), squeeze=False)
+        for ax, name in zip(axes.flat, present, strict=False):
+            _draw_criterion(ax, name, [r for r in rows if r["criterion"] == name])
+        for ax in list(axes.flat)[len(present) :]:
+            ax.axis("off")
+        handles, labels = axes.flat[0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="upper center", ncol=len(labels), fontsize=9)
+        fig.tight_layout(rect=(0, 0, 1, 0.97))
+        fig.savefig(out / "criteria.png", dpi=70)
+        plt.close(fig)
+        written.append("criteria.png")
+    return written
+
+
+def _draw_map(ax: Any, policy: str, cells: Sequence[dict[str, Any]]) -> Any:
+    scales = sorted({float(c["mismatch_scale"]) for c in cells})
+    dists = sorted({float(c["disturbance_scale"]) for c in cells})
+    grid = np.full((len(dists), len(scales)), np.nan)
+    for c in cells:
+        grid[dists.index(float(c["disturbance_scale"])), scales.index(float(c["mismatch_scale"]))] = float(
+            c["success_rate"]
+        )
+    im = ax.imshow(grid, origin="lower", vmin=0, vmax=1, cmap="RdYlGn", aspect="auto")
+    ax.set_xticks(range(len(scales)), [f"{s:g}" for s in scales])
+    ax.set_yticks(range(len(dists)), [f"{d:g}" for d in dists])
+    for i in range(len(dists)):
+        for j in range(len(scales)):
+            if not math.isnan(grid[i, j]):
+                ax.text(j, i, f"{grid[i, j]:.2f}", ha="center", va="center", fontsize=7)
+    ax.set_xlabel("mismatch scale (m, c, d x)")
+    ax.set_ylabel("disturbance strength (x d(t))")
+    ax.set_title(policy)
+    return im
+
+
+def plot_maps(out: Path, cells: Sequence[dict[str, Any]]) -> list[str]:
+    """``map_<policy>.png`` per policy and ``maps.png`` with all of them; returns the file names."""
+    if not cells:
+        return []
+    plt = _plt()
+    policies = list(dict.fromkeys(c["policy"] for c in cells))
+    written = []
+    for p in policies:
+        fig, ax = plt.subplots(figsize=(5.5, 4.2))
+        im = _draw_map(ax, p, [c for c in cells if c["policy"] == p])
+        fig.colorbar(im, ax=ax, label="success rate")
+        fig.tight_layout()
+        fig.savefig(out / f"map_{p}.png", dpi=80)
+        plt.close(fig)
+        written.append(f"map_{p}.png")
+    ncol = min(4, len(policies))
+    nrow = math.ceil(len(policies) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.6 * nrow), squeeze=False)
+    im = None
+    for ax, p in zip(axes.flat, policies, strict=False):
+        im = _draw_map(ax, p, [c for c in cells if c["policy"] == p])
+    for ax in list(axes.flat)[len(policies) :]:
+        ax.axis("off")
+    fig.colorbar(im, ax=axes, label="success rate", shrink=0.8)
+    fig.savefig(out / "maps.png", dpi=70)
+    plt.close(fig)
+    written.append("maps.png")
+    return written
+
+
+# -- the sweep -------------------------------------------------------------------------------------------------
+@dataclass
+class SweepResult:
+    """What :func:`sweep` produced."""
+
+    rows: list[dict[str, Any]]
+    map_cells: list[dict[str, Any]]
+    scores: list[dict[str, Any]]
+    failures: list[Any]
+    episodes: int
+    seconds: float
+    files: list[str]
+
+    @property
+    def throughput(self) -> float:
+        """Episodes per second of wall time."""
+        return self.episodes / self.seconds if self.seconds > 0 else float("nan")
+
+
+def _move_into_place(tmp: Path, out: Path) -> None:
+    """Rename ``tmp`` to ``out``; if ``out`` exists, replace its files one by one (each replacement atomic)."""
+    if not out.exists():
+        os.replace(tmp, out)
+        return
+    if not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a directory")
+    for f in sorted(tmp.iterdir()):
+        os.replace(f, out / f.name)
+    tmp.rmdir()
+
+
+def sweep(
+    out: str | Path,
+    policies: Sequence[str] | None = None,
+    criteria: Sequence[str] | None = None,
+    levels: Sequence[str] | None = None,
+    seeds: int | None = None,
+    scenario: str = "random",
+    workers: int | None = None,
+    ray_address: str | None = None,
+    quick: bool = False,
+    horizon: float | None = None,
+    map_grid: bool = True,
+    plots: bool = True,
+    progress: Any = sys.stderr,
+) -> SweepResult:
+    """Run the robustness sweep and write its files into ``out``.
+
+    Parameters
+    ----------
+    out : path
+        Output directory (written atomically: a temporary directory beside it, moved into place at the end).
+    policies : list of str, optional
+        Scripted policy names, shipped agent names (``ppo``) or agent paths (default :func:`default_policies`).
+    criteria : list of str, optional
+        Names of :data:`CRITERIA` (default all).
+    levels : list of str, optional
+        ``--levels`` entries (:func:`parse_levels`).
+    seeds : int, optional
+        Episodes per level, seeds ``COMPARE_SEED_BASE + i`` (default 20; 8 with ``quick``).
+    scenario : str
+        The base scenario.
+    workers, ray_address
+        Where the jobs run (:func:`train.executor.iter_results`).
+    quick : bool
+        :data:`QUICK`: 5 levels per criterion, 8 seeds, a 3 x 3 map.
+    horizon : float, optional
+        Override the scenario's horizon (short test runs).
+    map_grid : bool
+        Run the (mismatch scale x disturbance strength) map.
+    plots : bool
+        Write the figures.
+    progress : file or None
+        Where progress lines go.
+
+    Raises
+    ------
+    ValueError
+        For bad input, naming the flag (``--policies``, ``--criteria``, ``--levels``, ``--seeds``,
+        ``--scenario``, ``--workers``, ``--ray-address``, ``--horizon``).
+    """
+    from funnel_env.scenarios import get_scenario
+    from train.executor import iter_results
+
+    preset = QUICK if quick else DEFAULT
+    try:
+        sc = get_scenario(scenario)
+    except ValueError as exc:
+        raise ValueError(f"--scenario: {exc}") from None
+    if horizon is not None and not (math.isfinite(horizon) and horizon > 0):
+        raise ValueError(f"--horizon must be a finite number > 0, got {horizon!r}")
+    refs = check_policies(default_policies() if policies is None else list(policies))
+    names = _check_criteria(list(CRITERIA) if criteria is None else list(criteria))
+    lv = parse_levels(levels, names, preset.levels)
+    if "dt" in lv:
+        _check_dt(lv["dt"], sc.horizon if horizon is None else horizon)
+    n_seeds = preset.seeds if seeds is None else seeds
+    if isinstance(n_seeds, bool) or not isinstance(n_seeds, int) or n_seeds < 1:
+        raise ValueError(f"--seeds must be an integer >= 1, got {n_seeds!r}")
+    seed_list = list(range(COMPARE_SEED_BASE, COMPARE_SEED_BASE + n_seeds))
+    plan = build_jobs(
+        refs,
+        lv,
+        seed_list,
+        scenario,
+        horizon,
+        preset.map_scales if map_grid else (),
+        preset.map_disturbances if map_grid else (),
+    )
+    out = Path(out)
+    t0 = time.perf_counter()
+    results: list[Any] = [None] * len(plan.jobs)
+    it = iter_results(plan.jobs, workers=workers, ray_address=ray_address)  # ValueError before any job runs
+    if progress is not None:
+        print(
+            f"robustness: {len(refs)} policies x {len(names)} criteria, {len(plan.jobs)} jobs of {n_seeds} "
+            f"episodes on {scenario}",
+            file=progress,
+            flush=True,
+        )
+    failures = []
+    last = t0
+    for k, r in enumerate(it, start=1):
+        results[r.index] = r
+        if not r.ok:
+            failures.append(r)
+            if progress is not None:
+                print(f"  job failed ({r.params}): {r.error}", file=progress, flush=True)
+        now = time.perf_counter()
+        if progress is not None and (now - last > 10 or k == len(plan.jobs)):
+            last = now
+            print(f"  {k}/{len(plan.jobs)} jobs done, {now - t0:.0f} s", file=progress, flush=True)
+    seconds = time.perf_counter() - t0
+    rows, cells = [], []
+    episodes = 0
+    for params, r in zip(plan.labels, results, strict=True):
+        if r is None or not r.ok:
+            continue
+        episodes += r.value["episodes"]
+        if params["criterion"] == "map":
+            cells.append({**params, **r.value})
+        else:
+            rows.append({**params, **r.value})
+    table = scores(rows, [c for c in names if any(r["criterion"] == c for r in rows)])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        _write_csv(tmp / "robustness.csv", rows, CSV_COLUMNS)
+        _write_csv(tmp / "scores.csv", table, ["policy", "score", *[c for c in names if table and c in table[0]]])
+        files = ["robustness.csv", "scores.csv"]
+        if cells:
+            _write_csv(tmp / "map.csv", cells, MAP_COLUMNS)
+            files.append("map.csv")
+        if plots:
+            files += plot_criteria(tmp, rows, names)
+            files += plot_maps(tmp, cells)
+        _move_into_place(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return SweepResult(rows, cells, table, failures, episodes, seconds, files)
+
+
+# -- CLI -------------------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``funnel-arm robustness``."""
+    parser.add_argument("--out", required=True, help="output directory (written atomically)")
+    parser.add_argument(
+        "--policies",
+        nargs="+",
+        default=None,
+        help="scripted policies, shipped agents (ppo, sac, td3) or agent paths (default: all of both)",
+    )
+    parser.add_argument("--criteria", nargs="+", default=None, help=f"criteria (default: all of {list(CRITERIA)})")
+    parser.add_argument(
+        "--levels",
+        nargs="+",
+        default=None,
+        help="N (that many of each criterion's default levels) and/or CRITERION=V1,V2,... (explicit values)",
+    )
+    parser.add_argument("--seeds", type=int, default=None, help="episodes per level (default 20, --quick 8)")
+    parser.add_argument("--scenario", default="random", help="base scenario (default random, held-out seeds)")
+    parser.add_argument("--workers", type=int, default=None, help="local worker processes (default: the cores)")
+    parser.add_argument(
+        "--ray-address", default=None, help="run the jobs on the Ray cluster at ADDR (default: $RAY_ADDRESS)"
+    )
+    parser.add_argument("--quick", action="store_true", help="5 levels per criterion, 8 seeds, a 3 x 3 map")
+    parser.add_argument("--horizon", type=float, default=None, help="override the scenario's horizon (s)")
+    parser.add_argument("--no-map", action="store_true", help="skip the (mismatch x disturbance) map")
+    parser.add_argument("--no-plots", action="store_true", help="skip the figures")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``funnel-arm robustness``: 0 on success, 1 if a job failed (the others are written), 2 on bad input."""
+    try:
+        res = sweep(
+            args.out,
+            policies=args.policies,
+            criteria=args.criteria,
+            levels=args.levels,
+            seeds=args.seeds,
+            scenario=args.scenario,
+            workers=args.workers,
+            ray_address=args.ray_address,
+            quick=args.quick,
+            horizon=args.horizon,
+            map_grid=not args.no_map,
+            plots=not args.no_plots,
+        )
+    except ValueError as exc:
+        print(f"funnel-arm robustness: {exc}", file=sys.stderr)
+        return 2
+    print(format_scores(res.scores))
+    print(
+        f"{res.episodes} episodes in {res.seconds:.1f} s: {res.throughput:.0f} episodes/s; "
+        f"wrote {', '.join(res.files)} into {args.out}"
+    )
+    if res.failures:
+        print(f"funnel-arm robustness: {len(res.failures)} jobs failed:", file=sys.stderr)
+        for r in res.failures:
+            print(f"  {r.params}: {r.error}", file=sys.stderr)
+        return 1
+    return 0
