@@ -1,0 +1,160 @@
+"""``funnel-arm robustness``: scores, CSV columns, a quick sweep, failed jobs, bad input, local vs Ray."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import math
+import time
+
+import pytest
+
+import train.robustness as rb
+from funnel_arm.cli import main
+from train.robustness import CRITERIA, CSV_COLUMNS, MAP_COLUMNS, parse_levels, scores, sweep
+
+
+def _read(path):
+    with open(path) as fh:
+        reader = csv.DictReader(fh)
+        return list(reader.fieldnames), list(reader)
+
+
+def test_score_of_a_hand_made_table():
+    rows = [
+        # a: delay passes at 2 of 4 levels (0.5 is not more than half), noise at 1 of 1
+        {"policy": "a", "criterion": "delay", "success_rate": 1.0},
+        {"policy": "a", "criterion": "delay", "success_rate": 0.55},
+        {"policy": "a", "criterion": "delay", "success_rate": 0.5},
+        {"policy": "a", "criterion": "delay", "success_rate": 0.0},
+        {"policy": "a", "criterion": "obs_noise", "success_rate": 0.9},
+        # b: no level passes on delay, 1 of 2 on noise
+        {"policy": "b", "criterion": "delay", "success_rate": 0.2},
+        {"policy": "b", "criterion": "obs_noise", "success_rate": 0.6},
+        {"policy": "b", "criterion": "obs_noise", "success_rate": 0.4},
+    ]
+    table = scores(rows)
+    assert [list(r) for r in table] == [["policy", "score", "delay", "obs_noise"]] * 2
+    assert table[0] == {"policy": "a", "score": pytest.approx(0.75), "delay": 0.5, "obs_noise": 1.0}
+    assert table[1] == {"policy": "b", "score": pytest.approx(0.25), "delay": 0.0, "obs_noise": 0.5}
+    only = scores(rows, ["obs_noise"])
+    assert only[1] == {"policy": "b", "score": 0.5, "obs_noise": 0.5}
+
+
+def test_default_levels_cover_every_criterion():
+    assert len(CRITERIA) >= 6
+    for name, crit in CRITERIA.items():
+        assert len(crit.levels) >= 11, name
+        assert list(crit.levels) == sorted(crit.levels), name
+        assert crit.nominal in crit.levels, name
+        assert crit.env_kwargs(crit.nominal) == {}, name
+    lv = parse_levels(["5", "delay=0,3"], ["dt", "delay"], None)
+    assert len(lv["dt"]) == 5 and lv["dt"][0] == CRITERIA["dt"].levels[0] and lv["dt"][-1] == CRITERIA["dt"].levels[-1]
+    assert lv["delay"] == (0.0, 3.0)
+    assert CRITERIA["obs_noise"].env_kwargs(0.01) == {"imperfections": {"obs_noise_std": (0.01, 0.01, 0.1, 0.1)}}
+    assert CRITERIA["mismatch_c"].env_kwargs(2.0) == {"imperfections": {"plant_scale": {"c": 2.0}}}
+
+
+def test_quick_sweep_of_two_policies(tmp_path, capsys):
+    out = tmp_path / "rob"
+    t0 = time.perf_counter()
+    code = main(["robustness", "--out", str(out), "--policies", "funnel-lin", "lqr", "--quick", "--workers", "2"])
+    seconds = time.perf_counter() - t0
+    assert code == 0
+    assert seconds < 45, seconds
+    cols, rows = _read(out / "robustness.csv")
+    assert tuple(cols) == CSV_COLUMNS
+    assert len(rows) == 2 * sum(min(5, len(c.levels)) for c in CRITERIA.values())
+    assert {r["episodes"] for r in rows} == {"8"}
+    scols, srows = _read(out / "scores.csv")
+    assert scols == ["policy", "score", *CRITERIA]
+    assert [r["policy"] for r in srows] == ["funnel-lin", "lqr"]
+    for r in srows:
+        per = [float(r[c]) for c in CRITERIA]
+        assert float(r["score"]) == pytest.approx(sum(per) / len(per))
+    mcols, mrows = _read(out / "map.csv")
+    assert tuple(mcols) == MAP_COLUMNS and len(mrows) == 2 * 9
+    for name in CRITERIA:
+        assert (out / f"criterion_{name}.png").stat().st_size > 0
+    assert (out / "map_lqr.png").is_file() and (out / "maps.png").is_file()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # the temporary directory is gone
+    printed = capsys.readouterr().out
+    assert "episodes/s" in printed and "funnel-lin" in printed
+
+
+def test_failed_job_is_reported_and_the_others_are_written(tmp_path, monkeypatch, capsys):
+    real = rb.run_cell
+
+    def flaky(ref, env, seeds, scenario, horizon):
+        if env.get("dt") == 0.02:
+            raise RuntimeError("simulated crash")
+        return real(ref, env, seeds, scenario, horizon)
+
+    monkeypatch.setattr(rb, "run_cell", flaky)
+    argv = ["robustness", "--out", str(tmp_path / "o"), "--policies", "lqr", "--criteria", "dt"]
+    argv += ["--levels", "dt=0.01,0.02,0.05", "--seeds", "2", "--workers", "0", "--no-map", "--no-plots"]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "1 jobs failed" in err and "'criterion': 'dt'" in err and "'value': 0.02" in err and "simulated crash" in err
+    _, rows = _read(tmp_path / "o" / "robustness.csv")
+    assert [r["value"] for r in rows] == ["0.01", "0.05"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "flag"),
+    [
+        (["--levels", "obs_noise=-0.1"], "--levels: obs_noise levels must be >= 0"),
+        (["--levels", "torque_noise=0.1,-1"], "--levels: torque_noise levels must be >= 0"),
+        (["--levels", "delay=-1"], "--levels: delay levels must be >= 0"),
+        (["--levels", "delay=1.5"], "--levels: delay levels are whole control periods"),
+        (["--levels", "actuator=0"], "--levels: actuator levels (the actuator response k) must lie in (0, 2]"),
+        (["--levels", "actuator=2.5"], "must lie in (0, 2]"),
+        (["--levels", "mismatch_m=inf"], "--levels: mismatch_m levels must be finite"),
+        (["--levels", "disturbance=nan"], "--levels: disturbance levels must be finite"),
+        (["--levels", "mismatch_d=0"], "--levels: mismatch_d levels must be > 0"),
+        (["--levels", "dt=0.007"], "--levels: dt = 0.007 s does not divide"),
+        (["--levels", "0"], "--levels: the number of levels must be >= 1"),
+        (["--levels", "wind=1"], "--levels: unknown criterion 'wind'"),
+        (["--criteria", "wind"], "--criteria: unknown criterion 'wind'"),
+        (["--policies", "nope"], "--policies: unknown policy 'nope'"),
+        (["--seeds", "0"], "--seeds must be an integer >= 1"),
+        (["--workers", "-1"], "--workers must be an integer >= 0"),
+        (["--scenario", "moon"], "--scenario: scenario must be one of"),
+        (["--ray-address", "127.0.0.1:1"], "--ray-address"),
+    ],
+)
+def test_bad_input_is_one_line_naming_the_flag_exit_2(tmp_path, capsys, argv, flag):
+    out = tmp_path / "o"
+    base = [] if "--policies" in argv else ["--policies", "lqr"]
+    assert main(["robustness", "--out", str(out), *base, *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("funnel-arm robustness: ") and flag in err, err
+    assert not out.exists()
+
+
+def test_bad_levels_raise_value_error():
+    with pytest.raises(ValueError, match="--levels"):
+        parse_levels(["actuator=3"], ["actuator"], None)
+    with pytest.raises(ValueError, match="--criteria"):
+        sweep("unused", criteria=["nope"])
+    assert math.isnan(scores([{"policy": "a", "criterion": "x", "success_rate": 1.0}], ["x", "y"])[0]["y"])
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install 'funnel-arm[cluster]')"
+)
+def test_local_and_ray_sweeps_write_identical_csvs(tmp_path):
+    import ray
+
+    from train.executor import ray_runtime_env
+
+    kw = dict(policies=["lqr", "funnel-hg"], criteria=["dt", "obs_noise"], levels=["3"], seeds=3, map_grid=False)
+    kw.update(plots=False, progress=None, horizon=1.5)
+    sweep(tmp_path / "local", workers=2, **kw)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env=ray_runtime_env())
+    try:
+        sweep(tmp_path / "ray", ray_address="auto", **kw)
+    finally:
+        ray.shutdown()
+    for f in ("robustness.csv", "scores.csv"):
+        assert (tmp_path / "local" / f).read_text() == (tmp_path / "ray" / f).read_text()
