@@ -185,7 +185,7 @@ CRITERIA: dict[str, Criterion] = {
         Criterion(
             "obs_noise",
             f"measurement noise σ (rad; rates {RATE_SCALE:g} σ rad/s)",
-            (0.0, 0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05),
+            (0.0, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.2),
             0.0,
             f"Gaussian noise on the measured α and β (σ rad) and on α̇ and β̇ ({RATE_SCALE:g} σ rad/s), drawn "
             "afresh for every observation; every derived observation entry uses the noisy measurement",
@@ -195,8 +195,8 @@ CRITERIA: dict[str, Criterion] = {
         ),
         Criterion(
             "delay",
-            "input delay k (control periods; 10 k ms at dt = 0.01 s)",
-            tuple(float(k) for k in range(12)),
+            "input delay k (control periods = 10 k ms at dt 0.01 s)",
+            (0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 10.0, 12.0, 15.0, 20.0, 25.0, 30.0),
             0.0,
             "the torque applied over step n is the command of step n - k (zero before the first command)",
             _delay,
@@ -205,7 +205,7 @@ CRITERIA: dict[str, Criterion] = {
         Criterion(
             "actuator",
             "actuator response k (1 = ideal)",
-            (0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 1.9, 2.0),
+            (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 1.5, 1.75, 1.9, 1.95, 2.0),
             1.0,
             "first-order actuator: u_applied = u_prev + k (u_cmd - u_prev); k < 1 lags, k > 1 overshoots",
             _gain,
@@ -214,7 +214,7 @@ CRITERIA: dict[str, Criterion] = {
         Criterion(
             "torque_noise",
             "torque noise σ (N m)",
-            (0.0, 0.1, 0.2, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 7.5, 10.0),
+            (0.0, 0.5, 1.0, 2.0, 3.0, 5.0, 7.5, 10.0, 15.0, 20.0, 30.0),
             0.0,
             "Gaussian noise (σ N m) added to the applied torque of every step, after the actuator",
             _nonneg,
@@ -224,7 +224,7 @@ CRITERIA: dict[str, Criterion] = {
         Criterion(
             "disturbance",
             "disturbance strength (x the scenario's d(t))",
-            (0.0, 0.5, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 10.0, 15.0, 20.0),
+            (0.0, 1.0, 2.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 40.0, 50.0, 70.0),
             1.0,
             "the scenario's disturbance torque d(t) multiplied by the level",
             _nonneg,
@@ -245,9 +245,9 @@ CRITERIA: dict[str, Criterion] = {
 }
 """The criteria by name, in report order."""
 
-MAP_SCALES = (0.5, 0.7, 0.85, 1.0, 1.25, 1.6, 2.0)
+MAP_SCALES = (0.25, 0.5, 1.0, 2.0, 3.0, 4.0, 6.0)
 """Default mismatch scales of the 2-D map (m, c and d of the plant multiplied together)."""
-MAP_DISTURBANCES = (0.0, 1.0, 3.0, 6.0, 10.0, 15.0)
+MAP_DISTURBANCES = (0.0, 1.0, 5.0, 10.0, 20.0, 30.0, 40.0)
 """Default disturbance strengths of the 2-D map."""
 
 
@@ -262,7 +262,7 @@ class Preset:
 
 
 DEFAULT = Preset(None, 20, MAP_SCALES, MAP_DISTURBANCES)
-QUICK = Preset(5, 8, (0.5, 1.0, 2.0), (0.0, 3.0, 10.0))
+QUICK = Preset(5, 8, (0.5, 1.0, 4.0), (0.0, 10.0, 40.0))
 """``--quick``: 5 levels per criterion, 8 seeds, a 3 x 3 map."""
 
 
