@@ -207,6 +207,25 @@ def _check_reachable(address: str, timeout: float = 3.0) -> None:
             pass
     except OSError as exc:
         raise ValueError(f"--ray-address {address}: no Ray cluster reachable there ({exc})") from None
+    if "://" not in address and not _gcs_answers(hostport, timeout):
+        raise ValueError(f"--ray-address {address}: something listens there, but not a Ray cluster's GCS")
+
+
+def _gcs_answers(hostport: str, timeout: float) -> bool:
+    """True if a Ray GCS answers ``CheckAlive`` at ``hostport`` (True as well if the probe cannot be built)."""
+    try:
+        import grpc
+        from ray.core.generated import gcs_service_pb2, gcs_service_pb2_grpc
+    except ImportError:  # pragma: no cover - a ray without these modules: let ray.init decide
+        return True
+    with grpc.insecure_channel(hostport, options=[("grpc.enable_http_proxy", 0)]) as channel:
+        stub = gcs_service_pb2_grpc.NodeInfoGcsServiceStub(channel)
+        try:
+            stub.CheckAlive(gcs_service_pb2.CheckAliveRequest(), timeout=timeout)
+        except grpc.RpcError as exc:
+            # a GCS with token authentication answers without a token: it is there (ray.init sends the token)
+            return exc.code() in (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED)
+    return True
 
 
 def ray_runtime_env() -> dict[str, Any]:
