@@ -262,8 +262,8 @@ class Preset:
 
 
 DEFAULT = Preset(None, 20, MAP_SCALES, MAP_DISTURBANCES)
-QUICK = Preset(5, 8, (0.5, 1.0, 4.0), (0.0, 10.0, 40.0))
-"""``--quick``: 5 levels per criterion, 8 seeds, a 3 x 3 map."""
+QUICK = Preset(4, 8, (0.5, 1.0, 4.0), (0.0, 10.0, 40.0))
+"""``--quick``: 4 levels per criterion, 8 seeds, a 3 x 3 map."""
 
 
 # -- policies ------------------------------------------------------------------------------------------
@@ -312,8 +312,21 @@ def _spec(ref: str) -> Any:
     from train.evaluate import resolve_policy
 
     if ref not in _SPECS:
-        _SPECS[ref] = resolve_policy(ref)
+        spec = resolve_policy(ref)
+        if spec.agent is not None:
+            # stable-baselines3's predict() puts the policy in evaluation mode on every call, walking all
+            # its modules (about 40 % of an agent's step here); it never leaves that mode in a sweep, so do
+            # it once: the actions are the same
+            policy = spec.agent.model.policy
+            policy.set_training_mode(False)
+            policy.set_training_mode = _no_mode_change
+        _SPECS[ref] = spec
     return _SPECS[ref]
+
+
+def _no_mode_change(mode: bool) -> None:
+    if mode:
+        raise RuntimeError("the robustness sweep's agents stay in evaluation mode")
 
 
 # -- levels ----------------------------------------------------------------------------------------------
@@ -738,7 +751,7 @@ def sweep(
     workers, ray_address
         Where the jobs run (:func:`train.executor.iter_results`).
     quick : bool
-        :data:`QUICK`: 5 levels per criterion, 8 seeds, a 3 x 3 map.
+        :data:`QUICK`: 4 levels per criterion, 8 seeds, a 3 x 3 map.
     horizon : float, optional
         Override the scenario's horizon (short test runs).
     map_grid : bool
@@ -859,7 +872,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--ray-address", default=None, help="run the jobs on the Ray cluster at ADDR (default: $RAY_ADDRESS)"
     )
-    parser.add_argument("--quick", action="store_true", help="5 levels per criterion, 8 seeds, a 3 x 3 map")
+    parser.add_argument("--quick", action="store_true", help="4 levels per criterion, 8 seeds, a 3 x 3 map")
     parser.add_argument("--horizon", type=float, default=None, help="override the scenario's horizon (s)")
     parser.add_argument("--no-map", action="store_true", help="skip the (mismatch x disturbance) map")
     parser.add_argument("--no-plots", action="store_true", help="skip the figures")
