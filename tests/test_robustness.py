@@ -64,7 +64,7 @@ def test_quick_sweep_of_two_policies(tmp_path, capsys):
     assert seconds < 45, seconds
     cols, rows = _read(out / "robustness.csv")
     assert tuple(cols) == CSV_COLUMNS
-    assert len(rows) == 2 * sum(min(5, len(c.levels)) for c in CRITERIA.values())
+    assert len(rows) == 2 * sum(len(rb._subset(c.levels, rb.QUICK.levels)) for c in CRITERIA.values())
     assert {r["episodes"] for r in rows} == {"8"}
     scols, srows = _read(out / "scores.csv")
     assert scols == ["policy", "score", *CRITERIA]
@@ -132,6 +132,24 @@ def test_bad_input_is_one_line_naming_the_flag_exit_2(tmp_path, capsys, argv, fl
     assert not out.exists()
 
 
+def test_agents_act_as_loaded_by_evaluate():
+    """The sweep's cached agent (evaluation mode set once) takes the same actions as ``resolve_policy``'s."""
+    from train.compare import shipped_agents
+    from train.evaluate import resolve_policy, run_episodes
+
+    agents = shipped_agents()
+    if not agents:
+        pytest.skip("no shipped agents")
+    ref, seeds = str(agents[0]), [2_000_000, 2_000_001]
+    env = {"imperfections": {"obs_noise_std": 0.01, "input_delay": 2}}
+    plain = resolve_policy(ref)
+    plain.env_kwargs.update(env)
+    want = run_episodes(plain, "random", seeds, horizon=1.0).summary()
+    got = rb.run_cell(ref, env, seeds, "random", 1.0)
+    assert got["success_rate"] == want["success_rate"] and got["rms_error"] == want["rms_error"]
+    assert got["max_abs_u"] == want["max_abs_u"]
+
+
 def test_bad_levels_raise_value_error():
     with pytest.raises(ValueError, match="--levels"):
         parse_levels(["actuator=3"], ["actuator"], None)
@@ -148,10 +166,11 @@ def test_local_and_ray_sweeps_write_identical_csvs(tmp_path):
 
     from train.executor import ray_runtime_env
 
-    kw = dict(policies=["lqr", "funnel-hg"], criteria=["dt", "obs_noise"], levels=["3"], seeds=3, map_grid=False)
+    kw = dict(policies=["lqr", "funnel-lin"], criteria=["dt", "obs_noise", "torque_noise"], levels=["3"], seeds=3)
+    kw.update(map_grid=False)
     kw.update(plots=False, progress=None, horizon=1.5)
     sweep(tmp_path / "local", workers=2, **kw)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env=ray_runtime_env())
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env=ray_runtime_env())
     try:
         sweep(tmp_path / "ray", ray_address="auto", **kw)
     finally:
