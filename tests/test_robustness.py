@@ -121,6 +121,8 @@ def test_failed_job_is_reported_and_the_others_are_written(tmp_path, monkeypatch
         (["--workers", "-1"], "--workers must be an integer >= 0"),
         (["--scenario", "moon"], "--scenario: scenario must be one of"),
         (["--ray-address", "127.0.0.1:1"], "--ray-address"),
+        (["--dt", "0"], "--dt must be a finite number > 0"),
+        (["--dt", "0.007"], "--dt: dt = 0.007 s does not divide"),
     ],
 )
 def test_bad_input_is_one_line_naming_the_flag_exit_2(tmp_path, capsys, argv, flag):

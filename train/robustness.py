@@ -400,11 +400,11 @@ def parse_levels(
     return out
 
 
-def _check_dt(levels: tuple[float, ...], horizon: float) -> None:
+def _check_dt(levels: tuple[float, ...], horizon: float, flag: str = "--levels") -> None:
     for dt in levels:
         n = round(horizon / dt)
         if n < 1 or abs(n * dt - horizon) > 1e-9 * max(1.0, horizon):
-            raise ValueError(f"--levels: dt = {dt} s does not divide the horizon {horizon} s into whole steps")
+            raise ValueError(f"{flag}: dt = {dt} s does not divide the horizon {horizon} s into whole steps")
 
 
 # -- jobs --------------------------------------------------------------------------------------------------
@@ -461,6 +461,7 @@ def build_jobs(
     horizon: float | None = None,
     map_scales: Sequence[float] = (),
     map_disturbances: Sequence[float] = (),
+    dt: float = 0.01,
 ) -> Plan:
     """One job per (policy, criterion, level) and per (policy, map cell).
 
@@ -476,6 +477,8 @@ def build_jobs(
         The base scenario and an optional horizon override.
     map_scales, map_disturbances : sequence of float
         The map's grid (empty: no map).
+    dt : float
+        The control period of every cell except those of the ``dt`` criterion (which set their own).
     """
     from train.executor import Job
 
@@ -485,7 +488,8 @@ def build_jobs(
             crit = CRITERIA[name]
             for i, v in enumerate(vals):
                 params = {"policy": label, "criterion": name, "level": i, "value": v}
-                plan.jobs.append(Job(run_cell, (ref, crit.env_kwargs(v), seeds, scenario, horizon), params=params))
+                env = {"dt": v} if name == "dt" else {"dt": dt, **crit.env_kwargs(v)}
+                plan.jobs.append(Job(run_cell, (ref, env, seeds, scenario, horizon), params=params))
                 plan.labels.append(params)
         for s in map_scales:
             for d in map_disturbances:
@@ -494,7 +498,7 @@ def build_jobs(
                     imp["plant_scale"] = {"m": s, "c": s, "d": s}
                 if d != 1.0:
                     imp["disturbance_scale"] = d
-                env = {"imperfections": imp} if imp else {}
+                env = {"dt": dt, "imperfections": imp} if imp else {"dt": dt}
                 params = {"policy": label, "criterion": "map", "mismatch_scale": s, "disturbance_scale": d}
                 plan.jobs.append(Job(run_cell, (ref, env, seeds, scenario, horizon), params=params))
                 plan.labels.append(params)
@@ -589,11 +593,19 @@ def _draw_criterion(ax: Any, name: str, rows: Sequence[dict[str, Any]]) -> None:
                 lw=1.2,
                 label=p,
             )
+    values = sorted({float(r["value"]) for r in rows})
     if crit.xscale == "symlog":
-        positive = [float(r["value"]) for r in rows if float(r["value"]) > 0]
+        positive = [v for v in values if v > 0]
         ax.set_xscale("symlog", linthresh=min(positive) if positive else 1.0)
     else:
         ax.set_xscale(crit.xscale)
+    if crit.xscale != "linear":
+        from matplotlib.ticker import FixedLocator, FormatStrFormatter, NullLocator
+
+        step = max(1, math.ceil(len(values) / 6))
+        ax.xaxis.set_major_locator(FixedLocator(values[::step]))
+        ax.xaxis.set_major_formatter(FormatStrFormatter("%g"))
+        ax.xaxis.set_minor_locator(NullLocator())
     ax.axvline(crit.nominal, color="0.6", ls=":", lw=1)
     ax.axhline(0.5, color="0.8", lw=0.8)
     ax.set_ylim(-0.05, 1.05)
@@ -673,14 +685,14 @@ def plot_maps(out: Path, cells: Sequence[dict[str, Any]]) -> list[str]:
         written.append(f"map_{p}.png")
     ncol = min(4, len(policies))
     nrow = math.ceil(len(policies) / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.6 * nrow), squeeze=False)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 4.0 * nrow), squeeze=False, layout="constrained")
     im = None
     for ax, p in zip(axes.flat, policies, strict=False):
         im = _draw_map(ax, p, [c for c in cells if c["policy"] == p])
     for ax in list(axes.flat)[len(policies) :]:
         ax.axis("off")
     fig.colorbar(im, ax=axes, label="success rate", shrink=0.8)
-    fig.savefig(out / "maps.png", dpi=70)
+    fig.savefig(out / "maps.png", dpi=75)
     plt.close(fig)
     written.append("maps.png")
     return written
@@ -707,6 +719,9 @@ class SweepResult:
 
 def _move_into_place(tmp: Path, out: Path) -> None:
     """Rename ``tmp`` to ``out``; if ``out`` exists, replace its files one by one (each replacement atomic)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the results are not
     if not out.exists():
         os.replace(tmp, out)
         return
@@ -728,6 +743,7 @@ def sweep(
     ray_address: str | None = None,
     quick: bool = False,
     horizon: float | None = None,
+    dt: float = 0.01,
     map_grid: bool = True,
     plots: bool = True,
     progress: Any = sys.stderr,
@@ -754,6 +770,9 @@ def sweep(
         :data:`QUICK`: 4 levels per criterion, 8 seeds, a 3 x 3 map.
     horizon : float, optional
         Override the scenario's horizon (short test runs).
+    dt : float
+        The base control period (every criterion but ``dt`` itself runs at it; the ``delay`` criterion
+        counts in periods of it).
     map_grid : bool
         Run the (mismatch scale x disturbance strength) map.
     plots : bool
@@ -765,7 +784,7 @@ def sweep(
     ------
     ValueError
         For bad input, naming the flag (``--policies``, ``--criteria``, ``--levels``, ``--seeds``,
-        ``--scenario``, ``--workers``, ``--ray-address``, ``--horizon``).
+        ``--scenario``, ``--workers``, ``--ray-address``, ``--horizon``, ``--dt``).
     """
     from funnel_env.scenarios import get_scenario
     from train.executor import iter_results
@@ -780,6 +799,9 @@ def sweep(
     refs = check_policies(default_policies() if policies is None else list(policies))
     names = _check_criteria(list(CRITERIA) if criteria is None else list(criteria))
     lv = parse_levels(levels, names, preset.levels)
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"--dt must be a finite number > 0, got {dt!r}")
+    _check_dt((float(dt),), sc.horizon if horizon is None else horizon, "--dt")
     if "dt" in lv:
         _check_dt(lv["dt"], sc.horizon if horizon is None else horizon)
     n_seeds = preset.seeds if seeds is None else seeds
@@ -794,6 +816,7 @@ def sweep(
         horizon,
         preset.map_scales if map_grid else (),
         preset.map_disturbances if map_grid else (),
+        float(dt),
     )
     out = Path(out)
     t0 = time.perf_counter()
@@ -874,6 +897,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--quick", action="store_true", help="4 levels per criterion, 8 seeds, a 3 x 3 map")
     parser.add_argument("--horizon", type=float, default=None, help="override the scenario's horizon (s)")
+    parser.add_argument(
+        "--dt", type=float, default=0.01, help="base control period of every criterion but dt (default 0.01 s)"
+    )
     parser.add_argument("--no-map", action="store_true", help="skip the (mismatch x disturbance) map")
     parser.add_argument("--no-plots", action="store_true", help="skip the figures")
 
@@ -892,6 +918,7 @@ def run(args: argparse.Namespace) -> int:
             ray_address=args.ray_address,
             quick=args.quick,
             horizon=args.horizon,
+            dt=args.dt,
             map_grid=not args.no_map,
             plots=not args.no_plots,
         )
