@@ -62,10 +62,13 @@ nav:
   - Controllers and the paper's case study: controllers.md
   - Vector env and stable-baselines3: vector.md
   - RL agents and results: rl.md
+  - Safe RL on the funnel: safe-rl.md
   - Speed: speed.md
   - API reference:
       - Overview: api/index.md
       - funnel_env.env: api/funnel_env.env.md
+      - funnel_env.config: api/funnel_env.config.md
+      - funnel_env.imperfections: api/funnel_env.imperfections.md
       - funnel_env.vector: api/funnel_env.vector.md
       - funnel_env.scenarios: api/funnel_env.scenarios.md
       - funnel_env.params: api/funnel_env.params.md
@@ -73,14 +76,20 @@ nav:
       - funnel_env.funnels: api/funnel_env.funnels.md
       - funnel_env.disturbances: api/funnel_env.disturbances.md
       - funnel_env.metrics: api/funnel_env.metrics.md
+      - funnel_env.kernels: api/funnel_env.kernels.md
       - funnel_env.dynamics: api/funnel_env.dynamics.md
+      - funnel_env.backends: api/funnel_env.backends.md
       - baselines: api/baselines.md
       - baselines.base: api/baselines.base.md
       - baselines.funnel: api/baselines.funnel.md
       - baselines.policies: api/baselines.policies.md
       - baselines.reproduce: api/baselines.reproduce.md
+      - baselines.safety: api/baselines.safety.md
+      - baselines.lookahead: api/baselines.lookahead.md
+      - baselines.safe_env: api/baselines.safe_env.md
       - train.evaluate: api/train.evaluate.md
       - train.compare: api/train.compare.md
       - train.train: api/train.train.md
       - train.config: api/train.config.md
       - train.sb3_vec: api/train.sb3_vec.md
+      - train.safe_vec: api/train.safe_vec.md
