@@ -57,6 +57,16 @@ def test_failed_job_is_reported_with_its_parameters_and_the_others_are_kept():
     assert [r.value for r in info.value.results if r.ok] == [2.0, 3.0]
 
 
+def test_a_dying_worker_fails_the_unfinished_jobs_and_keeps_every_result():
+    import os
+
+    jobs = [Job(math.factorial, (3,), params={"k": 3}), Job(os._exit, (3,), params={"exit": 3})]
+    results = run_jobs(jobs, workers=1)
+    assert [r.index for r in results] == [0, 1]
+    assert results[0].ok and results[0].value == 6
+    assert not results[1].ok and results[1].params == {"exit": 3} and "worker process died" in results[1].error
+
+
 def test_results_arrive_as_they_finish():
     seen = []
     for r in iter_results([Job(math.factorial, (k,), params={"k": k}) for k in range(5)], workers=2):

@@ -41,6 +41,19 @@ def test_score_of_a_hand_made_table():
     assert only[1] == {"policy": "b", "score": 0.5, "obs_noise": 0.5}
 
 
+def test_breaking_points_of_a_hand_made_table():
+    rows = [
+        {"policy": "a", "criterion": "actuator", "value": v, "success_rate": sr}
+        for v, sr in ((0.1, 0.2), (0.2, 0.5), (0.5, 0.9), (1.0, 1.0), (1.5, 0.6), (2.0, 0.0))
+    ]
+    rows += [{"policy": "a", "criterion": "delay", "value": v, "success_rate": 1.0} for v in (0, 1, 2)]
+    got = rb.breaking_points(rows)
+    assert got == [
+        {"policy": "a", "criterion": "actuator", "nominal_success_rate": 1.0, "fails_below": 0.2, "fails_above": 2.0},
+        {"policy": "a", "criterion": "delay", "nominal_success_rate": 1.0, "fails_below": None, "fails_above": None},
+    ]
+
+
 def test_default_levels_cover_every_criterion():
     assert len(CRITERIA) >= 6
     for name, crit in CRITERIA.items():
@@ -72,6 +85,8 @@ def test_quick_sweep_of_two_policies(tmp_path, capsys):
     for r in srows:
         per = [float(r[c]) for c in CRITERIA]
         assert float(r["score"]) == pytest.approx(sum(per) / len(per))
+    bcols, brows = _read(out / "breaking.csv")
+    assert tuple(bcols) == rb.BREAKING_COLUMNS and len(brows) == 2 * len(CRITERIA)
     mcols, mrows = _read(out / "map.csv")
     assert tuple(mcols) == MAP_COLUMNS and len(mrows) == 2 * 9
     for name in CRITERIA:

@@ -17,7 +17,9 @@ or ``RAY_ADDRESS`` set           (``ray.init(address=ADDR)``; a process that alr
 Results do not depend on where a job runs: a job must fix its own seeds (nothing here draws random
 numbers) and a worker's thread settings do not change floating-point results of the code in this package.
 A job that raises is reported as a failed :class:`JobResult` (its parameters, the exception and the
-traceback) and the other jobs go on; a worker that dies fails only the jobs it had.
+traceback) and the other jobs go on. A local worker process that dies (killed, out of memory) breaks the
+process pool: the results received until then are kept and every job not finished is reported as failed
+("worker process died"); a Ray task whose worker dies fails alone.
 
 The module imports nothing heavy (no numpy, torch or ray at import time), so it serves any sweep: the
 robustness sweep (:mod:`train.robustness`) and training several seeds per algorithm.
@@ -220,6 +222,8 @@ def _gcs_answers(hostport: str, timeout: float) -> bool:
         return True
     with grpc.insecure_channel(hostport, options=[("grpc.enable_http_proxy", 0)]) as channel:
         stub = gcs_service_pb2_grpc.NodeInfoGcsServiceStub(channel)
+        if not hasattr(stub, "CheckAlive") or not hasattr(gcs_service_pb2, "CheckAliveRequest"):
+            return True  # pragma: no cover - a ray without this call: let ray.init decide
         try:
             stub.CheckAlive(gcs_service_pb2.CheckAliveRequest(), timeout=timeout)
         except grpc.RpcError as exc:

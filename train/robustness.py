@@ -17,6 +17,7 @@ criteria. A 2-D map per policy shows the success rate over (mismatch scale of m,
 
 Outputs (written into a temporary directory beside ``--out`` and moved into place at the end):
 ``robustness.csv`` (:data:`CSV_COLUMNS`), ``scores.csv`` (``policy,score`` and one column per criterion),
+``breaking.csv`` (:data:`BREAKING_COLUMNS`: where each policy first fails on each criterion),
 ``map.csv`` (:data:`MAP_COLUMNS`), ``criterion_<name>.png`` (success rate against the level, a line per
 policy), ``criteria.png`` (all of them in one figure), ``map_<policy>.png`` and ``maps.png``.
 """
@@ -54,6 +55,8 @@ __all__ = [
     "build_jobs",
     "run_cell",
     "scores",
+    "breaking_points",
+    "BREAKING_COLUMNS",
     "sweep",
     "add_arguments",
     "run",
@@ -74,6 +77,10 @@ CSV_COLUMNS = (
 """Columns of ``robustness.csv``. ``level`` is the level's index (0, 1, ...), ``value`` its physical value
 in the criterion's unit; the metrics are means over the level's episodes (``beta_exit_fraction``: the
 fraction of episodes in which beta left B; ``max_abs_u``: the mean of the episodes' largest |u|)."""
+
+BREAKING_COLUMNS = ("policy", "criterion", "nominal_success_rate", "fails_below", "fails_above")
+"""Columns of ``breaking.csv``: the first level below and above the nominal value (moving away from it) at
+which the success rate is 0.5 or less (empty: none in the range)."""
 
 MAP_COLUMNS = ("policy", "mismatch_scale", "disturbance_scale", "episodes", "success_rate", "rms_error")
 """Columns of ``map.csv``."""
@@ -537,12 +544,51 @@ def scores(rows: Sequence[dict[str, Any]], criteria: Sequence[str] | None = None
     return out
 
 
+def breaking_points(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per policy and criterion: the first failing level below and above the nominal value.
+
+    A level fails if its success rate is 0.5 or less. Moving away from the criterion's nominal value in
+    each direction, the first failing level is reported (None if every level on that side passes).
+
+    Parameters
+    ----------
+    rows : list of dict
+        Rows of ``robustness.csv``.
+
+    Returns
+    -------
+    list of dict
+        :data:`BREAKING_COLUMNS`, in order of appearance of the policies and criteria;
+        ``nominal_success_rate`` is None if the nominal value is not among the levels.
+    """
+    out = []
+    keys = dict.fromkeys((r["policy"], r["criterion"]) for r in rows)
+    for p, c in keys:
+        nominal = CRITERIA[c].nominal if c in CRITERIA else None
+        pts = sorted(
+            (float(r["value"]), float(r["success_rate"])) for r in rows if r["policy"] == p and r["criterion"] == c
+        )
+        below = [v for v, sr in pts if nominal is not None and v < nominal and sr <= 0.5]
+        above = [v for v, sr in pts if nominal is not None and v > nominal and sr <= 0.5]
+        nom = [sr for v, sr in pts if v == nominal]
+        out.append(
+            {
+                "policy": p,
+                "criterion": c,
+                "nominal_success_rate": nom[0] if nom else None,
+                "fails_below": max(below) if below else None,
+                "fails_above": min(above) if above else None,
+            }
+        )
+    return out
+
+
 def _write_csv(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> None:
     with open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n")
         w.writeheader()
         for r in rows:
-            w.writerow({k: r.get(k, "") for k in columns})
+            w.writerow({k: "" if r.get(k) is None else r.get(k, "") for k in columns})
 
 
 def format_scores(table: Sequence[dict[str, Any]], markdown: bool = False) -> str:
@@ -858,7 +904,8 @@ def sweep(
     try:
         _write_csv(tmp / "robustness.csv", rows, CSV_COLUMNS)
         _write_csv(tmp / "scores.csv", table, ["policy", "score", *[c for c in names if table and c in table[0]]])
-        files = ["robustness.csv", "scores.csv"]
+        _write_csv(tmp / "breaking.csv", breaking_points(rows), BREAKING_COLUMNS)
+        files = ["robustness.csv", "scores.csv", "breaking.csv"]
         if cells:
             _write_csv(tmp / "map.csv", cells, MAP_COLUMNS)
             files.append("map.csv")
