@@ -32,6 +32,14 @@ def inline_values():
     return [r.value for r in results]
 
 
+def test_inline_jobs_leave_the_callers_thread_settings_alone():
+    import os
+
+    before = dict(os.environ)
+    assert run_jobs([Job(math.factorial, (4,))], workers=0)[0].value == 24
+    assert dict(os.environ) == before
+
+
 def test_results_in_job_order_and_identical_in_worker_processes(inline_values):
     assert inline_values[2:] == [6, 3628800]
     assert inline_values[0]["episodes"] == 3

@@ -5,12 +5,13 @@ progress lines and error reports). :func:`iter_results` runs the jobs and yields
 each as it finishes; :func:`run_jobs` collects them in job order. Where the jobs run:
 
 ===============================  ==========================================================================
-``workers=0``                    in this process, one after the other (debugging, tiny lists)
+``workers=0``                    in this process, one after the other (debugging, tiny lists; its thread
+                                 settings are left as they are)
 default / ``workers=N``          ``N`` local worker processes (default: the number of cores), started with
                                  ``spawn``; each worker sets torch (if imported), numba and the OpenMP/BLAS
                                  pools to one thread
-``ray_address=ADDR``             Ray tasks (``num_cpus=1`` each) on the cluster at ``ADDR``
-or ``RAY_ADDRESS`` set           (``ray.init(address=ADDR)``; a process that already called ``ray.init``
+``ray_address`` / RAY_ADDRESS    Ray tasks (``num_cpus=1`` each) on the cluster at that address
+                                 (``ray.init(address=ADDR)``; a process that already called ``ray.init``
                                  uses that connection)
 ===============================  ==========================================================================
 
@@ -148,26 +149,25 @@ def default_workers() -> int:
 
 
 def single_thread() -> None:
-    """Limit this process to one compute thread: OpenMP/BLAS/numba variables, and torch if it is imported.
+    """Limit this worker process to one compute thread: OpenMP/BLAS variables, numba's, and torch if imported.
 
-    Called in every worker before and after each job (a job may import torch itself).
+    Called in every worker process (local or Ray) before and after each job (a job may import torch
+    itself); never in the caller's process (``workers=0`` leaves its settings alone). ``NUMBA_NUM_THREADS``
+    is only set before numba is imported: numba refuses a change once its thread pool exists.
     """
     for var in _THREAD_VARS:
+        if var == "NUMBA_NUM_THREADS" and "numba" in sys.modules:
+            continue
         os.environ[var] = "1"
     torch = sys.modules.get("torch")
     if torch is not None and torch.get_num_threads() != 1:
         torch.set_num_threads(1)
-    numba = sys.modules.get("numba")
-    if numba is not None:
-        try:
-            numba.set_num_threads(1)
-        except Exception:  # noqa: BLE001 - numba without a threading layer
-            pass
 
 
-def _call(index: int, job: Job) -> JobResult:
-    """Run one job, catching its exception (runs inside the worker)."""
-    single_thread()
+def _call(index: int, job: Job, limit_threads: bool = True) -> JobResult:
+    """Run one job, catching its exception (runs inside the worker; ``limit_threads``: call :func:`single_thread`)."""
+    if limit_threads:
+        single_thread()
     t0 = time.perf_counter()
     try:
         value = job.fn(*job.args, **job.kwargs)
@@ -180,7 +180,8 @@ def _call(index: int, job: Job) -> JobResult:
             seconds=time.perf_counter() - t0,
         )
     finally:
-        single_thread()
+        if limit_threads:
+            single_thread()
     return JobResult(index, dict(job.params), value=value, seconds=time.perf_counter() - t0)
 
 
@@ -264,7 +265,7 @@ def _ray_connect(address: str) -> Any:
 
 def _iter_inline(jobs: list[Job]) -> Iterator[JobResult]:
     for i, job in enumerate(jobs):
-        yield _call(i, job)
+        yield _call(i, job, limit_threads=False)
 
 
 def _iter_processes(jobs: list[Job], workers: int) -> Iterator[JobResult]:
