@@ -64,6 +64,7 @@ nav:
   - RL agents and results: rl.md
   - Safe RL on the funnel: safe-rl.md
   - Speed: speed.md
+  - Robustness: robustness.md
   - API reference:
       - Overview: api/index.md
       - funnel_env.env: api/funnel_env.env.md
@@ -93,3 +94,5 @@ nav:
       - train.config: api/train.config.md
       - train.sb3_vec: api/train.sb3_vec.md
       - train.safe_vec: api/train.safe_vec.md
+      - train.robustness: api/train.robustness.md
+      - train.executor: api/train.executor.md
