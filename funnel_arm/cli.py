@@ -30,6 +30,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("train.evaluate", "evaluate a scripted policy or a saved agent on a scenario"),
     "compare": ("train.compare", "compare every baseline and shipped agent on every scenario"),
     "robustness": ("train.robustness", "sweep every policy over noise, delay, lag, mismatch, disturbance and dt"),
+    "sweep": ("train.sweep", "train several seeds of every algorithm (resumable; local processes or Ray)"),
+    "aggregate": ("train.aggregate", "interval estimates over seeds (IQM, CIs, profiles) from a runs.csv"),
 }
 
 

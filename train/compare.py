@@ -341,6 +341,28 @@ def plot_random(path: Path, batches: dict[str, EpisodeBatch]) -> None:
     plt.close(fig)
 
 
+def _run_runs(args: argparse.Namespace) -> int:
+    """``funnel-arm compare --runs DIR``: evaluate every run of a sweep, then aggregate over its seeds."""
+    from train.aggregate import AGGREGATE_OUTPUTS, write_aggregate
+    from train.sweep import evaluate_runs
+
+    t0 = time.time()
+    for flag, used in (("--retrain", args.retrain), ("--agents", args.agents is not None), ("--policy", args.policy)):
+        if used:
+            raise ValueError(f"--runs: cannot be combined with {flag}")
+    require_extra("stable_baselines3", "torch", "rliable", what="--runs")
+    for sc in args.scenarios:
+        check_scenario(sc, "--scenarios")
+    seeds = {sc: scenario_seeds(sc, args.episodes_random, args.episodes_mismatch) for sc in args.scenarios}
+    refs = ["funnel-lin"] if args.policies is None else list(args.policies)
+    with StagedDir(args.out, outputs=AGGREGATE_OUTPUTS, command="funnel-arm compare --runs") as stage:
+        evaluate_runs(args.runs, stage.path, seeds, args.dt, args.horizon, refs, workers=args.workers)
+        files = ["runs.csv", "episodes.csv"]
+        files += write_aggregate(stage.path / "runs.csv", stage.path, plots=not args.no_plots)
+    print(f"wrote {', '.join(str(Path(args.out) / f) for f in files)} in {time.time() - t0:.0f} s")
+    return 0
+
+
 # -- CLI ---------------------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``funnel-arm compare``."""
@@ -371,6 +393,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--retrain-timesteps", type=int_at_least(1), default=None, help="with --retrain: steps per agent (>= 1)"
     )
     parser.add_argument("--no-plots", action="store_true", help="skip the figures")
+    parser.add_argument(
+        "--runs",
+        default=None,
+        metavar="DIR",
+        help="instead: evaluate every run of a funnel-arm sweep directory and aggregate over seeds (train.aggregate)",
+    )
+    parser.add_argument("--workers", type=int_at_least(0), default=None, help="with --runs: worker processes")
     add_shield_arguments(parser)
 
 
@@ -379,6 +408,8 @@ def run(args: argparse.Namespace) -> int:
     from baselines import POLICIES
 
     t0 = time.time()
+    if args.runs is not None:
+        return _run_runs(args)
     if args.retrain_timesteps is not None and not args.retrain:
         raise ValueError("--retrain-timesteps needs --retrain")
     policies = list(POLICIES) if args.policies is None else list(args.policies)

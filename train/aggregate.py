@@ -1,0 +1,580 @@
+"""Interval estimates over training seeds (rliable): IQM and mean with stratified-bootstrap CIs, probability
+of improvement over ``funnel-lin``, performance profiles, sample-efficiency curves, time to success.
+
+``funnel-arm aggregate --runs-csv runs.csv --out DIR`` recomputes everything from ``runs.csv`` (written
+by ``funnel-arm compare --runs``), and reads ``episodes.csv`` and ``evals.csv`` beside it if they are
+there. It writes into ``DIR`` (replaced when complete) a copy of its inputs and:
+
+==========================  ==========================================================================
+``aggregate.csv``           :data:`AGGREGATE_COLUMNS`, from ``runs.csv`` alone (see below)
+``profiles.csv``            ``algo,scenario,tau,value,ci_low,ci_high,n_runs``: fraction of episodes with
+                            RMS error <= tau (from ``episodes.csv``)
+``sample_efficiency.csv``   ``algo,metric,timesteps,value,ci_low,ci_high,n_runs``: IQM over seeds of the
+                            periodic held-out evaluation (from ``evals.csv``)
+``intervals.png``           IQM and mean with their CIs per scenario (RMS error, success rate)
+``improvement.png``         probability of improvement over ``funnel-lin`` per scenario
+``profiles.png``            performance profiles with their bands
+``sample_efficiency.png``   sample-efficiency curves with their bands
+==========================  ==========================================================================
+
+Statistics (Agarwal et al. 2021, the ``rliable`` library). A *run* is one training seed of an
+algorithm; its score on a scenario is the mean over that scenario's held-out episodes (a row of
+``runs.csv``). Rows with an empty ``seed`` are scripted reference policies (one deterministic "run").
+
+* ``iqm``: the interquartile mean of the per-run scores (``scipy.stats.trim_mean(x, 0.25)``: with 5
+  runs, the mean of the middle 3); ``mean``: their mean. 95 % CIs: percentile bootstrap over runs
+  (``rliable.library.get_interval_estimates``; with one task per estimate the stratified bootstrap
+  resamples the runs), :data:`BOOTSTRAP_REPS` replications. Metrics: ``rms_error``, ``success_rate``,
+  ``violation_fraction``.
+* ``poi_over_funnel-lin`` (metric ``rms_error``): rliable's probability of improvement,
+  P(X > Y) + P(X = Y)/2 per task by the Mann-Whitney U statistic, averaged over tasks, with X the negated
+  per-run RMS errors of the algorithm and Y those of ``funnel-lin``. ``funnel-lin`` is deterministic, so Y
+  is one value per task: the estimate is the fraction of the algorithm's runs whose mean RMS error is
+  below ``funnel-lin``'s (ties count half), averaged over the tasks; the CI resamples the algorithm's
+  runs. Per scenario, the task is that scenario; scenario ``all`` takes the scenarios as tasks.
+* Time to success (scenario ``training``): ``time_to_success_s`` and ``time_to_success_steps``, IQM and
+  mean over the runs that reached 95 % held-out success during training (``n_runs`` counts them);
+  ``reached_success`` (estimator ``fraction``) is the fraction of runs that did. ``wall_time_s``: the
+  training wall time of the runs.
+* Profiles: per run the fraction of episodes with RMS error <= tau (an episode that ended early, out of
+  B, counts as never <= tau), averaged over the runs; the band bootstraps whole runs.
+* Sample efficiency: at every step count at which all runs of an algorithm have been evaluated (each run
+  contributes its latest evaluation at or before it), the IQM over runs of ``success_rate`` and
+  ``rms_error`` on the training scenario's held-out seeds; the band bootstraps runs.
+
+Every bootstrap draws from ``numpy.random.RandomState`` seeded with ``crc32`` of its key
+(``algo|scenario|metric``) and :data:`BOOTSTRAP_SEED`, so the results do not depend on which other
+algorithms or scenarios are in the file, and ``aggregate`` reproduces ``compare --runs`` exactly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import shutil
+import time
+import warnings
+import zlib
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from funnel_env.clitools import StagedDir, int_at_least, require_extra
+
+__all__ = [
+    "AGGREGATE_COLUMNS",
+    "AGGREGATE_OUTPUTS",
+    "BOOTSTRAP_REPS",
+    "BOOTSTRAP_SEED",
+    "REFERENCE",
+    "SCORE_METRICS",
+    "read_runs_csv",
+    "iqm",
+    "interval_estimates",
+    "aggregate_rows",
+    "profile_rows",
+    "sample_efficiency_rows",
+    "write_aggregate",
+    "aggregate",
+    "add_arguments",
+    "run",
+]
+
+AGGREGATE_COLUMNS = ("algo", "scenario", "metric", "estimator", "value", "ci_low", "ci_high", "n_runs")
+PROFILE_COLUMNS = ("algo", "scenario", "tau", "value", "ci_low", "ci_high", "n_runs")
+CURVE_COLUMNS = ("algo", "metric", "timesteps", "value", "ci_low", "ci_high", "n_runs")
+INPUTS = ("runs.csv", "episodes.csv", "evals.csv")
+AGGREGATE_OUTPUTS = (
+    *INPUTS,
+    "aggregate.csv",
+    "profiles.csv",
+    "sample_efficiency.csv",
+    "intervals.png",
+    "improvement.png",
+    "profiles.png",
+    "sample_efficiency.png",
+)
+"""What ``compare --runs`` and ``aggregate`` write into their output directory."""
+BOOTSTRAP_REPS = 2000
+"""Bootstrap replications of every interval estimate."""
+BOOTSTRAP_SEED = 2021
+REFERENCE = "funnel-lin"
+"""The policy that ``poi_over_funnel-lin`` compares with."""
+SCORE_METRICS = ("rms_error", "success_rate", "violation_fraction")
+"""The per-run scores of ``runs.csv`` that get IQM and mean with CIs."""
+PROFILE_SCENARIOS = ("random", "mismatch")
+CURVE_METRICS = ("success_rate", "rms_error")
+RUN_KEYS = ("algo", "seed", "scenario", "episodes", *SCORE_METRICS)
+TRAINING_KEYS = ("timesteps", "wall_time_s", "time_to_success_steps", "time_to_success_s")
+
+
+# -- reading ---------------------------------------------------------------------------------------------
+def _float(v: Any) -> float:
+    return float("nan") if v is None or v == "" else float(v)
+
+
+def read_runs_csv(path: str | Path) -> list[dict[str, Any]]:
+    """The rows of a ``runs.csv`` with its numbers parsed (``seed`` None for a reference policy).
+
+    Raises
+    ------
+    ValueError
+        Naming ``--runs-csv`` and the file if it cannot be read, lacks a column, or has a value that is not
+        a number (with its line).
+    """
+    path = Path(path)
+    try:
+        with open(path, newline="") as fh:
+            reader = csv.DictReader(fh)
+            missing = [c for c in RUN_KEYS + TRAINING_KEYS if c not in (reader.fieldnames or ())]
+            if missing:
+                raise ValueError(f"--runs-csv: {path} is not a runs.csv of funnel-arm compare --runs (no {missing[0]})")
+            raw = list(reader)
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ValueError(f"--runs-csv: cannot read {path} ({exc})") from None
+    rows = []
+    for line, r in enumerate(raw, start=2):
+        try:
+            row: dict[str, Any] = {"algo": r["algo"], "scenario": r["scenario"]}
+            row["seed"] = None if r["seed"] in ("", None) else int(r["seed"])
+            for k in RUN_KEYS[3:] + TRAINING_KEYS:
+                row[k] = _float(r[k])
+        except (TypeError, ValueError):
+            raise ValueError(f"--runs-csv: {path} line {line}: a value is not a number") from None
+        if not row["algo"] or not row["scenario"]:
+            raise ValueError(f"--runs-csv: {path} line {line}: empty algo or scenario")
+        rows.append(row)
+    if not rows:
+        raise ValueError(f"--runs-csv: {path} has no rows")
+    return rows
+
+
+def _read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+# -- estimators ------------------------------------------------------------------------------------------
+def iqm(x: Any) -> float:
+    """The interquartile mean of all entries of ``x`` (rliable's ``aggregate_iqm``: 25 % trimmed on each side)."""
+    from rliable import metrics
+
+    return float(metrics.aggregate_iqm(np.asarray(x, dtype=float)))
+
+
+def _rng(key: str) -> np.random.RandomState:
+    return np.random.RandomState((zlib.crc32(key.encode()) ^ BOOTSTRAP_SEED) & 0xFFFFFFFF)
+
+
+def interval_estimates(
+    scores: Any, func: Callable[..., np.ndarray], key: str, reps: int = BOOTSTRAP_REPS
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Point estimate and 95 % percentile-bootstrap CI of ``func`` over runs (``rliable``).
+
+    Parameters
+    ----------
+    scores : ndarray (runs x tasks [x ...]) or list of two of them (for a pairwise ``func``)
+    func : callable
+        Maps the score array(s) to a 1-D array of estimates.
+    key : str
+        Seeds the bootstrap (:func:`_rng`).
+    reps : int
+        Bootstrap replications.
+
+    Returns
+    -------
+    (value, ci_low, ci_high) : three 1-D arrays
+    """
+    from rliable import library as rly
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)  # arch: random_state is deprecated in favour of generator
+        point, ci = rly.get_interval_estimates({"x": scores}, func, reps=reps, random_state=_rng(key))
+    value = np.atleast_1d(np.asarray(point["x"], dtype=float))
+    ci = np.asarray(ci["x"], dtype=float).reshape(2, -1)
+    return value, ci[0], ci[1]
+
+
+def _iqm_and_mean(x: np.ndarray) -> np.ndarray:
+    from rliable import metrics
+
+    return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])
+
+
+def _runs_by(rows: list[dict[str, Any]]) -> dict[str, dict[str, dict[Any, dict[str, Any]]]]:
+    """``{algo: {scenario: {seed: row}}}`` in the order of the file."""
+    out: dict[str, dict[str, dict[Any, dict[str, Any]]]] = {}
+    for r in rows:
+        out.setdefault(r["algo"], {}).setdefault(r["scenario"], {})[r["seed"]] = r
+    return out
+
+
+def _row(algo: str, scenario: str, metric: str, estimator: str, v: float, lo: float, hi: float, n: int) -> dict:
+    return {
+        "algo": algo,
+        "scenario": scenario,
+        "metric": metric,
+        "estimator": estimator,
+        "value": float(v),
+        "ci_low": float(lo),
+        "ci_high": float(hi),
+        "n_runs": int(n),
+    }
+
+
+def _estimate_rows(
+    algo: str,
+    scenario: str,
+    metric: str,
+    values: Sequence[float],
+    reps: int,
+    estimators: tuple[str, ...] = ("iqm", "mean"),
+) -> list[dict[str, Any]]:
+    x = np.asarray(values, dtype=float)
+    if x.size == 0:
+        nan = float("nan")
+        return [_row(algo, scenario, metric, e, nan, nan, nan, 0) for e in estimators]
+    v, lo, hi = interval_estimates(x.reshape(-1, 1), _iqm_and_mean, f"{algo}|{scenario}|{metric}", reps)
+    return [_row(algo, scenario, metric, e, v[i], lo[i], hi[i], x.size) for i, e in enumerate(estimators)]
+
+
+def aggregate_rows(rows: list[dict[str, Any]], reps: int = BOOTSTRAP_REPS) -> list[dict[str, Any]]:
+    """The rows of ``aggregate.csv`` (:data:`AGGREGATE_COLUMNS`) from the rows of ``runs.csv``."""
+    from rliable import metrics
+
+    by = _runs_by(rows)
+    out: list[dict[str, Any]] = []
+    ref = by.get(REFERENCE)
+    for algo, per_sc in by.items():
+        for sc, runs in per_sc.items():
+            for m in SCORE_METRICS:
+                out += _estimate_rows(algo, sc, m, [r[m] for r in runs.values()], reps)
+        if ref is not None and algo != REFERENCE:
+            tasks = [sc for sc in per_sc if sc in ref]
+            for name, task_list in [(sc, [sc]) for sc in tasks] + ([("all", tasks)] if len(tasks) > 1 else []):
+                seeds = [s for s in per_sc[task_list[0]] if all(s in per_sc[t] for t in task_list)]
+                x = -np.array([[per_sc[t][s]["rms_error"] for t in task_list] for s in seeds], dtype=float)
+                y = -np.array([[next(iter(ref[t].values()))["rms_error"] for t in task_list]], dtype=float)
+                v, lo, hi = interval_estimates([x, y], metrics.probability_of_improvement, f"{algo}|{name}|poi", reps)
+                out.append(_row(algo, name, "rms_error", f"poi_over_{REFERENCE}", v[0], lo[0], hi[0], len(seeds)))
+        first = {}
+        for runs in per_sc.values():
+            for s, r in runs.items():
+                first.setdefault(s, r)
+        if all(s is None for s in first):
+            continue  # a reference policy: no training
+        trained = [r for s, r in first.items() if s is not None]
+        reached = [r for r in trained if math.isfinite(r["time_to_success_s"])]
+        out += _estimate_rows(algo, "training", "time_to_success_s", [r["time_to_success_s"] for r in reached], reps)
+        out += _estimate_rows(
+            algo, "training", "time_to_success_steps", [r["time_to_success_steps"] for r in reached], reps
+        )
+        frac = [float(math.isfinite(r["time_to_success_s"])) for r in trained]
+        v, lo, hi = interval_estimates(
+            np.asarray(frac).reshape(-1, 1), lambda a: np.array([np.mean(a)]), f"{algo}|training|reached", reps
+        )
+        out.append(_row(algo, "training", "reached_success", "fraction", v[0], lo[0], hi[0], len(trained)))
+        out += _estimate_rows(algo, "training", "wall_time_s", [r["wall_time_s"] for r in trained], reps)
+    return out
+
+
+def profile_rows(episodes: list[dict[str, str]], reps: int = BOOTSTRAP_REPS, n_tau: int = 40) -> list[dict[str, Any]]:
+    """Performance profiles from ``episodes.csv`` rows: fraction of episodes with RMS error <= tau, with bands."""
+    out: list[dict[str, Any]] = []
+    for sc in PROFILE_SCENARIOS:
+        eps = [e for e in episodes if e["scenario"] == sc]
+        if not eps:
+            continue
+        per: dict[str, dict[str, list[float]]] = {}
+        for e in eps:
+            ok = e.get("completed", "True") in ("True", "true", "1")
+            v = float(e["rms_error"]) if ok and e["rms_error"] not in ("", None) else math.inf
+            per.setdefault(e["algo"], {}).setdefault(e["seed"], []).append(v if math.isfinite(v) else math.inf)
+        finite = np.array([v for a in per.values() for r in a.values() for v in r if math.isfinite(v)])
+        if finite.size == 0:
+            continue
+        lo_t, hi_t = float(np.min(finite)), float(np.max(finite))
+        taus = np.geomspace(max(lo_t, 1e-9), max(hi_t, lo_t * 1.001, 1e-9), n_tau)
+        for algo, runs in per.items():
+            lengths = {len(r) for r in runs.values()}
+            if len(lengths) != 1:
+                continue  # runs with different episode counts cannot be stacked
+            m = np.array(list(runs.values()), dtype=float)[:, None, :]
+
+            def frac(a: np.ndarray, taus: np.ndarray = taus) -> np.ndarray:
+                return (a[..., None] <= taus).mean(axis=(0, 1, 2))
+
+            v, lo, hi = interval_estimates(m, frac, f"{algo}|{sc}|profile", reps)
+            for j, t in enumerate(taus):
+                out.append(
+                    {
+                        "algo": algo,
+                        "scenario": sc,
+                        "tau": float(t),
+                        "value": float(v[j]),
+                        "ci_low": float(lo[j]),
+                        "ci_high": float(hi[j]),
+                        "n_runs": m.shape[0],
+                    }
+                )
+    return out
+
+
+def sample_efficiency_rows(evals: list[dict[str, str]], reps: int = BOOTSTRAP_REPS) -> list[dict[str, Any]]:
+    """Sample-efficiency curves from ``evals.csv`` rows: IQM over runs of each periodic evaluation, with bands."""
+    from scipy.stats import trim_mean
+
+    per: dict[str, dict[str, list[dict[str, str]]]] = {}
+    for e in evals:
+        per.setdefault(e["algo"], {}).setdefault(e["seed"], []).append(e)
+    out: list[dict[str, Any]] = []
+    for algo, runs in per.items():
+        series = {s: sorted(rs, key=lambda r: int(r["timesteps"])) for s, rs in runs.items()}
+        start = max(int(rs[0]["timesteps"]) for rs in series.values())
+        grid = sorted({int(r["timesteps"]) for rs in series.values() for r in rs if int(r["timesteps"]) >= start})
+        if not grid:
+            continue
+        for metric in CURVE_METRICS:
+            m = np.empty((len(series), 1, len(grid)))
+            for i, rs in enumerate(series.values()):
+                ts = np.array([int(r["timesteps"]) for r in rs])
+                vals = np.array([float(r[metric]) for r in rs])
+                m[i, 0] = vals[np.searchsorted(ts, grid, side="right") - 1]
+
+            def curve(a: np.ndarray) -> np.ndarray:
+                return trim_mean(a.reshape(-1, a.shape[-1]), 0.25, axis=0)
+
+            v, lo, hi = interval_estimates(m, curve, f"{algo}|curve|{metric}", reps)
+            for j, t in enumerate(grid):
+                out.append(
+                    {
+                        "algo": algo,
+                        "metric": metric,
+                        "timesteps": t,
+                        "value": float(v[j]),
+                        "ci_low": float(lo[j]),
+                        "ci_high": float(hi[j]),
+                        "n_runs": len(series),
+                    }
+                )
+    return out
+
+
+# -- writing -----------------------------------------------------------------------------------------------
+def _write(path: Path, rows: list[dict[str, Any]], columns: Sequence[str]) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+
+
+def write_aggregate(runs_csv: str | Path, out: str | Path, reps: int = BOOTSTRAP_REPS, plots: bool = True) -> list[str]:
+    """Compute the aggregates of ``runs_csv`` (and ``episodes.csv``/``evals.csv`` beside it) into the directory ``out``.
+
+    Returns
+    -------
+    list of str
+        The names of the files written.
+    """
+    runs_csv, out = Path(runs_csv), Path(out)
+    rows = read_runs_csv(runs_csv)
+    files = ["aggregate.csv"]
+    _write(out / "aggregate.csv", aggregate_rows(rows, reps), AGGREGATE_COLUMNS)
+    prof, curves = [], []
+    if (runs_csv.parent / "episodes.csv").is_file():
+        prof = profile_rows(_read_csv(runs_csv.parent / "episodes.csv"), reps)
+        _write(out / "profiles.csv", prof, PROFILE_COLUMNS)
+        files.append("profiles.csv")
+    if (runs_csv.parent / "evals.csv").is_file():
+        curves = sample_efficiency_rows(_read_csv(runs_csv.parent / "evals.csv"), reps)
+        _write(out / "sample_efficiency.csv", curves, CURVE_COLUMNS)
+        files.append("sample_efficiency.csv")
+    if plots:
+        agg = _read_csv(out / "aggregate.csv")
+        files += plot_intervals(out / "intervals.png", agg)
+        files += plot_improvement(out / "improvement.png", agg)
+        if prof:
+            files += plot_profiles(out / "profiles.png", prof)
+        if curves:
+            files += plot_curves(out / "sample_efficiency.png", curves)
+    return files
+
+
+def aggregate(runs_csv: str | Path, out: str | Path, reps: int = BOOTSTRAP_REPS, plots: bool = True) -> list[str]:
+    """``funnel-arm aggregate``: copy the inputs into a new ``out`` and :func:`write_aggregate` there.
+
+    ``out`` is written in a temporary directory beside it and replaces it when complete (it may be the
+    directory of ``runs_csv``: the inputs are read first and copied over).
+
+    Raises
+    ------
+    ValueError
+        For a missing or malformed ``runs_csv`` (naming ``--runs-csv``) or an unusable ``out`` (``--out``).
+    """
+    runs_csv = Path(runs_csv)
+    if not runs_csv.is_file():
+        raise ValueError(f"--runs-csv: {runs_csv} is not a file")
+    read_runs_csv(runs_csv)
+    if plots:
+        require_extra("matplotlib", what="the plots (or --no-plots)")
+    with StagedDir(out, outputs=AGGREGATE_OUTPUTS, command="funnel-arm aggregate") as stage:
+        for name in INPUTS:
+            src = runs_csv if name == "runs.csv" else runs_csv.parent / name
+            if src.is_file():
+                shutil.copyfile(src, stage.path / name)
+        return write_aggregate(stage.path / "runs.csv", stage.path, reps, plots)
+
+
+# -- plots ---------------------------------------------------------------------------------------------------
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_intervals(path: Path, agg: list[dict[str, str]]) -> list[str]:
+    """IQM (dot) and mean (cross) with 95 % CIs, per scenario, for RMS error and success rate."""
+    rows = [r for r in agg if r["metric"] in ("rms_error", "success_rate") and r["estimator"] in ("iqm", "mean")]
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    algos = list(dict.fromkeys(r["algo"] for r in rows))
+    if not rows:
+        return []
+    plt = _plt()
+    fig, axes = plt.subplots(
+        2, len(scenarios), figsize=(3.2 * len(scenarios), 1.2 + 0.45 * len(algos) * 2), squeeze=False
+    )
+    for i, metric in enumerate(("rms_error", "success_rate")):
+        for j, sc in enumerate(scenarios):
+            ax = axes[i][j]
+            for k, algo in enumerate(algos):
+                for est, off, mk in (("iqm", 0.15, "o"), ("mean", -0.15, "x")):
+                    r = next(
+                        (
+                            r
+                            for r in rows
+                            if (r["algo"], r["scenario"], r["metric"], r["estimator"]) == (algo, sc, metric, est)
+                        ),
+                        None,
+                    )
+                    if r is None:
+                        continue
+                    v, lo, hi = float(r["value"]), float(r["ci_low"]), float(r["ci_high"])
+                    ax.errorbar(v, k + off, xerr=[[max(v - lo, 0)], [max(hi - v, 0)]], fmt=mk, color=f"C{k}", capsize=3)
+            ax.set_yticks(range(len(algos)), algos if j == 0 else [""] * len(algos))
+            ax.set_title(f"{sc}: {metric}", fontsize=9)
+            if metric == "rms_error":
+                ax.set_xscale("log")
+    fig.suptitle("IQM (o) and mean (x) over training seeds, 95 % stratified-bootstrap CIs", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return [path.name]
+
+
+def plot_improvement(path: Path, agg: list[dict[str, str]]) -> list[str]:
+    """Probability of improvement (lower RMS error) over funnel-lin, per algorithm and scenario, with CIs."""
+    rows = [r for r in agg if r["estimator"] == f"poi_over_{REFERENCE}"]
+    if not rows:
+        return []
+    plt = _plt()
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    algos = list(dict.fromkeys(r["algo"] for r in rows))
+    fig, ax = plt.subplots(figsize=(7, 1.0 + 0.5 * len(algos)))
+    w = 0.8 / len(scenarios)
+    for j, sc in enumerate(scenarios):
+        for k, algo in enumerate(algos):
+            r = next((r for r in rows if r["algo"] == algo and r["scenario"] == sc), None)
+            if r is None:
+                continue
+            v, lo, hi = float(r["value"]), float(r["ci_low"]), float(r["ci_high"])
+            ax.errorbar(
+                v,
+                k + (j - (len(scenarios) - 1) / 2) * w,
+                xerr=[[v - lo], [hi - v]],
+                fmt="o",
+                color=f"C{j}",
+                capsize=3,
+                label=sc if k == 0 else None,
+            )
+    ax.axvline(0.5, color="0.5", ls=":")
+    ax.set_xlim(-0.02, 1.02)
+    ax.set_yticks(range(len(algos)), algos)
+    ax.set_xlabel(f"P(RMS error of a run < {REFERENCE}'s), 95 % CI")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return [path.name]
+
+
+def plot_profiles(path: Path, prof: list[dict[str, Any]]) -> list[str]:
+    """Performance profiles (fraction of episodes with RMS error <= tau) per scenario, with bands."""
+    plt = _plt()
+    scenarios = list(dict.fromkeys(r["scenario"] for r in prof))
+    fig, axes = plt.subplots(1, len(scenarios), figsize=(5.5 * len(scenarios), 4), squeeze=False)
+    for ax, sc in zip(axes[0], scenarios, strict=True):
+        for k, algo in enumerate(dict.fromkeys(r["algo"] for r in prof if r["scenario"] == sc)):
+            rs = [r for r in prof if r["scenario"] == sc and r["algo"] == algo]
+            t = [r["tau"] for r in rs]
+            ax.plot(t, [r["value"] for r in rs], color=f"C{k}", label=f"{algo} ({rs[0]['n_runs']} runs)")
+            ax.fill_between(t, [r["ci_low"] for r in rs], [r["ci_high"] for r in rs], color=f"C{k}", alpha=0.2)
+        ax.set_xscale("log")
+        ax.set_xlabel("τ: RMS |y - y_ref| (rad)")
+        ax.set_ylabel("fraction of episodes with RMS error ≤ τ")
+        ax.set_title(f"{sc} (held-out seeds)")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return [path.name]
+
+
+def plot_curves(path: Path, curves: list[dict[str, Any]]) -> list[str]:
+    """Sample-efficiency curves: IQM over seeds of the periodic held-out evaluation, with bands."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(CURVE_METRICS), figsize=(6 * len(CURVE_METRICS), 4))
+    for ax, metric in zip(axes, CURVE_METRICS, strict=True):
+        for k, algo in enumerate(dict.fromkeys(r["algo"] for r in curves)):
+            rs = [r for r in curves if r["algo"] == algo and r["metric"] == metric]
+            t = [r["timesteps"] for r in rs]
+            ax.plot(t, [r["value"] for r in rs], color=f"C{k}", label=f"{algo} ({rs[0]['n_runs']} runs)")
+            ax.fill_between(t, [r["ci_low"] for r in rs], [r["ci_high"] for r in rs], color=f"C{k}", alpha=0.2)
+        ax.set_xlabel("training steps")
+        ax.set_ylabel(f"{metric} (IQM over seeds)")
+        if metric == "rms_error":
+            ax.set_yscale("log")
+        ax.legend(fontsize=8)
+    fig.suptitle("periodic held-out evaluation during training, 95 % bootstrap bands", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return [path.name]
+
+
+# -- CLI -----------------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``funnel-arm aggregate``."""
+    parser.add_argument("--runs-csv", required=True, help="runs.csv of funnel-arm compare --runs")
+    parser.add_argument("--out", required=True, help="output directory (replaced when complete)")
+    parser.add_argument(
+        "--reps",
+        type=int_at_least(100),
+        default=BOOTSTRAP_REPS,
+        help=f"bootstrap replications (default {BOOTSTRAP_REPS})",
+    )
+    parser.add_argument("--no-plots", action="store_true", help="skip the figures")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``funnel-arm aggregate``."""
+    require_extra("rliable", what="the interval estimates")
+    t0 = time.time()
+    files = aggregate(args.runs_csv, args.out, reps=args.reps, plots=not args.no_plots)
+    print(f"wrote {', '.join(str(Path(args.out) / f) for f in files)} in {time.time() - t0:.0f} s")
+    return 0

@@ -1,0 +1,837 @@
+"""Training sweep: several seeds of every algorithm, each an ordinary training run, locally or on Ray.
+
+``funnel-arm sweep --algos ppo,sac,td3 --seeds 0-4 --out runs/`` trains every (algorithm, seed) into
+``runs/ALGO/seed-S/`` with :func:`train.train.train`, with the settings of the shipped agent of that
+algorithm (``train/agents/ALGO.json``: scenario, ``timesteps_total``, ``n_envs``; the default
+hyperparameter file ``train/hyperparams/ALGO.yml``; evaluation and checkpoint every
+:data:`EVAL_FREQ` steps) unless a flag overrides them.
+
+An algorithm may be a safe variant: ``ALGO+res`` (a residual on ``funnel-lin``, bound
+:data:`RESIDUAL_BOUND` N m), ``ALGO+filter`` (behind the predictive safety filter) or ``ALGO+res+filter``
+(both); its directory name replaces ``+`` by ``-`` (``runs/sac-res-filter/seed-0``).
+
+Re-running the same command continues the sweep: a finished run (``model.json`` with
+``timesteps_done >= timesteps_total``) is skipped, an interrupted one is resumed from its checkpoint
+(``resume=True``), a run that left no checkpoint (killed before its first one) has its leftovers moved
+to ``seed-S/.abandoned-K/`` and starts afresh. Every run directory is inspected before any job starts:
+one that belongs to another run (its JSON names another algorithm, seed, scenario, ``n_envs``,
+environment or safety configuration) or whose JSON cannot be read is a one-line error naming it, and
+nothing is touched.
+
+The jobs run through :mod:`train.executor` (``--workers N`` local processes, default the cores, one
+torch thread each; ``--ray-address ADDR`` or ``RAY_ADDRESS``: Ray tasks on that cluster, which must see
+``--out`` on a shared filesystem). Results do not depend on where a run trains.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+from funnel_env.clitools import int_at_least, require_extra
+from train.config import ALGOS, TRAIN_SEED_LIMIT, check_safety, load_hyperparams, split_hyperparams
+
+__all__ = [
+    "EVAL_FREQ",
+    "RESIDUAL_BOUND",
+    "RESIDUAL_BASE",
+    "SAFE_SUFFIXES",
+    "AlgoSpec",
+    "RunPlan",
+    "parse_seeds",
+    "parse_algos",
+    "parse_hyperparams",
+    "dir_name",
+    "algo_of_dir",
+    "shipped_settings",
+    "plan_sweep",
+    "train_run",
+    "sweep",
+    "find_runs",
+    "RUNS_COLUMNS",
+    "evaluate_run",
+    "evaluate_runs",
+    "add_arguments",
+    "run",
+]
+
+AGENTS_DIR = Path(__file__).resolve().parent / "agents"
+EVAL_FREQ = {"ppo": 30_000, "sac": 10_000, "td3": 10_000}
+"""Steps between the periodic evaluations (and checkpoints) of the shipped agents."""
+RESIDUAL_BASE = "funnel-lin"
+"""The scripted policy a ``+res`` variant learns a residual on."""
+RESIDUAL_BOUND = 2.0
+"""The residual bound of a ``+res`` variant, N m."""
+SAFE_SUFFIXES = ("", "+res", "+filter", "+res+filter")
+"""The variants of every algorithm: plain, residual, filtered, both."""
+FILTER = "predictive"
+
+
+@dataclass(frozen=True)
+class AlgoSpec:
+    """An algorithm of the sweep: a base algorithm and its safety configuration.
+
+    Attributes
+    ----------
+    name : str
+        As given to ``--algos`` (``sac+res+filter``).
+    base : str
+        ``ppo``, ``sac`` or ``td3``.
+    residual : bool
+        Learn a residual on :data:`RESIDUAL_BASE` (bound :data:`RESIDUAL_BOUND`).
+    filter : bool
+        Train (and evaluate) behind the predictive safety filter.
+    """
+
+    name: str
+    base: str
+    residual: bool = False
+    filter: bool = False
+
+    def train_kwargs(self) -> dict[str, Any]:
+        """The safety keywords of :func:`train.train.train`."""
+        return {
+            "residual": RESIDUAL_BASE if self.residual else None,
+            "residual_bound": RESIDUAL_BOUND if self.residual else None,
+            "filter": FILTER if self.filter else None,
+        }
+
+    def safety(self) -> dict[str, Any]:
+        """The ``safety`` a run of this algorithm records in its JSON (:func:`train.config.check_safety`)."""
+        kw = self.train_kwargs()
+        return check_safety(kw["residual"], kw["residual_bound"], kw["filter"])
+
+
+@dataclass
+class RunPlan:
+    """One (algorithm, seed) of the sweep and what to do with it.
+
+    Attributes
+    ----------
+    algo : str
+        The sweep's name of the algorithm (``sac+res``).
+    seed : int
+    out : str
+        The run directory (absolute).
+    action : {"train", "resume", "skip"}
+    kwargs : dict
+        The keyword arguments of :func:`train.train.train` (without ``resume``).
+    done : int
+        Steps already trained (0 for a fresh run).
+    """
+
+    algo: str
+    seed: int
+    out: str
+    action: str
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    done: int = 0
+
+
+# -- parsing -------------------------------------------------------------------------------------------
+def parse_seeds(text: str, flag: str = "--seeds") -> list[int]:
+    """Seeds from ``"0-4"``, ``"0,2,5"``, ``"3"`` or a mix (``"0-2,7"``), in the order given.
+
+    Raises
+    ------
+    ValueError
+        Naming ``flag`` for an empty list, a malformed or reversed range, a seed that is negative or
+        ``>= TRAIN_SEED_LIMIT``, or a seed given twice.
+    """
+    text = str(text).strip()
+    if not text:
+        raise ValueError(f"{flag}: empty; give seeds as 0-4, 0,2,5 or 3")
+    seeds: list[int] = []
+    for item in text.split(","):
+        item = item.strip()
+        lo_s, sep, hi_s = item.partition("-")
+        try:
+            if not item or not lo_s.strip().isdigit() or (sep and not hi_s.strip().isdigit()):
+                raise ValueError
+            lo, hi = int(lo_s), int(hi_s) if sep else int(lo_s)
+        except ValueError:
+            raise ValueError(
+                f"{flag}: {item!r} is not a seed or a range (seeds are integers in [0, {TRAIN_SEED_LIMIT}); "
+                "give 0-4, 0,2,5 or 3)"
+            ) from None
+        if hi < lo:
+            raise ValueError(f"{flag}: the range {item!r} is reversed (give LOW-HIGH, e.g. 0-4)")
+        if hi >= TRAIN_SEED_LIMIT:
+            raise ValueError(
+                f"{flag}: seed {hi} is not below {TRAIN_SEED_LIMIT} (higher seeds are for evaluation)"
+            )
+        for s in range(lo, hi + 1):
+            if s in seeds:
+                raise ValueError(f"{flag}: seed {s} is given twice")
+            seeds.append(s)
+    return seeds
+
+
+def parse_algos(text: str, flag: str = "--algos") -> list[AlgoSpec]:
+    """Algorithms from ``"ppo,sac+res,td3+res+filter"``.
+
+    Raises
+    ------
+    ValueError
+        Naming ``flag`` for an empty list, an unknown algorithm or variant, or one given twice.
+    """
+    names = [a.strip() for a in str(text).split(",")]
+    if not any(names):
+        raise ValueError(f"{flag}: empty; give e.g. ppo,sac,td3")
+    allowed = [b + s for b in ALGOS for s in SAFE_SUFFIXES]
+    specs: list[AlgoSpec] = []
+    for name in names:
+        base, _, rest = name.partition("+")
+        if base not in ALGOS or ("+" + rest if rest else "") not in SAFE_SUFFIXES:
+            raise ValueError(
+                f"{flag}: unknown algorithm {name!r} (allowed: {', '.join(ALGOS)}, each optionally with "
+                f"+res, +filter or +res+filter, e.g. {allowed[-1]})"
+            )
+        if any(s.name == name for s in specs):
+            raise ValueError(f"{flag}: {name!r} is given twice")
+        parts = rest.split("+") if rest else []
+        specs.append(AlgoSpec(name, base, residual="res" in parts, filter="filter" in parts))
+    return specs
+
+
+def parse_hyperparams(items: list[str], algos: list[AlgoSpec]) -> dict[str, Path]:
+    """``["ppo=path.yml", "sac+res=other.yml"]`` as ``{name: absolute path}``.
+
+    A key names an algorithm of the sweep or a base algorithm (then it applies to all its variants that
+    have no file of their own).
+
+    Raises
+    ------
+    ValueError
+        Naming ``--hyperparams`` for an item without ``=``, a key that is not in ``--algos``, a key given
+        twice or a file that does not exist.
+    """
+    names = {a.name for a in algos} | {a.base for a in algos}
+    out: dict[str, Path] = {}
+    for it in items:
+        key, sep, path = it.partition("=")
+        key = key.strip()
+        if not sep or not key or not path.strip():
+            raise ValueError(f"--hyperparams must be ALGO=PATH (e.g. ppo=my_ppo.yml), got {it!r}")
+        if key not in names:
+            raise ValueError(
+                f"--hyperparams {it!r}: {key!r} is not an algorithm of --algos ({', '.join(sorted(names))})"
+            )
+        if key in out:
+            raise ValueError(f"--hyperparams: {key!r} is given twice")
+        p = Path(path.strip()).expanduser()
+        if not p.is_file():
+            raise ValueError(f"--hyperparams {it!r}: {p} is not a file")
+        out[key] = p.resolve()
+    return out
+
+
+def dir_name(algo: str) -> str:
+    """The filesystem-safe directory name of an algorithm of the sweep (``sac+res`` -> ``sac-res``)."""
+    return algo.replace("+", "-")
+
+
+def algo_of_dir(name: str) -> str | None:
+    """The algorithm whose :func:`dir_name` is ``name``, or None if there is none."""
+    for b in ALGOS:
+        for s in SAFE_SUFFIXES:
+            if dir_name(b + s) == name:
+                return b + s
+    return None
+
+
+def shipped_settings(base: str, agents_dir: str | Path = AGENTS_DIR) -> dict[str, Any]:
+    """The training settings of the shipped agent of ``base``: scenario, timesteps, n_envs, eval/checkpoint freq.
+
+    Raises
+    ------
+    ValueError
+        If ``agents_dir/BASE.json`` is missing or lacks a setting (the message names it).
+    """
+    path = Path(agents_dir) / f"{base}.json"
+    try:
+        doc = json.loads(path.read_text())
+        settings = {k: doc[k] for k in ("scenario", "timesteps_total", "n_envs")}
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: cannot read the shipped agent's settings ({type(exc).__name__}: {exc})") from None
+    freq = EVAL_FREQ[base]
+    return {**settings, "eval_freq": freq, "ckpt_freq": freq}
+
+
+# -- the plan ------------------------------------------------------------------------------------------
+_IDENTITY = ("algo", "seed", "scenario", "n_envs", "env_kwargs", "safety")
+"""What a run directory's JSON must agree on with the sweep's plan for it to be this run."""
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(
+            f"{path}: corrupt run ({type(exc).__name__}: {exc}); move that run directory away or repair it"
+        ) from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: corrupt run (not a JSON object); move that run directory away or repair it")
+    return doc
+
+
+def _check_identity(path: Path, doc: dict[str, Any], want: dict[str, Any]) -> None:
+    for k in _IDENTITY:
+        got = doc.get(k, {} if k == "safety" else None)
+        if k == "safety":
+            got = got or {}
+        if got != want[k]:
+            raise ValueError(
+                f"{path}: foreign run ({k} = {got!r}, this sweep wants {want[k]!r} there); move that run "
+                "directory away or give another --out"
+            )
+
+
+def _inspect(out: Path, want: dict[str, Any], total: int) -> tuple[str, int]:
+    """``("skip" | "resume" | "train", steps done)`` for the run directory ``out`` (ValueError if foreign/corrupt)."""
+    from train.train import RUN_ENTRIES
+
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: a file where this sweep keeps a run directory; move it away")
+    model, state = out / "model.json", out / "checkpoint" / "state.json"
+    if model.exists():
+        doc = _read_json(model)
+        _check_identity(model, doc, want)
+        done = doc.get("timesteps_done")
+        if isinstance(done, bool) or not isinstance(done, int):
+            raise ValueError(f"{model}: corrupt run (timesteps_done = {done!r}); move that run directory away")
+        if done >= total:
+            if not (out / "model.zip").is_file():
+                raise ValueError(f"{out / 'model.zip'}: missing, but {model} says the run is finished; move it away")
+            return "skip", done
+    if state.exists():
+        doc = _read_json(state)
+        _check_identity(state, doc, want)
+        done = doc.get("timesteps_done")
+        if isinstance(done, bool) or not isinstance(done, int):
+            raise ValueError(f"{state}: corrupt checkpoint (timesteps_done = {done!r}); move that run directory away")
+        return "resume", done
+    if model.exists():
+        raise ValueError(f"{out}: the run stopped at {model} but has no checkpoint to resume from; move it away")
+    if out.is_dir() and any((out / e).exists() for e in RUN_ENTRIES):
+        return "abandoned", 0
+    return "train", 0
+
+
+def plan_sweep(
+    out: str | Path,
+    algos: list[AlgoSpec] | str,
+    seeds: list[int] | str,
+    timesteps: int | None = None,
+    eval_freq: int | None = None,
+    ckpt_freq: int | None = None,
+    n_envs: int | None = None,
+    hyperparams: dict[str, Path] | None = None,
+    n_eval: int = 20,
+    agents_dir: str | Path = AGENTS_DIR,
+) -> list[RunPlan]:
+    """Check everything and decide, for every (algorithm, seed), whether to train, resume or skip it.
+
+    Parameters
+    ----------
+    out : path
+        The sweep's directory (``OUT/ALGO/seed-S`` per run).
+    algos, seeds
+        Parsed (:func:`parse_algos`, :func:`parse_seeds`) or their strings.
+    timesteps, eval_freq, ckpt_freq, n_envs : int, optional
+        Override the shipped agent's settings (:func:`shipped_settings`) for every algorithm.
+    hyperparams : dict, optional
+        :func:`parse_hyperparams`: a file per algorithm (or base algorithm).
+    n_eval : int
+        Held-out episodes per periodic evaluation.
+    agents_dir : path
+        Where the shipped agents' JSON files are.
+
+    Raises
+    ------
+    ValueError
+        For bad input (naming the flag) or a run directory that is foreign or corrupt (naming it); nothing
+        is written before every run has been checked.
+    """
+    from train.wrappers import TRAINING_DEFAULTS
+
+    algos = parse_algos(algos) if isinstance(algos, str) else list(algos)
+    seeds = parse_seeds(seeds) if isinstance(seeds, str) else list(seeds)
+    for name, v, lo in (
+        ("--timesteps", timesteps, 1),
+        ("--eval-freq", eval_freq, 0),
+        ("--checkpoint-freq", ckpt_freq, 0),
+        ("--n-envs", n_envs, 1),
+        ("--eval-episodes", n_eval, 1),
+    ):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < lo):
+            raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+    root = Path(out).expanduser().absolute()
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"--out: {root} is a file, not a directory")
+    hyperparams = dict(hyperparams or {})
+    plans: list[RunPlan] = []
+    for spec in algos:
+        settings = shipped_settings(spec.base, agents_dir)
+        hp_path = hyperparams.get(spec.name, hyperparams.get(spec.base))
+        where = str(hp_path or f"train/hyperparams/{spec.base}.yml")
+        try:
+            hp = split_hyperparams(load_hyperparams(spec.base, hp_path))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"--hyperparams {where}: {exc}") from None
+        total = int(timesteps if timesteps is not None else settings["timesteps_total"])
+        envs = int(n_envs if n_envs is not None else settings["n_envs"])
+        env_kwargs = {**TRAINING_DEFAULTS, **hp["env_kwargs"], "scenario": settings["scenario"]}
+        safety = spec.safety()
+        for seed in seeds:
+            run_dir = root / dir_name(spec.name) / f"seed-{seed}"
+            want = {
+                "algo": spec.base,
+                "seed": seed,
+                "scenario": settings["scenario"],
+                "n_envs": envs,
+                "env_kwargs": env_kwargs,
+                "safety": safety,
+            }
+            action, done = _inspect(run_dir, want, total)
+            kwargs = {
+                "algo": spec.base,
+                "scenario": settings["scenario"],
+                "timesteps": total,
+                "seed": seed,
+                "out": str(run_dir),
+                "n_envs": envs,
+                "hyperparams": str(hp_path) if hp_path else None,
+                "eval_freq": int(eval_freq if eval_freq is not None else settings["eval_freq"]),
+                "n_eval": n_eval,
+                "ckpt_freq": int(
+                    ckpt_freq
+                    if ckpt_freq is not None
+                    else eval_freq
+                    if eval_freq is not None
+                    else settings["ckpt_freq"]
+                ),
+                "progress_bar": False,
+                **spec.train_kwargs(),
+            }
+            plans.append(RunPlan(spec.name, seed, str(run_dir), action, kwargs, done))
+    return plans
+
+
+def _set_aside(run_dir: Path) -> Path:
+    """Move a run's leftovers without a checkpoint into ``run_dir/.abandoned-K/``; returns that directory."""
+    from train.train import RUN_ENTRIES
+
+    k = 0
+    while (run_dir / f".abandoned-{k}").exists():
+        k += 1
+    dest = run_dir / f".abandoned-{k}"
+    dest.mkdir()
+    for e in RUN_ENTRIES:
+        if (run_dir / e).exists():
+            (run_dir / e).rename(dest / e)
+    return dest
+
+
+# -- the jobs --------------------------------------------------------------------------------------------
+def train_run(kwargs: dict[str, Any], resume: bool, command: str | None = None) -> dict[str, Any]:
+    """Train (or resume) one run with :func:`train.train.train`; returns the facts of its ``model.json``.
+
+    A module-level function, so that it can be a :class:`train.executor.Job` in a worker process or on Ray.
+    """
+    from train.train import train
+
+    stem = train(**kwargs, resume=resume, command=command)
+    doc = json.loads(stem.with_suffix(".json").read_text())
+    return {k: doc.get(k) for k in ("timesteps_done", "wall_time_s", "time_to_success", "training_violations")}
+
+
+def _describe_result(value: dict[str, Any]) -> str:
+    tts = value.get("time_to_success")
+    reached = f"95 % held-out success at {tts['timesteps']} steps, {tts['wall_time_s']} s" if tts else "never 95 %"
+    return f"{value.get('timesteps_done')} steps in {value.get('wall_time_s')} s of training; {reached}"
+
+
+def sweep(
+    out: str | Path,
+    algos: list[AlgoSpec] | str,
+    seeds: list[int] | str,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: TextIO | None = sys.stdout,
+    **plan_kwargs: Any,
+) -> tuple[list[RunPlan], list[Any]]:
+    """Plan the sweep (:func:`plan_sweep`) and run what is not finished; returns ``(plans, job results)``.
+
+    Parameters
+    ----------
+    out, algos, seeds, **plan_kwargs
+        As for :func:`plan_sweep`.
+    workers, ray_address
+        Where the runs train (:func:`train.executor.iter_results`).
+    progress : file or None
+        Where the plan and one line per finished run go.
+
+    Raises
+    ------
+    ValueError
+        For bad input or a foreign or corrupt run directory (before any job starts).
+    KeyboardInterrupt
+        Ctrl-C (each run being trained writes its checkpoint first; re-run the same command to continue).
+    """
+    from train.executor import iter_results
+
+    plans = plan_sweep(out, algos, seeds, **plan_kwargs)
+    todo = [p for p in plans if p.action != "skip"]
+    jobs = _jobs(todo)
+    it = iter_results(jobs, workers=workers, ray_address=ray_address)  # ValueError before any job runs
+    if progress is not None:
+        counts = {a: sum(p.action == a for p in plans) for a in ("train", "abandoned", "resume", "skip")}
+        print(
+            f"sweep: {len(plans)} runs in {Path(out)}: {counts['train'] + counts['abandoned']} to train, "
+            f"{counts['resume']} to resume, {counts['skip']} finished",
+            file=progress,
+            flush=True,
+        )
+        for p in plans:
+            if p.action == "skip":
+                print(f"  {p.algo} seed {p.seed}: finished ({p.done} steps), skipped", file=progress, flush=True)
+            elif p.action == "resume":
+                print(f"  {p.algo} seed {p.seed}: resuming at {p.done} steps", file=progress, flush=True)
+    for p in todo:
+        if p.action == "abandoned":
+            dest = _set_aside(Path(p.out))
+            if progress is not None:
+                print(f"  {p.algo} seed {p.seed}: no checkpoint; leftovers moved to {dest}", file=progress, flush=True)
+    results: list[Any] = []
+    t0 = time.perf_counter()
+    for n, r in enumerate(it, start=1):
+        results.append(r)
+        if progress is not None:
+            p = todo[r.index]
+            what = _describe_result(r.value) if r.ok else f"FAILED: {r.error}"
+            print(
+                f"[{n}/{len(todo)}] {p.algo} seed {p.seed}: {what}  ({r.seconds:.0f} s; sweep "
+                f"{time.perf_counter() - t0:.0f} s)",
+                file=progress,
+                flush=True,
+            )
+    return plans, results
+
+
+def _jobs(todo: list[RunPlan]) -> list[Any]:
+    from train.executor import Job
+
+    jobs = []
+    for p in todo:
+        command = f"funnel-arm sweep ({p.algo}, seed {p.seed})"
+        params = {"algo": p.algo, "seed": p.seed}
+        jobs.append(Job(train_run, (dict(p.kwargs), p.action == "resume", command), params=params))
+    return jobs
+
+
+# -- the runs of a sweep directory ---------------------------------------------------------------------
+def find_runs(runs: str | Path) -> list[tuple[str, int, Path]]:
+    """The finished runs of a sweep directory, ``(algorithm, seed, run directory)``, sorted.
+
+    Raises
+    ------
+    ValueError
+        Naming ``--runs`` or the directory that is not a run of a sweep: an entry of ``runs`` that is not an
+        algorithm's directory, a ``seed-S`` whose ``model.json`` is missing, unreadable, or names another
+        algorithm or seed, or an unfinished run.
+    """
+    root = Path(runs)
+    if not root.is_dir():
+        raise ValueError(f"--runs: {root} is not a directory")
+    found: list[tuple[str, int, Path]] = []
+    for adir in sorted(root.iterdir()):
+        if adir.name.startswith("."):
+            continue
+        algo = algo_of_dir(adir.name)
+        if algo is None or not adir.is_dir():
+            raise ValueError(
+                f"--runs: {adir} is not an algorithm's directory of a sweep (ppo, sac-res, td3-res-filter, ...)"
+            )
+        spec = parse_algos(algo)[0]
+        for sdir in sorted(adir.iterdir()):
+            if sdir.name.startswith("."):
+                continue
+            head, _, num = sdir.name.partition("-")
+            if head != "seed" or not num.isdigit() or not sdir.is_dir():
+                raise ValueError(f"--runs: {sdir} is not a run directory (seed-S)")
+            seed = int(num)
+            mj = sdir / "model.json"
+            if not mj.is_file():
+                raise ValueError(f"--runs: {sdir} has no model.json (unfinished: continue it with funnel-arm sweep)")
+            doc = _read_json(mj)
+            if doc.get("algo") != spec.base or doc.get("seed") != seed or (doc.get("safety") or {}) != spec.safety():
+                raise ValueError(
+                    f"{mj}: foreign run (algo {doc.get('algo')!r}, seed {doc.get('seed')!r}, safety "
+                    f"{doc.get('safety')!r}; its directory says {algo}, seed {seed})"
+                )
+            done, total = doc.get("timesteps_done"), doc.get("timesteps_total")
+            if not isinstance(done, int) or not isinstance(total, int) or done < total:
+                raise ValueError(f"{mj}: unfinished run ({done} of {total} steps): continue it with funnel-arm sweep")
+            if not (sdir / "model.zip").is_file():
+                raise ValueError(f"--runs: {sdir / 'model.zip'} not found")
+            found.append((algo, seed, sdir))
+    if not found:
+        raise ValueError(f"--runs: {root} holds no runs (ALGO/seed-S/model.json)")
+    return sorted(found, key=lambda t: (t[0], t[1]))
+
+
+RUNS_COLUMNS = (
+    "algo",
+    "seed",
+    "scenario",
+    "episodes",
+    "rms_error",
+    "success_rate",
+    "violation_fraction",
+    "max_abs_error",
+    "final_abs_error",
+    "first_violation_time",
+    "max_abs_u",
+    "effort",
+    "min_beta_margin",
+    "t_end",
+    "intervention_fraction",
+    "mean_correction",
+    "timesteps",
+    "wall_time_s",
+    "time_to_success_steps",
+    "time_to_success_s",
+    "train_episodes",
+    "train_funnel_violation_episodes",
+    "train_beta_exit_episodes",
+    "train_violation_steps",
+    "run",
+)
+"""The columns of ``runs.csv`` (``compare --runs``): one row per run (or reference policy) and scenario."""
+
+
+def evaluate_run(ref: str, label: str, seeds: dict[str, list[int]], dt: float, horizon: float | None) -> dict[str, Any]:
+    """Evaluate one policy or saved agent on the held-out ``seeds`` of each scenario (a job of :func:`evaluate_runs`).
+
+    Returns
+    -------
+    dict
+        ``{scenario: {"summary": aggregate summary, "episodes": per-episode metrics, "seeds": seeds}}``.
+    """
+    from train.evaluate import resolve_policy, run_episodes
+
+    spec = resolve_policy(ref, label, flag="--runs")
+    out = {}
+    for sc, sc_seeds in seeds.items():
+        b = run_episodes(spec, sc, sc_seeds, horizon=horizon, dt=dt)
+        out[sc] = {"summary": b.summary(), "episodes": b.episodes, "seeds": b.seeds}
+    return out
+
+
+def _training_facts(doc: dict[str, Any]) -> dict[str, Any]:
+    tts = doc.get("time_to_success") or {}
+    tv = doc.get("training_violations") or {}
+    return {
+        "timesteps": doc.get("timesteps_done"),
+        "wall_time_s": doc.get("wall_time_s"),
+        "time_to_success_steps": tts.get("timesteps"),
+        "time_to_success_s": tts.get("wall_time_s"),
+        **{
+            f"train_{k}": tv.get(k)
+            for k in ("episodes", "funnel_violation_episodes", "beta_exit_episodes", "violation_steps")
+        },
+    }
+
+
+def _write_rows(path: Path, rows: list[dict[str, Any]], columns: tuple[str, ...] | list[str]) -> None:
+    import csv
+
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r.get(k) is None else r[k]) for k in columns})
+
+
+def evaluate_runs(
+    runs: str | Path,
+    out: str | Path,
+    seeds: dict[str, list[int]],
+    dt: float = 0.01,
+    horizon: float | None = None,
+    references: list[str] | tuple[str, ...] = ("funnel-lin",),
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: TextIO | None = sys.stdout,
+) -> list[dict[str, Any]]:
+    """Evaluate the final model of every run of a sweep directory; write ``runs.csv``, ``episodes.csv``, ``evals.csv``.
+
+    Parameters
+    ----------
+    runs : path
+        The sweep directory (:func:`find_runs`).
+    out : path
+        An existing directory to write the three files into.
+    seeds : dict
+        The held-out seeds of each scenario (``funnel-arm compare``'s, :func:`train.compare.scenario_seeds`).
+    dt, horizon
+        The evaluation's control period and horizon override.
+    references : list of str
+        Scripted policies evaluated on the same seeds (rows with an empty ``seed``); ``funnel-lin`` is the
+        one the probability of improvement compares with.
+    workers, ray_address
+        Where the evaluations run (:mod:`train.executor`; one job per run).
+
+    Returns
+    -------
+    list of dict
+        The rows of ``runs.csv`` (:data:`RUNS_COLUMNS`).
+
+    Raises
+    ------
+    ValueError
+        For a sweep directory with a foreign, corrupt or unfinished run (:func:`find_runs`), a model that cannot
+        be loaded (naming its file) or a failed evaluation.
+    """
+    from train.evaluate import resolve_policy
+    from train.executor import Job, iter_results
+    from train.train import read_eval_rows
+
+    found = find_runs(runs)
+    for ref in references:
+        resolve_policy(ref, flag="--policies")
+    docs = {}
+    for algo, seed, d in found:
+        resolve_policy(str(d / "model.zip"), f"{algo}/seed-{seed}", flag="--runs")  # every model loads
+        docs[(algo, seed)] = _read_json(d / "model.json")
+    items: list[tuple[str, int | None, str, Path | None]] = [(r, None, r, None) for r in references]
+    items += [(algo, seed, str(d / "model.zip"), d) for algo, seed, d in found]
+    jobs = [
+        Job(
+            evaluate_run,
+            (ref, f"{algo}/seed-{seed}" if seed is not None else algo, seeds, dt, horizon),
+            params={"algo": algo, "seed": seed},
+        )
+        for algo, seed, ref, _ in items
+    ]
+    results: list[Any] = [None] * len(jobs)
+    t0 = time.perf_counter()
+    for n, r in enumerate(iter_results(jobs, workers=workers, ray_address=ray_address), start=1):
+        if not r.ok:
+            raise ValueError(f"evaluating {_describe_params(r.params)} failed: {r.error}")
+        results[r.index] = r.value
+        if progress is not None:
+            print(
+                f"  [{n}/{len(jobs)}] evaluated {_describe_params(r.params)} ({r.seconds:.1f} s, "
+                f"{time.perf_counter() - t0:.0f} s)",
+                file=progress,
+                flush=True,
+            )
+    rows, ep_rows, eval_rows = [], [], []
+    root = Path(runs)
+    for (algo, seed, _, d), value in zip(items, results, strict=True):
+        facts = _training_facts(docs[(algo, seed)]) if d is not None else {}
+        for sc, res in value.items():
+            rows.append(
+                {
+                    "algo": algo,
+                    "seed": seed,
+                    "scenario": sc,
+                    **res["summary"],
+                    **facts,
+                    "run": str(d.relative_to(root)) if d is not None else "",
+                }
+            )
+            for s, ep in zip(res["seeds"], res["episodes"], strict=True):
+                ep_rows.append({"algo": algo, "seed": seed, "scenario": sc, "episode_seed": s, **ep})
+        if d is not None:
+            eval_rows += [{"algo": algo, "seed": seed, **r} for r in read_eval_rows(d / "eval.csv")]
+    out = Path(out)
+    _write_rows(out / "runs.csv", rows, RUNS_COLUMNS)
+    ep_cols = list(dict.fromkeys(k for r in ep_rows for k in r))
+    _write_rows(out / "episodes.csv", ep_rows, ep_cols)
+    from train.train import EVAL_COLUMNS
+
+    if eval_rows:
+        _write_rows(out / "evals.csv", eval_rows, ("algo", "seed", *EVAL_COLUMNS))
+    return rows
+
+
+def _describe_params(params: dict[str, Any]) -> str:
+    return params["algo"] if params.get("seed") is None else f"{params['algo']} seed {params['seed']}"
+
+
+# -- CLI ---------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``funnel-arm sweep``."""
+    parser.add_argument(
+        "--algos", default="ppo,sac,td3", help="algorithms, comma-separated; ALGO+res, ALGO+filter, ALGO+res+filter too"
+    )
+    parser.add_argument("--seeds", default="0-4", help="training seeds: 0-4, 0,2,5 or 3 (default 0-4)")
+    parser.add_argument("--out", required=True, help="sweep directory (OUT/ALGO/seed-S per run)")
+    parser.add_argument(
+        "--timesteps", type=int_at_least(1), default=None, help="steps per run (default: the shipped agent's)"
+    )
+    parser.add_argument(
+        "--eval-freq",
+        type=int_at_least(0),
+        default=None,
+        help="steps between evaluations (default ppo 30000, else 10000)",
+    )
+    parser.add_argument("--eval-episodes", type=int_at_least(1), default=20, help="held-out episodes per evaluation")
+    parser.add_argument(
+        "--checkpoint-freq",
+        type=int_at_least(0),
+        default=None,
+        help="steps between checkpoints (default: --eval-freq's)",
+    )
+    parser.add_argument(
+        "--n-envs", type=int_at_least(1), default=None, help="parallel envs (default: the shipped agent's)"
+    )
+    parser.add_argument(
+        "--hyperparams",
+        action="append",
+        default=[],
+        metavar="ALGO=PATH",
+        help="a zoo-format YAML for one algorithm (or a base algorithm and its variants); repeatable",
+    )
+    parser.add_argument(
+        "--workers", type=int_at_least(0), default=None, help="local worker processes (default: the cores)"
+    )
+    parser.add_argument("--ray-address", default=None, help="train on the Ray cluster at ADDR (default: $RAY_ADDRESS)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``funnel-arm sweep``: 0 when every run is finished, 1 if a run failed (re-run to retry), 2 on bad input."""
+    require_extra("yaml", "stable_baselines3", "torch", what="training")
+    t0 = time.time()
+    algos = parse_algos(args.algos)
+    seeds = parse_seeds(args.seeds)
+    hyperparams = parse_hyperparams(args.hyperparams, algos)
+    plans, results = sweep(
+        args.out,
+        algos,
+        seeds,
+        workers=args.workers,
+        ray_address=args.ray_address,
+        timesteps=args.timesteps,
+        eval_freq=args.eval_freq,
+        ckpt_freq=args.checkpoint_freq,
+        n_envs=args.n_envs,
+        hyperparams=hyperparams,
+        n_eval=args.eval_episodes,
+    )
+    failed = [r for r in results if not r.ok]
+    print(f"sweep: {len(results) - len(failed)} runs trained, {len(failed)} failed, in {time.time() - t0:.0f} s")
+    if failed:
+        for r in failed:
+            print(f"funnel-arm sweep: {r.params}: {r.error}", file=sys.stderr)
+        return 1
+    print(f"every run is finished; evaluate them with: funnel-arm compare --runs {args.out} --out RESULTS")
+    return 0
