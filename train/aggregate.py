@@ -36,15 +36,21 @@ algorithm; its score on a scenario is the mean over that scenario's held-out epi
   mean over the runs that reached 95 % held-out success during training (``n_runs`` counts them);
   ``reached_success`` (estimator ``fraction``) is the fraction of runs that did. ``wall_time_s``: the
   training wall time of the runs.
-* Profiles: per run the fraction of episodes with RMS error <= tau (an episode that ended early, out of
-  B, counts as never <= tau), averaged over the runs; the band bootstraps whole runs.
+* Profiles (``random`` and ``mismatch``, the scenarios with many episodes): the fraction of all
+  episodes of all runs with RMS error <= tau (an episode that ended early, out of B, counts as never
+  <= tau); the runs have the same episode seeds, so this is the mean over runs of their fractions. The
+  band is rliable's stratified bootstrap with the episode seeds as strata: for every episode seed the
+  runs are resampled with replacement independently (as rliable's own performance profiles do with
+  tasks).
 * Sample efficiency: at every step count at which all runs of an algorithm have been evaluated (each run
   contributes its latest evaluation at or before it), the IQM over runs of ``success_rate`` and
-  ``rms_error`` on the training scenario's held-out seeds; the band bootstraps runs.
+  ``rms_error`` on the training scenario's held-out seeds; the band resamples the runs independently at
+  each step count (rliable's stratified bootstrap over (runs x steps)).
 
-Every bootstrap draws from ``numpy.random.RandomState`` seeded with ``crc32`` of its key
-(``algo|scenario|metric``) and :data:`BOOTSTRAP_SEED`, so the results do not depend on which other
-algorithms or scenarios are in the file, and ``aggregate`` reproduces ``compare --runs`` exactly.
+Every bootstrap is seeded with ``crc32`` of its key (``algo|scenario|metric``) xor :data:`BOOTSTRAP_SEED`,
+so the results do not depend on which other algorithms or scenarios are in the file, and ``aggregate``
+reproduces ``compare --runs`` exactly. (rliable 1.2's bootstrap ignores its ``random_state`` and draws from
+numpy's global generator; :func:`interval_estimates` seeds that for the call and restores it after.)
 """
 
 from __future__ import annotations
@@ -165,8 +171,12 @@ def iqm(x: Any) -> float:
     return float(metrics.aggregate_iqm(np.asarray(x, dtype=float)))
 
 
+def _seed(key: str) -> int:
+    return (zlib.crc32(key.encode()) ^ BOOTSTRAP_SEED) & 0xFFFFFFFF
+
+
 def _rng(key: str) -> np.random.RandomState:
-    return np.random.RandomState((zlib.crc32(key.encode()) ^ BOOTSTRAP_SEED) & 0xFFFFFFFF)
+    return np.random.RandomState(_seed(key))
 
 
 def interval_estimates(
@@ -190,9 +200,16 @@ def interval_estimates(
     """
     from rliable import library as rly
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)  # arch: random_state is deprecated in favour of generator
-        point, ci = rly.get_interval_estimates({"x": scores}, func, reps=reps, random_state=_rng(key))
+    # rliable 1.2's StratifiedBootstrap draws its indices from numpy's global generator (np.random.choice),
+    # not from random_state: seed the global one for the call, and put its state back afterwards
+    saved = np.random.get_state()
+    np.random.seed(_seed(key))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)  # arch: random_state is deprecated in favour of generator
+            point, ci = rly.get_interval_estimates({"x": scores}, func, reps=reps, random_state=_rng(key))
+    finally:
+        np.random.set_state(saved)
     value = np.atleast_1d(np.asarray(point["x"], dtype=float))
     ci = np.asarray(ci["x"], dtype=float).reshape(2, -1)
     return value, ci[0], ci[1]
