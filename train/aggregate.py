@@ -180,7 +180,7 @@ def _rng(key: str) -> np.random.RandomState:
 
 
 def interval_estimates(
-    scores: Any, func: Callable[..., np.ndarray], key: str, reps: int = BOOTSTRAP_REPS
+    scores: Any, func: Callable[..., np.ndarray], key: str, reps: int | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Point estimate and 95 % percentile-bootstrap CI of ``func`` over runs (``rliable``).
 
@@ -191,8 +191,8 @@ def interval_estimates(
         Maps the score array(s) to a 1-D array of estimates.
     key : str
         Seeds the bootstrap (:func:`_rng`).
-    reps : int
-        Bootstrap replications.
+    reps : int, optional
+        Bootstrap replications (default :data:`BOOTSTRAP_REPS`).
 
     Returns
     -------
@@ -200,16 +200,17 @@ def interval_estimates(
     """
     from rliable import library as rly
 
+    reps = BOOTSTRAP_REPS if reps is None else reps
     # rliable 1.2's StratifiedBootstrap draws its indices from numpy's global generator (np.random.choice),
     # not from random_state: seed the global one for the call, and put its state back afterwards
-    saved = np.random.get_state()
-    np.random.seed(_seed(key))
+    saved = np.random.get_state()  # noqa: NPY002 - rliable uses the legacy global generator
+    np.random.seed(_seed(key))  # noqa: NPY002
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FutureWarning)  # arch: random_state is deprecated in favour of generator
             point, ci = rly.get_interval_estimates({"x": scores}, func, reps=reps, random_state=_rng(key))
     finally:
-        np.random.set_state(saved)
+        np.random.set_state(saved)  # noqa: NPY002
     value = np.atleast_1d(np.asarray(point["x"], dtype=float))
     ci = np.asarray(ci["x"], dtype=float).reshape(2, -1)
     return value, ci[0], ci[1]
@@ -247,7 +248,7 @@ def _estimate_rows(
     scenario: str,
     metric: str,
     values: Sequence[float],
-    reps: int,
+    reps: int | None,
     estimators: tuple[str, ...] = ("iqm", "mean"),
 ) -> list[dict[str, Any]]:
     x = np.asarray(values, dtype=float)
@@ -258,7 +259,7 @@ def _estimate_rows(
     return [_row(algo, scenario, metric, e, v[i], lo[i], hi[i], x.size) for i, e in enumerate(estimators)]
 
 
-def aggregate_rows(rows: list[dict[str, Any]], reps: int = BOOTSTRAP_REPS) -> list[dict[str, Any]]:
+def aggregate_rows(rows: list[dict[str, Any]], reps: int | None = None) -> list[dict[str, Any]]:
     """The rows of ``aggregate.csv`` (:data:`AGGREGATE_COLUMNS`) from the rows of ``runs.csv``."""
     from rliable import metrics
 
@@ -298,7 +299,7 @@ def aggregate_rows(rows: list[dict[str, Any]], reps: int = BOOTSTRAP_REPS) -> li
     return out
 
 
-def profile_rows(episodes: list[dict[str, str]], reps: int = BOOTSTRAP_REPS, n_tau: int = 40) -> list[dict[str, Any]]:
+def profile_rows(episodes: list[dict[str, str]], reps: int | None = None, n_tau: int = 40) -> list[dict[str, Any]]:
     """Performance profiles from ``episodes.csv`` rows: fraction of episodes with RMS error <= tau, with bands."""
     out: list[dict[str, Any]] = []
     for sc in PROFILE_SCENARIOS:
@@ -340,7 +341,7 @@ def profile_rows(episodes: list[dict[str, str]], reps: int = BOOTSTRAP_REPS, n_t
     return out
 
 
-def sample_efficiency_rows(evals: list[dict[str, str]], reps: int = BOOTSTRAP_REPS) -> list[dict[str, Any]]:
+def sample_efficiency_rows(evals: list[dict[str, str]], reps: int | None = None) -> list[dict[str, Any]]:
     """Sample-efficiency curves from ``evals.csv`` rows: IQM over runs of each periodic evaluation, with bands."""
     from scipy.stats import trim_mean
 
@@ -388,7 +389,7 @@ def _write(path: Path, rows: list[dict[str, Any]], columns: Sequence[str]) -> No
         w.writerows(rows)
 
 
-def write_aggregate(runs_csv: str | Path, out: str | Path, reps: int = BOOTSTRAP_REPS, plots: bool = True) -> list[str]:
+def write_aggregate(runs_csv: str | Path, out: str | Path, reps: int | None = None, plots: bool = True) -> list[str]:
     """Compute the aggregates of ``runs_csv`` (and ``episodes.csv``/``evals.csv`` beside it) into the directory ``out``.
 
     Returns
@@ -420,7 +421,7 @@ def write_aggregate(runs_csv: str | Path, out: str | Path, reps: int = BOOTSTRAP
     return files
 
 
-def aggregate(runs_csv: str | Path, out: str | Path, reps: int = BOOTSTRAP_REPS, plots: bool = True) -> list[str]:
+def aggregate(runs_csv: str | Path, out: str | Path, reps: int | None = None, plots: bool = True) -> list[str]:
     """``funnel-arm aggregate``: copy the inputs into a new ``out`` and :func:`write_aggregate` there.
 
     ``out`` is written in a temporary directory beside it and replaces it when complete (it may be the
