@@ -162,9 +162,7 @@ def parse_seeds(text: str, flag: str = "--seeds") -> list[int]:
         if hi < lo:
             raise ValueError(f"{flag}: the range {item!r} is reversed (give LOW-HIGH, e.g. 0-4)")
         if hi >= TRAIN_SEED_LIMIT:
-            raise ValueError(
-                f"{flag}: seed {hi} is not below {TRAIN_SEED_LIMIT} (higher seeds are for evaluation)"
-            )
+            raise ValueError(f"{flag}: seed {hi} is not below {TRAIN_SEED_LIMIT} (higher seeds are for evaluation)")
         for s in range(lo, hi + 1):
             if s in seeds:
                 raise ValueError(f"{flag}: seed {s} is given twice")
