@@ -25,6 +25,7 @@ __all__ = ["COMMANDS", "build_parser", "error_line", "main"]
 COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("benchmarks.bench_env", "time FunnelArm-v0 steps against Acrobot-v1 in the same run"),
     "bench-vector": ("benchmarks.bench_vector", "time the batched vector env against SyncVectorEnv"),
+    "bench-sb3": ("benchmarks.bench_sb3_ppo", "time SB3 PPO on the batched SB3 adapter against DummyVecEnv"),
     "reproduce": ("baselines.reproduce", "reproduce the paper's case study with controllers (23) and (24)"),
     "train": ("train.train", "train a stable-baselines3 agent (PPO, SAC, TD3) on FunnelArm-v0"),
     "evaluate": ("train.evaluate", "evaluate a scripted policy or a saved agent on a scenario"),
