@@ -15,6 +15,11 @@ policy and scenario), ``episodes.csv`` (one row per episode), ``paper_trajectori
 y_ref, the error against its funnel, u, beta) and ``random_distribution.png`` (RMS error and
 violations over the random seeds). ``--retrain`` first trains the shipped agents afresh with their
 recorded configuration (and prints how long that took).
+
+``funnel-arm compare --runs runs/ --out DIR`` instead evaluates the final model of every run of a
+``funnel-arm sweep`` directory (and ``funnel-lin``) on the same held-out seeds, writes ``runs.csv``,
+``episodes.csv`` and ``evals.csv`` (:func:`train.sweep.evaluate_runs`) and aggregates them over the
+seeds (:mod:`train.aggregate`).
 """
 
 from __future__ import annotations
