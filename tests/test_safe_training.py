@@ -131,8 +131,9 @@ def test_cli_evaluate_and_compare_take_the_shield_flags(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "random+predictive" in out and "intervention_fraction" in out
     code = main(["compare", "--out", str(tmp_path / "c"), "--policies", "funnel-lin", "--agents", "--scenarios",
-                 "paper", "--no-plots", "--residual", "funnel-lin", "--residual-bound", "1"])  # fmt: skip
+                 "paper", "--residual", "funnel-lin", "--residual-bound", "1"])  # fmt: skip
     assert code == 0
+    assert (tmp_path / "c" / "paper_shield.png").stat().st_size > 1000
     rows = (tmp_path / "c" / "benchmark.csv").read_text().splitlines()
     assert rows[0].endswith("intervention_fraction,mean_correction")
     assert rows[1].startswith("funnel-lin+res(funnel-lin),paper")

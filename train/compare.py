@@ -257,6 +257,9 @@ def _compare(
     if plots:
         if "paper" in scenarios:
             plot_paper(out / "paper_trajectories.png", {n: b for (n, s), b in batches.items() if s == "paper"})
+            shielded_paper = {n: b for (n, s), b in batches.items() if s == "paper" and b.shield is not None}
+            if shielded_paper:
+                plot_shield(out / "paper_shield.png", shielded_paper)
         if "random" in scenarios:
             plot_random(out / "random_distribution.png", {n: b for (n, s), b in batches.items() if s == "random"})
     return rows
@@ -299,6 +302,31 @@ def plot_paper(path: Path, batches: dict[str, EpisodeBatch]) -> None:
     ax[0].legend(fontsize=8, ncol=3)
     ax[1].legend(fontsize=8, loc="upper right")
     ax[0].set_title("paper scenario")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def plot_shield(path: Path, batches: dict[str, EpisodeBatch]) -> None:
+    """Per shielded policy on the paper episode: the agent's torque against the applied one, and where they differ."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from funnel_env.env import OBS_INDEX
+
+    fig, axes = plt.subplots(len(batches), 1, figsize=(8, 2.6 * len(batches)), sharex=True, squeeze=False)
+    for ax, (name, b) in zip(axes[:, 0], batches.items(), strict=True):
+        t = b.obs[0][1:, OBS_INDEX["t"]]
+        u, ua, hit = b.u[0], b.shield["u_agent"][0], b.shield["intervened"][0] > 0
+        ax.step(t, ua, where="pre", lw=0.9, color="tab:orange", label="agent's torque u_agent")
+        ax.step(t, u, where="pre", lw=1.1, color="tab:blue", label="applied torque u")
+        ax.scatter(t[hit], u[hit], s=6, color="tab:red", zorder=3, label=f"shield acted ({hit.mean():.0%} of steps)")
+        ax.set_ylabel("N m")
+        ax.set_title(name, fontsize=9)
+        ax.legend(fontsize=7, loc="upper right", ncol=3)
+    axes[-1, 0].set_xlabel("t (s)")
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
@@ -425,6 +453,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     written = ["benchmark.csv", "benchmark.md", "episodes.csv"]
     if not args.no_plots:
-        written += [f for f in ("paper_trajectories.png", "random_distribution.png") if (out / f).exists()]
+        figs = ("paper_trajectories.png", "random_distribution.png", "paper_shield.png")
+        written += [f for f in figs if (out / f).exists()]
     print(f"wrote {', '.join(str(out / f) for f in written)} in {time.time() - t0:.0f} s")
     return 0

@@ -417,6 +417,9 @@ class EpisodeBatch:
     u : ndarray, shape (n_episodes, n_steps) or None
         Applied torque over each step.
     dt, horizon : float
+    shield : dict of ndarray or None
+        Behind a residual or filter, with ``record=True``: ``u_agent`` (the torque the agent asked for) and
+        ``intervened`` (1 where the shield changed it) over each step, shape (n_episodes, n_steps).
     """
 
     seeds: list[int]
@@ -425,6 +428,7 @@ class EpisodeBatch:
     u: np.ndarray | None
     dt: float
     horizon: float
+    shield: dict[str, np.ndarray] | None = None
 
     def summary(self) -> dict[str, Any]:
         """:func:`funnel_env.metrics.aggregate` over the episodes."""
@@ -540,7 +544,8 @@ def run_episodes(
             ep["intervention_fraction"] = float(np.mean(rec["intervened"][i, :m])) if m else 0.0
             ep["mean_correction"] = float(np.mean(np.abs(rec["u"][i, :m] - rec["u_agent"][i, :m]))) if m else 0.0
         episodes.append(ep)
-    return EpisodeBatch(seeds, episodes, obs_log, rec["u"] if record else None, task.dt, task.horizon)
+    extra = {k: rec[k] for k in ("u_agent", "intervened")} if record and shielded else None
+    return EpisodeBatch(seeds, episodes, obs_log, rec["u"] if record else None, task.dt, task.horizon, extra)
 
 
 def _actions(name: str, result: Any, n: int) -> np.ndarray:
