@@ -85,6 +85,7 @@ Under measurement noise these entries are the true values, the observation the m
 from __future__ import annotations
 
 import math
+import operator
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -230,7 +231,7 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         width = f0a * math.exp(-f0b * t) + f0c
         r = ref.scalar(t)
         obs = observation(t, *self._x, self._sigma, *r, width, ref.y0, ref.yf)
-        self._last = (obs[IDX_Y], obs[IDX_Y_REF], obs[IDX_ERROR], obs[IDX_FUNNEL_RATIO], obs[IDX_BETA_MARGIN])
+        self._last = _INFO_ENTRIES(obs)
         if self._imp_obs:  # the agent sees a noisy measurement; info, reward and episode end the true state
             xm = np.add(self._x, self.np_random.standard_normal(4) * self._obs_std).tolist()
             obs = observation(t, *xm, self._sigma, *r, width, ref.y0, ref.yf)
@@ -355,6 +356,9 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         """The current time in s."""
         return self._t
 
+
+_INFO_ENTRIES = operator.itemgetter(IDX_Y, IDX_Y_REF, IDX_ERROR, IDX_FUNNEL_RATIO, IDX_BETA_MARGIN)
+"""The observation entries that ``info`` reports: y, y_ref, error, funnel_ratio, beta_margin."""
 
 MAX_GRID = 200_000
 """Largest number of disturbance values tabulated per episode (see :func:`_grid_disturbance`)."""

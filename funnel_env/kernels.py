@@ -334,17 +334,42 @@ def _instantiate(fdef: ast.FunctionDef, args: list[ast.expr], suffix: str) -> tu
     return [_Rename().visit(st) for st in assigns], _Rename().visit(ret.value)
 
 
+def _localize_globals(fdef: ast.FunctionDef) -> None:
+    """Read every module-level name that ``fdef`` uses more than once into a local first (fewer lookups)."""
+    params = {a.arg for a in fdef.args.args}
+    stored = {n.id for n in ast.walk(fdef) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Store)}
+    loads = [n.id for n in ast.walk(fdef) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Load)]
+    names = sorted(
+        {v for v in loads if v in globals() and v not in params | stored and loads.count(v) > 1}
+    )  # fmt: skip
+    alias = {v: f"_local_{v}" for v in names}
+
+    class _Alias(ast.NodeTransformer):
+        def visit_Name(self, node: ast.Name) -> ast.Name:
+            if isinstance(node.ctx, ast.Load) and node.id in alias:
+                return ast.copy_location(ast.Name(id=alias[node.id], ctx=ast.Load()), node)
+            return node
+
+    body = [_Alias().visit(st) for st in fdef.body]
+    prologue = [ast.Assign(targets=[ast.Name(id=alias[v], ctx=ast.Store())], value=ast.Name(id=v, ctx=ast.Load()))
+                for v in names]  # fmt: skip
+    fdef.body = prologue + body
+
+
 @functools.cache
 def inlined(name: str) -> Callable[..., Any]:
     """The kernel ``name`` with the kernels it calls written into its body: the same code, fewer calls.
 
     Generated from the source of the kernels (:data:`CALLS`): each statement ``a, b = callee(x, y)``
     becomes the callee's statements with its parameters renamed to the arguments and its locals given a
-    unique suffix, then ``a, b = <its return expression>``. The floating-point operations and their
-    order are unchanged, so the result equals the kernel bit for bit (tested); pure-Python callers
-    (``FunnelArm-v0``'s integrator) save the cost of the calls.
+    unique suffix, then ``a, b = <its return expression>``; the module-level constants and ``sin``,
+    ``cos`` are read into locals once per call. The floating-point operations and their order are
+    unchanged, so the result equals the kernel bit for bit (tested); pure-Python callers
+    (``FunnelArm-v0``'s integrator) save the cost of the calls and of the global look-ups.
     """
-    tree = ast.Module(body=[_inlined_def(name)], type_ignores=[])
+    fdef = _inlined_def(name)
+    _localize_globals(fdef)
+    tree = ast.Module(body=[fdef], type_ignores=[])
     ast.fix_missing_locations(tree)
     namespace: dict[str, Any] = dict(globals())
     exec(compile(tree, filename=f"<kernels.inlined({name!r})>", mode="exec"), namespace)  # noqa: S102
