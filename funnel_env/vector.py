@@ -101,7 +101,8 @@ def _check_seeds(seed: Any, n: int) -> list[int | None]:
     if seed is None:
         return [None] * n
     if isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
-        return [s + i for i, s in enumerate([one(seed)] * n)]
+        base = int(one(seed))  # type: ignore[arg-type]
+        return [base + i for i in range(n)]
     if isinstance(seed, (str, bytes)) or not isinstance(seed, Sequence | np.ndarray):
         raise ValueError(f"{what}, got {seed!r}")
     seeds = [one(v) for v in seed]
@@ -128,11 +129,14 @@ class FunnelArmVectorEnv(VectorEnv):
     Parameters
     ----------
     num_envs : int
-        Number of sub-environments, >= 1.
-    scenario, dt, horizon, u_max, substeps, normalize_action, terminate_on_violation, x0
-        As for :class:`~funnel_env.env.FunnelArmEnv` (shared by all sub-environments).
-    alive_bonus, tracking_weight, effort_weight, ratio_clip, termination_penalty : float
-        Reward weights, as for :class:`~funnel_env.env.FunnelArmEnv`.
+        Number of sub-environments, >= 1 (``num_envs x substeps`` at most :data:`MAX_ARM_STEPS`).
+    scenario, **kwargs
+        The keyword arguments of :class:`~funnel_env.env.FunnelArmEnv` (``dt``, ``horizon``, ``u_max``,
+        ``substeps``, ``normalize_action``, ``terminate_on_violation``, ``x0``, the reward weights,
+        ``imperfections``), shared by all sub-environments and checked by
+        :meth:`funnel_env.config.EnvConfig.from_kwargs`.
+    config : EnvConfig, optional
+        Instead of the keyword arguments, a configuration built before.
     render_mode : None
         The vector environment does not render (use ``FunnelArm-v0`` for that).
     autoreset_mode : AutoresetMode or str
