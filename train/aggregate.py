@@ -488,6 +488,9 @@ def plot_intervals(path: Path, agg: list[dict[str, str]]) -> list[str]:
             ax.set_title(f"{sc}: {metric}", fontsize=9)
             if metric == "rms_error":
                 ax.set_xscale("log")
+                ax.xaxis.set_minor_formatter(plt.NullFormatter())
+            else:
+                ax.set_xlim(-0.05, 1.05)
     fig.suptitle("IQM (o) and mean (x) over training seeds, 95 % stratified-bootstrap CIs", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
@@ -543,6 +546,7 @@ def plot_profiles(path: Path, prof: list[dict[str, Any]]) -> list[str]:
             ax.plot(t, [r["value"] for r in rs], color=f"C{k}", label=f"{algo} ({rs[0]['n_runs']} runs)")
             ax.fill_between(t, [r["ci_low"] for r in rs], [r["ci_high"] for r in rs], color=f"C{k}", alpha=0.2)
         ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(plt.NullFormatter())
         ax.set_xlabel("τ: RMS |y - y_ref| (rad)")
         ax.set_ylabel("fraction of episodes with RMS error ≤ τ")
         ax.set_title(f"{sc} (held-out seeds)")
