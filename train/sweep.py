@@ -709,7 +709,7 @@ def evaluate_runs(
         resolve_policy(str(d / "model.zip"), f"{algo}/seed-{seed}", flag="--runs")  # every model loads
         docs[(algo, seed)] = _read_json(d / "model.json")
     items: list[tuple[str, int | None, str, Path | None]] = [(r, None, r, None) for r in references]
-    items += [(algo, seed, str(d / "model.zip"), d) for algo, seed, d in found]
+    items += [(algo, seed, str((d / "model.zip").absolute()), d) for algo, seed, d in found]  # absolute: Ray workers
     jobs = [
         Job(
             evaluate_run,
