@@ -65,6 +65,7 @@ nav:
   - Safe RL on the funnel: safe-rl.md
   - Speed: speed.md
   - Robustness: robustness.md
+  - Results over seeds: results.md
   - API reference:
       - Overview: api/index.md
       - funnel_env.env: api/funnel_env.env.md
@@ -96,3 +97,5 @@ nav:
       - train.safe_vec: api/train.safe_vec.md
       - train.robustness: api/train.robustness.md
       - train.executor: api/train.executor.md
+      - train.sweep: api/train.sweep.md
+      - train.aggregate: api/train.aggregate.md

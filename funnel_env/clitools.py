@@ -34,6 +34,8 @@ __all__ = [
 
 EXTRA_OF_MODULE: dict[str, str] = {
     "yaml": "rl",
+    "rliable": "stats",
+    "ray": "cluster",
     "stable_baselines3": "rl",
     "torch": "rl",
     "tensorboard": "rl",
