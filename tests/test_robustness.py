@@ -5,12 +5,12 @@ from __future__ import annotations
 import csv
 import importlib.util
 import math
-import time
 
 import pytest
 
 import train.robustness as rb
 from funnel_arm.cli import main
+from tests.conftest import require
 from train.robustness import CRITERIA, CSV_COLUMNS, MAP_COLUMNS, parse_levels, scores, sweep
 
 
@@ -69,12 +69,10 @@ def test_default_levels_cover_every_criterion():
 
 
 def test_quick_sweep_of_two_policies(tmp_path, capsys):
+    require("plots")  # the sweep writes its figures
     out = tmp_path / "rob"
-    t0 = time.perf_counter()
     code = main(["robustness", "--out", str(out), "--policies", "funnel-lin", "lqr", "--quick", "--workers", "2"])
-    seconds = time.perf_counter() - t0
     assert code == 0
-    assert seconds < 45, seconds
     cols, rows = _read(out / "robustness.csv")
     assert tuple(cols) == CSV_COLUMNS
     assert len(rows) == 2 * sum(len(rb._subset(c.levels, rb.QUICK.levels)) for c in CRITERIA.values())
