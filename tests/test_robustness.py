@@ -147,7 +147,7 @@ def test_bad_input_is_one_line_naming_the_flag_exit_2(tmp_path, capsys, argv, fl
     assert not out.exists()
 
 
-def test_agents_act_as_loaded_by_evaluate():
+def test_agents_act_as_loaded_by_evaluate(rl_extra):
     """The sweep's cached agent (evaluation mode set once) takes the same actions as ``resolve_policy``'s."""
     from train.compare import shipped_agents
     from train.evaluate import resolve_policy, run_episodes

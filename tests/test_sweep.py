@@ -72,7 +72,7 @@ def test_parse_algos_and_dir_names():
         parse_algos(" , ")
 
 
-def test_plan_uses_the_shipped_agents_settings(tmp_path):
+def test_plan_uses_the_shipped_agents_settings(tmp_path, rl_extra):
     plans = plan_sweep(tmp_path / "runs", "ppo,sac+res+filter", "0-1")
     assert [(p.algo, p.seed, p.action) for p in plans] == [
         ("ppo", 0, "train"),
@@ -216,7 +216,7 @@ def test_a_sweep_to_more_steps_continues_the_finished_runs(tmp_path, make_tiny_h
     assert doc["timesteps_done"] >= STEPS and [int(r["timesteps"]) for r in rows] == [128, 256]
 
 
-def test_leftovers_without_a_checkpoint_are_set_aside(tmp_path):
+def test_leftovers_without_a_checkpoint_are_set_aside(tmp_path, rl_extra):
     run_dir = tmp_path / "runs" / "ppo" / "seed-0"
     (run_dir / "tb").mkdir(parents=True)
     (run_dir / "eval.csv").write_text("x\n")
@@ -249,7 +249,9 @@ def _model_json(run_dir: Path, **fields) -> Path:
         ({}, "[1, 2]", ("corrupt run", "not a JSON object")),
     ],
 )
-def test_a_foreign_or_corrupt_run_is_one_line_and_nothing_is_touched(tmp_path, cli, user_error, fields, text, words):
+def test_a_foreign_or_corrupt_run_is_one_line_and_nothing_is_touched(
+    tmp_path, cli, user_error, fields, text, words, rl_extra
+):
     path = _model_json(tmp_path / "runs" / "ppo" / "seed-0", **fields)
     if text is not None:
         path.write_text(text)
@@ -261,7 +263,7 @@ def test_a_foreign_or_corrupt_run_is_one_line_and_nothing_is_touched(tmp_path, c
     assert not (tmp_path / "runs" / "ppo" / "seed-1").exists()
 
 
-def test_a_finished_run_without_its_model_or_checkpoint_is_refused(tmp_path):
+def test_a_finished_run_without_its_model_or_checkpoint_is_refused(tmp_path, rl_extra):
     _model_json(tmp_path / "runs" / "ppo" / "seed-0", timesteps_done=300_000)
     with pytest.raises(ValueError, match="model.zip: missing"):
         plan_sweep(tmp_path / "runs", "ppo", "0")
