@@ -59,7 +59,7 @@ def test_parse_algos_and_dir_names():
         ("td3", False, True),
         ("sac", True, True),
     ]
-    assert specs[1].train_kwargs() == {"residual": "funnel-lin", "residual_bound": 2.0, "filter": None}
+    assert specs[1].train_kwargs() == {"residual": "funnel-lin", "residual_bound": 1.0, "filter": None}
     assert specs[0].safety() == {}
     assert [dir_name(s.name) for s in specs] == ["ppo", "sac-res", "td3-filter", "sac-res-filter"]
     assert all(algo_of_dir(dir_name(s.name)) == s.name for s in specs)

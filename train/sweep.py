@@ -65,7 +65,7 @@ EVAL_FREQ = {"ppo": 30_000, "sac": 10_000, "td3": 10_000}
 """Steps between the periodic evaluations (and checkpoints) of the shipped agents."""
 RESIDUAL_BASE = "funnel-lin"
 """The scripted policy a ``+res`` variant learns a residual on."""
-RESIDUAL_BOUND = 2.0
+RESIDUAL_BOUND = 1.0
 """The residual bound of a ``+res`` variant, N m."""
 SAFE_SUFFIXES = ("", "+res", "+filter", "+res+filter")
 """The variants of every algorithm: plain, residual, filtered, both."""
