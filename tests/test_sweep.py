@@ -85,7 +85,7 @@ def test_plan_uses_the_shipped_agents_settings(tmp_path, rl_extra):
     assert (ppo["timesteps"], ppo["n_envs"], ppo["scenario"]) == (300_000, 8, "random")
     assert ppo["timesteps"] == shipped["ppo"]["timesteps_total"] and sac["n_envs"] == shipped["sac"]["n_envs"]
     assert (ppo["eval_freq"], ppo["ckpt_freq"], sac["eval_freq"], sac["ckpt_freq"]) == (30_000, 30_000, 10_000, 10_000)
-    assert (sac["residual"], sac["residual_bound"], sac["filter"]) == ("funnel-lin", 2.0, "predictive")
+    assert (sac["residual"], sac["residual_bound"], sac["filter"]) == ("funnel-lin", 1.0, "predictive")
     assert plans[3].out == str((tmp_path / "runs" / "sac-res-filter" / "seed-1").absolute())
     over = plan_sweep(tmp_path / "runs", "td3", "3", timesteps=500, eval_freq=100, n_envs=2)[0].kwargs
     assert (over["timesteps"], over["eval_freq"], over["ckpt_freq"], over["n_envs"]) == (500, 100, 100, 2)
