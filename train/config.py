@@ -31,6 +31,7 @@ __all__ = [
     "split_hyperparams",
     "parse_kwargs_string",
     "check_safety",
+    "shield_kwargs",
 ]
 
 ENV_ID = "FunnelArm-v0"
@@ -192,3 +193,19 @@ def check_safety(residual: str | None, residual_bound: float | None, filter_name
     if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not (math.isfinite(bound) and bound > 0):
         raise ValueError(f"residual_bound must be a finite number > 0 (N m), got {residual_bound!r}")
     return {"residual": residual, "residual_bound": float(bound) if residual else None, "filter": filter_name}
+
+
+def shield_kwargs(safety: dict[str, Any]) -> dict[str, Any]:
+    """The keywords of a shield (``SafeVecEnv``, ``SafeVectorEnv``, ``SafeActionWrapper``) for a run's ``safety``.
+
+    ``safety`` is what :func:`check_safety` returned (non-empty); a run without a residual records
+    ``residual_bound`` None, and the shield then takes its default bound (which it does not use).
+    """
+    from baselines.safety import DEFAULT_RESIDUAL_BOUND
+
+    bound = safety.get("residual_bound")
+    return {
+        "residual": safety.get("residual"),
+        "residual_bound": DEFAULT_RESIDUAL_BOUND if bound is None else bound,
+        "filter": safety.get("filter"),
+    }

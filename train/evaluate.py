@@ -31,7 +31,7 @@ from funnel_env.clitools import StagedDir, finite_float, int_at_least
 from funnel_env.env import OBS_NAMES
 from funnel_env.metrics import aggregate, summarize
 from train.algos import algo_class
-from train.config import COMPARE_SEED_BASE, TRAIN_SEED_LIMIT, check_safety
+from train.config import COMPARE_SEED_BASE, TRAIN_SEED_LIMIT, check_safety, shield_kwargs
 from train.errors import CheckpointError
 
 __all__ = [
@@ -500,10 +500,7 @@ def run_episodes(
     if shielded:
         from baselines.safe_env import SafeVectorEnv
 
-        sf = spec.safety
-        venv = SafeVectorEnv(
-            venv, residual=sf.get("residual"), residual_bound=sf.get("residual_bound") or 2.0, filter=sf.get("filter")
-        )
+        venv = SafeVectorEnv(venv, **shield_kwargs(spec.safety))
     try:
         task = _task_of(venv)
         policy = spec.build(task, getattr(venv, "single_action_space", None), seeds)

@@ -35,6 +35,7 @@ from typing import Any, TextIO
 
 from funnel_env.clitools import int_at_least, require_extra
 from train.config import ALGOS, TRAIN_SEED_LIMIT, check_safety, load_hyperparams, split_hyperparams
+from train.evaluate import TABLE_COLUMNS
 
 __all__ = [
     "EVAL_FREQ",
@@ -584,23 +585,13 @@ def find_runs(runs: str | Path) -> list[tuple[str, int, Path]]:
     return sorted(found, key=lambda t: (t[0], t[1]))
 
 
+_FIRST_METRICS = ("episodes", "rms_error", "success_rate", "violation_fraction")
 RUNS_COLUMNS = (
     "algo",
     "seed",
     "scenario",
-    "episodes",
-    "rms_error",
-    "success_rate",
-    "violation_fraction",
-    "max_abs_error",
-    "final_abs_error",
-    "first_violation_time",
-    "max_abs_u",
-    "effort",
-    "min_beta_margin",
-    "t_end",
-    "intervention_fraction",
-    "mean_correction",
+    *_FIRST_METRICS,
+    *(c for c in TABLE_COLUMNS[2:] if c not in _FIRST_METRICS),  # the rest of the benchmark's metrics
     "timesteps",
     "wall_time_s",
     "time_to_success_steps",

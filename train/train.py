@@ -49,6 +49,7 @@ from train.config import (
     TRAIN_SEED_LIMIT,
     check_safety,
     load_hyperparams,
+    shield_kwargs,
     split_hyperparams,
 )
 from train.errors import CheckpointError
@@ -118,12 +119,7 @@ def make_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any], safety: d
     if safety:
         from train.safe_vec import SafeVecEnv
 
-        venv = SafeVecEnv(
-            venv,
-            residual=safety.get("residual"),
-            residual_bound=safety.get("residual_bound") or 2.0,
-            filter=safety.get("filter"),
-        )
+        venv = SafeVecEnv(venv, **shield_kwargs(safety))
     return venv
 
 

@@ -44,7 +44,7 @@ class FunnelArmTraining(gym.Wrapper):
         **env_kwargs: Any,
     ) -> None:
         from funnel_env.env import FunnelArmEnv
-        from train.config import check_safety
+        from train.config import check_safety, shield_kwargs
 
         base = dict(env.spec.kwargs) if env.spec is not None else {}
         env.close()
@@ -53,8 +53,5 @@ class FunnelArmTraining(gym.Wrapper):
         if safety:
             from baselines.safe_env import SafeActionWrapper
 
-            inner = SafeActionWrapper(
-                inner, residual=safety["residual"], residual_bound=safety["residual_bound"] or 2.0,
-                filter=safety["filter"],
-            )  # fmt: skip
+            inner = SafeActionWrapper(inner, **shield_kwargs(safety))
         super().__init__(inner)
