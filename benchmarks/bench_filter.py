@@ -7,12 +7,13 @@ Printed, from one run:
    (mean over the episode, and at t = 0, where the window is longest) beside the time of one
    ``FunnelArmVectorEnv.step`` of the same ``N`` in the same loop.
 2. **Random agent + predictive filter**: success on ``paper`` (one episode) and on ``random`` over the
-   compare seeds ``2*10**6 + i`` (default 100), with the fraction of steps on which the filter replaced
+   seeds ``--seed-base + i`` (default the compare seeds ``2*10**6 + i``, 100 of them), with the fraction of steps on which the filter replaced
    the torque, the steps whose applied torque was not verified, and funnel-lin alone on the same seeds.
 3. ``long``: where (23) alone and the random agent behind the filter first leave the funnel.
 4. With ``--residual-check``: (23) plus a uniformly random residual in [-r_max, r_max] on the same seeds.
 
-Usage: ``python -m benchmarks.bench_filter [--n 256] [--episodes 100] [--backend auto] [--window W]``.
+Usage: ``python -m benchmarks.bench_filter [--n 256] [--episodes 100] [--seed-base S] [--backend auto]
+[--window W] [--search M]``.
 The agent's actions come from ``numpy.random.default_rng(--agent-seed)``.
 """
 
@@ -30,13 +31,16 @@ __all__ = ["time_filter", "random_agent", "main"]
 COMPARE_SEED_BASE = 2_000_000
 
 
-def time_filter(n: int, backend: str = "auto", window: int | None = None, agent_seed: int = 0) -> dict[str, float]:
+def time_filter(
+    n: int, backend: str = "auto", window: int | None = None, agent_seed: int = 0, search: int | None = None
+) -> dict[str, float]:
     """Seconds per control step of the look-ahead and of the vector env at ``n`` sub-envs (one ``random`` episode)."""
     from baselines.safety import PredictiveFilter
     from funnel_env.vector import FunnelArmVectorEnv
 
     venv = FunnelArmVectorEnv(n, scenario="random")
-    filt = PredictiveFilter(venv.task, window=window, backend=backend)
+    extra = {} if search is None else {"search": search}
+    filt = PredictiveFilter(venv.task, window=window, backend=backend, **extra)
     obs, _ = venv.reset(seed=COMPARE_SEED_BASE)
     filt.certify(obs, np.zeros((n, 1)))  # compile the look-ahead and the env's step
     venv.step(np.zeros((n, 1)))
@@ -135,18 +139,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backend", default="auto", help="auto, numba or numpy")
     p.add_argument("--window", type=int, default=None, help="look-ahead window in steps (default: to the horizon)")
     p.add_argument("--agent-seed", type=int, default=0)
+    p.add_argument("--seed-base", type=int, default=COMPARE_SEED_BASE,
+                   help="first seed of the random episodes (default 2000000, the compare seeds)")
+    p.add_argument("--search", type=int, default=None,
+                   help="grid torques of the filter's search (default the filter's; 0: (23) without search)")
     p.add_argument("--residual-check", action="store_true", help="also (23) + a random residual in [-2, 2] N m")
     p.add_argument("--skip-cost", action="store_true")
     args = p.parse_args(argv)
-    kw = {"backend": args.backend, "window": args.window}
+    kw: dict[str, Any] = {"backend": args.backend, "window": args.window}
+    if args.search is not None:
+        kw["search"] = args.search
     if not args.skip_cost:
-        c = time_filter(args.n, args.backend, args.window, args.agent_seed)
+        c = time_filter(args.n, args.backend, args.window, args.agent_seed, kw.get("search"))
         print(f"cost at N = {c['n']} ({c['backend']}, window {args.window or 'to the horizon'}): look-ahead "
               f"{c['filter_mean'] * 1e3:.2f} ms per control step (mean over a random episode), "
               f"{c['filter_t0'] * 1e3:.2f} ms at t = 0; one vector-env step {c['env_mean'] * 1e3:.3f} ms "
               f"(median {c['env_median'] * 1e3:.3f} ms) "
               f"(look-ahead / env step = {c['filter_mean'] / c['env_mean']:.0f}x)")  # fmt: skip
-    seeds = [COMPARE_SEED_BASE + i for i in range(args.episodes)]
+    seeds = [args.seed_base + i for i in range(args.episodes)]
     for scenario, sd in (("paper", [COMPARE_SEED_BASE]), ("random", seeds)) if seeds else ():
         r = random_agent(scenario, sd, agent_seed=args.agent_seed, **kw)
         base = _funnel_lin(scenario, sd)

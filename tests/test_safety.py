@@ -118,11 +118,68 @@ def test_predictive_filter_never_passes_a_torque_its_rule_rejects(backend):
     out, intervened = filt.certify(obs, u[:, None])
     u23 = FunnelLinPolicy(env.task).act(obs)[:, 0]
     assert intervened.any() and not intervened.all()
+    fallback, verified = filt.last["fallback"], filt.last["verified"]
     for i in range(20):
         ok = _rule_by_simulation(env.task, obs[i], u[i], filt.loop.margin, filt.loop.beta_min)
         assert ok == (not intervened[i]), i
-        assert out[i, 0] == pytest.approx(u23[i] if intervened[i] else u[i], abs=1e-12)
         assert (filt.last["reason"][i] == "accepted") == ok
+        if not intervened[i]:
+            assert fallback[i] == "none" and out[i, 0] == u[i]
+            continue
+        ok23 = _rule_by_simulation(env.task, obs[i], u23[i], filt.loop.margin, filt.loop.beta_min)
+        assert (fallback[i] == "funnel-lin") == ok23, i
+        if ok23:  # (23)'s torque passes: it is what the filter applies
+            assert out[i, 0] == pytest.approx(u23[i], abs=1e-12)
+        else:  # the search chose a grid torque or (23)'s; if it says verified, the rule passes it
+            assert np.abs(np.append(filt.grid, u23[i]) - out[i, 0]).min() <= 1e-12
+            ok_out = _rule_by_simulation(env.task, obs[i], out[i, 0], filt.loop.margin, filt.loop.beta_min)
+            assert ok_out == verified[i], i
+
+
+def test_search_picks_the_closest_passing_torque_or_the_latest_violation():
+    """Brute force over the grid with ``check``: the rule of :meth:`PredictiveFilter.search_torques`."""
+    task = FunnelArmEnv(scenario="random").task
+    filt = PredictiveFilter(task)
+    obs = _random_states("random", n=40, steps=30, seed=0)
+    u23 = filt.check(obs, np.zeros(40)).u23
+    need = filt.check(obs, u23).code != 0
+    assert need.sum() >= 5  # states from which (23) itself is predicted to fail
+    rows = np.flatnonzero(need)
+    out, verified = filt.search_torques(obs[rows], u23[rows])
+    n_pass = 0
+    for j, i in enumerate(rows):
+        cand = np.concatenate([[u23[i]], filt.grid])
+        r = filt.check(np.repeat(obs[i : i + 1], cand.size, 0), cand)
+        ok = r.code == 0
+        if ok.any():
+            n_pass += 1
+            assert verified[j] and out[j] == cand[ok][np.argmin(np.abs(cand[ok] - u23[i]))]
+        else:
+            assert not verified[j]
+            assert r.k_fail[cand == out[j]].max() == r.k_fail.max() >= r.k_fail[0]  # never earlier than (23)
+    assert 0 < n_pass < rows.size  # both branches were taken (measured: 1 of 18 rows has a passing torque)
+
+
+def test_filter_beats_controller_23_where_it_saturates():
+    """On ``random`` seeds with a large target (23) alone leaves B at about 1.1 s; (23) behind the filter does not."""
+    seeds = [10, 41, 93]  # yf = 1.144, 1.142, 1.167 rad
+    n = len(seeds)
+    for filt in (None, "predictive"):
+        venv = SafeVectorEnv(FunnelArmVectorEnv(n, scenario="random", terminate_on_violation=True), filter=filt)
+        pol = FunnelLinPolicy(venv.shield.task)
+        obs, _ = venv.reset(seed=seeds)
+        alive, left = np.ones(n, bool), np.zeros(n, bool)
+        searched = 0
+        for _ in range(300):
+            obs, _, term, trunc, info = venv.step(pol.act(obs))
+            left |= alive & ((info["beta_margin"] <= 0.0) | (info["funnel_ratio"] >= 1.0))
+            if filt:
+                searched += int((alive & (info["filter_fallback"] == "search")).sum())
+            alive &= ~(term | trunc)
+        if filt is None:
+            assert left.all()
+        else:
+            assert not left.any() and searched > 100
 
 
 def test_numba_and_numpy_look_ahead_agree():
@@ -267,6 +324,9 @@ def test_filter_on_an_env_with_another_dt_is_an_error_naming_dt():
         ({"window": 2.5}, "window"),
         ({"disturbance_bound": math.inf}, "disturbance_bound"),
         ({"backend": "cuda"}, "backend"),
+        ({"search": 1}, "search"),
+        ({"search": -2}, "search"),
+        ({"search": 2.0}, "search"),
     ],
 )
 def test_bad_filter_arguments(kwargs, name):
