@@ -92,6 +92,29 @@ def test_plan_uses_the_shipped_agents_settings(tmp_path, rl_extra):
     assert not (tmp_path / "runs").exists()  # planning writes nothing
 
 
+def test_each_run_records_the_train_command_that_makes_it(tmp_path, rl_extra):
+    """The command in a sweep run's JSON is a ``funnel-arm train`` line that parses back to the run's settings."""
+    import shlex
+
+    from funnel_arm.cli import build_parser
+    from train.sweep import train_command
+
+    hp = {"ppo": str(Path("train/hyperparams/ppo.yml").resolve())}
+    for plan in plan_sweep(tmp_path / "r u n s", "ppo,sac+res+filter,td3+filter", "2", hyperparams=hp):
+        k = plan.kwargs
+        argv = shlex.split(train_command(k, resume=True))
+        assert argv[:2] == ["funnel-arm", "train"]
+        a = build_parser().parse_args(argv[1:])
+        got = (a.algo, a.scenario, a.timesteps, a.seed, a.out, a.n_envs, a.eval_freq, a.eval_episodes,
+               a.checkpoint_freq, a.residual, a.residual_bound, a.filter, a.resume)  # fmt: skip
+        want = (k["algo"], k["scenario"], k["timesteps"], k["seed"], k["out"], k["n_envs"], k["eval_freq"],
+                k["n_eval"], k["ckpt_freq"], k["residual"], k["residual_bound"], k["filter"], True)  # fmt: skip
+        assert got == want
+        assert (a.hyperparams is None) == (k["hyperparams"] is None)
+        if k["hyperparams"] is not None:
+            assert Path(a.hyperparams) == Path(k["hyperparams"])
+
+
 # -- runs -------------------------------------------------------------------------------------------------
 def _tiny_sweep(out, hp, seeds="0-1", workers=0, ray_address=None, **kw):
     return sweep(

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 import time
 from dataclasses import dataclass, field
@@ -523,12 +524,29 @@ def sweep(
     return plans, results
 
 
+def train_command(kwargs: dict[str, Any], resume: bool = False) -> str:
+    """The ``funnel-arm train`` command line that trains the run of ``kwargs`` (a :class:`RunPlan`'s)."""
+    k = kwargs
+    parts = ["funnel-arm train", f"--algo {k['algo']}", f"--scenario {k['scenario']}", f"--timesteps {k['timesteps']}",
+             f"--seed {k['seed']}", f"--out {shlex.quote(str(k['out']))}", f"--n-envs {k['n_envs']}",
+             f"--eval-freq {k['eval_freq']}", f"--eval-episodes {k['n_eval']}", f"--checkpoint-freq {k['ckpt_freq']}"]  # fmt: skip
+    if k.get("hyperparams"):
+        parts.append(f"--hyperparams {shlex.quote(str(k['hyperparams']))}")
+    if k.get("residual"):
+        parts.append(f"--residual {k['residual']} --residual-bound {k['residual_bound']:g}")
+    if k.get("filter"):
+        parts.append(f"--filter {k['filter']}")
+    if resume:
+        parts.append("--resume")
+    return " ".join(parts + ["--no-progress"])
+
+
 def _jobs(todo: list[RunPlan]) -> list[Any]:
     from train.executor import Job
 
     jobs = []
     for p in todo:
-        command = f"funnel-arm sweep ({p.algo}, seed {p.seed})"
+        command = train_command(p.kwargs, p.action == "resume")
         params = {"algo": p.algo, "seed": p.seed}
         jobs.append(Job(train_run, (dict(p.kwargs), p.action == "resume", command), params=params))
     return jobs
