@@ -7,8 +7,9 @@ Printed, from one run:
    (mean over the episode, and at t = 0, where the window is longest) beside the time of one
    ``FunnelArmVectorEnv.step`` of the same ``N`` in the same loop.
 2. **Random agent + predictive filter**: success on ``paper`` (one episode) and on ``random`` over the
-   seeds ``--seed-base + i`` (default the compare seeds ``2*10**6 + i``, 100 of them), with the fraction of steps on which the filter replaced
-   the torque, the steps whose applied torque was not verified, and funnel-lin alone on the same seeds.
+   seeds ``--seed-base + i`` (default the compare seeds ``2*10**6 + i``, 100 of them), with the fraction
+   of steps on which the filter replaced the torque, the steps whose applied torque was not verified,
+   and funnel-lin alone on the same seeds.
 3. ``long``: where (23) alone and the random agent behind the filter first leave the funnel.
 4. With ``--residual-check``: (23) plus a uniformly random residual in [-r_max, r_max] on the same seeds.
 
@@ -139,10 +140,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backend", default="auto", help="auto, numba or numpy")
     p.add_argument("--window", type=int, default=None, help="look-ahead window in steps (default: to the horizon)")
     p.add_argument("--agent-seed", type=int, default=0)
-    p.add_argument("--seed-base", type=int, default=COMPARE_SEED_BASE,
-                   help="first seed of the random episodes (default 2000000, the compare seeds)")
-    p.add_argument("--search", type=int, default=None,
-                   help="grid torques of the filter's search (default the filter's; 0: (23) without search)")
+    p.add_argument(
+        "--seed-base",
+        type=int,
+        default=COMPARE_SEED_BASE,
+        help="first seed of the random episodes (default 2000000, the compare seeds)",
+    )
+    p.add_argument(
+        "--search",
+        type=int,
+        default=None,
+        help="grid torques of the filter's search (default the filter's; 0: (23) without search)",
+    )
     p.add_argument("--residual-check", action="store_true", help="also (23) + a random residual in [-2, 2] N m")
     p.add_argument("--skip-cost", action="store_true")
     args = p.parse_args(argv)

@@ -527,9 +527,11 @@ def sweep(
 def train_command(kwargs: dict[str, Any], resume: bool = False) -> str:
     """The ``funnel-arm train`` command line that trains the run of ``kwargs`` (a :class:`RunPlan`'s)."""
     k = kwargs
-    parts = ["funnel-arm train", f"--algo {k['algo']}", f"--scenario {k['scenario']}", f"--timesteps {k['timesteps']}",
-             f"--seed {k['seed']}", f"--out {shlex.quote(str(k['out']))}", f"--n-envs {k['n_envs']}",
-             f"--eval-freq {k['eval_freq']}", f"--eval-episodes {k['n_eval']}", f"--checkpoint-freq {k['ckpt_freq']}"]  # fmt: skip
+    parts = [
+        f"funnel-arm train --algo {k['algo']} --scenario {k['scenario']} --timesteps {k['timesteps']}",
+        f"--seed {k['seed']} --out {shlex.quote(str(k['out']))} --n-envs {k['n_envs']}",
+        f"--eval-freq {k['eval_freq']} --eval-episodes {k['n_eval']} --checkpoint-freq {k['ckpt_freq']}",
+    ]
     if k.get("hyperparams"):
         parts.append(f"--hyperparams {shlex.quote(str(k['hyperparams']))}")
     if k.get("residual"):
