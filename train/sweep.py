@@ -535,7 +535,7 @@ def train_command(kwargs: dict[str, Any], resume: bool = False) -> str:
     if k.get("hyperparams"):
         parts.append(f"--hyperparams {shlex.quote(str(k['hyperparams']))}")
     if k.get("residual"):
-        parts.append(f"--residual {k['residual']} --residual-bound {k['residual_bound']:g}")
+        parts.append(f"--residual {k['residual']} --residual-bound {float(k['residual_bound'])!r}")
     if k.get("filter"):
         parts.append(f"--filter {k['filter']}")
     if resume:
