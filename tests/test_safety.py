@@ -365,3 +365,21 @@ def test_nominal_loop_tables_are_built_for_its_dt():
     loop = NominalLoop(FunnelArmEnv(dt=0.02).task)
     assert loop.dt == 0.02 and loop.table.shape[1] == round(3.0 / 0.02) + 2
     np.testing.assert_array_equal(loop.step_index(np.array([0.0, 0.02, 2.98])), [0, 1, 149])
+
+
+# -- the benchmark script ------------------------------------------------------------------------------------
+def test_bench_filter_prints_what_it_measured(capsys):
+    """``benchmarks.bench_filter`` on seed 10 of ``random`` (yf = 1.144 rad): (23) alone fails, the filter does not."""
+    import re
+
+    from benchmarks.bench_filter import main
+
+    assert main(["--n", "3", "--episodes", "1", "--seed-base", "10"]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"cost at N = 3 \(\w+, window to the horizon\): look-ahead [\d.]+ ms per control step", out)
+    m = re.search(r"random: random agent \+ predictive filter (\d)/1 \(funnel-lin alone (\d)/1\)", out)
+    assert m and m.groups() == ("1", "0"), out
+    assert "paper: random agent + predictive filter 1/1" in out
+    assert main(["--skip-cost", "--episodes", "0", "--search", "0"]) == 0
+    long = capsys.readouterr().out
+    assert re.search(r"long: .* random agent \+ predictive filter 0/1, first exit \[\(2000000, 7\.9", long)
