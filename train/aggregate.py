@@ -534,6 +534,13 @@ def plot_improvement(path: Path, agg: list[dict[str, str]]) -> list[str]:
     return [path.name]
 
 
+def _band(ax: Any, rs: list[dict[str, Any]], x: str, k: int, algo: str) -> None:
+    """One algorithm's curve ``value`` against ``x`` with its ``ci_low``-``ci_high`` band, in colour ``Ck``."""
+    t = [r[x] for r in rs]
+    ax.plot(t, [r["value"] for r in rs], color=f"C{k}", label=f"{algo} ({rs[0]['n_runs']} runs)")
+    ax.fill_between(t, [r["ci_low"] for r in rs], [r["ci_high"] for r in rs], color=f"C{k}", alpha=0.2)
+
+
 def plot_profiles(path: Path, prof: list[dict[str, Any]]) -> list[str]:
     """Performance profiles (fraction of episodes with RMS error <= tau) per scenario, with bands."""
     plt = _plt()
@@ -541,10 +548,7 @@ def plot_profiles(path: Path, prof: list[dict[str, Any]]) -> list[str]:
     fig, axes = plt.subplots(1, len(scenarios), figsize=(5.5 * len(scenarios), 4), squeeze=False)
     for ax, sc in zip(axes[0], scenarios, strict=True):
         for k, algo in enumerate(dict.fromkeys(r["algo"] for r in prof if r["scenario"] == sc)):
-            rs = [r for r in prof if r["scenario"] == sc and r["algo"] == algo]
-            t = [r["tau"] for r in rs]
-            ax.plot(t, [r["value"] for r in rs], color=f"C{k}", label=f"{algo} ({rs[0]['n_runs']} runs)")
-            ax.fill_between(t, [r["ci_low"] for r in rs], [r["ci_high"] for r in rs], color=f"C{k}", alpha=0.2)
+            _band(ax, [r for r in prof if r["scenario"] == sc and r["algo"] == algo], "tau", k, algo)
         ax.set_xscale("log")
         ax.xaxis.set_minor_formatter(plt.NullFormatter())
         ax.set_xlabel("τ: RMS |y - y_ref| (rad)")
@@ -563,10 +567,7 @@ def plot_curves(path: Path, curves: list[dict[str, Any]]) -> list[str]:
     fig, axes = plt.subplots(1, len(CURVE_METRICS), figsize=(6 * len(CURVE_METRICS), 4))
     for ax, metric in zip(axes, CURVE_METRICS, strict=True):
         for k, algo in enumerate(dict.fromkeys(r["algo"] for r in curves)):
-            rs = [r for r in curves if r["algo"] == algo and r["metric"] == metric]
-            t = [r["timesteps"] for r in rs]
-            ax.plot(t, [r["value"] for r in rs], color=f"C{k}", label=f"{algo} ({rs[0]['n_runs']} runs)")
-            ax.fill_between(t, [r["ci_low"] for r in rs], [r["ci_high"] for r in rs], color=f"C{k}", alpha=0.2)
+            _band(ax, [r for r in curves if r["algo"] == algo and r["metric"] == metric], "timesteps", k, algo)
         ax.set_xlabel("training steps")
         ax.set_ylabel(f"{metric} (IQM over seeds)")
         if metric == "rms_error":
