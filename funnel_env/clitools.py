@@ -14,14 +14,18 @@ from __future__ import annotations
 import argparse
 import fnmatch
 import importlib.util
+import json
 import math
 import os
 import shutil
+import socket
 import sys
 import tempfile
+import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 __all__ = [
     "EXTRA_OF_MODULE",
@@ -30,6 +34,8 @@ __all__ = [
     "int_at_least",
     "finite_float",
     "StagedDir",
+    "DirLock",
+    "lock_path",
 ]
 
 EXTRA_OF_MODULE: dict[str, str] = {
@@ -127,15 +133,150 @@ def finite_float(lo: float | None = None, *, strict: bool = True, hi: float | No
     return parse
 
 
+# -- locks -----------------------------------------------------------------------------------------------
+def lock_path(directory: str | Path) -> Path:
+    """The lock file of ``directory``: ``.NAME.lock`` beside it (it survives the directory being replaced)."""
+    d = Path(directory).absolute()
+    return d.parent / f".{d.name}.lock"
+
+
+def _describe_holder(text: str) -> str:
+    try:
+        doc = json.loads(text)
+        pid, host = int(doc["pid"]), doc.get("host", "?")
+        command, since = doc.get("command", "?"), doc.get("since", "?")
+    except (ValueError, TypeError, KeyError):
+        return "a process that left no description"
+    return f"pid {pid} on {host}, {command}, since {since}"
+
+
+class DirLock:
+    """An exclusive lock on a directory that one process writes: ``fcntl.flock`` on :func:`lock_path`.
+
+    The lock file holds the writer's pid, host, command and start time. The operating system releases a
+    ``flock`` when its process ends, however it ends, so a lock can never outlive its writer: a lock file
+    left by a killed process is taken over by the next writer (which says so on stderr). A second writer
+    while the first runs gets a :class:`ValueError` naming the holder's pid (the CLI's exit 2). The file is
+    removed when the lock is released. Where ``fcntl`` does not exist (Windows) the lock does nothing.
+
+    Parameters
+    ----------
+    directory : str or Path
+        The directory to lock (need not exist; its parent is created).
+    flag : str
+        The option that named it (for messages).
+    note : file or None
+        Where the note about a stale lock taken over goes (default ``sys.stderr``).
+
+    Raises
+    ------
+    ValueError
+        From :meth:`acquire`: another process holds the lock, or the lock file cannot be created.
+    """
+
+    def __init__(self, directory: str | Path, flag: str = "--out", note: Any = None) -> None:
+        self.directory = Path(directory)
+        self.path = lock_path(directory)
+        self.flag = flag
+        self.note = note
+        self._fd: int | None = None
+
+    @property
+    def held(self) -> bool:
+        """Whether this object holds the lock."""
+        return self._fd is not None
+
+    def acquire(self) -> DirLock:
+        """Take the lock (at once or not at all); returns ``self``."""
+        if self._fd is not None:
+            return self
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - Windows
+            return self
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(f"{self.flag}: cannot create {self.path.parent} ({exc.strerror or exc})") from None
+        while True:
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as exc:
+                raise ValueError(
+                    f"{self.flag}: cannot create the lock file {self.path} ({exc.strerror or exc})"
+                ) from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                holder = _describe_holder(_read_fd(fd))
+                os.close(fd)
+                raise ValueError(
+                    f"{self.flag}: {self.directory} is locked by another process writing it ({holder}); wait for it "
+                    f"to finish or stop it (lock file {self.path})"
+                ) from None
+            try:  # the holder may have released (and removed) the file between our open and our flock
+                same = os.path.samestat(os.fstat(fd), os.stat(self.path))
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        old = _read_fd(fd)
+        me = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "command": " ".join(["funnel-arm", *sys.argv[1:]]) if sys.argv else "funnel-arm",
+            "since": time.strftime("%Y-%m-%d %H:%M:%S"),
+        }
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(me).encode(), 0)
+        self._fd = fd
+        if old.strip():
+            print(
+                f"note: {self.directory}: took over the lock left by {_describe_holder(old)}, which no longer runs",
+                file=self.note or sys.stderr,
+                flush=True,
+            )
+        return self
+
+    def release(self) -> None:
+        """Release the lock and remove its file (a no-op if not held)."""
+        fd, self._fd = self._fd, None
+        if fd is None:
+            return
+        try:
+            if os.path.samestat(os.fstat(fd), os.stat(self.path)):
+                os.unlink(self.path)
+        except OSError:
+            pass
+        os.close(fd)
+
+    def __enter__(self) -> DirLock:
+        return self.acquire()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.release()
+
+
+def _read_fd(fd: int) -> str:
+    try:
+        return os.pread(fd, 4096, 0).decode("utf-8", "replace")
+    except OSError:  # pragma: no cover
+        return ""
+
+
 # -- output directories ------------------------------------------------------------------------------
 class StagedDir:
     """An output directory that is written in a temporary directory beside it and moved into place at the end.
 
-    Created before any work, so that an ``--out`` that is a file, cannot be created or written, or holds
-    files that the command does not write fails first. :meth:`commit` replaces ``out`` by the complete new
-    directory (the old one is moved aside and removed); :meth:`discard` (or leaving a ``with`` block by an
-    exception) removes the temporary directory and leaves ``out`` as it was. ``out`` thus always holds
-    either all of the old results or all of the new ones.
+    Created before any work, so that an ``--out`` that is empty, a file, cannot be created or written, holds
+    files that the command does not write, or is being written by another process (:class:`DirLock`)
+    fails first. :meth:`commit` replaces ``out`` by the complete new directory (the old one is moved aside
+    and removed); :meth:`discard` (or leaving a ``with`` block by an exception) removes the temporary
+    directory and leaves ``out`` as it was. ``out`` thus always holds either all of the old results or all
+    of the new ones. ``out`` is locked from the constructor to :meth:`commit` or :meth:`discard`.
 
     Parameters
     ----------
@@ -148,6 +289,9 @@ class StagedDir:
         refused (its contents would be replaced). None: ``out`` must be empty or absent.
     command : str
         The command (for messages).
+    resumable : bool
+        Stage in ``OUT.partial`` beside ``out`` (not a random name) and keep it, with what it holds, when
+        the work fails (:meth:`keep`): a later run of the command finds it again (:attr:`resumed`).
 
     Attributes
     ----------
@@ -155,20 +299,48 @@ class StagedDir:
         The final directory.
     path : Path
         The temporary directory to write into.
+    resumed : bool
+        ``resumable`` and ``OUT.partial`` was there already.
 
     Raises
     ------
     ValueError
-        If ``out`` is a file, holds foreign entries, or cannot be written (the message names it).
+        If ``out`` is empty, a file, holds foreign entries, cannot be written, or is locked (the message
+        names it).
     """
 
     def __init__(
-        self, out: str | Path, flag: str = "--out", outputs: Iterable[str] | None = None, command: str = "funnel-arm"
+        self,
+        out: str | Path,
+        flag: str = "--out",
+        outputs: Iterable[str] | None = None,
+        command: str = "funnel-arm",
+        resumable: bool = False,
     ) -> None:
+        if not str(out).strip():
+            raise ValueError(f"{flag}: empty; give a directory")
         self.out = Path(out)
         self.flag = flag
+        self.resumed = False
+        self._done = False
         if self.out.exists() and not self.out.is_dir():
             raise ValueError(f"{flag}: {self.out} is a file, not a directory")
+        parent = self.out.absolute().parent
+        for anc in (parent, *parent.parents):
+            if anc.exists():
+                if not anc.is_dir():
+                    raise ValueError(f"{flag}: {anc} is a file, not a directory")
+                break
+        self._lock = DirLock(self.out, flag).acquire()
+        try:
+            self._check(outputs, command)
+            self.path = self._stage(parent, resumable)
+        except BaseException:
+            self._lock.release()
+            raise
+
+    def _check(self, outputs: Iterable[str] | None, command: str) -> None:
+        flag = self.flag
         if self.out.is_dir():
             patterns = tuple(outputs or ())
             for entry in sorted(p.name for p in self.out.iterdir()):
@@ -179,38 +351,49 @@ class StagedDir:
                     )
             if not os.access(self.out, os.W_OK | os.X_OK):
                 raise ValueError(f"{flag}: {self.out} is not writable")
-        parent = self.out.absolute().parent
-        for anc in (parent, *parent.parents):
-            if anc.exists():
-                if not anc.is_dir():
-                    raise ValueError(f"{flag}: {anc} is a file, not a directory")
-                break
+
+    def _stage(self, parent: Path, resumable: bool) -> Path:
         try:
             parent.mkdir(parents=True, exist_ok=True)
-            self.path = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.partial-", dir=parent))
+            if not resumable:
+                return Path(tempfile.mkdtemp(prefix=f".{self.out.name}.partial-", dir=parent))
+            path = parent / f"{self.out.name}.partial"
+            if path.exists() and not path.is_dir():
+                raise ValueError(f"{self.flag}: {path} (where {self.out} is staged) is a file; move it away")
+            self.resumed = path.is_dir()
+            path.mkdir(exist_ok=True)
+            probe = tempfile.mkstemp(prefix=".write-test.", dir=path)
+            os.close(probe[0])
+            os.unlink(probe[1])
+            return path
         except OSError as exc:
-            raise ValueError(f"{flag}: cannot create {self.out} ({exc.strerror or exc})") from None
-        self._done = False
+            raise ValueError(f"{self.flag}: cannot create {self.out} ({exc.strerror or exc})") from None
 
     def commit(self) -> Path:
         """Move the complete new directory into place (replacing ``out``); returns ``out``."""
         if self._done:
             return self.out
-        os.chmod(self.path, 0o755)  # mkdtemp creates 0700
-        old = None
-        if self.out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.old-", dir=self.path.parent))
-            os.rmdir(old)
-            os.rename(self.out, old)
         try:
-            os.rename(self.path, self.out)
-        except BaseException:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(self.path, 0o777 & ~umask)  # mkdtemp creates 0700; the results are not private
+            old = None
+            if self.out.exists():
+                old = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.old-", dir=self.path.parent))
+                os.rmdir(old)
+                os.rename(self.out, old)
+            try:
+                os.rename(self.path, self.out)
+            except BaseException:
+                if old is not None:
+                    os.rename(old, self.out)
+                raise
             if old is not None:
-                os.rename(old, self.out)
-            raise
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-        self._done = True
+                shutil.rmtree(old, ignore_errors=True)
+            self._done = True
+        finally:
+            if self._done:
+                self._lock.release()
         return self.out
 
     def discard(self) -> None:
@@ -218,6 +401,14 @@ class StagedDir:
         if not self._done:
             shutil.rmtree(self.path, ignore_errors=True)
             self._done = True
+            self._lock.release()
+
+    def keep(self) -> Path:
+        """Leave the temporary directory as it is (``out`` is left as it was) and release the lock; returns it."""
+        if not self._done:
+            self._done = True
+            self._lock.release()
+        return self.path
 
     def __enter__(self) -> StagedDir:
         return self

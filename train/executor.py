@@ -36,8 +36,10 @@ Examples
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
@@ -48,6 +50,7 @@ __all__ = [
     "Job",
     "JobResult",
     "JobsFailed",
+    "ClusterLost",
     "default_workers",
     "resolve_ray_address",
     "iter_results",
@@ -136,6 +139,20 @@ class JobsFailed(RuntimeError):
         super().__init__("\n".join(lines))
 
 
+class ClusterLost(RuntimeError):
+    """The Ray cluster stopped answering while jobs were running (the message names its address).
+
+    Attributes
+    ----------
+    address : str
+        The cluster's address.
+    """
+
+    def __init__(self, address: str, exc: BaseException) -> None:
+        self.address = address
+        super().__init__(f"the Ray cluster at {address} was lost while jobs were running ({type(exc).__name__}: {exc})")
+
+
 def _describe(params: dict[str, Any]) -> str:
     return ", ".join(f"{k}={v}" for k, v in params.items()) or "no parameters"
 
@@ -162,6 +179,42 @@ def single_thread() -> None:
     torch = sys.modules.get("torch")
     if torch is not None and torch.get_num_threads() != 1:
         torch.set_num_threads(1)
+
+
+PARENT_POLL_S = 0.5
+"""How often a local worker checks that the process that started it still runs (seconds)."""
+
+
+def _die_with_parent(parent: int) -> None:
+    """End this worker process when ``parent`` (the process that started it) ends, however it ends.
+
+    On Linux the kernel sends SIGKILL on the parent's death (``prctl(PR_SET_PDEATHSIG)``); everywhere a
+    daemon thread also checks every :data:`PARENT_POLL_S` that the parent is still this process's parent.
+    So a killed sweep leaves no worker training (and writing) on behind it.
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):  # pragma: no cover - no libc prctl
+            pass
+    if os.getppid() != parent:  # died before the call above
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(PARENT_POLL_S)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="funnel-arm-parent-watch", daemon=True).start()
+
+
+def _worker_init(parent: int) -> None:
+    """Initializer of every local worker process: :func:`_die_with_parent`, then :func:`single_thread`."""
+    _die_with_parent(parent)
+    single_thread()
 
 
 def _call(index: int, job: Job, limit_threads: bool = True) -> JobResult:
@@ -197,21 +250,28 @@ def resolve_ray_address(ray_address: str | None) -> str | None:
     return env or None
 
 
-def _check_reachable(address: str, timeout: float = 3.0) -> None:
-    """Fail fast (ValueError naming --ray-address) if ``HOST:PORT`` or ``ray://HOST:PORT`` does not answer."""
+def _flag_of(ray_address: str | None) -> str:
+    """Where the Ray address came from, for messages: ``--ray-address`` or the ``RAY_ADDRESS`` variable."""
+    if ray_address is not None and str(ray_address).strip():
+        return "--ray-address"
+    return "RAY_ADDRESS (environment variable)"
+
+
+def _check_reachable(address: str, timeout: float = 3.0, flag: str = "--ray-address") -> None:
+    """Fail fast (ValueError naming ``flag``) if ``HOST:PORT`` or ``ray://HOST:PORT`` does not answer."""
     if address in ("auto", "local"):
         return
     hostport = address.split("://", 1)[1] if "://" in address else address
     host, sep, port = hostport.rpartition(":")
     if not sep or not port.isdigit():
-        raise ValueError(f"--ray-address must be HOST:PORT, ray://HOST:PORT or 'auto', got {address!r}")
+        raise ValueError(f"{flag} must be HOST:PORT, ray://HOST:PORT or 'auto', got {address!r}")
     try:
         with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
             pass
     except OSError as exc:
-        raise ValueError(f"--ray-address {address}: no Ray cluster reachable there ({exc})") from None
+        raise ValueError(f"{flag} {address}: no Ray cluster reachable there ({exc})") from None
     if "://" not in address and not _gcs_answers(hostport, timeout):
-        raise ValueError(f"--ray-address {address}: something listens there, but not a Ray cluster's GCS")
+        raise ValueError(f"{flag} {address}: something listens there, but not a Ray cluster's GCS")
 
 
 def _gcs_answers(hostport: str, timeout: float) -> bool:
@@ -245,21 +305,19 @@ def ray_runtime_env() -> dict[str, Any]:
     return {"env_vars": {"PYTHONPATH": path, **{v: "1" for v in _THREAD_VARS}}}
 
 
-def _ray_connect(address: str) -> Any:
+def _ray_connect(address: str, flag: str = "--ray-address") -> Any:
     """Import ray and connect to ``address`` (unless this process is already connected)."""
     try:
         import ray
     except ImportError:
-        raise ValueError(f"--ray-address {address}: ray is not installed (pip install 'funnel-arm[cluster]')") from None
+        raise ValueError(f"{flag} {address}: ray is not installed (pip install 'funnel-arm[cluster]')") from None
     if ray.is_initialized():
         return ray
-    _check_reachable(address)
+    _check_reachable(address, flag=flag)
     try:
         ray.init(address=address, runtime_env=ray_runtime_env(), log_to_driver=False)
     except Exception as exc:  # noqa: BLE001 - ConnectionError, RuntimeError, ...: all mean "not reachable"
-        raise ValueError(
-            f"--ray-address {address}: cannot connect to a Ray cluster ({type(exc).__name__}: {exc})"
-        ) from None
+        raise ValueError(f"{flag} {address}: cannot connect to a Ray cluster ({type(exc).__name__}: {exc})") from None
     return ray
 
 
@@ -274,7 +332,9 @@ def _iter_processes(jobs: list[Job], workers: int) -> Iterator[JobResult]:
     from concurrent.futures.process import BrokenProcessPool
 
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=single_thread) as pool:
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init, initargs=(os.getpid(),)
+    ) as pool:
         pending = {pool.submit(_call, i, job): i for i, job in enumerate(jobs)}
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -288,11 +348,14 @@ def _iter_processes(jobs: list[Job], workers: int) -> Iterator[JobResult]:
                     yield JobResult(i, dict(jobs[i].params), error=f"{type(exc).__name__}: {exc}")
 
 
-def _iter_ray(jobs: list[Job], ray: Any) -> Iterator[JobResult]:
+def _iter_ray(jobs: list[Job], ray: Any, address: str = "auto") -> Iterator[JobResult]:
     remote = ray.remote(num_cpus=1, max_retries=0)(_ray_call)
     refs = {remote.remote(i, job): i for i, job in enumerate(jobs)}
     while refs:
-        done, _ = ray.wait(list(refs), num_returns=1)
+        try:
+            done, _ = ray.wait(list(refs), num_returns=1)
+        except Exception as exc:  # noqa: BLE001 - the head node or the connection to it is gone
+            raise ClusterLost(address, exc) from exc
         for ref in done:
             i = refs.pop(ref)
             try:
@@ -325,7 +388,10 @@ def iter_results(
     ------
     ValueError
         ``workers`` < 0; or the Ray cluster is unreachable or ray is not installed (the message names
-        ``--ray-address``). Raised by the call itself, before any job runs.
+        ``--ray-address``, or ``RAY_ADDRESS`` when the address came from there). Raised by the call itself,
+        before any job runs.
+    ClusterLost
+        While iterating: the Ray cluster stopped answering (the results yielded until then stand).
     """
     jobs = list(jobs)
     if workers is None:
@@ -336,7 +402,7 @@ def iter_results(
     if not jobs:
         return iter(())
     if address is not None:
-        it = _iter_ray(jobs, _ray_connect(address))
+        it = _iter_ray(jobs, _ray_connect(address, _flag_of(ray_address)), address)
     elif workers == 0:
         it = _iter_inline(jobs)
     else:
