@@ -38,10 +38,14 @@ from typing import Any
 from funnel_env.disturbances import SumOfSines
 from funnel_env.scenarios import Episode
 
-__all__ = ["Imperfections", "PLANT_SCALE_KEYS", "as_imperfections"]
+__all__ = ["Imperfections", "PLANT_SCALE_KEYS", "MAX_INPUT_DELAY", "PLANT_SCALE_RANGE", "as_imperfections"]
 
 PLANT_SCALE_KEYS: tuple[str, ...] = ("l", "m", "c", "d")
 """Parameters that ``plant_scale`` may scale (scaling ``l`` scales the tracking point ``s`` with it)."""
+MAX_INPUT_DELAY = 10_000
+"""Upper bound of ``input_delay`` in control periods (100 s at dt 0.01 s; the delay line holds that many)."""
+PLANT_SCALE_RANGE = (1e-3, 1e3)
+"""The allowed range of every ``plant_scale`` factor (beyond it the plant's derived quantities overflow)."""
 
 
 def _real(name: str, v: Any) -> float:
@@ -63,13 +67,14 @@ class Imperfections:
         Standard deviations of the measurement noise on ``(alpha, beta, alpha_dot, beta_dot)`` in rad and
         rad/s, each >= 0 (a single number applies to all four). Default 0.
     input_delay : int
-        Delay of the applied torque in control periods, >= 0. Default 0.
+        Delay of the applied torque in control periods, in [0, :data:`MAX_INPUT_DELAY`]. Default 0.
     actuator_gain : float
         Actuator response ``g`` in ``u = u_prev + g (u_cmd - u_prev)``, in (0, 2]. Default 1 (ideal).
     torque_noise_std : float
         Standard deviation of the torque noise in N m, >= 0. Default 0.
     plant_scale : mapping of str to float
-        Factors (> 0, finite) for the episode's plant parameters ``l``, ``m``, ``c``, ``d``. Default none.
+        Factors in :data:`PLANT_SCALE_RANGE` (0.001 to 1000) for the episode's plant parameters ``l``, ``m``,
+        ``c``, ``d``. Default none.
     disturbance_scale : float
         Factor (>= 0, finite) of the scenario's disturbance ``d(t)``. Default 1.
 
@@ -98,8 +103,8 @@ class Imperfections:
             raise ValueError(f"obs_noise_std must be >= 0 (allowed range [0, inf)), got {s!r}")
         object.__setattr__(self, "obs_noise_std", vals)
         k = self.input_delay
-        if isinstance(k, bool) or not isinstance(k, Integral) or k < 0:
-            raise ValueError(f"input_delay must be an integer >= 0 (control periods), got {k!r}")
+        if isinstance(k, bool) or not isinstance(k, Integral) or not 0 <= k <= MAX_INPUT_DELAY:
+            raise ValueError(f"input_delay must be an integer in [0, {MAX_INPUT_DELAY}] (control periods), got {k!r}")
         object.__setattr__(self, "input_delay", int(k))
         g = _real("actuator_gain", self.actuator_gain)
         if not 0.0 < g <= 2.0:
@@ -122,8 +127,9 @@ class Imperfections:
             if key not in PLANT_SCALE_KEYS:
                 raise ValueError(f"plant_scale: unknown parameter {key!r}; allowed: {list(PLANT_SCALE_KEYS)}")
             f = _real(f"plant_scale[{key!r}]", val)
-            if f <= 0.0:
-                raise ValueError(f"plant_scale[{key!r}] must be > 0 (allowed range (0, inf)), got {val!r}")
+            lo, hi = PLANT_SCALE_RANGE
+            if not lo <= f <= hi:
+                raise ValueError(f"plant_scale[{key!r}] must lie in [{lo:g}, {hi:g}] (allowed range), got {val!r}")
             scales[key] = f
         object.__setattr__(self, "plant_scale", tuple((key, scales[key]) for key in PLANT_SCALE_KEYS if key in scales))
         ds = _real("disturbance_scale", self.disturbance_scale)

@@ -109,7 +109,8 @@ def test_failed_job_is_reported_and_the_others_are_written(tmp_path, monkeypatch
     assert main(argv) == 1
     err = capsys.readouterr().err
     assert "1 jobs failed" in err and "'criterion': 'dt'" in err and "'value': 0.02" in err and "simulated crash" in err
-    _, rows = _read(tmp_path / "o" / "robustness.csv")
+    assert not (tmp_path / "o").exists()  # a run with failed jobs never becomes --out
+    _, rows = _read(tmp_path / "o.partial" / "robustness.csv")  # the finished jobs are kept beside it
     assert [r["value"] for r in rows] == ["0.01", "0.05"]
 
 
@@ -130,7 +131,7 @@ def test_failed_job_is_reported_and_the_others_are_written(tmp_path, monkeypatch
         (["--levels", "wind=1"], "--levels: unknown criterion 'wind'"),
         (["--criteria", "wind"], "--criteria: unknown criterion 'wind'"),
         (["--policies", "nope"], "--policies: unknown policy 'nope'"),
-        (["--seeds", "0"], "--seeds must be an integer >= 1"),
+        (["--seeds", "0"], "--seeds must be an integer in [1, 10000]"),
         (["--workers", "-1"], "--workers must be an integer >= 0"),
         (["--scenario", "moon"], "--scenario: scenario must be one of"),
         (["--ray-address", "127.0.0.1:1"], "--ray-address"),

@@ -15,22 +15,29 @@ policy's score on a criterion is the fraction of its levels that pass, and its s
 criteria. A 2-D map per policy shows the success rate over (mismatch scale of m, c and d together) x
 (disturbance strength).
 
-Outputs (written into a temporary directory beside ``--out`` and moved into place at the end):
+Outputs (written into ``OUT.partial`` beside ``--out`` and moved into place when every job has succeeded;
+``--out`` is checked, and locked against a second writer, before any job runs):
 ``robustness.csv`` (:data:`CSV_COLUMNS`), ``scores.csv`` (``policy,score`` and one column per criterion),
 ``breaking.csv`` (:data:`BREAKING_COLUMNS`: where each policy first fails on each criterion),
 ``map.csv`` (:data:`MAP_COLUMNS`), ``criterion_<name>.png`` (success rate against the level, a line per
 policy), ``criteria.png`` (all of them in one figure), ``map_<policy>.png`` and ``maps.png``.
+
+A job that fails (or a Ray cluster that is lost, or Ctrl-C) never replaces an earlier complete ``--out``:
+the results of the finished jobs are written into ``OUT.partial`` instead, beside a cache of every
+finished job (``OUT.partial/jobs/``, keyed by the job's policy, agent file contents, environment, seeds,
+scenario and horizon), and running the same command again runs only the jobs that are missing.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
+import json
 import math
 import os
 import shutil
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -39,6 +46,8 @@ from typing import Any
 
 import numpy as np
 
+from funnel_env.clitools import StagedDir
+from funnel_env.imperfections import MAX_INPUT_DELAY
 from train.config import COMPARE_SEED_BASE
 
 __all__ = [
@@ -92,6 +101,15 @@ RATE_SCALE = 10.0
 
 PLANT_FIELDS = ("m", "c", "d", "l")
 
+MAX_SEEDS = 10_000
+"""Upper bound of ``--seeds`` (episodes per level; they run as one batch in one worker)."""
+MAX_STEPS = 100_000
+"""Upper bound of the steps of one episode (horizon / dt) for the ``dt`` criterion and ``--dt``/``--horizon``."""
+ROBUSTNESS_OUTPUTS = ("robustness.csv", "scores.csv", "breaking.csv", "map.csv", "*.png")
+"""What ``funnel-arm robustness --out DIR`` writes."""
+CACHE = "jobs"
+"""The job cache's directory inside ``OUT.partial``."""
+
 
 def _finite(name: str, v: float) -> float:
     v = float(v)
@@ -118,6 +136,8 @@ def _delay(name: str, v: float) -> float:
     v = _nonneg(name, v)
     if v != int(v):
         raise ValueError(f"--levels: {name} levels are whole control periods (integers >= 0), got {v!r}")
+    if v > MAX_INPUT_DELAY:
+        raise ValueError(f"--levels: {name} levels must lie in [0, {MAX_INPUT_DELAY}] control periods, got {v!r}")
     return float(int(v))
 
 
@@ -395,6 +415,11 @@ def parse_levels(
             raise ValueError(f"--levels: {name} levels must be numbers, got {vals!r}") from None
         if not values:
             raise ValueError(f"--levels: no values given for {name}")
+        if name not in criteria:
+            raise ValueError(
+                f"--levels: {name} is not among the criteria of the sweep ({', '.join(criteria)}); add it to "
+                "--criteria or drop its levels"
+            )
         crit = CRITERIA[name]
         explicit[name] = tuple(crit.check(name, v) for v in values)
     out = {}
@@ -402,7 +427,14 @@ def parse_levels(
         crit = CRITERIA[name]
         levels = explicit.get(name) or (_subset(crit.levels, count) if count else crit.levels)
         for v in levels:
-            crit.env_kwargs(v)  # validates
+            kw = crit.env_kwargs(v)  # validates the level, then the imperfections it makes
+            if "imperfections" in kw:
+                from funnel_env.imperfections import as_imperfections
+
+                try:
+                    as_imperfections(kw["imperfections"])
+                except ValueError as exc:
+                    raise ValueError(f"--levels: {name} = {v:g}: {exc}") from None
         out[name] = levels
     return out
 
@@ -410,6 +442,11 @@ def parse_levels(
 def _check_dt(levels: tuple[float, ...], horizon: float, flag: str = "--levels") -> None:
     for dt in levels:
         n = round(horizon / dt)
+        if n > MAX_STEPS:
+            raise ValueError(
+                f"{flag}: dt = {dt} s makes {n} steps of the horizon {horizon} s; at most {MAX_STEPS} are allowed "
+                f"(dt >= {horizon / MAX_STEPS:g} s)"
+            )
         if n < 1 or abs(n * dt - horizon) > 1e-9 * max(1.0, horizon):
             raise ValueError(f"{flag}: dt = {dt} s does not divide the horizon {horizon} s into whole steps")
 
@@ -747,7 +784,11 @@ def plot_maps(out: Path, cells: Sequence[dict[str, Any]]) -> list[str]:
 # -- the sweep -------------------------------------------------------------------------------------------------
 @dataclass
 class SweepResult:
-    """What :func:`sweep` produced."""
+    """What :func:`sweep` produced.
+
+    ``partial`` is None when every job succeeded and ``out`` holds the results; otherwise ``out`` is
+    unchanged and ``partial`` (``OUT.partial``) holds the results of the finished jobs and their cache.
+    """
 
     rows: list[dict[str, Any]]
     map_cells: list[dict[str, Any]]
@@ -756,26 +797,77 @@ class SweepResult:
     episodes: int
     seconds: float
     files: list[str]
+    out: Path | None = None
+    partial: Path | None = None
+    cached: int = 0
+    lost: str | None = None
+    jobs: int = 0
 
     @property
     def throughput(self) -> float:
-        """Episodes per second of wall time."""
+        """Episodes per second of wall time (of the jobs that ran in this call)."""
         return self.episodes / self.seconds if self.seconds > 0 else float("nan")
 
 
-def _move_into_place(tmp: Path, out: Path) -> None:
-    """Rename ``tmp`` to ``out``; if ``out`` exists, replace its files one by one (each replacement atomic)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the results are not
-    if not out.exists():
-        os.replace(tmp, out)
-        return
-    if not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a directory")
-    for f in sorted(tmp.iterdir()):
-        os.replace(f, out / f.name)
-    tmp.rmdir()
+# -- the job cache -----------------------------------------------------------------------------------------------
+def _file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _ref_identity(ref: str) -> Any:
+    """A scripted policy's name, or an agent's path with the digests of its files (a retrained agent differs)."""
+    zpath = Path(ref)
+    if zpath.suffix != ".zip" or not zpath.is_file():
+        return ref
+    return {
+        "path": str(zpath),
+        **{
+            ext: _file_digest(zpath.with_suffix(ext))
+            for ext in (".zip", ".pkl", ".json")
+            if zpath.with_suffix(ext).is_file()
+        },
+    }
+
+
+def job_key(job: Any, identity: dict[str, Any] | None = None) -> str:
+    """The cache key of a robustness job: a digest of everything its result depends on."""
+    from funnel_env import __version__
+
+    ref, env, seeds, scenario, horizon = job.args
+    ident = identity[ref] if identity is not None else _ref_identity(ref)
+    doc = {"v": __version__, "ref": ident, "env": env, "seeds": seeds, "scenario": scenario, "horizon": horizon}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=repr).encode()).hexdigest()[:40]
+
+
+def _load_cached(path: Path) -> dict[str, Any] | None:
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None  # absent, or cut by a kill: the job runs again
+    if not isinstance(value, dict) or any(k not in value for k in _SUMMARY_KEYS):
+        return None
+    return value
+
+
+def _save_cached(path: Path, value: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(value))
+    os.replace(tmp, path)
+
+
+def _clear_stage(stage: Path) -> None:
+    """Remove everything from a (resumed) ``OUT.partial`` but its job cache."""
+    for entry in stage.iterdir():
+        if entry.name == CACHE:
+            continue
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
 
 
 def sweep(
@@ -799,7 +891,8 @@ def sweep(
     Parameters
     ----------
     out : path
-        Output directory (written atomically: a temporary directory beside it, moved into place at the end).
+        Output directory (locked; staged in ``OUT.partial`` beside it and moved into place when every job
+        has succeeded; otherwise ``out`` is unchanged and ``OUT.partial`` keeps the finished jobs).
     policies : list of str, optional
         Scripted policy names, shipped agent names (``ppo``) or agent paths (default :func:`default_policies`).
     criteria : list of str, optional
@@ -833,8 +926,9 @@ def sweep(
         ``--scenario``, ``--workers``, ``--ray-address``, ``--horizon``, ``--dt``).
     """
     from funnel_env.scenarios import get_scenario
-    from train.executor import iter_results
 
+    if not str(out).strip():
+        raise ValueError("--out: empty; give a directory")
     preset = QUICK if quick else DEFAULT
     try:
         sc = get_scenario(scenario)
@@ -847,12 +941,12 @@ def sweep(
     lv = parse_levels(levels, names, preset.levels)
     if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (math.isfinite(dt) and dt > 0):
         raise ValueError(f"--dt must be a finite number > 0, got {dt!r}")
-    _check_dt((float(dt),), sc.horizon if horizon is None else horizon, "--dt")
+    _check_dt((float(dt),), sc.horizon if horizon is None else horizon, "--dt" if horizon is None else "--dt/--horizon")
     if "dt" in lv:
         _check_dt(lv["dt"], sc.horizon if horizon is None else horizon)
     n_seeds = preset.seeds if seeds is None else seeds
-    if isinstance(n_seeds, bool) or not isinstance(n_seeds, int) or n_seeds < 1:
-        raise ValueError(f"--seeds must be an integer >= 1, got {n_seeds!r}")
+    if isinstance(n_seeds, bool) or not isinstance(n_seeds, int) or not 1 <= n_seeds <= MAX_SEEDS:
+        raise ValueError(f"--seeds must be an integer in [1, {MAX_SEEDS}], got {n_seeds!r}")
     seed_list = list(range(COMPARE_SEED_BASE, COMPARE_SEED_BASE + n_seeds))
     plan = build_jobs(
         refs,
@@ -864,59 +958,119 @@ def sweep(
         preset.map_disturbances if map_grid else (),
         float(dt),
     )
-    out = Path(out)
-    t0 = time.perf_counter()
+    stage = StagedDir(out, outputs=ROBUSTNESS_OUTPUTS, command="funnel-arm robustness", resumable=True)
+    try:
+        return _run_plan(stage, plan, refs, names, n_seeds, scenario, workers, ray_address, map_grid, plots, progress)
+    except BaseException as exc:
+        cache = stage.path / CACHE
+        if cache.is_dir() and any(cache.iterdir()):
+            stage.keep()
+            if progress is not None and not isinstance(exc, ValueError):
+                n = sum(1 for _ in cache.glob("*.json"))
+                print(
+                    f"robustness: stopped; {stage.out} is unchanged, the {n} finished jobs are kept in {stage.path} "
+                    "(run the same command again to run only the missing jobs)",
+                    file=progress,
+                    flush=True,
+                )
+        else:
+            stage.discard()
+        raise
+
+
+def _run_plan(
+    stage: StagedDir,
+    plan: Plan,
+    refs: list[tuple[str, str]],
+    names: list[str],
+    n_seeds: int,
+    scenario: str,
+    workers: int | None,
+    ray_address: str | None,
+    map_grid: bool,
+    plots: bool,
+    progress: Any,
+) -> SweepResult:
+    from train.executor import ClusterLost, iter_results
+
+    if plots:
+        from funnel_env.clitools import require_extra
+
+        require_extra("matplotlib", what="the figures (or --no-plots)")
+    _clear_stage(stage.path)
+    cache = stage.path / CACHE
+    cache.mkdir(exist_ok=True)
+    identity = {ref: _ref_identity(ref) for _, ref in refs}
+    keys = [job_key(job, identity) for job in plan.jobs]
     results: list[Any] = [None] * len(plan.jobs)
-    it = iter_results(plan.jobs, workers=workers, ray_address=ray_address)  # ValueError before any job runs
+    for i, k in enumerate(keys):
+        value = _load_cached(cache / f"{k}.json")
+        if value is not None:
+            results[i] = value
+    todo = [i for i, v in enumerate(results) if v is None]
+    cached = len(plan.jobs) - len(todo)
+    t0 = time.perf_counter()
+    it = iter_results([plan.jobs[i] for i in todo], workers=workers, ray_address=ray_address)  # ValueError first
     if progress is not None:
         print(
             f"robustness: {len(refs)} policies x {len(names)} criteria, {len(plan.jobs)} jobs of {n_seeds} "
-            f"episodes on {scenario}",
+            f"episodes on {scenario}" + (f"; {cached} finished jobs taken from {stage.path}" if cached else ""),
             file=progress,
             flush=True,
         )
     failures = []
+    episodes = 0
+    lost = None
     last = t0
-    for k, r in enumerate(it, start=1):
-        results[r.index] = r
-        if not r.ok:
-            failures.append(r)
-            if progress is not None:
-                print(f"  job failed ({r.params}): {r.error}", file=progress, flush=True)
-        now = time.perf_counter()
-        if progress is not None and (now - last > 10 or k == len(plan.jobs)):
-            last = now
-            print(f"  {k}/{len(plan.jobs)} jobs done, {now - t0:.0f} s", file=progress, flush=True)
+    try:
+        for k, r in enumerate(it, start=1):
+            i = todo[r.index]
+            r.index = i
+            if r.ok:
+                results[i] = r.value
+                episodes += r.value["episodes"]
+                _save_cached(cache / f"{keys[i]}.json", r.value)
+            else:
+                failures.append(r)
+                if progress is not None:
+                    print(f"  job failed ({r.params}): {r.error}", file=progress, flush=True)
+            now = time.perf_counter()
+            if progress is not None and (now - last > 10 or k == len(todo)):
+                last = now
+                print(f"  {k}/{len(todo)} jobs done, {now - t0:.0f} s", file=progress, flush=True)
+    except ClusterLost as exc:
+        lost = str(exc)
     seconds = time.perf_counter() - t0
     rows, cells = [], []
-    episodes = 0
-    for params, r in zip(plan.labels, results, strict=True):
-        if r is None or not r.ok:
+    for params, value in zip(plan.labels, results, strict=True):
+        if value is None:
             continue
-        episodes += r.value["episodes"]
         if params["criterion"] == "map":
-            cells.append({**params, **r.value})
+            cells.append({**params, **value})
         else:
-            rows.append({**params, **r.value})
+            rows.append({**params, **value})
     table = scores(rows, [c for c in names if any(r["criterion"] == c for r in rows)])
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        _write_csv(tmp / "robustness.csv", rows, CSV_COLUMNS)
-        _write_csv(tmp / "scores.csv", table, ["policy", "score", *[c for c in names if table and c in table[0]]])
-        _write_csv(tmp / "breaking.csv", breaking_points(rows), BREAKING_COLUMNS)
-        files = ["robustness.csv", "scores.csv", "breaking.csv"]
-        if cells:
-            _write_csv(tmp / "map.csv", cells, MAP_COLUMNS)
-            files.append("map.csv")
-        if plots:
-            files += plot_criteria(tmp, rows, names)
-            files += plot_maps(tmp, cells)
-        _move_into_place(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return SweepResult(rows, cells, table, failures, episodes, seconds, files)
+    tmp = stage.path
+    _write_csv(tmp / "robustness.csv", rows, CSV_COLUMNS)
+    _write_csv(tmp / "scores.csv", table, ["policy", "score", *[c for c in names if table and c in table[0]]])
+    _write_csv(tmp / "breaking.csv", breaking_points(rows), BREAKING_COLUMNS)
+    files = ["robustness.csv", "scores.csv", "breaking.csv"]
+    if cells:
+        _write_csv(tmp / "map.csv", cells, MAP_COLUMNS)
+        files.append("map.csv")
+    complete = lost is None and all(v is not None for v in results)
+    if plots and complete:
+        files += plot_criteria(tmp, rows, names)
+        files += plot_maps(tmp, cells)
+    res = SweepResult(
+        rows, cells, table, failures, episodes, seconds, files, stage.out, None, cached, lost, len(plan.jobs)
+    )
+    if complete:
+        shutil.rmtree(cache)
+        stage.commit()
+    else:
+        res.partial = stage.keep()
+    return res
 
 
 # -- CLI -------------------------------------------------------------------------------------------------------
@@ -952,7 +1106,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """``funnel-arm robustness``: 0 on success, 1 if a job failed (the others are written), 2 on bad input."""
+    """``funnel-arm robustness``: 0 on success, 1 if a job failed (``--out`` is unchanged, the finished jobs are
+    in ``OUT.partial``), 2 on bad input."""
     try:
         res = sweep(
             args.out,
@@ -968,18 +1123,29 @@ def run(args: argparse.Namespace) -> int:
             dt=args.dt,
             map_grid=not args.no_map,
             plots=not args.no_plots,
+            progress=sys.stderr,
         )
     except ValueError as exc:
         print(f"funnel-arm robustness: {exc}", file=sys.stderr)
         return 2
     print(format_scores(res.scores))
-    print(
-        f"{res.episodes} episodes in {res.seconds:.1f} s: {res.throughput:.0f} episodes/s; "
-        f"wrote {', '.join(res.files)} into {args.out}"
-    )
-    if res.failures:
-        print(f"funnel-arm robustness: {len(res.failures)} jobs failed:", file=sys.stderr)
-        for r in res.failures:
-            print(f"  {r.params}: {r.error}", file=sys.stderr)
+    if res.partial is not None:
+        done = sum(1 for _ in (res.partial / CACHE).glob("*.json"))
+        if res.failures:
+            print(f"funnel-arm robustness: {len(res.failures)} jobs failed:", file=sys.stderr)
+            for r in res.failures:
+                print(f"  {r.params}: {r.error}", file=sys.stderr)
+        if res.lost:
+            print(f"funnel-arm robustness: {res.lost}", file=sys.stderr)
+        print(
+            f"funnel-arm robustness: {res.out} is unchanged; the results of the {done} of {res.jobs} jobs that "
+            f"finished are in {res.partial} (run the same command again to run only the missing jobs)",
+            file=sys.stderr,
+        )
         return 1
+    print(
+        f"{res.episodes} episodes in {res.seconds:.1f} s: {res.throughput:.0f} episodes/s"
+        + (f" ({res.cached} jobs from an earlier run's cache)" if res.cached else "")
+        + f"; wrote {', '.join(res.files)} into {res.out}"
+    )
     return 0
