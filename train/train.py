@@ -17,11 +17,14 @@ The hyperparameters come from ``train/hyperparams/<algo>.yml`` (rl-baselines3-zo
 ``tb/``                     TensorBoard logs (``eval/*`` holds the same metrics as ``eval.csv``)
 ==========================  =====================================================================
 
-``--resume`` continues from ``checkpoint/``; Ctrl-C writes a checkpoint and exits. A fresh run refuses a
-directory that holds anything of an earlier run (:data:`RUN_ENTRIES`). ``eval.csv`` is rewritten whole at
-every evaluation (temporary file, fsync, ``os.replace``), so a kill never cuts or glues rows, and a resumed
-run first drops its rows after the checkpoint. Every flag, the hyperparameters and the environment keyword
-arguments are checked before any work.
+``--resume`` continues from ``checkpoint/``; Ctrl-C writes a checkpoint and exits (a Ctrl-C that arrives
+during an optimizer step takes effect when the step is complete, so the checkpoint's optimizer state is
+always whole; a checkpoint whose optimizer state is not is refused by name). The run directory is locked
+while a run writes it (``.DIR.lock`` beside it): a second run into it ends at once naming the first one's
+pid. A fresh run refuses a directory that holds anything of an earlier run (:data:`RUN_ENTRIES`).
+``eval.csv`` is rewritten whole at every evaluation (temporary file, fsync, ``os.replace``), so a kill
+never cuts or glues rows, and a resumed run first drops its rows after the checkpoint. Every flag, the
+hyperparameters and the environment keyword arguments are checked before any work.
 """
 
 from __future__ import annotations
@@ -33,14 +36,16 @@ import math
 import os
 import platform
 import shlex
+import signal
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from funnel_env.clitools import int_at_least, require_extra
+from funnel_env.clitools import DirLock, int_at_least, require_extra
 from train.algos import algo_class
 from train.config import (
     ALGOS,
@@ -220,6 +225,12 @@ def load_checkpoint(ckpt: Path, venv: Any, tensorboard_log: str | None) -> tuple
                 f"{vpath}: cannot load VecNormalize statistics ({type(exc).__name__}: {exc})"
             ) from None
     model = load_model(cls, mpath, env=venv, tensorboard_log=tensorboard_log)
+    damage = optimizer_damage(model)
+    if damage is not None:
+        raise CheckpointError(
+            f"cannot resume: {mpath} has a damaged optimizer state ({damage}; a step was cut half-way); move "
+            f"{ckpt} away to resume from nothing, or start the run afresh in another --out"
+        )
     if isinstance(model, OffPolicyAlgorithm):
         rpath = ckpt / "replay_buffer.pkl"
         if not rpath.is_file():
@@ -229,6 +240,83 @@ def load_checkpoint(ckpt: Path, venv: Any, tensorboard_log: str | None) -> tuple
         except Exception as exc:
             raise CheckpointError(f"{rpath}: cannot load the replay buffer ({type(exc).__name__}: {exc})") from None
     return model, venv, state
+
+
+# -- optimizer steps and Ctrl-C --------------------------------------------------------------------------
+def _optimizers(model: Any) -> list[tuple[str, Any]]:
+    """``(name, torch optimizer)`` of every optimizer of an SB3 model (policy, actor, critic, entropy coefficient)."""
+    import torch
+
+    found: dict[int, tuple[str, Any]] = {}
+    policy = getattr(model, "policy", None)
+    owners = [("policy", policy)] + [(n, m) for n, m in policy.named_modules() if n] if policy is not None else []
+    for name, owner in owners:
+        opt = getattr(owner, "optimizer", None)
+        if isinstance(opt, torch.optim.Optimizer):
+            found.setdefault(id(opt), (f"{name}.optimizer", opt))
+    opt = getattr(model, "ent_coef_optimizer", None)
+    if isinstance(opt, torch.optim.Optimizer):
+        found.setdefault(id(opt), ("ent_coef_optimizer", opt))
+    return list(found.values())
+
+
+def optimizer_damage(model: Any) -> str | None:
+    """What is incomplete in the optimizers' state of ``model`` (a step cut half-way), or None if it is whole.
+
+    Adam (SB3's optimizer) builds the state of each parameter lazily in its first step: ``step``,
+    ``exp_avg``, ``exp_avg_sq``. A state with only some of them cannot be stepped again (``KeyError``).
+    """
+    import torch
+
+    for name, opt in _optimizers(model):
+        need = {"step", "exp_avg", "exp_avg_sq"} if isinstance(opt, (torch.optim.Adam, torch.optim.AdamW)) else set()
+        states = [opt.state[p] for g in opt.param_groups for p in g["params"] if p in opt.state and opt.state[p]]
+        keys = set().union(*states) | need if states else set()
+        for i, st in enumerate(states):
+            missing = sorted(keys - set(st))
+            if missing:
+                return f"{name}: the state of parameter {i} lacks {', '.join(missing)}"
+    return None
+
+
+def defer_interrupts(model: Any) -> dict[str, bool]:
+    """Make every optimizer step of ``model`` atomic with respect to Ctrl-C.
+
+    A SIGINT that arrives during ``optimizer.step()`` is held until the step is complete, then raised as
+    :class:`KeyboardInterrupt` (only in the main thread, where Python handles signals). Returns a dict whose
+    ``"cut"`` becomes True if a :class:`KeyboardInterrupt` still left a step half-way (from elsewhere than a
+    signal): the optimizer state is then not trusted for a checkpoint.
+    """
+    flag = {"cut": False}
+    for _, opt in _optimizers(model):
+        if getattr(opt.step, "_funnel_arm_deferred", False):
+            continue
+        opt.step = _deferred_step(opt.step, flag)
+    return flag
+
+
+def _deferred_step(step: Callable[..., Any], flag: dict[str, bool]) -> Callable[..., Any]:
+    def deferred(*args: Any, **kwargs: Any) -> Any:
+        if threading.current_thread() is not threading.main_thread():
+            return step(*args, **kwargs)
+        pending: list[int] = []
+        previous = signal.signal(signal.SIGINT, lambda signum, frame: pending.append(signum))
+        try:
+            result = step(*args, **kwargs)
+        except KeyboardInterrupt:
+            flag["cut"] = True
+            raise
+        finally:
+            signal.signal(signal.SIGINT, previous)
+        if pending:
+            if callable(previous):
+                previous(signal.SIGINT, None)  # default_int_handler raises KeyboardInterrupt
+            elif previous != signal.SIG_IGN:
+                raise KeyboardInterrupt
+        return result
+
+    deferred._funnel_arm_deferred = True  # type: ignore[attr-defined]
+    return deferred
 
 
 # -- periodic evaluation -----------------------------------------------------------------------------
@@ -534,6 +622,7 @@ def train(
     residual: str | None = None,
     residual_bound: float | None = None,
     filter: str | None = None,  # noqa: A002 - the flag's name
+    resume_hint: str | None = None,
 ) -> Path:
     """Train (or resume) one agent; returns the stem of the saved final agent (``out/model``).
 
@@ -561,6 +650,15 @@ def train(
     residual, residual_bound, filter : optional
         Train a residual on a scripted policy and/or behind a safety filter (:func:`check_safety`); the
         agent's output layer then starts at zero, and the run's JSON records them under ``safety``.
+    resume_hint : str, optional
+        How to continue after Ctrl-C, for the message (default: the same command with ``--resume``).
+
+    Raises
+    ------
+    ValueError
+        For bad input, or a run directory that another process is writing (naming its pid).
+    KeyboardInterrupt
+        Ctrl-C: the checkpoint is written first (the last complete one is kept if the state is not whole).
     """
     import numpy as np
     import torch
@@ -592,87 +690,108 @@ def train(
     env_kwargs = {**TRAINING_DEFAULTS, **hp["env_kwargs"], **(env_overrides or {}), "scenario": scenario}
     check_env_kwargs(env_kwargs)
     safety = check_safety(residual, residual_bound, filter)
-    out = check_run_dir(out, resume)
-    tb = str(out / "tb")
-    venv = make_train_env(n_envs, seed, env_kwargs, safety)
-    state = {
-        "algo": algo,
-        "scenario": scenario,
-        "seed": seed,
-        "n_envs": n_envs,
-        "timesteps_total": total,
-        "normalize": hp["normalize"],
-        "env_kwargs": env_kwargs,
-        "safety": safety,
-        "training_violations": {k: 0 for k in VIOLATION_KEYS},
-        "time_to_success": None,
-    }
-    started = time.time()
-    if resume:
-        model, venv, old = load_checkpoint(out / "checkpoint", venv, tb)
-        for k in ("algo", "scenario", "seed", "n_envs", "env_kwargs", "safety"):
-            if old.get(k, {} if k == "safety" else None) != state[k]:
-                raise CheckpointError(
-                    f"{out / 'checkpoint' / 'state.json'}: the checkpoint has {k} = {old.get(k)!r}, "
-                    f"this run {state[k]!r}"
-                )
-        wall_before = float(old.get("wall_time_s", 0.0))
-        state["training_violations"] = {k: int(old.get("training_violations", {}).get(k, 0)) for k in VIOLATION_KEYS}
-        state["time_to_success"] = old.get("time_to_success")
-    else:
-        if hp["normalize"] is not None:
-            venv = VecNormalize(venv, **{"gamma": hp["algo_kwargs"].get("gamma", 0.99), **hp["normalize"]})
-        kwargs = dict(hp["algo_kwargs"])
-        if hp["noise_std"] is not None:
-            n_act = venv.action_space.shape[0]
-            kwargs["action_noise"] = NormalActionNoise(np.zeros(n_act), hp["noise_std"] * np.ones(n_act))
-        try:
-            model = cls(env=venv, seed=seed, tensorboard_log=tb, verbose=0, device="cpu", **kwargs)
-        except (AssertionError, TypeError, ValueError) as exc:
-            raise ValueError(f"{hp_name}: hyperparameters rejected by {cls.__name__}: {exc}") from None
-        if safety.get("residual"):
-            from train.safe_vec import zero_init_action_output
-
-            zero_init_action_output(model)  # the agent starts from a zero residual: the base policy itself
-        wall_before = 0.0
-    done = int(model.num_timesteps)
-
-    def meta() -> dict[str, Any]:
-        return {
-            **state,
-            "env_id": ENV_ID,
-            "hyperparams": hp_raw,
-            "hyperparams_file": hp_name,
-            "timesteps_done": int(model.num_timesteps),
-            "wall_time_s": round(wall_before + time.time() - started, 1),
-            "command": command,
-            "eval_seeds": f"{EVAL_SEED_BASE} + i",
-            "train_seeds": f"{seed} + env index (< {TRAIN_SEED_LIMIT})",
-            "versions": versions(),
+    with DirLock(out, "--out"):
+        out = check_run_dir(out, resume)
+        tb = str(out / "tb")
+        venv = make_train_env(n_envs, seed, env_kwargs, safety)
+        state = {
+            "algo": algo,
+            "scenario": scenario,
+            "seed": seed,
+            "n_envs": n_envs,
+            "timesteps_total": total,
+            "normalize": hp["normalize"],
+            "env_kwargs": env_kwargs,
+            "safety": safety,
+            "training_violations": {k: 0 for k in VIOLATION_KEYS},
+            "time_to_success": None,
         }
+        started = time.time()
+        if resume:
+            model, venv, old = load_checkpoint(out / "checkpoint", venv, tb)
+            for k in ("algo", "scenario", "seed", "n_envs", "env_kwargs", "safety"):
+                if old.get(k, {} if k == "safety" else None) != state[k]:
+                    raise CheckpointError(
+                        f"{out / 'checkpoint' / 'state.json'}: the checkpoint has {k} = {old.get(k)!r}, "
+                        f"this run {state[k]!r}"
+                    )
+            wall_before = float(old.get("wall_time_s", 0.0))
+            state["training_violations"] = {
+                k: int(old.get("training_violations", {}).get(k, 0)) for k in VIOLATION_KEYS
+            }
+            state["time_to_success"] = old.get("time_to_success")
+        else:
+            if hp["normalize"] is not None:
+                venv = VecNormalize(venv, **{"gamma": hp["algo_kwargs"].get("gamma", 0.99), **hp["normalize"]})
+            kwargs = dict(hp["algo_kwargs"])
+            if hp["noise_std"] is not None:
+                n_act = venv.action_space.shape[0]
+                kwargs["action_noise"] = NormalActionNoise(np.zeros(n_act), hp["noise_std"] * np.ones(n_act))
+            try:
+                model = cls(env=venv, seed=seed, tensorboard_log=tb, verbose=0, device="cpu", **kwargs)
+            except (AssertionError, TypeError, ValueError) as exc:
+                raise ValueError(f"{hp_name}: hyperparameters rejected by {cls.__name__}: {exc}") from None
+            if safety.get("residual"):
+                from train.safe_vec import zero_init_action_output
 
-    cb = _make_callback(out, scenario, eval_freq, n_eval, ckpt_freq, env_kwargs, state, meta)
-    remaining = total - done
-    if remaining > 0:
-        try:
-            model.learn(
-                remaining, callback=cb, reset_num_timesteps=not resume, progress_bar=progress_bar, tb_log_name="run"
-            )
-        except KeyboardInterrupt:
-            state["wall_time_s"] = wall_before + time.time() - started
-            save_checkpoint(model, model.get_env(), out / "checkpoint", state)
-            print(
-                f"\ninterrupted at {model.num_timesteps} steps: checkpoint saved in {out / 'checkpoint'}; "
-                f"continue with the same command and --resume",
-                file=sys.stderr,
-            )
-            raise
-    state["wall_time_s"] = wall_before + time.time() - started
-    venv = model.get_env()
-    save_checkpoint(model, venv, out / "checkpoint", state)
-    stem = out / "model"
-    save_agent(model, venv, stem, meta())
-    return stem
+                zero_init_action_output(model)  # the agent starts from a zero residual: the base policy itself
+            wall_before = 0.0
+        done = int(model.num_timesteps)
+
+        def meta() -> dict[str, Any]:
+            return {
+                **state,
+                "env_id": ENV_ID,
+                "hyperparams": hp_raw,
+                "hyperparams_file": hp_name,
+                "timesteps_done": int(model.num_timesteps),
+                "wall_time_s": round(wall_before + time.time() - started, 1),
+                "command": command,
+                "eval_seeds": f"{EVAL_SEED_BASE} + i",
+                "train_seeds": f"{seed} + env index (< {TRAIN_SEED_LIMIT})",
+                "versions": versions(),
+            }
+
+        cb = _make_callback(out, scenario, eval_freq, n_eval, ckpt_freq, env_kwargs, state, meta)
+        remaining = total - done
+        if remaining > 0:
+            cut = defer_interrupts(model)
+            try:
+                model.learn(
+                    remaining, callback=cb, reset_num_timesteps=not resume, progress_bar=progress_bar, tb_log_name="run"
+                )
+            except KeyboardInterrupt:
+                _interrupted(model, out / "checkpoint", state, wall_before + time.time() - started, cut, resume_hint)
+                raise
+        state["wall_time_s"] = wall_before + time.time() - started
+        venv = model.get_env()
+        save_checkpoint(model, venv, out / "checkpoint", state)
+        stem = out / "model"
+        save_agent(model, venv, stem, meta())
+        return stem
+
+
+def _interrupted(
+    model: Any, ckpt: Path, state: dict[str, Any], wall: float, cut: dict[str, bool], hint: str | None
+) -> None:
+    """After Ctrl-C: write the checkpoint if the model's state is whole, else keep the last complete one."""
+    hint = hint or "continue with the same command and --resume"
+    damage = optimizer_damage(model) if cut["cut"] else None
+    if damage is None:
+        state["wall_time_s"] = wall
+        save_checkpoint(model, model.get_env(), ckpt, state)
+        print(f"\ninterrupted at {model.num_timesteps} steps: checkpoint saved in {ckpt}; {hint}", file=sys.stderr)
+        return
+    try:
+        kept = json.loads((ckpt / "state.json").read_text()).get("timesteps_done")
+    except (OSError, ValueError, AttributeError):
+        kept = None
+    where = (
+        f"the last complete checkpoint ({kept} steps, in {ckpt}) is kept; {hint}"
+        if kept is not None
+        else "no checkpoint is written (there is no complete one yet); start the run afresh in another --out"
+    )
+    print(f"\ninterrupted at {model.num_timesteps} steps inside an optimizer step ({damage}): {where}", file=sys.stderr)
 
 
 # -- CLI ---------------------------------------------------------------------------------------------
