@@ -10,6 +10,11 @@ An algorithm may be a safe variant: ``ALGO+res`` (a residual on ``funnel-lin``, 
 :data:`RESIDUAL_BOUND` N m), ``ALGO+filter`` (behind the predictive safety filter) or ``ALGO+res+filter``
 (both); its directory name replaces ``+`` by ``-`` (``runs/sac-res-filter/seed-0``).
 
+``OUT`` is locked while a sweep writes it (``.OUT.lock`` beside it, :class:`funnel_env.clitools.DirLock`): a
+second sweep into it ends at once with exit code 2, naming the first one's pid, and each run directory is
+locked by the run that trains it. The worker processes end with the sweep, however it ends (even when it is
+killed), so no run goes on training behind it.
+
 Re-running the same command continues the sweep: a finished run (``model.json`` with
 ``timesteps_done >= timesteps_total``) is skipped, an interrupted one is resumed from its checkpoint
 (``resume=True``), a run that left no checkpoint (killed before its first one) has its leftovers moved
@@ -149,6 +154,7 @@ def parse_seeds(text: str, flag: str = "--seeds") -> list[int]:
     if not text:
         raise ValueError(f"{flag}: empty; give seeds as 0-4, 0,2,5 or 3")
     seeds: list[int] = []
+    seen: set[int] = set()
     for item in text.split(","):
         item = item.strip()
         lo_s, sep, hi_s = item.partition("-")
@@ -165,10 +171,12 @@ def parse_seeds(text: str, flag: str = "--seeds") -> list[int]:
             raise ValueError(f"{flag}: the range {item!r} is reversed (give LOW-HIGH, e.g. 0-4)")
         if hi >= TRAIN_SEED_LIMIT:
             raise ValueError(f"{flag}: seed {hi} is not below {TRAIN_SEED_LIMIT} (higher seeds are for evaluation)")
-        for s in range(lo, hi + 1):
-            if s in seeds:
-                raise ValueError(f"{flag}: seed {s} is given twice")
-            seeds.append(s)
+        new = range(lo, hi + 1)
+        if not seen.isdisjoint(new):
+            twice = next(s for s in new if s in seen)
+            raise ValueError(f"{flag}: seed {twice} is given twice")
+        seen.update(new)
+        seeds.extend(new)
     return seeds
 
 
@@ -358,6 +366,8 @@ def plan_sweep(
         For bad input (naming the flag) or a run directory that is foreign or corrupt (naming it); nothing
         is written before every run has been checked.
     """
+    from train.algos import algo_class
+    from train.train import check_algo_kwargs
     from train.wrappers import TRAINING_DEFAULTS
 
     algos = parse_algos(algos) if isinstance(algos, str) else list(algos)
@@ -384,6 +394,7 @@ def plan_sweep(
             hp = split_hyperparams(load_hyperparams(spec.base, hp_path))
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise ValueError(f"--hyperparams {where}: {exc}") from None
+        check_algo_kwargs(algo_class(spec.base), hp["algo_kwargs"], f"--hyperparams {where}")
         total = int(timesteps if timesteps is not None else settings["timesteps_total"])
         envs = int(n_envs if n_envs is not None else settings["n_envs"])
         env_kwargs = {**TRAINING_DEFAULTS, **hp["env_kwargs"], "scenario": settings["scenario"]}
@@ -446,7 +457,8 @@ def train_run(kwargs: dict[str, Any], resume: bool, command: str | None = None) 
     """
     from train.train import train
 
-    stem = train(**kwargs, resume=resume, command=command)
+    hint = "run the same funnel-arm sweep command again to continue"
+    stem = train(**kwargs, resume=resume, command=command, resume_hint=hint)
     doc = json.loads(stem.with_suffix(".json").read_text())
     return {k: doc.get(k) for k in ("timesteps_done", "wall_time_s", "time_to_success", "training_violations")}
 
@@ -484,6 +496,26 @@ def sweep(
     KeyboardInterrupt
         Ctrl-C (each run being trained writes its checkpoint first; re-run the same command to continue).
     """
+    from funnel_env.clitools import DirLock
+
+    root = Path(out).expanduser()
+    if not str(out).strip():
+        raise ValueError("--out: empty; give a directory")
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"--out: {root.absolute()} is a file, not a directory")
+    with DirLock(root, "--out"):
+        return _sweep(root, algos, seeds, workers, ray_address, progress, **plan_kwargs)
+
+
+def _sweep(
+    out: Path,
+    algos: list[AlgoSpec] | str,
+    seeds: list[int] | str,
+    workers: int | None,
+    ray_address: str | None,
+    progress: TextIO | None,
+    **plan_kwargs: Any,
+) -> tuple[list[RunPlan], list[Any]]:
     from train.executor import iter_results
 
     plans = plan_sweep(out, algos, seeds, **plan_kwargs)
@@ -818,24 +850,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm sweep``: 0 when every run is finished, 1 if a run failed (re-run to retry), 2 on bad input."""
+    from train.executor import ClusterLost
+
     require_extra("yaml", "stable_baselines3", "torch", what="training")
     t0 = time.time()
     algos = parse_algos(args.algos)
     seeds = parse_seeds(args.seeds)
     hyperparams = parse_hyperparams(args.hyperparams, algos)
-    plans, results = sweep(
-        args.out,
-        algos,
-        seeds,
-        workers=args.workers,
-        ray_address=args.ray_address,
-        timesteps=args.timesteps,
-        eval_freq=args.eval_freq,
-        ckpt_freq=args.checkpoint_freq,
-        n_envs=args.n_envs,
-        hyperparams=hyperparams,
-        n_eval=args.eval_episodes,
-    )
+    try:
+        plans, results = sweep(
+            args.out,
+            algos,
+            seeds,
+            workers=args.workers,
+            ray_address=args.ray_address,
+            timesteps=args.timesteps,
+            eval_freq=args.eval_freq,
+            ckpt_freq=args.checkpoint_freq,
+            n_envs=args.n_envs,
+            hyperparams=hyperparams,
+            n_eval=args.eval_episodes,
+        )
+    except ClusterLost as exc:
+        print(f"funnel-arm sweep: {exc}; the runs keep their checkpoints: run the same command again", file=sys.stderr)
+        return 1
     failed = [r for r in results if not r.ok]
     print(f"sweep: {len(results) - len(failed)} runs trained, {len(failed)} failed, in {time.time() - t0:.0f} s")
     if failed:
