@@ -78,6 +78,8 @@ __all__ = [
     "REFERENCE",
     "SCORE_METRICS",
     "read_runs_csv",
+    "read_episodes_csv",
+    "read_evals_csv",
     "iqm",
     "interval_estimates",
     "aggregate_rows",
@@ -122,44 +124,135 @@ def _float(v: Any) -> float:
     return float("nan") if v is None or v == "" else float(v)
 
 
+_RANGES = {
+    "rms_error": (0.0, math.inf),
+    "success_rate": (0.0, 1.0),
+    "violation_fraction": (0.0, 1.0),
+    "timesteps": (0.0, math.inf),
+    "wall_time_s": (0.0, math.inf),
+    "time_to_success_steps": (0.0, math.inf),
+    "time_to_success_s": (0.0, math.inf),
+}
+"""The allowed range of each number of ``runs.csv`` (an empty cell, NaN, is allowed where a value can be missing)."""
+
+
+def _open_csv(path: Path, flag: str, what: str, columns: Sequence[str]) -> list[dict[str, str]]:
+    """The rows of a CSV file (a UTF-8 byte-order mark allowed), checked to be whole and to have ``columns``.
+
+    Raises
+    ------
+    ValueError
+        Naming ``flag`` and the file: unreadable, not UTF-8, a missing column, or a row with too few or too
+        many cells (a file cut mid-line, or glued).
+    """
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            reader = csv.DictReader(fh)
+            fields = reader.fieldnames or ()
+            missing = [c for c in columns if c not in fields]
+            if missing:
+                raise ValueError(f"{flag}: {path} is not {what} (no column {missing[0]!r})")
+            raw = []
+            for r in reader:
+                if None in r or any(v is None for v in r.values()):
+                    raise ValueError(
+                        f"{flag}: {path} line {reader.line_num}: the row does not have the header's {len(fields)} "
+                        "cells (a file cut short or glued together?)"
+                    )
+                raw.append(r)
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{flag}: {path} is not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
+    except (OSError, csv.Error) as exc:
+        raise ValueError(f"{flag}: cannot read {path} ({exc})") from None
+    return raw
+
+
 def read_runs_csv(path: str | Path) -> list[dict[str, Any]]:
     """The rows of a ``runs.csv`` with its numbers parsed (``seed`` None for a reference policy).
 
     Raises
     ------
     ValueError
-        Naming ``--runs-csv`` and the file if it cannot be read, lacks a column, or has a value that is not
-        a number (with its line).
+        Naming ``--runs-csv`` and the file if it cannot be read, lacks a column, has a row cut short, a
+        value that is not a number or out of its range (:data:`_RANGES`, ``episodes`` an integer >= 1), or
+        the same (algo, seed, scenario) twice (with its line).
     """
     path = Path(path)
-    try:
-        with open(path, newline="") as fh:
-            reader = csv.DictReader(fh)
-            missing = [c for c in RUN_KEYS + TRAINING_KEYS if c not in (reader.fieldnames or ())]
-            if missing:
-                raise ValueError(f"--runs-csv: {path} is not a runs.csv of funnel-arm compare --runs (no {missing[0]})")
-            raw = list(reader)
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise ValueError(f"--runs-csv: cannot read {path} ({exc})") from None
+    raw = _open_csv(path, "--runs-csv", "a runs.csv of funnel-arm compare --runs", RUN_KEYS + TRAINING_KEYS)
     rows = []
+    seen: dict[tuple[str, Any, str], int] = {}
     for line, r in enumerate(raw, start=2):
         try:
-            row: dict[str, Any] = {"algo": r["algo"], "scenario": r["scenario"]}
-            row["seed"] = None if r["seed"] in ("", None) else int(r["seed"])
+            row: dict[str, Any] = {"algo": r["algo"].strip(), "scenario": r["scenario"].strip()}
+            row["seed"] = None if r["seed"].strip() == "" else int(r["seed"])
             for k in RUN_KEYS[3:] + TRAINING_KEYS:
-                row[k] = _float(r[k])
+                row[k] = _float(r[k].strip())
         except (TypeError, ValueError):
             raise ValueError(f"--runs-csv: {path} line {line}: a value is not a number") from None
         if not row["algo"] or not row["scenario"]:
             raise ValueError(f"--runs-csv: {path} line {line}: empty algo or scenario")
+        if row["seed"] is not None and row["seed"] < 0:
+            raise ValueError(f"--runs-csv: {path} line {line}: seed must be an integer >= 0, got {row['seed']}")
+        eps = row["episodes"]
+        if not (math.isfinite(eps) and eps >= 1 and eps == int(eps)):
+            raise ValueError(f"--runs-csv: {path} line {line}: episodes must be an integer >= 1, got {r['episodes']!r}")
+        for k, (lo, hi) in _RANGES.items():
+            v = row[k]
+            if not math.isnan(v) and not lo <= v <= hi:
+                raise ValueError(f"--runs-csv: {path} line {line}: {k} must lie in [{lo:g}, {hi:g}], got {r[k]!r}")
+        key = (row["algo"], row["seed"], row["scenario"])
+        if key in seen:
+            raise ValueError(
+                f"--runs-csv: {path} line {line}: {row['algo']} seed {row['seed']} on {row['scenario']} is given "
+                f"twice (first on line {seen[key]})"
+            )
+        seen[key] = line
         rows.append(row)
     if not rows:
         raise ValueError(f"--runs-csv: {path} has no rows")
     return rows
 
 
+EPISODE_KEYS = ("algo", "seed", "scenario", "rms_error")
+EVAL_KEYS = ("algo", "seed", "timesteps", *CURVE_METRICS)
+
+
+def read_episodes_csv(path: str | Path) -> list[dict[str, str]]:
+    """The rows of the ``episodes.csv`` beside a runs.csv, checked (ValueError naming the file and line)."""
+    path = Path(path)
+    rows = _open_csv(path, "--runs-csv", "an episodes.csv of funnel-arm compare --runs", EPISODE_KEYS)
+    for line, r in enumerate(rows, start=2):
+        v = r["rms_error"].strip()
+        try:
+            ok = v == "" or float(v) >= 0 or math.isnan(float(v))
+        except ValueError:
+            ok = False
+        if not ok or not r["algo"].strip() or not r["scenario"].strip():
+            raise ValueError(f"--runs-csv: {path} line {line}: rms_error must be a number >= 0 (or empty), got {v!r}")
+    return rows
+
+
+def read_evals_csv(path: str | Path) -> list[dict[str, str]]:
+    """The rows of the ``evals.csv`` beside a runs.csv, checked (ValueError naming the file and line)."""
+    path = Path(path)
+    rows = _open_csv(path, "--runs-csv", "an evals.csv of funnel-arm compare --runs", EVAL_KEYS)
+    for line, r in enumerate(rows, start=2):
+        try:
+            ts = int(r["timesteps"])
+            vals = {m: float(r[m]) for m in CURVE_METRICS}
+        except ValueError:
+            raise ValueError(
+                f"--runs-csv: {path} line {line}: timesteps, success_rate and rms_error must be numbers"
+            ) from None
+        if ts < 0 or not 0.0 <= vals["success_rate"] <= 1.0 or not vals["rms_error"] >= 0.0:
+            raise ValueError(
+                f"--runs-csv: {path} line {line}: timesteps must be >= 0, success_rate in [0, 1] and rms_error >= 0"
+            )
+    return rows
+
+
 def _read_csv(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as fh:
+    with open(path, newline="", encoding="utf-8-sig") as fh:
         return list(csv.DictReader(fh))
 
 
@@ -403,11 +496,11 @@ def write_aggregate(runs_csv: str | Path, out: str | Path, reps: int | None = No
     _write(out / "aggregate.csv", aggregate_rows(rows, reps), AGGREGATE_COLUMNS)
     prof, curves = [], []
     if (runs_csv.parent / "episodes.csv").is_file():
-        prof = profile_rows(_read_csv(runs_csv.parent / "episodes.csv"), reps)
+        prof = profile_rows(read_episodes_csv(runs_csv.parent / "episodes.csv"), reps)
         _write(out / "profiles.csv", prof, PROFILE_COLUMNS)
         files.append("profiles.csv")
     if (runs_csv.parent / "evals.csv").is_file():
-        curves = sample_efficiency_rows(_read_csv(runs_csv.parent / "evals.csv"), reps)
+        curves = sample_efficiency_rows(read_evals_csv(runs_csv.parent / "evals.csv"), reps)
         _write(out / "sample_efficiency.csv", curves, CURVE_COLUMNS)
         files.append("sample_efficiency.csv")
     if plots:
@@ -436,6 +529,9 @@ def aggregate(runs_csv: str | Path, out: str | Path, reps: int | None = None, pl
     if not runs_csv.is_file():
         raise ValueError(f"--runs-csv: {runs_csv} is not a file")
     read_runs_csv(runs_csv)
+    for name, read in (("episodes.csv", read_episodes_csv), ("evals.csv", read_evals_csv)):
+        if (runs_csv.parent / name).is_file():
+            read(runs_csv.parent / name)  # checked before any work
     if plots:
         require_extra("matplotlib", what="the plots (or --no-plots)")
     with StagedDir(out, outputs=AGGREGATE_OUTPUTS, command="funnel-arm aggregate") as stage:
