@@ -383,7 +383,16 @@ def _run_runs(args: argparse.Namespace) -> int:
     for flag, used in (("--retrain", args.retrain), ("--agents", args.agents is not None), ("--policy", args.policy)):
         if used:
             raise ValueError(f"--runs: cannot be combined with {flag}")
+    shield = (("--filter", args.filter), ("--residual", args.residual), ("--residual-bound", args.residual_bound))
+    for flag, value in shield:
+        if value is not None:
+            raise ValueError(
+                f"--runs: cannot be combined with {flag} (each run is evaluated as it was trained, behind the "
+                "safety configuration of its ALGO+res/+filter directory)"
+            )
     require_extra("stable_baselines3", "torch", "rliable", what="--runs")
+    if not args.scenarios:
+        raise ValueError(f"--scenarios: give at least one of {list(SCENARIO_ORDER)}")
     for sc in args.scenarios:
         check_scenario(sc, "--scenarios")
     seeds = {sc: scenario_seeds(sc, args.episodes_random, args.episodes_mismatch) for sc in args.scenarios}
