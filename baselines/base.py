@@ -41,6 +41,16 @@ OBS_DIM = len(OBS_NAMES)
 _T = OBS_INDEX["t"]
 
 
+def _as_numbers(obs: ArrayLike) -> NDArray:
+    """``obs`` as a float array, or a ValueError saying what an observation is (not numpy's message)."""
+    try:
+        return np.asarray(obs, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"observations must be numbers of shape (17,) or (N, 17), got {type(obs).__name__} {str(obs)[:80]!r}"
+        ) from None
+
+
 class Policy(ABC):
     """Base class of the scripted policies: batched, stateful per sub-environment, SB3-compatible.
 
@@ -102,7 +112,7 @@ class Policy(ABC):
 
         Shape ``(1,)`` for an observation of shape ``(17,)``, ``(N, 1)`` for ``(N, 17)``.
         """
-        o = np.asarray(obs, dtype=float)
+        o = _as_numbers(obs)
         single = o.ndim == 1
         if single:
             o = o[None, :]
@@ -156,7 +166,7 @@ class Policy(ABC):
         ``state`` is returned unchanged (the policy keeps its own per-environment state); ``deterministic``
         is accepted for compatibility (these policies are deterministic).
         """
-        o = np.asarray(observation, dtype=float)
+        o = _as_numbers(observation)
         self.check_obs(o[None, :] if o.ndim == 1 else o, np.shape(observation))
         n = 1 if o.ndim == 1 else o.shape[0]
         if n != self.n_envs:

@@ -301,7 +301,10 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         """Apply the torque for one control period; see the module docstring."""
         try:
             # fast path: a size-1 float array (what agents pass); anything else goes through np.asarray
-            a = float(action.item() if type(action) is np.ndarray else np.asarray(action, dtype=float).item())
+            arr = action if type(action) is np.ndarray else np.asarray(action)
+            if arr.dtype.kind not in "fiu":  # "1.0", True, complex, objects: not a torque
+                raise TypeError
+            a = float(arr.item())
         except (TypeError, ValueError):
             raise ValueError(f"action must be one finite number in {self.action_space}, got {action!r}") from None
         if not math.isfinite(a):

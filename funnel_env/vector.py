@@ -430,6 +430,9 @@ class FunnelArmVectorEnv(VectorEnv):
         n = self.num_envs
         if np.iscomplexobj(actions):
             raise ValueError(f"actions must be real numbers of shape ({n}, 1), got complex values; nothing was stepped")
+        kind = actions.dtype.kind if isinstance(actions, np.ndarray) else np.asarray(actions).dtype.kind
+        if kind not in "fiu":  # strings, booleans, objects are not torques (np.asarray would convert "1.0", True)
+            raise ValueError(f"actions must be real numbers of shape ({n}, 1), got {actions!r}; nothing was stepped")
         try:
             a = np.asarray(actions, dtype=np.float64)
         except (TypeError, ValueError):

@@ -170,6 +170,10 @@ def _split(hp: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+MAX_RESIDUAL_BOUND = 1000.0
+"""Upper bound of a residual's bound, N m (the torque itself is at most ``u_max``, 5 N m by default)."""
+
+
 def check_safety(residual: str | None, residual_bound: float | None, filter_name: str | None) -> dict[str, Any]:
     """The ``safety`` entry of a run: ``{}`` or ``{"residual", "residual_bound", "filter"}``, checked.
 
@@ -192,6 +196,8 @@ def check_safety(residual: str | None, residual_bound: float | None, filter_name
     bound = DEFAULT_RESIDUAL_BOUND if residual_bound is None else residual_bound
     if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not (math.isfinite(bound) and bound > 0):
         raise ValueError(f"residual_bound must be a finite number > 0 (N m), got {residual_bound!r}")
+    if bound > MAX_RESIDUAL_BOUND:
+        raise ValueError(f"residual_bound must lie in (0, {MAX_RESIDUAL_BOUND:g}] N m, got {residual_bound!r}")
     return {"residual": residual, "residual_bound": float(bound) if residual else None, "filter": filter_name}
 
 

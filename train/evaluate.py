@@ -517,7 +517,7 @@ def run_episodes(
         length = np.zeros(n, dtype=int)
         start = np.ones(n, dtype=bool)
         for k in range(n_steps):
-            action = _actions(spec.name, policy.predict(obs, episode_start=start, deterministic=deterministic), n)
+            action = _actions(spec, _predict(spec, policy, obs, start, deterministic), n, k)
             start[:] = False
             obs, _, term, trunc, info = venv.step(action)
             idx = np.flatnonzero(alive)
@@ -545,16 +545,40 @@ def run_episodes(
     return EpisodeBatch(seeds, episodes, obs_log, rec["u"] if record else None, task.dt, task.horizon, extra)
 
 
-def _actions(name: str, result: Any, n: int) -> np.ndarray:
+def _who(spec: PolicySpec) -> str:
+    """How messages name a policy: ``--policy NAME`` for a user policy, else ``policy NAME``."""
+    return f"--policy {spec.name!r}" if spec.factory is not None else f"policy {spec.name}"
+
+
+def _predict(spec: PolicySpec, policy: Any, obs: np.ndarray, start: np.ndarray, deterministic: bool) -> Any:
+    """``policy.predict``; a user policy's exception becomes one line naming ``--policy`` (``--debug``: traceback)."""
+    if spec.factory is None:
+        return policy.predict(obs, episode_start=start, deterministic=deterministic)
+    try:
+        return policy.predict(obs, episode_start=start, deterministic=deterministic)
+    except Exception as exc:
+        raise ValueError(
+            f"--policy {spec.name!r}: predict raised {type(exc).__name__}: {exc} (funnel-arm --debug ... shows the "
+            "traceback)"
+        ) from exc
+
+
+def _actions(spec: PolicySpec, result: Any, n: int, step: int = 0) -> np.ndarray:
     """The ``(n, 1)`` float actions of a ``predict`` result ``(actions, state)``, or a ValueError naming the policy."""
+    who = _who(spec)
     if not (isinstance(result, tuple) and len(result) == 2):
-        raise ValueError(f"policy {name}: predict must return (actions, state), got {type(result).__name__}")
+        raise ValueError(f"{who}: predict must return (actions, state), got {type(result).__name__}")
+    if np.iscomplexobj(result[0]):
+        raise ValueError(f"{who}: predict returned complex actions at step {step}; actions are real torques")
     try:
         a = np.asarray(result[0], dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"policy {name}: predict returned actions that are not numbers ({exc})") from None
+        raise ValueError(f"{who}: predict returned actions that are not numbers ({exc})") from None
     if a.size != n:
-        raise ValueError(f"policy {name}: predict returned actions of shape {a.shape} for {n} observations")
+        raise ValueError(f"{who}: predict returned actions of shape {a.shape} for {n} observations")
+    if not np.isfinite(a).all():
+        bad = np.flatnonzero(~np.isfinite(a.reshape(-1))).tolist()
+        raise ValueError(f"{who}: predict returned non-finite actions at step {step} (episodes {bad[:5]})")
     return a.reshape(n, 1)
 
 
@@ -699,6 +723,19 @@ def shielded(spec: PolicySpec, safety: dict[str, Any]) -> PolicySpec:
     )
 
 
+def _json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float as None (JSON ``null``): standard JSON has no NaN or Infinity."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm evaluate``: print a table, write CSV/JSON (into ``--out``, replaced only when complete)."""
     check_scenario(args.scenario)
@@ -719,7 +756,7 @@ def run(args: argparse.Namespace) -> int:
             per_ep = [{"seed": s, **ep} for s, ep in zip(batch.seeds, batch.episodes, strict=True)]
             write_csv(tmp / "episodes.csv", per_ep, tuple(per_ep[0]))
             doc = {"policy": args.policy, "scenario": args.scenario, "dt": args.dt, "seeds": seeds, "summary": summary}
-            (tmp / "evaluation.json").write_text(json.dumps(doc, indent=2))
+            (tmp / "evaluation.json").write_text(json.dumps(_json_safe(doc), indent=2, allow_nan=False))
     if stage is not None:
         out = stage.out
         print(f"wrote {out / 'evaluation.csv'}, {out / 'episodes.csv'}, {out / 'evaluation.json'}")
