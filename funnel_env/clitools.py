@@ -194,6 +194,11 @@ class DirLock:
             import fcntl
         except ImportError:  # pragma: no cover - Windows
             return self
+        for anc in (self.path.parent, *self.path.parent.parents):
+            if anc.exists():
+                if not anc.is_dir():
+                    raise ValueError(f"{self.flag}: {anc} is a file, not a directory")
+                break
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:

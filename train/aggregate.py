@@ -202,9 +202,9 @@ def read_runs_csv(path: str | Path) -> list[dict[str, Any]]:
                 raise ValueError(f"--runs-csv: {path} line {line}: {k} must lie in [{lo:g}, {hi:g}], got {r[k]!r}")
         key = (row["algo"], row["seed"], row["scenario"])
         if key in seen:
+            who = f"{row['algo']} seed {row['seed']}" if row["seed"] is not None else f"{row['algo']} (no seed)"
             raise ValueError(
-                f"--runs-csv: {path} line {line}: {row['algo']} seed {row['seed']} on {row['scenario']} is given "
-                f"twice (first on line {seen[key]})"
+                f"--runs-csv: {path} line {line}: {who} on {row['scenario']} is given twice (first on line {seen[key]})"
             )
         seen[key] = line
         rows.append(row)
