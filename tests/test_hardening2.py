@@ -425,7 +425,9 @@ def test_n5_a_file_cut_mid_line_is_refused(name, tmp_path, capsys):
     pytest.importorskip("rliable")
     path = _runs_csv(tmp_path / "in" / "runs.csv", _good_rows())
     if name == "evals.csv":
-        (tmp_path / "in" / "evals.csv").write_text("algo,seed,timesteps,success_rate,rms_error\nppo,0,100,0.5,0.1\nppo,0")
+        (tmp_path / "in" / "evals.csv").write_text(
+            "algo,seed,timesteps,success_rate,rms_error\nppo,0,100,0.5,0.1\nppo,0"
+        )
     else:
         text = path.read_text()
         path.write_text(text[: text.rindex("\n", 0, len(text) - 1) + 9])  # the last row cut after a few characters
