@@ -20,7 +20,10 @@ numbers) and a worker's thread settings do not change floating-point results of 
 A job that raises is reported as a failed :class:`JobResult` (its parameters, the exception and the
 traceback) and the other jobs go on. A local worker process that dies (killed, out of memory) breaks the
 process pool: the results received until then are kept and every job not finished is reported as failed
-("worker process died"); a Ray task whose worker dies fails alone.
+("worker process died"); a Ray task whose worker dies fails alone. Local workers end with the process
+that started them, however it ends (even SIGKILL: :func:`_die_with_parent`), so a killed sweep leaves no
+worker behind. A Ray cluster that stops answering while jobs run raises :class:`ClusterLost` from the
+iterator (the results yielded until then stand).
 
 The module imports nothing heavy (no numpy, torch or ray at import time), so it serves any sweep: the
 robustness sweep (:mod:`train.robustness`) and training several seeds per algorithm.
