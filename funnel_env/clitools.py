@@ -212,13 +212,22 @@ class DirLock:
                 ) from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
+            except BlockingIOError:
                 holder = _describe_holder(_read_fd(fd))
                 os.close(fd)
                 raise ValueError(
                     f"{self.flag}: {self.directory} is locked by another process writing it ({holder}); wait for it "
                     f"to finish or stop it (lock file {self.path})"
                 ) from None
+            except OSError as exc:  # a filesystem without locks: go on unlocked rather than stop the user
+                os.close(fd)
+                print(
+                    f"note: {self.directory}: cannot be locked ({exc.strerror or exc}); make sure no other process "
+                    "writes it",
+                    file=self.note or sys.stderr,
+                    flush=True,
+                )
+                return self
             try:  # the holder may have released (and removed) the file between our open and our flock
                 same = os.path.samestat(os.fstat(fd), os.stat(self.path))
             except FileNotFoundError:

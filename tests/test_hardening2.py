@@ -85,6 +85,21 @@ def test_n1_train_and_sweep_refuse_a_directory_another_process_writes(tmp_path, 
     assert not (tmp_path / "runs" / "ppo").exists()
 
 
+def test_n1_a_filesystem_without_locks_never_leaves_the_user_stuck(tmp_path, monkeypatch, capsys):
+    import errno
+    import fcntl
+
+    from funnel_env.clitools import DirLock
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    lock = DirLock(tmp_path / "d").acquire()
+    assert not lock.held and "cannot be locked (No locks available)" in capsys.readouterr().err
+    lock.release()
+
+
 def test_n1_workers_end_with_their_parent(tmp_path):
     """A worker process of the executor ends within seconds when the process that started it is killed."""
     code = (
