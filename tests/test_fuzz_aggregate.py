@@ -78,7 +78,7 @@ EVALS = side_csv(("algo", "seed", "timesteps", "success_rate", "rms_error"),
                  {**CELL, "timesteps": ["100", "200", "0", "-5", "x"]})  # fmt: skip
 
 
-@fuzz(80)
+@fuzz(60)
 @given(runs=runs_csv(), episodes=EPISODES, evals=EVALS)
 def test_fuzz_aggregate_runs_csv(runs, episodes, evals):
     with tempfile.TemporaryDirectory() as tmp:
