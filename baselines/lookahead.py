@@ -43,7 +43,7 @@ process (about 2 s; they are closures over the compiled single-arm step and are 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -54,6 +54,7 @@ from baselines.funnel import GAIN_CAP, ScaledNewReference, funnel_law, funnel_la
 from funnel_env.dynamics import BETA_COS_BOUND, BatchIntegrator, dopri5_substep
 from funnel_env.env import TaskSpec, default_substeps
 from funnel_env.normal_form import linearization
+from funnel_env.params import ArmParams
 from funnel_env.reference import TransitionReference
 
 __all__ = [
@@ -77,7 +78,7 @@ LOOKAHEAD_BACKENDS: tuple[str, ...] = ("auto", "numba", "numpy")
 # rows of the time table (over k = 0 .. n_steps + 1)
 _PHI0, _PHI0D, _PHI1, _PHI2, _WIDTH, _P0, _YB, _YB1, _YB2 = range(9)
 # entries of the constants vector
-_K, _C, _D, _SIG, _LAM, _P2, _DEN, _KC, _CAP, _UMAX, _H, _NSUB, _MARGIN, _BMIN = range(14)
+_K, _C, _D, _SIG, _LAM, _P2, _DEN, _KC, _CAP, _UMAX, _H, _NSUB, _MARGIN, _BMIN = range(14)  # _K, _C, _D: (23)'s
 
 
 # -- plain-float functions (compiled with numba by _build_numba) -------------------------------------
@@ -138,7 +139,7 @@ def lookahead_row(
     y0: float,
     dy: float,
     n_look: int,
-    dist: float,
+    model: NDArray,
     T: NDArray,
     cst: NDArray,
     law: Any,
@@ -148,12 +149,15 @@ def lookahead_row(
 ) -> tuple[int, int]:
     """Hold ``u`` over step ``k``, then (23) for ``n_look`` steps: ``(code, k_fail)`` (``k_fail`` = -1 if none).
 
-    The nominal plant with the constant disturbance ``dist``; checks at the samples ``k + 1 .. k + 1 + n_look``.
+    The plant ``model = (k, c, d, dist)`` (inertia scale l**2 m, spring, damper, constant disturbance; the
+    nominal model with d = 0 is :attr:`NominalLoop.models` [0]); controller (23) always uses the nominal
+    model. Checks at the samples ``k + 1 .. k + 1 + n_look``; stops at the first violation (early rejection).
     ``law``, ``substep``, ``law_fn``, ``viol`` are :func:`~baselines.funnel.funnel_law_scalar`,
     :func:`~funnel_env.dynamics.dopri5_substep`, :func:`lin_law` and :func:`violation_code` or their compiled
     twins (passed in, so that numba compiles this same function).
     """
-    kk, c, dd, h = cst[_K], cst[_C], cst[_D], cst[_H]
+    kk, c, dd, dist = model[0], model[1], model[2], model[3]
+    h = cst[_H]
     nsub = int(cst[_NSUB])
     margin, bmin = cst[_MARGIN], cst[_BMIN]
     q = u + dist
@@ -173,6 +177,24 @@ def lookahead_row(
     return 0, -1
 
 
+def _check_models(
+    k: int, a: float, b: float, ad: float, bd: float, u: float, y0: float, dy: float, n_look: int,
+    models: NDArray, first: int, T: NDArray, cst: NDArray, law: Any, substep: Any, law_fn: Any, row_fn: Any,
+    viol: Any,
+) -> tuple[int, int, int]:
+    """Every model of ``models``, starting at index ``first`` (the last to fail): ``(code, k_fail, model)``.
+
+    Stops at the first model that fails (``model`` its index; -1 if all pass).
+    """
+    nm = models.shape[0]
+    for mm in range(nm):
+        m = (first + mm) % nm
+        c, kf = row_fn(k, a, b, ad, bd, u, y0, dy, n_look, models[m], T, cst, law, substep, law_fn, viol)
+        if c != 0:
+            return c, kf, m
+    return 0, -1, -1
+
+
 def _rows(
     K: NDArray,
     X: NDArray,
@@ -180,7 +202,8 @@ def _rows(
     Y0: NDArray,
     DY: NDArray,
     NL: NDArray,
-    dists: NDArray,
+    models: NDArray,
+    first: NDArray,
     T: NDArray,
     cst: NDArray,
     verify_fallback: bool,
@@ -194,28 +217,82 @@ def _rows(
     law_fn: Any,
     row_fn: Any,
     viol: Any,
+    models_fn: Any,
 ) -> None:
-    """The look-ahead of every row (see :meth:`NominalLoop.lookahead`); writes the output arrays."""
+    """The look-ahead of every row (see :meth:`NominalLoop.lookahead`); writes the output arrays and ``first``."""
     for i in range(K.shape[0]):
         a, b, ad, bd = X[i, 0], X[i, 1], X[i, 2], X[i, 3]
         u23, r0, r1, r2, out, bm = law_fn(K[i], a, b, ad, bd, Y0[i], DY[i], T, cst, law)
         U23[i] = u23
         R[i, 0], R[i, 1], R[i, 2], R[i, 3], R[i, 4] = r0, r1, r2, out, bm
-        c, kf = 0, -1
-        for m in range(dists.shape[0]):
-            c, kf = row_fn(K[i], a, b, ad, bd, U[i], Y0[i], DY[i], NL[i], dists[m], T, cst, law, substep, law_fn, viol)
-            if c != 0:
-                break
+        u = min(max(U[i], -cst[_UMAX]), cst[_UMAX])
+        c, kf, m = models_fn(K[i], a, b, ad, bd, u, Y0[i], DY[i], NL[i], models, first[i], T, cst, law, substep,
+                             law_fn, row_fn, viol)  # fmt: skip
+        if m >= 0:
+            first[i] = m
         code[i], kfail[i] = c, kf
         cf = 0
         if c != 0 and verify_fallback:
-            for m in range(dists.shape[0]):
-                cf, _ = row_fn(
-                    K[i], a, b, ad, bd, u23, Y0[i], DY[i], NL[i], dists[m], T, cst, law, substep, law_fn, viol
-                )
-                if cf != 0:
-                    break
+            if u == u23:  # the same check: its verdict is known
+                cf = c
+            else:
+                cf, _, m = models_fn(K[i], a, b, ad, bd, u23, Y0[i], DY[i], NL[i], models, first[i], T, cst, law,
+                                     substep, law_fn, row_fn, viol)  # fmt: skip
+                if m >= 0:
+                    first[i] = m
         code_fb[i] = cf
+
+
+def _search(
+    K: NDArray,
+    X: NDArray,
+    G: NDArray,
+    order: NDArray,
+    Y0: NDArray,
+    DY: NDArray,
+    NL: NDArray,
+    models: NDArray,
+    first: NDArray,
+    T: NDArray,
+    cst: NDArray,
+    pick: NDArray,
+    ok: NDArray,
+    law: Any,
+    substep: Any,
+    law_fn: Any,
+    row_fn: Any,
+    viol: Any,
+    models_fn: Any,
+) -> None:
+    """The search of :meth:`baselines.safety.PredictiveFilter.search_torques`, row by row.
+
+    Candidates ``G[i]`` are tried in the order ``order[i]`` (closest to (23)'s torque first, a stable sort),
+    and the first that passes every model is taken: the passing candidate a full evaluation would pick.
+    If none passes, all were checked (each until its first violation): the one with the latest violation,
+    the first in ``G[i]`` on a tie.
+    """
+    nc = G.shape[1]
+    for i in range(K.shape[0]):
+        a, b, ad, bd = X[i, 0], X[i, 1], X[i, 2], X[i, 3]
+        best, best_k = 0, -2
+        found = False
+        kfs = np.empty(nc, np.int64)
+        for jj in range(nc):
+            j = order[i, jj]
+            c, kf, m = models_fn(K[i], a, b, ad, bd, G[i, j], Y0[i], DY[i], NL[i], models, first[i], T, cst, law,
+                                 substep, law_fn, row_fn, viol)  # fmt: skip
+            if m >= 0:
+                first[i] = m
+            if c == 0:
+                pick[i], ok[i] = j, True
+                found = True
+                break
+            kfs[j] = kf
+        if not found:
+            for j in range(nc):
+                if kfs[j] > best_k:
+                    best, best_k = j, kfs[j]
+            pick[i], ok[i] = best, False
 
 
 _NUMBA: dict[str, Callable[..., None]] = {}
@@ -233,18 +310,19 @@ def _build_numba() -> Callable[..., None]:
         substep = compiled["dopri5_substep"]
     except (ImportError, KeyError):  # pragma: no cover - an older funnel_env: dopri5_substep is self-contained
         substep = numba.njit(cache=True)(dopri5_substep)
-    law = numba.njit(cache=True)(funnel_law_scalar)
-    law_fn = numba.njit(lin_law)
-    viol = numba.njit(violation_code)
-    row_fn = numba.njit(lookahead_row)
-    rows = numba.njit(_rows)
-    _NUMBA["rows"] = rows
-    _NUMBA["row"] = row_fn
-    _NUMBA["law_fn"] = law_fn
-    _NUMBA["law"] = law
+    _NUMBA["law"] = numba.njit(cache=True)(funnel_law_scalar)
+    _NUMBA["law_fn"] = numba.njit(lin_law)
+    _NUMBA["viol"] = numba.njit(violation_code)
+    _NUMBA["row"] = numba.njit(lookahead_row)
+    _NUMBA["models"] = numba.njit(_check_models)
     _NUMBA["substep"] = substep
-    _NUMBA["viol"] = viol
+    _NUMBA["search"] = numba.njit(_search)
+    _NUMBA["rows"] = rows = numba.njit(_rows)
     return rows
+
+
+def _fns() -> tuple[Any, ...]:
+    return tuple(_NUMBA[n] for n in ("law", "substep", "law_fn", "row", "viol", "models"))
 
 
 def resolve_backend(backend: str) -> str:
@@ -327,6 +405,7 @@ class NominalLoop:
         disturbance_bound: float = 0.0,
         gain_cap: float = GAIN_CAP,
         backend: str = "auto",
+        plants: Sequence[ArmParams] | None = None,
     ) -> None:
         if not isinstance(task, TaskSpec):
             raise ValueError(f"task must be a funnel_env TaskSpec (env.unwrapped.task), got {type(task).__name__}")
@@ -355,7 +434,18 @@ class NominalLoop:
         cst[[_CAP, _UMAX, _H, _NSUB]] = gain_cap, task.u_max, self.dt / self.substeps, self.substeps
         cst[[_MARGIN, _BMIN]] = margin, beta_min
         self.constants = cst
-        self.dists = np.array([0.0] if disturbance_bound == 0.0 else [0.0, disturbance_bound, -disturbance_bound])
+        dists = [0.0] if disturbance_bound == 0.0 else [0.0, disturbance_bound, -disturbance_bound]
+        if plants is None:
+            plants = [p]
+        if not plants or not all(isinstance(q, ArmParams) for q in plants):
+            raise ValueError(f"plants must be a non-empty sequence of ArmParams (the models checked), got {plants!r}")
+        if any(q.sigma != p.sigma for q in plants):
+            raise ValueError("plants must share the nominal output weight s / (s + l) (scale s with l)")
+        rows = [(p.k, p.c, p.d, 0.0)]  # the nominal model, d = 0, always first
+        rows += [(q.k, q.c, q.d, dd) for q in plants for dd in dists if (q.k, q.c, q.d, dd) not in rows]
+        self.models = np.array(rows, dtype=float)
+        """The models the look-ahead checks, one row ``(l**2 m, c, d, constant disturbance)`` each; row 0 nominal."""
+        self.dists = np.array(dists)
         self.table = self._tabulate()
 
     def _tabulate(self) -> NDArray:
@@ -430,7 +520,7 @@ class NominalLoop:
         n = k.shape[0]
         k = np.ascontiguousarray(k, dtype=np.int64)
         x = np.ascontiguousarray(x, dtype=float)
-        u = np.ascontiguousarray(u, dtype=float)
+        u = np.ascontiguousarray(np.clip(u, -self.task.u_max, self.task.u_max), dtype=float)
         y0 = np.ascontiguousarray(y0, dtype=float)
         dy = np.ascontiguousarray(np.asarray(yf, dtype=float) - y0)
         n_look = np.ascontiguousarray(n_look, dtype=np.int64)
@@ -438,21 +528,48 @@ class NominalLoop:
             rows = _build_numba()
             U23, R = np.empty(n), np.empty((n, 5))
             code, kfail, code_fb = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
-            rows(
-                k, x, u, y0, dy, n_look, self.dists, self.table, self.constants, bool(verify_fallback),
-                U23, R, code, kfail, code_fb,
-                _NUMBA["law"], _NUMBA["substep"], _NUMBA["law_fn"], _NUMBA["row"], _NUMBA["viol"],
-            )  # fmt: skip
+            rows(k, x, u, y0, dy, n_look, self.models, np.zeros(n, np.int64), self.table, self.constants,
+                 bool(verify_fallback), U23, R, code, kfail, code_fb, *_fns())  # fmt: skip
             return LookaheadResult(U23, R, code, kfail, code_fb)
         return self._lookahead_numpy(k, x, u, y0, dy, n_look, verify_fallback)
 
+    def search(
+        self, k: NDArray, x: NDArray, grid: NDArray, y0: NDArray, yf: NDArray, n_look: NDArray
+    ) -> tuple[NDArray, NDArray]:
+        """For each row, the candidate of ``grid`` (M, C) picked by the filter's search: ``(index (M,), passed (M,))``.
+
+        The passing candidate closest to ``grid[:, 0]`` (the first on a tie), else the one whose predicted
+        first violation comes latest (the first on a tie). The numba backend checks the candidates from the
+        closest on and stops at the first that passes (the same pick); numpy checks them all.
+        """
+        m, c = grid.shape
+        k = np.ascontiguousarray(k, dtype=np.int64)
+        y0 = np.ascontiguousarray(y0, dtype=float)
+        dy = np.ascontiguousarray(np.asarray(yf, dtype=float) - y0)
+        n_look = np.ascontiguousarray(n_look, dtype=np.int64)
+        grid = np.ascontiguousarray(np.clip(grid, -self.task.u_max, self.task.u_max), dtype=float)
+        if self.backend == "numba":
+            _build_numba()
+            order = np.ascontiguousarray(np.argsort(np.abs(grid - grid[:, :1]), axis=1, kind="stable"))
+            pick, ok = np.empty(m, np.int64), np.zeros(m, bool)
+            _NUMBA["search"](k, np.ascontiguousarray(x, dtype=float), grid, order, y0, dy, n_look, self.models,
+                             np.zeros(m, np.int64), self.table, self.constants, pick, ok, *_fns())  # fmt: skip
+            return pick, ok
+        rep = np.repeat(np.arange(m), c)
+        r = self._lookahead_numpy(k[rep], x[rep], grid.reshape(-1), y0[rep], dy[rep], n_look[rep], False)
+        passed = (r.code == 0).reshape(m, c)
+        dist = np.where(passed, np.abs(grid - grid[:, :1]), np.inf)
+        pick = np.where(passed.any(axis=1), np.argmin(dist, axis=1), np.argmax(r.k_fail.reshape(m, c), axis=1))
+        return pick, passed[np.arange(m), pick]
+
     def lookahead_python(
-        self, k: int, x: NDArray, u: float, y0: float, yf: float, n_look: int, dist: float = 0.0
+        self, k: int, x: NDArray, u: float, y0: float, yf: float, n_look: int, model: int = 0
     ) -> tuple[int, int]:
-        """One row in plain Python (:func:`lookahead_row`, which the numba kernel compiles): ``(code, k_fail)``."""
+        """One row, one model (:attr:`models` [model]) in plain Python (:func:`lookahead_row`, which the numba
+        kernel compiles): ``(code, k_fail)``."""
         return lookahead_row(
-            int(k), *(float(v) for v in x), float(u), float(y0), float(yf) - float(y0), int(n_look), float(dist),
-            self.table, self.constants, funnel_law_scalar, dopri5_substep,
+            int(k), *(float(v) for v in x), float(u), float(y0), float(yf) - float(y0), int(n_look),
+            self.models[model], self.table, self.constants, funnel_law_scalar, dopri5_substep,
         )  # fmt: skip
 
     # numpy fallback: the same check as arrays over the rows
@@ -486,12 +603,12 @@ class NominalLoop:
         return code
 
     def _rollout_numpy(
-        self, k: NDArray, x: NDArray, u: NDArray, y0: NDArray, dy: NDArray, n_look: NDArray, dist: float
+        self, k: NDArray, x: NDArray, u: NDArray, y0: NDArray, dy: NDArray, n_look: NDArray, model: NDArray
     ) -> tuple[NDArray, NDArray]:
         n = k.shape[0]
-        p = self.task.params
         integ = BatchIntegrator(n)
-        integ.set_plants(p.k, p.c, p.d)
+        integ.set_plants(model[0], model[1], model[2])
+        dist = float(model[3])
         D = np.full((1 + 5 * self.substeps, n), dist)
         X, out = np.ascontiguousarray(x.T), np.empty((4, n))
         code, kfail = np.zeros(n, np.int64), np.full(n, -1, np.int64)
@@ -516,15 +633,15 @@ class NominalLoop:
     ) -> LookaheadResult:
         U23, R = self.law_numpy(k, x, y0, dy)
         code, kfail = np.zeros(k.shape[0], np.int64), np.full(k.shape[0], -1, np.int64)
-        for d in self.dists:
-            c, kf = self._rollout_numpy(k, x, u, y0, dy, n_look, float(d))
+        for mod in self.models:
+            c, kf = self._rollout_numpy(k, x, u, y0, dy, n_look, mod)
             new = (code == 0) & (c != 0)
             code[new], kfail[new] = c[new], kf[new]
         code_fb = np.zeros_like(code)
         bad = np.flatnonzero(code != 0)
         if verify_fallback and bad.size:
-            for d in self.dists:
-                c, _ = self._rollout_numpy(k[bad], x[bad], U23[bad], y0[bad], dy[bad], n_look[bad], float(d))
+            for mod in self.models:
+                c, _ = self._rollout_numpy(k[bad], x[bad], U23[bad], y0[bad], dy[bad], n_look[bad], mod)
                 sel = (code_fb[bad] == 0) & (c != 0)
                 code_fb[bad[sel]] = c[sel]
         return LookaheadResult(U23, R, code, kfail, code_fb)

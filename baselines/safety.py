@@ -58,11 +58,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from baselines.base import OBS_DIM, Policy
 from baselines.lookahead import REASONS, NominalLoop
-from funnel_env.env import OBS_INDEX, TaskSpec
+from funnel_env.env import OBS_INDEX, OBS_NAMES, TaskSpec
 
 __all__ = [
     "DEFAULT_RESIDUAL_BOUND",
     "DEFAULT_SEARCH",
+    "MAX_SEARCH",
     "FILTERS",
     "ResidualLaw",
     "SafetyFilter",
@@ -76,6 +77,9 @@ __all__ = [
 DEFAULT_SEARCH = 21
 """Grid torques the predictive filter tries where (23)'s own torque fails the look-ahead."""
 
+MAX_SEARCH = 1001
+"""Largest search grid of the predictive filter (steps of 0.01 N m at u_max = 5)."""
+
 DEFAULT_RESIDUAL_BOUND = 2.0
 """Default residual bound r_max in N m: (23) plus a uniformly random residual in [-2, 2] N m succeeds on the
 ``random`` seeds on which (23) alone succeeds (``benchmarks/bench_filter.py --residual-check``)."""
@@ -86,11 +90,25 @@ _REASONS = np.array(REASONS, dtype=object)
 
 
 def _obs_batch(obs: ArrayLike) -> NDArray:
-    o = np.asarray(obs, dtype=float)
+    """``obs`` as a float batch (N, 17) of finite observations; ValueError naming the first bad entry otherwise."""
+    try:
+        o = np.asarray(obs, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"obs must be numbers of shape ({OBS_DIM},) or (N, {OBS_DIM}), got {obs!r:.80}") from None
+    shape = o.shape
     if o.ndim == 1:
         o = o[None, :]
     if o.ndim != 2 or o.shape[1] != OBS_DIM:
-        raise ValueError(f"obs must have shape ({OBS_DIM},) or (N, {OBS_DIM}), got {np.shape(obs)}")
+        raise ValueError(f"obs must have shape ({OBS_DIM},) or (N, {OBS_DIM}), got {shape}")
+    if o.shape[0] == 0:
+        raise ValueError(f"obs is an empty batch (shape {shape}); give at least one observation")
+    finite = np.isfinite(o)
+    if not finite.all():
+        i, j = np.argwhere(~finite)[0]
+        where = f"obs[{i}, {j}]" if len(shape) == 2 else f"obs[{j}]"
+        raise ValueError(
+            f"observation entry {OBS_NAMES[j]!r} ({where}) is {o[i, j]}; filters and residuals need finite observations"
+        )
     return o
 
 
@@ -358,8 +376,11 @@ class PredictiveFilter(SafetyFilter):
     ) -> None:
         if window is not None and (isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 0):
             raise ValueError(f"window must be None (until the horizon) or an integer >= 0 (steps), got {window!r}")
-        if isinstance(search, bool) or not isinstance(search, (int, np.integer)) or search < 0 or search == 1:
-            raise ValueError(f"search must be 0 (no search) or an integer >= 2 (grid torques), got {search!r}")
+        if (isinstance(search, bool) or not isinstance(search, (int, np.integer)) or search < 0 or search == 1
+                or search > MAX_SEARCH):  # fmt: skip
+            raise ValueError(
+                f"search must be 0 (no search) or an integer in [2, {MAX_SEARCH}] (grid torques), got {search!r}"
+            )
         self.window = None if window is None else int(window)
         self.search = int(search)
         self.verify_fallback = bool(verify_fallback) or self.search > 0
@@ -387,18 +408,10 @@ class PredictiveFilter(SafetyFilter):
         """
         m = obs.shape[0]
         grid = np.concatenate([u23[:, None], np.broadcast_to(self.grid, (m, self.grid.size))], axis=1)
-        c = grid.shape[1]
         loop = self.loop
         k = loop.step_index(obs[:, _T])
-        rep = np.repeat(np.arange(m), c)
-        r = loop.lookahead(k[rep], obs[rep][:, _X], grid.reshape(-1), obs[rep, _Y0], obs[rep, _YF],
-                           loop.windows(k, self.window)[rep], False)  # fmt: skip
-        ok = (r.code == 0).reshape(m, c)
-        # passing: the closest to (23)'s torque; none: the latest predicted violation (argmax: u23 on a tie)
-        dist = np.where(ok, np.abs(grid - u23[:, None]), np.inf)
-        pick = np.where(ok.any(axis=1), np.argmin(dist, axis=1), np.argmax(r.k_fail.reshape(m, c), axis=1))
-        rows = np.arange(m)
-        return grid[rows, pick], ok[rows, pick]
+        pick, ok = loop.search(k, obs[:, _X], grid, obs[:, _Y0], obs[:, _YF], loop.windows(k, self.window))
+        return grid[np.arange(m), pick], ok
 
     def certify_torque(self, obs: NDArray, u: NDArray) -> tuple[NDArray, NDArray, dict[str, NDArray]]:
         """See :meth:`SafetyFilter.certify_torque`."""

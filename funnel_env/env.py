@@ -113,7 +113,7 @@ from funnel_env.kernels import (
 )
 from funnel_env.params import ArmParams
 from funnel_env.reference import TransitionReference
-from funnel_env.scenarios import Episode, Scenario
+from funnel_env.scenarios import Episode, Scenario, UncertaintySet
 
 __all__ = [
     "FunnelArmEnv",
@@ -129,7 +129,7 @@ __all__ = [
 
 @dataclass(frozen=True)
 class TaskSpec:
-    """What the environment publishes to a controller: the nominal model and the task.
+    """What the environment publishes to a controller: the nominal model, its uncertainty set and the task.
 
     Attributes
     ----------
@@ -160,6 +160,15 @@ class TaskSpec:
     def funnels(self) -> tuple[Funnel, Funnel, Funnel]:
         """(phi0, phi1, phi2)."""
         return self.scenario.funnels
+
+    @property
+    def uncertainty(self) -> UncertaintySet:
+        """The published uncertainty set of the scenario: the ranges of l, m, c, d it draws and a bound on |d(t)|.
+
+        Every episode the scenario draws lies in it (:class:`~funnel_env.scenarios.UncertaintySet`); the
+        env's imperfections (noise, delay, plant scaling, ...) are outside it.
+        """
+        return self.scenario.uncertainty
 
     def reference_from_obs(self, obs: NDArray) -> TransitionReference:
         """The episode's reference, rebuilt from an observation (its ``ref_y0``, ``ref_yf`` entries)."""

@@ -14,10 +14,27 @@ random     3 s      d(t) a random 3-term multi-sine (amplitudes U[0, 0.15] N m, 
 mismatch   3 s      m, c, d of the plant each scaled by U[0.8, 1.2]; the scenario still publishes
                     the nominal values; paper disturbance and reference
 =========  =======  ============================================================================
+
+Every scenario also publishes its **uncertainty set** (:attr:`Scenario.uncertainty`, an
+:class:`UncertaintySet`): the relative ranges from which it draws the plant's l, m, c, d and a bound on
+|d(t)|, i.e. what a robust controller may assume about any episode of the scenario:
+
+=========  ==========================  ==========================
+name       l, m, c, d (x nominal)      sup |d(t)| (N m)
+=========  ==========================  ==========================
+paper      1 (exact)                   0.3 (0.1 + 0.2)
+long       1 (exact)                   0.3
+random     1 (exact)                   0.45 (3 terms of at most 0.15)
+mismatch   l 1; m, c, d in [0.8, 1.2]  0.3
+=========  ==========================  ==========================
+
+Imperfections (:mod:`funnel_env.imperfections`: noise, delay, actuator lag, plant scaling) are outside
+the published set.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -28,7 +45,85 @@ from funnel_env.funnels import PAPER_FUNNELS, Funnel
 from funnel_env.params import PAPER_PARAMS, ArmParams
 from funnel_env.reference import PAPER_REFERENCE, TransitionReference
 
-__all__ = ["Scenario", "Episode", "SCENARIOS", "get_scenario"]
+__all__ = ["Scenario", "Episode", "UncertaintySet", "SCENARIOS", "get_scenario"]
+
+_PARAM_NAMES = ("l", "m", "c", "d")
+MULTISINE_TERMS, MULTISINE_AMP = 3, 0.15
+"""Terms and largest amplitude (N m) of the ``random`` scenario's multi-sine disturbance."""
+
+
+@dataclass(frozen=True)
+class UncertaintySet:
+    """What a scenario may draw, published: relative parameter ranges and a disturbance bound.
+
+    An episode belongs to the set when each of its plant's l, m, c, d lies in ``[lo, hi] x`` the nominal
+    value (``s`` scales with ``l``) and its disturbance satisfies ``sup_t |d(t)| <= disturbance_bound``.
+
+    Parameters
+    ----------
+    l, m, c, d : tuple of float
+        ``(lo, hi)`` relative factors of the nominal value, ``0 < lo <= 1 <= hi``; ``(1, 1)``: exact.
+    disturbance_bound : float
+        Bound on |d(t)| in N m, finite and >= 0.
+
+    Raises
+    ------
+    ValueError
+        Naming the field and the allowed range.
+    """
+
+    l: tuple[float, float] = (1.0, 1.0)  # noqa: E741 - the paper's name
+    m: tuple[float, float] = (1.0, 1.0)
+    c: tuple[float, float] = (1.0, 1.0)
+    d: tuple[float, float] = (1.0, 1.0)
+    disturbance_bound: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in _PARAM_NAMES:
+            v = getattr(self, name)
+            try:
+                lo, hi = (float(x) for x in v)
+            except (TypeError, ValueError):
+                raise ValueError(f"UncertaintySet.{name} must be a pair (lo, hi) of factors, got {v!r}") from None
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo <= 1.0 <= hi):
+                raise ValueError(f"UncertaintySet.{name} must satisfy 0 < lo <= 1 <= hi (finite), got {v!r}")
+            object.__setattr__(self, name, (lo, hi))
+        b = float(self.disturbance_bound)
+        if not (math.isfinite(b) and b >= 0.0):
+            raise ValueError(f"UncertaintySet.disturbance_bound must be a finite number >= 0 (N m), got {b!r}")
+        object.__setattr__(self, "disturbance_bound", b)
+
+    @property
+    def uncertain(self) -> tuple[str, ...]:
+        """The parameters whose range is not a single point."""
+        return tuple(n for n in _PARAM_NAMES if getattr(self, n)[0] != getattr(self, n)[1])
+
+    def vertices(self, nominal: ArmParams) -> list[ArmParams]:
+        """The plants at the corners of the parameter box (``2**len(uncertain)``; the nominal plant if none).
+
+        Order: binary over :attr:`uncertain` (lo before hi), the first parameter slowest.
+        """
+        names = self.uncertain
+        out = []
+        for corner in itertools.product((0, 1), repeat=len(names)):
+            ch = {n: getattr(nominal, n) * getattr(self, n)[i] for n, i in zip(names, corner, strict=True)}
+            if "l" in ch:
+                ch["s"] = nominal.s * ch["l"] / nominal.l
+            out.append(nominal.replace(**ch))
+        return out
+
+    def contains(self, nominal: ArmParams, episode: Episode, rtol: float = 1e-12) -> bool:
+        """Whether ``episode`` (its plant and disturbance bound) lies in this set around ``nominal``."""
+        for n in _PARAM_NAMES:
+            lo, hi = getattr(self, n)
+            f = getattr(episode.plant, n) / getattr(nominal, n)
+            if not (lo * (1.0 - rtol) <= f <= hi * (1.0 + rtol)):
+                return False
+        return episode.disturbance.bound <= self.disturbance_bound * (1.0 + rtol)
+
+    def as_dict(self) -> dict[str, object]:
+        """The fields as plain Python values (JSON-friendly)."""
+        return {**{n: list(getattr(self, n)) for n in _PARAM_NAMES}, "disturbance_bound": self.disturbance_bound}
 
 
 @dataclass(frozen=True)
@@ -72,6 +167,13 @@ class Scenario:
     mismatch: float = 0.0
     description: str = field(default="", compare=False)
 
+    @property
+    def uncertainty(self) -> UncertaintySet:
+        """The published uncertainty set: every episode :meth:`sample` draws lies in it (module docstring)."""
+        r = (1.0 - self.mismatch, 1.0 + self.mismatch)
+        bound = MULTISINE_TERMS * MULTISINE_AMP if self.randomize_disturbance else paper_disturbance().bound
+        return UncertaintySet(m=r, c=r, d=r, disturbance_bound=bound)
+
     def sample(self, rng: np.random.Generator) -> Episode:
         """Draw one episode's plant, reference and disturbance from ``rng``.
 
@@ -84,7 +186,7 @@ class Scenario:
         ref = self.reference
         if self.target_range is not None:
             ref = ref.with_target(float(rng.uniform(*self.target_range)))
-        dist = random_multisine(rng) if self.randomize_disturbance else paper_disturbance()
+        dist = random_multisine(rng, MULTISINE_TERMS, (0.0, MULTISINE_AMP)) if self.randomize_disturbance else paper_disturbance()
         return Episode(plant, ref, dist)
 
 
