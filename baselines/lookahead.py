@@ -156,16 +156,18 @@ def lookahead_row(
     :func:`~funnel_env.dynamics.dopri5_substep`, :func:`lin_law` and :func:`violation_code` or their compiled
     twins (passed in, so that numba compiles this same function).
     """
-    kk, c, dd, dist = model[0], model[1], model[2], model[3]
+    kk, c, dd, dist, internal = model[0], model[1], model[2], model[3], model[4] != 0.0
     h = cst[_H]
     nsub = int(cst[_NSUB])
-    margin, bmin = cst[_MARGIN], cst[_BMIN]
+    margin, bmin = model[5], model[6]
     q = u + dist
     for _ in range(nsub):
         a, b, ad, bd = substep(kk, c, dd, a, b, ad, bd, q, q, q, q, q, q, h)
     for j in range(n_look + 1):
         kj = k + 1 + j
         u23, r0, r1, r2, out, bm = law_fn(kj, a, b, ad, bd, y0, dy, T, cst, law)
+        if not internal:  # only the benchmark's own constraints: the output funnel and B
+            r0 = r1 = r2 = 0.0
         code = viol(r0, r1, r2, out, bm, margin, bmin)
         if code != 0:
             return code, kj
@@ -212,6 +214,7 @@ def _rows(
     code: NDArray,
     kfail: NDArray,
     code_fb: NDArray,
+    kfail_fb: NDArray,
     law: Any,
     substep: Any,
     law_fn: Any,
@@ -231,16 +234,16 @@ def _rows(
         if m >= 0:
             first[i] = m
         code[i], kfail[i] = c, kf
-        cf = 0
+        cf, kfb = 0, -1
         if c != 0 and verify_fallback:
             if u == u23:  # the same check: its verdict is known
-                cf = c
+                cf, kfb = c, kf
             else:
-                cf, _, m = models_fn(K[i], a, b, ad, bd, u23, Y0[i], DY[i], NL[i], models, first[i], T, cst, law,
+                cf, kfb, m = models_fn(K[i], a, b, ad, bd, u23, Y0[i], DY[i], NL[i], models, first[i], T, cst, law,
                                      substep, law_fn, row_fn, viol)  # fmt: skip
                 if m >= 0:
                     first[i] = m
-        code_fb[i] = cf
+        code_fb[i], kfail_fb[i] = cf, kfb
 
 
 def _search(
@@ -362,6 +365,8 @@ class LookaheadResult:
         Sample index of the predicted violation (-1 if none).
     code_fallback : ndarray of int (N,)
         The check of (23)'s own torque where the candidate failed (0 also where it was not run).
+    k_fail_fallback : ndarray of int (N,)
+        Sample index of (23)'s torque's predicted violation (-1 if none or not run).
     """
 
     u23: NDArray
@@ -369,6 +374,7 @@ class LookaheadResult:
     code: NDArray
     k_fail: NDArray
     code_fallback: NDArray
+    k_fail_fallback: NDArray
 
 
 class NominalLoop:
@@ -406,6 +412,8 @@ class NominalLoop:
         gain_cap: float = GAIN_CAP,
         backend: str = "auto",
         plants: Sequence[ArmParams] | None = None,
+        vertex_dists_only: bool = False,
+        set_margins: tuple[float, float] = (1.0, 0.0),
     ) -> None:
         if not isinstance(task, TaskSpec):
             raise ValueError(f"task must be a funnel_env TaskSpec (env.unwrapped.task), got {type(task).__name__}")
@@ -441,10 +449,19 @@ class NominalLoop:
             raise ValueError(f"plants must be a non-empty sequence of ArmParams (the models checked), got {plants!r}")
         if any(q.sigma != p.sigma for q in plants):
             raise ValueError("plants must share the nominal output weight s / (s + l) (scale s with l)")
-        rows = [(p.k, p.c, p.d, 0.0)]  # the nominal model, d = 0, always first
-        rows += [(q.k, q.c, q.d, dd) for q in plants for dd in dists if (q.k, q.c, q.d, dd) not in rows]
+        rows = [(p.k, p.c, p.d, 0.0, 1.0, margin, beta_min)]  # the nominal model, d = 0, always first
+        pd = [dd for dd in dists if dd != 0.0] if vertex_dists_only and len(dists) > 1 else dists
+        # the set's models: (23)'s internal funnels too, or (robust) only the output funnel and B, with their cushions
+        extra = (0.0, *set_margins) if vertex_dists_only else (1.0, margin, beta_min)
+        for q in plants:
+            for dd in pd:
+                if not any(r[:4] == (q.k, q.c, q.d, dd) for r in rows):
+                    rows.append((q.k, q.c, q.d, dd, *extra))
         self.models = np.array(rows, dtype=float)
-        """The models the look-ahead checks, one row ``(l**2 m, c, d, constant disturbance)`` each; row 0 nominal."""
+        """The models the look-ahead checks, one row ``(l**2 m, c, d, constant disturbance, internal)`` each;
+        row 0 is the nominal model with d = 0. ``internal`` 1: all checks of the module docstring; 0: only the
+        output funnel and B (the benchmark's constraints), not (23)'s internal funnels e0, e1, e2; then the
+        model's own ``margin`` and ``beta_min``."""
         self.dists = np.array(dists)
         self.table = self._tabulate()
 
@@ -470,6 +487,14 @@ class NominalLoop:
             Naming ``dt`` if a time is not on this kernel's grid ``k dt``, or ``horizon`` if it lies beyond.
         """
         t = np.asarray(t, dtype=float)
+        if not np.all(np.isfinite(t)):
+            raise ValueError(f"t: observation times must be finite, got {t[~np.isfinite(t)][:3].tolist()}")
+        bad = (t < -0.5 * self.dt) | (t > (self.n_steps + 0.5) * self.dt)
+        if bad.any():
+            raise ValueError(
+                f"horizon: observation times must lie in [0, {self.n_steps * self.dt}] (the filter's task), got "
+                f"{t[bad][:3].tolist()}"
+            )
         kf = t / self.dt
         k = np.rint(kf)
         if not np.all(np.abs(kf - k) <= 1e-6):
@@ -527,10 +552,10 @@ class NominalLoop:
         if self.backend == "numba":
             rows = _build_numba()
             U23, R = np.empty(n), np.empty((n, 5))
-            code, kfail, code_fb = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+            code, kfail, code_fb, kfb = (np.empty(n, np.int64) for _ in range(4))
             rows(k, x, u, y0, dy, n_look, self.models, np.zeros(n, np.int64), self.table, self.constants,
-                 bool(verify_fallback), U23, R, code, kfail, code_fb, *_fns())  # fmt: skip
-            return LookaheadResult(U23, R, code, kfail, code_fb)
+                 bool(verify_fallback), U23, R, code, kfail, code_fb, kfb, *_fns())  # fmt: skip
+            return LookaheadResult(U23, R, code, kfail, code_fb, kfb)
         return self._lookahead_numpy(k, x, u, y0, dy, n_look, verify_fallback)
 
     def search(
@@ -589,8 +614,7 @@ class NominalLoop:
             R = np.column_stack([diag["ratio"], out, np.cos(x[:, 1]) - BETA_COS_BOUND])
         return np.clip(u, -self.task.u_max, self.task.u_max), R
 
-    def _codes_numpy(self, R: NDArray) -> NDArray:
-        m, bmin = self.margin, self.beta_min
+    def _codes_numpy(self, R: NDArray, m: float, bmin: float) -> NDArray:
         code = np.zeros(R.shape[0], dtype=np.int64)
         for c, bad in (
             (3, ~(R[:, 2] < m)),
@@ -620,7 +644,9 @@ class NominalLoop:
                 X = integ.step(X, q, D, h, self.substeps, out).copy()
                 kj = k + 1 + j
                 q, R = self.law_numpy(kj, X.T, y0, dy)
-                c = self._codes_numpy(R)
+                if model[4] == 0.0:
+                    R[:, :3] = 0.0
+                c = self._codes_numpy(R, model[5], model[6])
                 new = live & (c != 0)
                 code[new], kfail[new] = c[new], kj[new]
                 live &= (c == 0) & (j < n_look)
@@ -637,14 +663,14 @@ class NominalLoop:
             c, kf = self._rollout_numpy(k, x, u, y0, dy, n_look, mod)
             new = (code == 0) & (c != 0)
             code[new], kfail[new] = c[new], kf[new]
-        code_fb = np.zeros_like(code)
+        code_fb, kfb = np.zeros_like(code), np.full_like(kfail, -1)
         bad = np.flatnonzero(code != 0)
         if verify_fallback and bad.size:
             for mod in self.models:
-                c, _ = self._rollout_numpy(k[bad], x[bad], U23[bad], y0[bad], dy[bad], n_look[bad], mod)
+                c, kf = self._rollout_numpy(k[bad], x[bad], U23[bad], y0[bad], dy[bad], n_look[bad], mod)
                 sel = (code_fb[bad] == 0) & (c != 0)
-                code_fb[bad[sel]] = c[sel]
-        return LookaheadResult(U23, R, code, kfail, code_fb)
+                code_fb[bad[sel]], kfb[bad[sel]] = c[sel], kf[sel]
+        return LookaheadResult(U23, R, code, kfail, code_fb, kfb)
 
 
 def _in_range(name: str, v: Any, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> float:

@@ -117,7 +117,7 @@ def _action_batch(action: ArrayLike, n: int, name: str = "action") -> NDArray:
     try:
         a = np.asarray(action, dtype=float)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be numbers of shape ({n}, 1), got {action!r}") from None
+        raise ValueError(f"{name} must be numbers of shape ({n}, 1), got {' '.join(repr(action).split())!r:.100}") from None
     if a.size != n or a.ndim > 2 or (a.ndim == 2 and a.shape[1] != 1):
         raise ValueError(f"{name} must have shape ({n}, 1) or ({n},), got shape {a.shape}")
     a = a.reshape(n)
@@ -126,6 +126,16 @@ def _action_batch(action: ArrayLike, n: int, name: str = "action") -> NDArray:
             f"{name} must be finite, got non-finite values at rows {np.flatnonzero(~np.isfinite(a)).tolist()}"
         )
     return a
+
+
+def _check_torques(u: NDArray, name: str) -> None:
+    """ValueError naming the rows where a filter's torque is not finite (a finite but absurd state, e.g. 1e308)."""
+    bad = ~np.isfinite(u)
+    if bad.any():
+        raise ValueError(
+            f"obs: the {name} filter has no finite torque at rows {np.flatnonzero(bad)[:5].tolist()} (controller "
+            f"(23) is not finite there: the state is far outside the funnels)"
+        )
 
 
 def check_same_task(expected: TaskSpec, got: TaskSpec, what: str = "filter") -> None:
@@ -237,10 +247,14 @@ class SafetyFilter(ABC):
 
     def __init__(self, task: TaskSpec, substeps: int | None = None, backend: str = "auto", **loop_kwargs: Any) -> None:
         self.task = Policy.check_task(task)
-        self.loop = NominalLoop(task, substeps=substeps, backend=backend, **loop_kwargs)
+        self.loop = NominalLoop(task, substeps=substeps, backend=backend, **loop_kwargs, **self._loop_kwargs())
         self.dt = self.loop.dt
         self.substeps = self.loop.substeps
         self.last: dict[str, NDArray] = {}
+
+    def _loop_kwargs(self) -> dict[str, Any]:
+        """Extra arguments of the kernel (:class:`~baselines.lookahead.NominalLoop`) a subclass adds."""
+        return {}
 
     def check_env(self, task: TaskSpec, substeps: int | None = None) -> None:
         """ValueError naming ``dt`` (or the other field) if ``task`` is not the task this filter was built for."""
@@ -266,6 +280,7 @@ class SafetyFilter(ABC):
         a = _action_batch(action, o.shape[0])
         u = a * self.task.u_max if self.task.normalize_action else a
         u_out, intervened, details = self.certify_torque(o, u)
+        _check_torques(u_out, self.name)
         self.last = details
         out = self.task.torque_to_action(u_out)
         return out.reshape(shape) if len(shape) else out.reshape(()), intervened
@@ -373,7 +388,12 @@ class PredictiveFilter(SafetyFilter):
         search: int = DEFAULT_SEARCH,
         substeps: int | None = None,
         backend: str = "auto",
+        search_within: int | None = None,
     ) -> None:
+        if search_within is not None and (isinstance(search_within, bool)
+                                          or not isinstance(search_within, (int, np.integer)) or search_within < 0):
+            raise ValueError(f"search_within must be None (always) or an integer >= 0 (steps), got {search_within!r}")
+        self.search_within = None if search_within is None else int(search_within)
         if window is not None and (isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 0):
             raise ValueError(f"window must be None (until the horizon) or an integer >= 0 (steps), got {window!r}")
         if (isinstance(search, bool) or not isinstance(search, (int, np.integer)) or search < 0 or search == 1
@@ -421,7 +441,10 @@ class PredictiveFilter(SafetyFilter):
         out = np.where(rejected, r.u23, u_in)
         verified = ~rejected | (r.code_fallback == 0) if self.verify_fallback else ~rejected
         fallback = np.where(rejected, "funnel-lin", "none").astype(object)
-        need = np.flatnonzero(rejected & (r.code_fallback != 0))
+        need = rejected & (r.code_fallback != 0)
+        if self.search_within is not None:  # search only where (23)'s predicted violation is near
+            need &= r.k_fail_fallback - self.loop.step_index(obs[:, _T]) <= self.search_within
+        need = np.flatnonzero(need)
         if self.search and need.size:
             out[need], verified[need] = self.search_torques(obs[need], r.u23[need])
             fallback[need] = "search"
@@ -437,7 +460,53 @@ class PredictiveFilter(SafetyFilter):
         return np.linspace(-self.task.u_max, self.task.u_max, self.search)
 
 
-FILTERS: dict[str, type[SafetyFilter]] = {"threshold": ThresholdFilter, "predictive": PredictiveFilter}
+class RobustFilter(PredictiveFilter):
+    """The predictive filter checked on every model of the task's published uncertainty set (its vertices).
+
+    A torque is accepted only if the look-ahead of :class:`PredictiveFilter` passes for **each** of the
+    models (:attr:`~baselines.lookahead.NominalLoop.models`): the nominal plant with d = 0, and every vertex
+    plant of the parameter box of ``task.uncertainty`` (:class:`~funnel_env.scenarios.UncertaintySet`:
+    ``2**3`` corners of m, c, d in ``mismatch``, the nominal plant elsewhere) with the constant
+    disturbances ``+D`` and ``-D``, ``D = task.uncertainty.disturbance_bound``. The same fallback ((23)'s
+    torque where it passes every model) and search (candidates that pass every model) follow.
+
+    What it guarantees: for every model of that finite set, (23) from the state the applied torque leads
+    to keeps all funnel ratios below ``margin`` and ``cos(beta) - 2/3`` above ``beta_min`` at every
+    sample to the horizon (up to the integrator's accuracy), whenever ``filter_verified`` is True. It does
+    not bound interior plants or time-varying disturbances |d(t)| <= D exactly (the trajectory is not
+    monotone in them); that they are kept too is measured (``funnel-arm attack``). Delay, sensor noise,
+    actuator lag are outside the set.
+
+    Parameters
+    ----------
+    task : TaskSpec
+    disturbance_bound : float, optional
+        ``D`` in N m; default ``task.uncertainty.disturbance_bound``.
+    **kwargs
+        As :class:`PredictiveFilter` (``window``, ``margin``, ``beta_min``, ``search``, ...).
+    """
+
+    name = "robust"
+
+    def __init__(self, task: TaskSpec, disturbance_bound: float | None = None, set_margin: float = 1.0,
+                 set_beta_min: float = 0.0, **kwargs: Any) -> None:  # fmt: skip
+        from baselines.lookahead import _in_range
+
+        Policy.check_task(task)
+        self.uncertainty = task.uncertainty
+        d = self.uncertainty.disturbance_bound if disturbance_bound is None else disturbance_bound
+        self._plants = self.uncertainty.vertices(task.params)
+        self.set_margin = _in_range("set_margin", set_margin, 0.0, 1.0, lo_open=True)
+        self.set_beta_min = _in_range("set_beta_min", set_beta_min, 0.0, 1.0 / 3.0, hi_open=True)
+        super().__init__(task, disturbance_bound=d, **kwargs)
+
+    def _loop_kwargs(self) -> dict[str, Any]:
+        return {"plants": self._plants, "vertex_dists_only": True,
+                "set_margins": (self.set_margin, self.set_beta_min)}  # fmt: skip
+
+
+FILTERS: dict[str, type[SafetyFilter]] = {"threshold": ThresholdFilter, "predictive": PredictiveFilter,
+                                          "robust": RobustFilter}  # fmt: skip
 """Safety filters by name."""
 
 
@@ -538,6 +607,7 @@ class Shield:
         intervened = np.zeros(n, dtype=bool)
         if self.filter is not None:
             u, intervened, d = self.filter.certify_torque(o, u)
+            _check_torques(u, self.filter.name)
             info.update(filter_intervened=intervened, filter_reason=d["reason"])
             if "verified" in d:
                 info.update(filter_verified=d["verified"], filter_violation_time=d["violation_time"],

@@ -81,7 +81,7 @@ def test_certify_never_returns_a_non_finite_torque(states, name, row, col, value
         if name != "threshold" else make_filter(name, task)  # fmt: skip
     o = obs.copy()
     o[row, col] = value
-    a = np.full((o.shape[0], 1), action, dtype=object)
+    a = [[action] for _ in range(o.shape[0])]
     call = filt if name == "shield" else filt.certify
     try:
         out, _ = call(o, a)

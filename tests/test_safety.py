@@ -103,7 +103,7 @@ def test_bad_names_list_the_allowed_ones():
         make_filter("cbf", task)
     with pytest.raises(ValueError, match="predictive"):
         Shield(task, filter="mpsc")
-    assert set(FILTERS) == {"threshold", "predictive"}
+    assert set(FILTERS) == {"threshold", "predictive", "robust"}
 
 
 # -- the predictive filter -------------------------------------------------------------------------------------
@@ -383,3 +383,126 @@ def test_bench_filter_prints_what_it_measured(capsys):
     assert main(["--skip-cost", "--episodes", "0", "--search", "0"]) == 0
     long = capsys.readouterr().out
     assert re.search(r"long: .* random agent \+ predictive filter 0/1, first exit \[\(2000000, 7\.9", long)
+
+
+# -- the published uncertainty set -----------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["paper", "long", "random", "mismatch"])
+def test_the_published_set_contains_every_episode_the_scenario_draws(name):
+    from funnel_env.scenarios import SCENARIOS
+
+    sc = SCENARIOS[name]
+    box = FunnelArmEnv(scenario=name).task.uncertainty
+    assert box == sc.uncertainty
+    venv = FunnelArmVectorEnv(50, scenario=name)
+    venv.reset(seed=list(range(3_000_000, 3_000_050)))
+    episodes = [sc.sample(np.random.default_rng(s)) for s in range(300)] + list(venv.episodes)
+    assert all(box.contains(sc.nominal, ep) for ep in episodes)
+    # the set is tight: the draws come near its edges, and a plant or disturbance just outside is refused
+    f = np.array([[ep.plant.m, ep.plant.c, ep.plant.d] for ep in episodes]) / [1.0, 1.0, 0.25]
+    b = max(ep.disturbance.bound for ep in episodes)
+    assert b > 0.9 * box.disturbance_bound if name == "random" else b == pytest.approx(box.disturbance_bound)
+    if name == "mismatch":
+        assert f.min() < 0.81 and f.max() > 1.19 and len(box.vertices(sc.nominal)) == 8
+    else:
+        assert np.all(f == 1.0) and box.vertices(sc.nominal) == [sc.nominal]
+    ep = episodes[0]
+    heavy = type(ep)(ep.plant.replace(m=sc.nominal.m * box.m[1] * 1.01), ep.reference, ep.disturbance)
+    assert not box.contains(sc.nominal, heavy)
+
+
+def test_uncertainty_set_arguments_are_checked():
+    from funnel_env.scenarios import UncertaintySet
+
+    for kw, name in (({"m": (1.1, 1.2)}, "m"), ({"c": (0.0, 1.0)}, "c"), ({"disturbance_bound": -1.0}, "bound"),
+                     ({"d": "x"}, "d"), ({"l": (0.5, math.inf)}, "l")):  # fmt: skip
+        with pytest.raises(ValueError, match=name):
+            UncertaintySet(**kw)
+
+
+# -- N7, N8: finite observations, bounded search -----------------------------------------------------------
+@pytest.mark.parametrize("entry", ["alpha", "beta", "alpha_dot", "t"])
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("which", ["predictive", "threshold", "robust", "shield"])
+def test_filters_refuse_non_finite_observations_by_name(entry, value, which):
+    task = FunnelArmEnv().task
+    obs = _random_states(n=3, steps=2)
+    obs[1, OBS_INDEX[entry]] = value
+    filt = Shield(task, filter="predictive") if which == "shield" else make_filter(which, task)
+    call = filt if which == "shield" else filt.certify
+    with pytest.raises(ValueError, match=rf"'{entry}' \(obs\[1, {OBS_INDEX[entry]}\]\).*finite") as e:
+        call(obs, np.zeros((3, 1)))
+    assert "dt" not in str(e.value)
+
+
+def test_search_grid_is_bounded():
+    with pytest.raises(ValueError, match=r"search must be .*\[2, 1001\]"):
+        PredictiveFilter(FunnelArmEnv().task, search=10**7)
+    assert PredictiveFilter(FunnelArmEnv().task, search=1001).grid.size == 1001
+
+
+# -- cheaper checks: never accept what the full-horizon check rejects ------------------------------------------
+@pytest.mark.skipif(len(BACKENDS) < 2, reason="numba is not installed")
+@pytest.mark.parametrize("name,scenario", [("predictive", "random"), ("robust", "random"), ("robust", "mismatch")])
+def test_early_exits_decide_as_the_full_horizon_check(name, scenario):
+    """The numba kernel (early rejection, shared candidate/fallback check, search stopped at the first passing
+    candidate) against the numpy check (every model to the horizon, every candidate of the search), on states
+    reached by random agents and on random agents' torques, and with (23)'s own torque as the candidate."""
+    task = FunnelArmEnv(scenario=scenario).task
+    obs = _random_states(scenario, n=48, steps=40, seed=7)
+    u = np.random.default_rng(2).uniform(-5, 5, 48)
+    fast, full = (make_filter(name, task, backend=b) for b in ("numba", "numpy"))
+    for cand in (u, fast.check(obs, u).u23):
+        a, b = fast.check(obs, cand), full.check(obs, cand)
+        np.testing.assert_array_equal(a.code == 0, b.code == 0)
+        np.testing.assert_array_equal(a.code_fallback == 0, b.code_fallback == 0)
+    assert (a.code == 0).any() and (a.code != 0).any() if name == "predictive" else True
+    need = np.flatnonzero(b.code_fallback != 0)[:8]
+    if need.size:
+        got = fast.search_torques(obs[need], a.u23[need])
+        want = full.search_torques(obs[need], b.u23[need])
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+
+
+# -- the robust filter -----------------------------------------------------------------------------------------
+def _leaves_with(task, obs, u, plant, dist, margin=1.0, beta_min=0.0) -> bool:
+    """(23) after the torque ``u`` on ``plant`` with the constant disturbance ``dist``, simulated with the env's
+    step and FunnelLinPolicy: whether the output funnel or B (cushion ``beta_min``) is left before the horizon."""
+    f = task.funnels
+    ref = task.reference_from_obs(obs)
+    pol = FunnelLinPolicy(task)
+    x = tuple(float(v) for v in obs[1:5])
+    k = round(obs[0] / task.dt)
+    for j in range(k, round(task.horizon / task.dt)):
+        x = dopri5_step(plant, x, u, lambda t: dist, j * task.dt, task.dt, 1)
+        t = (j + 1) * task.dt
+        o = np.array(observation(t, *x, plant.sigma, *ref.scalar(t), float(f[0].width(t)), ref.y0, ref.yf))
+        if not (o[OBS_INDEX["beta_margin"]] > beta_min and abs(o[OBS_INDEX["funnel_ratio"]]) < margin):
+            return True
+        u = float(pol.act(o)[0])
+    return False
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_robust_filter_rejects_a_torque_one_model_of_the_set_fails(backend):
+    """Constructed: on ``mismatch`` at t = 0, (23)'s torque keeps the nominal plant inside, but on the vertex
+    m = 1.2, c = 0.8, d = 0.2 (x nominal) with d(t) = -0.3 N m (inside the published set) (23) leaves B. The
+    predictive filter accepts it, the robust filter rejects it; a vertex where (23) stays inside does not."""
+    env = FunnelArmEnv(scenario="mismatch")
+    obs, _ = env.reset(seed=0)
+    task, box = env.task, env.task.uncertainty
+    u23 = float(FunnelLinPolicy(task).act(obs)[0])
+    bad = task.params.replace(m=1.2, c=0.8, d=0.2)
+    good = task.params.replace(m=0.8, c=1.2, d=0.3)
+    assert bad in box.vertices(task.params) and good in box.vertices(task.params)
+    assert _leaves_with(task, obs, u23, bad, -box.disturbance_bound)
+    assert not _leaves_with(task, obs, u23, good, -box.disturbance_bound)
+    assert not _leaves_with(task, obs, u23, task.params, 0.0, 0.99, 0.02)
+    assert PredictiveFilter(task, backend=backend).check(obs, [u23]).code[0] == 0
+    robust = make_filter("robust", task, backend=backend)
+    r = robust.check(obs, [u23])
+    assert r.code[0] == REASONS.index("beta")
+    only_good = make_filter("robust", task, backend=backend)
+    only_good.loop.models = only_good.loop.models[[0] + [i for i, m in enumerate(only_good.loop.models)
+                                                         if tuple(m[:3]) == (good.k, good.c, good.d)]]  # fmt: skip
+    assert only_good.loop.models.shape[0] == 3 and only_good.check(obs, [u23]).code[0] == 0
