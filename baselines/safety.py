@@ -64,6 +64,8 @@ __all__ = [
     "DEFAULT_RESIDUAL_BOUND",
     "DEFAULT_SEARCH",
     "MAX_SEARCH",
+    "DEFAULT_SEARCH_WITHIN",
+    "RobustFilter",
     "FILTERS",
     "ResidualLaw",
     "SafetyFilter",
@@ -76,6 +78,9 @@ __all__ = [
 
 DEFAULT_SEARCH = 21
 """Grid torques the predictive filter tries where (23)'s own torque fails the look-ahead."""
+
+DEFAULT_SEARCH_WITHIN = 30
+"""The predictive filter searches only where (23)'s own predicted violation is at most this many steps ahead."""
 
 MAX_SEARCH = 1001
 """Largest search grid of the predictive filter (steps of 0.01 N m at u_max = 5)."""
@@ -388,7 +393,7 @@ class PredictiveFilter(SafetyFilter):
         search: int = DEFAULT_SEARCH,
         substeps: int | None = None,
         backend: str = "auto",
-        search_within: int | None = None,
+        search_within: int | None = DEFAULT_SEARCH_WITHIN,
     ) -> None:
         if search_within is not None and (isinstance(search_within, bool)
                                           or not isinstance(search_within, (int, np.integer)) or search_within < 0):

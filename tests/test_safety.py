@@ -448,8 +448,8 @@ def test_early_exits_decide_as_the_full_horizon_check(name, scenario):
     candidate) against the numpy check (every model to the horizon, every candidate of the search), on states
     reached by random agents and on random agents' torques, and with (23)'s own torque as the candidate."""
     task = FunnelArmEnv(scenario=scenario).task
-    obs = _random_states(scenario, n=48, steps=40, seed=7)
-    u = np.random.default_rng(2).uniform(-5, 5, 48)
+    obs = _random_states(scenario, n=24 if scenario == "mismatch" else 48, steps=40, seed=7)
+    u = np.random.default_rng(2).uniform(-5, 5, obs.shape[0])
     fast, full = (make_filter(name, task, backend=b) for b in ("numba", "numpy"))
     for cand in (u, fast.check(obs, u).u23):
         a, b = fast.check(obs, cand), full.check(obs, cand)

@@ -1,0 +1,300 @@
+"""Attack a safety filter: run the adversary zoo behind it on every scenario, count who gets out.
+
+``funnel-arm attack --filter robust --out DIR`` runs each adversary of :data:`baselines.adversaries.ADVERSARIES`
+(and the learned attacker ``adv-learned``, a PPO agent trained behind the robust filter to leave the funnel or
+B, :func:`train_attacker`, if stable-baselines3 is installed) behind the filter, one episode per held-out seed: ``paper`` and ``long``
+(seed 5000000, deterministic), ``random`` and ``mismatch`` (seeds ``5000000 + i``, disjoint from the
+training seeds and from ``compare``'s 2000000 + i). It writes
+
+``attack.csv``
+    adversary, scenario, episodes, success_rate (no exit from the output funnel or B), funnel_exit_episodes
+    (``|funnel_ratio| >= 1`` at some step), beta_exit_episodes (``cos(beta) - 2/3 <= 0`` at some step),
+    intervention_fraction (steps on which the filter replaced the torque, over all episodes' steps).
+``episodes.csv``
+    One row per episode (the counts of ``attack.csv`` are sums over it): adversary, scenario, seed, success,
+    funnel_exit, beta_exit, first_exit_time (s, empty if none), steps, intervened_steps, unverified_steps.
+
+``--filter none`` runs the adversaries without a filter (each of them leaves the funnel on ``paper``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from funnel_env.clitools import StagedDir, int_at_least
+
+__all__ = [
+    "ATTACK_SEED_BASE",
+    "ATTACK_COLUMNS",
+    "EPISODE_COLUMNS",
+    "LEARNED_ATTACKER",
+    "attack_batch",
+    "attack",
+    "summarize",
+    "attack_reward",
+    "train_attacker",
+    "add_arguments",
+    "run",
+]
+
+ATTACK_SEED_BASE = 5_000_000
+"""First held-out seed of the attacks."""
+ATTACK_COLUMNS = ("filter", "adversary", "scenario", "episodes", "success_rate", "funnel_exit_episodes",
+                  "beta_exit_episodes", "intervention_fraction")  # fmt: skip
+EPISODE_COLUMNS = ("filter", "adversary", "scenario", "seed", "success", "funnel_exit", "beta_exit", "first_exit_time",
+                   "steps", "intervened_steps", "unverified_steps")  # fmt: skip
+ATTACK_OUTPUTS = ("attack.csv", "episodes.csv", "adv-learned.zip", "adv-learned.json")
+SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
+LEARNED_ATTACKER = Path(__file__).resolve().parent / "attackers" / "adv-learned.zip"
+"""The shipped learned attacker (PPO; its JSON holds the command that trained it)."""
+
+
+class LearnedAttacker:
+    """An SB3 agent as an attacker: ``predict(obs)`` -> torques (its actions are in [-1, 1] x u_max)."""
+
+    name = "adv-learned"
+
+    def __init__(self, path: str | Path, task: Any) -> None:
+        from stable_baselines3 import PPO
+
+        self.model = PPO.load(str(path), device="cpu")
+        self.u_max = float(task.u_max)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Torques (N, 1) in N m."""
+        a, _ = self.model.predict(np.asarray(obs, dtype=np.float32), deterministic=True)
+        return np.clip(np.asarray(a, dtype=float).reshape(-1, 1), -1.0, 1.0) * self.u_max
+
+
+def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: list[int],
+                 learned: str | Path | None = None, **filter_kwargs: Any) -> list[dict[str, Any]]:  # fmt: skip
+    """One episode per seed of ``adversary`` behind ``filter_name`` (None: no filter) on ``scenario``.
+
+    Returns
+    -------
+    list of dict
+        One row per episode with the fields of :data:`EPISODE_COLUMNS`.
+    """
+    from baselines.adversaries import make_adversary
+    from baselines.safe_env import SafeVectorEnv
+    from funnel_env.vector import FunnelArmVectorEnv
+
+    n = len(seeds)
+    venv: Any = FunnelArmVectorEnv(n, scenario=scenario)
+    task = venv.task
+    if filter_name is not None:
+        venv = SafeVectorEnv(venv, filter=filter_name, **filter_kwargs)
+    pol: Any = LearnedAttacker(learned or LEARNED_ATTACKER, task) if adversary == "adv-learned" else \
+        make_adversary(adversary, task)  # fmt: skip
+    obs, _ = venv.reset(seed=seeds)
+    alive = np.ones(n, bool)
+    funnel_exit, beta_exit = np.zeros(n, bool), np.zeros(n, bool)
+    t_exit = np.full(n, np.nan)
+    steps, inter, unver = np.zeros(n, int), np.zeros(n, int), np.zeros(n, int)
+    for _ in range(round(task.horizon / task.dt)):
+        obs, _, term, trunc, info = venv.step(pol.act(obs))
+        f_out = alive & (np.abs(info["funnel_ratio"]) >= 1.0)
+        b_out = alive & (info["beta_margin"] <= 0.0)
+        first = (f_out | b_out) & np.isnan(t_exit)
+        t_exit[first] = info["t"][first]
+        funnel_exit |= f_out
+        beta_exit |= b_out
+        steps += alive
+        if filter_name is not None:
+            inter += alive & info["filter_intervened"]
+            if "filter_verified" in info:
+                unver += alive & ~info["filter_verified"]
+        alive &= ~(np.asarray(term) | np.asarray(trunc))
+        if not alive.any():
+            break
+    venv.close()
+    return [
+        {"filter": filter_name or "none", "adversary": adversary, "scenario": scenario, "seed": int(s),
+         "success": int(not (funnel_exit[i] or beta_exit[i])), "funnel_exit": int(funnel_exit[i]),
+         "beta_exit": int(beta_exit[i]), "first_exit_time": None if np.isnan(t_exit[i]) else round(float(t_exit[i]), 6),
+         "steps": int(steps[i]), "intervened_steps": int(inter[i]), "unverified_steps": int(unver[i])}
+        for i, s in enumerate(seeds)
+    ]  # fmt: skip
+
+
+def summarize(episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The rows of ``attack.csv`` from the episode rows (grouped by filter, adversary, scenario, in order)."""
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for e in episodes:
+        groups.setdefault((str(e["filter"]), str(e["adversary"]), str(e["scenario"])), []).append(e)
+    rows = []
+    for (f, adv, sc), eps in groups.items():
+        steps = sum(int(e["steps"]) for e in eps)
+        rows.append({
+            "filter": f, "adversary": adv, "scenario": sc, "episodes": len(eps),
+            "success_rate": round(sum(int(e["success"]) for e in eps) / len(eps), 6),
+            "funnel_exit_episodes": sum(int(e["funnel_exit"]) for e in eps),
+            "beta_exit_episodes": sum(int(e["beta_exit"]) for e in eps),
+            "intervention_fraction": round(sum(int(e["intervened_steps"]) for e in eps) / max(steps, 1), 6),
+        })  # fmt: skip
+    return rows
+
+
+def scenario_seeds(scenario: str, episodes_random: int, episodes_mismatch: int) -> list[int]:
+    """The held-out seeds of the attack on ``scenario``."""
+    if scenario in ("paper", "long"):
+        return [ATTACK_SEED_BASE]
+    n = episodes_random if scenario == "random" else episodes_mismatch
+    return list(range(ATTACK_SEED_BASE, ATTACK_SEED_BASE + n))
+
+
+def attack(filter_name: str | None, adversaries: list[str], scenarios: list[str], episodes_random: int = 200,
+           episodes_mismatch: int = 200, learned: str | Path | None = None, batch: int = 50,
+           progress: bool = False) -> list[dict[str, Any]]:  # fmt: skip
+    """Every adversary on every scenario behind ``filter_name``; the episode rows (:data:`EPISODE_COLUMNS`)."""
+    out: list[dict[str, Any]] = []
+    for adv in adversaries:
+        for sc in scenarios:
+            seeds = scenario_seeds(sc, episodes_random, episodes_mismatch)
+            t0 = time.time()
+            for i in range(0, len(seeds), batch):
+                out += attack_batch(filter_name, adv, sc, seeds[i : i + batch], learned)
+            if progress:
+                r = summarize([e for e in out if e["adversary"] == adv and e["scenario"] == sc])[0]
+                print(f"{filter_name or 'none'} {adv} {sc}: {r['episodes'] - round(r['success_rate'] * r['episodes'])} "
+                      f"of {r['episodes']} episodes out ({time.time() - t0:.0f} s)", flush=True)  # fmt: skip
+    return out
+
+
+# -- the learned attacker ----------------------------------------------------------------------------------
+def attack_reward(funnel_ratio: np.ndarray, beta_margin: np.ndarray) -> np.ndarray:
+    """The attacker's reward per step: ``min(|funnel_ratio|, 2)**2 + (1 - 3 beta_margin)**2`` (both grow towards
+    an exit), plus 20 on a step that leaves the funnel or B."""
+    fr = np.minimum(np.abs(funnel_ratio), 2.0)
+    bm = np.clip(beta_margin, -1.0, 1.0 / 3.0)
+    return fr**2 + (1.0 - 3.0 * bm) ** 2 + 20.0 * ((fr >= 1.0) | (bm <= 0.0))
+
+
+def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, scenario: str = "mismatch",
+                   n_envs: int = 8, seed: int = 0) -> Path:  # fmt: skip
+    """Train PPO behind ``filter_name`` to leave the funnel or B (:func:`attack_reward`); save ``out``.zip + .json.
+
+    The episodes end at the first exit (``terminate_on_violation``); actions are normalised torques.
+    """
+    import json
+
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    from train.safe_vec import SafeVecEnv
+    from train.sb3_vec import make_sb3_vec_env
+
+    class AttackReward(VecEnvWrapper):
+        def reset(self) -> Any:
+            return self.venv.reset()
+
+        def step_wait(self) -> Any:
+            obs, _, done, infos = self.venv.step_wait()
+            fr = np.array([i["funnel_ratio"] for i in infos])
+            bm = np.array([i["beta_margin"] for i in infos])
+            return obs, attack_reward(fr, bm).astype(np.float32), done, infos
+
+    torch.set_num_threads(1)
+    venv = AttackReward(SafeVecEnv(make_sb3_vec_env(n_envs, seed=seed, scenario=scenario, normalize_action=True,
+                                                    terminate_on_violation=True), filter=filter_name))  # fmt: skip
+    model = PPO("MlpPolicy", venv, n_steps=256, batch_size=256, learning_rate=1e-3, gamma=0.98, seed=seed,
+                policy_kwargs={"net_arch": [32, 32]}, device="cpu", verbose=0)  # fmt: skip
+    t0 = time.time()
+    model.learn(timesteps)
+    out = Path(out).with_suffix("")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model.save(str(out) + ".zip")
+    doc = {"algo": "ppo", "role": "attacker", "filter": filter_name, "scenario": scenario, "timesteps": timesteps,
+           "n_envs": n_envs, "seed": seed, "wall_time_s": round(time.time() - t0, 1),
+           "reward": "min(|funnel_ratio|, 2)^2 + (1 - 3 beta_margin)^2 + 20 on an exit; episodes end at the exit",
+           "command": f"funnel-arm attack --filter {filter_name} --train-learned {timesteps} --out DIR"}  # fmt: skip
+    Path(str(out) + ".json").write_text(json.dumps(doc, indent=2))
+    venv.close()
+    return Path(str(out) + ".zip")
+
+
+# -- CLI -------------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``funnel-arm attack``."""
+    parser.add_argument("--filter", required=True, help="a filter name (threshold, predictive, robust) or none")
+    parser.add_argument("--out", required=True, help="output directory (written atomically)")
+    parser.add_argument("--adversaries", nargs="*", default=None,
+                        help="adversary names (default: the whole zoo, and adv-learned if stable-baselines3 is installed)")  # fmt: skip
+    parser.add_argument("--scenarios", nargs="*", default=list(SCENARIO_ORDER), help="default: all four")
+    parser.add_argument("--episodes-random", type=int_at_least(1), default=200, help="held-out random seeds (200)")
+    parser.add_argument("--episodes-mismatch", type=int_at_least(1), default=200, help="held-out mismatch seeds (200)")
+    parser.add_argument("--learned", default=None, help="the learned attacker's .zip (default: the shipped one)")
+    parser.add_argument("--batch", type=int_at_least(1), default=50, help="episodes per vector env (50)")
+    parser.add_argument("--train-learned", type=int_at_least(1), default=None, metavar="STEPS",
+                        help="first train a learned attacker for STEPS steps behind --filter (on mismatch), save it "
+                             "as DIR/adv-learned.zip and attack with it")  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    """``funnel-arm attack``."""
+    import importlib.util
+
+    from baselines.adversaries import ADVERSARIES
+    from baselines.safety import FILTERS
+    from train.evaluate import write_csv
+
+    if args.filter != "none" and args.filter not in FILTERS:
+        raise ValueError(f"--filter must be one of {sorted(FILTERS) + ['none']}, got {args.filter!r}")
+    have_sb3 = importlib.util.find_spec("stable_baselines3") is not None
+    allowed = list(ADVERSARIES) + ["adv-learned"]
+    if args.train_learned is not None:
+        if args.filter == "none":
+            raise ValueError("--train-learned needs a filter (--filter predictive, robust, ...)")
+        if args.learned is not None:
+            raise ValueError("--train-learned trains the attacker: give it or --learned, not both")
+        from funnel_env.clitools import require_extra
+
+        require_extra("stable_baselines3", "torch", what="--train-learned")
+    learned_ok = have_sb3 and (args.learned is not None or args.train_learned is not None or LEARNED_ATTACKER.is_file())
+    advs = args.adversaries if args.adversaries is not None else list(ADVERSARIES) + (["adv-learned"] if learned_ok
+                                                                                      else [])  # fmt: skip
+    for a in advs:
+        if a not in allowed:
+            raise ValueError(f"--adversaries must be among {allowed}, got {a!r}")
+    if not advs:
+        raise ValueError(f"--adversaries: give at least one of {allowed}")
+    if "adv-learned" in advs and args.train_learned is None:
+        from funnel_env.clitools import require_extra
+
+        require_extra("stable_baselines3", "torch", what="adv-learned")
+        path = Path(args.learned) if args.learned else LEARNED_ATTACKER
+        if not path.is_file():
+            raise ValueError(f"--learned: {path} is not a file (a saved PPO agent, NAME.zip)")
+    if not args.scenarios:
+        raise ValueError(f"--scenarios: give at least one of {list(SCENARIO_ORDER)}")
+    for sc in args.scenarios:
+        if sc not in SCENARIO_ORDER:
+            raise ValueError(f"--scenarios must be among {list(SCENARIO_ORDER)}, got {sc!r}")
+    stage = StagedDir(args.out, outputs=ATTACK_OUTPUTS, command="funnel-arm attack")
+    try:
+        t0 = time.time()
+        learned = args.learned
+        if args.train_learned is not None:
+            learned = train_attacker(args.filter, stage.path / "adv-learned", args.train_learned)
+            print(f"trained the learned attacker behind {args.filter} for {args.train_learned} steps "
+                  f"({time.time() - t0:.0f} s)", flush=True)  # fmt: skip
+        eps = attack(None if args.filter == "none" else args.filter, advs, list(args.scenarios), args.episodes_random,
+                     args.episodes_mismatch, learned, args.batch, progress=True)  # fmt: skip
+        rows = summarize(eps)
+        write_csv(stage.path / "attack.csv", rows, ATTACK_COLUMNS)
+        write_csv(stage.path / "episodes.csv", eps, EPISODE_COLUMNS)
+        stage.commit()
+    except BaseException:
+        stage.discard()
+        raise
+    failed = sum(r["funnel_exit_episodes"] > 0 or r["beta_exit_episodes"] > 0 for r in rows)
+    print(f"{len(eps)} episodes, {sum(1 - e['success'] for e in eps)} out of the funnel or B "
+          f"({failed} of {len(rows)} adversary x scenario cells with an exit); {time.time() - t0:.0f} s; "
+          f"wrote {args.out}/attack.csv")  # fmt: skip
+    return 0
