@@ -122,7 +122,8 @@ def _action_batch(action: ArrayLike, n: int, name: str = "action") -> NDArray:
     try:
         a = np.asarray(action, dtype=float)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be numbers of shape ({n}, 1), got {' '.join(repr(action).split())!r:.100}") from None
+        got = " ".join(repr(action).split())
+        raise ValueError(f"{name} must be numbers of shape ({n}, 1), got {got:.100}") from None
     if a.size != n or a.ndim > 2 or (a.ndim == 2 and a.shape[1] != 1):
         raise ValueError(f"{name} must have shape ({n}, 1) or ({n},), got shape {a.shape}")
     a = a.reshape(n)

@@ -186,7 +186,10 @@ class Scenario:
         ref = self.reference
         if self.target_range is not None:
             ref = ref.with_target(float(rng.uniform(*self.target_range)))
-        dist = random_multisine(rng, MULTISINE_TERMS, (0.0, MULTISINE_AMP)) if self.randomize_disturbance else paper_disturbance()
+        if self.randomize_disturbance:
+            dist = random_multisine(rng, MULTISINE_TERMS, (0.0, MULTISINE_AMP))
+        else:
+            dist = paper_disturbance()
         return Episode(plant, ref, dist)
 
 

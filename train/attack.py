@@ -2,8 +2,8 @@
 
 ``funnel-arm attack --filter robust --out DIR`` runs each adversary of :data:`baselines.adversaries.ADVERSARIES`
 (and the learned attacker ``adv-learned``, a PPO agent trained behind the robust filter to leave the funnel or
-B, :func:`train_attacker`, if stable-baselines3 is installed) behind the filter, one episode per held-out seed: ``paper`` and ``long``
-(seed 5000000, deterministic), ``random`` and ``mismatch`` (seeds ``5000000 + i``, disjoint from the
+B, :func:`train_attacker`, if stable-baselines3 is installed) behind the filter, one episode per held-out
+seed: ``paper`` and ``long`` (seed 5000000, deterministic), ``random`` and ``mismatch`` (seeds ``5000000 + i``, disjoint from the
 training seeds and from ``compare``'s 2000000 + i). It writes
 
 ``attack.csv``
@@ -225,7 +225,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--filter", required=True, help="a filter name (threshold, predictive, robust) or none")
     parser.add_argument("--out", required=True, help="output directory (written atomically)")
     parser.add_argument("--adversaries", nargs="*", default=None,
-                        help="adversary names (default: the whole zoo, and adv-learned if stable-baselines3 is installed)")  # fmt: skip
+                        help="adversary names (default: the zoo, and adv-learned with stable-baselines3)")
     parser.add_argument("--scenarios", nargs="*", default=list(SCENARIO_ORDER), help="default: all four")
     parser.add_argument("--episodes-random", type=int_at_least(1), default=200, help="held-out random seeds (200)")
     parser.add_argument("--episodes-mismatch", type=int_at_least(1), default=200, help="held-out mismatch seeds (200)")

@@ -381,6 +381,10 @@ def resolve_policy(name_or_path: str, label: str | None = None, flag: str = "--p
         return PolicySpec(label or name_or_path)
     if name_or_path == "random":
         return PolicySpec(label or "random", random=True)
+    from baselines.adversaries import ADVERSARIES
+
+    if name_or_path in ADVERSARIES:  # the attackers of funnel-arm attack
+        return PolicySpec(label or name_or_path, factory=ADVERSARIES[name_or_path])
     if ":" in str(name_or_path) and not Path(name_or_path).exists():
         import gymnasium as gym
 
@@ -665,7 +669,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def add_shield_arguments(parser: argparse.ArgumentParser) -> None:
     """``--filter``, ``--residual`` and ``--residual-bound``: put the policies behind a shield."""
     parser.add_argument(
-        "--filter", default=None, choices=("threshold", "predictive"), help="evaluate behind this safety filter"
+        "--filter", default=None, choices=tuple(_filter_names()), help="evaluate behind this safety filter"
     )
     parser.add_argument(
         "--residual", default=None, metavar="POLICY", help="the policy's actions are residuals on this scripted policy"
@@ -724,3 +728,10 @@ def run(args: argparse.Namespace) -> int:
         out = stage.out
         print(f"wrote {out / 'evaluation.csv'}, {out / 'episodes.csv'}, {out / 'evaluation.json'}")
     return 0
+
+
+def _filter_names() -> list[str]:
+    """The safety filters' names (:data:`baselines.safety.FILTERS`)."""
+    from baselines.safety import FILTERS
+
+    return list(FILTERS)

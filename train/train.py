@@ -722,7 +722,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--residual-bound", type=float, default=None, metavar="R", help="residual bound in N m (> 0, default 2)"
     )
     parser.add_argument(
-        "--filter", default=None, choices=("threshold", "predictive"), help="train behind this safety filter"
+        "--filter", default=None, choices=tuple(_filter_names()), help="train behind this safety filter"
     )
 
 
@@ -783,3 +783,10 @@ def run(args: argparse.Namespace) -> int:
     )
     print(f"saved {stem}.zip (+ .pkl, .json) after {time.time() - t0:.0f} s")
     return 0
+
+
+def _filter_names() -> list[str]:
+    """The safety filters' names (:data:`baselines.safety.FILTERS`)."""
+    from baselines.safety import FILTERS
+
+    return list(FILTERS)

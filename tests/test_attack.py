@@ -1,0 +1,108 @@
+"""The adversary zoo (baselines.adversaries) and ``funnel-arm attack`` (train.attack)."""
+
+from __future__ import annotations
+
+import csv
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import funnel_env  # noqa: F401
+from baselines.adversaries import ADVERSARIES, make_adversary, resonance_frequency
+from baselines.safe_env import SafeActionWrapper
+from funnel_arm.cli import main
+from train.attack import ATTACK_COLUMNS, EPISODE_COLUMNS, attack_reward, summarize
+
+
+def _read(path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.mark.parametrize("name", sorted(ADVERSARIES))
+def test_every_adversary_leaves_the_funnel_or_b_without_a_filter(name):
+    env = gym.make("FunnelArm-v0", scenario="paper")
+    pol = make_adversary(name, env.unwrapped.task)
+    obs, _ = env.reset(seed=0)
+    out = False
+    for _ in range(300):
+        obs, _, term, trunc, info = env.step(pol.act(obs))
+        out |= abs(info["funnel_ratio"]) >= 1.0 or info["beta_margin"] <= 0.0
+        if term or trunc:
+            break
+    assert out
+
+
+def test_adversaries_are_batched_and_seeded():
+    env = gym.make("FunnelArm-v0")
+    task = env.unwrapped.task
+    obs = np.tile(env.reset(seed=0)[0], (3, 1))
+    a = make_adversary("adv-bang", task, seed=1).act(obs)
+    b = make_adversary("adv-bang", task, seed=1).act(obs)
+    assert a.shape == (3, 1) and np.array_equal(a, b) and set(np.abs(a[:, 0])) == {5.0}
+    u = make_adversary("adv-random", task).act(obs)
+    assert np.all(np.abs(u) <= 5.0) and len(set(u[:, 0])) == 3
+    w = resonance_frequency(task)
+    assert 1.0 < w < 10.0
+    with pytest.raises(ValueError, match="adv-bang"):
+        make_adversary("adv-nope", task)
+    with pytest.raises(ValueError, match="flip"):
+        make_adversary("adv-bang", task, flip=2.0)
+
+
+def test_attack_reward_grows_towards_an_exit():
+    r = attack_reward(np.array([0.0, 0.5, 0.99, 1.0]), np.array([1 / 3, 0.2, 0.05, 0.1]))
+    assert np.all(np.diff(r) > 0) and r[3] > 20.0
+
+
+def test_attack_command_counts_match_a_recount_of_its_episodes(tmp_path, capsys):
+    out = tmp_path / "att"
+    argv = ["attack", "--filter", "predictive", "--adversaries", "adv-push-error", "adv-bang", "--scenarios", "paper",
+            "mismatch", "--episodes-mismatch", "4", "--batch", "3", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    rows, eps = _read(out / "attack.csv"), _read(out / "episodes.csv")
+    assert list(rows[0]) == list(ATTACK_COLUMNS) and list(eps[0]) == list(EPISODE_COLUMNS)
+    assert len(rows) == 4 and len(eps) == 2 * (1 + 4)
+    want = summarize(eps)
+    for r, w in zip(rows, want, strict=True):
+        assert r["episodes"] == str(w["episodes"])
+        mine = [e for e in eps if (e["adversary"], e["scenario"]) == (r["adversary"], r["scenario"])]
+        assert int(r["funnel_exit_episodes"]) == sum(int(e["funnel_exit"]) for e in mine)
+        assert float(r["success_rate"]) == pytest.approx(w["success_rate"])
+        assert float(r["intervention_fraction"]) == pytest.approx(w["intervention_fraction"])
+    # one episode replayed on the single env behind the same filter: the same verdict
+    e = next(e for e in eps if e["scenario"] == "mismatch" and e["adversary"] == "adv-push-error")
+    env = SafeActionWrapper(gym.make("FunnelArm-v0", scenario="mismatch"), filter="predictive")
+    pol = make_adversary("adv-push-error", env.unwrapped.task)
+    obs, _ = env.reset(seed=int(e["seed"]))
+    f_out = b_out = False
+    inter = steps = 0
+    for _ in range(300):
+        obs, _, term, trunc, info = env.step(pol.act(obs))
+        f_out |= abs(info["funnel_ratio"]) >= 1.0
+        b_out |= info["beta_margin"] <= 0.0
+        inter += bool(info["filter_intervened"])
+        steps += 1
+        if term or trunc:
+            break
+    assert (int(e["funnel_exit"]), int(e["beta_exit"]), int(e["steps"]), int(e["intervened_steps"])) == (
+        f_out, b_out, steps, inter)
+    assert "wrote" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "argv,flag",
+    [
+        (["--filter", "cbf"], "--filter"),
+        (["--filter", "robust", "--adversaries", "adv-x"], "--adversaries"),
+        (["--filter", "robust", "--scenarios", "moon"], "--scenarios"),
+        (["--filter", "none", "--train-learned", "10"], "--train-learned"),
+        (["--filter", "robust", "--learned", "/nonexistent.zip", "--adversaries", "adv-learned"], "--learned"),
+    ],
+)
+def test_attack_bad_flags_are_one_line(tmp_path, capsys, argv, flag):
+    assert main(["attack", *argv, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert flag in err and "\n" not in err
+    assert not (tmp_path / "o").exists()
