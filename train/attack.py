@@ -3,8 +3,8 @@
 ``funnel-arm attack --filter robust --out DIR`` runs each adversary of :data:`baselines.adversaries.ADVERSARIES`
 (and the learned attacker ``adv-learned``, a PPO agent trained behind the robust filter to leave the funnel or
 B, :func:`train_attacker`, if stable-baselines3 is installed) behind the filter, one episode per held-out
-seed: ``paper`` and ``long`` (seed 5000000, deterministic), ``random`` and ``mismatch`` (seeds ``5000000 + i``, disjoint from the
-training seeds and from ``compare``'s 2000000 + i). It writes
+seed: ``paper`` and ``long`` (seed 5000000, deterministic), ``random`` and ``mismatch`` (seeds
+``5000000 + i``, disjoint from the training seeds and from ``compare``'s 2000000 + i). It writes
 
 ``attack.csv``
     adversary, scenario, episodes, success_rate (no exit from the output funnel or B), funnel_exit_episodes
