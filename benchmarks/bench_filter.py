@@ -3,9 +3,10 @@
 Printed, from one run:
 
 1. **Cost** at ``N`` sub-environments (default 256) on ``random``: a uniformly random torque agent behind
-   the predictive filter for one episode; the time of the filter's batched look-ahead per control step
-   (mean over the episode, and at t = 0, where the window is longest) beside the time of one
-   ``FunnelArmVectorEnv.step`` of the same ``N`` in the same loop.
+   each filter of ``--filters`` (default ``predictive`` and ``robust``) for one episode; the time of the
+   filter's batched ``certify`` per control step (mean over the episode, and at t = 0, where the window is
+   longest) beside the time of one ``FunnelArmVectorEnv.step`` of the same ``N`` in the same loop, and
+   their ratio.
 2. **Random agent + predictive filter**: success on ``paper`` (one episode) and on ``random`` over the
    seeds ``--seed-base + i`` (default the compare seeds ``2*10**6 + i``, 100 of them), with the fraction
    of steps on which the filter replaced the torque, the steps whose applied torque was not verified,
@@ -14,7 +15,7 @@ Printed, from one run:
 4. With ``--residual-check``: (23) plus a uniformly random residual in [-r_max, r_max] on the same seeds.
 
 Usage: ``python -m benchmarks.bench_filter [--n 256] [--episodes 100] [--seed-base S] [--backend auto]
-[--window W] [--search M]``.
+[--window W] [--search M] [--filters predictive robust]``.
 The agent's actions come from ``numpy.random.default_rng(--agent-seed)``.
 """
 
@@ -33,15 +34,16 @@ COMPARE_SEED_BASE = 2_000_000
 
 
 def time_filter(
-    n: int, backend: str = "auto", window: int | None = None, agent_seed: int = 0, search: int | None = None
+    n: int, backend: str = "auto", window: int | None = None, agent_seed: int = 0, search: int | None = None,
+    name: str = "predictive", scenario: str = "random",
 ) -> dict[str, float]:
-    """Seconds per control step of the look-ahead and of the vector env at ``n`` sub-envs (one ``random`` episode)."""
-    from baselines.safety import PredictiveFilter
+    """Seconds per control step of the filter ``name`` and of the vector env at ``n`` sub-envs (one episode)."""
+    from baselines.safety import make_filter
     from funnel_env.vector import FunnelArmVectorEnv
 
-    venv = FunnelArmVectorEnv(n, scenario="random")
+    venv = FunnelArmVectorEnv(n, scenario=scenario)
     extra = {} if search is None else {"search": search}
-    filt = PredictiveFilter(venv.task, window=window, backend=backend, **extra)
+    filt = make_filter(name, venv.task, window=window, backend=backend, **extra)
     obs, _ = venv.reset(seed=COMPARE_SEED_BASE)
     filt.certify(obs, np.zeros((n, 1)))  # compile the look-ahead and the env's step
     venv.step(np.zeros((n, 1)))
@@ -153,18 +155,21 @@ def main(argv: list[str] | None = None) -> int:
         help="grid torques of the filter's search (default the filter's; 0: (23) without search)",
     )
     p.add_argument("--residual-check", action="store_true", help="also (23) + a random residual in [-2, 2] N m")
+    p.add_argument("--filters", nargs="+", default=["predictive", "robust"], help="filters whose cost is timed")
     p.add_argument("--skip-cost", action="store_true")
     args = p.parse_args(argv)
     kw: dict[str, Any] = {"backend": args.backend, "window": args.window}
     if args.search is not None:
         kw["search"] = args.search
-    if not args.skip_cost:
-        c = time_filter(args.n, args.backend, args.window, args.agent_seed, kw.get("search"))
-        print(f"cost at N = {c['n']} ({c['backend']}, window {args.window or 'to the horizon'}): look-ahead "
-              f"{c['filter_mean'] * 1e3:.2f} ms per control step (mean over a random episode), "
+    targets = {"predictive": 15, "robust": 30}
+    for name in args.filters if not args.skip_cost else ():
+        c = time_filter(args.n, args.backend, args.window, args.agent_seed, kw.get("search"), name)
+        target = f"; target <= {targets[name]}x" if name in targets else ""
+        print(f"cost at N = {c['n']} ({c['backend']}, window {args.window or 'to the horizon'}) of the {name} "
+              f"filter: {c['filter_mean'] * 1e3:.2f} ms per control step (mean over a random episode), "
               f"{c['filter_t0'] * 1e3:.2f} ms at t = 0; one vector-env step {c['env_mean'] * 1e3:.3f} ms "
               f"(median {c['env_median'] * 1e3:.3f} ms) "
-              f"(look-ahead / env step = {c['filter_mean'] / c['env_mean']:.0f}x)")  # fmt: skip
+              f"(filter / env step = {c['filter_mean'] / c['env_mean']:.0f}x{target})")  # fmt: skip
     seeds = [args.seed_base + i for i in range(args.episodes)]
     for scenario, sd in (("paper", [COMPARE_SEED_BASE]), ("random", seeds)) if seeds else ():
         r = random_agent(scenario, sd, agent_seed=args.agent_seed, **kw)

@@ -376,7 +376,9 @@ def test_bench_filter_prints_what_it_measured(capsys):
 
     assert main(["--n", "3", "--episodes", "1", "--seed-base", "10"]) == 0
     out = capsys.readouterr().out
-    assert re.search(r"cost at N = 3 \(\w+, window to the horizon\): look-ahead [\d.]+ ms per control step", out)
+    for name in ("predictive", "robust"):
+        assert re.search(rf"cost at N = 3 \(\w+, window to the horizon\) of the {name} filter: [\d.]+ ms per control "
+                         r"step .* \(filter / env step = \d+x; target <= \d+x\)", out), out  # fmt: skip
     m = re.search(r"random: random agent \+ predictive filter (\d)/1 \(funnel-lin alone (\d)/1\)", out)
     assert m and m.groups() == ("1", "0"), out
     assert "paper: random agent + predictive filter 1/1" in out
