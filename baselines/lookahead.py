@@ -17,6 +17,17 @@ The disturbance d(t) of the episode is **not** known. The look-ahead takes it as
 ``disturbance_bound = D > 0``, runs the window three times, with the constant disturbances 0, +D and -D,
 and requires all three to pass (a heuristic stress test, not a bound over all signals |d| <= D).
 
+Models
+------
+The look-ahead runs over a set of **models** (:attr:`NominalLoop.models`), each a plant ``(l**2 m, c, d)``
+with a constant disturbance; controller (23) in the loop always uses the nominal model (it is the
+controller that will act). Row 0 is the nominal plant with d = 0; ``plants`` (e.g. the vertices of the
+task's published uncertainty set, :attr:`funnel_env.env.TaskSpec.uncertainty`) and the disturbances above
+add the others. A candidate passes only if every model passes; per row the models are checked one after
+the other and the first failure ends the row (early rejection). With ``vertex_dists_only`` (the robust
+filter) the added models check only the benchmark's constraints (output funnel and B) with their own
+``set_margins``.
+
 The loop is that of the environment: eq. (5) integrated with ``substeps`` fixed Dormand-Prince steps per
 control period (:func:`funnel_env.dynamics.dopri5_substep`, the env's own step), the torque of (23)
 sampled at ``t_k = k dt`` and held (zero-order hold), clipped to ``[-u_max, u_max]``. Controller (23) is

@@ -6,7 +6,7 @@ Three batched pieces, each built from the task the environment publishes (``env.
     ``u = clip(u_base(obs) + r_max * a, -u_max, u_max)`` for an agent action ``a`` in [-1, 1]; ``u_base``
     is any scripted policy of :data:`baselines.POLICIES` (default ``funnel-lin``, controller (23)),
     ``r_max`` the residual bound in N m (default :data:`DEFAULT_RESIDUAL_BOUND`).
-:class:`ThresholdFilter`, :class:`PredictiveFilter` (by name: :func:`make_filter`, :data:`FILTERS`)
+:class:`ThresholdFilter`, :class:`PredictiveFilter`, :class:`RobustFilter` (:func:`make_filter`, :data:`FILTERS`)
     One interface, ``certify(obs, action) -> (action, intervened)`` (as safe-control-gym's
     ``certify_action``), batched: ``obs`` of shape (N, 17), ``action`` (N, 1) in the task's action units.
 
@@ -19,6 +19,9 @@ Three batched pieces, each built from the task the environment publishes (``env.
       look-ahead window (default: until the end of the episode); otherwise it applies (23)'s torque,
       or, where (23)'s torque fails the check too, the best torque of a one-step search with (23) as the
       base policy (:class:`PredictiveFilter`). The prediction and what it knows: :mod:`baselines.lookahead`.
+    * ``robust`` (:class:`RobustFilter`) runs the predictive check on every model of the task's published
+      uncertainty set (the nominal plant, and the vertices of its parameter box with the constant
+      disturbances +-D), in one batch; a torque passes only if every model keeps the output funnel and B.
 :class:`Shield`
     Residual and/or filter in one step ``shield(obs, action) -> (env_actions, info)``; the wrappers of
     :mod:`baselines.safe_env` (FunnelArm-v0, the vector env) and ``train.safe_vec`` (SB3) use it.
@@ -356,9 +359,10 @@ class PredictiveFilter(SafetyFilter):
     whose predicted first violation comes latest ((23)'s torque on a tie). This is one step of the rollout
     algorithm with (23) as the base policy: on the nominal model the predicted violation time of the
     applied torque is never earlier than that of (23)'s, so the loop does at least as well as (23) and
-    usually far better (with a uniformly random agent it keeps all 200 training seeds 0-199 of ``random``
-    inside every funnel and B, where (23) alone fails 17). ``filter_verified`` is False on a step where no
-    torque passed.
+    usually far better. ``filter_verified`` is False on a step where no torque passed. The search runs only
+    where (23)'s predicted violation is at most ``search_within`` steps ahead (default 30); further away
+    (23)'s torque is applied unverified and the search waits. The candidates are checked from the closest
+    to (23)'s torque on, and the first that passes ends the search (the same pick as checking them all).
 
     Parameters
     ----------
@@ -376,9 +380,12 @@ class PredictiveFilter(SafetyFilter):
         Always done when ``search > 0``.
     search : int
         Grid torques tried where (23)'s torque fails its check: 0 (apply (23) anyway) or >= 2; default 21
-        (steps of 0.5 N m at u_max = 5).
+        (steps of 0.5 N m at u_max = 5); at most :data:`MAX_SEARCH`.
     substeps, backend
         As :class:`SafetyFilter`.
+    search_within : int or None
+        Search only where (23)'s own predicted violation is at most this many steps ahead (default
+        :data:`DEFAULT_SEARCH_WITHIN`); None: wherever (23)'s torque fails.
     """
 
     name = "predictive"
