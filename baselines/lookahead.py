@@ -475,6 +475,18 @@ class NominalLoop:
         model's own ``margin`` and ``beta_min``."""
         self.dists = np.array(dists)
         self.table = self._tabulate()
+        if self.models.shape[0] > 2:
+            self.models = self.models[self._worst_first()]
+
+    def _worst_first(self) -> NDArray:
+        """The order of the models in which a row checks them: the nominal model, then those on which (23), from
+        rest on the scenario's nominal reference, fails earliest, then the others (a fixed order, so that the
+        reported reason and violation time of a rejection do not depend on history)."""
+        r = self.task.scenario.reference
+        k_fail = [self.lookahead_python(0, np.zeros(4), 0.0, r.y0, r.yf, self.n_steps - 1, m)[1]
+                  for m in range(1, self.models.shape[0])]  # fmt: skip
+        key = [(kf < 0, kf, m) for m, kf in enumerate(k_fail, start=1)]
+        return np.array([0] + [m for _, _, m in sorted(key)])
 
     def _tabulate(self) -> NDArray:
         """Funnels, reference polynomial and unit new reference at ``t_k = k dt``, ``k = 0 .. n_steps + 1``."""
