@@ -43,10 +43,11 @@ Info (arrays, one entry per sub-environment)
     With a filter: whether it replaced the torque by (23)'s, and why (:data:`~baselines.lookahead.REASONS`:
     ``accepted``, ``e0_funnel``, ``e1_funnel``, ``e2_funnel``, ``output_funnel``, ``beta``).
 ``filter_verified``, ``filter_violation_time``, ``filter_fallback``
-    ``predictive`` only: whether the torque applied passed the look-ahead (False when the agent's torque
-    was rejected and no torque of the search passed either), the predicted time of the agent torque's
-    first violation (NaN if none), and what replaced a rejected torque: ``"funnel-lin"`` ((23)'s torque,
-    which passed), ``"search"`` ((23)'s torque failed too; the search chose) or ``"none"`` (accepted).
+    ``predictive`` and ``robust``: whether the torque applied passed the look-ahead (False when the agent's
+    torque was rejected and neither (23)'s nor a torque of the search passed), the predicted time of the
+    agent torque's first violation (NaN if none), and what replaced a rejected torque: ``"funnel-lin"``
+    ((23)'s torque: it passed, or it failed with its violation more than ``search_within`` steps ahead),
+    ``"search"`` ((23)'s torque failed, its violation near; the search chose) or ``"none"`` (accepted).
 """
 
 from __future__ import annotations

@@ -127,9 +127,9 @@ def test_predictive_filter_never_passes_a_torque_its_rule_rejects(backend):
             assert fallback[i] == "none" and out[i, 0] == u[i]
             continue
         ok23 = _rule_by_simulation(env.task, obs[i], u23[i], filt.loop.margin, filt.loop.beta_min)
-        assert (fallback[i] == "funnel-lin") == ok23, i
-        if ok23:  # (23)'s torque passes: it is what the filter applies
-            assert out[i, 0] == pytest.approx(u23[i], abs=1e-12)
+        assert fallback[i] == "funnel-lin" if ok23 else fallback[i] in ("funnel-lin", "search"), i
+        if fallback[i] == "funnel-lin":  # (23)'s torque: verified iff it passes (else its violation is far)
+            assert out[i, 0] == pytest.approx(u23[i], abs=1e-12) and verified[i] == ok23
         else:  # the search chose a grid torque or (23)'s; if it says verified, the rule passes it
             assert np.abs(np.append(filt.grid, u23[i]) - out[i, 0]).min() <= 1e-12
             ok_out = _rule_by_simulation(env.task, obs[i], out[i, 0], filt.loop.margin, filt.loop.beta_min)
