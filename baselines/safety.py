@@ -6,7 +6,7 @@ Three batched pieces, each built from the task the environment publishes (``env.
     ``u = clip(u_base(obs) + r_max * a, -u_max, u_max)`` for an agent action ``a`` in [-1, 1]; ``u_base``
     is any scripted policy of :data:`baselines.POLICIES` (default ``funnel-lin``, controller (23)),
     ``r_max`` the residual bound in N m (default :data:`DEFAULT_RESIDUAL_BOUND`).
-:class:`ThresholdFilter`, :class:`PredictiveFilter` (by name: :func:`make_filter`, :data:`FILTERS`)
+:class:`ThresholdFilter`, :class:`PredictiveFilter`, :class:`RobustFilter` (:func:`make_filter`, :data:`FILTERS`)
     One interface, ``certify(obs, action) -> (action, intervened)`` (as safe-control-gym's
     ``certify_action``), batched: ``obs`` of shape (N, 17), ``action`` (N, 1) in the task's action units.
 
@@ -19,6 +19,9 @@ Three batched pieces, each built from the task the environment publishes (``env.
       look-ahead window (default: until the end of the episode); otherwise it applies (23)'s torque,
       or, where (23)'s torque fails the check too, the best torque of a one-step search with (23) as the
       base policy (:class:`PredictiveFilter`). The prediction and what it knows: :mod:`baselines.lookahead`.
+    * ``robust`` (:class:`RobustFilter`) runs the predictive check on every model of the task's published
+      uncertainty set (the nominal plant, and the vertices of its parameter box with the constant
+      disturbances +-D), in one batch; a torque passes only if every model keeps the output funnel and B.
 :class:`Shield`
     Residual and/or filter in one step ``shield(obs, action) -> (env_actions, info)``; the wrappers of
     :mod:`baselines.safe_env` (FunnelArm-v0, the vector env) and ``train.safe_vec`` (SB3) use it.
@@ -40,10 +43,11 @@ Info (arrays, one entry per sub-environment)
     With a filter: whether it replaced the torque by (23)'s, and why (:data:`~baselines.lookahead.REASONS`:
     ``accepted``, ``e0_funnel``, ``e1_funnel``, ``e2_funnel``, ``output_funnel``, ``beta``).
 ``filter_verified``, ``filter_violation_time``, ``filter_fallback``
-    ``predictive`` only: whether the torque applied passed the look-ahead (False when the agent's torque
-    was rejected and no torque of the search passed either), the predicted time of the agent torque's
-    first violation (NaN if none), and what replaced a rejected torque: ``"funnel-lin"`` ((23)'s torque,
-    which passed), ``"search"`` ((23)'s torque failed too; the search chose) or ``"none"`` (accepted).
+    ``predictive`` and ``robust``: whether the torque applied passed the look-ahead (False when the agent's
+    torque was rejected and neither (23)'s nor a torque of the search passed), the predicted time of the
+    agent torque's first violation (NaN if none), and what replaced a rejected torque: ``"funnel-lin"``
+    ((23)'s torque: it passed, or it failed with its violation more than ``search_within`` steps ahead),
+    ``"search"`` ((23)'s torque failed, its violation near; the search chose) or ``"none"`` (accepted).
 """
 
 from __future__ import annotations
@@ -58,11 +62,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from baselines.base import OBS_DIM, Policy
 from baselines.lookahead import REASONS, NominalLoop
-from funnel_env.env import OBS_INDEX, TaskSpec
+from funnel_env.env import OBS_INDEX, OBS_NAMES, TaskSpec
 
 __all__ = [
     "DEFAULT_RESIDUAL_BOUND",
     "DEFAULT_SEARCH",
+    "MAX_SEARCH",
+    "DEFAULT_SEARCH_WITHIN",
+    "RobustFilter",
     "FILTERS",
     "ResidualLaw",
     "SafetyFilter",
@@ -76,6 +83,12 @@ __all__ = [
 DEFAULT_SEARCH = 21
 """Grid torques the predictive filter tries where (23)'s own torque fails the look-ahead."""
 
+DEFAULT_SEARCH_WITHIN = 30
+"""The predictive filter searches only where (23)'s own predicted violation is at most this many steps ahead."""
+
+MAX_SEARCH = 1001
+"""Largest search grid of the predictive filter (steps of 0.01 N m at u_max = 5)."""
+
 DEFAULT_RESIDUAL_BOUND = 2.0
 """Default residual bound r_max in N m: (23) plus a uniformly random residual in [-2, 2] N m succeeds on the
 ``random`` seeds on which (23) alone succeeds (``benchmarks/bench_filter.py --residual-check``)."""
@@ -86,11 +99,25 @@ _REASONS = np.array(REASONS, dtype=object)
 
 
 def _obs_batch(obs: ArrayLike) -> NDArray:
-    o = np.asarray(obs, dtype=float)
+    """``obs`` as a float batch (N, 17) of finite observations; ValueError naming the first bad entry otherwise."""
+    try:
+        o = np.asarray(obs, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"obs must be numbers of shape ({OBS_DIM},) or (N, {OBS_DIM}), got {obs!r:.80}") from None
+    shape = o.shape
     if o.ndim == 1:
         o = o[None, :]
     if o.ndim != 2 or o.shape[1] != OBS_DIM:
-        raise ValueError(f"obs must have shape ({OBS_DIM},) or (N, {OBS_DIM}), got {np.shape(obs)}")
+        raise ValueError(f"obs must have shape ({OBS_DIM},) or (N, {OBS_DIM}), got {shape}")
+    if o.shape[0] == 0:
+        raise ValueError(f"obs is an empty batch (shape {shape}); give at least one observation")
+    finite = np.isfinite(o)
+    if not finite.all():
+        i, j = np.argwhere(~finite)[0]
+        where = f"obs[{i}, {j}]" if len(shape) == 2 else f"obs[{j}]"
+        raise ValueError(
+            f"observation entry {OBS_NAMES[j]!r} ({where}) is {o[i, j]}; filters and residuals need finite observations"
+        )
     return o
 
 
@@ -99,7 +126,8 @@ def _action_batch(action: ArrayLike, n: int, name: str = "action") -> NDArray:
     try:
         a = np.asarray(action, dtype=float)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be numbers of shape ({n}, 1), got {action!r}") from None
+        got = " ".join(repr(action).split())
+        raise ValueError(f"{name} must be numbers of shape ({n}, 1), got {got:.100}") from None
     if a.size != n or a.ndim > 2 or (a.ndim == 2 and a.shape[1] != 1):
         raise ValueError(f"{name} must have shape ({n}, 1) or ({n},), got shape {a.shape}")
     a = a.reshape(n)
@@ -108,6 +136,16 @@ def _action_batch(action: ArrayLike, n: int, name: str = "action") -> NDArray:
             f"{name} must be finite, got non-finite values at rows {np.flatnonzero(~np.isfinite(a)).tolist()}"
         )
     return a
+
+
+def _check_torques(u: NDArray, name: str) -> None:
+    """ValueError naming the rows where a filter's torque is not finite (a finite but absurd state, e.g. 1e308)."""
+    bad = ~np.isfinite(u)
+    if bad.any():
+        raise ValueError(
+            f"obs: the {name} filter has no finite torque at rows {np.flatnonzero(bad)[:5].tolist()} (controller "
+            f"(23) is not finite there: the state is far outside the funnels)"
+        )
 
 
 def check_same_task(expected: TaskSpec, got: TaskSpec, what: str = "filter") -> None:
@@ -219,10 +257,14 @@ class SafetyFilter(ABC):
 
     def __init__(self, task: TaskSpec, substeps: int | None = None, backend: str = "auto", **loop_kwargs: Any) -> None:
         self.task = Policy.check_task(task)
-        self.loop = NominalLoop(task, substeps=substeps, backend=backend, **loop_kwargs)
+        self.loop = NominalLoop(task, substeps=substeps, backend=backend, **loop_kwargs, **self._loop_kwargs())
         self.dt = self.loop.dt
         self.substeps = self.loop.substeps
         self.last: dict[str, NDArray] = {}
+
+    def _loop_kwargs(self) -> dict[str, Any]:
+        """Extra arguments of the kernel (:class:`~baselines.lookahead.NominalLoop`) a subclass adds."""
+        return {}
 
     def check_env(self, task: TaskSpec, substeps: int | None = None) -> None:
         """ValueError naming ``dt`` (or the other field) if ``task`` is not the task this filter was built for."""
@@ -248,6 +290,7 @@ class SafetyFilter(ABC):
         a = _action_batch(action, o.shape[0])
         u = a * self.task.u_max if self.task.normalize_action else a
         u_out, intervened, details = self.certify_torque(o, u)
+        _check_torques(u_out, self.name)
         self.last = details
         out = self.task.torque_to_action(u_out)
         return out.reshape(shape) if len(shape) else out.reshape(()), intervened
@@ -317,9 +360,10 @@ class PredictiveFilter(SafetyFilter):
     whose predicted first violation comes latest ((23)'s torque on a tie). This is one step of the rollout
     algorithm with (23) as the base policy: on the nominal model the predicted violation time of the
     applied torque is never earlier than that of (23)'s, so the loop does at least as well as (23) and
-    usually far better (with a uniformly random agent it keeps all 200 training seeds 0-199 of ``random``
-    inside every funnel and B, where (23) alone fails 17). ``filter_verified`` is False on a step where no
-    torque passed.
+    usually far better. ``filter_verified`` is False on a step where no torque passed. The search runs only
+    where (23)'s predicted violation is at most ``search_within`` steps ahead (default 30); further away
+    (23)'s torque is applied unverified and the search waits. The candidates are checked from the closest
+    to (23)'s torque on, and the first that passes ends the search (the same pick as checking them all).
 
     Parameters
     ----------
@@ -337,9 +381,12 @@ class PredictiveFilter(SafetyFilter):
         Always done when ``search > 0``.
     search : int
         Grid torques tried where (23)'s torque fails its check: 0 (apply (23) anyway) or >= 2; default 21
-        (steps of 0.5 N m at u_max = 5).
+        (steps of 0.5 N m at u_max = 5); at most :data:`MAX_SEARCH`.
     substeps, backend
         As :class:`SafetyFilter`.
+    search_within : int or None
+        Search only where (23)'s own predicted violation is at most this many steps ahead (default
+        :data:`DEFAULT_SEARCH_WITHIN`); None: wherever (23)'s torque fails.
     """
 
     name = "predictive"
@@ -355,11 +402,19 @@ class PredictiveFilter(SafetyFilter):
         search: int = DEFAULT_SEARCH,
         substeps: int | None = None,
         backend: str = "auto",
+        search_within: int | None = DEFAULT_SEARCH_WITHIN,
     ) -> None:
+        if search_within is not None and (isinstance(search_within, bool)
+                                          or not isinstance(search_within, (int, np.integer)) or search_within < 0):
+            raise ValueError(f"search_within must be None (always) or an integer >= 0 (steps), got {search_within!r}")
+        self.search_within = None if search_within is None else int(search_within)
         if window is not None and (isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 0):
             raise ValueError(f"window must be None (until the horizon) or an integer >= 0 (steps), got {window!r}")
-        if isinstance(search, bool) or not isinstance(search, (int, np.integer)) or search < 0 or search == 1:
-            raise ValueError(f"search must be 0 (no search) or an integer >= 2 (grid torques), got {search!r}")
+        if (isinstance(search, bool) or not isinstance(search, (int, np.integer)) or search < 0 or search == 1
+                or search > MAX_SEARCH):  # fmt: skip
+            raise ValueError(
+                f"search must be 0 (no search) or an integer in [2, {MAX_SEARCH}] (grid torques), got {search!r}"
+            )
         self.window = None if window is None else int(window)
         self.search = int(search)
         self.verify_fallback = bool(verify_fallback) or self.search > 0
@@ -387,18 +442,10 @@ class PredictiveFilter(SafetyFilter):
         """
         m = obs.shape[0]
         grid = np.concatenate([u23[:, None], np.broadcast_to(self.grid, (m, self.grid.size))], axis=1)
-        c = grid.shape[1]
         loop = self.loop
         k = loop.step_index(obs[:, _T])
-        rep = np.repeat(np.arange(m), c)
-        r = loop.lookahead(k[rep], obs[rep][:, _X], grid.reshape(-1), obs[rep, _Y0], obs[rep, _YF],
-                           loop.windows(k, self.window)[rep], False)  # fmt: skip
-        ok = (r.code == 0).reshape(m, c)
-        # passing: the closest to (23)'s torque; none: the latest predicted violation (argmax: u23 on a tie)
-        dist = np.where(ok, np.abs(grid - u23[:, None]), np.inf)
-        pick = np.where(ok.any(axis=1), np.argmin(dist, axis=1), np.argmax(r.k_fail.reshape(m, c), axis=1))
-        rows = np.arange(m)
-        return grid[rows, pick], ok[rows, pick]
+        pick, ok = loop.search(k, obs[:, _X], grid, obs[:, _Y0], obs[:, _YF], loop.windows(k, self.window))
+        return grid[np.arange(m), pick], ok
 
     def certify_torque(self, obs: NDArray, u: NDArray) -> tuple[NDArray, NDArray, dict[str, NDArray]]:
         """See :meth:`SafetyFilter.certify_torque`."""
@@ -408,7 +455,10 @@ class PredictiveFilter(SafetyFilter):
         out = np.where(rejected, r.u23, u_in)
         verified = ~rejected | (r.code_fallback == 0) if self.verify_fallback else ~rejected
         fallback = np.where(rejected, "funnel-lin", "none").astype(object)
-        need = np.flatnonzero(rejected & (r.code_fallback != 0))
+        need = rejected & (r.code_fallback != 0)
+        if self.search_within is not None:  # search only where (23)'s predicted violation is near
+            need &= r.k_fail_fallback - self.loop.step_index(obs[:, _T]) <= self.search_within
+        need = np.flatnonzero(need)
         if self.search and need.size:
             out[need], verified[need] = self.search_torques(obs[need], r.u23[need])
             fallback[need] = "search"
@@ -424,7 +474,53 @@ class PredictiveFilter(SafetyFilter):
         return np.linspace(-self.task.u_max, self.task.u_max, self.search)
 
 
-FILTERS: dict[str, type[SafetyFilter]] = {"threshold": ThresholdFilter, "predictive": PredictiveFilter}
+class RobustFilter(PredictiveFilter):
+    """The predictive filter checked on every model of the task's published uncertainty set (its vertices).
+
+    A torque is accepted only if the look-ahead of :class:`PredictiveFilter` passes for **each** of the
+    models (:attr:`~baselines.lookahead.NominalLoop.models`): the nominal plant with d = 0, and every vertex
+    plant of the parameter box of ``task.uncertainty`` (:class:`~funnel_env.scenarios.UncertaintySet`:
+    ``2**3`` corners of m, c, d in ``mismatch``, the nominal plant elsewhere) with the constant
+    disturbances ``+D`` and ``-D``, ``D = task.uncertainty.disturbance_bound``. The same fallback ((23)'s
+    torque where it passes every model) and search (candidates that pass every model) follow.
+
+    What it guarantees: for every model of that finite set, (23) from the state the applied torque leads
+    to keeps all funnel ratios below ``margin`` and ``cos(beta) - 2/3`` above ``beta_min`` at every
+    sample to the horizon (up to the integrator's accuracy), whenever ``filter_verified`` is True. It does
+    not bound interior plants or time-varying disturbances |d(t)| <= D exactly (the trajectory is not
+    monotone in them); that they are kept too is measured (``funnel-arm attack``). Delay, sensor noise,
+    actuator lag are outside the set.
+
+    Parameters
+    ----------
+    task : TaskSpec
+    disturbance_bound : float, optional
+        ``D`` in N m; default ``task.uncertainty.disturbance_bound``.
+    **kwargs
+        As :class:`PredictiveFilter` (``window``, ``margin``, ``beta_min``, ``search``, ...).
+    """
+
+    name = "robust"
+
+    def __init__(self, task: TaskSpec, disturbance_bound: float | None = None, set_margin: float = 1.0,
+                 set_beta_min: float = 0.0, **kwargs: Any) -> None:  # fmt: skip
+        from baselines.lookahead import _in_range
+
+        Policy.check_task(task)
+        self.uncertainty = task.uncertainty
+        d = self.uncertainty.disturbance_bound if disturbance_bound is None else disturbance_bound
+        self._plants = self.uncertainty.vertices(task.params)
+        self.set_margin = _in_range("set_margin", set_margin, 0.0, 1.0, lo_open=True)
+        self.set_beta_min = _in_range("set_beta_min", set_beta_min, 0.0, 1.0 / 3.0, hi_open=True)
+        super().__init__(task, disturbance_bound=d, **kwargs)
+
+    def _loop_kwargs(self) -> dict[str, Any]:
+        return {"plants": self._plants, "vertex_dists_only": True,
+                "set_margins": (self.set_margin, self.set_beta_min)}  # fmt: skip
+
+
+FILTERS: dict[str, type[SafetyFilter]] = {"threshold": ThresholdFilter, "predictive": PredictiveFilter,
+                                          "robust": RobustFilter}  # fmt: skip
 """Safety filters by name."""
 
 
@@ -525,6 +621,7 @@ class Shield:
         intervened = np.zeros(n, dtype=bool)
         if self.filter is not None:
             u, intervened, d = self.filter.certify_torque(o, u)
+            _check_torques(u, self.filter.name)
             info.update(filter_intervened=intervened, filter_reason=d["reason"])
             if "verified" in d:
                 info.update(filter_verified=d["verified"], filter_violation_time=d["violation_time"],
