@@ -326,6 +326,7 @@ def _make_callback(
     env_kwargs: dict[str, Any],
     state: dict[str, Any],
     meta: Callable[[], dict[str, Any]],
+    on_evaluation: Callable[[dict[str, Any]], bool | None] | None = None,
 ) -> Any:
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -356,7 +357,9 @@ def _make_callback(
             self.count_violations(self.locals["infos"], self.locals["dones"])
             if eval_freq and self.num_timesteps - self.last_eval >= eval_freq:
                 self.last_eval = self.num_timesteps
-                self.evaluate()
+                row = self.evaluate()
+                if on_evaluation is not None and on_evaluation(row) is False:  # e.g. a tuning trial pruned
+                    return False
             if ckpt_freq and self.num_timesteps - self.last_ckpt >= ckpt_freq:
                 self.last_ckpt = self.num_timesteps
                 wall = meta()["wall_time_s"]
@@ -386,7 +389,7 @@ def _make_callback(
                 for k, v in tv.items():
                     self.logger.record(f"train_violations/{k}", v)
 
-        def evaluate(self) -> None:
+        def evaluate(self) -> dict[str, Any]:
             row = evaluate_now(self.model, self.training_env, scenario, n_eval, env_kwargs, state.get("safety"))
             if state.get("time_to_success") is None and row["success_rate"] >= SUCCESS_LEVEL:
                 state["time_to_success"] = {
@@ -402,6 +405,7 @@ def _make_callback(
             if self.best is None or _score(row) > self.best:
                 self.best = _score(row)
                 save_agent(self.model, self.training_env, out / "best", {**meta(), "evaluation": row})
+            return row
 
     return TrainCallback()
 
@@ -534,6 +538,7 @@ def train(
     residual: str | None = None,
     residual_bound: float | None = None,
     filter: str | None = None,  # noqa: A002 - the flag's name
+    on_evaluation: Callable[[dict[str, Any]], bool | None] | None = None,
 ) -> Path:
     """Train (or resume) one agent; returns the stem of the saved final agent (``out/model``).
 
@@ -561,6 +566,9 @@ def train(
     residual, residual_bound, filter : optional
         Train a residual on a scripted policy and/or behind a safety filter (:func:`check_safety`); the
         agent's output layer then starts at zero, and the run's JSON records them under ``safety``.
+    on_evaluation : callable, optional
+        Called with each periodic evaluation (a row of ``eval.csv`` as a dict); if it returns False,
+        training stops there and the run is saved as it is (``funnel-arm tune`` prunes trials this way).
     """
     import numpy as np
     import torch
@@ -651,7 +659,7 @@ def train(
             "versions": versions(),
         }
 
-    cb = _make_callback(out, scenario, eval_freq, n_eval, ckpt_freq, env_kwargs, state, meta)
+    cb = _make_callback(out, scenario, eval_freq, n_eval, ckpt_freq, env_kwargs, state, meta, on_evaluation)
     remaining = total - done
     if remaining > 0:
         try:

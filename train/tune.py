@@ -1,0 +1,914 @@
+"""Tune the hyperparameters of PPO, SAC or TD3 on FunnelArm-v0 with Optuna, as rl-baselines3-zoo's ``-optimize``.
+
+``funnel-arm tune --algo ppo --trials 40 --timesteps 100000 --study-dir tune/ppo [--workers 2] [--seed 0]``
+
+A study is an Optuna study in SQLite, ``DIR/study.db``: a TPE sampler (multivariate, the first
+:data:`STARTUP_TRIALS` trials drawn at random) proposes each trial's hyperparameters from the algorithm's
+search space (:data:`SEARCH_SPACES`, after zoo's ``hyperparams_opt.py``) over the shipped
+``train/hyperparams/ALGO.yml``; the trial trains one agent with :func:`train.train.train` on a seed of the
+training range and reports the objective of each of the ``--evaluations`` periodic held-out evaluations
+that training runs anyway (``eval.csv``); a median pruner stops a trial whose objective is below the
+median of earlier trials at the same evaluation. The objective (:func:`objective_value`, maximised) is
+
+    J = held-out success rate - min(RMS error [rad], 1)
+
+on the ``--eval-episodes`` held-out seeds ``10^6 + i`` of the training scenario: the success rate counts in
+steps of 1/episodes (0.05 for 20), RMS errors of agents that succeed are a few hundredths of a radian, so
+J ranks by success first and by tracking error among equally successful agents. A trial's value is the
+objective of its last evaluation (after ``--timesteps`` steps). The first trial of a new study is the shipped
+setting (:data:`SHIPPED_PARAMS`), so that every study compares against it at its own budget.
+
+Resuming and workers: running the same command again continues the study until ``--trials`` trials
+have finished (complete or pruned). Every trial records a heartbeat in the database; a trial whose worker
+was killed is failed once its heartbeat is older than twice ``--heartbeat`` and run again with the same
+hyperparameters and seed (Optuna's ``RetryHeartbeatStaleTrialCallback``). ``--workers W`` runs W processes on the
+study, and more commands on the same ``--study-dir`` join it; a lock file makes the count exact, so the
+study ends with exactly ``--trials`` finished trials, none run twice.
+
+``DIR`` holds ``study.db``, ``trials/trial-NNNN/`` (each trial's ``hyperparams.yml``, ``eval.csv``, its
+run record ``model.json`` with the wall time, and its final and best agents), ``trials.csv`` (one row per
+trial) and ``best.yml``, the best trial's hyperparameters in zoo's format, which ``funnel-arm train
+--hyperparams`` and ``funnel-arm sweep --hyperparams ALGO=...`` read. ``optuna-dashboard
+sqlite:///DIR/study.db`` shows the study in a browser.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import shlex
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from funnel_env.clitools import int_at_least, require_extra
+from train.config import ALGOS, ENV_ID, TRAIN_SEED_LIMIT, load_hyperparams, parse_kwargs_string
+
+__all__ = [
+    "STUDY_FILE",
+    "BEST_FILE",
+    "STARTUP_TRIALS",
+    "SEARCH_SPACES",
+    "SHIPPED_PARAMS",
+    "TuneConfig",
+    "objective_value",
+    "sample_hyperparams",
+    "python_literal",
+    "study_name",
+    "check_study_dir",
+    "create_study",
+    "work",
+    "tune",
+    "summarize",
+    "add_arguments",
+    "run",
+]
+
+STUDY_FILE = "study.db"
+"""The SQLite database of the study inside ``--study-dir``."""
+BEST_FILE = "best.yml"
+"""The best trial's hyperparameters (zoo format) inside ``--study-dir``."""
+TRIALS_FILE = "trials.csv"
+TRIALS_DIR = "trials"
+LOCK_FILE = ".trials.lock"
+STARTUP_TRIALS = 10
+"""Trials drawn at random before TPE models the results, and completed trials before the pruner prunes (zoo's
+``--n-startup-trials`` default)."""
+RMS_CAP = 1.0
+"""RMS errors (rad) above this, or not finite, count as this in the objective."""
+MAX_RETRY = 3
+"""How often a trial whose worker died is run again."""
+
+_NET_ARCH_PPO = {"tiny": [64], "small": [64, 64], "medium": [256, 256]}
+_NET_ARCH_OFF = {"small": [64, 64], "medium": [256, 256], "big": [400, 300]}
+
+SEARCH_SPACES: dict[str, dict[str, str]] = {
+    "ppo": {
+        "n_envs": "categorical 4, 8, 16 (native batched env)",
+        "n_steps": "categorical 64, 128, 256, 512, 1024 (per env)",
+        "batch_size": "categorical 64, 128, 256, 512 (at most n_steps * n_envs)",
+        "n_epochs": "categorical 5, 10, 20",
+        "gamma": "1 - one_minus_gamma, log-uniform [0.001, 0.05]",
+        "gae_lambda": "1 - one_minus_gae_lambda, log-uniform [0.001, 0.1]",
+        "learning_rate": "log-uniform [1e-5, 2e-3]",
+        "ent_coef": "log-uniform [1e-8, 0.1]",
+        "clip_range": "categorical 0.1, 0.2, 0.3, 0.4",
+        "max_grad_norm": "uniform [0.3, 2]",
+        "net_arch": "tiny [64], small [64, 64], medium [256, 256] (policy and value nets)",
+        "log_std_init": "uniform [-3, 0] (initial exploration noise)",
+    },
+    "sac": {
+        "gamma": "categorical 0.95, 0.98, 0.99, 0.995, 0.999",
+        "learning_rate": "log-uniform [1e-4, 3e-3]",
+        "batch_size": "categorical 64, 128, 256, 512",
+        "buffer_size": "categorical 10000, 100000, 300000",
+        "learning_starts": "categorical 0, 1000, 5000, 10000",
+        "train_freq": "categorical 1, 4, 8, 16, 32, 64",
+        "gradient_steps": "max(1, round(train_freq * update_ratio)), update_ratio categorical 0.25, 0.5, 1",
+        "tau": "categorical 0.001, 0.005, 0.01, 0.02, 0.05",
+        "net_arch": "small [64, 64], medium [256, 256], big [400, 300]",
+        "ent_coef": "'auto' (fixed)",
+    },
+}
+SEARCH_SPACES["td3"] = {
+    **{k: v for k, v in SEARCH_SPACES["sac"].items() if k != "ent_coef"},
+    "noise_std": "uniform [0.05, 0.5] (Gaussian action noise)",
+}
+"""Each algorithm's search space (the keys of its zoo entry); the other keys come from the shipped file."""
+
+SHIPPED_PARAMS: dict[str, dict[str, Any]] = {
+    "ppo": {
+        "n_envs": 8,
+        "n_steps": 512,
+        "batch_size": 128,
+        "one_minus_gamma": 0.01,
+        "one_minus_gae_lambda": 0.05,
+        "learning_rate": 3e-4,
+        "ent_coef": 1e-8,  # the shipped 0.0, at the bottom of the log range
+        "clip_range": 0.2,
+        "n_epochs": 10,
+        "max_grad_norm": 0.5,  # stable-baselines3's default (the shipped file does not set it)
+        "net_arch": "small",
+        "log_std_init": -1.0,
+    },
+    "sac": {
+        "gamma": 0.99,
+        "learning_rate": 1e-3,
+        "batch_size": 256,
+        "buffer_size": 300_000,
+        "learning_starts": 1000,
+        "train_freq": 1,
+        "update_ratio": 1.0,
+        "tau": 0.01,
+        "net_arch": "small",
+    },
+    "td3": {
+        "gamma": 0.99,
+        "learning_rate": 3e-4,
+        "batch_size": 256,
+        "buffer_size": 300_000,
+        "learning_starts": 1000,
+        "train_freq": 1,
+        "update_ratio": 1.0,
+        "tau": 0.005,
+        "net_arch": "small",
+        "noise_std": 0.2,
+    },
+}
+"""The shipped ``train/hyperparams/ALGO.yml`` as parameters of the search space: a new study runs them first
+(trial 0), so that every study holds the shipped setting at its own budget."""
+
+
+@dataclass(frozen=True)
+class TuneConfig:
+    """The settings of a study (those stored with it must agree when it is continued).
+
+    Parameters
+    ----------
+    algo : {"ppo", "sac", "td3"}
+    trials : int
+        Finished (complete or pruned) trials the study runs to, in total.
+    timesteps : int
+        Training steps of each trial.
+    study_dir : Path
+        Directory of ``study.db``, ``trials/``, ``trials.csv`` and ``best.yml``.
+    scenario : str
+        Training scenario (its held-out seeds are the evaluation).
+    seed : int
+        Trial ``k`` trains on seed ``(seed + k) mod 10^6``; the samplers are seeded from it too.
+    evaluations : int
+        Periodic held-out evaluations per trial (the pruner's steps).
+    eval_episodes : int
+        Held-out episodes per evaluation.
+    heartbeat : int
+        Seconds between heartbeats of a running trial; a trial silent for twice this is failed and retried.
+    command : str, optional
+        The command line (recorded in the study and in ``best.yml``).
+    """
+
+    algo: str
+    trials: int
+    timesteps: int
+    study_dir: Path
+    scenario: str = "random"
+    seed: int = 0
+    evaluations: int = 10
+    eval_episodes: int = 20
+    heartbeat: int = 30
+    command: str | None = None
+
+    def settings(self) -> dict[str, Any]:
+        """What the study records and checks when it is continued."""
+        d = asdict(self)
+        return {k: d[k] for k in ("algo", "timesteps", "scenario", "evaluations", "eval_episodes", "seed")}
+
+
+_CHECKED = (  # settings a continued study must share: (key, flag)
+    ("timesteps", "--timesteps"),
+    ("scenario", "--scenario"),
+    ("evaluations", "--evaluations"),
+    ("eval_episodes", "--eval-episodes"),
+)
+
+
+def study_name(algo: str) -> str:
+    """The name of the study of ``algo`` in its database."""
+    return f"funnel-arm-{algo}"
+
+
+# -- objective and search spaces -----------------------------------------------------------------------
+def objective_value(row: dict[str, Any]) -> float:
+    """The objective of one held-out evaluation: success rate - min(RMS error, :data:`RMS_CAP`).
+
+    Parameters
+    ----------
+    row : dict
+        A periodic evaluation (:func:`train.train.evaluate_now`; keys ``success_rate`` and ``rms_error``).
+
+    Returns
+    -------
+    float
+        In ``[-1, 1]``; a non-finite RMS error counts as :data:`RMS_CAP`.
+    """
+    rms = float(row["rms_error"])
+    if not math.isfinite(rms):
+        rms = RMS_CAP
+    return float(row["success_rate"]) - min(rms, RMS_CAP)
+
+
+def _sample_ppo(trial: Any) -> dict[str, Any]:
+    n_envs = trial.suggest_categorical("n_envs", [4, 8, 16])
+    n_steps = trial.suggest_categorical("n_steps", [64, 128, 256, 512, 1024])
+    batch_size = trial.suggest_categorical("batch_size", [64, 128, 256, 512])
+    one_minus_gamma = trial.suggest_float("one_minus_gamma", 1e-3, 0.05, log=True)
+    one_minus_gae_lambda = trial.suggest_float("one_minus_gae_lambda", 1e-3, 0.1, log=True)
+    learning_rate = trial.suggest_float("learning_rate", 1e-5, 2e-3, log=True)
+    ent_coef = trial.suggest_float("ent_coef", 1e-8, 0.1, log=True)
+    clip_range = trial.suggest_categorical("clip_range", [0.1, 0.2, 0.3, 0.4])
+    n_epochs = trial.suggest_categorical("n_epochs", [5, 10, 20])
+    max_grad_norm = trial.suggest_float("max_grad_norm", 0.3, 2.0)
+    net = _NET_ARCH_PPO[trial.suggest_categorical("net_arch", list(_NET_ARCH_PPO))]
+    log_std_init = trial.suggest_float("log_std_init", -3.0, 0.0)
+    return {
+        "n_envs": n_envs,
+        "n_steps": n_steps,
+        "batch_size": min(batch_size, n_steps * n_envs),
+        "n_epochs": n_epochs,
+        "gamma": 1.0 - one_minus_gamma,
+        "gae_lambda": 1.0 - one_minus_gae_lambda,
+        "learning_rate": learning_rate,
+        "ent_coef": ent_coef,
+        "clip_range": clip_range,
+        "max_grad_norm": max_grad_norm,
+        "policy_kwargs": {"log_std_init": log_std_init, "net_arch": {"pi": list(net), "vf": list(net)}},
+    }
+
+
+def _sample_off_policy(trial: Any, algo: str) -> dict[str, Any]:
+    gamma = trial.suggest_categorical("gamma", [0.95, 0.98, 0.99, 0.995, 0.999])
+    learning_rate = trial.suggest_float("learning_rate", 1e-4, 3e-3, log=True)
+    batch_size = trial.suggest_categorical("batch_size", [64, 128, 256, 512])
+    buffer_size = trial.suggest_categorical("buffer_size", [10_000, 100_000, 300_000])
+    learning_starts = trial.suggest_categorical("learning_starts", [0, 1000, 5000, 10_000])
+    train_freq = trial.suggest_categorical("train_freq", [1, 4, 8, 16, 32, 64])
+    update_ratio = trial.suggest_categorical("update_ratio", [0.25, 0.5, 1.0])
+    tau = trial.suggest_categorical("tau", [0.001, 0.005, 0.01, 0.02, 0.05])
+    net = _NET_ARCH_OFF[trial.suggest_categorical("net_arch", list(_NET_ARCH_OFF))]
+    hp: dict[str, Any] = {
+        "gamma": gamma,
+        "learning_rate": learning_rate,
+        "batch_size": batch_size,
+        "buffer_size": buffer_size,
+        "learning_starts": learning_starts,
+        "train_freq": train_freq,
+        "gradient_steps": max(1, round(train_freq * update_ratio)),
+        "tau": tau,
+        "policy_kwargs": {"net_arch": list(net)},
+    }
+    if algo == "sac":
+        hp["ent_coef"] = "auto"
+    else:
+        hp["noise_type"] = "normal"
+        hp["noise_std"] = trial.suggest_float("noise_std", 0.05, 0.5)
+    return hp
+
+
+def sample_hyperparams(algo: str, trial: Any, timesteps: int) -> dict[str, Any]:
+    """A trial's hyperparameters: the shipped zoo entry of ``algo`` with the sampled keys replaced.
+
+    Parameters
+    ----------
+    algo : {"ppo", "sac", "td3"}
+    trial : optuna.trial.Trial or optuna.trial.FixedTrial
+        Where the values come from (``FixedTrial(params)`` rebuilds a trial's entry from its params).
+    timesteps : int
+        The entry's ``n_timesteps``.
+
+    Returns
+    -------
+    dict
+        A zoo entry (``policy_kwargs`` as a ``dict(...)`` string, like the shipped files).
+    """
+    if algo not in ALGOS:
+        raise ValueError(f"algo must be one of {list(ALGOS)}, got {algo!r}")
+    sampled = _sample_ppo(trial) if algo == "ppo" else _sample_off_policy(trial, algo)
+    entry = load_hyperparams(algo)
+    base_kwargs = entry.get("policy_kwargs") or {}
+    if isinstance(base_kwargs, str):
+        base_kwargs = parse_kwargs_string(base_kwargs)
+    policy_kwargs = {**base_kwargs, **sampled.pop("policy_kwargs")}
+    entry.update(sampled)
+    entry["policy_kwargs"] = python_literal(policy_kwargs)
+    entry["n_timesteps"] = int(timesteps)
+    return entry
+
+
+def python_literal(obj: Any) -> str:
+    """Write a value as the Python literal zoo's files use (``dict(net_arch=[64, 64])``).
+
+    :func:`train.config.parse_kwargs_string` reads it back to an equal value.
+    """
+    if isinstance(obj, dict):
+        if all(isinstance(k, str) and k.isidentifier() for k in obj):
+            return "dict(" + ", ".join(f"{k}={python_literal(v)}" for k, v in obj.items()) + ")"
+        return "{" + ", ".join(f"{python_literal(k)}: {python_literal(v)}" for k, v in obj.items()) + "}"
+    if isinstance(obj, list):
+        return "[" + ", ".join(python_literal(v) for v in obj) + "]"
+    if isinstance(obj, tuple):
+        return "(" + "".join(f"{python_literal(v)}, " for v in obj).rstrip() + ")"
+    return repr(obj)
+
+
+# -- the study directory -------------------------------------------------------------------------------
+def _read_studies(db: Path) -> list[tuple[str, dict[str, Any]]]:
+    """``(name, settings)`` of every study in ``db``, read without writing to it."""
+    import sqlite3
+
+    try:
+        con = sqlite3.connect(f"{db.resolve().as_uri()}?mode=ro", uri=True)
+    except sqlite3.Error as exc:
+        raise ValueError(f"--study-dir: cannot open {db} ({exc})") from None
+    try:
+        studies = con.execute("SELECT study_id, study_name FROM studies").fetchall()
+        attrs = con.execute("SELECT study_id, value_json FROM study_user_attributes WHERE key = 'settings'").fetchall()
+    except sqlite3.Error as exc:
+        raise ValueError(f"--study-dir: {db} is not an Optuna study database ({exc})") from None
+    finally:
+        con.close()
+    settings = {}
+    for sid, value in attrs:
+        try:
+            settings[sid] = json.loads(value)
+        except (TypeError, ValueError):
+            settings[sid] = {}
+    return [(name, settings.get(sid) or {}) for sid, name in studies]
+
+
+def check_study_dir(cfg: TuneConfig) -> None:
+    """Check ``cfg.study_dir`` before anything is written to it.
+
+    Raises
+    ------
+    ValueError
+        Naming ``--study-dir`` if it is a file, cannot be written, holds a database that is not an Optuna
+        study or trials without a database; ``--algo`` if its study is another algorithm's; the flag of a
+        setting (``--timesteps``, ``--scenario``, ``--evaluations``, ``--eval-episodes``) its study was run with
+        otherwise.
+    """
+    d = Path(cfg.study_dir)
+    if d.exists() and not d.is_dir():
+        raise ValueError(f"--study-dir: {d} is a file, not a directory")
+    db = d / STUDY_FILE
+    if db.exists():
+        for name, settings in _read_studies(db):
+            if name != study_name(cfg.algo):
+                other = settings.get("algo", name)
+                raise ValueError(
+                    f"--algo {cfg.algo}: {db} holds the study {name!r} of {other}; continue it with --algo {other} "
+                    "or choose another --study-dir"
+                )
+            for key, flag in _CHECKED:
+                if key in settings and settings[key] != getattr(cfg, key):
+                    raise ValueError(
+                        f"{flag} {getattr(cfg, key)}: the study in {db} was run with {flag} {settings[key]}; "
+                        "continue it with the same value or choose another --study-dir"
+                    )
+    elif (d / TRIALS_DIR).exists():
+        raise ValueError(f"--study-dir: {d} holds {TRIALS_DIR}/ but no {STUDY_FILE}; choose another --study-dir")
+    if d.exists() and not _writable(d):
+        raise ValueError(f"--study-dir: cannot write in {d}")
+
+
+def _writable(d: Path) -> bool:
+    import os
+    import tempfile
+
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".write-test.", dir=d)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError:
+        return False
+    return True
+
+
+def _retry_callback() -> Any:
+    """Optuna's callback that queues a failed trial again with its parameters (and user attributes)."""
+    import optuna
+
+    if hasattr(optuna.storages, "RetryHeartbeatStaleTrialCallback"):  # optuna >= 4.9
+        return optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=MAX_RETRY)
+    return optuna.storages.RetryFailedTrialCallback(max_retry=MAX_RETRY)  # pragma: no cover - optuna < 4.9
+
+
+def _storage(cfg: TuneConfig) -> Any:
+    import inspect
+
+    import optuna
+
+    callback_arg = "failed_trial_callback"
+    if "heartbeat_stale_trial_callback" in inspect.signature(optuna.storages.RDBStorage).parameters:
+        callback_arg = "heartbeat_stale_trial_callback"  # optuna >= 4.9
+    return optuna.storages.RDBStorage(
+        f"sqlite:///{Path(cfg.study_dir).resolve() / STUDY_FILE}",
+        engine_kwargs={"connect_args": {"timeout": 120}},
+        heartbeat_interval=cfg.heartbeat,
+        grace_period=2 * cfg.heartbeat,
+        **{callback_arg: _retry_callback()},
+    )
+
+
+def _fail_dead_trials(study: Any) -> list[int]:
+    """Fail (and queue again) the trials whose worker died; returns their numbers.
+
+    Optuna fails a running trial whose heartbeat is older than the grace period
+    (``optuna.storages.fail_stale_trials``); a worker killed after it created a trial but before the trial's
+    first heartbeat leaves a running trial without one, which Optuna never fails. A worker creates its
+    trials under the lock and marks them (user attribute ``started``) before it releases the lock, so a
+    running trial without the mark, seen under the lock, has lost its worker.
+    """
+    import optuna
+    from optuna.trial import TrialState
+
+    optuna.storages.fail_stale_trials(study)
+    dead = [t.number for t in study.get_trials(states=(TrialState.RUNNING,)) if t.user_attrs.get("started") != t.number]
+    retry = _retry_callback()
+    for number in dead:
+        study.tell(number, state=TrialState.FAIL, skip_if_finished=True)
+        (frozen,) = [t for t in study.get_trials(states=(TrialState.FAIL,)) if t.number == number]
+        retry(study, frozen)
+    return dead
+
+
+def _quiet_optuna() -> None:
+    import warnings
+
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+
+
+def create_study(cfg: TuneConfig, shipped_first: bool = True) -> Any:
+    """Create the study in ``cfg.study_dir/study.db`` (or open it) and record its settings; returns it.
+
+    Call :func:`check_study_dir` first.
+
+    Parameters
+    ----------
+    cfg : TuneConfig
+    shipped_first : bool
+        Queue :data:`SHIPPED_PARAMS` as the first trial of a study that has none yet.
+    """
+    import fcntl
+
+    import optuna
+
+    _quiet_optuna()
+    Path(cfg.study_dir).mkdir(parents=True, exist_ok=True)
+    with open(Path(cfg.study_dir) / LOCK_FILE, "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        study = optuna.create_study(
+            storage=_storage(cfg), study_name=study_name(cfg.algo), direction="maximize", load_if_exists=True
+        )
+        if "settings" not in study.user_attrs:
+            study.set_user_attr("settings", cfg.settings())
+            study.set_user_attr("objective", "held-out success rate - min(RMS error [rad], 1), last evaluation")
+            study.set_user_attr("command", cfg.command)
+            if shipped_first and not study.get_trials(deepcopy=False):
+                study.enqueue_trial(SHIPPED_PARAMS[cfg.algo], user_attrs={"shipped": True})
+    return study
+
+
+def _load_study(cfg: TuneConfig, sampler: Any = None, pruner: Any = None) -> Any:
+    import optuna
+
+    return optuna.load_study(study_name=study_name(cfg.algo), storage=_storage(cfg), sampler=sampler, pruner=pruner)
+
+
+# -- trials --------------------------------------------------------------------------------------------
+def _one_line(text: object) -> str:
+    return " ".join(str(text).split())
+
+
+def _objective(cfg: TuneConfig, on_start: Callable[[], None], worker: int = 0) -> Callable[[Any], float]:
+    import os
+
+    import optuna
+    import yaml
+
+    from train.train import train
+
+    base_seed = int(_load_study(cfg).user_attrs.get("settings", {}).get("seed", cfg.seed))
+
+    def objective(trial: Any) -> float:
+        trial.set_user_attr("started", trial.number)  # before the lock is released (see _fail_dead_trials)
+        on_start()  # the trial exists in the study now: other workers may create theirs
+        seed = trial.user_attrs.get("seed")  # a retried trial keeps its seed
+        if not isinstance(seed, int):
+            seed = (base_seed + trial.number) % TRAIN_SEED_LIMIT
+        entry = sample_hyperparams(cfg.algo, trial, cfg.timesteps)
+        tdir = Path(cfg.study_dir) / TRIALS_DIR / f"trial-{trial.number:04d}"
+        tdir.mkdir(parents=True, exist_ok=False)
+        hp_path = tdir / "hyperparams.yml"
+        hp_path.write_text(yaml.safe_dump({ENV_ID: entry}, sort_keys=False))
+        trial.set_user_attr("seed", seed)
+        trial.set_user_attr("worker", {"index": worker, "pid": os.getpid()})
+        trial.set_user_attr("hyperparams", entry)
+        trial.set_user_attr("run_dir", str(tdir))
+        n_envs = int(entry.get("n_envs", 1))
+        # the K-th evaluation comes at most K (n_envs - 1) steps late: K evaluations fit into the budget
+        eval_freq = max(1, cfg.timesteps // cfg.evaluations - (n_envs - 1))
+        seen: dict[str, Any] = {"index": 0, "row": None, "pruned": False}
+
+        def on_evaluation(row: dict[str, Any]) -> bool:
+            seen["index"] += 1
+            seen["row"] = row
+            trial.report(objective_value(row), seen["index"])
+            if seen["index"] >= cfg.evaluations:
+                return False  # the budget is spent
+            if trial.should_prune():
+                seen["pruned"] = True
+                return False
+            return True
+
+        t0 = time.time()
+        try:
+            train(
+                cfg.algo,
+                cfg.scenario,
+                cfg.timesteps,
+                seed,
+                tdir,
+                hyperparams=hp_path,
+                eval_freq=eval_freq,
+                n_eval=cfg.eval_episodes,
+                ckpt_freq=0,
+                progress_bar=False,
+                command=f"{cfg.command} (trial {trial.number})" if cfg.command else None,
+                on_evaluation=on_evaluation,
+            )
+        except (AssertionError, ValueError) as exc:  # as zoo: settings whose training diverges (NaN) are pruned
+            trial.set_user_attr("error", _one_line(f"{type(exc).__name__}: {exc}")[:500])
+            raise optuna.TrialPruned(f"training failed: {exc}") from None
+        finally:
+            for sub in ("checkpoint", "tb"):  # the replay buffer and logs are not needed after the trial
+                shutil.rmtree(tdir / sub, ignore_errors=True)
+        record = json.loads((tdir / "model.json").read_text())
+        row = seen["row"]
+        trial.set_user_attr("trial_time_s", round(time.time() - t0, 1))
+        trial.set_user_attr("wall_time_s", record.get("wall_time_s"))
+        trial.set_user_attr("timesteps_done", record.get("timesteps_done"))
+        trial.set_user_attr("time_to_success", record.get("time_to_success"))
+        trial.set_user_attr("evaluations", seen["index"])
+        if row is None:
+            raise optuna.TrialPruned("no evaluation")
+        for k in ("success_rate", "rms_error", "paper_success", "paper_rms_error"):
+            trial.set_user_attr(k, float(row[k]) if math.isfinite(float(row[k])) else None)
+        if seen["pruned"]:
+            raise optuna.TrialPruned(f"pruned at evaluation {seen['index']}")
+        return objective_value(row)
+
+    return objective
+
+
+def _trial_line(trial: Any) -> str:
+    a = trial.user_attrs
+    state = trial.state.name.lower()
+    head = f"trial {trial.number}{' (shipped setting)' if a.get('shipped') else ''} {state}"
+    if trial.value is not None:
+        head += f": J {trial.value:.4f}"
+    parts = []
+    if a.get("success_rate") is not None:
+        parts.append(f"success {a['success_rate']:.2f}")
+    if a.get("rms_error") is not None:
+        parts.append(f"RMS {a['rms_error']:.4f}")
+    if a.get("evaluations") is not None:
+        parts.append(f"after {a['evaluations']} evaluations")
+    if a.get("seed") is not None:
+        parts.append(f"seed {a['seed']}")
+    if a.get("timesteps_done") is not None:
+        parts.append(f"{a['timesteps_done']} steps in {a.get('wall_time_s')} s")
+    if a.get("error"):
+        parts.append(a["error"][:120])
+    return head + (" (" + ", ".join(parts) + ")" if parts else "")
+
+
+def work(cfg: TuneConfig, worker: int = 0, pruner: Any = None, log: Callable[[str], None] = print) -> int:
+    """Run trials of the study until ``cfg.trials`` trials have finished (complete or pruned).
+
+    Several workers (processes, on one machine) may run this on one study at once. A trial is created
+    under an exclusive lock on ``study_dir/.trials.lock`` after counting the finished and running ones, so
+    the study ends with exactly ``cfg.trials`` finished trials. A worker that finds the remaining trials
+    running elsewhere waits for them (a trial of a killed worker is failed after its grace period and run
+    again here).
+
+    Parameters
+    ----------
+    cfg : TuneConfig
+    worker : int
+        This worker's index (it seeds the sampler together with ``cfg.seed`` and the trials so far).
+    pruner : optuna.pruners.BasePruner, optional
+        Default ``MedianPruner(n_startup_trials=STARTUP_TRIALS, n_warmup_steps=evaluations // 3)``.
+    log : callable
+        Where the line of each finished trial goes.
+
+    Returns
+    -------
+    int
+        The number of trials this worker ran.
+    """
+    import fcntl
+
+    import numpy as np
+    import optuna
+    from optuna.trial import TrialState
+
+    _quiet_optuna()
+    n_before = len(_load_study(cfg).get_trials(deepcopy=False))
+    sampler_seed = int(np.random.SeedSequence([cfg.seed, worker, n_before]).generate_state(1)[0])
+    sampler = optuna.samplers.TPESampler(n_startup_trials=STARTUP_TRIALS, multivariate=True, seed=sampler_seed)
+    if pruner is None:
+        pruner = optuna.pruners.MedianPruner(n_startup_trials=STARTUP_TRIALS, n_warmup_steps=cfg.evaluations // 3)
+    study = _load_study(cfg, sampler=sampler, pruner=pruner)
+    tag = f"[worker {worker}] " if worker else ""
+    ran = 0
+    with open(Path(cfg.study_dir) / LOCK_FILE, "a") as lock:
+        held = False
+
+        def release() -> None:
+            nonlocal held
+            if held:
+                fcntl.flock(lock, fcntl.LOCK_UN)
+                held = False
+
+        objective = _objective(cfg, release, worker)
+        waiting_said = False
+        while True:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            held = True
+            try:
+                _fail_dead_trials(study)
+                states = [t.state for t in study.get_trials(deepcopy=False)]
+                finished = sum(s in (TrialState.COMPLETE, TrialState.PRUNED) for s in states)
+                running = states.count(TrialState.RUNNING)
+                if finished >= cfg.trials:
+                    return ran
+                if finished + running >= cfg.trials:
+                    release()
+                    if not waiting_said:
+                        log(f"{tag}{finished} of {cfg.trials} trials finished; waiting for the {running} running")
+                        waiting_said = True
+                    time.sleep(min(cfg.heartbeat, 10))
+                    continue
+                waiting_said = False
+                study.optimize(
+                    objective,
+                    n_trials=1,
+                    callbacks=[lambda _study, frozen: log(tag + _trial_line(frozen))],
+                    gc_after_trial=True,
+                )
+                ran += 1
+            finally:
+                release()
+
+
+def _worker_main(cfg: TuneConfig, worker: int) -> None:  # pragma: no cover - runs in a child process
+    try:
+        work(cfg, worker, log=lambda line: print(line, flush=True))
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+def tune(cfg: TuneConfig, workers: int = 1, pruner: Any = None, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run (or continue) the study with ``workers`` processes, then :func:`summarize` it.
+
+    Parameters
+    ----------
+    cfg : TuneConfig
+    workers : int
+        1 runs the trials in this process; more start that many processes (``spawn``).
+    pruner : optuna.pruners.BasePruner, optional
+        Only with ``workers=1`` (see :func:`work`).
+
+    Returns
+    -------
+    dict
+        :func:`summarize`'s result.
+    """
+    check_study_dir(cfg)
+    create_study(cfg)
+    if workers <= 1:
+        work(cfg, 0, pruner=pruner, log=log)
+    else:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        procs = [
+            ctx.Process(target=_worker_main, args=(cfg, w + 1), name=f"tune-worker-{w + 1}") for w in range(workers)
+        ]
+        for p in procs:
+            p.start()
+        try:
+            for p in procs:
+                p.join()
+        except KeyboardInterrupt:
+            for p in procs:  # they got the same Ctrl-C: each fails its trial and stops
+                p.join()
+            raise
+        bad = [(p.name, p.exitcode) for p in procs if p.exitcode != 0]
+        if bad:
+            raise RuntimeError(f"tuning workers failed: {bad}")
+    return summarize(cfg, log=log)
+
+
+# -- results -------------------------------------------------------------------------------------------
+_ATTR_COLUMNS = (
+    "seed",
+    "success_rate",
+    "rms_error",
+    "paper_success",
+    "paper_rms_error",
+    "evaluations",
+    "timesteps_done",
+    "wall_time_s",
+    "trial_time_s",
+    "error",
+)
+
+
+def summarize(cfg: TuneConfig, top: int = 5, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Print the study's counts and best trials; write ``trials.csv`` and (with a complete trial) ``best.yml``.
+
+    Returns
+    -------
+    dict
+        ``counts`` (trials per state), ``best`` (the best trial's number, value and params, or None) and
+        ``best_file`` (the path of ``best.yml``, or None).
+    """
+    from optuna.trial import TrialState
+
+    from train.train import atomic_write
+
+    _quiet_optuna()
+    study = _load_study(cfg)
+    trials = study.get_trials(deepcopy=False)
+    counts = {s.name.lower(): sum(t.state == s for t in trials) for s in TrialState}
+    db = Path(cfg.study_dir) / STUDY_FILE
+    log(
+        f"study {study.study_name} in {db}: {counts['complete']} complete, {counts['pruned']} pruned, "
+        f"{counts['fail']} failed, {counts['running']} running, {counts['waiting']} waiting"
+    )
+    _write_trials_csv(Path(cfg.study_dir) / TRIALS_FILE, trials, atomic_write)
+    complete = sorted((t for t in trials if t.state == TrialState.COMPLETE), key=lambda t: -t.value)
+    if not complete:
+        log("no complete trial yet: best.yml not written")
+        return {"counts": counts, "best": None, "best_file": None}
+    log(f"best trials (J = held-out success rate - RMS error, {cfg.eval_episodes} seeds of {cfg.scenario}):")
+    for t in complete[:top]:
+        log("  " + _trial_line(t))
+        log("    " + ", ".join(f"{k}={_fmt(v)}" for k, v in sorted(t.params.items())))
+    best = study.best_trial
+    path = Path(cfg.study_dir) / BEST_FILE
+    text = _best_yaml(cfg, best, counts)
+    atomic_write(path, lambda p: p.write_text(text))
+    log(f"wrote {path} (trial {best.number}); train with: funnel-arm train --algo {cfg.algo} --hyperparams {path} ...")
+    return {
+        "counts": counts,
+        "best": {"number": best.number, "value": best.value, "params": dict(best.params)},
+        "best_file": path,
+    }
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def _best_yaml(cfg: TuneConfig, best: Any, counts: dict[str, int]) -> str:
+    import optuna
+    import yaml
+
+    entry = best.user_attrs.get("hyperparams") or sample_hyperparams(
+        cfg.algo, optuna.trial.FixedTrial(best.params), cfg.timesteps
+    )
+    a = best.user_attrs
+    db = Path(cfg.study_dir) / STUDY_FILE
+    lines = [
+        f"# The best trial of the Optuna study {study_name(cfg.algo)} ({db}): trial {best.number}, "
+        f"of {counts['complete']} complete and {counts['pruned']} pruned trials.",
+        f"# Objective {best.value:.4f} = held-out success rate {a.get('success_rate')} - RMS error "
+        f"{a.get('rms_error')} rad",
+        f"#   ({cfg.eval_episodes} held-out seeds of {cfg.scenario} after {a.get('timesteps_done')} steps; "
+        f"trained on seed {a.get('seed')} in {a.get('wall_time_s')} s).",
+        f"# Study: {cfg.command or 'funnel-arm tune --algo ' + cfg.algo}",
+        f"# Train with it: funnel-arm train --algo {cfg.algo} --hyperparams {cfg.study_dir / BEST_FILE} --out RUN",
+    ]
+    return "\n".join(lines) + "\n" + yaml.safe_dump({ENV_ID: entry}, sort_keys=False)
+
+
+def _write_trials_csv(path: Path, trials: list[Any], atomic_write: Callable[..., None]) -> None:
+    params = sorted({k for t in trials for k in t.params})
+    cols = ["number", "state", "value", *_ATTR_COLUMNS, *(f"param_{k}" for k in params)]
+    rows = []
+    for t in trials:
+        r = {"number": t.number, "state": t.state.name, "value": t.value}
+        r.update({k: t.user_attrs.get(k) for k in _ATTR_COLUMNS})
+        r.update({f"param_{k}": v for k, v in t.params.items()})
+        rows.append(r)
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=cols)
+            w.writeheader()
+            w.writerows(rows)
+
+    atomic_write(path, write)
+
+
+# -- CLI -----------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``funnel-arm tune``."""
+    parser.add_argument("--algo", choices=ALGOS, required=True, help="algorithm to tune")
+    parser.add_argument(
+        "--trials", type=int_at_least(1), required=True, help="finished trials of the study in total (>= 1)"
+    )
+    parser.add_argument("--timesteps", type=int_at_least(1), required=True, help="training steps per trial")
+    parser.add_argument("--study-dir", required=True, help="directory of the study (study.db, trials/, best.yml)")
+    parser.add_argument("--workers", type=int_at_least(1), default=1, help="worker processes on the study (default 1)")
+    parser.add_argument(
+        "--seed",
+        type=int_at_least(0),
+        default=0,
+        help=f"trial k trains on seed (SEED + k) mod {TRAIN_SEED_LIMIT} (default 0; seeds the samplers too)",
+    )
+    parser.add_argument("--scenario", default="random", help="training scenario (default random)")
+    parser.add_argument(
+        "--evaluations", type=int_at_least(1), default=10, help="held-out evaluations per trial (default 10)"
+    )
+    parser.add_argument(
+        "--eval-episodes", type=int_at_least(1), default=20, help="held-out episodes per evaluation (default 20)"
+    )
+    parser.add_argument(
+        "--heartbeat",
+        type=int_at_least(1),
+        default=30,
+        help="seconds between heartbeats of a trial; a killed worker's trial is retried after twice this (default 30)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """``funnel-arm tune``."""
+    require_extra("optuna", "yaml", "stable_baselines3", "torch", what="tuning")
+    if not 0 <= args.seed < TRAIN_SEED_LIMIT:
+        raise ValueError(f"--seed must be an integer in [0, {TRAIN_SEED_LIMIT}), got {args.seed}")
+    if args.evaluations > args.timesteps:
+        raise ValueError(f"--evaluations must be at most --timesteps ({args.timesteps}), got {args.evaluations}")
+    try:
+        from funnel_env.scenarios import get_scenario
+
+        get_scenario(args.scenario)
+    except ValueError as exc:
+        raise ValueError(f"--scenario: {exc}") from None
+    command = "funnel-arm " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else None
+    cfg = TuneConfig(
+        algo=args.algo,
+        trials=args.trials,
+        timesteps=args.timesteps,
+        study_dir=Path(args.study_dir),
+        scenario=args.scenario,
+        seed=args.seed,
+        evaluations=args.evaluations,
+        eval_episodes=args.eval_episodes,
+        heartbeat=args.heartbeat,
+        command=command,
+    )
+    t0 = time.time()
+    tune(cfg, workers=args.workers, log=lambda line: print(line, flush=True))
+    print(f"done in {time.time() - t0:.0f} s")
+    return 0
