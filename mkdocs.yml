@@ -66,6 +66,7 @@ nav:
   - Speed: speed.md
   - Robustness: robustness.md
   - Results over seeds: results.md
+  - Tuning hyperparameters: tuning.md
   - API reference:
       - Overview: api/index.md
       - funnel_env.env: api/funnel_env.env.md
@@ -99,3 +100,4 @@ nav:
       - train.executor: api/train.executor.md
       - train.sweep: api/train.sweep.md
       - train.aggregate: api/train.aggregate.md
+      - train.tune: api/train.tune.md
