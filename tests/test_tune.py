@@ -24,6 +24,7 @@ optuna = pytest.importorskip("optuna", reason="needs the tune extra (optuna): pi
 
 from funnel_arm.cli import main  # noqa: E402
 from train.config import ALGOS, load_hyperparams, parse_kwargs_string, split_hyperparams  # noqa: E402
+from train.sweep import plan_sweep  # noqa: E402
 from train.tune import (  # noqa: E402
     BEST_FILE,
     SHIPPED_PARAMS,
@@ -157,8 +158,11 @@ def test_best_yml_is_zoo_format_and_trains(tmp_path, algo, capsys):
     assert trial.value == pytest.approx(trial.intermediate_values[cfg.evaluations])
     assert "best trials" in capsys.readouterr().out
     out = tmp_path / "run"
-    assert main(["train", "--algo", algo, "--hyperparams", str(best), "--timesteps", "128", "--out", str(out)]) == 0
+    args = ["--hyperparams", str(best), "--timesteps", "128", "--out", str(out), "--no-progress"]
+    assert main(["train", "--algo", algo, *args]) == 0
     assert json.loads((out / "model.json").read_text())["hyperparams"] == load_hyperparams(algo, best)
+    (plan,) = plan_sweep(tmp_path / "sweep", algo, "0", hyperparams={algo: best})  # sweep reads it too
+    assert plan.kwargs["hyperparams"] == str(best) and plan.action == "train"
 
 
 def test_pruned_trial_stops_at_its_evaluation(tmp_path):
@@ -203,9 +207,9 @@ def _states(db: Path) -> list[str]:
 
 @pytest.mark.slow
 def test_study_resumes_after_sigkill_without_losing_finished_trials(tmp_path):
-    cfg = _cfg(tmp_path, trials=3, timesteps=1500)
+    cfg = _cfg(tmp_path, trials=3, timesteps=1000)
     _queue(cfg, [1e-3, 2e-3, 3e-3])
-    args = ["--algo", "sac", "--trials", "3", "--timesteps", "1500", "--evaluations", "2", "--eval-episodes", "2"]
+    args = ["--algo", "sac", "--trials", "3", "--timesteps", "1000", "--evaluations", "2", "--eval-episodes", "2"]
     args += ["--heartbeat", "1", "--study-dir", str(cfg.study_dir)]
     proc = _cli(args)
     db = cfg.study_dir / STUDY_FILE
