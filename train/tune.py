@@ -471,7 +471,7 @@ def _quiet_optuna() -> None:
 
     import optuna
 
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    optuna.logging.set_verbosity(optuna.logging.ERROR)  # a failed trial is re-raised; Ctrl-C needs no traceback
     warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
 
 
@@ -724,28 +724,40 @@ def tune(cfg: TuneConfig, workers: int = 1, pruner: Any = None, log: Callable[[s
     """
     check_study_dir(cfg)
     create_study(cfg)
-    if workers <= 1:
-        work(cfg, 0, pruner=pruner, log=log)
-    else:
-        import multiprocessing
-
-        ctx = multiprocessing.get_context("spawn")
-        procs = [
-            ctx.Process(target=_worker_main, args=(cfg, w + 1), name=f"tune-worker-{w + 1}") for w in range(workers)
-        ]
-        for p in procs:
-            p.start()
-        try:
-            for p in procs:
-                p.join()
-        except KeyboardInterrupt:
-            for p in procs:  # they got the same Ctrl-C: each fails its trial and stops
-                p.join()
-            raise
-        bad = [(p.name, p.exitcode) for p in procs if p.exitcode != 0]
-        if bad:
-            raise RuntimeError(f"tuning workers failed: {bad}")
+    try:
+        if workers <= 1:
+            work(cfg, 0, pruner=pruner, log=log)
+        else:
+            _run_workers(cfg, workers)
+    except KeyboardInterrupt:
+        log("interrupted: the running trials are marked failed; the same command continues the study")
+        summarize(cfg, log=log)
+        raise
     return summarize(cfg, log=log)
+
+
+def _run_workers(cfg: TuneConfig, workers: int) -> None:
+    import multiprocessing
+    import os
+    import signal
+
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_worker_main, args=(cfg, w + 1), name=f"tune-worker-{w + 1}") for w in range(workers)]
+    for p in procs:
+        p.start()
+    try:
+        for p in procs:
+            p.join()
+    except KeyboardInterrupt:
+        for p in procs:  # a Ctrl-C in the terminal reaches them too; a SIGINT to this process only is passed on
+            p.join(timeout=5)
+            if p.is_alive():
+                os.kill(p.pid, signal.SIGINT)
+            p.join()
+        raise
+    bad = [(p.name, p.exitcode) for p in procs if p.exitcode != 0]
+    if bad:
+        raise RuntimeError(f"tuning workers failed: {bad}")
 
 
 # -- results -------------------------------------------------------------------------------------------
@@ -796,7 +808,7 @@ def summarize(cfg: TuneConfig, top: int = 5, log: Callable[[str], None] = print)
         log("    " + ", ".join(f"{k}={_fmt(v)}" for k, v in sorted(t.params.items())))
     best = study.best_trial
     path = Path(cfg.study_dir) / BEST_FILE
-    text = _best_yaml(cfg, best, counts)
+    text = _best_yaml(cfg, best, counts, study.user_attrs.get("command"))
     atomic_write(path, lambda p: p.write_text(text))
     log(f"wrote {path} (trial {best.number}); train with: funnel-arm train --algo {cfg.algo} --hyperparams {path} ...")
     return {
@@ -810,7 +822,7 @@ def _fmt(v: Any) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
-def _best_yaml(cfg: TuneConfig, best: Any, counts: dict[str, int]) -> str:
+def _best_yaml(cfg: TuneConfig, best: Any, counts: dict[str, int], first: str | None = None) -> str:
     import optuna
     import yaml
 
@@ -826,7 +838,8 @@ def _best_yaml(cfg: TuneConfig, best: Any, counts: dict[str, int]) -> str:
         f"{a.get('rms_error')} rad",
         f"#   ({cfg.eval_episodes} held-out seeds of {cfg.scenario} after {a.get('timesteps_done')} steps; "
         f"trained on seed {a.get('seed')} in {a.get('wall_time_s')} s).",
-        f"# Study: {cfg.command or 'funnel-arm tune --algo ' + cfg.algo}",
+        f"# Study: {first or 'funnel-arm tune --algo ' + cfg.algo}",
+        *([f"# Summarised by: {cfg.command}"] if cfg.command and cfg.command != first else []),
         f"# Train with it: funnel-arm train --algo {cfg.algo} --hyperparams {cfg.study_dir / BEST_FILE} --out RUN",
     ]
     return "\n".join(lines) + "\n" + yaml.safe_dump({ENV_ID: entry}, sort_keys=False)
