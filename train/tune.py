@@ -771,6 +771,8 @@ _ATTR_COLUMNS = (
     "timesteps_done",
     "wall_time_s",
     "trial_time_s",
+    "time_to_success_steps",
+    "time_to_success_s",
     "error",
 )
 
@@ -852,6 +854,8 @@ def _write_trials_csv(path: Path, trials: list[Any], atomic_write: Callable[...,
     for t in trials:
         r = {"number": t.number, "state": t.state.name, "value": t.value}
         r.update({k: t.user_attrs.get(k) for k in _ATTR_COLUMNS})
+        tts = t.user_attrs.get("time_to_success") or {}  # the first evaluation at 95 % held-out success
+        r.update({"time_to_success_steps": tts.get("timesteps"), "time_to_success_s": tts.get("wall_time_s")})
         r.update({f"param_{k}": v for k, v in t.params.items()})
         rows.append(r)
 
