@@ -34,6 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sweep": ("train.sweep", "train several seeds of every algorithm (resumable; local processes or Ray)"),
     "aggregate": ("train.aggregate", "interval estimates over seeds (IQM, CIs, profiles) from a runs.csv"),
     "attack": ("train.attack", "run the adversary zoo behind a safety filter on every scenario"),
+    "tune": ("train.tune", "tune an algorithm's hyperparameters with Optuna (SQLite study, resumable, workers)"),
 }
 
 

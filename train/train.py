@@ -414,6 +414,7 @@ def _make_callback(
     env_kwargs: dict[str, Any],
     state: dict[str, Any],
     meta: Callable[[], dict[str, Any]],
+    on_evaluation: Callable[[dict[str, Any]], bool | None] | None = None,
 ) -> Any:
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -444,7 +445,9 @@ def _make_callback(
             self.count_violations(self.locals["infos"], self.locals["dones"])
             if eval_freq and self.num_timesteps - self.last_eval >= eval_freq:
                 self.last_eval = self.num_timesteps
-                self.evaluate()
+                row = self.evaluate()
+                if on_evaluation is not None and on_evaluation(row) is False:  # e.g. a tuning trial pruned
+                    return False
             if ckpt_freq and self.num_timesteps - self.last_ckpt >= ckpt_freq:
                 self.last_ckpt = self.num_timesteps
                 wall = meta()["wall_time_s"]
@@ -474,7 +477,7 @@ def _make_callback(
                 for k, v in tv.items():
                     self.logger.record(f"train_violations/{k}", v)
 
-        def evaluate(self) -> None:
+        def evaluate(self) -> dict[str, Any]:
             row = evaluate_now(self.model, self.training_env, scenario, n_eval, env_kwargs, state.get("safety"))
             if state.get("time_to_success") is None and row["success_rate"] >= SUCCESS_LEVEL:
                 state["time_to_success"] = {
@@ -490,6 +493,7 @@ def _make_callback(
             if self.best is None or _score(row) > self.best:
                 self.best = _score(row)
                 save_agent(self.model, self.training_env, out / "best", {**meta(), "evaluation": row})
+            return row
 
     return TrainCallback()
 
@@ -623,6 +627,7 @@ def train(
     residual_bound: float | None = None,
     filter: str | None = None,  # noqa: A002 - the flag's name
     resume_hint: str | None = None,
+    on_evaluation: Callable[[dict[str, Any]], bool | None] | None = None,
 ) -> Path:
     """Train (or resume) one agent; returns the stem of the saved final agent (``out/model``).
 
@@ -659,6 +664,9 @@ def train(
         For bad input, or a run directory that another process is writing (naming its pid).
     KeyboardInterrupt
         Ctrl-C: the checkpoint is written first (the last complete one is kept if the state is not whole).
+    on_evaluation : callable, optional
+        Called with each periodic evaluation (a row of ``eval.csv`` as a dict); if it returns False,
+        training stops there and the run is saved as it is (``funnel-arm tune`` prunes trials this way).
     """
     import numpy as np
     import torch
@@ -752,7 +760,7 @@ def train(
                 "versions": versions(),
             }
 
-        cb = _make_callback(out, scenario, eval_freq, n_eval, ckpt_freq, env_kwargs, state, meta)
+        cb = _make_callback(out, scenario, eval_freq, n_eval, ckpt_freq, env_kwargs, state, meta, on_evaluation)
         remaining = total - done
         if remaining > 0:
             cut = defer_interrupts(model)
