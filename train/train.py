@@ -657,6 +657,9 @@ def train(
         agent's output layer then starts at zero, and the run's JSON records them under ``safety``.
     resume_hint : str, optional
         How to continue after Ctrl-C, for the message (default: the same command with ``--resume``).
+    on_evaluation : callable, optional
+        Called with each periodic evaluation (a row of ``eval.csv`` as a dict); if it returns False,
+        training stops there and the run is saved as it is (``funnel-arm tune`` prunes trials this way).
 
     Raises
     ------
@@ -664,9 +667,6 @@ def train(
         For bad input, or a run directory that another process is writing (naming its pid).
     KeyboardInterrupt
         Ctrl-C: the checkpoint is written first (the last complete one is kept if the state is not whole).
-    on_evaluation : callable, optional
-        Called with each periodic evaluation (a row of ``eval.csv`` as a dict); if it returns False,
-        training stops there and the run is saved as it is (``funnel-arm tune`` prunes trials this way).
     """
     import numpy as np
     import torch
