@@ -33,6 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "robustness": ("train.robustness", "sweep every policy over noise, delay, lag, mismatch, disturbance and dt"),
     "sweep": ("train.sweep", "train several seeds of every algorithm (resumable; local processes or Ray)"),
     "aggregate": ("train.aggregate", "interval estimates over seeds (IQM, CIs, profiles) from a runs.csv"),
+    "oracle": ("train.oracle", "solve the optimal-control lower bound (oracle) of the tracking error per episode"),
 }
 
 

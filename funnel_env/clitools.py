@@ -44,6 +44,7 @@ EXTRA_OF_MODULE: dict[str, str] = {
     "matplotlib": "plots",
     "numba": "fast",
     "pygame": "render",
+    "casadi": "opt",
 }
 """The optional extra of ``funnel-arm`` (``pip install 'funnel-arm[EXTRA]'``) that provides each module."""
 

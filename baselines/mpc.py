@@ -1,0 +1,342 @@
+"""A receding-horizon nonlinear MPC on the published nominal model (``make_policy("mpc", task)``).
+
+At every control step the policy solves, for the measured state ``x`` and the time ``t``,
+
+.. math::
+
+    \\min_{u_0..u_{N-1},\\,s} \\sum_{j=1}^{N} w_{track} \\Big(\\frac{y_j - y_{ref}(t + j dt)}{0.01}\\Big)^2
+      + w_{effort} \\sum_{j=0}^{N-1} (u_j/u_{max})^2
+      + w_{terminal} \\Big(\\frac{\\Psi(x_N) - \\bar y_{ref}(t + N dt)}{0.01}\\Big)^2
+      + \\rho \\sum_j (s^{\\phi}_j + s^{B}_j)
+
+subject to the nominal model's step ``x_{j+1} = F(x_j, u_j + \\hat d)`` (the env's own Dormand-Prince
+step of eq. (5), :mod:`baselines.symbolic`, with the task's nominal plant), ``|u_j| <= u_max`` and the
+soft constraints ``phi0 |y_j - y_ref| <= 1 - funnel_margin + s^phi_j``,
+``cos beta_j - 2/3 >= beta_margin - s^B_j``, ``s >= 0``. It applies ``u_0`` (zero-order hold) and
+solves again at the next step. It knows only what the task publishes (nominal model, funnels,
+``u_max``, ``dt``, the reference timing; the target from the observation) and the measured state.
+
+Why the terminal cost
+    The internal dynamics are unstable (lam2 = 5.27 1/s for the paper's arm, time constant 0.19 s).
+    Over a short horizon a tracking cost cannot see the unstable mode growing, and the closed loop
+    drives it away (a 0.4 s horizon without a terminal ingredient loses the paper episode). The
+    paper's new output Psi(x) (22) is that mode up to the output, and its bounded reference ybar_ref
+    (18)-(19) is the only value of it from which the reference can be followed for ever; the terminal
+    cost pulls the predicted Psi(x_N) onto ybar_ref(t + N dt) and so keeps the unstable mode on the
+    trajectory that stays bounded.
+
+Offset-free prediction
+    With ``offset_free=True`` (default) the disturbance is estimated from the last step: ``d_hat`` is the
+    constant torque that, added to the last input in the nominal model, best explains the measured
+    state change (least squares on the linearisation of the step in ``u``). It is held constant over the
+    horizon. With ``offset_free=False`` the prediction uses ``d = 0``.
+
+Infeasibility and failures
+    The funnel and B are soft constraints with an exact (L1) penalty ``rho``, so the problem is always
+    feasible: when the funnel cannot be kept, the solver returns the plan that violates it least
+    (weighted by ``rho``). If IPOPT nevertheless fails (an error, an iteration limit with a non-finite
+    point), the step falls back to the previous plan shifted by one step (its next torque), or to 0
+    when there is none; the step's outcome is in :attr:`diagnostics` (``fallback``, ``status``) and the
+    counts in :attr:`fallbacks` and :attr:`solves`. ``predict`` never raises on a solver failure.
+
+CasADi (IPOPT) is the optional ``opt`` extra; the NLP is built once per policy from SX expressions and
+each solve starts from the previous solution shifted by one step (warm start).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from baselines.base import Policy
+from baselines.funnel import ScaledNewReference
+from baselines.symbolic import N_STAGE_TIMES, casadi, step_function
+from funnel_env.env import OBS_INDEX, TaskSpec
+from funnel_env.kernels import BETA_COS_BOUND
+from funnel_env.normal_form import linearization
+
+__all__ = ["MPCPolicy", "MPC_IPOPT"]
+
+_X = slice(OBS_INDEX["alpha"], OBS_INDEX["beta_dot"] + 1)
+_T = OBS_INDEX["t"]
+
+ERROR_SCALE = 0.01
+"""Errors in the cost are measured in units of 0.01 rad."""
+
+MPC_IPOPT: dict[str, Any] = {"tol": 1e-6, "max_iter": 100, "acceptable_tol": 1e-4, "acceptable_iter": 5}
+"""IPOPT options of the MPC (any option may be added or changed through ``solver_options``)."""
+
+_GOOD = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+def _check_weight(name: str, v: Any, positive: bool = False) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number >= 0, got {v!r}") from None
+    if not math.isfinite(f) or f < 0.0 or (positive and f == 0.0):
+        raise ValueError(f"{name} must be a finite number {'> 0' if positive else '>= 0'}, got {v!r}")
+    return f
+
+
+class MPCPolicy(Policy):
+    """Nonlinear MPC with a terminal cost on the unstable mode, soft constraints and warm starts.
+
+    Parameters
+    ----------
+    task : TaskSpec
+        What the environment publishes (``env.unwrapped.task``).
+    horizon : float
+        Prediction horizon in s, a positive multiple of the task's ``dt`` (default 0.4 s; N = horizon/dt
+        intervals).
+    w_track : float
+        Weight of the squared tracking error (in units of 0.01 rad), > 0.
+    w_effort : float
+        Weight of ``(u/u_max)**2``, >= 0.
+    w_terminal : float
+        Weight of the squared terminal error ``Psi(x_N) - ybar_ref`` (units of 0.01), >= 0.
+    penalty : float
+        The exact penalty ``rho`` on the slacks of the funnel ratio and of the B margin, >= 0.
+    funnel_margin : float
+        The funnel constraint is ``phi0 |e| <= 1 - funnel_margin``, in [0, 1).
+    beta_margin : float
+        The B constraint is ``cos beta - 2/3 >= beta_margin``, in [0, 1/3).
+    offset_free : bool
+        Estimate the disturbance from the last step (see the module docstring).
+    solver_options : dict, optional
+        IPOPT options added to :data:`MPC_IPOPT`; an unknown option raises ``ValueError`` when the
+        policy is built.
+
+    Raises
+    ------
+    ValueError
+        A horizon that is not a positive multiple of ``dt``, a negative weight, an unknown solver
+        option; :class:`~funnel_env.clitools.MissingExtraError` if CasADi is not installed.
+    """
+
+    name = "mpc"
+
+    def __init__(
+        self,
+        task: TaskSpec,
+        horizon: float = 0.4,
+        w_track: float = 1.0,
+        w_effort: float = 1e-3,
+        w_terminal: float = 10.0,
+        penalty: float = 1e4,
+        funnel_margin: float = 0.05,
+        beta_margin: float = 0.01,
+        offset_free: bool = True,
+        solver_options: dict[str, Any] | None = None,
+    ) -> None:
+        task = self.check_task(task)
+        try:
+            hz = float(horizon)
+        except (TypeError, ValueError):
+            raise ValueError(f"horizon must be a positive multiple of dt = {task.dt} s, got {horizon!r}") from None
+        n = round(hz / task.dt) if math.isfinite(hz) else 0
+        if not (hz > 0.0 and n >= 1 and abs(n * task.dt - hz) <= 1e-9 * max(1.0, hz)):
+            raise ValueError(f"horizon must be a positive multiple of dt = {task.dt} s, got {horizon!r}")
+        self.horizon, self.n_pred = n * task.dt, n
+        self.w_track = _check_weight("w_track", w_track, positive=True)
+        self.w_effort = _check_weight("w_effort", w_effort)
+        self.w_terminal = _check_weight("w_terminal", w_terminal)
+        self.penalty = _check_weight("penalty", penalty)
+        fm, bm = float(funnel_margin), float(beta_margin)
+        if not 0.0 <= fm < 1.0:
+            raise ValueError(f"funnel_margin must lie in [0, 1), got {funnel_margin!r}")
+        if not 0.0 <= bm < 1.0 / 3.0:
+            raise ValueError(f"beta_margin must lie in [0, 1/3), got {beta_margin!r}")
+        if not isinstance(offset_free, (bool, np.bool_)):
+            raise ValueError(f"offset_free must be True or False, got {offset_free!r}")
+        self.funnel_margin, self.beta_margin, self.offset_free = fm, bm, bool(offset_free)
+        self.solver_options = dict(solver_options or {})
+        self.lin = linearization(task.params)
+        self.newref = ScaledNewReference.from_linearization(task.scenario.reference, self.lin)
+        self.substeps = max(1, math.ceil(task.dt / 0.01 - 1e-12))
+        self._build(task)
+        self.fallbacks = 0
+        self.solves = 0
+        super().__init__(task)
+
+    # -- the NLP -----------------------------------------------------------------------------------------
+    def _build(self, task: TaskSpec) -> None:
+        ca = casadi()
+        n, dt, S = self.n_pred, task.dt, self.substeps
+        p = task.params
+        F = step_function(dt, S)
+        self._F = F
+        nd = 1 + N_STAGE_TIMES * S
+        U = ca.SX.sym("u", n)
+        X = ca.SX.sym("x", 4, n)
+        Sf = ca.SX.sym("s_funnel", n)
+        Sb = ca.SX.sym("s_beta", n)
+        P_x0 = ca.SX.sym("x0", 4)
+        P_d = ca.SX.sym("d_hat")
+        P_yref = ca.SX.sym("yref", n)
+        P_w = ca.SX.sym("width", n)
+        P_ybar = ca.SX.sym("ybar")
+        pk = [p.k, p.c, p.d]
+        lin = self.lin
+        cost, g, lbg, ubg = 0, [], [], []
+        xk = P_x0
+        dist = ca.repmat(P_d, nd, 1)
+        for j in range(n):
+            xn = F(xk, U[j], dist, pk)
+            g.append(X[:, j] - xn)
+            lbg += [0.0] * 4
+            ubg += [0.0] * 4
+            xk = X[:, j]
+            e = xk[0] + p.sigma * xk[1] - P_yref[j]
+            cost += self.w_track * (e / ERROR_SCALE) ** 2 + self.w_effort * (U[j] / task.u_max) ** 2
+            lim = (1.0 - self.funnel_margin) * P_w[j]
+            g.append(ca.vertcat(e - lim * (1.0 + 0.0) - Sf[j] * P_w[j], e + lim + Sf[j] * P_w[j]))
+            lbg += [-ca.inf, 0.0]
+            ubg += [0.0, ca.inf]
+            g.append(ca.cos(xk[1]) - BETA_COS_BOUND - self.beta_margin + Sb[j])
+            lbg.append(0.0)
+            ubg.append(ca.inf)
+            cost += self.penalty * (Sf[j] + Sb[j])
+        # Psi (22): the unstable mode minus p2 y, at the end of the horizon
+        a, b, ad, bd = xk[0], xk[1], xk[2], xk[3]
+        eta2 = (1.0 / 3.0 + 0.5 * ca.cos(b)) * ad + bd / 3.0
+        psi = (-b + lin.lam2 * p.k / p.c * eta2) / lin.D - lin.p2 * (a + p.sigma * b)
+        cost += self.w_terminal * ((psi - P_ybar) / ERROR_SCALE) ** 2
+        w = ca.vertcat(U, ca.vec(X), Sf, Sb)
+        par = ca.vertcat(P_x0, P_d, P_yref, P_w, P_ybar)
+        opts = {**MPC_IPOPT, "print_level": 0, "sb": "yes", **self.solver_options}
+        try:
+            self.solver = ca.nlpsol(
+                "mpc", "ipopt", {"x": w, "f": cost, "g": ca.vertcat(*g), "p": par},
+                {"ipopt": opts, "print_time": False, "error_on_fail": False},
+            )  # fmt: skip
+            self._probe_options()
+        except RuntimeError as exc:
+            raise ValueError(f"solver_options: IPOPT refused an option ({_first_line(exc)})") from None
+        self._lbg, self._ubg = np.array(lbg, float), np.array(ubg, float)
+        inf = np.inf
+        self._lbx = np.concatenate([np.full(n, -task.u_max), np.full(4 * n, -inf), np.zeros(2 * n)])
+        self._ubx = np.concatenate([np.full(n, task.u_max), np.full(4 * n, inf), np.full(2 * n, inf)])
+        self._nw = 7 * n
+        # d x_next / d u of the nominal step (for the disturbance estimate)
+        xs, us = ca.SX.sym("x", 4), ca.SX.sym("u")
+        xn = F(xs, us, ca.repmat(0.0, nd, 1), pk)
+        self._step_jac = ca.Function("step_jac", [xs, us], [xn, ca.jacobian(xn, us)])
+
+    def _probe_options(self) -> None:
+        """Solve a trivial instance once so that IPOPT checks the options now (an unknown one raises)."""
+        for key in self.solver_options:
+            if not isinstance(key, str):
+                raise ValueError(f"solver_options: option names must be strings, got {key!r}")
+        n = self.n_pred
+        par = np.concatenate([np.zeros(5), np.zeros(n), np.ones(n), [0.0]])
+        self.solver(x0=np.zeros(7 * n), p=par, lbg=self._lbg_probe(), ubg=self._ubg_probe())
+        status = self.solver.stats().get("return_status", "")
+        if status in ("Invalid_Option", "Invalid_Problem_Definition"):
+            raise RuntimeError(f"IPOPT status {status}")
+
+    def _lbg_probe(self) -> NDArray:
+        n = self.n_pred
+        return np.tile(np.array([0, 0, 0, 0, -np.inf, 0, 0], float), n)
+
+    def _ubg_probe(self) -> NDArray:
+        n = self.n_pred
+        return np.tile(np.array([0, 0, 0, 0, 0, np.inf, np.inf], float), n)
+
+    # -- state ---------------------------------------------------------------------------------------------
+    def _allocate(self, n_envs: int) -> None:
+        self._y0 = np.zeros(n_envs)
+        self._yf = np.zeros(n_envs)
+        self._w_prev: list[NDArray | None] = [None] * n_envs
+        self._x_prev = np.full((n_envs, 4), np.nan)
+        self._u_prev = np.zeros(n_envs)
+        self._d_hat = np.zeros(n_envs)
+
+    def _start_episodes(self, idx: NDArray[np.intp], obs: NDArray) -> None:
+        for i in idx:
+            ref = self.task.reference_from_obs(obs[i])
+            self._y0[i], self._yf[i] = ref.y0, ref.yf
+            self._w_prev[i] = None
+            self._x_prev[i] = np.nan
+            self._u_prev[i] = 0.0
+            self._d_hat[i] = 0.0
+
+    def _estimate_disturbance(self, i: int, x: NDArray) -> float:
+        """The constant torque that best explains the last step's state change (least squares, linearised)."""
+        if not self.offset_free or not np.all(np.isfinite(self._x_prev[i])):
+            return 0.0
+        xn, jac = self._step_jac(self._x_prev[i], self._u_prev[i])
+        xn, jac = np.asarray(xn).ravel(), np.asarray(jac).ravel()
+        den = float(jac @ jac)
+        d = float(jac @ (x - xn)) / den if den > 0.0 else 0.0
+        return d if math.isfinite(d) else 0.0
+
+    def _torque(self, obs: NDArray) -> NDArray:
+        task = self.task
+        n, dt = self.n_pred, task.dt
+        out = np.zeros(obs.shape[0])
+        fallback = np.zeros(obs.shape[0], dtype=bool)
+        status = []
+        f0 = task.funnels[0]
+        for i in range(obs.shape[0]):
+            t = float(obs[i, _T])
+            x = obs[i, _X].astype(float)
+            d_hat = self._estimate_disturbance(i, x)
+            self._d_hat[i] = d_hat
+            ref = task.reference_from_obs(obs[i])
+            tj = t + dt * np.arange(1, n + 1)
+            yref = ref(tj)
+            width = f0.width(tj)
+            ybar = self.newref.scalar(t + n * dt, self._y0[i], self._yf[i])[0]
+            par = np.concatenate([x, [d_hat], yref, width, [ybar]])
+            w0 = self._warm_start(i, x)
+            w, ok, st = self._solve(w0, par)
+            u = float(w[0]) if ok else 0.0
+            if ok:
+                self._w_prev[i] = w
+            else:
+                fallback[i] = True
+                self.fallbacks += 1
+                prev = self._w_prev[i]
+                u = float(prev[1]) if prev is not None else 0.0
+                self._w_prev[i] = None if prev is None else self._shift(prev)
+            self.solves += 1
+            status.append(st)
+            out[i] = float(np.clip(u, -task.u_max, task.u_max))
+            self._x_prev[i] = x
+            self._u_prev[i] = out[i]
+        self.diagnostics = {"fallback": fallback, "d_hat": self._d_hat.copy(), "status": np.array(status)}
+        return out
+
+    def _shift(self, w: NDArray) -> NDArray:
+        """The plan ``w`` moved one step on (the last step repeated)."""
+        n = self.n_pred
+        U, X, Sf, Sb = w[:n], w[n : 5 * n].reshape(n, 4), w[5 * n : 6 * n], w[6 * n :]
+        sh = lambda a: np.concatenate([a[1:], a[-1:]])  # noqa: E731
+        return np.concatenate([sh(U), sh(X).ravel(), sh(Sf), sh(Sb)])
+
+    def _warm_start(self, i: int, x: NDArray) -> NDArray:
+        prev = self._w_prev[i]
+        if prev is not None:
+            return self._shift(prev)
+        n = self.n_pred
+        return np.concatenate([np.zeros(n), np.tile(x, n), np.zeros(2 * n)])
+
+    def _solve(self, w0: NDArray, par: NDArray) -> tuple[NDArray, bool, str]:
+        """One IPOPT solve from ``w0``: (solution, usable, IPOPT's status); never raises."""
+        try:
+            sol = self.solver(x0=w0, p=par, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
+            st = str(self.solver.stats().get("return_status", "unknown"))
+            w = np.asarray(sol["x"]).ravel()
+        except RuntimeError as exc:  # an evaluation error inside the solver: never crash an episode
+            return w0, False, f"error: {_first_line(exc)}"
+        ok = bool(np.all(np.isfinite(w))) and (st in _GOOD or st == "Maximum_Iterations_Exceeded")
+        return w, ok, st
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[-1] if text else type(exc).__name__

@@ -1,0 +1,84 @@
+"""The oracle: its symbolic step is the env's, its torques replayed open loop give what it reported."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("casadi")
+
+from baselines.oracle import episode_data, solve_oracle  # noqa: E402
+from baselines.symbolic import control_step, step_function, symbolic_substep  # noqa: E402
+from funnel_env import kernels  # noqa: E402
+from funnel_env.dynamics import dopri5_step, stage_times  # noqa: E402
+from funnel_env.env import FunnelArmEnv  # noqa: E402
+from funnel_env.metrics import EpisodeRecorder  # noqa: E402
+from funnel_env.params import ArmParams  # noqa: E402
+
+
+def test_symbolic_substep_equals_kernel_on_random_states():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        k, c, d = rng.uniform(0.5, 2.0, 3)
+        x = rng.uniform(-1.0, 1.0, 4) * (0.8, 0.8, 3.0, 3.0)
+        q = rng.uniform(-6.0, 6.0, 6)
+        h = float(rng.uniform(1e-3, 0.05))
+        ref = kernels.dopri5_substep(k, c, d, *x, *q, h)
+        got = symbolic_substep(k, c, d, x, q, h)
+        assert np.max(np.abs(np.array(got, dtype=float) - ref)) <= 1e-12
+
+
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_step_function_equals_env_step(substeps):
+    """The CasADi Function (SX) of a control period against funnel_env.dynamics.dopri5_step."""
+    rng = np.random.default_rng(1)
+    dt = 0.01 * substeps
+    F = step_function(dt, substeps)
+    p = ArmParams(m=1.1, c=0.9, d=0.3)
+    dist = lambda t: 0.1 * math.sin(5 * t) + 0.2 * math.cos(8 * t)  # noqa: E731
+    for _ in range(50):
+        x = tuple(rng.uniform(-1.0, 1.0, 4) * (0.8, 0.8, 3.0, 3.0))
+        u, t = float(rng.uniform(-5, 5)), float(rng.uniform(0, 3))
+        ref = dopri5_step(p, x, u, dist, t, dt, substeps)
+        dv = [dist(s) for s in stage_times(t, dt, substeps)]
+        got = np.asarray(F(np.array(x), u, np.array(dv), [p.k, p.c, p.d])).ravel()
+        assert np.max(np.abs(got - ref)) <= 1e-12
+        assert np.max(np.abs(np.array(control_step(p.k, p.c, p.d, x, u, dv, dt, substeps)) - ref)) <= 1e-12
+
+
+def _replay(scenario: str, seed: int, u: np.ndarray) -> dict:
+    env = FunnelArmEnv(scenario)
+    env.reset(seed=seed)
+    rec = EpisodeRecorder(env.dt, env.horizon)
+    for uk in u:
+        _, _, term, trunc, info = env.step(np.array([uk]))
+        rec.add(info)
+        if term or trunc:
+            break
+    return rec.summary()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("scenario", "seed"), [("paper", 0), ("random", 2_000_000), ("random", 2_000_007)])
+def test_oracle_open_loop_replay(scenario, seed):
+    res = solve_oracle(scenario, seed)
+    assert res.converged, res.status
+    replay = _replay(scenario, seed, res.u)
+    assert replay["success"] == res.metrics["success"]
+    assert replay["success"]
+    assert abs(replay["rms_error"] - res.metrics["rms_error"]) <= 1e-6 * res.metrics["rms_error"]
+    assert abs(replay["max_funnel_ratio"] - res.metrics["max_funnel_ratio"]) <= 1e-6
+    if scenario == "paper":
+        assert res.metrics["rms_error"] <= 0.002
+
+
+def test_episode_data_is_the_env_draw():
+    env = FunnelArmEnv("random")
+    data = episode_data(env, 2_000_003)
+    obs, _ = env.reset(seed=2_000_003)
+    assert data.y_ref[0] == obs[kernels.OBS_INDEX["y_ref"]]
+    obs, *_ = env.step(np.array([0.0]))
+    assert data.y_ref[1] == obs[kernels.OBS_INDEX["y_ref"]]
+    assert data.width[1] == obs[kernels.OBS_INDEX["funnel_width"]]

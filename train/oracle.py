@@ -1,0 +1,251 @@
+"""``funnel-arm oracle``: the optimal-control lower bound of the tracking error, for many episodes.
+
+``funnel-arm oracle --scenario S --episodes N [--seed K] [--workers W] [--ray-address A] --out DIR``
+solves the oracle's problem (:mod:`baselines.oracle`: the whole episode known, the env's own
+integrator, IPOPT) for the seeds ``K .. K + N - 1`` of scenario ``S`` in parallel (local worker
+processes or Ray tasks, :mod:`train.executor`) and writes into ``DIR``
+
+* ``oracle.csv``: one row per episode (:data:`baselines.oracle.ORACLE_KEYS`: IPOPT's status, RMS error,
+  max funnel ratio, min B margin, max |u|, solve time, ...);
+* ``torques.npz``: the torque sequence of each episode under the key ``SCENARIO_SEED_DT_HORIZON``.
+
+Both files are rewritten after every solved episode, and episodes already in ``DIR`` (same scenario,
+seed, dt and horizon) are not solved again, so an interrupted run resumes where it stopped. Rows of
+other scenarios in ``DIR`` are kept: one directory holds the oracle of every scenario (the shipped
+one is ``docs/results/oracle/``, which ``funnel-arm compare`` and ``evaluate`` read,
+:func:`oracle_rows`). The seeds default to the held-out seeds of ``funnel-arm compare``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from funnel_env.clitools import finite_float, int_at_least, require_extra
+from train.config import COMPARE_SEED_BASE
+from train.executor import Job, iter_results
+
+__all__ = [
+    "ORACLE_DIR",
+    "solve_episode",
+    "read_oracle",
+    "solve_many",
+    "oracle_rows",
+    "torque_key",
+    "add_arguments",
+    "run",
+]
+
+ORACLE_DIR = Path(__file__).resolve().parents[1] / "docs" / "results" / "oracle"
+"""The shipped oracle results (``oracle.csv``, ``torques.npz``) of the held-out seeds of every scenario."""
+
+
+def torque_key(scenario: str, seed: int, dt: float, horizon: float) -> str:
+    """The key of an episode's torques in ``torques.npz``."""
+    return f"{scenario}_{int(seed)}_{float(dt):g}_{float(horizon):g}"
+
+
+def solve_episode(scenario: str, seed: int, dt: float, horizon: float | None) -> tuple[dict[str, Any], list[float]]:
+    """One oracle solve (a job for :mod:`train.executor`): its ``oracle.csv`` row and its torques."""
+    from baselines.oracle import solve_oracle
+
+    res = solve_oracle(scenario, seed, dt=dt, horizon=horizon)
+    return res.row(), [float(u) for u in res.u]
+
+
+def _parse(row: dict[str, str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in row.items():
+        if k in ("scenario", "status"):
+            out[k] = v
+        elif k == "seed" or k == "iterations" or k == "violations":
+            out[k] = int(float(v))
+        elif k in ("converged", "success", "left_B"):
+            out[k] = v == "True"
+        else:
+            out[k] = float(v) if v not in ("", "None") else None
+    return out
+
+
+def read_oracle(directory: str | Path) -> list[dict[str, Any]]:
+    """The rows of ``DIR/oracle.csv`` (empty if there is none)."""
+    path = Path(directory) / "oracle.csv"
+    if not path.exists():
+        return []
+    with path.open(newline="") as fh:
+        return [_parse(r) for r in csv.DictReader(fh)]
+
+
+def _same(row: dict[str, Any], scenario: str, dt: float, horizon: float) -> bool:
+    return (
+        row["scenario"] == scenario
+        and math.isclose(row["dt"], dt, rel_tol=1e-12)
+        and math.isclose(row["horizon"], horizon, rel_tol=1e-12)
+    )
+
+
+def _write(directory: Path, rows: list[dict[str, Any]], torques: dict[str, Any]) -> None:
+    """Write ``oracle.csv`` and ``torques.npz`` atomically (a temporary file moved into place)."""
+    import numpy as np
+
+    from baselines.oracle import ORACLE_KEYS
+
+    directory.mkdir(parents=True, exist_ok=True)
+    rows = sorted(rows, key=lambda r: (r["scenario"], r["dt"], r["horizon"], r["seed"]))
+    tmp = directory / "oracle.csv.tmp"
+    with tmp.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(ORACLE_KEYS))
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k) for k in ORACLE_KEYS})
+    os.replace(tmp, directory / "oracle.csv")
+    tmpz = directory / "torques.tmp.npz"
+    np.savez_compressed(tmpz, **{k: np.asarray(v, dtype=float) for k, v in sorted(torques.items())})
+    os.replace(tmpz, directory / "torques.npz")
+
+
+def _read_torques(directory: Path) -> dict[str, Any]:
+    import numpy as np
+
+    path = directory / "torques.npz"
+    if not path.exists():
+        return {}
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _horizon_of(scenario: str, horizon: float | None) -> float:
+    from funnel_env.scenarios import get_scenario
+
+    return float(get_scenario(scenario).horizon if horizon is None else horizon)
+
+
+def solve_many(
+    scenario: str,
+    seeds: list[int],
+    out: str | Path,
+    dt: float = 0.01,
+    horizon: float | None = None,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Solve the oracle for ``seeds`` of ``scenario`` (those not yet in ``out``) and write the results.
+
+    Returns the rows of ``scenario`` at ``dt``, ``horizon`` for ``seeds`` (solved now or before), in seed
+    order. A seed whose solve raised is reported on stderr and has no row.
+    """
+    from funnel_env.scenarios import get_scenario
+
+    get_scenario(scenario)
+    directory = Path(out)
+    if directory.exists() and not directory.is_dir():
+        raise ValueError(f"--out: {directory} exists and is not a directory")
+    hz = _horizon_of(scenario, horizon)
+    rows = read_oracle(directory)
+    torques = _read_torques(directory)
+    done = {r["seed"] for r in rows if _same(r, scenario, dt, hz)}
+    todo = [int(s) for s in seeds if int(s) not in done]
+    jobs = [Job(solve_episode, (scenario, s, dt, horizon), params={"scenario": scenario, "seed": s}) for s in todo]
+    bar = None
+    if jobs and progress:
+        try:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=len(jobs), desc=f"oracle {scenario}", unit="episode", file=sys.stderr)
+        except ImportError:  # pragma: no cover - tqdm comes with the rl extra
+            bar = None
+    failed = []
+    try:
+        for res in iter_results(jobs, workers=workers, ray_address=ray_address):
+            if res.ok:
+                row, u = res.value
+                rows.append(row)
+                torques[torque_key(scenario, row["seed"], dt, hz)] = u
+                _write(directory, rows, torques)
+            else:
+                failed.append(res)
+                print(f"oracle: {scenario} seed {res.params['seed']} failed: {res.error}", file=sys.stderr)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(f"last {res.seconds:.1f} s")
+    finally:
+        if bar is not None:
+            bar.close()
+    if not jobs and not directory.joinpath("oracle.csv").exists():
+        _write(directory, rows, torques)
+    wanted = {int(s) for s in seeds}
+    mine = [r for r in rows if _same(r, scenario, dt, hz) and r["seed"] in wanted]
+    return sorted(mine, key=lambda r: r["seed"])
+
+
+def oracle_rows(
+    scenario: str,
+    seeds: list[int],
+    dt: float = 0.01,
+    horizon: float | None = None,
+    directory: str | Path = ORACLE_DIR,
+    compute_missing: bool = True,
+    workers: int | None = None,
+) -> list[dict[str, Any]]:
+    """The oracle's rows for ``seeds``: read from ``directory``, the missing ones solved (into ``directory``).
+
+    With ``compute_missing=False`` the missing seeds are left out. CasADi is needed only to solve.
+    """
+    hz = _horizon_of(scenario, horizon)
+    have = {r["seed"]: r for r in read_oracle(directory) if _same(r, scenario, dt, hz)}
+    missing = [s for s in seeds if int(s) not in have]
+    if missing and compute_missing:
+        require_extra("casadi", what="solving the oracle for the seeds missing from the shipped results")
+        solve_many(scenario, missing, directory, dt, horizon, workers=workers, progress=True)
+        have = {r["seed"]: r for r in read_oracle(directory) if _same(r, scenario, dt, hz)}
+    return [have[int(s)] for s in seeds if int(s) in have]
+
+
+# -- CLI ---------------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``funnel-arm oracle``."""
+    parser.add_argument("--scenario", default="paper", help="paper, long, random or mismatch (default paper)")
+    parser.add_argument("--episodes", type=int_at_least(1), default=1, help="number of seeds (default 1)")
+    parser.add_argument(
+        "--seed", type=int_at_least(0), default=COMPARE_SEED_BASE,
+        help=f"first seed (default {COMPARE_SEED_BASE}, the first held-out seed of funnel-arm compare)",
+    )  # fmt: skip
+    parser.add_argument("--dt", type=finite_float(0.0), default=0.01, help="control period (default 0.01 s)")
+    parser.add_argument("--horizon", type=finite_float(0.0), default=None, help="episode length (default: scenario's)")
+    parser.add_argument("--workers", type=int_at_least(0), default=None, help="local worker processes (default: cores)")
+    parser.add_argument("--ray-address", default=None, help="run the solves as Ray tasks on this cluster")
+    parser.add_argument("--out", default="oracle", help="output directory (default oracle); resumed if it exists")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``funnel-arm oracle``."""
+    from funnel_env.scenarios import get_scenario
+
+    t0 = time.time()
+    try:
+        get_scenario(args.scenario)
+    except ValueError as exc:
+        raise ValueError(f"--scenario: {exc}") from None
+    require_extra("casadi", what="funnel-arm oracle")
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    rows = solve_many(args.scenario, seeds, args.out, args.dt, args.horizon, args.workers, args.ray_address)
+    ok = [r for r in rows if r["converged"]]
+    bad = [r for r in rows if not r["converged"]]
+    if rows:
+        rms = sum(r["rms_error"] for r in rows) / len(rows)
+        succ = sum(bool(r["success"]) for r in rows)
+        print(
+            f"oracle on {args.scenario}: {len(rows)} episodes, {len(ok)} converged, {succ} successful, "
+            f"mean RMS error {rms:.6f} rad, max funnel ratio {max(r['max_funnel_ratio'] for r in rows):.4f}"
+        )
+    for r in bad:
+        print(f"  seed {r['seed']}: IPOPT status {r['status']}")
+    print(f"wrote {Path(args.out) / 'oracle.csv'} and {Path(args.out) / 'torques.npz'} in {time.time() - t0:.0f} s")
+    return 0 if len(rows) == len(seeds) else 1
