@@ -15,18 +15,24 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from baselines.base import Policy
+from baselines.mpc import MPCPolicy
 from baselines.policies import FunnelHGPolicy, FunnelLinPolicy, FunnelNaivePolicy, LQRPolicy
 from funnel_env.env import TaskSpec
 
-__all__ = ["Policy", "POLICIES", "make_policy", "FunnelLinPolicy", "FunnelHGPolicy", "FunnelNaivePolicy", "LQRPolicy"]
+__all__ = ["Policy", "POLICIES", "SLOW_POLICIES", "MPCPolicy", "make_policy", "FunnelLinPolicy", "FunnelHGPolicy", "FunnelNaivePolicy", "LQRPolicy"]
 
 POLICIES: dict[str, Callable[[TaskSpec], Policy]] = {
     "funnel-lin": FunnelLinPolicy,
     "funnel-hg": FunnelHGPolicy,
     "funnel-naive": FunnelNaivePolicy,
     "lqr": LQRPolicy,
+    "mpc": MPCPolicy,
 }
 """Policy factories by name; each takes the task (``env.unwrapped.task``)."""
+
+SLOW_POLICIES: frozenset[str] = frozenset({"mpc"})
+"""Policies that solve an optimisation problem per step (CasADi): left out of the default lists of
+``funnel-arm compare`` (its MPC rows come from shipped results) and run only when named."""
 
 
 def make_policy(name: str, task: TaskSpec, **kwargs) -> Policy:

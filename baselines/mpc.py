@@ -35,7 +35,7 @@ Infeasibility and failures
     The funnel and B are soft constraints with an exact (L1) penalty ``rho``, so the problem is always
     feasible: when the funnel cannot be kept, the solver returns the plan that violates it least
     (weighted by ``rho``). If IPOPT nevertheless fails (an error, an iteration limit with a non-finite
-    point), the step falls back to the previous plan shifted by one step (its next torque), or to 0
+    point, its iteration limit), the step falls back to the previous plan shifted by one step (its next torque), or to 0
     when there is none; the step's outcome is in :attr:`diagnostics` (``fallback``, ``status``) and the
     counts in :attr:`fallbacks` and :attr:`solves`. ``predict`` never raises on a solver failure.
 
@@ -46,6 +46,7 @@ each solve starts from the previous solution shifted by one step (warm start).
 from __future__ import annotations
 
 import math
+import re
 from typing import Any
 
 import numpy as np
@@ -333,10 +334,11 @@ class MPCPolicy(Policy):
             w = np.asarray(sol["x"]).ravel()
         except RuntimeError as exc:  # an evaluation error inside the solver: never crash an episode
             return w0, False, f"error: {_first_line(exc)}"
-        ok = bool(np.all(np.isfinite(w))) and (st in _GOOD or st == "Maximum_Iterations_Exceeded")
+        ok = bool(np.all(np.isfinite(w))) and st in _GOOD
         return w, ok, st
 
 
 def _first_line(exc: BaseException) -> str:
+    """The last line of CasADi's message without its source location."""
     text = str(exc).strip().splitlines()
-    return text[-1] if text else type(exc).__name__
+    return re.sub(r"^.*?\.(?:cpp|hpp):\d+:\s*", "", text[-1]) if text else type(exc).__name__

@@ -1,0 +1,101 @@
+"""The nonlinear MPC: it tracks the paper episode, rejects bad arguments and never raises on a solver failure."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("casadi")
+
+from baselines import POLICIES, SLOW_POLICIES, make_policy  # noqa: E402
+from baselines.mpc import MPCPolicy  # noqa: E402
+from funnel_env.clitools import MissingExtraError  # noqa: E402
+from funnel_env.env import FunnelArmEnv  # noqa: E402
+from funnel_env.metrics import EpisodeRecorder  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def task():
+    return FunnelArmEnv("paper").task
+
+
+def _episode(scenario: str, policy, seed: int = 0, horizon: float | None = None) -> dict:
+    env = FunnelArmEnv(scenario, **({} if horizon is None else {"horizon": horizon}))
+    obs, _ = env.reset(seed=seed)
+    rec = EpisodeRecorder(env.dt, env.horizon)
+    while True:
+        obs, _, term, trunc, info = env.step(policy.act(obs))
+        rec.add(info)
+        if term or trunc:
+            return rec.summary()
+
+
+def test_registered_but_not_in_default_lists():
+    assert POLICIES["mpc"] is MPCPolicy
+    assert "mpc" in SLOW_POLICIES
+
+
+@pytest.mark.slow
+def test_mpc_succeeds_on_paper(task):
+    pi = make_policy("mpc", task)
+    s = _episode("paper", pi)
+    assert s["success"]
+    assert s["rms_error"] < 0.01  # (23) has 0.040 on this episode
+    assert pi.fallbacks == 0 and pi.solves == 300
+
+
+def test_mpc_short_run_tracks_and_is_batched(task):
+    """Two sub-environments at once (batched predict) give the same torques as one at a time."""
+    env = FunnelArmEnv("random", horizon=0.1)
+    obs_a, _ = env.reset(seed=3)
+    env_b = FunnelArmEnv("random", horizon=0.1)
+    obs_b, _ = env_b.reset(seed=4)
+    both = make_policy("mpc", env.task, horizon=0.2)
+    one_a, one_b = make_policy("mpc", env.task, horizon=0.2), make_policy("mpc", env.task, horizon=0.2)
+    for _ in range(5):
+        acts, _ = both.predict(np.stack([obs_a, obs_b]))
+        ua, ub = one_a.act(obs_a), one_b.act(obs_b)
+        np.testing.assert_allclose(acts[:, 0], [ua[0], ub[0]], rtol=0, atol=1e-9)
+        obs_a, *_ = env.step(ua)
+        obs_b, *_ = env_b.step(ub)
+    assert abs(obs_a[10]) < 0.05 and abs(obs_b[10]) < 0.05  # still near the reference
+    assert both.diagnostics["fallback"].shape == (2,)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "names"),
+    [
+        ({"horizon": 0.0}, "horizon"),
+        ({"horizon": -0.1}, "horizon"),
+        ({"horizon": 0.015}, "horizon"),
+        ({"w_track": 0.0}, "w_track"),
+        ({"w_effort": -1.0}, "w_effort"),
+        ({"w_terminal": -1e-3}, "w_terminal"),
+        ({"penalty": float("nan")}, "penalty"),
+        ({"funnel_margin": 1.0}, "funnel_margin"),
+        ({"solver_options": {"no_such_option": 1}}, "solver_options"),
+        ({"solver_options": {"tol": -1.0}}, "solver_options"),
+    ],
+)
+def test_bad_arguments_name_the_parameter(task, kwargs, names):
+    with pytest.raises(ValueError, match=names) as err:
+        MPCPolicy(task, **kwargs)
+    assert "\n" not in str(err.value)
+
+
+def test_solver_failure_falls_back_and_is_counted(task):
+    """An iteration limit of 0 makes every solve fail: the policy falls back, counts it and never raises."""
+    pi = MPCPolicy(task, horizon=0.05, solver_options={"max_iter": 0})
+    s = _episode("paper", pi, horizon=0.05)
+    assert s["steps"] == 5
+    assert pi.fallbacks == pi.solves == 5
+    assert pi.diagnostics["fallback"].all()
+    assert "Maximum_Iterations" in str(pi.diagnostics["status"][0])
+
+
+def test_missing_casadi_names_the_extra(task, monkeypatch):
+    monkeypatch.setitem(sys.modules, "casadi", None)
+    with pytest.raises(MissingExtraError, match=r"opt"):
+        MPCPolicy(task)
