@@ -70,6 +70,15 @@ ERROR_SCALE = 0.01
 MPC_IPOPT: dict[str, Any] = {"tol": 1e-6, "max_iter": 100, "acceptable_tol": 1e-4, "acceptable_iter": 5}
 """IPOPT options of the MPC (any option may be added or changed through ``solver_options``)."""
 
+MPC_WARM_IPOPT: dict[str, Any] = {
+    "warm_start_init_point": "yes",
+    "warm_start_bound_push": 1e-6,
+    "warm_start_mult_bound_push": 1e-6,
+    "warm_start_slack_bound_push": 1e-6,
+    "mu_init": 1e-5,
+}
+"""IPOPT options added for the warm-started solves (from the previous plan and its multipliers, shifted)."""
+
 _GOOD = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
@@ -210,10 +219,10 @@ class MPCPolicy(Policy):
         par = ca.vertcat(P_x0, P_d, P_yref, P_w, P_ybar)
         opts = {**MPC_IPOPT, "print_level": 0, "sb": "yes", **self.solver_options}
         try:
-            self.solver = ca.nlpsol(
-                "mpc", "ipopt", {"x": w, "f": cost, "g": ca.vertcat(*g), "p": par},
-                {"ipopt": opts, "print_time": False, "error_on_fail": False},
-            )  # fmt: skip
+            nlp = {"x": w, "f": cost, "g": ca.vertcat(*g), "p": par}
+            common = {"print_time": False, "error_on_fail": False}
+            self.solver = ca.nlpsol("mpc", "ipopt", nlp, {"ipopt": opts, **common})
+            self._solver_warm = ca.nlpsol("mpc_warm", "ipopt", nlp, {"ipopt": {**opts, **MPC_WARM_IPOPT}, **common})
             self._probe_options()
         except RuntimeError as exc:
             raise ValueError(f"solver_options: IPOPT refused an option ({_first_line(exc)})") from None
@@ -252,6 +261,7 @@ class MPCPolicy(Policy):
         self._y0 = np.zeros(n_envs)
         self._yf = np.zeros(n_envs)
         self._w_prev: list[NDArray | None] = [None] * n_envs
+        self._lam_prev: list[tuple[NDArray, NDArray] | None] = [None] * n_envs
         self._x_prev = np.full((n_envs, 4), np.nan)
         self._u_prev = np.zeros(n_envs)
         self._d_hat = np.zeros(n_envs)
@@ -261,6 +271,7 @@ class MPCPolicy(Policy):
             ref = self.task.reference_from_obs(obs[i])
             self._y0[i], self._yf[i] = ref.y0, ref.yf
             self._w_prev[i] = None
+            self._lam_prev[i] = None
             self._x_prev[i] = np.nan
             self._u_prev[i] = 0.0
             self._d_hat[i] = 0.0
@@ -294,11 +305,14 @@ class MPCPolicy(Policy):
             ybar = self.newref.scalar(t + n * dt, self._y0[i], self._yf[i])[0]
             par = np.concatenate([x, [d_hat], yref, width, [ybar]])
             w0 = self._warm_start(i, x)
-            w, ok, st = self._solve(w0, par)
+            lam = self._lam_prev[i]
+            w, lam_new, ok, st = self._solve(w0, par, None if lam is None else (self._shift(lam[0]), self._shift_g(lam[1])))
             u = float(w[0]) if ok else 0.0
             if ok:
                 self._w_prev[i] = w
+                self._lam_prev[i] = lam_new
             else:
+                self._lam_prev[i] = None
                 fallback[i] = True
                 self.fallbacks += 1
                 prev = self._w_prev[i]
@@ -319,6 +333,11 @@ class MPCPolicy(Policy):
         sh = lambda a: np.concatenate([a[1:], a[-1:]])  # noqa: E731
         return np.concatenate([sh(U), sh(X).ravel(), sh(Sf), sh(Sb)])
 
+    def _shift_g(self, lam_g: NDArray) -> NDArray:
+        """The constraint multipliers moved one step on (7 constraints per step)."""
+        b = lam_g.reshape(self.n_pred, 7)
+        return np.concatenate([b[1:], b[-1:]]).ravel()
+
     def _warm_start(self, i: int, x: NDArray) -> NDArray:
         prev = self._w_prev[i]
         if prev is not None:
@@ -326,16 +345,28 @@ class MPCPolicy(Policy):
         n = self.n_pred
         return np.concatenate([np.zeros(n), np.tile(x, n), np.zeros(2 * n)])
 
-    def _solve(self, w0: NDArray, par: NDArray) -> tuple[NDArray, bool, str]:
-        """One IPOPT solve from ``w0``: (solution, usable, IPOPT's status); never raises."""
+    def _solve(
+        self, w0: NDArray, par: NDArray, lam: tuple[NDArray, NDArray] | None
+    ) -> tuple[NDArray, tuple[NDArray, NDArray] | None, bool, str]:
+        """One IPOPT solve from ``w0`` (and the multipliers ``lam``): (solution, multipliers, usable, status).
+
+        Never raises: an error inside the solver is a failed solve.
+        """
+        bounds = {"lbx": self._lbx, "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg}
+        solver = self.solver if lam is None else self._solver_warm
         try:
-            sol = self.solver(x0=w0, p=par, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
-            st = str(self.solver.stats().get("return_status", "unknown"))
+            if lam is None:
+                sol = solver(x0=w0, p=par, **bounds)
+            else:
+                sol = solver(x0=w0, p=par, lam_x0=lam[0], lam_g0=lam[1], **bounds)
+            st = str(solver.stats().get("return_status", "unknown"))
+            self.last_iterations = int(solver.stats().get("iter_count", -1))
             w = np.asarray(sol["x"]).ravel()
+            lam_new = (np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
         except RuntimeError as exc:  # an evaluation error inside the solver: never crash an episode
-            return w0, False, f"error: {_first_line(exc)}"
+            return w0, None, False, f"error: {_first_line(exc)}"
         ok = bool(np.all(np.isfinite(w))) and st in _GOOD
-        return w, ok, st
+        return w, lam_new, ok, st
 
 
 def _first_line(exc: BaseException) -> str:

@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 from baselines.symbolic import N_STAGE_TIMES, casadi, step_function
 from funnel_env.dynamics import stage_time_grid
 from funnel_env.kernels import BETA_COS_BOUND
-from funnel_env.metrics import summarize
+from funnel_env.metrics import METRIC_KEYS, summarize
 
 __all__ = ["OracleResult", "OracleProblem", "episode_data", "solve_oracle", "DEFAULT_IPOPT", "ORACLE_KEYS"]
 
@@ -60,18 +60,10 @@ ORACLE_KEYS = (
     "converged",
     "iterations",
     "solve_time",
-    "success",
-    "rms_error",
-    "max_abs_error",
-    "max_funnel_ratio",
-    "min_beta_margin",
-    "max_abs_u",
-    "effort",
-    "violations",
-    "left_B",
     "max_defect",
-)
-"""The columns of ``oracle.csv`` (one row per episode)."""
+) + METRIC_KEYS
+"""The columns of ``oracle.csv`` (one row per episode): the solve, then every metric of
+:func:`funnel_env.metrics.summarize` (``success`` also requires that IPOPT converged)."""
 
 
 @dataclass
