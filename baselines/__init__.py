@@ -19,7 +19,8 @@ from baselines.mpc import MPCPolicy
 from baselines.policies import FunnelHGPolicy, FunnelLinPolicy, FunnelNaivePolicy, LQRPolicy
 from funnel_env.env import TaskSpec
 
-__all__ = ["Policy", "POLICIES", "SLOW_POLICIES", "MPCPolicy", "make_policy", "FunnelLinPolicy", "FunnelHGPolicy", "FunnelNaivePolicy", "LQRPolicy"]
+__all__ = ["Policy", "POLICIES", "make_policy", "FunnelLinPolicy", "FunnelHGPolicy", "FunnelNaivePolicy", "LQRPolicy"]
+__all__ += ["SLOW_POLICIES", "MPCPolicy"]
 
 POLICIES: dict[str, Callable[[TaskSpec], Policy]] = {
     "funnel-lin": FunnelLinPolicy,

@@ -306,7 +306,9 @@ class MPCPolicy(Policy):
             par = np.concatenate([x, [d_hat], yref, width, [ybar]])
             w0 = self._warm_start(i, x)
             lam = self._lam_prev[i]
-            w, lam_new, ok, st = self._solve(w0, par, None if lam is None else (self._shift(lam[0]), self._shift_g(lam[1])))
+            w, lam_new, ok, st = self._solve(
+                w0, par, None if lam is None else (self._shift(lam[0]), self._shift_g(lam[1]))
+            )
             u = float(w[0]) if ok else 0.0
             if ok:
                 self._w_prev[i] = w

@@ -226,7 +226,9 @@ class OracleProblem:
         w = ca.vertcat(U, ca.vec(X))
         p = ca.vertcat(P_plant, P_x0, ca.vec(P_dist), P_yref, P_umax)
         opts = {**DEFAULT_IPOPT, "print_level": 0, "sb": "yes", **(ipopt or {})}
-        self.solver = ca.nlpsol("oracle", "ipopt", {"x": w, "f": f, "g": g, "p": p}, {"ipopt": opts, "print_time": False})
+        self.solver = ca.nlpsol(
+            "oracle", "ipopt", {"x": w, "f": f, "g": g, "p": p}, {"ipopt": opts, "print_time": False}
+        )
         self._F = F
 
     def solve(self, data: EpisodeData, u_init: NDArray | None = None, x_init: NDArray | None = None) -> dict[str, Any]:

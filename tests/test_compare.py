@@ -21,7 +21,7 @@ def tiny_agent(tmp_path_factory, make_tiny_agent):
 def test_compare_small_configuration_writes_all_files(tiny_agent, tmp_path, capsys):
     out = tmp_path / "results"
     argv = ["compare", "--out", str(out), "--policies", "funnel-lin", "lqr", "--agents", str(tiny_agent) + ".zip"]
-    argv += ["--episodes-random", "3", "--episodes-mismatch", "2", "--horizon", "0.5"]
+    argv += ["--episodes-random", "3", "--episodes-mismatch", "2", "--horizon", "0.5", "--solve-oracle"]
     assert main(argv) == 0
     with open(out / "benchmark.csv") as fh:
         reader = csv.DictReader(fh)
@@ -31,10 +31,12 @@ def test_compare_small_configuration_writes_all_files(tiny_agent, tmp_path, caps
         "policy scenario episodes rms_error max_abs_error final_abs_error violation_fraction "
         "first_violation_time success_rate max_abs_u effort min_beta_margin"
     ).split()
-    assert list(reader.fieldnames[:12]) == issue_columns and reader.fieldnames[12] == "t_end"
+    assert list(reader.fieldnames[:12]) == issue_columns and reader.fieldnames[12:14] == ["t_end", "rms_over_oracle"]
     assert [(r["policy"], r["scenario"]) for r in rows] == [
-        (p, s) for s in SCENARIO_ORDER for p in ("funnel-lin", "lqr", "tiny-td3")
+        (p, s) for s in SCENARIO_ORDER for p in ("funnel-lin", "lqr", "tiny-td3", "oracle")
     ]
+    for r in rows:  # the oracle (solved into results/oracle for this short horizon) is below every policy
+        assert float(r["rms_over_oracle"]) >= 1.0 - 1e-9 and (r["policy"] != "oracle" or r["rms_over_oracle"] == "1.0")
     episodes = {r["scenario"]: int(r["episodes"]) for r in rows}
     assert episodes == {"paper": 1, "long": 1, "random": 3, "mismatch": 2}
     for r in rows:
@@ -106,4 +108,4 @@ def test_retrain_trains_the_agents_again_from_their_json(tiny_agent, tmp_path, c
     assert meta["timesteps_done"] == 120 and meta["algo"] == "td3" and meta["seed"] == old["seed"]
     assert meta["hyperparams"]["buffer_size"] == old["hyperparams"]["buffer_size"]
     with open(out / "benchmark.csv") as fh:
-        assert [r["policy"] for r in csv.DictReader(fh)] == ["lqr", "tiny-td3"]
+        assert [r["policy"] for r in csv.DictReader(fh)] == ["lqr", "tiny-td3", "oracle"]

@@ -177,4 +177,4 @@ def test_compare_labels_agents_with_the_same_file_name_apart(tmp_path, make_tiny
     )
     assert rc == 0, err
     with open(out / "benchmark.csv") as fh:
-        assert [r["policy"] for r in csv.DictReader(fh)] == ["a/sac", "b/sac"]
+        assert [r["policy"] for r in csv.DictReader(fh)] == ["a/sac", "b/sac", "oracle"]

@@ -50,6 +50,7 @@ from train.evaluate import (
     table_row,
     write_csv,
 )
+from train.oracle import MPC_DIR, oracle_episodes, oracle_summary_episodes, rms_over_oracle, shipped_mpc_episodes
 
 __all__ = ["AGENTS_DIR", "SCENARIO_ORDER", "shipped_agents", "scenario_seeds", "compare", "add_arguments", "run"]
 
@@ -58,8 +59,9 @@ AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 
 SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
 
-COMPARE_OUTPUTS = ("benchmark.csv", "benchmark.md", "episodes.csv", "*.png", "agents")
-"""What ``funnel-arm compare --out DIR`` writes (``agents/``: the agents of ``--retrain``)."""
+COMPARE_OUTPUTS = ("benchmark.csv", "benchmark.md", "episodes.csv", "*.png", "agents", "oracle")
+"""What ``funnel-arm compare --out DIR`` writes (``agents/``: the agents of ``--retrain``; ``oracle/``: the
+oracle's solutions of seeds that the shipped results do not have)."""
 
 
 def shipped_agents(directory: str | Path = AGENTS_DIR) -> list[Path]:
@@ -165,6 +167,8 @@ def compare(
     horizon: float | None = None,
     plots: bool = True,
     safety: dict[str, Any] | None = None,
+    oracle: bool = True,
+    solve_oracle: bool = False,
 ) -> list[dict[str, Any]]:
     """Run the comparison and write its files into ``out``; returns the table rows.
 
@@ -188,8 +192,18 @@ def compare(
     safety : dict, optional
         Put every policy and agent behind this shield (:func:`train.evaluate.shielded`; ``--filter``,
         ``--residual``). Agents trained behind one are always evaluated behind theirs.
+    oracle : bool
+        Add the ``oracle`` row of each scenario (:mod:`train.oracle`, read from the shipped results) and
+        every row's ``rms_over_oracle`` (on the seeds that the oracle has).
+    solve_oracle : bool
+        Solve the oracle for the seeds that the shipped results lack (into ``out/oracle``; CasADi).
+
+    With the default ``policies`` the MPC (slow, :data:`baselines.SLOW_POLICIES`) is not run; its rows are
+    read from the shipped results (``docs/results/mpc``) when they cover the seeds, ``dt`` and horizon.
     """
-    from baselines import POLICIES
+    from baselines import POLICIES, SLOW_POLICIES
+
+    shipped_mpc = policies is None and dt == 0.01 and horizon is None and safety is None
 
     for name, v in (("episodes_random", episodes_random), ("episodes_mismatch", episodes_mismatch)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -199,7 +213,7 @@ def compare(
         raise ValueError(f"--scenarios: give at least one of {list(SCENARIO_ORDER)}")
     for sc in scenarios:
         check_scenario(sc, "--scenarios")
-    names = list(POLICIES) if policies is None else list(policies)
+    names = [n for n in POLICIES if n not in SLOW_POLICIES] if policies is None else list(policies)
     agent_list = [str(a) for a in (shipped_agents() if agents is None else agents)]
     if not names and not agent_list:
         raise ValueError("nothing to compare: --policies and --agents are both empty")
@@ -218,7 +232,10 @@ def compare(
             check_eval_task(sc, dt, horizon, dict(kw))
     stage = out if isinstance(out, StagedDir) else StagedDir(out, outputs=COMPARE_OUTPUTS, command="funnel-arm compare")
     with stage:
-        return _compare(stage.path, specs, scenarios, episodes_random, episodes_mismatch, dt, horizon, plots)
+        return _compare(
+            stage.path, specs, scenarios, episodes_random, episodes_mismatch, dt, horizon, plots, oracle, shipped_mpc,
+            solve_oracle,
+        )  # fmt: skip
 
 
 def _compare(
@@ -230,28 +247,48 @@ def _compare(
     dt: float,
     horizon: float | None,
     plots: bool,
+    oracle: bool = True,
+    shipped_mpc: bool = False,
+    solve_oracle: bool = False,
 ) -> list[dict[str, Any]]:
+    from funnel_env.metrics import aggregate
+
     rows: list[dict[str, Any]] = []
     ep_rows: list[dict[str, Any]] = []
     batches: dict[tuple[str, str], EpisodeBatch] = {}
     for sc in scenarios:
         seeds = scenario_seeds(sc, episodes_random, episodes_mismatch)
+        orc = oracle_episodes(sc, seeds, dt, horizon, out / "oracle", solve_oracle) if oracle else {}
+        mpc_eps = shipped_mpc_episodes(sc, seeds) if shipped_mpc else None
+        if mpc_eps:
+            row = table_row("mpc", sc, aggregate(mpc_eps))
+            row["rms_over_oracle"] = rms_over_oracle({e["seed"]: e["rms_error"] for e in mpc_eps}, orc)
+            rows.append(row)
+            for e in mpc_eps:
+                ep_rows.append({"policy": "mpc", "scenario": sc, **{k: v for k, v in e.items() if k != "policy"}})
         for spec in specs:
             t0 = time.time()
             b = run_episodes(spec, sc, seeds, horizon=horizon, dt=dt, record=(sc == "paper"))
             batches[(spec.name, sc)] = b
             row = table_row(spec.name, sc, b.summary())
+            rms = {s: e["rms_error"] for s, e in zip(b.seeds, b.episodes, strict=True)}
+            row["rms_over_oracle"] = rms_over_oracle(rms, orc)
             rows.append(row)
             for s, ep in zip(b.seeds, b.episodes, strict=True):
                 ep_rows.append({"policy": spec.name, "scenario": sc, "seed": s, **ep})
             print(f"  {spec.name:>14s} on {sc:<8s} ({len(seeds)} episodes) {time.time() - t0:5.1f} s", flush=True)
+        if orc:  # the ceiling closes each scenario's block
+            rows.append({**table_row("oracle", sc, aggregate(oracle_summary_episodes(orc))), "rms_over_oracle": 1.0})
     write_csv(out / "benchmark.csv", rows)
     md = [
         "# funnel-arm benchmark",
         "",
         f"Control period {dt} s; seeds {COMPARE_SEED_BASE} + i (held out from training); "
         f"random: {episodes_random} episodes, mismatch: {episodes_mismatch} episodes. Means over episodes; "
-        "first_violation_time is the mean over the episodes that had one (- if none).",
+        "first_violation_time is the mean over the episodes that had one (- if none). "
+        "oracle: the optimal-control lower bound of each episode (known plant and disturbance, not a feedback "
+        "controller); rms_over_oracle: a row's mean RMS error over the oracle's on the same seeds."
+        + (f" mpc: read from {MPC_DIR.name}/episodes.csv of the shipped results." if shipped_mpc else ""),
         "",
         format_table(rows, markdown=True),
         "",
@@ -426,6 +463,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--retrain-timesteps", type=int_at_least(1), default=None, help="with --retrain: steps per agent (>= 1)"
     )
     parser.add_argument("--no-plots", action="store_true", help="skip the figures")
+    parser.add_argument("--no-oracle", action="store_true", help="skip the oracle row and rms_over_oracle")
+    parser.add_argument(
+        "--solve-oracle", action="store_true", help="solve the oracle for seeds the shipped results lack (CasADi)"
+    )
     parser.add_argument(
         "--runs",
         default=None,
@@ -438,14 +479,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm compare``."""
-    from baselines import POLICIES
+    from baselines import POLICIES, SLOW_POLICIES
 
     t0 = time.time()
     if args.runs is not None:
         return _run_runs(args)
     if args.retrain_timesteps is not None and not args.retrain:
         raise ValueError("--retrain-timesteps needs --retrain")
-    policies = list(POLICIES) if args.policies is None else list(args.policies)
+    default_policies = args.policies is None and not args.policy
+    policies = [n for n in POLICIES if n not in SLOW_POLICIES] if args.policies is None else list(args.policies)
     policies += args.policy
     agents = args.agents if args.agents is not None else [str(a) for a in shipped_agents()]
     if agents:
@@ -472,7 +514,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"retraining {len(agents)} agents took {time.time() - t1:.0f} s")
         rows = compare(
             stage,
-            policies=policies,
+            policies=None if default_policies else policies,
             agents=agents,
             scenarios=tuple(args.scenarios),
             episodes_random=args.episodes_random,
@@ -480,7 +522,9 @@ def run(args: argparse.Namespace) -> int:
             dt=args.dt,
             horizon=args.horizon,
             plots=not args.no_plots,
-            safety=safety,
+            safety=safety or None,
+            oracle=not args.no_oracle,
+            solve_oracle=args.solve_oracle,
         )
     except BaseException:
         stage.discard()

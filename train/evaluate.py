@@ -64,6 +64,7 @@ TABLE_COLUMNS = (
     "effort",
     "min_beta_margin",
     "t_end",
+    "rms_over_oracle",
     "intervention_fraction",
     "mean_correction",
 )
@@ -71,7 +72,8 @@ TABLE_COLUMNS = (
 
 The first twelve are the benchmark's metrics; ``t_end`` (mean time at which the episodes ended) follows,
 so that a failed run's small errors, measured only until it terminated, are not mistaken for good
-tracking; ``intervention_fraction`` (steps on which a residual's bound or a safety filter changed the
+tracking; ``rms_over_oracle`` is the mean RMS error over the oracle's on the same seeds
+(:mod:`train.oracle`); ``intervention_fraction`` (steps on which a residual's bound or a safety filter changed the
 agent's torque) and ``mean_correction`` (mean ``|u_applied - u_agent|``, N m) are empty for policies
 that act without one."""
 
@@ -600,7 +602,7 @@ def write_csv(path: Path, rows: list[dict[str, Any]], columns: tuple[str, ...] =
 
 
 # -- CLI ---------------------------------------------------------------------------------------------
-EVALUATE_OUTPUTS = ("evaluation.csv", "episodes.csv", "evaluation.json")
+EVALUATE_OUTPUTS = ("evaluation.csv", "episodes.csv", "evaluation.json", "oracle")
 """The files ``funnel-arm evaluate --out DIR`` writes."""
 
 
@@ -659,6 +661,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--horizon", type=finite_float(0.0), default=None, help="override the scenario's horizon (s, a multiple of dt)"
     )
     parser.add_argument("--out", default=None, help="directory for evaluation.csv, evaluation.json and episodes.csv")
+    parser.add_argument("--no-oracle", action="store_true", help="skip the oracle row and rms_over_oracle")
+    parser.add_argument(
+        "--solve-oracle", action="store_true", help="solve the oracle for seeds the shipped results lack (CasADi)"
+    )
     add_shield_arguments(parser)
 
 
@@ -699,6 +705,22 @@ def shielded(spec: PolicySpec, safety: dict[str, Any]) -> PolicySpec:
     )
 
 
+def _oracle_row(row: dict[str, Any], batch: EpisodeBatch, args: argparse.Namespace, out: Path | None) -> list[dict]:
+    """The oracle's row on the same seeds (:mod:`train.oracle`), and ``row``'s ``rms_over_oracle`` set."""
+    import tempfile
+
+    from train.oracle import oracle_episodes, oracle_summary_episodes, rms_over_oracle
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = out / "oracle" if out is not None else Path(tmp)
+        orc = oracle_episodes(args.scenario, batch.seeds, args.dt, args.horizon, cache, args.solve_oracle)
+    rms = {s: e["rms_error"] for s, e in zip(batch.seeds, batch.episodes, strict=True)}
+    row["rms_over_oracle"] = rms_over_oracle(rms, orc)
+    if not orc:
+        return []
+    return [{**table_row("oracle", args.scenario, aggregate(oracle_summary_episodes(orc))), "rms_over_oracle": 1.0}]
+
+
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm evaluate``: print a table, write CSV/JSON (into ``--out``, replaced only when complete)."""
     check_scenario(args.scenario)
@@ -712,10 +734,11 @@ def run(args: argparse.Namespace) -> int:
         batch = run_episodes(spec, args.scenario, seeds, horizon=args.horizon, dt=args.dt)
         summary = batch.summary()
         row = table_row(spec.name, args.scenario, summary)
-        print(format_table([row]))
+        rows = [row] + ([] if args.no_oracle else _oracle_row(row, batch, args, stage.path if stage else None))
+        print(format_table(rows))
         if stage is not None:
             tmp = stage.path
-            write_csv(tmp / "evaluation.csv", [row])
+            write_csv(tmp / "evaluation.csv", rows)
             per_ep = [{"seed": s, **ep} for s, ep in zip(batch.seeds, batch.episodes, strict=True)]
             write_csv(tmp / "episodes.csv", per_ep, tuple(per_ep[0]))
             doc = {"policy": args.policy, "scenario": args.scenario, "dt": args.dt, "seeds": seeds, "summary": summary}

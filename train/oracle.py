@@ -37,6 +37,11 @@ __all__ = [
     "read_oracle",
     "solve_many",
     "oracle_rows",
+    "oracle_episodes",
+    "rms_over_oracle",
+    "oracle_summary_episodes",
+    "shipped_mpc_episodes",
+    "MPC_DIR",
     "torque_key",
     "add_arguments",
     "run",
@@ -64,9 +69,9 @@ def _parse(row: dict[str, str]) -> dict[str, Any]:
     for k, v in row.items():
         if k in ("scenario", "status"):
             out[k] = v
-        elif k == "seed" or k == "iterations" or k == "violations":
+        elif k in ("seed", "iterations", "violations", "steps"):
             out[k] = int(float(v))
-        elif k in ("converged", "success", "left_B"):
+        elif k in ("converged", "success", "left_B", "completed"):
             out[k] = v == "True"
         else:
             out[k] = float(v) if v not in ("", "None") else None
@@ -206,6 +211,104 @@ def oracle_rows(
         solve_many(scenario, missing, directory, dt, horizon, workers=workers, progress=True)
         have = {r["seed"]: r for r in read_oracle(directory) if _same(r, scenario, dt, hz)}
     return [have[int(s)] for s in seeds if int(s) in have]
+
+
+MPC_DIR = Path(__file__).resolve().parents[1] / "docs" / "results" / "mpc"
+"""Shipped results of the MPC (``episodes.csv`` of ``funnel-arm compare --policies mpc --agents --no-plots
+--out docs/results/mpc``), which ``funnel-arm compare`` shows instead of running the MPC (slow)."""
+
+
+def oracle_episodes(
+    scenario: str,
+    seeds: list[int],
+    dt: float = 0.01,
+    horizon: float | None = None,
+    cache: str | Path | None = None,
+    compute_missing: bool = True,
+    directory: str | Path = ORACLE_DIR,
+) -> dict[int, dict[str, Any]]:
+    """The oracle's row of each seed: from the shipped ``directory`` or ``cache``, the rest solved into ``cache``.
+
+    Seeds that cannot be had (no ``cache`` to solve into, ``compute_missing=False``, CasADi not installed, a
+    failed solve) are left out; a note on stderr says so.
+    """
+    hz = _horizon_of(scenario, horizon)
+    have: dict[int, dict[str, Any]] = {}
+    for d in [directory] + ([cache] if cache is not None else []):
+        for r in read_oracle(d):
+            if _same(r, scenario, dt, hz):
+                have.setdefault(r["seed"], r)
+    missing = [int(s) for s in seeds if int(s) not in have]
+    if missing and compute_missing and cache is not None:
+        try:
+            require_extra("casadi", what="solving the oracle for seeds missing from the shipped results")
+        except ImportError as exc:
+            print(f"note: no oracle row for {len(missing)} {scenario} seeds: {exc}", file=sys.stderr)
+        else:
+            print(f"solving the oracle for {len(missing)} {scenario} seeds not in {directory}", file=sys.stderr)
+            for r in solve_many(scenario, missing, cache, dt, horizon, workers=0, progress=False):
+                have[r["seed"]] = r
+    elif missing:
+        print(
+            f"note: the oracle row of {scenario} covers {len(seeds) - len(missing)} of {len(seeds)} seeds "
+            "(--solve-oracle solves the others)",
+            file=sys.stderr,
+        )
+    return {int(s): have[int(s)] for s in seeds if int(s) in have}
+
+
+def rms_over_oracle(rms: dict[int, float], oracle: dict[int, dict[str, Any]]) -> float | None:
+    """A policy's mean RMS error over the seeds that the oracle has, divided by the oracle's mean on them."""
+    common = [s for s in rms if s in oracle]
+    if not common:
+        return None
+    den = sum(oracle[s]["rms_error"] for s in common) / len(common)
+    num = sum(rms[s] for s in common) / len(common)
+    return num / den if den > 0 else None
+
+
+def oracle_summary_episodes(oracle: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:
+    """The oracle's rows as per-episode metric dicts (:data:`funnel_env.metrics.METRIC_KEYS`), in seed order."""
+    from funnel_env.metrics import METRIC_KEYS
+
+    return [{k: oracle[s][k] for k in METRIC_KEYS} for s in sorted(oracle)]
+
+
+def _parse_episode(row: dict[str, str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in row.items():
+        if v in ("True", "False"):
+            out[k] = v == "True"
+        elif v in ("", "None"):
+            out[k] = None
+        elif k in ("policy", "scenario"):
+            out[k] = v
+        elif k in ("seed", "steps", "violations"):
+            out[k] = int(float(v))
+        else:
+            try:
+                out[k] = float(v)
+            except ValueError:
+                out[k] = v
+    return out
+
+
+def shipped_mpc_episodes(
+    scenario: str, seeds: list[int], directory: str | Path = MPC_DIR
+) -> list[dict[str, Any]] | None:
+    """The shipped MPC episodes of ``scenario`` for exactly ``seeds`` (None unless every seed is there).
+
+    They were run at the default control period (0.01 s) and each scenario's own horizon.
+    """
+    path = Path(directory) / "episodes.csv"
+    if not path.exists():
+        return None
+    with path.open(newline="") as fh:
+        rows = [_parse_episode(r) for r in csv.DictReader(fh) if r["policy"] == "mpc" and r["scenario"] == scenario]
+    by_seed = {r["seed"]: r for r in rows}
+    if not all(int(s) in by_seed for s in seeds):
+        return None
+    return [by_seed[int(s)] for s in seeds]
 
 
 # -- CLI ---------------------------------------------------------------------------------------------------
