@@ -275,11 +275,11 @@ QUICK = Preset(4, 8, (0.5, 1.0, 4.0), (0.0, 10.0, 40.0))
 
 # -- policies ------------------------------------------------------------------------------------------
 def default_policies() -> list[str]:
-    """Every scripted policy, then every shipped agent (by its name, e.g. ``ppo``)."""
-    from baselines import POLICIES
+    """Every scripted policy but the slow ones (the MPC: only when named), then every shipped agent."""
+    from baselines import POLICIES, SLOW_POLICIES
     from train.compare import shipped_agents
 
-    return list(POLICIES) + [p.stem for p in shipped_agents()]
+    return [n for n in POLICIES if n not in SLOW_POLICIES] + [p.stem for p in shipped_agents()]
 
 
 def _policy_ref(name: str) -> tuple[str, str]:
