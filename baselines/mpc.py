@@ -59,10 +59,13 @@ from funnel_env.env import OBS_INDEX, TaskSpec
 from funnel_env.kernels import BETA_COS_BOUND
 from funnel_env.normal_form import linearization
 
-__all__ = ["MPCPolicy", "MPC_IPOPT"]
+__all__ = ["MPCPolicy", "MPC_IPOPT", "MPC_WARM_IPOPT", "DEFAULT_HORIZON"]
 
 _X = slice(OBS_INDEX["alpha"], OBS_INDEX["beta_dot"] + 1)
 _T = OBS_INDEX["t"]
+
+DEFAULT_HORIZON = 0.4
+"""Default prediction horizon in s (rounded to a multiple of the control period)."""
 
 ERROR_SCALE = 0.01
 """Errors in the cost are measured in units of 0.01 rad."""
@@ -99,9 +102,10 @@ class MPCPolicy(Policy):
     ----------
     task : TaskSpec
         What the environment publishes (``env.unwrapped.task``).
-    horizon : float
-        Prediction horizon in s, a positive multiple of the task's ``dt`` (default 0.4 s; N = horizon/dt
-        intervals).
+    horizon : float, optional
+        Prediction horizon in s, a positive multiple of the task's ``dt`` (N = horizon/dt intervals);
+        default the multiple of ``dt`` nearest to :data:`DEFAULT_HORIZON` (0.4 s, about two time constants
+        of the unstable internal mode).
     w_track : float
         Weight of the squared tracking error (in units of 0.01 rad), > 0.
     w_effort : float
@@ -132,7 +136,7 @@ class MPCPolicy(Policy):
     def __init__(
         self,
         task: TaskSpec,
-        horizon: float = 0.4,
+        horizon: float | None = None,
         w_track: float = 1.0,
         w_effort: float = 1e-3,
         w_terminal: float = 10.0,
@@ -143,6 +147,8 @@ class MPCPolicy(Policy):
         solver_options: dict[str, Any] | None = None,
     ) -> None:
         task = self.check_task(task)
+        if horizon is None:  # the multiple of dt nearest to DEFAULT_HORIZON
+            horizon = max(1, round(DEFAULT_HORIZON / task.dt)) * task.dt
         try:
             hz = float(horizon)
         except (TypeError, ValueError):
