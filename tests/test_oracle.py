@@ -60,10 +60,20 @@ def _replay(scenario: str, seed: int, u: np.ndarray) -> dict:
     return rec.summary()
 
 
+_SOLVED: dict = {}
+
+
+def _solved(scenario: str, seed: int):
+    """The oracle of one episode, solved once per test session."""
+    if (scenario, seed) not in _SOLVED:
+        _SOLVED[scenario, seed] = solve_oracle(scenario, seed)
+    return _SOLVED[scenario, seed]
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(("scenario", "seed"), [("paper", 0), ("random", 2_000_000), ("random", 2_000_007)])
 def test_oracle_open_loop_replay(scenario, seed):
-    res = solve_oracle(scenario, seed)
+    res = _solved(scenario, seed)
     assert res.converged, res.status
     replay = _replay(scenario, seed, res.u)
     assert replay["success"] == res.metrics["success"]
@@ -82,3 +92,71 @@ def test_episode_data_is_the_env_draw():
     obs, *_ = env.step(np.array([0.0]))
     assert data.y_ref[1] == obs[kernels.OBS_INDEX["y_ref"]]
     assert data.width[1] == obs[kernels.OBS_INDEX["funnel_width"]]
+
+
+@pytest.mark.slow
+def test_oracle_rms_on_paper_is_below_every_policy():
+    """The scripted policies (not the slow MPC) and the shipped agents, when stable-baselines3 is installed."""
+    import importlib.util
+
+    from baselines import POLICIES, SLOW_POLICIES
+    from train.compare import shipped_agents
+    from train.evaluate import resolve_policy, run_episodes
+
+    oracle = _solved("paper", 0).metrics["rms_error"]
+    names = [n for n in POLICIES if n not in SLOW_POLICIES]
+    if importlib.util.find_spec("stable_baselines3") is not None:
+        names += [str(z) for z in shipped_agents()]
+    assert len(names) >= 4
+    for name in names:
+        ep = run_episodes(resolve_policy(name), "paper", [0]).episodes[0]
+        assert oracle < ep["rms_error"], name
+
+
+def test_oracle_cli_writes_resumes_and_replays(tmp_path, capsys):
+    from funnel_arm.cli import main
+    from train.oracle import read_oracle, torque_key
+
+    argv = ["oracle", "--scenario", "random", "--horizon", "0.1", "--workers", "0", "--out", str(tmp_path)]
+    assert main([*argv, "--episodes", "2"]) == 0
+    first = read_oracle(tmp_path)
+    assert [r["seed"] for r in first] == [2_000_000, 2_000_001] and all(r["converged"] for r in first)
+    assert main([*argv, "--episodes", "3"]) == 0  # resumes: only the third seed is solved
+    rows = read_oracle(tmp_path)
+    assert [r["seed"] for r in rows] == [2_000_000, 2_000_001, 2_000_002]
+    assert [r["solve_time"] for r in rows[:2]] == [r["solve_time"] for r in first]
+    assert "3 episodes, 3 converged, 3 successful" in capsys.readouterr().out
+    with np.load(tmp_path / "torques.npz") as z:
+        u = z[torque_key("random", 2_000_002, 0.01, 0.1)]
+    assert u.shape == (10,)
+    env = FunnelArmEnv("random", horizon=0.1)
+    env.reset(seed=2_000_002)
+    rec = EpisodeRecorder(env.dt, env.horizon)
+    for uk in u:
+        rec.add(env.step(np.array([uk]))[-1])
+    assert abs(rec.summary()["rms_error"] - rows[2]["rms_error"]) <= 1e-6 * rows[2]["rms_error"]
+
+
+@pytest.mark.parametrize(
+    ("extra", "flag"),
+    [(["--scenario", "moon"], "--scenario"), (["--dt", "0.007"], "--dt"), (["--episodes", "0"], "--episodes")],
+)
+def test_oracle_cli_bad_input_is_one_line(tmp_path, capsys, extra, flag):
+    from funnel_arm.cli import main
+
+    try:
+        code = main(["oracle", "--out", str(tmp_path / "o"), *extra])
+    except SystemExit as exc:  # argparse's own errors
+        code = exc.code
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert flag in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_rms_over_oracle_uses_the_common_seeds():
+    from train.oracle import rms_over_oracle
+
+    oracle = {1: {"rms_error": 0.001}, 2: {"rms_error": 0.003}}
+    assert rms_over_oracle({1: 0.01, 2: 0.03, 3: 5.0}, oracle) == pytest.approx(10.0)
+    assert rms_over_oracle({3: 0.01}, oracle) is None

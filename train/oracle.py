@@ -336,6 +336,12 @@ def run(args: argparse.Namespace) -> int:
         get_scenario(args.scenario)
     except ValueError as exc:
         raise ValueError(f"--scenario: {exc}") from None
+    try:
+        from funnel_env.env import FunnelArmEnv
+
+        FunnelArmEnv(args.scenario, dt=args.dt, horizon=args.horizon)
+    except ValueError as exc:
+        raise ValueError(f"--dt/--horizon: {exc}") from None
     require_extra("casadi", what="funnel-arm oracle")
     seeds = list(range(args.seed, args.seed + args.episodes))
     rows = solve_many(args.scenario, seeds, args.out, args.dt, args.horizon, args.workers, args.ray_address)
