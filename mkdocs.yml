@@ -66,6 +66,7 @@ nav:
   - Speed: speed.md
   - Robustness: robustness.md
   - Results over seeds: results.md
+  - "The ceiling: oracle and MPC": ceiling.md
   - API reference:
       - Overview: api/index.md
       - funnel_env.env: api/funnel_env.env.md
@@ -89,6 +90,9 @@ nav:
       - baselines.safety: api/baselines.safety.md
       - baselines.lookahead: api/baselines.lookahead.md
       - baselines.safe_env: api/baselines.safe_env.md
+      - baselines.symbolic: api/baselines.symbolic.md
+      - baselines.oracle: api/baselines.oracle.md
+      - baselines.mpc: api/baselines.mpc.md
       - train.evaluate: api/train.evaluate.md
       - train.compare: api/train.compare.md
       - train.train: api/train.train.md
@@ -99,3 +103,4 @@ nav:
       - train.executor: api/train.executor.md
       - train.sweep: api/train.sweep.md
       - train.aggregate: api/train.aggregate.md
+      - train.oracle: api/train.oracle.md

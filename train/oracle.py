@@ -42,6 +42,9 @@ __all__ = [
     "oracle_summary_episodes",
     "shipped_mpc_episodes",
     "MPC_DIR",
+    "policy_episode",
+    "run_policy_many",
+    "read_episodes",
     "torque_key",
     "add_arguments",
     "run",
@@ -158,14 +161,7 @@ def solve_many(
     done = {r["seed"] for r in rows if _same(r, scenario, dt, hz)}
     todo = [int(s) for s in seeds if int(s) not in done]
     jobs = [Job(solve_episode, (scenario, s, dt, horizon), params={"scenario": scenario, "seed": s}) for s in todo]
-    bar = None
-    if jobs and progress:
-        try:
-            from tqdm.auto import tqdm
-
-            bar = tqdm(total=len(jobs), desc=f"oracle {scenario}", unit="episode", file=sys.stderr)
-        except ImportError:  # pragma: no cover - tqdm comes with the rl extra
-            bar = None
+    bar = _bar(len(jobs), f"oracle {scenario}") if progress else None
     failed = []
     try:
         for res in iter_results(jobs, workers=workers, ray_address=ray_address):
@@ -188,6 +184,110 @@ def solve_many(
     wanted = {int(s) for s in seeds}
     mine = [r for r in rows if _same(r, scenario, dt, hz) and r["seed"] in wanted]
     return sorted(mine, key=lambda r: r["seed"])
+
+
+POLICY_KEYS = ("policy", "scenario", "seed", "dt", "horizon", "fallbacks", "step_time_median", "step_time_max")
+"""The first columns of a policy's ``episodes.csv`` (``--policy``); the metrics of
+:func:`funnel_env.metrics.summarize` follow."""
+
+
+def policy_episode(policy: str, scenario: str, seed: int, dt: float, horizon: float | None) -> dict[str, Any]:
+    """One closed-loop episode of the scripted ``policy`` in ``FunnelArm-v0`` (a job): its ``episodes.csv`` row.
+
+    ``fallbacks`` is the policy's count of failed solves (the MPC's, 0 for others); the step times are the
+    wall time of ``act`` per control step in s.
+    """
+    import numpy as np
+
+    from baselines import make_policy
+    from funnel_env.env import FunnelArmEnv
+    from funnel_env.metrics import EpisodeRecorder
+
+    env = FunnelArmEnv(scenario, dt=dt, **({} if horizon is None else {"horizon": horizon}))
+    obs, _ = env.reset(seed=int(seed))
+    pi = make_policy(policy, env.task)
+    rec = EpisodeRecorder(env.dt, env.horizon)
+    times = []
+    while True:
+        t0 = time.perf_counter()
+        a = pi.act(obs)
+        times.append(time.perf_counter() - t0)
+        obs, _, term, trunc, info = env.step(a)
+        rec.add(info)
+        if term or trunc:
+            break
+    head = {"policy": policy, "scenario": scenario, "seed": int(seed), "dt": env.dt, "horizon": env.horizon}
+    head.update(fallbacks=int(getattr(pi, "fallbacks", 0)), step_time_median=float(np.median(times)),
+                step_time_max=float(np.max(times)))  # fmt: skip
+    return {**head, **rec.summary()}
+
+
+def read_episodes(directory: str | Path) -> list[dict[str, Any]]:
+    """The rows of ``DIR/episodes.csv`` (a policy's episodes, ``--policy``; empty if there is none)."""
+    path = Path(directory) / "episodes.csv"
+    if not path.exists():
+        return []
+    with path.open(newline="") as fh:
+        return [_parse_episode(r) for r in csv.DictReader(fh)]
+
+
+def _write_episodes(directory: Path, rows: list[dict[str, Any]]) -> None:
+    from funnel_env.metrics import METRIC_KEYS
+
+    directory.mkdir(parents=True, exist_ok=True)
+    rows = sorted(rows, key=lambda r: (r["policy"], r["scenario"], r["dt"], r["horizon"], r["seed"]))
+    tmp = directory / "episodes.csv.tmp"
+    with tmp.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(POLICY_KEYS + METRIC_KEYS))
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k) for k in POLICY_KEYS + METRIC_KEYS})
+    os.replace(tmp, directory / "episodes.csv")
+
+
+def run_policy_many(
+    policy: str,
+    scenario: str,
+    seeds: list[int],
+    out: str | Path,
+    dt: float = 0.01,
+    horizon: float | None = None,
+    workers: int | None = None,
+    ray_address: str | None = None,
+) -> list[dict[str, Any]]:
+    """Run ``policy`` closed loop on ``seeds`` of ``scenario`` (those not yet in ``out``), in parallel, resumable."""
+    directory = Path(out)
+    hz = _horizon_of(scenario, horizon)
+    rows = read_episodes(directory)
+    done = {r["seed"] for r in rows if r["policy"] == policy and _same(r, scenario, dt, hz)}
+    todo = [int(s) for s in seeds if int(s) not in done]
+    jobs = [Job(policy_episode, (policy, scenario, s, dt, horizon), params={"seed": s}) for s in todo]
+    bar = _bar(len(jobs), f"{policy} {scenario}")
+    try:
+        for res in iter_results(jobs, workers=workers, ray_address=ray_address):
+            if res.ok:
+                rows.append(res.value)
+                _write_episodes(directory, rows)
+            else:
+                print(f"{policy}: {scenario} seed {res.params['seed']} failed: {res.error}", file=sys.stderr)
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    wanted = {int(s) for s in seeds}
+    mine = [r for r in rows if r["policy"] == policy and _same(r, scenario, dt, hz) and r["seed"] in wanted]
+    return sorted(mine, key=lambda r: r["seed"])
+
+
+def _bar(total: int, desc: str) -> Any:
+    if not total:
+        return None
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # pragma: no cover - tqdm comes with the rl extra
+        return None
+    return tqdm(total=total, desc=desc, unit="episode", file=sys.stderr)
 
 
 def oracle_rows(
@@ -214,7 +314,7 @@ def oracle_rows(
 
 
 MPC_DIR = Path(__file__).resolve().parents[1] / "docs" / "results" / "mpc"
-"""Shipped results of the MPC (``episodes.csv`` of ``funnel-arm compare --policies mpc --agents --no-plots
+"""Shipped results of the MPC (``episodes.csv`` of ``funnel-arm oracle --policy mpc --scenario S --episodes N
 --out docs/results/mpc``), which ``funnel-arm compare`` shows instead of running the MPC (slow)."""
 
 
@@ -283,7 +383,7 @@ def _parse_episode(row: dict[str, str]) -> dict[str, Any]:
             out[k] = None
         elif k in ("policy", "scenario"):
             out[k] = v
-        elif k in ("seed", "steps", "violations"):
+        elif k in ("seed", "steps", "violations", "fallbacks"):
             out[k] = int(float(v))
         else:
             try:
@@ -300,11 +400,8 @@ def shipped_mpc_episodes(
 
     They were run at the default control period (0.01 s) and each scenario's own horizon.
     """
-    path = Path(directory) / "episodes.csv"
-    if not path.exists():
-        return None
-    with path.open(newline="") as fh:
-        rows = [_parse_episode(r) for r in csv.DictReader(fh) if r["policy"] == "mpc" and r["scenario"] == scenario]
+    hz = _horizon_of(scenario, None)
+    rows = [r for r in read_episodes(directory) if r["policy"] == "mpc" and _same(r, scenario, 0.01, hz)]
     by_seed = {r["seed"]: r for r in rows}
     if not all(int(s) in by_seed for s in seeds):
         return None
@@ -325,6 +422,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int_at_least(0), default=None, help="local worker processes (default: cores)")
     parser.add_argument("--ray-address", default=None, help="run the solves as Ray tasks on this cluster")
     parser.add_argument("--out", default="oracle", help="output directory (default oracle); resumed if it exists")
+    parser.add_argument(
+        "--policy", default=None,
+        help="instead of the oracle: run this scripted policy (e.g. mpc) closed loop on the seeds, in parallel, "
+        "into DIR/episodes.csv",
+    )  # fmt: skip
+
+
+def _run_policy(args: argparse.Namespace, seeds: list[int], t0: float) -> int:
+    """``funnel-arm oracle --policy NAME``: the policy's closed-loop episodes into ``DIR/episodes.csv``."""
+    from baselines import POLICIES
+
+    if args.policy not in POLICIES:
+        raise ValueError(f"--policy must be one of {sorted(POLICIES)}, got {args.policy!r}")
+    rows = run_policy_many(args.policy, args.scenario, seeds, args.out, args.dt, args.horizon, args.workers,
+                           args.ray_address)  # fmt: skip
+    if rows:
+        rms = sum(r["rms_error"] for r in rows) / len(rows)
+        print(
+            f"{args.policy} on {args.scenario}: {len(rows)} episodes, {sum(bool(r['success']) for r in rows)} "
+            f"successful, mean RMS error {rms:.6f} rad, {sum(r['fallbacks'] for r in rows)} solver fallbacks"
+        )
+    print(f"wrote {Path(args.out) / 'episodes.csv'} in {time.time() - t0:.0f} s")
+    return 0 if len(rows) == len(seeds) else 1
 
 
 def run(args: argparse.Namespace) -> int:
@@ -342,8 +462,10 @@ def run(args: argparse.Namespace) -> int:
         FunnelArmEnv(args.scenario, dt=args.dt, horizon=args.horizon)
     except ValueError as exc:
         raise ValueError(f"--dt/--horizon: {exc}") from None
-    require_extra("casadi", what="funnel-arm oracle")
     seeds = list(range(args.seed, args.seed + args.episodes))
+    if args.policy is not None:
+        return _run_policy(args, seeds, t0)
+    require_extra("casadi", what="funnel-arm oracle")
     rows = solve_many(args.scenario, seeds, args.out, args.dt, args.horizon, args.workers, args.ray_address)
     ok = [r for r in rows if r["converged"]]
     bad = [r for r in rows if not r["converged"]]
