@@ -71,7 +71,7 @@ def main(out: str = "docs/figures/ceiling_paper.png") -> None:
     ax[0].set_ylim(1e-6, 3)
     ax[0].set_ylabel("|y - y_ref| (rad)")
     ax[1].set_ylabel("u (N m)")
-    ax[2].set_ylabel("β (rad); 𝔅: |β| < 0.841")
+    ax[2].set_ylabel("β (rad); B: |β| < 0.841")
     ax[2].set_xlabel("t (s)")
     ax[0].legend(fontsize=7, loc="lower right")
     ax[0].set_title("paper episode: the controllers against the oracle")

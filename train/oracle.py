@@ -245,6 +245,20 @@ def _write_episodes(directory: Path, rows: list[dict[str, Any]]) -> None:
     os.replace(tmp, directory / "episodes.csv")
 
 
+def _merge_write(directory: Path, row: dict[str, Any]) -> list[dict[str, Any]]:
+    """Add ``row`` to ``DIR/episodes.csv`` as it is on disk now, under a lock (several runs may share DIR)."""
+    import fcntl
+
+    directory.mkdir(parents=True, exist_ok=True)
+    with (directory / ".episodes.lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        key = ("policy", "scenario", "seed", "dt", "horizon")
+        rows = [r for r in read_episodes(directory) if tuple(r[k] for k in key) != tuple(row[k] for k in key)]
+        rows.append(row)
+        _write_episodes(directory, rows)
+    return rows
+
+
 def run_policy_many(
     policy: str,
     scenario: str,
@@ -266,8 +280,7 @@ def run_policy_many(
     try:
         for res in iter_results(jobs, workers=workers, ray_address=ray_address):
             if res.ok:
-                rows.append(res.value)
-                _write_episodes(directory, rows)
+                rows = _merge_write(directory, res.value)
             else:
                 print(f"{policy}: {scenario} seed {res.params['seed']} failed: {res.error}", file=sys.stderr)
             if bar is not None:
