@@ -7,7 +7,10 @@ Build one from the task that the environment publishes::
     action = policy.act(obs)                      # or policy.predict(obs, episode_start=...)
 
 Names (:data:`POLICIES`): ``funnel-lin`` (23), ``funnel-hg`` (24), ``funnel-naive`` (relative-degree-2
-funnel control on y, Berger, Le & Reis 2018) and ``lqr`` (LQR on the linearisation at 0).
+funnel control on y, Berger, Le & Reis 2018), ``lqr`` (LQR on the linearisation at 0) and ``mpc`` (a
+nonlinear MPC, :mod:`baselines.mpc`; needs the ``opt`` extra and is left out of the default lists of
+``compare`` and ``robustness``, :data:`SLOW_POLICIES`). :mod:`baselines.oracle` is the optimal-control
+lower bound of one episode (not a policy).
 """
 
 from __future__ import annotations
