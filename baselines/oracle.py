@@ -14,9 +14,10 @@ torque held over ``dt`` and the episode's true disturbance at the integrator's s
 ``phi0(t_k) |y_k - y_ref,k| <= 1 - funnel_margin`` and ``cos beta_k - 2/3 >= beta_margin`` at every
 control sample ``k = 1..N``. The objective is the benchmark's tracking metric (the square of the RMS
 error over the control samples, :func:`funnel_env.metrics.summarize`) plus the effort regulariser
-``effort_weight = 1e-8`` (at most 1 % of the objective at the optimum), which only makes the problem
-well conditioned. It is solved by IPOPT through CasADi (multiple shooting: the states are variables
-and the step equations constraints), starting from the trajectory of controller (23) on the episode.
+``effort_weight = 1e-8`` (below 0.2 % of the objective at the optimum on every shipped episode), which
+only makes the problem well conditioned. It is solved by IPOPT through CasADi (multiple shooting: the
+states are variables and the step equations constraints), starting from the trajectory of controller
+(23) on the episode.
 
 The oracle knows the episode: the true plant (in ``mismatch``), the true disturbance and the target
 (in ``random``), drawn by the scenario from the seed exactly as ``FunnelArm-v0`` draws them. It is not
