@@ -343,7 +343,7 @@ def oracle_episodes(
     """The oracle's row of each seed: from the shipped ``directory`` or ``cache``, the rest solved into ``cache``.
 
     Seeds that cannot be had (no ``cache`` to solve into, ``compute_missing=False``, CasADi not installed, a
-    failed solve) are left out; a note on stderr says so.
+    failed solve) are left out; a note on stdout says so (stderr is kept for errors).
     """
     hz = _horizon_of(scenario, horizon)
     have: dict[int, dict[str, Any]] = {}
@@ -356,16 +356,15 @@ def oracle_episodes(
         try:
             require_extra("casadi", what="solving the oracle for seeds missing from the shipped results")
         except ImportError as exc:
-            print(f"note: no oracle row for {len(missing)} {scenario} seeds: {exc}", file=sys.stderr)
+            print(f"note: no oracle row for {len(missing)} {scenario} seeds: {exc}")
         else:
-            print(f"solving the oracle for {len(missing)} {scenario} seeds not in {directory}", file=sys.stderr)
+            print(f"solving the oracle for {len(missing)} {scenario} seeds not in {directory}")
             for r in solve_many(scenario, missing, cache, dt, horizon, workers=0, progress=False):
                 have[r["seed"]] = r
     elif missing:
         print(
             f"note: the oracle row of {scenario} covers {len(seeds) - len(missing)} of {len(seeds)} seeds "
-            "(--solve-oracle solves the others)",
-            file=sys.stderr,
+            "(--solve-oracle solves the others)"
         )
     return {int(s): have[int(s)] for s in seeds if int(s) in have}
 
