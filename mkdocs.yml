@@ -67,6 +67,7 @@ nav:
   - Robustness: robustness.md
   - Results over seeds: results.md
   - Tuning hyperparameters: tuning.md
+  - "The ceiling: oracle and MPC": ceiling.md
   - API reference:
       - Overview: api/index.md
       - funnel_env.env: api/funnel_env.env.md
@@ -90,6 +91,9 @@ nav:
       - baselines.safety: api/baselines.safety.md
       - baselines.lookahead: api/baselines.lookahead.md
       - baselines.safe_env: api/baselines.safe_env.md
+      - baselines.symbolic: api/baselines.symbolic.md
+      - baselines.oracle: api/baselines.oracle.md
+      - baselines.mpc: api/baselines.mpc.md
       - train.evaluate: api/train.evaluate.md
       - train.compare: api/train.compare.md
       - train.train: api/train.train.md
@@ -101,3 +105,4 @@ nav:
       - train.sweep: api/train.sweep.md
       - train.aggregate: api/train.aggregate.md
       - train.tune: api/train.tune.md
+      - train.oracle: api/train.oracle.md

@@ -7,7 +7,10 @@ Build one from the task that the environment publishes::
     action = policy.act(obs)                      # or policy.predict(obs, episode_start=...)
 
 Names (:data:`POLICIES`): ``funnel-lin`` (23), ``funnel-hg`` (24), ``funnel-naive`` (relative-degree-2
-funnel control on y, Berger, Le & Reis 2018) and ``lqr`` (LQR on the linearisation at 0).
+funnel control on y, Berger, Le & Reis 2018), ``lqr`` (LQR on the linearisation at 0) and ``mpc`` (a
+nonlinear MPC, :mod:`baselines.mpc`; needs the ``opt`` extra and is left out of the default lists of
+``compare`` and ``robustness``, :data:`SLOW_POLICIES`). :mod:`baselines.oracle` is the optimal-control
+lower bound of one episode (not a policy).
 """
 
 from __future__ import annotations
@@ -15,18 +18,25 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from baselines.base import Policy
+from baselines.mpc import MPCPolicy
 from baselines.policies import FunnelHGPolicy, FunnelLinPolicy, FunnelNaivePolicy, LQRPolicy
 from funnel_env.env import TaskSpec
 
 __all__ = ["Policy", "POLICIES", "make_policy", "FunnelLinPolicy", "FunnelHGPolicy", "FunnelNaivePolicy", "LQRPolicy"]
+__all__ += ["SLOW_POLICIES", "MPCPolicy"]
 
 POLICIES: dict[str, Callable[[TaskSpec], Policy]] = {
     "funnel-lin": FunnelLinPolicy,
     "funnel-hg": FunnelHGPolicy,
     "funnel-naive": FunnelNaivePolicy,
     "lqr": LQRPolicy,
+    "mpc": MPCPolicy,
 }
 """Policy factories by name; each takes the task (``env.unwrapped.task``)."""
+
+SLOW_POLICIES: frozenset[str] = frozenset({"mpc"})
+"""Policies that solve an optimisation problem per step (CasADi): left out of the default lists of
+``funnel-arm compare`` (its MPC rows come from shipped results) and run only when named."""
 
 
 def make_policy(name: str, task: TaskSpec, **kwargs) -> Policy:

@@ -35,6 +35,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "aggregate": ("train.aggregate", "interval estimates over seeds (IQM, CIs, profiles) from a runs.csv"),
     "attack": ("train.attack", "run the adversary zoo behind a safety filter on every scenario"),
     "tune": ("train.tune", "tune an algorithm's hyperparameters with Optuna (SQLite study, resumable, workers)"),
+    "oracle": ("train.oracle", "solve the optimal-control lower bound (oracle) of the tracking error per episode"),
 }
 
 

@@ -51,6 +51,7 @@ EXTRA_OF_MODULE: dict[str, str] = {
     "numba": "fast",
     "pygame": "render",
     "optuna": "tune",
+    "casadi": "opt",
 }
 """The optional extra of ``funnel-arm`` (``pip install 'funnel-arm[EXTRA]'``) that provides each module."""
 

@@ -1,0 +1,494 @@
+"""``funnel-arm oracle``: the optimal-control lower bound of the tracking error, for many episodes.
+
+``funnel-arm oracle --scenario S --episodes N [--seed K] [--workers W] [--ray-address A] --out DIR``
+solves the oracle's problem (:mod:`baselines.oracle`: the whole episode known, the env's own
+integrator, IPOPT) for the seeds ``K .. K + N - 1`` of scenario ``S`` in parallel (local worker
+processes or Ray tasks, :mod:`train.executor`) and writes into ``DIR``
+
+* ``oracle.csv``: one row per episode (:data:`baselines.oracle.ORACLE_KEYS`: IPOPT's status, RMS error,
+  max funnel ratio, min B margin, max |u|, solve time, ...);
+* ``torques.npz``: the torque sequence of each episode under the key ``SCENARIO_SEED_DT_HORIZON``.
+
+Both files are rewritten after every solved episode, and episodes already in ``DIR`` (same scenario,
+seed, dt and horizon) are not solved again, so an interrupted run resumes where it stopped. Rows of
+other scenarios in ``DIR`` are kept: one directory holds the oracle of every scenario (the shipped
+one is ``docs/results/oracle/``, which ``funnel-arm compare`` and ``evaluate`` read,
+:func:`oracle_rows`). The seeds default to the held-out seeds of ``funnel-arm compare``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from funnel_env.clitools import finite_float, int_at_least, require_extra
+from train.config import COMPARE_SEED_BASE
+from train.executor import Job, iter_results
+
+__all__ = [
+    "ORACLE_DIR",
+    "solve_episode",
+    "read_oracle",
+    "solve_many",
+    "oracle_rows",
+    "oracle_episodes",
+    "rms_over_oracle",
+    "oracle_summary_episodes",
+    "shipped_mpc_episodes",
+    "MPC_DIR",
+    "policy_episode",
+    "run_policy_many",
+    "read_episodes",
+    "torque_key",
+    "add_arguments",
+    "run",
+]
+
+ORACLE_DIR = Path(__file__).resolve().parents[1] / "docs" / "results" / "oracle"
+"""The shipped oracle results (``oracle.csv``, ``torques.npz``) of the held-out seeds of every scenario."""
+
+
+def torque_key(scenario: str, seed: int, dt: float, horizon: float) -> str:
+    """The key of an episode's torques in ``torques.npz``."""
+    return f"{scenario}_{int(seed)}_{float(dt):g}_{float(horizon):g}"
+
+
+def solve_episode(scenario: str, seed: int, dt: float, horizon: float | None) -> tuple[dict[str, Any], list[float]]:
+    """One oracle solve (a job for :mod:`train.executor`): its ``oracle.csv`` row and its torques."""
+    from baselines.oracle import solve_oracle
+
+    res = solve_oracle(scenario, seed, dt=dt, horizon=horizon)
+    return res.row(), [float(u) for u in res.u]
+
+
+def _parse(row: dict[str, str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in row.items():
+        if k in ("scenario", "status"):
+            out[k] = v
+        elif k in ("seed", "iterations", "violations", "steps"):
+            out[k] = int(float(v))
+        elif k in ("converged", "success", "left_B", "completed"):
+            out[k] = v == "True"
+        else:
+            out[k] = float(v) if v not in ("", "None") else None
+    return out
+
+
+def read_oracle(directory: str | Path) -> list[dict[str, Any]]:
+    """The rows of ``DIR/oracle.csv`` (empty if there is none)."""
+    path = Path(directory) / "oracle.csv"
+    if not path.exists():
+        return []
+    with path.open(newline="") as fh:
+        return [_parse(r) for r in csv.DictReader(fh)]
+
+
+def _same(row: dict[str, Any], scenario: str, dt: float, horizon: float) -> bool:
+    return (
+        row["scenario"] == scenario
+        and math.isclose(row["dt"], dt, rel_tol=1e-12)
+        and math.isclose(row["horizon"], horizon, rel_tol=1e-12)
+    )
+
+
+def _write(directory: Path, rows: list[dict[str, Any]], torques: dict[str, Any]) -> None:
+    """Write ``oracle.csv`` and ``torques.npz`` atomically (a temporary file moved into place)."""
+    import numpy as np
+
+    from baselines.oracle import ORACLE_KEYS
+
+    directory.mkdir(parents=True, exist_ok=True)
+    rows = sorted(rows, key=lambda r: (r["scenario"], r["dt"], r["horizon"], r["seed"]))
+    tmp = directory / "oracle.csv.tmp"
+    with tmp.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(ORACLE_KEYS))
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k) for k in ORACLE_KEYS})
+    os.replace(tmp, directory / "oracle.csv")
+    tmpz = directory / "torques.tmp.npz"
+    np.savez_compressed(tmpz, **{k: np.asarray(v, dtype=float) for k, v in sorted(torques.items())})
+    os.replace(tmpz, directory / "torques.npz")
+
+
+def _read_torques(directory: Path) -> dict[str, Any]:
+    import numpy as np
+
+    path = directory / "torques.npz"
+    if not path.exists():
+        return {}
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _horizon_of(scenario: str, horizon: float | None) -> float:
+    from funnel_env.scenarios import get_scenario
+
+    return float(get_scenario(scenario).horizon if horizon is None else horizon)
+
+
+def solve_many(
+    scenario: str,
+    seeds: list[int],
+    out: str | Path,
+    dt: float = 0.01,
+    horizon: float | None = None,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Solve the oracle for ``seeds`` of ``scenario`` (those not yet in ``out``) and write the results.
+
+    Returns the rows of ``scenario`` at ``dt``, ``horizon`` for ``seeds`` (solved now or before), in seed
+    order. A seed whose solve raised is reported on stderr and has no row.
+    """
+    from funnel_env.scenarios import get_scenario
+
+    get_scenario(scenario)
+    directory = Path(out)
+    if directory.exists() and not directory.is_dir():
+        raise ValueError(f"--out: {directory} exists and is not a directory")
+    hz = _horizon_of(scenario, horizon)
+    rows = read_oracle(directory)
+    torques = _read_torques(directory)
+    done = {r["seed"] for r in rows if _same(r, scenario, dt, hz)}
+    todo = [int(s) for s in seeds if int(s) not in done]
+    jobs = [Job(solve_episode, (scenario, s, dt, horizon), params={"scenario": scenario, "seed": s}) for s in todo]
+    bar = _bar(len(jobs), f"oracle {scenario}") if progress else None
+    failed = []
+    try:
+        for res in iter_results(jobs, workers=workers, ray_address=ray_address):
+            if res.ok:
+                row, u = res.value
+                rows.append(row)
+                torques[torque_key(scenario, row["seed"], dt, hz)] = u
+                _write(directory, rows, torques)
+            else:
+                failed.append(res)
+                print(f"oracle: {scenario} seed {res.params['seed']} failed: {res.error}", file=sys.stderr)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(f"last {res.seconds:.1f} s")
+    finally:
+        if bar is not None:
+            bar.close()
+    if not jobs and not directory.joinpath("oracle.csv").exists():
+        _write(directory, rows, torques)
+    wanted = {int(s) for s in seeds}
+    mine = [r for r in rows if _same(r, scenario, dt, hz) and r["seed"] in wanted]
+    return sorted(mine, key=lambda r: r["seed"])
+
+
+POLICY_KEYS = ("policy", "scenario", "seed", "dt", "horizon", "fallbacks", "step_time_median", "step_time_max")
+"""The first columns of a policy's ``episodes.csv`` (``--policy``); the metrics of
+:func:`funnel_env.metrics.summarize` follow."""
+
+
+def policy_episode(policy: str, scenario: str, seed: int, dt: float, horizon: float | None) -> dict[str, Any]:
+    """One closed-loop episode of the scripted ``policy`` in ``FunnelArm-v0`` (a job): its ``episodes.csv`` row.
+
+    ``fallbacks`` is the policy's count of failed solves (the MPC's, 0 for others); the step times are the
+    wall time of ``act`` per control step in s.
+    """
+    import numpy as np
+
+    from baselines import make_policy
+    from funnel_env.env import FunnelArmEnv
+    from funnel_env.metrics import EpisodeRecorder
+
+    env = FunnelArmEnv(scenario, dt=dt, **({} if horizon is None else {"horizon": horizon}))
+    obs, _ = env.reset(seed=int(seed))
+    pi = make_policy(policy, env.task)
+    rec = EpisodeRecorder(env.dt, env.horizon)
+    times = []
+    while True:
+        t0 = time.perf_counter()
+        a = pi.act(obs)
+        times.append(time.perf_counter() - t0)
+        obs, _, term, trunc, info = env.step(a)
+        rec.add(info)
+        if term or trunc:
+            break
+    head = {"policy": policy, "scenario": scenario, "seed": int(seed), "dt": env.dt, "horizon": env.horizon}
+    head.update(fallbacks=int(getattr(pi, "fallbacks", 0)), step_time_median=float(np.median(times)),
+                step_time_max=float(np.max(times)))  # fmt: skip
+    return {**head, **rec.summary()}
+
+
+def read_episodes(directory: str | Path) -> list[dict[str, Any]]:
+    """The rows of ``DIR/episodes.csv`` (a policy's episodes, ``--policy``; empty if there is none)."""
+    path = Path(directory) / "episodes.csv"
+    if not path.exists():
+        return []
+    with path.open(newline="") as fh:
+        return [_parse_episode(r) for r in csv.DictReader(fh)]
+
+
+def _write_episodes(directory: Path, rows: list[dict[str, Any]]) -> None:
+    from funnel_env.metrics import METRIC_KEYS
+
+    directory.mkdir(parents=True, exist_ok=True)
+    rows = sorted(rows, key=lambda r: (r["policy"], r["scenario"], r["dt"], r["horizon"], r["seed"]))
+    tmp = directory / "episodes.csv.tmp"
+    with tmp.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(POLICY_KEYS + METRIC_KEYS))
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k) for k in POLICY_KEYS + METRIC_KEYS})
+    os.replace(tmp, directory / "episodes.csv")
+
+
+def _merge_write(directory: Path, row: dict[str, Any]) -> list[dict[str, Any]]:
+    """Add ``row`` to ``DIR/episodes.csv`` as it is on disk now, under a lock (several runs may share DIR)."""
+    import fcntl
+
+    directory.mkdir(parents=True, exist_ok=True)
+    with (directory / ".episodes.lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        key = ("policy", "scenario", "seed", "dt", "horizon")
+        rows = [r for r in read_episodes(directory) if tuple(r[k] for k in key) != tuple(row[k] for k in key)]
+        rows.append(row)
+        _write_episodes(directory, rows)
+    return rows
+
+
+def run_policy_many(
+    policy: str,
+    scenario: str,
+    seeds: list[int],
+    out: str | Path,
+    dt: float = 0.01,
+    horizon: float | None = None,
+    workers: int | None = None,
+    ray_address: str | None = None,
+) -> list[dict[str, Any]]:
+    """Run ``policy`` closed loop on ``seeds`` of ``scenario`` (those not yet in ``out``), in parallel, resumable."""
+    directory = Path(out)
+    hz = _horizon_of(scenario, horizon)
+    rows = read_episodes(directory)
+    done = {r["seed"] for r in rows if r["policy"] == policy and _same(r, scenario, dt, hz)}
+    todo = [int(s) for s in seeds if int(s) not in done]
+    jobs = [Job(policy_episode, (policy, scenario, s, dt, horizon), params={"seed": s}) for s in todo]
+    bar = _bar(len(jobs), f"{policy} {scenario}")
+    try:
+        for res in iter_results(jobs, workers=workers, ray_address=ray_address):
+            if res.ok:
+                rows = _merge_write(directory, res.value)
+            else:
+                print(f"{policy}: {scenario} seed {res.params['seed']} failed: {res.error}", file=sys.stderr)
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    wanted = {int(s) for s in seeds}
+    mine = [r for r in rows if r["policy"] == policy and _same(r, scenario, dt, hz) and r["seed"] in wanted]
+    return sorted(mine, key=lambda r: r["seed"])
+
+
+def _bar(total: int, desc: str) -> Any:
+    if not total:
+        return None
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # pragma: no cover - tqdm comes with the rl extra
+        return None
+    return tqdm(total=total, desc=desc, unit="episode", file=sys.stderr)
+
+
+def oracle_rows(
+    scenario: str,
+    seeds: list[int],
+    dt: float = 0.01,
+    horizon: float | None = None,
+    directory: str | Path = ORACLE_DIR,
+    compute_missing: bool = True,
+    workers: int | None = None,
+) -> list[dict[str, Any]]:
+    """The oracle's rows for ``seeds``: read from ``directory``, the missing ones solved (into ``directory``).
+
+    With ``compute_missing=False`` the missing seeds are left out. CasADi is needed only to solve.
+    """
+    hz = _horizon_of(scenario, horizon)
+    have = {r["seed"]: r for r in read_oracle(directory) if _same(r, scenario, dt, hz)}
+    missing = [s for s in seeds if int(s) not in have]
+    if missing and compute_missing:
+        require_extra("casadi", what="solving the oracle for the seeds missing from the shipped results")
+        solve_many(scenario, missing, directory, dt, horizon, workers=workers, progress=True)
+        have = {r["seed"]: r for r in read_oracle(directory) if _same(r, scenario, dt, hz)}
+    return [have[int(s)] for s in seeds if int(s) in have]
+
+
+MPC_DIR = Path(__file__).resolve().parents[1] / "docs" / "results" / "mpc"
+"""Shipped results of the MPC (``episodes.csv`` of ``funnel-arm oracle --policy mpc --scenario S --episodes N
+--out docs/results/mpc``), which ``funnel-arm compare`` shows instead of running the MPC (slow)."""
+
+
+def oracle_episodes(
+    scenario: str,
+    seeds: list[int],
+    dt: float = 0.01,
+    horizon: float | None = None,
+    cache: str | Path | None = None,
+    compute_missing: bool = True,
+    directory: str | Path = ORACLE_DIR,
+) -> dict[int, dict[str, Any]]:
+    """The oracle's row of each seed: from the shipped ``directory`` or ``cache``, the rest solved into ``cache``.
+
+    Seeds that cannot be had (no ``cache`` to solve into, ``compute_missing=False``, CasADi not installed, a
+    failed solve) are left out; a note on stdout says so (stderr is kept for errors).
+    """
+    hz = _horizon_of(scenario, horizon)
+    have: dict[int, dict[str, Any]] = {}
+    for d in [directory] + ([cache] if cache is not None else []):
+        for r in read_oracle(d):
+            if _same(r, scenario, dt, hz):
+                have.setdefault(r["seed"], r)
+    missing = [int(s) for s in seeds if int(s) not in have]
+    if missing and compute_missing and cache is not None:
+        try:
+            require_extra("casadi", what="solving the oracle for seeds missing from the shipped results")
+        except ImportError as exc:
+            print(f"note: no oracle row for {len(missing)} {scenario} seeds: {exc}")
+        else:
+            print(f"solving the oracle for {len(missing)} {scenario} seeds not in {directory}")
+            for r in solve_many(scenario, missing, cache, dt, horizon, workers=0, progress=False):
+                have[r["seed"]] = r
+    elif missing:
+        print(
+            f"note: the oracle row of {scenario} covers {len(seeds) - len(missing)} of {len(seeds)} seeds "
+            "(--solve-oracle solves the others)"
+        )
+    return {int(s): have[int(s)] for s in seeds if int(s) in have}
+
+
+def rms_over_oracle(rms: dict[int, float], oracle: dict[int, dict[str, Any]]) -> float | None:
+    """A policy's mean RMS error over the seeds that the oracle has, divided by the oracle's mean on them."""
+    common = [s for s in rms if s in oracle]
+    if not common:
+        return None
+    den = sum(oracle[s]["rms_error"] for s in common) / len(common)
+    num = sum(rms[s] for s in common) / len(common)
+    return num / den if den > 0 else None
+
+
+def oracle_summary_episodes(oracle: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:
+    """The oracle's rows as per-episode metric dicts (:data:`funnel_env.metrics.METRIC_KEYS`), in seed order."""
+    from funnel_env.metrics import METRIC_KEYS
+
+    return [{k: oracle[s][k] for k in METRIC_KEYS} for s in sorted(oracle)]
+
+
+def _parse_episode(row: dict[str, str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in row.items():
+        if v in ("True", "False"):
+            out[k] = v == "True"
+        elif v in ("", "None"):
+            out[k] = None
+        elif k in ("policy", "scenario"):
+            out[k] = v
+        elif k in ("seed", "steps", "violations", "fallbacks"):
+            out[k] = int(float(v))
+        else:
+            try:
+                out[k] = float(v)
+            except ValueError:
+                out[k] = v
+    return out
+
+
+def shipped_mpc_episodes(
+    scenario: str, seeds: list[int], directory: str | Path = MPC_DIR
+) -> list[dict[str, Any]] | None:
+    """The shipped MPC episodes of ``scenario`` for exactly ``seeds`` (None unless every seed is there).
+
+    They were run at the default control period (0.01 s) and each scenario's own horizon.
+    """
+    hz = _horizon_of(scenario, None)
+    rows = [r for r in read_episodes(directory) if r["policy"] == "mpc" and _same(r, scenario, 0.01, hz)]
+    by_seed = {r["seed"]: r for r in rows}
+    if not all(int(s) in by_seed for s in seeds):
+        return None
+    return [by_seed[int(s)] for s in seeds]
+
+
+# -- CLI ---------------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``funnel-arm oracle``."""
+    parser.add_argument("--scenario", default="paper", help="paper, long, random or mismatch (default paper)")
+    parser.add_argument("--episodes", type=int_at_least(1), default=1, help="number of seeds (default 1)")
+    parser.add_argument(
+        "--seed", type=int_at_least(0), default=COMPARE_SEED_BASE,
+        help=f"first seed (default {COMPARE_SEED_BASE}, the first held-out seed of funnel-arm compare)",
+    )  # fmt: skip
+    parser.add_argument("--dt", type=finite_float(0.0), default=0.01, help="control period (default 0.01 s)")
+    parser.add_argument("--horizon", type=finite_float(0.0), default=None, help="episode length (default: scenario's)")
+    parser.add_argument("--workers", type=int_at_least(0), default=None, help="local worker processes (default: cores)")
+    parser.add_argument("--ray-address", default=None, help="run the solves as Ray tasks on this cluster")
+    parser.add_argument("--out", default="oracle", help="output directory (default oracle); resumed if it exists")
+    parser.add_argument(
+        "--policy", default=None,
+        help="instead of the oracle: run this scripted policy (e.g. mpc) closed loop on the seeds, in parallel, "
+        "into DIR/episodes.csv",
+    )  # fmt: skip
+
+
+def _run_policy(args: argparse.Namespace, seeds: list[int], t0: float) -> int:
+    """``funnel-arm oracle --policy NAME``: the policy's closed-loop episodes into ``DIR/episodes.csv``."""
+    from baselines import POLICIES
+
+    if args.policy not in POLICIES:
+        raise ValueError(f"--policy must be one of {sorted(POLICIES)}, got {args.policy!r}")
+    rows = run_policy_many(args.policy, args.scenario, seeds, args.out, args.dt, args.horizon, args.workers,
+                           args.ray_address)  # fmt: skip
+    if rows:
+        rms = sum(r["rms_error"] for r in rows) / len(rows)
+        print(
+            f"{args.policy} on {args.scenario}: {len(rows)} episodes, {sum(bool(r['success']) for r in rows)} "
+            f"successful, mean RMS error {rms:.6f} rad, {sum(r['fallbacks'] for r in rows)} solver fallbacks"
+        )
+    print(f"wrote {Path(args.out) / 'episodes.csv'} in {time.time() - t0:.0f} s")
+    return 0 if len(rows) == len(seeds) else 1
+
+
+def run(args: argparse.Namespace) -> int:
+    """``funnel-arm oracle``."""
+    from funnel_env.scenarios import get_scenario
+
+    t0 = time.time()
+    try:
+        get_scenario(args.scenario)
+    except ValueError as exc:
+        raise ValueError(f"--scenario: {exc}") from None
+    try:
+        from funnel_env.env import FunnelArmEnv
+
+        FunnelArmEnv(args.scenario, dt=args.dt, horizon=args.horizon)
+    except ValueError as exc:
+        raise ValueError(f"--dt/--horizon: {exc}") from None
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    if args.policy is not None:
+        return _run_policy(args, seeds, t0)
+    require_extra("casadi", what="funnel-arm oracle")
+    rows = solve_many(args.scenario, seeds, args.out, args.dt, args.horizon, args.workers, args.ray_address)
+    ok = [r for r in rows if r["converged"]]
+    bad = [r for r in rows if not r["converged"]]
+    if rows:
+        rms = sum(r["rms_error"] for r in rows) / len(rows)
+        succ = sum(bool(r["success"]) for r in rows)
+        print(
+            f"oracle on {args.scenario}: {len(rows)} episodes, {len(ok)} converged, {succ} successful, "
+            f"mean RMS error {rms:.6f} rad, max funnel ratio {max(r['max_funnel_ratio'] for r in rows):.4f}"
+        )
+    for r in bad:
+        print(f"  seed {r['seed']}: IPOPT status {r['status']}")
+    print(f"wrote {Path(args.out) / 'oracle.csv'} and {Path(args.out) / 'torques.npz'} in {time.time() - t0:.0f} s")
+    return 0 if len(rows) == len(seeds) else 1
