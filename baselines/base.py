@@ -131,11 +131,12 @@ class Policy(ABC):
         return a[0] if single else a
 
     @staticmethod
-    def check_obs(o: NDArray, given_shape: tuple[int, ...] | None = None) -> None:
+    def check_obs(o: NDArray, given_shape: tuple[int, ...] | None = None, who: str = "policies") -> None:
         """Raise ``ValueError`` unless ``o`` is a non-empty batch of shape ``(N, 17)`` with finite entries.
 
         Called before any state changes, so a bad observation never affects later steps. The message
-        names the first non-finite entry (:data:`funnel_env.env.OBS_NAMES`) and its row.
+        names the first non-finite entry (:data:`funnel_env.env.OBS_NAMES`) and its row, and ``who`` (what
+        needs finite observations: the safety filters share this check).
         """
         shape = o.shape if given_shape is None else given_shape
         if o.ndim != 2 or o.shape[1] != OBS_DIM:
@@ -147,7 +148,7 @@ class Policy(ABC):
             i, j = np.argwhere(~finite)[0]
             where = f"obs[{i}, {j}]" if len(shape) == 2 else f"obs[{j}]"
             raise ValueError(
-                f"observation entry {OBS_NAMES[j]!r} ({where}) is {o[i, j]}; policies need finite observations"
+                f"observation entry {OBS_NAMES[j]!r} ({where}) is {o[i, j]}; {who} need finite observations"
             )
 
     def __call__(self, obs: ArrayLike) -> NDArray:

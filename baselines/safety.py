@@ -62,7 +62,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from baselines.base import OBS_DIM, Policy
 from baselines.lookahead import REASONS, NominalLoop
-from funnel_env.env import OBS_INDEX, OBS_NAMES, TaskSpec
+from funnel_env.env import OBS_INDEX, TaskSpec
 
 __all__ = [
     "DEFAULT_RESIDUAL_BOUND",
@@ -107,17 +107,7 @@ def _obs_batch(obs: ArrayLike) -> NDArray:
     shape = o.shape
     if o.ndim == 1:
         o = o[None, :]
-    if o.ndim != 2 or o.shape[1] != OBS_DIM:
-        raise ValueError(f"obs must have shape ({OBS_DIM},) or (N, {OBS_DIM}), got {shape}")
-    if o.shape[0] == 0:
-        raise ValueError(f"obs is an empty batch (shape {shape}); give at least one observation")
-    finite = np.isfinite(o)
-    if not finite.all():
-        i, j = np.argwhere(~finite)[0]
-        where = f"obs[{i}, {j}]" if len(shape) == 2 else f"obs[{j}]"
-        raise ValueError(
-            f"observation entry {OBS_NAMES[j]!r} ({where}) is {o[i, j]}; filters and residuals need finite observations"
-        )
+    Policy.check_obs(o, shape, who="filters and residuals")
     return o
 
 
