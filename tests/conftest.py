@@ -1,7 +1,8 @@
 """Shared helpers of the tests: optional extras, tiny hyperparameters and tiny trained agents.
 
 With only ``pip install -e .`` (gymnasium, numpy, scipy) the tests that need an optional extra are
-skipped, each saying which extra to install (:func:`require`).
+skipped, each saying which extra to install (:func:`require`); the test files that import a missing test
+tool (hypothesis, sympy) are not collected, as the report header says.
 """
 
 from __future__ import annotations
@@ -11,6 +12,30 @@ from pathlib import Path
 from types import ModuleType
 
 import pytest
+
+
+def _missing_test_tools() -> dict[str, list[str]]:
+    """The missing test tools of the dev extra (hypothesis, sympy), each with the test files that import it."""
+    import importlib.util
+    import re
+
+    missing = {}
+    for tool in ("hypothesis", "sympy"):
+        if importlib.util.find_spec(tool) is None:
+            pattern = re.compile(rf"^(from|import) {tool}\b", re.M)
+            here = Path(__file__).parent
+            missing[tool] = sorted(f.name for f in here.glob("test_*.py") if pattern.search(f.read_text()))
+    return missing
+
+
+_MISSING_TOOLS = _missing_test_tools()
+collect_ignore = sorted({f for files in _MISSING_TOOLS.values() for f in files})
+
+
+def pytest_report_header(config: pytest.Config) -> list[str]:
+    """Say which test files are not collected for want of a test tool (``pip install -e '.[dev]'`` has them)."""
+    return [f"{tool} is not installed: not collected: {' '.join(files)}" for tool, files in _MISSING_TOOLS.items()]
+
 
 EXTRA_MODULES = {"rl": ("stable_baselines3", "torch", "yaml"), "plots": ("matplotlib",), "fast": ("numba",)}
 EXTRA_MODULES["render"] = ("pygame",)

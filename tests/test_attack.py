@@ -12,6 +12,7 @@ import funnel_env  # noqa: F401
 from baselines.adversaries import ADVERSARIES, make_adversary, resonance_frequency
 from baselines.safe_env import SafeActionWrapper
 from funnel_arm.cli import main
+from tests.conftest import require
 from train.attack import ATTACK_COLUMNS, EPISODE_COLUMNS, attack_reward, summarize
 
 
@@ -102,6 +103,8 @@ def test_attack_command_counts_match_a_recount_of_its_episodes(tmp_path, capsys)
     ],
 )
 def test_attack_bad_flags_are_one_line(tmp_path, capsys, argv, flag):
+    if "adv-learned" in argv:
+        require("rl")  # without it, the missing extra is named first
     assert main(["attack", *argv, "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert flag in err and "\n" not in err
