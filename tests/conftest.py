@@ -39,6 +39,27 @@ def pytest_report_header(config: pytest.Config) -> list[str]:
 
 EXTRA_MODULES = {"rl": ("stable_baselines3", "torch", "yaml"), "plots": ("matplotlib",), "fast": ("numba",)}
 EXTRA_MODULES["render"] = ("pygame",)
+EXTRA_MODULES["opt"] = ("casadi",)
+_OPT_POLICIES = {"mpc"}  # the scripted policies that need the opt extra (casadi)
+
+
+def _has(module: str) -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec(module) is not None
+
+
+def policy_params(names: object) -> list[object]:
+    """``names`` sorted, as pytest parameters; those that need the opt extra skip without casadi."""
+    reason = "needs the opt extra (casadi): pip install 'funnel-arm[opt]'"
+    skip = not _has("casadi")
+    marks = {n: pytest.mark.skipif(skip and n in _OPT_POLICIES, reason=reason) for n in sorted(names)}
+    return [pytest.param(n, marks=m) for n, m in marks.items()]
+
+
+def usable_policies(names: object) -> list[str]:
+    """``names`` sorted, without those whose extra is not installed (``mpc`` without casadi)."""
+    return [n for n in sorted(names) if _has("casadi") or n not in _OPT_POLICIES]
 
 
 def require(extra: str) -> ModuleType:

@@ -28,6 +28,7 @@ from funnel_env.metrics import EpisodeRecorder
 from funnel_env.normal_form import linearization
 from funnel_env.params import PAPER_PARAMS
 from funnel_env.reference import NewReference, TransitionReference
+from tests.conftest import policy_params, usable_policies
 
 LIN = linearization(PAPER_PARAMS)
 
@@ -145,7 +146,7 @@ def test_hg_policy_observer_follows_zoh_of_psi_and_starts_at_psi_x0():
 def test_registry_and_errors():
     env = FunnelArmEnv("paper")
     assert set(POLICIES) == {"funnel-lin", "funnel-hg", "funnel-naive", "lqr", "mpc"}
-    for name in POLICIES:
+    for name in usable_policies(POLICIES):
         pol = make_policy(name, env.task)
         assert pol.name == name
     with pytest.raises(ValueError, match="funnel-hg"):
@@ -206,7 +207,7 @@ def _rollout_separate(name, seeds, steps, dt, restart_at):
     return np.array(acts).T
 
 
-@pytest.mark.parametrize("name", sorted(POLICIES))
+@pytest.mark.parametrize("name", policy_params(POLICIES))
 def test_batched_predict_equals_per_env_act(name):
     """Three envs with different targets, one restarted mid-way (episode_start), against one policy each."""
     seeds, steps, dt, restart = [3, 4, 5], 40, 0.005, 25

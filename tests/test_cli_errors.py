@@ -17,6 +17,7 @@ from baselines import POLICIES, make_policy
 from funnel_arm.cli import main
 from funnel_env.clitools import StagedDir
 from funnel_env.env import OBS_INDEX
+from tests.conftest import policy_params
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -175,7 +176,7 @@ def test_agents_with_the_same_file_name_get_distinct_labels():
 
 
 # -- policies check their observations ---------------------------------------------------------------
-@pytest.mark.parametrize("name", sorted(POLICIES))
+@pytest.mark.parametrize("name", policy_params(POLICIES))
 @pytest.mark.parametrize(("entry", "value"), [("error", np.nan), ("error", np.inf), ("beta", -np.inf), ("t", np.nan)])
 def test_non_finite_observation_is_named_and_does_not_poison(name, entry, value):
     env = gym.make("FunnelArm-v0", dt=0.002 if name == "funnel-hg" else 0.01)

@@ -142,6 +142,8 @@ def test_failed_job_is_reported_and_the_others_are_written(tmp_path, monkeypatch
 def test_bad_input_is_one_line_naming_the_flag_exit_2(tmp_path, capsys, argv, flag):
     out = tmp_path / "o"
     base = [] if "--policies" in argv else ["--policies", "lqr"]
+    if importlib.util.find_spec("matplotlib") is None:  # else the missing plots extra is named first
+        base.append("--no-plots")
     assert main(["robustness", "--out", str(out), *base, *argv]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("funnel-arm robustness: ") and flag in err, err

@@ -16,6 +16,7 @@ from baselines.safety import FILTERS, PredictiveFilter, ResidualLaw, Shield, Thr
 from funnel_env.dynamics import dopri5_step
 from funnel_env.env import OBS_INDEX, FunnelArmEnv, observation
 from funnel_env.vector import FunnelArmVectorEnv
+from tests.conftest import usable_policies
 
 BACKENDS = ["numpy"] + (["numba"] if __import__("importlib").util.find_spec("numba") else [])
 
@@ -80,7 +81,7 @@ def test_residual_torque_is_the_clipped_sum_of_base_and_bounded_residual():
 def test_residual_on_normalized_actions_and_other_bases():
     task = FunnelArmEnv(normalize_action=True).task
     obs = _random_states(n=6, normalize_action=True)
-    for base in POLICIES:
+    for base in usable_policies(POLICIES):
         law = ResidualLaw(task, base, residual_bound=1.5)
         a = np.linspace(-1, 1, 6)[:, None]
         r = law(obs, a)
