@@ -81,13 +81,17 @@ def _parse(row: dict[str, str]) -> dict[str, Any]:
     return out
 
 
-def read_oracle(directory: str | Path) -> list[dict[str, Any]]:
-    """The rows of ``DIR/oracle.csv`` (empty if there is none)."""
-    path = Path(directory) / "oracle.csv"
+def _read_rows(path: Path, parse: Any) -> list[dict[str, Any]]:
+    """``parse`` of every row of the CSV file ``path`` (empty if there is none)."""
     if not path.exists():
         return []
     with path.open(newline="") as fh:
-        return [_parse(r) for r in csv.DictReader(fh)]
+        return [parse(r) for r in csv.DictReader(fh)]
+
+
+def read_oracle(directory: str | Path) -> list[dict[str, Any]]:
+    """The rows of ``DIR/oracle.csv`` (empty if there is none)."""
+    return _read_rows(Path(directory) / "oracle.csv", _parse)
 
 
 def _same(row: dict[str, Any], scenario: str, dt: float, horizon: float) -> bool:
@@ -224,11 +228,7 @@ def policy_episode(policy: str, scenario: str, seed: int, dt: float, horizon: fl
 
 def read_episodes(directory: str | Path) -> list[dict[str, Any]]:
     """The rows of ``DIR/episodes.csv`` (a policy's episodes, ``--policy``; empty if there is none)."""
-    path = Path(directory) / "episodes.csv"
-    if not path.exists():
-        return []
-    with path.open(newline="") as fh:
-        return [_parse_episode(r) for r in csv.DictReader(fh)]
+    return _read_rows(Path(directory) / "episodes.csv", _parse_episode)
 
 
 def _write_episodes(directory: Path, rows: list[dict[str, Any]]) -> None:
