@@ -27,12 +27,9 @@ FunnelArm-v0 (not in summary.json).
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -53,9 +50,9 @@ from funnel_env.kernels import inlined
 from funnel_env.normal_form import linearization
 from funnel_env.params import ArmParams
 from funnel_env.reference import TransitionReference
-from funnel_env.scenarios import SCENARIOS, get_scenario
+from funnel_env.scenarios import get_scenario
 
-__all__ = ["ClosedLoop", "Run", "simulate_continuous", "simulate_sampled", "summarize_run", "plot_runs", "run"]
+__all__ = ["ClosedLoop", "Run", "simulate_continuous", "simulate_sampled", "summarize_run", "output_funnel_exit"]
 
 CONTROLLERS = ("lin", "hg")
 """The paper's controllers (23) and (24): continuous or sampled."""
@@ -412,185 +409,7 @@ def summarize_run(run: Run) -> dict[str, Any]:
     }
 
 
-def plot_runs(runs: dict[str, Run], out: Path, title: str = "") -> list[Path]:
-    """Write Figs. 4a, 4b, 4c and 5 of the paper as PNG files into ``out``; returns their paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out.mkdir(parents=True, exist_ok=True)
-    style = {"lin": ("C0", "-"), "hg": ("C3", "--"), "naive": ("C2", "-."), "lqr": ("C1", ":")}
-    paths = []
-
-    def finish(fig: Any, ax: Any, name: str, ylabel: str) -> None:
-        ax.set_xlabel("t in s")
-        ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3)
-        n_items = len(ax.get_legend_handles_labels()[0])
-        ax.legend(loc="best", fontsize=7 if n_items > 5 else 8, ncol=2 if n_items > 5 else 1)
-        if title:
-            ax.set_title(title, fontsize=9)
-        fig.tight_layout()
-        path = out / name
-        fig.savefig(path, dpi=90)
-        plt.close(fig)
-        paths.append(path)
-
-    any_run = next(iter(runs.values()))
-    fig, ax = plt.subplots(figsize=(6, 3.4))
-    new_output = {n: r for n, r in runs.items() if n in CONTROLLERS}  # e0 of (20) exists for (23), (24) only
-    emax = max([float(np.max(np.abs(r.e0))) for r in new_output.values()] or [0.5])
-    for name, r in new_output.items():
-        col, ls = style[name]
-        ax.plot(r.t, r.e0, color=col, ls=ls, label=f"$e_0^{{{name}}}$")
-    ax.plot(any_run.t, any_run.width0, "k", lw=0.8, label=r"$\pm 1/\varphi_0$")
-    ax.plot(any_run.t, -any_run.width0, "k", lw=0.8)
-    ax.set_ylim(-min(1.6, 3 * emax), min(1.6, 3 * emax))
-    finish(fig, ax, "fig4a_e0.png", r"$e_0 = \Psi(x) - \bar y_{ref}$")
-
-    fig, ax = plt.subplots(figsize=(6, 3.4))
-    for name, r in runs.items():
-        col, ls = style[name]
-        ax.plot(r.t, r.x[:, 0], color=col, ls=ls, label=rf"$\alpha^{{{name}}}$")
-        ax.plot(r.t, r.x[:, 1], color=col, ls=ls, alpha=0.6, lw=2, label=rf"$\beta^{{{name}}}$")
-    bb = math.acos(BETA_COS_BOUND)
-    ax.axhline(bb, color="gray", lw=0.6, ls=":", label=r"edge of $\mathfrak{B}$")
-    ax.axhline(-bb, color="gray", lw=0.6, ls=":")
-    finish(fig, ax, "fig4b_angles.png", "angle in rad")
-
-    fig, ax = plt.subplots(figsize=(6, 3.4))
-    for name, r in runs.items():
-        col, ls = style[name]
-        ax.plot(r.t, r.u, color=col, ls=ls, label=f"$u^{{{name}}}$")
-    if max(float(np.max(np.abs(r.u))) for r in runs.values()) > 20.0:
-        ax.set_yscale("symlog", linthresh=2.0)  # the gains blow up at a violation: keep the normal range readable
-    finish(fig, ax, "fig4c_u.png", "u in N m")
-
-    fig, ax = plt.subplots(figsize=(6, 3.4))
-    ax.plot(any_run.t, any_run.y_ref, "k", lw=1.0, label=r"$y_{ref}$")
-    for name, r in runs.items():
-        col, ls = style[name]
-        ax.plot(r.t, r.y, color=col, ls=ls, label=f"$y^{{{name}}}$")
-    finish(fig, ax, "fig5_output.png", "y in rad")
-    return paths
-
-
-SOLVE_IVP_METHODS = ("LSODA", "Radau", "BDF", "RK45", "RK23", "DOP853")
-"""The ``scipy.integrate.solve_ivp`` methods that ``--method`` accepts."""
-REPRODUCE_OUTPUTS = ("fig*.png", "summary.json")
-"""What ``funnel-arm reproduce --out DIR`` writes."""
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``funnel-arm reproduce``."""
-    from funnel_env.clitools import finite_float, int_at_least
-
-    parser.add_argument("--mode", choices=("continuous", "sampled"), default="continuous")
-    parser.add_argument(
-        "--dt",
-        type=finite_float(0.0),
-        default=1e-3,
-        help="control period of --mode sampled (s, the horizon a multiple of it), default 1e-3",
-    )
-    parser.add_argument("--horizon", type=finite_float(0.0), default=None, help="end time (s); default: the scenario's")
-    parser.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
-    parser.add_argument("--seed", type=int_at_least(0), default=0, help="episode seed (for random/mismatch), >= 0")
-    parser.add_argument(
-        "--controllers", default="lin,hg", help="comma-separated subset of lin,hg (sampled mode also: naive,lqr)"
-    )
-    parser.add_argument("--rhs", choices=("fast", "numpy"), default="fast", help="continuous: right-hand side")
-    parser.add_argument(
-        "--method", choices=SOLVE_IVP_METHODS, default="LSODA", help="continuous: solve_ivp method (default LSODA)"
-    )
-    parser.add_argument("--rtol", type=finite_float(0.0), default=1e-9, help="continuous: relative tolerance")
-    parser.add_argument("--atol", type=finite_float(0.0), default=1e-12, help="continuous: absolute tolerance")
-    parser.add_argument("--u-max", type=finite_float(0.0), default=5.0, help="sampled: torque bound of the env (> 0)")
-    parser.add_argument(
-        "--gain-cap", type=finite_float(1.0), default=GAIN_CAP, help="cap of the funnel gains k_i, > 1 (default 1e3)"
-    )
-    parser.add_argument("--out", type=Path, default=None, help="directory for the PNG figures and summary.json")
-
-
-def run(args: argparse.Namespace) -> int:
-    """Run ``funnel-arm reproduce``; prints the summary table.
-
-    Every flag is checked before any work (a ValueError naming it); ``--out`` is written in a temporary
-    directory beside it and moved into place when complete.
-    """
-    from funnel_env.clitools import StagedDir, require_extra
-
-    ctrls = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    allowed = CONTROLLERS if args.mode == "continuous" else SAMPLED_CONTROLLERS
-    bad = [c for c in ctrls if c not in allowed]
-    if bad or not ctrls or len(set(ctrls)) != len(ctrls):
-        raise ValueError(
-            f"--controllers must be a comma-separated subset of {','.join(allowed)} in {args.mode} mode "
-            f"(each once), got {args.controllers!r}"
-        )
-    horizon = args.horizon if args.horizon is not None else get_scenario(args.scenario).horizon
-    if args.mode == "sampled":  # the env's own checks (horizon a multiple of dt), before any work
-        from funnel_env.env import FunnelArmEnv
-
-        try:
-            FunnelArmEnv(args.scenario, dt=args.dt, horizon=horizon, u_max=args.u_max).close()
-        except ValueError as exc:
-            raise ValueError(f"--dt {args.dt:g}, --horizon {horizon:g}, --u-max {args.u_max:g}: {exc}") from None
-    stage = None
-    if args.out is not None:
-        stage = StagedDir(args.out, outputs=REPRODUCE_OUTPUTS, command="funnel-arm reproduce")
-    try:
-        if stage is not None:
-            require_extra("matplotlib", what="the figures of --out")
-        runs: dict[str, Run] = {}
-        for c in ctrls:
-            if args.mode == "continuous":
-                loop = ClosedLoop.from_scenario(c, args.scenario, args.seed, gain_cap=args.gain_cap)
-                runs[c] = simulate_continuous(
-                    loop, horizon, method=args.method, fast=args.rhs == "fast", rtol=args.rtol, atol=args.atol
-                )
-            else:
-                runs[c] = simulate_sampled(c, args.scenario, horizon, args.dt, args.seed, args.u_max, args.gain_cap)
-        summary = {c: summarize_run(r) for c, r in runs.items()}
-        how = f"{args.mode}" + (f", dt = {args.dt} s" if args.mode == "sampled" else f", {args.method}/{args.rhs}")
-        print(f"funnel-arm reproduce: scenario {args.scenario}, 0-{horizon:g} s, {how}")
-        extra = {c: {"output_funnel_left": output_funnel_exit(r)} for c, r in runs.items()}
-        print(_table(summary, extra))
-        for c, r in runs.items():
-            if r.extra.get("status", 0) < 0:
-                print(f"{c}: the solver gave up at t = {r.t_end:.6g} s: {r.extra['message']}")
-        if stage is not None:
-            paths = plot_runs(runs, stage.path, f"{args.scenario}, 0-{horizon:g} s, {how}")
-            (stage.path / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-            stage.commit()
-            out = stage.out
-            print("wrote", ", ".join(str(out / p.name) for p in [*paths, out / "summary.json"]))
-    finally:
-        if stage is not None:
-            stage.discard()
-    return 0
-
-
 def output_funnel_exit(run: Run) -> float | None:
     """First recorded time with |y - y_ref| >= 1/phi0 (the output funnel of the env), None if never."""
     out = ~(np.abs(run.y - run.y_ref) < run.width0)
     return float(run.t[np.argmax(out)]) if out.any() else None
-
-
-def _table(summary: dict[str, dict[str, Any]], extra: dict[str, dict[str, Any]] | None = None) -> str:
-    names = list(summary)
-    rows = {n: {**summary[n], **(extra or {}).get(n, {})} for n in names}
-    keys = list(SUMMARY_KEYS) + [k for k in next(iter((extra or {names[0]: {}}).values()))]
-    lines = [f"{'':22s}" + "".join(f"{n:>26s}" for n in names)]
-    for k in keys:
-        cells = []
-        for n in names:
-            v = rows[n][k]
-            if isinstance(v, list):
-                cells.append(" ".join("-" if x is None else f"{x:.4g}" for x in v))
-            elif isinstance(v, float):
-                cells.append(f"{v:.6g}")
-            else:
-                cells.append(str(v))
-        lines.append(f"{k:22s}" + "".join(f"{c:>26s}" for c in cells))
-    return "\n".join(lines)

@@ -16,7 +16,7 @@ import functools
 from typing import Any
 
 from funnel_env import kernels
-from funnel_env.clitools import require_extra
+from funnel_env.extras import require_extra
 
 __all__ = ["casadi", "symbolic_substep", "control_step", "step_function", "N_STAGE_TIMES"]
 

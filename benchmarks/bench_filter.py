@@ -80,7 +80,7 @@ def random_agent(
     **kwargs: Any,
 ) -> dict[str, Any]:
     """A uniformly random agent (torques in [-u_max, u_max] or residuals in [-1, 1]) behind a shield, per seed."""
-    from baselines.safe_env import SafeVectorEnv
+    from baselines.safety.wrappers import SafeVectorEnv
     from funnel_env.vector import FunnelArmVectorEnv
 
     n = len(seeds)

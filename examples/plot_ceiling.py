@@ -18,7 +18,7 @@ import numpy as np
 
 def _trajectory_of(name: str) -> tuple[np.ndarray, np.ndarray]:
     """(observations (n + 1, 17), torques (n,)) of ``name`` on the paper episode (compare's seed)."""
-    from train.evaluate import resolve_policy, run_episodes
+    from train.rollout import resolve_policy, run_episodes
 
     ref = str(Path("train/agents") / f"{name}.zip") if name.startswith("sac") else name
     b = run_episodes(resolve_policy(ref, name), "paper", [2_000_000], record=True)
@@ -26,8 +26,8 @@ def _trajectory_of(name: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _oracle_trajectory() -> tuple[np.ndarray, np.ndarray]:
+    from funnel_arm.experiments.oracle import ORACLE_DIR, torque_key
     from funnel_env.env import FunnelArmEnv
-    from train.oracle import ORACLE_DIR, torque_key
 
     with np.load(ORACLE_DIR / "torques.npz") as z:
         u = z[torque_key("paper", 2_000_000, 0.01, 3.0)]

@@ -17,25 +17,27 @@ import importlib
 import sys
 from typing import NoReturn
 
-from funnel_env.clitools import MissingExtraError, missing_extra_message
+from funnel_env.extras import MissingExtraError, missing_extra_message
 
 __all__ = ["COMMANDS", "build_parser", "error_line", "main"]
+
+_E = "funnel_arm.experiments."
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("benchmarks.bench_env", "time FunnelArm-v0 steps against Acrobot-v1 in the same run"),
     "bench-vector": ("benchmarks.bench_vector", "time the batched vector env against SyncVectorEnv"),
     "bench-sb3": ("benchmarks.bench_sb3_ppo", "time SB3 PPO on the batched SB3 adapter against DummyVecEnv"),
-    "reproduce": ("baselines.reproduce", "reproduce the paper's case study with controllers (23) and (24)"),
-    "train": ("train.train", "train a stable-baselines3 agent (PPO, SAC, TD3) on FunnelArm-v0"),
-    "evaluate": ("train.evaluate", "evaluate a scripted policy or a saved agent on a scenario"),
-    "compare": ("train.compare", "compare every baseline and shipped agent on every scenario"),
-    "robustness": ("train.robustness", "sweep every policy over noise, delay, lag, mismatch, disturbance and dt"),
-    "sweep": ("train.sweep", "train several seeds of every algorithm (resumable; local processes or Ray)"),
-    "aggregate": ("train.aggregate", "interval estimates over seeds (IQM, CIs, profiles) from a runs.csv"),
-    "attack": ("train.attack", "run the adversary zoo behind a safety filter on every scenario"),
-    "tune": ("train.tune", "tune an algorithm's hyperparameters with Optuna (SQLite study, resumable, workers)"),
-    "oracle": ("train.oracle", "solve the optimal-control lower bound (oracle) of the tracking error per episode"),
+    "reproduce": ("funnel_arm.commands.reproduce", "reproduce the paper's case study with controllers (23) and (24)"),
+    "train": ("funnel_arm.commands.train", "train a stable-baselines3 agent (PPO, SAC, TD3) on FunnelArm-v0"),
+    "evaluate": (_E + "evaluate", "evaluate a scripted policy or a saved agent on a scenario"),
+    "compare": (_E + "compare", "compare every baseline and shipped agent on every scenario"),
+    "robustness": (_E + "robustness", "sweep every policy over noise, delay, lag, mismatch, disturbance and dt"),
+    "sweep": (_E + "sweep", "train several seeds of every algorithm (resumable; local processes or Ray)"),
+    "aggregate": (_E + "aggregate", "interval estimates over seeds (IQM, CIs, profiles) from a runs.csv"),
+    "attack": (_E + "attack", "run the adversary zoo behind a safety filter on every scenario"),
+    "tune": (_E + "tune", "tune an algorithm's hyperparameters with Optuna (SQLite study, resumable, workers)"),
+    "oracle": (_E + "oracle", "solve the optimal-control lower bound (oracle) of the tracking error per episode"),
 }
 
 

@@ -101,7 +101,7 @@ def tiny_hyperparams(tmp_path: Path, algo: str, **overrides: object) -> Path:
 def tiny_agent(directory: Path, algo: str, steps: int, seed: int, name: str) -> Path:
     """Train a tiny agent (quality irrelevant) into ``directory/name``; returns its stem ``.../model``."""
     require("rl")
-    from train.train import train
+    from train.trainer import train
 
     hp = tiny_hyperparams(directory, algo)
     return train(algo, "random", steps, seed, directory / name, hyperparams=hp, eval_freq=0, progress_bar=False)

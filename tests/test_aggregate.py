@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("rliable", reason="needs rliable: pip install rliable 'pandas<3'")
 
-from train.aggregate import (  # noqa: E402 - after the skip
+from funnel_arm.experiments.aggregate import (
     AGGREGATE_COLUMNS,
     aggregate_rows,
     iqm,
@@ -17,7 +17,7 @@ from train.aggregate import (  # noqa: E402 - after the skip
     read_runs_csv,
     sample_efficiency_rows,
 )
-from train.sweep import RUNS_COLUMNS  # noqa: E402
+from funnel_arm.experiments.sweep import RUNS_COLUMNS  # noqa: E402
 
 RMS = [1.0, 2.0, 3.0, 4.0, 100.0]  # IQM: mean of the middle three = 3; mean 22
 SUCCESS = [0.0, 0.5, 1.0, 1.0, 1.0]  # IQM (0.5 + 1 + 1) / 3
@@ -28,7 +28,7 @@ REF_RMS = 2.5  # funnel-lin: runs 0 and 1 are better -> P(improvement) = 2/5
 @pytest.fixture(autouse=True)
 def few_reps(monkeypatch):
     """Fewer bootstrap replications (speed); the exact reproduction holds for any number."""
-    monkeypatch.setattr("train.aggregate.BOOTSTRAP_REPS", 300)
+    monkeypatch.setattr("funnel_arm.experiments.aggregate.BOOTSTRAP_REPS", 300)
 
 
 def _write(path: Path, rows: list[dict], columns) -> None:
@@ -157,7 +157,7 @@ def test_bad_runs_csv_is_one_line(tmp_path, cli, user_error):
 
 
 def test_compare_runs_of_a_tiny_sweep_then_aggregate_reproduces_it(tmp_path, make_tiny_hyperparams, cli, user_error):
-    from train.sweep import sweep
+    from funnel_arm.experiments.sweep import sweep
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
     kw = {"timesteps": 128, "eval_freq": 64, "ckpt_freq": 64, "n_envs": 2, "n_eval": 2}

@@ -10,10 +10,10 @@ import pytest
 
 import funnel_env  # noqa: F401
 from baselines.adversaries import ADVERSARIES, make_adversary, resonance_frequency
-from baselines.safe_env import SafeActionWrapper
+from baselines.safety.wrappers import SafeActionWrapper
 from funnel_arm.cli import main
+from funnel_arm.experiments.attack import ATTACK_COLUMNS, EPISODE_COLUMNS, attack_reward, summarize
 from tests.conftest import require
-from train.attack import ATTACK_COLUMNS, EPISODE_COLUMNS, attack_reward, summarize
 
 
 def _read(path) -> list[dict[str, str]]:

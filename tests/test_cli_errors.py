@@ -15,9 +15,9 @@ import pytest
 import funnel_env  # noqa: F401
 from baselines import POLICIES, make_policy
 from funnel_arm.cli import main
-from funnel_env.clitools import StagedDir
 from funnel_env.env import OBS_INDEX
 from tests.conftest import policy_params
+from train.files import StagedDir
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -144,7 +144,7 @@ def test_failing_compare_keeps_the_old_results(tmp_path, monkeypatch, cli, user_
         user_error(rc, err)
         assert tree(out) == before
     # a failure after some work: the old directory stays as it was, no half-written one beside it
-    import train.compare as cmp
+    import funnel_arm.experiments.compare as cmp
 
     calls = []
 
@@ -168,7 +168,7 @@ def test_compare_retrain_timesteps_zero_is_rejected(tmp_path, cli, user_error):
 
 
 def test_agents_with_the_same_file_name_get_distinct_labels():
-    from train.compare import agent_labels
+    from train.store import agent_labels
 
     assert agent_labels(["x/a/sac.zip", "x/b/sac.zip", "td3.zip"]) == ["a/sac", "b/sac", "td3"]
     assert agent_labels(["runs/a/model.zip", "runs/b/model.zip"]) == ["a", "b"]
@@ -270,15 +270,14 @@ def test_compare_takes_user_policies(tmp_path, monkeypatch, cli):
 # -- one-way imports in train ------------------------------------------------------------------------------
 def test_train_package_imports_are_one_way():
     code = (
-        "import sys, train.evaluate, train.errors, train.algos; "
-        "print('train.train' in sys.modules, train.evaluate.CheckpointError is train.errors.CheckpointError)"
+        "import sys, train.store, train.errors, train.algos; "
+        "print('train.trainer' in sys.modules, train.store.CheckpointError is train.errors.CheckpointError)"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert res.stdout.split() == ["False", "True"]
-    for mod in ("train/evaluate.py", "train/errors.py", "train/algos.py", "train/config.py"):
-        assert (
-            "from train.train" not in (ROOT / mod).read_text() and "import train.train" not in (ROOT / mod).read_text()
-        )
+    for mod in ("train/store.py", "train/rollout.py", "train/errors.py", "train/algos.py", "train/config.py"):
+        text = (ROOT / mod).read_text()
+        assert "from train.trainer" not in text and "import train.trainer" not in text
 
 
 def test_a_bad_algorithm_name_is_a_plain_value_error():

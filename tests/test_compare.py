@@ -7,9 +7,10 @@ import csv
 import pytest
 
 from funnel_arm.cli import main
-from train.compare import SCENARIO_ORDER, scenario_seeds, shipped_agents
+from funnel_arm.experiments.compare import SCENARIO_ORDER, scenario_seeds
+from funnel_arm.experiments.evaluate import TABLE_COLUMNS
 from train.config import TRAIN_SEED_LIMIT
-from train.evaluate import TABLE_COLUMNS
+from train.store import shipped_agents
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +59,7 @@ def test_evaluation_seeds_are_held_out():
 
 
 def test_shipped_agents_load(rl_extra):
-    from train.evaluate import load_agent
+    from train.store import load_agent
 
     for z in shipped_agents():
         agent = load_agent(z)
@@ -67,7 +68,7 @@ def test_shipped_agents_load(rl_extra):
 
 def test_a_shipped_agent_meets_the_bar_on_paper(rl_extra):
     """At least one shipped agent tracks the paper scenario without leaving the funnel, with beta in B."""
-    from train.evaluate import resolve_policy, run_episodes
+    from train.rollout import resolve_policy, run_episodes
 
     agents = shipped_agents()
     assert agents, "no shipped agents in train/agents/"

@@ -12,8 +12,10 @@ import pytest
 import funnel_env  # noqa: F401
 from baselines import make_policy
 from funnel_arm.cli import main
+from funnel_arm.experiments.evaluate import TABLE_COLUMNS
 from funnel_env.metrics import EpisodeRecorder
-from train.evaluate import TABLE_COLUMNS, PolicySpec, load_agent, resolve_policy, run_episodes
+from train.rollout import PolicySpec, resolve_policy, run_episodes
+from train.store import load_agent
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,8 @@ import math
 
 import pytest
 
-from train.executor import Job, JobsFailed, iter_results, resolve_ray_address, run_jobs
-from train.robustness import run_cell
+from funnel_arm.experiments.executor import Job, JobsFailed, iter_results, resolve_ray_address, run_jobs
+from funnel_arm.experiments.robustness import run_cell
 
 HAS_RAY = importlib.util.find_spec("ray") is not None
 
@@ -108,7 +108,7 @@ def local_ray():
         pytest.skip("ray is not installed (pip install 'funnel-arm[cluster]')")
     import ray
 
-    from train.executor import ray_runtime_env
+    from funnel_arm.experiments.executor import ray_runtime_env
 
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env=ray_runtime_env())
     yield ray

@@ -16,7 +16,7 @@ from tests.test_fuzz_cli import fuzz, run_cli
 
 pytest.importorskip("rliable", reason="needs rliable: pip install rliable 'pandas<3'")
 
-from train.sweep import RUNS_COLUMNS  # noqa: E402 - after the skip
+from funnel_arm.experiments.sweep import RUNS_COLUMNS  # noqa: E402 - after the skip
 
 ALGOS = ["ppo", "ppo", "sac", "funnel-lin", "", " ppo"]
 SEEDS = ["0", "1", "2", "", "-1", "x", "1.5"]

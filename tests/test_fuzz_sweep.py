@@ -45,7 +45,7 @@ SWEEP_ARGS = argv_of(
 
 @pytest.fixture(autouse=True)
 def _no_training(monkeypatch):
-    import train.sweep as sw
+    import funnel_arm.experiments.sweep as sw
 
     monkeypatch.setattr(sw, "train_run", lambda kwargs, resume, command=None: {"timesteps_done": kwargs["timesteps"]})
 
@@ -59,7 +59,7 @@ def _no_training(monkeypatch):
     out=st.sampled_from(["new", "new", "file", "under-file", "foreign", "locked"]),
 )
 def test_fuzz_sweep(argv, hp, out):
-    from funnel_env.clitools import DirLock
+    from train.files import DirLock
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

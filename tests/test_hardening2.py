@@ -43,7 +43,7 @@ def _read(path: Path) -> list[dict[str, str]]:
 def _holder(directory: Path) -> subprocess.Popen:
     """A separate process that holds the lock of ``directory`` until it is killed."""
     code = (
-        "import sys, time\nfrom funnel_env.clitools import DirLock\nDirLock(sys.argv[1]).acquire()\n"
+        "import sys, time\nfrom train.files import DirLock\nDirLock(sys.argv[1]).acquire()\n"
         "print('locked', flush=True)\ntime.sleep(120)\n"
     )
     p = subprocess.Popen([sys.executable, "-c", code, str(directory)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
@@ -70,7 +70,7 @@ def test_n1_a_locked_output_directory_is_refused_naming_the_holder_and_a_stale_l
 
 
 def test_n1_train_and_sweep_refuse_a_directory_another_process_writes(tmp_path, capsys, make_tiny_hyperparams):
-    from funnel_env.clitools import DirLock
+    from train.files import DirLock
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
     run_dir = tmp_path / "run"
@@ -89,7 +89,7 @@ def test_n1_a_filesystem_without_locks_never_leaves_the_user_stuck(tmp_path, mon
     import errno
     import fcntl
 
-    from funnel_env.clitools import DirLock
+    from train.files import DirLock
 
     def no_locks(fd, op):
         raise OSError(errno.ENOLCK, "No locks available")
@@ -174,7 +174,7 @@ def _assert_all_gone(pids: list[int], within: float) -> None:
 def test_n2_failed_jobs_never_replace_a_complete_output_and_a_rerun_runs_only_what_is_missing(
     tmp_path, monkeypatch, capsys
 ):
-    import train.robustness as rb
+    import funnel_arm.experiments.robustness as rb
 
     out = tmp_path / "rob"
     argv = ["robustness", "--out", str(out), *TINY_ROB, "--levels", "dt=0.01,0.02,0.05"]
@@ -226,7 +226,7 @@ def test_n3_robustness_replaces_its_output_directory_whole(tmp_path, capsys):
 
 @pytest.mark.parametrize("kind", ["file", "inside a file", "read-only"])
 def test_n11_robustness_checks_out_before_any_job(kind, tmp_path, monkeypatch, capsys):
-    import train.robustness as rb
+    import funnel_arm.experiments.robustness as rb
 
     calls = []
     monkeypatch.setattr(rb, "run_cell", lambda *a: calls.append(a))
@@ -249,8 +249,8 @@ def test_n11_robustness_checks_out_before_any_job(kind, tmp_path, monkeypatch, c
 
 
 def test_n11_a_lost_ray_cluster_is_named_and_the_finished_jobs_are_kept(tmp_path, monkeypatch, capsys):
-    import train.executor as ex
-    import train.robustness as rb
+    import funnel_arm.experiments.executor as ex
+    import funnel_arm.experiments.robustness as rb
 
     class Gone(Exception):
         pass
@@ -292,7 +292,7 @@ def test_n11_a_lost_ray_cluster_is_named_and_the_finished_jobs_are_kept(tmp_path
 
 
 def test_n11_cluster_lost_from_the_executor(monkeypatch):
-    import train.executor as ex
+    import funnel_arm.experiments.executor as ex
 
     class FakeRay:
         def remote(self, **kw):
@@ -330,7 +330,7 @@ def _cut_adam_init(action, after: int = 10):
 
 
 def _train_cut(tmp_path, hp, action, ckpt_freq):
-    from train.train import train
+    from train.trainer import train
 
     tracer, seen = _cut_adam_init(action)
     sys.settrace(tracer)
@@ -345,7 +345,7 @@ def _train_cut(tmp_path, hp, action, ckpt_freq):
 
 
 def test_n4_a_sigint_inside_the_first_optimizer_step_takes_effect_after_it(tmp_path, make_tiny_hyperparams, capsys):
-    from train.train import train
+    from train.trainer import train
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
     run = _train_cut(tmp_path, hp, lambda: os.kill(os.getpid(), signal.SIGINT), ckpt_freq=0)
@@ -355,7 +355,7 @@ def test_n4_a_sigint_inside_the_first_optimizer_step_takes_effect_after_it(tmp_p
 
 
 def test_n4_an_interrupt_that_cuts_a_step_keeps_the_last_complete_checkpoint(tmp_path, make_tiny_hyperparams, capsys):
-    from train.train import train
+    from train.trainer import train
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
 
@@ -370,7 +370,7 @@ def test_n4_an_interrupt_that_cuts_a_step_keeps_the_last_complete_checkpoint(tmp
 
 
 def test_n4_a_damaged_optimizer_state_is_refused_by_name(tmp_path, make_tiny_hyperparams, capsys):
-    import train.train as tt
+    import train.trainer as tt
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
     real = tt.save_checkpoint
@@ -395,7 +395,7 @@ def test_n4_a_damaged_optimizer_state_is_refused_by_name(tmp_path, make_tiny_hyp
 
 # -- N5, N10, N12: aggregate's inputs -------------------------------------------------------------------------
 def _runs_csv(path: Path, rows: list[dict], bom: bool = False) -> Path:
-    from train.sweep import RUNS_COLUMNS
+    from funnel_arm.experiments.sweep import RUNS_COLUMNS
 
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="", encoding="utf-8-sig" if bom else "utf-8") as fh:
@@ -470,7 +470,7 @@ def test_n10_aggregate_names_a_bad_file_beside_runs_csv(name, text, words, tmp_p
 
 def test_n12_a_runs_csv_with_a_byte_order_mark_is_read(tmp_path):
     pytest.importorskip("rliable")
-    from train.aggregate import read_runs_csv
+    from funnel_arm.experiments.aggregate import read_runs_csv
 
     plain = read_runs_csv(_runs_csv(tmp_path / "a" / "runs.csv", _good_rows()))
     bom = read_runs_csv(_runs_csv(tmp_path / "b" / "runs.csv", _good_rows(), bom=True))
@@ -508,7 +508,7 @@ def test_n6_compare_runs_refuses_what_it_would_ignore(extra, words, tmp_path, ca
     ],
 )
 def test_n8_robustness_bounds_are_checked_up_front(argv, words, tmp_path, capsys, monkeypatch):
-    import train.robustness as rb
+    import funnel_arm.experiments.robustness as rb
 
     monkeypatch.setattr(rb, "run_cell", lambda *a: pytest.fail("a job ran"))
     base = [a for a in TINY_ROB if a not in ("--horizon", "0.2")]
@@ -531,7 +531,7 @@ def test_n8_imperfections_are_bounded():
 
 def test_n8_seed_parsing_is_linear():
     """A million seeds parse in well under a second (the quadratic version took hours); the guard only stops a hang."""
-    from train.sweep import parse_seeds
+    from funnel_arm.experiments.sweep import parse_seeds
 
     def hung(signum, frame):
         raise AssertionError("parse_seeds('0-999999') did not finish in 60 s")
@@ -558,8 +558,8 @@ def test_n12_sweep_checks_hyperparameter_values_before_any_job(tmp_path, capsys,
 
 
 def test_n12_an_interrupted_sweep_run_advises_rerunning_the_sweep(tmp_path, make_tiny_hyperparams, monkeypatch, capsys):
-    import train.train as tt
-    from train.sweep import sweep
+    import train.trainer as tt
+    from funnel_arm.experiments.sweep import sweep
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
     real = tt.save_checkpoint
@@ -585,7 +585,7 @@ def test_n12_levels_of_a_criterion_outside_criteria_are_refused(tmp_path, capsys
 
 
 def test_n12_residual_bound_is_bounded_and_evaluation_json_is_standard_json(tmp_path, capsys):
-    from train.evaluate import _json_safe
+    from funnel_arm.experiments.evaluate import _json_safe
 
     rc = main(["evaluate", "--policy", "lqr", "--residual", "funnel-lin", "--residual-bound", "1e308"])
     _one_line(rc, capsys.readouterr().err, "--residual-bound", "(0, 1000]")
@@ -656,7 +656,7 @@ class _UserPolicy:
     ],
 )
 def test_n12_a_user_policys_bad_actions_name_the_policy(what, words):
-    from train.evaluate import PolicySpec, run_episodes
+    from train.rollout import PolicySpec, run_episodes
 
     spec = PolicySpec("mine", factory=lambda task: _UserPolicy(what))
     with warnings.catch_warnings():

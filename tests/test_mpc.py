@@ -11,8 +11,8 @@ pytest.importorskip("casadi")
 
 from baselines import POLICIES, SLOW_POLICIES, make_policy  # noqa: E402
 from baselines.mpc import MPCPolicy  # noqa: E402
-from funnel_env.clitools import MissingExtraError  # noqa: E402
 from funnel_env.env import FunnelArmEnv  # noqa: E402
+from funnel_env.extras import MissingExtraError  # noqa: E402
 from funnel_env.metrics import EpisodeRecorder  # noqa: E402
 
 

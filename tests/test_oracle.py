@@ -100,8 +100,8 @@ def test_oracle_rms_on_paper_is_below_every_policy():
     import importlib.util
 
     from baselines import POLICIES, SLOW_POLICIES
-    from train.compare import shipped_agents
-    from train.evaluate import resolve_policy, run_episodes
+    from train.rollout import resolve_policy, run_episodes
+    from train.store import shipped_agents
 
     oracle = _solved("paper", 0).metrics["rms_error"]
     names = [n for n in POLICIES if n not in SLOW_POLICIES]
@@ -115,7 +115,7 @@ def test_oracle_rms_on_paper_is_below_every_policy():
 
 def test_oracle_cli_writes_resumes_and_replays(tmp_path, capsys):
     from funnel_arm.cli import main
-    from train.oracle import read_oracle, torque_key
+    from funnel_arm.experiments.oracle import read_oracle, torque_key
 
     argv = ["oracle", "--scenario", "random", "--horizon", "0.1", "--workers", "0", "--out", str(tmp_path)]
     assert main([*argv, "--episodes", "2"]) == 0
@@ -155,7 +155,7 @@ def test_oracle_cli_bad_input_is_one_line(tmp_path, capsys, extra, flag):
 
 
 def test_rms_over_oracle_uses_the_common_seeds():
-    from train.oracle import rms_over_oracle
+    from funnel_arm.experiments.oracle import rms_over_oracle
 
     oracle = {1: {"rms_error": 0.001}, 2: {"rms_error": 0.003}}
     assert rms_over_oracle({1: 0.01, 2: 0.03, 3: 5.0}, oracle) == pytest.approx(10.0)

@@ -92,9 +92,11 @@ def test_cli_writes_figures_and_summary(tmp_path, capsys):
 
     pytest.importorskip("matplotlib", reason="needs the plots extra (matplotlib): pip install 'funnel-arm[plots]'")
     parser = argparse.ArgumentParser()
-    rp.add_arguments(parser)
+    from funnel_arm.commands import reproduce as cmd
+
+    cmd.add_arguments(parser)
     args = parser.parse_args(["--horizon", "0.5", "--out", str(tmp_path)])
-    assert rp.run(args) == 0
+    assert cmd.run(args) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert set(summary) == {"lin", "hg"}
     for v in summary.values():
@@ -103,10 +105,10 @@ def test_cli_writes_figures_and_summary(tmp_path, capsys):
     for name in ("fig4a_e0.png", "fig4b_angles.png", "fig4c_u.png", "fig5_output.png"):
         assert (tmp_path / name).stat().st_size > 1000
     args = parser.parse_args(["--mode", "sampled", "--dt", "0.01", "--horizon", "0.3", "--controllers", "lin"])
-    assert rp.run(args) == 0
+    assert cmd.run(args) == 0
     assert "sampled, dt = 0.01" in capsys.readouterr().out
     with pytest.raises(ValueError, match="--controllers"):
-        rp.run(parser.parse_args(["--controllers", "pid"]))
+        cmd.run(parser.parse_args(["--controllers", "pid"]))
 
 
 def test_closed_loop_rejects_bad_input():

@@ -8,10 +8,10 @@ import math
 
 import pytest
 
-import train.robustness as rb
+import funnel_arm.experiments.robustness as rb
 from funnel_arm.cli import main
+from funnel_arm.experiments.robustness import CRITERIA, CSV_COLUMNS, MAP_COLUMNS, parse_levels, scores, sweep
 from tests.conftest import require
-from train.robustness import CRITERIA, CSV_COLUMNS, MAP_COLUMNS, parse_levels, scores, sweep
 
 
 def _read(path):
@@ -152,8 +152,8 @@ def test_bad_input_is_one_line_naming_the_flag_exit_2(tmp_path, capsys, argv, fl
 
 def test_agents_act_as_loaded_by_evaluate(rl_extra):
     """The sweep's cached agent (evaluation mode set once) takes the same actions as ``resolve_policy``'s."""
-    from train.compare import shipped_agents
-    from train.evaluate import resolve_policy, run_episodes
+    from train.rollout import resolve_policy, run_episodes
+    from train.store import shipped_agents
 
     agents = shipped_agents()
     if not agents:
@@ -182,7 +182,7 @@ def test_bad_levels_raise_value_error():
 def test_local_and_ray_sweeps_write_identical_csvs(tmp_path):
     import ray
 
-    from train.executor import ray_runtime_env
+    from funnel_arm.experiments.executor import ray_runtime_env
 
     kw = dict(policies=["lqr", "funnel-lin"], criteria=["dt", "obs_noise", "torque_noise"], levels=["3"], seeds=3)
     kw.update(map_grid=False)

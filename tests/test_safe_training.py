@@ -15,10 +15,11 @@ from stable_baselines3.common.vec_env import VecEnvWrapper  # noqa: E402
 
 import funnel_env  # noqa: E402, F401
 from funnel_arm.cli import main  # noqa: E402
-from train import train as train_mod  # noqa: E402
+from funnel_arm.experiments.evaluate import shielded  # noqa: E402
+from train import trainer as train_mod  # noqa: E402
 from train.config import check_safety  # noqa: E402
-from train.evaluate import resolve_policy, run_episodes, shielded  # noqa: E402
-from train.train import VIOLATION_KEYS, train  # noqa: E402
+from train.rollout import resolve_policy, run_episodes  # noqa: E402
+from train.trainer import VIOLATION_KEYS, train  # noqa: E402
 
 
 class _Recorder(VecEnvWrapper):

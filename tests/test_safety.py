@@ -10,9 +10,9 @@ import pytest
 
 import funnel_env  # noqa: F401
 from baselines import POLICIES, FunnelLinPolicy, make_policy
-from baselines.lookahead import REASONS, NominalLoop
-from baselines.safe_env import SafeActionWrapper, SafeVectorEnv
 from baselines.safety import FILTERS, PredictiveFilter, ResidualLaw, Shield, ThresholdFilter, make_filter
+from baselines.safety.lookahead import REASONS, NominalLoop
+from baselines.safety.wrappers import SafeActionWrapper, SafeVectorEnv
 from funnel_env.dynamics import dopri5_step
 from funnel_env.env import OBS_INDEX, FunnelArmEnv, observation
 from funnel_env.vector import FunnelArmVectorEnv

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from train.sweep import algo_of_dir, dir_name, find_runs, parse_algos, parse_seeds, plan_sweep, sweep
+from funnel_arm.experiments.sweep import algo_of_dir, dir_name, find_runs, parse_algos, parse_seeds, plan_sweep, sweep
 
 HAS_RAY = importlib.util.find_spec("ray") is not None
 STEPS = 256  # PPO with the tiny file: 2 envs x 64 steps per rollout, 2 rollouts
@@ -97,7 +97,7 @@ def test_each_run_records_the_train_command_that_makes_it(tmp_path, rl_extra):
     import shlex
 
     from funnel_arm.cli import build_parser
-    from train.sweep import train_command
+    from funnel_arm.experiments.sweep import train_command
 
     hp = {"ppo": str(Path("train/hyperparams/ppo.yml").resolve())}
     for plan in plan_sweep(tmp_path / "r u n s", "ppo,sac+res+filter,td3+filter", "2", hyperparams=hp):
@@ -193,7 +193,7 @@ def local_ray():
     """A local Ray instance with 2 CPUs (the workers import this checkout)."""
     import ray
 
-    from train.executor import ray_runtime_env
+    from funnel_arm.experiments.executor import ray_runtime_env
 
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env=ray_runtime_env())
     yield ray
@@ -201,7 +201,7 @@ def local_ray():
 
 
 def test_an_interrupted_sweep_resumes_and_finishes(tmp_path, make_tiny_hyperparams, monkeypatch):
-    import train.train as tt
+    import train.trainer as tt
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
     real = tt.save_checkpoint
@@ -244,7 +244,7 @@ def test_leftovers_without_a_checkpoint_are_set_aside(tmp_path, rl_extra):
     (run_dir / "tb").mkdir(parents=True)
     (run_dir / "eval.csv").write_text("x\n")
     assert [p.action for p in plan_sweep(tmp_path / "runs", "ppo", "0")] == ["abandoned"]
-    from train.sweep import _set_aside
+    from funnel_arm.experiments.sweep import _set_aside
 
     dest = _set_aside(run_dir)
     assert dest == run_dir / ".abandoned-0" and (dest / "eval.csv").read_text() == "x\n" and (dest / "tb").is_dir()

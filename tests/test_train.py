@@ -13,11 +13,11 @@ for _mod in ("stable_baselines3", "torch", "yaml"):
     pytest.importorskip(_mod, reason=f"needs the rl extra ({_mod}): pip install 'funnel-arm[rl]'")
 
 import funnel_env  # noqa: E402, F401
-from train import train as train_mod  # noqa: E402
+from train import trainer as train_mod  # noqa: E402
 from train.config import ALGOS, HYPERPARAMS_DIR, load_hyperparams, parse_kwargs_string, split_hyperparams  # noqa: E402
 from train.errors import CheckpointError  # noqa: E402
-from train.evaluate import load_agent  # noqa: E402
-from train.train import EVAL_COLUMNS, train  # noqa: E402
+from train.store import load_agent  # noqa: E402
+from train.trainer import EVAL_COLUMNS, train  # noqa: E402
 from train.wrappers import FunnelArmTraining  # noqa: E402
 
 

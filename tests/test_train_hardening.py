@@ -14,8 +14,8 @@ import pytest
 for _mod in ("stable_baselines3", "torch", "yaml"):
     pytest.importorskip(_mod, reason=f"needs the rl extra ({_mod}): pip install 'funnel-arm[rl]'")
 
-import train.train as train_mod  # noqa: E402
-from train.train import train  # noqa: E402
+import train.trainer as train_mod  # noqa: E402
+from train.trainer import train  # noqa: E402
 
 
 class Killed(BaseException):

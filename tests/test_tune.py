@@ -23,9 +23,8 @@ for _mod in ("stable_baselines3", "torch", "yaml"):
 optuna = pytest.importorskip("optuna", reason="needs the tune extra (optuna): pip install 'funnel-arm[tune]'")
 
 from funnel_arm.cli import main  # noqa: E402
-from train.config import ALGOS, load_hyperparams, parse_kwargs_string, split_hyperparams  # noqa: E402
-from train.sweep import plan_sweep  # noqa: E402
-from train.tune import (  # noqa: E402
+from funnel_arm.experiments.sweep import plan_sweep  # noqa: E402
+from funnel_arm.experiments.tune import (  # noqa: E402
     BEST_FILE,
     SHIPPED_PARAMS,
     STUDY_FILE,
@@ -37,6 +36,7 @@ from train.tune import (  # noqa: E402
     study_name,
     tune,
 )
+from train.config import ALGOS, load_hyperparams, parse_kwargs_string, split_hyperparams  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

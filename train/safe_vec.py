@@ -29,8 +29,8 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
-from baselines.safe_env import build_shield
 from baselines.safety import DEFAULT_RESIDUAL_BOUND, SafetyFilter, Shield
+from baselines.safety.wrappers import build_shield
 
 __all__ = ["SafeVecEnv", "zero_init_action_output"]
 

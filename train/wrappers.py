@@ -51,7 +51,7 @@ class FunnelArmTraining(gym.Wrapper):
         inner: gym.Env = FunnelArmEnv(**{**TRAINING_DEFAULTS, **base, **env_kwargs})
         safety = check_safety(residual, residual_bound, filter)
         if safety:
-            from baselines.safe_env import SafeActionWrapper
+            from baselines.safety.wrappers import SafeActionWrapper
 
             inner = SafeActionWrapper(inner, **shield_kwargs(safety))
         super().__init__(inner)

@@ -1,138 +1,32 @@
-"""Helpers that the ``funnel-arm`` subcommands share: argument types, optional extras, output directories.
+"""Writing outputs safely: the one atomic file writer, the one CSV writer, directory locks, staged directories.
 
-The subcommand modules live in ``baselines``, ``train`` and ``benchmarks``, which all import
-``funnel_env``; this module is here so that they can share these helpers without importing each other
-(or the CLI package above them). It imports only the standard library.
-
-Error policy of the command line (:func:`funnel_arm.cli.main`): a user error is a :class:`ValueError`
-(its message names the flag or the file and what is allowed) or a :class:`MissingExtraError`; the CLI
-prints it as one line on stderr and exits with code 2.
+Training writes its run directory with these (:mod:`train.trainer`), and so does every study of
+:mod:`funnel_arm.experiments`: a file is written to a temporary file in its directory, flushed and moved in
+place (:func:`atomic_write`); a directory of outputs is built beside its target and moved in place when it is
+complete (:class:`StagedDir`); a directory that a process writes is locked (:class:`DirLock`), so that a
+second writer ends at once naming the first. Standard library only.
 """
 
 from __future__ import annotations
 
-import argparse
+import csv
 import fnmatch
-import importlib.util
 import json
-import math
 import os
 import shutil
 import socket
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-__all__ = [
-    "EXTRA_OF_MODULE",
-    "MissingExtraError",
-    "require_extra",
-    "int_at_least",
-    "finite_float",
-    "StagedDir",
-    "DirLock",
-    "lock_path",
-]
-
-EXTRA_OF_MODULE: dict[str, str] = {
-    "yaml": "rl",
-    "rliable": "stats",
-    "ray": "cluster",
-    "stable_baselines3": "rl",
-    "torch": "rl",
-    "tensorboard": "rl",
-    "tqdm": "rl",
-    "rich": "rl",
-    "matplotlib": "plots",
-    "numba": "fast",
-    "pygame": "render",
-    "optuna": "tune",
-    "casadi": "opt",
-}
-"""The optional extra of ``funnel-arm`` (``pip install 'funnel-arm[EXTRA]'``) that provides each module."""
-
-
-class MissingExtraError(ImportError):
-    """An optional dependency is not installed; the message names the extra to install."""
-
-
-def require_extra(*modules: str, what: str | None = None) -> None:
-    """Raise :class:`MissingExtraError` unless every one of ``modules`` can be imported.
-
-    Parameters
-    ----------
-    *modules : str
-        Top-level module names (keys of :data:`EXTRA_OF_MODULE`).
-    what : str, optional
-        What needs them, e.g. ``"the figures (or --no-plots)"`` (for the message).
-
-    Raises
-    ------
-    MissingExtraError
-        Naming the first missing module and its extra, e.g. ``pip install 'funnel-arm[rl]'``.
-    """
-    for mod in modules:
-        if not _importable(mod):
-            raise MissingExtraError(missing_extra_message(mod, what))
-
-
-def _importable(mod: str) -> bool:
-    if mod in sys.modules:  # None: imports of it are blocked
-        return sys.modules[mod] is not None
-    try:
-        return importlib.util.find_spec(mod) is not None
-    except (ImportError, ValueError):
-        return False
-
-
-def missing_extra_message(module: str, what: str | None = None) -> str:
-    """One line: which extra provides ``module`` (needed for ``what``) and how to install it."""
-    root = module.split(".")[0]
-    extra = EXTRA_OF_MODULE.get(root)
-    for_what = f" for {what}" if what else ""
-    if extra is None:
-        return f"needs the Python package {root!r}{for_what}, which is not installed"
-    return f"needs the {extra} extra{for_what} ({root!r} is not installed): pip install 'funnel-arm[{extra}]'"
+__all__ = ["DirLock", "StagedDir", "atomic_write", "lock_path", "write_csv"]
 
 
 # -- argument types ----------------------------------------------------------------------------------
-def int_at_least(lo: int) -> Callable[[str], int]:
-    """An argparse ``type``: an integer ``>= lo`` (the message says so)."""
-
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except (TypeError, ValueError):
-            raise argparse.ArgumentTypeError(f"must be an integer >= {lo}, got {text!r}") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {lo}, got {text!r}")
-        return v
-
-    parse.__name__ = f"int_at_least_{lo}"
-    return parse
-
-
-def finite_float(lo: float | None = None, *, strict: bool = True, hi: float | None = None) -> Callable[[str], float]:
-    """An argparse ``type``: a finite number, ``> lo`` (``>= lo`` if not ``strict``) and ``<= hi`` if given."""
-    rel = ">" if strict else ">="
-    want = "a finite number" + (f" {rel} {lo:g}" if lo is not None else "") + (f" and <= {hi:g}" if hi else "")
-
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except (TypeError, ValueError):
-            raise argparse.ArgumentTypeError(f"must be {want}, got {text!r}") from None
-        ok = math.isfinite(v) and (lo is None or (v > lo if strict else v >= lo)) and (hi is None or v <= hi)
-        if not ok:
-            raise argparse.ArgumentTypeError(f"must be {want}, got {text!r}")
-        return v
-
-    parse.__name__ = "finite_float"
-    return parse
 
 
 # -- locks -----------------------------------------------------------------------------------------------
@@ -436,3 +330,34 @@ class StagedDir:
             self.commit()
         else:
             self.discard()
+
+
+def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """Call ``write(tmp)`` for a temporary file beside ``path``, then move it to ``path`` (``os.replace``).
+
+    ``write`` gets a path with the same suffix as ``path`` (SB3 appends ``.zip`` otherwise).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; saved agents are shared files
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _write_json(path: Path, doc: dict[str, Any]) -> None:
+    atomic_write(path, lambda p: p.write_text(json.dumps(doc, indent=2, default=str)))
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]], columns: Sequence[str]) -> None:
+    """Write rows with exactly ``columns`` (None as an empty cell)."""
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r.get(k) is None else r[k]) for k in columns})

@@ -39,9 +39,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from funnel_env.clitools import int_at_least, require_extra
+from funnel_arm.argtypes import int_at_least
+from funnel_arm.experiments.evaluate import TABLE_COLUMNS
+from funnel_env.extras import require_extra
 from train.config import ALGOS, TRAIN_SEED_LIMIT, check_safety, load_hyperparams, split_hyperparams
-from train.evaluate import TABLE_COLUMNS
+from train.store import AGENTS_DIR
 
 __all__ = [
     "EVAL_FREQ",
@@ -67,7 +69,6 @@ __all__ = [
     "run",
 ]
 
-AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 EVAL_FREQ = {"ppo": 30_000, "sac": 10_000, "td3": 10_000}
 """Steps between the periodic evaluations (and checkpoints) of the shipped agents."""
 RESIDUAL_BASE = "funnel-lin"
@@ -302,7 +303,7 @@ def _check_identity(path: Path, doc: dict[str, Any], want: dict[str, Any]) -> No
 
 def _inspect(out: Path, want: dict[str, Any], total: int) -> tuple[str, int]:
     """``("skip" | "resume" | "train", steps done)`` for the run directory ``out`` (ValueError if foreign/corrupt)."""
-    from train.train import RUN_ENTRIES
+    from train.store import RUN_ENTRIES
 
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: a file where this sweep keeps a run directory; move it away")
@@ -367,7 +368,7 @@ def plan_sweep(
         is written before every run has been checked.
     """
     from train.algos import algo_class
-    from train.train import check_algo_kwargs
+    from train.trainer import check_algo_kwargs
     from train.wrappers import TRAINING_DEFAULTS
 
     algos = parse_algos(algos) if isinstance(algos, str) else list(algos)
@@ -436,7 +437,7 @@ def plan_sweep(
 
 def _set_aside(run_dir: Path) -> Path:
     """Move a run's leftovers without a checkpoint into ``run_dir/.abandoned-K/``; returns that directory."""
-    from train.train import RUN_ENTRIES
+    from train.store import RUN_ENTRIES
 
     k = 0
     while (run_dir / f".abandoned-{k}").exists():
@@ -455,7 +456,7 @@ def train_run(kwargs: dict[str, Any], resume: bool, command: str | None = None) 
 
     A module-level function, so that it can be a :class:`train.executor.Job` in a worker process or on Ray.
     """
-    from train.train import train
+    from train.trainer import train
 
     hint = "run the same funnel-arm sweep command again to continue"
     stem = train(**kwargs, resume=resume, command=command, resume_hint=hint)
@@ -496,7 +497,7 @@ def sweep(
     KeyboardInterrupt
         Ctrl-C (each run being trained writes its checkpoint first; re-run the same command to continue).
     """
-    from funnel_env.clitools import DirLock
+    from train.files import DirLock
 
     root = Path(out).expanduser()
     if not str(out).strip():
@@ -516,7 +517,7 @@ def _sweep(
     progress: TextIO | None,
     **plan_kwargs: Any,
 ) -> tuple[list[RunPlan], list[Any]]:
-    from train.executor import iter_results
+    from funnel_arm.experiments.executor import iter_results
 
     plans = plan_sweep(out, algos, seeds, **plan_kwargs)
     todo = [p for p in plans if p.action != "skip"]
@@ -576,7 +577,7 @@ def train_command(kwargs: dict[str, Any], resume: bool = False) -> str:
 
 
 def _jobs(todo: list[RunPlan]) -> list[Any]:
-    from train.executor import Job
+    from funnel_arm.experiments.executor import Job
 
     jobs = []
     for p in todo:
@@ -665,7 +666,7 @@ def evaluate_run(ref: str, label: str, seeds: dict[str, list[int]], dt: float, h
     dict
         ``{scenario: {"summary": aggregate summary, "episodes": per-episode metrics, "seeds": seeds}}``.
     """
-    from train.evaluate import resolve_policy, run_episodes
+    from train.rollout import resolve_policy, run_episodes
 
     spec = resolve_policy(ref, label, flag="--runs")
     out = {}
@@ -740,9 +741,9 @@ def evaluate_runs(
         For a sweep directory with a foreign, corrupt or unfinished run (:func:`find_runs`), a model that cannot
         be loaded (naming its file) or a failed evaluation.
     """
-    from train.evaluate import resolve_policy
-    from train.executor import Job, iter_results
-    from train.train import read_eval_rows
+    from funnel_arm.experiments.executor import Job, iter_results
+    from train.rollout import resolve_policy
+    from train.trainer import read_eval_rows
 
     found = find_runs(runs)
     for ref in references:
@@ -797,7 +798,7 @@ def evaluate_runs(
     _write_rows(out / "runs.csv", rows, RUNS_COLUMNS)
     ep_cols = list(dict.fromkeys(k for r in ep_rows for k in r))
     _write_rows(out / "episodes.csv", ep_rows, ep_cols)
-    from train.train import EVAL_COLUMNS
+    from train.trainer import EVAL_COLUMNS
 
     if eval_rows:
         _write_rows(out / "evals.csv", eval_rows, ("algo", "seed", *EVAL_COLUMNS))
@@ -850,7 +851,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm sweep``: 0 when every run is finished, 1 if a run failed (re-run to retry), 2 on bad input."""
-    from train.executor import ClusterLost
+    from funnel_arm.experiments.executor import ClusterLost
 
     require_extra("yaml", "stable_baselines3", "torch", what="training")
     t0 = time.time()

@@ -47,7 +47,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from funnel_env.clitools import int_at_least, require_extra
+from funnel_arm.argtypes import int_at_least
+from funnel_env.extras import require_extra
 from train.config import ALGOS, ENV_ID, TRAIN_SEED_LIMIT, load_hyperparams, parse_kwargs_string
 
 __all__ = [
@@ -523,7 +524,7 @@ def _objective(cfg: TuneConfig, on_start: Callable[[], None], worker: int = 0) -
     import optuna
     import yaml
 
-    from train.train import train
+    from train.trainer import train
 
     base_seed = int(_load_study(cfg).user_attrs.get("settings", {}).get("seed", cfg.seed))
 
@@ -788,7 +789,7 @@ def summarize(cfg: TuneConfig, top: int = 5, log: Callable[[str], None] = print)
     """
     from optuna.trial import TrialState
 
-    from train.train import atomic_write
+    from train.files import atomic_write
 
     _quiet_optuna()
     study = _load_study(cfg)

@@ -5,7 +5,7 @@ and the filter's keyword arguments) or a built ``shield``, and add the shield's 
 (:mod:`baselines.safety`: ``u_agent``, ``u_applied``, ``intervened``, ...)::
 
     import gymnasium as gym, funnel_env
-    from baselines.safe_env import SafeActionWrapper
+    from baselines.safety.wrappers import SafeActionWrapper
     env = SafeActionWrapper(gym.make("FunnelArm-v0"), residual="funnel-lin", residual_bound=2.0,
                             filter="predictive")
     obs, info = env.reset(seed=0)
@@ -25,7 +25,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from numpy.typing import NDArray
 
-from baselines.safety import DEFAULT_RESIDUAL_BOUND, SafetyFilter, Shield
+from baselines.safety.filters import DEFAULT_RESIDUAL_BOUND, SafetyFilter, Shield
 from funnel_env.env import TaskSpec
 
 __all__ = ["SafeActionWrapper", "SafeVectorEnv", "build_shield"]

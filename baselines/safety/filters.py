@@ -61,7 +61,7 @@ from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 
 from baselines.base import OBS_DIM, Policy
-from baselines.lookahead import REASONS, NominalLoop
+from baselines.safety.lookahead import REASONS, NominalLoop
 from funnel_env.env import OBS_INDEX, TaskSpec
 
 __all__ = [
@@ -311,7 +311,7 @@ class ThresholdFilter(SafetyFilter):
 
     def __init__(self, task: TaskSpec, ratio_bound: float = 0.3, beta_bound: float = 0.1,
                  substeps: int | None = None, backend: str = "auto") -> None:  # fmt: skip
-        from baselines.lookahead import _in_range
+        from baselines.safety.lookahead import _in_range
 
         self.ratio_bound = _in_range("ratio_bound", ratio_bound, 0.0, 1.0, lo_open=True)
         self.beta_bound = _in_range("beta_bound", beta_bound, 0.0, 1.0 / 3.0, hi_open=True)
@@ -494,7 +494,7 @@ class RobustFilter(PredictiveFilter):
 
     def __init__(self, task: TaskSpec, disturbance_bound: float | None = None, set_margin: float = 1.0,
                  set_beta_min: float = 0.0, **kwargs: Any) -> None:  # fmt: skip
-        from baselines.lookahead import _in_range
+        from baselines.safety.lookahead import _in_range
 
         Policy.check_task(task)
         self.uncertainty = task.uncertainty

@@ -27,9 +27,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from funnel_env.clitools import finite_float, int_at_least, require_extra
+from funnel_arm.argtypes import finite_float, int_at_least
+from funnel_arm.experiments.executor import Job, iter_results
+from funnel_env.extras import require_extra
 from train.config import COMPARE_SEED_BASE
-from train.executor import Job, iter_results
 
 __all__ = [
     "ORACLE_DIR",
@@ -50,7 +51,7 @@ __all__ = [
     "run",
 ]
 
-ORACLE_DIR = Path(__file__).resolve().parents[1] / "docs" / "results" / "oracle"
+ORACLE_DIR = Path(__file__).resolve().parents[2] / "docs" / "results" / "oracle"
 """The shipped oracle results (``oracle.csv``, ``torques.npz``) of the held-out seeds of every scenario."""
 
 
@@ -326,7 +327,7 @@ def oracle_rows(
     return [have[int(s)] for s in seeds if int(s) in have]
 
 
-MPC_DIR = Path(__file__).resolve().parents[1] / "docs" / "results" / "mpc"
+MPC_DIR = Path(__file__).resolve().parents[2] / "docs" / "results" / "mpc"
 """Shipped results of the MPC (``episodes.csv`` of ``funnel-arm oracle --policy mpc --scenario S --episodes N
 --out docs/results/mpc``), which ``funnel-arm compare`` shows instead of running the MPC (slow)."""
 

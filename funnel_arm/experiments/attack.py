@@ -26,7 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from funnel_env.clitools import StagedDir, int_at_least
+from funnel_arm.argtypes import int_at_least
+from train.files import StagedDir
+from train.store import ATTACKERS_DIR
 
 __all__ = [
     "ATTACK_SEED_BASE",
@@ -50,7 +52,7 @@ EPISODE_COLUMNS = ("filter", "adversary", "scenario", "seed", "success", "funnel
                    "steps", "intervened_steps", "unverified_steps")  # fmt: skip
 ATTACK_OUTPUTS = ("attack.csv", "episodes.csv", "adv-learned.zip", "adv-learned.json")
 SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
-LEARNED_ATTACKER = Path(__file__).resolve().parent / "attackers" / "adv-learned.zip"
+LEARNED_ATTACKER = ATTACKERS_DIR / "adv-learned.zip"
 """The shipped learned attacker (PPO; its JSON holds the command that trained it)."""
 
 
@@ -81,7 +83,7 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
         One row per episode with the fields of :data:`EPISODE_COLUMNS`.
     """
     from baselines.adversaries import make_adversary
-    from baselines.safe_env import SafeVectorEnv
+    from baselines.safety.wrappers import SafeVectorEnv
     from funnel_env.vector import FunnelArmVectorEnv
 
     n = len(seeds)
@@ -242,7 +244,7 @@ def run(args: argparse.Namespace) -> int:
 
     from baselines.adversaries import ADVERSARIES
     from baselines.safety import FILTERS
-    from train.evaluate import write_csv
+    from train.files import write_csv
 
     if args.filter != "none" and args.filter not in FILTERS:
         raise ValueError(f"--filter must be one of {sorted(FILTERS) + ['none']}, got {args.filter!r}")
@@ -253,7 +255,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--train-learned needs a filter (--filter predictive, robust, ...)")
         if args.learned is not None:
             raise ValueError("--train-learned trains the attacker: give it or --learned, not both")
-        from funnel_env.clitools import require_extra
+        from funnel_env.extras import require_extra
 
         require_extra("stable_baselines3", "torch", what="--train-learned")
     learned_ok = have_sb3 and (args.learned is not None or args.train_learned is not None or LEARNED_ATTACKER.is_file())
@@ -265,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
     if not advs:
         raise ValueError(f"--adversaries: give at least one of {allowed}")
     if "adv-learned" in advs and args.train_learned is None:
-        from funnel_env.clitools import require_extra
+        from funnel_env.extras import require_extra
 
         require_extra("stable_baselines3", "torch", what="adv-learned")
         path = Path(args.learned) if args.learned else LEARNED_ATTACKER

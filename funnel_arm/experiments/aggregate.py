@@ -68,7 +68,9 @@ from typing import Any
 
 import numpy as np
 
-from funnel_env.clitools import StagedDir, int_at_least, require_extra
+from funnel_arm.argtypes import int_at_least
+from funnel_env.extras import require_extra
+from train.files import StagedDir
 
 __all__ = [
     "AGGREGATE_COLUMNS",

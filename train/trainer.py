@@ -29,13 +29,10 @@ hyperparameters and the environment keyword arguments are checked before any wor
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
 import os
-import platform
-import shlex
 import signal
 import sys
 import tempfile
@@ -45,10 +42,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from funnel_env.clitools import DirLock, int_at_least, require_extra
 from train.algos import algo_class
 from train.config import (
-    ALGOS,
     ENV_ID,
     EVAL_SEED_BASE,
     TRAIN_SEED_LIMIT,
@@ -58,7 +53,18 @@ from train.config import (
     split_hyperparams,
 )
 from train.errors import CheckpointError
-from train.evaluate import PolicySpec, SB3Agent, load_model, read_description, run_episodes
+from train.files import DirLock, atomic_write
+from train.rollout import PolicySpec, run_episodes
+from train.store import (
+    RUN_ENTRIES,
+    SB3Agent,
+    _optimizers,
+    load_checkpoint,
+    optimizer_damage,
+    save_agent,
+    save_checkpoint,
+    versions,
+)
 from train.wrappers import TRAINING_DEFAULTS
 
 __all__ = [
@@ -69,8 +75,6 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "train",
-    "add_arguments",
-    "run",
     "EVAL_COLUMNS",
 ]
 
@@ -95,19 +99,6 @@ EVAL_COLUMNS = (
     "paper_success",
     "paper_rms_error",
 )
-
-
-def versions() -> dict[str, str]:
-    """Versions of Python and the packages a saved agent depends on."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {"python": platform.python_version()}
-    for pkg in ("funnel-arm", "stable-baselines3", "torch", "gymnasium", "numpy", "scipy"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:  # pragma: no cover
-            out[pkg] = "unknown"
-    return out
 
 
 # -- environments ------------------------------------------------------------------------------------
@@ -145,138 +136,9 @@ def _raw_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any]) -> Any:
 
 
 # -- files ---------------------------------------------------------------------------------------------
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Call ``write(tmp)`` for a temporary file beside ``path``, then move it to ``path`` (``os.replace``).
-
-    ``write`` gets a path with the same suffix as ``path`` (SB3 appends ``.zip`` otherwise).
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; saved agents are shared files
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _write_json(path: Path, doc: dict[str, Any]) -> None:
-    atomic_write(path, lambda p: p.write_text(json.dumps(doc, indent=2, default=str)))
-
-
-def save_agent(model: Any, venv: Any, stem: Path, meta: dict[str, Any]) -> None:
-    """Save ``stem.zip`` (model), ``stem.pkl`` (VecNormalize statistics, if any) and ``stem.json`` (meta)."""
-    from stable_baselines3.common.vec_env import VecNormalize
-
-    stem = Path(stem)
-    atomic_write(stem.with_suffix(".zip"), lambda p: model.save(p))
-    if isinstance(venv, VecNormalize):
-        atomic_write(stem.with_suffix(".pkl"), lambda p: venv.save(p))
-    _write_json(stem.with_suffix(".json"), meta)
-
-
-def save_checkpoint(model: Any, venv: Any, ckpt: Path, state: dict[str, Any]) -> None:
-    """A resumable checkpoint in ``ckpt/``: model, replay buffer (off-policy), VecNormalize stats, state.json.
-
-    ``state.json`` is written last, so a checkpoint interrupted half-way still has the previous state.
-    """
-    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-    from stable_baselines3.common.vec_env import VecNormalize
-
-    ckpt = Path(ckpt)
-    atomic_write(ckpt / "model.zip", lambda p: model.save(p))
-    if isinstance(model, OffPolicyAlgorithm):
-        atomic_write(ckpt / "replay_buffer.pkl", lambda p: model.save_replay_buffer(p))
-    if isinstance(venv, VecNormalize):
-        atomic_write(ckpt / "vecnormalize.pkl", lambda p: venv.save(p))
-    _write_json(ckpt / "state.json", {**state, "timesteps_done": int(model.num_timesteps)})
-
-
-def load_checkpoint(ckpt: Path, venv: Any, tensorboard_log: str | None) -> tuple[Any, Any, dict[str, Any]]:
-    """Load ``ckpt/`` onto a fresh training env; returns ``(model, venv, state)``.
-
-    Raises
-    ------
-    CheckpointError
-        If a file is missing, corrupt, or the model does not fit the environment (the message names the file).
-    """
-    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-    from stable_baselines3.common.vec_env import VecNormalize
-
-    ckpt = Path(ckpt)
-    spath = ckpt / "state.json"
-    if not spath.is_file():
-        raise CheckpointError(f"cannot resume: {spath} not found (no checkpoint in {ckpt})")
-    state, cls = read_description(spath, "checkpoint state")
-    mpath = ckpt / "model.zip"
-    if not mpath.is_file():
-        raise CheckpointError(f"cannot resume: {mpath} not found")
-    if state.get("normalize") is not None:
-        vpath = ckpt / "vecnormalize.pkl"
-        if not vpath.is_file():
-            raise CheckpointError(f"cannot resume: {vpath} not found (the run uses VecNormalize)")
-        try:
-            venv = VecNormalize.load(str(vpath), venv)
-        except Exception as exc:
-            raise CheckpointError(
-                f"{vpath}: cannot load VecNormalize statistics ({type(exc).__name__}: {exc})"
-            ) from None
-    model = load_model(cls, mpath, env=venv, tensorboard_log=tensorboard_log)
-    damage = optimizer_damage(model)
-    if damage is not None:
-        raise CheckpointError(
-            f"cannot resume: {mpath} has a damaged optimizer state ({damage}; a step was cut half-way); move "
-            f"{ckpt} away to resume from nothing, or start the run afresh in another --out"
-        )
-    if isinstance(model, OffPolicyAlgorithm):
-        rpath = ckpt / "replay_buffer.pkl"
-        if not rpath.is_file():
-            raise CheckpointError(f"cannot resume: {rpath} not found ({cls.__name__} needs its replay buffer)")
-        try:
-            model.load_replay_buffer(rpath)
-        except Exception as exc:
-            raise CheckpointError(f"{rpath}: cannot load the replay buffer ({type(exc).__name__}: {exc})") from None
-    return model, venv, state
 
 
 # -- optimizer steps and Ctrl-C --------------------------------------------------------------------------
-def _optimizers(model: Any) -> list[tuple[str, Any]]:
-    """``(name, torch optimizer)`` of every optimizer of an SB3 model (policy, actor, critic, entropy coefficient)."""
-    import torch
-
-    found: dict[int, tuple[str, Any]] = {}
-    policy = getattr(model, "policy", None)
-    owners = [("policy", policy)] + [(n, m) for n, m in policy.named_modules() if n] if policy is not None else []
-    for name, owner in owners:
-        opt = getattr(owner, "optimizer", None)
-        if isinstance(opt, torch.optim.Optimizer):
-            found.setdefault(id(opt), (f"{name}.optimizer", opt))
-    opt = getattr(model, "ent_coef_optimizer", None)
-    if isinstance(opt, torch.optim.Optimizer):
-        found.setdefault(id(opt), ("ent_coef_optimizer", opt))
-    return list(found.values())
-
-
-def optimizer_damage(model: Any) -> str | None:
-    """What is incomplete in the optimizers' state of ``model`` (a step cut half-way), or None if it is whole.
-
-    Adam (SB3's optimizer) builds the state of each parameter lazily in its first step: ``step``,
-    ``exp_avg``, ``exp_avg_sq``. A state with only some of them cannot be stepped again (``KeyError``).
-    """
-    import torch
-
-    for name, opt in _optimizers(model):
-        need = {"step", "exp_avg", "exp_avg_sq"} if isinstance(opt, (torch.optim.Adam, torch.optim.AdamW)) else set()
-        states = [opt.state[p] for g in opt.param_groups for p in g["params"] if p in opt.state and opt.state[p]]
-        keys = set().union(*states) | need if states else set()
-        for i, st in enumerate(states):
-            missing = sorted(keys - set(st))
-            if missing:
-                return f"{name}: the state of parameter {i} lacks {', '.join(missing)}"
-    return None
 
 
 def defer_interrupts(model: Any) -> dict[str, bool]:
@@ -499,7 +361,6 @@ def _make_callback(
 
 
 # -- checks before any work ---------------------------------------------------------------------------
-RUN_ENTRIES = ("model.zip", "model.pkl", "model.json", "best.zip", "best.pkl", "best.json", "checkpoint")
 RUN_ENTRIES += ("eval.csv", "tb")
 """What a run directory holds; a fresh run refuses a directory with any of them (``--resume`` continues it)."""
 
@@ -802,118 +663,3 @@ def _interrupted(
     print(f"\ninterrupted at {model.num_timesteps} steps inside an optimizer step ({damage}): {where}", file=sys.stderr)
 
 
-# -- CLI ---------------------------------------------------------------------------------------------
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        v = -1
-    if not 0 <= v < TRAIN_SEED_LIMIT:
-        raise argparse.ArgumentTypeError(f"must be an integer in [0, {TRAIN_SEED_LIMIT}), got {text!r}")
-    return v
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``funnel-arm train``."""
-    parser.add_argument("--algo", choices=ALGOS, default="sac", help="algorithm (default sac)")
-    parser.add_argument("--scenario", default="random", help="training scenario (default random)")
-    parser.add_argument(
-        "--timesteps", type=int_at_least(1), default=None, help="total steps (default: the file's n_timesteps)"
-    )
-    parser.add_argument("--seed", type=_seed, default=0, help=f"training seed in [0, {TRAIN_SEED_LIMIT}) (default 0)")
-    parser.add_argument("--out", required=True, help="run directory")
-    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
-    parser.add_argument(
-        "--n-envs", type=int_at_least(1), default=None, help="parallel environments (default: the file's)"
-    )
-    parser.add_argument("--hyperparams", default=None, help="zoo-format YAML (default train/hyperparams/ALGO.yml)")
-    parser.add_argument("--eval-freq", type=int_at_least(0), default=10_000, help="steps between evaluations (0: none)")
-    parser.add_argument(
-        "--eval-episodes", type=int_at_least(1), default=20, help="held-out episodes per evaluation (>= 1)"
-    )
-    parser.add_argument(
-        "--checkpoint-freq", type=int_at_least(0), default=10_000, help="steps between checkpoints (0: end only)"
-    )
-    parser.add_argument(
-        "--env-kwarg",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="environment keyword argument over the file's (YAML value), e.g. tracking_weight=2",
-    )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument(
-        "--residual", default=None, metavar="POLICY", help="learn a residual on this scripted policy (e.g. funnel-lin)"
-    )
-    parser.add_argument(
-        "--residual-bound", type=float, default=None, metavar="R", help="residual bound in N m (> 0, default 2)"
-    )
-    parser.add_argument(
-        "--filter", default=None, choices=tuple(_filter_names()), help="train behind this safety filter"
-    )
-
-
-def parse_env_kwargs(items: list[str]) -> dict[str, Any]:
-    """``["key=value", ...]`` with YAML values.
-
-    Raises
-    ------
-    ValueError
-        Naming ``--env-kwarg`` for an item without ``=``, an empty key or a value that is not YAML.
-    """
-    import yaml
-
-    out: dict[str, Any] = {}
-    for it in items:
-        k, sep, v = it.partition("=")
-        if not sep or not k.strip():
-            raise ValueError(f"--env-kwarg must be KEY=VALUE, got {it!r}")
-        try:
-            out[k.strip()] = yaml.safe_load(v)
-        except yaml.YAMLError as exc:
-            raise ValueError(f"--env-kwarg {it!r}: the value is not valid YAML ({type(exc).__name__})") from None
-    return out
-
-
-def run(args: argparse.Namespace) -> int:
-    """``funnel-arm train``."""
-    require_extra("yaml", "stable_baselines3", "torch", what="training")
-    command = "funnel-arm " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else None
-    t0 = time.time()
-    try:
-        from funnel_env.scenarios import get_scenario
-
-        get_scenario(args.scenario)
-    except ValueError as exc:
-        raise ValueError(f"--scenario: {exc}") from None
-    env_overrides = parse_env_kwargs(args.env_kwarg)
-    if args.hyperparams is not None and not Path(args.hyperparams).is_file():
-        raise ValueError(f"--hyperparams: {args.hyperparams} is not a file")
-    stem = train(
-        args.algo,
-        args.scenario,
-        args.timesteps,
-        args.seed,
-        args.out,
-        resume=args.resume,
-        n_envs=args.n_envs,
-        hyperparams=args.hyperparams,
-        eval_freq=args.eval_freq,
-        n_eval=args.eval_episodes,
-        ckpt_freq=args.checkpoint_freq,
-        progress_bar=not args.no_progress,
-        env_overrides=env_overrides,
-        command=command,
-        residual=args.residual,
-        residual_bound=args.residual_bound,
-        filter=args.filter,
-    )
-    print(f"saved {stem}.zip (+ .pkl, .json) after {time.time() - t0:.0f} s")
-    return 0
-
-
-def _filter_names() -> list[str]:
-    """The safety filters' names (:data:`baselines.safety.FILTERS`)."""
-    from baselines.safety import FILTERS
-
-    return list(FILTERS)

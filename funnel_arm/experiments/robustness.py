@@ -46,9 +46,9 @@ from typing import Any
 
 import numpy as np
 
-from funnel_env.clitools import StagedDir
 from funnel_env.imperfections import MAX_INPUT_DELAY
 from train.config import COMPARE_SEED_BASE
+from train.files import StagedDir
 
 __all__ = [
     "CSV_COLUMNS",
@@ -297,7 +297,7 @@ QUICK = Preset(4, 8, (0.5, 1.0, 4.0), (0.0, 10.0, 40.0))
 def default_policies() -> list[str]:
     """Every scripted policy but the slow ones (the MPC: only when named), then every shipped agent."""
     from baselines import POLICIES, SLOW_POLICIES
-    from train.compare import shipped_agents
+    from train.store import shipped_agents
 
     return [n for n in POLICIES if n not in SLOW_POLICIES] + [p.stem for p in shipped_agents()]
 
@@ -305,8 +305,8 @@ def default_policies() -> list[str]:
 def _policy_ref(name: str) -> tuple[str, str]:
     """``(label, reference)``: a scripted name, a shipped agent's name or an agent's path."""
     from baselines import POLICIES
-    from train.compare import AGENTS_DIR
-    from train.evaluate import agent_label, agent_paths
+    from train.rollout import agent_label
+    from train.store import AGENTS_DIR, agent_paths
 
     if name in POLICIES:
         return name, name
@@ -336,7 +336,7 @@ _SPECS: dict[str, Any] = {}
 
 def _spec(ref: str) -> Any:
     """The :class:`~train.evaluate.PolicySpec` of ``ref`` (loaded once per process)."""
-    from train.evaluate import resolve_policy
+    from train.rollout import resolve_policy
 
     if ref not in _SPECS:
         spec = resolve_policy(ref)
@@ -474,7 +474,7 @@ def run_cell(
         ``episodes``, ``success_rate``, ``rms_error``, ``violation_fraction``, ``beta_exit_fraction``,
         ``max_abs_u``.
     """
-    from train.evaluate import run_episodes
+    from train.rollout import run_episodes
 
     spec = _spec(ref)
     spec = replace(spec, env_kwargs={**spec.env_kwargs, **env_overrides})
@@ -524,7 +524,7 @@ def build_jobs(
     dt : float
         The control period of every cell except those of the ``dt`` criterion (which set their own).
     """
-    from train.executor import Job
+    from funnel_arm.experiments.executor import Job
 
     plan = Plan()
     for label, ref in policies:
@@ -991,10 +991,10 @@ def _run_plan(
     plots: bool,
     progress: Any,
 ) -> SweepResult:
-    from train.executor import ClusterLost, iter_results
+    from funnel_arm.experiments.executor import ClusterLost, iter_results
 
     if plots:
-        from funnel_env.clitools import require_extra
+        from funnel_env.extras import require_extra
 
         require_extra("matplotlib", what="the figures (or --no-plots)")
     _clear_stage(stage.path)

@@ -47,6 +47,7 @@ import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, TextIO
 
 __all__ = [
@@ -303,7 +304,7 @@ def ray_runtime_env() -> dict[str, Any]:
 
     Pass it to your own ``ray.init(..., runtime_env=ray_runtime_env())`` when you connect yourself.
     """
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = str(Path(__file__).resolve().parents[2])  # the checkout
     path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)
     return {"env_vars": {"PYTHONPATH": path, **{v: "1" for v in _THREAD_VARS}}}
 

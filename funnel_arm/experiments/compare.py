@@ -25,7 +25,6 @@ seeds (:mod:`train.aggregate`).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 from pathlib import Path
@@ -33,40 +32,38 @@ from typing import Any
 
 import numpy as np
 
-from funnel_env.clitools import StagedDir, finite_float, int_at_least, require_extra
-from train.config import COMPARE_SEED_BASE
-from train.evaluate import (
-    EpisodeBatch,
-    PolicySpec,
+from funnel_arm.argtypes import finite_float, int_at_least
+from funnel_arm.experiments.evaluate import (
+    TABLE_COLUMNS,
     add_shield_arguments,
-    agent_label,
     check_eval_task,
     check_scenario,
     format_table,
-    resolve_policy,
-    run_episodes,
     safety_from_args,
     shielded,
     table_row,
-    write_csv,
 )
-from train.oracle import MPC_DIR, oracle_episodes, oracle_summary_episodes, rms_over_oracle, shipped_mpc_episodes
+from funnel_arm.experiments.oracle import (
+    MPC_DIR,
+    oracle_episodes,
+    oracle_summary_episodes,
+    rms_over_oracle,
+    shipped_mpc_episodes,
+)
+from funnel_env.extras import require_extra
+from train.config import COMPARE_SEED_BASE
+from train.files import StagedDir, write_csv
+from train.rollout import EpisodeBatch, PolicySpec, resolve_policy, run_episodes
+from train.store import agent_labels, read_retrain_config, shipped_agents
 
-__all__ = ["AGENTS_DIR", "SCENARIO_ORDER", "shipped_agents", "scenario_seeds", "compare", "add_arguments", "run"]
+__all__ = ["SCENARIO_ORDER", "scenario_seeds", "compare", "add_arguments", "run"]
 
-AGENTS_DIR = Path(__file__).resolve().parent / "agents"
-"""Where the shipped agents live (``NAME.zip`` + ``NAME.pkl`` + ``NAME.json``)."""
 
 SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
 
 COMPARE_OUTPUTS = ("benchmark.csv", "benchmark.md", "episodes.csv", "*.png", "agents", "oracle")
 """What ``funnel-arm compare --out DIR`` writes (``agents/``: the agents of ``--retrain``; ``oracle/``: the
 oracle's solutions of seeds that the shipped results do not have)."""
-
-
-def shipped_agents(directory: str | Path = AGENTS_DIR) -> list[Path]:
-    """The ``.zip`` files of the agents in ``directory`` (sorted)."""
-    return sorted(Path(directory).glob("*.zip"))
 
 
 def scenario_seeds(scenario: str, episodes_random: int, episodes_mismatch: int) -> list[int]:
@@ -77,43 +74,6 @@ def scenario_seeds(scenario: str, episodes_random: int, episodes_mismatch: int) 
     return list(range(COMPARE_SEED_BASE, COMPARE_SEED_BASE + n))
 
 
-def agent_labels(paths: list[str | Path]) -> list[str]:
-    """Distinct table labels for saved agents: :func:`~train.evaluate.agent_label`, with as many parent folders
-    as it takes to tell apart agents whose files have the same name (``a/sac``, ``b/sac``)."""
-    zips = [Path(p).with_suffix(".zip") if Path(p).suffix in (".pkl", ".json") else Path(p) for p in paths]
-    labels = [agent_label(z) for z in zips]
-    for depth in range(1, 64):
-        dup = {lab for lab in labels if labels.count(lab) > 1}
-        if not dup:
-            return labels
-        for i, z in enumerate(zips):
-            if labels[i] in dup:
-                base = z.parent if z.stem == "model" and z.parent.name else z.with_suffix("")
-                parts = base.absolute().parts
-                labels[i] = "/".join(parts[-(depth + 1) :])
-    return [f"{lab}#{i}" for i, lab in enumerate(labels)]  # pragma: no cover - the same file given twice
-
-
-def read_retrain_config(zpath: Path) -> dict[str, Any]:
-    """The training configuration recorded in a saved agent's JSON (for ``--retrain``), checked.
-
-    Raises
-    ------
-    ValueError
-        Naming the JSON file if it is missing, not JSON, or lacks a key that retraining needs.
-    """
-    jpath = Path(zpath).with_suffix(".json")
-    try:
-        meta = json.loads(jpath.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{jpath}: cannot read the agent description ({exc})") from None
-    need = ("algo", "scenario", "timesteps_total", "seed", "n_envs", "hyperparams", "env_kwargs")
-    missing = [k for k in need if not isinstance(meta, dict) or k not in meta]
-    if missing:
-        raise ValueError(f"{jpath}: cannot retrain, the description lacks {', '.join(missing)}")
-    return meta
-
-
 def _safety_kwargs(safety: dict[str, Any]) -> dict[str, Any]:
     """The :func:`train.train.train` keywords of a run's recorded ``safety``."""
     return {k: safety.get(k) for k in ("residual", "residual_bound", "filter")} if safety else {}
@@ -121,7 +81,7 @@ def _safety_kwargs(safety: dict[str, Any]) -> dict[str, Any]:
 
 def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) -> list[Path]:
     """Train each agent afresh with the configuration recorded in its JSON; returns the new ``.zip`` paths."""
-    from train.train import train
+    from train.trainer import train
 
     if timesteps is not None and (isinstance(timesteps, bool) or not isinstance(timesteps, int) or timesteps < 1):
         raise ValueError(f"--retrain-timesteps must be an integer >= 1, got {timesteps!r}")
@@ -279,7 +239,7 @@ def _compare(
             print(f"  {spec.name:>14s} on {sc:<8s} ({len(seeds)} episodes) {time.time() - t0:5.1f} s", flush=True)
         if orc:  # the ceiling closes each scenario's block
             rows.append({**table_row("oracle", sc, aggregate(oracle_summary_episodes(orc))), "rms_over_oracle": 1.0})
-    write_csv(out / "benchmark.csv", rows)
+    write_csv(out / "benchmark.csv", rows, TABLE_COLUMNS)
     md = [
         "# funnel-arm benchmark",
         "",
@@ -413,8 +373,8 @@ def plot_random(path: Path, batches: dict[str, EpisodeBatch]) -> None:
 
 def _run_runs(args: argparse.Namespace) -> int:
     """``funnel-arm compare --runs DIR``: evaluate every run of a sweep, then aggregate over its seeds."""
-    from train.aggregate import AGGREGATE_OUTPUTS, write_aggregate
-    from train.sweep import evaluate_runs
+    from funnel_arm.experiments.aggregate import AGGREGATE_OUTPUTS, write_aggregate
+    from funnel_arm.experiments.sweep import evaluate_runs
 
     t0 = time.time()
     for flag, used in (("--retrain", args.retrain), ("--agents", args.agents is not None), ("--policy", args.policy)):

@@ -1,0 +1,394 @@
+"""Run any policy on the benchmark: the one policy resolver and the batched episode loop.
+
+A policy is anything with stable-baselines3's ``predict(obs, state=None, episode_start=None,
+deterministic=True)``: a scripted policy of :mod:`baselines` (built from the evaluation environment's task),
+a saved agent (:class:`~train.store.SB3Agent`), a user factory ``package.module:factory`` or ``random``.
+:func:`resolve_policy` turns a name or a path into a :class:`PolicySpec`; :func:`run_episodes` runs a
+batch of seeds in one vector environment (one sub-environment per seed), each episode summarised by
+:func:`funnel_env.metrics.summarize`.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from funnel_env.metrics import aggregate, summarize
+from train.config import shield_kwargs
+from train.errors import CheckpointError
+from train.store import SB3Agent, agent_label, agent_paths, load_agent
+
+# env keyword arguments that change the task an agent is evaluated on: never taken from the agent's
+# training configuration (training-only reward shaping and early termination are dropped too)
+_EVAL_ENV_KEYS = ("normalize_action", "u_max", "dt")
+
+
+class RandomAgent:
+    """A uniformly random agent on an action space, one generator per episode seed (``--policy random``).
+
+    Sub-environment ``i`` draws from ``numpy.random.default_rng(seeds[i])``, so an evaluation is repeatable
+    and episode ``i`` gets the same actions whatever else runs.
+    """
+
+    def __init__(self, action_space: Any, seeds: list[int]) -> None:
+        self.low = np.asarray(action_space.low, dtype=float).reshape(-1)
+        self.high = np.asarray(action_space.high, dtype=float).reshape(-1)
+        self.rngs = [np.random.default_rng(int(s)) for s in seeds]
+
+    def reset(self, n_envs: int = 1) -> None:
+        """Nothing to reset (the generators continue)."""
+
+    def predict(
+        self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, None]:
+        """One uniform draw per sub-environment (``deterministic`` is ignored: the draws are seeded)."""
+        n = np.shape(obs)[0] if np.ndim(obs) == 2 else 1
+        a = np.array([r.uniform(self.low, self.high) for r in self.rngs[:n]])
+        return a.reshape(n, -1), None
+
+
+@dataclass
+class PolicySpec:
+    """How to build a policy for an evaluation environment.
+
+    Attributes
+    ----------
+    name : str
+        Label in tables and plots.
+    env_kwargs : dict
+        Keyword arguments of the evaluation environment that the policy needs (``normalize_action``).
+    agent : SB3Agent or None
+        The loaded agent (None for a scripted policy).
+    factory : callable or None
+        A user policy factory (``--policy package.module:factory``): ``factory(task)`` returns an object
+        with stable-baselines3's ``predict``.
+    safety : dict
+        ``{"residual", "residual_bound", "filter"}`` (empty for none): the policy acts through a residual
+        on a scripted policy and/or a safety filter (:class:`baselines.safe_env.SafeVectorEnv`).
+    random : bool
+        A uniformly random agent (``--policy random``), seeded per episode.
+    scripted : str or None
+        The scripted policy's name in :data:`baselines.POLICIES` when it differs from ``name``.
+    """
+
+    name: str
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    agent: SB3Agent | None = None
+    factory: Callable[[Any], Any] | None = None
+    safety: dict[str, Any] = field(default_factory=dict)
+    random: bool = False
+    scripted: str | None = None
+
+    def build(self, task: Any, action_space: Any = None, seeds: list[int] | None = None) -> Any:
+        """The policy object for the environment's task (and, for ``random``, its action space and seeds)."""
+        if self.random:
+            return RandomAgent(action_space, seeds or [0])
+        if self.agent is not None:
+            return self.agent
+        if self.factory is not None:
+            return build_user_policy(self.factory, task, self.name)
+        from baselines import make_policy
+
+        return make_policy(self.scripted or self.name, task)
+
+
+def load_factory(ref: str) -> Callable[[Any], Any]:
+    """The callable named by ``package.module:factory`` (imported with the working directory on ``sys.path``).
+
+    Parameters
+    ----------
+    ref : str
+        ``package.module:name`` (``name`` may be dotted, e.g. ``module:Class.make``).
+
+    Raises
+    ------
+    ValueError
+        If ``ref`` is malformed, the module cannot be imported, or the name is missing or not callable.
+    """
+    import importlib
+    import os
+
+    mod_name, sep, attr = str(ref).partition(":")
+    if not sep or not _dotted(mod_name) or not _dotted(attr):
+        raise ValueError(f"--policy {ref!r}: a user policy is given as package.module:factory (dotted Python names)")
+    cwd = os.getcwd()
+    added = cwd not in sys.path and "" not in sys.path
+    if added:
+        sys.path.insert(0, cwd)
+    try:
+        module = importlib.import_module(mod_name)
+    except Exception as exc:  # ImportError, or whatever the module raises at import
+        raise ValueError(f"--policy {ref!r}: cannot import {mod_name!r} ({type(exc).__name__}: {exc})") from None
+    finally:
+        if added:
+            sys.path.remove(cwd)
+    obj: Any = module
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise ValueError(f"--policy {ref!r}: module {mod_name!r} has no attribute {attr!r}")
+        obj = getattr(obj, part)
+    if not callable(obj):
+        raise ValueError(f"--policy {ref!r}: {attr!r} is not callable (it must take the TaskSpec, return a policy)")
+    return obj
+
+
+def _dotted(name: str) -> bool:
+    return bool(name) and all(p.isidentifier() for p in name.split("."))
+
+
+def build_user_policy(factory: Callable[[Any], Any], task: Any, name: str) -> Any:
+    """``factory(task)``, checked to have a callable ``predict``.
+
+    Raises
+    ------
+    ValueError
+        If the factory raises, or its result has no ``predict`` method (naming ``name``).
+    """
+    try:
+        policy = factory(task)
+    except Exception as exc:
+        raise ValueError(f"--policy {name!r}: the factory raised {type(exc).__name__}: {exc}") from None
+    if not callable(getattr(policy, "predict", None)):
+        raise ValueError(
+            f"--policy {name!r}: the factory returned {type(policy).__name__}, which has no "
+            "predict(observation, state, episode_start, deterministic) method"
+        )
+    return policy
+
+
+
+
+def resolve_policy(name_or_path: str, label: str | None = None, flag: str = "--policy") -> PolicySpec:
+    """A scripted policy by name (:data:`baselines.POLICIES`), a saved agent by path, or a user policy.
+
+    Parameters
+    ----------
+    name_or_path : str
+        A name of :data:`baselines.POLICIES`, the path of a saved agent (``NAME.zip`` or its stem), or
+        ``package.module:factory`` (a callable taking the env's ``TaskSpec`` and returning an object with
+        stable-baselines3's ``predict``; the factory is tried once on the default task here), or
+        ``random`` (a uniformly random agent seeded per episode). A saved agent trained behind a
+        residual or a filter (its JSON's ``safety``) is evaluated behind the same.
+    label : str, optional
+        The name in tables (default: the policy name, the agent's :func:`agent_label`, or the reference).
+    flag : str
+        The option that named it (for messages).
+
+    Raises
+    ------
+    ValueError
+        Naming the policy, file or module that is not valid (:class:`CheckpointError` for agent files).
+    """
+    from baselines import POLICIES
+
+    if name_or_path in POLICIES:
+        return PolicySpec(label or name_or_path)
+    if name_or_path == "random":
+        return PolicySpec(label or "random", random=True)
+    from baselines.adversaries import ADVERSARIES
+
+    if name_or_path in ADVERSARIES:  # the attackers of funnel-arm attack
+        return PolicySpec(label or name_or_path, factory=ADVERSARIES[name_or_path])
+    if ":" in str(name_or_path) and not Path(name_or_path).exists():
+        import gymnasium as gym
+
+        import funnel_env  # noqa: F401 - registers FunnelArm-v0
+
+        factory = load_factory(name_or_path)
+        build_user_policy(factory, gym.make("FunnelArm-v0").unwrapped.task, name_or_path)
+        return PolicySpec(label or name_or_path, factory=factory)
+    zpath = agent_paths(name_or_path)[0]
+    if not zpath.exists() and not Path(name_or_path).exists():
+        raise ValueError(
+            f"{flag} must be one of {sorted(POLICIES)}, the path of a saved agent (NAME.zip) or "
+            f"package.module:factory, got {name_or_path!r}"
+        )
+    if zpath.is_dir() or not zpath.exists():
+        raise CheckpointError(f"{name_or_path}: not a saved agent (NAME.zip + NAME.json [+ NAME.pkl])")
+    agent = load_agent(zpath)
+    kw = {k: v for k, v in agent.config.get("env_kwargs", {}).items() if k in _EVAL_ENV_KEYS}
+    return PolicySpec(label or agent_label(zpath), kw, agent, safety=dict(agent.config.get("safety") or {}))
+
+
+@dataclass
+class EpisodeBatch:
+    """Result of :func:`run_episodes`.
+
+    Attributes
+    ----------
+    seeds : list of int
+    episodes : list of dict
+        Per-episode metrics (:func:`funnel_env.metrics.summarize`).
+    obs : ndarray, shape (n_episodes, n_steps + 1, 17) or None
+        Observations from the reset on (recorded with ``record=True``; rows after an episode ended are NaN).
+    u : ndarray, shape (n_episodes, n_steps) or None
+        Applied torque over each step.
+    dt, horizon : float
+    shield : dict of ndarray or None
+        Behind a residual or filter, with ``record=True``: ``u_agent`` (the torque the agent asked for) and
+        ``intervened`` (1 where the shield changed it) over each step, shape (n_episodes, n_steps).
+    """
+
+    seeds: list[int]
+    episodes: list[dict[str, Any]]
+    obs: np.ndarray | None
+    u: np.ndarray | None
+    dt: float
+    horizon: float
+    shield: dict[str, np.ndarray] | None = None
+
+    def summary(self) -> dict[str, Any]:
+        """:func:`funnel_env.metrics.aggregate` over the episodes."""
+        return aggregate(self.episodes)
+
+
+def make_eval_env(scenario: str, n: int, **env_kwargs: Any) -> Any:
+    """``n`` FunnelArm-v0 environments stepped together (a Gymnasium vector env).
+
+    Uses the package's native batched vector env when it can be built, else ``SyncVectorEnv``.
+    """
+    import gymnasium as gym
+
+    import funnel_env  # noqa: F401 - registers FunnelArm-v0
+
+    kw = {"scenario": scenario, **env_kwargs}
+    try:
+        from funnel_env.vector import FunnelArmVectorEnv
+
+        return FunnelArmVectorEnv(num_envs=n, **kw)
+    except (ImportError, TypeError):
+        return gym.vector.SyncVectorEnv([lambda: gym.make("FunnelArm-v0", **kw) for _ in range(n)])
+
+
+def _task_of(venv: Any) -> Any:
+    task = getattr(venv, "task", None) or getattr(getattr(venv, "unwrapped", None), "task", None)
+    if task is None:
+        task = venv.envs[0].unwrapped.task
+    return task
+
+
+def run_episodes(
+    spec: PolicySpec,
+    scenario: str,
+    seeds: list[int],
+    horizon: float | None = None,
+    dt: float = 0.01,
+    record: bool = False,
+    deterministic: bool = True,
+) -> EpisodeBatch:
+    """Run one episode per seed (all at once in a vector env) and summarise each.
+
+    Parameters
+    ----------
+    spec : PolicySpec
+        From :func:`resolve_policy` (or built directly).
+    scenario : str
+        A scenario name (:data:`funnel_env.scenarios.SCENARIOS`).
+    seeds : list of int
+        One episode per seed (``reset(seed=...)``).
+    horizon : float, optional
+        Override of the scenario's horizon (for short test runs).
+    dt : float
+        Control period (the same for every policy of a comparison).
+    record : bool
+        Keep the observations and torques for plots.
+    deterministic : bool
+        Passed to ``predict``.
+    """
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds must contain at least one seed")
+    n = len(seeds)
+    env_kwargs = {"dt": dt, **spec.env_kwargs}
+    if horizon is not None:
+        env_kwargs["horizon"] = horizon
+    venv = make_eval_env(scenario, n, **env_kwargs)
+    shielded = bool(spec.safety)
+    if shielded:
+        from baselines.safety.wrappers import SafeVectorEnv
+
+        venv = SafeVectorEnv(venv, **shield_kwargs(spec.safety))
+    try:
+        task = _task_of(venv)
+        policy = spec.build(task, getattr(venv, "single_action_space", None), seeds)
+        if hasattr(policy, "reset"):
+            policy.reset(n)
+        obs, _ = venv.reset(seed=seeds)
+        n_steps = round(task.horizon / task.dt)
+        keys = ("t", "error", "funnel_ratio", "beta_margin", "u") + (("intervened", "u_agent") if shielded else ())
+        rec = {k: np.full((n, n_steps), np.nan) for k in keys}
+        obs_log = np.full((n, n_steps + 1, obs.shape[1]), np.nan) if record else None
+        if record:
+            obs_log[:, 0] = obs
+        alive = np.ones(n, dtype=bool)
+        length = np.zeros(n, dtype=int)
+        start = np.ones(n, dtype=bool)
+        for k in range(n_steps):
+            action = _actions(spec, _predict(spec, policy, obs, start, deterministic), n, k)
+            start[:] = False
+            obs, _, term, trunc, info = venv.step(action)
+            idx = np.flatnonzero(alive)
+            for key in rec:
+                rec[key][idx, k] = np.asarray(info[key], dtype=float)[idx]
+            if record:
+                obs_log[idx, k + 1] = obs[idx]
+            length[idx] += 1
+            alive &= ~(np.asarray(term) | np.asarray(trunc))
+            if not alive.any():
+                break
+    finally:
+        venv.close()
+    episodes = []
+    for i in range(n):
+        m = length[i]
+        ep = summarize(
+            *(rec[key][i, :m] for key in ("t", "error", "funnel_ratio", "beta_margin", "u")), task.dt, task.horizon
+        )
+        if shielded:  # the steps on which the shield changed the agent's torque, and by how much
+            ep["intervention_fraction"] = float(np.mean(rec["intervened"][i, :m])) if m else 0.0
+            ep["mean_correction"] = float(np.mean(np.abs(rec["u"][i, :m] - rec["u_agent"][i, :m]))) if m else 0.0
+        episodes.append(ep)
+    extra = {k: rec[k] for k in ("u_agent", "intervened")} if record and shielded else None
+    return EpisodeBatch(seeds, episodes, obs_log, rec["u"] if record else None, task.dt, task.horizon, extra)
+
+
+def _who(spec: PolicySpec) -> str:
+    """How messages name a policy: ``--policy NAME`` for a user policy, else ``policy NAME``."""
+    return f"--policy {spec.name!r}" if spec.factory is not None else f"policy {spec.name}"
+
+
+def _predict(spec: PolicySpec, policy: Any, obs: np.ndarray, start: np.ndarray, deterministic: bool) -> Any:
+    """``policy.predict``; a user policy's exception becomes one line naming ``--policy`` (``--debug``: traceback)."""
+    if spec.factory is None:
+        return policy.predict(obs, episode_start=start, deterministic=deterministic)
+    try:
+        return policy.predict(obs, episode_start=start, deterministic=deterministic)
+    except Exception as exc:
+        raise ValueError(
+            f"--policy {spec.name!r}: predict raised {type(exc).__name__}: {exc} (funnel-arm --debug ... shows the "
+            "traceback)"
+        ) from exc
+
+
+def _actions(spec: PolicySpec, result: Any, n: int, step: int = 0) -> np.ndarray:
+    """The ``(n, 1)`` float actions of a ``predict`` result ``(actions, state)``, or a ValueError naming the policy."""
+    who = _who(spec)
+    if not (isinstance(result, tuple) and len(result) == 2):
+        raise ValueError(f"{who}: predict must return (actions, state), got {type(result).__name__}")
+    if np.iscomplexobj(result[0]):
+        raise ValueError(f"{who}: predict returned complex actions at step {step}; actions are real torques")
+    try:
+        a = np.asarray(result[0], dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{who}: predict returned actions that are not numbers ({exc})") from None
+    if a.size != n:
+        raise ValueError(f"{who}: predict returned actions of shape {a.shape} for {n} observations")
+    if not np.isfinite(a).all():
+        bad = np.flatnonzero(~np.isfinite(a.reshape(-1))).tolist()
+        raise ValueError(f"{who}: predict returned non-finite actions at step {step} (episodes {bad[:5]})")
+    return a.reshape(n, 1)

@@ -1,0 +1,339 @@
+"""The agent and run formats on disk, written and read in one place.
+
+A saved agent is three files with one stem: ``NAME.zip`` (the SB3 model), ``NAME.pkl`` (VecNormalize
+statistics, optional) and ``NAME.json`` (its description: algorithm, environment keyword arguments, seed,
+safety, versions). A training run directory holds the final and best agents, ``eval.csv`` and ``checkpoint/``
+(:data:`RUN_ENTRIES`). :data:`RUN_IDENTITY` names the description keys that identify a run.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from funnel_env.env import OBS_NAMES
+from train.algos import algo_class
+from train.errors import CheckpointError
+from train.files import _write_json, atomic_write
+
+
+class SB3Agent:
+    """A saved stable-baselines3 model with its observation normalisation, behind ``predict``.
+
+    Parameters
+    ----------
+    model : stable_baselines3.common.base_class.BaseAlgorithm
+    obs_rms : RunningMeanStd or None
+        VecNormalize's observation statistics (None: observations are passed unchanged).
+    clip_obs, epsilon : float
+        VecNormalize's clipping and epsilon.
+    config : dict
+        The agent's JSON metadata.
+    """
+
+    def __init__(
+        self, model: Any, obs_rms: Any = None, clip_obs: float = 10.0, epsilon: float = 1e-8, config: dict | None = None
+    ) -> None:
+        self.model = model
+        self.obs_rms = obs_rms
+        self.clip_obs = clip_obs
+        self.epsilon = epsilon
+        self.config = dict(config or {})
+
+    def normalize_obs(self, obs: np.ndarray) -> np.ndarray:
+        """Observations as the network saw them in training (VecNormalize's formula)."""
+        if self.obs_rms is None:
+            return obs
+        z = (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon)
+        return np.clip(z, -self.clip_obs, self.clip_obs).astype(np.float32)
+
+    def reset(self, n_envs: int = 1) -> None:
+        """Nothing to forget (the networks are feed-forward); kept for the common policy interface."""
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]:
+        """stable-baselines3's ``predict`` on normalised observations."""
+        obs = self.normalize_obs(np.asarray(observation, dtype=np.float64))
+        return self.model.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
+
+
+def agent_paths(path: str | Path) -> tuple[Path, Path, Path]:
+    """The ``.zip``, ``.pkl`` and ``.json`` files of a saved agent given any of them or its stem."""
+    p = Path(path)
+    stem = p.with_suffix("") if p.suffix in (".zip", ".pkl", ".json") else p
+    return stem.with_suffix(".zip"), stem.with_suffix(".pkl"), stem.with_suffix(".json")
+
+
+def read_description(path: Path, what: str) -> tuple[dict[str, Any], Any]:
+    """Read a JSON file with an ``algo`` key; returns ``(document, SB3 class)`` or raises :class:`CheckpointError`."""
+    try:
+        doc = json.loads(Path(path).read_text())
+        algo = doc["algo"]
+    except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{path}: not a funnel-arm {what} ({exc!r})") from None
+    try:
+        return doc, algo_class(algo, what=str(path))
+    except ValueError as exc:
+        raise CheckpointError(str(exc)) from None
+
+
+def load_model(cls: Any, path: Path, **kwargs: Any) -> Any:
+    """``cls.load(path, device="cpu", **kwargs)``, with a :class:`CheckpointError` naming ``path`` on failure."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path} not found")
+    if not zipfile.is_zipfile(path):
+        raise CheckpointError(f"{path}: not a stable-baselines3 model (not a zip archive)")
+    try:
+        return cls.load(path, device="cpu", **kwargs)
+    except Exception as exc:  # SB3 raises many kinds on a damaged archive or a mismatched env
+        raise CheckpointError(f"{path}: cannot load the {cls.__name__} model ({type(exc).__name__}: {exc})") from None
+
+
+def load_agent(path: str | Path, env: Any = None) -> SB3Agent:
+    """Load a saved agent (``NAME.zip`` with ``NAME.json`` and optionally ``NAME.pkl``).
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.zip`` (or the stem).
+    env : gym.Env, optional
+        If given, the model's observation and action spaces are checked against it.
+
+    Raises
+    ------
+    CheckpointError
+        Naming the file that is missing, corrupt or does not fit.
+    """
+    import pickle
+
+    import torch
+
+    torch.set_num_threads(1)
+    zpath, ppath, jpath = agent_paths(path)
+    for f in (zpath, jpath):
+        if not f.is_file():
+            raise CheckpointError(
+                f"saved agent incomplete: {f} not found (an agent is NAME.zip + NAME.json [+ NAME.pkl])"
+            )
+    config, cls = read_description(jpath, "agent description")
+    model = load_model(cls, zpath)
+    obs_rms, clip_obs, eps = None, 10.0, 1e-8
+    if ppath.is_file():
+        try:
+            with open(ppath, "rb") as fh:
+                vn = pickle.load(fh)
+            obs_rms, clip_obs, eps = (vn.obs_rms if vn.norm_obs else None), vn.clip_obs, vn.epsilon
+        except Exception as exc:
+            raise CheckpointError(f"{ppath}: not VecNormalize statistics ({type(exc).__name__}: {exc})") from None
+    elif config.get("normalize") is not None:
+        raise CheckpointError(f"saved agent incomplete: {ppath} not found (the agent was trained with VecNormalize)")
+    n_obs = len(OBS_NAMES)
+    if model.observation_space.shape != (n_obs,):
+        raise CheckpointError(
+            f"{zpath}: observation space {model.observation_space} does not match FunnelArm-v0's ({n_obs} entries)"
+        )
+    if getattr(model.action_space, "shape", None) != (1,):
+        raise CheckpointError(
+            f"{zpath}: action space {model.action_space} does not match FunnelArm-v0's (one torque, shape (1,))"
+        )
+    if obs_rms is not None and np.shape(obs_rms.mean) != (n_obs,):
+        raise CheckpointError(
+            f"{ppath}: statistics for {np.shape(obs_rms.mean)} observations, FunnelArm-v0 has {n_obs}"
+        )
+    if env is not None:
+        for name in ("observation_space", "action_space"):
+            want, got = getattr(env, name), getattr(model, name)
+            if want.shape != got.shape or not np.allclose(want.low, got.low) or not np.allclose(want.high, got.high):
+                raise CheckpointError(f"{zpath}: {name} {got} does not match the environment's {want}")
+    return SB3Agent(model, obs_rms, clip_obs, eps, config)
+
+
+def versions() -> dict[str, str]:
+    """Versions of Python and the packages a saved agent depends on."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version()}
+    for pkg in ("funnel-arm", "stable-baselines3", "torch", "gymnasium", "numpy", "scipy"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:  # pragma: no cover
+            out[pkg] = "unknown"
+    return out
+
+
+def save_agent(model: Any, venv: Any, stem: Path, meta: dict[str, Any]) -> None:
+    """Save ``stem.zip`` (model), ``stem.pkl`` (VecNormalize statistics, if any) and ``stem.json`` (meta)."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    stem = Path(stem)
+    atomic_write(stem.with_suffix(".zip"), lambda p: model.save(p))
+    if isinstance(venv, VecNormalize):
+        atomic_write(stem.with_suffix(".pkl"), lambda p: venv.save(p))
+    _write_json(stem.with_suffix(".json"), meta)
+
+
+def save_checkpoint(model: Any, venv: Any, ckpt: Path, state: dict[str, Any]) -> None:
+    """A resumable checkpoint in ``ckpt/``: model, replay buffer (off-policy), VecNormalize stats, state.json.
+
+    ``state.json`` is written last, so a checkpoint interrupted half-way still has the previous state.
+    """
+    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    ckpt = Path(ckpt)
+    atomic_write(ckpt / "model.zip", lambda p: model.save(p))
+    if isinstance(model, OffPolicyAlgorithm):
+        atomic_write(ckpt / "replay_buffer.pkl", lambda p: model.save_replay_buffer(p))
+    if isinstance(venv, VecNormalize):
+        atomic_write(ckpt / "vecnormalize.pkl", lambda p: venv.save(p))
+    _write_json(ckpt / "state.json", {**state, "timesteps_done": int(model.num_timesteps)})
+
+
+def load_checkpoint(ckpt: Path, venv: Any, tensorboard_log: str | None) -> tuple[Any, Any, dict[str, Any]]:
+    """Load ``ckpt/`` onto a fresh training env; returns ``(model, venv, state)``.
+
+    Raises
+    ------
+    CheckpointError
+        If a file is missing, corrupt, or the model does not fit the environment (the message names the file).
+    """
+    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    ckpt = Path(ckpt)
+    spath = ckpt / "state.json"
+    if not spath.is_file():
+        raise CheckpointError(f"cannot resume: {spath} not found (no checkpoint in {ckpt})")
+    state, cls = read_description(spath, "checkpoint state")
+    mpath = ckpt / "model.zip"
+    if not mpath.is_file():
+        raise CheckpointError(f"cannot resume: {mpath} not found")
+    if state.get("normalize") is not None:
+        vpath = ckpt / "vecnormalize.pkl"
+        if not vpath.is_file():
+            raise CheckpointError(f"cannot resume: {vpath} not found (the run uses VecNormalize)")
+        try:
+            venv = VecNormalize.load(str(vpath), venv)
+        except Exception as exc:
+            raise CheckpointError(
+                f"{vpath}: cannot load VecNormalize statistics ({type(exc).__name__}: {exc})"
+            ) from None
+    model = load_model(cls, mpath, env=venv, tensorboard_log=tensorboard_log)
+    damage = optimizer_damage(model)
+    if damage is not None:
+        raise CheckpointError(
+            f"cannot resume: {mpath} has a damaged optimizer state ({damage}; a step was cut half-way); move "
+            f"{ckpt} away to resume from nothing, or start the run afresh in another --out"
+        )
+    if isinstance(model, OffPolicyAlgorithm):
+        rpath = ckpt / "replay_buffer.pkl"
+        if not rpath.is_file():
+            raise CheckpointError(f"cannot resume: {rpath} not found ({cls.__name__} needs its replay buffer)")
+        try:
+            model.load_replay_buffer(rpath)
+        except Exception as exc:
+            raise CheckpointError(f"{rpath}: cannot load the replay buffer ({type(exc).__name__}: {exc})") from None
+    return model, venv, state
+
+
+RUN_ENTRIES = ("model.zip", "model.pkl", "model.json", "best.zip", "best.pkl", "best.json", "checkpoint")
+
+
+AGENTS_DIR = Path(__file__).resolve().parent / "agents"
+"""The shipped agents (package data)."""
+
+ATTACKERS_DIR = Path(__file__).resolve().parent / "attackers"
+"""The shipped learned attacker (package data)."""
+"""Where the shipped agents live (``NAME.zip`` + ``NAME.pkl`` + ``NAME.json``)."""
+
+
+def shipped_agents(directory: str | Path = AGENTS_DIR) -> list[Path]:
+    """The ``.zip`` files of the agents in ``directory`` (sorted)."""
+    return sorted(Path(directory).glob("*.zip"))
+
+
+def agent_labels(paths: list[str | Path]) -> list[str]:
+    """Distinct table labels for saved agents: :func:`~train.evaluate.agent_label`, with as many parent folders
+    as it takes to tell apart agents whose files have the same name (``a/sac``, ``b/sac``)."""
+    zips = [Path(p).with_suffix(".zip") if Path(p).suffix in (".pkl", ".json") else Path(p) for p in paths]
+    labels = [agent_label(z) for z in zips]
+    for depth in range(1, 64):
+        dup = {lab for lab in labels if labels.count(lab) > 1}
+        if not dup:
+            return labels
+        for i, z in enumerate(zips):
+            if labels[i] in dup:
+                base = z.parent if z.stem == "model" and z.parent.name else z.with_suffix("")
+                parts = base.absolute().parts
+                labels[i] = "/".join(parts[-(depth + 1) :])
+    return [f"{lab}#{i}" for i, lab in enumerate(labels)]  # pragma: no cover - the same file given twice
+
+
+def read_retrain_config(zpath: Path) -> dict[str, Any]:
+    """The training configuration recorded in a saved agent's JSON (for ``--retrain``), checked.
+
+    Raises
+    ------
+    ValueError
+        Naming the JSON file if it is missing, not JSON, or lacks a key that retraining needs.
+    """
+    jpath = Path(zpath).with_suffix(".json")
+    try:
+        meta = json.loads(jpath.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{jpath}: cannot read the agent description ({exc})") from None
+    need = ("algo", "scenario", "timesteps_total", "seed", "n_envs", "hyperparams", "env_kwargs")
+    missing = [k for k in need if not isinstance(meta, dict) or k not in meta]
+    if missing:
+        raise ValueError(f"{jpath}: cannot retrain, the description lacks {', '.join(missing)}")
+    return meta
+
+
+def _optimizers(model: Any) -> list[tuple[str, Any]]:
+    """``(name, torch optimizer)`` of every optimizer of an SB3 model (policy, actor, critic, entropy coefficient)."""
+    import torch
+
+    found: dict[int, tuple[str, Any]] = {}
+    policy = getattr(model, "policy", None)
+    owners = [("policy", policy)] + [(n, m) for n, m in policy.named_modules() if n] if policy is not None else []
+    for name, owner in owners:
+        opt = getattr(owner, "optimizer", None)
+        if isinstance(opt, torch.optim.Optimizer):
+            found.setdefault(id(opt), (f"{name}.optimizer", opt))
+    opt = getattr(model, "ent_coef_optimizer", None)
+    if isinstance(opt, torch.optim.Optimizer):
+        found.setdefault(id(opt), ("ent_coef_optimizer", opt))
+    return list(found.values())
+
+
+
+def optimizer_damage(model: Any) -> str | None:
+    """What is incomplete in the optimizers' state of ``model`` (a step cut half-way), or None if it is whole.
+
+    Adam (SB3's optimizer) builds the state of each parameter lazily in its first step: ``step``,
+    ``exp_avg``, ``exp_avg_sq``. A state with only some of them cannot be stepped again (``KeyError``).
+    """
+    import torch
+
+    for name, opt in _optimizers(model):
+        need = {"step", "exp_avg", "exp_avg_sq"} if isinstance(opt, (torch.optim.Adam, torch.optim.AdamW)) else set()
+        states = [opt.state[p] for g in opt.param_groups for p in g["params"] if p in opt.state and opt.state[p]]
+        keys = set().union(*states) | need if states else set()
+        for i, st in enumerate(states):
+            missing = sorted(keys - set(st))
+            if missing:
+                return f"{name}: the state of parameter {i} lacks {', '.join(missing)}"
+    return None
+
+
+def agent_label(path: str | Path) -> str:
+    """Name of a saved agent in tables: its stem, or its directory's name for a run's final ``DIR/model.zip``."""
+    zpath = agent_paths(path)[0]
+    return zpath.parent.name if zpath.stem == "model" and zpath.parent.name else zpath.stem
