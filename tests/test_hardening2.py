@@ -558,11 +558,11 @@ def test_n12_sweep_checks_hyperparameter_values_before_any_job(tmp_path, capsys,
 
 
 def test_n12_an_interrupted_sweep_run_advises_rerunning_the_sweep(tmp_path, make_tiny_hyperparams, monkeypatch, capsys):
-    import train.trainer as tt
+    import train.callbacks as tc  # the periodic checkpoints are the callback's
     from funnel_arm.experiments.sweep import sweep
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
-    real = tt.save_checkpoint
+    real = tc.save_checkpoint
     calls = []
 
     def save_then_interrupt(*args, **kwargs):
@@ -571,7 +571,7 @@ def test_n12_an_interrupted_sweep_run_advises_rerunning_the_sweep(tmp_path, make
         if len(calls) == 1:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(tt, "save_checkpoint", save_then_interrupt)
+    monkeypatch.setattr(tc, "save_checkpoint", save_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
         sweep(tmp_path / "runs", "ppo", "0", workers=0, progress=None, hyperparams={"ppo": hp}, timesteps=256,
               eval_freq=0, ckpt_freq=128, n_envs=2, n_eval=1)  # fmt: skip

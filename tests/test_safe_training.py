@@ -19,7 +19,8 @@ from funnel_arm.experiments.evaluate import shielded  # noqa: E402
 from train import trainer as train_mod  # noqa: E402
 from train.config import check_safety  # noqa: E402
 from train.rollout import resolve_policy, run_episodes  # noqa: E402
-from train.trainer import VIOLATION_KEYS, train  # noqa: E402
+from train.store import VIOLATION_KEYS  # noqa: E402
+from train.trainer import train  # noqa: E402
 
 
 class _Recorder(VecEnvWrapper):

@@ -201,10 +201,10 @@ def local_ray():
 
 
 def test_an_interrupted_sweep_resumes_and_finishes(tmp_path, make_tiny_hyperparams, monkeypatch):
-    import train.trainer as tt
+    import train.callbacks as tc  # the periodic checkpoints are the callback's
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
-    real = tt.save_checkpoint
+    real = tc.save_checkpoint
     calls = []
 
     def save_then_interrupt(*args, **kwargs):  # Ctrl-C right after the first periodic checkpoint
@@ -213,13 +213,13 @@ def test_an_interrupted_sweep_resumes_and_finishes(tmp_path, make_tiny_hyperpara
         if len(calls) == 1:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(tt, "save_checkpoint", save_then_interrupt)
+    monkeypatch.setattr(tc, "save_checkpoint", save_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
         _tiny_sweep(tmp_path / "runs", hp, seeds="0")
     run_dir = tmp_path / "runs" / "ppo" / "seed-0"
     state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
     assert 0 < state["timesteps_done"] < STEPS and not (run_dir / "model.json").exists()
-    monkeypatch.setattr(tt, "save_checkpoint", real)
+    monkeypatch.setattr(tc, "save_checkpoint", real)
     plans, results = _tiny_sweep(tmp_path / "runs", hp, seeds="0-1")
     assert [(p.seed, p.action) for p in plans] == [(0, "resume"), (1, "train")]
     assert plans[0].done == state["timesteps_done"]

@@ -13,11 +13,11 @@ for _mod in ("stable_baselines3", "torch", "yaml"):
     pytest.importorskip(_mod, reason=f"needs the rl extra ({_mod}): pip install 'funnel-arm[rl]'")
 
 import funnel_env  # noqa: E402, F401
-from train import trainer as train_mod  # noqa: E402
+from train import callbacks as train_callbacks  # noqa: E402
 from train.config import ALGOS, HYPERPARAMS_DIR, load_hyperparams, parse_kwargs_string, split_hyperparams  # noqa: E402
 from train.errors import CheckpointError  # noqa: E402
-from train.store import load_agent  # noqa: E402
-from train.trainer import EVAL_COLUMNS, train  # noqa: E402
+from train.store import EVAL_COLUMNS, load_agent  # noqa: E402
+from train.trainer import train  # noqa: E402
 from train.wrappers import FunnelArmTraining  # noqa: E402
 
 
@@ -92,18 +92,18 @@ def test_tiny_training_run_end_to_end(tmp_path, algo, make_tiny_hyperparams):
 def test_interrupted_run_resumes_to_a_loadable_model(tmp_path, monkeypatch, make_tiny_hyperparams):
     hp = make_tiny_hyperparams(tmp_path, "sac")
     out = tmp_path / "run"
-    real = train_mod.evaluate_now
+    real = train_callbacks.evaluate_now
 
     def interrupt(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(train_mod, "evaluate_now", interrupt)
+    monkeypatch.setattr(train_callbacks, "evaluate_now", interrupt)
     with pytest.raises(KeyboardInterrupt):
         train("sac", "random", 400, 5, out, hyperparams=hp, eval_freq=150, n_eval=2, ckpt_freq=0, progress_bar=False)
     state = json.loads((out / "checkpoint" / "state.json").read_text())
     assert 150 <= state["timesteps_done"] < 400
     assert (out / "checkpoint" / "replay_buffer.pkl").is_file() and not (out / "model.zip").exists()
-    monkeypatch.setattr(train_mod, "evaluate_now", real)
+    monkeypatch.setattr(train_callbacks, "evaluate_now", real)
     stem = train(
         "sac",
         "random",

@@ -14,6 +14,8 @@ import pytest
 for _mod in ("stable_baselines3", "torch", "yaml"):
     pytest.importorskip(_mod, reason=f"needs the rl extra ({_mod}): pip install 'funnel-arm[rl]'")
 
+import train.callbacks as train_callbacks  # noqa: E402
+import train.store as train_store  # noqa: E402
 import train.trainer as train_mod  # noqa: E402
 from train.trainer import train  # noqa: E402
 
@@ -31,14 +33,14 @@ def test_killed_run_resumes_with_eval_csv_cut_to_the_checkpoint(tmp_path, monkey
     hp = make_tiny_hyperparams(tmp_path, "sac")
     out = tmp_path / "run"
     kw = dict(hyperparams=hp, eval_freq=100, n_eval=1, ckpt_freq=200, progress_bar=False)
-    real = train_mod.evaluate_now
+    real = train_callbacks.evaluate_now
 
     def killed_at_400(model, *args, **kwargs):
         if model.num_timesteps >= 400:
             raise Killed
         return real(model, *args, **kwargs)
 
-    monkeypatch.setattr(train_mod, "evaluate_now", killed_at_400)
+    monkeypatch.setattr(train_callbacks, "evaluate_now", killed_at_400)
     with pytest.raises(Killed):
         train("sac", "random", 600, 0, out, **kw)
     assert json.loads((out / "checkpoint" / "state.json").read_text())["timesteps_done"] == 200
@@ -48,7 +50,7 @@ def test_killed_run_resumes_with_eval_csv_cut_to_the_checkpoint(tmp_path, monkey
     # a fresh run never mixes with it
     with pytest.raises(ValueError, match="already holds a training run"):
         train("sac", "random", 600, 5, out, **kw)
-    monkeypatch.setattr(train_mod, "evaluate_now", real)
+    monkeypatch.setattr(train_callbacks, "evaluate_now", real)
     train("sac", "random", 600, 0, out, resume=True, **kw)
     assert _timesteps(out / "eval.csv") == [100, 200, 300, 400, 500, 600]
 
@@ -66,9 +68,9 @@ def test_a_fresh_run_refuses_anything_of_an_earlier_run(tmp_path, make_tiny_hype
 
 def test_eval_csv_is_written_whole(tmp_path, monkeypatch):
     """Every evaluation rewrites eval.csv atomically: a kill while writing leaves the previous file."""
-    rows = [{c: 1 for c in train_mod.EVAL_COLUMNS}]
+    rows = [{c: 1 for c in train_store.EVAL_COLUMNS}]
     path = tmp_path / "eval.csv"
-    train_mod.write_eval_rows(path, rows)
+    train_store.write_eval_rows(path, rows)
     before = path.read_bytes()
 
     def crash(*args, **kwargs):
@@ -76,7 +78,7 @@ def test_eval_csv_is_written_whole(tmp_path, monkeypatch):
 
     monkeypatch.setattr(train_mod.os, "replace", crash)
     with pytest.raises(Killed):
-        train_mod.write_eval_rows(path, rows * 2)
+        train_store.write_eval_rows(path, rows * 2)
     assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["eval.csv"]
 
 

@@ -354,10 +354,22 @@ def _write_json(path: Path, doc: dict[str, Any]) -> None:
     atomic_write(path, lambda p: p.write_text(json.dumps(doc, indent=2, default=str)))
 
 
-def write_csv(path: Path, rows: list[dict[str, Any]], columns: Sequence[str]) -> None:
-    """Write rows with exactly ``columns`` (None as an empty cell)."""
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if r.get(k) is None else r[k]) for k in columns})
+def write_csv(path: str | Path, rows: Iterable[dict[str, Any]], columns: Sequence[str]) -> None:
+    """Write ``rows`` as a CSV file with exactly ``columns`` (None as an empty cell), atomically.
+
+    The one CSV writer of funnel-arm: every table it writes (evaluations, comparisons, robustness,
+    sweeps, aggregates, training logs) goes through it. Keys outside ``columns`` are ignored; the file is
+    written with :func:`atomic_write`, so a reader never sees it half written.
+    """
+    columns = list(columns)
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: ("" if r.get(k) is None else r[k]) for k in columns})
+            fh.flush()
+            os.fsync(fh.fileno())
+
+    atomic_write(Path(path), write)

@@ -8,6 +8,7 @@ safety, versions). A training run directory holds the final and best agents, ``e
 
 from __future__ import annotations
 
+import csv
 import json
 import platform
 import zipfile
@@ -19,7 +20,7 @@ import numpy as np
 from funnel_env.env import OBS_NAMES
 from train.algos import algo_class
 from train.errors import CheckpointError
-from train.files import _write_json, atomic_write
+from train.files import _write_json, atomic_write, write_csv
 
 
 class SB3Agent:
@@ -243,7 +244,10 @@ def load_checkpoint(ckpt: Path, venv: Any, tensorboard_log: str | None) -> tuple
     return model, venv, state
 
 
-RUN_ENTRIES = ("model.zip", "model.pkl", "model.json", "best.zip", "best.pkl", "best.json", "checkpoint")
+RUN_ENTRIES = (
+    "model.zip", "model.pkl", "model.json", "best.zip", "best.pkl", "best.json", "checkpoint", "eval.csv", "tb"
+)  # fmt: skip
+"""What a run directory holds; a fresh run refuses a directory with any of them (``--resume`` continues it)."""
 
 
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
@@ -276,6 +280,25 @@ def agent_labels(paths: list[str | Path]) -> list[str]:
     return [f"{lab}#{i}" for i, lab in enumerate(labels)]  # pragma: no cover - the same file given twice
 
 
+RUN_IDENTITY = ("algo", "seed", "scenario", "n_envs", "env_kwargs", "safety")
+"""The keys of a run's description (``model.json``, ``checkpoint/state.json``) that identify the run: a resumed
+run, a sweep's plan and a retraining must agree on them."""
+
+
+def identity_mismatch(doc: dict[str, Any], want: dict[str, Any]) -> tuple[str, Any, Any] | None:
+    """The first :data:`RUN_IDENTITY` key on which ``doc`` and ``want`` differ, as ``(key, doc's, want's)``.
+
+    A missing ``safety`` is the empty one (runs written before safety existed). Returns None if they agree.
+    """
+    for k in RUN_IDENTITY:
+        got, wanted = doc.get(k), want.get(k)
+        if k == "safety":
+            got, wanted = got or {}, wanted or {}
+        if got != wanted:
+            return k, doc.get(k), want.get(k)
+    return None
+
+
 def read_retrain_config(zpath: Path) -> dict[str, Any]:
     """The training configuration recorded in a saved agent's JSON (for ``--retrain``), checked.
 
@@ -289,7 +312,7 @@ def read_retrain_config(zpath: Path) -> dict[str, Any]:
         meta = json.loads(jpath.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{jpath}: cannot read the agent description ({exc})") from None
-    need = ("algo", "scenario", "timesteps_total", "seed", "n_envs", "hyperparams", "env_kwargs")
+    need = (*(k for k in RUN_IDENTITY if k != "safety"), "timesteps_total", "hyperparams")
     missing = [k for k in need if not isinstance(meta, dict) or k not in meta]
     if missing:
         raise ValueError(f"{jpath}: cannot retrain, the description lacks {', '.join(missing)}")
@@ -337,3 +360,70 @@ def agent_label(path: str | Path) -> str:
     """Name of a saved agent in tables: its stem, or its directory's name for a run's final ``DIR/model.zip``."""
     zpath = agent_paths(path)[0]
     return zpath.parent.name if zpath.stem == "model" and zpath.parent.name else zpath.stem
+
+
+VIOLATION_KEYS = ("episodes", "funnel_violation_episodes", "beta_exit_episodes", "violation_steps")
+"""The counts of ``training_violations`` in a run's JSON: training episodes, those that left the output
+funnel, those in which beta left B, and the training steps at which either happened (an episode still
+running when training stops, or when a run is resumed, is not counted as an episode)."""
+
+
+
+SUCCESS_LEVEL = 0.95
+"""The held-out success rate whose first periodic evaluation is recorded as ``time_to_success``."""
+
+
+
+EVAL_COLUMNS = (
+    "timesteps",
+    "scenario",
+    "episodes",
+    "rms_error",
+    "max_abs_error",
+    "violation_fraction",
+    "success_rate",
+    "min_beta_margin",
+    "max_funnel_ratio",
+    "max_abs_u",
+    "paper_success",
+    "paper_rms_error",
+)
+
+
+
+def read_eval_rows(path: Path, up_to: int | None = None) -> list[dict[str, str]]:
+    """The complete rows of ``eval.csv`` (a row cut by a kill is dropped), those with ``timesteps <= up_to`` if given.
+
+    Raises
+    ------
+    CheckpointError
+        If the file exists but is not an ``eval.csv`` of funnel-arm (its header differs).
+    """
+    path = Path(path)
+    if not path.is_file():
+        return []
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        if reader.fieldnames is not None and tuple(reader.fieldnames) != EVAL_COLUMNS:
+            raise CheckpointError(f"{path}: not an eval.csv of funnel-arm train (columns {reader.fieldnames})")
+        rows = []
+        for r in reader:
+            try:
+                ts = int(r["timesteps"])
+                [float(r[k]) for k in ("paper_success", "success_rate", "rms_error")]
+            except (TypeError, ValueError, KeyError):
+                continue
+            if None in r or any(v is None for v in r.values()):
+                continue
+            if up_to is None or ts <= up_to:
+                rows.append(r)
+    return rows
+
+
+
+def write_eval_rows(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Rewrite ``eval.csv`` with ``rows`` atomically (:func:`train.files.write_csv`).
+
+    A kill leaves either the previous file or the new one, so rows are never cut or glued together.
+    """
+    write_csv(path, rows, EVAL_COLUMNS)

@@ -29,7 +29,6 @@ hyperparameters and the environment keyword arguments are checked before any wor
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
@@ -39,6 +38,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -54,11 +54,11 @@ from train.config import (
 )
 from train.errors import CheckpointError
 from train.files import DirLock, atomic_write
-from train.rollout import PolicySpec, run_episodes
 from train.store import (
     RUN_ENTRIES,
-    SB3Agent,
+    VIOLATION_KEYS,
     _optimizers,
+    identity_mismatch,
     load_checkpoint,
     optimizer_damage,
     save_agent,
@@ -75,30 +75,7 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "train",
-    "EVAL_COLUMNS",
 ]
-
-VIOLATION_KEYS = ("episodes", "funnel_violation_episodes", "beta_exit_episodes", "violation_steps")
-"""The counts of ``training_violations`` in a run's JSON: training episodes, those that left the output
-funnel, those in which beta left B, and the training steps at which either happened (an episode still
-running when training stops, or when a run is resumed, is not counted as an episode)."""
-SUCCESS_LEVEL = 0.95
-"""The held-out success rate whose first periodic evaluation is recorded as ``time_to_success``."""
-
-EVAL_COLUMNS = (
-    "timesteps",
-    "scenario",
-    "episodes",
-    "rms_error",
-    "max_abs_error",
-    "violation_fraction",
-    "success_rate",
-    "min_beta_margin",
-    "max_funnel_ratio",
-    "max_abs_u",
-    "paper_success",
-    "paper_rms_error",
-)
 
 
 # -- environments ------------------------------------------------------------------------------------
@@ -182,187 +159,9 @@ def _deferred_step(step: Callable[..., Any], flag: dict[str, bool]) -> Callable[
 
 
 # -- periodic evaluation -----------------------------------------------------------------------------
-def evaluate_now(
-    model: Any, venv: Any, scenario: str, n_eval: int, env_kwargs: dict[str, Any], safety: dict[str, Any] | None = None
-) -> dict[str, Any]:
-    """Evaluate the current model on ``n_eval`` held-out seeds of ``scenario`` and on ``paper``."""
-    from stable_baselines3.common.vec_env import VecNormalize
-
-    obs_rms = venv.obs_rms if isinstance(venv, VecNormalize) and venv.norm_obs else None
-    clip = venv.clip_obs if isinstance(venv, VecNormalize) else 10.0
-    agent = SB3Agent(model, obs_rms, clip)
-    spec = PolicySpec(
-        "agent",
-        {k: env_kwargs[k] for k in ("normalize_action", "u_max", "dt") if k in env_kwargs},
-        agent,
-        safety=dict(safety or {}),
-    )
-    seeds = list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + n_eval))
-    s = run_episodes(spec, scenario, seeds).summary()
-    p = run_episodes(spec, "paper", [EVAL_SEED_BASE]).summary()
-    return {
-        "timesteps": int(model.num_timesteps),
-        "scenario": scenario,
-        "episodes": n_eval,
-        "rms_error": s["rms_error"],
-        "max_abs_error": s["max_abs_error"],
-        "violation_fraction": s["violation_fraction"],
-        "success_rate": s["success_rate"],
-        "min_beta_margin": s["min_beta_margin_min"],
-        "max_funnel_ratio": s["max_funnel_ratio_max"],
-        "max_abs_u": s["max_abs_u"],
-        "paper_success": float(p["success_rate"]),
-        "paper_rms_error": p["rms_error"],
-    }
-
-
-def _score(row: dict[str, Any]) -> tuple[float, float, float]:
-    """Ordering of evaluations for ``best``: paper success, success rate, then small RMS error."""
-    return (row["paper_success"], row["success_rate"], -row["rms_error"])
-
-
-def read_eval_rows(path: Path, up_to: int | None = None) -> list[dict[str, str]]:
-    """The complete rows of ``eval.csv`` (a row cut by a kill is dropped), those with ``timesteps <= up_to`` if given.
-
-    Raises
-    ------
-    CheckpointError
-        If the file exists but is not an ``eval.csv`` of funnel-arm (its header differs).
-    """
-    path = Path(path)
-    if not path.is_file():
-        return []
-    with open(path, newline="") as fh:
-        reader = csv.DictReader(fh)
-        if reader.fieldnames is not None and tuple(reader.fieldnames) != EVAL_COLUMNS:
-            raise CheckpointError(f"{path}: not an eval.csv of funnel-arm train (columns {reader.fieldnames})")
-        rows = []
-        for r in reader:
-            try:
-                ts = int(r["timesteps"])
-                [float(r[k]) for k in ("paper_success", "success_rate", "rms_error")]
-            except (TypeError, ValueError, KeyError):
-                continue
-            if None in r or any(v is None for v in r.values()):
-                continue
-            if up_to is None or ts <= up_to:
-                rows.append(r)
-    return rows
-
-
-def write_eval_rows(path: Path, rows: list[dict[str, Any]]) -> None:
-    """Rewrite ``eval.csv`` with ``rows`` atomically (temporary file, fsync, ``os.replace``).
-
-    A kill leaves either the previous file or the new one, so rows are never cut or glued together.
-    """
-
-    def write(tmp: Path) -> None:
-        with open(tmp, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(EVAL_COLUMNS), extrasaction="ignore")
-            w.writeheader()
-            w.writerows(rows)
-            fh.flush()
-            os.fsync(fh.fileno())
-
-    atomic_write(path, write)
-
-
-def _make_callback(
-    out: Path,
-    scenario: str,
-    eval_freq: int,
-    n_eval: int,
-    ckpt_freq: int,
-    env_kwargs: dict[str, Any],
-    state: dict[str, Any],
-    meta: Callable[[], dict[str, Any]],
-    on_evaluation: Callable[[dict[str, Any]], bool | None] | None = None,
-) -> Any:
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    class TrainCallback(BaseCallback):
-        """Periodic evaluation (TensorBoard + eval.csv + best.*) and atomic checkpoints."""
-
-        def __init__(self) -> None:
-            super().__init__()
-            self.last_eval = 0
-            self.last_ckpt = 0
-            self.best: tuple | None = None
-            self.rows: list[dict[str, Any]] = []
-            self.episode_flags: list[list[bool]] = []  # per sub-env: (left the funnel, left B) this episode
-            self.logged_steps = -1
-
-        def _on_training_start(self) -> None:
-            self.last_eval = self.last_ckpt = self.num_timesteps
-            # a resumed run continues the log of its checkpoint: rows written after it are dropped
-            self.rows = read_eval_rows(out / "eval.csv", up_to=self.num_timesteps)
-            if self.rows:
-                self.best = max(
-                    _score({k: float(r[k]) for k in ("paper_success", "success_rate", "rms_error")}) for r in self.rows
-                )
-            if (out / "eval.csv").is_file():
-                write_eval_rows(out / "eval.csv", self.rows)
-
-        def _on_step(self) -> bool:
-            self.count_violations(self.locals["infos"], self.locals["dones"])
-            if eval_freq and self.num_timesteps - self.last_eval >= eval_freq:
-                self.last_eval = self.num_timesteps
-                row = self.evaluate()
-                if on_evaluation is not None and on_evaluation(row) is False:  # e.g. a tuning trial pruned
-                    return False
-            if ckpt_freq and self.num_timesteps - self.last_ckpt >= ckpt_freq:
-                self.last_ckpt = self.num_timesteps
-                wall = meta()["wall_time_s"]
-                save_checkpoint(self.model, self.training_env, out / "checkpoint", {**state, "wall_time_s": wall})
-            return True
-
-        def count_violations(self, infos: Any, dones: Any) -> None:
-            """Add this step of every training sub-env to ``state["training_violations"]``."""
-            tv = state["training_violations"]
-            flags = self.episode_flags
-            if len(flags) != len(infos):
-                flags[:] = [[False, False] for _ in infos]
-            for i, (info, done) in enumerate(zip(infos, dones, strict=True)):
-                funnel = not info["funnel_ratio"] < 1.0  # NaN (a non-finite state) counts
-                beta = not info["beta_margin"] > 0.0
-                if funnel or beta:
-                    tv["violation_steps"] += 1
-                flags[i][0] |= funnel
-                flags[i][1] |= beta
-                if done:
-                    tv["episodes"] += 1
-                    tv["funnel_violation_episodes"] += flags[i][0]
-                    tv["beta_exit_episodes"] += flags[i][1]
-                    flags[i] = [False, False]
-            if dones.any() or tv["violation_steps"] != self.logged_steps:
-                self.logged_steps = tv["violation_steps"]
-                for k, v in tv.items():
-                    self.logger.record(f"train_violations/{k}", v)
-
-        def evaluate(self) -> dict[str, Any]:
-            row = evaluate_now(self.model, self.training_env, scenario, n_eval, env_kwargs, state.get("safety"))
-            if state.get("time_to_success") is None and row["success_rate"] >= SUCCESS_LEVEL:
-                state["time_to_success"] = {
-                    "success_level": SUCCESS_LEVEL,
-                    "timesteps": int(self.num_timesteps),
-                    "wall_time_s": meta()["wall_time_s"],
-                }
-            for k in EVAL_COLUMNS[3:]:
-                self.logger.record(f"eval/{k}", row[k])
-            self.logger.dump(self.num_timesteps)
-            self.rows.append(row)
-            write_eval_rows(out / "eval.csv", self.rows)
-            if self.best is None or _score(row) > self.best:
-                self.best = _score(row)
-                save_agent(self.model, self.training_env, out / "best", {**meta(), "evaluation": row})
-            return row
-
-    return TrainCallback()
 
 
 # -- checks before any work ---------------------------------------------------------------------------
-RUN_ENTRIES += ("eval.csv", "tb")
-"""What a run directory holds; a fresh run refuses a directory with any of them (``--resume`` continues it)."""
 
 # hyperparameters with a plain numeric meaning: name -> (kind, lower bound, lower bound included, upper bound)
 _NUMERIC_HP: dict[str, tuple[type, float, bool, float | None]] = {
@@ -529,14 +328,76 @@ def train(
     KeyboardInterrupt
         Ctrl-C: the checkpoint is written first (the last complete one is kept if the state is not whole).
     """
-    import numpy as np
     import torch
-    from stable_baselines3.common.noise import NormalActionNoise
-    from stable_baselines3.common.vec_env import VecNormalize
 
-    from funnel_env.scenarios import get_scenario
+    from train.callbacks import TrainCallback  # imports stable-baselines3
 
     torch.set_num_threads(1)
+    run = _check_run_inputs(algo, scenario, timesteps, seed, n_envs, hyperparams, eval_freq, n_eval, ckpt_freq,
+                            env_overrides)  # fmt: skip
+    safety = check_safety(residual, residual_bound, filter)
+    with DirLock(out, "--out"):
+        out = check_run_dir(out, resume)
+        venv = make_train_env(run.n_envs, seed, run.env_kwargs, safety)
+        state = _initial_state(run, scenario, seed, safety)
+        started = time.time()
+        if resume:
+            model, venv, wall_before = _resume(out, venv, state)
+        else:
+            model, wall_before = _new_model(run, venv, seed, str(out / "tb"), safety), 0.0
+        done = int(model.num_timesteps)
+
+        def meta() -> dict[str, Any]:
+            return _description(run, state, model, seed, command, wall_before + time.time() - started)
+
+        cb = TrainCallback(out, scenario, eval_freq, n_eval, ckpt_freq, run.env_kwargs, state, meta, on_evaluation)
+        remaining = run.total - done
+        if remaining > 0:
+            cut = defer_interrupts(model)
+            try:
+                model.learn(
+                    remaining, callback=cb, reset_num_timesteps=not resume, progress_bar=progress_bar, tb_log_name="run"
+                )
+            except KeyboardInterrupt:
+                _interrupted(model, out / "checkpoint", state, wall_before + time.time() - started, cut, resume_hint)
+                raise
+        state["wall_time_s"] = wall_before + time.time() - started
+        venv = model.get_env()
+        save_checkpoint(model, venv, out / "checkpoint", state)
+        stem = out / "model"
+        save_agent(model, venv, stem, meta())
+        return stem
+
+
+@dataclass(frozen=True)
+class _RunInputs:
+    """What :func:`train` derives from its arguments before any work: the algorithm and its settings."""
+
+    algo: str
+    cls: Any
+    hp_raw: dict[str, Any]
+    hp: dict[str, Any]
+    hp_name: str
+    total: int
+    n_envs: int
+    env_kwargs: dict[str, Any]
+
+
+def _check_run_inputs(
+    algo: str,
+    scenario: str,
+    timesteps: int | None,
+    seed: int,
+    n_envs: int | None,
+    hyperparams: str | Path | None,
+    eval_freq: int,
+    n_eval: int,
+    ckpt_freq: int,
+    env_overrides: dict[str, Any] | None,
+) -> _RunInputs:
+    """Check every argument of :func:`train` and read the hyperparameters (ValueError naming the bad one)."""
+    from funnel_env.scenarios import get_scenario
+
     get_scenario(scenario)
     if isinstance(seed, bool) or not (isinstance(seed, int) and 0 <= seed < TRAIN_SEED_LIMIT):
         raise ValueError(
@@ -558,86 +419,82 @@ def train(
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     env_kwargs = {**TRAINING_DEFAULTS, **hp["env_kwargs"], **(env_overrides or {}), "scenario": scenario}
     check_env_kwargs(env_kwargs)
-    safety = check_safety(residual, residual_bound, filter)
-    with DirLock(out, "--out"):
-        out = check_run_dir(out, resume)
-        tb = str(out / "tb")
-        venv = make_train_env(n_envs, seed, env_kwargs, safety)
-        state = {
-            "algo": algo,
-            "scenario": scenario,
-            "seed": seed,
-            "n_envs": n_envs,
-            "timesteps_total": total,
-            "normalize": hp["normalize"],
-            "env_kwargs": env_kwargs,
-            "safety": safety,
-            "training_violations": {k: 0 for k in VIOLATION_KEYS},
-            "time_to_success": None,
-        }
-        started = time.time()
-        if resume:
-            model, venv, old = load_checkpoint(out / "checkpoint", venv, tb)
-            for k in ("algo", "scenario", "seed", "n_envs", "env_kwargs", "safety"):
-                if old.get(k, {} if k == "safety" else None) != state[k]:
-                    raise CheckpointError(
-                        f"{out / 'checkpoint' / 'state.json'}: the checkpoint has {k} = {old.get(k)!r}, "
-                        f"this run {state[k]!r}"
-                    )
-            wall_before = float(old.get("wall_time_s", 0.0))
-            state["training_violations"] = {
-                k: int(old.get("training_violations", {}).get(k, 0)) for k in VIOLATION_KEYS
-            }
-            state["time_to_success"] = old.get("time_to_success")
-        else:
-            if hp["normalize"] is not None:
-                venv = VecNormalize(venv, **{"gamma": hp["algo_kwargs"].get("gamma", 0.99), **hp["normalize"]})
-            kwargs = dict(hp["algo_kwargs"])
-            if hp["noise_std"] is not None:
-                n_act = venv.action_space.shape[0]
-                kwargs["action_noise"] = NormalActionNoise(np.zeros(n_act), hp["noise_std"] * np.ones(n_act))
-            try:
-                model = cls(env=venv, seed=seed, tensorboard_log=tb, verbose=0, device="cpu", **kwargs)
-            except (AssertionError, TypeError, ValueError) as exc:
-                raise ValueError(f"{hp_name}: hyperparameters rejected by {cls.__name__}: {exc}") from None
-            if safety.get("residual"):
-                from train.safe_vec import zero_init_action_output
+    return _RunInputs(algo, cls, hp_raw, hp, hp_name, total, n_envs, env_kwargs)
 
-                zero_init_action_output(model)  # the agent starts from a zero residual: the base policy itself
-            wall_before = 0.0
-        done = int(model.num_timesteps)
 
-        def meta() -> dict[str, Any]:
-            return {
-                **state,
-                "env_id": ENV_ID,
-                "hyperparams": hp_raw,
-                "hyperparams_file": hp_name,
-                "timesteps_done": int(model.num_timesteps),
-                "wall_time_s": round(wall_before + time.time() - started, 1),
-                "command": command,
-                "eval_seeds": f"{EVAL_SEED_BASE} + i",
-                "train_seeds": f"{seed} + env index (< {TRAIN_SEED_LIMIT})",
-                "versions": versions(),
-            }
+def _initial_state(run: _RunInputs, scenario: str, seed: int, safety: dict[str, Any]) -> dict[str, Any]:
+    """The run's state (``checkpoint/state.json``) before any step: its identity and zero counts."""
+    return {
+        "algo": run.algo,
+        "scenario": scenario,
+        "seed": seed,
+        "n_envs": run.n_envs,
+        "timesteps_total": run.total,
+        "normalize": run.hp["normalize"],
+        "env_kwargs": run.env_kwargs,
+        "safety": safety,
+        "training_violations": {k: 0 for k in VIOLATION_KEYS},
+        "time_to_success": None,
+    }
 
-        cb = _make_callback(out, scenario, eval_freq, n_eval, ckpt_freq, env_kwargs, state, meta, on_evaluation)
-        remaining = total - done
-        if remaining > 0:
-            cut = defer_interrupts(model)
-            try:
-                model.learn(
-                    remaining, callback=cb, reset_num_timesteps=not resume, progress_bar=progress_bar, tb_log_name="run"
-                )
-            except KeyboardInterrupt:
-                _interrupted(model, out / "checkpoint", state, wall_before + time.time() - started, cut, resume_hint)
-                raise
-        state["wall_time_s"] = wall_before + time.time() - started
-        venv = model.get_env()
-        save_checkpoint(model, venv, out / "checkpoint", state)
-        stem = out / "model"
-        save_agent(model, venv, stem, meta())
-        return stem
+
+def _resume(out: Path, venv: Any, state: dict[str, Any]) -> tuple[Any, Any, float]:
+    """Load ``out/checkpoint`` into ``venv``, check that it is this run, carry its counts into ``state``.
+
+    Returns the model, the (normalised) environment and the wall time already spent.
+    """
+    model, venv, old = load_checkpoint(out / "checkpoint", venv, str(out / "tb"))
+    bad = identity_mismatch(old, state)
+    if bad is not None:
+        k, got, wanted = bad
+        raise CheckpointError(
+            f"{out / 'checkpoint' / 'state.json'}: the checkpoint has {k} = {got!r}, this run {wanted!r}"
+        )
+    state["training_violations"] = {k: int(old.get("training_violations", {}).get(k, 0)) for k in VIOLATION_KEYS}
+    state["time_to_success"] = old.get("time_to_success")
+    return model, venv, float(old.get("wall_time_s", 0.0))
+
+
+def _new_model(run: _RunInputs, venv: Any, seed: int, tb: str, safety: dict[str, Any]) -> Any:
+    """A fresh SB3 model on ``venv`` (wrapped in VecNormalize if the settings say so; a residual starts at zero)."""
+    import numpy as np
+    from stable_baselines3.common.noise import NormalActionNoise
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    hp = run.hp
+    if hp["normalize"] is not None:
+        venv = VecNormalize(venv, **{"gamma": hp["algo_kwargs"].get("gamma", 0.99), **hp["normalize"]})
+    kwargs = dict(hp["algo_kwargs"])
+    if hp["noise_std"] is not None:
+        n_act = venv.action_space.shape[0]
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(n_act), hp["noise_std"] * np.ones(n_act))
+    try:
+        model = run.cls(env=venv, seed=seed, tensorboard_log=tb, verbose=0, device="cpu", **kwargs)
+    except (AssertionError, TypeError, ValueError) as exc:
+        raise ValueError(f"{run.hp_name}: hyperparameters rejected by {run.cls.__name__}: {exc}") from None
+    if safety.get("residual"):
+        from train.safe_vec import zero_init_action_output
+
+        zero_init_action_output(model)  # the agent starts from a zero residual: the base policy itself
+    return model
+
+
+def _description(
+    run: _RunInputs, state: dict[str, Any], model: Any, seed: int, command: str | None, wall: float
+) -> dict[str, Any]:
+    """The agent's description (``NAME.json``) now: the run's state, settings, progress and versions."""
+    return {
+        **state,
+        "env_id": ENV_ID,
+        "hyperparams": run.hp_raw,
+        "hyperparams_file": run.hp_name,
+        "timesteps_done": int(model.num_timesteps),
+        "wall_time_s": round(wall, 1),
+        "command": command,
+        "eval_seeds": f"{EVAL_SEED_BASE} + i",
+        "train_seeds": f"{seed} + env index (< {TRAIN_SEED_LIMIT})",
+        "versions": versions(),
+    }
 
 
 def _interrupted(

@@ -43,7 +43,7 @@ from funnel_arm.argtypes import int_at_least
 from funnel_arm.experiments.evaluate import TABLE_COLUMNS
 from funnel_env.extras import require_extra
 from train.config import ALGOS, TRAIN_SEED_LIMIT, check_safety, load_hyperparams, split_hyperparams
-from train.store import AGENTS_DIR
+from train.store import AGENTS_DIR, identity_mismatch
 
 __all__ = [
     "EVAL_FREQ",
@@ -273,10 +273,6 @@ def shipped_settings(base: str, agents_dir: str | Path = AGENTS_DIR) -> dict[str
 
 
 # -- the plan ------------------------------------------------------------------------------------------
-_IDENTITY = ("algo", "seed", "scenario", "n_envs", "env_kwargs", "safety")
-"""What a run directory's JSON must agree on with the sweep's plan for it to be this run."""
-
-
 def _read_json(path: Path) -> dict[str, Any]:
     try:
         doc = json.loads(path.read_text())
@@ -290,15 +286,14 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 
 def _check_identity(path: Path, doc: dict[str, Any], want: dict[str, Any]) -> None:
-    for k in _IDENTITY:
-        got = doc.get(k, {} if k == "safety" else None)
-        if k == "safety":
-            got = got or {}
-        if got != want[k]:
-            raise ValueError(
-                f"{path}: foreign run ({k} = {got!r}, this sweep wants {want[k]!r} there); move that run "
-                "directory away or give another --out"
-            )
+    """ValueError unless the run description ``doc`` is the run the plan ``want`` describes (:data:`RUN_IDENTITY`)."""
+    bad = identity_mismatch(doc, want)
+    if bad is not None:
+        k, got, wanted = bad
+        raise ValueError(
+            f"{path}: foreign run ({k} = {(got or {}) if k == 'safety' else got!r}, this sweep wants {wanted!r} "
+            "there); move that run directory away or give another --out"
+        )
 
 
 def _inspect(out: Path, want: dict[str, Any], total: int) -> tuple[str, int]:
@@ -743,7 +738,7 @@ def evaluate_runs(
     """
     from funnel_arm.experiments.executor import Job, iter_results
     from train.rollout import resolve_policy
-    from train.trainer import read_eval_rows
+    from train.store import read_eval_rows
 
     found = find_runs(runs)
     for ref in references:
@@ -798,7 +793,7 @@ def evaluate_runs(
     _write_rows(out / "runs.csv", rows, RUNS_COLUMNS)
     ep_cols = list(dict.fromkeys(k for r in ep_rows for k in r))
     _write_rows(out / "episodes.csv", ep_rows, ep_cols)
-    from train.trainer import EVAL_COLUMNS
+    from train.store import EVAL_COLUMNS
 
     if eval_rows:
         _write_rows(out / "evals.csv", eval_rows, ("algo", "seed", *EVAL_COLUMNS))
