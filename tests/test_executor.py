@@ -1,4 +1,4 @@
-"""train.executor: the same results in this process, in local worker processes and as Ray tasks; failures
+"""funnel_arm.experiments.executor: the same results in this process, in local worker processes and as Ray tasks; failures
 reported with their parameters; an unreachable Ray address is a ValueError naming --ray-address."""
 
 from __future__ import annotations
