@@ -30,9 +30,7 @@ def evaluate_now(
     """Evaluate the current model on ``n_eval`` held-out seeds of ``scenario`` and on ``paper``."""
     from stable_baselines3.common.vec_env import VecNormalize
 
-    obs_rms = venv.obs_rms if isinstance(venv, VecNormalize) and venv.norm_obs else None
-    clip = venv.clip_obs if isinstance(venv, VecNormalize) else 10.0
-    agent = SB3Agent(model, obs_rms, clip)
+    agent = SB3Agent(model, venv if isinstance(venv, VecNormalize) and venv.norm_obs else None)
     spec = PolicySpec(
         "agent",
         {k: env_kwargs[k] for k in ("normalize_action", "u_max", "dt") if k in env_kwargs},

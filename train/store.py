@@ -29,29 +29,26 @@ class SB3Agent:
     Parameters
     ----------
     model : stable_baselines3.common.base_class.BaseAlgorithm
-    obs_rms : RunningMeanStd or None
-        VecNormalize's observation statistics (None: observations are passed unchanged).
-    clip_obs, epsilon : float
-        VecNormalize's clipping and epsilon.
+    normalizer : stable_baselines3.common.vec_env.VecNormalize or None
+        The training run's VecNormalize (its statistics, as saved in ``NAME.pkl``); its own
+        ``normalize_obs`` is applied to every observation. None: observations are passed unchanged.
     config : dict
         The agent's JSON metadata.
     """
 
-    def __init__(
-        self, model: Any, obs_rms: Any = None, clip_obs: float = 10.0, epsilon: float = 1e-8, config: dict | None = None
-    ) -> None:
+    def __init__(self, model: Any, normalizer: Any = None, config: dict | None = None) -> None:
         self.model = model
-        self.obs_rms = obs_rms
-        self.clip_obs = clip_obs
-        self.epsilon = epsilon
+        self.normalizer = normalizer
         self.config = dict(config or {})
 
+    @property
+    def obs_rms(self) -> Any:
+        """VecNormalize's observation statistics (None if observations are not normalised)."""
+        return None if self.normalizer is None else self.normalizer.obs_rms
+
     def normalize_obs(self, obs: np.ndarray) -> np.ndarray:
-        """Observations as the network saw them in training (VecNormalize's formula)."""
-        if self.obs_rms is None:
-            return obs
-        z = (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon)
-        return np.clip(z, -self.clip_obs, self.clip_obs).astype(np.float32)
+        """Observations as the network saw them in training (``VecNormalize.normalize_obs``)."""
+        return obs if self.normalizer is None else self.normalizer.normalize_obs(obs)
 
     def reset(self, n_envs: int = 1) -> None:
         """Nothing to forget (the networks are feed-forward); kept for the common policy interface."""
@@ -125,12 +122,14 @@ def load_agent(path: str | Path, env: Any = None) -> SB3Agent:
             )
     config, cls = read_description(jpath, "agent description")
     model = load_model(cls, zpath)
-    obs_rms, clip_obs, eps = None, 10.0, 1e-8
+    normalizer, obs_rms = None, None
     if ppath.is_file():
         try:
             with open(ppath, "rb") as fh:
                 vn = pickle.load(fh)
-            obs_rms, clip_obs, eps = (vn.obs_rms if vn.norm_obs else None), vn.clip_obs, vn.epsilon
+            if vn.norm_obs:
+                normalizer, obs_rms = vn, vn.obs_rms
+                vn.normalize_obs(np.zeros_like(obs_rms.mean))  # it can normalise (a damaged file fails here)
         except Exception as exc:
             raise CheckpointError(f"{ppath}: not VecNormalize statistics ({type(exc).__name__}: {exc})") from None
     elif config.get("normalize") is not None:
@@ -153,7 +152,7 @@ def load_agent(path: str | Path, env: Any = None) -> SB3Agent:
             want, got = getattr(env, name), getattr(model, name)
             if want.shape != got.shape or not np.allclose(want.low, got.low) or not np.allclose(want.high, got.high):
                 raise CheckpointError(f"{zpath}: {name} {got} does not match the environment's {want}")
-    return SB3Agent(model, obs_rms, clip_obs, eps, config)
+    return SB3Agent(model, normalizer, config)
 
 
 def versions() -> dict[str, str]:
