@@ -21,7 +21,7 @@ import numpy as np
 from funnel_env.metrics import aggregate, summarize
 from train.config import shield_kwargs
 from train.errors import CheckpointError
-from train.store import SB3Agent, agent_label, agent_paths, load_agent
+from train.store import AGENTS_DIR, SB3Agent, agent_label, agent_paths, load_agent
 
 # env keyword arguments that change the task an agent is evaluated on: never taken from the agent's
 # training configuration (training-only reward shaping and early termination are dropped too)
@@ -161,6 +161,30 @@ def build_user_policy(factory: Callable[[Any], Any], task: Any, name: str) -> An
     return policy
 
 
+
+
+def policy_reference(name: str, flag: str = "policy") -> tuple[str, str]:
+    """``(label, reference)`` of a policy given by name: a scripted policy's name, a shipped agent's name
+    (:data:`~train.store.AGENTS_DIR`) or a saved agent's path; the reference is what :func:`resolve_policy`
+    takes (a name, or an agent's absolute path, so that worker processes find it).
+
+    Raises
+    ------
+    ValueError
+        Naming ``flag`` and what is known, for anything else.
+    """
+    from baselines import POLICIES
+
+    if name in POLICIES:
+        return name, name
+    shipped = AGENTS_DIR / f"{name}.zip"
+    if shipped.is_file():
+        return name, str(shipped)
+    zpath = agent_paths(name)[0]
+    if zpath.is_file():
+        return agent_label(zpath), str(zpath.resolve())
+    known = list(POLICIES) + [p.stem for p in sorted(AGENTS_DIR.glob("*.zip"))]
+    raise ValueError(f"{flag}: unknown policy {name!r} (one of {known} or the path of a saved agent NAME.zip)")
 
 
 def resolve_policy(name_or_path: str, label: str | None = None, flag: str = "--policy") -> PolicySpec:

@@ -41,6 +41,18 @@ class SB3Agent:
         self.normalizer = normalizer
         self.config = dict(config or {})
 
+    def evaluation_only(self) -> SB3Agent:
+        """Put the policy in evaluation mode once, for an agent that is only evaluated from now on; returns it.
+
+        stable-baselines3's ``predict`` sets the policy's training mode on every call, walking all its torch
+        modules (about 40 % of an agent's step in a batched evaluation); after this call that switch is a
+        no-op, and switching back to training mode raises. The actions are the same.
+        """
+        policy = self.model.policy
+        policy.set_training_mode(False)
+        policy.set_training_mode = _stay_in_evaluation_mode
+        return self
+
     @property
     def obs_rms(self) -> Any:
         """VecNormalize's observation statistics (None if observations are not normalised)."""
@@ -59,6 +71,11 @@ class SB3Agent:
         """stable-baselines3's ``predict`` on normalised observations."""
         obs = self.normalize_obs(np.asarray(observation, dtype=np.float64))
         return self.model.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
+
+
+def _stay_in_evaluation_mode(mode: bool) -> None:
+    if mode:
+        raise RuntimeError("this agent was loaded for evaluation only (SB3Agent.evaluation_only)")
 
 
 def agent_paths(path: str | Path) -> tuple[Path, Path, Path]:
@@ -152,7 +169,7 @@ def load_agent(path: str | Path, env: Any = None) -> SB3Agent:
             want, got = getattr(env, name), getattr(model, name)
             if want.shape != got.shape or not np.allclose(want.low, got.low) or not np.allclose(want.high, got.high):
                 raise CheckpointError(f"{zpath}: {name} {got} does not match the environment's {want}")
-    return SB3Agent(model, normalizer, config)
+    return SB3Agent(model, normalizer, config).evaluation_only()
 
 
 def versions() -> dict[str, str]:

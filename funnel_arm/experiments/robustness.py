@@ -49,6 +49,7 @@ import numpy as np
 from funnel_env.imperfections import MAX_INPUT_DELAY
 from train.config import COMPARE_SEED_BASE
 from train.files import StagedDir
+from train.rollout import policy_reference
 
 __all__ = [
     "CSV_COLUMNS",
@@ -302,29 +303,11 @@ def default_policies() -> list[str]:
     return [n for n in POLICIES if n not in SLOW_POLICIES] + [p.stem for p in shipped_agents()]
 
 
-def _policy_ref(name: str) -> tuple[str, str]:
-    """``(label, reference)``: a scripted name, a shipped agent's name or an agent's path."""
-    from baselines import POLICIES
-    from train.rollout import agent_label
-    from train.store import AGENTS_DIR, agent_paths
-
-    if name in POLICIES:
-        return name, name
-    shipped = AGENTS_DIR / f"{name}.zip"
-    if shipped.is_file():
-        return name, str(shipped)
-    zpath = agent_paths(name)[0]
-    if zpath.is_file():
-        return agent_label(zpath), str(zpath.resolve())
-    known = list(POLICIES) + [p.stem for p in sorted(AGENTS_DIR.glob("*.zip"))]
-    raise ValueError(f"--policies: unknown policy {name!r} (one of {known} or the path of a saved agent NAME.zip)")
-
-
 def check_policies(names: Sequence[str]) -> list[tuple[str, str]]:
     """``(label, reference)`` of each policy; ``ValueError`` naming ``--policies`` for an unknown one."""
     if not names:
         raise ValueError("--policies: give at least one policy")
-    refs = [_policy_ref(n) for n in names]
+    refs = [policy_reference(n, "--policies") for n in names]
     labels = [r[0] for r in refs]
     if len(set(labels)) != len(labels):
         raise ValueError(f"--policies: a policy is given twice ({labels})")
@@ -335,25 +318,12 @@ _SPECS: dict[str, Any] = {}
 
 
 def _spec(ref: str) -> Any:
-    """The :class:`~train.evaluate.PolicySpec` of ``ref`` (loaded once per process)."""
+    """The :class:`~train.rollout.PolicySpec` of ``ref``, loaded once per process."""
     from train.rollout import resolve_policy
 
     if ref not in _SPECS:
-        spec = resolve_policy(ref)
-        if spec.agent is not None:
-            # stable-baselines3's predict() puts the policy in evaluation mode on every call, walking all
-            # its modules (about 40 % of an agent's step here); it never leaves that mode in a sweep, so do
-            # it once: the actions are the same
-            policy = spec.agent.model.policy
-            policy.set_training_mode(False)
-            policy.set_training_mode = _no_mode_change
-        _SPECS[ref] = spec
+        _SPECS[ref] = resolve_policy(ref)
     return _SPECS[ref]
-
-
-def _no_mode_change(mode: bool) -> None:
-    if mode:
-        raise RuntimeError("the robustness sweep's agents stay in evaluation mode")
 
 
 # -- levels ----------------------------------------------------------------------------------------------
