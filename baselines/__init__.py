@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from baselines.base import Policy
+from baselines.base import Policy, lookup
 from baselines.mpc import MPCPolicy
 from baselines.policies import FunnelHGPolicy, FunnelLinPolicy, FunnelNaivePolicy, LQRPolicy
 from funnel_env.env import TaskSpec
@@ -47,8 +47,4 @@ def make_policy(name: str, task: TaskSpec, **kwargs) -> Policy:
     ValueError
         If ``name`` is not one of :data:`POLICIES` (the message lists them).
     """
-    try:
-        factory = POLICIES[name]
-    except (KeyError, TypeError):
-        raise ValueError(f"policy name must be one of {sorted(POLICIES)}, got {name!r}") from None
-    return factory(task, **kwargs)
+    return lookup(POLICIES, name, "policy name")(task, **kwargs)

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from baselines.base import Policy
+from baselines.base import Policy, lookup
 from funnel_env.env import OBS_INDEX, TaskSpec
 
 __all__ = ["ADVERSARIES", "make_adversary", "resonance_frequency", "BangBang", "PushError", "PushBeta",
@@ -165,8 +165,4 @@ def make_adversary(name: str, task: TaskSpec, **kwargs: Any) -> Policy:
     ValueError
         If ``name`` is not one of :data:`ADVERSARIES` (the message lists them).
     """
-    try:
-        factory = ADVERSARIES[name]
-    except (KeyError, TypeError):
-        raise ValueError(f"adversary must be one of {sorted(ADVERSARIES)}, got {name!r}") from None
-    return factory(task, **kwargs)
+    return lookup(ADVERSARIES, name, "adversary")(task, **kwargs)

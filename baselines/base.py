@@ -28,12 +28,15 @@ Example
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from funnel_env.env import OBS_INDEX, OBS_NAMES, TaskSpec
+
+T = TypeVar("T")
 
 __all__ = ["Policy", "OBS_DIM"]
 
@@ -178,3 +181,22 @@ class Policy(ABC):
                 raise ValueError(f"episode_start must have shape ({n},), got {np.shape(episode_start)}")
             self._fresh |= starts
         return self.act(o), state
+
+
+def lookup(registry: Mapping[str, T], name: str, what: str) -> T:
+    """``registry[name]``, or a ValueError naming ``what`` and every known name (the registries' one check).
+
+    Parameters
+    ----------
+    registry : mapping
+        Names to factories (:data:`baselines.POLICIES`, :data:`baselines.adversaries.ADVERSARIES`,
+        :data:`baselines.safety.FILTERS`).
+    name : str
+        The name asked for.
+    what : str
+        What a name is, for the message (``"policy name"``, ``"adversary"``, ``"filter"``).
+    """
+    try:
+        return registry[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"{what} must be one of {sorted(registry)}, got {name!r}") from None

@@ -272,9 +272,7 @@ class StagedDir:
                 raise ValueError(f"{self.flag}: {path} (where {self.out} is staged) is a file; move it away")
             self.resumed = path.is_dir()
             path.mkdir(exist_ok=True)
-            probe = tempfile.mkstemp(prefix=".write-test.", dir=path)
-            os.close(probe[0])
-            os.unlink(probe[1])
+            probe_write(path)
             return path
         except OSError as exc:
             raise ValueError(f"{self.flag}: cannot create {self.out} ({exc.strerror or exc})") from None
@@ -350,22 +348,35 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
         raise
 
 
-def _write_json(path: Path, doc: dict[str, Any]) -> None:
-    atomic_write(path, lambda p: p.write_text(json.dumps(doc, indent=2, default=str)))
+def probe_write(directory: str | Path) -> None:
+    """Create and remove a file in ``directory``: an OSError (with its reason) if it cannot be written."""
+    fd, probe = tempfile.mkstemp(prefix=".write-test.", dir=directory)
+    os.close(fd)
+    os.unlink(probe)
 
 
-def write_csv(path: str | Path, rows: Iterable[dict[str, Any]], columns: Sequence[str]) -> None:
+def write_json(path: str | Path, doc: Any, indent: int | None = 2) -> None:
+    """Write ``doc`` as JSON (values JSON does not know as their ``str``), atomically (:func:`atomic_write`)."""
+    text = json.dumps(doc, indent=indent, default=str)
+    atomic_write(Path(path), lambda tmp: tmp.write_text(text))
+
+
+def write_csv(
+    path: str | Path, rows: Iterable[dict[str, Any]], columns: Sequence[str], *, lineterminator: str = "\r\n"
+) -> None:
     """Write ``rows`` as a CSV file with exactly ``columns`` (None as an empty cell), atomically.
 
     The one CSV writer of funnel-arm: every table it writes (evaluations, comparisons, robustness,
-    sweeps, aggregates, training logs) goes through it. Keys outside ``columns`` are ignored; the file is
-    written with :func:`atomic_write`, so a reader never sees it half written.
+    sweeps, aggregates, oracle solutions, tuning trials, training logs) goes through it. Keys outside
+    ``columns`` are ignored; the file is written with :func:`atomic_write`, so a reader never sees it half
+    written. ``lineterminator`` is the csv module's (its default ``"\r\n"``; the robustness, sweep and
+    aggregate tables use ``"\n"``).
     """
     columns = list(columns)
 
     def write(tmp: Path) -> None:
         with open(tmp, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
+            w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore", lineterminator=lineterminator)
             w.writeheader()
             for r in rows:
                 w.writerow({k: ("" if r.get(k) is None else r[k]) for k in columns})

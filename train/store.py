@@ -20,7 +20,7 @@ import numpy as np
 from funnel_env.env import OBS_NAMES
 from train.algos import algo_class
 from train.errors import CheckpointError
-from train.files import _write_json, atomic_write, write_csv
+from train.files import atomic_write, write_csv, write_json
 
 
 class SB3Agent:
@@ -193,7 +193,7 @@ def save_agent(model: Any, venv: Any, stem: Path, meta: dict[str, Any]) -> None:
     atomic_write(stem.with_suffix(".zip"), lambda p: model.save(p))
     if isinstance(venv, VecNormalize):
         atomic_write(stem.with_suffix(".pkl"), lambda p: venv.save(p))
-    _write_json(stem.with_suffix(".json"), meta)
+    write_json(stem.with_suffix(".json"), meta)
 
 
 def save_checkpoint(model: Any, venv: Any, ckpt: Path, state: dict[str, Any]) -> None:
@@ -210,7 +210,7 @@ def save_checkpoint(model: Any, venv: Any, ckpt: Path, state: dict[str, Any]) ->
         atomic_write(ckpt / "replay_buffer.pkl", lambda p: model.save_replay_buffer(p))
     if isinstance(venv, VecNormalize):
         atomic_write(ckpt / "vecnormalize.pkl", lambda p: venv.save(p))
-    _write_json(ckpt / "state.json", {**state, "timesteps_done": int(model.num_timesteps)})
+    write_json(ckpt / "state.json", {**state, "timesteps_done": int(model.num_timesteps)})
 
 
 def load_checkpoint(ckpt: Path, venv: Any, tensorboard_log: str | None) -> tuple[Any, Any, dict[str, Any]]:

@@ -31,10 +31,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import signal
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -53,7 +51,7 @@ from train.config import (
     split_hyperparams,
 )
 from train.errors import CheckpointError
-from train.files import DirLock, atomic_write
+from train.files import DirLock, atomic_write, probe_write
 from train.store import (
     RUN_ENTRIES,
     VIOLATION_KEYS,
@@ -259,9 +257,7 @@ def check_run_dir(out: str | Path, resume: bool) -> Path:
             )
     try:
         out.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=".write-test.", dir=out)
-        os.close(fd)
-        os.unlink(probe)
+        probe_write(out)
     except OSError as exc:
         raise ValueError(f"--out: cannot write in {out} ({exc.strerror or exc})") from None
     return out

@@ -70,7 +70,7 @@ import numpy as np
 
 from funnel_arm.argtypes import int_at_least
 from funnel_env.extras import require_extra
-from train.files import StagedDir
+from train.files import StagedDir, write_csv
 
 __all__ = [
     "AGGREGATE_COLUMNS",
@@ -477,13 +477,6 @@ def sample_efficiency_rows(evals: list[dict[str, str]], reps: int | None = None)
 
 
 # -- writing -----------------------------------------------------------------------------------------------
-def _write(path: Path, rows: list[dict[str, Any]], columns: Sequence[str]) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n")
-        w.writeheader()
-        w.writerows(rows)
-
-
 def write_aggregate(runs_csv: str | Path, out: str | Path, reps: int | None = None, plots: bool = True) -> list[str]:
     """Compute the aggregates of ``runs_csv`` (and ``episodes.csv``/``evals.csv`` beside it) into the directory ``out``.
 
@@ -495,15 +488,15 @@ def write_aggregate(runs_csv: str | Path, out: str | Path, reps: int | None = No
     runs_csv, out = Path(runs_csv), Path(out)
     rows = read_runs_csv(runs_csv)
     files = ["aggregate.csv"]
-    _write(out / "aggregate.csv", aggregate_rows(rows, reps), AGGREGATE_COLUMNS)
+    write_csv(out / "aggregate.csv", aggregate_rows(rows, reps), AGGREGATE_COLUMNS, lineterminator="\n")
     prof, curves = [], []
     if (runs_csv.parent / "episodes.csv").is_file():
         prof = profile_rows(read_episodes_csv(runs_csv.parent / "episodes.csv"), reps)
-        _write(out / "profiles.csv", prof, PROFILE_COLUMNS)
+        write_csv(out / "profiles.csv", prof, PROFILE_COLUMNS, lineterminator="\n")
         files.append("profiles.csv")
     if (runs_csv.parent / "evals.csv").is_file():
         curves = sample_efficiency_rows(read_evals_csv(runs_csv.parent / "evals.csv"), reps)
-        _write(out / "sample_efficiency.csv", curves, CURVE_COLUMNS)
+        write_csv(out / "sample_efficiency.csv", curves, CURVE_COLUMNS, lineterminator="\n")
         files.append("sample_efficiency.csv")
     if plots:
         agg = _read_csv(out / "aggregate.csv")

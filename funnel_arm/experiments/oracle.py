@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -31,6 +30,7 @@ from funnel_arm.argtypes import finite_float, int_at_least
 from funnel_arm.experiments.executor import Job, iter_results
 from funnel_env.extras import require_extra
 from train.config import COMPARE_SEED_BASE
+from train.files import atomic_write, write_csv
 
 __all__ = [
     "ORACLE_DIR",
@@ -111,16 +111,9 @@ def _write(directory: Path, rows: list[dict[str, Any]], torques: dict[str, Any])
 
     directory.mkdir(parents=True, exist_ok=True)
     rows = sorted(rows, key=lambda r: (r["scenario"], r["dt"], r["horizon"], r["seed"]))
-    tmp = directory / "oracle.csv.tmp"
-    with tmp.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(ORACLE_KEYS))
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r.get(k) for k in ORACLE_KEYS})
-    os.replace(tmp, directory / "oracle.csv")
-    tmpz = directory / "torques.tmp.npz"
-    np.savez_compressed(tmpz, **{k: np.asarray(v, dtype=float) for k, v in sorted(torques.items())})
-    os.replace(tmpz, directory / "torques.npz")
+    write_csv(directory / "oracle.csv", rows, ORACLE_KEYS)
+    arrays = {k: np.asarray(v, dtype=float) for k, v in sorted(torques.items())}
+    atomic_write(directory / "torques.npz", lambda tmp: np.savez_compressed(tmp, **arrays))
 
 
 def _read_torques(directory: Path) -> dict[str, Any]:
@@ -237,13 +230,7 @@ def _write_episodes(directory: Path, rows: list[dict[str, Any]]) -> None:
 
     directory.mkdir(parents=True, exist_ok=True)
     rows = sorted(rows, key=lambda r: (r["policy"], r["scenario"], r["dt"], r["horizon"], r["seed"]))
-    tmp = directory / "episodes.csv.tmp"
-    with tmp.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(POLICY_KEYS + METRIC_KEYS))
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r.get(k) for k in POLICY_KEYS + METRIC_KEYS})
-    os.replace(tmp, directory / "episodes.csv")
+    write_csv(directory / "episodes.csv", rows, POLICY_KEYS + METRIC_KEYS)
 
 
 def _merge_write(directory: Path, row: dict[str, Any]) -> list[dict[str, Any]]:

@@ -31,11 +31,9 @@ scenario and horizon), and running the same command again runs only the jobs tha
 from __future__ import annotations
 
 import argparse
-import csv
 import hashlib
 import json
 import math
-import os
 import shutil
 import sys
 import time
@@ -48,7 +46,7 @@ import numpy as np
 
 from funnel_env.imperfections import MAX_INPUT_DELAY
 from train.config import COMPARE_SEED_BASE
-from train.files import StagedDir
+from train.files import StagedDir, write_csv, write_json
 from train.rollout import policy_reference
 
 __all__ = [
@@ -590,14 +588,6 @@ def breaking_points(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def _write_csv(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: "" if r.get(k) is None else r.get(k, "") for k in columns})
-
-
 def format_scores(table: Sequence[dict[str, Any]], markdown: bool = False) -> str:
     """The score table as aligned text or Markdown."""
     if not table:
@@ -824,9 +814,7 @@ def _load_cached(path: Path) -> dict[str, Any] | None:
 
 
 def _save_cached(path: Path, value: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(value))
-    os.replace(tmp, path)
+    write_json(path, value, indent=None)
 
 
 def _clear_stage(stage: Path) -> None:
@@ -936,7 +924,7 @@ def sweep(
         if cache.is_dir() and any(cache.iterdir()):
             stage.keep()
             if progress is not None and not isinstance(exc, ValueError):
-                n = sum(1 for _ in cache.glob("*.json"))
+                n = sum(1 for _ in cache.glob("[!.]*.json"))
                 print(
                     f"robustness: stopped; {stage.out} is unchanged, the {n} finished jobs are kept in {stage.path} "
                     "(run the same command again to run only the missing jobs)",
@@ -1021,12 +1009,13 @@ def _run_plan(
             rows.append({**params, **value})
     table = scores(rows, [c for c in names if any(r["criterion"] == c for r in rows)])
     tmp = stage.path
-    _write_csv(tmp / "robustness.csv", rows, CSV_COLUMNS)
-    _write_csv(tmp / "scores.csv", table, ["policy", "score", *[c for c in names if table and c in table[0]]])
-    _write_csv(tmp / "breaking.csv", breaking_points(rows), BREAKING_COLUMNS)
+    write_csv(tmp / "robustness.csv", rows, CSV_COLUMNS, lineterminator="\n")
+    score_columns = ["policy", "score", *[c for c in names if table and c in table[0]]]
+    write_csv(tmp / "scores.csv", table, score_columns, lineterminator="\n")
+    write_csv(tmp / "breaking.csv", breaking_points(rows), BREAKING_COLUMNS, lineterminator="\n")
     files = ["robustness.csv", "scores.csv", "breaking.csv"]
     if cells:
-        _write_csv(tmp / "map.csv", cells, MAP_COLUMNS)
+        write_csv(tmp / "map.csv", cells, MAP_COLUMNS, lineterminator="\n")
         files.append("map.csv")
     complete = lost is None and all(v is not None for v in results)
     if plots and complete:
@@ -1100,7 +1089,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     print(format_scores(res.scores))
     if res.partial is not None:
-        done = sum(1 for _ in (res.partial / CACHE).glob("*.json"))
+        done = sum(1 for _ in (res.partial / CACHE).glob("[!.]*.json"))
         if res.failures:
             print(f"funnel-arm robustness: {len(res.failures)} jobs failed:", file=sys.stderr)
             for r in res.failures:

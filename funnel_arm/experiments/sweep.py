@@ -43,6 +43,7 @@ from funnel_arm.argtypes import int_at_least
 from funnel_arm.experiments.evaluate import TABLE_COLUMNS
 from funnel_env.extras import require_extra
 from train.config import ALGOS, TRAIN_SEED_LIMIT, check_safety, load_hyperparams, split_hyperparams
+from train.files import write_csv
 from train.store import AGENTS_DIR, identity_mismatch
 
 __all__ = [
@@ -686,16 +687,6 @@ def _training_facts(doc: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _write_rows(path: Path, rows: list[dict[str, Any]], columns: tuple[str, ...] | list[str]) -> None:
-    import csv
-
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if r.get(k) is None else r[k]) for k in columns})
-
-
 def evaluate_runs(
     runs: str | Path,
     out: str | Path,
@@ -790,13 +781,13 @@ def evaluate_runs(
         if d is not None:
             eval_rows += [{"algo": algo, "seed": seed, **r} for r in read_eval_rows(d / "eval.csv")]
     out = Path(out)
-    _write_rows(out / "runs.csv", rows, RUNS_COLUMNS)
+    write_csv(out / "runs.csv", rows, RUNS_COLUMNS, lineterminator="\n")
     ep_cols = list(dict.fromkeys(k for r in ep_rows for k in r))
-    _write_rows(out / "episodes.csv", ep_rows, ep_cols)
+    write_csv(out / "episodes.csv", ep_rows, ep_cols, lineterminator="\n")
     from train.store import EVAL_COLUMNS
 
     if eval_rows:
-        _write_rows(out / "evals.csv", eval_rows, ("algo", "seed", *EVAL_COLUMNS))
+        write_csv(out / "evals.csv", eval_rows, ("algo", "seed", *EVAL_COLUMNS), lineterminator="\n")
     return rows
 
 

@@ -35,7 +35,6 @@ sqlite:///DIR/study.db`` shows the study in a browser.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import shlex
@@ -407,13 +406,10 @@ def check_study_dir(cfg: TuneConfig) -> None:
 
 
 def _writable(d: Path) -> bool:
-    import os
-    import tempfile
+    from train.files import probe_write
 
     try:
-        fd, probe = tempfile.mkstemp(prefix=".write-test.", dir=d)
-        os.close(fd)
-        os.unlink(probe)
+        probe_write(d)
     except OSError:
         return False
     return True
@@ -800,7 +796,7 @@ def summarize(cfg: TuneConfig, top: int = 5, log: Callable[[str], None] = print)
         f"study {study.study_name} in {db}: {counts['complete']} complete, {counts['pruned']} pruned, "
         f"{counts['fail']} failed, {counts['running']} running, {counts['waiting']} waiting"
     )
-    _write_trials_csv(Path(cfg.study_dir) / TRIALS_FILE, trials, atomic_write)
+    _write_trials_csv(Path(cfg.study_dir) / TRIALS_FILE, trials)
     complete = sorted((t for t in trials if t.state == TrialState.COMPLETE), key=lambda t: -t.value)
     if not complete:
         log("no complete trial yet: best.yml not written")
@@ -848,7 +844,9 @@ def _best_yaml(cfg: TuneConfig, best: Any, counts: dict[str, int], first: str | 
     return "\n".join(lines) + "\n" + yaml.safe_dump({ENV_ID: entry}, sort_keys=False)
 
 
-def _write_trials_csv(path: Path, trials: list[Any], atomic_write: Callable[..., None]) -> None:
+def _write_trials_csv(path: Path, trials: list[Any]) -> None:
+    from train.files import write_csv
+
     params = sorted({k for t in trials for k in t.params})
     cols = ["number", "state", "value", *_ATTR_COLUMNS, *(f"param_{k}" for k in params)]
     rows = []
@@ -860,13 +858,7 @@ def _write_trials_csv(path: Path, trials: list[Any], atomic_write: Callable[...,
         r.update({f"param_{k}": v for k, v in t.params.items()})
         rows.append(r)
 
-    def write(tmp: Path) -> None:
-        with open(tmp, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=cols)
-            w.writeheader()
-            w.writerows(rows)
-
-    atomic_write(path, write)
+    write_csv(path, rows, cols)
 
 
 # -- CLI -----------------------------------------------------------------------------------------------
