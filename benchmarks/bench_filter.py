@@ -74,7 +74,7 @@ def time_filter(
 def random_agent(
     scenario: str,
     seeds: list[int],
-    filter: str | None = "predictive",  # noqa: A002
+    filter_name: str | None = "predictive",
     residual: str | None = None,
     agent_seed: int = 0,
     **kwargs: Any,
@@ -84,7 +84,7 @@ def random_agent(
     from funnel_env.vector import FunnelArmVectorEnv
 
     n = len(seeds)
-    venv = SafeVectorEnv(FunnelArmVectorEnv(n, scenario=scenario), residual=residual, filter=filter, **kwargs)
+    venv = SafeVectorEnv(FunnelArmVectorEnv(n, scenario=scenario), residual=residual, filter_name=filter_name, **kwargs)
     task = venv.shield.task
     obs, _ = venv.reset(seed=seeds)
     rng = np.random.default_rng(agent_seed)
@@ -185,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{r['success']}/1, first exit {r['failed']}, intervened {100 * r['intervention_fraction']:.1f} %, "
           f"unverified {r['unverified_steps']} of {r['steps']} steps")  # fmt: skip
     if args.residual_check and seeds:
-        r = random_agent("random", seeds, filter=None, residual="funnel-lin", residual_bound=2.0,
+        r = random_agent("random", seeds, filter_name=None, residual="funnel-lin", residual_bound=2.0,
                          agent_seed=args.agent_seed)  # fmt: skip
         print(f"random: funnel-lin + uniform random residual in [-2, 2] N m: {r['success']}/{r['episodes']}, "
               f"failed {r['failed']}")  # fmt: skip

@@ -22,19 +22,10 @@ from numpy.typing import NDArray
 from funnel_env.dynamics import BatchIntegrator, stage_times
 from funnel_env.kernels import DISTURBANCES_PER_STEP
 
-__all__ = ["BACKENDS", "batch_integrator", "dopri5_step_batch", "numba_available"]
+__all__ = ["BACKENDS", "batch_integrator", "dopri5_step_batch"]
 
 BACKENDS: tuple[str, ...] = ("auto", "numpy", "numba")
 """Backends of the batched integrator: numba's compiled kernel if installed, or numpy."""
-
-
-def numba_available() -> bool:
-    """Whether the ``"numba"`` backend can be used (numba is installed and imports)."""
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return False
-    return True
 
 
 def batch_integrator(n: int, backend: str = "auto") -> Any:

@@ -74,7 +74,7 @@ def test_attack_command_counts_match_a_recount_of_its_episodes(tmp_path, capsys)
         assert float(r["intervention_fraction"]) == pytest.approx(w["intervention_fraction"])
     # one episode replayed on the single env behind the same filter: the same verdict
     e = next(e for e in eps if e["scenario"] == "mismatch" and e["adversary"] == "adv-push-error")
-    env = SafeActionWrapper(gym.make("FunnelArm-v0", scenario="mismatch"), filter="predictive")
+    env = SafeActionWrapper(gym.make("FunnelArm-v0", scenario="mismatch"), filter_name="predictive")
     pol = make_adversary("adv-push-error", env.unwrapped.task)
     obs, _ = env.reset(seed=int(e["seed"]))
     f_out = b_out = False

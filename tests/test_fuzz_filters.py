@@ -67,6 +67,13 @@ def test_filter_constructors_accept_or_name_the_argument(states, name, kwargs):
 BAD_VALUES = st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -1e308, 0.0, 1e-300])
 
 
+def _built(name: str, task):
+    """The shield (predictive, window 10) or the filter called ``name`` (window 10 where it has one)."""
+    if name == "shield":
+        return Shield(task, safety_filter="predictive", window=10)
+    return make_filter(name, task) if name == "threshold" else make_filter(name, task, window=10)
+
+
 @settings(max_examples=80, **FUZZ)
 @given(
     name=st.sampled_from(sorted(FILTERS) + ["shield"]),
@@ -77,8 +84,7 @@ BAD_VALUES = st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -1e308, 0.0,
 )
 def test_certify_never_returns_a_non_finite_torque(states, name, row, col, value, action):
     task, obs = states
-    filt = Shield(task, filter="predictive", window=10) if name == "shield" else make_filter(name, task, window=10) \
-        if name != "threshold" else make_filter(name, task)  # fmt: skip
+    filt = _built(name, task)
     o = obs.copy()
     o[row, col] = value
     a = [[action] for _ in range(o.shape[0])]
@@ -91,8 +97,7 @@ def test_certify_never_returns_a_non_finite_torque(states, name, row, col, value
         assert np.isfinite(np.asarray(out, dtype=float)).all()
     # still usable, and answering as a fresh filter does
     good = np.zeros((obs.shape[0], 1))
-    fresh = Shield(task, filter="predictive", window=10) if name == "shield" else make_filter(name, task, window=10) \
-        if name != "threshold" else make_filter(name, task)  # fmt: skip
+    fresh = _built(name, task)
     got = (filt if name == "shield" else filt.certify)(obs, good)[0]
     want = (fresh if name == "shield" else fresh.certify)(obs, good)[0]
     np.testing.assert_array_equal(got, want)

@@ -14,10 +14,10 @@ require("rl")
 from stable_baselines3.common.vec_env import VecEnvWrapper  # noqa: E402
 
 import funnel_env  # noqa: E402, F401
+from baselines.safety import SafetySpec  # noqa: E402
 from funnel_arm.cli import main  # noqa: E402
 from funnel_arm.experiments.evaluate import shielded  # noqa: E402
 from train import trainer as train_mod  # noqa: E402
-from train.config import check_safety  # noqa: E402
 from train.rollout import resolve_policy, run_episodes  # noqa: E402
 from train.trainer import VIOLATION_KEYS, train  # noqa: E402
 
@@ -74,26 +74,27 @@ def test_training_violation_counts_match_a_recount_from_the_episodes(tmp_path, m
 def test_a_filtered_residual_run_records_its_shield_and_keeps_the_funnel(tmp_path):
     hp = tiny_hyperparams(tmp_path, "sac")
     stem = train("sac", "paper", 600, 0, tmp_path / "safe", hyperparams=hp, eval_freq=300, n_eval=1, ckpt_freq=300,
-                 progress_bar=False, residual="funnel-lin", residual_bound=1.5, filter="predictive")  # fmt: skip
+                 progress_bar=False, safety=SafetySpec("funnel-lin", 1.5, "predictive"))  # fmt: skip
     doc = json.loads(stem.with_suffix(".json").read_text())
     assert doc["safety"] == {"residual": "funnel-lin", "residual_bound": 1.5, "filter": "predictive"}
     tv = doc["training_violations"]
     assert tv["episodes"] >= 1 and tv["funnel_violation_episodes"] == tv["beta_exit_episodes"] == 0
     assert tv["violation_steps"] == 0
     spec = resolve_policy(str(stem.with_suffix(".zip")))
-    assert spec.safety == doc["safety"]  # evaluated behind the same shield
+    assert spec.safety == SafetySpec("funnel-lin", 1.5, "predictive")  # evaluated behind the same shield
+    assert spec.safety.to_dict() == doc["safety"]
     s = run_episodes(spec, "paper", [2_000_000]).summary()
     assert s["success_rate"] == 1.0 and s["intervention_fraction"] is not None
     # a resume with another shield is refused
     with pytest.raises(ValueError, match="safety"):
         train("sac", "paper", 900, 0, tmp_path / "safe", resume=True, hyperparams=hp, progress_bar=False,
-              residual="funnel-lin", residual_bound=1.5)  # fmt: skip
+              safety=SafetySpec("funnel-lin", 1.5))  # fmt: skip
 
 
 def test_residual_agent_starts_as_its_base_policy(tmp_path):
     hp = tiny_hyperparams(tmp_path, "sac", learning_starts=10_000)  # no gradient step: the zero-initialised agent
     stem = train("sac", "paper", 300, 0, tmp_path / "res", hyperparams=hp, eval_freq=0, ckpt_freq=0,
-                 progress_bar=False, residual="funnel-lin")  # fmt: skip
+                 progress_bar=False, safety=SafetySpec("funnel-lin"))  # fmt: skip
     agent = run_episodes(resolve_policy(str(stem.with_suffix(".zip"))), "paper", [2_000_000], record=True)
     base = run_episodes(resolve_policy("funnel-lin"), "paper", [2_000_000], record=True)
     np.testing.assert_allclose(agent.u, base.u, atol=1e-9)
@@ -112,11 +113,11 @@ def test_residual_agent_starts_as_its_base_policy(tmp_path):
 )
 def test_bad_shields_are_value_errors_naming_the_parameter(args, name):
     with pytest.raises(ValueError, match=name):
-        check_safety(*args)
+        SafetySpec.check(*args)
 
 
 def test_random_agent_behind_the_predictive_filter_keeps_the_paper_funnel_and_is_seeded():
-    spec = shielded(resolve_policy("random"), check_safety(None, None, "predictive"))
+    spec = shielded(resolve_policy("random"), SafetySpec(filter_name="predictive"))
     assert spec.name == "random+predictive"
     a = run_episodes(spec, "paper", [2_000_000], record=True)
     b = run_episodes(spec, "paper", [2_000_000], record=True)

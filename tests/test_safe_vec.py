@@ -23,9 +23,9 @@ KW = dict(scenario="random", horizon=0.5, normalize_action=True)
 
 def test_same_shielded_steps_on_the_batched_adapter_and_dummy_vec_env():
     n = 3
-    ours = SafeVecEnv(make_sb3_vec_env(n, seed=5, monitor=False, **KW), residual="funnel-lin", filter="predictive")
+    ours = SafeVecEnv(make_sb3_vec_env(n, seed=5, monitor=False, **KW), residual="funnel-lin", filter_name="predictive")
     ref = SafeVecEnv(DummyVecEnv([lambda: gym.make("FunnelArm-v0", **KW) for _ in range(n)]),
-                     residual="funnel-lin", filter="predictive")  # fmt: skip
+                     residual="funnel-lin", filter_name="predictive")  # fmt: skip
     ref.seed(5)
     assert ours.action_space == gym.spaces.Box(-1.0, 1.0, (1,), np.float64)
     o1, o2 = ours.reset(), ref.reset()
@@ -84,9 +84,10 @@ def test_zero_init_of_ppo_and_td3(algo):
 
 def test_bad_input():
     with pytest.raises(ValueError, match="VecNormalize"):
-        SafeVecEnv(VecNormalize(make_sb3_vec_env(1, **KW)), filter="predictive")
+        SafeVecEnv(VecNormalize(make_sb3_vec_env(1, **KW)), filter_name="predictive")
     with pytest.raises(ValueError, match="dt"):
-        SafeVecEnv(make_sb3_vec_env(1, dt=0.02, **KW), shield=Shield(FunnelArmEnv(**KW).task, filter="predictive"))
+        shield = Shield(FunnelArmEnv(**KW).task, safety_filter="predictive")
+        SafeVecEnv(make_sb3_vec_env(1, dt=0.02, **KW), shield=shield)
     with pytest.raises(ValueError, match="residual_bound"):
         SafeVecEnv(make_sb3_vec_env(1, **KW), residual="funnel-lin", residual_bound=-2.0)
     with pytest.raises(ValueError, match="model"):

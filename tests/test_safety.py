@@ -1,4 +1,4 @@
-"""Residual policies and safety filters (baselines.safety, baselines.lookahead, baselines.safe_env)."""
+"""Residual policies and safety filters (baselines.safety: residual, filters, shield, look-ahead, wrappers)."""
 
 from __future__ import annotations
 
@@ -103,7 +103,7 @@ def test_bad_names_list_the_allowed_ones():
     with pytest.raises(ValueError, match="predictive"):
         make_filter("cbf", task)
     with pytest.raises(ValueError, match="predictive"):
-        Shield(task, filter="mpsc")
+        Shield(task, safety_filter="mpsc")
     assert set(FILTERS) == {"threshold", "predictive", "robust"}
 
 
@@ -166,7 +166,7 @@ def test_filter_beats_controller_23_where_it_saturates():
     seeds = [10, 41, 93]  # yf = 1.144, 1.142, 1.167 rad
     n = len(seeds)
     for filt in (None, "predictive"):
-        venv = SafeVectorEnv(FunnelArmVectorEnv(n, scenario="random", terminate_on_violation=True), filter=filt)
+        venv = SafeVectorEnv(FunnelArmVectorEnv(n, scenario="random", terminate_on_violation=True), filter_name=filt)
         pol = FunnelLinPolicy(venv.shield.task)
         obs, _ = venv.reset(seed=seeds)
         alive, left = np.ones(n, bool), np.zeros(n, bool)
@@ -210,8 +210,8 @@ def test_fallback_torque_and_ratios_are_those_of_controller_23():
 
 def test_batched_filter_equals_single_env_filter():
     seeds, n_steps = [11, 12, 13], 120
-    venv = SafeVectorEnv(FunnelArmVectorEnv(3, scenario="random"), filter="predictive")
-    singles = [SafeActionWrapper(gym.make("FunnelArm-v0", scenario="random"), filter="predictive") for _ in seeds]
+    venv = SafeVectorEnv(FunnelArmVectorEnv(3, scenario="random"), filter_name="predictive")
+    singles = [SafeActionWrapper(gym.make("FunnelArm-v0", scenario="random"), filter_name="predictive") for _ in seeds]
     obs_v, _ = venv.reset(seed=seeds)
     for e, s in zip(singles, seeds, strict=True):
         e.reset(seed=s)
@@ -248,14 +248,14 @@ def _random_agent(scenario: str, seeds: list[int], residual: str | None = None, 
 
 
 def test_random_agent_behind_predictive_filter_keeps_paper_inside_every_funnel():
-    r = _random_agent("paper", [0], filter="predictive")
+    r = _random_agent("paper", [0], filter_name="predictive")
     assert r["success"].all()
     assert 0.02 < r["intervention_fraction"] < 0.6  # measured 0.23 (bench_filter.py --paper)
 
 
 def test_random_agent_behind_predictive_filter_on_a_few_random_seeds():
     seeds = [2_000_000 + i for i in range(6)]  # funnel-lin alone succeeds on all six
-    r = _random_agent("random", seeds, filter="predictive")
+    r = _random_agent("random", seeds, filter_name="predictive")
     assert r["success"].all()
 
 
@@ -266,7 +266,7 @@ def test_random_agent_without_filter_fails():
 
 
 def test_zero_residual_behind_a_filter_is_controller_23():
-    venv = SafeVectorEnv(FunnelArmVectorEnv(2, scenario="paper"), residual="funnel-lin", filter="predictive")
+    venv = SafeVectorEnv(FunnelArmVectorEnv(2, scenario="paper"), residual="funnel-lin", filter_name="predictive")
     obs, _ = venv.reset(seed=0)
     for _ in range(50):
         obs, _, _, _, info = venv.step(np.zeros((2, 1)))
@@ -305,9 +305,10 @@ def test_threshold_filter_hands_over_exactly_when_a_bound_is_crossed():
 def test_filter_on_an_env_with_another_dt_is_an_error_naming_dt():
     filt = PredictiveFilter(FunnelArmEnv(dt=0.01).task)
     with pytest.raises(ValueError, match="dt"):
-        SafeActionWrapper(gym.make("FunnelArm-v0", dt=0.02), shield=Shield(FunnelArmEnv(dt=0.01).task, filter=filt))
+        shield = Shield(FunnelArmEnv(dt=0.01).task, safety_filter=filt)
+        SafeActionWrapper(gym.make("FunnelArm-v0", dt=0.02), shield=shield)
     with pytest.raises(ValueError, match="dt"):
-        SafeVectorEnv(FunnelArmVectorEnv(2, dt=0.005), shield=Shield(FunnelArmEnv().task, filter="predictive"))
+        SafeVectorEnv(FunnelArmVectorEnv(2, dt=0.005), shield=Shield(FunnelArmEnv().task, safety_filter="predictive"))
     obs = FunnelArmEnv(dt=0.003).reset(seed=0)[0]
     obs[0] = 0.003  # a time off the filter's grid k * 0.01
     with pytest.raises(ValueError, match="dt"):
@@ -349,9 +350,9 @@ def test_bad_actions_and_observations():
 
 
 def test_reasons_are_reported():
-    r = _random_agent("paper", [0, 1], filter="predictive")
+    r = _random_agent("paper", [0, 1], filter_name="predictive")
     assert r["success"].all()
-    venv = SafeVectorEnv(FunnelArmVectorEnv(2), filter="predictive")
+    venv = SafeVectorEnv(FunnelArmVectorEnv(2), filter_name="predictive")
     venv.reset(seed=0)
     seen = set()
     for _ in range(60):
@@ -430,7 +431,7 @@ def test_filters_refuse_non_finite_observations_by_name(entry, value, which):
     task = FunnelArmEnv().task
     obs = _random_states(n=3, steps=2)
     obs[1, OBS_INDEX[entry]] = value
-    filt = Shield(task, filter="predictive") if which == "shield" else make_filter(which, task)
+    filt = Shield(task, safety_filter="predictive") if which == "shield" else make_filter(which, task)
     call = filt if which == "shield" else filt.certify
     with pytest.raises(ValueError, match=rf"'{entry}' \(obs\[1, {OBS_INDEX[entry]}\]\).*finite") as e:
         call(obs, np.zeros((3, 1)))

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from baselines.safety import DEFAULT_RESIDUAL_BOUND, SafetySpec
 from funnel_arm.experiments.sweep import algo_of_dir, dir_name, find_runs, parse_algos, parse_seeds, plan_sweep, sweep
 
 HAS_RAY = importlib.util.find_spec("ray") is not None
@@ -53,14 +54,16 @@ def test_parse_seeds_rejects(text, words):
 def test_parse_algos_and_dir_names():
     specs = parse_algos("ppo,sac+res,td3+filter,sac+res+filter")
     assert [s.name for s in specs] == ["ppo", "sac+res", "td3+filter", "sac+res+filter"]
-    assert [(s.base, s.residual, s.filter) for s in specs] == [
-        ("ppo", False, False),
-        ("sac", True, False),
-        ("td3", False, True),
-        ("sac", True, True),
+    assert [(s.base, s.safety.residual, s.safety.filter_name) for s in specs] == [
+        ("ppo", None, None),
+        ("sac", "funnel-lin", None),
+        ("td3", None, "predictive"),
+        ("sac", "funnel-lin", "predictive"),
     ]
-    assert specs[1].train_kwargs() == {"residual": "funnel-lin", "residual_bound": 1.0, "filter": None}
-    assert specs[0].safety() == {}
+    # the sweep's residual variants state their own bound, 1 N m, not the library's default
+    assert specs[1].safety.to_dict() == {"residual": "funnel-lin", "residual_bound": 1.0, "filter": None}
+    assert specs[1].safety.residual_bound != DEFAULT_RESIDUAL_BOUND
+    assert specs[0].safety.to_dict() == {}
     assert [dir_name(s.name) for s in specs] == ["ppo", "sac-res", "td3-filter", "sac-res-filter"]
     assert all(algo_of_dir(dir_name(s.name)) == s.name for s in specs)
     assert algo_of_dir("sac+res") is None and algo_of_dir("a2c") is None
@@ -85,7 +88,7 @@ def test_plan_uses_the_shipped_agents_settings(tmp_path, rl_extra):
     assert (ppo["timesteps"], ppo["n_envs"], ppo["scenario"]) == (300_000, 8, "random")
     assert ppo["timesteps"] == shipped["ppo"]["timesteps_total"] and sac["n_envs"] == shipped["sac"]["n_envs"]
     assert (ppo["eval_freq"], ppo["ckpt_freq"], sac["eval_freq"], sac["ckpt_freq"]) == (30_000, 30_000, 10_000, 10_000)
-    assert (sac["residual"], sac["residual_bound"], sac["filter"]) == ("funnel-lin", 1.0, "predictive")
+    assert sac["safety"] == SafetySpec("funnel-lin", 1.0, "predictive")
     assert plans[3].out == str((tmp_path / "runs" / "sac-res-filter" / "seed-1").absolute())
     over = plan_sweep(tmp_path / "runs", "td3", "3", timesteps=500, eval_freq=100, n_envs=2)[0].kwargs
     assert (over["timesteps"], over["eval_freq"], over["ckpt_freq"], over["n_envs"]) == (500, 100, 100, 2)
@@ -106,9 +109,9 @@ def test_each_run_records_the_train_command_that_makes_it(tmp_path, rl_extra):
         assert argv[:2] == ["funnel-arm", "train"]
         a = build_parser().parse_args(argv[1:])
         got = (a.algo, a.scenario, a.timesteps, a.seed, a.out, a.n_envs, a.eval_freq, a.eval_episodes,
-               a.checkpoint_freq, a.residual, a.residual_bound, a.filter, a.resume)  # fmt: skip
+               a.checkpoint_freq, SafetySpec.check(a.residual, a.residual_bound, a.filter), a.resume)  # fmt: skip
         want = (k["algo"], k["scenario"], k["timesteps"], k["seed"], k["out"], k["n_envs"], k["eval_freq"],
-                k["n_eval"], k["ckpt_freq"], k["residual"], k["residual_bound"], k["filter"], True)  # fmt: skip
+                k["n_eval"], k["ckpt_freq"], k["safety"], True)  # fmt: skip
         assert got == want
         assert (a.hyperparams is None) == (k["hyperparams"] is None)
         if k["hyperparams"] is not None:

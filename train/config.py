@@ -30,8 +30,6 @@ __all__ = [
     "load_hyperparams",
     "split_hyperparams",
     "parse_kwargs_string",
-    "check_safety",
-    "shield_kwargs",
 ]
 
 ENV_ID = "FunnelArm-v0"
@@ -167,51 +165,4 @@ def _split(hp: dict[str, Any]) -> dict[str, Any]:
         "env_kwargs": env_kwargs,
         "noise_std": noise_std,
         "algo_kwargs": algo_kwargs,
-    }
-
-
-MAX_RESIDUAL_BOUND = 1000.0
-"""Upper bound of a residual's bound, N m (the torque itself is at most ``u_max``, 5 N m by default)."""
-
-
-def check_safety(residual: str | None, residual_bound: float | None, filter_name: str | None) -> dict[str, Any]:
-    """The ``safety`` entry of a run: ``{}`` or ``{"residual", "residual_bound", "filter"}``, checked.
-
-    Raises
-    ------
-    ValueError
-        Naming ``residual`` (an unknown base policy), ``residual_bound`` (not finite or <= 0) or ``filter``.
-    """
-    from baselines import POLICIES
-    from baselines.safety import DEFAULT_RESIDUAL_BOUND, FILTERS
-
-    if residual is None and filter_name is None:
-        if residual_bound is not None:
-            raise ValueError("residual_bound needs a residual (--residual NAME)")
-        return {}
-    if residual is not None and residual not in POLICIES:
-        raise ValueError(f"residual must be one of {sorted(POLICIES)} (the base policy), got {residual!r}")
-    if filter_name is not None and filter_name not in FILTERS:
-        raise ValueError(f"filter must be one of {sorted(FILTERS)}, got {filter_name!r}")
-    bound = DEFAULT_RESIDUAL_BOUND if residual_bound is None else residual_bound
-    if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not (math.isfinite(bound) and bound > 0):
-        raise ValueError(f"residual_bound must be a finite number > 0 (N m), got {residual_bound!r}")
-    if bound > MAX_RESIDUAL_BOUND:
-        raise ValueError(f"residual_bound must lie in (0, {MAX_RESIDUAL_BOUND:g}] N m, got {residual_bound!r}")
-    return {"residual": residual, "residual_bound": float(bound) if residual else None, "filter": filter_name}
-
-
-def shield_kwargs(safety: dict[str, Any]) -> dict[str, Any]:
-    """The keywords of a shield (``SafeVecEnv``, ``SafeVectorEnv``, ``SafeActionWrapper``) for a run's ``safety``.
-
-    ``safety`` is what :func:`check_safety` returned (non-empty); a run without a residual records
-    ``residual_bound`` None, and the shield then takes its default bound (which it does not use).
-    """
-    from baselines.safety import DEFAULT_RESIDUAL_BOUND
-
-    bound = safety.get("residual_bound")
-    return {
-        "residual": safety.get("residual"),
-        "residual_bound": DEFAULT_RESIDUAL_BOUND if bound is None else bound,
-        "filter": safety.get("filter"),
     }

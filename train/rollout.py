@@ -14,14 +14,16 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from funnel_env.metrics import aggregate, summarize
-from train.config import shield_kwargs
 from train.errors import CheckpointError
 from train.store import SB3Agent, agent_label, agent_paths, load_agent
+
+if TYPE_CHECKING:
+    from baselines.safety.spec import SafetySpec
 
 # env keyword arguments that change the task an agent is evaluated on: never taken from the agent's
 # training configuration (training-only reward shaping and early termination are dropped too)
@@ -52,6 +54,12 @@ class RandomAgent:
         return a.reshape(n, -1), None
 
 
+def _safety_spec() -> type[SafetySpec]:
+    from baselines.safety.spec import SafetySpec
+
+    return SafetySpec
+
+
 @dataclass
 class PolicySpec:
     """How to build a policy for an evaluation environment.
@@ -67,9 +75,9 @@ class PolicySpec:
     factory : callable or None
         A user policy factory (``--policy package.module:factory``): ``factory(task)`` returns an object
         with stable-baselines3's ``predict``.
-    safety : dict
-        ``{"residual", "residual_bound", "filter"}`` (empty for none): the policy acts through a residual
-        on a scripted policy and/or a safety filter (:class:`baselines.safe_env.SafeVectorEnv`).
+    safety : SafetySpec
+        The policy acts through a residual on a scripted policy and/or a safety filter
+        (:class:`baselines.safety.SafeVectorEnv`); ``SafetySpec()``: none.
     random : bool
         A uniformly random agent (``--policy random``), seeded per episode.
     scripted : str or None
@@ -80,7 +88,7 @@ class PolicySpec:
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     agent: SB3Agent | None = None
     factory: Callable[[Any], Any] | None = None
-    safety: dict[str, Any] = field(default_factory=dict)
+    safety: SafetySpec = field(default_factory=lambda: _safety_spec()())
     random: bool = False
     scripted: str | None = None
 
@@ -212,7 +220,11 @@ def resolve_policy(name_or_path: str, label: str | None = None, flag: str = "--p
         raise CheckpointError(f"{name_or_path}: not a saved agent (NAME.zip + NAME.json [+ NAME.pkl])")
     agent = load_agent(zpath)
     kw = {k: v for k, v in agent.config.get("env_kwargs", {}).items() if k in _EVAL_ENV_KEYS}
-    return PolicySpec(label or agent_label(zpath), kw, agent, safety=dict(agent.config.get("safety") or {}))
+    try:
+        safety = _safety_spec().from_dict(agent.config.get("safety"))
+    except ValueError as exc:
+        raise CheckpointError(f"{zpath.with_suffix('.json')}: {exc}") from None
+    return PolicySpec(label or agent_label(zpath), kw, agent, safety=safety)
 
 
 @dataclass
@@ -312,7 +324,7 @@ def run_episodes(
     if shielded:
         from baselines.safety.wrappers import SafeVectorEnv
 
-        venv = SafeVectorEnv(venv, **shield_kwargs(spec.safety))
+        venv = SafeVectorEnv(venv, spec.safety)
     try:
         task = _task_of(venv)
         policy = spec.build(task, getattr(venv, "single_action_space", None), seeds)

@@ -12,7 +12,7 @@ residual, ``Box(-1, 1)``, so the warm-up actions are random residuals on the bas
     from train.safe_vec import SafeVecEnv, zero_init_action_output
 
     venv = SafeVecEnv(make_sb3_vec_env(4, seed=0, normalize_action=True),
-                      residual="funnel-lin", residual_bound=2.0, filter="predictive")
+                      residual="funnel-lin", residual_bound=2.0, filter_name="predictive")
     model = SAC("MlpPolicy", venv, learning_starts=0)
     zero_init_action_output(model)   # the agent starts from a zero residual: (23) itself
     model.learn(10_000)
@@ -29,8 +29,8 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
-from baselines.safety import DEFAULT_RESIDUAL_BOUND, SafetyFilter, Shield
-from baselines.safety.wrappers import build_shield
+from baselines.safety import SafetySpec, Shield
+from baselines.safety.wrappers import resolve_shield
 
 __all__ = ["SafeVecEnv", "zero_init_action_output"]
 
@@ -42,10 +42,10 @@ class SafeVecEnv(VecEnvWrapper):
     ----------
     venv : VecEnv
         FunnelArm-v0 sub-environments with raw observations (no ``VecNormalize`` inside).
-    shield : Shield, optional
-        A built shield (checked against the env's task: another ``dt`` is a ValueError naming dt).
-    residual, residual_bound, filter, **filter_kwargs
-        Arguments of :class:`~baselines.safety.Shield`.
+    shield : Shield or SafetySpec, optional
+        A built shield (checked against the env's task: another ``dt`` is a ValueError naming dt) or a spec.
+    residual, residual_bound, filter_name, **filter_kwargs
+        The fields of a :class:`~baselines.safety.SafetySpec` (when ``shield`` is None).
 
     Raises
     ------
@@ -53,8 +53,8 @@ class SafeVecEnv(VecEnvWrapper):
         ``venv`` normalises observations, or a shield argument is invalid.
     """
 
-    def __init__(self, venv: VecEnv, shield: Shield | None = None, residual: str | None = None,
-                 residual_bound: float = DEFAULT_RESIDUAL_BOUND, filter: str | SafetyFilter | None = None,  # noqa: A002
+    def __init__(self, venv: VecEnv, shield: Shield | SafetySpec | None = None, residual: str | None = None,
+                 residual_bound: float | None = None, filter_name: str | None = None,
                  **filter_kwargs: Any) -> None:  # fmt: skip
         v: Any = venv
         while v is not None:
@@ -66,7 +66,7 @@ class SafeVecEnv(VecEnvWrapper):
             substeps = venv.get_attr("substeps", [0])[0]
         except AttributeError:
             substeps = None
-        sh = build_shield(task, substeps, shield, residual, residual_bound, filter, **filter_kwargs)
+        sh = resolve_shield(task, substeps, shield, residual, residual_bound, filter_name, **filter_kwargs)
         super().__init__(venv, action_space=sh.action_space)
         self.shield = sh
         self._obs: np.ndarray | None = None

@@ -40,16 +40,14 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from train.algos import algo_class
 from train.config import (
     ENV_ID,
     EVAL_SEED_BASE,
     TRAIN_SEED_LIMIT,
-    check_safety,
     load_hyperparams,
-    shield_kwargs,
     split_hyperparams,
 )
 from train.errors import CheckpointError
@@ -66,6 +64,9 @@ from train.store import (
     versions,
 )
 from train.wrappers import TRAINING_DEFAULTS
+
+if TYPE_CHECKING:
+    from baselines.safety import SafetySpec
 
 __all__ = [
     "algo_class",
@@ -102,12 +103,12 @@ EVAL_COLUMNS = (
 
 
 # -- environments ------------------------------------------------------------------------------------
-def make_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any], safety: dict[str, Any] | None = None) -> Any:
+def make_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any], safety: SafetySpec | None = None) -> Any:
     """The training VecEnv (with episode statistics): the one place that picks the implementation.
 
     ``n_envs > 1`` uses the package's native batched env (:func:`train.sb3_vec.make_sb3_vec_env`)
     when it exists; otherwise (and for one env) SB3's ``DummyVecEnv`` over ``gym.make``. Sub-environment
-    ``i`` is seeded with ``seed + i``. With ``safety`` (:func:`check_safety`) the env is wrapped in
+    ``i`` is seeded with ``seed + i``. With ``safety`` (a :class:`~baselines.safety.SafetySpec`) the env is wrapped in
     :class:`train.safe_vec.SafeVecEnv`: every action the algorithm sends, its random warm-up included,
     goes through the residual and the filter.
     """
@@ -115,7 +116,7 @@ def make_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any], safety: d
     if safety:
         from train.safe_vec import SafeVecEnv
 
-        venv = SafeVecEnv(venv, **shield_kwargs(safety))
+        venv = SafeVecEnv(venv, safety)
     return venv
 
 
@@ -183,10 +184,12 @@ def _deferred_step(step: Callable[..., Any], flag: dict[str, bool]) -> Callable[
 
 # -- periodic evaluation -----------------------------------------------------------------------------
 def evaluate_now(
-    model: Any, venv: Any, scenario: str, n_eval: int, env_kwargs: dict[str, Any], safety: dict[str, Any] | None = None
+    model: Any, venv: Any, scenario: str, n_eval: int, env_kwargs: dict[str, Any], safety: SafetySpec | None = None
 ) -> dict[str, Any]:
     """Evaluate the current model on ``n_eval`` held-out seeds of ``scenario`` and on ``paper``."""
     from stable_baselines3.common.vec_env import VecNormalize
+
+    from baselines.safety import SafetySpec
 
     obs_rms = venv.obs_rms if isinstance(venv, VecNormalize) and venv.norm_obs else None
     clip = venv.clip_obs if isinstance(venv, VecNormalize) else 10.0
@@ -195,7 +198,7 @@ def evaluate_now(
         "agent",
         {k: env_kwargs[k] for k in ("normalize_action", "u_max", "dt") if k in env_kwargs},
         agent,
-        safety=dict(safety or {}),
+        safety=safety or SafetySpec(),
     )
     seeds = list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + n_eval))
     s = run_episodes(spec, scenario, seeds).summary()
@@ -280,6 +283,8 @@ def _make_callback(
 ) -> Any:
     from stable_baselines3.common.callbacks import BaseCallback
 
+    from baselines.safety import SafetySpec
+
     class TrainCallback(BaseCallback):
         """Periodic evaluation (TensorBoard + eval.csv + best.*) and atomic checkpoints."""
 
@@ -340,7 +345,8 @@ def _make_callback(
                     self.logger.record(f"train_violations/{k}", v)
 
         def evaluate(self) -> dict[str, Any]:
-            row = evaluate_now(self.model, self.training_env, scenario, n_eval, env_kwargs, state.get("safety"))
+            safety = SafetySpec.from_dict(state.get("safety"))
+            row = evaluate_now(self.model, self.training_env, scenario, n_eval, env_kwargs, safety)
             if state.get("time_to_success") is None and row["success_rate"] >= SUCCESS_LEVEL:
                 state["time_to_success"] = {
                     "success_level": SUCCESS_LEVEL,
@@ -484,9 +490,7 @@ def train(
     progress_bar: bool = True,
     env_overrides: dict[str, Any] | None = None,
     command: str | None = None,
-    residual: str | None = None,
-    residual_bound: float | None = None,
-    filter: str | None = None,  # noqa: A002 - the flag's name
+    safety: SafetySpec | None = None,
     resume_hint: str | None = None,
     on_evaluation: Callable[[dict[str, Any]], bool | None] | None = None,
 ) -> Path:
@@ -513,9 +517,10 @@ def train(
         Steps between evaluations, held-out episodes per evaluation, steps between checkpoints.
     env_overrides : dict, optional
         Extra environment keyword arguments (over the file's).
-    residual, residual_bound, filter : optional
-        Train a residual on a scripted policy and/or behind a safety filter (:func:`check_safety`); the
-        agent's output layer then starts at zero, and the run's JSON records them under ``safety``.
+    safety : SafetySpec, optional
+        Train a residual on a scripted policy and/or behind a safety filter
+        (:class:`baselines.safety.SafetySpec`); with a residual the agent's output layer starts at zero. The
+        run's JSON records it under ``safety`` (:meth:`~baselines.safety.SafetySpec.to_dict`).
     resume_hint : str, optional
         How to continue after Ctrl-C, for the message (default: the same command with ``--resume``).
     on_evaluation : callable, optional
@@ -534,6 +539,7 @@ def train(
     from stable_baselines3.common.noise import NormalActionNoise
     from stable_baselines3.common.vec_env import VecNormalize
 
+    from baselines.safety import SafetySpec
     from funnel_env.scenarios import get_scenario
 
     torch.set_num_threads(1)
@@ -558,7 +564,9 @@ def train(
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     env_kwargs = {**TRAINING_DEFAULTS, **hp["env_kwargs"], **(env_overrides or {}), "scenario": scenario}
     check_env_kwargs(env_kwargs)
-    safety = check_safety(residual, residual_bound, filter)
+    safety = SafetySpec() if safety is None else safety
+    if not isinstance(safety, SafetySpec):
+        raise ValueError(f"safety must be a baselines.safety.SafetySpec or None, got {type(safety).__name__}")
     with DirLock(out, "--out"):
         out = check_run_dir(out, resume)
         tb = str(out / "tb")
@@ -571,7 +579,7 @@ def train(
             "timesteps_total": total,
             "normalize": hp["normalize"],
             "env_kwargs": env_kwargs,
-            "safety": safety,
+            "safety": safety.to_dict(),
             "training_violations": {k: 0 for k in VIOLATION_KEYS},
             "time_to_success": None,
         }
@@ -600,7 +608,7 @@ def train(
                 model = cls(env=venv, seed=seed, tensorboard_log=tb, verbose=0, device="cpu", **kwargs)
             except (AssertionError, TypeError, ValueError) as exc:
                 raise ValueError(f"{hp_name}: hyperparameters rejected by {cls.__name__}: {exc}") from None
-            if safety.get("residual"):
+            if safety.residual:
                 from train.safe_vec import zero_init_action_output
 
                 zero_init_action_output(model)  # the agent starts from a zero residual: the base policy itself

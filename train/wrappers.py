@@ -25,11 +25,11 @@ class FunnelArmTraining(gym.Wrapper):
     ----------
     env : gym.Env
         A FunnelArm-v0 environment made by ``gym.make`` (its ``spec.kwargs`` are kept).
-    residual, residual_bound, filter : optional
+    residual, residual_bound, filter_name : optional
         A residual on a scripted policy and/or a safety filter (as ``funnel-arm train --residual ...
-        --filter ...``; :class:`baselines.safe_env.SafeActionWrapper`), so that a zoo hyperparameter file
-        reproduces a safe run: ``env_wrapper: [{train.wrappers.FunnelArmTraining: {residual: funnel-lin,
-        filter: predictive}}]``.
+        --filter ...``: a :class:`baselines.safety.SafetySpec`, :class:`baselines.safety.SafeActionWrapper`),
+        so that a zoo hyperparameter file reproduces a safe run: ``env_wrapper:
+        [{train.wrappers.FunnelArmTraining: {residual: funnel-lin, filter_name: predictive}}]``.
     **env_kwargs
         Keyword arguments of :class:`funnel_env.env.FunnelArmEnv` (e.g. ``terminate_on_violation``,
         ``tracking_weight``); merged over :data:`TRAINING_DEFAULTS` and the original ones.
@@ -40,18 +40,18 @@ class FunnelArmTraining(gym.Wrapper):
         env: gym.Env,
         residual: str | None = None,
         residual_bound: float | None = None,
-        filter: str | None = None,  # noqa: A002 - the flag's name
+        filter_name: str | None = None,
         **env_kwargs: Any,
     ) -> None:
+        from baselines.safety.spec import SafetySpec
         from funnel_env.env import FunnelArmEnv
-        from train.config import check_safety, shield_kwargs
 
         base = dict(env.spec.kwargs) if env.spec is not None else {}
         env.close()
         inner: gym.Env = FunnelArmEnv(**{**TRAINING_DEFAULTS, **base, **env_kwargs})
-        safety = check_safety(residual, residual_bound, filter)
+        safety = SafetySpec(residual, residual_bound, filter_name)
         if safety:
             from baselines.safety.wrappers import SafeActionWrapper
 
-            inner = SafeActionWrapper(inner, **shield_kwargs(safety))
+            inner = SafeActionWrapper(inner, safety)
         super().__init__(inner)

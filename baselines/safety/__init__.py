@@ -1,8 +1,13 @@
 """Safety for any policy: residual laws, safety filters that certify each torque, and their wrappers.
 
 =====================  ============================================================================
-:mod:`.filters`        :class:`SafetyFilter` and its registry :data:`FILTERS` (``threshold``,
-                       ``predictive``, ``robust``), :class:`ResidualLaw`, :class:`Shield`
+:mod:`.spec`           :class:`SafetySpec`: a residual and/or a filter as checked data (the ``"safety"``
+                       entry of an agent's JSON); it builds the :class:`Shield`
+:mod:`.residual`       :class:`ResidualLaw` (a bounded residual on a scripted policy),
+                       :data:`DEFAULT_RESIDUAL_BOUND`
+:mod:`.filters`        :class:`SafetyFilter` and the filters ``threshold``, ``predictive``, ``robust``
+:mod:`.registry`       the filters by name: :data:`FILTERS`, :data:`FILTER_NAMES`, :func:`make_filter`
+:mod:`.shield`         :class:`Shield`: residual and filter in one batched step, and what it reports
 :mod:`.lookahead`      the compiled closed-loop look-ahead of controller (23) that the predictive
                        filters run (:class:`NominalLoop`)
 :mod:`.wrappers`       :class:`SafeActionWrapper` (a Gymnasium env) and :class:`SafeVectorEnv` (the
@@ -10,23 +15,19 @@
 =====================  ============================================================================
 """
 
-from baselines.safety.filters import (
-    DEFAULT_RESIDUAL_BOUND,
-    FILTERS,
-    PredictiveFilter,
-    ResidualLaw,
-    RobustFilter,
-    SafetyFilter,
-    Shield,
-    ThresholdFilter,
-    make_filter,
-)
+from baselines.safety.filters import PredictiveFilter, RobustFilter, SafetyFilter, ThresholdFilter
 from baselines.safety.lookahead import REASONS, NominalLoop
-from baselines.safety.wrappers import SafeActionWrapper, SafeVectorEnv, build_shield
+from baselines.safety.registry import FILTER_NAMES, FILTERS, make_filter
+from baselines.safety.residual import DEFAULT_RESIDUAL_BOUND, MAX_RESIDUAL_BOUND, ResidualLaw
+from baselines.safety.shield import Shield
+from baselines.safety.spec import SafetySpec
+from baselines.safety.wrappers import SafeActionWrapper, SafeVectorEnv
 
 __all__ = [
     "DEFAULT_RESIDUAL_BOUND",
     "FILTERS",
+    "FILTER_NAMES",
+    "MAX_RESIDUAL_BOUND",
     "REASONS",
     "NominalLoop",
     "PredictiveFilter",
@@ -35,8 +36,8 @@ __all__ = [
     "SafeActionWrapper",
     "SafeVectorEnv",
     "SafetyFilter",
+    "SafetySpec",
     "Shield",
     "ThresholdFilter",
-    "build_shield",
     "make_filter",
 ]

@@ -1,13 +1,14 @@
 """Residual policies and safety filters as wrappers of FunnelArm-v0 and of the batched vector env.
 
-Both take the arguments of :class:`baselines.safety.Shield` (``residual``, ``residual_bound``, ``filter``
-and the filter's keyword arguments) or a built ``shield``, and add the shield's keys to ``info``
-(:mod:`baselines.safety`: ``u_agent``, ``u_applied``, ``intervened``, ...)::
+Both take a :class:`~baselines.safety.spec.SafetySpec` or a built :class:`~baselines.safety.shield.Shield`
+(``shield``), or the fields of a spec as keywords (``residual``, ``residual_bound``, ``filter_name`` and
+the filter's keyword arguments), and add the shield's keys to ``info`` (:mod:`baselines.safety.shield`:
+``u_agent``, ``u_applied``, ``intervened``, ...)::
 
     import gymnasium as gym, funnel_env
     from baselines.safety.wrappers import SafeActionWrapper
     env = SafeActionWrapper(gym.make("FunnelArm-v0"), residual="funnel-lin", residual_bound=2.0,
-                            filter="predictive")
+                            filter_name="predictive")
     obs, info = env.reset(seed=0)
     obs, r, term, trunc, info = env.step(env.action_space.sample())   # a residual in [-1, 1]
 
@@ -25,30 +26,34 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from numpy.typing import NDArray
 
-from baselines.safety.filters import DEFAULT_RESIDUAL_BOUND, SafetyFilter, Shield
+from baselines.safety.shield import Shield
+from baselines.safety.spec import SafetySpec
 from funnel_env.env import TaskSpec
 
-__all__ = ["SafeActionWrapper", "SafeVectorEnv", "build_shield"]
+__all__ = ["SafeActionWrapper", "SafeVectorEnv", "resolve_shield"]
 
 
-def build_shield(
+def resolve_shield(
     task: TaskSpec,
     substeps: int | None,
-    shield: Shield | None = None,
+    shield: Shield | SafetySpec | None = None,
     residual: str | None = None,
-    residual_bound: float = DEFAULT_RESIDUAL_BOUND,
-    filter: str | SafetyFilter | None = None,  # noqa: A002
+    residual_bound: float | None = None,
+    filter_name: str | None = None,
     **filter_kwargs: Any,
 ) -> Shield:
-    """``shield`` checked against the environment's task (ValueError naming ``dt`` ...), or a new one."""
-    if shield is not None:
-        if residual is not None or filter is not None or filter_kwargs:
-            raise ValueError("pass either shield or residual/filter arguments, not both")
-        if not isinstance(shield, Shield):
-            raise ValueError(f"shield must be a baselines.safety.Shield, got {type(shield).__name__}")
-        shield.check_env(task, substeps)
-        return shield
-    return Shield(task, residual, residual_bound, filter, substeps=substeps, **filter_kwargs)
+    """The shield of a wrapper: ``shield`` (a built one checked against the task, ValueError naming ``dt`` ...;
+    a spec built) or the :class:`~baselines.safety.spec.SafetySpec` of the keywords, built."""
+    if shield is None:
+        return SafetySpec(residual, residual_bound, filter_name, filter_kwargs).build_shield(task, substeps)
+    if residual is not None or residual_bound is not None or filter_name is not None or filter_kwargs:
+        raise ValueError("pass either shield or residual/filter arguments, not both")
+    if isinstance(shield, SafetySpec):
+        return shield.build_shield(task, substeps)
+    if not isinstance(shield, Shield):
+        raise ValueError(f"shield must be a baselines.safety.Shield or SafetySpec, got {type(shield).__name__}")
+    shield.check_env(task, substeps)
+    return shield
 
 
 def _merge_u_applied(info: dict[str, Any]) -> None:
@@ -63,19 +68,19 @@ class SafeActionWrapper(gym.Wrapper):
     ----------
     env : gym.Env
         A FunnelArm-v0 environment (``env.unwrapped.task`` is read).
-    shield : Shield, optional
-        A built shield (checked against the env: a filter built for another ``dt`` is a ValueError).
-    residual, residual_bound, filter, **filter_kwargs
-        Arguments of :class:`~baselines.safety.Shield` (when ``shield`` is None).
+    shield : Shield or SafetySpec, optional
+        A built shield (checked against the env: a filter built for another ``dt`` is a ValueError) or a spec.
+    residual, residual_bound, filter_name, **filter_kwargs
+        The fields of a :class:`~baselines.safety.spec.SafetySpec` (when ``shield`` is None).
     """
 
-    def __init__(self, env: gym.Env, shield: Shield | None = None, residual: str | None = None,
-                 residual_bound: float = DEFAULT_RESIDUAL_BOUND, filter: str | SafetyFilter | None = None,  # noqa: A002
+    def __init__(self, env: gym.Env, shield: Shield | SafetySpec | None = None, residual: str | None = None,
+                 residual_bound: float | None = None, filter_name: str | None = None,
                  **filter_kwargs: Any) -> None:  # fmt: skip
         super().__init__(env)
         base = env.unwrapped
-        self.shield = build_shield(base.task, getattr(base, "substeps", None), shield, residual, residual_bound,
-                                   filter, **filter_kwargs)  # fmt: skip
+        self.shield = resolve_shield(base.task, getattr(base, "substeps", None), shield, residual, residual_bound,
+                                     filter_name, **filter_kwargs)  # fmt: skip
         self.action_space = self.shield.action_space
         self._obs: NDArray | None = None
 
@@ -110,19 +115,19 @@ class SafeVectorEnv(VectorWrapper):
     ----------
     env : VectorEnv
         A FunnelArmVectorEnv (its ``task`` and ``substeps`` are read).
-    shield, residual, residual_bound, filter, **filter_kwargs
+    shield, residual, residual_bound, filter_name, **filter_kwargs
         As :class:`SafeActionWrapper`.
     """
 
-    def __init__(self, env: VectorEnv, shield: Shield | None = None, residual: str | None = None,
-                 residual_bound: float = DEFAULT_RESIDUAL_BOUND, filter: str | SafetyFilter | None = None,  # noqa: A002
+    def __init__(self, env: VectorEnv, shield: Shield | SafetySpec | None = None, residual: str | None = None,
+                 residual_bound: float | None = None, filter_name: str | None = None,
                  **filter_kwargs: Any) -> None:  # fmt: skip
         super().__init__(env)
         task = getattr(env, "task", None)
         if task is None:
             task = env.get_attr("task")[0]
-        self.shield = build_shield(task, getattr(env, "substeps", None), shield, residual, residual_bound, filter,
-                                   **filter_kwargs)  # fmt: skip
+        self.shield = resolve_shield(task, getattr(env, "substeps", None), shield, residual, residual_bound,
+                                     filter_name, **filter_kwargs)  # fmt: skip
         self.single_action_space = self.shield.action_space
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
         self._next_step = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) is AutoresetMode.NEXT_STEP

@@ -103,6 +103,9 @@ def run(args: argparse.Namespace) -> int:
     env_overrides = parse_env_kwargs(args.env_kwarg)
     if args.hyperparams is not None and not Path(args.hyperparams).is_file():
         raise ValueError(f"--hyperparams: {args.hyperparams} is not a file")
+    from baselines.safety import SafetySpec
+
+    safety = SafetySpec.check(args.residual, args.residual_bound, args.filter, flags={"residual": "--residual"})
     stem = train(
         args.algo,
         args.scenario,
@@ -118,16 +121,14 @@ def run(args: argparse.Namespace) -> int:
         progress_bar=not args.no_progress,
         env_overrides=env_overrides,
         command=command,
-        residual=args.residual,
-        residual_bound=args.residual_bound,
-        filter=args.filter,
+        safety=safety,
     )
     print(f"saved {stem}.zip (+ .pkl, .json) after {time.time() - t0:.0f} s")
     return 0
 
 
 def _filter_names() -> list[str]:
-    """The safety filters' names (:data:`baselines.safety.FILTERS`)."""
-    from baselines.safety import FILTERS
+    """The safety filters' names (:data:`baselines.safety.FILTER_NAMES`)."""
+    from baselines.safety import FILTER_NAMES
 
-    return list(FILTERS)
+    return list(FILTER_NAMES)

@@ -90,7 +90,7 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
     venv: Any = FunnelArmVectorEnv(n, scenario=scenario)
     task = venv.task
     if filter_name is not None:
-        venv = SafeVectorEnv(venv, filter=filter_name, **filter_kwargs)
+        venv = SafeVectorEnv(venv, filter_name=filter_name, **filter_kwargs)
     pol: Any = LearnedAttacker(learned or LEARNED_ATTACKER, task) if adversary == "adv-learned" else \
         make_adversary(adversary, task)  # fmt: skip
     obs, _ = venv.reset(seed=seeds)
@@ -204,7 +204,7 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
 
     torch.set_num_threads(1)
     venv = AttackReward(SafeVecEnv(make_sb3_vec_env(n_envs, seed=seed, scenario=scenario, normalize_action=True,
-                                                    terminate_on_violation=True), filter=filter_name))  # fmt: skip
+                                                    terminate_on_violation=True), filter_name=filter_name))  # fmt: skip
     model = PPO("MlpPolicy", venv, n_steps=256, batch_size=256, learning_rate=1e-3, gamma=0.98, seed=seed,
                 policy_kwargs={"net_arch": [32, 32]}, device="cpu", verbose=0)  # fmt: skip
     t0 = time.time()

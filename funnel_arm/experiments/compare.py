@@ -28,7 +28,7 @@ import argparse
 import math
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -56,6 +56,9 @@ from train.files import StagedDir, write_csv
 from train.rollout import EpisodeBatch, PolicySpec, resolve_policy, run_episodes
 from train.store import agent_labels, read_retrain_config, shipped_agents
 
+if TYPE_CHECKING:
+    from baselines.safety import SafetySpec
+
 __all__ = ["SCENARIO_ORDER", "scenario_seeds", "compare", "add_arguments", "run"]
 
 
@@ -74,13 +77,9 @@ def scenario_seeds(scenario: str, episodes_random: int, episodes_mismatch: int) 
     return list(range(COMPARE_SEED_BASE, COMPARE_SEED_BASE + n))
 
 
-def _safety_kwargs(safety: dict[str, Any]) -> dict[str, Any]:
-    """The :func:`train.train.train` keywords of a run's recorded ``safety``."""
-    return {k: safety.get(k) for k in ("residual", "residual_bound", "filter")} if safety else {}
-
-
 def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) -> list[Path]:
     """Train each agent afresh with the configuration recorded in its JSON; returns the new ``.zip`` paths."""
+    from baselines.safety import SafetySpec
     from train.trainer import train
 
     if timesteps is not None and (isinstance(timesteps, bool) or not isinstance(timesteps, int) or timesteps < 1):
@@ -106,7 +105,7 @@ def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) 
             env_overrides=overrides,
             progress_bar=False,
             command=f"funnel-arm compare --retrain ({name})",
-            **_safety_kwargs(meta.get("safety") or {}),
+            safety=SafetySpec.from_dict(meta.get("safety")),
         )
         print(
             f"retrained {name} ({meta['algo']}, {meta['timesteps_total'] if timesteps is None else timesteps} steps) "
@@ -126,7 +125,7 @@ def compare(
     dt: float = 0.01,
     horizon: float | None = None,
     plots: bool = True,
-    safety: dict[str, Any] | None = None,
+    safety: SafetySpec | None = None,
     oracle: bool = True,
     solve_oracle: bool = False,
 ) -> list[dict[str, Any]]:
@@ -149,8 +148,8 @@ def compare(
         Override every scenario's horizon (short test runs).
     plots : bool
         Write the two figures.
-    safety : dict, optional
-        Put every policy and agent behind this shield (:func:`train.evaluate.shielded`; ``--filter``,
+    safety : SafetySpec, optional
+        Put every policy and agent behind this shield (:func:`~funnel_arm.experiments.evaluate.shielded`; ``--filter``,
         ``--residual``). Agents trained behind one are always evaluated behind theirs.
     oracle : bool
         Add the ``oracle`` row of each scenario (:mod:`train.oracle`, read from the shipped results) and
@@ -163,7 +162,7 @@ def compare(
     """
     from baselines import POLICIES, SLOW_POLICIES
 
-    shipped_mpc = policies is None and dt == 0.01 and horizon is None and safety is None
+    shipped_mpc = policies is None and dt == 0.01 and horizon is None and not safety
 
     for name, v in (("episodes_random", episodes_random), ("episodes_mismatch", episodes_mismatch)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -182,7 +181,7 @@ def compare(
     specs: list[PolicySpec] = [resolve_policy(n, flag="--policies/--policy") for n in names]
     labels = agent_labels(agent_list)
     specs += [resolve_policy(a, label, flag="--agents") for a, label in zip(agent_list, labels, strict=True)]
-    specs = [shielded(spec, safety or {}) for spec in specs]
+    specs = [shielded(spec, safety) for spec in specs]
     labels = [s.name for s in specs]
     dup = sorted({n for n in labels if labels.count(n) > 1})
     if dup:

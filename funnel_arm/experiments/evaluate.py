@@ -19,15 +19,18 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from funnel_arm.argtypes import finite_float, int_at_least
 from funnel_env.metrics import aggregate
-from train.config import COMPARE_SEED_BASE, TRAIN_SEED_LIMIT, check_safety
+from train.config import COMPARE_SEED_BASE, TRAIN_SEED_LIMIT
 from train.files import StagedDir, write_csv
 from train.rollout import EpisodeBatch, PolicySpec, resolve_policy, run_episodes
+
+if TYPE_CHECKING:
+    from baselines.safety import SafetySpec
 
 __all__ = [
     "TABLE_COLUMNS",
@@ -177,27 +180,29 @@ def add_shield_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def safety_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    """The shield of ``--filter`` / ``--residual`` / ``--residual-bound`` (``{}`` for none), checked."""
+def safety_from_args(args: argparse.Namespace) -> SafetySpec:
+    """The shield of ``--filter`` / ``--residual`` / ``--residual-bound`` (falsy for none), checked."""
+    from baselines.safety import SafetySpec
+
     try:
-        return check_safety(args.residual, args.residual_bound, args.filter)
+        return SafetySpec.check(args.residual, args.residual_bound, args.filter, flags={"residual": "--residual"})
     except ValueError as exc:
         raise ValueError(f"--{str(exc).split(' ', 1)[0].replace('_', '-')}: {exc}") from None
 
 
-def shielded(spec: PolicySpec, safety: dict[str, Any]) -> PolicySpec:
-    """``spec`` behind the shield ``safety`` (unchanged for ``{}``), labelled ``NAME+res(BASE)+FILTER``.
+def shielded(spec: PolicySpec, safety: SafetySpec | None) -> PolicySpec:
+    """``spec`` behind the shield ``safety`` (unchanged for none), labelled ``NAME+res(BASE)+FILTER``.
 
     A saved agent that already acts through a shield (its JSON's ``safety``) cannot get another one.
     """
     if not safety:
         return spec
     if spec.safety:
-        raise ValueError(f"--filter/--residual: {spec.name} already acts through {spec.safety}")
-    tag = "+".join(x for x in (safety.get("residual") and f"res({safety['residual']})", safety.get("filter")) if x)
+        raise ValueError(f"--filter/--residual: {spec.name} already acts through {spec.safety.to_dict()}")
+    tag = "+".join(x for x in (safety.residual and f"res({safety.residual})", safety.filter_name) if x)
     scripted = spec.scripted or (spec.name if spec.agent is None and spec.factory is None and not spec.random else None)
     return PolicySpec(
-        f"{spec.name}+{tag}", spec.env_kwargs, spec.agent, spec.factory, dict(safety), spec.random, scripted
+        f"{spec.name}+{tag}", spec.env_kwargs, spec.agent, spec.factory, safety, spec.random, scripted
     )
 
 
@@ -259,7 +264,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _filter_names() -> list[str]:
-    """The safety filters' names (:data:`baselines.safety.FILTERS`)."""
-    from baselines.safety import FILTERS
+    """The safety filters' names (:data:`baselines.safety.FILTER_NAMES`)."""
+    from baselines.safety import FILTER_NAMES
 
-    return list(FILTERS)
+    return list(FILTER_NAMES)

@@ -6,9 +6,9 @@ algorithm (``train/agents/ALGO.json``: scenario, ``timesteps_total``, ``n_envs``
 hyperparameter file ``train/hyperparams/ALGO.yml``; evaluation and checkpoint every
 :data:`EVAL_FREQ` steps) unless a flag overrides them.
 
-An algorithm may be a safe variant: ``ALGO+res`` (a residual on ``funnel-lin``, bound
-:data:`RESIDUAL_BOUND` N m), ``ALGO+filter`` (behind the predictive safety filter) or ``ALGO+res+filter``
-(both); its directory name replaces ``+`` by ``-`` (``runs/sac-res-filter/seed-0``).
+An algorithm may be a safe variant (:data:`SAFE_VARIANTS`): ``ALGO+res`` (a residual on ``funnel-lin``,
+bound 1 N m), ``ALGO+filter`` (behind the predictive safety filter) or ``ALGO+res+filter`` (both); its
+directory name replaces ``+`` by ``-`` (``runs/sac-res-filter/seed-0``).
 
 ``OUT`` is locked while a sweep writes it (``.OUT.lock`` beside it, :class:`funnel_env.clitools.DirLock`): a
 second sweep into it ends at once with exit code 2, naming the first one's pid, and each run directory is
@@ -39,16 +39,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from baselines.safety.spec import SafetySpec
 from funnel_arm.argtypes import int_at_least
 from funnel_arm.experiments.evaluate import TABLE_COLUMNS
 from funnel_env.extras import require_extra
-from train.config import ALGOS, TRAIN_SEED_LIMIT, check_safety, load_hyperparams, split_hyperparams
+from train.config import ALGOS, TRAIN_SEED_LIMIT, load_hyperparams, split_hyperparams
 from train.store import AGENTS_DIR
 
 __all__ = [
     "EVAL_FREQ",
-    "RESIDUAL_BOUND",
-    "RESIDUAL_BASE",
+    "SAFE_VARIANTS",
     "SAFE_SUFFIXES",
     "AlgoSpec",
     "RunPlan",
@@ -71,13 +71,17 @@ __all__ = [
 
 EVAL_FREQ = {"ppo": 30_000, "sac": 10_000, "td3": 10_000}
 """Steps between the periodic evaluations (and checkpoints) of the shipped agents."""
-RESIDUAL_BASE = "funnel-lin"
-"""The scripted policy a ``+res`` variant learns a residual on."""
-RESIDUAL_BOUND = 1.0
-"""The residual bound of a ``+res`` variant, N m."""
-SAFE_SUFFIXES = ("", "+res", "+filter", "+res+filter")
+SAFE_VARIANTS: dict[str, SafetySpec] = {
+    "": SafetySpec(),
+    "+res": SafetySpec(residual="funnel-lin", residual_bound=1.0),
+    "+filter": SafetySpec(filter_name="predictive"),
+    "+res+filter": SafetySpec(residual="funnel-lin", residual_bound=1.0, filter_name="predictive"),
+}
+"""The variants of every algorithm by suffix and the safety each trains behind: plain; a residual on
+``funnel-lin`` (controller (23)) bounded by 1 N m (the sweep's own setting, which its ``+res`` runs record;
+the shipped ``sac_residual_filtered`` has it too); behind the predictive filter; both."""
+SAFE_SUFFIXES = tuple(SAFE_VARIANTS)
 """The variants of every algorithm: plain, residual, filtered, both."""
-FILTER = "predictive"
 
 
 @dataclass(frozen=True)
@@ -90,29 +94,14 @@ class AlgoSpec:
         As given to ``--algos`` (``sac+res+filter``).
     base : str
         ``ppo``, ``sac`` or ``td3``.
-    residual : bool
-        Learn a residual on :data:`RESIDUAL_BASE` (bound :data:`RESIDUAL_BOUND`).
-    filter : bool
-        Train (and evaluate) behind the predictive safety filter.
+    safety : SafetySpec
+        What it trains (and is evaluated) behind (:data:`SAFE_VARIANTS`); its runs record
+        ``safety.to_dict()`` in their JSON.
     """
 
     name: str
     base: str
-    residual: bool = False
-    filter: bool = False
-
-    def train_kwargs(self) -> dict[str, Any]:
-        """The safety keywords of :func:`train.train.train`."""
-        return {
-            "residual": RESIDUAL_BASE if self.residual else None,
-            "residual_bound": RESIDUAL_BOUND if self.residual else None,
-            "filter": FILTER if self.filter else None,
-        }
-
-    def safety(self) -> dict[str, Any]:
-        """The ``safety`` a run of this algorithm records in its JSON (:func:`train.config.check_safety`)."""
-        kw = self.train_kwargs()
-        return check_safety(kw["residual"], kw["residual_bound"], kw["filter"])
+    safety: SafetySpec = field(default_factory=SafetySpec)
 
 
 @dataclass
@@ -203,8 +192,7 @@ def parse_algos(text: str, flag: str = "--algos") -> list[AlgoSpec]:
             )
         if any(s.name == name for s in specs):
             raise ValueError(f"{flag}: {name!r} is given twice")
-        parts = rest.split("+") if rest else []
-        specs.append(AlgoSpec(name, base, residual="res" in parts, filter="filter" in parts))
+        specs.append(AlgoSpec(name, base, SAFE_VARIANTS["+" + rest if rest else ""]))
     return specs
 
 
@@ -399,7 +387,7 @@ def plan_sweep(
         total = int(timesteps if timesteps is not None else settings["timesteps_total"])
         envs = int(n_envs if n_envs is not None else settings["n_envs"])
         env_kwargs = {**TRAINING_DEFAULTS, **hp["env_kwargs"], "scenario": settings["scenario"]}
-        safety = spec.safety()
+        safety = spec.safety.to_dict()
         for seed in seeds:
             run_dir = root / dir_name(spec.name) / f"seed-{seed}"
             want = {
@@ -429,7 +417,7 @@ def plan_sweep(
                     else settings["ckpt_freq"]
                 ),
                 "progress_bar": False,
-                **spec.train_kwargs(),
+                "safety": spec.safety,
             }
             plans.append(RunPlan(spec.name, seed, str(run_dir), action, kwargs, done))
     return plans
@@ -567,10 +555,11 @@ def train_command(kwargs: dict[str, Any], resume: bool = False) -> str:
     ]
     if k.get("hyperparams"):
         parts.append(f"--hyperparams {shlex.quote(str(k['hyperparams']))}")
-    if k.get("residual"):
-        parts.append(f"--residual {k['residual']} --residual-bound {float(k['residual_bound'])!r}")
-    if k.get("filter"):
-        parts.append(f"--filter {k['filter']}")
+    safety = k.get("safety") or SafetySpec()
+    if safety.residual:
+        parts.append(f"--residual {safety.residual} --residual-bound {float(safety.residual_bound)!r}")
+    if safety.filter_name:
+        parts.append(f"--filter {safety.filter_name}")
     if resume:
         parts.append("--resume")
     return " ".join(parts + ["--no-progress"])
@@ -622,7 +611,8 @@ def find_runs(runs: str | Path) -> list[tuple[str, int, Path]]:
             if not mj.is_file():
                 raise ValueError(f"--runs: {sdir} has no model.json (unfinished: continue it with funnel-arm sweep)")
             doc = _read_json(mj)
-            if doc.get("algo") != spec.base or doc.get("seed") != seed or (doc.get("safety") or {}) != spec.safety():
+            safety = doc.get("safety") or {}
+            if doc.get("algo") != spec.base or doc.get("seed") != seed or safety != spec.safety.to_dict():
                 raise ValueError(
                     f"{mj}: foreign run (algo {doc.get('algo')!r}, seed {doc.get('seed')!r}, safety "
                     f"{doc.get('safety')!r}; its directory says {algo}, seed {seed})"
