@@ -89,8 +89,13 @@ nav:
       - baselines.policies: api/baselines.policies.md
       - baselines.reproduce: api/baselines.reproduce.md
       - baselines.safety: api/baselines.safety.md
-      - baselines.lookahead: api/baselines.lookahead.md
-      - baselines.safe_env: api/baselines.safe_env.md
+      - baselines.safety.spec: api/baselines.safety.spec.md
+      - baselines.safety.residual: api/baselines.safety.residual.md
+      - baselines.safety.filters: api/baselines.safety.filters.md
+      - baselines.safety.registry: api/baselines.safety.registry.md
+      - baselines.safety.shield: api/baselines.safety.shield.md
+      - baselines.safety.lookahead: api/baselines.safety.lookahead.md
+      - baselines.safety.wrappers: api/baselines.safety.wrappers.md
       - baselines.symbolic: api/baselines.symbolic.md
       - baselines.oracle: api/baselines.oracle.md
       - baselines.mpc: api/baselines.mpc.md

@@ -29,6 +29,8 @@ def _seed(text: str) -> int:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``funnel-arm train``."""
+    from baselines.safety import DEFAULT_RESIDUAL_BOUND
+
     parser.add_argument("--algo", choices=ALGOS, default="sac", help="algorithm (default sac)")
     parser.add_argument("--scenario", default="random", help="training scenario (default random)")
     parser.add_argument(
@@ -60,7 +62,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--residual", default=None, metavar="POLICY", help="learn a residual on this scripted policy (e.g. funnel-lin)"
     )
     parser.add_argument(
-        "--residual-bound", type=float, default=None, metavar="R", help="residual bound in N m (> 0, default 2)"
+        "--residual-bound", type=float, default=None, metavar="R",
+        help=f"residual bound in N m (> 0, default {DEFAULT_RESIDUAL_BOUND:g})",
     )
     parser.add_argument(
         "--filter", default=None, choices=tuple(_filter_names()), help="train behind this safety filter"

@@ -169,6 +169,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_shield_arguments(parser: argparse.ArgumentParser) -> None:
     """``--filter``, ``--residual`` and ``--residual-bound``: put the policies behind a shield."""
+    from baselines.safety import DEFAULT_RESIDUAL_BOUND
+
     parser.add_argument(
         "--filter", default=None, choices=tuple(_filter_names()), help="evaluate behind this safety filter"
     )
@@ -176,7 +178,8 @@ def add_shield_arguments(parser: argparse.ArgumentParser) -> None:
         "--residual", default=None, metavar="POLICY", help="the policy's actions are residuals on this scripted policy"
     )
     parser.add_argument(
-        "--residual-bound", type=finite_float(0.0), default=None, metavar="R", help="residual bound, N m (default 2)"
+        "--residual-bound", type=finite_float(0.0), default=None, metavar="R",
+        help=f"residual bound, N m (default {DEFAULT_RESIDUAL_BOUND:g})",
     )
 
 
