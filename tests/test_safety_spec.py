@@ -157,3 +157,13 @@ def test_wrappers_take_a_spec_or_a_shield_but_not_both_with_keywords():
 def test_the_cli_messages_name_the_flags(argv, line, capsys):
     assert main(argv) == 2
     assert capsys.readouterr().err == line + "\n"
+
+
+def test_the_zoo_wrapper_builds_its_shield_from_a_spec():
+    from train.wrappers import FunnelArmTraining
+
+    env = FunnelArmTraining(gym.make("FunnelArm-v0"), residual="funnel-lin", filter_name="predictive")
+    shield = env.env.shield
+    assert shield.residual.residual_bound == DEFAULT_RESIDUAL_BOUND and shield.filter.name == "predictive"
+    with pytest.raises(ValueError, match=r"^residual_bound needs a residual"):
+        FunnelArmTraining(gym.make("FunnelArm-v0"), residual_bound=1.0, filter_name="predictive")
