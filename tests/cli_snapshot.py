@@ -48,7 +48,10 @@ CASES: dict[str, list[str]] = {
 }
 
 _TIME_COLUMN = re.compile(r"(^|_)(time|wall|seconds|elapsed|solve_s|train_s|walltime)|_s$|time_", re.I)
-_TIME_TEXT = re.compile(r"\d+(\.\d+)?\s*(s|ms|min|seconds)\b|\d+:\d\d(:\d\d)?|\d+(\.\d+)?it/s|\d+(\.\d+)?s/it")
+_TIME_TEXT = re.compile(r" *\d+(\.\d+)?\s*(s|ms|min|seconds)\b|\d+:\d\d(:\d\d)?|\d+(\.\d+)?it/s|\d+(\.\d+)?s/it"
+                        r"|\d+(\.\d+)? episodes/s")
+# whole printed lines that are wall times: a table's wall_s row, and the progress lines of a parallel study
+_TIME_LINE = re.compile(r"^ *(wall_s |\d+/\d+ jobs done, ).*\n?", re.M)
 
 
 def run_cases(out: Path, only: list[str] | None) -> None:
@@ -70,7 +73,7 @@ def run_cases(out: Path, only: list[str] | None) -> None:
 
 
 def _mask_text(text: str, case: Path) -> str:
-    text = text.replace(str(case), "<OUT>")
+    text = _TIME_LINE.sub("", text.replace(str(case), "<OUT>"))
     return _TIME_TEXT.sub("<T>", text)
 
 
