@@ -9,6 +9,7 @@ from typing import Any
 
 from stable_baselines3.common.callbacks import BaseCallback
 
+from baselines.safety import SafetySpec
 from train.config import EVAL_SEED_BASE
 from train.rollout import PolicySpec, run_episodes
 from train.store import (
@@ -25,7 +26,7 @@ __all__ = ["TrainCallback", "evaluate_now"]
 
 
 def evaluate_now(
-    model: Any, venv: Any, scenario: str, n_eval: int, env_kwargs: dict[str, Any], safety: dict[str, Any] | None = None
+    model: Any, venv: Any, scenario: str, n_eval: int, env_kwargs: dict[str, Any], safety: SafetySpec | None = None
 ) -> dict[str, Any]:
     """Evaluate the current model on ``n_eval`` held-out seeds of ``scenario`` and on ``paper``."""
     from stable_baselines3.common.vec_env import VecNormalize
@@ -35,7 +36,7 @@ def evaluate_now(
         "agent",
         {k: env_kwargs[k] for k in ("normalize_action", "u_max", "dt") if k in env_kwargs},
         agent,
-        safety=dict(safety or {}),
+        safety=safety or SafetySpec(),
     )
     seeds = list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + n_eval))
     s = run_episodes(spec, scenario, seeds).summary()
@@ -156,9 +157,8 @@ class TrainCallback(BaseCallback):
                 self.logger.record(f"train_violations/{k}", v)
 
     def evaluate(self) -> dict[str, Any]:
-        row = evaluate_now(
-            self.model, self.training_env, self.scenario, self.n_eval, self.env_kwargs, self.state.get("safety")
-        )
+        safety = SafetySpec.from_dict(self.state.get("safety"))
+        row = evaluate_now(self.model, self.training_env, self.scenario, self.n_eval, self.env_kwargs, safety)
         if self.state.get("time_to_success") is None and row["success_rate"] >= SUCCESS_LEVEL:
             self.state["time_to_success"] = {
                 "success_level": SUCCESS_LEVEL,

@@ -38,16 +38,14 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from train.algos import algo_class
 from train.config import (
     ENV_ID,
     EVAL_SEED_BASE,
     TRAIN_SEED_LIMIT,
-    check_safety,
     load_hyperparams,
-    shield_kwargs,
     split_hyperparams,
 )
 from train.errors import CheckpointError
@@ -65,6 +63,9 @@ from train.store import (
 )
 from train.wrappers import TRAINING_DEFAULTS
 
+if TYPE_CHECKING:
+    from baselines.safety import SafetySpec
+
 __all__ = [
     "algo_class",
     "make_train_env",
@@ -77,12 +78,12 @@ __all__ = [
 
 
 # -- environments ------------------------------------------------------------------------------------
-def make_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any], safety: dict[str, Any] | None = None) -> Any:
+def make_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any], safety: SafetySpec | None = None) -> Any:
     """The training VecEnv (with episode statistics): the one place that picks the implementation.
 
     ``n_envs > 1`` uses the package's native batched env (:func:`train.sb3_vec.make_sb3_vec_env`)
     when it exists; otherwise (and for one env) SB3's ``DummyVecEnv`` over ``gym.make``. Sub-environment
-    ``i`` is seeded with ``seed + i``. With ``safety`` (:func:`check_safety`) the env is wrapped in
+    ``i`` is seeded with ``seed + i``. With ``safety`` (a :class:`~baselines.safety.SafetySpec`) the env is wrapped in
     :class:`train.safe_vec.SafeVecEnv`: every action the algorithm sends, its random warm-up included,
     goes through the residual and the filter.
     """
@@ -90,7 +91,7 @@ def make_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any], safety: d
     if safety:
         from train.safe_vec import SafeVecEnv
 
-        venv = SafeVecEnv(venv, **shield_kwargs(safety))
+        venv = SafeVecEnv(venv, safety)
     return venv
 
 
@@ -279,9 +280,7 @@ def train(
     progress_bar: bool = True,
     env_overrides: dict[str, Any] | None = None,
     command: str | None = None,
-    residual: str | None = None,
-    residual_bound: float | None = None,
-    filter: str | None = None,  # noqa: A002 - the flag's name
+    safety: SafetySpec | None = None,
     resume_hint: str | None = None,
     on_evaluation: Callable[[dict[str, Any]], bool | None] | None = None,
 ) -> Path:
@@ -308,9 +307,10 @@ def train(
         Steps between evaluations, held-out episodes per evaluation, steps between checkpoints.
     env_overrides : dict, optional
         Extra environment keyword arguments (over the file's).
-    residual, residual_bound, filter : optional
-        Train a residual on a scripted policy and/or behind a safety filter (:func:`check_safety`); the
-        agent's output layer then starts at zero, and the run's JSON records them under ``safety``.
+    safety : SafetySpec, optional
+        Train a residual on a scripted policy and/or behind a safety filter
+        (:class:`baselines.safety.SafetySpec`); with a residual the agent's output layer starts at zero. The
+        run's JSON records it under ``safety`` (:meth:`~baselines.safety.SafetySpec.to_dict`).
     resume_hint : str, optional
         How to continue after Ctrl-C, for the message (default: the same command with ``--resume``).
     on_evaluation : callable, optional
@@ -331,7 +331,7 @@ def train(
     torch.set_num_threads(1)
     run = _check_run_inputs(algo, scenario, timesteps, seed, n_envs, hyperparams, eval_freq, n_eval, ckpt_freq,
                             env_overrides)  # fmt: skip
-    safety = check_safety(residual, residual_bound, filter)
+    safety = _check_safety(safety)
     with DirLock(out, "--out"):
         out = check_run_dir(out, resume)
         venv = make_train_env(run.n_envs, seed, run.env_kwargs, safety)
@@ -418,7 +418,17 @@ def _check_run_inputs(
     return _RunInputs(algo, cls, hp_raw, hp, hp_name, total, n_envs, env_kwargs)
 
 
-def _initial_state(run: _RunInputs, scenario: str, seed: int, safety: dict[str, Any]) -> dict[str, Any]:
+def _check_safety(safety: SafetySpec | None) -> SafetySpec:
+    """The run's shield (the empty one for None); ValueError for anything but a SafetySpec."""
+    from baselines.safety import SafetySpec
+
+    safety = SafetySpec() if safety is None else safety
+    if not isinstance(safety, SafetySpec):
+        raise ValueError(f"safety must be a baselines.safety.SafetySpec or None, got {type(safety).__name__}")
+    return safety
+
+
+def _initial_state(run: _RunInputs, scenario: str, seed: int, safety: SafetySpec) -> dict[str, Any]:
     """The run's state (``checkpoint/state.json``) before any step: its identity and zero counts."""
     return {
         "algo": run.algo,
@@ -428,7 +438,7 @@ def _initial_state(run: _RunInputs, scenario: str, seed: int, safety: dict[str, 
         "timesteps_total": run.total,
         "normalize": run.hp["normalize"],
         "env_kwargs": run.env_kwargs,
-        "safety": safety,
+        "safety": safety.to_dict(),
         "training_violations": {k: 0 for k in VIOLATION_KEYS},
         "time_to_success": None,
     }
@@ -451,7 +461,7 @@ def _resume(out: Path, venv: Any, state: dict[str, Any]) -> tuple[Any, Any, floa
     return model, venv, float(old.get("wall_time_s", 0.0))
 
 
-def _new_model(run: _RunInputs, venv: Any, seed: int, tb: str, safety: dict[str, Any]) -> Any:
+def _new_model(run: _RunInputs, venv: Any, seed: int, tb: str, safety: SafetySpec) -> Any:
     """A fresh SB3 model on ``venv`` (wrapped in VecNormalize if the settings say so; a residual starts at zero)."""
     import numpy as np
     from stable_baselines3.common.noise import NormalActionNoise
@@ -468,7 +478,7 @@ def _new_model(run: _RunInputs, venv: Any, seed: int, tb: str, safety: dict[str,
         model = run.cls(env=venv, seed=seed, tensorboard_log=tb, verbose=0, device="cpu", **kwargs)
     except (AssertionError, TypeError, ValueError) as exc:
         raise ValueError(f"{run.hp_name}: hyperparameters rejected by {run.cls.__name__}: {exc}") from None
-    if safety.get("residual"):
+    if safety.residual:
         from train.safe_vec import zero_init_action_output
 
         zero_init_action_output(model)  # the agent starts from a zero residual: the base policy itself

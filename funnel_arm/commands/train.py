@@ -29,6 +29,8 @@ def _seed(text: str) -> int:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``funnel-arm train``."""
+    from baselines.safety import DEFAULT_RESIDUAL_BOUND
+
     parser.add_argument("--algo", choices=ALGOS, default="sac", help="algorithm (default sac)")
     parser.add_argument("--scenario", default="random", help="training scenario (default random)")
     parser.add_argument(
@@ -60,7 +62,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--residual", default=None, metavar="POLICY", help="learn a residual on this scripted policy (e.g. funnel-lin)"
     )
     parser.add_argument(
-        "--residual-bound", type=float, default=None, metavar="R", help="residual bound in N m (> 0, default 2)"
+        "--residual-bound", type=float, default=None, metavar="R",
+        help=f"residual bound in N m (> 0, default {DEFAULT_RESIDUAL_BOUND:g})",
     )
     parser.add_argument(
         "--filter", default=None, choices=tuple(_filter_names()), help="train behind this safety filter"
@@ -103,6 +106,9 @@ def run(args: argparse.Namespace) -> int:
     env_overrides = parse_env_kwargs(args.env_kwarg)
     if args.hyperparams is not None and not Path(args.hyperparams).is_file():
         raise ValueError(f"--hyperparams: {args.hyperparams} is not a file")
+    from baselines.safety import SafetySpec
+
+    safety = SafetySpec.check(args.residual, args.residual_bound, args.filter, flags={"residual": "--residual"})
     stem = train(
         args.algo,
         args.scenario,
@@ -118,16 +124,14 @@ def run(args: argparse.Namespace) -> int:
         progress_bar=not args.no_progress,
         env_overrides=env_overrides,
         command=command,
-        residual=args.residual,
-        residual_bound=args.residual_bound,
-        filter=args.filter,
+        safety=safety,
     )
     print(f"saved {stem}.zip (+ .pkl, .json) after {time.time() - t0:.0f} s")
     return 0
 
 
 def _filter_names() -> list[str]:
-    """The safety filters' names (:data:`baselines.safety.FILTERS`)."""
-    from baselines.safety import FILTERS
+    """The safety filters' names (:data:`baselines.safety.FILTER_NAMES`)."""
+    from baselines.safety import FILTER_NAMES
 
-    return list(FILTERS)
+    return list(FILTER_NAMES)
