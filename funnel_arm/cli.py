@@ -21,7 +21,7 @@ from funnel_env.extras import MissingExtraError, missing_extra_message
 
 __all__ = ["COMMANDS", "build_parser", "error_line", "main"]
 
-_E = "funnel_arm.experiments."
+_C = "funnel_arm.commands."
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -30,14 +30,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench-sb3": ("benchmarks.bench_sb3_ppo", "time SB3 PPO on the batched SB3 adapter against DummyVecEnv"),
     "reproduce": ("funnel_arm.commands.reproduce", "reproduce the paper's case study with controllers (23) and (24)"),
     "train": ("funnel_arm.commands.train", "train a stable-baselines3 agent (PPO, SAC, TD3) on FunnelArm-v0"),
-    "evaluate": (_E + "evaluate", "evaluate a scripted policy or a saved agent on a scenario"),
-    "compare": (_E + "compare", "compare every baseline and shipped agent on every scenario"),
-    "robustness": (_E + "robustness", "sweep every policy over noise, delay, lag, mismatch, disturbance and dt"),
-    "sweep": (_E + "sweep", "train several seeds of every algorithm (resumable; local processes or Ray)"),
-    "aggregate": (_E + "aggregate", "interval estimates over seeds (IQM, CIs, profiles) from a runs.csv"),
-    "attack": (_E + "attack", "run the adversary zoo behind a safety filter on every scenario"),
-    "tune": (_E + "tune", "tune an algorithm's hyperparameters with Optuna (SQLite study, resumable, workers)"),
-    "oracle": (_E + "oracle", "solve the optimal-control lower bound (oracle) of the tracking error per episode"),
+    "evaluate": (_C + "evaluate", "evaluate a scripted policy or a saved agent on a scenario"),
+    "compare": (_C + "compare", "compare every baseline and shipped agent on every scenario"),
+    "robustness": (_C + "robustness", "sweep every policy over noise, delay, lag, mismatch, disturbance and dt"),
+    "sweep": (_C + "sweep", "train several seeds of every algorithm (resumable; local processes or Ray)"),
+    "aggregate": (_C + "aggregate", "interval estimates over seeds (IQM, CIs, profiles) from a runs.csv"),
+    "attack": (_C + "attack", "run the adversary zoo behind a safety filter on every scenario"),
+    "tune": (_C + "tune", "tune an algorithm's hyperparameters with Optuna (SQLite study, resumable, workers)"),
+    "oracle": (_C + "oracle", "solve the optimal-control lower bound (oracle) of the tracking error per episode"),
 }
 
 

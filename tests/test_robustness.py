@@ -186,7 +186,7 @@ def test_local_and_ray_sweeps_write_identical_csvs(tmp_path):
 
     kw = dict(policies=["lqr", "funnel-lin"], criteria=["dt", "obs_noise", "torque_noise"], levels=["3"], seeds=3)
     kw.update(map_grid=False)
-    kw.update(plots=False, progress=None, horizon=1.5)
+    kw.update(progress=None, horizon=1.5)
     sweep(tmp_path / "local", workers=2, **kw)
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env=ray_runtime_env())
     try:

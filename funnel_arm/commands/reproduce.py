@@ -37,7 +37,7 @@ REPRODUCE_OUTPUTS = ("fig*.png", "summary.json")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``funnel-arm reproduce``."""
-    from funnel_arm.argtypes import finite_float, int_at_least
+    from funnel_arm.commands.argtypes import finite_float, int_at_least
 
     parser.add_argument("--mode", choices=("continuous", "sampled"), default="continuous")
     parser.add_argument(

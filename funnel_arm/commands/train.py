@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from funnel_arm.argtypes import int_at_least
+from funnel_arm.commands.argtypes import int_at_least
 from funnel_env.extras import require_extra
 from train.config import ALGOS, TRAIN_SEED_LIMIT
 from train.trainer import train

@@ -55,11 +55,9 @@ numpy's global generator; :func:`interval_estimates` seeds that for the call and
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
 import shutil
-import time
 import warnings
 import zlib
 from collections.abc import Callable, Sequence
@@ -68,7 +66,6 @@ from typing import Any
 
 import numpy as np
 
-from funnel_arm.argtypes import int_at_least
 from funnel_env.extras import require_extra
 from train.files import StagedDir
 
@@ -89,14 +86,16 @@ __all__ = [
     "sample_efficiency_rows",
     "write_aggregate",
     "aggregate",
-    "add_arguments",
-    "run",
 ]
 
 AGGREGATE_COLUMNS = ("algo", "scenario", "metric", "estimator", "value", "ci_low", "ci_high", "n_runs")
 PROFILE_COLUMNS = ("algo", "scenario", "tau", "value", "ci_low", "ci_high", "n_runs")
 CURVE_COLUMNS = ("algo", "metric", "timesteps", "value", "ci_low", "ci_high", "n_runs")
 INPUTS = ("runs.csv", "episodes.csv", "evals.csv")
+
+Figures = Callable[[Path, list[dict[str, str]], list[dict[str, Any]], list[dict[str, Any]]], list[str]]
+"""``figures(out, aggregate_rows, profile_rows, curve_rows)``: draws the figures into ``out`` and returns the
+file names (:func:`funnel_arm.plots.aggregate_figures`)."""
 AGGREGATE_OUTPUTS = (
     *INPUTS,
     "aggregate.csv",
@@ -484,8 +483,12 @@ def _write(path: Path, rows: list[dict[str, Any]], columns: Sequence[str]) -> No
         w.writerows(rows)
 
 
-def write_aggregate(runs_csv: str | Path, out: str | Path, reps: int | None = None, plots: bool = True) -> list[str]:
+def write_aggregate(
+    runs_csv: str | Path, out: str | Path, reps: int | None = None, figures: Figures | None = None
+) -> list[str]:
     """Compute the aggregates of ``runs_csv`` (and ``episodes.csv``/``evals.csv`` beside it) into the directory ``out``.
+
+    ``figures`` (:data:`Figures`, default none) draws the figures from the rows written.
 
     Returns
     -------
@@ -505,22 +508,19 @@ def write_aggregate(runs_csv: str | Path, out: str | Path, reps: int | None = No
         curves = sample_efficiency_rows(read_evals_csv(runs_csv.parent / "evals.csv"), reps)
         _write(out / "sample_efficiency.csv", curves, CURVE_COLUMNS)
         files.append("sample_efficiency.csv")
-    if plots:
-        agg = _read_csv(out / "aggregate.csv")
-        files += plot_intervals(out / "intervals.png", agg)
-        files += plot_improvement(out / "improvement.png", agg)
-        if prof:
-            files += plot_profiles(out / "profiles.png", prof)
-        if curves:
-            files += plot_curves(out / "sample_efficiency.png", curves)
+    if figures is not None:
+        files += figures(out, _read_csv(out / "aggregate.csv"), prof, curves)
     return files
 
 
-def aggregate(runs_csv: str | Path, out: str | Path, reps: int | None = None, plots: bool = True) -> list[str]:
+def aggregate(
+    runs_csv: str | Path, out: str | Path, reps: int | None = None, figures: Figures | None = None
+) -> list[str]:
     """``funnel-arm aggregate``: copy the inputs into a new ``out`` and :func:`write_aggregate` there.
 
     ``out`` is written in a temporary directory beside it and replaces it when complete (it may be the
-    directory of ``runs_csv``: the inputs are read first and copied over).
+    directory of ``runs_csv``: the inputs are read first and copied over). ``figures`` (:data:`Figures`,
+    default none) draws the figures.
 
     Raises
     ------
@@ -534,168 +534,11 @@ def aggregate(runs_csv: str | Path, out: str | Path, reps: int | None = None, pl
     for name, read in (("episodes.csv", read_episodes_csv), ("evals.csv", read_evals_csv)):
         if (runs_csv.parent / name).is_file():
             read(runs_csv.parent / name)  # checked before any work
-    if plots:
+    if figures is not None:
         require_extra("matplotlib", what="the plots (or --no-plots)")
     with StagedDir(out, outputs=AGGREGATE_OUTPUTS, command="funnel-arm aggregate") as stage:
         for name in INPUTS:
             src = runs_csv if name == "runs.csv" else runs_csv.parent / name
             if src.is_file():
                 shutil.copyfile(src, stage.path / name)
-        return write_aggregate(stage.path / "runs.csv", stage.path, reps, plots)
-
-
-# -- plots ---------------------------------------------------------------------------------------------------
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def plot_intervals(path: Path, agg: list[dict[str, str]]) -> list[str]:
-    """IQM (dot) and mean (cross) with 95 % CIs, per scenario, for RMS error and success rate."""
-    rows = [r for r in agg if r["metric"] in ("rms_error", "success_rate") and r["estimator"] in ("iqm", "mean")]
-    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
-    algos = list(dict.fromkeys(r["algo"] for r in rows))
-    if not rows:
-        return []
-    plt = _plt()
-    fig, axes = plt.subplots(
-        2, len(scenarios), figsize=(3.2 * len(scenarios), 1.2 + 0.45 * len(algos) * 2), squeeze=False
-    )
-    for i, metric in enumerate(("rms_error", "success_rate")):
-        for j, sc in enumerate(scenarios):
-            ax = axes[i][j]
-            for k, algo in enumerate(algos):
-                for est, off, mk in (("iqm", 0.15, "o"), ("mean", -0.15, "x")):
-                    r = next(
-                        (
-                            r
-                            for r in rows
-                            if (r["algo"], r["scenario"], r["metric"], r["estimator"]) == (algo, sc, metric, est)
-                        ),
-                        None,
-                    )
-                    if r is None:
-                        continue
-                    v, lo, hi = float(r["value"]), float(r["ci_low"]), float(r["ci_high"])
-                    ax.errorbar(v, k + off, xerr=[[max(v - lo, 0)], [max(hi - v, 0)]], fmt=mk, color=f"C{k}", capsize=3)
-            ax.set_yticks(range(len(algos)), algos if j == 0 else [""] * len(algos))
-            ax.set_title(f"{sc}: {metric}", fontsize=9)
-            if metric == "rms_error":
-                ax.set_xscale("log")
-                ax.xaxis.set_minor_formatter(plt.NullFormatter())
-            else:
-                ax.set_xlim(-0.05, 1.05)
-    fig.suptitle("IQM (o) and mean (x) over training seeds, 95 % stratified-bootstrap CIs", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return [path.name]
-
-
-def plot_improvement(path: Path, agg: list[dict[str, str]]) -> list[str]:
-    """Probability of improvement (lower RMS error) over funnel-lin, per algorithm and scenario, with CIs."""
-    rows = [r for r in agg if r["estimator"] == f"poi_over_{REFERENCE}"]
-    if not rows:
-        return []
-    plt = _plt()
-    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
-    algos = list(dict.fromkeys(r["algo"] for r in rows))
-    fig, ax = plt.subplots(figsize=(7, 1.0 + 0.5 * len(algos)))
-    w = 0.8 / len(scenarios)
-    for j, sc in enumerate(scenarios):
-        for k, algo in enumerate(algos):
-            r = next((r for r in rows if r["algo"] == algo and r["scenario"] == sc), None)
-            if r is None:
-                continue
-            v, lo, hi = float(r["value"]), float(r["ci_low"]), float(r["ci_high"])
-            ax.errorbar(
-                v,
-                k + (j - (len(scenarios) - 1) / 2) * w,
-                xerr=[[v - lo], [hi - v]],
-                fmt="o",
-                color=f"C{j}",
-                capsize=3,
-                label=sc if k == 0 else None,
-            )
-    ax.axvline(0.5, color="0.5", ls=":")
-    ax.set_xlim(-0.02, 1.02)
-    ax.set_yticks(range(len(algos)), algos)
-    ax.set_xlabel(f"P(RMS error of a run < {REFERENCE}'s), 95 % CI")
-    ax.legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return [path.name]
-
-
-def _band(ax: Any, rs: list[dict[str, Any]], x: str, k: int, algo: str) -> None:
-    """One algorithm's curve ``value`` against ``x`` with its ``ci_low``-``ci_high`` band, in colour ``Ck``."""
-    t = [r[x] for r in rs]
-    ax.plot(t, [r["value"] for r in rs], color=f"C{k}", label=f"{algo} ({rs[0]['n_runs']} runs)")
-    ax.fill_between(t, [r["ci_low"] for r in rs], [r["ci_high"] for r in rs], color=f"C{k}", alpha=0.2)
-
-
-def plot_profiles(path: Path, prof: list[dict[str, Any]]) -> list[str]:
-    """Performance profiles (fraction of episodes with RMS error <= tau) per scenario, with bands."""
-    plt = _plt()
-    scenarios = list(dict.fromkeys(r["scenario"] for r in prof))
-    fig, axes = plt.subplots(1, len(scenarios), figsize=(5.5 * len(scenarios), 4), squeeze=False)
-    for ax, sc in zip(axes[0], scenarios, strict=True):
-        for k, algo in enumerate(dict.fromkeys(r["algo"] for r in prof if r["scenario"] == sc)):
-            _band(ax, [r for r in prof if r["scenario"] == sc and r["algo"] == algo], "tau", k, algo)
-        ax.set_xscale("log")
-        ax.xaxis.set_minor_formatter(plt.NullFormatter())
-        ax.set_xlabel("τ: RMS |y - y_ref| (rad)")
-        ax.set_ylabel("fraction of episodes with RMS error ≤ τ")
-        ax.set_title(f"{sc} (held-out seeds)")
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return [path.name]
-
-
-def plot_curves(path: Path, curves: list[dict[str, Any]]) -> list[str]:
-    """Sample-efficiency curves: IQM over seeds of the periodic held-out evaluation, with bands."""
-    plt = _plt()
-    fig, axes = plt.subplots(1, len(CURVE_METRICS), figsize=(6 * len(CURVE_METRICS), 4))
-    for ax, metric in zip(axes, CURVE_METRICS, strict=True):
-        for k, algo in enumerate(dict.fromkeys(r["algo"] for r in curves)):
-            _band(ax, [r for r in curves if r["algo"] == algo and r["metric"] == metric], "timesteps", k, algo)
-        ax.set_xlabel("training steps")
-        ax.set_ylabel(f"{metric} (IQM over seeds)")
-        if metric == "rms_error":
-            ax.set_yscale("log")
-        ax.legend(fontsize=8)
-    fig.suptitle("periodic held-out evaluation during training, 95 % bootstrap bands", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return [path.name]
-
-
-# -- CLI -----------------------------------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``funnel-arm aggregate``."""
-    parser.add_argument("--runs-csv", required=True, help="runs.csv of funnel-arm compare --runs")
-    parser.add_argument("--out", required=True, help="output directory (replaced when complete)")
-    parser.add_argument(
-        "--reps",
-        type=int_at_least(100),
-        default=BOOTSTRAP_REPS,
-        help=f"bootstrap replications (default {BOOTSTRAP_REPS})",
-    )
-    parser.add_argument("--no-plots", action="store_true", help="skip the figures")
-
-
-def run(args: argparse.Namespace) -> int:
-    """``funnel-arm aggregate``."""
-    require_extra("rliable", what="the interval estimates")
-    t0 = time.time()
-    files = aggregate(args.runs_csv, args.out, reps=args.reps, plots=not args.no_plots)
-    print(f"wrote {', '.join(str(Path(args.out) / f) for f in files)} in {time.time() - t0:.0f} s")
-    return 0
+        return write_aggregate(stage.path / "runs.csv", stage.path, reps, figures)

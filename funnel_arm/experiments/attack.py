@@ -19,15 +19,12 @@ seed: ``paper`` and ``long`` (seed 5000000, deterministic), ``random`` and ``mis
 
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from funnel_arm.argtypes import int_at_least
-from train.files import StagedDir
 from train.store import ATTACKERS_DIR
 
 __all__ = [
@@ -40,8 +37,6 @@ __all__ = [
     "summarize",
     "attack_reward",
     "train_attacker",
-    "add_arguments",
-    "run",
 ]
 
 ATTACK_SEED_BASE = 5_000_000
@@ -219,84 +214,3 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
     Path(str(out) + ".json").write_text(json.dumps(doc, indent=2))
     venv.close()
     return Path(str(out) + ".zip")
-
-
-# -- CLI -------------------------------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The flags of ``funnel-arm attack``."""
-    parser.add_argument("--filter", required=True, help="a filter name (threshold, predictive, robust) or none")
-    parser.add_argument("--out", required=True, help="output directory (written atomically)")
-    parser.add_argument("--adversaries", nargs="*", default=None,
-                        help="adversary names (default: the zoo, and adv-learned with stable-baselines3)")
-    parser.add_argument("--scenarios", nargs="*", default=list(SCENARIO_ORDER), help="default: all four")
-    parser.add_argument("--episodes-random", type=int_at_least(1), default=200, help="held-out random seeds (200)")
-    parser.add_argument("--episodes-mismatch", type=int_at_least(1), default=200, help="held-out mismatch seeds (200)")
-    parser.add_argument("--learned", default=None, help="the learned attacker's .zip (default: the shipped one)")
-    parser.add_argument("--batch", type=int_at_least(1), default=50, help="episodes per vector env (50)")
-    parser.add_argument("--train-learned", type=int_at_least(1), default=None, metavar="STEPS",
-                        help="first train a learned attacker for STEPS steps behind --filter (on mismatch), save it "
-                             "as DIR/adv-learned.zip and attack with it")  # fmt: skip
-
-
-def run(args: argparse.Namespace) -> int:
-    """``funnel-arm attack``."""
-    import importlib.util
-
-    from baselines.adversaries import ADVERSARIES
-    from baselines.safety import FILTERS
-    from train.files import write_csv
-
-    if args.filter != "none" and args.filter not in FILTERS:
-        raise ValueError(f"--filter must be one of {sorted(FILTERS) + ['none']}, got {args.filter!r}")
-    have_sb3 = importlib.util.find_spec("stable_baselines3") is not None
-    allowed = list(ADVERSARIES) + ["adv-learned"]
-    if args.train_learned is not None:
-        if args.filter == "none":
-            raise ValueError("--train-learned needs a filter (--filter predictive, robust, ...)")
-        if args.learned is not None:
-            raise ValueError("--train-learned trains the attacker: give it or --learned, not both")
-        from funnel_env.extras import require_extra
-
-        require_extra("stable_baselines3", "torch", what="--train-learned")
-    learned_ok = have_sb3 and (args.learned is not None or args.train_learned is not None or LEARNED_ATTACKER.is_file())
-    advs = args.adversaries if args.adversaries is not None else list(ADVERSARIES) + (["adv-learned"] if learned_ok
-                                                                                      else [])  # fmt: skip
-    for a in advs:
-        if a not in allowed:
-            raise ValueError(f"--adversaries must be among {allowed}, got {a!r}")
-    if not advs:
-        raise ValueError(f"--adversaries: give at least one of {allowed}")
-    if "adv-learned" in advs and args.train_learned is None:
-        from funnel_env.extras import require_extra
-
-        require_extra("stable_baselines3", "torch", what="adv-learned")
-        path = Path(args.learned) if args.learned else LEARNED_ATTACKER
-        if not path.is_file():
-            raise ValueError(f"--learned: {path} is not a file (a saved PPO agent, NAME.zip)")
-    if not args.scenarios:
-        raise ValueError(f"--scenarios: give at least one of {list(SCENARIO_ORDER)}")
-    for sc in args.scenarios:
-        if sc not in SCENARIO_ORDER:
-            raise ValueError(f"--scenarios must be among {list(SCENARIO_ORDER)}, got {sc!r}")
-    stage = StagedDir(args.out, outputs=ATTACK_OUTPUTS, command="funnel-arm attack")
-    try:
-        t0 = time.time()
-        learned = args.learned
-        if args.train_learned is not None:
-            learned = train_attacker(args.filter, stage.path / "adv-learned", args.train_learned)
-            print(f"trained the learned attacker behind {args.filter} for {args.train_learned} steps "
-                  f"({time.time() - t0:.0f} s)", flush=True)  # fmt: skip
-        eps = attack(None if args.filter == "none" else args.filter, advs, list(args.scenarios), args.episodes_random,
-                     args.episodes_mismatch, learned, args.batch, progress=True)  # fmt: skip
-        rows = summarize(eps)
-        write_csv(stage.path / "attack.csv", rows, ATTACK_COLUMNS)
-        write_csv(stage.path / "episodes.csv", eps, EPISODE_COLUMNS)
-        stage.commit()
-    except BaseException:
-        stage.discard()
-        raise
-    failed = sum(r["funnel_exit_episodes"] > 0 or r["beta_exit_episodes"] > 0 for r in rows)
-    print(f"{len(eps)} episodes, {sum(1 - e['success'] for e in eps)} out of the funnel or B "
-          f"({failed} of {len(rows)} adversary x scenario cells with an exit); {time.time() - t0:.0f} s; "
-          f"wrote {args.out}/attack.csv")  # fmt: skip
-    return 0

@@ -30,7 +30,6 @@ scenario and horizon), and running the same command again runs only the jobs tha
 
 from __future__ import annotations
 
-import argparse
 import csv
 import hashlib
 import json
@@ -67,8 +66,6 @@ __all__ = [
     "breaking_points",
     "BREAKING_COLUMNS",
     "sweep",
-    "add_arguments",
-    "run",
 ]
 
 CSV_COLUMNS = (
@@ -642,145 +639,6 @@ def format_scores(table: Sequence[dict[str, Any]], markdown: bool = False) -> st
     return "\n".join(lines + ["  ".join(v.ljust(x) for v, x in zip(c, w, strict=True)) for c in cells])
 
 
-# -- plots ----------------------------------------------------------------------------------------------------
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-_MARKERS = ("o", "s", "^", "v", "D", "P", "X", "*")
-_STYLES = ("-", "--", "-.", ":")
-_OFFSET = 0.008
-"""Vertical shift between the policies' lines in the criterion plots (for legibility only)."""
-
-
-def _draw_criterion(ax: Any, name: str, rows: Sequence[dict[str, Any]]) -> None:
-    crit = CRITERIA[name]
-    policies = list(dict.fromkeys(r["policy"] for r in rows))
-    for i, p in enumerate(policies):
-        pts = sorted((float(r["value"]), float(r["success_rate"])) for r in rows if r["policy"] == p)
-        if pts:
-            x, y = zip(*pts, strict=True)
-            # equal curves would hide each other: each policy's line is shifted by a few thousandths
-            shift = _OFFSET * (i - (len(policies) - 1) / 2)
-            ax.plot(
-                x,
-                np.asarray(y) + shift,
-                marker=_MARKERS[i % len(_MARKERS)],
-                ls=_STYLES[i % len(_STYLES)],
-                ms=4,
-                lw=1.2,
-                label=p,
-            )
-    values = sorted({float(r["value"]) for r in rows})
-    if crit.xscale == "symlog":
-        positive = [v for v in values if v > 0]
-        ax.set_xscale("symlog", linthresh=min(positive) if positive else 1.0)
-    else:
-        ax.set_xscale(crit.xscale)
-    if crit.xscale != "linear":
-        from matplotlib.ticker import FixedLocator, FormatStrFormatter, NullLocator
-
-        step = max(1, math.ceil(len(values) / 6))
-        ax.xaxis.set_major_locator(FixedLocator(values[::step]))
-        ax.xaxis.set_major_formatter(FormatStrFormatter("%g"))
-        ax.xaxis.set_minor_locator(NullLocator())
-    ax.axvline(crit.nominal, color="0.6", ls=":", lw=1)
-    ax.axhline(0.5, color="0.8", lw=0.8)
-    ax.set_ylim(-0.05, 1.05)
-    ax.set_xlabel(crit.label)
-    ax.set_ylabel("success rate (lines shifted slightly apart)")
-    ax.set_title(name)
-
-
-def plot_criteria(out: Path, rows: Sequence[dict[str, Any]], criteria: Sequence[str]) -> list[str]:
-    """``criterion_<name>.png`` per criterion and ``criteria.png`` with all of them; returns the file names."""
-    plt = _plt()
-    written = []
-    for name in criteria:
-        sub = [r for r in rows if r["criterion"] == name]
-        if not sub:
-            continue
-        fig, ax = plt.subplots(figsize=(6, 4))
-        _draw_criterion(ax, name, sub)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / f"criterion_{name}.png", dpi=80)
-        plt.close(fig)
-        written.append(f"criterion_{name}.png")
-    present = [c for c in criteria if any(r["criterion"] == c for r in rows)]
-    if present:
-        ncol = 3
-        nrow = math.ceil(len(present) / ncol)
-        fig, axes = plt.subplots(nrow, ncol, figsize=(5 * ncol, 3.4 * nrow), squeeze=False)
-        for ax, name in zip(axes.flat, present, strict=False):
-            _draw_criterion(ax, name, [r for r in rows if r["criterion"] == name])
-        for ax in list(axes.flat)[len(present) :]:
-            ax.axis("off")
-        handles, labels = axes.flat[0].get_legend_handles_labels()
-        fig.legend(handles, labels, loc="upper center", ncol=len(labels), fontsize=9)
-        fig.tight_layout(rect=(0, 0, 1, 0.97))
-        fig.savefig(out / "criteria.png", dpi=70)
-        plt.close(fig)
-        written.append("criteria.png")
-    return written
-
-
-def _draw_map(ax: Any, policy: str, cells: Sequence[dict[str, Any]]) -> Any:
-    scales = sorted({float(c["mismatch_scale"]) for c in cells})
-    dists = sorted({float(c["disturbance_scale"]) for c in cells})
-    grid = np.full((len(dists), len(scales)), np.nan)
-    for c in cells:
-        grid[dists.index(float(c["disturbance_scale"])), scales.index(float(c["mismatch_scale"]))] = float(
-            c["success_rate"]
-        )
-    im = ax.imshow(grid, origin="lower", vmin=0, vmax=1, cmap="RdYlGn", aspect="auto")
-    ax.set_xticks(range(len(scales)), [f"{s:g}" for s in scales])
-    ax.set_yticks(range(len(dists)), [f"{d:g}" for d in dists])
-    for i in range(len(dists)):
-        for j in range(len(scales)):
-            if not math.isnan(grid[i, j]):
-                ax.text(j, i, f"{grid[i, j]:.2f}", ha="center", va="center", fontsize=7)
-    ax.set_xlabel("mismatch scale (m, c, d x)")
-    ax.set_ylabel("disturbance strength (x d(t))")
-    ax.set_title(policy)
-    return im
-
-
-def plot_maps(out: Path, cells: Sequence[dict[str, Any]]) -> list[str]:
-    """``map_<policy>.png`` per policy and ``maps.png`` with all of them; returns the file names."""
-    if not cells:
-        return []
-    plt = _plt()
-    policies = list(dict.fromkeys(c["policy"] for c in cells))
-    written = []
-    for p in policies:
-        fig, ax = plt.subplots(figsize=(5.5, 4.2))
-        im = _draw_map(ax, p, [c for c in cells if c["policy"] == p])
-        fig.colorbar(im, ax=ax, label="success rate")
-        fig.tight_layout()
-        fig.savefig(out / f"map_{p}.png", dpi=80)
-        plt.close(fig)
-        written.append(f"map_{p}.png")
-    ncol = min(4, len(policies))
-    nrow = math.ceil(len(policies) / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 4.0 * nrow), squeeze=False, layout="constrained")
-    im = None
-    for ax, p in zip(axes.flat, policies, strict=False):
-        im = _draw_map(ax, p, [c for c in cells if c["policy"] == p])
-    for ax in list(axes.flat)[len(policies) :]:
-        ax.axis("off")
-    fig.colorbar(im, ax=axes, label="success rate", shrink=0.8)
-    fig.savefig(out / "maps.png", dpi=75)
-    plt.close(fig)
-    written.append("maps.png")
-    return written
-
-
 # -- the sweep -------------------------------------------------------------------------------------------------
 @dataclass
 class SweepResult:
@@ -883,7 +741,7 @@ def sweep(
     horizon: float | None = None,
     dt: float = 0.01,
     map_grid: bool = True,
-    plots: bool = True,
+    figures: Callable[[Path, list[dict[str, Any]], list[dict[str, Any]], list[str]], list[str]] | None = None,
     progress: Any = sys.stderr,
 ) -> SweepResult:
     """Run the robustness sweep and write its files into ``out``.
@@ -914,8 +772,9 @@ def sweep(
         counts in periods of it).
     map_grid : bool
         Run the (mismatch scale x disturbance strength) map.
-    plots : bool
-        Write the figures.
+    figures : callable, optional
+        ``figures(out, rows, map_cells, criteria)`` draws the figures into the output directory once every job
+        has succeeded and returns the file names (:func:`funnel_arm.plots.robustness_figures`); default none.
     progress : file or None
         Where progress lines go.
 
@@ -960,7 +819,7 @@ def sweep(
     )
     stage = StagedDir(out, outputs=ROBUSTNESS_OUTPUTS, command="funnel-arm robustness", resumable=True)
     try:
-        return _run_plan(stage, plan, refs, names, n_seeds, scenario, workers, ray_address, map_grid, plots, progress)
+        return _run_plan(stage, plan, refs, names, n_seeds, scenario, workers, ray_address, map_grid, figures, progress)
     except BaseException as exc:
         cache = stage.path / CACHE
         if cache.is_dir() and any(cache.iterdir()):
@@ -988,12 +847,12 @@ def _run_plan(
     workers: int | None,
     ray_address: str | None,
     map_grid: bool,
-    plots: bool,
+    figures: Callable[[Path, list[dict[str, Any]], list[dict[str, Any]], list[str]], list[str]] | None,
     progress: Any,
 ) -> SweepResult:
     from funnel_arm.experiments.executor import ClusterLost, iter_results
 
-    if plots:
+    if figures is not None:
         from funnel_env.extras import require_extra
 
         require_extra("matplotlib", what="the figures (or --no-plots)")
@@ -1059,9 +918,8 @@ def _run_plan(
         _write_csv(tmp / "map.csv", cells, MAP_COLUMNS)
         files.append("map.csv")
     complete = lost is None and all(v is not None for v in results)
-    if plots and complete:
-        files += plot_criteria(tmp, rows, names)
-        files += plot_maps(tmp, cells)
+    if figures is not None and complete:
+        files += figures(tmp, rows, cells, names)
     res = SweepResult(
         rows, cells, table, failures, episodes, seconds, files, stage.out, None, cached, lost, len(plan.jobs)
     )
@@ -1071,81 +929,3 @@ def _run_plan(
     else:
         res.partial = stage.keep()
     return res
-
-
-# -- CLI -------------------------------------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``funnel-arm robustness``."""
-    parser.add_argument("--out", required=True, help="output directory (written atomically)")
-    parser.add_argument(
-        "--policies",
-        nargs="+",
-        default=None,
-        help="scripted policies, shipped agents (ppo, sac, td3) or agent paths (default: all of both)",
-    )
-    parser.add_argument("--criteria", nargs="+", default=None, help=f"criteria (default: all of {list(CRITERIA)})")
-    parser.add_argument(
-        "--levels",
-        nargs="+",
-        default=None,
-        help="N (that many of each criterion's default levels) and/or CRITERION=V1,V2,... (explicit values)",
-    )
-    parser.add_argument("--seeds", type=int, default=None, help="episodes per level (default 20, --quick 8)")
-    parser.add_argument("--scenario", default="random", help="base scenario (default random, held-out seeds)")
-    parser.add_argument("--workers", type=int, default=None, help="local worker processes (default: the cores)")
-    parser.add_argument(
-        "--ray-address", default=None, help="run the jobs on the Ray cluster at ADDR (default: $RAY_ADDRESS)"
-    )
-    parser.add_argument("--quick", action="store_true", help="4 levels per criterion, 8 seeds, a 3 x 3 map")
-    parser.add_argument("--horizon", type=float, default=None, help="override the scenario's horizon (s)")
-    parser.add_argument(
-        "--dt", type=float, default=0.01, help="base control period of every criterion but dt (default 0.01 s)"
-    )
-    parser.add_argument("--no-map", action="store_true", help="skip the (mismatch x disturbance) map")
-    parser.add_argument("--no-plots", action="store_true", help="skip the figures")
-
-
-def run(args: argparse.Namespace) -> int:
-    """``funnel-arm robustness``: 0 on success, 1 if a job failed (``--out`` is unchanged, the finished jobs are
-    in ``OUT.partial``), 2 on bad input."""
-    try:
-        res = sweep(
-            args.out,
-            policies=args.policies,
-            criteria=args.criteria,
-            levels=args.levels,
-            seeds=args.seeds,
-            scenario=args.scenario,
-            workers=args.workers,
-            ray_address=args.ray_address,
-            quick=args.quick,
-            horizon=args.horizon,
-            dt=args.dt,
-            map_grid=not args.no_map,
-            plots=not args.no_plots,
-            progress=sys.stderr,
-        )
-    except ValueError as exc:
-        print(f"funnel-arm robustness: {exc}", file=sys.stderr)
-        return 2
-    print(format_scores(res.scores))
-    if res.partial is not None:
-        done = sum(1 for _ in (res.partial / CACHE).glob("*.json"))
-        if res.failures:
-            print(f"funnel-arm robustness: {len(res.failures)} jobs failed:", file=sys.stderr)
-            for r in res.failures:
-                print(f"  {r.params}: {r.error}", file=sys.stderr)
-        if res.lost:
-            print(f"funnel-arm robustness: {res.lost}", file=sys.stderr)
-        print(
-            f"funnel-arm robustness: {res.out} is unchanged; the results of the {done} of {res.jobs} jobs that "
-            f"finished are in {res.partial} (run the same command again to run only the missing jobs)",
-            file=sys.stderr,
-        )
-        return 1
-    print(
-        f"{res.episodes} episodes in {res.seconds:.1f} s: {res.throughput:.0f} episodes/s"
-        + (f" ({res.cached} jobs from an earlier run's cache)" if res.cached else "")
-        + f"; wrote {', '.join(res.files)} into {res.out}"
-    )
-    return 0

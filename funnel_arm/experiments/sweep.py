@@ -30,7 +30,6 @@ torch thread each; ``--ray-address ADDR`` or ``RAY_ADDRESS``: Ray tasks on that 
 
 from __future__ import annotations
 
-import argparse
 import json
 import shlex
 import sys
@@ -39,9 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from funnel_arm.argtypes import int_at_least
 from funnel_arm.experiments.evaluate import TABLE_COLUMNS
-from funnel_env.extras import require_extra
 from train.config import ALGOS, TRAIN_SEED_LIMIT, check_safety, load_hyperparams, split_hyperparams
 from train.store import AGENTS_DIR
 
@@ -65,8 +62,6 @@ __all__ = [
     "RUNS_COLUMNS",
     "evaluate_run",
     "evaluate_runs",
-    "add_arguments",
-    "run",
 ]
 
 EVAL_FREQ = {"ppo": 30_000, "sac": 10_000, "td3": 10_000}
@@ -653,7 +648,6 @@ RUNS_COLUMNS = (
     "train_funnel_violation_episodes",
     "train_beta_exit_episodes",
     "train_violation_steps",
-    "run",
 )
 """The columns of ``runs.csv`` (``compare --runs``): one row per run (or reference policy) and scenario."""
 
@@ -807,79 +801,3 @@ def evaluate_runs(
 
 def _describe_params(params: dict[str, Any]) -> str:
     return params["algo"] if params.get("seed") is None else f"{params['algo']} seed {params['seed']}"
-
-
-# -- CLI ---------------------------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``funnel-arm sweep``."""
-    parser.add_argument(
-        "--algos", default="ppo,sac,td3", help="algorithms, comma-separated; ALGO+res, ALGO+filter, ALGO+res+filter too"
-    )
-    parser.add_argument("--seeds", default="0-4", help="training seeds: 0-4, 0,2,5 or 3 (default 0-4)")
-    parser.add_argument("--out", required=True, help="sweep directory (OUT/ALGO/seed-S per run)")
-    parser.add_argument(
-        "--timesteps", type=int_at_least(1), default=None, help="steps per run (default: the shipped agent's)"
-    )
-    parser.add_argument(
-        "--eval-freq",
-        type=int_at_least(0),
-        default=None,
-        help="steps between evaluations (default ppo 30000, else 10000)",
-    )
-    parser.add_argument("--eval-episodes", type=int_at_least(1), default=20, help="held-out episodes per evaluation")
-    parser.add_argument(
-        "--checkpoint-freq",
-        type=int_at_least(0),
-        default=None,
-        help="steps between checkpoints (default: --eval-freq's)",
-    )
-    parser.add_argument(
-        "--n-envs", type=int_at_least(1), default=None, help="parallel envs (default: the shipped agent's)"
-    )
-    parser.add_argument(
-        "--hyperparams",
-        action="append",
-        default=[],
-        metavar="ALGO=PATH",
-        help="a zoo-format YAML for one algorithm (or a base algorithm and its variants); repeatable",
-    )
-    parser.add_argument(
-        "--workers", type=int_at_least(0), default=None, help="local worker processes (default: the cores)"
-    )
-    parser.add_argument("--ray-address", default=None, help="train on the Ray cluster at ADDR (default: $RAY_ADDRESS)")
-
-
-def run(args: argparse.Namespace) -> int:
-    """``funnel-arm sweep``: 0 when every run is finished, 1 if a run failed (re-run to retry), 2 on bad input."""
-    from funnel_arm.experiments.executor import ClusterLost
-
-    require_extra("yaml", "stable_baselines3", "torch", what="training")
-    t0 = time.time()
-    algos = parse_algos(args.algos)
-    seeds = parse_seeds(args.seeds)
-    hyperparams = parse_hyperparams(args.hyperparams, algos)
-    try:
-        plans, results = sweep(
-            args.out,
-            algos,
-            seeds,
-            workers=args.workers,
-            ray_address=args.ray_address,
-            timesteps=args.timesteps,
-            eval_freq=args.eval_freq,
-            ckpt_freq=args.checkpoint_freq,
-            n_envs=args.n_envs,
-            hyperparams=hyperparams,
-            n_eval=args.eval_episodes,
-        )
-    except ClusterLost as exc:
-        print(f"funnel-arm sweep: {exc}; the runs keep their checkpoints: run the same command again", file=sys.stderr)
-        return 1
-    failed = [r for r in results if not r.ok]
-    print(f"sweep: {len(results) - len(failed)} runs trained, {len(failed)} failed, in {time.time() - t0:.0f} s")
-    if failed:
-        for r in failed:
-            print(f"funnel-arm sweep: {r.params}: {r.error}", file=sys.stderr)
-        return 1
-    print(f"every run is finished; evaluate them with: funnel-arm compare --runs {args.out} --out RESULTS")
-    return 0

@@ -1,0 +1,81 @@
+"""Tune the hyperparameters of PPO, SAC or TD3 on FunnelArm-v0 with Optuna, as rl-baselines3-zoo's ``-optimize``.
+
+The command line of :mod:`funnel_arm.experiments.tune` (``funnel-arm tune``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from funnel_arm.commands.argtypes import int_at_least
+from funnel_arm.experiments.tune import TuneConfig, tune
+from funnel_env.extras import require_extra
+from train.config import ALGOS, TRAIN_SEED_LIMIT
+
+__all__ = ["add_arguments", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``funnel-arm tune``."""
+    parser.add_argument("--algo", choices=ALGOS, required=True, help="algorithm to tune")
+    parser.add_argument(
+        "--trials", type=int_at_least(1), required=True, help="finished trials of the study in total (>= 1)"
+    )
+    parser.add_argument("--timesteps", type=int_at_least(1), required=True, help="training steps per trial")
+    parser.add_argument("--study-dir", required=True, help="directory of the study (study.db, trials/, best.yml)")
+    parser.add_argument("--workers", type=int_at_least(1), default=1, help="worker processes on the study (default 1)")
+    parser.add_argument(
+        "--seed",
+        type=int_at_least(0),
+        default=0,
+        help=f"trial k trains on seed (SEED + k) mod {TRAIN_SEED_LIMIT} (default 0; seeds the samplers too)",
+    )
+    parser.add_argument("--scenario", default="random", help="training scenario (default random)")
+    parser.add_argument(
+        "--evaluations", type=int_at_least(1), default=10, help="held-out evaluations per trial (default 10)"
+    )
+    parser.add_argument(
+        "--eval-episodes", type=int_at_least(1), default=20, help="held-out episodes per evaluation (default 20)"
+    )
+    parser.add_argument(
+        "--heartbeat",
+        type=int_at_least(1),
+        default=30,
+        help="seconds between heartbeats of a trial; a killed worker's trial is retried after twice this (default 30)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """``funnel-arm tune``."""
+    require_extra("optuna", "yaml", "stable_baselines3", "torch", what="tuning")
+    if not 0 <= args.seed < TRAIN_SEED_LIMIT:
+        raise ValueError(f"--seed must be an integer in [0, {TRAIN_SEED_LIMIT}), got {args.seed}")
+    if args.evaluations > args.timesteps:
+        raise ValueError(f"--evaluations must be at most --timesteps ({args.timesteps}), got {args.evaluations}")
+    try:
+        from funnel_env.scenarios import get_scenario
+
+        get_scenario(args.scenario)
+    except ValueError as exc:
+        raise ValueError(f"--scenario: {exc}") from None
+    command = "funnel-arm " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else None
+    cfg = TuneConfig(
+        algo=args.algo,
+        trials=args.trials,
+        timesteps=args.timesteps,
+        study_dir=Path(args.study_dir),
+        scenario=args.scenario,
+        seed=args.seed,
+        evaluations=args.evaluations,
+        eval_episodes=args.eval_episodes,
+        heartbeat=args.heartbeat,
+        command=command,
+    )
+    t0 = time.time()
+    tune(cfg, workers=args.workers, log=lambda line: print(line, flush=True))
+    print(f"done in {time.time() - t0:.0f} s")
+    return 0
