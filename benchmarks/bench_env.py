@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from funnel_arm.argtypes import int_at_least
+from funnel_arm.commands.argtypes import int_at_least
 
 __all__ = ["BenchResult", "time_steps", "benchmark", "format_report", "add_arguments", "run", "main"]
 

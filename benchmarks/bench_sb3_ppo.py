@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from funnel_arm.argtypes import int_at_least
+from funnel_arm.commands.argtypes import int_at_least
 from funnel_env.extras import require_extra
 
 __all__ = ["PPOBenchResult", "build_ppo", "time_learn", "benchmark", "format_report", "add_arguments", "run", "main"]

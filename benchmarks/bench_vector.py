@@ -31,7 +31,7 @@ import tracemalloc
 from dataclasses import dataclass, field
 from typing import Any
 
-from funnel_arm.argtypes import finite_float, int_at_least
+from funnel_arm.commands.argtypes import finite_float, int_at_least
 from funnel_env.extras import require_extra
 
 __all__ = ["VectorBenchResult", "time_vector", "benchmark", "format_report", "add_arguments", "run", "main"]
