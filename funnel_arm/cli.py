@@ -98,7 +98,10 @@ def error_line(exc: BaseException) -> str | None:
     if isinstance(exc, ModuleNotFoundError) and exc.name:
         return missing_extra_message(exc.name)
     if isinstance(exc, ValueError):
-        return _one_line(str(exc))
+        from train.errors import UserPolicyError
+
+        hint = " (funnel-arm --debug ... shows the traceback)" if isinstance(exc, UserPolicyError) else ""
+        return _one_line(str(exc)) + hint
     if isinstance(exc, OSError) and exc.filename is not None:  # a file that cannot be read or written
         return _one_line(f"{exc.filename}: {exc.strerror or exc}")
     return None

@@ -103,7 +103,8 @@ def test_n1_a_filesystem_without_locks_never_leaves_the_user_stuck(tmp_path, mon
 def test_n1_workers_end_with_their_parent(tmp_path):
     """A worker process of the executor ends within seconds when the process that started it is killed."""
     code = (
-        "import os, sys, time\nsys.path.insert(0, sys.argv[1])\nfrom train.executor import Job, iter_results\n"
+        "import os, sys, time\nsys.path.insert(0, sys.argv[1])\n"
+        "from funnel_arm.experiments.executor import Job, iter_results\n"
         "for r in iter_results([Job(time.sleep, (60,))], workers=1):\n    pass\n"
     )
     parent = subprocess.Popen([sys.executable, "-c", code, str(ROOT)], cwd=ROOT)
@@ -652,13 +653,15 @@ class _UserPolicy:
     [
         ("nan", ["--policy 'mine'", "non-finite actions at step 0"]),
         ("complex", ["--policy 'mine'", "complex actions"]),
-        ("raises", ["--policy 'mine'", "predict raised ZeroDivisionError: the user's bug", "--debug"]),
+        ("raises", ["--policy 'mine'", "predict raised ZeroDivisionError: the user's bug"]),
     ],
 )
 def test_n12_a_user_policys_bad_actions_name_the_policy(what, words):
+    from funnel_arm.cli import error_line
+    from train.errors import UserPolicyError
     from train.rollout import PolicySpec, run_episodes
 
-    spec = PolicySpec("mine", factory=lambda task: _UserPolicy(what))
+    spec = PolicySpec("mine", factory=lambda task: _UserPolicy(what), flag="--policy")
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a ComplexWarning would be an error here
         with pytest.raises(ValueError) as exc:
@@ -667,3 +670,7 @@ def test_n12_a_user_policys_bad_actions_name_the_policy(what, words):
         assert w in str(exc.value), str(exc.value)
     if what == "raises":
         assert isinstance(exc.value.__cause__, ZeroDivisionError)  # --debug shows the user's traceback
+        assert isinstance(exc.value, UserPolicyError)
+        assert error_line(exc.value).endswith("(funnel-arm --debug ... shows the traceback)")
+    else:
+        assert "--debug" not in error_line(exc.value)

@@ -174,8 +174,13 @@ MAX_RESIDUAL_BOUND = 1000.0
 """Upper bound of a residual's bound, N m (the torque itself is at most ``u_max``, 5 N m by default)."""
 
 
-def check_safety(residual: str | None, residual_bound: float | None, filter_name: str | None) -> dict[str, Any]:
+def check_safety(
+    residual: str | None, residual_bound: float | None, filter_name: str | None, residual_name: str = "residual"
+) -> dict[str, Any]:
     """The ``safety`` entry of a run: ``{}`` or ``{"residual", "residual_bound", "filter"}``, checked.
+
+    ``residual_name``: how the message of a bound without a residual names ``residual`` (the command line
+    passes ``--residual``).
 
     Raises
     ------
@@ -187,7 +192,7 @@ def check_safety(residual: str | None, residual_bound: float | None, filter_name
 
     if residual is None and filter_name is None:
         if residual_bound is not None:
-            raise ValueError("residual_bound needs a residual (--residual NAME)")
+            raise ValueError(f"residual_bound needs a residual ({residual_name} NAME)")
         return {}
     if residual is not None and residual not in POLICIES:
         raise ValueError(f"residual must be one of {sorted(POLICIES)} (the base policy), got {residual!r}")

@@ -60,7 +60,7 @@ class DirLock:
     directory : str or Path
         The directory to lock (need not exist; its parent is created).
     flag : str
-        The option that named it (for messages).
+        How messages name the directory (default ``directory``; the command line passes its option, ``--out``).
     note : file or None
         Where the note about a stale lock taken over goes (default ``sys.stderr``).
 
@@ -70,7 +70,7 @@ class DirLock:
         From :meth:`acquire`: another process holds the lock, or the lock file cannot be created.
     """
 
-    def __init__(self, directory: str | Path, flag: str = "--out", note: Any = None) -> None:
+    def __init__(self, directory: str | Path, flag: str = "directory", note: Any = None) -> None:
         self.directory = Path(directory)
         self.path = lock_path(directory)
         self.flag = flag
@@ -193,7 +193,7 @@ class StagedDir:
     out : str or Path
         The output directory (need not exist).
     flag : str
-        The option that named it (for messages).
+        How messages name ``out`` (default ``out``; the command line passes its option, ``--out``).
     outputs : iterable of str, optional
         Glob patterns of the entries that the command writes; an existing ``out`` holding anything else is
         refused (its contents would be replaced). None: ``out`` must be empty or absent.
@@ -222,7 +222,7 @@ class StagedDir:
     def __init__(
         self,
         out: str | Path,
-        flag: str = "--out",
+        flag: str = "out",
         outputs: Iterable[str] | None = None,
         command: str = "funnel-arm",
         resumable: bool = False,

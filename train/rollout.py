@@ -20,7 +20,7 @@ import numpy as np
 
 from funnel_env.metrics import aggregate, summarize
 from train.config import shield_kwargs
-from train.errors import CheckpointError
+from train.errors import CheckpointError, UserPolicyError
 from train.store import SB3Agent, agent_label, agent_paths, load_agent
 
 # env keyword arguments that change the task an agent is evaluated on: never taken from the agent's
@@ -74,6 +74,9 @@ class PolicySpec:
         A uniformly random agent (``--policy random``), seeded per episode.
     scripted : str or None
         The scripted policy's name in :data:`baselines.POLICIES` when it differs from ``name``.
+    flag : str
+        How messages name a user policy, before its name (default ``policy``; the command line passes
+        ``--policy``).
     """
 
     name: str
@@ -83,6 +86,7 @@ class PolicySpec:
     safety: dict[str, Any] = field(default_factory=dict)
     random: bool = False
     scripted: str | None = None
+    flag: str = "policy"
 
     def build(self, task: Any, action_space: Any = None, seeds: list[int] | None = None) -> Any:
         """The policy object for the environment's task (and, for ``random``, its action space and seeds)."""
@@ -91,19 +95,21 @@ class PolicySpec:
         if self.agent is not None:
             return self.agent
         if self.factory is not None:
-            return build_user_policy(self.factory, task, self.name)
+            return build_user_policy(self.factory, task, self.name, self.flag)
         from baselines import make_policy
 
         return make_policy(self.scripted or self.name, task)
 
 
-def load_factory(ref: str) -> Callable[[Any], Any]:
+def load_factory(ref: str, flag: str = "policy") -> Callable[[Any], Any]:
     """The callable named by ``package.module:factory`` (imported with the working directory on ``sys.path``).
 
     Parameters
     ----------
     ref : str
         ``package.module:name`` (``name`` may be dotted, e.g. ``module:Class.make``).
+    flag : str
+        How messages name the reference, before it (default ``policy``; the command line passes ``--policy``).
 
     Raises
     ------
@@ -115,7 +121,7 @@ def load_factory(ref: str) -> Callable[[Any], Any]:
 
     mod_name, sep, attr = str(ref).partition(":")
     if not sep or not _dotted(mod_name) or not _dotted(attr):
-        raise ValueError(f"--policy {ref!r}: a user policy is given as package.module:factory (dotted Python names)")
+        raise ValueError(f"{flag} {ref!r}: a user policy is given as package.module:factory (dotted Python names)")
     cwd = os.getcwd()
     added = cwd not in sys.path and "" not in sys.path
     if added:
@@ -123,17 +129,17 @@ def load_factory(ref: str) -> Callable[[Any], Any]:
     try:
         module = importlib.import_module(mod_name)
     except Exception as exc:  # ImportError, or whatever the module raises at import
-        raise ValueError(f"--policy {ref!r}: cannot import {mod_name!r} ({type(exc).__name__}: {exc})") from None
+        raise ValueError(f"{flag} {ref!r}: cannot import {mod_name!r} ({type(exc).__name__}: {exc})") from None
     finally:
         if added:
             sys.path.remove(cwd)
     obj: Any = module
     for part in attr.split("."):
         if not hasattr(obj, part):
-            raise ValueError(f"--policy {ref!r}: module {mod_name!r} has no attribute {attr!r}")
+            raise ValueError(f"{flag} {ref!r}: module {mod_name!r} has no attribute {attr!r}")
         obj = getattr(obj, part)
     if not callable(obj):
-        raise ValueError(f"--policy {ref!r}: {attr!r} is not callable (it must take the TaskSpec, return a policy)")
+        raise ValueError(f"{flag} {ref!r}: {attr!r} is not callable (it must take the TaskSpec, return a policy)")
     return obj
 
 
@@ -141,8 +147,10 @@ def _dotted(name: str) -> bool:
     return bool(name) and all(p.isidentifier() for p in name.split("."))
 
 
-def build_user_policy(factory: Callable[[Any], Any], task: Any, name: str) -> Any:
+def build_user_policy(factory: Callable[[Any], Any], task: Any, name: str, flag: str = "policy") -> Any:
     """``factory(task)``, checked to have a callable ``predict``.
+
+    ``flag``: how messages name the policy, before ``name`` (the command line passes ``--policy``).
 
     Raises
     ------
@@ -152,10 +160,10 @@ def build_user_policy(factory: Callable[[Any], Any], task: Any, name: str) -> An
     try:
         policy = factory(task)
     except Exception as exc:
-        raise ValueError(f"--policy {name!r}: the factory raised {type(exc).__name__}: {exc}") from None
+        raise ValueError(f"{flag} {name!r}: the factory raised {type(exc).__name__}: {exc}") from None
     if not callable(getattr(policy, "predict", None)):
         raise ValueError(
-            f"--policy {name!r}: the factory returned {type(policy).__name__}, which has no "
+            f"{flag} {name!r}: the factory returned {type(policy).__name__}, which has no "
             "predict(observation, state, episode_start, deterministic) method"
         )
     return policy
@@ -163,7 +171,9 @@ def build_user_policy(factory: Callable[[Any], Any], task: Any, name: str) -> An
 
 
 
-def resolve_policy(name_or_path: str, label: str | None = None, flag: str = "--policy") -> PolicySpec:
+def resolve_policy(
+    name_or_path: str, label: str | None = None, flag: str = "policy", user_flag: str = "policy"
+) -> PolicySpec:
     """A scripted policy by name (:data:`baselines.POLICIES`), a saved agent by path, or a user policy.
 
     Parameters
@@ -177,7 +187,10 @@ def resolve_policy(name_or_path: str, label: str | None = None, flag: str = "--p
     label : str, optional
         The name in tables (default: the policy name, the agent's :func:`agent_label`, or the reference).
     flag : str
-        The option that named it (for messages).
+        How messages name the parameter that named it (default ``policy``; the command line passes its option).
+    user_flag : str
+        How messages about a user policy (``package.module:factory``) name it, before the reference (default
+        ``policy``; the command line passes ``--policy``); kept in the spec (:attr:`PolicySpec.flag`).
 
     Raises
     ------
@@ -193,15 +206,15 @@ def resolve_policy(name_or_path: str, label: str | None = None, flag: str = "--p
     from baselines.adversaries import ADVERSARIES
 
     if name_or_path in ADVERSARIES:  # the attackers of funnel-arm attack
-        return PolicySpec(label or name_or_path, factory=ADVERSARIES[name_or_path])
+        return PolicySpec(label or name_or_path, factory=ADVERSARIES[name_or_path], flag=user_flag)
     if ":" in str(name_or_path) and not Path(name_or_path).exists():
         import gymnasium as gym
 
         import funnel_env  # noqa: F401 - registers FunnelArm-v0
 
-        factory = load_factory(name_or_path)
-        build_user_policy(factory, gym.make("FunnelArm-v0").unwrapped.task, name_or_path)
-        return PolicySpec(label or name_or_path, factory=factory)
+        factory = load_factory(name_or_path, user_flag)
+        build_user_policy(factory, gym.make("FunnelArm-v0").unwrapped.task, name_or_path, user_flag)
+        return PolicySpec(label or name_or_path, factory=factory, flag=user_flag)
     zpath = agent_paths(name_or_path)[0]
     if not zpath.exists() and not Path(name_or_path).exists():
         raise ValueError(
@@ -358,21 +371,18 @@ def run_episodes(
 
 
 def _who(spec: PolicySpec) -> str:
-    """How messages name a policy: ``--policy NAME`` for a user policy, else ``policy NAME``."""
-    return f"--policy {spec.name!r}" if spec.factory is not None else f"policy {spec.name}"
+    """How messages name a policy: ``FLAG 'NAME'`` for a user policy (:attr:`PolicySpec.flag`), else ``policy NAME``."""
+    return f"{spec.flag} {spec.name!r}" if spec.factory is not None else f"policy {spec.name}"
 
 
 def _predict(spec: PolicySpec, policy: Any, obs: np.ndarray, start: np.ndarray, deterministic: bool) -> Any:
-    """``policy.predict``; a user policy's exception becomes one line naming ``--policy`` (``--debug``: traceback)."""
+    """``policy.predict``; a user policy's exception becomes a :class:`UserPolicyError` naming it (the cause kept)."""
     if spec.factory is None:
         return policy.predict(obs, episode_start=start, deterministic=deterministic)
     try:
         return policy.predict(obs, episode_start=start, deterministic=deterministic)
     except Exception as exc:
-        raise ValueError(
-            f"--policy {spec.name!r}: predict raised {type(exc).__name__}: {exc} (funnel-arm --debug ... shows the "
-            "traceback)"
-        ) from exc
+        raise UserPolicyError(f"{_who(spec)}: predict raised {type(exc).__name__}: {exc}") from exc
 
 
 def _actions(spec: PolicySpec, result: Any, n: int, step: int = 0) -> np.ndarray:

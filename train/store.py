@@ -196,8 +196,12 @@ def save_checkpoint(model: Any, venv: Any, ckpt: Path, state: dict[str, Any]) ->
     _write_json(ckpt / "state.json", {**state, "timesteps_done": int(model.num_timesteps)})
 
 
-def load_checkpoint(ckpt: Path, venv: Any, tensorboard_log: str | None) -> tuple[Any, Any, dict[str, Any]]:
+def load_checkpoint(
+    ckpt: Path, venv: Any, tensorboard_log: str | None, out_name: str = "out"
+) -> tuple[Any, Any, dict[str, Any]]:
     """Load ``ckpt/`` onto a fresh training env; returns ``(model, venv, state)``.
+
+    ``out_name``: how messages name the run directory (the command line passes ``--out``).
 
     Raises
     ------
@@ -230,7 +234,7 @@ def load_checkpoint(ckpt: Path, venv: Any, tensorboard_log: str | None) -> tuple
     if damage is not None:
         raise CheckpointError(
             f"cannot resume: {mpath} has a damaged optimizer state ({damage}; a step was cut half-way); move "
-            f"{ckpt} away to resume from nothing, or start the run afresh in another --out"
+            f"{ckpt} away to resume from nothing, or start the run afresh in another {out_name}"
         )
     if isinstance(model, OffPolicyAlgorithm):
         rpath = ckpt / "replay_buffer.pkl"

@@ -38,7 +38,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -420,13 +420,15 @@ def check_algo_kwargs(cls: Any, kwargs: dict[str, Any], where: str) -> None:
                 raise ValueError(f"{where}: hyperparameter {key} must be {kind_name} {rng}, got {v!r}")
 
 
-def check_env_kwargs(env_kwargs: dict[str, Any]) -> None:
+def check_env_kwargs(env_kwargs: dict[str, Any], name: str = "env_overrides") -> None:
     """Build the environment once with ``env_kwargs`` so that a bad key or value fails before any work.
+
+    ``name``: how the message names the overrides (the command line passes ``--env-kwarg``).
 
     Raises
     ------
     ValueError
-        Naming ``--env-kwarg`` (or the hyperparameters' ``env_wrapper``) and the environment's message.
+        Naming ``name`` (or the hyperparameters' ``env_wrapper``) and the environment's message.
     """
     import gymnasium as gym
 
@@ -435,11 +437,13 @@ def check_env_kwargs(env_kwargs: dict[str, Any]) -> None:
     try:
         gym.make(ENV_ID, **env_kwargs).close()
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"--env-kwarg (or the hyperparameters' env_wrapper): {exc}") from None
+        raise ValueError(f"{name} (or the hyperparameters' env_wrapper): {exc}") from None
 
 
-def check_run_dir(out: str | Path, resume: bool) -> Path:
+def check_run_dir(out: str | Path, resume: bool, out_name: str = "out", resume_name: str = "resume") -> Path:
     """Create the run directory ``out`` (or check the one to resume) before any work; returns it.
+
+    ``out_name``, ``resume_name``: how messages name ``out`` and ``resume`` (the command line passes its options).
 
     Raises
     ------
@@ -448,15 +452,15 @@ def check_run_dir(out: str | Path, resume: bool) -> Path:
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"--out: {out} is a file, not a directory")
+        raise ValueError(f"{out_name}: {out} is a file, not a directory")
     if resume and not out.is_dir():
         raise CheckpointError(f"cannot resume: {out / 'checkpoint' / 'state.json'} not found ({out} does not exist)")
     if not resume and out.is_dir():
         old = [e for e in RUN_ENTRIES if (out / e).exists()]
         if old:
             raise ValueError(
-                f"--out: {out} already holds a training run ({', '.join(old)}); continue it with --resume "
-                "(needs checkpoint/state.json) or choose another --out"
+                f"{out_name}: {out} already holds a training run ({', '.join(old)}); continue it with {resume_name} "
+                f"(needs checkpoint/state.json) or choose another {out_name}"
             )
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -464,7 +468,7 @@ def check_run_dir(out: str | Path, resume: bool) -> Path:
         os.close(fd)
         os.unlink(probe)
     except OSError as exc:
-        raise ValueError(f"--out: cannot write in {out} ({exc.strerror or exc})") from None
+        raise ValueError(f"{out_name}: cannot write in {out} ({exc.strerror or exc})") from None
     return out
 
 
@@ -489,6 +493,7 @@ def train(
     filter: str | None = None,  # noqa: A002 - the flag's name
     resume_hint: str | None = None,
     on_evaluation: Callable[[dict[str, Any]], bool | None] | None = None,
+    flags: Mapping[str, str] | None = None,
 ) -> Path:
     """Train (or resume) one agent; returns the stem of the saved final agent (``out/model``).
 
@@ -517,10 +522,13 @@ def train(
         Train a residual on a scripted policy and/or behind a safety filter (:func:`check_safety`); the
         agent's output layer then starts at zero, and the run's JSON records them under ``safety``.
     resume_hint : str, optional
-        How to continue after Ctrl-C, for the message (default: the same command with ``--resume``).
+        How to continue after Ctrl-C, for the message (default: the same command with ``resume``).
     on_evaluation : callable, optional
         Called with each periodic evaluation (a row of ``eval.csv`` as a dict); if it returns False,
         training stops there and the run is saved as it is (``funnel-arm tune`` prunes trials this way).
+    flags : mapping, optional
+        How messages name the parameters ``out``, ``resume``, ``env_overrides`` and ``residual`` (default:
+        these names; the command line passes its options, e.g. ``{"out": "--out"}``).
 
     Raises
     ------
@@ -557,10 +565,11 @@ def train(
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     env_kwargs = {**TRAINING_DEFAULTS, **hp["env_kwargs"], **(env_overrides or {}), "scenario": scenario}
-    check_env_kwargs(env_kwargs)
-    safety = check_safety(residual, residual_bound, filter)
-    with DirLock(out, "--out"):
-        out = check_run_dir(out, resume)
+    names = {k: k for k in ("out", "resume", "env_overrides", "residual")} | dict(flags or {})
+    check_env_kwargs(env_kwargs, names["env_overrides"])
+    safety = check_safety(residual, residual_bound, filter, residual_name=names["residual"])
+    with DirLock(out, names["out"]):
+        out = check_run_dir(out, resume, names["out"], names["resume"])
         tb = str(out / "tb")
         venv = make_train_env(n_envs, seed, env_kwargs, safety)
         state = {
@@ -577,7 +586,7 @@ def train(
         }
         started = time.time()
         if resume:
-            model, venv, old = load_checkpoint(out / "checkpoint", venv, tb)
+            model, venv, old = load_checkpoint(out / "checkpoint", venv, tb, out_name=names["out"])
             for k in ("algo", "scenario", "seed", "n_envs", "env_kwargs", "safety"):
                 if old.get(k, {} if k == "safety" else None) != state[k]:
                     raise CheckpointError(
@@ -630,7 +639,8 @@ def train(
                     remaining, callback=cb, reset_num_timesteps=not resume, progress_bar=progress_bar, tb_log_name="run"
                 )
             except KeyboardInterrupt:
-                _interrupted(model, out / "checkpoint", state, wall_before + time.time() - started, cut, resume_hint)
+                wall = wall_before + time.time() - started
+                _interrupted(model, out / "checkpoint", state, wall, cut, resume_hint, names["out"], names["resume"])
                 raise
         state["wall_time_s"] = wall_before + time.time() - started
         venv = model.get_env()
@@ -641,10 +651,17 @@ def train(
 
 
 def _interrupted(
-    model: Any, ckpt: Path, state: dict[str, Any], wall: float, cut: dict[str, bool], hint: str | None
+    model: Any,
+    ckpt: Path,
+    state: dict[str, Any],
+    wall: float,
+    cut: dict[str, bool],
+    hint: str | None,
+    out_name: str = "out",
+    resume_name: str = "resume",
 ) -> None:
     """After Ctrl-C: write the checkpoint if the model's state is whole, else keep the last complete one."""
-    hint = hint or "continue with the same command and --resume"
+    hint = hint or f"continue with the same command and {resume_name}"
     damage = optimizer_damage(model) if cut["cut"] else None
     if damage is None:
         state["wall_time_s"] = wall
@@ -658,7 +675,7 @@ def _interrupted(
     where = (
         f"the last complete checkpoint ({kept} steps, in {ckpt}) is kept; {hint}"
         if kept is not None
-        else "no checkpoint is written (there is no complete one yet); start the run afresh in another --out"
+        else f"no checkpoint is written (there is no complete one yet); start the run afresh in another {out_name}"
     )
     print(f"\ninterrupted at {model.num_timesteps} steps inside an optimizer step ({damage}): {where}", file=sys.stderr)
 

@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     for sc in args.scenarios:
         if sc not in SCENARIO_ORDER:
             raise ValueError(f"--scenarios must be among {list(SCENARIO_ORDER)}, got {sc!r}")
-    stage = StagedDir(args.out, outputs=ATTACK_OUTPUTS, command="funnel-arm attack")
+    stage = StagedDir(args.out, "--out", outputs=ATTACK_OUTPUTS, command="funnel-arm attack")
     try:
         t0 = time.time()
         learned = args.learned

@@ -45,7 +45,7 @@ def _run_runs(args: argparse.Namespace) -> int:
         check_scenario(sc, "--scenarios")
     seeds = {sc: scenario_seeds(sc, args.episodes_random, args.episodes_mismatch) for sc in args.scenarios}
     refs = ["funnel-lin"] if args.policies is None else list(args.policies)
-    with StagedDir(args.out, outputs=AGGREGATE_OUTPUTS, command="funnel-arm compare --runs") as stage:
+    with StagedDir(args.out, "--out", outputs=AGGREGATE_OUTPUTS, command="funnel-arm compare --runs") as stage:
         evaluate_runs(args.runs, stage.path, seeds, args.dt, args.horizon, refs, workers=args.workers)
         files = ["runs.csv", "episodes.csv"]
         figures = None if args.no_plots else aggregate_figures
@@ -122,11 +122,11 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("nothing to compare: --policies and --agents are both empty")
     if args.retrain:  # every agent file checked before the retraining (compare checks them again after it)
         for a in agents:
-            resolve_policy(a, flag="--agents")
+            resolve_policy(a, flag="--agents", user_flag="--policy")
     if not args.no_plots:
         require_extra("matplotlib", what="the figures (or --no-plots)")
     safety = safety_from_args(args)
-    stage = StagedDir(args.out, outputs=COMPARE_OUTPUTS, command="funnel-arm compare")
+    stage = StagedDir(args.out, "--out", outputs=COMPARE_OUTPUTS, command="funnel-arm compare")
     try:
         if args.retrain:
             t1 = time.time()

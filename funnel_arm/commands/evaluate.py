@@ -80,7 +80,7 @@ def add_shield_arguments(parser: argparse.ArgumentParser) -> None:
 def safety_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """The shield of ``--filter`` / ``--residual`` / ``--residual-bound`` (``{}`` for none), checked."""
     try:
-        return check_safety(args.residual, args.residual_bound, args.filter)
+        return check_safety(args.residual, args.residual_bound, args.filter, residual_name="--residual")
     except ValueError as exc:
         raise ValueError(f"--{str(exc).split(' ', 1)[0].replace('_', '-')}: {exc}") from None
 
@@ -104,9 +104,9 @@ def _oracle_row(row: dict[str, Any], batch: EpisodeBatch, args: argparse.Namespa
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm evaluate``: print a table, write CSV/JSON (into ``--out``, replaced only when complete)."""
     check_scenario(args.scenario)
-    spec = shielded(resolve_policy(args.policy), safety_from_args(args))
+    spec = shielded(resolve_policy(args.policy, flag="--policy", user_flag="--policy"), safety_from_args(args))
     check_eval_task(args.scenario, args.dt, args.horizon, spec.env_kwargs)
-    stage = StagedDir(args.out, outputs=EVALUATE_OUTPUTS, command="funnel-arm evaluate") if args.out else None
+    stage = StagedDir(args.out, "--out", outputs=EVALUATE_OUTPUTS, command="funnel-arm evaluate") if args.out else None
     with stage or contextlib.nullcontext():
         seeds = list(range(args.seed, args.seed + args.episodes))
         if args.seed < TRAIN_SEED_LIMIT and spec.agent is not None:

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from funnel_arm.commands.argtypes import int_at_least
+from funnel_arm.experiments.sweep import TRAIN_FLAGS
 from funnel_env.extras import require_extra
 from train.config import ALGOS, TRAIN_SEED_LIMIT
 from train.trainer import train
@@ -121,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
         residual=args.residual,
         residual_bound=args.residual_bound,
         filter=args.filter,
+        flags=TRAIN_FLAGS,
     )
     print(f"saved {stem}.zip (+ .pkl, .json) after {time.time() - t0:.0f} s")
     return 0

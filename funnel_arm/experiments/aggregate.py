@@ -536,7 +536,7 @@ def aggregate(
             read(runs_csv.parent / name)  # checked before any work
     if figures is not None:
         require_extra("matplotlib", what="the plots (or --no-plots)")
-    with StagedDir(out, outputs=AGGREGATE_OUTPUTS, command="funnel-arm aggregate") as stage:
+    with StagedDir(out, "--out", outputs=AGGREGATE_OUTPUTS, command="funnel-arm aggregate") as stage:
         for name in INPUTS:
             src = runs_csv if name == "runs.csv" else runs_csv.parent / name
             if src.is_file():

@@ -175,9 +175,10 @@ def compare(
         raise ValueError("nothing to compare: --policies and --agents are both empty")
     if figures is not None:
         require_extra("matplotlib", what="the figures (or --no-plots)")
-    specs: list[PolicySpec] = [resolve_policy(n, flag="--policies/--policy") for n in names]
+    specs: list[PolicySpec] = [resolve_policy(n, flag="--policies/--policy", user_flag="--policy") for n in names]
     labels = agent_labels(agent_list)
-    specs += [resolve_policy(a, label, flag="--agents") for a, label in zip(agent_list, labels, strict=True)]
+    for a, label in zip(agent_list, labels, strict=True):
+        specs.append(resolve_policy(a, label, flag="--agents", user_flag="--policy"))
     specs = [shielded(spec, safety or {}) for spec in specs]
     labels = [s.name for s in specs]
     dup = sorted({n for n in labels if labels.count(n) > 1})
@@ -186,7 +187,10 @@ def compare(
     for sc in scenarios:
         for kw in {tuple(sorted(spec.env_kwargs.items())) for spec in specs}:
             check_eval_task(sc, dt, horizon, dict(kw))
-    stage = out if isinstance(out, StagedDir) else StagedDir(out, outputs=COMPARE_OUTPUTS, command="funnel-arm compare")
+    if isinstance(out, StagedDir):
+        stage = out
+    else:
+        stage = StagedDir(out, "--out", outputs=COMPARE_OUTPUTS, command="funnel-arm compare")
     with stage:
         return _compare(
             stage.path, specs, scenarios, episodes_random, episodes_mismatch, dt, horizon, figures, oracle, shipped_mpc,

@@ -131,7 +131,7 @@ def shielded(spec: PolicySpec, safety: dict[str, Any]) -> PolicySpec:
     tag = "+".join(x for x in (safety.get("residual") and f"res({safety['residual']})", safety.get("filter")) if x)
     scripted = spec.scripted or (spec.name if spec.agent is None and spec.factory is None and not spec.random else None)
     return PolicySpec(
-        f"{spec.name}+{tag}", spec.env_kwargs, spec.agent, spec.factory, dict(safety), spec.random, scripted
+        f"{spec.name}+{tag}", spec.env_kwargs, spec.agent, spec.factory, dict(safety), spec.random, scripted, spec.flag
     )
 
 

@@ -817,7 +817,7 @@ def sweep(
         preset.map_disturbances if map_grid else (),
         float(dt),
     )
-    stage = StagedDir(out, outputs=ROBUSTNESS_OUTPUTS, command="funnel-arm robustness", resumable=True)
+    stage = StagedDir(out, "--out", outputs=ROBUSTNESS_OUTPUTS, command="funnel-arm robustness", resumable=True)
     try:
         return _run_plan(stage, plan, refs, names, n_seeds, scenario, workers, ray_address, map_grid, figures, progress)
     except BaseException as exc:

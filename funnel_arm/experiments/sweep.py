@@ -62,8 +62,12 @@ __all__ = [
     "RUNS_COLUMNS",
     "evaluate_run",
     "evaluate_runs",
+    "TRAIN_FLAGS",
 ]
 
+TRAIN_FLAGS = {"out": "--out", "resume": "--resume", "env_overrides": "--env-kwarg", "residual": "--residual"}
+"""How :func:`train.trainer.train`'s messages name its parameters in ``funnel-arm train`` and in the runs of
+a sweep (each an ordinary ``funnel-arm train`` run): its ``flags``."""
 EVAL_FREQ = {"ppo": 30_000, "sac": 10_000, "td3": 10_000}
 """Steps between the periodic evaluations (and checkpoints) of the shipped agents."""
 RESIDUAL_BASE = "funnel-lin"
@@ -454,7 +458,7 @@ def train_run(kwargs: dict[str, Any], resume: bool, command: str | None = None) 
     from train.trainer import train
 
     hint = "run the same funnel-arm sweep command again to continue"
-    stem = train(**kwargs, resume=resume, command=command, resume_hint=hint)
+    stem = train(**kwargs, resume=resume, command=command, resume_hint=hint, flags=TRAIN_FLAGS)
     doc = json.loads(stem.with_suffix(".json").read_text())
     return {k: doc.get(k) for k in ("timesteps_done", "wall_time_s", "time_to_success", "training_violations")}
 
@@ -662,7 +666,7 @@ def evaluate_run(ref: str, label: str, seeds: dict[str, list[int]], dt: float, h
     """
     from train.rollout import resolve_policy, run_episodes
 
-    spec = resolve_policy(ref, label, flag="--runs")
+    spec = resolve_policy(ref, label, flag="--runs", user_flag="--policy")
     out = {}
     for sc, sc_seeds in seeds.items():
         b = run_episodes(spec, sc, sc_seeds, horizon=horizon, dt=dt)
@@ -741,10 +745,11 @@ def evaluate_runs(
 
     found = find_runs(runs)
     for ref in references:
-        resolve_policy(ref, flag="--policies")
+        resolve_policy(ref, flag="--policies", user_flag="--policy")
     docs = {}
     for algo, seed, d in found:
-        resolve_policy(str(d / "model.zip"), f"{algo}/seed-{seed}", flag="--runs")  # every model loads
+        # every model loads
+        resolve_policy(str(d / "model.zip"), f"{algo}/seed-{seed}", flag="--runs", user_flag="--policy")
         docs[(algo, seed)] = _read_json(d / "model.json")
     items: list[tuple[str, int | None, str, Path | None]] = [(r, None, r, None) for r in references]
     items += [(algo, seed, str((d / "model.zip").absolute()), d) for algo, seed, d in found]  # absolute: Ray workers
