@@ -9,9 +9,11 @@ Not a test (pytest does not collect it): a script, run once on the tree before a
 Each case runs one ``funnel-arm`` command (compare, evaluate, robustness --quick, reproduce, aggregate,
 oracle) into its own directory and keeps its stdout, stderr, exit code and every file it wrote.
 ``--diff`` compares two snapshots byte for byte, after masking what differs from run to run by nature:
-wall times (the ``*_s``/``*time*``/``wall*`` columns of CSV and JSON files and ``in 12.3 s``-style figures in
-the printed text), the absolute output paths and the PNG figures' bytes (compared by presence only:
-matplotlib writes its version into them). It prints every file that differs and exits 1 if any does.
+wall times (the ``*_s``/``*time*``/``wall*`` columns of CSV and JSON files, ``in 12.3 s``-style figures and
+episodes/s in the printed text, the rows of printed tables named ``wall*`` or ``*_s``, and the progress lines
+``k/N jobs done``, printed every 10 s, but the last), the absolute output paths and the PNG figures' bytes
+(compared by presence only: matplotlib writes its version into them). It prints every file that differs and
+exits 1 if any does.
 """
 
 from __future__ import annotations
@@ -48,7 +50,13 @@ CASES: dict[str, list[str]] = {
 }
 
 _TIME_COLUMN = re.compile(r"(^|_)(time|wall|seconds|elapsed|solve_s|train_s|walltime)|_s$|time_", re.I)
-_TIME_TEXT = re.compile(r"\d+(\.\d+)?\s*(s|ms|min|seconds)\b|\d+:\d\d(:\d\d)?|\d+(\.\d+)?it/s|\d+(\.\d+)?s/it")
+_TIME_TEXT = re.compile(
+    r" *\d+(\.\d+)?\s*(s|ms|min|seconds)\b|\d+:\d\d(:\d\d)?|\d+(\.\d+)?it/s|\d+(\.\d+)?s/it|\d+(\.\d+)? episodes/s"
+)
+_TIMED_ROW = re.compile(r"^(wall\w*|\w+_s)$")
+"""The name of a row of wall times in a printed table (``wall_s`` of ``funnel-arm reproduce``)."""
+_PROGRESS = re.compile(r"^\s*(\d+)/(\d+) jobs done,\s*<T>$")
+"""A progress line, printed every 10 s of wall time (how many depends on the machine's speed) and at the end."""
 
 
 def run_cases(out: Path, only: list[str] | None) -> None:
@@ -70,8 +78,15 @@ def run_cases(out: Path, only: list[str] | None) -> None:
 
 
 def _mask_text(text: str, case: Path) -> str:
-    text = text.replace(str(case), "<OUT>")
-    return _TIME_TEXT.sub("<T>", text)
+    text = _TIME_TEXT.sub("<T>", text.replace(str(case), "<OUT>"))
+    lines = []
+    for line in text.splitlines(keepends=True):
+        key = line.split(maxsplit=1)[0] if line.strip() else ""
+        progress = _PROGRESS.match(line.rstrip("\n"))
+        if progress and progress.group(1) != progress.group(2):  # the last one (N/N) is kept
+            continue
+        lines.append(f"{key} <T>\n" if _TIMED_ROW.match(key) else line)
+    return "".join(lines)
 
 
 def _mask_csv(text: str) -> str:

@@ -27,7 +27,7 @@ from train.config import COMPARE_SEED_BASE, TRAIN_SEED_LIMIT, check_safety
 from train.files import StagedDir, write_csv
 from train.rollout import EpisodeBatch, resolve_policy, run_episodes
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["add_arguments", "add_shield_arguments", "safety_from_args", "run"]
 
 
 EVALUATE_OUTPUTS = ("evaluation.csv", "episodes.csv", "evaluation.json", "oracle")

@@ -86,7 +86,7 @@ def format_table(rows: list[dict[str, Any]], markdown: bool = False) -> str:
     return "\n".join(lines)
 
 
-# -- CLI ---------------------------------------------------------------------------------------------
+# -- checks ------------------------------------------------------------------------------------------
 def check_scenario(scenario: str, flag: str = "--scenario") -> None:
     """ValueError naming ``flag`` unless ``scenario`` is a scenario name."""
     from funnel_env.scenarios import get_scenario
