@@ -652,6 +652,7 @@ RUNS_COLUMNS = (
     "train_funnel_violation_episodes",
     "train_beta_exit_episodes",
     "train_violation_steps",
+    "run",
 )
 """The columns of ``runs.csv`` (``compare --runs``): one row per run (or reference policy) and scenario."""
 
