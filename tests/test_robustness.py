@@ -186,7 +186,7 @@ def test_local_and_ray_sweeps_write_identical_csvs(tmp_path):
 
     kw = dict(policies=["lqr", "funnel-lin"], criteria=["dt", "obs_noise", "torque_noise"], levels=["3"], seeds=3)
     kw.update(map_grid=False)
-    kw.update(plots=False, progress=None, horizon=1.5)
+    kw.update(progress=None, horizon=1.5)
     sweep(tmp_path / "local", workers=2, **kw)
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env=ray_runtime_env())
     try:
@@ -195,3 +195,20 @@ def test_local_and_ray_sweeps_write_identical_csvs(tmp_path):
         ray.shutdown()
     for f in ("robustness.csv", "scores.csv"):
         assert (tmp_path / "local" / f).read_text() == (tmp_path / "ray" / f).read_text()
+
+
+def test_an_episode_that_ends_in_a_non_finite_state_is_a_failure_not_a_crash(tmp_path):
+    """A mass of 0.001 x nominal blows the state up within a few steps: the env ends those episodes, and the
+    policy is not asked to act on their non-finite observations (found by tests/test_fuzz_robustness.py)."""
+    import csv
+
+    from funnel_arm.cli import main
+
+    argv = ["robustness", "--out", str(tmp_path / "rob"), "--policies", "funnel-lin", "--criteria", "mismatch_m",
+            "--levels", "mismatch_m=0.001", "--horizon", "0.2", "--scenario", "mismatch", "--seeds", "4",
+            "--workers", "0", "--no-plots", "--no-map"]  # fmt: skip
+    assert main(argv) == 0
+    with open(tmp_path / "rob" / "robustness.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(r["policy"], r["criterion"]) for r in rows] == [("funnel-lin", "mismatch_m")]
+    assert float(rows[0]["success_rate"]) == 0.0

@@ -35,7 +35,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -218,13 +218,15 @@ def check_algo_kwargs(cls: Any, kwargs: dict[str, Any], where: str) -> None:
                 raise ValueError(f"{where}: hyperparameter {key} must be {kind_name} {rng}, got {v!r}")
 
 
-def check_env_kwargs(env_kwargs: dict[str, Any]) -> None:
+def check_env_kwargs(env_kwargs: dict[str, Any], name: str = "env_overrides") -> None:
     """Build the environment once with ``env_kwargs`` so that a bad key or value fails before any work.
+
+    ``name``: how the message names the overrides (the command line passes ``--env-kwarg``).
 
     Raises
     ------
     ValueError
-        Naming ``--env-kwarg`` (or the hyperparameters' ``env_wrapper``) and the environment's message.
+        Naming ``name`` (or the hyperparameters' ``env_wrapper``) and the environment's message.
     """
     import gymnasium as gym
 
@@ -233,11 +235,13 @@ def check_env_kwargs(env_kwargs: dict[str, Any]) -> None:
     try:
         gym.make(ENV_ID, **env_kwargs).close()
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"--env-kwarg (or the hyperparameters' env_wrapper): {exc}") from None
+        raise ValueError(f"{name} (or the hyperparameters' env_wrapper): {exc}") from None
 
 
-def check_run_dir(out: str | Path, resume: bool) -> Path:
+def check_run_dir(out: str | Path, resume: bool, out_name: str = "out", resume_name: str = "resume") -> Path:
     """Create the run directory ``out`` (or check the one to resume) before any work; returns it.
+
+    ``out_name``, ``resume_name``: how messages name ``out`` and ``resume`` (the command line passes its options).
 
     Raises
     ------
@@ -246,21 +250,21 @@ def check_run_dir(out: str | Path, resume: bool) -> Path:
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"--out: {out} is a file, not a directory")
+        raise ValueError(f"{out_name}: {out} is a file, not a directory")
     if resume and not out.is_dir():
         raise CheckpointError(f"cannot resume: {out / 'checkpoint' / 'state.json'} not found ({out} does not exist)")
     if not resume and out.is_dir():
         old = [e for e in RUN_ENTRIES if (out / e).exists()]
         if old:
             raise ValueError(
-                f"--out: {out} already holds a training run ({', '.join(old)}); continue it with --resume "
-                "(needs checkpoint/state.json) or choose another --out"
+                f"{out_name}: {out} already holds a training run ({', '.join(old)}); continue it with {resume_name} "
+                f"(needs checkpoint/state.json) or choose another {out_name}"
             )
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe_write(out)
     except OSError as exc:
-        raise ValueError(f"--out: cannot write in {out} ({exc.strerror or exc})") from None
+        raise ValueError(f"{out_name}: cannot write in {out} ({exc.strerror or exc})") from None
     return out
 
 
@@ -283,6 +287,7 @@ def train(
     safety: SafetySpec | None = None,
     resume_hint: str | None = None,
     on_evaluation: Callable[[dict[str, Any]], bool | None] | None = None,
+    flags: Mapping[str, str] | None = None,
 ) -> Path:
     """Train (or resume) one agent; returns the stem of the saved final agent (``out/model``).
 
@@ -312,10 +317,13 @@ def train(
         (:class:`baselines.safety.SafetySpec`); with a residual the agent's output layer starts at zero. The
         run's JSON records it under ``safety`` (:meth:`~baselines.safety.SafetySpec.to_dict`).
     resume_hint : str, optional
-        How to continue after Ctrl-C, for the message (default: the same command with ``--resume``).
+        How to continue after Ctrl-C, for the message (default: the same command with ``resume``).
     on_evaluation : callable, optional
         Called with each periodic evaluation (a row of ``eval.csv`` as a dict); if it returns False,
         training stops there and the run is saved as it is (``funnel-arm tune`` prunes trials this way).
+    flags : mapping, optional
+        How messages name the parameters ``out``, ``resume`` and ``env_overrides`` (default: these names;
+        the command line passes its options, e.g. ``{"out": "--out"}``).
 
     Raises
     ------
@@ -332,13 +340,15 @@ def train(
     run = _check_run_inputs(algo, scenario, timesteps, seed, n_envs, hyperparams, eval_freq, n_eval, ckpt_freq,
                             env_overrides)  # fmt: skip
     safety = _check_safety(safety)
-    with DirLock(out, "--out"):
-        out = check_run_dir(out, resume)
+    names = {k: k for k in ("out", "resume", "env_overrides")} | dict(flags or {})
+    check_env_kwargs(run.env_kwargs, names["env_overrides"])
+    with DirLock(out, names["out"]):
+        out = check_run_dir(out, resume, names["out"], names["resume"])
         venv = make_train_env(run.n_envs, seed, run.env_kwargs, safety)
         state = _initial_state(run, scenario, seed, safety)
         started = time.time()
         if resume:
-            model, venv, wall_before = _resume(out, venv, state)
+            model, venv, wall_before = _resume(out, venv, state, names["out"])
         else:
             model, wall_before = _new_model(run, venv, seed, str(out / "tb"), safety), 0.0
         done = int(model.num_timesteps)
@@ -355,7 +365,8 @@ def train(
                     remaining, callback=cb, reset_num_timesteps=not resume, progress_bar=progress_bar, tb_log_name="run"
                 )
             except KeyboardInterrupt:
-                _interrupted(model, out / "checkpoint", state, wall_before + time.time() - started, cut, resume_hint)
+                wall = wall_before + time.time() - started
+                _interrupted(model, out / "checkpoint", state, wall, cut, resume_hint, names["out"], names["resume"])
                 raise
         state["wall_time_s"] = wall_before + time.time() - started
         venv = model.get_env()
@@ -414,7 +425,6 @@ def _check_run_inputs(
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     env_kwargs = {**TRAINING_DEFAULTS, **hp["env_kwargs"], **(env_overrides or {}), "scenario": scenario}
-    check_env_kwargs(env_kwargs)
     return _RunInputs(algo, cls, hp_raw, hp, hp_name, total, n_envs, env_kwargs)
 
 
@@ -444,12 +454,12 @@ def _initial_state(run: _RunInputs, scenario: str, seed: int, safety: SafetySpec
     }
 
 
-def _resume(out: Path, venv: Any, state: dict[str, Any]) -> tuple[Any, Any, float]:
+def _resume(out: Path, venv: Any, state: dict[str, Any], out_name: str = "out") -> tuple[Any, Any, float]:
     """Load ``out/checkpoint`` into ``venv``, check that it is this run, carry its counts into ``state``.
 
     Returns the model, the (normalised) environment and the wall time already spent.
     """
-    model, venv, old = load_checkpoint(out / "checkpoint", venv, str(out / "tb"))
+    model, venv, old = load_checkpoint(out / "checkpoint", venv, str(out / "tb"), out_name=out_name)
     bad = identity_mismatch(old, state)
     if bad is not None:
         k, got, wanted = bad
@@ -504,10 +514,17 @@ def _description(
 
 
 def _interrupted(
-    model: Any, ckpt: Path, state: dict[str, Any], wall: float, cut: dict[str, bool], hint: str | None
+    model: Any,
+    ckpt: Path,
+    state: dict[str, Any],
+    wall: float,
+    cut: dict[str, bool],
+    hint: str | None,
+    out_name: str = "out",
+    resume_name: str = "resume",
 ) -> None:
     """After Ctrl-C: write the checkpoint if the model's state is whole, else keep the last complete one."""
-    hint = hint or "continue with the same command and --resume"
+    hint = hint or f"continue with the same command and {resume_name}"
     damage = optimizer_damage(model) if cut["cut"] else None
     if damage is None:
         state["wall_time_s"] = wall
@@ -521,7 +538,7 @@ def _interrupted(
     where = (
         f"the last complete checkpoint ({kept} steps, in {ckpt}) is kept; {hint}"
         if kept is not None
-        else "no checkpoint is written (there is no complete one yet); start the run afresh in another --out"
+        else f"no checkpoint is written (there is no complete one yet); start the run afresh in another {out_name}"
     )
     print(f"\ninterrupted at {model.num_timesteps} steps inside an optimizer step ({damage}): {where}", file=sys.stderr)
 

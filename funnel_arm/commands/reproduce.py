@@ -37,7 +37,7 @@ REPRODUCE_OUTPUTS = ("fig*.png", "summary.json")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``funnel-arm reproduce``."""
-    from funnel_arm.argtypes import finite_float, int_at_least
+    from funnel_arm.commands.argtypes import finite_float, int_at_least
 
     parser.add_argument("--mode", choices=("continuous", "sampled"), default="continuous")
     parser.add_argument(
@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--dt {args.dt:g}, --horizon {horizon:g}, --u-max {args.u_max:g}: {exc}") from None
     stage = None
     if args.out is not None:
-        stage = StagedDir(args.out, outputs=REPRODUCE_OUTPUTS, command="funnel-arm reproduce")
+        stage = StagedDir(args.out, "--out", outputs=REPRODUCE_OUTPUTS, command="funnel-arm reproduce")
     try:
         if stage is not None:
             require_extra("matplotlib", what="the figures of --out")
