@@ -70,39 +70,52 @@ nav:
   - "The ceiling: oracle and MPC": ceiling.md
   - API reference:
       - Overview: api/index.md
-      - funnel_env.env: api/funnel_env.env.md
-      - funnel_env.config: api/funnel_env.config.md
-      - funnel_env.imperfections: api/funnel_env.imperfections.md
-      - funnel_env.vector: api/funnel_env.vector.md
-      - funnel_env.scenarios: api/funnel_env.scenarios.md
-      - funnel_env.params: api/funnel_env.params.md
-      - funnel_env.reference: api/funnel_env.reference.md
-      - funnel_env.funnels: api/funnel_env.funnels.md
-      - funnel_env.disturbances: api/funnel_env.disturbances.md
-      - funnel_env.metrics: api/funnel_env.metrics.md
-      - funnel_env.kernels: api/funnel_env.kernels.md
-      - funnel_env.dynamics: api/funnel_env.dynamics.md
-      - funnel_env.backends: api/funnel_env.backends.md
-      - baselines: api/baselines.md
-      - baselines.base: api/baselines.base.md
-      - baselines.funnel: api/baselines.funnel.md
-      - baselines.policies: api/baselines.policies.md
-      - baselines.reproduce: api/baselines.reproduce.md
-      - baselines.safety: api/baselines.safety.md
-      - baselines.lookahead: api/baselines.lookahead.md
-      - baselines.safe_env: api/baselines.safe_env.md
-      - baselines.symbolic: api/baselines.symbolic.md
-      - baselines.oracle: api/baselines.oracle.md
-      - baselines.mpc: api/baselines.mpc.md
-      - train.evaluate: api/train.evaluate.md
-      - train.compare: api/train.compare.md
-      - train.train: api/train.train.md
-      - train.config: api/train.config.md
-      - train.sb3_vec: api/train.sb3_vec.md
-      - train.safe_vec: api/train.safe_vec.md
-      - train.robustness: api/train.robustness.md
-      - train.executor: api/train.executor.md
-      - train.sweep: api/train.sweep.md
-      - train.aggregate: api/train.aggregate.md
-      - train.tune: api/train.tune.md
-      - train.oracle: api/train.oracle.md
+      - funnel_env:
+          - funnel_env.env: api/funnel_env.env.md
+          - funnel_env.config: api/funnel_env.config.md
+          - funnel_env.imperfections: api/funnel_env.imperfections.md
+          - funnel_env.vector: api/funnel_env.vector.md
+          - funnel_env.scenarios: api/funnel_env.scenarios.md
+          - funnel_env.params: api/funnel_env.params.md
+          - funnel_env.reference: api/funnel_env.reference.md
+          - funnel_env.funnels: api/funnel_env.funnels.md
+          - funnel_env.disturbances: api/funnel_env.disturbances.md
+          - funnel_env.metrics: api/funnel_env.metrics.md
+          - funnel_env.kernels: api/funnel_env.kernels.md
+          - funnel_env.dynamics: api/funnel_env.dynamics.md
+          - funnel_env.backends: api/funnel_env.backends.md
+          - funnel_env.extras: api/funnel_env.extras.md
+      - baselines:
+          - baselines: api/baselines.md
+          - baselines.base: api/baselines.base.md
+          - baselines.funnel: api/baselines.funnel.md
+          - baselines.policies: api/baselines.policies.md
+          - baselines.reproduce: api/baselines.reproduce.md
+          - baselines.symbolic: api/baselines.symbolic.md
+          - baselines.oracle: api/baselines.oracle.md
+          - baselines.mpc: api/baselines.mpc.md
+      - baselines.safety:
+          - baselines.safety: api/baselines.safety.md
+          - baselines.safety.filters: api/baselines.safety.filters.md
+          - baselines.safety.lookahead: api/baselines.safety.lookahead.md
+          - baselines.safety.wrappers: api/baselines.safety.wrappers.md
+      - train:
+          - train.trainer: api/train.trainer.md
+          - train.rollout: api/train.rollout.md
+          - train.store: api/train.store.md
+          - train.files: api/train.files.md
+          - train.config: api/train.config.md
+          - train.sb3_vec: api/train.sb3_vec.md
+          - train.safe_vec: api/train.safe_vec.md
+      - funnel_arm.experiments:
+          - funnel_arm.experiments.evaluate: api/funnel_arm.experiments.evaluate.md
+          - funnel_arm.experiments.compare: api/funnel_arm.experiments.compare.md
+          - funnel_arm.experiments.robustness: api/funnel_arm.experiments.robustness.md
+          - funnel_arm.experiments.sweep: api/funnel_arm.experiments.sweep.md
+          - funnel_arm.experiments.aggregate: api/funnel_arm.experiments.aggregate.md
+          - funnel_arm.experiments.tune: api/funnel_arm.experiments.tune.md
+          - funnel_arm.experiments.oracle: api/funnel_arm.experiments.oracle.md
+          - funnel_arm.experiments.attack: api/funnel_arm.experiments.attack.md
+          - funnel_arm.experiments.executor: api/funnel_arm.experiments.executor.md
+      - funnel_arm:
+          - funnel_arm.plots: api/funnel_arm.plots.md

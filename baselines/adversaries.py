@@ -18,7 +18,7 @@ name               torque
 =================  ===========================================================================================
 
 The learned attacker (an SB3 agent trained behind a filter to leave the funnel or B) is a shipped agent, not
-a name here: ``funnel-arm attack --learned PATH`` (:mod:`train.attack`).
+a name here: ``funnel-arm attack --learned PATH`` (:mod:`funnel_arm.experiments.attack`).
 """
 
 from __future__ import annotations

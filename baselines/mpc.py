@@ -128,7 +128,7 @@ class MPCPolicy(Policy):
     ------
     ValueError
         A horizon that is not a positive multiple of ``dt``, a negative weight, an unknown solver
-        option; :class:`~funnel_env.clitools.MissingExtraError` if CasADi is not installed.
+        option; :class:`~funnel_env.extras.MissingExtraError` if CasADi is not installed.
     """
 
     name = "mpc"

@@ -6,7 +6,7 @@ dependencies (torch, stable-baselines3, matplotlib) inside ``run``, so that ``fu
 Errors: every invalid value or file ends in one line on stderr, ``funnel-arm COMMAND: <message>``, that
 names the flag or the file and what is allowed, with exit code 2 (also when an optional extra is missing:
 the line names the extra to install). A subcommand reports a user error by raising :class:`ValueError`
-(or :class:`~funnel_env.clitools.MissingExtraError`); anything else is a bug and keeps its traceback.
+(or :class:`~funnel_env.extras.MissingExtraError`); anything else is a bug and keeps its traceback.
 ``funnel-arm --debug COMMAND ...`` shows the traceback of user errors too. Ctrl-C exits with 130.
 """
 

@@ -1,4 +1,4 @@
-"""The adversary zoo (baselines.adversaries) and ``funnel-arm attack`` (train.attack)."""
+"""The adversary zoo (baselines.adversaries) and ``funnel-arm attack`` (funnel_arm.experiments.attack)."""
 
 from __future__ import annotations
 

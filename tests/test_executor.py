@@ -1,5 +1,5 @@
-"""train.executor: the same results in this process, in local worker processes and as Ray tasks; failures
-reported with their parameters; an unreachable Ray address is a ValueError naming --ray-address."""
+"""funnel_arm.experiments.executor: the same results in this process, in local worker processes and as Ray tasks;
+failures reported with their parameters; an unreachable Ray address is a ValueError naming --ray-address."""
 
 from __future__ import annotations
 

@@ -103,7 +103,8 @@ def test_n1_a_filesystem_without_locks_never_leaves_the_user_stuck(tmp_path, mon
 def test_n1_workers_end_with_their_parent(tmp_path):
     """A worker process of the executor ends within seconds when the process that started it is killed."""
     code = (
-        "import os, sys, time\nsys.path.insert(0, sys.argv[1])\nfrom train.executor import Job, iter_results\n"
+        "import os, sys, time\nsys.path.insert(0, sys.argv[1])\n"
+        "from funnel_arm.experiments.executor import Job, iter_results\n"
         "for r in iter_results([Job(time.sleep, (60,))], workers=1):\n    pass\n"
     )
     parent = subprocess.Popen([sys.executable, "-c", code, str(ROOT)], cwd=ROOT)

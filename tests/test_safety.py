@@ -1,4 +1,4 @@
-"""Residual policies and safety filters (baselines.safety, baselines.lookahead, baselines.safe_env)."""
+"""Residual policies and safety filters (baselines.safety: filters, lookahead, wrappers)."""
 
 from __future__ import annotations
 

@@ -69,7 +69,7 @@ class PolicySpec:
         with stable-baselines3's ``predict``.
     safety : dict
         ``{"residual", "residual_bound", "filter"}`` (empty for none): the policy acts through a residual
-        on a scripted policy and/or a safety filter (:class:`baselines.safe_env.SafeVectorEnv`).
+        on a scripted policy and/or a safety filter (:class:`baselines.safety.wrappers.SafeVectorEnv`).
     random : bool
         A uniformly random agent (``--policy random``), seeded per episode.
     scripted : str or None

@@ -260,7 +260,7 @@ def shipped_agents(directory: str | Path = AGENTS_DIR) -> list[Path]:
 
 
 def agent_labels(paths: list[str | Path]) -> list[str]:
-    """Distinct table labels for saved agents: :func:`~train.evaluate.agent_label`, with as many parent folders
+    """Distinct table labels for saved agents: :func:`agent_label`, with as many parent folders
     as it takes to tell apart agents whose files have the same name (``a/sac``, ``b/sac``)."""
     zips = [Path(p).with_suffix(".zip") if Path(p).suffix in (".pkl", ".json") else Path(p) for p in paths]
     labels = [agent_label(z) for z in zips]

@@ -27,7 +27,7 @@ class FunnelArmTraining(gym.Wrapper):
         A FunnelArm-v0 environment made by ``gym.make`` (its ``spec.kwargs`` are kept).
     residual, residual_bound, filter : optional
         A residual on a scripted policy and/or a safety filter (as ``funnel-arm train --residual ...
-        --filter ...``; :class:`baselines.safe_env.SafeActionWrapper`), so that a zoo hyperparameter file
+        --filter ...``; :class:`baselines.safety.wrappers.SafeActionWrapper`), so that a zoo hyperparameter file
         reproduces a safe run: ``env_wrapper: [{train.wrappers.FunnelArmTraining: {residual: funnel-lin,
         filter: predictive}}]``.
     **env_kwargs

@@ -18,13 +18,13 @@ Three batched pieces, each built from the task the environment publishes (``env.
       model, (23) started from the state that torque leads to keeps every funnel and B over the
       look-ahead window (default: until the end of the episode); otherwise it applies (23)'s torque,
       or, where (23)'s torque fails the check too, the best torque of a one-step search with (23) as the
-      base policy (:class:`PredictiveFilter`). The prediction and what it knows: :mod:`baselines.lookahead`.
+      base policy (:class:`PredictiveFilter`). The prediction and what it knows: :mod:`baselines.safety.lookahead`.
     * ``robust`` (:class:`RobustFilter`) runs the predictive check on every model of the task's published
       uncertainty set (the nominal plant, and the vertices of its parameter box with the constant
       disturbances +-D), in one batch; a torque passes only if every model keeps the output funnel and B.
 :class:`Shield`
     Residual and/or filter in one step ``shield(obs, action) -> (env_actions, info)``; the wrappers of
-    :mod:`baselines.safe_env` (FunnelArm-v0, the vector env) and ``train.safe_vec`` (SB3) use it.
+    :mod:`baselines.safety.wrappers` (FunnelArm-v0, the vector env) and ``train.safe_vec`` (SB3) use it.
 
 Info (arrays, one entry per sub-environment)
 --------------------------------------------
@@ -40,7 +40,7 @@ Info (arrays, one entry per sub-environment)
     With a residual: the base policy's torque, ``r_max * a`` and whether the bound (``|a| > 1``) or
     the torque clip was active.
 ``filter_intervened``, ``filter_reason``
-    With a filter: whether it replaced the torque by (23)'s, and why (:data:`~baselines.lookahead.REASONS`:
+    With a filter: whether it replaced the torque by (23)'s, and why (:data:`~baselines.safety.lookahead.REASONS`:
     ``accepted``, ``e0_funnel``, ``e1_funnel``, ``e2_funnel``, ``output_funnel``, ``beta``).
 ``filter_verified``, ``filter_violation_time``, ``filter_fallback``
     ``predictive`` and ``robust``: whether the torque applied passed the look-ahead (False when the agent's
@@ -238,9 +238,10 @@ class SafetyFilter(ABC):
     substeps : int, optional
         Integrator steps per control period (the env's ``substeps``; default ``ceil(dt / 0.01)``).
     backend : {"auto", "numba", "numpy"}
-        Of the kernel (:mod:`baselines.lookahead`).
+        Of the kernel (:mod:`baselines.safety.lookahead`).
     **loop_kwargs
-        ``margin``, ``beta_min``, ``disturbance_bound``, ``gain_cap`` of :class:`~baselines.lookahead.NominalLoop`.
+        ``margin``, ``beta_min``, ``disturbance_bound``, ``gain_cap`` of
+        :class:`~baselines.safety.lookahead.NominalLoop`.
     """
 
     name = "filter"
@@ -253,7 +254,7 @@ class SafetyFilter(ABC):
         self.last: dict[str, NDArray] = {}
 
     def _loop_kwargs(self) -> dict[str, Any]:
-        """Extra arguments of the kernel (:class:`~baselines.lookahead.NominalLoop`) a subclass adds."""
+        """Extra arguments of the kernel (:class:`~baselines.safety.lookahead.NominalLoop`) a subclass adds."""
         return {}
 
     def check_env(self, task: TaskSpec, substeps: int | None = None) -> None:
@@ -336,7 +337,7 @@ class ThresholdFilter(SafetyFilter):
 class PredictiveFilter(SafetyFilter):
     """Accept the agent's torque only if (23), started from the state it leads to, keeps every funnel (nominal model).
 
-    See :mod:`baselines.lookahead` for the check, what the prediction knows and how the disturbance is
+    See :mod:`baselines.safety.lookahead` for the check, what the prediction knows and how the disturbance is
     treated. A rejected torque is replaced by (23)'s torque at the current observation (``fallback =
     "funnel-lin"``) whenever that torque passes the same check. On the nominal model this is recursively
     safe: once a torque was accepted, (23)'s next torque is exactly the first step of the trajectory that
@@ -468,7 +469,7 @@ class RobustFilter(PredictiveFilter):
     """The predictive filter checked on every model of the task's published uncertainty set (its vertices).
 
     A torque is accepted only if the look-ahead of :class:`PredictiveFilter` passes for **each** of the
-    models (:attr:`~baselines.lookahead.NominalLoop.models`): the nominal plant with d = 0, and every vertex
+    models (:attr:`~baselines.safety.lookahead.NominalLoop.models`): the nominal plant with d = 0, and every vertex
     plant of the parameter box of ``task.uncertainty`` (:class:`~funnel_env.scenarios.UncertaintySet`:
     ``2**3`` corners of m, c, d in ``mismatch``, the nominal plant elsewhere) with the constant
     disturbances ``+D`` and ``-D``, ``D = task.uncertainty.disturbance_bound``. The same fallback ((23)'s

@@ -60,9 +60,9 @@ TABLE_COLUMNS = (
 The first twelve are the benchmark's metrics; ``t_end`` (mean time at which the episodes ended) follows,
 so that a failed run's small errors, measured only until it terminated, are not mistaken for good
 tracking; ``rms_over_oracle`` is the mean RMS error over the oracle's on the same seeds
-(:mod:`train.oracle`); ``intervention_fraction`` (steps on which a residual's bound or a safety filter changed the
-agent's torque) and ``mean_correction`` (mean ``|u_applied - u_agent|``, N m) are empty for policies
-that act without one."""
+(:mod:`funnel_arm.experiments.oracle`); ``intervention_fraction`` (steps on which a residual's bound or a
+safety filter changed the agent's torque) and ``mean_correction`` (mean ``|u_applied - u_agent|``, N m) are
+empty for policies that act without one."""
 
 
 # -- tables ------------------------------------------------------------------------------------------
@@ -215,7 +215,7 @@ def _json_safe(value: Any) -> Any:
 
 
 def _oracle_row(row: dict[str, Any], batch: EpisodeBatch, args: argparse.Namespace, out: Path | None) -> list[dict]:
-    """The oracle's row on the same seeds (:mod:`train.oracle`), and ``row``'s ``rms_over_oracle`` set."""
+    """The oracle's row on the same seeds (:mod:`~funnel_arm.experiments.oracle`), ``row``'s ``rms_over_oracle`` set."""
     import tempfile
 
     from funnel_arm.experiments.oracle import oracle_episodes, oracle_summary_episodes, rms_over_oracle

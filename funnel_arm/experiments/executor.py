@@ -26,11 +26,11 @@ worker behind. A Ray cluster that stops answering while jobs run raises :class:`
 iterator (the results yielded until then stand).
 
 The module imports nothing heavy (no numpy, torch or ray at import time), so it serves any sweep: the
-robustness sweep (:mod:`train.robustness`) and training several seeds per algorithm.
+robustness sweep (:mod:`funnel_arm.experiments.robustness`) and training several seeds per algorithm.
 
 Examples
 --------
->>> from train.executor import Job, run_jobs
+>>> from funnel_arm.experiments.executor import Job, run_jobs
 >>> results = run_jobs([Job(pow, (2, k), params={"k": k}) for k in range(4)], workers=0)
 >>> [r.value for r in results]
 [1, 2, 4, 8]

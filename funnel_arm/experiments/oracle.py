@@ -3,7 +3,7 @@
 ``funnel-arm oracle --scenario S --episodes N [--seed K] [--workers W] [--ray-address A] --out DIR``
 solves the oracle's problem (:mod:`baselines.oracle`: the whole episode known, the env's own
 integrator, IPOPT) for the seeds ``K .. K + N - 1`` of scenario ``S`` in parallel (local worker
-processes or Ray tasks, :mod:`train.executor`) and writes into ``DIR``
+processes or Ray tasks, :mod:`funnel_arm.experiments.executor`) and writes into ``DIR``
 
 * ``oracle.csv``: one row per episode (:data:`baselines.oracle.ORACLE_KEYS`: IPOPT's status, RMS error,
   max funnel ratio, min B margin, max |u|, solve time, ...);
@@ -61,7 +61,7 @@ def torque_key(scenario: str, seed: int, dt: float, horizon: float) -> str:
 
 
 def solve_episode(scenario: str, seed: int, dt: float, horizon: float | None) -> tuple[dict[str, Any], list[float]]:
-    """One oracle solve (a job for :mod:`train.executor`): its ``oracle.csv`` row and its torques."""
+    """One oracle solve (a job for :mod:`funnel_arm.experiments.executor`): its ``oracle.csv`` row and its torques."""
     from baselines.oracle import solve_oracle
 
     res = solve_oracle(scenario, seed, dt=dt, horizon=horizon)

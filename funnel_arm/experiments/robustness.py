@@ -7,7 +7,7 @@ disturbance strength and control period, one criterion at a time.
 seeds ``COMPARE_SEED_BASE + i`` of the base scenario (default ``random``). Each (policy, criterion,
 level) is one job: its seeds run as one batch in the vector env, built with the level's imperfections
 (``imperfections=``, :class:`funnel_env.imperfections.Imperfections`) or control period (``dt``). The jobs
-run in local worker processes or on a Ray cluster (:mod:`train.executor`); the results do not depend on
+run in local worker processes or on a Ray cluster (:mod:`funnel_arm.experiments.executor`); the results do not depend on
 which.
 
 A level *passes* if more than half of its episodes succeed (the double_pendulum leaderboard's rule); a
@@ -335,7 +335,7 @@ _SPECS: dict[str, Any] = {}
 
 
 def _spec(ref: str) -> Any:
-    """The :class:`~train.evaluate.PolicySpec` of ``ref`` (loaded once per process)."""
+    """The :class:`~train.rollout.PolicySpec` of ``ref`` (loaded once per process)."""
     from train.rollout import resolve_policy
 
     if ref not in _SPECS:
@@ -904,7 +904,7 @@ def sweep(
     scenario : str
         The base scenario.
     workers, ray_address
-        Where the jobs run (:func:`train.executor.iter_results`).
+        Where the jobs run (:func:`funnel_arm.experiments.executor.iter_results`).
     quick : bool
         :data:`QUICK`: 4 levels per criterion, 8 seeds, a 3 x 3 map.
     horizon : float, optional

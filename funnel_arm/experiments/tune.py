@@ -5,7 +5,7 @@
 A study is an Optuna study in SQLite, ``DIR/study.db``: a TPE sampler (multivariate, the first
 :data:`STARTUP_TRIALS` trials drawn at random) proposes each trial's hyperparameters from the algorithm's
 search space (:data:`SEARCH_SPACES`, after zoo's ``hyperparams_opt.py``) over the shipped
-``train/hyperparams/ALGO.yml``; the trial trains one agent with :func:`train.train.train` on a seed of the
+``train/hyperparams/ALGO.yml``; the trial trains one agent with :func:`train.trainer.train` on a seed of the
 training range and reports the objective of each of the ``--evaluations`` periodic held-out evaluations
 that training runs anyway (``eval.csv``); a median pruner stops a trial whose objective is below the
 median of earlier trials at the same evaluation. The objective (:func:`objective_value`, maximised) is
@@ -230,7 +230,7 @@ def objective_value(row: dict[str, Any]) -> float:
     Parameters
     ----------
     row : dict
-        A periodic evaluation (:func:`train.train.evaluate_now`; keys ``success_rate`` and ``rms_error``).
+        A periodic evaluation (:func:`train.trainer.evaluate_now`; keys ``success_rate`` and ``rms_error``).
 
     Returns
     -------
