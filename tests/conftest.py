@@ -50,10 +50,14 @@ def _has(module: str) -> bool:
 
 
 def policy_params(names: object) -> list[object]:
-    """``names`` sorted, as pytest parameters; those that need the opt extra skip without casadi."""
+    """``names`` sorted, as pytest parameters; those that need the opt extra skip without casadi, and are slow
+    (the MPC solves a nonlinear program at every step)."""
     reason = "needs the opt extra (casadi): pip install 'funnel-arm[opt]'"
     skip = not _has("casadi")
-    marks = {n: pytest.mark.skipif(skip and n in _OPT_POLICIES, reason=reason) for n in sorted(names)}
+    marks = {
+        n: [pytest.mark.skipif(skip, reason=reason), pytest.mark.slow] if n in _OPT_POLICIES else []
+        for n in sorted(names)
+    }
     return [pytest.param(n, marks=m) for n, m in marks.items()]
 
 

@@ -19,6 +19,8 @@ from funnel_arm.experiments.aggregate import (
 )
 from funnel_arm.experiments.sweep import RUNS_COLUMNS  # noqa: E402
 
+pytestmark = pytest.mark.slow  # most tests of this file take more than a few seconds
+
 RMS = [1.0, 2.0, 3.0, 4.0, 100.0]  # IQM: mean of the middle three = 3; mean 22
 SUCCESS = [0.0, 0.5, 1.0, 1.0, 1.0]  # IQM (0.5 + 1 + 1) / 3
 TTS = [10.0, 20.0, 30.0, None, 50.0]  # seed 3 never reached 95 %: IQM of 10, 20, 30, 50 = 25

@@ -57,6 +57,7 @@ def test_attack_reward_grows_towards_an_exit():
     assert np.all(np.diff(r) > 0) and r[3] > 20.0
 
 
+@pytest.mark.slow
 def test_attack_command_counts_match_a_recount_of_its_episodes(tmp_path, capsys):
     out = tmp_path / "att"
     argv = ["attack", "--filter", "predictive", "--adversaries", "adv-push-error", "adv-bang", "--scenarios", "paper",

@@ -230,7 +230,15 @@ def test_batched_predict_equals_per_env_act(name):
     assert len({float(o[OBS_INDEX["ref_yf"]]) for o in obs}) == 3
 
 
-@pytest.mark.parametrize("name,dt", [("funnel-lin", 0.01), ("funnel-hg", 0.002), ("funnel-naive", 0.01), ("lqr", 0.01)])
+@pytest.mark.parametrize(
+    "name,dt",
+    [
+        ("funnel-lin", 0.01),
+        pytest.param("funnel-hg", 0.002, marks=pytest.mark.slow),
+        ("funnel-naive", 0.01),
+        ("lqr", 0.01),
+    ],
+)
 def test_policies_through_sb3_evaluate_policy(name, dt):
     pytest.importorskip(
         "stable_baselines3", reason="needs the rl extra (stable_baselines3): pip install 'funnel-arm[rl]'"

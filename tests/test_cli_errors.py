@@ -133,6 +133,7 @@ def test_staged_dir_replaces_only_when_complete(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["res"]  # no temporary directory left
 
 
+@pytest.mark.slow
 def test_failing_compare_keeps_the_old_results(tmp_path, monkeypatch, cli, user_error):
     out = tmp_path / "results"
     base = ["compare", "--out", str(out), "--policies", "lqr", "funnel-lin", "--agents", "--horizon", "0.2"]
@@ -205,6 +206,7 @@ def test_empty_batch_is_a_clear_error():
 
 
 # -- user policies --------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_evaluate_a_user_policy_from_the_examples(tmp_path, monkeypatch, cli):
     monkeypatch.chdir(ROOT)
     out = tmp_path / "ev"
@@ -215,6 +217,7 @@ def test_evaluate_a_user_policy_from_the_examples(tmp_path, monkeypatch, cli):
     assert sorted(tree(out)) == ["episodes.csv", "evaluation.csv", "evaluation.json"]
 
 
+@pytest.mark.slow
 def test_the_console_script_runs_a_user_policy_end_to_end(tmp_path):
     """As a user would: ``funnel-arm evaluate --policy examples.my_controller:make`` from the repository."""
     code = "import sys; from funnel_arm.cli import main; sys.exit(main(sys.argv[1:]))"
@@ -301,17 +304,24 @@ def _blocked(modules: list[str], argv: list[str], cwd: Path = ROOT) -> subproces
     return subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, cwd=cwd, env=env)
 
 
+def _slow_after_first(cases: list[tuple]) -> list:
+    """The first case in the fast subset, the others marked slow (each is a subprocess)."""
+    return [cases[0], *(pytest.param(*c, marks=pytest.mark.slow) for c in cases[1:])]
+
+
 @pytest.mark.parametrize(
     ("blocked", "argv", "extra"),
-    [
-        (["yaml", "stable_baselines3", "torch"], ["train", "--out", "{tmp}/run"], "rl"),
-        (["yaml"], ["train", "--out", "{tmp}/run"], "rl"),
-        (["torch", "stable_baselines3"], ["evaluate", "--policy", "train/agents/sac.zip"], "rl"),
-        (["matplotlib"], ["compare", "--out", "{tmp}/c", "--policies", "lqr", "--agents"], "plots"),
-        (["torch", "stable_baselines3"], ["compare", "--out", "{tmp}/c", "--policies", "lqr", "--no-plots"], "rl"),
-        (["matplotlib"], ["reproduce", "--out", "{tmp}/r"], "plots"),
-        (["numba"], ["bench-vector", "--backend", "numba"], "fast"),
-    ],
+    _slow_after_first(
+        [
+            (["yaml", "stable_baselines3", "torch"], ["train", "--out", "{tmp}/run"], "rl"),
+            (["yaml"], ["train", "--out", "{tmp}/run"], "rl"),
+            (["torch", "stable_baselines3"], ["evaluate", "--policy", "train/agents/sac.zip"], "rl"),
+            (["matplotlib"], ["compare", "--out", "{tmp}/c", "--policies", "lqr", "--agents"], "plots"),
+            (["torch", "stable_baselines3"], ["compare", "--out", "{tmp}/c", "--policies", "lqr", "--no-plots"], "rl"),
+            (["matplotlib"], ["reproduce", "--out", "{tmp}/r"], "plots"),
+            (["numba"], ["bench-vector", "--backend", "numba"], "fast"),
+        ]
+    ),
 )
 def test_a_missing_extra_is_named_in_one_line(blocked, argv, extra, tmp_path, user_error):
     res = _blocked(blocked, [a.replace("{tmp}", str(tmp_path)) for a in argv])

@@ -19,6 +19,7 @@ def tiny_agent(tmp_path_factory, make_tiny_agent):
     return make_tiny_agent(tmp_path_factory.mktemp("agent"), "td3", 150, 1, "tiny-td3")
 
 
+@pytest.mark.slow
 def test_compare_small_configuration_writes_all_files(tiny_agent, tmp_path, capsys):
     out = tmp_path / "results"
     argv = ["compare", "--out", str(out), "--policies", "funnel-lin", "lqr", "--agents", str(tiny_agent) + ".zip"]
@@ -58,6 +59,7 @@ def test_evaluation_seeds_are_held_out():
     assert len(scenario_seeds("random", 100, 20)) == 100
 
 
+@pytest.mark.slow
 def test_shipped_agents_load(rl_extra):
     from train.store import load_agent
 
@@ -66,6 +68,7 @@ def test_shipped_agents_load(rl_extra):
         assert agent.config["seed"] < TRAIN_SEED_LIMIT and agent.config["command"].startswith("funnel-arm train")
 
 
+@pytest.mark.slow
 def test_a_shipped_agent_meets_the_bar_on_paper(rl_extra):
     """At least one shipped agent tracks the paper scenario without leaving the funnel, with beta in B."""
     from train.rollout import resolve_policy, run_episodes
@@ -77,6 +80,7 @@ def test_a_shipped_agent_meets_the_bar_on_paper(rl_extra):
     assert "sac" in passed, results
 
 
+@pytest.mark.slow
 def test_cli_help_does_not_import_torch():
     import subprocess
     import sys
@@ -86,6 +90,7 @@ def test_cli_help_does_not_import_torch():
     assert out.stdout.strip() == "False"
 
 
+@pytest.mark.slow
 def test_retrain_trains_the_agents_again_from_their_json(tiny_agent, tmp_path, capsys):
     out = tmp_path / "results"
     argv = [

@@ -51,6 +51,7 @@ def test_batched_evaluation_matches_one_episode_at_a_time():
     assert len({round(ep["rms_error"], 12) for ep in batch.episodes}) == 3
 
 
+@pytest.mark.slow
 def test_saved_agent_evaluates_like_its_policy(tiny_agent):
     spec = resolve_policy(str(tiny_agent.with_suffix(".zip")))
     assert spec.agent is not None and spec.env_kwargs == {"normalize_action": True}
@@ -62,6 +63,7 @@ def test_saved_agent_evaluates_like_its_policy(tiny_agent):
     assert np.all(np.abs(batch.u[0][: batch.episodes[0]["steps"]]) <= 5.0 + 1e-12)
 
 
+@pytest.mark.slow
 def test_evaluate_cli_writes_table_csv_json(tiny_agent, tmp_path, capsys):
     rc = main(
         [

@@ -40,6 +40,7 @@ def test_inline_jobs_leave_the_callers_thread_settings_alone():
     assert dict(os.environ) == before
 
 
+@pytest.mark.slow
 def test_results_in_job_order_and_identical_in_worker_processes(inline_values):
     assert inline_values[2:] == [6, 3628800]
     assert inline_values[0]["episodes"] == 3
@@ -115,6 +116,7 @@ def local_ray():
     ray.shutdown()
 
 
+@pytest.mark.slow
 def test_ray_tasks_give_the_same_results(local_ray, inline_values):
     results = run_jobs(_jobs(), ray_address="auto")
     assert [r.params for r in results] == [j.params for j in _jobs()]

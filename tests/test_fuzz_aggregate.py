@@ -18,6 +18,8 @@ pytest.importorskip("rliable", reason="needs rliable: pip install rliable 'panda
 
 from funnel_arm.experiments.sweep import RUNS_COLUMNS  # noqa: E402 - after the skip
 
+pytestmark = pytest.mark.slow  # most tests of this file take more than a few seconds
+
 ALGOS = ["ppo", "ppo", "sac", "funnel-lin", "", " ppo"]
 SEEDS = ["0", "1", "2", "", "-1", "x", "1.5"]
 SCENARIOS = ["random", "random", "paper", "mismatch", ""]

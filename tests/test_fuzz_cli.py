@@ -19,6 +19,8 @@ from hypothesis import strategies as st
 
 from funnel_arm.cli import main
 
+pytestmark = pytest.mark.slow  # most tests of this file take more than a few seconds
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -18,6 +18,8 @@ from hypothesis import strategies as st
 import funnel_env  # noqa: F401
 from funnel_env.vector import FunnelArmVectorEnv
 
+pytestmark = pytest.mark.slow  # most tests of this file take more than a few seconds
+
 FUZZ = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow]}
 
 WEIRD = st.sampled_from(

@@ -18,6 +18,8 @@ import funnel_env  # noqa: F401
 from baselines.safety import FILTERS, Shield, make_filter
 from funnel_env.vector import FunnelArmVectorEnv
 
+pytestmark = pytest.mark.slow  # most tests of this file take more than a few seconds
+
 FUZZ = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow, HealthCheck.function_scoped_fixture]}
 WEIRD = st.sampled_from(
     [None, True, False, 0, -1, 1, 2, 1.5, 0.5, math.nan, math.inf, -math.inf, 1e308, 10**7, "abc", "1", [1], {}, 1j]

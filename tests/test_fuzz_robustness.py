@@ -10,10 +10,13 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from tests.test_fuzz_cli import BAD_FLOATS, BAD_INTS, argv_of, check_clean, flag, fuzz, value
+
+pytestmark = pytest.mark.slow  # most tests of this file take more than a few seconds
 
 LEVELS = {  # per criterion: good levels, then bad ones
     "dt": (["0.01,0.02", "0.02", "0.1"], ["1e-9", "0.007", "0", "x"]),

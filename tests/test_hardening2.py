@@ -100,6 +100,7 @@ def test_n1_a_filesystem_without_locks_never_leaves_the_user_stuck(tmp_path, mon
     lock.release()
 
 
+@pytest.mark.slow
 def test_n1_workers_end_with_their_parent(tmp_path):
     """A worker process of the executor ends within seconds when the process that started it is killed."""
     code = (
@@ -345,6 +346,7 @@ def _train_cut(tmp_path, hp, action, ckpt_freq):
     return tmp_path / "run"
 
 
+@pytest.mark.slow
 def test_n4_a_sigint_inside_the_first_optimizer_step_takes_effect_after_it(tmp_path, make_tiny_hyperparams, capsys):
     from train.trainer import train
 

@@ -15,6 +15,8 @@ import pytest
 
 from tests.test_hardening2 import _assert_all_gone, _descendants, _wait_for_children
 
+pytestmark = pytest.mark.slow  # most tests of this file take more than a few seconds
+
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "funnel_arm.cli"]
 
@@ -30,7 +32,6 @@ def _start(argv: list[str], logs: Path) -> subprocess.Popen:
     return p
 
 
-@pytest.mark.slow
 def test_two_sweeps_into_one_out_exactly_one_trains(tmp_path, make_tiny_hyperparams):
     """N1: started together with different budgets, one sweep trains, the other exits 2 naming the lock."""
     hp = make_tiny_hyperparams(tmp_path, "ppo")
@@ -79,7 +80,6 @@ def test_sigkill_of_a_robustness_parent_leaves_no_process_behind(tmp_path):
     assert not out.exists()  # nothing complete: --out was never written
 
 
-@pytest.mark.slow
 def test_sigkill_of_a_sweep_parent_leaves_no_process_behind(tmp_path, make_tiny_hyperparams):
     """N1: the training workers die with the sweep and stop writing into the run directories."""
     hp = make_tiny_hyperparams(tmp_path, "ppo")

@@ -83,6 +83,7 @@ def lagrangian():
     }
 
 
+@pytest.mark.slow
 def test_sympy_mass_matrix_is_design_formula(lagrangian):
     l_, m, c, d, a, b, ad, bd = lagrangian["symbols"]
     k = l_**2 * m
@@ -97,6 +98,7 @@ def test_sympy_mass_matrix_is_design_formula(lagrangian):
     assert sp.simplify(lagrangian["f"] - f_design) == sp.zeros(2, 1)
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None)
 @given(p=params(), x=states)
 def test_mass_matrix_forces_energy_match_lagrangian(lagrangian, p, x):
@@ -194,6 +196,7 @@ def test_gamma_is_output_row_times_inverse_mass(p, x):
     assert hf_gain(p, x) == pytest.approx(gamma, rel=1e-10, abs=1e-12)
 
 
+@pytest.mark.slow
 def test_relative_degree_two_symbolic(lagrangian):
     """L_g h = 0 and L_g L_f h = Gamma for h = alpha + beta/2, with f, g from the Lagrangian (s = l)."""
     l_, m, c, d, a, b, ad, bd = lagrangian["symbols"]

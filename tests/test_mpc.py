@@ -46,6 +46,7 @@ def test_mpc_succeeds_on_paper(task):
     assert pi.fallbacks == 0 and pi.solves == 300
 
 
+@pytest.mark.slow
 def test_mpc_short_run_tracks_and_is_batched(task):
     """Two sub-environments at once (batched predict) give the same torques as one at a time."""
     env = FunnelArmEnv("random", horizon=0.1)

@@ -62,6 +62,7 @@ def test_straightforward_radau_agrees_on_a_short_run():
     np.testing.assert_allclose(a.u, b.u, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_sampled_1ms_agrees_with_continuous(paper_runs):
     """(23) sampled at 1 ms stays close to the continuous loop; (24) too, with the ZOH delay of its fast observer."""
     tol = {"lin": (3e-4, 0.05, 0.01), "hg": (0.02, 2.5, 0.3)}
@@ -87,6 +88,7 @@ def test_run_stops_cleanly_at_a_funnel_violation():
     assert max(s["max_ratio"]) == pytest.approx(1.0, abs=1e-6)
 
 
+@pytest.mark.slow
 def test_cli_writes_figures_and_summary(tmp_path, capsys):
     import argparse
 

@@ -68,6 +68,7 @@ def test_default_levels_cover_every_criterion():
     assert CRITERIA["mismatch_c"].env_kwargs(2.0) == {"imperfections": {"plant_scale": {"c": 2.0}}}
 
 
+@pytest.mark.slow
 def test_quick_sweep_of_two_policies(tmp_path, capsys):
     require("plots")  # the sweep writes its figures
     out = tmp_path / "rob"
@@ -176,6 +177,7 @@ def test_bad_levels_raise_value_error():
     assert math.isnan(scores([{"policy": "a", "criterion": "x", "success_rate": 1.0}], ["x", "y"])[0]["y"])
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(
     importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install 'funnel-arm[cluster]')"
 )

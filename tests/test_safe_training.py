@@ -21,6 +21,8 @@ from train.config import check_safety  # noqa: E402
 from train.rollout import resolve_policy, run_episodes  # noqa: E402
 from train.trainer import VIOLATION_KEYS, train  # noqa: E402
 
+pytestmark = pytest.mark.slow  # most tests of this file take more than a few seconds
+
 
 class _Recorder(VecEnvWrapper):
     """Keeps every step's infos and dones, independently of the training callback."""

@@ -21,6 +21,7 @@ torch.set_num_threads(1)
 KW = dict(scenario="random", horizon=0.5, normalize_action=True)
 
 
+@pytest.mark.slow
 def test_same_shielded_steps_on_the_batched_adapter_and_dummy_vec_env():
     n = 3
     ours = SafeVecEnv(make_sb3_vec_env(n, seed=5, monitor=False, **KW), residual="funnel-lin", filter="predictive")

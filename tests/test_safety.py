@@ -19,6 +19,7 @@ from funnel_env.vector import FunnelArmVectorEnv
 from tests.conftest import usable_policies
 
 BACKENDS = ["numpy"] + (["numba"] if __import__("importlib").util.find_spec("numba") else [])
+SLOW = pytest.mark.slow
 
 
 def _random_states(scenario: str = "paper", n: int = 24, steps: int = 30, seed: int = 0, **kw) -> np.ndarray:
@@ -78,6 +79,7 @@ def test_residual_torque_is_the_clipped_sum_of_base_and_bounded_residual():
     assert 0 < n_clip < 150
 
 
+@pytest.mark.slow
 def test_residual_on_normalized_actions_and_other_bases():
     task = FunnelArmEnv(normalize_action=True).task
     obs = _random_states(n=6, normalize_action=True)
@@ -108,6 +110,7 @@ def test_bad_names_list_the_allowed_ones():
 
 
 # -- the predictive filter -------------------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_predictive_filter_never_passes_a_torque_its_rule_rejects(backend):
     """Every verdict is re-derived by simulating the nominal closed loop with the env's step and FunnelLinPolicy."""
@@ -369,6 +372,7 @@ def test_nominal_loop_tables_are_built_for_its_dt():
 
 
 # -- the benchmark script ------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_bench_filter_prints_what_it_measured(capsys):
     """``benchmarks.bench_filter`` on seed 10 of ``random`` (yf = 1.144 rad): (23) alone fails, the filter does not."""
     import re
@@ -445,7 +449,14 @@ def test_search_grid_is_bounded():
 
 # -- cheaper checks: never accept what the full-horizon check rejects ------------------------------------------
 @pytest.mark.skipif(len(BACKENDS) < 2, reason="numba is not installed")
-@pytest.mark.parametrize("name,scenario", [("predictive", "random"), ("robust", "random"), ("robust", "mismatch")])
+@pytest.mark.parametrize(
+    "name,scenario",
+    [
+        ("predictive", "random"),
+        pytest.param("robust", "random", marks=SLOW),
+        pytest.param("robust", "mismatch", marks=SLOW),
+    ],
+)
 def test_early_exits_decide_as_the_full_horizon_check(name, scenario):
     """The numba kernel (early rejection, shared candidate/fallback check, search stopped at the first passing
     candidate) against the numpy check (every model to the horizon, every candidate of the search), on states
@@ -486,7 +497,7 @@ def _leaves_with(task, obs, u, plant, dist, margin=1.0, beta_min=0.0) -> bool:
     return False
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", [pytest.param(b, marks=SLOW) if b == "numpy" else b for b in BACKENDS])
 def test_robust_filter_rejects_a_torque_one_model_of_the_set_fails(backend):
     """Constructed: on ``mismatch`` at t = 0, (23)'s torque keeps the nominal plant inside, but on the vertex
     m = 1.2, c = 0.8, d = 0.2 (x nominal) with d(t) = -0.3 N m (inside the published set) (23) leaves B. The

@@ -150,6 +150,7 @@ def inline_sweep(tmp_path_factory, make_tiny_hyperparams):
     return tmp / "runs", hp, plans
 
 
+@pytest.mark.slow
 def test_a_sweep_trains_ordinary_runs_and_skips_them_when_rerun(inline_sweep, capsys):
     runs, hp, plans = inline_sweep
     for seed in (0, 1):
@@ -172,6 +173,7 @@ def test_a_sweep_trains_ordinary_runs_and_skips_them_when_rerun(inline_sweep, ca
     assert [(a, s) for a, s, _ in find_runs(runs)] == [("ppo", 0), ("ppo", 1)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("where", ["processes", "ray"])
 def test_local_processes_and_ray_give_the_same_runs(where, inline_sweep, tmp_path, request):
     runs, hp, _ = inline_sweep
@@ -200,6 +202,7 @@ def local_ray():
     ray.shutdown()
 
 
+@pytest.mark.slow
 def test_an_interrupted_sweep_resumes_and_finishes(tmp_path, make_tiny_hyperparams, monkeypatch):
     import train.trainer as tt
 
@@ -230,6 +233,7 @@ def test_an_interrupted_sweep_resumes_and_finishes(tmp_path, make_tiny_hyperpara
     assert ts == sorted(set(ts)) and ts[-1] >= STEPS - 128
 
 
+@pytest.mark.slow
 def test_a_sweep_to_more_steps_continues_the_finished_runs(tmp_path, make_tiny_hyperparams):
     hp = make_tiny_hyperparams(tmp_path, "ppo")
     _tiny_sweep(tmp_path / "runs", hp, seeds="0", timesteps=128)

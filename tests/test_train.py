@@ -56,6 +56,7 @@ def test_training_wrapper_recreates_env_with_kwargs():
     assert terminated and (info["violation"] or info["beta_margin"] <= 0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ALGOS)
 def test_tiny_training_run_end_to_end(tmp_path, algo, make_tiny_hyperparams):
     stem = train(
@@ -89,6 +90,7 @@ def test_tiny_training_run_end_to_end(tmp_path, algo, make_tiny_hyperparams):
     assert action.shape == (1, 1) and np.all(np.abs(action) <= 1.0)
 
 
+@pytest.mark.slow
 def test_interrupted_run_resumes_to_a_loadable_model(tmp_path, monkeypatch, make_tiny_hyperparams):
     hp = make_tiny_hyperparams(tmp_path, "sac")
     out = tmp_path / "run"
@@ -124,6 +126,7 @@ def test_interrupted_run_resumes_to_a_loadable_model(tmp_path, monkeypatch, make
     assert agent.obs_rms is not None and agent.obs_rms.count > 400  # statistics continued, not restarted
 
 
+@pytest.mark.slow
 def test_resume_rejects_missing_corrupt_or_mismatched_checkpoints(tmp_path, make_tiny_hyperparams):
     hp = make_tiny_hyperparams(tmp_path, "sac")
     out = tmp_path / "run"

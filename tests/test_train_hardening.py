@@ -27,6 +27,7 @@ def _timesteps(path):
         return [int(r["timesteps"]) for r in csv.DictReader(fh)]
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_with_eval_csv_cut_to_the_checkpoint(tmp_path, monkeypatch, make_tiny_hyperparams):
     hp = make_tiny_hyperparams(tmp_path, "sac")
     out = tmp_path / "run"
@@ -161,6 +162,7 @@ def test_an_agent_with_two_actions_is_named_before_any_work(two_action_agent, tm
     assert out == "" and not (tmp_path / "c").exists()  # lqr did not run first
 
 
+@pytest.mark.slow
 def test_compare_labels_agents_with_the_same_file_name_apart(tmp_path, make_tiny_agent, cli):
     (tmp_path / "src").mkdir()
     stem = make_tiny_agent(tmp_path / "src", "td3", 120, 1, "run")

@@ -142,6 +142,7 @@ def test_shipped_setting_is_a_point_of_the_search_space(algo):
 
 
 # -- studies in this process ---------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ALGOS)
 def test_best_yml_is_zoo_format_and_trains(tmp_path, algo, capsys):
     cfg = _cfg(tmp_path, algo, trials=1)
@@ -165,6 +166,7 @@ def test_best_yml_is_zoo_format_and_trains(tmp_path, algo, capsys):
     assert plan.kwargs["hyperparams"] == str(best) and plan.action == "train"
 
 
+@pytest.mark.slow
 def test_pruned_trial_stops_at_its_evaluation(tmp_path):
     cfg = _cfg(tmp_path, trials=1, timesteps=400, evaluations=4)
     _queue(cfg, [1e-3])
@@ -177,6 +179,7 @@ def test_pruned_trial_stops_at_its_evaluation(tmp_path):
     assert "PRUNED" in (cfg.study_dir / "trials.csv").read_text()
 
 
+@pytest.mark.slow
 def test_new_study_runs_the_shipped_setting_first(tmp_path):
     cfg = _cfg(tmp_path)
     study = create_study(cfg)
@@ -266,6 +269,7 @@ def test_two_workers_share_a_study_without_duplicated_or_lost_trials(tmp_path):
     assert "4 complete, 0 pruned, 0 failed, 0 running, 0 waiting" in out
 
 
+@pytest.mark.slow
 def test_trial_whose_worker_died_before_its_first_heartbeat_is_run_again(tmp_path):
     cfg = _cfg(tmp_path, trials=2)
     _queue(cfg, [1e-3, 2e-3])
@@ -303,6 +307,7 @@ def test_unknown_algorithm_and_trials_below_one_are_rejected(tmp_path, capsys):
     assert not d.exists()
 
 
+@pytest.mark.slow
 def test_study_of_another_algorithm_or_budget_is_not_touched(tmp_path, capsys):
     cfg = _cfg(tmp_path)
     create_study(cfg)

@@ -9,6 +9,7 @@ import pytest
 from benchmarks.bench_vector import VectorBenchResult, benchmark, format_report, main
 
 
+@pytest.mark.slow
 def test_benchmark_times_every_size_and_the_numpy_backend_beside_numba():
     pytest.importorskip("numba")
     res = benchmark(sizes=(1, 3), sync_n=2, seconds=0.01, repeats=2, backend="auto")
@@ -18,6 +19,7 @@ def test_benchmark_times_every_size_and_the_numpy_backend_beside_numba():
     assert set(res.peak_mib) == {1, 3}
 
 
+@pytest.mark.slow
 def test_numpy_backend_has_no_second_row(capsys):
     assert main(["--sizes", "2", "--sync-n", "2", "--seconds", "0.01", "--repeats", "1", "--backend", "numpy"]) == 0
     out = capsys.readouterr().out
