@@ -304,24 +304,18 @@ def _blocked(modules: list[str], argv: list[str], cwd: Path = ROOT) -> subproces
     return subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, cwd=cwd, env=env)
 
 
-def _slow_after_first(cases: list[tuple]) -> list:
-    """The first case in the fast subset, the others marked slow (each is a subprocess)."""
-    return [cases[0], *(pytest.param(*c, marks=pytest.mark.slow) for c in cases[1:])]
-
-
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("blocked", "argv", "extra"),
-    _slow_after_first(
-        [
-            (["yaml", "stable_baselines3", "torch"], ["train", "--out", "{tmp}/run"], "rl"),
-            (["yaml"], ["train", "--out", "{tmp}/run"], "rl"),
-            (["torch", "stable_baselines3"], ["evaluate", "--policy", "train/agents/sac.zip"], "rl"),
-            (["matplotlib"], ["compare", "--out", "{tmp}/c", "--policies", "lqr", "--agents"], "plots"),
-            (["torch", "stable_baselines3"], ["compare", "--out", "{tmp}/c", "--policies", "lqr", "--no-plots"], "rl"),
-            (["matplotlib"], ["reproduce", "--out", "{tmp}/r"], "plots"),
-            (["numba"], ["bench-vector", "--backend", "numba"], "fast"),
-        ]
-    ),
+    [
+        (["yaml", "stable_baselines3", "torch"], ["train", "--out", "{tmp}/run"], "rl"),
+        (["yaml"], ["train", "--out", "{tmp}/run"], "rl"),
+        (["torch", "stable_baselines3"], ["evaluate", "--policy", "train/agents/sac.zip"], "rl"),
+        (["matplotlib"], ["compare", "--out", "{tmp}/c", "--policies", "lqr", "--agents"], "plots"),
+        (["torch", "stable_baselines3"], ["compare", "--out", "{tmp}/c", "--policies", "lqr", "--no-plots"], "rl"),
+        (["matplotlib"], ["reproduce", "--out", "{tmp}/r"], "plots"),
+        (["numba"], ["bench-vector", "--backend", "numba"], "fast"),
+    ],
 )
 def test_a_missing_extra_is_named_in_one_line(blocked, argv, extra, tmp_path, user_error):
     res = _blocked(blocked, [a.replace("{tmp}", str(tmp_path)) for a in argv])
