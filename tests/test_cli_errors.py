@@ -261,6 +261,7 @@ def test_user_policy_with_a_bad_action_shape_is_named(tmp_path, monkeypatch, cli
     user_error(rc, err, "twoacts:make", "shape (1, 2)")
 
 
+@pytest.mark.slow
 def test_compare_takes_user_policies(tmp_path, monkeypatch, cli):
     monkeypatch.chdir(ROOT)
     out = tmp_path / "cmp"

@@ -357,6 +357,7 @@ def test_n4_a_sigint_inside_the_first_optimizer_step_takes_effect_after_it(tmp_p
     assert json.loads(stem.with_suffix(".json").read_text())["timesteps_done"] >= 512
 
 
+@pytest.mark.slow
 def test_n4_an_interrupt_that_cuts_a_step_keeps_the_last_complete_checkpoint(tmp_path, make_tiny_hyperparams, capsys):
     from train.trainer import train
 
