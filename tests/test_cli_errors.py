@@ -133,6 +133,7 @@ def test_staged_dir_replaces_only_when_complete(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["res"]  # no temporary directory left
 
 
+@pytest.mark.slow
 def test_failing_compare_keeps_the_old_results(tmp_path, monkeypatch, cli, user_error):
     out = tmp_path / "results"
     base = ["compare", "--out", str(out), "--policies", "lqr", "funnel-lin", "--agents", "--horizon", "0.2"]
@@ -205,6 +206,7 @@ def test_empty_batch_is_a_clear_error():
 
 
 # -- user policies --------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_evaluate_a_user_policy_from_the_examples(tmp_path, monkeypatch, cli):
     monkeypatch.chdir(ROOT)
     out = tmp_path / "ev"
@@ -215,6 +217,7 @@ def test_evaluate_a_user_policy_from_the_examples(tmp_path, monkeypatch, cli):
     assert sorted(tree(out)) == ["episodes.csv", "evaluation.csv", "evaluation.json"]
 
 
+@pytest.mark.slow
 def test_the_console_script_runs_a_user_policy_end_to_end(tmp_path):
     """As a user would: ``funnel-arm evaluate --policy examples.my_controller:make`` from the repository."""
     code = "import sys; from funnel_arm.cli import main; sys.exit(main(sys.argv[1:]))"
@@ -258,6 +261,7 @@ def test_user_policy_with_a_bad_action_shape_is_named(tmp_path, monkeypatch, cli
     user_error(rc, err, "twoacts:make", "shape (1, 2)")
 
 
+@pytest.mark.slow
 def test_compare_takes_user_policies(tmp_path, monkeypatch, cli):
     monkeypatch.chdir(ROOT)
     out = tmp_path / "cmp"
@@ -301,6 +305,7 @@ def _blocked(modules: list[str], argv: list[str], cwd: Path = ROOT) -> subproces
     return subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, cwd=cwd, env=env)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("blocked", "argv", "extra"),
     [

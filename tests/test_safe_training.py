@@ -22,6 +22,8 @@ from train.rollout import resolve_policy, run_episodes  # noqa: E402
 from train.store import VIOLATION_KEYS  # noqa: E402
 from train.trainer import train  # noqa: E402
 
+pytestmark = pytest.mark.slow  # most tests of this file take more than a few seconds
+
 
 class _Recorder(VecEnvWrapper):
     """Keeps every step's infos and dones, independently of the training callback."""
