@@ -91,7 +91,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--runs",
         default=None,
         metavar="DIR",
-        help="instead: evaluate every run of a funnel-arm sweep directory and aggregate over seeds (train.aggregate)",
+        help="instead: evaluate every run of a funnel-arm sweep directory and aggregate over seeds "
+        "(funnel_arm.experiments.aggregate)",
     )
     parser.add_argument("--workers", type=int_at_least(0), default=None, help="with --runs: worker processes")
     add_shield_arguments(parser)

@@ -94,7 +94,7 @@ def safety_from_args(args: argparse.Namespace) -> SafetySpec:
 
 
 def _oracle_row(row: dict[str, Any], batch: EpisodeBatch, args: argparse.Namespace, out: Path | None) -> list[dict]:
-    """The oracle's row on the same seeds (:mod:`train.oracle`), and ``row``'s ``rms_over_oracle`` set."""
+    """The oracle's row on the same seeds (:mod:`funnel_arm.experiments.oracle`); sets ``row``'s ``rms_over_oracle``."""
     import tempfile
 
     from funnel_arm.experiments.oracle import oracle_episodes, oracle_summary_episodes, rms_over_oracle

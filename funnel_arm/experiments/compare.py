@@ -18,8 +18,8 @@ recorded configuration (and prints how long that took).
 
 ``funnel-arm compare --runs runs/ --out DIR`` instead evaluates the final model of every run of a
 ``funnel-arm sweep`` directory (and ``funnel-lin``) on the same held-out seeds, writes ``runs.csv``,
-``episodes.csv`` and ``evals.csv`` (:func:`train.sweep.evaluate_runs`) and aggregates them over the
-seeds (:mod:`train.aggregate`).
+``episodes.csv`` and ``evals.csv`` (:func:`funnel_arm.experiments.sweep.evaluate_runs`) and aggregates them over the
+seeds (:mod:`funnel_arm.experiments.aggregate`).
 """
 
 from __future__ import annotations
@@ -148,8 +148,8 @@ def compare(
         Put every policy and agent behind this shield (:func:`~funnel_arm.experiments.evaluate.shielded`; ``--filter``,
         ``--residual``). Agents trained behind one are always evaluated behind theirs.
     oracle : bool
-        Add the ``oracle`` row of each scenario (:mod:`train.oracle`, read from the shipped results) and
-        every row's ``rms_over_oracle`` (on the seeds that the oracle has).
+        Add the ``oracle`` row of each scenario (:mod:`funnel_arm.experiments.oracle`, read from the shipped
+        results) and every row's ``rms_over_oracle`` (on the seeds that the oracle has).
     solve_oracle : bool
         Solve the oracle for the seeds that the shipped results lack (into ``out/oracle``; CasADi).
 

@@ -55,9 +55,9 @@ TABLE_COLUMNS = (
 The first twelve are the benchmark's metrics; ``t_end`` (mean time at which the episodes ended) follows,
 so that a failed run's small errors, measured only until it terminated, are not mistaken for good
 tracking; ``rms_over_oracle`` is the mean RMS error over the oracle's on the same seeds
-(:mod:`train.oracle`); ``intervention_fraction`` (steps on which a residual's bound or a safety filter changed the
-agent's torque) and ``mean_correction`` (mean ``|u_applied - u_agent|``, N m) are empty for policies
-that act without one."""
+(:mod:`funnel_arm.experiments.oracle`); ``intervention_fraction`` (steps on which a residual's bound or a
+safety filter changed the agent's torque) and ``mean_correction`` (mean ``|u_applied - u_agent|``, N m) are
+empty for policies that act without one."""
 
 
 # -- tables ------------------------------------------------------------------------------------------

@@ -7,7 +7,7 @@ disturbance strength and control period, one criterion at a time.
 seeds ``COMPARE_SEED_BASE + i`` of the base scenario (default ``random``). Each (policy, criterion,
 level) is one job: its seeds run as one batch in the vector env, built with the level's imperfections
 (``imperfections=``, :class:`funnel_env.imperfections.Imperfections`) or control period (``dt``). The jobs
-run in local worker processes or on a Ray cluster (:mod:`train.executor`); the results do not depend on
+run in local worker processes or on a Ray cluster (:mod:`funnel_arm.experiments.executor`); the results do not depend on
 which.
 
 A level *passes* if more than half of its episodes succeed (the double_pendulum leaderboard's rule); a
@@ -720,7 +720,7 @@ def sweep(
     scenario : str
         The base scenario.
     workers, ray_address
-        Where the jobs run (:func:`train.executor.iter_results`).
+        Where the jobs run (:func:`funnel_arm.experiments.executor.iter_results`).
     quick : bool
         :data:`QUICK`: 4 levels per criterion, 8 seeds, a 3 x 3 map.
     horizon : float, optional

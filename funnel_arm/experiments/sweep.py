@@ -1,7 +1,7 @@
 """Training sweep: several seeds of every algorithm, each an ordinary training run, locally or on Ray.
 
 ``funnel-arm sweep --algos ppo,sac,td3 --seeds 0-4 --out runs/`` trains every (algorithm, seed) into
-``runs/ALGO/seed-S/`` with :func:`train.train.train`, with the settings of the shipped agent of that
+``runs/ALGO/seed-S/`` with :func:`train.trainer.train`, with the settings of the shipped agent of that
 algorithm (``train/agents/ALGO.json``: scenario, ``timesteps_total``, ``n_envs``; the default
 hyperparameter file ``train/hyperparams/ALGO.yml``; evaluation and checkpoint every
 :data:`EVAL_FREQ` steps) unless a flag overrides them.
@@ -10,7 +10,7 @@ An algorithm may be a safe variant (:data:`SAFE_VARIANTS`): ``ALGO+res`` (a resi
 bound 1 N m), ``ALGO+filter`` (behind the predictive safety filter) or ``ALGO+res+filter`` (both); its
 directory name replaces ``+`` by ``-`` (``runs/sac-res-filter/seed-0``).
 
-``OUT`` is locked while a sweep writes it (``.OUT.lock`` beside it, :class:`funnel_env.clitools.DirLock`): a
+``OUT`` is locked while a sweep writes it (``.OUT.lock`` beside it, :class:`train.files.DirLock`): a
 second sweep into it ends at once with exit code 2, naming the first one's pid, and each run directory is
 locked by the run that trains it. The worker processes end with the sweep, however it ends (even when it is
 killed), so no run goes on training behind it.
@@ -23,7 +23,7 @@ one that belongs to another run (its JSON names another algorithm, seed, scenari
 environment or safety configuration) or whose JSON cannot be read is a one-line error naming it, and
 nothing is touched.
 
-The jobs run through :mod:`train.executor` (``--workers N`` local processes, default the cores, one
+The jobs run through :mod:`funnel_arm.experiments.executor` (``--workers N`` local processes, default the cores, one
 torch thread each; ``--ray-address ADDR`` or ``RAY_ADDRESS``: Ray tasks on that cluster, which must see
 ``--out`` on a shared filesystem). Results do not depend on where a run trains.
 """
@@ -117,7 +117,7 @@ class RunPlan:
         The run directory (absolute).
     action : {"train", "resume", "skip"}
     kwargs : dict
-        The keyword arguments of :func:`train.train.train` (without ``resume``).
+        The keyword arguments of :func:`train.trainer.train` (without ``resume``).
     done : int
         Steps already trained (0 for a fresh run).
     """
@@ -435,9 +435,10 @@ def _set_aside(run_dir: Path) -> Path:
 
 # -- the jobs --------------------------------------------------------------------------------------------
 def train_run(kwargs: dict[str, Any], resume: bool, command: str | None = None) -> dict[str, Any]:
-    """Train (or resume) one run with :func:`train.train.train`; returns the facts of its ``model.json``.
+    """Train (or resume) one run with :func:`train.trainer.train`; returns the facts of its ``model.json``.
 
-    A module-level function, so that it can be a :class:`train.executor.Job` in a worker process or on Ray.
+    A module-level function, so that it can be a :class:`funnel_arm.experiments.executor.Job` in a worker
+    process or on Ray.
     """
     from train.trainer import train
 
@@ -469,7 +470,7 @@ def sweep(
     out, algos, seeds, **plan_kwargs
         As for :func:`plan_sweep`.
     workers, ray_address
-        Where the runs train (:func:`train.executor.iter_results`).
+        Where the runs train (:func:`funnel_arm.experiments.executor.iter_results`).
     progress : file or None
         Where the plan and one line per finished run go.
 
@@ -696,14 +697,15 @@ def evaluate_runs(
     out : path
         An existing directory to write the three files into.
     seeds : dict
-        The held-out seeds of each scenario (``funnel-arm compare``'s, :func:`train.compare.scenario_seeds`).
+        The held-out seeds of each scenario (``funnel-arm compare``'s,
+        :func:`funnel_arm.experiments.compare.scenario_seeds`).
     dt, horizon
         The evaluation's control period and horizon override.
     references : list of str
         Scripted policies evaluated on the same seeds (rows with an empty ``seed``); ``funnel-lin`` is the
         one the probability of improvement compares with.
     workers, ray_address
-        Where the evaluations run (:mod:`train.executor`; one job per run).
+        Where the evaluations run (:mod:`funnel_arm.experiments.executor`; one job per run).
 
     Returns
     -------
