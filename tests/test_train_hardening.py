@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
 
 import gymnasium as gym
@@ -16,7 +17,6 @@ for _mod in ("stable_baselines3", "torch", "yaml"):
 
 import train.callbacks as train_callbacks  # noqa: E402
 import train.store as train_store  # noqa: E402
-import train.trainer as train_mod  # noqa: E402
 from train.trainer import train  # noqa: E402
 
 
@@ -77,7 +77,7 @@ def test_eval_csv_is_written_whole(tmp_path, monkeypatch):
     def crash(*args, **kwargs):
         raise Killed
 
-    monkeypatch.setattr(train_mod.os, "replace", crash)
+    monkeypatch.setattr(os, "replace", crash)  # the one atomic writer, train.files.atomic_write, uses it
     with pytest.raises(Killed):
         train_store.write_eval_rows(path, rows * 2)
     assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["eval.csv"]
