@@ -313,25 +313,38 @@ _NUMBA: dict[str, Callable[..., None]] = {}
 
 
 def _build_numba() -> Callable[..., None]:
-    """Compile the row functions with numba (once per process)."""
+    """Compile the row functions with numba (once per process).
+
+    All with ``error_model="numpy"``: numba's default (``"python"``) tests every float division for a zero
+    divisor to raise ``ZeroDivisionError``; without the test the results are the same IEEE operations, bit
+    for bit (a zero divisor gives inf or NaN, which fails the check), and the kernel is about a quarter
+    cheaper. The single-arm step (:func:`funnel_env.kernels.dopri5_substep` and its callees) is compiled
+    here the same way from the env's own source (:data:`funnel_env.kernels.CALLS`), not duplicated.
+    """
     if "rows" in _NUMBA:
         return _NUMBA["rows"]
     import numba
 
-    try:  # the env's own compiled step (its kernels bound to their compiled callees)
-        from funnel_env.fast import compiled
+    from funnel_env import kernels
 
-        substep = compiled["dopri5_substep"]
-    except (ImportError, KeyError):  # pragma: no cover - an older funnel_env: dopri5_substep is self-contained
-        substep = numba.njit(cache=True)(dopri5_substep)
-    _NUMBA["law"] = numba.njit(cache=True)(funnel_law_scalar)
-    _NUMBA["law_fn"] = numba.njit(lin_law)
-    _NUMBA["viol"] = numba.njit(violation_code)
-    _NUMBA["row"] = numba.njit(lookahead_row)
-    _NUMBA["models"] = numba.njit(_check_models)
-    _NUMBA["substep"] = substep
-    _NUMBA["search"] = numba.njit(_search)
-    _NUMBA["rows"] = rows = numba.njit(_rows)
+    jit = numba.njit(error_model="numpy")
+    done: dict[str, Any] = {}
+
+    def kernel(name: str) -> Any:
+        if name not in done:
+            callees = {c: kernel(c) for c in kernels.CALLS[name]}
+            fn = getattr(kernels, name)
+            done[name] = jit(kernels.rebind(fn, **callees) if callees else fn)
+        return done[name]
+
+    _NUMBA["substep"] = kernel("dopri5_substep")
+    _NUMBA["law"] = jit(funnel_law_scalar)
+    _NUMBA["law_fn"] = jit(lin_law)
+    _NUMBA["viol"] = jit(violation_code)
+    _NUMBA["row"] = jit(lookahead_row)
+    _NUMBA["models"] = jit(_check_models)
+    _NUMBA["search"] = jit(_search)
+    _NUMBA["rows"] = rows = jit(_rows)
     return rows
 
 
