@@ -420,8 +420,12 @@ class PredictiveFilter(SafetyFilter):
         return loop.lookahead(k, o[:, _X], uu, o[:, _Y0], o[:, _YF], loop.windows(k, self.window),
                               self.verify_fallback)  # fmt: skip
 
-    def search_torques(self, obs: NDArray, u23: NDArray) -> tuple[NDArray, NDArray]:
+    def search_torques(self, obs: NDArray, u23: NDArray, known: tuple[NDArray, NDArray] | None = None
+                       ) -> tuple[NDArray, NDArray]:  # fmt: skip
         """The search of the class docstring at ``obs`` (M, 17) with (23)'s torques ``u23`` (M,).
+
+        ``known``: (23)'s torques' verdicts already found by :meth:`check` (``(k_fail_fallback,
+        model_fallback)`` of its rows), so that the search does not simulate them again.
 
         Returns
         -------
@@ -434,7 +438,7 @@ class PredictiveFilter(SafetyFilter):
         grid = np.concatenate([u23[:, None], np.broadcast_to(self.grid, (m, self.grid.size))], axis=1)
         loop = self.loop
         k = loop.step_index(obs[:, _T])
-        pick, ok = loop.search(k, obs[:, _X], grid, obs[:, _Y0], obs[:, _YF], loop.windows(k, self.window))
+        pick, ok = loop.search(k, obs[:, _X], grid, obs[:, _Y0], obs[:, _YF], loop.windows(k, self.window), known)
         return grid[np.arange(m), pick], ok
 
     def certify_torque(self, obs: NDArray, u: NDArray) -> tuple[NDArray, NDArray, dict[str, NDArray]]:
@@ -450,7 +454,8 @@ class PredictiveFilter(SafetyFilter):
             need &= r.k_fail_fallback - self.loop.step_index(obs[:, _T]) <= self.search_within
         need = np.flatnonzero(need)
         if self.search and need.size:
-            out[need], verified[need] = self.search_torques(obs[need], r.u23[need])
+            out[need], verified[need] = self.search_torques(obs[need], r.u23[need],
+                                                            (r.k_fail_fallback[need], r.model_fallback[need]))
             fallback[need] = "search"
         t_fail = np.where(r.k_fail >= 0, r.k_fail * self.dt, np.nan)
         return out, rejected, {

@@ -226,6 +226,7 @@ def _rows(
     kfail: NDArray,
     code_fb: NDArray,
     kfail_fb: NDArray,
+    model_fb: NDArray,
     law: Any,
     substep: Any,
     law_fn: Any,
@@ -233,7 +234,11 @@ def _rows(
     viol: Any,
     models_fn: Any,
 ) -> None:
-    """The look-ahead of every row (see :meth:`NominalLoop.lookahead`); writes the output arrays and ``first``."""
+    """The look-ahead of every row (see :meth:`NominalLoop.lookahead`); writes the output arrays and ``first``.
+
+    ``model_fb[i]`` is the model on which (23)'s torque failed when its check started at model 0 (the order
+    of :func:`_search`), else -1.
+    """
     for i in range(K.shape[0]):
         a, b, ad, bd = X[i, 0], X[i, 1], X[i, 2], X[i, 3]
         u23, r0, r1, r2, out, bm = law_fn(K[i], a, b, ad, bd, Y0[i], DY[i], T, cst, law)
@@ -245,16 +250,20 @@ def _rows(
         if m >= 0:
             first[i] = m
         code[i], kfail[i] = c, kf
-        cf, kfb = 0, -1
+        cf, kfb, mfb = 0, -1, -1
         if c != 0 and verify_fallback:
+            start = first[i]
             if u == u23:  # the same check: its verdict is known
-                cf, kfb = c, kf
+                cf, kfb, mf = c, kf, m
+                start = 0
             else:
-                cf, kfb, m = models_fn(K[i], a, b, ad, bd, u23, Y0[i], DY[i], NL[i], models, first[i], T, cst, law,
-                                     substep, law_fn, row_fn, viol)  # fmt: skip
-                if m >= 0:
-                    first[i] = m
-        code_fb[i], kfail_fb[i] = cf, kfb
+                cf, kfb, mf = models_fn(K[i], a, b, ad, bd, u23, Y0[i], DY[i], NL[i], models, start, T, cst, law,
+                                        substep, law_fn, row_fn, viol)  # fmt: skip
+                if mf >= 0:
+                    first[i] = mf
+            if start == 0:
+                mfb = mf
+        code_fb[i], kfail_fb[i], model_fb[i] = cf, kfb, mfb
 
 
 def _search(
@@ -271,6 +280,8 @@ def _search(
     cst: NDArray,
     pick: NDArray,
     ok: NDArray,
+    known_kf: NDArray,
+    known_model: NDArray,
     law: Any,
     substep: Any,
     law_fn: Any,
@@ -279,6 +290,10 @@ def _search(
     models_fn: Any,
 ) -> None:
     """The search of :meth:`baselines.safety.PredictiveFilter.search_torques`, row by row.
+
+    Where ``known_model[i] >= 0``, candidate ``G[i, 0]`` (the first in the order) is known to fail, first on
+    that model at sample ``known_kf[i]`` (its check in :func:`_rows`, started at model 0 as here): it is not
+    simulated again, and the search continues exactly as after its simulation.
 
     Candidates ``G[i]`` are tried in the order ``order[i]`` (closest to (23)'s torque first, a stable sort),
     and the first that passes every model is taken: the passing candidate a full evaluation would pick.
@@ -293,8 +308,11 @@ def _search(
         kfs = np.empty(nc, np.int64)
         for jj in range(nc):
             j = order[i, jj]
-            c, kf, m = models_fn(K[i], a, b, ad, bd, G[i, j], Y0[i], DY[i], NL[i], models, first[i], T, cst, law,
-                                 substep, law_fn, row_fn, viol)  # fmt: skip
+            if jj == 0 and j == 0 and known_model[i] >= 0:
+                c, kf, m = 1, known_kf[i], known_model[i]  # any nonzero code: only failure and kf are used
+            else:
+                c, kf, m = models_fn(K[i], a, b, ad, bd, G[i, j], Y0[i], DY[i], NL[i], models, first[i], T, cst,
+                                     law, substep, law_fn, row_fn, viol)  # fmt: skip
             if m >= 0:
                 first[i] = m
             if c == 0:
@@ -391,6 +409,9 @@ class LookaheadResult:
         The check of (23)'s own torque where the candidate failed (0 also where it was not run).
     k_fail_fallback : ndarray of int (N,)
         Sample index of (23)'s torque's predicted violation (-1 if none or not run).
+    model_fallback : ndarray of int (N,)
+        Where (23)'s torque failed and its models were checked from model 0 on: the model that failed
+        (:meth:`NominalLoop.search` then need not check it again); else -1.
     """
 
     u23: NDArray
@@ -399,6 +420,7 @@ class LookaheadResult:
     k_fail: NDArray
     code_fallback: NDArray
     k_fail_fallback: NDArray
+    model_fallback: NDArray
 
 
 class NominalLoop:
@@ -588,20 +610,23 @@ class NominalLoop:
         if self.backend == "numba":
             rows = _build_numba()
             U23, R = np.empty(n), np.empty((n, 5))
-            code, kfail, code_fb, kfb = (np.empty(n, np.int64) for _ in range(4))
+            code, kfail, code_fb, kfb, mfb = (np.empty(n, np.int64) for _ in range(5))
             rows(k, x, u, y0, dy, n_look, self.models, np.zeros(n, np.int64), self.table, self.constants,
-                 bool(verify_fallback), U23, R, code, kfail, code_fb, kfb, *_fns())  # fmt: skip
-            return LookaheadResult(U23, R, code, kfail, code_fb, kfb)
+                 bool(verify_fallback), U23, R, code, kfail, code_fb, kfb, mfb, *_fns())  # fmt: skip
+            return LookaheadResult(U23, R, code, kfail, code_fb, kfb, mfb)
         return self._lookahead_numpy(k, x, u, y0, dy, n_look, verify_fallback)
 
     def search(
-        self, k: NDArray, x: NDArray, grid: NDArray, y0: NDArray, yf: NDArray, n_look: NDArray
+        self, k: NDArray, x: NDArray, grid: NDArray, y0: NDArray, yf: NDArray, n_look: NDArray,
+        known: tuple[NDArray, NDArray] | None = None,
     ) -> tuple[NDArray, NDArray]:
         """For each row, the candidate of ``grid`` (M, C) picked by the filter's search: ``(index (M,), passed (M,))``.
 
         The passing candidate closest to ``grid[:, 0]`` (the first on a tie), else the one whose predicted
         first violation comes latest (the first on a tie). The numba backend checks the candidates from the
-        closest on and stops at the first that passes (the same pick); numpy checks them all.
+        closest on and stops at the first that passes (the same pick); numpy checks them all. ``known``:
+        ``(k_fail, model)`` of :class:`LookaheadResult` (``k_fail_fallback``, ``model_fallback``) where
+        ``grid[:, 0]`` is (23)'s torque already checked: rows with ``model >= 0`` do not check it again (numba).
         """
         m, c = grid.shape
         k = np.ascontiguousarray(k, dtype=np.int64)
@@ -613,8 +638,11 @@ class NominalLoop:
             _build_numba()
             order = np.ascontiguousarray(np.argsort(np.abs(grid - grid[:, :1]), axis=1, kind="stable"))
             pick, ok = np.empty(m, np.int64), np.zeros(m, bool)
+            kk, km = (np.full(m, -1, np.int64), np.full(m, -1, np.int64)) if known is None else (
+                np.ascontiguousarray(known[0], dtype=np.int64), np.ascontiguousarray(known[1], dtype=np.int64))
             _NUMBA["search"](k, np.ascontiguousarray(x, dtype=float), grid, order, y0, dy, n_look, self.models,
-                             np.zeros(m, np.int64), self.table, self.constants, pick, ok, *_fns())  # fmt: skip
+                             np.zeros(m, np.int64), self.table, self.constants, pick, ok, kk, km,
+                             *_fns())  # fmt: skip
             return pick, ok
         rep = np.repeat(np.arange(m), c)
         r = self._lookahead_numpy(k[rep], x[rep], grid.reshape(-1), y0[rep], dy[rep], n_look[rep], False)
@@ -706,7 +734,7 @@ class NominalLoop:
                 c, kf = self._rollout_numpy(k[bad], x[bad], U23[bad], y0[bad], dy[bad], n_look[bad], mod)
                 sel = (code_fb[bad] == 0) & (c != 0)
                 code_fb[bad[sel]], kfb[bad[sel]] = c[sel], kf[sel]
-        return LookaheadResult(U23, R, code, kfail, code_fb, kfb)
+        return LookaheadResult(U23, R, code, kfail, code_fb, kfb, np.full_like(kfail, -1))
 
 
 def _in_range(name: str, v: Any, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> float:
