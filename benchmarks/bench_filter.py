@@ -6,7 +6,7 @@ Printed, from one run:
    each filter of ``--filters`` (default ``predictive`` and ``robust``) for one episode; the time of the
    filter's batched ``certify`` per control step (mean over the episode, and at t = 0, where the window is
    longest) beside the time of one ``FunnelArmVectorEnv.step`` of the same ``N`` in the same loop, and
-   their ratio.
+   their ratio, and how often the search took (23)'s verdict from the look-ahead (``exit_counts``).
 2. **Random agent + predictive filter**: success on ``paper`` (one episode) and on ``random`` over the
    seeds ``--seed-base + i`` (default the compare seeds ``2*10**6 + i``, 100 of them), with the fraction
    of steps on which the filter replaced the torque, the steps whose applied torque was not verified,
@@ -68,6 +68,7 @@ def time_filter(
         "filter_t0": float(first),
         "env_mean": float(np.mean(t_env)),
         "env_median": float(np.median(t_env)),
+        "exits": dict(getattr(filt, "exit_counts", {})),
     }
 
 
@@ -170,6 +171,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{c['filter_t0'] * 1e3:.2f} ms at t = 0; one vector-env step {c['env_mean'] * 1e3:.3f} ms "
               f"(median {c['env_median'] * 1e3:.3f} ms) "
               f"(filter / env step = {c['filter_mean'] / c['env_mean']:.0f}x{target})")  # fmt: skip
+        e = c["exits"]
+        if e:
+            print(f"  {name}: {e['rows']} row checks (with the warm-up call), {e['searched']} searched; "
+                  f"{e['search_known']} of the searches took (23)'s verdict from the look-ahead instead of "
+                  f"simulating it again")  # fmt: skip
     seeds = [args.seed_base + i for i in range(args.episodes)]
     for scenario, sd in (("paper", [COMPARE_SEED_BASE]), ("random", seeds)) if seeds else ():
         r = random_agent(scenario, sd, agent_seed=args.agent_seed, **kw)

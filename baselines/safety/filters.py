@@ -442,7 +442,11 @@ class PredictiveFilter(SafetyFilter):
         return grid[np.arange(m), pick], ok
 
     def certify_torque(self, obs: NDArray, u: NDArray) -> tuple[NDArray, NDArray, dict[str, NDArray]]:
-        """See :meth:`SafetyFilter.certify_torque`."""
+        """See :meth:`SafetyFilter.certify_torque`.
+
+        Adds to :attr:`exit_counts` the rows checked (``rows``), those searched (``searched``) and the searches
+        that took (23)'s verdict from the look-ahead instead of simulating it again (``search_known``).
+        """
         u_in = np.clip(u, -self.task.u_max, self.task.u_max)
         r = self.check(obs, u_in)
         rejected = r.code != 0
@@ -457,6 +461,13 @@ class PredictiveFilter(SafetyFilter):
             out[need], verified[need] = self.search_torques(obs[need], r.u23[need],
                                                             (r.k_fail_fallback[need], r.model_fallback[need]))
             fallback[need] = "search"
+        counts = getattr(self, "exit_counts", None)
+        if counts is None:
+            counts = self.exit_counts = {"rows": 0, "searched": 0, "search_known": 0}
+        counts["rows"] += obs.shape[0]
+        if self.search:
+            counts["searched"] += need.size
+            counts["search_known"] += int((r.model_fallback[need] >= 0).sum())
         t_fail = np.where(r.k_fail >= 0, r.k_fail * self.dt, np.nan)
         return out, rejected, {
             "u_in": u_in, "u": out, "u23": r.u23, "code": r.code, "reason": _REASONS[r.code], "verified": verified,
