@@ -414,7 +414,10 @@ class PredictiveFilter(SafetyFilter):
     def check(self, obs: ArrayLike, u: ArrayLike) -> Any:
         """The look-ahead verdict on the torques ``u`` (N m, clipped to u_max) at ``obs``: a ``LookaheadResult``."""
         o = _obs_batch(obs)
-        uu = np.clip(_action_batch(u, o.shape[0], "u"), -self.task.u_max, self.task.u_max)
+        return self._check(o, np.clip(_action_batch(u, o.shape[0], "u"), -self.task.u_max, self.task.u_max))
+
+    def _check(self, o: NDArray, uu: NDArray) -> Any:
+        """:meth:`check` on a validated batch ``o`` (N, 17) and clipped torques ``uu`` (N,)."""
         loop = self.loop
         k = loop.step_index(o[:, _T])
         return loop.lookahead(k, o[:, _X], uu, o[:, _Y0], o[:, _YF], loop.windows(k, self.window),
@@ -448,7 +451,7 @@ class PredictiveFilter(SafetyFilter):
         that took (23)'s verdict from the look-ahead instead of simulating it again (``search_known``).
         """
         u_in = np.clip(u, -self.task.u_max, self.task.u_max)
-        r = self.check(obs, u_in)
+        r = self._check(obs, u_in)  # obs is validated (certify, Shield): not again
         rejected = r.code != 0
         out = np.where(rejected, r.u23, u_in)
         verified = ~rejected | (r.code_fallback == 0) if self.verify_fallback else ~rejected

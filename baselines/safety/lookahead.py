@@ -361,9 +361,23 @@ def _build_numba() -> Callable[..., None]:
     _NUMBA["viol"] = jit(violation_code)
     _NUMBA["row"] = jit(lookahead_row)
     _NUMBA["models"] = jit(_check_models)
-    _NUMBA["search"] = jit(_search)
-    _NUMBA["rows"] = rows = jit(_rows)
-    return rows
+    search, rows = jit(_search), jit(_rows)
+    law, substep, law_fn, row, viol, models = _fns()
+
+    # entry points with the callees bound: typing six dispatcher arguments costs about 1 ms per call
+    @jit
+    def rows_entry(K, X, U, Y0, DY, NL, M, first, T, cst, vf, U23, R, c, kf, cfb, kfb, mfb):  # type: ignore[no-untyped-def]
+        rows(K, X, U, Y0, DY, NL, M, first, T, cst, vf, U23, R, c, kf, cfb, kfb, mfb, law, substep, law_fn, row,
+             viol, models)  # fmt: skip
+
+    @jit
+    def search_entry(K, X, G, order, Y0, DY, NL, M, first, T, cst, pick, ok, kk, km):  # type: ignore[no-untyped-def]
+        search(K, X, G, order, Y0, DY, NL, M, first, T, cst, pick, ok, kk, km, law, substep, law_fn, row, viol,
+               models)  # fmt: skip
+
+    _NUMBA["search"] = search_entry
+    _NUMBA["rows"] = rows_entry
+    return rows_entry
 
 
 def _fns() -> tuple[Any, ...]:
@@ -612,7 +626,7 @@ class NominalLoop:
             U23, R = np.empty(n), np.empty((n, 5))
             code, kfail, code_fb, kfb, mfb = (np.empty(n, np.int64) for _ in range(5))
             rows(k, x, u, y0, dy, n_look, self.models, np.zeros(n, np.int64), self.table, self.constants,
-                 bool(verify_fallback), U23, R, code, kfail, code_fb, kfb, mfb, *_fns())  # fmt: skip
+                 bool(verify_fallback), U23, R, code, kfail, code_fb, kfb, mfb)  # fmt: skip
             return LookaheadResult(U23, R, code, kfail, code_fb, kfb, mfb)
         return self._lookahead_numpy(k, x, u, y0, dy, n_look, verify_fallback)
 
@@ -641,8 +655,7 @@ class NominalLoop:
             kk, km = (np.full(m, -1, np.int64), np.full(m, -1, np.int64)) if known is None else (
                 np.ascontiguousarray(known[0], dtype=np.int64), np.ascontiguousarray(known[1], dtype=np.int64))
             _NUMBA["search"](k, np.ascontiguousarray(x, dtype=float), grid, order, y0, dy, n_look, self.models,
-                             np.zeros(m, np.int64), self.table, self.constants, pick, ok, kk, km,
-                             *_fns())  # fmt: skip
+                             np.zeros(m, np.int64), self.table, self.constants, pick, ok, kk, km)  # fmt: skip
             return pick, ok
         rep = np.repeat(np.arange(m), c)
         r = self._lookahead_numpy(k[rep], x[rep], grid.reshape(-1), y0[rep], dy[rep], n_look[rep], False)
