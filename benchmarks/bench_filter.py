@@ -6,7 +6,8 @@ Printed, from one run:
    each filter of ``--filters`` (default ``predictive`` and ``robust``) for one episode; the time of the
    filter's batched ``certify`` per control step (mean over the episode, and at t = 0, where the window is
    longest) beside the time of one ``FunnelArmVectorEnv.step`` of the same ``N`` in the same loop, and
-   their ratio, and how often the search took (23)'s verdict from the look-ahead (``exit_counts``).
+   their ratio (of wall-clock means, and of the process's CPU time, which a loaded machine disturbs
+   less), and how often the search took (23)'s verdict from the look-ahead (``exit_counts``).
 2. **Random agent + predictive filter**: success on ``paper`` (one episode) and on ``random`` over the
    seeds ``--seed-base + i`` (default the compare seeds ``2*10**6 + i``, 100 of them), with the fraction
    of steps on which the filter replaced the torque, the steps whose applied torque was not verified,
@@ -50,15 +51,18 @@ def time_filter(
     obs, _ = venv.reset(seed=COMPARE_SEED_BASE)
     rng = np.random.default_rng(agent_seed)
     t_filter, t_env, first = [], [], None
+    cpu_filter = cpu_env = 0.0
     for _ in range(venv.n_steps):
         a = rng.uniform(-venv.u_max, venv.u_max, (n, 1))
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         act, _ = filt.certify(obs, a)
-        t1 = time.perf_counter()
+        c1, t1 = time.process_time(), time.perf_counter()
         obs, *_ = venv.step(act)
-        t2 = time.perf_counter()
+        c2, t2 = time.process_time(), time.perf_counter()
         t_filter.append(t1 - t0)
         t_env.append(t2 - t1)
+        cpu_filter += c1 - c0
+        cpu_env += c2 - c1
         if first is None:
             first = t1 - t0
     return {
@@ -68,6 +72,7 @@ def time_filter(
         "filter_t0": float(first),
         "env_mean": float(np.mean(t_env)),
         "env_median": float(np.median(t_env)),
+        "cpu_ratio": cpu_filter / cpu_env,
         "exits": dict(getattr(filt, "exit_counts", {})),
     }
 
@@ -170,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
               f"filter: {c['filter_mean'] * 1e3:.2f} ms per control step (mean over a random episode), "
               f"{c['filter_t0'] * 1e3:.2f} ms at t = 0; one vector-env step {c['env_mean'] * 1e3:.3f} ms "
               f"(median {c['env_median'] * 1e3:.3f} ms) "
-              f"(filter / env step = {c['filter_mean'] / c['env_mean']:.0f}x{target})")  # fmt: skip
+              f"(filter / env step = {c['filter_mean'] / c['env_mean']:.0f}x{target}; in CPU time "
+              f"{c['cpu_ratio']:.0f}x, which a loaded machine disturbs less)")  # fmt: skip
         e = c["exits"]
         if e:
             print(f"  {name}: {e['rows']} row checks (with the warm-up call), {e['searched']} searched; "
