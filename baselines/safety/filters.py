@@ -353,7 +353,8 @@ class PredictiveFilter(SafetyFilter):
     usually far better. ``filter_verified`` is False on a step where no torque passed. The search runs only
     where (23)'s predicted violation is at most ``search_within`` steps ahead (default 30); further away
     (23)'s torque is applied unverified and the search waits. The candidates are checked from the closest
-    to (23)'s torque on, and the first that passes ends the search (the same pick as checking them all).
+    to (23)'s torque on, and the first that passes ends the search (the same pick as checking them all);
+    (23)'s own torque, the first of them, keeps the verdict the look-ahead just found for it.
 
     Parameters
     ----------
