@@ -47,6 +47,8 @@ def time_filter(
     filt = make_filter(name, venv.task, window=window, backend=backend, **extra)
     obs, _ = venv.reset(seed=COMPARE_SEED_BASE)
     filt.certify(obs, np.zeros((n, 1)))  # compile the look-ahead and the env's step
+    if hasattr(filt, "search_torques"):  # and the search (its first use would fall in the timed loop)
+        filt.search_torques(obs[:2], np.zeros(2))
     venv.step(np.zeros((n, 1)))
     obs, _ = venv.reset(seed=COMPARE_SEED_BASE)
     rng = np.random.default_rng(agent_seed)
