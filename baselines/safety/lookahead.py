@@ -48,7 +48,8 @@ Backends: ``"numba"`` compiles the plain-float functions below (one row per sub-
 stops at its first violation); ``"numpy"`` runs the same check as arrays over the rows (numpy
 :class:`~funnel_env.dynamics.BatchIntegrator` and :func:`~baselines.funnel.funnel_law`), for when numba
 is absent; ``"auto"`` takes numba when it imports. The numba kernels are compiled on the first use in a
-process (about 2 s; they are closures over the compiled single-arm step and are not cached on disk).
+process (about 4 s of CPU, and 1.5 s more at the first search; with their own compile of the single-arm
+step, see :func:`_build_numba`, they are not cached on disk).
 """
 
 from __future__ import annotations
