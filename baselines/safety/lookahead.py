@@ -49,7 +49,7 @@ stops at its first violation); ``"numpy"`` runs the same check as arrays over th
 :class:`~funnel_env.dynamics.BatchIntegrator` and :func:`~baselines.funnel.funnel_law`), for when numba
 is absent; ``"auto"`` takes numba when it imports. The numba kernels are compiled on the first use in a
 process (about 4 s of CPU, and 1.5 s more at the first search; with their own compile of the single-arm
-step, see :func:`_build_numba`, they are not cached on disk).
+step, see ``_build_numba``, they are not cached on disk).
 """
 
 from __future__ import annotations
