@@ -177,8 +177,8 @@ def main(argv: list[str] | None = None) -> int:
               f"filter: {c['filter_mean'] * 1e3:.2f} ms per control step (mean over a random episode), "
               f"{c['filter_t0'] * 1e3:.2f} ms at t = 0; one vector-env step {c['env_mean'] * 1e3:.3f} ms "
               f"(median {c['env_median'] * 1e3:.3f} ms) "
-              f"(filter / env step = {c['filter_mean'] / c['env_mean']:.0f}x{target}; in CPU time "
-              f"{c['cpu_ratio']:.0f}x, which a loaded machine disturbs less)")  # fmt: skip
+              f"(filter / env step = {c['filter_mean'] / c['env_mean']:.0f}x{target}); in CPU time "
+              f"{c['cpu_ratio']:.0f}x (steadier on a loaded machine)")  # fmt: skip
         e = c["exits"]
         if e:
             print(f"  {name}: {e['rows']} row checks (with the warm-up call), {e['searched']} searched; "
