@@ -184,7 +184,8 @@ class PredictiveFilter(SafetyFilter):
     usually far better. ``filter_verified`` is False on a step where no torque passed. The search runs only
     where (23)'s predicted violation is at most ``search_within`` steps ahead (default 30); further away
     (23)'s torque is applied unverified and the search waits. The candidates are checked from the closest
-    to (23)'s torque on, and the first that passes ends the search (the same pick as checking them all).
+    to (23)'s torque on, and the first that passes ends the search (the same pick as checking them all);
+    (23)'s own torque, the first of them, keeps the verdict the look-ahead just found for it.
 
     Parameters
     ----------
@@ -245,14 +246,21 @@ class PredictiveFilter(SafetyFilter):
     def check(self, obs: ArrayLike, u: ArrayLike) -> Any:
         """The look-ahead verdict on the torques ``u`` (N m, clipped to u_max) at ``obs``: a ``LookaheadResult``."""
         o = obs_batch(obs)
-        uu = np.clip(action_batch(u, o.shape[0], "u"), -self.task.u_max, self.task.u_max)
+        return self._check(o, np.clip(action_batch(u, o.shape[0], "u"), -self.task.u_max, self.task.u_max))
+
+    def _check(self, o: NDArray, uu: NDArray) -> Any:
+        """:meth:`check` on a validated batch ``o`` (N, 17) and clipped torques ``uu`` (N,)."""
         loop = self.loop
         k = loop.step_index(o[:, _T])
         return loop.lookahead(k, o[:, _X], uu, o[:, _Y0], o[:, _YF], loop.windows(k, self.window),
                               self.verify_fallback)  # fmt: skip
 
-    def search_torques(self, obs: NDArray, u23: NDArray) -> tuple[NDArray, NDArray]:
+    def search_torques(self, obs: NDArray, u23: NDArray, known: tuple[NDArray, NDArray] | None = None
+                       ) -> tuple[NDArray, NDArray]:  # fmt: skip
         """The search of the class docstring at ``obs`` (M, 17) with (23)'s torques ``u23`` (M,).
+
+        ``known``: (23)'s torques' verdicts already found by :meth:`check` (``(k_fail_fallback,
+        model_fallback)`` of its rows), so that the search does not simulate them again.
 
         Returns
         -------
@@ -265,13 +273,17 @@ class PredictiveFilter(SafetyFilter):
         grid = np.concatenate([u23[:, None], np.broadcast_to(self.grid, (m, self.grid.size))], axis=1)
         loop = self.loop
         k = loop.step_index(obs[:, _T])
-        pick, ok = loop.search(k, obs[:, _X], grid, obs[:, _Y0], obs[:, _YF], loop.windows(k, self.window))
+        pick, ok = loop.search(k, obs[:, _X], grid, obs[:, _Y0], obs[:, _YF], loop.windows(k, self.window), known)
         return grid[np.arange(m), pick], ok
 
     def certify_torque(self, obs: NDArray, u: NDArray) -> tuple[NDArray, NDArray, dict[str, NDArray]]:
-        """See :meth:`SafetyFilter.certify_torque`."""
+        """See :meth:`SafetyFilter.certify_torque`.
+
+        Adds to :attr:`exit_counts` the rows checked (``rows``), those searched (``searched``) and the searches
+        that took (23)'s verdict from the look-ahead instead of simulating it again (``search_known``).
+        """
         u_in = np.clip(u, -self.task.u_max, self.task.u_max)
-        r = self.check(obs, u_in)
+        r = self._check(obs, u_in)  # obs is validated (certify, Shield): not again
         rejected = r.code != 0
         out = np.where(rejected, r.u23, u_in)
         verified = ~rejected | (r.code_fallback == 0) if self.verify_fallback else ~rejected
@@ -281,8 +293,16 @@ class PredictiveFilter(SafetyFilter):
             need &= r.k_fail_fallback - self.loop.step_index(obs[:, _T]) <= self.search_within
         need = np.flatnonzero(need)
         if self.search and need.size:
-            out[need], verified[need] = self.search_torques(obs[need], r.u23[need])
+            out[need], verified[need] = self.search_torques(obs[need], r.u23[need],
+                                                            (r.k_fail_fallback[need], r.model_fallback[need]))
             fallback[need] = "search"
+        counts = getattr(self, "exit_counts", None)
+        if counts is None:
+            counts = self.exit_counts = {"rows": 0, "searched": 0, "search_known": 0}
+        counts["rows"] += obs.shape[0]
+        if self.search:
+            counts["searched"] += need.size
+            counts["search_known"] += int((r.model_fallback[need] >= 0).sum())
         t_fail = np.where(r.k_fail >= 0, r.k_fail * self.dt, np.nan)
         return out, rejected, {
             "u_in": u_in, "u": out, "u23": r.u23, "code": r.code, "reason": _REASONS[r.code], "verified": verified,
