@@ -240,7 +240,7 @@ def plot_random(path: Path, batches: dict[str, EpisodeBatch]) -> None:
 def robustness_figures(
     out: Path, rows: Sequence[dict[str, Any]], cells: Sequence[dict[str, Any]], criteria: Sequence[str]
 ) -> list[str]:
-    """The figures of :func:`funnel_arm.experiments.robustness.sweep` (its ``figures`` callback).
+    """The figures of :func:`funnel_arm.experiments.robustness.run_robustness` (its ``figures`` callback).
 
     Returns the names of the files written: :func:`plot_criteria`'s and :func:`plot_maps`'.
     """

@@ -10,7 +10,7 @@ import pytest
 
 import funnel_arm.experiments.robustness as rb
 from funnel_arm.cli import main
-from funnel_arm.experiments.robustness import CRITERIA, CSV_COLUMNS, MAP_COLUMNS, parse_levels, scores, sweep
+from funnel_arm.experiments.robustness import CRITERIA, CSV_COLUMNS, MAP_COLUMNS, parse_levels, run_robustness, scores
 from tests.conftest import require
 
 
@@ -173,7 +173,7 @@ def test_bad_levels_raise_value_error():
     with pytest.raises(ValueError, match="--levels"):
         parse_levels(["actuator=3"], ["actuator"], None)
     with pytest.raises(ValueError, match="--criteria"):
-        sweep("unused", criteria=["nope"])
+        run_robustness("unused", criteria=["nope"])
     assert math.isnan(scores([{"policy": "a", "criterion": "x", "success_rate": 1.0}], ["x", "y"])[0]["y"])
 
 
@@ -189,10 +189,10 @@ def test_local_and_ray_sweeps_write_identical_csvs(tmp_path):
     kw = dict(policies=["lqr", "funnel-lin"], criteria=["dt", "obs_noise", "torque_noise"], levels=["3"], seeds=3)
     kw.update(map_grid=False)
     kw.update(progress=None, horizon=1.5)
-    sweep(tmp_path / "local", workers=2, **kw)
+    run_robustness(tmp_path / "local", workers=2, **kw)
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env=ray_runtime_env())
     try:
-        sweep(tmp_path / "ray", ray_address="auto", **kw)
+        run_robustness(tmp_path / "ray", ray_address="auto", **kw)
     finally:
         ray.shutdown()
     for f in ("robustness.csv", "scores.csv"):

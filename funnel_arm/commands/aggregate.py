@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from funnel_arm.commands.argtypes import int_at_least
-from funnel_arm.experiments.aggregate import BOOTSTRAP_REPS, aggregate
+from funnel_arm.experiments.aggregate import BOOTSTRAP_REPS, aggregate_runs
 from funnel_arm.plots import aggregate_figures
 from funnel_env.extras import require_extra
 
@@ -34,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
     """``funnel-arm aggregate``."""
     require_extra("rliable", what="the interval estimates")
     t0 = time.time()
-    files = aggregate(args.runs_csv, args.out, reps=args.reps, figures=None if args.no_plots else aggregate_figures)
+    figures = None if args.no_plots else aggregate_figures
+    files = aggregate_runs(args.runs_csv, args.out, reps=args.reps, figures=figures)
     print(f"wrote {', '.join(str(Path(args.out) / f) for f in files)} in {time.time() - t0:.0f} s")
     return 0

@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from funnel_arm.experiments.robustness import CACHE, CRITERIA, format_scores, sweep
+from funnel_arm.experiments.robustness import CACHE, CRITERIA, format_scores, run_robustness
 from funnel_arm.plots import robustness_figures
 
 __all__ = ["add_arguments", "run"]
@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     """``funnel-arm robustness``: 0 on success, 1 if a job failed (``--out`` is unchanged, the finished jobs are
     in ``OUT.partial``), 2 on bad input."""
     try:
-        res = sweep(
+        res = run_robustness(
             args.out,
             policies=args.policies,
             criteria=args.criteria,

@@ -85,7 +85,7 @@ __all__ = [
     "profile_rows",
     "sample_efficiency_rows",
     "write_aggregate",
-    "aggregate",
+    "aggregate_runs",
 ]
 
 AGGREGATE_COLUMNS = ("algo", "scenario", "metric", "estimator", "value", "ci_low", "ci_high", "n_runs")
@@ -506,7 +506,7 @@ def write_aggregate(
     return files
 
 
-def aggregate(
+def aggregate_runs(
     runs_csv: str | Path, out: str | Path, reps: int | None = None, figures: Figures | None = None
 ) -> list[str]:
     """``funnel-arm aggregate``: copy the inputs into a new ``out`` and :func:`write_aggregate` there.

@@ -64,7 +64,7 @@ __all__ = [
     "scores",
     "breaking_points",
     "BREAKING_COLUMNS",
-    "sweep",
+    "run_robustness",
 ]
 
 CSV_COLUMNS = (
@@ -602,7 +602,7 @@ def format_scores(table: Sequence[dict[str, Any]], markdown: bool = False) -> st
 # -- the sweep -------------------------------------------------------------------------------------------------
 @dataclass
 class SweepResult:
-    """What :func:`sweep` produced.
+    """What :func:`run_robustness` produced.
 
     ``partial`` is None when every job succeeded and ``out`` holds the results; otherwise ``out`` is
     unchanged and ``partial`` (``OUT.partial``) holds the results of the finished jobs and their cache.
@@ -686,7 +686,7 @@ def _clear_stage(stage: Path) -> None:
             entry.unlink()
 
 
-def sweep(
+def run_robustness(
     out: str | Path,
     policies: Sequence[str] | None = None,
     criteria: Sequence[str] | None = None,
