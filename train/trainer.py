@@ -21,7 +21,7 @@ The hyperparameters come from ``train/hyperparams/<algo>.yml`` (rl-baselines3-zo
 during an optimizer step takes effect when the step is complete, so the checkpoint's optimizer state is
 always whole; a checkpoint whose optimizer state is not is refused by name). The run directory is locked
 while a run writes it (``.DIR.lock`` beside it): a second run into it ends at once naming the first one's
-pid. A fresh run refuses a directory that holds anything of an earlier run (:data:`RUN_ENTRIES`).
+pid. A fresh run refuses a directory that holds anything of an earlier run (:data:`train.store.RUN_ENTRIES`).
 ``eval.csv`` is rewritten whole at every evaluation (temporary file, fsync, ``os.replace``), so a kill
 never cuts or glues rows, and a resumed run first drops its rows after the checkpoint. Every flag, the
 hyperparameters and the environment keyword arguments are checked before any work.
