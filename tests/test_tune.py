@@ -34,6 +34,7 @@ from funnel_arm.experiments.tune import (  # noqa: E402
     python_literal,
     sample_hyperparams,
     study_name,
+    trial_objective,
     tune,
 )
 from train.config import ALGOS, load_hyperparams, parse_kwargs_string, split_hyperparams  # noqa: E402
@@ -179,6 +180,51 @@ def test_pruned_trial_stops_at_its_evaluation(tmp_path):
     assert "PRUNED" in (cfg.study_dir / "trials.csv").read_text()
 
 
+def _last_objective(run_dir: Path) -> float:
+    import csv
+
+    with open(run_dir / "eval.csv", newline="") as fh:
+        return objective_value(list(csv.DictReader(fh))[-1])
+
+
+@pytest.mark.slow
+def test_a_trial_of_several_seeds_scores_its_worst_seed(tmp_path):
+    cfg = _cfg(tmp_path, trials=2, seeds_per_trial=2, seed=5)
+    _queue(cfg, [1e-3, 2e-3])
+    tune(cfg)
+    trials = _trials(cfg.study_dir)
+    assert [t.user_attrs["seeds"] for t in trials] == [[5, 6], [7, 8]]  # seed + k K + j
+    for t in trials:
+        tdir = cfg.study_dir / "trials" / f"trial-{t.number:04d}"
+        values = [_last_objective(tdir / f"seed-{s}") for s in t.user_attrs["seeds"]]
+        for s in t.user_attrs["seeds"]:
+            assert json.loads((tdir / f"seed-{s}" / "model.json").read_text())["seed"] == s
+        assert t.value == pytest.approx(min(values))
+        assert [r["value"] for r in t.user_attrs["runs"]] == pytest.approx(values)
+        # the pruner sees run j's evaluations as steps j K + 1 .. (j + 1) K
+        assert sorted(t.intermediate_values) == [1, 2, 3, 4]
+        assert t.intermediate_values[4] == pytest.approx(values[1])
+    csv_text = (cfg.study_dir / "trials.csv").read_text()
+    assert "5 6" in csv_text and "7 8" in csv_text
+    assert "trained on seeds" in (cfg.study_dir / BEST_FILE).read_text()
+
+
+def test_trial_objective_takes_the_worst_run_and_the_slowest_time_to_success():
+    runs = [
+        {"value": 0.97, "success_rate": 1.0, "rms_error": 0.03, "wall_time_s": 10.0, "timesteps_done": 100,
+         "time_to_success": {"timesteps": 50, "wall_time_s": 5.0}},
+        {"value": 0.60, "success_rate": 0.65, "rms_error": 0.05, "wall_time_s": 12.5, "timesteps_done": 100,
+         "time_to_success": {"timesteps": 80, "wall_time_s": 9.0}},
+    ]  # fmt: skip
+    r = trial_objective(runs)
+    assert (r["value"], r["success_rate"], r["rms_error"]) == (0.60, 0.65, 0.05)
+    assert r["wall_time_s"] == 22.5 and r["time_to_success"] == {"timesteps": 80, "wall_time_s": 9.0}
+    runs[0]["time_to_success"] = None  # one seed never reached 95 %: the setting did not
+    assert trial_objective(runs)["time_to_success"] is None
+    with pytest.raises(ValueError, match="at least one run"):
+        trial_objective([])
+
+
 @pytest.mark.slow
 def test_new_study_runs_the_shipped_setting_first(tmp_path):
     cfg = _cfg(tmp_path)
@@ -304,6 +350,12 @@ def test_unknown_algorithm_and_trials_below_one_are_rejected(tmp_path, capsys):
         main(["tune", "--algo", "sac", "--trials", "0", "--timesteps", "256", "--study-dir", str(d)])
     assert exc.value.code == 2
     _one_line_error(capsys, "--trials")
+    with pytest.raises(SystemExit) as exc:  # argparse: below 1
+        main(["tune", "--algo", "sac", *BASE_ARGS, "--seeds-per-trial", "0", "--study-dir", str(d)])
+    assert exc.value.code == 2
+    _one_line_error(capsys, "--seeds-per-trial")
+    assert main(["tune", "--algo", "sac", *BASE_ARGS, "--seeds-per-trial", "101", "--study-dir", str(d)]) == 2
+    _one_line_error(capsys, "--seeds-per-trial", "[1, 100]")
     assert not d.exists()
 
 
@@ -319,6 +371,8 @@ def test_study_of_another_algorithm_or_budget_is_not_touched(tmp_path, capsys):
     args = ["--trials", "2", "--timesteps", "999", "--evaluations", "2", "--eval-episodes", "2"]
     assert main(["tune", "--algo", "sac", *args, "--study-dir", d]) == 2
     _one_line_error(capsys, "--timesteps", "256")
+    assert main(["tune", "--algo", "sac", *BASE_ARGS, "--seeds-per-trial", "3", "--study-dir", d]) == 2
+    _one_line_error(capsys, "--seeds-per-trial", "1")  # the study's value
     assert db.read_bytes() == snapshot
     assert sorted(p.name for p in cfg.study_dir.iterdir()) == [".trials.lock", STUDY_FILE]
 

@@ -18,6 +18,8 @@ from train.config import ALGOS, TRAIN_SEED_LIMIT
 
 __all__ = ["add_arguments", "run"]
 
+MAX_SEEDS_PER_TRIAL = 100
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``funnel-arm tune``."""
@@ -32,7 +34,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seed",
         type=int_at_least(0),
         default=0,
-        help=f"trial k trains on seed (SEED + k) mod {TRAIN_SEED_LIMIT} (default 0; seeds the samplers too)",
+        help=f"trial k trains on seed (SEED + k) mod {TRAIN_SEED_LIMIT}, with K seeds per trial on seeds "
+        "SEED + k K + j (default 0; seeds the samplers too)",
+    )
+    parser.add_argument(
+        "--seeds-per-trial",
+        type=int_at_least(1),
+        default=1,
+        help="agents per trial, one per training seed; the trial scores its worst seed (default 1)",
     )
     parser.add_argument("--scenario", default="random", help="training scenario (default random)")
     parser.add_argument(
@@ -54,6 +63,8 @@ def run(args: argparse.Namespace) -> int:
     require_extra("optuna", "yaml", "stable_baselines3", "torch", what="tuning")
     if not 0 <= args.seed < TRAIN_SEED_LIMIT:
         raise ValueError(f"--seed must be an integer in [0, {TRAIN_SEED_LIMIT}), got {args.seed}")
+    if args.seeds_per_trial > MAX_SEEDS_PER_TRIAL:
+        raise ValueError(f"--seeds-per-trial must be in [1, {MAX_SEEDS_PER_TRIAL}], got {args.seeds_per_trial}")
     if args.evaluations > args.timesteps:
         raise ValueError(f"--evaluations must be at most --timesteps ({args.timesteps}), got {args.evaluations}")
     try:
@@ -73,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         evaluations=args.evaluations,
         eval_episodes=args.eval_episodes,
         heartbeat=args.heartbeat,
+        seeds_per_trial=args.seeds_per_trial,
         command=command,
     )
     t0 = time.time()

@@ -6,17 +6,20 @@ A study is an Optuna study in SQLite, ``DIR/study.db``: a TPE sampler (multivari
 :data:`STARTUP_TRIALS` trials drawn at random) proposes each trial's hyperparameters from the algorithm's
 search space (:data:`SEARCH_SPACES`, after zoo's ``hyperparams_opt.py``) over the shipped
 ``train/hyperparams/ALGO.yml``; the trial trains one agent with :func:`train.trainer.train` on a seed of the
-training range and reports the objective of each of the ``--evaluations`` periodic held-out evaluations
-that training runs anyway (``eval.csv``); a median pruner stops a trial whose objective is below the
-median of earlier trials at the same evaluation. The objective (:func:`objective_value`, maximised) is
+training range (or ``--seeds-per-trial K`` agents on K seeds, one after the other) and reports the objective
+of each of the ``--evaluations`` periodic held-out evaluations that training runs anyway (``eval.csv``); a
+median pruner stops a trial whose objective is below the median of earlier trials at the same evaluation. The
+objective (:func:`objective_value`, maximised) is
 
     J = held-out success rate - min(RMS error [rad], 1)
 
 on the ``--eval-episodes`` held-out seeds ``10^6 + i`` of the training scenario: the success rate counts in
 steps of 1/episodes (0.05 for 20), RMS errors of agents that succeed are a few hundredths of a radian, so
 J ranks by success first and by tracking error among equally successful agents. A trial's value is the
-objective of its last evaluation (after ``--timesteps`` steps). The first trial of a new study is the shipped
-setting (:data:`SHIPPED_PARAMS`), so that every study compares against it at its own budget.
+objective of its last evaluation (after ``--timesteps`` steps); with several seeds per trial, the lowest of
+its seeds' values (:func:`trial_objective`), so that a setting ranks by its worst seed. The first trial of a
+new study is the shipped setting (:data:`SHIPPED_PARAMS`), so that every study compares against it at its own
+budget.
 
 Resuming and workers: running the same command again continues the study until ``--trials`` trials
 have finished (complete or pruned). Every trial records a heartbeat in the database; a trial whose worker
@@ -54,6 +57,7 @@ __all__ = [
     "SHIPPED_PARAMS",
     "TuneConfig",
     "objective_value",
+    "trial_objective",
     "sample_hyperparams",
     "python_literal",
     "study_name",
@@ -175,13 +179,17 @@ class TuneConfig:
     scenario : str
         Training scenario (its held-out seeds are the evaluation).
     seed : int
-        Trial ``k`` trains on seed ``(seed + k) mod 10^6``; the samplers are seeded from it too.
+        Trial ``k`` trains on the seeds ``(seed + k * seeds_per_trial + j) mod 10^6``, ``j < seeds_per_trial``
+        (``seed + k`` with one seed per trial); the samplers are seeded from it too.
     evaluations : int
         Periodic held-out evaluations per trial (the pruner's steps).
     eval_episodes : int
         Held-out episodes per evaluation.
     heartbeat : int
         Seconds between heartbeats of a running trial; a trial silent for twice this is failed and retried.
+    seeds_per_trial : int
+        Agents each trial trains, one per seed, one after the other; the trial's objective is the worst of
+        theirs (:func:`trial_objective`).
     command : str, optional
         The command line (recorded in the study and in ``best.yml``).
     """
@@ -195,12 +203,20 @@ class TuneConfig:
     evaluations: int = 10
     eval_episodes: int = 20
     heartbeat: int = 30
+    seeds_per_trial: int = 1
     command: str | None = None
 
     def settings(self) -> dict[str, Any]:
         """What the study records and checks when it is continued."""
         d = asdict(self)
-        return {k: d[k] for k in ("algo", "timesteps", "scenario", "evaluations", "eval_episodes", "seed")}
+        keys = ("algo", "timesteps", "scenario", "evaluations", "eval_episodes", "seed", "seeds_per_trial")
+        return {k: d[k] for k in keys}
+
+    def trial_seeds(self, number: int, base_seed: int | None = None) -> list[int]:
+        """The training seeds of trial ``number`` (``base_seed``: the study's ``seed``, default this one's)."""
+        base = self.seed if base_seed is None else base_seed
+        k = self.seeds_per_trial
+        return [(base + number * k + j) % TRAIN_SEED_LIMIT for j in range(k)]
 
 
 _CHECKED = (  # settings a continued study must share: (key, flag)
@@ -208,7 +224,9 @@ _CHECKED = (  # settings a continued study must share: (key, flag)
     ("scenario", "--scenario"),
     ("evaluations", "--evaluations"),
     ("eval_episodes", "--eval-episodes"),
+    ("seeds_per_trial", "--seeds-per-trial"),
 )
+_SETTING_DEFAULTS = {"seeds_per_trial": 1}  # settings added later: what a study recorded before them used
 
 
 def study_name(algo: str) -> str:
@@ -372,8 +390,8 @@ def check_study_dir(cfg: TuneConfig) -> None:
     ValueError
         Naming ``--study-dir`` if it is a file, cannot be written, holds a database that is not an Optuna
         study or trials without a database; ``--algo`` if its study is another algorithm's; the flag of a
-        setting (``--timesteps``, ``--scenario``, ``--evaluations``, ``--eval-episodes``) its study was run with
-        otherwise.
+        setting (``--timesteps``, ``--scenario``, ``--evaluations``, ``--eval-episodes``, ``--seeds-per-trial``) its
+        study was run with otherwise.
     """
     d = Path(cfg.study_dir)
     if d.exists() and not d.is_dir():
@@ -387,6 +405,8 @@ def check_study_dir(cfg: TuneConfig) -> None:
                     f"--algo {cfg.algo}: {db} holds the study {name!r} of {other}; continue it with --algo {other} "
                     "or choose another --study-dir"
                 )
+            if settings:
+                settings = {**_SETTING_DEFAULTS, **settings}
             for key, flag in _CHECKED:
                 if key in settings and settings[key] != getattr(cfg, key):
                     raise ValueError(
@@ -508,6 +528,40 @@ def _one_line(text: object) -> str:
     return " ".join(str(text).split())
 
 
+def trial_objective(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """A trial's result from its runs (one per seed): the run with the lowest objective speaks for it.
+
+    Parameters
+    ----------
+    runs : list of dict
+        Each run's ``value`` (:func:`objective_value` of its last evaluation), ``success_rate``, ``rms_error``,
+        ``paper_success``, ``paper_rms_error``, ``wall_time_s``, ``timesteps_done`` and ``time_to_success``
+        (``None`` or a dict with ``timesteps`` and ``wall_time_s``).
+
+    Returns
+    -------
+    dict
+        ``value`` (the lowest of the runs' values), that run's success and RMS errors, ``wall_time_s`` summed
+        over the runs, ``timesteps_done`` per run (the largest), and ``time_to_success``: the slowest run's,
+        ``None`` if a run never reached it.
+    """
+    if not runs:
+        raise ValueError("runs must hold at least one run")
+    worst = min(runs, key=lambda r: r["value"])
+    tts = [r.get("time_to_success") for r in runs]
+    slowest = None
+    if all(isinstance(t, dict) for t in tts):
+        slowest = max(tts, key=lambda t: (t.get("wall_time_s") or 0.0, t.get("timesteps") or 0))
+    walls = [r.get("wall_time_s") for r in runs]
+    return {
+        "value": worst["value"],
+        **{k: worst.get(k) for k in ("success_rate", "rms_error", "paper_success", "paper_rms_error")},
+        "wall_time_s": round(sum(walls), 1) if all(w is not None for w in walls) else None,
+        "timesteps_done": max((r.get("timesteps_done") or 0) for r in runs),
+        "time_to_success": slowest,
+    }
+
+
 def _objective(cfg: TuneConfig, on_start: Callable[[], None], worker: int = 0) -> Callable[[Any], float]:
     import os
 
@@ -517,74 +571,103 @@ def _objective(cfg: TuneConfig, on_start: Callable[[], None], worker: int = 0) -
     from train.trainer import train
 
     base_seed = int(_load_study(cfg).user_attrs.get("settings", {}).get("seed", cfg.seed))
+    n_eval = cfg.evaluations
 
     def objective(trial: Any) -> float:
         trial.set_user_attr("started", trial.number)  # before the lock is released (see _fail_dead_trials)
         on_start()  # the trial exists in the study now: other workers may create theirs
-        seed = trial.user_attrs.get("seed")  # a retried trial keeps its seed
-        if not isinstance(seed, int):
-            seed = (base_seed + trial.number) % TRAIN_SEED_LIMIT
+        seeds = trial.user_attrs.get("seeds")  # a retried trial keeps its seeds
+        if not isinstance(seeds, list):
+            seed = trial.user_attrs.get("seed")  # (a trial of a study recorded before "seeds")
+            seeds = [seed] if isinstance(seed, int) else cfg.trial_seeds(trial.number, base_seed)
         entry = sample_hyperparams(cfg.algo, trial, cfg.timesteps)
         tdir = Path(cfg.study_dir) / TRIALS_DIR / f"trial-{trial.number:04d}"
         tdir.mkdir(parents=True, exist_ok=False)
         hp_path = tdir / "hyperparams.yml"
         hp_path.write_text(yaml.safe_dump({ENV_ID: entry}, sort_keys=False))
-        trial.set_user_attr("seed", seed)
+        trial.set_user_attr("seed", seeds[0])
+        trial.set_user_attr("seeds", seeds)
         trial.set_user_attr("worker", {"index": worker, "pid": os.getpid()})
         trial.set_user_attr("hyperparams", entry)
         trial.set_user_attr("run_dir", str(tdir))
         n_envs = int(entry.get("n_envs", 1))
         # the K-th evaluation comes at most K (n_envs - 1) steps late: K evaluations fit into the budget
-        eval_freq = max(1, cfg.timesteps // cfg.evaluations - (n_envs - 1))
-        seen: dict[str, Any] = {"index": 0, "row": None, "pruned": False}
-
-        def on_evaluation(row: dict[str, Any]) -> bool:
-            seen["index"] += 1
-            seen["row"] = row
-            trial.report(objective_value(row), seen["index"])
-            if seen["index"] >= cfg.evaluations:
-                return False  # the budget is spent
-            if trial.should_prune():
-                seen["pruned"] = True
-                return False
-            return True
-
+        eval_freq = max(1, cfg.timesteps // n_eval - (n_envs - 1))
         t0 = time.time()
-        try:
-            train(
-                cfg.algo,
-                cfg.scenario,
-                cfg.timesteps,
-                seed,
-                tdir,
-                hyperparams=hp_path,
-                eval_freq=eval_freq,
-                n_eval=cfg.eval_episodes,
-                ckpt_freq=0,
-                progress_bar=False,
-                command=f"{cfg.command} (trial {trial.number})" if cfg.command else None,
-                on_evaluation=on_evaluation,
-            )
-        except (AssertionError, ValueError) as exc:  # as zoo: settings whose training diverges (NaN) are pruned
-            trial.set_user_attr("error", _one_line(f"{type(exc).__name__}: {exc}")[:500])
-            raise optuna.TrialPruned(f"training failed: {exc}") from None
-        finally:
-            for sub in ("checkpoint", "tb"):  # the replay buffer and logs are not needed after the trial
-                shutil.rmtree(tdir / sub, ignore_errors=True)
-        record = json.loads((tdir / "model.json").read_text())
-        row = seen["row"]
+        runs: list[dict[str, Any]] = []
+        pruned = False
+        for j, seed in enumerate(seeds):
+            run_dir = tdir if len(seeds) == 1 else tdir / f"seed-{seed}"
+            last_run = j == len(seeds) - 1
+            seen: dict[str, Any] = {"index": 0, "row": None}
+
+            def on_evaluation(row: dict[str, Any], j: int = j, last_run: bool = last_run, seen: dict = seen) -> bool:
+                nonlocal pruned
+                seen["index"] += 1
+                seen["row"] = row
+                # run j's evaluations are the pruner's steps j * K + 1 .. (j + 1) * K
+                trial.report(objective_value(row), j * n_eval + seen["index"])
+                budget_spent = seen["index"] >= n_eval
+                if budget_spent and last_run:
+                    return False
+                if trial.should_prune():
+                    pruned = True
+                    return False
+                return not budget_spent
+
+            try:
+                train(
+                    cfg.algo,
+                    cfg.scenario,
+                    cfg.timesteps,
+                    seed,
+                    run_dir,
+                    hyperparams=hp_path,
+                    eval_freq=eval_freq,
+                    n_eval=cfg.eval_episodes,
+                    ckpt_freq=0,
+                    progress_bar=False,
+                    command=f"{cfg.command} (trial {trial.number}, seed {seed})" if cfg.command else None,
+                    on_evaluation=on_evaluation,
+                )
+            except (AssertionError, ValueError) as exc:  # as zoo: settings whose training diverges (NaN) are pruned
+                trial.set_user_attr("error", _one_line(f"seed {seed}: {type(exc).__name__}: {exc}")[:500])
+                raise optuna.TrialPruned(f"training failed: {exc}") from None
+            finally:
+                for sub in ("checkpoint", "tb"):  # the replay buffer and logs are not needed after the trial
+                    shutil.rmtree(run_dir / sub, ignore_errors=True)
+            record = json.loads((run_dir / "model.json").read_text())
+            row = seen["row"]
+            if row is not None:
+                runs.append(
+                    {
+                        "seed": seed,
+                        "value": objective_value(row),
+                        **{
+                            k: float(row[k]) if math.isfinite(float(row[k])) else None
+                            for k in ("success_rate", "rms_error", "paper_success", "paper_rms_error")
+                        },
+                        "evaluations": seen["index"],
+                        "wall_time_s": record.get("wall_time_s"),
+                        "timesteps_done": record.get("timesteps_done"),
+                        "time_to_success": record.get("time_to_success"),
+                    }
+                )
+            if row is None or pruned:
+                break
         trial.set_user_attr("trial_time_s", round(time.time() - t0, 1))
-        trial.set_user_attr("wall_time_s", record.get("wall_time_s"))
-        trial.set_user_attr("timesteps_done", record.get("timesteps_done"))
-        trial.set_user_attr("time_to_success", record.get("time_to_success"))
-        trial.set_user_attr("evaluations", seen["index"])
-        if row is None:
+        trial.set_user_attr("evaluations", sum(r["evaluations"] for r in runs))
+        if not runs:
             raise optuna.TrialPruned("no evaluation")
-        for k in ("success_rate", "rms_error", "paper_success", "paper_rms_error"):
-            trial.set_user_attr(k, float(row[k]) if math.isfinite(float(row[k])) else None)
-        if seen["pruned"]:
-            raise optuna.TrialPruned(f"pruned at evaluation {seen['index']}")
-        return objective_value(row)
+        result = trial_objective(runs)
+        for k, v in result.items():
+            if k != "value":
+                trial.set_user_attr(k, v)
+        if len(seeds) > 1:
+            trial.set_user_attr("runs", runs)
+        if pruned or len(runs) < len(seeds):
+            raise optuna.TrialPruned(f"pruned at evaluation {runs[-1]['evaluations']} of seed {runs[-1]['seed']}")
+        return result["value"]
 
     return objective
 
@@ -602,8 +685,9 @@ def _trial_line(trial: Any) -> str:
         parts.append(f"RMS {a['rms_error']:.4f}")
     if a.get("evaluations") is not None:
         parts.append(f"after {a['evaluations']} evaluations")
-    if a.get("seed") is not None:
-        parts.append(f"seed {a['seed']}")
+    seeds = a.get("seeds") or ([a["seed"]] if a.get("seed") is not None else [])
+    if seeds:
+        parts.append(("seed " if len(seeds) == 1 else "seeds ") + " ".join(map(str, seeds)))
     if a.get("timesteps_done") is not None:
         parts.append(f"{a['timesteps_done']} steps in {a.get('wall_time_s')} s")
     if a.get("error"):
@@ -754,6 +838,7 @@ def _run_workers(cfg: TuneConfig, workers: int) -> None:
 # -- results -------------------------------------------------------------------------------------------
 _ATTR_COLUMNS = (
     "seed",
+    "seeds",
     "success_rate",
     "rms_error",
     "paper_success",
@@ -830,7 +915,12 @@ def _best_yaml(cfg: TuneConfig, best: Any, counts: dict[str, int], first: str | 
         f"# Objective {best.value:.4f} = held-out success rate {a.get('success_rate')} - RMS error "
         f"{a.get('rms_error')} rad",
         f"#   ({cfg.eval_episodes} held-out seeds of {cfg.scenario} after {a.get('timesteps_done')} steps; "
-        f"trained on seed {a.get('seed')} in {a.get('wall_time_s')} s).",
+        + (
+            f"trained on seed {a.get('seed')} in {a.get('wall_time_s')} s)."
+            if len(a.get("seeds") or []) <= 1
+            else f"trained on seeds {' '.join(map(str, a['seeds']))}, {a.get('wall_time_s')} s in all; "
+            "the worst seed's values)."
+        ),
         f"# Study: {first or 'funnel-arm tune --algo ' + cfg.algo}",
         *([f"# Summarised by: {cfg.command}"] if cfg.command and cfg.command != first else []),
         f"# Train with it: funnel-arm train --algo {cfg.algo} --hyperparams {cfg.study_dir / BEST_FILE} --out RUN",
@@ -842,11 +932,14 @@ def _write_trials_csv(path: Path, trials: list[Any]) -> None:
     from train.files import write_csv
 
     params = sorted({k for t in trials for k in t.params})
-    cols = ["number", "state", "value", *_ATTR_COLUMNS, *(f"param_{k}" for k in params)]
+    cols = ["number", "state", "value", *_ATTR_COLUMNS, "seed_values", *(f"param_{k}" for k in params)]
     rows = []
     for t in trials:
         r = {"number": t.number, "state": t.state.name, "value": t.value}
         r.update({k: t.user_attrs.get(k) for k in _ATTR_COLUMNS})
+        r["seeds"] = " ".join(map(str, t.user_attrs.get("seeds") or [])) or None
+        runs = t.user_attrs.get("runs") or []  # the per-seed values of a trial of several seeds
+        r["seed_values"] = " ".join(f"{run['value']:.4f}" for run in runs) or None
         tts = t.user_attrs.get("time_to_success") or {}  # the first evaluation at 95 % held-out success
         r.update({"time_to_success_steps": tts.get("timesteps"), "time_to_success_s": tts.get("wall_time_s")})
         r.update({f"param_{k}": v for k, v in t.params.items()})
