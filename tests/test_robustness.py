@@ -206,8 +206,6 @@ def test_an_episode_that_ends_in_a_non_finite_state_is_a_failure_not_a_crash(tmp
 
     from funnel_arm.cli import main
 
-    # without numba the numpy path of this blown-up episode does not finish in minutes (an open defect)
-    pytest.importorskip("numba", reason="needs the fast extra (numba): pip install 'funnel-arm[fast]'")
     argv = ["robustness", "--out", str(tmp_path / "rob"), "--policies", "funnel-lin", "--criteria", "mismatch_m",
             "--levels", "mismatch_m=0.001", "--horizon", "0.2", "--scenario", "mismatch", "--seeds", "4",
             "--workers", "0", "--no-plots", "--no-map"]  # fmt: skip
