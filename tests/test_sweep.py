@@ -67,6 +67,10 @@ def test_parse_algos_and_dir_names():
     assert [dir_name(s.name) for s in specs] == ["ppo", "sac-res", "td3-filter", "sac-res-filter"]
     assert all(algo_of_dir(dir_name(s.name)) == s.name for s in specs)
     assert algo_of_dir("sac+res") is None and algo_of_dir("a2c") is None
+    (robust,) = parse_algos("sac+robust")  # the shipped sac_robust_filtered's safety
+    shipped = json.loads((Path(__file__).resolve().parents[1] / "train/agents/sac_robust_filtered.json").read_text())
+    assert robust.safety.to_dict() == shipped["safety"] and dir_name(robust.name) == "sac-robust"
+    assert algo_of_dir("sac-robust") == "sac+robust"
     for bad, words in (("a2c", "unknown algorithm 'a2c'"), ("sac+filter+res", "unknown"), ("ppo,ppo", "twice")):
         with pytest.raises(ValueError, match="--algos") as exc:
             parse_algos(bad)

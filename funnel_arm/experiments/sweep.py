@@ -7,7 +7,8 @@ hyperparameter file ``train/hyperparams/ALGO.yml``; evaluation and checkpoint ev
 :data:`EVAL_FREQ` steps) unless a flag overrides them.
 
 An algorithm may be a safe variant (:data:`SAFE_VARIANTS`): ``ALGO+res`` (a residual on ``funnel-lin``,
-bound 1 N m), ``ALGO+filter`` (behind the predictive safety filter) or ``ALGO+res+filter`` (both); its
+bound 1 N m), ``ALGO+filter`` (behind the predictive safety filter), ``ALGO+res+filter`` (both),
+``ALGO+robust`` (behind the robust filter) or ``ALGO+res+robust``; its
 directory name replaces ``+`` by ``-`` (``runs/sac-res-filter/seed-0``).
 
 ``OUT`` is locked while a sweep writes it (``.OUT.lock`` beside it, :class:`train.files.DirLock`): a
@@ -76,12 +77,15 @@ SAFE_VARIANTS: dict[str, SafetySpec] = {
     "+res": SafetySpec(residual="funnel-lin", residual_bound=1.0),
     "+filter": SafetySpec(filter_name="predictive"),
     "+res+filter": SafetySpec(residual="funnel-lin", residual_bound=1.0, filter_name="predictive"),
+    "+robust": SafetySpec(filter_name="robust"),
+    "+res+robust": SafetySpec(residual="funnel-lin", residual_bound=1.0, filter_name="robust"),
 }
 """The variants of every algorithm by suffix and the safety each trains behind: plain; a residual on
 ``funnel-lin`` (controller (23)) bounded by 1 N m (the sweep's own setting, which its ``+res`` runs record;
-the shipped ``sac_residual_filtered`` has it too); behind the predictive filter; both."""
+the shipped ``sac_residual_filtered`` has it too); behind the predictive filter; both; behind the robust
+filter (the shipped ``sac_robust_filtered``'s); the residual behind the robust filter."""
 SAFE_SUFFIXES = tuple(SAFE_VARIANTS)
-"""The variants of every algorithm: plain, residual, filtered, both."""
+"""The variants of every algorithm: plain, residual, filtered, both, robust-filtered, residual and robust."""
 
 
 @dataclass(frozen=True)
@@ -181,14 +185,13 @@ def parse_algos(text: str, flag: str = "--algos") -> list[AlgoSpec]:
     names = [a.strip() for a in str(text).split(",")]
     if not any(names):
         raise ValueError(f"{flag}: empty; give e.g. ppo,sac,td3")
-    allowed = [b + s for b in ALGOS for s in SAFE_SUFFIXES]
     specs: list[AlgoSpec] = []
     for name in names:
         base, _, rest = name.partition("+")
         if base not in ALGOS or ("+" + rest if rest else "") not in SAFE_SUFFIXES:
             raise ValueError(
                 f"{flag}: unknown algorithm {name!r} (allowed: {', '.join(ALGOS)}, each optionally with "
-                f"+res, +filter or +res+filter, e.g. {allowed[-1]})"
+                f"{', '.join(s for s in SAFE_SUFFIXES if s)}, e.g. sac+res+filter)"
             )
         if any(s.name == name for s in specs):
             raise ValueError(f"{flag}: {name!r} is given twice")
