@@ -54,7 +54,7 @@ from numpy.typing import NDArray
 
 from baselines.base import Policy
 from baselines.funnel import ScaledNewReference
-from baselines.symbolic import N_STAGE_TIMES, casadi, step_function
+from baselines.symbolic import N_STAGE_TIMES, casadi, keep_interrupts, step_function
 from funnel_env.env import OBS_INDEX, TaskSpec
 from funnel_env.kernels import BETA_COS_BOUND
 from funnel_env.normal_form import linearization
@@ -363,10 +363,11 @@ class MPCPolicy(Policy):
         bounds = {"lbx": self._lbx, "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg}
         solver = self.solver if lam is None else self._solver_warm
         try:
-            if lam is None:
-                sol = solver(x0=w0, p=par, **bounds)
-            else:
-                sol = solver(x0=w0, p=par, lam_x0=lam[0], lam_g0=lam[1], **bounds)
+            with keep_interrupts():  # a Ctrl-C inside IPOPT stops the episode (CasADi would swallow it)
+                if lam is None:
+                    sol = solver(x0=w0, p=par, **bounds)
+                else:
+                    sol = solver(x0=w0, p=par, lam_x0=lam[0], lam_g0=lam[1], **bounds)
             st = str(solver.stats().get("return_status", "unknown"))
             self.last_iterations = int(solver.stats().get("iter_count", -1))
             w = np.asarray(sol["x"]).ravel()

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from baselines.symbolic import N_STAGE_TIMES, casadi, step_function
+from baselines.symbolic import N_STAGE_TIMES, casadi, keep_interrupts, step_function
 from funnel_env.dynamics import stage_time_grid
 from funnel_env.kernels import BETA_COS_BOUND
 from funnel_env.metrics import METRIC_KEYS, summarize
@@ -248,7 +248,8 @@ class OracleProblem:
         lbx = np.concatenate([np.full(n, -data.u_max), np.full(4 * n, -np.inf)])
         ubx = np.concatenate([np.full(n, data.u_max), np.full(4 * n, np.inf)])
         t0 = time.perf_counter()
-        sol = self.solver(x0=w0, p=p, lbg=lbg, ubg=ubg, lbx=lbx, ubx=ubx)
+        with keep_interrupts():  # a Ctrl-C inside IPOPT stops the solve's caller (CasADi would swallow it)
+            sol = self.solver(x0=w0, p=p, lbg=lbg, ubg=ubg, lbx=lbx, ubx=ubx)
         seconds = time.perf_counter() - t0
         stats = self.solver.stats()
         w = np.asarray(sol["x"]).ravel()

@@ -12,13 +12,17 @@ CasADi is an optional extra (``pip install "funnel-arm[opt]"``); it is imported 
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import signal
+import threading
+from collections.abc import Iterator
 from typing import Any
 
 from funnel_env import kernels
 from funnel_env.extras import require_extra
 
-__all__ = ["casadi", "symbolic_substep", "control_step", "step_function", "N_STAGE_TIMES"]
+__all__ = ["casadi", "keep_interrupts", "symbolic_substep", "control_step", "step_function", "N_STAGE_TIMES"]
 
 
 def casadi() -> Any:
@@ -27,6 +31,38 @@ def casadi() -> Any:
     import casadi as ca
 
     return ca
+
+
+@contextlib.contextmanager
+def keep_interrupts() -> Iterator[None]:
+    """Raise ``KeyboardInterrupt`` after a block in which a Ctrl-C (SIGINT) arrived.
+
+    CasADi checks for signals while IPOPT iterates, catches the ``KeyboardInterrupt`` that Python's handler
+    raises there and only logs it (``WARNING("KeyboardInterruptException")``), so a Ctrl-C during a solve would
+    be lost and an MPC episode would go on. Around each solve, this records the signal (and still calls the
+    previous handler) and raises ``KeyboardInterrupt`` once the solver has returned. Outside the main thread,
+    or where SIGINT is ignored or left to the system's default, it does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.getsignal(signal.SIGINT)
+    if not callable(previous):  # SIG_IGN, SIG_DFL or not set from Python
+        yield
+        return
+    arrived: list[int] = []
+
+    def handler(signum: int, frame: Any) -> None:
+        arrived.append(signum)
+        previous(signum, frame)
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if arrived:
+        raise KeyboardInterrupt("interrupted during a CasADi solve")
 
 
 @functools.cache

@@ -100,3 +100,46 @@ def test_missing_casadi_names_the_extra(task, monkeypatch):
     monkeypatch.setitem(sys.modules, "casadi", None)
     with pytest.raises(MissingExtraError, match=r"opt"):
         MPCPolicy(task)
+
+
+def test_keep_interrupts_raises_a_ctrl_c_that_the_block_swallowed():
+    import os
+    import signal
+
+    from baselines.symbolic import keep_interrupts
+
+    def swallowing_solver() -> str:  # what CasADi does with a Ctrl-C during IPOPT's iterations
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+        except KeyboardInterrupt:
+            return "logged as a warning"
+        return "no signal"
+
+    assert swallowing_solver() == "logged as a warning"  # Python's own handler raised, the block caught it
+    with pytest.raises(KeyboardInterrupt):
+        with keep_interrupts():
+            swallowing_solver()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is restored
+    with keep_interrupts():  # no signal: nothing raised
+        pass
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_an_mpc_solve_stops_the_episode():
+    """A SIGINT while IPOPT runs ends ``predict`` with KeyboardInterrupt (CasADi alone would log it and go on)."""
+    import os
+    import signal
+    import threading
+
+    env = FunnelArmEnv("random", dt=0.001)  # 400 shooting intervals: solves of a few tenths of a second
+    pi = make_policy("mpc", env.task)
+    obs, _ = env.reset(seed=2_000_000)
+    batch = np.repeat(obs[None], 4, axis=0)
+    pi.predict(batch)  # the first (cold) solves
+    timer = threading.Timer(0.05, os.kill, args=(os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            pi.predict(batch)
+    finally:
+        timer.cancel()
