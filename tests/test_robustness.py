@@ -214,3 +214,23 @@ def test_an_episode_that_ends_in_a_non_finite_state_is_a_failure_not_a_crash(tmp
         rows = list(csv.DictReader(fh))
     assert [(r["policy"], r["criterion"]) for r in rows] == [("funnel-lin", "mismatch_m")]
     assert float(rows[0]["success_rate"]) == 0.0
+
+
+def test_the_mpc_runs_only_when_named(tmp_path):
+    """``--policies mpc`` sweeps the nonlinear MPC like any policy; the defaults leave it out (slow)."""
+    import csv
+
+    pytest.importorskip("casadi", reason="needs the opt extra (casadi): pip install 'funnel-arm[opt]'")
+    from funnel_arm.cli import main
+    from funnel_arm.experiments.robustness import default_policies
+
+    assert "mpc" not in default_policies() and "funnel-lin" in default_policies()
+    argv = ["robustness", "--out", str(tmp_path / "rob"), "--policies", "mpc", "funnel-lin", "--criteria",
+            "torque_noise", "--levels", "torque_noise=0,5", "--horizon", "0.3", "--seeds", "2", "--workers", "0",
+            "--no-plots", "--no-map"]  # fmt: skip
+    assert main(argv) == 0
+    with open(tmp_path / "rob" / "robustness.csv", newline="") as fh:
+        rows = {(r["policy"], float(r["value"])): r for r in csv.DictReader(fh)}
+    assert set(rows) == {(p, v) for p in ("mpc", "funnel-lin") for v in (0.0, 5.0)}
+    assert all(r["episodes"] == "2" for r in rows.values())
+    assert float(rows[("mpc", 0.0)]["success_rate"]) == 1.0
