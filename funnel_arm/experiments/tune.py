@@ -605,7 +605,7 @@ def _objective(cfg: TuneConfig, on_start: Callable[[], None], worker: int = 0) -
                 nonlocal pruned
                 seen["index"] += 1
                 seen["row"] = row
-                # run j's evaluations are the pruner's steps j * K + 1 .. (j + 1) * K
+                # run j's evaluations are the pruner's steps j E + 1 .. (j + 1) E (E = --evaluations)
                 trial.report(objective_value(row), j * n_eval + seen["index"])
                 budget_spent = seen["index"] >= n_eval
                 if budget_spent and last_run:
