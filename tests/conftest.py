@@ -165,3 +165,19 @@ def cli(capsys: pytest.CaptureFixture[str]) -> Callable[[list[str]], tuple[int, 
 def user_error_fixture() -> Callable[..., str]:
     """:func:`assert_user_error`."""
     return assert_user_error
+
+
+@pytest.fixture
+def ctrl_c_raises() -> object:
+    """Python's own SIGINT handler (``KeyboardInterrupt``) for one test, restored after it.
+
+    A process started in the background by a non-interactive shell inherits SIGINT ignored, and Python
+    then keeps it ignored; the tests that send themselves a Ctrl-C need the handler a terminal gives.
+    """
+    import signal
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)

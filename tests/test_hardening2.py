@@ -347,7 +347,9 @@ def _train_cut(tmp_path, hp, action, ckpt_freq):
 
 
 @pytest.mark.slow
-def test_n4_a_sigint_inside_the_first_optimizer_step_takes_effect_after_it(tmp_path, make_tiny_hyperparams, capsys):
+def test_n4_a_sigint_inside_the_first_optimizer_step_takes_effect_after_it(
+    tmp_path, make_tiny_hyperparams, capsys, ctrl_c_raises
+):
     from train.trainer import train
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")

@@ -102,7 +102,7 @@ def test_missing_casadi_names_the_extra(task, monkeypatch):
         MPCPolicy(task)
 
 
-def test_keep_interrupts_raises_a_ctrl_c_that_the_block_swallowed():
+def test_keep_interrupts_raises_a_ctrl_c_that_the_block_swallowed(ctrl_c_raises):
     import os
     import signal
 
@@ -122,10 +122,13 @@ def test_keep_interrupts_raises_a_ctrl_c_that_the_block_swallowed():
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is restored
     with keep_interrupts():  # no signal: nothing raised
         pass
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # ignored (a background job): the block changes nothing
+    with keep_interrupts():
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
 
 
 @pytest.mark.slow
-def test_ctrl_c_during_an_mpc_solve_stops_the_episode():
+def test_ctrl_c_during_an_mpc_solve_stops_the_episode(ctrl_c_raises):
     """A SIGINT while IPOPT runs ends ``predict`` with KeyboardInterrupt (CasADi alone would log it and go on)."""
     import os
     import signal
