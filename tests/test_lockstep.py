@@ -1,0 +1,169 @@
+"""The lockstep look-ahead (rows advancing together) gives exactly what the row-by-row kernel gives.
+
+Three levels, each compared for equality of floats or integers (never to a tolerance):
+
+* one control step of many lanes (:func:`baselines.safety.lookahead._lanes_step`) against the env's own
+  Dormand-Prince step (:func:`funnel_env.kernels.dopri5_substep`, compiled and in plain Python), for
+  random plants, torques and states inside and far outside B, with one and two substeps;
+* the whole check (:meth:`NominalLoop.lookahead`) and the search (:meth:`NominalLoop.search`) against the
+  row-by-row kernel (``lockstep = False``), on states of filtered and unfiltered random agents, for the
+  predictive and the robust mode (17 models on ``mismatch``), windows to the horizon and of 40 steps;
+* the same with the rows split over two numba threads.
+
+The decisions of the row-by-row kernel against the plain-Python full-window check: ``test_filter_exits.py``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import funnel_env  # noqa: F401
+from baselines.safety import lookahead as la
+from baselines.safety import make_filter
+from funnel_env.dynamics import dopri5_substep
+from funnel_env.env import OBS_INDEX
+from funnel_env.vector import FunnelArmVectorEnv
+
+pytestmark = pytest.mark.skipif(la.resolve_backend("auto") != "numba", reason="the lockstep look-ahead needs numba")
+
+_T, _Y0, _YF = OBS_INDEX["t"], OBS_INDEX["ref_y0"], OBS_INDEX["ref_yf"]
+_X = slice(OBS_INDEX["alpha"], OBS_INDEX["beta_dot"] + 1)
+FIELDS = ("u23", "ratios", "code", "k_fail", "code_fallback", "k_fail_fallback", "model_fallback")
+
+
+@pytest.mark.parametrize("nsub", [1, 2])
+def test_lanes_step_is_the_envs_step_bit_for_bit(nsub):
+    la._build_numba()
+    lanes, sub = la._NUMBA["lock_parts"][6], la._NUMBA["substep"]
+    acc = la._NUMBA["lock_parts"][2]
+    rng = np.random.default_rng(nsub)
+    n = 300
+    plants = np.column_stack([rng.uniform(0.05, 3.0, n), rng.uniform(0.5, 20.0, n), rng.uniform(0.0, 2.0, n)])
+    X = np.vstack([rng.uniform(-2, 2, n), rng.uniform(-3.5, 3.5, n), rng.uniform(-30, 30, n), rng.uniform(-30, 30, n)])
+    X[:, :100] *= 0.05  # near rest, where the benchmark's checks spend their time
+    Q = rng.uniform(-6, 6, n)
+    h = 0.01 / nsub
+    LP = np.vstack([36.0 / plants[:, 0], 0.5 * plants[:, 0], plants[:, 1], plants[:, 2]])
+    LX = X.copy()
+    LS = np.array([[math.sin(b) for b in X[1]], [math.cos(b) for b in X[1]]])
+    W = np.empty((29, n))
+    want = X.copy()
+    for _ in range(3):
+        lanes(n, LP, LX, LS, Q, h, nsub, W, acc)
+        for s in range(n):
+            x = tuple(want[:, s])
+            for _ in range(nsub):
+                x = sub(*plants[s], *x, *([Q[s]] * 6), h)
+            want[:, s] = x
+        np.testing.assert_array_equal(LX, want)
+        np.testing.assert_array_equal(LS, [[math.sin(b) for b in want[1]], [math.cos(b) for b in want[1]]])
+    for s in range(0, n, 37):  # and the env's plain-Python step
+        x = tuple(X[:, s])
+        for _ in range(3 * nsub):
+            x = dopri5_substep(*plants[s], *x, *([Q[s]] * 6), h)
+        assert x == tuple(LX[:, s])
+
+
+@pytest.fixture(scope="module")
+def pools():
+    """Per scenario: observations of random agents behind the predictive filter and unfiltered (0.5, 2, 5 N m)."""
+    out = {}
+    for scenario in ("random", "mismatch"):
+        venv = FunnelArmVectorEnv(24, scenario=scenario)
+        filt = make_filter("predictive", venv.task)
+        obs, _ = venv.reset(seed=11)
+        rng = np.random.default_rng(5)
+        scale = np.repeat([5.0, 5.0, 0.5, 2.0, 5.0, 5.0], 4)[:, None]
+        filtered = np.arange(24) < 8
+        pool = []
+        for step in range(venv.n_steps - 1):
+            a = rng.uniform(-1.0, 1.0, (24, 1)) * scale
+            a[filtered] = filt.certify(obs[filtered], a[filtered])[0]
+            obs, *_ = venv.step(a)
+            if step % 9 == 2:
+                pool.append(obs.copy())
+        out[scenario] = (venv.task, np.concatenate(pool))
+    return out
+
+
+def _check(loop, o, u, window, verify_fallback=True):
+    k = loop.step_index(o[:, _T])
+    return loop.lookahead(k, o[:, _X], u, o[:, _Y0], o[:, _YF], loop.windows(k, window), verify_fallback)
+
+
+def _search(loop, o, grid, window, known):
+    k = loop.step_index(o[:, _T])
+    return loop.search(k, o[:, _X], grid, o[:, _Y0], o[:, _YF], loop.windows(k, window), known)
+
+
+@pytest.mark.parametrize("scenario", ["random", "mismatch"])
+@pytest.mark.parametrize("name", ["predictive", "robust"])
+@pytest.mark.parametrize("window", [None, 40])
+def test_lockstep_decides_as_the_row_by_row_kernel(pools, scenario, name, window):
+    task, pool = pools[scenario]
+    filt = make_filter(name, task, window=window)
+    loop = filt.loop
+    assert loop.lockstep  # the default: what the filters run
+    rng = np.random.default_rng(len(scenario) + 7 * len(name) + (window or 0))
+    o = pool[rng.choice(pool.shape[0], min(pool.shape[0], 300 if window else 150), replace=False)]
+    u = rng.uniform(-1.2 * task.u_max, 1.2 * task.u_max, o.shape[0])
+    loop.lockstep = False
+    u23 = _check(loop, o, u, window).u23
+    u[::5] = u23[::5]  # some candidates are (23)'s own torque
+    results = {}
+    for lockstep in (False, True):
+        loop.lockstep = lockstep
+        results[lockstep] = [_check(loop, o, u, window, vf) for vf in (True, False)]
+    for a, b in zip(results[False], results[True], strict=True):
+        for f in FIELDS:
+            np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f)
+    r = results[True][0]
+    assert (r.code == 0).any() and (r.code != 0).any() and (r.code_fallback != 0).any()
+    bad = np.flatnonzero((r.code != 0) & (r.code_fallback != 0))
+    grid = np.concatenate([r.u23[bad, None], np.broadcast_to(filt.grid, (bad.size, filt.grid.size))], axis=1)
+    for known in ((r.k_fail_fallback[bad], r.model_fallback[bad]), None):
+        got = {}
+        for lockstep in (False, True):
+            loop.lockstep = lockstep
+            got[lockstep] = _search(loop, o[bad], grid, window, known)
+        np.testing.assert_array_equal(got[True][0], got[False][0])
+        np.testing.assert_array_equal(got[True][1], got[False][1])
+    assert bad.size and np.unique(got[True][0]).size > 1  # the search picked more than one grid torque
+
+
+@pytest.mark.skipif(la.resolve_threads(2) < 2, reason="numba has fewer than 2 threads here")
+def test_threads_decide_as_one_thread(pools):
+    task, pool = pools["mismatch"]
+    filt = make_filter("robust", task, window=60)
+    loop = filt.loop
+    rng = np.random.default_rng(1)
+    o, u = pool[:200], rng.uniform(-task.u_max, task.u_max, 200)
+    one = _check(loop, o, u, 60)
+    loop.threads = 2
+    two = _check(loop, o, u, 60)
+    for f in FIELDS:
+        np.testing.assert_array_equal(getattr(two, f), getattr(one, f), err_msg=f)
+    bad = np.flatnonzero(one.code_fallback != 0)
+    grid = np.concatenate([one.u23[bad, None], np.broadcast_to(filt.grid, (bad.size, filt.grid.size))], axis=1)
+    known = (one.k_fail_fallback[bad], one.model_fallback[bad])
+    got = _search(loop, o[bad], grid, 60, known)
+    loop.threads = 1
+    want = _search(loop, o[bad], grid, 60, known)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_threads_option(monkeypatch):
+    monkeypatch.delenv(la.THREADS_ENV, raising=False)
+    assert la.resolve_threads(None) == 1
+    monkeypatch.setenv(la.THREADS_ENV, "2")
+    assert la.resolve_threads(None) == min(2, la.resolve_threads(2))
+    monkeypatch.setenv(la.THREADS_ENV, "two")
+    with pytest.raises(ValueError, match=la.THREADS_ENV):
+        la.resolve_threads(None)
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="threads"):
+            la.resolve_threads(bad)
