@@ -167,3 +167,65 @@ def test_threads_option(monkeypatch):
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ValueError, match="threads"):
             la.resolve_threads(bad)
+
+
+@pytest.mark.parametrize("set_only", [True, False])
+def test_lockstep_on_a_wide_model_set(pools, set_only):
+    """Models that fail at different samples, so that the order in which a row checks them shows."""
+    task, pool = pools["random"]
+    p = task.params
+    plants = [p.replace(m=p.m * f, c=p.c * g, d=p.d * e) for f in (0.6, 1.5) for g in (0.6, 1.5) for e in (0.5, 2.0)]
+    loop = la.NominalLoop(task, plants=plants, disturbance_bound=0.4, vertex_dists_only=set_only,
+                          set_margins=(0.95, 0.03))  # fmt: skip
+    rng = np.random.default_rng(3)
+    o = pool[rng.choice(pool.shape[0], 200, replace=False)]
+    u = rng.uniform(-task.u_max, task.u_max, o.shape[0])
+    grid = np.column_stack([np.zeros(o.shape[0]), np.broadcast_to(np.linspace(-5, 5, 11), (o.shape[0], 11))])
+    got = {}
+    for lockstep in (False, True):
+        loop.lockstep = lockstep
+        r = _check(loop, o, u, 80)
+        grid[:, 0] = r.u23
+        known = (r.k_fail_fallback, r.model_fallback)
+        got[lockstep] = (r, _search(loop, o, grid, 80, None), _search(loop, o, grid, 80, known))
+    a, b = got[False], got[True]
+    for f in FIELDS:
+        np.testing.assert_array_equal(getattr(b[0], f), getattr(a[0], f), err_msg=f)
+    for i in (1, 2):
+        np.testing.assert_array_equal(b[i][0], a[i][0])
+        np.testing.assert_array_equal(b[i][1], a[i][1])
+    assert np.unique(a[0].code).size > 2 and (a[0].model_fallback > 0).any()
+
+
+def test_lockstep_on_synthetic_models(pools):
+    """Synthetic models (the nominal plant, random disturbances, margins and cushions), seven of them: rows
+    fail on different models at different samples, for the candidate and for (23)'s torque."""
+    task, pool = pools["random"]
+    loop = la.NominalLoop(task)
+    rng = np.random.default_rng(1)
+    nm = 7
+    M = np.repeat(loop.models[:1], nm, axis=0)
+    M[:, 3] = rng.uniform(-1.5, 1.5, nm)  # constant disturbances
+    M[:, 4] = rng.integers(0, 2, nm)  # (23)'s internal funnels checked or not
+    M[:, 5] = rng.uniform(0.3, 0.99, nm)  # margins
+    M[:, 6] = rng.uniform(0.0, 0.1, nm)  # cushions of B
+    loop.models = M
+    o = pool[rng.choice(pool.shape[0], 400, replace=False)]
+    w = 50
+    k = loop.step_index(o[:, _T])
+    u23 = loop.lookahead(k, o[:, _X], np.zeros(o.shape[0]), o[:, _Y0], o[:, _YF], loop.windows(k, w)).u23
+    u = np.clip(u23 + rng.normal(0.0, 1.5, o.shape[0]), -task.u_max, task.u_max)
+    grid = np.column_stack([u23, np.broadcast_to(np.linspace(-5, 5, 11), (o.shape[0], 11))])
+    got = {}
+    for lockstep in (False, True):
+        loop.lockstep = lockstep
+        r = _check(loop, o, u, w)
+        known = (r.k_fail_fallback, r.model_fallback)
+        got[lockstep] = (r, _search(loop, o, grid, w, None), _search(loop, o, grid, w, known))
+    a, b = got[False], got[True]
+    for f in FIELDS:
+        np.testing.assert_array_equal(getattr(b[0], f), getattr(a[0], f), err_msg=f)
+    for i in (1, 2):
+        np.testing.assert_array_equal(b[i][0], a[i][0])
+        np.testing.assert_array_equal(b[i][1], a[i][1])
+    assert (a[0].model_fallback > 0).any() and np.unique(a[0].code_fallback).size > 2
