@@ -7,7 +7,8 @@ Printed, from one run:
    filter's batched ``certify`` per control step (mean over the episode, and at t = 0, where the window is
    longest) beside the time of one ``FunnelArmVectorEnv.step`` of the same ``N`` in the same loop, and
    their ratio (of wall-clock means, and of the process's CPU time, which a loaded machine disturbs
-   less), and how often the search took (23)'s verdict from the look-ahead (``exit_counts``).
+   less), and how often the search took (23)'s verdict from the look-ahead (``exit_counts``); the kernel
+   (rows in lockstep, or ``--row-by-row``) and its threads (``--threads``) follow.
 2. **Random agent + predictive filter**: success on ``paper`` (one episode) and on ``random`` over the
    seeds ``--seed-base + i`` (default the compare seeds ``2*10**6 + i``, 100 of them), with the fraction
    of steps on which the filter replaced the torque, the steps whose applied torque was not verified,
@@ -16,7 +17,7 @@ Printed, from one run:
 4. With ``--residual-check``: (23) plus a uniformly random residual in [-r_max, r_max] on the same seeds.
 
 Usage: ``python -m benchmarks.bench_filter [--n 256] [--episodes 100] [--seed-base S] [--backend auto]
-[--window W] [--search M] [--filters predictive robust]``.
+[--window W] [--search M] [--filters predictive robust] [--threads T] [--row-by-row]``.
 The agent's actions come from ``numpy.random.default_rng(--agent-seed)``.
 """
 
@@ -36,15 +37,23 @@ COMPARE_SEED_BASE = 2_000_000
 
 def time_filter(
     n: int, backend: str = "auto", window: int | None = None, agent_seed: int = 0, search: int | None = None,
-    name: str = "predictive", scenario: str = "random",
+    name: str = "predictive", scenario: str = "random", threads: int | None = None, lockstep: bool = True,
 ) -> dict[str, float]:
-    """Seconds per control step of the filter ``name`` and of the vector env at ``n`` sub-envs (one episode)."""
+    """Seconds per control step of the filter ``name`` and of the vector env at ``n`` sub-envs (one episode).
+
+    ``threads``: of the look-ahead (default: ``FUNNEL_ARM_FILTER_THREADS``, else 1); ``lockstep = False``:
+    the row-by-row kernel (the same decisions) instead of the rows in lockstep.
+    """
     from baselines.safety import make_filter
+    from baselines.safety.lookahead import resolve_threads
     from funnel_env.vector import FunnelArmVectorEnv
 
     venv = FunnelArmVectorEnv(n, scenario=scenario)
     extra = {} if search is None else {"search": search}
     filt = make_filter(name, venv.task, window=window, backend=backend, **extra)
+    if threads is not None:
+        filt.loop.threads = resolve_threads(threads)
+    filt.loop.lockstep = bool(lockstep)
     obs, _ = venv.reset(seed=COMPARE_SEED_BASE)
     filt.certify(obs, np.zeros((n, 1)))  # compile the look-ahead and the env's step
     if hasattr(filt, "search_torques"):  # and the search (its first use would fall in the timed loop)
@@ -76,6 +85,8 @@ def time_filter(
         "env_median": float(np.median(t_env)),
         "cpu_ratio": cpu_filter / cpu_env,
         "exits": dict(getattr(filt, "exit_counts", {})),
+        "threads": filt.loop.threads,
+        "kernel": "lockstep" if filt.loop.lockstep else "row by row",
     }
 
 
@@ -164,6 +175,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--residual-check", action="store_true", help="also (23) + a random residual in [-2, 2] N m")
     p.add_argument("--filters", nargs="+", default=["predictive", "robust"], help="filters whose cost is timed")
+    p.add_argument("--threads", type=int, default=None,
+                   help="threads of the look-ahead (default: FUNNEL_ARM_FILTER_THREADS, else 1)")
+    p.add_argument("--row-by-row", action="store_true",
+                   help="time the row-by-row kernel (the same decisions) instead of the rows in lockstep")
     p.add_argument("--skip-cost", action="store_true")
     args = p.parse_args(argv)
     kw: dict[str, Any] = {"backend": args.backend, "window": args.window}
@@ -171,14 +186,16 @@ def main(argv: list[str] | None = None) -> int:
         kw["search"] = args.search
     targets = {"predictive": 15, "robust": 30}
     for name in args.filters if not args.skip_cost else ():
-        c = time_filter(args.n, args.backend, args.window, args.agent_seed, kw.get("search"), name)
+        c = time_filter(args.n, args.backend, args.window, args.agent_seed, kw.get("search"), name,
+                        threads=args.threads, lockstep=not args.row_by_row)  # fmt: skip
         target = f"; target <= {targets[name]}x" if name in targets else ""
         print(f"cost at N = {c['n']} ({c['backend']}, window {args.window or 'to the horizon'}) of the {name} "
               f"filter: {c['filter_mean'] * 1e3:.2f} ms per control step (mean over a random episode), "
               f"{c['filter_t0'] * 1e3:.2f} ms at t = 0; one vector-env step {c['env_mean'] * 1e3:.3f} ms "
               f"(median {c['env_median'] * 1e3:.3f} ms) "
               f"(filter / env step = {c['filter_mean'] / c['env_mean']:.0f}x{target}); in CPU time "
-              f"{c['cpu_ratio']:.0f}x (steadier on a loaded machine)")  # fmt: skip
+              f"{c['cpu_ratio']:.0f}x (steadier on a loaded machine); {c['kernel']}, "
+              f"{c['threads']} thread(s)")  # fmt: skip
         e = c["exits"]
         if e:
             print(f"  {name}: {e['rows']} row checks (with the warm-up call), {e['searched']} searched; "

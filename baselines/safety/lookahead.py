@@ -44,12 +44,30 @@ from it) is::
 
 Between samples nothing is checked (at the default dt = 0.01 one integrator step lies between them).
 
-Backends: ``"numba"`` compiles the plain-float functions below (one row per sub-environment, each row
-stops at its first violation); ``"numpy"`` runs the same check as arrays over the rows (numpy
-:class:`~funnel_env.dynamics.BatchIntegrator` and :func:`~baselines.funnel.funnel_law`), for when numba
-is absent; ``"auto"`` takes numba when it imports. The numba kernels are compiled on the first use in a
-process (about 4 s of CPU, and 1.5 s more at the first search; with their own compile of the single-arm
-step, see ``_build_numba``, they are not cached on disk).
+Backends: ``"numba"`` compiles the plain-float functions below (each row stops at its first violation);
+``"numpy"`` runs the same check as arrays over the rows (numpy :class:`~funnel_env.dynamics.BatchIntegrator`
+and :func:`~baselines.funnel.funnel_law`), for when numba is absent; ``"auto"`` takes numba when it imports.
+
+The numba backend runs the rows **in lockstep** (``NominalLoop.lockstep``, the default): every row's
+current simulation takes one control step together with the others, stage by stage of the Dormand-Prince
+step (:func:`_lanes_step`), then (23) is evaluated and checked at the sample for all of them; a row whose
+simulation ends takes its next one (the next model, (23)'s fallback, the next search candidate) and a row
+that is decided leaves the active set. Each row runs the same simulations in the same order as the
+row-by-row kernel (``lockstep = False``: :func:`lookahead_row` row after row), with the same floating-point
+operations, so the results are the same bit for bit (tested); side by side, independent rows let the
+processor overlap their sines, cosines and divisions, which one row alone, a chain of dependent
+operations, cannot. The integrator's sines and cosines (libm's, as in the env's step) bound what this
+buys: they are most of a step's time.
+
+Threads: ``NominalLoop.threads`` (default 1, or the environment variable ``FUNNEL_ARM_FILTER_THREADS``)
+> 1 splits the rows into blocks that numba's threads (``parallel=True``) take one by one, each block in
+lockstep; the results do not depend on the split (each row's simulations are its own). Threads pay only
+where cores are idle: on a machine whose cores are busy with other work (training runs) they are slower
+than one thread.
+
+The numba kernels are compiled on the first use in a process (a few seconds of CPU; the threaded kernel a
+few more at its first use; with their own compile of the single-arm step, see ``_build_numba``, they are
+not cached on disk).
 """
 
 from __future__ import annotations
@@ -78,6 +96,9 @@ __all__ = [
     "violation_code",
     "lookahead_row",
     "resolve_backend",
+    "resolve_threads",
+    "THREADS_ENV",
+    "lin_law_cb",
 ]
 
 REASONS: tuple[str, ...] = ("accepted", "e0_funnel", "e1_funnel", "e2_funnel", "output_funnel", "beta")
@@ -448,11 +469,28 @@ def _lanes_step(na: int, LP: NDArray, LX: NDArray, LS: NDArray, LQ: NDArray, h: 
             LS[0, s], LS[1, s] = math.sin(bn), math.cos(bn)
 
 
+def _lane_start(s: int, i: int, m: int, u: float, X: NDArray, K: NDArray, NL: NDArray, Y0: NDArray, DY: NDArray,
+                models: NDArray, LM: NDArray, LX: NDArray, LS: NDArray, LP: NDArray, LQ: NDArray, LV: NDArray,
+                LKJ: NDArray, LEND: NDArray) -> None:  # fmt: skip
+    """Lane ``s`` starts row ``i``'s simulation of torque ``u`` on model ``m`` (from the row's state)."""
+    b = X[i, 1]
+    LM[s] = m
+    LX[0, s], LX[1, s], LX[2, s], LX[3, s] = X[i, 0], b, X[i, 2], X[i, 3]
+    LS[0, s], LS[1, s] = math.sin(b), math.cos(b)
+    kk = models[m, 0]
+    LP[0, s], LP[1, s], LP[2, s], LP[3, s] = 36.0 / kk, 0.5 * kk, models[m, 1], models[m, 2]
+    LQ[s] = u + models[m, 3]
+    LV[0, s], LV[1, s], LV[2, s] = Y0[i], DY[i], models[m, 3]
+    LV[3, s], LV[4, s], LV[5, s] = models[m, 4], models[m, 5], models[m, 6]
+    LKJ[s] = K[i] + 1
+    LEND[s] = K[i] + 1 + NL[i]
+
+
 def _lockstep(
     mode: int, lo: int, hi: int, K: NDArray, X: NDArray, C: NDArray, order: NDArray, Y0: NDArray, DY: NDArray,
     NL: NDArray, models: NDArray, T: NDArray, cst: NDArray, verify_fallback: bool, U23: NDArray, R: NDArray,
     out_i: NDArray, known_kf: NDArray, known_model: NDArray, law: Any, acc: Any, law_fn: Any, law_cb: Any,
-    viol: Any, step_fn: Any,
+    viol: Any, step_fn: Any, start_fn: Any,
 ) -> None:
     """The rows ``lo .. hi-1`` of :func:`_rows` (``mode`` 0) or :func:`_search` (``mode`` 1), in lockstep.
 
@@ -467,14 +505,15 @@ def _lockstep(
     umax = cst[_UMAX]
     h, nsub = cst[_H], int(cst[_NSUB])
     LR = np.empty(nr, np.int64)  # lane -> row
-    LJ = np.empty(nr, np.int64)  # steps of (23) taken in the window
+    LKJ = np.empty(nr, np.int64)  # the lane's next sample
+    LEND = np.empty(nr, np.int64)  # its last sample
+    LV = np.empty((6, nr))  # its y0, yf - y0 and model: disturbance, internal, margin, beta_min
     LM = np.empty(nr, np.int64)  # model
     LX = np.empty((4, nr))
     LS = np.empty((2, nr))  # sin, cos of the lane's beta
     LP = np.empty((4, nr))  # the lane's plant: 36 / k, k / 2, c, d
     LQ = np.empty(nr)
     LC = np.empty(nr, np.int64)  # the sample's verdict: -1 go on, 0 passed the window, > 0 the violation
-    LK = np.empty(nr, np.int64)
     W = np.empty((29, nr))
     # per row: stage (0 candidate, 1 fallback / search), model counter p, first model, candidate counter jj
     RP = np.zeros(nr, np.int64)
@@ -504,39 +543,33 @@ def _lockstep(
             RJ[r] = jj
             u = C[i, order[i, jj]]
             m = RF[r]
-        LR[na], LJ[na], LM[na] = r, 0, m
-        LX[0, na], LX[1, na], LX[2, na], LX[3, na] = a, b, ad, bd
-        LS[0, na], LS[1, na] = math.sin(b), math.cos(b)
-        LP[0, na], LP[1, na], LP[2, na], LP[3, na] = 36.0 / models[m, 0], 0.5 * models[m, 0], models[m, 1], models[m, 2]
-        LQ[na] = u + models[m, 3]
+        LR[na] = r
+        start_fn(na, i, m, u, X, K, NL, Y0, DY, models, LM, LX, LS, LP, LQ, LV, LKJ, LEND)
         na += 1
     while na > 0:
         step_fn(na, LP, LX, LS, LQ, h, nsub, W, acc)
         for s in range(na):
-            i = lo + LR[s]
-            m = LM[s]
-            kj = K[i] + 1 + LJ[s]
-            u23, r0, r1, r2, o, bm = law_cb(kj, LX[0, s], LX[1, s], LX[2, s], LX[3, s], LS[1, s], Y0[i], DY[i], T,
-                                            cst, law)  # fmt: skip
-            if models[m, 4] == 0.0:  # only the benchmark's own constraints: the output funnel and B
+            kj = LKJ[s]
+            u23, r0, r1, r2, o, bm = law_cb(kj, LX[0, s], LX[1, s], LX[2, s], LX[3, s], LS[1, s], LV[0, s], LV[1, s],
+                                            T, cst, law)  # fmt: skip
+            if LV[3, s] == 0.0:  # only the benchmark's own constraints: the output funnel and B
                 r0 = r1 = r2 = 0.0
-            code = viol(r0, r1, r2, o, bm, models[m, 5], models[m, 6])
-            LK[s] = kj
+            code = viol(r0, r1, r2, o, bm, LV[4, s], LV[5, s])
             if code != 0:
                 LC[s] = code
-            elif LJ[s] == NL[i]:
+            elif kj == LEND[s]:
                 LC[s] = 0
             else:
                 LC[s] = -1
-                LQ[s] = u23 + models[m, 3]
-                LJ[s] += 1
+                LQ[s] = u23 + LV[2, s]
+                LKJ[s] = kj + 1
         for s in range(na - 1, -1, -1):  # the lanes that ended: the row's next simulation, or out
             c = LC[s]
             if c < 0:
                 continue
             r = LR[s]
             i = lo + r
-            kf = LK[s] if c != 0 else -1
+            kf = LKJ[s] if c != 0 else -1
             m = LM[s]
             nxt_u, nxt_m = 0.0, -1
             if mode == 0:
@@ -590,19 +623,15 @@ def _lockstep(
                     else:
                         nxt_u, nxt_m = C[i, j], (RF[r] + RP[r]) % nm
             if nxt_m >= 0:
-                LJ[s], LM[s] = 0, nxt_m
-                b = X[i, 1]
-                LX[0, s], LX[1, s], LX[2, s], LX[3, s] = X[i, 0], b, X[i, 2], X[i, 3]
-                LS[0, s], LS[1, s] = math.sin(b), math.cos(b)
-                kk = models[nxt_m, 0]
-                LP[0, s], LP[1, s], LP[2, s], LP[3, s] = 36.0 / kk, 0.5 * kk, models[nxt_m, 1], models[nxt_m, 2]
-                LQ[s] = nxt_u + models[nxt_m, 3]
+                start_fn(s, i, nxt_m, nxt_u, X, K, NL, Y0, DY, models, LM, LX, LS, LP, LQ, LV, LKJ, LEND)
             else:
                 na -= 1
                 if s != na:
-                    LR[s], LJ[s], LM[s], LQ[s] = LR[na], LJ[na], LM[na], LQ[na]
+                    LR[s], LM[s], LQ[s], LKJ[s], LEND[s] = LR[na], LM[na], LQ[na], LKJ[na], LEND[na]
                     for v in range(4):
                         LX[v, s], LP[v, s] = LX[v, na], LP[v, na]
+                    for v in range(6):
+                        LV[v, s] = LV[v, na]
                     LS[0, s], LS[1, s] = LS[0, na], LS[1, na]
 
 
@@ -658,15 +687,15 @@ def _build_numba() -> Callable[..., None]:
     _NUMBA["search"] = search_entry
     _NUMBA["rows"] = rows_entry
 
-    acc, lanes, lock = jit(_acc_lanes), jit(_lanes_step), jit(_lockstep)
+    acc, lanes, lock, start = jit(_acc_lanes), jit(_lanes_step), jit(_lockstep), jit(_lane_start)
 
     @jit
     def lock_entry(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km):  # type: ignore[no-untyped-def]
         lock(mode, 0, K.shape[0], K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km, law, acc, law_fn,
-             law_cb, viol, lanes)  # fmt: skip
+             law_cb, viol, lanes, start)  # fmt: skip
 
     _NUMBA["lock"] = lock_entry
-    _NUMBA["lock_parts"] = (lock, law, acc, law_fn, law_cb, viol, lanes)  # type: ignore[assignment]
+    _NUMBA["lock_parts"] = (lock, law, acc, law_fn, law_cb, viol, lanes, start)  # type: ignore[assignment]
     return rows_entry
 
 
@@ -677,7 +706,7 @@ def _build_parallel() -> Callable[..., None]:
     import numba
 
     _build_numba()
-    lock, law, acc, law_fn, law_cb, viol, lanes = _NUMBA["lock_parts"]  # type: ignore[misc]
+    lock, law, acc, law_fn, law_cb, viol, lanes, start = _NUMBA["lock_parts"]  # type: ignore[misc]
 
     @numba.njit(error_model="numpy", parallel=True)
     def lock_par(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km, block):  # type: ignore[no-untyped-def]
@@ -686,7 +715,7 @@ def _build_parallel() -> Callable[..., None]:
         for ib in numba.prange(nb):
             lo = ib * block
             lock(mode, lo, min(lo + block, n), K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km, law,
-                 acc, law_fn, law_cb, viol, lanes)  # fmt: skip
+                 acc, law_fn, law_cb, viol, lanes, start)  # fmt: skip
 
     _NUMBA["lock_par"] = lock_par
     return lock_par
@@ -799,6 +828,10 @@ class NominalLoop:
     gain_cap : float
         (23)'s gain cap (:data:`~baselines.funnel.GAIN_CAP`, as :class:`~baselines.policies.FunnelLinPolicy`).
     backend : {"auto", "numba", "numpy"}
+    lockstep : bool
+        The numba backend's rows in lockstep (default) or row by row (the same results; module docstring).
+    threads : int, optional
+        Threads of the numba backend (module docstring); default ``FUNNEL_ARM_FILTER_THREADS``, else 1.
 
     Raises
     ------
