@@ -147,6 +147,7 @@ def test_threads_decide_as_one_thread(pools):
     for f in FIELDS:
         np.testing.assert_array_equal(getattr(two, f), getattr(one, f), err_msg=f)
     bad = np.flatnonzero(one.code_fallback != 0)
+    assert bad.size >= 2 * la._MIN_ROWS_PER_THREAD  # the search runs in threads too
     grid = np.concatenate([one.u23[bad, None], np.broadcast_to(filt.grid, (bad.size, filt.grid.size))], axis=1)
     known = (one.k_fail_fallback[bad], one.model_fallback[bad])
     got = _search(loop, o[bad], grid, 60, known)

@@ -725,6 +725,8 @@ def _fns() -> tuple[Any, ...]:
     return tuple(_NUMBA[n] for n in ("law", "substep", "law_fn", "row", "viol", "models"))
 
 
+_MIN_ROWS_PER_THREAD = 32  # smaller batches (most searches) run in the calling thread: starting threads costs more
+
 THREADS_ENV = "FUNNEL_ARM_FILTER_THREADS"
 """Environment variable: the default number of threads of the look-ahead (1 when unset)."""
 
@@ -1063,10 +1065,10 @@ class NominalLoop:
 
     def _run_lock(self, mode: int, K: NDArray, X: NDArray, C: NDArray, order: NDArray, Y0: NDArray, DY: NDArray,
                   NL: NDArray, vf: bool, *out: NDArray) -> None:  # fmt: skip
-        """The lockstep kernel (:func:`_lockstep`) on all rows, in this thread or, with :attr:`threads` > 1,
-        over blocks of rows in numba's threads."""
+        """The lockstep kernel (:func:`_lockstep`) on all rows, in this thread or, with :attr:`threads` > 1 and
+        at least 32 rows per thread, over blocks of rows in numba's threads."""
         args = (mode, K, X, C, order, Y0, DY, NL, self.models, self.table, self.constants, vf, *out)
-        if self.threads > 1 and K.shape[0] > 1:
+        if self.threads > 1 and K.shape[0] >= _MIN_ROWS_PER_THREAD * self.threads:
             import numba
 
             par = _build_parallel()
