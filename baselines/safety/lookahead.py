@@ -403,6 +403,7 @@ def _lanes_step(na: int, LP: NDArray, LX: NDArray, LS: NDArray, LQ: NDArray, h: 
             e1, f1 = acc(LP[0, s], LP[1, s], LP[2, s], LP[3, s], b, ad, bd, LQ[s], LS[0, s], LS[1, s])
             W[_E, s], W[_F, s] = e1, f1
             W[_SB, s], W[_SAD, s], W[_SBD, s] = b + h * (_A21 * bd), ad + h * (_A21 * e1), bd + h * (_A21 * f1)
+        for s in range(na):
             W[_SN, s], W[_CS, s] = math.sin(W[_SB, s]), math.cos(W[_SB, s])
         for s in range(na):
             b, ad, bd = LX[1, s], LX[2, s], LX[3, s]
@@ -460,13 +461,13 @@ def _lanes_step(na: int, LP: NDArray, LX: NDArray, LS: NDArray, LQ: NDArray, h: 
             ad3, ad4, ad5, ad6 = W[_SAD + 1, s], W[_SAD + 2, s], W[_SAD + 3, s], W[_SAD + 4, s]
             bd3, bd4, bd5, bd6 = W[_SBD + 1, s], W[_SBD + 2, s], W[_SBD + 3, s], W[_SBD + 4, s]
             LX[0, s] = a + h * (_B1 * ad + _B3 * ad3 + _B4 * ad4 + _B5 * ad5 + _B6 * ad6)
-            bn = b + h * (_B1 * bd + _B3 * bd3 + _B4 * bd4 + _B5 * bd5 + _B6 * bd6)
-            LX[1, s] = bn
+            LX[1, s] = b + h * (_B1 * bd + _B3 * bd3 + _B4 * bd4 + _B5 * bd5 + _B6 * bd6)
             LX[2, s] = ad + h * (_B1 * W[_E, s] + _B3 * W[_E + 2, s] + _B4 * W[_E + 3, s] + _B5 * W[_E + 4, s]
                                  + _B6 * e6)  # fmt: skip
             LX[3, s] = bd + h * (_B1 * W[_F, s] + _B3 * W[_F + 2, s] + _B4 * W[_F + 3, s] + _B5 * W[_F + 4, s]
                                  + _B6 * f6)  # fmt: skip
-            LS[0, s], LS[1, s] = math.sin(bn), math.cos(bn)
+        for s in range(na):
+            LS[0, s], LS[1, s] = math.sin(LX[1, s]), math.cos(LX[1, s])
 
 
 def _lane_start(s: int, i: int, m: int, u: float, X: NDArray, K: NDArray, NL: NDArray, Y0: NDArray, DY: NDArray,
