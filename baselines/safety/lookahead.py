@@ -62,8 +62,7 @@ buys: they are most of a step's time.
 Threads: ``NominalLoop.threads`` (default 1, or the environment variable ``FUNNEL_ARM_FILTER_THREADS``)
 > 1 splits the rows into blocks that numba's threads (``parallel=True``) take one by one, each block in
 lockstep; the results do not depend on the split (each row's simulations are its own). Threads pay only
-where cores are idle: on a machine whose cores are busy with other work (training runs) they are slower
-than one thread.
+where cores are idle: on a machine whose cores are busy with other work (training runs) they gain nothing.
 
 The numba kernels are compiled on the first use in a process (a few seconds of CPU; the threaded kernel a
 few more at its first use; with their own compile of the single-arm step, see ``_build_numba``, they are
@@ -701,9 +700,16 @@ def _build_numba() -> Callable[..., None]:
 
 
 def _build_parallel() -> Callable[..., None]:
-    """The lockstep kernel over blocks of rows in numba threads (``parallel=True``; compiled on first use)."""
+    """The lockstep kernel over blocks of rows in numba threads (``parallel=True``; compiled on first use).
+
+    Sets ``OMP_WAIT_POLICY=passive`` unless it is set (numba's OpenMP threads then sleep between calls
+    instead of spinning, which on a busy machine slowed the env step between two checks twofold).
+    """
     if "lock_par" in _NUMBA:
         return _NUMBA["lock_par"]
+    import os
+
+    os.environ.setdefault("OMP_WAIT_POLICY", "passive")
     import numba
 
     _build_numba()
