@@ -949,9 +949,9 @@ class NominalLoop:
             Naming ``dt`` if a time is not on this kernel's grid ``k dt``, or ``horizon`` if it lies beyond.
         """
         t = np.asarray(t, dtype=float)
-        kf = t / self.dt
-        k = np.rint(kf)
-        with np.errstate(invalid="ignore"):
+        with np.errstate(all="ignore"):
+            kf = t / self.dt
+            k = np.rint(kf)
             if t.size and np.abs(kf - k).max() <= 1e-6 and k.min() >= 0 and k.max() <= self.n_steps:
                 return k.astype(np.int64)  # on the grid, in the horizon (NaN fails the first test)
         if not np.all(np.isfinite(t)):
