@@ -4,7 +4,8 @@ The reference is the plain-Python look-ahead (:func:`baselines.safety.lookahead.
 uncompiled :func:`~baselines.funnel.funnel_law_scalar` and :func:`~funnel_env.dynamics.dopri5_substep`),
 run on every model over the whole window with no shortcut. Against it, on random states (from episodes of
 random agents of several strengths, so that many torques fail) and random candidate torques, for both
-modes: the compiled check (its own compiled step, callees bound, early rejection) finds the same verdicts
+modes: the compiled check (the rows in lockstep, the default, and the row-by-row kernel; its own compiled
+step, callees bound, early rejection) finds the same verdicts
 and violation samples, so it never accepts a torque that the full-window check rejects; and the search,
 which takes (23)'s verdict from the look-ahead instead of simulating it again, picks what it picks
 without that shortcut.
@@ -92,12 +93,16 @@ def test_compiled_check_decides_as_the_full_window_check(pools, case):
     o = pool[[i % pool.shape[0] for i, _, _ in rows]]
     u = np.array([float("nan") if own else v for _, v, own in rows])
     u = np.where(np.isnan(u), filt.check(o, np.zeros(o.shape[0])).u23, u)  # some candidates are (23)'s own torque
+    assert filt.loop.lockstep
     r = filt.check(o, u)
+    filt.loop.lockstep = False
+    r_rows = filt.check(o, u)
     for i in range(o.shape[0]):
         c, kf, cf, kff, _ = _full_window(filt, o[i], u[i])
-        assert (r.code[i] == 0) == (c == 0), "an early exit changed the verdict"
-        assert (int(r.code[i]), int(r.k_fail[i])) == (c, kf)
-        assert (int(r.code_fallback[i]), int(r.k_fail_fallback[i])) == (cf, kff)
+        for rr in (r, r_rows):
+            assert (rr.code[i] == 0) == (c == 0), "an early exit changed the verdict"
+            assert (int(rr.code[i]), int(rr.k_fail[i])) == (c, kf)
+            assert (int(rr.code_fallback[i]), int(rr.k_fail_fallback[i])) == (cf, kff)
 
 
 @settings(max_examples=10, **SETTINGS)
