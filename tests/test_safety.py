@@ -374,6 +374,9 @@ def test_bench_filter_prints_what_it_measured(capsys):
     """``benchmarks.bench_filter`` on seed 10 of ``random`` (yf = 1.144 rad): (23) alone fails, the filter does not."""
     import re
 
+    # it times the compiled check; on the numpy look-ahead its episodes (one of 8 s) take minutes
+    pytest.importorskip("numba", reason="times the compiled check: pip install 'funnel-arm[fast]'")
+
     from benchmarks.bench_filter import main
 
     assert main(["--n", "3", "--episodes", "1", "--seed-base", "10"]) == 0
