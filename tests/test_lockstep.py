@@ -99,6 +99,27 @@ def _search(loop, o, grid, window, known):
     return loop.search(k, o[:, _X], grid, o[:, _Y0], o[:, _YF], loop.windows(k, window), known)
 
 
+def _same_with_both_kernels(loop, o, u, grid, window, grid_from_u23=False):
+    """Check ``u`` and search ``grid`` (without and with (23)'s known verdict) row by row and in lockstep;
+    assert that both kernels give the same results and return the row-by-row check.
+    ``grid_from_u23``: each kernel's (23) torque becomes the grid's first column."""
+    got = {}
+    for lockstep in (False, True):
+        loop.lockstep = lockstep
+        r = _check(loop, o, u, window)
+        if grid_from_u23:
+            grid[:, 0] = r.u23
+        known = (r.k_fail_fallback, r.model_fallback)
+        got[lockstep] = (r, _search(loop, o, grid, window, None), _search(loop, o, grid, window, known))
+    a, b = got[False], got[True]
+    for f in FIELDS:
+        np.testing.assert_array_equal(getattr(b[0], f), getattr(a[0], f), err_msg=f)
+    for i in (1, 2):
+        np.testing.assert_array_equal(b[i][0], a[i][0])
+        np.testing.assert_array_equal(b[i][1], a[i][1])
+    return a[0]
+
+
 @pytest.mark.parametrize("scenario", ["random", "mismatch"])
 @pytest.mark.parametrize("name", ["predictive", "robust"])
 @pytest.mark.parametrize("window", [None, 40])
@@ -182,20 +203,8 @@ def test_lockstep_on_a_wide_model_set(pools, set_only):
     o = pool[rng.choice(pool.shape[0], 200, replace=False)]
     u = rng.uniform(-task.u_max, task.u_max, o.shape[0])
     grid = np.column_stack([np.zeros(o.shape[0]), np.broadcast_to(np.linspace(-5, 5, 11), (o.shape[0], 11))])
-    got = {}
-    for lockstep in (False, True):
-        loop.lockstep = lockstep
-        r = _check(loop, o, u, 80)
-        grid[:, 0] = r.u23
-        known = (r.k_fail_fallback, r.model_fallback)
-        got[lockstep] = (r, _search(loop, o, grid, 80, None), _search(loop, o, grid, 80, known))
-    a, b = got[False], got[True]
-    for f in FIELDS:
-        np.testing.assert_array_equal(getattr(b[0], f), getattr(a[0], f), err_msg=f)
-    for i in (1, 2):
-        np.testing.assert_array_equal(b[i][0], a[i][0])
-        np.testing.assert_array_equal(b[i][1], a[i][1])
-    assert np.unique(a[0].code).size > 2 and (a[0].model_fallback > 0).any()
+    r = _same_with_both_kernels(loop, o, u, grid, 80, grid_from_u23=True)
+    assert np.unique(r.code).size > 2 and (r.model_fallback > 0).any()
 
 
 def test_lockstep_on_synthetic_models(pools):
@@ -217,16 +226,5 @@ def test_lockstep_on_synthetic_models(pools):
     u23 = loop.lookahead(k, o[:, _X], np.zeros(o.shape[0]), o[:, _Y0], o[:, _YF], loop.windows(k, w)).u23
     u = np.clip(u23 + rng.normal(0.0, 1.5, o.shape[0]), -task.u_max, task.u_max)
     grid = np.column_stack([u23, np.broadcast_to(np.linspace(-5, 5, 11), (o.shape[0], 11))])
-    got = {}
-    for lockstep in (False, True):
-        loop.lockstep = lockstep
-        r = _check(loop, o, u, w)
-        known = (r.k_fail_fallback, r.model_fallback)
-        got[lockstep] = (r, _search(loop, o, grid, w, None), _search(loop, o, grid, w, known))
-    a, b = got[False], got[True]
-    for f in FIELDS:
-        np.testing.assert_array_equal(getattr(b[0], f), getattr(a[0], f), err_msg=f)
-    for i in (1, 2):
-        np.testing.assert_array_equal(b[i][0], a[i][0])
-        np.testing.assert_array_equal(b[i][1], a[i][1])
-    assert (a[0].model_fallback > 0).any() and np.unique(a[0].code_fallback).size > 2
+    r = _same_with_both_kernels(loop, o, u, grid, w)
+    assert (r.model_fallback > 0).any() and np.unique(r.code_fallback).size > 2
