@@ -18,7 +18,8 @@ try:
 except ImportError:  # pragma: no cover - numba is in the dev extra
     HAVE_NUMBA = False
 
-BACKENDS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed"))]
+NEEDS_NUMBA = pytest.mark.skipif(not HAVE_NUMBA, reason="needs the fast extra (numba): pip install 'funnel-arm[fast]'")
+BACKENDS = ["numpy", pytest.param("numba", marks=NEEDS_NUMBA)]
 
 NEW = [
     dict(obs_noise_std=(0.01, 0.02, 0.1, 0.2)),

@@ -102,7 +102,7 @@ def _random_batch(n: int, seed: int):
 @pytest.mark.parametrize("backend", ["numpy", "numba"])
 def test_each_backend_is_dopri5_substep_on_every_arm(backend):
     if backend == "numba":
-        pytest.importorskip("numba")
+        pytest.importorskip("numba", reason="needs the fast extra (numba): pip install 'funnel-arm[fast]'")
     n, h = 9, 0.005
     x, k, c, d, u, D = _random_batch(n, 3)
     integ = batch_integrator(n, backend)
@@ -132,7 +132,7 @@ def test_numpy_backend_refuses_an_out_it_could_not_write_through():
 
 
 def test_numba_backend_checks_shapes_before_its_unchecked_loop():
-    pytest.importorskip("numba")
+    pytest.importorskip("numba", reason="needs the fast extra (numba): pip install 'funnel-arm[fast]'")
     x, k, c, d, u, D = _random_batch(3, 1)
     integ = batch_integrator(3, "numba")
     out = np.empty((4, 3))

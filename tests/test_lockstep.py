@@ -27,7 +27,10 @@ from funnel_env.dynamics import dopri5_substep
 from funnel_env.env import OBS_INDEX
 from funnel_env.vector import FunnelArmVectorEnv
 
-pytestmark = pytest.mark.skipif(la.resolve_backend("auto") != "numba", reason="the lockstep look-ahead needs numba")
+pytestmark = pytest.mark.skipif(
+    la.resolve_backend("auto") != "numba",
+    reason="the lockstep look-ahead needs the fast extra (numba): pip install 'funnel-arm[fast]'",
+)
 
 _T, _Y0, _YF = OBS_INDEX["t"], OBS_INDEX["ref_y0"], OBS_INDEX["ref_yf"]
 _X = slice(OBS_INDEX["alpha"], OBS_INDEX["beta_dot"] + 1)

@@ -185,7 +185,7 @@ def test_filter_beats_controller_23_where_it_saturates():
 
 def test_numba_and_numpy_look_ahead_agree():
     if len(BACKENDS) < 2:
-        pytest.skip("numba is not installed")
+        pytest.skip("needs the fast extra (numba): pip install 'funnel-arm[fast]'")
     task = FunnelArmEnv(scenario="random").task
     obs = _random_states("random", n=64, steps=25, seed=5)
     u = np.random.default_rng(1).uniform(-5, 5, 64)
@@ -448,7 +448,7 @@ def test_search_grid_is_bounded():
 
 
 # -- cheaper checks: never accept what the full-horizon check rejects ------------------------------------------
-@pytest.mark.skipif(len(BACKENDS) < 2, reason="numba is not installed")
+@pytest.mark.skipif(len(BACKENDS) < 2, reason="needs the fast extra (numba): pip install 'funnel-arm[fast]'")
 @pytest.mark.parametrize("name,scenario", [("predictive", "random"), ("robust", "random"), ("robust", "mismatch")])
 def test_early_exits_decide_as_the_full_horizon_check(name, scenario):
     """The numba kernel (early rejection, shared candidate/fallback check, search stopped at the first passing

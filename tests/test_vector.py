@@ -23,7 +23,8 @@ except ImportError:  # pragma: no cover - numba is in the dev extra
     HAVE_NUMBA = False
 
 TOL = 1e-12
-BACKENDS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed"))]
+NEEDS_NUMBA = pytest.mark.skipif(not HAVE_NUMBA, reason="needs the fast extra (numba): pip install 'funnel-arm[fast]'")
+BACKENDS = ["numpy", pytest.param("numba", marks=NEEDS_NUMBA)]
 
 
 def _actions(rng: np.random.Generator, n: int, steps: int) -> np.ndarray:
@@ -248,7 +249,7 @@ def test_a_non_finite_state_terminates_and_autoresets_like_the_single_env(n, bac
     assert np.all(rew == 0.0) and not term.any() and np.all(obs[:, 0] == 0.0) and np.all(obs[:, 3] == 1e160)
 
 
-@pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed")
+@NEEDS_NUMBA
 @pytest.mark.parametrize("scenario", ["paper", "mismatch", "random"])
 def test_numba_states_are_the_single_envs_bit_for_bit_where_the_disturbance_is_tabulated(scenario):
     """The same dopri5_substep on the same floats: equal states over 250 steps (random: phasors, 1e-14)."""
