@@ -40,17 +40,21 @@ class SB3Agent:
         self.model = model
         self.normalizer = normalizer
         self.config = dict(config or {})
+        self._action_net: Any = None
 
     def evaluation_only(self) -> SB3Agent:
         """Put the policy in evaluation mode once, for an agent that is only evaluated from now on; returns it.
 
         stable-baselines3's ``predict`` sets the policy's training mode on every call, walking all its torch
         modules (about 40 % of an agent's step in a batched evaluation); after this call that switch is a
-        no-op, and switching back to training mode raises. The actions are the same.
+        no-op, and switching back to training mode raises. Deterministic actions of a batch of observations
+        then skip the rest of ``predict``'s machinery too (:func:`deterministic_action_net`). The actions
+        are the same, bit for bit.
         """
         policy = self.model.policy
         policy.set_training_mode(False)
         policy.set_training_mode = _stay_in_evaluation_mode
+        self._action_net = deterministic_action_net(self.model)
         return self
 
     @property
@@ -68,9 +72,95 @@ class SB3Agent:
     def predict(
         self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
     ) -> tuple[np.ndarray, Any]:
-        """stable-baselines3's ``predict`` on normalised observations."""
+        """stable-baselines3's ``predict`` on normalised observations.
+
+        After :meth:`evaluation_only`, deterministic actions of a batch ``(n, 17)`` come from the policy's
+        action network called directly (:func:`deterministic_action_net`): the same torch operations on
+        the same tensors as ``predict``'s, so the same actions bit for bit, at about a third of its time
+        for a small batch. Anything else (stochastic actions, a single observation, a policy that is not a
+        standard ``MlpPolicy``) goes through ``predict``.
+        """
         obs = self.normalize_obs(np.asarray(observation, dtype=np.float64))
+        net = self._action_net
+        if net is not None and deterministic and obs.ndim == 2 and obs.shape[1:] == self.model.observation_space.shape:
+            return net(obs), None
         return self.model.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
+
+
+def _torch_net(policy: Any) -> Any:
+    """The deterministic pre-squash action of ``policy`` as a function of a float32 batch, or None.
+
+    As stable-baselines3 2.x computes it in ``policy._predict(obs, deterministic=True)`` for its ``MlpPolicy``
+    classes with the flatten feature extractor and no gSDE: SAC ``tanh(mu(latent_pi(x)))`` (the mode of the
+    squashed Gaussian), TD3 ``mu(x)`` (``mu`` ends in ``tanh``), PPO ``action_net(forward_actor(x))`` (the
+    mean of the diagonal Gaussian). The flatten extractor is the identity on a batch of vectors.
+    """
+    import torch
+    from stable_baselines3.common.distributions import DiagGaussianDistribution
+    from stable_baselines3.common.policies import ActorCriticPolicy
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+    from stable_baselines3.sac.policies import SACPolicy
+    from stable_baselines3.td3.policies import TD3Policy
+
+    if isinstance(policy, SACPolicy):
+        actor = policy.actor
+        if actor.use_sde or type(actor.features_extractor) is not FlattenExtractor:
+            return None
+        return lambda x: torch.tanh(actor.mu(actor.latent_pi(x)))
+    if isinstance(policy, TD3Policy):
+        actor = policy.actor
+        if type(actor.features_extractor) is not FlattenExtractor:
+            return None
+        return lambda x: actor.mu(x)
+    if type(policy) is ActorCriticPolicy:
+        extractor = policy.features_extractor if policy.share_features_extractor else policy.pi_features_extractor
+        if policy.use_sde or type(policy.action_dist) is not DiagGaussianDistribution:
+            return None
+        if type(extractor) is not FlattenExtractor:
+            return None
+        return lambda x: policy.action_net(policy.mlp_extractor.forward_actor(x))
+    return None
+
+
+def deterministic_action_net(model: Any, probe: int = 64) -> Any:
+    """``obs (n, d) -> actions (n, 1)``: ``model.predict(obs, deterministic=True)[0]`` without its overhead, or None.
+
+    The policy's action network (:func:`_torch_net`) on ``torch.as_tensor(obs).float()`` under
+    ``torch.no_grad()``, followed by ``predict``'s own post-processing (``unscale_action`` for a squashed
+    policy, else the clip to the action space). Before it is used it is compared with ``predict`` on
+    ``probe`` random observations (a fixed seed): None unless every action is equal bit for bit (and for
+    policies other than the standard ``MlpPolicy`` of PPO, SAC and TD3).
+
+    Parameters
+    ----------
+    model : stable_baselines3.common.base_class.BaseAlgorithm
+        In evaluation mode.
+    probe : int
+        Random observations of the check.
+    """
+    import torch
+
+    policy = model.policy
+    core = _torch_net(policy)
+    if core is None:
+        return None
+    space = model.action_space
+    low, high = space.low, space.high
+    device = policy.device  # a property that walks the parameters: once
+
+    def net(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            a = core(torch.as_tensor(obs, device=device).float())
+        a = a.cpu().numpy().reshape((-1, *space.shape))
+        return policy.unscale_action(a) if policy.squash_output else np.clip(a, low, high)
+
+    obs = np.random.default_rng(0).normal(scale=3.0, size=(probe, *model.observation_space.shape))
+    try:
+        a, b = net(obs), model.predict(obs, deterministic=True)[0]
+        same = a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+    except Exception:  # noqa: BLE001 - any surprise: keep predict
+        return None
+    return net if same else None
 
 
 def _stay_in_evaluation_mode(mode: bool) -> None:
