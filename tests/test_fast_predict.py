@@ -81,3 +81,15 @@ def test_episodes_are_the_same_with_and_without_the_fast_path():
     assert np.array_equal(a.u, b.u, equal_nan=True)
     assert np.array_equal(a.shield["u_agent"], b.shield["u_agent"], equal_nan=True)
     assert a.episodes == b.episodes
+
+
+def test_bench_agents_prints_every_agent_with_equal_actions(capsys):
+    from benchmarks.bench_agents import main
+
+    main(["--n", "1", "3", "--repeat", "2"])
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()[1:]]
+    assert sorted({r[0] for r in rows}) == sorted(p.stem for p in AGENTS)
+    assert len(rows) == 2 * len(AGENTS)
+    assert all(r[-1] == "True" for r in rows)
+    with pytest.raises(SystemExit):
+        main(["--repeat", "0"])
