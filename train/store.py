@@ -76,9 +76,9 @@ class SB3Agent:
 
         After :meth:`evaluation_only`, deterministic actions of a batch ``(n, 17)`` come from the policy's
         action network called directly (:func:`deterministic_action_net`): the same torch operations on
-        the same tensors as ``predict``'s, so the same actions bit for bit, at about a third of its time
-        for a small batch. Anything else (stochastic actions, a single observation, a policy that is not a
-        standard ``MlpPolicy``) goes through ``predict``.
+        the same tensors as ``predict``'s, so the same actions bit for bit, in about 0.55-0.85 of its
+        time (``python -m benchmarks.bench_agents``). Anything else (stochastic actions, a single
+        observation, a policy that is not a standard ``MlpPolicy``) goes through ``predict``.
         """
         obs = self.normalize_obs(np.asarray(observation, dtype=np.float64))
         net = self._action_net
