@@ -40,6 +40,7 @@ def pytest_report_header(config: pytest.Config) -> list[str]:
 EXTRA_MODULES = {"rl": ("stable_baselines3", "torch", "yaml"), "plots": ("matplotlib",), "fast": ("numba",)}
 EXTRA_MODULES["render"] = ("pygame",)
 EXTRA_MODULES["opt"] = ("casadi",)
+EXTRA_MODULES["stats"] = ("rliable",)
 _OPT_POLICIES = {"mpc"}  # the scripted policies that need the opt extra (casadi)
 
 

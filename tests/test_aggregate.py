@@ -7,9 +7,11 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("rliable", reason="needs rliable: pip install rliable 'pandas<3'")
+from tests.conftest import require
 
-from funnel_arm.experiments.aggregate import (
+require("stats")
+
+from funnel_arm.experiments.aggregate import (  # noqa: E402 - after the skip
     AGGREGATE_COLUMNS,
     aggregate_rows,
     iqm,

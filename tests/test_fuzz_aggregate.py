@@ -12,9 +12,10 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from tests.conftest import require
 from tests.test_fuzz_cli import fuzz, run_cli
 
-pytest.importorskip("rliable", reason="needs rliable: pip install rliable 'pandas<3'")
+require("stats")
 
 from funnel_arm.experiments.sweep import RUNS_COLUMNS  # noqa: E402 - after the skip
 

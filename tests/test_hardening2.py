@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from funnel_arm.cli import main
+from tests.conftest import require
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_ROB = ["--policies", "lqr", "--criteria", "dt", "--seeds", "2", "--horizon", "0.2", "--workers", "0"]
@@ -432,7 +433,7 @@ def _good_rows() -> list[dict]:
     ],
 )
 def test_n5_aggregate_refuses_duplicates_and_values_out_of_range(change, words, tmp_path, capsys):
-    pytest.importorskip("rliable", reason="needs the stats extra (rliable): pip install 'funnel-arm[stats]'")
+    require("stats")
     rows = _good_rows()
     change(rows)
     path = _runs_csv(tmp_path / "in" / "runs.csv", rows)
@@ -443,7 +444,7 @@ def test_n5_aggregate_refuses_duplicates_and_values_out_of_range(change, words, 
 
 @pytest.mark.parametrize("name", ["runs.csv", "evals.csv"])
 def test_n5_a_file_cut_mid_line_is_refused(name, tmp_path, capsys):
-    pytest.importorskip("rliable", reason="needs the stats extra (rliable): pip install 'funnel-arm[stats]'")
+    require("stats")
     path = _runs_csv(tmp_path / "in" / "runs.csv", _good_rows())
     if name == "evals.csv":
         (tmp_path / "in" / "evals.csv").write_text(
@@ -466,7 +467,7 @@ def test_n5_a_file_cut_mid_line_is_refused(name, tmp_path, capsys):
     ],
 )
 def test_n10_aggregate_names_a_bad_file_beside_runs_csv(name, text, words, tmp_path, capsys):
-    pytest.importorskip("rliable", reason="needs the stats extra (rliable): pip install 'funnel-arm[stats]'")
+    require("stats")
     path = _runs_csv(tmp_path / "in" / "runs.csv", _good_rows())
     target = tmp_path / "in" / name
     target.write_bytes(text) if isinstance(text, bytes) else target.write_text(text)
@@ -475,7 +476,7 @@ def test_n10_aggregate_names_a_bad_file_beside_runs_csv(name, text, words, tmp_p
 
 
 def test_n12_a_runs_csv_with_a_byte_order_mark_is_read(tmp_path):
-    pytest.importorskip("rliable", reason="needs the stats extra (rliable): pip install 'funnel-arm[stats]'")
+    require("stats")
     from funnel_arm.experiments.aggregate import read_runs_csv
 
     plain = read_runs_csv(_runs_csv(tmp_path / "a" / "runs.csv", _good_rows()))
@@ -494,7 +495,7 @@ def test_n12_a_runs_csv_with_a_byte_order_mark_is_read(tmp_path):
     ],
 )
 def test_n6_compare_runs_refuses_what_it_would_ignore(extra, words, tmp_path, capsys, rl_extra):
-    pytest.importorskip("rliable", reason="needs the stats extra (rliable): pip install 'funnel-arm[stats]'")
+    require("stats")
     runs = tmp_path / "runs"
     runs.mkdir()
     rc = main(["compare", "--runs", str(runs), "--out", str(tmp_path / "res"), *extra])

@@ -23,6 +23,7 @@ from funnel_env.dynamics import (
     state_derivative,
 )
 from funnel_env.params import PAPER_PARAMS
+from tests.conftest import require
 
 
 def test_tableau_satisfies_the_order_conditions_up_to_five():
@@ -102,7 +103,7 @@ def _random_batch(n: int, seed: int):
 @pytest.mark.parametrize("backend", ["numpy", "numba"])
 def test_each_backend_is_dopri5_substep_on_every_arm(backend):
     if backend == "numba":
-        pytest.importorskip("numba", reason="needs the fast extra (numba): pip install 'funnel-arm[fast]'")
+        require("fast")
     n, h = 9, 0.005
     x, k, c, d, u, D = _random_batch(n, 3)
     integ = batch_integrator(n, backend)
@@ -132,7 +133,7 @@ def test_numpy_backend_refuses_an_out_it_could_not_write_through():
 
 
 def test_numba_backend_checks_shapes_before_its_unchecked_loop():
-    pytest.importorskip("numba", reason="needs the fast extra (numba): pip install 'funnel-arm[fast]'")
+    require("fast")
     x, k, c, d, u, D = _random_batch(3, 1)
     integ = batch_integrator(3, "numba")
     out = np.empty((4, 3))

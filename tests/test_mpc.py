@@ -7,7 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-pytest.importorskip("casadi", reason="needs the opt extra (casadi): pip install 'funnel-arm[opt]'")
+from tests.conftest import require
+
+require("opt")
 
 from baselines import POLICIES, SLOW_POLICIES, make_policy  # noqa: E402
 from baselines.mpc import MPCPolicy  # noqa: E402

@@ -7,7 +7,9 @@ import math
 import numpy as np
 import pytest
 
-pytest.importorskip("casadi", reason="needs the opt extra (casadi): pip install 'funnel-arm[opt]'")
+from tests.conftest import require
+
+require("opt")
 
 from baselines.oracle import episode_data, solve_oracle  # noqa: E402
 from baselines.symbolic import control_step, step_function, symbolic_substep  # noqa: E402

@@ -220,7 +220,7 @@ def test_the_mpc_runs_only_when_named(tmp_path):
     """``--policies mpc`` sweeps the nonlinear MPC like any policy; the defaults leave it out (slow)."""
     import csv
 
-    pytest.importorskip("casadi", reason="needs the opt extra (casadi): pip install 'funnel-arm[opt]'")
+    require("opt")
     from funnel_arm.cli import main
     from funnel_arm.experiments.robustness import default_policies
 

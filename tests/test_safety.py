@@ -16,7 +16,7 @@ from baselines.safety.wrappers import SafeActionWrapper, SafeVectorEnv
 from funnel_env.dynamics import dopri5_step
 from funnel_env.env import OBS_INDEX, FunnelArmEnv, observation
 from funnel_env.vector import FunnelArmVectorEnv
-from tests.conftest import usable_policies
+from tests.conftest import require, usable_policies
 
 BACKENDS = ["numpy"] + (["numba"] if __import__("importlib").util.find_spec("numba") else [])
 
@@ -375,7 +375,7 @@ def test_bench_filter_prints_what_it_measured(capsys):
     import re
 
     # it times the compiled check; on the numpy look-ahead its episodes (one of 8 s) take minutes
-    pytest.importorskip("numba", reason="times the compiled check: pip install 'funnel-arm[fast]'")
+    require("fast")
 
     from benchmarks.bench_filter import main
 

@@ -7,11 +7,12 @@ import re
 import pytest
 
 from benchmarks.bench_vector import VectorBenchResult, benchmark, format_report, main
+from tests.conftest import require
 
 
 @pytest.mark.slow
 def test_benchmark_times_every_size_and_the_numpy_backend_beside_numba():
-    pytest.importorskip("numba", reason="needs the fast extra (numba): pip install 'funnel-arm[fast]'")
+    require("fast")
     res = benchmark(sizes=(1, 3), sync_n=2, seconds=0.01, repeats=2, backend="auto")
     assert res.backend == "numba" and res.sync_n == 2
     assert len(res.sync) == len(res.vector_at_sync_n) == len(res.numpy_at_sync_n) == len(res.single) == 2

@@ -6,7 +6,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-pytest.importorskip("stable_baselines3", reason="needs the rl extra (stable_baselines3): pip install 'funnel-arm[rl]'")
+from tests.conftest import require
+
+require("rl")
 import torch  # noqa: E402
 from stable_baselines3 import PPO, SAC  # noqa: E402
 from stable_baselines3.common.monitor import Monitor  # noqa: E402

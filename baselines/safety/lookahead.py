@@ -82,7 +82,28 @@ from numpy.typing import NDArray
 from baselines.funnel import GAIN_CAP, ScaledNewReference, funnel_law, funnel_law_scalar
 from funnel_env.dynamics import BETA_COS_BOUND, BatchIntegrator, dopri5_substep
 from funnel_env.env import TaskSpec, default_substeps
-from funnel_env.kernels import DP5_A, DP5_B
+from funnel_env.kernels import (  # the Dormand-Prince coefficients as scalars, as the env's step has them
+    _A21,
+    _A31,
+    _A32,
+    _A41,
+    _A42,
+    _A43,
+    _A51,
+    _A52,
+    _A53,
+    _A54,
+    _A61,
+    _A62,
+    _A63,
+    _A64,
+    _A65,
+    _B1,
+    _B3,
+    _B4,
+    _B5,
+    _B6,
+)
 from funnel_env.normal_form import linearization
 from funnel_env.params import ArmParams
 from funnel_env.reference import TransitionReference
@@ -364,12 +385,6 @@ def _search(
 # lane are those of lookahead_row bit for bit (the same operations in the same order). A lane whose
 # simulation ends takes the row's next simulation (next model, the fallback, the next search candidate) or
 # leaves the active set (compaction: the last lane moves into its slot).
-_A21 = DP5_A[1][0]
-_A31, _A32 = DP5_A[2]
-_A41, _A42, _A43 = DP5_A[3]
-_A51, _A52, _A53, _A54 = DP5_A[4]
-_A61, _A62, _A63, _A64, _A65 = DP5_A[5]
-_B1, _B2, _B3, _B4, _B5, _B6 = DP5_B
 # rows of the stage scratch W: accelerations e1..e6 / f1..f6, the stage states b, ad, bd of stages 2..6, and
 # sin, cos of the stage's beta
 _E, _F, _SB, _SAD, _SBD, _SN, _CS = 0, 6, 12, 17, 22, 27, 28
