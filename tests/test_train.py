@@ -171,3 +171,27 @@ def test_bad_arguments_raise_value_errors(tmp_path):
     with pytest.raises(ValueError, match="algo"):
         load_hyperparams("dqn")
     assert (HYPERPARAMS_DIR / "sac.yml").is_file()
+
+
+def test_lin_schedules_parse_as_in_zoo_and_bad_ones_name_the_key():
+    hp = load_hyperparams("ppo")
+    hp.update(learning_rate="lin_7.3e-4", clip_range="lin_0.2")
+    kw = split_hyperparams(hp)["algo_kwargs"]
+    assert kw["learning_rate"](1.0) == pytest.approx(7.3e-4) and kw["learning_rate"](0.25) == pytest.approx(7.3e-4 / 4)
+    assert kw["clip_range"](0.5) == pytest.approx(0.1) and kw["clip_range"](0.0) == 0.0
+    for bad in ("lin_0", "lin_-1e-3", "lin_abc", "lin_nan", "lin_inf", "7e-4", "cos_1e-3"):
+        hp["learning_rate"] = bad
+        with pytest.raises(ValueError, match=rf"learning_rate must be a number > 0 or 'lin_X'.*{bad!r}"):
+            split_hyperparams(hp)
+
+
+@pytest.mark.slow
+def test_a_linear_learning_rate_falls_to_zero_over_the_run(tmp_path, make_tiny_hyperparams):
+    hp = make_tiny_hyperparams(tmp_path, "sac", learning_rate="lin_1e-3")
+    stem = train("sac", "random", 300, 2, tmp_path / "run", hyperparams=hp, eval_freq=0, ckpt_freq=0, progress_bar=False)
+    meta = json.loads(stem.with_suffix(".json").read_text())
+    assert meta["hyperparams"]["learning_rate"] == "lin_1e-3"  # the file's value is what the record keeps
+    model = load_agent(stem.with_suffix(".zip")).model
+    lrs = [g["lr"] for g in model.actor.optimizer.param_groups]
+    assert all(0.0 <= lr < 1e-3 / 50 for lr in lrs), lrs  # the last update's rate: 1e-3 * (1 / 300) at most
+    assert model.lr_schedule(1.0) == pytest.approx(1e-3)

@@ -4,6 +4,8 @@ A file ``train/hyperparams/<algo>.yml`` maps the env id ``FunnelArm-v0`` to zoo'
 ``policy``, ``n_envs``, ``normalize`` (bool or a string such as ``"{'norm_obs': True, 'norm_reward': False}"``),
 ``policy_kwargs`` (a string such as ``"dict(net_arch=[64, 64])"``), ``env_wrapper`` (a list of
 ``{class path: kwargs}``), ``noise_type``/``noise_std`` (TD3) and the algorithm's own keyword arguments.
+As in zoo, ``learning_rate`` and ``clip_range`` may be ``"lin_X"``: a value falling linearly from ``X`` at
+the start of training to 0 at its end (:func:`linear_schedule`).
 
 Seeds: a training run with ``--seed S`` (``0 <= S < TRAIN_SEED_LIMIT``) seeds its environments with
 ``S, S + 1, ...`` and every later training episode is drawn from those generators; every evaluation
@@ -30,6 +32,8 @@ __all__ = [
     "load_hyperparams",
     "split_hyperparams",
     "parse_kwargs_string",
+    "linear_schedule",
+    "SCHEDULE_KEYS",
 ]
 
 ENV_ID = "FunnelArm-v0"
@@ -41,6 +45,34 @@ COMPARE_SEED_BASE = 2_000_000
 WRAPPER_PATH = "train.wrappers.FunnelArmTraining"
 
 _ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "normalize", "env_wrapper", "noise_type", "noise_std")
+SCHEDULE_KEYS = ("learning_rate", "clip_range")
+"""Keys that take zoo's ``"lin_X"`` schedules."""
+
+
+def linear_schedule(text: str, what: str = "learning_rate") -> Any:
+    """Zoo's ``"lin_X"``: a schedule from ``X`` (progress remaining 1) linearly down to 0 (progress remaining 0).
+
+    Parameters
+    ----------
+    text : str
+        ``"lin_"`` followed by a finite number > 0, e.g. ``"lin_7.3e-4"``.
+    what : str
+        The key it belongs to (named in the message).
+
+    Returns
+    -------
+    stable_baselines3.common.utils.LinearSchedule
+        ``LinearSchedule(X, 0, 1)``: the value ``X * progress_remaining``, as zoo's ``linear_schedule``.
+    """
+    from stable_baselines3.common.utils import LinearSchedule
+
+    try:
+        start = float(text[len("lin_"):]) if text.startswith("lin_") else math.nan
+    except ValueError:
+        start = math.nan
+    if not (math.isfinite(start) and start > 0):
+        raise ValueError(f"hyperparameters: {what} must be a number > 0 or 'lin_X' with a number X > 0, got {text!r}")
+    return LinearSchedule(start, 0.0, 1.0)
 
 
 def load_hyperparams(algo: str, path: str | Path | None = None) -> dict[str, Any]:
@@ -107,7 +139,7 @@ def split_hyperparams(hp: dict[str, Any]) -> dict[str, Any]:
         ``n_timesteps`` (int), ``n_envs`` (int), ``normalize`` (dict of VecNormalize kwargs or None),
         ``env_kwargs`` (from the ``train.wrappers.FunnelArmTraining`` entry of ``env_wrapper``),
         ``noise_std`` (float or None, TD3's Gaussian action noise) and ``algo_kwargs`` (everything else,
-        with ``policy`` and a parsed ``policy_kwargs``).
+        with ``policy``, a parsed ``policy_kwargs`` and ``"lin_X"`` values as :func:`linear_schedule`).
     """
     try:
         return _split(dict(hp))
@@ -156,6 +188,9 @@ def _split(hp: dict[str, Any]) -> dict[str, Any]:
     algo_kwargs["policy"] = hp["policy"]
     if isinstance(algo_kwargs.get("policy_kwargs"), str):
         algo_kwargs["policy_kwargs"] = parse_kwargs_string(algo_kwargs["policy_kwargs"])
+    for key in SCHEDULE_KEYS:
+        if isinstance(algo_kwargs.get(key), str):
+            algo_kwargs[key] = linear_schedule(algo_kwargs[key], key)
     if isinstance(algo_kwargs.get("train_freq"), list):
         algo_kwargs["train_freq"] = tuple(algo_kwargs["train_freq"])
     return {

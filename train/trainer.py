@@ -44,6 +44,7 @@ from train.algos import algo_class
 from train.config import (
     ENV_ID,
     EVAL_SEED_BASE,
+    SCHEDULE_KEYS,
     TRAIN_SEED_LIMIT,
     load_hyperparams,
     split_hyperparams,
@@ -202,12 +203,16 @@ def check_algo_kwargs(cls: Any, kwargs: dict[str, Any], where: str) -> None:
     """
     import inspect
 
+    from stable_baselines3.common.utils import LinearSchedule
+
     allowed = set(inspect.signature(cls.__init__).parameters) - {"self", "env", "seed", "tensorboard_log", "verbose"}
     for key, v in kwargs.items():
         if key not in allowed:
             raise ValueError(
                 f"{where}: unknown hyperparameter {key!r} for {cls.__name__} (allowed: {', '.join(sorted(allowed))})"
             )
+        if key in SCHEDULE_KEYS and isinstance(v, LinearSchedule):
+            continue  # checked when "lin_X" was parsed (train.config.linear_schedule)
         if key in _NUMERIC_HP:
             kind, lo, lo_in, hi = _NUMERIC_HP[key]
             ok_type = (isinstance(v, int) if kind is int else isinstance(v, (int, float))) and not isinstance(v, bool)
