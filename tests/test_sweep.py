@@ -89,9 +89,9 @@ def test_plan_uses_the_shipped_agents_settings(tmp_path, rl_extra):
     ]
     ppo, sac = plans[0].kwargs, plans[3].kwargs
     shipped = {a: json.loads((Path("train/agents") / f"{a}.json").read_text()) for a in ("ppo", "sac")}
-    assert (ppo["timesteps"], ppo["n_envs"], ppo["scenario"]) == (300_000, 8, "random")
+    assert (ppo["timesteps"], ppo["n_envs"], ppo["scenario"]) == (100_000, 16, "random")
     assert ppo["timesteps"] == shipped["ppo"]["timesteps_total"] and sac["n_envs"] == shipped["sac"]["n_envs"]
-    assert (ppo["eval_freq"], ppo["ckpt_freq"], sac["eval_freq"], sac["ckpt_freq"]) == (30_000, 30_000, 10_000, 10_000)
+    assert (ppo["eval_freq"], ppo["ckpt_freq"], sac["eval_freq"], sac["ckpt_freq"]) == (10_000, 10_000, 10_000, 10_000)
     assert sac["safety"] == SafetySpec("funnel-lin", 1.0, "predictive")
     assert plans[3].out == str((tmp_path / "runs" / "sac-res-filter" / "seed-1").absolute())
     over = plan_sweep(tmp_path / "runs", "td3", "3", timesteps=500, eval_freq=100, n_envs=2)[0].kwargs

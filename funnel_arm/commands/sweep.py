@@ -32,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--eval-freq",
         type=int_at_least(0),
         default=None,
-        help="steps between evaluations (default ppo 30000, else 10000)",
+        help="steps between evaluations (default 10000)",
     )
     parser.add_argument("--eval-episodes", type=int_at_least(1), default=20, help="held-out episodes per evaluation")
     parser.add_argument(

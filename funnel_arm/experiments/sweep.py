@@ -70,7 +70,7 @@ __all__ = [
 TRAIN_FLAGS = {"out": "--out", "resume": "--resume", "env_overrides": "--env-kwarg", "residual": "--residual"}
 """How :func:`train.trainer.train`'s messages name its parameters in ``funnel-arm train`` and in the runs of
 a sweep (each an ordinary ``funnel-arm train`` run): its ``flags``."""
-EVAL_FREQ = {"ppo": 30_000, "sac": 10_000, "td3": 10_000}
+EVAL_FREQ = {"ppo": 10_000, "sac": 10_000, "td3": 10_000}
 """Steps between the periodic evaluations (and checkpoints) of the shipped agents."""
 SAFE_VARIANTS: dict[str, SafetySpec] = {
     "": SafetySpec(),

@@ -121,19 +121,19 @@ SEARCH_SPACES["td3"] = {
 """Each algorithm's search space (the keys of its zoo entry); the other keys come from the shipped file."""
 
 SHIPPED_PARAMS: dict[str, dict[str, Any]] = {
-    "ppo": {
-        "n_envs": 8,
-        "n_steps": 512,
-        "batch_size": 128,
-        "one_minus_gamma": 0.01,
-        "one_minus_gae_lambda": 0.05,
-        "learning_rate": 3e-4,
-        "ent_coef": 1e-8,  # the shipped 0.0, at the bottom of the log range
-        "clip_range": 0.2,
+    "ppo": {  # trial 15 of docs/results/tune/ppo
+        "n_envs": 16,
+        "n_steps": 64,
+        "batch_size": 64,
+        "one_minus_gamma": 0.0036971029649625607,
+        "one_minus_gae_lambda": 0.016217577490156766,
+        "learning_rate": 0.00045959809706373154,
+        "ent_coef": 0.012147847253542041,
+        "clip_range": 0.1,
         "n_epochs": 10,
-        "max_grad_norm": 0.5,  # stable-baselines3's default (the shipped file does not set it)
-        "net_arch": "small",
-        "log_std_init": -1.0,
+        "max_grad_norm": 1.6692076306351464,
+        "net_arch": "medium",
+        "log_std_init": -0.40773857693449256,
     },
     "sac": {
         "gamma": 0.99,
@@ -146,15 +146,15 @@ SHIPPED_PARAMS: dict[str, dict[str, Any]] = {
         "tau": 0.01,
         "net_arch": "small",
     },
-    "td3": {
+    "td3": {  # trial 3 of docs/results/tune/td3 with learning_starts 5000
         "gamma": 0.99,
-        "learning_rate": 3e-4,
+        "learning_rate": 1e-3,
         "batch_size": 256,
         "buffer_size": 300_000,
-        "learning_starts": 1000,
+        "learning_starts": 5000,
         "train_freq": 1,
         "update_ratio": 1.0,
-        "tau": 0.005,
+        "tau": 0.01,
         "net_arch": "small",
         "noise_std": 0.2,
     },
