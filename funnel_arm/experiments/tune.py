@@ -135,12 +135,12 @@ SHIPPED_PARAMS: dict[str, dict[str, Any]] = {
         "net_arch": "medium",
         "log_std_init": -0.40773857693449256,
     },
-    "sac": {
+    "sac": {  # the setting before tuning with learning_starts 5000
         "gamma": 0.99,
         "learning_rate": 1e-3,
         "batch_size": 256,
         "buffer_size": 300_000,
-        "learning_starts": 1000,
+        "learning_starts": 5000,
         "train_freq": 1,
         "update_ratio": 1.0,
         "tau": 0.01,

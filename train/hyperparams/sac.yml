@@ -4,8 +4,11 @@
 #       --conf-file train/hyperparams/sac.yml --env-kwargs scenario:"'random'"
 # env_wrapper: action in [-1, 1], episode ends at the first output-funnel violation (training only),
 # training episodes drawn from seeds in [0, 10**6) (evaluation uses seeds >= 10**6).
+# The setting before tuning (sac-default.yml) with 5000 random steps before learning (learning_starts),
+# chosen because it succeeds on all five training seeds 0-4 at 60 000 steps (docs/tuning.md).
+# The sweep variants sac+res, sac+filter, sac+robust, ... train with this file too.
 FunnelArm-v0:
-  n_timesteps: !!float 2e5
+  n_timesteps: !!float 6e4
   policy: 'MlpPolicy'
   n_envs: 1
   normalize: "{'norm_obs': True, 'norm_reward': False}"
@@ -20,5 +23,5 @@ FunnelArm-v0:
   tau: 0.01
   train_freq: 1
   gradient_steps: 1
-  learning_starts: 1000
+  learning_starts: 5000
   policy_kwargs: "dict(net_arch=[64, 64])"

@@ -1,0 +1,18 @@
+FunnelArm-v0:
+  n_timesteps: 30000
+  policy: MlpPolicy
+  n_envs: 1
+  normalize: '{''norm_obs'': True, ''norm_reward'': False}'
+  env_wrapper:
+  - train.wrappers.FunnelArmTraining:
+      terminate_on_violation: true
+  learning_rate: lin_6.28e-4
+  buffer_size: 300000
+  batch_size: 64
+  ent_coef: auto
+  gamma: 0.98
+  tau: 0.05
+  train_freq: 1
+  gradient_steps: 1
+  learning_starts: 5000
+  policy_kwargs: dict(net_arch=[64, 64])
