@@ -16,6 +16,8 @@ from funnel_arm.experiments.sweep import algo_of_dir, dir_name, find_runs, parse
 HAS_RAY = importlib.util.find_spec("ray") is not None
 STEPS = 256  # PPO with the tiny file: 2 envs x 64 steps per rollout, 2 rollouts
 TINY_PLAN = {"timesteps": STEPS, "eval_freq": 128, "ckpt_freq": 128, "n_envs": 2, "n_eval": 2}
+SHIPPED_PPO = json.loads((Path(__file__).resolve().parents[1] / "train" / "agents" / "ppo.json").read_text())
+SHIPPED_PPO_STEPS = SHIPPED_PPO["timesteps_total"]  # a sweep's default steps for ppo
 
 
 # -- parsing -------------------------------------------------------------------------------------------
@@ -265,7 +267,8 @@ def test_leftovers_without_a_checkpoint_are_set_aside(tmp_path, rl_extra):
 # -- bad input ------------------------------------------------------------------------------------------
 def _model_json(run_dir: Path, **fields) -> Path:
     run_dir.mkdir(parents=True, exist_ok=True)
-    doc = {"algo": "ppo", "seed": 0, "scenario": "random", "n_envs": 8, "timesteps_done": 10, "safety": {}}
+    doc = {"algo": "ppo", "seed": 0, "scenario": "random", "n_envs": SHIPPED_PPO["n_envs"], "timesteps_done": 10}
+    doc["safety"] = {}
     doc["env_kwargs"] = {"normalize_action": True, "terminate_on_violation": True, "scenario": "random"}
     doc.update(fields)
     (run_dir / "model.json").write_text(json.dumps(doc))
@@ -298,7 +301,7 @@ def test_a_foreign_or_corrupt_run_is_one_line_and_nothing_is_touched(
 
 
 def test_a_finished_run_without_its_model_or_checkpoint_is_refused(tmp_path, rl_extra):
-    _model_json(tmp_path / "runs" / "ppo" / "seed-0", timesteps_done=300_000)
+    _model_json(tmp_path / "runs" / "ppo" / "seed-0", timesteps_done=SHIPPED_PPO_STEPS)
     with pytest.raises(ValueError, match="model.zip: missing"):
         plan_sweep(tmp_path / "runs", "ppo", "0")
     _model_json(tmp_path / "runs" / "ppo" / "seed-0", timesteps_done=5)
