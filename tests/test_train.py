@@ -188,7 +188,8 @@ def test_lin_schedules_parse_as_in_zoo_and_bad_ones_name_the_key():
 @pytest.mark.slow
 def test_a_linear_learning_rate_falls_to_zero_over_the_run(tmp_path, make_tiny_hyperparams):
     hp = make_tiny_hyperparams(tmp_path, "sac", learning_rate="lin_1e-3")
-    stem = train("sac", "random", 300, 2, tmp_path / "run", hyperparams=hp, eval_freq=0, ckpt_freq=0, progress_bar=False)
+    out = tmp_path / "run"
+    stem = train("sac", "random", 300, 2, out, hyperparams=hp, eval_freq=0, ckpt_freq=0, progress_bar=False)
     meta = json.loads(stem.with_suffix(".json").read_text())
     assert meta["hyperparams"]["learning_rate"] == "lin_1e-3"  # the file's value is what the record keeps
     model = load_agent(stem.with_suffix(".zip")).model
