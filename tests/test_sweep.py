@@ -91,7 +91,7 @@ def test_plan_uses_the_shipped_agents_settings(tmp_path, rl_extra):
     ]
     ppo, sac = plans[0].kwargs, plans[3].kwargs
     shipped = {a: json.loads((Path("train/agents") / f"{a}.json").read_text()) for a in ("ppo", "sac")}
-    assert (ppo["timesteps"], ppo["n_envs"], ppo["scenario"]) == (100_000, 16, "random")
+    assert (ppo["timesteps"], ppo["n_envs"], ppo["scenario"]) == (300_000, 16, "random")
     assert ppo["timesteps"] == shipped["ppo"]["timesteps_total"] and sac["n_envs"] == shipped["sac"]["n_envs"]
     assert (ppo["eval_freq"], ppo["ckpt_freq"], sac["eval_freq"], sac["ckpt_freq"]) == (10_000, 10_000, 10_000, 10_000)
     assert sac["safety"] == SafetySpec("funnel-lin", 1.0, "predictive")

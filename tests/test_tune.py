@@ -142,6 +142,18 @@ def test_shipped_setting_is_a_point_of_the_search_space(algo):
     split_hyperparams(entry)  # and the entry is one that train reads
 
 
+@pytest.mark.parametrize("schedule", ["constant", "linear"])
+def test_ppo_learning_rate_schedule_is_sampled_and_read_by_train(schedule):
+    params = {**SHIPPED_PARAMS["ppo"], "lr_schedule": schedule, "learning_rate": 3e-4}
+    entry = sample_hyperparams("ppo", optuna.trial.FixedTrial(params), 1000)
+    lr = split_hyperparams(entry)["algo_kwargs"]["learning_rate"]
+    if schedule == "constant":
+        assert entry["learning_rate"] == lr == 3e-4
+    else:
+        assert entry["learning_rate"] == "lin_0.0003"
+        assert lr(1.0) == pytest.approx(3e-4) and lr(0.5) == pytest.approx(1.5e-4) and lr(0.0) == 0.0
+
+
 # -- studies in this process ---------------------------------------------------------------------------
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ALGOS)

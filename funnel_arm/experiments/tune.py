@@ -95,6 +95,7 @@ SEARCH_SPACES: dict[str, dict[str, str]] = {
         "gamma": "1 - one_minus_gamma, log-uniform [0.001, 0.05]",
         "gae_lambda": "1 - one_minus_gae_lambda, log-uniform [0.001, 0.1]",
         "learning_rate": "log-uniform [1e-5, 2e-3]",
+        "lr_schedule": "categorical constant, linear (zoo's lin_X: the learning rate falls linearly to 0 over the run)",
         "ent_coef": "log-uniform [1e-8, 0.1]",
         "clip_range": "categorical 0.1, 0.2, 0.3, 0.4",
         "max_grad_norm": "uniform [0.3, 2]",
@@ -121,13 +122,14 @@ SEARCH_SPACES["td3"] = {
 """Each algorithm's search space (the keys of its zoo entry); the other keys come from the shipped file."""
 
 SHIPPED_PARAMS: dict[str, dict[str, Any]] = {
-    "ppo": {  # trial 15 of docs/results/tune/ppo
+    "ppo": {  # trial 15 of docs/results/tune/ppo, its learning rate falling linearly to 0
         "n_envs": 16,
         "n_steps": 64,
         "batch_size": 64,
         "one_minus_gamma": 0.0036971029649625607,
         "one_minus_gae_lambda": 0.016217577490156766,
         "learning_rate": 0.00045959809706373154,
+        "lr_schedule": "linear",
         "ent_coef": 0.012147847253542041,
         "clip_range": 0.1,
         "n_epochs": 10,
@@ -261,6 +263,7 @@ def _sample_ppo(trial: Any) -> dict[str, Any]:
     one_minus_gamma = trial.suggest_float("one_minus_gamma", 1e-3, 0.05, log=True)
     one_minus_gae_lambda = trial.suggest_float("one_minus_gae_lambda", 1e-3, 0.1, log=True)
     learning_rate = trial.suggest_float("learning_rate", 1e-5, 2e-3, log=True)
+    lr_schedule = trial.suggest_categorical("lr_schedule", ["constant", "linear"])
     ent_coef = trial.suggest_float("ent_coef", 1e-8, 0.1, log=True)
     clip_range = trial.suggest_categorical("clip_range", [0.1, 0.2, 0.3, 0.4])
     n_epochs = trial.suggest_categorical("n_epochs", [5, 10, 20])
@@ -274,7 +277,7 @@ def _sample_ppo(trial: Any) -> dict[str, Any]:
         "n_epochs": n_epochs,
         "gamma": 1.0 - one_minus_gamma,
         "gae_lambda": 1.0 - one_minus_gae_lambda,
-        "learning_rate": learning_rate,
+        "learning_rate": learning_rate if lr_schedule == "constant" else f"lin_{learning_rate!r}",
         "ent_coef": ent_coef,
         "clip_range": clip_range,
         "max_grad_norm": max_grad_norm,
