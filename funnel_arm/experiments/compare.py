@@ -153,6 +153,8 @@ def compare(
     solve_oracle : bool
         Solve the oracle for the seeds that the shipped results lack (into ``out/oracle``; CasADi).
 
+    Notes
+    -----
     With the default ``policies`` the MPC (slow, :data:`baselines.SLOW_POLICIES`) is not run; its rows are
     read from the shipped results (``docs/results/mpc``) when they cover the seeds, ``dt`` and horizon.
     """
