@@ -90,9 +90,9 @@ def test_plan_uses_the_shipped_agents_settings(tmp_path, rl_extra):
         ("sac+res+filter", 1, "train"),
     ]
     ppo, sac = plans[0].kwargs, plans[3].kwargs
-    shipped = {a: json.loads((Path("train/agents") / f"{a}.json").read_text()) for a in ("ppo", "sac")}
+    shipped_sac = json.loads((Path("train/agents") / "sac.json").read_text())
     assert (ppo["timesteps"], ppo["n_envs"], ppo["scenario"]) == (300_000, 16, "random")
-    assert ppo["timesteps"] == shipped["ppo"]["timesteps_total"] and sac["n_envs"] == shipped["sac"]["n_envs"]
+    assert ppo["timesteps"] == SHIPPED_PPO_STEPS and sac["n_envs"] == shipped_sac["n_envs"]
     assert (ppo["eval_freq"], ppo["ckpt_freq"], sac["eval_freq"], sac["ckpt_freq"]) == (10_000, 10_000, 10_000, 10_000)
     assert sac["safety"] == SafetySpec("funnel-lin", 1.0, "predictive")
     assert plans[3].out == str((tmp_path / "runs" / "sac-res-filter" / "seed-1").absolute())
@@ -267,8 +267,10 @@ def test_leftovers_without_a_checkpoint_are_set_aside(tmp_path, rl_extra):
 # -- bad input ------------------------------------------------------------------------------------------
 def _model_json(run_dir: Path, **fields) -> Path:
     run_dir.mkdir(parents=True, exist_ok=True)
-    doc = {"algo": "ppo", "seed": 0, "scenario": "random", "n_envs": SHIPPED_PPO["n_envs"], "timesteps_done": 10}
-    doc["safety"] = {}
+    doc = {
+        "algo": "ppo", "seed": 0, "scenario": "random", "n_envs": SHIPPED_PPO["n_envs"], "timesteps_done": 10,
+        "safety": {},
+    }
     doc["env_kwargs"] = {"normalize_action": True, "terminate_on_violation": True, "scenario": "random"}
     doc.update(fields)
     (run_dir / "model.json").write_text(json.dumps(doc))
