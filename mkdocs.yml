@@ -85,6 +85,7 @@ nav:
           - funnel_env.dynamics: api/funnel_env.dynamics.md
           - funnel_env.backends: api/funnel_env.backends.md
           - funnel_env.extras: api/funnel_env.extras.md
+          - funnel_env.jitcache: api/funnel_env.jitcache.md
       - baselines:
           - baselines: api/baselines.md
           - baselines.base: api/baselines.base.md

@@ -40,8 +40,7 @@ FIELDS = ("u23", "ratios", "code", "k_fail", "code_fallback", "k_fail_fallback",
 @pytest.mark.parametrize("nsub", [1, 2])
 def test_lanes_step_is_the_envs_step_bit_for_bit(nsub):
     la._build_numba()
-    lanes, sub = la._NUMBA["lock_parts"][6], la._NUMBA["substep"]
-    acc = la._NUMBA["lock_parts"][2]
+    lanes, sub = la._NUMBA["lanes"], la._NUMBA["substep"]
     rng = np.random.default_rng(nsub)
     n = 300
     plants = np.column_stack([rng.uniform(0.05, 3.0, n), rng.uniform(0.5, 20.0, n), rng.uniform(0.0, 2.0, n)])
@@ -55,7 +54,7 @@ def test_lanes_step_is_the_envs_step_bit_for_bit(nsub):
     W = np.empty((29, n))
     want = X.copy()
     for _ in range(3):
-        lanes(n, LP, LX, LS, Q, h, nsub, W, acc)
+        lanes(n, LP, LX, LS, Q, h, nsub, W)
         for s in range(n):
             x = tuple(want[:, s])
             for _ in range(nsub):
@@ -231,3 +230,32 @@ def test_lockstep_on_synthetic_models(pools):
     grid = np.column_stack([u23, np.broadcast_to(np.linspace(-5, 5, 11), (o.shape[0], 11))])
     r = _same_with_both_kernels(loop, o, u, grid, w)
     assert (r.model_fallback > 0).any() and np.unique(r.code_fallback).size > 2
+
+
+def test_cached_kernels_decide_as_the_kernels_compiled_in_memory(pools, monkeypatch):
+    """The generated, disk-cached module (callees called directly) and the in-memory compile (callees passed as
+    arguments) give the same verdicts and searches, in lockstep and row by row."""
+    from funnel_env import jitcache
+
+    if jitcache.cache_dir() is None:
+        pytest.skip(f"the kernel cache is off ({jitcache.CACHE_ENV})")
+    cached = la._compile_cached()
+    assert cached is not None and cached["lock"].py_func.__module__.startswith("_funnel_arm_kernels_lookahead_")
+    memory = la._compile_in_memory()
+    task, pool = pools["mismatch"]
+    filt = make_filter("robust", task, window=80)
+    loop = filt.loop
+    rng = np.random.default_rng(3)
+    o = pool[rng.choice(pool.shape[0], 120, replace=False)]
+    u = rng.uniform(-task.u_max, task.u_max, o.shape[0])
+    grid = np.broadcast_to(np.linspace(-task.u_max, task.u_max, 9), (o.shape[0], 9)).copy()
+    got = {}
+    for name, kernels in (("cached", cached), ("memory", memory)):
+        monkeypatch.setattr(la, "_NUMBA", dict(kernels))
+        got[name] = [_same_with_both_kernels(loop, o, u, grid, 80, grid_from_u23=True),
+                     _search(loop, o, grid, 80, None)]  # fmt: skip
+    for f in FIELDS:
+        np.testing.assert_array_equal(getattr(got["cached"][0], f), getattr(got["memory"][0], f), err_msg=f)
+    np.testing.assert_array_equal(got["cached"][1][0], got["memory"][1][0])
+    np.testing.assert_array_equal(got["cached"][1][1], got["memory"][1][1])
+    assert (got["cached"][0].code != 0).any() and (got["cached"][0].code == 0).any()

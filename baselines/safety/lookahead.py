@@ -64,9 +64,11 @@ Threads: ``NominalLoop.threads`` (default 1, or the environment variable ``FUNNE
 lockstep; the results do not depend on the split (each row's simulations are its own). Threads pay only
 where cores are idle: on a machine whose cores are busy with other work (training runs) they gain nothing.
 
-The numba kernels are compiled on the first use in a process (a few seconds of CPU; the threaded kernel a
-few more at its first use; with their own compile of the single-arm step, see ``_build_numba``, they are
-not cached on disk).
+The numba kernels are compiled on the first use on a machine (several seconds of CPU; the threaded kernel a
+few more at its first use) and kept in numba's cache on disk (:mod:`funnel_env.jitcache`: a generated module
+that holds the source of the kernels and of the single-arm step they integrate with, named by its hash, so
+that a change to any of them compiles afresh); a later process loads them in a fraction of a second.
+``FUNNEL_ARM_CACHE_DIR`` moves the cache (``off`` switches it off: then every process compiles).
 """
 
 from __future__ import annotations
@@ -650,20 +652,88 @@ def _lockstep(
                     LS[0, s], LS[1, s] = LS[0, na], LS[1, na]
 
 
-_NUMBA: dict[str, Callable[..., None]] = {}
+_NUMBA: dict[str, Any] = {}
+
+
+_KERNEL_FUNCTIONS = ("lin_law", "lin_law_cb", "violation_code", "lookahead_row", "_check_models", "_rows", "_search",
+                     "_acc_lanes", "_lanes_step", "_lane_start", "_lockstep")  # fmt: skip
+_BIND = {"law": "funnel_law_scalar", "substep": "dopri5_substep", "law_fn": "lin_law", "law_cb": "lin_law_cb",
+         "row_fn": "lookahead_row", "viol": "violation_code", "models_fn": "_check_models", "acc": "_acc_lanes",
+         "step_fn": "_lanes_step", "start_fn": "_lane_start"}  # fmt: skip
+"""The functions that the kernels' function parameters always receive (in the generated module the kernels read
+them directly, so that numba can cache them: :func:`funnel_env.jitcache.module_source`)."""
+_ENTRIES = """
+@numba.njit(cache=True, error_model="numpy")
+def rows_entry(K, X, U, Y0, DY, NL, M, first, T, cst, vf, U23, R, c, kf, cfb, kfb, mfb):
+    _rows(K, X, U, Y0, DY, NL, M, first, T, cst, vf, U23, R, c, kf, cfb, kfb, mfb)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def search_entry(K, X, G, order, Y0, DY, NL, M, first, T, cst, pick, ok, kk, km):
+    _search(K, X, G, order, Y0, DY, NL, M, first, T, cst, pick, ok, kk, km)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def lock_entry(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km):
+    _lockstep(mode, 0, K.shape[0], K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km)
+
+
+@numba.njit(cache=True, error_model="numpy", parallel=True)
+def lock_par(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km, block):
+    n = K.shape[0]
+    nb = (n + block - 1) // block
+    for ib in numba.prange(nb):
+        lo = ib * block
+        _lockstep(mode, lo, min(lo + block, n), K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km)
+"""
 
 
 def _build_numba() -> Callable[..., None]:
-    """Compile the row functions with numba (once per process).
+    """Compile the look-ahead kernels with numba (once per process), from numba's cache on disk where it can.
 
     All with ``error_model="numpy"``: numba's default (``"python"``) tests every float division for a zero
     divisor to raise ``ZeroDivisionError``; without the test the results are the same IEEE operations, bit
     for bit (a zero divisor gives inf or NaN, which fails the check), and the kernel is about a quarter
     cheaper. The single-arm step (:func:`funnel_env.kernels.dopri5_substep` and its callees) is compiled
     here the same way from the env's own source (:data:`funnel_env.kernels.CALLS`), not duplicated.
+
+    The kernels go into one generated module (:func:`_compile_cached`), whose compiled code numba keeps on
+    disk: a process after the first loads them in a fraction of a second instead of compiling them for
+    several seconds. Where the cache is off or cannot be written, the same functions are compiled in memory
+    (:func:`_compile_in_memory`; the same floats, tested).
     """
-    if "rows" in _NUMBA:
-        return _NUMBA["rows"]
+    if "rows" not in _NUMBA:
+        _NUMBA.update(_compile_cached() or _compile_in_memory())
+    return _NUMBA["rows"]
+
+
+def _compile_cached() -> dict[str, Any] | None:
+    """The kernels from the generated module of :func:`funnel_env.jitcache.cached_module` (None: cache off).
+
+    The module holds the source of the kernels and of what they call, and the values of the constants they
+    read, in a file named by the hash of that text: a change to any of them compiles afresh. In it the
+    kernels' function parameters (:data:`_BIND`) are removed and the functions they always receive are
+    called directly, which lets numba cache them; the operations are the same.
+    """
+    from funnel_env import jitcache, kernels
+
+    def needed(name: str, out: list[Any]) -> list[Any]:
+        for c in kernels.CALLS[name]:
+            needed(c, out)
+        if getattr(kernels, name) not in out:
+            out.append(getattr(kernels, name))
+        return out
+
+    fns = [*needed("dopri5_substep", []), funnel_law_scalar, *(globals()[n] for n in _KERNEL_FUNCTIONS)]
+    mod = jitcache.cached_module("lookahead", fns, 'error_model="numpy"', _ENTRIES, _BIND)
+    if mod is None:
+        return None
+    return {"substep": mod.dopri5_substep, "acc": mod._acc_lanes, "lanes": mod._lanes_step, "rows": mod.rows_entry,
+            "search": mod.search_entry, "lock": mod.lock_entry, "lock_par": mod.lock_par}  # fmt: skip
+
+
+def _compile_in_memory() -> dict[str, Any]:
+    """The kernels compiled in this process, their callees passed as arguments (not cached on disk)."""
     import numba
 
     from funnel_env import kernels
@@ -678,15 +748,10 @@ def _build_numba() -> Callable[..., None]:
             done[name] = jit(kernels.rebind(fn, **callees) if callees else fn)
         return done[name]
 
-    _NUMBA["substep"] = kernel("dopri5_substep")
-    _NUMBA["law"] = jit(funnel_law_scalar)
-    _NUMBA["law_cb"] = law_cb = jit(lin_law_cb)
-    _NUMBA["law_fn"] = jit(kernels.rebind(lin_law, lin_law_cb=law_cb))
-    _NUMBA["viol"] = jit(violation_code)
-    _NUMBA["row"] = jit(lookahead_row)
-    _NUMBA["models"] = jit(_check_models)
+    substep, law, law_cb = kernel("dopri5_substep"), jit(funnel_law_scalar), jit(lin_law_cb)
+    law_fn = jit(kernels.rebind(lin_law, lin_law_cb=law_cb))
+    viol, row, models = jit(violation_code), jit(lookahead_row), jit(_check_models)
     search, rows = jit(_search), jit(_rows)
-    law, substep, law_fn, row, viol, models = _fns()
 
     # entry points with the callees bound: typing six dispatcher arguments costs about 1 ms per call
     @jit
@@ -699,9 +764,6 @@ def _build_numba() -> Callable[..., None]:
         search(K, X, G, order, Y0, DY, NL, M, first, T, cst, pick, ok, kk, km, law, substep, law_fn, row, viol,
                models)  # fmt: skip
 
-    _NUMBA["search"] = search_entry
-    _NUMBA["rows"] = rows_entry
-
     acc, lanes, lock, start = jit(_acc_lanes), jit(_lanes_step), jit(_lockstep), jit(_lane_start)
 
     @jit
@@ -709,9 +771,12 @@ def _build_numba() -> Callable[..., None]:
         lock(mode, 0, K.shape[0], K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km, law, acc, law_fn,
              law_cb, viol, lanes, start)  # fmt: skip
 
-    _NUMBA["lock"] = lock_entry
-    _NUMBA["lock_parts"] = (lock, law, acc, law_fn, law_cb, viol, lanes, start)  # type: ignore[assignment]
-    return rows_entry
+    @jit
+    def lanes_entry(na, LP, LX, LS, LQ, h, nsub, W):  # type: ignore[no-untyped-def]
+        lanes(na, LP, LX, LS, LQ, h, nsub, W, acc)
+
+    return {"substep": substep, "acc": acc, "lanes": lanes_entry, "rows": rows_entry, "search": search_entry,
+            "lock": lock_entry, "parts": (lock, law, acc, law_fn, law_cb, viol, lanes, start)}  # fmt: skip
 
 
 def _build_parallel() -> Callable[..., None]:
@@ -720,15 +785,15 @@ def _build_parallel() -> Callable[..., None]:
     Sets ``OMP_WAIT_POLICY=passive`` unless it is set (numba's OpenMP threads then sleep between calls
     instead of spinning, which on a busy machine slowed the env step between two checks twofold).
     """
-    if "lock_par" in _NUMBA:
-        return _NUMBA["lock_par"]
     import os
 
     os.environ.setdefault("OMP_WAIT_POLICY", "passive")
+    _build_numba()
+    if "lock_par" in _NUMBA:
+        return _NUMBA["lock_par"]
     import numba
 
-    _build_numba()
-    lock, law, acc, law_fn, law_cb, viol, lanes, start = _NUMBA["lock_parts"]  # type: ignore[misc]
+    lock, law, acc, law_fn, law_cb, viol, lanes, start = _NUMBA["parts"]  # type: ignore[misc]
 
     @numba.njit(error_model="numpy", parallel=True)
     def lock_par(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km, block):  # type: ignore[no-untyped-def]
@@ -741,10 +806,6 @@ def _build_parallel() -> Callable[..., None]:
 
     _NUMBA["lock_par"] = lock_par
     return lock_par
-
-
-def _fns() -> tuple[Any, ...]:
-    return tuple(_NUMBA[n] for n in ("law", "substep", "law_fn", "row", "viol", "models"))
 
 
 _MIN_ROWS_PER_THREAD = 32  # smaller batches (most searches) run in the calling thread: starting threads costs more

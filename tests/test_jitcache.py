@@ -1,0 +1,112 @@
+"""The generated, disk-cached kernel modules of funnel_env.jitcache."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from funnel_env import jitcache
+
+numba = pytest.importorskip("numba", reason="needs the fast extra (numba): pip install 'funnel-arm[fast]'")
+
+SCALE = 3.0
+LIMIT = 2
+
+
+def _square(x: float) -> float:
+    return x * x * SCALE
+
+
+def _apply(x: float, f, g=_square) -> float:  # noqa: ANN001 - a kernel with function parameters
+    return f(x) + g(x)
+
+
+def _top(x: float, n: int = LIMIT) -> float:
+    s = 0.0
+    for i in range(n):
+        s += _apply(x + i, _square) + math.sin(x)
+    return s
+
+
+def _reads_a_list(x: float) -> float:
+    return x + len(_LIST)
+
+
+_LIST = [1, 2]
+
+
+def test_generated_module_computes_what_the_functions_compute(tmp_path, monkeypatch):
+    monkeypatch.setenv(jitcache.CACHE_ENV, str(tmp_path))
+    mod = jitcache.cached_module("t1", [_square, _apply, _top], 'error_model="numpy"',
+                                 "@numba.njit(cache=True)\ndef entry(x):\n    return _top(x)\n",
+                                 bind={"f": "_square", "g": "_square"})  # fmt: skip
+    assert mod is not None
+    for x in (0.0, 0.3, -1.7, 5.0):
+        assert mod.entry(x) == _top(x)  # the same floats
+        assert mod._top(x, 3) == _top(x, 3)
+    text = (tmp_path / "kernels" / f"{mod.__name__.removeprefix('_funnel_arm_kernels_')}.py").read_text()
+    assert "SCALE = 3.0" in text and "LIMIT = 2" in text and "from math" not in text and "import math" in text
+    assert "def _apply(x: float) -> float:" in text  # the bound parameters are gone, and the call's argument
+    assert "_apply(x + i)" in text
+
+
+def test_a_changed_constant_or_callee_gives_another_module(tmp_path, monkeypatch):
+    monkeypatch.setenv(jitcache.CACHE_ENV, str(tmp_path))
+    a = jitcache.module_source([_square, _top, _apply], "", bind={"f": "_square", "g": "_square"})
+    monkeypatch.setitem(_square.__globals__, "SCALE", 3.5)
+    b = jitcache.module_source([_square, _top, _apply], "", bind={"f": "_square", "g": "_square"})
+    assert a != b and "SCALE = 3.5" in b
+    m1 = jitcache.cached_module("t2", [_square], "")
+    monkeypatch.setitem(_square.__globals__, "SCALE", 4.0)
+    m2 = jitcache.cached_module("t2", [_square], "")
+    assert m1.__name__ != m2.__name__
+    assert (m1._square(2.0), m2._square(2.0)) == (14.0, 16.0)  # SCALE 3.5, then 4
+    assert len(list((tmp_path / "kernels").glob("t2_*.py"))) == 2
+
+
+def test_bad_functions_are_named():
+    with pytest.raises(TypeError, match="_reads_a_list.*'_LIST'"):
+        jitcache.module_source([_reads_a_list], "")
+    with pytest.raises(ValueError, match="bind"):
+        jitcache.module_source([_apply], "", bind={"f": "_square"})
+    with pytest.raises(ValueError, match="share a name"):
+        jitcache.module_source([_square, _square], "")
+
+
+def test_cache_off_and_unwritable_directory(tmp_path, monkeypatch):
+    monkeypatch.setenv(jitcache.CACHE_ENV, "off")
+    assert jitcache.cache_dir() is None
+    assert jitcache.cached_module("t3", [_square], "") is None
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    monkeypatch.setenv(jitcache.CACHE_ENV, str(blocker))
+    assert jitcache.cached_module("t3", [_square], "") is None  # cannot be written: the caller compiles in memory
+
+
+@pytest.mark.slow
+def test_a_second_process_loads_the_filter_kernels_from_the_cache(tmp_path):
+    """The look-ahead compiled in one process is loaded, not compiled, in the next (numba's cache hits)."""
+    code = textwrap.dedent("""
+        import numpy as np
+        from baselines.safety import make_filter
+        from baselines.safety import lookahead as la
+        from funnel_env.vector import FunnelArmVectorEnv
+        venv = FunnelArmVectorEnv(4, scenario="random")
+        obs, _ = venv.reset(seed=1)
+        act, _ = make_filter("predictive", venv.task).certify(obs, np.full((4, 1), 0.5))
+        print(sum(la._NUMBA["lock"].stats.cache_hits.values()), sum(la._NUMBA["lock"].stats.cache_misses.values()),
+              repr(act.ravel().tolist()))
+    """)
+    env = {**__import__("os").environ, jitcache.CACHE_ENV: str(tmp_path)}
+    runs = [subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+            for _ in range(2)]  # fmt: skip
+    for r in runs:
+        assert r.returncode == 0, r.stderr
+    (hits1, misses1, act1), (hits2, misses2, act2) = (r.stdout.split(maxsplit=2) for r in runs)
+    assert (hits1, misses1) == ("0", "1") and (hits2, misses2) == ("1", "0")
+    assert act1 == act2
+    assert "Cannot cache" not in runs[0].stderr + runs[1].stderr
