@@ -8,10 +8,10 @@ arms (:class:`NumbaBatchIntegrator`, :func:`observe_all`). There is no second st
 the observation or of the reward here: the numpy backend (:class:`~funnel_env.dynamics.BatchIntegrator`
 and ``FunnelArmVectorEnv._observe``) and the single environment are what it is tested against (to
 rounding; the integrator, with the same libm, bit for bit). Importing this module needs numba
-(``pip install 'funnel-arm[fast]'``). The first numba env in a process costs about 1.5 s: importing
-numba about 0.2 s and compiling the loops over the arms about 1.3 s at the first step. The functions
-of one arm are cached on disk (numba's cache, beside their modules); the loops are not, because numba's
-cache would not notice a change of the functions they call, which live in other files.
+(``pip install 'funnel-arm[fast]'``). The first numba env on a machine compiles the kernels and the loops
+over the arms (about 1.3 s) and keeps them in numba's cache on disk (:mod:`funnel_env.jitcache`: one
+generated module with their source, named by its hash, so that a change to any of them compiles afresh);
+a later process loads them from there.
 """
 
 from __future__ import annotations
@@ -38,31 +38,11 @@ from funnel_env.kernels import (
 __all__ = ["NumbaBatchIntegrator", "observe_all", "compiled"]
 
 
-def _compile_all() -> dict[str, object]:
-    """Every kernel of :data:`funnel_env.kernels.CALLS` compiled, the kernels it calls bound to theirs."""
-    done: dict[str, object] = {}
-
-    def get(name: str) -> object:
-        if name not in done:
-            fn = getattr(kernels, name)
-            callees = {c: get(c) for c in kernels.CALLS[name]}
-            done[name] = numba.njit(cache=not callees)(kernels.rebind(fn, **callees) if callees else fn)
-        return done[name]
-
-    for name in kernels.CALLS:
-        get(name)
-    return done
-
-
-compiled = _compile_all()
-"""The compiled kernels by name (numba dispatchers; the first call of each compiles it)."""
-_substep = compiled["dopri5_substep"]
-_observation = compiled["observation"]
-_step_outcome = compiled["step_outcome"]
 _STRIDE = DISTURBANCES_PER_STEP
+# the kernels the loops call, by these names; bound to their compiled versions by _compile_all
+_substep, _observation, _step_outcome = kernels.dopri5_substep, kernels.observation, kernels.step_outcome
 
 
-@numba.njit(cache=False)  # not cached: the cache would not see a change of the kernels it calls
 def _step(x, u, D, k, c, d, h, substeps, out):  # pragma: no cover - compiled
     for e in range(x.shape[1]):
         a, b, ad, bd = x[0, e], x[1, e], x[2, e], x[3, e]
@@ -89,7 +69,6 @@ def _step(x, u, D, k, c, d, h, substeps, out):  # pragma: no cover - compiled
     return out
 
 
-@numba.njit(cache=False)  # pragma: no cover - compiled
 def _observe_all(
     X, k, R, sig, y0, yf, dy, u, dt, n_steps, tov, u_max, alive, w_track, w_u, clip, pen, O, info, rew, term, trunc
 ):
@@ -140,6 +119,49 @@ def _observe_all(
         )
 
 
+_ALIASES = {"_substep": "dopri5_substep", "_observation": "observation", "_step_outcome": "step_outcome"}
+"""The globals by which the loops call the kernels."""
+
+
+def _compile_all() -> dict[str, object]:
+    """Every kernel of :data:`funnel_env.kernels.CALLS` and the loops over the arms, compiled.
+
+    From numba's cache on disk where it can (:func:`funnel_env.jitcache.cached_module`: one generated module
+    with the source of the kernels and the loops and the constants they read, named by its hash, so that a
+    change to any of them compiles afresh); otherwise compiled in this process, the one-arm kernels without
+    callees cached beside their module.
+    """
+    from funnel_env import jitcache
+
+    names = list(kernels.CALLS)
+    mod = jitcache.cached_module("vector", [getattr(kernels, n) for n in names] + [_step, _observe_all], "",
+                                 aliases=_ALIASES)  # fmt: skip
+    if mod is not None:
+        return {n: getattr(mod, n) for n in [*names, "_step", "_observe_all"]}
+    done: dict[str, object] = {}
+
+    def get(name: str) -> object:
+        if name not in done:
+            fn = getattr(kernels, name)
+            callees = {c: get(c) for c in kernels.CALLS[name]}
+            done[name] = numba.njit(cache=not callees)(kernels.rebind(fn, **callees) if callees else fn)
+        return done[name]
+
+    for name in names:
+        get(name)
+    binds = {alias: done[name] for alias, name in _ALIASES.items()}
+    done["_step"] = numba.njit(kernels.rebind(_step, **binds))
+    done["_observe_all"] = numba.njit(kernels.rebind(_observe_all, **binds))
+    return done
+
+
+compiled = _compile_all()
+"""The compiled kernels by name (numba dispatchers; the first call of each compiles it), and the loops over the
+arms (``_step``, ``_observe_all``)."""
+_step_nb = compiled["_step"]
+_observe_all_nb = compiled["_observe_all"]
+
+
 def observe_all(
     X: NDArray,
     k: NDArray,
@@ -177,7 +199,7 @@ def observe_all(
     O, info, rew = np.empty((N_OBS, n)), np.empty((6, n)), np.empty(n)
     term, trunc = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
     w = reward
-    _observe_all(
+    _observe_all_nb(
         X, k, R, sig, y0, yf, dy, u,
         float(dt), int(n_steps), bool(terminate_on_violation), float(u_max),
         w.alive_bonus, w.tracking_weight, w.effort_weight, w.ratio_clip, w.termination_penalty,
@@ -227,4 +249,4 @@ class NumbaBatchIntegrator:
                 f"need x, out of shape (4, {n}), u of shape ({n},), D of shape ({rows}, {n}) and substeps >= 1; got "
                 f"{x.shape}, {out.shape}, {u.shape}, {D.shape} and {substeps}"
             )
-        return _step(x, u, D, self._k, self._c, self._d, float(h), int(substeps), out)
+        return _step_nb(x, u, D, self._k, self._c, self._d, float(h), int(substeps), out)

@@ -114,7 +114,11 @@ def _bound_sources(functions: Sequence[Callable[..., Any]], bind: dict[str, str]
 
 
 def module_source(
-    functions: Sequence[Callable[..., Any]], jit_options: str, entries: str = "", bind: dict[str, str] | None = None
+    functions: Sequence[Callable[..., Any]],
+    jit_options: str,
+    entries: str = "",
+    bind: dict[str, str] | None = None,
+    aliases: dict[str, str] | None = None,
 ) -> str:
     """The text of the generated module: imports, the constants read, each function's source, then jitted.
 
@@ -145,16 +149,17 @@ def module_source(
     own = {f.__name__: f for f in functions}
     if len(own) != len(functions):
         raise ValueError(f"functions: two share a name ({[f.__name__ for f in functions]})")
-    bind = dict(bind or {})
-    if not set(bind.values()) <= set(own):
-        raise ValueError(f"bind: {sorted(set(bind.values()) - set(own))} are not among the functions")
+    bind, aliases = dict(bind or {}), dict(aliases or {})
+    for what, m in (("bind", bind), ("aliases", aliases)):
+        if not set(m.values()) <= set(own):
+            raise ValueError(f"{what}: {sorted(set(m.values()) - set(own))} are not among the functions")
     imports: dict[str, str] = {"numba": "import numba"}
     consts: dict[str, Any] = {}
     sources = _bound_sources(functions, bind)
     for f, src in zip(functions, sources, strict=True):
         g = f.__globals__
         for name in sorted(_names(f.__code__) | _default_names(src)):
-            if name in own or name not in g:  # a kernel, or an attribute / a builtin
+            if name in own or name in aliases or name not in g:  # a kernel, or an attribute / a builtin
                 continue
             v = g[name]
             if isinstance(v, types.ModuleType):
@@ -178,6 +183,7 @@ def module_source(
     for src in sources:
         lines += [src, ""]
     lines += [f"{f.__name__} = numba.njit(cache=True, {jit_options})({f.__name__})" for f in functions]
+    lines += [f"{k} = {v}" for k, v in sorted(aliases.items())]
     return "\n".join(lines) + "\n\n" + textwrap.dedent(entries).strip() + "\n"
 
 
@@ -187,6 +193,7 @@ def cached_module(
     jit_options: str,
     entries: str = "",
     bind: dict[str, str] | None = None,
+    aliases: dict[str, str] | None = None,
 ) -> types.ModuleType | None:
     """The generated module of :func:`module_source`, written to :func:`cache_dir` and imported.
 
@@ -199,7 +206,7 @@ def cached_module(
         return None
     import numba
 
-    text = module_source(functions, jit_options, entries, bind)
+    text = module_source(functions, jit_options, entries, bind, aliases)
     digest = hashlib.sha256(f"{numba.__version__}\n{sys.version}\n{text}".encode()).hexdigest()[:20]
     name = f"_funnel_arm_kernels_{tag}_{digest}"
     if name in sys.modules:

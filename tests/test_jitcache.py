@@ -110,3 +110,33 @@ def test_a_second_process_loads_the_filter_kernels_from_the_cache(tmp_path):
     assert (hits1, misses1) == ("0", "1") and (hits2, misses2) == ("1", "0")
     assert act1 == act2
     assert "Cannot cache" not in runs[0].stderr + runs[1].stderr
+
+
+_VECTOR_RUN = """
+import hashlib, sys
+import numpy as np
+from funnel_env import fast
+from funnel_env.vector import FunnelArmVectorEnv
+venv = FunnelArmVectorEnv(8, scenario="mismatch", backend="numba")
+obs, _ = venv.reset(seed=4)
+rng = np.random.default_rng(0)
+h = hashlib.sha256(obs.tobytes())
+for _ in range(120):
+    obs, rew, *_ = venv.step(rng.uniform(-1, 1, (8, 1)))
+    h.update(obs.tobytes()); h.update(rew.tobytes())
+print(fast.compiled["_step"].py_func.__module__, h.hexdigest())
+"""
+
+
+@pytest.mark.slow
+def test_vector_env_loops_cached_and_in_memory_give_the_same_floats(tmp_path):
+    env = __import__("os").environ
+    out = {}
+    for cache in (str(tmp_path), "off"):
+        r = subprocess.run([sys.executable, "-c", _VECTOR_RUN], env={**env, jitcache.CACHE_ENV: cache},
+                           capture_output=True, text=True, timeout=600)  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        out[cache] = r.stdout.split()
+    assert out[str(tmp_path)][0].startswith("_funnel_arm_kernels_vector_")  # the generated module ran
+    assert out["off"][0] == "funnel_env.fast"  # compiled in memory
+    assert out[str(tmp_path)][1] == out["off"][1]
