@@ -9,7 +9,7 @@ the observation or of the reward here: the numpy backend (:class:`~funnel_env.dy
 and ``FunnelArmVectorEnv._observe``) and the single environment are what it is tested against (to
 rounding; the integrator, with the same libm, bit for bit). Importing this module needs numba
 (``pip install 'funnel-arm[fast]'``). The first numba env on a machine compiles the kernels and the loops
-over the arms (about 1.3 s) and keeps them in numba's cache on disk (:mod:`funnel_env.jitcache`: one
+over the arms (about 2 s) and keeps them in numba's cache on disk (:mod:`funnel_env.jitcache`: one
 generated module with their source, named by its hash, so that a change to any of them compiles afresh);
 a later process loads them from there.
 """
@@ -156,8 +156,8 @@ def _compile_all() -> dict[str, object]:
 
 
 compiled = _compile_all()
-"""The compiled kernels by name (numba dispatchers; the first call of each compiles it), and the loops over the
-arms (``_step``, ``_observe_all``)."""
+"""The compiled kernels by name (numba dispatchers; the first call of each loads it from the cache or compiles
+it), and the loops over the arms (``_step``, ``_observe_all``)."""
 _step_nb = compiled["_step"]
 _observe_all_nb = compiled["_observe_all"]
 
