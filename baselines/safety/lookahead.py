@@ -717,14 +717,8 @@ def _compile_cached() -> dict[str, Any] | None:
     """
     from funnel_env import jitcache, kernels
 
-    def needed(name: str, out: list[Any]) -> list[Any]:
-        for c in kernels.CALLS[name]:
-            needed(c, out)
-        if getattr(kernels, name) not in out:
-            out.append(getattr(kernels, name))
-        return out
-
-    fns = [*needed("dopri5_substep", []), funnel_law_scalar, *(globals()[n] for n in _KERNEL_FUNCTIONS)]
+    # every one-arm kernel, as funnel_env.fast has them (those the look-ahead never calls are never compiled)
+    fns = [*(getattr(kernels, n) for n in kernels.CALLS), funnel_law_scalar, *(globals()[n] for n in _KERNEL_FUNCTIONS)]
     mod = jitcache.cached_module("lookahead", fns, 'error_model="numpy"', _ENTRIES, _BIND)
     if mod is None:
         return None
