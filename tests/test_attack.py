@@ -93,6 +93,55 @@ def test_attack_command_counts_match_a_recount_of_its_episodes(tmp_path, capsys)
     assert "wrote" in capsys.readouterr().out
 
 
+_USER_ATTACKER = """
+from baselines.adversaries import make_adversary
+
+
+class Wrapped:
+    def __init__(self, task):
+        self.pol = make_adversary("adv-push-beta", task)
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        return self.pol.act(obs), None
+
+
+def make(task):
+    return Wrapped(task)
+
+
+def broken(task):
+    class P:
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return obs[:, :2] * float("nan"), None
+    return P()
+"""
+
+
+def test_attack_takes_a_user_adversary_and_a_seed_base(tmp_path, monkeypatch, capsys):
+    (tmp_path / "user_attacker.py").write_text(_USER_ATTACKER)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    out = tmp_path / "att"
+    argv = ["attack", "--filter", "threshold", "--adversaries", "user_attacker:make", "adv-push-beta", "--scenarios",
+            "paper", "random", "--episodes-random", "3", "--seed-base", "123", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    eps = _read(out / "episodes.csv")
+    mine = [e for e in eps if e["adversary"] == "user_attacker:make"]
+    zoo = [e for e in eps if e["adversary"] == "adv-push-beta"]
+    assert [(e["scenario"], e["seed"]) for e in mine] == [("paper", "123"), ("random", "123"), ("random", "124"),
+                                                          ("random", "125")]  # fmt: skip
+    # the user's factory wraps adv-push-beta: the same torques, so the same episodes
+    strip = [{k: v for k, v in e.items() if k != "adversary"} for e in mine]
+    assert strip == [{k: v for k, v in e.items() if k != "adversary"} for e in zoo]
+    assert any(e["intervened_steps"] != "0" for e in mine)
+    capsys.readouterr()
+    assert main(["attack", "--filter", "none", "--adversaries", "user_attacker:broken", "--scenarios", "paper",
+                 "--out", str(tmp_path / "b")]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert "user_attacker:broken" in err and "finite torques" in err and "\n" not in err
+    assert not (tmp_path / "b").exists()
+
+
 @pytest.mark.parametrize(
     "argv,flag",
     [
@@ -101,12 +150,19 @@ def test_attack_command_counts_match_a_recount_of_its_episodes(tmp_path, capsys)
         (["--filter", "robust", "--scenarios", "moon"], "--scenarios"),
         (["--filter", "none", "--train-learned", "10"], "--train-learned"),
         (["--filter", "robust", "--learned", "/nonexistent.zip", "--adversaries", "adv-learned"], "--learned"),
+        (["--filter", "robust", "--seed-base", "-1"], "--seed-base"),
+        (["--filter", "robust", "--adversaries", "no_such_module_xyz:make"], "--adversaries"),
+        (["--filter", "robust", "--adversaries", "tests.test_attack:_read"], "--adversaries"),
     ],
 )
 def test_attack_bad_flags_are_one_line(tmp_path, capsys, argv, flag):
     if "adv-learned" in argv:
         require("rl")  # without it, the missing extra is named first
-    assert main(["attack", *argv, "--out", str(tmp_path / "o")]) == 2
+    try:
+        rc = main(["attack", *argv, "--out", str(tmp_path / "o")])
+    except SystemExit as exc:  # argparse's own check of a flag's type
+        rc = exc.code
+    assert rc == 2
     err = capsys.readouterr().err.strip()
     assert flag in err and "\n" not in err
     assert not (tmp_path / "o").exists()

@@ -13,10 +13,13 @@ from funnel_arm.commands.argtypes import int_at_least
 from funnel_arm.experiments.attack import (
     ATTACK_COLUMNS,
     ATTACK_OUTPUTS,
+    ATTACK_SEED_BASE,
     EPISODE_COLUMNS,
     LEARNED_ATTACKER,
     SCENARIO_ORDER,
+    UserAttacker,
     attack,
+    is_user_adversary,
     summarize,
     train_attacker,
 )
@@ -30,12 +33,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--filter", required=True, help="a filter name (threshold, predictive, robust) or none")
     parser.add_argument("--out", required=True, help="output directory (written atomically)")
     parser.add_argument("--adversaries", nargs="*", default=None,
-                        help="adversary names (default: the zoo, and adv-learned with stable-baselines3)")
+                        help="adversary names (default: the zoo, and adv-learned with stable-baselines3), or your own "
+                             "package.module:factory (factory(task) returns an object whose predict gives torques "
+                             "in N m)")
     parser.add_argument("--scenarios", nargs="*", default=list(SCENARIO_ORDER), help="default: all four")
     parser.add_argument("--episodes-random", type=int_at_least(1), default=200, help="held-out random seeds (200)")
     parser.add_argument("--episodes-mismatch", type=int_at_least(1), default=200, help="held-out mismatch seeds (200)")
     parser.add_argument("--learned", default=None, help="the learned attacker's .zip (default: the shipped one)")
     parser.add_argument("--batch", type=int_at_least(1), default=50, help="episodes per vector env (50)")
+    parser.add_argument("--seed-base", type=int_at_least(0), default=ATTACK_SEED_BASE,
+                        help=f"first held-out seed: random and mismatch run seeds SEED_BASE + i ({ATTACK_SEED_BASE})")
+    parser.add_argument("--seed", type=int_at_least(0), default=0,
+                        help="seed of the learned attacker's training with --train-learned (0)")
     parser.add_argument("--train-learned", type=int_at_least(1), default=None, metavar="STEPS",
                         help="first train a learned attacker for STEPS steps behind --filter (on mismatch), save it "
                              "as DIR/adv-learned.zip and attack with it")  # fmt: skip
@@ -65,8 +74,17 @@ def run(args: argparse.Namespace) -> int:
     advs = args.adversaries if args.adversaries is not None else list(ADVERSARIES) + (["adv-learned"] if learned_ok
                                                                                       else [])  # fmt: skip
     for a in advs:
-        if a not in allowed:
-            raise ValueError(f"--adversaries must be among {allowed}, got {a!r}")
+        if a not in allowed and not is_user_adversary(a):
+            raise ValueError(f"--adversaries must be among {allowed} or package.module:factory, got {a!r}")
+    if any(is_user_adversary(a) for a in advs):  # a bad module or factory fails here, before any episode
+        import gymnasium as gym
+
+        import funnel_env  # noqa: F401 - registers FunnelArm-v0
+
+        task = gym.make("FunnelArm-v0").unwrapped.task
+        for a in advs:
+            if is_user_adversary(a):
+                UserAttacker(a, task)
     if not advs:
         raise ValueError(f"--adversaries: give at least one of {allowed}")
     if "adv-learned" in advs and args.train_learned is None:
@@ -86,11 +104,11 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.time()
         learned = args.learned
         if args.train_learned is not None:
-            learned = train_attacker(args.filter, stage.path / "adv-learned", args.train_learned)
+            learned = train_attacker(args.filter, stage.path / "adv-learned", args.train_learned, seed=args.seed)
             print(f"trained the learned attacker behind {args.filter} for {args.train_learned} steps "
                   f"({time.time() - t0:.0f} s)", flush=True)  # fmt: skip
         eps = attack(None if args.filter == "none" else args.filter, advs, list(args.scenarios), args.episodes_random,
-                     args.episodes_mismatch, learned, args.batch, progress=True)  # fmt: skip
+                     args.episodes_mismatch, learned, args.batch, progress=True, seed_base=args.seed_base)  # fmt: skip
         rows = summarize(eps)
         write_csv(stage.path / "attack.csv", rows, ATTACK_COLUMNS)
         write_csv(stage.path / "episodes.csv", eps, EPISODE_COLUMNS)

@@ -37,6 +37,9 @@ __all__ = [
     "summarize",
     "attack_reward",
     "train_attacker",
+    "scenario_seeds",
+    "UserAttacker",
+    "is_user_adversary",
 ]
 
 ATTACK_SEED_BASE = 5_000_000
@@ -49,6 +52,43 @@ ATTACK_OUTPUTS = ("attack.csv", "episodes.csv", "adv-learned.zip", "adv-learned.
 SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
 LEARNED_ATTACKER = ATTACKERS_DIR / "adv-learned.zip"
 """The shipped learned attacker (PPO; its JSON holds the command that trained it)."""
+
+
+class UserAttacker:
+    """A user's attacker ``package.module:factory`` (:func:`train.rollout.load_factory`): ``predict`` -> torques.
+
+    ``factory(task)`` returns an object with stable-baselines3's ``predict(obs, state, episode_start,
+    deterministic)``, called with the batch of observations (N, 17); its actions are torques in N m (the
+    attack's environments do not normalise actions), clipped to u_max by the environment.
+    """
+
+    def __init__(self, ref: str, task: Any) -> None:
+        from train.rollout import build_user_policy, load_factory
+
+        self.name = ref
+        self.policy = build_user_policy(load_factory(ref, "--adversaries"), task, ref, "--adversaries")
+        self._start: np.ndarray | None = None
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Torques (N, 1) in N m; ValueError naming the attacker for a result of the wrong shape or not finite."""
+        obs = np.asarray(obs)
+        n = obs.shape[0]
+        start = np.ones(n, bool) if self._start is None else np.zeros(n, bool)
+        self._start = start
+        try:
+            result = self.policy.predict(obs, episode_start=start, deterministic=True)
+        except Exception as exc:
+            raise ValueError(f"--adversaries {self.name!r}: predict raised {type(exc).__name__}: {exc}") from exc
+        a = np.asarray(result[0] if isinstance(result, tuple) else result, dtype=float)
+        if a.size != n or not np.isfinite(a).all():
+            raise ValueError(f"--adversaries {self.name!r}: predict must return {n} finite torques for {n} "
+                             f"observations, got {a.reshape(-1)[:4]} of shape {a.shape}")  # fmt: skip
+        return a.reshape(n, 1)
+
+
+def is_user_adversary(name: str) -> bool:
+    """Whether ``name`` names a user's attacker (``package.module:factory``) rather than one of the zoo."""
+    return ":" in name
 
 
 class LearnedAttacker:
@@ -86,8 +126,13 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
     task = venv.task
     if filter_name is not None:
         venv = SafeVectorEnv(venv, filter_name=filter_name, **filter_kwargs)
-    pol: Any = LearnedAttacker(learned or LEARNED_ATTACKER, task) if adversary == "adv-learned" else \
-        make_adversary(adversary, task)  # fmt: skip
+    pol: Any
+    if adversary == "adv-learned":
+        pol = LearnedAttacker(learned or LEARNED_ATTACKER, task)
+    elif is_user_adversary(adversary):
+        pol = UserAttacker(adversary, task)
+    else:
+        pol = make_adversary(adversary, task)
     obs, _ = venv.reset(seed=seeds)
     alive = np.ones(n, bool)
     funnel_exit, beta_exit = np.zeros(n, bool), np.zeros(n, bool)
@@ -137,22 +182,29 @@ def summarize(episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
-def scenario_seeds(scenario: str, episodes_random: int, episodes_mismatch: int) -> list[int]:
-    """The held-out seeds of the attack on ``scenario``."""
+def scenario_seeds(scenario: str, episodes_random: int, episodes_mismatch: int,
+                   seed_base: int = ATTACK_SEED_BASE) -> list[int]:  # fmt: skip
+    """The held-out seeds of the attack on ``scenario``: ``seed_base`` on ``paper`` and ``long`` (whose episodes do
+    not depend on it), ``seed_base + i`` on ``random`` and ``mismatch``."""
     if scenario in ("paper", "long"):
-        return [ATTACK_SEED_BASE]
+        return [seed_base]
     n = episodes_random if scenario == "random" else episodes_mismatch
-    return list(range(ATTACK_SEED_BASE, ATTACK_SEED_BASE + n))
+    return list(range(seed_base, seed_base + n))
 
 
 def attack(filter_name: str | None, adversaries: list[str], scenarios: list[str], episodes_random: int = 200,
            episodes_mismatch: int = 200, learned: str | Path | None = None, batch: int = 50,
-           progress: bool = False) -> list[dict[str, Any]]:  # fmt: skip
-    """Every adversary on every scenario behind ``filter_name``; the episode rows (:data:`EPISODE_COLUMNS`)."""
+           progress: bool = False, seed_base: int = ATTACK_SEED_BASE) -> list[dict[str, Any]]:  # fmt: skip
+    """Every adversary on every scenario behind ``filter_name``; the episode rows (:data:`EPISODE_COLUMNS`).
+
+    ``adversaries`` holds names of the zoo (:data:`baselines.adversaries.ADVERSARIES`), ``adv-learned`` (the
+    agent ``learned``, default the shipped one) and user attackers ``package.module:factory``
+    (:class:`UserAttacker`); the seeds are :func:`scenario_seeds` from ``seed_base``.
+    """
     out: list[dict[str, Any]] = []
     for adv in adversaries:
         for sc in scenarios:
-            seeds = scenario_seeds(sc, episodes_random, episodes_mismatch)
+            seeds = scenario_seeds(sc, episodes_random, episodes_mismatch, seed_base)
             t0 = time.time()
             for i in range(0, len(seeds), batch):
                 out += attack_batch(filter_name, adv, sc, seeds[i : i + batch], learned)
@@ -210,7 +262,8 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
     doc = {"algo": "ppo", "role": "attacker", "filter": filter_name, "scenario": scenario, "timesteps": timesteps,
            "n_envs": n_envs, "seed": seed, "wall_time_s": round(time.time() - t0, 1),
            "reward": "min(|funnel_ratio|, 2)^2 + (1 - 3 beta_margin)^2 + 20 on an exit; episodes end at the exit",
-           "command": f"funnel-arm attack --filter {filter_name} --train-learned {timesteps} --out DIR"}  # fmt: skip
+           "command": f"funnel-arm attack --filter {filter_name} --train-learned {timesteps}"
+                      + (f" --seed {seed}" if seed else "") + " --out DIR"}  # fmt: skip
     Path(str(out) + ".json").write_text(json.dumps(doc, indent=2))
     venv.close()
     return Path(str(out) + ".zip")
