@@ -493,8 +493,9 @@ def _leaves_with(task, obs, u, plant, dist, margin=1.0, beta_min=0.0) -> bool:
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_robust_filter_rejects_a_torque_one_model_of_the_set_fails(backend):
     """Constructed: on ``mismatch`` at t = 0, (23)'s torque keeps the nominal plant inside, but on the vertex
-    m = 1.2, c = 0.8, d = 0.2 (x nominal) with d(t) = -0.3 N m (inside the published set) (23) leaves B. The
-    predictive filter accepts it, the robust filter rejects it; a vertex where (23) stays inside does not."""
+    m = 1.2, c = 0.8, d = 0.2 (1.2, 0.8, 0.8 x nominal) with d(t) = -0.3 N m (inside the published set) (23)
+    leaves B. The predictive filter accepts it, the robust filter rejects it; a vertex where (23) stays inside
+    does not."""
     env = FunnelArmEnv(scenario="mismatch")
     obs, _ = env.reset(seed=0)
     task, box = env.task, env.task.uncertainty
