@@ -12,7 +12,14 @@ import funnel_env  # noqa: F401
 from baselines.adversaries import ADVERSARIES, make_adversary, resonance_frequency
 from baselines.safety.wrappers import SafeActionWrapper
 from funnel_arm.cli import main
-from funnel_arm.experiments.attack import ATTACK_COLUMNS, EPISODE_COLUMNS, attack_reward, summarize
+from funnel_arm.experiments.attack import (
+    ATTACK_COLUMNS,
+    EPISODE_COLUMNS,
+    attack_reward,
+    count_exits,
+    summarize,
+    train_attacker,
+)
 from tests.conftest import require
 
 
@@ -55,6 +62,26 @@ def test_adversaries_are_batched_and_seeded():
 def test_attack_reward_grows_towards_an_exit():
     r = attack_reward(np.array([0.0, 0.5, 0.99, 1.0]), np.array([1 / 3, 0.2, 0.05, 0.1]))
     assert np.all(np.diff(r) > 0) and r[3] > 20.0
+
+
+def test_exit_count_of_a_vector_step():
+    done = np.array([True, False, True, True, False])
+    fr = np.array([1.2, 1.5, 0.3, -1.0, 0.1])  # the second is out but not done: not counted
+    bm = np.array([0.1, 0.1, 0.2, 0.1, -0.1])
+    assert count_exits(done, fr, bm) == (3, 2)
+    assert count_exits(done, fr * 0, bm + 1) == (3, 0)
+
+
+def test_a_trained_attacker_records_its_training_episodes_and_exits(tmp_path):
+    require("rl")
+    import json
+
+    path = train_attacker("threshold", tmp_path / "a", timesteps=600, scenario="paper", n_envs=2, seed=3)
+    doc = json.loads(path.with_suffix(".json").read_text())
+    # 2 envs x 512 steps: each finished at least its first episode (300 steps, or earlier at an exit)
+    assert doc["seed"] == 3 and doc["training_episodes"] >= 2
+    assert 0 <= doc["training_exits"] <= doc["training_episodes"]
+    assert "--seed 3" in doc["command"]
 
 
 @pytest.mark.slow

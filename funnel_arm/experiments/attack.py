@@ -36,6 +36,7 @@ __all__ = [
     "attack",
     "summarize",
     "attack_reward",
+    "count_exits",
     "train_attacker",
     "scenario_seeds",
     "UserAttacker",
@@ -224,11 +225,20 @@ def attack_reward(funnel_ratio: np.ndarray, beta_margin: np.ndarray) -> np.ndarr
     return fr**2 + (1.0 - 3.0 * bm) ** 2 + 20.0 * ((fr >= 1.0) | (bm <= 0.0))
 
 
+def count_exits(done: np.ndarray, funnel_ratio: np.ndarray, beta_margin: np.ndarray) -> tuple[int, int]:
+    """Of one vector step's sub-environments: ``(episodes that ended, those of them out of the funnel or B)``."""
+    done = np.asarray(done, bool)
+    out = (np.abs(np.asarray(funnel_ratio)) >= 1.0) | (np.asarray(beta_margin) <= 0.0)
+    return int(done.sum()), int((done & out).sum())
+
+
 def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, scenario: str = "mismatch",
                    n_envs: int = 8, seed: int = 0) -> Path:  # fmt: skip
     """Train PPO behind ``filter_name`` to leave the funnel or B (:func:`attack_reward`); save ``out``.zip + .json.
 
-    The episodes end at the first exit (``terminate_on_violation``); actions are normalised torques.
+    The episodes end at the first exit (``terminate_on_violation``); actions are normalised torques. The JSON
+    counts the finished training episodes (``training_episodes``) and those that ended out of the funnel or B
+    (``training_exits``: the holes the attacker found while it searched).
     """
     import json
 
@@ -240,6 +250,8 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
     from train.sb3_vec import make_sb3_vec_env
 
     class AttackReward(VecEnvWrapper):
+        episodes = exits = 0  # finished training episodes, and those that ended out of the funnel or B
+
         def reset(self) -> Any:
             return self.venv.reset()
 
@@ -247,6 +259,9 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
             obs, _, done, infos = self.venv.step_wait()
             fr = np.array([i["funnel_ratio"] for i in infos])
             bm = np.array([i["beta_margin"] for i in infos])
+            n, k = count_exits(done, fr, bm)
+            self.episodes += n
+            self.exits += k
             return obs, attack_reward(fr, bm).astype(np.float32), done, infos
 
     torch.set_num_threads(1)
@@ -261,6 +276,7 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
     model.save(str(out) + ".zip")
     doc = {"algo": "ppo", "role": "attacker", "filter": filter_name, "scenario": scenario, "timesteps": timesteps,
            "n_envs": n_envs, "seed": seed, "wall_time_s": round(time.time() - t0, 1),
+           "training_episodes": venv.episodes, "training_exits": venv.exits,
            "reward": "min(|funnel_ratio|, 2)^2 + (1 - 3 beta_margin)^2 + 20 on an exit; episodes end at the exit",
            "command": f"funnel-arm attack --filter {filter_name} --train-learned {timesteps}"
                       + (f" --seed {seed}" if seed else "") + " --out DIR"}  # fmt: skip
