@@ -142,13 +142,13 @@ def _env(scenario: str, dt: float, horizon: float | None, **env_kwargs: Any) -> 
     return FunnelArmEnv(scenario, **kw)
 
 
-def episode_data(env: Any, seed: int) -> EpisodeData:
-    """Reset ``env`` (a ``FunnelArmEnv``) with ``seed`` and read what the episode really is.
+def episode_data(env: Any, seed: int, options: dict[str, Any] | None = None) -> EpisodeData:
+    """Reset ``env`` (a ``FunnelArmEnv``) with ``seed`` (and its reset ``options``) and read what the episode is.
 
     The reference and the funnel width are computed at ``t_k = k dt`` with the same operations as the
     env's observation; the disturbance at :func:`funnel_env.dynamics.stage_time_grid`.
     """
-    env.reset(seed=int(seed))
+    env.reset(seed=int(seed), options=options)
     ep = env.episode
     n = env.n_steps
     dist = np.asarray(ep.disturbance.evaluate(stage_time_grid(n, env.dt, env.substeps)), dtype=float)
@@ -282,11 +282,11 @@ def _problem(n_steps: int, dt: float, substeps: int, funnel_margin: float, beta_
     return OracleProblem(n_steps, dt, substeps, funnel_margin, beta_margin, effort_weight, dict(ipopt))
 
 
-def _initial_guess(env: Any, seed: int) -> tuple[NDArray, NDArray]:
+def _initial_guess(env: Any, seed: int, options: dict[str, Any] | None = None) -> tuple[NDArray, NDArray]:
     """Controller (23)'s torques and states on the episode (the starting point of IPOPT)."""
     from baselines.policies import FunnelLinPolicy
 
-    obs, _ = env.reset(seed=int(seed))
+    obs, _ = env.reset(seed=int(seed), options=options)
     pi = FunnelLinPolicy(env.task)
     us, xs = [], [env.state]
     for _ in range(env.n_steps):
@@ -323,6 +323,7 @@ def solve_oracle(
     beta_margin: float = 1e-3,
     effort_weight: float = 1e-8,
     ipopt: dict[str, Any] | None = None,
+    plant_factors: Any = None,
     **env_kwargs: Any,
 ) -> OracleResult:
     """Solve the oracle's problem for the episode of ``scenario`` with ``seed``.
@@ -339,6 +340,10 @@ def solve_oracle(
         The scenario's by default.
     funnel_margin, beta_margin, effort_weight, ipopt
         See :class:`OracleProblem`.
+    plant_factors : sequence of 3 floats, optional
+        The episode's plant ``m, c, d = plant_factors x nominal`` instead of the drawn one (a plant of the
+        scenario's published set: the env's reset option ``plant_factors``); the rest of the episode is
+        drawn from ``seed`` as without it.
     **env_kwargs
         Further ``FunnelArm-v0`` arguments (``u_max``, ``substeps``, ``x0``).
 
@@ -349,10 +354,11 @@ def solve_oracle(
         converged.
     """
     env = _env(scenario, dt, horizon, **env_kwargs)
-    data = episode_data(env, seed)
+    options = None if plant_factors is None else {"plant_factors": plant_factors}
+    data = episode_data(env, seed, options)
     prob = _problem(env.n_steps, env.dt, env.substeps, float(funnel_margin), float(beta_margin), float(effort_weight),
                     tuple(sorted((ipopt or {}).items())))  # fmt: skip
-    u0, x0 = _initial_guess(env, seed)
+    u0, x0 = _initial_guess(env, seed, options)
     out = prob.solve(data, u0, x0)
     metrics = trajectory_metrics(data, out["u"], out["x"])
     metrics["success"] = bool(metrics["success"] and out["converged"])

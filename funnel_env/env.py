@@ -283,14 +283,24 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         """Start an episode: draw plant, reference and disturbance from the scenario with ``self.np_random``.
 
         ``seed`` is None or an integer >= 0 (Python or numpy); anything else raises ``ValueError`` and
-        changes nothing.
+        changes nothing. ``options={"plant_factors": (f_m, f_c, f_d)}`` sets the episode's plant to
+        ``m, c, d = f x nominal``, a plant of the scenario's published set (``task.uncertainty``; a factor
+        outside it raises ``ValueError`` naming its range and changes nothing); the reference and the
+        disturbance are drawn as without it (the same seed gives the same ones).
         """
         if seed is not None:
             if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
                 raise ValueError(f"seed must be None or an integer >= 0, got {seed!r}")
             seed = int(seed)
+        plant = None
+        if options is not None and "plant_factors" in options:
+            plant = self.scenario.uncertainty.plant(self.scenario.nominal, options["plant_factors"],
+                                                    "options['plant_factors']")  # fmt: skip
         super().reset(seed=seed)
-        self.episode = self.imperfections.apply_to_episode(self.scenario.sample(self.np_random))
+        episode = self.scenario.sample(self.np_random)
+        if plant is not None:
+            episode = Episode(plant, episode.reference, episode.disturbance)
+        self.episode = self.imperfections.apply_to_episode(episode)
         if self.episode.disturbance != self._dist_source:  # the same d(t) as last episode keeps its table
             self._dist_source = self.episode.disturbance
             self._dist = _grid_disturbance(self._dist_source, self.n_steps, self.dt, self.substeps)

@@ -37,6 +37,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -111,6 +112,36 @@ class UncertaintySet:
                 ch["s"] = nominal.s * ch["l"] / nominal.l
             out.append(nominal.replace(**ch))
         return out
+
+    def plant(self, nominal: ArmParams, factors: Any, name: str = "plant_factors") -> ArmParams:
+        """The plant ``m, c, d = factors x nominal`` (l stays nominal), checked to lie in this set.
+
+        Parameters
+        ----------
+        nominal : ArmParams
+        factors : sequence of 3 floats
+            The relative factors of m, c and d.
+        name : str
+            How messages name ``factors`` (default ``plant_factors``; the env's reset passes
+            ``options['plant_factors']``).
+
+        Raises
+        ------
+        ValueError
+            Naming ``name``, the parameter and its allowed range, for factors that are not three finite
+            numbers or lie outside the set.
+        """
+        try:
+            f = [float(v) for v in np.asarray(factors, dtype=float).reshape(-1)]
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be three factors (m, c, d) of the nominal plant, got {factors!r}") from None
+        if len(f) != 3:
+            raise ValueError(f"{name} must be three factors (m, c, d) of the nominal plant, got {factors!r}")
+        for n, v in zip(("m", "c", "d"), f, strict=True):
+            lo, hi = getattr(self, n)
+            if not (math.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f"{name}: the factor of {n} must lie in the published set [{lo:g}, {hi:g}], got {v!r}")
+        return nominal.replace(m=nominal.m * f[0], c=nominal.c * f[1], d=nominal.d * f[2])
 
     def contains(self, nominal: ArmParams, episode: Episode, rtol: float = 1e-12) -> bool:
         """Whether ``episode`` (its plant and disturbance bound) lies in this set around ``nominal``."""

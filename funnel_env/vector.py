@@ -345,8 +345,22 @@ class FunnelArmVectorEnv(VectorEnv):
         s[...] = s_new
 
     # -- resets ---------------------------------------------------------------------------------------
-    def _reset_envs(self, idx: NDArray) -> None:
-        """Draw new episodes for the sub-envs ``idx`` (each from its own generator) and restart them."""
+    def _plants(self, factors: Any, mask: NDArray) -> list[Any]:
+        """The plants of ``options['plant_factors']`` per sub-env (None where not reset), all checked first."""
+        n = self.num_envs
+        f = np.asarray(factors, dtype=float) if not isinstance(factors, str) else None
+        if f is None or f.shape not in ((3,), (n, 3)):
+            raise ValueError(f"options['plant_factors'] must have shape (3,) or ({n}, 3) (m, c, d factors), "
+                             f"got {factors!r}")  # fmt: skip
+        rows = np.broadcast_to(f, (n, 3))
+        sc = self.scenario
+        return [sc.uncertainty.plant(sc.nominal, rows[i], f"options['plant_factors'][{i}]") if mask[i] else None
+                for i in range(n)]  # fmt: skip
+
+    def _reset_envs(self, idx: NDArray, plants: list[Any] | None = None) -> None:
+        """Draw new episodes for the sub-envs ``idx`` (each from its own generator) and restart them.
+
+        ``plants``: per sub-env, a plant that replaces the drawn one (:meth:`reset`'s ``plant_factors``)."""
         sc = self.scenario
         eps = []
         for i in idx.tolist():
@@ -354,7 +368,10 @@ class FunnelArmVectorEnv(VectorEnv):
             if rng is None:
                 rng, self._seeds[i] = seeding.np_random(None)
                 self._rngs[i] = rng
-            ep = self.imperfections.apply_to_episode(sc.sample(rng))
+            ep = sc.sample(rng)
+            if plants is not None and plants[i] is not None:
+                ep = Episode(plants[i], ep.reference, ep.disturbance)
+            ep = self.imperfections.apply_to_episode(ep)
             r = ep.reference
             if r.t0 != self._ref_t0 or r.tf != self._ref_tf:
                 raise ValueError(
@@ -398,7 +415,11 @@ class FunnelArmVectorEnv(VectorEnv):
             An int ``s`` seeds sub-env ``i`` with ``s + i``; a sequence gives one seed (or None) per
             sub-env; None keeps each sub-env's generator (a fresh random one the first time).
         options : dict, optional
-            ``{"reset_mask": bool array of shape (num_envs,)}`` resets only those sub-envs.
+            ``{"reset_mask": bool array of shape (num_envs,)}`` resets only those sub-envs;
+            ``{"plant_factors": F}`` sets the plants of the reset sub-envs to ``m, c, d = F x nominal``, ``F``
+            of shape (3,) (every sub-env) or (num_envs, 3) (row i for sub-env i), plants of the scenario's
+            published set (as :meth:`FunnelArmEnv.reset`; a factor outside it raises ``ValueError`` and
+            changes nothing).
         """
         n = self.num_envs
         seeds = _check_seeds(seed, n)
@@ -409,13 +430,16 @@ class FunnelArmVectorEnv(VectorEnv):
                 raise ValueError(f"options['reset_mask'] must be a bool array of shape ({n},) with a True entry")
         if not self._has_reset and not mask.all():
             raise ValueError("options['reset_mask']: the first reset must reset every sub-env")
+        plants: list[Any] | None = None
+        if options is not None and "plant_factors" in options:
+            plants = self._plants(options["plant_factors"], mask)
         if isinstance(seed, (int, np.integer)):
             super().reset(seed=int(seed))
         idx = np.flatnonzero(mask)
         for i in idx.tolist():
             if seeds[i] is not None:
                 self._rngs[i], self._seeds[i] = seeding.np_random(seeds[i])
-        self._reset_envs(idx)
+        self._reset_envs(idx, plants)
         self._has_reset = True
         self._autoreset[idx] = False
         O = self._observe()

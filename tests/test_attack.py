@@ -169,6 +169,31 @@ def test_attack_takes_a_user_adversary_and_a_seed_base(tmp_path, monkeypatch, ca
     assert not (tmp_path / "b").exists()
 
 
+def test_attack_plant_grid_runs_every_corner_of_the_published_box(tmp_path):
+    out = tmp_path / "g"
+    argv = ["attack", "--filter", "none", "--adversaries", "adv-push-beta", "--scenarios", "paper", "mismatch",
+            "--plant-grid", "2", "--seed-base", "40", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    eps = _read(out / "episodes.csv")
+    assert [e["seed"] for e in eps] == ["40"] + [str(40 + i) for i in range(8)]
+    assert (eps[0]["plant_m"], eps[0]["plant_c"], eps[0]["plant_d"]) == ("1.0", "1.0", "1.0")  # paper: no grid
+    corners = {(float(e["plant_m"]), float(e["plant_c"]), float(e["plant_d"])) for e in eps[1:]}
+    assert corners == {(m, c, d) for m in (0.8, 1.2) for c in (0.8, 1.2) for d in (0.8, 1.2)}
+    # each corner episode is the env's own episode with that plant
+    e = next(e for e in eps[1:] if (e["plant_m"], e["plant_c"], e["plant_d"]) == ("1.2", "0.8", "0.8"))
+    env = gym.make("FunnelArm-v0", scenario="mismatch")
+    pol = make_adversary("adv-push-beta", env.unwrapped.task)
+    obs, _ = env.reset(seed=int(e["seed"]), options={"plant_factors": (1.2, 0.8, 0.8)})
+    out_b, steps = False, 0
+    for _ in range(300):
+        obs, _, term, trunc, info = env.step(pol.act(obs))
+        out_b |= info["beta_margin"] <= 0.0
+        steps += 1
+        if term or trunc:
+            break
+    assert (int(e["beta_exit"]), int(e["steps"])) == (out_b, steps)
+
+
 @pytest.mark.parametrize(
     "argv,flag",
     [
@@ -178,6 +203,8 @@ def test_attack_takes_a_user_adversary_and_a_seed_base(tmp_path, monkeypatch, ca
         (["--filter", "none", "--train-learned", "10"], "--train-learned"),
         (["--filter", "robust", "--learned", "/nonexistent.zip", "--adversaries", "adv-learned"], "--learned"),
         (["--filter", "robust", "--seed-base", "-1"], "--seed-base"),
+        (["--filter", "robust", "--plant-grid", "1"], "--plant-grid"),
+        (["--filter", "robust", "--plant-grid", "21"], "--plant-grid"),
         (["--filter", "robust", "--adversaries", "no_such_module_xyz:make"], "--adversaries"),
         (["--filter", "robust", "--adversaries", "tests.test_attack:_read"], "--adversaries"),
     ],

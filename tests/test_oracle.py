@@ -162,3 +162,35 @@ def test_rms_over_oracle_uses_the_common_seeds():
     oracle = {1: {"rms_error": 0.001}, 2: {"rms_error": 0.003}}
     assert rms_over_oracle({1: 0.01, 2: 0.03, 3: 5.0}, oracle) == pytest.approx(10.0)
     assert rms_over_oracle({3: 0.01}, oracle) is None
+
+
+def test_oracle_keeps_the_corner_plant_that_controller_23_loses():
+    """On the mismatch plant m, c, d = 1.2, 0.8, 0.8 x nominal (a corner of the published set), (23) leaves B;
+    the oracle's torques, replayed open loop on the env's episode with that plant, keep every constraint."""
+    from baselines.policies import FunnelLinPolicy
+    from funnel_env.vector import FunnelArmVectorEnv
+
+    f = (1.2, 0.8, 0.8)
+    res = solve_oracle("mismatch", 5, plant_factors=f)
+    assert res.converged and res.metrics["success"]
+    env = FunnelArmEnv("mismatch")
+    env.reset(seed=5, options={"plant_factors": f})
+    rec = EpisodeRecorder(env.dt, env.horizon)
+    for uk in res.u:
+        _, _, term, trunc, info = env.step(np.array([uk]))
+        rec.add(info)
+        if term or trunc:
+            break
+    replay = rec.summary()
+    assert replay["success"] and abs(replay["rms_error"] - res.metrics["rms_error"]) <= 1e-6 * res.metrics["rms_error"]
+    # (23) on the same episode (the vector env with the same reset option)
+    venv = FunnelArmVectorEnv(1, scenario="mismatch")
+    obs, _ = venv.reset(seed=[5], options={"plant_factors": f})
+    pol = FunnelLinPolicy(venv.task)
+    left = False
+    for _ in range(env.n_steps):
+        obs, _, term, trunc, info = venv.step(pol.act(obs))
+        left |= bool(info["beta_margin"][0] <= 0.0)
+        if term[0] or trunc[0]:
+            break
+    assert left

@@ -83,3 +83,40 @@ def test_a_custom_scenario_can_be_passed():
     env = gym.make("FunnelArm-v0", scenario=sc).unwrapped
     obs, _ = env.reset(seed=0)
     assert env.n_steps == 50 and 0.1 <= obs[OBS_INDEX["ref_yf"]] <= 0.2
+
+
+def test_reset_option_plant_factors_sets_a_plant_of_the_published_set():
+    from funnel_env.vector import FunnelArmVectorEnv
+
+    env = gym.make("FunnelArm-v0", scenario="mismatch").unwrapped
+    env.reset(seed=7)
+    drawn = env.episode
+    env.reset(seed=7, options={"plant_factors": (1.2, 0.8, 0.9)})
+    ep = env.episode
+    nom = env.task.params
+    assert (ep.plant.m, ep.plant.c, ep.plant.d) == (1.2 * nom.m, 0.8 * nom.c, 0.9 * nom.d)
+    assert ep.plant.l == nom.l and ep.plant.s == nom.s
+    assert ep.reference == drawn.reference and ep.disturbance == drawn.disturbance  # the rest drawn as without it
+    assert env.task.uncertainty.contains(nom, ep)
+    for bad, what in (((1.21, 1.0, 1.0), "m must lie in the published set [0.8, 1.2]"),
+                      ((1.0, 1.0, float("nan")), "d must lie"), ((1.0, 1.0), "three factors")):  # fmt: skip
+        with pytest.raises(ValueError, match=r"options\['plant_factors'\]") as exc:
+            env.reset(seed=8, options={"plant_factors": bad})
+        assert what.split(" [")[0] in str(exc.value)
+        assert env.episode is ep  # nothing changed
+    paper = gym.make("FunnelArm-v0", scenario="paper").unwrapped
+    with pytest.raises(ValueError, match=r"published set \[1, 1\]"):
+        paper.reset(options={"plant_factors": (1.1, 1.0, 1.0)})
+    # the vector env: one row per sub-env, the same plants and episodes as the single env
+    F = np.array([[0.8, 0.8, 0.8], [1.0, 1.0, 1.0], [1.2, 0.8, 0.9]])
+    venv = FunnelArmVectorEnv(3, scenario="mismatch")
+    obs, _ = venv.reset(seed=[5, 6, 7], options={"plant_factors": F})
+    assert venv.episodes[2] == ep
+    assert [e.plant.m for e in venv.episodes] == [0.8 * nom.m, nom.m, 1.2 * nom.m]
+    one, _ = env.reset(seed=5, options={"plant_factors": F[0]})
+    np.testing.assert_allclose(obs[0], one, rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match=r"shape \(3,\) or \(3, 3\)"):
+        venv.reset(seed=1, options={"plant_factors": F[:2]})
+    with pytest.raises(ValueError, match=r"\[1\]: the factor of c"):
+        venv.reset(seed=1, options={"plant_factors": [[1, 1, 1], [1, 0.5, 1], [1, 1, 1]]})
+    assert venv.episodes[2] == ep

@@ -25,7 +25,10 @@ from funnel_arm.experiments.attack import (
 )
 from train.files import StagedDir
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["add_arguments", "run", "MAX_PLANT_GRID"]
+
+MAX_PLANT_GRID = 20
+"""Largest ``--plant-grid`` (8000 plants)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", type=int_at_least(1), default=50, help="episodes per vector env (50)")
     parser.add_argument("--seed-base", type=int_at_least(0), default=ATTACK_SEED_BASE,
                         help=f"first held-out seed: random and mismatch run seeds SEED_BASE + i ({ATTACK_SEED_BASE})")
+    parser.add_argument("--plant-grid", type=int_at_least(2), default=None, metavar="K",
+                        help="on mismatch, one episode on each of the K**3 plants of the grid over the published "
+                             "box of m, c, d (corners included) instead of random draws")  # fmt: skip
     parser.add_argument("--seed", type=int_at_least(0), default=0,
                         help="seed of the learned attacker's training with --train-learned (0)")
     parser.add_argument("--train-learned", type=int_at_least(1), default=None, metavar="STEPS",
@@ -94,6 +100,9 @@ def run(args: argparse.Namespace) -> int:
         path = Path(args.learned) if args.learned else LEARNED_ATTACKER
         if not path.is_file():
             raise ValueError(f"--learned: {path} is not a file (a saved PPO agent, NAME.zip)")
+    if args.plant_grid is not None and args.plant_grid > MAX_PLANT_GRID:
+        raise ValueError(f"--plant-grid must be an integer in [2, {MAX_PLANT_GRID}] (K**3 episodes per adversary), "
+                         f"got {args.plant_grid}")  # fmt: skip
     if not args.scenarios:
         raise ValueError(f"--scenarios: give at least one of {list(SCENARIO_ORDER)}")
     for sc in args.scenarios:
@@ -108,7 +117,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"trained the learned attacker behind {args.filter} for {args.train_learned} steps "
                   f"({time.time() - t0:.0f} s)", flush=True)  # fmt: skip
         eps = attack(None if args.filter == "none" else args.filter, advs, list(args.scenarios), args.episodes_random,
-                     args.episodes_mismatch, learned, args.batch, progress=True, seed_base=args.seed_base)  # fmt: skip
+                     args.episodes_mismatch, learned, args.batch, progress=True, seed_base=args.seed_base,
+                     grid_points=args.plant_grid)  # fmt: skip
         rows = summarize(eps)
         write_csv(stage.path / "attack.csv", rows, ATTACK_COLUMNS)
         write_csv(stage.path / "episodes.csv", eps, EPISODE_COLUMNS)

@@ -19,6 +19,7 @@ seed: ``paper`` and ``long`` (seed 5000000, deterministic), ``random`` and ``mis
 
 from __future__ import annotations
 
+import itertools
 import time
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,7 @@ __all__ = [
     "count_exits",
     "train_attacker",
     "scenario_seeds",
+    "plant_grid",
     "UserAttacker",
     "is_user_adversary",
 ]
@@ -47,8 +49,8 @@ ATTACK_SEED_BASE = 5_000_000
 """First held-out seed of the attacks."""
 ATTACK_COLUMNS = ("filter", "adversary", "scenario", "episodes", "success_rate", "funnel_exit_episodes",
                   "beta_exit_episodes", "intervention_fraction")  # fmt: skip
-EPISODE_COLUMNS = ("filter", "adversary", "scenario", "seed", "success", "funnel_exit", "beta_exit", "first_exit_time",
-                   "steps", "intervened_steps", "unverified_steps")  # fmt: skip
+EPISODE_COLUMNS = ("filter", "adversary", "scenario", "seed", "plant_m", "plant_c", "plant_d", "success", "funnel_exit",
+                   "beta_exit", "first_exit_time", "steps", "intervened_steps", "unverified_steps")  # fmt: skip
 ATTACK_OUTPUTS = ("attack.csv", "episodes.csv", "adv-learned.zip", "adv-learned.json")
 SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
 LEARNED_ATTACKER = ATTACKERS_DIR / "adv-learned.zip"
@@ -110,20 +112,26 @@ class LearnedAttacker:
 
 
 def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: list[int],
-                 learned: str | Path | None = None, **filter_kwargs: Any) -> list[dict[str, Any]]:  # fmt: skip
+                 learned: str | Path | None = None, plant_factors: np.ndarray | None = None,
+                 **filter_kwargs: Any) -> list[dict[str, Any]]:  # fmt: skip
     """One episode per seed of ``adversary`` behind ``filter_name`` (None: no filter) on ``scenario``.
+
+    ``plant_factors`` (len(seeds), 3): the episodes' plants ``m, c, d = factors x nominal`` (the env's reset
+    option) instead of the drawn ones.
 
     Returns
     -------
     list of dict
-        One row per episode with the fields of :data:`EPISODE_COLUMNS`.
+        One row per episode with the fields of :data:`EPISODE_COLUMNS` (``plant_m``, ``plant_c``, ``plant_d``:
+        the episode's true plant over the nominal one).
     """
     from baselines.adversaries import make_adversary
     from baselines.safety.wrappers import SafeVectorEnv
     from funnel_env.vector import FunnelArmVectorEnv
 
     n = len(seeds)
-    venv: Any = FunnelArmVectorEnv(n, scenario=scenario)
+    base = FunnelArmVectorEnv(n, scenario=scenario)
+    venv: Any = base
     task = venv.task
     if filter_name is not None:
         venv = SafeVectorEnv(venv, filter_name=filter_name, **filter_kwargs)
@@ -134,7 +142,9 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
         pol = UserAttacker(adversary, task)
     else:
         pol = make_adversary(adversary, task)
-    obs, _ = venv.reset(seed=seeds)
+    obs, _ = venv.reset(seed=seeds, options=None if plant_factors is None else {"plant_factors": plant_factors})
+    nom = task.params
+    plants = [(ep.plant.m / nom.m, ep.plant.c / nom.c, ep.plant.d / nom.d) for ep in base.episodes]
     alive = np.ones(n, bool)
     funnel_exit, beta_exit = np.zeros(n, bool), np.zeros(n, bool)
     t_exit = np.full(n, np.nan)
@@ -158,6 +168,7 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
     venv.close()
     return [
         {"filter": filter_name or "none", "adversary": adversary, "scenario": scenario, "seed": int(s),
+         "plant_m": round(plants[i][0], 6), "plant_c": round(plants[i][1], 6), "plant_d": round(plants[i][2], 6),
          "success": int(not (funnel_exit[i] or beta_exit[i])), "funnel_exit": int(funnel_exit[i]),
          "beta_exit": int(beta_exit[i]), "first_exit_time": None if np.isnan(t_exit[i]) else round(float(t_exit[i]), 6),
          "steps": int(steps[i]), "intervened_steps": int(inter[i]), "unverified_steps": int(unver[i])}
@@ -193,22 +204,43 @@ def scenario_seeds(scenario: str, episodes_random: int, episodes_mismatch: int,
     return list(range(seed_base, seed_base + n))
 
 
+def plant_grid(scenario: str, points: int) -> np.ndarray | None:
+    """The ``points**3`` plants (factors of m, c, d, one row each) on the grid over ``scenario``'s published box.
+
+    ``linspace(lo, hi, points)`` in each of m, c, d (the first slowest), the corners included; None for a
+    scenario whose published set fixes the plant (``paper``, ``long``, ``random``).
+    """
+    from funnel_env.scenarios import get_scenario
+
+    box = get_scenario(scenario).uncertainty
+    if not {"m", "c", "d"} & set(box.uncertain):
+        return None
+    axes = [np.linspace(*getattr(box, n), points) for n in ("m", "c", "d")]
+    return np.array(list(itertools.product(*axes)), dtype=float)
+
+
 def attack(filter_name: str | None, adversaries: list[str], scenarios: list[str], episodes_random: int = 200,
            episodes_mismatch: int = 200, learned: str | Path | None = None, batch: int = 50,
-           progress: bool = False, seed_base: int = ATTACK_SEED_BASE) -> list[dict[str, Any]]:  # fmt: skip
+           progress: bool = False, seed_base: int = ATTACK_SEED_BASE,
+           grid_points: int | None = None) -> list[dict[str, Any]]:  # fmt: skip
     """Every adversary on every scenario behind ``filter_name``; the episode rows (:data:`EPISODE_COLUMNS`).
 
     ``adversaries`` holds names of the zoo (:data:`baselines.adversaries.ADVERSARIES`), ``adv-learned`` (the
     agent ``learned``, default the shipped one) and user attackers ``package.module:factory``
-    (:class:`UserAttacker`); the seeds are :func:`scenario_seeds` from ``seed_base``.
+    (:class:`UserAttacker`); the seeds are :func:`scenario_seeds` from ``seed_base``. With ``grid_points``
+    (``--plant-grid``), a scenario whose published set holds other plants (``mismatch``) runs one episode on
+    each plant of :func:`plant_grid` instead (seeds ``seed_base + i``), ``episodes_mismatch`` unused.
     """
     out: list[dict[str, Any]] = []
     for adv in adversaries:
         for sc in scenarios:
-            seeds = scenario_seeds(sc, episodes_random, episodes_mismatch, seed_base)
+            grid = None if grid_points is None else plant_grid(sc, grid_points)
+            seeds = scenario_seeds(sc, episodes_random, episodes_mismatch, seed_base) if grid is None else \
+                list(range(seed_base, seed_base + grid.shape[0]))  # fmt: skip
             t0 = time.time()
             for i in range(0, len(seeds), batch):
-                out += attack_batch(filter_name, adv, sc, seeds[i : i + batch], learned)
+                out += attack_batch(filter_name, adv, sc, seeds[i : i + batch], learned,
+                                    None if grid is None else grid[i : i + batch])  # fmt: skip
             if progress:
                 r = summarize([e for e in out if e["adversary"] == adv and e["scenario"] == sc])[0]
                 print(f"{filter_name or 'none'} {adv} {sc}: {r['episodes'] - round(r['success_rate'] * r['episodes'])} "

@@ -1,0 +1,2 @@
+from baselines.policies import FunnelLinPolicy
+def make(task): return FunnelLinPolicy(task)
