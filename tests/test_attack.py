@@ -81,6 +81,8 @@ def test_a_trained_attacker_records_its_training_episodes_and_exits(tmp_path):
     # 2 envs x 512 steps: each finished at least its first episode (300 steps, or earlier at an exit)
     assert doc["seed"] == 3 and doc["training_episodes"] >= 2
     assert 0 <= doc["training_exits"] <= doc["training_episodes"]
+    assert len(doc["training_exit_plants"]) == doc["training_exits"]
+    assert all(p == [1.0, 1.0, 1.0] for p in doc["training_exit_plants"])  # paper: the nominal plant
     assert "--seed 3" in doc["command"]
 
 
@@ -161,6 +163,12 @@ def test_attack_takes_a_user_adversary_and_a_seed_base(tmp_path, monkeypatch, ca
     strip = [{k: v for k, v in e.items() if k != "adversary"} for e in mine]
     assert strip == [{k: v for k, v in e.items() if k != "adversary"} for e in zoo]
     assert any(e["intervened_steps"] != "0" for e in mine)
+    # a scripted controller in the place of an adversary: (23) keeps paper (which every attacker leaves)
+    capsys.readouterr()
+    assert main(["attack", "--filter", "none", "--adversaries", "funnel-lin", "adv-bang", "--scenarios", "paper",
+                 "--out", str(tmp_path / "lin")]) == 0  # fmt: skip
+    lin, bang = _read(tmp_path / "lin" / "episodes.csv")
+    assert (lin["adversary"], lin["success"], lin["steps"], bang["success"]) == ("funnel-lin", "1", "300", "0")
     capsys.readouterr()
     assert main(["attack", "--filter", "none", "--adversaries", "user_attacker:broken", "--scenarios", "paper",
                  "--out", str(tmp_path / "b")]) == 2  # fmt: skip

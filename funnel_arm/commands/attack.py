@@ -36,9 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--filter", required=True, help="a filter name (threshold, predictive, robust) or none")
     parser.add_argument("--out", required=True, help="output directory (written atomically)")
     parser.add_argument("--adversaries", nargs="*", default=None,
-                        help="adversary names (default: the zoo, and adv-learned with stable-baselines3), or your own "
-                             "package.module:factory (factory(task) returns an object whose predict gives torques "
-                             "in N m)")
+                        help="adversary names (default: the zoo, and adv-learned with stable-baselines3), a scripted "
+                             "policy (funnel-lin: (23) itself), or your own package.module:factory (factory(task) "
+                             "returns an object whose predict gives torques in N m)")
     parser.add_argument("--scenarios", nargs="*", default=list(SCENARIO_ORDER), help="default: all four")
     parser.add_argument("--episodes-random", type=int_at_least(1), default=200, help="held-out random seeds (200)")
     parser.add_argument("--episodes-mismatch", type=int_at_least(1), default=200, help="held-out mismatch seeds (200)")
@@ -79,9 +79,13 @@ def run(args: argparse.Namespace) -> int:
     learned_ok = have_sb3 and (args.learned is not None or args.train_learned is not None or LEARNED_ATTACKER.is_file())
     advs = args.adversaries if args.adversaries is not None else list(ADVERSARIES) + (["adv-learned"] if learned_ok
                                                                                       else [])  # fmt: skip
+    from baselines import POLICIES
+
+    scripted = list(POLICIES)
     for a in advs:
-        if a not in allowed and not is_user_adversary(a):
-            raise ValueError(f"--adversaries must be among {allowed} or package.module:factory, got {a!r}")
+        if a not in allowed and a not in scripted and not is_user_adversary(a):
+            raise ValueError(f"--adversaries must be among {allowed}, a scripted policy ({scripted}) or "
+                             f"package.module:factory, got {a!r}")  # fmt: skip
     if any(is_user_adversary(a) for a in advs):  # a bad module or factory fails here, before any episode
         import gymnasium as gym
 

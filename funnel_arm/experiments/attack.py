@@ -125,6 +125,7 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
         One row per episode with the fields of :data:`EPISODE_COLUMNS` (``plant_m``, ``plant_c``, ``plant_d``:
         the episode's true plant over the nominal one).
     """
+    from baselines import POLICIES, make_policy
     from baselines.adversaries import make_adversary
     from baselines.safety.wrappers import SafeVectorEnv
     from funnel_env.vector import FunnelArmVectorEnv
@@ -140,6 +141,8 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
         pol = LearnedAttacker(learned or LEARNED_ATTACKER, task)
     elif is_user_adversary(adversary):
         pol = UserAttacker(adversary, task)
+    elif adversary in POLICIES:  # a scripted controller, e.g. (23) itself behind the filter
+        pol = make_policy(adversary, task)
     else:
         pol = make_adversary(adversary, task)
     obs, _ = venv.reset(seed=seeds, options=None if plant_factors is None else {"plant_factors": plant_factors})
@@ -226,7 +229,9 @@ def attack(filter_name: str | None, adversaries: list[str], scenarios: list[str]
     """Every adversary on every scenario behind ``filter_name``; the episode rows (:data:`EPISODE_COLUMNS`).
 
     ``adversaries`` holds names of the zoo (:data:`baselines.adversaries.ADVERSARIES`), ``adv-learned`` (the
-    agent ``learned``, default the shipped one) and user attackers ``package.module:factory``
+    agent ``learned``, default the shipped one), scripted controllers (:data:`baselines.POLICIES`, e.g.
+    ``funnel-lin``: what the filter does with an agent that asks for (23)'s torque) and user attackers
+    ``package.module:factory``
     (:class:`UserAttacker`); the seeds are :func:`scenario_seeds` from ``seed_base``. With ``grid_points``
     (``--plant-grid``), a scenario whose published set holds other plants (``mismatch``) runs one episode on
     each plant of :func:`plant_grid` instead (seeds ``seed_base + i``), ``episodes_mismatch`` unused.
@@ -270,7 +275,8 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
 
     The episodes end at the first exit (``terminate_on_violation``); actions are normalised torques. The JSON
     counts the finished training episodes (``training_episodes``) and those that ended out of the funnel or B
-    (``training_exits``: the holes the attacker found while it searched).
+    (``training_exits``: the holes the attacker found while it searched), with the plant of each of those
+    (``training_exit_plants``: m, c, d over the nominal values).
     """
     import json
 
@@ -284,8 +290,22 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
     class AttackReward(VecEnvWrapper):
         episodes = exits = 0  # finished training episodes, and those that ended out of the funnel or B
 
+        def __init__(self, venv: Any) -> None:
+            super().__init__(venv)
+            self.base = venv
+            while not hasattr(self.base, "episodes"):  # the FunnelArmVectorEnv under the SB3 wrappers
+                self.base = self.base.venv
+            self.exit_plants: list[list[float]] = []  # the plants (m, c, d over nominal) of the exits
+            self._plants: list[list[float]] = []
+
         def reset(self) -> Any:
             return self.venv.reset()
+
+        def step_async(self, actions: np.ndarray) -> None:
+            nom = self.base.task.params
+            self._plants = [[round(e.plant.m / nom.m, 6), round(e.plant.c / nom.c, 6), round(e.plant.d / nom.d, 6)]
+                            for e in self.base.episodes]  # fmt: skip
+            self.venv.step_async(actions)
 
         def step_wait(self) -> Any:
             obs, _, done, infos = self.venv.step_wait()
@@ -294,6 +314,8 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
             n, k = count_exits(done, fr, bm)
             self.episodes += n
             self.exits += k
+            out = np.asarray(done, bool) & ((np.abs(fr) >= 1.0) | (bm <= 0.0))
+            self.exit_plants += [self._plants[i] for i in np.flatnonzero(out)]
             return obs, attack_reward(fr, bm).astype(np.float32), done, infos
 
     torch.set_num_threads(1)
@@ -309,6 +331,7 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
     doc = {"algo": "ppo", "role": "attacker", "filter": filter_name, "scenario": scenario, "timesteps": timesteps,
            "n_envs": n_envs, "seed": seed, "wall_time_s": round(time.time() - t0, 1),
            "training_episodes": venv.episodes, "training_exits": venv.exits,
+           "training_exit_plants": venv.exit_plants,
            "reward": "min(|funnel_ratio|, 2)^2 + (1 - 3 beta_margin)^2 + 20 on an exit; episodes end at the exit",
            "command": f"funnel-arm attack --filter {filter_name} --train-learned {timesteps}"
                       + (f" --seed {seed}" if seed else "") + " --out DIR"}  # fmt: skip

@@ -1,2 +1,0 @@
-from baselines.policies import FunnelLinPolicy
-def make(task): return FunnelLinPolicy(task)
