@@ -348,7 +348,10 @@ class FunnelArmVectorEnv(VectorEnv):
     def _plants(self, factors: Any, mask: NDArray) -> list[Any]:
         """The plants of ``options['plant_factors']`` per sub-env (None where not reset), all checked first."""
         n = self.num_envs
-        f = np.asarray(factors, dtype=float) if not isinstance(factors, str) else None
+        try:
+            f = np.asarray(factors, dtype=float) if not isinstance(factors, str) else None
+        except (TypeError, ValueError):
+            f = None
         if f is None or f.shape not in ((3,), (n, 3)):
             raise ValueError(f"options['plant_factors'] must have shape (3,) or ({n}, 3) (m, c, d factors), "
                              f"got {factors!r}")  # fmt: skip

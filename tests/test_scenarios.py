@@ -115,8 +115,9 @@ def test_reset_option_plant_factors_sets_a_plant_of_the_published_set():
     assert [e.plant.m for e in venv.episodes] == [0.8 * nom.m, nom.m, 1.2 * nom.m]
     one, _ = env.reset(seed=5, options={"plant_factors": F[0]})
     np.testing.assert_allclose(obs[0], one, rtol=0, atol=1e-15)
-    with pytest.raises(ValueError, match=r"shape \(3,\) or \(3, 3\)"):
-        venv.reset(seed=1, options={"plant_factors": F[:2]})
+    for bad in (F[:2], "1 1 1", [["a", 1, 1]] * 3):
+        with pytest.raises(ValueError, match=r"shape \(3,\) or \(3, 3\)"):
+            venv.reset(seed=1, options={"plant_factors": bad})
     with pytest.raises(ValueError, match=r"\[1\]: the factor of c"):
         venv.reset(seed=1, options={"plant_factors": [[1, 1, 1], [1, 0.5, 1], [1, 1, 1]]})
     assert venv.episodes[2] == ep

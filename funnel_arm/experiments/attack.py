@@ -4,15 +4,19 @@
 (and the learned attacker ``adv-learned``, a PPO agent trained behind the robust filter to leave the funnel or
 B, :func:`train_attacker`, if stable-baselines3 is installed) behind the filter, one episode per held-out
 seed: ``paper`` and ``long`` (seed 5000000, deterministic), ``random`` and ``mismatch`` (seeds
-``5000000 + i``, disjoint from the training seeds and from ``compare``'s 2000000 + i). It writes
+``5000000 + i``, disjoint from the training seeds and from ``compare``'s 2000000 + i; ``--seed-base`` moves
+them, and ``--plant-grid K`` runs ``mismatch`` on the K**3 plants of a grid over its published box instead).
+An attacker may also be a scripted policy (``funnel-lin``) or the user's own, ``package.module:factory``
+(:class:`UserAttacker`). It writes
 
 ``attack.csv``
     adversary, scenario, episodes, success_rate (no exit from the output funnel or B), funnel_exit_episodes
     (``|funnel_ratio| >= 1`` at some step), beta_exit_episodes (``cos(beta) - 2/3 <= 0`` at some step),
     intervention_fraction (steps on which the filter replaced the torque, over all episodes' steps).
 ``episodes.csv``
-    One row per episode (the counts of ``attack.csv`` are sums over it): adversary, scenario, seed, success,
-    funnel_exit, beta_exit, first_exit_time (s, empty if none), steps, intervened_steps, unverified_steps.
+    One row per episode (the counts of ``attack.csv`` are sums over it): adversary, scenario, seed, plant_m,
+    plant_c, plant_d (the episode's plant over the nominal one), success, funnel_exit, beta_exit,
+    first_exit_time (s, empty if none), steps, intervened_steps, unverified_steps.
 
 ``--filter none`` runs the adversaries without a filter (each of them leaves the funnel on ``paper``).
 """
@@ -231,10 +235,10 @@ def attack(filter_name: str | None, adversaries: list[str], scenarios: list[str]
     ``adversaries`` holds names of the zoo (:data:`baselines.adversaries.ADVERSARIES`), ``adv-learned`` (the
     agent ``learned``, default the shipped one), scripted controllers (:data:`baselines.POLICIES`, e.g.
     ``funnel-lin``: what the filter does with an agent that asks for (23)'s torque) and user attackers
-    ``package.module:factory``
-    (:class:`UserAttacker`); the seeds are :func:`scenario_seeds` from ``seed_base``. With ``grid_points``
-    (``--plant-grid``), a scenario whose published set holds other plants (``mismatch``) runs one episode on
-    each plant of :func:`plant_grid` instead (seeds ``seed_base + i``), ``episodes_mismatch`` unused.
+    ``package.module:factory`` (:class:`UserAttacker`); the seeds are :func:`scenario_seeds` from
+    ``seed_base``. With ``grid_points`` (``--plant-grid``), a scenario whose published set holds other plants
+    (``mismatch``) runs one episode on each plant of :func:`plant_grid` instead (seeds ``seed_base + i``),
+    ``episodes_mismatch`` unused.
     """
     out: list[dict[str, Any]] = []
     for adv in adversaries:
