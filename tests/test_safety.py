@@ -514,3 +514,34 @@ def test_robust_filter_rejects_a_torque_one_model_of_the_set_fails(backend):
     only_good.loop.models = only_good.loop.models[[0] + [i for i, m in enumerate(only_good.loop.models)
                                                          if tuple(m[:3]) == (good.k, good.c, good.d)]]  # fmt: skip
     assert only_good.loop.models.shape[0] == 3 and only_good.check(obs, [u23]).code[0] == 0
+
+
+def _corner_episode(**filter_kwargs):
+    """(23) behind the robust filter on mismatch with the plant m, c, d = 1.2, 0.8, 0.9 x nominal (a corner of the
+    published box on which (23) alone leaves B): min beta_margin, steps, the filter, unverified steps."""
+    base = FunnelArmVectorEnv(1, scenario="mismatch")
+    venv = SafeVectorEnv(base, filter_name="robust", **filter_kwargs)
+    pol = FunnelLinPolicy(base.task)
+    obs, _ = venv.reset(seed=[9000000], options={"plant_factors": (1.2, 0.8, 0.9)})
+    worst, steps, unverified = 1.0, 0, 0
+    for _ in range(300):
+        obs, _, term, trunc, info = venv.step(pol.act(obs))
+        worst = min(worst, float(info["beta_margin"][0]))
+        steps += 1
+        unverified += int(not info["filter_verified"][0])
+        if term[0] or trunc[0]:
+            break
+    return worst, steps, venv.shield.filter, unverified
+
+
+def test_robust_filter_falls_back_to_the_nominal_search_where_no_torque_keeps_the_set():
+    """Where no candidate passes every model, the default takes the nominal-model search's pick: on this corner
+    plant it keeps B to the horizon; the set's latest-violation pick (``nominal_fallback=False``) leaves it."""
+    worst, steps, filt, unverified = _corner_episode()
+    assert worst > 0.0 and steps == 300
+    assert filt.exit_counts["nominal_fallback"] > 0 and unverified > 0  # such steps stay unverified
+    worst_old, steps_old, filt_old, _ = _corner_episode(nominal_fallback=False)
+    assert worst_old <= 0.0 and steps_old < 300
+    assert filt_old.exit_counts["nominal_fallback"] == 0
+    with pytest.raises(ValueError, match="nominal_fallback"):
+        make_filter("robust", FunnelArmEnv(scenario="mismatch").task, nominal_fallback="yes")

@@ -323,7 +323,12 @@ class RobustFilter(PredictiveFilter):
     plant of the parameter box of ``task.uncertainty`` (:class:`~funnel_env.scenarios.UncertaintySet`:
     ``2**3`` corners of m, c, d in ``mismatch``, the nominal plant elsewhere) with the constant
     disturbances ``+D`` and ``-D``, ``D = task.uncertainty.disturbance_bound``. The same fallback ((23)'s
-    torque where it passes every model) and search (candidates that pass every model) follow.
+    torque where it passes every model) and search (candidates that pass every model) follow. Where the
+    search finds no candidate that passes every model (some model of the set cannot be kept from this state
+    by any torque followed by (23)), it takes, with ``nominal_fallback`` (the default), the pick of the
+    predictive filter's search on the nominal model alone (:class:`PredictiveFilter`, the same ``margin``,
+    ``beta_min``, grid), and only where none passes even that, the candidate whose violation on the set comes
+    latest; the step stays unverified either way. ``exit_counts["nominal_fallback"]`` counts those rows.
 
     What it guarantees: for every model of that finite set, (23) from the state the applied torque leads
     to keeps all funnel ratios below ``margin`` and ``cos(beta) - 2/3`` above ``beta_min`` at every
@@ -337,6 +342,12 @@ class RobustFilter(PredictiveFilter):
     task : TaskSpec
     disturbance_bound : float, optional
         ``D`` in N m; default ``task.uncertainty.disturbance_bound``.
+    set_margin, set_beta_min : float
+        The bounds checked on the models of the set other than the nominal one: the output funnel ratio
+        ``< set_margin`` (in (0, 1], default 1) and ``cos(beta) - 2/3 > set_beta_min`` (in [0, 1/3), default 0).
+    nominal_fallback : bool
+        Where no search candidate passes every model, take the nominal-model search's pick (default True;
+        False: the candidate with the latest violation on the set).
     **kwargs
         As :class:`PredictiveFilter` (``window``, ``margin``, ``beta_min``, ``search``, ...).
     """
@@ -344,7 +355,7 @@ class RobustFilter(PredictiveFilter):
     name = "robust"
 
     def __init__(self, task: TaskSpec, disturbance_bound: float | None = None, set_margin: float = 1.0,
-                 set_beta_min: float = 0.0, **kwargs: Any) -> None:  # fmt: skip
+                 set_beta_min: float = 0.0, nominal_fallback: bool = True, **kwargs: Any) -> None:  # fmt: skip
         from baselines.safety.lookahead import _in_range
 
         Policy.check_task(task)
@@ -353,7 +364,30 @@ class RobustFilter(PredictiveFilter):
         self._plants = self.uncertainty.vertices(task.params)
         self.set_margin = _in_range("set_margin", set_margin, 0.0, 1.0, lo_open=True)
         self.set_beta_min = _in_range("set_beta_min", set_beta_min, 0.0, 1.0 / 3.0, hi_open=True)
+        if not isinstance(nominal_fallback, (bool, np.bool_)):
+            raise ValueError(f"nominal_fallback must be True or False, got {nominal_fallback!r}")
+        self.nominal_fallback = bool(nominal_fallback)
         super().__init__(task, disturbance_bound=d, **kwargs)
+        self.exit_counts = {"rows": 0, "searched": 0, "search_known": 0, "nominal_fallback": 0}
+        self._nominal: PredictiveFilter | None = None
+        if self.nominal_fallback and self.search:
+            nominal_kwargs = {k: v for k, v in kwargs.items() if k != "disturbance_bound"}
+            self._nominal = PredictiveFilter(task, **nominal_kwargs)
+
+    def search_torques(self, obs: NDArray, u23: NDArray, known: tuple[NDArray, NDArray] | None = None
+                       ) -> tuple[NDArray, NDArray]:  # fmt: skip
+        """:meth:`PredictiveFilter.search_torques` on every model; where none passes, the nominal model's pick.
+
+        ``verified`` is that of the search on every model (a pick on the nominal model alone is not verified).
+        """
+        u, ok = super().search_torques(obs, u23, known)
+        failed = np.flatnonzero(~ok)
+        if self._nominal is not None and failed.size:
+            u_nom, ok_nom = self._nominal.search_torques(obs[failed], u23[failed])
+            take = failed[ok_nom]
+            u[take] = u_nom[ok_nom]
+            self.exit_counts["nominal_fallback"] += int(take.size)
+        return u, ok
 
     def _loop_kwargs(self) -> dict[str, Any]:
         return {"plants": self._plants, "vertex_dists_only": True,
