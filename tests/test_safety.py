@@ -536,7 +536,9 @@ def _corner_episode(**filter_kwargs):
 
 def test_robust_filter_falls_back_to_the_nominal_search_where_no_torque_keeps_the_set():
     """Where no candidate passes every model, the default takes the nominal-model search's pick: on this corner
-    plant it keeps B to the horizon; the set's latest-violation pick (``nominal_fallback=False``) leaves it."""
+    plant it keeps B to the horizon; the set's latest-violation pick (``nominal_fallback=False``) leaves it.
+    (Two whole episodes of the 17-model check: with the compiled kernel only.)"""
+    require("fast")
     worst, steps, filt, unverified = _corner_episode()
     assert worst > 0.0 and steps == 300
     assert filt.exit_counts["nominal_fallback"] > 0 and unverified > 0  # such steps stay unverified
