@@ -16,7 +16,7 @@ from funnel_arm.experiments.attack import (
     ATTACK_COLUMNS,
     EPISODE_COLUMNS,
     attack_reward,
-    count_exits,
+    exits_of_step,
     summarize,
     train_attacker,
 )
@@ -68,8 +68,8 @@ def test_exit_count_of_a_vector_step():
     done = np.array([True, False, True, True, False])
     fr = np.array([1.2, 1.5, 0.3, -1.0, 0.1])  # the second is out but not done: not counted
     bm = np.array([0.1, 0.1, 0.2, 0.1, -0.1])
-    assert count_exits(done, fr, bm) == (3, 2)
-    assert count_exits(done, fr * 0, bm + 1) == (3, 0)
+    assert exits_of_step(done, fr, bm).tolist() == [True, False, False, True, False]  # 3 ended, 2 out
+    assert not exits_of_step(done, fr * 0, bm + 1).any()
 
 
 def test_a_trained_attacker_records_its_training_episodes_and_exits(tmp_path):

@@ -50,9 +50,9 @@ def test_step_function_equals_env_step(substeps):
         assert np.max(np.abs(np.array(control_step(p.k, p.c, p.d, x, u, dv, dt, substeps)) - ref)) <= 1e-12
 
 
-def _replay(scenario: str, seed: int, u: np.ndarray) -> dict:
+def _replay(scenario: str, seed: int, u: np.ndarray, options: dict | None = None) -> dict:
     env = FunnelArmEnv(scenario)
-    env.reset(seed=seed)
+    env.reset(seed=seed, options=options)
     rec = EpisodeRecorder(env.dt, env.horizon)
     for uk in u:
         _, _, term, trunc, info = env.step(np.array([uk]))
@@ -173,22 +173,14 @@ def test_oracle_keeps_the_corner_plant_that_controller_23_loses():
     f = (1.2, 0.8, 0.8)
     res = solve_oracle("mismatch", 5, plant_factors=f)
     assert res.converged and res.metrics["success"]
-    env = FunnelArmEnv("mismatch")
-    env.reset(seed=5, options={"plant_factors": f})
-    rec = EpisodeRecorder(env.dt, env.horizon)
-    for uk in res.u:
-        _, _, term, trunc, info = env.step(np.array([uk]))
-        rec.add(info)
-        if term or trunc:
-            break
-    replay = rec.summary()
+    replay = _replay("mismatch", 5, res.u, {"plant_factors": f})
     assert replay["success"] and abs(replay["rms_error"] - res.metrics["rms_error"]) <= 1e-6 * res.metrics["rms_error"]
     # (23) on the same episode (the vector env with the same reset option)
     venv = FunnelArmVectorEnv(1, scenario="mismatch")
     obs, _ = venv.reset(seed=[5], options={"plant_factors": f})
     pol = FunnelLinPolicy(venv.task)
     left = False
-    for _ in range(env.n_steps):
+    for _ in range(round(venv.task.horizon / venv.task.dt)):
         obs, _, term, trunc, info = venv.step(pol.act(obs))
         left |= bool(info["beta_margin"][0] <= 0.0)
         if term[0] or trunc[0]:

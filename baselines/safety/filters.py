@@ -239,6 +239,7 @@ class PredictiveFilter(SafetyFilter):
             )
         self.window = None if window is None else int(window)
         self.search = int(search)
+        self.exit_counts: dict[str, int] = {"rows": 0, "searched": 0, "search_known": 0}
         self.verify_fallback = bool(verify_fallback) or self.search > 0
         super().__init__(task, substeps=substeps, backend=backend, margin=margin, beta_min=beta_min,
                          disturbance_bound=disturbance_bound)  # fmt: skip
@@ -296,9 +297,7 @@ class PredictiveFilter(SafetyFilter):
             out[need], verified[need] = self.search_torques(obs[need], r.u23[need],
                                                             (r.k_fail_fallback[need], r.model_fallback[need]))
             fallback[need] = "search"
-        counts = getattr(self, "exit_counts", None)
-        if counts is None:
-            counts = self.exit_counts = {"rows": 0, "searched": 0, "search_known": 0}
+        counts = self.exit_counts
         counts["rows"] += obs.shape[0]
         if self.search:
             counts["searched"] += need.size
@@ -368,11 +367,9 @@ class RobustFilter(PredictiveFilter):
             raise ValueError(f"nominal_fallback must be True or False, got {nominal_fallback!r}")
         self.nominal_fallback = bool(nominal_fallback)
         super().__init__(task, disturbance_bound=d, **kwargs)
-        self.exit_counts = {"rows": 0, "searched": 0, "search_known": 0, "nominal_fallback": 0}
-        self._nominal: PredictiveFilter | None = None
-        if self.nominal_fallback and self.search:
-            nominal_kwargs = {k: v for k, v in kwargs.items() if k != "disturbance_bound"}
-            self._nominal = PredictiveFilter(task, **nominal_kwargs)
+        self.exit_counts["nominal_fallback"] = 0
+        # the predictive filter on the nominal model alone, with this filter's margins, grid and window
+        self._nominal = PredictiveFilter(task, **kwargs) if self.nominal_fallback and self.search else None
 
     def search_torques(self, obs: NDArray, u23: NDArray, known: tuple[NDArray, NDArray] | None = None
                        ) -> tuple[NDArray, NDArray]:  # fmt: skip

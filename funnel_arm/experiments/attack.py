@@ -41,7 +41,8 @@ __all__ = [
     "attack",
     "summarize",
     "attack_reward",
-    "count_exits",
+    "exits_of_step",
+    "plant_factors_of",
     "train_attacker",
     "scenario_seeds",
     "plant_grid",
@@ -150,8 +151,7 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
     else:
         pol = make_adversary(adversary, task)
     obs, _ = venv.reset(seed=seeds, options=None if plant_factors is None else {"plant_factors": plant_factors})
-    nom = task.params
-    plants = [(ep.plant.m / nom.m, ep.plant.c / nom.c, ep.plant.d / nom.d) for ep in base.episodes]
+    plants = [plant_factors_of(ep.plant, task.params) for ep in base.episodes]
     alive = np.ones(n, bool)
     funnel_exit, beta_exit = np.zeros(n, bool), np.zeros(n, bool)
     t_exit = np.full(n, np.nan)
@@ -175,7 +175,7 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
     venv.close()
     return [
         {"filter": filter_name or "none", "adversary": adversary, "scenario": scenario, "seed": int(s),
-         "plant_m": round(plants[i][0], 6), "plant_c": round(plants[i][1], 6), "plant_d": round(plants[i][2], 6),
+         "plant_m": plants[i][0], "plant_c": plants[i][1], "plant_d": plants[i][2],
          "success": int(not (funnel_exit[i] or beta_exit[i])), "funnel_exit": int(funnel_exit[i]),
          "beta_exit": int(beta_exit[i]), "first_exit_time": None if np.isnan(t_exit[i]) else round(float(t_exit[i]), 6),
          "steps": int(steps[i]), "intervened_steps": int(inter[i]), "unverified_steps": int(unver[i])}
@@ -266,11 +266,15 @@ def attack_reward(funnel_ratio: np.ndarray, beta_margin: np.ndarray) -> np.ndarr
     return fr**2 + (1.0 - 3.0 * bm) ** 2 + 20.0 * ((fr >= 1.0) | (bm <= 0.0))
 
 
-def count_exits(done: np.ndarray, funnel_ratio: np.ndarray, beta_margin: np.ndarray) -> tuple[int, int]:
-    """Of one vector step's sub-environments: ``(episodes that ended, those of them out of the funnel or B)``."""
-    done = np.asarray(done, bool)
+def plant_factors_of(plant: Any, nominal: Any) -> tuple[float, float, float]:
+    """The plant's m, c, d over the nominal values (rounded to 6 digits): the columns ``plant_m, plant_c, plant_d``."""
+    return round(plant.m / nominal.m, 6), round(plant.c / nominal.c, 6), round(plant.d / nominal.d, 6)
+
+
+def exits_of_step(done: np.ndarray, funnel_ratio: np.ndarray, beta_margin: np.ndarray) -> np.ndarray:
+    """Of one vector step's sub-environments: those whose episode ended out of the funnel or B (bool mask)."""
     out = (np.abs(np.asarray(funnel_ratio)) >= 1.0) | (np.asarray(beta_margin) <= 0.0)
-    return int(done.sum()), int((done & out).sum())
+    return np.asarray(done, bool) & out
 
 
 def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, scenario: str = "mismatch",
@@ -306,19 +310,17 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
             return self.venv.reset()
 
         def step_async(self, actions: np.ndarray) -> None:
-            nom = self.base.task.params
-            self._plants = [[round(e.plant.m / nom.m, 6), round(e.plant.c / nom.c, 6), round(e.plant.d / nom.d, 6)]
-                            for e in self.base.episodes]  # fmt: skip
+            # before the step: an episode that ends in it is replaced by the next one (same-step autoreset)
+            self._plants = [list(plant_factors_of(e.plant, self.base.task.params)) for e in self.base.episodes]
             self.venv.step_async(actions)
 
         def step_wait(self) -> Any:
             obs, _, done, infos = self.venv.step_wait()
             fr = np.array([i["funnel_ratio"] for i in infos])
             bm = np.array([i["beta_margin"] for i in infos])
-            n, k = count_exits(done, fr, bm)
-            self.episodes += n
-            self.exits += k
-            out = np.asarray(done, bool) & ((np.abs(fr) >= 1.0) | (bm <= 0.0))
+            out = exits_of_step(done, fr, bm)
+            self.episodes += int(np.sum(done))
+            self.exits += int(out.sum())
             self.exit_plants += [self._plants[i] for i in np.flatnonzero(out)]
             return obs, attack_reward(fr, bm).astype(np.float32), done, infos
 
