@@ -228,3 +228,21 @@ def test_attack_bad_flags_are_one_line(tmp_path, capsys, argv, flag):
     err = capsys.readouterr().err.strip()
     assert flag in err and "\n" not in err
     assert not (tmp_path / "o").exists()
+
+
+def test_evaluate_takes_every_attacker_by_name(capsys):
+    """``--policy adv-learned`` is the shipped learned attacker (as its path is); a bad name lists every name."""
+    require("rl")
+    from train.rollout import resolve_policy, run_episodes
+    from train.store import ATTACKERS_DIR
+
+    by_name = run_episodes(resolve_policy("adv-learned"), "paper", [2_000_000], record=True).u
+    by_path = run_episodes(resolve_policy(str(ATTACKERS_DIR / "adv-learned.zip")), "paper", [2_000_000],
+                           record=True).u  # fmt: skip
+    assert np.array_equal(by_name, by_path) and np.ptp(by_name) > 0
+    assert main(["evaluate", "--policy", "adv-learned", "--episodes", "1", "--no-oracle"]) == 0
+    assert capsys.readouterr().out.splitlines()[1].split()[0] == "adv-learned"
+    assert main(["evaluate", "--policy", "adv-nope"]) == 2
+    err = capsys.readouterr().err
+    for name in ["funnel-lin", "random", *ADVERSARIES, "adv-learned"]:
+        assert repr(name) in err

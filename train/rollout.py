@@ -20,7 +20,15 @@ import numpy as np
 
 from funnel_env.metrics import aggregate, summarize
 from train.errors import CheckpointError, UserPolicyError
-from train.store import AGENTS_DIR, SB3Agent, agent_label, agent_paths, load_agent
+from train.store import (
+    AGENTS_DIR,
+    ATTACKERS_DIR,
+    LEARNED_ATTACKER_NAME,
+    SB3Agent,
+    agent_label,
+    agent_paths,
+    load_agent,
+)
 
 if TYPE_CHECKING:
     from baselines.safety.spec import SafetySpec
@@ -214,7 +222,8 @@ def resolve_policy(
         A name of :data:`baselines.POLICIES`, the path of a saved agent (``NAME.zip`` or its stem), or
         ``package.module:factory`` (a callable taking the env's ``TaskSpec`` and returning an object with
         stable-baselines3's ``predict``; the factory is tried once on the default task here), or
-        ``random`` (a uniformly random agent seeded per episode). A saved agent trained behind a
+        ``random`` (a uniformly random agent seeded per episode), an attacker of
+        :data:`baselines.adversaries.ADVERSARIES` or ``adv-learned`` (the shipped learned attacker). A saved agent trained behind a
         residual or a filter (its JSON's ``safety``) is evaluated behind the same.
     label : str, optional
         The name in tables (default: the policy name, the agent's :func:`agent_label`, or the reference).
@@ -239,6 +248,8 @@ def resolve_policy(
 
     if name_or_path in ADVERSARIES:  # the attackers of funnel-arm attack
         return PolicySpec(label or name_or_path, factory=ADVERSARIES[name_or_path], flag=user_flag)
+    if name_or_path == LEARNED_ATTACKER_NAME:  # the shipped learned attacker, a saved agent
+        name_or_path = str(ATTACKERS_DIR / f"{LEARNED_ATTACKER_NAME}.zip")
     if ":" in str(name_or_path) and not Path(name_or_path).exists():
         import gymnasium as gym
 
@@ -249,8 +260,9 @@ def resolve_policy(
         return PolicySpec(label or name_or_path, factory=factory, flag=user_flag)
     zpath = agent_paths(name_or_path)[0]
     if not zpath.exists() and not Path(name_or_path).exists():
+        names = sorted(POLICIES) + ["random"] + sorted(ADVERSARIES) + [LEARNED_ATTACKER_NAME]
         raise ValueError(
-            f"{flag} must be one of {sorted(POLICIES)}, the path of a saved agent (NAME.zip) or "
+            f"{flag} must be one of {names}, the path of a saved agent (NAME.zip) or "
             f"package.module:factory, got {name_or_path!r}"
         )
     if zpath.is_dir() or not zpath.exists():

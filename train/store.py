@@ -361,11 +361,13 @@ RUN_ENTRIES = (
 
 
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
-"""The shipped agents (package data)."""
+"""Where the shipped agents live (``NAME.zip`` + ``NAME.pkl`` + ``NAME.json``; package data)."""
 
 ATTACKERS_DIR = Path(__file__).resolve().parent / "attackers"
-"""The shipped learned attacker (package data)."""
-"""Where the shipped agents live (``NAME.zip`` + ``NAME.pkl`` + ``NAME.json``)."""
+"""Where the shipped learned attacker lives (``adv-learned.zip`` + ``.json``; package data)."""
+
+LEARNED_ATTACKER_NAME = "adv-learned"
+"""The learned attacker's name (``--policy adv-learned``, ``funnel-arm attack --adversaries``)."""
 
 
 def shipped_agents(directory: str | Path = AGENTS_DIR) -> list[Path]:

@@ -43,7 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--policy",
         required=True,
         help="a scripted policy name (funnel-lin, ...), a saved agent .zip, package.module:factory "
-        "(a callable taking the env's TaskSpec and returning an object with SB3's predict), or random",
+        "(a callable taking the env's TaskSpec and returning an object with SB3's predict), random, or an "
+        "attacker (adv-bang, ..., adv-learned)",
     )
     parser.add_argument("--scenario", default="paper", help="paper, long, random or mismatch (default paper)")
     parser.add_argument(

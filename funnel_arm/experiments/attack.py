@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from train.store import ATTACKERS_DIR
+from train.store import ATTACKERS_DIR, LEARNED_ATTACKER_NAME
 
 __all__ = [
     "ATTACK_SEED_BASE",
@@ -58,7 +58,7 @@ EPISODE_COLUMNS = ("filter", "adversary", "scenario", "seed", "plant_m", "plant_
                    "beta_exit", "first_exit_time", "steps", "intervened_steps", "unverified_steps")  # fmt: skip
 ATTACK_OUTPUTS = ("attack.csv", "episodes.csv", "adv-learned.zip", "adv-learned.json")
 SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
-LEARNED_ATTACKER = ATTACKERS_DIR / "adv-learned.zip"
+LEARNED_ATTACKER = ATTACKERS_DIR / f"{LEARNED_ATTACKER_NAME}.zip"
 """The shipped learned attacker (PPO; its JSON holds the command that trained it)."""
 
 
