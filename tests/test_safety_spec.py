@@ -139,6 +139,8 @@ def test_wrappers_take_a_spec_or_a_shield_but_not_both_with_keywords():
         SafeActionWrapper(gym.make("FunnelArm-v0"), SafetySpec("funnel-lin"), filter_name="predictive")
     with pytest.raises(ValueError, match="shield must be a baselines.safety.Shield or SafetySpec, got dict"):
         SafeVectorEnv(FunnelArmVectorEnv(2), {"residual": "funnel-lin"})
+    with pytest.raises(ValueError, match=r"got str \(a filter by name: filter_name='robust'\)"):
+        SafeActionWrapper(gym.make("FunnelArm-v0"), "robust")
     built = Shield(task, "funnel-lin", 1.5)
     assert SafeActionWrapper(gym.make("FunnelArm-v0"), built).shield is built
 

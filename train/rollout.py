@@ -223,8 +223,8 @@ def resolve_policy(
         ``package.module:factory`` (a callable taking the env's ``TaskSpec`` and returning an object with
         stable-baselines3's ``predict``; the factory is tried once on the default task here), or
         ``random`` (a uniformly random agent seeded per episode), an attacker of
-        :data:`baselines.adversaries.ADVERSARIES` or ``adv-learned`` (the shipped learned attacker). A saved agent trained behind a
-        residual or a filter (its JSON's ``safety``) is evaluated behind the same.
+        :data:`baselines.adversaries.ADVERSARIES` or ``adv-learned`` (the shipped learned attacker). A saved
+        agent trained behind a residual or a filter (its JSON's ``safety``) is evaluated behind the same.
     label : str, optional
         The name in tables (default: the policy name, the agent's :func:`agent_label`, or the reference).
     flag : str

@@ -51,7 +51,8 @@ def resolve_shield(
     if isinstance(shield, SafetySpec):
         return shield.build_shield(task, substeps)
     if not isinstance(shield, Shield):
-        raise ValueError(f"shield must be a baselines.safety.Shield or SafetySpec, got {type(shield).__name__}")
+        hint = f" (a filter by name: filter_name={shield!r})" if isinstance(shield, str) else ""
+        raise ValueError(f"shield must be a baselines.safety.Shield or SafetySpec, got {type(shield).__name__}{hint}")
     shield.check_env(task, substeps)
     return shield
 
