@@ -202,6 +202,15 @@ def test_attack_plant_grid_runs_every_corner_of_the_published_box(tmp_path):
     assert (int(e["beta_exit"]), int(e["steps"])) == (out_b, steps)
 
 
+def test_attack_plant_box_narrows_the_grid(tmp_path):
+    out = tmp_path / "b"
+    argv = ["attack", "--filter", "none", "--adversaries", "funnel-lin", "--scenarios", "mismatch", "--plant-grid", "3",
+            "--plant-box", "m=1.1:1.2", "d=0.8:0.9", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    plants = [(float(e["plant_m"]), float(e["plant_c"]), float(e["plant_d"])) for e in _read(out / "episodes.csv")]
+    assert plants == [(m, c, d) for m in (1.1, 1.15, 1.2) for c in (0.8, 1.0, 1.2) for d in (0.8, 0.85, 0.9)]
+
+
 @pytest.mark.parametrize(
     "argv,flag",
     [
@@ -213,6 +222,11 @@ def test_attack_plant_grid_runs_every_corner_of_the_published_box(tmp_path):
         (["--filter", "robust", "--seed-base", "-1"], "--seed-base"),
         (["--filter", "robust", "--plant-grid", "1"], "--plant-grid"),
         (["--filter", "robust", "--plant-grid", "21"], "--plant-grid"),
+        (["--filter", "robust", "--plant-box", "m=1.1:1.2"], "--plant-grid"),
+        (["--filter", "robust", "--plant-grid", "2", "--plant-box", "m=1.1:1.3"], "--plant-box"),
+        (["--filter", "robust", "--plant-grid", "2", "--plant-box", "c=0.9:0.85"], "--plant-box"),
+        (["--filter", "robust", "--plant-grid", "2", "--plant-box", "l=1:1"], "--plant-box"),
+        (["--filter", "robust", "--plant-grid", "2", "--plant-box", "d=0.9"], "--plant-box"),
         (["--filter", "robust", "--adversaries", "no_such_module_xyz:make"], "--adversaries"),
         (["--filter", "robust", "--adversaries", "tests.test_attack:_read"], "--adversaries"),
     ],

@@ -20,12 +20,13 @@ from funnel_arm.experiments.attack import (
     UserAttacker,
     attack,
     is_user_adversary,
+    plant_grid,
     summarize,
     train_attacker,
 )
 from train.files import StagedDir
 
-__all__ = ["add_arguments", "run", "MAX_PLANT_GRID"]
+__all__ = ["add_arguments", "run", "parse_plant_box", "MAX_PLANT_GRID"]
 
 MAX_PLANT_GRID = 20
 """Largest ``--plant-grid`` (8000 plants)."""
@@ -49,11 +50,46 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plant-grid", type=int_at_least(2), default=None, metavar="K",
                         help="on mismatch, one episode on each of the K**3 plants of the grid over the published "
                              "box of m, c, d (corners included) instead of random draws")  # fmt: skip
+    parser.add_argument("--plant-box", nargs="+", default=None, metavar="NAME=LO:HI",
+                        help="with --plant-grid: the grid over this part of the published box only, e.g. m=1.1:1.2 "
+                             "c=0.8:0.9 (factors of the nominal m, c, d; a name left out keeps its published range)")
     parser.add_argument("--seed", type=int_at_least(0), default=0,
                         help="seed of the learned attacker's training with --train-learned (0)")
     parser.add_argument("--train-learned", type=int_at_least(1), default=None, metavar="STEPS",
                         help="first train a learned attacker for STEPS steps behind --filter (on mismatch), save it "
                              "as DIR/adv-learned.zip and attack with it")  # fmt: skip
+
+
+def parse_plant_box(items: list[str], grid: int | None, scenarios: list[str]) -> dict[str, tuple[float, float]]:
+    """``--plant-box NAME=LO:HI ...`` as ``{name: (lo, hi)}``, checked against the published box of each scenario.
+
+    Raises
+    ------
+    ValueError
+        Naming ``--plant-box`` (a malformed item, a name given twice, a range outside the published one) or
+        ``--plant-grid`` (missing: the box only narrows the grid).
+    """
+    if grid is None:
+        raise ValueError("--plant-box narrows the grid of --plant-grid K: give --plant-grid too")
+    box: dict[str, tuple[float, float]] = {}
+    for item in items:
+        name, _, rng = item.partition("=")
+        lo, sep, hi = rng.partition(":")
+        try:
+            pair = (float(lo), float(hi))
+        except ValueError:
+            pair = None
+        if not sep or pair is None:
+            raise ValueError(f"--plant-box: each item is NAME=LO:HI (e.g. m=1.1:1.2), got {item!r}")
+        if name in box:
+            raise ValueError(f"--plant-box: {name} is given twice")
+        box[name] = pair
+    for sc in scenarios:
+        try:
+            plant_grid(sc, 2, box)
+        except ValueError as exc:
+            raise ValueError(f"--plant-box: {str(exc).removeprefix('plant_box: ')}") from None
+    return box
 
 
 def run(args: argparse.Namespace) -> int:
@@ -112,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
     for sc in args.scenarios:
         if sc not in SCENARIO_ORDER:
             raise ValueError(f"--scenarios must be among {list(SCENARIO_ORDER)}, got {sc!r}")
+    box = None if args.plant_box is None else parse_plant_box(args.plant_box, args.plant_grid, args.scenarios)
     stage = StagedDir(args.out, "--out", outputs=ATTACK_OUTPUTS, command="funnel-arm attack")
     try:
         t0 = time.time()
@@ -122,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
                   f"({time.time() - t0:.0f} s)", flush=True)  # fmt: skip
         eps = attack(None if args.filter == "none" else args.filter, advs, list(args.scenarios), args.episodes_random,
                      args.episodes_mismatch, learned, args.batch, progress=True, seed_base=args.seed_base,
-                     grid_points=args.plant_grid)  # fmt: skip
+                     grid_points=args.plant_grid, plant_box=box)  # fmt: skip
         rows = summarize(eps)
         write_csv(stage.path / "attack.csv", rows, ATTACK_COLUMNS)
         write_csv(stage.path / "episodes.csv", eps, EPISODE_COLUMNS)

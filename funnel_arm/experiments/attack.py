@@ -211,25 +211,43 @@ def scenario_seeds(scenario: str, episodes_random: int, episodes_mismatch: int,
     return list(range(seed_base, seed_base + n))
 
 
-def plant_grid(scenario: str, points: int) -> np.ndarray | None:
+def plant_grid(scenario: str, points: int, box: dict[str, tuple[float, float]] | None = None) -> np.ndarray | None:
     """The ``points**3`` plants (factors of m, c, d, one row each) on the grid over ``scenario``'s published box.
 
     ``linspace(lo, hi, points)`` in each of m, c, d (the first slowest), the corners included; None for a
-    scenario whose published set fixes the plant (``paper``, ``long``, ``random``).
+    scenario whose published set fixes the plant (``paper``, ``long``, ``random``). ``box`` narrows the grid
+    to a part of the published box: ``{"m": (lo, hi), ...}`` (factors of the nominal values; a name left out
+    keeps its published range).
+
+    Raises
+    ------
+    ValueError
+        Naming the parameter of ``box`` that is not m, c or d, or whose range is empty, not finite or not
+        inside the published one.
     """
     from funnel_env.scenarios import get_scenario
 
-    box = get_scenario(scenario).uncertainty
-    if not {"m", "c", "d"} & set(box.uncertain):
+    published = get_scenario(scenario).uncertainty
+    if not {"m", "c", "d"} & set(published.uncertain):
         return None
-    axes = [np.linspace(*getattr(box, n), points) for n in ("m", "c", "d")]
+    ranges = {n: tuple(getattr(published, n)) for n in ("m", "c", "d")}
+    for n, r in (box or {}).items():
+        if n not in ranges:
+            raise ValueError(f"plant_box: the parameters are m, c and d, got {n!r}")
+        lo, hi = (float(v) for v in r)
+        plo, phi = ranges[n]
+        if not (np.isfinite(lo) and np.isfinite(hi) and plo <= lo <= hi <= phi):
+            raise ValueError(f"plant_box: the range of {n} must lie in {scenario}'s published [{plo}, {phi}] "
+                             f"(lo <= hi), got [{lo}, {hi}]")  # fmt: skip
+        ranges[n] = (lo, hi)
+    axes = [np.linspace(*ranges[n], points) for n in ("m", "c", "d")]
     return np.array(list(itertools.product(*axes)), dtype=float)
 
 
 def attack(filter_name: str | None, adversaries: list[str], scenarios: list[str], episodes_random: int = 200,
            episodes_mismatch: int = 200, learned: str | Path | None = None, batch: int = 50,
-           progress: bool = False, seed_base: int = ATTACK_SEED_BASE,
-           grid_points: int | None = None) -> list[dict[str, Any]]:  # fmt: skip
+           progress: bool = False, seed_base: int = ATTACK_SEED_BASE, grid_points: int | None = None,
+           plant_box: dict[str, tuple[float, float]] | None = None) -> list[dict[str, Any]]:  # fmt: skip
     """Every adversary on every scenario behind ``filter_name``; the episode rows (:data:`EPISODE_COLUMNS`).
 
     ``adversaries`` holds names of the zoo (:data:`baselines.adversaries.ADVERSARIES`), ``adv-learned`` (the
@@ -238,12 +256,12 @@ def attack(filter_name: str | None, adversaries: list[str], scenarios: list[str]
     ``package.module:factory`` (:class:`UserAttacker`); the seeds are :func:`scenario_seeds` from
     ``seed_base``. With ``grid_points`` (``--plant-grid``), a scenario whose published set holds other plants
     (``mismatch``) runs one episode on each plant of :func:`plant_grid` instead (seeds ``seed_base + i``),
-    ``episodes_mismatch`` unused.
+    ``episodes_mismatch`` unused; ``plant_box`` (``--plant-box``) narrows that grid to a part of the box.
     """
     out: list[dict[str, Any]] = []
     for adv in adversaries:
         for sc in scenarios:
-            grid = None if grid_points is None else plant_grid(sc, grid_points)
+            grid = None if grid_points is None else plant_grid(sc, grid_points, plant_box)
             seeds = scenario_seeds(sc, episodes_random, episodes_mismatch, seed_base) if grid is None else \
                 list(range(seed_base, seed_base + grid.shape[0]))  # fmt: skip
             t0 = time.time()
