@@ -96,6 +96,14 @@ def test_plan_uses_the_shipped_agents_settings(tmp_path, rl_extra):
     assert (ppo["eval_freq"], ppo["ckpt_freq"], sac["eval_freq"], sac["ckpt_freq"]) == (10_000, 10_000, 10_000, 10_000)
     assert sac["safety"] == SafetySpec("funnel-lin", 1.0, "predictive")
     assert plans[3].out == str((tmp_path / "runs" / "sac-res-filter" / "seed-1").absolute())
+    # a variant trains as the shipped agent of that variant where there is one (sac_robust_filtered: 180k steps),
+    # else as its base algorithm's (td3+robust: td3's)
+    robust = plan_sweep(tmp_path / "runs", "sac+robust,td3+robust", "0")
+    shipped_robust = json.loads((Path("train/agents") / "sac_robust_filtered.json").read_text())
+    shipped_td3 = json.loads((Path("train/agents") / "td3.json").read_text())
+    assert shipped_robust["timesteps_total"] != shipped_sac["timesteps_total"]
+    assert robust[0].kwargs["timesteps"] == shipped_robust["timesteps_total"]
+    assert robust[1].kwargs["timesteps"] == shipped_td3["timesteps_total"]
     over = plan_sweep(tmp_path / "runs", "td3", "3", timesteps=500, eval_freq=100, n_envs=2)[0].kwargs
     assert (over["timesteps"], over["eval_freq"], over["ckpt_freq"], over["n_envs"]) == (500, 100, 100, 2)
     assert not (tmp_path / "runs").exists()  # planning writes nothing

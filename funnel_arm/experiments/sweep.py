@@ -2,7 +2,8 @@
 
 ``funnel-arm sweep --algos ppo,sac,td3 --seeds 0-4 --out runs/`` trains every (algorithm, seed) into
 ``runs/ALGO/seed-S/`` with :func:`train.trainer.train`, with the settings of the shipped agent of that
-algorithm (``train/agents/ALGO.json``: scenario, ``timesteps_total``, ``n_envs``; the default
+algorithm (``train/agents/ALGO.json``, or for a safe variant the shipped agent trained with it, e.g.
+``sac_robust_filtered.json`` for ``sac+robust``: scenario, ``timesteps_total``, ``n_envs``; the default
 hyperparameter file ``train/hyperparams/ALGO.yml``; evaluation and checkpoint every
 :data:`EVAL_FREQ` steps) unless a flag overrides them.
 
@@ -245,8 +246,14 @@ def algo_of_dir(name: str) -> str | None:
     return None
 
 
-def shipped_settings(base: str, agents_dir: str | Path = AGENTS_DIR) -> dict[str, Any]:
+def shipped_settings(
+    base: str, agents_dir: str | Path = AGENTS_DIR, safety: SafetySpec | None = None
+) -> dict[str, Any]:
     """The training settings of the shipped agent of ``base``: scenario, timesteps, n_envs, eval/checkpoint freq.
+
+    With a safe variant's ``safety``, those of the shipped agent trained with the same base algorithm and the
+    same safety configuration where there is one (``sac+robust``: ``sac_robust_filtered.json``), else the
+    base algorithm's (``BASE.json``).
 
     Raises
     ------
@@ -254,6 +261,16 @@ def shipped_settings(base: str, agents_dir: str | Path = AGENTS_DIR) -> dict[str
         If ``agents_dir/BASE.json`` is missing or lacks a setting (the message names it).
     """
     path = Path(agents_dir) / f"{base}.json"
+    if safety is not None and safety.to_dict():
+        want = safety.to_dict()
+        for cand in sorted(Path(agents_dir).glob("*.json")):
+            try:
+                doc = json.loads(cand.read_text())
+            except (OSError, ValueError):
+                continue
+            if isinstance(doc, dict) and doc.get("algo") == base and doc.get("safety") == want:
+                path = cand
+                break
     try:
         doc = json.loads(path.read_text())
         settings = {k: doc[k] for k in ("scenario", "timesteps_total", "n_envs")}
@@ -374,7 +391,7 @@ def plan_sweep(
     hyperparams = dict(hyperparams or {})
     plans: list[RunPlan] = []
     for spec in algos:
-        settings = shipped_settings(spec.base, agents_dir)
+        settings = shipped_settings(spec.base, agents_dir, spec.safety)
         hp_path = hyperparams.get(spec.name, hyperparams.get(spec.base))
         where = str(hp_path or f"train/hyperparams/{spec.base}.yml")
         try:
