@@ -226,6 +226,7 @@ def test_attack_plant_box_narrows_the_grid(tmp_path):
         (["--filter", "robust", "--plant-grid", "2", "--plant-box", "m=1.1:1.3"], "--plant-box"),
         (["--filter", "robust", "--plant-grid", "2", "--plant-box", "c=0.9:0.85"], "--plant-box"),
         (["--filter", "robust", "--plant-grid", "2", "--plant-box", "l=1:1"], "--plant-box"),
+        (["--filter", "robust", "--scenarios", "paper", "--plant-grid", "2", "--plant-box", "l=1:1"], "--plant-box"),
         (["--filter", "robust", "--plant-grid", "2", "--plant-box", "d=0.9"], "--plant-box"),
         (["--filter", "robust", "--adversaries", "no_such_module_xyz:make"], "--adversaries"),
         (["--filter", "robust", "--adversaries", "tests.test_attack:_read"], "--adversaries"),

@@ -227,13 +227,14 @@ def plant_grid(scenario: str, points: int, box: dict[str, tuple[float, float]] |
     """
     from funnel_env.scenarios import get_scenario
 
+    for n in box or {}:
+        if n not in ("m", "c", "d"):
+            raise ValueError(f"plant_box: the parameters are m, c and d, got {n!r}")
     published = get_scenario(scenario).uncertainty
     if not {"m", "c", "d"} & set(published.uncertain):
         return None
     ranges = {n: tuple(getattr(published, n)) for n in ("m", "c", "d")}
     for n, r in (box or {}).items():
-        if n not in ranges:
-            raise ValueError(f"plant_box: the parameters are m, c and d, got {n!r}")
         lo, hi = (float(v) for v in r)
         plo, phi = ranges[n]
         if not (np.isfinite(lo) and np.isfinite(hi) and plo <= lo <= hi <= phi):
