@@ -22,7 +22,7 @@ from funnel_env.metrics import aggregate, summarize
 from train.errors import CheckpointError, UserPolicyError
 from train.store import (
     AGENTS_DIR,
-    ATTACKERS_DIR,
+    LEARNED_ATTACKER,
     LEARNED_ATTACKER_NAME,
     SB3Agent,
     agent_label,
@@ -249,7 +249,7 @@ def resolve_policy(
     if name_or_path in ADVERSARIES:  # the attackers of funnel-arm attack
         return PolicySpec(label or name_or_path, factory=ADVERSARIES[name_or_path], flag=user_flag)
     if name_or_path == LEARNED_ATTACKER_NAME:  # the shipped learned attacker, a saved agent
-        name_or_path = str(ATTACKERS_DIR / f"{LEARNED_ATTACKER_NAME}.zip")
+        name_or_path = str(LEARNED_ATTACKER)
     if ":" in str(name_or_path) and not Path(name_or_path).exists():
         import gymnasium as gym
 

@@ -369,6 +369,9 @@ ATTACKERS_DIR = Path(__file__).resolve().parent / "attackers"
 LEARNED_ATTACKER_NAME = "adv-learned"
 """The learned attacker's name (``--policy adv-learned``, ``funnel-arm attack --adversaries``)."""
 
+LEARNED_ATTACKER = ATTACKERS_DIR / f"{LEARNED_ATTACKER_NAME}.zip"
+"""The shipped learned attacker (PPO; its JSON holds the command that trained it)."""
+
 
 def shipped_agents(directory: str | Path = AGENTS_DIR) -> list[Path]:
     """The ``.zip`` files of the agents in ``directory`` (sorted)."""

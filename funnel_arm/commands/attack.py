@@ -16,6 +16,7 @@ from funnel_arm.experiments.attack import (
     ATTACK_SEED_BASE,
     EPISODE_COLUMNS,
     LEARNED_ATTACKER,
+    LEARNED_ATTACKER_NAME,
     SCENARIO_ORDER,
     UserAttacker,
     attack,
@@ -103,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     if args.filter != "none" and args.filter not in FILTERS:
         raise ValueError(f"--filter must be one of {sorted(FILTERS) + ['none']}, got {args.filter!r}")
     have_sb3 = importlib.util.find_spec("stable_baselines3") is not None
-    allowed = list(ADVERSARIES) + ["adv-learned"]
+    allowed = list(ADVERSARIES) + [LEARNED_ATTACKER_NAME]
     if args.train_learned is not None:
         if args.filter == "none":
             raise ValueError("--train-learned needs a filter (--filter predictive, robust, ...)")
@@ -113,8 +114,8 @@ def run(args: argparse.Namespace) -> int:
 
         require_extra("stable_baselines3", "torch", what="--train-learned")
     learned_ok = have_sb3 and (args.learned is not None or args.train_learned is not None or LEARNED_ATTACKER.is_file())
-    advs = args.adversaries if args.adversaries is not None else list(ADVERSARIES) + (["adv-learned"] if learned_ok
-                                                                                      else [])  # fmt: skip
+    default = list(ADVERSARIES) + ([LEARNED_ATTACKER_NAME] if learned_ok else [])
+    advs = args.adversaries if args.adversaries is not None else default
     from baselines import POLICIES
 
     scripted = list(POLICIES)
@@ -133,10 +134,10 @@ def run(args: argparse.Namespace) -> int:
                 UserAttacker(a, task)
     if not advs:
         raise ValueError(f"--adversaries: give at least one of {allowed}")
-    if "adv-learned" in advs and args.train_learned is None:
+    if LEARNED_ATTACKER_NAME in advs and args.train_learned is None:
         from funnel_env.extras import require_extra
 
-        require_extra("stable_baselines3", "torch", what="adv-learned")
+        require_extra("stable_baselines3", "torch", what=LEARNED_ATTACKER_NAME)
         path = Path(args.learned) if args.learned else LEARNED_ATTACKER
         if not path.is_file():
             raise ValueError(f"--learned: {path} is not a file (a saved PPO agent, NAME.zip)")
@@ -154,7 +155,8 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.time()
         learned = args.learned
         if args.train_learned is not None:
-            learned = train_attacker(args.filter, stage.path / "adv-learned", args.train_learned, seed=args.seed)
+            learned = train_attacker(args.filter, stage.path / LEARNED_ATTACKER_NAME, args.train_learned,
+                                     seed=args.seed)  # fmt: skip
             print(f"trained the learned attacker behind {args.filter} for {args.train_learned} steps "
                   f"({time.time() - t0:.0f} s)", flush=True)  # fmt: skip
         eps = attack(None if args.filter == "none" else args.filter, advs, list(args.scenarios), args.episodes_random,

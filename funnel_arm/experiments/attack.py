@@ -30,13 +30,14 @@ from typing import Any
 
 import numpy as np
 
-from train.store import ATTACKERS_DIR, LEARNED_ATTACKER_NAME
+from train.store import LEARNED_ATTACKER, LEARNED_ATTACKER_NAME
 
 __all__ = [
     "ATTACK_SEED_BASE",
     "ATTACK_COLUMNS",
     "EPISODE_COLUMNS",
     "LEARNED_ATTACKER",
+    "LEARNED_ATTACKER_NAME",
     "attack_batch",
     "attack",
     "summarize",
@@ -58,8 +59,6 @@ EPISODE_COLUMNS = ("filter", "adversary", "scenario", "seed", "plant_m", "plant_
                    "beta_exit", "first_exit_time", "steps", "intervened_steps", "unverified_steps")  # fmt: skip
 ATTACK_OUTPUTS = ("attack.csv", "episodes.csv", "adv-learned.zip", "adv-learned.json")
 SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
-LEARNED_ATTACKER = ATTACKERS_DIR / f"{LEARNED_ATTACKER_NAME}.zip"
-"""The shipped learned attacker (PPO; its JSON holds the command that trained it)."""
 
 
 class UserAttacker:
@@ -102,7 +101,7 @@ def is_user_adversary(name: str) -> bool:
 class LearnedAttacker:
     """An SB3 agent as an attacker: ``predict(obs)`` -> torques (its actions are in [-1, 1] x u_max)."""
 
-    name = "adv-learned"
+    name = LEARNED_ATTACKER_NAME
 
     def __init__(self, path: str | Path, task: Any) -> None:
         from stable_baselines3 import PPO
@@ -142,7 +141,7 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
     if filter_name is not None:
         venv = SafeVectorEnv(venv, filter_name=filter_name, **filter_kwargs)
     pol: Any
-    if adversary == "adv-learned":
+    if adversary == LEARNED_ATTACKER_NAME:
         pol = LearnedAttacker(learned or LEARNED_ATTACKER, task)
     elif is_user_adversary(adversary):
         pol = UserAttacker(adversary, task)

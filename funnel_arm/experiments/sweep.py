@@ -44,7 +44,7 @@ from baselines.safety.spec import SafetySpec
 from funnel_arm.experiments.evaluate import TABLE_COLUMNS
 from train.config import ALGOS, TRAIN_SEED_LIMIT, load_hyperparams, split_hyperparams
 from train.files import write_csv
-from train.store import AGENTS_DIR, identity_mismatch
+from train.store import AGENTS_DIR, identity_mismatch, shipped_agents
 
 __all__ = [
     "EVAL_FREQ",
@@ -263,7 +263,7 @@ def shipped_settings(
     path = Path(agents_dir) / f"{base}.json"
     if safety is not None and safety.to_dict():
         want = safety.to_dict()
-        for cand in sorted(Path(agents_dir).glob("*.json")):
+        for cand in (z.with_suffix(".json") for z in shipped_agents(agents_dir)):
             try:
                 doc = json.loads(cand.read_text())
             except (OSError, ValueError):
