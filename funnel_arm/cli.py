@@ -37,6 +37,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "aggregate": (_C + "aggregate", "interval estimates over seeds (IQM, CIs, profiles) from a runs.csv"),
     "attack": (_C + "attack", "run the adversary zoo behind a safety filter on every scenario"),
     "tune": (_C + "tune", "tune an algorithm's hyperparameters with Optuna (SQLite study, resumable, workers)"),
+    "animate": (_C + "animate", "one episode of several policies side by side, as an animated GIF or WebP"),
     "oracle": (_C + "oracle", "solve the optimal-control lower bound (oracle) of the tracking error per episode"),
 }
 

@@ -35,6 +35,7 @@ __all__ = [
     "plot_improvement",
     "plot_profiles",
     "plot_curves",
+    "write_animation",
 ]
 
 
@@ -536,3 +537,49 @@ def plot_curves(path: Path, curves: list[dict[str, Any]]) -> list[str]:
     fig.savefig(path, dpi=80)
     plt.close(fig)
     return [path.name]
+
+
+def write_animation(recordings: Sequence[Any], path: Path, fps: float, scale: float = 0.5) -> Path:
+    """The recordings side by side, each under its label, as an animated GIF or WebP (by ``path``'s suffix).
+
+    Parameters
+    ----------
+    recordings : sequence of Recording
+        From :func:`funnel_arm.experiments.animate.record_frames`; a shorter one (an episode that ended
+        early) holds its last frame.
+    path : Path
+        ``.gif`` or ``.webp``.
+    fps : float
+        Frames per second of the file, > 0.
+    scale : float
+        Size of each panel relative to the renderer's frame, in (0, 1].
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    from PIL import Image, ImageDraw
+
+    n = max(len(r.frames) for r in recordings)
+    h0, w0 = recordings[0].frames[0].shape[:2]
+    w, h, band = max(1, round(w0 * scale)), max(1, round(h0 * scale)), 18
+    pictures = []
+    for k in range(n):
+        canvas = Image.new("RGB", (w * len(recordings), h + band), (250, 250, 247))
+        draw = ImageDraw.Draw(canvas)
+        for i, r in enumerate(recordings):
+            frame = Image.fromarray(r.frames[min(k, len(r.frames) - 1)]).resize((w, h), Image.LANCZOS)
+            canvas.paste(frame, (i * w, band))
+            verdict = "success" if r.success else "failure"
+            draw.text((i * w + 6, 3), f"{r.label}: RMS {r.rms_error:.2e} rad, {verdict}", fill=(30, 30, 30))
+        pictures.append(canvas)
+    duration = round(1000.0 / fps)
+    if path.suffix.lower() == ".webp":
+        pictures[0].save(path, save_all=True, append_images=pictures[1:], duration=duration, loop=0, quality=70)
+        return path
+    # GIF: one palette for every frame (the renderer draws few colours), a much smaller file than one per frame
+    first = pictures[-1].quantize(colors=64, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+    frames = [p.quantize(palette=first, dither=Image.Dither.NONE) for p in pictures]
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=duration, loop=0, optimize=True)
+    return path

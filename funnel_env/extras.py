@@ -22,6 +22,7 @@ EXTRA_OF_MODULE: dict[str, str] = {
     "tqdm": "rl",
     "rich": "rl",
     "matplotlib": "plots",
+    "PIL": "plots",
     "numba": "fast",
     "pygame": "render",
     "optuna": "tune",
