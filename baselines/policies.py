@@ -137,7 +137,8 @@ class FunnelHGPolicy(_FunnelNewOutput):
     ) -> None:
         if len(observer_gains) != 3 or not all(float(g) > 0.0 for g in observer_gains):
             raise ValueError(f"observer_gains must be three numbers > 0, got {observer_gains!r}")
-        self.observer_gains = tuple(float(g) for g in observer_gains)
+        l1, l2, l3 = (float(g) for g in observer_gains)
+        self.observer_gains = (l1, l2, l3)
         self._disc: dict[float, tuple[NDArray, NDArray]] = {}
         super().__init__(task, gain_cap)
 

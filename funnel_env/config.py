@@ -28,6 +28,7 @@ __all__ = [
     "as_bool",
     "resolve",
     "ENV_ATTRIBUTES",
+    "ConfiguredEnv",
 ]
 
 MAX_SUBSTEP = 0.01
@@ -299,6 +300,22 @@ ENV_ATTRIBUTES: tuple[str, ...] = (
     "x0",
 )
 """The configuration entries that the environments expose as attributes of the same name."""
+
+
+class ConfiguredEnv:
+    """The attributes :func:`resolve` sets on an environment (:data:`ENV_ATTRIBUTES` and ``config``), declared."""
+
+    config: EnvConfig
+    scenario: Scenario
+    dt: float
+    horizon: float
+    n_steps: int
+    u_max: float
+    substeps: int
+    normalize_action: bool
+    terminate_on_violation: bool
+    imperfections: Imperfections
+    x0: tuple[float, float, float, float]
 
 
 def resolve(

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -143,7 +144,7 @@ def in_B(x: ArrayLike) -> NDArray:
 
 
 # -- integration: Dormand-Prince 5(4) used as a fixed-step method (tableau in funnel_env.kernels) ------
-def stage_times(t: float, dt: float, substeps: int) -> list[float]:
+def stage_times(t: float | NDArray[np.float64], dt: float, substeps: int) -> list[Any]:
     """The times at which one control period from ``t`` evaluates the disturbance, in stage order.
 
     ``1 + 5 substeps`` times: ``t``, then for substep ``i`` (``t_i = t + i h``, ``h = dt / substeps``)

@@ -96,7 +96,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from funnel_env.config import MAX_SUBSTEP, EnvConfig, default_substeps, resolve
+from funnel_env.config import MAX_SUBSTEP, ConfiguredEnv, EnvConfig, default_substeps, resolve
 from funnel_env.disturbances import SumOfSines
 from funnel_env.dynamics import dopri5_step, stage_time_grid
 from funnel_env.funnels import Funnel
@@ -184,7 +184,7 @@ class TaskSpec:
         return a / self.u_max if self.normalize_action else a
 
 
-class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
+class FunnelArmEnv(ConfiguredEnv, gym.Env[NDArray[np.float64], NDArray[np.float64]]):
     """The FunnelArm-v0 environment; see the module docstring for spaces, reward and episode end."""
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 100}
@@ -242,8 +242,8 @@ class FunnelArmEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         obs = observation(t, *self._x, self._sigma, *r, width, ref.y0, ref.yf)
         self._last = _INFO_ENTRIES(obs)
         if self._imp_obs:  # the agent sees a noisy measurement; info, reward and episode end the true state
-            xm = np.add(self._x, self.np_random.standard_normal(4) * self._obs_std).tolist()
-            obs = observation(t, *xm, self._sigma, *r, width, ref.y0, ref.yf)
+            a, b, ad, bd = np.add(self._x, self.np_random.standard_normal(4) * self._obs_std).tolist()
+            obs = observation(t, a, b, ad, bd, self._sigma, *r, width, ref.y0, ref.yf)
         return np.array(obs, dtype=np.float64)
 
     def _actuate(self, u: float) -> float:

@@ -17,6 +17,7 @@ a later process loads them from there.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numba
 import numpy as np
@@ -155,7 +156,7 @@ def _compile_all() -> dict[str, object]:
     return done
 
 
-compiled = _compile_all()
+compiled: dict[str, Any] = _compile_all()
 """The compiled kernels by name (numba dispatchers; the first call of each loads it from the cache or compiles
 it), and the loops over the arms (``_step``, ``_observe_all``)."""
 _step_nb = compiled["_step"]

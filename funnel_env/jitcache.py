@@ -164,8 +164,8 @@ def module_source(
             v = g[name]
             if isinstance(v, types.ModuleType):
                 imports[name] = f"import {v.__name__}" + (f" as {name}" if v.__name__ != name else "")
-            elif isinstance(v, types.BuiltinFunctionType) and getattr(math, v.__name__, None) is v:
-                imports[name] = f"from math import {v.__name__}" + (f" as {name}" if v.__name__ != name else "")
+            elif isinstance(v, types.BuiltinFunctionType) and getattr(math, fname := v.__name__, None) is v:
+                imports[name] = f"from math import {fname}" + (f" as {name}" if fname != name else "")
             elif isinstance(v, (bool, int, float)) and not isinstance(v, type):
                 if name in consts and (consts[name] != v or type(consts[name]) is not type(v)):
                     raise ValueError(f"functions: the global {name!r} has two values ({consts[name]!r}, {v!r})")

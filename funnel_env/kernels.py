@@ -304,7 +304,12 @@ def _inlined_def(name: str) -> ast.FunctionDef:
     out: list[ast.stmt] = []
     for n, st in enumerate(_strip_docstring(fdef.body)):
         call = st.value if isinstance(st, ast.Assign) else None
-        if isinstance(call, ast.Call) and isinstance(call.func, ast.Name) and call.func.id in CALLS[name]:
+        if (
+            isinstance(st, ast.Assign)
+            and isinstance(call, ast.Call)
+            and isinstance(call.func, ast.Name)
+            and call.func.id in CALLS[name]
+        ):
             stmts, value = _instantiate(_inlined_def(call.func.id), call.args, f"_{n}")
             out.extend(stmts)
             out.append(ast.Assign(targets=st.targets, value=value))
@@ -331,6 +336,7 @@ def _instantiate(fdef: ast.FunctionDef, args: list[ast.expr], suffix: str) -> tu
         def visit_Name(self, node: ast.Name) -> ast.Name:
             return ast.copy_location(ast.Name(id=rename.get(node.id, node.id), ctx=node.ctx), node)
 
+    assert ret.value is not None  # a kernel returns a value
     return [_Rename().visit(st) for st in assigns], _Rename().visit(ret.value)
 
 

@@ -34,7 +34,7 @@ from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
 from funnel_env.backends import batch_integrator
-from funnel_env.config import EnvConfig, resolve
+from funnel_env.config import ConfiguredEnv, EnvConfig, resolve
 from funnel_env.disturbances import SumOfSines
 from funnel_env.dynamics import stage_time_grid
 from funnel_env.env import FunnelArmEnv
@@ -123,7 +123,7 @@ def _check_autoreset_mode(mode: Any) -> AutoresetMode:
     raise ValueError(f"autoreset_mode must be an AutoresetMode or one of {allowed}, got {mode!r}")
 
 
-class FunnelArmVectorEnv(VectorEnv):
+class FunnelArmVectorEnv(ConfiguredEnv, VectorEnv):
     """``num_envs`` FunnelArm-v0 environments stepped as one batch (see the module docstring).
 
     Parameters
@@ -204,12 +204,12 @@ class FunnelArmVectorEnv(VectorEnv):
         self._dist_table = np.zeros((1 + DISTURBANCES_PER_STEP * self.substeps, self.n_steps + 2))
 
         # per-sub-env state
-        self._rngs: list[np.random.Generator | None] = [None] * n
+        self._rngs: list[Any] = [None] * n  # a np.random.Generator per sub-env once seeded
         self._seeds: list[int | None] = [None] * n
         self.episodes: list[Episode | None] = [None] * n
         self._integ = batch_integrator(n, backend)
         self.backend: str = self._integ.name
-        self._observe_all = None  # the numba backend also compiles the single env's observation and reward
+        self._observe_all: Any = None  # the numba backend also compiles the single env's observation and reward
         if self.backend == "numba":
             from funnel_env.fast import observe_all
 
@@ -404,8 +404,8 @@ class FunnelArmVectorEnv(VectorEnv):
         elif any(e.disturbance != self._shared_dist for e in eps):
             # a scenario whose disturbance varies after all: switch every sub-env to its own coefficients
             self._use_table = False
-            live = [i for i, e in enumerate(self.episodes) if e is not None]
-            self._set_phasors(live, [self.episodes[i].disturbance for i in live])
+            live = [(i, e) for i, e in enumerate(self.episodes) if e is not None]
+            self._set_phasors([i for i, _ in live], [e.disturbance for _, e in live])
 
     def reset(
         self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None

@@ -37,11 +37,11 @@ def check_residual_bound(value: Any, name: str = "residual_bound") -> float:
     ValueError
         Naming ``name``: not a finite number > 0, or above :data:`MAX_RESIDUAL_BOUND`.
     """
-    if isinstance(value, bool) or not isinstance(value, Real) or not (math.isfinite(value) and value > 0):
+    if isinstance(value, bool) or not isinstance(value, Real) or not (math.isfinite(v := float(value)) and v > 0):
         raise ValueError(f"{name} must be a finite number > 0 (N m), got {value!r}")
-    if value > MAX_RESIDUAL_BOUND:
+    if v > MAX_RESIDUAL_BOUND:
         raise ValueError(f"{name} must lie in (0, {MAX_RESIDUAL_BOUND:g}] N m, got {value!r}")
-    return float(value)
+    return v
 
 
 class ResidualLaw:

@@ -79,7 +79,7 @@ class SafeActionWrapper(gym.Wrapper):
                  residual_bound: float | None = None, filter_name: str | None = None,
                  **filter_kwargs: Any) -> None:  # fmt: skip
         super().__init__(env)
-        base = env.unwrapped
+        base: Any = env.unwrapped  # a FunnelArmEnv: its task and substeps
         self.shield = resolve_shield(base.task, getattr(base, "substeps", None), shield, residual, residual_bound,
                                      filter_name, **filter_kwargs)  # fmt: skip
         self.action_space = self.shield.action_space
@@ -126,7 +126,7 @@ class SafeVectorEnv(VectorWrapper):
         super().__init__(env)
         task = getattr(env, "task", None)
         if task is None:
-            task = env.get_attr("task")[0]
+            task = env.get_attr("task")[0]  # type: ignore[attr-defined]  # SyncVectorEnv / AsyncVectorEnv
         self.shield = resolve_shield(task, getattr(env, "substeps", None), shield, residual, residual_bound,
                                      filter_name, **filter_kwargs)  # fmt: skip
         self.single_action_space = self.shield.action_space
