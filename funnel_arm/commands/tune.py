@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 from funnel_arm.commands.argtypes import int_at_least
-from funnel_arm.experiments.tune import TuneConfig, tune
+from funnel_arm.experiments.tune import JOURNAL_SCHEME, StorageError, TuneConfig, redact, tune
 from funnel_env.extras import require_extra
 from train.config import ALGOS, TRAIN_SEED_LIMIT
 
@@ -29,6 +29,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--timesteps", type=int_at_least(1), required=True, help="training steps per trial")
     parser.add_argument("--study-dir", required=True, help="directory of the study (study.db, trials/, best.yml)")
+    parser.add_argument(
+        "--storage",
+        metavar="URL",
+        help="Optuna storage of the study, shared by workers on several machines: postgresql://USER:PASSWORD@HOST/DB, "
+        f"mysql://..., sqlite:///PATH or {JOURNAL_SCHEME}PATH (a journal file); default DIR/study.db",
+    )
+    parser.add_argument(
+        "--study-name", metavar="NAME", help="the study's name in its storage (default funnel-arm-ALGO)"
+    )
     parser.add_argument("--workers", type=int_at_least(1), default=1, help="worker processes on the study (default 1)")
     parser.add_argument(
         "--seed",
@@ -73,7 +82,10 @@ def run(args: argparse.Namespace) -> int:
         get_scenario(args.scenario)
     except ValueError as exc:
         raise ValueError(f"--scenario: {exc}") from None
-    command = "funnel-arm " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else None
+    if args.study_name is not None and not args.study_name.strip():
+        raise ValueError("--study-name must not be empty")
+    argv = [redact(a) if a == args.storage else a for a in sys.argv[1:]]  # no password in the records
+    command = "funnel-arm " + " ".join(shlex.quote(a) for a in argv) if sys.argv else None
     cfg = TuneConfig(
         algo=args.algo,
         trials=args.trials,
@@ -86,8 +98,13 @@ def run(args: argparse.Namespace) -> int:
         heartbeat=args.heartbeat,
         seeds_per_trial=args.seeds_per_trial,
         command=command,
+        storage=args.storage,
+        study=args.study_name,
     )
     t0 = time.time()
-    tune(cfg, workers=args.workers, log=lambda line: print(line, flush=True))
+    try:
+        tune(cfg, workers=args.workers, log=lambda line: print(line, flush=True))
+    except StorageError as exc:
+        raise ValueError(f"--storage {exc}") from None
     print(f"done in {time.time() - t0:.0f} s")
     return 0

@@ -52,6 +52,8 @@ from train.config import ALGOS, ENV_ID, TRAIN_SEED_LIMIT, load_hyperparams, pars
 __all__ = [
     "STUDY_FILE",
     "BEST_FILE",
+    "STORAGE_FILE",
+    "JOURNAL_SCHEME",
     "STARTUP_TRIALS",
     "SEARCH_SPACES",
     "SHIPPED_PARAMS",
@@ -62,6 +64,10 @@ __all__ = [
     "python_literal",
     "study_name",
     "check_study_dir",
+    "StorageError",
+    "storage_url",
+    "redact",
+    "open_storage",
     "create_study",
     "work",
     "tune",
@@ -75,6 +81,10 @@ BEST_FILE = "best.yml"
 TRIALS_FILE = "trials.csv"
 TRIALS_DIR = "trials"
 LOCK_FILE = ".trials.lock"
+STORAGE_FILE = "storage.json"
+"""With a storage other than the default: the storage and study whose trials ``--study-dir`` holds."""
+JOURNAL_SCHEME = "journal:"
+"""A storage ``journal:PATH`` is Optuna's journal file ``PATH`` (``journal:///abs/path.log``: ``/abs/path.log``)."""
 STARTUP_TRIALS = 10
 """Trials drawn at random before TPE models the results, and completed trials before the pruner prunes (zoo's
 ``--n-startup-trials`` default)."""
@@ -194,6 +204,13 @@ class TuneConfig:
         theirs (:func:`trial_objective`).
     command : str, optional
         The command line (recorded in the study and in ``best.yml``).
+    storage : str, optional
+        The Optuna storage of the study, shared by workers on several machines: an RDB URL
+        (``postgresql://USER:PASSWORD@HOST/DB``, ``mysql://...``, ``sqlite:///PATH``) or ``journal:PATH``, a
+        journal file (:data:`JOURNAL_SCHEME`). Default: SQLite in ``study_dir/study.db``. Each machine keeps its
+        own ``study_dir`` (its trials' runs, ``trials.csv``, ``best.yml``).
+    study : str, optional
+        The study's name in its storage (default ``funnel-arm-ALGO``).
     """
 
     algo: str
@@ -207,6 +224,12 @@ class TuneConfig:
     heartbeat: int = 30
     seeds_per_trial: int = 1
     command: str | None = None
+    storage: str | None = None
+    study: str | None = None
+
+    def name(self) -> str:
+        """The study's name in its storage: ``study``, default :func:`study_name` of ``algo``."""
+        return self.study or study_name(self.algo)
 
     def settings(self) -> dict[str, Any]:
         """What the study records and checks when it is continued."""
@@ -386,38 +409,63 @@ def _read_studies(db: Path) -> list[tuple[str, dict[str, Any]]]:
 
 
 def check_study_dir(cfg: TuneConfig) -> None:
-    """Check ``cfg.study_dir`` before anything is written to it.
+    """Check ``cfg.study_dir`` (and ``cfg.storage``) before anything is written to either.
 
     Raises
     ------
+    StorageError
+        If ``cfg.storage`` cannot be opened (see :func:`open_storage`).
     ValueError
         Naming ``--study-dir`` if it is a file, cannot be written, holds a database that is not an Optuna
-        study or trials without a database; ``--algo`` if its study is another algorithm's; the flag of a
-        setting (``--timesteps``, ``--scenario``, ``--evaluations``, ``--eval-episodes``, ``--seeds-per-trial``) its
+        study, trials without a database, or (with ``cfg.storage``) a local study or the trials of another
+        storage's study; ``--algo`` if its study is another algorithm's; the flag of a setting
+        (``--timesteps``, ``--scenario``, ``--evaluations``, ``--eval-episodes``, ``--seeds-per-trial``) its
         study was run with otherwise.
     """
     d = Path(cfg.study_dir)
     if d.exists() and not d.is_dir():
         raise ValueError(f"--study-dir: {d} is a file, not a directory")
     db = d / STUDY_FILE
-    if db.exists():
-        for name, settings in _read_studies(db):
-            if name != study_name(cfg.algo):
-                other = settings.get("algo", name)
+    if cfg.storage is not None:
+        if db.exists():
+            raise ValueError(f"--study-dir: {d} holds a local study ({STUDY_FILE}); choose another --study-dir")
+        storage = open_storage(cfg)
+        marker = _read_marker(d)
+        if marker is None and (d / TRIALS_DIR).exists():
+            raise ValueError(f"--study-dir: {d} holds {TRIALS_DIR}/ of an unknown study; choose another --study-dir")
+        try:
+            study_id = storage.get_study_id_from_name(cfg.name())
+        except KeyError:
+            study_id = None
+        attrs = storage.get_study_user_attrs(study_id) if study_id is not None else {}
+        if marker is not None and marker != _marker(cfg, attrs.get("uid")):
+            raise ValueError(
+                f"--study-dir: {d} holds the trials of the study {marker.get('study')!r} in "
+                f"{marker.get('storage')}; choose another --study-dir"
+            )
+        studies = [(cfg.name(), attrs.get("settings") or {})] if study_id is not None else []
+        where = redact(storage_url(cfg))
+    else:
+        studies = _read_studies(db) if db.exists() else []
+        if not db.exists() and (d / TRIALS_DIR).exists():
+            raise ValueError(f"--study-dir: {d} holds {TRIALS_DIR}/ but no {STUDY_FILE}; choose another --study-dir")
+        where = str(db)
+    for name, settings in studies:
+        other = settings.get("algo", name)
+        if name != cfg.name() or other != cfg.algo:
+            raise ValueError(
+                f"--algo {cfg.algo}: {where} holds the study {name!r} of {other}; continue it with --algo {other} "
+                "or choose another " + ("--study-name" if cfg.storage is not None else "--study-dir")
+            )
+        if settings:
+            settings = {**_SETTING_DEFAULTS, **settings}
+        for key, flag in _CHECKED:
+            if key in settings and settings[key] != getattr(cfg, key):
                 raise ValueError(
-                    f"--algo {cfg.algo}: {db} holds the study {name!r} of {other}; continue it with --algo {other} "
-                    "or choose another --study-dir"
+                    f"{flag} {getattr(cfg, key)}: the study {name!r} in {where} was run with {flag} {settings[key]}; "
+                    "continue it with the same value or choose another "
+                    + ("--study-name" if cfg.storage is not None else "--study-dir")
                 )
-            if settings:
-                settings = {**_SETTING_DEFAULTS, **settings}
-            for key, flag in _CHECKED:
-                if key in settings and settings[key] != getattr(cfg, key):
-                    raise ValueError(
-                        f"{flag} {getattr(cfg, key)}: the study in {db} was run with {flag} {settings[key]}; "
-                        "continue it with the same value or choose another --study-dir"
-                    )
-    elif (d / TRIALS_DIR).exists():
-        raise ValueError(f"--study-dir: {d} holds {TRIALS_DIR}/ but no {STUDY_FILE}; choose another --study-dir")
     if d.exists() and not _writable(d):
         raise ValueError(f"--study-dir: cannot write in {d}")
 
@@ -432,6 +480,297 @@ def _writable(d: Path) -> bool:
     return True
 
 
+# -- storages ------------------------------------------------------------------------------------------
+class StorageError(ValueError):
+    """A storage that cannot be used (the message starts with the redacted URL)."""
+
+
+def storage_url(cfg: TuneConfig) -> str:
+    """The study's storage: ``cfg.storage`` (SQLite and journal paths made absolute), default ``study_dir/study.db``."""
+    if cfg.storage is None:
+        return f"sqlite:///{Path(cfg.study_dir).resolve() / STUDY_FILE}"
+    journal = _journal_path(cfg.storage)
+    if journal is not None:
+        return JOURNAL_SCHEME + str(journal.resolve())
+    if cfg.storage.startswith("sqlite:///") and cfg.storage != "sqlite:///:memory:":
+        return "sqlite:///" + str(Path(cfg.storage[len("sqlite:///") :]).resolve())
+    return cfg.storage
+
+
+def redact(url: str) -> str:
+    """``url`` with its password, if any, shown as ``***``."""
+    if url.startswith(JOURNAL_SCHEME):
+        return url
+    try:
+        from sqlalchemy.engine import make_url
+
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:  # not a URL: shown without what follows a scheme's "//user:"
+        head, sep, rest = url.partition("://")
+        return head + sep + (("***@" + rest.split("@", 1)[1]) if "@" in rest else rest)
+
+
+def _journal_path(url: str) -> Path | None:
+    if not url.startswith(JOURNAL_SCHEME):
+        return None
+    rest = url[len(JOURNAL_SCHEME) :]
+    return Path(rest[2:] if rest.startswith("//") else rest)
+
+
+def _dialect(url: str) -> str:
+    """``journal``, or the SQLAlchemy backend of an RDB URL (``sqlite``, ``postgresql``, ``mysql``, ...)."""
+    if url.startswith(JOURNAL_SCHEME):
+        return "journal"
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).get_backend_name()
+
+
+def _one_line_error(exc: BaseException) -> str:
+    orig = getattr(exc, "orig", None)  # SQLAlchemy's DBAPIError: the driver's message
+    text = str(orig if orig is not None else exc).strip().splitlines()
+    return " ".join(text[0].split()) if text else type(exc).__name__
+
+
+def open_storage(cfg: TuneConfig) -> Any:
+    """The study's Optuna storage, with heartbeats (RDB) and the retry of a killed worker's trial.
+
+    Parameters
+    ----------
+    cfg : TuneConfig
+        ``storage`` (an RDB URL or ``journal:PATH``; default SQLite in ``study_dir``) and ``heartbeat``: a
+        running trial of an RDB storage sends one every ``heartbeat`` s and is failed, and queued again with its
+        parameters and seed (Optuna's ``RetryFailedTrialCallback``, up to :data:`MAX_RETRY` times), once its
+        last one is older than ``2 heartbeat`` s. A journal has no heartbeats: there a running trial whose
+        worker holds no lock on it is failed and queued again (:func:`work`).
+
+    Raises
+    ------
+    StorageError
+        One line: the URL (its password hidden) and why it cannot be used (an unknown scheme, a driver not
+        installed, a server that cannot be reached, a path whose directory does not exist, an in-memory
+        database, which workers cannot share).
+    """
+    import inspect
+
+    import optuna
+
+    _quiet_optuna()
+    url = storage_url(cfg)
+    shown = redact(url)
+    journal = _journal_path(url)
+    if journal is not None:
+        if not journal.parent.is_dir():
+            raise StorageError(f"{shown}: the directory {journal.parent} does not exist")
+        if journal.is_dir():
+            raise StorageError(f"{shown}: {journal} is a directory, not a journal file")
+        from optuna.storages.journal import JournalFileBackend
+
+        try:
+            return optuna.storages.JournalStorage(JournalFileBackend(str(journal)))
+        except (OSError, ValueError) as exc:
+            raise StorageError(f"{shown}: {_one_line_error(exc)}") from None
+    try:
+        dialect = _dialect(url)
+    except Exception as exc:
+        raise StorageError(
+            f"{shown}: not a storage URL ({_one_line_error(exc)}); use sqlite:///PATH, "
+            f"postgresql://USER:PASSWORD@HOST/DB, mysql://USER:PASSWORD@HOST/DB or {JOURNAL_SCHEME}PATH"
+        ) from None
+    if dialect not in _LOCKS:
+        raise StorageError(
+            f"{shown}: {dialect} is not supported; use sqlite:///PATH, postgresql://..., mysql://... "
+            f"or {JOURNAL_SCHEME}PATH"
+        )
+    if dialect == "sqlite":
+        path = url[len("sqlite:///") :] if url.startswith("sqlite:///") else ""
+        if path in ("", ":memory:"):
+            raise StorageError(f"{shown}: an in-memory database cannot be shared by workers; give a file")
+        if not Path(path).parent.is_dir():
+            raise StorageError(f"{shown}: the directory {Path(path).parent} does not exist")
+        engine_kwargs: dict[str, Any] = {"connect_args": {"timeout": 120}}
+    else:
+        engine_kwargs = {"pool_pre_ping": True}  # a worker idles for a trial's length between its queries
+    callback_arg = "failed_trial_callback"
+    if "heartbeat_stale_trial_callback" in inspect.signature(optuna.storages.RDBStorage).parameters:
+        callback_arg = "heartbeat_stale_trial_callback"  # optuna >= 4.9
+    try:
+        return optuna.storages.RDBStorage(
+            url,
+            engine_kwargs=engine_kwargs,
+            heartbeat_interval=cfg.heartbeat,
+            grace_period=2 * cfg.heartbeat,
+            **{callback_arg: _retry_callback()},
+        )
+    except ImportError as exc:  # Optuna's, from the driver's ModuleNotFoundError
+        missing = getattr(exc.__cause__, "name", None) or exc.name or "its database driver"
+        raise StorageError(
+            f"{shown}: the driver {missing} is not installed (pip install 'funnel-arm[tune-db]' for PostgreSQL)"
+        ) from None
+    except Exception as exc:  # SQLAlchemy's errors: a server that cannot be reached, a bad database
+        raise StorageError(f"{shown}: {_one_line_error(exc)}") from None
+
+
+def _storage(cfg: TuneConfig) -> Any:
+    return open_storage(cfg)
+
+
+def _marker(cfg: TuneConfig, uid: str | None) -> dict[str, Any]:
+    return {"storage": redact(storage_url(cfg)), "study": cfg.name(), "uid": uid}
+
+
+def _read_marker(d: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads((d / STORAGE_FILE).read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"--study-dir: cannot read {d / STORAGE_FILE} ({exc})") from None
+
+
+class _FileLock:
+    """An exclusive ``flock`` on a file, released by the kernel when its process dies (one machine)."""
+
+    def __init__(self, path: Path) -> None:
+        self._fh = open(path, "a")  # noqa: SIM115 - held for the worker's life
+
+    def acquire(self) -> None:
+        import fcntl
+
+        fcntl.flock(self._fh, fcntl.LOCK_EX)
+
+    def release(self) -> None:
+        import fcntl
+
+        fcntl.flock(self._fh, fcntl.LOCK_UN)
+
+    def hold_trial(self, number: int) -> None:
+        """Nothing: an RDB storage's heartbeats tell a running trial from a dead one."""
+
+    def release_trial(self, number: int) -> None:
+        """Nothing (see :meth:`hold_trial`)."""
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+_JOURNAL_FDS: dict[str, int] = {}  # a POSIX lock lasts while its process keeps every descriptor of the file open
+
+
+class _JournalLock(_FileLock):
+    """POSIX record locks on ``JOURNAL.lock`` (``fcntl``, which NFS shares between machines).
+
+    Byte 0 is the study's lock; byte ``1 + N`` is held by the worker that runs trial ``N``, so that a running
+    trial whose byte is free has lost its worker (the kernel, or the NFS server, frees a dead process's locks).
+    """
+
+    def __init__(self, path: Path) -> None:
+        import os
+
+        key = str(path.resolve())
+        if key not in _JOURNAL_FDS:
+            _JOURNAL_FDS[key] = os.open(key, os.O_RDWR | os.O_CREAT, 0o666)
+        self._fd = _JOURNAL_FDS[key]
+
+    def _lock(self, op: int, start: int) -> None:
+        import fcntl
+
+        fcntl.lockf(self._fd, op, 1, start)
+
+    def acquire(self) -> None:
+        import fcntl
+
+        self._lock(fcntl.LOCK_EX, 0)
+
+    def release(self) -> None:
+        import fcntl
+
+        self._lock(fcntl.LOCK_UN, 0)
+
+    def hold_trial(self, number: int) -> None:
+        import fcntl
+
+        self._lock(fcntl.LOCK_EX | fcntl.LOCK_NB, 1 + number)
+
+    def release_trial(self, number: int) -> None:
+        import fcntl
+
+        self._lock(fcntl.LOCK_UN, 1 + number)
+
+    def trial_alive(self, number: int) -> bool:
+        """Whether another process holds trial ``number``'s byte (call without holding it)."""
+        import fcntl
+
+        try:
+            self._lock(fcntl.LOCK_EX | fcntl.LOCK_NB, 1 + number)
+        except OSError:
+            return True
+        self._lock(fcntl.LOCK_UN, 1 + number)
+        return False
+
+    def close(self) -> None:
+        """Nothing: the descriptor stays open for the process's other locks on the file."""
+
+
+class _ServerLock(_FileLock):
+    """A database server's named lock (PostgreSQL's advisory lock, MySQL's ``GET_LOCK``) on a connection of its own.
+
+    The server frees it when the connection ends, also when its worker is killed.
+    """
+
+    _SQL = {
+        "postgresql": ("SELECT pg_advisory_lock(:key)", "SELECT pg_advisory_unlock(:key)"),
+        "mysql": ("SELECT GET_LOCK(:name, -1)", "SELECT RELEASE_LOCK(:name)"),
+    }
+
+    def __init__(self, url: str, name: str) -> None:
+        import hashlib
+
+        import sqlalchemy
+        from sqlalchemy.pool import NullPool
+
+        self._engine = sqlalchemy.create_engine(url, poolclass=NullPool)
+        self._lock_sql, self._unlock_sql = (sqlalchemy.text(q) for q in self._SQL[self._engine.dialect.name])
+        digest = hashlib.blake2b(f"funnel-arm tune {name}".encode(), digest_size=8).digest()
+        self._params = {"key": int.from_bytes(digest, "big", signed=True), "name": f"funnel-arm:{digest.hex()}"}
+        self._conn: Any = None
+
+    def acquire(self) -> None:
+        conn = self._engine.connect()
+        try:
+            conn.execute(self._lock_sql, self._params)
+        except BaseException:
+            conn.close()
+            raise
+        self._conn = conn
+
+    def release(self) -> None:
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            try:
+                conn.execute(self._unlock_sql, self._params)
+            finally:
+                conn.close()
+
+    def close(self) -> None:
+        self.release()
+        self._engine.dispose()
+
+
+_LOCKS = ("sqlite", "postgresql", "mysql", "journal")  # the storages whose study lock is known
+
+
+def _study_lock(cfg: TuneConfig) -> _FileLock:
+    """The lock under which a worker counts the trials and creates its next one (one at a time per study)."""
+    url = storage_url(cfg)
+    dialect = _dialect(url)
+    if dialect == "journal":
+        return _JournalLock(Path(str(_journal_path(url)) + ".lock"))
+    if dialect == "sqlite":  # beside the database (for the default study: study_dir/.trials.lock)
+        return _FileLock(Path(url[len("sqlite:///") :]).parent / LOCK_FILE)
+    return _ServerLock(url, cfg.name())
+
+
 def _retry_callback() -> Any:
     """Optuna's callback that queues a failed trial again with its parameters (and user attributes)."""
     import optuna
@@ -441,37 +780,24 @@ def _retry_callback() -> Any:
     return optuna.storages.RetryFailedTrialCallback(max_retry=MAX_RETRY)  # pragma: no cover - optuna < 4.9
 
 
-def _storage(cfg: TuneConfig) -> Any:
-    import inspect
-
-    import optuna
-
-    callback_arg = "failed_trial_callback"
-    if "heartbeat_stale_trial_callback" in inspect.signature(optuna.storages.RDBStorage).parameters:
-        callback_arg = "heartbeat_stale_trial_callback"  # optuna >= 4.9
-    return optuna.storages.RDBStorage(
-        f"sqlite:///{Path(cfg.study_dir).resolve() / STUDY_FILE}",
-        engine_kwargs={"connect_args": {"timeout": 120}},
-        heartbeat_interval=cfg.heartbeat,
-        grace_period=2 * cfg.heartbeat,
-        **{callback_arg: _retry_callback()},
-    )
-
-
-def _fail_dead_trials(study: Any) -> list[int]:
-    """Fail (and queue again) the trials whose worker died; returns their numbers.
+def _fail_dead_trials(study: Any, lock: _FileLock) -> list[int]:
+    """Fail (and queue again) the trials whose worker died; returns their numbers. Call under ``lock``.
 
     Optuna fails a running trial whose heartbeat is older than the grace period
     (``optuna.storages.fail_stale_trials``); a worker killed after it created a trial but before the trial's
     first heartbeat leaves a running trial without one, which Optuna never fails. A worker creates its
     trials under the lock and marks them (user attribute ``started``) before it releases the lock, so a
-    running trial without the mark, seen under the lock, has lost its worker.
+    running trial without the mark, seen under the lock, has lost its worker. In a journal (no heartbeats) a
+    running trial has lost its worker when no process holds its lock (:class:`_JournalLock`).
     """
     import optuna
     from optuna.trial import TrialState
 
     optuna.storages.fail_stale_trials(study)
-    dead = [t.number for t in study.get_trials(states=(TrialState.RUNNING,)) if t.user_attrs.get("started") != t.number]
+    running = study.get_trials(states=(TrialState.RUNNING,))
+    dead = [t.number for t in running if t.user_attrs.get("started") != t.number]
+    if isinstance(lock, _JournalLock):
+        dead += [t.number for t in running if t.number not in dead and not lock.trial_alive(t.number)]
     retry = _retry_callback()
     for number in dead:
         study.tell(number, state=TrialState.FAIL, skip_if_finished=True)
@@ -490,40 +816,56 @@ def _quiet_optuna() -> None:
 
 
 def create_study(cfg: TuneConfig, shipped_first: bool = True) -> Any:
-    """Create the study in ``cfg.study_dir/study.db`` (or open it) and record its settings; returns it.
+    """Create the study in its storage (default ``cfg.study_dir/study.db``) or open it, and record its settings.
 
-    Call :func:`check_study_dir` first.
+    Call :func:`check_study_dir` first. With ``cfg.storage``, ``study_dir/storage.json`` records the storage
+    (its password hidden) and the study, so that the directory's trials are never mixed with another study's.
 
     Parameters
     ----------
     cfg : TuneConfig
     shipped_first : bool
         Queue :data:`SHIPPED_PARAMS` as the first trial of a study that has none yet.
+
+    Returns
+    -------
+    optuna.Study
     """
-    import fcntl
+    import uuid
 
     import optuna
 
+    from train.files import atomic_write
+
     _quiet_optuna()
     Path(cfg.study_dir).mkdir(parents=True, exist_ok=True)
-    with open(Path(cfg.study_dir) / LOCK_FILE, "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        study = optuna.create_study(
-            storage=_storage(cfg), study_name=study_name(cfg.algo), direction="maximize", load_if_exists=True
-        )
+    storage = _storage(cfg)
+    lock = _study_lock(cfg)
+    lock.acquire()
+    try:
+        study = optuna.create_study(storage=storage, study_name=cfg.name(), direction="maximize", load_if_exists=True)
         if "settings" not in study.user_attrs:
             study.set_user_attr("settings", cfg.settings())
             study.set_user_attr("objective", "held-out success rate - min(RMS error [rad], 1), last evaluation")
             study.set_user_attr("command", cfg.command)
+            study.set_user_attr("uid", uuid.uuid4().hex)
             if shipped_first and not study.get_trials(deepcopy=False):
                 study.enqueue_trial(SHIPPED_PARAMS[cfg.algo], user_attrs={"shipped": True})
+    finally:
+        lock.release()
+        lock.close()
+    if cfg.storage is not None:
+        marker = Path(cfg.study_dir) / STORAGE_FILE
+        text = json.dumps(_marker(cfg, study.user_attrs.get("uid")), indent=1) + "\n"
+        if not marker.exists():
+            atomic_write(marker, lambda p: p.write_text(text))
     return study
 
 
 def _load_study(cfg: TuneConfig, sampler: Any = None, pruner: Any = None) -> Any:
     import optuna
 
-    return optuna.load_study(study_name=study_name(cfg.algo), storage=_storage(cfg), sampler=sampler, pruner=pruner)
+    return optuna.load_study(study_name=cfg.name(), storage=_storage(cfg), sampler=sampler, pruner=pruner)
 
 
 # -- trials --------------------------------------------------------------------------------------------
@@ -565,7 +907,7 @@ def trial_objective(runs: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _objective(cfg: TuneConfig, on_start: Callable[[], None], worker: int = 0) -> Callable[[Any], float]:
+def _objective(cfg: TuneConfig, lock: _FileLock, worker: int = 0) -> Callable[[Any], float]:
     import os
 
     import optuna
@@ -578,7 +920,14 @@ def _objective(cfg: TuneConfig, on_start: Callable[[], None], worker: int = 0) -
 
     def objective(trial: Any) -> float:
         trial.set_user_attr("started", trial.number)  # before the lock is released (see _fail_dead_trials)
-        on_start()  # the trial exists in the study now: other workers may create theirs
+        lock.hold_trial(trial.number)
+        lock.release()  # the trial exists in the study now: other workers may create theirs
+        try:
+            return run(trial)
+        finally:
+            lock.release_trial(trial.number)
+
+    def run(trial: Any) -> float:
         seeds = trial.user_attrs.get("seeds")  # a retried trial keeps its seeds
         if not isinstance(seeds, list):
             seed = trial.user_attrs.get("seed")  # (a trial of a study recorded before "seeds")
@@ -701,11 +1050,14 @@ def _trial_line(trial: Any) -> str:
 def work(cfg: TuneConfig, worker: int = 0, pruner: Any = None, log: Callable[[str], None] = print) -> int:
     """Run trials of the study until ``cfg.trials`` trials have finished (complete or pruned).
 
-    Several workers (processes, on one machine) may run this on one study at once. A trial is created
-    under an exclusive lock on ``study_dir/.trials.lock`` after counting the finished and running ones, so
-    the study ends with exactly ``cfg.trials`` finished trials. A worker that finds the remaining trials
-    running elsewhere waits for them (a trial of a killed worker is failed after its grace period and run
-    again here).
+    Several workers (processes, on one machine or, with ``cfg.storage``, on several) may run this on one
+    study at once. A trial is created under the study's lock after counting the finished and running ones,
+    so the study ends with exactly ``cfg.trials`` finished trials. The lock is a ``flock`` on
+    ``.trials.lock`` beside a SQLite database, the server's advisory lock for PostgreSQL (``GET_LOCK`` for
+    MySQL), a POSIX lock on ``JOURNAL.lock`` for a journal file; the kernel or the server frees it when its
+    worker dies. A worker that finds the remaining trials running elsewhere waits for them (a trial of a
+    killed worker is failed after its grace period and run again here). Each trial's run is in this
+    worker's ``cfg.study_dir/trials/trial-NNNN`` (trial numbers are unique in the study).
 
     Parameters
     ----------
@@ -722,44 +1074,40 @@ def work(cfg: TuneConfig, worker: int = 0, pruner: Any = None, log: Callable[[st
     int
         The number of trials this worker ran.
     """
-    import fcntl
-
     import numpy as np
     import optuna
     from optuna.trial import TrialState
 
     _quiet_optuna()
     n_before = len(_load_study(cfg).get_trials(deepcopy=False))
-    sampler_seed = int(np.random.SeedSequence([cfg.seed, worker, n_before]).generate_state(1)[0])
+    entropy = [cfg.seed, worker, n_before]
+    if cfg.storage is not None:  # workers of one index on two machines must not draw the same settings
+        import hashlib
+        import socket
+
+        entropy.append(int.from_bytes(hashlib.blake2b(socket.gethostname().encode(), digest_size=4).digest(), "big"))
+    sampler_seed = int(np.random.SeedSequence(entropy).generate_state(1)[0])
     sampler = optuna.samplers.TPESampler(n_startup_trials=STARTUP_TRIALS, multivariate=True, seed=sampler_seed)
     if pruner is None:
         pruner = optuna.pruners.MedianPruner(n_startup_trials=STARTUP_TRIALS, n_warmup_steps=cfg.evaluations // 3)
     study = _load_study(cfg, sampler=sampler, pruner=pruner)
     tag = f"[worker {worker}] " if worker else ""
     ran = 0
-    with open(Path(cfg.study_dir) / LOCK_FILE, "a") as lock:
-        held = False
-
-        def release() -> None:
-            nonlocal held
-            if held:
-                fcntl.flock(lock, fcntl.LOCK_UN)
-                held = False
-
-        objective = _objective(cfg, release, worker)
-        waiting_said = False
+    lock = _study_lock(cfg)
+    objective = _objective(cfg, lock, worker)
+    waiting_said = False
+    try:
         while True:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            held = True
+            lock.acquire()
             try:
-                _fail_dead_trials(study)
+                _fail_dead_trials(study, lock)
                 states = [t.state for t in study.get_trials(deepcopy=False)]
                 finished = sum(s in (TrialState.COMPLETE, TrialState.PRUNED) for s in states)
                 running = states.count(TrialState.RUNNING)
                 if finished >= cfg.trials:
                     return ran
                 if finished + running >= cfg.trials:
-                    release()
+                    lock.release()
                     if not waiting_said:
                         log(f"{tag}{finished} of {cfg.trials} trials finished; waiting for the {running} running")
                         waiting_said = True
@@ -774,7 +1122,9 @@ def work(cfg: TuneConfig, worker: int = 0, pruner: Any = None, log: Callable[[st
                 )
                 ran += 1
             finally:
-                release()
+                lock.release()
+    finally:
+        lock.close()
 
 
 def _worker_main(cfg: TuneConfig, worker: int) -> None:  # pragma: no cover - runs in a child process
@@ -873,7 +1223,7 @@ def summarize(cfg: TuneConfig, top: int = 5, log: Callable[[str], None] = print)
     study = _load_study(cfg)
     trials = study.get_trials(deepcopy=False)
     counts = {s.name.lower(): sum(t.state == s for t in trials) for s in TrialState}
-    db = Path(cfg.study_dir) / STUDY_FILE
+    db = Path(cfg.study_dir) / STUDY_FILE if cfg.storage is None else redact(storage_url(cfg))
     log(
         f"study {study.study_name} in {db}: {counts['complete']} complete, {counts['pruned']} pruned, "
         f"{counts['fail']} failed, {counts['running']} running, {counts['waiting']} waiting"
@@ -911,9 +1261,9 @@ def _best_yaml(cfg: TuneConfig, best: Any, counts: dict[str, int], first: str | 
         cfg.algo, optuna.trial.FixedTrial(best.params), cfg.timesteps
     )
     a = best.user_attrs
-    db = Path(cfg.study_dir) / STUDY_FILE
+    db = Path(cfg.study_dir) / STUDY_FILE if cfg.storage is None else redact(storage_url(cfg))
     lines = [
-        f"# The best trial of the Optuna study {study_name(cfg.algo)} ({db}): trial {best.number}, "
+        f"# The best trial of the Optuna study {cfg.name()} ({db}): trial {best.number}, "
         f"of {counts['complete']} complete and {counts['pruned']} pruned trials.",
         f"# Objective {best.value:.4f} = held-out success rate {a.get('success_rate')} - RMS error "
         f"{a.get('rms_error')} rad",
