@@ -429,20 +429,25 @@ def check_study_dir(cfg: TuneConfig) -> None:
     if cfg.storage is not None:
         if db.exists():
             raise ValueError(f"--study-dir: {d} holds a local study ({STUDY_FILE}); choose another --study-dir")
-        storage = open_storage(cfg)
         marker = _read_marker(d)
         if marker is None and (d / TRIALS_DIR).exists():
             raise ValueError(f"--study-dir: {d} holds {TRIALS_DIR}/ of an unknown study; choose another --study-dir")
+        mixed = ValueError(
+            f"--study-dir: {d} holds the trials of the study {(marker or {}).get('study')!r} in "
+            f"{(marker or {}).get('storage')}; choose another --study-dir"
+        )
+        if marker is not None and {k: marker.get(k) for k in ("storage", "study")} != {
+            k: v for k, v in _marker(cfg, None).items() if k != "uid"
+        }:
+            raise mixed
+        storage = open_storage(cfg)
         try:
             study_id = storage.get_study_id_from_name(cfg.name())
         except KeyError:
             study_id = None
         attrs = storage.get_study_user_attrs(study_id) if study_id is not None else {}
-        if marker is not None and marker != _marker(cfg, attrs.get("uid")):
-            raise ValueError(
-                f"--study-dir: {d} holds the trials of the study {marker.get('study')!r} in "
-                f"{marker.get('storage')}; choose another --study-dir"
-            )
+        if marker is not None and marker.get("uid") != attrs.get("uid"):  # the study was deleted and made anew
+            raise mixed
         studies = [(cfg.name(), attrs.get("settings") or {})] if study_id is not None else []
         where = redact(storage_url(cfg))
     else:
@@ -658,7 +663,7 @@ _JOURNAL_FDS: dict[str, int] = {}  # a POSIX lock lasts while its process keeps 
 
 
 class _JournalLock(_FileLock):
-    """POSIX record locks on ``JOURNAL.lock`` (``fcntl``, which NFS shares between machines).
+    """POSIX record locks on ``JOURNAL.trials.lock`` (``fcntl``, which NFS shares between machines).
 
     Byte 0 is the study's lock; byte ``1 + N`` is held by the worker that runs trial ``N``, so that a running
     trial whose byte is free has lost its worker (the kernel, or the NFS server, frees a dead process's locks).
@@ -765,7 +770,7 @@ def _study_lock(cfg: TuneConfig) -> _FileLock:
     url = storage_url(cfg)
     dialect = _dialect(url)
     if dialect == "journal":
-        return _JournalLock(Path(str(_journal_path(url)) + ".lock"))
+        return _JournalLock(Path(str(_journal_path(url)) + ".trials.lock"))  # not .lock: Optuna's
     if dialect == "sqlite":  # beside the database (for the default study: study_dir/.trials.lock)
         return _FileLock(Path(url[len("sqlite:///") :]).parent / LOCK_FILE)
     return _ServerLock(url, cfg.name())
@@ -1054,7 +1059,7 @@ def work(cfg: TuneConfig, worker: int = 0, pruner: Any = None, log: Callable[[st
     study at once. A trial is created under the study's lock after counting the finished and running ones,
     so the study ends with exactly ``cfg.trials`` finished trials. The lock is a ``flock`` on
     ``.trials.lock`` beside a SQLite database, the server's advisory lock for PostgreSQL (``GET_LOCK`` for
-    MySQL), a POSIX lock on ``JOURNAL.lock`` for a journal file; the kernel or the server frees it when its
+    MySQL), a POSIX lock on ``JOURNAL.trials.lock`` for a journal file; the kernel or the server frees it when its
     worker dies. A worker that finds the remaining trials running elsewhere waits for them (a trial of a
     killed worker is failed after its grace period and run again here). Each trial's run is in this
     worker's ``cfg.study_dir/trials/trial-NNNN`` (trial numbers are unique in the study).
