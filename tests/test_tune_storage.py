@@ -81,6 +81,17 @@ def postgres_url():
     if uid is not None:
         os.chown(tmp, uid, gid)
     data = tmp / "data"
+    if prefix and subprocess.run([*prefix, "test", "-x", str(bindir / "initdb")], capture_output=True).returncode:
+        # the user cannot reach the binaries (e.g. a checkout under a private directory): a copy of its own,
+        # laid out as in the wheel (its binaries find their libraries at $ORIGIN/../../../pgserver.libs)
+        root = bindir.parent  # .../pgserver/pginstall
+        for part in ("bin", "lib", "share"):
+            if (root / part).is_dir():
+                shutil.copytree(root / part, tmp / "pg" / "pgserver" / "pginstall" / part, symlinks=True)
+        if (root.parent.parent / "pgserver.libs").is_dir():
+            shutil.copytree(root.parent.parent / "pgserver.libs", tmp / "pg" / "pgserver.libs", symlinks=True)
+        bindir = tmp / "pg" / "pgserver" / "pginstall" / "bin"
+        subprocess.run(["chmod", "-R", "a+rX", str(tmp / "pg")], check=True)
 
     def run(*args: str) -> subprocess.CompletedProcess:
         return subprocess.run([*prefix, *args], capture_output=True, text=True, timeout=60, cwd=tmp)
