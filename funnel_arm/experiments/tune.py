@@ -28,6 +28,11 @@ hyperparameters and seed (Optuna's ``RetryHeartbeatStaleTrialCallback``). ``--wo
 study, and more commands on the same ``--study-dir`` join it; a lock file makes the count exact, so the
 study ends with exactly ``--trials`` finished trials, none run twice.
 
+Several machines: ``--storage URL`` keeps the study in any Optuna storage instead (``postgresql://...``,
+``mysql://...``, ``sqlite:///PATH``, or ``journal:PATH``, a journal file on a shared filesystem), and every
+machine runs the same command with a ``--study-dir`` of its own for its trials' runs; the lock is then the
+server's (or a POSIX lock beside the journal) (:func:`work`).
+
 ``DIR`` holds ``study.db``, ``trials/trial-NNNN/`` (each trial's ``hyperparams.yml``, ``eval.csv``, its
 run record ``model.json`` with the wall time, and its final and best agents), ``trials.csv`` (one row per
 trial) and ``best.yml``, the best trial's hyperparameters in zoo's format, which ``funnel-arm train
