@@ -172,11 +172,28 @@ def _two_workers_one_killed(tmp_path: Path, storage: str) -> None:
     assert "3 complete, 0 pruned, 1 failed, 0 running, 0 waiting" in out
     assert (alive_dir / "best.yml").is_file() and (alive_dir / STORAGE_FILE).is_file()
     assert not (alive_dir / STUDY_FILE).exists()
+    password = optuna_url_password(storage)
+    if password:  # never written: not in the output, best.yml, storage.json, the run records or the study
+        assert password not in out
+        for f in alive_dir.rglob("*"):
+            if f.is_file() and f.suffix in (".yml", ".json", ".csv"):
+                assert password not in f.read_text(), f
+        assert password not in str(_study(storage).user_attrs)
+        assert all(password not in str(t.user_attrs) for t in trials)
+
+
+def optuna_url_password(url: str) -> str | None:
+    if url.startswith(JOURNAL_SCHEME):
+        return None
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).password
 
 
 @pytest.mark.slow
 def test_two_machines_on_postgresql_lose_no_trial_when_one_is_killed(tmp_path, postgres_url):
-    _two_workers_one_killed(tmp_path, postgres_url)
+    # the server trusts its socket: any password is accepted, and must not show anywhere
+    _two_workers_one_killed(tmp_path, postgres_url.replace("postgres@", "postgres:s3cret-pw@"))
 
 
 @pytest.mark.slow

@@ -604,7 +604,11 @@ def open_storage(cfg: TuneConfig) -> Any:
     callback_arg = "failed_trial_callback"
     if "heartbeat_stale_trial_callback" in inspect.signature(optuna.storages.RDBStorage).parameters:
         callback_arg = "heartbeat_stale_trial_callback"  # optuna >= 4.9
+    guard = None
     try:
+        if dialect in _ServerLock._SQL:  # two machines starting on an empty database would both create its tables
+            guard = _ServerLock(url, "", kind="tables")
+            guard.acquire()
         return optuna.storages.RDBStorage(
             url,
             engine_kwargs=engine_kwargs,
@@ -619,6 +623,9 @@ def open_storage(cfg: TuneConfig) -> Any:
         ) from None
     except Exception as exc:  # SQLAlchemy's errors: a server that cannot be reached, a bad database
         raise StorageError(f"{shown}: {_one_line_error(exc)}") from None
+    finally:
+        if guard is not None:
+            guard.close()
 
 
 def _storage(cfg: TuneConfig) -> Any:
@@ -733,7 +740,7 @@ class _ServerLock(_FileLock):
         "mysql": ("SELECT GET_LOCK(:name, -1)", "SELECT RELEASE_LOCK(:name)"),
     }
 
-    def __init__(self, url: str, name: str) -> None:
+    def __init__(self, url: str, name: str, kind: str = "study") -> None:
         import hashlib
 
         import sqlalchemy
@@ -741,7 +748,7 @@ class _ServerLock(_FileLock):
 
         self._engine = sqlalchemy.create_engine(url, poolclass=NullPool)
         self._lock_sql, self._unlock_sql = (sqlalchemy.text(q) for q in self._SQL[self._engine.dialect.name])
-        digest = hashlib.blake2b(f"funnel-arm tune {name}".encode(), digest_size=8).digest()
+        digest = hashlib.blake2b(f"funnel-arm tune {kind} {name}".encode(), digest_size=8).digest()
         self._params = {"key": int.from_bytes(digest, "big", signed=True), "name": f"funnel-arm:{digest.hex()}"}
         self._conn: Any = None
 
