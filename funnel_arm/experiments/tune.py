@@ -936,6 +936,9 @@ def _objective(cfg: TuneConfig, lock: _FileLock, worker: int = 0) -> Callable[[A
     n_eval = cfg.evaluations
 
     def objective(trial: Any) -> float:
+        beat = getattr(trial.storage, "record_heartbeat", None)  # an RDB storage's (a journal has none)
+        if callable(beat):  # Optuna's heartbeat thread sends the first one asynchronously: a trial marked
+            beat(trial._trial_id)  # started has one, so a killed worker's trial is always found stale
         trial.set_user_attr("started", trial.number)  # before the lock is released (see _fail_dead_trials)
         lock.hold_trial(trial.number)
         lock.release()  # the trial exists in the study now: other workers may create theirs
