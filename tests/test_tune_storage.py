@@ -132,6 +132,17 @@ def _two_workers_one_killed(tmp_path: Path, storage: str) -> None:
     args = ["--algo", "sac", "--trials", "3", "--timesteps", "600", "--evaluations", "2", "--eval-episodes", "2"]
     args += ["--heartbeat", "1", "--storage", storage]
     procs = {d: _cli([*args, "--study-dir", str(d)]) for d in dirs}
+    try:
+        _kill_one_and_check(study, storage, dirs, procs, rates)
+    finally:  # a failed check leaves no worker behind
+        for p in procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+            p.stdout.close()
+
+
+def _kill_one_and_check(study, storage: str, dirs: list[Path], procs: dict, rates: list[float]) -> None:
     pids = {p.pid: d for d, p in procs.items()}
     deadline = time.time() + 120
     victim = None
@@ -151,7 +162,6 @@ def _two_workers_one_killed(tmp_path: Path, storage: str) -> None:
     (alive_dir,) = [d for d in dirs if d != dead_dir]
     out, _ = procs[alive_dir].communicate(timeout=120)
     assert procs[alive_dir].returncode == 0, out
-    procs[dead_dir].stdout.close()
 
     trials = _study(storage).get_trials(deepcopy=False)
     states = [t.state for t in trials]
