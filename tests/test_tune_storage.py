@@ -17,6 +17,7 @@ import signal
 import subprocess
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -31,6 +32,7 @@ from funnel_arm.experiments.tune import (  # noqa: E402
     STORAGE_FILE,
     STUDY_FILE,
     TuneConfig,
+    check_study_dir,
     create_study,
     open_storage,
     study_name,
@@ -238,6 +240,7 @@ def test_study_dir_of_a_local_study_or_of_another_storage_is_refused(tmp_path, c
     assert main(["tune", "--algo", "sac", *BASE_ARGS, "--study-dir", str(local.study_dir), "--storage", journal]) == 2
     _one_line_error(capsys, "--study-dir", STUDY_FILE)
     assert not (tmp_path / "a.log").exists()
+    check_study_dir(replace(local, storage=f"sqlite:///{local.study_dir / STUDY_FILE}"))  # the default, spelt out
 
     shared = tmp_path / "shared"
     create_study(_cfg(shared, journal), shipped_first=False)

@@ -431,7 +431,7 @@ def check_study_dir(cfg: TuneConfig) -> None:
     if d.exists() and not d.is_dir():
         raise ValueError(f"--study-dir: {d} is a file, not a directory")
     db = d / STUDY_FILE
-    if cfg.storage is not None:
+    if _shared(cfg):
         if db.exists():
             raise ValueError(f"--study-dir: {d} holds a local study ({STUDY_FILE}); choose another --study-dir")
         marker = _read_marker(d)
@@ -465,7 +465,7 @@ def check_study_dir(cfg: TuneConfig) -> None:
         if name != cfg.name() or other != cfg.algo:
             raise ValueError(
                 f"--algo {cfg.algo}: {where} holds the study {name!r} of {other}; continue it with --algo {other} "
-                "or choose another " + ("--study-name" if cfg.storage is not None else "--study-dir")
+                "or choose another " + ("--study-name" if _shared(cfg) else "--study-dir")
             )
         if settings:
             settings = {**_SETTING_DEFAULTS, **settings}
@@ -474,7 +474,7 @@ def check_study_dir(cfg: TuneConfig) -> None:
                 raise ValueError(
                     f"{flag} {getattr(cfg, key)}: the study {name!r} in {where} was run with {flag} {settings[key]}; "
                     "continue it with the same value or choose another "
-                    + ("--study-name" if cfg.storage is not None else "--study-dir")
+                    + ("--study-name" if _shared(cfg) else "--study-dir")
                 )
     if d.exists() and not _writable(d):
         raise ValueError(f"--study-dir: cannot write in {d}")
@@ -505,6 +505,11 @@ def storage_url(cfg: TuneConfig) -> str:
     if cfg.storage.startswith("sqlite:///") and cfg.storage != "sqlite:///:memory:":
         return "sqlite:///" + str(Path(cfg.storage[len("sqlite:///") :]).resolve())
     return cfg.storage
+
+
+def _shared(cfg: TuneConfig) -> bool:
+    """Whether the study is in a storage other than the default ``study_dir/study.db``."""
+    return cfg.storage is not None and storage_url(cfg) != f"sqlite:///{Path(cfg.study_dir).resolve() / STUDY_FILE}"
 
 
 def redact(url: str) -> str:
@@ -871,7 +876,7 @@ def create_study(cfg: TuneConfig, shipped_first: bool = True) -> Any:
     finally:
         lock.release()
         lock.close()
-    if cfg.storage is not None:
+    if _shared(cfg):
         marker = Path(cfg.study_dir) / STORAGE_FILE
         text = json.dumps(_marker(cfg, study.user_attrs.get("uid")), indent=1) + "\n"
         if not marker.exists():
@@ -1101,7 +1106,7 @@ def work(cfg: TuneConfig, worker: int = 0, pruner: Any = None, log: Callable[[st
     _quiet_optuna()
     n_before = len(_load_study(cfg).get_trials(deepcopy=False))
     entropy = [cfg.seed, worker, n_before]
-    if cfg.storage is not None:  # workers of one index on two machines must not draw the same settings
+    if _shared(cfg):  # workers of one index on two machines must not draw the same settings
         import hashlib
         import socket
 
@@ -1243,7 +1248,7 @@ def summarize(cfg: TuneConfig, top: int = 5, log: Callable[[str], None] = print)
     study = _load_study(cfg)
     trials = study.get_trials(deepcopy=False)
     counts = {s.name.lower(): sum(t.state == s for t in trials) for s in TrialState}
-    db = Path(cfg.study_dir) / STUDY_FILE if cfg.storage is None else redact(storage_url(cfg))
+    db = Path(cfg.study_dir) / STUDY_FILE if not _shared(cfg) else redact(storage_url(cfg))
     log(
         f"study {study.study_name} in {db}: {counts['complete']} complete, {counts['pruned']} pruned, "
         f"{counts['fail']} failed, {counts['running']} running, {counts['waiting']} waiting"
@@ -1281,7 +1286,7 @@ def _best_yaml(cfg: TuneConfig, best: Any, counts: dict[str, int], first: str | 
         cfg.algo, optuna.trial.FixedTrial(best.params), cfg.timesteps
     )
     a = best.user_attrs
-    db = Path(cfg.study_dir) / STUDY_FILE if cfg.storage is None else redact(storage_url(cfg))
+    db = Path(cfg.study_dir) / STUDY_FILE if not _shared(cfg) else redact(storage_url(cfg))
     lines = [
         f"# The best trial of the Optuna study {cfg.name()} ({db}): trial {best.number}, "
         f"of {counts['complete']} complete and {counts['pruned']} pruned trials.",
