@@ -33,7 +33,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["CACHE_ENV", "cache_dir", "module_source", "cached_module"]
+__all__ = ["CACHE_ENV", "cache_dir", "module_source", "cached_module", "cached_functions", "compile_in_memory"]
 
 CACHE_ENV = "FUNNEL_ARM_CACHE_DIR"
 """Environment variable: the directory of the cached kernels, or ``off``."""
@@ -119,6 +119,7 @@ def module_source(
     entries: str = "",
     bind: dict[str, str] | None = None,
     aliases: dict[str, str] | None = None,
+    options: dict[str, str] | None = None,
 ) -> str:
     """The text of the generated module: imports, the constants read, each function's source, then jitted.
 
@@ -137,6 +138,10 @@ def module_source(
         such a parameter is removed from every function (and the argument from every call of them), and
         the body calls the module's function instead. numba cannot cache a compiled function that passes
         a function as an argument; one that calls the functions of its module it can.
+    aliases : dict, optional
+        Global name -> function name, for globals by which the functions call one of them.
+    options : dict, optional
+        Function name -> further keyword arguments of ``numba.njit`` for it, e.g. ``{"f": "parallel=True"}``.
 
     Raises
     ------
@@ -149,10 +154,12 @@ def module_source(
     own = {f.__name__: f for f in functions}
     if len(own) != len(functions):
         raise ValueError(f"functions: two share a name ({[f.__name__ for f in functions]})")
-    bind, aliases = dict(bind or {}), dict(aliases or {})
+    bind, aliases, options = dict(bind or {}), dict(aliases or {}), dict(options or {})
     for what, m in (("bind", bind), ("aliases", aliases)):
         if not set(m.values()) <= set(own):
             raise ValueError(f"{what}: {sorted(set(m.values()) - set(own))} are not among the functions")
+    if not set(options) <= set(own):
+        raise ValueError(f"options: {sorted(set(options) - set(own))} are not among the functions")
     imports: dict[str, str] = {"numba": "import numba"}
     consts: dict[str, Any] = {}
     sources = _bound_sources(functions, bind)
@@ -182,7 +189,8 @@ def module_source(
     lines += [""] + [f"{k} = {v!r}" for k, v in sorted(consts.items())] + [""]
     for src in sources:
         lines += [src, ""]
-    lines += [f"{f.__name__} = numba.njit(cache=True, {jit_options})({f.__name__})" for f in functions]
+    njit = {n: f"cache=True, {jit_options}" + (f", {options[n]}" if n in options else "") for n in own}
+    lines += [f"{f.__name__} = numba.njit({njit[f.__name__]})({f.__name__})" for f in functions]
     lines += [f"{k} = {v}" for k, v in sorted(aliases.items())]
     return "\n".join(lines) + "\n\n" + textwrap.dedent(entries).strip() + "\n"
 
@@ -194,6 +202,7 @@ def cached_module(
     entries: str = "",
     bind: dict[str, str] | None = None,
     aliases: dict[str, str] | None = None,
+    options: dict[str, str] | None = None,
 ) -> types.ModuleType | None:
     """The generated module of :func:`module_source`, written to :func:`cache_dir` and imported.
 
@@ -206,7 +215,7 @@ def cached_module(
         return None
     import numba
 
-    text = module_source(functions, jit_options, entries, bind, aliases)
+    text = module_source(functions, jit_options, entries, bind, aliases, options)
     digest = hashlib.sha256(f"{numba.__version__}\n{sys.version}\n{text}".encode()).hexdigest()[:20]
     name = f"_funnel_arm_kernels_{tag}_{digest}"
     if name in sys.modules:
@@ -232,3 +241,63 @@ def cached_module(
         del sys.modules[name]
         raise
     return module
+
+
+def _options_text(options: dict[str, Any]) -> str:
+    return ", ".join(f"{k}={v!r}" for k, v in options.items())
+
+
+def cached_functions(
+    tag: str,
+    functions: Sequence[Callable[..., Any]],
+    jit: dict[str, Any] | None = None,
+    bind: dict[str, str] | None = None,
+    options: dict[str, dict[str, Any]] | None = None,
+) -> dict[str, Any] | None:
+    """Every function of ``functions`` compiled, by name, from the generated module of :func:`cached_module`.
+
+    ``jit`` are the keyword arguments of ``numba.njit`` for all of them, ``options`` further ones per function
+    name (e.g. ``{"f": {"parallel": True}}``), ``bind`` as in :func:`module_source`. Returns None where
+    :func:`cached_module` does (then :func:`compile_in_memory` compiles the same functions in the process).
+    """
+    per = {n: _options_text(o) for n, o in (options or {}).items()}
+    mod = cached_module(tag, functions, _options_text(jit or {}), "", bind, None, per)
+    return None if mod is None else {f.__name__: getattr(mod, f.__name__) for f in functions}
+
+
+def compile_in_memory(
+    functions: Sequence[Callable[..., Any]],
+    jit: dict[str, Any] | None = None,
+    options: dict[str, dict[str, Any]] | None = None,
+    aliases: dict[str, str] | None = None,
+) -> dict[str, Any]:
+    """The functions of :func:`cached_functions` compiled in this process (not cached on disk), by name.
+
+    Each function's globals that name another of ``functions`` (or, by ``aliases``, global name -> function
+    name, one under another name) are bound to its compiled version (:func:`funnel_env.kernels.rebind`: the
+    same code), and ``numba`` to the module, as in the generated module. Parameters that :func:`cached_functions`
+    binds stay parameters here: the callers pass the functions (compiled) as arguments.
+    """
+    import numba
+
+    from funnel_env.kernels import rebind
+
+    own = {f.__name__: f for f in functions}
+    if len(own) != len(functions):
+        raise ValueError(f"functions: two share a name ({[f.__name__ for f in functions]})")
+    jit, options, aliases = dict(jit or {}), dict(options or {}), dict(aliases or {})
+    done: dict[str, Any] = {}
+
+    def get(name: str, seen: tuple[str, ...] = ()) -> Any:
+        if name in seen:
+            raise ValueError(f"functions: {' -> '.join((*seen, name))} call each other in a cycle")
+        if name not in done:
+            f = own[name]
+            g = f.__globals__
+            callees = {n: get(aliases.get(n, n), (*seen, name)) for n in sorted(_names(f.__code__))
+                       if aliases.get(n, n) in own and n in g and g[n] is own[aliases.get(n, n)]}  # fmt: skip
+            fn = rebind(f, numba=numba, **callees) if callees or "numba" in _names(f.__code__) else f
+            done[name] = numba.njit(**jit, **options.get(name, {}))(fn)
+        return done[name]
+
+    return {name: get(name) for name in own}
