@@ -63,6 +63,7 @@ nav:
   - Vector env and stable-baselines3: vector.md
   - RL agents and results: rl.md
   - Safe RL on the funnel: safe-rl.md
+  - How the filter checks a torque: filter-internals.md
   - Speed: speed.md
   - Robustness: robustness.md
   - Results over seeds: results.md
@@ -103,6 +104,10 @@ nav:
           - baselines.safety.registry: api/baselines.safety.registry.md
           - baselines.safety.shield: api/baselines.safety.shield.md
           - baselines.safety.lookahead: api/baselines.safety.lookahead.md
+          - baselines.safety.lookahead.loop: api/baselines.safety.lookahead.loop.md
+          - baselines.safety.lookahead.kernels: api/baselines.safety.lookahead.kernels.md
+          - baselines.safety.lookahead.compiled: api/baselines.safety.lookahead.compiled.md
+          - baselines.safety.lookahead.numpy_backend: api/baselines.safety.lookahead.numpy_backend.md
           - baselines.safety.wrappers: api/baselines.safety.wrappers.md
       - train:
           - train.trainer: api/train.trainer.md

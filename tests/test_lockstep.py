@@ -251,7 +251,7 @@ def test_cached_kernels_decide_as_the_kernels_compiled_in_memory(pools, monkeypa
     grid = np.broadcast_to(np.linspace(-task.u_max, task.u_max, 9), (o.shape[0], 9)).copy()
     got = {}
     for name, kernels in (("cached", cached), ("memory", memory)):
-        monkeypatch.setattr(la, "_NUMBA", dict(kernels))
+        monkeypatch.setattr(la.compiled, "_NUMBA", dict(kernels))  # the registry the loop reads
         got[name] = [_same_with_both_kernels(loop, o, u, grid, 80, grid_from_u23=True),
                      _search(loop, o, grid, 80, None)]  # fmt: skip
     for f in FIELDS:

@@ -98,9 +98,9 @@ class NominalLoop:
         (23)'s gain cap (:data:`~baselines.funnel.GAIN_CAP`, as :class:`~baselines.policies.FunnelLinPolicy`).
     backend : {"auto", "numba", "numpy"}
     lockstep : bool
-        The numba backend's rows in lockstep (default) or row by row (the same results; module docstring).
+        The numba backend's rows in lockstep (default) or row by row (the same results; ``docs/filter-internals.md``).
     threads : int, optional
-        Threads of the numba backend (module docstring); default ``FUNNEL_ARM_FILTER_THREADS``, else 1.
+        Threads of the numba backend (a split of the rows); default ``FUNNEL_ARM_FILTER_THREADS``, else 1.
 
     Raises
     ------
@@ -169,9 +169,9 @@ class NominalLoop:
                     rows.append((q.k, q.c, q.d, dd, *extra))
         self.models = np.array(rows, dtype=float)
         """The models the look-ahead checks, one row ``(l**2 m, c, d, constant disturbance, internal)`` each;
-        row 0 is the nominal model with d = 0. ``internal`` 1: all checks of the module docstring; 0: only the
-        output funnel and B (the benchmark's constraints), not (23)'s internal funnels e0, e1, e2; then the
-        model's own ``margin`` and ``beta_min``."""
+        row 0 is the nominal model with d = 0. ``internal`` 1: every check ((23)'s funnels, the output funnel, B);
+        0: only the output funnel and B (the benchmark's constraints), not (23)'s internal funnels e0, e1, e2;
+        then the model's own ``margin`` and ``beta_min``."""
         self.dists = np.array(dists)
         self.table = self._tabulate()
         if self.models.shape[0] > 2:
@@ -254,7 +254,7 @@ class NominalLoop:
         n_look: NDArray,
         verify_fallback: bool = True,
     ) -> LookaheadResult:
-        """Check the torques ``u`` (N m) from the states ``x`` (N, 4) at samples ``k``; see the module docstring.
+        """Check the torques ``u`` (N m), held over step ``k`` from the states ``x`` (N, 4), then (23) acting.
 
         Parameters
         ----------
