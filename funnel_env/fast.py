@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -126,33 +125,20 @@ _ALIASES = {"_substep": "dopri5_substep", "_observation": "observation", "_step_
 def _compile_all() -> dict[str, object]:
     """Every kernel of :data:`funnel_env.kernels.CALLS` and the loops over the arms, compiled.
 
-    From numba's cache on disk where it can (:func:`funnel_env.jitcache.cached_module`: one generated module
+    From numba's cache on disk where it can (:func:`funnel_env.jitcache.cached_functions`: one generated module
     with the source of the kernels and the loops and the constants they read, named by its hash, so that a
-    change to any of them compiles afresh); otherwise compiled in this process, the one-arm kernels without
-    callees cached beside their module.
+    change to any of them compiles afresh); otherwise compiled in this process
+    (:func:`funnel_env.jitcache.compile_in_memory`), the one-arm kernels without callees cached beside their
+    module.
     """
     from funnel_env import jitcache
 
     names = list(kernels.CALLS)
-    mod = jitcache.cached_module("vector", [getattr(kernels, n) for n in names] + [_step, _observe_all], "",
-                                 aliases=_ALIASES)  # fmt: skip
-    if mod is not None:
-        return {n: getattr(mod, n) for n in [*names, "_step", "_observe_all"]}
-    done: dict[str, object] = {}
-
-    def get(name: str) -> object:
-        if name not in done:
-            fn = getattr(kernels, name)
-            callees = {c: get(c) for c in kernels.CALLS[name]}
-            done[name] = numba.njit(cache=not callees)(kernels.rebind(fn, **callees) if callees else fn)
-        return done[name]
-
-    for name in names:
-        get(name)
-    binds = {alias: done[name] for alias, name in _ALIASES.items()}
-    done["_step"] = numba.njit(kernels.rebind(_step, **binds))
-    done["_observe_all"] = numba.njit(kernels.rebind(_observe_all, **binds))
-    return done
+    fns = [getattr(kernels, n) for n in names] + [_step, _observe_all]
+    leaves = {n: {"cache": True} for n in names if not kernels.CALLS[n]}
+    return jitcache.cached_functions("vector", fns, aliases=_ALIASES) or jitcache.compile_in_memory(
+        fns, options=leaves, aliases=_ALIASES
+    )
 
 
 compiled = _compile_all()

@@ -253,15 +253,17 @@ def cached_functions(
     jit: dict[str, Any] | None = None,
     bind: dict[str, str] | None = None,
     options: dict[str, dict[str, Any]] | None = None,
+    aliases: dict[str, str] | None = None,
 ) -> dict[str, Any] | None:
     """Every function of ``functions`` compiled, by name, from the generated module of :func:`cached_module`.
 
     ``jit`` are the keyword arguments of ``numba.njit`` for all of them, ``options`` further ones per function
-    name (e.g. ``{"f": {"parallel": True}}``), ``bind`` as in :func:`module_source`. Returns None where
-    :func:`cached_module` does (then :func:`compile_in_memory` compiles the same functions in the process).
+    name (e.g. ``{"f": {"parallel": True}}``), ``bind`` and ``aliases`` as in :func:`module_source`. Returns
+    None where :func:`cached_module` does (then :func:`compile_in_memory` compiles the same functions in the
+    process).
     """
     per = {n: _options_text(o) for n, o in (options or {}).items()}
-    mod = cached_module(tag, functions, _options_text(jit or {}), "", bind, None, per)
+    mod = cached_module(tag, functions, _options_text(jit or {}), "", bind, aliases, per)
     return None if mod is None else {f.__name__: getattr(mod, f.__name__) for f in functions}
 
 
