@@ -147,9 +147,10 @@ def module_source(
     ------
     TypeError
         A function reads a global that is neither one of ``functions``, a module, a function of
-        :mod:`math`, nor a number (such a global could not be written into the module).
+        :mod:`math`, a number nor a named tuple class (written as the ``collections.namedtuple`` of its
+        fields); such a global could not be written into the module.
     ValueError
-        Two functions share a name, or read one global name with different values.
+        Two functions share a name, or read one global name with different values (or classes).
     """
     own = {f.__name__: f for f in functions}
     if len(own) != len(functions):
@@ -162,6 +163,7 @@ def module_source(
         raise ValueError(f"options: {sorted(set(options) - set(own))} are not among the functions")
     imports: dict[str, str] = {"numba": "import numba"}
     consts: dict[str, Any] = {}
+    classes: dict[str, str] = {}
     sources = _bound_sources(functions, bind)
     for f, src in zip(functions, sources, strict=True):
         g = f.__globals__
@@ -179,6 +181,11 @@ def module_source(
                 consts[name] = v
             elif getattr(builtins, name, None) is v:
                 continue
+            elif isinstance(v, type) and issubclass(v, tuple) and hasattr(v, "_fields"):  # a named tuple class
+                imports["collections"] = "import collections"
+                text = f"{name} = collections.namedtuple({v.__name__!r}, {tuple(v._fields)!r})"
+                if classes.setdefault(name, text) != text:
+                    raise ValueError(f"functions: the global {name!r} names two classes")
             else:
                 raise TypeError(f"{f.__qualname__} reads the global {name!r} ({type(v).__name__}), which a generated "
                                 "kernel module cannot hold")  # fmt: skip
@@ -187,6 +194,7 @@ def module_source(
              "from __future__ import annotations", ""]  # fmt: skip
     lines += sorted(set(imports.values()))
     lines += [""] + [f"{k} = {v!r}" for k, v in sorted(consts.items())] + [""]
+    lines += [classes[k] for k in sorted(classes)] + ([""] if classes else [])
     for src in sources:
         lines += [src, ""]
     njit = {n: f"cache=True, {jit_options}" + (f", {options[n]}" if n in options else "") for n in own}

@@ -19,6 +19,9 @@ import numpy as np
 
 from baselines.funnel import funnel_law_scalar
 from baselines.safety.lookahead.kernels import (
+    LoopArrays,
+    Rows,
+    Verdicts,
     _check_models,
     _rows,
     _search,
@@ -48,20 +51,20 @@ _MIN_ROWS_PER_THREAD = 32  # smaller batches (most searches) run in the calling 
 # -- the entry points (the compiled functions the loop calls) ------------------------------------------------
 def rows_entry(K, X, U, Y0, DY, NL, M, first, T, cst, vf, U23, R, c, kf, cfb, kfb, mfb):  # type: ignore[no-untyped-def]
     """:func:`~baselines.safety.lookahead.kernels._rows` with its functions."""
-    _rows(K, X, U, Y0, DY, NL, M, first, T, cst, vf, U23, R, c, kf, cfb, kfb, mfb, funnel_law_scalar, dopri5_substep,
-          lin_law, lookahead_row, violation_code, _check_models)  # fmt: skip
+    _rows(Rows(K, X, Y0, DY, NL), U, first, LoopArrays(M, T, cst), vf, Verdicts(U23, R, c, kf, cfb, kfb, mfb),
+          funnel_law_scalar, dopri5_substep, lin_law, lookahead_row, violation_code, _check_models)  # fmt: skip
 
 
 def search_entry(K, X, G, order, Y0, DY, NL, M, first, T, cst, pick, ok, kk, km):  # type: ignore[no-untyped-def]
     """:func:`~baselines.safety.lookahead.kernels._search` with its functions."""
-    _search(K, X, G, order, Y0, DY, NL, M, first, T, cst, pick, ok, kk, km, funnel_law_scalar, dopri5_substep,
-            lin_law, lookahead_row, violation_code, _check_models)  # fmt: skip
+    _search(Rows(K, X, Y0, DY, NL), G, order, first, LoopArrays(M, T, cst), pick, ok, kk, km, funnel_law_scalar,
+            dopri5_substep, lin_law, lookahead_row, violation_code, _check_models)  # fmt: skip
 
 
 def lock_entry(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km):  # type: ignore[no-untyped-def]
     """:func:`~baselines.safety.lookahead.lockstep._lockstep` on all rows, with its functions."""
-    _lockstep(mode, 0, K.shape[0], K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km, funnel_law_scalar,
-              _acc_lanes, lin_law, lin_law_cb, violation_code, _lanes_step, _lane_start)  # fmt: skip
+    _lockstep(mode, 0, K.shape[0], Rows(K, X, Y0, DY, NL), C, order, LoopArrays(M, T, cst), vf, U23, R, out, kk, km,
+              funnel_law_scalar, _acc_lanes, lin_law, lin_law_cb, violation_code, _lanes_step, _lane_start)  # fmt: skip
 
 
 def lock_par(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km, block):  # type: ignore[no-untyped-def]
@@ -70,8 +73,8 @@ def lock_par(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, k
     nb = (n + block - 1) // block
     for ib in numba.prange(nb):
         lo = ib * block
-        _lockstep(mode, lo, min(lo + block, n), K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km,
-                  funnel_law_scalar, _acc_lanes, lin_law, lin_law_cb, violation_code, _lanes_step,
+        _lockstep(mode, lo, min(lo + block, n), Rows(K, X, Y0, DY, NL), C, order, LoopArrays(M, T, cst), vf, U23, R,
+                  out, kk, km, funnel_law_scalar, _acc_lanes, lin_law, lin_law_cb, violation_code, _lanes_step,
                   _lane_start)  # fmt: skip
 
 

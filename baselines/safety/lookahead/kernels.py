@@ -9,19 +9,51 @@ step, ...) are passed in as arguments, so that one definition serves the compile
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
 from funnel_env.dynamics import BETA_COS_BOUND
 
-__all__ = ["REASONS", "lin_law", "lin_law_cb", "violation_code", "lookahead_row"]
+__all__ = ["REASONS", "Rows", "LoopArrays", "Verdicts", "lin_law", "lin_law_cb", "violation_code", "lookahead_row"]
 
 REASONS: tuple[str, ...] = ("accepted", "e0_funnel", "e1_funnel", "e2_funnel", "output_funnel", "beta")
 """What a check found, by code: 0 nothing; 1-3 ``phi_i |e_i| >= margin`` for (23)'s errors e0, e1, e2;
 4 the output funnel ``phi0 |y - y_ref| >= margin``; 5 ``cos(beta) - 2/3 <= beta_min``. Non-finite states
 fail the first comparison they meet."""
+
+
+
+class Rows(NamedTuple):
+    """What the rows of a look-ahead start from (one entry per row)."""
+
+    K: NDArray  #: sample index k (int)
+    X: NDArray  #: state (N, 4)
+    Y0: NDArray  #: reference start y0
+    DY: NDArray  #: reference span yf - y0
+    NL: NDArray  #: steps of (23) after the candidate's step (int)
+
+
+class LoopArrays(NamedTuple):
+    """The arrays of a :class:`~baselines.safety.lookahead.NominalLoop` that the kernels read."""
+
+    models: NDArray  #: the models, one row each (``NominalLoop.models``)
+    table: NDArray  #: the time table over k (``NominalLoop.table``)
+    constants: NDArray  #: the constants (``NominalLoop.constants``)
+
+
+class Verdicts(NamedTuple):
+    """What :func:`_rows` writes, one entry per row (the fields of ``LookaheadResult``)."""
+
+    U23: NDArray  #: (23)'s torque at the row's state
+    R: NDArray  #: its ratios (N, 5)
+    code: NDArray  #: the candidate's check
+    kfail: NDArray  #: its violation sample
+    code_fb: NDArray  #: (23)'s torque's check
+    kfail_fb: NDArray  #: its violation sample
+    model_fb: NDArray  #: the model it failed on (from model 0), else -1
+
 
 # rows of the time table (over k = 0 .. n_steps + 1)
 _PHI0, _PHI0D, _PHI1, _PHI2, _WIDTH, _P0, _YB, _YB1, _YB2 = range(9)
@@ -153,24 +185,12 @@ def _check_models(
 
 
 def _rows(
-    K: NDArray,
-    X: NDArray,
+    rows: Rows,
     U: NDArray,
-    Y0: NDArray,
-    DY: NDArray,
-    NL: NDArray,
-    models: NDArray,
     first: NDArray,
-    T: NDArray,
-    cst: NDArray,
+    loop: LoopArrays,
     verify_fallback: bool,
-    U23: NDArray,
-    R: NDArray,
-    code: NDArray,
-    kfail: NDArray,
-    code_fb: NDArray,
-    kfail_fb: NDArray,
-    model_fb: NDArray,
+    out: Verdicts,
     law: Any,
     substep: Any,
     law_fn: Any,
@@ -178,11 +198,15 @@ def _rows(
     viol: Any,
     models_fn: Any,
 ) -> None:
-    """The look-ahead of every row (see :meth:`NominalLoop.lookahead`); writes the output arrays and ``first``.
+    """The look-ahead of every row (see :meth:`NominalLoop.lookahead`) of the torques ``U``; writes ``out`` and
+    ``first`` (per row, the model to check first: the last that failed).
 
-    ``model_fb[i]`` is the model on which (23)'s torque failed when its check started at model 0 (the order
-    of :func:`_search`), else -1.
+    ``out.model_fb[i]`` is the model on which (23)'s torque failed when its check started at model 0 (the
+    order of :func:`_search`), else -1.
     """
+    K, X, Y0, DY, NL = rows
+    models, T, cst = loop
+    U23, R, code, kfail, code_fb, kfail_fb, model_fb = out
     for i in range(K.shape[0]):
         a, b, ad, bd = X[i, 0], X[i, 1], X[i, 2], X[i, 3]
         u23, r0, r1, r2, out, bm = law_fn(K[i], a, b, ad, bd, Y0[i], DY[i], T, cst, law)
@@ -211,17 +235,11 @@ def _rows(
 
 
 def _search(
-    K: NDArray,
-    X: NDArray,
+    rows: Rows,
     G: NDArray,
     order: NDArray,
-    Y0: NDArray,
-    DY: NDArray,
-    NL: NDArray,
-    models: NDArray,
     first: NDArray,
-    T: NDArray,
-    cst: NDArray,
+    loop: LoopArrays,
     pick: NDArray,
     ok: NDArray,
     known_kf: NDArray,
@@ -244,6 +262,8 @@ def _search(
     If none passes, all were checked (each until its first violation): the one with the latest violation,
     the first in ``G[i]`` on a tie.
     """
+    K, X, Y0, DY, NL = rows
+    models, T, cst = loop
     nc = G.shape[1]
     for i in range(K.shape[0]):
         a, b, ad, bd = X[i, 0], X[i, 1], X[i, 2], X[i, 3]

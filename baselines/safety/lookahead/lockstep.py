@@ -12,12 +12,12 @@ fallback, the next search candidate) or leaves the active set (the last lane mov
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-from baselines.safety.lookahead.kernels import _H, _NSUB, _UMAX
+from baselines.safety.lookahead.kernels import _H, _NSUB, _UMAX, LoopArrays, Rows
 from funnel_env.kernels import (  # the Dormand-Prince coefficients as scalars, as the env's step has them
     _A21,
     _A31,
@@ -41,7 +41,7 @@ from funnel_env.kernels import (  # the Dormand-Prince coefficients as scalars, 
     _B6,
 )
 
-__all__: list[str] = []
+__all__ = ["Lanes"]
 
 # rows of the stage scratch W: accelerations e1..e6 / f1..f6, the stage states b, ad, bd of stages 2..6, and
 # sin, cos of the stage's beta
@@ -142,28 +142,39 @@ def _lanes_step(na: int, LP: NDArray, LX: NDArray, LS: NDArray, LQ: NDArray, h: 
             LS[0, s], LS[1, s] = math.sin(LX[1, s]), math.cos(LX[1, s])
 
 
-def _lane_start(s: int, i: int, m: int, u: float, X: NDArray, K: NDArray, NL: NDArray, Y0: NDArray, DY: NDArray,
-                models: NDArray, LM: NDArray, LX: NDArray, LS: NDArray, LP: NDArray, LQ: NDArray, LV: NDArray,
-                LKJ: NDArray, LEND: NDArray) -> None:  # fmt: skip
+class Lanes(NamedTuple):
+    """The state of the lanes (one column or entry per lane)."""
+
+    LM: NDArray  #: the model simulated (int)
+    LX: NDArray  #: state (4, L)
+    LS: NDArray  #: sin, cos of its beta (2, L)
+    LP: NDArray  #: the plant's constants 36 / k, k / 2, c, d (4, L)
+    LQ: NDArray  #: the total torque held over the step
+    LV: NDArray  #: y0, yf - y0 and the model's disturbance, internal, margin, beta_min (6, L)
+    LKJ: NDArray  #: the next sample (int)
+    LEND: NDArray  #: the last sample (int)
+
+
+def _lane_start(s: int, i: int, m: int, u: float, rows: Rows, models: NDArray, lanes: Lanes) -> None:
     """Lane ``s`` starts row ``i``'s simulation of torque ``u`` on model ``m`` (from the row's state)."""
+    X, LX, LP, LV = rows.X, lanes.LX, lanes.LP, lanes.LV
     b = X[i, 1]
-    LM[s] = m
+    lanes.LM[s] = m
     LX[0, s], LX[1, s], LX[2, s], LX[3, s] = X[i, 0], b, X[i, 2], X[i, 3]
-    LS[0, s], LS[1, s] = math.sin(b), math.cos(b)
+    lanes.LS[0, s], lanes.LS[1, s] = math.sin(b), math.cos(b)
     kk = models[m, 0]
     LP[0, s], LP[1, s], LP[2, s], LP[3, s] = 36.0 / kk, 0.5 * kk, models[m, 1], models[m, 2]
-    LQ[s] = u + models[m, 3]
-    LV[0, s], LV[1, s], LV[2, s] = Y0[i], DY[i], models[m, 3]
+    lanes.LQ[s] = u + models[m, 3]
+    LV[0, s], LV[1, s], LV[2, s] = rows.Y0[i], rows.DY[i], models[m, 3]
     LV[3, s], LV[4, s], LV[5, s] = models[m, 4], models[m, 5], models[m, 6]
-    LKJ[s] = K[i] + 1
-    LEND[s] = K[i] + 1 + NL[i]
+    lanes.LKJ[s] = rows.K[i] + 1
+    lanes.LEND[s] = rows.K[i] + 1 + rows.NL[i]
 
 
 def _lockstep(
-    mode: int, lo: int, hi: int, K: NDArray, X: NDArray, C: NDArray, order: NDArray, Y0: NDArray, DY: NDArray,
-    NL: NDArray, models: NDArray, T: NDArray, cst: NDArray, verify_fallback: bool, U23: NDArray, R: NDArray,
-    out_i: NDArray, known_kf: NDArray, known_model: NDArray, law: Any, acc: Any, law_fn: Any, law_cb: Any,
-    viol: Any, step_fn: Any, start_fn: Any,
+    mode: int, lo: int, hi: int, rows: Rows, C: NDArray, order: NDArray, loop: LoopArrays, verify_fallback: bool,
+    U23: NDArray, R: NDArray, out_i: NDArray, known_kf: NDArray, known_model: NDArray, law: Any, acc: Any,
+    law_fn: Any, law_cb: Any, viol: Any, step_fn: Any, start_fn: Any,
 ) -> None:
     """The rows ``lo .. hi-1`` of :func:`_rows` (``mode`` 0) or :func:`_search` (``mode`` 1), in lockstep.
 
@@ -172,6 +183,8 @@ def _lockstep(
     ``out_i`` (N, 6) columns 0, 1: pick, ok. The same simulations per row as the row-by-row kernels, in
     the same order, so the same results (tested).
     """
+    K, X, Y0, DY, NL = rows
+    models, T, cst = loop
     nm = models.shape[0]
     nc = C.shape[1]
     nr = hi - lo
@@ -194,6 +207,7 @@ def _lockstep(
     RJ = np.zeros(nr, np.int64)
     RS = np.zeros(nr, np.int64)
     kfs = np.empty((nr, nc), np.int64)
+    lanes = Lanes(LM, LX, LS, LP, LQ, LV, LKJ, LEND)
     na = 0
     for r in range(nr):
         i = lo + r
@@ -217,7 +231,7 @@ def _lockstep(
             u = C[i, order[i, jj]]
             m = RF[r]
         LR[na] = r
-        start_fn(na, i, m, u, X, K, NL, Y0, DY, models, LM, LX, LS, LP, LQ, LV, LKJ, LEND)
+        start_fn(na, i, m, u, rows, models, lanes)
         na += 1
     while na > 0:
         step_fn(na, LP, LX, LS, LQ, h, nsub, W, acc)
@@ -296,7 +310,7 @@ def _lockstep(
                     else:
                         nxt_u, nxt_m = C[i, j], (RF[r] + RP[r]) % nm
             if nxt_m >= 0:
-                start_fn(s, i, nxt_m, nxt_u, X, K, NL, Y0, DY, models, LM, LX, LS, LP, LQ, LV, LKJ, LEND)
+                start_fn(s, i, nxt_m, nxt_u, rows, models, lanes)
             else:
                 na -= 1
                 if s != na:
