@@ -106,6 +106,7 @@ nav:
           - baselines.safety.lookahead: api/baselines.safety.lookahead.md
           - baselines.safety.lookahead.loop: api/baselines.safety.lookahead.loop.md
           - baselines.safety.lookahead.kernels: api/baselines.safety.lookahead.kernels.md
+          - baselines.safety.lookahead.lockstep: api/baselines.safety.lookahead.lockstep.md
           - baselines.safety.lookahead.compiled: api/baselines.safety.lookahead.compiled.md
           - baselines.safety.lookahead.numpy_backend: api/baselines.safety.lookahead.numpy_backend.md
           - baselines.safety.wrappers: api/baselines.safety.wrappers.md

@@ -6,6 +6,7 @@ import math
 import subprocess
 import sys
 import textwrap
+from typing import NamedTuple
 
 import pytest
 
@@ -66,6 +67,37 @@ def test_a_changed_constant_or_callee_gives_another_module(tmp_path, monkeypatch
     assert m1.__name__ != m2.__name__
     assert (m1._square(2.0), m2._square(2.0)) == (14.0, 16.0)  # SCALE 3.5, then 4
     assert len(list((tmp_path / "kernels").glob("t2_*.py"))) == 2
+
+
+class _Pair(NamedTuple):
+    lo: float
+    hi: float
+
+
+def _span(p: _Pair) -> float:
+    return p.hi - p.lo
+
+
+def _entry(x: float) -> float:  # one definition: the callee passed in memory, bound in the generated module
+    return _apply(x, _square, _square) + _span(_Pair(x, 2.0 * x))
+
+
+def test_one_definition_compiles_cached_and_in_memory_to_the_same_floats(tmp_path, monkeypatch):
+    monkeypatch.setenv(jitcache.CACHE_ENV, str(tmp_path))
+    fns = [_square, _apply, _span, _entry]
+    cached = jitcache.cached_functions("t4", fns, {"error_model": "numpy"}, {"f": "_square", "g": "_square"},
+                                       {"_entry": {"boundscheck": False}})  # fmt: skip
+    memory = jitcache.compile_in_memory(fns, {"error_model": "numpy"}, {"_entry": {"boundscheck": False}})
+    assert cached is not None and set(cached) == set(memory) == {f.__name__ for f in fns}
+    assert cached["_entry"].py_func.__module__.startswith("_funnel_arm_kernels_t4_")
+    for x in (0.0, 0.3, -1.7):
+        assert cached["_entry"](x) == memory["_entry"](x) == _entry(x)
+    text = jitcache.module_source(fns, "error_model='numpy'", bind={"f": "_square", "g": "_square"},
+                                  options={"_entry": "boundscheck=False"})  # fmt: skip
+    assert "_Pair = collections.namedtuple('_Pair', ('lo', 'hi'))" in text
+    assert "_entry = numba.njit(cache=True, error_model='numpy', boundscheck=False)(_entry)" in text
+    with pytest.raises(ValueError, match="options"):
+        jitcache.module_source(fns, "", options={"_nothing": "parallel=True"})
 
 
 def test_bad_functions_are_named():

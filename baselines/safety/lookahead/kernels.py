@@ -24,7 +24,6 @@ REASONS: tuple[str, ...] = ("accepted", "e0_funnel", "e1_funnel", "e2_funnel", "
 fail the first comparison they meet."""
 
 
-
 class Rows(NamedTuple):
     """What the rows of a look-ahead start from (one entry per row)."""
 
@@ -59,7 +58,6 @@ class Verdicts(NamedTuple):
 _PHI0, _PHI0D, _PHI1, _PHI2, _WIDTH, _P0, _YB, _YB1, _YB2 = range(9)
 # entries of the constants vector
 _K, _C, _D, _SIG, _LAM, _P2, _DEN, _KC, _CAP, _UMAX, _H, _NSUB, _MARGIN, _BMIN = range(14)  # _K, _C, _D: (23)'s
-
 
 
 def lin_law(
