@@ -49,25 +49,25 @@ _MIN_ROWS_PER_THREAD = 32  # smaller batches (most searches) run in the calling 
 
 
 # -- the entry points (the compiled functions the loop calls) ------------------------------------------------
-def rows_entry(K, X, U, Y0, DY, NL, M, first, T, cst, vf, U23, R, c, kf, cfb, kfb, mfb):  # type: ignore[no-untyped-def]
+def rows_entry(K, X, U, Y0, DY, NL, M, first, T, cst, vf, U23, R, c, kf, cfb, kfb, mfb):
     """:func:`~baselines.safety.lookahead.kernels._rows` with its functions."""
     _rows(Rows(K, X, Y0, DY, NL), U, first, LoopArrays(M, T, cst), vf, Verdicts(U23, R, c, kf, cfb, kfb, mfb),
           funnel_law_scalar, dopri5_substep, lin_law, lookahead_row, violation_code, _check_models)  # fmt: skip
 
 
-def search_entry(K, X, G, order, Y0, DY, NL, M, first, T, cst, pick, ok, kk, km):  # type: ignore[no-untyped-def]
+def search_entry(K, X, G, order, Y0, DY, NL, M, first, T, cst, pick, ok, kk, km):
     """:func:`~baselines.safety.lookahead.kernels._search` with its functions."""
     _search(Rows(K, X, Y0, DY, NL), G, order, first, LoopArrays(M, T, cst), pick, ok, kk, km, funnel_law_scalar,
             dopri5_substep, lin_law, lookahead_row, violation_code, _check_models)  # fmt: skip
 
 
-def lock_entry(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km):  # type: ignore[no-untyped-def]
+def lock_entry(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km):
     """:func:`~baselines.safety.lookahead.lockstep._lockstep` on all rows, with its functions."""
     _lockstep(mode, 0, K.shape[0], Rows(K, X, Y0, DY, NL), C, order, LoopArrays(M, T, cst), vf, U23, R, out, kk, km,
               funnel_law_scalar, _acc_lanes, lin_law, lin_law_cb, violation_code, _lanes_step, _lane_start)  # fmt: skip
 
 
-def lock_par(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km, block):  # type: ignore[no-untyped-def]
+def lock_par(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km, block):
     """:func:`lock_entry` over blocks of ``block`` rows in numba's threads (compiled with ``parallel=True``)."""
     n = K.shape[0]
     nb = (n + block - 1) // block
@@ -78,7 +78,7 @@ def lock_par(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, k
                   _lane_start)  # fmt: skip
 
 
-def lanes_entry(na, LP, LX, LS, LQ, h, nsub, W):  # type: ignore[no-untyped-def]
+def lanes_entry(na, LP, LX, LS, LQ, h, nsub, W):
     """:func:`~baselines.safety.lookahead.lockstep._lanes_step` with its accelerations (for the tests)."""
     _lanes_step(na, LP, LX, LS, LQ, h, nsub, W, _acc_lanes)
 
@@ -156,7 +156,7 @@ def _build_parallel() -> Callable[..., None]:
     return _NUMBA["lock_par"]
 
 
-def resolve_threads(threads: int | None) -> int:
+def resolve_threads(threads: Any) -> int:
     """The look-ahead's threads: ``threads``, else :data:`THREADS_ENV`, else 1; at most numba's thread count.
 
     Raises
@@ -164,7 +164,7 @@ def resolve_threads(threads: int | None) -> int:
     ValueError
         Naming ``threads`` (or the environment variable) if it is not an integer >= 1.
     """
-    name, v = "threads", threads
+    name, v = "threads", threads  # v: the argument, else the variable's text
     if v is None:
         name, v = THREADS_ENV, os.environ.get(THREADS_ENV, "1")
         try:
@@ -179,7 +179,7 @@ def resolve_threads(threads: int | None) -> int:
         import numba
     except ImportError:
         return 1
-    return min(int(v), numba.config.NUMBA_NUM_THREADS)
+    return min(int(v), numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]  # set at numba's import
 
 
 def resolve_backend(backend: str) -> str:

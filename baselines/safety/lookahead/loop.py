@@ -356,7 +356,8 @@ class NominalLoop:
         """One row, one model (:attr:`models` [model]) in plain Python (:func:`lookahead_row`, which the numba
         kernel compiles): ``(code, k_fail)``."""
         return lookahead_row(
-            int(k), *(float(v) for v in x), float(u), float(y0), float(yf) - float(y0), int(n_look),
+            int(k), float(x[0]), float(x[1]), float(x[2]), float(x[3]), float(u), float(y0), float(yf) - float(y0),
+            int(n_look),
             self.models[model], self.table, self.constants, funnel_law_scalar, dopri5_substep,
         )  # fmt: skip
 
