@@ -27,6 +27,7 @@ __all__ = [
     "plot_paper",
     "plot_shield",
     "plot_random",
+    "plot_realtime",
     "robustness_figures",
     "plot_criteria",
     "plot_maps",
@@ -117,7 +118,8 @@ def compare_figures(out: Path, batches: dict[tuple[str, str], EpisodeBatch]) -> 
     -------
     list of str
         The names of the files written: ``paper_trajectories.png`` (and ``paper_shield.png`` if a policy
-        acts behind a shield) with the ``paper`` scenario, ``random_distribution.png`` with ``random``.
+        acts behind a shield) with the ``paper`` scenario, ``random_distribution.png`` with ``random``, and
+        ``realtime.png`` (:func:`plot_realtime` of ``benchmark.csv``, written before the figures).
     """
     written = []
     if any(s == "paper" for _, s in batches):
@@ -130,7 +132,61 @@ def compare_figures(out: Path, batches: dict[tuple[str, str], EpisodeBatch]) -> 
     if any(s == "random" for _, s in batches):
         plot_random(out / "random_distribution.png", {n: b for (n, s), b in batches.items() if s == "random"})
         written.append("random_distribution.png")
+    table = out / "benchmark.csv"
+    if batches and table.is_file():
+        import csv
+
+        with table.open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        if plot_realtime(out / "realtime.png", rows, next(iter(batches.values())).dt):
+            written.append("realtime.png")
     return written
+
+
+def _cell(row: dict[str, Any], key: str) -> float:
+    v = row.get(key)
+    return float(v) if v not in (None, "") else math.nan
+
+
+def plot_realtime(path: Path, rows: Sequence[dict[str, Any]], dt: float, scenario: str = "random") -> bool:
+    """RMS error over the oracle's against the CPU time per control step (log-log), one point per policy.
+
+    Each policy's point is its row of ``scenario`` (the first scenario of the table if it has no such rows):
+    at its median CPU time per step (``cpu_us_median``), a bar to the 99th percentile (``cpu_us_p99``); the
+    control period ``dt`` is the real-time limit. Rows without a CPU time or an ``rms_over_oracle`` (the oracle,
+    shipped rows without timings) are named in the title instead. Returns False (nothing written) if no row has
+    both.
+    """
+    plt = _plt()
+    scenarios = [r["scenario"] for r in rows]
+    if not scenarios:
+        return False
+    sc = scenario if scenario in scenarios else scenarios[0]
+    mine = [r for r in rows if r["scenario"] == sc and r["policy"] != "oracle"]
+    need = ("cpu_us_median", "cpu_us_p99", "rms_over_oracle")
+    pts = [r for r in mine if all(math.isfinite(_cell(r, k)) for k in need)]
+    if not pts:
+        return False
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for i, r in enumerate(pts):
+        med, p99, y = _cell(r, "cpu_us_median"), _cell(r, "cpu_us_p99"), _cell(r, "rms_over_oracle")
+        ax.errorbar([med], [y], xerr=[[0.0], [max(p99 - med, 0.0)]], fmt=_MARKERS[i % len(_MARKERS)], capsize=3,
+                    label=r["policy"])  # fmt: skip
+    ax.axvline(dt * 1e6, color="k", ls="--", lw=1)
+    ax.text(dt * 1e6, ax.get_ylim()[1], f" control period {dt * 1e3:g} ms", va="top", ha="right", rotation=90,
+            fontsize=8)  # fmt: skip
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("CPU time per control step and environment (µs): median, bar to p99")
+    ax.set_ylabel("RMS error / the oracle's")
+    ax.legend(fontsize=7, ncol=2)
+    missing = [r["policy"] for r in mine if r not in pts]
+    ax.set_title(f"{sc}: cost against quality" + (f" (no CPU time: {', '.join(missing)})" if missing else ""),
+                 fontsize=10)  # fmt: skip
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return True
 
 
 def plot_paper(path: Path, batches: dict[str, EpisodeBatch]) -> None:

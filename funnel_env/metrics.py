@@ -3,7 +3,8 @@
 They are computed from what the environment reports at each control step (its ``info``): the time,
 the tracking error ``y - y_ref``, the funnel ratio ``phi0 |y - y_ref|``, the margin ``cos beta - 2/3``
 and the applied torque ``u``. :func:`summarize` works on arrays; :class:`EpisodeRecorder` collects the
-``info`` dicts of one episode and summarises them.
+``info`` dicts of one episode and summarises them. :func:`cpu_stats` gives the cost of a controller per
+control step (:data:`TIMING_COLUMNS`), the one kind of column that differs from run to run.
 """
 
 from __future__ import annotations
@@ -14,7 +15,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["summarize", "EpisodeRecorder", "aggregate", "METRIC_KEYS", "SHIELD_KEYS"]
+__all__ = [
+    "summarize",
+    "EpisodeRecorder",
+    "aggregate",
+    "cpu_stats",
+    "without_timing",
+    "METRIC_KEYS",
+    "SHIELD_KEYS",
+    "TIMING_COLUMNS",
+]
 
 METRIC_KEYS = (
     "steps",
@@ -31,6 +41,7 @@ METRIC_KEYS = (
     "left_B",
     "effort",
     "max_abs_u",
+    "tv_per_s",
     "success",
 )
 
@@ -38,6 +49,37 @@ METRIC_KEYS = (
 SHIELD_KEYS = ("intervention_fraction", "mean_correction")
 """Per-episode metrics of a policy behind a residual or a safety filter (absent otherwise): the fraction
 of steps on which the shield changed the agent's torque, and the mean ``|u_applied - u_agent|`` (N m)."""
+
+TIMING_COLUMNS = ("cpu_us_median", "cpu_us_p99")
+"""The cost of a controller: median and 99th percentile of its CPU time per control step and environment, in µs
+(:func:`cpu_stats`). They are measurements of the machine, not results of the benchmark: they differ from run to
+run, so every check that two runs' results are equal leaves them out (:func:`without_timing`)."""
+
+
+def cpu_stats(cpu_us: ArrayLike) -> dict[str, float | None]:
+    """:data:`TIMING_COLUMNS` of a controller's CPU times per control step.
+
+    Parameters
+    ----------
+    cpu_us : array_like
+        CPU time of each control step per environment, µs (a batched policy's batch time divided by its batch
+        size); NaN entries (no measurement) are left out.
+
+    Returns
+    -------
+    dict
+        ``cpu_us_median`` and ``cpu_us_p99`` (None for no measurement).
+    """
+    c = np.asarray(cpu_us, dtype=float).reshape(-1)
+    c = c[np.isfinite(c)]
+    if c.size == 0:
+        return dict.fromkeys(TIMING_COLUMNS)
+    return {"cpu_us_median": float(np.median(c)), "cpu_us_p99": float(np.percentile(c, 99))}
+
+
+def without_timing(row: dict[str, Any]) -> dict[str, Any]:
+    """``row`` without the :data:`TIMING_COLUMNS` (what two runs of the same results agree on)."""
+    return {k: v for k, v in row.items() if k not in TIMING_COLUMNS}
 
 
 def summarize(
@@ -69,7 +111,8 @@ def summarize(
         ``steps``, ``t_end``, ``completed``, ``rms_error``, ``max_abs_error``, ``final_abs_error``,
         ``violations`` (count of steps with funnel_ratio >= 1), ``violation_fraction`` (of the steps
         taken), ``first_violation_time`` (None if none), ``max_funnel_ratio``, ``min_beta_margin``,
-        ``left_B`` (margin <= 0 at some step), ``effort`` (integral of u**2), ``max_abs_u`` and
+        ``left_B`` (margin <= 0 at some step), ``effort`` (integral of u**2), ``max_abs_u``, ``tv_per_s``
+        (the torque's total variation per second, sum |u[k+1] - u[k]| / (n dt), N m/s: chatter) and
         ``success`` (completed, no violation, beta in B throughout).
     """
     t = np.asarray(t, dtype=float)
@@ -103,6 +146,7 @@ def summarize(
             "left_B": left,
             "effort": float(np.sum(u * u) * dt),
             "max_abs_u": float(np.max(np.abs(u))),
+            "tv_per_s": float(np.sum(np.abs(np.diff(u))) / (n * dt)),
         }
     out["success"] = bool(completed and nviol == 0 and not left)
     return out
@@ -138,20 +182,32 @@ class EpisodeRecorder:
         return summarize(r["t"], r["error"], r["funnel_ratio"], r["beta_margin"], r["u"], self.dt, self.horizon)
 
 
-def aggregate(episodes: list[dict[str, Any]]) -> dict[str, Any]:
+def aggregate(episodes: list[dict[str, Any]], cpu_us: ArrayLike | None = None) -> dict[str, Any]:
     """Mean over episodes of each numeric metric (and ``<key>_std``), rates for the booleans.
 
     ``first_violation_time`` is averaged over the episodes that had one (None if none had);
-    ``success_rate`` is the fraction of successful episodes.
+    ``success_rate`` is the fraction of successful episodes. A metric that some episodes lack (None or absent:
+    read from a file written before it existed) is averaged over those that have it (None if none has).
+
+    Parameters
+    ----------
+    episodes : list of dict
+        Per-episode metrics (:func:`summarize`).
+    cpu_us : array_like, optional
+        Every CPU time per control step and environment of the episodes (µs): the :data:`TIMING_COLUMNS` are
+        their median and 99th percentile. Without, the median over the episodes of each episode's own
+        ``cpu_us_median`` and ``cpu_us_p99`` (None if an episode has none).
     """
     if not episodes:
         raise ValueError("aggregate needs at least one episode")
     out: dict[str, Any] = {"episodes": len(episodes)}
     for k in METRIC_KEYS:
-        vals = [ep[k] for ep in episodes]
-        if k == "first_violation_time":
+        vals = [ep.get(k) for ep in episodes]
+        if k == "first_violation_time" or (None in vals and not any(isinstance(x, bool) for x in vals)):
             v = [x for x in vals if x is not None]
             out[k] = float(np.mean(v)) if v else None
+            if k != "first_violation_time":
+                out[k + "_std"] = float(np.std(v)) if v else None
         elif isinstance(vals[0], bool):
             out[k + "_rate" if k != "left_B" else "left_B_rate"] = float(np.mean(vals))
         else:
@@ -166,4 +222,10 @@ def aggregate(episodes: list[dict[str, Any]]) -> dict[str, Any]:
     for k in SHIELD_KEYS:  # recorded only behind a residual or a safety filter
         vals = [ep[k] for ep in episodes if ep.get(k) is not None]
         out[k] = float(np.mean(vals)) if vals else None
+    if cpu_us is not None:
+        out.update(cpu_stats(cpu_us))
+    else:
+        for k in TIMING_COLUMNS:
+            vals = [ep.get(k) for ep in episodes]
+            out[k] = float(np.median(vals)) if all(v is not None for v in vals) else None
     return out

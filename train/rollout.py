@@ -5,12 +5,14 @@ deterministic=True)``: a scripted policy of :mod:`baselines` (built from the eva
 a saved agent (:class:`~train.store.SB3Agent`), a user factory ``package.module:factory`` or ``random``.
 :func:`resolve_policy` turns a name or a path into a :class:`PolicySpec`; :func:`run_episodes` runs a
 batch of seeds in one vector environment (one sub-environment per seed), each episode summarised by
-:func:`funnel_env.metrics.summarize`.
+:func:`funnel_env.metrics.summarize`, with the policy's CPU time per control step
+(:data:`funnel_env.metrics.TIMING_COLUMNS`).
 """
 
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from funnel_env.metrics import aggregate, summarize
+from funnel_env.metrics import aggregate, cpu_stats, summarize
 from train.errors import CheckpointError, UserPolicyError
 from train.store import (
     AGENTS_DIR,
@@ -293,6 +295,9 @@ class EpisodeBatch:
     shield : dict of ndarray or None
         Behind a residual or filter, with ``record=True``: ``u_agent`` (the torque the agent asked for) and
         ``intervened`` (1 where the shield changed it) over each step, shape (n_episodes, n_steps).
+    cpu_us : ndarray or None
+        The policy's CPU time per control step and environment (µs), one entry per step of every episode:
+        the :data:`~funnel_env.metrics.TIMING_COLUMNS` of :meth:`summary`.
     """
 
     seeds: list[int]
@@ -302,10 +307,11 @@ class EpisodeBatch:
     dt: float
     horizon: float
     shield: dict[str, np.ndarray] | None = None
+    cpu_us: np.ndarray | None = None
 
     def summary(self) -> dict[str, Any]:
-        """:func:`funnel_env.metrics.aggregate` over the episodes."""
-        return aggregate(self.episodes)
+        """:func:`funnel_env.metrics.aggregate` over the episodes (timings over every step of them)."""
+        return aggregate(self.episodes, self.cpu_us)
 
 
 def make_eval_env(scenario: str, n: int, **env_kwargs: Any) -> Any:
@@ -360,6 +366,13 @@ def run_episodes(
         Keep the observations and torques for plots.
     deterministic : bool
         Passed to ``predict``.
+
+    Notes
+    -----
+    Each episode's ``cpu_us_median`` and ``cpu_us_p99`` (:data:`~funnel_env.metrics.TIMING_COLUMNS`) are over
+    its control steps: the CPU time (``time.process_time``, every thread of the process) of the policy's
+    ``predict`` for the whole batch, plus that of the residual's base policy and the safety filter behind which
+    it acts, divided by the batch size (the number of seeds).
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
@@ -389,13 +402,18 @@ def run_episodes(
         alive = np.ones(n, dtype=bool)
         length = np.zeros(n, dtype=int)
         start = np.ones(n, dtype=bool)
+        cpu_ns = np.zeros(n_steps)  # the policy's CPU time of each step, for the whole batch
         for k in range(n_steps):
             dead = ~alive & ~np.isfinite(obs).all(axis=1)
             if dead.any():  # an episode that ended in a non-finite state: its action is not used, its obs is
                 obs = np.where(dead[:, None], 0.0, obs)  # no input for a policy that checks its observations
-            action = _actions(spec, _predict(spec, policy, obs, start, deterministic), n, k)
+            c0 = time.process_time_ns()
+            result = _predict(spec, policy, obs, start, deterministic)
+            cpu_ns[k] = time.process_time_ns() - c0
+            action = _actions(spec, result, n, k)
             start[:] = False
             obs, _, term, trunc, info = venv.step(action)
+            cpu_ns[k] += getattr(venv, "shield_cpu_ns", 0)  # the residual's base policy and the filter
             idx = np.flatnonzero(alive)
             for key in rec:
                 rec[key][idx, k] = np.asarray(info[key], dtype=float)[idx]
@@ -408,17 +426,20 @@ def run_episodes(
     finally:
         venv.close()
     episodes = []
+    cpu_us = cpu_ns / (1000.0 * n)  # per environment
     for i in range(n):
         m = length[i]
         ep = summarize(
             *(rec[key][i, :m] for key in ("t", "error", "funnel_ratio", "beta_margin", "u")), task.dt, task.horizon
         )
+        ep.update(cpu_stats(cpu_us[:m]))  # an episode runs from the first step on
         if shielded:  # the steps on which the shield changed the agent's torque, and by how much
             ep["intervention_fraction"] = float(np.mean(rec["intervened"][i, :m])) if m else 0.0
             ep["mean_correction"] = float(np.mean(np.abs(rec["u"][i, :m] - rec["u_agent"][i, :m]))) if m else 0.0
         episodes.append(ep)
     extra = {k: rec[k] for k in ("u_agent", "intervened")} if record and shielded else None
-    return EpisodeBatch(seeds, episodes, obs_log, rec["u"] if record else None, task.dt, task.horizon, extra)
+    steps = np.concatenate([cpu_us[: length[i]] for i in range(n)])
+    return EpisodeBatch(seeds, episodes, obs_log, rec["u"] if record else None, task.dt, task.horizon, extra, steps)
 
 
 def _who(spec: PolicySpec) -> str:

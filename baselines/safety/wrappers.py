@@ -19,6 +19,7 @@ already reports ``u_applied`` (the torque that acted, with imperfections), that 
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import gymnasium as gym
@@ -118,6 +119,12 @@ class SafeVectorEnv(VectorWrapper):
         A FunnelArmVectorEnv (its ``task`` and ``substeps`` are read).
     shield, residual, residual_bound, filter_name, **filter_kwargs
         As :class:`SafeActionWrapper`.
+
+    Attributes
+    ----------
+    shield_cpu_ns : int
+        The CPU time (``time.process_time_ns``) of the last step's shield call, for the whole batch: the cost
+        per step of the residual's base policy and the filter.
     """
 
     def __init__(self, env: VectorEnv, shield: Shield | SafetySpec | None = None, residual: str | None = None,
@@ -135,6 +142,7 @@ class SafeVectorEnv(VectorWrapper):
         self._obs: NDArray | None = None
         self._ignored = np.zeros(self.num_envs, dtype=bool)
         self._starts = np.ones(self.num_envs, dtype=bool)
+        self.shield_cpu_ns = 0
 
     def reset(self, *, seed: Any = None, options: dict[str, Any] | None = None) -> tuple[NDArray, dict]:
         """Reset (all or the masked sub-envs) and the residual's base policy for them."""
@@ -154,7 +162,9 @@ class SafeVectorEnv(VectorWrapper):
         """Map the actions through the shield (one batched call), step, add the shield's info arrays."""
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
+        c0 = time.process_time_ns()
         acts, extra = self.shield(self._obs, actions, episode_start=self._starts)
+        self.shield_cpu_ns = time.process_time_ns() - c0
         obs, rew, term, trunc, infos = self.env.step(acts)
         _merge_u_applied(infos)
         if "_u_applied" in infos:

@@ -217,11 +217,13 @@ def _compare(
     rows: list[dict[str, Any]] = []
     ep_rows: list[dict[str, Any]] = []
     batches: dict[tuple[str, str], EpisodeBatch] = {}
+    mpc_shipped = False
     for sc in scenarios:
         seeds = scenario_seeds(sc, episodes_random, episodes_mismatch)
         orc = oracle_episodes(sc, seeds, dt, horizon, out / "oracle", solve_oracle) if oracle else {}
         mpc_eps = shipped_mpc_episodes(sc, seeds) if shipped_mpc else None
         if mpc_eps:
+            mpc_shipped = True
             row = table_row("mpc", sc, aggregate(mpc_eps))
             row["rms_over_oracle"] = rms_over_oracle({e["seed"]: e["rms_error"] for e in mpc_eps}, orc)
             rows.append(row)
@@ -249,14 +251,22 @@ def _compare(
         "first_violation_time is the mean over the episodes that had one (- if none). "
         "oracle: the optimal-control lower bound of each episode (known plant and disturbance, not a feedback "
         "controller); rms_over_oracle: a row's mean RMS error over the oracle's on the same seeds."
-        + (f" mpc: read from {MPC_DIR.name}/episodes.csv of the shipped results." if shipped_mpc else ""),
+        + " tv_per_s: the torque's total variation per second (N m/s). cpu_us_median, cpu_us_p99: the policy's CPU "
+        "time per control step and environment in µs (a batched policy's batch time over its batch size), "
+        "measured live in this run"
+        + (
+            f"; mpc: shipped, its row read from {MPC_DIR.name}/episodes.csv of the shipped results (CPU times only "
+            "if that file has them)."
+            if mpc_shipped
+            else "."
+        ),
         "",
         format_table(rows, markdown=True),
         "",
     ]
     (out / "benchmark.md").write_text("\n".join(md))
     if ep_rows:
-        write_csv(out / "episodes.csv", ep_rows, tuple(ep_rows[0].keys()))
+        write_csv(out / "episodes.csv", ep_rows, tuple(dict.fromkeys(k for r in ep_rows for k in r)))
     if figures is not None:
         figures(out, batches)
     return rows

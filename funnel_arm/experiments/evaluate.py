@@ -49,6 +49,9 @@ TABLE_COLUMNS = (
     "rms_over_oracle",
     "intervention_fraction",
     "mean_correction",
+    "tv_per_s",
+    "cpu_us_median",
+    "cpu_us_p99",
 )
 """The columns of every results table (``benchmark.csv``, ``evaluate``'s CSV).
 
@@ -57,7 +60,12 @@ so that a failed run's small errors, measured only until it terminated, are not 
 tracking; ``rms_over_oracle`` is the mean RMS error over the oracle's on the same seeds
 (:mod:`funnel_arm.experiments.oracle`); ``intervention_fraction`` (steps on which a residual's bound or a
 safety filter changed the agent's torque) and ``mean_correction`` (mean ``|u_applied - u_agent|``, N m) are
-empty for policies that act without one."""
+empty for policies that act without one. ``tv_per_s`` is the mean of the torque's total variation per second
+(sum |u[k+1] - u[k]| over the episode's duration, N m/s: chatter). ``cpu_us_median`` and ``cpu_us_p99`` are
+the policy's CPU time per control step and environment over every step of the row's episodes, in µs
+(:data:`funnel_env.metrics.TIMING_COLUMNS`: a batched policy's batch time divided by its batch size, its
+shield included); they are measured in the run (empty for the oracle, and for rows read from a file that has
+none)."""
 
 
 # -- tables ------------------------------------------------------------------------------------------

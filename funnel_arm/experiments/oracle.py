@@ -179,7 +179,10 @@ def solve_many(
     return sorted(mine, key=lambda r: r["seed"])
 
 
-POLICY_KEYS = ("policy", "scenario", "seed", "dt", "horizon", "fallbacks", "step_time_median", "step_time_max")
+POLICY_KEYS = (
+    "policy", "scenario", "seed", "dt", "horizon", "fallbacks", "step_time_median", "step_time_max", "cpu_us_median",
+    "cpu_us_p99",
+)  # fmt: skip
 """The first columns of a policy's ``episodes.csv`` (``--policy``); the metrics of
 :func:`funnel_env.metrics.summarize` follow."""
 
@@ -188,30 +191,32 @@ def policy_episode(policy: str, scenario: str, seed: int, dt: float, horizon: fl
     """One closed-loop episode of the scripted ``policy`` in ``FunnelArm-v0`` (a job): its ``episodes.csv`` row.
 
     ``fallbacks`` is the policy's count of failed solves (the MPC's, 0 for others); the step times are the
-    wall time of ``act`` per control step in s.
+    wall time of ``act`` per control step in s, ``cpu_us_median`` and ``cpu_us_p99`` its CPU time
+    (``time.process_time``) per control step in µs (:data:`funnel_env.metrics.TIMING_COLUMNS`).
     """
     import numpy as np
 
     from baselines import make_policy
     from funnel_env.env import FunnelArmEnv
-    from funnel_env.metrics import EpisodeRecorder
+    from funnel_env.metrics import EpisodeRecorder, cpu_stats
 
     env = FunnelArmEnv(scenario, dt=dt, **({} if horizon is None else {"horizon": horizon}))
     obs, _ = env.reset(seed=int(seed))
     pi = make_policy(policy, env.task)
     rec = EpisodeRecorder(env.dt, env.horizon)
-    times = []
+    times, cpu = [], []
     while True:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time_ns()
         a = pi.act(obs)
         times.append(time.perf_counter() - t0)
+        cpu.append((time.process_time_ns() - c0) / 1000.0)
         obs, _, term, trunc, info = env.step(a)
         rec.add(info)
         if term or trunc:
             break
     head = {"policy": policy, "scenario": scenario, "seed": int(seed), "dt": env.dt, "horizon": env.horizon}
     head.update(fallbacks=int(getattr(pi, "fallbacks", 0)), step_time_median=float(np.median(times)),
-                step_time_max=float(np.max(times)))  # fmt: skip
+                step_time_max=float(np.max(times)), **cpu_stats(cpu))  # fmt: skip
     return {**head, **rec.summary()}
 
 
@@ -366,7 +371,7 @@ def oracle_summary_episodes(oracle: dict[int, dict[str, Any]]) -> list[dict[str,
     """The oracle's rows as per-episode metric dicts (:data:`funnel_env.metrics.METRIC_KEYS`), in seed order."""
     from funnel_env.metrics import METRIC_KEYS
 
-    return [{k: oracle[s][k] for k in METRIC_KEYS} for s in sorted(oracle)]
+    return [{k: oracle[s].get(k) for k in METRIC_KEYS} for s in sorted(oracle)]  # tv_per_s: absent from old files
 
 
 def _parse_episode(row: dict[str, str]) -> dict[str, Any]:

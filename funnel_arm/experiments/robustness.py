@@ -78,19 +78,32 @@ CSV_COLUMNS = (
     "violation_fraction",
     "beta_exit_fraction",
     "max_abs_u",
+    "tv_per_s",
+    "cpu_us_median",
+    "cpu_us_p99",
 )
 """Columns of ``robustness.csv``. ``level`` is the level's index (0, 1, ...), ``value`` its physical value
 in the criterion's unit; the metrics are means over the level's episodes (``beta_exit_fraction``: the
-fraction of episodes in which beta left B; ``max_abs_u``: the mean of the episodes' largest |u|)."""
+fraction of episodes in which beta left B; ``max_abs_u``: the mean of the episodes' largest |u|;
+``tv_per_s``: the mean total variation of the torque per second, N m/s). ``cpu_us_median`` and
+``cpu_us_p99`` are the policy's CPU time per control step and environment over the level's episodes, in µs
+(:data:`funnel_env.metrics.TIMING_COLUMNS`; measured when the job ran, so a resumed sweep keeps those of its
+finished jobs)."""
 
 BREAKING_COLUMNS = ("policy", "criterion", "nominal_success_rate", "fails_below", "fails_above")
 """Columns of ``breaking.csv``: the first level below and above the nominal value (moving away from it) at
 which the success rate is 0.5 or less (empty: none in the range)."""
 
-MAP_COLUMNS = ("policy", "mismatch_scale", "disturbance_scale", "episodes", "success_rate", "rms_error")
-"""Columns of ``map.csv``."""
+MAP_COLUMNS = (
+    "policy", "mismatch_scale", "disturbance_scale", "episodes", "success_rate", "rms_error", "cpu_us_median",
+    "cpu_us_p99",
+)  # fmt: skip
+"""Columns of ``map.csv`` (the CPU times as in :data:`CSV_COLUMNS`)."""
 
-_SUMMARY_KEYS = ("episodes", "success_rate", "rms_error", "violation_fraction", "beta_exit_fraction", "max_abs_u")
+_SUMMARY_KEYS = (
+    "episodes", "success_rate", "rms_error", "violation_fraction", "beta_exit_fraction", "max_abs_u", "tv_per_s",
+    "cpu_us_median", "cpu_us_p99",
+)  # fmt: skip
 
 RATE_SCALE = 10.0
 """Measurement noise: sigma of the measured rates (rad/s) = RATE_SCALE x sigma of the angles (rad)."""
@@ -437,7 +450,7 @@ def run_cell(
     -------
     dict
         ``episodes``, ``success_rate``, ``rms_error``, ``violation_fraction``, ``beta_exit_fraction``,
-        ``max_abs_u``.
+        ``max_abs_u``, ``tv_per_s``, ``cpu_us_median`` and ``cpu_us_p99``.
     """
     from train.rollout import run_episodes
 
@@ -451,6 +464,9 @@ def run_cell(
         "violation_fraction": s["violation_fraction"],
         "beta_exit_fraction": s["left_B_rate"],
         "max_abs_u": s["max_abs_u"],
+        "tv_per_s": s["tv_per_s"],
+        "cpu_us_median": s["cpu_us_median"],
+        "cpu_us_p99": s["cpu_us_p99"],
     }
 
 
