@@ -11,7 +11,9 @@ oracle) into its own directory and keeps its stdout, stderr, exit code and every
 ``--diff`` compares two snapshots byte for byte, after masking what differs from run to run by nature:
 wall times (the ``*_s``/``*time*``/``wall*`` columns of CSV and JSON files, ``in 12.3 s``-style figures and
 episodes/s in the printed text, the rows of printed tables named ``wall*`` or ``*_s``, and the progress lines
-``k/N jobs done``, printed every 10 s, but the last), the absolute output paths and the PNG figures' bytes
+``k/N jobs done``, printed every 10 s, but the last), the CPU times per control step
+(:data:`funnel_env.metrics.TIMING_COLUMNS`, in files and in printed and Markdown tables), the absolute output
+paths and the PNG figures' bytes
 (compared by presence only: matplotlib writes its version into them). It prints every file that differs and
 exits 1 if any does.
 """
@@ -28,6 +30,8 @@ import re
 import subprocess
 import sys
 from pathlib import Path
+
+from funnel_env.metrics import TIMING_COLUMNS
 
 # name -> the arguments after ``funnel-arm``; ``{out}`` is the case's output directory
 CASES: dict[str, list[str]] = {
@@ -77,14 +81,41 @@ def run_cases(out: Path, only: list[str] | None) -> None:
         print(f"{name}: exit {proc.returncode}", flush=True)
 
 
+def _timed(column: str) -> bool:
+    """A column of times: wall times (by its name) or the CPU times per control step."""
+    return column in TIMING_COLUMNS or bool(_TIME_COLUMN.search(column))
+
+
+def _mask_table_line(line: str, header: list[int] | int | None) -> tuple[str, list[int] | int | None]:
+    """Mask the timing cells of a printed (aligned) or Markdown table; ``header``: what the table's header said."""
+    body = line.rstrip("\n")
+    if line.startswith("|"):
+        cells = body.split("|")
+        if any(c.strip() in TIMING_COLUMNS for c in cells):
+            return line, [i for i, c in enumerate(cells) if c.strip() in TIMING_COLUMNS]
+        if isinstance(header, list) and not set(body) <= set("|-"):
+            cells = [" <T> " if i in header else c for i, c in enumerate(cells)]
+            return "|".join(cells) + "\n", header
+        return line, header if body else None
+    words = body.split()
+    if TIMING_COLUMNS[0] in words:  # an aligned table: the timing columns are its last
+        at = body.index(TIMING_COLUMNS[0])
+        return body[:at] + " ".join(TIMING_COLUMNS) + "\n", at
+    if isinstance(header, int) and body.strip():
+        return body[:header].rstrip() + " <T>\n", header
+    return line, None
+
+
 def _mask_text(text: str, case: Path) -> str:
     text = _TIME_TEXT.sub("<T>", text.replace(str(case), "<OUT>"))
     lines = []
+    header: list[int] | int | None = None
     for line in text.splitlines(keepends=True):
         key = line.split(maxsplit=1)[0] if line.strip() else ""
         progress = _PROGRESS.match(line.rstrip("\n"))
         if progress and progress.group(1) != progress.group(2):  # the last one (N/N) is kept
             continue
+        line, header = _mask_table_line(line, header)
         lines.append(f"{key} <T>\n" if _TIMED_ROW.match(key) else line)
     return "".join(lines)
 
@@ -93,7 +124,7 @@ def _mask_csv(text: str) -> str:
     rows = list(csv.reader(io.StringIO(text)))
     if not rows:
         return text
-    timed = [i for i, col in enumerate(rows[0]) if _TIME_COLUMN.search(col)]
+    timed = [i for i, col in enumerate(rows[0]) if _timed(col)]
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     for k, row in enumerate(rows):
@@ -103,7 +134,7 @@ def _mask_csv(text: str) -> str:
 
 def _mask_json(value):
     if isinstance(value, dict):
-        return {k: ("<T>" if _TIME_COLUMN.search(k) else _mask_json(v)) for k, v in value.items()}
+        return {k: ("<T>" if _timed(k) else _mask_json(v)) for k, v in value.items()}
     if isinstance(value, list):
         return [_mask_json(v) for v in value]
     return value

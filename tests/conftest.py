@@ -1,4 +1,4 @@
-"""Shared helpers of the tests: optional extras, tiny hyperparameters and tiny trained agents.
+"""Shared helpers of the tests: optional extras, tiny hyperparameters, tiny trained agents, results without timings.
 
 With only ``pip install -e .`` (gymnasium, numpy, scipy) the tests that need an optional extra are
 skipped, each saying which extra to install (:func:`require`); the test files that import a missing test
@@ -130,6 +130,22 @@ def make_tiny_agent() -> Callable[..., Path]:
     """:func:`tiny_agent` (skips without the rl extra)."""
     require("rl")
     return tiny_agent
+
+
+# -- results ----------------------------------------------------------------------------------------
+def results_of(path: Path) -> tuple[list[str], list[dict[str, str]]]:
+    """The header and rows of a results CSV file without its timing columns (:data:`funnel_env.metrics.TIMING_COLUMNS`).
+
+    What two runs of the same results agree on: compare these, not the files' bytes.
+    """
+    import csv
+
+    from funnel_env.metrics import TIMING_COLUMNS, without_timing
+
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        rows = [without_timing(r) for r in reader]
+    return [c for c in reader.fieldnames or [] if c not in TIMING_COLUMNS], rows
 
 
 # -- the command line --------------------------------------------------------------------------------

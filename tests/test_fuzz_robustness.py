@@ -14,6 +14,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from tests.conftest import results_of
 from tests.test_fuzz_cli import BAD_FLOATS, BAD_INTS, argv_of, check_clean, flag, fuzz, value
 
 pytestmark = pytest.mark.slow  # most tests of this file take more than a few seconds
@@ -78,6 +79,6 @@ def test_fuzz_robustness(argv, out):
         argv = ["robustness", "--out", _out(Path(tmp), out), *argv, "--no-map", "--no-plots"]
         check_clean(argv)
         if out == "new" and (Path(tmp) / "rob").is_dir():
-            before = (Path(tmp) / "rob" / "robustness.csv").read_bytes()
-            check_clean(argv)  # the same command again: the same complete output
-            assert (Path(tmp) / "rob" / "robustness.csv").read_bytes() == before
+            before = results_of(Path(tmp) / "rob" / "robustness.csv")
+            check_clean(argv)  # the same command again: the same complete output (but the CPU times)
+            assert results_of(Path(tmp) / "rob" / "robustness.csv") == before

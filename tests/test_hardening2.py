@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from funnel_arm.cli import main
-from tests.conftest import require
+from tests.conftest import require, results_of
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_ROB = ["--policies", "lqr", "--criteria", "dt", "--seeds", "2", "--horizon", "0.2", "--workers", "0"]
@@ -209,7 +209,7 @@ def test_n2_failed_jobs_never_replace_a_complete_output_and_a_rerun_runs_only_wh
     assert not partial.exists() and not list(out.glob("jobs*"))
     fresh = tmp_path / "fresh"
     assert main(["robustness", "--out", str(fresh), *TINY_ROB, "--levels", "dt=0.01,0.02,0.05,0.1"]) == 0
-    assert (fresh / "robustness.csv").read_bytes() == (out / "robustness.csv").read_bytes()  # the cache is exact
+    assert results_of(fresh / "robustness.csv") == results_of(out / "robustness.csv")  # the cache is exact
 
 
 def test_n3_robustness_replaces_its_output_directory_whole(tmp_path, capsys):

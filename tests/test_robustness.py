@@ -11,7 +11,7 @@ import pytest
 import funnel_arm.experiments.robustness as rb
 from funnel_arm.cli import main
 from funnel_arm.experiments.robustness import CRITERIA, CSV_COLUMNS, MAP_COLUMNS, parse_levels, run_robustness, scores
-from tests.conftest import require
+from tests.conftest import require, results_of
 
 
 def _read(path):
@@ -195,8 +195,8 @@ def test_local_and_ray_sweeps_write_identical_csvs(tmp_path):
         run_robustness(tmp_path / "ray", ray_address="auto", **kw)
     finally:
         ray.shutdown()
-    for f in ("robustness.csv", "scores.csv"):
-        assert (tmp_path / "local" / f).read_text() == (tmp_path / "ray" / f).read_text()
+    for f in ("robustness.csv", "scores.csv"):  # the CPU times differ from run to run
+        assert results_of(tmp_path / "local" / f) == results_of(tmp_path / "ray" / f)
 
 
 def test_an_episode_that_ends_in_a_non_finite_state_is_a_failure_not_a_crash(tmp_path):
