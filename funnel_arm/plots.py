@@ -148,41 +148,48 @@ def _cell(row: dict[str, Any], key: str) -> float:
     return float(v) if v not in (None, "") else math.nan
 
 
-def plot_realtime(path: Path, rows: Sequence[dict[str, Any]], dt: float, scenario: str = "random") -> bool:
+def plot_realtime(
+    path: Path, rows: Sequence[dict[str, Any]], dt: float, scenarios: Sequence[str] = ("paper", "random")
+) -> bool:
     """RMS error over the oracle's against the CPU time per control step (log-log), one point per policy.
 
-    Each policy's point is its row of ``scenario`` (the first scenario of the table if it has no such rows):
-    at its median CPU time per step (``cpu_us_median``), a bar to the 99th percentile (``cpu_us_p99``); the
-    control period ``dt`` is the real-time limit. Rows without a CPU time or an ``rms_over_oracle`` (the oracle,
-    shipped rows without timings) are named in the title instead. Returns False (nothing written) if no row has
-    both.
+    One panel per scenario of ``scenarios`` in the table (the table's first scenario if it has none of them):
+    ``paper`` runs one episode, so its times are those of one controller on one arm; ``random`` runs its
+    episodes as one batch, so its times are a batched policy's batch time over the batch size. Each point is
+    at the row's median CPU time per step (``cpu_us_median``), with a bar to the 99th percentile
+    (``cpu_us_p99``); the control period ``dt`` is the real-time limit. Rows without a CPU time or an
+    ``rms_over_oracle`` (the oracle, shipped rows without timings) are named under the panel instead.
+    Returns False (nothing written) if no row has both.
     """
     plt = _plt()
-    scenarios = [r["scenario"] for r in rows]
-    if not scenarios:
-        return False
-    sc = scenario if scenario in scenarios else scenarios[0]
-    mine = [r for r in rows if r["scenario"] == sc and r["policy"] != "oracle"]
+    have = list(dict.fromkeys(r["scenario"] for r in rows))
+    panels = [s for s in scenarios if s in have] or have[:1]
     need = ("cpu_us_median", "cpu_us_p99", "rms_over_oracle")
-    pts = [r for r in mine if all(math.isfinite(_cell(r, k)) for k in need)]
-    if not pts:
+    mine = {sc: [r for r in rows if r["scenario"] == sc and r["policy"] != "oracle"] for sc in panels}
+    pts = {sc: [r for r in m if all(math.isfinite(_cell(r, k)) for k in need)] for sc, m in mine.items()}
+    if not any(pts.values()):
         return False
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for i, r in enumerate(pts):
-        med, p99, y = _cell(r, "cpu_us_median"), _cell(r, "cpu_us_p99"), _cell(r, "rms_over_oracle")
-        ax.errorbar([med], [y], xerr=[[0.0], [max(p99 - med, 0.0)]], fmt=_MARKERS[i % len(_MARKERS)], capsize=3,
-                    label=r["policy"])  # fmt: skip
-    ax.axvline(dt * 1e6, color="k", ls="--", lw=1)
-    ax.text(dt * 1e6, ax.get_ylim()[1], f" control period {dt * 1e3:g} ms", va="top", ha="right", rotation=90,
-            fontsize=8)  # fmt: skip
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("CPU time per control step and environment (µs): median, bar to p99")
-    ax.set_ylabel("RMS error / the oracle's")
-    ax.legend(fontsize=7, ncol=2)
-    missing = [r["policy"] for r in mine if r not in pts]
-    ax.set_title(f"{sc}: cost against quality" + (f" (no CPU time: {', '.join(missing)})" if missing else ""),
-                 fontsize=10)  # fmt: skip
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4.8), squeeze=False, sharey=True)
+    policies = list(dict.fromkeys(r["policy"] for m in mine.values() for r in m))
+    for ax, sc in zip(axes[0], panels, strict=True):
+        for r in pts[sc]:
+            med, p99, y = _cell(r, "cpu_us_median"), _cell(r, "cpu_us_p99"), _cell(r, "rms_over_oracle")
+            i = policies.index(r["policy"])
+            ax.errorbar([med], [y], xerr=[[0.0], [max(p99 - med, 0.0)]], fmt=_MARKERS[i % len(_MARKERS)],
+                        color=f"C{i % 10}", capsize=3, label=r["policy"])  # fmt: skip
+        ax.axvline(dt * 1e6, color="k", ls="--", lw=1, label=f"control period {dt * 1e3:g} ms")
+        ax.axhline(1.0, color="0.5", lw=1, label="the oracle (not real time)")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        n = int(float(mine[sc][0]["episodes"])) if mine[sc] else 0
+        ax.set_title(f"{sc} ({n} episode{'s' if n != 1 else ''} per batch)", fontsize=10)
+        ax.set_xlabel("CPU µs per control step and environment (median, bar to p99)")
+        missing = [r["policy"] for r in mine[sc] if r not in pts[sc]]
+        if missing:
+            ax.text(0.01, 0.01, f"no CPU time: {', '.join(missing)}", transform=ax.transAxes, fontsize=8)
+        ax.legend(fontsize=7, ncol=2)
+    axes[0][0].set_ylabel("RMS error / the oracle's")
+    axes[0][0].set_ylim(bottom=0.7)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)

@@ -77,6 +77,24 @@ def test_tv_per_s_agrees_between_the_single_env_and_the_vector_env():
         assert ep["tv_per_s"] > 0 and ep["tv_per_s"] == pytest.approx(single["tv_per_s"], rel=1e-6), s
 
 
+def test_the_shipped_oracle_rows_get_tv_per_s_from_their_torques():
+    """The shipped oracle.csv predates the metric: its rows get it from torques.npz, equal to a replay's."""
+    from funnel_arm.experiments.oracle import ORACLE_DIR, _read_torques, oracle_episodes, torque_key
+    from funnel_env.env import FunnelArmEnv
+
+    seed = 2_000_000
+    row = oracle_episodes("random", [seed], compute_missing=False)[seed]
+    u = _read_torques(ORACLE_DIR)[torque_key("random", seed, 0.01, 3.0)]
+    env = FunnelArmEnv("random")
+    env.reset(seed=seed)
+    rec = EpisodeRecorder(env.dt, env.horizon)
+    for uk in u:
+        rec.add(env.step(np.array([uk]))[4])
+    replay = rec.summary()
+    assert replay["rms_error"] == pytest.approx(row["rms_error"], rel=1e-6)  # the same episode
+    assert row["tv_per_s"] > 0 and row["tv_per_s"] == pytest.approx(replay["tv_per_s"], rel=1e-9)
+
+
 # -- the CPU time per step -------------------------------------------------------------------------------
 def test_cpu_times_are_per_step_and_environment_and_pooled_over_the_batch():
     from train.rollout import resolve_policy, run_episodes

@@ -336,9 +336,13 @@ def oracle_episodes(
     hz = _horizon_of(scenario, horizon)
     have: dict[int, dict[str, Any]] = {}
     for d in [directory] + ([cache] if cache is not None else []):
+        torques = None
         for r in read_oracle(d):
-            if _same(r, scenario, dt, hz):
-                have.setdefault(r["seed"], r)
+            if _same(r, scenario, dt, hz) and r["seed"] not in have:
+                if r.get("tv_per_s") is None:  # a row written before the metric existed: from its torques
+                    torques = _read_torques(Path(d)) if torques is None else torques
+                    r["tv_per_s"] = _tv_per_s(torques.get(torque_key(scenario, r["seed"], dt, hz)), dt)
+                have[r["seed"]] = r
     missing = [int(s) for s in seeds if int(s) not in have]
     if missing and compute_missing and cache is not None:
         try:
@@ -355,6 +359,15 @@ def oracle_episodes(
             "(--solve-oracle solves the others)"
         )
     return {int(s): have[int(s)] for s in seeds if int(s) in have}
+
+
+def _tv_per_s(u: Any, dt: float) -> float | None:
+    """The torque's total variation per second (:func:`funnel_env.metrics.summarize`'s), None without torques."""
+    import numpy as np
+
+    if u is None or len(u) == 0:
+        return None
+    return float(np.sum(np.abs(np.diff(np.asarray(u, dtype=float)))) / (len(u) * dt))
 
 
 def rms_over_oracle(rms: dict[int, float], oracle: dict[int, dict[str, Any]]) -> float | None:
