@@ -154,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     written = ["benchmark.csv", "benchmark.md", "episodes.csv"]
     if not args.no_plots:
-        figs = ("paper_trajectories.png", "random_distribution.png", "paper_shield.png")
+        figs = ("paper_trajectories.png", "random_distribution.png", "paper_shield.png", "realtime.png")
         written += [f for f in figs if (out / f).exists()]
     print(f"wrote {', '.join(str(out / f) for f in written)} in {time.time() - t0:.0f} s")
     return 0

@@ -12,8 +12,9 @@ mismatch    ``--episodes-mismatch`` (default 20) held-out seeds ``COMPARE_SEED_B
 
 all at the same control period ``--dt``, and writes ``benchmark.csv`` / ``benchmark.md`` (one row per
 policy and scenario), ``episodes.csv`` (one row per episode), ``paper_trajectories.png`` (y against
-y_ref, the error against its funnel, u, beta) and ``random_distribution.png`` (RMS error and
-violations over the random seeds). ``--retrain`` first trains the shipped agents afresh with their
+y_ref, the error against its funnel, u, beta), ``random_distribution.png`` (RMS error and
+violations over the random seeds) and ``realtime.png`` (RMS error over the oracle's against the CPU time per
+control step, :func:`funnel_arm.plots.plot_realtime`). ``--retrain`` first trains the shipped agents afresh with their
 recorded configuration (and prints how long that took).
 
 ``funnel-arm compare --runs runs/ --out DIR`` instead evaluates the final model of every run of a
