@@ -45,7 +45,7 @@ def test_batched_evaluation_matches_one_episode_at_a_time():
     for s, ep in zip(seeds, batch.episodes, strict=True):
         ref = _sequential(lambda task: make_policy("funnel-lin", task), "random", s)
         assert ep["steps"] == ref["steps"] == 300
-        for k in ("rms_error", "max_abs_error", "effort", "min_beta_margin", "max_funnel_ratio"):
+        for k in ("rms_error", "max_abs_error", "effort", "min_beta_margin", "max_funnel_ratio", "tv_per_s"):
             assert ep[k] == pytest.approx(ref[k], rel=1e-9, abs=1e-12)
     # different seeds are different episodes
     assert len({round(ep["rms_error"], 12) for ep in batch.episodes}) == 3

@@ -11,6 +11,7 @@ import pytest
 
 from funnel_arm.experiments.executor import Job, JobsFailed, iter_results, resolve_ray_address, run_jobs
 from funnel_arm.experiments.robustness import run_cell
+from funnel_env.metrics import without_timing
 
 HAS_RAY = importlib.util.find_spec("ray") is not None
 
@@ -23,6 +24,11 @@ def _jobs() -> list[Job]:
     ]
     jobs += [Job(math.factorial, (k,), params={"k": k}) for k in (3, 10)]
     return jobs
+
+
+def _results(value: object) -> object:
+    """A job's value without its CPU times (:data:`funnel_env.metrics.TIMING_COLUMNS`), which differ run to run."""
+    return without_timing(value) if isinstance(value, dict) else value
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +52,7 @@ def test_results_in_job_order_and_identical_in_worker_processes(inline_values):
     results = run_jobs(_jobs(), workers=2)
     assert [r.index for r in results] == [0, 1, 2, 3]
     assert [r.params for r in results] == [j.params for j in _jobs()]
-    assert [r.value for r in results] == inline_values
+    assert [_results(r.value) for r in results] == [_results(v) for v in inline_values]
 
 
 def test_failed_job_is_reported_with_its_parameters_and_the_others_are_kept():
@@ -118,7 +124,7 @@ def local_ray():
 def test_ray_tasks_give_the_same_results(local_ray, inline_values):
     results = run_jobs(_jobs(), ray_address="auto")
     assert [r.params for r in results] == [j.params for j in _jobs()]
-    assert [r.value for r in results] == inline_values
+    assert [_results(r.value) for r in results] == [_results(v) for v in inline_values]
     failed = run_jobs([Job(math.sqrt, (-1.0,), params={"x": -1}), Job(abs, (-2,))], ray_address="auto")
     assert [r.ok for r in failed] == [False, True] and failed[1].value == 2
     assert failed[0].params == {"x": -1} and "math domain error" in failed[0].error

@@ -9,6 +9,7 @@ from tests.conftest import require
 
 require("rl")
 
+from funnel_env.metrics import without_timing  # noqa: E402
 from train.rollout import resolve_policy, run_episodes  # noqa: E402
 from train.store import SB3Agent, deterministic_action_net, load_agent, shipped_agents  # noqa: E402
 
@@ -80,7 +81,7 @@ def test_episodes_are_the_same_with_and_without_the_fast_path():
     a, b = out
     assert np.array_equal(a.u, b.u, equal_nan=True)
     assert np.array_equal(a.shield["u_agent"], b.shield["u_agent"], equal_nan=True)
-    assert a.episodes == b.episodes
+    assert [without_timing(e) for e in a.episodes] == [without_timing(e) for e in b.episodes]  # but the CPU times
 
 
 def test_bench_agents_prints_every_agent_with_equal_actions(capsys):
