@@ -140,7 +140,7 @@ def test_cli_evaluate_and_compare_take_the_shield_flags(tmp_path, capsys):
     assert code == 0
     assert (tmp_path / "c" / "paper_shield.png").stat().st_size > 1000
     rows = (tmp_path / "c" / "benchmark.csv").read_text().splitlines()
-    assert rows[0].endswith("intervention_fraction,mean_correction")
+    assert ",intervention_fraction,mean_correction," in rows[0]
     assert rows[1].startswith("funnel-lin+res(funnel-lin),paper")
     with pytest.raises(SystemExit) as e:
         main(["evaluate", "--policy", "lqr", "--residual", "funnel-lin", "--residual-bound", "0"])
