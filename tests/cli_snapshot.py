@@ -31,7 +31,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from funnel_env.metrics import TIMING_COLUMNS
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this tree's packages, as in the cases it runs
+from funnel_env.metrics import TIMING_COLUMNS  # noqa: E402
 
 # name -> the arguments after ``funnel-arm``; ``{out}`` is the case's output directory
 CASES: dict[str, list[str]] = {

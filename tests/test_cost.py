@@ -143,6 +143,16 @@ def test_a_shipped_row_has_cpu_times_only_if_its_file_has_them(tmp_path):
     assert (s["cpu_us_median"], s["cpu_us_p99"], s["tv_per_s"]) == (900.0, 2500.0, None)
 
 
+def test_a_policy_s_episodes_file_has_its_cpu_times(tmp_path):
+    """``funnel-arm oracle --policy NAME`` (how the shipped MPC rows are made) writes the CPU times per step."""
+    from funnel_arm.experiments.oracle import read_episodes, run_policy_many, shipped_mpc_episodes
+
+    run_policy_many("lqr", "paper", [2_000_000], tmp_path, horizon=0.3, workers=0)
+    (row,) = read_episodes(tmp_path)
+    assert 0 < row["cpu_us_median"] <= row["cpu_us_p99"] and row["tv_per_s"] > 0
+    assert shipped_mpc_episodes("paper", [2_000_000], tmp_path) is None  # not an MPC row
+
+
 # -- every table -------------------------------------------------------------------------------------------
 def test_evaluate_reports_the_cost_of_a_policy(tmp_path, capsys):
     out = tmp_path / "ev"
