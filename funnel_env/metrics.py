@@ -202,7 +202,7 @@ def aggregate(episodes: list[dict[str, Any]], cpu_us: ArrayLike | None = None) -
         raise ValueError("aggregate needs at least one episode")
     out: dict[str, Any] = {"episodes": len(episodes)}
     for k in METRIC_KEYS:
-        vals = [ep.get(k) for ep in episodes]
+        vals: list[Any] = [ep.get(k) for ep in episodes]
         if k == "first_violation_time" or (None in vals and not any(isinstance(x, bool) for x in vals)):
             v = [x for x in vals if x is not None]
             out[k] = float(np.mean(v)) if v else None
@@ -226,6 +226,6 @@ def aggregate(episodes: list[dict[str, Any]], cpu_us: ArrayLike | None = None) -
         out.update(cpu_stats(cpu_us))
     else:
         for k in TIMING_COLUMNS:
-            vals = [ep.get(k) for ep in episodes]
-            out[k] = float(np.median(vals)) if all(v is not None for v in vals) else None
+            times: list[Any] = [ep.get(k) for ep in episodes]
+            out[k] = float(np.median(times)) if all(v is not None for v in times) else None
     return out
