@@ -15,6 +15,8 @@ import time
 
 import numpy as np
 
+from funnel_env.numerics import describe
+
 __all__ = ["time_agent", "main"]
 
 
@@ -47,6 +49,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     if any(n < 1 for n in args.n) or args.repeat < 1:
         ap.error("--n and --repeat must be >= 1")
+    print(describe())
     print(f"{'agent':24s} {'n':>5s} {'predict us':>11s} {'direct us':>10s} {'ratio':>6s}  same actions")
     for path in shipped_agents():
         agent = load_agent(path)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from funnel_arm.commands.argtypes import int_at_least
+from funnel_env.numerics import describe
 
 __all__ = ["BenchResult", "time_steps", "benchmark", "format_report", "add_arguments", "run", "main"]
 
@@ -131,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"funnel-arm bench: {exc}", file=sys.stderr)
         return 2
+    print(describe())
     print(format_report(res))
     return 0
 

@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from funnel_env.numerics import describe
+
 __all__ = ["time_filter", "random_agent", "main"]
 
 COMPARE_SEED_BASE = 2_000_000
@@ -184,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     kw: dict[str, Any] = {"backend": args.backend, "window": args.window}
     if args.search is not None:
         kw["search"] = args.search
+    print(describe())
     targets = {"predictive": 15, "robust": 30}
     for name in args.filters if not args.skip_cost else ():
         c = time_filter(args.n, args.backend, args.window, args.agent_seed, kw.get("search"), name,

@@ -22,6 +22,8 @@ import time
 
 import numpy as np
 
+from funnel_env.numerics import describe
+
 __all__ = ["time_mpc_episode", "time_oracle", "main"]
 
 COMPARE_SEED_BASE = 2_000_000
@@ -94,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 0 or args.oracle_episodes < 0:
         raise SystemExit("--episodes and --oracle-episodes must be >= 0")
 
+    print(describe())
     print("MPC: wall time of act() per control step (ms)")
     print(f"{'episode':<16s} {'median':>7s} {'p99':>7s} {'max':>7s} {'cpu med':>7s} {'iters':>6s} {'RT factor':>9s} "
           f"{'x (23)':>7s} {'success':>7s} {'rms':>9s} {'fallbacks':>9s}")  # fmt: skip

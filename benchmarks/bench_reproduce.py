@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from baselines.reproduce import CONTROLLERS, ClosedLoop, simulate_continuous, summarize_run
+from funnel_env.numerics import describe
 
 
 def main() -> None:
@@ -27,6 +28,7 @@ def main() -> None:
     ap.add_argument("--baseline-method", default="Radau")
     args = ap.parse_args()
 
+    print(describe())
     print(f"closed loop of the paper scenario, 0-{args.horizon:g} s, rtol 1e-9, atol 1e-12")
     print(f"{'controller':10s} {'path':34s} {'wall s':>9s} {'nfev':>8s} {'t_end':>9s}")
     tot_base = tot_fast = 0.0

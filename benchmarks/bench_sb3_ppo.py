@@ -26,6 +26,7 @@ from typing import Any
 
 from funnel_arm.commands.argtypes import int_at_least
 from funnel_env.extras import require_extra
+from funnel_env.numerics import describe
 
 __all__ = ["PPOBenchResult", "build_ppo", "time_learn", "benchmark", "format_report", "add_arguments", "run", "main"]
 
@@ -153,6 +154,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm bench-sb3``."""
     require_extra("yaml", "stable_baselines3", "torch", what="the SB3 benchmark")
+    print(describe())
     print(format_report(benchmark(args.steps, args.repeats, args.n_envs)))
     return 0
 

@@ -33,6 +33,7 @@ from typing import Any
 
 from funnel_arm.commands.argtypes import finite_float, int_at_least
 from funnel_env.extras import require_extra
+from funnel_env.numerics import describe
 
 __all__ = ["VectorBenchResult", "time_vector", "benchmark", "format_report", "add_arguments", "run", "main"]
 
@@ -307,6 +308,7 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, ImportError) as exc:
         print(f"funnel-arm bench-vector: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    print(describe())
     print(format_report(res))
     return 0
 

@@ -14,12 +14,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from typing import NoReturn
 
+from funnel_env import numerics  # first: importing funnel_env pins the numerics before numpy and torch load
 from funnel_env.extras import MissingExtraError, missing_extra_message
 
-__all__ = ["COMMANDS", "build_parser", "error_line", "main"]
+__all__ = ["COMMANDS", "NUMERICS_FILE", "build_parser", "error_line", "mark_native_results", "main"]
 
 _C = "funnel_arm.commands."
 
@@ -107,6 +109,35 @@ def error_line(exc: BaseException) -> str | None:
     return None
 
 
+NUMERICS_FILE = "numerics.json"
+"""Written into ``--out`` by a command whose numerics were not pinned (:func:`mark_native_results`)."""
+
+
+def mark_native_results(command: str, out: object) -> None:
+    """Mark results made without pinned numerics: a line on stderr, and :data:`NUMERICS_FILE` in ``out``.
+
+    Nothing is written when the numerics are pinned (:func:`funnel_env.numerics.status`), so pinned
+    results stay as they are.
+
+    Parameters
+    ----------
+    command : str
+        The subcommand (for the stderr line).
+    out : str or Path or None
+        The command's output directory, if it has one and it exists.
+    """
+    st = numerics.status()
+    if st["numerics"] == "pinned":
+        return
+    print(f"funnel-arm {command}: {numerics.describe()}", file=sys.stderr)
+    if out is not None and os.path.isdir(out):
+        import json
+
+        with open(os.path.join(out, NUMERICS_FILE), "w") as fh:
+            json.dump(st, fh, indent=2)
+            fh.write("\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``funnel-arm`` console script.
 
@@ -120,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     int
         0 on success, 2 for a user error (one line on stderr), 130 after Ctrl-C.
     """
+    numerics.pin(warn=True)
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "_error", None):
@@ -129,7 +161,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
-        return int(args._run(args) or 0)
+        code = int(args._run(args) or 0)
+        mark_native_results(args.command, getattr(args, "out", None))
+        return code
     except KeyboardInterrupt:
         return 130
     except Exception as exc:

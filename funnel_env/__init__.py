@@ -7,13 +7,20 @@ Importing the package registers ``FunnelArm-v0`` with Gymnasium::
 
     env = gym.make("FunnelArm-v0")                      # the paper's case study
     env = gym.make("FunnelArm-v0", scenario="random")   # randomised disturbance and target
+
+Importing the package first pins the CPU code paths of numpy, torch, numba and OpenBLAS, so that results
+match on any x86-64 CPU (:mod:`funnel_env.numerics`; ``FUNNEL_ARM_NATIVE_MATH=1`` opts out).
 """
 
-from gymnasium.envs.registration import register, registry
+# First, before gymnasium loads numpy: the variables are read once, when each numeric library loads.
+from funnel_env import numerics as _numerics  # isort: skip
 
-from funnel_env.env import OBS_INDEX, OBS_NAMES, FunnelArmEnv, TaskSpec
-from funnel_env.params import PAPER_PARAMS, ArmParams
-from funnel_env.scenarios import SCENARIOS, Scenario, get_scenario
+_numerics.pin()
+from gymnasium.envs.registration import register, registry  # noqa: E402
+
+from funnel_env.env import OBS_INDEX, OBS_NAMES, FunnelArmEnv, TaskSpec  # noqa: E402
+from funnel_env.params import PAPER_PARAMS, ArmParams  # noqa: E402
+from funnel_env.scenarios import SCENARIOS, Scenario, get_scenario  # noqa: E402
 
 __all__ = [
     "ArmParams",

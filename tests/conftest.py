@@ -13,6 +13,8 @@ from types import ModuleType
 
 import pytest
 
+import funnel_env  # noqa: F401  # first: it pins the numerics before a test module imports numpy or torch
+
 
 def _missing_test_tools() -> dict[str, list[str]]:
     """The missing test tools of the dev extra (hypothesis, sympy), each with the test files that import it."""
