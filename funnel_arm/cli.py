@@ -40,6 +40,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "attack": (_C + "attack", "run the adversary zoo behind a safety filter on every scenario"),
     "tune": (_C + "tune", "tune an algorithm's hyperparameters with Optuna (SQLite study, resumable, workers)"),
     "oracle": (_C + "oracle", "solve the optimal-control lower bound (oracle) of the tracking error per episode"),
+    "verify": (_C + "verify", "re-run a sample of the shipped results and report bit-equal or the largest difference"),
 }
 
 
