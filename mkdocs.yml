@@ -64,6 +64,7 @@ nav:
   - RL agents and results: rl.md
   - Safe RL on the funnel: safe-rl.md
   - Speed: speed.md
+  - Results that reproduce on any CPU: reproducibility.md
   - Robustness: robustness.md
   - Results over seeds: results.md
   - Tuning hyperparameters: tuning.md
@@ -86,6 +87,7 @@ nav:
           - funnel_env.backends: api/funnel_env.backends.md
           - funnel_env.extras: api/funnel_env.extras.md
           - funnel_env.jitcache: api/funnel_env.jitcache.md
+          - funnel_env.numerics: api/funnel_env.numerics.md
       - baselines:
           - baselines: api/baselines.md
           - baselines.base: api/baselines.base.md
@@ -118,6 +120,7 @@ nav:
           - funnel_arm.experiments.compare: api/funnel_arm.experiments.compare.md
           - funnel_arm.experiments.robustness: api/funnel_arm.experiments.robustness.md
           - funnel_arm.experiments.sweep: api/funnel_arm.experiments.sweep.md
+          - funnel_arm.experiments.verify: api/funnel_arm.experiments.verify.md
           - funnel_arm.experiments.aggregate: api/funnel_arm.experiments.aggregate.md
           - funnel_arm.experiments.tune: api/funnel_arm.experiments.tune.md
           - funnel_arm.experiments.oracle: api/funnel_arm.experiments.oracle.md

@@ -331,7 +331,7 @@ def select_samples(quick: bool, samples: Sequence[Sample] = SAMPLES) -> list[Sam
 
 def verify(
     samples: Sequence[Sample],
-    root: str | Path = ROOT,
+    root: str | Path | None = None,
     progress: Callable[[FileReport], None] | None = None,
 ) -> list[FileReport]:
     """Regenerate each sample in a temporary directory and compare it with its shipped file.
@@ -340,8 +340,8 @@ def verify(
     ----------
     samples : sequence of Sample
         What to check (:func:`select_samples`).
-    root : path
-        The directory the samples' files are relative to (default the project's root).
+    root : path, optional
+        The directory the samples' files are relative to (default :data:`ROOT`, the project's root).
     progress : callable, optional
         Called with each sample's report as soon as it is done.
 
@@ -355,7 +355,7 @@ def verify(
     ValueError
         A shipped file that is missing (naming it).
     """
-    root = Path(root)
+    root = Path(ROOT if root is None else root)
     for s in samples:
         if not (root / s.file).is_file():
             raise ValueError(f"{root / s.file}: shipped file not found (sample {s.name!r})")
