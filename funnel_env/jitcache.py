@@ -13,7 +13,9 @@ The generated modules and numba's cache files live in :func:`cache_dir` (``$FUNN
 ``$XDG_CACHE_HOME/funnel-arm``, else ``~/.cache/funnel-arm``); deleting it is always safe.
 ``FUNNEL_ARM_CACHE_DIR=off`` switches the cache off (the kernels are then compiled in every process, as
 numba does without a cache). The compiled code is the same either way: the same source, compiled by the
-same numba with the same options.
+same numba with the same options. numba's own index keys each compiled kernel on the target CPU's name
+and features too (``generic`` and none under the pinned numerics, :mod:`funnel_env.numerics`), so a kernel
+compiled with native math is never loaded by a pinned process, nor the other way round.
 """
 
 from __future__ import annotations

@@ -298,15 +298,20 @@ def _gcs_answers(hostport: str, timeout: float) -> bool:
 
 
 def ray_runtime_env() -> dict[str, Any]:
-    """The ``runtime_env`` that :func:`iter_results` gives ``ray.init``: one thread per worker, and this
+    """The ``runtime_env`` that :func:`iter_results` gives ``ray.init``: one thread per worker, this
     checkout on the workers' ``PYTHONPATH`` (so that a local instance, or a cluster on a shared filesystem,
-    runs this code rather than another installed copy).
+    runs this code rather than another installed copy), and this process's numerics (the pinned variables of
+    :func:`funnel_env.numerics.pinned_environment`, or the opt-out): a Ray worker loads numpy before it
+    imports funnel_env, so it must get them from its environment.
 
     Pass it to your own ``ray.init(..., runtime_env=ray_runtime_env())`` when you connect yourself.
     """
     root = str(Path(__file__).resolve().parents[2])  # the checkout
     path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)
-    return {"env_vars": {"PYTHONPATH": path, **{v: "1" for v in _THREAD_VARS}}}
+    from funnel_env import numerics
+
+    maths = {numerics.NATIVE_ENV: "1"} if numerics.is_native() else numerics.pinned_environment()
+    return {"env_vars": {"PYTHONPATH": path, **maths, **{v: "1" for v in _THREAD_VARS}}}
 
 
 def _ray_connect(address: str, flag: str = "--ray-address") -> Any:
