@@ -87,7 +87,9 @@ def test_bench_agents_prints_every_agent_with_equal_actions(capsys):
     from benchmarks.bench_agents import main
 
     main(["--n", "1", "3", "--repeat", "2"])
-    rows = [line.split() for line in capsys.readouterr().out.splitlines()[1:]]
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("numerics: pinned")
+    rows = [line.split() for line in lines[2:]]  # after the numerics line and the header
     assert sorted({r[0] for r in rows}) == sorted(p.stem for p in AGENTS)
     assert len(rows) == 2 * len(AGENTS)
     assert all(r[-1] == "True" for r in rows)
