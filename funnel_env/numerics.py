@@ -5,17 +5,17 @@ differently: MKL (torch's matrix products), ATen's own vectorised kernels, oneDN
 OpenBLAS (numpy's, scipy's and CasADi's) and the machine code numba emits. :func:`pin` sets, in
 ``os.environ``, the variables that make each of them take the same path on every x86-64 CPU:
 
-========================== ============== =====================================================
-variable                   value          effect
-========================== ============== =====================================================
-``MKL_CBWR``               ``COMPATIBLE`` MKL's conditional numerical reproducibility branch
-``MKL_NUM_THREADS``        ``1``          a fixed thread count (CBWR needs one)
-``ATEN_CPU_CAPABILITY``    ``default``    ATen's kernels without AVX2 / AVX-512
-``ONEDNN_MAX_CPU_ISA``     ``SSE41``      oneDNN capped (also as ``DNNL_MAX_CPU_ISA``)
-``OPENBLAS_CORETYPE``      ``Prescott``   OpenBLAS's generic x86-64 kernels
-``NPY_DISABLE_CPU_FEATURES`` see below    numpy's dispatched SIMD loops beyond its baseline off
-``NUMBA_CPU_NAME``         ``generic``    numba's code for a generic CPU (no host features)
-========================== ============== =====================================================
+============================ ============== =====================================================
+variable                     value          effect
+============================ ============== =====================================================
+``MKL_CBWR``                 ``COMPATIBLE`` MKL's conditional numerical reproducibility branch
+``MKL_NUM_THREADS``          ``1``          a fixed thread count (CBWR needs one)
+``ATEN_CPU_CAPABILITY``      ``default``    ATen's kernels without AVX2 / AVX-512
+``ONEDNN_MAX_CPU_ISA``       ``SSE41``      oneDNN capped (also as ``DNNL_MAX_CPU_ISA``)
+``OPENBLAS_CORETYPE``        ``Prescott``   OpenBLAS's generic x86-64 kernels
+``NPY_DISABLE_CPU_FEATURES`` see below      numpy's dispatched SIMD loops beyond its baseline off
+``NUMBA_CPU_NAME``           ``generic``    numba's code for a generic CPU (no host features)
+============================ ============== =====================================================
 
 The values replace whatever the environment holds. ``NPY_DISABLE_CPU_FEATURES`` lists the features that
 numpy dispatches at run time above its baseline (the baseline itself cannot be disabled), taken from
