@@ -53,6 +53,7 @@ def _cpu_has(flag: str) -> bool:
         return False
 
 
+@pytest.mark.slow  # fresh processes that import torch and numba
 def test_import_pins_before_torch_numpy_numba_load() -> None:
     require("rl")
     require("fast")
@@ -68,6 +69,7 @@ def test_import_pins_before_torch_numpy_numba_load() -> None:
         assert st["numpy_dispatch_enabled"] == [], st  # numpy's SIMD loops above its baseline are off
 
 
+@pytest.mark.slow  # fresh processes that import torch and numba
 def test_native_opt_out_keeps_the_environment() -> None:
     require("rl")
     if not _cpu_has("avx2"):
@@ -112,6 +114,7 @@ def _evaluate(tmp: Path, name: str, extra_env: dict[str, str], *args: str) -> su
     return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, check=True)
 
 
+@pytest.mark.slow  # fresh processes that import torch and numba
 def test_the_opt_out_marks_the_results(tmp_path: Path) -> None:
     args = ("--policy", "funnel-lin", "--scenario", "paper", "--episodes", "1")
     pinned = _evaluate(tmp_path, "pinned", {}, *args)
