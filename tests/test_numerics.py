@@ -245,3 +245,19 @@ def test_verify_quick_passes_on_the_shipped_results(cli) -> None:
     require("opt")
     rc, out, _ = cli(["verify", "--quick"])
     assert rc == 0, out
+
+
+def test_numpy_features_to_disable_are_ones_it_accepts(monkeypatch: pytest.MonkeyPatch) -> None:
+    """numpy >= 2.4 takes its four dispatch groups on any CPU; older numpy only the features this CPU has."""
+    from funnel_env import numerics
+
+    if not X86:
+        pytest.skip("the numpy setting is for x86-64")
+    monkeypatch.setattr(numerics, "_numpy_version", lambda: (2, 4))
+    assert numerics._numpy_disabled() == "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"
+    monkeypatch.setattr(numerics, "_numpy_version", lambda: (1, 26))
+    monkeypatch.setattr(numerics, "_cpu_flags", lambda: {"ssse3", "sse4_1", "sse4_2", "popcnt", "avx", "fma", "avx2"})
+    assert numerics._numpy_disabled() == "SSSE3 SSE41 POPCNT SSE42 AVX FMA3 AVX2"
+    monkeypatch.setattr(numerics, "_cpu_flags", lambda: None)
+    assert numerics._numpy_disabled() is None
+    assert "NPY_DISABLE_CPU_FEATURES" not in numerics.pinned_environment()
