@@ -21,7 +21,7 @@ from typing import NoReturn
 from funnel_env import numerics  # first: importing funnel_env pins the numerics before numpy and torch load
 from funnel_env.extras import MissingExtraError, missing_extra_message
 
-__all__ = ["COMMANDS", "NUMERICS_FILE", "build_parser", "error_line", "mark_native_results", "main"]
+__all__ = ["COMMANDS", "NUMERICS_FILE", "RESULT_COMMANDS", "build_parser", "error_line", "mark_native_results", "main"]
 
 _C = "funnel_arm.commands."
 
@@ -110,28 +110,36 @@ def error_line(exc: BaseException) -> str | None:
     return None
 
 
-NUMERICS_FILE = "numerics.json"
+NUMERICS_FILE = numerics.NUMERICS_FILE
 """Written into ``--out`` by a command whose numerics were not pinned (:func:`mark_native_results`)."""
+
+RESULT_COMMANDS = frozenset({"evaluate", "compare", "robustness", "attack", "oracle", "aggregate", "reproduce"})
+"""The commands whose ``--out`` holds result tables, and so gets :data:`NUMERICS_FILE` when not pinned
+(train, sweep and tune write run directories that other commands read: there only the stderr line)."""
 
 
 def mark_native_results(command: str, out: object) -> None:
     """Mark results made without pinned numerics: a line on stderr, and :data:`NUMERICS_FILE` in ``out``.
 
-    Nothing is written when the numerics are pinned (:func:`funnel_env.numerics.status`), so pinned
-    results stay as they are.
+    When the numerics are pinned (:func:`funnel_env.numerics.status`) nothing is printed, and a
+    :data:`NUMERICS_FILE` that an earlier run left in ``out`` is removed, so the mark always says how the
+    last run into ``out`` computed.
 
     Parameters
     ----------
     command : str
-        The subcommand (for the stderr line).
+        The subcommand (for the stderr line; :data:`RESULT_COMMANDS` get the file).
     out : str or Path or None
         The command's output directory, if it has one and it exists.
     """
     st = numerics.status()
+    in_out = command in RESULT_COMMANDS and out is not None and os.path.isdir(out)
     if st["numerics"] == "pinned":
+        if in_out and os.path.isfile(os.path.join(out, NUMERICS_FILE)):
+            os.remove(os.path.join(out, NUMERICS_FILE))
         return
     print(f"funnel-arm {command}: {numerics.describe()}", file=sys.stderr)
-    if out is not None and os.path.isdir(out):
+    if in_out:
         import json
 
         with open(os.path.join(out, NUMERICS_FILE), "w") as fh:

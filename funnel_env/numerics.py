@@ -45,10 +45,14 @@ import sys
 import warnings
 from typing import Any
 
-__all__ = ["NATIVE_ENV", "is_native", "pinned_environment", "pin", "status", "describe"]
+__all__ = ["NATIVE_ENV", "NUMERICS_FILE", "is_native", "pinned_environment", "pin", "status", "describe"]
 
 NATIVE_ENV = "FUNNEL_ARM_NATIVE_MATH"
 """Environment variable: ``1`` keeps the native CPU code paths (results may differ between CPUs)."""
+
+NUMERICS_FILE = "numerics.json"
+"""The file that marks a command's results made without pinned numerics (its ``status()``, as JSON); every
+command that stages its output directory counts it among its outputs."""
 
 _X86 = platform.machine().lower() in ("x86_64", "amd64", "x64")
 

@@ -124,6 +124,8 @@ def test_the_opt_out_marks_the_results(tmp_path: Path) -> None:
     doc = json.loads((tmp_path / "native" / "numerics.json").read_text())
     assert doc["numerics"] == "native"
     assert "numerics: native (FUNNEL_ARM_NATIVE_MATH=1" in native.stderr
+    _evaluate(tmp_path, "native", {}, *args)  # a pinned run into the same --out: the mark goes
+    assert not (tmp_path / "native" / "numerics.json").exists()
 
 
 def _metric_columns(path: Path) -> list[list[str]]:

@@ -23,6 +23,7 @@ from funnel_arm.experiments.evaluate import (
     table_row,
 )
 from funnel_env.metrics import aggregate
+from funnel_env.numerics import NUMERICS_FILE
 from train.config import COMPARE_SEED_BASE, TRAIN_SEED_LIMIT
 from train.files import StagedDir, write_csv
 from train.rollout import EpisodeBatch, resolve_policy, run_episodes
@@ -33,7 +34,7 @@ if TYPE_CHECKING:
 __all__ = ["add_arguments", "add_shield_arguments", "safety_from_args", "run"]
 
 
-EVALUATE_OUTPUTS = ("evaluation.csv", "episodes.csv", "evaluation.json", "oracle")
+EVALUATE_OUTPUTS = ("evaluation.csv", "episodes.csv", "evaluation.json", "oracle", NUMERICS_FILE)
 """The files ``funnel-arm evaluate --out DIR`` writes."""
 
 

@@ -20,6 +20,7 @@ from baselines.reproduce import (
     summarize_run,
 )
 from funnel_arm.plots import plot_runs
+from funnel_env.numerics import NUMERICS_FILE
 from funnel_env.scenarios import SCENARIOS, get_scenario
 
 __all__ = ["add_arguments", "run"]
@@ -30,7 +31,7 @@ SOLVE_IVP_METHODS = ("LSODA", "Radau", "BDF", "RK45", "RK23", "DOP853")
 
 
 
-REPRODUCE_OUTPUTS = ("fig*.png", "summary.json")
+REPRODUCE_OUTPUTS = ("fig*.png", "summary.json", NUMERICS_FILE)
 """What ``funnel-arm reproduce --out DIR`` writes."""
 
 

@@ -67,6 +67,7 @@ from typing import Any
 import numpy as np
 
 from funnel_env.extras import require_extra
+from funnel_env.numerics import NUMERICS_FILE
 from train.files import StagedDir, write_csv
 
 __all__ = [
@@ -105,6 +106,7 @@ AGGREGATE_OUTPUTS = (
     "improvement.png",
     "profiles.png",
     "sample_efficiency.png",
+    NUMERICS_FILE,
 )
 """What ``compare --runs`` and ``aggregate`` write into their output directory."""
 BOOTSTRAP_REPS = 2000

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from funnel_env.numerics import NUMERICS_FILE
 from train.store import LEARNED_ATTACKER, LEARNED_ATTACKER_NAME
 
 __all__ = [
@@ -57,7 +58,7 @@ ATTACK_COLUMNS = ("filter", "adversary", "scenario", "episodes", "success_rate",
                   "beta_exit_episodes", "intervention_fraction")  # fmt: skip
 EPISODE_COLUMNS = ("filter", "adversary", "scenario", "seed", "plant_m", "plant_c", "plant_d", "success", "funnel_exit",
                    "beta_exit", "first_exit_time", "steps", "intervened_steps", "unverified_steps")  # fmt: skip
-ATTACK_OUTPUTS = ("attack.csv", "episodes.csv", "adv-learned.zip", "adv-learned.json")
+ATTACK_OUTPUTS = ("attack.csv", "episodes.csv", "adv-learned.zip", "adv-learned.json", NUMERICS_FILE)
 SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
 
 

@@ -45,6 +45,7 @@ from funnel_arm.experiments.oracle import (
     shipped_mpc_episodes,
 )
 from funnel_env.extras import require_extra
+from funnel_env.numerics import NUMERICS_FILE
 from train.config import COMPARE_SEED_BASE
 from train.files import StagedDir, write_csv
 from train.rollout import EpisodeBatch, PolicySpec, resolve_policy, run_episodes
@@ -58,7 +59,7 @@ __all__ = ["SCENARIO_ORDER", "scenario_seeds", "compare"]
 
 SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
 
-COMPARE_OUTPUTS = ("benchmark.csv", "benchmark.md", "episodes.csv", "*.png", "agents", "oracle")
+COMPARE_OUTPUTS = ("benchmark.csv", "benchmark.md", "episodes.csv", "*.png", "agents", "oracle", NUMERICS_FILE)
 """What ``funnel-arm compare --out DIR`` writes (``agents/``: the agents of ``--retrain``; ``oracle/``: the
 oracle's solutions of seeds that the shipped results do not have)."""
 

@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from funnel_env.imperfections import MAX_INPUT_DELAY
+from funnel_env.numerics import NUMERICS_FILE
 from train.config import COMPARE_SEED_BASE
 from train.files import StagedDir, write_csv, write_json
 from train.rollout import policy_reference
@@ -101,7 +102,7 @@ MAX_SEEDS = 10_000
 """Upper bound of ``--seeds`` (episodes per level; they run as one batch in one worker)."""
 MAX_STEPS = 100_000
 """Upper bound of the steps of one episode (horizon / dt) for the ``dt`` criterion and ``--dt``/``--horizon``."""
-ROBUSTNESS_OUTPUTS = ("robustness.csv", "scores.csv", "breaking.csv", "map.csv", "*.png")
+ROBUSTNESS_OUTPUTS = ("robustness.csv", "scores.csv", "breaking.csv", "map.csv", "*.png", NUMERICS_FILE)
 """What ``funnel-arm robustness --out DIR`` writes."""
 CACHE = "jobs"
 """The job cache's directory inside ``OUT.partial``."""
