@@ -14,12 +14,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from typing import NoReturn
 
+from funnel_env import numerics  # first: importing funnel_env pins the numerics before numpy and torch load
 from funnel_env.extras import MissingExtraError, missing_extra_message
 
-__all__ = ["COMMANDS", "build_parser", "error_line", "main"]
+__all__ = ["COMMANDS", "NUMERICS_FILE", "RESULT_COMMANDS", "build_parser", "error_line", "mark_native_results", "main"]
 
 _C = "funnel_arm.commands."
 
@@ -39,6 +41,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "tune": (_C + "tune", "tune an algorithm's hyperparameters with Optuna (SQLite study, resumable, workers)"),
     "animate": (_C + "animate", "one episode of several policies side by side, as an animated GIF or WebP"),
     "oracle": (_C + "oracle", "solve the optimal-control lower bound (oracle) of the tracking error per episode"),
+    "verify": (_C + "verify", "re-run a sample of the shipped results and report bit-equal or the largest difference"),
 }
 
 
@@ -108,6 +111,43 @@ def error_line(exc: BaseException) -> str | None:
     return None
 
 
+NUMERICS_FILE = numerics.NUMERICS_FILE
+"""Written into ``--out`` by a command whose numerics were not pinned (:func:`mark_native_results`)."""
+
+RESULT_COMMANDS = frozenset({"evaluate", "compare", "robustness", "attack", "oracle", "aggregate", "reproduce"})
+"""The commands whose ``--out`` holds result tables, and so gets :data:`NUMERICS_FILE` when not pinned
+(train, sweep and tune write run directories that other commands read: there only the stderr line)."""
+
+
+def mark_native_results(command: str, out: object) -> None:
+    """Mark results made without pinned numerics: a line on stderr, and :data:`NUMERICS_FILE` in ``out``.
+
+    When the numerics are pinned (:func:`funnel_env.numerics.status`) nothing is printed, and a
+    :data:`NUMERICS_FILE` that an earlier run left in ``out`` is removed, so the mark always says how the
+    last run into ``out`` computed.
+
+    Parameters
+    ----------
+    command : str
+        The subcommand (for the stderr line; :data:`RESULT_COMMANDS` get the file).
+    out : str or Path or None
+        The command's output directory, if it has one and it exists.
+    """
+    st = numerics.status()
+    in_out = command in RESULT_COMMANDS and out is not None and os.path.isdir(out)
+    if st["numerics"] == "pinned":
+        if in_out and os.path.isfile(os.path.join(out, NUMERICS_FILE)):
+            os.remove(os.path.join(out, NUMERICS_FILE))
+        return
+    print(f"funnel-arm {command}: {numerics.describe()}", file=sys.stderr)
+    if in_out:
+        import json
+
+        with open(os.path.join(out, NUMERICS_FILE), "w") as fh:
+            json.dump(st, fh, indent=2)
+            fh.write("\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``funnel-arm`` console script.
 
@@ -121,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     int
         0 on success, 2 for a user error (one line on stderr), 130 after Ctrl-C.
     """
+    numerics.pin(warn=True)
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "_error", None):
@@ -130,7 +171,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
-        return int(args._run(args) or 0)
+        code = int(args._run(args) or 0)
+        mark_native_results(args.command, getattr(args, "out", None))
+        return code
     except KeyboardInterrupt:
         return 130
     except Exception as exc:
