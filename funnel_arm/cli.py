@@ -7,13 +7,15 @@ Errors: every invalid value or file ends in one line on stderr, ``funnel-arm COM
 names the flag or the file and what is allowed, with exit code 2 (also when an optional extra is missing:
 the line names the extra to install). A subcommand reports a user error by raising :class:`ValueError`
 (or :class:`~funnel_env.extras.MissingExtraError`); anything else is a bug and keeps its traceback.
-``funnel-arm --debug COMMAND ...`` shows the traceback of user errors too. Ctrl-C exits with 130.
+``funnel-arm --debug COMMAND ...`` shows the traceback of user errors too. Ctrl-C exits with 130; SIGTERM (what
+``timeout``, Slurm and docker send) is handled as Ctrl-C (outputs are left as after Ctrl-C) and exits with 143.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 from typing import NoReturn
 
@@ -107,6 +109,31 @@ def error_line(exc: BaseException) -> str | None:
     return None
 
 
+class _Terminated:
+    """A SIGTERM handler that does what SIGINT's current handler does (``KeyboardInterrupt`` by default)."""
+
+    def __init__(self) -> None:
+        self.received = False
+
+    def __call__(self, signum: int, frame: object) -> None:
+        self.received = True
+        handler = signal.getsignal(signal.SIGINT)
+        if callable(handler) and handler is not self:
+            handler(signal.SIGINT, frame)
+        else:
+            raise KeyboardInterrupt
+
+
+def _handle_sigterm() -> _Terminated | None:
+    """Install :class:`_Terminated` for SIGTERM (where signals can be set: the main thread); returns it."""
+    term = _Terminated()
+    try:
+        signal.signal(signal.SIGTERM, term)
+    except (ValueError, OSError, AttributeError):  # not the main thread, or no SIGTERM
+        return None
+    return term
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``funnel-arm`` console script.
 
@@ -118,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     Returns
     -------
     int
-        0 on success, 2 for a user error (one line on stderr), 130 after Ctrl-C.
+        0 on success, 2 for a user error (one line on stderr), 130 after Ctrl-C, 143 after SIGTERM.
     """
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -128,16 +155,21 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 0
+    previous = signal.getsignal(signal.SIGTERM)
+    term = _handle_sigterm()
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
-        return 130
+        return 128 + signal.SIGTERM if term is not None and term.received else 130
     except Exception as exc:
         line = None if args.debug else error_line(exc)
         if line is None:
             raise
         print(f"funnel-arm {args.command}: {line}", file=sys.stderr)
         return 2
+    finally:
+        if term is not None:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 if __name__ == "__main__":  # pragma: no cover

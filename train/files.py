@@ -13,8 +13,10 @@ import csv
 import fnmatch
 import json
 import os
+import re
 import shutil
 import socket
+import stat
 import sys
 import tempfile
 import time
@@ -138,8 +140,16 @@ class DirLock:
             "command": " ".join(["funnel-arm", *sys.argv[1:]]) if sys.argv else "funnel-arm",
             "since": time.strftime("%Y-%m-%d %H:%M:%S"),
         }
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps(me).encode(), 0)
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, json.dumps(me).encode(), 0)
+        except OSError as exc:  # a full disk, a quota
+            try:
+                os.unlink(self.path)  # ours: we hold its lock
+            except OSError:
+                pass
+            os.close(fd)
+            raise ValueError(f"{self.flag}: cannot write the lock file {self.path} ({exc.strerror or exc})") from None
         self._fd = fd
         if old.strip():
             print(
@@ -188,6 +198,12 @@ class StagedDir:
     directory and leaves ``out`` as it was. ``out`` thus always holds either all of the old results or all
     of the new ones. ``out`` is locked from the constructor to :meth:`commit` or :meth:`discard`.
 
+    ``out`` is taken as an absolute path; a symbolic link is followed (its target is replaced, the link is
+    kept), and the current directory or one above it is refused (its contents cannot be replaced under the
+    process that runs in it). Holding the lock, the constructor removes what killed runs left for ``out``
+    (``.OUT.partial-*``, ``.OUT.old-*``; only real directories of this user). A stage that is a symbolic
+    link, belongs to another user, or holds an entry that the command does not write is refused.
+
     Parameters
     ----------
     out : str or Path
@@ -202,6 +218,9 @@ class StagedDir:
     resumable : bool
         Stage in ``OUT.partial`` beside ``out`` (not a random name) and keep it, with what it holds, when
         the work fails (:meth:`keep`): a later run of the command finds it again (:attr:`resumed`).
+    stage_entries : iterable of str
+        Glob patterns of what a resumable stage may hold besides ``outputs`` (e.g. a job cache); kept by
+        :meth:`clear`.
 
     Attributes
     ----------
@@ -215,8 +234,8 @@ class StagedDir:
     Raises
     ------
     ValueError
-        If ``out`` is empty, a file, holds foreign entries, cannot be written, or is locked (the message
-        names it).
+        If ``out`` is empty, a file, the current directory, holds foreign entries, cannot be written, or is
+        locked, or its stage is a link, another user's or holds foreign entries (the message names it).
     """
 
     def __init__(
@@ -226,16 +245,20 @@ class StagedDir:
         outputs: Iterable[str] | None = None,
         command: str = "funnel-arm",
         resumable: bool = False,
+        stage_entries: Iterable[str] = (),
     ) -> None:
         if not str(out).strip():
             raise ValueError(f"{flag}: empty; give a directory")
-        self.out = Path(out)
         self.flag = flag
+        self.out = _resolve_out(out, flag)
         self.resumed = False
         self._done = False
+        self._outputs = tuple(outputs or ())
+        self._command = command
+        self._stage_entries = tuple(stage_entries)
         if self.out.exists() and not self.out.is_dir():
             raise ValueError(f"{flag}: {self.out} is a file, not a directory")
-        parent = self.out.absolute().parent
+        parent = self.out.parent
         for anc in (parent, *parent.parents):
             if anc.exists():
                 if not anc.is_dir():
@@ -243,6 +266,7 @@ class StagedDir:
                 break
         self._lock = DirLock(self.out, flag).acquire()
         try:
+            _sweep_stale(self.out)
             self._check(outputs, command)
             self.path = self._stage(parent, resumable)
         except BaseException:
@@ -268,14 +292,44 @@ class StagedDir:
             if not resumable:
                 return Path(tempfile.mkdtemp(prefix=f".{self.out.name}.partial-", dir=parent))
             path = parent / f"{self.out.name}.partial"
-            if path.exists() and not path.is_dir():
-                raise ValueError(f"{self.flag}: {path} (where {self.out} is staged) is a file; move it away")
+            self._check_stage(path)
             self.resumed = path.is_dir()
             path.mkdir(exist_ok=True)
             probe_write(path)
             return path
         except OSError as exc:
             raise ValueError(f"{self.flag}: cannot create {self.out} ({exc.strerror or exc})") from None
+
+    def _check_stage(self, path: Path) -> None:
+        """Refuse a resumable stage that is not a directory of this user holding only what the command writes."""
+        try:
+            st = os.lstat(path)
+        except FileNotFoundError:
+            return
+        where = f"{path} (where {self.out} is staged)"
+        if stat.S_ISLNK(st.st_mode):
+            raise ValueError(f"{self.flag}: {where} is a symbolic link; remove the link (its target is left alone)")
+        if not stat.S_ISDIR(st.st_mode):
+            raise ValueError(f"{self.flag}: {where} is a file; move it away")
+        if st.st_uid != os.geteuid():
+            raise ValueError(f"{self.flag}: {where} is owned by another user (uid {st.st_uid}); move it away")
+        patterns = self._outputs + self._stage_entries
+        for entry in sorted(path.iterdir()):
+            if entry.is_symlink() or not any(fnmatch.fnmatch(entry.name, pat) for pat in patterns):
+                what = "a symbolic link" if entry.is_symlink() else f"not written by {self._command}"
+                raise ValueError(f"{self.flag}: {where} holds {entry.name!r}, {what}; move it away (or remove {path})")
+
+    def clear(self) -> None:
+        """Remove from the stage what the command writes (``outputs``), keeping ``stage_entries`` (a job cache)."""
+        for entry in self.path.iterdir():
+            if any(fnmatch.fnmatch(entry.name, pat) for pat in self._stage_entries):
+                continue
+            if not any(fnmatch.fnmatch(entry.name, pat) for pat in self._outputs):
+                raise ValueError(f"{self.flag}: {self.path} holds {entry.name!r}, not written by {self._command}")
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
 
     def commit(self) -> Path:
         """Move the complete new directory into place (replacing ``out``); returns ``out``."""
@@ -330,10 +384,52 @@ class StagedDir:
             self.discard()
 
 
+def _resolve_out(out: str | Path, flag: str) -> Path:
+    """``out`` as an absolute path, a symbolic link followed; the current directory or one above it refused."""
+    path = Path(os.path.abspath(out))
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))
+    real, cwd = Path(os.path.realpath(path)), Path(os.path.realpath(os.getcwd()))
+    if real == cwd or real in cwd.parents:
+        raise ValueError(
+            f"{flag}: {out} is the current directory or holds it; its contents are replaced, which cannot be done "
+            f"under a process that runs in it: give a new directory (e.g. {flag} results)"
+        )
+    return path
+
+
+_STALE = r"\.{name}\.(partial|old)-[a-z0-9_]{{8}}"
+
+
+def _sweep_stale(out: Path) -> None:
+    """Remove the stages that killed writers of ``out`` left (call with ``out``'s lock held).
+
+    Only real directories of this user named as :class:`StagedDir` names them (``.OUT.partial-XXXXXXXX``,
+    ``.OUT.old-XXXXXXXX``): every writer holds the lock while its stage exists, so one found with the lock
+    free belongs to no running process.
+    """
+    pattern = re.compile(_STALE.format(name=re.escape(out.name)))
+    try:
+        entries = list(out.parent.iterdir())
+    except OSError:
+        return
+    for entry in entries:
+        if not pattern.fullmatch(entry.name):
+            continue
+        try:
+            st = os.lstat(entry)
+        except OSError:
+            continue
+        if stat.S_ISDIR(st.st_mode) and st.st_uid == os.geteuid():
+            shutil.rmtree(entry, ignore_errors=True)
+
+
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     """Call ``write(tmp)`` for a temporary file beside ``path``, then move it to ``path`` (``os.replace``).
 
-    ``write`` gets a path with the same suffix as ``path`` (SB3 appends ``.zip`` otherwise).
+    ``write`` gets a path with the same suffix as ``path`` (SB3 appends ``.zip`` otherwise). An ``OSError``
+    that names no file (a full disk while writing) is raised again naming ``path``; ``path`` is then left
+    as it was.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -343,8 +439,10 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
         write(Path(tmp))
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; saved agents are shared files
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.filename is None:
+            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
         raise
 
 

@@ -21,7 +21,9 @@ The hyperparameters come from ``train/hyperparams/<algo>.yml`` (rl-baselines3-zo
 during an optimizer step takes effect when the step is complete, so the checkpoint's optimizer state is
 always whole; a checkpoint whose optimizer state is not is refused by name). The run directory is locked
 while a run writes it (``.DIR.lock`` beside it): a second run into it ends at once naming the first one's
-pid. A fresh run refuses a directory that holds anything of an earlier run (:data:`train.store.RUN_ENTRIES`).
+pid. A fresh run refuses a directory that holds anything of an earlier run (:data:`train.store.RUN_ENTRIES`),
+except a run that ended before its first checkpoint and its final agent (a kill, a full disk): nothing of it
+can be resumed, so a fresh run replaces it (with a note on stderr).
 ``eval.csv`` is rewritten whole at every evaluation (temporary file, fsync, ``os.replace``), so a kill
 never cuts or glues rows, and a resumed run first drops its rows after the checkpoint. Every flag, the
 hyperparameters and the environment keyword arguments are checked before any work.
@@ -258,8 +260,24 @@ def check_run_dir(out: str | Path, resume: bool, out_name: str = "out", resume_n
         raise ValueError(f"{out_name}: {out} is a file, not a directory")
     if resume and not out.is_dir():
         raise CheckpointError(f"cannot resume: {out / 'checkpoint' / 'state.json'} not found ({out} does not exist)")
+    state = out / "checkpoint" / "state.json"
+    if resume and not state.is_file() and not (out / "model.zip").is_file():
+        raise CheckpointError(
+            f"cannot resume: {state} not found (the run ended before its first checkpoint); start it afresh: the same "
+            f"command without {resume_name}"
+        )
     if not resume and out.is_dir():
         old = [e for e in RUN_ENTRIES if (out / e).exists()]
+        if old and not state.is_file() and not any((out / f"model{x}").exists() for x in (".zip", ".json")):
+            print(
+                f"note: {out} holds a run that ended before its first checkpoint ({', '.join(old)}); nothing of it "
+                "can be resumed: starting afresh in its place",
+                file=sys.stderr,
+                flush=True,
+            )
+            for e in old:
+                _remove(out / e)
+            old = []
         if old:
             raise ValueError(
                 f"{out_name}: {out} already holds a training run ({', '.join(old)}); continue it with {resume_name} "
@@ -271,6 +289,16 @@ def check_run_dir(out: str | Path, resume: bool, out_name: str = "out", resume_n
     except OSError as exc:
         raise ValueError(f"{out_name}: cannot write in {out} ({exc.strerror or exc})") from None
     return out
+
+
+def _remove(path: Path) -> None:
+    """Remove a file, a link or a directory tree (links are not followed)."""
+    import shutil
+
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
 
 
 # -- training ------------------------------------------------------------------------------------------
@@ -546,5 +574,3 @@ def _interrupted(
         else f"no checkpoint is written (there is no complete one yet); start the run afresh in another {out_name}"
     )
     print(f"\ninterrupted at {model.num_timesteps} steps inside an optimizer step ({damage}): {where}", file=sys.stderr)
-
-

@@ -24,7 +24,7 @@ from funnel_arm.experiments.evaluate import (
 )
 from funnel_env.metrics import aggregate
 from train.config import COMPARE_SEED_BASE, TRAIN_SEED_LIMIT
-from train.files import StagedDir, write_csv
+from train.files import StagedDir, atomic_write, write_csv
 from train.rollout import EpisodeBatch, resolve_policy, run_episodes
 
 if TYPE_CHECKING:
@@ -131,7 +131,8 @@ def run(args: argparse.Namespace) -> int:
             per_ep = [{"seed": s, **ep} for s, ep in zip(batch.seeds, batch.episodes, strict=True)]
             write_csv(tmp / "episodes.csv", per_ep, tuple(per_ep[0]))
             doc = {"policy": args.policy, "scenario": args.scenario, "dt": args.dt, "seeds": seeds, "summary": summary}
-            (tmp / "evaluation.json").write_text(json.dumps(_json_safe(doc), indent=2, allow_nan=False))
+            text = json.dumps(_json_safe(doc), indent=2, allow_nan=False)
+            atomic_write(tmp / "evaluation.json", lambda p: p.write_text(text))
     if stage is not None:
         out = stage.out
         print(f"wrote {out / 'evaluation.csv'}, {out / 'episodes.csv'}, {out / 'evaluation.json'}")

@@ -675,17 +675,6 @@ def _save_cached(path: Path, value: dict[str, Any]) -> None:
     write_json(path, value, indent=None)
 
 
-def _clear_stage(stage: Path) -> None:
-    """Remove everything from a (resumed) ``OUT.partial`` but its job cache."""
-    for entry in stage.iterdir():
-        if entry.name == CACHE:
-            continue
-        if entry.is_dir() and not entry.is_symlink():
-            shutil.rmtree(entry)
-        else:
-            entry.unlink()
-
-
 def run_robustness(
     out: str | Path,
     policies: Sequence[str] | None = None,
@@ -775,7 +764,14 @@ def run_robustness(
         preset.map_disturbances if map_grid else (),
         float(dt),
     )
-    stage = StagedDir(out, "--out", outputs=ROBUSTNESS_OUTPUTS, command="funnel-arm robustness", resumable=True)
+    stage = StagedDir(
+        out,
+        "--out",
+        outputs=ROBUSTNESS_OUTPUTS,
+        command="funnel-arm robustness",
+        resumable=True,
+        stage_entries=(CACHE,),
+    )
     try:
         return _run_plan(stage, plan, refs, names, n_seeds, scenario, workers, ray_address, map_grid, figures, progress)
     except BaseException as exc:
@@ -814,7 +810,7 @@ def _run_plan(
         from funnel_env.extras import require_extra
 
         require_extra("matplotlib", what="the figures (or --no-plots)")
-    _clear_stage(stage.path)
+    stage.clear()  # what an earlier run wrote, but its job cache
     cache = stage.path / CACHE
     cache.mkdir(exist_ok=True)
     identity = {ref: _ref_identity(ref) for _, ref in refs}
