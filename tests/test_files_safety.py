@@ -126,7 +126,7 @@ def test_a_full_disk_at_a_table_is_one_line_naming_the_file(tmp_path, cli, monke
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
-def test_a_full_disk_during_training_is_one_line_and_the_run_can_be_started_again(
+def test_a_full_disk_during_training_is_one_line_and_resume_starts_the_run_again(
     tmp_path, cli, monkeypatch, make_tiny_hyperparams
 ):
     import zipfile
@@ -140,9 +140,7 @@ def test_a_full_disk_during_training_is_one_line_and_the_run_can_be_started_agai
         rc, _, err = cli(argv)
     assert_user_error(rc, err, str(run), ".zip", "No space left")
     assert not (run / "checkpoint" / "state.json").exists()
-    rc, _, err = cli([*argv, "--resume"])
-    assert rc == 2 and "--resume" in err  # nothing to resume: the message says to start afresh
-    rc, _, err = cli(argv)  # and a fresh start is accepted
+    rc, _, err = cli([*argv, "--resume"])  # nothing to continue: --resume starts it again
     assert rc == 0, err
     assert (run / "model.zip").is_file() and (run / "checkpoint" / "state.json").is_file()
 

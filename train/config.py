@@ -23,6 +23,8 @@ from typing import Any
 
 __all__ = [
     "ALGOS",
+    "MAX_EPISODES",
+    "check_episodes",
     "ENV_ID",
     "HYPERPARAMS_DIR",
     "TRAIN_SEED_LIMIT",
@@ -42,6 +44,16 @@ HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
 TRAIN_SEED_LIMIT = 1_000_000
 EVAL_SEED_BASE = 1_000_000
 COMPARE_SEED_BASE = 2_000_000
+MAX_EPISODES = 10_000
+"""Most episodes of one evaluation (they run as one batch: about 37 kB each); also the most oracle solves of one
+call."""
+
+
+def check_episodes(name: str, n: Any) -> int:
+    """``n`` if it is an integer in ``[1, MAX_EPISODES]``; else a ``ValueError`` naming ``name`` and the range."""
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_EPISODES:
+        raise ValueError(f"{name} must be an integer in [1, {MAX_EPISODES}], got {n!r}")
+    return int(n)
 WRAPPER_PATH = "train.wrappers.FunnelArmTraining"
 
 _ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "normalize", "env_wrapper", "noise_type", "noise_std")

@@ -65,6 +65,9 @@ class DirLock:
         How messages name the directory (default ``directory``; the command line passes its option, ``--out``).
     note : file or None
         Where the note about a stale lock taken over goes (default ``sys.stderr``).
+    wait : bool
+        Wait for the holder to release the lock instead of failing (for short critical sections such as a
+        read-modify-write of a shared table).
 
     Raises
     ------
@@ -72,11 +75,12 @@ class DirLock:
         From :meth:`acquire`: another process holds the lock, or the lock file cannot be created.
     """
 
-    def __init__(self, directory: str | Path, flag: str = "directory", note: Any = None) -> None:
+    def __init__(self, directory: str | Path, flag: str = "directory", note: Any = None, wait: bool = False) -> None:
         self.directory = Path(directory)
         self.path = lock_path(directory)
         self.flag = flag
         self.note = note
+        self.wait = wait
         self._fd: int | None = None
 
     @property
@@ -109,7 +113,7 @@ class DirLock:
                     f"{self.flag}: cannot create the lock file {self.path} ({exc.strerror or exc})"
                 ) from None
             try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(fd, fcntl.LOCK_EX if self.wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 holder = _describe_holder(_read_fd(fd))
                 os.close(fd)

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from funnel_env.metrics import aggregate, summarize
+from train.config import MAX_EPISODES
 from train.errors import CheckpointError, UserPolicyError
 from train.store import (
     AGENTS_DIR,
@@ -351,7 +352,7 @@ def run_episodes(
     scenario : str
         A scenario name (:data:`funnel_env.scenarios.SCENARIOS`).
     seeds : list of int
-        One episode per seed (``reset(seed=...)``).
+        One episode per seed (``reset(seed=...)``), at most :data:`~train.config.MAX_EPISODES`.
     horizon : float, optional
         Override of the scenario's horizon (for short test runs).
     dt : float
@@ -361,6 +362,8 @@ def run_episodes(
     deterministic : bool
         Passed to ``predict``.
     """
+    if len(seeds) > MAX_EPISODES:
+        raise ValueError(f"seeds: at most {MAX_EPISODES} episodes per evaluation, got {len(seeds)}")
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("seeds must contain at least one seed")

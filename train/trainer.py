@@ -21,9 +21,9 @@ The hyperparameters come from ``train/hyperparams/<algo>.yml`` (rl-baselines3-zo
 during an optimizer step takes effect when the step is complete, so the checkpoint's optimizer state is
 always whole; a checkpoint whose optimizer state is not is refused by name). The run directory is locked
 while a run writes it (``.DIR.lock`` beside it): a second run into it ends at once naming the first one's
-pid. A fresh run refuses a directory that holds anything of an earlier run (:data:`train.store.RUN_ENTRIES`),
-except a run that ended before its first checkpoint and its final agent (a kill, a full disk): nothing of it
-can be resumed, so a fresh run replaces it (with a note on stderr).
+pid. A fresh run refuses a directory that holds anything of an earlier run (:data:`train.store.RUN_ENTRIES`).
+``--resume`` of a run that ended before its first checkpoint (a kill, a full disk) starts it again from step 0
+in its place (with a note on stderr): nothing of it can be continued.
 ``eval.csv`` is rewritten whole at every evaluation (temporary file, fsync, ``os.replace``), so a kill
 never cuts or glues rows, and a resumed run first drops its rows after the checkpoint. Every flag, the
 hyperparameters and the environment keyword arguments are checked before any work.
@@ -260,28 +260,22 @@ def check_run_dir(out: str | Path, resume: bool, out_name: str = "out", resume_n
         raise ValueError(f"{out_name}: {out} is a file, not a directory")
     if resume and not out.is_dir():
         raise CheckpointError(f"cannot resume: {out / 'checkpoint' / 'state.json'} not found ({out} does not exist)")
-    state = out / "checkpoint" / "state.json"
-    if resume and not state.is_file() and not (out / "model.zip").is_file():
-        raise CheckpointError(
-            f"cannot resume: {state} not found (the run ended before its first checkpoint); start it afresh: the same "
-            f"command without {resume_name}"
+    if resume and not_started(out):
+        old = [e for e in RUN_ENTRIES if (out / e).exists()]
+        print(
+            f"note: {out} holds a run that ended before its first checkpoint ({', '.join(old)}); nothing of it can "
+            "be continued: starting it again from step 0",
+            file=sys.stderr,
+            flush=True,
         )
+        for e in old:
+            _remove(out / e)
     if not resume and out.is_dir():
         old = [e for e in RUN_ENTRIES if (out / e).exists()]
-        if old and not state.is_file() and not any((out / f"model{x}").exists() for x in (".zip", ".json")):
-            print(
-                f"note: {out} holds a run that ended before its first checkpoint ({', '.join(old)}); nothing of it "
-                "can be resumed: starting afresh in its place",
-                file=sys.stderr,
-                flush=True,
-            )
-            for e in old:
-                _remove(out / e)
-            old = []
         if old:
             raise ValueError(
                 f"{out_name}: {out} already holds a training run ({', '.join(old)}); continue it with {resume_name} "
-                f"(needs checkpoint/state.json) or choose another {out_name}"
+                f"or choose another {out_name}"
             )
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -289,6 +283,13 @@ def check_run_dir(out: str | Path, resume: bool, out_name: str = "out", resume_n
     except OSError as exc:
         raise ValueError(f"{out_name}: cannot write in {out} ({exc.strerror or exc})") from None
     return out
+
+
+def not_started(out: Path) -> bool:
+    """Whether the run directory ``out`` holds a run that ended before its first checkpoint and its final agent."""
+    if (out / "checkpoint" / "state.json").is_file() or (out / "model.zip").is_file():
+        return False
+    return any((out / e).exists() for e in RUN_ENTRIES)
 
 
 def _remove(path: Path) -> None:
@@ -376,7 +377,9 @@ def train(
     names = {k: k for k in ("out", "resume", "env_overrides")} | dict(flags or {})
     check_env_kwargs(run.env_kwargs, names["env_overrides"])
     with DirLock(out, names["out"]):
+        fresh = resume and not_started(Path(out))
         out = check_run_dir(out, resume, names["out"], names["resume"])
+        resume = resume and not fresh
         venv = make_train_env(run.n_envs, seed, run.env_kwargs, safety)
         state = _initial_state(run, scenario, seed, safety)
         started = time.time()

@@ -6,7 +6,7 @@ import argparse
 import math
 from collections.abc import Callable
 
-__all__ = ["finite_float", "int_at_least"]
+__all__ = ["finite_float", "int_at_least", "int_in"]
 
 
 def int_at_least(lo: int) -> Callable[[str], int]:
@@ -22,6 +22,22 @@ def int_at_least(lo: int) -> Callable[[str], int]:
         return v
 
     parse.__name__ = f"int_at_least_{lo}"
+    return parse
+
+
+def int_in(lo: int, hi: int) -> Callable[[str], int]:
+    """An argparse ``type``: an integer in ``[lo, hi]`` (the message says so)."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except (TypeError, ValueError):
+            v = None
+        if v is None or not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be an integer in [{lo}, {hi}], got {text!r}")
+        return v
+
+    parse.__name__ = f"int_in_{lo}_{hi}"
     return parse
 
 

@@ -9,7 +9,7 @@ import argparse
 import time
 from pathlib import Path
 
-from funnel_arm.commands.argtypes import int_at_least
+from funnel_arm.commands.argtypes import int_at_least, int_in
 from funnel_arm.experiments.attack import (
     ATTACK_COLUMNS,
     ATTACK_OUTPUTS,
@@ -25,6 +25,7 @@ from funnel_arm.experiments.attack import (
     summarize,
     train_attacker,
 )
+from train.config import MAX_EPISODES
 from train.files import StagedDir
 
 __all__ = ["add_arguments", "run", "parse_plant_box", "MAX_PLANT_GRID"]
@@ -42,10 +43,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "policy (funnel-lin: (23) itself), or your own package.module:factory (factory(task) "
                              "returns an object whose predict gives torques in N m)")
     parser.add_argument("--scenarios", nargs="*", default=list(SCENARIO_ORDER), help="default: all four")
-    parser.add_argument("--episodes-random", type=int_at_least(1), default=200, help="held-out random seeds (200)")
-    parser.add_argument("--episodes-mismatch", type=int_at_least(1), default=200, help="held-out mismatch seeds (200)")
+    episodes = int_in(1, MAX_EPISODES)
+    parser.add_argument("--episodes-random", type=episodes, default=200, help="held-out random seeds (200)")
+    parser.add_argument("--episodes-mismatch", type=episodes, default=200, help="held-out mismatch seeds (200)")
     parser.add_argument("--learned", default=None, help="the learned attacker's .zip (default: the shipped one)")
-    parser.add_argument("--batch", type=int_at_least(1), default=50, help="episodes per vector env (50)")
+    parser.add_argument("--batch", type=episodes, default=50, help="episodes per vector env (50)")
     parser.add_argument("--seed-base", type=int_at_least(0), default=ATTACK_SEED_BASE,
                         help=f"first held-out seed: random and mismatch run seeds SEED_BASE + i ({ATTACK_SEED_BASE})")
     parser.add_argument("--plant-grid", type=int_at_least(2), default=None, metavar="K",

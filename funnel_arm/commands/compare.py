@@ -9,12 +9,13 @@ import argparse
 import time
 from pathlib import Path
 
-from funnel_arm.commands.argtypes import finite_float, int_at_least
+from funnel_arm.commands.argtypes import finite_float, int_at_least, int_in
 from funnel_arm.commands.evaluate import add_shield_arguments, safety_from_args
 from funnel_arm.experiments.compare import COMPARE_OUTPUTS, SCENARIO_ORDER, compare, retrain_agents, scenario_seeds
 from funnel_arm.experiments.evaluate import check_scenario, format_table
 from funnel_arm.plots import aggregate_figures, compare_figures
 from funnel_env.extras import require_extra
+from train.config import MAX_EPISODES
 from train.files import StagedDir
 from train.rollout import resolve_policy
 from train.store import shipped_agents
@@ -59,10 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="results", help="output directory (default results), replaced when complete")
     parser.add_argument("--retrain", action="store_true", help="train the shipped agents afresh first")
     parser.add_argument(
-        "--episodes-random", type=int_at_least(1), default=100, help="held-out seeds of random (default 100)"
+        "--episodes-random", type=int_in(1, MAX_EPISODES), default=100, help="held-out seeds of random (default 100)"
     )
     parser.add_argument(
-        "--episodes-mismatch", type=int_at_least(1), default=20, help="held-out seeds of mismatch (default 20)"
+        "--episodes-mismatch", type=int_in(1, MAX_EPISODES), default=20, help="held-out seeds of mismatch (default 20)"
     )
     parser.add_argument(
         "--dt", type=finite_float(0.0), default=0.01, help="control period of every policy (default 0.01 s)"

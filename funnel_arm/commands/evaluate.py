@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from funnel_arm.commands.argtypes import finite_float, int_at_least
+from funnel_arm.commands.argtypes import finite_float, int_at_least, int_in
 from funnel_arm.experiments.evaluate import (
     TABLE_COLUMNS,
     _json_safe,
@@ -23,7 +23,7 @@ from funnel_arm.experiments.evaluate import (
     table_row,
 )
 from funnel_env.metrics import aggregate
-from train.config import COMPARE_SEED_BASE, TRAIN_SEED_LIMIT
+from train.config import COMPARE_SEED_BASE, MAX_EPISODES, TRAIN_SEED_LIMIT
 from train.files import StagedDir, atomic_write, write_csv
 from train.rollout import EpisodeBatch, resolve_policy, run_episodes
 
@@ -48,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--scenario", default="paper", help="paper, long, random or mismatch (default paper)")
     parser.add_argument(
-        "--episodes", type=int_at_least(1), default=1, help="number of episodes (seeds SEED, SEED+1, ...)"
+        "--episodes", type=int_in(1, MAX_EPISODES), default=1, help="number of episodes (seeds SEED, SEED+1, ...)"
     )
     parser.add_argument(
         "--seed",

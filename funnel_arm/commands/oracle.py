@@ -9,10 +9,10 @@ import argparse
 import time
 from pathlib import Path
 
-from funnel_arm.commands.argtypes import finite_float, int_at_least
+from funnel_arm.commands.argtypes import finite_float, int_at_least, int_in
 from funnel_arm.experiments.oracle import run_policy_many, solve_many
 from funnel_env.extras import require_extra
-from train.config import COMPARE_SEED_BASE
+from train.config import COMPARE_SEED_BASE, MAX_EPISODES
 
 __all__ = ["add_arguments", "run"]
 
@@ -20,7 +20,7 @@ __all__ = ["add_arguments", "run"]
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``funnel-arm oracle``."""
     parser.add_argument("--scenario", default="paper", help="paper, long, random or mismatch (default paper)")
-    parser.add_argument("--episodes", type=int_at_least(1), default=1, help="number of seeds (default 1)")
+    parser.add_argument("--episodes", type=int_in(1, MAX_EPISODES), default=1, help="number of seeds (default 1)")
     parser.add_argument(
         "--seed", type=int_at_least(0), default=COMPARE_SEED_BASE,
         help=f"first seed (default {COMPARE_SEED_BASE}, the first held-out seed of funnel-arm compare)",

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from train.config import check_episodes
 from train.store import LEARNED_ATTACKER, LEARNED_ATTACKER_NAME
 
 __all__ = [
@@ -206,6 +207,8 @@ def scenario_seeds(scenario: str, episodes_random: int, episodes_mismatch: int,
     not depend on it), ``seed_base + i`` on ``random`` and ``mismatch``."""
     if scenario in ("paper", "long"):
         return [seed_base]
+    check_episodes("episodes_random", episodes_random)
+    check_episodes("episodes_mismatch", episodes_mismatch)
     n = episodes_random if scenario == "random" else episodes_mismatch
     return list(range(seed_base, seed_base + n))
 
@@ -258,6 +261,7 @@ def attack(filter_name: str | None, adversaries: list[str], scenarios: list[str]
     (``mismatch``) runs one episode on each plant of :func:`plant_grid` instead (seeds ``seed_base + i``),
     ``episodes_mismatch`` unused; ``plant_box`` (``--plant-box``) narrows that grid to a part of the box.
     """
+    check_episodes("batch", batch)
     out: list[dict[str, Any]] = []
     for adv in adversaries:
         for sc in scenarios:

@@ -45,7 +45,7 @@ from funnel_arm.experiments.oracle import (
     shipped_mpc_episodes,
 )
 from funnel_env.extras import require_extra
-from train.config import COMPARE_SEED_BASE
+from train.config import COMPARE_SEED_BASE, check_episodes
 from train.files import StagedDir, write_csv
 from train.rollout import EpisodeBatch, PolicySpec, resolve_policy, run_episodes
 from train.store import agent_labels, read_retrain_config, shipped_agents
@@ -67,6 +67,8 @@ def scenario_seeds(scenario: str, episodes_random: int, episodes_mismatch: int) 
     """The held-out seeds of each scenario (``paper`` and ``long`` are deterministic: one episode)."""
     if scenario in ("paper", "long"):
         return [COMPARE_SEED_BASE]
+    check_episodes("episodes_random", episodes_random)
+    check_episodes("episodes_mismatch", episodes_mismatch)
     n = episodes_random if scenario == "random" else episodes_mismatch
     return list(range(COMPARE_SEED_BASE, COMPARE_SEED_BASE + n))
 

@@ -9,8 +9,9 @@ processes or Ray tasks, :mod:`funnel_arm.experiments.executor`) and writes into 
   max funnel ratio, min B margin, max |u|, solve time, ...);
 * ``torques.npz``: the torque sequence of each episode under the key ``SCENARIO_SEED_DT_HORIZON``.
 
-Both files are rewritten after every solved episode, and episodes already in ``DIR`` (same scenario,
-seed, dt and horizon) are not solved again, so an interrupted run resumes where it stopped. Rows of
+Both files are rewritten after every solved episode (the torques first), merged under a lock with what is on
+disk then, so several runs may write one ``DIR``. Episodes already in ``DIR`` (same scenario, seed, dt and
+horizon, with their torques) are not solved again, so an interrupted run resumes where it stopped. Rows of
 other scenarios in ``DIR`` are kept: one directory holds the oracle of every scenario (the shipped
 one is ``docs/results/oracle/``, which ``funnel-arm compare`` and ``evaluate`` read,
 :func:`oracle_rows`). The seeds default to the held-out seeds of ``funnel-arm compare``.
@@ -27,7 +28,8 @@ from typing import Any
 
 from funnel_arm.experiments.executor import Job, iter_results
 from funnel_env.extras import require_extra
-from train.files import atomic_write, write_csv
+from train.config import MAX_EPISODES
+from train.files import DirLock, atomic_write, write_csv
 
 __all__ = [
     "ORACLE_DIR",
@@ -99,16 +101,31 @@ def _same(row: dict[str, Any], scenario: str, dt: float, horizon: float) -> bool
 
 
 def _write(directory: Path, rows: list[dict[str, Any]], torques: dict[str, Any]) -> None:
-    """Write ``oracle.csv`` and ``torques.npz`` atomically (a temporary file moved into place)."""
+    """Write ``torques.npz``, then ``oracle.csv``, each atomically (a kill between leaves no row without torques)."""
     import numpy as np
 
     from baselines.oracle import ORACLE_KEYS
 
     directory.mkdir(parents=True, exist_ok=True)
     rows = sorted(rows, key=lambda r: (r["scenario"], r["dt"], r["horizon"], r["seed"]))
-    write_csv(directory / "oracle.csv", rows, ORACLE_KEYS)
     arrays = {k: np.asarray(v, dtype=float) for k, v in sorted(torques.items())}
     atomic_write(directory / "torques.npz", lambda tmp: np.savez_compressed(tmp, **arrays))
+    write_csv(directory / "oracle.csv", rows, ORACLE_KEYS)
+
+
+def _merge(directory: Path, row: dict[str, Any], key: str, u: list[float]) -> None:
+    """Add one solved episode to ``DIR``'s files as they are on disk now, under a lock (several runs may share DIR)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    with DirLock(directory / "oracle.csv", "out", wait=True):
+        torques = _read_torques(directory)
+        torques[key] = u
+        rows = [r for r in read_oracle(directory) if torque_key(r["scenario"], r["seed"], r["dt"], r["horizon"]) != key]
+        _write(directory, [*rows, row], torques)
+
+
+def _check_seeds(seeds: Any) -> None:
+    if len(seeds) > MAX_EPISODES:
+        raise ValueError(f"seeds: at most {MAX_EPISODES} episodes per call, got {len(seeds)}")
 
 
 def _read_torques(directory: Path) -> dict[str, Any]:
@@ -145,13 +162,16 @@ def solve_many(
     from funnel_env.scenarios import get_scenario
 
     get_scenario(scenario)
+    _check_seeds(seeds)
     directory = Path(out)
     if directory.exists() and not directory.is_dir():
         raise ValueError(f"--out: {directory} exists and is not a directory")
     hz = _horizon_of(scenario, horizon)
     rows = read_oracle(directory)
     torques = _read_torques(directory)
-    done = {r["seed"] for r in rows if _same(r, scenario, dt, hz)}
+    done = {
+        r["seed"] for r in rows if _same(r, scenario, dt, hz) and torque_key(scenario, r["seed"], dt, hz) in torques
+    }
     todo = [int(s) for s in seeds if int(s) not in done]
     jobs = [Job(solve_episode, (scenario, s, dt, horizon), params={"scenario": scenario, "seed": s}) for s in todo]
     bar = _bar(len(jobs), f"oracle {scenario}") if progress else None
@@ -160,9 +180,7 @@ def solve_many(
         for res in iter_results(jobs, workers=workers, ray_address=ray_address):
             if res.ok:
                 row, u = res.value
-                rows.append(row)
-                torques[torque_key(scenario, row["seed"], dt, hz)] = u
-                _write(directory, rows, torques)
+                _merge(directory, row, torque_key(scenario, row["seed"], dt, hz), u)
             else:
                 failed.append(res)
                 print(f"oracle: {scenario} seed {res.params['seed']} failed: {res.error}", file=sys.stderr)
@@ -175,7 +193,7 @@ def solve_many(
     if not jobs and not directory.joinpath("oracle.csv").exists():
         _write(directory, rows, torques)
     wanted = {int(s) for s in seeds}
-    mine = [r for r in rows if _same(r, scenario, dt, hz) and r["seed"] in wanted]
+    mine = [r for r in read_oracle(directory) if _same(r, scenario, dt, hz) and r["seed"] in wanted]
     return sorted(mine, key=lambda r: r["seed"])
 
 
@@ -253,6 +271,7 @@ def run_policy_many(
     ray_address: str | None = None,
 ) -> list[dict[str, Any]]:
     """Run ``policy`` closed loop on ``seeds`` of ``scenario`` (those not yet in ``out``), in parallel, resumable."""
+    _check_seeds(seeds)
     directory = Path(out)
     hz = _horizon_of(scenario, horizon)
     rows = read_episodes(directory)

@@ -48,6 +48,7 @@ from train.store import AGENTS_DIR, identity_mismatch, shipped_agents
 
 __all__ = [
     "EVAL_FREQ",
+    "MAX_SWEEP_SEEDS",
     "SAFE_VARIANTS",
     "SAFE_SUFFIXES",
     "AlgoSpec",
@@ -135,6 +136,10 @@ class RunPlan:
     done: int = 0
 
 
+MAX_SWEEP_SEEDS = 1000
+"""Most seeds of one sweep (each is one training run per algorithm)."""
+
+
 # -- parsing -------------------------------------------------------------------------------------------
 def parse_seeds(text: str, flag: str = "--seeds") -> list[int]:
     """Seeds from ``"0-4"``, ``"0,2,5"``, ``"3"`` or a mix (``"0-2,7"``), in the order given.
@@ -143,7 +148,8 @@ def parse_seeds(text: str, flag: str = "--seeds") -> list[int]:
     ------
     ValueError
         Naming ``flag`` for an empty list, a malformed or reversed range, a seed that is negative or
-        ``>= TRAIN_SEED_LIMIT``, or a seed given twice.
+        ``>= TRAIN_SEED_LIMIT``, a seed given twice, or more than :data:`MAX_SWEEP_SEEDS` seeds (checked before
+        the list is built).
     """
     text = str(text).strip()
     if not text:
@@ -167,6 +173,11 @@ def parse_seeds(text: str, flag: str = "--seeds") -> list[int]:
         if hi >= TRAIN_SEED_LIMIT:
             raise ValueError(f"{flag}: seed {hi} is not below {TRAIN_SEED_LIMIT} (higher seeds are for evaluation)")
         new = range(lo, hi + 1)
+        if len(seeds) + len(new) > MAX_SWEEP_SEEDS:
+            raise ValueError(
+                f"{flag}: at most {MAX_SWEEP_SEEDS} seeds per sweep (each is a training run per algorithm), got "
+                f"{len(seeds) + len(new)} or more in {text!r}"
+            )
         if not seen.isdisjoint(new):
             twice = next(s for s in new if s in seen)
             raise ValueError(f"{flag}: seed {twice} is given twice")
