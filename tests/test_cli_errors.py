@@ -29,7 +29,7 @@ def tree(path: Path) -> dict[str, bytes]:
 # -- the error policy -------------------------------------------------------------------------------
 def test_parser_errors_are_one_line(cli, user_error):
     rc, _, err = cli(["evaluate", "--policy", "lqr", "--episodes", "many"])
-    user_error(rc, err, "--episodes", "integer >= 1")
+    user_error(rc, err, "--episodes", "integer in [1, ")
     rc, _, err = cli(["nonsense"])
     user_error(rc, err, "nonsense")
 

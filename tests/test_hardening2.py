@@ -537,8 +537,9 @@ def test_n8_imperfections_are_bounded():
 
 
 def test_n8_seed_parsing_is_linear():
-    """A million seeds parse in well under a second (the quadratic version took hours); the guard only stops a hang."""
-    from funnel_arm.experiments.sweep import parse_seeds
+    """A million seeds are refused at once (the bound is checked before the list is built); the guard only stops a
+    hang (the quadratic version took hours)."""
+    from funnel_arm.experiments.sweep import MAX_SWEEP_SEEDS, parse_seeds
 
     def hung(signum, frame):
         raise AssertionError("parse_seeds('0-999999') did not finish in 60 s")
@@ -546,11 +547,13 @@ def test_n8_seed_parsing_is_linear():
     old = signal.signal(signal.SIGALRM, hung)
     signal.alarm(60)
     try:
-        seeds = parse_seeds("0-499999,500000-999999")
+        with pytest.raises(ValueError, match=f"at most {MAX_SWEEP_SEEDS} seeds"):
+            parse_seeds("0-499999,500000-999999")
+        seeds = parse_seeds(f"0-{MAX_SWEEP_SEEDS // 2 - 1},{MAX_SWEEP_SEEDS // 2}-{MAX_SWEEP_SEEDS - 1}")
     finally:
         signal.alarm(0)
         signal.signal(signal.SIGALRM, old)
-    assert len(seeds) == 1_000_000 and seeds[0] == 0 and seeds[-1] == 999_999
+    assert len(seeds) == MAX_SWEEP_SEEDS and seeds[0] == 0 and seeds[-1] == MAX_SWEEP_SEEDS - 1
     with pytest.raises(ValueError, match="seed 7 is given twice"):
         parse_seeds("0-10,7")
 

@@ -27,6 +27,8 @@ iterator (the results yielded until then stand).
 
 The module imports nothing heavy (no numpy, torch or ray at import time), so it serves any sweep: the
 robustness sweep (:mod:`funnel_arm.experiments.robustness`) and training several seeds per algorithm.
+:func:`code_digest` identifies the code that jobs run (the source of this project's packages and the
+versions of the numeric libraries), for caches of job results that must not outlive a change of the code.
 
 Examples
 --------
@@ -38,6 +40,10 @@ Examples
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import importlib.metadata
+import importlib.util
 import os
 import signal
 import socket
@@ -61,6 +67,10 @@ __all__ = [
     "run_jobs",
     "single_thread",
     "ray_runtime_env",
+    "code_digest",
+    "source_digest",
+    "CODE_PACKAGES",
+    "NUMERIC_LIBRARIES",
 ]
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
@@ -155,6 +165,56 @@ class ClusterLost(RuntimeError):
     def __init__(self, address: str, exc: BaseException) -> None:
         self.address = address
         super().__init__(f"the Ray cluster at {address} was lost while jobs were running ({type(exc).__name__}: {exc})")
+
+
+CODE_PACKAGES = ("funnel_env", "baselines", "train", "funnel_arm")
+"""The packages whose source :func:`code_digest` covers (every job of this project runs code of these only)."""
+NUMERIC_LIBRARIES = ("numpy", "scipy", "numba", "torch", "stable-baselines3", "gymnasium", "casadi")
+"""The libraries whose versions :func:`code_digest` covers (a new version may round differently)."""
+
+
+def source_digest(roots: Iterable[str | Path]) -> str:
+    """SHA-256 of every ``*.py`` file under ``roots`` (their paths relative to each root, and their bytes).
+
+    Parameters
+    ----------
+    roots : iterable of path
+        Directories (package roots).
+    """
+    h = hashlib.sha256()
+    for root in roots:
+        root = Path(root)
+        h.update(f"root {root.name}\n".encode())
+        for path in sorted(root.rglob("*.py")):
+            if "__pycache__" in path.parts:
+                continue
+            data = path.read_bytes()
+            h.update(f"{path.relative_to(root).as_posix()} {len(data)}\n".encode())
+            h.update(data)
+    return h.hexdigest()
+
+
+def _version(dist: str) -> str:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return "absent"
+
+
+@functools.cache
+def code_digest() -> str:
+    """A digest of the code that jobs run: the source of :data:`CODE_PACKAGES` and the versions of
+    :data:`NUMERIC_LIBRARIES` and Python (computed once per process, without importing any of them).
+
+    A cache of job results keyed on it is invalidated by any edit of the source or any upgrade.
+    """
+    roots = []
+    for name in CODE_PACKAGES:
+        spec = importlib.util.find_spec(name)
+        roots += list(spec.submodule_search_locations or []) if spec is not None else []
+    versions = {d: _version(d) for d in NUMERIC_LIBRARIES} | {"python": sys.version}
+    tail = " ".join(f"{k}={v}" for k, v in sorted(versions.items()))
+    return hashlib.sha256(f"{source_digest(roots)} {tail}".encode()).hexdigest()
 
 
 def _describe(params: dict[str, Any]) -> str:

@@ -25,7 +25,9 @@ policy), ``criteria.png`` (all of them in one figure), ``map_<policy>.png`` and 
 A job that fails (or a Ray cluster that is lost, or Ctrl-C) never replaces an earlier complete ``--out``:
 the results of the finished jobs are written into ``OUT.partial`` instead, beside a cache of every
 finished job (``OUT.partial/jobs/``, keyed by the job's policy, agent file contents, environment, seeds,
-scenario and horizon), and running the same command again runs only the jobs that are missing.
+scenario and horizon, and by the code that runs it: :func:`~funnel_arm.experiments.executor.code_digest`), and
+running the same command again runs only the jobs that are missing. A cache entry whose values are out of
+range (a damaged file) is run again.
 """
 
 from __future__ import annotations
@@ -652,23 +654,44 @@ def _ref_identity(ref: str) -> Any:
 
 
 def job_key(job: Any, identity: dict[str, Any] | None = None) -> str:
-    """The cache key of a robustness job: a digest of everything its result depends on."""
+    """The cache key of a robustness job: a digest of everything its result depends on, the code included."""
+    from funnel_arm.experiments.executor import code_digest
     from funnel_env import __version__
 
     ref, env, seeds, scenario, horizon = job.args
     ident = identity[ref] if identity is not None else _ref_identity(ref)
-    doc = {"v": __version__, "ref": ident, "env": env, "seeds": seeds, "scenario": scenario, "horizon": horizon}
+    doc = {"v": __version__, "code": code_digest(), "ref": ident, "env": env, "seeds": seeds, "scenario": scenario}
+    doc["horizon"] = horizon
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=repr).encode()).hexdigest()[:40]
 
 
-def _load_cached(path: Path) -> dict[str, Any] | None:
+_RATES = ("success_rate", "violation_fraction", "beta_exit_fraction")
+
+
+def _valid_summary(value: Any, episodes: int) -> bool:
+    """Whether ``value`` is a job's summary as :func:`run_cell` returns it for ``episodes`` episodes."""
+    if not isinstance(value, dict) or set(value) != set(_SUMMARY_KEYS):
+        return False
+    if isinstance(value["episodes"], bool) or value["episodes"] != episodes:
+        return False
+    for k in _SUMMARY_KEYS[1:]:
+        v = value[k]
+        if v is None and k != "success_rate":
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
+            return False
+        if k in _RATES and not v <= 1:  # a rate is in [0, 1]; an error or a torque may be inf or nan (diverged)
+            return False
+    return True
+
+
+def _load_cached(path: Path, episodes: int) -> dict[str, Any] | None:
+    """The cached summary at ``path``; None if absent, cut by a kill or not a valid summary (the job runs again)."""
     try:
         value = json.loads(path.read_text())
     except (OSError, ValueError):
-        return None  # absent, or cut by a kill: the job runs again
-    if not isinstance(value, dict) or any(k not in value for k in _SUMMARY_KEYS):
         return None
-    return value
+    return value if _valid_summary(value, episodes) else None
 
 
 def _save_cached(path: Path, value: dict[str, Any]) -> None:
@@ -816,10 +839,21 @@ def _run_plan(
     identity = {ref: _ref_identity(ref) for _, ref in refs}
     keys = [job_key(job, identity) for job in plan.jobs]
     results: list[Any] = [None] * len(plan.jobs)
+    damaged = 0
     for i, k in enumerate(keys):
-        value = _load_cached(cache / f"{k}.json")
+        value = _load_cached(cache / f"{k}.json", len(plan.jobs[i].args[2]))
         if value is not None:
             results[i] = value
+        elif (cache / f"{k}.json").exists():
+            damaged += 1
+    other = sum(1 for f in cache.glob("[!.]*.json") if f.stem not in set(keys))
+    if progress is not None and (damaged or other):
+        print(
+            f"robustness: of the jobs cached in {cache}, {damaged} hold no valid result and {other} were run by other "
+            "code or settings; they are run again",
+            file=progress,
+            flush=True,
+        )
     todo = [i for i, v in enumerate(results) if v is None]
     cached = len(plan.jobs) - len(todo)
     t0 = time.perf_counter()
