@@ -32,6 +32,8 @@ __all__ = [
 
 MAX_SUBSTEP = 0.01
 """Largest integrator step (s) of the default integration."""
+MIN_DT = 1e-6
+"""Smallest control period (s)."""
 MAX_DT = 1.0
 """Largest control period (s)."""
 MAX_STEPS = 10**7
@@ -160,8 +162,8 @@ class EnvConfig:
         set_ = object.__setattr__
         set_(self, "scenario", sc)
         dt = as_float("dt", self.dt, low=0.0, low_open=True)
-        if dt > MAX_DT:
-            raise ValueError(f"dt must lie in (0, {MAX_DT:g}] s, got {self.dt!r}")
+        if not MIN_DT <= dt <= MAX_DT:
+            raise ValueError(f"dt must lie in [{MIN_DT:g}, {MAX_DT:g}] s, got {self.dt!r}")
         set_(self, "dt", dt)
         horizon = as_float("horizon", self.horizon, low=0.0, low_open=True)
         if horizon / dt > MAX_STEPS:
@@ -232,8 +234,8 @@ class EnvConfig:
         if not isinstance(sc, Scenario):
             raise ValueError(f"scenario must be a scenario name or a Scenario, got {scenario!r}")
         dt_f = as_float("dt", dt, low=0.0, low_open=True)
-        if dt_f > MAX_DT:
-            raise ValueError(f"dt must lie in (0, {MAX_DT:g}] s, got {dt!r}")
+        if not MIN_DT <= dt_f <= MAX_DT:
+            raise ValueError(f"dt must lie in [{MIN_DT:g}, {MAX_DT:g}] s, got {dt!r}")
         return cls(
             scenario=sc,
             dt=dt_f,

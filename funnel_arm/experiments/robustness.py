@@ -300,14 +300,24 @@ def default_policies() -> list[str]:
     return [n for n in POLICIES if n not in SLOW_POLICIES] + [p.stem for p in shipped_agents()]
 
 
-def check_policies(names: Sequence[str]) -> list[tuple[str, str]]:
-    """``(label, reference)`` of each policy; ``ValueError`` naming ``--policies`` for an unknown one."""
+def check_policies(names: Sequence[str], load: bool = False) -> list[tuple[str, str]]:
+    """``(label, reference)`` of each policy; ``ValueError`` naming ``--policies`` for an unknown one.
+
+    With ``load``, every agent is loaded here (once per process), so that a damaged agent file is named
+    before any job runs rather than by its jobs after the others ran.
+    """
     if not names:
         raise ValueError("--policies: give at least one policy")
     refs = [policy_reference(n, "--policies") for n in names]
     labels = [r[0] for r in refs]
     if len(set(labels)) != len(labels):
         raise ValueError(f"--policies: a policy is given twice ({labels})")
+    if load:
+        for label, ref in refs:
+            try:
+                _spec(ref)
+            except ValueError as exc:
+                raise ValueError(f"--policies: {label}: {exc}") from None
     return refs
 
 
@@ -765,7 +775,8 @@ def run_robustness(
         raise ValueError(f"--scenario: {exc}") from None
     if horizon is not None and not (math.isfinite(horizon) and horizon > 0):
         raise ValueError(f"--horizon must be a finite number > 0, got {horizon!r}")
-    refs = check_policies(default_policies() if policies is None else list(policies))
+    names_given = default_policies() if policies is None else list(policies)
+    refs = check_policies(names_given)
     names = _check_criteria(list(CRITERIA) if criteria is None else list(criteria))
     lv = parse_levels(levels, names, preset.levels)
     if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (math.isfinite(dt) and dt > 0):
@@ -787,6 +798,7 @@ def run_robustness(
         preset.map_disturbances if map_grid else (),
         float(dt),
     )
+    check_policies(names_given, load=True)  # every agent loads, before any job
     stage = StagedDir(
         out,
         "--out",

@@ -1,0 +1,51 @@
+"""Bad input is named by what it is, before any work: the control period's range, a damaged agent among
+robustness policies, a plant grid on scenarios without a box of plants.
+"""
+
+from __future__ import annotations
+
+import shutil
+
+import gymnasium as gym
+import pytest
+
+import funnel_env  # noqa: F401 - registers FunnelArm-v0
+from tests.conftest import assert_user_error
+
+ROOT = funnel_env.__file__.rsplit("/", 2)[0]
+
+
+@pytest.mark.parametrize("dt", [1e-9, 1e-7, 2.0])
+def test_a_control_period_out_of_range_names_dt_and_its_range(dt):
+    from funnel_env.config import MAX_DT, MIN_DT
+
+    with pytest.raises(ValueError, match=rf"^dt must lie in \[{MIN_DT:g}, {MAX_DT:g}\] s") as info:
+        gym.make("FunnelArm-v0", dt=dt)
+    assert "horizon" not in str(info.value)
+
+
+def test_a_long_horizon_at_a_small_dt_still_names_the_horizon():
+    with pytest.raises(ValueError, match="horizon must be at most"):
+        gym.make("FunnelArm-v0", dt=1e-6, horizon=100.0)
+
+
+def test_a_damaged_agent_among_robustness_policies_is_named_before_any_job(tmp_path, cli, monkeypatch):
+    import funnel_arm.experiments.robustness as rb
+
+    for ext in (".json", ".pkl"):
+        shutil.copy(f"{ROOT}/train/agents/sac{ext}", tmp_path / f"bad{ext}")
+    (tmp_path / "bad.zip").write_text("garbage")
+    monkeypatch.setattr(rb, "run_cell", lambda *a: pytest.fail("a job ran"))
+    argv = ["robustness", "--policies", "lqr", str(tmp_path / "bad.zip"), "--criteria", "delay", "--levels", "2"]
+    argv += ["--seeds", "1", "--horizon", "0.2", "--no-map", "--no-plots", "--workers", "0"]
+    rc, _, err = cli([*argv, "--out", str(tmp_path / "rob")])
+    assert_user_error(rc, err, "--policies", "bad", "bad.zip")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.json", "bad.pkl", "bad.zip"]
+
+
+@pytest.mark.parametrize("scenarios", [["paper"], ["paper", "random", "long"]])
+def test_a_plant_grid_on_scenarios_without_a_box_is_refused_naming_the_flag(scenarios, tmp_path, cli):
+    argv = ["attack", "--filter", "none", "--adversaries", "adv-bang", "--scenarios", *scenarios]
+    rc, _, err = cli([*argv, "--plant-grid", "3", "--out", str(tmp_path / "att")])
+    assert_user_error(rc, err, "--plant-grid", "mismatch")
+    assert not list(tmp_path.iterdir())
