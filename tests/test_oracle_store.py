@@ -50,15 +50,23 @@ def test_a_kill_between_the_two_writes_leaves_no_row_without_its_torques(tmp_pat
     out = tmp_path / "oracle"
     monkeypatch.setattr(orc, "solve_episode", _fake_solve)
     orc.solve_many("paper", [1], out, 0.01, 0.1, workers=0, progress=False)
-    real = orc.write_csv
+    writes = []
 
-    def killed_at_the_second_file(*a, **k):
-        raise KeyboardInterrupt  # the process ends between writing one file and the other
+    def counted(real):
+        def write(*a, **k):
+            writes.append(a[0])
+            if len(writes) == 2:
+                raise KeyboardInterrupt  # the process ends between writing one file and the other
+            return real(*a, **k)
 
-    monkeypatch.setattr(orc, "write_csv", killed_at_the_second_file)
-    with pytest.raises(KeyboardInterrupt):
-        orc.solve_many("paper", [2], out, 0.01, 0.1, workers=0, progress=False)
-    monkeypatch.setattr(orc, "write_csv", real)
+        return write
+
+    with monkeypatch.context() as m:
+        m.setattr(orc, "write_csv", counted(orc.write_csv))
+        m.setattr(orc, "atomic_write", counted(orc.atomic_write))
+        with pytest.raises(KeyboardInterrupt):
+            orc.solve_many("paper", [2], out, 0.01, 0.1, workers=0, progress=False)
+    assert len(writes) == 2
     _check(out, [1])  # whichever file was written, no row is there without its torques
     solved = []
     monkeypatch.setattr(orc, "solve_episode", lambda *a: (solved.append(a[1]), _fake_solve(*a))[1])
