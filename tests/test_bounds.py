@@ -62,3 +62,15 @@ def test_the_library_bounds_counts_naming_the_parameter(tmp_path):
         parse_seeds(f"0-{MAX_SWEEP_SEEDS}", "seeds")
     assert len(parse_seeds(f"0-{MAX_SWEEP_SEEDS - 1}")) == MAX_SWEEP_SEEDS
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("command", ["train", "sweep"])
+def test_the_number_of_training_envs_is_bounded_naming_the_flag(command, tmp_path, cli, monkeypatch, rl_extra):
+    from funnel_arm.experiments import sweep
+    from funnel_env.vector import MAX_ARM_STEPS
+
+    monkeypatch.setattr(sweep, "sweep", lambda *a, **k: pytest.fail("the sweep was planned"))
+    argv = [command, "--n-envs", "100000000", "--timesteps", "64", "--out", str(tmp_path / "X")]
+    rc, _, err = cli(argv + (["--algos", "ppo", "--seeds", "0"] if command == "sweep" else []))
+    assert_user_error(rc, err, "--n-envs", f"{MAX_ARM_STEPS}")
+    assert not list(tmp_path.iterdir())

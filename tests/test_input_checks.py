@@ -49,3 +49,25 @@ def test_a_plant_grid_on_scenarios_without_a_box_is_refused_naming_the_flag(scen
     rc, _, err = cli([*argv, "--plant-grid", "3", "--out", str(tmp_path / "att")])
     assert_user_error(rc, err, "--plant-grid", "mismatch")
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["evaluate", "--policy", "lqr", "--horizon", "0.1", "--out", ""], ["--out", "empty"]),
+        (["oracle", "--policy", "lqr", "--horizon", "0.1", "--out", ""], ["--out", "empty"]),
+        (["oracle", "--policy", "lqr", "--horizon", "0.1", "--out", "FILE"], ["--out", "FILE", "not a directory"]),
+    ],
+    ids=["evaluate empty", "oracle empty", "oracle a file"],
+)
+def test_an_empty_or_file_out_is_refused_before_any_episode(argv, words, tmp_path, cli, monkeypatch):
+    import funnel_arm.experiments.oracle as orc
+    import train.rollout
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "FILE").write_text("mine")
+    monkeypatch.setattr(train.rollout, "run_episodes", lambda *a, **k: pytest.fail("an episode ran"))
+    monkeypatch.setattr(orc, "policy_episode", lambda *a, **k: pytest.fail("an episode ran"))
+    rc, _, err = cli(argv)
+    assert_user_error(rc, err, *words)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["FILE"] and (tmp_path / "FILE").read_text() == "mine"

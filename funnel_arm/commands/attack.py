@@ -151,11 +151,11 @@ def run(args: argparse.Namespace) -> int:
     for sc in args.scenarios:
         if sc not in SCENARIO_ORDER:
             raise ValueError(f"--scenarios must be among {list(SCENARIO_ORDER)}, got {sc!r}")
+    box = None if args.plant_box is None else parse_plant_box(args.plant_box, args.plant_grid, args.scenarios)
     if args.plant_grid is not None and all(plant_grid(sc, 2) is None for sc in args.scenarios):
         boxed = [sc for sc in SCENARIO_ORDER if plant_grid(sc, 2) is not None]
         raise ValueError(f"--plant-grid: none of --scenarios ({', '.join(args.scenarios)}) has a published box of "
                          f"plants to grid (only {', '.join(boxed)} has); add one of those to --scenarios")  # fmt: skip
-    box = None if args.plant_box is None else parse_plant_box(args.plant_box, args.plant_grid, args.scenarios)
     stage = StagedDir(args.out, "--out", outputs=ATTACK_OUTPUTS, command="funnel-arm attack")
     try:
         t0 = time.time()

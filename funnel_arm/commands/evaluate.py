@@ -115,7 +115,9 @@ def run(args: argparse.Namespace) -> int:
     check_scenario(args.scenario)
     spec = shielded(resolve_policy(args.policy, flag="--policy", user_flag="--policy"), safety_from_args(args))
     check_eval_task(args.scenario, args.dt, args.horizon, spec.env_kwargs)
-    stage = StagedDir(args.out, "--out", outputs=EVALUATE_OUTPUTS, command="funnel-arm evaluate") if args.out else None
+    stage = None
+    if args.out is not None:  # "" is refused by StagedDir, not taken for no --out
+        stage = StagedDir(args.out, "--out", outputs=EVALUATE_OUTPUTS, command="funnel-arm evaluate")
     with stage or contextlib.nullcontext():
         seeds = list(range(args.seed, args.seed + args.episodes))
         if args.seed < TRAIN_SEED_LIMIT and spec.agent is not None:

@@ -70,6 +70,11 @@ def run(args: argparse.Namespace) -> int:
         FunnelArmEnv(args.scenario, dt=args.dt, horizon=args.horizon)
     except ValueError as exc:
         raise ValueError(f"--dt/--horizon: {exc}") from None
+    out = Path(args.out)
+    if not str(args.out).strip():
+        raise ValueError("--out: empty; give a directory")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out: {out} is a file, not a directory")
     seeds = list(range(args.seed, args.seed + args.episodes))
     if args.policy is not None:
         return _run_policy(args, seeds, t0)

@@ -9,9 +9,10 @@ import argparse
 import sys
 import time
 
-from funnel_arm.commands.argtypes import int_at_least
+from funnel_arm.commands.argtypes import int_at_least, int_in
 from funnel_arm.experiments.sweep import parse_algos, parse_hyperparams, parse_seeds, sweep
 from funnel_env.extras import require_extra
+from funnel_env.vector import MAX_ARM_STEPS
 
 __all__ = ["add_arguments", "run"]
 
@@ -42,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="steps between checkpoints (default: --eval-freq's)",
     )
     parser.add_argument(
-        "--n-envs", type=int_at_least(1), default=None, help="parallel envs (default: the shipped agent's)"
+        "--n-envs", type=int_in(1, MAX_ARM_STEPS), default=None, help="parallel envs (default: the shipped agent's)"
     )
     parser.add_argument(
         "--hyperparams",

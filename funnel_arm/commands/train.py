@@ -9,9 +9,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from funnel_arm.commands.argtypes import int_at_least
+from funnel_arm.commands.argtypes import int_at_least, int_in
 from funnel_arm.experiments.sweep import TRAIN_FLAGS
 from funnel_env.extras import require_extra
+from funnel_env.vector import MAX_ARM_STEPS
 from train.config import ALGOS, TRAIN_SEED_LIMIT
 from train.trainer import train
 
@@ -41,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="run directory")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
     parser.add_argument(
-        "--n-envs", type=int_at_least(1), default=None, help="parallel environments (default: the file's)"
+        "--n-envs", type=int_in(1, MAX_ARM_STEPS), default=None, help="parallel environments (default: the file's)"
     )
     parser.add_argument("--hyperparams", default=None, help="zoo-format YAML (default train/hyperparams/ALGO.yml)")
     parser.add_argument("--eval-freq", type=int_at_least(0), default=10_000, help="steps between evaluations (0: none)")
