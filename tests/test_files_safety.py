@@ -171,3 +171,27 @@ def test_sigterm_stops_a_command_like_ctrl_c_and_leaves_no_stage(tmp_path):
     assert rc == 128 + signal.SIGTERM, p.stderr.read()
     assert "Traceback" not in p.stderr.read()
     assert sorted(q.name for q in tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_sigterm_to_the_parent_alone_stops_its_workers_at_once(tmp_path):
+    """SIGTERM reaches the parent only (timeout, docker), not its workers as a terminal's Ctrl-C does: the
+    workers' jobs are cancelled, not waited for."""
+    code = (
+        "import signal, time\nfrom funnel_arm.experiments.executor import Job, iter_results\n"
+        "signal.signal(signal.SIGTERM, signal.default_int_handler)\n"
+        "jobs = [Job(time.sleep, (300,), params={'k': k}) for k in range(4)]\n"
+        "try:\n    for r in iter_results(jobs, workers=2):\n        pass\n"
+        "except KeyboardInterrupt:\n    print('stopped', flush=True)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    p = subprocess.Popen([sys.executable, "-c", code], cwd=tmp_path, env=env, stdout=subprocess.PIPE, text=True)
+    try:
+        time.sleep(8)  # the workers have started their jobs
+        p.send_signal(signal.SIGTERM)
+        out, _ = p.communicate(timeout=120)  # the jobs would take 300 s
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert "stopped" in out and p.returncode == 0

@@ -396,9 +396,10 @@ def _iter_processes(jobs: list[Job], workers: int) -> Iterator[JobResult]:
     from concurrent.futures.process import BrokenProcessPool
 
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(
+    pool = ProcessPoolExecutor(
         max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init, initargs=(os.getpid(),)
-    ) as pool:
+    )
+    try:
         pending = {pool.submit(_call, i, job): i for i, job in enumerate(jobs)}
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -410,6 +411,30 @@ def _iter_processes(jobs: list[Job], workers: int) -> Iterator[JobResult]:
                     yield JobResult(i, dict(jobs[i].params), error=f"worker process died ({exc})")
                 except Exception as exc:  # noqa: BLE001 - e.g. a result that cannot be pickled
                     yield JobResult(i, dict(jobs[i].params), error=f"{type(exc).__name__}: {exc}")
+    except BaseException:  # Ctrl-C, SIGTERM, the caller stopped iterating: stop the workers now
+        _stop_workers(pool)
+        raise
+    pool.shutdown(wait=True)
+
+
+def _stop_workers(pool: Any) -> None:
+    """Cancel the jobs not started and end the pool's worker processes (their jobs' results are not wanted).
+
+    ``shutdown(wait=True)`` would wait for every job submitted: a SIGTERM sent to this process alone (not to
+    its workers, as a terminal's Ctrl-C is) would then take effect only when the whole list has run.
+    """
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        try:
+            proc.terminate()
+        except (OSError, AttributeError):  # pragma: no cover - already gone
+            pass
+    for proc in procs:
+        try:
+            proc.join(timeout=5)
+        except (OSError, AttributeError, AssertionError):  # pragma: no cover
+            pass
 
 
 def _iter_ray(jobs: list[Job], ray: Any, address: str = "auto") -> Iterator[JobResult]:
