@@ -6,6 +6,7 @@ naming the file, and SIGTERM stops a command as Ctrl-C does.
 from __future__ import annotations
 
 import errno
+import json
 import os
 import signal
 import subprocess
@@ -143,6 +144,39 @@ def test_a_full_disk_during_training_is_one_line_and_resume_starts_the_run_again
     rc, _, err = cli([*argv, "--resume"])  # nothing to continue: --resume starts it again
     assert rc == 0, err
     assert (run / "model.zip").is_file() and (run / "checkpoint" / "state.json").is_file()
+
+
+def test_a_full_disk_during_a_later_checkpoint_keeps_the_previous_one_whole(
+    tmp_path, cli, monkeypatch, make_tiny_hyperparams
+):
+    hp = make_tiny_hyperparams(tmp_path, "ppo")
+    run = tmp_path / "run"
+    argv = ["train", "--algo", "ppo", "--timesteps", "512", "--hyperparams", str(hp), "--eval-freq", "0"]
+    argv += ["--checkpoint-freq", "128", "--out", str(run)]
+    real, seen = os.replace, {"model": 0, "first": None}
+
+    def replace(src, dst, *a, **k):  # the disk fills after the second checkpoint's model.zip
+        dst = Path(dst)
+        if "checkpoint" in dst.parent.name:
+            if dst.name == "model.zip":
+                seen["model"] += 1
+            elif seen["model"] == 2:
+                _no_space()
+        real(src, dst, *a, **k)
+        if dst.name == "state.json" and seen["first"] is None:
+            seen["first"] = (dst.parent / "model.zip").read_bytes()
+
+    with monkeypatch.context() as m:
+        m.setattr(os, "replace", replace)
+        rc, _, err = cli(argv)
+    assert_user_error(rc, err, str(run / "checkpoint"), "No space left")
+    assert seen["first"] is not None
+    ckpt = run / "checkpoint"
+    assert (ckpt / "model.zip").read_bytes() == seen["first"]  # model and state of one checkpoint, not a mix
+    assert json.loads((ckpt / "state.json").read_text())["timesteps_done"] == 128
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint", "tb"]
+    rc, _, err = cli([*argv, "--resume"])
+    assert rc == 0, err
 
 
 # -- signals ----------------------------------------------------------------------------------------------------------

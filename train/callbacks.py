@@ -11,6 +11,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from baselines.safety import SafetySpec
 from train.config import EVAL_SEED_BASE
+from train.files import replace_dir
 from train.rollout import PolicySpec, run_episodes
 from train.store import (
     EVAL_COLUMNS,
@@ -130,7 +131,8 @@ class TrainCallback(BaseCallback):
         if self.ckpt_freq and self.num_timesteps - self.last_ckpt >= self.ckpt_freq:
             self.last_ckpt = self.num_timesteps
             wall = self.meta()["wall_time_s"]
-            save_checkpoint(self.model, self.training_env, self.out / "checkpoint", {**self.state, "wall_time_s": wall})
+            state = {**self.state, "wall_time_s": wall}
+            replace_dir(self.out / "checkpoint", lambda d: save_checkpoint(self.model, self.training_env, d, state))
         return True
 
     def count_violations(self, infos: Any, dones: Any) -> None:

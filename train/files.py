@@ -10,6 +10,7 @@ second writer ends at once naming the first. Standard library only.
 from __future__ import annotations
 
 import csv
+import errno
 import fnmatch
 import json
 import os
@@ -25,7 +26,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-__all__ = ["DirLock", "StagedDir", "atomic_write", "lock_path", "write_csv"]
+__all__ = ["DirLock", "StagedDir", "atomic_write", "lock_path", "replace_dir", "write_csv"]
 
 
 # -- argument types ----------------------------------------------------------------------------------
@@ -402,15 +403,15 @@ def _resolve_out(out: str | Path, flag: str) -> Path:
     return path
 
 
-_STALE = r"\.{name}\.(partial|old)-[a-z0-9_]{{8}}"
+_STALE = r"\.{name}\.(partial|old|new)-[a-z0-9_]{{8}}"
 
 
 def _sweep_stale(out: Path) -> None:
     """Remove the stages that killed writers of ``out`` left (call with ``out``'s lock held).
 
-    Only real directories of this user named as :class:`StagedDir` names them (``.OUT.partial-XXXXXXXX``,
-    ``.OUT.old-XXXXXXXX``): every writer holds the lock while its stage exists, so one found with the lock
-    free belongs to no running process.
+    Only real directories of this user named as :class:`StagedDir` and :func:`replace_dir` name them
+    (``.OUT.partial-XXXXXXXX``, ``.OUT.old-XXXXXXXX``, ``.OUT.new-XXXXXXXX``): every writer holds the lock while
+    its stage exists, so one found with the lock held by the caller belongs to no running process.
     """
     pattern = re.compile(_STALE.format(name=re.escape(out.name)))
     try:
@@ -426,6 +427,65 @@ def _sweep_stale(out: Path) -> None:
             continue
         if stat.S_ISDIR(st.st_mode) and st.st_uid == os.geteuid():
             shutil.rmtree(entry, ignore_errors=True)
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap the directories ``a`` and ``b`` in one step (Linux ``renameat2(RENAME_EXCHANGE)``); False where it
+    does not exist."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):  # pragma: no cover - an old libc
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL):  # pragma: no cover - a kernel or filesystem without it
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def replace_dir(path: str | Path, build: Callable[[Path], None]) -> None:
+    """Build a directory with ``build(tmp)`` beside ``path``, then put it in place of ``path`` whole.
+
+    ``path`` holds either all of the old directory or all of the new one, however the process ends (a kill,
+    a full disk while building): the two are exchanged in one step where the system can (Linux), else by two
+    renames. What a killed call left (``.NAME.new-*``, ``.NAME.old-*``) is removed by the next call; the
+    caller holds a lock on what contains ``path`` (:class:`DirLock`). An ``OSError`` names its file
+    (:func:`atomic_write`).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _sweep_stale(path)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.new-", dir=path.parent))
+    try:
+        build(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)
+        if not path.exists():
+            os.rename(tmp, path)
+            return
+        if not _exchange(tmp, path):  # pragma: no cover - not Linux
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
+            os.rmdir(old)
+            os.rename(path, old)
+            os.rename(tmp, path)
+            tmp = old
+    except BaseException as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OSError):  # name the file where it was to go, not the temporary directory
+            name = str(exc.filename) if exc.filename is not None else str(tmp)
+            where = str(path) + name[len(str(tmp)) :] if name.startswith(str(tmp)) else name
+            if where != exc.filename:
+                raise OSError(exc.errno, exc.strerror or str(exc), where) from exc
+        raise
+    shutil.rmtree(tmp, ignore_errors=True)  # the old directory
 
 
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:

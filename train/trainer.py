@@ -52,7 +52,7 @@ from train.config import (
     split_hyperparams,
 )
 from train.errors import CheckpointError
-from train.files import DirLock, atomic_write, probe_write
+from train.files import DirLock, atomic_write, probe_write, replace_dir
 from train.store import (
     RUN_ENTRIES,
     VIOLATION_KEYS,
@@ -406,7 +406,7 @@ def train(
                 raise
         state["wall_time_s"] = wall_before + time.time() - started
         venv = model.get_env()
-        save_checkpoint(model, venv, out / "checkpoint", state)
+        replace_dir(out / "checkpoint", lambda d: save_checkpoint(model, venv, d, state))
         stem = out / "model"
         save_agent(model, venv, stem, meta())
         return stem
@@ -564,7 +564,7 @@ def _interrupted(
     damage = optimizer_damage(model) if cut["cut"] else None
     if damage is None:
         state["wall_time_s"] = wall
-        save_checkpoint(model, model.get_env(), ckpt, state)
+        replace_dir(ckpt, lambda d: save_checkpoint(model, model.get_env(), d, state))
         print(f"\ninterrupted at {model.num_timesteps} steps: checkpoint saved in {ckpt}; {hint}", file=sys.stderr)
         return
     try:
@@ -574,6 +574,6 @@ def _interrupted(
     where = (
         f"the last complete checkpoint ({kept} steps, in {ckpt}) is kept; {hint}"
         if kept is not None
-        else f"no checkpoint is written (there is no complete one yet); start the run afresh in another {out_name}"
+        else f"no checkpoint is written (there is no complete one yet); {resume_name} starts the run again"
     )
     print(f"\ninterrupted at {model.num_timesteps} steps inside an optimizer step ({damage}): {where}", file=sys.stderr)
