@@ -203,9 +203,8 @@ class StagedDir:
     directory and leaves ``out`` as it was. ``out`` thus always holds either all of the old results or all
     of the new ones. ``out`` is locked from the constructor to :meth:`commit` or :meth:`discard`.
 
-    ``out`` is taken as an absolute path; a symbolic link is followed (its target is replaced, the link is
-    kept), and the current directory or one above it is refused (its contents cannot be replaced under the
-    process that runs in it). Holding the lock, the constructor removes what killed runs left for ``out``
+    A symbolic link ``out`` is followed (its target is replaced, the link is kept), and the current directory
+    or one above it is refused (its contents cannot be replaced under the process that runs in it). Holding the lock, the constructor removes what killed runs left for ``out``
     (``.OUT.partial-*``, ``.OUT.old-*``; only real directories of this user). A stage that is a symbolic
     link, belongs to another user, or holds an entry that the command does not write is refused.
 
@@ -263,7 +262,7 @@ class StagedDir:
         self._stage_entries = tuple(stage_entries)
         if self.out.exists() and not self.out.is_dir():
             raise ValueError(f"{flag}: {self.out} is a file, not a directory")
-        parent = self.out.parent
+        parent = self.out.absolute().parent
         for anc in (parent, *parent.parents):
             if anc.exists():
                 if not anc.is_dir():
@@ -390,8 +389,9 @@ class StagedDir:
 
 
 def _resolve_out(out: str | Path, flag: str) -> Path:
-    """``out`` as an absolute path, a symbolic link followed; the current directory or one above it refused."""
-    path = Path(os.path.abspath(out))
+    """``out`` as given, or the absolute path of its target if it is a symbolic link; the current directory or one
+    above it refused."""
+    path = Path(out)
     if path.is_symlink():
         path = Path(os.path.realpath(path))
     real, cwd = Path(os.path.realpath(path)), Path(os.path.realpath(os.getcwd()))
