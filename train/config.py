@@ -54,6 +54,8 @@ def check_episodes(name: str, n: Any) -> int:
     if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_EPISODES:
         raise ValueError(f"{name} must be an integer in [1, {MAX_EPISODES}], got {n!r}")
     return int(n)
+
+
 WRAPPER_PATH = "train.wrappers.FunnelArmTraining"
 
 _ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "normalize", "env_wrapper", "noise_type", "noise_std")

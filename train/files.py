@@ -204,9 +204,10 @@ class StagedDir:
     of the new ones. ``out`` is locked from the constructor to :meth:`commit` or :meth:`discard`.
 
     A symbolic link ``out`` is followed (its target is replaced, the link is kept), and the current directory
-    or one above it is refused (its contents cannot be replaced under the process that runs in it). Holding the lock, the constructor removes what killed runs left for ``out``
-    (``.OUT.partial-*``, ``.OUT.old-*``; only real directories of this user). A stage that is a symbolic
-    link, belongs to another user, or holds an entry that the command does not write is refused.
+    or one above it is refused (its contents cannot be replaced under the process that runs in it). Holding
+    the lock, the constructor removes what killed runs left for ``out`` (``.OUT.partial-*``, ``.OUT.old-*``;
+    only real directories of this user). A stage that is a symbolic link, belongs to another user, or holds
+    an entry that the command does not write is refused.
 
     Parameters
     ----------
