@@ -45,8 +45,8 @@ TRAIN_SEED_LIMIT = 1_000_000
 EVAL_SEED_BASE = 1_000_000
 COMPARE_SEED_BASE = 2_000_000
 MAX_EPISODES = 10_000
-"""Most episodes of one evaluation (they run as one batch: about 37 kB each); also the most oracle solves of one
-call."""
+"""Most episodes of one evaluation (they run as one batch: 10000 episodes of LQR on ``random`` peak at 366 MB
+against 205 MB for one); also the most oracle solves or policy episodes of one ``funnel-arm oracle`` call."""
 
 
 def check_episodes(name: str, n: Any) -> int:
