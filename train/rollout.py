@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from funnel_env.metrics import aggregate, cpu_stats, summarize
+from train.config import MAX_EPISODES
 from train.errors import CheckpointError, UserPolicyError
 from train.store import (
     AGENTS_DIR,
@@ -357,7 +358,7 @@ def run_episodes(
     scenario : str
         A scenario name (:data:`funnel_env.scenarios.SCENARIOS`).
     seeds : list of int
-        One episode per seed (``reset(seed=...)``).
+        One episode per seed (``reset(seed=...)``), at most :data:`~train.config.MAX_EPISODES`.
     horizon : float, optional
         Override of the scenario's horizon (for short test runs).
     dt : float
@@ -374,6 +375,8 @@ def run_episodes(
     ``predict`` for the whole batch, plus that of the residual's base policy and the safety filter behind which
     it acts, divided by the batch size (the number of seeds).
     """
+    if len(seeds) > MAX_EPISODES:
+        raise ValueError(f"seeds: at most {MAX_EPISODES} episodes per evaluation, got {len(seeds)}")
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("seeds must contain at least one seed")

@@ -22,6 +22,8 @@ during an optimizer step takes effect when the step is complete, so the checkpoi
 always whole; a checkpoint whose optimizer state is not is refused by name). The run directory is locked
 while a run writes it (``.DIR.lock`` beside it): a second run into it ends at once naming the first one's
 pid. A fresh run refuses a directory that holds anything of an earlier run (:data:`train.store.RUN_ENTRIES`).
+``--resume`` of a run that ended before its first checkpoint (a kill, a full disk) starts it again from step 0
+in its place (with a note on stderr): nothing of it can be continued.
 ``eval.csv`` is rewritten whole at every evaluation (temporary file, fsync, ``os.replace``), so a kill
 never cuts or glues rows, and a resumed run first drops its rows after the checkpoint. Every flag, the
 hyperparameters and the environment keyword arguments are checked before any work.
@@ -50,7 +52,7 @@ from train.config import (
     split_hyperparams,
 )
 from train.errors import CheckpointError
-from train.files import DirLock, atomic_write, probe_write
+from train.files import DirLock, atomic_write, probe_write, replace_dir
 from train.store import (
     RUN_ENTRIES,
     VIOLATION_KEYS,
@@ -258,12 +260,22 @@ def check_run_dir(out: str | Path, resume: bool, out_name: str = "out", resume_n
         raise ValueError(f"{out_name}: {out} is a file, not a directory")
     if resume and not out.is_dir():
         raise CheckpointError(f"cannot resume: {out / 'checkpoint' / 'state.json'} not found ({out} does not exist)")
+    if resume and not_started(out):
+        old = [e for e in RUN_ENTRIES if (out / e).exists()]
+        print(
+            f"note: {out} holds a run that ended before its first checkpoint ({', '.join(old)}); nothing of it can "
+            "be continued: starting it again from step 0",
+            file=sys.stderr,
+            flush=True,
+        )
+        for e in old:
+            _remove(out / e)
     if not resume and out.is_dir():
         old = [e for e in RUN_ENTRIES if (out / e).exists()]
         if old:
             raise ValueError(
                 f"{out_name}: {out} already holds a training run ({', '.join(old)}); continue it with {resume_name} "
-                f"(needs checkpoint/state.json) or choose another {out_name}"
+                f"or choose another {out_name}"
             )
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -271,6 +283,23 @@ def check_run_dir(out: str | Path, resume: bool, out_name: str = "out", resume_n
     except OSError as exc:
         raise ValueError(f"{out_name}: cannot write in {out} ({exc.strerror or exc})") from None
     return out
+
+
+def not_started(out: Path) -> bool:
+    """Whether the run directory ``out`` holds a run that ended before its first checkpoint and its final agent."""
+    if (out / "checkpoint" / "state.json").is_file() or (out / "model.zip").is_file():
+        return False
+    return any((out / e).exists() for e in RUN_ENTRIES)
+
+
+def _remove(path: Path) -> None:
+    """Remove a file, a link or a directory tree (links are not followed)."""
+    import shutil
+
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
 
 
 # -- training ------------------------------------------------------------------------------------------
@@ -348,7 +377,9 @@ def train(
     names = {k: k for k in ("out", "resume", "env_overrides")} | dict(flags or {})
     check_env_kwargs(run.env_kwargs, names["env_overrides"])
     with DirLock(out, names["out"]):
+        fresh = resume and not_started(Path(out))
         out = check_run_dir(out, resume, names["out"], names["resume"])
+        resume = resume and not fresh
         venv = make_train_env(run.n_envs, seed, run.env_kwargs, safety)
         state = _initial_state(run, scenario, seed, safety)
         started = time.time()
@@ -375,7 +406,7 @@ def train(
                 raise
         state["wall_time_s"] = wall_before + time.time() - started
         venv = model.get_env()
-        save_checkpoint(model, venv, out / "checkpoint", state)
+        replace_dir(out / "checkpoint", lambda d: save_checkpoint(model, venv, d, state))
         stem = out / "model"
         save_agent(model, venv, stem, meta())
         return stem
@@ -533,7 +564,7 @@ def _interrupted(
     damage = optimizer_damage(model) if cut["cut"] else None
     if damage is None:
         state["wall_time_s"] = wall
-        save_checkpoint(model, model.get_env(), ckpt, state)
+        replace_dir(ckpt, lambda d: save_checkpoint(model, model.get_env(), d, state))
         print(f"\ninterrupted at {model.num_timesteps} steps: checkpoint saved in {ckpt}; {hint}", file=sys.stderr)
         return
     try:
@@ -543,8 +574,6 @@ def _interrupted(
     where = (
         f"the last complete checkpoint ({kept} steps, in {ckpt}) is kept; {hint}"
         if kept is not None
-        else f"no checkpoint is written (there is no complete one yet); start the run afresh in another {out_name}"
+        else f"no checkpoint is written (there is no complete one yet); {resume_name} starts the run again"
     )
     print(f"\ninterrupted at {model.num_timesteps} steps inside an optimizer step ({damage}): {where}", file=sys.stderr)
-
-

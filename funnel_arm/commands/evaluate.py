@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from funnel_arm.commands.argtypes import finite_float, int_at_least
+from funnel_arm.commands.argtypes import finite_float, int_at_least, int_in
 from funnel_arm.experiments.evaluate import (
     TABLE_COLUMNS,
     _json_safe,
@@ -24,8 +24,8 @@ from funnel_arm.experiments.evaluate import (
 )
 from funnel_env.metrics import aggregate
 from funnel_env.numerics import NUMERICS_FILE
-from train.config import COMPARE_SEED_BASE, TRAIN_SEED_LIMIT
-from train.files import StagedDir, write_csv
+from train.config import COMPARE_SEED_BASE, MAX_EPISODES, TRAIN_SEED_LIMIT
+from train.files import StagedDir, atomic_write, write_csv
 from train.rollout import EpisodeBatch, resolve_policy, run_episodes
 
 if TYPE_CHECKING:
@@ -49,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--scenario", default="paper", help="paper, long, random or mismatch (default paper)")
     parser.add_argument(
-        "--episodes", type=int_at_least(1), default=1, help="number of episodes (seeds SEED, SEED+1, ...)"
+        "--episodes", type=int_in(1, MAX_EPISODES), default=1, help="number of episodes (seeds SEED, SEED+1, ...)"
     )
     parser.add_argument(
         "--seed",
@@ -116,7 +116,9 @@ def run(args: argparse.Namespace) -> int:
     check_scenario(args.scenario)
     spec = shielded(resolve_policy(args.policy, flag="--policy", user_flag="--policy"), safety_from_args(args))
     check_eval_task(args.scenario, args.dt, args.horizon, spec.env_kwargs)
-    stage = StagedDir(args.out, "--out", outputs=EVALUATE_OUTPUTS, command="funnel-arm evaluate") if args.out else None
+    stage = None
+    if args.out is not None:  # "" is refused by StagedDir, not taken for no --out
+        stage = StagedDir(args.out, "--out", outputs=EVALUATE_OUTPUTS, command="funnel-arm evaluate")
     with stage or contextlib.nullcontext():
         seeds = list(range(args.seed, args.seed + args.episodes))
         if args.seed < TRAIN_SEED_LIMIT and spec.agent is not None:
@@ -132,7 +134,8 @@ def run(args: argparse.Namespace) -> int:
             per_ep = [{"seed": s, **ep} for s, ep in zip(batch.seeds, batch.episodes, strict=True)]
             write_csv(tmp / "episodes.csv", per_ep, tuple(per_ep[0]))
             doc = {"policy": args.policy, "scenario": args.scenario, "dt": args.dt, "seeds": seeds, "summary": summary}
-            (tmp / "evaluation.json").write_text(json.dumps(_json_safe(doc), indent=2, allow_nan=False))
+            text = json.dumps(_json_safe(doc), indent=2, allow_nan=False)
+            atomic_write(tmp / "evaluation.json", lambda p: p.write_text(text))
     if stage is not None:
         out = stage.out
         print(f"wrote {out / 'evaluation.csv'}, {out / 'episodes.csv'}, {out / 'evaluation.json'}")

@@ -25,7 +25,9 @@ policy), ``criteria.png`` (all of them in one figure), ``map_<policy>.png`` and 
 A job that fails (or a Ray cluster that is lost, or Ctrl-C) never replaces an earlier complete ``--out``:
 the results of the finished jobs are written into ``OUT.partial`` instead, beside a cache of every
 finished job (``OUT.partial/jobs/``, keyed by the job's policy, agent file contents, environment, seeds,
-scenario and horizon), and running the same command again runs only the jobs that are missing.
+scenario and horizon, and by the code that runs it: :func:`~funnel_arm.experiments.executor.code_digest`), and
+running the same command again runs only the jobs that are missing. A cache entry whose values are out of
+range (a damaged file) is run again.
 """
 
 from __future__ import annotations
@@ -312,14 +314,24 @@ def default_policies() -> list[str]:
     return [n for n in POLICIES if n not in SLOW_POLICIES] + [p.stem for p in shipped_agents()]
 
 
-def check_policies(names: Sequence[str]) -> list[tuple[str, str]]:
-    """``(label, reference)`` of each policy; ``ValueError`` naming ``--policies`` for an unknown one."""
+def check_policies(names: Sequence[str], load: bool = False) -> list[tuple[str, str]]:
+    """``(label, reference)`` of each policy; ``ValueError`` naming ``--policies`` for an unknown one.
+
+    With ``load``, every agent is loaded here (once per process), so that a damaged agent file is named
+    before any job runs rather than by its jobs after the others ran.
+    """
     if not names:
         raise ValueError("--policies: give at least one policy")
     refs = [policy_reference(n, "--policies") for n in names]
     labels = [r[0] for r in refs]
     if len(set(labels)) != len(labels):
         raise ValueError(f"--policies: a policy is given twice ({labels})")
+    if load:
+        for label, ref in refs:
+            try:
+                _spec(ref)
+            except ValueError as exc:
+                raise ValueError(f"--policies: {label}: {exc}") from None
     return refs
 
 
@@ -669,38 +681,48 @@ def _ref_identity(ref: str) -> Any:
 
 
 def job_key(job: Any, identity: dict[str, Any] | None = None) -> str:
-    """The cache key of a robustness job: a digest of everything its result depends on."""
+    """The cache key of a robustness job: a digest of everything its result depends on, the code included."""
+    from funnel_arm.experiments.executor import code_digest
     from funnel_env import __version__
 
     ref, env, seeds, scenario, horizon = job.args
     ident = identity[ref] if identity is not None else _ref_identity(ref)
-    doc = {"v": __version__, "ref": ident, "env": env, "seeds": seeds, "scenario": scenario, "horizon": horizon}
+    doc = {"v": __version__, "code": code_digest(), "ref": ident, "env": env, "seeds": seeds, "scenario": scenario}
+    doc["horizon"] = horizon
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=repr).encode()).hexdigest()[:40]
 
 
-def _load_cached(path: Path) -> dict[str, Any] | None:
+_RATES = ("success_rate", "violation_fraction", "beta_exit_fraction")
+
+
+def _valid_summary(value: Any, episodes: int) -> bool:
+    """Whether ``value`` is a job's summary as :func:`run_cell` returns it for ``episodes`` episodes."""
+    if not isinstance(value, dict) or set(value) != set(_SUMMARY_KEYS):
+        return False
+    if isinstance(value["episodes"], bool) or value["episodes"] != episodes:
+        return False
+    for k in _SUMMARY_KEYS[1:]:
+        v = value[k]
+        if v is None and k != "success_rate":
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
+            return False
+        if k in _RATES and not v <= 1:  # a rate is in [0, 1]; an error or a torque may be inf or nan (diverged)
+            return False
+    return True
+
+
+def _load_cached(path: Path, episodes: int) -> dict[str, Any] | None:
+    """The cached summary at ``path``; None if absent, cut by a kill or not a valid summary (the job runs again)."""
     try:
         value = json.loads(path.read_text())
     except (OSError, ValueError):
-        return None  # absent, or cut by a kill: the job runs again
-    if not isinstance(value, dict) or any(k not in value for k in _SUMMARY_KEYS):
         return None
-    return value
+    return value if _valid_summary(value, episodes) else None
 
 
 def _save_cached(path: Path, value: dict[str, Any]) -> None:
     write_json(path, value, indent=None)
-
-
-def _clear_stage(stage: Path) -> None:
-    """Remove everything from a (resumed) ``OUT.partial`` but its job cache."""
-    for entry in stage.iterdir():
-        if entry.name == CACHE:
-            continue
-        if entry.is_dir() and not entry.is_symlink():
-            shutil.rmtree(entry)
-        else:
-            entry.unlink()
 
 
 def run_robustness(
@@ -770,7 +792,8 @@ def run_robustness(
         raise ValueError(f"--scenario: {exc}") from None
     if horizon is not None and not (math.isfinite(horizon) and horizon > 0):
         raise ValueError(f"--horizon must be a finite number > 0, got {horizon!r}")
-    refs = check_policies(default_policies() if policies is None else list(policies))
+    names_given = default_policies() if policies is None else list(policies)
+    refs = check_policies(names_given)
     names = _check_criteria(list(CRITERIA) if criteria is None else list(criteria))
     lv = parse_levels(levels, names, preset.levels)
     if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (math.isfinite(dt) and dt > 0):
@@ -792,7 +815,15 @@ def run_robustness(
         preset.map_disturbances if map_grid else (),
         float(dt),
     )
-    stage = StagedDir(out, "--out", outputs=ROBUSTNESS_OUTPUTS, command="funnel-arm robustness", resumable=True)
+    check_policies(names_given, load=True)  # every agent loads, before any job
+    stage = StagedDir(
+        out,
+        "--out",
+        outputs=ROBUSTNESS_OUTPUTS,
+        command="funnel-arm robustness",
+        resumable=True,
+        stage_entries=(CACHE,),
+    )
     try:
         return _run_plan(stage, plan, refs, names, n_seeds, scenario, workers, ray_address, map_grid, figures, progress)
     except BaseException as exc:
@@ -831,16 +862,27 @@ def _run_plan(
         from funnel_env.extras import require_extra
 
         require_extra("matplotlib", what="the figures (or --no-plots)")
-    _clear_stage(stage.path)
+    stage.clear()  # what an earlier run wrote, but its job cache
     cache = stage.path / CACHE
     cache.mkdir(exist_ok=True)
     identity = {ref: _ref_identity(ref) for _, ref in refs}
     keys = [job_key(job, identity) for job in plan.jobs]
     results: list[Any] = [None] * len(plan.jobs)
+    damaged = 0
     for i, k in enumerate(keys):
-        value = _load_cached(cache / f"{k}.json")
+        value = _load_cached(cache / f"{k}.json", len(plan.jobs[i].args[2]))
         if value is not None:
             results[i] = value
+        elif (cache / f"{k}.json").exists():
+            damaged += 1
+    other = sum(1 for f in cache.glob("[!.]*.json") if f.stem not in set(keys))
+    if progress is not None and (damaged or other):
+        print(
+            f"robustness: of the jobs cached in {cache}, {damaged} hold no valid result and {other} were run by other "
+            "code or settings; they are run again",
+            file=progress,
+            flush=True,
+        )
     todo = [i for i, v in enumerate(results) if v is None]
     cached = len(plan.jobs) - len(todo)
     t0 = time.perf_counter()
