@@ -11,6 +11,7 @@ import sys
 import pytest
 
 from funnel_arm.cli import main
+from tests.conftest import results_of
 
 TINY = ["--policies", "lqr", "--criteria", "dt", "--seeds", "2", "--horizon", "0.2", "--workers", "0"]
 TINY += ["--no-map", "--no-plots", "--levels", "dt=0.01,0.02,0.05"]
@@ -91,4 +92,4 @@ def test_a_cache_entry_with_garbage_values_is_run_again(change, tmp_path, monkey
     assert len(rows) == 3 and all(0 <= float(r["success_rate"]) <= 1 for r in rows)
     fresh = tmp_path / "fresh"
     assert main(["robustness", "--out", str(fresh), *TINY]) == 0
-    assert (fresh / "robustness.csv").read_bytes() == (out / "robustness.csv").read_bytes()
+    assert results_of(fresh / "robustness.csv") == results_of(out / "robustness.csv")  # the CPU times aside
