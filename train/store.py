@@ -1,9 +1,14 @@
 """The agent and run formats on disk, written and read in one place.
 
-A saved agent is three files with one stem: ``NAME.zip`` (the SB3 model), ``NAME.pkl`` (VecNormalize
-statistics, optional) and ``NAME.json`` (its description: algorithm, environment keyword arguments, seed,
-safety, versions). A training run directory holds the final and best agents, ``eval.csv`` and ``checkpoint/``
-(:data:`RUN_ENTRIES`). :data:`RUN_IDENTITY` names the description keys that identify a run.
+A saved agent is two files with one stem: ``NAME.zip`` (the SB3 model and its VecNormalize statistics as data,
+:mod:`train.weights`: JSON and ``.npy`` arrays, nothing pickled) and ``NAME.json`` (its description: algorithm,
+environment keyword arguments, seed, safety, versions). A training run directory holds the final and best
+agents, ``eval.csv`` and ``checkpoint/`` (:data:`RUN_ENTRIES`; the checkpoint's ``model.zip`` also holds the
+optimizers and the replay buffer). :data:`RUN_IDENTITY` names the description keys that identify a run.
+
+Files of the pickled format that earlier versions wrote (SB3's own ``NAME.zip`` with ``NAME.pkl``) are refused
+with :class:`~train.errors.LegacyFormatError` before anything in them is read; :mod:`train.convert` converts them
+once (and imports agents trained elsewhere).
 """
 
 from __future__ import annotations
@@ -11,7 +16,6 @@ from __future__ import annotations
 import csv
 import json
 import platform
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -19,8 +23,9 @@ import numpy as np
 
 from funnel_env.env import OBS_NAMES
 from train.algos import algo_class
-from train.errors import CheckpointError
+from train.errors import CheckpointError, LegacyFormatError
 from train.files import atomic_write, write_csv, write_json
+from train.weights import is_legacy_sb3_zip, normalizer_from_state, read_model, vecnormalize_from_state, write_model
 
 
 class SB3Agent:
@@ -30,7 +35,7 @@ class SB3Agent:
     ----------
     model : stable_baselines3.common.base_class.BaseAlgorithm
     normalizer : stable_baselines3.common.vec_env.VecNormalize or None
-        The training run's VecNormalize (its statistics, as saved in ``NAME.pkl``); its own
+        The training run's VecNormalize (its statistics, as saved in ``NAME.zip``); its own
         ``normalize_obs`` is applied to every observation. None: observations are passed unchanged.
     config : dict
         The agent's JSON metadata.
@@ -72,19 +77,49 @@ class SB3Agent:
     def predict(
         self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
     ) -> tuple[np.ndarray, Any]:
-        """stable-baselines3's ``predict`` on normalised observations.
+        """stable-baselines3's ``predict`` on normalised observations, batch-invariant when deterministic.
 
-        After :meth:`evaluation_only`, deterministic actions of a batch ``(n, 17)`` come from the policy's
-        action network called directly (:func:`deterministic_action_net`): the same torch operations on
-        the same tensors as ``predict``'s, so the same actions bit for bit, in about 0.55-0.85 of its
-        time (``python -m benchmarks.bench_agents``). Anything else (stochastic actions, a single
-        observation, a policy that is not a standard ``MlpPolicy``) goes through ``predict``.
+        Deterministic actions are computed on blocks of :data:`BLOCK_ROWS` observations (the last one padded),
+        so an observation's action is the same bit for bit whatever the batch it comes in (:func:`in_blocks`).
+        After :meth:`evaluation_only`, they come from the policy's action network called directly
+        (:func:`deterministic_action_net`): the same torch operations on the same tensors as ``predict``'s, so
+        the same actions bit for bit, in less time (``python -m benchmarks.bench_agents``). Stochastic actions
+        and a policy that is not a standard ``MlpPolicy`` go through ``predict`` (the latter on blocks too).
         """
         obs = self.normalize_obs(np.asarray(observation, dtype=np.float64))
+        shape = self.model.observation_space.shape
+        if not deterministic or obs.shape[-len(shape) :] != shape or obs.ndim not in (len(shape), len(shape) + 1):
+            return self.model.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
+        single = obs.ndim == len(shape)
+        batch = obs[None] if single else obs
         net = self._action_net
-        if net is not None and deterministic and obs.ndim == 2 and obs.shape[1:] == self.model.observation_space.shape:
-            return net(obs), None
-        return self.model.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
+        if net is not None:
+            actions = net(batch)
+        else:
+            actions = in_blocks(lambda x: self.model.predict(x, deterministic=True)[0], batch)
+        return (actions[0] if single else actions), None
+
+
+BLOCK_ROWS = 256
+"""Observations per call of an agent's network: a row's result in a block of this size does not depend on the
+other rows or its place (MKL's matrix products round differently for different batch sizes)."""
+
+
+def in_blocks(fn: Any, obs: np.ndarray, rows: int = BLOCK_ROWS) -> np.ndarray:
+    """``fn`` (a batch -> a batch of results, row by row) on ``obs`` in blocks of exactly ``rows`` rows.
+
+    The last block is padded with zero rows, whose results are dropped; a row's result is then the same whatever
+    the batch ``obs`` it came in.
+    """
+    n = len(obs)
+    out = []
+    for i in range(0, max(n, 1), rows):
+        block = obs[i : i + rows]
+        k = len(block)
+        if k < rows:
+            block = np.concatenate([block, np.zeros((rows - k, *obs.shape[1:]), dtype=obs.dtype)])
+        out.append(np.asarray(fn(block))[:k])
+    return out[0] if len(out) == 1 else np.concatenate(out)
 
 
 def _torch_net(policy: Any) -> Any:
@@ -123,13 +158,14 @@ def _torch_net(policy: Any) -> Any:
 
 
 def deterministic_action_net(model: Any, probe: int = 64) -> Any:
-    """``obs (n, d) -> actions (n, 1)``: ``model.predict(obs, deterministic=True)[0]`` without its overhead, or None.
+    """``obs (n, d) -> actions (n, 1)``: ``model.predict(obs, deterministic=True)[0]`` on blocks of
+    :data:`BLOCK_ROWS` rows (:func:`in_blocks`) without its overhead, or None.
 
-    The policy's action network (:func:`_torch_net`) on ``torch.as_tensor(obs).float()`` under
+    The policy's action network (:func:`_torch_net`) on ``torch.as_tensor(block).float()`` under
     ``torch.no_grad()``, followed by ``predict``'s own post-processing (``unscale_action`` for a squashed
-    policy, else the clip to the action space). Before it is used it is compared with ``predict`` on
-    ``probe`` random observations (a fixed seed): None unless every action is equal bit for bit (and for
-    policies other than the standard ``MlpPolicy`` of PPO, SAC and TD3).
+    policy, else the clip to the action space). Before it is used it is compared with ``predict`` on the
+    same blocks of ``probe`` random observations (a fixed seed): None unless every action is equal bit for
+    bit (and for policies other than the standard ``MlpPolicy`` of PPO, SAC and TD3).
 
     Parameters
     ----------
@@ -148,15 +184,18 @@ def deterministic_action_net(model: Any, probe: int = 64) -> Any:
     low, high = space.low, space.high
     device = policy.device  # a property that walks the parameters: once
 
-    def net(obs: np.ndarray) -> np.ndarray:
+    def block(obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             a = core(torch.as_tensor(obs, device=device).float())
         a = a.cpu().numpy().reshape((-1, *space.shape))
         return policy.unscale_action(a) if policy.squash_output else np.clip(a, low, high)
 
+    def net(obs: np.ndarray) -> np.ndarray:
+        return in_blocks(block, obs)
+
     obs = np.random.default_rng(0).normal(scale=3.0, size=(probe, *model.observation_space.shape))
     try:
-        a, b = net(obs), model.predict(obs, deterministic=True)[0]
+        a, b = net(obs), in_blocks(lambda x: model.predict(x, deterministic=True)[0], obs)
         same = a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
     except Exception:  # noqa: BLE001 - any surprise: keep predict
         return None
@@ -169,7 +208,8 @@ def _stay_in_evaluation_mode(mode: bool) -> None:
 
 
 def agent_paths(path: str | Path) -> tuple[Path, Path, Path]:
-    """The ``.zip``, ``.pkl`` and ``.json`` files of a saved agent given any of them or its stem."""
+    """The ``.zip``, ``.pkl`` and ``.json`` files of a saved agent given any of them or its stem (``.pkl``: the
+    VecNormalize pickle of the old format, never read)."""
     p = Path(path)
     stem = p.with_suffix("") if p.suffix in (".zip", ".pkl", ".json") else p
     return stem.with_suffix(".zip"), stem.with_suffix(".pkl"), stem.with_suffix(".json")
@@ -188,21 +228,12 @@ def read_description(path: Path, what: str) -> tuple[dict[str, Any], Any]:
         raise CheckpointError(str(exc)) from None
 
 
-def load_model(cls: Any, path: Path, **kwargs: Any) -> Any:
-    """``cls.load(path, device="cpu", **kwargs)``, with a :class:`CheckpointError` naming ``path`` on failure."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path} not found")
-    if not zipfile.is_zipfile(path):
-        raise CheckpointError(f"{path}: not a stable-baselines3 model (not a zip archive)")
-    try:
-        return cls.load(path, device="cpu", **kwargs)
-    except Exception as exc:  # SB3 raises many kinds on a damaged archive or a mismatched env
-        raise CheckpointError(f"{path}: cannot load the {cls.__name__} model ({type(exc).__name__}: {exc})") from None
+LEGACY_AGENT = "a saved agent in the pickled format of stable-baselines3 (NAME.zip with cloudpickled data, NAME.pkl)"
+"""How messages name the format that :func:`load_agent` refuses."""
 
 
 def load_agent(path: str | Path, env: Any = None) -> SB3Agent:
-    """Load a saved agent (``NAME.zip`` with ``NAME.json`` and optionally ``NAME.pkl``).
+    """Load a saved agent (``NAME.zip`` with ``NAME.json``): weights and statistics as data, nothing unpickled.
 
     Parameters
     ----------
@@ -213,34 +244,28 @@ def load_agent(path: str | Path, env: Any = None) -> SB3Agent:
 
     Raises
     ------
+    LegacyFormatError
+        For an agent in the pickled format (SB3's own ``.zip``, a ``.pkl``), before anything in it is read.
     CheckpointError
         Naming the file that is missing, corrupt or does not fit.
     """
-    import pickle
-
     import torch
 
     torch.set_num_threads(1)
     zpath, ppath, jpath = agent_paths(path)
     for f in (zpath, jpath):
         if not f.is_file():
-            raise CheckpointError(
-                f"saved agent incomplete: {f} not found (an agent is NAME.zip + NAME.json [+ NAME.pkl])"
-            )
+            raise CheckpointError(f"saved agent incomplete: {f} not found (an agent is NAME.zip + NAME.json)")
+    if is_legacy_sb3_zip(zpath):
+        raise LegacyFormatError(
+            f"{zpath}: {LEGACY_AGENT}, which could run code when loaded; it is not loaded", zpath
+        )
     config, cls = read_description(jpath, "agent description")
-    model = load_model(cls, zpath)
-    normalizer, obs_rms = None, None
-    if ppath.is_file():
-        try:
-            with open(ppath, "rb") as fh:
-                vn = pickle.load(fh)
-            if vn.norm_obs:
-                normalizer, obs_rms = vn, vn.obs_rms
-                vn.normalize_obs(np.zeros_like(obs_rms.mean))  # it can normalise (a damaged file fails here)
-        except Exception as exc:
-            raise CheckpointError(f"{ppath}: not VecNormalize statistics ({type(exc).__name__}: {exc})") from None
-    elif config.get("normalize") is not None:
-        raise CheckpointError(f"saved agent incomplete: {ppath} not found (the agent was trained with VecNormalize)")
+    model, vn_state, _ = read_model(zpath, cls)
+    normalizer = normalizer_from_state(vn_state) if vn_state is not None and vn_state["norm_obs"] else None
+    obs_rms = None if normalizer is None else normalizer.obs_rms
+    if normalizer is None and (config.get("normalize") or {}).get("norm_obs"):
+        raise CheckpointError(f"{zpath}: no observation statistics, but the agent was trained with VecNormalize")
     n_obs = len(OBS_NAMES)
     if model.observation_space.shape != (n_obs,):
         raise CheckpointError(
@@ -252,7 +277,7 @@ def load_agent(path: str | Path, env: Any = None) -> SB3Agent:
         )
     if obs_rms is not None and np.shape(obs_rms.mean) != (n_obs,):
         raise CheckpointError(
-            f"{ppath}: statistics for {np.shape(obs_rms.mean)} observations, FunnelArm-v0 has {n_obs}"
+            f"{zpath}: statistics for {np.shape(obs_rms.mean)} observations, FunnelArm-v0 has {n_obs}"
         )
     if env is not None:
         for name in ("observation_space", "action_space"):
@@ -275,31 +300,32 @@ def versions() -> dict[str, str]:
     return out
 
 
-def save_agent(model: Any, venv: Any, stem: Path, meta: dict[str, Any]) -> None:
-    """Save ``stem.zip`` (model), ``stem.pkl`` (VecNormalize statistics, if any) and ``stem.json`` (meta)."""
+def _normalizer_of(venv: Any) -> Any:
     from stable_baselines3.common.vec_env import VecNormalize
 
+    return venv if isinstance(venv, VecNormalize) else None
+
+
+def save_agent(model: Any, venv: Any, stem: Path, meta: dict[str, Any]) -> None:
+    """Save ``stem.zip`` (model and VecNormalize statistics, if any, :func:`train.weights.write_model`) and
+    ``stem.json`` (meta), each atomically."""
     stem = Path(stem)
-    atomic_write(stem.with_suffix(".zip"), lambda p: model.save(p))
-    if isinstance(venv, VecNormalize):
-        atomic_write(stem.with_suffix(".pkl"), lambda p: venv.save(p))
+    atomic_write(stem.with_suffix(".zip"), lambda p: write_model(model, p, _normalizer_of(venv)))
     write_json(stem.with_suffix(".json"), meta)
 
 
 def save_checkpoint(model: Any, venv: Any, ckpt: Path, state: dict[str, Any]) -> None:
-    """A resumable checkpoint in ``ckpt/``: model, replay buffer (off-policy), VecNormalize stats, state.json.
+    """A resumable checkpoint in ``ckpt/``: ``model.zip`` (model, optimizers, VecNormalize statistics and, off-policy,
+    the replay buffer: one file, :func:`train.weights.write_model`), then ``state.json``.
 
-    ``state.json`` is written last, so a checkpoint interrupted half-way still has the previous state.
+    Each file is written atomically and ``state.json`` last, so a checkpoint interrupted half-way still has the
+    previous state.
     """
     from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-    from stable_baselines3.common.vec_env import VecNormalize
 
     ckpt = Path(ckpt)
-    atomic_write(ckpt / "model.zip", lambda p: model.save(p))
-    if isinstance(model, OffPolicyAlgorithm):
-        atomic_write(ckpt / "replay_buffer.pkl", lambda p: model.save_replay_buffer(p))
-    if isinstance(venv, VecNormalize):
-        atomic_write(ckpt / "vecnormalize.pkl", lambda p: venv.save(p))
+    off_policy = isinstance(model, OffPolicyAlgorithm)
+    atomic_write(ckpt / "model.zip", lambda p: write_model(model, p, _normalizer_of(venv), replay_buffer=off_policy))
     write_json(ckpt / "state.json", {**state, "timesteps_done": int(model.num_timesteps)})
 
 
@@ -312,11 +338,12 @@ def load_checkpoint(
 
     Raises
     ------
+    LegacyFormatError
+        For a checkpoint in the pickled format (written by an earlier version), before anything in it is read.
     CheckpointError
         If a file is missing, corrupt, or the model does not fit the environment (the message names the file).
     """
     from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-    from stable_baselines3.common.vec_env import VecNormalize
 
     ckpt = Path(ckpt)
     spath = ckpt / "state.json"
@@ -326,32 +353,29 @@ def load_checkpoint(
     mpath = ckpt / "model.zip"
     if not mpath.is_file():
         raise CheckpointError(f"cannot resume: {mpath} not found")
-    if state.get("normalize") is not None:
-        vpath = ckpt / "vecnormalize.pkl"
-        if not vpath.is_file():
-            raise CheckpointError(f"cannot resume: {vpath} not found (the run uses VecNormalize)")
-        try:
-            venv = VecNormalize.load(str(vpath), venv)
-        except Exception as exc:
-            raise CheckpointError(
-                f"{vpath}: cannot load VecNormalize statistics ({type(exc).__name__}: {exc})"
-            ) from None
-    model = load_model(cls, mpath, env=venv, tensorboard_log=tensorboard_log)
+    if is_legacy_sb3_zip(mpath):
+        raise LegacyFormatError(
+            f"cannot resume: {mpath} is a checkpoint in the pickled format of stable-baselines3, which could run "
+            f"code when loaded; it is not loaded (start the run afresh in another {out_name})",
+            mpath,
+        )
+    normalize = state.get("normalize") is not None
+
+    def make_env(vn_state: Any) -> Any:
+        if not normalize:
+            return venv
+        if vn_state is None:
+            raise CheckpointError(f"cannot resume: {mpath} has no VecNormalize statistics (the run uses VecNormalize)")
+        return vecnormalize_from_state(vn_state, venv)
+
+    model, _, _ = read_model(mpath, cls, make_env, tensorboard_log, replay_buffer=issubclass(cls, OffPolicyAlgorithm))
     damage = optimizer_damage(model)
     if damage is not None:
         raise CheckpointError(
             f"cannot resume: {mpath} has a damaged optimizer state ({damage}; a step was cut half-way); move "
             f"{ckpt} away to resume from nothing, or start the run afresh in another {out_name}"
         )
-    if isinstance(model, OffPolicyAlgorithm):
-        rpath = ckpt / "replay_buffer.pkl"
-        if not rpath.is_file():
-            raise CheckpointError(f"cannot resume: {rpath} not found ({cls.__name__} needs its replay buffer)")
-        try:
-            model.load_replay_buffer(rpath)
-        except Exception as exc:
-            raise CheckpointError(f"{rpath}: cannot load the replay buffer ({type(exc).__name__}: {exc})") from None
-    return model, venv, state
+    return model, model.get_env(), state
 
 
 RUN_ENTRIES = (
@@ -361,7 +385,7 @@ RUN_ENTRIES = (
 
 
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
-"""Where the shipped agents live (``NAME.zip`` + ``NAME.pkl`` + ``NAME.json``; package data)."""
+"""Where the shipped agents live (``NAME.zip`` + ``NAME.json``; package data)."""
 
 ATTACKERS_DIR = Path(__file__).resolve().parent / "attackers"
 """Where the shipped learned attacker lives (``adv-learned.zip`` + ``.json``; package data)."""
