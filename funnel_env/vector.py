@@ -329,7 +329,10 @@ class FunnelArmVectorEnv(VectorEnv):
         if self._use_table:
             return np.take(self._dist_table, self._k, axis=1, mode="clip")
         ph = self._ph
-        out = np.einsum("jn,pjn->pn", ph["sc"], ph["ab"])
+        sc, ab = ph["sc"], ph["ab"]
+        out = ab[:, 0] * sc[0] if len(sc) else np.zeros(ab.shape[::2])
+        for j in range(1, len(sc)):  # term by term, in order: a sub-env's value does not depend on the batch size
+            out += ab[:, j] * sc[j]  # (einsum's summation order, and so its rounding, does)
         np.add(out, ph["off"], out)
         return out
 
