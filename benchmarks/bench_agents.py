@@ -2,10 +2,11 @@
 
 For every shipped agent (``train/agents/*.zip``) and each batch size of ``--n`` (default 1, 20, 256): the
 mean wall time of ``SB3Agent.predict(obs)`` (observation normalisation, then the policy's action network
-called directly, :func:`train.store.deterministic_action_net`) and of the same normalisation followed by
-``model.predict(obs, deterministic=True)``, alternating in one loop on the same observations, with their
-ratio; and whether the actions are equal bit for bit (a single observation goes through ``predict`` in
-both). Usage: ``python -m benchmarks.bench_agents [--n 1 20 256] [--repeat 2000]``.
+called directly on blocks of 256 rows, :func:`train.store.deterministic_action_net`) and of the same
+normalisation followed by ``model.predict(obs, deterministic=True)`` on the whole batch, alternating in one
+loop on the same observations, with their ratio; and whether the actions are equal bit for bit to
+``model.predict`` on the same blocks (:func:`train.store.in_blocks`). Usage: ``python -m
+benchmarks.bench_agents [--n 1 20 256] [--repeat 2000]``.
 """
 
 from __future__ import annotations
@@ -23,9 +24,12 @@ def time_agent(agent, n: int, repeat: int, seed: int = 0) -> dict[str, float]:
     obs = np.random.default_rng(seed).normal(size=(n, 17))
     if n == 1:
         obs = obs[0]
+    from train.store import in_blocks
+
     fast = lambda: agent.predict(obs)  # noqa: E731
     slow = lambda: agent.model.predict(agent.normalize_obs(obs), deterministic=True)  # noqa: E731
-    same = bool(np.array_equal(fast()[0], slow()[0]))
+    blocks = in_blocks(lambda x: agent.model.predict(x, deterministic=True)[0], agent.normalize_obs(obs).reshape(n, -1))
+    same = bool(np.array_equal(fast()[0].reshape(n, -1), blocks))
     t_fast = t_slow = 0.0
     for _ in range(repeat):
         t0 = time.perf_counter()

@@ -38,6 +38,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "attack": (_C + "attack", "run the adversary zoo behind a safety filter on every scenario"),
     "tune": (_C + "tune", "tune an algorithm's hyperparameters with Optuna (SQLite study, resumable, workers)"),
     "oracle": (_C + "oracle", "solve the optimal-control lower bound (oracle) of the tracking error per episode"),
+    "convert-agent": (_C + "convert_agent", "convert a pickled or foreign SB3 agent to the weights-only format, once"),
 }
 
 
@@ -98,9 +99,11 @@ def error_line(exc: BaseException) -> str | None:
     if isinstance(exc, ModuleNotFoundError) and exc.name:
         return missing_extra_message(exc.name)
     if isinstance(exc, ValueError):
-        from train.errors import UserPolicyError
+        from train.errors import LegacyFormatError, UserPolicyError
 
         hint = " (funnel-arm --debug ... shows the traceback)" if isinstance(exc, UserPolicyError) else ""
+        if isinstance(exc, LegacyFormatError) and exc.path is not None:
+            hint = f"; if you trust the file, convert it once: funnel-arm convert-agent {exc.path} --out NEW"
         return _one_line(str(exc)) + hint
     if isinstance(exc, OSError) and exc.filename is not None:  # a file that cannot be read or written
         return _one_line(f"{exc.filename}: {exc.strerror or exc}")

@@ -10,7 +10,7 @@ from tests.conftest import require
 require("rl")
 
 from train.rollout import resolve_policy, run_episodes  # noqa: E402
-from train.store import SB3Agent, deterministic_action_net, load_agent, shipped_agents  # noqa: E402
+from train.store import SB3Agent, deterministic_action_net, in_blocks, load_agent, shipped_agents  # noqa: E402
 
 AGENTS = shipped_agents()
 
@@ -28,7 +28,7 @@ def test_fast_actions_equal_predict_bit_for_bit(path, observations):
     agent = load_agent(path)
     assert agent._action_net is not None, f"{path.stem}: the fast path should apply to a standard MlpPolicy"
     fast, state = agent.predict(observations)
-    slow, _ = agent.model.predict(agent.normalize_obs(observations), deterministic=True)
+    slow = in_blocks(lambda x: agent.model.predict(x, deterministic=True)[0], agent.normalize_obs(observations))
     assert state is None
     assert fast.dtype == slow.dtype and fast.shape == slow.shape == (len(observations), 1)
     assert np.array_equal(fast, slow)
@@ -48,8 +48,8 @@ def test_other_calls_go_through_predict(observations):
     assert calls == []  # the fast path
     agent.predict(observations[:5], deterministic=False)
     single, _ = agent.predict(observations[0])
-    assert calls == [False, True]
-    assert single.shape == (1,)
+    assert calls == [False]  # a single observation: the fast path too, as a batch of one
+    assert single.shape == (1,) and np.array_equal(single, agent.predict(observations[:1])[0][0])
 
 
 def test_a_disagreeing_network_is_not_used(observations):

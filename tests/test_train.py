@@ -16,7 +16,7 @@ import funnel_env  # noqa: E402, F401
 from train import callbacks as train_callbacks  # noqa: E402
 from train.config import ALGOS, HYPERPARAMS_DIR, load_hyperparams, parse_kwargs_string, split_hyperparams  # noqa: E402
 from train.errors import CheckpointError  # noqa: E402
-from train.store import EVAL_COLUMNS, load_agent  # noqa: E402
+from train.store import EVAL_COLUMNS, load_agent, save_agent  # noqa: E402
 from train.trainer import train  # noqa: E402
 from train.wrappers import FunnelArmTraining  # noqa: E402
 
@@ -71,8 +71,9 @@ def test_tiny_training_run_end_to_end(tmp_path, algo, make_tiny_hyperparams):
         ckpt_freq=0,
         progress_bar=False,
     )
-    for suffix in (".zip", ".pkl", ".json"):
+    for suffix in (".zip", ".json"):
         assert stem.with_suffix(suffix).is_file()
+    assert not stem.with_suffix(".pkl").exists()  # the statistics are in the .zip, as data
     meta = json.loads(stem.with_suffix(".json").read_text())
     assert meta["algo"] == algo and meta["seed"] == 3 and meta["timesteps_done"] >= 320
     assert meta["env_kwargs"]["scenario"] == "random" and meta["env_kwargs"]["normalize_action"] is True
@@ -104,7 +105,8 @@ def test_interrupted_run_resumes_to_a_loadable_model(tmp_path, monkeypatch, make
         train("sac", "random", 400, 5, out, hyperparams=hp, eval_freq=150, n_eval=2, ckpt_freq=0, progress_bar=False)
     state = json.loads((out / "checkpoint" / "state.json").read_text())
     assert 150 <= state["timesteps_done"] < 400
-    assert (out / "checkpoint" / "replay_buffer.pkl").is_file() and not (out / "model.zip").exists()
+    assert (out / "checkpoint" / "model.zip").is_file() and not (out / "model.zip").exists()
+    assert sorted(p.name for p in (out / "checkpoint").iterdir()) == ["model.zip", "state.json"]  # no pickle
     monkeypatch.setattr(train_callbacks, "evaluate_now", real)
     stem = train(
         "sac",
@@ -138,12 +140,27 @@ def test_resume_rejects_missing_corrupt_or_mismatched_checkpoints(tmp_path, make
         train("sac", "random", 150, 0, out, **kw)
     with pytest.raises(CheckpointError, match="scenario"):
         train("sac", "paper", 300, 0, out, resume=True, **kw)
-    (out / "checkpoint" / "replay_buffer.pkl").unlink()
-    with pytest.raises(CheckpointError, match="replay_buffer.pkl"):
+    _drop_replay_buffer(out / "checkpoint" / "model.zip")
+    with pytest.raises(CheckpointError, match=r"model\.zip: no replay buffer"):
         train("sac", "random", 300, 0, out, resume=True, **kw)
     (out / "checkpoint" / "model.zip").write_bytes(b"not a zip at all")
     with pytest.raises(CheckpointError, match=r"checkpoint/model\.zip"):
         train("sac", "random", 300, 0, out, resume=True, **kw)
+
+
+def _drop_replay_buffer(path):
+    """Rewrite a checkpoint's model.zip without its replay buffer."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as zf:
+        entries = {n: zf.read(n) for n in zf.namelist() if not n.startswith("arrays/replay_buffer/")}
+    doc = json.loads(entries["model.json"])
+    assert doc["replay_buffer"] is not None
+    doc["replay_buffer"] = None
+    entries["model.json"] = json.dumps(doc).encode()
+    with zipfile.ZipFile(path, "w") as zf:
+        for n, b in entries.items():
+            zf.writestr(n, b)
 
 
 def test_load_agent_names_the_bad_file(tmp_path):
@@ -157,8 +174,8 @@ def test_load_agent_names_the_bad_file(tmp_path):
     with pytest.raises(CheckpointError, match=r"missing\.zip not found"):
         load_agent(tmp_path / "missing.zip")
     # a model for another environment (3 observations instead of 17)
-    SAC("MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs={"net_arch": [8]}, buffer_size=10).save(tmp_path / "pend")
-    (tmp_path / "pend.json").write_text(json.dumps({"algo": "sac"}))
+    pend = SAC("MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs={"net_arch": [8]}, buffer_size=10)
+    save_agent(pend, None, tmp_path / "pend", {"algo": "sac"})
     with pytest.raises(CheckpointError, match=r"pend\.zip: observation space"):
         load_agent(tmp_path / "pend.zip")
 

@@ -148,9 +148,11 @@ def two_action_agent(tmp_path_factory):
         observation_space = gym.spaces.Box(-np.inf, np.inf, (17,), np.float64)
         action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
 
+    from train.store import save_agent
+
     d = tmp_path_factory.mktemp("two")
-    SAC("MlpPolicy", TwoActions(), policy_kwargs={"net_arch": [8]}, buffer_size=10).save(d / "wide")
-    (d / "wide.json").write_text(json.dumps({"algo": "sac"}))
+    save_agent(SAC("MlpPolicy", TwoActions(), policy_kwargs={"net_arch": [8]}, buffer_size=10), None, d / "wide",
+               {"algo": "sac"})  # fmt: skip
     return d / "wide.zip"
 
 
@@ -171,7 +173,7 @@ def test_compare_labels_agents_with_the_same_file_name_apart(tmp_path, make_tiny
     paths = []
     for folder in ("a", "b"):
         (tmp_path / folder).mkdir()
-        for suffix in (".zip", ".json", ".pkl"):
+        for suffix in (".zip", ".json"):
             if stem.with_suffix(suffix).exists():
                 shutil.copy(stem.with_suffix(suffix), tmp_path / folder / f"sac{suffix}")
         paths.append(str(tmp_path / folder / "sac.zip"))

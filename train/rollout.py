@@ -28,6 +28,7 @@ from train.store import (
     agent_label,
     agent_paths,
     load_agent,
+    shipped_agents,
 )
 
 if TYPE_CHECKING:
@@ -211,6 +212,12 @@ def policy_reference(name: str, flag: str = "policy") -> tuple[str, str]:
     raise ValueError(f"{flag}: unknown policy {name!r} (one of {known} or the path of a saved agent NAME.zip)")
 
 
+def _is_bare(name: str) -> bool:
+    """A name without a folder or a suffix (``sac``), as the shipped agents are named."""
+    p = Path(str(name))
+    return p.name == str(name) and not p.suffix and str(name) not in ("", ".", "..")
+
+
 def resolve_policy(
     name_or_path: str, label: str | None = None, flag: str = "policy", user_flag: str = "policy"
 ) -> PolicySpec:
@@ -219,7 +226,8 @@ def resolve_policy(
     Parameters
     ----------
     name_or_path : str
-        A name of :data:`baselines.POLICIES`, the path of a saved agent (``NAME.zip`` or its stem), or
+        A name of :data:`baselines.POLICIES`, a shipped agent's name (``sac``, :data:`~train.store.AGENTS_DIR`),
+        the path of a saved agent (``NAME.zip`` or its stem), or
         ``package.module:factory`` (a callable taking the env's ``TaskSpec`` and returning an object with
         stable-baselines3's ``predict``; the factory is tried once on the default task here), or
         ``random`` (a uniformly random agent seeded per episode), an attacker of
@@ -250,6 +258,9 @@ def resolve_policy(
         return PolicySpec(label or name_or_path, factory=ADVERSARIES[name_or_path], flag=user_flag)
     if name_or_path == LEARNED_ATTACKER_NAME:  # the shipped learned attacker, a saved agent
         name_or_path = str(LEARNED_ATTACKER)
+    elif _is_bare(name_or_path) and (AGENTS_DIR / f"{name_or_path}.zip").is_file():  # a shipped agent by name
+        label = label or str(name_or_path)
+        name_or_path = str(AGENTS_DIR / f"{name_or_path}.zip")
     if ":" in str(name_or_path) and not Path(name_or_path).exists():
         import gymnasium as gym
 
@@ -261,12 +272,13 @@ def resolve_policy(
     zpath = agent_paths(name_or_path)[0]
     if not zpath.exists() and not Path(name_or_path).exists():
         names = sorted(POLICIES) + ["random"] + sorted(ADVERSARIES) + [LEARNED_ATTACKER_NAME]
+        agents = [p.stem for p in shipped_agents()]
         raise ValueError(
-            f"{flag} must be one of {names}, the path of a saved agent (NAME.zip) or "
+            f"{flag} must be one of {names}, a shipped agent ({agents}), the path of a saved agent (NAME.zip) or "
             f"package.module:factory, got {name_or_path!r}"
         )
     if zpath.is_dir() or not zpath.exists():
-        raise CheckpointError(f"{name_or_path}: not a saved agent (NAME.zip + NAME.json [+ NAME.pkl])")
+        raise CheckpointError(f"{name_or_path}: not a saved agent (NAME.zip + NAME.json)")
     agent = load_agent(zpath)
     kw = {k: v for k, v in agent.config.get("env_kwargs", {}).items() if k in _EVAL_ENV_KEYS}
     try:

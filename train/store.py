@@ -252,14 +252,12 @@ def load_agent(path: str | Path, env: Any = None) -> SB3Agent:
     import torch
 
     torch.set_num_threads(1)
-    zpath, ppath, jpath = agent_paths(path)
+    zpath, _, jpath = agent_paths(path)
+    if zpath.is_file() and is_legacy_sb3_zip(zpath):  # ours of earlier versions, or a plain SB3 zip
+        raise LegacyFormatError(f"{zpath}: {LEGACY_AGENT}, which could run code when loaded; it is not loaded", zpath)
     for f in (zpath, jpath):
         if not f.is_file():
             raise CheckpointError(f"saved agent incomplete: {f} not found (an agent is NAME.zip + NAME.json)")
-    if is_legacy_sb3_zip(zpath):
-        raise LegacyFormatError(
-            f"{zpath}: {LEGACY_AGENT}, which could run code when loaded; it is not loaded", zpath
-        )
     config, cls = read_description(jpath, "agent description")
     model, vn_state, _ = read_model(zpath, cls)
     normalizer = normalizer_from_state(vn_state) if vn_state is not None and vn_state["norm_obs"] else None
@@ -356,8 +354,7 @@ def load_checkpoint(
     if is_legacy_sb3_zip(mpath):
         raise LegacyFormatError(
             f"cannot resume: {mpath} is a checkpoint in the pickled format of stable-baselines3, which could run "
-            f"code when loaded; it is not loaded (start the run afresh in another {out_name})",
-            mpath,
+            f"code when loaded; it is not loaded (start the run afresh in another {out_name})"
         )
     normalize = state.get("normalize") is not None
 

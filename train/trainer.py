@@ -6,13 +6,14 @@ The hyperparameters come from ``train/hyperparams/<algo>.yml`` (rl-baselines3-zo
 :mod:`train.config`). A run directory holds:
 
 ==========================  =====================================================================
-``model.zip/.pkl/.json``    the final agent: SB3 model, VecNormalize statistics, and its description
-                            (algorithm, hyperparameters, environment keyword arguments, seed,
-                            timesteps, command, wall time, package versions)
-``best.zip/.pkl/.json``     the agent with the best periodic evaluation so far
-``checkpoint/``             the latest resumable state (model, replay buffer for SAC/TD3, VecNormalize
-                            statistics, ``state.json`` with the timesteps done); every file is written
-                            to a temporary file in the same directory and moved in place (``os.replace``)
+``model.zip/.json``        the final agent: SB3 model with its VecNormalize statistics (weights as data,
+                            :mod:`train.weights`), and its description (algorithm, hyperparameters,
+                            environment keyword arguments, seed, timesteps, command, wall time, versions)
+``best.zip/.json``          the agent with the best periodic evaluation so far
+``checkpoint/``             the latest resumable state: ``model.zip`` (model, optimizers, VecNormalize
+                            statistics, replay buffer for SAC/TD3; nothing pickled) and ``state.json`` with
+                            the timesteps done; every file is written to a temporary file in the same
+                            directory and moved in place (``os.replace``)
 ``eval.csv``                periodic evaluation on held-out seeds: tracking metrics and violations
 ``tb/``                     TensorBoard logs (``eval/*`` holds the same metrics as ``eval.csv``)
 ==========================  =====================================================================

@@ -138,9 +138,16 @@ def run(args: argparse.Namespace) -> int:
         from funnel_env.extras import require_extra
 
         require_extra("stable_baselines3", "torch", what=LEARNED_ATTACKER_NAME)
+        from funnel_arm.experiments.attack import load_attacker
+        from train.errors import CheckpointError, LegacyFormatError
+
         path = Path(args.learned) if args.learned else LEARNED_ATTACKER
-        if not path.is_file():
-            raise ValueError(f"--learned: {path} is not a file (a saved PPO agent, NAME.zip)")
+        try:
+            load_attacker(path)  # a missing, damaged or pickled file is named here, before any episode
+        except LegacyFormatError as exc:
+            raise LegacyFormatError(f"--learned: {exc}", exc.path) from None
+        except CheckpointError as exc:
+            raise ValueError(f"--learned: {exc}") from None
     if args.plant_grid is not None and args.plant_grid > MAX_PLANT_GRID:
         raise ValueError(f"--plant-grid must be an integer in [2, {MAX_PLANT_GRID}] (K**3 episodes per adversary), "
                          f"got {args.plant_grid}")  # fmt: skip

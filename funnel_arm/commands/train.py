@@ -128,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
         safety=safety,
         flags=TRAIN_FLAGS,
     )
-    print(f"saved {stem}.zip (+ .pkl, .json) after {time.time() - t0:.0f} s")
+    print(f"saved {stem}.zip (+ .json) after {time.time() - t0:.0f} s")
     return 0
 
 

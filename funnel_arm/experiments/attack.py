@@ -49,6 +49,7 @@ __all__ = [
     "plant_grid",
     "UserAttacker",
     "is_user_adversary",
+    "load_attacker",
 ]
 
 ATTACK_SEED_BASE = 5_000_000
@@ -99,20 +100,36 @@ def is_user_adversary(name: str) -> bool:
 
 
 class LearnedAttacker:
-    """An SB3 agent as an attacker: ``predict(obs)`` -> torques (its actions are in [-1, 1] x u_max)."""
+    """A saved agent as an attacker: ``predict(obs)`` -> torques (its actions are in [-1, 1] x u_max).
+
+    Loaded with :func:`train.store.load_agent` (weights as data; a file of the pickled format is refused with
+    :class:`~train.errors.LegacyFormatError`, a damaged one with :class:`~train.errors.CheckpointError`).
+    """
 
     name = LEARNED_ATTACKER_NAME
 
     def __init__(self, path: str | Path, task: Any) -> None:
-        from stable_baselines3 import PPO
-
-        self.model = PPO.load(str(path), device="cpu")
+        self.agent = load_attacker(path)
         self.u_max = float(task.u_max)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Torques (N, 1) in N m."""
-        a, _ = self.model.predict(np.asarray(obs, dtype=np.float32), deterministic=True)
+        a, _ = self.agent.predict(np.asarray(obs, dtype=np.float32), deterministic=True)
         return np.clip(np.asarray(a, dtype=float).reshape(-1, 1), -1.0, 1.0) * self.u_max
+
+
+def load_attacker(path: str | Path) -> Any:
+    """The learned attacker saved at ``path`` (``NAME.zip`` + ``NAME.json``), as a :class:`train.store.SB3Agent`.
+
+    Raises
+    ------
+    CheckpointError
+        Naming the file that is missing, damaged, of the pickled format (:class:`~train.errors.LegacyFormatError`)
+        or not an agent for FunnelArm-v0.
+    """
+    from train.store import load_agent
+
+    return load_agent(path)
 
 
 def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: list[int],
@@ -304,14 +321,13 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
     (``training_exits``: the holes the attacker found while it searched), with the plant of each of those
     (``training_exit_plants``: m, c, d over the nominal values).
     """
-    import json
-
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
     from train.safe_vec import SafeVecEnv
     from train.sb3_vec import make_sb3_vec_env
+    from train.store import save_agent
 
     class AttackReward(VecEnvWrapper):
         episodes = exits = 0  # finished training episodes, and those that ended out of the funnel or B
@@ -351,7 +367,6 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
     model.learn(timesteps)
     out = Path(out).with_suffix("")
     out.parent.mkdir(parents=True, exist_ok=True)
-    model.save(str(out) + ".zip")
     doc = {"algo": "ppo", "role": "attacker", "filter": filter_name, "scenario": scenario, "timesteps": timesteps,
            "n_envs": n_envs, "seed": seed, "wall_time_s": round(time.time() - t0, 1),
            "training_episodes": venv.episodes, "training_exits": venv.exits,
@@ -359,6 +374,6 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
            "reward": "min(|funnel_ratio|, 2)^2 + (1 - 3 beta_margin)^2 + 20 on an exit; episodes end at the exit",
            "command": f"funnel-arm attack --filter {filter_name} --train-learned {timesteps}"
                       + (f" --seed {seed}" if seed else "") + " --out DIR"}  # fmt: skip
-    Path(str(out) + ".json").write_text(json.dumps(doc, indent=2))
+    save_agent(model, None, out, doc)  # NAME.zip (weights as data) + NAME.json
     venv.close()
     return Path(str(out) + ".zip")

@@ -7,8 +7,8 @@ One loop serves both kinds: a policy is anything with stable-baselines3's
 in one vector environment (one sub-environment per seed) and is summarised by
 :func:`funnel_env.metrics.summarize`; :func:`funnel_env.metrics.aggregate` gives mean and spread.
 
-Saved agents are three files with one stem: ``NAME.zip`` (the SB3 model), ``NAME.pkl`` (VecNormalize
-statistics, optional) and ``NAME.json`` (algorithm, environment keyword arguments, seed, versions).
+Saved agents are two files with one stem: ``NAME.zip`` (the SB3 model and its VecNormalize statistics, as data:
+:mod:`train.weights`) and ``NAME.json`` (algorithm, environment keyword arguments, seed, versions).
 """
 
 from __future__ import annotations
