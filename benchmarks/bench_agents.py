@@ -2,7 +2,7 @@
 
 For every shipped agent (``train/agents/*.zip``) and each batch size of ``--n`` (default 1, 20, 256): the
 mean wall time of ``SB3Agent.predict(obs)`` (observation normalisation, then the policy's action network
-called directly on blocks of 256 rows, :func:`train.store.deterministic_action_net`) and of the same
+called directly on blocks of ``BLOCK_ROWS`` rows, :func:`train.store.deterministic_action_net`) and of the same
 normalisation followed by ``model.predict(obs, deterministic=True)`` on the whole batch, alternating in one
 loop on the same observations, with their ratio; and whether the actions are equal bit for bit to
 ``model.predict`` on the same blocks (:func:`train.store.in_blocks`). Usage: ``python -m

@@ -113,7 +113,8 @@ def test_every_shipped_agent_acts_as_its_pickled_original(path):
         obs, want = f["observations"], f[path.stem]
     assert not is_legacy_sb3_zip(path) and not path.with_suffix(".pkl").exists()
     agent = load_agent(path)
-    got = agent.predict(obs.astype(np.float32) if path == LEARNED_ATTACKER else obs)[0]
+    x = obs.astype(np.float32) if path == LEARNED_ATTACKER else agent.normalize_obs(obs)
+    got = agent.model.predict(x, deterministic=True)[0]  # as the fixture was computed from the pickled files
     assert got.dtype == want.dtype and np.array_equal(got, want)
     with zipfile.ZipFile(path) as zf:  # data only: JSON and .npy arrays
         assert all(n == "model.json" or (n.startswith("arrays/") and n.endswith(".npy")) for n in zf.namelist())

@@ -1,6 +1,6 @@
 """An agent's actions, and so every metric, on one seed do not depend on the batch it is evaluated in.
 
-The agent's network sees blocks of 256 observations (:func:`train.store.in_blocks`) and the vector env's
+The agent's network sees blocks of 64 observations (:func:`train.store.in_blocks`) and the vector env's
 disturbance is summed term by term, so one episode alone, in a batch of 3 or of 10 is the same bit for bit.
 """
 
@@ -29,7 +29,7 @@ def test_an_observation_s_action_does_not_depend_on_its_batch(name, fast):
         agent._action_net = None  # SB3's predict, on the same blocks
     obs = np.random.default_rng(11).normal(scale=2.0, size=(600, 17))
     whole = agent.predict(obs)[0]
-    for n in (1, 3, 10, 255, 256, 257):
+    for n in (1, 3, 10, 63, 64, 65, 255, 256, 257):
         assert np.array_equal(agent.predict(obs[:n])[0], whole[:n]), n
     for i in (0, 5, 300, 599):
         assert np.array_equal(agent.predict(obs[i])[0], whole[i])

@@ -100,9 +100,12 @@ class SB3Agent:
         return (actions[0] if single else actions), None
 
 
-BLOCK_ROWS = 256
-"""Observations per call of an agent's network: a row's result in a block of this size does not depend on the
-other rows or its place (MKL's matrix products round differently for different batch sizes)."""
+BLOCK_ROWS = 64
+"""Observations per call of an agent's network. MKL's matrix products round differently for different batch
+sizes, but a row's result in a block of a fixed size does not depend on the other rows or its place (measured
+for blocks of 16 to 256 rows, with and without ``MKL_CBWR=COMPATIBLE``). 64 rows: the batches of the studies
+(1 to 100 episodes) take one or two calls, and a wide network (PPO's 256 x 256) does not pay for 256 rows
+when it acts for one episode (``python -m benchmarks.bench_agents``)."""
 
 
 def in_blocks(fn: Any, obs: np.ndarray, rows: int = BLOCK_ROWS) -> np.ndarray:
