@@ -42,7 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--policy",
         required=True,
-        help="a scripted policy name (funnel-lin, ...), a saved agent .zip, package.module:factory "
+        help="a scripted policy name (funnel-lin, ...), a shipped agent's name (sac, ...), a saved agent .zip, "
+        "package.module:factory "
         "(a callable taking the env's TaskSpec and returning an object with SB3's predict), random, or an "
         "attacker (adv-bang, ..., adv-learned)",
     )
