@@ -10,8 +10,8 @@ VecNormalize ``.pkl``. Run it only on files you trust. It reads
   ``normalize``) come from the zoo's ``config.yml``, the folder's name (``ppo/FunnelArm-v0_1``) or ``args.yml``;
 
 and writes ``OUT.zip`` + ``OUT.json`` (:mod:`train.weights`), which loads like the shipped agents. The actions of
-the converted agent are those of the original, bit for bit (checked on a batch of observations before the
-files are written).
+the converted agent are those of the original, bit for bit: checked on 256 random observations once the files
+are written, and the files are removed if they differ.
 """
 
 from __future__ import annotations

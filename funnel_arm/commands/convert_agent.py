@@ -11,7 +11,7 @@
 
 This is the one command that unpickles (stable-baselines3's own zip and the ``.pkl`` hold pickled Python objects,
 which can run code when they are read): run it only on files you trust. The new agent's actions are checked to
-equal the old one's, bit for bit, before its files are kept.
+equal the old one's, bit for bit, before its files are kept. It never overwrites a file.
 """
 
 from __future__ import annotations
