@@ -28,7 +28,7 @@ from train.config import ALGOS, ENV_ID, WRAPPER_PATH, split_hyperparams
 from train.errors import CheckpointError
 from train.files import atomic_write, write_json
 from train.store import agent_paths, load_agent, versions
-from train.weights import write_model
+from train.weights import is_legacy_sb3_zip, write_model
 from train.wrappers import TRAINING_DEFAULTS
 
 __all__ = ["convert_agent", "read_zoo_run"]
@@ -199,6 +199,8 @@ def convert_agent(source: str | Path, out: str | Path, algo: str | None = None, 
             raise CheckpointError(f"{pkl} not found")
         pkl = pkl if pkl.is_file() else None
     algo = str(algo).lower()
+    if zsrc.is_file() and not is_legacy_sb3_zip(zsrc) and _is_weights_only(zsrc):
+        raise CheckpointError(f"{zsrc}: already in the weights-only format (nothing to convert)")
     model, vn = _load_trusted(zsrc, pkl, algo)
     if vn is not None and meta.get("normalize") is None:
         meta["normalize"] = {"norm_obs": bool(vn.norm_obs), "norm_reward": bool(vn.norm_reward)}
@@ -225,6 +227,16 @@ def convert_agent(source: str | Path, out: str | Path, algo: str | None = None, 
         jout.unlink(missing_ok=True)
         raise
     return zout
+
+
+def _is_weights_only(path: Path) -> bool:
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return "model.json" in zf.namelist()
+    except (OSError, zipfile.BadZipFile):
+        return False
 
 
 def _load_trusted(zsrc: Path, pkl: Path | None, algo: str) -> tuple[Any, Any]:
