@@ -54,18 +54,34 @@ from numpy.typing import NDArray
 
 from baselines.base import Policy
 from baselines.funnel import ScaledNewReference
+from baselines.mpc_rt import NQ, NQN, RealTimeQP
 from baselines.symbolic import N_STAGE_TIMES, casadi, keep_interrupts, step_function
 from funnel_env.env import OBS_INDEX, TaskSpec
 from funnel_env.kernels import BETA_COS_BOUND
 from funnel_env.normal_form import linearization
 
-__all__ = ["MPCPolicy", "MPC_IPOPT", "MPC_WARM_IPOPT", "DEFAULT_HORIZON"]
+__all__ = ["MPCPolicy", "FunnelMPCPolicy", "MPC_IPOPT", "MPC_WARM_IPOPT", "DEFAULT_HORIZON", "DEFAULT_INTERVAL",
+           "SOLVERS"]
 
 _X = slice(OBS_INDEX["alpha"], OBS_INDEX["beta_dot"] + 1)
 _T = OBS_INDEX["t"]
 
 DEFAULT_HORIZON = 0.4
 """Default prediction horizon in s (rounded to a multiple of the control period)."""
+
+DEFAULT_INTERVAL = 0.01
+"""The real-time solver's prediction interval in s, whatever the control period."""
+
+SOLVERS = {
+    "rti": "Gauss-Newton SQP real-time iterations on HPIPM, the stage functions compiled to C (default)",
+    "ipopt": "IPOPT on the whole NLP, solved to convergence at every step (the reference)",
+}
+"""The MPC's solvers (``solver=``)."""
+
+COLD_ITERATIONS = 30
+"""SQP iterations at most for an episode's first solve (no previous plan), until the step is below COLD_TOL."""
+
+COLD_TOL = 1e-8
 
 ERROR_SCALE = 0.01
 """Errors in the cost are measured in units of 0.01 rad."""
@@ -83,6 +99,16 @@ MPC_WARM_IPOPT: dict[str, Any] = {
 """IPOPT options added for the warm-started solves (from the previous plan and its multipliers, shifted)."""
 
 _GOOD = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+def _check_interval(v: Any) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"interval must be a number in [0.001, 0.1] s, got {v!r}") from None
+    if not (math.isfinite(f) and 0.001 <= f <= 0.1):
+        raise ValueError(f"interval must be a number in [0.001, 0.1] s, got {v!r}")
+    return f
 
 
 def _check_weight(name: str, v: Any, positive: bool = False) -> float:
@@ -132,6 +158,7 @@ class MPCPolicy(Policy):
     """
 
     name = "mpc"
+    cost = "track"
 
     def __init__(
         self,
@@ -145,18 +172,37 @@ class MPCPolicy(Policy):
         beta_margin: float = 0.01,
         offset_free: bool = True,
         solver_options: dict[str, Any] | None = None,
+        solver: str = "rti",
+        interval: float | None = None,
+        iterations: int = 1,
+        compile: bool = True,
     ) -> None:
         task = self.check_task(task)
-        if horizon is None:  # the multiple of dt nearest to DEFAULT_HORIZON
-            horizon = max(1, round(DEFAULT_HORIZON / task.dt)) * task.dt
+        if not isinstance(solver, str) or solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {list(SOLVERS)}, got {solver!r}")
+        self.solver_name = solver
+        if solver == "ipopt":  # today's reference solve: the grid is the control period
+            if interval is not None and abs(float(interval) - task.dt) > 1e-12:
+                raise ValueError(f"interval: the IPOPT MPC predicts on the control period dt = {task.dt} s, "
+                                 f"got {interval!r}")  # fmt: skip
+            grid = task.dt
+        else:
+            grid = DEFAULT_INTERVAL if interval is None else _check_interval(interval)
+        self.interval = grid
+        if horizon is None:  # the multiple of the grid nearest to DEFAULT_HORIZON
+            horizon = min(max(1, round(DEFAULT_HORIZON / grid)) * grid, math.floor(task.horizon / grid) * grid)
+            horizon = max(horizon, grid)
+        what = f"horizon must be a multiple of the prediction interval {grid} s in (0, {task.horizon}] (the episode's)"
         try:
             hz = float(horizon)
         except (TypeError, ValueError):
-            raise ValueError(f"horizon must be a positive multiple of dt = {task.dt} s, got {horizon!r}") from None
-        n = round(hz / task.dt) if math.isfinite(hz) else 0
-        if not (hz > 0.0 and n >= 1 and abs(n * task.dt - hz) <= 1e-9 * max(1.0, hz)):
-            raise ValueError(f"horizon must be a positive multiple of dt = {task.dt} s, got {horizon!r}")
-        self.horizon, self.n_pred = n * task.dt, n
+            raise ValueError(f"{what}, got {horizon!r}") from None
+        n = round(hz / grid) if math.isfinite(hz) else 0
+        if not (hz > 0.0 and n >= 1 and abs(n * grid - hz) <= 1e-9 * max(1.0, hz)):
+            raise ValueError(f"{what}, got {horizon!r}")
+        if hz > task.horizon * (1 + 1e-9):
+            raise ValueError(f"{what}, got {horizon!r}")
+        self.horizon, self.n_pred = n * grid, n
         self.w_track = _check_weight("w_track", w_track, positive=True)
         self.w_effort = _check_weight("w_effort", w_effort)
         self.w_terminal = _check_weight("w_terminal", w_terminal)
@@ -168,12 +214,23 @@ class MPCPolicy(Policy):
             raise ValueError(f"beta_margin must lie in [0, 1/3), got {beta_margin!r}")
         if not isinstance(offset_free, (bool, np.bool_)):
             raise ValueError(f"offset_free must be True or False, got {offset_free!r}")
+        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or not 1 <= iterations <= 50:
+            raise ValueError(f"iterations must be an integer in [1, 50], got {iterations!r}")
+        if not isinstance(compile, (bool, np.bool_)):
+            raise ValueError(f"compile must be True or False, got {compile!r}")
+        if solver_options is not None and not isinstance(solver_options, dict):
+            raise ValueError(f"solver_options must be a dict of {solver.upper()} options, got {solver_options!r}")
         self.funnel_margin, self.beta_margin, self.offset_free = fm, bm, bool(offset_free)
+        self.iterations, self.compile = int(iterations), bool(compile)
         self.solver_options = dict(solver_options or {})
         self.lin = linearization(task.params)
         self.newref = ScaledNewReference.from_linearization(task.scenario.reference, self.lin)
         self.substeps = max(1, math.ceil(task.dt / 0.01 - 1e-12))
-        self._build(task)
+        self.last_iterations = 0
+        if solver == "ipopt":
+            self._build(task)
+        else:
+            self._build_rti(task)
         self.fallbacks = 0
         self.solves = 0
         super().__init__(task)
@@ -237,10 +294,56 @@ class MPCPolicy(Policy):
         self._lbx = np.concatenate([np.full(n, -task.u_max), np.full(4 * n, -inf), np.zeros(2 * n)])
         self._ubx = np.concatenate([np.full(n, task.u_max), np.full(4 * n, inf), np.full(2 * n, inf)])
         self._nw = 7 * n
-        # d x_next / d u of the nominal step (for the disturbance estimate)
+        self._build_estimator(task)
+
+    def _build_estimator(self, task: TaskSpec) -> None:
+        """d x_next / d u of the nominal step over the control period (for the disturbance estimate)."""
+        ca = casadi()
+        p, S = task.params, self.substeps
+        F = step_function(task.dt, S)
         xs, us = ca.SX.sym("x", 4), ca.SX.sym("u")
-        xn = F(xs, us, ca.repmat(0.0, nd, 1), pk)
+        xn = F(xs, us, ca.repmat(0.0, 1 + N_STAGE_TIMES * S, 1), [p.k, p.c, p.d])
         self._step_jac = ca.Function("step_jac", [xs, us], [xn, ca.jacobian(xn, us)])
+
+    def _build_rti(self, task: TaskSpec) -> None:
+        """The real-time solver (:class:`baselines.mpc_rt.RealTimeQP`) and the constant parts of its data."""
+        for key in self.solver_options:
+            if not isinstance(key, str):
+                raise ValueError(f"solver_options: option names must be strings, got {key!r}")
+        n, p, lin = self.n_pred, task.params, self.lin
+        try:
+            self._rt = RealTimeQP(n, self.interval, self.cost, self.solver_options, compile=self.compile)
+        except RuntimeError as exc:
+            raise ValueError(f"solver_options: HPIPM refused an option ({_first_line(exc)})") from None
+        self.build = self._rt.build
+        self._layout = self._rt.layout()
+        nw = self._rt.nw
+        self._lbw, self._ubw = np.full(nw, -np.inf), np.full(nw, np.inf)
+        self._lbw[self._layout["u"]], self._ubw[self._layout["u"]] = -task.u_max, task.u_max
+        for key in ("s_funnel", "s_beta"):
+            self._lbw[self._layout[key]] = 0.0
+        self._lin_cost = np.array([0.0, self.penalty, self.penalty])
+        q = np.zeros((n, NQ))  # one row per stage
+        q[:, 0], q[:, 1], q[:, 2], q[:, 3] = p.k, p.c, p.d, p.sigma
+        q[:, 6] = math.sqrt(self.w_track)
+        q[0, 6] = 0.0  # the first state is the measured one: no cost on it
+        q[:, 7] = math.sqrt(self.w_effort) / task.u_max
+        q[:, 10] = 1.0 - self.funnel_margin
+        q[:, 11] = BETA_COS_BOUND + self.beta_margin
+        self._Q = q
+        qn = np.zeros(NQN)
+        qn[:9] = [p.sigma, 0.0, math.sqrt(self.w_track), lin.lam2 * p.k / p.c, lin.D, lin.p2, 0.0,
+                  math.sqrt(self.w_terminal), 1.0]  # fmt: skip
+        self._qN = qn
+        inf = np.inf
+        if self.cost == "track":
+            lbh, ubh = [-inf, 0.0, 0.0], [0.0, inf, inf]
+        else:  # the funnel MPC keeps the funnel by its cost: only B is a (soft) constraint
+            lbh, ubh = [-inf, -inf, 0.0], [inf, inf, inf]
+        self._lbh = np.tile(np.array(lbh), (n, 1))
+        self._ubh = np.tile(np.array(ubh), (n, 1))
+        self._shift_by = round(task.dt / self.interval)
+        self._build_estimator(task)
 
     def _probe_options(self) -> None:
         """Solve a trivial instance once so that IPOPT checks the options now (an unknown one raises)."""
@@ -293,6 +396,8 @@ class MPCPolicy(Policy):
         return d if math.isfinite(d) else 0.0
 
     def _torque(self, obs: NDArray) -> NDArray:
+        if self.solver_name != "ipopt":
+            return self._torque_rti(obs)
         task = self.task
         n, dt = self.n_pred, task.dt
         out = np.zeros(obs.shape[0])
@@ -333,6 +438,84 @@ class MPCPolicy(Policy):
             self._u_prev[i] = out[i]
         self.diagnostics = {"fallback": fallback, "d_hat": self._d_hat.copy(), "status": np.array(status)}
         return out
+
+    def _torque_rti(self, obs: NDArray) -> NDArray:
+        """The real-time solver's torques: SQP iterations from the previous plan shifted by the control period."""
+        task, rt = self.task, self._rt
+        n, h = self.n_pred, self.interval
+        lay = self._layout
+        out = np.zeros(obs.shape[0])
+        fallback = np.zeros(obs.shape[0], dtype=bool)
+        status = []
+        f0 = task.funnels[0]
+        Q, qN = self._Q.copy(), self._qN.copy()
+        for i in range(obs.shape[0]):
+            t = float(obs[i, _T])
+            x = obs[i, _X].astype(float)
+            d_hat = self._estimate_disturbance(i, x)
+            self._d_hat[i] = d_hat
+            ref = task.reference_from_obs(obs[i])
+            tj = t + h * np.arange(n + 1)
+            yref, width = ref(tj), f0.width(tj)
+            Q[:, 4], Q[:, 5], Q[:, 8], Q[:, 9], Q[:, 12] = d_hat, yref[:-1], yref[1:], width[1:], width[:-1]
+            qN[1], qN[6], qN[8] = yref[-1], self.newref.scalar(t + n * h, self._y0[i], self._yf[i])[0], width[-1]
+            prev = self._w_prev[i]
+            cold = prev is None
+            w = self._rti_start(x) if cold else self._rti_shift(prev, self._shift_by)
+            w[lay["x"][0]] = x
+            lbw, ubw = self._lbw.copy(), self._ubw.copy()
+            lbw[lay["x"][0]], ubw[lay["x"][0]] = x, x
+            ok, st, it = True, "", 0
+            max_it = COLD_ITERATIONS if cold else self.iterations
+            try:
+                with keep_interrupts():
+                    for it in range(1, max_it + 1):
+                        dw, ok, st = rt.step(w, Q, qN, self._lin_cost, self._lbh, self._ubh, lbw, ubw)
+                        if not ok:
+                            break
+                        w = w + dw
+                        if cold and np.max(np.abs(dw)) < COLD_TOL:
+                            break
+            except RuntimeError as exc:  # an evaluation error: never crash an episode
+                ok, st = False, f"error: {_first_line(exc)}"
+            self.last_iterations = it
+            ok = ok and bool(np.all(np.isfinite(w)))
+            if ok:
+                self._w_prev[i] = w
+                u = float(w[lay["u"][0]])
+            else:
+                fallback[i] = True
+                self.fallbacks += 1
+                k = min(self._shift_by, n - 1)
+                u = float(prev[lay["u"][k]]) if prev is not None else 0.0
+                self._w_prev[i] = None if prev is None else self._rti_shift(prev, self._shift_by)
+            self.solves += 1
+            status.append(st)
+            out[i] = float(np.clip(u, -task.u_max, task.u_max))
+            self._x_prev[i] = x
+            self._u_prev[i] = out[i]
+        self.diagnostics = {"fallback": fallback, "d_hat": self._d_hat.copy(), "status": np.array(status)}
+        return out
+
+    def _rti_start(self, x: NDArray) -> NDArray:
+        """A cold start: every state the measured one, no torque, no slack."""
+        w = np.zeros(self._rt.nw)
+        w[self._layout["x"].ravel()] = np.tile(x, self.n_pred + 1)
+        return w
+
+    def _rti_shift(self, w: NDArray, k: int) -> NDArray:
+        """The stage-ordered plan ``w`` moved ``k`` intervals on (its last stage repeated)."""
+        if k <= 0:
+            return w.copy()
+        n, nz = self.n_pred, 4 + 3
+        stages = w[: nz * n].reshape(n, nz)
+        xs = np.vstack([stages[:, :4], w[nz * n :][None]])
+        vs = stages[:, 4:]
+        k = min(k, n)
+        idx_v = np.minimum(np.arange(k, n + k), n - 1)
+        idx_x = np.minimum(np.arange(k, n + 1 + k), n)
+        xs, vs = xs[idx_x], vs[idx_v]
+        return np.concatenate([np.hstack([xs[:-1], vs]).ravel(), xs[-1]])
 
     def _shift(self, w: NDArray) -> NDArray:
         """The plan ``w`` moved one step on (the last step repeated)."""
