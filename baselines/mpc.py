@@ -54,7 +54,7 @@ from numpy.typing import NDArray
 
 from baselines.base import Policy
 from baselines.funnel import ScaledNewReference
-from baselines.mpc_rt import NQ, NQN, RealTimeQP
+from baselines.mpc_rt import DAMPING, NQ, NQN, RealTimeQP
 from baselines.symbolic import N_STAGE_TIMES, casadi, keep_interrupts, step_function
 from funnel_env.env import OBS_INDEX, TaskSpec
 from funnel_env.kernels import BETA_COS_BOUND
@@ -176,6 +176,7 @@ class MPCPolicy(Policy):
         interval: float | None = None,
         iterations: int = 1,
         compile: bool = True,
+        damping: float = DAMPING,
     ) -> None:
         task = self.check_task(task)
         if not isinstance(solver, str) or solver not in SOLVERS:
@@ -207,6 +208,7 @@ class MPCPolicy(Policy):
         self.w_effort = _check_weight("w_effort", w_effort)
         self.w_terminal = _check_weight("w_terminal", w_terminal)
         self.penalty = _check_weight("penalty", penalty)
+        self.damping = _check_weight("damping", damping)
         fm, bm = float(funnel_margin), float(beta_margin)
         if not 0.0 <= fm < 1.0:
             raise ValueError(f"funnel_margin must lie in [0, 1), got {funnel_margin!r}")
@@ -312,7 +314,8 @@ class MPCPolicy(Policy):
                 raise ValueError(f"solver_options: option names must be strings, got {key!r}")
         n, p, lin = self.n_pred, task.params, self.lin
         try:
-            self._rt = RealTimeQP(n, self.interval, self.cost, self.solver_options, compile=self.compile)
+            self._rt = RealTimeQP(n, self.interval, self.cost, self.solver_options, compile=self.compile,
+                                  damping=self.damping)  # fmt: skip
         except RuntimeError as exc:
             raise ValueError(f"solver_options: HPIPM refused an option ({_first_line(exc)})") from None
         self.build = self._rt.build
@@ -322,7 +325,8 @@ class MPCPolicy(Policy):
         self._lbw[self._layout["u"]], self._ubw[self._layout["u"]] = -task.u_max, task.u_max
         for key in ("s_funnel", "s_beta"):
             self._lbw[self._layout[key]] = 0.0
-        self._lin_cost = np.array([0.0, self.penalty, self.penalty])
+        # the QP's cost is half the NLP's (0.5 |r|^2): half the penalty
+        self._lin_cost = np.array([0.0, 0.5 * self.penalty, 0.5 * self.penalty])
         q = np.zeros((n, NQ))  # one row per stage
         q[:, 0], q[:, 1], q[:, 2], q[:, 3] = p.k, p.c, p.d, p.sigma
         q[:, 6] = math.sqrt(self.w_track)
@@ -565,3 +569,23 @@ def _first_line(exc: BaseException) -> str:
     """The last line of CasADi's message without its source location."""
     text = str(exc).strip().splitlines()
     return re.sub(r"^.*?\.(?:cpp|hpp):\d+:\s*", "", text[-1]) if text else type(exc).__name__
+
+
+class FunnelMPCPolicy(MPCPolicy):
+    """Funnel MPC (Berger, Dennstaedt, Ilchmann, Worthmann): the funnel kept by the stage cost alone.
+
+    The stage cost is ``w_track / (1 - phi0(t_j)^2 e_j^2) + w_effort (u_j/u_max)^2`` (phi0 the output funnel),
+    which grows without bound at the funnel's boundary, so no funnel constraint is needed; the terminal
+    cost on the unstable mode (Psi(x_N) - ybar_ref, as in :class:`MPCPolicy`) and the soft B constraint
+    are kept. Only the real-time solver (``solver="rti"``) is available. Beyond ``phi0^2 e^2 = 0.9`` (an
+    iterate outside the funnel) the cost's residual goes on linearly, so that a solver iterate outside the
+    funnel has a finite cost. Other parameters: :class:`MPCPolicy`.
+    """
+
+    name = "mpc-funnel"
+    cost = "funnel"
+
+    def __init__(self, task: TaskSpec, solver: str = "rti", **kwargs: Any) -> None:
+        if solver != "rti":
+            raise ValueError(f"solver must be one of ['rti'] for the funnel MPC, got {solver!r}")
+        super().__init__(task, solver=solver, **kwargs)

@@ -246,10 +246,12 @@ class RealTimeQP:
         Options of HPIPM (``casadi.conic(..., "hpipm", {"hpipm": ...})``).
     compile : bool
         Compile the QP's data function to C (cached); False evaluates it uncompiled.
+    damping : float
+        Added to the Hessian's torque entries (see :data:`DAMPING`).
     """
 
     def __init__(self, n: int, interval: float, cost: str, hpipm_options: dict[str, Any] | None = None,
-                 compile: bool = True) -> None:  # fmt: skip
+                 compile: bool = True, damping: float = 0.0) -> None:  # fmt: skip
         ca = casadi()
         self.n, self.interval, self.cost = n, interval, cost
         substeps = max(1, int(np.ceil(interval / 0.01 - 1e-12)))
@@ -292,7 +294,7 @@ class RealTimeQP:
         diag = ca.DM(H_sp, np.arange(1.0, H_sp.nnz() + 1.0))
         u_idx = self.layout()["u"]
         self._Hu_idx = np.array([int(diag[int(i), int(i)]) - 1 for i in u_idx], dtype=np.intp)
-        self.damping = DAMPING
+        self.damping = float(damping)
 
     def _solve_qp(self, qp: Any, data: dict[str, NDArray]) -> tuple[NDArray, bool, str]:
         """One QP through a fresh function buffer (HPIPM through a reused buffer returns its first solution)."""
@@ -311,7 +313,7 @@ class RealTimeQP:
                 views.append(memoryview(arr))
                 buf.set_res(i, views[-1])
         run()
-        x = outs[0]
+        x = outs[qp.index_out("x")]
         st = buf.stats()
         ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(x)))
         return x, ok, str(st.get("unified_return_status", st.get("return_status", "unknown")))
@@ -336,8 +338,7 @@ class RealTimeQP:
             H[self._Hu_idx] += self.damping
         lbx, ubx = lbw - w, ubw - w
         k = self._keep
-        on_zero = bool(np.all(w[self._slack_idx] == 0.0)) if hasattr(self, "_slack_idx") else True
-        if on_zero:
+        if not np.any(w[self._slack_idx]):
             hard = {"h": H[self._H_idx], "g": g[k], "a": A[self._A_idx], "lba": lba, "uba": uba, "lbx": lbx[k],
                     "ubx": ubx[k]}  # fmt: skip
             x, ok, st = self._solve_qp(self.qp_hard, hard)
