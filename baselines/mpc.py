@@ -473,7 +473,8 @@ class MPCPolicy(Policy):
             max_it = COLD_ITERATIONS if cold else self.iterations
             try:
                 with keep_interrupts():
-                    for it in range(1, max_it + 1):
+                    for k in range(1, max_it + 1):
+                        it = k
                         dw, ok, st = rt.step(w, Q, qN, self._lin_cost, self._lbh, self._ubh, lbw, ubw)
                         if not ok:
                             break

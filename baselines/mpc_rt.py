@@ -140,8 +140,9 @@ def terminal_function(cost: str) -> Any:
 
 
 def qp_data_function(n: int, interval: float, substeps: int, cost: str, slack_reg: float = 1e-8) -> Any:
-    """``G(w, Q[NQ x n], qN[NQN], lin[NV], lbh[NH x n], ubh[NH x n]) -> (H, g, A, lba, uba)``: the Gauss-Newton QP in the step.
+    """``G(w, Q[NQ x n], qN[NQN], lin[NV], lbh[NH x n], ubh[NH x n]) -> (H, g, A, lba, uba)``: the QP of a step.
 
+    The Gauss-Newton QP in the step ``dw`` (cost ``0.5 |r + J dw|^2 + lin' dv``).
     ``lin`` is the linear cost of ``v`` (``(0, rho, rho)``). The constraints of stage ``k`` are its dynamics
     gap (4 rows) and then its path constraints (3), as HPIPM reads them; the step's bounds are the
     caller's.
@@ -225,10 +226,7 @@ def compiled(fn: Any) -> tuple[Any, str]:
         except BaseException:
             Path(part).unlink(missing_ok=True)
             raise
-        out = ca.external(name, str(lib))
-        if root is None:  # the library lives in the temporary directory: keep a loaded copy only
-            return out, "compiled"
-        return out, "compiled"
+        return ca.external(name, str(lib)), "compiled"  # (with the cache off, loaded before tmp is removed)
 
 
 class RealTimeQP:
@@ -256,10 +254,6 @@ class RealTimeQP:
         self.n, self.interval, self.cost = n, interval, cost
         substeps = max(1, int(np.ceil(interval / 0.01 - 1e-12)))
         G = qp_data_function(n, interval, substeps, cost)
-        if compile:
-            self.G, self.build = compiled(G)
-        else:
-            self.G, self.build = G, "uncompiled"
         self._slack_idx = np.concatenate([self.layout_of(n)["s_funnel"], self.layout_of(n)["s_beta"]])
         H_sp = G.sparsity_out("H")
         A_sp = G.sparsity_out("A")
@@ -278,6 +272,10 @@ class RealTimeQP:
         self._A_idx = np.asarray(A_map.nonzeros(), dtype=np.intp) - 1
         hard = {**opts, "nu": [1] * n + [0]}
         self.qp_hard = ca.conic("mpc_rti_qp_hard", "hpipm", {"h": H_map.sparsity(), "a": A_map.sparsity()}, hard)
+        if compile:  # after the QP solvers, which check their options first
+            self.G, self.build = compiled(G)
+        else:
+            self.G, self.build = G, "uncompiled"
         # Evaluation through CasADi's function buffers: numpy arrays in and out, no conversions
         self._G_buf, self._G_eval = self.G.buffer()
         self._in = {"w": np.zeros(self.nw), "Q": np.zeros((n, NQ)), "qN": np.zeros(NQN), "lin": np.zeros(NV),

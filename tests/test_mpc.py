@@ -12,7 +12,8 @@ from tests.conftest import require
 require("opt")
 
 from baselines import POLICIES, SLOW_POLICIES, make_policy  # noqa: E402
-from baselines.mpc import MPCPolicy  # noqa: E402
+from baselines import mpc_rt  # noqa: E402
+from baselines.mpc import FunnelMPCPolicy, MPCPolicy  # noqa: E402
 from funnel_env.env import FunnelArmEnv  # noqa: E402
 from funnel_env.extras import MissingExtraError  # noqa: E402
 from funnel_env.metrics import EpisodeRecorder  # noqa: E402
@@ -36,24 +37,124 @@ def _episode(scenario: str, policy, seed: int = 0, horizon: float | None = None)
 
 def test_registered_but_not_in_default_lists():
     assert POLICIES["mpc"] is MPCPolicy
-    assert "mpc" in SLOW_POLICIES
+    assert POLICIES["mpc-funnel"] is FunnelMPCPolicy
+    assert {"mpc", "mpc-funnel"} <= SLOW_POLICIES
 
 
 @pytest.mark.slow
 def test_mpc_succeeds_on_paper(task):
     pi = make_policy("mpc", task)
+    assert pi.solver_name == "rti" and pi.n_pred == 40
     s = _episode("paper", pi)
     assert s["success"]
-    assert s["rms_error"] < 0.01  # (23) has 0.040 on this episode
+    assert s["rms_error"] < 0.0016  # the oracle 0.0014, (23) 0.040 on this episode
     assert pi.fallbacks == 0 and pi.solves == 300
+
+
+@pytest.mark.slow
+def test_ipopt_mpc_succeeds_on_paper(task):
+    pi = make_policy("mpc", task, solver="ipopt")
+    s = _episode("paper", pi)
+    assert s["success"] and s["rms_error"] < 0.0016
+    assert pi.fallbacks == 0 and pi.solves == 300
+
+
+@pytest.mark.slow
+def test_funnel_mpc_succeeds_on_paper(task):
+    pi = make_policy("mpc-funnel", task)
+    s = _episode("paper", pi)
+    assert s["success"]
+    assert s["max_funnel_ratio"] < 0.5
+    assert pi.fallbacks == 0
+
+
+def _states(n_steps=(119, 200, 260)):
+    """States of (23)'s closed loop on two random episodes (some with the torque not saturated)."""
+    out = []
+    for seed in (4, 5):
+        env = FunnelArmEnv("random")
+        obs, _ = env.reset(seed=seed)
+        lin = make_policy("funnel-lin", env.task)
+        for k in range(max(n_steps) + 1):
+            if k in n_steps:
+                out.append((env.task, obs.copy()))
+            obs, *_ = env.step(lin.act(obs))
+    return out
+
+
+@pytest.mark.slow
+def test_real_time_first_torque_equals_ipopt():
+    """From a cold start the real-time solver iterates to convergence: its first torque is IPOPT's to 5e-3 N m."""
+    diffs = []
+    for task, obs in _states():
+        u_ip = MPCPolicy(task, solver="ipopt").act(obs)[0]
+        u_rt = MPCPolicy(task).act(obs)[0]
+        diffs.append(abs(u_ip - u_rt))
+    assert max(diffs) < 5e-3, diffs
+
+
+@pytest.mark.slow
+def test_compiled_and_uncompiled_agree():
+    env = FunnelArmEnv("random", horizon=0.3)
+    obs, _ = env.reset(seed=7)
+    a, b = MPCPolicy(env.task, horizon=0.3), MPCPolicy(env.task, horizon=0.3, compile=False)
+    assert b.build == "uncompiled" and a.build in ("compiled", "cached")
+    for _ in range(30):
+        ua, ub = a.act(obs), b.act(obs)
+        np.testing.assert_allclose(ua, ub, rtol=0, atol=1e-9)
+        obs, *_ = env.step(ua)
+
+
+def test_no_c_compiler_runs_uncompiled_and_warns_once(task, monkeypatch):
+    monkeypatch.setattr(mpc_rt, "find_compiler", lambda: None)
+    monkeypatch.setattr(mpc_rt, "_warned_no_compiler", False)
+    with pytest.warns(RuntimeWarning, match="no C compiler") as caught:
+        a = MPCPolicy(task, horizon=0.05)
+        b = MPCPolicy(task, horizon=0.05)
+    assert sum("no C compiler" in str(w.message) for w in caught) == 1
+    assert a.build == b.build == "uncompiled"
+    assert np.isfinite(a.act(FunnelArmEnv("paper").reset(seed=0)[0])).all()
+
+
+def test_missing_compiler_named_by_cc(monkeypatch):
+    monkeypatch.setenv("CC", "no-such-cc-here")
+    assert mpc_rt.find_compiler() is None
+
+
+@pytest.mark.slow
+def test_a_damaged_cache_file_is_rebuilt(task, monkeypatch, tmp_path, capsys):
+    monkeypatch.setenv("FUNNEL_ARM_CACHE_DIR", str(tmp_path))
+    first = MPCPolicy(task, horizon=0.03)
+    assert first.build == "compiled"
+    (lib,) = (tmp_path / "casadi").glob("*.so")
+    assert MPCPolicy(task, horizon=0.03).build == "cached"
+    lib.write_bytes(b"not a shared library")
+    again = MPCPolicy(task, horizon=0.03)
+    assert again.build == "compiled"
+    err = capsys.readouterr().err
+    assert "damaged" in err and len(err.strip().splitlines()) == 1
+    obs = FunnelArmEnv("paper").reset(seed=0)[0]
+    np.testing.assert_allclose(again.act(obs), first.act(obs), rtol=0, atol=1e-12)
+
+
+def test_prediction_grid_is_fixed_in_time():
+    """With dt = 1 ms the real-time MPC still predicts 40 intervals of 10 ms (the same cost per solve)."""
+    env = FunnelArmEnv("paper", dt=0.001)
+    pi = MPCPolicy(env.task)
+    assert (pi.n_pred, pi.interval) == (40, 0.01)
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        obs, *_ = env.step(pi.act(obs))
+    assert pi.fallbacks == 0
+    assert MPCPolicy(env.task, solver="ipopt", horizon=0.01).n_pred == 10  # IPOPT predicts on dt
 
 
 @pytest.mark.slow
 def test_mpc_short_run_tracks_and_is_batched(task):
     """Two sub-environments at once (batched predict) give the same torques as one at a time."""
-    env = FunnelArmEnv("random", horizon=0.1)
+    env = FunnelArmEnv("random", horizon=0.2)
     obs_a, _ = env.reset(seed=3)
-    env_b = FunnelArmEnv("random", horizon=0.1)
+    env_b = FunnelArmEnv("random", horizon=0.2)
     obs_b, _ = env_b.reset(seed=4)
     both = make_policy("mpc", env.task, horizon=0.2)
     one_a, one_b = make_policy("mpc", env.task, horizon=0.2), make_policy("mpc", env.task, horizon=0.2)
@@ -78,8 +179,18 @@ def test_mpc_short_run_tracks_and_is_batched(task):
         ({"w_terminal": -1e-3}, "w_terminal"),
         ({"penalty": float("nan")}, "penalty"),
         ({"funnel_margin": 1.0}, "funnel_margin"),
+        ({"solver_options": {"no_such_option": 1}, "solver": "ipopt"}, "solver_options"),
+        ({"solver_options": {"tol": -1.0}, "solver": "ipopt"}, "solver_options"),
         ({"solver_options": {"no_such_option": 1}}, "solver_options"),
-        ({"solver_options": {"tol": -1.0}}, "solver_options"),
+        ({"solver_options": "abc"}, "solver_options"),
+        ({"solver": "fatrop"}, "solver"),
+        ({"solver": None}, "solver"),
+        ({"horizon": 50.0}, "horizon"),
+        ({"horizon": 3.5, "solver": "ipopt"}, "horizon"),
+        ({"interval": 0.5}, "interval"),
+        ({"interval": 0.02, "solver": "ipopt"}, "interval"),
+        ({"iterations": 0}, "iterations"),
+        ({"damping": -1.0}, "damping"),
     ],
 )
 def test_bad_arguments_name_the_parameter(task, kwargs, names):
@@ -88,9 +199,23 @@ def test_bad_arguments_name_the_parameter(task, kwargs, names):
     assert "\n" not in str(err.value)
 
 
+def test_funnel_mpc_has_only_the_real_time_solver(task):
+    with pytest.raises(ValueError, match="solver"):
+        FunnelMPCPolicy(task, solver="ipopt")
+
+
+def test_real_time_solver_failure_falls_back_and_is_counted(task):
+    """HPIPM with an iteration limit of 0 fails every QP: the policy falls back, counts it and never raises."""
+    pi = MPCPolicy(task, horizon=0.05, solver_options={"iter_max": 0})
+    s = _episode("paper", pi, horizon=0.05)
+    assert s["steps"] == 5
+    assert pi.fallbacks == pi.solves == 5
+    assert pi.diagnostics["fallback"].all()
+
+
 def test_solver_failure_falls_back_and_is_counted(task):
     """An iteration limit of 0 makes every solve fail: the policy falls back, counts it and never raises."""
-    pi = MPCPolicy(task, horizon=0.05, solver_options={"max_iter": 0})
+    pi = MPCPolicy(task, horizon=0.05, solver="ipopt", solver_options={"max_iter": 0})
     s = _episode("paper", pi, horizon=0.05)
     assert s["steps"] == 5
     assert pi.fallbacks == pi.solves == 5
@@ -136,8 +261,8 @@ def test_ctrl_c_during_an_mpc_solve_stops_the_episode(ctrl_c_raises):
     import signal
     import threading
 
-    env = FunnelArmEnv("random", dt=0.001)  # 400 shooting intervals: solves of a few tenths of a second
-    pi = make_policy("mpc", env.task)
+    env = FunnelArmEnv("random", dt=0.001)  # IPOPT on 400 intervals: solves of a few tenths of a second
+    pi = make_policy("mpc", env.task, solver="ipopt")
     obs, _ = env.reset(seed=2_000_000)
     batch = np.repeat(obs[None], 4, axis=0)
     pi.predict(batch)  # the first (cold) solves
