@@ -1,71 +1,100 @@
-"""Solve time of the nonlinear MPC per control step, and of the oracle per episode.
+"""CPU time of the MPCs per control step, their build times, and the oracle's solve time per episode.
 
-Printed, from one run:
+Printed, from one run (one thread):
 
-1. **MPC** (``make_policy("mpc", task)``, its defaults) on ``paper`` and on ``--episodes`` seeds of ``random``
-   (the compare seeds ``2*10**6 + i``): the wall time of ``act`` per control step (median, p99, max),
-   its CPU time (median), IPOPT's iterations per step (mean), the **real-time factor** (the control
-   period over the median step time: above 1 means faster than real time) and the ratio of the median
-   step time to controller (23)'s ``act`` in the same loop; success and RMS error of each episode.
-2. **Oracle** (:func:`baselines.oracle.solve_oracle`) on ``paper`` and on the first ``--oracle-episodes``
-   seeds of ``random``: the time to build the problem (once per episode length) and IPOPT's solve time
-   per episode, against the episode's length.
+1. **Per control step**, on ``paper`` and on ``--episodes`` seeds of ``random`` (the compare seeds
+   ``2*10**6 + i``), for the real-time MPC (``make_policy("mpc", task)``, its defaults), the IPOPT
+   reference (``solver="ipopt"``) and the funnel MPC (``mpc-funnel``): the CPU time of ``act`` per step
+   (median, p99, max; ``time.process_time``), the wall time (median), SQP or IPOPT iterations per step
+   (mean), the real-time factor (the control period over the median CPU time: above 1 is faster than
+   real time), success, RMS error and solver fallbacks of each episode; then the ratio of IPOPT's median
+   to the real-time MPC's on the same episodes.
+2. ``--build``: the time to build the real-time MPC (``MPCPolicy(task)``) in a fresh process with an
+   empty cache directory (the C compiler included) and then in another fresh process from that cache,
+   for ``mpc`` and ``mpc-funnel``; the whole process time beside it.
+3. **Oracle** (:func:`baselines.oracle.solve_oracle`) on ``paper`` and on the first ``--oracle-episodes``
+   seeds of ``random``: the time to build the problem (once per episode length) and IPOPT's solve time.
 
-Usage: ``python -m benchmarks.bench_mpc [--episodes 3] [--oracle-episodes 2]``. Wall times depend on the
-load of the machine; the CPU times less so.
+Usage: ``python -m benchmarks.bench_mpc [--episodes 3] [--oracle-episodes 0] [--build] [--skip-ipopt]``.
+CPU times depend less on the machine's load than wall times do.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
+import sys
+import tempfile
 import time
 
-import numpy as np
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-__all__ = ["time_mpc_episode", "time_oracle", "main"]
+import numpy as np  # noqa: E402
+
+__all__ = ["time_mpc_episode", "time_build", "time_oracle", "main"]
 
 COMPARE_SEED_BASE = 2_000_000
 
+VARIANTS = {"mpc": ("mpc", {}), "mpc ipopt": ("mpc", {"solver": "ipopt"}), "mpc-funnel": ("mpc-funnel", {})}
+"""Row label -> (policy name, keyword arguments)."""
 
-def time_mpc_episode(scenario: str, seed: int) -> dict[str, float]:
-    """One MPC episode: per-step wall and CPU times, iterations, (23)'s step time, success and RMS error."""
+
+def time_mpc_episode(scenario: str, seed: int, name: str = "mpc", **kwargs) -> dict[str, float]:
+    """One episode of the MPC ``name``: per-step CPU and wall times, iterations, success and RMS error."""
     from baselines import make_policy
     from funnel_env.env import FunnelArmEnv
     from funnel_env.metrics import EpisodeRecorder
 
     env = FunnelArmEnv(scenario)
     obs, _ = env.reset(seed=seed)
-    mpc = make_policy("mpc", env.task)
-    lin = make_policy("funnel-lin", env.task)
+    mpc = make_policy(name, env.task, **kwargs)
     rec = EpisodeRecorder(env.dt, env.horizon)
-    wall, cpu, iters, t_lin = [], [], [], []
+    wall, cpu, iters = [], [], []
     while True:
         t0, c0 = time.perf_counter(), time.process_time()
         a = mpc.act(obs)
-        wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
+        wall.append(time.perf_counter() - t0)
         iters.append(mpc.last_iterations)
-        t1 = time.perf_counter()
-        lin.act(obs)
-        t_lin.append(time.perf_counter() - t1)
         obs, _, term, trunc, info = env.step(a)
         rec.add(info)
         if term or trunc:
             break
     s = rec.summary()
-    w = np.array(wall)
+    c = np.array(cpu)
     return {
         "dt": env.dt,
-        "median": float(np.median(w)),
-        "p99": float(np.percentile(w, 99)),
-        "max": float(w.max()),
-        "cpu_median": float(np.median(cpu)),
+        "median": float(np.median(c)),
+        "p99": float(np.percentile(c, 99)),
+        "max": float(c.max()),
+        "wall_median": float(np.median(wall)),
         "iterations": float(np.mean(iters)),
-        "lin_median": float(np.median(t_lin)),
         "fallbacks": mpc.fallbacks,
         "success": s["success"],
         "rms_error": s["rms_error"],
     }
+
+
+_BUILD = """
+import time
+t0 = time.perf_counter()
+from baselines import make_policy
+from funnel_env.env import FunnelArmEnv
+task = FunnelArmEnv("paper").task
+t1 = time.perf_counter()
+pi = make_policy({name!r}, task)
+print(time.perf_counter() - t1, pi.build)
+"""
+
+
+def time_build(name: str, cache: str) -> tuple[float, float, str]:
+    """Build the MPC ``name`` in a fresh process with the cache ``cache``: (build s, process s, how built)."""
+    env = {**os.environ, "FUNNEL_ARM_CACHE_DIR": cache, "OMP_NUM_THREADS": "1"}
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", _BUILD.format(name=name)], env=env, check=True,
+                         capture_output=True, text=True).stdout.split()  # fmt: skip
+    return float(out[-2]), time.perf_counter() - t0, out[-1]
 
 
 def time_oracle(scenario: str, seed: int) -> dict[str, float]:
@@ -86,37 +115,60 @@ def time_oracle(scenario: str, seed: int) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the benchmark and print its table."""
+    """Run the benchmark and print its tables."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=3, help="random seeds for the MPC (default 3)")
-    parser.add_argument("--oracle-episodes", type=int, default=2, help="random seeds for the oracle (default 2)")
+    parser.add_argument("--episodes", type=int, default=3, help="random seeds for the MPCs (default 3)")
+    parser.add_argument("--oracle-episodes", type=int, default=0,
+                        help="the oracle on paper and N random seeds (default 0: none)")  # fmt: skip
+    parser.add_argument("--build", action="store_true", help="also time the first build and a cached start")
+    parser.add_argument("--skip-ipopt", action="store_true", help="leave out the IPOPT reference")
     args = parser.parse_args(argv)
     if args.episodes < 0 or args.oracle_episodes < 0:
         raise SystemExit("--episodes and --oracle-episodes must be >= 0")
 
-    print("MPC: wall time of act() per control step (ms)")
-    print(f"{'episode':<16s} {'median':>7s} {'p99':>7s} {'max':>7s} {'cpu med':>7s} {'iters':>6s} {'RT factor':>9s} "
-          f"{'x (23)':>7s} {'success':>7s} {'rms':>9s} {'fallbacks':>9s}")  # fmt: skip
+    if args.build:
+        print("Build of the real-time MPC (fresh processes; s)")
+        print(f"{'policy':<12s} {'cache':<8s} {'build':>7s} {'process':>8s}  how")
+        with tempfile.TemporaryDirectory(prefix="bench-mpc-cache-") as cache:
+            for name in ("mpc", "mpc-funnel"):
+                for label in ("empty", "warm"):
+                    b, p, how = time_build(name, cache)
+                    print(f"{name:<12s} {label:<8s} {b:7.2f} {p:8.2f}  {how}", flush=True)
+        print()
+
+    variants = {k: v for k, v in VARIANTS.items() if not (args.skip_ipopt and k == "mpc ipopt")}
     runs = [("paper", COMPARE_SEED_BASE)] + [("random", COMPARE_SEED_BASE + i) for i in range(args.episodes)]
-    for sc, seed in runs:
-        r = time_mpc_episode(sc, seed)
-        print(
-            f"{sc + ' ' + str(seed):<16s} {1e3 * r['median']:7.1f} {1e3 * r['p99']:7.1f} {1e3 * r['max']:7.1f} "
-            f"{1e3 * r['cpu_median']:7.1f} {r['iterations']:6.1f} {r['dt'] / r['median']:9.3f} "
-            f"{r['median'] / r['lin_median']:7.0f} {str(r['success']):>7s} {r['rms_error']:9.6f} {r['fallbacks']:9d}",
-            flush=True,
-        )
-    print("\nOracle: seconds per episode")
-    print(f"{'episode':<16s} {'horizon':>7s} {'build+guess':>11s} {'solve':>7s} {'iters':>6s} {'rms':>9s}  status")
-    for sc, seed in [("paper", COMPARE_SEED_BASE)] + [
-        ("random", COMPARE_SEED_BASE + i) for i in range(args.oracle_episodes)
-    ]:
-        r = time_oracle(sc, seed)
-        print(
-            f"{sc + ' ' + str(seed):<16s} {r['horizon']:7.1f} {r['build_and_guess']:11.1f} {r['solve']:7.1f} "
-            f"{r['iterations']:6d} {r['rms_error']:9.6f}  {r['status']}",
-            flush=True,
-        )
+    print("CPU time of act() per control step (ms, one thread)")
+    print(f"{'policy':<11s} {'episode':<15s} {'median':>7s} {'p99':>7s} {'max':>7s} {'wall med':>8s} {'iters':>6s} "
+          f"{'RT factor':>9s} {'success':>7s} {'rms':>9s} {'fallbacks':>9s}")  # fmt: skip
+    med: dict[str, list[float]] = {k: [] for k in variants}
+    for label, (name, kw) in variants.items():
+        for sc, seed in runs:
+            r = time_mpc_episode(sc, seed, name, **kw)
+            med[label].append(r["median"])
+            print(
+                f"{label:<11s} {sc + ' ' + str(seed):<15s} {1e3 * r['median']:7.3f} {1e3 * r['p99']:7.3f} "
+                f"{1e3 * r['max']:7.1f} {1e3 * r['wall_median']:8.3f} {r['iterations']:6.1f} "
+                f"{r['dt'] / r['median']:9.1f} {str(r['success']):>7s} {r['rms_error']:9.6f} {r['fallbacks']:9d}",
+                flush=True,
+            )
+    if "mpc ipopt" in med and med["mpc"]:
+        ratio = np.array(med["mpc ipopt"]) / np.array(med["mpc"])
+        print(f"\nIPOPT's median CPU per step over the real-time MPC's, per episode: "
+              f"{', '.join(f'{x:.1f}' for x in ratio)}")  # fmt: skip
+
+    if args.oracle_episodes:
+        print("\nOracle: seconds per episode")
+        print(f"{'episode':<16s} {'horizon':>7s} {'build+guess':>11s} {'solve':>7s} {'iters':>6s} {'rms':>9s}  status")
+        for sc, seed in [("paper", COMPARE_SEED_BASE)] + [
+            ("random", COMPARE_SEED_BASE + i) for i in range(args.oracle_episodes)
+        ]:
+            r = time_oracle(sc, seed)
+            print(
+                f"{sc + ' ' + str(seed):<16s} {r['horizon']:7.1f} {r['build_and_guess']:11.1f} {r['solve']:7.1f} "
+                f"{r['iterations']:6d} {r['rms_error']:9.6f}  {r['status']}",
+                flush=True,
+            )
     return 0
 
 

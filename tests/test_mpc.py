@@ -11,8 +11,7 @@ from tests.conftest import require
 
 require("opt")
 
-from baselines import POLICIES, SLOW_POLICIES, make_policy  # noqa: E402
-from baselines import mpc_rt  # noqa: E402
+from baselines import POLICIES, SLOW_POLICIES, make_policy, mpc_rt  # noqa: E402
 from baselines.mpc import FunnelMPCPolicy, MPCPolicy  # noqa: E402
 from funnel_env.env import FunnelArmEnv  # noqa: E402
 from funnel_env.extras import MissingExtraError  # noqa: E402
@@ -121,20 +120,36 @@ def test_missing_compiler_named_by_cc(monkeypatch):
     assert mpc_rt.find_compiler() is None
 
 
+_BUILD = """
+from baselines.mpc import MPCPolicy
+from funnel_env.env import FunnelArmEnv
+env = FunnelArmEnv("paper")
+pi = MPCPolicy(env.task, horizon=0.03)
+print(pi.build, repr(float(pi.act(env.reset(seed=0)[0])[0])))
+"""
+
+
 @pytest.mark.slow
-def test_a_damaged_cache_file_is_rebuilt(task, monkeypatch, tmp_path, capsys):
-    monkeypatch.setenv("FUNNEL_ARM_CACHE_DIR", str(tmp_path))
-    first = MPCPolicy(task, horizon=0.03)
-    assert first.build == "compiled"
+def test_a_damaged_cache_file_is_rebuilt(tmp_path):
+    """Fresh processes (a process that has loaded the library must not see it change): compiled, cached, rebuilt."""
+    import os
+    import subprocess
+
+    env = {**os.environ, "FUNNEL_ARM_CACHE_DIR": str(tmp_path)}
+
+    def build() -> tuple[list[str], str]:
+        p = subprocess.run([sys.executable, "-c", _BUILD], env=env, capture_output=True, text=True, check=True)
+        return p.stdout.split(), p.stderr
+
+    (how, u), _ = build()
+    assert how == "compiled"
+    assert build()[0] == ["cached", u]
     (lib,) = (tmp_path / "casadi").glob("*.so")
-    assert MPCPolicy(task, horizon=0.03).build == "cached"
     lib.write_bytes(b"not a shared library")
-    again = MPCPolicy(task, horizon=0.03)
-    assert again.build == "compiled"
-    err = capsys.readouterr().err
+    out, err = build()
+    assert out == ["compiled", u]
     assert "damaged" in err and len(err.strip().splitlines()) == 1
-    obs = FunnelArmEnv("paper").reset(seed=0)[0]
-    np.testing.assert_allclose(again.act(obs), first.act(obs), rtol=0, atol=1e-12)
+    assert build()[0] == ["cached", u]
 
 
 def test_prediction_grid_is_fixed_in_time():
