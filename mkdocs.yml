@@ -95,6 +95,7 @@ nav:
           - baselines.symbolic: api/baselines.symbolic.md
           - baselines.oracle: api/baselines.oracle.md
           - baselines.mpc: api/baselines.mpc.md
+          - baselines.mpc_rt: api/baselines.mpc_rt.md
       - baselines.safety:
           - baselines.safety: api/baselines.safety.md
           - baselines.safety.spec: api/baselines.safety.spec.md

@@ -31,16 +31,28 @@ Offset-free prediction
     state change (least squares on the linearisation of the step in ``u``). It is held constant over the
     horizon. With ``offset_free=False`` the prediction uses ``d = 0``.
 
+Solvers (``solver=``)
+    ``"rti"`` (default): Gauss-Newton SQP real-time iterations on HPIPM (:mod:`baselines.mpc_rt`), on a
+    prediction grid fixed in time (``interval``, default 10 ms, whatever the control period ``dt``; the
+    plan's first torque is applied for ``dt``, the disturbance estimate is made every control step). Each
+    control step takes ``iterations`` (default 1) SQP iterations from the previous plan shifted by ``dt``;
+    an episode's first solve iterates to convergence (at most :data:`COLD_ITERATIONS`). One stage's
+    functions are generated as C by CasADi, compiled once per machine and cached on disk
+    (:func:`baselines.mpc_rt.compiled`). ``"ipopt"``: IPOPT on the whole NLP to convergence at every step,
+    on the grid of the control period (the reference; each solve starts from the previous solution and its
+    multipliers shifted by one step).
+
 Infeasibility and failures
     The funnel and B are soft constraints with an exact (L1) penalty ``rho``, so the problem is always
     feasible: when the funnel cannot be kept, the solver returns the plan that violates it least
-    (weighted by ``rho``). If IPOPT nevertheless fails (an error, an iteration limit with a non-finite
-    point, its iteration limit), the step falls back to the previous plan shifted by one step (its next torque), or to 0
-    when there is none; the step's outcome is in :attr:`diagnostics` (``fallback``, ``status``) and the
-    counts in :attr:`fallbacks` and :attr:`solves`. ``predict`` never raises on a solver failure.
+    (weighted by ``rho``). (The real-time solver first solves each QP with the slacks at 0, and the QP
+    with the slacks only when that one is infeasible: the same solution while the funnel can be kept.)
+    If the solver nevertheless fails (an error, a non-finite point, its iteration limit), the step falls
+    back to the previous plan shifted by one step (its next torque), or to 0 when there is none; the
+    step's outcome is in :attr:`diagnostics` (``fallback``, ``status``) and the counts in
+    :attr:`fallbacks` and :attr:`solves`. ``predict`` never raises on a solver failure.
 
-CasADi (IPOPT) is the optional ``opt`` extra; the NLP is built once per policy from SX expressions and
-each solve starts from the previous solution shifted by one step (warm start).
+CasADi (IPOPT, HPIPM) is the optional ``opt`` extra.
 """
 
 from __future__ import annotations
@@ -129,9 +141,9 @@ class MPCPolicy(Policy):
     task : TaskSpec
         What the environment publishes (``env.unwrapped.task``).
     horizon : float, optional
-        Prediction horizon in s, a positive multiple of the task's ``dt`` (N = horizon/dt intervals);
-        default the multiple of ``dt`` nearest to :data:`DEFAULT_HORIZON` (0.4 s, about two time constants
-        of the unstable internal mode).
+        Prediction horizon in s, a positive multiple of the prediction interval (N = horizon/interval
+        intervals) and at most the episode's horizon; default the multiple nearest to
+        :data:`DEFAULT_HORIZON` (0.4 s, about two time constants of the unstable internal mode).
     w_track : float
         Weight of the squared tracking error (in units of 0.01 rad), > 0.
     w_effort : float
@@ -147,14 +159,28 @@ class MPCPolicy(Policy):
     offset_free : bool
         Estimate the disturbance from the last step (see the module docstring).
     solver_options : dict, optional
-        IPOPT options added to :data:`MPC_IPOPT`; an unknown option raises ``ValueError`` when the
-        policy is built.
+        With ``solver="ipopt"``: IPOPT options added to :data:`MPC_IPOPT`; with ``"rti"``: HPIPM options
+        (``mode``, ``iter_max``, ``mu0``, ...; default ``mode="speed"``, ``iter_max=100``). An unknown
+        option raises ``ValueError`` when the policy is built.
+    solver : str
+        ``"rti"`` (default) or ``"ipopt"`` (:data:`SOLVERS`, the module docstring).
+    interval : float, optional
+        The real-time solver's prediction interval in s, in [0.001, 0.1] (default 0.01); the IPOPT
+        solver predicts on ``dt``.
+    iterations : int
+        The real-time solver's SQP iterations per control step, in [1, 50] (default 1).
+    compile : bool
+        Compile the real-time solver's functions to C (default True; without a C compiler they run
+        uncompiled, with one warning).
+    damping : float
+        Added to the Gauss-Newton Hessian's torque entries, >= 0 (:data:`baselines.mpc_rt.DAMPING`).
 
     Raises
     ------
     ValueError
-        A horizon that is not a positive multiple of ``dt``, a negative weight, an unknown solver
-        option; :class:`~funnel_env.extras.MissingExtraError` if CasADi is not installed.
+        An unknown solver, a horizon that is not a positive multiple of the interval or longer than the
+        episode, a negative weight, solver options that are not a dict or unknown to the solver;
+        :class:`~funnel_env.extras.MissingExtraError` if CasADi is not installed.
     """
 
     name = "mpc"

@@ -194,9 +194,9 @@ def compiled(fn: Any) -> tuple[Any, str]:
     cc = find_compiler()
     if cc is None:
         if not _warned_no_compiler:
-            want = os.environ.get("CC") or "gcc"
-            warnings.warn(f"no C compiler ({want} not found; CC={os.environ.get('CC', '')!r}): the MPC runs its "
-                          "functions uncompiled (about 5-10 times slower)", RuntimeWarning, stacklevel=3)  # fmt: skip
+            want = f"$CC = {os.environ['CC']!r}" if os.environ.get("CC") else "gcc or cc"
+            warnings.warn(f"no C compiler ({want} not found on the PATH): the MPC runs its functions uncompiled "
+                          "(a few times slower)", RuntimeWarning, stacklevel=3)  # fmt: skip
             _warned_no_compiler = True
         return fn, "uncompiled"
     name = fn.name()
@@ -216,16 +216,23 @@ def compiled(fn: Any) -> tuple[Any, str]:
                 return ca.external(name, str(lib)), "cached"
             except RuntimeError:
                 print(f"the compiled MPC functions in {lib} are damaged: compiling them again", file=sys.stderr)
-        lib_dir.mkdir(parents=True, exist_ok=True)
-        fd, part = tempfile.mkstemp(dir=lib_dir, suffix=".so.part")
+        try:
+            lib_dir.mkdir(parents=True, exist_ok=True)
+            fd, part = tempfile.mkstemp(dir=lib_dir, suffix=".so.part")
+        except OSError:  # the cache cannot be written: compile into the temporary directory
+            lib = Path(tmp, lib.name)
+            fd, part = tempfile.mkstemp(dir=tmp, suffix=".so.part")
         os.close(fd)
         try:
             subprocess.run([cc, *flags, str(Path(tmp, f"{name}.c")), "-o", part, "-lm"], check=True,
                            capture_output=True, text=True)  # fmt: skip
             os.replace(part, lib)
-        except BaseException:
+        except (OSError, subprocess.CalledProcessError) as exc:
             Path(part).unlink(missing_ok=True)
-            raise
+            err = (getattr(exc, "stderr", None) or str(exc)).strip().splitlines() or [type(exc).__name__]
+            warnings.warn(f"compiling the MPC's functions with {cc} failed ({err[0]}): they run uncompiled",
+                          RuntimeWarning, stacklevel=3)  # fmt: skip
+            return fn, "uncompiled"
         return ca.external(name, str(lib)), "compiled"  # (with the cache off, loaded before tmp is removed)
 
 

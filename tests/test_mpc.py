@@ -288,3 +288,17 @@ def test_ctrl_c_during_an_mpc_solve_stops_the_episode(ctrl_c_raises):
             pi.predict(batch)
     finally:
         timer.cancel()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("policy", "scenario", "seed"), [("mpc", "paper", 2_000_000), ("mpc", "random", 2_000_001),
+                                                          ("mpc-funnel", "paper", 2_000_000)])  # fmt: skip
+def test_shipped_rows_match_a_live_run(policy, scenario, seed):
+    """The shipped rows of docs/results/mpc are what the policy does today (metrics to 1e-6 relative)."""
+    from funnel_arm.experiments.oracle import MPC_DIR, policy_episode, read_episodes
+
+    (row,) = [r for r in read_episodes(MPC_DIR) if (r["policy"], r["scenario"], r["seed"]) == (policy, scenario, seed)]
+    live = policy_episode(policy, scenario, seed, 0.01, None)
+    for key in ("rms_error", "max_abs_error", "max_funnel_ratio", "min_beta_margin", "effort"):
+        assert live[key] == pytest.approx(row[key], rel=1e-6, abs=1e-12), key
+    assert (live["success"], live["steps"], live["fallbacks"]) == (row["success"], row["steps"], row["fallbacks"])
