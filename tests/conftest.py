@@ -41,7 +41,7 @@ EXTRA_MODULES = {"rl": ("stable_baselines3", "torch", "yaml"), "plots": ("matplo
 EXTRA_MODULES["render"] = ("pygame",)
 EXTRA_MODULES["opt"] = ("casadi",)
 EXTRA_MODULES["stats"] = ("rliable",)
-_OPT_POLICIES = {"mpc"}  # the scripted policies that need the opt extra (casadi)
+_OPT_POLICIES = {"mpc", "mpc-funnel"}  # the scripted policies that need the opt extra (casadi)
 
 
 def _has(module: str) -> bool:

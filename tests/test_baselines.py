@@ -145,7 +145,7 @@ def test_hg_policy_observer_follows_zoh_of_psi_and_starts_at_psi_x0():
 # -- interface ------------------------------------------------------------------------------------------
 def test_registry_and_errors():
     env = FunnelArmEnv("paper")
-    assert set(POLICIES) == {"funnel-lin", "funnel-hg", "funnel-naive", "lqr", "mpc"}
+    assert set(POLICIES) == {"funnel-lin", "funnel-hg", "funnel-naive", "lqr", "mpc", "mpc-funnel"}
     for name in usable_policies(POLICIES):
         pol = make_policy(name, env.task)
         assert pol.name == name

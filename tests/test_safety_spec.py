@@ -27,7 +27,7 @@ from funnel_env.env import FunnelArmEnv
 from funnel_env.vector import FunnelArmVectorEnv
 
 AGENTS = sorted(Path("train/agents").glob("*.json"))
-POLICY_NAMES = "['funnel-hg', 'funnel-lin', 'funnel-naive', 'lqr', 'mpc']"
+POLICY_NAMES = "['funnel-hg', 'funnel-lin', 'funnel-naive', 'lqr', 'mpc', 'mpc-funnel']"
 
 
 @pytest.mark.parametrize(
