@@ -332,6 +332,14 @@ class MPCPolicy(Policy):
         xs, us = ca.SX.sym("x", 4), ca.SX.sym("u")
         xn = F(xs, us, ca.repmat(0.0, 1 + N_STAGE_TIMES * S, 1), [p.k, p.c, p.d])
         self._step_jac = ca.Function("step_jac", [xs, us], [xn, ca.jacobian(xn, us)])
+        # evaluated through a function buffer (numpy in and out, no conversions: a tenth of the time)
+        self._sj = {"x": np.zeros(4), "u": np.zeros(1), "xn": np.zeros(4), "jac": np.zeros(4)}
+        self._sj_buf, self._sj_eval = self._step_jac.buffer()
+        self._sj_views = [memoryview(self._sj[k]) for k in ("x", "u", "xn", "jac")]
+        self._sj_buf.set_arg(0, self._sj_views[0])
+        self._sj_buf.set_arg(1, self._sj_views[1])
+        self._sj_buf.set_res(0, self._sj_views[2])
+        self._sj_buf.set_res(1, self._sj_views[3])
 
     def _build_rti(self, task: TaskSpec) -> None:
         """The real-time solver (:class:`baselines.mpc_rt.RealTimeQP`) and the constant parts of its data."""
@@ -373,6 +381,7 @@ class MPCPolicy(Policy):
         self._lbh = np.tile(np.array(lbh), (n, 1))
         self._ubh = np.tile(np.array(ubh), (n, 1))
         self._shift_by = round(task.dt / self.interval)
+        self._shift_index: dict[int, NDArray] = {}
         self._build_estimator(task)
 
     def _probe_options(self) -> None:
@@ -419,8 +428,11 @@ class MPCPolicy(Policy):
         """The constant torque that best explains the last step's state change (least squares, linearised)."""
         if not self.offset_free or not np.all(np.isfinite(self._x_prev[i])):
             return 0.0
-        xn, jac = self._step_jac(self._x_prev[i], self._u_prev[i])
-        xn, jac = np.asarray(xn).ravel(), np.asarray(jac).ravel()
+        sj = self._sj
+        sj["x"][:] = self._x_prev[i]
+        sj["u"][0] = self._u_prev[i]
+        self._sj_eval()
+        xn, jac = sj["xn"], sj["jac"]
         den = float(jac @ jac)
         d = float(jac @ (x - xn)) / den if den > 0.0 else 0.0
         return d if math.isfinite(d) else 0.0
@@ -478,23 +490,24 @@ class MPCPolicy(Policy):
         fallback = np.zeros(obs.shape[0], dtype=bool)
         status = []
         f0 = task.funnels[0]
-        Q, qN = self._Q.copy(), self._qN.copy()
+        Q, qN = self._Q, self._qN  # (their per-step columns are all set below)
+        lbw, ubw, x0 = self._lbw, self._ubw, lay["x"][0]
+        steps = h * np.arange(n + 1)
         for i in range(obs.shape[0]):
             t = float(obs[i, _T])
             x = obs[i, _X].astype(float)
             d_hat = self._estimate_disturbance(i, x)
             self._d_hat[i] = d_hat
             ref = task.reference_from_obs(obs[i])
-            tj = t + h * np.arange(n + 1)
+            tj = t + steps
             yref, width = ref(tj), f0.width(tj)
             Q[:, 4], Q[:, 5], Q[:, 8], Q[:, 9], Q[:, 12] = d_hat, yref[:-1], yref[1:], width[1:], width[:-1]
             qN[1], qN[6], qN[8] = yref[-1], self.newref.scalar(t + n * h, self._y0[i], self._yf[i])[0], width[-1]
             prev = self._w_prev[i]
             cold = prev is None
             w = self._rti_start(x) if cold else self._rti_shift(prev, self._shift_by)
-            w[lay["x"][0]] = x
-            lbw, ubw = self._lbw.copy(), self._ubw.copy()
-            lbw[lay["x"][0]], ubw[lay["x"][0]] = x, x
+            w[x0] = x
+            lbw[x0], ubw[x0] = x, x
             ok, st, it = True, "", 0
             max_it = COLD_ITERATIONS if cold else self.iterations
             try:
@@ -538,15 +551,15 @@ class MPCPolicy(Policy):
         """The stage-ordered plan ``w`` moved ``k`` intervals on (its last stage repeated)."""
         if k <= 0:
             return w.copy()
-        n, nz = self.n_pred, 4 + 3
-        stages = w[: nz * n].reshape(n, nz)
-        xs = np.vstack([stages[:, :4], w[nz * n :][None]])
-        vs = stages[:, 4:]
-        k = min(k, n)
-        idx_v = np.minimum(np.arange(k, n + k), n - 1)
-        idx_x = np.minimum(np.arange(k, n + 1 + k), n)
-        xs, vs = xs[idx_x], vs[idx_v]
-        return np.concatenate([np.hstack([xs[:-1], vs]).ravel(), xs[-1]])
+        idx = self._shift_index.get(k)
+        if idx is None:
+            n, nz = self.n_pred, 4 + 3
+            stage = np.minimum(np.arange(n + 1) + k, n)  # the stage each stage's values come from
+            idx = np.concatenate([np.concatenate([nz * min(s, n - 1) + np.arange(4) if s < n else nz * n + np.arange(4),
+                                                  nz * min(s, n - 1) + 4 + np.arange(3)]) for s in stage[:-1]]
+                                 + [nz * n + np.arange(4)])  # fmt: skip
+            self._shift_index[k] = idx
+        return w[idx]
 
     def _shift(self, w: NDArray) -> NDArray:
         """The plan ``w`` moved one step on (the last step repeated)."""

@@ -296,29 +296,37 @@ class RealTimeQP:
             self._views.append(memoryview(arr))
             self._G_buf.set_res(i, self._views[-1])
         self.soft_solves = 0
+        self._bufs: dict[int, tuple[Any, Any, dict[str, NDArray], list[memoryview]]] = {}
         diag = ca.DM(H_sp, np.arange(1.0, H_sp.nnz() + 1.0))
         u_idx = self.layout()["u"]
         self._Hu_idx = np.array([int(diag[int(i), int(i)]) - 1 for i in u_idx], dtype=np.intp)
         self.damping = float(damping)
 
     def _solve_qp(self, qp: Any, data: dict[str, NDArray]) -> tuple[NDArray, bool, str]:
-        """One QP through a fresh function buffer (HPIPM through a reused buffer returns its first solution)."""
-        buf, run = qp.buffer()
-        views = []
-        for i in range(qp.n_in()):
-            arr = data.get(qp.name_in(i))
-            if arr is None:
-                arr = data[qp.name_in(i)] = np.zeros(qp.nnz_in(i))
-            if arr.size:
-                views.append(memoryview(arr))
-                buf.set_arg(i, views[-1])
+        """One QP through the QP's function buffer: numpy arrays in and out, no conversions.
+
+        The outputs are fresh arrays at every call: HPIPM through a buffer whose outputs stay the same
+        returns its first solution again on later calls.
+        """
+        key = id(qp)
+        if key not in self._bufs:
+            buf, run = qp.buffer()
+            inputs = {qp.name_in(i): np.zeros(qp.nnz_in(i)) for i in range(qp.n_in())}
+            views = [memoryview(a) for a in inputs.values()]
+            for i, v in enumerate(views):
+                if len(v):
+                    buf.set_arg(i, v)
+            self._bufs[key] = (buf, run, inputs, views)
+        buf, run, inputs, views = self._bufs[key]
+        for name, arr in data.items():
+            inputs[name][:] = arr
         outs = [np.zeros(qp.nnz_out(i)) for i in range(qp.n_out())]
-        for i, arr in enumerate(outs):  # every output given (HPIPM writes them all)
-            if arr.size:
-                views.append(memoryview(arr))
-                buf.set_res(i, views[-1])
+        out_views = [memoryview(a) for a in outs]
+        for i, v in enumerate(out_views):  # every output given (HPIPM writes them all)
+            if len(v):
+                buf.set_res(i, v)
         run()
-        x = outs[qp.index_out("x")]
+        x = outs[0]
         st = buf.stats()
         ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(x)))
         return x, ok, str(st.get("unified_return_status", st.get("return_status", "unknown")))
