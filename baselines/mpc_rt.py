@@ -12,8 +12,11 @@ The problem is the one of :mod:`baselines.mpc`, written stage by stage in the va
 
 At the constraints' solution ``F(x_k, .) = x_{k+1}``, so this is the same NLP as the IPOPT solve. One
 iteration linearises every stage (one compiled function of one stage, mapped over the horizon), forms the
-Gauss-Newton QP (Hessian ``J^T J`` of the residuals: positive semi-definite, no multipliers needed) and
-solves it with HPIPM's Riccati-based interior point method, then takes the full step.
+Gauss-Newton QP (Hessian ``J^T J`` of the residuals: positive semi-definite, no multipliers needed; plus
+:data:`DAMPING` on the torques) and solves it with HPIPM's Riccati-based interior point method, then takes
+the full step. The QP is solved first with the slacks fixed at 0 (hard constraints, 3-4 interior-point
+iterations instead of about 10), and with the slacks only when that one is infeasible; while it is
+feasible the two have the same solution (the penalty is exact).
 
 Compiled functions
     The QP's data (the mapped stage function, its Jacobians and the assembly of the QP matrices) are
@@ -21,7 +24,8 @@ Compiled functions
     ``gcc``; flags :data:`CFLAGS`, portable: no ``-march=native``, no fast-math) and loaded with
     ``casadi.external``. The shared library is cached in :func:`funnel_env.jitcache.cache_dir`
     (``casadi/``), its file name the digest of the C source, CasADi's version and the flags, so a changed
-    problem is compiled again and an unchanged one loads in milliseconds. ``FUNNEL_ARM_CACHE_DIR=off``
+    problem is compiled again and an unchanged one loads in under a second (the C source is generated
+    again to find its digest). ``FUNNEL_ARM_CACHE_DIR=off``
     compiles into a temporary directory in every process. A damaged cache file is rebuilt (one line on
     stderr says so); without a C compiler the functions run uncompiled (one warning says so).
 """
@@ -43,9 +47,8 @@ from numpy.typing import NDArray
 
 from baselines.symbolic import N_STAGE_TIMES, casadi, step_function
 from funnel_env.jitcache import cache_dir
-from funnel_env.kernels import BETA_COS_BOUND
 
-__all__ = ["CFLAGS", "NX", "NV", "NH", "RealTimeQP", "compiled", "find_compiler"]
+__all__ = ["CFLAGS", "DAMPING", "QP_INF", "NX", "NV", "NH", "RealTimeQP", "compiled", "find_compiler"]
 
 NX, NV, NH = 4, 3, 3
 """States, stage variables ``(u, s_funnel, s_beta)`` and path constraints per stage."""
@@ -374,5 +377,3 @@ class RealTimeQP:
         x = np.vstack([base[:, None] + np.arange(NX), nz * n + np.arange(NX)[None]])
         return {"x": x, "u": base + NX, "s_funnel": base + NX + 1, "s_beta": base + NX + 2}
 
-
-BETA_OFFSET = BETA_COS_BOUND
