@@ -90,6 +90,11 @@ SOLVERS = {
 }
 """The MPC's solvers (``solver=``)."""
 
+FUNNEL_DAMPING = 3e-4
+"""The funnel MPC's ``damping``: its cost is much flatter than the MPC's (near the reference
+``1/(1 - phi0^2 e^2)`` grows like ``(e/width)^2``, the MPC's like ``(e/0.01)^2``), so the MPC's damping would
+dominate its Hessian and slow its iterations down (on ``long``: RMS error 0.0050 rad at 1e-2, 0.0022 at 3e-4)."""
+
 COLD_ITERATIONS = 30
 """SQP iterations at most for an episode's first solve (no previous plan), until the step is below COLD_TOL."""
 
@@ -625,7 +630,7 @@ class FunnelMPCPolicy(MPCPolicy):
     name = "mpc-funnel"
     cost = "funnel"
 
-    def __init__(self, task: TaskSpec, solver: str = "rti", **kwargs: Any) -> None:
+    def __init__(self, task: TaskSpec, solver: str = "rti", damping: float = FUNNEL_DAMPING, **kwargs: Any) -> None:
         if solver != "rti":
             raise ValueError(f"solver must be one of ['rti'] for the funnel MPC, got {solver!r}")
-        super().__init__(task, solver=solver, **kwargs)
+        super().__init__(task, solver=solver, damping=damping, **kwargs)
