@@ -92,8 +92,9 @@ SOLVERS = {
 
 FUNNEL_DAMPING = 3e-4
 """The funnel MPC's ``damping``: its cost is much flatter than the MPC's (near the reference
-``1/(1 - phi0^2 e^2)`` grows like ``(e/width)^2``, the MPC's like ``(e/0.01)^2``), so the MPC's damping would
-dominate its Hessian and slow its iterations down (on ``long``: RMS error 0.0050 rad at 1e-2, 0.0022 at 3e-4)."""
+``1/(1 - phi0^2 e^2)`` grows like ``(e/width)^2``, the MPC's like ``(e/0.01)^2``), so a damping that suits the
+MPC can dominate its Hessian and slow its iterations down (on ``long``: RMS error 0.0050 rad at 1e-2,
+0.0022 at 3e-4)."""
 
 COLD_ITERATIONS = 30
 """SQP iterations at most for an episode's first solve (no previous plan), until the step is below COLD_TOL."""

@@ -56,10 +56,10 @@ NX, NV, NH = 4, 3, 3
 CFLAGS = ("-O2", "-fPIC", "-shared")
 """Flags of the compiled functions (portable: the results do not depend on the CPU)."""
 
-DAMPING = 1e-2
+DAMPING = 3e-4
 """Added to the Gauss-Newton Hessian's torque entries (Levenberg-Marquardt). Without it the full steps
-oscillate where the model's curvature, which Gauss-Newton leaves out, is large: on ``mismatch`` the
-torque then chatters between its bounds (13 of 20 episodes at 3e-4, 1 at 1e-2, none at 3e-2)."""
+oscillate where the model's curvature, which Gauss-Newton leaves out, is large (a mismatched plant); more
+damping calms the torque further but slows the iterations down (see the ceiling page)."""
 
 QP_INF = 1e4
 """HPIPM's stand-in for an infinite bound (its default 1e8 stalls its interior point method on this problem)."""
