@@ -11,6 +11,7 @@ import csv
 import numpy as np
 import pytest
 
+from funnel_env.metrics import without_timing
 from tests.conftest import require
 
 require("rl")
@@ -42,7 +43,7 @@ def test_ten_seeds_in_one_batch_or_one_at_a_time_give_the_same_episodes(name, sc
     together = run_episodes(spec, scenario, SEEDS, horizon=2.0, record=True)
     for i, seed in enumerate(SEEDS):
         alone = run_episodes(spec, scenario, [seed], horizon=2.0, record=True)
-        assert alone.episodes[0] == together.episodes[i], seed
+        assert without_timing(alone.episodes[0]) == without_timing(together.episodes[i]), seed  # CPU times aside
         assert np.array_equal(alone.u[0], together.u[i], equal_nan=True), seed
 
 
@@ -58,5 +59,5 @@ def test_evaluate_rows_of_a_seed_are_the_same_for_1_3_and_10_episodes(tmp_path, 
         with open(out / "episodes.csv", newline="") as fh:
             rows[n] = list(csv.DictReader(fh))
     assert len(rows[10]) == 10
-    for n in (1, 3):
-        assert rows[n] == rows[10][:n]  # every column, as text: byte-identical
+    for n in (1, 3):  # every column but the CPU times, as text: byte-identical
+        assert [without_timing(r) for r in rows[n]] == [without_timing(r) for r in rows[10][:n]]

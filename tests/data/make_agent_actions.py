@@ -2,7 +2,8 @@
 
 The weights-only files that replaced them must give the same actions bit for bit (``tests/test_agent_format.py``).
 The pickled files are in the project's history (``git show REV:train/agents/sac.zip``); with them in place, run
-``python tests/data/make_agent_actions.py`` once. It loads them with stable-baselines3 and ``pickle`` directly.
+``python tests/data/make_agent_actions.py`` once (with the project on ``PYTHONPATH``: importing ``funnel_env`` first
+pins the numerics, as the tests do). It loads them with stable-baselines3 and ``pickle`` directly.
 
 Observations: 256 rows (one full block of the batched network, so that the block size does not enter), drawn
 with ``numpy.random.default_rng(7)``, scale 2, the first 32 rows times 50 (saturated actions). Agents:
@@ -15,6 +16,7 @@ from __future__ import annotations
 import pickle
 from pathlib import Path
 
+import funnel_env  # noqa: F401 - pins the numerics (funnel_env.numerics) before numpy and torch load
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
