@@ -17,6 +17,8 @@ import pickle
 from pathlib import Path
 
 import funnel_env  # noqa: F401 - pins the numerics (funnel_env.numerics) before numpy and torch load
+
+# isort: split
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
