@@ -219,3 +219,15 @@ def test_identity_checks_ignore_the_timing_columns_and_nothing_else(tmp_path):
         masked = {p: cli_snapshot._mask_text(t, tmp_path) for p, t in printed.items()}
         assert printed[base] != printed[timing] and masked[base] == masked[timing], md
         assert masked[base] != masked[result], md
+
+
+def test_compare_takes_the_shipped_rows_of_both_mpcs(tmp_path):
+    """The default comparison reads ``mpc`` and ``mpc-funnel`` from ``docs/results/mpc``, with their CPU times."""
+    from funnel_arm.experiments.compare import SCENARIO_ORDER, _compare
+
+    rows = _compare(tmp_path, [], SCENARIO_ORDER, 100, 20, 0.01, None, None, oracle=True, shipped_mpc=True)
+    got = {(r["policy"], r["scenario"]) for r in rows}
+    assert {(p, s) for p in ("mpc", "mpc-funnel") for s in SCENARIO_ORDER} <= got
+    for r in rows:
+        if r["policy"] in ("mpc", "mpc-funnel"):
+            assert r["success_rate"] == 1.0 and float(r["rms_over_oracle"]) >= 1.0

@@ -159,8 +159,9 @@ def compare(
 
     Notes
     -----
-    With the default ``policies`` the MPC (slow, :data:`baselines.SLOW_POLICIES`) is not run; its rows are
-    read from the shipped results (``docs/results/mpc``) when they cover the seeds, ``dt`` and horizon.
+    With the default ``policies`` the MPCs (``mpc``, ``mpc-funnel``: :data:`baselines.SLOW_POLICIES`) are not run;
+    their rows are read from the shipped results (``docs/results/mpc``) when they cover the seeds, ``dt`` and
+    horizon.
     """
     from baselines import POLICIES, SLOW_POLICIES
 
@@ -216,6 +217,7 @@ def _compare(
     shipped_mpc: bool = False,
     solve_oracle: bool = False,
 ) -> list[dict[str, Any]]:
+    from baselines import SLOW_POLICIES
     from funnel_env.metrics import aggregate
 
     rows: list[dict[str, Any]] = []
@@ -225,14 +227,16 @@ def _compare(
     for sc in scenarios:
         seeds = scenario_seeds(sc, episodes_random, episodes_mismatch)
         orc = oracle_episodes(sc, seeds, dt, horizon, out / "oracle", solve_oracle) if oracle else {}
-        mpc_eps = shipped_mpc_episodes(sc, seeds) if shipped_mpc else None
-        if mpc_eps:
+        for name in sorted(SLOW_POLICIES) if shipped_mpc else ():  # mpc, mpc-funnel: their shipped episodes
+            mpc_eps = shipped_mpc_episodes(sc, seeds, policy=name)
+            if not mpc_eps:
+                continue
             mpc_shipped = True
-            row = table_row("mpc", sc, aggregate(mpc_eps))
+            row = table_row(name, sc, aggregate(mpc_eps))
             row["rms_over_oracle"] = rms_over_oracle({e["seed"]: e["rms_error"] for e in mpc_eps}, orc)
             rows.append(row)
             for e in mpc_eps:
-                ep_rows.append({"policy": "mpc", "scenario": sc, **{k: v for k, v in e.items() if k != "policy"}})
+                ep_rows.append({"policy": name, "scenario": sc, **{k: v for k, v in e.items() if k != "policy"}})
         for spec in specs:
             t0 = time.time()
             b = run_episodes(spec, sc, seeds, horizon=horizon, dt=dt, record=(sc == "paper"))

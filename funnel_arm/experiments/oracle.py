@@ -426,14 +426,15 @@ def _parse_episode(row: dict[str, str]) -> dict[str, Any]:
 
 
 def shipped_mpc_episodes(
-    scenario: str, seeds: list[int], directory: str | Path = MPC_DIR
+    scenario: str, seeds: list[int], directory: str | Path = MPC_DIR, policy: str = "mpc"
 ) -> list[dict[str, Any]] | None:
-    """The shipped MPC episodes of ``scenario`` for exactly ``seeds`` (None unless every seed is there).
+    """The shipped episodes of ``policy`` (``mpc``, ``mpc-funnel``) on ``scenario`` for exactly ``seeds`` (None
+    unless every seed is there).
 
     They were run at the default control period (0.01 s) and each scenario's own horizon.
     """
     hz = _horizon_of(scenario, None)
-    rows = [r for r in read_episodes(directory) if r["policy"] == "mpc" and _same(r, scenario, 0.01, hz)]
+    rows = [r for r in read_episodes(directory) if r["policy"] == policy and _same(r, scenario, 0.01, hz)]
     by_seed = {r["seed"]: r for r in rows}
     if not all(int(s) in by_seed for s in seeds):
         return None
