@@ -216,16 +216,15 @@ def test_an_episode_that_ends_in_a_non_finite_state_is_a_failure_not_a_crash(tmp
     assert float(rows[0]["success_rate"]) == 0.0
 
 
-def test_the_mpc_is_a_default_policy_and_the_funnel_mpc_runs_only_when_named(tmp_path):
-    """``--policies mpc`` sweeps the nonlinear MPC like any policy; the defaults hold it but not ``mpc-funnel``."""
+def test_the_mpc_runs_only_when_named(tmp_path):
+    """``--policies mpc`` sweeps the nonlinear MPC like any policy; the defaults leave it out (slow)."""
     import csv
 
     require("opt")
     from funnel_arm.cli import main
     from funnel_arm.experiments.robustness import default_policies
 
-    assert "mpc" in default_policies() and "funnel-lin" in default_policies()
-    assert "mpc-funnel" not in default_policies()
+    assert "mpc" not in default_policies() and "funnel-lin" in default_policies()
     argv = ["robustness", "--out", str(tmp_path / "rob"), "--policies", "mpc", "funnel-lin", "--criteria",
             "torque_noise", "--levels", "torque_noise=0,5", "--horizon", "0.3", "--seeds", "2", "--workers", "0",
             "--no-plots", "--no-map"]  # fmt: skip

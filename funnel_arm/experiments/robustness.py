@@ -59,7 +59,6 @@ __all__ = [
     "QUICK",
     "MAP_SCALES",
     "MAP_DISTURBANCES",
-    "DEFAULT_SLOW_POLICIES",
     "default_policies",
     "check_policies",
     "parse_levels",
@@ -307,18 +306,12 @@ QUICK = Preset(4, 8, (0.5, 1.0, 4.0), (0.0, 10.0, 40.0))
 
 
 # -- policies ------------------------------------------------------------------------------------------
-DEFAULT_SLOW_POLICIES = ("mpc",)
-"""The policies of :data:`baselines.SLOW_POLICIES` that the default sweep includes: the real-time MPC (about 1 ms
-of CPU per step); the funnel MPC runs only when named."""
-
-
 def default_policies() -> list[str]:
-    """Every scripted policy but the slow ones other than :data:`DEFAULT_SLOW_POLICIES`, then every shipped agent."""
+    """Every scripted policy but the slow ones (the MPC: only when named), then every shipped agent."""
     from baselines import POLICIES, SLOW_POLICIES
     from train.store import shipped_agents
 
-    names = [n for n in POLICIES if n not in SLOW_POLICIES or n in DEFAULT_SLOW_POLICIES]
-    return names + [p.stem for p in shipped_agents()]
+    return [n for n in POLICIES if n not in SLOW_POLICIES] + [p.stem for p in shipped_agents()]
 
 
 def check_policies(names: Sequence[str], load: bool = False) -> list[tuple[str, str]]:
