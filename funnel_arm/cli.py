@@ -38,6 +38,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "attack": (_C + "attack", "run the adversary zoo behind a safety filter on every scenario"),
     "tune": (_C + "tune", "tune an algorithm's hyperparameters with Optuna (SQLite study, resumable, workers)"),
     "oracle": (_C + "oracle", "solve the optimal-control lower bound (oracle) of the tracking error per episode"),
+    "distill": (_C + "distill", "distill the MPC into a small network by DAgger (resumable; local processes or Ray)"),
 }
 
 

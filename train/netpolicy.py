@@ -1,0 +1,208 @@
+"""A small MLP policy in numpy, saved without pickle: the network distilled from the MPC (``mpc-net``).
+
+The network sees what the MPC sees (:func:`features`): the observation, the last step's state change and
+the torque applied over it, from which the MPC makes its offset-free disturbance estimate
+(:mod:`baselines.mpc`). It outputs ``u / u_max``; :class:`NetPolicy` clips the torque to ``u_max``.
+
+Inference runs in float32 on blocks of :data:`BLOCK` rows (the last block padded with zeros), so a row's
+torque does not depend on the batch it is in (same bits for one observation as for row 17 of 256).
+
+Files: ``NAME.json`` (what it is: the architecture, the input normalisation, how it was trained) and
+``NAME.npz`` (the weights, read with ``numpy.load(allow_pickle=False)``). A file pair whose JSON has
+``"format": "mlp-policy/1"`` in :data:`~train.store.AGENTS_DIR` is a shipped network, loaded by name
+(:func:`shipped_nets`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from baselines.base import Policy
+from funnel_env.env import OBS_INDEX, TaskSpec
+from train.errors import CheckpointError
+from train.files import atomic_write, write_json
+
+__all__ = ["BLOCK", "FORMAT", "N_FEATURES", "MLP", "NetPolicy", "features", "save_net", "load_net", "shipped_nets"]
+
+BLOCK = 256
+"""Rows per inference block (results are bit-identical whatever the batch size)."""
+
+FORMAT = "mlp-policy/1"
+"""The ``format`` entry of a network's JSON."""
+
+_X = slice(OBS_INDEX["alpha"], OBS_INDEX["beta_dot"] + 1)
+N_FEATURES = 17 + 4 + 1
+"""The observation (17), the last step's state change (4) and the torque applied over it / u_max (1)."""
+
+
+def features(obs: NDArray, x_prev: NDArray, u_prev: NDArray, u_max: float) -> NDArray:
+    """The network's input rows: ``[obs, x - x_prev, u_prev / u_max]``, shape ``(N, N_FEATURES)``.
+
+    ``x = obs[:, alpha:beta_dot]``; at an episode's first step give ``x_prev = x`` and ``u_prev = 0`` (the
+    MPC's estimate is 0 there too).
+    """
+    obs = np.asarray(obs, dtype=float)
+    return np.hstack([obs, obs[:, _X] - x_prev, (np.asarray(u_prev, dtype=float) / u_max)[:, None]])
+
+
+@dataclass
+class MLP:
+    """A tanh MLP with input normalisation: ``y = W_L tanh(... tanh(W_1 (x - mean) / std + b_1) ...) + b_L``.
+
+    Attributes
+    ----------
+    weights, biases : list of ndarray (float32)
+        ``weights[i]`` has shape ``(n_in, n_out)``.
+    mean, std : ndarray (float32), shape (n_in,)
+        The input normalisation.
+    """
+
+    weights: list[NDArray]
+    biases: list[NDArray]
+    mean: NDArray
+    std: NDArray
+    _pad: NDArray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.weights = [np.ascontiguousarray(w, dtype=np.float32) for w in self.weights]
+        self.biases = [np.ascontiguousarray(b, dtype=np.float32) for b in self.biases]
+        self.mean = np.asarray(self.mean, dtype=np.float32)
+        self.std = np.asarray(self.std, dtype=np.float32)
+        self._inv_std = (1.0 / self.std).astype(np.float32)
+        self._pad = np.zeros((BLOCK, self.mean.size), dtype=np.float32)
+
+    @property
+    def hidden(self) -> list[int]:
+        """The hidden layers' widths."""
+        return [w.shape[1] for w in self.weights[:-1]]
+
+    def __call__(self, x: NDArray) -> NDArray:
+        """The outputs for input rows ``x`` (N, n_in), shape (N,), in blocks of :data:`BLOCK` rows."""
+        x = np.asarray(x, dtype=np.float32)
+        n = x.shape[0]
+        out = np.empty(n, dtype=np.float32)
+        for s in range(0, n, BLOCK):
+            blk = x[s : s + BLOCK]
+            m = blk.shape[0]
+            if m < BLOCK:
+                self._pad[:m] = blk
+                self._pad[m:] = 0.0
+                blk = self._pad
+            h = (blk - self.mean) * self._inv_std
+            for w, b in zip(self.weights[:-1], self.biases[:-1], strict=True):
+                h = np.tanh(h @ w + b)
+            out[s : s + m] = (h @ self.weights[-1] + self.biases[-1])[:m, 0]
+        return out
+
+    def arrays(self) -> dict[str, NDArray]:
+        """The parameters by name (as saved in the ``.npz``)."""
+        d = {"mean": self.mean, "std": self.std}
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            d[f"w{i}"], d[f"b{i}"] = w, b
+        return d
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, NDArray]) -> MLP:
+        """The inverse of :meth:`arrays`."""
+        n = sum(1 for k in arrays if k.startswith("w"))
+        return cls([arrays[f"w{i}"] for i in range(n)], [arrays[f"b{i}"] for i in range(n)],
+                   arrays["mean"], arrays["std"])  # fmt: skip
+
+
+class NetPolicy(Policy):
+    """The policy of an :class:`MLP` on :func:`features`; it remembers each env's last state and torque.
+
+    Parameters
+    ----------
+    task : TaskSpec
+    net : MLP
+        Outputs ``u / u_max`` for :func:`features` rows.
+    name : str
+    """
+
+    def __init__(self, task: TaskSpec, net: MLP, name: str = "mpc-net") -> None:
+        if net.mean.size != N_FEATURES:
+            raise ValueError(f"net: expects {net.mean.size} inputs, the policy gives {N_FEATURES}")
+        self.net = net
+        self.name = name
+        super().__init__(task)
+
+    def _allocate(self, n_envs: int) -> None:
+        self._x_prev = np.zeros((n_envs, 4))
+        self._u_prev = np.zeros(n_envs)
+
+    def _start_episodes(self, idx: NDArray[np.intp], obs: NDArray) -> None:
+        self._x_prev[idx] = obs[idx][:, _X]
+        self._u_prev[idx] = 0.0
+
+    def _torque(self, obs: NDArray) -> NDArray:
+        u_max = self.task.u_max
+        u = np.clip(self.net(features(obs, self._x_prev, self._u_prev, u_max)).astype(float) * u_max, -u_max, u_max)
+        self._x_prev = obs[:, _X].copy()
+        self._u_prev = u.copy()
+        return u
+
+
+def save_net(path: str | Path, net: MLP, meta: dict[str, Any]) -> None:
+    """Write ``path.json`` (``meta`` with the format, the architecture and the normalisation) and ``path.npz``."""
+    path = Path(path)
+    doc = {"format": FORMAT, "inputs": N_FEATURES, "hidden": net.hidden, "activation": "tanh",
+           "output": "u / u_max", "normalisation": {"mean": net.mean.tolist(), "std": net.std.tolist()},
+           "block_rows": BLOCK, **meta}  # fmt: skip
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **net.arrays())
+
+    atomic_write(path.with_suffix(".npz"), write)
+    write_json(path.with_suffix(".json"), doc)
+
+
+def load_net(path: str | Path) -> tuple[MLP, dict[str, Any]]:
+    """The network and its JSON from ``path.json`` + ``path.npz`` (no pickle).
+
+    Raises
+    ------
+    CheckpointError
+        A file is missing, unreadable or not a network of :data:`FORMAT`.
+    """
+    path = Path(path)
+    jpath, npath = path.with_suffix(".json"), path.with_suffix(".npz")
+    try:
+        meta = json.loads(jpath.read_text())
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            raise CheckpointError(f"{jpath}: not a network file (no \"format\": {FORMAT!r})")
+        with np.load(npath, allow_pickle=False) as z:
+            net = MLP.from_arrays({k: z[k] for k in z.files})
+    except CheckpointError:
+        raise
+    except (OSError, ValueError, KeyError) as exc:
+        raise CheckpointError(f"{path}: cannot load the network ({type(exc).__name__}: {exc})") from None
+    return net, meta
+
+
+def shipped_nets(directory: str | Path) -> dict[str, Path]:
+    """The networks shipped in ``directory``: ``{name: path without suffix}`` (name = the JSON's ``name``)."""
+    out = {}
+    for j in sorted(Path(directory).glob("*.json")):
+        if not j.with_suffix(".npz").is_file():
+            continue
+        try:
+            meta = json.loads(j.read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(meta, dict) and meta.get("format") == FORMAT:
+            out[str(meta.get("name", j.stem))] = j.with_suffix("")
+    return out
+
+
+def load_net_policy(path: str | Path, task: TaskSpec) -> NetPolicy:
+    """A :class:`NetPolicy` for ``task`` from the network at ``path`` (a policy factory for the rollouts)."""
+    net, meta = load_net(path)
+    return NetPolicy(task, net, str(meta.get("name", Path(path).stem)))
