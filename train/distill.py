@@ -36,7 +36,7 @@ from train.config import ENV_ID, TRAIN_SEED_LIMIT
 from train.files import atomic_write, write_json
 from train.netpolicy import MLP, N_FEATURES, features, load_net, save_net
 
-__all__ = ["DistillConfig", "default_betas", "run_episode", "fit", "dagger", "load_rounds", "CONFIG_FILE"]
+__all__ = ["DistillConfig", "default_betas", "run_episode", "fit", "dagger", "load_rounds", "check_out", "CONFIG_FILE"]
 
 CONFIG_FILE = "distill.json"
 """The run's configuration in its directory (a restart must match it)."""
@@ -298,6 +298,28 @@ def episode_jobs(config: DistillConfig, r: int, net: MLP | None) -> list[dict[st
              "expert": config.expert} for s, m in zip(seeds, mix, strict=True)]  # fmt: skip
 
 
+def check_out(config: DistillConfig, out: str | Path, flag: str = "out") -> int:
+    """The rounds finished in ``out`` (0 for a new run), or a ValueError naming ``flag`` if ``out`` cannot hold
+    this run: a file, a directory of other files, or a distillation of another configuration."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{flag}: {out} is a file, not a directory")
+    if out.is_dir() and any(out.iterdir()) and not (out / CONFIG_FILE).is_file():
+        raise ValueError(f"{flag}: {out} holds files that are not a distillation (no {CONFIG_FILE}); give a new "
+                         "or empty directory")  # fmt: skip
+    cfg_path = out / CONFIG_FILE
+    if cfg_path.is_file():
+        try:
+            old = json.loads(cfg_path.read_text())
+        except ValueError:
+            raise ValueError(f"{flag}: {cfg_path} is damaged (not JSON)") from None
+        new = config.to_dict()
+        if old != new:
+            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+            raise ValueError(f"{flag}: {out} holds a distillation with other settings ({', '.join(diff)})")
+    return len(load_rounds(out)) if out.is_dir() else 0
+
+
 def dagger(
     config: DistillConfig,
     out: str | Path,
@@ -331,19 +353,10 @@ def dagger(
         configuration.
     """
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"{flag}: {out} is a file, not a directory")
-    if out.is_dir() and any(out.iterdir()) and not (out / CONFIG_FILE).is_file():
-        raise ValueError(f"{flag}: {out} holds files that are not a distillation (no {CONFIG_FILE}); give a new "
-                         "or empty directory")  # fmt: skip
+    check_out(config, out, flag)
     run = map_episodes or _sequential
     cfg_path = out / CONFIG_FILE
-    if cfg_path.is_file():
-        old = json.loads(cfg_path.read_text())
-        if old != config.to_dict():
-            diff = sorted(k for k in set(old) | set(config.to_dict()) if old.get(k) != config.to_dict().get(k))
-            raise ValueError(f"{flag}: {out} holds a distillation with other settings ({', '.join(diff)})")
-    else:
+    if not cfg_path.is_file():
         write_json(cfg_path, config.to_dict())
     done = load_rounds(out)
     data = [d for d, _, _ in done]

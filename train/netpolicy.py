@@ -4,8 +4,8 @@ The network sees what the MPC sees (:func:`features`): the observation, the last
 the torque applied over it, from which the MPC makes its offset-free disturbance estimate
 (:mod:`baselines.mpc`). It outputs ``u / u_max``; :class:`NetPolicy` clips the torque to ``u_max``.
 
-Inference runs in float32 on blocks of :data:`BLOCK` rows (the last block padded with zeros), so a row's
-torque does not depend on the batch it is in (same bits for one observation as for row 17 of 256).
+Inference runs in float32 numpy on blocks of :data:`BLOCK` rows (the last block padded with zeros), so a
+row's torque does not depend on the batch it is in (same bits for one observation as for row 17 of 256).
 
 Files: ``NAME.json`` (what it is: the architecture, the input normalisation, how it was trained) and
 ``NAME.npz`` (the weights, read with ``numpy.load(allow_pickle=False)``). A file pair whose JSON has
@@ -28,10 +28,13 @@ from funnel_env.env import OBS_INDEX, TaskSpec
 from train.errors import CheckpointError
 from train.files import atomic_write, write_json
 
-__all__ = ["BLOCK", "FORMAT", "N_FEATURES", "MLP", "NetPolicy", "features", "save_net", "load_net", "shipped_nets"]
+__all__ = ["BLOCK", "FORMAT", "N_FEATURES", "MLP", "NetPolicy", "features", "save_net", "load_net", "shipped_nets",
+           "net_path", "load_net_policy"]
 
-BLOCK = 256
-"""Rows per inference block (results are bit-identical whatever the batch size)."""
+BLOCK = 8
+"""Rows per inference block (results are bit-identical whatever the batch size). numpy's matrix product
+(OpenBLAS) gives a row different last bits at different positions in a larger block (from about 6 rows on:
+its kernels split the rows into panels); within 8 rows every position gives the same bits."""
 
 FORMAT = "mlp-policy/1"
 """The ``format`` entry of a network's JSON."""
@@ -202,7 +205,27 @@ def shipped_nets(directory: str | Path) -> dict[str, Path]:
     return out
 
 
-def load_net_policy(path: str | Path, task: TaskSpec) -> NetPolicy:
-    """A :class:`NetPolicy` for ``task`` from the network at ``path`` (a policy factory for the rollouts)."""
+def net_path(ref: str | Path) -> Path | None:
+    """``ref`` without its suffix if it names a network's files (``NAME``, ``NAME.json`` or ``NAME.npz``), else None."""
+    p = Path(ref)
+    stem = p.with_suffix("") if p.suffix in (".json", ".npz") else p
+    if not (stem.with_suffix(".json").is_file() and stem.with_suffix(".npz").is_file()):
+        return None
+    try:
+        meta = json.loads(stem.with_suffix(".json").read_text())
+    except (OSError, ValueError):
+        return None
+    return stem if isinstance(meta, dict) and meta.get("format") == FORMAT else None
+
+
+def load_net_policy(path: str | Path, task: TaskSpec | None) -> NetPolicy | None:
+    """A :class:`NetPolicy` for ``task`` from the network at ``path`` (a policy factory for the rollouts).
+
+    With ``task=None`` only loads (and checks) the files and returns None.
+    """
     net, meta = load_net(path)
+    if task is None:
+        if net.mean.size != N_FEATURES:
+            raise CheckpointError(f"{path}: the network expects {net.mean.size} inputs, not {N_FEATURES}")
+        return None
     return NetPolicy(task, net, str(meta.get("name", Path(path).stem)))

@@ -2,7 +2,8 @@
 
 A policy is anything with stable-baselines3's ``predict(obs, state=None, episode_start=None,
 deterministic=True)``: a scripted policy of :mod:`baselines` (built from the evaluation environment's task),
-a saved agent (:class:`~train.store.SB3Agent`), a user factory ``package.module:factory`` or ``random``.
+a saved agent (:class:`~train.store.SB3Agent`), a network (:mod:`train.netpolicy`, e.g. ``mpc-net``), a user
+factory ``package.module:factory`` or ``random``.
 :func:`resolve_policy` turns a name or a path into a :class:`PolicySpec`; :func:`run_episodes` runs a
 batch of seeds in one vector environment (one sub-environment per seed), each episode summarised by
 :func:`funnel_env.metrics.summarize`.
@@ -13,6 +14,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -20,6 +22,7 @@ import numpy as np
 
 from funnel_env.metrics import aggregate, summarize
 from train.errors import CheckpointError, UserPolicyError
+from train.netpolicy import load_net_policy, net_path, shipped_nets
 from train.store import (
     AGENTS_DIR,
     LEARNED_ATTACKER,
@@ -199,15 +202,18 @@ def policy_reference(name: str, flag: str = "policy") -> tuple[str, str]:
     """
     from baselines import POLICIES
 
-    if name in POLICIES:
+    if name in POLICIES or name in shipped_nets(AGENTS_DIR):
         return name, name
+    net = net_path(name)
+    if net is not None:
+        return net.name, str(net.resolve())
     shipped = AGENTS_DIR / f"{name}.zip"
     if shipped.is_file():
         return name, str(shipped)
     zpath = agent_paths(name)[0]
     if zpath.is_file():
         return agent_label(zpath), str(zpath.resolve())
-    known = list(POLICIES) + [p.stem for p in sorted(AGENTS_DIR.glob("*.zip"))]
+    known = list(POLICIES) + list(shipped_nets(AGENTS_DIR)) + [p.stem for p in sorted(AGENTS_DIR.glob("*.zip"))]
     raise ValueError(f"{flag}: unknown policy {name!r} (one of {known} or the path of a saved agent NAME.zip)")
 
 
@@ -219,7 +225,9 @@ def resolve_policy(
     Parameters
     ----------
     name_or_path : str
-        A name of :data:`baselines.POLICIES`, the path of a saved agent (``NAME.zip`` or its stem), or
+        A name of :data:`baselines.POLICIES`, a shipped network (``mpc-net``, :func:`train.netpolicy.shipped_nets`)
+        or a network's path (``NAME.json`` beside ``NAME.npz``), the path of a saved agent (``NAME.zip`` or its
+        stem), or
         ``package.module:factory`` (a callable taking the env's ``TaskSpec`` and returning an object with
         stable-baselines3's ``predict``; the factory is tried once on the default task here), or
         ``random`` (a uniformly random agent seeded per episode), an attacker of
@@ -248,6 +256,10 @@ def resolve_policy(
 
     if name_or_path in ADVERSARIES:  # the attackers of funnel-arm attack
         return PolicySpec(label or name_or_path, factory=ADVERSARIES[name_or_path], flag=user_flag)
+    net = shipped_nets(AGENTS_DIR).get(name_or_path) or net_path(name_or_path)
+    if net is not None:  # a network (train.netpolicy): NAME.json + NAME.npz
+        load_net_policy(net, None)  # fails here, naming the file, if it cannot be loaded
+        return PolicySpec(label or name_or_path, factory=partial(load_net_policy, str(net)), flag=user_flag)
     if name_or_path == LEARNED_ATTACKER_NAME:  # the shipped learned attacker, a saved agent
         name_or_path = str(LEARNED_ATTACKER)
     if ":" in str(name_or_path) and not Path(name_or_path).exists():
@@ -260,7 +272,8 @@ def resolve_policy(
         return PolicySpec(label or name_or_path, factory=factory, flag=user_flag)
     zpath = agent_paths(name_or_path)[0]
     if not zpath.exists() and not Path(name_or_path).exists():
-        names = sorted(POLICIES) + ["random"] + sorted(ADVERSARIES) + [LEARNED_ATTACKER_NAME]
+        names = sorted(POLICIES) + sorted(shipped_nets(AGENTS_DIR)) + ["random"] + sorted(ADVERSARIES)
+        names += [LEARNED_ATTACKER_NAME]
         raise ValueError(
             f"{flag} must be one of {names}, the path of a saved agent (NAME.zip) or "
             f"package.module:factory, got {name_or_path!r}"

@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
     from funnel_env.scenarios import get_scenario
-    from train.distill import DistillConfig, dagger
+    from train.distill import DistillConfig, check_out, dagger
     from train.files import DirLock
 
     try:
@@ -72,8 +72,10 @@ def run(args: argparse.Namespace) -> int:
                            batch=args.batch)  # fmt: skip
     command = "funnel-arm distill " + " ".join(shlex.quote(a) for a in sys.argv[2:])
     t0 = time.time()
-    bar = tqdm(total=config.rounds * config.episodes, desc="episodes labelled", unit="episode", file=sys.stderr)
     with DirLock(args.out, "--out"):
+        done = check_out(config, args.out, "--out")
+        bar = tqdm(total=config.rounds * config.episodes, initial=done * config.episodes, desc="episodes labelled",
+                   unit="episode", file=sys.stderr)  # fmt: skip
         net, meta = dagger(config, args.out, _mapper(args.workers, args.ray_address, bar), command=command,
                            log=bar.write, flag="--out")  # fmt: skip
     bar.close()
