@@ -16,7 +16,7 @@ Files: ``NAME.json`` (what it is: the architecture, the input normalisation, how
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -70,7 +70,6 @@ class MLP:
     biases: list[NDArray]
     mean: NDArray
     std: NDArray
-    _pad: NDArray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.weights = [np.ascontiguousarray(w, dtype=np.float32) for w in self.weights]
@@ -78,7 +77,6 @@ class MLP:
         self.mean = np.asarray(self.mean, dtype=np.float32)
         self.std = np.asarray(self.std, dtype=np.float32)
         self._inv_std = (1.0 / self.std).astype(np.float32)
-        self._pad = np.zeros((BLOCK, self.mean.size), dtype=np.float32)
 
     @property
     def hidden(self) -> list[int]:
@@ -86,22 +84,20 @@ class MLP:
         return [w.shape[1] for w in self.weights[:-1]]
 
     def __call__(self, x: NDArray) -> NDArray:
-        """The outputs for input rows ``x`` (N, n_in), shape (N,), in blocks of :data:`BLOCK` rows."""
+        """The outputs for input rows ``x`` (N, n_in), shape (N,), in blocks of :data:`BLOCK` rows.
+
+        The rows are padded with zeros to a multiple of :data:`BLOCK` and multiplied as a stack of
+        ``(BLOCK, n_in)`` matrices (one matrix product per block, as for one observation).
+        """
         x = np.asarray(x, dtype=np.float32)
         n = x.shape[0]
-        out = np.empty(n, dtype=np.float32)
-        for s in range(0, n, BLOCK):
-            blk = x[s : s + BLOCK]
-            m = blk.shape[0]
-            if m < BLOCK:
-                self._pad[:m] = blk
-                self._pad[m:] = 0.0
-                blk = self._pad
-            h = (blk - self.mean) * self._inv_std
-            for w, b in zip(self.weights[:-1], self.biases[:-1], strict=True):
-                h = np.tanh(h @ w + b)
-            out[s : s + m] = (h @ self.weights[-1] + self.biases[-1])[:m, 0]
-        return out
+        nb = -(-n // BLOCK)
+        h = np.zeros((nb * BLOCK, x.shape[1]), dtype=np.float32)
+        h[:n] = x
+        h = ((h - self.mean) * self._inv_std).reshape(nb, BLOCK, -1)
+        for w, b in zip(self.weights[:-1], self.biases[:-1], strict=True):
+            h = np.tanh(h @ w + b)
+        return (h @ self.weights[-1] + self.biases[-1]).reshape(-1)[:n]
 
     def arrays(self) -> dict[str, NDArray]:
         """The parameters by name (as saved in the ``.npz``)."""
