@@ -68,6 +68,7 @@ nav:
   - Results over seeds: results.md
   - Tuning hyperparameters: tuning.md
   - "The ceiling: oracle and MPC": ceiling.md
+  - "A network distilled from the MPC": distill.md
   - API reference:
       - Overview: api/index.md
       - funnel_env:
@@ -114,6 +115,8 @@ nav:
           - train.config: api/train.config.md
           - train.sb3_vec: api/train.sb3_vec.md
           - train.safe_vec: api/train.safe_vec.md
+          - train.distill: api/train.distill.md
+          - train.netpolicy: api/train.netpolicy.md
       - funnel_arm.experiments:
           - funnel_arm.experiments.evaluate: api/funnel_arm.experiments.evaluate.md
           - funnel_arm.experiments.compare: api/funnel_arm.experiments.compare.md

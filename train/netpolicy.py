@@ -91,13 +91,20 @@ class MLP:
         """
         x = np.asarray(x, dtype=np.float32)
         n = x.shape[0]
-        nb = -(-n // BLOCK)
-        h = np.zeros((nb * BLOCK, x.shape[1]), dtype=np.float32)
+        h = np.zeros((-(-n // BLOCK) * BLOCK, x.shape[1]), dtype=np.float32)
         h[:n] = x
-        h = ((h - self.mean) * self._inv_std).reshape(nb, BLOCK, -1)
+        return self.padded(h)[:n]
+
+    def padded(self, h: NDArray) -> NDArray:
+        """The outputs for float32 rows ``h`` whose number is a multiple of :data:`BLOCK` (``h`` is overwritten)."""
+        h -= self.mean
+        h *= self._inv_std
+        h = h.reshape(-1, BLOCK, h.shape[1])
         for w, b in zip(self.weights[:-1], self.biases[:-1], strict=True):
-            h = np.tanh(h @ w + b)
-        return (h @ self.weights[-1] + self.biases[-1]).reshape(-1)[:n]
+            h = h @ w
+            h += b
+            np.tanh(h, out=h)
+        return (h @ self.weights[-1] + self.biases[-1]).reshape(-1)
 
     def arrays(self) -> dict[str, NDArray]:
         """The parameters by name (as saved in the ``.npz``)."""
@@ -142,8 +149,16 @@ class NetPolicy(Policy):
 
     def _torque(self, obs: NDArray) -> NDArray:
         u_max = self.task.u_max
-        u = np.clip(self.net(features(obs, self._x_prev, self._u_prev, u_max)).astype(float) * u_max, -u_max, u_max)
-        self._x_prev = obs[:, _X].copy()
+        n = obs.shape[0]
+        buf = np.zeros((-(-n // BLOCK) * BLOCK, N_FEATURES), dtype=np.float32)  # features(), padded
+        x = obs[:, _X]
+        buf[:n, :17] = obs
+        buf[:n, 17:21] = x - self._x_prev
+        buf[:n, 21] = self._u_prev / u_max
+        u = self.net.padded(buf)[:n].astype(float)
+        u *= u_max
+        np.clip(u, -u_max, u_max, out=u)
+        self._x_prev = x.copy()
         self._u_prev = u.copy()
         return u
 

@@ -259,7 +259,8 @@ def resolve_policy(
     net = shipped_nets(AGENTS_DIR).get(name_or_path) or net_path(name_or_path)
     if net is not None:  # a network (train.netpolicy): NAME.json + NAME.npz
         load_net_policy(net, None)  # fails here, naming the file, if it cannot be loaded
-        return PolicySpec(label or name_or_path, factory=partial(load_net_policy, str(net)), flag=user_flag)
+        name = name_or_path if name_or_path in shipped_nets(AGENTS_DIR) else net.name
+        return PolicySpec(label or name, factory=partial(load_net_policy, str(net)), flag=user_flag)
     if name_or_path == LEARNED_ATTACKER_NAME:  # the shipped learned attacker, a saved agent
         name_or_path = str(LEARNED_ATTACKER)
     if ":" in str(name_or_path) and not Path(name_or_path).exists():
