@@ -168,7 +168,7 @@ def run_episode(
     env = gym.make(ENV_ID, scenario=scenario)
     obs, _ = env.reset(seed=int(seed))
     task = env.unwrapped.task
-    u_max = task.u_max
+    u_max, t_end = task.u_max, float(task.scenario.reference.tf)
     mpc = _expert(task, scenario, dict(expert or {}))
     mpc.reset(1)
     learner = None if net is None else MLP.from_arrays(net)
@@ -177,11 +177,11 @@ def run_episode(
     X, y, by_learner = [], [], []
     violated = False
     while True:
-        row = features(obs[None], x_prev[None], np.array([u_prev]), u_max)
+        row = features(obs[None], x_prev[None], np.array([u_prev]), u_max, t_end)
         a_mpc = mpc.act(obs)
         u_mpc = float(a_mpc[0]) * (u_max if task.normalize_action else 1.0)
         use_learner = learner is not None and rng.random() >= beta
-        u = float(np.clip(learner(row)[0] * u_max, -u_max, u_max)) if use_learner else u_mpc
+        u = float(np.clip(float(learner(row)[0]) * u_max, -u_max, u_max)) if use_learner else u_mpc
         mpc._u_prev[0] = u  # the MPC's last-input memory: the torque applied (its disturbance estimate uses it)
         X.append(row[0])
         y.append(u_mpc / u_max)

@@ -1,8 +1,9 @@
 """A small MLP policy in numpy, saved without pickle: the network distilled from the MPC (``mpc-net``).
 
-The network sees what the MPC sees (:func:`features`): the observation, the last step's state change and
-the torque applied over it, from which the MPC makes its offset-free disturbance estimate
-(:mod:`baselines.mpc`). It outputs ``u / u_max``; :class:`NetPolicy` clips the torque to ``u_max``.
+The network sees what the MPC sees (:func:`features`): the observation (its time clipped to the end of the
+reference's transition, without the funnel), the last step's state change and the torque applied over it,
+from which the MPC makes its offset-free disturbance estimate (:mod:`baselines.mpc`). It outputs
+``u / u_max``; :class:`NetPolicy` clips the torque to ``u_max``.
 
 Inference runs in float32 numpy on blocks of :data:`BLOCK` rows (the last block padded with zeros), so a
 row's torque does not depend on the batch it is in (same bits for one observation as for row 17 of 256).
@@ -24,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from baselines.base import Policy
-from funnel_env.env import OBS_INDEX, TaskSpec
+from funnel_env.env import OBS_INDEX, OBS_NAMES, TaskSpec
 from train.errors import CheckpointError
 from train.files import atomic_write, write_json
 
@@ -40,18 +41,28 @@ FORMAT = "mlp-policy/1"
 """The ``format`` entry of a network's JSON."""
 
 _X = slice(OBS_INDEX["alpha"], OBS_INDEX["beta_dot"] + 1)
-N_FEATURES = 17 + 4 + 1
-"""The observation (17), the last step's state change (4) and the torque applied over it / u_max (1)."""
+_T = OBS_INDEX["t"]
+OBS_FEATURES = tuple(n for n in OBS_NAMES if n not in ("t", "funnel_ratio", "funnel_width"))
+"""The observation entries the network sees as they are (the time is clipped, the funnel left out: see
+:func:`features`)."""
+_KEEP = [OBS_INDEX[n] for n in OBS_FEATURES]
+N_FEATURES = 1 + len(OBS_FEATURES) + 4 + 1
+"""The time clipped to the reference's end, the observation without t and the funnel (14), the last step's
+state change (4) and the torque applied over it / u_max (1)."""
 
 
-def features(obs: NDArray, x_prev: NDArray, u_prev: NDArray, u_max: float) -> NDArray:
-    """The network's input rows: ``[obs, x - x_prev, u_prev / u_max]``, shape ``(N, N_FEATURES)``.
+def features(obs: NDArray, x_prev: NDArray, u_prev: NDArray, u_max: float, t_end: float) -> NDArray:
+    """The network's input rows ``[min(t, t_end), obs[OBS_FEATURES], x - x_prev, u_prev / u_max]``, (N, N_FEATURES).
 
     ``x = obs[:, alpha:beta_dot]``; at an episode's first step give ``x_prev = x`` and ``u_prev = 0`` (the
-    MPC's estimate is 0 there too).
+    MPC's estimate is 0 there too). ``t_end`` is the end of the reference's transition: after it the
+    reference is constant, so the time and the funnel (which keeps narrowing on ``long``, beyond what
+    3-s training episodes show) are left out where the MPC's torque hardly depends on them.
     """
     obs = np.asarray(obs, dtype=float)
-    return np.hstack([obs, obs[:, _X] - x_prev, (np.asarray(u_prev, dtype=float) / u_max)[:, None]])
+    t = np.minimum(obs[:, _T : _T + 1], t_end)
+    du = (np.asarray(u_prev, dtype=float) / u_max)[:, None]
+    return np.hstack([t, obs[:, _KEEP], obs[:, _X] - x_prev, du])
 
 
 @dataclass
@@ -138,6 +149,7 @@ class NetPolicy(Policy):
         self.net = net
         self.name = name
         super().__init__(task)
+        self._t_end = float(self.task.scenario.reference.tf)
 
     def _allocate(self, n_envs: int) -> None:
         self._x_prev = np.zeros((n_envs, 4))
@@ -150,11 +162,9 @@ class NetPolicy(Policy):
     def _torque(self, obs: NDArray) -> NDArray:
         u_max = self.task.u_max
         n = obs.shape[0]
-        buf = np.zeros((-(-n // BLOCK) * BLOCK, N_FEATURES), dtype=np.float32)  # features(), padded
         x = obs[:, _X]
-        buf[:n, :17] = obs
-        buf[:n, 17:21] = x - self._x_prev
-        buf[:n, 21] = self._u_prev / u_max
+        buf = np.zeros((-(-n // BLOCK) * BLOCK, N_FEATURES), dtype=np.float32)  # features(), padded
+        buf[:n] = features(obs, self._x_prev, self._u_prev, u_max, self._t_end)
         u = self.net.padded(buf)[:n].astype(float)
         u *= u_max
         np.clip(u, -u_max, u_max, out=u)
