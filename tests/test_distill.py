@@ -117,6 +117,7 @@ def test_a_directory_of_something_else_is_refused(tmp_path):
         (["--steps", "-3"], "--steps"),
         (["--scenario", "nowhere"], "--scenario"),
         (["--seed", "1000000"], "--seed"),
+        (["--horizon", "0.015"], "--horizon"),
     ],
 )
 def test_bad_flags_get_one_line(cli, user_error, tmp_path, argv, flag):

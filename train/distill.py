@@ -64,6 +64,9 @@ class DistillConfig:
         Seeds the episode seeds, the mixing and the fit, in [0, TRAIN_SEED_LIMIT).
     scenario : str
         The training scenario (its episode seeds drawn from the training range).
+    horizon : float, optional
+        The training episodes' length in s (default the scenario's); longer than the scenario's 3 s, the
+        episodes show the network the states after the reference's end (the ``long`` scenario runs 8 s).
     hidden : tuple of int
         Hidden layer widths.
     steps : int
@@ -82,6 +85,7 @@ class DistillConfig:
     episodes: int = 15
     seed: int = 0
     scenario: str = "random"
+    horizon: float | None = None
     hidden: tuple[int, ...] = (256, 256)
     steps: int = 4000
     lr: float = 1e-3
@@ -101,6 +105,10 @@ class DistillConfig:
         ):
             raise ValueError(f"seed must be an integer in [0, {TRAIN_SEED_LIMIT}), got {self.seed!r}")
         get_scenario(self.scenario)
+        if self.horizon is not None:
+            from funnel_env.env import FunnelArmEnv
+
+            FunnelArmEnv(self.scenario, horizon=self.horizon)  # a ValueError names the horizon
         if not self.hidden or any(int(h) < 1 for h in self.hidden):
             raise ValueError(f"hidden must be widths >= 1, got {self.hidden!r}")
         if not (float(self.lr) > 0.0 and np.isfinite(self.lr)):
@@ -129,7 +137,7 @@ def _expert(task: Any, scenario: str, kwargs: dict[str, Any]) -> Any:
     """The MPC for ``task``, built once per process (its per-episode state is reset by the caller)."""
     from baselines import make_policy
 
-    key = json.dumps([scenario, kwargs], sort_keys=True)
+    key = json.dumps([scenario, task.horizon, kwargs], sort_keys=True)
     if key not in _EXPERTS:
         _EXPERTS[key] = make_policy("mpc", task, **kwargs)
     return _EXPERTS[key]
@@ -137,7 +145,7 @@ def _expert(task: Any, scenario: str, kwargs: dict[str, Any]) -> Any:
 
 def run_episode(
     net: dict[str, NDArray] | None, seed: int, beta: float, mix_seed: int, scenario: str = "random",
-    expert: dict[str, Any] | None = None,
+    expert: dict[str, Any] | None = None, horizon: float | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """One episode of the mixed policy, every state labelled by the MPC.
 
@@ -154,6 +162,8 @@ def run_episode(
     scenario : str
     expert : dict, optional
         Keyword arguments of ``make_policy("mpc", ...)``.
+    horizon : float, optional
+        The episode's length (default the scenario's).
 
     Returns
     -------
@@ -165,7 +175,7 @@ def run_episode(
 
     import funnel_env  # noqa: F401 - registers the env
 
-    env = gym.make(ENV_ID, scenario=scenario)
+    env = gym.make(ENV_ID, scenario=scenario, **({} if horizon is None else {"horizon": float(horizon)}))
     obs, _ = env.reset(seed=int(seed))
     task = env.unwrapped.task
     u_max, t_end = task.u_max, float(task.scenario.reference.tf)
@@ -295,7 +305,7 @@ def episode_jobs(config: DistillConfig, r: int, net: MLP | None) -> list[dict[st
     mix = rng.integers(0, 2**63 - 1, config.episodes)
     arrays = None if net is None else net.arrays()
     return [{"net": arrays, "seed": int(s), "beta": config.beta(r), "mix_seed": int(m), "scenario": config.scenario,
-             "expert": config.expert} for s, m in zip(seeds, mix, strict=True)]  # fmt: skip
+             "expert": config.expert, "horizon": config.horizon} for s, m in zip(seeds, mix, strict=True)]  # fmt: skip
 
 
 def check_out(config: DistillConfig, out: str | Path, flag: str = "out") -> int:

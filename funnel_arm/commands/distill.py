@@ -36,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seed", type=int_at_least(0), default=0, help=f"seed of episodes, mixing and fit, < {TRAIN_SEED_LIMIT}"
     )
     parser.add_argument("--scenario", default="random", help="training scenario (default random, training seeds)")
+    parser.add_argument(
+        "--horizon", type=finite_float(0.0), default=None, help="training episodes' length in s (default: scenario's)"
+    )
     parser.add_argument("--workers", type=int_at_least(0), default=None, help="local worker processes (default: cores)")
     parser.add_argument("--ray-address", default=None, help="label on the Ray cluster at ADDR (default: $RAY_ADDRESS)")
 
@@ -67,9 +70,12 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--scenario: {exc}") from None
     if args.seed >= TRAIN_SEED_LIMIT:
         raise ValueError(f"--seed must be an integer in [0, {TRAIN_SEED_LIMIT}), got {args.seed}")
-    config = DistillConfig(rounds=args.rounds, episodes=args.episodes_per_round, seed=args.seed,
-                           scenario=args.scenario, hidden=tuple(args.hidden), steps=args.steps, lr=args.lr,
-                           batch=args.batch)  # fmt: skip
+    try:
+        config = DistillConfig(rounds=args.rounds, episodes=args.episodes_per_round, seed=args.seed,
+                               scenario=args.scenario, horizon=args.horizon, hidden=tuple(args.hidden),
+                               steps=args.steps, lr=args.lr, batch=args.batch)  # fmt: skip
+    except ValueError as exc:
+        raise ValueError(f"--horizon: {exc}") from None
     command = "funnel-arm distill " + " ".join(shlex.quote(a) for a in sys.argv[2:])
     t0 = time.time()
     with DirLock(args.out, "--out"):
