@@ -117,8 +117,10 @@ def run(args: argparse.Namespace) -> int:
     default = list(ADVERSARIES) + ([LEARNED_ATTACKER_NAME] if learned_ok else [])
     advs = args.adversaries if args.adversaries is not None else default
     from baselines import POLICIES
+    from train.netpolicy import shipped_nets
+    from train.store import AGENTS_DIR
 
-    scripted = list(POLICIES)
+    scripted = list(POLICIES) + list(shipped_nets(AGENTS_DIR))  # and the shipped networks (mpc-net)
     for a in advs:
         if a not in allowed and a not in scripted and not is_user_adversary(a):
             raise ValueError(f"--adversaries must be among {allowed}, a scripted policy ({scripted}) or "

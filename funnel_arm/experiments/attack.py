@@ -30,7 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from train.store import LEARNED_ATTACKER, LEARNED_ATTACKER_NAME
+from train.netpolicy import load_net_policy, shipped_nets
+from train.store import AGENTS_DIR, LEARNED_ATTACKER, LEARNED_ATTACKER_NAME
 
 __all__ = [
     "ATTACK_SEED_BASE",
@@ -147,6 +148,8 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
         pol = UserAttacker(adversary, task)
     elif adversary in POLICIES:  # a scripted controller, e.g. (23) itself behind the filter
         pol = make_policy(adversary, task)
+    elif adversary in shipped_nets(AGENTS_DIR):  # a shipped network, e.g. mpc-net behind the filter
+        pol = load_net_policy(shipped_nets(AGENTS_DIR)[adversary], task)
     else:
         pol = make_adversary(adversary, task)
     obs, _ = venv.reset(seed=seeds, options=None if plant_factors is None else {"plant_factors": plant_factors})
