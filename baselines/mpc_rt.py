@@ -12,8 +12,11 @@ The problem is the one of :mod:`baselines.mpc`, written stage by stage in the va
 
 At the constraints' solution ``F(x_k, .) = x_{k+1}``, so this is the same NLP as the IPOPT solve. One
 iteration linearises every stage (one compiled function of one stage, mapped over the horizon), forms the
-Gauss-Newton QP (Hessian ``J^T J`` of the residuals: positive semi-definite, no multipliers needed) and
-solves it with HPIPM's Riccati-based interior point method, then takes the full step.
+Gauss-Newton QP (Hessian ``J^T J`` of the residuals: positive semi-definite, no multipliers needed; plus
+:data:`DAMPING` on the torques) and solves it with HPIPM's Riccati-based interior point method, then takes
+the full step. The QP is solved first with the slacks fixed at 0 (hard constraints, 3-4 interior-point
+iterations instead of about 10), and with the slacks only when that one is infeasible; while it is
+feasible the two have the same solution (the penalty is exact).
 
 Compiled functions
     The QP's data (the mapped stage function, its Jacobians and the assembly of the QP matrices) are
@@ -21,7 +24,8 @@ Compiled functions
     ``gcc``; flags :data:`CFLAGS`, portable: no ``-march=native``, no fast-math) and loaded with
     ``casadi.external``. The shared library is cached in :func:`funnel_env.jitcache.cache_dir`
     (``casadi/``), its file name the digest of the C source, CasADi's version and the flags, so a changed
-    problem is compiled again and an unchanged one loads in milliseconds. ``FUNNEL_ARM_CACHE_DIR=off``
+    problem is compiled again and an unchanged one loads in under a second (the C source is generated
+    again to find its digest). ``FUNNEL_ARM_CACHE_DIR=off``
     compiles into a temporary directory in every process. A damaged cache file is rebuilt (one line on
     stderr says so); without a C compiler the functions run uncompiled (one warning says so).
 """
@@ -43,9 +47,8 @@ from numpy.typing import NDArray
 
 from baselines.symbolic import N_STAGE_TIMES, casadi, step_function
 from funnel_env.jitcache import cache_dir
-from funnel_env.kernels import BETA_COS_BOUND
 
-__all__ = ["CFLAGS", "NX", "NV", "NH", "RealTimeQP", "compiled", "find_compiler"]
+__all__ = ["CFLAGS", "DAMPING", "QP_INF", "NX", "NV", "NH", "RealTimeQP", "compiled", "find_compiler"]
 
 NX, NV, NH = 4, 3, 3
 """States, stage variables ``(u, s_funnel, s_beta)`` and path constraints per stage."""
@@ -54,8 +57,9 @@ CFLAGS = ("-O2", "-fPIC", "-shared")
 """Flags of the compiled functions (portable: the results do not depend on the CPU)."""
 
 DAMPING = 3e-4
-"""Added to the Gauss-Newton Hessian's torque entries (Levenberg-Marquardt): without it the full steps
-oscillate where the model's curvature, which Gauss-Newton leaves out, is large (a mismatched plant)."""
+"""Added to the Gauss-Newton Hessian's torque entries (Levenberg-Marquardt). Without it the full steps
+oscillate where the model's curvature, which Gauss-Newton leaves out, is large (a mismatched plant); more
+damping calms the torque further but slows the iterations down (see the ceiling page)."""
 
 QP_INF = 1e4
 """HPIPM's stand-in for an infinite bound (its default 1e8 stalls its interior point method on this problem)."""
@@ -296,29 +300,37 @@ class RealTimeQP:
             self._views.append(memoryview(arr))
             self._G_buf.set_res(i, self._views[-1])
         self.soft_solves = 0
+        self._bufs: dict[int, tuple[Any, Any, dict[str, NDArray], list[memoryview]]] = {}
         diag = ca.DM(H_sp, np.arange(1.0, H_sp.nnz() + 1.0))
         u_idx = self.layout()["u"]
         self._Hu_idx = np.array([int(diag[int(i), int(i)]) - 1 for i in u_idx], dtype=np.intp)
         self.damping = float(damping)
 
     def _solve_qp(self, qp: Any, data: dict[str, NDArray]) -> tuple[NDArray, bool, str]:
-        """One QP through a fresh function buffer (HPIPM through a reused buffer returns its first solution)."""
-        buf, run = qp.buffer()
-        views = []
-        for i in range(qp.n_in()):
-            arr = data.get(qp.name_in(i))
-            if arr is None:
-                arr = data[qp.name_in(i)] = np.zeros(qp.nnz_in(i))
-            if arr.size:
-                views.append(memoryview(arr))
-                buf.set_arg(i, views[-1])
+        """One QP through the QP's function buffer: numpy arrays in and out, no conversions.
+
+        The outputs are fresh arrays at every call: HPIPM through a buffer whose outputs stay the same
+        returns its first solution again on later calls.
+        """
+        key = id(qp)
+        if key not in self._bufs:
+            buf, run = qp.buffer()
+            inputs = {qp.name_in(i): np.zeros(qp.nnz_in(i)) for i in range(qp.n_in())}
+            views = [memoryview(a) for a in inputs.values()]
+            for i, v in enumerate(views):
+                if len(v):
+                    buf.set_arg(i, v)
+            self._bufs[key] = (buf, run, inputs, views)
+        buf, run, inputs, views = self._bufs[key]
+        for name, arr in data.items():
+            inputs[name][:] = arr
         outs = [np.zeros(qp.nnz_out(i)) for i in range(qp.n_out())]
-        for i, arr in enumerate(outs):  # every output given (HPIPM writes them all)
-            if arr.size:
-                views.append(memoryview(arr))
-                buf.set_res(i, views[-1])
+        out_views = [memoryview(a) for a in outs]
+        for i, v in enumerate(out_views):  # every output given (HPIPM writes them all)
+            if len(v):
+                buf.set_res(i, v)
         run()
-        x = outs[qp.index_out("x")]
+        x = outs[0]
         st = buf.stats()
         ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(x)))
         return x, ok, str(st.get("unified_return_status", st.get("return_status", "unknown")))
@@ -366,5 +378,3 @@ class RealTimeQP:
         x = np.vstack([base[:, None] + np.arange(NX), nz * n + np.arange(NX)[None]])
         return {"x": x, "u": base + NX, "s_funnel": base + NX + 1, "s_beta": base + NX + 2}
 
-
-BETA_OFFSET = BETA_COS_BOUND
