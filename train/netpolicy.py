@@ -5,7 +5,7 @@ reference's transition, without the funnel), the last step's state change and th
 from which the MPC makes its offset-free disturbance estimate (:mod:`baselines.mpc`). It outputs
 ``u / u_max``; :class:`NetPolicy` clips the torque to ``u_max``.
 
-Inference runs in float32 numpy on blocks of :data:`BLOCK` rows (the last block padded with zeros), so a
+Inference runs in float32 numpy, each row its own matrix product (a stack of them, :data:`BLOCK`), so a
 row's torque does not depend on the batch it is in (same bits for one observation as for row 17 of 256).
 
 Files: ``NAME.json`` (what it is: the architecture, the input normalisation, how it was trained) and
@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from baselines.base import Policy
 from funnel_env.env import OBS_INDEX, OBS_NAMES, TaskSpec
@@ -32,10 +32,10 @@ from train.files import atomic_write, write_json
 __all__ = ["BLOCK", "FORMAT", "N_FEATURES", "MLP", "NetPolicy", "features", "save_net", "load_net", "shipped_nets",
            "net_path", "load_net_policy"]
 
-BLOCK = 8
-"""Rows per inference block (results are bit-identical whatever the batch size). numpy's matrix product
-(OpenBLAS) gives a row different last bits at different positions in a larger block (from about 6 rows on:
-its kernels split the rows into panels); within 8 rows every position gives the same bits."""
+BLOCK = 1
+"""Rows per matrix product: every row is its own product in a stack (numpy's matrix product, OpenBLAS,
+gives a row different last bits at different positions of a block from about 6 rows on: its kernels
+split the rows into panels), so a row's torque has the same bits alone or anywhere in a batch."""
 
 FORMAT = "mlp-policy/1"
 """The ``format`` entry of a network's JSON."""
@@ -159,18 +159,38 @@ class NetPolicy(Policy):
         self._x_prev[idx] = obs[idx][:, _X]
         self._u_prev[idx] = 0.0
 
+    def act(self, obs: ArrayLike) -> NDArray:
+        """:meth:`Policy.act`, with a short path for finite observations of the known batch size (the same result)."""
+        o = np.asarray(obs, dtype=float) if isinstance(obs, np.ndarray) else None
+        if o is None or o.shape[-1:] != (17,) or o.ndim > 2 or not np.isfinite(o).all():
+            return super().act(obs)  # checks and raises as every policy does
+        single = o.ndim == 1
+        o2 = o[None, :] if single else o
+        n = o2.shape[0]
+        t = o2[:, _T]
+        if n != self.n_envs or self._fresh.any() or not (t >= self._t_prev).all():
+            return super().act(obs)  # a new episode somewhere: the base class starts it
+        u = self._torque(o2)
+        self._t_prev = t.copy()
+        a = u / self.task.u_max if self.task.normalize_action else u  # _torque clipped it to u_max
+        return a[:1] if single else a[:, None]
+
     def _torque(self, obs: NDArray) -> NDArray:
         u_max = self.task.u_max
         n = obs.shape[0]
         x = obs[:, _X]
-        buf = np.zeros((-(-n // BLOCK) * BLOCK, N_FEATURES), dtype=np.float32)  # features(), padded
-        buf[:n] = features(obs, self._x_prev, self._u_prev, u_max, self._t_end)
-        u = self.net.padded(buf)[:n].astype(float)
+        buf = np.empty((n, N_FEATURES), dtype=np.float32)  # features(), written in place
+        buf[:, 0] = np.minimum(obs[:, _T], self._t_end)
+        buf[:, 1 : 1 + len(_KEEP)] = obs[:, _KEEP]
+        buf[:, 1 + len(_KEEP) : -1] = x - self._x_prev
+        buf[:, -1] = self._u_prev / u_max
+        u = self.net.padded(buf).astype(float)
         u *= u_max
-        np.clip(u, -u_max, u_max, out=u)
+        np.minimum(u, u_max, out=u)
+        np.maximum(u, -u_max, out=u)
         self._x_prev = x.copy()
-        self._u_prev = u.copy()
-        return u
+        self._u_prev = u
+        return u.copy()
 
 
 def save_net(path: str | Path, net: MLP, meta: dict[str, Any]) -> None:
