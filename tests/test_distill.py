@@ -54,6 +54,36 @@ def test_the_files_load_without_pickle_and_give_the_same_outputs(tmp_path):
     assert meta["hidden"] == [16, 16] and meta["inputs"] == N_FEATURES and meta["command"] == "test"
 
 
+def test_the_policy_acts_as_the_network_on_its_features_alone_and_in_a_batch():
+    import gymnasium as gym
+
+    import funnel_env  # noqa: F401
+    from train.netpolicy import NetPolicy, features
+
+    env = gym.make("FunnelArm-v0", scenario="random")
+    task = env.unwrapped.task
+    net = _net(4)
+    alone, batch = NetPolicy(task, net), NetPolicy(task, net)
+    obs, _ = env.reset(seed=11)
+    x_prev, u_prev = obs[1:5].astype(float), 0.0
+    others = np.random.default_rng(5).normal(size=(9, 17)) * 0.1
+    others[:, 0] = 0.0
+    for _ in range(40):
+        a = alone.act(obs)
+        b = batch.act(np.vstack([others, obs]))  # the episode is row 9 of 10
+        row = features(obs[None], x_prev[None], np.array([u_prev]), task.u_max, task.scenario.reference.tf)
+        u = float(np.clip(float(net(row)[0]) * task.u_max, -task.u_max, task.u_max))
+        assert a.shape == (1,) and b.shape == (10, 1)
+        assert a[0] == task.torque_to_action(np.array([u]))[0] == b[9, 0]
+        others[:, 0] += task.dt
+        x_prev, u_prev = obs[1:5].astype(float), u
+        obs, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            break
+    with pytest.raises(ValueError, match="finite"):
+        alone.act(np.full(17, np.nan))
+
+
 # -- DAgger ----------------------------------------------------------------------------------------------
 @pytest.mark.slow
 def test_round_two_is_labelled_on_the_learners_own_states(tmp_path):
