@@ -45,6 +45,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "oracle": (_C + "oracle", "solve the optimal-control lower bound (oracle) of the tracking error per episode"),
     "verify": (_C + "verify", "re-run a sample of the shipped results and report bit-equal or the largest difference"),
     "convert-agent": (_C + "convert_agent", "convert a pickled or foreign SB3 agent to the weights-only format, once"),
+    "distill": (_C + "distill", "distill the MPC into a small network by DAgger (resumable; local processes or Ray)"),
 }
 
 
