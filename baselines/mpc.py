@@ -341,7 +341,7 @@ class MPCPolicy(Policy):
         # evaluated through a function buffer (numpy in and out, no conversions: a tenth of the time)
         self._sj = {"x": np.zeros(4), "u": np.zeros(1), "xn": np.zeros(4), "jac": np.zeros(4)}
         self._sj_buf, self._sj_eval = self._step_jac.buffer()
-        self._sj_views = [memoryview(self._sj[k]) for k in ("x", "u", "xn", "jac")]
+        self._sj_views = [memoryview(self._sj[k]) for k in ("x", "u", "xn", "jac")]  # type: ignore[arg-type]  # ndarray has the buffer protocol
         self._sj_buf.set_arg(0, self._sj_views[0])
         self._sj_buf.set_arg(1, self._sj_views[1])
         self._sj_buf.set_res(0, self._sj_views[2])
@@ -511,7 +511,7 @@ class MPCPolicy(Policy):
             qN[1], qN[6], qN[8] = yref[-1], self.newref.scalar(t + n * h, self._y0[i], self._yf[i])[0], width[-1]
             prev = self._w_prev[i]
             cold = prev is None
-            w = self._rti_start(x) if cold else self._rti_shift(prev, self._shift_by)
+            w = self._rti_start(x) if prev is None else self._rti_shift(prev, self._shift_by)
             w[x0] = x
             lbw[x0], ubw[x0] = x, x
             ok, st, it = True, "", 0

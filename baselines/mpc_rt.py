@@ -293,11 +293,11 @@ class RealTimeQP:
                     "lbh": np.zeros((n, NH)), "ubh": np.zeros((n, NH))}  # fmt: skip
         self._views = []
         for i, key in enumerate(("w", "Q", "qN", "lin", "lbh", "ubh")):
-            self._views.append(memoryview(self._in[key]))
+            self._views.append(memoryview(self._in[key]))  # type: ignore[arg-type]  # ndarray has the buffer protocol
             self._G_buf.set_arg(i, self._views[-1])
         self._qp_data = [np.zeros(self.G.nnz_out(i)) for i in range(self.G.n_out())]
         for i, arr in enumerate(self._qp_data):
-            self._views.append(memoryview(arr))
+            self._views.append(memoryview(arr))  # type: ignore[arg-type]  # ndarray has the buffer protocol
             self._G_buf.set_res(i, self._views[-1])
         self.soft_solves = 0
         self._bufs: dict[int, tuple[Any, Any, dict[str, NDArray], list[memoryview]]] = {}
@@ -316,7 +316,7 @@ class RealTimeQP:
         if key not in self._bufs:
             buf, run = qp.buffer()
             inputs = {qp.name_in(i): np.zeros(qp.nnz_in(i)) for i in range(qp.n_in())}
-            views = [memoryview(a) for a in inputs.values()]
+            views = [memoryview(a) for a in inputs.values()]  # type: ignore[arg-type]  # ndarray has the buffer protocol
             for i, v in enumerate(views):
                 if len(v):
                     buf.set_arg(i, v)
@@ -325,7 +325,7 @@ class RealTimeQP:
         for name, arr in data.items():
             inputs[name][:] = arr
         outs = [np.zeros(qp.nnz_out(i)) for i in range(qp.n_out())]
-        out_views = [memoryview(a) for a in outs]
+        out_views = [memoryview(a) for a in outs]  # type: ignore[arg-type]  # ndarray has the buffer protocol
         for i, v in enumerate(out_views):  # every output given (HPIPM writes them all)
             if len(v):
                 buf.set_res(i, v)
