@@ -49,8 +49,9 @@ from funnel_env.extras import require_extra
 from funnel_env.numerics import NUMERICS_FILE
 from train.config import COMPARE_SEED_BASE, check_episodes
 from train.files import StagedDir, write_csv
+from train.netpolicy import shipped_nets
 from train.rollout import EpisodeBatch, PolicySpec, resolve_policy, run_episodes
-from train.store import agent_labels, read_retrain_config, shipped_agents
+from train.store import AGENTS_DIR, agent_labels, read_retrain_config, shipped_agents
 
 if TYPE_CHECKING:
     from baselines.safety import SafetySpec
@@ -134,7 +135,8 @@ def compare(
     out : path or StagedDir
         Output directory; written in a temporary directory beside it and moved into place when complete.
     policies : list of str, optional
-        Scripted policy names (default: all of :data:`baselines.POLICIES`).
+        Scripted policy names (default: :data:`baselines.POLICIES` but the MPCs, whose rows are shipped, and the
+        shipped networks, ``mpc-net``).
     agents : list of path, optional
         Saved agents (default: :func:`shipped_agents`).
     scenarios : tuple of str
@@ -175,7 +177,10 @@ def compare(
         raise ValueError(f"--scenarios: give at least one of {list(SCENARIO_ORDER)}")
     for sc in scenarios:
         check_scenario(sc, "--scenarios")
-    names = [n for n in POLICIES if n not in SLOW_POLICIES] if policies is None else list(policies)
+    if policies is None:  # every scripted policy but the MPCs (shipped rows), and the shipped networks (mpc-net)
+        names = [n for n in POLICIES if n not in SLOW_POLICIES] + sorted(shipped_nets(AGENTS_DIR))
+    else:
+        names = list(policies)
     agent_list = [str(a) for a in (shipped_agents() if agents is None else agents)]
     if not names and not agent_list:
         raise ValueError("nothing to compare: --policies and --agents are both empty")
