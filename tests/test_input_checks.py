@@ -32,15 +32,14 @@ def test_a_long_horizon_at_a_small_dt_still_names_the_horizon():
 def test_a_damaged_agent_among_robustness_policies_is_named_before_any_job(tmp_path, cli, monkeypatch):
     import funnel_arm.experiments.robustness as rb
 
-    for ext in (".json", ".pkl"):
-        shutil.copy(f"{ROOT}/train/agents/sac{ext}", tmp_path / f"bad{ext}")
+    shutil.copy(f"{ROOT}/train/agents/sac.json", tmp_path / "bad.json")
     (tmp_path / "bad.zip").write_text("garbage")
     monkeypatch.setattr(rb, "run_cell", lambda *a: pytest.fail("a job ran"))
     argv = ["robustness", "--policies", "lqr", str(tmp_path / "bad.zip"), "--criteria", "delay", "--levels", "2"]
     argv += ["--seeds", "1", "--horizon", "0.2", "--no-map", "--no-plots", "--workers", "0"]
     rc, _, err = cli([*argv, "--out", str(tmp_path / "rob")])
     assert_user_error(rc, err, "--policies", "bad", "bad.zip")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.json", "bad.pkl", "bad.zip"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.json", "bad.zip"]
 
 
 @pytest.mark.parametrize("scenarios", [["paper"], ["paper", "random", "long"]])
