@@ -231,3 +231,4 @@ def test_compare_takes_the_shipped_rows_of_both_mpcs(tmp_path):
     for r in rows:
         if r["policy"] in ("mpc", "mpc-funnel"):
             assert r["success_rate"] == 1.0 and float(r["rms_over_oracle"]) >= 1.0
+            assert 0 < r["cpu_us_median"] <= r["cpu_us_p99"]  # the shipped files carry their CPU times
