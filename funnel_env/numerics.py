@@ -152,7 +152,8 @@ def pin(warn: bool = False) -> bool:
     if is_native():
         return False
     if not _state["pinned"]:
-        _state["loaded_before"] = tuple(m for m in _WATCHED if m in sys.modules)
+        # a library imported before (a module set to None in sys.modules blocks its import: not loaded)
+        _state["loaded_before"] = tuple(m for m in _WATCHED if sys.modules.get(m) is not None)
         _state["pinned"] = True
     os.environ.update(pinned_environment())
     loaded = _state["loaded_before"]
