@@ -450,7 +450,7 @@ class MPCPolicy(Policy):
         n, dt = self.n_pred, task.dt
         out = np.zeros(obs.shape[0])
         fallback = np.zeros(obs.shape[0], dtype=bool)
-        status = []
+        status: list[str] = []
         f0 = task.funnels[0]
         for i in range(obs.shape[0]):
             t = float(obs[i, _T])
@@ -479,13 +479,19 @@ class MPCPolicy(Policy):
                 prev = self._w_prev[i]
                 u = float(prev[1]) if prev is not None else 0.0
                 self._w_prev[i] = None if prev is None else self._shift(prev)
-            self.solves += 1
-            status.append(st)
-            out[i] = float(np.clip(u, -task.u_max, task.u_max))
-            self._x_prev[i] = x
-            self._u_prev[i] = out[i]
+            out[i] = self._applied(i, x, u, st, status)
         self.diagnostics = {"fallback": fallback, "d_hat": self._d_hat.copy(), "status": np.array(status)}
         return out
+
+    def _applied(self, i: int, x: NDArray, u: float, status_text: str, status: list[str]) -> float:
+        """Count the solve, remember its status, and return the torque applied to env ``i`` (``u`` clipped to
+        ``u_max``), kept with the state ``x`` for the next step's disturbance estimate."""
+        self.solves += 1
+        status.append(status_text)
+        applied = float(np.clip(u, -self.task.u_max, self.task.u_max))
+        self._x_prev[i] = x
+        self._u_prev[i] = applied
+        return applied
 
     def _torque_rti(self, obs: NDArray) -> NDArray:
         """The real-time solver's torques: SQP iterations from the previous plan shifted by the control period."""
@@ -494,7 +500,7 @@ class MPCPolicy(Policy):
         lay = self._layout
         out = np.zeros(obs.shape[0])
         fallback = np.zeros(obs.shape[0], dtype=bool)
-        status = []
+        status: list[str] = []
         f0 = task.funnels[0]
         Q, qN = self._Q, self._qN  # (their per-step columns are all set below)
         lbw, ubw, x0 = self._lbw, self._ubw, lay["x"][0]
@@ -539,11 +545,7 @@ class MPCPolicy(Policy):
                 k = min(self._shift_by, n - 1)
                 u = float(prev[lay["u"][k]]) if prev is not None else 0.0
                 self._w_prev[i] = None if prev is None else self._rti_shift(prev, self._shift_by)
-            self.solves += 1
-            status.append(st)
-            out[i] = float(np.clip(u, -task.u_max, task.u_max))
-            self._x_prev[i] = x
-            self._u_prev[i] = out[i]
+            out[i] = self._applied(i, x, u, st, status)
         self.diagnostics = {"fallback": fallback, "d_hat": self._d_hat.copy(), "status": np.array(status)}
         return out
 
