@@ -10,7 +10,7 @@ import gymnasium as gym
 import pytest
 
 import funnel_env  # noqa: F401 - registers FunnelArm-v0
-from tests.conftest import assert_user_error
+from tests.conftest import assert_user_error, require
 
 ROOT = funnel_env.__file__.rsplit("/", 2)[0]
 
@@ -30,6 +30,7 @@ def test_a_long_horizon_at_a_small_dt_still_names_the_horizon():
 
 
 def test_a_damaged_agent_among_robustness_policies_is_named_before_any_job(tmp_path, cli, monkeypatch):
+    require("rl")  # the agent is loaded (and found damaged) by stable-baselines3's code
     import funnel_arm.experiments.robustness as rb
 
     shutil.copy(f"{ROOT}/train/agents/sac.json", tmp_path / "bad.json")
