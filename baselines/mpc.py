@@ -25,18 +25,24 @@ Why the terminal cost
     cost pulls the predicted Psi(x_N) onto ybar_ref(t + N dt) and so keeps the unstable mode on the
     trajectory that stays bounded.
 
-Offset-free prediction
-    With ``offset_free=True`` (default) the disturbance is estimated from the last step: ``d_hat`` is the
-    constant torque that, added to the last input in the nominal model, best explains the measured
-    state change (least squares on the linearisation of the step in ``u``). It is held constant over the
-    horizon. With ``offset_free=False`` the prediction uses ``d = 0``.
+Offset-free prediction (``estimator=``)
+    ``"adaptive"`` (the real-time solver's default): an extended Kalman filter on the plant's parameters
+    ``k = l^2 m``, ``c``, ``d`` (eq. (5)) and a torque disturbance, updated at every control step from the
+    measured state change (:func:`adaptive_estimator`). The parameters start at the nominal ones and stay
+    in the box that the task publishes (``task.uncertainty``); the prediction uses the estimated plant and
+    holds the estimated disturbance constant over the horizon. ``"disturbance"`` (the IPOPT solver's
+    only one): the nominal plant, and ``d_hat`` the constant torque that, added to the last input,
+    best explains the measured state change (least squares on the linearisation of the step in ``u``).
+    With ``offset_free=False`` neither: the nominal plant and ``d = 0``.
 
 Solvers (``solver=``)
     ``"rti"`` (default): Gauss-Newton SQP real-time iterations on HPIPM (:mod:`baselines.mpc_rt`), on a
-    prediction grid fixed in time (``interval``, default 10 ms, whatever the control period ``dt``; the
-    plan's first torque is applied for ``dt``, the disturbance estimate is made every control step). Each
-    control step takes ``iterations`` (default 1) SQP iterations from the previous plan shifted by ``dt``;
-    an episode's first solve iterates to convergence (at most :data:`COLD_ITERATIONS`). One stage's
+    prediction grid fixed in time (``interval``, default 10 ms, whatever the control period ``dt``). It
+    solves at the first control step at least ``period`` (default: ``interval``) after its last solve and
+    applies the plan's torque of the current interval in between, so at ``dt`` = 1 ms it solves every
+    tenth step (``period=0``: at every step); the disturbance estimate is made every control step. Each
+    solve takes ``iterations`` (default 1) SQP iterations from the previous plan shifted by the time since
+    it; an episode's first solve iterates to convergence (at most :data:`COLD_ITERATIONS`). One stage's
     functions are generated as C by CasADi, compiled once per machine and cached on disk
     (:func:`baselines.mpc_rt.compiled`). ``"ipopt"``: IPOPT on the whole NLP to convergence at every step,
     on the grid of the control period (the reference; each solve starts from the previous solution and its
@@ -73,7 +79,7 @@ from funnel_env.kernels import BETA_COS_BOUND
 from funnel_env.normal_form import linearization
 
 __all__ = ["MPCPolicy", "FunnelMPCPolicy", "MPC_IPOPT", "MPC_WARM_IPOPT", "DEFAULT_HORIZON", "DEFAULT_INTERVAL",
-           "SOLVERS"]
+           "SOLVERS", "ESTIMATORS", "adaptive_estimator", "adaptive_prior"]
 
 _X = slice(OBS_INDEX["alpha"], OBS_INDEX["beta_dot"] + 1)
 _T = OBS_INDEX["t"]
@@ -83,6 +89,27 @@ DEFAULT_HORIZON = 0.4
 
 DEFAULT_INTERVAL = 0.01
 """The real-time solver's prediction interval in s, whatever the control period."""
+
+ESTIMATORS = {
+    "adaptive": "an extended Kalman filter on k, c, d (in the published box) and a torque disturbance",
+    "disturbance": "the nominal plant and the constant torque that explains the last step",
+}
+"""The MPC's offset-free estimators (``estimator=``)."""
+
+EKF_STATE_STD = (1e-6, 1e-6, 1e-4, 1e-4)
+"""The adaptive estimator's measurement noise: the standard deviation of a step's unexplained state change
+(rad, rad, rad/s, rad/s); the state is measured exactly, this is the model's (the disturbance changing within a
+step, the linearisation)."""
+
+EKF_DISTURBANCE_STEP = 0.05
+"""The adaptive estimator's random walk of the disturbance: its standard deviation per control step, N m."""
+
+EKF_PARAMETER_STEP = 1e-4
+"""The adaptive estimator's random walk of k, c, d per control step, relative to the nominal values."""
+
+EKF_PRIOR = (0.1, 1.0)
+"""The adaptive estimator's prior standard deviations: of k, c, d relative to the nominal values, and of the
+disturbance in N m."""
 
 SOLVERS = {
     "rti": "Gauss-Newton SQP real-time iterations on HPIPM, the stage functions compiled to C (default)",
@@ -129,6 +156,54 @@ def _check_interval(v: Any) -> float:
     return f
 
 
+def adaptive_estimator(task: TaskSpec, substeps: int) -> Any:
+    """One step of the adaptive estimator: the CasADi ``Function`` ``(x_prev, u_prev, z, P, x) -> (z, P)``.
+
+    ``z = (k, c, d, d_u)``: the plant's parameters of eq. (5) and a torque disturbance, ``P`` (4 x 4, as 16
+    numbers column by column) their covariance. The measurement is the state ``x`` after one control
+    period from ``x_prev`` under the torque ``u_prev + d_u`` (:func:`~baselines.symbolic.step_function`,
+    linearised at ``z``); the update is the extended Kalman filter's with the noises of
+    :data:`EKF_STATE_STD`, :data:`EKF_DISTURBANCE_STEP` and :data:`EKF_PARAMETER_STEP`, and ``k, c, d`` are then
+    clipped to the box of ``task.uncertainty`` (``k``'s range from those of ``l`` and ``m``).
+    """
+    ca = casadi()
+    p, un = task.params, task.uncertainty
+    nominal = np.array([p.k, p.c, p.d])
+    lo = nominal * np.array([un.l[0] ** 2 * un.m[0], un.c[0], un.d[0]])
+    hi = nominal * np.array([un.l[1] ** 2 * un.m[1], un.c[1], un.d[1]])
+    F = step_function(task.dt, substeps)
+    x_prev, u_prev, x = ca.SX.sym("x_prev", 4), ca.SX.sym("u_prev"), ca.SX.sym("x", 4)
+    z, P = ca.SX.sym("z", 4), ca.SX.sym("P", 4, 4)
+    x_pred = F(x_prev, u_prev + z[3], ca.repmat(0.0, 1 + N_STAGE_TIMES * substeps, 1), z[:3])
+    H = ca.jacobian(x_pred, z)
+    noise = ca.diag(ca.DM(list((EKF_PARAMETER_STEP * nominal) ** 2) + [EKF_DISTURBANCE_STEP**2]))
+    Pp = P + noise
+    S = H @ Pp @ H.T + ca.diag(ca.DM(np.square(EKF_STATE_STD)))
+    K = ca.solve(S, H @ Pp).T
+    z_new = z + K @ (x - x_pred)
+    z_new = ca.vertcat(ca.fmin(ca.fmax(z_new[:3], lo), hi), z_new[3])
+    P_new = (ca.DM.eye(4) - K @ H) @ Pp
+    return ca.Function("adaptive_step", [x_prev, u_prev, z, ca.vec(P), x], [z_new, ca.vec(P_new)])
+
+
+def adaptive_prior(task: TaskSpec) -> tuple[NDArray, NDArray]:
+    """The adaptive estimator's start ``(z, P)``: the nominal parameters, no disturbance, :data:`EKF_PRIOR`."""
+    p = task.params
+    nominal = np.array([p.k, p.c, p.d])
+    rel, dist = EKF_PRIOR
+    return np.r_[nominal, 0.0], np.diag(np.r_[(rel * nominal) ** 2, dist**2])
+
+
+def _check_period(v: Any) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"period must be a number in [0, 1] s, got {v!r}") from None
+    if isinstance(v, bool) or not 0.0 <= f <= 1.0:
+        raise ValueError(f"period must be a number in [0, 1] s, got {v!r}")
+    return f
+
+
 def _check_weight(name: str, v: Any, positive: bool = False) -> float:
     try:
         f = float(v)
@@ -163,7 +238,11 @@ class MPCPolicy(Policy):
     beta_margin : float
         The B constraint is ``cos beta - 2/3 >= beta_margin``, in [0, 1/3).
     offset_free : bool
-        Estimate the disturbance from the last step (see the module docstring).
+        Estimate the disturbance (and, with ``estimator="adaptive"``, the plant) from the measured states
+        (the module docstring); False: the nominal plant and no disturbance.
+    estimator : str, optional
+        ``"adaptive"`` or ``"disturbance"`` (:data:`ESTIMATORS`); default ``"adaptive"`` for the real-time
+        solver, ``"disturbance"`` (the only one) for IPOPT.
     solver_options : dict, optional
         With ``solver="ipopt"``: IPOPT options added to :data:`MPC_IPOPT`; with ``"rti"``: HPIPM options
         (``mode``, ``iter_max``, ``mu0``, ...; default ``mode="speed"``, ``iter_max=100``). An unknown
@@ -173,6 +252,10 @@ class MPCPolicy(Policy):
     interval : float, optional
         The real-time solver's prediction interval in s, in [0.001, 0.1] (default 0.01); the IPOPT
         solver predicts on ``dt``.
+    period : float, optional
+        The real-time solver's sampling period in s, in [0, 1]: it solves at the first control step at
+        least ``period`` after its last solve and applies its plan's torque in between (default the
+        ``interval``; 0: a solve at every control step). The IPOPT solver solves at every control step.
     iterations : int
         The real-time solver's SQP iterations per control step, in [1, 50] (default 1).
     compile : bool
@@ -203,9 +286,11 @@ class MPCPolicy(Policy):
         funnel_margin: float = 0.05,
         beta_margin: float = 0.01,
         offset_free: bool = True,
+        estimator: str | None = None,
         solver_options: dict[str, Any] | None = None,
         solver: str = "rti",
         interval: float | None = None,
+        period: float | None = None,
         iterations: int = 1,
         compile: bool = True,
         damping: float = DAMPING,
@@ -214,14 +299,24 @@ class MPCPolicy(Policy):
         if not isinstance(solver, str) or solver not in SOLVERS:
             raise ValueError(f"solver must be one of {list(SOLVERS)}, got {solver!r}")
         self.solver_name = solver
+        if estimator is None:
+            estimator = "disturbance" if solver == "ipopt" else "adaptive"
+        if not isinstance(estimator, str) or estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {list(ESTIMATORS)}, got {estimator!r}")
+        if solver == "ipopt" and estimator != "disturbance":
+            raise ValueError(f"estimator: the IPOPT MPC predicts with the nominal plant ('disturbance'), got {estimator!r}")
+        self.estimator = estimator
         if solver == "ipopt":  # today's reference solve: the grid is the control period
             if interval is not None and abs(float(interval) - task.dt) > 1e-12:
                 raise ValueError(f"interval: the IPOPT MPC predicts on the control period dt = {task.dt} s, "
                                  f"got {interval!r}")  # fmt: skip
+            if period is not None:
+                raise ValueError(f"period: the IPOPT MPC solves at every control step, got {period!r}")
             grid = task.dt
         else:
             grid = DEFAULT_INTERVAL if interval is None else _check_interval(interval)
         self.interval = grid
+        self.period = grid if period is None else _check_period(period)
         if horizon is None:  # the multiple of the grid nearest to DEFAULT_HORIZON
             horizon = min(max(1, round(DEFAULT_HORIZON / grid)) * grid, math.floor(task.horizon / grid) * grid)
             horizon = max(horizon, grid)
@@ -331,7 +426,20 @@ class MPCPolicy(Policy):
         self._build_estimator(task)
 
     def _build_estimator(self, task: TaskSpec) -> None:
-        """d x_next / d u of the nominal step over the control period (for the disturbance estimate)."""
+        """The estimator's functions: :func:`adaptive_estimator`, or d x_next / d u of the nominal step over
+        the control period (the disturbance estimate), each evaluated through a buffer on numpy arrays."""
+        if self.estimator == "adaptive":
+            f = adaptive_estimator(task, self.substeps)
+            self._ekf = {"x_prev": np.zeros(4), "u_prev": np.zeros(1), "z": np.zeros(4), "P": np.zeros(16),
+                         "x": np.zeros(4), "z_new": np.zeros(4), "P_new": np.zeros(16)}  # fmt: skip
+            self._ekf_buf, self._ekf_eval = f.buffer()
+            self._ekf_views = {k: memoryview(v) for k, v in self._ekf.items()}  # type: ignore[arg-type]
+            for j, k in enumerate(("x_prev", "u_prev", "z", "P", "x")):
+                self._ekf_buf.set_arg(j, self._ekf_views[k])
+            self._ekf_buf.set_res(0, self._ekf_views["z_new"])
+            self._ekf_buf.set_res(1, self._ekf_views["P_new"])
+            self._prior = adaptive_prior(task)
+            return
         ca = casadi()
         p, S = task.params, self.substeps
         F = step_function(task.dt, S)
@@ -419,6 +527,10 @@ class MPCPolicy(Policy):
         self._x_prev = np.full((n_envs, 4), np.nan)
         self._u_prev = np.zeros(n_envs)
         self._d_hat = np.zeros(n_envs)
+        self._t_plan = np.full(n_envs, np.nan)
+        if self.estimator == "adaptive":
+            self._z = np.tile(self._prior[0], (n_envs, 1))
+            self._P = np.tile(self._prior[1].ravel(order="F"), (n_envs, 1))
 
     def _start_episodes(self, idx: NDArray[np.intp], obs: NDArray) -> None:
         for i in idx:
@@ -429,11 +541,24 @@ class MPCPolicy(Policy):
             self._x_prev[i] = np.nan
             self._u_prev[i] = 0.0
             self._d_hat[i] = 0.0
+            self._t_plan[i] = np.nan
+            if self.estimator == "adaptive":
+                self._z[i], self._P[i] = self._prior[0], self._prior[1].ravel(order="F")
 
     def _estimate_disturbance(self, i: int, x: NDArray) -> float:
-        """The constant torque that best explains the last step's state change (least squares, linearised)."""
+        """The disturbance estimate for env ``i`` at the measured state ``x``: the adaptive estimator's (which
+        also updates the plant's estimate, ``self._z[i, :3]``), or the constant torque that best explains the
+        last step's state change (least squares, linearised)."""
         if not self.offset_free or not np.all(np.isfinite(self._x_prev[i])):
             return 0.0
+        if self.estimator == "adaptive":
+            e = self._ekf
+            e["x_prev"][:], e["u_prev"][0], e["z"][:], e["P"][:], e["x"][:] = (
+                self._x_prev[i], self._u_prev[i], self._z[i], self._P[i], x)  # fmt: skip
+            self._ekf_eval()
+            if np.all(np.isfinite(e["z_new"])) and np.all(np.isfinite(e["P_new"])):
+                self._z[i], self._P[i] = e["z_new"], e["P_new"]
+            return float(self._z[i, 3])
         sj = self._sj
         sj["x"][:] = self._x_prev[i]
         sj["u"][0] = self._u_prev[i]
@@ -483,10 +608,10 @@ class MPCPolicy(Policy):
         self.diagnostics = {"fallback": fallback, "d_hat": self._d_hat.copy(), "status": np.array(status)}
         return out
 
-    def _applied(self, i: int, x: NDArray, u: float, status_text: str, status: list[str]) -> float:
-        """Count the solve, remember its status, and return the torque applied to env ``i`` (``u`` clipped to
-        ``u_max``), kept with the state ``x`` for the next step's disturbance estimate."""
-        self.solves += 1
+    def _applied(self, i: int, x: NDArray, u: float, status_text: str, status: list[str], solved: bool = True) -> float:
+        """Count the solve (if ``solved``), remember its status, and return the torque applied to env ``i`` (``u``
+        clipped to ``u_max``), kept with the state ``x`` for the next step's disturbance estimate."""
+        self.solves += int(solved)
         status.append(status_text)
         applied = float(np.clip(u, -self.task.u_max, self.task.u_max))
         self._x_prev[i] = x
@@ -510,14 +635,22 @@ class MPCPolicy(Policy):
             x = obs[i, _X].astype(float)
             d_hat = self._estimate_disturbance(i, x)
             self._d_hat[i] = d_hat
+            prev = self._w_prev[i]
+            since = t - self._t_plan[i]  # NaN before the episode's first solve
+            if prev is not None and since < self.period - 1e-9:  # between two solves: the plan's torque
+                k = min(int(since / h + 1e-9), n - 1)
+                out[i] = self._applied(i, x, float(prev[lay["u"][k]]), "held", status, solved=False)
+                continue
+            shift = max(0, int(since / h + 0.5)) if math.isfinite(since) else self._shift_by
+            if self.estimator == "adaptive":
+                Q[:, 0:3] = self._z[i, :3]  # the estimated plant's k, c, d
             ref = task.reference_from_obs(obs[i])
             tj = t + steps
             yref, width = ref(tj), f0.width(tj)
             Q[:, 4], Q[:, 5], Q[:, 8], Q[:, 9], Q[:, 12] = d_hat, yref[:-1], yref[1:], width[1:], width[:-1]
             qN[1], qN[6], qN[8] = yref[-1], self.newref.scalar(t + n * h, self._y0[i], self._yf[i])[0], width[-1]
-            prev = self._w_prev[i]
             cold = prev is None
-            w = self._rti_start(x) if prev is None else self._rti_shift(prev, self._shift_by)
+            w = self._rti_start(x) if prev is None else self._rti_shift(prev, shift)
             w[x0] = x
             lbw[x0], ubw[x0] = x, x
             ok, st, it = True, "", 0
@@ -536,17 +669,20 @@ class MPCPolicy(Policy):
                 ok, st = False, f"error: {_first_line(exc)}"
             self.last_iterations = it
             ok = ok and bool(np.all(np.isfinite(w)))
+            self._t_plan[i] = t
             if ok:
                 self._w_prev[i] = w
                 u = float(w[lay["u"][0]])
             else:
                 fallback[i] = True
                 self.fallbacks += 1
-                k = min(self._shift_by, n - 1)
+                k = min(shift, n - 1)
                 u = float(prev[lay["u"][k]]) if prev is not None else 0.0
-                self._w_prev[i] = None if prev is None else self._rti_shift(prev, self._shift_by)
+                self._w_prev[i] = None if prev is None else self._rti_shift(prev, shift)
             out[i] = self._applied(i, x, u, st, status)
         self.diagnostics = {"fallback": fallback, "d_hat": self._d_hat.copy(), "status": np.array(status)}
+        if self.estimator == "adaptive":
+            self.diagnostics["plant"] = self._z[:, :3].copy()
         return out
 
     def _rti_start(self, x: NDArray) -> NDArray:

@@ -167,6 +167,57 @@ def test_prediction_grid_is_fixed_in_time():
     assert MPCPolicy(env.task, solver="ipopt", horizon=0.01).n_pred == 10  # IPOPT predicts on dt
 
 
+def test_at_a_shorter_control_period_it_solves_once_per_period():
+    """At dt = 1 ms the MPC solves every tenth step and applies its plan's torque in between; period=0 solves
+    at every step."""
+    env = FunnelArmEnv("random", dt=0.001)
+    pi, every = MPCPolicy(env.task), MPCPolicy(env.task, period=0.0)
+    obs, _ = env.reset(seed=2)
+    held = []
+    for k in range(25):
+        u = pi.act(obs)
+        every.act(obs)
+        held.append(pi.diagnostics["status"][0] == "held")
+        obs, *_ = env.step(u)
+    assert pi.solves == 3 and every.solves == 25  # steps 0, 10 and 20
+    assert held == [k % 10 != 0 for k in range(25)]
+    assert pi.fallbacks == every.fallbacks == 0
+
+
+@pytest.mark.slow
+def test_adaptive_estimate_moves_towards_the_true_plant():
+    """On a mismatched plant the adaptive estimator's k, c, d end nearer the true ones than the nominal ones
+    are, inside the published box, and the disturbance-only estimator tracks worse on the same episode."""
+    from funnel_env.env import FunnelArmEnv as Env
+
+    factors = (1.15, 0.85, 0.85)
+    env = Env("mismatch")
+    obs, _ = env.reset(seed=0, options={"plant_factors": factors})
+    true, nominal = env.episode.plant, env.task.params
+    pi = MPCPolicy(env.task)
+    assert pi.estimator == "adaptive"
+    while True:
+        obs, _, term, trunc, _ = env.step(pi.act(obs))
+        if term or trunc:
+            break
+    est = pi.diagnostics["plant"][0]
+    truth, nom = np.array([true.k, true.c, true.d]), np.array([nominal.k, nominal.c, nominal.d])
+    assert np.all(np.abs(est - truth) < 0.5 * np.abs(nom - truth)), (est, truth)
+    un = env.task.uncertainty
+    assert un.m[0] * nom[0] - 1e-12 <= est[0] <= un.m[1] * nom[0] + 1e-12
+
+    def rms(policy):
+        o, _ = env.reset(seed=0, options={"plant_factors": factors})
+        rec = EpisodeRecorder(env.dt, env.horizon)
+        while True:
+            o, _, term, trunc, info = env.step(policy.act(o))
+            rec.add(info)
+            if term or trunc:
+                return rec.summary()["rms_error"]
+
+    assert rms(MPCPolicy(env.task)) < 0.7 * rms(MPCPolicy(env.task, estimator="disturbance"))
+
+
 @pytest.mark.slow
 def test_mpc_short_run_tracks_and_is_batched(task):
     """Two sub-environments at once (batched predict) give the same torques as one at a time."""
@@ -209,6 +260,11 @@ def test_mpc_short_run_tracks_and_is_batched(task):
         ({"interval": 0.02, "solver": "ipopt"}, "interval"),
         ({"iterations": 0}, "iterations"),
         ({"damping": -1.0}, "damping"),
+        ({"period": -0.01}, "period"),
+        ({"period": "fast"}, "period"),
+        ({"period": 0.01, "solver": "ipopt"}, "period"),
+        ({"estimator": "kalman"}, "estimator"),
+        ({"estimator": "adaptive", "solver": "ipopt"}, "estimator"),
     ],
 )
 def test_bad_arguments_name_the_parameter(task, kwargs, names):

@@ -306,12 +306,18 @@ QUICK = Preset(4, 8, (0.5, 1.0, 4.0), (0.0, 10.0, 40.0))
 
 
 # -- policies ------------------------------------------------------------------------------------------
-def default_policies() -> list[str]:
-    """Every scripted policy but the slow ones (the MPC: only when named), then every shipped agent."""
-    from baselines import POLICIES, SLOW_POLICIES
-    from train.store import shipped_agents
+DEFAULT_MPCS = ("mpc",)
+"""The MPCs among the default policies (the funnel MPC, of about the same cost, only when named)."""
 
-    return [n for n in POLICIES if n not in SLOW_POLICIES] + [p.stem for p in shipped_agents()]
+
+def default_policies() -> list[str]:
+    """Every scripted policy but the funnel MPC, then every shipped agent and distilled network."""
+    from baselines import POLICIES, SLOW_POLICIES
+    from train.netpolicy import shipped_nets
+    from train.store import AGENTS_DIR, shipped_agents
+
+    scripted = [n for n in POLICIES if n not in SLOW_POLICIES or n in DEFAULT_MPCS]
+    return scripted + [p.stem for p in shipped_agents()] + sorted(shipped_nets(AGENTS_DIR))
 
 
 def check_policies(names: Sequence[str], load: bool = False) -> list[tuple[str, str]]:
