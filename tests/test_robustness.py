@@ -216,15 +216,17 @@ def test_an_episode_that_ends_in_a_non_finite_state_is_a_failure_not_a_crash(tmp
     assert float(rows[0]["success_rate"]) == 0.0
 
 
-def test_the_mpc_runs_only_when_named(tmp_path):
-    """``--policies mpc`` sweeps the nonlinear MPC like any policy; the defaults leave it out (slow)."""
+def test_the_mpc_is_swept_like_any_policy(tmp_path):
+    """``--policies mpc`` sweeps the nonlinear MPC like any policy; the defaults hold it and the shipped
+    networks, not the funnel MPC."""
     import csv
 
     require("opt")
     from funnel_arm.cli import main
     from funnel_arm.experiments.robustness import default_policies
 
-    assert "mpc" not in default_policies() and "funnel-lin" in default_policies()
+    defaults = default_policies()
+    assert {"mpc", "funnel-lin", "mpc-net", "ppo"} <= set(defaults) and "mpc-funnel" not in defaults
     argv = ["robustness", "--out", str(tmp_path / "rob"), "--policies", "mpc", "funnel-lin", "--criteria",
             "torque_noise", "--levels", "torque_noise=0,5", "--horizon", "0.3", "--seeds", "2", "--workers", "0",
             "--no-plots", "--no-map"]  # fmt: skip
