@@ -191,7 +191,7 @@ def run_episode(
         a_mpc = mpc.act(obs)
         u_mpc = float(a_mpc[0]) * (u_max if task.normalize_action else 1.0)
         use_learner = learner is not None and rng.random() >= beta
-        u = float(np.clip(float(learner(row)[0]) * u_max, -u_max, u_max)) if use_learner else u_mpc
+        u = float(np.clip(float(learner.infer(row)[0]) * u_max, -u_max, u_max)) if use_learner else u_mpc
         mpc._u_prev[0] = u  # the MPC's last-input memory: the torque applied (its disturbance estimate uses it)
         X.append(row[0])
         y.append(u_mpc / u_max)
