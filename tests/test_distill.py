@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from train.netpolicy import BLOCK, MLP, N_FEATURES, load_net, save_net, shipped_nets
+from train.netpolicy import MLP, N_FEATURES, load_net, save_net, shipped_nets
 from train.store import AGENTS_DIR
 
 casadi = pytest.importorskip("casadi")
@@ -36,10 +36,10 @@ def _arrays(path: Path) -> dict[str, np.ndarray]:
 def test_a_row_is_the_same_alone_and_anywhere_in_a_batch():
     net = _net()
     x = np.random.default_rng(1).normal(size=(300, N_FEATURES))
-    full = net(x)
-    for i in (0, 17, BLOCK - 1, BLOCK, 299):
-        assert net(x[i : i + 1])[0] == full[i]
-    assert np.array_equal(net(x[::-1])[::-1], full)
+    full = net.infer(x)
+    for i in (0, 1, 17, 298, 299):
+        assert net.infer(x[i : i + 1])[0] == full[i]
+    assert np.array_equal(net.infer(x[::-1])[::-1], full)
 
 
 def test_the_files_load_without_pickle_and_give_the_same_outputs(tmp_path):
@@ -50,7 +50,7 @@ def test_the_files_load_without_pickle_and_give_the_same_outputs(tmp_path):
     assert all(a.dtype != object for a in _arrays(tmp_path / "n.npz").values())
     back, meta = load_net(tmp_path / "n")
     x = np.random.default_rng(2).normal(size=(5, N_FEATURES))
-    assert np.array_equal(back(x), net(x))
+    assert np.array_equal(back(x), net(x)) and np.array_equal(back.infer(x), net.infer(x))
     assert meta["hidden"] == [16, 16] and meta["inputs"] == N_FEATURES and meta["command"] == "test"
 
 
@@ -72,7 +72,7 @@ def test_the_policy_acts_as_the_network_on_its_features_alone_and_in_a_batch():
         a = alone.act(obs)
         b = batch.act(np.vstack([others, obs]))  # the episode is row 9 of 10
         row = features(obs[None], x_prev[None], np.array([u_prev]), task.u_max, task.scenario.reference.tf)
-        u = float(np.clip(float(net(row)[0]) * task.u_max, -task.u_max, task.u_max))
+        u = float(np.clip(float(net.infer(row)[0]) * task.u_max, -task.u_max, task.u_max))
         assert a.shape == (1,) and b.shape == (10, 1)
         assert a[0] == task.torque_to_action(np.array([u]))[0] == b[9, 0]
         others[:, 0] += task.dt

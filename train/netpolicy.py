@@ -38,7 +38,7 @@ from train.errors import CheckpointError
 from train.files import atomic_write, write_json
 
 __all__ = ["FORMAT", "N_FEATURES", "MLP", "NetPolicy", "features", "tanh_rational", "mlp_block", "net_step",
-           "kernels", "save_net", "load_net", "shipped_nets", "net_path", "load_net_policy"]
+           "kernels", "mlp_numpy", "save_net", "load_net", "shipped_nets", "net_path", "load_net_policy"]
 
 FORMAT = "mlp-policy/1"
 """The ``format`` entry of a network's JSON."""
@@ -87,8 +87,9 @@ def tanh_rational(x: float) -> float:
     to float32: within 6e-8 of tanh everywhere (the rational is within 2.6e-8 of tanh on [-9, 9]; beyond
     ±9 tanh rounds to 1 in float32). Evaluated in float32, the same rational is 3.4e-7 off near ±5.9 (the
     Horner sums round), which is why it runs in float64. Odd exactly: ``tanh_rational(-x) == -tanh_rational(x)``.
+    The same code runs compiled on a scalar and in numpy on an array (the same operations, the same bits).
     """
-    z = min(max(float(x), -_TANH_CLAMP), _TANH_CLAMP)
+    z = np.minimum(np.maximum(np.float64(x), -_TANH_CLAMP), _TANH_CLAMP)
     z2 = z * z
     p = -2.76076847742355e-16
     p = p * z2 + 2.00018790482477e-13
@@ -243,20 +244,44 @@ _JIT = {"error_model": "numpy"}
 _KERNELS: dict[str, Any] = {}
 
 
-def kernels() -> dict[str, Any]:
+def kernels() -> dict[str, Any] | None:
     """The compiled :func:`net_step`, :func:`mlp_rows`, :func:`tanh_array` (and their callees), by name.
 
     Compiled once per process on first use, from numba's cache on disk where it can
     (:func:`funnel_env.jitcache.cached_functions`: a generated module named by the hash of these functions'
     source and constants, so a machine compiles them once), else in memory
-    (:func:`funnel_env.jitcache.compile_in_memory`; the same code).
+    (:func:`funnel_env.jitcache.compile_in_memory`; the same code). None without numba (the ``fast`` extra):
+    the policy then runs :func:`mlp_numpy`, the same operations in numpy.
     """
     if not _KERNELS:
+        import importlib.util
+
+        if importlib.util.find_spec("numba") is None:
+            return None
         from funnel_env import jitcache
 
         _KERNELS.update(jitcache.cached_functions("netpolicy", _FUNCTIONS, _JIT)
                         or jitcache.compile_in_memory(_FUNCTIONS, _JIT))  # fmt: skip
     return _KERNELS
+
+
+def mlp_numpy(X: NDArray, net: MLP) -> NDArray:
+    """:func:`mlp_block` in numpy on the float32 rows ``X`` (N, n_in): the outputs (N, n_out), the same bits.
+
+    The same float32 operations in the same order, each over all rows at once: ``g += h[:, k] W[k]`` for
+    ``k`` in order (numpy rounds each product and each sum, as the kernel does: no fused multiply-add), then
+    ``+ b`` and :func:`tanh_rational` on arrays. About 100 times slower than the kernel; for an install
+    without numba.
+    """
+    h = (np.asarray(X, dtype=np.float32) - net.mean) * net.inv_std
+    last = len(net.weights) - 1
+    for layer, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
+        g = np.zeros((h.shape[0], w.shape[1]), dtype=np.float32)
+        for k in range(w.shape[0]):
+            g += h[:, k : k + 1] * w[k]
+        g += b
+        h = g if layer == last else tanh_rational(g)
+    return h
 
 
 @dataclass
@@ -269,6 +294,8 @@ class MLP:
         ``weights[i]`` has shape ``(n_in, n_out)``.
     mean, std : ndarray (float32), shape (n_in,)
         The input normalisation.
+    inv_std : ndarray (float32)
+        ``1 / std`` (set from ``std``).
     packed : ndarray (float32)
         The parameters as :func:`mlp_block` reads them: ``mean``, ``1 / std``, then each layer's weights
         (row-major) and biases (set from the above).
@@ -286,8 +313,8 @@ class MLP:
         self.biases = [np.ascontiguousarray(b, dtype=np.float32) for b in self.biases]
         self.mean = np.asarray(self.mean, dtype=np.float32)
         self.std = np.asarray(self.std, dtype=np.float32)
-        self._inv_std = (1.0 / self.std).astype(np.float32)
-        parts = [self.mean, self._inv_std]
+        self.inv_std = (1.0 / self.std).astype(np.float32)
+        parts = [self.mean, self.inv_std]
         for w, b in zip(self.weights, self.biases, strict=True):
             parts += [w.reshape(-1), b]
         self.packed = np.concatenate(parts).astype(np.float32)
@@ -319,8 +346,11 @@ class MLP:
         X = np.ascontiguousarray(x, dtype=np.float32)
         if X.ndim != 2 or X.shape[1] != self.sizes[0]:
             raise ValueError(f"x must have shape (N, {self.sizes[0]}), got {X.shape}")
+        k = kernels()
+        if k is None:
+            return mlp_numpy(X, self).reshape(-1)
         out = np.empty((X.shape[0], int(self.sizes[-1])), dtype=np.float32)
-        kernels()["mlp_rows"](X, self.packed, self.sizes, out)
+        k["mlp_rows"](X, self.packed, self.sizes, out)
         return out.reshape(-1)
 
     def arrays(self) -> dict[str, NDArray]:
@@ -359,7 +389,8 @@ class NetPolicy(Policy):
         self._t_end = float(self.task.scenario.reference.tf)
         self._u_max = float(self.task.u_max)
         self._normalize = bool(self.task.normalize_action)
-        self._step = kernels()["net_step"]
+        k = kernels()
+        self._step = None if k is None else k["net_step"]
 
     def _allocate(self, n_envs: int) -> None:
         self._x_prev = np.zeros((n_envs, 4))
@@ -375,7 +406,7 @@ class NetPolicy(Policy):
         For a C-contiguous float64 array of the known batch size (or one observation) whose rows are all
         finite and continue their episodes; the kernel checks the last two before it changes anything.
         """
-        if type(obs) is not np.ndarray or obs.dtype != np.float64 or not obs.flags.c_contiguous:
+        if self._step is None or type(obs) is not np.ndarray or obs.dtype != np.float64 or not obs.flags.c_contiguous:
             return None
         if obs.ndim == 1:
             if obs.shape[0] != _OBS_DIM or self.n_envs != 1:
@@ -412,6 +443,13 @@ class NetPolicy(Policy):
 
     def _torque(self, obs: NDArray) -> NDArray:
         o = np.ascontiguousarray(obs, dtype=float)
+        if self._step is None:  # no numba: the same operations in numpy
+            row = features(o, self._x_prev, self._u_prev, self._u_max, self._t_end).astype(np.float32)
+            u = mlp_numpy(row, self.net)[:, 0].astype(float) * self._u_max
+            u = np.maximum(np.minimum(u, self._u_max), -self._u_max)
+            self._x_prev[:] = o[:, _X]
+            self._u_prev[:] = u
+            return u.copy()
         a = np.empty((o.shape[0], 1))
         self._step(o, _KEEP_ARRAY, self._x_prev, self._u_prev, self._t_prev, self._fresh, self.net.packed,
                    self.net.sizes, self._u_max, self._t_end, self._normalize, False, a)  # fmt: skip
