@@ -3,6 +3,8 @@ a row's bits alone and anywhere in a batch, the numpy twin's bits, and the obser
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -145,3 +147,26 @@ def test_a_bad_observation_is_refused_and_changes_nothing(task, bad):
             policy.predict(np.empty((0, 17)))
     after = (policy._x_prev, policy._u_prev, policy._t_prev)
     assert all(np.array_equal(x, y) for x, y in zip(before, after, strict=True))
+
+
+@pytest.mark.slow
+def test_the_kernel_compiled_for_this_cpu_gives_the_generic_kernels_bits(tmp_path):
+    """Native code (this CPU's vector width, FMA if it has it) against the pinned generic CPU's: the same bits,
+    since no operation is fused or reordered."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import numpy as np, funnel_env\n"
+            "from train.netpolicy import load_net\nfrom train.store import AGENTS_DIR\n"
+            "net = load_net(AGENTS_DIR / 'mpc_net')[0]\n"
+            "x = np.random.default_rng(0).normal(size=(301, net.mean.size)) * net.std + net.mean\n"
+            "np.save(r'{out}', net.infer(x))\n")  # fmt: skip
+    root = str(Path(__file__).resolve().parents[1])  # this checkout, not an installed copy
+    path = os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])])
+    env = {**os.environ, "FUNNEL_ARM_NATIVE_MATH": "1", "FUNNEL_ARM_CACHE_DIR": "off", "PYTHONPATH": path}
+    out = tmp_path / "native.npy"
+    subprocess.run([sys.executable, "-c", code.format(out=out)], env=env, check=True, timeout=300)
+    net = load_net(AGENTS_DIR / "mpc_net")[0]
+    x = np.random.default_rng(0).normal(size=(301, net.mean.size)) * net.std + net.mean
+    assert np.array_equal(np.load(out), net.infer(x))
