@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from typing import Any
 
 import numpy as np
 
@@ -49,7 +50,7 @@ def time_policies(policies: dict[str, object], obs: np.ndarray, repeat: int) -> 
     return {k: v / repeat for k, v in total.items()}
 
 
-def _numpy_stack_policy(task: object, net: object) -> object:
+def _numpy_stack_policy(task: Any, net: Any) -> Any:
     """The network policy as it was computed in numpy: a stack of one-row float32 matrix products (the baseline).
 
     Its own short path for finite observations of the known batch size, features written into a float32
@@ -59,10 +60,10 @@ def _numpy_stack_policy(task: object, net: object) -> object:
     from train.netpolicy import _KEEP, _T, _X, NetPolicy
 
     class NumpyStack(NetPolicy):
-        def _fast(self, obs: object) -> None:
+        def _fast(self, obs: Any) -> None:
             return None
 
-        def act(self, obs: object) -> np.ndarray:
+        def act(self, obs: Any) -> np.ndarray:
             o = np.asarray(obs, dtype=float) if isinstance(obs, np.ndarray) else None
             if o is None or o.shape[-1:] != (17,) or o.ndim > 2 or not np.isfinite(o).all():
                 return super().act(obs)
@@ -98,7 +99,7 @@ def _numpy_stack_policy(task: object, net: object) -> object:
             self._u_prev = u
             return u.copy()
 
-    return NumpyStack(task, net.net, "numpy")  # type: ignore[attr-defined]
+    return NumpyStack(task, net.net, "numpy")
 
 
 def main(argv: list[str] | None = None) -> None:

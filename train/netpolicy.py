@@ -77,7 +77,7 @@ _TANH_CLAMP = 9.0
 """Where :func:`tanh_rational` clamps its argument: beyond it tanh rounds to 1 in float32."""
 
 
-def tanh_rational(x: float) -> float:
+def tanh_rational(x: float | NDArray) -> float | NDArray:
     """tanh of a float32 ``x`` from ``+ * /`` only, so that it rounds the same on every CPU; float32.
 
     The C library's tanh (and numpy's, and the ``exp``/``expm1`` it may call) is not used: glibc picks a
@@ -270,8 +270,8 @@ def mlp_numpy(X: NDArray, net: MLP) -> NDArray:
 
     The same float32 operations in the same order, each over all rows at once: ``g += h[:, k] W[k]`` for
     ``k`` in order (numpy rounds each product and each sum, as the kernel does: no fused multiply-add), then
-    ``+ b`` and :func:`tanh_rational` on arrays. About 100 times slower than the kernel; for an install
-    without numba.
+    ``+ b`` and :func:`tanh_rational` on arrays. For an install without numba: about 100 times slower than
+    the kernel on one row, 5 times on 256.
     """
     h = (np.asarray(X, dtype=np.float32) - net.mean) * net.inv_std
     last = len(net.weights) - 1
