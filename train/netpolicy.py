@@ -1,4 +1,4 @@
-"""A small MLP policy in numpy, saved without pickle: the network distilled from the MPC (``mpc-net``).
+"""A small MLP policy, saved without pickle: the network distilled from the MPC (``mpc-net``).
 
 The network sees what the MPC sees (:func:`features`): the observation (its time clipped to the end of the
 reference's transition, without the funnel), the last step's state change and the torque applied over it,
@@ -13,12 +13,14 @@ fastmath), and tanh is a rational function of ``+ * /`` only (:func:`tanh_ration
 so a row's torque is the same bit for bit alone or anywhere in a batch, and on any x86-64 CPU (the
 kernel is compiled for a generic CPU under the pinned numerics, :mod:`funnel_env.numerics`).
 :meth:`MLP.__call__` is a float64 numpy reference of the same network (for the fit's figures and the tests);
-:meth:`MLP.infer` runs the kernel's network on given feature rows.
+:meth:`MLP.infer` runs the kernel's network on given feature rows. Without numba (the ``fast`` extra) the
+policy and :meth:`MLP.infer` run :func:`mlp_numpy`, the same operations in numpy (the same bits, slower).
 
 Files: ``NAME.json`` (what it is: the architecture, the input normalisation, how it was trained) and
 ``NAME.npz`` (the weights, read with ``numpy.load(allow_pickle=False)``). A file pair whose JSON has
 ``"format": "mlp-policy/1"`` in :data:`~train.store.AGENTS_DIR` is a shipped network, loaded by name
-(:func:`shipped_nets`).
+(:func:`shipped_nets`). The ``block_rows`` entry of older files (rows per matrix product of the numpy
+inference before the kernel) is ignored.
 """
 
 from __future__ import annotations
