@@ -76,7 +76,7 @@ def features(obs: NDArray, x_prev: NDArray, u_prev: NDArray, u_max: float, t_end
 _IT = OBS_INDEX["t"]
 _IX = OBS_INDEX["alpha"]
 _TANH_CLAMP = 9.0
-"""Where :func:`tanh_rational` clamps its argument: beyond it tanh rounds to 1 in float32."""
+"""Where :func:`tanh_rational` clamps its argument (there ``1 - tanh`` is 3e-8, half a float32 step below 1)."""
 
 
 def tanh_rational(x: float | NDArray) -> float | NDArray:
@@ -86,8 +86,8 @@ def tanh_rational(x: float | NDArray) -> float | NDArray:
     variant of these for the CPU at run time, which could give other last bits on another CPU. This is
     Eigen's 13/6 rational (``generic_fast_tanh_float``: an odd numerator of degree 13 over an even
     denominator of degree 6, Horner in ``x**2``), evaluated in float64 on ``x`` clamped to ±9 and rounded
-    to float32: within 6e-8 of tanh everywhere (the rational is within 2.6e-8 of tanh on [-9, 9]; beyond
-    ±9 tanh rounds to 1 in float32). Evaluated in float32, the same rational is 3.4e-7 off near ±5.9 (the
+    to float32: within 6e-8 of tanh everywhere (the rational is within 2.6e-8 of tanh on [-9, 9], and
+    ``1 - tanh(9)`` is 3e-8). Evaluated in float32, the same rational is 3.4e-7 off near ±5.9 (the
     Horner sums round), which is why it runs in float64. Odd exactly: ``tanh_rational(-x) == -tanh_rational(x)``.
     The same code runs compiled on a scalar and in numpy on an array (the same operations, the same bits).
     """
