@@ -107,6 +107,11 @@ EKF_DISTURBANCE_STEP = 0.05
 EKF_PARAMETER_STEP = 1e-4
 """The adaptive estimator's random walk of k, c, d per control step, relative to the nominal values."""
 
+EKF_DISTURBANCE_MAX = 1.0
+"""The adaptive estimator keeps its disturbance in [-EKF_DISTURBANCE_MAX u_max, EKF_DISTURBANCE_MAX u_max]: under
+measurement noise an unbounded estimate follows the noise (at 0.01 rad of noise on the angles the MPC then
+loses every episode; bounded, it keeps them)."""
+
 EKF_PRIOR = (0.1, 1.0)
 """The adaptive estimator's prior standard deviations: of k, c, d relative to the nominal values, and of the
 disturbance in N m."""
@@ -163,8 +168,9 @@ def adaptive_estimator(task: TaskSpec, substeps: int) -> Any:
     numbers column by column) their covariance. The measurement is the state ``x`` after one control
     period from ``x_prev`` under the torque ``u_prev + d_u`` (:func:`~baselines.symbolic.step_function`,
     linearised at ``z``); the update is the extended Kalman filter's with the noises of
-    :data:`EKF_STATE_STD`, :data:`EKF_DISTURBANCE_STEP` and :data:`EKF_PARAMETER_STEP`, and ``k, c, d`` are then
-    clipped to the box of ``task.uncertainty`` (``k``'s range from those of ``l`` and ``m``).
+    :data:`EKF_STATE_STD`, :data:`EKF_DISTURBANCE_STEP` and :data:`EKF_PARAMETER_STEP`; ``k, c, d`` are then
+    clipped to the box of ``task.uncertainty`` (``k``'s range from those of ``l`` and ``m``) and ``d_u`` to
+    :data:`EKF_DISTURBANCE_MAX` times ``u_max``.
     """
     ca = casadi()
     p, un = task.params, task.uncertainty
@@ -181,7 +187,8 @@ def adaptive_estimator(task: TaskSpec, substeps: int) -> Any:
     S = H @ Pp @ H.T + ca.diag(ca.DM(np.square(EKF_STATE_STD)))
     K = ca.solve(S, H @ Pp).T
     z_new = z + K @ (x - x_pred)
-    z_new = ca.vertcat(ca.fmin(ca.fmax(z_new[:3], lo), hi), z_new[3])
+    dmax = EKF_DISTURBANCE_MAX * task.u_max
+    z_new = ca.vertcat(ca.fmin(ca.fmax(z_new[:3], lo), hi), ca.fmin(ca.fmax(z_new[3], -dmax), dmax))
     P_new = (ca.DM.eye(4) - K @ H) @ Pp
     return ca.Function("adaptive_step", [x_prev, u_prev, z, ca.vec(P), x], [z_new, ca.vec(P_new)])
 

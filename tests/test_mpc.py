@@ -219,6 +219,23 @@ def test_adaptive_estimate_moves_towards_the_true_plant():
 
 
 @pytest.mark.slow
+def test_adaptive_estimate_survives_measurement_noise():
+    """Under 0.01 rad (0.1 rad/s) of measurement noise the adaptive MPC keeps the funnel and B: its disturbance
+    estimate is bounded (unbounded, it follows the noise and the episode is lost)."""
+    from funnel_env.imperfections import Imperfections
+
+    env = FunnelArmEnv("random", imperfections=Imperfections(obs_noise_std=(0.01, 0.01, 0.1, 0.1)))
+    pi = MPCPolicy(env.task)
+    obs, _ = env.reset(seed=2000001)
+    while True:
+        obs, _, term, trunc, info = env.step(pi.act(obs))
+        if term or trunc:
+            break
+    assert trunc and not term
+    assert np.all(np.abs(pi.diagnostics["d_hat"]) <= env.task.u_max)
+
+
+@pytest.mark.slow
 def test_mpc_short_run_tracks_and_is_batched(task):
     """Two sub-environments at once (batched predict) give the same torques as one at a time."""
     env = FunnelArmEnv("random", horizon=0.2)
