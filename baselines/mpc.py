@@ -37,10 +37,11 @@ Offset-free prediction (``estimator=``)
 
 Solvers (``solver=``)
     ``"rti"`` (default): Gauss-Newton SQP real-time iterations on HPIPM (:mod:`baselines.mpc_rt`), on a
-    prediction grid fixed in time (``interval``, default 10 ms, whatever the control period ``dt``). It
-    solves at the first control step at least ``period`` (default: ``interval``) after its last solve and
-    applies the plan's torque of the current interval in between, so at ``dt`` = 1 ms it solves every
-    tenth step (``period=0``: at every step); the disturbance estimate is made every control step. Each
+    prediction grid fixed in time (``interval``, default 20 ms, the funnel MPC's 10 ms, whatever the
+    control period ``dt``). It solves at the first control step at least ``period`` (default: ``interval``)
+    after its last solve and applies the plan's torque of the current interval in between, so at ``dt`` =
+    10 ms it solves every second step (``period=0``: at every step); the disturbance estimate is made every
+    control step. Each
     solve takes ``iterations`` (default 1) SQP iterations from the previous plan shifted by the time since
     it; an episode's first solve iterates to convergence (at most :data:`COLD_ITERATIONS`). One stage's
     functions are generated as C by CasADi, compiled once per machine and cached on disk
@@ -79,7 +80,7 @@ from funnel_env.kernels import BETA_COS_BOUND
 from funnel_env.normal_form import linearization
 
 __all__ = ["MPCPolicy", "FunnelMPCPolicy", "MPC_IPOPT", "MPC_WARM_IPOPT", "DEFAULT_HORIZON", "DEFAULT_INTERVAL",
-           "SOLVERS", "ESTIMATORS", "adaptive_estimator", "adaptive_prior"]
+           "FUNNEL_INTERVAL", "SOLVERS", "ESTIMATORS", "adaptive_estimator", "adaptive_prior"]
 
 _X = slice(OBS_INDEX["alpha"], OBS_INDEX["beta_dot"] + 1)
 _T = OBS_INDEX["t"]
@@ -87,8 +88,13 @@ _T = OBS_INDEX["t"]
 DEFAULT_HORIZON = 0.4
 """Default prediction horizon in s (rounded to a multiple of the control period)."""
 
-DEFAULT_INTERVAL = 0.01
-"""The real-time solver's prediction interval in s, whatever the control period."""
+DEFAULT_INTERVAL = 0.02
+"""The real-time MPC's prediction interval and sampling period in s, whatever the control period: 20 intervals
+of 20 ms over the 0.4 s horizon (40 of 10 ms track 1 % closer to the oracle at about four times the CPU time)."""
+
+FUNNEL_INTERVAL = 0.01
+"""The funnel MPC's prediction interval in s: its cost is a sum over the stages, and on a 20 ms grid it tracks
+about 20 % worse."""
 
 ESTIMATORS = {
     "adaptive": "an extended Kalman filter on k, c, d (in the published box) and a torque disturbance",
@@ -257,8 +263,8 @@ class MPCPolicy(Policy):
     solver : str
         ``"rti"`` (default) or ``"ipopt"`` (:data:`SOLVERS`, the module docstring).
     interval : float, optional
-        The real-time solver's prediction interval in s, in [0.001, 0.1] (default 0.01); the IPOPT
-        solver predicts on ``dt``.
+        The real-time solver's prediction interval in s, in [0.001, 0.1] (default :data:`DEFAULT_INTERVAL`,
+        0.02; the funnel MPC's :data:`FUNNEL_INTERVAL`, 0.01); the IPOPT solver predicts on ``dt``.
     period : float, optional
         The real-time solver's sampling period in s, in [0, 1]: it solves at the first control step at
         least ``period`` after its last solve and applies its plan's torque in between (default the
@@ -281,6 +287,7 @@ class MPCPolicy(Policy):
 
     name = "mpc"
     cost = "track"
+    default_interval = DEFAULT_INTERVAL
 
     def __init__(
         self,
@@ -321,7 +328,7 @@ class MPCPolicy(Policy):
                 raise ValueError(f"period: the IPOPT MPC solves at every control step, got {period!r}")
             grid = task.dt
         else:
-            grid = DEFAULT_INTERVAL if interval is None else _check_interval(interval)
+            grid = self.default_interval if interval is None else _check_interval(interval)
         self.interval = grid
         self.period = grid if period is None else _check_period(period)
         if horizon is None:  # the multiple of the grid nearest to DEFAULT_HORIZON
@@ -775,6 +782,7 @@ class FunnelMPCPolicy(MPCPolicy):
 
     name = "mpc-funnel"
     cost = "funnel"
+    default_interval = FUNNEL_INTERVAL
 
     def __init__(self, task: TaskSpec, solver: str = "rti", damping: float = FUNNEL_DAMPING, **kwargs: Any) -> None:
         if solver != "rti":

@@ -43,11 +43,11 @@ def test_registered_but_not_in_default_lists():
 @pytest.mark.slow
 def test_mpc_succeeds_on_paper(task):
     pi = make_policy("mpc", task)
-    assert pi.solver_name == "rti" and pi.n_pred == 40
+    assert pi.solver_name == "rti" and (pi.n_pred, pi.interval) == (20, 0.02)
     s = _episode("paper", pi)
     assert s["success"]
     assert s["rms_error"] < 0.0016  # the oracle 0.0014, (23) 0.040 on this episode
-    assert pi.fallbacks == 0 and pi.solves == 300
+    assert pi.fallbacks == 0 and pi.solves == 150  # every second 10 ms step
 
 
 @pytest.mark.slow
@@ -84,12 +84,13 @@ def _states(n_steps=(119, 200, 260)):
 @pytest.mark.slow
 def test_real_time_first_torque_equals_ipopt():
     """From a cold start the real-time solver iterates (at most 30 damped SQP iterations): its first torque is
-    IPOPT's to 2e-2 N m (0.4 % of u_max; the cost is flat along some torque sequences, where the damped
-    iterations move slowly: on 5 of these 6 states the torques agree to 1e-5 N m, on one to 1e-2)."""
+    IPOPT's on the same grid (40 x 10 ms) to 2e-2 N m (0.4 % of u_max; the cost is flat along some torque
+    sequences, where the damped iterations move slowly: on 5 of these 6 states the torques agree to 1e-5 N m,
+    on one to 1e-2)."""
     diffs = []
     for task, obs in _states():
         u_ip = MPCPolicy(task, solver="ipopt").act(obs)[0]
-        u_rt = MPCPolicy(task).act(obs)[0]
+        u_rt = MPCPolicy(task, interval=0.01).act(obs)[0]
         diffs.append(abs(u_ip - u_rt))
     assert max(diffs) < 2e-2, diffs
     assert sorted(diffs)[-2] < 1e-4, diffs
@@ -111,8 +112,8 @@ def test_no_c_compiler_runs_uncompiled_and_warns_once(task, monkeypatch):
     monkeypatch.setattr(mpc_rt, "find_compiler", lambda: None)
     monkeypatch.setattr(mpc_rt, "_warned_no_compiler", False)
     with pytest.warns(RuntimeWarning, match="no C compiler") as caught:
-        a = MPCPolicy(task, horizon=0.05)
-        b = MPCPolicy(task, horizon=0.05)
+        a = MPCPolicy(task, horizon=0.04)
+        b = MPCPolicy(task, horizon=0.04)
     assert sum("no C compiler" in str(w.message) for w in caught) == 1
     assert a.build == b.build == "uncompiled"
     assert np.isfinite(a.act(FunnelArmEnv("paper").reset(seed=0)[0])).all()
@@ -127,7 +128,7 @@ _BUILD = """
 from baselines.mpc import MPCPolicy
 from funnel_env.env import FunnelArmEnv
 env = FunnelArmEnv("paper")
-pi = MPCPolicy(env.task, horizon=0.03)
+pi = MPCPolicy(env.task, horizon=0.04)
 print(pi.build, repr(float(pi.act(env.reset(seed=0)[0])[0])))
 """
 
@@ -156,10 +157,12 @@ def test_a_damaged_cache_file_is_rebuilt(tmp_path):
 
 
 def test_prediction_grid_is_fixed_in_time():
-    """With dt = 1 ms the real-time MPC still predicts 40 intervals of 10 ms (the same cost per solve)."""
+    """With dt = 1 ms the real-time MPC still predicts 20 intervals of 20 ms (the same cost per solve), the
+    funnel MPC 40 of 10 ms."""
     env = FunnelArmEnv("paper", dt=0.001)
     pi = MPCPolicy(env.task)
-    assert (pi.n_pred, pi.interval) == (40, 0.01)
+    assert (pi.n_pred, pi.interval) == (20, 0.02)
+    assert (FunnelMPCPolicy(env.task).n_pred, FunnelMPCPolicy(env.task).interval) == (40, 0.01)
     obs, _ = env.reset(seed=0)
     for _ in range(3):
         obs, *_ = env.step(pi.act(obs))
@@ -168,10 +171,10 @@ def test_prediction_grid_is_fixed_in_time():
 
 
 def test_at_a_shorter_control_period_it_solves_once_per_period():
-    """At dt = 1 ms the MPC solves every tenth step and applies its plan's torque in between; period=0 solves
-    at every step."""
+    """At dt = 1 ms the MPC with a 10 ms interval solves every tenth step and applies its plan's torque in
+    between; period=0 solves at every step."""
     env = FunnelArmEnv("random", dt=0.001)
-    pi, every = MPCPolicy(env.task), MPCPolicy(env.task, period=0.0)
+    pi, every = MPCPolicy(env.task, interval=0.01), MPCPolicy(env.task, interval=0.01, period=0.0)
     obs, _ = env.reset(seed=2)
     held = []
     for k in range(25):
@@ -297,7 +300,7 @@ def test_funnel_mpc_has_only_the_real_time_solver(task):
 
 def test_real_time_solver_failure_falls_back_and_is_counted(task):
     """HPIPM with an iteration limit of 0 fails every QP: the policy falls back, counts it and never raises."""
-    pi = MPCPolicy(task, horizon=0.05, solver_options={"iter_max": 0})
+    pi = MPCPolicy(task, horizon=0.05, interval=0.01, solver_options={"iter_max": 0})
     s = _episode("paper", pi, horizon=0.05)
     assert s["steps"] == 5
     assert pi.fallbacks == pi.solves == 5
