@@ -280,7 +280,7 @@ def _compare_runs_seeds(full: bool) -> dict[str, list[int]]:
     return {"paper": scenario_seeds("paper", 100, 20), "mismatch": scenario_seeds("mismatch", 100, 20)[:5]}
 
 
-_SEEDS_CMD = "funnel-arm compare --runs runs --out docs/results/seeds --workers 2 (its funnel-lin rows)"
+_SEEDS_CMD = "funnel-arm compare --runs runs-long --out docs/results/seeds-long (its funnel-lin rows)"
 _ROB_CMD = "funnel-arm robustness --out docs/results/robustness"
 _ROB_COLUMNS = ("episodes", "success_rate", "rms_error", "violation_fraction", "beta_exit_fraction", "max_abs_u")
 
@@ -309,13 +309,13 @@ SAMPLES: tuple[Sample, ...] = (
            ("scenario", "seed", "dt", "horizon"),
            _oracle((("long", 2000000), ("random", 2000000), ("random", 2000001), ("mismatch", 2000001))),
            "funnel-arm oracle --scenario S --episodes N --workers 2 --out docs/results/oracle"),
-    Sample("compare --runs: funnel-lin episodes (paper, 5 of mismatch)", "docs/results/seeds/episodes.csv",
+    Sample("compare --runs: funnel-lin episodes (paper, 5 of mismatch)", "docs/results/seeds-long/episodes.csv",
            ("algo", "seed", "scenario", "episode_seed"), _reference_runs(_compare_runs_seeds(False), "episodes"),
            _SEEDS_CMD),
-    Sample("compare --runs: funnel-lin episodes (every scenario)", "docs/results/seeds/episodes.csv",
+    Sample("compare --runs: funnel-lin episodes (every scenario)", "docs/results/seeds-long/episodes.csv",
            ("algo", "seed", "scenario", "episode_seed"), _reference_runs(_compare_runs_seeds(True), "episodes"),
            _SEEDS_CMD),
-    Sample("compare --runs: funnel-lin summary rows", "docs/results/seeds/runs.csv", ("algo", "seed", "scenario"),
+    Sample("compare --runs: funnel-lin summary rows", "docs/results/seeds-long/runs.csv", ("algo", "seed", "scenario"),
            _reference_runs(_compare_runs_seeds(True), "runs"), _SEEDS_CMD),
     Sample("mpc: mismatch seed 2000000", "docs/results/mpc/episodes.csv", ("policy", "scenario", "seed", "dt"),
            _mpc((("mismatch", 2000000),)),
