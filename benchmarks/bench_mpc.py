@@ -4,11 +4,13 @@ Printed, from one run (one thread):
 
 1. **Per control step**, on ``paper`` and on ``--episodes`` seeds of ``random`` (the compare seeds
    ``2*10**6 + i``), for the real-time MPC (``make_policy("mpc", task)``, its defaults), the IPOPT
-   reference (``solver="ipopt"``) and the funnel MPC (``mpc-funnel``): the CPU time of ``act`` per step
-   (median, p99, max; ``time.process_time``), the wall time (median), SQP or IPOPT iterations per step
+   reference (``solver="ipopt"``), the real-time MPC on the reference's grid (``interval=0.01``) and the
+   funnel MPC (``mpc-funnel``): the CPU time of ``act`` per step (median, p99, max; ``time.process_time``),
+   the same over the steps that solve (the others apply the plan's torque), the wall time (median), SQP or
+   IPOPT iterations per step
    (mean), the real-time factor (the control period over the median CPU time: above 1 is faster than
-   real time), success, RMS error and solver fallbacks of each episode; then the ratio of IPOPT's median
-   to the real-time MPC's on the same episodes.
+   real time), success, RMS error and solver fallbacks of each episode; then the ratios of IPOPT's and the
+   10 ms grid's median per solve to the default real-time MPC's on the same episodes.
 2. ``--build``: the time to build the real-time MPC (``MPCPolicy(task)``) in a fresh process with an
    empty cache directory (the C compiler included) and then in another fresh process from that cache,
    for ``mpc`` and ``mpc-funnel``; the whole process time beside it.
@@ -38,7 +40,8 @@ __all__ = ["time_mpc_episode", "time_build", "time_oracle", "main"]
 
 COMPARE_SEED_BASE = 2_000_000
 
-VARIANTS = {"mpc": ("mpc", {}), "mpc ipopt": ("mpc", {"solver": "ipopt"}), "mpc-funnel": ("mpc-funnel", {})}
+VARIANTS = {"mpc": ("mpc", {}), "mpc ipopt": ("mpc", {"solver": "ipopt"}), "mpc 10 ms": ("mpc", {"interval": 0.01}),
+            "mpc-funnel": ("mpc-funnel", {})}
 """Row label -> (policy name, keyword arguments)."""
 
 
@@ -52,23 +55,29 @@ def time_mpc_episode(scenario: str, seed: int, name: str = "mpc", **kwargs) -> d
     obs, _ = env.reset(seed=seed)
     mpc = make_policy(name, env.task, **kwargs)
     rec = EpisodeRecorder(env.dt, env.horizon)
-    wall, cpu, iters = [], [], []
+    wall, cpu, iters, solved = [], [], [], []
     while True:
         t0, c0 = time.perf_counter(), time.process_time()
         a = mpc.act(obs)
         cpu.append(time.process_time() - c0)
         wall.append(time.perf_counter() - t0)
-        iters.append(mpc.last_iterations)
+        held = str(mpc.diagnostics.get("status", [""])[0]) == "held"
+        solved.append(not held)
+        if not held:
+            iters.append(mpc.last_iterations)
         obs, _, term, trunc, info = env.step(a)
         rec.add(info)
         if term or trunc:
             break
     s = rec.summary()
     c = np.array(cpu)
+    cs = c[np.array(solved)]
     return {
         "dt": env.dt,
         "median": float(np.median(c)),
         "p99": float(np.percentile(c, 99)),
+        "solve_median": float(np.median(cs)),
+        "solve_p99": float(np.percentile(cs, 99)),
         "max": float(c.max()),
         "wall_median": float(np.median(wall)),
         "iterations": float(np.mean(iters)),
@@ -142,22 +151,28 @@ def main(argv: list[str] | None = None) -> int:
     variants = {k: v for k, v in VARIANTS.items() if not (args.skip_ipopt and k == "mpc ipopt")}
     runs = [("paper", COMPARE_SEED_BASE)] + [("random", COMPARE_SEED_BASE + i) for i in range(args.episodes)]
     print("CPU time of act() per control step (ms, one thread)")
-    print(f"{'policy':<11s} {'episode':<15s} {'median':>7s} {'p99':>7s} {'max':>7s} {'wall med':>8s} {'iters':>6s} "
-          f"{'RT factor':>9s} {'success':>7s} {'rms':>9s} {'fallbacks':>9s}")  # fmt: skip
+    print(f"{'policy':<11s} {'episode':<15s} {'median':>7s} {'p99':>7s} {'max':>7s} {'solve med':>9s} "
+          f"{'solve p99':>9s} {'wall med':>8s} {'iters':>6s} {'RT factor':>9s} {'success':>7s} {'rms':>9s} "
+          f"{'fallbacks':>9s}")  # fmt: skip
     med: dict[str, list[float]] = {k: [] for k in variants}
     for label, (name, kw) in variants.items():
         for sc, seed in runs:
             r = time_mpc_episode(sc, seed, name, **kw)
-            med[label].append(r["median"])
+            med[label].append(r["solve_median"])
             print(
                 f"{label:<11s} {sc + ' ' + str(seed):<15s} {1e3 * r['median']:7.3f} {1e3 * r['p99']:7.3f} "
-                f"{1e3 * r['max']:7.1f} {1e3 * r['wall_median']:8.3f} {r['iterations']:6.1f} "
+                f"{1e3 * r['max']:7.1f} {1e3 * r['solve_median']:9.3f} {1e3 * r['solve_p99']:9.3f} "
+                f"{1e3 * r['wall_median']:8.3f} {r['iterations']:6.1f} "
                 f"{r['dt'] / r['median']:9.1f} {str(r['success']):>7s} {r['rms_error']:9.6f} {r['fallbacks']:9d}",
                 flush=True,
             )
     if "mpc ipopt" in med and med["mpc"]:
         ratio = np.array(med["mpc ipopt"]) / np.array(med["mpc"])
-        print(f"\nIPOPT's median CPU per step over the real-time MPC's, per episode: "
+        print(f"\nIPOPT's median CPU per solve over the real-time MPC's, per episode: "
+              f"{', '.join(f'{x:.1f}' for x in ratio)}")  # fmt: skip
+    if "mpc 10 ms" in med and med["mpc"]:
+        ratio = np.array(med["mpc 10 ms"]) / np.array(med["mpc"])
+        print(f"The 10 ms grid's median CPU per solve over the default's, per episode: "
               f"{', '.join(f'{x:.1f}' for x in ratio)}")  # fmt: skip
 
     if args.oracle_episodes:
