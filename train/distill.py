@@ -22,7 +22,9 @@ processes or Ray).
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -36,7 +38,18 @@ from train.config import ENV_ID, TRAIN_SEED_LIMIT
 from train.files import atomic_write, write_json
 from train.netpolicy import MLP, N_FEATURES, features, load_net, save_net
 
-__all__ = ["DistillConfig", "default_betas", "run_episode", "fit", "dagger", "load_rounds", "check_out", "CONFIG_FILE"]
+__all__ = [
+    "DistillConfig",
+    "default_betas",
+    "run_episode",
+    "fit",
+    "dagger",
+    "load_rounds",
+    "check_out",
+    "seed_runs",
+    "CONFIG_FILE",
+    "NET_NAME",
+]
 
 CONFIG_FILE = "distill.json"
 """The run's configuration in its directory (a restart must match it)."""
@@ -328,6 +341,61 @@ def check_out(config: DistillConfig, out: str | Path, flag: str = "out") -> int:
             diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
             raise ValueError(f"{flag}: {out} holds a distillation with other settings ({', '.join(diff)})")
     return len(load_rounds(out)) if out.is_dir() else 0
+
+
+def seed_runs(
+    config: DistillConfig, out: str | Path, seeds: Sequence[int], flag: str = "out"
+) -> list[tuple[DistillConfig, Path, int]]:
+    """The distillations of several seeds, ``out/seed-S`` each (the layout of a training sweep), checked.
+
+    Each is an ordinary distillation of ``config`` with ``seed = S`` (:func:`dagger` on ``out/seed-S``). Every
+    one is checked before any starts, so that a bad one loses nothing.
+
+    Parameters
+    ----------
+    config : DistillConfig
+        The settings of every seed (its own ``seed`` is replaced).
+    out : str or Path
+        The directory of the seeds' runs: new, empty, or holding ``seed-S`` directories only (and hidden
+        lock files).
+    seeds : sequence of int
+        Distinct seeds, each in ``[0, TRAIN_SEED_LIMIT)``.
+    flag : str
+        How messages name ``out``.
+
+    Returns
+    -------
+    list of (DistillConfig, Path, int)
+        Per seed in the order given: its configuration, its run directory and its rounds already finished.
+
+    Raises
+    ------
+    ValueError
+        No seeds, a seed twice or out of range (naming ``seeds``); ``out`` a file or holding something other
+        than seed directories, or a seed directory that cannot hold its run (:func:`check_out`; naming ``flag``).
+    """
+    seeds = list(seeds)
+    if not seeds:
+        raise ValueError("seeds: empty; give at least one seed")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds: a seed is given twice in {seeds!r}")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{flag}: {out} is a file, not a directory")
+    if out.is_dir():
+        for entry in sorted(out.iterdir()):
+            if not entry.name.startswith(".") and not (entry.is_dir() and re.fullmatch(r"seed-\d+", entry.name)):
+                raise ValueError(f"{flag}: {out} holds {entry.name}, which is not a seed's distillation (seed-S); "
+                                 "give a new or empty directory")  # fmt: skip
+    runs = []
+    for s in seeds:
+        try:
+            cfg = dataclasses.replace(config, seed=s)
+        except ValueError as exc:
+            raise ValueError(f"seeds: {exc}") from None
+        run_dir = out / f"seed-{int(s)}"
+        runs.append((cfg, run_dir, check_out(cfg, run_dir, flag)))
+    return runs
 
 
 def dagger(

@@ -3,6 +3,10 @@
 The episodes of each round run as jobs of :mod:`funnel_arm.experiments.executor` (local worker processes,
 or Ray with ``--ray-address``/``RAY_ADDRESS``); a progress bar counts them. The run directory is resumable:
 a restart with the same settings continues after the last finished round.
+
+``--seeds 0-4 --out runs/mpc-net`` runs one ordinary distillation per seed, one after the other, into
+``runs/mpc-net/seed-S/`` (the layout of ``funnel-arm sweep``, which ``funnel-arm compare --runs runs`` evaluates
+and aggregates over the seeds); each records the ``--seed S`` command that makes it alone.
 """
 
 from __future__ import annotations
@@ -33,7 +37,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=finite_float(0.0), default=1e-3, help="Adam's learning rate (default 1e-3)")
     parser.add_argument("--batch", type=int_at_least(1), default=256, help="minibatch rows (default 256)")
     parser.add_argument(
-        "--seed", type=int_at_least(0), default=0, help=f"seed of episodes, mixing and fit, < {TRAIN_SEED_LIMIT}"
+        "--seed", type=int_at_least(0), default=None, help=f"seed of episodes, mixing and fit, < {TRAIN_SEED_LIMIT}"
+    )
+    parser.add_argument(
+        "--seeds", default=None, help="instead: one distillation per seed (0-4, 0,2,5 or 3) into OUT/seed-S/"
     )
     parser.add_argument("--scenario", default="random", help="training scenario (default random, training seeds)")
     parser.add_argument(
@@ -55,6 +62,51 @@ def _mapper(workers: int | None, ray_address: str | None, bar: Any) -> Any:
     return map_episodes
 
 
+def distill_command(config: Any, out: str | Path) -> str:
+    """The ``funnel-arm distill`` command line that makes the distillation of ``config`` in ``out`` alone."""
+    parts = ["funnel-arm distill --out", shlex.quote(str(out)), "--seed", str(config.seed), "--rounds",
+             str(config.rounds), "--episodes-per-round", str(config.episodes), "--steps", str(config.steps),
+             "--hidden", *map(str, config.hidden), "--lr", repr(float(config.lr)), "--batch", str(config.batch),
+             "--scenario", config.scenario]  # fmt: skip
+    if config.horizon is not None:
+        parts += ["--horizon", repr(float(config.horizon))]
+    return " ".join(parts)
+
+
+def _run_seeds(args: argparse.Namespace, config: Any) -> int:
+    """``funnel-arm distill --seeds``: one distillation per seed into ``OUT/seed-S``, one after the other."""
+    from tqdm.auto import tqdm
+
+    from funnel_arm.experiments.sweep import parse_seeds
+    from train.distill import dagger, seed_runs
+    from train.files import DirLock
+
+    if args.seed is not None:
+        raise ValueError("--seeds: cannot be combined with --seed")
+    seeds = parse_seeds(args.seeds, "--seeds")
+    t0 = time.time()
+    seed_runs(config, args.out, seeds, "--out")  # every seed's directory checked before anything is written
+    with DirLock(args.out, "--out"):
+        runs = seed_runs(config, args.out, seeds, "--out")
+        per_run = config.rounds * config.episodes
+        bar = tqdm(total=len(runs) * per_run, initial=sum(done for _, _, done in runs) * config.episodes,
+                   desc="episodes labelled", unit="episode", file=sys.stderr)  # fmt: skip
+        for cfg, run_dir, done in runs:
+            if done == cfg.rounds and (run_dir / "mpc_net.json").is_file():
+                bar.write(f"seed {cfg.seed}: finished ({run_dir / 'mpc_net.json'}), skipped")
+                continue
+            t1 = time.time()
+            with DirLock(run_dir, "--out"):
+                _, meta = dagger(cfg, run_dir, _mapper(args.workers, args.ray_address, bar),
+                                 command=distill_command(cfg, run_dir), log=bar.write, flag="--out")  # fmt: skip
+            bar.write(f"seed {cfg.seed}: wrote {run_dir / 'mpc_net.json'}: {meta['labels']} labels, "
+                      f"{meta['label_seconds']:.0f} s labelling, {meta['fit_seconds']:.0f} s fitting, "
+                      f"{time.time() - t1:.0f} s in this run")  # fmt: skip
+    bar.close()
+    print(f"wrote {len(runs)} distillations into {args.out} (seed-S/mpc_net.json) in {time.time() - t0:.0f} s")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm distill``: 0 when the network is written, 2 on bad input."""
     require_extra("casadi", "torch", what="funnel-arm distill")
@@ -68,14 +120,17 @@ def run(args: argparse.Namespace) -> int:
         get_scenario(args.scenario)
     except ValueError as exc:
         raise ValueError(f"--scenario: {exc}") from None
-    if args.seed >= TRAIN_SEED_LIMIT:
-        raise ValueError(f"--seed must be an integer in [0, {TRAIN_SEED_LIMIT}), got {args.seed}")
+    seed = 0 if args.seed is None else args.seed
+    if seed >= TRAIN_SEED_LIMIT:
+        raise ValueError(f"--seed must be an integer in [0, {TRAIN_SEED_LIMIT}), got {seed}")
     try:
-        config = DistillConfig(rounds=args.rounds, episodes=args.episodes_per_round, seed=args.seed,
+        config = DistillConfig(rounds=args.rounds, episodes=args.episodes_per_round, seed=seed,
                                scenario=args.scenario, horizon=args.horizon, hidden=tuple(args.hidden),
                                steps=args.steps, lr=args.lr, batch=args.batch)  # fmt: skip
     except ValueError as exc:
         raise ValueError(f"--horizon: {exc}") from None
+    if args.seeds is not None:
+        return _run_seeds(args, config)
     command = "funnel-arm distill " + " ".join(shlex.quote(a) for a in sys.argv[2:])
     t0 = time.time()
     with DirLock(args.out, "--out"):

@@ -35,7 +35,8 @@ algorithm; its score on a scenario is the mean over that scenario's held-out epi
 * Time to success (scenario ``training``): ``time_to_success_s`` and ``time_to_success_steps``, IQM and
   mean over the runs that reached 95 % held-out success during training (``n_runs`` counts them);
   ``reached_success`` (estimator ``fraction``) is the fraction of runs that did. ``wall_time_s``: the
-  training wall time of the runs.
+  training wall time of the runs. Runs without ``timesteps`` (the distillations of ``mpc-net``, which
+  have no periodic evaluation) have no time to success; their ``wall_time_s`` is labelling plus fitting.
 * Profiles (``random`` and ``mismatch``, the scenarios with many episodes): the fraction of all
   episodes of all runs with RMS error <= tau (an episode that ended early, out of B, counts as never
   <= tau); the runs have the same episode seeds, so this is the mean over runs of their fractions. The
@@ -381,16 +382,20 @@ def aggregate_rows(rows: list[dict[str, Any]], reps: int | None = None) -> list[
         if all(s is None for s in first):
             continue  # a reference policy: no training
         trained = [r for s, r in first.items() if s is not None]
-        reached = [r for r in trained if math.isfinite(r["time_to_success_s"])]
-        out += _estimate_rows(algo, "training", "time_to_success_s", [r["time_to_success_s"] for r in reached], reps)
-        out += _estimate_rows(
-            algo, "training", "time_to_success_steps", [r["time_to_success_steps"] for r in reached], reps
-        )
-        frac = [float(math.isfinite(r["time_to_success_s"])) for r in trained]
-        v, lo, hi = interval_estimates(
-            np.asarray(frac).reshape(-1, 1), lambda a: np.array([np.mean(a)]), f"{algo}|training|reached", reps
-        )
-        out.append(_row(algo, "training", "reached_success", "fraction", v[0], lo[0], hi[0], len(trained)))
+        stepped = [r for r in trained if math.isfinite(r["timesteps"])]  # not a distillation (no timesteps)
+        if stepped:
+            reached = [r for r in stepped if math.isfinite(r["time_to_success_s"])]
+            out += _estimate_rows(
+                algo, "training", "time_to_success_s", [r["time_to_success_s"] for r in reached], reps
+            )
+            out += _estimate_rows(
+                algo, "training", "time_to_success_steps", [r["time_to_success_steps"] for r in reached], reps
+            )
+            frac = [float(math.isfinite(r["time_to_success_s"])) for r in stepped]
+            v, lo, hi = interval_estimates(
+                np.asarray(frac).reshape(-1, 1), lambda a: np.array([np.mean(a)]), f"{algo}|training|reached", reps
+            )
+            out.append(_row(algo, "training", "reached_success", "fraction", v[0], lo[0], hi[0], len(stepped)))
         out += _estimate_rows(algo, "training", "wall_time_s", [r["wall_time_s"] for r in trained], reps)
     return out
 

@@ -63,6 +63,7 @@ __all__ = [
     "train_run",
     "sweep",
     "find_runs",
+    "NET_ALGO",
     "RUNS_COLUMNS",
     "evaluate_run",
     "evaluate_runs",
@@ -604,15 +605,47 @@ def _jobs(todo: list[RunPlan]) -> list[Any]:
 
 
 # -- the runs of a sweep directory ---------------------------------------------------------------------
+NET_ALGO = "mpc-net"
+"""The algorithm of the networks distilled from the MPC (``funnel-arm distill --seeds 0-4 --out runs/mpc-net``):
+a run is ``mpc-net/seed-S/`` with the network ``mpc_net.json`` + ``mpc_net.npz`` (:mod:`train.distill`)."""
+NET_FILE = "mpc_net.json"
+
+
+def _find_net_run(sdir: Path, seed: int) -> None:
+    """ValueError unless ``sdir`` holds the finished distillation of ``seed``."""
+    mj = sdir / NET_FILE
+    if not mj.is_file():
+        if (sdir / "distill.json").is_file():
+            raise ValueError(f"--runs: {sdir} has no {NET_FILE} (unfinished: continue it with funnel-arm distill)")
+        raise ValueError(f"--runs: {sdir} has no {NET_FILE} (not a distillation of funnel-arm distill)")
+    doc = _read_json(mj)
+    cfg = doc.get("config") if isinstance(doc.get("config"), dict) else {}
+    if doc.get("name") != NET_ALGO or cfg.get("seed") != seed:
+        raise ValueError(
+            f"{mj}: foreign run (name {doc.get('name')!r}, seed {cfg.get('seed')!r}; its directory says "
+            f"{NET_ALGO}, seed {seed})"
+        )
+    if not mj.with_suffix(".npz").is_file():
+        raise ValueError(f"--runs: {mj.with_suffix('.npz')} not found")
+
+
+def _model_file(algo: str, run_dir: Path) -> Path:
+    """The file that a run's policy loads from: the network's JSON or the agent's ``model.zip``."""
+    return run_dir / (NET_FILE if algo == NET_ALGO else "model.zip")
+
+
 def find_runs(runs: str | Path) -> list[tuple[str, int, Path]]:
     """The finished runs of a sweep directory, ``(algorithm, seed, run directory)``, sorted.
+
+    A directory ``mpc-net`` (:data:`NET_ALGO`) holds distillations (``seed-S/mpc_net.json``), the others
+    training runs (``ALGO/seed-S/model.json``).
 
     Raises
     ------
     ValueError
         Naming ``--runs`` or the directory that is not a run of a sweep: an entry of ``runs`` that is not an
-        algorithm's directory, a ``seed-S`` whose ``model.json`` is missing, unreadable, or names another
-        algorithm or seed, or an unfinished run.
+        algorithm's directory, a ``seed-S`` whose ``model.json`` (``mpc_net.json``) is missing, unreadable, or
+        names another algorithm or seed, or an unfinished run.
     """
     root = Path(runs)
     if not root.is_dir():
@@ -621,12 +654,13 @@ def find_runs(runs: str | Path) -> list[tuple[str, int, Path]]:
     for adir in sorted(root.iterdir()):
         if adir.name.startswith("."):
             continue
-        algo = algo_of_dir(adir.name)
+        algo = NET_ALGO if adir.name == NET_ALGO else algo_of_dir(adir.name)
         if algo is None or not adir.is_dir():
             raise ValueError(
-                f"--runs: {adir} is not an algorithm's directory of a sweep (ppo, sac-res, td3-res-filter, ...)"
+                f"--runs: {adir} is not an algorithm's directory of a sweep (ppo, sac-res, td3-res-filter, ..., "
+                f"or {NET_ALGO})"
             )
-        spec = parse_algos(algo)[0]
+        spec = parse_algos(algo)[0] if algo != NET_ALGO else None
         for sdir in sorted(adir.iterdir()):
             if sdir.name.startswith("."):
                 continue
@@ -634,6 +668,10 @@ def find_runs(runs: str | Path) -> list[tuple[str, int, Path]]:
             if head != "seed" or not num.isdigit() or not sdir.is_dir():
                 raise ValueError(f"--runs: {sdir} is not a run directory (seed-S)")
             seed = int(num)
+            if spec is None:
+                _find_net_run(sdir, seed)
+                found.append((algo, seed, sdir))
+                continue
             mj = sdir / "model.json"
             if not mj.is_file():
                 raise ValueError(f"--runs: {sdir} has no model.json (unfinished: continue it with funnel-arm sweep)")
@@ -651,7 +689,7 @@ def find_runs(runs: str | Path) -> list[tuple[str, int, Path]]:
                 raise ValueError(f"--runs: {sdir / 'model.zip'} not found")
             found.append((algo, seed, sdir))
     if not found:
-        raise ValueError(f"--runs: {root} holds no runs (ALGO/seed-S/model.json)")
+        raise ValueError(f"--runs: {root} holds no runs (ALGO/seed-S/model.json or {NET_ALGO}/seed-S/{NET_FILE})")
     return sorted(found, key=lambda t: (t[0], t[1]))
 
 
@@ -694,6 +732,9 @@ def evaluate_run(ref: str, label: str, seeds: dict[str, list[int]], dt: float, h
 
 
 def _training_facts(doc: dict[str, Any]) -> dict[str, Any]:
+    if "label_seconds" in doc:  # a distillation: no training steps of its own, no periodic evaluation
+        wall = doc.get("label_seconds", 0.0) + doc.get("fit_seconds", 0.0)
+        return {"timesteps": None, "wall_time_s": round(float(wall), 1)}
     tts = doc.get("time_to_success") or {}
     tv = doc.get("training_violations") or {}
     return {
@@ -759,10 +800,11 @@ def evaluate_runs(
     docs = {}
     for algo, seed, d in found:
         # every model loads
-        resolve_policy(str(d / "model.zip"), f"{algo}/seed-{seed}", flag="--runs", user_flag="--policy")
-        docs[(algo, seed)] = _read_json(d / "model.json")
+        model = _model_file(algo, d)
+        resolve_policy(str(model), f"{algo}/seed-{seed}", flag="--runs", user_flag="--policy")
+        docs[(algo, seed)] = _read_json(model if algo == NET_ALGO else d / "model.json")
     items: list[tuple[str, int | None, str, Path | None]] = [(r, None, r, None) for r in references]
-    items += [(algo, seed, str((d / "model.zip").absolute()), d) for algo, seed, d in found]  # absolute: Ray workers
+    items += [(algo, seed, str(_model_file(algo, d).absolute()), d) for algo, seed, d in found]  # absolute: Ray
     jobs = [
         Job(
             evaluate_run,
