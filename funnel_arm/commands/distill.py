@@ -37,7 +37,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=finite_float(0.0), default=1e-3, help="Adam's learning rate (default 1e-3)")
     parser.add_argument("--batch", type=int_at_least(1), default=256, help="minibatch rows (default 256)")
     parser.add_argument(
-        "--seed", type=int_at_least(0), default=None, help=f"seed of episodes, mixing and fit, < {TRAIN_SEED_LIMIT}"
+        "--seed",
+        type=int_at_least(0),
+        default=None,
+        help=f"seed of episodes, mixing and fit (default 0), < {TRAIN_SEED_LIMIT}",
     )
     parser.add_argument(
         "--seeds", default=None, help="instead: one distillation per seed (0-4, 0,2,5 or 3) into OUT/seed-S/"
