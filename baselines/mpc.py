@@ -318,7 +318,9 @@ class MPCPolicy(Policy):
         if not isinstance(estimator, str) or estimator not in ESTIMATORS:
             raise ValueError(f"estimator must be one of {list(ESTIMATORS)}, got {estimator!r}")
         if solver == "ipopt" and estimator != "disturbance":
-            raise ValueError(f"estimator: the IPOPT MPC predicts with the nominal plant ('disturbance'), got {estimator!r}")
+            raise ValueError(
+                f"estimator: the IPOPT MPC predicts with the nominal plant ('disturbance'), got {estimator!r}"
+            )
         self.estimator = estimator
         if solver == "ipopt":  # today's reference solve: the grid is the control period
             if interval is not None and abs(float(interval) - task.dt) > 1e-12:

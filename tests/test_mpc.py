@@ -177,7 +177,7 @@ def test_at_a_shorter_control_period_it_solves_once_per_period():
     pi, every = MPCPolicy(env.task, interval=0.01), MPCPolicy(env.task, interval=0.01, period=0.0)
     obs, _ = env.reset(seed=2)
     held = []
-    for k in range(25):
+    for _ in range(25):
         u = pi.act(obs)
         every.act(obs)
         held.append(pi.diagnostics["status"][0] == "held")
