@@ -40,6 +40,7 @@ from train.netpolicy import MLP, N_FEATURES, features, load_net, save_net
 
 __all__ = [
     "DistillConfig",
+    "EXPERT",
     "default_betas",
     "run_episode",
     "fit",
@@ -61,6 +62,11 @@ NET_NAME = "mpc_net"
 def default_betas(rounds: int) -> list[float]:
     """The MPC's share per round: 1, 0.5, 0.25, then 0."""
     return [(1.0, 0.5, 0.25)[r] if r < 3 else 0.0 for r in range(rounds)]
+
+
+EXPERT: dict[str, Any] = {"interval": 0.01}
+"""The expert's keyword arguments by default: the real-time MPC on 40 intervals of 10 ms, which tracks about 1 %
+closer to the oracle than its default 20 ms grid (labelling is not bound to the control period)."""
 
 
 @dataclass(frozen=True)
@@ -91,7 +97,7 @@ class DistillConfig:
     betas : tuple of float, optional
         The probability of applying the MPC's torque in each round (default :func:`default_betas`).
     expert : dict
-        Keyword arguments of the expert ``make_policy("mpc", task, **expert)``.
+        Keyword arguments of the expert ``make_policy("mpc", task, **expert)`` (default :data:`EXPERT`).
     """
 
     rounds: int = 8
@@ -104,7 +110,7 @@ class DistillConfig:
     lr: float = 1e-3
     batch: int = 256
     betas: tuple[float, ...] | None = None
-    expert: dict[str, Any] = field(default_factory=dict)
+    expert: dict[str, Any] = field(default_factory=lambda: dict(EXPERT))
 
     def __post_init__(self) -> None:
         from funnel_env.scenarios import get_scenario
@@ -174,7 +180,7 @@ def run_episode(
         Seeds the per-step choice between the MPC and the learner.
     scenario : str
     expert : dict, optional
-        Keyword arguments of ``make_policy("mpc", ...)``.
+        Keyword arguments of ``make_policy("mpc", ...)`` (default :data:`EXPERT`).
     horizon : float, optional
         The episode's length (default the scenario's).
 
@@ -192,7 +198,7 @@ def run_episode(
     obs, _ = env.reset(seed=int(seed))
     task = env.unwrapped.task
     u_max, t_end = task.u_max, float(task.scenario.reference.tf)
-    mpc = _expert(task, scenario, dict(expert or {}))
+    mpc = _expert(task, scenario, dict(EXPERT if expert is None else expert))
     mpc.reset(1)
     learner = None if net is None else MLP.from_arrays(net)
     rng = np.random.default_rng(int(mix_seed))

@@ -745,7 +745,7 @@ def run_robustness(
     dt: float = 0.01,
     map_grid: bool = True,
     figures: Callable[[Path, list[dict[str, Any]], list[dict[str, Any]], list[str]], list[str]] | None = None,
-    progress: Any = sys.stderr,
+    progress: Any = "stderr",
 ) -> SweepResult:
     """Run the robustness sweep and write its files into ``out``.
 
@@ -779,7 +779,7 @@ def run_robustness(
         ``figures(out, rows, map_cells, criteria)`` draws the figures into the output directory once every job
         has succeeded and returns the file names (:func:`funnel_arm.plots.robustness_figures`); default none.
     progress : file or None
-        Where progress lines go.
+        Where progress lines go (default ``"stderr"``: ``sys.stderr`` as it is at the call).
 
     Raises
     ------
@@ -789,6 +789,8 @@ def run_robustness(
     """
     from funnel_env.scenarios import get_scenario
 
+    if isinstance(progress, str) and progress == "stderr":
+        progress = sys.stderr
     if not str(out).strip():
         raise ValueError("--out: empty; give a directory")
     preset = QUICK if quick else DEFAULT

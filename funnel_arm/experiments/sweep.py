@@ -70,6 +70,15 @@ __all__ = [
     "TRAIN_FLAGS",
 ]
 
+STDOUT = "stdout"
+"""The default of the ``progress`` parameters: ``sys.stdout`` as it is at the call (not at import, when a test
+runner may have replaced it by a stream it closes later)."""
+
+
+def _stream(progress: TextIO | None | str) -> TextIO | None:
+    """``sys.stdout`` for :data:`STDOUT`, else ``progress``."""
+    return sys.stdout if progress == STDOUT else progress  # type: ignore[return-value]
+
 TRAIN_FLAGS = {"out": "--out", "resume": "--resume", "env_overrides": "--env-kwarg", "residual": "--residual"}
 """How :func:`train.trainer.train`'s messages name its parameters in ``funnel-arm train`` and in the runs of
 a sweep (each an ordinary ``funnel-arm train`` run): its ``flags``."""
@@ -492,7 +501,7 @@ def sweep(
     seeds: list[int] | str,
     workers: int | None = None,
     ray_address: str | None = None,
-    progress: TextIO | None = sys.stdout,
+    progress: TextIO | None | str = STDOUT,
     **plan_kwargs: Any,
 ) -> tuple[list[RunPlan], list[Any]]:
     """Plan the sweep (:func:`plan_sweep`) and run what is not finished; returns ``(plans, job results)``.
@@ -515,6 +524,7 @@ def sweep(
     """
     from train.files import DirLock
 
+    progress = _stream(progress)
     root = Path(out).expanduser()
     if not str(out).strip():
         raise ValueError("--out: empty; give a directory")
@@ -758,7 +768,7 @@ def evaluate_runs(
     references: list[str] | tuple[str, ...] = ("funnel-lin",),
     workers: int | None = None,
     ray_address: str | None = None,
-    progress: TextIO | None = sys.stdout,
+    progress: TextIO | None | str = STDOUT,
 ) -> list[dict[str, Any]]:
     """Evaluate the final model of every run of a sweep directory; write ``runs.csv``, ``episodes.csv``, ``evals.csv``.
 
@@ -794,6 +804,7 @@ def evaluate_runs(
     from train.rollout import resolve_policy
     from train.store import read_eval_rows
 
+    progress = _stream(progress)
     found = find_runs(runs)
     for ref in references:
         resolve_policy(ref, flag="--policies", user_flag="--policy")
