@@ -311,7 +311,7 @@ SAMPLES: tuple[Sample, ...] = (
            "funnel-arm oracle --scenario S --episodes N --workers 2 --out docs/results/oracle"),
     Sample("compare --runs: funnel-lin episodes (paper, 5 of mismatch)", "docs/results/seeds-long/episodes.csv",
            ("algo", "seed", "scenario", "episode_seed"), _reference_runs(_compare_runs_seeds(False), "episodes"),
-           _SEEDS_CMD),
+           _SEEDS_CMD, quick=True),
     Sample("compare --runs: funnel-lin episodes (every scenario)", "docs/results/seeds-long/episodes.csv",
            ("algo", "seed", "scenario", "episode_seed"), _reference_runs(_compare_runs_seeds(True), "episodes"),
            _SEEDS_CMD),
