@@ -90,7 +90,7 @@ DEFAULT_HORIZON = 0.4
 
 DEFAULT_INTERVAL = 0.02
 """The real-time MPC's prediction interval and sampling period in s, whatever the control period: 20 intervals
-of 20 ms over the 0.4 s horizon (40 of 10 ms track 1 % closer to the oracle at about four times the CPU time)."""
+of 20 ms over the 0.4 s horizon (40 of 10 ms track 1 % closer to the oracle at two to four times the CPU time)."""
 
 FUNNEL_INTERVAL = 0.01
 """The funnel MPC's prediction interval in s: its cost is a sum over the stages, and on a 20 ms grid it tracks
