@@ -5,7 +5,8 @@
                        entry of an agent's JSON); it builds the :class:`Shield`
 :mod:`.residual`       :class:`ResidualLaw` (a bounded residual on a scripted policy),
                        :data:`DEFAULT_RESIDUAL_BOUND`
-:mod:`.filters`        :class:`SafetyFilter` and the filters ``threshold``, ``predictive``, ``robust``
+:mod:`.filters`        :class:`SafetyFilter` and the filters ``threshold``, ``predictive``, ``robust``,
+                       ``robust-single``
 :mod:`.registry`       the filters by name: :data:`FILTERS`, :data:`FILTER_NAMES`, :func:`make_filter`
 :mod:`.shield`         :class:`Shield`: residual and filter in one batched step, and what it reports
 :mod:`.lookahead`      the compiled closed-loop look-ahead of controller (23) that the predictive
@@ -15,7 +16,14 @@
 =====================  ============================================================================
 """
 
-from baselines.safety.filters import PredictiveFilter, RobustFilter, SafetyFilter, ThresholdFilter
+from baselines.safety.filters import (
+    BACKUPS,
+    PredictiveFilter,
+    RobustFilter,
+    SafetyFilter,
+    SingleBackupRobustFilter,
+    ThresholdFilter,
+)
 from baselines.safety.lookahead import REASONS, NominalLoop
 from baselines.safety.registry import FILTER_NAMES, FILTERS, make_filter
 from baselines.safety.residual import DEFAULT_RESIDUAL_BOUND, MAX_RESIDUAL_BOUND, ResidualLaw
@@ -24,6 +32,7 @@ from baselines.safety.spec import SafetySpec
 from baselines.safety.wrappers import SafeActionWrapper, SafeVectorEnv
 
 __all__ = [
+    "BACKUPS",
     "DEFAULT_RESIDUAL_BOUND",
     "FILTERS",
     "FILTER_NAMES",
@@ -38,6 +47,7 @@ __all__ = [
     "SafetyFilter",
     "SafetySpec",
     "Shield",
+    "SingleBackupRobustFilter",
     "ThresholdFilter",
     "make_filter",
 ]

@@ -15,7 +15,9 @@ Each is built from the task the environment publishes (``env.unwrapped.task``); 
   policy. The prediction and what it knows: :mod:`baselines.safety.lookahead`.
 * ``robust`` (:class:`RobustFilter`) runs the predictive check on every model of the task's published
   uncertainty set (the nominal plant, and the vertices of its parameter box with the constant
-  disturbances +-D), in one batch; a torque passes only if every model keeps the output funnel and B.
+  disturbances +-D), in one batch; a torque passes only if, for one of its backups (:data:`BACKUPS`: (23),
+  then (23) at higher gains), every model keeps the output funnel and B. ``robust-single``
+  (:class:`SingleBackupRobustFilter`) has the one backup (23).
 
 What a filter reports per step (``filter_reason``, ``filter_verified``, ...): :mod:`baselines.safety.shield`.
 """
@@ -41,6 +43,10 @@ __all__ = [
     "ThresholdFilter",
     "PredictiveFilter",
     "RobustFilter",
+    "SingleBackupRobustFilter",
+    "BACKUPS",
+    "DEFAULT_BACKUPS",
+    "check_backups",
     "check_same_task",
 ]
 
@@ -314,27 +320,66 @@ class PredictiveFilter(SafetyFilter):
         return np.linspace(-self.task.u_max, self.task.u_max, self.search)
 
 
+BACKUPS: dict[str, float] = {"funnel-lin": 1.0, "funnel-lin-tight": 0.25}
+"""The robust filter's backups by name: controller (23) with the width of its ``e1`` funnel (``1 / phi1``) times
+this factor (``funnel-lin`` is (23) itself; ``funnel-lin-tight`` has a quarter of the width, so higher gains on e1:
+it keeps the heavy, soft corner of the ``mismatch`` box, where (23) leaves B)."""
+
+DEFAULT_BACKUPS: tuple[str, ...] = ("funnel-lin", "funnel-lin-tight")
+"""The backups of the ``robust`` filter, in the order they are tried."""
+
+
+def check_backups(backups: Any) -> tuple[str, ...]:
+    """``backups`` as a tuple of distinct names of :data:`BACKUPS` beginning with ``"funnel-lin"``; else ValueError."""
+    ok = isinstance(backups, (tuple, list)) and len(backups) > 0 and all(isinstance(b, str) for b in backups)
+    if not ok or backups[0] != "funnel-lin" or len(set(backups)) != len(backups) or not set(backups) <= set(BACKUPS):
+        raise ValueError(
+            f"backups must be a sequence of distinct names of {sorted(BACKUPS)} beginning with 'funnel-lin' "
+            f"(controller (23), the search's base), got {backups!r}"
+        )
+    return tuple(backups)
+
+
 class RobustFilter(PredictiveFilter):
-    """The predictive filter checked on every model of the task's published uncertainty set (its vertices).
+    """The predictive filter checked on every model of the task's published uncertainty set, with several backups.
 
-    A torque is accepted only if the look-ahead of :class:`PredictiveFilter` passes for **each** of the
-    models (:attr:`~baselines.safety.lookahead.NominalLoop.models`): the nominal plant with d = 0, and every vertex
-    plant of the parameter box of ``task.uncertainty`` (:class:`~funnel_env.scenarios.UncertaintySet`:
-    ``2**3`` corners of m, c, d in ``mismatch``, the nominal plant elsewhere) with the constant
-    disturbances ``+D`` and ``-D``, ``D = task.uncertainty.disturbance_bound``. The same fallback ((23)'s
-    torque where it passes every model) and search (candidates that pass every model) follow. Where the
-    search finds no candidate that passes every model (some model of the set cannot be kept from this state
-    by any torque followed by (23)), it takes, with ``nominal_fallback`` (the default), the pick of the
-    predictive filter's search on the nominal model alone (:class:`PredictiveFilter`, the same ``margin``,
-    ``beta_min``, grid), and only where none passes even that, the candidate whose violation on the set comes
-    latest; the step stays unverified either way. ``exit_counts["nominal_fallback"]`` counts those rows.
+    A torque is accepted if, for at least one backup of ``backups`` (:data:`BACKUPS`, tried in order; the first is
+    (23)), the look-ahead of :class:`PredictiveFilter` with that backup acting after the torque passes for
+    **each** of the models (:attr:`~baselines.safety.lookahead.NominalLoop.models`): the nominal plant with d =
+    0, and every vertex plant of the parameter box of ``task.uncertainty``
+    (:class:`~funnel_env.scenarios.UncertaintySet`: ``2**3`` corners of m, c, d in ``mismatch``, the nominal
+    plant elsewhere) with the constant disturbances ``+D`` and ``-D``, ``D = task.uncertainty.disturbance_bound``.
+    Each backup's check is the full check to the horizon; a further backup is simulated only on the rows where
+    the earlier ones rejected the torque. On the nominal model (23) (the first backup) is also held to its own
+    funnels of e0, e1, e2; the further backups only to the output funnel and B (with ``margin``, ``beta_min``).
 
-    What it guarantees: for every model of that finite set, (23) from the state the applied torque leads
-    to keeps all funnel ratios below ``margin`` and ``cos(beta) - 2/3`` above ``beta_min`` at every
-    sample to the horizon (up to the integrator's accuracy), whenever ``filter_verified`` is True. It does
-    not bound interior plants or time-varying disturbances |d(t)| <= D exactly (the trajectory is not
-    monotone in them); that they are kept too is measured (``funnel-arm attack``). Delay, sensor noise,
-    actuator lag are outside the set.
+    Where no backup certifies the agent's torque, the filter applies a backup's own torque at the current
+    observation: first that of the backup that certified the row's last accepted or applied torque (the
+    first backup at an episode's start, ``t = 0``), then the others in order, the first whose own torque
+    passes its check. Where none passes, (23)'s torque and the search of :class:`PredictiveFilter` follow as
+    with one backup: the search's candidates (held for one step, then (23)) must pass every model; where
+    none does (some model of the set cannot be kept from this state by any torque followed by (23)), it
+    takes, with ``nominal_fallback`` (the default), the pick of the predictive filter's search on the
+    nominal model alone (the same ``margin``, ``beta_min``, grid), and only where none passes even that,
+    the candidate whose violation on the set comes latest; the step stays unverified either way.
+    ``exit_counts["nominal_fallback"]`` counts those rows.
+
+    The details (:attr:`last`) add ``backup``: per row the name of the backup that certified the applied
+    torque (the agent's, or a backup's own), ``"funnel-lin"`` where (23) or the search was applied.
+    :attr:`exit_counts` adds ``further_rows`` (rows on which a further backup was simulated) and, per backup
+    name, ``certified:NAME`` (agent's torques it certified) and ``applied:NAME`` (rows where its own torque
+    was applied, verified).
+
+    With ``backups=("funnel-lin",)`` (the ``robust-single`` filter) the decisions are those of one backup,
+    (23), bit for bit.
+
+    What it guarantees: for every model of that finite set, the backup named in ``backup`` from the state
+    the applied torque leads to keeps the output funnel ratio below ``margin`` (``set_margin`` on the
+    vertex models) and ``cos(beta) - 2/3`` above ``beta_min`` (``set_beta_min``) at every sample to the
+    horizon (up to the integrator's accuracy), whenever ``filter_verified`` is True. It does not bound
+    interior plants or time-varying disturbances |d(t)| <= D exactly (the trajectory is not monotone in
+    them); that they are kept too is measured (``funnel-arm attack``). Delay, sensor noise, actuator lag
+    are outside the set.
 
     Parameters
     ----------
@@ -347,17 +392,23 @@ class RobustFilter(PredictiveFilter):
     nominal_fallback : bool
         Where no search candidate passes every model, take the nominal-model search's pick (default True;
         False: the candidate with the latest violation on the set).
+    backups : sequence of str, optional
+        Names of :data:`BACKUPS`, distinct, the first ``"funnel-lin"``; default :attr:`default_backups`
+        (:data:`DEFAULT_BACKUPS`).
     **kwargs
         As :class:`PredictiveFilter` (``window``, ``margin``, ``beta_min``, ``search``, ...).
     """
 
     name = "robust"
+    default_backups: tuple[str, ...] = DEFAULT_BACKUPS
 
     def __init__(self, task: TaskSpec, disturbance_bound: float | None = None, set_margin: float = 1.0,
-                 set_beta_min: float = 0.0, nominal_fallback: bool = True, **kwargs: Any) -> None:  # fmt: skip
+                 set_beta_min: float = 0.0, nominal_fallback: bool = True, backups: Any = None,
+                 **kwargs: Any) -> None:  # fmt: skip
         from baselines.safety.lookahead import _in_range
 
         Policy.check_task(task)
+        self.backups = check_backups(self.default_backups if backups is None else backups)
         self.uncertainty = task.uncertainty
         d = self.uncertainty.disturbance_bound if disturbance_bound is None else disturbance_bound
         self._plants = self.uncertainty.vertices(task.params)
@@ -368,6 +419,20 @@ class RobustFilter(PredictiveFilter):
         self.nominal_fallback = bool(nominal_fallback)
         super().__init__(task, disturbance_bound=d, **kwargs)
         self.exit_counts["nominal_fallback"] = 0
+        self.exit_counts["further_rows"] = 0
+        for b in self.backups:
+            self.exit_counts[f"certified:{b}"] = 0
+            self.exit_counts[f"applied:{b}"] = 0
+        loop = self.loop
+        self.backup_loops = [loop] + [
+            NominalLoop(task, substeps=self.substeps, margin=loop.margin, beta_min=loop.beta_min,
+                        disturbance_bound=loop.disturbance_bound, backend=loop.backend, lockstep=loop.lockstep,
+                        threads=loop.threads, e1_funnel_scale=BACKUPS[b], internal=False, **self._loop_kwargs())
+            for b in self.backups[1:]
+        ]  # fmt: skip
+        """One look-ahead per backup (the first is :attr:`loop`), the same models."""
+        self._names = np.array(self.backups, dtype=object)
+        self._last_backup = np.zeros(0, np.int64)  # per row: the backup that certified its last torque
         # the predictive filter on the nominal model alone, with this filter's margins, grid and window
         self._nominal = PredictiveFilter(task, **kwargs) if self.nominal_fallback and self.search else None
 
@@ -386,6 +451,85 @@ class RobustFilter(PredictiveFilter):
             self.exit_counts["nominal_fallback"] += int(take.size)
         return u, ok
 
+    def certify_torque(self, obs: NDArray, u: NDArray) -> tuple[NDArray, NDArray, dict[str, NDArray]]:
+        """See :meth:`SafetyFilter.certify_torque` and the class docstring (the backups in order)."""
+        u_in = np.clip(u, -self.task.u_max, self.task.u_max)
+        n = obs.shape[0]
+        loop = self.loop
+        k = loop.step_index(obs[:, _T])
+        r = self._check(obs, u_in)  # obs is validated (certify, Shield): not again
+        if self._last_backup.shape[0] != n:
+            self._last_backup = np.zeros(n, np.int64)
+        last = self._last_backup
+        last[k == 0] = 0  # an episode's start
+        nb = len(self.backups)
+        cert = np.where(r.code == 0, 0, -1)  # the backup that certified the agent's torque
+        own_u = np.empty((nb, n))
+        own_ok = np.zeros((nb, n), bool)  # the backup's own torque passed its check (rows it was checked on)
+        own_u[0] = r.u23
+        own_ok[0] = (r.code_fallback == 0) if self.verify_fallback else False  # 0 also where not run
+        rest = np.flatnonzero(r.code != 0)
+        x, y0, yf, win = obs[:, _X], obs[:, _Y0], obs[:, _YF], loop.windows(k, self.window)
+        for b in range(1, nb):
+            if not rest.size:
+                break
+            lb = self.backup_loops[b]
+            lb.threads, lb.lockstep = loop.threads, loop.lockstep
+            rb = lb.lookahead(k[rest], x[rest], u_in[rest], y0[rest], yf[rest], win[rest], True)
+            self.exit_counts["further_rows"] += int(rest.size)
+            ok = rb.code == 0
+            cert[rest[ok]] = b
+            own_u[b, rest] = rb.u23
+            own_ok[b, rest] = ~ok & (rb.code_fallback == 0)
+            rest = rest[~ok]
+        rejected = cert < 0
+        out = np.where(rejected, r.u23, u_in)
+        verified = ~rejected | own_ok[0]
+        fallback = np.where(rejected, "funnel-lin", "none").astype(object)
+        used = np.where(rejected, 0, cert)  # the backup whose plan the applied torque follows
+        if nb > 1 and rest.size:  # the last certifying backup's own torque first, then the others in order
+            pref = np.stack([last[rest]] + [np.full(rest.size, b) for b in range(nb)])  # (nb + 1, rows)
+            passes = own_ok[pref, rest]
+            has = passes.any(axis=0)
+            pick = pref[np.argmax(passes, axis=0), np.arange(rest.size)]
+            take, bt = rest[has], pick[has]
+            out[take] = own_u[bt, take]
+            verified[take] = True
+            used[take] = bt
+            fallback[take] = self._names[bt]
+        need = rejected & ~verified if nb > 1 else rejected & (r.code_fallback != 0)
+        if self.search_within is not None:  # search only where (23)'s predicted violation is near
+            need &= r.k_fail_fallback - k <= self.search_within
+        need = np.flatnonzero(need)
+        if self.search and need.size:
+            out[need], verified[need] = self.search_torques(obs[need], r.u23[need],
+                                                            (r.k_fail_fallback[need], r.model_fallback[need]))
+            fallback[need] = "search"
+            used[need] = 0
+        counts = self.exit_counts
+        counts["rows"] += n
+        if self.search:
+            counts["searched"] += need.size
+            counts["search_known"] += int((r.model_fallback[need] >= 0).sum())
+        for b, name in enumerate(self.backups):
+            counts[f"certified:{name}"] += int((cert == b).sum())
+            counts[f"applied:{name}"] += int((rejected & verified & (used == b)).sum())
+        last[verified] = used[verified]
+        code = np.where(rejected, r.code, 0)
+        t_fail = np.where(rejected & (r.k_fail >= 0), r.k_fail * self.dt, np.nan)
+        return out, rejected, {
+            "u_in": u_in, "u": out, "u23": r.u23, "code": code, "reason": _REASONS[code], "verified": verified,
+            "violation_time": t_fail, "code_fallback": r.code_fallback, "ratios": r.ratios, "fallback": fallback,
+            "backup": self._names[used],
+        }  # fmt: skip
+
     def _loop_kwargs(self) -> dict[str, Any]:
         return {"plants": self._plants, "vertex_dists_only": True,
                 "set_margins": (self.set_margin, self.set_beta_min)}  # fmt: skip
+
+
+class SingleBackupRobustFilter(RobustFilter):
+    """:class:`RobustFilter` with one backup, (23) (``backups=("funnel-lin",)``): the robust filter of one backup."""
+
+    name = "robust-single"
+    default_backups = ("funnel-lin",)

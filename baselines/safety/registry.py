@@ -4,13 +4,23 @@ from __future__ import annotations
 
 from typing import Any
 
-from baselines.safety.filters import PredictiveFilter, RobustFilter, SafetyFilter, ThresholdFilter
+from baselines.safety.filters import (
+    PredictiveFilter,
+    RobustFilter,
+    SafetyFilter,
+    SingleBackupRobustFilter,
+    ThresholdFilter,
+)
 from funnel_env.env import TaskSpec
 
 __all__ = ["FILTERS", "FILTER_NAMES", "make_filter"]
 
-FILTERS: dict[str, type[SafetyFilter]] = {"threshold": ThresholdFilter, "predictive": PredictiveFilter,
-                                          "robust": RobustFilter}  # fmt: skip
+FILTERS: dict[str, type[SafetyFilter]] = {
+    "threshold": ThresholdFilter,
+    "predictive": PredictiveFilter,
+    "robust": RobustFilter,
+    "robust-single": SingleBackupRobustFilter,
+}
 """Safety filters by name."""
 
 FILTER_NAMES: tuple[str, ...] = tuple(FILTERS)

@@ -26,7 +26,11 @@ Info (arrays, one entry per sub-environment)
     torque was rejected and neither (23)'s nor a torque of the search passed), the predicted time of the
     agent torque's first violation (NaN if none), and what replaced a rejected torque: ``"funnel-lin"``
     ((23)'s torque: it passed, or it failed with its violation more than ``search_within`` steps ahead),
-    ``"search"`` ((23)'s torque failed, its violation near; the search chose) or ``"none"`` (accepted).
+    ``"search"`` ((23)'s torque failed, its violation near; the search chose) or ``"none"`` (accepted);
+    with the robust filter's further backups also the name of the backup whose own torque was applied.
+``filter_backup``
+    ``robust`` and ``robust-single``: the name of the backup (:data:`~baselines.safety.filters.BACKUPS`) that
+    certified the applied torque (``"funnel-lin"`` also where (23)'s torque or the search's pick was applied).
 """
 
 from __future__ import annotations
@@ -134,6 +138,8 @@ class Shield:
             if "verified" in d:
                 info.update(filter_verified=d["verified"], filter_violation_time=d["violation_time"],
                             filter_fallback=d["fallback"])  # fmt: skip
+            if "backup" in d:
+                info["filter_backup"] = d["backup"]
         info["u_agent"] = u_agent
         info["u_applied"] = u
         info["intervened"] = (u != u_agent) | intervened

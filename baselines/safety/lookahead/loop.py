@@ -101,6 +101,12 @@ class NominalLoop:
         The numba backend's rows in lockstep (default) or row by row (the same results; ``docs/filter-internals.md``).
     threads : int, optional
         Threads of the numba backend (a split of the rows); default ``FUNNEL_ARM_FILTER_THREADS``, else 1.
+    e1_funnel_scale : float
+        The width of (23)'s funnel of ``e1`` (``1 / phi1``) times this, in (0, 1]: (23) at higher gains on
+        ``e1`` (a backup of :class:`~baselines.safety.RobustFilter`); default 1, (23) itself.
+    internal : bool
+        Check (23)'s own funnels of e0, e1, e2 on the nominal model too (default True); False: on every model only
+        the output funnel and B (with ``margin`` and ``beta_min`` on the nominal model).
 
     Raises
     ------
@@ -122,6 +128,8 @@ class NominalLoop:
         set_margins: tuple[float, float] = (1.0, 0.0),
         lockstep: bool = True,
         threads: int | None = None,
+        e1_funnel_scale: float = 1.0,
+        internal: bool = True,
     ) -> None:
         if not isinstance(task, TaskSpec):
             raise ValueError(f"task must be a funnel_env TaskSpec (env.unwrapped.task), got {type(task).__name__}")
@@ -132,6 +140,9 @@ class NominalLoop:
         margin = _in_range("margin", margin, 0.0, 1.0, lo_open=True)
         beta_min = _in_range("beta_min", beta_min, 0.0, 1.0 / 3.0, hi_open=True)
         disturbance_bound = _in_range("disturbance_bound", disturbance_bound, 0.0, math.inf, hi_open=True)
+        self.e1_funnel_scale = _in_range("e1_funnel_scale", e1_funnel_scale, 0.0, 1.0, lo_open=True)
+        if not isinstance(internal, (bool, np.bool_)):
+            raise ValueError(f"internal must be True or False, got {internal!r}")
         gain_cap = float(gain_cap)
         if not 1.0 < gain_cap < math.inf:
             raise ValueError(f"gain_cap must be a finite number > 1, got {gain_cap!r}")
@@ -159,7 +170,7 @@ class NominalLoop:
             raise ValueError(f"plants must be a non-empty sequence of ArmParams (the models checked), got {plants!r}")
         if any(q.sigma != p.sigma for q in plants):
             raise ValueError("plants must share the nominal output weight s / (s + l) (scale s with l)")
-        rows = [(p.k, p.c, p.d, 0.0, 1.0, margin, beta_min)]  # the nominal model, d = 0, always first
+        rows = [(p.k, p.c, p.d, 0.0, 1.0 if internal else 0.0, margin, beta_min)]  # the nominal model, d = 0, first
         pd = [dd for dd in dists if dd != 0.0] if vertex_dists_only and len(dists) > 1 else dists
         # the set's models: (23)'s internal funnels too, or (robust) only the output funnel and B, with their cushions
         extra = (0.0, *set_margins) if vertex_dists_only else (1.0, margin, beta_min)
@@ -194,6 +205,8 @@ class NominalLoop:
         T = np.empty((9, t.size))
         T[_PHI0], T[_PHI0D], _ = f0.derivatives(t)
         T[_PHI1], T[_PHI2], T[_WIDTH] = f1.phi(t), f2.phi(t), f0.width(t)
+        if self.e1_funnel_scale != 1.0:  # (23) at higher gains on e1: its e1 funnel narrower
+            T[_PHI1] /= self.e1_funnel_scale
         r = self.task.scenario.reference
         T[_P0] = TransitionReference(0.0, 1.0, r.t0, r.tf)(t)  # y_ref = y0 + (yf - y0) p0
         T[_YB], T[_YB1], T[_YB2] = self.newref.derivatives(t, 0.0, 1.0)  # ybar_ref of the unit transition
