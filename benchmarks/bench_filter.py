@@ -188,7 +188,11 @@ def main(argv: list[str] | None = None) -> int:
         kw["search"] = args.search
     print(describe())
     targets = {"predictive": 15, "robust": 30}
-    for name in args.filters if not args.skip_cost else ():
+    names = list(args.filters)
+    if "robust" in names and "robust-single" not in names:  # the one-backup filter beside it, for the ratio
+        names.insert(names.index("robust"), "robust-single")
+    means: dict[str, float] = {}
+    for name in names if not args.skip_cost else ():
         c = time_filter(args.n, args.backend, args.window, args.agent_seed, kw.get("search"), name,
                         threads=args.threads, lockstep=not args.row_by_row)  # fmt: skip
         target = f"; target <= {targets[name]}x" if name in targets else ""
@@ -199,7 +203,16 @@ def main(argv: list[str] | None = None) -> int:
               f"(filter / env step = {c['filter_mean'] / c['env_mean']:.0f}x{target}); in CPU time "
               f"{c['cpu_ratio']:.0f}x (steadier on a loaded machine); {c['kernel']}, "
               f"{c['threads']} thread(s)")  # fmt: skip
+        means[name] = c["filter_mean"]
         e = c["exits"]
+        if "further_rows" in e:
+            per = ", ".join(f"{k.split(':', 1)[1]} {v}" for k, v in e.items() if k.startswith("certified:"))
+            app = ", ".join(f"{k.split(':', 1)[1]} {v}" for k, v in e.items() if k.startswith("applied:"))
+            print(f"  {name}: {e['further_rows']} of {e['rows']} row checks needed a further backup; the agent's "
+                  f"torque certified by {per}; a backup's own torque applied (verified) {app}")  # fmt: skip
+        if name == "robust" and "robust-single" in means:
+            print(f"  robust / robust-single (one backup, (23)) in the same run: "
+                  f"{means['robust'] / means['robust-single']:.2f}x per control step")  # fmt: skip
         if e:
             print(f"  {name}: {e['rows']} row checks (with the warm-up call), {e['searched']} searched; "
                   f"{e['search_known']} of the searches took (23)'s verdict from the look-ahead instead of "

@@ -366,7 +366,8 @@ class RobustFilter(PredictiveFilter):
 
     The details (:attr:`last`) add ``backup``: per row the name of the backup that certified the applied
     torque (the agent's, or a backup's own), ``"funnel-lin"`` where (23) or the search was applied.
-    :attr:`exit_counts` adds ``further_rows`` (rows on which a further backup was simulated) and, per backup
+    :attr:`exit_counts` adds ``further_rows`` (rows whose first backup rejected the agent's torque, so that a
+    further backup was simulated) and, per backup
     name, ``certified:NAME`` (agent's torques it certified) and ``applied:NAME`` (rows where its own torque
     was applied, verified).
 
@@ -451,75 +452,108 @@ class RobustFilter(PredictiveFilter):
             self.exit_counts["nominal_fallback"] += int(take.size)
         return u, ok
 
+    def _lookahead(self, b: int, rows: NDArray, u: NDArray, verify: bool, at: tuple[NDArray, ...]) -> Any:
+        """Backup ``b``'s look-ahead of the torques ``u`` on the rows ``rows`` (``at``: k, x, y0, yf, windows)."""
+        lb = self.backup_loops[b]
+        lb.threads, lb.lockstep = self.loop.threads, self.loop.lockstep  # as the first (a benchmark may set them)
+        k, x, y0, yf, win = at
+        return lb.lookahead(k[rows], x[rows], u, y0[rows], yf[rows], win[rows], verify)
+
     def certify_torque(self, obs: NDArray, u: NDArray) -> tuple[NDArray, NDArray, dict[str, NDArray]]:
-        """See :meth:`SafetyFilter.certify_torque` and the class docstring (the backups in order)."""
+        """See :meth:`SafetyFilter.certify_torque` and the class docstring (the backups in order).
+
+        The agent's torque is checked with the row's last certifying backup first, then the others in the
+        family's order, each only on the rows the earlier ones rejected (which backup certifies does not change
+        whether the torque is accepted). The backups' own torques are checked only on the rows where none
+        certified the agent's. With one backup: (23)'s own torque is checked in the same kernel call as the
+        agent's, as by :class:`PredictiveFilter` (the same decisions, bit for bit).
+        """
         u_in = np.clip(u, -self.task.u_max, self.task.u_max)
-        n = obs.shape[0]
-        loop = self.loop
-        k = loop.step_index(obs[:, _T])
-        r = self._check(obs, u_in)  # obs is validated (certify, Shield): not again
+        n, nb = obs.shape[0], len(self.backups)
+        k = self.loop.step_index(obs[:, _T])
+        at = (k, obs[:, _X], obs[:, _Y0], obs[:, _YF], self.loop.windows(k, self.window))
         if self._last_backup.shape[0] != n:
             self._last_backup = np.zeros(n, np.int64)
         last = self._last_backup
         last[k == 0] = 0  # an episode's start
-        nb = len(self.backups)
-        cert = np.where(r.code == 0, 0, -1)  # the backup that certified the agent's torque
-        own_u = np.empty((nb, n))
-        own_ok = np.zeros((nb, n), bool)  # the backup's own torque passed its check (rows it was checked on)
-        own_u[0] = r.u23
-        own_ok[0] = (r.code_fallback == 0) if self.verify_fallback else False  # 0 also where not run
-        rest = np.flatnonzero(r.code != 0)
-        x, y0, yf, win = obs[:, _X], obs[:, _Y0], obs[:, _YF], loop.windows(k, self.window)
-        for b in range(1, nb):
-            if not rest.size:
+        counts = self.exit_counts
+        own_u = np.empty((nb, n))  # each backup's own torque at the current observation
+        u23, ratios = np.empty(n), np.empty((n, 5))  # (23)'s torque and ratios (backup 1's look-ahead)
+        code1, kf1 = np.zeros(n, np.int64), np.full(n, -1, np.int64)  # backup 1's verdict on the agent's torque
+        code_fb, kf_fb, model_fb = np.zeros(n, np.int64), np.full(n, -1, np.int64), np.full(n, -1, np.int64)
+        first = last.copy() if nb > 1 else np.zeros(n, np.int64)
+        order = [first] + [np.full(n, b) for b in range(nb)]  # per row: its last certifying backup, then the family
+        tried = np.zeros((nb, n), bool)
+        cert = np.full(n, -1)  # the backup that certified the agent's torque
+        pending = np.arange(n)
+        for p, pos in enumerate(order):  # the agent's torque, each backup on the rows the earlier ones rejected
+            for b in range(nb):
+                sel = pending[(pos[pending] == b) & ~tried[b, pending]]
+                if not sel.size:
+                    continue
+                tried[b, sel] = True
+                # with one backup, (23)'s own torque in the same call where the agent's fails (PredictiveFilter)
+                rb = self._lookahead(b, sel, u_in[sel], b == 0 and nb == 1 and self.verify_fallback, at)
+                own_u[b, sel] = rb.u23
+                if b == 0:
+                    u23[sel], ratios[sel], code1[sel], kf1[sel] = rb.u23, rb.ratios, rb.code, rb.k_fail
+                    code_fb[sel], kf_fb[sel], model_fb[sel] = rb.code_fallback, rb.k_fail_fallback, rb.model_fallback
+                cert[sel[rb.code == 0]] = b
+            pending = pending[cert[pending] < 0]
+            if p == 0 and nb > 1:
+                counts["further_rows"] += int(pending.size)
+            if not pending.size:
                 break
-            lb = self.backup_loops[b]
-            lb.threads, lb.lockstep = loop.threads, loop.lockstep
-            rb = lb.lookahead(k[rest], x[rest], u_in[rest], y0[rest], yf[rest], win[rest], True)
-            self.exit_counts["further_rows"] += int(rest.size)
-            ok = rb.code == 0
-            cert[rest[ok]] = b
-            own_u[b, rest] = rb.u23
-            own_ok[b, rest] = ~ok & (rb.code_fallback == 0)
-            rest = rest[~ok]
+        miss = np.flatnonzero(~tried[0])  # accepted by a further backup: (23)'s torque and ratios (one step)
+        if miss.size:
+            rb = self.loop.lookahead(at[0][miss], at[1][miss], u_in[miss], at[2][miss], at[3][miss],
+                                     np.zeros(miss.size, np.int64), False)  # fmt: skip
+            u23[miss], ratios[miss] = rb.u23, rb.ratios
         rejected = cert < 0
-        out = np.where(rejected, r.u23, u_in)
-        verified = ~rejected | own_ok[0]
+        out = np.where(rejected, u23, u_in)
+        verified = ~rejected
         fallback = np.where(rejected, "funnel-lin", "none").astype(object)
         used = np.where(rejected, 0, cert)  # the backup whose plan the applied torque follows
-        if nb > 1 and rest.size:  # the last certifying backup's own torque first, then the others in order
-            pref = np.stack([last[rest]] + [np.full(rest.size, b) for b in range(nb)])  # (nb + 1, rows)
-            passes = own_ok[pref, rest]
-            has = passes.any(axis=0)
-            pick = pref[np.argmax(passes, axis=0), np.arange(rest.size)]
-            take, bt = rest[has], pick[has]
-            out[take] = own_u[bt, take]
-            verified[take] = True
-            used[take] = bt
-            fallback[take] = self._names[bt]
-        need = rejected & ~verified if nb > 1 else rejected & (r.code_fallback != 0)
+        if nb == 1:
+            verified |= (code_fb == 0) if self.verify_fallback else False  # 0 also where not run
+        else:  # the backups' own torques where none certified the agent's: the last certifying one first
+            left = np.flatnonzero(rejected)
+            checked = np.zeros((nb, n), bool)
+            for pos in order:
+                if not left.size:
+                    break
+                for b in range(nb):
+                    sel = left[(pos[left] == b) & ~checked[b, left]]
+                    if not sel.size:
+                        continue
+                    checked[b, sel] = True
+                    rb = self._lookahead(b, sel, own_u[b, sel], True, at)  # its own torque: fallback = its verdict
+                    if b == 0:
+                        code_fb[sel], kf_fb[sel], model_fb[sel] = rb.code, rb.k_fail, rb.model_fallback
+                    ok = sel[rb.code == 0]
+                    out[ok], verified[ok], used[ok], fallback[ok] = own_u[b, ok], True, b, self._names[b]
+                left = left[~verified[left]]
+        need = rejected & ~verified
         if self.search_within is not None:  # search only where (23)'s predicted violation is near
-            need &= r.k_fail_fallback - k <= self.search_within
+            need &= kf_fb - k <= self.search_within
         need = np.flatnonzero(need)
         if self.search and need.size:
-            out[need], verified[need] = self.search_torques(obs[need], r.u23[need],
-                                                            (r.k_fail_fallback[need], r.model_fallback[need]))
+            out[need], verified[need] = self.search_torques(obs[need], u23[need], (kf_fb[need], model_fb[need]))
             fallback[need] = "search"
             used[need] = 0
-        counts = self.exit_counts
         counts["rows"] += n
         if self.search:
             counts["searched"] += need.size
-            counts["search_known"] += int((r.model_fallback[need] >= 0).sum())
+            counts["search_known"] += int((model_fb[need] >= 0).sum())
         for b, name in enumerate(self.backups):
             counts[f"certified:{name}"] += int((cert == b).sum())
             counts[f"applied:{name}"] += int((rejected & verified & (used == b)).sum())
         last[verified] = used[verified]
-        code = np.where(rejected, r.code, 0)
-        t_fail = np.where(rejected & (r.k_fail >= 0), r.k_fail * self.dt, np.nan)
+        code = np.where(rejected, code1, 0)
+        t_fail = np.where(rejected & (kf1 >= 0), kf1 * self.dt, np.nan)
         return out, rejected, {
-            "u_in": u_in, "u": out, "u23": r.u23, "code": code, "reason": _REASONS[code], "verified": verified,
-            "violation_time": t_fail, "code_fallback": r.code_fallback, "ratios": r.ratios, "fallback": fallback,
+            "u_in": u_in, "u": out, "u23": u23, "code": code, "reason": _REASONS[code], "verified": verified,
+            "violation_time": t_fail, "code_fallback": code_fb, "ratios": ratios, "fallback": fallback,
             "backup": self._names[used],
         }  # fmt: skip
 
