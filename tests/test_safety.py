@@ -104,7 +104,7 @@ def test_bad_names_list_the_allowed_ones():
         make_filter("cbf", task)
     with pytest.raises(ValueError, match="predictive"):
         Shield(task, safety_filter="mpsc")
-    assert set(FILTERS) == {"threshold", "predictive", "robust"}
+    assert set(FILTERS) == {"threshold", "predictive", "robust", "robust-single"}
 
 
 # -- the predictive filter -------------------------------------------------------------------------------------
@@ -516,11 +516,12 @@ def test_robust_filter_rejects_a_torque_one_model_of_the_set_fails(backend):
     assert only_good.loop.models.shape[0] == 3 and only_good.check(obs, [u23]).code[0] == 0
 
 
-def _corner_episode(**filter_kwargs):
-    """(23) behind the robust filter on mismatch with the plant m, c, d = 1.2, 0.8, 0.9 x nominal (a corner of the
-    published box on which (23) alone leaves B): min beta_margin, steps, the filter, unverified steps."""
+def _corner_episode(name="robust-single", **filter_kwargs):
+    """(23) behind the robust filter (by default the one of one backup, (23)) on mismatch with the plant m, c, d =
+    1.2, 0.8, 0.9 x nominal (a corner of the published box on which (23) alone leaves B): min beta_margin, steps,
+    the filter, unverified steps."""
     base = FunnelArmVectorEnv(1, scenario="mismatch")
-    venv = SafeVectorEnv(base, filter_name="robust", **filter_kwargs)
+    venv = SafeVectorEnv(base, filter_name=name, **filter_kwargs)
     pol = FunnelLinPolicy(base.task)
     obs, _ = venv.reset(seed=[9000000], options={"plant_factors": (1.2, 0.8, 0.9)})
     worst, steps, unverified = 1.0, 0, 0
@@ -535,8 +536,9 @@ def _corner_episode(**filter_kwargs):
 
 
 def test_robust_filter_falls_back_to_the_nominal_search_where_no_torque_keeps_the_set():
-    """Where no candidate passes every model, the default takes the nominal-model search's pick: on this corner
-    plant it keeps B to the horizon; the set's latest-violation pick (``nominal_fallback=False``) leaves it.
+    """With one backup, where no candidate passes every model, the default takes the nominal-model search's pick: on
+    this corner plant it keeps B to the horizon; the set's latest-violation pick (``nominal_fallback=False``) leaves
+    it. The filter of two backups keeps it with fewer steps unverified.
     (Two whole episodes of the 17-model check: with the compiled kernel only.)"""
     require("fast")
     worst, steps, filt, unverified = _corner_episode()
@@ -545,5 +547,7 @@ def test_robust_filter_falls_back_to_the_nominal_search_where_no_torque_keeps_th
     worst_old, steps_old, filt_old, _ = _corner_episode(nominal_fallback=False)
     assert worst_old <= 0.0 and steps_old < 300
     assert filt_old.exit_counts["nominal_fallback"] == 0
+    worst2, steps2, filt2, unverified2 = _corner_episode("robust")
+    assert worst2 > 0.0 and steps2 == 300 and unverified2 < unverified
     with pytest.raises(ValueError, match="nominal_fallback"):
         make_filter("robust", FunnelArmEnv(scenario="mismatch").task, nominal_fallback="yes")

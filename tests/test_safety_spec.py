@@ -37,7 +37,7 @@ POLICY_NAMES = "['funnel-hg', 'funnel-lin', 'funnel-naive', 'lqr', 'mpc', 'mpc-f
         ((None, 1.0, "predictive"), "residual_bound needs a residual (--residual NAME)"),
         (("pid", None, None), f"residual must be one of {POLICY_NAMES} (the base policy), got 'pid'"),
         ((3, None, None), f"residual must be one of {POLICY_NAMES} (the base policy), got 3"),
-        ((None, None, "cbf"), "filter must be one of ['predictive', 'robust', 'threshold'], got 'cbf'"),
+        ((None, None, "cbf"), "filter must be one of ['predictive', 'robust', 'robust-single', 'threshold'], got 'cbf'"),
         (("funnel-lin", 0.0, None), "residual_bound must be a finite number > 0 (N m), got 0.0"),
         (("funnel-lin", float("nan"), None), "residual_bound must be a finite number > 0 (N m), got nan"),
         (("funnel-lin", True, None), "residual_bound must be a finite number > 0 (N m), got True"),
@@ -130,7 +130,7 @@ def test_a_spec_is_frozen_hashable_and_picklable():
 
 
 def test_the_registry_offers_every_filter_in_one_order():
-    assert FILTER_NAMES == tuple(FILTERS) == ("threshold", "predictive", "robust")
+    assert FILTER_NAMES == tuple(FILTERS) == ("threshold", "predictive", "robust", "robust-single")
 
 
 def test_wrappers_take_a_spec_or_a_shield_but_not_both_with_keywords():

@@ -534,6 +534,9 @@ class RobustFilter(PredictiveFilter):
                     out[ok], verified[ok], used[ok], fallback[ok] = own_u[b, ok], True, b, self._names[b]
                 left = left[~verified[left]]
         need = rejected & ~verified
+        if nb > 1:  # nothing verified: the last certifying backup's own torque (unless the search below picks)
+            none = np.flatnonzero(need & (first != 0))
+            out[none], used[none], fallback[none] = own_u[first[none], none], first[none], self._names[first[none]]
         if self.search_within is not None:  # search only where (23)'s predicted violation is near
             need &= kf_fb - k <= self.search_within
         need = np.flatnonzero(need)

@@ -36,7 +36,8 @@ MAX_PLANT_GRID = 20
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``funnel-arm attack``."""
-    parser.add_argument("--filter", required=True, help="a filter name (threshold, predictive, robust) or none")
+    parser.add_argument("--filter", required=True,
+                        help="a filter name (threshold, predictive, robust, robust-single) or none")
     parser.add_argument("--out", required=True, help="output directory (written atomically)")
     parser.add_argument("--adversaries", nargs="*", default=None,
                         help="adversary names (default: the zoo, and adv-learned with stable-baselines3), a scripted "

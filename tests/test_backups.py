@@ -1,0 +1,132 @@
+"""The robust filter's backups: several backups, the one that certifies is applied, one backup as before."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from baselines.safety import BACKUPS, PredictiveFilter, make_filter
+from baselines.safety.lookahead import NominalLoop
+from baselines.safety.wrappers import SafeVectorEnv
+from funnel_env.env import OBS_INDEX, FunnelArmEnv
+from funnel_env.vector import FunnelArmVectorEnv
+from tests.conftest import require
+
+CORNER = (1.2, 0.8, 0.8)  # m, c, d x nominal: the heavy, soft vertex of the mismatch box, where (23) leaves B
+
+
+def _random_agent_on(name: str, factors, seed: int = 9000000, agent_seed: int = 0):
+    """A uniformly random torque agent behind filter ``name`` on mismatch with the plant ``factors`` x nominal:
+    (min beta_margin, max |funnel_ratio|, steps, backups reported per step, the filter)."""
+    base = FunnelArmVectorEnv(1, scenario="mismatch")
+    venv = SafeVectorEnv(base, filter_name=name)
+    rng = np.random.default_rng(agent_seed)
+    obs, _ = venv.reset(seed=[seed], options={"plant_factors": factors})
+    worst, ratio, steps, backups = 1.0, 0.0, 0, []
+    for _ in range(round(venv.shield.task.horizon / venv.shield.task.dt)):
+        obs, _, term, trunc, info = venv.step(rng.uniform(-5.0, 5.0, (1, 1)))
+        worst = min(worst, float(info["beta_margin"][0]))
+        ratio = max(ratio, abs(float(info["funnel_ratio"][0])))
+        backups.append(info["filter_backup"][0])
+        steps += 1
+        if term[0] or trunc[0]:
+            break
+    return worst, ratio, steps, backups, venv.shield.filter
+
+
+def test_the_corner_vertex_is_kept_behind_the_filter_with_a_random_agent():
+    """(1.2, 0.8, 0.8) x nominal from the mismatch start: behind ``robust`` a random agent stays in the funnel and B
+    to the horizon, and the second backup is used; behind ``robust-single`` (one backup, (23)) it leaves B."""
+    require("fast")
+    for agent_seed in (0, 1):
+        worst, ratio, steps, backups, filt = _random_agent_on("robust", CORNER, agent_seed=agent_seed)
+        assert steps == 300 and worst > 0.0 and ratio < 1.0
+        assert "funnel-lin-tight" in backups and filt.exit_counts["certified:funnel-lin-tight"] > 0
+    worst, _, steps, backups, _ = _random_agent_on("robust-single", CORNER)
+    assert worst <= 0.0 and steps < 300 and set(backups) == {"funnel-lin"}
+
+
+def _corner_start():
+    env = FunnelArmEnv(scenario="mismatch")
+    obs, _ = env.reset(seed=9000000, options={"plant_factors": CORNER})
+    return env, obs
+
+
+def test_a_backup_that_certifies_is_the_one_applied():
+    """Constructed at t = 0 on mismatch: (23) (backup 1) certifies neither its own torque nor the second backup's
+    on every model of the set (it leaves B on the corner vertex); the second backup certifies its own. Offered as
+    the agent's torque it is accepted and reported as certified by the second backup; an agent torque no backup
+    certifies is replaced by the torque of the backup that certified last (the second), verified."""
+    env, obs = _corner_start()
+    filt = make_filter("robust", env.task)
+    tight = filt.backup_loops[1]
+    assert tight.e1_funnel_scale == BACKUPS["funnel-lin-tight"]
+    k = np.zeros(1, np.int64)
+    x = obs[None, OBS_INDEX["alpha"]:OBS_INDEX["beta_dot"] + 1]
+    y0, yf = obs[None, OBS_INDEX["ref_y0"]], obs[None, OBS_INDEX["ref_yf"]]
+    win = filt.loop.windows(k, None)
+    u2 = float(tight.lookahead(k, x, np.zeros(1), y0, yf, win, False).u23[0])
+    assert tight.lookahead(k, x, np.array([u2]), y0, yf, win, False).code[0] == 0  # backup 2 certifies its torque
+    r1 = filt.loop.lookahead(k, x, np.array([u2]), y0, yf, win, True)
+    assert r1.code[0] != 0 and r1.code_fallback[0] != 0  # backup 1 certifies neither u2 nor (23)'s own torque
+    out, intervened = filt.certify(obs, [u2])
+    assert not intervened[0] and float(out[0]) == u2 and filt.last["backup"][0] == "funnel-lin-tight"
+    assert filt.last["verified"][0] and filt.exit_counts["certified:funnel-lin-tight"] == 1
+    single = make_filter("robust-single", env.task)
+    _, rejected = single.certify(obs, [u2])
+    assert rejected[0] and single.last["backup"][0] == "funnel-lin"
+    # the next step: an agent torque no backup certifies gets the last certifying backup's own torque
+    obs2, *_ = env.step(out)
+    x2 = obs2[None, OBS_INDEX["alpha"]:OBS_INDEX["beta_dot"] + 1]
+    k2 = filt.loop.step_index(obs2[None, OBS_INDEX["t"]])
+    win2 = filt.loop.windows(k2, None)
+    bad = env.task.u_max  # the largest torque: both backups lose a vertex model after it
+    for b in range(2):
+        assert filt.backup_loops[b].lookahead(k2, x2, np.array([bad]), y0, yf, win2, False).code[0] != 0
+    u2_next = float(tight.lookahead(k2, x2, np.zeros(1), y0, yf, win2, False).u23[0])
+    out2, intervened2 = filt.certify(obs2, [bad])
+    assert intervened2[0] and float(out2[0]) == u2_next
+    assert filt.last["backup"][0] == "funnel-lin-tight" and filt.last["fallback"][0] == "funnel-lin-tight"
+    assert filt.last["verified"][0] and filt.exit_counts["applied:funnel-lin-tight"] == 1
+
+
+@pytest.mark.parametrize("scenario", ["mismatch", "random"])
+def test_one_backup_gives_the_decisions_of_the_single_backup_code_path_bit_for_bit(scenario):
+    """``robust-single`` (the multi-backup code with one backup) against the one-backup path of the predictive
+    filter (:meth:`PredictiveFilter.certify_torque` on the same filter, with the robust search), step by step on
+    a seeded batch with a random agent: the same torques, verdicts, reasons, fallbacks and counts."""
+    require("fast")
+    n = 12
+    venv = FunnelArmVectorEnv(n, scenario=scenario)
+    new, old = make_filter("robust-single", venv.task), make_filter("robust-single", venv.task)
+    obs, _ = venv.reset(seed=list(range(7100, 7100 + n)))
+    rng = np.random.default_rng(3)
+    searched = 0
+    for _ in range(venv.n_steps):
+        u = rng.uniform(-5.0, 5.0, n)
+        o1, i1, d1 = new.certify_torque(obs, u.copy())
+        o0, i0, d0 = PredictiveFilter.certify_torque(old, obs, u.copy())
+        assert np.array_equal(o1, o0) and np.array_equal(i1, i0)
+        for key in ("verified", "code", "code_fallback", "ratios", "u23"):
+            assert np.array_equal(d1[key], d0[key]), key
+        assert np.array_equal(d1["violation_time"], d0["violation_time"], equal_nan=True)
+        assert list(d1["fallback"]) == list(d0["fallback"]) and set(d1["backup"]) == {"funnel-lin"}
+        searched = old.exit_counts["searched"]
+        obs, *_ = venv.step(o1[:, None])
+    keys = ("rows", "searched", "search_known", "nominal_fallback")
+    assert {k: new.exit_counts[k] for k in keys} == {k: old.exit_counts[k] for k in keys}
+    assert searched > 0 or scenario == "random"  # the search ran (on mismatch) and agreed
+
+
+def test_the_parameters_are_checked_where_they_enter():
+    task = FunnelArmEnv(scenario="mismatch").task
+    for bad in ((), ("funnel-lin-tight",), ("funnel-lin", "funnel-lin"), ("funnel-lin", "cbf"), "funnel-lin"):
+        with pytest.raises(ValueError, match="^backups must be .*'funnel-lin'"):
+            make_filter("robust", task, backups=bad)
+    for bad in (0.0, 1.5, float("nan"), "x"):
+        with pytest.raises(ValueError, match="^e1_funnel_scale must be a finite number in"):
+            NominalLoop(task, e1_funnel_scale=bad)
+    with pytest.raises(ValueError, match="^internal must be True or False"):
+        NominalLoop(task, internal="no")
+    assert make_filter("robust", task, backups=["funnel-lin"]).backups == ("funnel-lin",)
+    assert make_filter("robust", task).backups == ("funnel-lin", "funnel-lin-tight")
