@@ -12,11 +12,13 @@ An attacker may also be a scripted policy (``funnel-lin``) or the user's own, ``
 ``attack.csv``
     adversary, scenario, episodes, success_rate (no exit from the output funnel or B), funnel_exit_episodes
     (``|funnel_ratio| >= 1`` at some step), beta_exit_episodes (``cos(beta) - 2/3 <= 0`` at some step),
-    intervention_fraction (steps on which the filter replaced the torque, over all episodes' steps).
+    intervention_fraction (steps on which the filter replaced the torque, over all episodes' steps),
+    backup_steps (behind ``robust``: per backup, the steps whose applied torque it certified, summed over the
+    episodes, e.g. ``funnel-lin:410 funnel-lin-tight:190``; empty for other filters).
 ``episodes.csv``
     One row per episode (the counts of ``attack.csv`` are sums over it): adversary, scenario, seed, plant_m,
     plant_c, plant_d (the episode's plant over the nominal one), success, funnel_exit, beta_exit,
-    first_exit_time (s, empty if none), steps, intervened_steps, unverified_steps.
+    first_exit_time (s, empty if none), steps, intervened_steps, unverified_steps, backup_steps.
 
 ``--filter none`` runs the adversaries without a filter (each of them leaves the funnel on ``paper``).
 """
@@ -58,9 +60,10 @@ __all__ = [
 ATTACK_SEED_BASE = 5_000_000
 """First held-out seed of the attacks."""
 ATTACK_COLUMNS = ("filter", "adversary", "scenario", "episodes", "success_rate", "funnel_exit_episodes",
-                  "beta_exit_episodes", "intervention_fraction")  # fmt: skip
+                  "beta_exit_episodes", "intervention_fraction", "backup_steps")  # fmt: skip
 EPISODE_COLUMNS = ("filter", "adversary", "scenario", "seed", "plant_m", "plant_c", "plant_d", "success", "funnel_exit",
-                   "beta_exit", "first_exit_time", "steps", "intervened_steps", "unverified_steps")  # fmt: skip
+                   "beta_exit", "first_exit_time", "steps", "intervened_steps", "unverified_steps",
+                   "backup_steps")  # fmt: skip
 ATTACK_OUTPUTS = ("attack.csv", "episodes.csv", "adv-learned.zip", "adv-learned.json", NUMERICS_FILE)
 SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
 
@@ -177,6 +180,7 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
     funnel_exit, beta_exit = np.zeros(n, bool), np.zeros(n, bool)
     t_exit = np.full(n, np.nan)
     steps, inter, unver = np.zeros(n, int), np.zeros(n, int), np.zeros(n, int)
+    backup_steps: dict[str, np.ndarray] = {}  # per backup name: the steps whose applied torque it certified
     for _ in range(round(task.horizon / task.dt)):
         obs, _, term, trunc, info = venv.step(pol.act(obs))
         f_out = alive & (np.abs(info["funnel_ratio"]) >= 1.0)
@@ -190,6 +194,10 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
             inter += alive & info["filter_intervened"]
             if "filter_verified" in info:
                 unver += alive & ~info["filter_verified"]
+            if "filter_backup" in info:
+                for name in np.unique(info["filter_backup"]):
+                    cnt = backup_steps.setdefault(str(name), np.zeros(n, int))
+                    cnt += alive & info["filter_verified"] & (info["filter_backup"] == name)
         alive &= ~(np.asarray(term) | np.asarray(trunc))
         if not alive.any():
             break
@@ -199,9 +207,22 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
          "plant_m": plants[i][0], "plant_c": plants[i][1], "plant_d": plants[i][2],
          "success": int(not (funnel_exit[i] or beta_exit[i])), "funnel_exit": int(funnel_exit[i]),
          "beta_exit": int(beta_exit[i]), "first_exit_time": None if np.isnan(t_exit[i]) else round(float(t_exit[i]), 6),
-         "steps": int(steps[i]), "intervened_steps": int(inter[i]), "unverified_steps": int(unver[i])}
+         "steps": int(steps[i]), "intervened_steps": int(inter[i]), "unverified_steps": int(unver[i]),
+         "backup_steps": _backup_text({b: int(c[i]) for b, c in backup_steps.items()})}
         for i, s in enumerate(seeds)
     ]  # fmt: skip
+
+
+def _backup_text(counts: dict[str, int]) -> str:
+    """``name:steps`` per backup, in the robust filter's order of backups (the column ``backup_steps``)."""
+    from baselines.safety.filters import BACKUPS
+
+    return " ".join(f"{b}:{counts[b]}" for b in sorted(counts, key=list(BACKUPS).index))
+
+
+def _backup_counts(text: str) -> dict[str, int]:
+    """The inverse of :func:`_backup_text`."""
+    return {b: int(c) for b, c in (item.rsplit(":", 1) for item in str(text or "").split())}
 
 
 def summarize(episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -212,12 +233,17 @@ def summarize(episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
     rows = []
     for (f, adv, sc), eps in groups.items():
         steps = sum(int(e["steps"]) for e in eps)
+        per: dict[str, int] = {}
+        for e in eps:
+            for b, c in _backup_counts(e.get("backup_steps", "")).items():
+                per[b] = per.get(b, 0) + c
         rows.append({
             "filter": f, "adversary": adv, "scenario": sc, "episodes": len(eps),
             "success_rate": round(sum(int(e["success"]) for e in eps) / len(eps), 6),
             "funnel_exit_episodes": sum(int(e["funnel_exit"]) for e in eps),
             "beta_exit_episodes": sum(int(e["beta_exit"]) for e in eps),
             "intervention_fraction": round(sum(int(e["intervened_steps"]) for e in eps) / max(steps, 1), 6),
+            "backup_steps": _backup_text(per),
         })  # fmt: skip
     return rows
 
