@@ -130,3 +130,19 @@ def test_the_parameters_are_checked_where_they_enter():
         NominalLoop(task, internal="no")
     assert make_filter("robust", task, backups=["funnel-lin"]).backups == ("funnel-lin",)
     assert make_filter("robust", task).backups == ("funnel-lin", "funnel-lin-tight")
+
+
+def test_attack_counts_the_steps_each_backup_certified():
+    """``funnel-arm attack``'s ``backup_steps``: on the corner vertex (23) as the agent behind ``robust`` keeps B
+    with steps certified by both backups; behind ``robust-single`` only by (23); without a filter empty."""
+    require("fast")
+    from funnel_arm.experiments.attack import _backup_counts, attack_batch, summarize
+
+    rows = [attack_batch(name, "funnel-lin", "mismatch", [9000000], plant_factors=np.array([CORNER]))[0]
+            for name in ("robust", "robust-single", None)]  # fmt: skip
+    both, single, none = (_backup_counts(r["backup_steps"]) for r in rows)
+    assert rows[0]["success"] == 1 and rows[1]["success"] == 0
+    assert set(both) == {"funnel-lin", "funnel-lin-tight"} and min(both.values()) > 0
+    assert sum(both.values()) == rows[0]["steps"] - rows[0]["unverified_steps"]
+    assert set(single) <= {"funnel-lin"} and none == {}
+    assert summarize(rows[:1])[0]["backup_steps"] == rows[0]["backup_steps"]
