@@ -54,6 +54,8 @@ def _check_cap(gain_cap: float) -> float:
 class _FunnelNewOutput(Policy):
     """Shared part of (23) and (24): new output Psi (22), new reference (18)-(19), funnels, law (21)."""
 
+    e1_funnel_scale = 1.0  # the width of the e1 funnel times this (FunnelLinPolicy's parameter)
+
     def __init__(self, task: TaskSpec, gain_cap: float = GAIN_CAP) -> None:
         self.gain_cap = _check_cap(gain_cap)
         self.lin = linearization(self.check_task(task).params)
@@ -81,7 +83,8 @@ class _FunnelNewOutput(Policy):
         yb, yb1, yb2 = self.newref.derivatives(t, self._y0, self._yf)  # (18)-(19) in closed form
         f0, f1, f2 = self.task.funnels
         phi0, phi0_dot, _ = f0.derivatives(t)
-        u, diag = funnel_law(psi - yb, y1 - yb1, y2 - yb2, (phi0, f1.phi(t), f2.phi(t)), phi0_dot, self.gain_cap)
+        phi1 = f1.phi(t) if self.e1_funnel_scale == 1.0 else f1.phi(t) / self.e1_funnel_scale
+        u, diag = funnel_law(psi - yb, y1 - yb1, y2 - yb2, (phi0, phi1, f2.phi(t)), phi0_dot, self.gain_cap)
         diag["u"] = u
         self.diagnostics = diag
         return u
@@ -99,9 +102,19 @@ class FunnelLinPolicy(_FunnelNewOutput):
     task : TaskSpec
     gain_cap : float
         Cap of the funnel gains (:data:`baselines.funnel.GAIN_CAP`), finite and > 1.
+    e1_funnel_scale : float
+        The width of the e1 funnel (``1 / phi1``) times this, in (0, 1]; default 1 (the paper's). 1/4 is the
+        robust filter's backup ``funnel-lin-tight`` (:data:`baselines.safety.filters.BACKUPS`).
     """
 
     name = "funnel-lin"
+
+    def __init__(self, task: TaskSpec, gain_cap: float = GAIN_CAP, e1_funnel_scale: float = 1.0) -> None:
+        s = float(e1_funnel_scale) if isinstance(e1_funnel_scale, (int, float, np.floating)) else math.nan
+        if not 0.0 < s <= 1.0:
+            raise ValueError(f"e1_funnel_scale must be a finite number in (0, 1], got {e1_funnel_scale!r}")
+        self.e1_funnel_scale = s
+        super().__init__(task, gain_cap)
 
     def _derivatives(self, obs: NDArray, psi: NDArray) -> tuple[NDArray, NDArray]:
         _, y1, y2 = self.lin.psi_derivatives(obs[:, _X])

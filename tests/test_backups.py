@@ -146,3 +146,28 @@ def test_attack_counts_the_steps_each_backup_certified():
     assert sum(both.values()) == rows[0]["steps"] - rows[0]["unverified_steps"]
     assert set(single) <= {"funnel-lin"} and none == {}
     assert summarize(rows[:1])[0]["backup_steps"] == rows[0]["backup_steps"]
+
+
+def test_the_tight_backup_as_a_policy_is_the_law_the_look_ahead_simulates():
+    """``funnel_lin_tight`` (FunnelLinPolicy with the e1 funnel a quarter as wide) gives the torque of the filter's
+    second backup at states a random agent reaches, and a different one from (23)'s; scale 1 is (23) exactly."""
+    from baselines import FunnelLinPolicy
+    from baselines.safety.filters import funnel_lin_tight
+
+    venv = FunnelArmVectorEnv(16, scenario="mismatch")
+    obs, _ = venv.reset(seed=list(range(16)))
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        obs, *_ = venv.step(rng.uniform(-3.0, 3.0, (16, 1)))
+    filt = make_filter("robust", venv.task, backend="numpy")
+    k = filt.loop.step_index(obs[:, OBS_INDEX["t"]])
+    x = obs[:, OBS_INDEX["alpha"]:OBS_INDEX["beta_dot"] + 1]
+    y0, yf = obs[:, OBS_INDEX["ref_y0"]], obs[:, OBS_INDEX["ref_yf"]]
+    u_kernel = filt.backup_loops[1].law_numpy(k, x, y0, yf - y0)[0]
+    u_pol = np.clip(funnel_lin_tight(venv.task).act(obs).reshape(-1), -venv.task.u_max, venv.task.u_max)
+    np.testing.assert_allclose(u_pol, u_kernel, rtol=1e-12, atol=1e-12)
+    u23 = FunnelLinPolicy(venv.task).act(obs).reshape(-1)
+    assert np.array_equal(FunnelLinPolicy(venv.task, e1_funnel_scale=1.0).act(obs).reshape(-1), u23)
+    assert np.abs(np.clip(u23, -5, 5) - u_pol).max() > 1e-3
+    with pytest.raises(ValueError, match="^e1_funnel_scale must be"):
+        FunnelLinPolicy(venv.task, e1_funnel_scale=0.0)

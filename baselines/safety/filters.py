@@ -47,6 +47,8 @@ __all__ = [
     "BACKUPS",
     "DEFAULT_BACKUPS",
     "check_backups",
+    "backup_policy",
+    "funnel_lin_tight",
     "check_same_task",
 ]
 
@@ -327,6 +329,22 @@ it keeps the heavy, soft corner of the ``mismatch`` box, where (23) leaves B).""
 
 DEFAULT_BACKUPS: tuple[str, ...] = ("funnel-lin", "funnel-lin-tight")
 """The backups of the ``robust`` filter, in the order they are tried."""
+
+
+def backup_policy(name: str, task: TaskSpec) -> Policy:
+    """The backup ``name`` of :data:`BACKUPS` as a policy for ``task`` (:class:`~baselines.policies.FunnelLinPolicy`
+    with that e1 funnel), e.g. to run it alone."""
+    from baselines.policies import FunnelLinPolicy
+
+    if name not in BACKUPS:
+        raise ValueError(f"backup must be one of {sorted(BACKUPS)}, got {name!r}")
+    return FunnelLinPolicy(task, e1_funnel_scale=BACKUPS[name])
+
+
+def funnel_lin_tight(task: TaskSpec) -> Policy:
+    """The backup ``funnel-lin-tight`` alone, as a policy (``--adversaries
+    baselines.safety.filters:funnel_lin_tight`` of ``funnel-arm attack``)."""
+    return backup_policy("funnel-lin-tight", task)
 
 
 def check_backups(backups: Any) -> tuple[str, ...]:
