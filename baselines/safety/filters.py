@@ -367,15 +367,18 @@ class RobustFilter(PredictiveFilter):
     0, and every vertex plant of the parameter box of ``task.uncertainty``
     (:class:`~funnel_env.scenarios.UncertaintySet`: ``2**3`` corners of m, c, d in ``mismatch``, the nominal
     plant elsewhere) with the constant disturbances ``+D`` and ``-D``, ``D = task.uncertainty.disturbance_bound``.
-    Each backup's check is the full check to the horizon; a further backup is simulated only on the rows where
-    the earlier ones rejected the torque. On the nominal model (23) (the first backup) is also held to its own
-    funnels of e0, e1, e2; the further backups only to the output funnel and B (with ``margin``, ``beta_min``).
+    Each backup's check is the full check to the horizon. Per row the backup that certified the row's last
+    torque is tried first, then the others in order, each only on the rows the earlier ones rejected (which
+    backup certifies does not change whether the torque is accepted). On the nominal model (23) (the first
+    backup) is also held to its own funnels of e0, e1, e2; the further backups only to the output funnel and B
+    (with ``margin``, ``beta_min``).
 
     Where no backup certifies the agent's torque, the filter applies a backup's own torque at the current
     observation: first that of the backup that certified the row's last accepted or applied torque (the
     first backup at an episode's start, ``t = 0``), then the others in order, the first whose own torque
-    passes its check. Where none passes, (23)'s torque and the search of :class:`PredictiveFilter` follow as
-    with one backup: the search's candidates (held for one step, then (23)) must pass every model; where
+    passes its check. Where none passes, the last certifying backup's own torque is applied unverified, or,
+    where (23)'s predicted violation is within ``search_within`` steps, the search of :class:`PredictiveFilter`
+    chooses as with one backup: the search's candidates (held for one step, then (23)) must pass every model; where
     none does (some model of the set cannot be kept from this state by any torque followed by (23)), it
     takes, with ``nominal_fallback`` (the default), the pick of the predictive filter's search on the
     nominal model alone (the same ``margin``, ``beta_min``, grid), and only where none passes even that,
@@ -385,9 +388,8 @@ class RobustFilter(PredictiveFilter):
     The details (:attr:`last`) add ``backup``: per row the name of the backup that certified the applied
     torque (the agent's, or a backup's own), ``"funnel-lin"`` where (23) or the search was applied.
     :attr:`exit_counts` adds ``further_rows`` (rows whose first backup rejected the agent's torque, so that a
-    further backup was simulated) and, per backup
-    name, ``certified:NAME`` (agent's torques it certified) and ``applied:NAME`` (rows where its own torque
-    was applied, verified).
+    further backup was simulated) and, per backup name, ``certified:NAME`` (agent's torques it certified) and
+    ``applied:NAME`` (rows where its own torque, or for ``funnel-lin`` the search's pick, was applied, verified).
 
     With ``backups=("funnel-lin",)`` (the ``robust-single`` filter) the decisions are those of one backup,
     (23), bit for bit.
