@@ -146,6 +146,12 @@ def test_attack_counts_the_steps_each_backup_certified():
     assert sum(both.values()) == rows[0]["steps"] - rows[0]["unverified_steps"]
     assert set(single) <= {"funnel-lin"} and none == {}
     assert summarize(rows[:1])[0]["backup_steps"] == rows[0]["backup_steps"]
+    # a batch in which one episode ends early (its row then reports no backup): counted per episode
+    two = attack_batch("robust-single", "funnel-lin", "mismatch", [9000000, 9000001],
+                       plant_factors=np.array([CORNER, (1.0, 1.0, 1.0)]))  # fmt: skip
+    assert [r["success"] for r in two] == [0, 1]
+    assert set(_backup_counts(two[1]["backup_steps"])) == {"funnel-lin"}
+    assert _backup_counts(two[1]["backup_steps"])["funnel-lin"] == two[1]["steps"] - two[1]["unverified_steps"]
 
 
 def test_the_tight_backup_as_a_policy_is_the_law_the_look_ahead_simulates():

@@ -194,10 +194,11 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
             inter += alive & info["filter_intervened"]
             if "filter_verified" in info:
                 unver += alive & ~info["filter_verified"]
-            if "filter_backup" in info:
-                for name in np.unique(info["filter_backup"]):
+            if "filter_backup" in info:  # the rows still in their episode (an ended one reports "")
+                names = info["filter_backup"]
+                for name in sorted(set(names[alive].tolist())):
                     cnt = backup_steps.setdefault(str(name), np.zeros(n, int))
-                    cnt += alive & info["filter_verified"] & (info["filter_backup"] == name)
+                    cnt += alive & info["filter_verified"] & (names == name)
         alive &= ~(np.asarray(term) | np.asarray(trunc))
         if not alive.any():
             break
@@ -217,7 +218,9 @@ def _backup_text(counts: dict[str, int]) -> str:
     """``name:steps`` per backup, in the robust filter's order of backups (the column ``backup_steps``)."""
     from baselines.safety.filters import BACKUPS
 
-    return " ".join(f"{b}:{counts[b]}" for b in sorted(counts, key=list(BACKUPS).index))
+    order = list(BACKUPS)
+    return " ".join(f"{b}:{counts[b]}" for b in sorted(counts, key=lambda b: (b not in order, order.index(b)
+                                                                              if b in order else 0, b)))
 
 
 def _backup_counts(text: str) -> dict[str, int]:
