@@ -8,7 +8,10 @@ Printed, from one run:
    longest) beside the time of one ``FunnelArmVectorEnv.step`` of the same ``N`` in the same loop, and
    their ratio (of wall-clock means, and of the process's CPU time, which a loaded machine disturbs
    less), and how often the search took (23)'s verdict from the look-ahead (``exit_counts``); the kernel
-   (rows in lockstep, or ``--row-by-row``) and its threads (``--threads``) follow.
+   (rows in lockstep, or ``--row-by-row``) and its threads (``--threads``) follow. With ``robust`` among
+   ``--filters``, ``robust-single`` (its one-backup form) is timed beside it, and then both **paired**: in one
+   loop, each on its own env with the same torques, alternating which goes first, so that the machine's load
+   falls on both alike; printed: their ratio and the rows that needed a further backup.
 2. **Random agent + predictive filter**: success on ``paper`` (one episode) and on ``random`` over the
    seeds ``--seed-base + i`` (default the compare seeds ``2*10**6 + i``, 100 of them), with the fraction
    of steps on which the filter replaced the torque, the steps whose applied torque was not verified,
@@ -86,10 +89,46 @@ def time_filter(
         "env_mean": float(np.mean(t_env)),
         "env_median": float(np.median(t_env)),
         "cpu_ratio": cpu_filter / cpu_env,
+        "cpu_filter": cpu_filter,
         "exits": dict(getattr(filt, "exit_counts", {})),
         "threads": filt.loop.threads,
         "kernel": "lockstep" if filt.loop.lockstep else "row by row",
     }
+
+
+def time_pair(n: int, names: tuple[str, str] = ("robust-single", "robust"), backend: str = "auto",
+              agent_seed: int = 0, scenario: str = "random") -> dict[str, Any]:
+    """The filters ``names`` timed in one loop, each on its own vector env of ``n`` sub-envs (the same seeds and
+    the same random torques): per control step one call of each, so that the machine's load varies for both
+    alike. Returns per name the mean ms per step and the CPU seconds, and the exit counts."""
+    from baselines.safety import make_filter
+    from funnel_env.vector import FunnelArmVectorEnv
+
+    envs = [FunnelArmVectorEnv(n, scenario=scenario) for _ in names]
+    filts = [make_filter(name, e.task, backend=backend) for name, e in zip(names, envs, strict=True)]
+    obs = []
+    for e, f in zip(envs, filts, strict=True):
+        o, _ = e.reset(seed=COMPARE_SEED_BASE)
+        f.certify(o, np.zeros((n, 1)))  # compile and warm up
+        f.search_torques(o[:2], np.zeros(2))
+        o, _ = e.reset(seed=COMPARE_SEED_BASE)
+        obs.append(o)
+    for f in filts:
+        for key in f.exit_counts:
+            f.exit_counts[key] = 0
+    rng = np.random.default_rng(agent_seed)
+    wall, cpu = np.zeros(len(names)), np.zeros(len(names))
+    steps = envs[0].n_steps
+    for j in range(steps):
+        a = rng.uniform(-envs[0].u_max, envs[0].u_max, (n, 1))
+        for i in (range(len(names)) if j % 2 == 0 else reversed(range(len(names)))):  # alternate who goes first
+            c0, t0 = time.process_time(), time.perf_counter()
+            act, _ = filts[i].certify(obs[i], a)
+            cpu[i] += time.process_time() - c0
+            wall[i] += time.perf_counter() - t0
+            obs[i], *_ = envs[i].step(act)
+    return {name: {"ms": 1e3 * wall[i] / steps, "cpu": cpu[i], "exits": dict(filts[i].exit_counts)}
+            for i, name in enumerate(names)}  # fmt: skip
 
 
 def random_agent(
@@ -192,6 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     if "robust" in names and "robust-single" not in names:  # the one-backup filter beside it, for the ratio
         names.insert(names.index("robust"), "robust-single")
     means: dict[str, float] = {}
+    cpus: dict[str, float] = {}
     for name in names if not args.skip_cost else ():
         c = time_filter(args.n, args.backend, args.window, args.agent_seed, kw.get("search"), name,
                         threads=args.threads, lockstep=not args.row_by_row)  # fmt: skip
@@ -203,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
               f"(filter / env step = {c['filter_mean'] / c['env_mean']:.0f}x{target}); in CPU time "
               f"{c['cpu_ratio']:.0f}x (steadier on a loaded machine); {c['kernel']}, "
               f"{c['threads']} thread(s)")  # fmt: skip
-        means[name] = c["filter_mean"]
+        means[name], cpus[name] = c["filter_mean"], c["cpu_filter"]
         e = c["exits"]
         if "further_rows" in e:
             per = ", ".join(f"{k.split(':', 1)[1]} {v}" for k, v in e.items() if k.startswith("certified:"))
@@ -212,11 +252,19 @@ def main(argv: list[str] | None = None) -> int:
                   f"torque certified by {per}; a backup's own torque applied (verified) {app}")  # fmt: skip
         if name == "robust" and "robust-single" in means:
             print(f"  robust / robust-single (one backup, (23)) in the same run: "
-                  f"{means['robust'] / means['robust-single']:.2f}x per control step")  # fmt: skip
+                  f"{means['robust'] / means['robust-single']:.2f}x per control step (wall clock), "
+                  f"{cpus['robust'] / cpus['robust-single']:.2f}x in CPU time")  # fmt: skip
         if e:
             print(f"  {name}: {e['rows']} row checks (with the warm-up call), {e['searched']} searched; "
                   f"{e['search_known']} of the searches took (23)'s verdict from the look-ahead instead of "
                   f"simulating it again")  # fmt: skip
+    if "robust" in names and not args.skip_cost:
+        pr = time_pair(args.n, backend=args.backend, agent_seed=args.agent_seed)
+        one, two = pr["robust-single"], pr["robust"]
+        print(f"paired (one loop, N = {args.n}, `random`, the same random torques): robust-single "
+              f"{one['ms']:.2f} ms, robust {two['ms']:.2f} ms per control step; robust / robust-single = "
+              f"{two['ms'] / one['ms']:.2f}x wall clock, {two['cpu'] / one['cpu']:.2f}x CPU time; "
+              f"{two['exits']['further_rows']} of {two['exits']['rows']} rows needed a further backup")  # fmt: skip
     seeds = [args.seed_base + i for i in range(args.episodes)]
     for scenario, sd in (("paper", [COMPARE_SEED_BASE]), ("random", seeds)) if seeds else ():
         r = random_agent(scenario, sd, agent_seed=args.agent_seed, **kw)
