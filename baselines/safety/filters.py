@@ -559,15 +559,15 @@ class RobustFilter(PredictiveFilter):
             out[none], used[none], fallback[none] = own_u[first[none], none], first[none], self._names[first[none]]
         if self.search_within is not None:  # search only where (23)'s predicted violation is near
             need &= kf_fb - k <= self.search_within
-        need = np.flatnonzero(need)
-        if self.search and need.size:
-            out[need], verified[need] = self.search_torques(obs[need], u23[need], (kf_fb[need], model_fb[need]))
-            fallback[need] = "search"
-            used[need] = 0
+        rows = np.flatnonzero(need)
+        if self.search and rows.size:
+            out[rows], verified[rows] = self.search_torques(obs[rows], u23[rows], (kf_fb[rows], model_fb[rows]))
+            fallback[rows] = "search"
+            used[rows] = 0
         counts["rows"] += n
         if self.search:
-            counts["searched"] += need.size
-            counts["search_known"] += int((model_fb[need] >= 0).sum())
+            counts["searched"] += rows.size
+            counts["search_known"] += int((model_fb[rows] >= 0).sum())
         for b, name in enumerate(self.backups):
             counts[f"certified:{name}"] += int((cert == b).sum())
             counts[f"applied:{name}"] += int((rejected & verified & (used == b)).sum())
