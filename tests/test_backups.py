@@ -46,48 +46,45 @@ def test_the_corner_vertex_is_kept_behind_the_filter_with_a_random_agent():
     assert worst <= 0.0 and steps < 300 and set(backups) == {"funnel-lin"}
 
 
-def _corner_start():
+def test_a_backup_that_certifies_is_the_one_applied():
+    """Over a random agent's episode on the corner vertex behind ``robust``, each step re-derived from the two
+    backups' own look-aheads: where (23) (backup 1) rejects the agent's torque and the second backup certifies
+    it, the torque passes unchanged and the second backup is reported; where both reject it and the second
+    backup certified the last step and its own torque passes, that torque is applied, verified, under its name.
+    Both cases occur."""
+    require("fast")
     env = FunnelArmEnv(scenario="mismatch")
     obs, _ = env.reset(seed=9000000, options={"plant_factors": CORNER})
-    return env, obs
-
-
-def test_a_backup_that_certifies_is_the_one_applied():
-    """Constructed at t = 0 on mismatch: (23) (backup 1) certifies neither its own torque nor the second backup's
-    on every model of the set (it leaves B on the corner vertex); the second backup certifies its own. Offered as
-    the agent's torque it is accepted and reported as certified by the second backup; an agent torque no backup
-    certifies is replaced by the torque of the backup that certified last (the second), verified."""
-    env, obs = _corner_start()
     filt = make_filter("robust", env.task)
-    tight = filt.backup_loops[1]
-    assert tight.e1_funnel_scale == BACKUPS["funnel-lin-tight"]
-    k = np.zeros(1, np.int64)
-    x = obs[None, OBS_INDEX["alpha"]:OBS_INDEX["beta_dot"] + 1]
-    y0, yf = obs[None, OBS_INDEX["ref_y0"]], obs[None, OBS_INDEX["ref_yf"]]
-    win = filt.loop.windows(k, None)
-    u2 = float(tight.lookahead(k, x, np.zeros(1), y0, yf, win, False).u23[0])
-    assert tight.lookahead(k, x, np.array([u2]), y0, yf, win, False).code[0] == 0  # backup 2 certifies its torque
-    r1 = filt.loop.lookahead(k, x, np.array([u2]), y0, yf, win, True)
-    assert r1.code[0] != 0 and r1.code_fallback[0] != 0  # backup 1 certifies neither u2 nor (23)'s own torque
-    out, intervened = filt.certify(obs, [u2])
-    assert not intervened[0] and float(out[0]) == u2 and filt.last["backup"][0] == "funnel-lin-tight"
-    assert filt.last["verified"][0] and filt.exit_counts["certified:funnel-lin-tight"] == 1
-    single = make_filter("robust-single", env.task)
-    _, rejected = single.certify(obs, [u2])
-    assert rejected[0] and single.last["backup"][0] == "funnel-lin"
-    # the next step: an agent torque no backup certifies gets the last certifying backup's own torque
-    obs2, *_ = env.step(out)
-    x2 = obs2[None, OBS_INDEX["alpha"]:OBS_INDEX["beta_dot"] + 1]
-    k2 = filt.loop.step_index(obs2[None, OBS_INDEX["t"]])
-    win2 = filt.loop.windows(k2, None)
-    bad = env.task.u_max  # the largest torque: both backups lose a vertex model after it
-    for b in range(2):
-        assert filt.backup_loops[b].lookahead(k2, x2, np.array([bad]), y0, yf, win2, False).code[0] != 0
-    u2_next = float(tight.lookahead(k2, x2, np.zeros(1), y0, yf, win2, False).u23[0])
-    out2, intervened2 = filt.certify(obs2, [bad])
-    assert intervened2[0] and float(out2[0]) == u2_next
-    assert filt.last["backup"][0] == "funnel-lin-tight" and filt.last["fallback"][0] == "funnel-lin-tight"
-    assert filt.last["verified"][0] and filt.exit_counts["applied:funnel-lin-tight"] == 1
+    assert filt.backup_loops[1].e1_funnel_scale == BACKUPS["funnel-lin-tight"]
+    rng = np.random.default_rng(0)
+    seen = {"accepted by 2": 0, "own torque of 2": 0}
+    last = "funnel-lin"
+    for _ in range(300):
+        u = float(rng.uniform(-5.0, 5.0))
+        k = filt.loop.step_index(obs[None, OBS_INDEX["t"]])
+        x = obs[None, OBS_INDEX["alpha"]:OBS_INDEX["beta_dot"] + 1]
+        y0, yf = obs[None, OBS_INDEX["ref_y0"]], obs[None, OBS_INDEX["ref_yf"]]
+        win = filt.loop.windows(k, None)
+        v = [lp.lookahead(k, x, np.array([u]), y0, yf, win, False) for lp in filt.backup_loops]
+        own2 = v[1].u23[0]
+        own2_ok = filt.backup_loops[1].lookahead(k, x, np.array([own2]), y0, yf, win, False).code[0] == 0
+        out, intervened = filt.certify(obs, [u])
+        if v[0].code[0] != 0 and v[1].code[0] == 0:
+            assert not intervened[0] and float(out[0]) == u and filt.last["backup"][0] == "funnel-lin-tight"
+            seen["accepted by 2"] += 1
+        if v[0].code[0] != 0 and v[1].code[0] != 0 and last == "funnel-lin-tight" and own2_ok:
+            assert intervened[0] and float(out[0]) == own2 and filt.last["verified"][0]
+            assert filt.last["backup"][0] == "funnel-lin-tight" and filt.last["fallback"][0] == "funnel-lin-tight"
+            seen["own torque of 2"] += 1
+        if filt.last["verified"][0]:
+            last = filt.last["backup"][0]
+        obs, _, term, trunc, _ = env.step(out)
+        if term or trunc:
+            break
+    assert min(seen.values()) > 0, seen
+    assert filt.exit_counts["certified:funnel-lin-tight"] >= seen["accepted by 2"]
+    assert filt.exit_counts["applied:funnel-lin-tight"] >= seen["own torque of 2"]
 
 
 @pytest.mark.parametrize("scenario", ["mismatch", "random"])
@@ -126,6 +123,10 @@ def test_the_parameters_are_checked_where_they_enter():
     for bad in (0.0, 1.5, float("nan"), "x"):
         with pytest.raises(ValueError, match="^e1_funnel_scale must be a finite number in"):
             NominalLoop(task, e1_funnel_scale=bad)
+    with pytest.raises(ValueError, match=r"^backup_margin must be a finite number in \(0, 1\]"):
+        make_filter("robust", task, backup_margin=0.0)
+    with pytest.raises(ValueError, match=r"^backup_beta_min must be a finite number in \[0, 0.333333\)"):
+        make_filter("robust", task, backup_beta_min=0.5)
     with pytest.raises(ValueError, match="^internal must be True or False"):
         NominalLoop(task, internal="no")
     assert make_filter("robust", task, backups=["funnel-lin"]).backups == ("funnel-lin",)

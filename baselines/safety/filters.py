@@ -46,6 +46,7 @@ __all__ = [
     "SingleBackupRobustFilter",
     "BACKUPS",
     "DEFAULT_BACKUPS",
+    "DEFAULT_BACKUP_MARGINS",
     "check_backups",
     "backup_policy",
     "funnel_lin_tight",
@@ -330,6 +331,12 @@ it keeps the heavy, soft corner of the ``mismatch`` box, where (23) leaves B).""
 DEFAULT_BACKUPS: tuple[str, ...] = ("funnel-lin", "funnel-lin-tight")
 """The backups of the ``robust`` filter, in the order they are tried."""
 
+DEFAULT_BACKUP_MARGINS: tuple[float, float] = (0.9, 0.05)
+"""The bounds the further backups are held to on the set's models other than the nominal one: the output funnel
+ratio ``< 0.9`` and ``cos(beta) - 2/3 > 0.05`` (cushions against what the set's constant disturbances and
+vertices do not bound; without them, 1 and 0, the second backup accepted torques after which time-varying
+disturbances on ``random`` led out of B)."""
+
 
 def backup_policy(name: str, task: TaskSpec) -> Policy:
     """The backup ``name`` of :data:`BACKUPS` as a policy for ``task`` (:class:`~baselines.policies.FunnelLinPolicy`
@@ -416,6 +423,9 @@ class RobustFilter(PredictiveFilter):
     backups : sequence of str, optional
         Names of :data:`BACKUPS`, distinct, the first ``"funnel-lin"``; default :attr:`default_backups`
         (:data:`DEFAULT_BACKUPS`).
+    backup_margin, backup_beta_min : float
+        The bounds of the further backups' check on the models other than the nominal one (the output funnel
+        ratio, in (0, 1], and the cushion of B, in [0, 1/3)); default :data:`DEFAULT_BACKUP_MARGINS`.
     **kwargs
         As :class:`PredictiveFilter` (``window``, ``margin``, ``beta_min``, ``search``, ...).
     """
@@ -425,11 +435,14 @@ class RobustFilter(PredictiveFilter):
 
     def __init__(self, task: TaskSpec, disturbance_bound: float | None = None, set_margin: float = 1.0,
                  set_beta_min: float = 0.0, nominal_fallback: bool = True, backups: Any = None,
+                 backup_margin: float = DEFAULT_BACKUP_MARGINS[0], backup_beta_min: float = DEFAULT_BACKUP_MARGINS[1],
                  **kwargs: Any) -> None:  # fmt: skip
         from baselines.safety.lookahead import _in_range
 
         Policy.check_task(task)
         self.backups = check_backups(self.default_backups if backups is None else backups)
+        self.backup_margin = _in_range("backup_margin", backup_margin, 0.0, 1.0, lo_open=True)
+        self.backup_beta_min = _in_range("backup_beta_min", backup_beta_min, 0.0, 1.0 / 3.0, hi_open=True)
         self.uncertainty = task.uncertainty
         d = self.uncertainty.disturbance_bound if disturbance_bound is None else disturbance_bound
         self._plants = self.uncertainty.vertices(task.params)
@@ -448,7 +461,8 @@ class RobustFilter(PredictiveFilter):
         self.backup_loops = [loop] + [
             NominalLoop(task, substeps=self.substeps, margin=loop.margin, beta_min=loop.beta_min,
                         disturbance_bound=loop.disturbance_bound, backend=loop.backend, lockstep=loop.lockstep,
-                        threads=loop.threads, e1_funnel_scale=BACKUPS[b], internal=False, **self._loop_kwargs())
+                        threads=loop.threads, e1_funnel_scale=BACKUPS[b], internal=False, plants=self._plants,
+                        vertex_dists_only=True, set_margins=(self.backup_margin, self.backup_beta_min))
             for b in self.backups[1:]
         ]  # fmt: skip
         """One look-ahead per backup (the first is :attr:`loop`), the same models."""
