@@ -402,8 +402,9 @@ class RobustFilter(PredictiveFilter):
     (23), bit for bit.
 
     What it guarantees: for every model of that finite set, the backup named in ``backup`` from the state
-    the applied torque leads to keeps the output funnel ratio below ``margin`` (``set_margin`` on the
-    vertex models) and ``cos(beta) - 2/3`` above ``beta_min`` (``set_beta_min``) at every sample to the
+    the applied torque leads to keeps the output funnel ratio below ``margin`` (on the vertex models
+    ``set_margin``, for the further backups ``backup_margin``) and ``cos(beta) - 2/3`` above ``beta_min``
+    (``set_beta_min``, ``backup_beta_min``) at every sample to the
     horizon (up to the integrator's accuracy), whenever ``filter_verified`` is True. It does not bound
     interior plants or time-varying disturbances |d(t)| <= D exactly (the trajectory is not monotone in
     them); that they are kept too is measured (``funnel-arm attack``). Delay, sensor noise, actuator lag
