@@ -15,7 +15,9 @@ Each is built from the task the environment publishes (``env.unwrapped.task``); 
   policy. The prediction and what it knows: :mod:`baselines.safety.lookahead`.
 * ``robust`` (:class:`RobustFilter`) runs the predictive check on every model of the task's published
   uncertainty set (the nominal plant, and the vertices of its parameter box with the constant
-  disturbances +-D), in one batch; a torque passes only if every model keeps the output funnel and B.
+  disturbances +-D), in one batch; a torque passes only if, for one of its backups (:data:`BACKUPS`: (23),
+  then (23) at higher gains), every model keeps the output funnel and B. ``robust-single``
+  (:class:`SingleBackupRobustFilter`) has the one backup (23).
 
 What a filter reports per step (``filter_reason``, ``filter_verified``, ...): :mod:`baselines.safety.shield`.
 """
@@ -41,6 +43,13 @@ __all__ = [
     "ThresholdFilter",
     "PredictiveFilter",
     "RobustFilter",
+    "SingleBackupRobustFilter",
+    "BACKUPS",
+    "DEFAULT_BACKUPS",
+    "DEFAULT_BACKUP_MARGINS",
+    "check_backups",
+    "backup_policy",
+    "funnel_lin_tight",
     "check_same_task",
 ]
 
@@ -314,27 +323,92 @@ class PredictiveFilter(SafetyFilter):
         return np.linspace(-self.task.u_max, self.task.u_max, self.search)
 
 
+BACKUPS: dict[str, float] = {"funnel-lin": 1.0, "funnel-lin-tight": 0.25}
+"""The robust filter's backups by name: controller (23) with the width of its ``e1`` funnel (``1 / phi1``) times
+this factor (``funnel-lin`` is (23) itself; ``funnel-lin-tight`` has a quarter of the width, so higher gains on e1:
+it keeps the heavy, soft corner of the ``mismatch`` box, where (23) leaves B)."""
+
+DEFAULT_BACKUPS: tuple[str, ...] = ("funnel-lin", "funnel-lin-tight")
+"""The backups of the ``robust`` filter, in the order they are tried."""
+
+DEFAULT_BACKUP_MARGINS: tuple[float, float] = (0.9, 0.05)
+"""The bounds the further backups are held to on the set's models other than the nominal one: the output funnel
+ratio ``< 0.9`` and ``cos(beta) - 2/3 > 0.05`` (cushions against what the set's constant disturbances and
+vertices do not bound; without them, 1 and 0, the second backup accepted torques after which time-varying
+disturbances on ``random`` led out of B)."""
+
+
+def backup_policy(name: str, task: TaskSpec) -> Policy:
+    """The backup ``name`` of :data:`BACKUPS` as a policy for ``task`` (:class:`~baselines.policies.FunnelLinPolicy`
+    with that e1 funnel), e.g. to run it alone."""
+    from baselines.policies import FunnelLinPolicy
+
+    if name not in BACKUPS:
+        raise ValueError(f"backup must be one of {sorted(BACKUPS)}, got {name!r}")
+    return FunnelLinPolicy(task, e1_funnel_scale=BACKUPS[name])
+
+
+def funnel_lin_tight(task: TaskSpec) -> Policy:
+    """The backup ``funnel-lin-tight`` alone, as a policy (``--adversaries
+    baselines.safety.filters:funnel_lin_tight`` of ``funnel-arm attack``)."""
+    return backup_policy("funnel-lin-tight", task)
+
+
+def check_backups(backups: Any) -> tuple[str, ...]:
+    """``backups`` as a tuple of distinct names of :data:`BACKUPS` beginning with ``"funnel-lin"``; else ValueError."""
+    ok = isinstance(backups, (tuple, list)) and len(backups) > 0 and all(isinstance(b, str) for b in backups)
+    if not ok or backups[0] != "funnel-lin" or len(set(backups)) != len(backups) or not set(backups) <= set(BACKUPS):
+        raise ValueError(
+            f"backups must be a sequence of distinct names of {sorted(BACKUPS)} beginning with 'funnel-lin' "
+            f"(controller (23), the search's base), got {backups!r}"
+        )
+    return tuple(backups)
+
+
 class RobustFilter(PredictiveFilter):
-    """The predictive filter checked on every model of the task's published uncertainty set (its vertices).
+    """The predictive filter checked on every model of the task's published uncertainty set, with several backups.
 
-    A torque is accepted only if the look-ahead of :class:`PredictiveFilter` passes for **each** of the
-    models (:attr:`~baselines.safety.lookahead.NominalLoop.models`): the nominal plant with d = 0, and every vertex
-    plant of the parameter box of ``task.uncertainty`` (:class:`~funnel_env.scenarios.UncertaintySet`:
-    ``2**3`` corners of m, c, d in ``mismatch``, the nominal plant elsewhere) with the constant
-    disturbances ``+D`` and ``-D``, ``D = task.uncertainty.disturbance_bound``. The same fallback ((23)'s
-    torque where it passes every model) and search (candidates that pass every model) follow. Where the
-    search finds no candidate that passes every model (some model of the set cannot be kept from this state
-    by any torque followed by (23)), it takes, with ``nominal_fallback`` (the default), the pick of the
-    predictive filter's search on the nominal model alone (:class:`PredictiveFilter`, the same ``margin``,
-    ``beta_min``, grid), and only where none passes even that, the candidate whose violation on the set comes
-    latest; the step stays unverified either way. ``exit_counts["nominal_fallback"]`` counts those rows.
+    A torque is accepted if, for at least one backup of ``backups`` (:data:`BACKUPS`, tried in order; the first is
+    (23)), the look-ahead of :class:`PredictiveFilter` with that backup acting after the torque passes for
+    **each** of the models (:attr:`~baselines.safety.lookahead.NominalLoop.models`): the nominal plant with d =
+    0, and every vertex plant of the parameter box of ``task.uncertainty``
+    (:class:`~funnel_env.scenarios.UncertaintySet`: ``2**3`` corners of m, c, d in ``mismatch``, the nominal
+    plant elsewhere) with the constant disturbances ``+D`` and ``-D``, ``D = task.uncertainty.disturbance_bound``.
+    Each backup's check is the full check to the horizon. Per row the backup that certified the row's last
+    torque is tried first, then the others in order, each only on the rows the earlier ones rejected (which
+    backup certifies does not change whether the torque is accepted). On the nominal model (23) (the first
+    backup) is also held to its own funnels of e0, e1, e2; the further backups only to the output funnel and B
+    (with ``margin``, ``beta_min``).
 
-    What it guarantees: for every model of that finite set, (23) from the state the applied torque leads
-    to keeps all funnel ratios below ``margin`` and ``cos(beta) - 2/3`` above ``beta_min`` at every
-    sample to the horizon (up to the integrator's accuracy), whenever ``filter_verified`` is True. It does
-    not bound interior plants or time-varying disturbances |d(t)| <= D exactly (the trajectory is not
-    monotone in them); that they are kept too is measured (``funnel-arm attack``). Delay, sensor noise,
-    actuator lag are outside the set.
+    Where no backup certifies the agent's torque, the filter applies a backup's own torque at the current
+    observation: first that of the backup that certified the row's last accepted or applied torque (the
+    first backup at an episode's start, ``t = 0``), then the others in order, the first whose own torque
+    passes its check. Where none passes, the last certifying backup's own torque is applied unverified, or,
+    where (23)'s predicted violation is within ``search_within`` steps, the search of :class:`PredictiveFilter`
+    chooses as with one backup: the search's candidates (held for one step, then (23)) must pass every model; where
+    none does (some model of the set cannot be kept from this state by any torque followed by (23)), it
+    takes, with ``nominal_fallback`` (the default), the pick of the predictive filter's search on the
+    nominal model alone (the same ``margin``, ``beta_min``, grid), and only where none passes even that,
+    the candidate whose violation on the set comes latest; the step stays unverified either way.
+    ``exit_counts["nominal_fallback"]`` counts those rows.
+
+    The details (:attr:`last`) add ``backup``: per row the name of the backup that certified the applied
+    torque (the agent's, or a backup's own), ``"funnel-lin"`` where (23) or the search was applied.
+    :attr:`exit_counts` adds ``further_rows`` (rows whose first backup rejected the agent's torque, so that a
+    further backup was simulated) and, per backup name, ``certified:NAME`` (agent's torques it certified) and
+    ``applied:NAME`` (rows where its own torque, or for ``funnel-lin`` the search's pick, was applied, verified).
+
+    With ``backups=("funnel-lin",)`` (the ``robust-single`` filter) the decisions are those of one backup,
+    (23), bit for bit.
+
+    What it guarantees: for every model of that finite set, the backup named in ``backup`` from the state
+    the applied torque leads to keeps the output funnel ratio below ``margin`` (on the vertex models
+    ``set_margin``, for the further backups ``backup_margin``) and ``cos(beta) - 2/3`` above ``beta_min``
+    (``set_beta_min``, ``backup_beta_min``) at every sample to the
+    horizon (up to the integrator's accuracy), whenever ``filter_verified`` is True. It does not bound
+    interior plants or time-varying disturbances |d(t)| <= D exactly (the trajectory is not monotone in
+    them); that they are kept too is measured (``funnel-arm attack``). Delay, sensor noise, actuator lag
+    are outside the set.
 
     Parameters
     ----------
@@ -347,17 +421,29 @@ class RobustFilter(PredictiveFilter):
     nominal_fallback : bool
         Where no search candidate passes every model, take the nominal-model search's pick (default True;
         False: the candidate with the latest violation on the set).
+    backups : sequence of str, optional
+        Names of :data:`BACKUPS`, distinct, the first ``"funnel-lin"``; default :attr:`default_backups`
+        (:data:`DEFAULT_BACKUPS`).
+    backup_margin, backup_beta_min : float
+        The bounds of the further backups' check on the models other than the nominal one (the output funnel
+        ratio, in (0, 1], and the cushion of B, in [0, 1/3)); default :data:`DEFAULT_BACKUP_MARGINS`.
     **kwargs
         As :class:`PredictiveFilter` (``window``, ``margin``, ``beta_min``, ``search``, ...).
     """
 
     name = "robust"
+    default_backups: tuple[str, ...] = DEFAULT_BACKUPS
 
     def __init__(self, task: TaskSpec, disturbance_bound: float | None = None, set_margin: float = 1.0,
-                 set_beta_min: float = 0.0, nominal_fallback: bool = True, **kwargs: Any) -> None:  # fmt: skip
+                 set_beta_min: float = 0.0, nominal_fallback: bool = True, backups: Any = None,
+                 backup_margin: float = DEFAULT_BACKUP_MARGINS[0], backup_beta_min: float = DEFAULT_BACKUP_MARGINS[1],
+                 **kwargs: Any) -> None:  # fmt: skip
         from baselines.safety.lookahead import _in_range
 
         Policy.check_task(task)
+        self.backups = check_backups(self.default_backups if backups is None else backups)
+        self.backup_margin = _in_range("backup_margin", backup_margin, 0.0, 1.0, lo_open=True)
+        self.backup_beta_min = _in_range("backup_beta_min", backup_beta_min, 0.0, 1.0 / 3.0, hi_open=True)
         self.uncertainty = task.uncertainty
         d = self.uncertainty.disturbance_bound if disturbance_bound is None else disturbance_bound
         self._plants = self.uncertainty.vertices(task.params)
@@ -368,6 +454,21 @@ class RobustFilter(PredictiveFilter):
         self.nominal_fallback = bool(nominal_fallback)
         super().__init__(task, disturbance_bound=d, **kwargs)
         self.exit_counts["nominal_fallback"] = 0
+        self.exit_counts["further_rows"] = 0
+        for b in self.backups:
+            self.exit_counts[f"certified:{b}"] = 0
+            self.exit_counts[f"applied:{b}"] = 0
+        loop = self.loop
+        self.backup_loops = [loop] + [
+            NominalLoop(task, substeps=self.substeps, margin=loop.margin, beta_min=loop.beta_min,
+                        disturbance_bound=loop.disturbance_bound, backend=loop.backend, lockstep=loop.lockstep,
+                        threads=loop.threads, e1_funnel_scale=BACKUPS[b], internal=False, plants=self._plants,
+                        vertex_dists_only=True, set_margins=(self.backup_margin, self.backup_beta_min))
+            for b in self.backups[1:]
+        ]  # fmt: skip
+        """One look-ahead per backup (the first is :attr:`loop`), the same models."""
+        self._names = np.array(self.backups, dtype=object)
+        self._last_backup = np.zeros(0, np.int64)  # per row: the backup that certified its last torque
         # the predictive filter on the nominal model alone, with this filter's margins, grid and window
         self._nominal = PredictiveFilter(task, **kwargs) if self.nominal_fallback and self.search else None
 
@@ -386,6 +487,121 @@ class RobustFilter(PredictiveFilter):
             self.exit_counts["nominal_fallback"] += int(take.size)
         return u, ok
 
+    def _lookahead(self, b: int, rows: NDArray, u: NDArray, verify: bool, at: tuple[NDArray, ...]) -> Any:
+        """Backup ``b``'s look-ahead of the torques ``u`` on the rows ``rows`` (``at``: k, x, y0, yf, windows)."""
+        lb = self.backup_loops[b]
+        lb.threads, lb.lockstep = self.loop.threads, self.loop.lockstep  # as the first (a benchmark may set them)
+        k, x, y0, yf, win = at
+        return lb.lookahead(k[rows], x[rows], u, y0[rows], yf[rows], win[rows], verify)
+
+    def certify_torque(self, obs: NDArray, u: NDArray) -> tuple[NDArray, NDArray, dict[str, NDArray]]:
+        """See :meth:`SafetyFilter.certify_torque` and the class docstring (the backups in order).
+
+        The agent's torque is checked with the row's last certifying backup first, then the others in the
+        family's order, each only on the rows the earlier ones rejected (which backup certifies does not change
+        whether the torque is accepted). The backups' own torques are checked only on the rows where none
+        certified the agent's. With one backup: (23)'s own torque is checked in the same kernel call as the
+        agent's, as by :class:`PredictiveFilter` (the same decisions, bit for bit).
+        """
+        u_in = np.clip(u, -self.task.u_max, self.task.u_max)
+        n, nb = obs.shape[0], len(self.backups)
+        k = self.loop.step_index(obs[:, _T])
+        at = (k, obs[:, _X], obs[:, _Y0], obs[:, _YF], self.loop.windows(k, self.window))
+        if self._last_backup.shape[0] != n:
+            self._last_backup = np.zeros(n, np.int64)
+        last = self._last_backup
+        last[k == 0] = 0  # an episode's start
+        counts = self.exit_counts
+        own_u = np.empty((nb, n))  # each backup's own torque at the current observation
+        u23, ratios = np.empty(n), np.empty((n, 5))  # (23)'s torque and ratios (backup 1's look-ahead)
+        code1, kf1 = np.zeros(n, np.int64), np.full(n, -1, np.int64)  # backup 1's verdict on the agent's torque
+        code_fb, kf_fb, model_fb = np.zeros(n, np.int64), np.full(n, -1, np.int64), np.full(n, -1, np.int64)
+        first = last.copy() if nb > 1 else np.zeros(n, np.int64)
+        order = [first] + [np.full(n, b) for b in range(nb)]  # per row: its last certifying backup, then the family
+        tried = np.zeros((nb, n), bool)
+        cert = np.full(n, -1)  # the backup that certified the agent's torque
+        pending = np.arange(n)
+        for p, pos in enumerate(order):  # the agent's torque, each backup on the rows the earlier ones rejected
+            for b in range(nb):
+                sel = pending[(pos[pending] == b) & ~tried[b, pending]]
+                if not sel.size:
+                    continue
+                tried[b, sel] = True
+                # with one backup, (23)'s own torque in the same call where the agent's fails (PredictiveFilter)
+                rb = self._lookahead(b, sel, u_in[sel], b == 0 and nb == 1 and self.verify_fallback, at)
+                own_u[b, sel] = rb.u23
+                if b == 0:
+                    u23[sel], ratios[sel], code1[sel], kf1[sel] = rb.u23, rb.ratios, rb.code, rb.k_fail
+                    code_fb[sel], kf_fb[sel], model_fb[sel] = rb.code_fallback, rb.k_fail_fallback, rb.model_fallback
+                cert[sel[rb.code == 0]] = b
+            pending = pending[cert[pending] < 0]
+            if p == 0 and nb > 1:
+                counts["further_rows"] += int(pending.size)
+            if not pending.size:
+                break
+        miss = np.flatnonzero(~tried[0])  # accepted by a further backup: (23)'s torque and ratios (one step)
+        if miss.size:
+            rb = self.loop.lookahead(at[0][miss], at[1][miss], u_in[miss], at[2][miss], at[3][miss],
+                                     np.zeros(miss.size, np.int64), False)  # fmt: skip
+            u23[miss], ratios[miss] = rb.u23, rb.ratios
+        rejected = cert < 0
+        out = np.where(rejected, u23, u_in)
+        verified = ~rejected
+        fallback = np.where(rejected, "funnel-lin", "none").astype(object)
+        used = np.where(rejected, 0, cert)  # the backup whose plan the applied torque follows
+        if nb == 1:
+            verified |= (code_fb == 0) if self.verify_fallback else False  # 0 also where not run
+        else:  # the backups' own torques where none certified the agent's: the last certifying one first
+            left = np.flatnonzero(rejected)
+            checked = np.zeros((nb, n), bool)
+            for pos in order:
+                if not left.size:
+                    break
+                for b in range(nb):
+                    sel = left[(pos[left] == b) & ~checked[b, left]]
+                    if not sel.size:
+                        continue
+                    checked[b, sel] = True
+                    rb = self._lookahead(b, sel, own_u[b, sel], True, at)  # its own torque: fallback = its verdict
+                    if b == 0:
+                        code_fb[sel], kf_fb[sel], model_fb[sel] = rb.code, rb.k_fail, rb.model_fallback
+                    ok = sel[rb.code == 0]
+                    out[ok], verified[ok], used[ok], fallback[ok] = own_u[b, ok], True, b, self._names[b]
+                left = left[~verified[left]]
+        need = rejected & ~verified
+        if nb > 1:  # nothing verified: the last certifying backup's own torque (unless the search below picks)
+            none = np.flatnonzero(need & (first != 0))
+            out[none], used[none], fallback[none] = own_u[first[none], none], first[none], self._names[first[none]]
+        if self.search_within is not None:  # search only where (23)'s predicted violation is near
+            need &= kf_fb - k <= self.search_within
+        rows = np.flatnonzero(need)
+        if self.search and rows.size:
+            out[rows], verified[rows] = self.search_torques(obs[rows], u23[rows], (kf_fb[rows], model_fb[rows]))
+            fallback[rows] = "search"
+            used[rows] = 0
+        counts["rows"] += n
+        if self.search:
+            counts["searched"] += rows.size
+            counts["search_known"] += int((model_fb[rows] >= 0).sum())
+        for b, name in enumerate(self.backups):
+            counts[f"certified:{name}"] += int((cert == b).sum())
+            counts[f"applied:{name}"] += int((rejected & verified & (used == b)).sum())
+        last[verified] = used[verified]
+        code = np.where(rejected, code1, 0)
+        t_fail = np.where(rejected & (kf1 >= 0), kf1 * self.dt, np.nan)
+        return out, rejected, {
+            "u_in": u_in, "u": out, "u23": u23, "code": code, "reason": _REASONS[code], "verified": verified,
+            "violation_time": t_fail, "code_fallback": code_fb, "ratios": ratios, "fallback": fallback,
+            "backup": self._names[used],
+        }  # fmt: skip
+
     def _loop_kwargs(self) -> dict[str, Any]:
         return {"plants": self._plants, "vertex_dists_only": True,
                 "set_margins": (self.set_margin, self.set_beta_min)}  # fmt: skip
+
+
+class SingleBackupRobustFilter(RobustFilter):
+    """:class:`RobustFilter` with one backup, (23) (``backups=("funnel-lin",)``): the robust filter of one backup."""
+
+    name = "robust-single"
+    default_backups = ("funnel-lin",)
