@@ -79,8 +79,19 @@ from funnel_env.env import OBS_INDEX, TaskSpec
 from funnel_env.kernels import BETA_COS_BOUND
 from funnel_env.normal_form import linearization
 
-__all__ = ["MPCPolicy", "FunnelMPCPolicy", "MPC_IPOPT", "MPC_WARM_IPOPT", "DEFAULT_HORIZON", "DEFAULT_INTERVAL",
-           "FUNNEL_INTERVAL", "SOLVERS", "ESTIMATORS", "adaptive_estimator", "adaptive_prior"]
+__all__ = [
+    "MPCPolicy",
+    "FunnelMPCPolicy",
+    "MPC_IPOPT",
+    "MPC_WARM_IPOPT",
+    "DEFAULT_HORIZON",
+    "DEFAULT_INTERVAL",
+    "FUNNEL_INTERVAL",
+    "SOLVERS",
+    "ESTIMATORS",
+    "adaptive_estimator",
+    "adaptive_prior",
+]
 
 _X = slice(OBS_INDEX["alpha"], OBS_INDEX["beta_dot"] + 1)
 _T = OBS_INDEX["t"]

@@ -377,4 +377,3 @@ class RealTimeQP:
         base = nz * np.arange(n)
         x = np.vstack([base[:, None] + np.arange(NX), nz * n + np.arange(NX)[None]])
         return {"x": x, "u": base + NX, "s_funnel": base + NX + 1, "s_beta": base + NX + 2}
-

@@ -41,8 +41,15 @@ COMPARE_SEED_BASE = 2_000_000
 
 
 def time_filter(
-    n: int, backend: str = "auto", window: int | None = None, agent_seed: int = 0, search: int | None = None,
-    name: str = "predictive", scenario: str = "random", threads: int | None = None, lockstep: bool = True,
+    n: int,
+    backend: str = "auto",
+    window: int | None = None,
+    agent_seed: int = 0,
+    search: int | None = None,
+    name: str = "predictive",
+    scenario: str = "random",
+    threads: int | None = None,
+    lockstep: bool = True,
 ) -> dict[str, float]:
     """Seconds per control step of the filter ``name`` and of the vector env at ``n`` sub-envs (one episode).
 
@@ -96,8 +103,13 @@ def time_filter(
     }
 
 
-def time_pair(n: int, names: tuple[str, str] = ("robust-single", "robust"), backend: str = "auto",
-              agent_seed: int = 0, scenario: str = "random") -> dict[str, Any]:
+def time_pair(
+    n: int,
+    names: tuple[str, str] = ("robust-single", "robust"),
+    backend: str = "auto",
+    agent_seed: int = 0,
+    scenario: str = "random",
+) -> dict[str, Any]:
     """The filters ``names`` timed in one loop, each on its own vector env of ``n`` sub-envs (the same seeds and
     the same random torques): per control step one call of each, so that the machine's load varies for both
     alike. Returns per name the mean ms per step and the CPU seconds, and the exit counts."""
@@ -121,7 +133,7 @@ def time_pair(n: int, names: tuple[str, str] = ("robust-single", "robust"), back
     steps = envs[0].n_steps
     for j in range(steps):
         a = rng.uniform(-envs[0].u_max, envs[0].u_max, (n, 1))
-        for i in (range(len(names)) if j % 2 == 0 else reversed(range(len(names)))):  # alternate who goes first
+        for i in range(len(names)) if j % 2 == 0 else reversed(range(len(names))):  # alternate who goes first
             c0, t0 = time.process_time(), time.perf_counter()
             act, _ = filts[i].certify(obs[i], a)
             cpu[i] += time.process_time() - c0
@@ -216,10 +228,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--residual-check", action="store_true", help="also (23) + a random residual in [-2, 2] N m")
     p.add_argument("--filters", nargs="+", default=["predictive", "robust"], help="filters whose cost is timed")
-    p.add_argument("--threads", type=int, default=None,
-                   help="threads of the look-ahead (default: FUNNEL_ARM_FILTER_THREADS, else 1)")
-    p.add_argument("--row-by-row", action="store_true",
-                   help="time the row-by-row kernel (the same decisions) instead of the rows in lockstep")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="threads of the look-ahead (default: FUNNEL_ARM_FILTER_THREADS, else 1)",
+    )
+    p.add_argument(
+        "--row-by-row",
+        action="store_true",
+        help="time the row-by-row kernel (the same decisions) instead of the rows in lockstep",
+    )
     p.add_argument("--skip-cost", action="store_true")
     args = p.parse_args(argv)
     kw: dict[str, Any] = {"backend": args.backend, "window": args.window}

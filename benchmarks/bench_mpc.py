@@ -40,8 +40,12 @@ __all__ = ["time_mpc_episode", "time_build", "time_oracle", "main"]
 
 COMPARE_SEED_BASE = 2_000_000
 
-VARIANTS = {"mpc": ("mpc", {}), "mpc ipopt": ("mpc", {"solver": "ipopt"}), "mpc 10 ms": ("mpc", {"interval": 0.01}),
-            "mpc-funnel": ("mpc-funnel", {})}
+VARIANTS = {
+    "mpc": ("mpc", {}),
+    "mpc ipopt": ("mpc", {"solver": "ipopt"}),
+    "mpc 10 ms": ("mpc", {"interval": 0.01}),
+    "mpc-funnel": ("mpc-funnel", {}),
+}
 """Row label -> (policy name, keyword arguments)."""
 
 

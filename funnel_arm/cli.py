@@ -152,6 +152,8 @@ def mark_native_results(command: str, out: object) -> None:
         with open(os.path.join(out, NUMERICS_FILE), "w") as fh:
             json.dump(st, fh, indent=2)
             fh.write("\n")
+
+
 class _Terminated:
     """A SIGTERM handler that does what SIGINT's current handler does (``KeyboardInterrupt`` by default)."""
 

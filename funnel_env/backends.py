@@ -128,5 +128,3 @@ def dopri5_step_batch(
     u = np.broadcast_to(np.asarray(u, dtype=float), (n,))
     out = np.empty((4, n))
     return integ.step(np.ascontiguousarray(x.T), u, Q, h, substeps, out).T
-
-

@@ -37,19 +37,57 @@ from funnel_env.metrics import TIMING_COLUMNS  # noqa: E402
 # name -> the arguments after ``funnel-arm``; ``{out}`` is the case's output directory
 CASES: dict[str, list[str]] = {
     "compare": ["compare", "--out", "{out}/results"],
-    "evaluate-lin": ["evaluate", "--policy", "funnel-lin", "--scenario", "random", "--episodes", "5",
-                     "--out", "{out}/eval"],
-    "evaluate-sac-filtered": ["evaluate", "--policy", "sac", "--scenario", "mismatch", "--episodes", "3",
-                              "--filter", "predictive", "--out", "{out}/eval"],
-    "evaluate-random-robust": ["evaluate", "--policy", "random", "--scenario", "mismatch", "--episodes", "2",
-                               "--filter", "robust", "--no-oracle"],
+    "evaluate-lin": [
+        "evaluate",
+        "--policy",
+        "funnel-lin",
+        "--scenario",
+        "random",
+        "--episodes",
+        "5",
+        "--out",
+        "{out}/eval",
+    ],
+    "evaluate-sac-filtered": [
+        "evaluate",
+        "--policy",
+        "sac",
+        "--scenario",
+        "mismatch",
+        "--episodes",
+        "3",
+        "--filter",
+        "predictive",
+        "--out",
+        "{out}/eval",
+    ],
+    "evaluate-random-robust": [
+        "evaluate",
+        "--policy",
+        "random",
+        "--scenario",
+        "mismatch",
+        "--episodes",
+        "2",
+        "--filter",
+        "robust",
+        "--no-oracle",
+    ],
     "evaluate-bad-dt": ["evaluate", "--policy", "funnel-lin", "--dt", "-1"],
     "robustness-quick": ["robustness", "--quick", "--workers", "2", "--out", "{out}/rob"],
     "reproduce": ["reproduce", "--out", "{out}/repro"],
-    "reproduce-sampled": ["reproduce", "--mode", "sampled", "--dt", "0.01", "--controllers", "lin,naive,lqr",
-                          "--out", "{out}/repro"],
-    "aggregate": ["aggregate", "--runs-csv", "docs/results/seeds/runs.csv", "--reps", "200",
-                  "--out", "{out}/agg"],
+    "reproduce-sampled": [
+        "reproduce",
+        "--mode",
+        "sampled",
+        "--dt",
+        "0.01",
+        "--controllers",
+        "lin,naive,lqr",
+        "--out",
+        "{out}/repro",
+    ],
+    "aggregate": ["aggregate", "--runs-csv", "docs/results/seeds/runs.csv", "--reps", "200", "--out", "{out}/agg"],
     "oracle-read": ["oracle", "--scenario", "random", "--episodes", "3", "--out", "{out}/oracle"],
     "attack-bad": ["attack", "--filter", "nope", "--out", "{out}/attack"],
 }
@@ -74,8 +112,9 @@ def run_cases(out: Path, only: list[str] | None) -> None:
         case = out / name
         case.mkdir(parents=True, exist_ok=False)
         args = [a.format(out=case) for a in argv]
-        proc = subprocess.run([sys.executable, "-m", "funnel_arm", *args], cwd=root, env=env,
-                              capture_output=True, text=True)
+        proc = subprocess.run(
+            [sys.executable, "-m", "funnel_arm", *args], cwd=root, env=env, capture_output=True, text=True
+        )
         (case / "_stdout.txt").write_text(proc.stdout)
         (case / "_stderr.txt").write_text(proc.stderr)
         (case / "_rc.txt").write_text(f"{proc.returncode}\n")

@@ -118,7 +118,11 @@ def test_attack_command_counts_match_a_recount_of_its_episodes(tmp_path, capsys)
         if term or trunc:
             break
     assert (int(e["funnel_exit"]), int(e["beta_exit"]), int(e["steps"]), int(e["intervened_steps"])) == (
-        f_out, b_out, steps, inter)
+        f_out,
+        b_out,
+        steps,
+        inter,
+    )
     assert "wrote" in capsys.readouterr().out
 
 

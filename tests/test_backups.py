@@ -63,7 +63,7 @@ def test_a_backup_that_certifies_is_the_one_applied():
     for _ in range(300):
         u = float(rng.uniform(-5.0, 5.0))
         k = filt.loop.step_index(obs[None, OBS_INDEX["t"]])
-        x = obs[None, OBS_INDEX["alpha"]:OBS_INDEX["beta_dot"] + 1]
+        x = obs[None, OBS_INDEX["alpha"] : OBS_INDEX["beta_dot"] + 1]
         y0, yf = obs[None, OBS_INDEX["ref_y0"]], obs[None, OBS_INDEX["ref_yf"]]
         win = filt.loop.windows(k, None)
         v = [lp.lookahead(k, x, np.array([u]), y0, yf, win, False) for lp in filt.backup_loops]
@@ -168,7 +168,7 @@ def test_the_tight_backup_as_a_policy_is_the_law_the_look_ahead_simulates():
         obs, *_ = venv.step(rng.uniform(-3.0, 3.0, (16, 1)))
     filt = make_filter("robust", venv.task, backend="numpy")
     k = filt.loop.step_index(obs[:, OBS_INDEX["t"]])
-    x = obs[:, OBS_INDEX["alpha"]:OBS_INDEX["beta_dot"] + 1]
+    x = obs[:, OBS_INDEX["alpha"] : OBS_INDEX["beta_dot"] + 1]
     y0, yf = obs[:, OBS_INDEX["ref_y0"]], obs[:, OBS_INDEX["ref_yf"]]
     u_kernel = filt.backup_loops[1].law_numpy(k, x, y0, yf - y0)[0]
     u_pol = np.clip(funnel_lin_tight(venv.task).act(obs).reshape(-1), -venv.task.u_max, venv.task.u_max)

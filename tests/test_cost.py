@@ -133,11 +133,12 @@ def test_a_shipped_row_has_cpu_times_only_if_its_file_has_them(tmp_path):
     )
     (tmp_path / "episodes.csv").write_text(
         "policy,scenario,seed,dt,horizon,cpu_us_median,cpu_us_p99,rms_error\n"
-        "mpc,paper,2000000,0.01,3.0,900.0,2500.0,0.001\n".replace(",rms_error", ",rms_error,steps,t_end,completed,"
-        "max_abs_error,final_abs_error,violations,violation_fraction,first_violation_time,max_funnel_ratio,"
-        "min_beta_margin,left_B,effort,max_abs_u,success").replace(
-            ",0.001\n", ",0.001,300,3.0,True,0.01,0.0,0,0.0,,0.5,0.2,False,1.0,1.0,True\n"
-        )
+        "mpc,paper,2000000,0.01,3.0,900.0,2500.0,0.001\n".replace(
+            ",rms_error",
+            ",rms_error,steps,t_end,completed,"
+            "max_abs_error,final_abs_error,violations,violation_fraction,first_violation_time,max_funnel_ratio,"
+            "min_beta_margin,left_B,effort,max_abs_u,success",
+        ).replace(",0.001\n", ",0.001,300,3.0,True,0.01,0.0,0,0.0,,0.5,0.2,False,1.0,1.0,True\n")
     )
     s = aggregate(shipped_mpc_episodes("paper", [2_000_000], tmp_path))
     assert (s["cpu_us_median"], s["cpu_us_p99"], s["tv_per_s"]) == (900.0, 2500.0, None)

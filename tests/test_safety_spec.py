@@ -37,8 +37,10 @@ POLICY_NAMES = "['funnel-hg', 'funnel-lin', 'funnel-naive', 'lqr', 'mpc', 'mpc-f
         ((None, 1.0, "predictive"), "residual_bound needs a residual (--residual NAME)"),
         (("pid", None, None), f"residual must be one of {POLICY_NAMES} (the base policy), got 'pid'"),
         ((3, None, None), f"residual must be one of {POLICY_NAMES} (the base policy), got 3"),
-        ((None, None, "cbf"),
-         "filter must be one of ['predictive', 'robust', 'robust-single', 'threshold'], got 'cbf'"),
+        (
+            (None, None, "cbf"),
+            "filter must be one of ['predictive', 'robust', 'robust-single', 'threshold'], got 'cbf'",
+        ),
         (("funnel-lin", 0.0, None), "residual_bound must be a finite number > 0 (N m), got 0.0"),
         (("funnel-lin", float("nan"), None), "residual_bound must be a finite number > 0 (N m), got nan"),
         (("funnel-lin", True, None), "residual_bound must be a finite number > 0 (N m), got True"),

@@ -276,7 +276,11 @@ def test_leftovers_without_a_checkpoint_are_set_aside(tmp_path, rl_extra):
 def _model_json(run_dir: Path, **fields) -> Path:
     run_dir.mkdir(parents=True, exist_ok=True)
     doc = {
-        "algo": "ppo", "seed": 0, "scenario": "random", "n_envs": SHIPPED_PPO["n_envs"], "timesteps_done": 10,
+        "algo": "ppo",
+        "seed": 0,
+        "scenario": "random",
+        "n_envs": SHIPPED_PPO["n_envs"],
+        "timesteps_done": 10,
         "safety": {},
     }
     doc["env_kwargs"] = {"normalize_action": True, "terminate_on_violation": True, "scenario": "random"}

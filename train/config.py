@@ -81,7 +81,7 @@ def linear_schedule(text: str, what: str = "learning_rate") -> Any:
     from stable_baselines3.common.utils import LinearSchedule
 
     try:
-        start = float(text[len("lin_"):]) if text.startswith("lin_") else math.nan
+        start = float(text[len("lin_") :]) if text.startswith("lin_") else math.nan
     except ValueError:
         start = math.nan
     if not (math.isfinite(start) and start > 0):

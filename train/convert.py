@@ -33,6 +33,7 @@ from train.wrappers import TRAINING_DEFAULTS
 
 __all__ = ["convert_agent", "read_zoo_run"]
 
+
 def _sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 

@@ -119,8 +119,10 @@ class DistillConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not (
-            0 <= self.seed < TRAIN_SEED_LIMIT
+        if (
+            isinstance(self.seed, bool)
+            or not isinstance(self.seed, (int, np.integer))
+            or not (0 <= self.seed < TRAIN_SEED_LIMIT)
         ):
             raise ValueError(f"seed must be an integer in [0, {TRAIN_SEED_LIMIT}), got {self.seed!r}")
         get_scenario(self.scenario)
@@ -472,9 +474,11 @@ def dagger(
         _save_round(round_path(out, r), new, net, info)
         infos.append(info)
         if log is not None:
-            log(f"round {r + 1}/{config.rounds}: beta {info['beta']:g}, {info['successful_episodes']}/"
+            log(
+                f"round {r + 1}/{config.rounds}: beta {info['beta']:g}, {info['successful_episodes']}/"
                 f"{info['episodes']} episodes successful, {info['labels_total']} labels, fit rms "
-                f"{info['train_rms_error']:.4f} (u/u_max), {t_label:.0f} s labelling, {t_fit:.0f} s fitting")
+                f"{info['train_rms_error']:.4f} (u/u_max), {t_label:.0f} s labelling, {t_fit:.0f} s fitting"
+            )
     assert net is not None
     meta = {"name": "mpc-net", "kind": "dagger distillation of the MPC", "command": command,
             "expert": {"policy": "mpc", **config.expert}, "config": config.to_dict(),

@@ -39,8 +39,23 @@ from funnel_env.env import OBS_INDEX, OBS_NAMES, TaskSpec
 from train.errors import CheckpointError
 from train.files import atomic_write, write_json
 
-__all__ = ["FORMAT", "N_FEATURES", "MLP", "NetPolicy", "features", "tanh_rational", "mlp_block", "net_step",
-           "kernels", "mlp_numpy", "save_net", "load_net", "shipped_nets", "net_path", "load_net_policy"]
+__all__ = [
+    "FORMAT",
+    "N_FEATURES",
+    "MLP",
+    "NetPolicy",
+    "features",
+    "tanh_rational",
+    "mlp_block",
+    "net_step",
+    "kernels",
+    "mlp_numpy",
+    "save_net",
+    "load_net",
+    "shipped_nets",
+    "net_path",
+    "load_net_policy",
+]
 
 FORMAT = "mlp-policy/1"
 """The ``format`` entry of a network's JSON."""
@@ -486,7 +501,7 @@ def load_net(path: str | Path) -> tuple[MLP, dict[str, Any]]:
     try:
         meta = json.loads(jpath.read_text())
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-            raise CheckpointError(f"{jpath}: not a network file (no \"format\": {FORMAT!r})")
+            raise CheckpointError(f'{jpath}: not a network file (no "format": {FORMAT!r})')
         with np.load(npath, allow_pickle=False) as z:
             net = MLP.from_arrays({k: z[k] for k in z.files})
     except CheckpointError:

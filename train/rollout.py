@@ -192,8 +192,6 @@ def build_user_policy(factory: Callable[[Any], Any], task: Any, name: str, flag:
     return policy
 
 
-
-
 def policy_reference(name: str, flag: str = "policy") -> tuple[str, str]:
     """``(label, reference)`` of a policy given by name: a scripted policy's name, a shipped agent's name
     (:data:`~train.store.AGENTS_DIR`) or a saved agent's path; the reference is what :func:`resolve_policy`

@@ -475,7 +475,6 @@ def _optimizers(model: Any) -> list[tuple[str, Any]]:
     return list(found.values())
 
 
-
 def optimizer_damage(model: Any) -> str | None:
     """What is incomplete in the optimizers' state of ``model`` (a step cut half-way), or None if it is whole.
 
@@ -507,10 +506,8 @@ funnel, those in which beta left B, and the training steps at which either happe
 running when training stops, or when a run is resumed, is not counted as an episode)."""
 
 
-
 SUCCESS_LEVEL = 0.95
 """The held-out success rate whose first periodic evaluation is recorded as ``time_to_success``."""
-
 
 
 EVAL_COLUMNS = (
@@ -527,7 +524,6 @@ EVAL_COLUMNS = (
     "paper_success",
     "paper_rms_error",
 )
-
 
 
 def read_eval_rows(path: Path, up_to: int | None = None) -> list[dict[str, str]]:
@@ -557,7 +553,6 @@ def read_eval_rows(path: Path, up_to: int | None = None) -> list[dict[str, str]]
             if up_to is None or ts <= up_to:
                 rows.append(r)
     return rows
-
 
 
 def write_eval_rows(path: Path, rows: list[dict[str, Any]]) -> None:

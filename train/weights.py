@@ -303,8 +303,11 @@ def write_model(model: Any, path: str | Path, vecnormalize: Any = None, replay_b
         "variables": _encode({n: recursive_getattr(model, n) for n in variable_names}, "variables", arrays),
         "vecnormalize": None,
         "replay_buffer": None,
-        "versions": {"stable-baselines3": stable_baselines3.__version__, "torch": torch.__version__,
-                     "numpy": np.__version__},  # fmt: skip
+        "versions": {
+            "stable-baselines3": stable_baselines3.__version__,
+            "torch": torch.__version__,
+            "numpy": np.__version__,
+        },  # fmt: skip
         "meta": meta or {},
     }
     if vecnormalize is not None:

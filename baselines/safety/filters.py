@@ -235,8 +235,9 @@ class PredictiveFilter(SafetyFilter):
         backend: str = "auto",
         search_within: int | None = DEFAULT_SEARCH_WITHIN,
     ) -> None:
-        if search_within is not None and (isinstance(search_within, bool)
-                                          or not isinstance(search_within, (int, np.integer)) or search_within < 0):
+        if search_within is not None and (
+            isinstance(search_within, bool) or not isinstance(search_within, (int, np.integer)) or search_within < 0
+        ):
             raise ValueError(f"search_within must be None (always) or an integer >= 0 (steps), got {search_within!r}")
         self.search_within = None if search_within is None else int(search_within)
         if window is not None and (isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 0):
@@ -303,8 +304,9 @@ class PredictiveFilter(SafetyFilter):
             need &= r.k_fail_fallback - self.loop.step_index(obs[:, _T]) <= self.search_within
         need = np.flatnonzero(need)
         if self.search and need.size:
-            out[need], verified[need] = self.search_torques(obs[need], r.u23[need],
-                                                            (r.k_fail_fallback[need], r.model_fallback[need]))
+            out[need], verified[need] = self.search_torques(
+                obs[need], r.u23[need], (r.k_fail_fallback[need], r.model_fallback[need])
+            )
             fallback[need] = "search"
         counts = self.exit_counts
         counts["rows"] += obs.shape[0]

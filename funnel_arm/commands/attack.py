@@ -36,29 +36,47 @@ MAX_PLANT_GRID = 20
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``funnel-arm attack``."""
-    parser.add_argument("--filter", required=True,
-                        help="a filter name (threshold, predictive, robust, robust-single) or none")
+    parser.add_argument(
+        "--filter", required=True, help="a filter name (threshold, predictive, robust, robust-single) or none"
+    )
     parser.add_argument("--out", required=True, help="output directory (written atomically)")
-    parser.add_argument("--adversaries", nargs="*", default=None,
-                        help="adversary names (default: the zoo, and adv-learned with stable-baselines3), a scripted "
-                             "policy (funnel-lin: (23) itself), or your own package.module:factory (factory(task) "
-                             "returns an object whose predict gives torques in N m)")
+    parser.add_argument(
+        "--adversaries",
+        nargs="*",
+        default=None,
+        help="adversary names (default: the zoo, and adv-learned with stable-baselines3), a scripted "
+        "policy (funnel-lin: (23) itself), or your own package.module:factory (factory(task) "
+        "returns an object whose predict gives torques in N m)",
+    )
     parser.add_argument("--scenarios", nargs="*", default=list(SCENARIO_ORDER), help="default: all four")
     episodes = int_in(1, MAX_EPISODES)
     parser.add_argument("--episodes-random", type=episodes, default=200, help="held-out random seeds (200)")
     parser.add_argument("--episodes-mismatch", type=episodes, default=200, help="held-out mismatch seeds (200)")
     parser.add_argument("--learned", default=None, help="the learned attacker's .zip (default: the shipped one)")
     parser.add_argument("--batch", type=episodes, default=50, help="episodes per vector env (50)")
-    parser.add_argument("--seed-base", type=int_at_least(0), default=ATTACK_SEED_BASE,
-                        help=f"first held-out seed: random and mismatch run seeds SEED_BASE + i ({ATTACK_SEED_BASE})")
+    parser.add_argument(
+        "--seed-base",
+        type=int_at_least(0),
+        default=ATTACK_SEED_BASE,
+        help=f"first held-out seed: random and mismatch run seeds SEED_BASE + i ({ATTACK_SEED_BASE})",
+    )
     parser.add_argument("--plant-grid", type=int_at_least(2), default=None, metavar="K",
                         help="on mismatch, one episode on each of the K**3 plants of the grid over the published "
                              "box of m, c, d (corners included) instead of random draws")  # fmt: skip
-    parser.add_argument("--plant-box", nargs="+", default=None, metavar="NAME=LO:HI",
-                        help="with --plant-grid: the grid over this part of the published box only, e.g. m=1.1:1.2 "
-                             "c=0.8:0.9 (factors of the nominal m, c, d; a name left out keeps its published range)")
-    parser.add_argument("--seed", type=int_at_least(0), default=0,
-                        help="seed of the learned attacker's training with --train-learned (0)")
+    parser.add_argument(
+        "--plant-box",
+        nargs="+",
+        default=None,
+        metavar="NAME=LO:HI",
+        help="with --plant-grid: the grid over this part of the published box only, e.g. m=1.1:1.2 "
+        "c=0.8:0.9 (factors of the nominal m, c, d; a name left out keeps its published range)",
+    )
+    parser.add_argument(
+        "--seed",
+        type=int_at_least(0),
+        default=0,
+        help="seed of the learned attacker's training with --train-learned (0)",
+    )
     parser.add_argument("--train-learned", type=int_at_least(1), default=None, metavar="STEPS",
                         help="first train a learned attacker for STEPS steps behind --filter (on mismatch), save it "
                              "as DIR/adv-learned.zip and attack with it")  # fmt: skip

@@ -81,7 +81,10 @@ def add_shield_arguments(parser: argparse.ArgumentParser) -> None:
         "--residual", default=None, metavar="POLICY", help="the policy's actions are residuals on this scripted policy"
     )
     parser.add_argument(
-        "--residual-bound", type=finite_float(0.0), default=None, metavar="R",
+        "--residual-bound",
+        type=finite_float(0.0),
+        default=None,
+        metavar="R",
         help=f"residual bound, N m (default {DEFAULT_RESIDUAL_BOUND:g})",
     )
 

@@ -30,10 +30,8 @@ SOLVE_IVP_METHODS = ("LSODA", "Radau", "BDF", "RK45", "RK23", "DOP853")
 """The ``scipy.integrate.solve_ivp`` methods that ``--method`` accepts."""
 
 
-
 REPRODUCE_OUTPUTS = ("fig*.png", "summary.json", NUMERICS_FILE)
 """What ``funnel-arm reproduce --out DIR`` writes."""
-
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -64,7 +62,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--gain-cap", type=finite_float(1.0), default=GAIN_CAP, help="cap of the funnel gains k_i, > 1 (default 1e3)"
     )
     parser.add_argument("--out", type=Path, default=None, help="directory for the PNG figures and summary.json")
-
 
 
 def run(args: argparse.Namespace) -> int:
@@ -125,10 +122,6 @@ def run(args: argparse.Namespace) -> int:
         if stage is not None:
             stage.discard()
     return 0
-
-
-
-
 
 
 def _table(summary: dict[str, dict[str, Any]], extra: dict[str, dict[str, Any]] | None = None) -> str:

@@ -64,7 +64,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--residual", default=None, metavar="POLICY", help="learn a residual on this scripted policy (e.g. funnel-lin)"
     )
     parser.add_argument(
-        "--residual-bound", type=float, default=None, metavar="R",
+        "--residual-bound",
+        type=float,
+        default=None,
+        metavar="R",
         help=f"residual bound in N m (> 0, default {DEFAULT_RESIDUAL_BOUND:g})",
     )
     parser.add_argument(

@@ -219,8 +219,10 @@ def _backup_text(counts: dict[str, int]) -> str:
     from baselines.safety.filters import BACKUPS
 
     order = list(BACKUPS)
-    return " ".join(f"{b}:{counts[b]}" for b in sorted(counts, key=lambda b: (b not in order, order.index(b)
-                                                                              if b in order else 0, b)))
+    return " ".join(
+        f"{b}:{counts[b]}"
+        for b in sorted(counts, key=lambda b: (b not in order, order.index(b) if b in order else 0, b))
+    )
 
 
 def _backup_counts(text: str) -> dict[str, int]:

@@ -79,6 +79,7 @@ def _stream(progress: TextIO | None | str) -> TextIO | None:
     """``sys.stdout`` for :data:`STDOUT`, else ``progress``."""
     return sys.stdout if progress == STDOUT else progress  # type: ignore[return-value]
 
+
 TRAIN_FLAGS = {"out": "--out", "resume": "--resume", "env_overrides": "--env-kwarg", "residual": "--residual"}
 """How :func:`train.trainer.train`'s messages name its parameters in ``funnel-arm train`` and in the runs of
 a sweep (each an ordinary ``funnel-arm train`` run): its ``flags``."""

@@ -201,4 +201,3 @@ def resolve_backend(backend: str) -> str:
             raise ValueError("backend 'numba' needs numba (pip install 'funnel-arm[fast]')") from None
         return "numpy"
     return "numba"
-

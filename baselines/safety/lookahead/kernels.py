@@ -74,7 +74,16 @@ def lin_law(
 
 
 def lin_law_cb(
-    k: int, a: float, b: float, ad: float, bd: float, cb: float, y0: float, dy: float, T: NDArray, cst: NDArray,
+    k: int,
+    a: float,
+    b: float,
+    ad: float,
+    bd: float,
+    cb: float,
+    y0: float,
+    dy: float,
+    T: NDArray,
+    cst: NDArray,
     law: Any,
 ) -> tuple[float, float, float, float, float, float]:
     """:func:`lin_law` with ``cb = cos(b)`` given (the lockstep kernel has it from the integrator)."""
@@ -165,8 +174,23 @@ def lookahead_row(
 
 
 def _check_models(
-    k: int, a: float, b: float, ad: float, bd: float, u: float, y0: float, dy: float, n_look: int,
-    models: NDArray, first: int, T: NDArray, cst: NDArray, law: Any, substep: Any, law_fn: Any, row_fn: Any,
+    k: int,
+    a: float,
+    b: float,
+    ad: float,
+    bd: float,
+    u: float,
+    y0: float,
+    dy: float,
+    n_look: int,
+    models: NDArray,
+    first: int,
+    T: NDArray,
+    cst: NDArray,
+    law: Any,
+    substep: Any,
+    law_fn: Any,
+    row_fn: Any,
     viol: Any,
 ) -> tuple[int, int, int]:
     """Every model of ``models``, starting at index ``first`` (the last to fail): ``(code, k_fail, model)``.
@@ -287,4 +311,3 @@ def _search(
                 if kfs[j] > best_k:
                     best, best_k = j, kfs[j]
             pick[i], ok[i] = best, False
-

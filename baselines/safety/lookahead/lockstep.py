@@ -172,9 +172,26 @@ def _lane_start(s: int, i: int, m: int, u: float, rows: Rows, models: NDArray, l
 
 
 def _lockstep(
-    mode: int, lo: int, hi: int, rows: Rows, C: NDArray, order: NDArray, loop: LoopArrays, verify_fallback: bool,
-    U23: NDArray, R: NDArray, out_i: NDArray, known_kf: NDArray, known_model: NDArray, law: Any, acc: Any,
-    law_fn: Any, law_cb: Any, viol: Any, step_fn: Any, start_fn: Any,
+    mode: int,
+    lo: int,
+    hi: int,
+    rows: Rows,
+    C: NDArray,
+    order: NDArray,
+    loop: LoopArrays,
+    verify_fallback: bool,
+    U23: NDArray,
+    R: NDArray,
+    out_i: NDArray,
+    known_kf: NDArray,
+    known_model: NDArray,
+    law: Any,
+    acc: Any,
+    law_fn: Any,
+    law_cb: Any,
+    viol: Any,
+    step_fn: Any,
+    start_fn: Any,
 ) -> None:
     """The rows ``lo .. hi-1`` of :func:`_rows` (``mode`` 0) or :func:`_search` (``mode`` 1), in lockstep.
 
@@ -320,4 +337,3 @@ def _lockstep(
                     for v in range(6):
                         LV[v, s] = LV[v, na]
                     LS[0, s], LS[1, s] = LS[0, na], LS[1, na]
-

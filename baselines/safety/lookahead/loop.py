@@ -305,7 +305,13 @@ class NominalLoop:
         return LookaheadResult(*numpy_backend.lookahead(self, k, x, u, y0, dy, n_look, verify_fallback))
 
     def search(
-        self, k: NDArray, x: NDArray, grid: NDArray, y0: NDArray, yf: NDArray, n_look: NDArray,
+        self,
+        k: NDArray,
+        x: NDArray,
+        grid: NDArray,
+        y0: NDArray,
+        yf: NDArray,
+        n_look: NDArray,
         known: tuple[NDArray, NDArray] | None = None,
     ) -> tuple[NDArray, NDArray]:
         """For each row, the candidate of ``grid`` (M, C) picked by the filter's search: ``(index (M,), passed (M,))``.
@@ -326,8 +332,11 @@ class NominalLoop:
             compiled._build_numba()
             order = np.ascontiguousarray(np.argsort(np.abs(grid - grid[:, :1]), axis=1, kind="stable"))
             pick, ok = np.empty(m, np.int64), np.zeros(m, bool)
-            kk, km = (np.full(m, -1, np.int64), np.full(m, -1, np.int64)) if known is None else (
-                np.ascontiguousarray(known[0], dtype=np.int64), np.ascontiguousarray(known[1], dtype=np.int64))
+            kk, km = (
+                (np.full(m, -1, np.int64), np.full(m, -1, np.int64))
+                if known is None
+                else (np.ascontiguousarray(known[0], dtype=np.int64), np.ascontiguousarray(known[1], dtype=np.int64))
+            )
             if self.lockstep:
                 out = np.empty((m, 6), np.int64)
                 self._run_lock(1, k, np.ascontiguousarray(x, dtype=float), grid, order, y0, dy, n_look, True,
@@ -374,7 +383,6 @@ class NominalLoop:
             self.models[model], self.table, self.constants, funnel_law_scalar, dopri5_substep,
         )  # fmt: skip
 
-
     def law_numpy(self, k: NDArray, x: NDArray, y0: NDArray, dy: NDArray) -> tuple[NDArray, NDArray]:
         """(23) at samples ``k`` for the states ``x`` (N, 4), as arrays: ``(u, ratios (N, 5))``
         (:func:`baselines.safety.lookahead.numpy_backend.law`)."""
@@ -391,4 +399,3 @@ def _in_range(name: str, v: Any, lo: float, hi: float, lo_open: bool = False, hi
         rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
         raise ValueError(f"{name} must be a finite number in {rng}, got {v!r}")
     return f
-

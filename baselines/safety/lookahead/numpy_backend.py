@@ -103,4 +103,3 @@ def lookahead(
             sel = (code_fb[bad] == 0) & (c != 0)
             code_fb[bad[sel]], kfb[bad[sel]] = c[sel], kf[sel]
     return U23, R, code, kfail, code_fb, kfb, np.full_like(kfail, -1)
-
