@@ -521,7 +521,6 @@ class MPCPolicy(Policy):
             lbh, ubh = [-inf, -inf, 0.0], [inf, inf, inf]
         self._lbh = np.tile(np.array(lbh), (n, 1))
         self._ubh = np.tile(np.array(ubh), (n, 1))
-        self._shift_by = round(task.dt / self.interval)
         self._shift_index: dict[int, NDArray] = {}
         self._build_estimator(task)
 
@@ -668,7 +667,7 @@ class MPCPolicy(Policy):
                 k = min(int(since / h + 1e-9), n - 1)
                 out[i] = self._applied(i, x, float(prev[lay["u"][k]]), "held", status, solved=False)
                 continue
-            shift = max(0, int(since / h + 0.5)) if math.isfinite(since) else self._shift_by
+            shift = max(0, int(since / h + 0.5)) if prev is not None else 0  # intervals since the last plan
             if self.estimator == "adaptive":
                 Q[:, 0:3] = self._z[i, :3]  # the estimated plant's k, c, d
             ref = task.reference_from_obs(obs[i])
