@@ -114,17 +114,23 @@ nav:
           - baselines.safety.lookahead.compiled: api/baselines.safety.lookahead.compiled.md
           - baselines.safety.lookahead.numpy_backend: api/baselines.safety.lookahead.numpy_backend.md
           - baselines.safety.wrappers: api/baselines.safety.wrappers.md
+      - runner:
+          - runner.rollout: api/runner.rollout.md
+          - runner.agents: api/runner.agents.md
+          - runner.inference: api/runner.inference.md
+          - runner.netpolicy: api/runner.netpolicy.md
+          - runner.weights: api/runner.weights.md
+          - runner.seeds: api/runner.seeds.md
+          - runner.files: api/runner.files.md
       - train:
           - train.trainer: api/train.trainer.md
           - train.callbacks: api/train.callbacks.md
-          - train.rollout: api/train.rollout.md
-          - train.store: api/train.store.md
-          - train.files: api/train.files.md
+          - train.runs: api/train.runs.md
           - train.config: api/train.config.md
           - train.sb3_vec: api/train.sb3_vec.md
           - train.safe_vec: api/train.safe_vec.md
           - train.distill: api/train.distill.md
-          - train.netpolicy: api/train.netpolicy.md
+          - train.convert: api/train.convert.md
       - funnel_arm.experiments:
           - funnel_arm.experiments.evaluate: api/funnel_arm.experiments.evaluate.md
           - funnel_arm.experiments.compare: api/funnel_arm.experiments.compare.md

@@ -2,10 +2,10 @@
 
 For every shipped agent (``train/agents/*.zip``) and each batch size of ``--n`` (default 1, 20, 256): the
 mean wall time of ``SB3Agent.predict(obs)`` (observation normalisation, then the policy's action network
-called directly on blocks of ``BLOCK_ROWS`` rows, :func:`train.store.deterministic_action_net`) and of the same
+called directly on blocks of ``BLOCK_ROWS`` rows, :func:`runner.inference.deterministic_action_net`) and of the same
 normalisation followed by ``model.predict(obs, deterministic=True)`` on the whole batch, alternating in one
 loop on the same observations, with their ratio; and whether the actions are equal bit for bit to
-``model.predict`` on the same blocks (:func:`train.store.in_blocks`). Usage: ``python -m
+``model.predict`` on the same blocks (:func:`runner.inference.in_blocks`). Usage: ``python -m
 benchmarks.bench_agents [--n 1 20 256] [--repeat 2000]``.
 """
 
@@ -26,7 +26,7 @@ def time_agent(agent, n: int, repeat: int, seed: int = 0) -> dict[str, float]:
     obs = np.random.default_rng(seed).normal(size=(n, 17))
     if n == 1:
         obs = obs[0]
-    from train.store import in_blocks
+    from runner.inference import in_blocks
 
     fast = lambda: agent.predict(obs)  # noqa: E731
     slow = lambda: agent.model.predict(agent.normalize_obs(obs), deterministic=True)  # noqa: E731
@@ -45,7 +45,7 @@ def time_agent(agent, n: int, repeat: int, seed: int = 0) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from train.store import load_agent, shipped_agents
+    from runner.agents import load_agent, shipped_agents
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, nargs="+", default=[1, 20, 256], help="batch sizes (default 1 20 256)")

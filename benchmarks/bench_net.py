@@ -2,10 +2,10 @@
 
 For each batch size of ``--n`` (default 1 and 256): the CPU time (``time.process_time``, so other processes
 on a shared machine count less) of ``predict`` on ``n`` observations, per call and per row, for the
-network policy (:class:`train.netpolicy.NetPolicy`: one compiled kernel call for the features, the float32
+network policy (:class:`runner.netpolicy.NetPolicy`: one compiled kernel call for the features, the float32
 MLP row by row and the clipping), for the same network computed in numpy as a stack of one-row matrix
 products (``numpy``: the policy's arithmetic before the kernel, kept here as the baseline) and for the
-shipped SAC agent (:class:`train.store.SB3Agent`: normalisation and the direct action network), alternating
+shipped SAC agent (:class:`runner.inference.SB3Agent`: normalisation and the direct action network), alternating
 in one loop on the same observations; and the ratios. Then the per-row cost at the largest ``n`` and the
 latency of one observation through ``predict``, and whether a row's torque is the same bit for bit alone
 and inside a batch of 256. Usage: ``python -m benchmarks.bench_net [--net PATH] [--n 1 256] [--repeat 2000]``.
@@ -57,7 +57,7 @@ def _numpy_stack_policy(task: Any, net: Any) -> Any:
     buffer, ``(N, 1, n_in) @ W`` per layer with ``np.tanh``, clipping; the input checks of
     :meth:`Policy.predict` as every policy has them.
     """
-    from train.netpolicy import _KEEP, _T, _X, NetPolicy
+    from runner.netpolicy import _KEEP, _T, _X, NetPolicy
 
     class NumpyStack(NetPolicy):
         def _fast(self, obs: Any) -> None:
@@ -106,8 +106,8 @@ def main(argv: list[str] | None = None) -> None:
     import gymnasium as gym
 
     import funnel_env  # noqa: F401
-    from train.netpolicy import load_net_policy, shipped_nets
-    from train.store import AGENTS_DIR, load_agent
+    from runner.agents import AGENTS_DIR, load_agent
+    from runner.netpolicy import load_net_policy, shipped_nets
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--net", default=None, help="network files NAME (.json + .npz); default the shipped mpc-net")

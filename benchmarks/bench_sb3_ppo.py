@@ -56,7 +56,8 @@ def build_ppo(kind: str, n_envs: int | None = None, seed: int = 0) -> Any:
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     import funnel_env  # noqa: F401 - registers FunnelArm-v0
-    from train.config import ENV_ID, load_hyperparams, split_hyperparams
+    from runner.seeds import ENV_ID
+    from train.config import load_hyperparams, split_hyperparams
     from train.wrappers import TRAINING_DEFAULTS
 
     torch.set_num_threads(1)

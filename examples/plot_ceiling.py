@@ -18,7 +18,7 @@ import numpy as np
 
 def _trajectory_of(name: str) -> tuple[np.ndarray, np.ndarray]:
     """(observations (n + 1, 17), torques (n,)) of ``name`` on the paper episode (compare's seed)."""
-    from train.rollout import resolve_policy, run_episodes
+    from runner.rollout import resolve_policy, run_episodes
 
     ref = str(Path("train/agents") / f"{name}.zip") if name.startswith("sac") else name
     b = run_episodes(resolve_policy(ref, name), "paper", [2_000_000], record=True)

@@ -106,7 +106,7 @@ def error_line(exc: BaseException) -> str | None:
     if isinstance(exc, ModuleNotFoundError) and exc.name:
         return missing_extra_message(exc.name)
     if isinstance(exc, ValueError):
-        from train.errors import LegacyFormatError, UserPolicyError
+        from runner.errors import LegacyFormatError, UserPolicyError
 
         hint = " (funnel-arm --debug ... shows the traceback)" if isinstance(exc, UserPolicyError) else ""
         if isinstance(exc, LegacyFormatError) and exc.path is not None:

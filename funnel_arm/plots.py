@@ -19,7 +19,7 @@ from baselines.reproduce import CONTROLLERS, Run
 from funnel_arm.experiments.aggregate import CURVE_METRICS, REFERENCE
 from funnel_arm.experiments.robustness import CRITERIA
 from funnel_env.dynamics import BETA_COS_BOUND
-from train.rollout import EpisodeBatch
+from runner.rollout import EpisodeBatch
 
 __all__ = [
     "plot_runs",

@@ -26,18 +26,12 @@ from tests.conftest import require
 
 require("rl")
 
+from runner.agents import AGENTS_DIR, LEARNED_ATTACKER, load_agent, save_agent, shipped_agents  # noqa: E402
+from runner.errors import CheckpointError, LegacyFormatError  # noqa: E402
+from runner.inference import in_blocks  # noqa: E402
+from runner.weights import is_legacy_sb3_zip  # noqa: E402
 from train.convert import convert_agent  # noqa: E402
-from train.errors import CheckpointError, LegacyFormatError  # noqa: E402
-from train.store import (  # noqa: E402
-    AGENTS_DIR,
-    LEARNED_ATTACKER,
-    in_blocks,
-    load_agent,
-    load_checkpoint,
-    save_agent,
-    shipped_agents,
-)
-from train.weights import is_legacy_sb3_zip  # noqa: E402
+from train.runs import load_checkpoint  # noqa: E402
 
 FIXTURE = Path(__file__).with_name("data") / "agent_actions.npz"
 ALL_SHIPPED = [*shipped_agents(), LEARNED_ATTACKER]

@@ -252,8 +252,8 @@ def test_attack_bad_flags_are_one_line(tmp_path, capsys, argv, flag):
 def test_evaluate_takes_every_attacker_by_name(capsys):
     """``--policy adv-learned`` is the shipped learned attacker (as its path is); a bad name lists every name."""
     require("rl")
-    from train.rollout import resolve_policy, run_episodes
-    from train.store import ATTACKERS_DIR
+    from runner.agents import ATTACKERS_DIR
+    from runner.rollout import resolve_policy, run_episodes
 
     by_name = run_episodes(resolve_policy("adv-learned"), "paper", [2_000_000], record=True).u
     by_path = run_episodes(resolve_policy(str(ATTACKERS_DIR / "adv-learned.zip")), "paper", [2_000_000],

@@ -1,6 +1,6 @@
 """An agent's actions, and so every metric, on one seed do not depend on the batch it is evaluated in.
 
-The agent's network sees blocks of 64 observations (:func:`train.store.in_blocks`) and the vector env's
+The agent's network sees blocks of 64 observations (:func:`runner.inference.in_blocks`) and the vector env's
 disturbance is summed term by term, so one episode alone, in a batch of 3 or of 10 is the same bit for bit.
 """
 
@@ -16,8 +16,8 @@ from tests.conftest import require
 
 require("rl")
 
-from train.rollout import resolve_policy, run_episodes  # noqa: E402
-from train.store import AGENTS_DIR, load_agent  # noqa: E402
+from runner.agents import AGENTS_DIR, load_agent  # noqa: E402
+from runner.rollout import resolve_policy, run_episodes  # noqa: E402
 
 SEEDS = [2_000_000 + i for i in range(10)]
 

@@ -27,7 +27,7 @@ HUGE = "1000000000"
     ids=lambda v: " ".join(v) if isinstance(v, list) else v,
 )
 def test_episode_counts_are_bounded_naming_the_flag(argv, flag, tmp_path, cli, monkeypatch):
-    from train.config import MAX_EPISODES
+    from runner.seeds import MAX_EPISODES
 
     monkeypatch.chdir(tmp_path)
     rc, _, err = cli(argv)
@@ -48,8 +48,8 @@ def test_sweep_seeds_are_bounded_naming_the_flag(seeds, tmp_path, cli, monkeypat
 def test_the_library_bounds_counts_naming_the_parameter(tmp_path):
     from funnel_arm.experiments.oracle import run_policy_many, solve_many
     from funnel_arm.experiments.sweep import MAX_SWEEP_SEEDS, parse_seeds
-    from train.config import MAX_EPISODES
-    from train.rollout import resolve_policy, run_episodes
+    from runner.rollout import resolve_policy, run_episodes
+    from runner.seeds import MAX_EPISODES
 
     too_many = range(MAX_EPISODES + 1)
     with pytest.raises(ValueError, match=rf"seeds.*{MAX_EPISODES}"):

@@ -16,8 +16,8 @@ import funnel_env  # noqa: F401
 from baselines import POLICIES, make_policy
 from funnel_arm.cli import main
 from funnel_env.env import OBS_INDEX
+from runner.files import StagedDir
 from tests.conftest import policy_params
-from train.files import StagedDir
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -169,7 +169,7 @@ def test_compare_retrain_timesteps_zero_is_rejected(tmp_path, cli, user_error):
 
 
 def test_agents_with_the_same_file_name_get_distinct_labels():
-    from train.store import agent_labels
+    from runner.agents import agent_labels
 
     assert agent_labels(["x/a/sac.zip", "x/b/sac.zip", "td3.zip"]) == ["a/sac", "b/sac", "td3"]
     assert agent_labels(["runs/a/model.zip", "runs/b/model.zip"]) == ["a", "b"]
@@ -274,8 +274,8 @@ def test_compare_takes_user_policies(tmp_path, monkeypatch, cli):
 # -- one-way imports in train ------------------------------------------------------------------------------
 def test_train_package_imports_are_one_way():
     code = (
-        "import sys, train.store, train.errors, train.algos; "
-        "print('train.trainer' in sys.modules, train.store.CheckpointError is train.errors.CheckpointError)"
+        "import sys, runner.agents, runner.errors, runner.algos; "
+        "print('train.trainer' in sys.modules, runner.agents.CheckpointError is runner.errors.CheckpointError)"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert res.stdout.split() == ["False", "True"]
@@ -285,8 +285,8 @@ def test_train_package_imports_are_one_way():
 
 
 def test_a_bad_algorithm_name_is_a_plain_value_error():
-    from train.algos import algo_class
-    from train.errors import CheckpointError
+    from runner.algos import algo_class
+    from runner.errors import CheckpointError
 
     with pytest.raises(ValueError, match="algo must be one of") as info:
         algo_class("dqn")

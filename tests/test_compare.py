@@ -9,8 +9,8 @@ import pytest
 from funnel_arm.cli import main
 from funnel_arm.experiments.compare import SCENARIO_ORDER, scenario_seeds
 from funnel_arm.experiments.evaluate import TABLE_COLUMNS
-from train.config import TRAIN_SEED_LIMIT
-from train.store import shipped_agents
+from runner.agents import shipped_agents
+from runner.seeds import TRAIN_SEED_LIMIT
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +63,7 @@ def test_evaluation_seeds_are_held_out():
 
 @pytest.mark.slow
 def test_shipped_agents_load(rl_extra):
-    from train.store import load_agent
+    from runner.agents import load_agent
 
     for z in shipped_agents():
         agent = load_agent(z)
@@ -73,7 +73,7 @@ def test_shipped_agents_load(rl_extra):
 @pytest.mark.slow
 def test_a_shipped_agent_meets_the_bar_on_paper(rl_extra):
     """At least one shipped agent tracks the paper scenario without leaving the funnel, with beta in B."""
-    from train.rollout import resolve_policy, run_episodes
+    from runner.rollout import resolve_policy, run_episodes
 
     agents = shipped_agents()
     assert agents, "no shipped agents in train/agents/"

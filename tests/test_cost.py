@@ -68,7 +68,7 @@ def test_tv_per_s_is_the_total_variation_of_the_recorded_torque_per_second():
 
 
 def test_tv_per_s_agrees_between_the_single_env_and_the_vector_env():
-    from train.rollout import resolve_policy, run_episodes
+    from runner.rollout import resolve_policy, run_episodes
 
     seeds = [2_000_000, 2_000_005, 2_000_011]
     batch = run_episodes(resolve_policy("funnel-lin"), "random", seeds, horizon=1.0)
@@ -97,7 +97,7 @@ def test_the_shipped_oracle_rows_get_tv_per_s_from_their_torques():
 
 # -- the CPU time per step -------------------------------------------------------------------------------
 def test_cpu_times_are_per_step_and_environment_and_pooled_over_the_batch():
-    from train.rollout import resolve_policy, run_episodes
+    from runner.rollout import resolve_policy, run_episodes
 
     b = run_episodes(resolve_policy("lqr"), "random", [2_000_000, 2_000_001], horizon=0.5)
     assert b.cpu_us is not None and b.cpu_us.shape == (2 * 50,) and np.all(b.cpu_us > 0)
@@ -112,7 +112,7 @@ def test_cpu_times_are_per_step_and_environment_and_pooled_over_the_batch():
 def test_the_shield_is_part_of_a_shielded_policy_s_cost():
     from baselines.safety import SafetySpec
     from baselines.safety.wrappers import SafeVectorEnv
-    from train.rollout import make_eval_env
+    from runner.rollout import make_eval_env
 
     venv = SafeVectorEnv(make_eval_env("paper", 2, horizon=0.1), SafetySpec(filter_name="predictive"))
     venv.reset(seed=[0, 1])
@@ -193,7 +193,7 @@ def test_robustness_reports_the_cost_of_every_policy(tmp_path):
 # -- the identity checks ignore the timings, and only them ----------------------------------------------------
 def _table(path: Path, cpu: float, rms: float) -> Path:
     from funnel_arm.experiments.evaluate import TABLE_COLUMNS
-    from train.files import write_csv
+    from runner.files import write_csv
 
     row = dict.fromkeys(TABLE_COLUMNS, 1.0) | {"policy": "lqr", "scenario": "paper", "rms_error": rms}
     row |= {"cpu_us_median": cpu, "cpu_us_p99": 2 * cpu}

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from train.netpolicy import MLP, N_FEATURES, load_net, save_net, shipped_nets
-from train.store import AGENTS_DIR
+from runner.agents import AGENTS_DIR
+from runner.netpolicy import MLP, N_FEATURES, load_net, save_net, shipped_nets
 
 casadi = pytest.importorskip("casadi")
 torch = pytest.importorskip("torch")
@@ -58,7 +58,7 @@ def test_the_policy_acts_as_the_network_on_its_features_alone_and_in_a_batch():
     import gymnasium as gym
 
     import funnel_env  # noqa: F401
-    from train.netpolicy import NetPolicy, features
+    from runner.netpolicy import NetPolicy, features
 
     env = gym.make("FunnelArm-v0", scenario="random")
     task = env.unwrapped.task
@@ -169,7 +169,7 @@ needs_shipped = pytest.mark.skipif("mpc-net" not in shipped_nets(AGENTS_DIR), re
 
 @needs_shipped
 def test_mpc_net_loads_by_name_and_succeeds_on_paper():
-    from train.rollout import policy_reference, resolve_policy, run_episodes
+    from runner.rollout import policy_reference, resolve_policy, run_episodes
 
     assert policy_reference("mpc-net") == ("mpc-net", "mpc-net")
     batch = run_episodes(resolve_policy("mpc-net"), "paper", [0])

@@ -79,7 +79,7 @@ def test_a_rerun_skips_the_finished_seeds_and_makes_a_missing_one_again(two_seed
 
 @pytest.mark.slow
 def test_compare_runs_evaluates_each_seed_as_mpc_net_and_aggregates(two_seeds, tmp_path, cli):
-    from train.rollout import resolve_policy, run_episodes
+    from runner.rollout import resolve_policy, run_episodes
 
     out = tmp_path / "R"
     rc, _, err = cli(["compare", "--runs", str(two_seeds), "--out", str(out), "--scenarios", "paper", "random",

@@ -14,8 +14,8 @@ from baselines import make_policy
 from funnel_arm.cli import main
 from funnel_arm.experiments.evaluate import TABLE_COLUMNS
 from funnel_env.metrics import EpisodeRecorder
-from train.rollout import PolicySpec, resolve_policy, run_episodes
-from train.store import load_agent
+from runner.agents import load_agent
+from runner.rollout import PolicySpec, resolve_policy, run_episodes
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,9 @@ from tests.conftest import require
 require("rl")
 
 from funnel_env.metrics import without_timing  # noqa: E402
-from train.rollout import resolve_policy, run_episodes  # noqa: E402
-from train.store import SB3Agent, deterministic_action_net, in_blocks, load_agent, shipped_agents  # noqa: E402
+from runner.agents import load_agent, shipped_agents  # noqa: E402
+from runner.inference import SB3Agent, deterministic_action_net, in_blocks  # noqa: E402
+from runner.rollout import resolve_policy, run_episodes  # noqa: E402
 
 AGENTS = shipped_agents()
 

@@ -93,7 +93,7 @@ def test_out_a_symlink_keeps_the_link_and_writes_into_its_target(tmp_path, cli):
     ids=["evaluate", "compare", "robustness"],
 )
 def test_out_dot_is_refused_before_any_work(argv, tmp_path, cli, monkeypatch):
-    import train.rollout
+    import runner.rollout
 
     cwd = tmp_path / "here"
     cwd.mkdir()
@@ -102,7 +102,7 @@ def test_out_dot_is_refused_before_any_work(argv, tmp_path, cli, monkeypatch):
     def no_work(*a, **k):
         raise AssertionError("an episode ran")
 
-    monkeypatch.setattr(train.rollout, "run_episodes", no_work)
+    monkeypatch.setattr(runner.rollout, "run_episodes", no_work)
     rc, _, err = cli([*argv, "--out", "."])
     assert_user_error(rc, err, "--out", "current directory")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["here"] and not list(cwd.iterdir())

@@ -61,7 +61,7 @@ def _no_training(monkeypatch):
     out=st.sampled_from(["new", "new", "file", "under-file", "foreign", "locked"]),
 )
 def test_fuzz_sweep(argv, hp, out):
-    from train.files import DirLock
+    from runner.files import DirLock
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

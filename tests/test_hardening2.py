@@ -44,7 +44,7 @@ def _read(path: Path) -> list[dict[str, str]]:
 def _holder(directory: Path) -> subprocess.Popen:
     """A separate process that holds the lock of ``directory`` until it is killed."""
     code = (
-        "import sys, time\nfrom train.files import DirLock\nDirLock(sys.argv[1]).acquire()\n"
+        "import sys, time\nfrom runner.files import DirLock\nDirLock(sys.argv[1]).acquire()\n"
         "print('locked', flush=True)\ntime.sleep(120)\n"
     )
     p = subprocess.Popen([sys.executable, "-c", code, str(directory)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
@@ -71,7 +71,7 @@ def test_n1_a_locked_output_directory_is_refused_naming_the_holder_and_a_stale_l
 
 
 def test_n1_train_and_sweep_refuse_a_directory_another_process_writes(tmp_path, capsys, make_tiny_hyperparams):
-    from train.files import DirLock
+    from runner.files import DirLock
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
     run_dir = tmp_path / "run"
@@ -90,7 +90,7 @@ def test_n1_a_filesystem_without_locks_never_leaves_the_user_stuck(tmp_path, mon
     import errno
     import fcntl
 
-    from train.files import DirLock
+    from runner.files import DirLock
 
     def no_locks(fd, op):
         raise OSError(errno.ENOLCK, "No locks available")
@@ -667,8 +667,8 @@ class _UserPolicy:
 )
 def test_n12_a_user_policys_bad_actions_name_the_policy(what, words):
     from funnel_arm.cli import error_line
-    from train.errors import UserPolicyError
-    from train.rollout import PolicySpec, run_episodes
+    from runner.errors import UserPolicyError
+    from runner.rollout import PolicySpec, run_episodes
 
     spec = PolicySpec("mine", factory=lambda task: _UserPolicy(what), flag="--policy")
     with warnings.catch_warnings():

@@ -62,11 +62,11 @@ def test_a_plant_grid_on_scenarios_without_a_box_is_refused_naming_the_flag(scen
 )
 def test_an_empty_or_file_out_is_refused_before_any_episode(argv, words, tmp_path, cli, monkeypatch):
     import funnel_arm.experiments.oracle as orc
-    import train.rollout
+    import runner.rollout
 
     monkeypatch.chdir(tmp_path)
     (tmp_path / "FILE").write_text("mine")
-    monkeypatch.setattr(train.rollout, "run_episodes", lambda *a, **k: pytest.fail("an episode ran"))
+    monkeypatch.setattr(runner.rollout, "run_episodes", lambda *a, **k: pytest.fail("an episode ran"))
     monkeypatch.setattr(orc, "policy_episode", lambda *a, **k: pytest.fail("an episode ran"))
     rc, _, err = cli(argv)
     assert_user_error(rc, err, *words)

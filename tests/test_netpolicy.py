@@ -1,4 +1,4 @@
-"""The network policy's compiled kernel (train.netpolicy): its tanh, its agreement with the float64 reference,
+"""The network policy's compiled kernel (runner.netpolicy): its tanh, its agreement with the float64 reference,
 a row's bits alone and anywhere in a batch, the numpy twin's bits, and the observations it refuses."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import funnel_env  # noqa: F401
-from train.netpolicy import MLP, N_FEATURES, NetPolicy, kernels, load_net, mlp_numpy, tanh_rational
-from train.store import AGENTS_DIR
+from runner.agents import AGENTS_DIR
+from runner.netpolicy import MLP, N_FEATURES, NetPolicy, kernels, load_net, mlp_numpy, tanh_rational
 
 pytestmark = pytest.mark.skipif(kernels() is None, reason="the compiled kernel needs numba (the fast extra)")
 
@@ -158,7 +158,7 @@ def test_the_kernel_compiled_for_this_cpu_gives_the_generic_kernels_bits(tmp_pat
     import sys
 
     code = ("import numpy as np, funnel_env\n"
-            "from train.netpolicy import load_net\nfrom train.store import AGENTS_DIR\n"
+            "from runner.netpolicy import load_net\nfrom runner.agents import AGENTS_DIR\n"
             "net = load_net(AGENTS_DIR / 'mpc_net')[0]\n"
             "x = np.random.default_rng(0).normal(size=(301, net.mean.size)) * net.std + net.mean\n"
             "np.save(r'{out}', net.infer(x))\n")  # fmt: skip

@@ -1,6 +1,6 @@
 """Flags only in the command line: the env, the controllers and training neither parse arguments nor name flags.
 
-The library packages (``funnel_env``, ``baselines``, ``train``) name their parameters in messages; the
+The library packages (``funnel_env``, ``baselines``, ``runner``, ``train``) name their parameters in messages; the
 commands (``funnel_arm/commands/``) pass the flag names (``flag=``, ``user_flag=``, ``flags=``), so that the
 command line's messages name the flags. This test reads the packages' source: no ``import argparse``, and no
 string that names a ``--flag`` other than documentation (docstrings and comments).
@@ -13,7 +13,7 @@ import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("funnel_env", "baselines", "train")
+PACKAGES = ("funnel_env", "baselines", "runner", "train")
 FLAG = re.compile(r"(?<![\w-])--[a-z]")
 """A command-line option: ``--out``, ``--policy NAME`` (not ``a--b`` or a ``---`` rule)."""
 

@@ -102,8 +102,8 @@ def test_oracle_rms_on_paper_is_below_every_policy():
     import importlib.util
 
     from baselines import POLICIES, SLOW_POLICIES
-    from train.rollout import resolve_policy, run_episodes
-    from train.store import shipped_agents
+    from runner.agents import shipped_agents
+    from runner.rollout import resolve_policy, run_episodes
 
     oracle = _solved("paper", 0).metrics["rms_error"]
     names = [n for n in POLICIES if n not in SLOW_POLICIES]

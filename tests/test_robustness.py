@@ -153,8 +153,8 @@ def test_bad_input_is_one_line_naming_the_flag_exit_2(tmp_path, capsys, argv, fl
 
 def test_agents_act_as_loaded_by_evaluate(rl_extra):
     """The sweep's cached agent (evaluation mode set once) takes the same actions as ``resolve_policy``'s."""
-    from train.rollout import resolve_policy, run_episodes
-    from train.store import shipped_agents
+    from runner.agents import shipped_agents
+    from runner.rollout import resolve_policy, run_episodes
 
     agents = shipped_agents()
     if not agents:

@@ -17,9 +17,9 @@ import funnel_env  # noqa: E402, F401
 from baselines.safety import SafetySpec  # noqa: E402
 from funnel_arm.cli import main  # noqa: E402
 from funnel_arm.experiments.evaluate import shielded  # noqa: E402
+from runner.rollout import resolve_policy, run_episodes  # noqa: E402
 from train import trainer as train_mod  # noqa: E402
-from train.rollout import resolve_policy, run_episodes  # noqa: E402
-from train.store import VIOLATION_KEYS  # noqa: E402
+from train.runs import VIOLATION_KEYS  # noqa: E402
 from train.trainer import train  # noqa: E402
 
 pytestmark = pytest.mark.slow  # most tests of this file take more than a few seconds

@@ -13,10 +13,12 @@ for _mod in ("stable_baselines3", "torch", "yaml"):
     pytest.importorskip(_mod, reason=f"needs the rl extra ({_mod}): pip install 'funnel-arm[rl]'")
 
 import funnel_env  # noqa: E402, F401
+from runner.agents import load_agent, save_agent  # noqa: E402
+from runner.errors import CheckpointError  # noqa: E402
+from runner.seeds import ALGOS  # noqa: E402
 from train import callbacks as train_callbacks  # noqa: E402
-from train.config import ALGOS, HYPERPARAMS_DIR, load_hyperparams, parse_kwargs_string, split_hyperparams  # noqa: E402
-from train.errors import CheckpointError  # noqa: E402
-from train.store import EVAL_COLUMNS, load_agent, save_agent  # noqa: E402
+from train.config import HYPERPARAMS_DIR, load_hyperparams, parse_kwargs_string, split_hyperparams  # noqa: E402
+from train.runs import EVAL_COLUMNS  # noqa: E402
 from train.trainer import train  # noqa: E402
 from train.wrappers import FunnelArmTraining  # noqa: E402
 

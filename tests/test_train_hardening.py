@@ -15,8 +15,8 @@ import pytest
 for _mod in ("stable_baselines3", "torch", "yaml"):
     pytest.importorskip(_mod, reason=f"needs the rl extra ({_mod}): pip install 'funnel-arm[rl]'")
 
+import runner.agents as train_store  # noqa: E402
 import train.callbacks as train_callbacks  # noqa: E402
-import train.store as train_store  # noqa: E402
 from train.trainer import train  # noqa: E402
 
 
@@ -77,7 +77,7 @@ def test_eval_csv_is_written_whole(tmp_path, monkeypatch):
     def crash(*args, **kwargs):
         raise Killed
 
-    monkeypatch.setattr(os, "replace", crash)  # the one atomic writer, train.files.atomic_write, uses it
+    monkeypatch.setattr(os, "replace", crash)  # the one atomic writer, runner.files.atomic_write, uses it
     with pytest.raises(Killed):
         train_store.write_eval_rows(path, rows * 2)
     assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["eval.csv"]
@@ -148,7 +148,7 @@ def two_action_agent(tmp_path_factory):
         observation_space = gym.spaces.Box(-np.inf, np.inf, (17,), np.float64)
         action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
 
-    from train.store import save_agent
+    from runner.agents import save_agent
 
     d = tmp_path_factory.mktemp("two")
     save_agent(SAC("MlpPolicy", TwoActions(), policy_kwargs={"net_arch": [8]}, buffer_size=10), None, d / "wide",

@@ -37,7 +37,8 @@ from funnel_arm.experiments.tune import (  # noqa: E402
     trial_objective,
     tune,
 )
-from train.config import ALGOS, load_hyperparams, parse_kwargs_string, split_hyperparams  # noqa: E402
+from runner.seeds import ALGOS  # noqa: E402
+from train.config import load_hyperparams, parse_kwargs_string, split_hyperparams  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

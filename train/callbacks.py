@@ -10,18 +10,12 @@ from typing import Any
 from stable_baselines3.common.callbacks import BaseCallback
 
 from baselines.safety import SafetySpec
-from train.config import EVAL_SEED_BASE
-from train.files import replace_dir
-from train.rollout import PolicySpec, run_episodes
-from train.store import (
-    EVAL_COLUMNS,
-    SUCCESS_LEVEL,
-    SB3Agent,
-    read_eval_rows,
-    save_agent,
-    save_checkpoint,
-    write_eval_rows,
-)
+from runner.agents import save_agent
+from runner.files import replace_dir
+from runner.inference import SB3Agent
+from runner.rollout import PolicySpec, run_episodes
+from runner.seeds import EVAL_SEED_BASE
+from train.runs import EVAL_COLUMNS, SUCCESS_LEVEL, read_eval_rows, save_checkpoint, write_eval_rows
 
 __all__ = ["TrainCallback", "evaluate_now"]
 

@@ -1,4 +1,4 @@
-"""Hyperparameter files (rl-baselines3-zoo format) and the seed ranges of training and evaluation.
+"""Hyperparameter files (rl-baselines3-zoo format); the seed ranges are :mod:`runner.seeds`.
 
 A file ``train/hyperparams/<algo>.yml`` maps the env id ``FunnelArm-v0`` to zoo's keys: ``n_timesteps``,
 ``policy``, ``n_envs``, ``normalize`` (bool or a string such as ``"{'norm_obs': True, 'norm_reward': False}"``),
@@ -6,12 +6,6 @@ A file ``train/hyperparams/<algo>.yml`` maps the env id ``FunnelArm-v0`` to zoo'
 ``{class path: kwargs}``), ``noise_type``/``noise_std`` (TD3) and the algorithm's own keyword arguments.
 As in zoo, ``learning_rate`` and ``clip_range`` may be ``"lin_X"``: a value falling linearly from ``X`` at
 the start of training to 0 at its end (:func:`linear_schedule`).
-
-Seeds: a training run with ``--seed S`` (``0 <= S < TRAIN_SEED_LIMIT``) seeds its environments with
-``S, S + 1, ...`` and every later training episode is drawn from those generators; every evaluation
-episode is drawn from its own seed, at least ``TRAIN_SEED_LIMIT`` (periodic evaluation during training:
-``EVAL_SEED_BASE + i``; ``funnel-arm compare``: ``COMPARE_SEED_BASE + i``), so evaluation seeds never
-overlap training seeds.
 """
 
 from __future__ import annotations
@@ -21,15 +15,10 @@ import math
 from pathlib import Path
 from typing import Any
 
+from runner.seeds import ALGOS, ENV_ID
+
 __all__ = [
-    "ALGOS",
-    "MAX_EPISODES",
-    "check_episodes",
-    "ENV_ID",
     "HYPERPARAMS_DIR",
-    "TRAIN_SEED_LIMIT",
-    "EVAL_SEED_BASE",
-    "COMPARE_SEED_BASE",
     "WRAPPER_PATH",
     "load_hyperparams",
     "split_hyperparams",
@@ -38,23 +27,7 @@ __all__ = [
     "SCHEDULE_KEYS",
 ]
 
-ENV_ID = "FunnelArm-v0"
-ALGOS = ("ppo", "sac", "td3")
 HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
-TRAIN_SEED_LIMIT = 1_000_000
-EVAL_SEED_BASE = 1_000_000
-COMPARE_SEED_BASE = 2_000_000
-MAX_EPISODES = 10_000
-"""Most episodes of one evaluation (they run as one batch: 10000 episodes of LQR on ``random`` peak at 366 MB
-against 205 MB for one); also the most oracle solves or policy episodes of one ``funnel-arm oracle`` call."""
-
-
-def check_episodes(name: str, n: Any) -> int:
-    """``n`` if it is an integer in ``[1, MAX_EPISODES]``; else a ``ValueError`` naming ``name`` and the range."""
-    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_EPISODES:
-        raise ValueError(f"{name} must be an integer in [1, {MAX_EPISODES}], got {n!r}")
-    return int(n)
-
 
 WRAPPER_PATH = "train.wrappers.FunnelArmTraining"
 

@@ -9,7 +9,7 @@ VecNormalize ``.pkl``. Run it only on files you trust. It reads
   ``FunnelArm-v0/vecnormalize.pkl``): the algorithm and the environment's settings (``env_kwargs``,
   ``normalize``) come from the zoo's ``config.yml``, the folder's name (``ppo/FunnelArm-v0_1``) or ``args.yml``;
 
-and writes ``OUT.zip`` + ``OUT.json`` (:mod:`train.weights`), which loads like the shipped agents. The actions of
+and writes ``OUT.zip`` + ``OUT.json`` (:mod:`runner.weights`), which loads like the shipped agents. The actions of
 the converted agent are those of the original, bit for bit: checked on 256 random observations once the files
 are written, and the files are removed if they differ.
 """
@@ -24,11 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from train.config import ALGOS, ENV_ID, WRAPPER_PATH, split_hyperparams
-from train.errors import CheckpointError
-from train.files import atomic_write, write_json
-from train.store import agent_paths, load_agent, versions
-from train.weights import is_legacy_sb3_zip, write_model
+from runner.agents import agent_paths, load_agent, versions
+from runner.errors import CheckpointError
+from runner.files import atomic_write, write_json
+from runner.seeds import ALGOS, ENV_ID
+from runner.weights import is_legacy_sb3_zip, write_model
+from train.config import WRAPPER_PATH, split_hyperparams
 from train.wrappers import TRAINING_DEFAULTS
 
 __all__ = ["convert_agent", "read_zoo_run"]
@@ -244,7 +245,7 @@ def _load_trusted(zsrc: Path, pkl: Path | None, algo: str) -> tuple[Any, Any]:
     """SB3's ``load`` and ``pickle.load``: the unpickling that the conversion is for."""
     import torch
 
-    from train.algos import algo_class
+    from runner.algos import algo_class
 
     torch.set_num_threads(1)
     cls = algo_class(algo)

@@ -9,7 +9,7 @@ Round ``r`` of ``rounds`` (Ross, Gordon & Bagnell 2011; Pan et al. 2018):
    state is what it would be there: its last state is the previous one, its last torque (from which it
    estimates the disturbance) the torque that was applied, its warm start the plan of the previous state;
 3. add the states and labels to the dataset of all rounds;
-4. fit the MLP (:class:`~train.netpolicy.MLP`, tanh) to the whole dataset: ``steps`` Adam steps on
+4. fit the MLP (:class:`~runner.netpolicy.MLP`, tanh) to the whole dataset: ``steps`` Adam steps on
    minibatches, from the previous round's weights (one torch thread, seeded by ``(seed, r)``).
 
 The input normalisation is fixed from round 0's data. Each finished round is a checkpoint
@@ -34,9 +34,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from train.config import ENV_ID, TRAIN_SEED_LIMIT
-from train.files import atomic_write, write_json
-from train.netpolicy import MLP, N_FEATURES, features, load_net, save_net
+from runner.files import atomic_write, write_json
+from runner.netpolicy import MLP, N_FEATURES, features, load_net, save_net
+from runner.seeds import ENV_ID, TRAIN_SEED_LIMIT
 
 __all__ = [
     "DistillConfig",

@@ -7,7 +7,7 @@ The hyperparameters come from ``train/hyperparams/<algo>.yml`` (rl-baselines3-zo
 
 ==========================  =====================================================================
 ``model.zip/.json``        the final agent: SB3 model with its VecNormalize statistics (weights as data,
-                            :mod:`train.weights`), and its description (algorithm, hyperparameters,
+                            :mod:`runner.weights`), and its description (algorithm, hyperparameters,
                             environment keyword arguments, seed, timesteps, command, wall time, versions)
 ``best.zip/.json``          the agent with the best periodic evaluation so far
 ``checkpoint/``             the latest resumable state: ``model.zip`` (model, optimizers, VecNormalize
@@ -22,7 +22,7 @@ The hyperparameters come from ``train/hyperparams/<algo>.yml`` (rl-baselines3-zo
 during an optimizer step takes effect when the step is complete, so the checkpoint's optimizer state is
 always whole; a checkpoint whose optimizer state is not is refused by name). The run directory is locked
 while a run writes it (``.DIR.lock`` beside it): a second run into it ends at once naming the first one's
-pid. A fresh run refuses a directory that holds anything of an earlier run (:data:`train.store.RUN_ENTRIES`).
+pid. A fresh run refuses a directory that holds anything of an earlier run (:data:`train.runs.RUN_ENTRIES`).
 ``--resume`` of a run that ended before its first checkpoint (a kill, a full disk) starts it again from step 0
 in its place (with a note on stderr): nothing of it can be continued.
 ``eval.csv`` is rewritten whole at every evaluation (temporary file, fsync, ``os.replace``), so a kill
@@ -43,27 +43,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from train.algos import algo_class
-from train.config import (
-    ENV_ID,
-    EVAL_SEED_BASE,
-    SCHEDULE_KEYS,
-    TRAIN_SEED_LIMIT,
-    load_hyperparams,
-    split_hyperparams,
-)
-from train.errors import CheckpointError
-from train.files import DirLock, atomic_write, probe_write, replace_dir
-from train.store import (
+from runner.agents import save_agent, versions
+from runner.algos import algo_class
+from runner.errors import CheckpointError
+from runner.files import DirLock, atomic_write, probe_write, replace_dir
+from runner.seeds import ENV_ID, EVAL_SEED_BASE, TRAIN_SEED_LIMIT
+from train.config import SCHEDULE_KEYS, load_hyperparams, split_hyperparams
+from train.runs import (
     RUN_ENTRIES,
     VIOLATION_KEYS,
     _optimizers,
     identity_mismatch,
     load_checkpoint,
     optimizer_damage,
-    save_agent,
     save_checkpoint,
-    versions,
 )
 from train.wrappers import TRAINING_DEFAULTS
 
@@ -330,7 +323,7 @@ def train(
     ----------
     algo : {"ppo", "sac", "td3"}
     scenario : str
-        Training scenario (episodes drawn from seeds below :data:`train.config.TRAIN_SEED_LIMIT`).
+        Training scenario (episodes drawn from seeds below :data:`runner.seeds.TRAIN_SEED_LIMIT`).
     timesteps : int or None
         Total environment steps (default: the file's ``n_timesteps``).
     seed : int

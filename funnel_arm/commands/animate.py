@@ -41,8 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run ``funnel-arm animate``: check every flag, record each policy's episode, write the file."""
     from funnel_env.extras import require_extra
-    from train.files import atomic_write, probe_write
-    from train.rollout import policy_reference, resolve_policy
+    from runner.files import atomic_write, probe_write
+    from runner.rollout import policy_reference, resolve_policy
 
     out: Path = args.out
     if out.suffix.lower() not in ANIMATION_SUFFIXES:

@@ -25,8 +25,8 @@ from funnel_arm.experiments.attack import (
     summarize,
     train_attacker,
 )
-from train.config import MAX_EPISODES
-from train.files import StagedDir
+from runner.files import StagedDir
+from runner.seeds import MAX_EPISODES
 
 __all__ = ["add_arguments", "run", "parse_plant_box", "MAX_PLANT_GRID"]
 
@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
 
     from baselines.adversaries import ADVERSARIES
     from baselines.safety import FILTERS
-    from train.files import write_csv
+    from runner.files import write_csv
 
     if args.filter != "none" and args.filter not in FILTERS:
         raise ValueError(f"--filter must be one of {sorted(FILTERS) + ['none']}, got {args.filter!r}")
@@ -138,8 +138,8 @@ def run(args: argparse.Namespace) -> int:
     default = list(ADVERSARIES) + ([LEARNED_ATTACKER_NAME] if learned_ok else [])
     advs = args.adversaries if args.adversaries is not None else default
     from baselines import POLICIES
-    from train.netpolicy import shipped_nets
-    from train.store import AGENTS_DIR
+    from runner.agents import AGENTS_DIR
+    from runner.netpolicy import shipped_nets
 
     scripted = list(POLICIES) + list(shipped_nets(AGENTS_DIR))  # and the shipped networks (mpc-net)
     for a in advs:
@@ -162,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
 
         require_extra("stable_baselines3", "torch", what=LEARNED_ATTACKER_NAME)
         from funnel_arm.experiments.attack import load_attacker
-        from train.errors import CheckpointError, LegacyFormatError
+        from runner.errors import CheckpointError, LegacyFormatError
 
         path = Path(args.learned) if args.learned else LEARNED_ATTACKER
         try:

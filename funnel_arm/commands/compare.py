@@ -15,10 +15,10 @@ from funnel_arm.experiments.compare import COMPARE_OUTPUTS, SCENARIO_ORDER, comp
 from funnel_arm.experiments.evaluate import check_scenario, format_table
 from funnel_arm.plots import aggregate_figures, compare_figures
 from funnel_env.extras import require_extra
-from train.config import MAX_EPISODES
-from train.files import StagedDir
-from train.rollout import resolve_policy
-from train.store import shipped_agents
+from runner.agents import shipped_agents
+from runner.files import StagedDir
+from runner.rollout import resolve_policy
+from runner.seeds import MAX_EPISODES
 
 __all__ = ["add_arguments", "run"]
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 
 from funnel_arm.commands.train import parse_env_kwargs
-from train.config import ALGOS
+from runner.seeds import ALGOS
 
 __all__ = ["add_arguments", "run"]
 

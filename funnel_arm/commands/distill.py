@@ -20,7 +20,7 @@ from typing import Any
 
 from funnel_arm.commands.argtypes import finite_float, int_at_least
 from funnel_env.extras import require_extra
-from train.config import TRAIN_SEED_LIMIT
+from runner.seeds import TRAIN_SEED_LIMIT
 
 __all__ = ["add_arguments", "run"]
 
@@ -81,8 +81,8 @@ def _run_seeds(args: argparse.Namespace, config: Any) -> int:
     from tqdm.auto import tqdm
 
     from funnel_arm.experiments.sweep import parse_seeds
+    from runner.files import DirLock
     from train.distill import dagger, seed_runs
-    from train.files import DirLock
 
     if args.seed is not None:
         raise ValueError("--seeds: cannot be combined with --seed")
@@ -116,8 +116,8 @@ def run(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
     from funnel_env.scenarios import get_scenario
+    from runner.files import DirLock
     from train.distill import DistillConfig, check_out, dagger
-    from train.files import DirLock
 
     try:
         get_scenario(args.scenario)

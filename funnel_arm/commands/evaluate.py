@@ -24,9 +24,9 @@ from funnel_arm.experiments.evaluate import (
 )
 from funnel_env.metrics import aggregate
 from funnel_env.numerics import NUMERICS_FILE
-from train.config import COMPARE_SEED_BASE, MAX_EPISODES, TRAIN_SEED_LIMIT
-from train.files import StagedDir, atomic_write, write_csv
-from train.rollout import EpisodeBatch, resolve_policy, run_episodes
+from runner.files import StagedDir, atomic_write, write_csv
+from runner.rollout import EpisodeBatch, resolve_policy, run_episodes
+from runner.seeds import COMPARE_SEED_BASE, MAX_EPISODES, TRAIN_SEED_LIMIT
 
 if TYPE_CHECKING:
     from baselines.safety import SafetySpec

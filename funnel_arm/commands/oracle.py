@@ -12,7 +12,7 @@ from pathlib import Path
 from funnel_arm.commands.argtypes import finite_float, int_at_least, int_in
 from funnel_arm.experiments.oracle import run_policy_many, solve_many
 from funnel_env.extras import require_extra
-from train.config import COMPARE_SEED_BASE, MAX_EPISODES
+from runner.seeds import COMPARE_SEED_BASE, MAX_EPISODES
 
 __all__ = ["add_arguments", "run"]
 

@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     directory beside it and moved into place when complete.
     """
     from funnel_env.extras import require_extra
-    from train.files import StagedDir
+    from runner.files import StagedDir
 
     ctrls = [c.strip() for c in args.controllers.split(",") if c.strip()]
     allowed = CONTROLLERS if args.mode == "continuous" else SAMPLED_CONTROLLERS

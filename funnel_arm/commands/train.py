@@ -13,7 +13,7 @@ from funnel_arm.commands.argtypes import int_at_least, int_in
 from funnel_arm.experiments.sweep import TRAIN_FLAGS
 from funnel_env.extras import require_extra
 from funnel_env.vector import MAX_ARM_STEPS
-from train.config import ALGOS, TRAIN_SEED_LIMIT
+from runner.seeds import ALGOS, TRAIN_SEED_LIMIT
 from train.trainer import train
 
 __all__ = ["add_arguments", "parse_env_kwargs", "run"]

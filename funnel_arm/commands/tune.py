@@ -14,7 +14,7 @@ from pathlib import Path
 from funnel_arm.commands.argtypes import int_at_least
 from funnel_arm.experiments.tune import JOURNAL_SCHEME, StorageError, TuneConfig, redact, tune
 from funnel_env.extras import require_extra
-from train.config import ALGOS, TRAIN_SEED_LIMIT
+from runner.seeds import ALGOS, TRAIN_SEED_LIMIT
 
 __all__ = ["add_arguments", "run"]
 

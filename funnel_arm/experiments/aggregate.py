@@ -69,7 +69,7 @@ import numpy as np
 
 from funnel_env.extras import require_extra
 from funnel_env.numerics import NUMERICS_FILE
-from train.files import StagedDir, write_csv
+from runner.files import StagedDir, write_csv
 
 __all__ = [
     "AGGREGATE_COLUMNS",

@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from funnel_env.metrics import EpisodeRecorder
-from train.rollout import PolicySpec
+from runner.rollout import PolicySpec
 
 __all__ = ["Recording", "record_frames"]
 
@@ -50,7 +50,7 @@ def record_frames(spec: PolicySpec, scenario: str, seed: int, every: int) -> Rec
     Parameters
     ----------
     spec : PolicySpec
-        From :func:`train.rollout.resolve_policy` (a scripted policy, a saved agent, a user policy); an agent
+        From :func:`runner.rollout.resolve_policy` (a scripted policy, a saved agent, a user policy); an agent
         trained behind a residual or a filter runs behind the same.
     scenario : str
         A scenario name (:data:`funnel_env.scenarios.SCENARIOS`).

@@ -33,9 +33,9 @@ from typing import Any
 import numpy as np
 
 from funnel_env.numerics import NUMERICS_FILE
-from train.config import check_episodes
-from train.netpolicy import load_net_policy, shipped_nets
-from train.store import AGENTS_DIR, LEARNED_ATTACKER, LEARNED_ATTACKER_NAME
+from runner.agents import AGENTS_DIR, LEARNED_ATTACKER, LEARNED_ATTACKER_NAME
+from runner.netpolicy import load_net_policy, shipped_nets
+from runner.seeds import check_episodes
 
 __all__ = [
     "ATTACK_SEED_BASE",
@@ -69,7 +69,7 @@ SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
 
 
 class UserAttacker:
-    """A user's attacker ``package.module:factory`` (:func:`train.rollout.load_factory`): ``predict`` -> torques.
+    """A user's attacker ``package.module:factory`` (:func:`runner.rollout.load_factory`): ``predict`` -> torques.
 
     ``factory(task)`` returns an object with stable-baselines3's ``predict(obs, state, episode_start,
     deterministic)``, called with the batch of observations (N, 17); its actions are torques in N m (the
@@ -77,7 +77,7 @@ class UserAttacker:
     """
 
     def __init__(self, ref: str, task: Any) -> None:
-        from train.rollout import build_user_policy, load_factory
+        from runner.rollout import build_user_policy, load_factory
 
         self.name = ref
         self.policy = build_user_policy(load_factory(ref, "--adversaries"), task, ref, "--adversaries")
@@ -108,8 +108,8 @@ def is_user_adversary(name: str) -> bool:
 class LearnedAttacker:
     """A saved agent as an attacker: ``predict(obs)`` -> torques (its actions are in [-1, 1] x u_max).
 
-    Loaded with :func:`train.store.load_agent` (weights as data; a file of the pickled format is refused with
-    :class:`~train.errors.LegacyFormatError`, a damaged one with :class:`~train.errors.CheckpointError`).
+    Loaded with :func:`runner.agents.load_agent` (weights as data; a file of the pickled format is refused with
+    :class:`~runner.errors.LegacyFormatError`, a damaged one with :class:`~runner.errors.CheckpointError`).
     """
 
     name = LEARNED_ATTACKER_NAME
@@ -125,15 +125,15 @@ class LearnedAttacker:
 
 
 def load_attacker(path: str | Path) -> Any:
-    """The learned attacker saved at ``path`` (``NAME.zip`` + ``NAME.json``), as a :class:`train.store.SB3Agent`.
+    """The learned attacker saved at ``path`` (``NAME.zip`` + ``NAME.json``), as a :class:`runner.inference.SB3Agent`.
 
     Raises
     ------
     CheckpointError
-        Naming the file that is missing, damaged, of the pickled format (:class:`~train.errors.LegacyFormatError`)
+        Naming the file that is missing, damaged, of the pickled format (:class:`~runner.errors.LegacyFormatError`)
         or not an agent for FunnelArm-v0.
     """
-    from train.store import load_agent
+    from runner.agents import load_agent
 
     return load_agent(path)
 
@@ -364,9 +364,9 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
+    from runner.agents import save_agent
     from train.safe_vec import SafeVecEnv
     from train.sb3_vec import make_sb3_vec_env
-    from train.store import save_agent
 
     class AttackReward(VecEnvWrapper):
         episodes = exits = 0  # finished training episodes, and those that ended out of the funnel or B

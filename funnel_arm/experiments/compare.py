@@ -47,11 +47,12 @@ from funnel_arm.experiments.oracle import (
 )
 from funnel_env.extras import require_extra
 from funnel_env.numerics import NUMERICS_FILE
-from train.config import COMPARE_SEED_BASE, check_episodes
-from train.files import StagedDir, write_csv
-from train.netpolicy import shipped_nets
-from train.rollout import EpisodeBatch, PolicySpec, resolve_policy, run_episodes
-from train.store import AGENTS_DIR, agent_labels, read_retrain_config, shipped_agents
+from runner.agents import AGENTS_DIR, agent_labels, shipped_agents
+from runner.files import StagedDir, write_csv
+from runner.netpolicy import shipped_nets
+from runner.rollout import EpisodeBatch, PolicySpec, resolve_policy, run_episodes
+from runner.seeds import COMPARE_SEED_BASE, check_episodes
+from train.runs import read_retrain_config
 
 if TYPE_CHECKING:
     from baselines.safety import SafetySpec

@@ -8,7 +8,7 @@ in one vector environment (one sub-environment per seed) and is summarised by
 :func:`funnel_env.metrics.summarize`; :func:`funnel_env.metrics.aggregate` gives mean and spread.
 
 Saved agents are two files with one stem: ``NAME.zip`` (the SB3 model and its VecNormalize statistics, as data:
-:mod:`train.weights`) and ``NAME.json`` (algorithm, environment keyword arguments, seed, versions).
+:mod:`runner.weights`) and ``NAME.json`` (algorithm, environment keyword arguments, seed, versions).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from train.rollout import PolicySpec
+from runner.rollout import PolicySpec
 
 if TYPE_CHECKING:
     from baselines.safety import SafetySpec

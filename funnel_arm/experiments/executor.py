@@ -167,7 +167,7 @@ class ClusterLost(RuntimeError):
         super().__init__(f"the Ray cluster at {address} was lost while jobs were running ({type(exc).__name__}: {exc})")
 
 
-CODE_PACKAGES = ("funnel_env", "baselines", "train", "funnel_arm")
+CODE_PACKAGES = ("funnel_env", "baselines", "runner", "train", "funnel_arm")
 """The packages whose source :func:`code_digest` covers (every job of this project runs code of these only)."""
 NUMERIC_LIBRARIES = ("numpy", "scipy", "numba", "torch", "stable-baselines3", "gymnasium", "casadi")
 """The libraries whose versions :func:`code_digest` covers (a new version may round differently)."""

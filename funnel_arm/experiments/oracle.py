@@ -28,8 +28,8 @@ from typing import Any
 
 from funnel_arm.experiments.executor import Job, iter_results
 from funnel_env.extras import require_extra
-from train.config import MAX_EPISODES
-from train.files import DirLock, atomic_write, write_csv
+from runner.files import DirLock, atomic_write, write_csv
+from runner.seeds import MAX_EPISODES
 
 __all__ = [
     "ORACLE_DIR",

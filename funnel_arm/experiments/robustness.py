@@ -47,9 +47,9 @@ import numpy as np
 
 from funnel_env.imperfections import MAX_INPUT_DELAY
 from funnel_env.numerics import NUMERICS_FILE
-from train.config import COMPARE_SEED_BASE
-from train.files import StagedDir, write_csv, write_json
-from train.rollout import policy_reference
+from runner.files import StagedDir, write_csv, write_json
+from runner.rollout import policy_reference
+from runner.seeds import COMPARE_SEED_BASE
 
 __all__ = [
     "CSV_COLUMNS",
@@ -313,8 +313,8 @@ DEFAULT_MPCS = ("mpc",)
 def default_policies() -> list[str]:
     """Every scripted policy but the funnel MPC, then every shipped agent and distilled network."""
     from baselines import POLICIES, SLOW_POLICIES
-    from train.netpolicy import shipped_nets
-    from train.store import AGENTS_DIR, shipped_agents
+    from runner.agents import AGENTS_DIR, shipped_agents
+    from runner.netpolicy import shipped_nets
 
     scripted = [n for n in POLICIES if n not in SLOW_POLICIES or n in DEFAULT_MPCS]
     return scripted + [p.stem for p in shipped_agents()] + sorted(shipped_nets(AGENTS_DIR))
@@ -345,8 +345,8 @@ _SPECS: dict[str, Any] = {}
 
 
 def _spec(ref: str) -> Any:
-    """The :class:`~train.rollout.PolicySpec` of ``ref``, loaded once per process."""
-    from train.rollout import resolve_policy
+    """The :class:`~runner.rollout.PolicySpec` of ``ref``, loaded once per process."""
+    from runner.rollout import resolve_policy
 
     if ref not in _SPECS:
         _SPECS[ref] = resolve_policy(ref)
@@ -471,7 +471,7 @@ def run_cell(
         ``episodes``, ``success_rate``, ``rms_error``, ``violation_fraction``, ``beta_exit_fraction``,
         ``max_abs_u``, ``tv_per_s``, ``cpu_us_median`` and ``cpu_us_p99``.
     """
-    from train.rollout import run_episodes
+    from runner.rollout import run_episodes
 
     spec = _spec(ref)
     spec = replace(spec, env_kwargs={**spec.env_kwargs, **env_overrides})

@@ -12,7 +12,7 @@ bound 1 N m), ``ALGO+filter`` (behind the predictive safety filter), ``ALGO+res+
 ``ALGO+robust`` (behind the robust filter) or ``ALGO+res+robust``; its
 directory name replaces ``+`` by ``-`` (``runs/sac-res-filter/seed-0``).
 
-``OUT`` is locked while a sweep writes it (``.OUT.lock`` beside it, :class:`train.files.DirLock`): a
+``OUT`` is locked while a sweep writes it (``.OUT.lock`` beside it, :class:`runner.files.DirLock`): a
 second sweep into it ends at once with exit code 2, naming the first one's pid, and each run directory is
 locked by the run that trains it. The worker processes end with the sweep, however it ends (even when it is
 killed), so no run goes on training behind it.
@@ -42,9 +42,11 @@ from typing import Any, TextIO
 
 from baselines.safety.spec import SafetySpec
 from funnel_arm.experiments.evaluate import TABLE_COLUMNS
-from train.config import ALGOS, TRAIN_SEED_LIMIT, load_hyperparams, split_hyperparams
-from train.files import write_csv
-from train.store import AGENTS_DIR, identity_mismatch, shipped_agents
+from runner.agents import AGENTS_DIR, shipped_agents
+from runner.files import write_csv
+from runner.seeds import ALGOS, TRAIN_SEED_LIMIT
+from train.config import load_hyperparams, split_hyperparams
+from train.runs import identity_mismatch
 
 __all__ = [
     "EVAL_FREQ",
@@ -328,7 +330,7 @@ def _check_identity(path: Path, doc: dict[str, Any], want: dict[str, Any]) -> No
 
 def _inspect(out: Path, want: dict[str, Any], total: int) -> tuple[str, int]:
     """``("skip" | "resume" | "train", steps done)`` for the run directory ``out`` (ValueError if foreign/corrupt)."""
-    from train.store import RUN_ENTRIES
+    from train.runs import RUN_ENTRIES
 
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: a file where this sweep keeps a run directory; move it away")
@@ -392,7 +394,7 @@ def plan_sweep(
         For bad input (naming the flag) or a run directory that is foreign or corrupt (naming it); nothing
         is written before every run has been checked.
     """
-    from train.algos import algo_class
+    from runner.algos import algo_class
     from train.trainer import check_algo_kwargs
     from train.wrappers import TRAINING_DEFAULTS
 
@@ -462,7 +464,7 @@ def plan_sweep(
 
 def _set_aside(run_dir: Path) -> Path:
     """Move a run's leftovers without a checkpoint into ``run_dir/.abandoned-K/``; returns that directory."""
-    from train.store import RUN_ENTRIES
+    from train.runs import RUN_ENTRIES
 
     k = 0
     while (run_dir / f".abandoned-{k}").exists():
@@ -523,7 +525,7 @@ def sweep(
     KeyboardInterrupt
         Ctrl-C (each run being trained writes its checkpoint first; re-run the same command to continue).
     """
-    from train.files import DirLock
+    from runner.files import DirLock
 
     progress = _stream(progress)
     root = Path(out).expanduser()
@@ -732,7 +734,7 @@ def evaluate_run(ref: str, label: str, seeds: dict[str, list[int]], dt: float, h
     dict
         ``{scenario: {"summary": aggregate summary, "episodes": per-episode metrics, "seeds": seeds}}``.
     """
-    from train.rollout import resolve_policy, run_episodes
+    from runner.rollout import resolve_policy, run_episodes
 
     spec = resolve_policy(ref, label, flag="--runs", user_flag="--policy")
     out = {}
@@ -802,8 +804,8 @@ def evaluate_runs(
         be loaded (naming its file) or a failed evaluation.
     """
     from funnel_arm.experiments.executor import Job, iter_results
-    from train.rollout import resolve_policy
-    from train.store import read_eval_rows
+    from runner.rollout import resolve_policy
+    from train.runs import read_eval_rows
 
     progress = _stream(progress)
     found = find_runs(runs)
@@ -861,7 +863,7 @@ def evaluate_runs(
     write_csv(out / "runs.csv", rows, RUNS_COLUMNS, lineterminator="\n")
     ep_cols = list(dict.fromkeys(k for r in ep_rows for k in r))
     write_csv(out / "episodes.csv", ep_rows, ep_cols, lineterminator="\n")
-    from train.store import EVAL_COLUMNS
+    from train.runs import EVAL_COLUMNS
 
     if eval_rows:
         write_csv(out / "evals.csv", eval_rows, ("algo", "seed", *EVAL_COLUMNS), lineterminator="\n")

@@ -52,7 +52,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from train.config import ALGOS, ENV_ID, TRAIN_SEED_LIMIT, load_hyperparams, parse_kwargs_string
+from runner.seeds import ALGOS, ENV_ID, TRAIN_SEED_LIMIT
+from train.config import load_hyperparams, parse_kwargs_string
 
 __all__ = [
     "STUDY_FILE",
@@ -481,7 +482,7 @@ def check_study_dir(cfg: TuneConfig) -> None:
 
 
 def _writable(d: Path) -> bool:
-    from train.files import probe_write
+    from runner.files import probe_write
 
     try:
         probe_write(d)
@@ -857,7 +858,7 @@ def create_study(cfg: TuneConfig, shipped_first: bool = True) -> Any:
 
     import optuna
 
-    from train.files import atomic_write
+    from runner.files import atomic_write
 
     _quiet_optuna()
     Path(cfg.study_dir).mkdir(parents=True, exist_ok=True)
@@ -1242,7 +1243,7 @@ def summarize(cfg: TuneConfig, top: int = 5, log: Callable[[str], None] = print)
     """
     from optuna.trial import TrialState
 
-    from train.files import atomic_write
+    from runner.files import atomic_write
 
     _quiet_optuna()
     study = _load_study(cfg)
@@ -1307,7 +1308,7 @@ def _best_yaml(cfg: TuneConfig, best: Any, counts: dict[str, int], first: str | 
 
 
 def _write_trials_csv(path: Path, trials: list[Any]) -> None:
-    from train.files import write_csv
+    from runner.files import write_csv
 
     params = sorted({k for t in trials for k in t.params})
     cols = ["number", "state", "value", *_ATTR_COLUMNS, "seed_values", *(f"param_{k}" for k in params)]

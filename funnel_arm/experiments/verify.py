@@ -204,7 +204,7 @@ def compare_files(
 def _compare_rows(scenarios: tuple[str, ...]) -> Callable[[Path], Path]:
     def run(work: Path) -> Path:
         from funnel_arm.experiments.compare import compare
-        from train.store import AGENTS_DIR
+        from runner.agents import AGENTS_DIR
 
         agents = [AGENTS_DIR / f"{n}.zip" for n in ("sac_robust_filtered", "sac_filtered", "sac_residual_filtered")]
         compare(work / "compare", policies=["funnel-lin"], agents=agents, scenarios=scenarios)
@@ -230,7 +230,7 @@ def _oracle(episodes: tuple[tuple[str, int], ...]) -> Callable[[Path], Path]:
     def run(work: Path) -> Path:
         from baselines.oracle import ORACLE_KEYS
         from funnel_arm.experiments.oracle import solve_episode
-        from train.files import write_csv
+        from runner.files import write_csv
 
         rows = [solve_episode(sc, seed, 0.01, None)[0] for sc, seed in episodes]
         write_csv(work / "oracle.csv", rows, ORACLE_KEYS)
@@ -244,7 +244,7 @@ def _reference_runs(seeds: dict[str, list[int]], what: str, reference: str = "fu
 
     def run(work: Path) -> Path:
         from funnel_arm.experiments.sweep import RUNS_COLUMNS, evaluate_run
-        from train.files import write_csv
+        from runner.files import write_csv
 
         value = evaluate_run(reference, reference, seeds, 0.01, None)
         if what == "runs":
@@ -263,7 +263,7 @@ def _reference_runs(seeds: dict[str, list[int]], what: str, reference: str = "fu
 def _mpc(episodes: tuple[tuple[str, int], ...]) -> Callable[[Path], Path]:
     def run(work: Path) -> Path:
         from funnel_arm.experiments.oracle import POLICY_KEYS, policy_episode
-        from train.files import write_csv
+        from runner.files import write_csv
 
         rows = [policy_episode("mpc", sc, seed, 0.01, None) for sc, seed in episodes]
         write_csv(work / "episodes.csv", rows, list(dict.fromkeys([*POLICY_KEYS, *rows[0]])))

@@ -2,7 +2,7 @@
 
 A policy is anything with stable-baselines3's ``predict(obs, state=None, episode_start=None,
 deterministic=True)``: a scripted policy of :mod:`baselines` (built from the evaluation environment's task),
-a saved agent (:class:`~train.store.SB3Agent`), a network (:mod:`train.netpolicy`, e.g. ``mpc-net``), a user
+a saved agent (:class:`~runner.inference.SB3Agent`), a network (:mod:`runner.netpolicy`, e.g. ``mpc-net``), a user
 factory ``package.module:factory`` or ``random``.
 :func:`resolve_policy` turns a name or a path into a :class:`PolicySpec`; :func:`run_episodes` runs a
 batch of seeds in one vector environment (one sub-environment per seed), each episode summarised by
@@ -23,19 +23,19 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from funnel_env.metrics import aggregate, cpu_stats, summarize
-from train.config import MAX_EPISODES
-from train.errors import CheckpointError, UserPolicyError
-from train.netpolicy import load_net_policy, net_path, shipped_nets
-from train.store import (
+from runner.agents import (
     AGENTS_DIR,
     LEARNED_ATTACKER,
     LEARNED_ATTACKER_NAME,
-    SB3Agent,
     agent_label,
     agent_paths,
     load_agent,
     shipped_agents,
 )
+from runner.errors import CheckpointError, UserPolicyError
+from runner.inference import SB3Agent
+from runner.netpolicy import load_net_policy, net_path, shipped_nets
+from runner.seeds import MAX_EPISODES
 
 if TYPE_CHECKING:
     from baselines.safety.spec import SafetySpec
@@ -194,7 +194,7 @@ def build_user_policy(factory: Callable[[Any], Any], task: Any, name: str, flag:
 
 def policy_reference(name: str, flag: str = "policy") -> tuple[str, str]:
     """``(label, reference)`` of a policy given by name: a scripted policy's name, a shipped agent's name
-    (:data:`~train.store.AGENTS_DIR`) or a saved agent's path; the reference is what :func:`resolve_policy`
+    (:data:`~runner.agents.AGENTS_DIR`) or a saved agent's path; the reference is what :func:`resolve_policy`
     takes (a name, or an agent's absolute path, so that worker processes find it).
 
     Raises
@@ -233,8 +233,8 @@ def resolve_policy(
     Parameters
     ----------
     name_or_path : str
-        A name of :data:`baselines.POLICIES`, a shipped agent's name (``sac``, :data:`~train.store.AGENTS_DIR`),
-        a shipped network (``mpc-net``, :func:`train.netpolicy.shipped_nets`) or a network's path (``NAME.json``
+        A name of :data:`baselines.POLICIES`, a shipped agent's name (``sac``, :data:`~runner.agents.AGENTS_DIR`),
+        a shipped network (``mpc-net``, :func:`runner.netpolicy.shipped_nets`) or a network's path (``NAME.json``
         beside ``NAME.npz``), the path of a saved agent (``NAME.zip`` or its stem), or
         ``package.module:factory`` (a callable taking the env's ``TaskSpec`` and returning an object with
         stable-baselines3's ``predict``; the factory is tried once on the default task here), or
@@ -265,7 +265,7 @@ def resolve_policy(
     if name_or_path in ADVERSARIES:  # the attackers of funnel-arm attack
         return PolicySpec(label or name_or_path, factory=ADVERSARIES[name_or_path], flag=user_flag)
     net = shipped_nets(AGENTS_DIR).get(name_or_path) or net_path(name_or_path)
-    if net is not None:  # a network (train.netpolicy): NAME.json + NAME.npz
+    if net is not None:  # a network (runner.netpolicy): NAME.json + NAME.npz
         load_net_policy(net, None)  # fails here, naming the file, if it cannot be loaded
         name = name_or_path if name_or_path in shipped_nets(AGENTS_DIR) else net.name
         return PolicySpec(label or name, factory=partial(load_net_policy, str(net)), flag=user_flag)
@@ -280,7 +280,7 @@ def resolve_policy(
         import funnel_env  # noqa: F401 - registers FunnelArm-v0
 
         factory = load_factory(name_or_path, user_flag)
-        build_user_policy(factory, gym.make("FunnelArm-v0").unwrapped.task, name_or_path, user_flag)
+        build_user_policy(factory, gym.make("FunnelArm-v0").unwrapped.task, name_or_path, user_flag)  # type: ignore[attr-defined]
         return PolicySpec(label or name_or_path, factory=factory, flag=user_flag)
     zpath = agent_paths(name_or_path)[0]
     if not zpath.exists() and not Path(name_or_path).exists():
@@ -381,7 +381,7 @@ def run_episodes(
     scenario : str
         A scenario name (:data:`funnel_env.scenarios.SCENARIOS`).
     seeds : list of int
-        One episode per seed (``reset(seed=...)``), at most :data:`~train.config.MAX_EPISODES`.
+        One episode per seed (``reset(seed=...)``), at most :data:`~runner.seeds.MAX_EPISODES`.
     horizon : float, optional
         Override of the scenario's horizon (for short test runs).
     dt : float
@@ -423,7 +423,7 @@ def run_episodes(
         keys = ("t", "error", "funnel_ratio", "beta_margin", "u") + (("intervened", "u_agent") if shielded else ())
         rec = {k: np.full((n, n_steps), np.nan) for k in keys}
         obs_log = np.full((n, n_steps + 1, obs.shape[1]), np.nan) if record else None
-        if record:
+        if obs_log is not None:
             obs_log[:, 0] = obs
         alive = np.ones(n, dtype=bool)
         length = np.zeros(n, dtype=int)
@@ -443,7 +443,7 @@ def run_episodes(
             idx = np.flatnonzero(alive)
             for key in rec:
                 rec[key][idx, k] = np.asarray(info[key], dtype=float)[idx]
-            if record:
+            if obs_log is not None:
                 obs_log[idx, k + 1] = obs[idx]
             length[idx] += 1
             alive &= ~(np.asarray(term) | np.asarray(trunc))
@@ -455,9 +455,8 @@ def run_episodes(
     cpu_us = cpu_ns / (1000.0 * n)  # per environment
     for i in range(n):
         m = length[i]
-        ep = summarize(
-            *(rec[key][i, :m] for key in ("t", "error", "funnel_ratio", "beta_margin", "u")), task.dt, task.horizon
-        )
+        t, error, ratio, beta, u = (rec[key][i, :m] for key in ("t", "error", "funnel_ratio", "beta_margin", "u"))
+        ep = summarize(t, error, ratio, beta, u, task.dt, task.horizon)
         ep.update(cpu_stats(cpu_us[:m]))  # an episode runs from the first step on
         if shielded:  # the steps on which the shield changed the agent's torque, and by how much
             ep["intervention_fraction"] = float(np.mean(rec["intervened"][i, :m])) if m else 0.0

@@ -521,7 +521,11 @@ def probe_write(directory: str | Path) -> None:
 def write_json(path: str | Path, doc: Any, indent: int | None = 2) -> None:
     """Write ``doc`` as JSON (values JSON does not know as their ``str``), atomically (:func:`atomic_write`)."""
     text = json.dumps(doc, indent=indent, default=str)
-    atomic_write(Path(path), lambda tmp: tmp.write_text(text))
+
+    def write(tmp: Path) -> None:
+        tmp.write_text(text)
+
+    atomic_write(Path(path), write)
 
 
 def write_csv(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from train.config import ALGOS
+from runner.seeds import ALGOS
 
 __all__ = ["ALGOS", "algo_class"]
 

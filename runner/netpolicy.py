@@ -18,7 +18,7 @@ policy and :meth:`MLP.infer` run :func:`mlp_numpy`, the same operations in numpy
 
 Files: ``NAME.json`` (what it is: the architecture, the input normalisation, how it was trained) and
 ``NAME.npz`` (the weights, read with ``numpy.load(allow_pickle=False)``). A file pair whose JSON has
-``"format": "mlp-policy/1"`` in :data:`~train.store.AGENTS_DIR` is a shipped network, loaded by name
+``"format": "mlp-policy/1"`` in :data:`~runner.agents.AGENTS_DIR` is a shipped network, loaded by name
 (:func:`shipped_nets`). The ``block_rows`` entry of older files (rows per matrix product of the numpy
 inference before the kernel) is ignored.
 """
@@ -36,8 +36,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from baselines.base import Policy
 from funnel_env.env import OBS_INDEX, OBS_NAMES, TaskSpec
-from train.errors import CheckpointError
-from train.files import atomic_write, write_json
+from runner.errors import CheckpointError
+from runner.files import atomic_write, write_json
 
 __all__ = [
     "FORMAT",
@@ -482,7 +482,7 @@ def save_net(path: str | Path, net: MLP, meta: dict[str, Any]) -> None:
 
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as fh:
-            np.savez(fh, **net.arrays())
+            np.savez(fh, **net.arrays())  # type: ignore[arg-type]  # numpy's stub types **kwds as allow_pickle
 
     atomic_write(path.with_suffix(".npz"), write)
     write_json(path.with_suffix(".json"), doc)

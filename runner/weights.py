@@ -16,7 +16,7 @@ the file (an activation function, an optimizer, a buffer class, a schedule) must
 The model is rebuilt as stable-baselines3's ``load`` does it (the algorithm's constructor without setup,
 the attributes, ``_setup_model``, ``set_parameters``), so its actions are those of the model that was
 saved, bit for bit. The pickled format of SB3 (a ``data`` entry with cloudpickled objects) is refused with
-:class:`~train.errors.LegacyFormatError`.
+:class:`~runner.errors.LegacyFormatError`.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from train.errors import CheckpointError, LegacyFormatError
+from runner.errors import CheckpointError, LegacyFormatError
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "is_legacy_sb3_zip", "write_model", "read_model", "normalizer_from_state",
            "vecnormalize_state", "vecnormalize_from_state"]  # fmt: skip
@@ -167,7 +167,7 @@ def _decode(v: Any, arrays: Any, where: str) -> Any:
 
         return spaces.Discrete(*v["__discrete__"])
     if "__class__" in v or "__object__" in v:
-        name = v.get("__class__", v.get("__object__"))
+        name = str(v.get("__class__", v.get("__object__")))
         cls = _allowed().get(name)
         if cls is None:
             raise CheckpointError(f"{where}: names the class {name!r}, which a model file may not name")
@@ -261,7 +261,7 @@ def is_legacy_sb3_zip(path: str | Path) -> bool:
 def write_model(model: Any, path: str | Path, vecnormalize: Any = None, replay_buffer: bool = False,
                 meta: dict[str, Any] | None = None) -> None:  # fmt: skip
     """Write ``model`` (and the statistics of ``vecnormalize``, a VecNormalize or its :func:`vecnormalize_state`) to
-    the zip archive ``path`` (not atomic: give a temporary path, :func:`train.files.atomic_write`).
+    the zip archive ``path`` (not atomic: give a temporary path, :func:`runner.files.atomic_write`).
 
     Parameters
     ----------
