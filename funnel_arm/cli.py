@@ -21,6 +21,7 @@ import sys
 from typing import NoReturn
 
 from funnel_env import numerics  # first: importing funnel_env pins the numerics before numpy and torch load
+from funnel_env.errors import ParamError
 from funnel_env.extras import MissingExtraError, missing_extra_message
 
 __all__ = ["COMMANDS", "NUMERICS_FILE", "RESULT_COMMANDS", "build_parser", "error_line", "mark_native_results", "main"]
@@ -89,18 +90,38 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or help_text).strip().splitlines()[0])
         mod.add_arguments(p)
-        p.set_defaults(_run=mod.run)
+        p.set_defaults(_run=mod.run, _flags=flag_map(p, getattr(mod, "PARAM_FLAGS", {})))
     return parser
 
 
-def error_line(exc: BaseException) -> str | None:
+def flag_map(parser: argparse.ArgumentParser, overrides: dict[str, str]) -> dict[str, str]:
+    """``{parameter: flag}`` of one command: each option's ``dest`` to its long flag, then ``overrides``.
+
+    A library :class:`~funnel_env.errors.ParamError` names a parameter; the command line prints its message
+    with this map's flag in its place. A command whose library parameter is not spelled like the option's
+    ``dest`` says so in its module's ``PARAM_FLAGS``.
+    """
+    flags = {}
+    for action in parser._actions:
+        longs = [o for o in action.option_strings if o.startswith("--")]
+        if longs and action.dest not in ("help",):
+            flags.setdefault(action.dest, longs[0])
+    return {**flags, **overrides}
+
+
+def error_line(exc: BaseException, flags: dict[str, str] | None = None) -> str | None:
     """The one-line message of a user error, or None if ``exc`` is not one (a bug: keep the traceback).
 
     Parameters
     ----------
     exc : BaseException
         What the subcommand raised.
+    flags : dict, optional
+        The command's ``{parameter: flag}`` (:func:`flag_map`): a :class:`~funnel_env.errors.ParamError` of a
+        parameter in it is told with the flag in the parameter's place.
     """
+    if isinstance(exc, ParamError) and flags and exc.param in flags:
+        return _one_line(exc.naming(flags[exc.param]))
     if isinstance(exc, MissingExtraError):
         return _one_line(str(exc))
     if isinstance(exc, ModuleNotFoundError) and exc.name:
@@ -210,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 128 + signal.SIGTERM if term is not None and term.received else 130
     except Exception as exc:
-        line = None if args.debug else error_line(exc)
+        line = None if args.debug else error_line(exc, getattr(args, "_flags", None))
         if line is None:
             raise
         print(f"funnel-arm {args.command}: {line}", file=sys.stderr)

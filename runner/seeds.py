@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from funnel_env.errors import ParamError
+
 __all__ = [
     "ALGOS",
     "COMPARE_SEED_BASE",
@@ -31,7 +33,8 @@ against 205 MB for one); also the most oracle solves or policy episodes of one `
 
 
 def check_episodes(name: str, n: Any) -> int:
-    """``n`` if it is an integer in ``[1, MAX_EPISODES]``; else a ``ValueError`` naming ``name`` and the range."""
+    """``n`` if it is an integer in ``[1, MAX_EPISODES]``; else a :class:`~funnel_env.errors.ParamError` of the
+    parameter ``name`` that states the range."""
     if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_EPISODES:
-        raise ValueError(f"{name} must be an integer in [1, {MAX_EPISODES}], got {n!r}")
+        raise ParamError(name, f"{{param}} must be an integer in [1, {MAX_EPISODES}], got {n!r}")
     return int(n)
