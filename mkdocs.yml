@@ -62,8 +62,12 @@ nav:
   - Controllers and the paper's case study: controllers.md
   - Vector env and stable-baselines3: vector.md
   - RL agents and results: rl.md
-  - Safe RL on the funnel: safe-rl.md
-  - How the filter checks a torque: filter-internals.md
+  - Safe RL:
+      - Residual agents and shields: safe-rl.md
+      - The safety filters: safety-filters.md
+      - What the filters guarantee: safety-guarantees.md
+      - Attacks on the filters: attacks.md
+      - How the filter checks a torque: filter-internals.md
   - Speed: speed.md
   - Results that reproduce on any CPU: reproducibility.md
   - Robustness: robustness.md
