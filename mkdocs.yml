@@ -71,7 +71,9 @@ nav:
   - Speed: speed.md
   - Results that reproduce on any CPU: reproducibility.md
   - Robustness: robustness.md
-  - Results over seeds: results.md
+  - Results over seeds:
+      - Sweeps and statistics: results.md
+      - Seed results: results-seeds.md
   - Tuning hyperparameters: tuning.md
   - "The ceiling: oracle and MPC": ceiling.md
   - "A network distilled from the MPC": distill.md
