@@ -74,7 +74,9 @@ nav:
   - Results over seeds:
       - Sweeps and statistics: results.md
       - Seed results: results-seeds.md
-  - Tuning hyperparameters: tuning.md
+  - Tuning:
+      - Tuning hyperparameters: tuning.md
+      - Tuning studies: tuning-studies.md
   - "The ceiling: oracle and MPC": ceiling.md
   - "A network distilled from the MPC": distill.md
   - API reference:
