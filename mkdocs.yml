@@ -62,6 +62,7 @@ nav:
   - Controllers and the paper's case study: controllers.md
   - Vector env and stable-baselines3: vector.md
   - RL agents and results: rl.md
+  - Training and agents: agents.md
   - Safe RL:
       - Residual agents and shields: safe-rl.md
       - The safety filters: safety-filters.md
