@@ -71,7 +71,9 @@ nav:
       - How the filter checks a torque: filter-internals.md
   - Speed: speed.md
   - Results that reproduce on any CPU: reproducibility.md
-  - Robustness: robustness.md
+  - Robustness:
+      - Robustness sweeps: robustness.md
+      - Robustness results: robustness-results.md
   - Results over seeds:
       - Sweeps and statistics: results.md
       - Seed results: results-seeds.md
@@ -79,6 +81,7 @@ nav:
       - Tuning hyperparameters: tuning.md
       - Tuning studies: tuning-studies.md
   - "The ceiling: oracle and MPC": ceiling.md
+  - The MPC: mpc.md
   - "A network distilled from the MPC": distill.md
   - API reference:
       - Overview: api/index.md
