@@ -7,6 +7,9 @@ docs_dir: docs
 exclude_docs: |
   hooks/
 
+validation:
+  anchors: warn
+
 theme:
   name: material
   features:
