@@ -7,6 +7,9 @@ docs_dir: docs
 exclude_docs: |
   hooks/
 
+validation:
+  anchors: warn
+
 theme:
   name: material
   features:
@@ -62,14 +65,26 @@ nav:
   - Controllers and the paper's case study: controllers.md
   - Vector env and stable-baselines3: vector.md
   - RL agents and results: rl.md
-  - Safe RL on the funnel: safe-rl.md
-  - How the filter checks a torque: filter-internals.md
+  - Training and agents: agents.md
+  - Safe RL:
+      - Residual agents and shields: safe-rl.md
+      - The safety filters: safety-filters.md
+      - What the filters guarantee: safety-guarantees.md
+      - Attacks on the filters: attacks.md
+      - How the filter checks a torque: filter-internals.md
   - Speed: speed.md
   - Results that reproduce on any CPU: reproducibility.md
-  - Robustness: robustness.md
-  - Results over seeds: results.md
-  - Tuning hyperparameters: tuning.md
+  - Robustness:
+      - Robustness sweeps: robustness.md
+      - Robustness results: robustness-results.md
+  - Results over seeds:
+      - Sweeps and statistics: results.md
+      - Seed results: results-seeds.md
+  - Tuning:
+      - Tuning hyperparameters: tuning.md
+      - Tuning studies: tuning-studies.md
   - "The ceiling: oracle and MPC": ceiling.md
+  - The MPC: mpc.md
   - "A network distilled from the MPC": distill.md
   - API reference:
       - Overview: api/index.md
