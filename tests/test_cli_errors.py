@@ -279,9 +279,11 @@ def test_train_package_imports_are_one_way():
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert res.stdout.split() == ["False", "True"]
-    for mod in ("train/store.py", "train/rollout.py", "train/errors.py", "train/algos.py", "train/config.py"):
-        text = (ROOT / mod).read_text()
-        assert "from train.trainer" not in text and "import train.trainer" not in text
+    for path in sorted((ROOT / "runner").glob("*.py")):  # the runner sits below training
+        text = path.read_text()
+        assert "from train" not in text and "import train" not in text, path
+    text = (ROOT / "train/config.py").read_text()
+    assert "from train.trainer" not in text and "import train.trainer" not in text
 
 
 def test_a_bad_algorithm_name_is_a_plain_value_error():
