@@ -108,10 +108,15 @@ def tiny_hyperparams(tmp_path: Path, algo: str, **overrides: object) -> Path:
 def tiny_agent(directory: Path, algo: str, steps: int, seed: int, name: str) -> Path:
     """Train a tiny agent (quality irrelevant) into ``directory/name``; returns its stem ``.../model``."""
     require("rl")
+    from train.run_config import TrainConfig
     from train.trainer import train
 
     hp = tiny_hyperparams(directory, algo)
-    return train(algo, "random", steps, seed, directory / name, hyperparams=hp, eval_freq=0, progress_bar=False)
+    return train(
+        TrainConfig(algo=algo, scenario="random", timesteps=steps, seed=seed, hyperparams=hp, eval_freq=0),
+        directory / name,
+        progress_bar=False,
+    )
 
 
 @pytest.fixture(scope="session")

@@ -59,7 +59,7 @@ def test_the_library_bounds_counts_naming_the_parameter(tmp_path):
     with pytest.raises(ValueError, match=rf"seeds.*{MAX_EPISODES}"):
         run_policy_many("lqr", "paper", list(too_many), tmp_path / "p", horizon=0.1, workers=0)
     with pytest.raises(ValueError, match=rf"seeds.*{MAX_SWEEP_SEEDS}"):
-        parse_seeds(f"0-{MAX_SWEEP_SEEDS}", "seeds")
+        parse_seeds(f"0-{MAX_SWEEP_SEEDS}")
     assert len(parse_seeds(f"0-{MAX_SWEEP_SEEDS - 1}")) == MAX_SWEEP_SEEDS
     assert not list(tmp_path.iterdir())
 

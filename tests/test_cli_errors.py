@@ -279,8 +279,12 @@ def test_train_package_imports_are_one_way():
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert res.stdout.split() == ["False", "True"]
-    for mod in ("train/store.py", "train/rollout.py", "train/errors.py", "train/algos.py", "train/config.py"):
-        text = (ROOT / mod).read_text()
+    mods = [
+        *sorted((ROOT / "runner").glob("*.py")),
+        *(ROOT / "train" / m for m in ("config.py", "run_config.py", "runs.py")),
+    ]
+    for mod in mods:
+        text = mod.read_text()
         assert "from train.trainer" not in text and "import train.trainer" not in text
 
 

@@ -134,8 +134,8 @@ def test_a_directory_of_something_else_is_refused(tmp_path):
 
     (tmp_path / "other").mkdir()
     (tmp_path / "other/keep.txt").write_text("mine")
-    with pytest.raises(ValueError, match="--out: .* not a distillation"):
-        dagger(DistillConfig(**TINY), tmp_path / "other", flag="--out")
+    with pytest.raises(ValueError, match="^out: .* not a distillation"):
+        dagger(DistillConfig(**TINY), tmp_path / "other")
     assert [p.name for p in (tmp_path / "other").iterdir()] == ["keep.txt"]
 
 

@@ -49,7 +49,7 @@ SWEEP_ARGS = argv_of(
 def _no_training(monkeypatch):
     import funnel_arm.experiments.sweep as sw
 
-    monkeypatch.setattr(sw, "train_run", lambda kwargs, resume, command=None: {"timesteps_done": kwargs["timesteps"]})
+    monkeypatch.setattr(sw, "train_run", lambda cfg, out, resume, command=None: {"timesteps_done": cfg.total})
 
 
 @fuzz(150)

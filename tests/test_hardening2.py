@@ -333,14 +333,26 @@ def _cut_adam_init(action, after: int = 10):
 
 
 def _train_cut(tmp_path, hp, action, ckpt_freq):
+    from train.run_config import TrainConfig
     from train.trainer import train
 
     tracer, seen = _cut_adam_init(action)
     sys.settrace(tracer)
     try:
         with pytest.raises(KeyboardInterrupt):
-            train("ppo", "random", 512, 0, tmp_path / "run", hyperparams=hp, eval_freq=0, ckpt_freq=ckpt_freq,
-                  progress_bar=False)  # fmt: skip
+            train(
+                TrainConfig(
+                    algo="ppo",
+                    scenario="random",
+                    timesteps=512,
+                    seed=0,
+                    hyperparams=hp,
+                    eval_freq=0,
+                    checkpoint_freq=ckpt_freq,
+                ),
+                tmp_path / "run",
+                progress_bar=False,
+            )
     finally:
         sys.settrace(None)
     assert seen["fired"]
@@ -351,17 +363,24 @@ def _train_cut(tmp_path, hp, action, ckpt_freq):
 def test_n4_a_sigint_inside_the_first_optimizer_step_takes_effect_after_it(
     tmp_path, make_tiny_hyperparams, capsys, ctrl_c_raises
 ):
+    from train.run_config import TrainConfig
     from train.trainer import train
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
     run = _train_cut(tmp_path, hp, lambda: os.kill(os.getpid(), signal.SIGINT), ckpt_freq=0)
     assert "checkpoint saved" in capsys.readouterr().err
-    stem = train("ppo", "random", 512, 0, run, resume=True, hyperparams=hp, eval_freq=0, progress_bar=False)
+    stem = train(
+        TrainConfig(algo="ppo", scenario="random", timesteps=512, seed=0, hyperparams=hp, eval_freq=0),
+        run,
+        resume=True,
+        progress_bar=False,
+    )
     assert json.loads(stem.with_suffix(".json").read_text())["timesteps_done"] >= 512
 
 
 @pytest.mark.slow
 def test_n4_an_interrupt_that_cuts_a_step_keeps_the_last_complete_checkpoint(tmp_path, make_tiny_hyperparams, capsys):
+    from train.run_config import TrainConfig
     from train.trainer import train
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
@@ -372,12 +391,18 @@ def test_n4_an_interrupt_that_cuts_a_step_keeps_the_last_complete_checkpoint(tmp
     run = _train_cut(tmp_path, hp, cut, ckpt_freq=64)
     err = capsys.readouterr().err
     assert "inside an optimizer step" in err and "last complete checkpoint (128 steps" in err
-    stem = train("ppo", "random", 512, 0, run, resume=True, hyperparams=hp, eval_freq=0, progress_bar=False)
+    stem = train(
+        TrainConfig(algo="ppo", scenario="random", timesteps=512, seed=0, hyperparams=hp, eval_freq=0),
+        run,
+        resume=True,
+        progress_bar=False,
+    )
     assert json.loads(stem.with_suffix(".json").read_text())["timesteps_done"] >= 512
 
 
 def test_n4_a_damaged_optimizer_state_is_refused_by_name(tmp_path, make_tiny_hyperparams, capsys):
     import train.trainer as tt
+    from train.run_config import TrainConfig
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
     real = tt.save_checkpoint
@@ -390,8 +415,13 @@ def test_n4_a_damaged_optimizer_state_is_refused_by_name(tmp_path, make_tiny_hyp
 
     tt.save_checkpoint = save_damaged
     try:
-        tt.train("ppo", "random", 256, 0, tmp_path / "run", hyperparams=hp, eval_freq=0, ckpt_freq=0,
-                 progress_bar=False)  # fmt: skip
+        tt.train(
+            TrainConfig(
+                algo="ppo", scenario="random", timesteps=256, seed=0, hyperparams=hp, eval_freq=0, checkpoint_freq=0
+            ),
+            tmp_path / "run",
+            progress_bar=False,
+        )
     finally:
         tt.save_checkpoint = real
     (tmp_path / "run" / "model.json").unlink()
@@ -569,7 +599,7 @@ def test_n12_sweep_checks_hyperparameter_values_before_any_job(tmp_path, capsys,
 
 def test_n12_an_interrupted_sweep_run_advises_rerunning_the_sweep(tmp_path, make_tiny_hyperparams, monkeypatch, capsys):
     import train.callbacks as tc  # the periodic checkpoints are the callback's
-    from funnel_arm.experiments.sweep import sweep
+    from funnel_arm.experiments.sweep import SweepSettings, sweep
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
     real = tc.save_checkpoint
@@ -583,8 +613,8 @@ def test_n12_an_interrupted_sweep_run_advises_rerunning_the_sweep(tmp_path, make
 
     monkeypatch.setattr(tc, "save_checkpoint", save_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
-        sweep(tmp_path / "runs", "ppo", "0", workers=0, progress=None, hyperparams={"ppo": hp}, timesteps=256,
-              eval_freq=0, ckpt_freq=128, n_envs=2, n_eval=1)  # fmt: skip
+        settings = SweepSettings(256, 0, 128, 2, {"ppo": hp}, 1)
+        sweep(tmp_path / "runs", "ppo", "0", settings, workers=0, progress=None)
     err = capsys.readouterr().err
     assert "run the same funnel-arm sweep command again" in err and "--resume" not in err
 

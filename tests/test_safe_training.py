@@ -19,6 +19,7 @@ from funnel_arm.cli import main  # noqa: E402
 from funnel_arm.experiments.evaluate import shielded  # noqa: E402
 from runner.rollout import resolve_policy, run_episodes  # noqa: E402
 from train import trainer as train_mod  # noqa: E402
+from train.run_config import TrainConfig  # noqa: E402
 from train.runs import VIOLATION_KEYS  # noqa: E402
 from train.trainer import train  # noqa: E402
 
@@ -64,8 +65,21 @@ def test_training_violation_counts_match_a_recount_from_the_episodes(tmp_path, m
     _Recorder.steps = []
     hp = tiny_hyperparams(tmp_path, algo)
     # short episodes of the paper task with large random torques: many episodes, many of them violating
-    stem = train(algo, "paper", 800, 0, tmp_path / "run", hyperparams=hp, eval_freq=400, n_eval=2, ckpt_freq=0,
-                 progress_bar=False, env_overrides={"horizon": 0.5, "u_max": 50.0})  # fmt: skip
+    stem = train(
+        TrainConfig(
+            algo=algo,
+            scenario="paper",
+            timesteps=800,
+            seed=0,
+            hyperparams=hp,
+            eval_freq=400,
+            eval_episodes=2,
+            checkpoint_freq=0,
+            env_overrides={"horizon": 0.5, "u_max": 50.0},
+        ),
+        tmp_path / "run",
+        progress_bar=False,
+    )
     doc = json.loads(stem.with_suffix(".json").read_text())
     counts = doc["training_violations"]
     assert counts == _recount(_Recorder.steps)
@@ -76,8 +90,21 @@ def test_training_violation_counts_match_a_recount_from_the_episodes(tmp_path, m
 
 def test_a_filtered_residual_run_records_its_shield_and_keeps_the_funnel(tmp_path):
     hp = tiny_hyperparams(tmp_path, "sac")
-    stem = train("sac", "paper", 600, 0, tmp_path / "safe", hyperparams=hp, eval_freq=300, n_eval=1, ckpt_freq=300,
-                 progress_bar=False, safety=SafetySpec("funnel-lin", 1.5, "predictive"))  # fmt: skip
+    stem = train(
+        TrainConfig(
+            algo="sac",
+            scenario="paper",
+            timesteps=600,
+            seed=0,
+            hyperparams=hp,
+            eval_freq=300,
+            eval_episodes=1,
+            checkpoint_freq=300,
+            safety=SafetySpec("funnel-lin", 1.5, "predictive"),
+        ),
+        tmp_path / "safe",
+        progress_bar=False,
+    )
     doc = json.loads(stem.with_suffix(".json").read_text())
     assert doc["safety"] == {"residual": "funnel-lin", "residual_bound": 1.5, "filter": "predictive"}
     tv = doc["training_violations"]
@@ -90,14 +117,37 @@ def test_a_filtered_residual_run_records_its_shield_and_keeps_the_funnel(tmp_pat
     assert s["success_rate"] == 1.0 and s["intervention_fraction"] is not None
     # a resume with another shield is refused
     with pytest.raises(ValueError, match="safety"):
-        train("sac", "paper", 900, 0, tmp_path / "safe", resume=True, hyperparams=hp, progress_bar=False,
-              safety=SafetySpec("funnel-lin", 1.5))  # fmt: skip
+        train(
+            TrainConfig(
+                algo="sac",
+                scenario="paper",
+                timesteps=900,
+                seed=0,
+                hyperparams=hp,
+                safety=SafetySpec("funnel-lin", 1.5),
+            ),
+            tmp_path / "safe",
+            resume=True,
+            progress_bar=False,
+        )
 
 
 def test_residual_agent_starts_as_its_base_policy(tmp_path):
     hp = tiny_hyperparams(tmp_path, "sac", learning_starts=10_000)  # no gradient step: the zero-initialised agent
-    stem = train("sac", "paper", 300, 0, tmp_path / "res", hyperparams=hp, eval_freq=0, ckpt_freq=0,
-                 progress_bar=False, safety=SafetySpec("funnel-lin"))  # fmt: skip
+    stem = train(
+        TrainConfig(
+            algo="sac",
+            scenario="paper",
+            timesteps=300,
+            seed=0,
+            hyperparams=hp,
+            eval_freq=0,
+            checkpoint_freq=0,
+            safety=SafetySpec("funnel-lin"),
+        ),
+        tmp_path / "res",
+        progress_bar=False,
+    )
     agent = run_episodes(resolve_policy(str(stem.with_suffix(".zip"))), "paper", [2_000_000], record=True)
     base = run_episodes(resolve_policy("funnel-lin"), "paper", [2_000_000], record=True)
     np.testing.assert_allclose(agent.u, base.u, atol=1e-9)

@@ -11,11 +11,21 @@ from pathlib import Path
 import pytest
 
 from baselines.safety import DEFAULT_RESIDUAL_BOUND, SafetySpec
-from funnel_arm.experiments.sweep import algo_of_dir, dir_name, find_runs, parse_algos, parse_seeds, plan_sweep, sweep
+from funnel_arm.experiments.sweep import (
+    SweepSettings,
+    algo_of_dir,
+    dir_name,
+    find_runs,
+    parse_algos,
+    parse_seeds,
+    plan_sweep,
+    sweep,
+)
+from funnel_env.errors import ParamError
 
 HAS_RAY = importlib.util.find_spec("ray") is not None
 STEPS = 256  # PPO with the tiny file: 2 envs x 64 steps per rollout, 2 rollouts
-TINY_PLAN = {"timesteps": STEPS, "eval_freq": 128, "ckpt_freq": 128, "n_envs": 2, "n_eval": 2}
+TINY_PLAN = {"timesteps": STEPS, "eval_freq": 128, "checkpoint_freq": 128, "n_envs": 2, "eval_episodes": 2}
 SHIPPED_PPO = json.loads((Path(__file__).resolve().parents[1] / "train" / "agents" / "ppo.json").read_text())
 SHIPPED_PPO_STEPS = SHIPPED_PPO["timesteps_total"]  # a sweep's default steps for ppo
 
@@ -48,9 +58,9 @@ def test_parse_seeds(text, seeds):
     ],
 )
 def test_parse_seeds_rejects(text, words):
-    with pytest.raises(ValueError, match="--seeds") as exc:
+    with pytest.raises(ParamError, match="^seeds: ") as exc:
         parse_seeds(text)
-    assert words in str(exc.value)
+    assert words in str(exc.value) and exc.value.param == "seeds"
 
 
 def test_parse_algos_and_dir_names():
@@ -74,10 +84,10 @@ def test_parse_algos_and_dir_names():
     assert robust.safety.to_dict() == shipped["safety"] and dir_name(robust.name) == "sac-robust"
     assert algo_of_dir("sac-robust") == "sac+robust"
     for bad, words in (("a2c", "unknown algorithm 'a2c'"), ("sac+filter+res", "unknown"), ("ppo,ppo", "twice")):
-        with pytest.raises(ValueError, match="--algos") as exc:
+        with pytest.raises(ParamError, match="^algos: ") as exc:
             parse_algos(bad)
         assert words in str(exc.value)
-    with pytest.raises(ValueError, match="--algos: empty"):
+    with pytest.raises(ParamError, match="^algos: empty"):
         parse_algos(" , ")
 
 
@@ -89,12 +99,12 @@ def test_plan_uses_the_shipped_agents_settings(tmp_path, rl_extra):
         ("sac+res+filter", 0, "train"),
         ("sac+res+filter", 1, "train"),
     ]
-    ppo, sac = plans[0].kwargs, plans[3].kwargs
+    ppo, sac = plans[0].config, plans[3].config
     shipped_sac = json.loads((Path("train/agents") / "sac.json").read_text())
-    assert (ppo["timesteps"], ppo["n_envs"], ppo["scenario"]) == (300_000, 16, "random")
-    assert ppo["timesteps"] == SHIPPED_PPO_STEPS and sac["n_envs"] == shipped_sac["n_envs"]
-    assert (ppo["eval_freq"], ppo["ckpt_freq"], sac["eval_freq"], sac["ckpt_freq"]) == (10_000, 10_000, 10_000, 10_000)
-    assert sac["safety"] == SafetySpec("funnel-lin", 1.0, "predictive")
+    assert (ppo.timesteps, ppo.n_envs, ppo.scenario) == (300_000, 16, "random")
+    assert ppo.timesteps == SHIPPED_PPO_STEPS and sac.n_envs == shipped_sac["n_envs"]
+    assert (ppo.eval_freq, ppo.checkpoint_freq, sac.eval_freq, sac.checkpoint_freq) == (10_000,) * 4
+    assert sac.safety == SafetySpec("funnel-lin", 1.0, "predictive") and (ppo.seed, sac.seed) == (0, 1)
     assert plans[3].out == str((tmp_path / "runs" / "sac-res-filter" / "seed-1").absolute())
     # a variant trains as the shipped agent of that variant where there is one (sac_robust_filtered: 180k steps),
     # else as its base algorithm's (td3+robust: td3's)
@@ -102,10 +112,10 @@ def test_plan_uses_the_shipped_agents_settings(tmp_path, rl_extra):
     shipped_robust = json.loads((Path("train/agents") / "sac_robust_filtered.json").read_text())
     shipped_td3 = json.loads((Path("train/agents") / "td3.json").read_text())
     assert shipped_robust["timesteps_total"] != shipped_sac["timesteps_total"]
-    assert robust[0].kwargs["timesteps"] == shipped_robust["timesteps_total"]
-    assert robust[1].kwargs["timesteps"] == shipped_td3["timesteps_total"]
-    over = plan_sweep(tmp_path / "runs", "td3", "3", timesteps=500, eval_freq=100, n_envs=2)[0].kwargs
-    assert (over["timesteps"], over["eval_freq"], over["ckpt_freq"], over["n_envs"]) == (500, 100, 100, 2)
+    assert robust[0].config.timesteps == shipped_robust["timesteps_total"]
+    assert robust[1].config.timesteps == shipped_td3["timesteps_total"]
+    over = plan_sweep(tmp_path / "runs", "td3", "3", SweepSettings(timesteps=500, eval_freq=100, n_envs=2))[0].config
+    assert (over.timesteps, over.eval_freq, over.checkpoint_freq, over.n_envs) == (500, 100, 100, 2)
     assert not (tmp_path / "runs").exists()  # planning writes nothing
 
 
@@ -114,36 +124,22 @@ def test_each_run_records_the_train_command_that_makes_it(tmp_path, rl_extra):
     import shlex
 
     from funnel_arm.cli import build_parser
-    from funnel_arm.experiments.sweep import train_command
+    from funnel_arm.commands.train import config_of
 
-    hp = {"ppo": str(Path("train/hyperparams/ppo.yml").resolve())}
-    for plan in plan_sweep(tmp_path / "r u n s", "ppo,sac+res+filter,td3+filter", "2", hyperparams=hp):
-        k = plan.kwargs
-        argv = shlex.split(train_command(k, resume=True))
+    hp = {"ppo": Path("train/hyperparams/ppo.yml").resolve()}
+    plans = plan_sweep(tmp_path / "r u n s", "ppo,sac+res+filter,td3+filter", "2", SweepSettings(hyperparams=hp))
+    for plan in plans:
+        argv = shlex.split(plan.config.to_command(plan.out, resume=True))
         assert argv[:2] == ["funnel-arm", "train"]
         a = build_parser().parse_args(argv[1:])
-        got = (a.algo, a.scenario, a.timesteps, a.seed, a.out, a.n_envs, a.eval_freq, a.eval_episodes,
-               a.checkpoint_freq, SafetySpec.check(a.residual, a.residual_bound, a.filter), a.resume)  # fmt: skip
-        want = (k["algo"], k["scenario"], k["timesteps"], k["seed"], k["out"], k["n_envs"], k["eval_freq"],
-                k["n_eval"], k["ckpt_freq"], k["safety"], True)  # fmt: skip
-        assert got == want
-        assert (a.hyperparams is None) == (k["hyperparams"] is None)
-        if k["hyperparams"] is not None:
-            assert Path(a.hyperparams) == Path(k["hyperparams"])
+        assert (config_of(a), a.out, a.resume, a.no_progress) == (plan.config, plan.out, True, True)
+        assert (a.hyperparams is None) == (plan.algo != "ppo")
 
 
 # -- runs -------------------------------------------------------------------------------------------------
 def _tiny_sweep(out, hp, seeds="0-1", workers=0, ray_address=None, **kw):
-    return sweep(
-        out,
-        "ppo",
-        seeds,
-        workers=workers,
-        ray_address=ray_address,
-        progress=None,
-        hyperparams={"ppo": hp},
-        **{**TINY_PLAN, **kw},
-    )
+    settings = SweepSettings(**{**TINY_PLAN, "hyperparams": {"ppo": hp}, **kw})
+    return sweep(out, "ppo", seeds, settings, workers=workers, ray_address=ray_address, progress=None)
 
 
 def _facts(run_dir: Path) -> tuple[dict, list[dict]]:
@@ -183,7 +179,8 @@ def test_a_sweep_trains_ordinary_runs_and_skips_them_when_rerun(inline_sweep, ca
         assert [int(r["timesteps"]) for r in rows] == [128, 256]
     assert _facts(runs / "ppo" / "seed-0")[1] != _facts(runs / "ppo" / "seed-1")[1]  # the seeds differ
     before = {p: p.stat().st_mtime_ns for p in runs.rglob("*") if p.is_file()}
-    plans2, results2 = sweep(runs, "ppo", "0-1", workers=0, progress=sys.stdout, hyperparams={"ppo": hp}, **TINY_PLAN)
+    settings = SweepSettings(**TINY_PLAN, hyperparams={"ppo": hp})
+    plans2, results2 = sweep(runs, "ppo", "0-1", settings, workers=0, progress=sys.stdout)
     assert [p.action for p in plans2] == ["skip", "skip"] and results2 == []
     assert "2 finished" in capsys.readouterr().out
     assert before == {p: p.stat().st_mtime_ns for p in runs.rglob("*") if p.is_file()}

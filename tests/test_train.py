@@ -18,6 +18,7 @@ from runner.errors import CheckpointError  # noqa: E402
 from runner.seeds import ALGOS  # noqa: E402
 from train import callbacks as train_callbacks  # noqa: E402
 from train.config import HYPERPARAMS_DIR, load_hyperparams, parse_kwargs_string, split_hyperparams  # noqa: E402
+from train.run_config import TrainConfig  # noqa: E402
 from train.runs import EVAL_COLUMNS  # noqa: E402
 from train.trainer import train  # noqa: E402
 from train.wrappers import FunnelArmTraining  # noqa: E402
@@ -62,15 +63,17 @@ def test_training_wrapper_recreates_env_with_kwargs():
 @pytest.mark.parametrize("algo", ALGOS)
 def test_tiny_training_run_end_to_end(tmp_path, algo, make_tiny_hyperparams):
     stem = train(
-        algo,
-        "random",
-        320,
-        3,
+        TrainConfig(
+            algo=algo,
+            scenario="random",
+            timesteps=320,
+            seed=3,
+            hyperparams=make_tiny_hyperparams(tmp_path, algo),
+            eval_freq=160,
+            eval_episodes=2,
+            checkpoint_freq=0,
+        ),
         tmp_path / "run",
-        hyperparams=make_tiny_hyperparams(tmp_path, algo),
-        eval_freq=160,
-        n_eval=2,
-        ckpt_freq=0,
         progress_bar=False,
     )
     for suffix in (".zip", ".json"):
@@ -104,23 +107,38 @@ def test_interrupted_run_resumes_to_a_loadable_model(tmp_path, monkeypatch, make
 
     monkeypatch.setattr(train_callbacks, "evaluate_now", interrupt)
     with pytest.raises(KeyboardInterrupt):
-        train("sac", "random", 400, 5, out, hyperparams=hp, eval_freq=150, n_eval=2, ckpt_freq=0, progress_bar=False)
+        train(
+            TrainConfig(
+                algo="sac",
+                scenario="random",
+                timesteps=400,
+                seed=5,
+                hyperparams=hp,
+                eval_freq=150,
+                eval_episodes=2,
+                checkpoint_freq=0,
+            ),
+            out,
+            progress_bar=False,
+        )
     state = json.loads((out / "checkpoint" / "state.json").read_text())
     assert 150 <= state["timesteps_done"] < 400
     assert (out / "checkpoint" / "model.zip").is_file() and not (out / "model.zip").exists()
     assert sorted(p.name for p in (out / "checkpoint").iterdir()) == ["model.zip", "state.json"]  # no pickle
     monkeypatch.setattr(train_callbacks, "evaluate_now", real)
     stem = train(
-        "sac",
-        "random",
-        400,
-        5,
+        TrainConfig(
+            algo="sac",
+            scenario="random",
+            timesteps=400,
+            seed=5,
+            hyperparams=hp,
+            eval_freq=0,
+            eval_episodes=2,
+            checkpoint_freq=0,
+        ),
         out,
         resume=True,
-        hyperparams=hp,
-        eval_freq=0,
-        n_eval=2,
-        ckpt_freq=0,
         progress_bar=False,
     )
     meta = json.loads(stem.with_suffix(".json").read_text())
@@ -134,20 +152,37 @@ def test_interrupted_run_resumes_to_a_loadable_model(tmp_path, monkeypatch, make
 def test_resume_rejects_missing_corrupt_or_mismatched_checkpoints(tmp_path, make_tiny_hyperparams):
     hp = make_tiny_hyperparams(tmp_path, "sac")
     out = tmp_path / "run"
-    kw = dict(hyperparams=hp, eval_freq=0, n_eval=2, ckpt_freq=0, progress_bar=False)
+    kw = dict(hyperparams=hp, eval_freq=0, eval_episodes=2, checkpoint_freq=0)
     with pytest.raises(CheckpointError, match="state.json"):
-        train("sac", "random", 200, 0, out, resume=True, **kw)
-    train("sac", "random", 150, 0, out, **kw)
+        train(
+            TrainConfig(algo="sac", scenario="random", timesteps=200, seed=0, **kw),
+            out,
+            resume=True,
+            progress_bar=False,
+        )
+    train(TrainConfig(algo="sac", scenario="random", timesteps=150, seed=0, **kw), out, progress_bar=False)
     with pytest.raises(ValueError, match="already holds a training run"):  # never overwritten by a fresh run
-        train("sac", "random", 150, 0, out, **kw)
+        train(TrainConfig(algo="sac", scenario="random", timesteps=150, seed=0, **kw), out, progress_bar=False)
     with pytest.raises(CheckpointError, match="scenario"):
-        train("sac", "paper", 300, 0, out, resume=True, **kw)
+        train(
+            TrainConfig(algo="sac", scenario="paper", timesteps=300, seed=0, **kw), out, resume=True, progress_bar=False
+        )
     _drop_replay_buffer(out / "checkpoint" / "model.zip")
     with pytest.raises(CheckpointError, match=r"model\.zip: no replay buffer"):
-        train("sac", "random", 300, 0, out, resume=True, **kw)
+        train(
+            TrainConfig(algo="sac", scenario="random", timesteps=300, seed=0, **kw),
+            out,
+            resume=True,
+            progress_bar=False,
+        )
     (out / "checkpoint" / "model.zip").write_bytes(b"not a zip at all")
     with pytest.raises(CheckpointError, match=r"checkpoint/model\.zip"):
-        train("sac", "random", 300, 0, out, resume=True, **kw)
+        train(
+            TrainConfig(algo="sac", scenario="random", timesteps=300, seed=0, **kw),
+            out,
+            resume=True,
+            progress_bar=False,
+        )
 
 
 def _drop_replay_buffer(path):
@@ -184,9 +219,9 @@ def test_load_agent_names_the_bad_file(tmp_path):
 
 def test_bad_arguments_raise_value_errors(tmp_path):
     with pytest.raises(ValueError, match="seed"):
-        train("sac", "random", 10, 10**7, tmp_path)
+        TrainConfig(algo="sac", scenario="random", timesteps=10, seed=10**7)
     with pytest.raises(ValueError, match="scenario"):
-        train("sac", "nowhere", 10, 0, tmp_path)
+        TrainConfig(algo="sac", scenario="nowhere", timesteps=10, seed=0)
     with pytest.raises(ValueError, match="algo"):
         load_hyperparams("dqn")
     assert (HYPERPARAMS_DIR / "sac.yml").is_file()
@@ -208,7 +243,13 @@ def test_lin_schedules_parse_as_in_zoo_and_bad_ones_name_the_key():
 def test_a_linear_learning_rate_falls_to_zero_over_the_run(tmp_path, make_tiny_hyperparams):
     hp = make_tiny_hyperparams(tmp_path, "sac", learning_rate="lin_1e-3")
     out = tmp_path / "run"
-    stem = train("sac", "random", 300, 2, out, hyperparams=hp, eval_freq=0, ckpt_freq=0, progress_bar=False)
+    stem = train(
+        TrainConfig(
+            algo="sac", scenario="random", timesteps=300, seed=2, hyperparams=hp, eval_freq=0, checkpoint_freq=0
+        ),
+        out,
+        progress_bar=False,
+    )
     meta = json.loads(stem.with_suffix(".json").read_text())
     assert meta["hyperparams"]["learning_rate"] == "lin_1e-3"  # the file's value is what the record keeps
     model = load_agent(stem.with_suffix(".zip")).model

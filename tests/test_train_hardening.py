@@ -15,8 +15,9 @@ import pytest
 for _mod in ("stable_baselines3", "torch", "yaml"):
     pytest.importorskip(_mod, reason=f"needs the rl extra ({_mod}): pip install 'funnel-arm[rl]'")
 
-import runner.agents as train_store  # noqa: E402
 import train.callbacks as train_callbacks  # noqa: E402
+import train.runs as train_store  # noqa: E402
+from train.run_config import TrainConfig  # noqa: E402
 from train.trainer import train  # noqa: E402
 
 
@@ -33,7 +34,7 @@ def _timesteps(path):
 def test_killed_run_resumes_with_eval_csv_cut_to_the_checkpoint(tmp_path, monkeypatch, make_tiny_hyperparams):
     hp = make_tiny_hyperparams(tmp_path, "sac")
     out = tmp_path / "run"
-    kw = dict(hyperparams=hp, eval_freq=100, n_eval=1, ckpt_freq=200, progress_bar=False)
+    kw = dict(hyperparams=hp, eval_freq=100, eval_episodes=1, checkpoint_freq=200)
     real = train_callbacks.evaluate_now
 
     def killed_at_400(model, *args, **kwargs):
@@ -43,16 +44,16 @@ def test_killed_run_resumes_with_eval_csv_cut_to_the_checkpoint(tmp_path, monkey
 
     monkeypatch.setattr(train_callbacks, "evaluate_now", killed_at_400)
     with pytest.raises(Killed):
-        train("sac", "random", 600, 0, out, **kw)
+        train(TrainConfig(algo="sac", scenario="random", timesteps=600, seed=0, **kw), out, progress_bar=False)
     assert json.loads((out / "checkpoint" / "state.json").read_text())["timesteps_done"] == 200
     assert _timesteps(out / "eval.csv") == [100, 200, 300]  # the row at 300 is after the checkpoint
     with open(out / "eval.csv", "a") as fh:  # and a row cut by the kill
         fh.write("400,random,1,0.1")
     # a fresh run never mixes with it
     with pytest.raises(ValueError, match="already holds a training run"):
-        train("sac", "random", 600, 5, out, **kw)
+        train(TrainConfig(algo="sac", scenario="random", timesteps=600, seed=5, **kw), out, progress_bar=False)
     monkeypatch.setattr(train_callbacks, "evaluate_now", real)
-    train("sac", "random", 600, 0, out, resume=True, **kw)
+    train(TrainConfig(algo="sac", scenario="random", timesteps=600, seed=0, **kw), out, resume=True, progress_bar=False)
     assert _timesteps(out / "eval.csv") == [100, 200, 300, 400, 500, 600]
 
 
@@ -126,9 +127,9 @@ def test_train_flags_are_checked_before_any_work(argv, words, tmp_path, cli, use
 
 
 def test_train_function_rejects_bad_frequencies(tmp_path):
-    for kw in ({"eval_freq": -1}, {"ckpt_freq": -1}, {"n_eval": 0}):
+    for kw in ({"eval_freq": -1}, {"checkpoint_freq": -1}, {"eval_episodes": 0}):
         with pytest.raises(ValueError, match=next(iter(kw))):
-            train("sac", "random", 50, 0, tmp_path / "r", progress_bar=False, **kw)
+            TrainConfig(algo="sac", scenario="random", timesteps=50, seed=0, **kw)
     assert not (tmp_path / "r").exists()
 
 

@@ -23,7 +23,7 @@ for _mod in ("stable_baselines3", "torch", "yaml"):
 optuna = pytest.importorskip("optuna", reason="needs the tune extra (optuna): pip install 'funnel-arm[tune]'")
 
 from funnel_arm.cli import main  # noqa: E402
-from funnel_arm.experiments.sweep import plan_sweep  # noqa: E402
+from funnel_arm.experiments.sweep import SweepSettings, plan_sweep  # noqa: E402
 from funnel_arm.experiments.tune import (  # noqa: E402
     BEST_FILE,
     SHIPPED_PARAMS,
@@ -176,8 +176,8 @@ def test_best_yml_is_zoo_format_and_trains(tmp_path, algo, capsys):
     args = ["--hyperparams", str(best), "--timesteps", "128", "--out", str(out), "--no-progress"]
     assert main(["train", "--algo", algo, *args]) == 0
     assert json.loads((out / "model.json").read_text())["hyperparams"] == load_hyperparams(algo, best)
-    (plan,) = plan_sweep(tmp_path / "sweep", algo, "0", hyperparams={algo: best})  # sweep reads it too
-    assert plan.kwargs["hyperparams"] == str(best) and plan.action == "train"
+    (plan,) = plan_sweep(tmp_path / "sweep", algo, "0", SweepSettings(hyperparams={algo: best}))  # sweep reads it too
+    assert plan.config.hyperparams == str(best) and plan.action == "train"
 
 
 @pytest.mark.slow

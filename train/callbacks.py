@@ -15,6 +15,7 @@ from runner.files import replace_dir
 from runner.inference import SB3Agent
 from runner.rollout import PolicySpec, run_episodes
 from runner.seeds import EVAL_SEED_BASE
+from train.run_config import TrainConfig
 from train.runs import EVAL_COLUMNS, SUCCESS_LEVEL, read_eval_rows, save_checkpoint, write_eval_rows
 
 __all__ = ["TrainCallback", "evaluate_now"]
@@ -64,14 +65,11 @@ class TrainCallback(BaseCallback):
     ----------
     out : Path
         The run directory.
-    scenario : str
-        The training scenario (held-out evaluation on it and on ``paper``).
-    eval_freq, ckpt_freq : int
-        Steps between evaluations and between checkpoints (0: never).
-    n_eval : int
-        Held-out episodes per evaluation.
-    env_kwargs : dict
-        The training environment's keyword arguments (the evaluation takes its task keys).
+    cfg : TrainConfig
+        The run: its scenario (held-out evaluation on it and on ``paper``), ``eval_freq`` and
+        ``checkpoint_freq`` (steps between evaluations and between checkpoints; 0: never), ``eval_episodes``
+        (held-out episodes per evaluation) and the training environment's keyword arguments (the evaluation
+        takes its task keys).
     state : dict
         The run's state (``checkpoint/state.json``); its ``training_violations`` and ``time_to_success``
         are updated in place.
@@ -84,18 +82,19 @@ class TrainCallback(BaseCallback):
     def __init__(
         self,
         out: Path,
-        scenario: str,
-        eval_freq: int,
-        n_eval: int,
-        ckpt_freq: int,
-        env_kwargs: dict[str, Any],
+        cfg: TrainConfig,
         state: dict[str, Any],
         meta: Callable[[], dict[str, Any]],
         on_evaluation: Callable[[dict[str, Any]], bool | None] | None = None,
     ) -> None:
         super().__init__()
-        self.out, self.scenario, self.n_eval, self.env_kwargs = Path(out), scenario, n_eval, env_kwargs
-        self.eval_freq, self.ckpt_freq = eval_freq, ckpt_freq
+        self.out, self.scenario, self.n_eval, self.env_kwargs = (
+            Path(out),
+            cfg.scenario,
+            cfg.eval_episodes,
+            cfg.run.env_kwargs,
+        )
+        self.eval_freq, self.ckpt_freq = cfg.eval_freq, cfg.checkpoint_freq
         self.state, self.meta, self.on_evaluation = state, meta, on_evaluation
         self.last_eval = 0
         self.last_ckpt = 0

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from funnel_env.errors import ParamError
 from runner.files import atomic_write, write_json
 from runner.netpolicy import MLP, N_FEATURES, features, load_net, save_net
 from runner.seeds import ENV_ID, TRAIN_SEED_LIMIT
@@ -118,26 +119,34 @@ class DistillConfig:
         for name in ("rounds", "episodes", "steps", "batch"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+                raise ParamError(name, f"{{param}} must be an integer >= 1, got {v!r}")
         if (
             isinstance(self.seed, bool)
             or not isinstance(self.seed, (int, np.integer))
             or not (0 <= self.seed < TRAIN_SEED_LIMIT)
         ):
-            raise ValueError(f"seed must be an integer in [0, {TRAIN_SEED_LIMIT}), got {self.seed!r}")
-        get_scenario(self.scenario)
+            raise ParamError("seed", f"{{param}} must be an integer in [0, {TRAIN_SEED_LIMIT}), got {self.seed!r}")
+        try:
+            get_scenario(self.scenario)
+        except ValueError as exc:
+            raise ParamError("scenario", f"{{param}}: {exc}") from None
         if self.horizon is not None:
             from funnel_env.env import FunnelArmEnv
 
-            FunnelArmEnv(self.scenario, horizon=self.horizon)  # a ValueError names the horizon
+            try:
+                FunnelArmEnv(self.scenario, horizon=self.horizon)
+            except ValueError as exc:  # the environment's message names the horizon and its grid
+                raise ParamError("horizon", f"{{param}}: {exc}") from None
         if not self.hidden or any(int(h) < 1 for h in self.hidden):
-            raise ValueError(f"hidden must be widths >= 1, got {self.hidden!r}")
+            raise ParamError("hidden", f"{{param}} must be widths >= 1, got {self.hidden!r}")
         if not (float(self.lr) > 0.0 and np.isfinite(self.lr)):
-            raise ValueError(f"lr must be a finite number > 0, got {self.lr!r}")
+            raise ParamError("lr", f"{{param}} must be a finite number > 0, got {self.lr!r}")
         if self.betas is not None and (
             len(self.betas) != self.rounds or any(not 0.0 <= float(b) <= 1.0 for b in self.betas)
         ):
-            raise ValueError(f"betas must be {self.rounds} numbers in [0, 1] (one per round), got {self.betas!r}")
+            raise ParamError(
+                "betas", f"{{param}} must be {self.rounds} numbers in [0, 1] (one per round), got {self.betas!r}"
+            )
 
     def beta(self, r: int) -> float:
         """The MPC's share in round ``r`` (round 0 always 1: there is no network yet)."""
@@ -329,31 +338,32 @@ def episode_jobs(config: DistillConfig, r: int, net: MLP | None) -> list[dict[st
              "expert": config.expert, "horizon": config.horizon} for s, m in zip(seeds, mix, strict=True)]  # fmt: skip
 
 
-def check_out(config: DistillConfig, out: str | Path, flag: str = "out") -> int:
-    """The rounds finished in ``out`` (0 for a new run), or a ValueError naming ``flag`` if ``out`` cannot hold
-    this run: a file, a directory of other files, or a distillation of another configuration."""
+def check_out(config: DistillConfig, out: str | Path) -> int:
+    """The rounds finished in ``out`` (0 for a new run), or a ParamError naming ``out`` if it cannot hold this
+    run: a file, a directory of other files, or a distillation of another configuration."""
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"{flag}: {out} is a file, not a directory")
+        raise ParamError("out", f"{{param}}: {out} is a file, not a directory")
     if out.is_dir() and any(out.iterdir()) and not (out / CONFIG_FILE).is_file():
-        raise ValueError(f"{flag}: {out} holds files that are not a distillation (no {CONFIG_FILE}); give a new "
-                         "or empty directory")  # fmt: skip
+        raise ParamError(
+            "out",
+            f"{{param}}: {out} holds files that are not a distillation (no {CONFIG_FILE}); give a new or empty "
+            "directory",
+        )
     cfg_path = out / CONFIG_FILE
     if cfg_path.is_file():
         try:
             old = json.loads(cfg_path.read_text())
         except ValueError:
-            raise ValueError(f"{flag}: {cfg_path} is damaged (not JSON)") from None
+            raise ParamError("out", f"{{param}}: {cfg_path} is damaged (not JSON)") from None
         new = config.to_dict()
         if old != new:
             diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-            raise ValueError(f"{flag}: {out} holds a distillation with other settings ({', '.join(diff)})")
+            raise ParamError("out", f"{{param}}: {out} holds a distillation with other settings ({', '.join(diff)})")
     return len(load_rounds(out)) if out.is_dir() else 0
 
 
-def seed_runs(
-    config: DistillConfig, out: str | Path, seeds: Sequence[int], flag: str = "out"
-) -> list[tuple[DistillConfig, Path, int]]:
+def seed_runs(config: DistillConfig, out: str | Path, seeds: Sequence[int]) -> list[tuple[DistillConfig, Path, int]]:
     """The distillations of several seeds, ``out/seed-S`` each (the layout of a training sweep), checked.
 
     Each is an ordinary distillation of ``config`` with ``seed = S`` (:func:`dagger` on ``out/seed-S``). Every
@@ -368,8 +378,6 @@ def seed_runs(
         lock files).
     seeds : sequence of int
         Distinct seeds, each in ``[0, TRAIN_SEED_LIMIT)``.
-    flag : str
-        How messages name ``out``.
 
     Returns
     -------
@@ -378,31 +386,34 @@ def seed_runs(
 
     Raises
     ------
-    ValueError
+    ParamError
         No seeds, a seed twice or out of range (naming ``seeds``); ``out`` a file or holding something other
-        than seed directories, or a seed directory that cannot hold its run (:func:`check_out`; naming ``flag``).
+        than seed directories, or a seed directory that cannot hold its run (:func:`check_out`; naming ``out``).
     """
     seeds = list(seeds)
     if not seeds:
-        raise ValueError("seeds: empty; give at least one seed")
+        raise ParamError("seeds", "{param}: empty; give at least one seed")
     if len(set(seeds)) != len(seeds):
-        raise ValueError(f"seeds: a seed is given twice in {seeds!r}")
+        raise ParamError("seeds", f"{{param}}: a seed is given twice in {seeds!r}")
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"{flag}: {out} is a file, not a directory")
+        raise ParamError("out", f"{{param}}: {out} is a file, not a directory")
     if out.is_dir():
         for entry in sorted(out.iterdir()):
             if not entry.name.startswith(".") and not (entry.is_dir() and re.fullmatch(r"seed-\d+", entry.name)):
-                raise ValueError(f"{flag}: {out} holds {entry.name}, which is not a seed's distillation (seed-S); "
-                                 "give a new or empty directory")  # fmt: skip
+                raise ParamError(
+                    "out",
+                    f"{{param}}: {out} holds {entry.name}, which is not a seed's distillation (seed-S); give a new "
+                    "or empty directory",
+                )
     runs = []
     for s in seeds:
         try:
             cfg = dataclasses.replace(config, seed=s)
         except ValueError as exc:
-            raise ValueError(f"seeds: {exc}") from None
+            raise ParamError("seeds", f"{{param}}: {exc}") from None
         run_dir = out / f"seed-{int(s)}"
-        runs.append((cfg, run_dir, check_out(cfg, run_dir, flag)))
+        runs.append((cfg, run_dir, check_out(cfg, run_dir)))
     return runs
 
 
@@ -412,7 +423,6 @@ def dagger(
     map_episodes: Callable[[Callable[..., Any], list[dict[str, Any]]], list[dict[str, Any]]] | None = None,
     command: str = "",
     log: Callable[[str], None] | None = None,
-    flag: str = "out",
 ) -> tuple[MLP, dict[str, Any]]:
     """Run (or continue) a distillation in ``out``; returns the final network and its JSON description.
 
@@ -429,17 +439,15 @@ def dagger(
         Recorded in the network's JSON.
     log : callable, optional
         Called with one line per finished round.
-    flag : str
-        How messages name ``out`` (the command line passes ``--out``).
 
     Raises
     ------
-    ValueError
-        ``out`` is a file, holds files that a distillation does not write, or holds a run of another
+    ParamError
+        Naming ``out``: ``out`` is a file, holds files that a distillation does not write, or holds a run of another
         configuration.
     """
     out = Path(out)
-    check_out(config, out, flag)
+    check_out(config, out)
     run = map_episodes or _sequential
     cfg_path = out / CONFIG_FILE
     if not cfg_path.is_file():

@@ -12,9 +12,10 @@ import json
 from pathlib import Path
 from typing import Any
 
+from funnel_env.errors import PARAM, ParamError
 from runner.agents import normalizer_of, read_description
 from runner.errors import CheckpointError, LegacyFormatError
-from runner.files import atomic_write, write_csv, write_json
+from runner.files import DirLock, atomic_write, write_csv, write_json
 from runner.weights import is_legacy_sb3_zip, read_model, vecnormalize_from_state, write_model
 
 
@@ -33,12 +34,10 @@ def save_checkpoint(model: Any, venv: Any, ckpt: Path, state: dict[str, Any]) ->
     write_json(ckpt / "state.json", {**state, "timesteps_done": int(model.num_timesteps)})
 
 
-def load_checkpoint(
-    ckpt: Path, venv: Any, tensorboard_log: str | None, out_name: str = "out"
-) -> tuple[Any, Any, dict[str, Any]]:
+def load_checkpoint(ckpt: Path, venv: Any, tensorboard_log: str | None) -> tuple[Any, Any, dict[str, Any]]:
     """Load ``ckpt/`` onto a fresh training env; returns ``(model, venv, state)``.
 
-    ``out_name``: how messages name the run directory (the command line passes ``--out``).
+    The messages' advice speaks of the train command's own option for the run directory (:func:`option`).
 
     Raises
     ------
@@ -49,6 +48,9 @@ def load_checkpoint(
     """
     from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
+    from train.run_config import option
+
+    out_name = option("out")
     ckpt = Path(ckpt)
     spath = ckpt / "state.json"
     if not spath.is_file():
@@ -85,6 +87,30 @@ RUN_ENTRIES = (
     "model.zip", "model.pkl", "model.json", "best.zip", "best.pkl", "best.json", "checkpoint", "eval.csv", "tb"
 )  # fmt: skip
 """What a run directory holds; a fresh run refuses a directory with any of them (``--resume`` continues it)."""
+
+
+class lock_run_dir:  # noqa: N801 - used as a context manager, like the DirLock it wraps
+    """:class:`runner.files.DirLock` on a run directory, whose refusal is a ParamError naming ``param``."""
+
+    def __init__(self, directory: str | Path, param: str = "out") -> None:
+        self.directory, self.param = directory, param
+        self._lock: DirLock | None = None
+
+    def __enter__(self) -> DirLock:
+        import inspect
+
+        named = "flag" in inspect.signature(DirLock).parameters  # a DirLock that takes the name of its messages
+        try:  # (given PARAM, its message is a template) or one that raises a ParamError of its own
+            self._lock = (DirLock(self.directory, PARAM) if named else DirLock(self.directory)).acquire()
+        except ParamError as exc:
+            raise ParamError(self.param, exc.template) from None
+        except ValueError as exc:
+            raise ParamError(self.param, str(exc)) from None
+        return self._lock
+
+    def __exit__(self, *exc: object) -> None:
+        if self._lock is not None:
+            self._lock.release()
 
 
 RUN_IDENTITY = ("algo", "seed", "scenario", "n_envs", "env_kwargs", "safety")

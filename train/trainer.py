@@ -33,32 +33,31 @@ hyperparameters and the environment keyword arguments are checked before any wor
 from __future__ import annotations
 
 import json
-import math
 import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from funnel_env.errors import ParamError
 from runner.agents import save_agent, versions
 from runner.algos import algo_class
 from runner.errors import CheckpointError
-from runner.files import DirLock, atomic_write, probe_write, replace_dir
+from runner.files import atomic_write, probe_write, replace_dir
 from runner.seeds import ENV_ID, EVAL_SEED_BASE, TRAIN_SEED_LIMIT
-from train.config import SCHEDULE_KEYS, load_hyperparams, split_hyperparams
+from train.run_config import MultiParamError, TrainConfig, option
 from train.runs import (
     RUN_ENTRIES,
     VIOLATION_KEYS,
     _optimizers,
     identity_mismatch,
     load_checkpoint,
+    lock_run_dir,
     optimizer_damage,
     save_checkpoint,
 )
-from train.wrappers import TRAINING_DEFAULTS
 
 if TYPE_CHECKING:
     from baselines.safety import SafetySpec
@@ -71,6 +70,7 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "train",
+    "TrainConfig",
 ]
 
 
@@ -106,9 +106,6 @@ def _raw_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any]) -> Any:
         if make_sb3_vec_env is not None:
             return make_sb3_vec_env(n_envs, seed, monitor=True, **env_kwargs)
     return make_vec_env(ENV_ID, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=DummyVecEnv)
-
-
-# -- files ---------------------------------------------------------------------------------------------
 
 
 # -- optimizer steps and Ctrl-C --------------------------------------------------------------------------
@@ -154,104 +151,21 @@ def _deferred_step(step: Callable[..., Any], flag: dict[str, bool]) -> Callable[
     return deferred
 
 
-# -- periodic evaluation -----------------------------------------------------------------------------
-
-
-# -- checks before any work ---------------------------------------------------------------------------
-
-# hyperparameters with a plain numeric meaning: name -> (kind, lower bound, lower bound included, upper bound)
-_NUMERIC_HP: dict[str, tuple[type, float, bool, float | None]] = {
-    "learning_rate": (float, 0.0, False, None),
-    "gamma": (float, 0.0, True, 1.0),
-    "gae_lambda": (float, 0.0, True, 1.0),
-    "tau": (float, 0.0, False, 1.0),
-    "clip_range": (float, 0.0, False, None),
-    "vf_coef": (float, 0.0, True, None),
-    "max_grad_norm": (float, 0.0, False, None),
-    "target_policy_noise": (float, 0.0, True, None),
-    "target_noise_clip": (float, 0.0, True, None),
-    "batch_size": (int, 1, True, None),
-    "buffer_size": (int, 1, True, None),
-    "learning_starts": (int, 0, True, None),
-    "n_steps": (int, 1, True, None),
-    "n_epochs": (int, 1, True, None),
-    "gradient_steps": (int, -1, True, None),
-    "policy_delay": (int, 1, True, None),
-}
-
-
-def check_algo_kwargs(cls: Any, kwargs: dict[str, Any], where: str) -> None:
-    """Check the algorithm's keyword arguments from a hyperparameter file before any work.
-
-    Parameters
-    ----------
-    cls : type
-        The stable-baselines3 class.
-    kwargs : dict
-        ``split_hyperparams(...)["algo_kwargs"]``.
-    where : str
-        The file they came from (named in the messages).
-
-    Raises
-    ------
-    ValueError
-        For a key that ``cls`` does not take, or a value of the wrong kind or range.
-    """
-    import inspect
-
-    from stable_baselines3.common.utils import LinearSchedule
-
-    allowed = set(inspect.signature(cls.__init__).parameters) - {"self", "env", "seed", "tensorboard_log", "verbose"}
-    for key, v in kwargs.items():
-        if key not in allowed:
-            raise ValueError(
-                f"{where}: unknown hyperparameter {key!r} for {cls.__name__} (allowed: {', '.join(sorted(allowed))})"
-            )
-        if key in SCHEDULE_KEYS and isinstance(v, LinearSchedule):
-            continue  # checked when "lin_X" was parsed (train.config.linear_schedule)
-        if key in _NUMERIC_HP:
-            kind, lo, lo_in, hi = _NUMERIC_HP[key]
-            ok_type = (isinstance(v, int) if kind is int else isinstance(v, (int, float))) and not isinstance(v, bool)
-            ok = ok_type and math.isfinite(v) and (v >= lo if lo_in else v > lo) and (hi is None or v <= hi)
-            if not ok:
-                rng = f"{'>=' if lo_in else '>'} {lo}" + (f" and <= {hi}" if hi is not None else "")
-                kind_name = "an integer" if kind is int else "a number"
-                raise ValueError(f"{where}: hyperparameter {key} must be {kind_name} {rng}, got {v!r}")
-
-
-def check_env_kwargs(env_kwargs: dict[str, Any], name: str = "env_overrides") -> None:
-    """Build the environment once with ``env_kwargs`` so that a bad key or value fails before any work.
-
-    ``name``: how the message names the overrides (the command line passes ``--env-kwarg``).
-
-    Raises
-    ------
-    ValueError
-        Naming ``name`` (or the hyperparameters' ``env_wrapper``) and the environment's message.
-    """
-    import gymnasium as gym
-
-    import funnel_env  # noqa: F401 - registers FunnelArm-v0
-
-    try:
-        gym.make(ENV_ID, **env_kwargs).close()
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} (or the hyperparameters' env_wrapper): {exc}") from None
-
-
-def check_run_dir(out: str | Path, resume: bool, out_name: str = "out", resume_name: str = "resume") -> Path:
+# -- the run directory ----------------------------------------------------------------------------------
+def check_run_dir(out: str | Path, resume: bool) -> Path:
     """Create the run directory ``out`` (or check the one to resume) before any work; returns it.
 
-    ``out_name``, ``resume_name``: how messages name ``out`` and ``resume`` (the command line passes its options).
-
     Raises
     ------
-    ValueError
-        If ``out`` is a file or cannot be written, or (a fresh run) holds anything of an earlier run.
+    ParamError
+        Naming ``out`` if it is a file or cannot be written, or (a fresh run) holds anything of an earlier run
+        (a :class:`~train.run_config.MultiParamError` that names ``resume`` too).
+    CheckpointError
+        To resume a directory that does not exist.
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"{out_name}: {out} is a file, not a directory")
+        raise ParamError("out", f"{{param}}: {out} is a file, not a directory")
     if resume and not out.is_dir():
         raise CheckpointError(f"cannot resume: {out / 'checkpoint' / 'state.json'} not found ({out} does not exist)")
     if resume and not_started(out):
@@ -267,15 +181,17 @@ def check_run_dir(out: str | Path, resume: bool, out_name: str = "out", resume_n
     if not resume and out.is_dir():
         old = [e for e in RUN_ENTRIES if (out / e).exists()]
         if old:
-            raise ValueError(
-                f"{out_name}: {out} already holds a training run ({', '.join(old)}); continue it with {resume_name} "
-                f"or choose another {out_name}"
+            raise MultiParamError(
+                "out",
+                f"{{param}}: {out} already holds a training run ({', '.join(old)}); continue it with {{resume}} "
+                "or choose another {param}",
+                ("resume",),
             )
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe_write(out)
     except OSError as exc:
-        raise ValueError(f"{out_name}: cannot write in {out} ({exc.strerror or exc})") from None
+        raise ParamError("out", f"{{param}}: cannot write in {out} ({exc.strerror or exc})") from None
     return out
 
 
@@ -298,65 +214,44 @@ def _remove(path: Path) -> None:
 
 # -- training ------------------------------------------------------------------------------------------
 def train(
-    algo: str,
-    scenario: str,
-    timesteps: int | None,
-    seed: int,
+    cfg: TrainConfig,
     out: str | Path,
+    *,
     resume: bool = False,
-    n_envs: int | None = None,
-    hyperparams: str | Path | None = None,
-    eval_freq: int = 10_000,
-    n_eval: int = 20,
-    ckpt_freq: int = 10_000,
     progress_bar: bool = True,
-    env_overrides: dict[str, Any] | None = None,
-    command: str | None = None,
-    safety: SafetySpec | None = None,
-    resume_hint: str | None = None,
     on_evaluation: Callable[[dict[str, Any]], bool | None] | None = None,
-    flags: Mapping[str, str] | None = None,
+    command: str | None = None,
+    resume_hint: str | None = None,
 ) -> Path:
-    """Train (or resume) one agent; returns the stem of the saved final agent (``out/model``).
+    """Train (or resume) the run ``cfg`` in ``out``; returns the stem of the saved final agent (``out/model``).
+
+    ``cfg`` was checked when it was made (:class:`train.run_config.TrainConfig`): nothing here checks it again.
 
     Parameters
     ----------
-    algo : {"ppo", "sac", "td3"}
-    scenario : str
-        Training scenario (episodes drawn from seeds below :data:`runner.seeds.TRAIN_SEED_LIMIT`).
-    timesteps : int or None
-        Total environment steps (default: the file's ``n_timesteps``).
-    seed : int
-        ``0 <= seed < TRAIN_SEED_LIMIT``.
+    cfg : TrainConfig
+        The run: algorithm, scenario, steps, seed, hyperparameters, evaluation and checkpoints, safety.
     out : path
         Run directory.
     resume : bool
-        Continue from ``out/checkpoint`` to ``timesteps`` in total.
-    n_envs : int, optional
-        Override the file's ``n_envs``.
-    hyperparams : path, optional
-        A zoo-format file (default ``train/hyperparams/<algo>.yml``).
-    eval_freq, n_eval, ckpt_freq : int
-        Steps between evaluations, held-out episodes per evaluation, steps between checkpoints.
-    env_overrides : dict, optional
-        Extra environment keyword arguments (over the file's).
-    safety : SafetySpec, optional
-        Train a residual on a scripted policy and/or behind a safety filter
-        (:class:`baselines.safety.SafetySpec`); with a residual the agent's output layer starts at zero. The
-        run's JSON records it under ``safety`` (:meth:`~baselines.safety.SafetySpec.to_dict`).
-    resume_hint : str, optional
-        How to continue after Ctrl-C, for the message (default: the same command with ``resume``).
+        Continue from ``out/checkpoint`` to ``cfg.total`` steps in total.
+    progress_bar : bool
+        Show stable-baselines3's progress bar.
     on_evaluation : callable, optional
         Called with each periodic evaluation (a row of ``eval.csv`` as a dict); if it returns False,
         training stops there and the run is saved as it is (``funnel-arm tune`` prunes trials this way).
-    flags : mapping, optional
-        How messages name the parameters ``out``, ``resume`` and ``env_overrides`` (default: these names;
-        the command line passes its options, e.g. ``{"out": "--out"}``).
+    command : str, optional
+        The command line recorded in the run's JSON (``command``).
+    resume_hint : str, optional
+        How to continue after Ctrl-C, for the message (default: the same command with ``resume``).
 
     Raises
     ------
-    ValueError
-        For bad input, or a run directory that another process is writing (naming its pid).
+    ParamError
+        Naming ``out``: a file, a directory of an earlier run (a fresh run), or one that another process is
+        writing (naming its pid).
+    CheckpointError
+        A checkpoint that cannot be resumed, or one of another run (:data:`train.runs.RUN_IDENTITY`).
     KeyboardInterrupt
         Ctrl-C: the checkpoint is written first (the last complete one is kept if the state is not whole).
     """
@@ -365,28 +260,24 @@ def train(
     from train.callbacks import TrainCallback  # imports stable-baselines3
 
     torch.set_num_threads(1)
-    run = _check_run_inputs(algo, scenario, timesteps, seed, n_envs, hyperparams, eval_freq, n_eval, ckpt_freq,
-                            env_overrides)  # fmt: skip
-    safety = _check_safety(safety)
-    names = {k: k for k in ("out", "resume", "env_overrides")} | dict(flags or {})
-    check_env_kwargs(run.env_kwargs, names["env_overrides"])
-    with DirLock(out, names["out"]):
+    run = cfg.run
+    with lock_run_dir(out):
         fresh = resume and not_started(Path(out))
-        out = check_run_dir(out, resume, names["out"], names["resume"])
+        out = check_run_dir(out, resume)
         resume = resume and not fresh
-        venv = make_train_env(run.n_envs, seed, run.env_kwargs, safety)
-        state = _initial_state(run, scenario, seed, safety)
+        venv = make_train_env(run.n_envs, cfg.seed, run.env_kwargs, cfg.safety)
+        state = _initial_state(cfg)
         started = time.time()
         if resume:
-            model, venv, wall_before = _resume(out, venv, state, names["out"])
+            model, venv, wall_before = _resume(out, venv, state)
         else:
-            model, wall_before = _new_model(run, venv, seed, str(out / "tb"), safety), 0.0
+            model, wall_before = _new_model(cfg, venv, str(out / "tb")), 0.0
         done = int(model.num_timesteps)
 
         def meta() -> dict[str, Any]:
-            return _description(run, state, model, seed, command, wall_before + time.time() - started)
+            return _description(cfg, state, model, command, wall_before + time.time() - started)
 
-        cb = TrainCallback(out, scenario, eval_freq, n_eval, ckpt_freq, run.env_kwargs, state, meta, on_evaluation)
+        cb = TrainCallback(out, cfg, state, meta, on_evaluation)
         remaining = run.total - done
         if remaining > 0:
             cut = defer_interrupts(model)
@@ -395,8 +286,7 @@ def train(
                     remaining, callback=cb, reset_num_timesteps=not resume, progress_bar=progress_bar, tb_log_name="run"
                 )
             except KeyboardInterrupt:
-                wall = wall_before + time.time() - started
-                _interrupted(model, out / "checkpoint", state, wall, cut, resume_hint, names["out"], names["resume"])
+                _interrupted(model, out / "checkpoint", state, wall_before + time.time() - started, cut, resume_hint)
                 raise
         state["wall_time_s"] = wall_before + time.time() - started
         venv = model.get_env()
@@ -406,90 +296,29 @@ def train(
         return stem
 
 
-@dataclass(frozen=True)
-class _RunInputs:
-    """What :func:`train` derives from its arguments before any work: the algorithm and its settings."""
-
-    algo: str
-    cls: Any
-    hp_raw: dict[str, Any]
-    hp: dict[str, Any]
-    hp_name: str
-    total: int
-    n_envs: int
-    env_kwargs: dict[str, Any]
-
-
-def _check_run_inputs(
-    algo: str,
-    scenario: str,
-    timesteps: int | None,
-    seed: int,
-    n_envs: int | None,
-    hyperparams: str | Path | None,
-    eval_freq: int,
-    n_eval: int,
-    ckpt_freq: int,
-    env_overrides: dict[str, Any] | None,
-) -> _RunInputs:
-    """Check every argument of :func:`train` and read the hyperparameters (ValueError naming the bad one)."""
-    from funnel_env.scenarios import get_scenario
-
-    get_scenario(scenario)
-    if isinstance(seed, bool) or not (isinstance(seed, int) and 0 <= seed < TRAIN_SEED_LIMIT):
-        raise ValueError(
-            f"seed must be an integer in [0, {TRAIN_SEED_LIMIT}) (evaluation uses seeds above), got {seed!r}"
-        )
-    for name, v, lo in (("eval_freq", eval_freq, 0), ("n_eval", n_eval, 1), ("ckpt_freq", ckpt_freq, 0)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-            raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
-    cls = algo_class(algo)
-    hp_raw = load_hyperparams(algo, hyperparams)
-    hp = split_hyperparams(hp_raw)
-    hp_name = str(hyperparams or f"train/hyperparams/{algo}.yml")
-    check_algo_kwargs(cls, hp["algo_kwargs"], hp_name)
-    total = int(timesteps if timesteps is not None else hp["n_timesteps"])
-    if total < 1:
-        raise ValueError(f"timesteps must be >= 1, got {total}")
-    n_envs = int(n_envs if n_envs is not None else hp["n_envs"])
-    if n_envs < 1:
-        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
-    env_kwargs = {**TRAINING_DEFAULTS, **hp["env_kwargs"], **(env_overrides or {}), "scenario": scenario}
-    return _RunInputs(algo, cls, hp_raw, hp, hp_name, total, n_envs, env_kwargs)
-
-
-def _check_safety(safety: SafetySpec | None) -> SafetySpec:
-    """The run's shield (the empty one for None); ValueError for anything but a SafetySpec."""
-    from baselines.safety import SafetySpec
-
-    safety = SafetySpec() if safety is None else safety
-    if not isinstance(safety, SafetySpec):
-        raise ValueError(f"safety must be a baselines.safety.SafetySpec or None, got {type(safety).__name__}")
-    return safety
-
-
-def _initial_state(run: _RunInputs, scenario: str, seed: int, safety: SafetySpec) -> dict[str, Any]:
+def _initial_state(cfg: TrainConfig) -> dict[str, Any]:
     """The run's state (``checkpoint/state.json``) before any step: its identity and zero counts."""
+    run = cfg.run
     return {
-        "algo": run.algo,
-        "scenario": scenario,
-        "seed": seed,
+        "algo": cfg.algo,
+        "scenario": cfg.scenario,
+        "seed": cfg.seed,
         "n_envs": run.n_envs,
         "timesteps_total": run.total,
         "normalize": run.hp["normalize"],
         "env_kwargs": run.env_kwargs,
-        "safety": safety.to_dict(),
+        "safety": cfg.safety.to_dict(),
         "training_violations": {k: 0 for k in VIOLATION_KEYS},
         "time_to_success": None,
     }
 
 
-def _resume(out: Path, venv: Any, state: dict[str, Any], out_name: str = "out") -> tuple[Any, Any, float]:
+def _resume(out: Path, venv: Any, state: dict[str, Any]) -> tuple[Any, Any, float]:
     """Load ``out/checkpoint`` into ``venv``, check that it is this run, carry its counts into ``state``.
 
     Returns the model, the (normalised) environment and the wall time already spent.
     """
-    model, venv, old = load_checkpoint(out / "checkpoint", venv, str(out / "tb"), out_name=out_name)
+    model, venv, old = load_checkpoint(out / "checkpoint", venv, str(out / "tb"))
     bad = identity_mismatch(old, state)
     if bad is not None:
         k, got, wanted = bad
@@ -501,12 +330,13 @@ def _resume(out: Path, venv: Any, state: dict[str, Any], out_name: str = "out") 
     return model, venv, float(old.get("wall_time_s", 0.0))
 
 
-def _new_model(run: _RunInputs, venv: Any, seed: int, tb: str, safety: SafetySpec) -> Any:
+def _new_model(cfg: TrainConfig, venv: Any, tb: str) -> Any:
     """A fresh SB3 model on ``venv`` (wrapped in VecNormalize if the settings say so; a residual starts at zero)."""
     import numpy as np
     from stable_baselines3.common.noise import NormalActionNoise
     from stable_baselines3.common.vec_env import VecNormalize
 
+    run = cfg.run
     hp = run.hp
     if hp["normalize"] is not None:
         venv = VecNormalize(venv, **{"gamma": hp["algo_kwargs"].get("gamma", 0.99), **hp["normalize"]})
@@ -515,10 +345,10 @@ def _new_model(run: _RunInputs, venv: Any, seed: int, tb: str, safety: SafetySpe
         n_act = venv.action_space.shape[0]
         kwargs["action_noise"] = NormalActionNoise(np.zeros(n_act), hp["noise_std"] * np.ones(n_act))
     try:
-        model = run.cls(env=venv, seed=seed, tensorboard_log=tb, verbose=0, device="cpu", **kwargs)
+        model = run.cls(env=venv, seed=cfg.seed, tensorboard_log=tb, verbose=0, device="cpu", **kwargs)
     except (AssertionError, TypeError, ValueError) as exc:
         raise ValueError(f"{run.hp_name}: hyperparameters rejected by {run.cls.__name__}: {exc}") from None
-    if safety.residual:
+    if cfg.safety.residual:
         from train.safe_vec import zero_init_action_output
 
         zero_init_action_output(model)  # the agent starts from a zero residual: the base policy itself
@@ -526,35 +356,28 @@ def _new_model(run: _RunInputs, venv: Any, seed: int, tb: str, safety: SafetySpe
 
 
 def _description(
-    run: _RunInputs, state: dict[str, Any], model: Any, seed: int, command: str | None, wall: float
+    cfg: TrainConfig, state: dict[str, Any], model: Any, command: str | None, wall: float
 ) -> dict[str, Any]:
     """The agent's description (``NAME.json``) now: the run's state, settings, progress and versions."""
     return {
         **state,
         "env_id": ENV_ID,
-        "hyperparams": run.hp_raw,
-        "hyperparams_file": run.hp_name,
+        "hyperparams": cfg.run.hp_raw,
+        "hyperparams_file": cfg.run.hp_name,
         "timesteps_done": int(model.num_timesteps),
         "wall_time_s": round(wall, 1),
         "command": command,
         "eval_seeds": f"{EVAL_SEED_BASE} + i",
-        "train_seeds": f"{seed} + env index (< {TRAIN_SEED_LIMIT})",
+        "train_seeds": f"{cfg.seed} + env index (< {TRAIN_SEED_LIMIT})",
         "versions": versions(),
     }
 
 
 def _interrupted(
-    model: Any,
-    ckpt: Path,
-    state: dict[str, Any],
-    wall: float,
-    cut: dict[str, bool],
-    hint: str | None,
-    out_name: str = "out",
-    resume_name: str = "resume",
+    model: Any, ckpt: Path, state: dict[str, Any], wall: float, cut: dict[str, bool], hint: str | None
 ) -> None:
     """After Ctrl-C: write the checkpoint if the model's state is whole, else keep the last complete one."""
-    hint = hint or f"continue with the same command and {resume_name}"
+    hint = hint or f"continue with the same command and {option('resume')}"
     damage = optimizer_damage(model) if cut["cut"] else None
     if damage is None:
         state["wall_time_s"] = wall
@@ -568,6 +391,6 @@ def _interrupted(
     where = (
         f"the last complete checkpoint ({kept} steps, in {ckpt}) is kept; {hint}"
         if kept is not None
-        else f"no checkpoint is written (there is no complete one yet); {resume_name} starts the run again"
+        else f"no checkpoint is written (there is no complete one yet); {option('resume')} starts the run again"
     )
     print(f"\ninterrupted at {model.num_timesteps} steps inside an optimizer step ({damage}): {where}", file=sys.stderr)

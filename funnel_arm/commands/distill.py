@@ -22,7 +22,10 @@ from funnel_arm.commands.argtypes import finite_float, int_at_least
 from funnel_env.extras import require_extra
 from runner.seeds import TRAIN_SEED_LIMIT
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["PARAM_FLAGS", "add_arguments", "run"]
+
+PARAM_FLAGS = {"episodes": "--episodes-per-round"}
+"""The parameters of :class:`train.distill.DistillConfig` not spelled as their option."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -86,11 +89,11 @@ def _run_seeds(args: argparse.Namespace, config: Any) -> int:
 
     if args.seed is not None:
         raise ValueError("--seeds: cannot be combined with --seed")
-    seeds = parse_seeds(args.seeds, "--seeds")
+    seeds = parse_seeds(args.seeds)
     t0 = time.time()
-    seed_runs(config, args.out, seeds, "--out")  # every seed's directory checked before anything is written
+    seed_runs(config, args.out, seeds)  # every seed's directory checked before anything is written
     with DirLock(args.out, "--out"):
-        runs = seed_runs(config, args.out, seeds, "--out")
+        runs = seed_runs(config, args.out, seeds)
         per_run = config.rounds * config.episodes
         bar = tqdm(total=len(runs) * per_run, initial=sum(done for _, _, done in runs) * config.episodes,
                    desc="episodes labelled", unit="episode", file=sys.stderr)  # fmt: skip
@@ -101,7 +104,7 @@ def _run_seeds(args: argparse.Namespace, config: Any) -> int:
             t1 = time.time()
             with DirLock(run_dir, "--out"):
                 _, meta = dagger(cfg, run_dir, _mapper(args.workers, args.ray_address, bar),
-                                 command=distill_command(cfg, run_dir), log=bar.write, flag="--out")  # fmt: skip
+                                 command=distill_command(cfg, run_dir), log=bar.write)  # fmt: skip
             bar.write(f"seed {cfg.seed}: wrote {run_dir / 'mpc_net.json'}: {meta['labels']} labels, "
                       f"{meta['label_seconds']:.0f} s labelling, {meta['fit_seconds']:.0f} s fitting, "
                       f"{time.time() - t1:.0f} s in this run")  # fmt: skip
@@ -115,33 +118,30 @@ def run(args: argparse.Namespace) -> int:
     require_extra("casadi", "torch", what="funnel-arm distill")
     from tqdm.auto import tqdm
 
-    from funnel_env.scenarios import get_scenario
     from runner.files import DirLock
     from train.distill import DistillConfig, check_out, dagger
 
-    try:
-        get_scenario(args.scenario)
-    except ValueError as exc:
-        raise ValueError(f"--scenario: {exc}") from None
-    seed = 0 if args.seed is None else args.seed
-    if seed >= TRAIN_SEED_LIMIT:
-        raise ValueError(f"--seed must be an integer in [0, {TRAIN_SEED_LIMIT}), got {seed}")
-    try:
-        config = DistillConfig(rounds=args.rounds, episodes=args.episodes_per_round, seed=seed,
-                               scenario=args.scenario, horizon=args.horizon, hidden=tuple(args.hidden),
-                               steps=args.steps, lr=args.lr, batch=args.batch)  # fmt: skip
-    except ValueError as exc:
-        raise ValueError(f"--horizon: {exc}") from None
+    config = DistillConfig(
+        rounds=args.rounds,
+        episodes=args.episodes_per_round,
+        seed=0 if args.seed is None else args.seed,
+        scenario=args.scenario,
+        horizon=args.horizon,
+        hidden=tuple(args.hidden),
+        steps=args.steps,
+        lr=args.lr,
+        batch=args.batch,
+    )
     if args.seeds is not None:
         return _run_seeds(args, config)
     command = "funnel-arm distill " + " ".join(shlex.quote(a) for a in sys.argv[2:])
     t0 = time.time()
     with DirLock(args.out, "--out"):
-        done = check_out(config, args.out, "--out")
+        done = check_out(config, args.out)
         bar = tqdm(total=config.rounds * config.episodes, initial=done * config.episodes, desc="episodes labelled",
                    unit="episode", file=sys.stderr)  # fmt: skip
         net, meta = dagger(config, args.out, _mapper(args.workers, args.ray_address, bar), command=command,
-                           log=bar.write, flag="--out")  # fmt: skip
+                           log=bar.write)  # fmt: skip
     bar.close()
     out = Path(args.out)
     print(f"wrote {out / 'mpc_net.json'} and {out / 'mpc_net.npz'}: {meta['labels']} labels, "

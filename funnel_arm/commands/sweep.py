@@ -10,7 +10,7 @@ import sys
 import time
 
 from funnel_arm.commands.argtypes import int_at_least, int_in
-from funnel_arm.experiments.sweep import parse_algos, parse_hyperparams, parse_seeds, sweep
+from funnel_arm.experiments.sweep import SweepSettings, parse_algos, parse_hyperparams, parse_seeds, sweep
 from funnel_env.extras import require_extra
 from funnel_env.vector import MAX_ARM_STEPS
 
@@ -66,21 +66,16 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.time()
     algos = parse_algos(args.algos)
     seeds = parse_seeds(args.seeds)
-    hyperparams = parse_hyperparams(args.hyperparams, algos)
+    settings = SweepSettings(
+        timesteps=args.timesteps,
+        eval_freq=args.eval_freq,
+        checkpoint_freq=args.checkpoint_freq,
+        n_envs=args.n_envs,
+        hyperparams=parse_hyperparams(args.hyperparams, algos),
+        eval_episodes=args.eval_episodes,
+    )
     try:
-        plans, results = sweep(
-            args.out,
-            algos,
-            seeds,
-            workers=args.workers,
-            ray_address=args.ray_address,
-            timesteps=args.timesteps,
-            eval_freq=args.eval_freq,
-            ckpt_freq=args.checkpoint_freq,
-            n_envs=args.n_envs,
-            hyperparams=hyperparams,
-            n_eval=args.eval_episodes,
-        )
+        plans, results = sweep(args.out, algos, seeds, settings, workers=args.workers, ray_address=args.ray_address)
     except ClusterLost as exc:
         print(f"funnel-arm sweep: {exc}; the runs keep their checkpoints: run the same command again", file=sys.stderr)
         return 1

@@ -6,17 +6,20 @@ import argparse
 import shlex
 import sys
 import time
-from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from funnel_arm.commands.argtypes import int_at_least, int_in
-from funnel_arm.experiments.sweep import TRAIN_FLAGS
 from funnel_env.extras import require_extra
 from funnel_env.vector import MAX_ARM_STEPS
 from runner.seeds import ALGOS, TRAIN_SEED_LIMIT
-from train.trainer import train
 
-__all__ = ["add_arguments", "parse_env_kwargs", "run"]
+if TYPE_CHECKING:
+    from train.run_config import TrainConfig
+
+__all__ = ["PARAM_FLAGS", "add_arguments", "config_of", "parse_env_kwargs", "run"]
+
+PARAM_FLAGS = {"env_overrides": "--env-kwarg", "filter_name": "--filter"}
+"""The parameters of :class:`train.run_config.TrainConfig` (and its SafetySpec) not spelled as their option."""
 
 
 def _seed(text: str) -> int:
@@ -97,41 +100,37 @@ def parse_env_kwargs(items: list[str]) -> dict[str, Any]:
     return out
 
 
-def run(args: argparse.Namespace) -> int:
-    """``funnel-arm train``."""
-    require_extra("yaml", "stable_baselines3", "torch", what="training")
-    command = "funnel-arm " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else None
-    t0 = time.time()
-    try:
-        from funnel_env.scenarios import get_scenario
-
-        get_scenario(args.scenario)
-    except ValueError as exc:
-        raise ValueError(f"--scenario: {exc}") from None
-    env_overrides = parse_env_kwargs(args.env_kwarg)
-    if args.hyperparams is not None and not Path(args.hyperparams).is_file():
-        raise ValueError(f"--hyperparams: {args.hyperparams} is not a file")
+def config_of(args: argparse.Namespace) -> TrainConfig:
+    """The :class:`~train.run_config.TrainConfig` of the parsed arguments (checked when it is made)."""
     from baselines.safety import SafetySpec
+    from train.run_config import TrainConfig
 
+    env_overrides = parse_env_kwargs(args.env_kwarg)
     safety = SafetySpec.check(args.residual, args.residual_bound, args.filter, flags={"residual": "--residual"})
-    stem = train(
-        args.algo,
-        args.scenario,
-        args.timesteps,
-        args.seed,
-        args.out,
-        resume=args.resume,
+    return TrainConfig(
+        algo=args.algo,
+        scenario=args.scenario,
+        timesteps=args.timesteps,
+        seed=args.seed,
         n_envs=args.n_envs,
         hyperparams=args.hyperparams,
         eval_freq=args.eval_freq,
-        n_eval=args.eval_episodes,
-        ckpt_freq=args.checkpoint_freq,
-        progress_bar=not args.no_progress,
+        eval_episodes=args.eval_episodes,
+        checkpoint_freq=args.checkpoint_freq,
         env_overrides=env_overrides,
-        command=command,
         safety=safety,
-        flags=TRAIN_FLAGS,
     )
+
+
+def run(args: argparse.Namespace) -> int:
+    """``funnel-arm train``: records the command line as typed (``funnel-arm`` and its arguments)."""
+    require_extra("yaml", "stable_baselines3", "torch", what="training")
+    from train.trainer import train
+
+    command = "funnel-arm " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else None
+    t0 = time.time()
+    cfg = config_of(args)
+    stem = train(cfg, args.out, resume=args.resume, progress_bar=not args.no_progress, command=command)
     print(f"saved {stem}.zip (+ .json) after {time.time() - t0:.0f} s")
     return 0
 

@@ -78,39 +78,38 @@ def scenario_seeds(scenario: str, episodes_random: int, episodes_mismatch: int) 
 
 
 def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) -> list[Path]:
-    """Train each agent afresh with the configuration recorded in its JSON; returns the new ``.zip`` paths."""
+    """Train each agent afresh with the configuration recorded in its JSON; returns the new ``.zip`` paths.
+
+    ``timesteps`` (>= 1) replaces the recorded steps of every agent; a bad value is a ParamError naming it.
+    """
+    import yaml
+
     from baselines.safety import SafetySpec
+    from funnel_env.errors import ParamError
+    from train.run_config import TrainConfig
     from train.trainer import train
 
     if timesteps is not None and (isinstance(timesteps, bool) or not isinstance(timesteps, int) or timesteps < 1):
-        raise ValueError(f"--retrain-timesteps must be an integer >= 1, got {timesteps!r}")
+        raise ParamError("timesteps", f"{{param}} must be an integer >= 1, got {timesteps!r}")
     fresh = []
     for z, name in zip(agents, agent_labels(agents), strict=True):
         meta = read_retrain_config(z)
         t0 = time.time()
         hp_file = out / "agents" / f"{name}.yml"
         hp_file.parent.mkdir(parents=True, exist_ok=True)
-        import yaml
-
         hp_file.write_text(yaml.safe_dump({"FunnelArm-v0": meta["hyperparams"]}))
-        overrides = {k: v for k, v in meta["env_kwargs"].items() if k != "scenario"}
-        stem = train(
-            meta["algo"],
-            meta["scenario"],
-            meta["timesteps_total"] if timesteps is None else timesteps,
-            meta["seed"],
-            out / "agents" / name,
+        cfg = TrainConfig(
+            algo=meta["algo"],
+            scenario=meta["scenario"],
+            timesteps=meta["timesteps_total"] if timesteps is None else timesteps,
+            seed=meta["seed"],
             n_envs=meta["n_envs"],
-            hyperparams=hp_file,
-            env_overrides=overrides,
-            progress_bar=False,
-            command=f"funnel-arm compare --retrain ({name})",
+            hyperparams=str(hp_file),
+            env_overrides={k: v for k, v in meta["env_kwargs"].items() if k != "scenario"},
             safety=SafetySpec.from_dict(meta.get("safety")),
         )
-        print(
-            f"retrained {name} ({meta['algo']}, {meta['timesteps_total'] if timesteps is None else timesteps} steps) "
-            f"in {time.time() - t0:.0f} s"
-        )
+        stem = train(cfg, out / "agents" / name, progress_bar=False, command=f"funnel-arm compare --retrain ({name})")
+        print(f"retrained {name} ({meta['algo']}, {cfg.total} steps) in {time.time() - t0:.0f} s")
         fresh.append(stem.with_suffix(".zip"))
     return fresh
 

@@ -33,20 +33,21 @@ torch thread each; ``--ray-address ADDR`` or ``RAY_ADDRESS``: Ray tasks on that 
 from __future__ import annotations
 
 import json
-import shlex
 import sys
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
 from baselines.safety.spec import SafetySpec
 from funnel_arm.experiments.evaluate import TABLE_COLUMNS
+from funnel_env.errors import ParamError
 from runner.agents import AGENTS_DIR, shipped_agents
 from runner.files import write_csv
 from runner.seeds import ALGOS, TRAIN_SEED_LIMIT
-from train.config import load_hyperparams, split_hyperparams
-from train.runs import identity_mismatch
+from train.run_config import EnvKwargsError, HyperparamError, MultiParamError, TrainConfig
+from train.runs import identity_mismatch, lock_run_dir
 
 __all__ = [
     "EVAL_FREQ",
@@ -55,6 +56,7 @@ __all__ = [
     "SAFE_SUFFIXES",
     "AlgoSpec",
     "RunPlan",
+    "SweepSettings",
     "parse_seeds",
     "parse_algos",
     "parse_hyperparams",
@@ -69,7 +71,6 @@ __all__ = [
     "RUNS_COLUMNS",
     "evaluate_run",
     "evaluate_runs",
-    "TRAIN_FLAGS",
 ]
 
 STDOUT = "stdout"
@@ -82,9 +83,6 @@ def _stream(progress: TextIO | None | str) -> TextIO | None:
     return sys.stdout if progress == STDOUT else progress  # type: ignore[return-value]
 
 
-TRAIN_FLAGS = {"out": "--out", "resume": "--resume", "env_overrides": "--env-kwarg", "residual": "--residual"}
-"""How :func:`train.trainer.train`'s messages name its parameters in ``funnel-arm train`` and in the runs of
-a sweep (each an ordinary ``funnel-arm train`` run): its ``flags``."""
 EVAL_FREQ = {"ppo": 10_000, "sac": 10_000, "td3": 10_000}
 """Steps between the periodic evaluations (and checkpoints) of the shipped agents."""
 SAFE_VARIANTS: dict[str, SafetySpec] = {
@@ -134,9 +132,9 @@ class RunPlan:
     seed : int
     out : str
         The run directory (absolute).
-    action : {"train", "resume", "skip"}
-    kwargs : dict
-        The keyword arguments of :func:`train.trainer.train` (without ``resume``).
+    action : {"train", "resume", "abandoned", "skip"}
+    config : TrainConfig
+        The run (:func:`train.trainer.train` trains it into ``out``).
     done : int
         Steps already trained (0 for a fresh run).
     """
@@ -145,8 +143,34 @@ class RunPlan:
     seed: int
     out: str
     action: str
-    kwargs: dict[str, Any] = field(default_factory=dict)
+    config: TrainConfig
     done: int = 0
+
+
+@dataclass(frozen=True)
+class SweepSettings:
+    """What a sweep sets for every algorithm over its shipped agent's settings (:func:`shipped_settings`).
+
+    Parameters
+    ----------
+    timesteps, eval_freq, n_envs : int, optional
+        Steps per run, steps between evaluations, parallel environments (None: the shipped agent's).
+    checkpoint_freq : int, optional
+        Steps between checkpoints (None: ``eval_freq`` if given, else the shipped agent's).
+    hyperparams : mapping, optional
+        :func:`parse_hyperparams`: a file per algorithm of the sweep or base algorithm (None: the shipped file).
+    eval_episodes : int
+        Held-out episodes per periodic evaluation.
+
+    Each value is checked by the :class:`~train.run_config.TrainConfig` of the runs it goes into.
+    """
+
+    timesteps: int | None = None
+    eval_freq: int | None = None
+    checkpoint_freq: int | None = None
+    n_envs: int | None = None
+    hyperparams: Mapping[str, Path] = field(default_factory=dict)
+    eval_episodes: int = 20
 
 
 MAX_SWEEP_SEEDS = 1000
@@ -154,19 +178,19 @@ MAX_SWEEP_SEEDS = 1000
 
 
 # -- parsing -------------------------------------------------------------------------------------------
-def parse_seeds(text: str, flag: str = "--seeds") -> list[int]:
+def parse_seeds(text: str) -> list[int]:
     """Seeds from ``"0-4"``, ``"0,2,5"``, ``"3"`` or a mix (``"0-2,7"``), in the order given.
 
     Raises
     ------
-    ValueError
-        Naming ``flag`` for an empty list, a malformed or reversed range, a seed that is negative or
+    ParamError
+        Naming ``seeds`` for an empty list, a malformed or reversed range, a seed that is negative or
         ``>= TRAIN_SEED_LIMIT``, a seed given twice, or more than :data:`MAX_SWEEP_SEEDS` seeds (checked before
         the list is built).
     """
     text = str(text).strip()
     if not text:
-        raise ValueError(f"{flag}: empty; give seeds as 0-4, 0,2,5 or 3")
+        raise ParamError("seeds", "{param}: empty; give seeds as 0-4, 0,2,5 or 3")
     seeds: list[int] = []
     seen: set[int] = set()
     for item in text.split(","):
@@ -177,49 +201,54 @@ def parse_seeds(text: str, flag: str = "--seeds") -> list[int]:
                 raise ValueError
             lo, hi = int(lo_s), int(hi_s) if sep else int(lo_s)
         except ValueError:
-            raise ValueError(
-                f"{flag}: {item!r} is not a seed or a range (seeds are integers in [0, {TRAIN_SEED_LIMIT}); "
-                "give 0-4, 0,2,5 or 3)"
+            raise ParamError(
+                "seeds",
+                f"{{param}}: {item!r} is not a seed or a range (seeds are integers in [0, {TRAIN_SEED_LIMIT}); "
+                "give 0-4, 0,2,5 or 3)",
             ) from None
         if hi < lo:
-            raise ValueError(f"{flag}: the range {item!r} is reversed (give LOW-HIGH, e.g. 0-4)")
+            raise ParamError("seeds", f"{{param}}: the range {item!r} is reversed (give LOW-HIGH, e.g. 0-4)")
         if hi >= TRAIN_SEED_LIMIT:
-            raise ValueError(f"{flag}: seed {hi} is not below {TRAIN_SEED_LIMIT} (higher seeds are for evaluation)")
+            raise ParamError(
+                "seeds", f"{{param}}: seed {hi} is not below {TRAIN_SEED_LIMIT} (higher seeds are for evaluation)"
+            )
         new = range(lo, hi + 1)
         if len(seeds) + len(new) > MAX_SWEEP_SEEDS:
-            raise ValueError(
-                f"{flag}: at most {MAX_SWEEP_SEEDS} seeds per sweep (each is a training run per algorithm), got "
-                f"{len(seeds) + len(new)} or more in {text!r}"
+            raise ParamError(
+                "seeds",
+                f"{{param}}: at most {MAX_SWEEP_SEEDS} seeds per sweep (each is a training run per algorithm), got "
+                f"{len(seeds) + len(new)} or more in {text!r}",
             )
         if not seen.isdisjoint(new):
             twice = next(s for s in new if s in seen)
-            raise ValueError(f"{flag}: seed {twice} is given twice")
+            raise ParamError("seeds", f"{{param}}: seed {twice} is given twice")
         seen.update(new)
         seeds.extend(new)
     return seeds
 
 
-def parse_algos(text: str, flag: str = "--algos") -> list[AlgoSpec]:
+def parse_algos(text: str) -> list[AlgoSpec]:
     """Algorithms from ``"ppo,sac+res,td3+res+filter"``.
 
     Raises
     ------
-    ValueError
-        Naming ``flag`` for an empty list, an unknown algorithm or variant, or one given twice.
+    ParamError
+        Naming ``algos`` for an empty list, an unknown algorithm or variant, or one given twice.
     """
     names = [a.strip() for a in str(text).split(",")]
     if not any(names):
-        raise ValueError(f"{flag}: empty; give e.g. ppo,sac,td3")
+        raise ParamError("algos", "{param}: empty; give e.g. ppo,sac,td3")
     specs: list[AlgoSpec] = []
     for name in names:
         base, _, rest = name.partition("+")
         if base not in ALGOS or ("+" + rest if rest else "") not in SAFE_SUFFIXES:
-            raise ValueError(
-                f"{flag}: unknown algorithm {name!r} (allowed: {', '.join(ALGOS)}, each optionally with "
-                f"{', '.join(s for s in SAFE_SUFFIXES if s)}, e.g. sac+res+filter)"
+            raise ParamError(
+                "algos",
+                f"{{param}}: unknown algorithm {name!r} (allowed: {', '.join(ALGOS)}, each optionally with "
+                f"{', '.join(s for s in SAFE_SUFFIXES if s)}, e.g. sac+res+filter)",
             )
         if any(s.name == name for s in specs):
-            raise ValueError(f"{flag}: {name!r} is given twice")
+            raise ParamError("algos", f"{{param}}: {name!r} is given twice")
         specs.append(AlgoSpec(name, base, SAFE_VARIANTS["+" + rest if rest else ""]))
     return specs
 
@@ -232,8 +261,8 @@ def parse_hyperparams(items: list[str], algos: list[AlgoSpec]) -> dict[str, Path
 
     Raises
     ------
-    ValueError
-        Naming ``--hyperparams`` for an item without ``=``, a key that is not in ``--algos``, a key given
+    ParamError
+        Naming ``hyperparams`` for an item without ``=``, a key that is not in ``--algos``, a key given
         twice or a file that does not exist.
     """
     names = {a.name for a in algos} | {a.base for a in algos}
@@ -242,16 +271,18 @@ def parse_hyperparams(items: list[str], algos: list[AlgoSpec]) -> dict[str, Path
         key, sep, path = it.partition("=")
         key = key.strip()
         if not sep or not key or not path.strip():
-            raise ValueError(f"--hyperparams must be ALGO=PATH (e.g. ppo=my_ppo.yml), got {it!r}")
+            raise ParamError("hyperparams", f"{{param}} must be ALGO=PATH (e.g. ppo=my_ppo.yml), got {it!r}")
         if key not in names:
-            raise ValueError(
-                f"--hyperparams {it!r}: {key!r} is not an algorithm of --algos ({', '.join(sorted(names))})"
+            raise MultiParamError(
+                "hyperparams",
+                f"{{param}} {it!r}: {key!r} is not an algorithm of {{algos}} ({', '.join(sorted(names))})",
+                ("algos",),
             )
         if key in out:
-            raise ValueError(f"--hyperparams: {key!r} is given twice")
+            raise ParamError("hyperparams", f"{{param}}: {key!r} is given twice")
         p = Path(path.strip()).expanduser()
         if not p.is_file():
-            raise ValueError(f"--hyperparams {it!r}: {p} is not a file")
+            raise ParamError("hyperparams", f"{{param}} {it!r}: {p} is not a file")
         out[key] = p.resolve()
     return out
 
@@ -322,9 +353,10 @@ def _check_identity(path: Path, doc: dict[str, Any], want: dict[str, Any]) -> No
     bad = identity_mismatch(doc, want)
     if bad is not None:
         k, got, wanted = bad
-        raise ValueError(
+        raise ParamError(
+            "out",
             f"{path}: foreign run ({k} = {(got or {}) if k == 'safety' else got!r}, this sweep wants {wanted!r} "
-            "there); move that run directory away or give another --out"
+            "there); move that run directory away or give another {param}",
         )
 
 
@@ -363,12 +395,7 @@ def plan_sweep(
     out: str | Path,
     algos: list[AlgoSpec] | str,
     seeds: list[int] | str,
-    timesteps: int | None = None,
-    eval_freq: int | None = None,
-    ckpt_freq: int | None = None,
-    n_envs: int | None = None,
-    hyperparams: dict[str, Path] | None = None,
-    n_eval: int = 20,
+    settings: SweepSettings | None = None,
     agents_dir: str | Path = AGENTS_DIR,
 ) -> list[RunPlan]:
     """Check everything and decide, for every (algorithm, seed), whether to train, resume or skip it.
@@ -379,87 +406,61 @@ def plan_sweep(
         The sweep's directory (``OUT/ALGO/seed-S`` per run).
     algos, seeds
         Parsed (:func:`parse_algos`, :func:`parse_seeds`) or their strings.
-    timesteps, eval_freq, ckpt_freq, n_envs : int, optional
-        Override the shipped agent's settings (:func:`shipped_settings`) for every algorithm.
-    hyperparams : dict, optional
-        :func:`parse_hyperparams`: a file per algorithm (or base algorithm).
-    n_eval : int
-        Held-out episodes per periodic evaluation.
+    settings : SweepSettings, optional
+        What the sweep sets over the shipped agents' settings (default: nothing).
     agents_dir : path
         Where the shipped agents' JSON files are.
 
     Raises
     ------
-    ValueError
-        For bad input (naming the flag) or a run directory that is foreign or corrupt (naming it); nothing
-        is written before every run has been checked.
+    ParamError
+        For bad input (naming the parameter: ``algos``, ``seeds``, ``out``, a field of ``settings``);
+        ValueError for a run directory that is foreign or corrupt (naming it). Nothing is written before every
+        run has been checked.
     """
-    from runner.algos import algo_class
-    from train.trainer import check_algo_kwargs
-    from train.wrappers import TRAINING_DEFAULTS
-
+    settings = SweepSettings() if settings is None else settings
     algos = parse_algos(algos) if isinstance(algos, str) else list(algos)
     seeds = parse_seeds(seeds) if isinstance(seeds, str) else list(seeds)
-    for name, v, lo in (
-        ("--timesteps", timesteps, 1),
-        ("--eval-freq", eval_freq, 0),
-        ("--checkpoint-freq", ckpt_freq, 0),
-        ("--n-envs", n_envs, 1),
-        ("--eval-episodes", n_eval, 1),
-    ):
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < lo):
-            raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
     root = Path(out).expanduser().absolute()
     if root.exists() and not root.is_dir():
-        raise ValueError(f"--out: {root} is a file, not a directory")
-    hyperparams = dict(hyperparams or {})
+        raise ParamError("out", f"{{param}}: {root} is a file, not a directory")
     plans: list[RunPlan] = []
     for spec in algos:
-        settings = shipped_settings(spec.base, agents_dir, spec.safety)
-        hp_path = hyperparams.get(spec.name, hyperparams.get(spec.base))
-        where = str(hp_path or f"train/hyperparams/{spec.base}.yml")
-        try:
-            hp = split_hyperparams(load_hyperparams(spec.base, hp_path))
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise ValueError(f"--hyperparams {where}: {exc}") from None
-        check_algo_kwargs(algo_class(spec.base), hp["algo_kwargs"], f"--hyperparams {where}")
-        total = int(timesteps if timesteps is not None else settings["timesteps_total"])
-        envs = int(n_envs if n_envs is not None else settings["n_envs"])
-        env_kwargs = {**TRAINING_DEFAULTS, **hp["env_kwargs"], "scenario": settings["scenario"]}
-        safety = spec.safety.to_dict()
+        base = _algo_config(spec, settings, seeds[0] if seeds else 0, agents_dir)
         for seed in seeds:
+            cfg = base.with_seed(seed)
             run_dir = root / dir_name(spec.name) / f"seed-{seed}"
-            want = {
-                "algo": spec.base,
-                "seed": seed,
-                "scenario": settings["scenario"],
-                "n_envs": envs,
-                "env_kwargs": env_kwargs,
-                "safety": safety,
-            }
-            action, done = _inspect(run_dir, want, total)
-            kwargs = {
-                "algo": spec.base,
-                "scenario": settings["scenario"],
-                "timesteps": total,
-                "seed": seed,
-                "out": str(run_dir),
-                "n_envs": envs,
-                "hyperparams": str(hp_path) if hp_path else None,
-                "eval_freq": int(eval_freq if eval_freq is not None else settings["eval_freq"]),
-                "n_eval": n_eval,
-                "ckpt_freq": int(
-                    ckpt_freq
-                    if ckpt_freq is not None
-                    else eval_freq
-                    if eval_freq is not None
-                    else settings["ckpt_freq"]
-                ),
-                "progress_bar": False,
-                "safety": spec.safety,
-            }
-            plans.append(RunPlan(spec.name, seed, str(run_dir), action, kwargs, done))
+            action, done = _inspect(run_dir, cfg.identity(), cfg.total)
+            plans.append(RunPlan(spec.name, seed, str(run_dir), action, cfg, done))
     return plans
+
+
+def _algo_config(spec: AlgoSpec, settings: SweepSettings, seed: int, agents_dir: str | Path) -> TrainConfig:
+    """The training configuration of ``spec``'s runs (of ``seed``): the shipped agent's settings and ``settings``."""
+    shipped = shipped_settings(spec.base, agents_dir, spec.safety)
+    hp_path = settings.hyperparams.get(spec.name, settings.hyperparams.get(spec.base))
+    eval_freq = settings.eval_freq if settings.eval_freq is not None else shipped["eval_freq"]
+    ckpt_freq = settings.checkpoint_freq
+    if ckpt_freq is None:
+        ckpt_freq = settings.eval_freq if settings.eval_freq is not None else shipped["ckpt_freq"]
+    try:
+        return TrainConfig(
+            algo=spec.base,
+            scenario=shipped["scenario"],
+            timesteps=settings.timesteps if settings.timesteps is not None else int(shipped["timesteps_total"]),
+            seed=seed,
+            n_envs=settings.n_envs if settings.n_envs is not None else int(shipped["n_envs"]),
+            hyperparams=str(hp_path) if hp_path else None,
+            eval_freq=eval_freq,
+            eval_episodes=settings.eval_episodes,
+            checkpoint_freq=ckpt_freq,
+            safety=spec.safety,
+        )
+    except HyperparamError as exc:
+        raise ParamError("hyperparams", f"{{param}} {exc.file}: {exc.reason}") from None
+    except EnvKwargsError as exc:
+        where = str(hp_path or f"train/hyperparams/{spec.base}.yml")
+        raise ParamError("hyperparams", f"{{param}} {where}: env_wrapper: {exc.reason}") from None
 
 
 def _set_aside(run_dir: Path) -> Path:
@@ -478,16 +479,20 @@ def _set_aside(run_dir: Path) -> Path:
 
 
 # -- the jobs --------------------------------------------------------------------------------------------
-def train_run(kwargs: dict[str, Any], resume: bool, command: str | None = None) -> dict[str, Any]:
+def train_run(cfg: TrainConfig, out: str, resume: bool, command: str | None = None) -> dict[str, Any]:
     """Train (or resume) one run with :func:`train.trainer.train`; returns the facts of its ``model.json``.
 
     A module-level function, so that it can be a :class:`funnel_arm.experiments.executor.Job` in a worker
-    process or on Ray.
+    process or on Ray. A refusal names the train command's option, as the run's own command line would.
     """
+    from train.run_config import option
     from train.trainer import train
 
     hint = "run the same funnel-arm sweep command again to continue"
-    stem = train(**kwargs, resume=resume, command=command, resume_hint=hint, flags=TRAIN_FLAGS)
+    try:
+        stem = train(cfg, out, resume=resume, progress_bar=False, command=command, resume_hint=hint)
+    except ParamError as exc:  # told as by the run's command (funnel-arm train ...), which the sweep runs
+        raise ValueError(exc.naming(option(exc.param))) from None
     doc = json.loads(stem.with_suffix(".json").read_text())
     return {k: doc.get(k) for k in ("timesteps_done", "wall_time_s", "time_to_success", "training_violations")}
 
@@ -502,16 +507,16 @@ def sweep(
     out: str | Path,
     algos: list[AlgoSpec] | str,
     seeds: list[int] | str,
+    settings: SweepSettings | None = None,
     workers: int | None = None,
     ray_address: str | None = None,
     progress: TextIO | None | str = STDOUT,
-    **plan_kwargs: Any,
 ) -> tuple[list[RunPlan], list[Any]]:
     """Plan the sweep (:func:`plan_sweep`) and run what is not finished; returns ``(plans, job results)``.
 
     Parameters
     ----------
-    out, algos, seeds, **plan_kwargs
+    out, algos, seeds, settings
         As for :func:`plan_sweep`.
     workers, ray_address
         Where the runs train (:func:`funnel_arm.experiments.executor.iter_results`).
@@ -525,30 +530,22 @@ def sweep(
     KeyboardInterrupt
         Ctrl-C (each run being trained writes its checkpoint first; re-run the same command to continue).
     """
-    from runner.files import DirLock
-
     progress = _stream(progress)
     root = Path(out).expanduser()
     if not str(out).strip():
-        raise ValueError("--out: empty; give a directory")
+        raise ParamError("out", "{param}: empty; give a directory")
     if root.exists() and not root.is_dir():
-        raise ValueError(f"--out: {root.absolute()} is a file, not a directory")
-    with DirLock(root, "--out"):
-        return _sweep(root, algos, seeds, workers, ray_address, progress, **plan_kwargs)
+        raise ParamError("out", f"{{param}}: {root.absolute()} is a file, not a directory")
+    with lock_run_dir(root):
+        plans = plan_sweep(root, algos, seeds, settings)
+        return _run_sweep(root, plans, workers, ray_address, progress)
 
 
-def _sweep(
-    out: Path,
-    algos: list[AlgoSpec] | str,
-    seeds: list[int] | str,
-    workers: int | None,
-    ray_address: str | None,
-    progress: TextIO | None,
-    **plan_kwargs: Any,
+def _run_sweep(
+    out: Path, plans: list[RunPlan], workers: int | None, ray_address: str | None, progress: TextIO | None
 ) -> tuple[list[RunPlan], list[Any]]:
     from funnel_arm.experiments.executor import iter_results
 
-    plans = plan_sweep(out, algos, seeds, **plan_kwargs)
     todo = [p for p in plans if p.action != "skip"]
     jobs = _jobs(todo)
     it = iter_results(jobs, workers=workers, ray_address=ray_address)  # ValueError before any job runs
@@ -586,34 +583,14 @@ def _sweep(
     return plans, results
 
 
-def train_command(kwargs: dict[str, Any], resume: bool = False) -> str:
-    """The ``funnel-arm train`` command line that trains the run of ``kwargs`` (a :class:`RunPlan`'s)."""
-    k = kwargs
-    parts = [
-        f"funnel-arm train --algo {k['algo']} --scenario {k['scenario']} --timesteps {k['timesteps']}",
-        f"--seed {k['seed']} --out {shlex.quote(str(k['out']))} --n-envs {k['n_envs']}",
-        f"--eval-freq {k['eval_freq']} --eval-episodes {k['n_eval']} --checkpoint-freq {k['ckpt_freq']}",
-    ]
-    if k.get("hyperparams"):
-        parts.append(f"--hyperparams {shlex.quote(str(k['hyperparams']))}")
-    safety = k.get("safety") or SafetySpec()
-    if safety.residual:
-        parts.append(f"--residual {safety.residual} --residual-bound {float(safety.residual_bound)!r}")
-    if safety.filter_name:
-        parts.append(f"--filter {safety.filter_name}")
-    if resume:
-        parts.append("--resume")
-    return " ".join(parts + ["--no-progress"])
-
-
 def _jobs(todo: list[RunPlan]) -> list[Any]:
     from funnel_arm.experiments.executor import Job
 
     jobs = []
     for p in todo:
-        command = train_command(p.kwargs, p.action == "resume")
-        params = {"algo": p.algo, "seed": p.seed}
-        jobs.append(Job(train_run, (dict(p.kwargs), p.action == "resume", command), params=params))
+        resume = p.action == "resume"
+        command = p.config.to_command(p.out, resume)
+        jobs.append(Job(train_run, (p.config, p.out, resume, command), params={"algo": p.algo, "seed": p.seed}))
     return jobs
 
 
@@ -629,8 +606,10 @@ def _find_net_run(sdir: Path, seed: int) -> None:
     mj = sdir / NET_FILE
     if not mj.is_file():
         if (sdir / "distill.json").is_file():
-            raise ValueError(f"--runs: {sdir} has no {NET_FILE} (unfinished: continue it with funnel-arm distill)")
-        raise ValueError(f"--runs: {sdir} has no {NET_FILE} (not a distillation of funnel-arm distill)")
+            raise ParamError(
+                "runs", f"{{param}}: {sdir} has no {NET_FILE} (unfinished: continue it with funnel-arm distill)"
+            )
+        raise ParamError("runs", f"{{param}}: {sdir} has no {NET_FILE} (not a distillation of funnel-arm distill)")
     doc = _read_json(mj)
     cfg = doc.get("config") if isinstance(doc.get("config"), dict) else {}
     if doc.get("name") != NET_ALGO or cfg.get("seed") != seed:
@@ -639,7 +618,7 @@ def _find_net_run(sdir: Path, seed: int) -> None:
             f"{NET_ALGO}, seed {seed})"
         )
     if not mj.with_suffix(".npz").is_file():
-        raise ValueError(f"--runs: {mj.with_suffix('.npz')} not found")
+        raise ParamError("runs", f"{{param}}: {mj.with_suffix('.npz')} not found")
 
 
 def _model_file(algo: str, run_dir: Path) -> Path:
@@ -662,16 +641,17 @@ def find_runs(runs: str | Path) -> list[tuple[str, int, Path]]:
     """
     root = Path(runs)
     if not root.is_dir():
-        raise ValueError(f"--runs: {root} is not a directory")
+        raise ParamError("runs", f"{{param}}: {root} is not a directory")
     found: list[tuple[str, int, Path]] = []
     for adir in sorted(root.iterdir()):
         if adir.name.startswith("."):
             continue
         algo = NET_ALGO if adir.name == NET_ALGO else algo_of_dir(adir.name)
         if algo is None or not adir.is_dir():
-            raise ValueError(
-                f"--runs: {adir} is not an algorithm's directory of a sweep (ppo, sac-res, td3-res-filter, ..., "
-                f"or {NET_ALGO})"
+            raise ParamError(
+                "runs",
+                f"{{param}}: {adir} is not an algorithm's directory of a sweep (ppo, sac-res, td3-res-filter, ..., "
+                f"or {NET_ALGO})",
             )
         spec = parse_algos(algo)[0] if algo != NET_ALGO else None
         for sdir in sorted(adir.iterdir()):
@@ -679,7 +659,7 @@ def find_runs(runs: str | Path) -> list[tuple[str, int, Path]]:
                 continue
             head, _, num = sdir.name.partition("-")
             if head != "seed" or not num.isdigit() or not sdir.is_dir():
-                raise ValueError(f"--runs: {sdir} is not a run directory (seed-S)")
+                raise ParamError("runs", f"{{param}}: {sdir} is not a run directory (seed-S)")
             seed = int(num)
             if spec is None:
                 _find_net_run(sdir, seed)
@@ -687,7 +667,9 @@ def find_runs(runs: str | Path) -> list[tuple[str, int, Path]]:
                 continue
             mj = sdir / "model.json"
             if not mj.is_file():
-                raise ValueError(f"--runs: {sdir} has no model.json (unfinished: continue it with funnel-arm sweep)")
+                raise ParamError(
+                    "runs", f"{{param}}: {sdir} has no model.json (unfinished: continue it with funnel-arm sweep)"
+                )
             doc = _read_json(mj)
             safety = doc.get("safety") or {}
             if doc.get("algo") != spec.base or doc.get("seed") != seed or safety != spec.safety.to_dict():
@@ -699,10 +681,12 @@ def find_runs(runs: str | Path) -> list[tuple[str, int, Path]]:
             if not isinstance(done, int) or not isinstance(total, int) or done < total:
                 raise ValueError(f"{mj}: unfinished run ({done} of {total} steps): continue it with funnel-arm sweep")
             if not (sdir / "model.zip").is_file():
-                raise ValueError(f"--runs: {sdir / 'model.zip'} not found")
+                raise ParamError("runs", f"{{param}}: {sdir / 'model.zip'} not found")
             found.append((algo, seed, sdir))
     if not found:
-        raise ValueError(f"--runs: {root} holds no runs (ALGO/seed-S/model.json or {NET_ALGO}/seed-S/{NET_FILE})")
+        raise ParamError(
+            "runs", f"{{param}}: {root} holds no runs (ALGO/seed-S/model.json or {NET_ALGO}/seed-S/{NET_FILE})"
+        )
     return sorted(found, key=lambda t: (t[0], t[1]))
 
 

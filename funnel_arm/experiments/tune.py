@@ -936,6 +936,7 @@ def _objective(cfg: TuneConfig, lock: _FileLock, worker: int = 0) -> Callable[[A
     import optuna
     import yaml
 
+    from train.run_config import TrainConfig
     from train.trainer import train
 
     base_seed = int(_load_study(cfg).user_attrs.get("settings", {}).get("seed", cfg.seed))
@@ -994,20 +995,18 @@ def _objective(cfg: TuneConfig, lock: _FileLock, worker: int = 0) -> Callable[[A
                 return not budget_spent
 
             try:
-                train(
-                    cfg.algo,
-                    cfg.scenario,
-                    cfg.timesteps,
-                    seed,
-                    run_dir,
-                    hyperparams=hp_path,
+                run_cfg = TrainConfig(
+                    algo=cfg.algo,
+                    scenario=cfg.scenario,
+                    timesteps=cfg.timesteps,
+                    seed=seed,
+                    hyperparams=str(hp_path),
                     eval_freq=eval_freq,
-                    n_eval=cfg.eval_episodes,
-                    ckpt_freq=0,
-                    progress_bar=False,
-                    command=f"{cfg.command} (trial {trial.number}, seed {seed})" if cfg.command else None,
-                    on_evaluation=on_evaluation,
+                    eval_episodes=cfg.eval_episodes,
+                    checkpoint_freq=0,
                 )
+                command = f"{cfg.command} (trial {trial.number}, seed {seed})" if cfg.command else None
+                train(run_cfg, run_dir, progress_bar=False, on_evaluation=on_evaluation, command=command)
             except (AssertionError, ValueError) as exc:  # as zoo: settings whose training diverges (NaN) are pruned
                 trial.set_user_attr("error", _one_line(f"seed {seed}: {type(exc).__name__}: {exc}")[:500])
                 raise optuna.TrialPruned(f"training failed: {exc}") from None
