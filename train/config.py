@@ -21,6 +21,7 @@ __all__ = [
     "HYPERPARAMS_DIR",
     "WRAPPER_PATH",
     "load_hyperparams",
+    "read_hyperparams",
     "split_hyperparams",
     "parse_kwargs_string",
     "linear_schedule",
@@ -76,11 +77,21 @@ def load_hyperparams(algo: str, path: str | Path | None = None) -> dict[str, Any
     dict
         The raw entry (strings such as ``policy_kwargs`` not yet parsed).
     """
-    import yaml
-
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {list(ALGOS)}, got {algo!r}")
-    path = Path(path) if path is not None else HYPERPARAMS_DIR / f"{algo}.yml"
+    return read_hyperparams(Path(path) if path is not None else HYPERPARAMS_DIR / f"{algo}.yml")
+
+
+def read_hyperparams(path: Path) -> dict[str, Any]:
+    """The ``FunnelArm-v0`` entry of the zoo-format file ``path`` (:func:`load_hyperparams` without the algorithm).
+
+    Raises
+    ------
+    ValueError
+        Naming the file: missing, unreadable, not YAML, or without a ``FunnelArm-v0`` mapping.
+    """
+    import yaml
+
     try:
         with open(path) as fh:
             data = yaml.safe_load(fh)

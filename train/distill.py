@@ -250,10 +250,10 @@ def _torch_mlp(hidden: Sequence[int]) -> Any:
 
 
 def fit(
-    X: NDArray, y: NDArray, mean: NDArray, std: NDArray, hidden: Sequence[int], steps: int, lr: float,
-    batch: int, seed: int, init: MLP | None = None,
-) -> MLP:  # fmt: skip
-    """``steps`` Adam steps of the mean squared error on minibatches of ``(X, y)``, from ``init`` if given.
+    X: NDArray, y: NDArray, mean: NDArray, std: NDArray, config: DistillConfig, seed: int, init: MLP | None = None
+) -> MLP:
+    """``config.steps`` Adam steps of the mean squared error on minibatches of ``config.batch`` rows of ``(X, y)``
+    (an MLP of ``config.hidden``, learning rate ``config.lr``), from ``init`` if given.
 
     One torch thread; the initial weights (without ``init``) and the minibatches come from a generator
     seeded by ``seed``, so a fit is repeatable bit for bit on one machine.
@@ -264,7 +264,7 @@ def fit(
     gen = torch.Generator().manual_seed(int(seed))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
-        model = _torch_mlp(hidden)
+        model = _torch_mlp(config.hidden)
     linears = [m for m in model if isinstance(m, torch.nn.Linear)]
     if init is not None:
         with torch.no_grad():
@@ -273,10 +273,10 @@ def fit(
                 lin.bias.copy_(torch.from_numpy(b))
     xt = (torch.from_numpy(np.asarray(X, np.float32)) - torch.from_numpy(mean)) / torch.from_numpy(std)
     yt = torch.from_numpy(np.asarray(y, np.float32))[:, None]
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     n = xt.shape[0]
-    for _ in range(int(steps)):
-        idx = torch.randint(n, (int(batch),), generator=gen)
+    for _ in range(int(config.steps)):
+        idx = torch.randint(n, (int(config.batch),), generator=gen)
         loss = torch.mean((model(xt[idx]) - yt[idx]) ** 2)
         opt.zero_grad()
         loss.backward()
@@ -470,8 +470,9 @@ def dagger(
         X = np.concatenate([d["X"] for d in data])
         y = np.concatenate([d["y"] for d in data])
         t1 = time.perf_counter()
-        net = fit(X, y, mean, std, config.hidden, config.steps, config.lr, config.batch,
-                  seed=int(np.random.default_rng([config.seed, r, 1]).integers(2**62)), init=net)  # fmt: skip
+        net = fit(
+            X, y, mean, std, config, seed=int(np.random.default_rng([config.seed, r, 1]).integers(2**62)), init=net
+        )
         t_fit = time.perf_counter() - t1
         pred = net(X)
         info = {"round": r, "beta": config.beta(r), "episodes": len(episodes), "labels": int(len(new["y"])),

@@ -29,7 +29,7 @@ from typing import Any
 from baselines.safety.spec import SafetySpec
 from funnel_env.errors import ParamError
 from runner.seeds import ALGOS, ENV_ID, TRAIN_SEED_LIMIT
-from train.config import SCHEDULE_KEYS, load_hyperparams, split_hyperparams
+from train.config import HYPERPARAMS_DIR, SCHEDULE_KEYS, read_hyperparams, split_hyperparams
 
 __all__ = [
     "COMMAND_PARAMS",
@@ -250,7 +250,7 @@ class TrainConfig:
         cls = algo_class(self.algo)
         hp_name = str(self.hyperparams or f"train/hyperparams/{self.algo}.yml")
         try:
-            hp_raw = load_hyperparams(self.algo, self.hyperparams)
+            hp_raw = read_hyperparams(Path(self.hyperparams or HYPERPARAMS_DIR / f"{self.algo}.yml"))
             hp = split_hyperparams(hp_raw)
         except ValueError as exc:
             raise HyperparamError(hp_name, str(exc), str(exc)) from None

@@ -12,13 +12,14 @@ import time
 from pathlib import Path
 
 from funnel_arm.commands.argtypes import int_at_least
-from funnel_arm.experiments.tune import JOURNAL_SCHEME, StorageError, TuneConfig, redact, tune
+from funnel_arm.experiments.tune import JOURNAL_SCHEME, MAX_SEEDS_PER_TRIAL, StorageError, TuneConfig, redact, tune
 from funnel_env.extras import require_extra
 from runner.seeds import ALGOS, TRAIN_SEED_LIMIT
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["MAX_SEEDS_PER_TRIAL", "PARAM_FLAGS", "add_arguments", "run"]
 
-MAX_SEEDS_PER_TRIAL = 100
+PARAM_FLAGS = {"study": "--study-name"}
+"""The fields of :class:`~funnel_arm.experiments.tune.TuneConfig` not spelled as their option."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -70,20 +71,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm tune``."""
     require_extra("optuna", "yaml", "stable_baselines3", "torch", what="tuning")
-    if not 0 <= args.seed < TRAIN_SEED_LIMIT:
-        raise ValueError(f"--seed must be an integer in [0, {TRAIN_SEED_LIMIT}), got {args.seed}")
-    if args.seeds_per_trial > MAX_SEEDS_PER_TRIAL:
-        raise ValueError(f"--seeds-per-trial must be in [1, {MAX_SEEDS_PER_TRIAL}], got {args.seeds_per_trial}")
-    if args.evaluations > args.timesteps:
-        raise ValueError(f"--evaluations must be at most --timesteps ({args.timesteps}), got {args.evaluations}")
-    try:
-        from funnel_env.scenarios import get_scenario
-
-        get_scenario(args.scenario)
-    except ValueError as exc:
-        raise ValueError(f"--scenario: {exc}") from None
-    if args.study_name is not None and not args.study_name.strip():
-        raise ValueError("--study-name must not be empty")
     argv = [redact(a) if a == args.storage else a for a in sys.argv[1:]]  # no password in the records
     command = "funnel-arm " + " ".join(shlex.quote(a) for a in argv) if sys.argv else None
     cfg = TuneConfig(

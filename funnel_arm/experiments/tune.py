@@ -52,8 +52,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from funnel_env.errors import ParamError
 from runner.seeds import ALGOS, ENV_ID, TRAIN_SEED_LIMIT
 from train.config import load_hyperparams, parse_kwargs_string
+from train.run_config import MultiParamError, option
 
 __all__ = [
     "STUDY_FILE",
@@ -61,6 +63,7 @@ __all__ = [
     "STORAGE_FILE",
     "JOURNAL_SCHEME",
     "STARTUP_TRIALS",
+    "MAX_SEEDS_PER_TRIAL",
     "SEARCH_SPACES",
     "SHIPPED_PARAMS",
     "TuneConfig",
@@ -98,6 +101,8 @@ RMS_CAP = 1.0
 """RMS errors (rad) above this, or not finite, count as this in the objective."""
 MAX_RETRY = 3
 """How often a trial whose worker died is run again."""
+MAX_SEEDS_PER_TRIAL = 100
+"""Most agents (training seeds) per trial."""
 
 _NET_ARCH_PPO = {"tiny": [64], "small": [64, 64], "medium": [256, 256]}
 _NET_ARCH_OFF = {"small": [64, 64], "medium": [256, 256], "big": [400, 300]}
@@ -217,6 +222,13 @@ class TuneConfig:
         own ``study_dir`` (its trials' runs, ``trials.csv``, ``best.yml``).
     study : str, optional
         The study's name in its storage (default ``funnel-arm-ALGO``).
+
+    Raises
+    ------
+    ParamError
+        Naming the field of a bad value: a seed outside the training range, more than
+        :data:`MAX_SEEDS_PER_TRIAL` seeds per trial, more evaluations than steps, an unknown scenario, an empty
+        study name (the counts' lower bounds are the command line's).
     """
 
     algo: str
@@ -232,6 +244,28 @@ class TuneConfig:
     command: str | None = None
     storage: str | None = None
     study: str | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.seed, bool) or not (isinstance(self.seed, int) and 0 <= self.seed < TRAIN_SEED_LIMIT):
+            raise ParamError("seed", f"{{param}} must be an integer in [0, {TRAIN_SEED_LIMIT}), got {self.seed!r}")
+        if not 1 <= self.seeds_per_trial <= MAX_SEEDS_PER_TRIAL:
+            raise ParamError(
+                "seeds_per_trial", f"{{param}} must be in [1, {MAX_SEEDS_PER_TRIAL}], got {self.seeds_per_trial!r}"
+            )
+        if self.evaluations > self.timesteps:
+            raise MultiParamError(
+                "evaluations",
+                f"{{param}} must be at most {{timesteps}} ({self.timesteps}), got {self.evaluations!r}",
+                ("timesteps",),
+            )
+        from funnel_env.scenarios import get_scenario
+
+        try:
+            get_scenario(self.scenario)
+        except ValueError as exc:
+            raise ParamError("scenario", f"{{param}}: {exc}") from None
+        if self.study is not None and not self.study.strip():
+            raise ParamError("study", "{param} must not be empty")
 
     def name(self) -> str:
         """The study's name in its storage: ``study``, default :func:`study_name` of ``algo``."""
@@ -250,13 +284,8 @@ class TuneConfig:
         return [(base + number * k + j) % TRAIN_SEED_LIMIT for j in range(k)]
 
 
-_CHECKED = (  # settings a continued study must share: (key, flag)
-    ("timesteps", "--timesteps"),
-    ("scenario", "--scenario"),
-    ("evaluations", "--evaluations"),
-    ("eval_episodes", "--eval-episodes"),
-    ("seeds_per_trial", "--seeds-per-trial"),
-)
+_CHECKED = ("timesteps", "scenario", "evaluations", "eval_episodes", "seeds_per_trial")
+"""The settings a continued study must share (its other settings are ``algo`` and the name)."""
 _SETTING_DEFAULTS = {"seeds_per_trial": 1}  # settings added later: what a study recorded before them used
 
 
@@ -397,12 +426,12 @@ def _read_studies(db: Path) -> list[tuple[str, dict[str, Any]]]:
     try:
         con = sqlite3.connect(f"{db.resolve().as_uri()}?mode=ro", uri=True)
     except sqlite3.Error as exc:
-        raise ValueError(f"--study-dir: cannot open {db} ({exc})") from None
+        raise ParamError("study_dir", f"{{param}}: cannot open {db} ({exc})") from None
     try:
         studies = con.execute("SELECT study_id, study_name FROM studies").fetchall()
         attrs = con.execute("SELECT study_id, value_json FROM study_user_attributes WHERE key = 'settings'").fetchall()
     except sqlite3.Error as exc:
-        raise ValueError(f"--study-dir: {db} is not an Optuna study database ({exc})") from None
+        raise ParamError("study_dir", f"{{param}}: {db} is not an Optuna study database ({exc})") from None
     finally:
         con.close()
     settings = {}
@@ -421,26 +450,30 @@ def check_study_dir(cfg: TuneConfig) -> None:
     ------
     StorageError
         If ``cfg.storage`` cannot be opened (see :func:`open_storage`).
-    ValueError
-        Naming ``--study-dir`` if it is a file, cannot be written, holds a database that is not an Optuna
+    ParamError
+        Naming ``study_dir`` if it is a file, cannot be written, holds a database that is not an Optuna
         study, trials without a database, or (with ``cfg.storage``) a local study or the trials of another
-        storage's study; ``--algo`` if its study is another algorithm's; the flag of a setting
-        (``--timesteps``, ``--scenario``, ``--evaluations``, ``--eval-episodes``, ``--seeds-per-trial``) its
-        study was run with otherwise.
+        storage's study; ``algo`` if its study is another algorithm's; the setting (``timesteps``,
+        ``scenario``, ``evaluations``, ``eval_episodes``, ``seeds_per_trial``) its study was run with otherwise.
     """
     d = Path(cfg.study_dir)
     if d.exists() and not d.is_dir():
-        raise ValueError(f"--study-dir: {d} is a file, not a directory")
+        raise ParamError("study_dir", f"{{param}}: {d} is a file, not a directory")
     db = d / STUDY_FILE
     if _shared(cfg):
         if db.exists():
-            raise ValueError(f"--study-dir: {d} holds a local study ({STUDY_FILE}); choose another --study-dir")
+            raise ParamError(
+                "study_dir", f"{{param}}: {d} holds a local study ({STUDY_FILE}); choose another {{param}}"
+            )
         marker = _read_marker(d)
         if marker is None and (d / TRIALS_DIR).exists():
-            raise ValueError(f"--study-dir: {d} holds {TRIALS_DIR}/ of an unknown study; choose another --study-dir")
-        mixed = ValueError(
-            f"--study-dir: {d} holds the trials of the study {(marker or {}).get('study')!r} in "
-            f"{(marker or {}).get('storage')}; choose another --study-dir"
+            raise ParamError(
+                "study_dir", f"{{param}}: {d} holds {TRIALS_DIR}/ of an unknown study; choose another {{param}}"
+            )
+        mixed = ParamError(
+            "study_dir",
+            f"{{param}}: {d} holds the trials of the study {(marker or {}).get('study')!r} in "
+            f"{(marker or {}).get('storage')}; choose another {{param}}",
         )
         if marker is not None and {k: marker.get(k) for k in ("storage", "study")} != {
             k: v for k, v in _marker(cfg, None).items() if k != "uid"
@@ -459,26 +492,32 @@ def check_study_dir(cfg: TuneConfig) -> None:
     else:
         studies = _read_studies(db) if db.exists() else []
         if not db.exists() and (d / TRIALS_DIR).exists():
-            raise ValueError(f"--study-dir: {d} holds {TRIALS_DIR}/ but no {STUDY_FILE}; choose another --study-dir")
+            raise ParamError(
+                "study_dir", f"{{param}}: {d} holds {TRIALS_DIR}/ but no {STUDY_FILE}; choose another {{param}}"
+            )
         where = str(db)
+    place = "study_name" if _shared(cfg) else "study_dir"  # the command's name of what to choose anew
     for name, settings in studies:
         other = settings.get("algo", name)
         if name != cfg.name() or other != cfg.algo:
-            raise ValueError(
-                f"--algo {cfg.algo}: {where} holds the study {name!r} of {other}; continue it with --algo {other} "
-                "or choose another " + ("--study-name" if _shared(cfg) else "--study-dir")
+            raise MultiParamError(
+                "algo",
+                f"{{param}} {cfg.algo}: {where} holds the study {name!r} of {other}; continue it with {{param}} "
+                f"{other} or choose another {{{place}}}",
+                (place,),
             )
         if settings:
             settings = {**_SETTING_DEFAULTS, **settings}
-        for key, flag in _CHECKED:
+        for key in _CHECKED:
             if key in settings and settings[key] != getattr(cfg, key):
-                raise ValueError(
-                    f"{flag} {getattr(cfg, key)}: the study {name!r} in {where} was run with {flag} {settings[key]}; "
-                    "continue it with the same value or choose another "
-                    + ("--study-name" if _shared(cfg) else "--study-dir")
+                raise MultiParamError(
+                    key,
+                    f"{{param}} {getattr(cfg, key)}: the study {name!r} in {where} was run with {{param}} "
+                    f"{settings[key]}; continue it with the same value or choose another {{{place}}}",
+                    (place,),
                 )
     if d.exists() and not _writable(d):
-        raise ValueError(f"--study-dir: cannot write in {d}")
+        raise ParamError("study_dir", f"{{param}}: cannot write in {d}")
 
 
 def _writable(d: Path) -> bool:
@@ -648,7 +687,7 @@ def _read_marker(d: Path) -> dict[str, Any] | None:
     except FileNotFoundError:
         return None
     except (OSError, ValueError) as exc:
-        raise ValueError(f"--study-dir: cannot read {d / STORAGE_FILE} ({exc})") from None
+        raise ParamError("study_dir", f"{{param}}: cannot read {d / STORAGE_FILE} ({exc})") from None
 
 
 class _FileLock:
@@ -1266,7 +1305,8 @@ def summarize(cfg: TuneConfig, top: int = 5, log: Callable[[str], None] = print)
     path = Path(cfg.study_dir) / BEST_FILE
     text = _best_yaml(cfg, best, counts, study.user_attrs.get("command"))
     atomic_write(path, lambda p: p.write_text(text))
-    log(f"wrote {path} (trial {best.number}); train with: funnel-arm train --algo {cfg.algo} --hyperparams {path} ...")
+    train = f"funnel-arm train {option('algo')} {cfg.algo} {option('hyperparams')} {path}"
+    log(f"wrote {path} (trial {best.number}); train with: {train} ...")
     return {
         "counts": counts,
         "best": {"number": best.number, "value": best.value, "params": dict(best.params)},
@@ -1299,9 +1339,10 @@ def _best_yaml(cfg: TuneConfig, best: Any, counts: dict[str, int], first: str | 
             else f"trained on seeds {' '.join(map(str, a['seeds']))}, {a.get('wall_time_s')} s in all; "
             "the worst seed's values)."
         ),
-        f"# Study: {first or 'funnel-arm tune --algo ' + cfg.algo}",
+        f"# Study: {first or 'funnel-arm tune ' + option('algo') + ' ' + cfg.algo}",
         *([f"# Summarised by: {cfg.command}"] if cfg.command and cfg.command != first else []),
-        f"# Train with it: funnel-arm train --algo {cfg.algo} --hyperparams {cfg.study_dir / BEST_FILE} --out RUN",
+        f"# Train with it: funnel-arm train {option('algo')} {cfg.algo} {option('hyperparams')} "
+        f"{cfg.study_dir / BEST_FILE} {option('out')} RUN",
     ]
     return "\n".join(lines) + "\n" + yaml.safe_dump({ENV_ID: entry}, sort_keys=False)
 
