@@ -28,6 +28,7 @@ from typing import Any
 
 from baselines.safety.spec import SafetySpec
 from funnel_env.errors import ParamError
+from funnel_env.vector import MAX_ARM_STEPS
 from runner.seeds import ALGOS, ENV_ID, TRAIN_SEED_LIMIT
 from train.config import HYPERPARAMS_DIR, SCHEDULE_KEYS, read_hyperparams, split_hyperparams
 
@@ -176,7 +177,8 @@ class TrainConfig:
     seed : int
         ``0 <= seed < TRAIN_SEED_LIMIT``; sub-environment ``i`` is seeded with ``seed + i``.
     n_envs : int, optional
-        Parallel environments, >= 1 (default: the file's ``n_envs``).
+        Parallel environments, in ``[1, MAX_ARM_STEPS]`` (:data:`funnel_env.vector.MAX_ARM_STEPS`; default: the
+        file's ``n_envs``).
     hyperparams : str or Path, optional
         A zoo-format file (default ``train/hyperparams/<algo>.yml``); kept as the string it is given as.
     eval_freq : int
@@ -205,7 +207,7 @@ class TrainConfig:
     timesteps: int | None = None
     seed: int = 0
     n_envs: int | None = None
-    hyperparams: str | None = None
+    hyperparams: str | Path | None = None
     eval_freq: int = 10_000
     eval_episodes: int = 20
     checkpoint_freq: int = 10_000
@@ -225,7 +227,10 @@ class TrainConfig:
         _int_at_least("eval_episodes", self.eval_episodes, 1)
         _int_at_least("checkpoint_freq", self.checkpoint_freq, 0)
         _int_at_least("timesteps", self.timesteps, 1, optional=True)
-        _int_at_least("n_envs", self.n_envs, 1, optional=True)
+        if self.n_envs is not None and (
+            isinstance(self.n_envs, bool) or not isinstance(self.n_envs, int) or not 1 <= self.n_envs <= MAX_ARM_STEPS
+        ):
+            raise ParamError("n_envs", f"{{param}} must be an integer in [1, {MAX_ARM_STEPS}], got {self.n_envs!r}")
         if self.algo not in ALGOS:
             raise ParamError("algo", f"{{param}} must be one of {list(ALGOS)}, got {self.algo!r}")
         if self.hyperparams is not None:
@@ -250,7 +255,9 @@ class TrainConfig:
         cls = algo_class(self.algo)
         hp_name = str(self.hyperparams or f"train/hyperparams/{self.algo}.yml")
         try:
-            hp_raw = read_hyperparams(Path(self.hyperparams or HYPERPARAMS_DIR / f"{self.algo}.yml"))
+            hp_raw = read_hyperparams(
+                Path(self.hyperparams) if self.hyperparams else HYPERPARAMS_DIR / f"{self.algo}.yml"
+            )
             hp = split_hyperparams(hp_raw)
         except ValueError as exc:
             raise HyperparamError(hp_name, str(exc), str(exc)) from None
@@ -302,7 +309,7 @@ class TrainConfig:
             "eval_freq": self.eval_freq,
             "eval_episodes": self.eval_episodes,
             "checkpoint_freq": self.checkpoint_freq,
-            "hyperparams": shlex.quote(self.hyperparams) if self.hyperparams else None,
+            "hyperparams": shlex.quote(str(self.hyperparams)) if self.hyperparams else None,
             "env_kwarg": [shlex.quote(f"{k}={_yaml_value(v)}") for k, v in self.env_overrides.items()] or None,
             "residual": self.safety.residual,
             "residual_bound": repr(float(self.safety.residual_bound)) if self.safety.residual else None,
