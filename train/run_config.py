@@ -21,13 +21,15 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 import shlex
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from baselines.safety.spec import SafetySpec
-from funnel_env.errors import ParamError
+from funnel_env.errors import PARAM, ParamError
 from funnel_env.vector import MAX_ARM_STEPS
 from runner.seeds import ALGOS, ENV_ID, TRAIN_SEED_LIMIT
 from train.config import HYPERPARAMS_DIR, SCHEDULE_KEYS, read_hyperparams, split_hyperparams
@@ -60,30 +62,27 @@ def option(param: str) -> str:
     return "--" + param.replace("_", "-")
 
 
+_OTHER = re.compile(r"\{param:([A-Za-z_][A-Za-z0-9_]*)\}")
+"""Where a message names another parameter: ``{param:NAME}``."""
+
+
 class MultiParamError(ParamError):
-    """A ParamError whose message names other parameters of the same call too (``{name}`` in its template).
+    """A ParamError whose message names other parameters of the same call too, ``{param:NAME}`` in its template.
 
-    ``{param}`` stands for :attr:`param`, ``{NAME}`` for each of :attr:`others`; they are named as
-    :attr:`param` is: by their names (``str()``), or, where the command line tells :attr:`param` as its
-    option (:meth:`naming` with a flag), each by its option (:func:`option`)::
+    The other parameters are named as :attr:`param` is: by their names (``str()``); on the command line by the
+    flags of the command's map when :meth:`naming` is given it, else (told with a flag) by their options
+    (:func:`option`)::
 
-        MultiParamError("out", "{param}: holds a run; continue it with {resume}", ("resume",))
+        MultiParamError("out", "{param}: holds a run; continue it with {param:resume}")
         # Python: "out: holds a run; continue it with resume"; the command line: "--out: ... with --resume"
     """
 
-    def __init__(self, param: str, template: str, others: tuple[str, ...] = ()) -> None:
-        self.others = tuple(others)
-        super().__init__(param, template)
-
-    def naming(self, name: str) -> str:
-        """The message with ``name`` for :attr:`param` and the others named alike (their options for a flag)."""
-        text = super().naming(name)
-        for other in self.others:
-            text = text.replace("{" + other + "}", option(other) if name.startswith("-") else other)
-        return text
-
-    def __reduce__(self) -> tuple[type[MultiParamError], tuple[str, str, tuple[str, ...]]]:  # type: ignore[override]
-        return (type(self), (self.param, self.template, self.others))
+    def naming(self, name: str, others: Mapping[str, str] | None = None) -> str:
+        """The message with ``name`` for :attr:`param` and each other parameter named alike."""
+        if others is None and name.startswith("-"):  # told with a flag, without the command's map
+            others = {o: option(o) for o in _OTHER.findall(self.template)}
+        text = _OTHER.sub(lambda m: (others or {}).get(m.group(1), m.group(1)), self.template)
+        return text.replace(PARAM, name)
 
 
 class EnvKwargsError(ParamError):

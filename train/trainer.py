@@ -183,9 +183,8 @@ def check_run_dir(out: str | Path, resume: bool) -> Path:
         if old:
             raise MultiParamError(
                 "out",
-                f"{{param}}: {out} already holds a training run ({', '.join(old)}); continue it with {{resume}} "
-                "or choose another {param}",
-                ("resume",),
+                f"{{param}}: {out} already holds a training run ({', '.join(old)}); continue it with "
+                "{param:resume} or choose another {param}",
             )
     try:
         out.mkdir(parents=True, exist_ok=True)

@@ -84,15 +84,15 @@ def _run_seeds(args: argparse.Namespace, config: Any) -> int:
     from tqdm.auto import tqdm
 
     from funnel_arm.experiments.sweep import parse_seeds
-    from runner.files import DirLock
     from train.distill import dagger, seed_runs
+    from train.runs import lock_run_dir
 
     if args.seed is not None:
         raise ValueError("--seeds: cannot be combined with --seed")
     seeds = parse_seeds(args.seeds)
     t0 = time.time()
     seed_runs(config, args.out, seeds)  # every seed's directory checked before anything is written
-    with DirLock(args.out, "--out"):
+    with lock_run_dir(args.out):
         runs = seed_runs(config, args.out, seeds)
         per_run = config.rounds * config.episodes
         bar = tqdm(total=len(runs) * per_run, initial=sum(done for _, _, done in runs) * config.episodes,
@@ -102,7 +102,7 @@ def _run_seeds(args: argparse.Namespace, config: Any) -> int:
                 bar.write(f"seed {cfg.seed}: finished ({run_dir / 'mpc_net.json'}), skipped")
                 continue
             t1 = time.time()
-            with DirLock(run_dir, "--out"):
+            with lock_run_dir(run_dir):
                 _, meta = dagger(cfg, run_dir, _mapper(args.workers, args.ray_address, bar),
                                  command=distill_command(cfg, run_dir), log=bar.write)  # fmt: skip
             bar.write(f"seed {cfg.seed}: wrote {run_dir / 'mpc_net.json'}: {meta['labels']} labels, "
@@ -118,8 +118,8 @@ def run(args: argparse.Namespace) -> int:
     require_extra("casadi", "torch", what="funnel-arm distill")
     from tqdm.auto import tqdm
 
-    from runner.files import DirLock
     from train.distill import DistillConfig, check_out, dagger
+    from train.runs import lock_run_dir
 
     config = DistillConfig(
         rounds=args.rounds,
@@ -136,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
         return _run_seeds(args, config)
     command = "funnel-arm distill " + " ".join(shlex.quote(a) for a in sys.argv[2:])
     t0 = time.time()
-    with DirLock(args.out, "--out"):
+    with lock_run_dir(args.out):
         done = check_out(config, args.out)
         bar = tqdm(total=config.rounds * config.episodes, initial=done * config.episodes, desc="episodes labelled",
                    unit="episode", file=sys.stderr)  # fmt: skip

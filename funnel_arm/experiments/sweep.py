@@ -275,8 +275,7 @@ def parse_hyperparams(items: list[str], algos: list[AlgoSpec]) -> dict[str, Path
         if key not in names:
             raise MultiParamError(
                 "hyperparams",
-                f"{{param}} {it!r}: {key!r} is not an algorithm of {{algos}} ({', '.join(sorted(names))})",
-                ("algos",),
+                f"{{param}} {it!r}: {key!r} is not an algorithm of {{param:algos}} ({', '.join(sorted(names))})",
             )
         if key in out:
             raise ParamError("hyperparams", f"{{param}}: {key!r} is given twice")

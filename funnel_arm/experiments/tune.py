@@ -255,8 +255,7 @@ class TuneConfig:
         if self.evaluations > self.timesteps:
             raise MultiParamError(
                 "evaluations",
-                f"{{param}} must be at most {{timesteps}} ({self.timesteps}), got {self.evaluations!r}",
-                ("timesteps",),
+                f"{{param}} must be at most {{param:timesteps}} ({self.timesteps}), got {self.evaluations!r}",
             )
         from funnel_env.scenarios import get_scenario
 
@@ -503,8 +502,7 @@ def check_study_dir(cfg: TuneConfig) -> None:
             raise MultiParamError(
                 "algo",
                 f"{{param}} {cfg.algo}: {where} holds the study {name!r} of {other}; continue it with {{param}} "
-                f"{other} or choose another {{{place}}}",
-                (place,),
+                f"{other} or choose another {{param:{place}}}",
             )
         if settings:
             settings = {**_SETTING_DEFAULTS, **settings}
@@ -513,8 +511,7 @@ def check_study_dir(cfg: TuneConfig) -> None:
                 raise MultiParamError(
                     key,
                     f"{{param}} {getattr(cfg, key)}: the study {name!r} in {where} was run with {{param}} "
-                    f"{settings[key]}; continue it with the same value or choose another {{{place}}}",
-                    (place,),
+                    f"{settings[key]}; continue it with the same value or choose another {{param:{place}}}",
                 )
     if d.exists() and not _writable(d):
         raise ParamError("study_dir", f"{{param}}: cannot write in {d}")
