@@ -161,12 +161,12 @@ def test_bad_runs_csv_is_one_line(tmp_path, cli, user_error):
 
 
 def test_compare_runs_of_a_tiny_sweep_then_aggregate_reproduces_it(tmp_path, make_tiny_hyperparams, cli, user_error):
-    from funnel_arm.experiments.sweep import sweep
+    from funnel_arm.experiments.sweep import SweepSettings, sweep
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
-    kw = {"timesteps": 128, "eval_freq": 64, "ckpt_freq": 64, "n_envs": 2, "n_eval": 2}
-    _, results = sweep(tmp_path / "runs", "ppo,ppo+filter", "0-1", workers=0, progress=None, hyperparams={"ppo": hp},
-                       **kw)  # fmt: skip
+    settings = SweepSettings(timesteps=128, eval_freq=64, checkpoint_freq=64, n_envs=2, hyperparams={"ppo": hp},
+                             eval_episodes=2)  # fmt: skip
+    _, results = sweep(tmp_path / "runs", "ppo,ppo+filter", "0-1", settings, workers=0, progress=None)
     assert all(r.ok for r in results), [r.error for r in results]
     common = ["--episodes-random", "3", "--episodes-mismatch", "2", "--horizon", "0.3", "--workers", "0"]
     rc, out, err = cli(["compare", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "res"), *common])

@@ -42,11 +42,11 @@ from typing import Any, TextIO
 
 from baselines.safety.spec import SafetySpec
 from funnel_arm.experiments.evaluate import TABLE_COLUMNS
-from funnel_env.errors import ParamError
+from funnel_env.errors import PARAM, ParamError
 from runner.agents import AGENTS_DIR, shipped_agents
 from runner.files import write_csv
 from runner.seeds import ALGOS, TRAIN_SEED_LIMIT
-from train.run_config import EnvKwargsError, HyperparamError, MultiParamError, TrainConfig
+from train.run_config import EnvKwargsError, HyperparamError, MultiParamError, TrainConfig, option
 from train.runs import identity_mismatch, lock_run_dir
 
 __all__ = [
@@ -709,6 +709,30 @@ RUNS_COLUMNS = (
 """The columns of ``runs.csv`` (``compare --runs``): one row per run (or reference policy) and scenario."""
 
 
+def _resolve(ref: str, label: str | None, param: str) -> Any:
+    """:func:`runner.rollout.resolve_policy` of a reference given as ``param`` (``runs``, ``policies``), whose
+    refusal of the name is a ParamError naming ``param`` (a user policy's: the train command's ``policy``)."""
+    import inspect
+
+    from runner.rollout import resolve_policy
+
+    if "flag" in inspect.signature(resolve_policy).parameters:  # a resolver told how to name its reference
+        try:  # (given PARAM, its message is a template)
+            return resolve_policy(ref, label, flag=PARAM, user_flag=option("policy"))
+        except ParamError:
+            raise
+        except ValueError as exc:
+            if PARAM not in str(exc):
+                raise
+            raise ParamError(param, str(exc)) from None
+    try:  # a resolver that raises a ParamError of its own parameter, ``policy``
+        return resolve_policy(ref, label)
+    except ParamError as exc:
+        if exc.param != "policy":
+            raise
+        raise ParamError(param, exc.template) from None
+
+
 def evaluate_run(ref: str, label: str, seeds: dict[str, list[int]], dt: float, horizon: float | None) -> dict[str, Any]:
     """Evaluate one policy or saved agent on the held-out ``seeds`` of each scenario (a job of :func:`evaluate_runs`).
 
@@ -717,9 +741,9 @@ def evaluate_run(ref: str, label: str, seeds: dict[str, list[int]], dt: float, h
     dict
         ``{scenario: {"summary": aggregate summary, "episodes": per-episode metrics, "seeds": seeds}}``.
     """
-    from runner.rollout import resolve_policy, run_episodes
+    from runner.rollout import run_episodes
 
-    spec = resolve_policy(ref, label, flag="--runs", user_flag="--policy")
+    spec = _resolve(ref, label, "runs")
     out = {}
     for sc, sc_seeds in seeds.items():
         b = run_episodes(spec, sc, sc_seeds, horizon=horizon, dt=dt)
@@ -787,18 +811,17 @@ def evaluate_runs(
         be loaded (naming its file) or a failed evaluation.
     """
     from funnel_arm.experiments.executor import Job, iter_results
-    from runner.rollout import resolve_policy
     from train.runs import read_eval_rows
 
     progress = _stream(progress)
     found = find_runs(runs)
     for ref in references:
-        resolve_policy(ref, flag="--policies", user_flag="--policy")
+        _resolve(ref, None, "policies")
     docs = {}
     for algo, seed, d in found:
         # every model loads
         model = _model_file(algo, d)
-        resolve_policy(str(model), f"{algo}/seed-{seed}", flag="--runs", user_flag="--policy")
+        _resolve(str(model), f"{algo}/seed-{seed}", "runs")
         docs[(algo, seed)] = _read_json(model if algo == NET_ALGO else d / "model.json")
     items: list[tuple[str, int | None, str, Path | None]] = [(r, None, r, None) for r in references]
     items += [(algo, seed, str(_model_file(algo, d).absolute()), d) for algo, seed, d in found]  # absolute: Ray
