@@ -80,21 +80,19 @@ def scenario_seeds(scenario: str, episodes_random: int, episodes_mismatch: int) 
 def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) -> list[Path]:
     """Train each agent afresh with the configuration recorded in its JSON; returns the new ``.zip`` paths.
 
-    ``timesteps`` (>= 1) replaces the recorded steps of every agent; a bad value is a ParamError naming it.
+    ``timesteps`` (>= 1) replaces the recorded steps of every agent. Every agent's
+    :class:`~train.run_config.TrainConfig` is made (and so checked, a bad value a ParamError naming it) before
+    the first one trains.
     """
     import yaml
 
     from baselines.safety import SafetySpec
-    from funnel_env.errors import ParamError
     from train.run_config import TrainConfig
     from train.trainer import train
 
-    if timesteps is not None and (isinstance(timesteps, bool) or not isinstance(timesteps, int) or timesteps < 1):
-        raise ParamError("timesteps", f"{{param}} must be an integer >= 1, got {timesteps!r}")
-    fresh = []
+    runs = []
     for z, name in zip(agents, agent_labels(agents), strict=True):
         meta = read_retrain_config(z)
-        t0 = time.time()
         hp_file = out / "agents" / f"{name}.yml"
         hp_file.parent.mkdir(parents=True, exist_ok=True)
         hp_file.write_text(yaml.safe_dump({"FunnelArm-v0": meta["hyperparams"]}))
@@ -108,8 +106,12 @@ def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) 
             env_overrides={k: v for k, v in meta["env_kwargs"].items() if k != "scenario"},
             safety=SafetySpec.from_dict(meta.get("safety")),
         )
+        runs.append((name, cfg))
+    fresh = []
+    for name, cfg in runs:
+        t0 = time.time()
         stem = train(cfg, out / "agents" / name, progress_bar=False, command=f"funnel-arm compare --retrain ({name})")
-        print(f"retrained {name} ({meta['algo']}, {cfg.total} steps) in {time.time() - t0:.0f} s")
+        print(f"retrained {name} ({cfg.algo}, {cfg.total} steps) in {time.time() - t0:.0f} s")
         fresh.append(stem.with_suffix(".zip"))
     return fresh
 
