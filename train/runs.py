@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import csv
 import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -89,28 +91,23 @@ RUN_ENTRIES = (
 """What a run directory holds; a fresh run refuses a directory with any of them (``--resume`` continues it)."""
 
 
-class lock_run_dir:  # noqa: N801 - used as a context manager, like the DirLock it wraps
-    """:class:`runner.files.DirLock` on a run directory, whose refusal is a ParamError naming ``param``."""
+@contextmanager
+def lock_run_dir(directory: str | Path, param: str = "out") -> Iterator[DirLock]:
+    """:class:`runner.files.DirLock` on a run directory while the block runs; a refusal is a ParamError naming
+    ``param`` (the directory is a file, or another process writes it)."""
+    import inspect
 
-    def __init__(self, directory: str | Path, param: str = "out") -> None:
-        self.directory, self.param = directory, param
-        self._lock: DirLock | None = None
-
-    def __enter__(self) -> DirLock:
-        import inspect
-
-        named = "flag" in inspect.signature(DirLock).parameters  # a DirLock that takes the name of its messages
-        try:  # (given PARAM, its message is a template) or one that raises a ParamError of its own
-            self._lock = (DirLock(self.directory, PARAM) if named else DirLock(self.directory)).acquire()
-        except ParamError as exc:
-            raise ParamError(self.param, exc.template) from None
-        except ValueError as exc:
-            raise ParamError(self.param, str(exc)) from None
-        return self._lock
-
-    def __exit__(self, *exc: object) -> None:
-        if self._lock is not None:
-            self._lock.release()
+    named = "flag" in inspect.signature(DirLock).parameters  # a DirLock that takes the name of its messages
+    try:  # (given PARAM, its message is a template) or one that raises a ParamError of its own
+        lock = (DirLock(directory, PARAM) if named else DirLock(directory)).acquire()
+    except ParamError as exc:
+        raise ParamError(param, exc.template) from None
+    except ValueError as exc:
+        raise ParamError(param, str(exc)) from None
+    try:
+        yield lock
+    finally:
+        lock.release()
 
 
 RUN_IDENTITY = ("algo", "seed", "scenario", "n_envs", "env_kwargs", "safety")
