@@ -282,8 +282,9 @@ def test_train_package_imports_are_one_way():
     for path in sorted((ROOT / "runner").glob("*.py")):  # the runner sits below training
         text = path.read_text()
         assert "from train" not in text and "import train" not in text, path
-    text = (ROOT / "train/config.py").read_text()
-    assert "from train.trainer" not in text and "import train.trainer" not in text
+    for mod in ("config.py", "run_config.py", "runs.py"):
+        text = (ROOT / "train" / mod).read_text()
+        assert "from train.trainer" not in text and "import train.trainer" not in text
 
 
 def test_a_bad_algorithm_name_is_a_plain_value_error():
