@@ -465,7 +465,8 @@ class RobustFilter(PredictiveFilter):
             NominalLoop(task, substeps=self.substeps, margin=loop.margin, beta_min=loop.beta_min,
                         disturbance_bound=loop.disturbance_bound, backend=loop.backend, lockstep=loop.lockstep,
                         threads=loop.threads, e1_funnel_scale=BACKUPS[b], internal=False, plants=self._plants,
-                        vertex_dists_only=True, set_margins=(self.backup_margin, self.backup_beta_min))
+                        vertex_dists_only=True, set_margins=(self.backup_margin, self.backup_beta_min),
+                        nominal_last=True)
             for b in self.backups[1:]
         ]  # fmt: skip
         """One look-ahead per backup (the first is :attr:`loop`), the same models."""
@@ -541,11 +542,9 @@ class RobustFilter(PredictiveFilter):
                 counts["further_rows"] += int(pending.size)
             if not pending.size:
                 break
-        miss = np.flatnonzero(~tried[0])  # accepted by a further backup: (23)'s torque and ratios (one step)
+        miss = np.flatnonzero(~tried[0])  # accepted by a further backup: (23)'s torque and ratios (no simulation)
         if miss.size:
-            rb = self.loop.lookahead(at[0][miss], at[1][miss], u_in[miss], at[2][miss], at[3][miss],
-                                     np.zeros(miss.size, np.int64), False)  # fmt: skip
-            u23[miss], ratios[miss] = rb.u23, rb.ratios
+            u23[miss], ratios[miss] = self.loop.law(at[0][miss], at[1][miss], at[2][miss], at[3][miss])
         rejected = cert < 0
         out = np.where(rejected, u23, u_in)
         verified = ~rejected

@@ -78,6 +78,16 @@ def lock_par(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, k
                   _lane_start)  # fmt: skip
 
 
+def law_entry(K, X, Y0, DY, T, cst, U23, R):
+    """(23)'s torque and ratios at each row's state (:func:`~baselines.safety.lookahead.kernels.lin_law`, as the
+    look-ahead evaluates them at the observation), without a simulation."""
+    for i in range(K.shape[0]):
+        u23, r0, r1, r2, o, bm = lin_law(K[i], X[i, 0], X[i, 1], X[i, 2], X[i, 3], Y0[i], DY[i], T, cst,
+                                         funnel_law_scalar)  # fmt: skip
+        U23[i] = u23
+        R[i, 0], R[i, 1], R[i, 2], R[i, 3], R[i, 4] = r0, r1, r2, o, bm
+
+
 def lanes_entry(na, LP, LX, LS, LQ, h, nsub, W):
     """:func:`~baselines.safety.lookahead.lockstep._lanes_step` with its accelerations (for the tests)."""
     _lanes_step(na, LP, LX, LS, LQ, h, nsub, W, _acc_lanes)
@@ -85,7 +95,7 @@ def lanes_entry(na, LP, LX, LS, LQ, h, nsub, W):
 
 _FUNCTIONS = (
     funnel_law_scalar, lin_law, lin_law_cb, violation_code, lookahead_row, _check_models, _rows, _search, _acc_lanes,
-    _lanes_step, _lane_start, _lockstep, rows_entry, search_entry, lock_entry, lock_par, lanes_entry,
+    _lanes_step, _lane_start, _lockstep, rows_entry, search_entry, lock_entry, lock_par, lanes_entry, law_entry,
 )  # fmt: skip
 """The look-ahead's functions (after the env's one-arm kernels, :data:`funnel_env.kernels.CALLS`)."""
 _BIND = {"law": "funnel_law_scalar", "substep": "dopri5_substep", "law_fn": "lin_law", "law_cb": "lin_law_cb",
@@ -96,7 +106,7 @@ them directly, so that numba can cache them: :func:`funnel_env.jitcache.module_s
 _JIT = {"error_model": "numpy"}
 _OPTIONS = {"lock_par": {"parallel": True}}
 _NAMES = {"substep": "dopri5_substep", "acc": "_acc_lanes", "lanes": "lanes_entry", "rows": "rows_entry",
-          "search": "search_entry", "lock": "lock_entry", "lock_par": "lock_par"}  # fmt: skip
+          "search": "search_entry", "lock": "lock_entry", "lock_par": "lock_par", "law": "law_entry"}  # fmt: skip
 """The compiled functions the loop and the tests use, by their keys in :data:`_NUMBA`."""
 
 _NUMBA: dict[str, Any] = {}

@@ -107,6 +107,12 @@ class NominalLoop:
     internal : bool
         Check (23)'s own funnels of e0, e1, e2 on the nominal model too (default True); False: on every model only
         the output funnel and B (with ``margin`` and ``beta_min`` on the nominal model).
+    nominal_last : bool
+        Check the nominal model last instead of first (default False). Whether a torque passes does not change
+        (it passes only if every model passes); where it fails, the model, reason and time reported may (the
+        first failing model in this order) and so do ``model_fallback`` and the search's ``known``. For a check
+        read only as pass or fail (the further backups of :class:`~baselines.safety.RobustFilter`): where a torque
+        fails there, a model of the set fails more often than the nominal one, and is found sooner.
 
     Raises
     ------
@@ -130,6 +136,7 @@ class NominalLoop:
         threads: int | None = None,
         e1_funnel_scale: float = 1.0,
         internal: bool = True,
+        nominal_last: bool = False,
     ) -> None:
         if not isinstance(task, TaskSpec):
             raise ValueError(f"task must be a funnel_env TaskSpec (env.unwrapped.task), got {type(task).__name__}")
@@ -143,6 +150,8 @@ class NominalLoop:
         self.e1_funnel_scale = _in_range("e1_funnel_scale", e1_funnel_scale, 0.0, 1.0, lo_open=True)
         if not isinstance(internal, (bool, np.bool_)):
             raise ValueError(f"internal must be True or False, got {internal!r}")
+        if not isinstance(nominal_last, (bool, np.bool_)):
+            raise ValueError(f"nominal_last must be True or False, got {nominal_last!r}")
         gain_cap = float(gain_cap)
         if not 1.0 < gain_cap < math.inf:
             raise ValueError(f"gain_cap must be a finite number > 1, got {gain_cap!r}")
@@ -182,11 +191,14 @@ class NominalLoop:
         """The models the look-ahead checks, one row ``(l**2 m, c, d, constant disturbance, internal)`` each;
         row 0 is the nominal model with d = 0. ``internal`` 1: every check ((23)'s funnels, the output funnel, B);
         0: only the output funnel and B (the benchmark's constraints), not (23)'s internal funnels e0, e1, e2;
-        then the model's own ``margin`` and ``beta_min``."""
+        then the model's own ``margin`` and ``beta_min``. With ``nominal_last`` the nominal model is the last row."""
         self.dists = np.array(dists)
         self.table = self._tabulate()
         if self.models.shape[0] > 2:
             self.models = self.models[self._worst_first()]
+        self.nominal_last = bool(nominal_last)
+        if self.nominal_last:
+            self.models = np.roll(self.models, -1, axis=0)
 
     def _worst_first(self) -> NDArray:
         """The order of the models in which a row checks them: the nominal model, then those on which (23), from
@@ -303,6 +315,21 @@ class NominalLoop:
                  bool(verify_fallback), U23, R, code, kfail, code_fb, kfb, mfb)  # fmt: skip
             return LookaheadResult(U23, R, code, kfail, code_fb, kfb, mfb)
         return LookaheadResult(*numpy_backend.lookahead(self, k, x, u, y0, dy, n_look, verify_fallback))
+
+    def law(self, k: NDArray, x: NDArray, y0: NDArray, yf: NDArray) -> tuple[NDArray, NDArray]:
+        """(23)'s torque and ratios at the states ``x`` (N, 4), sample ``k``: the ``u23`` and ``ratios`` that
+        :meth:`lookahead` reports for them (the same floats), without its simulation."""
+        n = k.shape[0]
+        k = np.ascontiguousarray(k, dtype=np.int64)
+        x = np.ascontiguousarray(x, dtype=float)
+        y0 = np.ascontiguousarray(y0, dtype=float)
+        dy = np.ascontiguousarray(np.asarray(yf, dtype=float) - y0)
+        if self.backend == "numba":
+            compiled._build_numba()
+            U23, R = np.empty(n), np.empty((n, 5))
+            compiled._NUMBA["law"](k, x, y0, dy, self.table, self.constants, U23, R)
+            return U23, R
+        return numpy_backend.law(self, k, x, y0, dy)
 
     def search(
         self,
