@@ -11,6 +11,7 @@ from baselines.safety.wrappers import SafeVectorEnv
 from funnel_env.env import OBS_INDEX, FunnelArmEnv
 from funnel_env.vector import FunnelArmVectorEnv
 from tests.conftest import require
+from tests.data.make_robust_decisions import FIXTURE, RUNS, decisions
 
 CORNER = (1.2, 0.8, 0.8)  # m, c, d x nominal: the heavy, soft vertex of the mismatch box, where (23) leaves B
 
@@ -113,6 +114,50 @@ def test_one_backup_gives_the_decisions_of_the_single_backup_code_path_bit_for_b
     keys = ("rows", "searched", "search_known", "nominal_fallback")
     assert {k: new.exit_counts[k] for k in keys} == {k: old.exit_counts[k] for k in keys}
     assert searched > 0 or scenario == "random"  # the search ran (on mismatch) and agreed
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("run", RUNS, ids=["/".join(r) for r in RUNS])
+def test_the_robust_filters_give_the_recorded_decisions(run):
+    """``robust`` and ``robust-single`` over random agents' episodes on ``random`` and ``mismatch``: per step the
+    applied torques, verdicts, reasons, fallbacks and backups, and the counts, those recorded in
+    ``tests/data/robust_decisions.json`` (``tests/data/make_robust_decisions.py``) bit for bit."""
+    require("fast")
+    import json
+
+    want = json.loads(FIXTURE.read_text())["/".join(run)]
+    got = decisions(*run)
+    differ = [j for j, (a, b) in enumerate(zip(got["steps"], want["steps"], strict=True)) if a != b]
+    assert not differ, f"{len(differ)} steps differ, the first at step {differ[0]}"
+    assert got["exit_counts"] == want["exit_counts"]
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_the_nominal_model_last_changes_no_pass_or_fail(backend):
+    """A look-ahead that checks the nominal model last passes and rejects the same torques as one that checks it
+    first (random states near the reference, random torques, on the 17 models of ``mismatch``), and its law-only
+    entry gives the look-ahead's (23) torques and ratios bit for bit."""
+    if backend == "numba":
+        require("fast")
+    task = FunnelArmEnv(scenario="mismatch").task
+    kw = dict(disturbance_bound=task.uncertainty.disturbance_bound, plants=task.uncertainty.vertices(task.params),
+              vertex_dists_only=True, internal=False, e1_funnel_scale=BACKUPS["funnel-lin-tight"], backend=backend)
+    first, last = NominalLoop(task, **kw), NominalLoop(task, nominal_last=True, **kw)
+    assert np.array_equal(last.models[-1], first.models[0]) and last.models.shape[0] == 17
+    rng = np.random.default_rng(5)
+    n = 64
+    k = rng.integers(0, 200, n)
+    x = rng.normal(scale=[0.3, 0.2, 0.5, 0.5], size=(n, 4))
+    u = rng.uniform(-task.u_max, task.u_max, n)
+    y0, yf = np.zeros(n), np.full(n, 1.0)
+    a = first.lookahead(k, x, u, y0, yf, first.windows(k, 60), False)
+    b = last.lookahead(k, x, u, y0, yf, last.windows(k, 60), False)
+    assert np.array_equal(a.code == 0, b.code == 0)
+    assert 0 < int((a.code == 0).sum()) < n  # both outcomes occur
+    u23, ratios = last.law(k, x, y0, yf)
+    assert np.array_equal(u23, a.u23) and np.array_equal(ratios, a.ratios)
+    with pytest.raises(ValueError, match="nominal_last"):
+        NominalLoop(task, nominal_last=1)
 
 
 def test_the_parameters_are_checked_where_they_enter():
