@@ -337,3 +337,129 @@ def _lockstep(
                     for v in range(6):
                         LV[v, s] = LV[v, na]
                     LS[0, s], LS[1, s] = LS[0, na], LS[1, na]
+
+
+def _lockstep_backups(
+    lo: int,
+    hi: int,
+    rows: Rows,
+    C: NDArray,
+    order: NDArray,
+    models: NDArray,
+    n_models: NDArray,
+    T: NDArray,
+    cst: NDArray,
+    with_law: bool,
+    U: NDArray,
+    R: NDArray,
+    cert: NDArray,
+    code1: NDArray,
+    kf1: NDArray,
+    model1: NDArray,
+    law: Any,
+    acc: Any,
+    law_fn: Any,
+    law_cb: Any,
+    viol: Any,
+    step_fn: Any,
+    start_fn: Any,
+) -> None:
+    """The rows ``lo .. hi-1`` checked with one or two backups in lockstep: per row, backup ``order[i, 0]`` first,
+    then ``order[i, 1]``, the second only where the first rejected; each backup's check that of
+    :func:`_lockstep` mode 0 without the fallback (its models from 0 on, each to its first violation).
+
+    Backup ``b`` has the models ``models[b, :n_models[b]]``, the table ``T[b]`` and the constants ``cst[b]``
+    (those of its :class:`~baselines.safety.lookahead.NominalLoop`), and the row's candidate ``C[b, i]``.
+    Writes ``cert[i]``, the backup that passed (-1 if none), and, where backup 0 was checked and rejected, its
+    ``code1[i]``, ``kf1[i]`` and the model it failed on ``model1[i]`` (left as they are elsewhere). With
+    ``with_law``, first each backup's own torque at the row's state ``U[b, i]`` and backup 0's ratios ``R[i]``.
+    The same simulations per lane as :func:`_lockstep`, so the same floats and verdicts (tested).
+    """
+    K, X, Y0, DY, NL = rows
+    nb = order.shape[1]
+    nr = hi - lo
+    h, nsub = cst[0, _H], int(cst[0, _NSUB])
+    # the two backups' tables and constants, taken once (a slice per lane and sample would cost a reference count)
+    T0, T1, c0, c1 = T[0], T[nb - 1], cst[0], cst[nb - 1]
+    LR = np.empty(nr, np.int64)  # lane -> row
+    LB = np.empty(nr, np.int64)  # lane -> backup
+    LKJ = np.empty(nr, np.int64)
+    LEND = np.empty(nr, np.int64)
+    LV = np.empty((6, nr))
+    LM = np.empty(nr, np.int64)
+    LX = np.empty((4, nr))
+    LS = np.empty((2, nr))
+    LP = np.empty((4, nr))
+    LQ = np.empty(nr)
+    LC = np.empty(nr, np.int64)
+    W = np.empty((29, nr))
+    RB = np.zeros(nr, np.int64)  # per row: the position in its order of the backup checked
+    lanes = Lanes(LM, LX, LS, LP, LQ, LV, LKJ, LEND)
+    for r in range(nr):
+        i = lo + r
+        if with_law:
+            a, b, ad, bd = X[i, 0], X[i, 1], X[i, 2], X[i, 3]
+            for bb in range(nb):
+                u23, r0, r1, r2, o, bm = law_fn(K[i], a, b, ad, bd, Y0[i], DY[i], T[bb], cst[bb], law)
+                U[bb, i] = u23
+                if bb == 0:
+                    R[i, 0], R[i, 1], R[i, 2], R[i, 3], R[i, 4] = r0, r1, r2, o, bm
+        cert[i] = -1
+        bb = order[i, 0]
+        umax = cst[bb, _UMAX]
+        LR[r], LB[r] = r, bb
+        start_fn(r, i, 0, min(max(C[bb, i], -umax), umax), rows, models[bb], lanes)
+    na = nr
+    while na > 0:
+        step_fn(na, LP, LX, LS, LQ, h, nsub, W, acc)
+        for s in range(na):
+            kj = LKJ[s]
+            if LB[s] == 0:
+                u23, r0, r1, r2, o, bm = law_cb(kj, LX[0, s], LX[1, s], LX[2, s], LX[3, s], LS[1, s], LV[0, s],
+                                                LV[1, s], T0, c0, law)  # fmt: skip
+            else:
+                u23, r0, r1, r2, o, bm = law_cb(kj, LX[0, s], LX[1, s], LX[2, s], LX[3, s], LS[1, s], LV[0, s],
+                                                LV[1, s], T1, c1, law)  # fmt: skip
+            if LV[3, s] == 0.0:  # only the benchmark's own constraints: the output funnel and B
+                r0 = r1 = r2 = 0.0
+            code = viol(r0, r1, r2, o, bm, LV[4, s], LV[5, s])
+            if code != 0:
+                LC[s] = code
+            elif kj == LEND[s]:
+                LC[s] = 0
+            else:
+                LC[s] = -1
+                LQ[s] = u23 + LV[2, s]
+                LKJ[s] = kj + 1
+        for s in range(na - 1, -1, -1):  # the lanes that ended: the row's next model or backup, or out
+            c = LC[s]
+            if c < 0:
+                continue
+            r = LR[s]
+            i = lo + r
+            bb = LB[s]
+            m = LM[s]
+            nxt_b, nxt_m = -1, -1
+            if c != 0:  # backup bb rejects: the next in the row's order, from its model 0
+                if bb == 0:
+                    code1[i], kf1[i], model1[i] = c, LKJ[s], m
+                RB[r] += 1
+                if RB[r] < nb:
+                    nxt_b, nxt_m = order[i, RB[r]], 0
+            elif m + 1 < n_models[bb]:
+                nxt_b, nxt_m = bb, m + 1
+            else:
+                cert[i] = bb
+            if nxt_m >= 0:
+                umax = cst[nxt_b, _UMAX]
+                LB[s] = nxt_b
+                start_fn(s, i, nxt_m, min(max(C[nxt_b, i], -umax), umax), rows, models[nxt_b], lanes)
+            else:
+                na -= 1
+                if s != na:
+                    LR[s], LB[s], LM[s], LQ[s], LKJ[s], LEND[s] = LR[na], LB[na], LM[na], LQ[na], LKJ[na], LEND[na]
+                    for v in range(4):
+                        LX[v, s], LP[v, s] = LX[v, na], LP[v, na]
+                    for v in range(6):
+                        LV[v, s] = LV[v, na]
+                    LS[0, s], LS[1, s] = LS[0, na], LS[1, na]
