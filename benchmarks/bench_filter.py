@@ -11,7 +11,8 @@ Printed, from one run:
    (rows in lockstep, or ``--row-by-row``) and its threads (``--threads``) follow. With ``robust`` among
    ``--filters``, ``robust-single`` (its one-backup form) is timed beside it, and then both **paired**: in one
    loop, each on its own env with the same torques, alternating which goes first, so that the machine's load
-   falls on both alike; printed: their ratio and the rows that needed a further backup.
+   falls on both alike; printed: their ratio, the rows that needed a further backup, the torques each
+   accepted and the ratio of CPU time per accepted torque.
 2. **Random agent + predictive filter**: success on ``paper`` (one episode) and on ``random`` over the
    seeds ``--seed-base + i`` (default the compare seeds ``2*10**6 + i``, 100 of them), with the fraction
    of steps on which the filter replaced the torque, the steps whose applied torque was not verified,
@@ -129,17 +130,19 @@ def time_pair(
         for key in f.exit_counts:
             f.exit_counts[key] = 0
     rng = np.random.default_rng(agent_seed)
-    wall, cpu = np.zeros(len(names)), np.zeros(len(names))
+    wall, cpu, accepted = np.zeros(len(names)), np.zeros(len(names)), np.zeros(len(names), np.int64)
     steps = envs[0].n_steps
     for j in range(steps):
         a = rng.uniform(-envs[0].u_max, envs[0].u_max, (n, 1))
         for i in range(len(names)) if j % 2 == 0 else reversed(range(len(names))):  # alternate who goes first
             c0, t0 = time.process_time(), time.perf_counter()
-            act, _ = filts[i].certify(obs[i], a)
+            act, intervened = filts[i].certify(obs[i], a)
             cpu[i] += time.process_time() - c0
             wall[i] += time.perf_counter() - t0
+            accepted[i] += int((~intervened).sum())
             obs[i], *_ = envs[i].step(act)
-    return {name: {"ms": 1e3 * wall[i] / steps, "cpu": cpu[i], "exits": dict(filts[i].exit_counts)}
+    return {name: {"ms": 1e3 * wall[i] / steps, "cpu": cpu[i], "exits": dict(filts[i].exit_counts),
+                   "accepted": int(accepted[i]), "rows": steps * n}
             for i, name in enumerate(names)}  # fmt: skip
 
 
@@ -284,6 +287,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{one['ms']:.2f} ms, robust {two['ms']:.2f} ms per control step; robust / robust-single = "
               f"{two['ms'] / one['ms']:.2f}x wall clock, {two['cpu'] / one['cpu']:.2f}x CPU time; "
               f"{two['exits']['further_rows']} of {two['exits']['rows']} rows needed a further backup")  # fmt: skip
+        per = (two["cpu"] / two["accepted"]) / (one["cpu"] / one["accepted"])
+        print(f"  accepted torques (each checked to the horizon on every model): robust {two['accepted']} "
+              f"({100 * two['accepted'] / two['rows']:.0f} %), robust-single {one['accepted']} "
+              f"({100 * one['accepted'] / one['rows']:.0f} %); CPU time per accepted torque robust / robust-single "
+              f"= {per:.2f}x")  # fmt: skip
     seeds = [args.seed_base + i for i in range(args.episodes)]
     for scenario, sd in (("paper", [COMPARE_SEED_BASE]), ("random", seeds)) if seeds else ():
         r = random_agent(scenario, sd, agent_seed=args.agent_seed, **kw)
