@@ -132,32 +132,6 @@ def test_the_robust_filters_give_the_recorded_decisions(run):
     assert got["exit_counts"] == want["exit_counts"]
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("scenario", ["random", "mismatch"])
-def test_the_two_backups_in_one_kernel_call_decide_as_one_call_per_backup(scenario):
-    """``robust`` with both backups in one lockstep call (the default) and with one call per backup: the same
-    torques, verdicts, reasons, fallbacks, backups and counts, step by step over a random agent's episode."""
-    require("fast")
-    n = 16
-    venv = FunnelArmVectorEnv(n, scenario=scenario)
-    one, each = make_filter("robust", venv.task), make_filter("robust", venv.task)
-    each._one_call = False
-    obs, _ = venv.reset(seed=list(range(7300, 7300 + n)))
-    rng = np.random.default_rng(4)
-    for _ in range(venv.n_steps):
-        u = rng.uniform(-5.0, 5.0, n)
-        o1, i1, d1 = one.certify_torque(obs, u.copy())
-        o0, i0, d0 = each.certify_torque(obs, u.copy())
-        assert np.array_equal(o1, o0) and np.array_equal(i1, i0)
-        for key in ("verified", "code", "code_fallback", "ratios", "u23"):
-            assert np.array_equal(d1[key], d0[key]), key
-        assert np.array_equal(d1["violation_time"], d0["violation_time"], equal_nan=True)
-        assert list(d1["fallback"]) == list(d0["fallback"]) and list(d1["backup"]) == list(d0["backup"])
-        obs, *_ = venv.step(o1[:, None])
-    assert one.exit_counts == each.exit_counts
-    assert one.exit_counts["further_rows"] > 0 and one.exit_counts["applied:funnel-lin-tight"] > 0
-
-
 @pytest.mark.parametrize("backend", ["numba", "numpy"])
 def test_the_nominal_model_last_changes_no_pass_or_fail(backend):
     """A look-ahead that checks the nominal model last passes and rejects the same torques as one that checks it
@@ -166,14 +140,8 @@ def test_the_nominal_model_last_changes_no_pass_or_fail(backend):
     if backend == "numba":
         require("fast")
     task = FunnelArmEnv(scenario="mismatch").task
-    kw = dict(
-        disturbance_bound=task.uncertainty.disturbance_bound,
-        plants=task.uncertainty.vertices(task.params),
-        vertex_dists_only=True,
-        internal=False,
-        e1_funnel_scale=BACKUPS["funnel-lin-tight"],
-        backend=backend,
-    )
+    kw = dict(disturbance_bound=task.uncertainty.disturbance_bound, plants=task.uncertainty.vertices(task.params),
+              vertex_dists_only=True, internal=False, e1_funnel_scale=BACKUPS["funnel-lin-tight"], backend=backend)
     first, last = NominalLoop(task, **kw), NominalLoop(task, nominal_last=True, **kw)
     assert np.array_equal(last.models[-1], first.models[0]) and last.models.shape[0] == 17
     rng = np.random.default_rng(5)

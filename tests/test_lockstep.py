@@ -15,7 +15,6 @@ The decisions of the row-by-row kernel against the plain-Python full-window chec
 
 from __future__ import annotations
 
-import copy
 import math
 
 import numpy as np
@@ -156,47 +155,6 @@ def test_lockstep_decides_as_the_row_by_row_kernel(pools, scenario, name, window
         np.testing.assert_array_equal(got[True][0], got[False][0])
         np.testing.assert_array_equal(got[True][1], got[False][1])
     assert bad.size and np.unique(got[True][0]).size > 1  # the search picked more than one grid torque
-
-
-@pytest.mark.parametrize("scenario", ["random", "mismatch"])
-def test_two_backups_in_one_call_decide_as_each_backup_alone(pools, scenario):
-    """:func:`~baselines.safety.lookahead.loop.lookahead_backups` (both backups of ``robust`` in one lockstep call,
-    each row in its own order) against each backup's own look-ahead: (23)'s and the tight backup's torques, the
-    ratios, which backup passes, and the first backup's code, violation sample and failing model."""
-    from baselines.safety.lookahead.loop import lookahead_backups
-
-    task, pool = pools[scenario]
-    filt = make_filter("robust", task)
-    loops = filt.backup_loops
-    rng = np.random.default_rng(11)
-    o = pool[rng.choice(pool.shape[0], min(pool.shape[0], 200), replace=False)]
-    n = o.shape[0]
-    u = rng.uniform(-task.u_max, task.u_max, n)
-    order = np.where(rng.random(n) < 0.5, 0, 1)[:, None] * np.array([-1, 1]) + np.array([1, 0])  # [0, 1] or [1, 0]
-    assert {tuple(r) for r in order} == {(0, 1), (1, 0)}
-    k = loops[0].step_index(o[:, _T])
-    win = loops[0].windows(k, None)
-    one = [lp.lookahead(k, o[:, _X], u, o[:, _Y0], o[:, _YF], win, False) for lp in loops]
-    U, R, cert, code0, kf0, model0 = lookahead_backups(loops, k, o[:, _X], np.stack([u, u]), o[:, _Y0], o[:, _YF],
-                                                       win, order)  # fmt: skip
-    np.testing.assert_array_equal(U[0], one[0].u23)
-    np.testing.assert_array_equal(U[1], one[1].u23)
-    np.testing.assert_array_equal(R, one[0].ratios)
-    passed = np.stack([one[0].code == 0, one[1].code == 0])
-    want = np.where(passed[order[:, 0], np.arange(n)], order[:, 0], np.where(passed[order[:, 1], np.arange(n)],
-                                                                              order[:, 1], -1))  # fmt: skip
-    np.testing.assert_array_equal(cert, want)
-    tried0 = (order[:, 0] == 0) | ~passed[1]  # backup 0 checked: first in the order, or after backup 1 rejected
-    rej0 = tried0 & ~passed[0]
-    np.testing.assert_array_equal(code0, np.where(rej0, one[0].code, 0))
-    np.testing.assert_array_equal(kf0, np.where(rej0, one[0].k_fail, -1))
-    each = []  # the first backup's check on each of its models alone: the first that fails is the one reported
-    for m in range(loops[0].models.shape[0]):
-        lm = copy.copy(loops[0])
-        lm.models = loops[0].models[m : m + 1]
-        each.append(lm.lookahead(k, o[:, _X], u, o[:, _Y0], o[:, _YF], win, False).code != 0)
-    np.testing.assert_array_equal(model0, np.where(rej0, np.argmax(np.stack(each), axis=0), -1))
-    assert (cert == -1).any() and (cert == 0).any() and (cert == 1).any()  # every outcome occurs
 
 
 @pytest.mark.skipif(la.resolve_threads(2) < 2, reason="numba has fewer than 2 threads here")

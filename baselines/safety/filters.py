@@ -33,7 +33,6 @@ from numpy.typing import ArrayLike, NDArray
 from baselines.base import Policy
 from baselines.safety._checks import action_batch, check_same_task, check_torques, obs_batch
 from baselines.safety.lookahead import REASONS, NominalLoop
-from baselines.safety.lookahead.loop import lookahead_backups
 from funnel_env.env import OBS_INDEX, TaskSpec
 
 __all__ = [
@@ -436,7 +435,6 @@ class RobustFilter(PredictiveFilter):
 
     name = "robust"
     default_backups: tuple[str, ...] = DEFAULT_BACKUPS
-    _one_call = True  # two backups in one kernel call where it can (False: one call per backup, the same decisions)
 
     def __init__(self, task: TaskSpec, disturbance_bound: float | None = None, set_margin: float = 1.0,
                  set_beta_min: float = 0.0, nominal_fallback: bool = True, backups: Any = None,
@@ -510,8 +508,6 @@ class RobustFilter(PredictiveFilter):
         """
         u_in = np.clip(u, -self.task.u_max, self.task.u_max)
         n, nb = obs.shape[0], len(self.backups)
-        loop = self.loop  # two backups in one call of the lockstep kernel (numba, one thread), else one by one
-        one_call = nb == 2 and self._one_call and loop.backend == "numba" and loop.lockstep and loop.threads == 1
         k = self.loop.step_index(obs[:, _T])
         at = (k, obs[:, _X], obs[:, _Y0], obs[:, _YF], self.loop.windows(k, self.window))
         if self._last_backup.shape[0] != n:
@@ -527,38 +523,28 @@ class RobustFilter(PredictiveFilter):
         order = [first] + [np.full(n, b) for b in range(nb)]  # per row: its last certifying backup, then the family
         tried = np.zeros((nb, n), bool)
         cert = np.full(n, -1)  # the backup that certified the agent's torque
-        if one_call:  # every backup in one kernel call, each row's order in an array
-            rest = np.broadcast_to(np.arange(nb), (n, nb))
-            row_order = np.concatenate([first[:, None], rest[rest != first[:, None]].reshape(n, nb - 1)], axis=1)
-            own_u, ratios, cert, code1, kf1, _ = lookahead_backups(
-                self.backup_loops, k, at[1], np.broadcast_to(u_in, (nb, n)), at[2], at[3], at[4], row_order
-            )
-            u23 = own_u[0].copy()
-            counts["further_rows"] += int((cert != first).sum())
-        else:
-            pending = np.arange(n)
-            for p, pos in enumerate(order):  # the agent's torque, each backup on the rows the earlier ones rejected
-                for b in range(nb):
-                    sel = pending[(pos[pending] == b) & ~tried[b, pending]]
-                    if not sel.size:
-                        continue
-                    tried[b, sel] = True
-                    # with one backup, (23)'s own torque in the same call where the agent's fails (PredictiveFilter)
-                    rb = self._lookahead(b, sel, u_in[sel], b == 0 and nb == 1 and self.verify_fallback, at)
-                    own_u[b, sel] = rb.u23
-                    if b == 0:
-                        u23[sel], ratios[sel], code1[sel], kf1[sel] = rb.u23, rb.ratios, rb.code, rb.k_fail
-                        code_fb[sel], kf_fb[sel] = rb.code_fallback, rb.k_fail_fallback
-                        model_fb[sel] = rb.model_fallback
-                    cert[sel[rb.code == 0]] = b
-                pending = pending[cert[pending] < 0]
-                if p == 0 and nb > 1:
-                    counts["further_rows"] += int(pending.size)
-                if not pending.size:
-                    break
-            miss = np.flatnonzero(~tried[0])  # accepted by a further backup: (23)'s torque and ratios, no simulation
-            if miss.size:
-                u23[miss], ratios[miss] = self.loop.law(at[0][miss], at[1][miss], at[2][miss], at[3][miss])
+        pending = np.arange(n)
+        for p, pos in enumerate(order):  # the agent's torque, each backup on the rows the earlier ones rejected
+            for b in range(nb):
+                sel = pending[(pos[pending] == b) & ~tried[b, pending]]
+                if not sel.size:
+                    continue
+                tried[b, sel] = True
+                # with one backup, (23)'s own torque in the same call where the agent's fails (PredictiveFilter)
+                rb = self._lookahead(b, sel, u_in[sel], b == 0 and nb == 1 and self.verify_fallback, at)
+                own_u[b, sel] = rb.u23
+                if b == 0:
+                    u23[sel], ratios[sel], code1[sel], kf1[sel] = rb.u23, rb.ratios, rb.code, rb.k_fail
+                    code_fb[sel], kf_fb[sel], model_fb[sel] = rb.code_fallback, rb.k_fail_fallback, rb.model_fallback
+                cert[sel[rb.code == 0]] = b
+            pending = pending[cert[pending] < 0]
+            if p == 0 and nb > 1:
+                counts["further_rows"] += int(pending.size)
+            if not pending.size:
+                break
+        miss = np.flatnonzero(~tried[0])  # accepted by a further backup: (23)'s torque and ratios (no simulation)
+        if miss.size:
+            u23[miss], ratios[miss] = self.loop.law(at[0][miss], at[1][miss], at[2][miss], at[3][miss])
         rejected = cert < 0
         out = np.where(rejected, u23, u_in)
         verified = ~rejected
@@ -566,16 +552,6 @@ class RobustFilter(PredictiveFilter):
         used = np.where(rejected, 0, cert)  # the backup whose plan the applied torque follows
         if nb == 1:
             verified |= (code_fb == 0) if self.verify_fallback else False  # 0 also where not run
-        elif one_call:  # the backups' own torques where none certified the agent's, in one kernel call
-            left = np.flatnonzero(rejected)
-            if left.size:
-                _, _, own, code_fb[left], kf_fb[left], model_fb[left] = lookahead_backups(
-                    self.backup_loops, k[left], at[1][left], own_u[:, left], at[2][left], at[3][left], at[4][left],
-                    row_order[left], with_law=False,
-                )  # fmt: skip
-                ok = own >= 0
-                b, ok = own[ok], left[ok]
-                out[ok], verified[ok], used[ok], fallback[ok] = own_u[b, ok], True, b, self._names[b]
         else:  # the backups' own torques where none certified the agent's: the last certifying one first
             left = np.flatnonzero(rejected)
             checked = np.zeros((nb, n), bool)

@@ -30,7 +30,7 @@ from baselines.safety.lookahead.kernels import (
     lookahead_row,
     violation_code,
 )
-from baselines.safety.lookahead.lockstep import _acc_lanes, _lane_start, _lanes_step, _lockstep, _lockstep_backups
+from baselines.safety.lookahead.lockstep import _acc_lanes, _lane_start, _lanes_step, _lockstep
 from funnel_env import kernels as arm_kernels
 from funnel_env.kernels import dopri5_substep
 
@@ -67,13 +67,6 @@ def lock_entry(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk,
               funnel_law_scalar, _acc_lanes, lin_law, lin_law_cb, violation_code, _lanes_step, _lane_start)  # fmt: skip
 
 
-def backups_entry(K, X, C, order, Y0, DY, NL, M, nm, T, cst, with_law, U, R, cert, code1, kf1, model1):
-    """:func:`~baselines.safety.lookahead.lockstep._lockstep_backups` on all rows, with its functions."""
-    _lockstep_backups(0, K.shape[0], Rows(K, X, Y0, DY, NL), C, order, M, nm, T, cst, with_law, U, R, cert, code1,
-                      kf1, model1, funnel_law_scalar, _acc_lanes, lin_law, lin_law_cb, violation_code, _lanes_step,
-                      _lane_start)  # fmt: skip
-
-
 def lock_par(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km, block):
     """:func:`lock_entry` over blocks of ``block`` rows in numba's threads (compiled with ``parallel=True``)."""
     n = K.shape[0]
@@ -102,8 +95,7 @@ def lanes_entry(na, LP, LX, LS, LQ, h, nsub, W):
 
 _FUNCTIONS = (
     funnel_law_scalar, lin_law, lin_law_cb, violation_code, lookahead_row, _check_models, _rows, _search, _acc_lanes,
-    _lanes_step, _lane_start, _lockstep, _lockstep_backups, rows_entry, search_entry, lock_entry, backups_entry,
-    lock_par, lanes_entry, law_entry,
+    _lanes_step, _lane_start, _lockstep, rows_entry, search_entry, lock_entry, lock_par, lanes_entry, law_entry,
 )  # fmt: skip
 """The look-ahead's functions (after the env's one-arm kernels, :data:`funnel_env.kernels.CALLS`)."""
 _BIND = {"law": "funnel_law_scalar", "substep": "dopri5_substep", "law_fn": "lin_law", "law_cb": "lin_law_cb",
@@ -114,8 +106,7 @@ them directly, so that numba can cache them: :func:`funnel_env.jitcache.module_s
 _JIT = {"error_model": "numpy"}
 _OPTIONS = {"lock_par": {"parallel": True}}
 _NAMES = {"substep": "dopri5_substep", "acc": "_acc_lanes", "lanes": "lanes_entry", "rows": "rows_entry",
-          "search": "search_entry", "lock": "lock_entry", "lock_par": "lock_par", "law": "law_entry",
-          "backups": "backups_entry"}  # fmt: skip
+          "search": "search_entry", "lock": "lock_entry", "lock_par": "lock_par", "law": "law_entry"}  # fmt: skip
 """The compiled functions the loop and the tests use, by their keys in :data:`_NUMBA`."""
 
 _NUMBA: dict[str, Any] = {}

@@ -44,7 +44,7 @@ from funnel_env.normal_form import linearization
 from funnel_env.params import ArmParams
 from funnel_env.reference import TransitionReference
 
-__all__ = ["LookaheadResult", "NominalLoop", "lookahead_backups"]
+__all__ = ["LookaheadResult", "NominalLoop"]
 
 
 @dataclass(frozen=True)
@@ -414,59 +414,6 @@ class NominalLoop:
         """(23) at samples ``k`` for the states ``x`` (N, 4), as arrays: ``(u, ratios (N, 5))``
         (:func:`baselines.safety.lookahead.numpy_backend.law`)."""
         return numpy_backend.law(self, k, x, y0, dy)
-
-
-def lookahead_backups(
-    loops: Sequence[NominalLoop],
-    k: NDArray,
-    x: NDArray,
-    u: NDArray,
-    y0: NDArray,
-    yf: NDArray,
-    n_look: NDArray,
-    order: NDArray,
-    with_law: bool = True,
-) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray, NDArray]:
-    """Each row checked with one or two backups in one call of the lockstep kernel (numba): per row the backups
-    ``order[i, 0]``, then ``order[i, 1]`` (indices into ``loops``), the second only where the first rejected.
-
-    Backup ``b``'s check of its torque ``u[b, i]`` is ``loops[b].lookahead`` without the fallback (the same
-    verdict, its models from 0 on). The loops must be those of one task (one table shape, ``dt``, substeps).
-
-    Returns
-    -------
-    U : ndarray (B, N)
-        With ``with_law``: each backup's own torque at the row's state (the ``u23`` of its look-ahead); else empty.
-    R : ndarray (N, 5)
-        With ``with_law``: the ratios of backup 0 (its look-ahead's ``ratios``); else empty.
-    cert : ndarray of int (N,)
-        The backup that passed (-1: none).
-    code0, k_fail0, model0 : ndarray of int (N,)
-        Where backup 0 was checked and rejected: its code, violation sample and the model that failed
-        (else 0, -1, -1).
-    """
-    n, nb = k.shape[0], len(loops)
-    if nb not in (1, 2):
-        raise ValueError(f"loops: one or two backups' look-aheads, got {nb}")
-    compiled._build_numba()
-    nm = np.array([lp.models.shape[0] for lp in loops], np.int64)
-    M = np.zeros((nb, int(nm.max()), 7))
-    for b, lp in enumerate(loops):
-        M[b, : nm[b]] = lp.models
-    T = np.ascontiguousarray(np.stack([lp.table for lp in loops]))
-    cst = np.ascontiguousarray(np.stack([lp.constants for lp in loops]))
-    y0 = np.ascontiguousarray(y0, dtype=float)
-    dy = np.ascontiguousarray(np.asarray(yf, dtype=float) - y0)
-    U, R = (np.empty((nb, n)), np.empty((n, 5))) if with_law else (np.empty((nb, 1)), np.empty((1, 5)))
-    cert, code0, kf0, model0 = np.empty(n, np.int64), np.zeros(n, np.int64), np.full(n, -1, np.int64), np.full(
-        n, -1, np.int64)  # fmt: skip
-    if n:
-        compiled._NUMBA["backups"](
-            np.ascontiguousarray(k, dtype=np.int64), np.ascontiguousarray(x, dtype=float),
-            np.ascontiguousarray(u, dtype=float), np.ascontiguousarray(order, dtype=np.int64), y0, dy,
-            np.ascontiguousarray(n_look, dtype=np.int64), M, nm, T, cst, bool(with_law), U, R, cert, code0, kf0, model0,
-        )  # fmt: skip
-    return U, R, cert, code0, kf0, model0
 
 
 def _in_range(name: str, v: Any, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> float:
