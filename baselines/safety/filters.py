@@ -380,7 +380,9 @@ class RobustFilter(PredictiveFilter):
     torque is tried first, then the others in order, each only on the rows the earlier ones rejected (which
     backup certifies does not change whether the torque is accepted). On the nominal model (23) (the first
     backup) is also held to its own funnels of e0, e1, e2; the further backups only to the output funnel and B
-    (with ``margin``, ``beta_min``).
+    (with ``margin``, ``beta_min``). Of a further backup only whether it passes is used, so its look-ahead checks
+    the nominal model last (``nominal_last`` of :class:`~baselines.safety.lookahead.NominalLoop`: where it
+    rejects, a model of the set is the one that fails far more often, and is found sooner).
 
     Where no backup certifies the agent's torque, the filter applies a backup's own torque at the current
     observation: first that of the backup that certified the row's last accepted or applied torque (the
