@@ -140,8 +140,14 @@ def test_the_nominal_model_last_changes_no_pass_or_fail(backend):
     if backend == "numba":
         require("fast")
     task = FunnelArmEnv(scenario="mismatch").task
-    kw = dict(disturbance_bound=task.uncertainty.disturbance_bound, plants=task.uncertainty.vertices(task.params),
-              vertex_dists_only=True, internal=False, e1_funnel_scale=BACKUPS["funnel-lin-tight"], backend=backend)
+    kw = dict(
+        disturbance_bound=task.uncertainty.disturbance_bound,
+        plants=task.uncertainty.vertices(task.params),
+        vertex_dists_only=True,
+        internal=False,
+        e1_funnel_scale=BACKUPS["funnel-lin-tight"],
+        backend=backend,
+    )
     first, last = NominalLoop(task, **kw), NominalLoop(task, nominal_last=True, **kw)
     assert np.array_equal(last.models[-1], first.models[0]) and last.models.shape[0] == 17
     rng = np.random.default_rng(5)
