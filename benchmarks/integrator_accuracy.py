@@ -1,6 +1,6 @@
 """How close fixed-step integrators stay to a tight DOP853 solution over the paper episode.
 
-The set-up of ``tests/test_env.py::test_integrator_within_1e8_of_dop853_over_the_paper_episode``:
+The set-up of ``tests/funnel_env/test_env.py::test_integrator_within_1e8_of_dop853_over_the_paper_episode``:
 torques U[-5, 5] N m (seed 2021) held over each 0.01 s, the paper's plant and disturbance; the
 reference is scipy's DOP853 at rtol 1e-13, atol 1e-15 from each step's start. Printed: the max state
 error of the env's integrator (one Dormand-Prince 5 step per 0.01 s) and, for comparison, of classical

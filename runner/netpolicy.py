@@ -346,7 +346,7 @@ class MLP:
         """The outputs for input rows ``x`` (N, n_in), shape (N * n_out,): a float64 numpy reference.
 
         numpy's tanh and matrix products in float64 on the float32 parameters: within about 1e-6 of
-        :meth:`infer` (``tests/test_distill.py``), but not its bits (nor is a row's result independent of the
+        :meth:`infer` (``tests/train/test_distill.py``), but not its bits (nor is a row's result independent of the
         batch: OpenBLAS splits the rows into panels). For the fit's figures; the policy acts by :meth:`infer`.
         """
         h = (np.asarray(x, dtype=float) - self.mean) / self.std

@@ -1,6 +1,7 @@
 """Write ``agent_actions.npz``: the actions of every shipped agent in its pickled format (SB3 ``.zip`` + ``.pkl``).
 
-The weights-only files that replaced them must give the same actions bit for bit (``tests/test_agent_format.py``).
+The weights-only files that replaced them must give the same actions bit for bit
+(``tests/runner/test_agent_format.py``).
 The pickled files are in the project's history (``git show REV:train/agents/sac.zip``); with them in place, run
 ``python tests/data/make_agent_actions.py`` once (with the project on ``PYTHONPATH``: importing ``funnel_env`` first
 pins the numerics, as the tests do). It loads them with stable-baselines3 and ``pickle`` directly.

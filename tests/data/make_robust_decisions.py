@@ -1,6 +1,7 @@
 """Write ``robust_decisions.json``: the robust filters' decisions over random agents' episodes, one digest per step.
 
-``tests/test_backups.py::test_the_robust_filters_give_the_recorded_decisions`` checks that ``robust`` and
+``tests/baselines/safety/test_backups.py::test_the_robust_filters_give_the_recorded_decisions`` checks that
+``robust`` and
 ``robust-single`` still give them bit for bit (a change of the look-ahead's order of work, or of its glue, must
 not change a decision). Per filter and scenario (``random``, ``mismatch``): a uniformly random torque agent
 (``numpy.random.default_rng(7)``) behind the filter on :class:`~funnel_env.vector.FunnelArmVectorEnv` of 16

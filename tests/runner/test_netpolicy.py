@@ -162,7 +162,7 @@ def test_the_kernel_compiled_for_this_cpu_gives_the_generic_kernels_bits(tmp_pat
             "net = load_net(AGENTS_DIR / 'mpc_net')[0]\n"
             "x = np.random.default_rng(0).normal(size=(301, net.mean.size)) * net.std + net.mean\n"
             "np.save(r'{out}', net.infer(x))\n")  # fmt: skip
-    root = str(Path(__file__).resolve().parents[1])  # this checkout, not an installed copy
+    root = str(Path(__file__).resolve().parents[2])  # this checkout, not an installed copy
     path = os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])])
     env = {**os.environ, "FUNNEL_ARM_NATIVE_MATH": "1", "FUNNEL_ARM_CACHE_DIR": "off", "PYTHONPATH": path}
     out = tmp_path / "native.npy"

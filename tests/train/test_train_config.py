@@ -20,7 +20,7 @@ from runner.seeds import TRAIN_SEED_LIMIT  # noqa: E402
 from train.run_config import COMMAND_PARAMS, HyperparamError, TrainConfig, option  # noqa: E402
 from train.runs import RUN_IDENTITY  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _train_parser():

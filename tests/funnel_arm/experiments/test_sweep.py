@@ -26,7 +26,7 @@ from funnel_env.errors import ParamError
 HAS_RAY = importlib.util.find_spec("ray") is not None
 STEPS = 256  # PPO with the tiny file: 2 envs x 64 steps per rollout, 2 rollouts
 TINY_PLAN = {"timesteps": STEPS, "eval_freq": 128, "checkpoint_freq": 128, "n_envs": 2, "eval_episodes": 2}
-SHIPPED_PPO = json.loads((Path(__file__).resolve().parents[1] / "train" / "agents" / "ppo.json").read_text())
+SHIPPED_PPO = json.loads((Path(__file__).resolve().parents[3] / "train" / "agents" / "ppo.json").read_text())
 SHIPPED_PPO_STEPS = SHIPPED_PPO["timesteps_total"]  # a sweep's default steps for ppo
 
 
@@ -80,7 +80,7 @@ def test_parse_algos_and_dir_names():
     assert all(algo_of_dir(dir_name(s.name)) == s.name for s in specs)
     assert algo_of_dir("sac+res") is None and algo_of_dir("a2c") is None
     (robust,) = parse_algos("sac+robust")  # the shipped sac_robust_filtered's safety
-    shipped = json.loads((Path(__file__).resolve().parents[1] / "train/agents/sac_robust_filtered.json").read_text())
+    shipped = json.loads((Path(__file__).resolve().parents[3] / "train/agents/sac_robust_filtered.json").read_text())
     assert robust.safety.to_dict() == shipped["safety"] and dir_name(robust.name) == "sac-robust"
     assert algo_of_dir("sac-robust") == "sac+robust"
     for bad, words in (("a2c", "unknown algorithm 'a2c'"), ("sac+filter+res", "unknown"), ("ppo,ppo", "twice")):

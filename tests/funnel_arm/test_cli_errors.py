@@ -19,7 +19,7 @@ from funnel_env.env import OBS_INDEX
 from runner.files import StagedDir
 from tests.conftest import policy_params
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def tree(path: Path) -> dict[str, bytes]:

@@ -40,7 +40,7 @@ from funnel_arm.experiments.tune import (  # noqa: E402
 from runner.seeds import ALGOS  # noqa: E402
 from train.config import load_hyperparams, parse_kwargs_string, split_hyperparams  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 
 # cheap settings: SAC collects its steps without gradient updates (learning_starts > budget)
 CHEAP_SAC = {

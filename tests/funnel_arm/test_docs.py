@@ -6,7 +6,7 @@ import importlib.util
 import re
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DOCS = ROOT / "docs"
 TABLE_HEADER = "| policy | paper: RMS × oracle (success) |"
 README_MAX_BYTES = 10_000

@@ -13,7 +13,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from tests.conftest import require
-from tests.test_fuzz_cli import fuzz, run_cli
+from tests.funnel_arm.test_fuzz_cli import fuzz, run_cli
 
 require("stats")
 

@@ -33,7 +33,7 @@ from runner.weights import is_legacy_sb3_zip  # noqa: E402
 from train.convert import convert_agent  # noqa: E402
 from train.runs import load_checkpoint  # noqa: E402
 
-FIXTURE = Path(__file__).with_name("data") / "agent_actions.npz"
+FIXTURE = Path(__file__).resolve().parents[1] / "data" / "agent_actions.npz"
 ALL_SHIPPED = [*shipped_agents(), LEARNED_ATTACKER]
 
 
@@ -118,7 +118,7 @@ def test_no_pickle_is_shipped():
     import tomllib
 
     assert not list(AGENTS_DIR.glob("*.pkl"))
-    data = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["tool"]["setuptools"]
+    data = tomllib.loads((Path(__file__).resolve().parents[2] / "pyproject.toml").read_text())["tool"]["setuptools"]
     assert not [g for g in data["package-data"]["train"] if g.endswith(".pkl")]
 
 
@@ -298,7 +298,7 @@ def test_a_real_zoo_run_with_our_yaml_converts_and_evaluates(tmp_path, cli, make
     cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "ppo", "--env", "FunnelArm-v0", "--gym-packages",
            "funnel_env", "--conf-file", str(hp), "-n", "256", "-f", str(tmp_path / "logs"), "--eval-freq", "-1",
            "--seed", "0"]  # fmt: skip
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).parents[1])
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).resolve().parents[2])
     assert done.returncode == 0, done.stderr[-2000:]
     (run,) = (tmp_path / "logs" / "ppo").iterdir()
     rc, _, err = cli(["convert-agent", str(run), "--out", str(tmp_path / "zoo-ppo")])

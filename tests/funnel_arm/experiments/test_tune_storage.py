@@ -37,7 +37,7 @@ from funnel_arm.experiments.tune import (  # noqa: E402
     open_storage,
     study_name,
 )
-from tests.test_tune import BASE_ARGS, CHEAP, _cli, _one_line_error  # noqa: E402
+from tests.funnel_arm.experiments.test_tune import BASE_ARGS, CHEAP, _cli, _one_line_error  # noqa: E402
 
 TrialState = optuna.trial.TrialState
 

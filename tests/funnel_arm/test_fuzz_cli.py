@@ -21,7 +21,7 @@ from funnel_arm.cli import main
 
 pytestmark = pytest.mark.slow  # most tests of this file take more than a few seconds
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def fuzz(n: int) -> settings:

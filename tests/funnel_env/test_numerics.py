@@ -19,7 +19,7 @@ import pytest
 
 from tests.conftest import require
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 X86 = platform.machine().lower() in ("x86_64", "amd64")
 # The CPU code paths another CPU would take (and that a user's shell may hold).
 NATIVE_PATHS = {"ATEN_CPU_CAPABILITY": "avx2", "MKL_CBWR": "AUTO", "NUMBA_CPU_NAME": "host", "MKL_NUM_THREADS": "2"}

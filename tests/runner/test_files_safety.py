@@ -18,7 +18,7 @@ import pytest
 
 from tests.conftest import assert_user_error
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY_ROB = ["--policies", "lqr", "--criteria", "delay", "--levels", "2", "--seeds", "1", "--horizon", "0.2"]
 TINY_ROB += ["--no-map", "--no-plots", "--workers", "0"]
 TINY_EVAL = ["evaluate", "--policy", "lqr", "--horizon", "0.1", "--no-oracle"]

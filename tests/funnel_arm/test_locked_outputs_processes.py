@@ -13,11 +13,11 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_hardening2 import _assert_all_gone, _descendants, _wait_for_children
+from tests.funnel_arm.test_locked_outputs import _assert_all_gone, _descendants, _wait_for_children
 
 pytestmark = pytest.mark.slow  # most tests of this file take more than a few seconds
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CLI = [sys.executable, "-m", "funnel_arm.cli"]
 
 

@@ -23,7 +23,7 @@ import pytest
 from funnel_arm.cli import main
 from tests.conftest import require, results_of
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY_ROB = ["--policies", "lqr", "--criteria", "dt", "--seeds", "2", "--horizon", "0.2", "--workers", "0"]
 TINY_ROB += ["--no-map", "--no-plots", "--levels", "dt=0.01"]  # a later --levels replaces this one
 

@@ -201,7 +201,8 @@ def test_local_and_ray_sweeps_write_identical_csvs(tmp_path):
 
 def test_an_episode_that_ends_in_a_non_finite_state_is_a_failure_not_a_crash(tmp_path):
     """A mass of 0.001 x nominal blows the state up within a few steps: the env ends those episodes, and the
-    policy is not asked to act on their non-finite observations (found by tests/test_fuzz_robustness.py)."""
+    policy is not asked to act on their non-finite observations (found by
+    tests/funnel_arm/experiments/test_fuzz_robustness.py)."""
     import csv
 
     from funnel_arm.cli import main

@@ -12,7 +12,7 @@ import ast
 import re
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("funnel_env", "baselines", "runner", "train")
 FLAG = re.compile(r"(?<![\w-])--[a-z]")
 """A command-line option: ``--out``, ``--policy NAME`` (not ``a--b`` or a ``---`` rule)."""

@@ -15,7 +15,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from tests.conftest import require
-from tests.test_fuzz_cli import BAD_INTS, argv_of, check_clean, flag, fuzz, value
+from tests.funnel_arm.test_fuzz_cli import BAD_INTS, argv_of, check_clean, flag, fuzz, value
 
 pytestmark = pytest.mark.slow  # most tests of this file take more than a few seconds
 

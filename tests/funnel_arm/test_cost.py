@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,10 +11,8 @@ import pytest
 
 from funnel_arm.cli import main
 from funnel_env.metrics import TIMING_COLUMNS, EpisodeRecorder, aggregate, cpu_stats
+from tests import cli_snapshot  # the snapshot script's masks
 from tests.conftest import results_of
-
-sys.path.insert(0, str(Path(__file__).parent))
-import cli_snapshot  # noqa: E402 - the snapshot script's masks
 
 
 def _rows(path: Path) -> list[dict[str, str]]:

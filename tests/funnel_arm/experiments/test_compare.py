@@ -48,7 +48,7 @@ def test_compare_small_configuration_writes_all_files(tiny_agent, tmp_path, caps
     with open(out / "episodes.csv") as fh:
         ep = list(csv.DictReader(fh))
     assert len(ep) == 3 * (1 + 1 + 3 + 2) and {int(e["seed"]) for e in ep} >= {TRAIN_SEED_LIMIT * 2}
-    for r in rows:  # the cost per step of every policy (tests/test_cost.py)
+    for r in rows:  # the cost per step of every policy (tests/funnel_arm/test_cost.py)
         assert r["policy"] == "oracle" or 0 < float(r["cpu_us_median"]) <= float(r["cpu_us_p99"])
     for png in ("paper_trajectories.png", "random_distribution.png", "realtime.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

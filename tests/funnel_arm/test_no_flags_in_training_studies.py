@@ -7,9 +7,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tests.test_no_flags_below_cli import offences
+from tests.funnel_arm.test_no_flags_below_cli import offences
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 STUDIES = ("funnel_arm/experiments/sweep.py", "funnel_arm/experiments/tune.py")
 
 
