@@ -118,10 +118,9 @@ def error_line(exc: BaseException, flags: dict[str, str] | None = None) -> str |
         What the subcommand raised.
     flags : dict, optional
         The command's ``{parameter: flag}`` (:func:`flag_map`): a :class:`~funnel_env.errors.ParamError` of a
-        parameter in it is told with the flag in the parameter's place.
+        parameter in it is told with the flag in the parameter's place (and so are the other parameters that
+        its message names, ``{param:NAME}``).
     """
-    if isinstance(exc, ParamError) and flags and exc.param in flags:
-        return _one_line(exc.naming(flags[exc.param]))
     if isinstance(exc, MissingExtraError):
         return _one_line(str(exc))
     if isinstance(exc, ModuleNotFoundError) and exc.name:
@@ -132,6 +131,8 @@ def error_line(exc: BaseException, flags: dict[str, str] | None = None) -> str |
         hint = " (funnel-arm --debug ... shows the traceback)" if isinstance(exc, UserPolicyError) else ""
         if isinstance(exc, LegacyFormatError) and exc.path is not None:
             hint = f"; if you trust the file, convert it once: funnel-arm convert-agent {exc.path} --out NEW"
+        if isinstance(exc, ParamError) and flags:
+            return _one_line(exc.naming(flags.get(exc.param, exc.param), flags)) + hint
         return _one_line(str(exc)) + hint
     if isinstance(exc, OSError) and exc.filename is not None:  # a file that cannot be read or written
         return _one_line(f"{exc.filename}: {exc.strerror or exc}")

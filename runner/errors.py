@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from funnel_env.errors import ParamError
+
 __all__ = ["CheckpointError", "LegacyFormatError", "UserPolicyError"]
 
 
@@ -19,6 +21,7 @@ class LegacyFormatError(CheckpointError):
         self.path = path
 
 
-class UserPolicyError(ValueError):
+class UserPolicyError(ParamError):
     """A user policy's ``predict`` raised; the user's exception is the ``__cause__`` (its traceback is the one to
-    read: ``funnel-arm --debug`` shows it)."""
+    read: ``funnel-arm --debug`` shows it). A :class:`~funnel_env.errors.ParamError` of the parameter that named
+    the policy (``factory``)."""

@@ -4,7 +4,9 @@ Training writes its run directory with these (:mod:`train.trainer`), and so does
 :mod:`funnel_arm.experiments`: a file is written to a temporary file in its directory, flushed and moved in
 place (:func:`atomic_write`); a directory of outputs is built beside its target and moved in place when it is
 complete (:class:`StagedDir`); a directory that a process writes is locked (:class:`DirLock`), so that a
-second writer ends at once naming the first. Standard library only.
+second writer ends at once naming the first. A refused directory is a :class:`~funnel_env.errors.ParamError`
+naming the parameter (``out`` of :class:`StagedDir`, ``directory`` of :class:`DirLock`). Standard library and
+that error only.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any
+
+from funnel_env.errors import ParamError
 
 __all__ = ["DirLock", "StagedDir", "atomic_write", "lock_path", "replace_dir", "write_csv"]
 
@@ -55,15 +59,14 @@ class DirLock:
     The lock file holds the writer's pid, host, command and start time. The operating system releases a
     ``flock`` when its process ends, however it ends, so a lock can never outlive its writer: a lock file
     left by a killed process is taken over by the next writer (which says so on stderr). A second writer
-    while the first runs gets a :class:`ValueError` naming the holder's pid (the CLI's exit 2). The file is
-    removed when the lock is released. Where ``fcntl`` does not exist (Windows) the lock does nothing.
+    while the first runs gets a :class:`~funnel_env.errors.ParamError` of ``directory`` naming the holder's
+    pid (the CLI's exit 2). The file is removed when the lock is released. Where ``fcntl`` does not exist
+    (Windows) the lock does nothing.
 
     Parameters
     ----------
     directory : str or Path
         The directory to lock (need not exist; its parent is created).
-    flag : str
-        How messages name the directory (default ``directory``; the command line passes its option, ``--out``).
     note : file or None
         Where the note about a stale lock taken over goes (default ``sys.stderr``).
     wait : bool
@@ -76,10 +79,9 @@ class DirLock:
         From :meth:`acquire`: another process holds the lock, or the lock file cannot be created.
     """
 
-    def __init__(self, directory: str | Path, flag: str = "directory", note: Any = None, wait: bool = False) -> None:
+    def __init__(self, directory: str | Path, *, note: Any = None, wait: bool = False) -> None:
         self.directory = Path(directory)
         self.path = lock_path(directory)
-        self.flag = flag
         self.note = note
         self.wait = wait
         self._fd: int | None = None
@@ -100,27 +102,30 @@ class DirLock:
         for anc in (self.path.parent, *self.path.parent.parents):
             if anc.exists():
                 if not anc.is_dir():
-                    raise ValueError(f"{self.flag}: {anc} is a file, not a directory")
+                    raise ParamError("directory", f"{{param}}: {anc} is a file, not a directory")
                 break
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise ValueError(f"{self.flag}: cannot create {self.path.parent} ({exc.strerror or exc})") from None
+            raise ParamError(
+                "directory", f"{{param}}: cannot create {self.path.parent} ({exc.strerror or exc})"
+            ) from None
         while True:
             try:
                 fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             except OSError as exc:
-                raise ValueError(
-                    f"{self.flag}: cannot create the lock file {self.path} ({exc.strerror or exc})"
+                raise ParamError(
+                    "directory", f"{{param}}: cannot create the lock file {self.path} ({exc.strerror or exc})"
                 ) from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX if self.wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 holder = _describe_holder(_read_fd(fd))
                 os.close(fd)
-                raise ValueError(
-                    f"{self.flag}: {self.directory} is locked by another process writing it ({holder}); wait for it "
-                    f"to finish or stop it (lock file {self.path})"
+                raise ParamError(
+                    "directory",
+                    f"{{param}}: {self.directory} is locked by another process writing it ({holder}); wait for it "
+                    f"to finish or stop it (lock file {self.path})",
                 ) from None
             except OSError as exc:  # a filesystem without locks: go on unlocked rather than stop the user
                 os.close(fd)
@@ -154,7 +159,9 @@ class DirLock:
             except OSError:
                 pass
             os.close(fd)
-            raise ValueError(f"{self.flag}: cannot write the lock file {self.path} ({exc.strerror or exc})") from None
+            raise ParamError(
+                "directory", f"{{param}}: cannot write the lock file {self.path} ({exc.strerror or exc})"
+            ) from None
         self._fd = fd
         if old.strip():
             print(
@@ -213,8 +220,6 @@ class StagedDir:
     ----------
     out : str or Path
         The output directory (need not exist).
-    flag : str
-        How messages name ``out`` (default ``out``; the command line passes its option, ``--out``).
     outputs : iterable of str, optional
         Glob patterns of the entries that the command writes; an existing ``out`` holding anything else is
         refused (its contents would be replaced). None: ``out`` must be empty or absent.
@@ -246,30 +251,32 @@ class StagedDir:
     def __init__(
         self,
         out: str | Path,
-        flag: str = "out",
+        *,
         outputs: Iterable[str] | None = None,
         command: str = "funnel-arm",
         resumable: bool = False,
         stage_entries: Iterable[str] = (),
     ) -> None:
         if not str(out).strip():
-            raise ValueError(f"{flag}: empty; give a directory")
-        self.flag = flag
-        self.out = _resolve_out(out, flag)
+            raise ParamError("out", "{param}: empty; give a directory")
+        self.out = _resolve_out(out)
         self.resumed = False
         self._done = False
         self._outputs = tuple(outputs or ())
         self._command = command
         self._stage_entries = tuple(stage_entries)
         if self.out.exists() and not self.out.is_dir():
-            raise ValueError(f"{flag}: {self.out} is a file, not a directory")
+            raise ParamError("out", f"{{param}}: {self.out} is a file, not a directory")
         parent = self.out.absolute().parent
         for anc in (parent, *parent.parents):
             if anc.exists():
                 if not anc.is_dir():
-                    raise ValueError(f"{flag}: {anc} is a file, not a directory")
+                    raise ParamError("out", f"{{param}}: {anc} is a file, not a directory")
                 break
-        self._lock = DirLock(self.out, flag).acquire()
+        try:
+            self._lock = DirLock(self.out).acquire()
+        except ParamError as exc:
+            raise exc.renamed("out") from None
         try:
             _sweep_stale(self.out)
             self._check(outputs, command)
@@ -279,17 +286,17 @@ class StagedDir:
             raise
 
     def _check(self, outputs: Iterable[str] | None, command: str) -> None:
-        flag = self.flag
         if self.out.is_dir():
             patterns = tuple(outputs or ())
             for entry in sorted(p.name for p in self.out.iterdir()):
                 if not any(fnmatch.fnmatch(entry, pat) for pat in patterns):
-                    raise ValueError(
-                        f"{flag}: {self.out} holds {entry!r}, which {command} does not write; its contents are "
-                        f"replaced, so give a new or empty directory, or one of an earlier {command} run"
+                    raise ParamError(
+                        "out",
+                        f"{{param}}: {self.out} holds {entry!r}, which {command} does not write; its contents are "
+                        f"replaced, so give a new or empty directory, or one of an earlier {command} run",
                     )
             if not os.access(self.out, os.W_OK | os.X_OK):
-                raise ValueError(f"{flag}: {self.out} is not writable")
+                raise ParamError("out", f"{{param}}: {self.out} is not writable")
 
     def _stage(self, parent: Path, resumable: bool) -> Path:
         try:
@@ -303,7 +310,7 @@ class StagedDir:
             probe_write(path)
             return path
         except OSError as exc:
-            raise ValueError(f"{self.flag}: cannot create {self.out} ({exc.strerror or exc})") from None
+            raise ParamError("out", f"{{param}}: cannot create {self.out} ({exc.strerror or exc})") from None
 
     def _check_stage(self, path: Path) -> None:
         """Refuse a resumable stage that is not a directory of this user holding only what the command writes."""
@@ -313,16 +320,20 @@ class StagedDir:
             return
         where = f"{path} (where {self.out} is staged)"
         if stat.S_ISLNK(st.st_mode):
-            raise ValueError(f"{self.flag}: {where} is a symbolic link; remove the link (its target is left alone)")
+            raise ParamError(
+                "out", f"{{param}}: {where} is a symbolic link; remove the link (its target is left alone)"
+            )
         if not stat.S_ISDIR(st.st_mode):
-            raise ValueError(f"{self.flag}: {where} is a file; move it away")
+            raise ParamError("out", f"{{param}}: {where} is a file; move it away")
         if st.st_uid != os.geteuid():
-            raise ValueError(f"{self.flag}: {where} is owned by another user (uid {st.st_uid}); move it away")
+            raise ParamError("out", f"{{param}}: {where} is owned by another user (uid {st.st_uid}); move it away")
         patterns = self._outputs + self._stage_entries
         for entry in sorted(path.iterdir()):
             if entry.is_symlink() or not any(fnmatch.fnmatch(entry.name, pat) for pat in patterns):
                 what = "a symbolic link" if entry.is_symlink() else f"not written by {self._command}"
-                raise ValueError(f"{self.flag}: {where} holds {entry.name!r}, {what}; move it away (or remove {path})")
+                raise ParamError(
+                    "out", f"{{param}}: {where} holds {entry.name!r}, {what}; move it away (or remove {path})"
+                )
 
     def clear(self) -> None:
         """Remove from the stage what the command writes (``outputs``), keeping ``stage_entries`` (a job cache)."""
@@ -330,7 +341,7 @@ class StagedDir:
             if any(fnmatch.fnmatch(entry.name, pat) for pat in self._stage_entries):
                 continue
             if not any(fnmatch.fnmatch(entry.name, pat) for pat in self._outputs):
-                raise ValueError(f"{self.flag}: {self.path} holds {entry.name!r}, not written by {self._command}")
+                raise ParamError("out", f"{{param}}: {self.path} holds {entry.name!r}, not written by {self._command}")
             if entry.is_dir() and not entry.is_symlink():
                 shutil.rmtree(entry)
             else:
@@ -389,7 +400,7 @@ class StagedDir:
             self.discard()
 
 
-def _resolve_out(out: str | Path, flag: str) -> Path:
+def _resolve_out(out: str | Path) -> Path:
     """``out`` as given, or the absolute path of its target if it is a symbolic link; the current directory or one
     above it refused."""
     path = Path(out)
@@ -397,9 +408,10 @@ def _resolve_out(out: str | Path, flag: str) -> Path:
         path = Path(os.path.realpath(path))
     real, cwd = Path(os.path.realpath(path)), Path(os.path.realpath(os.getcwd()))
     if real == cwd or real in cwd.parents:
-        raise ValueError(
-            f"{flag}: {out} is the current directory or holds it; its contents are replaced, which cannot be done "
-            f"under a process that runs in it: give a new directory (e.g. {flag} results)"
+        raise ParamError(
+            "out",
+            f"{{param}}: {out} is the current directory or holds it; its contents are replaced, which cannot be done "
+            "under a process that runs in it: give a new directory (e.g. {param} results)",
         )
     return path
 

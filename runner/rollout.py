@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from funnel_env.errors import PARAM, ParamError
 from funnel_env.metrics import aggregate, cpu_stats, summarize
 from runner.agents import (
     AGENTS_DIR,
@@ -97,9 +98,6 @@ class PolicySpec:
         A uniformly random agent (``--policy random``), seeded per episode.
     scripted : str or None
         The scripted policy's name in :data:`baselines.POLICIES` when it differs from ``name``.
-    flag : str
-        How messages name a user policy, before its name (default ``policy``; the command line passes
-        ``--policy``).
     """
 
     name: str
@@ -109,7 +107,6 @@ class PolicySpec:
     safety: SafetySpec = field(default_factory=lambda: _safety_spec()())
     random: bool = False
     scripted: str | None = None
-    flag: str = "policy"
 
     def build(self, task: Any, action_space: Any = None, seeds: list[int] | None = None) -> Any:
         """The policy object for the environment's task (and, for ``random``, its action space and seeds)."""
@@ -118,33 +115,34 @@ class PolicySpec:
         if self.agent is not None:
             return self.agent
         if self.factory is not None:
-            return build_user_policy(self.factory, task, self.name, self.flag)
+            return build_user_policy(self.factory, task, self.name)
         from baselines import make_policy
 
         return make_policy(self.scripted or self.name, task)
 
 
-def load_factory(ref: str, flag: str = "policy") -> Callable[[Any], Any]:
+def load_factory(ref: str) -> Callable[[Any], Any]:
     """The callable named by ``package.module:factory`` (imported with the working directory on ``sys.path``).
 
     Parameters
     ----------
     ref : str
         ``package.module:name`` (``name`` may be dotted, e.g. ``module:Class.make``).
-    flag : str
-        How messages name the reference, before it (default ``policy``; the command line passes ``--policy``).
 
     Raises
     ------
-    ValueError
-        If ``ref`` is malformed, the module cannot be imported, or the name is missing or not callable.
+    ParamError
+        Naming ``factory`` (a user policy), if ``ref`` is malformed, the module cannot be imported, or the name
+        is missing or not callable.
     """
     import importlib
     import os
 
     mod_name, sep, attr = str(ref).partition(":")
     if not sep or not _dotted(mod_name) or not _dotted(attr):
-        raise ValueError(f"{flag} {ref!r}: a user policy is given as package.module:factory (dotted Python names)")
+        raise ParamError(
+            "factory", f"{{param}} {ref!r}: a user policy is given as package.module:factory (dotted Python names)"
+        )
     cwd = os.getcwd()
     added = cwd not in sys.path and "" not in sys.path
     if added:
@@ -152,17 +150,21 @@ def load_factory(ref: str, flag: str = "policy") -> Callable[[Any], Any]:
     try:
         module = importlib.import_module(mod_name)
     except Exception as exc:  # ImportError, or whatever the module raises at import
-        raise ValueError(f"{flag} {ref!r}: cannot import {mod_name!r} ({type(exc).__name__}: {exc})") from None
+        raise ParamError(
+            "factory", f"{{param}} {ref!r}: cannot import {mod_name!r} ({type(exc).__name__}: {exc})"
+        ) from None
     finally:
         if added:
             sys.path.remove(cwd)
     obj: Any = module
     for part in attr.split("."):
         if not hasattr(obj, part):
-            raise ValueError(f"{flag} {ref!r}: module {mod_name!r} has no attribute {attr!r}")
+            raise ParamError("factory", f"{{param}} {ref!r}: module {mod_name!r} has no attribute {attr!r}")
         obj = getattr(obj, part)
     if not callable(obj):
-        raise ValueError(f"{flag} {ref!r}: {attr!r} is not callable (it must take the TaskSpec, return a policy)")
+        raise ParamError(
+            "factory", f"{{param}} {ref!r}: {attr!r} is not callable (it must take the TaskSpec, return a policy)"
+        )
     return obj
 
 
@@ -170,37 +172,36 @@ def _dotted(name: str) -> bool:
     return bool(name) and all(p.isidentifier() for p in name.split("."))
 
 
-def build_user_policy(factory: Callable[[Any], Any], task: Any, name: str, flag: str = "policy") -> Any:
+def build_user_policy(factory: Callable[[Any], Any], task: Any, name: str) -> Any:
     """``factory(task)``, checked to have a callable ``predict``.
-
-    ``flag``: how messages name the policy, before ``name`` (the command line passes ``--policy``).
 
     Raises
     ------
-    ValueError
-        If the factory raises, or its result has no ``predict`` method (naming ``name``).
+    ParamError
+        Naming ``factory`` and ``name``, if the factory raises, or its result has no ``predict`` method.
     """
     try:
         policy = factory(task)
     except Exception as exc:
-        raise ValueError(f"{flag} {name!r}: the factory raised {type(exc).__name__}: {exc}") from None
+        raise ParamError("factory", f"{{param}} {name!r}: the factory raised {type(exc).__name__}: {exc}") from None
     if not callable(getattr(policy, "predict", None)):
-        raise ValueError(
-            f"{flag} {name!r}: the factory returned {type(policy).__name__}, which has no "
-            "predict(observation, state, episode_start, deterministic) method"
+        raise ParamError(
+            "factory",
+            f"{{param}} {name!r}: the factory returned {type(policy).__name__}, which has no "
+            "predict(observation, state, episode_start, deterministic) method",
         )
     return policy
 
 
-def policy_reference(name: str, flag: str = "policy") -> tuple[str, str]:
+def policy_reference(name: str) -> tuple[str, str]:
     """``(label, reference)`` of a policy given by name: a scripted policy's name, a shipped agent's name
     (:data:`~runner.agents.AGENTS_DIR`) or a saved agent's path; the reference is what :func:`resolve_policy`
     takes (a name, or an agent's absolute path, so that worker processes find it).
 
     Raises
     ------
-    ValueError
-        Naming ``flag`` and what is known, for anything else.
+    ParamError
+        Naming ``policy`` and what is known, for anything else.
     """
     from baselines import POLICIES
 
@@ -216,7 +217,9 @@ def policy_reference(name: str, flag: str = "policy") -> tuple[str, str]:
     if zpath.is_file():
         return agent_label(zpath), str(zpath.resolve())
     known = list(POLICIES) + list(shipped_nets(AGENTS_DIR)) + [p.stem for p in sorted(AGENTS_DIR.glob("*.zip"))]
-    raise ValueError(f"{flag}: unknown policy {name!r} (one of {known} or the path of a saved agent NAME.zip)")
+    raise ParamError(
+        "policy", f"{{param}}: unknown policy {name!r} (one of {known} or the path of a saved agent NAME.zip)"
+    )
 
 
 def _is_bare(name: str) -> bool:
@@ -225,9 +228,7 @@ def _is_bare(name: str) -> bool:
     return p.name == str(name) and not p.suffix and str(name) not in ("", ".", "..")
 
 
-def resolve_policy(
-    name_or_path: str, label: str | None = None, flag: str = "policy", user_flag: str = "policy"
-) -> PolicySpec:
+def resolve_policy(name_or_path: str, label: str | None = None) -> PolicySpec:
     """A scripted policy by name (:data:`baselines.POLICIES`), a saved agent by path, or a user policy.
 
     Parameters
@@ -243,16 +244,14 @@ def resolve_policy(
         agent trained behind a residual or a filter (its JSON's ``safety``) is evaluated behind the same.
     label : str, optional
         The name in tables (default: the policy name, the agent's :func:`agent_label`, or the reference).
-    flag : str
-        How messages name the parameter that named it (default ``policy``; the command line passes its option).
-    user_flag : str
-        How messages about a user policy (``package.module:factory``) name it, before the reference (default
-        ``policy``; the command line passes ``--policy``); kept in the spec (:attr:`PolicySpec.flag`).
 
     Raises
     ------
-    ValueError
-        Naming the policy, file or module that is not valid (:class:`CheckpointError` for agent files).
+    ParamError
+        Naming ``policy`` for a name that is none of these, ``factory`` for a user policy that cannot be
+        imported or built.
+    CheckpointError
+        Naming the agent's file that is not valid.
     """
     from baselines import POLICIES
 
@@ -263,12 +262,12 @@ def resolve_policy(
     from baselines.adversaries import ADVERSARIES
 
     if name_or_path in ADVERSARIES:  # the attackers of funnel-arm attack
-        return PolicySpec(label or name_or_path, factory=ADVERSARIES[name_or_path], flag=user_flag)
+        return PolicySpec(label or name_or_path, factory=ADVERSARIES[name_or_path])
     net = shipped_nets(AGENTS_DIR).get(name_or_path) or net_path(name_or_path)
     if net is not None:  # a network (runner.netpolicy): NAME.json + NAME.npz
         load_net_policy(net, None)  # fails here, naming the file, if it cannot be loaded
         name = name_or_path if name_or_path in shipped_nets(AGENTS_DIR) else net.name
-        return PolicySpec(label or name, factory=partial(load_net_policy, str(net)), flag=user_flag)
+        return PolicySpec(label or name, factory=partial(load_net_policy, str(net)))
     if name_or_path == LEARNED_ATTACKER_NAME:  # the shipped learned attacker, a saved agent
         name_or_path = str(LEARNED_ATTACKER)
     elif _is_bare(name_or_path) and (AGENTS_DIR / f"{name_or_path}.zip").is_file():  # a shipped agent by name
@@ -279,17 +278,18 @@ def resolve_policy(
 
         import funnel_env  # noqa: F401 - registers FunnelArm-v0
 
-        factory = load_factory(name_or_path, user_flag)
-        build_user_policy(factory, gym.make("FunnelArm-v0").unwrapped.task, name_or_path, user_flag)  # type: ignore[attr-defined]
-        return PolicySpec(label or name_or_path, factory=factory, flag=user_flag)
+        factory = load_factory(name_or_path)
+        build_user_policy(factory, gym.make("FunnelArm-v0").unwrapped.task, name_or_path)  # type: ignore[attr-defined]
+        return PolicySpec(label or name_or_path, factory=factory)
     zpath = agent_paths(name_or_path)[0]
     if not zpath.exists() and not Path(name_or_path).exists():
         names = sorted(POLICIES) + sorted(shipped_nets(AGENTS_DIR)) + ["random"] + sorted(ADVERSARIES)
         names += [LEARNED_ATTACKER_NAME]
         agents = [p.stem for p in shipped_agents()]
-        raise ValueError(
-            f"{flag} must be one of {names}, a shipped agent ({agents}), the path of a saved agent (NAME.zip) or "
-            f"package.module:factory, got {name_or_path!r}"
+        raise ParamError(
+            "policy",
+            f"{{param}} must be one of {names}, a shipped agent ({agents}), the path of a saved agent (NAME.zip) or "
+            f"package.module:factory, got {name_or_path!r}",
         )
     if zpath.is_dir() or not zpath.exists():
         raise CheckpointError(f"{name_or_path}: not a saved agent (NAME.zip + NAME.json)")
@@ -468,8 +468,14 @@ def run_episodes(
 
 
 def _who(spec: PolicySpec) -> str:
-    """How messages name a policy: ``FLAG 'NAME'`` for a user policy (:attr:`PolicySpec.flag`), else ``policy NAME``."""
-    return f"{spec.flag} {spec.name!r}" if spec.factory is not None else f"policy {spec.name}"
+    """How messages name a policy: ``{param} 'NAME'`` for a user policy (a :class:`ParamError` of ``factory``), else
+    ``policy NAME``."""
+    return f"{PARAM} {spec.name!r}" if spec.factory is not None else f"policy {spec.name}"
+
+
+def _refused(spec: PolicySpec, message: str) -> ValueError:
+    """The error of a policy's bad ``predict`` result: a :class:`ParamError` of ``factory`` for a user policy."""
+    return ParamError("factory", message) if spec.factory is not None else ValueError(message)
 
 
 def _predict(spec: PolicySpec, policy: Any, obs: np.ndarray, start: np.ndarray, deterministic: bool) -> Any:
@@ -479,23 +485,23 @@ def _predict(spec: PolicySpec, policy: Any, obs: np.ndarray, start: np.ndarray, 
     try:
         return policy.predict(obs, episode_start=start, deterministic=deterministic)
     except Exception as exc:
-        raise UserPolicyError(f"{_who(spec)}: predict raised {type(exc).__name__}: {exc}") from exc
+        raise UserPolicyError("factory", f"{_who(spec)}: predict raised {type(exc).__name__}: {exc}") from exc
 
 
 def _actions(spec: PolicySpec, result: Any, n: int, step: int = 0) -> np.ndarray:
     """The ``(n, 1)`` float actions of a ``predict`` result ``(actions, state)``, or a ValueError naming the policy."""
     who = _who(spec)
     if not (isinstance(result, tuple) and len(result) == 2):
-        raise ValueError(f"{who}: predict must return (actions, state), got {type(result).__name__}")
+        raise _refused(spec, f"{who}: predict must return (actions, state), got {type(result).__name__}")
     if np.iscomplexobj(result[0]):
-        raise ValueError(f"{who}: predict returned complex actions at step {step}; actions are real torques")
+        raise _refused(spec, f"{who}: predict returned complex actions at step {step}; actions are real torques")
     try:
         a = np.asarray(result[0], dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{who}: predict returned actions that are not numbers ({exc})") from None
+        raise _refused(spec, f"{who}: predict returned actions that are not numbers ({exc})") from None
     if a.size != n:
-        raise ValueError(f"{who}: predict returned actions of shape {a.shape} for {n} observations")
+        raise _refused(spec, f"{who}: predict returned actions of shape {a.shape} for {n} observations")
     if not np.isfinite(a).all():
         bad = np.flatnonzero(~np.isfinite(a.reshape(-1))).tolist()
-        raise ValueError(f"{who}: predict returned non-finite actions at step {step} (episodes {bad[:5]})")
+        raise _refused(spec, f"{who}: predict returned non-finite actions at step {step} (episodes {bad[:5]})")
     return a.reshape(n, 1)

@@ -76,14 +76,24 @@ def test_a_trained_attacker_records_its_training_episodes_and_exits(tmp_path):
     require("rl")
     import json
 
-    path = train_attacker("threshold", tmp_path / "a", timesteps=600, scenario="paper", n_envs=2, seed=3)
+    path = train_attacker("threshold", tmp_path / "a", 600, "paper", n_envs=2, seed=3, command="funnel-arm attack X")
     doc = json.loads(path.with_suffix(".json").read_text())
     # 2 envs x 512 steps: each finished at least its first episode (300 steps, or earlier at an exit)
     assert doc["seed"] == 3 and doc["training_episodes"] >= 2
     assert 0 <= doc["training_exits"] <= doc["training_episodes"]
     assert len(doc["training_exit_plants"]) == doc["training_exits"]
     assert all(p == [1.0, 1.0, 1.0] for p in doc["training_exit_plants"])  # paper: the nominal plant
-    assert "--seed 3" in doc["command"]
+    assert doc["command"] == "funnel-arm attack X"  # the command line that the command gives
+
+
+def test_the_attackers_recorded_command_line_names_its_flags():
+    from argparse import Namespace
+
+    from funnel_arm.commands.attack import training_command
+
+    args = Namespace(filter="robust", train_learned=500, seed=3)
+    assert training_command(args) == "funnel-arm attack --filter robust --train-learned 500 --seed 3 --out DIR"
+    assert "--seed" not in training_command(Namespace(filter="robust", train_learned=500, seed=0))
 
 
 @pytest.mark.slow

@@ -11,6 +11,7 @@ import pytest
 
 from funnel_arm.experiments.executor import Job, JobsFailed, iter_results, resolve_ray_address, run_jobs
 from funnel_arm.experiments.robustness import run_cell
+from funnel_env.errors import ParamError
 from funnel_env.metrics import without_timing
 
 HAS_RAY = importlib.util.find_spec("ray") is not None
@@ -89,22 +90,27 @@ def test_results_arrive_as_they_finish():
 
 
 def test_bad_workers_and_ray_address(monkeypatch):
-    with pytest.raises(ValueError, match="--workers"):
+    with pytest.raises(ParamError, match="^workers must be an integer >= 0") as exc:  # the parameter's name
         iter_results([Job(abs, (1,))], workers=-1)
+    assert exc.value.param == "workers"
     monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:9")
     assert resolve_ray_address(None) == "127.0.0.1:9"
     assert resolve_ray_address("10.0.0.1:6379") == "10.0.0.1:6379"
     monkeypatch.delenv("RAY_ADDRESS")
     assert resolve_ray_address(None) is None
     if not HAS_RAY:
-        with pytest.raises(ValueError, match="--ray-address .*ray is not installed"):
+        with pytest.raises(ValueError, match="^ray_address .*ray is not installed"):
             iter_results([Job(abs, (1,))], ray_address="127.0.0.1:1")
     else:
         # nothing listens on port 1: refused at once; a malformed address is named too
-        with pytest.raises(ValueError, match="--ray-address 127.0.0.1:1: no Ray cluster reachable"):
+        with pytest.raises(ValueError, match="^ray_address 127.0.0.1:1: no Ray cluster reachable"):
             iter_results([Job(abs, (1,))], ray_address="127.0.0.1:1")
-        with pytest.raises(ValueError, match="--ray-address must be HOST:PORT"):
+        with pytest.raises(ValueError, match="^ray_address must be HOST:PORT"):
             iter_results([Job(abs, (1,))], ray_address="nonsense")
+        monkeypatch.setenv("RAY_ADDRESS", "nonsense")  # from the environment: the message names the variable
+        with pytest.raises(ValueError, match=r"^RAY_ADDRESS \(environment variable\) must be HOST:PORT") as exc:
+            iter_results([Job(abs, (1,))])
+        assert not isinstance(exc.value, ParamError)
 
 
 @pytest.fixture(scope="module")

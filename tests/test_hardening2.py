@@ -281,7 +281,7 @@ def test_n11_a_lost_ray_cluster_is_named_and_the_finished_jobs_are_kept(tmp_path
         def get(self, ref):
             return ex._call(ref, self.jobs[ref], limit_threads=False)
 
-    monkeypatch.setattr(ex, "_ray_connect", lambda address, flag="--ray-address": FakeRay())
+    monkeypatch.setattr(ex, "_ray_connect", lambda address, from_env=False: FakeRay())
     out = tmp_path / "rob"
     argv = ["robustness", "--out", str(out), *TINY_ROB, "--levels", "dt=0.01,0.02,0.05", "--ray-address", "h:1"]
     assert main(argv) == 1
@@ -667,19 +667,23 @@ class _UserPolicy:
 )
 def test_n12_a_user_policys_bad_actions_name_the_policy(what, words):
     from funnel_arm.cli import error_line
+    from funnel_env.errors import ParamError
     from runner.errors import UserPolicyError
     from runner.rollout import PolicySpec, run_episodes
 
-    spec = PolicySpec("mine", factory=lambda task: _UserPolicy(what), flag="--policy")
+    spec = PolicySpec("mine", factory=lambda task: _UserPolicy(what))
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a ComplexWarning would be an error here
-        with pytest.raises(ValueError) as exc:
+        with pytest.raises(ParamError) as exc:
             run_episodes(spec, "paper", [0], horizon=0.1)
+    assert exc.value.param == "factory"  # the library names its parameter; the command line, its flag
+    line = error_line(exc.value, {"factory": "--policy"})
     for w in words:
-        assert w in str(exc.value), str(exc.value)
+        assert w in line, line
+        assert w.replace("--policy", "factory") in str(exc.value), str(exc.value)
     if what == "raises":
         assert isinstance(exc.value.__cause__, ZeroDivisionError)  # --debug shows the user's traceback
         assert isinstance(exc.value, UserPolicyError)
-        assert error_line(exc.value).endswith("(funnel-arm --debug ... shows the traceback)")
+        assert line.endswith("(funnel-arm --debug ... shows the traceback)")
     else:
-        assert "--debug" not in error_line(exc.value)
+        assert "--debug" not in line

@@ -65,3 +65,29 @@ def test_a_command_prints_the_flag_of_a_library_error(capsys, monkeypatch, tmp_p
         and err.startswith("funnel-arm compare: --episodes-random must be an integer")
         and "episodes_random" not in err
     )
+
+
+def test_a_message_about_a_combination_names_the_other_parameter_too():
+    err = ParamError("residual_bound", "{param} needs a residual ({param:residual} NAME)")
+    assert str(err) == "residual_bound needs a residual (residual NAME)" and err.others == ["residual"]
+    flags = {"residual_bound": "--residual-bound", "residual": "--residual"}
+    assert cli.error_line(err, flags) == "--residual-bound needs a residual (--residual NAME)"
+    renamed = pickle.loads(pickle.dumps(err.renamed("bound")))  # a caller's own name for it
+    assert (renamed.param, str(renamed)) == ("bound", "bound needs a residual (residual NAME)")
+
+
+def test_the_library_names_parameters_where_it_named_flags(tmp_path):
+    """Python callers are told about their parameters (the flags are the command line's)."""
+    from runner.files import StagedDir
+    from runner.rollout import resolve_policy
+
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(ParamError) as info:
+        StagedDir(tmp_path / "f")
+    assert info.value.param == "out" and str(info.value).startswith("out: ")
+    with pytest.raises(ParamError) as info:
+        resolve_policy("no-such-policy")
+    assert info.value.param == "policy" and "--" not in str(info.value)
+    with pytest.raises(ParamError) as info:
+        resolve_policy("no.such.module:make")
+    assert info.value.param == "factory" and str(info.value).startswith("factory 'no.such.module:make': cannot import")

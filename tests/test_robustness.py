@@ -11,6 +11,7 @@ import pytest
 import funnel_arm.experiments.robustness as rb
 from funnel_arm.cli import main
 from funnel_arm.experiments.robustness import CRITERIA, CSV_COLUMNS, MAP_COLUMNS, parse_levels, run_robustness, scores
+from funnel_env.errors import ParamError
 from tests.conftest import require, results_of
 
 
@@ -170,9 +171,10 @@ def test_agents_act_as_loaded_by_evaluate(rl_extra):
 
 
 def test_bad_levels_raise_value_error():
-    with pytest.raises(ValueError, match="--levels"):
+    with pytest.raises(ParamError, match="^levels: actuator levels") as exc:  # the parameter, not a flag
         parse_levels(["actuator=3"], ["actuator"], None)
-    with pytest.raises(ValueError, match="--criteria"):
+    assert exc.value.param == "levels" and exc.value.naming("--levels").startswith("--levels: actuator")
+    with pytest.raises(ParamError, match="^criteria: unknown criterion 'nope'"):
         run_robustness("unused", criteria=["nope"])
     assert math.isnan(scores([{"policy": "a", "criterion": "x", "success_rate": 1.0}], ["x", "y"])[0]["y"])
 

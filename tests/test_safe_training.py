@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from funnel_env.errors import ParamError
 from tests.conftest import require, tiny_hyperparams
 
 require("rl")
@@ -110,13 +111,14 @@ def test_residual_agent_starts_as_its_base_policy(tmp_path):
         (("funnel-lin", float("nan"), None), "residual_bound"),
         (("funnel-lin", -1.0, None), "residual_bound"),
         (("pid", 1.0, None), "residual"),
-        ((None, None, "cbf"), "filter"),
+        ((None, None, "cbf"), "filter_name"),
         ((None, 1.0, None), "residual_bound"),
     ],
 )
 def test_bad_shields_are_value_errors_naming_the_parameter(args, name):
-    with pytest.raises(ValueError, match=name):
-        SafetySpec.check(*args)
+    with pytest.raises(ParamError, match=name) as exc:
+        SafetySpec(*args)
+    assert exc.value.param == name
 
 
 def test_random_agent_behind_the_predictive_filter_keeps_the_paper_funnel_and_is_seeded():

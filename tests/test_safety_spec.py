@@ -24,6 +24,7 @@ from baselines.safety import (
 )
 from funnel_arm.cli import main
 from funnel_env.env import FunnelArmEnv
+from funnel_env.errors import ParamError
 from funnel_env.vector import FunnelArmVectorEnv
 
 AGENTS = sorted(Path("train/agents").glob("*.json"))
@@ -33,13 +34,13 @@ POLICY_NAMES = "['funnel-hg', 'funnel-lin', 'funnel-naive', 'lqr', 'mpc', 'mpc-f
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        ((None, 1.0, None), "residual_bound needs a residual (--residual NAME)"),
-        ((None, 1.0, "predictive"), "residual_bound needs a residual (--residual NAME)"),
+        ((None, 1.0, None), "residual_bound needs a residual (residual NAME)"),
+        ((None, 1.0, "predictive"), "residual_bound needs a residual (residual NAME)"),
         (("pid", None, None), f"residual must be one of {POLICY_NAMES} (the base policy), got 'pid'"),
         ((3, None, None), f"residual must be one of {POLICY_NAMES} (the base policy), got 3"),
         (
             (None, None, "cbf"),
-            "filter must be one of ['predictive', 'robust', 'robust-single', 'threshold'], got 'cbf'",
+            "filter_name must be one of ['predictive', 'robust', 'robust-single', 'threshold'], got 'cbf'",
         ),
         (("funnel-lin", 0.0, None), "residual_bound must be a finite number > 0 (N m), got 0.0"),
         (("funnel-lin", float("nan"), None), "residual_bound must be a finite number > 0 (N m), got nan"),
@@ -49,18 +50,16 @@ POLICY_NAMES = "['funnel-hg', 'funnel-lin', 'funnel-naive', 'lqr', 'mpc', 'mpc-f
     ],
 )
 def test_check_names_the_parameter_and_the_range(args, message):
-    with pytest.raises(ValueError) as exc:
-        SafetySpec.check(*args, flags={"residual": "--residual"})
-    assert str(exc.value) == message
-    with pytest.raises(ValueError) as exc:  # the constructor checks the same, without the flags
+    with pytest.raises(ParamError) as exc:  # checked once, by the constructor
         SafetySpec(*args)
-    assert str(exc.value) == message.replace("(--residual NAME)", "(residual=NAME)")
+    assert str(exc.value) == message
+    assert message.startswith(exc.value.param)
 
 
 def test_the_default_bound_is_used_wherever_no_bound_is_given():
     task = FunnelArmEnv().task
     assert SafetySpec("funnel-lin").residual_bound == DEFAULT_RESIDUAL_BOUND
-    assert SafetySpec.check("funnel-lin", None, "predictive").to_dict()["residual_bound"] == DEFAULT_RESIDUAL_BOUND
+    assert SafetySpec("funnel-lin", None, "predictive").to_dict()["residual_bound"] == DEFAULT_RESIDUAL_BOUND
     assert SafetySpec.from_dict({"residual": "funnel-lin", "filter": None}).residual_bound == DEFAULT_RESIDUAL_BOUND
     assert SafetySpec("funnel-lin").build_shield(task).residual.residual_bound == DEFAULT_RESIDUAL_BOUND
     assert Shield(task, "funnel-lin").residual.residual_bound == DEFAULT_RESIDUAL_BOUND
@@ -114,7 +113,7 @@ def test_filter_kwargs_reach_the_filter_and_the_json_form():
         (["funnel-lin"], "safety must be a mapping"),
         ({"residual": "funnel-lin", "bound": 1.0}, "safety: unknown keys ['bound']"),
         ({"residual": "pid", "residual_bound": 1.0, "filter": None}, "residual must be one of"),
-        ({"residual": None, "residual_bound": None, "filter": "mpsc"}, "filter must be one of"),
+        ({"residual": None, "residual_bound": None, "filter": "mpsc"}, "filter_name must be one of"),
     ],
 )
 def test_from_dict_refuses_what_is_not_a_safety_entry(doc, words):
@@ -152,11 +151,11 @@ def test_wrappers_take_a_spec_or_a_shield_but_not_both_with_keywords():
     ("argv", "line"),
     [
         (["evaluate", "--policy", "lqr", "--residual-bound", "2"],
-         "funnel-arm evaluate: --residual-bound: residual_bound needs a residual (--residual NAME)"),
+         "funnel-arm evaluate: --residual-bound needs a residual (--residual NAME)"),
         (["evaluate", "--policy", "lqr", "--residual", "pid"],
-         f"funnel-arm evaluate: --residual: residual must be one of {POLICY_NAMES} (the base policy), got 'pid'"),
+         f"funnel-arm evaluate: --residual must be one of {POLICY_NAMES} (the base policy), got 'pid'"),
         (["evaluate", "--policy", "lqr", "--residual", "funnel-lin", "--residual-bound", "2000"],
-         "funnel-arm evaluate: --residual-bound: residual_bound must lie in (0, 1000] N m, got 2000.0"),
+         "funnel-arm evaluate: --residual-bound must lie in (0, 1000] N m, got 2000.0"),
     ],
 )  # fmt: skip
 def test_the_cli_messages_name_the_flags(argv, line, capsys):

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from funnel_env.errors import ParamError
 from runner.agents import agent_paths, load_agent, versions
 from runner.errors import CheckpointError
 from runner.files import atomic_write, write_json
@@ -166,11 +167,11 @@ def convert_agent(source: str | Path, out: str | Path, algo: str | None = None, 
     zout, _, jout = agent_paths(out)
     for f in (zout, jout):
         if f.exists():
-            raise ValueError(f"out: {f} exists (the conversion does not overwrite files)")
+            raise ParamError("out", f"{{param}}: {f} exists (the conversion does not overwrite files)")
     if not source.exists():
         raise CheckpointError(f"{source} not found")
     if algo is not None and str(algo).lower() not in ALGOS:
-        raise ValueError(f"algo must be one of {list(ALGOS)}, got {algo!r}")
+        raise ParamError("algo", f"{{param}} must be one of {list(ALGOS)}, got {algo!r}")
     meta: dict[str, Any]
     if source.is_dir():
         run = read_zoo_run(source, algo)
@@ -190,7 +191,7 @@ def convert_agent(source: str | Path, out: str | Path, algo: str | None = None, 
                 raise CheckpointError(f"{jsrc}: not a funnel-arm agent description ({exc!r})") from None
         else:
             if algo is None:
-                raise ValueError(f"algo: give the algorithm of {zsrc} (one of {list(ALGOS)}): it has no "
+                raise ParamError("algo", f"{{param}}: give the algorithm of {zsrc} (one of {list(ALGOS)}): it has no "
                                  f"{jsrc.name}")  # fmt: skip
             meta = {"algo": str(algo).lower(), "env_id": ENV_ID, "normalize": None, "env_kwargs": {},
                     "trained_by": "stable-baselines3"}  # fmt: skip

@@ -18,6 +18,7 @@ from numpy.typing import ArrayLike, NDArray
 from baselines.base import Policy
 from baselines.safety._checks import action_batch, obs_batch
 from funnel_env.env import TaskSpec
+from funnel_env.errors import ParamError
 
 __all__ = ["DEFAULT_RESIDUAL_BOUND", "MAX_RESIDUAL_BOUND", "ResidualLaw", "check_residual_bound"]
 
@@ -38,9 +39,9 @@ def check_residual_bound(value: Any, name: str = "residual_bound") -> float:
         Naming ``name``: not a finite number > 0, or above :data:`MAX_RESIDUAL_BOUND`.
     """
     if isinstance(value, bool) or not isinstance(value, Real) or not (math.isfinite(v := float(value)) and v > 0):
-        raise ValueError(f"{name} must be a finite number > 0 (N m), got {value!r}")
+        raise ParamError(name, f"{{param}} must be a finite number > 0 (N m), got {value!r}")
     if v > MAX_RESIDUAL_BOUND:
-        raise ValueError(f"{name} must lie in (0, {MAX_RESIDUAL_BOUND:g}] N m, got {value!r}")
+        raise ParamError(name, f"{{param}} must lie in (0, {MAX_RESIDUAL_BOUND:g}] N m, got {value!r}")
     return v
 
 

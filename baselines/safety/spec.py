@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from baselines.safety.residual import DEFAULT_RESIDUAL_BOUND, check_residual_bound
+from funnel_env.errors import ParamError
 
 if TYPE_CHECKING:
     from baselines.safety.shield import Shield
@@ -33,19 +34,18 @@ _KEYS = ("residual", "residual_bound", "filter", "filter_kwargs")
 """The keys of the JSON form."""
 
 
-def _check(residual: Any, residual_bound: Any, filter_name: Any, flags: Mapping[str, str] | None) -> float | None:
-    """The residual bound to record (None without a residual); ValueError naming the parameter otherwise."""
+def _check(residual: Any, residual_bound: Any, filter_name: Any) -> float | None:
+    """The residual bound to record (None without a residual); a ParamError naming the parameter otherwise."""
     from baselines import POLICIES
     from baselines.safety.registry import FILTERS
 
     if residual is None:
         if residual_bound is not None:
-            hint = f"{flags['residual']} NAME" if flags and "residual" in flags else "residual=NAME"
-            raise ValueError(f"residual_bound needs a residual ({hint})")
+            raise ParamError("residual_bound", "{param} needs a residual ({param:residual} NAME)")
     elif not isinstance(residual, str) or residual not in POLICIES:
-        raise ValueError(f"residual must be one of {sorted(POLICIES)} (the base policy), got {residual!r}")
+        raise ParamError("residual", f"{{param}} must be one of {sorted(POLICIES)} (the base policy), got {residual!r}")
     if filter_name is not None and (not isinstance(filter_name, str) or filter_name not in FILTERS):
-        raise ValueError(f"filter must be one of {sorted(FILTERS)}, got {filter_name!r}")
+        raise ParamError("filter_name", f"{{param}} must be one of {sorted(FILTERS)}, got {filter_name!r}")
     if residual is None:
         return None
     return check_residual_bound(DEFAULT_RESIDUAL_BOUND if residual_bound is None else residual_bound)
@@ -72,7 +72,7 @@ class SafetySpec:
 
     Raises
     ------
-    ValueError
+    ParamError
         Naming the parameter: an unknown base policy or filter (the message lists the names), a residual
         bound outside its range or given without a residual, filter keyword arguments without a filter.
     """
@@ -83,38 +83,14 @@ class SafetySpec:
     filter_kwargs: Mapping[str, Any] = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "residual_bound", _check(self.residual, self.residual_bound, self.filter_name, None))
+        object.__setattr__(self, "residual_bound", _check(self.residual, self.residual_bound, self.filter_name))
         if not isinstance(self.filter_kwargs, Mapping) or not all(isinstance(k, str) for k in self.filter_kwargs):
-            raise ValueError(f"filter_kwargs must be a mapping of keyword arguments, got {self.filter_kwargs!r}")
+            raise ParamError(
+                "filter_kwargs", f"{{param}} must be a mapping of keyword arguments, got {self.filter_kwargs!r}"
+            )
         if self.filter_kwargs and self.filter_name is None:
-            raise ValueError(f"filter_kwargs {sorted(self.filter_kwargs)} given without a filter")
+            raise ParamError("filter_kwargs", f"{{param}} {sorted(self.filter_kwargs)} given without a filter")
         object.__setattr__(self, "filter_kwargs", dict(self.filter_kwargs))
-
-    @classmethod
-    def check(
-        cls,
-        residual: str | None,
-        residual_bound: float | None,
-        filter_name: str | None,
-        flags: Mapping[str, str] | None = None,
-    ) -> SafetySpec:
-        """The spec of a command's arguments, checked; ``flags`` names the command's flags in the messages.
-
-        Parameters
-        ----------
-        residual, residual_bound, filter_name
-            As the class.
-        flags : mapping, optional
-            The flag of each parameter (``{"residual": "--residual"}``) for the hints of the messages.
-
-        Raises
-        ------
-        ValueError
-            As the class; every message begins with the parameter's name (``residual``, ``residual_bound``,
-            ``filter``).
-        """
-        _check(residual, residual_bound, filter_name, flags)
-        return cls(residual, residual_bound, filter_name)
 
     def __bool__(self) -> bool:
         """Whether there is a residual or a filter."""
@@ -142,10 +118,10 @@ class SafetySpec:
         if doc is None:
             return cls()
         if not isinstance(doc, Mapping):
-            raise ValueError(f"safety must be a mapping with the keys {list(_KEYS[:3])}, got {doc!r}")
+            raise ParamError("safety", f"{{param}} must be a mapping with the keys {list(_KEYS[:3])}, got {doc!r}")
         unknown = sorted(set(doc) - set(_KEYS))
         if unknown:
-            raise ValueError(f"safety: unknown keys {unknown} (allowed: {', '.join(_KEYS)})")
+            raise ParamError("safety", f"{{param}}: unknown keys {unknown} (allowed: {', '.join(_KEYS)})")
         return cls(doc.get("residual"), doc.get("residual_bound"), doc.get("filter"), doc.get("filter_kwargs") or {})
 
     def build_shield(self, task: TaskSpec, substeps: int | None = None) -> Shield:

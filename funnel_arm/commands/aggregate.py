@@ -34,6 +34,8 @@ def run(args: argparse.Namespace) -> int:
     """``funnel-arm aggregate``."""
     require_extra("rliable", what="the interval estimates")
     t0 = time.time()
+    if not args.no_plots:
+        require_extra("matplotlib", what="the plots (or --no-plots)")
     figures = None if args.no_plots else aggregate_figures
     files = aggregate_runs(args.runs_csv, args.out, reps=args.reps, figures=figures)
     print(f"wrote {', '.join(str(Path(args.out) / f) for f in files)} in {time.time() - t0:.0f} s")

@@ -13,7 +13,10 @@ from pathlib import Path
 from funnel_arm.commands.argtypes import finite_float, int_at_least
 from funnel_env.scenarios import SCENARIOS
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["PARAM_FLAGS", "add_arguments", "run"]
+
+PARAM_FLAGS = {"policy": "--policies", "factory": "--policies"}
+"""The flags of the library's parameters that are spelled otherwise (the rest: each option's ``dest``)."""
 
 ANIMATION_SUFFIXES = (".gif", ".webp")
 """The file types that ``--out`` may name."""
@@ -56,8 +59,8 @@ def run(args: argparse.Namespace) -> int:
     if not names:
         raise ValueError("--policies must name at least one policy")
     require_extra("pygame", "PIL", what="the animation")
-    refs = [policy_reference(n, "--policies") for n in names]
-    specs = [resolve_policy(ref, label, flag="--policies") for label, ref in refs]
+    refs = [policy_reference(n) for n in names]
+    specs = [resolve_policy(ref, label) for label, ref in refs]
 
     from funnel_arm.experiments.animate import record_frames
     from funnel_arm.plots import write_animation

@@ -114,6 +114,12 @@ def parse_plant_box(items: list[str], grid: int | None, scenarios: list[str]) ->
     return box
 
 
+def training_command(args: argparse.Namespace) -> str:
+    """The command line that trains the learned attacker of ``args`` (recorded in its JSON)."""
+    seed = f" --seed {args.seed}" if args.seed else ""
+    return f"funnel-arm attack --filter {args.filter} --train-learned {args.train_learned}{seed} --out DIR"
+
+
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm attack``."""
     import importlib.util
@@ -184,13 +190,13 @@ def run(args: argparse.Namespace) -> int:
         boxed = [sc for sc in SCENARIO_ORDER if plant_grid(sc, 2) is not None]
         raise ValueError(f"--plant-grid: none of --scenarios ({', '.join(args.scenarios)}) has a published box of "
                          f"plants to grid (only {', '.join(boxed)} has); add one of those to --scenarios")  # fmt: skip
-    stage = StagedDir(args.out, "--out", outputs=ATTACK_OUTPUTS, command="funnel-arm attack")
+    stage = StagedDir(args.out, outputs=ATTACK_OUTPUTS, command="funnel-arm attack")
     try:
         t0 = time.time()
         learned = args.learned
         if args.train_learned is not None:
             learned = train_attacker(args.filter, stage.path / LEARNED_ATTACKER_NAME, args.train_learned,
-                                     seed=args.seed)  # fmt: skip
+                                     seed=args.seed, command=training_command(args))  # fmt: skip
             print(f"trained the learned attacker behind {args.filter} for {args.train_learned} steps "
                   f"({time.time() - t0:.0f} s)", flush=True)  # fmt: skip
         eps = attack(None if args.filter == "none" else args.filter, advs, list(args.scenarios), args.episodes_random,

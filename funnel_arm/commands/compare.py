@@ -11,16 +11,31 @@ from pathlib import Path
 
 from funnel_arm.commands.argtypes import finite_float, int_at_least, int_in
 from funnel_arm.commands.evaluate import add_shield_arguments, safety_from_args
-from funnel_arm.experiments.compare import COMPARE_OUTPUTS, SCENARIO_ORDER, compare, retrain_agents, scenario_seeds
-from funnel_arm.experiments.evaluate import check_scenario, format_table
+from funnel_arm.experiments.compare import (
+    COMPARE_OUTPUTS,
+    SCENARIO_ORDER,
+    check_scenarios,
+    compare,
+    resolve_agents,
+    retrain_agents,
+    scenario_seeds,
+)
+from funnel_arm.experiments.evaluate import format_table
 from funnel_arm.plots import aggregate_figures, compare_figures
 from funnel_env.extras import require_extra
 from runner.agents import shipped_agents
 from runner.files import StagedDir
-from runner.rollout import resolve_policy
 from runner.seeds import MAX_EPISODES
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["PARAM_FLAGS", "add_arguments", "run"]
+
+PARAM_FLAGS = {
+    "policies": "--policies/--policy",
+    "factory": "--policy",
+    "filter_name": "--filter",
+    "safety": "--filter/--residual",
+}
+"""The flags of the library's parameters that are spelled otherwise (the rest: each option's ``dest``)."""
 
 
 def _run_runs(args: argparse.Namespace) -> int:
@@ -40,13 +55,10 @@ def _run_runs(args: argparse.Namespace) -> int:
                 "safety configuration of its ALGO+res/+filter directory)"
             )
     require_extra("stable_baselines3", "torch", "rliable", what="--runs")
-    if not args.scenarios:
-        raise ValueError(f"--scenarios: give at least one of {list(SCENARIO_ORDER)}")
-    for sc in args.scenarios:
-        check_scenario(sc, "--scenarios")
-    seeds = {sc: scenario_seeds(sc, args.episodes_random, args.episodes_mismatch) for sc in args.scenarios}
+    scenarios = check_scenarios(args.scenarios)
+    seeds = {sc: scenario_seeds(sc, args.episodes_random, args.episodes_mismatch) for sc in scenarios}
     refs = ["funnel-lin"] if args.policies is None else list(args.policies)
-    with StagedDir(args.out, "--out", outputs=AGGREGATE_OUTPUTS, command="funnel-arm compare --runs") as stage:
+    with StagedDir(args.out, outputs=AGGREGATE_OUTPUTS, command="funnel-arm compare --runs") as stage:
         evaluate_runs(args.runs, stage.path, seeds, args.dt, args.horizon, refs, workers=args.workers)
         files = ["runs.csv", "episodes.csv"]
         figures = None if args.no_plots else aggregate_figures
@@ -116,19 +128,15 @@ def run(args: argparse.Namespace) -> int:
         require_extra("stable_baselines3", "torch", what="saved agents (or --agents with none)")
     if args.retrain:
         require_extra("yaml", what="--retrain")
-    if not args.scenarios:
-        raise ValueError(f"--scenarios: give at least one of {list(SCENARIO_ORDER)}")
-    for sc in args.scenarios:
-        check_scenario(sc, "--scenarios")
+    check_scenarios(args.scenarios)
     if not policies and not agents:
         raise ValueError("nothing to compare: --policies and --agents are both empty")
-    if args.retrain:  # every agent file checked before the retraining (compare checks them again after it)
-        for a in agents:
-            resolve_policy(a, flag="--agents", user_flag="--policy")
+    if args.retrain:  # every agent file checked before the retraining (compare checks the new ones after it)
+        resolve_agents(agents)
     if not args.no_plots:
         require_extra("matplotlib", what="the figures (or --no-plots)")
     safety = safety_from_args(args)
-    stage = StagedDir(args.out, "--out", outputs=COMPARE_OUTPUTS, command="funnel-arm compare")
+    stage = StagedDir(args.out, outputs=COMPARE_OUTPUTS, command="funnel-arm compare")
     try:
         if args.retrain:
             t1 = time.time()

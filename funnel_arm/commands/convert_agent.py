@@ -42,13 +42,6 @@ def run(args: argparse.Namespace) -> int:
     from train.convert import convert_agent
 
     env_kwargs = parse_env_kwargs(args.env_kwarg)
-    try:
-        out = convert_agent(args.source, args.out, algo=args.algo, normalizer=args.normalizer, env_kwargs=env_kwargs)
-    except ValueError as exc:
-        msg = str(exc)
-        for name, flag in (("out: ", "--out: "), ("algo: ", "--algo: "), ("algo must", "--algo must")):
-            if msg.startswith(name):
-                msg = flag + msg[len(name) :]
-        raise ValueError(msg) from None
+    out = convert_agent(args.source, args.out, algo=args.algo, normalizer=args.normalizer, env_kwargs=env_kwargs)
     print(f"wrote {out} and {out.with_suffix('.json')} (weights-only; loads without unpickling)")
     return 0

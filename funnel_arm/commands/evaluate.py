@@ -6,36 +6,18 @@ The command line of :mod:`funnel_arm.experiments.evaluate` (``funnel-arm evaluat
 from __future__ import annotations
 
 import argparse
-import contextlib
-import json
-import sys
-from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from funnel_arm.commands.argtypes import finite_float, int_at_least, int_in
-from funnel_arm.experiments.evaluate import (
-    TABLE_COLUMNS,
-    _json_safe,
-    check_eval_task,
-    check_scenario,
-    format_table,
-    shielded,
-    table_row,
-)
-from funnel_env.metrics import aggregate
-from funnel_env.numerics import NUMERICS_FILE
-from runner.files import StagedDir, atomic_write, write_csv
-from runner.rollout import EpisodeBatch, resolve_policy, run_episodes
-from runner.seeds import COMPARE_SEED_BASE, MAX_EPISODES, TRAIN_SEED_LIMIT
+from runner.seeds import COMPARE_SEED_BASE, MAX_EPISODES
 
 if TYPE_CHECKING:
     from baselines.safety import SafetySpec
 
-__all__ = ["add_arguments", "add_shield_arguments", "safety_from_args", "run"]
+__all__ = ["PARAM_FLAGS", "add_arguments", "add_shield_arguments", "safety_from_args", "run"]
 
-
-EVALUATE_OUTPUTS = ("evaluation.csv", "episodes.csv", "evaluation.json", "oracle", NUMERICS_FILE)
-"""The files ``funnel-arm evaluate --out DIR`` writes."""
+PARAM_FLAGS = {"filter_name": "--filter", "factory": "--policy", "safety": "--filter/--residual"}
+"""The flags of the library's parameters that are spelled otherwise (the rest: each option's ``dest``)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -93,55 +75,21 @@ def safety_from_args(args: argparse.Namespace) -> SafetySpec:
     """The shield of ``--filter`` / ``--residual`` / ``--residual-bound`` (falsy for none), checked."""
     from baselines.safety import SafetySpec
 
-    try:
-        return SafetySpec.check(args.residual, args.residual_bound, args.filter, flags={"residual": "--residual"})
-    except ValueError as exc:
-        raise ValueError(f"--{str(exc).split(' ', 1)[0].replace('_', '-')}: {exc}") from None
-
-
-def _oracle_row(row: dict[str, Any], batch: EpisodeBatch, args: argparse.Namespace, out: Path | None) -> list[dict]:
-    """The oracle's row on the same seeds (:mod:`funnel_arm.experiments.oracle`); sets ``row``'s ``rms_over_oracle``."""
-    import tempfile
-
-    from funnel_arm.experiments.oracle import oracle_episodes, oracle_summary_episodes, rms_over_oracle
-
-    with tempfile.TemporaryDirectory() as tmp:
-        cache = out / "oracle" if out is not None else Path(tmp)
-        orc = oracle_episodes(args.scenario, batch.seeds, args.dt, args.horizon, cache, args.solve_oracle)
-    rms = {s: e["rms_error"] for s, e in zip(batch.seeds, batch.episodes, strict=True)}
-    row["rms_over_oracle"] = rms_over_oracle(rms, orc)
-    if not orc:
-        return []
-    return [{**table_row("oracle", args.scenario, aggregate(oracle_summary_episodes(orc))), "rms_over_oracle": 1.0}]
+    return SafetySpec(args.residual, args.residual_bound, args.filter)
 
 
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm evaluate``: print a table, write CSV/JSON (into ``--out``, replaced only when complete)."""
-    check_scenario(args.scenario)
-    spec = shielded(resolve_policy(args.policy, flag="--policy", user_flag="--policy"), safety_from_args(args))
-    check_eval_task(args.scenario, args.dt, args.horizon, spec.env_kwargs)
-    stage = None
-    if args.out is not None:  # "" is refused by StagedDir, not taken for no --out
-        stage = StagedDir(args.out, "--out", outputs=EVALUATE_OUTPUTS, command="funnel-arm evaluate")
-    with stage or contextlib.nullcontext():
-        seeds = list(range(args.seed, args.seed + args.episodes))
-        if args.seed < TRAIN_SEED_LIMIT and spec.agent is not None:
-            print(f"note: seeds below {TRAIN_SEED_LIMIT} are in the training range", file=sys.stderr)
-        batch = run_episodes(spec, args.scenario, seeds, horizon=args.horizon, dt=args.dt)
-        summary = batch.summary()
-        row = table_row(spec.name, args.scenario, summary)
-        rows = [row] + ([] if args.no_oracle else _oracle_row(row, batch, args, stage.path if stage else None))
-        print(format_table(rows))
-        if stage is not None:
-            tmp = stage.path
-            write_csv(tmp / "evaluation.csv", rows, TABLE_COLUMNS)
-            per_ep = [{"seed": s, **ep} for s, ep in zip(batch.seeds, batch.episodes, strict=True)]
-            write_csv(tmp / "episodes.csv", per_ep, tuple(per_ep[0]))
-            doc = {"policy": args.policy, "scenario": args.scenario, "dt": args.dt, "seeds": seeds, "summary": summary}
-            text = json.dumps(_json_safe(doc), indent=2, allow_nan=False)
-            atomic_write(tmp / "evaluation.json", lambda p: p.write_text(text))
-    if stage is not None:
-        out = stage.out
+    from funnel_arm.experiments.evaluate import evaluate, format_table
+
+    seeds = range(args.seed, args.seed + args.episodes)
+    oracle = "none" if args.no_oracle else "solve" if args.solve_oracle else "shipped"
+    result = evaluate(
+        args.policy, args.scenario, seeds, args.dt, args.horizon, args.out, safety_from_args(args), oracle
+    )  # fmt: skip
+    print(format_table(result.rows))
+    if result.out is not None:
+        out = result.out
         print(f"wrote {out / 'evaluation.csv'}, {out / 'episodes.csv'}, {out / 'evaluation.json'}")
     return 0
 

@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--dt {args.dt:g}, --horizon {horizon:g}, --u-max {args.u_max:g}: {exc}") from None
     stage = None
     if args.out is not None:
-        stage = StagedDir(args.out, "--out", outputs=REPRODUCE_OUTPUTS, command="funnel-arm reproduce")
+        stage = StagedDir(args.out, outputs=REPRODUCE_OUTPUTS, command="funnel-arm reproduce")
     try:
         if stage is not None:
             require_extra("matplotlib", what="the figures of --out")

@@ -10,6 +10,7 @@ import sys
 
 from funnel_arm.experiments.robustness import CACHE, CRITERIA, format_scores, run_robustness
 from funnel_arm.plots import robustness_figures
+from funnel_env.extras import require_extra
 
 __all__ = ["add_arguments", "run"]
 
@@ -47,27 +48,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm robustness``: 0 on success, 1 if a job failed (``--out`` is unchanged, the finished jobs are
-    in ``OUT.partial``), 2 on bad input."""
-    try:
-        res = run_robustness(
-            args.out,
-            policies=args.policies,
-            criteria=args.criteria,
-            levels=args.levels,
-            seeds=args.seeds,
-            scenario=args.scenario,
-            workers=args.workers,
-            ray_address=args.ray_address,
-            quick=args.quick,
-            horizon=args.horizon,
-            dt=args.dt,
-            map_grid=not args.no_map,
-            figures=None if args.no_plots else robustness_figures,
-            progress=sys.stderr,
-        )
-    except ValueError as exc:
-        print(f"funnel-arm robustness: {exc}", file=sys.stderr)
-        return 2
+    in ``OUT.partial``); bad input raises (the command line's exit 2)."""
+    if not args.no_plots:
+        require_extra("matplotlib", what="the figures (or --no-plots)")
+    res = run_robustness(
+        args.out,
+        policies=args.policies,
+        criteria=args.criteria,
+        levels=args.levels,
+        seeds=args.seeds,
+        scenario=args.scenario,
+        workers=args.workers,
+        ray_address=args.ray_address,
+        quick=args.quick,
+        horizon=args.horizon,
+        dt=args.dt,
+        map_grid=not args.no_map,
+        figures=None if args.no_plots else robustness_figures,
+        progress=sys.stderr,
+    )
     print(format_scores(res.scores))
     if res.partial is not None:
         done = sum(1 for _ in (res.partial / CACHE).glob("[!.]*.json"))

@@ -67,6 +67,7 @@ from typing import Any
 
 import numpy as np
 
+from funnel_env.errors import ParamError
 from funnel_env.extras import require_extra
 from funnel_env.numerics import NUMERICS_FILE
 from runner.files import StagedDir, write_csv
@@ -140,13 +141,13 @@ _RANGES = {
 """The allowed range of each number of ``runs.csv`` (an empty cell, NaN, is allowed where a value can be missing)."""
 
 
-def _open_csv(path: Path, flag: str, what: str, columns: Sequence[str]) -> list[dict[str, str]]:
+def _open_csv(path: Path, what: str, columns: Sequence[str]) -> list[dict[str, str]]:
     """The rows of a CSV file (a UTF-8 byte-order mark allowed), checked to be whole and to have ``columns``.
 
     Raises
     ------
-    ValueError
-        Naming ``flag`` and the file: unreadable, not UTF-8, a missing column, or a row with too few or too
+    ParamError
+        Of ``path``, naming the file: unreadable, not UTF-8, a missing column, or a row with too few or too
         many cells (a file cut mid-line, or glued).
     """
     try:
@@ -155,19 +156,22 @@ def _open_csv(path: Path, flag: str, what: str, columns: Sequence[str]) -> list[
             fields = reader.fieldnames or ()
             missing = [c for c in columns if c not in fields]
             if missing:
-                raise ValueError(f"{flag}: {path} is not {what} (no column {missing[0]!r})")
+                raise ParamError("path", f"{{param}}: {path} is not {what} (no column {missing[0]!r})")
             raw = []
             for r in reader:
                 if None in r or any(v is None for v in r.values()):
-                    raise ValueError(
-                        f"{flag}: {path} line {reader.line_num}: the row does not have the header's {len(fields)} "
-                        "cells (a file cut short or glued together?)"
+                    raise ParamError(
+                        "path",
+                        f"{{param}}: {path} line {reader.line_num}: the row does not have the header's {len(fields)} "
+                        "cells (a file cut short or glued together?)",
                     )
                 raw.append(r)
     except UnicodeDecodeError as exc:
-        raise ValueError(f"{flag}: {path} is not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
+        raise ParamError(
+            "path", f"{{param}}: {path} is not a UTF-8 text file ({exc.reason} at byte {exc.start})"
+        ) from None
     except (OSError, csv.Error) as exc:
-        raise ValueError(f"{flag}: cannot read {path} ({exc})") from None
+        raise ParamError("path", f"{{param}}: cannot read {path} ({exc})") from None
     return raw
 
 
@@ -176,13 +180,13 @@ def read_runs_csv(path: str | Path) -> list[dict[str, Any]]:
 
     Raises
     ------
-    ValueError
-        Naming ``--runs-csv`` and the file if it cannot be read, lacks a column, has a row cut short, a
+    ParamError
+        Of ``path``, naming the file, if it cannot be read, lacks a column, has a row cut short, a
         value that is not a number or out of its range (:data:`_RANGES`, ``episodes`` an integer >= 1), or
         the same (algo, seed, scenario) twice (with its line).
     """
     path = Path(path)
-    raw = _open_csv(path, "--runs-csv", "a runs.csv of funnel-arm compare --runs", RUN_KEYS + TRAINING_KEYS)
+    raw = _open_csv(path, "a runs.csv of funnel-arm compare --runs", RUN_KEYS + TRAINING_KEYS)
     rows = []
     seen: dict[tuple[str, Any, str], int] = {}
     for line, r in enumerate(raw, start=2):
@@ -192,28 +196,33 @@ def read_runs_csv(path: str | Path) -> list[dict[str, Any]]:
             for k in RUN_KEYS[3:] + TRAINING_KEYS:
                 row[k] = _float(r[k].strip())
         except (TypeError, ValueError):
-            raise ValueError(f"--runs-csv: {path} line {line}: a value is not a number") from None
+            raise ParamError("path", f"{{param}}: {path} line {line}: a value is not a number") from None
         if not row["algo"] or not row["scenario"]:
-            raise ValueError(f"--runs-csv: {path} line {line}: empty algo or scenario")
+            raise ParamError("path", f"{{param}}: {path} line {line}: empty algo or scenario")
         if row["seed"] is not None and row["seed"] < 0:
-            raise ValueError(f"--runs-csv: {path} line {line}: seed must be an integer >= 0, got {row['seed']}")
+            raise ParamError("path", f"{{param}}: {path} line {line}: seed must be an integer >= 0, got {row['seed']}")
         eps = row["episodes"]
         if not (math.isfinite(eps) and eps >= 1 and eps == int(eps)):
-            raise ValueError(f"--runs-csv: {path} line {line}: episodes must be an integer >= 1, got {r['episodes']!r}")
+            raise ParamError(
+                "path", f"{{param}}: {path} line {line}: episodes must be an integer >= 1, got {r['episodes']!r}"
+            )
         for k, (lo, hi) in _RANGES.items():
             v = row[k]
             if not math.isnan(v) and not lo <= v <= hi:
-                raise ValueError(f"--runs-csv: {path} line {line}: {k} must lie in [{lo:g}, {hi:g}], got {r[k]!r}")
+                raise ParamError(
+                    "path", f"{{param}}: {path} line {line}: {k} must lie in [{lo:g}, {hi:g}], got {r[k]!r}"
+                )
         key = (row["algo"], row["seed"], row["scenario"])
         if key in seen:
             who = f"{row['algo']} seed {row['seed']}" if row["seed"] is not None else f"{row['algo']} (no seed)"
-            raise ValueError(
-                f"--runs-csv: {path} line {line}: {who} on {row['scenario']} is given twice (first on line {seen[key]})"
+            raise ParamError(
+                "path",
+                f"{{param}}: {path} line {line}: {who} on {row['scenario']} is given twice (first on line {seen[key]})",
             )
         seen[key] = line
         rows.append(row)
     if not rows:
-        raise ValueError(f"--runs-csv: {path} has no rows")
+        raise ParamError("path", f"{{param}}: {path} has no rows")
     return rows
 
 
@@ -224,7 +233,7 @@ EVAL_KEYS = ("algo", "seed", "timesteps", *CURVE_METRICS)
 def read_episodes_csv(path: str | Path) -> list[dict[str, str]]:
     """The rows of the ``episodes.csv`` beside a runs.csv, checked (ValueError naming the file and line)."""
     path = Path(path)
-    rows = _open_csv(path, "--runs-csv", "an episodes.csv of funnel-arm compare --runs", EPISODE_KEYS)
+    rows = _open_csv(path, "an episodes.csv of funnel-arm compare --runs", EPISODE_KEYS)
     for line, r in enumerate(rows, start=2):
         v = r["rms_error"].strip()
         try:
@@ -232,25 +241,28 @@ def read_episodes_csv(path: str | Path) -> list[dict[str, str]]:
         except ValueError:
             ok = False
         if not ok or not r["algo"].strip() or not r["scenario"].strip():
-            raise ValueError(f"--runs-csv: {path} line {line}: rms_error must be a number >= 0 (or empty), got {v!r}")
+            raise ParamError(
+                "path", f"{{param}}: {path} line {line}: rms_error must be a number >= 0 (or empty), got {v!r}"
+            )
     return rows
 
 
 def read_evals_csv(path: str | Path) -> list[dict[str, str]]:
     """The rows of the ``evals.csv`` beside a runs.csv, checked (ValueError naming the file and line)."""
     path = Path(path)
-    rows = _open_csv(path, "--runs-csv", "an evals.csv of funnel-arm compare --runs", EVAL_KEYS)
+    rows = _open_csv(path, "an evals.csv of funnel-arm compare --runs", EVAL_KEYS)
     for line, r in enumerate(rows, start=2):
         try:
             ts = int(r["timesteps"])
             vals = {m: float(r[m]) for m in CURVE_METRICS}
         except ValueError:
-            raise ValueError(
-                f"--runs-csv: {path} line {line}: timesteps, success_rate and rms_error must be numbers"
+            raise ParamError(
+                "path", f"{{param}}: {path} line {line}: timesteps, success_rate and rms_error must be numbers"
             ) from None
         if ts < 0 or not 0.0 <= vals["success_rate"] <= 1.0 or not vals["rms_error"] >= 0.0:
-            raise ValueError(
-                f"--runs-csv: {path} line {line}: timesteps must be >= 0, success_rate in [0, 1] and rms_error >= 0"
+            raise ParamError(
+                "path",
+                f"{{param}}: {path} line {line}: timesteps must be >= 0, success_rate in [0, 1] and rms_error >= 0",
             )
     return rows
 
@@ -524,19 +536,22 @@ def aggregate_runs(
 
     Raises
     ------
-    ValueError
-        For a missing or malformed ``runs_csv`` (naming ``--runs-csv``) or an unusable ``out`` (``--out``).
+    ParamError
+        Of ``runs_csv`` for a missing or malformed file (or one beside it), of ``out`` for an unusable ``out``.
     """
     runs_csv = Path(runs_csv)
     if not runs_csv.is_file():
-        raise ValueError(f"--runs-csv: {runs_csv} is not a file")
-    read_runs_csv(runs_csv)
-    for name, read in (("episodes.csv", read_episodes_csv), ("evals.csv", read_evals_csv)):
-        if (runs_csv.parent / name).is_file():
-            read(runs_csv.parent / name)  # checked before any work
+        raise ParamError("runs_csv", f"{{param}}: {runs_csv} is not a file")
+    try:
+        read_runs_csv(runs_csv)
+        for name, read in (("episodes.csv", read_episodes_csv), ("evals.csv", read_evals_csv)):
+            if (runs_csv.parent / name).is_file():
+                read(runs_csv.parent / name)  # checked before any work
+    except ParamError as exc:  # the file runs_csv, or one beside it
+        raise (exc.renamed("runs_csv") if exc.param == "path" else exc) from None
     if figures is not None:
-        require_extra("matplotlib", what="the plots (or --no-plots)")
-    with StagedDir(out, "--out", outputs=AGGREGATE_OUTPUTS, command="funnel-arm aggregate") as stage:
+        require_extra("matplotlib", what="the plots")
+    with StagedDir(out, outputs=AGGREGATE_OUTPUTS, command="funnel-arm aggregate") as stage:
         for name in INPUTS:
             src = runs_csv if name == "runs.csv" else runs_csv.parent / name
             if src.is_file():

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from funnel_env.errors import ParamError
 from funnel_env.numerics import NUMERICS_FILE
 from runner.agents import AGENTS_DIR, LEARNED_ATTACKER, LEARNED_ATTACKER_NAME
 from runner.netpolicy import load_net_policy, shipped_nets
@@ -80,7 +81,10 @@ class UserAttacker:
         from runner.rollout import build_user_policy, load_factory
 
         self.name = ref
-        self.policy = build_user_policy(load_factory(ref, "--adversaries"), task, ref, "--adversaries")
+        try:
+            self.policy = build_user_policy(load_factory(ref), task, ref)
+        except ParamError as exc:  # the factory is one of attack's adversaries
+            raise exc.renamed("adversaries") from None
         self._start: np.ndarray | None = None
 
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -92,11 +96,13 @@ class UserAttacker:
         try:
             result = self.policy.predict(obs, episode_start=start, deterministic=True)
         except Exception as exc:
-            raise ValueError(f"--adversaries {self.name!r}: predict raised {type(exc).__name__}: {exc}") from exc
+            raise ParamError(
+                "adversaries", f"{{param}} {self.name!r}: predict raised {type(exc).__name__}: {exc}"
+            ) from exc
         a = np.asarray(result[0] if isinstance(result, tuple) else result, dtype=float)
         if a.size != n or not np.isfinite(a).all():
-            raise ValueError(f"--adversaries {self.name!r}: predict must return {n} finite torques for {n} "
-                             f"observations, got {a.reshape(-1)[:4]} of shape {a.shape}")  # fmt: skip
+            raise ParamError("adversaries", f"{{param}} {self.name!r}: predict must return {n} finite torques for {n} "
+                                            f"observations, got {a.reshape(-1)[:4]} of shape {a.shape}")  # fmt: skip
         return a.reshape(n, 1)
 
 
@@ -352,8 +358,10 @@ def exits_of_step(done: np.ndarray, funnel_ratio: np.ndarray, beta_margin: np.nd
 
 
 def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, scenario: str = "mismatch",
-                   n_envs: int = 8, seed: int = 0) -> Path:  # fmt: skip
+                   n_envs: int = 8, seed: int = 0, command: str = "") -> Path:  # fmt: skip
     """Train PPO behind ``filter_name`` to leave the funnel or B (:func:`attack_reward`); save ``out``.zip + .json.
+
+    ``command`` is recorded in the JSON (the command line that trained it).
 
     The episodes end at the first exit (``terminate_on_violation``); actions are normalised torques. The JSON
     counts the finished training episodes (``training_episodes``) and those that ended out of the funnel or B
@@ -411,8 +419,7 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
            "training_episodes": venv.episodes, "training_exits": venv.exits,
            "training_exit_plants": venv.exit_plants,
            "reward": "min(|funnel_ratio|, 2)^2 + (1 - 3 beta_margin)^2 + 20 on an exit; episodes end at the exit",
-           "command": f"funnel-arm attack --filter {filter_name} --train-learned {timesteps}"
-                      + (f" --seed {seed}" if seed else "") + " --out DIR"}  # fmt: skip
+           "command": command}  # fmt: skip
     save_agent(model, None, out, doc)  # NAME.zip (weights as data) + NAME.json
     venv.close()
     return Path(str(out) + ".zip")

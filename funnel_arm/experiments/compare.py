@@ -26,7 +26,7 @@ seeds (:mod:`funnel_arm.experiments.aggregate`).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -45,6 +45,7 @@ from funnel_arm.experiments.oracle import (
     rms_over_oracle,
     shipped_mpc_episodes,
 )
+from funnel_env.errors import ParamError
 from funnel_env.extras import require_extra
 from funnel_env.numerics import NUMERICS_FILE
 from runner.agents import AGENTS_DIR, agent_labels, shipped_agents
@@ -172,42 +173,65 @@ def compare(
 
     for name, v in (("episodes_random", episodes_random), ("episodes_mismatch", episodes_mismatch)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be an integer >= 1, got {v!r}")
-    scenarios = tuple(scenarios)
-    if not scenarios:
-        raise ValueError(f"--scenarios: give at least one of {list(SCENARIO_ORDER)}")
-    for sc in scenarios:
-        check_scenario(sc, "--scenarios")
+            raise ParamError(name, f"{{param}} must be an integer >= 1, got {v!r}")
+    scenarios = check_scenarios(scenarios)
     if policies is None:  # every scripted policy but the MPCs (shipped rows), and the shipped networks (mpc-net)
         names = [n for n in POLICIES if n not in SLOW_POLICIES] + sorted(shipped_nets(AGENTS_DIR))
     else:
         names = list(policies)
     agent_list = [str(a) for a in (shipped_agents() if agents is None else agents)]
     if not names and not agent_list:
-        raise ValueError("nothing to compare: --policies and --agents are both empty")
+        raise ParamError("policies", "nothing to compare: {param} and {param:agents} are both empty")
     if figures is not None:
-        require_extra("matplotlib", what="the figures (or --no-plots)")
-    specs: list[PolicySpec] = [resolve_policy(n, flag="--policies/--policy", user_flag="--policy") for n in names]
-    labels = agent_labels(agent_list)
-    for a, label in zip(agent_list, labels, strict=True):
-        specs.append(resolve_policy(a, label, flag="--agents", user_flag="--policy"))
+        require_extra("matplotlib", what="the figures")
+    specs = [_resolved(n, "policies") for n in names] + resolve_agents(agent_list)
     specs = [shielded(spec, safety) for spec in specs]
     labels = [s.name for s in specs]
     dup = sorted({n for n in labels if labels.count(n) > 1})
     if dup:
-        raise ValueError(f"--policies/--agents: {dup[0]!r} is given twice")
+        raise ParamError("agents", f"{{param:policies}}/{{param}}: {dup[0]!r} is given twice")
     for sc in scenarios:
         for kw in {tuple(sorted(spec.env_kwargs.items())) for spec in specs}:
             check_eval_task(sc, dt, horizon, dict(kw))
     if isinstance(out, StagedDir):
         stage = out
     else:
-        stage = StagedDir(out, "--out", outputs=COMPARE_OUTPUTS, command="funnel-arm compare")
+        stage = StagedDir(out, outputs=COMPARE_OUTPUTS, command="funnel-arm compare")
     with stage:
         return _compare(
             stage.path, specs, scenarios, episodes_random, episodes_mismatch, dt, horizon, figures, oracle, shipped_mpc,
             solve_oracle,
         )  # fmt: skip
+
+
+def check_scenarios(scenarios: Sequence[str]) -> tuple[str, ...]:
+    """``scenarios`` as a tuple, each a scenario name; a ParamError of ``scenarios`` otherwise (none, or unknown)."""
+    scenarios = tuple(scenarios)
+    if not scenarios:
+        raise ParamError("scenarios", f"{{param}}: give at least one of {list(SCENARIO_ORDER)}")
+    for sc in scenarios:
+        check_scenario(sc, "scenarios")
+    return scenarios
+
+
+def _resolved(ref: str, name: str, label: str | None = None) -> PolicySpec:
+    """:func:`~runner.rollout.resolve_policy`, its refusal of ``ref`` told as one of the parameter ``name``."""
+    try:
+        return resolve_policy(ref, label)
+    except ParamError as exc:
+        raise (exc.renamed(name) if exc.param == "policy" else exc) from None
+
+
+def resolve_agents(agents: Sequence[str | Path]) -> list[PolicySpec]:
+    """The saved agents of :func:`compare`, labelled (:func:`~runner.agents.agent_labels`); each file checked.
+
+    Raises
+    ------
+    ParamError
+        Of ``agents``, for a name that is no agent (:class:`~runner.errors.CheckpointError` for a bad file).
+    """
+    refs = [str(a) for a in agents]
+    return [_resolved(a, "agents", label) for a, label in zip(refs, agent_labels(refs), strict=True)]
 
 
 def _compare(

@@ -13,24 +13,35 @@ Saved agents are two files with one stem: ``NAME.zip`` (the SB3 model and its Ve
 
 from __future__ import annotations
 
+import contextlib
+import json
 import math
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from runner.rollout import PolicySpec
-
-if TYPE_CHECKING:
-    from baselines.safety import SafetySpec
+from funnel_env.errors import ParamError
+from funnel_env.numerics import NUMERICS_FILE
+from runner.rollout import EpisodeBatch, PolicySpec
 
 if TYPE_CHECKING:
     from baselines.safety import SafetySpec
 
 __all__ = [
+    "EVALUATE_OUTPUTS",
     "TABLE_COLUMNS",
+    "Evaluation",
+    "evaluate",
     "table_row",
     "format_table",
 ]
+
+EVALUATE_OUTPUTS = ("evaluation.csv", "episodes.csv", "evaluation.json", "oracle", NUMERICS_FILE)
+"""The files that :func:`evaluate` writes into its ``out``."""
 
 TABLE_COLUMNS = (
     "policy",
@@ -101,23 +112,24 @@ def format_table(rows: list[dict[str, Any]], markdown: bool = False) -> str:
 
 
 # -- checks ------------------------------------------------------------------------------------------
-def check_scenario(scenario: str, flag: str = "--scenario") -> None:
-    """ValueError naming ``flag`` unless ``scenario`` is a scenario name."""
+def check_scenario(scenario: str, name: str = "scenario") -> None:
+    """A :class:`~funnel_env.errors.ParamError` of ``name`` (the caller's parameter) unless ``scenario`` is a
+    scenario name."""
     from funnel_env.scenarios import get_scenario
 
     try:
         get_scenario(scenario)
     except ValueError as exc:
-        raise ValueError(f"{flag}: {exc}") from None
+        raise ParamError(name, f"{{param}}: {exc}") from None
 
 
 def check_eval_task(scenario: str, dt: float, horizon: float | None, env_kwargs: dict[str, Any] | None = None) -> None:
-    """Build the evaluation environment once, so that a bad ``--dt``/``--horizon`` fails before any work.
+    """Build the evaluation environment once, so that a bad ``dt``/``horizon`` fails before any work.
 
     Raises
     ------
-    ValueError
-        Naming ``--dt`` and ``--horizon`` and what the environment requires.
+    ParamError
+        Naming ``dt`` (and ``horizon`` when it is given) and what the environment requires.
     """
     import gymnasium as gym
 
@@ -129,8 +141,8 @@ def check_eval_task(scenario: str, dt: float, horizon: float | None, env_kwargs:
     try:
         gym.make("FunnelArm-v0", **kw).close()
     except (TypeError, ValueError) as exc:
-        given = f"--dt {dt:g}" + (f", --horizon {horizon:g}" if horizon is not None else " (scenario's horizon)")
-        raise ValueError(f"{given}: {exc}") from None
+        given = f" {dt:g}" + (f", {{param:horizon}} {horizon:g}" if horizon is not None else " (scenario's horizon)")
+        raise ParamError("dt", f"{{param}}{given}: {exc}") from None
 
 
 def shielded(spec: PolicySpec, safety: SafetySpec | None) -> PolicySpec:
@@ -141,12 +153,10 @@ def shielded(spec: PolicySpec, safety: SafetySpec | None) -> PolicySpec:
     if not safety:
         return spec
     if spec.safety:
-        raise ValueError(f"--filter/--residual: {spec.name} already acts through {spec.safety.to_dict()}")
+        raise ParamError("safety", f"{{param}}: {spec.name} already acts through {spec.safety.to_dict()}")
     tag = "+".join(x for x in (safety.residual and f"res({safety.residual})", safety.filter_name) if x)
     scripted = spec.scripted or (spec.name if spec.agent is None and spec.factory is None and not spec.random else None)
-    return PolicySpec(
-        f"{spec.name}+{tag}", spec.env_kwargs, spec.agent, spec.factory, safety, spec.random, scripted, spec.flag
-    )
+    return PolicySpec(f"{spec.name}+{tag}", spec.env_kwargs, spec.agent, spec.factory, safety, spec.random, scripted)
 
 
 def _json_safe(value: Any) -> Any:
@@ -160,3 +170,120 @@ def _json_safe(value: Any) -> Any:
     if isinstance(value, np.integer):
         return int(value)
     return value
+
+
+# -- the study ----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Evaluation:
+    """What :func:`evaluate` measured.
+
+    Attributes
+    ----------
+    rows : list of dict
+        The table (:data:`TABLE_COLUMNS`): the policy's row, then the oracle's on the same seeds (if any).
+    batch : EpisodeBatch
+        The policy's episodes.
+    out : Path or None
+        The directory written (complete), or None without ``out``.
+    """
+
+    rows: list[dict[str, Any]]
+    batch: EpisodeBatch
+    out: Path | None
+
+
+def evaluate(
+    policy: str,
+    scenario: str = "paper",
+    seeds: Sequence[int] = (0,),
+    dt: float = 0.01,
+    horizon: float | None = None,
+    out: str | Path | None = None,
+    safety: SafetySpec | None = None,
+    oracle: str = "shipped",
+) -> Evaluation:
+    """Evaluate one policy on ``scenario`` over ``seeds``; write its tables into ``out`` (replaced when complete).
+
+    Parameters
+    ----------
+    policy : str
+        What :func:`runner.rollout.resolve_policy` takes: a scripted policy, a shipped or saved agent, a user
+        policy ``package.module:factory``, ...
+    scenario : str
+    seeds : sequence of int
+        One episode per seed (at most :data:`runner.seeds.MAX_EPISODES`).
+    dt : float
+        The control period.
+    horizon : float, optional
+        Override the scenario's horizon (a multiple of ``dt``).
+    out : path, optional
+        Write ``evaluation.csv``, ``episodes.csv`` and ``evaluation.json`` here (:data:`EVALUATE_OUTPUTS`;
+        staged: the directory holds the old results or all of the new ones).
+    safety : SafetySpec, optional
+        Put the policy behind this shield (:func:`shielded`).
+    oracle : {"shipped", "solve", "none"}
+        Add the oracle's row and ``rms_over_oracle`` from the shipped results (``shipped``), solving the seeds
+        they lack (``solve``, CasADi; cached in ``out/oracle``), or not at all (``none``).
+
+    Raises
+    ------
+    ParamError
+        Naming the parameter, before any work.
+    """
+    from runner.files import StagedDir, atomic_write, write_csv
+    from runner.rollout import resolve_policy, run_episodes
+    from runner.seeds import TRAIN_SEED_LIMIT
+
+    if oracle not in _ORACLE_MODES:
+        raise ParamError("oracle", f"{{param}} must be one of {list(_ORACLE_MODES)}, got {oracle!r}")
+    check_scenario(scenario)
+    spec = shielded(resolve_policy(policy), safety)
+    check_eval_task(scenario, dt, horizon, spec.env_kwargs)
+    seeds = list(seeds)
+    stage = None
+    if out is not None:  # "" is refused by StagedDir, not taken for no out
+        stage = StagedDir(out, outputs=EVALUATE_OUTPUTS, command="funnel-arm evaluate")
+    with stage or contextlib.nullcontext():
+        if seeds and min(seeds) < TRAIN_SEED_LIMIT and spec.agent is not None:
+            print(f"note: seeds below {TRAIN_SEED_LIMIT} are in the training range", file=sys.stderr)
+        batch = run_episodes(spec, scenario, seeds, horizon=horizon, dt=dt)
+        summary = batch.summary()
+        row = table_row(spec.name, scenario, summary)
+        cache = stage.path / "oracle" if stage is not None else None
+        rows = [row] + ([] if oracle == "none" else _oracle_row(row, batch, scenario, dt, horizon, cache, oracle))
+        if stage is not None:
+            tmp = stage.path
+            write_csv(tmp / "evaluation.csv", rows, TABLE_COLUMNS)
+            per_ep = [{"seed": s, **ep} for s, ep in zip(batch.seeds, batch.episodes, strict=True)]
+            write_csv(tmp / "episodes.csv", per_ep, tuple(per_ep[0]))
+            doc = {"policy": policy, "scenario": scenario, "dt": dt, "seeds": seeds, "summary": summary}
+            text = json.dumps(_json_safe(doc), indent=2, allow_nan=False)
+            atomic_write(tmp / "evaluation.json", lambda p: p.write_text(text))
+    return Evaluation(rows, batch, None if stage is None else stage.out)
+
+
+_ORACLE_MODES = ("shipped", "solve", "none")
+
+
+def _oracle_row(
+    row: dict[str, Any],
+    batch: EpisodeBatch,
+    scenario: str,
+    dt: float,
+    horizon: float | None,
+    cache: Path | None,
+    oracle: str,
+) -> list[dict[str, Any]]:
+    """The oracle's row on the same seeds (:mod:`funnel_arm.experiments.oracle`); sets ``row``'s ``rms_over_oracle``."""
+    import tempfile
+
+    from funnel_arm.experiments.oracle import oracle_episodes, oracle_summary_episodes, rms_over_oracle
+    from funnel_env.metrics import aggregate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        orc = oracle_episodes(scenario, batch.seeds, dt, horizon, cache or Path(tmp), oracle == "solve")
+    rms = {s: e["rms_error"] for s, e in zip(batch.seeds, batch.episodes, strict=True)}
+    row["rms_over_oracle"] = rms_over_oracle(rms, orc)
+    if not orc:
+        return []
+    return [{**table_row("oracle", scenario, aggregate(oracle_summary_episodes(orc))), "rms_over_oracle": 1.0}]

@@ -56,6 +56,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from funnel_env.errors import PARAM, ParamError
+
 __all__ = [
     "Job",
     "JobResult",
@@ -314,28 +316,29 @@ def resolve_ray_address(ray_address: str | None) -> str | None:
     return env or None
 
 
-def _flag_of(ray_address: str | None) -> str:
-    """Where the Ray address came from, for messages: ``--ray-address`` or the ``RAY_ADDRESS`` variable."""
-    if ray_address is not None and str(ray_address).strip():
-        return "--ray-address"
-    return "RAY_ADDRESS (environment variable)"
+def _refusal(from_env: bool, template: str) -> ValueError:
+    """The error about a Ray address: a ParamError of ``ray_address``, or one naming the ``RAY_ADDRESS`` variable
+    when the address came from there (``from_env``)."""
+    if from_env:
+        return ValueError(template.replace(PARAM, "RAY_ADDRESS (environment variable)"))
+    return ParamError("ray_address", template)
 
 
-def _check_reachable(address: str, timeout: float = 3.0, flag: str = "--ray-address") -> None:
-    """Fail fast (ValueError naming ``flag``) if ``HOST:PORT`` or ``ray://HOST:PORT`` does not answer."""
+def _check_reachable(address: str, timeout: float = 3.0, from_env: bool = False) -> None:
+    """Fail fast (:func:`_refusal`) if ``HOST:PORT`` or ``ray://HOST:PORT`` does not answer."""
     if address in ("auto", "local"):
         return
     hostport = address.split("://", 1)[1] if "://" in address else address
     host, sep, port = hostport.rpartition(":")
     if not sep or not port.isdigit():
-        raise ValueError(f"{flag} must be HOST:PORT, ray://HOST:PORT or 'auto', got {address!r}")
+        raise _refusal(from_env, f"{{param}} must be HOST:PORT, ray://HOST:PORT or 'auto', got {address!r}")
     try:
         with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
             pass
     except OSError as exc:
-        raise ValueError(f"{flag} {address}: no Ray cluster reachable there ({exc})") from None
+        raise _refusal(from_env, f"{{param}} {address}: no Ray cluster reachable there ({exc})") from None
     if "://" not in address and not _gcs_answers(hostport, timeout):
-        raise ValueError(f"{flag} {address}: something listens there, but not a Ray cluster's GCS")
+        raise _refusal(from_env, f"{{param}} {address}: something listens there, but not a Ray cluster's GCS")
 
 
 def _gcs_answers(hostport: str, timeout: float) -> bool:
@@ -374,19 +377,23 @@ def ray_runtime_env() -> dict[str, Any]:
     return {"env_vars": {"PYTHONPATH": path, **maths, **{v: "1" for v in _THREAD_VARS}}}
 
 
-def _ray_connect(address: str, flag: str = "--ray-address") -> Any:
+def _ray_connect(address: str, from_env: bool = False) -> Any:
     """Import ray and connect to ``address`` (unless this process is already connected)."""
     try:
         import ray
     except ImportError:
-        raise ValueError(f"{flag} {address}: ray is not installed (pip install 'funnel-arm[cluster]')") from None
+        raise _refusal(
+            from_env, f"{{param}} {address}: ray is not installed (pip install 'funnel-arm[cluster]')"
+        ) from None
     if ray.is_initialized():
         return ray
-    _check_reachable(address, flag=flag)
+    _check_reachable(address, from_env=from_env)
     try:
         ray.init(address=address, runtime_env=ray_runtime_env(), log_to_driver=False)
     except Exception as exc:  # noqa: BLE001 - ConnectionError, RuntimeError, ...: all mean "not reachable"
-        raise ValueError(f"{flag} {address}: cannot connect to a Ray cluster ({type(exc).__name__}: {exc})") from None
+        raise _refusal(
+            from_env, f"{{param}} {address}: cannot connect to a Ray cluster ({type(exc).__name__}: {exc})"
+        ) from None
     return ray
 
 
@@ -491,12 +498,14 @@ def iter_results(
     if workers is None:
         workers = default_workers()
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
-        raise ValueError(f"--workers must be an integer >= 0, got {workers!r}")
+        raise ParamError("workers", f"{{param}} must be an integer >= 0, got {workers!r}")
     address = resolve_ray_address(ray_address)
     if not jobs:
         return iter(())
     if address is not None:
-        it = _iter_ray(jobs, _ray_connect(address, _flag_of(ray_address)), address)
+        it = _iter_ray(
+            jobs, _ray_connect(address, from_env=ray_address is None or not str(ray_address).strip()), address
+        )
     elif workers == 0:
         it = _iter_inline(jobs)
     else:

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from funnel_arm.experiments.executor import Job, iter_results
+from funnel_env.errors import ParamError
 from funnel_env.extras import require_extra
 from runner.files import DirLock, atomic_write, write_csv
 from runner.seeds import MAX_EPISODES
@@ -116,7 +117,11 @@ def _write(directory: Path, rows: list[dict[str, Any]], torques: dict[str, Any])
 def _merge(directory: Path, row: dict[str, Any], key: str, u: list[float]) -> None:
     """Add one solved episode to ``DIR``'s files as they are on disk now, under a lock (several runs may share DIR)."""
     directory.mkdir(parents=True, exist_ok=True)
-    with DirLock(directory / "oracle.csv", "out", wait=True):
+    try:
+        lock = DirLock(directory / "oracle.csv", wait=True).acquire()
+    except ParamError as exc:  # the directory of solve_many's out
+        raise exc.renamed("out") from None
+    with lock:
         torques = _read_torques(directory)
         torques[key] = u
         rows = [r for r in read_oracle(directory) if torque_key(r["scenario"], r["seed"], r["dt"], r["horizon"]) != key]
@@ -165,7 +170,7 @@ def solve_many(
     _check_seeds(seeds)
     directory = Path(out)
     if directory.exists() and not directory.is_dir():
-        raise ValueError(f"--out: {directory} exists and is not a directory")
+        raise ParamError("out", f"{{param}}: {directory} exists and is not a directory")
     hz = _horizon_of(scenario, horizon)
     rows = read_oracle(directory)
     torques = _read_torques(directory)
@@ -375,7 +380,7 @@ def oracle_episodes(
     elif missing:
         print(
             f"note: the oracle row of {scenario} covers {len(seeds) - len(missing)} of {len(seeds)} seeds "
-            "(--solve-oracle solves the others)"
+            "(solve_oracle solves the others)"
         )
     return {int(s): have[int(s)] for s in seeds if int(s) in have}
 

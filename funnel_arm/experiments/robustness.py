@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from funnel_env.errors import PARAM, ParamError
 from funnel_env.imperfections import MAX_INPUT_DELAY
 from funnel_env.numerics import NUMERICS_FILE
 from runner.files import StagedDir, write_csv, write_json
@@ -126,37 +127,39 @@ CACHE = "jobs"
 def _finite(name: str, v: float) -> float:
     v = float(v)
     if not math.isfinite(v):
-        raise ValueError(f"--levels: {name} levels must be finite, got {v!r}")
+        raise ParamError("levels", f"{{param}}: {name} levels must be finite, got {v!r}")
     return v
 
 
 def _nonneg(name: str, v: float) -> float:
     v = _finite(name, v)
     if v < 0:
-        raise ValueError(f"--levels: {name} levels must be >= 0, got {v!r}")
+        raise ParamError("levels", f"{{param}}: {name} levels must be >= 0, got {v!r}")
     return v
 
 
 def _positive(name: str, v: float) -> float:
     v = _finite(name, v)
     if v <= 0:
-        raise ValueError(f"--levels: {name} levels must be > 0, got {v!r}")
+        raise ParamError("levels", f"{{param}}: {name} levels must be > 0, got {v!r}")
     return v
 
 
 def _delay(name: str, v: float) -> float:
     v = _nonneg(name, v)
     if v != int(v):
-        raise ValueError(f"--levels: {name} levels are whole control periods (integers >= 0), got {v!r}")
+        raise ParamError("levels", f"{{param}}: {name} levels are whole control periods (integers >= 0), got {v!r}")
     if v > MAX_INPUT_DELAY:
-        raise ValueError(f"--levels: {name} levels must lie in [0, {MAX_INPUT_DELAY}] control periods, got {v!r}")
+        raise ParamError(
+            "levels", f"{{param}}: {name} levels must lie in [0, {MAX_INPUT_DELAY}] control periods, got {v!r}"
+        )
     return float(int(v))
 
 
 def _gain(name: str, v: float) -> float:
     v = _finite(name, v)
     if not 0.0 < v <= 2.0:
-        raise ValueError(f"--levels: {name} levels (the actuator response k) must lie in (0, 2], got {v!r}")
+        raise ParamError("levels", f"{{param}}: {name} levels (the actuator response k) must lie in (0, 2], got {v!r}")
     return v
 
 
@@ -327,17 +330,20 @@ def check_policies(names: Sequence[str], load: bool = False) -> list[tuple[str, 
     before any job runs rather than by its jobs after the others ran.
     """
     if not names:
-        raise ValueError("--policies: give at least one policy")
-    refs = [policy_reference(n, "--policies") for n in names]
+        raise ParamError("policies", "{param}: give at least one policy")
+    try:
+        refs = [policy_reference(n) for n in names]
+    except ParamError as exc:
+        raise exc.renamed("policies") from None
     labels = [r[0] for r in refs]
     if len(set(labels)) != len(labels):
-        raise ValueError(f"--policies: a policy is given twice ({labels})")
+        raise ParamError("policies", f"{{param}}: a policy is given twice ({labels})")
     if load:
         for label, ref in refs:
             try:
                 _spec(ref)
             except ValueError as exc:
-                raise ValueError(f"--policies: {label}: {exc}") from None
+                raise ParamError("policies", f"{{param}}: {label}: {exc}") from None
     return refs
 
 
@@ -356,10 +362,10 @@ def _spec(ref: str) -> Any:
 # -- levels ----------------------------------------------------------------------------------------------
 def _check_criteria(names: Sequence[str]) -> list[str]:
     if not names:
-        raise ValueError("--criteria: give at least one criterion")
+        raise ParamError("criteria", "{param}: give at least one criterion")
     for n in names:
         if n not in CRITERIA:
-            raise ValueError(f"--criteria: unknown criterion {n!r} (one of {list(CRITERIA)})")
+            raise ParamError("criteria", f"{{param}}: unknown criterion {n!r} (one of {list(CRITERIA)})")
     return list(dict.fromkeys(names))
 
 
@@ -398,24 +404,25 @@ def parse_levels(
             try:
                 count = int(s)
             except ValueError:
-                raise ValueError(f"--levels: expected N or CRITERION=V1,V2,..., got {s!r}") from None
+                raise ParamError("levels", f"{{param}}: expected N or CRITERION=V1,V2,..., got {s!r}") from None
             if count < 1:
-                raise ValueError(f"--levels: the number of levels must be >= 1, got {count}")
+                raise ParamError("levels", f"{{param}}: the number of levels must be >= 1, got {count}")
             continue
         name, _, vals = s.partition("=")
         name = name.strip()
         if name not in CRITERIA:
-            raise ValueError(f"--levels: unknown criterion {name!r} (one of {list(CRITERIA)})")
+            raise ParamError("levels", f"{{param}}: unknown criterion {name!r} (one of {list(CRITERIA)})")
         try:
             values = [float(v) for v in vals.split(",") if v.strip()]
         except ValueError:
-            raise ValueError(f"--levels: {name} levels must be numbers, got {vals!r}") from None
+            raise ParamError("levels", f"{{param}}: {name} levels must be numbers, got {vals!r}") from None
         if not values:
-            raise ValueError(f"--levels: no values given for {name}")
+            raise ParamError("levels", f"{{param}}: no values given for {name}")
         if name not in criteria:
-            raise ValueError(
-                f"--levels: {name} is not among the criteria of the sweep ({', '.join(criteria)}); add it to "
-                "--criteria or drop its levels"
+            raise ParamError(
+                "levels",
+                f"{{param}}: {name} is not among the criteria of the sweep ({', '.join(criteria)}); add it to "
+                "{param:criteria} or drop its levels",
             )
         crit = CRITERIA[name]
         explicit[name] = tuple(crit.check(name, v) for v in values)
@@ -431,21 +438,25 @@ def parse_levels(
                 try:
                     as_imperfections(kw["imperfections"])
                 except ValueError as exc:
-                    raise ValueError(f"--levels: {name} = {v:g}: {exc}") from None
+                    raise ParamError("levels", f"{{param}}: {name} = {v:g}: {exc}") from None
         out[name] = levels
     return out
 
 
-def _check_dt(levels: tuple[float, ...], horizon: float, flag: str = "--levels") -> None:
+def _check_dt(levels: tuple[float, ...], horizon: float, name: str = "levels", also: str | None = None) -> None:
+    """A ParamError of ``name`` (and the parameter ``also``) unless each ``dt`` of ``levels`` divides ``horizon``
+    into whole steps, at most :data:`MAX_STEPS`."""
+    who = PARAM + (f"/{{param:{also}}}" if also else "")
     for dt in levels:
         n = round(horizon / dt)
         if n > MAX_STEPS:
-            raise ValueError(
-                f"{flag}: dt = {dt} s makes {n} steps of the horizon {horizon} s; at most {MAX_STEPS} are allowed "
-                f"(dt >= {horizon / MAX_STEPS:g} s)"
+            raise ParamError(
+                name,
+                f"{who}: dt = {dt} s makes {n} steps of the horizon {horizon} s; at most {MAX_STEPS} are allowed "
+                f"(dt >= {horizon / MAX_STEPS:g} s)",
             )
         if n < 1 or abs(n * dt - horizon) > 1e-9 * max(1.0, horizon):
-            raise ValueError(f"{flag}: dt = {dt} s does not divide the horizon {horizon} s into whole steps")
+            raise ParamError(name, f"{who}: dt = {dt} s does not divide the horizon {horizon} s into whole steps")
 
 
 # -- jobs --------------------------------------------------------------------------------------------------
@@ -783,35 +794,35 @@ def run_robustness(
 
     Raises
     ------
-    ValueError
-        For bad input, naming the flag (``--policies``, ``--criteria``, ``--levels``, ``--seeds``,
-        ``--scenario``, ``--workers``, ``--ray-address``, ``--horizon``, ``--dt``).
+    ParamError
+        For bad input, naming the parameter (``policies``, ``criteria``, ``levels``, ``seeds``, ``scenario``,
+        ``workers``, ``ray_address``, ``horizon``, ``dt``, ``out``).
     """
     from funnel_env.scenarios import get_scenario
 
     if isinstance(progress, str) and progress == "stderr":
         progress = sys.stderr
     if not str(out).strip():
-        raise ValueError("--out: empty; give a directory")
+        raise ParamError("out", "{param}: empty; give a directory")
     preset = QUICK if quick else DEFAULT
     try:
         sc = get_scenario(scenario)
     except ValueError as exc:
-        raise ValueError(f"--scenario: {exc}") from None
+        raise ParamError("scenario", f"{{param}}: {exc}") from None
     if horizon is not None and not (math.isfinite(horizon) and horizon > 0):
-        raise ValueError(f"--horizon must be a finite number > 0, got {horizon!r}")
+        raise ParamError("horizon", f"{{param}} must be a finite number > 0, got {horizon!r}")
     names_given = default_policies() if policies is None else list(policies)
     refs = check_policies(names_given)
     names = _check_criteria(list(CRITERIA) if criteria is None else list(criteria))
     lv = parse_levels(levels, names, preset.levels)
     if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (math.isfinite(dt) and dt > 0):
-        raise ValueError(f"--dt must be a finite number > 0, got {dt!r}")
-    _check_dt((float(dt),), sc.horizon if horizon is None else horizon, "--dt" if horizon is None else "--dt/--horizon")
+        raise ParamError("dt", f"{{param}} must be a finite number > 0, got {dt!r}")
+    _check_dt((float(dt),), sc.horizon if horizon is None else horizon, "dt", None if horizon is None else "horizon")
     if "dt" in lv:
         _check_dt(lv["dt"], sc.horizon if horizon is None else horizon)
     n_seeds = preset.seeds if seeds is None else seeds
     if isinstance(n_seeds, bool) or not isinstance(n_seeds, int) or not 1 <= n_seeds <= MAX_SEEDS:
-        raise ValueError(f"--seeds must be an integer in [1, {MAX_SEEDS}], got {n_seeds!r}")
+        raise ParamError("seeds", f"{{param}} must be an integer in [1, {MAX_SEEDS}], got {n_seeds!r}")
     seed_list = list(range(COMPARE_SEED_BASE, COMPARE_SEED_BASE + n_seeds))
     plan = build_jobs(
         refs,
@@ -826,7 +837,6 @@ def run_robustness(
     check_policies(names_given, load=True)  # every agent loads, before any job
     stage = StagedDir(
         out,
-        "--out",
         outputs=ROBUSTNESS_OUTPUTS,
         command="funnel-arm robustness",
         resumable=True,
@@ -869,7 +879,7 @@ def _run_plan(
     if figures is not None:
         from funnel_env.extras import require_extra
 
-        require_extra("matplotlib", what="the figures (or --no-plots)")
+        require_extra("matplotlib", what="the figures")
     stage.clear()  # what an earlier run wrote, but its job cache
     cache = stage.path / CACHE
     cache.mkdir(exist_ok=True)
