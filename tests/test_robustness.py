@@ -10,7 +10,15 @@ import pytest
 
 import funnel_arm.experiments.robustness as rb
 from funnel_arm.cli import main
-from funnel_arm.experiments.robustness import CRITERIA, CSV_COLUMNS, MAP_COLUMNS, parse_levels, run_robustness, scores
+from funnel_arm.experiments.robustness import (
+    CRITERIA,
+    CSV_COLUMNS,
+    MAP_COLUMNS,
+    RobustnessConfig,
+    parse_levels,
+    run_robustness,
+    scores,
+)
 from funnel_env.errors import ParamError
 from tests.conftest import require, results_of
 
@@ -175,7 +183,40 @@ def test_bad_levels_raise_value_error():
         parse_levels(["actuator=3"], ["actuator"], None)
     assert exc.value.param == "levels" and exc.value.naming("--levels").startswith("--levels: actuator")
     with pytest.raises(ParamError, match="^criteria: unknown criterion 'nope'"):
-        run_robustness("unused", criteria=["nope"])
+        RobustnessConfig(criteria=["nope"])
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "param", "words"),
+    [
+        ({"dt": 0}, "dt", "must be a finite number > 0, got 0"),
+        ({"dt": True}, "dt", "must be a finite number > 0, got True"),
+        ({"horizon": -1.0}, "horizon", "must be a finite number > 0"),
+        ({"seeds": 0}, "seeds", "must be an integer in [1, 10000], got 0"),
+        ({"scenario": "moon"}, "scenario", "moon"),
+        ({"policies": []}, "policies", "give at least one policy"),
+        ({"policies": ["nope"]}, "policies", "unknown policy 'nope'"),
+        ({"horizon": 0.015}, "dt", "horizon"),
+    ],
+)
+def test_the_config_is_checked_when_made(kwargs, param, words):
+    with pytest.raises(ParamError) as exc:
+        RobustnessConfig(**{"policies": ["lqr"], "criteria": ["delay"], **kwargs})
+    assert exc.value.param == param and words in str(exc.value), str(exc.value)
+
+
+def test_a_checked_config_is_frozen_and_knows_its_plan():
+    cfg = RobustnessConfig(["lqr"], ["delay", "delay"], ["delay=0,2"], seeds=3, horizon=0.2)
+    assert (
+        cfg.names == ("delay",)
+        and cfg.level_values == {"delay": (0.0, 2.0)}
+        and cfg.seed_list[1:] == [2000001, 2000002]
+    )
+    assert cfg.refs == (("lqr", "lqr"),) and cfg.policies == ("lqr",)
+    with pytest.raises(AttributeError):
+        cfg.dt = 0.02  # type: ignore[misc]
+    with pytest.raises(ParamError, match="^config must be a RobustnessConfig"):
+        run_robustness({"policies": ["lqr"]}, "unused")
     assert math.isnan(scores([{"policy": "a", "criterion": "x", "success_rate": 1.0}], ["x", "y"])[0]["y"])
 
 
@@ -188,13 +229,12 @@ def test_local_and_ray_sweeps_write_identical_csvs(tmp_path):
 
     from funnel_arm.experiments.executor import ray_runtime_env
 
-    kw = dict(policies=["lqr", "funnel-lin"], criteria=["dt", "obs_noise", "torque_noise"], levels=["3"], seeds=3)
-    kw.update(map_grid=False)
-    kw.update(progress=None, horizon=1.5)
-    run_robustness(tmp_path / "local", workers=2, **kw)
+    cfg = RobustnessConfig(["lqr", "funnel-lin"], ["dt", "obs_noise", "torque_noise"], ["3"], 3, horizon=1.5,
+                           map_grid=False)  # fmt: skip
+    run_robustness(cfg, tmp_path / "local", workers=2, progress=None)
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env=ray_runtime_env())
     try:
-        run_robustness(tmp_path / "ray", ray_address="auto", **kw)
+        run_robustness(cfg, tmp_path / "ray", ray_address="auto", progress=None)
     finally:
         ray.shutdown()
     for f in ("robustness.csv", "scores.csv"):  # the CPU times differ from run to run

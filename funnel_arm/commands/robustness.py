@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from funnel_arm.experiments.robustness import CACHE, CRITERIA, format_scores, run_robustness
+from funnel_arm.experiments.robustness import CACHE, CRITERIA, RobustnessConfig, format_scores, run_robustness
 from funnel_arm.plots import robustness_figures
 from funnel_env.extras import require_extra
 
@@ -51,22 +51,19 @@ def run(args: argparse.Namespace) -> int:
     in ``OUT.partial``); bad input raises (the command line's exit 2)."""
     if not args.no_plots:
         require_extra("matplotlib", what="the figures (or --no-plots)")
-    res = run_robustness(
-        args.out,
+    config = RobustnessConfig(
         policies=args.policies,
         criteria=args.criteria,
         levels=args.levels,
         seeds=args.seeds,
         scenario=args.scenario,
-        workers=args.workers,
-        ray_address=args.ray_address,
         quick=args.quick,
         horizon=args.horizon,
         dt=args.dt,
         map_grid=not args.no_map,
-        figures=None if args.no_plots else robustness_figures,
-        progress=sys.stderr,
     )
+    figures = None if args.no_plots else robustness_figures
+    res = run_robustness(config, args.out, args.workers, args.ray_address, figures, progress=sys.stderr)
     print(format_scores(res.scores))
     if res.partial is not None:
         done = sum(1 for _ in (res.partial / CACHE).glob("[!.]*.json"))

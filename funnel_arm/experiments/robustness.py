@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from funnel_env.checks import check_int, check_positive
 from funnel_env.errors import PARAM, ParamError
 from funnel_env.imperfections import MAX_INPUT_DELAY
 from funnel_env.numerics import NUMERICS_FILE
@@ -68,6 +69,7 @@ __all__ = [
     "scores",
     "breaking_points",
     "BREAKING_COLUMNS",
+    "RobustnessConfig",
     "run_robustness",
 ]
 
@@ -742,41 +744,23 @@ def _save_cached(path: Path, value: dict[str, Any]) -> None:
     write_json(path, value, indent=None)
 
 
-def run_robustness(
-    out: str | Path,
-    policies: Sequence[str] | None = None,
-    criteria: Sequence[str] | None = None,
-    levels: Sequence[str] | None = None,
-    seeds: int | None = None,
-    scenario: str = "random",
-    workers: int | None = None,
-    ray_address: str | None = None,
-    quick: bool = False,
-    horizon: float | None = None,
-    dt: float = 0.01,
-    map_grid: bool = True,
-    figures: Callable[[Path, list[dict[str, Any]], list[dict[str, Any]], list[str]], list[str]] | None = None,
-    progress: Any = "stderr",
-) -> SweepResult:
-    """Run the robustness sweep and write its files into ``out``.
+@dataclass(frozen=True)
+class RobustnessConfig:
+    """What one robustness sweep runs, checked when made (every bad value is a ParamError naming its field).
 
     Parameters
     ----------
-    out : path
-        Output directory (locked; staged in ``OUT.partial`` beside it and moved into place when every job
-        has succeeded; otherwise ``out`` is unchanged and ``OUT.partial`` keeps the finished jobs).
-    policies : list of str, optional
+    policies : sequence of str, optional
         Scripted policy names, shipped agent names (``ppo``) or agent paths (default :func:`default_policies`).
-    criteria : list of str, optional
+    criteria : sequence of str, optional
         Names of :data:`CRITERIA` (default all).
-    levels : list of str, optional
-        ``--levels`` entries (:func:`parse_levels`).
+    levels : sequence of str, optional
+        Level entries (:func:`parse_levels`): ``N`` and/or ``CRITERION=V1,V2,...``.
     seeds : int, optional
-        Episodes per level, seeds ``COMPARE_SEED_BASE + i`` (default 20; 8 with ``quick``).
+        Episodes per level, seeds ``COMPARE_SEED_BASE + i`` (default 20; 8 with ``quick``), at most
+        :data:`MAX_SEEDS`.
     scenario : str
         The base scenario.
-    workers, ray_address
-        Where the jobs run (:func:`funnel_arm.experiments.executor.iter_results`).
     quick : bool
         :data:`QUICK`: 4 levels per criterion, 8 seeds, a 3 x 3 map.
     horizon : float, optional
@@ -786,6 +770,90 @@ def run_robustness(
         counts in periods of it).
     map_grid : bool
         Run the (mismatch scale x disturbance strength) map.
+
+    Attributes
+    ----------
+    refs : tuple of (str, str)
+        ``(label, reference)`` of each policy (:func:`check_policies`).
+    names : tuple of str
+        The criteria, each once.
+    level_values : dict
+        The levels of each criterion (:func:`parse_levels`).
+    n_seeds : int
+        Episodes per level.
+    """
+
+    policies: tuple[str, ...] | None = None
+    criteria: tuple[str, ...] | None = None
+    levels: tuple[str, ...] | None = None
+    seeds: int | None = None
+    scenario: str = "random"
+    quick: bool = False
+    horizon: float | None = None
+    dt: float = 0.01
+    map_grid: bool = True
+    refs: tuple[tuple[str, str], ...] = field(init=False, repr=False)
+    names: tuple[str, ...] = field(init=False, repr=False)
+    level_values: dict[str, tuple[float, ...]] = field(init=False, repr=False, compare=False)
+    n_seeds: int = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        from funnel_env.scenarios import get_scenario
+
+        def put(name: str, value: Any) -> None:
+            object.__setattr__(self, name, value)
+
+        for name in ("policies", "criteria", "levels"):
+            if getattr(self, name) is not None:
+                put(name, tuple(getattr(self, name)))
+        preset = QUICK if self.quick else DEFAULT
+        try:
+            sc = get_scenario(self.scenario)
+        except ValueError as exc:
+            raise ParamError("scenario", f"{{param}}: {exc}") from None
+        horizon = self.horizon
+        if horizon is not None:
+            horizon = check_positive("horizon", horizon)
+        put("refs", tuple(check_policies(default_policies() if self.policies is None else list(self.policies))))
+        put("names", tuple(_check_criteria(list(CRITERIA) if self.criteria is None else list(self.criteria))))
+        put("level_values", parse_levels(self.levels, list(self.names), preset.levels))
+        put("dt", check_positive("dt", self.dt))
+        hz = sc.horizon if horizon is None else horizon
+        _check_dt((self.dt,), hz, "dt", None if horizon is None else "horizon")
+        if "dt" in self.level_values:
+            _check_dt(self.level_values["dt"], hz)
+        put("n_seeds", check_int("seeds", preset.seeds if self.seeds is None else self.seeds, 1, MAX_SEEDS))
+
+    @property
+    def seed_list(self) -> list[int]:
+        """The seeds of every level."""
+        return list(range(COMPARE_SEED_BASE, COMPARE_SEED_BASE + self.n_seeds))
+
+    @property
+    def policy_names(self) -> list[str]:
+        """The policies as given (or the defaults)."""
+        return default_policies() if self.policies is None else list(self.policies)
+
+
+def run_robustness(
+    config: RobustnessConfig,
+    out: str | Path,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    figures: Callable[[Path, list[dict[str, Any]], list[dict[str, Any]], list[str]], list[str]] | None = None,
+    progress: Any = "stderr",
+) -> SweepResult:
+    """Run the robustness sweep of ``config`` and write its files into ``out``.
+
+    Parameters
+    ----------
+    config : RobustnessConfig
+        What to run (checked when made).
+    out : path
+        Output directory (locked; staged in ``OUT.partial`` beside it and moved into place when every job
+        has succeeded; otherwise ``out`` is unchanged and ``OUT.partial`` keeps the finished jobs).
+    workers, ray_address
+        Where the jobs run (:func:`funnel_arm.experiments.executor.iter_results`).
     figures : callable, optional
         ``figures(out, rows, map_cells, criteria)`` draws the figures into the output directory once every job
         has succeeded and returns the file names (:func:`funnel_arm.plots.robustness_figures`); default none.
@@ -795,46 +863,27 @@ def run_robustness(
     Raises
     ------
     ParamError
-        For bad input, naming the parameter (``policies``, ``criteria``, ``levels``, ``seeds``, ``scenario``,
-        ``workers``, ``ray_address``, ``horizon``, ``dt``, ``out``).
+        For bad input, naming the parameter (``out``, ``workers``, ``ray_address``; ``config`` is checked when
+        made), and for an agent that does not load (``policies``).
     """
-    from funnel_env.scenarios import get_scenario
-
     if isinstance(progress, str) and progress == "stderr":
         progress = sys.stderr
+    if not isinstance(config, RobustnessConfig):
+        raise ParamError("config", f"{{param}} must be a RobustnessConfig, got {type(config).__name__}")
     if not str(out).strip():
         raise ParamError("out", "{param}: empty; give a directory")
-    preset = QUICK if quick else DEFAULT
-    try:
-        sc = get_scenario(scenario)
-    except ValueError as exc:
-        raise ParamError("scenario", f"{{param}}: {exc}") from None
-    if horizon is not None and not (math.isfinite(horizon) and horizon > 0):
-        raise ParamError("horizon", f"{{param}} must be a finite number > 0, got {horizon!r}")
-    names_given = default_policies() if policies is None else list(policies)
-    refs = check_policies(names_given)
-    names = _check_criteria(list(CRITERIA) if criteria is None else list(criteria))
-    lv = parse_levels(levels, names, preset.levels)
-    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (math.isfinite(dt) and dt > 0):
-        raise ParamError("dt", f"{{param}} must be a finite number > 0, got {dt!r}")
-    _check_dt((float(dt),), sc.horizon if horizon is None else horizon, "dt", None if horizon is None else "horizon")
-    if "dt" in lv:
-        _check_dt(lv["dt"], sc.horizon if horizon is None else horizon)
-    n_seeds = preset.seeds if seeds is None else seeds
-    if isinstance(n_seeds, bool) or not isinstance(n_seeds, int) or not 1 <= n_seeds <= MAX_SEEDS:
-        raise ParamError("seeds", f"{{param}} must be an integer in [1, {MAX_SEEDS}], got {n_seeds!r}")
-    seed_list = list(range(COMPARE_SEED_BASE, COMPARE_SEED_BASE + n_seeds))
+    preset = QUICK if config.quick else DEFAULT
     plan = build_jobs(
-        refs,
-        lv,
-        seed_list,
-        scenario,
-        horizon,
-        preset.map_scales if map_grid else (),
-        preset.map_disturbances if map_grid else (),
-        float(dt),
+        list(config.refs),
+        config.level_values,
+        config.seed_list,
+        config.scenario,
+        config.horizon,
+        preset.map_scales if config.map_grid else (),
+        preset.map_disturbances if config.map_grid else (),
+        config.dt,
     )
-    check_policies(names_given, load=True)  # every agent loads, before any job
+    check_policies(config.policy_names, load=True)  # every agent loads, before any job
     stage = StagedDir(
         out,
         outputs=ROBUSTNESS_OUTPUTS,
@@ -843,7 +892,7 @@ def run_robustness(
         stage_entries=(CACHE,),
     )
     try:
-        return _run_plan(stage, plan, refs, names, n_seeds, scenario, workers, ray_address, map_grid, figures, progress)
+        return _run_plan(stage, plan, config, workers, ray_address, figures, progress)
     except BaseException as exc:
         cache = stage.path / CACHE
         if cache.is_dir() and any(cache.iterdir()):
@@ -864,17 +913,15 @@ def run_robustness(
 def _run_plan(
     stage: StagedDir,
     plan: Plan,
-    refs: list[tuple[str, str]],
-    names: list[str],
-    n_seeds: int,
-    scenario: str,
+    config: RobustnessConfig,
     workers: int | None,
     ray_address: str | None,
-    map_grid: bool,
     figures: Callable[[Path, list[dict[str, Any]], list[dict[str, Any]], list[str]], list[str]] | None,
     progress: Any,
 ) -> SweepResult:
     from funnel_arm.experiments.executor import ClusterLost, iter_results
+
+    refs, names, n_seeds, scenario = config.refs, list(config.names), config.n_seeds, config.scenario
 
     if figures is not None:
         from funnel_env.extras import require_extra

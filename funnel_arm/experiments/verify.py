@@ -215,12 +215,12 @@ def _compare_rows(scenarios: tuple[str, ...]) -> Callable[[Path], Path]:
 
 def _robustness(policies: tuple[str, ...], criterion: str, values: tuple[float, ...]) -> Callable[[Path], Path]:
     def run(work: Path) -> Path:
-        from funnel_arm.experiments.robustness import run_robustness
+        from funnel_arm.experiments.robustness import RobustnessConfig, run_robustness
 
         levels = [f"{criterion}={','.join(f'{v:g}' for v in values)}"]
         out = work / "robustness"
-        run_robustness(out, policies=list(policies), criteria=[criterion], levels=levels, workers=0,
-                       map_grid=False, progress=None)  # fmt: skip
+        config = RobustnessConfig(policies, (criterion,), tuple(levels), map_grid=False)
+        run_robustness(config, out, workers=0, progress=None)
         return out / "robustness.csv"
 
     return run
