@@ -142,7 +142,7 @@ def test_failed_job_is_reported_and_the_others_are_written(tmp_path, monkeypatch
         (["--criteria", "wind"], "--criteria: unknown criterion 'wind'"),
         (["--policies", "nope"], "--policies: unknown policy 'nope'"),
         (["--seeds", "0"], "--seeds must be an integer in [1, 10000]"),
-        (["--workers", "-1"], "--workers must be an integer >= 0"),
+        (["--workers", "-1"], "argument --workers: must be an integer >= 0"),
         (["--scenario", "moon"], "--scenario: scenario must be one of"),
         (["--ray-address", "127.0.0.1:1"], "--ray-address"),
         (["--dt", "0"], "--dt must be a finite number > 0"),

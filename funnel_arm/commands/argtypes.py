@@ -6,7 +6,16 @@ import argparse
 import math
 from collections.abc import Callable
 
-__all__ = ["finite_float", "int_at_least", "int_in"]
+__all__ = ["add_filter_argument", "finite_float", "int_at_least", "int_in"]
+
+
+def add_filter_argument(parser: argparse.ArgumentParser, *, none: bool = False, **kwargs: object) -> None:
+    """``--filter NAME``, one of the safety filters (:data:`baselines.safety.FILTER_NAMES`), declared once for
+    every command; ``none``: ``none`` is a choice too (the command also runs without a filter). ``kwargs`` go to
+    ``add_argument`` (``help``, ``required``, ``default``)."""
+    from baselines.safety import FILTER_NAMES
+
+    parser.add_argument("--filter", choices=(*FILTER_NAMES, *(("none",) if none else ())), **kwargs)  # type: ignore[arg-type]
 
 
 def int_at_least(lo: int) -> Callable[[str], int]:

@@ -9,7 +9,7 @@ import argparse
 import time
 from pathlib import Path
 
-from funnel_arm.commands.argtypes import int_at_least, int_in
+from funnel_arm.commands.argtypes import add_filter_argument, int_at_least, int_in
 from funnel_arm.experiments.attack import (
     ATTACK_COLUMNS,
     ATTACK_OUTPUTS,
@@ -36,9 +36,7 @@ MAX_PLANT_GRID = 20
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``funnel-arm attack``."""
-    parser.add_argument(
-        "--filter", required=True, help="a filter name (threshold, predictive, robust, robust-single) or none"
-    )
+    add_filter_argument(parser, none=True, required=True, help="a safety filter, or none")
     parser.add_argument("--out", required=True, help="output directory (written atomically)")
     parser.add_argument(
         "--adversaries",
@@ -125,11 +123,8 @@ def run(args: argparse.Namespace) -> int:
     import importlib.util
 
     from baselines.adversaries import ADVERSARIES
-    from baselines.safety import FILTERS
     from runner.files import write_csv
 
-    if args.filter != "none" and args.filter not in FILTERS:
-        raise ValueError(f"--filter must be one of {sorted(FILTERS) + ['none']}, got {args.filter!r}")
     have_sb3 = importlib.util.find_spec("stable_baselines3") is not None
     allowed = list(ADVERSARIES) + [LEARNED_ATTACKER_NAME]
     if args.train_learned is not None:

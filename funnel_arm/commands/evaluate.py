@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
-from funnel_arm.commands.argtypes import finite_float, int_at_least, int_in
+from funnel_arm.commands.argtypes import add_filter_argument, finite_float, int_at_least, int_in
 from runner.seeds import COMPARE_SEED_BASE, MAX_EPISODES
 
 if TYPE_CHECKING:
@@ -56,9 +56,7 @@ def add_shield_arguments(parser: argparse.ArgumentParser) -> None:
     """``--filter``, ``--residual`` and ``--residual-bound``: put the policies behind a shield."""
     from baselines.safety import DEFAULT_RESIDUAL_BOUND
 
-    parser.add_argument(
-        "--filter", default=None, choices=tuple(_filter_names()), help="evaluate behind this safety filter"
-    )
+    add_filter_argument(parser, default=None, help="evaluate behind this safety filter")
     parser.add_argument(
         "--residual", default=None, metavar="POLICY", help="the policy's actions are residuals on this scripted policy"
     )
@@ -92,10 +90,3 @@ def run(args: argparse.Namespace) -> int:
         out = result.out
         print(f"wrote {out / 'evaluation.csv'}, {out / 'episodes.csv'}, {out / 'evaluation.json'}")
     return 0
-
-
-def _filter_names() -> list[str]:
-    """The safety filters' names (:data:`baselines.safety.FILTER_NAMES`)."""
-    from baselines.safety import FILTER_NAMES
-
-    return list(FILTER_NAMES)

@@ -57,13 +57,10 @@ def _run_policy(args: argparse.Namespace, seeds: list[int], t0: float) -> int:
 
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm oracle``."""
-    from funnel_env.scenarios import get_scenario
+    from funnel_arm.experiments.evaluate import check_scenario
 
     t0 = time.time()
-    try:
-        get_scenario(args.scenario)
-    except ValueError as exc:
-        raise ValueError(f"--scenario: {exc}") from None
+    check_scenario(args.scenario)
     try:
         from funnel_env.env import FunnelArmEnv
 

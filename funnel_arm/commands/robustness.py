@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from funnel_arm.commands.argtypes import int_at_least
 from funnel_arm.experiments.robustness import CACHE, CRITERIA, RobustnessConfig, format_scores, run_robustness
 from funnel_arm.plots import robustness_figures
 from funnel_env.extras import require_extra
@@ -33,7 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seeds", type=int, default=None, help="episodes per level (default 20, --quick 8)")
     parser.add_argument("--scenario", default="random", help="base scenario (default random, held-out seeds)")
-    parser.add_argument("--workers", type=int, default=None, help="local worker processes (default: the cores)")
+    parser.add_argument(
+        "--workers", type=int_at_least(0), default=None, help="local worker processes (default: the cores)"
+    )
     parser.add_argument(
         "--ray-address", default=None, help="run the jobs on the Ray cluster at ADDR (default: $RAY_ADDRESS)"
     )

@@ -798,6 +798,7 @@ class RobustnessConfig:
     n_seeds: int = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        from funnel_arm.experiments.evaluate import check_scenario
         from funnel_env.scenarios import get_scenario
 
         def put(name: str, value: Any) -> None:
@@ -807,10 +808,8 @@ class RobustnessConfig:
             if getattr(self, name) is not None:
                 put(name, tuple(getattr(self, name)))
         preset = QUICK if self.quick else DEFAULT
-        try:
-            sc = get_scenario(self.scenario)
-        except ValueError as exc:
-            raise ParamError("scenario", f"{{param}}: {exc}") from None
+        check_scenario(self.scenario)
+        sc = get_scenario(self.scenario)
         horizon = self.horizon
         if horizon is not None:
             horizon = check_positive("horizon", horizon)
