@@ -124,6 +124,13 @@ def test_failed_job_is_reported_and_the_others_are_written(tmp_path, monkeypatch
     assert [r["value"] for r in rows] == ["0.01", "0.05"]
 
 
+def test_workers_is_typed_as_in_every_command(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:  # the parser's own check, before any work
+        main(["robustness", "--out", str(tmp_path / "o"), "--workers", "-1"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "argument --workers: must be an integer >= 0, got '-1'" in err, err
+
+
 @pytest.mark.parametrize(
     ("argv", "flag"),
     [
@@ -142,7 +149,6 @@ def test_failed_job_is_reported_and_the_others_are_written(tmp_path, monkeypatch
         (["--criteria", "wind"], "--criteria: unknown criterion 'wind'"),
         (["--policies", "nope"], "--policies: unknown policy 'nope'"),
         (["--seeds", "0"], "--seeds must be an integer in [1, 10000]"),
-        (["--workers", "-1"], "argument --workers: must be an integer >= 0"),
         (["--scenario", "moon"], "--scenario: scenario must be one of"),
         (["--ray-address", "127.0.0.1:1"], "--ray-address"),
         (["--dt", "0"], "--dt must be a finite number > 0"),
