@@ -224,9 +224,9 @@ def test_identity_checks_ignore_the_timing_columns_and_nothing_else(tmp_path):
 
 def test_compare_takes_the_shipped_rows_of_both_mpcs(tmp_path):
     """The default comparison reads ``mpc`` and ``mpc-funnel`` from ``docs/results/mpc``, with their CPU times."""
-    from funnel_arm.experiments.compare import SCENARIO_ORDER, _compare
+    from funnel_arm.experiments.compare import SCENARIO_ORDER, CompareConfig, _compare
 
-    rows = _compare(tmp_path, [], SCENARIO_ORDER, 100, 20, 0.01, None, None, oracle=True, shipped_mpc=True)
+    rows = _compare(tmp_path, [], CompareConfig(), None, shipped_mpc=True)
     got = {(r["policy"], r["scenario"]) for r in rows}
     assert {(p, s) for p in ("mpc", "mpc-funnel") for s in SCENARIO_ORDER} <= got
     for r in rows:

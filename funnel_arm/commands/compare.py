@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from funnel_arm.commands.argtypes import finite_float, int_at_least, int_in
@@ -14,6 +15,7 @@ from funnel_arm.commands.evaluate import add_shield_arguments, safety_from_args
 from funnel_arm.experiments.compare import (
     COMPARE_OUTPUTS,
     SCENARIO_ORDER,
+    CompareConfig,
     check_scenarios,
     compare,
     resolve_agents,
@@ -128,7 +130,17 @@ def run(args: argparse.Namespace) -> int:
         require_extra("stable_baselines3", "torch", what="saved agents (or --agents with none)")
     if args.retrain:
         require_extra("yaml", what="--retrain")
-    check_scenarios(args.scenarios)
+    config = CompareConfig(  # checked here, once, before any work (the retraining included)
+        policies=None if default_policies else policies,
+        agents=agents,
+        scenarios=tuple(args.scenarios),
+        episodes_random=args.episodes_random,
+        episodes_mismatch=args.episodes_mismatch,
+        dt=args.dt,
+        horizon=args.horizon,
+        oracle=not args.no_oracle,
+        solve_oracle=args.solve_oracle,
+    )
     if not policies and not agents:
         raise ValueError("nothing to compare: --policies and --agents are both empty")
     if args.retrain:  # every agent file checked before the retraining (compare checks the new ones after it)
@@ -140,22 +152,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.retrain:
             t1 = time.time()
-            agents = retrain_agents([Path(a) for a in agents], stage.path, args.retrain_timesteps)
-            print(f"retraining {len(agents)} agents took {time.time() - t1:.0f} s")
-        rows = compare(
-            stage,
-            policies=None if default_policies else policies,
-            agents=agents,
-            scenarios=tuple(args.scenarios),
-            episodes_random=args.episodes_random,
-            episodes_mismatch=args.episodes_mismatch,
-            dt=args.dt,
-            horizon=args.horizon,
-            figures=None if args.no_plots else compare_figures,
-            safety=safety or None,
-            oracle=not args.no_oracle,
-            solve_oracle=args.solve_oracle,
-        )
+            fresh = retrain_agents([Path(a) for a in agents], stage.path, args.retrain_timesteps)
+            print(f"retraining {len(fresh)} agents took {time.time() - t1:.0f} s")
+            config = replace(config, agents=tuple(str(a) for a in fresh))
+        figures = None if args.no_plots else compare_figures
+        rows = compare(config, stage, figures, safety or None)
     except BaseException:
         stage.discard()
         raise

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -58,7 +59,7 @@ from train.runs import read_retrain_config
 if TYPE_CHECKING:
     from baselines.safety import SafetySpec
 
-__all__ = ["SCENARIO_ORDER", "scenario_seeds", "compare"]
+__all__ = ["SCENARIO_ORDER", "CompareConfig", "scenario_seeds", "compare"]
 
 
 SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
@@ -116,50 +117,73 @@ def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) 
     return fresh
 
 
-def compare(
-    out: str | Path | StagedDir,
-    policies: list[str] | None = None,
-    agents: list[str | Path] | None = None,
-    scenarios: tuple[str, ...] = SCENARIO_ORDER,
-    episodes_random: int = 100,
-    episodes_mismatch: int = 20,
-    dt: float = 0.01,
-    horizon: float | None = None,
-    figures: Callable[[Path, dict[tuple[str, str], EpisodeBatch]], list[str]] | None = None,
-    safety: SafetySpec | None = None,
-    oracle: bool = True,
-    solve_oracle: bool = False,
-) -> list[dict[str, Any]]:
-    """Run the comparison and write its files into ``out``; returns the table rows.
+@dataclass(frozen=True)
+class CompareConfig:
+    """What one comparison runs, checked when made (every bad value is a ParamError naming its field).
 
     Parameters
     ----------
-    out : path or StagedDir
-        Output directory; written in a temporary directory beside it and moved into place when complete.
-    policies : list of str, optional
-        Scripted policy names (default: :data:`baselines.POLICIES` but the MPCs, whose rows are shipped, and the
-        shipped networks, ``mpc-net``).
-    agents : list of path, optional
+    policies : sequence of str, optional
+        Scripted policy names, or user policies ``package.module:factory`` (default: :data:`baselines.POLICIES`
+        but the MPCs, whose rows are shipped, and the shipped networks, ``mpc-net``).
+    agents : sequence of path, optional
         Saved agents (default: :func:`shipped_agents`).
-    scenarios : tuple of str
+    scenarios : sequence of str
     episodes_random, episodes_mismatch : int
         Held-out seeds of ``random`` and ``mismatch``.
     dt : float
         The control period of every policy.
     horizon : float, optional
         Override every scenario's horizon (short test runs).
-    figures : callable, optional
-        ``figures(out, batches)`` draws the figures into the output directory from the episodes of every
-        ``(policy, scenario)`` and returns the file names (:func:`funnel_arm.plots.compare_figures`); default
-        none.
-    safety : SafetySpec, optional
-        Put every policy and agent behind this shield (:func:`~funnel_arm.experiments.evaluate.shielded`; ``--filter``,
-        ``--residual``). Agents trained behind one are always evaluated behind theirs.
     oracle : bool
         Add the ``oracle`` row of each scenario (:mod:`funnel_arm.experiments.oracle`, read from the shipped
         results) and every row's ``rms_over_oracle`` (on the seeds that the oracle has).
     solve_oracle : bool
         Solve the oracle for the seeds that the shipped results lack (into ``out/oracle``; CasADi).
+    """
+
+    policies: tuple[str, ...] | None = None
+    agents: tuple[str, ...] | None = None
+    scenarios: tuple[str, ...] = SCENARIO_ORDER
+    episodes_random: int = 100
+    episodes_mismatch: int = 20
+    dt: float = 0.01
+    horizon: float | None = None
+    oracle: bool = True
+    solve_oracle: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("policies", "agents"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, tuple(str(v) for v in getattr(self, name)))
+        for name in ("episodes_random", "episodes_mismatch"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ParamError(name, f"{{param}} must be an integer >= 1, got {v!r}")
+        object.__setattr__(self, "scenarios", check_scenarios(self.scenarios))
+
+
+def compare(
+    config: CompareConfig,
+    out: str | Path | StagedDir,
+    figures: Callable[[Path, dict[tuple[str, str], EpisodeBatch]], list[str]] | None = None,
+    safety: SafetySpec | None = None,
+) -> list[dict[str, Any]]:
+    """Run the comparison of ``config`` and write its files into ``out``; returns the table rows.
+
+    Parameters
+    ----------
+    config : CompareConfig
+        What to compare (checked when made).
+    out : path or StagedDir
+        Output directory; written in a temporary directory beside it and moved into place when complete.
+    figures : callable, optional
+        ``figures(out, batches)`` draws the figures into the output directory from the episodes of every
+        ``(policy, scenario)`` and returns the file names (:func:`funnel_arm.plots.compare_figures`); default
+        none.
+    safety : SafetySpec, optional
+        Put every policy and agent behind this shield (:func:`~funnel_arm.experiments.evaluate.shielded`).
+        Agents trained behind one are always evaluated behind theirs.
 
     Notes
     -----
@@ -169,17 +193,15 @@ def compare(
     """
     from baselines import POLICIES, SLOW_POLICIES
 
-    shipped_mpc = policies is None and dt == 0.01 and horizon is None and not safety
-
-    for name, v in (("episodes_random", episodes_random), ("episodes_mismatch", episodes_mismatch)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ParamError(name, f"{{param}} must be an integer >= 1, got {v!r}")
-    scenarios = check_scenarios(scenarios)
-    if policies is None:  # every scripted policy but the MPCs (shipped rows), and the shipped networks (mpc-net)
+    if not isinstance(config, CompareConfig):
+        raise ParamError("config", f"{{param}} must be a CompareConfig, got {type(config).__name__}")
+    c = config
+    shipped_mpc = c.policies is None and c.dt == 0.01 and c.horizon is None and not safety
+    if c.policies is None:  # every scripted policy but the MPCs (shipped rows), and the shipped networks (mpc-net)
         names = [n for n in POLICIES if n not in SLOW_POLICIES] + sorted(shipped_nets(AGENTS_DIR))
     else:
-        names = list(policies)
-    agent_list = [str(a) for a in (shipped_agents() if agents is None else agents)]
+        names = list(c.policies)
+    agent_list = [str(a) for a in (shipped_agents() if c.agents is None else c.agents)]
     if not names and not agent_list:
         raise ParamError("policies", "nothing to compare: {param} and {param:agents} are both empty")
     if figures is not None:
@@ -190,18 +212,15 @@ def compare(
     dup = sorted({n for n in labels if labels.count(n) > 1})
     if dup:
         raise ParamError("agents", f"{{param:policies}}/{{param}}: {dup[0]!r} is given twice")
-    for sc in scenarios:
+    for sc in c.scenarios:
         for kw in {tuple(sorted(spec.env_kwargs.items())) for spec in specs}:
-            check_eval_task(sc, dt, horizon, dict(kw))
+            check_eval_task(sc, c.dt, c.horizon, dict(kw))
     if isinstance(out, StagedDir):
         stage = out
     else:
         stage = StagedDir(out, outputs=COMPARE_OUTPUTS, command="funnel-arm compare")
     with stage:
-        return _compare(
-            stage.path, specs, scenarios, episodes_random, episodes_mismatch, dt, horizon, figures, oracle, shipped_mpc,
-            solve_oracle,
-        )  # fmt: skip
+        return _compare(stage.path, specs, c, figures, shipped_mpc)
 
 
 def check_scenarios(scenarios: Sequence[str]) -> tuple[str, ...]:
@@ -237,18 +256,16 @@ def resolve_agents(agents: Sequence[str | Path]) -> list[PolicySpec]:
 def _compare(
     out: Path,
     specs: list[PolicySpec],
-    scenarios: tuple[str, ...],
-    episodes_random: int,
-    episodes_mismatch: int,
-    dt: float,
-    horizon: float | None,
+    config: CompareConfig,
     figures: Callable[[Path, dict[tuple[str, str], EpisodeBatch]], list[str]] | None,
-    oracle: bool = True,
     shipped_mpc: bool = False,
-    solve_oracle: bool = False,
 ) -> list[dict[str, Any]]:
     from baselines import SLOW_POLICIES
     from funnel_env.metrics import aggregate
+
+    scenarios, dt, horizon = config.scenarios, config.dt, config.horizon
+    episodes_random, episodes_mismatch = config.episodes_random, config.episodes_mismatch
+    oracle, solve_oracle = config.oracle, config.solve_oracle
 
     rows: list[dict[str, Any]] = []
     ep_rows: list[dict[str, Any]] = []

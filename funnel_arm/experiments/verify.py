@@ -203,11 +203,11 @@ def compare_files(
 
 def _compare_rows(scenarios: tuple[str, ...]) -> Callable[[Path], Path]:
     def run(work: Path) -> Path:
-        from funnel_arm.experiments.compare import compare
+        from funnel_arm.experiments.compare import CompareConfig, compare
         from runner.agents import AGENTS_DIR
 
         agents = [AGENTS_DIR / f"{n}.zip" for n in ("sac_robust_filtered", "sac_filtered", "sac_residual_filtered")]
-        compare(work / "compare", policies=["funnel-lin"], agents=agents, scenarios=scenarios)
+        compare(CompareConfig(("funnel-lin",), tuple(agents), tuple(scenarios)), work / "compare")
         return work / "compare" / "benchmark.csv"
 
     return run
