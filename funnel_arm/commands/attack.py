@@ -18,6 +18,7 @@ from funnel_arm.experiments.attack import (
     LEARNED_ATTACKER,
     LEARNED_ATTACKER_NAME,
     SCENARIO_ORDER,
+    AttackConfig,
     UserAttacker,
     attack,
     is_user_adversary,
@@ -194,9 +195,10 @@ def run(args: argparse.Namespace) -> int:
                                      seed=args.seed, command=training_command(args))  # fmt: skip
             print(f"trained the learned attacker behind {args.filter} for {args.train_learned} steps "
                   f"({time.time() - t0:.0f} s)", flush=True)  # fmt: skip
-        eps = attack(None if args.filter == "none" else args.filter, advs, list(args.scenarios), args.episodes_random,
-                     args.episodes_mismatch, learned, args.batch, progress=True, seed_base=args.seed_base,
-                     grid_points=args.plant_grid, plant_box=box)  # fmt: skip
+        config = AttackConfig(None if args.filter == "none" else args.filter, advs, args.scenarios,
+                              args.episodes_random, args.episodes_mismatch, learned, args.batch, args.seed_base,
+                              args.plant_grid, box)  # fmt: skip
+        eps = attack(config, progress=True)
         rows = summarize(eps)
         write_csv(stage.path / "attack.csv", rows, ATTACK_COLUMNS)
         write_csv(stage.path / "episodes.csv", eps, EPISODE_COLUMNS)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import itertools
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,7 @@ from runner.seeds import check_episodes
 
 __all__ = [
     "ATTACK_SEED_BASE",
+    "AttackConfig",
     "ATTACK_COLUMNS",
     "EPISODE_COLUMNS",
     "LEARNED_ATTACKER",
@@ -305,30 +307,52 @@ def plant_grid(scenario: str, points: int, box: dict[str, tuple[float, float]] |
     return np.array(list(itertools.product(*axes)), dtype=float)
 
 
-def attack(filter_name: str | None, adversaries: list[str], scenarios: list[str], episodes_random: int = 200,
-           episodes_mismatch: int = 200, learned: str | Path | None = None, batch: int = 50,
-           progress: bool = False, seed_base: int = ATTACK_SEED_BASE, grid_points: int | None = None,
-           plant_box: dict[str, tuple[float, float]] | None = None) -> list[dict[str, Any]]:  # fmt: skip
-    """Every adversary on every scenario behind ``filter_name``; the episode rows (:data:`EPISODE_COLUMNS`).
+@dataclass(frozen=True)
+class AttackConfig:
+    """What one attack run does, checked when made (a ParamError naming the field).
 
     ``adversaries`` holds names of the zoo (:data:`baselines.adversaries.ADVERSARIES`), ``adv-learned`` (the
     agent ``learned``, default the shipped one), scripted controllers (:data:`baselines.POLICIES`, e.g.
     ``funnel-lin``: what the filter does with an agent that asks for (23)'s torque) and user attackers
     ``package.module:factory`` (:class:`UserAttacker`); the seeds are :func:`scenario_seeds` from
-    ``seed_base``. With ``grid_points`` (``--plant-grid``), a scenario whose published set holds other plants
-    (``mismatch``) runs one episode on each plant of :func:`plant_grid` instead (seeds ``seed_base + i``),
-    ``episodes_mismatch`` unused; ``plant_box`` (``--plant-box``) narrows that grid to a part of the box.
+    ``seed_base``, in batches of ``batch`` episodes. With ``grid_points``, a scenario whose published set
+    holds other plants (``mismatch``) runs one episode on each plant of :func:`plant_grid` instead (seeds
+    ``seed_base + i``), ``episodes_mismatch`` unused; ``plant_box`` narrows that grid to a part of the box.
     """
-    check_episodes("batch", batch)
+
+    filter_name: str | None
+    adversaries: tuple[str, ...]
+    scenarios: tuple[str, ...]
+    episodes_random: int = 200
+    episodes_mismatch: int = 200
+    learned: str | Path | None = None
+    batch: int = 50
+    seed_base: int = ATTACK_SEED_BASE
+    grid_points: int | None = None
+    plant_box: dict[str, tuple[float, float]] | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "adversaries", tuple(self.adversaries))
+        object.__setattr__(self, "scenarios", tuple(self.scenarios))
+        check_episodes("batch", self.batch)
+
+
+def attack(config: AttackConfig, progress: bool = False) -> list[dict[str, Any]]:
+    """Every adversary of ``config`` on every scenario behind its filter; the episode rows (:data:`EPISODE_COLUMNS`).
+
+    ``progress``: print one line per adversary and scenario.
+    """
+    c = config
+    filter_name, batch, seed_base = c.filter_name, c.batch, c.seed_base
     out: list[dict[str, Any]] = []
-    for adv in adversaries:
-        for sc in scenarios:
-            grid = None if grid_points is None else plant_grid(sc, grid_points, plant_box)
-            seeds = scenario_seeds(sc, episodes_random, episodes_mismatch, seed_base) if grid is None else \
+    for adv in c.adversaries:
+        for sc in c.scenarios:
+            grid = None if c.grid_points is None else plant_grid(sc, c.grid_points, c.plant_box)
+            seeds = scenario_seeds(sc, c.episodes_random, c.episodes_mismatch, seed_base) if grid is None else \
                 list(range(seed_base, seed_base + grid.shape[0]))  # fmt: skip
             t0 = time.time()
             for i in range(0, len(seeds), batch):
-                out += attack_batch(filter_name, adv, sc, seeds[i : i + batch], learned,
+                out += attack_batch(filter_name, adv, sc, seeds[i : i + batch], c.learned,
                                     None if grid is None else grid[i : i + batch])  # fmt: skip
             if progress:
                 r = summarize([e for e in out if e["adversary"] == adv and e["scenario"] == sc])[0]
