@@ -7,8 +7,6 @@ residual bound in N m (default :data:`DEFAULT_RESIDUAL_BOUND`, at most :data:`MA
 
 from __future__ import annotations
 
-import math
-from numbers import Real
 from typing import Any
 
 import numpy as np
@@ -17,6 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from baselines.base import Policy
 from baselines.safety._checks import action_batch, obs_batch
+from funnel_env.checks import check_positive
 from funnel_env.env import TaskSpec
 from funnel_env.errors import ParamError
 
@@ -38,8 +37,7 @@ def check_residual_bound(value: Any, name: str = "residual_bound") -> float:
     ValueError
         Naming ``name``: not a finite number > 0, or above :data:`MAX_RESIDUAL_BOUND`.
     """
-    if isinstance(value, bool) or not isinstance(value, Real) or not (math.isfinite(v := float(value)) and v > 0):
-        raise ParamError(name, f"{{param}} must be a finite number > 0 (N m), got {value!r}")
+    v = check_positive(name, value, " (N m)")
     if v > MAX_RESIDUAL_BOUND:
         raise ParamError(name, f"{{param}} must lie in (0, {MAX_RESIDUAL_BOUND:g}] N m, got {value!r}")
     return v

@@ -46,6 +46,7 @@ from funnel_arm.experiments.oracle import (
     rms_over_oracle,
     shipped_mpc_episodes,
 )
+from funnel_env.checks import check_int
 from funnel_env.errors import ParamError
 from funnel_env.extras import require_extra
 from funnel_env.numerics import NUMERICS_FILE
@@ -157,9 +158,7 @@ class CompareConfig:
             if getattr(self, name) is not None:
                 object.__setattr__(self, name, tuple(str(v) for v in getattr(self, name)))
         for name in ("episodes_random", "episodes_mismatch"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ParamError(name, f"{{param}} must be an integer >= 1, got {v!r}")
+            check_int(name, getattr(self, name), 1)
         object.__setattr__(self, "scenarios", check_scenarios(self.scenarios))
 
 

@@ -56,6 +56,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from funnel_env.checks import check_int
 from funnel_env.errors import PARAM, ParamError
 
 __all__ = [
@@ -497,8 +498,7 @@ def iter_results(
     jobs = list(jobs)
     if workers is None:
         workers = default_workers()
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
-        raise ParamError("workers", f"{{param}} must be an integer >= 0, got {workers!r}")
+    check_int("workers", workers, 0)
     address = resolve_ray_address(ray_address)
     if not jobs:
         return iter(())
