@@ -30,6 +30,7 @@ from runner.rollout import EpisodeBatch, PolicySpec
 
 if TYPE_CHECKING:
     from baselines.safety import SafetySpec
+    from funnel_env.scenarios import Scenario
 
 __all__ = [
     "EVALUATE_OUTPUTS",
@@ -112,13 +113,13 @@ def format_table(rows: list[dict[str, Any]], markdown: bool = False) -> str:
 
 
 # -- checks ------------------------------------------------------------------------------------------
-def check_scenario(scenario: str, name: str = "scenario") -> None:
-    """A :class:`~funnel_env.errors.ParamError` of ``name`` (the caller's parameter) unless ``scenario`` is a
-    scenario name."""
+def check_scenario(scenario: str, name: str = "scenario") -> Scenario:
+    """The scenario called ``scenario``; a :class:`~funnel_env.errors.ParamError` of ``name`` (the caller's
+    parameter) if there is none."""
     from funnel_env.scenarios import get_scenario
 
     try:
-        get_scenario(scenario)
+        return get_scenario(scenario)
     except ValueError as exc:
         raise ParamError(name, f"{{param}}: {exc}") from None
 

@@ -799,7 +799,6 @@ class RobustnessConfig:
 
     def __post_init__(self) -> None:
         from funnel_arm.experiments.evaluate import check_scenario
-        from funnel_env.scenarios import get_scenario
 
         def put(name: str, value: Any) -> None:
             object.__setattr__(self, name, value)
@@ -808,8 +807,7 @@ class RobustnessConfig:
             if getattr(self, name) is not None:
                 put(name, tuple(getattr(self, name)))
         preset = QUICK if self.quick else DEFAULT
-        check_scenario(self.scenario)
-        sc = get_scenario(self.scenario)
+        sc = check_scenario(self.scenario)
         horizon = self.horizon
         if horizon is not None:
             horizon = check_positive("horizon", horizon)
