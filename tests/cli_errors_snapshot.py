@@ -9,7 +9,8 @@ Not a test (pytest does not collect it): a script, run once on the tree before a
 Each case runs one ``funnel-arm`` command on a bad value of one flag (0, negative, not a number, an unknown
 name, a missing or foreign path, an ``--out`` that holds something else, ...) in a fresh temporary directory
 and records its exit code and stderr (with the temporary directory written ``{tmp}`` and the tree's root
-``{root}``, so that two checkouts compare). A case that runs longer
+``{root}``, so that two checkouts compare; progress bars off). ``--diff`` masks the progress lines that
+a snapshot may hold all the same. A case that runs longer
 than ``--timeout`` seconds is recorded as such. ``--diff`` prints every case whose exit code or stderr differs
 (and the cases only one file has) and exits 1 if any does. ``--only`` runs the cases whose name starts with
 one of the given prefixes (``--only train sweep``).
@@ -20,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -439,7 +441,13 @@ def run_case(argv: list[str], timeout: float) -> dict[str, object]:
     with tempfile.TemporaryDirectory() as tmp:
         _fixtures(Path(tmp))
         args = [a.replace("{tmp}", tmp) for a in argv]
-        env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
+        env = {
+            **os.environ,
+            "PYTHONPATH": str(ROOT),
+            "OMP_NUM_THREADS": "1",
+            "PYTHONWARNINGS": "ignore",
+            "TQDM_DISABLE": "1",
+        }
         try:
             proc = subprocess.run(
                 [sys.executable, "-m", "funnel_arm.cli", *args],
@@ -450,13 +458,21 @@ def run_case(argv: list[str], timeout: float) -> dict[str, object]:
         return {"rc": proc.returncode, "stderr": proc.stderr.replace(tmp, "{tmp}").replace(str(ROOT), "{root}")}
 
 
+_PROGRESS = re.compile(r"\d+%\|[^|\n]*\|[^\r\n]*|\d+/\d+ jobs done, [\d.]+ s")
+"""What differs from run to run by nature: a progress bar's line, the jobs done and the seconds so far."""
+
+
+def _masked(case: dict) -> dict:
+    return {**case, "stderr": _PROGRESS.sub("<progress>", case["stderr"])}
+
+
 def diff(a: dict[str, dict], b: dict[str, dict]) -> list[str]:
-    """One paragraph per case that differs between two snapshots."""
+    """One paragraph per case that differs between two snapshots (progress lines masked, :data:`_PROGRESS`)."""
     lines = []
     for name in sorted(set(a) | set(b)):
         if name not in a or name not in b:
             lines.append(f"{name}: only in {'the first' if name in a else 'the second'}")
-        elif a[name] != b[name]:
+        elif _masked(a[name]) != _masked(b[name]):
             lines.append(f"{name}:\n  - rc {a[name]['rc']}: {a[name]['stderr']!r}\n  + rc {b[name]['rc']}: "
                          f"{b[name]['stderr']!r}")  # fmt: skip
     return lines
