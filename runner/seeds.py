@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from funnel_env.errors import ParamError
+from funnel_env.checks import check_int
 
 __all__ = [
     "ALGOS",
@@ -35,6 +35,4 @@ against 205 MB for one); also the most oracle solves or policy episodes of one `
 def check_episodes(name: str, n: Any) -> int:
     """``n`` if it is an integer in ``[1, MAX_EPISODES]``; else a :class:`~funnel_env.errors.ParamError` of the
     parameter ``name`` that states the range."""
-    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_EPISODES:
-        raise ParamError(name, f"{{param}} must be an integer in [1, {MAX_EPISODES}], got {n!r}")
-    return int(n)
+    return check_int(name, n, 1, MAX_EPISODES)
