@@ -99,3 +99,22 @@ def test_evaluate_cli_scripted_policy_and_bad_names(tmp_path, capsys):
     assert "funnel-lin" in capsys.readouterr().err  # the message lists the allowed names
     assert main(["evaluate", "--policy", "lqr", "--scenario", "moon"]) == 2
     assert "scenario" in capsys.readouterr().err
+
+
+def test_the_evaluate_study_owns_its_staged_output(tmp_path):
+    """``evaluate`` (the library call of ``funnel-arm evaluate``) writes its files into ``out`` when complete."""
+    from funnel_arm.experiments.evaluate import EVALUATE_OUTPUTS, evaluate
+    from funnel_env.errors import ParamError
+
+    res = evaluate("lqr", "random", [2_000_000, 2_000_001], horizon=0.2, out=tmp_path / "ev", oracle="none")
+    assert res.out == tmp_path / "ev" and [r["policy"] for r in res.rows] == ["lqr"]
+    assert res.rows[0]["episodes"] == 2 and res.batch.seeds == [2_000_000, 2_000_001]
+    assert sorted(p.name for p in res.out.iterdir()) == sorted(EVALUATE_OUTPUTS[:3])
+    assert evaluate("lqr", "paper", [0], horizon=0.1, oracle="none").out is None  # no out: nothing written
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    for kwargs, param in (({"oracle": "maybe"}, "oracle"), ({"scenario": "moon"}, "scenario"), ({}, "out")):
+        with pytest.raises(ParamError) as exc:
+            evaluate("lqr", **{"horizon": 0.1, "out": tmp_path / "mine", **kwargs})
+        assert exc.value.param == param, exc.value
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
