@@ -9,7 +9,7 @@ import argparse
 import time
 from pathlib import Path
 
-from funnel_arm.commands.argtypes import int_at_least, int_in
+from funnel_arm.commands.argtypes import add_filter_argument, int_at_least, int_in
 from funnel_arm.experiments.attack import (
     ATTACK_COLUMNS,
     ATTACK_OUTPUTS,
@@ -18,6 +18,7 @@ from funnel_arm.experiments.attack import (
     LEARNED_ATTACKER,
     LEARNED_ATTACKER_NAME,
     SCENARIO_ORDER,
+    AttackConfig,
     UserAttacker,
     attack,
     is_user_adversary,
@@ -36,9 +37,7 @@ MAX_PLANT_GRID = 20
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``funnel-arm attack``."""
-    parser.add_argument(
-        "--filter", required=True, help="a filter name (threshold, predictive, robust, robust-single) or none"
-    )
+    add_filter_argument(parser, none=True, required=True, help="a safety filter, or none")
     parser.add_argument("--out", required=True, help="output directory (written atomically)")
     parser.add_argument(
         "--adversaries",
@@ -114,16 +113,19 @@ def parse_plant_box(items: list[str], grid: int | None, scenarios: list[str]) ->
     return box
 
 
+def training_command(args: argparse.Namespace) -> str:
+    """The command line that trains the learned attacker of ``args`` (recorded in its JSON)."""
+    seed = f" --seed {args.seed}" if args.seed else ""
+    return f"funnel-arm attack --filter {args.filter} --train-learned {args.train_learned}{seed} --out DIR"
+
+
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm attack``."""
     import importlib.util
 
     from baselines.adversaries import ADVERSARIES
-    from baselines.safety import FILTERS
     from runner.files import write_csv
 
-    if args.filter != "none" and args.filter not in FILTERS:
-        raise ValueError(f"--filter must be one of {sorted(FILTERS) + ['none']}, got {args.filter!r}")
     have_sb3 = importlib.util.find_spec("stable_baselines3") is not None
     allowed = list(ADVERSARIES) + [LEARNED_ATTACKER_NAME]
     if args.train_learned is not None:
@@ -184,18 +186,19 @@ def run(args: argparse.Namespace) -> int:
         boxed = [sc for sc in SCENARIO_ORDER if plant_grid(sc, 2) is not None]
         raise ValueError(f"--plant-grid: none of --scenarios ({', '.join(args.scenarios)}) has a published box of "
                          f"plants to grid (only {', '.join(boxed)} has); add one of those to --scenarios")  # fmt: skip
-    stage = StagedDir(args.out, "--out", outputs=ATTACK_OUTPUTS, command="funnel-arm attack")
+    stage = StagedDir(args.out, outputs=ATTACK_OUTPUTS, command="funnel-arm attack")
     try:
         t0 = time.time()
         learned = args.learned
         if args.train_learned is not None:
             learned = train_attacker(args.filter, stage.path / LEARNED_ATTACKER_NAME, args.train_learned,
-                                     seed=args.seed)  # fmt: skip
+                                     seed=args.seed, command=training_command(args))  # fmt: skip
             print(f"trained the learned attacker behind {args.filter} for {args.train_learned} steps "
                   f"({time.time() - t0:.0f} s)", flush=True)  # fmt: skip
-        eps = attack(None if args.filter == "none" else args.filter, advs, list(args.scenarios), args.episodes_random,
-                     args.episodes_mismatch, learned, args.batch, progress=True, seed_base=args.seed_base,
-                     grid_points=args.plant_grid, plant_box=box)  # fmt: skip
+        config = AttackConfig(None if args.filter == "none" else args.filter, advs, args.scenarios,
+                              args.episodes_random, args.episodes_mismatch, learned, args.batch, args.seed_base,
+                              args.plant_grid, box)  # fmt: skip
+        eps = attack(config, progress=True)
         rows = summarize(eps)
         write_csv(stage.path / "attack.csv", rows, ATTACK_COLUMNS)
         write_csv(stage.path / "episodes.csv", eps, EPISODE_COLUMNS)

@@ -8,8 +8,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from funnel_arm.experiments.robustness import CACHE, CRITERIA, format_scores, run_robustness
+from funnel_arm.commands.argtypes import int_at_least
+from funnel_arm.experiments.robustness import CACHE, CRITERIA, RobustnessConfig, format_scores, run_robustness
 from funnel_arm.plots import robustness_figures
+from funnel_env.extras import require_extra
 
 __all__ = ["add_arguments", "run"]
 
@@ -32,7 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seeds", type=int, default=None, help="episodes per level (default 20, --quick 8)")
     parser.add_argument("--scenario", default="random", help="base scenario (default random, held-out seeds)")
-    parser.add_argument("--workers", type=int, default=None, help="local worker processes (default: the cores)")
+    parser.add_argument(
+        "--workers", type=int_at_least(0), default=None, help="local worker processes (default: the cores)"
+    )
     parser.add_argument(
         "--ray-address", default=None, help="run the jobs on the Ray cluster at ADDR (default: $RAY_ADDRESS)"
     )
@@ -47,27 +51,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``funnel-arm robustness``: 0 on success, 1 if a job failed (``--out`` is unchanged, the finished jobs are
-    in ``OUT.partial``), 2 on bad input."""
-    try:
-        res = run_robustness(
-            args.out,
-            policies=args.policies,
-            criteria=args.criteria,
-            levels=args.levels,
-            seeds=args.seeds,
-            scenario=args.scenario,
-            workers=args.workers,
-            ray_address=args.ray_address,
-            quick=args.quick,
-            horizon=args.horizon,
-            dt=args.dt,
-            map_grid=not args.no_map,
-            figures=None if args.no_plots else robustness_figures,
-            progress=sys.stderr,
-        )
-    except ValueError as exc:
-        print(f"funnel-arm robustness: {exc}", file=sys.stderr)
-        return 2
+    in ``OUT.partial``); bad input raises (the command line's exit 2)."""
+    if not args.no_plots:
+        require_extra("matplotlib", what="the figures (or --no-plots)")
+    config = RobustnessConfig(
+        policies=args.policies,
+        criteria=args.criteria,
+        levels=args.levels,
+        seeds=args.seeds,
+        scenario=args.scenario,
+        quick=args.quick,
+        horizon=args.horizon,
+        dt=args.dt,
+        map_grid=not args.no_map,
+    )
+    figures = None if args.no_plots else robustness_figures
+    res = run_robustness(config, args.out, args.workers, args.ray_address, figures, progress=sys.stderr)
     print(format_scores(res.scores))
     if res.partial is not None:
         done = sum(1 for _ in (res.partial / CACHE).glob("[!.]*.json"))
