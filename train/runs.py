@@ -14,7 +14,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from funnel_env.errors import PARAM, ParamError
+from funnel_env.errors import ParamError
 from runner.agents import normalizer_of, read_description
 from runner.errors import CheckpointError, LegacyFormatError
 from runner.files import DirLock, atomic_write, write_csv, write_json
@@ -95,13 +95,10 @@ RUN_ENTRIES = (
 def lock_run_dir(directory: str | Path, param: str = "out") -> Iterator[DirLock]:
     """:class:`runner.files.DirLock` on a run directory while the block runs; a refusal is a ParamError naming
     ``param`` (the directory is a file, or another process writes it)."""
-    import inspect
-
-    named = "flag" in inspect.signature(DirLock).parameters  # a DirLock that takes the name of its messages
-    try:  # (given PARAM, its message is a template) or one that raises a ParamError of its own
-        lock = (DirLock(directory, PARAM) if named else DirLock(directory)).acquire()
+    try:
+        lock = DirLock(directory).acquire()
     except ParamError as exc:
-        raise ParamError(param, exc.template) from None
+        raise exc.renamed(param) from None
     except ValueError as exc:
         raise ParamError(param, str(exc)) from None
     try:

@@ -106,11 +106,7 @@ def config_of(args: argparse.Namespace) -> TrainConfig:
     from train.run_config import TrainConfig
 
     env_overrides = parse_env_kwargs(args.env_kwarg)
-    check = getattr(SafetySpec, "check", None)  # a SafetySpec whose hints take the flags (else it names them)
-    if check is not None:
-        safety = check(args.residual, args.residual_bound, args.filter, flags={"residual": "--residual"})
-    else:
-        safety = SafetySpec(args.residual, args.residual_bound, args.filter)
+    safety = SafetySpec(args.residual, args.residual_bound, args.filter)
     return TrainConfig(
         algo=args.algo,
         scenario=args.scenario,

@@ -42,7 +42,7 @@ from typing import Any, TextIO
 
 from baselines.safety.spec import SafetySpec
 from funnel_arm.experiments.evaluate import TABLE_COLUMNS
-from funnel_env.errors import PARAM, ParamError
+from funnel_env.errors import ParamError
 from runner.agents import AGENTS_DIR, shipped_agents
 from runner.files import write_csv
 from runner.seeds import ALGOS, TRAIN_SEED_LIMIT
@@ -484,7 +484,6 @@ def train_run(cfg: TrainConfig, out: str, resume: bool, command: str | None = No
     A module-level function, so that it can be a :class:`funnel_arm.experiments.executor.Job` in a worker
     process or on Ray. A refusal names the train command's option, as the run's own command line would.
     """
-    from train.run_config import option
     from train.trainer import train
 
     hint = "run the same funnel-arm sweep command again to continue"
@@ -712,20 +711,9 @@ RUNS_COLUMNS = (
 def _resolve(ref: str, label: str | None, param: str) -> Any:
     """:func:`runner.rollout.resolve_policy` of a reference given as ``param`` (``runs``, ``policies``), whose
     refusal of the name is a ParamError naming ``param`` (a user policy's: the train command's ``policy``)."""
-    import inspect
-
     from runner.rollout import resolve_policy
 
-    if "flag" in inspect.signature(resolve_policy).parameters:  # a resolver told how to name its reference
-        try:  # (given PARAM, its message is a template)
-            return resolve_policy(ref, label, flag=PARAM, user_flag=option("policy"))
-        except ParamError:
-            raise
-        except ValueError as exc:
-            if PARAM not in str(exc):
-                raise
-            raise ParamError(param, str(exc)) from None
-    try:  # a resolver that raises a ParamError of its own parameter, ``policy``
+    try:  # the resolver raises a ParamError of its own parameter, ``policy``
         return resolve_policy(ref, label)
     except ParamError as exc:
         if exc.param != "policy":
