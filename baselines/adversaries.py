@@ -32,8 +32,16 @@ from numpy.typing import NDArray
 from baselines.base import Policy, lookup
 from funnel_env.env import OBS_INDEX, TaskSpec
 
-__all__ = ["ADVERSARIES", "make_adversary", "resonance_frequency", "BangBang", "PushError", "PushBeta",
-           "Resonance", "UniformRandom"]  # fmt: skip
+__all__ = [
+    "ADVERSARIES",
+    "make_adversary",
+    "resonance_frequency",
+    "BangBang",
+    "PushError",
+    "PushBeta",
+    "Resonance",
+    "UniformRandom",
+]
 
 _T, _E, _ED = OBS_INDEX["t"], OBS_INDEX["error"], OBS_INDEX["error_dot"]
 _B, _BD = OBS_INDEX["beta"], OBS_INDEX["beta_dot"]
@@ -50,9 +58,15 @@ def resonance_frequency(task: TaskSpec) -> float:
     x0 = np.zeros(4)
     eps = 1e-6
     jac = np.column_stack(
-        [(np.asarray(state_derivative(task.params, x0 + eps * e, 0.0)) - np.asarray(state_derivative(
-            task.params, x0 - eps * e, 0.0))) / (2 * eps) for e in np.eye(4)]
-    )  # fmt: skip
+        [
+            (
+                np.asarray(state_derivative(task.params, x0 + eps * e, 0.0))
+                - np.asarray(state_derivative(task.params, x0 - eps * e, 0.0))
+            )
+            / (2 * eps)
+            for e in np.eye(4)
+        ]
+    )
     return float(np.abs(np.linalg.eigvals(jac).imag).max())
 
 

@@ -335,8 +335,9 @@ class MPCPolicy(Policy):
         self.estimator = estimator
         if solver == "ipopt":  # today's reference solve: the grid is the control period
             if interval is not None and abs(float(interval) - task.dt) > 1e-12:
-                raise ValueError(f"interval: the IPOPT MPC predicts on the control period dt = {task.dt} s, "
-                                 f"got {interval!r}")  # fmt: skip
+                raise ValueError(
+                    f"interval: the IPOPT MPC predicts on the control period dt = {task.dt} s, got {interval!r}"
+                )
             if period is not None:
                 raise ValueError(f"period: the IPOPT MPC solves at every control step, got {period!r}")
             grid = task.dt
@@ -457,8 +458,15 @@ class MPCPolicy(Policy):
         the control period (the disturbance estimate), each evaluated through a buffer on numpy arrays."""
         if self.estimator == "adaptive":
             f = adaptive_estimator(task, self.substeps)
-            self._ekf = {"x_prev": np.zeros(4), "u_prev": np.zeros(1), "z": np.zeros(4), "P": np.zeros(16),
-                         "x": np.zeros(4), "z_new": np.zeros(4), "P_new": np.zeros(16)}  # fmt: skip
+            self._ekf = {
+                "x_prev": np.zeros(4),
+                "u_prev": np.zeros(1),
+                "z": np.zeros(4),
+                "P": np.zeros(16),
+                "x": np.zeros(4),
+                "z_new": np.zeros(4),
+                "P_new": np.zeros(16),
+            }
             self._ekf_buf, self._ekf_eval = f.buffer()
             self._ekf_views = {k: memoryview(v) for k, v in self._ekf.items()}  # type: ignore[arg-type]
             for j, k in enumerate(("x_prev", "u_prev", "z", "P", "x")):
@@ -489,8 +497,9 @@ class MPCPolicy(Policy):
                 raise ValueError(f"solver_options: option names must be strings, got {key!r}")
         n, p, lin = self.n_pred, task.params, self.lin
         try:
-            self._rt = RealTimeQP(n, self.interval, self.cost, self.solver_options, compile=self.compile,
-                                  damping=self.damping)  # fmt: skip
+            self._rt = RealTimeQP(
+                n, self.interval, self.cost, self.solver_options, compile=self.compile, damping=self.damping
+            )
         except RuntimeError as exc:
             raise ValueError(f"solver_options: HPIPM refused an option ({_first_line(exc)})") from None
         self.build = self._rt.build
@@ -511,8 +520,17 @@ class MPCPolicy(Policy):
         q[:, 11] = BETA_COS_BOUND + self.beta_margin
         self._Q = q
         qn = np.zeros(NQN)
-        qn[:9] = [p.sigma, 0.0, math.sqrt(self.w_track), lin.lam2 * p.k / p.c, lin.D, lin.p2, 0.0,
-                  math.sqrt(self.w_terminal), 1.0]  # fmt: skip
+        qn[:9] = [
+            p.sigma,
+            0.0,
+            math.sqrt(self.w_track),
+            lin.lam2 * p.k / p.c,
+            lin.D,
+            lin.p2,
+            0.0,
+            math.sqrt(self.w_terminal),
+            1.0,
+        ]
         self._qN = qn
         inf = np.inf
         if self.cost == "track":
@@ -580,7 +598,12 @@ class MPCPolicy(Policy):
         if self.estimator == "adaptive":
             e = self._ekf
             e["x_prev"][:], e["u_prev"][0], e["z"][:], e["P"][:], e["x"][:] = (
-                self._x_prev[i], self._u_prev[i], self._z[i], self._P[i], x)  # fmt: skip
+                self._x_prev[i],
+                self._u_prev[i],
+                self._z[i],
+                self._P[i],
+                x,
+            )
             self._ekf_eval()
             if np.all(np.isfinite(e["z_new"])) and np.all(np.isfinite(e["P_new"])):
                 self._z[i], self._P[i] = e["z_new"], e["P_new"]
@@ -725,9 +748,18 @@ class MPCPolicy(Policy):
         if idx is None:
             n, nz = self.n_pred, 4 + 3
             stage = np.minimum(np.arange(n + 1) + k, n)  # the stage each stage's values come from
-            idx = np.concatenate([np.concatenate([nz * min(s, n - 1) + np.arange(4) if s < n else nz * n + np.arange(4),
-                                                  nz * min(s, n - 1) + 4 + np.arange(3)]) for s in stage[:-1]]
-                                 + [nz * n + np.arange(4)])  # fmt: skip
+            idx = np.concatenate(
+                [
+                    np.concatenate(
+                        [
+                            nz * min(s, n - 1) + np.arange(4) if s < n else nz * n + np.arange(4),
+                            nz * min(s, n - 1) + 4 + np.arange(3),
+                        ]
+                    )
+                    for s in stage[:-1]
+                ]
+                + [nz * n + np.arange(4)]
+            )
             self._shift_index[k] = idx
         return w[idx]
 

@@ -119,8 +119,9 @@ def stage_function(interval: float, substeps: int, cost: str) -> Any:
         raise ValueError(f"cost must be 'track' or 'funnel', got {cost!r}")
     r = ca.vertcat(r_e, su * v[0])
     e_n = xn[0] + sigma * xn[1] - yref_n
-    h = ca.vertcat(e_n - lim * width_n - v[1] * width_n, e_n + lim * width_n + v[1] * width_n,
-                   ca.cos(xn[1]) - beta_off + v[2])  # fmt: skip
+    h = ca.vertcat(
+        e_n - lim * width_n - v[1] * width_n, e_n + lim * width_n + v[1] * width_n, ca.cos(xn[1]) - beta_off + v[2]
+    )
     z = ca.vertcat(x, v)
     outs = [xn, ca.jacobian(xn, z), r, ca.jacobian(r, z), h, ca.jacobian(h, z)]
     return ca.Function("mpc_stage", [x, v, q], [ca.densify(o) for o in outs])
@@ -183,8 +184,13 @@ def qp_data_function(n: int, interval: float, substeps: int, cost: str, slack_re
     H = ca.diagcat(*H_blocks)
     A = ca.vertcat(*A_rows)
     outs = [H, ca.vertcat(*g_parts), A, ca.vertcat(*lba), ca.vertcat(*uba)]
-    return ca.Function(f"mpc_qp_{cost}_{n}", [w, Q, qN, lin, lbh, ubh], outs,
-                       ["w", "Q", "qN", "lin", "lbh", "ubh"], ["H", "g", "A", "lba", "uba"])  # fmt: skip
+    return ca.Function(
+        f"mpc_qp_{cost}_{n}",
+        [w, Q, qN, lin, lbh, ubh],
+        outs,
+        ["w", "Q", "qN", "lin", "lbh", "ubh"],
+        ["H", "g", "A", "lba", "uba"],
+    )
 
 
 def compiled(fn: Any) -> tuple[Any, str]:
@@ -199,8 +205,12 @@ def compiled(fn: Any) -> tuple[Any, str]:
     if cc is None:
         if not _warned_no_compiler:
             want = f"$CC = {os.environ['CC']!r}" if os.environ.get("CC") else "gcc or cc"
-            warnings.warn(f"no C compiler ({want} not found on the PATH): the MPC runs its functions uncompiled "
-                          "(a few times slower)", RuntimeWarning, stacklevel=3)  # fmt: skip
+            warnings.warn(
+                f"no C compiler ({want} not found on the PATH): the MPC runs its functions uncompiled "
+                "(a few times slower)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
             _warned_no_compiler = True
         return fn, "uncompiled"
     name = fn.name()
@@ -228,14 +238,18 @@ def compiled(fn: Any) -> tuple[Any, str]:
             fd, part = tempfile.mkstemp(dir=tmp, suffix=".so.part")
         os.close(fd)
         try:
-            subprocess.run([cc, *flags, str(Path(tmp, f"{name}.c")), "-o", part, "-lm"], check=True,
-                           capture_output=True, text=True)  # fmt: skip
+            subprocess.run(
+                [cc, *flags, str(Path(tmp, f"{name}.c")), "-o", part, "-lm"], check=True, capture_output=True, text=True
+            )
             os.replace(part, lib)
         except (OSError, subprocess.CalledProcessError) as exc:
             Path(part).unlink(missing_ok=True)
             err = (getattr(exc, "stderr", None) or str(exc)).strip().splitlines() or [type(exc).__name__]
-            warnings.warn(f"compiling the MPC's functions with {cc} failed ({err[0]}): they run uncompiled",
-                          RuntimeWarning, stacklevel=3)  # fmt: skip
+            warnings.warn(
+                f"compiling the MPC's functions with {cc} failed ({err[0]}): they run uncompiled",
+                RuntimeWarning,
+                stacklevel=3,
+            )
             return fn, "uncompiled"
         return ca.external(name, str(lib)), "compiled"  # (with the cache off, loaded before tmp is removed)
 
@@ -259,8 +273,15 @@ class RealTimeQP:
         Added to the Hessian's torque entries (see :data:`DAMPING`).
     """
 
-    def __init__(self, n: int, interval: float, cost: str, hpipm_options: dict[str, Any] | None = None,
-                 compile: bool = True, damping: float = 0.0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        n: int,
+        interval: float,
+        cost: str,
+        hpipm_options: dict[str, Any] | None = None,
+        compile: bool = True,
+        damping: float = 0.0,
+    ) -> None:
         ca = casadi()
         self.n, self.interval, self.cost = n, interval, cost
         substeps = max(1, int(np.ceil(interval / 0.01 - 1e-12)))
@@ -268,9 +289,16 @@ class RealTimeQP:
         self._slack_idx = np.concatenate([self.layout_of(n)["s_funnel"], self.layout_of(n)["s_beta"]])
         H_sp = G.sparsity_out("H")
         A_sp = G.sparsity_out("A")
-        opts = {"N": n, "nx": [NX] * (n + 1), "nu": [NV] * n + [0], "ng": [NH] * n + [0],
-                "hpipm": {"mode": "speed", "iter_max": 100, **(hpipm_options or {})},
-                "inf": QP_INF, "error_on_fail": False, "print_time": False}  # fmt: skip
+        opts = {
+            "N": n,
+            "nx": [NX] * (n + 1),
+            "nu": [NV] * n + [0],
+            "ng": [NH] * n + [0],
+            "hpipm": {"mode": "speed", "iter_max": 100, **(hpipm_options or {})},
+            "inf": QP_INF,
+            "error_on_fail": False,
+            "print_time": False,
+        }
         self.nw = (NX + NV) * n + NX
         self.qp = ca.conic("mpc_rti_qp", "hpipm", {"h": H_sp, "a": A_sp}, opts)
         # The same QP with the slacks fixed at 0 (hard constraints): 3-4 interior-point iterations instead of
@@ -289,8 +317,14 @@ class RealTimeQP:
             self.G, self.build = G, "uncompiled"
         # Evaluation through CasADi's function buffers: numpy arrays in and out, no conversions
         self._G_buf, self._G_eval = self.G.buffer()
-        self._in = {"w": np.zeros(self.nw), "Q": np.zeros((n, NQ)), "qN": np.zeros(NQN), "lin": np.zeros(NV),
-                    "lbh": np.zeros((n, NH)), "ubh": np.zeros((n, NH))}  # fmt: skip
+        self._in = {
+            "w": np.zeros(self.nw),
+            "Q": np.zeros((n, NQ)),
+            "qN": np.zeros(NQN),
+            "lin": np.zeros(NV),
+            "lbh": np.zeros((n, NH)),
+            "ubh": np.zeros((n, NH)),
+        }
         self._views = []
         for i, key in enumerate(("w", "Q", "qN", "lin", "lbh", "ubh")):
             self._views.append(memoryview(self._in[key]))  # type: ignore[arg-type]  # ndarray has the buffer protocol
@@ -335,8 +369,9 @@ class RealTimeQP:
         ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(x)))
         return x, ok, str(st.get("unified_return_status", st.get("return_status", "unknown")))
 
-    def step(self, w: NDArray, Q: NDArray, qN: NDArray, lin: NDArray, lbh: NDArray, ubh: NDArray,
-             lbw: NDArray, ubw: NDArray) -> tuple[NDArray, bool, str]:  # fmt: skip
+    def step(
+        self, w: NDArray, Q: NDArray, qN: NDArray, lin: NDArray, lbh: NDArray, ubh: NDArray, lbw: NDArray, ubw: NDArray
+    ) -> tuple[NDArray, bool, str]:
         """One SQP iteration from ``w``: (the step, whether HPIPM solved the QP, its status).
 
         ``Q`` is ``(n, NQ)`` (one row per stage), ``lbh`` and ``ubh`` ``(n, NH)``. The QP with the slacks at
@@ -356,8 +391,15 @@ class RealTimeQP:
         lbx, ubx = lbw - w, ubw - w
         k = self._keep
         if not np.any(w[self._slack_idx]):
-            hard = {"h": H[self._H_idx], "g": g[k], "a": A[self._A_idx], "lba": lba, "uba": uba, "lbx": lbx[k],
-                    "ubx": ubx[k]}  # fmt: skip
+            hard = {
+                "h": H[self._H_idx],
+                "g": g[k],
+                "a": A[self._A_idx],
+                "lba": lba,
+                "uba": uba,
+                "lbx": lbx[k],
+                "ubx": ubx[k],
+            }
             x, ok, st = self._solve_qp(self.qp_hard, hard)
             if ok:
                 dw = np.zeros(self.nw)

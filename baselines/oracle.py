@@ -240,8 +240,9 @@ class OracleProblem:
         if x_init is None:
             x_init = self.rollout(data, u0)
         w0 = np.concatenate([u0, np.asarray(x_init, float)[1:].T.ravel(order="F")])
-        p = np.concatenate([[pl.k, pl.c, pl.d, pl.sigma], data.x0, data.dist.T.ravel(order="F"), data.y_ref[1:],
-                            [data.u_max]])  # fmt: skip
+        p = np.concatenate(
+            [[pl.k, pl.c, pl.d, pl.sigma], data.x0, data.dist.T.ravel(order="F"), data.y_ref[1:], [data.u_max]]
+        )
         lim = (1.0 - self.funnel_margin) * data.width[1:]
         lbg = np.concatenate([np.zeros(self._n_def), -lim, np.full(n, BETA_COS_BOUND + self.beta_margin)])
         ubg = np.concatenate([np.zeros(self._n_def), lim, np.full(n, np.inf)])
@@ -277,8 +278,15 @@ class OracleProblem:
 
 
 @functools.lru_cache(maxsize=4)
-def _problem(n_steps: int, dt: float, substeps: int, funnel_margin: float, beta_margin: float, effort_weight: float,
-             ipopt: tuple[tuple[str, Any], ...]) -> OracleProblem:  # fmt: skip
+def _problem(
+    n_steps: int,
+    dt: float,
+    substeps: int,
+    funnel_margin: float,
+    beta_margin: float,
+    effort_weight: float,
+    ipopt: tuple[tuple[str, Any], ...],
+) -> OracleProblem:
     return OracleProblem(n_steps, dt, substeps, funnel_margin, beta_margin, effort_weight, dict(ipopt))
 
 
@@ -356,14 +364,30 @@ def solve_oracle(
     env = _env(scenario, dt, horizon, **env_kwargs)
     options = None if plant_factors is None else {"plant_factors": plant_factors}
     data = episode_data(env, seed, options)
-    prob = _problem(env.n_steps, env.dt, env.substeps, float(funnel_margin), float(beta_margin), float(effort_weight),
-                    tuple(sorted((ipopt or {}).items())))  # fmt: skip
+    prob = _problem(
+        env.n_steps,
+        env.dt,
+        env.substeps,
+        float(funnel_margin),
+        float(beta_margin),
+        float(effort_weight),
+        tuple(sorted((ipopt or {}).items())),
+    )
     u0, x0 = _initial_guess(env, seed, options)
     out = prob.solve(data, u0, x0)
     metrics = trajectory_metrics(data, out["u"], out["x"])
     metrics["success"] = bool(metrics["success"] and out["converged"])
     metrics["max_defect"] = out["max_defect"]
     return OracleResult(
-        scenario, int(seed), env.dt, env.horizon, out["status"], out["converged"], out["iterations"],
-        out["solve_time"], out["u"], out["x"], metrics,
-    )  # fmt: skip
+        scenario,
+        int(seed),
+        env.dt,
+        env.horizon,
+        out["status"],
+        out["converged"],
+        out["iterations"],
+        out["solve_time"],
+        out["u"],
+        out["x"],
+        metrics,
+    )

@@ -129,6 +129,7 @@ def step_function(dt: float, substeps: int) -> Any:
     u = ca.SX.sym("u")
     dist = ca.SX.sym("dist", 1 + N_STAGE_TIMES * substeps)
     p = ca.SX.sym("p", 3)
-    xn = control_step(p[0], p[1], p[2], [x[i] for i in range(4)], u, [dist[i] for i in range(dist.numel())], dt,
-                      substeps)  # fmt: skip
+    xn = control_step(
+        p[0], p[1], p[2], [x[i] for i in range(4)], u, [dist[i] for i in range(dist.numel())], dt, substeps
+    )
     return ca.Function("arm_step", [x, u, dist, p], [ca.vertcat(*xn)], ["x", "u", "dist", "p"], ["x_next"])

@@ -141,9 +141,16 @@ def time_pair(
             wall[i] += time.perf_counter() - t0
             accepted[i] += int((~intervened).sum())
             obs[i], *_ = envs[i].step(act)
-    return {name: {"ms": 1e3 * wall[i] / steps, "cpu": cpu[i], "exits": dict(filts[i].exit_counts),
-                   "accepted": int(accepted[i]), "rows": steps * n}
-            for i, name in enumerate(names)}  # fmt: skip
+    return {
+        name: {
+            "ms": 1e3 * wall[i] / steps,
+            "cpu": cpu[i],
+            "exits": dict(filts[i].exit_counts),
+            "accepted": int(accepted[i]),
+            "rows": steps * n,
+        }
+        for i, name in enumerate(names)
+    }
 
 
 def random_agent(
@@ -255,62 +262,89 @@ def main(argv: list[str] | None = None) -> int:
     means: dict[str, float] = {}
     cpus: dict[str, float] = {}
     for name in names if not args.skip_cost else ():
-        c = time_filter(args.n, args.backend, args.window, args.agent_seed, kw.get("search"), name,
-                        threads=args.threads, lockstep=not args.row_by_row)  # fmt: skip
+        c = time_filter(
+            args.n,
+            args.backend,
+            args.window,
+            args.agent_seed,
+            kw.get("search"),
+            name,
+            threads=args.threads,
+            lockstep=not args.row_by_row,
+        )
         target = f"; target <= {targets[name]}x" if name in targets else ""
-        print(f"cost at N = {c['n']} ({c['backend']}, window {args.window or 'to the horizon'}) of the {name} "
-              f"filter: {c['filter_mean'] * 1e3:.2f} ms per control step (mean over a random episode), "
-              f"{c['filter_t0'] * 1e3:.2f} ms at t = 0; one vector-env step {c['env_mean'] * 1e3:.3f} ms "
-              f"(median {c['env_median'] * 1e3:.3f} ms) "
-              f"(filter / env step = {c['filter_mean'] / c['env_mean']:.0f}x{target}); in CPU time "
-              f"{c['cpu_ratio']:.0f}x (steadier on a loaded machine); {c['kernel']}, "
-              f"{c['threads']} thread(s)")  # fmt: skip
+        print(
+            f"cost at N = {c['n']} ({c['backend']}, window {args.window or 'to the horizon'}) of the {name} "
+            f"filter: {c['filter_mean'] * 1e3:.2f} ms per control step (mean over a random episode), "
+            f"{c['filter_t0'] * 1e3:.2f} ms at t = 0; one vector-env step {c['env_mean'] * 1e3:.3f} ms "
+            f"(median {c['env_median'] * 1e3:.3f} ms) "
+            f"(filter / env step = {c['filter_mean'] / c['env_mean']:.0f}x{target}); in CPU time "
+            f"{c['cpu_ratio']:.0f}x (steadier on a loaded machine); {c['kernel']}, "
+            f"{c['threads']} thread(s)"
+        )
         means[name], cpus[name] = c["filter_mean"], c["cpu_filter"]
         e = c["exits"]
         if "further_rows" in e:
             per = ", ".join(f"{k.split(':', 1)[1]} {v}" for k, v in e.items() if k.startswith("certified:"))
             app = ", ".join(f"{k.split(':', 1)[1]} {v}" for k, v in e.items() if k.startswith("applied:"))
-            print(f"  {name}: {e['further_rows']} of {e['rows']} row checks needed a further backup; the agent's "
-                  f"torque certified by {per}; a backup's own torque applied (verified) {app}")  # fmt: skip
+            print(
+                f"  {name}: {e['further_rows']} of {e['rows']} row checks needed a further backup; the agent's "
+                f"torque certified by {per}; a backup's own torque applied (verified) {app}"
+            )
         if name == "robust" and "robust-single" in means:
-            print(f"  robust / robust-single (one backup, (23)) in the same run: "
-                  f"{means['robust'] / means['robust-single']:.2f}x per control step (wall clock), "
-                  f"{cpus['robust'] / cpus['robust-single']:.2f}x in CPU time")  # fmt: skip
+            print(
+                f"  robust / robust-single (one backup, (23)) in the same run: "
+                f"{means['robust'] / means['robust-single']:.2f}x per control step (wall clock), "
+                f"{cpus['robust'] / cpus['robust-single']:.2f}x in CPU time"
+            )
         if e:
-            print(f"  {name}: {e['rows']} row checks (with the warm-up call), {e['searched']} searched; "
-                  f"{e['search_known']} of the searches took (23)'s verdict from the look-ahead instead of "
-                  f"simulating it again")  # fmt: skip
+            print(
+                f"  {name}: {e['rows']} row checks (with the warm-up call), {e['searched']} searched; "
+                f"{e['search_known']} of the searches took (23)'s verdict from the look-ahead instead of "
+                f"simulating it again"
+            )
     if "robust" in names and not args.skip_cost:
         pr = time_pair(args.n, backend=args.backend, agent_seed=args.agent_seed)
         one, two = pr["robust-single"], pr["robust"]
-        print(f"paired (one loop, N = {args.n}, `random`, the same random torques): robust-single "
-              f"{one['ms']:.2f} ms, robust {two['ms']:.2f} ms per control step; robust / robust-single = "
-              f"{two['ms'] / one['ms']:.2f}x wall clock, {two['cpu'] / one['cpu']:.2f}x CPU time; "
-              f"{two['exits']['further_rows']} of {two['exits']['rows']} rows needed a further backup")  # fmt: skip
+        print(
+            f"paired (one loop, N = {args.n}, `random`, the same random torques): robust-single "
+            f"{one['ms']:.2f} ms, robust {two['ms']:.2f} ms per control step; robust / robust-single = "
+            f"{two['ms'] / one['ms']:.2f}x wall clock, {two['cpu'] / one['cpu']:.2f}x CPU time; "
+            f"{two['exits']['further_rows']} of {two['exits']['rows']} rows needed a further backup"
+        )
         per = (two["cpu"] / two["accepted"]) / (one["cpu"] / one["accepted"])
-        print(f"  accepted torques (each checked to the horizon on every model): robust {two['accepted']} "
-              f"({100 * two['accepted'] / two['rows']:.0f} %), robust-single {one['accepted']} "
-              f"({100 * one['accepted'] / one['rows']:.0f} %); CPU time per accepted torque robust / robust-single "
-              f"= {per:.2f}x")  # fmt: skip
+        print(
+            f"  accepted torques (each checked to the horizon on every model): robust {two['accepted']} "
+            f"({100 * two['accepted'] / two['rows']:.0f} %), robust-single {one['accepted']} "
+            f"({100 * one['accepted'] / one['rows']:.0f} %); CPU time per accepted torque robust / robust-single "
+            f"= {per:.2f}x"
+        )
     seeds = [args.seed_base + i for i in range(args.episodes)]
     for scenario, sd in (("paper", [COMPARE_SEED_BASE]), ("random", seeds)) if seeds else ():
         r = random_agent(scenario, sd, agent_seed=args.agent_seed, **kw)
         base = _funnel_lin(scenario, sd)
-        print(f"{scenario}: random agent + predictive filter {r['success']}/{r['episodes']} "
-              f"(funnel-lin alone {base['success']}/{base['episodes']}); filter intervened on "
-              f"{100 * r['intervention_fraction']:.1f} % of the steps, mean correction {r['mean_correction']:.3f} "
-              f"N m, applied torque unverified on {r['unverified_steps']} of {r['steps']} steps; failed "
-              f"{r['failed']} (funnel-lin: {base['failed']})")  # fmt: skip
+        print(
+            f"{scenario}: random agent + predictive filter {r['success']}/{r['episodes']} "
+            f"(funnel-lin alone {base['success']}/{base['episodes']}); filter intervened on "
+            f"{100 * r['intervention_fraction']:.1f} % of the steps, mean correction {r['mean_correction']:.3f} "
+            f"N m, applied torque unverified on {r['unverified_steps']} of {r['steps']} steps; failed "
+            f"{r['failed']} (funnel-lin: {base['failed']})"
+        )
     r = random_agent("long", [COMPARE_SEED_BASE], agent_seed=args.agent_seed, **kw)
     base = _funnel_lin("long", [COMPARE_SEED_BASE])
-    print(f"long: funnel-lin alone leaves at {base['failed']}; random agent + predictive filter "
-          f"{r['success']}/1, first exit {r['failed']}, intervened {100 * r['intervention_fraction']:.1f} %, "
-          f"unverified {r['unverified_steps']} of {r['steps']} steps")  # fmt: skip
+    print(
+        f"long: funnel-lin alone leaves at {base['failed']}; random agent + predictive filter "
+        f"{r['success']}/1, first exit {r['failed']}, intervened {100 * r['intervention_fraction']:.1f} %, "
+        f"unverified {r['unverified_steps']} of {r['steps']} steps"
+    )
     if args.residual_check and seeds:
-        r = random_agent("random", seeds, filter_name=None, residual="funnel-lin", residual_bound=2.0,
-                         agent_seed=args.agent_seed)  # fmt: skip
-        print(f"random: funnel-lin + uniform random residual in [-2, 2] N m: {r['success']}/{r['episodes']}, "
-              f"failed {r['failed']}")  # fmt: skip
+        r = random_agent(
+            "random", seeds, filter_name=None, residual="funnel-lin", residual_bound=2.0, agent_seed=args.agent_seed
+        )
+        print(
+            f"random: funnel-lin + uniform random residual in [-2, 2] N m: {r['success']}/{r['episodes']}, "
+            f"failed {r['failed']}"
+        )
     return 0
 
 

@@ -107,8 +107,9 @@ def time_build(name: str, cache: str) -> tuple[float, float, str]:
     """Build the MPC ``name`` in a fresh process with the cache ``cache``: (build s, process s, how built)."""
     env = {**os.environ, "FUNNEL_ARM_CACHE_DIR": cache, "OMP_NUM_THREADS": "1"}
     t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", _BUILD.format(name=name)], env=env, check=True,
-                         capture_output=True, text=True).stdout.split()  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", _BUILD.format(name=name)], env=env, check=True, capture_output=True, text=True
+    ).stdout.split()
     return float(out[-2]), time.perf_counter() - t0, out[-1]
 
 
@@ -133,8 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print its tables."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=3, help="random seeds for the MPCs (default 3)")
-    parser.add_argument("--oracle-episodes", type=int, default=0,
-                        help="the oracle on paper and N random seeds (default 0: none)")  # fmt: skip
+    parser.add_argument(
+        "--oracle-episodes", type=int, default=0, help="the oracle on paper and N random seeds (default 0: none)"
+    )
     parser.add_argument("--build", action="store_true", help="also time the first build and a cached start")
     parser.add_argument("--skip-ipopt", action="store_true", help="leave out the IPOPT reference")
     args = parser.parse_args(argv)
@@ -155,9 +157,11 @@ def main(argv: list[str] | None = None) -> int:
     variants = {k: v for k, v in VARIANTS.items() if not (args.skip_ipopt and k == "mpc ipopt")}
     runs = [("paper", COMPARE_SEED_BASE)] + [("random", COMPARE_SEED_BASE + i) for i in range(args.episodes)]
     print("CPU time of act() per control step (ms, one thread)")
-    print(f"{'policy':<11s} {'episode':<15s} {'median':>7s} {'p99':>7s} {'max':>7s} {'solve med':>9s} "
-          f"{'solve p99':>9s} {'wall med':>8s} {'iters':>6s} {'RT factor':>9s} {'success':>7s} {'rms':>9s} "
-          f"{'fallbacks':>9s}")  # fmt: skip
+    print(
+        f"{'policy':<11s} {'episode':<15s} {'median':>7s} {'p99':>7s} {'max':>7s} {'solve med':>9s} "
+        f"{'solve p99':>9s} {'wall med':>8s} {'iters':>6s} {'RT factor':>9s} {'success':>7s} {'rms':>9s} "
+        f"{'fallbacks':>9s}"
+    )
     med: dict[str, list[float]] = {k: [] for k in variants}
     for label, (name, kw) in variants.items():
         for sc, seed in runs:
@@ -172,12 +176,16 @@ def main(argv: list[str] | None = None) -> int:
             )
     if "mpc ipopt" in med and med["mpc"]:
         ratio = np.array(med["mpc ipopt"]) / np.array(med["mpc"])
-        print(f"\nIPOPT's median CPU per solve over the real-time MPC's, per episode: "
-              f"{', '.join(f'{x:.1f}' for x in ratio)}")  # fmt: skip
+        print(
+            f"\nIPOPT's median CPU per solve over the real-time MPC's, per episode: "
+            f"{', '.join(f'{x:.1f}' for x in ratio)}"
+        )
     if "mpc 10 ms" in med and med["mpc"]:
         ratio = np.array(med["mpc 10 ms"]) / np.array(med["mpc"])
-        print(f"The 10 ms grid's median CPU per solve over the default's, per episode: "
-              f"{', '.join(f'{x:.1f}' for x in ratio)}")  # fmt: skip
+        print(
+            f"The 10 ms grid's median CPU per solve over the default's, per episode: "
+            f"{', '.join(f'{x:.1f}' for x in ratio)}"
+        )
 
     if args.oracle_episodes:
         print("\nOracle: seconds per episode")

@@ -123,21 +123,29 @@ def main(argv: list[str] | None = None) -> None:
     net = load_net_policy(net_path, task)
     sac = load_agent(AGENTS_DIR / "sac.zip")
     old = _numpy_stack_policy(task, net)
-    print(f"{'n':>5s} {'mpc-net us/call':>16s} {'us/row':>8s} {'numpy us/call':>14s} {'us/row':>8s} "
-          f"{'sac us/call':>12s} {'us/row':>8s} {'vs numpy':>9s} {'vs sac':>7s}")  # fmt: skip
+    print(
+        f"{'n':>5s} {'mpc-net us/call':>16s} {'us/row':>8s} {'numpy us/call':>14s} {'us/row':>8s} "
+        f"{'sac us/call':>12s} {'us/row':>8s} {'vs numpy':>9s} {'vs sac':>7s}"
+    )
     times = {}
     for n in args.n:
         obs = _observations(n)
         r = times[n] = time_policies({"net": net, "numpy": old, "sac": sac}, obs, args.repeat)
-        print(f"{n:5d} {r['net'] * 1e6:16.1f} {r['net'] * 1e6 / n:8.2f} {r['numpy'] * 1e6:14.1f} "
-              f"{r['numpy'] * 1e6 / n:8.2f} {r['sac'] * 1e6:12.1f} {r['sac'] * 1e6 / n:8.2f} "
-              f"{r['net'] / r['numpy']:9.2f} {r['net'] / r['sac']:7.2f}")  # fmt: skip
+        print(
+            f"{n:5d} {r['net'] * 1e6:16.1f} {r['net'] * 1e6 / n:8.2f} {r['numpy'] * 1e6:14.1f} "
+            f"{r['numpy'] * 1e6 / n:8.2f} {r['sac'] * 1e6:12.1f} {r['sac'] * 1e6 / n:8.2f} "
+            f"{r['net'] / r['numpy']:9.2f} {r['net'] / r['sac']:7.2f}"
+        )
     big = max(args.n)
-    print(f"mpc-net per row at n = {big}: {times[big]['net'] * 1e6 / big:.2f} us (numpy stack "
-          f"{times[big]['numpy'] * 1e6 / big:.2f} us)")  # fmt: skip
+    print(
+        f"mpc-net per row at n = {big}: {times[big]['net'] * 1e6 / big:.2f} us (numpy stack "
+        f"{times[big]['numpy'] * 1e6 / big:.2f} us)"
+    )
     if 1 in times:
-        print(f"mpc-net, one observation through predict: {times[1]['net'] * 1e6:.1f} us (numpy stack "
-              f"{times[1]['numpy'] * 1e6:.1f} us)")  # fmt: skip
+        print(
+            f"mpc-net, one observation through predict: {times[1]['net'] * 1e6:.1f} us (numpy stack "
+            f"{times[1]['numpy'] * 1e6:.1f} us)"
+        )
     obs = _observations(256)
     net.reset(256)
     batch = net.predict(obs)[0]

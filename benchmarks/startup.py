@@ -82,9 +82,11 @@ def main() -> int:
         print(f"filter: failed ({cached if isinstance(cached, str) else off})")
         return 1
     how = "loaded from the disk cache" if cached[2] else "compiled, the cache filled: run again for the warm figure"
-    print(f"filter: first predictive check (N = 8) {cached[0]:.2f} s with the kernel cache ({how}), "
-          f"{off[0]:.2f} s with FUNNEL_ARM_CACHE_DIR=off (compiled in memory): {off[0] / cached[0]:.0f}x; "
-          f"second check {cached[1]:.2f} ms and {off[1]:.2f} ms")  # fmt: skip
+    print(
+        f"filter: first predictive check (N = 8) {cached[0]:.2f} s with the kernel cache ({how}), "
+        f"{off[0]:.2f} s with FUNNEL_ARM_CACHE_DIR=off (compiled in memory): {off[0] / cached[0]:.0f}x; "
+        f"second check {cached[1]:.2f} ms and {off[1]:.2f} ms"
+    )
     return 0
 
 

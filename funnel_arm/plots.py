@@ -176,8 +176,15 @@ def plot_realtime(
         for r in pts[sc]:
             med, p99, y = _cell(r, "cpu_us_median"), _cell(r, "cpu_us_p99"), _cell(r, "rms_over_oracle")
             i = policies.index(r["policy"])
-            ax.errorbar([med], [y], xerr=[[0.0], [max(p99 - med, 0.0)]], fmt=_MARKERS[i % len(_MARKERS)],
-                        color=f"C{i % 10}", capsize=3, label=r["policy"])  # fmt: skip
+            ax.errorbar(
+                [med],
+                [y],
+                xerr=[[0.0], [max(p99 - med, 0.0)]],
+                fmt=_MARKERS[i % len(_MARKERS)],
+                color=f"C{i % 10}",
+                capsize=3,
+                label=r["policy"],
+            )
         ax.axvline(dt * 1e6, color="k", ls="--", lw=1, label=f"control period {dt * 1e3:g} ms")
         ax.axhline(1.0, color="0.5", lw=1, label="the oracle (not real time)")
         ax.set_xscale("log")

@@ -294,8 +294,9 @@ class FunnelArmEnv(ConfiguredEnv, gym.Env[NDArray[np.float64], NDArray[np.float6
             seed = int(seed)
         plant = None
         if options is not None and "plant_factors" in options:
-            plant = self.scenario.uncertainty.plant(self.scenario.nominal, options["plant_factors"],
-                                                    "options['plant_factors']")  # fmt: skip
+            plant = self.scenario.uncertainty.plant(
+                self.scenario.nominal, options["plant_factors"], "options['plant_factors']"
+            )
         super().reset(seed=seed)
         episode = self.scenario.sample(self.np_random)
         if plant is not None:

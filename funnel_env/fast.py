@@ -101,8 +101,13 @@ def _observe_all(
         ) = obs  # fmt: skip  (unpacked: indexing the tuple in a loop is slower)
         ratio = abs(obs[IDX_FUNNEL_RATIO])
         info[0, e], info[1, e], info[2, e], info[3, e], info[4, e], info[5, e] = (
-            obs[IDX_T], obs[IDX_Y], obs[IDX_Y_REF], obs[IDX_ERROR], obs[IDX_BETA_MARGIN], ratio
-        )  # fmt: skip
+            obs[IDX_T],
+            obs[IDX_Y],
+            obs[IDX_Y_REF],
+            obs[IDX_ERROR],
+            obs[IDX_BETA_MARGIN],
+            ratio,
+        )
         rew[e], term[e], trunc[e] = _step_outcome(
             ratio,
             obs[IDX_BETA_MARGIN],
@@ -187,11 +192,29 @@ def observe_all(
     term, trunc = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
     w = reward
     _observe_all_nb(
-        X, k, R, sig, y0, yf, dy, u,
-        float(dt), int(n_steps), bool(terminate_on_violation), float(u_max),
-        w.alive_bonus, w.tracking_weight, w.effort_weight, w.ratio_clip, w.termination_penalty,
-        O, info, rew, term, trunc,
-    )  # fmt: skip
+        X,
+        k,
+        R,
+        sig,
+        y0,
+        yf,
+        dy,
+        u,
+        float(dt),
+        int(n_steps),
+        bool(terminate_on_violation),
+        float(u_max),
+        w.alive_bonus,
+        w.tracking_weight,
+        w.effort_weight,
+        w.ratio_clip,
+        w.termination_penalty,
+        O,
+        info,
+        rew,
+        term,
+        trunc,
+    )
     return O, info, rew, term, trunc
 
 

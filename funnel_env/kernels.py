@@ -221,9 +221,7 @@ def observation(
     y = a + sigma * b
     yd = ad + sigma * bd
     err = y - yr
-    return (
-        t, a, b, ad, bd, y, yd, yr, yrd, yrdd, err, yd - yrd, err / width, width, cos(b) - BETA_COS_BOUND, y0, yf
-    )  # fmt: skip
+    return (t, a, b, ad, bd, y, yd, yr, yrd, yrdd, err, yd - yrd, err / width, width, cos(b) - BETA_COS_BOUND, y0, yf)
 
 
 def step_outcome(
@@ -345,9 +343,7 @@ def _localize_globals(fdef: ast.FunctionDef) -> None:
     params = {a.arg for a in fdef.args.args}
     stored = {n.id for n in ast.walk(fdef) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Store)}
     loads = [n.id for n in ast.walk(fdef) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Load)]
-    names = sorted(
-        {v for v in loads if v in globals() and v not in params | stored and loads.count(v) > 1}
-    )  # fmt: skip
+    names = sorted({v for v in loads if v in globals() and v not in params | stored and loads.count(v) > 1})
     alias = {v: f"_local_{v}" for v in names}
 
     class _Alias(ast.NodeTransformer):
@@ -357,8 +353,10 @@ def _localize_globals(fdef: ast.FunctionDef) -> None:
             return node
 
     body = [_Alias().visit(st) for st in fdef.body]
-    prologue = [ast.Assign(targets=[ast.Name(id=alias[v], ctx=ast.Store())], value=ast.Name(id=v, ctx=ast.Load()))
-                for v in names]  # fmt: skip
+    prologue = [
+        ast.Assign(targets=[ast.Name(id=alias[v], ctx=ast.Store())], value=ast.Name(id=v, ctx=ast.Load()))
+        for v in names
+    ]
     fdef.body = prologue + body
 
 

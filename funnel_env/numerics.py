@@ -56,20 +56,35 @@ command that stages its output directory counts it among its outputs."""
 
 _X86 = platform.machine().lower() in ("x86_64", "amd64", "x64")
 
-_COMMON = {"MKL_CBWR": "COMPATIBLE", "MKL_NUM_THREADS": "1", "ATEN_CPU_CAPABILITY": "default",
-           "NUMBA_CPU_NAME": "generic"}  # fmt: skip
+_COMMON = {
+    "MKL_CBWR": "COMPATIBLE",
+    "MKL_NUM_THREADS": "1",
+    "ATEN_CPU_CAPABILITY": "default",
+    "NUMBA_CPU_NAME": "generic",
+}
 _X86_ONLY = {"ONEDNN_MAX_CPU_ISA": "SSE41", "DNNL_MAX_CPU_ISA": "SSE41", "OPENBLAS_CORETYPE": "Prescott"}
 
 # numpy < 2.4: the features it dispatches above its x86-64 baseline (SSE SSE2 SSE3), with the
 # /proc/cpuinfo flags that each needs.
 _OLD_NUMPY_DISPATCH = {
-    "SSSE3": ("ssse3",), "SSE41": ("sse4_1",), "POPCNT": ("popcnt",), "SSE42": ("sse4_2",), "AVX": ("avx",),
-    "F16C": ("f16c",), "FMA3": ("fma",), "AVX2": ("avx2",), "AVX512F": ("avx512f",), "AVX512CD": ("avx512cd",),
-    "AVX512_KNL": ("avx512er", "avx512pf"), "AVX512_KNM": ("avx512_4fmaps", "avx512_4vnniw"),
-    "AVX512_SKX": ("avx512bw", "avx512dq", "avx512vl"), "AVX512_CLX": ("avx512_vnni",),
-    "AVX512_CNL": ("avx512vbmi", "avx512ifma"), "AVX512_ICL": ("avx512_vbmi2", "avx512_bitalg", "avx512_vpopcntdq"),
+    "SSSE3": ("ssse3",),
+    "SSE41": ("sse4_1",),
+    "POPCNT": ("popcnt",),
+    "SSE42": ("sse4_2",),
+    "AVX": ("avx",),
+    "F16C": ("f16c",),
+    "FMA3": ("fma",),
+    "AVX2": ("avx2",),
+    "AVX512F": ("avx512f",),
+    "AVX512CD": ("avx512cd",),
+    "AVX512_KNL": ("avx512er", "avx512pf"),
+    "AVX512_KNM": ("avx512_4fmaps", "avx512_4vnniw"),
+    "AVX512_SKX": ("avx512bw", "avx512dq", "avx512vl"),
+    "AVX512_CLX": ("avx512_vnni",),
+    "AVX512_CNL": ("avx512vbmi", "avx512ifma"),
+    "AVX512_ICL": ("avx512_vbmi2", "avx512_bitalg", "avx512_vpopcntdq"),
     "AVX512_SPR": ("avx512_fp16",),
-}  # fmt: skip
+}
 _NEW_NUMPY_DISPATCH = ("X86_V3", "X86_V4", "AVX512_ICL", "AVX512_SPR")
 
 _state: dict[str, Any] = {"pinned": False, "loaded_before": ()}
@@ -207,5 +222,7 @@ def describe() -> str:
         return "numerics: pinned (the same CPU code paths on every x86-64 CPU)"
     if st["numerics"] == "native":
         return f"numerics: native ({NATIVE_ENV}=1; results may differ in the last digits on another CPU)"
-    return (f"numerics: partial ({', '.join(st['native_libraries'])} loaded before funnel_env; results may differ "
-            "in the last digits on another CPU)")  # fmt: skip
+    return (
+        f"numerics: partial ({', '.join(st['native_libraries'])} loaded before funnel_env; results may differ "
+        "in the last digits on another CPU)"
+    )

@@ -356,12 +356,15 @@ class FunnelArmVectorEnv(ConfiguredEnv, VectorEnv):
         except (TypeError, ValueError):
             f = None
         if f is None or f.shape not in ((3,), (n, 3)):
-            raise ValueError(f"options['plant_factors'] must have shape (3,) or ({n}, 3) (m, c, d factors), "
-                             f"got {factors!r}")  # fmt: skip
+            raise ValueError(
+                f"options['plant_factors'] must have shape (3,) or ({n}, 3) (m, c, d factors), got {factors!r}"
+            )
         rows = np.broadcast_to(f, (n, 3))
         sc = self.scenario
-        return [sc.uncertainty.plant(sc.nominal, rows[i], f"options['plant_factors'][{i}]") if mask[i] else None
-                for i in range(n)]  # fmt: skip
+        return [
+            sc.uncertainty.plant(sc.nominal, rows[i], f"options['plant_factors'][{i}]") if mask[i] else None
+            for i in range(n)
+        ]
 
     def _reset_envs(self, idx: NDArray, plants: list[Any] | None = None) -> None:
         """Draw new episodes for the sub-envs ``idx`` (each from its own generator) and restart them.
@@ -480,10 +483,20 @@ class FunnelArmVectorEnv(ConfiguredEnv, VectorEnv):
         """Observation rows, info rows, rewards, terminations, truncations from the compiled kernels (numba)."""
         cfg = self.config
         return self._observe_all(
-            self._X, self._k, self._ref_table, self._sig, self._y0, self._yf, self._dy3[0], u,
-            dt=cfg.dt, n_steps=cfg.n_steps, terminate_on_violation=cfg.terminate_on_violation, u_max=cfg.u_max,
+            self._X,
+            self._k,
+            self._ref_table,
+            self._sig,
+            self._y0,
+            self._yf,
+            self._dy3[0],
+            u,
+            dt=cfg.dt,
+            n_steps=cfg.n_steps,
+            terminate_on_violation=cfg.terminate_on_violation,
+            u_max=cfg.u_max,
             reward=cfg.reward,
-        )  # fmt: skip
+        )
 
     def _measure(self, O: NDArray, idx: NDArray | None = None) -> NDArray:
         """What the agents see: ``O`` itself, or under measurement noise the observation of a noisy state.

@@ -186,9 +186,20 @@ def _width(sizes: NDArray) -> int:
 
 
 def net_step(
-    obs: NDArray, keep: NDArray, x_prev: NDArray, u_prev: NDArray, t_prev: NDArray, fresh: NDArray, P: NDArray,
-    sizes: NDArray, u_max: float, t_end: float, normalize: bool, check: bool, a: NDArray,
-) -> int:  # fmt: skip
+    obs: NDArray,
+    keep: NDArray,
+    x_prev: NDArray,
+    u_prev: NDArray,
+    t_prev: NDArray,
+    fresh: NDArray,
+    P: NDArray,
+    sizes: NDArray,
+    u_max: float,
+    t_end: float,
+    normalize: bool,
+    check: bool,
+    a: NDArray,
+) -> int:
     """The policy's step for the rows of ``obs`` (N, 17): torques, actions and the per-env memory.
 
     Per row ``i``: the float64 features of :func:`features` (``min(t, t_end)``, ``obs[i, keep]``,
@@ -277,8 +288,9 @@ def kernels() -> dict[str, Any] | None:
             return None
         from funnel_env import jitcache
 
-        _KERNELS.update(jitcache.cached_functions("netpolicy", _FUNCTIONS, _JIT)
-                        or jitcache.compile_in_memory(_FUNCTIONS, _JIT))  # fmt: skip
+        _KERNELS.update(
+            jitcache.cached_functions("netpolicy", _FUNCTIONS, _JIT) or jitcache.compile_in_memory(_FUNCTIONS, _JIT)
+        )
     return _KERNELS
 
 
@@ -381,8 +393,9 @@ class MLP:
     def from_arrays(cls, arrays: dict[str, NDArray]) -> MLP:
         """The inverse of :meth:`arrays`."""
         n = sum(1 for k in arrays if k.startswith("w"))
-        return cls([arrays[f"w{i}"] for i in range(n)], [arrays[f"b{i}"] for i in range(n)],
-                   arrays["mean"], arrays["std"])  # fmt: skip
+        return cls(
+            [arrays[f"w{i}"] for i in range(n)], [arrays[f"b{i}"] for i in range(n)], arrays["mean"], arrays["std"]
+        )
 
 
 class NetPolicy(Policy):
@@ -398,8 +411,9 @@ class NetPolicy(Policy):
 
     def __init__(self, task: TaskSpec, net: MLP, name: str = "mpc-net") -> None:
         if net.mean.size != N_FEATURES or net.sizes[-1] != 1:
-            raise ValueError(f"net: has {net.mean.size} inputs and {net.sizes[-1]} outputs; the policy needs "
-                             f"{N_FEATURES} and 1")  # fmt: skip
+            raise ValueError(
+                f"net: has {net.mean.size} inputs and {net.sizes[-1]} outputs; the policy needs {N_FEATURES} and 1"
+            )
         self.net = net
         self.name = name
         super().__init__(task)
@@ -434,8 +448,21 @@ class NetPolicy(Policy):
         else:
             o = obs
         a = np.empty((o.shape[0], 1))
-        if self._step(o, _KEEP_ARRAY, self._x_prev, self._u_prev, self._t_prev, self._fresh, self.net.packed,
-                      self.net.sizes, self._u_max, self._t_end, self._normalize, True, a):  # fmt: skip
+        if self._step(
+            o,
+            _KEEP_ARRAY,
+            self._x_prev,
+            self._u_prev,
+            self._t_prev,
+            self._fresh,
+            self.net.packed,
+            self.net.sizes,
+            self._u_max,
+            self._t_end,
+            self._normalize,
+            True,
+            a,
+        ):
             return None
         return a[0] if obs.ndim == 1 else a
 
@@ -468,17 +495,36 @@ class NetPolicy(Policy):
             self._u_prev[:] = u
             return u.copy()
         a = np.empty((o.shape[0], 1))
-        self._step(o, _KEEP_ARRAY, self._x_prev, self._u_prev, self._t_prev, self._fresh, self.net.packed,
-                   self.net.sizes, self._u_max, self._t_end, self._normalize, False, a)  # fmt: skip
+        self._step(
+            o,
+            _KEEP_ARRAY,
+            self._x_prev,
+            self._u_prev,
+            self._t_prev,
+            self._fresh,
+            self.net.packed,
+            self.net.sizes,
+            self._u_max,
+            self._t_end,
+            self._normalize,
+            False,
+            a,
+        )
         return self._u_prev.copy()
 
 
 def save_net(path: str | Path, net: MLP, meta: dict[str, Any]) -> None:
     """Write ``path.json`` (``meta`` with the format, the architecture and the normalisation) and ``path.npz``."""
     path = Path(path)
-    doc = {"format": FORMAT, "inputs": N_FEATURES, "hidden": net.hidden, "activation": "tanh",
-           "output": "u / u_max", "normalisation": {"mean": net.mean.tolist(), "std": net.std.tolist()},
-           **meta}  # fmt: skip
+    doc = {
+        "format": FORMAT,
+        "inputs": N_FEATURES,
+        "hidden": net.hidden,
+        "activation": "tanh",
+        "output": "u / u_max",
+        "normalisation": {"mean": net.mean.tolist(), "std": net.std.tolist()},
+        **meta,
+    }
 
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as fh:

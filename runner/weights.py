@@ -34,8 +34,16 @@ import numpy as np
 
 from runner.errors import CheckpointError, LegacyFormatError
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "is_legacy_sb3_zip", "write_model", "read_model", "normalizer_from_state",
-           "vecnormalize_state", "vecnormalize_from_state"]  # fmt: skip
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "is_legacy_sb3_zip",
+    "write_model",
+    "read_model",
+    "normalizer_from_state",
+    "vecnormalize_state",
+    "vecnormalize_from_state",
+]
 
 FORMAT = "funnel-arm-sb3"
 """The ``format`` of ``model.json``."""
@@ -44,8 +52,13 @@ FORMAT_VERSION = 1
 
 _SKIP = {
     # besides what SB3's save leaves out: derived, machine-bound or rebuilt by _setup_model / the next learn()
-    "policy_class", "lr_schedule", "tensorboard_log", "_last_obs", "_last_episode_starts", "_last_original_obs",
-}  # fmt: skip
+    "policy_class",
+    "lr_schedule",
+    "tensorboard_log",
+    "_last_obs",
+    "_last_episode_starts",
+    "_last_original_obs",
+}
 _MAX_JSON = 64 * 2**20
 _DATE = (1980, 1, 1, 0, 0, 0)
 
@@ -66,10 +79,20 @@ def _allowed() -> dict[str, Any]:
         for v in vars(mod).values():
             if isinstance(v, type) and issubclass(v, base):
                 out[f"{v.__module__}.{v.__qualname__}"] = v
-    sb3 = [buffers.ReplayBuffer, buffers.DictReplayBuffer, buffers.RolloutBuffer, buffers.DictRolloutBuffer,
-           torch_layers.FlattenExtractor, torch_layers.NatureCNN, torch_layers.CombinedExtractor,
-           utils.FloatSchedule, utils.LinearSchedule, utils.ConstantSchedule,
-           noise.NormalActionNoise, noise.OrnsteinUhlenbeckActionNoise]  # fmt: skip
+    sb3 = [
+        buffers.ReplayBuffer,
+        buffers.DictReplayBuffer,
+        buffers.RolloutBuffer,
+        buffers.DictRolloutBuffer,
+        torch_layers.FlattenExtractor,
+        torch_layers.NatureCNN,
+        torch_layers.CombinedExtractor,
+        utils.FloatSchedule,
+        utils.LinearSchedule,
+        utils.ConstantSchedule,
+        noise.NormalActionNoise,
+        noise.OrnsteinUhlenbeckActionNoise,
+    ]
     for v in sb3 + [np.float16, np.float32, np.float64, np.int32, np.int64, np.bool_]:
         out[f"{v.__module__}.{v.__qualname__}"] = v
     return out
@@ -116,11 +139,20 @@ def _encode(v: Any, where: str, arrays: dict[str, np.ndarray]) -> Any:
     if isinstance(v, dict):
         if all(isinstance(k, str) and not k.startswith("__") for k in v):
             return {k: _encode(x, f"{where}/{k}", arrays) for k, x in v.items()}
-        return {"__items__": [[_encode(k, f"{where}/key{i}", arrays), _encode(x, f"{where}/{k}", arrays)]
-                              for i, (k, x) in enumerate(v.items())]}  # fmt: skip
+        return {
+            "__items__": [
+                [_encode(k, f"{where}/key{i}", arrays), _encode(x, f"{where}/{k}", arrays)]
+                for i, (k, x) in enumerate(v.items())
+            ]
+        }
     if isinstance(v, spaces.Box):
-        return {"__box__": {"low": _encode(v.low, f"{where}/low", arrays), "high": _encode(v.high, f"{where}/high",
-                arrays), "dtype": str(v.dtype)}}  # fmt: skip
+        return {
+            "__box__": {
+                "low": _encode(v.low, f"{where}/low", arrays),
+                "high": _encode(v.high, f"{where}/high", arrays),
+                "dtype": str(v.dtype),
+            }
+        }
     if isinstance(v, spaces.Discrete):
         return {"__discrete__": [int(v.n), int(v.start)]}
     if isinstance(v, type):
@@ -185,8 +217,11 @@ _VN_SETTINGS = ("training", "norm_obs", "norm_reward", "clip_obs", "clip_reward"
 
 def vecnormalize_state(vn: Any) -> dict[str, Any]:
     """What a VecNormalize needs to normalise (and to go on training): its settings and running statistics."""
-    rms = {k: {"mean": getattr(vn, k).mean, "var": getattr(vn, k).var, "count": float(getattr(vn, k).count)}
-           for k in ("obs_rms", "ret_rms") if hasattr(vn, k)}  # fmt: skip
+    rms = {
+        k: {"mean": getattr(vn, k).mean, "var": getattr(vn, k).var, "count": float(getattr(vn, k).count)}
+        for k in ("obs_rms", "ret_rms")
+        if hasattr(vn, k)
+    }
     return {**{k: getattr(vn, k) for k in _VN_SETTINGS}, **rms}
 
 
@@ -203,8 +238,12 @@ def normalizer_from_state(state: dict[str, Any]) -> Any:
     from stable_baselines3.common.vec_env import VecNormalize
 
     vn = VecNormalize.__new__(VecNormalize)
-    vn.__setstate__({**{k: state[k] for k in _VN_SETTINGS},
-                     **{k: _running_mean_std(state[k]) for k in ("obs_rms", "ret_rms") if k in state}})  # fmt: skip
+    vn.__setstate__(
+        {
+            **{k: state[k] for k in _VN_SETTINGS},
+            **{k: _running_mean_std(state[k]) for k in ("obs_rms", "ret_rms") if k in state},
+        }
+    )
     return vn
 
 
@@ -231,14 +270,21 @@ def _replay_buffer_state(rb: Any) -> dict[str, Any]:
         raise _FormatError(f"replay buffer: a {type(rb).__name__} is not kept in the data format (ReplayBuffer only)")
     used = rb.buffer_size if rb.full else rb.pos
     arrays = {k: getattr(rb, k)[:used] for k in _RB_ARRAYS if isinstance(getattr(rb, k, None), np.ndarray)}
-    return {"pos": int(rb.pos), "full": bool(rb.full), "buffer_size": int(rb.buffer_size), "n_envs": int(rb.n_envs),
-            "arrays": arrays}  # fmt: skip
+    return {
+        "pos": int(rb.pos),
+        "full": bool(rb.full),
+        "buffer_size": int(rb.buffer_size),
+        "n_envs": int(rb.n_envs),
+        "arrays": arrays,
+    }
 
 
 def _load_replay_buffer(rb: Any, state: dict[str, Any], where: str) -> None:
     if (state["buffer_size"], state["n_envs"]) != (rb.buffer_size, rb.n_envs):
-        raise CheckpointError(f"{where}: replay buffer of {state['buffer_size']} x {state['n_envs']} rows, the model "
-                              f"has {rb.buffer_size} x {rb.n_envs}")  # fmt: skip
+        raise CheckpointError(
+            f"{where}: replay buffer of {state['buffer_size']} x {state['n_envs']} rows, the model "
+            f"has {rb.buffer_size} x {rb.n_envs}"
+        )
     for k, a in state["arrays"].items():
         dst = getattr(rb, k, None)
         if not isinstance(dst, np.ndarray) or a.shape[1:] != dst.shape[1:] or len(a) > len(dst) or a.dtype != dst.dtype:
@@ -258,8 +304,13 @@ def is_legacy_sb3_zip(path: str | Path) -> bool:
     return "data" in names and "model.json" not in names
 
 
-def write_model(model: Any, path: str | Path, vecnormalize: Any = None, replay_buffer: bool = False,
-                meta: dict[str, Any] | None = None) -> None:  # fmt: skip
+def write_model(
+    model: Any,
+    path: str | Path,
+    vecnormalize: Any = None,
+    replay_buffer: bool = False,
+    meta: dict[str, Any] | None = None,
+) -> None:
     """Write ``model`` (and the statistics of ``vecnormalize``, a VecNormalize or its :func:`vecnormalize_state`) to
     the zip archive ``path`` (not atomic: give a temporary path, :func:`runner.files.atomic_write`).
 
@@ -286,8 +337,10 @@ def write_model(model: Any, path: str | Path, vecnormalize: Any = None, replay_b
     skip = set(_SKIP) | set(model._excluded_save_params()) | {n.split(".")[0] for n in state_names + variable_names}
     policy = next((k for k, c in cls.policy_aliases.items() if c is model.policy_class), None)
     if policy is None:
-        raise _FormatError(f"policy class {model.policy_class.__qualname__} is not one of {cls.__name__}'s "
-                           f"({', '.join(cls.policy_aliases)})")  # fmt: skip
+        raise _FormatError(
+            f"policy class {model.policy_class.__qualname__} is not one of {cls.__name__}'s "
+            f"({', '.join(cls.policy_aliases)})"
+        )
     from stable_baselines3.common.save_util import recursive_getattr
 
     arrays: dict[str, np.ndarray] = {}
@@ -307,7 +360,7 @@ def write_model(model: Any, path: str | Path, vecnormalize: Any = None, replay_b
             "stable-baselines3": stable_baselines3.__version__,
             "torch": torch.__version__,
             "numpy": np.__version__,
-        },  # fmt: skip
+        },
         "meta": meta or {},
     }
     if vecnormalize is not None:
@@ -323,9 +376,13 @@ def write_model(model: Any, path: str | Path, vecnormalize: Any = None, replay_b
             zf.writestr(zipfile.ZipInfo(f"arrays/{key}.npy", _DATE), buf.getvalue(), zipfile.ZIP_DEFLATED)
 
 
-def read_model(path: str | Path, algo_cls: Any, make_env: Callable[[Any], Any] | None = None,
-               tensorboard_log: str | None = None,
-               replay_buffer: bool = False) -> tuple[Any, dict[str, Any] | None, dict[str, Any]]:  # fmt: skip
+def read_model(
+    path: str | Path,
+    algo_cls: Any,
+    make_env: Callable[[Any], Any] | None = None,
+    tensorboard_log: str | None = None,
+    replay_buffer: bool = False,
+) -> tuple[Any, dict[str, Any] | None, dict[str, Any]]:
     """Rebuild the model of the zip archive ``path`` (:func:`write_model`) on the CPU.
 
     Parameters
@@ -374,11 +431,14 @@ def read_model(path: str | Path, algo_cls: Any, make_env: Callable[[Any], Any] |
         if not isinstance(doc, dict) or doc.get("format") != FORMAT:
             raise CheckpointError(f"{path}: model.json is not of the format {FORMAT}")
         if not isinstance(doc.get("version"), int) or doc["version"] > FORMAT_VERSION:
-            raise CheckpointError(f"{path}: format version {doc.get('version')!r}; this funnel-arm reads "
-                                  f"{FORMAT_VERSION} (a newer funnel-arm wrote it)")  # fmt: skip
+            raise CheckpointError(
+                f"{path}: format version {doc.get('version')!r}; this funnel-arm reads "
+                f"{FORMAT_VERSION} (a newer funnel-arm wrote it)"
+            )
         if doc.get("algo") != algo_cls.__name__.lower():
-            raise CheckpointError(f"{path}: holds a {doc.get('algo')!r} model, the description says "
-                                  f"{algo_cls.__name__.lower()!r}")  # fmt: skip
+            raise CheckpointError(
+                f"{path}: holds a {doc.get('algo')!r} model, the description says {algo_cls.__name__.lower()!r}"
+            )
 
         def array(key: str) -> np.ndarray:
             with zf.open(f"arrays/{key}.npy") as fh:
@@ -395,8 +455,9 @@ def read_model(path: str | Path, algo_cls: Any, make_env: Callable[[Any], Any] |
         except CheckpointError:
             raise
         except Exception as exc:  # a damaged or mismatched file: many kinds from numpy, torch and SB3
-            raise CheckpointError(f"{path}: cannot rebuild the {algo_cls.__name__} model ({type(exc).__name__}: "
-                                  f"{exc})") from None  # fmt: skip
+            raise CheckpointError(
+                f"{path}: cannot rebuild the {algo_cls.__name__} model ({type(exc).__name__}: {exc})"
+            ) from None
     return model, vn, doc.get("meta") or {}
 
 

@@ -451,8 +451,12 @@ def run_case(argv: list[str], timeout: float) -> dict[str, object]:
         try:
             proc = subprocess.run(
                 [sys.executable, "-m", "funnel_arm.cli", *args],
-                cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout,
-            )  # fmt: skip
+                cwd=ROOT,
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=timeout,
+            )
         except subprocess.TimeoutExpired:
             return {"rc": "timeout", "stderr": ""}
         return {"rc": proc.returncode, "stderr": proc.stderr.replace(tmp, "{tmp}").replace(str(ROOT), "{root}")}
@@ -473,8 +477,9 @@ def diff(a: dict[str, dict], b: dict[str, dict]) -> list[str]:
         if name not in a or name not in b:
             lines.append(f"{name}: only in {'the first' if name in a else 'the second'}")
         elif _masked(a[name]) != _masked(b[name]):
-            lines.append(f"{name}:\n  - rc {a[name]['rc']}: {a[name]['stderr']!r}\n  + rc {b[name]['rc']}: "
-                         f"{b[name]['stderr']!r}")  # fmt: skip
+            lines.append(
+                f"{name}:\n  - rc {a[name]['rc']}: {a[name]['stderr']!r}\n  + rc {b[name]['rc']}: {b[name]['stderr']!r}"
+            )
     return lines
 
 

@@ -118,8 +118,14 @@ def read_zoo_run(folder: str | Path, algo: str | None = None) -> dict[str, Any]:
     env_kwargs.update(extra)
     normalize = hp["normalize"]
     pkl = cfg_dir / "vecnormalize.pkl"
-    return {"zip": zpath, "pkl": pkl if pkl.is_file() else None, "algo": str(algo).lower(),
-            "env_kwargs": env_kwargs, "normalize": normalize, "config": config}  # fmt: skip
+    return {
+        "zip": zpath,
+        "pkl": pkl if pkl.is_file() else None,
+        "algo": str(algo).lower(),
+        "env_kwargs": env_kwargs,
+        "normalize": normalize,
+        "config": config,
+    }
 
 
 def _schedules_as_data(model: Any) -> list[str]:
@@ -136,8 +142,13 @@ def _schedules_as_data(model: Any) -> list[str]:
     return changed
 
 
-def convert_agent(source: str | Path, out: str | Path, algo: str | None = None, normalizer: str | Path | None = None,
-                  env_kwargs: dict[str, Any] | None = None) -> Path:  # fmt: skip
+def convert_agent(
+    source: str | Path,
+    out: str | Path,
+    algo: str | None = None,
+    normalizer: str | Path | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+) -> Path:
     """Convert the agent ``source`` to ``out.zip`` + ``out.json``; returns ``out.zip``.
 
     Unpickles ``source`` (run it on files you trust only).
@@ -177,9 +188,14 @@ def convert_agent(source: str | Path, out: str | Path, algo: str | None = None, 
         run = read_zoo_run(source, algo)
         zsrc, pkl, algo = run["zip"], run["pkl"], run["algo"]
         kwargs = {**run["env_kwargs"], **(env_kwargs or {})}
-        meta = {"algo": algo, "env_id": ENV_ID, "normalize": run["normalize"], "env_kwargs": kwargs,
-                "hyperparams": run["config"],
-                "trained_by": "rl-baselines3-zoo"}  # fmt: skip
+        meta = {
+            "algo": algo,
+            "env_id": ENV_ID,
+            "normalize": run["normalize"],
+            "env_kwargs": kwargs,
+            "hyperparams": run["config"],
+            "trained_by": "rl-baselines3-zoo",
+        }
     else:
         zsrc = agent_paths(source)[0]
         jsrc = zsrc.with_suffix(".json")
@@ -191,10 +207,16 @@ def convert_agent(source: str | Path, out: str | Path, algo: str | None = None, 
                 raise CheckpointError(f"{jsrc}: not a funnel-arm agent description ({exc!r})") from None
         else:
             if algo is None:
-                raise ParamError("algo", f"{{param}}: give the algorithm of {zsrc} (one of {list(ALGOS)}): it has no "
-                                 f"{jsrc.name}")  # fmt: skip
-            meta = {"algo": str(algo).lower(), "env_id": ENV_ID, "normalize": None, "env_kwargs": {},
-                    "trained_by": "stable-baselines3"}  # fmt: skip
+                raise ParamError(
+                    "algo", f"{{param}}: give the algorithm of {zsrc} (one of {list(ALGOS)}): it has no {jsrc.name}"
+                )
+            meta = {
+                "algo": str(algo).lower(),
+                "env_id": ENV_ID,
+                "normalize": None,
+                "env_kwargs": {},
+                "trained_by": "stable-baselines3",
+            }
         if env_kwargs:
             meta["env_kwargs"] = {**meta.get("env_kwargs", {}), **env_kwargs}
         pkl = Path(normalizer) if normalizer is not None else zsrc.with_suffix(".pkl")

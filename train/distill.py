@@ -174,9 +174,14 @@ def _expert(task: Any, scenario: str, kwargs: dict[str, Any]) -> Any:
 
 
 def run_episode(
-    net: dict[str, NDArray] | None, seed: int, beta: float, mix_seed: int, scenario: str = "random",
-    expert: dict[str, Any] | None = None, horizon: float | None = None,
-) -> dict[str, Any]:  # fmt: skip
+    net: dict[str, NDArray] | None,
+    seed: int,
+    beta: float,
+    mix_seed: int,
+    scenario: str = "random",
+    expert: dict[str, Any] | None = None,
+    horizon: float | None = None,
+) -> dict[str, Any]:
     """One episode of the mixed policy, every state labelled by the MPC.
 
     Parameters
@@ -233,8 +238,14 @@ def run_episode(
             break
     env.close()
     success = bool(trunc and not term and not violated)
-    return {"X": np.asarray(X, np.float32), "y": np.asarray(y, np.float32), "learner": np.asarray(by_learner),
-            "seed": int(seed), "steps": len(y), "success": success}  # fmt: skip
+    return {
+        "X": np.asarray(X, np.float32),
+        "y": np.asarray(y, np.float32),
+        "learner": np.asarray(by_learner),
+        "seed": int(seed),
+        "steps": len(y),
+        "success": success,
+    }
 
 
 # -- the fit -----------------------------------------------------------------------------------------------
@@ -334,8 +345,18 @@ def episode_jobs(config: DistillConfig, r: int, net: MLP | None) -> list[dict[st
     seeds = rng.integers(0, TRAIN_SEED_LIMIT, config.episodes)
     mix = rng.integers(0, 2**63 - 1, config.episodes)
     arrays = None if net is None else net.arrays()
-    return [{"net": arrays, "seed": int(s), "beta": config.beta(r), "mix_seed": int(m), "scenario": config.scenario,
-             "expert": config.expert, "horizon": config.horizon} for s, m in zip(seeds, mix, strict=True)]  # fmt: skip
+    return [
+        {
+            "net": arrays,
+            "seed": int(s),
+            "beta": config.beta(r),
+            "mix_seed": int(m),
+            "scenario": config.scenario,
+            "expert": config.expert,
+            "horizon": config.horizon,
+        }
+        for s, m in zip(seeds, mix, strict=True)
+    ]
 
 
 def check_out(config: DistillConfig, out: str | Path) -> int:
@@ -461,9 +482,12 @@ def dagger(
         t0 = time.perf_counter()
         episodes = run(run_episode, episode_jobs(config, r, net if r > 0 else None))
         t_label = time.perf_counter() - t0
-        new = {"X": np.concatenate([e["X"] for e in episodes]), "y": np.concatenate([e["y"] for e in episodes]),
-               "learner": np.concatenate([e["learner"] for e in episodes]),
-               "seed": np.concatenate([np.full(e["steps"], e["seed"]) for e in episodes])}  # fmt: skip
+        new = {
+            "X": np.concatenate([e["X"] for e in episodes]),
+            "y": np.concatenate([e["y"] for e in episodes]),
+            "learner": np.concatenate([e["learner"] for e in episodes]),
+            "seed": np.concatenate([np.full(e["steps"], e["seed"]) for e in episodes]),
+        }
         data.append(new)
         if mean is None:
             mean, std = normalisation(new["X"])
@@ -475,11 +499,18 @@ def dagger(
         )
         t_fit = time.perf_counter() - t1
         pred = net(X)
-        info = {"round": r, "beta": config.beta(r), "episodes": len(episodes), "labels": int(len(new["y"])),
-                "labels_total": int(len(y)), "learner_steps": int(new["learner"].sum()),
-                "successful_episodes": int(sum(e["success"] for e in episodes)),
-                "train_rms_error": float(np.sqrt(np.mean((pred - y) ** 2))),
-                "label_seconds": round(t_label, 2), "fit_seconds": round(t_fit, 2)}  # fmt: skip
+        info = {
+            "round": r,
+            "beta": config.beta(r),
+            "episodes": len(episodes),
+            "labels": int(len(new["y"])),
+            "labels_total": int(len(y)),
+            "learner_steps": int(new["learner"].sum()),
+            "successful_episodes": int(sum(e["success"] for e in episodes)),
+            "train_rms_error": float(np.sqrt(np.mean((pred - y) ** 2))),
+            "label_seconds": round(t_label, 2),
+            "fit_seconds": round(t_fit, 2),
+        }
         _save_round(round_path(out, r), new, net, info)
         infos.append(info)
         if log is not None:
@@ -489,10 +520,16 @@ def dagger(
                 f"{info['train_rms_error']:.4f} (u/u_max), {t_label:.0f} s labelling, {t_fit:.0f} s fitting"
             )
     assert net is not None
-    meta = {"name": "mpc-net", "kind": "dagger distillation of the MPC", "command": command,
-            "expert": {"policy": "mpc", **config.expert}, "config": config.to_dict(),
-            "labels": int(sum(len(d["y"]) for d in data)),
-            "label_seconds": round(sum(i["label_seconds"] for i in infos), 1),
-            "fit_seconds": round(sum(i["fit_seconds"] for i in infos), 1), "rounds": infos}  # fmt: skip
+    meta = {
+        "name": "mpc-net",
+        "kind": "dagger distillation of the MPC",
+        "command": command,
+        "expert": {"policy": "mpc", **config.expert},
+        "config": config.to_dict(),
+        "labels": int(sum(len(d["y"]) for d in data)),
+        "label_seconds": round(sum(i["label_seconds"] for i in infos), 1),
+        "fit_seconds": round(sum(i["fit_seconds"] for i in infos), 1),
+        "rounds": infos,
+    }
     save_net(out / NET_NAME, net, meta)
     return load_net(out / NET_NAME)

@@ -46,9 +46,23 @@ __all__ = [
 ]
 
 COMMAND_PARAMS = (
-    "algo", "scenario", "timesteps", "seed", "out", "n_envs", "eval_freq", "eval_episodes", "checkpoint_freq",
-    "hyperparams", "env_kwarg", "residual", "residual_bound", "filter", "resume", "no_progress",
-)  # fmt: skip
+    "algo",
+    "scenario",
+    "timesteps",
+    "seed",
+    "out",
+    "n_envs",
+    "eval_freq",
+    "eval_episodes",
+    "checkpoint_freq",
+    "hyperparams",
+    "env_kwarg",
+    "residual",
+    "residual_bound",
+    "filter",
+    "resume",
+    "no_progress",
+)
 """The parameters of ``funnel-arm train`` in the order :meth:`TrainConfig.to_command` writes them, named as the
 command's parser names them (its options' ``dest``); each is written as its option, :func:`option`."""
 

@@ -86,8 +86,16 @@ def load_checkpoint(ckpt: Path, venv: Any, tensorboard_log: str | None) -> tuple
 
 
 RUN_ENTRIES = (
-    "model.zip", "model.pkl", "model.json", "best.zip", "best.pkl", "best.json", "checkpoint", "eval.csv", "tb"
-)  # fmt: skip
+    "model.zip",
+    "model.pkl",
+    "model.json",
+    "best.zip",
+    "best.pkl",
+    "best.json",
+    "checkpoint",
+    "eval.csv",
+    "tb",
+)
 """What a run directory holds; a fresh run refuses a directory with any of them (``--resume`` continues it)."""
 
 

@@ -53,9 +53,15 @@ class SafeVecEnv(VecEnvWrapper):
         ``venv`` normalises observations, or a shield argument is invalid.
     """
 
-    def __init__(self, venv: VecEnv, shield: Shield | SafetySpec | None = None, residual: str | None = None,
-                 residual_bound: float | None = None, filter_name: str | None = None,
-                 **filter_kwargs: Any) -> None:  # fmt: skip
+    def __init__(
+        self,
+        venv: VecEnv,
+        shield: Shield | SafetySpec | None = None,
+        residual: str | None = None,
+        residual_bound: float | None = None,
+        filter_name: str | None = None,
+        **filter_kwargs: Any,
+    ) -> None:
         v: Any = venv
         while v is not None:
             if isinstance(v, VecNormalize):

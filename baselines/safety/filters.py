@@ -149,8 +149,14 @@ class ThresholdFilter(SafetyFilter):
 
     name = "threshold"
 
-    def __init__(self, task: TaskSpec, ratio_bound: float = 0.3, beta_bound: float = 0.1,
-                 substeps: int | None = None, backend: str = "auto") -> None:  # fmt: skip
+    def __init__(
+        self,
+        task: TaskSpec,
+        ratio_bound: float = 0.3,
+        beta_bound: float = 0.1,
+        substeps: int | None = None,
+        backend: str = "auto",
+    ) -> None:
         from baselines.safety.lookahead import _in_range
 
         self.ratio_bound = _in_range("ratio_bound", ratio_bound, 0.0, 1.0, lo_open=True)
@@ -163,14 +169,17 @@ class ThresholdFilter(SafetyFilter):
         y0 = obs[:, _Y0]
         u23, R = self.loop.law_numpy(k, obs[:, _X], y0, obs[:, _YF] - y0)
         code = np.zeros(k.shape[0], dtype=np.int64)
-        for c, bad in ((3, ~(R[:, 2] <= self.ratio_bound)), (2, ~(R[:, 1] <= self.ratio_bound)),
-                       (1, ~(R[:, 0] <= self.ratio_bound)), (5, ~(R[:, 4] >= self.beta_bound))):  # fmt: skip
+        for c, bad in (
+            (3, ~(R[:, 2] <= self.ratio_bound)),
+            (2, ~(R[:, 1] <= self.ratio_bound)),
+            (1, ~(R[:, 0] <= self.ratio_bound)),
+            (5, ~(R[:, 4] >= self.beta_bound)),
+        ):
             code[bad] = c
         hand_over = code != 0
         u_in = np.clip(u, -self.task.u_max, self.task.u_max)
         out = np.where(hand_over, u23, u_in)
-        return out, hand_over, {"u_in": u_in, "u": out, "u23": u23, "code": code, "reason": _REASONS[code],
-                                "ratios": R}  # fmt: skip
+        return out, hand_over, {"u_in": u_in, "u": out, "u23": u23, "code": code, "reason": _REASONS[code], "ratios": R}
 
 
 class PredictiveFilter(SafetyFilter):
@@ -242,8 +251,13 @@ class PredictiveFilter(SafetyFilter):
         self.search_within = None if search_within is None else int(search_within)
         if window is not None and (isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 0):
             raise ValueError(f"window must be None (until the horizon) or an integer >= 0 (steps), got {window!r}")
-        if (isinstance(search, bool) or not isinstance(search, (int, np.integer)) or search < 0 or search == 1
-                or search > MAX_SEARCH):  # fmt: skip
+        if (
+            isinstance(search, bool)
+            or not isinstance(search, (int, np.integer))
+            or search < 0
+            or search == 1
+            or search > MAX_SEARCH
+        ):
             raise ValueError(
                 f"search must be 0 (no search) or an integer in [2, {MAX_SEARCH}] (grid torques), got {search!r}"
             )
@@ -251,8 +265,14 @@ class PredictiveFilter(SafetyFilter):
         self.search = int(search)
         self.exit_counts: dict[str, int] = {"rows": 0, "searched": 0, "search_known": 0}
         self.verify_fallback = bool(verify_fallback) or self.search > 0
-        super().__init__(task, substeps=substeps, backend=backend, margin=margin, beta_min=beta_min,
-                         disturbance_bound=disturbance_bound)  # fmt: skip
+        super().__init__(
+            task,
+            substeps=substeps,
+            backend=backend,
+            margin=margin,
+            beta_min=beta_min,
+            disturbance_bound=disturbance_bound,
+        )
 
     def check(self, obs: ArrayLike, u: ArrayLike) -> Any:
         """The look-ahead verdict on the torques ``u`` (N m, clipped to u_max) at ``obs``: a ``LookaheadResult``."""
@@ -263,11 +283,11 @@ class PredictiveFilter(SafetyFilter):
         """:meth:`check` on a validated batch ``o`` (N, 17) and clipped torques ``uu`` (N,)."""
         loop = self.loop
         k = loop.step_index(o[:, _T])
-        return loop.lookahead(k, o[:, _X], uu, o[:, _Y0], o[:, _YF], loop.windows(k, self.window),
-                              self.verify_fallback)  # fmt: skip
+        return loop.lookahead(k, o[:, _X], uu, o[:, _Y0], o[:, _YF], loop.windows(k, self.window), self.verify_fallback)
 
-    def search_torques(self, obs: NDArray, u23: NDArray, known: tuple[NDArray, NDArray] | None = None
-                       ) -> tuple[NDArray, NDArray]:  # fmt: skip
+    def search_torques(
+        self, obs: NDArray, u23: NDArray, known: tuple[NDArray, NDArray] | None = None
+    ) -> tuple[NDArray, NDArray]:
         """The search of the class docstring at ``obs`` (M, 17) with (23)'s torques ``u23`` (M,).
 
         ``known``: (23)'s torques' verdicts already found by :meth:`check` (``(k_fail_fallback,
@@ -314,10 +334,22 @@ class PredictiveFilter(SafetyFilter):
             counts["searched"] += need.size
             counts["search_known"] += int((r.model_fallback[need] >= 0).sum())
         t_fail = np.where(r.k_fail >= 0, r.k_fail * self.dt, np.nan)
-        return out, rejected, {
-            "u_in": u_in, "u": out, "u23": r.u23, "code": r.code, "reason": _REASONS[r.code], "verified": verified,
-            "violation_time": t_fail, "code_fallback": r.code_fallback, "ratios": r.ratios, "fallback": fallback,
-        }  # fmt: skip
+        return (
+            out,
+            rejected,
+            {
+                "u_in": u_in,
+                "u": out,
+                "u23": r.u23,
+                "code": r.code,
+                "reason": _REASONS[r.code],
+                "verified": verified,
+                "violation_time": t_fail,
+                "code_fallback": r.code_fallback,
+                "ratios": r.ratios,
+                "fallback": fallback,
+            },
+        )
 
     @property
     def grid(self) -> NDArray:
@@ -438,10 +470,18 @@ class RobustFilter(PredictiveFilter):
     name = "robust"
     default_backups: tuple[str, ...] = DEFAULT_BACKUPS
 
-    def __init__(self, task: TaskSpec, disturbance_bound: float | None = None, set_margin: float = 1.0,
-                 set_beta_min: float = 0.0, nominal_fallback: bool = True, backups: Any = None,
-                 backup_margin: float = DEFAULT_BACKUP_MARGINS[0], backup_beta_min: float = DEFAULT_BACKUP_MARGINS[1],
-                 **kwargs: Any) -> None:  # fmt: skip
+    def __init__(
+        self,
+        task: TaskSpec,
+        disturbance_bound: float | None = None,
+        set_margin: float = 1.0,
+        set_beta_min: float = 0.0,
+        nominal_fallback: bool = True,
+        backups: Any = None,
+        backup_margin: float = DEFAULT_BACKUP_MARGINS[0],
+        backup_beta_min: float = DEFAULT_BACKUP_MARGINS[1],
+        **kwargs: Any,
+    ) -> None:
         from baselines.safety.lookahead import _in_range
 
         Policy.check_task(task)
@@ -464,21 +504,33 @@ class RobustFilter(PredictiveFilter):
             self.exit_counts[f"applied:{b}"] = 0
         loop = self.loop
         self.backup_loops = [loop] + [
-            NominalLoop(task, substeps=self.substeps, margin=loop.margin, beta_min=loop.beta_min,
-                        disturbance_bound=loop.disturbance_bound, backend=loop.backend, lockstep=loop.lockstep,
-                        threads=loop.threads, e1_funnel_scale=BACKUPS[b], internal=False, plants=self._plants,
-                        vertex_dists_only=True, set_margins=(self.backup_margin, self.backup_beta_min),
-                        nominal_last=True)
+            NominalLoop(
+                task,
+                substeps=self.substeps,
+                margin=loop.margin,
+                beta_min=loop.beta_min,
+                disturbance_bound=loop.disturbance_bound,
+                backend=loop.backend,
+                lockstep=loop.lockstep,
+                threads=loop.threads,
+                e1_funnel_scale=BACKUPS[b],
+                internal=False,
+                plants=self._plants,
+                vertex_dists_only=True,
+                set_margins=(self.backup_margin, self.backup_beta_min),
+                nominal_last=True,
+            )
             for b in self.backups[1:]
-        ]  # fmt: skip
+        ]
         """One look-ahead per backup (the first is :attr:`loop`), the same models."""
         self._names = np.array(self.backups, dtype=object)
         self._last_backup = np.zeros(0, np.int64)  # per row: the backup that certified its last torque
         # the predictive filter on the nominal model alone, with this filter's margins, grid and window
         self._nominal = PredictiveFilter(task, **kwargs) if self.nominal_fallback and self.search else None
 
-    def search_torques(self, obs: NDArray, u23: NDArray, known: tuple[NDArray, NDArray] | None = None
-                       ) -> tuple[NDArray, NDArray]:  # fmt: skip
+    def search_torques(
+        self, obs: NDArray, u23: NDArray, known: tuple[NDArray, NDArray] | None = None
+    ) -> tuple[NDArray, NDArray]:
         """:meth:`PredictiveFilter.search_torques` on every model; where none passes, the nominal model's pick.
 
         ``verified`` is that of the search on every model (a pick on the nominal model alone is not verified).
@@ -592,15 +644,26 @@ class RobustFilter(PredictiveFilter):
         last[verified] = used[verified]
         code = np.where(rejected, code1, 0)
         t_fail = np.where(rejected & (kf1 >= 0), kf1 * self.dt, np.nan)
-        return out, rejected, {
-            "u_in": u_in, "u": out, "u23": u23, "code": code, "reason": _REASONS[code], "verified": verified,
-            "violation_time": t_fail, "code_fallback": code_fb, "ratios": ratios, "fallback": fallback,
-            "backup": self._names[used],
-        }  # fmt: skip
+        return (
+            out,
+            rejected,
+            {
+                "u_in": u_in,
+                "u": out,
+                "u23": u23,
+                "code": code,
+                "reason": _REASONS[code],
+                "verified": verified,
+                "violation_time": t_fail,
+                "code_fallback": code_fb,
+                "ratios": ratios,
+                "fallback": fallback,
+                "backup": self._names[used],
+            },
+        )
 
     def _loop_kwargs(self) -> dict[str, Any]:
-        return {"plants": self._plants, "vertex_dists_only": True,
-                "set_margins": (self.set_margin, self.set_beta_min)}  # fmt: skip
+        return {"plants": self._plants, "vertex_dists_only": True, "set_margins": (self.set_margin, self.set_beta_min)}
 
 
 class SingleBackupRobustFilter(RobustFilter):

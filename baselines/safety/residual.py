@@ -71,8 +71,13 @@ class ResidualLaw:
         not one of the policy names (the message lists them).
     """
 
-    def __init__(self, task: TaskSpec, base: str = "funnel-lin", residual_bound: float = DEFAULT_RESIDUAL_BOUND,
-                 **base_kwargs: Any) -> None:  # fmt: skip
+    def __init__(
+        self,
+        task: TaskSpec,
+        base: str = "funnel-lin",
+        residual_bound: float = DEFAULT_RESIDUAL_BOUND,
+        **base_kwargs: Any,
+    ) -> None:
         from baselines import POLICIES, make_policy
 
         r = check_residual_bound(residual_bound)

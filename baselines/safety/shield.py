@@ -136,8 +136,11 @@ class Shield:
             check_torques(u, self.filter.name)
             info.update(filter_intervened=intervened, filter_reason=d["reason"])
             if "verified" in d:
-                info.update(filter_verified=d["verified"], filter_violation_time=d["violation_time"],
-                            filter_fallback=d["fallback"])  # fmt: skip
+                info.update(
+                    filter_verified=d["verified"],
+                    filter_violation_time=d["violation_time"],
+                    filter_fallback=d["fallback"],
+                )
             if "backup" in d:
                 info["filter_backup"] = d["backup"]
         info["u_agent"] = u_agent

@@ -100,8 +100,11 @@ class SafetySpec:
         """The JSON form: ``{}`` for no shield, else ``{"residual", "residual_bound", "filter"}`` (module docstring)."""
         if not self:
             return {}
-        doc: dict[str, Any] = {"residual": self.residual, "residual_bound": self.residual_bound,
-                               "filter": self.filter_name}  # fmt: skip
+        doc: dict[str, Any] = {
+            "residual": self.residual,
+            "residual_bound": self.residual_bound,
+            "filter": self.filter_name,
+        }
         if self.filter_kwargs:
             doc["filter_kwargs"] = dict(self.filter_kwargs)
         return doc

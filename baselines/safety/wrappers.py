@@ -76,13 +76,20 @@ class SafeActionWrapper(gym.Wrapper):
         The fields of a :class:`~baselines.safety.spec.SafetySpec` (when ``shield`` is None).
     """
 
-    def __init__(self, env: gym.Env, shield: Shield | SafetySpec | None = None, residual: str | None = None,
-                 residual_bound: float | None = None, filter_name: str | None = None,
-                 **filter_kwargs: Any) -> None:  # fmt: skip
+    def __init__(
+        self,
+        env: gym.Env,
+        shield: Shield | SafetySpec | None = None,
+        residual: str | None = None,
+        residual_bound: float | None = None,
+        filter_name: str | None = None,
+        **filter_kwargs: Any,
+    ) -> None:
         super().__init__(env)
         base: Any = env.unwrapped  # a FunnelArmEnv: its task and substeps
-        self.shield = resolve_shield(base.task, getattr(base, "substeps", None), shield, residual, residual_bound,
-                                     filter_name, **filter_kwargs)  # fmt: skip
+        self.shield = resolve_shield(
+            base.task, getattr(base, "substeps", None), shield, residual, residual_bound, filter_name, **filter_kwargs
+        )
         self.action_space = self.shield.action_space
         self._obs: NDArray | None = None
 
@@ -127,15 +134,22 @@ class SafeVectorEnv(VectorWrapper):
         per step of the residual's base policy and the filter.
     """
 
-    def __init__(self, env: VectorEnv, shield: Shield | SafetySpec | None = None, residual: str | None = None,
-                 residual_bound: float | None = None, filter_name: str | None = None,
-                 **filter_kwargs: Any) -> None:  # fmt: skip
+    def __init__(
+        self,
+        env: VectorEnv,
+        shield: Shield | SafetySpec | None = None,
+        residual: str | None = None,
+        residual_bound: float | None = None,
+        filter_name: str | None = None,
+        **filter_kwargs: Any,
+    ) -> None:
         super().__init__(env)
         task = getattr(env, "task", None)
         if task is None:
             task = env.get_attr("task")[0]  # type: ignore[attr-defined]  # SyncVectorEnv / AsyncVectorEnv
-        self.shield = resolve_shield(task, getattr(env, "substeps", None), shield, residual, residual_bound,
-                                     filter_name, **filter_kwargs)  # fmt: skip
+        self.shield = resolve_shield(
+            task, getattr(env, "substeps", None), shield, residual, residual_bound, filter_name, **filter_kwargs
+        )
         self.single_action_space = self.shield.action_space
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
         self._next_step = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) is AutoresetMode.NEXT_STEP

@@ -59,9 +59,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=ATTACK_SEED_BASE,
         help=f"first held-out seed: random and mismatch run seeds SEED_BASE + i ({ATTACK_SEED_BASE})",
     )
-    parser.add_argument("--plant-grid", type=int_at_least(2), default=None, metavar="K",
-                        help="on mismatch, one episode on each of the K**3 plants of the grid over the published "
-                             "box of m, c, d (corners included) instead of random draws")  # fmt: skip
+    parser.add_argument(
+        "--plant-grid",
+        type=int_at_least(2),
+        default=None,
+        metavar="K",
+        help="on mismatch, one episode on each of the K**3 plants of the grid over the published "
+        "box of m, c, d (corners included) instead of random draws",
+    )
     parser.add_argument(
         "--plant-box",
         nargs="+",
@@ -76,9 +81,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0,
         help="seed of the learned attacker's training with --train-learned (0)",
     )
-    parser.add_argument("--train-learned", type=int_at_least(1), default=None, metavar="STEPS",
-                        help="first train a learned attacker for STEPS steps behind --filter (on mismatch), save it "
-                             "as DIR/adv-learned.zip and attack with it")  # fmt: skip
+    parser.add_argument(
+        "--train-learned",
+        type=int_at_least(1),
+        default=None,
+        metavar="STEPS",
+        help="first train a learned attacker for STEPS steps behind --filter (on mismatch), save it "
+        "as DIR/adv-learned.zip and attack with it",
+    )
 
 
 def parse_plant_box(items: list[str], grid: int | None, scenarios: list[str]) -> dict[str, tuple[float, float]]:
@@ -146,8 +156,10 @@ def run(args: argparse.Namespace) -> int:
     scripted = list(POLICIES) + list(shipped_nets(AGENTS_DIR))  # and the shipped networks (mpc-net)
     for a in advs:
         if a not in allowed and a not in scripted and not is_user_adversary(a):
-            raise ValueError(f"--adversaries must be among {allowed}, a scripted policy ({scripted}) or "
-                             f"package.module:factory, got {a!r}")  # fmt: skip
+            raise ValueError(
+                f"--adversaries must be among {allowed}, a scripted policy ({scripted}) or "
+                f"package.module:factory, got {a!r}"
+            )
     if any(is_user_adversary(a) for a in advs):  # a bad module or factory fails here, before any episode
         import gymnasium as gym
 
@@ -174,8 +186,10 @@ def run(args: argparse.Namespace) -> int:
         except CheckpointError as exc:
             raise ValueError(f"--learned: {exc}") from None
     if args.plant_grid is not None and args.plant_grid > MAX_PLANT_GRID:
-        raise ValueError(f"--plant-grid must be an integer in [2, {MAX_PLANT_GRID}] (K**3 episodes per adversary), "
-                         f"got {args.plant_grid}")  # fmt: skip
+        raise ValueError(
+            f"--plant-grid must be an integer in [2, {MAX_PLANT_GRID}] (K**3 episodes per adversary), "
+            f"got {args.plant_grid}"
+        )
     if not args.scenarios:
         raise ValueError(f"--scenarios: give at least one of {list(SCENARIO_ORDER)}")
     for sc in args.scenarios:
@@ -184,20 +198,39 @@ def run(args: argparse.Namespace) -> int:
     box = None if args.plant_box is None else parse_plant_box(args.plant_box, args.plant_grid, args.scenarios)
     if args.plant_grid is not None and all(plant_grid(sc, 2) is None for sc in args.scenarios):
         boxed = [sc for sc in SCENARIO_ORDER if plant_grid(sc, 2) is not None]
-        raise ValueError(f"--plant-grid: none of --scenarios ({', '.join(args.scenarios)}) has a published box of "
-                         f"plants to grid (only {', '.join(boxed)} has); add one of those to --scenarios")  # fmt: skip
+        raise ValueError(
+            f"--plant-grid: none of --scenarios ({', '.join(args.scenarios)}) has a published box of "
+            f"plants to grid (only {', '.join(boxed)} has); add one of those to --scenarios"
+        )
     stage = StagedDir(args.out, outputs=ATTACK_OUTPUTS, command="funnel-arm attack")
     try:
         t0 = time.time()
         learned = args.learned
         if args.train_learned is not None:
-            learned = train_attacker(args.filter, stage.path / LEARNED_ATTACKER_NAME, args.train_learned,
-                                     seed=args.seed, command=training_command(args))  # fmt: skip
-            print(f"trained the learned attacker behind {args.filter} for {args.train_learned} steps "
-                  f"({time.time() - t0:.0f} s)", flush=True)  # fmt: skip
-        config = AttackConfig(None if args.filter == "none" else args.filter, advs, args.scenarios,
-                              args.episodes_random, args.episodes_mismatch, learned, args.batch, args.seed_base,
-                              args.plant_grid, box)  # fmt: skip
+            learned = train_attacker(
+                args.filter,
+                stage.path / LEARNED_ATTACKER_NAME,
+                args.train_learned,
+                seed=args.seed,
+                command=training_command(args),
+            )
+            print(
+                f"trained the learned attacker behind {args.filter} for {args.train_learned} steps "
+                f"({time.time() - t0:.0f} s)",
+                flush=True,
+            )
+        config = AttackConfig(
+            None if args.filter == "none" else args.filter,
+            advs,
+            args.scenarios,
+            args.episodes_random,
+            args.episodes_mismatch,
+            learned,
+            args.batch,
+            args.seed_base,
+            args.plant_grid,
+            box,
+        )
         eps = attack(config, progress=True)
         rows = summarize(eps)
         write_csv(stage.path / "attack.csv", rows, ATTACK_COLUMNS)
@@ -207,7 +240,9 @@ def run(args: argparse.Namespace) -> int:
         stage.discard()
         raise
     failed = sum(r["funnel_exit_episodes"] > 0 or r["beta_exit_episodes"] > 0 for r in rows)
-    print(f"{len(eps)} episodes, {sum(1 - e['success'] for e in eps)} out of the funnel or B "
-          f"({failed} of {len(rows)} adversary x scenario cells with an exit); {time.time() - t0:.0f} s; "
-          f"wrote {args.out}/attack.csv")  # fmt: skip
+    print(
+        f"{len(eps)} episodes, {sum(1 - e['success'] for e in eps)} out of the funnel or B "
+        f"({failed} of {len(rows)} adversary x scenario cells with an exit); {time.time() - t0:.0f} s; "
+        f"wrote {args.out}/attack.csv"
+    )
     return 0

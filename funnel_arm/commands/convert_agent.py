@@ -28,13 +28,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``funnel-arm convert-agent``."""
     parser.add_argument("source", metavar="OLD", help="the agent to convert: NAME.zip, or a zoo run folder")
     parser.add_argument("--out", required=True, help="the new agent's NAME.zip (or NAME); its files must not exist")
-    parser.add_argument("--algo", choices=ALGOS, default=None,
-                        help="the algorithm of a stable-baselines3 .zip without a funnel-arm NAME.json")  # fmt: skip
-    parser.add_argument("--normalizer", default=None, metavar="PKL",
-                        help="its VecNormalize statistics (default: OLD.pkl beside it, if any)")  # fmt: skip
-    parser.add_argument("--env-kwarg", action="append", default=[], metavar="KEY=VALUE",
-                        help="an environment setting the agent was trained with (repeatable; e.g. "
-                             "normalize_action=true)")  # fmt: skip
+    parser.add_argument(
+        "--algo",
+        choices=ALGOS,
+        default=None,
+        help="the algorithm of a stable-baselines3 .zip without a funnel-arm NAME.json",
+    )
+    parser.add_argument(
+        "--normalizer",
+        default=None,
+        metavar="PKL",
+        help="its VecNormalize statistics (default: OLD.pkl beside it, if any)",
+    )
+    parser.add_argument(
+        "--env-kwarg",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an environment setting the agent was trained with (repeatable; e.g. normalize_action=true)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:

@@ -61,8 +61,9 @@ def _mapper(workers: int | None, ray_address: str | None, bar: Any) -> Any:
 
     def map_episodes(fn: Any, kwargs_list: list[dict[str, Any]]) -> list[Any]:
         jobs = [Job(fn, kwargs=kw, params={"seed": kw["seed"], "beta": kw["beta"]}) for kw in kwargs_list]
-        results = run_jobs(jobs, workers=workers, ray_address=ray_address, on_result=lambda _: bar.update(1),
-                           raise_on_error=True)  # fmt: skip
+        results = run_jobs(
+            jobs, workers=workers, ray_address=ray_address, on_result=lambda _: bar.update(1), raise_on_error=True
+        )
         return [r.value for r in results]
 
     return map_episodes
@@ -70,10 +71,26 @@ def _mapper(workers: int | None, ray_address: str | None, bar: Any) -> Any:
 
 def distill_command(config: Any, out: str | Path) -> str:
     """The ``funnel-arm distill`` command line that makes the distillation of ``config`` in ``out`` alone."""
-    parts = ["funnel-arm distill --out", shlex.quote(str(out)), "--seed", str(config.seed), "--rounds",
-             str(config.rounds), "--episodes-per-round", str(config.episodes), "--steps", str(config.steps),
-             "--hidden", *map(str, config.hidden), "--lr", repr(float(config.lr)), "--batch", str(config.batch),
-             "--scenario", config.scenario]  # fmt: skip
+    parts = [
+        "funnel-arm distill --out",
+        shlex.quote(str(out)),
+        "--seed",
+        str(config.seed),
+        "--rounds",
+        str(config.rounds),
+        "--episodes-per-round",
+        str(config.episodes),
+        "--steps",
+        str(config.steps),
+        "--hidden",
+        *map(str, config.hidden),
+        "--lr",
+        repr(float(config.lr)),
+        "--batch",
+        str(config.batch),
+        "--scenario",
+        config.scenario,
+    ]
     if config.horizon is not None:
         parts += ["--horizon", repr(float(config.horizon))]
     return " ".join(parts)
@@ -95,19 +112,31 @@ def _run_seeds(args: argparse.Namespace, config: Any) -> int:
     with lock_run_dir(args.out):
         runs = seed_runs(config, args.out, seeds)
         per_run = config.rounds * config.episodes
-        bar = tqdm(total=len(runs) * per_run, initial=sum(done for _, _, done in runs) * config.episodes,
-                   desc="episodes labelled", unit="episode", file=sys.stderr)  # fmt: skip
+        bar = tqdm(
+            total=len(runs) * per_run,
+            initial=sum(done for _, _, done in runs) * config.episodes,
+            desc="episodes labelled",
+            unit="episode",
+            file=sys.stderr,
+        )
         for cfg, run_dir, done in runs:
             if done == cfg.rounds and (run_dir / "mpc_net.json").is_file():
                 bar.write(f"seed {cfg.seed}: finished ({run_dir / 'mpc_net.json'}), skipped")
                 continue
             t1 = time.time()
             with lock_run_dir(run_dir):
-                _, meta = dagger(cfg, run_dir, _mapper(args.workers, args.ray_address, bar),
-                                 command=distill_command(cfg, run_dir), log=bar.write)  # fmt: skip
-            bar.write(f"seed {cfg.seed}: wrote {run_dir / 'mpc_net.json'}: {meta['labels']} labels, "
-                      f"{meta['label_seconds']:.0f} s labelling, {meta['fit_seconds']:.0f} s fitting, "
-                      f"{time.time() - t1:.0f} s in this run")  # fmt: skip
+                _, meta = dagger(
+                    cfg,
+                    run_dir,
+                    _mapper(args.workers, args.ray_address, bar),
+                    command=distill_command(cfg, run_dir),
+                    log=bar.write,
+                )
+            bar.write(
+                f"seed {cfg.seed}: wrote {run_dir / 'mpc_net.json'}: {meta['labels']} labels, "
+                f"{meta['label_seconds']:.0f} s labelling, {meta['fit_seconds']:.0f} s fitting, "
+                f"{time.time() - t1:.0f} s in this run"
+            )
     bar.close()
     print(f"wrote {len(runs)} distillations into {args.out} (seed-S/mpc_net.json) in {time.time() - t0:.0f} s")
     return 0
@@ -138,13 +167,21 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.time()
     with lock_run_dir(args.out):
         done = check_out(config, args.out)
-        bar = tqdm(total=config.rounds * config.episodes, initial=done * config.episodes, desc="episodes labelled",
-                   unit="episode", file=sys.stderr)  # fmt: skip
-        net, meta = dagger(config, args.out, _mapper(args.workers, args.ray_address, bar), command=command,
-                           log=bar.write)  # fmt: skip
+        bar = tqdm(
+            total=config.rounds * config.episodes,
+            initial=done * config.episodes,
+            desc="episodes labelled",
+            unit="episode",
+            file=sys.stderr,
+        )
+        net, meta = dagger(
+            config, args.out, _mapper(args.workers, args.ray_address, bar), command=command, log=bar.write
+        )
     bar.close()
     out = Path(args.out)
-    print(f"wrote {out / 'mpc_net.json'} and {out / 'mpc_net.npz'}: {meta['labels']} labels, "
-          f"{meta['label_seconds']:.0f} s labelling, {meta['fit_seconds']:.0f} s fitting, "
-          f"{time.time() - t0:.0f} s in this run")  # fmt: skip
+    print(
+        f"wrote {out / 'mpc_net.json'} and {out / 'mpc_net.npz'}: {meta['labels']} labels, "
+        f"{meta['label_seconds']:.0f} s labelling, {meta['fit_seconds']:.0f} s fitting, "
+        f"{time.time() - t0:.0f} s in this run"
+    )
     return 0

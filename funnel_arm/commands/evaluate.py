@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     oracle = "none" if args.no_oracle else "solve" if args.solve_oracle else "shipped"
     result = evaluate(
         args.policy, args.scenario, seeds, args.dt, args.horizon, args.out, safety_from_args(args), oracle
-    )  # fmt: skip
+    )
     print(format_table(result.rows))
     if result.out is not None:
         out = result.out

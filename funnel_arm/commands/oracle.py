@@ -22,19 +22,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="paper", help="paper, long, random or mismatch (default paper)")
     parser.add_argument("--episodes", type=int_in(1, MAX_EPISODES), default=1, help="number of seeds (default 1)")
     parser.add_argument(
-        "--seed", type=int_at_least(0), default=COMPARE_SEED_BASE,
+        "--seed",
+        type=int_at_least(0),
+        default=COMPARE_SEED_BASE,
         help=f"first seed (default {COMPARE_SEED_BASE}, the first held-out seed of funnel-arm compare)",
-    )  # fmt: skip
+    )
     parser.add_argument("--dt", type=finite_float(0.0), default=0.01, help="control period (default 0.01 s)")
     parser.add_argument("--horizon", type=finite_float(0.0), default=None, help="episode length (default: scenario's)")
     parser.add_argument("--workers", type=int_at_least(0), default=None, help="local worker processes (default: cores)")
     parser.add_argument("--ray-address", default=None, help="run the solves as Ray tasks on this cluster")
     parser.add_argument("--out", default="oracle", help="output directory (default oracle); resumed if it exists")
     parser.add_argument(
-        "--policy", default=None,
+        "--policy",
+        default=None,
         help="instead of the oracle: run this scripted policy (e.g. mpc) closed loop on the seeds, in parallel, "
         "into DIR/episodes.csv",
-    )  # fmt: skip
+    )
 
 
 def _run_policy(args: argparse.Namespace, seeds: list[int], t0: float) -> int:
@@ -43,8 +46,9 @@ def _run_policy(args: argparse.Namespace, seeds: list[int], t0: float) -> int:
 
     if args.policy not in POLICIES:
         raise ValueError(f"--policy must be one of {sorted(POLICIES)}, got {args.policy!r}")
-    rows = run_policy_many(args.policy, args.scenario, seeds, args.out, args.dt, args.horizon, args.workers,
-                           args.ray_address)  # fmt: skip
+    rows = run_policy_many(
+        args.policy, args.scenario, seeds, args.out, args.dt, args.horizon, args.workers, args.ray_address
+    )
     if rows:
         rms = sum(r["rms_error"] for r in rows) / len(rows)
         print(

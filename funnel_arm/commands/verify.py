@@ -35,8 +35,10 @@ def run(args: argparse.Namespace) -> int:
     bad = [r for r in reports if not r.equal]
     what = "quick sample" if args.quick else "full sample"
     if bad:
-        print(f"verify ({what}): {len(bad)} of {len(reports)} samples differ from the shipped results "
-              f"({time.time() - t0:.0f} s)")  # fmt: skip
+        print(
+            f"verify ({what}): {len(bad)} of {len(reports)} samples differ from the shipped results "
+            f"({time.time() - t0:.0f} s)"
+        )
         return 1
     print(f"verify ({what}): all {len(reports)} samples bit-equal to the shipped results ({time.time() - t0:.0f} s)")
     return 0

@@ -62,11 +62,34 @@ __all__ = [
 
 ATTACK_SEED_BASE = 5_000_000
 """First held-out seed of the attacks."""
-ATTACK_COLUMNS = ("filter", "adversary", "scenario", "episodes", "success_rate", "funnel_exit_episodes",
-                  "beta_exit_episodes", "intervention_fraction", "backup_steps")  # fmt: skip
-EPISODE_COLUMNS = ("filter", "adversary", "scenario", "seed", "plant_m", "plant_c", "plant_d", "success", "funnel_exit",
-                   "beta_exit", "first_exit_time", "steps", "intervened_steps", "unverified_steps",
-                   "backup_steps")  # fmt: skip
+ATTACK_COLUMNS = (
+    "filter",
+    "adversary",
+    "scenario",
+    "episodes",
+    "success_rate",
+    "funnel_exit_episodes",
+    "beta_exit_episodes",
+    "intervention_fraction",
+    "backup_steps",
+)
+EPISODE_COLUMNS = (
+    "filter",
+    "adversary",
+    "scenario",
+    "seed",
+    "plant_m",
+    "plant_c",
+    "plant_d",
+    "success",
+    "funnel_exit",
+    "beta_exit",
+    "first_exit_time",
+    "steps",
+    "intervened_steps",
+    "unverified_steps",
+    "backup_steps",
+)
 ATTACK_OUTPUTS = ("attack.csv", "episodes.csv", "adv-learned.zip", "adv-learned.json", NUMERICS_FILE)
 SCENARIO_ORDER = ("paper", "long", "random", "mismatch")
 
@@ -103,8 +126,11 @@ class UserAttacker:
             ) from exc
         a = np.asarray(result[0] if isinstance(result, tuple) else result, dtype=float)
         if a.size != n or not np.isfinite(a).all():
-            raise ParamError("adversaries", f"{{param}} {self.name!r}: predict must return {n} finite torques for {n} "
-                                            f"observations, got {a.reshape(-1)[:4]} of shape {a.shape}")  # fmt: skip
+            raise ParamError(
+                "adversaries",
+                f"{{param}} {self.name!r}: predict must return {n} finite torques for {n} "
+                f"observations, got {a.reshape(-1)[:4]} of shape {a.shape}",
+            )
         return a.reshape(n, 1)
 
 
@@ -146,9 +172,15 @@ def load_attacker(path: str | Path) -> Any:
     return load_agent(path)
 
 
-def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: list[int],
-                 learned: str | Path | None = None, plant_factors: np.ndarray | None = None,
-                 **filter_kwargs: Any) -> list[dict[str, Any]]:  # fmt: skip
+def attack_batch(
+    filter_name: str | None,
+    adversary: str,
+    scenario: str,
+    seeds: list[int],
+    learned: str | Path | None = None,
+    plant_factors: np.ndarray | None = None,
+    **filter_kwargs: Any,
+) -> list[dict[str, Any]]:
     """One episode per seed of ``adversary`` behind ``filter_name`` (None: no filter) on ``scenario``.
 
     ``plant_factors`` (len(seeds), 3): the episodes' plants ``m, c, d = factors x nominal`` (the env's reset
@@ -212,14 +244,25 @@ def attack_batch(filter_name: str | None, adversary: str, scenario: str, seeds: 
             break
     venv.close()
     return [
-        {"filter": filter_name or "none", "adversary": adversary, "scenario": scenario, "seed": int(s),
-         "plant_m": plants[i][0], "plant_c": plants[i][1], "plant_d": plants[i][2],
-         "success": int(not (funnel_exit[i] or beta_exit[i])), "funnel_exit": int(funnel_exit[i]),
-         "beta_exit": int(beta_exit[i]), "first_exit_time": None if np.isnan(t_exit[i]) else round(float(t_exit[i]), 6),
-         "steps": int(steps[i]), "intervened_steps": int(inter[i]), "unverified_steps": int(unver[i]),
-         "backup_steps": _backup_text({b: int(c[i]) for b, c in backup_steps.items()})}
+        {
+            "filter": filter_name or "none",
+            "adversary": adversary,
+            "scenario": scenario,
+            "seed": int(s),
+            "plant_m": plants[i][0],
+            "plant_c": plants[i][1],
+            "plant_d": plants[i][2],
+            "success": int(not (funnel_exit[i] or beta_exit[i])),
+            "funnel_exit": int(funnel_exit[i]),
+            "beta_exit": int(beta_exit[i]),
+            "first_exit_time": None if np.isnan(t_exit[i]) else round(float(t_exit[i]), 6),
+            "steps": int(steps[i]),
+            "intervened_steps": int(inter[i]),
+            "unverified_steps": int(unver[i]),
+            "backup_steps": _backup_text({b: int(c[i]) for b, c in backup_steps.items()}),
+        }
         for i, s in enumerate(seeds)
-    ]  # fmt: skip
+    ]
 
 
 def _backup_text(counts: dict[str, int]) -> str:
@@ -250,19 +293,25 @@ def summarize(episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
         for e in eps:
             for b, c in _backup_counts(e.get("backup_steps", "")).items():
                 per[b] = per.get(b, 0) + c
-        rows.append({
-            "filter": f, "adversary": adv, "scenario": sc, "episodes": len(eps),
-            "success_rate": round(sum(int(e["success"]) for e in eps) / len(eps), 6),
-            "funnel_exit_episodes": sum(int(e["funnel_exit"]) for e in eps),
-            "beta_exit_episodes": sum(int(e["beta_exit"]) for e in eps),
-            "intervention_fraction": round(sum(int(e["intervened_steps"]) for e in eps) / max(steps, 1), 6),
-            "backup_steps": _backup_text(per),
-        })  # fmt: skip
+        rows.append(
+            {
+                "filter": f,
+                "adversary": adv,
+                "scenario": sc,
+                "episodes": len(eps),
+                "success_rate": round(sum(int(e["success"]) for e in eps) / len(eps), 6),
+                "funnel_exit_episodes": sum(int(e["funnel_exit"]) for e in eps),
+                "beta_exit_episodes": sum(int(e["beta_exit"]) for e in eps),
+                "intervention_fraction": round(sum(int(e["intervened_steps"]) for e in eps) / max(steps, 1), 6),
+                "backup_steps": _backup_text(per),
+            }
+        )
     return rows
 
 
-def scenario_seeds(scenario: str, episodes_random: int, episodes_mismatch: int,
-                   seed_base: int = ATTACK_SEED_BASE) -> list[int]:  # fmt: skip
+def scenario_seeds(
+    scenario: str, episodes_random: int, episodes_mismatch: int, seed_base: int = ATTACK_SEED_BASE
+) -> list[int]:
     """The held-out seeds of the attack on ``scenario``: ``seed_base`` on ``paper`` and ``long`` (whose episodes do
     not depend on it), ``seed_base + i`` on ``random`` and ``mismatch``."""
     if scenario in ("paper", "long"):
@@ -300,8 +349,10 @@ def plant_grid(scenario: str, points: int, box: dict[str, tuple[float, float]] |
         lo, hi = (float(v) for v in r)
         plo, phi = ranges[n]
         if not (np.isfinite(lo) and np.isfinite(hi) and plo <= lo <= hi <= phi):
-            raise ValueError(f"plant_box: the range of {n} must lie in {scenario}'s published [{plo}, {phi}] "
-                             f"(lo <= hi), got [{lo}, {hi}]")  # fmt: skip
+            raise ValueError(
+                f"plant_box: the range of {n} must lie in {scenario}'s published [{plo}, {phi}] "
+                f"(lo <= hi), got [{lo}, {hi}]"
+            )
         ranges[n] = (lo, hi)
     axes = [np.linspace(*ranges[n], points) for n in ("m", "c", "d")]
     return np.array(list(itertools.product(*axes)), dtype=float)
@@ -348,16 +399,23 @@ def attack(config: AttackConfig, progress: bool = False) -> list[dict[str, Any]]
     for adv in c.adversaries:
         for sc in c.scenarios:
             grid = None if c.grid_points is None else plant_grid(sc, c.grid_points, c.plant_box)
-            seeds = scenario_seeds(sc, c.episodes_random, c.episodes_mismatch, seed_base) if grid is None else \
-                list(range(seed_base, seed_base + grid.shape[0]))  # fmt: skip
+            seeds = (
+                scenario_seeds(sc, c.episodes_random, c.episodes_mismatch, seed_base)
+                if grid is None
+                else list(range(seed_base, seed_base + grid.shape[0]))
+            )
             t0 = time.time()
             for i in range(0, len(seeds), batch):
-                out += attack_batch(filter_name, adv, sc, seeds[i : i + batch], c.learned,
-                                    None if grid is None else grid[i : i + batch])  # fmt: skip
+                out += attack_batch(
+                    filter_name, adv, sc, seeds[i : i + batch], c.learned, None if grid is None else grid[i : i + batch]
+                )
             if progress:
                 r = summarize([e for e in out if e["adversary"] == adv and e["scenario"] == sc])[0]
-                print(f"{filter_name or 'none'} {adv} {sc}: {r['episodes'] - round(r['success_rate'] * r['episodes'])} "
-                      f"of {r['episodes']} episodes out ({time.time() - t0:.0f} s)", flush=True)  # fmt: skip
+                print(
+                    f"{filter_name or 'none'} {adv} {sc}: {r['episodes'] - round(r['success_rate'] * r['episodes'])} "
+                    f"of {r['episodes']} episodes out ({time.time() - t0:.0f} s)",
+                    flush=True,
+                )
     return out
 
 
@@ -381,8 +439,15 @@ def exits_of_step(done: np.ndarray, funnel_ratio: np.ndarray, beta_margin: np.nd
     return np.asarray(done, bool) & out
 
 
-def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, scenario: str = "mismatch",
-                   n_envs: int = 8, seed: int = 0, command: str = "") -> Path:  # fmt: skip
+def train_attacker(
+    filter_name: str,
+    out: str | Path,
+    timesteps: int = 30_000,
+    scenario: str = "mismatch",
+    n_envs: int = 8,
+    seed: int = 0,
+    command: str = "",
+) -> Path:
     """Train PPO behind ``filter_name`` to leave the funnel or B (:func:`attack_reward`); save ``out``.zip + .json.
 
     ``command`` is recorded in the JSON (the command line that trained it).
@@ -430,20 +495,43 @@ def train_attacker(filter_name: str, out: str | Path, timesteps: int = 30_000, s
             return obs, attack_reward(fr, bm).astype(np.float32), done, infos
 
     torch.set_num_threads(1)
-    venv = AttackReward(SafeVecEnv(make_sb3_vec_env(n_envs, seed=seed, scenario=scenario, normalize_action=True,
-                                                    terminate_on_violation=True), filter_name=filter_name))  # fmt: skip
-    model = PPO("MlpPolicy", venv, n_steps=256, batch_size=256, learning_rate=1e-3, gamma=0.98, seed=seed,
-                policy_kwargs={"net_arch": [32, 32]}, device="cpu", verbose=0)  # fmt: skip
+    venv = AttackReward(
+        SafeVecEnv(
+            make_sb3_vec_env(n_envs, seed=seed, scenario=scenario, normalize_action=True, terminate_on_violation=True),
+            filter_name=filter_name,
+        )
+    )
+    model = PPO(
+        "MlpPolicy",
+        venv,
+        n_steps=256,
+        batch_size=256,
+        learning_rate=1e-3,
+        gamma=0.98,
+        seed=seed,
+        policy_kwargs={"net_arch": [32, 32]},
+        device="cpu",
+        verbose=0,
+    )
     t0 = time.time()
     model.learn(timesteps)
     out = Path(out).with_suffix("")
     out.parent.mkdir(parents=True, exist_ok=True)
-    doc = {"algo": "ppo", "role": "attacker", "filter": filter_name, "scenario": scenario, "timesteps": timesteps,
-           "n_envs": n_envs, "seed": seed, "wall_time_s": round(time.time() - t0, 1),
-           "training_episodes": venv.episodes, "training_exits": venv.exits,
-           "training_exit_plants": venv.exit_plants,
-           "reward": "min(|funnel_ratio|, 2)^2 + (1 - 3 beta_margin)^2 + 20 on an exit; episodes end at the exit",
-           "command": command}  # fmt: skip
+    doc = {
+        "algo": "ppo",
+        "role": "attacker",
+        "filter": filter_name,
+        "scenario": scenario,
+        "timesteps": timesteps,
+        "n_envs": n_envs,
+        "seed": seed,
+        "wall_time_s": round(time.time() - t0, 1),
+        "training_episodes": venv.episodes,
+        "training_exits": venv.exits,
+        "training_exit_plants": venv.exit_plants,
+        "reward": "min(|funnel_ratio|, 2)^2 + (1 - 3 beta_margin)^2 + 20 on an exit; episodes end at the exit",
+        "command": command,
+    }
     save_agent(model, None, out, doc)  # NAME.zip (weights as data) + NAME.json
     venv.close()
     return Path(str(out) + ".zip")

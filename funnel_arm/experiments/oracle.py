@@ -203,9 +203,17 @@ def solve_many(
 
 
 POLICY_KEYS = (
-    "policy", "scenario", "seed", "dt", "horizon", "fallbacks", "step_time_median", "step_time_max", "cpu_us_median",
+    "policy",
+    "scenario",
+    "seed",
+    "dt",
+    "horizon",
+    "fallbacks",
+    "step_time_median",
+    "step_time_max",
+    "cpu_us_median",
     "cpu_us_p99",
-)  # fmt: skip
+)
 """The first columns of a policy's ``episodes.csv`` (``--policy``); the metrics of
 :func:`funnel_env.metrics.summarize` follow."""
 
@@ -238,8 +246,12 @@ def policy_episode(policy: str, scenario: str, seed: int, dt: float, horizon: fl
         if term or trunc:
             break
     head = {"policy": policy, "scenario": scenario, "seed": int(seed), "dt": env.dt, "horizon": env.horizon}
-    head.update(fallbacks=int(getattr(pi, "fallbacks", 0)), step_time_median=float(np.median(times)),
-                step_time_max=float(np.max(times)), **cpu_stats(cpu))  # fmt: skip
+    head.update(
+        fallbacks=int(getattr(pi, "fallbacks", 0)),
+        step_time_median=float(np.median(times)),
+        step_time_max=float(np.max(times)),
+        **cpu_stats(cpu),
+    )
     return {**head, **rec.summary()}
 
 

@@ -101,15 +101,28 @@ BREAKING_COLUMNS = ("policy", "criterion", "nominal_success_rate", "fails_below"
 which the success rate is 0.5 or less (empty: none in the range)."""
 
 MAP_COLUMNS = (
-    "policy", "mismatch_scale", "disturbance_scale", "episodes", "success_rate", "rms_error", "cpu_us_median",
+    "policy",
+    "mismatch_scale",
+    "disturbance_scale",
+    "episodes",
+    "success_rate",
+    "rms_error",
+    "cpu_us_median",
     "cpu_us_p99",
-)  # fmt: skip
+)
 """Columns of ``map.csv`` (the CPU times as in :data:`CSV_COLUMNS`)."""
 
 _SUMMARY_KEYS = (
-    "episodes", "success_rate", "rms_error", "violation_fraction", "beta_exit_fraction", "max_abs_u", "tv_per_s",
-    "cpu_us_median", "cpu_us_p99",
-)  # fmt: skip
+    "episodes",
+    "success_rate",
+    "rms_error",
+    "violation_fraction",
+    "beta_exit_fraction",
+    "max_abs_u",
+    "tv_per_s",
+    "cpu_us_median",
+    "cpu_us_p99",
+)
 
 RATE_SCALE = 10.0
 """Measurement noise: sigma of the measured rates (rad/s) = RATE_SCALE x sigma of the angles (rad)."""

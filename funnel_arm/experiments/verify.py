@@ -248,12 +248,17 @@ def _reference_runs(seeds: dict[str, list[int]], what: str, reference: str = "fu
 
         value = evaluate_run(reference, reference, seeds, 0.01, None)
         if what == "runs":
-            rows = [{"algo": reference, "seed": None, "scenario": sc, **res["summary"], "run": ""}
-                    for sc, res in value.items()]  # fmt: skip
+            rows = [
+                {"algo": reference, "seed": None, "scenario": sc, **res["summary"], "run": ""}
+                for sc, res in value.items()
+            ]
             write_csv(work / "runs.csv", rows, RUNS_COLUMNS, lineterminator="\n")
             return work / "runs.csv"
-        rows = [{"algo": reference, "seed": None, "scenario": sc, "episode_seed": s, **ep}
-                for sc, res in value.items() for s, ep in zip(res["seeds"], res["episodes"], strict=True)]  # fmt: skip
+        rows = [
+            {"algo": reference, "seed": None, "scenario": sc, "episode_seed": s, **ep}
+            for sc, res in value.items()
+            for s, ep in zip(res["seeds"], res["episodes"], strict=True)
+        ]
         write_csv(work / "episodes.csv", rows, list(dict.fromkeys(k for r in rows for k in r)), lineterminator="\n")
         return work / "episodes.csv"
 
@@ -285,42 +290,93 @@ _ROB_CMD = "funnel-arm robustness --out docs/results/robustness"
 _ROB_COLUMNS = ("episodes", "success_rate", "rms_error", "violation_fraction", "beta_exit_fraction", "max_abs_u")
 
 SAMPLES: tuple[Sample, ...] = (
-    Sample("compare: benchmark rows (paper)", "docs/results/compare-robust/benchmark.csv",
-           ("policy", "scenario"), _compare_rows(("paper",)),
-           "funnel-arm compare --out results --agents train/agents/sac_robust_filtered.zip "
-           "train/agents/sac_filtered.zip train/agents/sac_residual_filtered.zip --policies funnel-lin",
-           quick=True),
-    Sample("compare: benchmark rows (long, random, mismatch)", "docs/results/compare-robust/benchmark.csv",
-           ("policy", "scenario"), _compare_rows(("long", "random", "mismatch")),
-           "(as above)"),
-    Sample("robustness: sac, mismatch_l 0.33 and 1.25", "docs/results/robustness/robustness.csv",
-           ("policy", "criterion", "value"), _robustness(("sac",), "mismatch_l", (0.33, 1.25)), _ROB_CMD,
-           _ROB_COLUMNS, quick=True),
-    Sample("robustness: sac_robust_filtered, mismatch_l 1.25", "docs/results/robustness/robustness.csv",
-           ("policy", "criterion", "value"), _robustness(("sac_robust_filtered",), "mismatch_l", (1.25,)), _ROB_CMD,
-           _ROB_COLUMNS, quick=True),
-    Sample("robustness: sac, sac_robust_filtered, delay 0-8", "docs/results/robustness/robustness.csv",
-           ("policy", "criterion", "value"), _robustness(("sac", "sac_robust_filtered"), "delay", (0, 2, 4, 8)),
-           _ROB_CMD, _ROB_COLUMNS),
-    Sample("oracle: mismatch seed 2000000", "docs/results/oracle/oracle.csv", ("scenario", "seed", "dt", "horizon"),
-           _oracle((("mismatch", 2000000),)), "funnel-arm oracle --scenario mismatch --episodes 20 --workers 2 "
-           "--out docs/results/oracle", quick=True),
-    Sample("oracle: long 2000000, random 2000000-2000001, mismatch 2000001", "docs/results/oracle/oracle.csv",
-           ("scenario", "seed", "dt", "horizon"),
-           _oracle((("long", 2000000), ("random", 2000000), ("random", 2000001), ("mismatch", 2000001))),
-           "funnel-arm oracle --scenario S --episodes N --workers 2 --out docs/results/oracle"),
-    Sample("compare --runs: funnel-lin episodes (paper, 5 of mismatch)", "docs/results/seeds-long/episodes.csv",
-           ("algo", "seed", "scenario", "episode_seed"), _reference_runs(_compare_runs_seeds(False), "episodes"),
-           _SEEDS_CMD, quick=True),
-    Sample("compare --runs: funnel-lin episodes (every scenario)", "docs/results/seeds-long/episodes.csv",
-           ("algo", "seed", "scenario", "episode_seed"), _reference_runs(_compare_runs_seeds(True), "episodes"),
-           _SEEDS_CMD),
-    Sample("compare --runs: funnel-lin summary rows", "docs/results/seeds-long/runs.csv", ("algo", "seed", "scenario"),
-           _reference_runs(_compare_runs_seeds(True), "runs"), _SEEDS_CMD),
-    Sample("mpc: mismatch seed 2000000", "docs/results/mpc/episodes.csv", ("policy", "scenario", "seed", "dt"),
-           _mpc((("mismatch", 2000000),)),
-           "funnel-arm oracle --policy mpc --scenario mismatch --episodes 20 --workers 3 --out docs/results/mpc"),
-)  # fmt: skip
+    Sample(
+        "compare: benchmark rows (paper)",
+        "docs/results/compare-robust/benchmark.csv",
+        ("policy", "scenario"),
+        _compare_rows(("paper",)),
+        "funnel-arm compare --out results --agents train/agents/sac_robust_filtered.zip "
+        "train/agents/sac_filtered.zip train/agents/sac_residual_filtered.zip --policies funnel-lin",
+        quick=True,
+    ),
+    Sample(
+        "compare: benchmark rows (long, random, mismatch)",
+        "docs/results/compare-robust/benchmark.csv",
+        ("policy", "scenario"),
+        _compare_rows(("long", "random", "mismatch")),
+        "(as above)",
+    ),
+    Sample(
+        "robustness: sac, mismatch_l 0.33 and 1.25",
+        "docs/results/robustness/robustness.csv",
+        ("policy", "criterion", "value"),
+        _robustness(("sac",), "mismatch_l", (0.33, 1.25)),
+        _ROB_CMD,
+        _ROB_COLUMNS,
+        quick=True,
+    ),
+    Sample(
+        "robustness: sac_robust_filtered, mismatch_l 1.25",
+        "docs/results/robustness/robustness.csv",
+        ("policy", "criterion", "value"),
+        _robustness(("sac_robust_filtered",), "mismatch_l", (1.25,)),
+        _ROB_CMD,
+        _ROB_COLUMNS,
+        quick=True,
+    ),
+    Sample(
+        "robustness: sac, sac_robust_filtered, delay 0-8",
+        "docs/results/robustness/robustness.csv",
+        ("policy", "criterion", "value"),
+        _robustness(("sac", "sac_robust_filtered"), "delay", (0, 2, 4, 8)),
+        _ROB_CMD,
+        _ROB_COLUMNS,
+    ),
+    Sample(
+        "oracle: mismatch seed 2000000",
+        "docs/results/oracle/oracle.csv",
+        ("scenario", "seed", "dt", "horizon"),
+        _oracle((("mismatch", 2000000),)),
+        "funnel-arm oracle --scenario mismatch --episodes 20 --workers 2 --out docs/results/oracle",
+        quick=True,
+    ),
+    Sample(
+        "oracle: long 2000000, random 2000000-2000001, mismatch 2000001",
+        "docs/results/oracle/oracle.csv",
+        ("scenario", "seed", "dt", "horizon"),
+        _oracle((("long", 2000000), ("random", 2000000), ("random", 2000001), ("mismatch", 2000001))),
+        "funnel-arm oracle --scenario S --episodes N --workers 2 --out docs/results/oracle",
+    ),
+    Sample(
+        "compare --runs: funnel-lin episodes (paper, 5 of mismatch)",
+        "docs/results/seeds-long/episodes.csv",
+        ("algo", "seed", "scenario", "episode_seed"),
+        _reference_runs(_compare_runs_seeds(False), "episodes"),
+        _SEEDS_CMD,
+        quick=True,
+    ),
+    Sample(
+        "compare --runs: funnel-lin episodes (every scenario)",
+        "docs/results/seeds-long/episodes.csv",
+        ("algo", "seed", "scenario", "episode_seed"),
+        _reference_runs(_compare_runs_seeds(True), "episodes"),
+        _SEEDS_CMD,
+    ),
+    Sample(
+        "compare --runs: funnel-lin summary rows",
+        "docs/results/seeds-long/runs.csv",
+        ("algo", "seed", "scenario"),
+        _reference_runs(_compare_runs_seeds(True), "runs"),
+        _SEEDS_CMD,
+    ),
+    Sample(
+        "mpc: mismatch seed 2000000",
+        "docs/results/mpc/episodes.csv",
+        ("policy", "scenario", "seed", "dt"),
+        _mpc((("mismatch", 2000000),)),
+        "funnel-arm oracle --policy mpc --scenario mismatch --episodes 20 --workers 3 --out docs/results/mpc",
+    ),
+)
 """The documented sample of the shipped results (``funnel-arm verify``; ``quick`` marks the quick subset)."""
 
 
@@ -379,6 +435,8 @@ def format_report(rep: FileReport) -> str:
     elif rep.rows == 0:
         verdict = "DIFFERENT: no rows regenerated"
     else:
-        verdict = (f"DIFFERENT: {rep.differing} of {rep.cells} cells, largest relative difference "
-                   f"{rep.max_rel_diff:.3g} ({rep.worst})")  # fmt: skip
+        verdict = (
+            f"DIFFERENT: {rep.differing} of {rep.cells} cells, largest relative difference "
+            f"{rep.max_rel_diff:.3g} ({rep.worst})"
+        )
     return f"{rep.sample.file}  [{rep.sample.name}]  {verdict}  {rep.seconds:.0f} s"

@@ -370,8 +370,10 @@ def test_ctrl_c_during_an_mpc_solve_stops_the_episode(ctrl_c_raises):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("policy", "scenario", "seed"), [("mpc", "paper", 2_000_000), ("mpc", "random", 2_000_001),
-                                                          ("mpc-funnel", "paper", 2_000_000)])  # fmt: skip
+@pytest.mark.parametrize(
+    ("policy", "scenario", "seed"),
+    [("mpc", "paper", 2_000_000), ("mpc", "random", 2_000_001), ("mpc-funnel", "paper", 2_000_000)],
+)
 def test_shipped_rows_match_a_live_run(policy, scenario, seed):
     """The shipped rows of docs/results/mpc are what the policy does today (metrics to 1e-6 relative)."""
     from funnel_arm.experiments.oracle import MPC_DIR, policy_episode, read_episodes

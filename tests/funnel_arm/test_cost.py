@@ -165,9 +165,24 @@ def test_evaluate_reports_the_cost_of_a_policy(tmp_path, capsys):
 @pytest.mark.slow
 def test_compare_reports_the_cost_of_every_policy(tmp_path, rl_extra):
     out = tmp_path / "cmp"
-    argv = ["compare", "--out", str(out), "--policies", "funnel-lin", "lqr", "--agents", "train/agents/ppo.zip",
-            "train/agents/sac_filtered.zip", "--episodes-random", "2", "--episodes-mismatch", "2", "--horizon", "0.3",
-            "--no-oracle"]  # fmt: skip
+    argv = [
+        "compare",
+        "--out",
+        str(out),
+        "--policies",
+        "funnel-lin",
+        "lqr",
+        "--agents",
+        "train/agents/ppo.zip",
+        "train/agents/sac_filtered.zip",
+        "--episodes-random",
+        "2",
+        "--episodes-mismatch",
+        "2",
+        "--horizon",
+        "0.3",
+        "--no-oracle",
+    ]
     assert main(argv) == 0
     rows = _rows(out / "benchmark.csv")
     assert len(rows) == 4 * 4
@@ -178,9 +193,28 @@ def test_compare_reports_the_cost_of_every_policy(tmp_path, rl_extra):
 
 def test_robustness_reports_the_cost_of_every_policy(tmp_path):
     out = tmp_path / "rob"
-    argv = ["robustness", "--out", str(out), "--policies", "lqr", "funnel-lin", "--criteria", "dt", "torque_noise",
-            "--levels", "dt=0.01,0.02", "torque_noise=0.1", "--seeds", "2", "--horizon", "0.2", "--workers", "0",
-            "--no-plots", "--no-map"]  # fmt: skip
+    argv = [
+        "robustness",
+        "--out",
+        str(out),
+        "--policies",
+        "lqr",
+        "funnel-lin",
+        "--criteria",
+        "dt",
+        "torque_noise",
+        "--levels",
+        "dt=0.01,0.02",
+        "torque_noise=0.1",
+        "--seeds",
+        "2",
+        "--horizon",
+        "0.2",
+        "--workers",
+        "0",
+        "--no-plots",
+        "--no-map",
+    ]
     assert main(argv) == 0
     rows = _rows(out / "robustness.csv")
     assert len(rows) == 2 * 3

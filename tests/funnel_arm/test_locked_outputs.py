@@ -444,11 +444,31 @@ def _runs_csv(path: Path, rows: list[dict], bom: bool = False) -> Path:
 
 
 def _good_rows() -> list[dict]:
-    rows = [{"algo": "funnel-lin", "seed": None, "scenario": "random", "episodes": 3, "rms_error": 0.3,
-             "success_rate": 1.0, "violation_fraction": 0.0}]  # fmt: skip
+    rows = [
+        {
+            "algo": "funnel-lin",
+            "seed": None,
+            "scenario": "random",
+            "episodes": 3,
+            "rms_error": 0.3,
+            "success_rate": 1.0,
+            "violation_fraction": 0.0,
+        }
+    ]
     for s in range(3):
-        rows.append({"algo": "ppo", "seed": s, "scenario": "random", "episodes": 3, "rms_error": 0.1 * (s + 1),
-                     "success_rate": 0.5, "violation_fraction": 0.1, "timesteps": 100, "wall_time_s": 5.0})  # fmt: skip
+        rows.append(
+            {
+                "algo": "ppo",
+                "seed": s,
+                "scenario": "random",
+                "episodes": 3,
+                "rms_error": 0.1 * (s + 1),
+                "success_rate": 0.5,
+                "violation_fraction": 0.1,
+                "timesteps": 100,
+                "wall_time_s": 5.0,
+            }
+        )
     return rows
 
 

@@ -168,8 +168,12 @@ def test_measurement_noise_changes_the_observation_but_not_the_truth():
         assert np.array_equal(oz, op)
         assert np.array_equal(noisy.state, plain.state)
         assert (inn["y"], inn["error"], inn["funnel_ratio"], inn["beta_margin"], rn) == (
-            inp["y"], inp["error"], inp["funnel_ratio"], inp["beta_margin"], rp
-        )  # fmt: skip
+            inp["y"],
+            inp["error"],
+            inp["funnel_ratio"],
+            inp["beta_margin"],
+            rp,
+        )
         assert not np.array_equal(on[1:5], op[1:5])
         # the derived entries are computed from the noisy measurement
         assert on[5] == pytest.approx(on[1] + sigma * on[2], abs=1e-15)

@@ -42,9 +42,13 @@ _LIST = [1, 2]
 
 def test_generated_module_computes_what_the_functions_compute(tmp_path, monkeypatch):
     monkeypatch.setenv(jitcache.CACHE_ENV, str(tmp_path))
-    mod = jitcache.cached_module("t1", [_square, _apply, _top], 'error_model="numpy"',
-                                 "@numba.njit(cache=True)\ndef entry(x):\n    return _top(x)\n",
-                                 bind={"f": "_square", "g": "_square"})  # fmt: skip
+    mod = jitcache.cached_module(
+        "t1",
+        [_square, _apply, _top],
+        'error_model="numpy"',
+        "@numba.njit(cache=True)\ndef entry(x):\n    return _top(x)\n",
+        bind={"f": "_square", "g": "_square"},
+    )
     assert mod is not None
     for x in (0.0, 0.3, -1.7, 5.0):
         assert mod.entry(x) == _top(x)  # the same floats
@@ -85,15 +89,17 @@ def _entry(x: float) -> float:  # one definition: the callee passed in memory, b
 def test_one_definition_compiles_cached_and_in_memory_to_the_same_floats(tmp_path, monkeypatch):
     monkeypatch.setenv(jitcache.CACHE_ENV, str(tmp_path))
     fns = [_square, _apply, _span, _entry]
-    cached = jitcache.cached_functions("t4", fns, {"error_model": "numpy"}, {"f": "_square", "g": "_square"},
-                                       {"_entry": {"boundscheck": False}})  # fmt: skip
+    cached = jitcache.cached_functions(
+        "t4", fns, {"error_model": "numpy"}, {"f": "_square", "g": "_square"}, {"_entry": {"boundscheck": False}}
+    )
     memory = jitcache.compile_in_memory(fns, {"error_model": "numpy"}, {"_entry": {"boundscheck": False}})
     assert cached is not None and set(cached) == set(memory) == {f.__name__ for f in fns}
     assert cached["_entry"].py_func.__module__.startswith("_funnel_arm_kernels_t4_")
     for x in (0.0, 0.3, -1.7):
         assert cached["_entry"](x) == memory["_entry"](x) == _entry(x)
-    text = jitcache.module_source(fns, "error_model='numpy'", bind={"f": "_square", "g": "_square"},
-                                  options={"_entry": "boundscheck=False"})  # fmt: skip
+    text = jitcache.module_source(
+        fns, "error_model='numpy'", bind={"f": "_square", "g": "_square"}, options={"_entry": "boundscheck=False"}
+    )
     assert "_Pair = collections.namedtuple('_Pair', ('lo', 'hi'))" in text
     assert "_entry = numba.njit(cache=True, error_model='numpy', boundscheck=False)(_entry)" in text
     with pytest.raises(ValueError, match="options"):
@@ -134,8 +140,10 @@ def test_a_second_process_loads_the_filter_kernels_from_the_cache(tmp_path):
               repr(act.ravel().tolist()))
     """)
     env = {**__import__("os").environ, jitcache.CACHE_ENV: str(tmp_path)}
-    runs = [subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
-            for _ in range(2)]  # fmt: skip
+    runs = [
+        subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+        for _ in range(2)
+    ]
     for r in runs:
         assert r.returncode == 0, r.stderr
     (hits1, misses1, act1), (hits2, misses2, act2) = (r.stdout.split(maxsplit=2) for r in runs)
@@ -165,8 +173,13 @@ def test_vector_env_loops_cached_and_in_memory_give_the_same_floats(tmp_path):
     env = __import__("os").environ
     out = {}
     for cache in (str(tmp_path), "off"):
-        r = subprocess.run([sys.executable, "-c", _VECTOR_RUN], env={**env, jitcache.CACHE_ENV: cache},
-                           capture_output=True, text=True, timeout=600)  # fmt: skip
+        r = subprocess.run(
+            [sys.executable, "-c", _VECTOR_RUN],
+            env={**env, jitcache.CACHE_ENV: cache},
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         assert r.returncode == 0, r.stderr
         out[cache] = r.stdout.split()
     assert out[str(tmp_path)][0].startswith("_funnel_arm_kernels_vector_")  # the generated module ran

@@ -60,8 +60,12 @@ def test_import_pins_before_torch_numpy_numba_load() -> None:
     st = _probe(NATIVE_PATHS)
     assert st["numerics"] == "pinned", st
     assert st["torch"] == "DEFAULT"
-    assert st["env"] == {"MKL_CBWR": "COMPATIBLE", "MKL_NUM_THREADS": "1", "ATEN_CPU_CAPABILITY": "default",
-                         "NUMBA_CPU_NAME": "generic"}  # fmt: skip
+    assert st["env"] == {
+        "MKL_CBWR": "COMPATIBLE",
+        "MKL_NUM_THREADS": "1",
+        "ATEN_CPU_CAPABILITY": "default",
+        "NUMBA_CPU_NAME": "generic",
+    }
     assert st["numba_cpu_name"] == "generic"
     # numba's cache index keys every compiled kernel on this tuple (triple, CPU name, features)
     assert st["magic"][1:] == ["generic", ""], st["magic"]
@@ -163,8 +167,14 @@ def _tiny_sample():
     """A real regeneration of one funnel-lin episode of a ``compare --runs`` evaluation (about a second)."""
     from funnel_arm.experiments import verify as v
 
-    return v.Sample("tiny", "docs/results/seeds/episodes.csv", ("algo", "seed", "scenario", "episode_seed"),
-                    v._reference_runs({"paper": [2000000]}, "episodes"), "test", quick=True)  # fmt: skip
+    return v.Sample(
+        "tiny",
+        "docs/results/seeds/episodes.csv",
+        ("algo", "seed", "scenario", "episode_seed"),
+        v._reference_runs({"paper": [2000000]}, "episodes"),
+        "test",
+        quick=True,
+    )
 
 
 def _shipped_copy(root: Path, sample) -> Path:

@@ -98,8 +98,11 @@ def test_reset_option_plant_factors_sets_a_plant_of_the_published_set():
     assert ep.plant.l == nom.l and ep.plant.s == nom.s
     assert ep.reference == drawn.reference and ep.disturbance == drawn.disturbance  # the rest drawn as without it
     assert env.task.uncertainty.contains(nom, ep)
-    for bad, what in (((1.21, 1.0, 1.0), "m must lie in the published set [0.8, 1.2]"),
-                      ((1.0, 1.0, float("nan")), "d must lie"), ((1.0, 1.0), "three factors")):  # fmt: skip
+    for bad, what in (
+        ((1.21, 1.0, 1.0), "m must lie in the published set [0.8, 1.2]"),
+        ((1.0, 1.0, float("nan")), "d must lie"),
+        ((1.0, 1.0), "three factors"),
+    ):
         with pytest.raises(ValueError, match=r"options\['plant_factors'\]") as exc:
             env.reset(seed=8, options={"plant_factors": bad})
         assert what.split(" [")[0] in str(exc.value)

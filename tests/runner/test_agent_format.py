@@ -73,8 +73,9 @@ def _legacy_agent(tmp_path: Path, name: str = "old") -> Path:
     model, vn = _tiny_sb3()
     model.save(tmp_path / f"{name}.zip")
     vn.save(str(tmp_path / f"{name}.pkl"))
-    (tmp_path / f"{name}.json").write_text(json.dumps({"algo": "sac", "normalize": {"norm_obs": True},
-                                                       "env_kwargs": {"normalize_action": True}}))  # fmt: skip
+    (tmp_path / f"{name}.json").write_text(
+        json.dumps({"algo": "sac", "normalize": {"norm_obs": True}, "env_kwargs": {"normalize_action": True}})
+    )
     return tmp_path / f"{name}.zip"
 
 
@@ -159,9 +160,21 @@ def test_a_crafted_zip_entry_is_refused_unread(tmp_path, cli, user_error):
     with pytest.raises(LegacyFormatError):
         load_agent(zpath)
     compare = ["compare", "--agents", str(zpath), "--out", str(tmp_path / "c")]
-    for argv in (["evaluate", "--policy", str(zpath)], compare,
-                 ["attack", "--filter", "robust", "--learned", str(zpath), "--adversaries", "adv-learned",
-                  "--out", str(tmp_path / "a")]):  # fmt: skip
+    for argv in (
+        ["evaluate", "--policy", str(zpath)],
+        compare,
+        [
+            "attack",
+            "--filter",
+            "robust",
+            "--learned",
+            str(zpath),
+            "--adversaries",
+            "adv-learned",
+            "--out",
+            str(tmp_path / "a"),
+        ],
+    ):
         rc, _, err = cli(argv)
         user_error(rc, err, "pickled format", "convert-agent")
     assert "--learned" in err
@@ -223,8 +236,13 @@ def test_a_fresh_sb3_agent_converts_with_the_same_actions(tmp_path, algo):
     vn.save(str(tmp_path / "stats.pkl"))
     with pytest.raises(ValueError, match="algo: give the algorithm"):
         convert_agent(tmp_path / "sb3.zip", tmp_path / "new")
-    out = convert_agent(tmp_path / "sb3.zip", tmp_path / "new", algo=algo, normalizer=tmp_path / "stats.pkl",
-                        env_kwargs={"normalize_action": True})  # fmt: skip
+    out = convert_agent(
+        tmp_path / "sb3.zip",
+        tmp_path / "new",
+        algo=algo,
+        normalizer=tmp_path / "stats.pkl",
+        env_kwargs={"normalize_action": True},
+    )
     obs = np.random.default_rng(3).normal(scale=3.0, size=(300, 17))
     old = type(model).load(tmp_path / "sb3.zip", device="cpu")
     stats = VecNormalize.load(str(tmp_path / "stats.pkl"), vn.venv)
@@ -263,11 +281,15 @@ def _fake_zoo_run(root: Path) -> Path:
     model, vn = _tiny_sb3("sac")
     model.save(run / "FunnelArm-v0.zip")
     vn.save(str(run / "FunnelArm-v0" / "vecnormalize.pkl"))
-    config = collections.OrderedDict([
-        ("env_wrapper", [{"train.wrappers.FunnelArmTraining": {"terminate_on_violation": True}}]),
-        ("n_timesteps", 64), ("normalize", "{'norm_obs': True, 'norm_reward': False}"),
-        ("policy", "MlpPolicy"), ("policy_kwargs", "dict(net_arch=[16, 16])"),
-    ])  # fmt: skip
+    config = collections.OrderedDict(
+        [
+            ("env_wrapper", [{"train.wrappers.FunnelArmTraining": {"terminate_on_violation": True}}]),
+            ("n_timesteps", 64),
+            ("normalize", "{'norm_obs': True, 'norm_reward': False}"),
+            ("policy", "MlpPolicy"),
+            ("policy_kwargs", "dict(net_arch=[16, 16])"),
+        ]
+    )
     (run / "FunnelArm-v0" / "config.yml").write_text(yaml.dump(config))  # the zoo dumps an OrderedDict
     args = collections.OrderedDict([("algo", "sac"), ("env", "FunnelArm-v0"), ("env_kwargs", None)])
     (run / "FunnelArm-v0" / "args.yml").write_text(yaml.dump(args))
@@ -291,13 +313,33 @@ def test_a_zoo_run_folder_converts_and_evaluates(tmp_path, cli):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(importlib.util.find_spec("rl_zoo3") is None,
-                    reason="rl_zoo3 is not installed (it would downgrade pillow and python-dateutil here)")  # fmt: skip
+@pytest.mark.skipif(
+    importlib.util.find_spec("rl_zoo3") is None,
+    reason="rl_zoo3 is not installed (it would downgrade pillow and python-dateutil here)",
+)
 def test_a_real_zoo_run_with_our_yaml_converts_and_evaluates(tmp_path, cli, make_tiny_hyperparams):
     hp = make_tiny_hyperparams(tmp_path, "ppo")
-    cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "ppo", "--env", "FunnelArm-v0", "--gym-packages",
-           "funnel_env", "--conf-file", str(hp), "-n", "256", "-f", str(tmp_path / "logs"), "--eval-freq", "-1",
-           "--seed", "0"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "rl_zoo3.train",
+        "--algo",
+        "ppo",
+        "--env",
+        "FunnelArm-v0",
+        "--gym-packages",
+        "funnel_env",
+        "--conf-file",
+        str(hp),
+        "-n",
+        "256",
+        "-f",
+        str(tmp_path / "logs"),
+        "--eval-freq",
+        "-1",
+        "--seed",
+        "0",
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).resolve().parents[2])
     assert done.returncode == 0, done.stderr[-2000:]
     (run,) = (tmp_path / "logs" / "ppo").iterdir()
@@ -320,8 +362,17 @@ def test_attack_names_learned_for_a_bad_file(tmp_path, cli, user_error):
     bad = tmp_path / "garbage.zip"
     bad.write_bytes(b"not a zip")
     (tmp_path / "garbage.json").write_text(json.dumps({"algo": "ppo"}))
-    argv = ["attack", "--filter", "robust", "--adversaries", "adv-learned", "--learned", str(bad), "--out",
-            str(tmp_path / "a")]  # fmt: skip
+    argv = [
+        "attack",
+        "--filter",
+        "robust",
+        "--adversaries",
+        "adv-learned",
+        "--learned",
+        str(bad),
+        "--out",
+        str(tmp_path / "a"),
+    ]
     rc, out, err = cli(argv)
     user_error(rc, err, "--learned", "garbage.zip", "not a zip archive")
     assert not (tmp_path / "a").exists()

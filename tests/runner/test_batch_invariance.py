@@ -52,8 +52,20 @@ def test_evaluate_rows_of_a_seed_are_the_same_for_1_3_and_10_episodes(tmp_path, 
     rows = {}
     for n in (1, 3, 10):
         out = tmp_path / f"e{n}"
-        argv = ["evaluate", "--policy", "sac", "--scenario", "random", "--episodes", str(n), "--horizon", "3",
-                "--no-oracle", "--out", str(out)]  # fmt: skip
+        argv = [
+            "evaluate",
+            "--policy",
+            "sac",
+            "--scenario",
+            "random",
+            "--episodes",
+            str(n),
+            "--horizon",
+            "3",
+            "--no-oracle",
+            "--out",
+            str(out),
+        ]
         rc, _, err = cli(argv)
         assert rc == 0, err
         with open(out / "episodes.csv", newline="") as fh:

@@ -157,11 +157,13 @@ def test_the_kernel_compiled_for_this_cpu_gives_the_generic_kernels_bits(tmp_pat
     import subprocess
     import sys
 
-    code = ("import numpy as np, funnel_env\n"
-            "from runner.netpolicy import load_net\nfrom runner.agents import AGENTS_DIR\n"
-            "net = load_net(AGENTS_DIR / 'mpc_net')[0]\n"
-            "x = np.random.default_rng(0).normal(size=(301, net.mean.size)) * net.std + net.mean\n"
-            "np.save(r'{out}', net.infer(x))\n")  # fmt: skip
+    code = (
+        "import numpy as np, funnel_env\n"
+        "from runner.netpolicy import load_net\nfrom runner.agents import AGENTS_DIR\n"
+        "net = load_net(AGENTS_DIR / 'mpc_net')[0]\n"
+        "x = np.random.default_rng(0).normal(size=(301, net.mean.size)) * net.std + net.mean\n"
+        "np.save(r'{out}', net.infer(x))\n"
+    )
     root = str(Path(__file__).resolve().parents[2])  # this checkout, not an installed copy
     path = os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])])
     env = {**os.environ, "FUNNEL_ARM_NATIVE_MATH": "1", "FUNNEL_ARM_CACHE_DIR": "off", "PYTHONPATH": path}

@@ -15,8 +15,20 @@ import pytest
 casadi = pytest.importorskip("casadi")
 torch = pytest.importorskip("torch")
 
-TINY = ["--rounds", "1", "--episodes-per-round", "2", "--steps", "20", "--horizon", "0.3", "--hidden", "8",
-        "--workers", "0"]  # fmt: skip
+TINY = [
+    "--rounds",
+    "1",
+    "--episodes-per-round",
+    "2",
+    "--steps",
+    "20",
+    "--horizon",
+    "0.3",
+    "--hidden",
+    "8",
+    "--workers",
+    "0",
+]
 
 
 def _main(argv: list[str]) -> int:
@@ -82,8 +94,25 @@ def test_compare_runs_evaluates_each_seed_as_mpc_net_and_aggregates(two_seeds, t
     from runner.rollout import resolve_policy, run_episodes
 
     out = tmp_path / "R"
-    rc, _, err = cli(["compare", "--runs", str(two_seeds), "--out", str(out), "--scenarios", "paper", "random",
-                      "--episodes-random", "3", "--horizon", "0.5", "--no-plots", "--workers", "0"])  # fmt: skip
+    rc, _, err = cli(
+        [
+            "compare",
+            "--runs",
+            str(two_seeds),
+            "--out",
+            str(out),
+            "--scenarios",
+            "paper",
+            "random",
+            "--episodes-random",
+            "3",
+            "--horizon",
+            "0.5",
+            "--no-plots",
+            "--workers",
+            "0",
+        ]
+    )
     assert rc == 0, err
     with open(out / "runs.csv") as fh:
         rows = list(csv.DictReader(fh))
@@ -143,8 +172,9 @@ def _fake_net_run(run_dir: Path, seed: int, finished: bool = True) -> None:
     run_dir.mkdir(parents=True)
     (run_dir / "distill.json").write_text(json.dumps({"seed": seed}))
     if finished:
-        (run_dir / "mpc_net.json").write_text(json.dumps({"format": "mlp-policy/1", "name": "mpc-net",
-                                                          "config": {"seed": seed}}))  # fmt: skip
+        (run_dir / "mpc_net.json").write_text(
+            json.dumps({"format": "mlp-policy/1", "name": "mpc-net", "config": {"seed": seed}})
+        )
         (run_dir / "mpc_net.npz").write_bytes(b"")
 
 

@@ -187,8 +187,22 @@ def test_cli_evaluate_and_compare_take_the_shield_flags(tmp_path, capsys):
     assert main(["evaluate", "--policy", "random", "--filter", "predictive", "--scenario", "paper"]) == 0
     out = capsys.readouterr().out
     assert "random+predictive" in out and "intervention_fraction" in out
-    code = main(["compare", "--out", str(tmp_path / "c"), "--policies", "funnel-lin", "--agents", "--scenarios",
-                 "paper", "--residual", "funnel-lin", "--residual-bound", "1"])  # fmt: skip
+    code = main(
+        [
+            "compare",
+            "--out",
+            str(tmp_path / "c"),
+            "--policies",
+            "funnel-lin",
+            "--agents",
+            "--scenarios",
+            "paper",
+            "--residual",
+            "funnel-lin",
+            "--residual-bound",
+            "1",
+        ]
+    )
     assert code == 0
     assert (tmp_path / "c" / "paper_shield.png").stat().st_size > 1000
     rows = (tmp_path / "c" / "benchmark.csv").read_text().splitlines()

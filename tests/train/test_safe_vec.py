@@ -27,8 +27,11 @@ KW = dict(scenario="random", horizon=0.5, normalize_action=True)
 def test_same_shielded_steps_on_the_batched_adapter_and_dummy_vec_env():
     n = 3
     ours = SafeVecEnv(make_sb3_vec_env(n, seed=5, monitor=False, **KW), residual="funnel-lin", filter_name="predictive")
-    ref = SafeVecEnv(DummyVecEnv([lambda: gym.make("FunnelArm-v0", **KW) for _ in range(n)]),
-                     residual="funnel-lin", filter_name="predictive")  # fmt: skip
+    ref = SafeVecEnv(
+        DummyVecEnv([lambda: gym.make("FunnelArm-v0", **KW) for _ in range(n)]),
+        residual="funnel-lin",
+        filter_name="predictive",
+    )
     ref.seed(5)
     assert ours.action_space == gym.spaces.Box(-1.0, 1.0, (1,), np.float64)
     o1, o2 = ours.reset(), ref.reset()
@@ -50,8 +53,16 @@ def test_same_shielded_steps_on_the_batched_adapter_and_dummy_vec_env():
 
 def test_sac_warm_up_actions_are_residuals_and_zero_init_starts_from_the_base():
     venv = SafeVecEnv(make_sb3_vec_env(2, seed=0, **KW), residual="funnel-lin", residual_bound=1.0)
-    model = SAC("MlpPolicy", venv, learning_starts=40, batch_size=16, train_freq=1, gradient_steps=1, seed=0,
-                policy_kwargs=dict(net_arch=[16, 16]))  # fmt: skip
+    model = SAC(
+        "MlpPolicy",
+        venv,
+        learning_starts=40,
+        batch_size=16,
+        train_freq=1,
+        gradient_steps=1,
+        seed=0,
+        policy_kwargs=dict(net_arch=[16, 16]),
+    )
     seen = []
 
     orig = venv.step_wait

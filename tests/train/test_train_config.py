@@ -59,8 +59,12 @@ def test_each_bad_field_is_named_by_the_constructor(field, value, words):
 
 def test_the_command_line_names_each_field_by_its_flag():
     flags = cli.flag_map(_train_parser(), train_command.PARAM_FLAGS)
-    for field, flag in (("timesteps", "--timesteps"), ("eval_episodes", "--eval-episodes"),
-                        ("checkpoint_freq", "--checkpoint-freq"), ("env_overrides", "--env-kwarg")):  # fmt: skip
+    for field, flag in (
+        ("timesteps", "--timesteps"),
+        ("eval_episodes", "--eval-episodes"),
+        ("checkpoint_freq", "--checkpoint-freq"),
+        ("env_overrides", "--env-kwarg"),
+    ):
         value = {"env_overrides": {"bogus": 1}}.get(field, -5)
         with pytest.raises(ParamError) as info:
             TrainConfig(**{field: value})
@@ -97,7 +101,7 @@ def _configs(tmp_path: Path) -> list[TrainConfig]:
             eval_freq=0,
             eval_episodes=3,
             checkpoint_freq=0,
-        ),  # fmt: skip
+        ),
         TrainConfig(
             algo="sac",
             timesteps=180_000,
@@ -105,12 +109,12 @@ def _configs(tmp_path: Path) -> list[TrainConfig]:
             n_envs=1,
             hyperparams=str(hp),
             safety=SafetySpec("funnel-lin", 1.0, "predictive"),
-        ),  # fmt: skip
+        ),
         TrainConfig(
             algo="td3",
             env_overrides={"tracking_weight": 2.5, "x0": [0.1, 0.0, 0.0, 0.0], "u_max": 50},
             safety=SafetySpec(filter_name="robust"),
-        ),  # fmt: skip
+        ),
         TrainConfig(safety=SafetySpec("funnel-lin")),  # the default bound, written as a number
     ]
 
@@ -149,8 +153,12 @@ def test_identity_is_the_run_identity_of_its_run():
     )
     ident = cfg.identity()
     assert tuple(ident) == RUN_IDENTITY
-    assert (ident["algo"], ident["seed"], ident["n_envs"], ident["safety"]) == ("ppo", 4, 16, {
-        "residual": None, "residual_bound": None, "filter": "robust"})  # fmt: skip
+    assert (ident["algo"], ident["seed"], ident["n_envs"], ident["safety"]) == (
+        "ppo",
+        4,
+        16,
+        {"residual": None, "residual_bound": None, "filter": "robust"},
+    )
     assert ident["env_kwargs"]["tracking_weight"] == 2.0 and ident["env_kwargs"]["scenario"] == "random"
     other = cfg.with_seed(5)
     assert other.identity() == {**ident, "seed": 5} and other.run is cfg.run  # the file is not read again

@@ -152,8 +152,12 @@ def two_action_agent(tmp_path_factory):
     from runner.agents import save_agent
 
     d = tmp_path_factory.mktemp("two")
-    save_agent(SAC("MlpPolicy", TwoActions(), policy_kwargs={"net_arch": [8]}, buffer_size=10), None, d / "wide",
-               {"algo": "sac"})  # fmt: skip
+    save_agent(
+        SAC("MlpPolicy", TwoActions(), policy_kwargs={"net_arch": [8]}, buffer_size=10),
+        None,
+        d / "wide",
+        {"algo": "sac"},
+    )
     return d / "wide.zip"
 
 

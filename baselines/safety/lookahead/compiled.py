@@ -51,20 +51,67 @@ _MIN_ROWS_PER_THREAD = 32  # smaller batches (most searches) run in the calling 
 # -- the entry points (the compiled functions the loop calls) ------------------------------------------------
 def rows_entry(K, X, U, Y0, DY, NL, M, first, T, cst, vf, U23, R, c, kf, cfb, kfb, mfb):
     """:func:`~baselines.safety.lookahead.kernels._rows` with its functions."""
-    _rows(Rows(K, X, Y0, DY, NL), U, first, LoopArrays(M, T, cst), vf, Verdicts(U23, R, c, kf, cfb, kfb, mfb),
-          funnel_law_scalar, dopri5_substep, lin_law, lookahead_row, violation_code, _check_models)  # fmt: skip
+    _rows(
+        Rows(K, X, Y0, DY, NL),
+        U,
+        first,
+        LoopArrays(M, T, cst),
+        vf,
+        Verdicts(U23, R, c, kf, cfb, kfb, mfb),
+        funnel_law_scalar,
+        dopri5_substep,
+        lin_law,
+        lookahead_row,
+        violation_code,
+        _check_models,
+    )
 
 
 def search_entry(K, X, G, order, Y0, DY, NL, M, first, T, cst, pick, ok, kk, km):
     """:func:`~baselines.safety.lookahead.kernels._search` with its functions."""
-    _search(Rows(K, X, Y0, DY, NL), G, order, first, LoopArrays(M, T, cst), pick, ok, kk, km, funnel_law_scalar,
-            dopri5_substep, lin_law, lookahead_row, violation_code, _check_models)  # fmt: skip
+    _search(
+        Rows(K, X, Y0, DY, NL),
+        G,
+        order,
+        first,
+        LoopArrays(M, T, cst),
+        pick,
+        ok,
+        kk,
+        km,
+        funnel_law_scalar,
+        dopri5_substep,
+        lin_law,
+        lookahead_row,
+        violation_code,
+        _check_models,
+    )
 
 
 def lock_entry(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km):
     """:func:`~baselines.safety.lookahead.lockstep._lockstep` on all rows, with its functions."""
-    _lockstep(mode, 0, K.shape[0], Rows(K, X, Y0, DY, NL), C, order, LoopArrays(M, T, cst), vf, U23, R, out, kk, km,
-              funnel_law_scalar, _acc_lanes, lin_law, lin_law_cb, violation_code, _lanes_step, _lane_start)  # fmt: skip
+    _lockstep(
+        mode,
+        0,
+        K.shape[0],
+        Rows(K, X, Y0, DY, NL),
+        C,
+        order,
+        LoopArrays(M, T, cst),
+        vf,
+        U23,
+        R,
+        out,
+        kk,
+        km,
+        funnel_law_scalar,
+        _acc_lanes,
+        lin_law,
+        lin_law_cb,
+        violation_code,
+        _lanes_step,
+        _lane_start,
+    )
 
 
 def lock_par(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, km, block):
@@ -73,17 +120,37 @@ def lock_par(mode, K, X, C, order, Y0, DY, NL, M, T, cst, vf, U23, R, out, kk, k
     nb = (n + block - 1) // block
     for ib in numba.prange(nb):
         lo = ib * block
-        _lockstep(mode, lo, min(lo + block, n), Rows(K, X, Y0, DY, NL), C, order, LoopArrays(M, T, cst), vf, U23, R,
-                  out, kk, km, funnel_law_scalar, _acc_lanes, lin_law, lin_law_cb, violation_code, _lanes_step,
-                  _lane_start)  # fmt: skip
+        _lockstep(
+            mode,
+            lo,
+            min(lo + block, n),
+            Rows(K, X, Y0, DY, NL),
+            C,
+            order,
+            LoopArrays(M, T, cst),
+            vf,
+            U23,
+            R,
+            out,
+            kk,
+            km,
+            funnel_law_scalar,
+            _acc_lanes,
+            lin_law,
+            lin_law_cb,
+            violation_code,
+            _lanes_step,
+            _lane_start,
+        )
 
 
 def law_entry(K, X, Y0, DY, T, cst, U23, R):
     """(23)'s torque and ratios at each row's state (:func:`~baselines.safety.lookahead.kernels.lin_law`, as the
     look-ahead evaluates them at the observation), without a simulation."""
     for i in range(K.shape[0]):
-        u23, r0, r1, r2, o, bm = lin_law(K[i], X[i, 0], X[i, 1], X[i, 2], X[i, 3], Y0[i], DY[i], T, cst,
-                                         funnel_law_scalar)  # fmt: skip
+        u23, r0, r1, r2, o, bm = lin_law(
+            K[i], X[i, 0], X[i, 1], X[i, 2], X[i, 3], Y0[i], DY[i], T, cst, funnel_law_scalar
+        )
         U23[i] = u23
         R[i, 0], R[i, 1], R[i, 2], R[i, 3], R[i, 4] = r0, r1, r2, o, bm
 
@@ -94,19 +161,52 @@ def lanes_entry(na, LP, LX, LS, LQ, h, nsub, W):
 
 
 _FUNCTIONS = (
-    funnel_law_scalar, lin_law, lin_law_cb, violation_code, lookahead_row, _check_models, _rows, _search, _acc_lanes,
-    _lanes_step, _lane_start, _lockstep, rows_entry, search_entry, lock_entry, lock_par, lanes_entry, law_entry,
-)  # fmt: skip
+    funnel_law_scalar,
+    lin_law,
+    lin_law_cb,
+    violation_code,
+    lookahead_row,
+    _check_models,
+    _rows,
+    _search,
+    _acc_lanes,
+    _lanes_step,
+    _lane_start,
+    _lockstep,
+    rows_entry,
+    search_entry,
+    lock_entry,
+    lock_par,
+    lanes_entry,
+    law_entry,
+)
 """The look-ahead's functions (after the env's one-arm kernels, :data:`funnel_env.kernels.CALLS`)."""
-_BIND = {"law": "funnel_law_scalar", "substep": "dopri5_substep", "law_fn": "lin_law", "law_cb": "lin_law_cb",
-         "row_fn": "lookahead_row", "viol": "violation_code", "models_fn": "_check_models", "acc": "_acc_lanes",
-         "step_fn": "_lanes_step", "start_fn": "_lane_start"}  # fmt: skip
+_BIND = {
+    "law": "funnel_law_scalar",
+    "substep": "dopri5_substep",
+    "law_fn": "lin_law",
+    "law_cb": "lin_law_cb",
+    "row_fn": "lookahead_row",
+    "viol": "violation_code",
+    "models_fn": "_check_models",
+    "acc": "_acc_lanes",
+    "step_fn": "_lanes_step",
+    "start_fn": "_lane_start",
+}
 """The functions that the kernels' function parameters always receive (in the generated module the kernels read
 them directly, so that numba can cache them: :func:`funnel_env.jitcache.module_source`)."""
 _JIT = {"error_model": "numpy"}
 _OPTIONS = {"lock_par": {"parallel": True}}
-_NAMES = {"substep": "dopri5_substep", "acc": "_acc_lanes", "lanes": "lanes_entry", "rows": "rows_entry",
-          "search": "search_entry", "lock": "lock_entry", "lock_par": "lock_par", "law": "law_entry"}  # fmt: skip
+_NAMES = {
+    "substep": "dopri5_substep",
+    "acc": "_acc_lanes",
+    "lanes": "lanes_entry",
+    "rows": "rows_entry",
+    "search": "search_entry",
+    "lock": "lock_entry",
+    "lock_par": "lock_par",
+    "law": "law_entry",
+}
 """The compiled functions the loop and the tests use, by their keys in :data:`_NUMBA`."""
 
 _NUMBA: dict[str, Any] = {}

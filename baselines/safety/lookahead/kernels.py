@@ -235,8 +235,9 @@ def _rows(
         U23[i] = u23
         R[i, 0], R[i, 1], R[i, 2], R[i, 3], R[i, 4] = r0, r1, r2, out, bm
         u = min(max(U[i], -cst[_UMAX]), cst[_UMAX])
-        c, kf, m = models_fn(K[i], a, b, ad, bd, u, Y0[i], DY[i], NL[i], models, first[i], T, cst, law, substep,
-                             law_fn, row_fn, viol)  # fmt: skip
+        c, kf, m = models_fn(
+            K[i], a, b, ad, bd, u, Y0[i], DY[i], NL[i], models, first[i], T, cst, law, substep, law_fn, row_fn, viol
+        )
         if m >= 0:
             first[i] = m
         code[i], kfail[i] = c, kf
@@ -247,8 +248,26 @@ def _rows(
                 cf, kfb, mf = c, kf, m
                 start = 0
             else:
-                cf, kfb, mf = models_fn(K[i], a, b, ad, bd, u23, Y0[i], DY[i], NL[i], models, start, T, cst, law,
-                                        substep, law_fn, row_fn, viol)  # fmt: skip
+                cf, kfb, mf = models_fn(
+                    K[i],
+                    a,
+                    b,
+                    ad,
+                    bd,
+                    u23,
+                    Y0[i],
+                    DY[i],
+                    NL[i],
+                    models,
+                    start,
+                    T,
+                    cst,
+                    law,
+                    substep,
+                    law_fn,
+                    row_fn,
+                    viol,
+                )
                 if mf >= 0:
                     first[i] = mf
             if start == 0:
@@ -297,8 +316,26 @@ def _search(
             if jj == 0 and j == 0 and known_model[i] >= 0:
                 c, kf, m = 1, known_kf[i], known_model[i]  # any nonzero code: only failure and kf are used
             else:
-                c, kf, m = models_fn(K[i], a, b, ad, bd, G[i, j], Y0[i], DY[i], NL[i], models, first[i], T, cst,
-                                     law, substep, law_fn, row_fn, viol)  # fmt: skip
+                c, kf, m = models_fn(
+                    K[i],
+                    a,
+                    b,
+                    ad,
+                    bd,
+                    G[i, j],
+                    Y0[i],
+                    DY[i],
+                    NL[i],
+                    models,
+                    first[i],
+                    T,
+                    cst,
+                    law,
+                    substep,
+                    law_fn,
+                    row_fn,
+                    viol,
+                )
             if m >= 0:
                 first[i] = m
             if c == 0:

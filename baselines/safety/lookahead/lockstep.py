@@ -48,8 +48,9 @@ __all__ = ["Lanes"]
 _E, _F, _SB, _SAD, _SBD, _SN, _CS = 0, 6, 12, 17, 22, 27, 28
 
 
-def _acc_lanes(g0: float, hk: float, c: float, d: float, b: float, ad: float, bd: float, q: float, sb: float,
-               cb: float) -> tuple[float, float]:  # fmt: skip
+def _acc_lanes(
+    g0: float, hk: float, c: float, d: float, b: float, ad: float, bd: float, q: float, sb: float, cb: float
+) -> tuple[float, float]:
     """:func:`funnel_env.kernels.arm_accelerations` (eq. (5)) with its lane constants ``g0 = 36 / k``,
     ``hk = k / 2`` and ``sb = sin(b)``, ``cb = cos(b)`` computed by the caller: the same operations on the
     same values, so the same floats (tested against the kernel)."""
@@ -61,8 +62,9 @@ def _acc_lanes(g0: float, hk: float, c: float, d: float, b: float, ad: float, bd
     return g * (F1 / 3.0 - m12 * f2), g * (-m12 * F1 + (5.0 / 3.0 + cb) * f2)
 
 
-def _lanes_step(na: int, LP: NDArray, LX: NDArray, LS: NDArray, LQ: NDArray, h: float, nsub: int, W: NDArray,
-                acc: Any) -> None:  # fmt: skip
+def _lanes_step(
+    na: int, LP: NDArray, LX: NDArray, LS: NDArray, LQ: NDArray, h: float, nsub: int, W: NDArray, acc: Any
+) -> None:
     """One control step (``nsub`` Dormand-Prince steps, :func:`funnel_env.kernels.dopri5_substep`) of the lanes
     ``0 .. na-1``: state ``LX`` (4, L) with ``LS`` (2, L) = sin, cos of its beta, total torque ``LQ`` held,
     lane constants ``LP`` (4, L) = 36 / k, k / 2, c, d of the lane's plant. Stage by stage across the lanes
@@ -81,8 +83,9 @@ def _lanes_step(na: int, LP: NDArray, LX: NDArray, LS: NDArray, LQ: NDArray, h: 
             b, ad, bd = LX[1, s], LX[2, s], LX[3, s]
             e1, f1 = W[_E, s], W[_F, s]
             bd2 = W[_SBD, s]
-            e2, f2 = acc(LP[0, s], LP[1, s], LP[2, s], LP[3, s], W[_SB, s], W[_SAD, s], bd2, LQ[s], W[_SN, s],
-                         W[_CS, s])  # fmt: skip
+            e2, f2 = acc(
+                LP[0, s], LP[1, s], LP[2, s], LP[3, s], W[_SB, s], W[_SAD, s], bd2, LQ[s], W[_SN, s], W[_CS, s]
+            )
             W[_E + 1, s], W[_F + 1, s] = e2, f2
             W[_SB + 1, s] = b + h * (_A31 * bd + _A32 * bd2)
             W[_SAD + 1, s] = ad + h * (_A31 * e1 + _A32 * e2)
@@ -93,8 +96,9 @@ def _lanes_step(na: int, LP: NDArray, LX: NDArray, LS: NDArray, LQ: NDArray, h: 
             b, ad, bd = LX[1, s], LX[2, s], LX[3, s]
             e1, f1, e2, f2 = W[_E, s], W[_F, s], W[_E + 1, s], W[_F + 1, s]
             bd2, bd3 = W[_SBD, s], W[_SBD + 1, s]
-            e3, f3 = acc(LP[0, s], LP[1, s], LP[2, s], LP[3, s], W[_SB + 1, s], W[_SAD + 1, s], bd3, LQ[s],
-                         W[_SN, s], W[_CS, s])  # fmt: skip
+            e3, f3 = acc(
+                LP[0, s], LP[1, s], LP[2, s], LP[3, s], W[_SB + 1, s], W[_SAD + 1, s], bd3, LQ[s], W[_SN, s], W[_CS, s]
+            )
             W[_E + 2, s], W[_F + 2, s] = e3, f3
             W[_SB + 2, s] = b + h * (_A41 * bd + _A42 * bd2 + _A43 * bd3)
             W[_SAD + 2, s] = ad + h * (_A41 * e1 + _A42 * e2 + _A43 * e3)
@@ -105,8 +109,9 @@ def _lanes_step(na: int, LP: NDArray, LX: NDArray, LS: NDArray, LQ: NDArray, h: 
             b, ad, bd = LX[1, s], LX[2, s], LX[3, s]
             e1, f1, e2, f2, e3, f3 = W[_E, s], W[_F, s], W[_E + 1, s], W[_F + 1, s], W[_E + 2, s], W[_F + 2, s]
             bd2, bd3, bd4 = W[_SBD, s], W[_SBD + 1, s], W[_SBD + 2, s]
-            e4, f4 = acc(LP[0, s], LP[1, s], LP[2, s], LP[3, s], W[_SB + 2, s], W[_SAD + 2, s], bd4, LQ[s],
-                         W[_SN, s], W[_CS, s])  # fmt: skip
+            e4, f4 = acc(
+                LP[0, s], LP[1, s], LP[2, s], LP[3, s], W[_SB + 2, s], W[_SAD + 2, s], bd4, LQ[s], W[_SN, s], W[_CS, s]
+            )
             W[_E + 3, s], W[_F + 3, s] = e4, f4
             W[_SB + 3, s] = b + h * (_A51 * bd + _A52 * bd2 + _A53 * bd3 + _A54 * bd4)
             W[_SAD + 3, s] = ad + h * (_A51 * e1 + _A52 * e2 + _A53 * e3 + _A54 * e4)
@@ -118,8 +123,9 @@ def _lanes_step(na: int, LP: NDArray, LX: NDArray, LS: NDArray, LQ: NDArray, h: 
             e1, f1, e2, f2, e3, f3 = W[_E, s], W[_F, s], W[_E + 1, s], W[_F + 1, s], W[_E + 2, s], W[_F + 2, s]
             e4, f4 = W[_E + 3, s], W[_F + 3, s]
             bd2, bd3, bd4, bd5 = W[_SBD, s], W[_SBD + 1, s], W[_SBD + 2, s], W[_SBD + 3, s]
-            e5, f5 = acc(LP[0, s], LP[1, s], LP[2, s], LP[3, s], W[_SB + 3, s], W[_SAD + 3, s], bd5, LQ[s],
-                         W[_SN, s], W[_CS, s])  # fmt: skip
+            e5, f5 = acc(
+                LP[0, s], LP[1, s], LP[2, s], LP[3, s], W[_SB + 3, s], W[_SAD + 3, s], bd5, LQ[s], W[_SN, s], W[_CS, s]
+            )
             W[_E + 4, s], W[_F + 4, s] = e5, f5
             W[_SB + 4, s] = b + h * (_A61 * bd + _A62 * bd2 + _A63 * bd3 + _A64 * bd4 + _A65 * bd5)
             W[_SAD + 4, s] = ad + h * (_A61 * e1 + _A62 * e2 + _A63 * e3 + _A64 * e4 + _A65 * e5)
@@ -128,16 +134,28 @@ def _lanes_step(na: int, LP: NDArray, LX: NDArray, LS: NDArray, LQ: NDArray, h: 
             W[_SN, s], W[_CS, s] = math.sin(W[_SB + 4, s]), math.cos(W[_SB + 4, s])
         for s in range(na):
             a, b, ad, bd = LX[0, s], LX[1, s], LX[2, s], LX[3, s]
-            e6, f6 = acc(LP[0, s], LP[1, s], LP[2, s], LP[3, s], W[_SB + 4, s], W[_SAD + 4, s], W[_SBD + 4, s],
-                         LQ[s], W[_SN, s], W[_CS, s])  # fmt: skip
+            e6, f6 = acc(
+                LP[0, s],
+                LP[1, s],
+                LP[2, s],
+                LP[3, s],
+                W[_SB + 4, s],
+                W[_SAD + 4, s],
+                W[_SBD + 4, s],
+                LQ[s],
+                W[_SN, s],
+                W[_CS, s],
+            )
             ad3, ad4, ad5, ad6 = W[_SAD + 1, s], W[_SAD + 2, s], W[_SAD + 3, s], W[_SAD + 4, s]
             bd3, bd4, bd5, bd6 = W[_SBD + 1, s], W[_SBD + 2, s], W[_SBD + 3, s], W[_SBD + 4, s]
             LX[0, s] = a + h * (_B1 * ad + _B3 * ad3 + _B4 * ad4 + _B5 * ad5 + _B6 * ad6)
             LX[1, s] = b + h * (_B1 * bd + _B3 * bd3 + _B4 * bd4 + _B5 * bd5 + _B6 * bd6)
-            LX[2, s] = ad + h * (_B1 * W[_E, s] + _B3 * W[_E + 2, s] + _B4 * W[_E + 3, s] + _B5 * W[_E + 4, s]
-                                 + _B6 * e6)  # fmt: skip
-            LX[3, s] = bd + h * (_B1 * W[_F, s] + _B3 * W[_F + 2, s] + _B4 * W[_F + 3, s] + _B5 * W[_F + 4, s]
-                                 + _B6 * f6)  # fmt: skip
+            LX[2, s] = ad + h * (
+                _B1 * W[_E, s] + _B3 * W[_E + 2, s] + _B4 * W[_E + 3, s] + _B5 * W[_E + 4, s] + _B6 * e6
+            )
+            LX[3, s] = bd + h * (
+                _B1 * W[_F, s] + _B3 * W[_F + 2, s] + _B4 * W[_F + 3, s] + _B5 * W[_F + 4, s] + _B6 * f6
+            )
         for s in range(na):
             LS[0, s], LS[1, s] = math.sin(LX[1, s]), math.cos(LX[1, s])
 
@@ -254,8 +272,9 @@ def _lockstep(
         step_fn(na, LP, LX, LS, LQ, h, nsub, W, acc)
         for s in range(na):
             kj = LKJ[s]
-            u23, r0, r1, r2, o, bm = law_cb(kj, LX[0, s], LX[1, s], LX[2, s], LX[3, s], LS[1, s], LV[0, s], LV[1, s],
-                                            T, cst, law)  # fmt: skip
+            u23, r0, r1, r2, o, bm = law_cb(
+                kj, LX[0, s], LX[1, s], LX[2, s], LX[3, s], LS[1, s], LV[0, s], LV[1, s], T, cst, law
+            )
             if LV[3, s] == 0.0:  # only the benchmark's own constraints: the output funnel and B
                 r0 = r1 = r2 = 0.0
             code = viol(r0, r1, r2, o, bm, LV[4, s], LV[5, s])

@@ -205,8 +205,10 @@ class NominalLoop:
         rest on the scenario's nominal reference, fails earliest, then the others (a fixed order, so that the
         reported reason and violation time of a rejection do not depend on history)."""
         r = self.task.scenario.reference
-        k_fail = [self.lookahead_python(0, np.zeros(4), 0.0, r.y0, r.yf, self.n_steps - 1, m)[1]
-                  for m in range(1, self.models.shape[0])]  # fmt: skip
+        k_fail = [
+            self.lookahead_python(0, np.zeros(4), 0.0, r.y0, r.yf, self.n_steps - 1, m)[1]
+            for m in range(1, self.models.shape[0])
+        ]
         key = [(kf < 0, kf, m) for m, kf in enumerate(k_fail, start=1)]
         return np.array([0] + [m for _, _, m in sorted(key)])
 
@@ -304,15 +306,47 @@ class NominalLoop:
         if self.backend == "numba" and self.lockstep:
             U23, R, out = np.empty(n), np.empty((n, 5)), np.empty((n, 6), np.int64)
             none = np.zeros(1, np.int64)
-            self._run_lock(0, k, x, np.ascontiguousarray(u[:, None]), none[:, None], y0, dy, n_look,
-                           bool(verify_fallback), U23, R, out, none, none)  # fmt: skip
+            self._run_lock(
+                0,
+                k,
+                x,
+                np.ascontiguousarray(u[:, None]),
+                none[:, None],
+                y0,
+                dy,
+                n_look,
+                bool(verify_fallback),
+                U23,
+                R,
+                out,
+                none,
+                none,
+            )
             return LookaheadResult(U23, R, out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4])
         if self.backend == "numba":
             rows = compiled._build_numba()
             U23, R = np.empty(n), np.empty((n, 5))
             code, kfail, code_fb, kfb, mfb = (np.empty(n, np.int64) for _ in range(5))
-            rows(k, x, u, y0, dy, n_look, self.models, np.zeros(n, np.int64), self.table, self.constants,
-                 bool(verify_fallback), U23, R, code, kfail, code_fb, kfb, mfb)  # fmt: skip
+            rows(
+                k,
+                x,
+                u,
+                y0,
+                dy,
+                n_look,
+                self.models,
+                np.zeros(n, np.int64),
+                self.table,
+                self.constants,
+                bool(verify_fallback),
+                U23,
+                R,
+                code,
+                kfail,
+                code_fb,
+                kfb,
+                mfb,
+            )
             return LookaheadResult(U23, R, code, kfail, code_fb, kfb, mfb)
         return LookaheadResult(*numpy_backend.lookahead(self, k, x, u, y0, dy, n_look, verify_fallback))
 
@@ -366,11 +400,40 @@ class NominalLoop:
             )
             if self.lockstep:
                 out = np.empty((m, 6), np.int64)
-                self._run_lock(1, k, np.ascontiguousarray(x, dtype=float), grid, order, y0, dy, n_look, True,
-                               np.empty(1), np.empty((1, 5)), out, kk, km)  # fmt: skip
+                self._run_lock(
+                    1,
+                    k,
+                    np.ascontiguousarray(x, dtype=float),
+                    grid,
+                    order,
+                    y0,
+                    dy,
+                    n_look,
+                    True,
+                    np.empty(1),
+                    np.empty((1, 5)),
+                    out,
+                    kk,
+                    km,
+                )
                 return out[:, 0].copy(), out[:, 1] != 0
-            compiled._NUMBA["search"](k, np.ascontiguousarray(x, dtype=float), grid, order, y0, dy, n_look, self.models,
-                             np.zeros(m, np.int64), self.table, self.constants, pick, ok, kk, km)  # fmt: skip
+            compiled._NUMBA["search"](
+                k,
+                np.ascontiguousarray(x, dtype=float),
+                grid,
+                order,
+                y0,
+                dy,
+                n_look,
+                self.models,
+                np.zeros(m, np.int64),
+                self.table,
+                self.constants,
+                pick,
+                ok,
+                kk,
+                km,
+            )
             return pick, ok
         rep = np.repeat(np.arange(m), c)
         flat = numpy_backend.lookahead(self, k[rep], x[rep], grid.reshape(-1), y0[rep], dy[rep], n_look[rep], False)
@@ -380,8 +443,19 @@ class NominalLoop:
         pick = np.where(passed.any(axis=1), np.argmin(dist, axis=1), np.argmax(r.k_fail.reshape(m, c), axis=1))
         return pick, passed[np.arange(m), pick]
 
-    def _run_lock(self, mode: int, K: NDArray, X: NDArray, C: NDArray, order: NDArray, Y0: NDArray, DY: NDArray,
-                  NL: NDArray, vf: bool, *out: NDArray) -> None:  # fmt: skip
+    def _run_lock(
+        self,
+        mode: int,
+        K: NDArray,
+        X: NDArray,
+        C: NDArray,
+        order: NDArray,
+        Y0: NDArray,
+        DY: NDArray,
+        NL: NDArray,
+        vf: bool,
+        *out: NDArray,
+    ) -> None:
         """The lockstep kernel (:func:`_lockstep`) on all rows, in this thread or, with :attr:`threads` > 1 and
         at least 32 rows per thread, over blocks of rows in numba's threads."""
         args = (mode, K, X, C, order, Y0, DY, NL, self.models, self.table, self.constants, vf, *out)
@@ -405,10 +479,21 @@ class NominalLoop:
         """One row, one model (:attr:`models` [model]) in plain Python (:func:`lookahead_row`, which the numba
         kernel compiles): ``(code, k_fail)``."""
         return lookahead_row(
-            int(k), float(x[0]), float(x[1]), float(x[2]), float(x[3]), float(u), float(y0), float(yf) - float(y0),
+            int(k),
+            float(x[0]),
+            float(x[1]),
+            float(x[2]),
+            float(x[3]),
+            float(u),
+            float(y0),
+            float(yf) - float(y0),
             int(n_look),
-            self.models[model], self.table, self.constants, funnel_law_scalar, dopri5_substep,
-        )  # fmt: skip
+            self.models[model],
+            self.table,
+            self.constants,
+            funnel_law_scalar,
+            dopri5_substep,
+        )
 
     def law_numpy(self, k: NDArray, x: NDArray, y0: NDArray, dy: NDArray) -> tuple[NDArray, NDArray]:
         """(23) at samples ``k`` for the states ``x`` (N, 4), as arrays: ``(u, ratios (N, 5))``

@@ -32,8 +32,9 @@ def law(loop: NominalLoop, k: NDArray, x: NDArray, y0: NDArray, dy: NDArray) -> 
     e01 = y1 - dy * T[_YB1, tk]
     e02 = y2 - dy * T[_YB2, tk]
     with np.errstate(all="ignore"):
-        u, diag = funnel_law(e0, e01, e02, (T[_PHI0, tk], T[_PHI1, tk], T[_PHI2, tk]), T[_PHI0D, tk],
-                             loop.constants[_CAP])  # fmt: skip
+        u, diag = funnel_law(
+            e0, e01, e02, (T[_PHI0, tk], T[_PHI1, tk], T[_PHI2, tk]), T[_PHI0D, tk], loop.constants[_CAP]
+        )
         y = x[:, 0] + p.sigma * x[:, 1]
         out = np.abs(y - (y0 + dy * T[_P0, tk])) / T[_WIDTH, tk]
         R = np.column_stack([diag["ratio"], out, np.cos(x[:, 1]) - BETA_COS_BOUND])
@@ -84,9 +85,15 @@ def _rollout(
 
 
 def lookahead(
-    loop: NominalLoop, k: NDArray, x: NDArray, u: NDArray, y0: NDArray, dy: NDArray, n_look: NDArray,
+    loop: NominalLoop,
+    k: NDArray,
+    x: NDArray,
+    u: NDArray,
+    y0: NDArray,
+    dy: NDArray,
+    n_look: NDArray,
     verify_fallback: bool,
-) -> tuple[NDArray, ...]:  # fmt: skip
+) -> tuple[NDArray, ...]:
     """:meth:`NominalLoop.lookahead <baselines.safety.lookahead.NominalLoop.lookahead>` on arrays: the fields
     of its :class:`~baselines.safety.lookahead.LookaheadResult` (``model_fallback`` all -1)."""
     U23, R = law(loop, k, x, y0, dy)

@@ -190,8 +190,10 @@ def test_attack_counts_the_steps_each_backup_certified():
     require("fast")
     from funnel_arm.experiments.attack import _backup_counts, attack_batch, summarize
 
-    rows = [attack_batch(name, "funnel-lin", "mismatch", [9000000], plant_factors=np.array([CORNER]))[0]
-            for name in ("robust", "robust-single", None)]  # fmt: skip
+    rows = [
+        attack_batch(name, "funnel-lin", "mismatch", [9000000], plant_factors=np.array([CORNER]))[0]
+        for name in ("robust", "robust-single", None)
+    ]
     both, single, none = (_backup_counts(r["backup_steps"]) for r in rows)
     assert rows[0]["success"] == 1 and rows[1]["success"] == 0
     assert set(both) == {"funnel-lin", "funnel-lin-tight"} and min(both.values()) > 0
@@ -199,8 +201,9 @@ def test_attack_counts_the_steps_each_backup_certified():
     assert set(single) <= {"funnel-lin"} and none == {}
     assert summarize(rows[:1])[0]["backup_steps"] == rows[0]["backup_steps"]
     # a batch in which one episode ends early (its row then reports no backup): counted per episode
-    two = attack_batch("robust-single", "funnel-lin", "mismatch", [9000000, 9000001],
-                       plant_factors=np.array([CORNER, (1.0, 1.0, 1.0)]))  # fmt: skip
+    two = attack_batch(
+        "robust-single", "funnel-lin", "mismatch", [9000000, 9000001], plant_factors=np.array([CORNER, (1.0, 1.0, 1.0)])
+    )
     assert [r["success"] for r in two] == [0, 1]
     assert set(_backup_counts(two[1]["backup_steps"])) == {"funnel-lin"}
     assert _backup_counts(two[1]["backup_steps"])["funnel-lin"] == two[1]["steps"] - two[1]["unverified_steps"]

@@ -63,8 +63,9 @@ def _full_window(filt, o, u):
         nm = loop.models.shape[0]
         for mm in range(nm):
             m = (first + mm) % nm
-            c, kf = lookahead_row(k, *x, uu, y0, dy, n_look, loop.models[m], loop.table, loop.constants,
-                                  funnel_law_scalar, dopri5_substep)  # fmt: skip
+            c, kf = lookahead_row(
+                k, *x, uu, y0, dy, n_look, loop.models[m], loop.table, loop.constants, funnel_law_scalar, dopri5_substep
+            )
             if c != 0:
                 return c, kf, m
         return 0, -1, 0
@@ -106,8 +107,11 @@ def test_compiled_check_decides_as_the_full_window_check(pools, case):
 
 
 @settings(max_examples=10, **SETTINGS)
-@given(scenario=st.sampled_from(["random", "mismatch"]), name=st.sampled_from(["predictive", "robust"]),
-       seed=st.integers(0, 2**31 - 1))  # fmt: skip
+@given(
+    scenario=st.sampled_from(["random", "mismatch"]),
+    name=st.sampled_from(["predictive", "robust"]),
+    seed=st.integers(0, 2**31 - 1),
+)
 def test_search_with_the_known_verdict_picks_as_without(pools, scenario, name, seed):
     task, pool = pools[scenario]
     filt = make_filter(name, task, window=60)

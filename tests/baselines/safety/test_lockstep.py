@@ -199,8 +199,9 @@ def test_lockstep_on_a_wide_model_set(pools, set_only):
     task, pool = pools["random"]
     p = task.params
     plants = [p.replace(m=p.m * f, c=p.c * g, d=p.d * e) for f in (0.6, 1.5) for g in (0.6, 1.5) for e in (0.5, 2.0)]
-    loop = la.NominalLoop(task, plants=plants, disturbance_bound=0.4, vertex_dists_only=set_only,
-                          set_margins=(0.95, 0.03))  # fmt: skip
+    loop = la.NominalLoop(
+        task, plants=plants, disturbance_bound=0.4, vertex_dists_only=set_only, set_margins=(0.95, 0.03)
+    )
     rng = np.random.default_rng(3)
     o = pool[rng.choice(pool.shape[0], 200, replace=False)]
     u = rng.uniform(-task.u_max, task.u_max, o.shape[0])
@@ -252,8 +253,10 @@ def test_cached_kernels_decide_as_the_kernels_compiled_in_memory(pools, monkeypa
     got = {}
     for name, kernels in (("cached", cached), ("memory", memory)):
         monkeypatch.setattr(la.compiled, "_NUMBA", dict(kernels))  # the registry the loop reads
-        got[name] = [_same_with_both_kernels(loop, o, u, grid, 80, grid_from_u23=True),
-                     _search(loop, o, grid, 80, None)]  # fmt: skip
+        got[name] = [
+            _same_with_both_kernels(loop, o, u, grid, 80, grid_from_u23=True),
+            _search(loop, o, grid, 80, None),
+        ]
     for f in FIELDS:
         np.testing.assert_array_equal(getattr(got["cached"][0], f), getattr(got["memory"][0], f), err_msg=f)
     np.testing.assert_array_equal(got["cached"][1][0], got["memory"][1][0])

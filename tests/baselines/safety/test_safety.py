@@ -382,8 +382,11 @@ def test_bench_filter_prints_what_it_measured(capsys):
     assert main(["--n", "3", "--episodes", "1", "--seed-base", "10"]) == 0
     out = capsys.readouterr().out
     for name in ("predictive", "robust"):
-        assert re.search(rf"cost at N = 3 \(\w+, window to the horizon\) of the {name} filter: [\d.]+ ms per control "
-                         r"step .* \(filter / env step = \d+x; target <= \d+x\)", out), out  # fmt: skip
+        assert re.search(
+            rf"cost at N = 3 \(\w+, window to the horizon\) of the {name} filter: [\d.]+ ms per control "
+            r"step .* \(filter / env step = \d+x; target <= \d+x\)",
+            out,
+        ), out
     m = re.search(r"random: random agent \+ predictive filter (\d)/1 \(funnel-lin alone (\d)/1\)", out)
     assert m and m.groups() == ("1", "0"), out
     assert "paper: random agent + predictive filter 1/1" in out
@@ -420,8 +423,13 @@ def test_the_published_set_contains_every_episode_the_scenario_draws(name):
 def test_uncertainty_set_arguments_are_checked():
     from funnel_env.scenarios import UncertaintySet
 
-    for kw, name in (({"m": (1.1, 1.2)}, "m"), ({"c": (0.0, 1.0)}, "c"), ({"disturbance_bound": -1.0}, "bound"),
-                     ({"d": "x"}, "d"), ({"l": (0.5, math.inf)}, "l")):  # fmt: skip
+    for kw, name in (
+        ({"m": (1.1, 1.2)}, "m"),
+        ({"c": (0.0, 1.0)}, "c"),
+        ({"disturbance_bound": -1.0}, "bound"),
+        ({"d": "x"}, "d"),
+        ({"l": (0.5, math.inf)}, "l"),
+    ):
         with pytest.raises(ValueError, match=name):
             UncertaintySet(**kw)
 
@@ -511,8 +519,9 @@ def test_robust_filter_rejects_a_torque_one_model_of_the_set_fails(backend):
     r = robust.check(obs, [u23])
     assert r.code[0] == REASONS.index("beta")
     only_good = make_filter("robust", task, backend=backend)
-    only_good.loop.models = only_good.loop.models[[0] + [i for i, m in enumerate(only_good.loop.models)
-                                                         if tuple(m[:3]) == (good.k, good.c, good.d)]]  # fmt: skip
+    only_good.loop.models = only_good.loop.models[
+        [0] + [i for i, m in enumerate(only_good.loop.models) if tuple(m[:3]) == (good.k, good.c, good.d)]
+    ]
     assert only_good.loop.models.shape[0] == 3 and only_good.check(obs, [u23]).code[0] == 0
 
 

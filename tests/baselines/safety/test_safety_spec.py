@@ -96,8 +96,12 @@ def test_the_shipped_agents_cover_every_kind_of_shield():
 def test_filter_kwargs_reach_the_filter_and_the_json_form():
     task = FunnelArmEnv().task
     spec = SafetySpec(filter_name="predictive", filter_kwargs={"window": 7, "search": 0})
-    assert spec.to_dict() == {"residual": None, "residual_bound": None, "filter": "predictive",
-                              "filter_kwargs": {"window": 7, "search": 0}}  # fmt: skip
+    assert spec.to_dict() == {
+        "residual": None,
+        "residual_bound": None,
+        "filter": "predictive",
+        "filter_kwargs": {"window": 7, "search": 0},
+    }
     assert SafetySpec.from_dict(spec.to_dict()) == spec
     filt = spec.build_shield(task).filter
     assert isinstance(filt, PredictiveFilter) and (filt.window, filt.search) == (7, 0)
@@ -150,14 +154,20 @@ def test_wrappers_take_a_spec_or_a_shield_but_not_both_with_keywords():
 @pytest.mark.parametrize(
     ("argv", "line"),
     [
-        (["evaluate", "--policy", "lqr", "--residual-bound", "2"],
-         "funnel-arm evaluate: --residual-bound needs a residual (--residual NAME)"),
-        (["evaluate", "--policy", "lqr", "--residual", "pid"],
-         f"funnel-arm evaluate: --residual must be one of {POLICY_NAMES} (the base policy), got 'pid'"),
-        (["evaluate", "--policy", "lqr", "--residual", "funnel-lin", "--residual-bound", "2000"],
-         "funnel-arm evaluate: --residual-bound must lie in (0, 1000] N m, got 2000.0"),
+        (
+            ["evaluate", "--policy", "lqr", "--residual-bound", "2"],
+            "funnel-arm evaluate: --residual-bound needs a residual (--residual NAME)",
+        ),
+        (
+            ["evaluate", "--policy", "lqr", "--residual", "pid"],
+            f"funnel-arm evaluate: --residual must be one of {POLICY_NAMES} (the base policy), got 'pid'",
+        ),
+        (
+            ["evaluate", "--policy", "lqr", "--residual", "funnel-lin", "--residual-bound", "2000"],
+            "funnel-arm evaluate: --residual-bound must lie in (0, 1000] N m, got 2000.0",
+        ),
     ],
-)  # fmt: skip
+)
 def test_the_cli_messages_name_the_flags(argv, line, capsys):
     assert main(argv) == 2
     assert capsys.readouterr().err == line + "\n"

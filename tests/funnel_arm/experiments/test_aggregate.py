@@ -44,14 +44,33 @@ def _write(path: Path, rows: list[dict], columns) -> None:
 
 
 def _runs_rows() -> list[dict]:
-    rows = [{"algo": "funnel-lin", "seed": None, "scenario": "random", "episodes": 3, "rms_error": REF_RMS,
-             "success_rate": 1.0, "violation_fraction": 0.0}]  # fmt: skip
+    rows = [
+        {
+            "algo": "funnel-lin",
+            "seed": None,
+            "scenario": "random",
+            "episodes": 3,
+            "rms_error": REF_RMS,
+            "success_rate": 1.0,
+            "violation_fraction": 0.0,
+        }
+    ]
     for s in range(5):
         rows.append(
-            {"algo": "ppo", "seed": s, "scenario": "random", "episodes": 3, "rms_error": RMS[s],
-             "success_rate": SUCCESS[s], "violation_fraction": 0.1 * s, "timesteps": 1000, "wall_time_s": 60.0 + s,
-             "time_to_success_steps": None if TTS[s] is None else 100 * TTS[s], "time_to_success_s": TTS[s]}
-        )  # fmt: skip
+            {
+                "algo": "ppo",
+                "seed": s,
+                "scenario": "random",
+                "episodes": 3,
+                "rms_error": RMS[s],
+                "success_rate": SUCCESS[s],
+                "violation_fraction": 0.1 * s,
+                "timesteps": 1000,
+                "wall_time_s": 60.0 + s,
+                "time_to_success_steps": None if TTS[s] is None else 100 * TTS[s],
+                "time_to_success_s": TTS[s],
+            }
+        )
     return rows
 
 
@@ -65,8 +84,16 @@ def hand_made(tmp_path) -> Path:
         for s in seeds:
             for k, v in enumerate((0.01, 0.1, 1.0)):
                 rms = v * (1 + (s or 0))
-                eps.append({"algo": algo, "seed": s, "scenario": "random", "episode_seed": 2_000_000 + k,
-                            "rms_error": rms, "completed": k != 2 or algo == "funnel-lin"})  # fmt: skip
+                eps.append(
+                    {
+                        "algo": algo,
+                        "seed": s,
+                        "scenario": "random",
+                        "episode_seed": 2_000_000 + k,
+                        "rms_error": rms,
+                        "completed": k != 2 or algo == "funnel-lin",
+                    }
+                )
     _write(d / "episodes.csv", eps, ("algo", "seed", "scenario", "episode_seed", "rms_error", "completed"))
     evals = [
         {"algo": "ppo", "seed": s, "timesteps": t, "success_rate": min(1.0, t / 300 + 0.1 * s), "rms_error": 1 / t}
@@ -78,8 +105,11 @@ def hand_made(tmp_path) -> Path:
 
 
 def _get(rows, algo, scenario, metric, estimator):
-    (r,) = [r for r in rows if (r["algo"], r["scenario"], r["metric"], r["estimator"]) == (algo, scenario, metric,
-                                                                                            estimator)]  # fmt: skip
+    (r,) = [
+        r
+        for r in rows
+        if (r["algo"], r["scenario"], r["metric"], r["estimator"]) == (algo, scenario, metric, estimator)
+    ]
     return r
 
 
@@ -139,7 +169,11 @@ def test_aggregate_reproduces_itself_exactly_and_in_place(hand_made, tmp_path, c
     for name in names:
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
     assert {p.name for p in (tmp_path / "a").glob("*.png")} == {
-        "intervals.png", "improvement.png", "profiles.png", "sample_efficiency.png"}  # fmt: skip
+        "intervals.png",
+        "improvement.png",
+        "profiles.png",
+        "sample_efficiency.png",
+    }
     rc, _, err = cli(["aggregate", "--runs-csv", str(tmp_path / "a" / "runs.csv"), "--out", str(tmp_path / "a")])
     assert rc == 0, err
     for name in names:
@@ -164,8 +198,9 @@ def test_compare_runs_of_a_tiny_sweep_then_aggregate_reproduces_it(tmp_path, mak
     from funnel_arm.experiments.sweep import SweepSettings, sweep
 
     hp = make_tiny_hyperparams(tmp_path, "ppo")
-    settings = SweepSettings(timesteps=128, eval_freq=64, checkpoint_freq=64, n_envs=2, hyperparams={"ppo": hp},
-                             eval_episodes=2)  # fmt: skip
+    settings = SweepSettings(
+        timesteps=128, eval_freq=64, checkpoint_freq=64, n_envs=2, hyperparams={"ppo": hp}, eval_episodes=2
+    )
     _, results = sweep(tmp_path / "runs", "ppo,ppo+filter", "0-1", settings, workers=0, progress=None)
     assert all(r.ok for r in results), [r.error for r in results]
     common = ["--episodes-random", "3", "--episodes-mismatch", "2", "--horizon", "0.3", "--workers", "0"]
@@ -175,8 +210,13 @@ def test_compare_runs_of_a_tiny_sweep_then_aggregate_reproduces_it(tmp_path, mak
     with open(res / "runs.csv") as fh:
         runs = list(csv.DictReader(fh))
     assert list(runs[0]) == list(RUNS_COLUMNS)
-    assert {(r["algo"], r["seed"]) for r in runs} == {("funnel-lin", ""), ("ppo", "0"), ("ppo", "1"),
-                                                     ("ppo+filter", "0"), ("ppo+filter", "1")}  # fmt: skip
+    assert {(r["algo"], r["seed"]) for r in runs} == {
+        ("funnel-lin", ""),
+        ("ppo", "0"),
+        ("ppo", "1"),
+        ("ppo+filter", "0"),
+        ("ppo+filter", "1"),
+    }
     assert [r["scenario"] for r in runs[:4]] == ["paper", "long", "random", "mismatch"]
     ppo0 = next(r for r in runs if r["algo"] == "ppo" and r["seed"] == "0" and r["scenario"] == "random")
     assert ppo0["episodes"] == "3" and int(ppo0["timesteps"]) >= 128 and ppo0["run"] == "ppo/seed-0"

@@ -99,8 +99,23 @@ def test_the_attackers_recorded_command_line_names_its_flags():
 @pytest.mark.slow
 def test_attack_command_counts_match_a_recount_of_its_episodes(tmp_path, capsys):
     out = tmp_path / "att"
-    argv = ["attack", "--filter", "predictive", "--adversaries", "adv-push-error", "adv-bang", "--scenarios", "paper",
-            "mismatch", "--episodes-mismatch", "4", "--batch", "3", "--out", str(out)]  # fmt: skip
+    argv = [
+        "attack",
+        "--filter",
+        "predictive",
+        "--adversaries",
+        "adv-push-error",
+        "adv-bang",
+        "--scenarios",
+        "paper",
+        "mismatch",
+        "--episodes-mismatch",
+        "4",
+        "--batch",
+        "3",
+        "--out",
+        str(out),
+    ]
     assert main(argv) == 0
     rows, eps = _read(out / "attack.csv"), _read(out / "episodes.csv")
     assert list(rows[0]) == list(ATTACK_COLUMNS) and list(eps[0]) == list(EPISODE_COLUMNS)
@@ -165,27 +180,75 @@ def test_attack_takes_a_user_adversary_and_a_seed_base(tmp_path, monkeypatch, ca
     monkeypatch.chdir(tmp_path)
     monkeypatch.syspath_prepend(str(tmp_path))
     out = tmp_path / "att"
-    argv = ["attack", "--filter", "threshold", "--adversaries", "user_attacker:make", "adv-push-beta", "--scenarios",
-            "paper", "random", "--episodes-random", "3", "--seed-base", "123", "--out", str(out)]  # fmt: skip
+    argv = [
+        "attack",
+        "--filter",
+        "threshold",
+        "--adversaries",
+        "user_attacker:make",
+        "adv-push-beta",
+        "--scenarios",
+        "paper",
+        "random",
+        "--episodes-random",
+        "3",
+        "--seed-base",
+        "123",
+        "--out",
+        str(out),
+    ]
     assert main(argv) == 0
     eps = _read(out / "episodes.csv")
     mine = [e for e in eps if e["adversary"] == "user_attacker:make"]
     zoo = [e for e in eps if e["adversary"] == "adv-push-beta"]
-    assert [(e["scenario"], e["seed"]) for e in mine] == [("paper", "123"), ("random", "123"), ("random", "124"),
-                                                          ("random", "125")]  # fmt: skip
+    assert [(e["scenario"], e["seed"]) for e in mine] == [
+        ("paper", "123"),
+        ("random", "123"),
+        ("random", "124"),
+        ("random", "125"),
+    ]
     # the user's factory wraps adv-push-beta: the same torques, so the same episodes
     strip = [{k: v for k, v in e.items() if k != "adversary"} for e in mine]
     assert strip == [{k: v for k, v in e.items() if k != "adversary"} for e in zoo]
     assert any(e["intervened_steps"] != "0" for e in mine)
     # a scripted controller in the place of an adversary: (23) keeps paper (which every attacker leaves)
     capsys.readouterr()
-    assert main(["attack", "--filter", "none", "--adversaries", "funnel-lin", "adv-bang", "--scenarios", "paper",
-                 "--out", str(tmp_path / "lin")]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "attack",
+                "--filter",
+                "none",
+                "--adversaries",
+                "funnel-lin",
+                "adv-bang",
+                "--scenarios",
+                "paper",
+                "--out",
+                str(tmp_path / "lin"),
+            ]
+        )
+        == 0
+    )
     lin, bang = _read(tmp_path / "lin" / "episodes.csv")
     assert (lin["adversary"], lin["success"], lin["steps"], bang["success"]) == ("funnel-lin", "1", "300", "0")
     capsys.readouterr()
-    assert main(["attack", "--filter", "none", "--adversaries", "user_attacker:broken", "--scenarios", "paper",
-                 "--out", str(tmp_path / "b")]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "attack",
+                "--filter",
+                "none",
+                "--adversaries",
+                "user_attacker:broken",
+                "--scenarios",
+                "paper",
+                "--out",
+                str(tmp_path / "b"),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip()
     assert "user_attacker:broken" in err and "finite torques" in err and "\n" not in err
     assert not (tmp_path / "b").exists()
@@ -193,8 +256,22 @@ def test_attack_takes_a_user_adversary_and_a_seed_base(tmp_path, monkeypatch, ca
 
 def test_attack_plant_grid_runs_every_corner_of_the_published_box(tmp_path):
     out = tmp_path / "g"
-    argv = ["attack", "--filter", "none", "--adversaries", "adv-push-beta", "--scenarios", "paper", "mismatch",
-            "--plant-grid", "2", "--seed-base", "40", "--out", str(out)]  # fmt: skip
+    argv = [
+        "attack",
+        "--filter",
+        "none",
+        "--adversaries",
+        "adv-push-beta",
+        "--scenarios",
+        "paper",
+        "mismatch",
+        "--plant-grid",
+        "2",
+        "--seed-base",
+        "40",
+        "--out",
+        str(out),
+    ]
     assert main(argv) == 0
     eps = _read(out / "episodes.csv")
     assert [e["seed"] for e in eps] == ["40"] + [str(40 + i) for i in range(8)]
@@ -218,8 +295,22 @@ def test_attack_plant_grid_runs_every_corner_of_the_published_box(tmp_path):
 
 def test_attack_plant_box_narrows_the_grid(tmp_path):
     out = tmp_path / "b"
-    argv = ["attack", "--filter", "none", "--adversaries", "funnel-lin", "--scenarios", "mismatch", "--plant-grid", "3",
-            "--plant-box", "m=1.1:1.2", "d=0.8:0.9", "--out", str(out)]  # fmt: skip
+    argv = [
+        "attack",
+        "--filter",
+        "none",
+        "--adversaries",
+        "funnel-lin",
+        "--scenarios",
+        "mismatch",
+        "--plant-grid",
+        "3",
+        "--plant-box",
+        "m=1.1:1.2",
+        "d=0.8:0.9",
+        "--out",
+        str(out),
+    ]
     assert main(argv) == 0
     plants = [(float(e["plant_m"]), float(e["plant_c"]), float(e["plant_d"])) for e in _read(out / "episodes.csv")]
     assert plants == [(m, c, d) for m in (1.1, 1.15, 1.2) for c in (0.8, 1.0, 1.2) for d in (0.8, 0.85, 0.9)]
@@ -266,8 +357,7 @@ def test_evaluate_takes_every_attacker_by_name(capsys):
     from runner.rollout import resolve_policy, run_episodes
 
     by_name = run_episodes(resolve_policy("adv-learned"), "paper", [2_000_000], record=True).u
-    by_path = run_episodes(resolve_policy(str(ATTACKERS_DIR / "adv-learned.zip")), "paper", [2_000_000],
-                           record=True).u  # fmt: skip
+    by_path = run_episodes(resolve_policy(str(ATTACKERS_DIR / "adv-learned.zip")), "paper", [2_000_000], record=True).u
     assert np.array_equal(by_name, by_path) and np.ptp(by_name) > 0
     assert main(["evaluate", "--policy", "adv-learned", "--episodes", "1", "--no-oracle"]) == 0
     assert capsys.readouterr().out.splitlines()[1].split()[0] == "adv-learned"

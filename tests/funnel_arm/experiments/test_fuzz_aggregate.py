@@ -75,10 +75,13 @@ def side_csv(draw: st.DrawFn, columns: tuple[str, ...], pools: dict[str, list[st
     return text[: draw(st.integers(0, len(text)))] if kind == 5 else text
 
 
-EPISODES = side_csv(("algo", "seed", "scenario", "episode_seed", "rms_error", "completed"),
-                    {**CELL, "episode_seed": ["2000000", "2000001"], "completed": ["True", "False", ""]})  # fmt: skip
-EVALS = side_csv(("algo", "seed", "timesteps", "success_rate", "rms_error"),
-                 {**CELL, "timesteps": ["100", "200", "0", "-5", "x"]})  # fmt: skip
+EPISODES = side_csv(
+    ("algo", "seed", "scenario", "episode_seed", "rms_error", "completed"),
+    {**CELL, "episode_seed": ["2000000", "2000001"], "completed": ["True", "False", ""]},
+)
+EVALS = side_csv(
+    ("algo", "seed", "timesteps", "success_rate", "rms_error"), {**CELL, "timesteps": ["100", "200", "0", "-5", "x"]}
+)
 
 
 @fuzz(60)

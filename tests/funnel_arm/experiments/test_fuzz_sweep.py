@@ -34,7 +34,7 @@ SWEEP_ARGS = argv_of(
         "--algos",
         ["ppo", "sac", "td3", "ppo,sac", "sac+res", "td3+filter", "ppo+res+filter"],
         ["a2c", "ppo,ppo", "", " , ", "sac+filter+res", "ppo+"],
-    ),  # fmt: skip
+    ),
     value("--seeds", ["0", "0-1", "3,5", "0-2,7", " 1 "], ["", "4-2", "-1", "1000000", "a", "1,1", "0-1,1", "0-"]),
     flag("--timesteps", ["64", "128"], ["0", *BAD_INTS]),
     flag("--eval-freq", ["0", "64"], BAD_INTS),

@@ -235,8 +235,9 @@ def test_local_and_ray_sweeps_write_identical_csvs(tmp_path):
 
     from funnel_arm.experiments.executor import ray_runtime_env
 
-    cfg = RobustnessConfig(["lqr", "funnel-lin"], ["dt", "obs_noise", "torque_noise"], ["3"], 3, horizon=1.5,
-                           map_grid=False)  # fmt: skip
+    cfg = RobustnessConfig(
+        ["lqr", "funnel-lin"], ["dt", "obs_noise", "torque_noise"], ["3"], 3, horizon=1.5, map_grid=False
+    )
     run_robustness(cfg, tmp_path / "local", workers=2, progress=None)
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env=ray_runtime_env())
     try:
@@ -255,9 +256,27 @@ def test_an_episode_that_ends_in_a_non_finite_state_is_a_failure_not_a_crash(tmp
 
     from funnel_arm.cli import main
 
-    argv = ["robustness", "--out", str(tmp_path / "rob"), "--policies", "funnel-lin", "--criteria", "mismatch_m",
-            "--levels", "mismatch_m=0.001", "--horizon", "0.2", "--scenario", "mismatch", "--seeds", "4",
-            "--workers", "0", "--no-plots", "--no-map"]  # fmt: skip
+    argv = [
+        "robustness",
+        "--out",
+        str(tmp_path / "rob"),
+        "--policies",
+        "funnel-lin",
+        "--criteria",
+        "mismatch_m",
+        "--levels",
+        "mismatch_m=0.001",
+        "--horizon",
+        "0.2",
+        "--scenario",
+        "mismatch",
+        "--seeds",
+        "4",
+        "--workers",
+        "0",
+        "--no-plots",
+        "--no-map",
+    ]
     assert main(argv) == 0
     with open(tmp_path / "rob" / "robustness.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
@@ -276,9 +295,26 @@ def test_the_mpc_is_swept_like_any_policy(tmp_path):
 
     defaults = default_policies()
     assert {"mpc", "funnel-lin", "mpc-net", "ppo"} <= set(defaults) and "mpc-funnel" not in defaults
-    argv = ["robustness", "--out", str(tmp_path / "rob"), "--policies", "mpc", "funnel-lin", "--criteria",
-            "torque_noise", "--levels", "torque_noise=0,5", "--horizon", "0.3", "--seeds", "2", "--workers", "0",
-            "--no-plots", "--no-map"]  # fmt: skip
+    argv = [
+        "robustness",
+        "--out",
+        str(tmp_path / "rob"),
+        "--policies",
+        "mpc",
+        "funnel-lin",
+        "--criteria",
+        "torque_noise",
+        "--levels",
+        "torque_noise=0,5",
+        "--horizon",
+        "0.3",
+        "--seeds",
+        "2",
+        "--workers",
+        "0",
+        "--no-plots",
+        "--no-map",
+    ]
     assert main(argv) == 0
     with open(tmp_path / "rob" / "robustness.csv", newline="") as fh:
         rows = {(r["policy"], float(r["value"])): r for r in csv.DictReader(fh)}

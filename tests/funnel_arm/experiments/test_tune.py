@@ -224,11 +224,23 @@ def test_a_trial_of_several_seeds_scores_its_worst_seed(tmp_path):
 
 def test_trial_objective_takes_the_worst_run_and_the_slowest_time_to_success():
     runs = [
-        {"value": 0.97, "success_rate": 1.0, "rms_error": 0.03, "wall_time_s": 10.0, "timesteps_done": 100,
-         "time_to_success": {"timesteps": 50, "wall_time_s": 5.0}},
-        {"value": 0.60, "success_rate": 0.65, "rms_error": 0.05, "wall_time_s": 12.5, "timesteps_done": 100,
-         "time_to_success": {"timesteps": 80, "wall_time_s": 9.0}},
-    ]  # fmt: skip
+        {
+            "value": 0.97,
+            "success_rate": 1.0,
+            "rms_error": 0.03,
+            "wall_time_s": 10.0,
+            "timesteps_done": 100,
+            "time_to_success": {"timesteps": 50, "wall_time_s": 5.0},
+        },
+        {
+            "value": 0.60,
+            "success_rate": 0.65,
+            "rms_error": 0.05,
+            "wall_time_s": 12.5,
+            "timesteps_done": 100,
+            "time_to_success": {"timesteps": 80, "wall_time_s": 9.0},
+        },
+    ]
     r = trial_objective(runs)
     assert (r["value"], r["success_rate"], r["rms_error"]) == (0.60, 0.65, 0.05)
     assert r["wall_time_s"] == 22.5 and r["time_to_success"] == {"timesteps": 80, "wall_time_s": 9.0}
