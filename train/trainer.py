@@ -119,15 +119,15 @@ def defer_interrupts(model: Any) -> dict[str, bool]:
     ``"cut"`` becomes True if a :class:`KeyboardInterrupt` still left a step half-way (from elsewhere than a
     signal): the optimizer state is then not trusted for a checkpoint.
     """
-    flag = {"cut": False}
+    cut_state = {"cut": False}
     for _, opt in _optimizers(model):
         if getattr(opt.step, "_funnel_arm_deferred", False):
             continue
-        opt.step = _deferred_step(opt.step, flag)
-    return flag
+        opt.step = _deferred_step(opt.step, cut_state)
+    return cut_state
 
 
-def _deferred_step(step: Callable[..., Any], flag: dict[str, bool]) -> Callable[..., Any]:
+def _deferred_step(step: Callable[..., Any], cut_state: dict[str, bool]) -> Callable[..., Any]:
     def deferred(*args: Any, **kwargs: Any) -> Any:
         if threading.current_thread() is not threading.main_thread():
             return step(*args, **kwargs)
@@ -136,7 +136,7 @@ def _deferred_step(step: Callable[..., Any], flag: dict[str, bool]) -> Callable[
         try:
             result = step(*args, **kwargs)
         except KeyboardInterrupt:
-            flag["cut"] = True
+            cut_state["cut"] = True
             raise
         finally:
             signal.signal(signal.SIGINT, previous)
