@@ -105,6 +105,8 @@ nav:
           - funnel_env.extras: api/funnel_env.extras.md
           - funnel_env.jitcache: api/funnel_env.jitcache.md
           - funnel_env.numerics: api/funnel_env.numerics.md
+          - funnel_env.errors: api/funnel_env.errors.md
+          - funnel_env.checks: api/funnel_env.checks.md
       - baselines:
           - baselines: api/baselines.md
           - baselines.base: api/baselines.base.md
@@ -140,6 +142,7 @@ nav:
       - train:
           - train.trainer: api/train.trainer.md
           - train.callbacks: api/train.callbacks.md
+          - train.run_config: api/train.run_config.md
           - train.runs: api/train.runs.md
           - train.config: api/train.config.md
           - train.sb3_vec: api/train.sb3_vec.md

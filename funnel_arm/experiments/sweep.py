@@ -151,6 +151,8 @@ class RunPlan:
 class SweepSettings:
     """What a sweep sets for every algorithm over its shipped agent's settings (:func:`shipped_settings`).
 
+    Each value is checked by the :class:`~train.run_config.TrainConfig` of the runs it goes into.
+
     Parameters
     ----------
     timesteps, eval_freq, n_envs : int, optional
@@ -161,8 +163,6 @@ class SweepSettings:
         :func:`parse_hyperparams`: a file per algorithm of the sweep or base algorithm (None: the shipped file).
     eval_episodes : int
         Held-out episodes per periodic evaluation.
-
-    Each value is checked by the :class:`~train.run_config.TrainConfig` of the runs it goes into.
     """
 
     timesteps: int | None = None
