@@ -447,8 +447,17 @@ class NetPolicy(Policy):
             return None
         else:
             o = obs
+        a = self._kernel_step(o, check=True)
+        if a is None:
+            return None
+        return a[0] if obs.ndim == 1 else a
+
+    def _kernel_step(self, o: NDArray, check: bool) -> NDArray | None:
+        """The compiled step on the rows ``o`` (updating the per-env state); None if ``check`` and it refused
+        them (a non-finite row or a new episode), with nothing changed."""
         a = np.empty((o.shape[0], 1))
-        if self._step(
+        assert self._step is not None
+        refused = self._step(
             o,
             _KEEP_ARRAY,
             self._x_prev,
@@ -460,11 +469,10 @@ class NetPolicy(Policy):
             self._u_max,
             self._t_end,
             self._normalize,
-            True,
+            check,
             a,
-        ):
-            return None
-        return a[0] if obs.ndim == 1 else a
+        )
+        return None if refused else a
 
     def act(self, obs: ArrayLike) -> NDArray:
         """:meth:`Policy.act`, in one kernel call for finite observations of the known batch size (the same bits)."""
@@ -494,22 +502,7 @@ class NetPolicy(Policy):
             self._x_prev[:] = o[:, _X]
             self._u_prev[:] = u
             return u.copy()
-        a = np.empty((o.shape[0], 1))
-        self._step(
-            o,
-            _KEEP_ARRAY,
-            self._x_prev,
-            self._u_prev,
-            self._t_prev,
-            self._fresh,
-            self.net.packed,
-            self.net.sizes,
-            self._u_max,
-            self._t_end,
-            self._normalize,
-            False,
-            a,
-        )
+        self._kernel_step(o, check=False)
         return self._u_prev.copy()
 
 

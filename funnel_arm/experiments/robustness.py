@@ -112,17 +112,8 @@ MAP_COLUMNS = (
 )
 """Columns of ``map.csv`` (the CPU times as in :data:`CSV_COLUMNS`)."""
 
-_SUMMARY_KEYS = (
-    "episodes",
-    "success_rate",
-    "rms_error",
-    "violation_fraction",
-    "beta_exit_fraction",
-    "max_abs_u",
-    "tv_per_s",
-    "cpu_us_median",
-    "cpu_us_p99",
-)
+_SUMMARY_KEYS = CSV_COLUMNS[CSV_COLUMNS.index("episodes") :]
+"""What a job reports for its level: the metric columns of :data:`CSV_COLUMNS`."""
 
 RATE_SCALE = 10.0
 """Measurement noise: sigma of the measured rates (rad/s) = RATE_SCALE x sigma of the angles (rad)."""
