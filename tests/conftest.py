@@ -26,7 +26,8 @@ def _missing_test_tools() -> dict[str, list[str]]:
         if importlib.util.find_spec(tool) is None:
             pattern = re.compile(rf"^(from|import) {tool}\b", re.M)
             here = Path(__file__).parent
-            missing[tool] = sorted(f.name for f in here.glob("test_*.py") if pattern.search(f.read_text()))
+            found = (f for f in here.rglob("test_*.py") if pattern.search(f.read_text()))
+            missing[tool] = sorted(str(f.relative_to(here)) for f in found)
     return missing
 
 
