@@ -22,7 +22,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--algos",
         default="ppo,sac,td3",
-        help="algorithms, comma-separated; ALGO+res, ALGO+filter, ALGO+res+filter, ALGO+robust, ALGO+res+robust too",
+        help=(
+            "algorithms, comma-separated; ALGO+res, ALGO+filter, ALGO+res+filter, ALGO+robust, ALGO+res+robust, "
+            "ALGO+robust-single too"
+        ),
     )
     parser.add_argument("--seeds", default="0-4", help="training seeds: 0-4, 0,2,5 or 3 (default 0-4)")
     parser.add_argument("--out", required=True, help="sweep directory (OUT/ALGO/seed-S per run)")

@@ -9,7 +9,8 @@ hyperparameter file ``train/hyperparams/ALGO.yml``; evaluation and checkpoint ev
 
 An algorithm may be a safe variant (:data:`SAFE_VARIANTS`): ``ALGO+res`` (a residual on ``funnel-lin``,
 bound 1 N m), ``ALGO+filter`` (behind the predictive safety filter), ``ALGO+res+filter`` (both),
-``ALGO+robust`` (behind the robust filter) or ``ALGO+res+robust``; its
+``ALGO+robust`` (behind the robust filter), ``ALGO+res+robust`` or ``ALGO+robust-single`` (behind the
+robust filter of one backup); its
 directory name replaces ``+`` by ``-`` (``runs/sac-res-filter/seed-0``).
 
 ``OUT`` is locked while a sweep writes it (``.OUT.lock`` beside it, :class:`runner.files.DirLock`): a
@@ -92,13 +93,16 @@ SAFE_VARIANTS: dict[str, SafetySpec] = {
     "+res+filter": SafetySpec(residual="funnel-lin", residual_bound=1.0, filter_name="predictive"),
     "+robust": SafetySpec(filter_name="robust"),
     "+res+robust": SafetySpec(residual="funnel-lin", residual_bound=1.0, filter_name="robust"),
+    "+robust-single": SafetySpec(filter_name="robust-single"),
 }
 """The variants of every algorithm by suffix and the safety each trains behind: plain; a residual on
 ``funnel-lin`` (controller (23)) bounded by 1 N m (the sweep's own setting, which its ``+res`` runs record;
 the shipped ``sac_residual_filtered`` has it too); behind the predictive filter; both; behind the robust
-filter (the shipped ``sac_robust_filtered``'s); the residual behind the robust filter."""
+filter (the shipped ``sac_robust_filtered``'s); the residual behind the robust filter; behind the robust
+filter of one backup, (23) (``robust-single``)."""
 SAFE_SUFFIXES = tuple(SAFE_VARIANTS)
-"""The variants of every algorithm: plain, residual, filtered, both, robust-filtered, residual and robust."""
+"""The variants of every algorithm: plain, residual, filtered, both, robust-filtered, residual and robust,
+robust with one backup."""
 
 
 @dataclass(frozen=True)

@@ -83,6 +83,11 @@ def test_parse_algos_and_dir_names():
     shipped = json.loads((Path(__file__).resolve().parents[3] / "train/agents/sac_robust_filtered.json").read_text())
     assert robust.safety.to_dict() == shipped["safety"] and dir_name(robust.name) == "sac-robust"
     assert algo_of_dir("sac-robust") == "sac+robust"
+    (single,) = parse_algos("sac+robust-single")  # the robust filter of one backup, (23)
+    assert single.safety.to_dict() == {"residual": None, "residual_bound": None, "filter": "robust-single"}
+    assert algo_of_dir(dir_name(single.name)) == "sac+robust-single" and dir_name(single.name) == "sac-robust-single"
+    with pytest.raises(ParamError, match="robust-single"):  # the error lists it among the variants
+        parse_algos("sac+robust-double")
     for bad, words in (("a2c", "unknown algorithm 'a2c'"), ("sac+filter+res", "unknown"), ("ppo,ppo", "twice")):
         with pytest.raises(ParamError, match="^algos: ") as exc:
             parse_algos(bad)
@@ -114,6 +119,10 @@ def test_plan_uses_the_shipped_agents_settings(tmp_path, rl_extra):
     assert shipped_robust["timesteps_total"] != shipped_sac["timesteps_total"]
     assert robust[0].config.timesteps == shipped_robust["timesteps_total"]
     assert robust[1].config.timesteps == shipped_td3["timesteps_total"]
+    # no shipped agent trained behind robust-single: sac's settings, behind that filter
+    (single,) = plan_sweep(tmp_path / "runs", "sac+robust-single", "0")
+    assert single.config.timesteps == shipped_sac["timesteps_total"]
+    assert single.config.safety == SafetySpec(filter_name="robust-single")
     over = plan_sweep(tmp_path / "runs", "td3", "3", SweepSettings(timesteps=500, eval_freq=100, n_envs=2))[0].config
     assert (over.timesteps, over.eval_freq, over.checkpoint_freq, over.n_envs) == (500, 100, 100, 2)
     assert not (tmp_path / "runs").exists()  # planning writes nothing
