@@ -9,7 +9,8 @@ pins the numerics, as the tests do). It loads them with stable-baselines3 and ``
 Observations: 256 rows (one full block of the batched network, so that the block size does not enter), drawn
 with ``numpy.random.default_rng(7)``, scale 2, the first 32 rows times 50 (saturated actions). Agents:
 ``observations`` are normalised with the agent's VecNormalize statistics, then ``model.predict(...,
-deterministic=True)``; the learned attacker (no normalisation) gets them as float32.
+deterministic=True)``; the learned attacker (no normalisation) gets them as float32. An agent trained in the data
+format (no ``converted`` in its JSON, e.g. ``sac_robust_filtered``) has no pickled original and no entry.
 """
 
 from __future__ import annotations

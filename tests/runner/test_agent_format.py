@@ -1,9 +1,9 @@
 """Agent files that cannot run code: weights as data, the pickled format refused, conversion and import once.
 
 A crafted pickle, ``.zip`` entry or checkpoint would create a file when unpickled; it is refused and the file is
-not created. The shipped agents give the actions of their pickled originals (``tests/data/agent_actions.npz``,
-written by ``tests/data/make_agent_actions.py`` from the pickled files), and a freshly trained SB3 agent, a
-plain SB3 ``.zip`` and an rl-baselines3-zoo run folder convert with the same actions.
+not created. The shipped agents converted from pickled files give the actions of their originals
+(``tests/data/agent_actions.npz``, written by ``tests/data/make_agent_actions.py`` from the pickled files), and a
+freshly trained SB3 agent, a plain SB3 ``.zip`` and an rl-baselines3-zoo run folder convert with the same actions.
 """
 
 from __future__ import annotations
@@ -102,17 +102,36 @@ def _rewrite(zpath: Path, change) -> None:
 
 
 # -- the shipped agents ----------------------------------------------------------------------------------------
+def _converted(path: Path) -> bool:
+    """Whether the shipped agent was converted from a pickled original (its JSON records the source files)."""
+    return "converted" in json.loads(path.with_suffix(".json").read_text())
+
+
+CONVERTED = [p for p in ALL_SHIPPED if _converted(p)]
+
+
 @pytest.mark.parametrize("path", ALL_SHIPPED, ids=[p.stem for p in ALL_SHIPPED])
-def test_every_shipped_agent_acts_as_its_pickled_original(path):
+def test_every_shipped_agent_is_data_only(path):
+    assert not is_legacy_sb3_zip(path) and not path.with_suffix(".pkl").exists()
+    with zipfile.ZipFile(path) as zf:  # data only: JSON and .npy arrays
+        assert all(n == "model.json" or (n.startswith("arrays/") and n.endswith(".npy")) for n in zf.namelist())
+
+
+@pytest.mark.parametrize("path", CONVERTED, ids=[p.stem for p in CONVERTED])
+def test_every_converted_agent_acts_as_its_pickled_original(path):
     with np.load(FIXTURE) as f:
         obs, want = f["observations"], f[path.stem]
-    assert not is_legacy_sb3_zip(path) and not path.with_suffix(".pkl").exists()
     agent = load_agent(path)
     x = obs.astype(np.float32) if path == LEARNED_ATTACKER else agent.normalize_obs(obs)
     got = agent.model.predict(x, deterministic=True)[0]  # as the fixture was computed from the pickled files
     assert got.dtype == want.dtype and np.array_equal(got, want)
-    with zipfile.ZipFile(path) as zf:  # data only: JSON and .npy arrays
-        assert all(n == "model.json" or (n.startswith("arrays/") and n.endswith(".npy")) for n in zf.namelist())
+
+
+def test_the_fixture_holds_exactly_the_converted_agents():
+    """An agent trained in the data format has no pickled original: no stale entry for it in the fixture."""
+    with np.load(FIXTURE) as f:
+        assert set(f.files) - {"observations"} == {p.stem for p in CONVERTED}
+    assert len(CONVERTED) >= 6
 
 
 def test_no_pickle_is_shipped():
