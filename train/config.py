@@ -19,6 +19,7 @@ from runner.seeds import ALGOS, ENV_ID
 
 __all__ = [
     "HYPERPARAMS_DIR",
+    "MAX_TIMESTEPS",
     "WRAPPER_PATH",
     "load_hyperparams",
     "read_hyperparams",
@@ -31,6 +32,10 @@ __all__ = [
 HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
 
 WRAPPER_PATH = "train.wrappers.FunnelArmTraining"
+
+MAX_TIMESTEPS = 1_000_000_000
+"""Most environment steps of one training run (``--timesteps`` and a file's ``n_timesteps``; PPO takes about
+eleven days for it at 1000 steps/s)."""
 
 _ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "normalize", "env_wrapper", "noise_type", "noise_std")
 SCHEDULE_KEYS = ("learning_rate", "clip_range")
@@ -158,8 +163,8 @@ def _split(hp: dict[str, Any]) -> dict[str, Any]:
             f"hyperparameters: n_timesteps and n_envs must be integers, got {hp.get('n_timesteps')!r}, "
             f"{hp.get('n_envs')!r}"
         ) from None
-    if n_timesteps < 1:
-        raise ValueError(f"hyperparameters: n_timesteps must be >= 1, got {n_timesteps}")
+    if not 1 <= n_timesteps <= MAX_TIMESTEPS:
+        raise ValueError(f"hyperparameters: n_timesteps must be in [1, {MAX_TIMESTEPS}], got {n_timesteps}")
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     norm = hp.get("normalize", False)

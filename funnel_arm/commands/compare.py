@@ -36,6 +36,7 @@ PARAM_FLAGS = {
     "factory": "--policy",
     "filter_name": "--filter",
     "safety": "--filter/--residual",
+    "timesteps": "--retrain-timesteps",
 }
 """The flags of the library's parameters that are spelled otherwise (the rest: each option's ``dest``)."""
 
@@ -98,8 +99,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--retrain-timesteps", type=int_at_least(1), default=None, help="with --retrain: steps per agent (>= 1)"
     )
     parser.add_argument("--no-plots", action="store_true", help="skip the figures")
-    parser.add_argument("--no-oracle", action="store_true", help="skip the oracle row and rms_over_oracle")
-    parser.add_argument(
+    oracle = parser.add_mutually_exclusive_group()
+    oracle.add_argument("--no-oracle", action="store_true", help="skip the oracle row and rms_over_oracle")
+    oracle.add_argument(
         "--solve-oracle", action="store_true", help="solve the oracle for seeds the shipped results lack (CasADi)"
     )
     parser.add_argument(

@@ -45,8 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--horizon", type=finite_float(0.0), default=None, help="override the scenario's horizon (s, a multiple of dt)"
     )
     parser.add_argument("--out", default=None, help="directory for evaluation.csv, evaluation.json and episodes.csv")
-    parser.add_argument("--no-oracle", action="store_true", help="skip the oracle row and rms_over_oracle")
-    parser.add_argument(
+    oracle = parser.add_mutually_exclusive_group()
+    oracle.add_argument("--no-oracle", action="store_true", help="skip the oracle row and rms_over_oracle")
+    oracle.add_argument(
         "--solve-oracle", action="store_true", help="solve the oracle for seeds the shipped results lack (CasADi)"
     )
     add_shield_arguments(parser)

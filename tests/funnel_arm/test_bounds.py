@@ -74,3 +74,41 @@ def test_the_number_of_training_envs_is_bounded_naming_the_flag(command, tmp_pat
     rc, _, err = cli(argv + (["--algos", "ppo", "--seeds", "0"] if command == "sweep" else []))
     assert_user_error(rc, err, "--n-envs", f"{MAX_ARM_STEPS}")
     assert not list(tmp_path.iterdir())
+
+
+BEYOND_INT64 = "10101010101010101010"
+
+
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["train", "--timesteps", BEYOND_INT64, "--out", "X"], "--timesteps"),
+        (["sweep", "--algos", "sac", "--seeds", "0", "--timesteps", BEYOND_INT64, "--out", "X"], "--timesteps"),
+        (["tune", "--algo", "sac", "--trials", "1", "--timesteps", BEYOND_INT64, "--study-dir", "X"], "--timesteps"),
+        (["compare", "--retrain", "--retrain-timesteps", BEYOND_INT64, "--out", "X"], "--retrain-timesteps"),
+    ],
+    ids=lambda v: " ".join(v) if isinstance(v, list) else v,
+)
+def test_training_steps_are_bounded_naming_the_flag(argv, flag, tmp_path, cli, monkeypatch, rl_extra):
+    """A step count no run could reach (here beyond int64) is refused before a study, run or stage is made."""
+    from train.config import MAX_TIMESTEPS
+
+    monkeypatch.chdir(tmp_path)
+    rc, _, err = cli(argv)
+    assert_user_error(rc, err, flag, f"[1, {MAX_TIMESTEPS}]")
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_hyperparameter_file_beyond_the_step_bound_is_refused(tmp_path):
+    from train.config import MAX_TIMESTEPS, split_hyperparams
+
+    with pytest.raises(ValueError, match=rf"n_timesteps must be in \[1, {MAX_TIMESTEPS}\]"):
+        split_hyperparams({"policy": "MlpPolicy", "n_timesteps": MAX_TIMESTEPS + 1})
+
+
+@pytest.mark.parametrize("command", [["evaluate", "--policy", "lqr"], ["compare"]], ids=["evaluate", "compare"])
+def test_no_oracle_and_solve_oracle_exclude_each_other(command, tmp_path, cli, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rc, _, err = cli([*command, "--no-oracle", "--solve-oracle", "--out", "X"])
+    assert_user_error(rc, err, "--solve-oracle", "--no-oracle")
+    assert not list(tmp_path.iterdir())
