@@ -171,6 +171,11 @@ def run(args: argparse.Namespace) -> int:
                 UserAttacker(a, task)
     if not advs:
         raise ValueError(f"--adversaries: give at least one of {allowed}")
+    if args.learned is not None and LEARNED_ATTACKER_NAME not in advs:
+        raise ValueError(
+            f"--learned is the file of {LEARNED_ATTACKER_NAME}, which is not among --adversaries {advs}: "
+            f"add {LEARNED_ATTACKER_NAME} or leave out --learned"
+        )
     if LEARNED_ATTACKER_NAME in advs and args.train_learned is None:
         from funnel_env.extras import require_extra
 

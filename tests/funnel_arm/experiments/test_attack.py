@@ -324,6 +324,7 @@ def test_attack_plant_box_narrows_the_grid(tmp_path):
         (["--filter", "robust", "--scenarios", "moon"], "--scenarios"),
         (["--filter", "none", "--train-learned", "10"], "--train-learned"),
         (["--filter", "robust", "--learned", "/nonexistent.zip", "--adversaries", "adv-learned"], "--learned"),
+        (["--filter", "none", "--learned", "/nonexistent.zip", "--adversaries", "funnel-lin"], "--learned"),
         (["--filter", "robust", "--seed-base", "-1"], "--seed-base"),
         (["--filter", "robust", "--plant-grid", "1"], "--plant-grid"),
         (["--filter", "robust", "--plant-grid", "21"], "--plant-grid"),
