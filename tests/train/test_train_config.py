@@ -33,8 +33,9 @@ def _train_parser():
     [
         ("algo", "dqn", "must be one of"),
         ("scenario", "moon", "scenario must be one of"),
-        ("timesteps", 0, "integer >= 1"),
-        ("timesteps", 1.5, "integer >= 1"),
+        ("timesteps", 0, "integer in [1, 1000000000]"),
+        ("timesteps", 1.5, "integer in [1, 1000000000]"),
+        ("timesteps", 10**19, "integer in [1, 1000000000]"),
         ("seed", TRAIN_SEED_LIMIT, f"[0, {TRAIN_SEED_LIMIT})"),
         ("seed", True, "integer"),
         ("n_envs", 0, "integer in [1, "),
