@@ -15,11 +15,13 @@ import math
 from pathlib import Path
 from typing import Any
 
+from funnel_env.errors import ParamError
 from runner.seeds import ALGOS, ENV_ID
 
 __all__ = [
     "HYPERPARAMS_DIR",
     "MAX_TIMESTEPS",
+    "check_timesteps",
     "WRAPPER_PATH",
     "load_hyperparams",
     "read_hyperparams",
@@ -36,6 +38,20 @@ WRAPPER_PATH = "train.wrappers.FunnelArmTraining"
 MAX_TIMESTEPS = 1_000_000_000
 """Most environment steps of one training run (``--timesteps`` and a file's ``n_timesteps``; PPO takes about
 eleven days for it at 1000 steps/s)."""
+
+
+def check_timesteps(timesteps: Any) -> int:
+    """``timesteps`` if it is an integer in ``[1, MAX_TIMESTEPS]``.
+
+    Raises
+    ------
+    ParamError
+        Naming ``timesteps`` otherwise.
+    """
+    if isinstance(timesteps, bool) or not isinstance(timesteps, int) or not 1 <= timesteps <= MAX_TIMESTEPS:
+        raise ParamError("timesteps", f"{{param}} must be an integer in [1, {MAX_TIMESTEPS}], got {timesteps!r}")
+    return timesteps
+
 
 _ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "normalize", "env_wrapper", "noise_type", "noise_std")
 SCHEDULE_KEYS = ("learning_rate", "clip_range")

@@ -32,7 +32,7 @@ from baselines.safety.spec import SafetySpec
 from funnel_env.errors import PARAM, ParamError
 from funnel_env.vector import MAX_ARM_STEPS
 from runner.seeds import ALGOS, ENV_ID, TRAIN_SEED_LIMIT
-from train.config import HYPERPARAMS_DIR, MAX_TIMESTEPS, SCHEDULE_KEYS, read_hyperparams, split_hyperparams
+from train.config import HYPERPARAMS_DIR, SCHEDULE_KEYS, check_timesteps, read_hyperparams, split_hyperparams
 
 __all__ = [
     "COMMAND_PARAMS",
@@ -176,13 +176,6 @@ def _int_at_least(name: str, v: Any, lo: int, optional: bool = False) -> None:
         raise ParamError(name, f"{{param}} must be an integer >= {lo}, got {v!r}")
 
 
-def _check_timesteps(v: Any, optional: bool = False) -> None:
-    if optional and v is None:
-        return
-    if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= MAX_TIMESTEPS:
-        raise ParamError("timesteps", f"{{param}} must be an integer in [1, {MAX_TIMESTEPS}], got {v!r}")
-
-
 @dataclass(frozen=True)
 class TrainConfig:
     """One training run's settings, checked when made (every field; the hyperparameter file read once).
@@ -193,7 +186,7 @@ class TrainConfig:
     scenario : str
         Training scenario (episodes drawn from seeds below :data:`runner.seeds.TRAIN_SEED_LIMIT`).
     timesteps : int, optional
-        Total environment steps, in ``[1, MAX_TIMESTEPS]`` (default: the file's ``n_timesteps``).
+        Total environment steps, in ``[1, train.config.MAX_TIMESTEPS]`` (default: the file's ``n_timesteps``).
     seed : int
         ``0 <= seed < TRAIN_SEED_LIMIT``; sub-environment ``i`` is seeded with ``seed + i``.
     n_envs : int, optional
@@ -246,7 +239,8 @@ class TrainConfig:
         _int_at_least("eval_freq", self.eval_freq, 0)
         _int_at_least("eval_episodes", self.eval_episodes, 1)
         _int_at_least("checkpoint_freq", self.checkpoint_freq, 0)
-        _check_timesteps(self.timesteps, optional=True)
+        if self.timesteps is not None:
+            check_timesteps(self.timesteps)
         if self.n_envs is not None and (
             isinstance(self.n_envs, bool) or not isinstance(self.n_envs, int) or not 1 <= self.n_envs <= MAX_ARM_STEPS
         ):

@@ -54,7 +54,7 @@ from typing import Any
 
 from funnel_env.errors import ParamError
 from runner.seeds import ALGOS, ENV_ID, TRAIN_SEED_LIMIT
-from train.config import MAX_TIMESTEPS, load_hyperparams, parse_kwargs_string
+from train.config import check_timesteps, load_hyperparams, parse_kwargs_string
 from train.run_config import MultiParamError, option
 
 __all__ = [
@@ -196,7 +196,7 @@ class TuneConfig:
     trials : int
         Finished (complete or pruned) trials the study runs to, in total.
     timesteps : int
-        Training steps of each trial, in ``[1, MAX_TIMESTEPS]``.
+        Training steps of each trial, in ``[1, train.config.MAX_TIMESTEPS]``.
     study_dir : Path
         Directory of ``study.db``, ``trials/``, ``trials.csv`` and ``best.yml``.
     scenario : str
@@ -252,12 +252,7 @@ class TuneConfig:
             raise ParamError(
                 "seeds_per_trial", f"{{param}} must be in [1, {MAX_SEEDS_PER_TRIAL}], got {self.seeds_per_trial!r}"
             )
-        if isinstance(self.timesteps, bool) or not (
-            isinstance(self.timesteps, int) and 1 <= self.timesteps <= MAX_TIMESTEPS
-        ):
-            raise ParamError(
-                "timesteps", f"{{param}} must be an integer in [1, {MAX_TIMESTEPS}], got {self.timesteps!r}"
-            )
+        check_timesteps(self.timesteps)
         if self.evaluations > self.timesteps:
             raise MultiParamError(
                 "evaluations",
