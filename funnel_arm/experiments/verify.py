@@ -206,7 +206,7 @@ def _compare_rows(scenarios: tuple[str, ...]) -> Callable[[Path], Path]:
         from funnel_arm.experiments.compare import CompareConfig, compare
         from runner.agents import AGENTS_DIR
 
-        agents = [AGENTS_DIR / f"{n}.zip" for n in ("sac_robust_filtered", "sac_filtered", "sac_residual_filtered")]
+        agents = [AGENTS_DIR / f"{n}.zip" for n in ("sac_robust_filtered", "sac_filtered", "sac_residual_filtered", "ppo_robust_filtered")]
         compare(CompareConfig(("funnel-lin",), tuple(agents), tuple(scenarios)), work / "compare")
         return work / "compare" / "benchmark.csv"
 
@@ -296,7 +296,8 @@ SAMPLES: tuple[Sample, ...] = (
         ("policy", "scenario"),
         _compare_rows(("paper",)),
         "funnel-arm compare --out results --agents train/agents/sac_robust_filtered.zip "
-        "train/agents/sac_filtered.zip train/agents/sac_residual_filtered.zip --policies funnel-lin",
+        "train/agents/sac_filtered.zip train/agents/sac_residual_filtered.zip train/agents/ppo_robust_filtered.zip "
+        "--policies funnel-lin",
         quick=True,
     ),
     Sample(

@@ -80,6 +80,8 @@ def test_a_shipped_agent_meets_the_bar_on_paper(rl_extra):
     results = {z.stem: run_episodes(resolve_policy(str(z)), "paper", [0]).episodes[0] for z in agents}
     passed = [n for n, ep in results.items() if ep["success"] and ep["violations"] == 0 and ep["min_beta_margin"] > 0]
     assert "sac" in passed, results
+    shielded = {n for n in results if n.endswith("_filtered")}  # every agent behind a shield keeps them
+    assert {"sac_robust_filtered", "ppo_robust_filtered"} <= shielded and shielded <= set(passed), results
 
 
 @pytest.mark.slow
