@@ -206,7 +206,8 @@ def _compare_rows(scenarios: tuple[str, ...]) -> Callable[[Path], Path]:
         from funnel_arm.experiments.compare import CompareConfig, compare
         from runner.agents import AGENTS_DIR
 
-        agents = [AGENTS_DIR / f"{n}.zip" for n in ("sac_robust_filtered", "sac_filtered", "sac_residual_filtered", "ppo_robust_filtered")]
+        names = ("sac_robust_filtered", "sac_filtered", "sac_residual_filtered", "ppo_robust_filtered")
+        agents = [AGENTS_DIR / f"{n}.zip" for n in names]
         compare(CompareConfig(("funnel-lin",), tuple(agents), tuple(scenarios)), work / "compare")
         return work / "compare" / "benchmark.csv"
 
