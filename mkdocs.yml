@@ -80,6 +80,7 @@ nav:
   - Results over seeds:
       - Sweeps and statistics: results.md
       - Seed results: results-seeds.md
+      - "Seed results: the robust filter": results-seeds-robust.md
   - Tuning:
       - Tuning hyperparameters: tuning.md
       - Tuning studies: tuning-studies.md

@@ -40,7 +40,9 @@ __all__ = [
     "HyperparamError",
     "MultiParamError",
     "ResolvedRun",
+    "MAX_INTERVENTION_PENALTY",
     "TrainConfig",
+    "check_intervention_penalty",
     "check_seed",
     "option",
 ]
@@ -60,11 +62,27 @@ COMMAND_PARAMS = (
     "residual",
     "residual_bound",
     "filter",
+    "intervention_penalty",
     "resume",
     "no_progress",
 )
 """The parameters of ``funnel-arm train`` in the order :meth:`TrainConfig.to_command` writes them, named as the
 command's parser names them (its options' ``dest``); each is written as its option, :func:`option`."""
+
+
+MAX_INTERVENTION_PENALTY = 100.0
+"""The largest intervention penalty (twice the environment's default termination penalty)."""
+
+
+def check_intervention_penalty(value: Any) -> float:
+    """``value`` as a float in [0, :data:`MAX_INTERVENTION_PENALTY`]; a ParamError naming ``intervention_penalty``."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or not 0.0 <= value <= MAX_INTERVENTION_PENALTY:
+        raise ParamError(
+            "intervention_penalty",
+            f"{{param}} must be a number in [0, {MAX_INTERVENTION_PENALTY:g}], got {value!r}",
+        )
+    return float(value)
 
 
 def option(param: str) -> str:
@@ -205,6 +223,10 @@ class TrainConfig:
     safety : SafetySpec
         A residual and/or a safety filter to train behind (:class:`baselines.safety.SafetySpec`); the run's
         JSON records it under ``safety``.
+    intervention_penalty : float
+        In [0, :data:`MAX_INTERVENTION_PENALTY`], only with a shield: the reward is lowered by this times the
+        torque the shield changed over u_max (:class:`train.safe_vec.SafeVecEnv`); the run's JSON records it when
+        it is not 0.
 
     Raises
     ------
@@ -226,6 +248,7 @@ class TrainConfig:
     checkpoint_freq: int = 10_000
     env_overrides: dict[str, Any] = field(default_factory=dict)
     safety: SafetySpec = field(default_factory=SafetySpec)
+    intervention_penalty: float = 0.0
     run: ResolvedRun = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -260,6 +283,9 @@ class TrainConfig:
             raise ParamError(
                 "safety", f"{{param}} must be a baselines.safety.SafetySpec, got {type(self.safety).__name__}"
             )
+        object.__setattr__(self, "intervention_penalty", check_intervention_penalty(self.intervention_penalty))
+        if self.intervention_penalty and not self.safety:
+            raise ParamError("intervention_penalty", "{param} needs a residual or a safety filter to penalise")
         object.__setattr__(self, "run", self._resolve())
 
     def _resolve(self) -> ResolvedRun:
@@ -304,7 +330,12 @@ class TrainConfig:
             "n_envs": self.run.n_envs,
             "env_kwargs": self.run.env_kwargs,
             "safety": self.safety.to_dict(),
+            "intervention_penalty": self.intervention_penalty,
         }
+
+    def penalty_dict(self) -> dict[str, float]:
+        """``{"intervention_penalty": w}`` for a run with one, else ``{}`` (the run's JSON entry)."""
+        return {"intervention_penalty": self.intervention_penalty} if self.intervention_penalty else {}
 
     def to_command(self, out: str | Path, resume: bool = False) -> str:
         """The ``funnel-arm train`` command line that trains this run into ``out`` (without a progress bar).
@@ -328,6 +359,7 @@ class TrainConfig:
             "residual": self.safety.residual,
             "residual_bound": repr(float(self.safety.residual_bound)) if self.safety.residual else None,
             "filter": self.safety.filter_name,
+            "intervention_penalty": repr(self.intervention_penalty) if self.intervention_penalty else None,
             "resume": resume or None,
             "no_progress": True,
         }

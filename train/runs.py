@@ -115,7 +115,7 @@ def lock_run_dir(directory: str | Path, param: str = "out") -> Iterator[DirLock]
         lock.release()
 
 
-RUN_IDENTITY = ("algo", "seed", "scenario", "n_envs", "env_kwargs", "safety")
+RUN_IDENTITY = ("algo", "seed", "scenario", "n_envs", "env_kwargs", "safety", "intervention_penalty")
 """The keys of a run's description (``model.json``, ``checkpoint/state.json``) that identify the run: a resumed
 run, a sweep's plan and a retraining must agree on them."""
 
@@ -123,12 +123,15 @@ run, a sweep's plan and a retraining must agree on them."""
 def identity_mismatch(doc: dict[str, Any], want: dict[str, Any]) -> tuple[str, Any, Any] | None:
     """The first :data:`RUN_IDENTITY` key on which ``doc`` and ``want`` differ, as ``(key, doc's, want's)``.
 
-    A missing ``safety`` is the empty one (runs written before safety existed). Returns None if they agree.
+    A missing ``safety`` is the empty one (runs written before safety existed), a missing
+    ``intervention_penalty`` 0 (it is written only when it is not). Returns None if they agree.
     """
     for k in RUN_IDENTITY:
         got, wanted = doc.get(k), want.get(k)
         if k == "safety":
             got, wanted = got or {}, wanted or {}
+        elif k == "intervention_penalty":
+            got, wanted = got or 0.0, wanted or 0.0
         if got != wanted:
             return k, doc.get(k), want.get(k)
     return None
@@ -147,7 +150,7 @@ def read_retrain_config(zpath: Path) -> dict[str, Any]:
         meta = json.loads(jpath.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{jpath}: cannot read the agent description ({exc})") from None
-    need = (*(k for k in RUN_IDENTITY if k != "safety"), "timesteps_total", "hyperparams")
+    need = (*(k for k in RUN_IDENTITY if k not in ("safety", "intervention_penalty")), "timesteps_total", "hyperparams")
     missing = [k for k in need if not isinstance(meta, dict) or k not in meta]
     if missing:
         raise ValueError(f"{jpath}: cannot retrain, the description lacks {', '.join(missing)}")

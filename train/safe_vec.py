@@ -19,6 +19,11 @@ residual, ``Box(-1, 1)``, so the warm-up actions are random residuals on the bas
 
 Put ``VecNormalize`` *outside* (``VecNormalize(SafeVecEnv(...))``): the shield needs the raw observation.
 Each step's info dict gets the shield's keys (:mod:`baselines.safety`) as plain Python values.
+
+With ``intervention_penalty=w > 0`` the reward of each step is lowered by ``w |u_applied - u_agent| / u_max``,
+the torque the shield changed (the residual's bound and the filter's replacement), so an off-policy agent, whose
+buffer holds the action it proposed, learns what a replaced action costs instead of the value of the torque
+that replaced it. The info dict then holds ``intervention_penalty``, the amount taken off.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 
 from baselines.safety import SafetySpec, Shield
 from baselines.safety.wrappers import resolve_shield
+from train.run_config import check_intervention_penalty
 
 __all__ = ["SafeVecEnv", "zero_init_action_output"]
 
@@ -46,11 +52,14 @@ class SafeVecEnv(VecEnvWrapper):
         A built shield (checked against the env's task: another ``dt`` is a ValueError naming dt) or a spec.
     residual, residual_bound, filter_name, **filter_kwargs
         The fields of a :class:`~baselines.safety.SafetySpec` (when ``shield`` is None).
+    intervention_penalty : float
+        ``w`` of the reward's intervention term (module docstring), finite and in [0,
+        :data:`train.run_config.MAX_INTERVENTION_PENALTY`]; 0 (the default) leaves the reward as it is.
 
     Raises
     ------
     ValueError
-        ``venv`` normalises observations, or a shield argument is invalid.
+        ``venv`` normalises observations, or a shield argument or ``intervention_penalty`` is invalid.
     """
 
     def __init__(
@@ -60,8 +69,10 @@ class SafeVecEnv(VecEnvWrapper):
         residual: str | None = None,
         residual_bound: float | None = None,
         filter_name: str | None = None,
+        intervention_penalty: float = 0.0,
         **filter_kwargs: Any,
     ) -> None:
+        self.intervention_penalty = check_intervention_penalty(intervention_penalty)
         v: Any = venv
         while v is not None:
             if isinstance(v, VecNormalize):
@@ -97,6 +108,11 @@ class SafeVecEnv(VecEnvWrapper):
     def step_wait(self) -> VecEnvStepReturn:
         """Step; each info dict gets the shield's keys for the step it made (also on the step that ended an episode)."""
         obs, rew, dones, infos = self.venv.step_wait()
+        if self.intervention_penalty:
+            u_max = self.shield.task.u_max
+            cut = self.intervention_penalty * np.abs(self._extra["u_applied"] - self._extra["u_agent"]) / u_max
+            rew = np.asarray(rew) - cut.astype(np.asarray(rew).dtype, copy=False)
+            self._extra = {**self._extra, "intervention_penalty": cut}
         cols = {k: v.tolist() for k, v in self._extra.items()}
         for i, info in enumerate(infos):
             if "u_applied" in info:

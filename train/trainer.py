@@ -75,20 +75,27 @@ __all__ = [
 
 
 # -- environments ------------------------------------------------------------------------------------
-def make_train_env(n_envs: int, seed: int, env_kwargs: dict[str, Any], safety: SafetySpec | None = None) -> Any:
+def make_train_env(
+    n_envs: int,
+    seed: int,
+    env_kwargs: dict[str, Any],
+    safety: SafetySpec | None = None,
+    intervention_penalty: float = 0.0,
+) -> Any:
     """The training VecEnv (with episode statistics): the one place that picks the implementation.
 
     ``n_envs > 1`` uses the package's native batched env (:func:`train.sb3_vec.make_sb3_vec_env`)
     when it exists; otherwise (and for one env) SB3's ``DummyVecEnv`` over ``gym.make``. Sub-environment
     ``i`` is seeded with ``seed + i``. With ``safety`` (a :class:`~baselines.safety.SafetySpec`) the env is wrapped in
     :class:`train.safe_vec.SafeVecEnv`: every action the algorithm sends, its random warm-up included,
-    goes through the residual and the filter.
+    goes through the residual and the filter, and ``intervention_penalty`` (checked by
+    :class:`~train.run_config.TrainConfig`) is the reward's intervention term.
     """
     venv = _raw_train_env(n_envs, seed, env_kwargs)
     if safety:
         from train.safe_vec import SafeVecEnv
 
-        venv = SafeVecEnv(venv, safety)
+        venv = SafeVecEnv(venv, safety, intervention_penalty=intervention_penalty)
     return venv
 
 
@@ -264,7 +271,7 @@ def train(
         fresh = resume and not_started(Path(out))
         out = check_run_dir(out, resume)
         resume = resume and not fresh
-        venv = make_train_env(run.n_envs, cfg.seed, run.env_kwargs, cfg.safety)
+        venv = make_train_env(run.n_envs, cfg.seed, run.env_kwargs, cfg.safety, cfg.intervention_penalty)
         state = _initial_state(cfg)
         started = time.time()
         if resume:
@@ -307,6 +314,7 @@ def _initial_state(cfg: TrainConfig) -> dict[str, Any]:
         "normalize": run.hp["normalize"],
         "env_kwargs": run.env_kwargs,
         "safety": cfg.safety.to_dict(),
+        **cfg.penalty_dict(),
         "training_violations": {k: 0 for k in VIOLATION_KEYS},
         "time_to_success": None,
     }

@@ -56,6 +56,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="a zoo-format YAML for one algorithm (or a base algorithm and its variants); repeatable",
     )
     parser.add_argument(
+        "--intervention-penalty",
+        type=float,
+        default=0.0,
+        metavar="W",
+        help="the safe variants' reward is lowered by W |u_applied - u_agent| / u_max (default 0)",
+    )
+    parser.add_argument(
         "--workers", type=int_at_least(0), default=None, help="local worker processes (default: the cores)"
     )
     parser.add_argument("--ray-address", default=None, help="train on the Ray cluster at ADDR (default: $RAY_ADDRESS)")
@@ -76,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
         n_envs=args.n_envs,
         hyperparams=parse_hyperparams(args.hyperparams, algos),
         eval_episodes=args.eval_episodes,
+        intervention_penalty=args.intervention_penalty,
     )
     try:
         plans, results = sweep(args.out, algos, seeds, settings, workers=args.workers, ray_address=args.ray_address)

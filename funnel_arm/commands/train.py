@@ -76,6 +76,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--filter", default=None, choices=tuple(_filter_names()), help="train behind this safety filter"
     )
+    parser.add_argument(
+        "--intervention-penalty",
+        type=float,
+        default=0.0,
+        metavar="W",
+        help="lower the reward by W |u_applied - u_agent| / u_max, the torque the shield changed (default 0)",
+    )
 
 
 def parse_env_kwargs(items: list[str]) -> dict[str, Any]:
@@ -119,6 +126,7 @@ def config_of(args: argparse.Namespace) -> TrainConfig:
         checkpoint_freq=args.checkpoint_freq,
         env_overrides=env_overrides,
         safety=safety,
+        intervention_penalty=args.intervention_penalty,
     )
 
 

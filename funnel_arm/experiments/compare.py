@@ -108,6 +108,7 @@ def retrain_agents(agents: list[Path], out: Path, timesteps: int | None = None) 
             hyperparams=str(hp_file),
             env_overrides={k: v for k, v in meta["env_kwargs"].items() if k != "scenario"},
             safety=SafetySpec.from_dict(meta.get("safety")),
+            intervention_penalty=meta.get("intervention_penalty", 0.0),
         )
         runs.append((name, cfg))
     fresh = []

@@ -47,7 +47,13 @@ from funnel_env.errors import ParamError
 from runner.agents import AGENTS_DIR, shipped_agents
 from runner.files import write_csv
 from runner.seeds import ALGOS, TRAIN_SEED_LIMIT
-from train.run_config import EnvKwargsError, HyperparamError, MultiParamError, TrainConfig, option
+from train.run_config import (
+    EnvKwargsError,
+    HyperparamError,
+    MultiParamError,
+    TrainConfig,
+    option,
+)
 from train.runs import identity_mismatch, lock_run_dir
 
 __all__ = [
@@ -167,6 +173,9 @@ class SweepSettings:
         :func:`parse_hyperparams`: a file per algorithm of the sweep or base algorithm (None: the shipped file).
     eval_episodes : int
         Held-out episodes per periodic evaluation.
+    intervention_penalty : float
+        The reward's intervention term of the safe variants' runs (:class:`~train.run_config.TrainConfig`); the
+        plain algorithms of the sweep have none. Not 0 only with a safe variant among the algorithms.
     """
 
     timesteps: int | None = None
@@ -175,6 +184,7 @@ class SweepSettings:
     n_envs: int | None = None
     hyperparams: Mapping[str, Path] = field(default_factory=dict)
     eval_episodes: int = 20
+    intervention_penalty: float = 0.0
 
 
 MAX_SWEEP_SEEDS = 1000
@@ -305,13 +315,16 @@ def algo_of_dir(name: str) -> str | None:
 
 
 def shipped_settings(
-    base: str, agents_dir: str | Path = AGENTS_DIR, safety: SafetySpec | None = None
+    base: str,
+    agents_dir: str | Path = AGENTS_DIR,
+    safety: SafetySpec | None = None,
+    intervention_penalty: float = 0.0,
 ) -> dict[str, Any]:
     """The training settings of the shipped agent of ``base``: scenario, timesteps, n_envs, eval/checkpoint freq.
 
-    With a safe variant's ``safety``, those of the shipped agent trained with the same base algorithm and the
-    same safety configuration where there is one (``sac+robust``: ``sac_robust_filtered.json``), else the
-    base algorithm's (``BASE.json``).
+    With a safe variant's ``safety``, those of the shipped agent trained with the same base algorithm, the
+    same safety configuration and the same ``intervention_penalty`` where there is one (``sac+res+robust``
+    with penalty 1: ``sac_robust_filtered.json``), else the base algorithm's (``BASE.json``).
 
     Raises
     ------
@@ -326,7 +339,8 @@ def shipped_settings(
                 doc = json.loads(cand.read_text())
             except (OSError, ValueError):
                 continue
-            if isinstance(doc, dict) and doc.get("algo") == base and doc.get("safety") == want:
+            same = isinstance(doc, dict) and doc.get("algo") == base and doc.get("safety") == want
+            if same and doc.get("intervention_penalty", 0.0) == intervention_penalty:
                 path = cand
                 break
     try:
@@ -427,6 +441,10 @@ def plan_sweep(
     root = Path(out).expanduser().absolute()
     if root.exists() and not root.is_dir():
         raise ParamError("out", f"{{param}}: {root} is a file, not a directory")
+    if settings.intervention_penalty and not any(spec.safety for spec in algos):
+        raise ParamError(
+            "intervention_penalty", "{param} needs a safe variant in {param:algos} (ALGO+robust, ALGO+filter, ...)"
+        )
     plans: list[RunPlan] = []
     for spec in algos:
         base = _algo_config(spec, settings, seeds[0] if seeds else 0, agents_dir)
@@ -440,7 +458,8 @@ def plan_sweep(
 
 def _algo_config(spec: AlgoSpec, settings: SweepSettings, seed: int, agents_dir: str | Path) -> TrainConfig:
     """The training configuration of ``spec``'s runs (of ``seed``): the shipped agent's settings and ``settings``."""
-    shipped = shipped_settings(spec.base, agents_dir, spec.safety)
+    penalty = settings.intervention_penalty if spec.safety else 0.0
+    shipped = shipped_settings(spec.base, agents_dir, spec.safety, penalty)
     hp_path = settings.hyperparams.get(spec.name, settings.hyperparams.get(spec.base))
     eval_freq = settings.eval_freq if settings.eval_freq is not None else shipped["eval_freq"]
     ckpt_freq = settings.checkpoint_freq
@@ -458,6 +477,7 @@ def _algo_config(spec: AlgoSpec, settings: SweepSettings, seed: int, agents_dir:
             eval_episodes=settings.eval_episodes,
             checkpoint_freq=ckpt_freq,
             safety=spec.safety,
+            intervention_penalty=penalty,
         )
     except HyperparamError as exc:
         raise ParamError("hyperparams", f"{{param}} {exc.file}: {exc.reason}") from None

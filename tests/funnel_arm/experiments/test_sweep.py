@@ -79,10 +79,11 @@ def test_parse_algos_and_dir_names():
     assert [dir_name(s.name) for s in specs] == ["ppo", "sac-res", "td3-filter", "sac-res-filter"]
     assert all(algo_of_dir(dir_name(s.name)) == s.name for s in specs)
     assert algo_of_dir("sac+res") is None and algo_of_dir("a2c") is None
-    (robust,) = parse_algos("sac+robust")  # the shipped sac_robust_filtered's safety
+    (robust, res_robust) = parse_algos("sac+robust,sac+res+robust")
     shipped = json.loads((Path(__file__).resolve().parents[3] / "train/agents/sac_robust_filtered.json").read_text())
-    assert robust.safety.to_dict() == shipped["safety"] and dir_name(robust.name) == "sac-robust"
-    assert algo_of_dir("sac-robust") == "sac+robust"
+    assert res_robust.safety.to_dict() == shipped["safety"]  # the shipped sac_robust_filtered's shield
+    assert robust.safety.to_dict() == {"residual": None, "residual_bound": None, "filter": "robust"}
+    assert dir_name(robust.name) == "sac-robust" and algo_of_dir("sac-robust") == "sac+robust"
     (single,) = parse_algos("sac+robust-single")  # the robust filter of one backup, (23)
     assert single.safety.to_dict() == {"residual": None, "residual_bound": None, "filter": "robust-single"}
     assert algo_of_dir(dir_name(single.name)) == "sac+robust-single" and dir_name(single.name) == "sac-robust-single"
@@ -111,14 +112,30 @@ def test_plan_uses_the_shipped_agents_settings(tmp_path, rl_extra):
     assert (ppo.eval_freq, ppo.checkpoint_freq, sac.eval_freq, sac.checkpoint_freq) == (10_000,) * 4
     assert sac.safety == SafetySpec("funnel-lin", 1.0, "predictive") and (ppo.seed, sac.seed) == (0, 1)
     assert plans[3].out == str((tmp_path / "runs" / "sac-res-filter" / "seed-1").absolute())
-    # a variant trains as the shipped agent of that variant where there is one (sac_robust_filtered: 180k steps),
-    # else as its base algorithm's (td3+robust: td3's)
-    robust = plan_sweep(tmp_path / "runs", "sac+robust,td3+robust", "0")
-    shipped_robust = json.loads((Path("train/agents") / "sac_robust_filtered.json").read_text())
-    shipped_td3 = json.loads((Path("train/agents") / "td3.json").read_text())
-    assert shipped_robust["timesteps_total"] != shipped_sac["timesteps_total"]
-    assert robust[0].config.timesteps == shipped_robust["timesteps_total"]
-    assert robust[1].config.timesteps == shipped_td3["timesteps_total"]
+    # a variant trains as the shipped agent of that variant where there is one (same safety and intervention
+    # penalty), else as its base algorithm's (td3+robust: td3's)
+    agents = tmp_path / "agents"
+    agents.mkdir()
+    for name in ("ppo", "sac", "td3"):
+        (agents / f"{name}.json").write_text((Path("train/agents") / f"{name}.json").read_text())
+        (agents / f"{name}.zip").touch()
+    shipped_td3 = json.loads((agents / "td3.json").read_text())
+    robust_doc = {**shipped_sac, "timesteps_total": 123_000, "safety": SafetySpec(filter_name="robust").to_dict()}
+    (agents / "sac_robust_filtered.zip").touch()
+    (agents / "sac_robust_filtered.json").write_text(json.dumps(robust_doc))
+    robust = plan_sweep(tmp_path / "runs", "sac+robust,td3+robust", "0", agents_dir=agents)
+    assert [p.config.timesteps for p in robust] == [123_000, shipped_td3["timesteps_total"]]
+    # trained with an intervention penalty: a sweep with that penalty takes its settings, one without does not
+    (agents / "sac_robust_filtered.json").write_text(json.dumps({**robust_doc, "intervention_penalty": 1.5}))
+    (plain,) = plan_sweep(tmp_path / "runs", "sac+robust", "0", agents_dir=agents)
+    assert (plain.config.timesteps, plain.config.intervention_penalty) == (shipped_sac["timesteps_total"], 0.0)
+    penalised = plan_sweep(tmp_path / "runs", "sac,sac+robust", "0", SweepSettings(intervention_penalty=1.5), agents)
+    assert [p.config.intervention_penalty for p in penalised] == [0.0, 1.5]  # the plain algorithm has none
+    assert penalised[1].config.timesteps == 123_000 and "--intervention-penalty 1.5" in penalised[1].config.to_command(
+        "r"
+    )
+    with pytest.raises(ParamError, match="^intervention_penalty needs a safe variant in algos"):
+        plan_sweep(tmp_path / "runs", "sac", "0", SweepSettings(intervention_penalty=1.5), agents)
     # no shipped agent trained behind robust-single: sac's settings, behind that filter
     (single,) = plan_sweep(tmp_path / "runs", "sac+robust-single", "0")
     assert single.config.timesteps == shipped_sac["timesteps_total"]
