@@ -22,6 +22,8 @@ __all__ = [
     "HYPERPARAMS_DIR",
     "MAX_TIMESTEPS",
     "check_timesteps",
+    "MAX_INTERVENTION_PENALTY",
+    "check_intervention_penalty",
     "WRAPPER_PATH",
     "load_hyperparams",
     "read_hyperparams",
@@ -38,6 +40,21 @@ WRAPPER_PATH = "train.wrappers.FunnelArmTraining"
 MAX_TIMESTEPS = 1_000_000_000
 """Most environment steps of one training run (``--timesteps`` and a file's ``n_timesteps``; PPO takes about
 eleven days for it at 1000 steps/s)."""
+
+
+MAX_INTERVENTION_PENALTY = 100.0
+"""The largest intervention penalty (twice the environment's default termination penalty)."""
+
+
+def check_intervention_penalty(value: Any) -> float:
+    """``value`` as a float in [0, :data:`MAX_INTERVENTION_PENALTY`]; a ParamError naming ``intervention_penalty``."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or not 0.0 <= value <= MAX_INTERVENTION_PENALTY:
+        raise ParamError(
+            "intervention_penalty",
+            f"{{param}} must be a number in [0, {MAX_INTERVENTION_PENALTY:g}], got {value!r}",
+        )
+    return float(value)
 
 
 def check_timesteps(timesteps: Any) -> int:

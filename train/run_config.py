@@ -32,7 +32,14 @@ from baselines.safety.spec import SafetySpec
 from funnel_env.errors import PARAM, ParamError
 from funnel_env.vector import MAX_ARM_STEPS
 from runner.seeds import ALGOS, ENV_ID, TRAIN_SEED_LIMIT
-from train.config import HYPERPARAMS_DIR, SCHEDULE_KEYS, check_timesteps, read_hyperparams, split_hyperparams
+from train.config import (
+    HYPERPARAMS_DIR,
+    SCHEDULE_KEYS,
+    check_intervention_penalty,
+    check_timesteps,
+    read_hyperparams,
+    split_hyperparams,
+)
 
 __all__ = [
     "COMMAND_PARAMS",
@@ -40,9 +47,7 @@ __all__ = [
     "HyperparamError",
     "MultiParamError",
     "ResolvedRun",
-    "MAX_INTERVENTION_PENALTY",
     "TrainConfig",
-    "check_intervention_penalty",
     "check_seed",
     "option",
 ]
@@ -68,21 +73,6 @@ COMMAND_PARAMS = (
 )
 """The parameters of ``funnel-arm train`` in the order :meth:`TrainConfig.to_command` writes them, named as the
 command's parser names them (its options' ``dest``); each is written as its option, :func:`option`."""
-
-
-MAX_INTERVENTION_PENALTY = 100.0
-"""The largest intervention penalty (twice the environment's default termination penalty)."""
-
-
-def check_intervention_penalty(value: Any) -> float:
-    """``value`` as a float in [0, :data:`MAX_INTERVENTION_PENALTY`]; a ParamError naming ``intervention_penalty``."""
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or not 0.0 <= value <= MAX_INTERVENTION_PENALTY:
-        raise ParamError(
-            "intervention_penalty",
-            f"{{param}} must be a number in [0, {MAX_INTERVENTION_PENALTY:g}], got {value!r}",
-        )
-    return float(value)
 
 
 def option(param: str) -> str:
@@ -224,9 +214,9 @@ class TrainConfig:
         A residual and/or a safety filter to train behind (:class:`baselines.safety.SafetySpec`); the run's
         JSON records it under ``safety``.
     intervention_penalty : float
-        In [0, :data:`MAX_INTERVENTION_PENALTY`], only with a shield: the reward is lowered by this times the
-        torque the shield changed over u_max (:class:`train.safe_vec.SafeVecEnv`); the run's JSON records it when
-        it is not 0.
+        In [0, :data:`train.config.MAX_INTERVENTION_PENALTY`], only with a shield: the reward is lowered by this
+        times the torque the shield changed over u_max (:class:`train.safe_vec.SafeVecEnv`); the run's JSON
+        records it when it is not 0.
 
     Raises
     ------

@@ -36,7 +36,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 
 from baselines.safety import SafetySpec, Shield
 from baselines.safety.wrappers import resolve_shield
-from train.run_config import check_intervention_penalty
+from train.config import check_intervention_penalty
 
 __all__ = ["SafeVecEnv", "zero_init_action_output"]
 
@@ -54,7 +54,7 @@ class SafeVecEnv(VecEnvWrapper):
         The fields of a :class:`~baselines.safety.SafetySpec` (when ``shield`` is None).
     intervention_penalty : float
         ``w`` of the reward's intervention term (module docstring), finite and in [0,
-        :data:`train.run_config.MAX_INTERVENTION_PENALTY`]; 0 (the default) leaves the reward as it is.
+        :data:`train.config.MAX_INTERVENTION_PENALTY`]; 0 (the default) leaves the reward as it is.
 
     Raises
     ------

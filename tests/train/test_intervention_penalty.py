@@ -19,7 +19,8 @@ import funnel_env  # noqa: E402, F401
 from baselines.safety import SafetySpec  # noqa: E402
 from funnel_arm import cli  # noqa: E402
 from funnel_arm.commands import train as train_command  # noqa: E402
-from train.run_config import MAX_INTERVENTION_PENALTY, TrainConfig  # noqa: E402
+from train.config import MAX_INTERVENTION_PENALTY  # noqa: E402
+from train.run_config import TrainConfig  # noqa: E402
 from train.safe_vec import SafeVecEnv  # noqa: E402
 from train.trainer import train  # noqa: E402
 
