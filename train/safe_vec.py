@@ -111,7 +111,7 @@ class SafeVecEnv(VecEnvWrapper):
         if self.intervention_penalty:
             u_max = self.shield.task.u_max
             cut = self.intervention_penalty * np.abs(self._extra["u_applied"] - self._extra["u_agent"]) / u_max
-            rew = np.asarray(rew) - cut.astype(np.asarray(rew).dtype, copy=False)
+            rew = rew - cut.astype(rew.dtype, copy=False)
             self._extra = {**self._extra, "intervention_penalty": cut}
         cols = {k: v.tolist() for k, v in self._extra.items()}
         for i, info in enumerate(infos):

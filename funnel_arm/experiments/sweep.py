@@ -47,13 +47,7 @@ from funnel_env.errors import ParamError
 from runner.agents import AGENTS_DIR, shipped_agents
 from runner.files import write_csv
 from runner.seeds import ALGOS, TRAIN_SEED_LIMIT
-from train.run_config import (
-    EnvKwargsError,
-    HyperparamError,
-    MultiParamError,
-    TrainConfig,
-    option,
-)
+from train.run_config import EnvKwargsError, HyperparamError, MultiParamError, TrainConfig, option
 from train.runs import identity_mismatch, lock_run_dir
 
 __all__ = [

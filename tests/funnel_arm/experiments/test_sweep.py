@@ -131,9 +131,8 @@ def test_plan_uses_the_shipped_agents_settings(tmp_path, rl_extra):
     assert (plain.config.timesteps, plain.config.intervention_penalty) == (shipped_sac["timesteps_total"], 0.0)
     penalised = plan_sweep(tmp_path / "runs", "sac,sac+robust", "0", SweepSettings(intervention_penalty=1.5), agents)
     assert [p.config.intervention_penalty for p in penalised] == [0.0, 1.5]  # the plain algorithm has none
-    assert penalised[1].config.timesteps == 123_000 and "--intervention-penalty 1.5" in penalised[1].config.to_command(
-        "r"
-    )
+    assert penalised[1].config.timesteps == 123_000
+    assert "--intervention-penalty 1.5" in penalised[1].config.to_command("r")
     with pytest.raises(ParamError, match="^intervention_penalty needs a safe variant in algos"):
         plan_sweep(tmp_path / "runs", "sac", "0", SweepSettings(intervention_penalty=1.5), agents)
     # no shipped agent trained behind robust-single: sac's settings, behind that filter
